@@ -1,0 +1,1 @@
+//! Training labels rendered from a scene: BEV semantic map, agent boxes, expert trajectory.

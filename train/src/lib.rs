@@ -1,0 +1,15 @@
+//! `diffrefiner-train`: the companion training crate of `diffrefiner`.
+//!
+//! It owns the synthetic driving world ([`world`]), the expert planner that
+//! gives ground truth, the sensor renderer ([`sensor`], [`labels`]), the
+//! NAVSIM-style scorer ([`scorer`]), the JSON scene format ([`scene_json`]) and
+//! the BEV renderer ([`render`]). Shapes and constants come from
+//! `diffrefiner::config`, the single source of truth shared with the runtime.
+
+pub mod geom;
+pub mod labels;
+pub mod render;
+pub mod scene_json;
+pub mod scorer;
+pub mod sensor;
+pub mod world;

@@ -1,0 +1,36 @@
+//! The `diffrefiner-train` command line.
+
+use clap::{Parser, Subcommand};
+use diffrefiner_train::{render, scene_json, scorer, world};
+
+#[derive(Parser)]
+#[command(name = "diffrefiner-train", version, about = "Synthetic driving world, expert, scorer and trainer for diffrefiner")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Generate scenes (and their sensor samples) deterministically from (split, seed, index).
+    Gen(world::gen::GenArgs),
+    /// Score a planner over test scenes with NAVSIM-style PDM metrics.
+    Score(scorer::cli::ScoreArgs),
+    /// Draw a scene in BEV (map, agents, expert) beside its sensor raster, as PNG.
+    Render(render::RenderArgs),
+    /// Write a generated scene in the JSON scene format.
+    ExportJson(scene_json::ExportArgs),
+    /// Read and validate a JSON scene file (and optionally write it back out).
+    ImportJson(scene_json::ImportArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Gen(a) => world::gen::run(&a),
+        Cmd::Score(a) => scorer::cli::run(&a),
+        Cmd::Render(a) => render::run(&a),
+        Cmd::ExportJson(a) => scene_json::export_cmd(&a),
+        Cmd::ImportJson(a) => scene_json::import_cmd(&a),
+    }
+}

@@ -1,0 +1,3 @@
+//! NAVSIM-style PDM scorer.
+
+pub mod cli;

@@ -1,0 +1,1 @@
+//! The LiDAR-like BEV sensor raster rendered from a scene.

@@ -1,0 +1,87 @@
+//! Hand-built scenes for unit tests (scorer, sensor, JSON): small, readable
+//! situations whose correct scores are known without running the generator.
+
+use super::scene::*;
+use diffrefiner::config::{EGO_LENGTH_M, EGO_WIDTH_M, SIM_HZ, SIM_STATES, TRAJ_DT, TRAJ_POSES};
+use diffrefiner::{Command, Pose, Trajectory};
+
+/// x extent of fixture roads.
+pub const ROAD_X: (f32, f32) = (-40.0, 140.0);
+
+/// A straight two-way road along x. The ego drives in the rightmost of
+/// `lanes_per_dir` lanes (centre y = 0) at `speed` m/s; oncoming lanes are to
+/// the left. Walkways 2.5 m wide on both sides. The expert keeps its speed.
+/// Lane ids: 0.. for the ego direction (0 = ego lane, rightmost), 100.. oncoming.
+pub fn straight_road(lanes_per_dir: usize, lane_width: f32, speed: f32) -> Scene {
+    let n = lanes_per_dir.max(1);
+    let (x0, x1) = ROAD_X;
+    let right_edge = -lane_width / 2.0;
+    let left_edge = right_edge + 2.0 * n as f32 * lane_width;
+    let centre = right_edge + n as f32 * lane_width;
+    let mut lanes = Vec::new();
+    let mut markings = Vec::new();
+    for i in 0..n {
+        let y = i as f32 * lane_width;
+        lanes.push(Lane { id: i as u32, centerline: vec![[x0, y], [x1, y]], width: lane_width, in_intersection: false, successors: vec![] });
+        let yo = centre + (i as f32 + 0.5) * lane_width;
+        lanes.push(Lane { id: 100 + i as u32, centerline: vec![[x1, yo], [x0, yo]], width: lane_width, in_intersection: false, successors: vec![] });
+        if i > 0 {
+            let yd = right_edge + i as f32 * lane_width;
+            markings.push(Marking { class: MarkingClass::LaneDivider, dashed: true, points: vec![[x0, yd], [x1, yd]] });
+            let yd2 = centre + i as f32 * lane_width;
+            markings.push(Marking { class: MarkingClass::LaneDivider, dashed: true, points: vec![[x0, yd2], [x1, yd2]] });
+        }
+    }
+    markings.push(Marking { class: MarkingClass::CenterDivider, dashed: false, points: vec![[x0, centre], [x1, centre]] });
+    markings.push(Marking { class: MarkingClass::RoadEdge, dashed: false, points: vec![[x0, right_edge], [x1, right_edge]] });
+    markings.push(Marking { class: MarkingClass::RoadEdge, dashed: false, points: vec![[x0, left_edge], [x1, left_edge]] });
+    let rect = |ya: f32, yb: f32| vec![[x0, ya], [x1, ya], [x1, yb], [x0, yb]];
+    let areas = vec![
+        Area { class: AreaClass::Road, polygon: rect(right_edge, left_edge) },
+        Area { class: AreaClass::Walkway, polygon: rect(right_edge - 2.5, right_edge) },
+        Area { class: AreaClass::Walkway, polygon: rect(left_edge, left_edge + 2.5) },
+    ];
+    let mut poses = [Pose::default(); TRAJ_POSES];
+    for (k, p) in poses.iter_mut().enumerate() {
+        p.x = speed * TRAJ_DT * (k + 1) as f32;
+    }
+    Scene {
+        format_version: SCENE_FORMAT_VERSION,
+        name: format!("fixture-straight-{n}x{lane_width}-{speed}"),
+        ego: EgoState { velocity: [speed, 0.0], acceleration: [0.0, 0.0], length: EGO_LENGTH_M, width: EGO_WIDTH_M },
+        command: Command::Straight,
+        map: Map { lanes, areas, markings },
+        agents: vec![],
+        traffic_lights: vec![],
+        route: vec![[x0, 0.0], [x1, 0.0]],
+        expert: Trajectory { poses },
+        next_frame: None,
+    }
+}
+
+/// An agent moving in a straight line at constant speed (0 = parked / standing).
+pub fn straight_agent(id: u32, kind: AgentKind, start: [f32; 2], heading: f32, speed: f32) -> Agent {
+    let (length, width) = match kind {
+        AgentKind::Vehicle => (4.5, 1.9),
+        AgentKind::Pedestrian => (0.6, 0.6),
+        AgentKind::StaticObject => (1.0, 1.0),
+    };
+    let (s, c) = heading.sin_cos();
+    let states = (0..SIM_STATES)
+        .map(|k| {
+            let t = k as f32 / SIM_HZ as f32;
+            AgentState { x: start[0] + c * speed * t, y: start[1] + s * speed * t, heading, speed }
+        })
+        .collect();
+    Agent { id, kind, length, width, states }
+}
+
+/// A trajectory driving straight along +x at constant `speed` with lateral offset `y`.
+pub fn straight_plan(speed: f32, y: f32) -> Trajectory {
+    let mut poses = [Pose::default(); TRAJ_POSES];
+    for (k, p) in poses.iter_mut().enumerate() {
+        p.x = speed * TRAJ_DT * (k + 1) as f32;
+        p.y = y;
+    }
+    Trajectory { poses }
+}
