@@ -25,6 +25,12 @@ pub struct ImportArgs {
     pub out: Option<std::path::PathBuf>,
 }
 
+/// Reads and validates a JSON scene file; errors name the offending field.
+pub fn read_scene(path: &std::path::Path) -> anyhow::Result<crate::world::Scene> {
+    let text = std::fs::read_to_string(path)?;
+    Ok(serde_json::from_str(&text)?)
+}
+
 pub fn export_cmd(args: &ExportArgs) -> anyhow::Result<()> {
     anyhow::bail!("export-json is not implemented yet ({args:?})")
 }
