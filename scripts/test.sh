@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Runs every check of the project: the no_std builds of the core, clippy's
+# panic-freedom lints on the core, and the whole workspace's tests.
+# Needs the rustup components that .ci/run installs (`bash .ci/install.sh`).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+echo "== core builds for thumbv7em-none-eabihf (stable, prebuilt core)"
+cargo build -p diffrefiner --release --target thumbv7em-none-eabihf
+
+echo "== core builds with -Z build-std=core (no alloc, no std)"
+cargo +nightly build -p diffrefiner --release -Z build-std=core --target thumbv7em-none-eabihf
+
+echo "== clippy: no unwrap/expect/panic in the core"
+cargo clippy -p diffrefiner --lib -- -D warnings -D clippy::unwrap_used -D clippy::expect_used -D clippy::panic
+
+echo "== workspace tests"
+cargo test --workspace
