@@ -12,6 +12,7 @@
 #![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 pub mod config;
+pub mod kernels;
 pub mod types;
 
 pub use types::{AgentClass, Command, EgoStatus, Pose, SemanticClass, Trajectory, TypeError};

@@ -1,0 +1,186 @@
+//! Element-wise activations and the row softmax. They work in place (an
+//! activation never changes a length, and in-place saves a RAM buffer); for
+//! an out-of-place call copy first.
+
+use super::{KernelError, RowsShape};
+
+/// √(2/π), the GELU tanh-approximation constant.
+const GELU_C: f32 = 0.797_884_56;
+/// Cubic coefficient of the GELU tanh approximation.
+const GELU_A: f32 = 0.044_715;
+
+/// ReLU: `max(x, 0)` (NaN stays NaN, −0.0 becomes 0.0).
+pub fn relu_f32(x: &mut [f32]) {
+    for v in x {
+        *v = if *v > 0.0 || v.is_nan() { *v } else { 0.0 };
+    }
+}
+
+/// int8 ReLU: real 0 is code `zp`, so ReLU is `max(q, zp)` (an integer
+/// clamp; no requantisation, scale and zero point are unchanged).
+pub fn relu_s8(x: &mut [i8], zp: i8) {
+    for v in x {
+        *v = (*v).max(zp);
+    }
+}
+
+/// GELU, tanh approximation (candle `Tensor::gelu`, PyTorch
+/// `gelu(approximate="tanh")`): `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`,
+/// evaluated in exactly this order with `libm::tanhf`.
+pub fn gelu_f32(x: &mut [f32]) {
+    for v in x {
+        let t = *v;
+        *v = 0.5 * t * (1.0 + libm::tanhf(GELU_C * (t + GELU_A * t * t * t)));
+    }
+}
+
+/// Logistic sigmoid `1 / (1 + exp(−x))` via `libm::expf` (→ 0 for very
+/// negative x, 1 for very positive x, never NaN for non-NaN input).
+pub fn sigmoid_f32(x: &mut [f32]) {
+    for v in x {
+        *v = sigmoid(*v);
+    }
+}
+
+/// Scalar sigmoid (see [`sigmoid_f32`]).
+#[inline]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + libm::expf(-x))
+}
+
+/// Hyperbolic tangent via `libm::tanhf`.
+pub fn tanh_f32(x: &mut [f32]) {
+    for v in x {
+        *v = libm::tanhf(*v);
+    }
+}
+
+/// Numerically stable softplus `ln(1 + eˣ) = max(x, 0) + log1p(exp(−|x|))`.
+#[inline]
+pub fn softplus(x: f32) -> f32 {
+    x.max(0.0) + libm::log1pf(libm::expf(-libm::fabsf(x)))
+}
+
+/// Mish `x · tanh(softplus(x))` (DiffusionDrive's time modulation).
+pub fn mish_f32(x: &mut [f32]) {
+    for v in x {
+        *v = *v * libm::tanhf(softplus(*v));
+    }
+}
+
+/// Softmax of every row of a `[rows][cols]` buffer, in place:
+/// `m = max(row)`, `e_i = expf(x_i − m)`, `s = Σ e_i` (index order),
+/// `y_i = e_i / s`. Max subtraction makes it exact for all-negative or huge
+/// rows (the largest term is exactly 1, so `s ≥ 1`).
+pub fn softmax_rows_f32(shape: RowsShape, x: &mut [f32]) -> Result<(), KernelError> {
+    if x.len() != shape.len()? {
+        return Err(KernelError::InputLen);
+    }
+    if shape.cols == 0 {
+        return Ok(());
+    }
+    for row in x.chunks_exact_mut(shape.cols) {
+        softmax_row(row);
+    }
+    Ok(())
+}
+
+/// Softmax of one row in place (the kernel of [`softmax_rows_f32`]; shared
+/// by attention).
+pub(crate) fn softmax_row(row: &mut [f32]) {
+    let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let mut sum = 0.0f32;
+    for v in row.iter_mut() {
+        *v = libm::expf(*v - m);
+        sum += *v;
+    }
+    for v in row.iter_mut() {
+        *v /= sum;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::testutil::Rng;
+    use std::vec::Vec;
+
+    // f64 references written from the textbook definitions.
+    fn gelu64(x: f64) -> f64 {
+        0.5 * x * (1.0 + libm::tanh((2.0 / core::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)))
+    }
+    fn mish64(x: f64) -> f64 {
+        x * libm::tanh(libm::log(1.0 + libm::exp(x)))
+    }
+
+    #[test]
+    fn elementwise_match_f64() {
+        let mut rng = Rng::new(3);
+        let mut xs = rng.vec_f32(2000, -12.0, 12.0);
+        xs.extend_from_slice(&[0.0, -0.0, 1e-6, -1e-6, 30.0, -30.0, 90.0, -90.0]);
+        let check = |f: fn(&mut [f32]), r: fn(f64) -> f64, tol: f64| {
+            let mut y = xs.clone();
+            f(&mut y);
+            for (&x, &v) in xs.iter().zip(&y) {
+                let e = r(f64::from(x));
+                assert!((f64::from(v) - e).abs() <= tol * (1.0 + e.abs()), "x {x}: {v} vs {e}");
+            }
+        };
+        check(relu_f32, |x| x.max(0.0), 0.0);
+        check(gelu_f32, gelu64, 2e-6);
+        check(sigmoid_f32, |x| 1.0 / (1.0 + libm::exp(-x)), 2e-6);
+        check(tanh_f32, libm::tanh, 2e-6);
+        check(mish_f32, mish64, 2e-6);
+        for &x in &xs {
+            let e = libm::log(1.0 + libm::exp(f64::from(x)));
+            assert!((f64::from(softplus(x)) - e).abs() <= 2e-6 * (1.0 + e));
+        }
+    }
+
+    #[test]
+    fn relu_s8_clamps_at_zero_point() {
+        let mut x: Vec<i8> = (-128..=127).collect();
+        relu_s8(&mut x, -5);
+        for (i, &v) in x.iter().enumerate() {
+            let orig = i as i32 - 128;
+            assert_eq!(i32::from(v), orig.max(-5));
+        }
+    }
+
+    #[test]
+    fn softmax_matches_f64_and_handles_extremes() {
+        let mut rng = Rng::new(4);
+        for _ in 0..40 {
+            let s = RowsShape { rows: rng.range_usize(1, 6), cols: rng.range_usize(1, 50) };
+            let mut x = rng.vec_f32(s.rows * s.cols, -30.0, 30.0);
+            if rng.range_usize(0, 1) == 0 {
+                // All-negative, large-magnitude rows.
+                x.iter_mut().for_each(|v| *v = -1000.0 - v.abs());
+            }
+            let orig = x.clone();
+            softmax_rows_f32(s, &mut x).unwrap();
+            for (row, o) in x.chunks(s.cols).zip(orig.chunks(s.cols)) {
+                let m = o.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(f64::from(v)));
+                let den: f64 = o.iter().map(|&v| libm::exp(f64::from(v) - m)).sum();
+                for (&y, &v) in row.iter().zip(o) {
+                    let e = libm::exp(f64::from(v) - m) / den;
+                    assert!((f64::from(y) - e).abs() <= 1e-6, "{y} vs {e}");
+                }
+                let total: f32 = row.iter().sum();
+                assert!((total - 1.0).abs() < 1e-5);
+            }
+        }
+        let mut x = [f32::MAX, f32::MAX, -f32::MAX];
+        softmax_rows_f32(RowsShape { rows: 1, cols: 3 }, &mut x).unwrap();
+        assert_eq!(x, [0.5, 0.5, 0.0]);
+    }
+
+    #[test]
+    fn softmax_errors() {
+        let mut x = [0.0f32; 6];
+        assert_eq!(softmax_rows_f32(RowsShape { rows: 2, cols: 4 }, &mut x), Err(KernelError::InputLen));
+        assert_eq!(softmax_rows_f32(RowsShape { rows: 2, cols: 0 }, &mut x), Err(KernelError::BadShape));
+        assert_eq!(softmax_rows_f32(RowsShape { rows: 0, cols: 0 }, &mut []), Ok(()));
+    }
+}

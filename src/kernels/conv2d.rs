@@ -1,0 +1,369 @@
+//! 2-D convolution of one CHW image (`[c][h][w]`), square `k × k` kernel,
+//! stride, symmetric zero padding, and channel groups (`groups = 1`: plain
+//! conv; `groups = in_c = out_c`: depthwise). Weights are
+//! `[out_c][in_c / groups][k][k]`, bias `[out_c]`, output `[out_c][oh][ow]`
+//! with `oh = (in_h + 2·pad − k) / stride + 1` (PyTorch `Conv2d`).
+//!
+//! Padding: the f32 kernel pads with 0.0; the int8 kernel pads with the input
+//! zero point (real 0), whose term `(zp − zp) · w` is 0 — so padded taps are
+//! skipped in both, and which taps are skipped depends only on the shape.
+//! Accumulation order: input channel, then kernel row, then kernel column.
+
+use super::requant::requantize;
+use super::{expect_len, mul, KernelError, Requant, MAX_DOT_LEN};
+
+/// Shape of a conv2d call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Conv2dShape {
+    /// Input channels.
+    pub in_c: usize,
+    /// Input rows.
+    pub in_h: usize,
+    /// Input columns.
+    pub in_w: usize,
+    /// Output channels.
+    pub out_c: usize,
+    /// Kernel size (k × k).
+    pub k: usize,
+    /// Stride (both axes, ≥ 1).
+    pub stride: usize,
+    /// Zero padding on every border.
+    pub pad: usize,
+    /// Channel groups (divides `in_c` and `out_c`).
+    pub groups: usize,
+}
+
+/// Validated sizes derived from a [`Conv2dShape`].
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    oh: usize,
+    ow: usize,
+    cin_g: usize,
+    cout_g: usize,
+    in_len: usize,
+    w_len: usize,
+    out_len: usize,
+}
+
+impl Conv2dShape {
+    /// A dense conv (`groups = 1`).
+    pub const fn dense(in_c: usize, in_h: usize, in_w: usize, out_c: usize, k: usize, stride: usize, pad: usize) -> Self {
+        Conv2dShape { in_c, in_h, in_w, out_c, k, stride, pad, groups: 1 }
+    }
+
+    /// A depthwise conv with channel multiplier 1.
+    pub const fn depthwise(c: usize, h: usize, w: usize, k: usize, stride: usize, pad: usize) -> Self {
+        Conv2dShape { in_c: c, in_h: h, in_w: w, out_c: c, k, stride, pad, groups: c }
+    }
+
+    /// Output `(rows, cols)`, or `None` for an invalid shape.
+    pub const fn out_hw(&self) -> Option<(usize, usize)> {
+        if self.k == 0 || self.stride == 0 || self.in_h == 0 || self.in_w == 0 || self.pad > usize::MAX / 4 {
+            return None;
+        }
+        // in + 2·pad also bounds `n + pad` in `tap_range`.
+        let (ph, pw) = match (self.in_h.checked_add(2 * self.pad), self.in_w.checked_add(2 * self.pad)) {
+            (Some(a), Some(b)) => (a, b),
+            _ => return None,
+        };
+        if ph < self.k || pw < self.k {
+            return None;
+        }
+        Some(((ph - self.k) / self.stride + 1, (pw - self.k) / self.stride + 1))
+    }
+
+    /// Multiply-accumulates of one call (taps in the padding included).
+    pub const fn macs(&self) -> usize {
+        match self.out_hw() {
+            Some((oh, ow)) if self.groups > 0 => oh * ow * self.out_c * (self.in_c / self.groups) * self.k * self.k,
+            _ => 0,
+        }
+    }
+
+    fn dims(&self) -> Result<Dims, KernelError> {
+        let (oh, ow) = self.out_hw().ok_or(KernelError::BadShape)?;
+        let g = self.groups;
+        if g == 0 || self.in_c == 0 || self.out_c == 0 || self.in_c % g != 0 || self.out_c % g != 0 {
+            return Err(KernelError::BadShape);
+        }
+        let cin_g = self.in_c / g;
+        let kk = mul(self.k, self.k)?;
+        Ok(Dims {
+            oh,
+            ow,
+            cin_g,
+            cout_g: self.out_c / g,
+            in_len: mul(mul(self.in_c, self.in_h)?, self.in_w)?,
+            w_len: mul(mul(self.out_c, cin_g)?, kk)?,
+            out_len: mul(mul(self.out_c, oh)?, ow)?,
+        })
+    }
+
+    fn check(&self, x: usize, w: usize, b: Option<usize>, y: usize) -> Result<Dims, KernelError> {
+        let d = self.dims()?;
+        expect_len(x, d.in_len, KernelError::InputLen)?;
+        expect_len(w, d.w_len, KernelError::WeightLen)?;
+        if let Some(b) = b {
+            expect_len(b, self.out_c, KernelError::BiasLen)?;
+        }
+        expect_len(y, d.out_len, KernelError::OutputLen)?;
+        Ok(d)
+    }
+}
+
+/// Range of kernel offsets `t` with `0 ≤ o·stride + t − pad < n`.
+#[inline]
+fn tap_range(o: usize, stride: usize, pad: usize, k: usize, n: usize) -> (usize, usize) {
+    let base = o * stride; // ≤ in + 2·pad − k, no overflow (checked by out_hw)
+    let lo = pad.saturating_sub(base).min(k);
+    let hi = (n + pad).saturating_sub(base).min(k);
+    (lo, hi.max(lo))
+}
+
+/// The shared loop nest: for every output element calls `mac(acc, x_index,
+/// w_index)` over its in-range taps, then `store(oc, out_index, acc)`.
+///
+/// Index proof: `oc < out_c`, `ic = g·cin_g + icl < in_c`, `iy < in_h`,
+/// `ix < in_w` by `tap_range`, so `x_index < in_c·in_h·in_w = x.len()`;
+/// `w_index < out_c·cin_g·k·k = w.len()`; `out_index < out_c·oh·ow`.
+#[inline]
+fn conv_loop<A: Copy>(s: &Conv2dShape, d: &Dims, init: A, mut mac: impl FnMut(A, usize, usize) -> A, mut store: impl FnMut(usize, usize, A)) {
+    let k = s.k;
+    for oc in 0..s.out_c {
+        let ic0 = (oc / d.cout_g) * d.cin_g;
+        for oy in 0..d.oh {
+            let (ky0, ky1) = tap_range(oy, s.stride, s.pad, k, s.in_h);
+            for ox in 0..d.ow {
+                let (kx0, kx1) = tap_range(ox, s.stride, s.pad, k, s.in_w);
+                let mut acc = init;
+                for icl in 0..d.cin_g {
+                    let x_plane = (ic0 + icl) * s.in_h;
+                    let w_plane = (oc * d.cin_g + icl) * k;
+                    for ky in ky0..ky1 {
+                        let iy = oy * s.stride + ky - s.pad;
+                        let x_row = (x_plane + iy) * s.in_w;
+                        let w_row = (w_plane + ky) * k;
+                        for kx in kx0..kx1 {
+                            let ix = ox * s.stride + kx - s.pad;
+                            acc = mac(acc, x_row + ix, w_row + kx);
+                        }
+                    }
+                }
+                store(oc, (oc * d.oh + oy) * d.ow + ox, acc);
+            }
+        }
+    }
+}
+
+/// f32 conv2d; `bias`, when given, is added after the taps.
+#[allow(clippy::indexing_slicing)] // indices proven in range, see `conv_loop`
+pub fn conv2d_f32(s: Conv2dShape, x: &[f32], w: &[f32], bias: Option<&[f32]>, y: &mut [f32]) -> Result<(), KernelError> {
+    let d = s.check(x.len(), w.len(), bias.map(<[f32]>::len), y.len())?;
+    conv_loop(
+        &s,
+        &d,
+        0.0f32,
+        |acc, xi, wi| acc + x[xi] * w[wi],
+        |oc, oi, acc| {
+            y[oi] = match bias.and_then(|b| b.get(oc)) {
+                Some(&b) => acc + b,
+                None => acc,
+            }
+        },
+    );
+    Ok(())
+}
+
+/// int8 conv2d (TFLM scheme): `acc = Σ (x − x_zp) · w` over in-range taps
+/// (exact int32), `⊕ bias[oc]` (saturating), then per-channel requantisation
+/// with `rq` exactly as [`super::linear_s8`].
+#[allow(clippy::indexing_slicing)] // indices proven in range, see `conv_loop`
+pub fn conv2d_s8(
+    s: Conv2dShape,
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    bias: Option<&[i32]>,
+    rq: &Requant<'_>,
+    y: &mut [i8],
+) -> Result<(), KernelError> {
+    let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
+    if mul(d.cin_g, mul(s.k, s.k)?)? > MAX_DOT_LEN {
+        return Err(KernelError::BadShape);
+    }
+    rq.check(s.out_c)?;
+    let zp = i32::from(x_zp);
+    conv_loop(
+        &s,
+        &d,
+        0i32,
+        |acc, xi, wi| acc + (i32::from(x[xi]) - zp) * i32::from(w[wi]),
+        |oc, oi, acc| {
+            let acc = acc.saturating_add(bias.map_or(0, |b| b[oc]));
+            y[oi] = requantize(acc, rq.mult[oc], rq.shift[oc], rq.out_zp, rq.act_min, rq.act_max);
+        },
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::requant::quantize_multiplier;
+    use crate::kernels::testutil::{ref_requant, Rng};
+    use std::vec;
+    use std::vec::Vec;
+
+    /// Independent reference: explicitly zero-padded copy of the input, then
+    /// the textbook 7-loop convolution in f64 / i64.
+    fn padded<T: Copy>(s: &Conv2dShape, x: &[T], fill: T) -> (Vec<T>, usize, usize) {
+        let (ph, pw) = (s.in_h + 2 * s.pad, s.in_w + 2 * s.pad);
+        let mut p = vec![fill; s.in_c * ph * pw];
+        for c in 0..s.in_c {
+            for r in 0..s.in_h {
+                for q in 0..s.in_w {
+                    p[(c * ph + r + s.pad) * pw + q + s.pad] = x[(c * s.in_h + r) * s.in_w + q];
+                }
+            }
+        }
+        (p, ph, pw)
+    }
+
+    fn ref_conv<T: Copy, W: Copy>(s: &Conv2dShape, x: &[T], fill: T, w: &[W], f: impl Fn(T, W) -> f64) -> Vec<f64> {
+        let (p, ph, pw) = padded(s, x, fill);
+        let oh = (ph - s.k) / s.stride + 1;
+        let ow = (pw - s.k) / s.stride + 1;
+        let cin_g = s.in_c / s.groups;
+        let cout_g = s.out_c / s.groups;
+        let mut y = vec![0.0; s.out_c * oh * ow];
+        for oc in 0..s.out_c {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = 0.0;
+                    for icl in 0..cin_g {
+                        let ic = (oc / cout_g) * cin_g + icl;
+                        for ky in 0..s.k {
+                            for kx in 0..s.k {
+                                let xv = p[(ic * ph + oy * s.stride + ky) * pw + ox * s.stride + kx];
+                                acc += f(xv, w[((oc * cin_g + icl) * s.k + ky) * s.k + kx]);
+                            }
+                        }
+                    }
+                    y[(oc * oh + oy) * ow + ox] = acc;
+                }
+            }
+        }
+        y
+    }
+
+    fn random_shape(rng: &mut Rng, case: usize) -> Conv2dShape {
+        let groups_kind = case % 3;
+        let k = rng.range_usize(1, 5);
+        let pad = rng.range_usize(0, k);
+        let in_h = rng.range_usize(k.saturating_sub(2 * pad).max(1), 12);
+        let in_w = rng.range_usize(k.saturating_sub(2 * pad).max(1), 12);
+        let stride = rng.range_usize(1, 3);
+        match groups_kind {
+            0 => Conv2dShape::dense(rng.range_usize(1, 4), in_h, in_w, rng.range_usize(1, 5), k, stride, pad),
+            1 => Conv2dShape::depthwise(rng.range_usize(1, 6), in_h, in_w, k, stride, pad),
+            _ => {
+                let g = rng.range_usize(1, 3);
+                Conv2dShape { in_c: 2 * g, in_h, in_w, out_c: 3 * g, k, stride, pad, groups: g }
+            }
+        }
+    }
+
+    #[test]
+    fn f32_matches_reference() {
+        let mut rng = Rng::new(7);
+        for case in 0..120 {
+            let s = random_shape(&mut rng, case);
+            let (oh, ow) = s.out_hw().unwrap();
+            let x = rng.vec_f32(s.in_c * s.in_h * s.in_w, -1.0, 1.0);
+            let w = rng.vec_f32(s.out_c * (s.in_c / s.groups) * s.k * s.k, -1.0, 1.0);
+            let b = rng.vec_f32(s.out_c, -1.0, 1.0);
+            let mut y = vec![0.0f32; s.out_c * oh * ow];
+            conv2d_f32(s, &x, &w, Some(&b), &mut y).unwrap();
+            let r = ref_conv(&s, &x, 0.0f32, &w, |a, b| f64::from(a) * f64::from(b));
+            for (i, (a, e)) in y.iter().zip(&r).enumerate() {
+                let e = e + f64::from(b[i / (oh * ow)]);
+                assert!((f64::from(*a) - e).abs() < 1e-5, "case {case} {s:?} i {i}: {a} vs {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn s8_matches_integer_reference_exactly() {
+        let mut rng = Rng::new(8);
+        for case in 0..120 {
+            let s = random_shape(&mut rng, case);
+            let (oh, ow) = s.out_hw().unwrap();
+            let x = rng.vec_i8(s.in_c * s.in_h * s.in_w);
+            let w = rng.vec_i8(s.out_c * (s.in_c / s.groups) * s.k * s.k);
+            let b: Vec<i32> = (0..s.out_c).map(|_| rng.range_i32(-5000, 5000)).collect();
+            let x_zp = rng.i8();
+            let (mut mult, mut shift) = (Vec::new(), Vec::new());
+            for _ in 0..s.out_c {
+                let (m, sh) = quantize_multiplier(rng.range_f64(1e-3, 0.1)).unwrap();
+                mult.push(m);
+                shift.push(sh);
+            }
+            let rq = Requant { mult: &mult, shift: &shift, out_zp: rng.i8(), act_min: -100, act_max: 120 };
+            let mut y = vec![0i8; s.out_c * oh * ow];
+            conv2d_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
+            // Padding with x_zp, as TFLM does; products exact in f64.
+            let zp = f64::from(x_zp);
+            let r = ref_conv(&s, &x, x_zp, &w, |a, b| (f64::from(a) - zp) * f64::from(b));
+            for (i, (&a, &e)) in y.iter().zip(&r).enumerate() {
+                let oc = i / (oh * ow);
+                let e = ref_requant(e as i64 + i64::from(b[oc]), mult[oc], shift[oc], rq.out_zp, -100, 120);
+                assert_eq!(a, e, "case {case} {s:?} i {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn border_and_stride_cases() {
+        // 3×3 all-ones kernel, pad 1, stride 2 on a 5×5 ones image: corners
+        // see 4 taps, edges 6, the centre 9.
+        let s = Conv2dShape::dense(1, 5, 5, 1, 3, 2, 1);
+        assert_eq!(s.out_hw(), Some((3, 3)));
+        let mut y = [0.0f32; 9];
+        conv2d_f32(s, &[1.0; 25], &[1.0; 9], None, &mut y).unwrap();
+        assert_eq!(y, [4.0, 6.0, 4.0, 6.0, 9.0, 6.0, 4.0, 6.0, 4.0]);
+        // Kernel larger than the unpadded input.
+        let s = Conv2dShape::dense(1, 2, 2, 1, 4, 1, 1);
+        assert_eq!(s.out_hw(), Some((1, 1)));
+        let mut y = [0.0f32];
+        conv2d_f32(s, &[1.0, 2.0, 3.0, 4.0], &[1.0; 16], None, &mut y).unwrap();
+        assert_eq!(y, [10.0]);
+    }
+
+    #[test]
+    fn errors() {
+        let s = Conv2dShape::dense(2, 4, 4, 3, 3, 1, 1);
+        let (x, w, b, mut y) = (vec![0.0f32; 32], vec![0.0f32; 54], [0.0f32; 3], vec![0.0f32; 48]);
+        assert_eq!(conv2d_f32(s, &x, &w, Some(&b), &mut y), Ok(()));
+        assert_eq!(conv2d_f32(s, &x[1..], &w, None, &mut y), Err(KernelError::InputLen));
+        assert_eq!(conv2d_f32(s, &x, &w[1..], None, &mut y), Err(KernelError::WeightLen));
+        assert_eq!(conv2d_f32(s, &x, &w, Some(&b[1..]), &mut y), Err(KernelError::BiasLen));
+        assert_eq!(conv2d_f32(s, &x, &w, None, &mut y[1..]), Err(KernelError::OutputLen));
+        for bad in [
+            Conv2dShape { stride: 0, ..s },
+            Conv2dShape { k: 0, ..s },
+            Conv2dShape { k: 7, ..s },
+            Conv2dShape { groups: 2, ..s },
+            Conv2dShape { groups: 0, ..s },
+            Conv2dShape { pad: usize::MAX / 2, ..s },
+        ] {
+            assert_eq!(conv2d_f32(bad, &x, &w, None, &mut y), Err(KernelError::BadShape), "{bad:?}");
+        }
+        let (xq, wq, mut yq) = (vec![0i8; 32], vec![0i8; 54], vec![0i8; 48]);
+        let (m, sh) = ([1 << 30; 3], [0; 3]);
+        let rq = Requant { mult: &m, shift: &sh, out_zp: 0, act_min: -128, act_max: 127 };
+        assert_eq!(conv2d_s8(s, &xq, 0, &wq, None, &rq, &mut yq), Ok(()));
+        let rq2 = Requant { mult: &m[..2], ..rq };
+        assert_eq!(conv2d_s8(s, &xq, 0, &wq, None, &rq2, &mut yq), Err(KernelError::ParamLen));
+    }
+}

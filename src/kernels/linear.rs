@@ -1,0 +1,240 @@
+//! Fully connected layer over a set of tokens: `y[r] = W · x[r] + b`, with
+//! `W` row-major `[out_dim][in_dim]`, `x` `[rows][in_dim]`, `y`
+//! `[rows][out_dim]` (one token per row; `rows = 1` is the plain vector form).
+
+use super::requant::requantize;
+use super::{expect_len, mul, KernelError, Requant, MAX_DOT_LEN};
+
+/// Shape of a (batched) linear layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LinearShape {
+    /// Tokens (rows of `x` and `y`); may be 0.
+    pub rows: usize,
+    /// Input features (≥ 1).
+    pub in_dim: usize,
+    /// Output features (≥ 1).
+    pub out_dim: usize,
+}
+
+impl LinearShape {
+    /// MACs of one call (for budgets).
+    pub const fn macs(&self) -> usize {
+        self.rows * self.in_dim * self.out_dim
+    }
+
+    /// Validates the shape and the slice lengths (`x`, `w`, bias, `y`).
+    fn check(&self, x: usize, w: usize, b: Option<usize>, y: usize) -> Result<(), KernelError> {
+        if self.in_dim == 0 || self.out_dim == 0 {
+            return Err(KernelError::BadShape);
+        }
+        expect_len(x, mul(self.rows, self.in_dim)?, KernelError::InputLen)?;
+        expect_len(w, mul(self.out_dim, self.in_dim)?, KernelError::WeightLen)?;
+        if let Some(b) = b {
+            expect_len(b, self.out_dim, KernelError::BiasLen)?;
+        }
+        expect_len(y, mul(self.rows, self.out_dim)?, KernelError::OutputLen)
+    }
+}
+
+/// `Σ a[i] · b[i]` accumulated in index order from 0.0.
+#[inline]
+pub(crate) fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).fold(0.0f32, |acc, (&x, &y)| acc + x * y)
+}
+
+/// Exact `Σ (x[i] − x_zp) · w[i]`; callers guarantee `len ≤ MAX_DOT_LEN`, so
+/// the int32 sum cannot overflow.
+#[inline]
+pub(crate) fn dot_s8(x: &[i8], x_zp: i8, w: &[i8]) -> i32 {
+    let zp = i32::from(x_zp);
+    x.iter()
+        .zip(w)
+        .fold(0i32, |acc, (&a, &b)| acc + (i32::from(a) - zp) * i32::from(b))
+}
+
+/// f32 linear layer. `bias`, when given, has `out_dim` values and is added
+/// after the dot product.
+pub fn linear_f32(
+    shape: LinearShape,
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    shape.check(x.len(), w.len(), bias.map(<[f32]>::len), y.len())?;
+    for (xr, yr) in x.chunks_exact(shape.in_dim).zip(y.chunks_exact_mut(shape.out_dim)) {
+        for (o, (wr, yo)) in w.chunks_exact(shape.in_dim).zip(yr.iter_mut()).enumerate() {
+            let acc = dot_f32(xr, wr);
+            *yo = match bias.and_then(|b| b.get(o)) {
+                Some(&b) => acc + b,
+                None => acc,
+            };
+        }
+    }
+    Ok(())
+}
+
+/// int8 linear layer (TFLM scheme, see the module docs of [`super`]):
+/// `y[r][o] = requant(Σ_i (x[r][i] − x_zp) · w[o][i] ⊕ bias[o], o)` where ⊕ is
+/// saturating int32 addition and `requant` uses `rq.mult[o]`, `rq.shift[o]`,
+/// then adds `rq.out_zp` and clamps to `[rq.act_min, rq.act_max]`.
+pub fn linear_s8(
+    shape: LinearShape,
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    bias: Option<&[i32]>,
+    rq: &Requant<'_>,
+    y: &mut [i8],
+) -> Result<(), KernelError> {
+    shape.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
+    if shape.in_dim > MAX_DOT_LEN {
+        return Err(KernelError::BadShape);
+    }
+    rq.check(shape.out_dim)?;
+    for (xr, yr) in x.chunks_exact(shape.in_dim).zip(y.chunks_exact_mut(shape.out_dim)) {
+        let per_channel = w.chunks_exact(shape.in_dim).zip(rq.mult).zip(rq.shift);
+        for (o, (((wr, &m), &s), yo)) in per_channel.zip(yr.iter_mut()).enumerate() {
+            let b = bias.and_then(|b| b.get(o)).copied().unwrap_or(0);
+            let acc = dot_s8(xr, x_zp, wr).saturating_add(b);
+            *yo = requantize(acc, m, s, rq.out_zp, rq.act_min, rq.act_max);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::requant::quantize_multiplier;
+    use crate::kernels::testutil::{ref_requant, Rng};
+    use std::vec;
+    use std::vec::Vec;
+
+    fn ref_linear_f64(s: LinearShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f64> {
+        let mut y = vec![0.0f64; s.rows * s.out_dim];
+        for r in 0..s.rows {
+            for o in 0..s.out_dim {
+                let mut acc = f64::from(b[o]);
+                for i in 0..s.in_dim {
+                    acc += f64::from(x[r * s.in_dim + i]) * f64::from(w[o * s.in_dim + i]);
+                }
+                y[r * s.out_dim + o] = acc;
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn f32_matches_f64_reference() {
+        let mut rng = Rng::new(1);
+        for _ in 0..50 {
+            let s = LinearShape {
+                rows: rng.range_usize(0, 5),
+                in_dim: rng.range_usize(1, 70),
+                out_dim: rng.range_usize(1, 40),
+            };
+            let x = rng.vec_f32(s.rows * s.in_dim, -2.0, 2.0);
+            let w = rng.vec_f32(s.out_dim * s.in_dim, -1.0, 1.0);
+            let b = rng.vec_f32(s.out_dim, -1.0, 1.0);
+            let mut y = vec![0.0f32; s.rows * s.out_dim];
+            linear_f32(s, &x, &w, Some(&b), &mut y).unwrap();
+            let r = ref_linear_f64(s, &x, &w, &b);
+            // Error of a sequential f32 sum ≲ n·eps·Σ|terms|.
+            let tol = 1e-6 * (s.in_dim as f64 + 1.0) * 2.0 + 1e-6;
+            for (a, e) in y.iter().zip(&r) {
+                assert!((f64::from(*a) - e).abs() <= tol, "{a} vs {e}");
+            }
+            let mut y2 = vec![0.0f32; s.rows * s.out_dim];
+            linear_f32(s, &x, &w, None, &mut y2).unwrap();
+            let zero = vec![0.0f32; s.out_dim];
+            let r2 = ref_linear_f64(s, &x, &w, &zero);
+            for (a, e) in y2.iter().zip(&r2) {
+                assert!((f64::from(*a) - e).abs() <= tol);
+            }
+        }
+    }
+
+    #[test]
+    fn s8_matches_integer_reference_exactly() {
+        let mut rng = Rng::new(2);
+        for case in 0..60 {
+            let s = LinearShape {
+                rows: rng.range_usize(1, 4),
+                in_dim: rng.range_usize(1, 90),
+                out_dim: rng.range_usize(1, 24),
+            };
+            let x = rng.vec_i8(s.rows * s.in_dim);
+            let w = rng.vec_i8(s.out_dim * s.in_dim);
+            let b: Vec<i32> = (0..s.out_dim).map(|_| rng.range_i32(-20_000, 20_000)).collect();
+            let x_zp = rng.i8();
+            let (mut mult, mut shift) = (Vec::new(), Vec::new());
+            for _ in 0..s.out_dim {
+                let (m, sh) = quantize_multiplier(rng.range_f64(1e-4, 0.05)).unwrap();
+                mult.push(m);
+                shift.push(sh);
+            }
+            let (lo, hi) = if case % 3 == 0 { (rng.range_i32(-128, 0) as i8, 127) } else { (-128, 127) };
+            let rq = Requant { mult: &mult, shift: &shift, out_zp: rng.i8(), act_min: lo, act_max: hi };
+            let mut y = vec![0i8; s.rows * s.out_dim];
+            linear_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
+            for r in 0..s.rows {
+                for o in 0..s.out_dim {
+                    let mut acc = i64::from(b[o]);
+                    for i in 0..s.in_dim {
+                        acc += (i64::from(x[r * s.in_dim + i]) - i64::from(x_zp))
+                            * i64::from(w[o * s.in_dim + i]);
+                    }
+                    let e = ref_requant(acc, mult[o], shift[o], rq.out_zp, lo, hi);
+                    assert_eq!(y[r * s.out_dim + o], e, "case {case} r {r} o {o}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn s8_saturates_at_extremes() {
+        // Longest allowed dot product, all extremes: exact, then saturates.
+        let n = MAX_DOT_LEN;
+        let s = LinearShape { rows: 1, in_dim: n, out_dim: 2 };
+        let x = vec![-128i8; n];
+        let mut w = vec![-128i8; n];
+        w.extend(vec![127i8; n]);
+        let (m, sh) = quantize_multiplier(0.5).unwrap();
+        let rq = Requant { mult: &[m, m], shift: &[sh, sh], out_zp: 0, act_min: -128, act_max: 127 };
+        let mut y = [0i8; 2];
+        linear_s8(s, &x, 127, &w, Some(&[i32::MAX, i32::MIN]), &rq, &mut y).unwrap();
+        assert_eq!(y, [127, -128]);
+    }
+
+    #[test]
+    fn errors() {
+        let s = LinearShape { rows: 2, in_dim: 3, out_dim: 4 };
+        let (x, w, b, mut y) = ([0.0f32; 6], [0.0f32; 12], [0.0f32; 4], [0.0f32; 8]);
+        assert_eq!(linear_f32(s, &x[..5], &w, Some(&b), &mut y), Err(KernelError::InputLen));
+        assert_eq!(linear_f32(s, &x, &w[..11], Some(&b), &mut y), Err(KernelError::WeightLen));
+        assert_eq!(linear_f32(s, &x, &w, Some(&b[..3]), &mut y), Err(KernelError::BiasLen));
+        assert_eq!(linear_f32(s, &x, &w, None, &mut y[..7]), Err(KernelError::OutputLen));
+        let z = LinearShape { rows: 2, in_dim: 0, out_dim: 4 };
+        assert_eq!(linear_f32(z, &[], &[], None, &mut y), Err(KernelError::BadShape));
+        let huge = LinearShape { rows: usize::MAX, in_dim: 2, out_dim: 1 };
+        assert_eq!(linear_f32(huge, &x, &w, None, &mut y), Err(KernelError::BadShape));
+
+        let (xq, wq, mut yq) = ([0i8; 6], [0i8; 12], [0i8; 8]);
+        let (m, sh) = ([1 << 30; 4], [0; 4]);
+        let ok = Requant { mult: &m, shift: &sh, out_zp: 0, act_min: -128, act_max: 127 };
+        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &ok, &mut yq), Ok(()));
+        let short = Requant { mult: &m[..3], ..ok };
+        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &short, &mut yq), Err(KernelError::ParamLen));
+        let bad = Requant { act_min: 5, act_max: 4, ..ok };
+        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq), Err(KernelError::BadQuantParam));
+        let bad_shift = [0, 0, 32, 0];
+        let bad = Requant { shift: &bad_shift, ..ok };
+        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq), Err(KernelError::BadQuantParam));
+        let long = LinearShape { rows: 0, in_dim: MAX_DOT_LEN + 1, out_dim: 1 };
+        let wl = vec![0i8; MAX_DOT_LEN + 1];
+        let ok1 = Requant { mult: &m[..1], shift: &sh[..1], ..ok };
+        assert_eq!(linear_s8(long, &[], 0, &wl, None, &ok1, &mut []), Err(KernelError::BadShape));
+    }
+}
