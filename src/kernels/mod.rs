@@ -49,10 +49,12 @@
 //! `const fn *_scratch_len` (like CMSIS-NN's `*_get_buffer_size`).
 
 pub mod activation;
+pub mod attention;
 pub mod conv2d;
 pub mod linear;
 pub mod norm;
 pub mod requant;
+pub mod sample;
 
 #[cfg(test)]
 pub(crate) mod testutil;
@@ -60,6 +62,7 @@ pub(crate) mod testutil;
 pub use activation::{
     gelu_f32, mish_f32, relu_f32, relu_s8, sigmoid_f32, softmax_rows_f32, softplus, tanh_f32,
 };
+pub use attention::{attention_f32, attention_s8, attention_scratch_len, AttnShape};
 pub use conv2d::{conv2d_f32, conv2d_s8, Conv2dShape};
 pub use linear::{linear_f32, linear_s8, LinearShape};
 pub use norm::{layer_norm_f32, layer_norm_s8};
@@ -67,6 +70,11 @@ pub use requant::{
     multiply_by_quantized_multiplier, quantize_f32, quantize_multiplier, requantize,
     rounding_divide_by_pot, saturate_i8, saturating_rounding_doubling_high_mul,
 };
+pub use sample::{
+    bilinear_f32, bilinear_grad_features, bilinear_grad_locations, bilinear_s8, deformable_f32,
+    deformable_s8, deformable_s8_scratch_len, DeformShape, MapShape,
+};
+
 /// Longest int8 dot product a kernel accepts: with |x − zp| ≤ 255 and
 /// |w| ≤ 128 (or |k − zp| ≤ 255), `32767 · 65025 < 2³¹`, so the int32
 /// accumulator is exact.

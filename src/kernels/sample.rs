@@ -1,0 +1,537 @@
+//! Bilinear sampling of a CHW feature map at continuous `[row, col]` points,
+//! deformable (multi-point, weighted) sampling, and the analytic gradients of
+//! bilinear sampling that the trainer reproduces.
+//!
+//! Grid convention: integer coordinates are cell centres (`[0.0, 0.0]` is the
+//! centre of cell (0, 0), as `config::bev_point_to_grid` returns); the four
+//! taps are `(⌊r⌋, ⌊c⌋)`, `(⌊r⌋, ⌊c⌋+1)`, `(⌊r⌋+1, ⌊c⌋)`, `(⌊r⌋+1, ⌊c⌋+1)` with
+//! weights `(1−fr)(1−fc)`, `(1−fr)fc`, `fr(1−fc)`, `fr·fc` (`fr = r − ⌊r⌋`),
+//! summed in that order; a tap outside the map reads 0 (PyTorch
+//! `grid_sample(mode="bilinear", padding_mode="zeros", align_corners=False)`
+//! with `x_norm = (2·col + 1)/W − 1`, `y_norm = (2·row + 1)/H − 1`). A
+//! non-finite coordinate samples 0 everywhere. Outputs are point-major
+//! `[points][c]`, ready for a linear layer.
+
+use super::requant::quantize_f32;
+use super::{expect_len, mul, KernelError, QParams};
+
+/// Shape of a feature map `[c][h][w]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MapShape {
+    /// Channels (≥ 1).
+    pub c: usize,
+    /// Rows (≥ 1).
+    pub h: usize,
+    /// Columns (≥ 1).
+    pub w: usize,
+}
+
+impl MapShape {
+    fn check(&self, fmap: usize) -> Result<usize, KernelError> {
+        if self.c == 0 || self.h == 0 || self.w == 0 {
+            return Err(KernelError::BadShape);
+        }
+        let hw = mul(self.h, self.w)?;
+        expect_len(fmap, mul(self.c, hw)?, KernelError::InputLen)?;
+        Ok(hw)
+    }
+}
+
+/// One tap of a sampling point: in-plane index (0 when invalid), validity,
+/// weight, and the weight's derivatives w.r.t. row and column.
+#[derive(Debug, Clone, Copy, Default)]
+struct Tap {
+    idx: usize,
+    valid: bool,
+    wt: f32,
+    d_r: f32,
+    d_c: f32,
+}
+
+/// The four taps of a point, in the documented order.
+#[derive(Debug, Clone, Copy)]
+struct Taps([Tap; 4]);
+
+impl Taps {
+    fn new(p: [f32; 2], h: usize, w: usize) -> Taps {
+        let [r, c] = p;
+        if !(r.is_finite() && c.is_finite()) {
+            return Taps([Tap::default(); 4]);
+        }
+        // Clamping to [-2, n+1] changes no tap value: beyond it all taps are outside.
+        let r = r.clamp(-2.0, h as f32 + 1.0);
+        let c = c.clamp(-2.0, w as f32 + 1.0);
+        let (r0, c0) = (libm::floorf(r), libm::floorf(c));
+        let (fr, fc) = (r - r0, c - c0);
+        let (r0, c0) = (r0 as i64, c0 as i64);
+        // (offset, weight, d weight / d coordinate) along one axis.
+        let axis = |second: bool, f: f32| if second { (1, f, 1.0) } else { (0, 1.0 - f, -1.0) };
+        Taps([(false, false), (false, true), (true, false), (true, true)].map(|(dy, dx)| {
+            let (oy, wy, dwy) = axis(dy, fr);
+            let (ox, wx, dwx) = axis(dx, fc);
+            let (rr, cc) = (r0 + oy, c0 + ox);
+            let valid = rr >= 0 && cc >= 0 && (rr as usize) < h && (cc as usize) < w;
+            Tap {
+                idx: if valid { rr as usize * w + cc as usize } else { 0 },
+                valid,
+                wt: wy * wx,
+                d_r: dwy * wx,
+                d_c: wy * dwx,
+            }
+        }))
+    }
+
+    /// `Σ_valid coef(tap) · val(tap.idx)` in tap order.
+    #[inline]
+    fn sum(&self, coef: impl Fn(&Tap) -> f32, val: impl Fn(usize) -> f32) -> f32 {
+        self.0
+            .iter()
+            .filter(|t| t.valid)
+            .fold(0.0f32, |acc, t| acc + coef(t) * val(t.idx))
+    }
+}
+
+/// Checks `points`/output lengths for a `[n][c]` output.
+fn check_points(map: &MapShape, fmap: usize, points: usize, out: usize) -> Result<usize, KernelError> {
+    let hw = map.check(fmap)?;
+    expect_len(out, mul(points, map.c)?, KernelError::OutputLen)?;
+    Ok(hw)
+}
+
+/// f32 bilinear sampling: `out[p][ch] = bilinear(fmap[ch], points[p])`.
+#[allow(clippy::indexing_slicing)] // ch·hw + idx < c·hw: idx < hw by construction
+pub fn bilinear_f32(fmap: &[f32], map: MapShape, points: &[[f32; 2]], out: &mut [f32]) -> Result<(), KernelError> {
+    let hw = check_points(&map, fmap.len(), points.len(), out.len())?;
+    for (&p, row) in points.iter().zip(out.chunks_exact_mut(map.c)) {
+        let t = Taps::new(p, map.h, map.w);
+        for (ch, o) in row.iter_mut().enumerate() {
+            *o = t.sum(|t| t.wt, |i| fmap[ch * hw + i]);
+        }
+    }
+    Ok(())
+}
+
+/// Bilinear sampling of an int8 feature map (per-tensor `fq`), f32 result:
+/// `out = fq.scale · Σ_taps wt · (q − zp) as f32` — outside taps read real 0
+/// (i.e. the zero point). The result stays f32 because its consumers (weighted
+/// sums, gating) are float; quantise with [`quantize_f32`] if needed.
+#[allow(clippy::indexing_slicing)] // as in `bilinear_f32`
+pub fn bilinear_s8(
+    fmap: &[i8],
+    fq: QParams,
+    map: MapShape,
+    points: &[[f32; 2]],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    let hw = check_points(&map, fmap.len(), points.len(), out.len())?;
+    fq.check()?;
+    let zp = i32::from(fq.zero_point);
+    for (&p, row) in points.iter().zip(out.chunks_exact_mut(map.c)) {
+        let t = Taps::new(p, map.h, map.w);
+        for (ch, o) in row.iter_mut().enumerate() {
+            *o = fq.scale * t.sum(|t| t.wt, |i| (i32::from(fmap[ch * hw + i]) - zp) as f32);
+        }
+    }
+    Ok(())
+}
+
+/// Gradient of [`bilinear_f32`] w.r.t. the feature map: for every point and
+/// channel, `grad_fmap[ch][tap] += wt · grad_out[p][ch]` (accumulates; zero
+/// `grad_fmap` first). Outside taps receive nothing.
+#[allow(clippy::indexing_slicing)] // as in `bilinear_f32`
+pub fn bilinear_grad_features(
+    map: MapShape,
+    points: &[[f32; 2]],
+    grad_out: &[f32],
+    grad_fmap: &mut [f32],
+) -> Result<(), KernelError> {
+    let hw = map.check(grad_fmap.len()).map_err(|e| match e {
+        KernelError::InputLen => KernelError::OutputLen,
+        e => e,
+    })?;
+    expect_len(grad_out.len(), mul(points.len(), map.c)?, KernelError::InputLen)?;
+    for (&p, g) in points.iter().zip(grad_out.chunks_exact(map.c)) {
+        let t = Taps::new(p, map.h, map.w);
+        for (ch, &gv) in g.iter().enumerate() {
+            for tap in t.0.iter().filter(|t| t.valid) {
+                grad_fmap[ch * hw + tap.idx] += tap.wt * gv;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Gradient of [`bilinear_f32`] w.r.t. the sampling points:
+/// `grad_points[p] = [Σ_ch g·∂s/∂r, Σ_ch g·∂s/∂c]` (overwrites), with
+/// `∂s/∂r = Σ_taps (±1)·w_col·f` and `∂s/∂c = Σ_taps w_row·(±1)·f`. At integer
+/// coordinates (the kinks) this is the derivative from the right (the cell
+/// of `⌊r⌋`), like PyTorch; a non-finite point gets 0.
+#[allow(clippy::indexing_slicing)] // as in `bilinear_f32`
+pub fn bilinear_grad_locations(
+    fmap: &[f32],
+    map: MapShape,
+    points: &[[f32; 2]],
+    grad_out: &[f32],
+    grad_points: &mut [[f32; 2]],
+) -> Result<(), KernelError> {
+    let hw = map.check(fmap.len())?;
+    expect_len(grad_out.len(), mul(points.len(), map.c)?, KernelError::ParamLen)?;
+    expect_len(grad_points.len(), points.len(), KernelError::OutputLen)?;
+    for ((&p, g), gp) in points.iter().zip(grad_out.chunks_exact(map.c)).zip(grad_points.iter_mut()) {
+        let t = Taps::new(p, map.h, map.w);
+        let (mut gr, mut gc) = (0.0f32, 0.0f32);
+        for (ch, &gv) in g.iter().enumerate() {
+            gr += gv * t.sum(|t| t.d_r, |i| fmap[ch * hw + i]);
+            gc += gv * t.sum(|t| t.d_c, |i| fmap[ch * hw + i]);
+        }
+        *gp = [gr, gc];
+    }
+    Ok(())
+}
+
+/// Shape of a deformable sampling call: `nq` queries, each with `heads`
+/// groups of `points` sampling points; head `h` reads channels
+/// `h·c/heads .. (h+1)·c/heads` (Deformable-DETR single level).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DeformShape {
+    /// Queries (may be 0).
+    pub nq: usize,
+    /// Heads (≥ 1, divides the map's channels).
+    pub heads: usize,
+    /// Points per head (≥ 1).
+    pub points: usize,
+}
+
+impl DeformShape {
+    /// Validates all lengths; returns (hw, channels per head).
+    fn check(&self, map: &MapShape, fmap: usize, refs: usize, offs: usize, wts: usize, out: usize) -> Result<(usize, usize), KernelError> {
+        let hw = map.check(fmap)?;
+        if self.heads == 0 || self.points == 0 || map.c % self.heads != 0 {
+            return Err(KernelError::BadShape);
+        }
+        let n = mul(mul(self.nq, self.heads)?, self.points)?;
+        expect_len(refs, self.nq, KernelError::ParamLen)?;
+        expect_len(offs, n, KernelError::ParamLen)?;
+        expect_len(wts, n, KernelError::ParamLen)?;
+        expect_len(out, mul(self.nq, map.c)?, KernelError::OutputLen)?;
+        Ok((hw, map.c / self.heads))
+    }
+}
+
+/// Scratch floats for [`deformable_s8`]: one f32 accumulator row of `c`.
+pub const fn deformable_s8_scratch_len(c: usize) -> usize {
+    c
+}
+
+#[allow(clippy::too_many_arguments)]
+/// One query of deformable sampling into `acc` (`c` floats, overwritten):
+/// `acc[h·ch + j] = Σ_p wts[h][p] · sample(h·ch + j, taps(ref + offs[h][p]))`.
+fn deform_query(
+    ds: &DeformShape,
+    map: &MapShape,
+    ch: usize,
+    r: [f32; 2],
+    offs: &[[f32; 2]],
+    wts: &[f32],
+    sample: impl Fn(usize, &Taps) -> f32,
+    acc: &mut [f32],
+) {
+    acc.iter_mut().for_each(|a| *a = 0.0);
+    let per_head = acc.chunks_exact_mut(ch).zip(offs.chunks_exact(ds.points).zip(wts.chunks_exact(ds.points)));
+    for (h, (acc_h, (offs_h, wts_h))) in per_head.enumerate() {
+        for (o, &wp) in offs_h.iter().zip(wts_h) {
+            let t = Taps::new([r[0] + o[0], r[1] + o[1]], map.h, map.w);
+            for (j, a) in acc_h.iter_mut().enumerate() {
+                *a += wp * sample(h * ch + j, &t);
+            }
+        }
+    }
+}
+
+/// f32 deformable sampling. `refs [nq]` are reference points, `offsets
+/// [nq][heads][points]` learned offsets in grid cells (added to the
+/// reference), `weights [nq][heads][points]` attention weights used as given
+/// (apply [`super::softmax_rows_f32`] over `points` first for
+/// Deformable-DETR semantics), `out [nq][c]`.
+#[allow(clippy::too_many_arguments, clippy::indexing_slicing)] // indices as in `bilinear_f32`
+pub fn deformable_f32(
+    fmap: &[f32],
+    map: MapShape,
+    ds: DeformShape,
+    refs: &[[f32; 2]],
+    offsets: &[[f32; 2]],
+    weights: &[f32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    let (hw, ch) = ds.check(&map, fmap.len(), refs.len(), offsets.len(), weights.len(), out.len())?;
+    let per_q = ds.heads * ds.points;
+    for (((&r, offs), wts), row) in refs
+        .iter()
+        .zip(offsets.chunks_exact(per_q))
+        .zip(weights.chunks_exact(per_q))
+        .zip(out.chunks_exact_mut(map.c))
+    {
+        deform_query(&ds, &map, ch, r, offs, wts, |c, t| t.sum(|t| t.wt, |i| fmap[c * hw + i]), row);
+    }
+    Ok(())
+}
+
+/// Deformable sampling of an int8 map: each sample as [`bilinear_s8`] (f32),
+/// weighted sums in f32 in `scratch` ([`deformable_s8_scratch_len`]), then
+/// each output quantised with `out_q` by [`quantize_f32`].
+#[allow(clippy::too_many_arguments, clippy::indexing_slicing)] // indices as in `bilinear_f32`
+pub fn deformable_s8(
+    fmap: &[i8],
+    fq: QParams,
+    map: MapShape,
+    ds: DeformShape,
+    refs: &[[f32; 2]],
+    offsets: &[[f32; 2]],
+    weights: &[f32],
+    scratch: &mut [f32],
+    out_q: QParams,
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    let (hw, ch) = ds.check(&map, fmap.len(), refs.len(), offsets.len(), weights.len(), out.len())?;
+    fq.check()?;
+    out_q.check()?;
+    let acc = scratch.get_mut(..deformable_s8_scratch_len(map.c)).ok_or(KernelError::ScratchLen)?;
+    let zp = i32::from(fq.zero_point);
+    let per_q = ds.heads * ds.points;
+    for (((&r, offs), wts), row) in refs
+        .iter()
+        .zip(offsets.chunks_exact(per_q))
+        .zip(weights.chunks_exact(per_q))
+        .zip(out.chunks_exact_mut(map.c))
+    {
+        let sample = |c: usize, t: &Taps| fq.scale * t.sum(|t| t.wt, |i| (i32::from(fmap[c * hw + i]) - zp) as f32);
+        deform_query(&ds, &map, ch, r, offs, wts, sample, acc);
+        for (o, &a) in row.iter_mut().zip(acc.iter()) {
+            *o = quantize_f32(a, out_q.scale, out_q.zero_point);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::testutil::Rng;
+    use std::vec;
+    use std::vec::Vec;
+
+    /// Independent reference: the tent-kernel form of bilinear interpolation,
+    /// `Σ_{y,x} max(0, 1−|r−y|)·max(0, 1−|c−x|)·f[y][x]` over every cell, in f64.
+    fn ref_sample(f: &[f64], map: MapShape, ch: usize, p: [f32; 2]) -> f64 {
+        let (r, c) = (f64::from(p[0]), f64::from(p[1]));
+        if !(r.is_finite() && c.is_finite()) {
+            return 0.0;
+        }
+        let mut acc = 0.0;
+        for y in 0..map.h {
+            for x in 0..map.w {
+                let wy = (1.0 - (r - y as f64).abs()).max(0.0);
+                let wx = (1.0 - (c - x as f64).abs()).max(0.0);
+                acc += wy * wx * f[(ch * map.h + y) * map.w + x];
+            }
+        }
+        acc
+    }
+
+    fn random_points(rng: &mut Rng, n: usize, map: MapShape) -> Vec<[f32; 2]> {
+        let mut p: Vec<[f32; 2]> = (0..n)
+            .map(|_| [rng.f32(-2.5, map.h as f32 + 1.5), rng.f32(-2.5, map.w as f32 + 1.5)])
+            .collect();
+        // Exact cell centres, borders, far outside, non-finite.
+        p.extend_from_slice(&[
+            [0.0, 0.0],
+            [(map.h - 1) as f32, (map.w - 1) as f32],
+            [-0.5, 0.25],
+            [map.h as f32 - 0.5, 1.0],
+            [-1.0, 0.0],
+            [1e30, -1e30],
+            [f32::NAN, 0.0],
+            [0.0, f32::INFINITY],
+        ]);
+        p
+    }
+
+    fn to64(x: &[f32]) -> Vec<f64> {
+        x.iter().map(|&v| f64::from(v)).collect()
+    }
+
+    #[test]
+    fn f32_and_s8_match_tent_reference() {
+        let mut rng = Rng::new(11);
+        for _ in 0..30 {
+            let map = MapShape { c: rng.range_usize(1, 4), h: rng.range_usize(1, 9), w: rng.range_usize(1, 9) };
+            let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
+            let pts = random_points(&mut rng, 40, map);
+            let mut out = vec![0.0; pts.len() * map.c];
+            bilinear_f32(&f, map, &pts, &mut out).unwrap();
+            let f64m = to64(&f);
+            for (pi, &p) in pts.iter().enumerate() {
+                for ch in 0..map.c {
+                    let e = ref_sample(&f64m, map, ch, p);
+                    let a = f64::from(out[pi * map.c + ch]);
+                    assert!((a - e).abs() < 1e-5, "{map:?} {p:?}: {a} vs {e}");
+                }
+            }
+            let q = rng.vec_i8(f.len());
+            let fq = QParams { scale: rng.f32(0.01, 0.1), zero_point: rng.i8() };
+            bilinear_s8(&q, fq, map, &pts, &mut out).unwrap();
+            let deq: Vec<f64> =
+                q.iter().map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point))).collect();
+            for (pi, &p) in pts.iter().enumerate() {
+                for ch in 0..map.c {
+                    let e = ref_sample(&deq, map, ch, p);
+                    assert!((f64::from(out[pi * map.c + ch]) - e).abs() < 1e-4);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn centre_convention_matches_config_grid() {
+        // A map whose value is the cell's x coordinate: sampling at the grid
+        // position of a BEV point interpolates its x exactly (inside the map).
+        use crate::config::{bev_cell_center, bev_point_to_grid};
+        let map = MapShape { c: 1, h: 16, w: 16 };
+        let f: Vec<f32> = (0..256).map(|i| bev_cell_center(i / 16, i % 16, 16, 16).0).collect();
+        for &(x, y) in &[(10.0f32, 3.0f32), (-2.3, -7.7), (40.1, 20.2)] {
+            let (r, c) = bev_point_to_grid(x, y, 16, 16);
+            let mut out = [0.0];
+            bilinear_f32(&f, map, &[[r, c]], &mut out).unwrap();
+            assert!((out[0] - x).abs() < 1e-4, "{x}: {}", out[0]);
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let mut rng = Rng::new(12);
+        for _ in 0..20 {
+            let map = MapShape { c: rng.range_usize(1, 3), h: rng.range_usize(2, 7), w: rng.range_usize(2, 7) };
+            let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
+            // Fractional parts in [0.2, 0.8] so ±eps stays within one cell
+            // (bilinear sampling is piecewise linear); some points straddle
+            // the border.
+            let pts: Vec<[f32; 2]> = (0..10)
+                .map(|_| {
+                    let r = rng.range_usize(0, map.h + 1) as f32 - 1.0 + rng.f32(0.2, 0.8);
+                    let c = rng.range_usize(0, map.w + 1) as f32 - 1.0 + rng.f32(0.2, 0.8);
+                    [r, c]
+                })
+                .collect();
+            let g = rng.vec_f32(pts.len() * map.c, -1.0, 1.0);
+            // Loss L = Σ g · sample.
+            let loss = |f: &[f32], pts: &[[f32; 2]]| -> f64 {
+                let mut out = vec![0.0; pts.len() * map.c];
+                bilinear_f32(f, map, pts, &mut out).unwrap();
+                out.iter().zip(&g).map(|(&a, &b)| f64::from(a) * f64::from(b)).sum()
+            };
+            let mut gp = vec![[0.0f32; 2]; pts.len()];
+            bilinear_grad_locations(&f, map, &pts, &g, &mut gp).unwrap();
+            let eps = 0.05f32;
+            for i in 0..pts.len() {
+                for axis in 0..2 {
+                    let (mut a, mut b) = (pts.clone(), pts.clone());
+                    a[i][axis] += eps;
+                    b[i][axis] -= eps;
+                    let fd = (loss(&f, &a) - loss(&f, &b)) / (2.0 * f64::from(eps));
+                    assert!((fd - f64::from(gp[i][axis])).abs() < 1e-3, "{fd} vs {}", gp[i][axis]);
+                }
+            }
+            let mut gf = vec![0.0f32; f.len()];
+            bilinear_grad_features(map, &pts, &g, &mut gf).unwrap();
+            for j in 0..f.len() {
+                let (mut a, mut b) = (f.clone(), f.clone());
+                a[j] += 0.25;
+                b[j] -= 0.25;
+                let fd = (loss(&a, &pts) - loss(&b, &pts)) / 0.5;
+                assert!((fd - f64::from(gf[j])).abs() < 1e-4, "{fd} vs {}", gf[j]);
+            }
+        }
+    }
+
+    #[test]
+    fn deformable_matches_weighted_reference() {
+        let mut rng = Rng::new(13);
+        for _ in 0..30 {
+            let heads = rng.range_usize(1, 3);
+            let map = MapShape { c: heads * rng.range_usize(1, 3), h: rng.range_usize(1, 8), w: rng.range_usize(1, 8) };
+            let ds = DeformShape { nq: rng.range_usize(0, 4), heads, points: rng.range_usize(1, 5) };
+            let n = ds.nq * heads * ds.points;
+            let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
+            let refs = random_points(&mut rng, ds.nq, map)[..ds.nq].to_vec();
+            let offs: Vec<[f32; 2]> = (0..n).map(|_| [rng.f32(-2.0, 2.0), rng.f32(-2.0, 2.0)]).collect();
+            let mut wts = rng.vec_f32(n, -3.0, 3.0);
+            crate::kernels::softmax_rows_f32(crate::kernels::RowsShape { rows: ds.nq * heads, cols: ds.points }, &mut wts)
+                .unwrap();
+            let mut out = vec![0.0; ds.nq * map.c];
+            deformable_f32(&f, map, ds, &refs, &offs, &wts, &mut out).unwrap();
+            let f64m = to64(&f);
+            let ch = map.c / heads;
+            let expect = |fm: &[f64], qi: usize, c: usize| -> f64 {
+                let h = c / ch;
+                (0..ds.points)
+                    .map(|p| {
+                        let k = (qi * heads + h) * ds.points + p;
+                        let loc = [refs[qi][0] + offs[k][0], refs[qi][1] + offs[k][1]];
+                        f64::from(wts[k]) * ref_sample(fm, map, c, loc)
+                    })
+                    .sum()
+            };
+            for qi in 0..ds.nq {
+                for c in 0..map.c {
+                    let e = expect(&f64m, qi, c);
+                    assert!((f64::from(out[qi * map.c + c]) - e).abs() < 1e-5);
+                }
+            }
+            let q = rng.vec_i8(f.len());
+            let fq = QParams { scale: rng.f32(0.01, 0.1), zero_point: rng.i8() };
+            let oq = QParams { scale: rng.f32(0.005, 0.02), zero_point: rng.i8() };
+            let mut scratch = vec![0.0; deformable_s8_scratch_len(map.c)];
+            let mut out8 = vec![0i8; ds.nq * map.c];
+            deformable_s8(&q, fq, map, ds, &refs, &offs, &wts, &mut scratch, oq, &mut out8).unwrap();
+            let deq: Vec<f64> =
+                q.iter().map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point))).collect();
+            for qi in 0..ds.nq {
+                for c in 0..map.c {
+                    let e = expect(&deq, qi, c) / f64::from(oq.scale) + f64::from(oq.zero_point);
+                    let e = e.round().clamp(-128.0, 127.0);
+                    assert!((f64::from(out8[qi * map.c + c]) - e).abs() <= 1.0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn errors() {
+        let map = MapShape { c: 2, h: 3, w: 4 };
+        let f = [0.0f32; 24];
+        let pts = [[0.0f32; 2]; 3];
+        let mut out = [0.0f32; 6];
+        assert_eq!(bilinear_f32(&f, map, &pts, &mut out), Ok(()));
+        assert_eq!(bilinear_f32(&f[1..], map, &pts, &mut out), Err(KernelError::InputLen));
+        assert_eq!(bilinear_f32(&f, map, &pts[1..], &mut out), Err(KernelError::OutputLen));
+        assert_eq!(bilinear_f32(&f, MapShape { c: 0, ..map }, &pts, &mut out), Err(KernelError::BadShape));
+        let mut gp = [[0.0f32; 2]; 2];
+        assert_eq!(bilinear_grad_locations(&f, map, &pts, &out, &mut gp), Err(KernelError::OutputLen));
+        assert_eq!(bilinear_grad_locations(&f, map, &pts, &out[1..], &mut gp), Err(KernelError::ParamLen));
+        let mut gf = [0.0f32; 23];
+        assert_eq!(bilinear_grad_features(map, &pts, &out, &mut gf), Err(KernelError::OutputLen));
+        let ds = DeformShape { nq: 1, heads: 2, points: 2 };
+        let (r, o, w) = ([[0.0f32; 2]; 1], [[0.0f32; 2]; 4], [0.25f32; 4]);
+        let mut out2 = [0.0f32; 2];
+        assert_eq!(deformable_f32(&f, map, ds, &r, &o, &w, &mut out2), Ok(()));
+        assert_eq!(deformable_f32(&f, map, ds, &r, &o[1..], &w, &mut out2), Err(KernelError::ParamLen));
+        assert_eq!(deformable_f32(&f, map, ds, &r, &o, &w[1..], &mut out2), Err(KernelError::ParamLen));
+        assert_eq!(deformable_f32(&f, map, DeformShape { heads: 3, ..ds }, &r, &o, &w, &mut out2), Err(KernelError::BadShape));
+        let q = [0i8; 24];
+        let p = QParams { scale: 0.1, zero_point: 0 };
+        let mut o8 = [0i8; 2];
+        assert_eq!(deformable_s8(&q, p, map, ds, &r, &o, &w, &mut [0.0; 1], p, &mut o8), Err(KernelError::ScratchLen));
+        assert_eq!(deformable_s8(&q, p, map, ds, &r, &o, &w, &mut [0.0; 2], p, &mut o8), Ok(()));
+    }
+}
