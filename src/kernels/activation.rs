@@ -5,7 +5,7 @@
 use super::{KernelError, RowsShape};
 
 /// √(2/π), the GELU tanh-approximation constant.
-const GELU_C: f32 = 0.797_884_56;
+const GELU_C: f32 = 0.797_884_6;
 /// Cubic coefficient of the GELU tanh approximation.
 const GELU_A: f32 = 0.044_715;
 
@@ -100,6 +100,7 @@ pub(crate) fn softmax_row(row: &mut [f32]) {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     extern crate std;
     use super::*;
@@ -108,7 +109,8 @@ mod tests {
 
     // f64 references written from the textbook definitions.
     fn gelu64(x: f64) -> f64 {
-        0.5 * x * (1.0 + libm::tanh((2.0 / core::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)))
+        0.5 * x
+            * (1.0 + libm::tanh((2.0 / core::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)))
     }
     fn mish64(x: f64) -> f64 {
         x * libm::tanh(libm::log(1.0 + libm::exp(x)))
@@ -124,7 +126,10 @@ mod tests {
             f(&mut y);
             for (&x, &v) in xs.iter().zip(&y) {
                 let e = r(f64::from(x));
-                assert!((f64::from(v) - e).abs() <= tol * (1.0 + e.abs()), "x {x}: {v} vs {e}");
+                assert!(
+                    (f64::from(v) - e).abs() <= tol * (1.0 + e.abs()),
+                    "x {x}: {v} vs {e}"
+                );
             }
         };
         check(relu_f32, |x| x.max(0.0), 0.0);
@@ -152,7 +157,10 @@ mod tests {
     fn softmax_matches_f64_and_handles_extremes() {
         let mut rng = Rng::new(4);
         for _ in 0..40 {
-            let s = RowsShape { rows: rng.range_usize(1, 6), cols: rng.range_usize(1, 50) };
+            let s = RowsShape {
+                rows: rng.range_usize(1, 6),
+                cols: rng.range_usize(1, 50),
+            };
             let mut x = rng.vec_f32(s.rows * s.cols, -30.0, 30.0);
             if rng.range_usize(0, 1) == 0 {
                 // All-negative, large-magnitude rows.
@@ -161,7 +169,9 @@ mod tests {
             let orig = x.clone();
             softmax_rows_f32(s, &mut x).unwrap();
             for (row, o) in x.chunks(s.cols).zip(orig.chunks(s.cols)) {
-                let m = o.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(f64::from(v)));
+                let m = o
+                    .iter()
+                    .fold(f64::NEG_INFINITY, |m, &v| m.max(f64::from(v)));
                 let den: f64 = o.iter().map(|&v| libm::exp(f64::from(v) - m)).sum();
                 for (&y, &v) in row.iter().zip(o) {
                     let e = libm::exp(f64::from(v) - m) / den;
@@ -179,8 +189,17 @@ mod tests {
     #[test]
     fn softmax_errors() {
         let mut x = [0.0f32; 6];
-        assert_eq!(softmax_rows_f32(RowsShape { rows: 2, cols: 4 }, &mut x), Err(KernelError::InputLen));
-        assert_eq!(softmax_rows_f32(RowsShape { rows: 2, cols: 0 }, &mut x), Err(KernelError::BadShape));
-        assert_eq!(softmax_rows_f32(RowsShape { rows: 0, cols: 0 }, &mut []), Ok(()));
+        assert_eq!(
+            softmax_rows_f32(RowsShape { rows: 2, cols: 4 }, &mut x),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            softmax_rows_f32(RowsShape { rows: 2, cols: 0 }, &mut x),
+            Err(KernelError::BadShape)
+        );
+        assert_eq!(
+            softmax_rows_f32(RowsShape { rows: 0, cols: 0 }, &mut []),
+            Ok(())
+        );
     }
 }

@@ -41,7 +41,14 @@ pub const fn attention_scratch_len(nq: usize, nk: usize, heads: usize) -> usize 
 
 impl AttnShape {
     /// Validates shape and lengths; returns the head width.
-    fn check(&self, q: usize, k: usize, v: usize, scratch: usize, out: usize) -> Result<usize, KernelError> {
+    fn check(
+        &self,
+        q: usize,
+        k: usize,
+        v: usize,
+        scratch: usize,
+        out: usize,
+    ) -> Result<usize, KernelError> {
         if self.nk == 0 || self.d == 0 || self.heads == 0 || self.d % self.heads != 0 {
             return Err(KernelError::BadShape);
         }
@@ -106,9 +113,17 @@ pub fn attention_f32(
         &s,
         dh,
         scratch,
-        |i, h, j| dot_f32(head(&q[i * d..(i + 1) * d], h, dh), head(&k[j * d..(j + 1) * d], h, dh)) * scale,
+        |i, h, j| {
+            dot_f32(
+                head(&q[i * d..(i + 1) * d], h, dh),
+                head(&k[j * d..(j + 1) * d], h, dh),
+            ) * scale
+        },
         |i, c, p| {
-            out[i * d + c] = p.iter().enumerate().fold(0.0f32, |acc, (j, &pj)| acc + pj * v[j * d + c]);
+            out[i * d + c] = p
+                .iter()
+                .enumerate()
+                .fold(0.0f32, |acc, (j, &pj)| acc + pj * v[j * d + c]);
         },
     );
     Ok(())
@@ -118,9 +133,9 @@ pub fn attention_f32(
 #[inline]
 fn dot_s8_asym(a: &[i8], za: i8, b: &[i8], zb: i8) -> i32 {
     let (za, zb) = (i32::from(za), i32::from(zb));
-    a.iter()
-        .zip(b)
-        .fold(0i32, |acc, (&x, &y)| acc + (i32::from(x) - za) * (i32::from(y) - zb))
+    a.iter().zip(b).fold(0i32, |acc, (&x, &y)| {
+        acc + (i32::from(x) - za) * (i32::from(y) - zb)
+    })
 }
 
 /// int8 attention: Q, K, V int8 with per-tensor [`QParams`]; exact int32
@@ -160,10 +175,9 @@ pub fn attention_s8(
             dot_s8_asym(qi, q_q.zero_point, kj, k_q.zero_point) as f32 * alpha
         },
         |i, c, p| {
-            let o = p
-                .iter()
-                .enumerate()
-                .fold(0.0f32, |acc, (j, &pj)| acc + pj * (i32::from(v[j * d + c]) - zv) as f32);
+            let o = p.iter().enumerate().fold(0.0f32, |acc, (j, &pj)| {
+                acc + pj * (i32::from(v[j * d + c]) - zv) as f32
+            });
             out[i * d + c] = quantize_f32(o * v_q.scale, out_q.scale, out_q.zero_point);
         },
     );
@@ -171,6 +185,7 @@ pub fn attention_s8(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     extern crate std;
     use super::*;
@@ -186,7 +201,9 @@ mod tests {
             for h in 0..s.heads {
                 let sc: Vec<f64> = (0..s.nk)
                     .map(|j| {
-                        (0..dh).map(|c| q[i * s.d + h * dh + c] * k[j * s.d + h * dh + c]).sum::<f64>()
+                        (0..dh)
+                            .map(|c| q[i * s.d + h * dh + c] * k[j * s.d + h * dh + c])
+                            .sum::<f64>()
                             / (dh as f64).sqrt()
                     })
                     .collect();
@@ -194,7 +211,8 @@ mod tests {
                 let e: Vec<f64> = sc.iter().map(|x| (x - m).exp()).collect();
                 let z: f64 = e.iter().sum();
                 for c in 0..dh {
-                    out[i * s.d + h * dh + c] = (0..s.nk).map(|j| e[j] / z * v[j * s.d + h * dh + c]).sum();
+                    out[i * s.d + h * dh + c] =
+                        (0..s.nk).map(|j| e[j] / z * v[j * s.d + h * dh + c]).sum();
                 }
             }
         }
@@ -203,7 +221,12 @@ mod tests {
 
     fn random_shape(rng: &mut Rng) -> AttnShape {
         let heads = rng.range_usize(1, 4);
-        AttnShape { nq: rng.range_usize(0, 6), nk: rng.range_usize(1, 12), d: heads * rng.range_usize(1, 16), heads }
+        AttnShape {
+            nq: rng.range_usize(0, 6),
+            nk: rng.range_usize(1, 12),
+            d: heads * rng.range_usize(1, 16),
+            heads,
+        }
     }
 
     #[test]
@@ -230,9 +253,15 @@ mod tests {
         let mut rng = Rng::new(10);
         for _ in 0..60 {
             let s = random_shape(&mut rng);
-            let qp = |rng: &mut Rng| QParams { scale: rng.f32(0.005, 0.03), zero_point: rng.i8() };
+            let qp = |rng: &mut Rng| QParams {
+                scale: rng.f32(0.005, 0.03),
+                zero_point: rng.i8(),
+            };
             let (qq, kq, vq) = (qp(&mut rng), qp(&mut rng), qp(&mut rng));
-            let oq = QParams { scale: rng.f32(0.005, 0.02), zero_point: rng.i8() };
+            let oq = QParams {
+                scale: rng.f32(0.005, 0.02),
+                zero_point: rng.i8(),
+            };
             let q = rng.vec_i8(s.nq * s.d);
             let k = rng.vec_i8(s.nk * s.d);
             let v = rng.vec_i8(s.nk * s.d);
@@ -240,11 +269,14 @@ mod tests {
             let mut out = vec![0i8; s.nq * s.d];
             attention_s8(s, &q, qq, &k, kq, &v, vq, &mut scratch, oq, &mut out).unwrap();
             let deq = |x: &[i8], p: QParams| -> Vec<f64> {
-                x.iter().map(|&a| f64::from(p.scale) * (f64::from(a) - f64::from(p.zero_point))).collect()
+                x.iter()
+                    .map(|&a| f64::from(p.scale) * (f64::from(a) - f64::from(p.zero_point)))
+                    .collect()
             };
             let r = ref_attn(s, &deq(&q, qq), &deq(&k, kq), &deq(&v, vq));
             for (&a, e) in out.iter().zip(&r) {
-                let eq = ((e / f64::from(oq.scale)).round() + f64::from(oq.zero_point)).clamp(-128.0, 127.0);
+                let eq = ((e / f64::from(oq.scale)).round() + f64::from(oq.zero_point))
+                    .clamp(-128.0, 127.0);
                 assert!((f64::from(a) - eq).abs() <= 1.0, "{s:?}: {a} vs {eq}");
             }
         }
@@ -252,36 +284,92 @@ mod tests {
 
     #[test]
     fn one_key_copies_value_and_uniform_scores_average() {
-        let s = AttnShape { nq: 2, nk: 1, d: 4, heads: 2 };
+        let s = AttnShape {
+            nq: 2,
+            nk: 1,
+            d: 4,
+            heads: 2,
+        };
         let mut out = [0.0; 8];
         let v = [1.0, -2.0, 3.0, 4.5];
         attention_f32(s, &[9.0; 8], &[-3.0; 4], &v, &mut [0.0], &mut out).unwrap();
         assert_eq!(out, [1.0, -2.0, 3.0, 4.5, 1.0, -2.0, 3.0, 4.5]);
         // Zero queries: every key equally likely, output = mean of values.
-        let s = AttnShape { nq: 1, nk: 2, d: 2, heads: 1 };
+        let s = AttnShape {
+            nq: 1,
+            nk: 2,
+            d: 2,
+            heads: 1,
+        };
         let mut out = [0.0; 2];
-        attention_f32(s, &[0.0; 2], &[5.0, 1.0, -7.0, 2.0], &[1.0, 2.0, 3.0, 6.0], &mut [0.0; 2], &mut out).unwrap();
+        attention_f32(
+            s,
+            &[0.0; 2],
+            &[5.0, 1.0, -7.0, 2.0],
+            &[1.0, 2.0, 3.0, 6.0],
+            &mut [0.0; 2],
+            &mut out,
+        )
+        .unwrap();
         assert_eq!(out, [2.0, 4.0]);
     }
 
     #[test]
     fn errors() {
-        let s = AttnShape { nq: 2, nk: 3, d: 4, heads: 2 };
+        let s = AttnShape {
+            nq: 2,
+            nk: 3,
+            d: 4,
+            heads: 2,
+        };
         let (q, k, mut sc, mut out) = ([0.0f32; 8], [0.0f32; 12], [0.0f32; 3], [0.0f32; 8]);
         assert_eq!(attention_f32(s, &q, &k, &k, &mut sc, &mut out), Ok(()));
-        assert_eq!(attention_f32(s, &q[1..], &k, &k, &mut sc, &mut out), Err(KernelError::InputLen));
-        assert_eq!(attention_f32(s, &q, &k[1..], &k, &mut sc, &mut out), Err(KernelError::InputLen));
-        assert_eq!(attention_f32(s, &q, &k, &k[1..], &mut sc, &mut out), Err(KernelError::InputLen));
-        assert_eq!(attention_f32(s, &q, &k, &k, &mut sc[1..], &mut out), Err(KernelError::ScratchLen));
-        assert_eq!(attention_f32(s, &q, &k, &k, &mut sc, &mut out[1..]), Err(KernelError::OutputLen));
+        assert_eq!(
+            attention_f32(s, &q[1..], &k, &k, &mut sc, &mut out),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            attention_f32(s, &q, &k[1..], &k, &mut sc, &mut out),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            attention_f32(s, &q, &k, &k[1..], &mut sc, &mut out),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            attention_f32(s, &q, &k, &k, &mut sc[1..], &mut out),
+            Err(KernelError::ScratchLen)
+        );
+        assert_eq!(
+            attention_f32(s, &q, &k, &k, &mut sc, &mut out[1..]),
+            Err(KernelError::OutputLen)
+        );
         let bad = AttnShape { heads: 3, ..s };
-        assert_eq!(attention_f32(bad, &q, &k, &k, &mut sc, &mut out), Err(KernelError::BadShape));
+        assert_eq!(
+            attention_f32(bad, &q, &k, &k, &mut sc, &mut out),
+            Err(KernelError::BadShape)
+        );
         let bad = AttnShape { nk: 0, ..s };
-        assert_eq!(attention_f32(bad, &q, &[], &[], &mut sc, &mut out), Err(KernelError::BadShape));
+        assert_eq!(
+            attention_f32(bad, &q, &[], &[], &mut sc, &mut out),
+            Err(KernelError::BadShape)
+        );
         let (q8, k8, mut o8) = ([0i8; 8], [0i8; 12], [0i8; 8]);
-        let p = QParams { scale: 0.1, zero_point: 0 };
-        let z = QParams { scale: f32::NAN, zero_point: 0 };
-        assert_eq!(attention_s8(s, &q8, p, &k8, p, &k8, p, &mut sc, p, &mut o8), Ok(()));
-        assert_eq!(attention_s8(s, &q8, p, &k8, z, &k8, p, &mut sc, p, &mut o8), Err(KernelError::BadQuantParam));
+        let p = QParams {
+            scale: 0.1,
+            zero_point: 0,
+        };
+        let z = QParams {
+            scale: f32::NAN,
+            zero_point: 0,
+        };
+        assert_eq!(
+            attention_s8(s, &q8, p, &k8, p, &k8, p, &mut sc, p, &mut o8),
+            Ok(())
+        );
+        assert_eq!(
+            attention_s8(s, &q8, p, &k8, z, &k8, p, &mut sc, p, &mut o8),
+            Err(KernelError::BadQuantParam)
+        );
     }
 }

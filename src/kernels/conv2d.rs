@@ -47,35 +47,85 @@ struct Dims {
 
 impl Conv2dShape {
     /// A dense conv (`groups = 1`).
-    pub const fn dense(in_c: usize, in_h: usize, in_w: usize, out_c: usize, k: usize, stride: usize, pad: usize) -> Self {
-        Conv2dShape { in_c, in_h, in_w, out_c, k, stride, pad, groups: 1 }
+    pub const fn dense(
+        in_c: usize,
+        in_h: usize,
+        in_w: usize,
+        out_c: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Self {
+        Conv2dShape {
+            in_c,
+            in_h,
+            in_w,
+            out_c,
+            k,
+            stride,
+            pad,
+            groups: 1,
+        }
     }
 
     /// A depthwise conv with channel multiplier 1.
-    pub const fn depthwise(c: usize, h: usize, w: usize, k: usize, stride: usize, pad: usize) -> Self {
-        Conv2dShape { in_c: c, in_h: h, in_w: w, out_c: c, k, stride, pad, groups: c }
+    pub const fn depthwise(
+        c: usize,
+        h: usize,
+        w: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Self {
+        Conv2dShape {
+            in_c: c,
+            in_h: h,
+            in_w: w,
+            out_c: c,
+            k,
+            stride,
+            pad,
+            groups: c,
+        }
     }
 
     /// Output `(rows, cols)`, or `None` for an invalid shape.
     pub const fn out_hw(&self) -> Option<(usize, usize)> {
-        if self.k == 0 || self.stride == 0 || self.in_h == 0 || self.in_w == 0 || self.pad > usize::MAX / 4 {
+        if self.k == 0
+            || self.stride == 0
+            || self.in_h == 0
+            || self.in_w == 0
+            || self.pad > usize::MAX / 4
+        {
             return None;
         }
         // in + 2·pad also bounds `n + pad` in `tap_range`.
-        let (ph, pw) = match (self.in_h.checked_add(2 * self.pad), self.in_w.checked_add(2 * self.pad)) {
+        let (ph, pw) = match (
+            self.in_h.checked_add(2 * self.pad),
+            self.in_w.checked_add(2 * self.pad),
+        ) {
             (Some(a), Some(b)) => (a, b),
             _ => return None,
         };
         if ph < self.k || pw < self.k {
             return None;
         }
-        Some(((ph - self.k) / self.stride + 1, (pw - self.k) / self.stride + 1))
+        Some((
+            (ph - self.k) / self.stride + 1,
+            (pw - self.k) / self.stride + 1,
+        ))
     }
 
-    /// Multiply-accumulates of one call (taps in the padding included).
+    /// Multiply-accumulates of one call (taps in the padding included;
+    /// saturates instead of overflowing, 0 for an invalid shape).
     pub const fn macs(&self) -> usize {
         match self.out_hw() {
-            Some((oh, ow)) if self.groups > 0 => oh * ow * self.out_c * (self.in_c / self.groups) * self.k * self.k,
+            Some((oh, ow)) if self.groups > 0 => oh
+                .saturating_mul(ow)
+                .saturating_mul(self.out_c)
+                .saturating_mul(self.in_c / self.groups)
+                .saturating_mul(self.k)
+                .saturating_mul(self.k),
             _ => 0,
         }
     }
@@ -83,7 +133,8 @@ impl Conv2dShape {
     fn dims(&self) -> Result<Dims, KernelError> {
         let (oh, ow) = self.out_hw().ok_or(KernelError::BadShape)?;
         let g = self.groups;
-        if g == 0 || self.in_c == 0 || self.out_c == 0 || self.in_c % g != 0 || self.out_c % g != 0 {
+        if g == 0 || self.in_c == 0 || self.out_c == 0 || self.in_c % g != 0 || self.out_c % g != 0
+        {
             return Err(KernelError::BadShape);
         }
         let cin_g = self.in_c / g;
@@ -127,7 +178,13 @@ fn tap_range(o: usize, stride: usize, pad: usize, k: usize, n: usize) -> (usize,
 /// `ix < in_w` by `tap_range`, so `x_index < in_c·in_h·in_w = x.len()`;
 /// `w_index < out_c·cin_g·k·k = w.len()`; `out_index < out_c·oh·ow`.
 #[inline]
-fn conv_loop<A: Copy>(s: &Conv2dShape, d: &Dims, init: A, mut mac: impl FnMut(A, usize, usize) -> A, mut store: impl FnMut(usize, usize, A)) {
+fn conv_loop<A: Copy>(
+    s: &Conv2dShape,
+    d: &Dims,
+    init: A,
+    mut mac: impl FnMut(A, usize, usize) -> A,
+    mut store: impl FnMut(usize, usize, A),
+) {
     let k = s.k;
     for oc in 0..s.out_c {
         let ic0 = (oc / d.cout_g) * d.cin_g;
@@ -157,7 +214,13 @@ fn conv_loop<A: Copy>(s: &Conv2dShape, d: &Dims, init: A, mut mac: impl FnMut(A,
 
 /// f32 conv2d; `bias`, when given, is added after the taps.
 #[allow(clippy::indexing_slicing)] // indices proven in range, see `conv_loop`
-pub fn conv2d_f32(s: Conv2dShape, x: &[f32], w: &[f32], bias: Option<&[f32]>, y: &mut [f32]) -> Result<(), KernelError> {
+pub fn conv2d_f32(
+    s: Conv2dShape,
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+) -> Result<(), KernelError> {
     let d = s.check(x.len(), w.len(), bias.map(<[f32]>::len), y.len())?;
     conv_loop(
         &s,
@@ -200,13 +263,21 @@ pub fn conv2d_s8(
         |acc, xi, wi| acc + (i32::from(x[xi]) - zp) * i32::from(w[wi]),
         |oc, oi, acc| {
             let acc = acc.saturating_add(bias.map_or(0, |b| b[oc]));
-            y[oi] = requantize(acc, rq.mult[oc], rq.shift[oc], rq.out_zp, rq.act_min, rq.act_max);
+            y[oi] = requantize(
+                acc,
+                rq.mult[oc],
+                rq.shift[oc],
+                rq.out_zp,
+                rq.act_min,
+                rq.act_max,
+            );
         },
     );
     Ok(())
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     extern crate std;
     use super::*;
@@ -230,7 +301,13 @@ mod tests {
         (p, ph, pw)
     }
 
-    fn ref_conv<T: Copy, W: Copy>(s: &Conv2dShape, x: &[T], fill: T, w: &[W], f: impl Fn(T, W) -> f64) -> Vec<f64> {
+    fn ref_conv<T: Copy, W: Copy>(
+        s: &Conv2dShape,
+        x: &[T],
+        fill: T,
+        w: &[W],
+        f: impl Fn(T, W) -> f64,
+    ) -> Vec<f64> {
         let (p, ph, pw) = padded(s, x, fill);
         let oh = (ph - s.k) / s.stride + 1;
         let ow = (pw - s.k) / s.stride + 1;
@@ -245,7 +322,8 @@ mod tests {
                         let ic = (oc / cout_g) * cin_g + icl;
                         for ky in 0..s.k {
                             for kx in 0..s.k {
-                                let xv = p[(ic * ph + oy * s.stride + ky) * pw + ox * s.stride + kx];
+                                let xv =
+                                    p[(ic * ph + oy * s.stride + ky) * pw + ox * s.stride + kx];
                                 acc += f(xv, w[((oc * cin_g + icl) * s.k + ky) * s.k + kx]);
                             }
                         }
@@ -265,11 +343,28 @@ mod tests {
         let in_w = rng.range_usize(k.saturating_sub(2 * pad).max(1), 12);
         let stride = rng.range_usize(1, 3);
         match groups_kind {
-            0 => Conv2dShape::dense(rng.range_usize(1, 4), in_h, in_w, rng.range_usize(1, 5), k, stride, pad),
+            0 => Conv2dShape::dense(
+                rng.range_usize(1, 4),
+                in_h,
+                in_w,
+                rng.range_usize(1, 5),
+                k,
+                stride,
+                pad,
+            ),
             1 => Conv2dShape::depthwise(rng.range_usize(1, 6), in_h, in_w, k, stride, pad),
             _ => {
                 let g = rng.range_usize(1, 3);
-                Conv2dShape { in_c: 2 * g, in_h, in_w, out_c: 3 * g, k, stride, pad, groups: g }
+                Conv2dShape {
+                    in_c: 2 * g,
+                    in_h,
+                    in_w,
+                    out_c: 3 * g,
+                    k,
+                    stride,
+                    pad,
+                    groups: g,
+                }
             }
         }
     }
@@ -288,7 +383,10 @@ mod tests {
             let r = ref_conv(&s, &x, 0.0f32, &w, |a, b| f64::from(a) * f64::from(b));
             for (i, (a, e)) in y.iter().zip(&r).enumerate() {
                 let e = e + f64::from(b[i / (oh * ow)]);
-                assert!((f64::from(*a) - e).abs() < 1e-5, "case {case} {s:?} i {i}: {a} vs {e}");
+                assert!(
+                    (f64::from(*a) - e).abs() < 1e-5,
+                    "case {case} {s:?} i {i}: {a} vs {e}"
+                );
             }
         }
     }
@@ -309,7 +407,13 @@ mod tests {
                 mult.push(m);
                 shift.push(sh);
             }
-            let rq = Requant { mult: &mult, shift: &shift, out_zp: rng.i8(), act_min: -100, act_max: 120 };
+            let rq = Requant {
+                mult: &mult,
+                shift: &shift,
+                out_zp: rng.i8(),
+                act_min: -100,
+                act_max: 120,
+            };
             let mut y = vec![0i8; s.out_c * oh * ow];
             conv2d_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
             // Padding with x_zp, as TFLM does; products exact in f64.
@@ -317,7 +421,14 @@ mod tests {
             let r = ref_conv(&s, &x, x_zp, &w, |a, b| (f64::from(a) - zp) * f64::from(b));
             for (i, (&a, &e)) in y.iter().zip(&r).enumerate() {
                 let oc = i / (oh * ow);
-                let e = ref_requant(e as i64 + i64::from(b[oc]), mult[oc], shift[oc], rq.out_zp, -100, 120);
+                let e = ref_requant(
+                    e as i64 + i64::from(b[oc]),
+                    mult[oc],
+                    shift[oc],
+                    rq.out_zp,
+                    -100,
+                    120,
+                );
                 assert_eq!(a, e, "case {case} {s:?} i {i}");
             }
         }
@@ -343,27 +454,63 @@ mod tests {
     #[test]
     fn errors() {
         let s = Conv2dShape::dense(2, 4, 4, 3, 3, 1, 1);
-        let (x, w, b, mut y) = (vec![0.0f32; 32], vec![0.0f32; 54], [0.0f32; 3], vec![0.0f32; 48]);
+        let (x, w, b, mut y) = (
+            vec![0.0f32; 32],
+            vec![0.0f32; 54],
+            [0.0f32; 3],
+            vec![0.0f32; 48],
+        );
         assert_eq!(conv2d_f32(s, &x, &w, Some(&b), &mut y), Ok(()));
-        assert_eq!(conv2d_f32(s, &x[1..], &w, None, &mut y), Err(KernelError::InputLen));
-        assert_eq!(conv2d_f32(s, &x, &w[1..], None, &mut y), Err(KernelError::WeightLen));
-        assert_eq!(conv2d_f32(s, &x, &w, Some(&b[1..]), &mut y), Err(KernelError::BiasLen));
-        assert_eq!(conv2d_f32(s, &x, &w, None, &mut y[1..]), Err(KernelError::OutputLen));
+        assert_eq!(
+            conv2d_f32(s, &x[1..], &w, None, &mut y),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            conv2d_f32(s, &x, &w[1..], None, &mut y),
+            Err(KernelError::WeightLen)
+        );
+        assert_eq!(
+            conv2d_f32(s, &x, &w, Some(&b[1..]), &mut y),
+            Err(KernelError::BiasLen)
+        );
+        assert_eq!(
+            conv2d_f32(s, &x, &w, None, &mut y[1..]),
+            Err(KernelError::OutputLen)
+        );
         for bad in [
             Conv2dShape { stride: 0, ..s },
             Conv2dShape { k: 0, ..s },
             Conv2dShape { k: 7, ..s },
             Conv2dShape { groups: 2, ..s },
             Conv2dShape { groups: 0, ..s },
-            Conv2dShape { pad: usize::MAX / 2, ..s },
+            Conv2dShape {
+                pad: usize::MAX / 2,
+                ..s
+            },
         ] {
-            assert_eq!(conv2d_f32(bad, &x, &w, None, &mut y), Err(KernelError::BadShape), "{bad:?}");
+            assert_eq!(
+                conv2d_f32(bad, &x, &w, None, &mut y),
+                Err(KernelError::BadShape),
+                "{bad:?}"
+            );
         }
         let (xq, wq, mut yq) = (vec![0i8; 32], vec![0i8; 54], vec![0i8; 48]);
         let (m, sh) = ([1 << 30; 3], [0; 3]);
-        let rq = Requant { mult: &m, shift: &sh, out_zp: 0, act_min: -128, act_max: 127 };
+        let rq = Requant {
+            mult: &m,
+            shift: &sh,
+            out_zp: 0,
+            act_min: -128,
+            act_max: 127,
+        };
         assert_eq!(conv2d_s8(s, &xq, 0, &wq, None, &rq, &mut yq), Ok(()));
-        let rq2 = Requant { mult: &m[..2], ..rq };
-        assert_eq!(conv2d_s8(s, &xq, 0, &wq, None, &rq2, &mut yq), Err(KernelError::ParamLen));
+        let rq2 = Requant {
+            mult: &m[..2],
+            ..rq
+        };
+        assert_eq!(
+            conv2d_s8(s, &xq, 0, &wq, None, &rq2, &mut yq),
+            Err(KernelError::ParamLen)
+        );
     }
 }

@@ -17,9 +17,11 @@ pub struct LinearShape {
 }
 
 impl LinearShape {
-    /// MACs of one call (for budgets).
+    /// MACs of one call (for budgets; saturates instead of overflowing).
     pub const fn macs(&self) -> usize {
-        self.rows * self.in_dim * self.out_dim
+        self.rows
+            .saturating_mul(self.in_dim)
+            .saturating_mul(self.out_dim)
     }
 
     /// Validates the shape and the slice lengths (`x`, `w`, bias, `y`).
@@ -47,9 +49,9 @@ pub(crate) fn dot_f32(a: &[f32], b: &[f32]) -> f32 {
 #[inline]
 pub(crate) fn dot_s8(x: &[i8], x_zp: i8, w: &[i8]) -> i32 {
     let zp = i32::from(x_zp);
-    x.iter()
-        .zip(w)
-        .fold(0i32, |acc, (&a, &b)| acc + (i32::from(a) - zp) * i32::from(b))
+    x.iter().zip(w).fold(0i32, |acc, (&a, &b)| {
+        acc + (i32::from(a) - zp) * i32::from(b)
+    })
 }
 
 /// f32 linear layer. `bias`, when given, has `out_dim` values and is added
@@ -62,7 +64,10 @@ pub fn linear_f32(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     shape.check(x.len(), w.len(), bias.map(<[f32]>::len), y.len())?;
-    for (xr, yr) in x.chunks_exact(shape.in_dim).zip(y.chunks_exact_mut(shape.out_dim)) {
+    for (xr, yr) in x
+        .chunks_exact(shape.in_dim)
+        .zip(y.chunks_exact_mut(shape.out_dim))
+    {
         for (o, (wr, yo)) in w.chunks_exact(shape.in_dim).zip(yr.iter_mut()).enumerate() {
             let acc = dot_f32(xr, wr);
             *yo = match bias.and_then(|b| b.get(o)) {
@@ -92,7 +97,10 @@ pub fn linear_s8(
         return Err(KernelError::BadShape);
     }
     rq.check(shape.out_dim)?;
-    for (xr, yr) in x.chunks_exact(shape.in_dim).zip(y.chunks_exact_mut(shape.out_dim)) {
+    for (xr, yr) in x
+        .chunks_exact(shape.in_dim)
+        .zip(y.chunks_exact_mut(shape.out_dim))
+    {
         let per_channel = w.chunks_exact(shape.in_dim).zip(rq.mult).zip(rq.shift);
         for (o, (((wr, &m), &s), yo)) in per_channel.zip(yr.iter_mut()).enumerate() {
             let b = bias.and_then(|b| b.get(o)).copied().unwrap_or(0);
@@ -104,6 +112,7 @@ pub fn linear_s8(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     extern crate std;
     use super::*;
@@ -167,7 +176,9 @@ mod tests {
             };
             let x = rng.vec_i8(s.rows * s.in_dim);
             let w = rng.vec_i8(s.out_dim * s.in_dim);
-            let b: Vec<i32> = (0..s.out_dim).map(|_| rng.range_i32(-20_000, 20_000)).collect();
+            let b: Vec<i32> = (0..s.out_dim)
+                .map(|_| rng.range_i32(-20_000, 20_000))
+                .collect();
             let x_zp = rng.i8();
             let (mut mult, mut shift) = (Vec::new(), Vec::new());
             for _ in 0..s.out_dim {
@@ -175,8 +186,18 @@ mod tests {
                 mult.push(m);
                 shift.push(sh);
             }
-            let (lo, hi) = if case % 3 == 0 { (rng.range_i32(-128, 0) as i8, 127) } else { (-128, 127) };
-            let rq = Requant { mult: &mult, shift: &shift, out_zp: rng.i8(), act_min: lo, act_max: hi };
+            let (lo, hi) = if case % 3 == 0 {
+                (rng.range_i32(-128, 0) as i8, 127)
+            } else {
+                (-128, 127)
+            };
+            let rq = Requant {
+                mult: &mult,
+                shift: &shift,
+                out_zp: rng.i8(),
+                act_min: lo,
+                act_max: hi,
+            };
             let mut y = vec![0i8; s.rows * s.out_dim];
             linear_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
             for r in 0..s.rows {
@@ -197,12 +218,22 @@ mod tests {
     fn s8_saturates_at_extremes() {
         // Longest allowed dot product, all extremes: exact, then saturates.
         let n = MAX_DOT_LEN;
-        let s = LinearShape { rows: 1, in_dim: n, out_dim: 2 };
+        let s = LinearShape {
+            rows: 1,
+            in_dim: n,
+            out_dim: 2,
+        };
         let x = vec![-128i8; n];
         let mut w = vec![-128i8; n];
         w.extend(vec![127i8; n]);
         let (m, sh) = quantize_multiplier(0.5).unwrap();
-        let rq = Requant { mult: &[m, m], shift: &[sh, sh], out_zp: 0, act_min: -128, act_max: 127 };
+        let rq = Requant {
+            mult: &[m, m],
+            shift: &[sh, sh],
+            out_zp: 0,
+            act_min: -128,
+            act_max: 127,
+        };
         let mut y = [0i8; 2];
         linear_s8(s, &x, 127, &w, Some(&[i32::MAX, i32::MIN]), &rq, &mut y).unwrap();
         assert_eq!(y, [127, -128]);
@@ -210,31 +241,97 @@ mod tests {
 
     #[test]
     fn errors() {
-        let s = LinearShape { rows: 2, in_dim: 3, out_dim: 4 };
+        let s = LinearShape {
+            rows: 2,
+            in_dim: 3,
+            out_dim: 4,
+        };
         let (x, w, b, mut y) = ([0.0f32; 6], [0.0f32; 12], [0.0f32; 4], [0.0f32; 8]);
-        assert_eq!(linear_f32(s, &x[..5], &w, Some(&b), &mut y), Err(KernelError::InputLen));
-        assert_eq!(linear_f32(s, &x, &w[..11], Some(&b), &mut y), Err(KernelError::WeightLen));
-        assert_eq!(linear_f32(s, &x, &w, Some(&b[..3]), &mut y), Err(KernelError::BiasLen));
-        assert_eq!(linear_f32(s, &x, &w, None, &mut y[..7]), Err(KernelError::OutputLen));
-        let z = LinearShape { rows: 2, in_dim: 0, out_dim: 4 };
-        assert_eq!(linear_f32(z, &[], &[], None, &mut y), Err(KernelError::BadShape));
-        let huge = LinearShape { rows: usize::MAX, in_dim: 2, out_dim: 1 };
-        assert_eq!(linear_f32(huge, &x, &w, None, &mut y), Err(KernelError::BadShape));
+        assert_eq!(
+            linear_f32(s, &x[..5], &w, Some(&b), &mut y),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            linear_f32(s, &x, &w[..11], Some(&b), &mut y),
+            Err(KernelError::WeightLen)
+        );
+        assert_eq!(
+            linear_f32(s, &x, &w, Some(&b[..3]), &mut y),
+            Err(KernelError::BiasLen)
+        );
+        assert_eq!(
+            linear_f32(s, &x, &w, None, &mut y[..7]),
+            Err(KernelError::OutputLen)
+        );
+        let z = LinearShape {
+            rows: 2,
+            in_dim: 0,
+            out_dim: 4,
+        };
+        assert_eq!(
+            linear_f32(z, &[], &[], None, &mut y),
+            Err(KernelError::BadShape)
+        );
+        let huge = LinearShape {
+            rows: usize::MAX,
+            in_dim: 2,
+            out_dim: 1,
+        };
+        assert_eq!(
+            linear_f32(huge, &x, &w, None, &mut y),
+            Err(KernelError::BadShape)
+        );
 
         let (xq, wq, mut yq) = ([0i8; 6], [0i8; 12], [0i8; 8]);
         let (m, sh) = ([1 << 30; 4], [0; 4]);
-        let ok = Requant { mult: &m, shift: &sh, out_zp: 0, act_min: -128, act_max: 127 };
+        let ok = Requant {
+            mult: &m,
+            shift: &sh,
+            out_zp: 0,
+            act_min: -128,
+            act_max: 127,
+        };
         assert_eq!(linear_s8(s, &xq, 0, &wq, None, &ok, &mut yq), Ok(()));
-        let short = Requant { mult: &m[..3], ..ok };
-        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &short, &mut yq), Err(KernelError::ParamLen));
-        let bad = Requant { act_min: 5, act_max: 4, ..ok };
-        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq), Err(KernelError::BadQuantParam));
+        let short = Requant {
+            mult: &m[..3],
+            ..ok
+        };
+        assert_eq!(
+            linear_s8(s, &xq, 0, &wq, None, &short, &mut yq),
+            Err(KernelError::ParamLen)
+        );
+        let bad = Requant {
+            act_min: 5,
+            act_max: 4,
+            ..ok
+        };
+        assert_eq!(
+            linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq),
+            Err(KernelError::BadQuantParam)
+        );
         let bad_shift = [0, 0, 32, 0];
-        let bad = Requant { shift: &bad_shift, ..ok };
-        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq), Err(KernelError::BadQuantParam));
-        let long = LinearShape { rows: 0, in_dim: MAX_DOT_LEN + 1, out_dim: 1 };
+        let bad = Requant {
+            shift: &bad_shift,
+            ..ok
+        };
+        assert_eq!(
+            linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq),
+            Err(KernelError::BadQuantParam)
+        );
+        let long = LinearShape {
+            rows: 0,
+            in_dim: MAX_DOT_LEN + 1,
+            out_dim: 1,
+        };
         let wl = vec![0i8; MAX_DOT_LEN + 1];
-        let ok1 = Requant { mult: &m[..1], shift: &sh[..1], ..ok };
-        assert_eq!(linear_s8(long, &[], 0, &wl, None, &ok1, &mut []), Err(KernelError::BadShape));
+        let ok1 = Requant {
+            mult: &m[..1],
+            shift: &sh[..1],
+            ..ok
+        };
+        assert_eq!(
+            linear_s8(long, &[], 0, &wl, None, &ok1, &mut []),
+            Err(KernelError::BadShape)
+        );
     }
 }

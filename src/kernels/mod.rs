@@ -57,6 +57,7 @@ pub mod requant;
 pub mod sample;
 
 #[cfg(test)]
+#[allow(clippy::indexing_slicing)]
 pub(crate) mod testutil;
 
 pub use activation::{

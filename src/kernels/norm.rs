@@ -7,7 +7,14 @@ use super::requant::quantize_f32;
 use super::{expect_len, KernelError, QParams, RowsShape};
 
 /// Checks shape, gamma/beta lengths and eps; returns the element count.
-fn check(shape: RowsShape, x: usize, gamma: usize, beta: usize, y: usize, eps: f32) -> Result<(), KernelError> {
+fn check(
+    shape: RowsShape,
+    x: usize,
+    gamma: usize,
+    beta: usize,
+    y: usize,
+    eps: f32,
+) -> Result<(), KernelError> {
     let n = shape.len()?;
     if shape.cols == 0 || !eps.is_finite() || eps < 0.0 {
         return Err(KernelError::BadShape);
@@ -40,7 +47,10 @@ pub fn layer_norm_f32(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     check(shape, x.len(), gamma.len(), beta.len(), y.len(), eps)?;
-    for (xr, yr) in x.chunks_exact(shape.cols).zip(y.chunks_exact_mut(shape.cols)) {
+    for (xr, yr) in x
+        .chunks_exact(shape.cols)
+        .zip(y.chunks_exact_mut(shape.cols))
+    {
         let (mean, inv) = row_stats(xr.iter().copied(), shape.cols, eps);
         for (((yo, &v), &g), &b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
             *yo = (v - mean) * inv * g + b;
@@ -68,7 +78,10 @@ pub fn layer_norm_s8(
     check(shape, x.len(), gamma.len(), beta.len(), y.len(), eps)?;
     xq.check()?;
     yq.check()?;
-    for (xr, yr) in x.chunks_exact(shape.cols).zip(y.chunks_exact_mut(shape.cols)) {
+    for (xr, yr) in x
+        .chunks_exact(shape.cols)
+        .zip(y.chunks_exact_mut(shape.cols))
+    {
         let deq = xr.iter().map(|&q| xq.dequantize(q));
         let (mean, inv) = row_stats(deq.clone(), shape.cols, eps);
         for (((yo, v), &g), &b) in yr.iter_mut().zip(deq).zip(gamma).zip(beta) {
@@ -79,6 +92,7 @@ pub fn layer_norm_s8(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     extern crate std;
     use super::*;
@@ -100,7 +114,10 @@ mod tests {
     fn f32_matches_f64() {
         let mut rng = Rng::new(5);
         for _ in 0..40 {
-            let s = RowsShape { rows: rng.range_usize(1, 5), cols: rng.range_usize(1, 100) };
+            let s = RowsShape {
+                rows: rng.range_usize(1, 5),
+                cols: rng.range_usize(1, 100),
+            };
             let x = rng.vec_f32(s.rows * s.cols, -3.0, 5.0);
             let g = rng.vec_f32(s.cols, 0.5, 1.5);
             let b = rng.vec_f32(s.cols, -0.5, 0.5);
@@ -109,13 +126,24 @@ mod tests {
             for (xr, yr) in x.chunks(s.cols).zip(y.chunks(s.cols)) {
                 let x64: Vec<f64> = xr.iter().map(|&v| f64::from(v)).collect();
                 for (a, e) in yr.iter().zip(ref_ln64(&x64, &g, &b, 1e-5)) {
-                    assert!((f64::from(*a) - e).abs() <= 2e-4 * (1.0 + e.abs()), "{a} vs {e}");
+                    assert!(
+                        (f64::from(*a) - e).abs() <= 2e-4 * (1.0 + e.abs()),
+                        "{a} vs {e}"
+                    );
                 }
             }
         }
         // A constant row normalises to beta (var 0, eps keeps it finite).
         let mut y = [0.0; 3];
-        layer_norm_f32(RowsShape { rows: 1, cols: 3 }, &[7.0; 3], &[2.0; 3], &[0.25; 3], 1e-5, &mut y).unwrap();
+        layer_norm_f32(
+            RowsShape { rows: 1, cols: 3 },
+            &[7.0; 3],
+            &[2.0; 3],
+            &[0.25; 3],
+            1e-5,
+            &mut y,
+        )
+        .unwrap();
         assert_eq!(y, [0.25; 3]);
     }
 
@@ -123,10 +151,19 @@ mod tests {
     fn s8_within_one_lsb_of_f64() {
         let mut rng = Rng::new(6);
         for _ in 0..40 {
-            let s = RowsShape { rows: rng.range_usize(1, 4), cols: rng.range_usize(2, 96) };
+            let s = RowsShape {
+                rows: rng.range_usize(1, 4),
+                cols: rng.range_usize(2, 96),
+            };
             let x = rng.vec_i8(s.rows * s.cols);
-            let xq = QParams { scale: rng.f32(0.01, 0.2), zero_point: rng.i8() };
-            let yq = QParams { scale: rng.f32(0.01, 0.05), zero_point: rng.i8() };
+            let xq = QParams {
+                scale: rng.f32(0.01, 0.2),
+                zero_point: rng.i8(),
+            };
+            let yq = QParams {
+                scale: rng.f32(0.01, 0.05),
+                zero_point: rng.i8(),
+            };
             let g = rng.vec_f32(s.cols, 0.5, 1.5);
             let b = rng.vec_f32(s.cols, -0.5, 0.5);
             let mut y = vec![0i8; x.len()];
@@ -149,16 +186,43 @@ mod tests {
     fn errors() {
         let s = RowsShape { rows: 2, cols: 3 };
         let (x, g, mut y) = ([0.0f32; 6], [1.0f32; 3], [0.0f32; 6]);
-        assert_eq!(layer_norm_f32(s, &x[..5], &g, &g, 1e-5, &mut y), Err(KernelError::InputLen));
-        assert_eq!(layer_norm_f32(s, &x, &g[..2], &g, 1e-5, &mut y), Err(KernelError::ParamLen));
-        assert_eq!(layer_norm_f32(s, &x, &g, &g[..2], 1e-5, &mut y), Err(KernelError::ParamLen));
-        assert_eq!(layer_norm_f32(s, &x, &g, &g, 1e-5, &mut y[..5]), Err(KernelError::OutputLen));
-        assert_eq!(layer_norm_f32(s, &x, &g, &g, f32::NAN, &mut y), Err(KernelError::BadShape));
+        assert_eq!(
+            layer_norm_f32(s, &x[..5], &g, &g, 1e-5, &mut y),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            layer_norm_f32(s, &x, &g[..2], &g, 1e-5, &mut y),
+            Err(KernelError::ParamLen)
+        );
+        assert_eq!(
+            layer_norm_f32(s, &x, &g, &g[..2], 1e-5, &mut y),
+            Err(KernelError::ParamLen)
+        );
+        assert_eq!(
+            layer_norm_f32(s, &x, &g, &g, 1e-5, &mut y[..5]),
+            Err(KernelError::OutputLen)
+        );
+        assert_eq!(
+            layer_norm_f32(s, &x, &g, &g, f32::NAN, &mut y),
+            Err(KernelError::BadShape)
+        );
         let (xq, mut yq8) = ([0i8; 6], [0i8; 6]);
-        let q = QParams { scale: 0.1, zero_point: 0 };
-        let bad = QParams { scale: 0.0, zero_point: 0 };
-        assert_eq!(layer_norm_s8(s, &xq, bad, &g, &g, 1e-5, q, &mut yq8), Err(KernelError::BadQuantParam));
-        assert_eq!(layer_norm_s8(s, &xq, q, &g, &g, 1e-5, bad, &mut yq8), Err(KernelError::BadQuantParam));
+        let q = QParams {
+            scale: 0.1,
+            zero_point: 0,
+        };
+        let bad = QParams {
+            scale: 0.0,
+            zero_point: 0,
+        };
+        assert_eq!(
+            layer_norm_s8(s, &xq, bad, &g, &g, 1e-5, q, &mut yq8),
+            Err(KernelError::BadQuantParam)
+        );
+        assert_eq!(
+            layer_norm_s8(s, &xq, q, &g, &g, 1e-5, bad, &mut yq8),
+            Err(KernelError::BadQuantParam)
+        );
         assert_eq!(layer_norm_s8(s, &xq, q, &g, &g, 1e-5, q, &mut yq8), Ok(()));
     }
 }

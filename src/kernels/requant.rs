@@ -101,14 +101,21 @@ pub fn quantize_f32(v: f32, scale: f32, zp: i8) -> i8 {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
     use crate::kernels::testutil::{ref_mbqm, Rng};
 
     #[test]
     fn srdhm_edges() {
-        assert_eq!(saturating_rounding_doubling_high_mul(i32::MIN, i32::MIN), i32::MAX);
-        assert_eq!(saturating_rounding_doubling_high_mul(i32::MIN, i32::MAX), -i32::MAX);
+        assert_eq!(
+            saturating_rounding_doubling_high_mul(i32::MIN, i32::MIN),
+            i32::MAX
+        );
+        assert_eq!(
+            saturating_rounding_doubling_high_mul(i32::MIN, i32::MAX),
+            -i32::MAX
+        );
         assert_eq!(saturating_rounding_doubling_high_mul(0, i32::MIN), 0);
         // 1 · 2^30 / 2^31 = 0.5 → rounds away from zero.
         assert_eq!(saturating_rounding_doubling_high_mul(1, 1 << 30), 1);
@@ -136,7 +143,19 @@ mod tests {
     #[test]
     fn mbqm_matches_i128_reference() {
         let mut rng = Rng::new(0x5eed);
-        let specials = [0, 1, -1, 2, -2, 127, -128, i32::MAX, i32::MIN, i32::MAX - 1, 1 << 30];
+        let specials = [
+            0,
+            1,
+            -1,
+            2,
+            -2,
+            127,
+            -128,
+            i32::MAX,
+            i32::MIN,
+            i32::MAX - 1,
+            1 << 30,
+        ];
         for i in 0..200_000u32 {
             let acc = if i % 7 == 0 {
                 specials[(i as usize / 7) % specials.len()]
@@ -174,7 +193,10 @@ mod tests {
             let exact = f64::from(acc) * real;
             if exact.abs() < 2.0e9 && (acc as f64 * libm::pow(2.0, s.max(0) as f64)).abs() < 2.1e9 {
                 let got = multiply_by_quantized_multiplier(acc, m, s);
-                assert!((f64::from(got) - exact).abs() <= 1.0, "{acc}·{real}: {got} vs {exact}");
+                assert!(
+                    (f64::from(got) - exact).abs() <= 1.0,
+                    "{acc}·{real}: {got} vs {exact}"
+                );
             }
         }
     }
@@ -190,8 +212,14 @@ mod tests {
         assert_eq!(quantize_multiplier(1e-30), Ok((0, 0)));
         assert_eq!(quantize_multiplier(1e30), Ok((i32::MAX, 30)));
         assert_eq!(quantize_multiplier(-1.0), Err(KernelError::BadQuantParam));
-        assert_eq!(quantize_multiplier(f64::NAN), Err(KernelError::BadQuantParam));
-        assert_eq!(quantize_multiplier(f64::INFINITY), Err(KernelError::BadQuantParam));
+        assert_eq!(
+            quantize_multiplier(f64::NAN),
+            Err(KernelError::BadQuantParam)
+        );
+        assert_eq!(
+            quantize_multiplier(f64::INFINITY),
+            Err(KernelError::BadQuantParam)
+        );
     }
 
     #[test]
@@ -200,9 +228,9 @@ mod tests {
         assert_eq!(requantize(1000, m, s, 0, -128, 127), 127);
         assert_eq!(requantize(-1000, m, s, 0, -128, 127), -128);
         assert_eq!(requantize(3, m, s, 10, -128, 127), 12); // 1.5 → 2, +10
-        // Shift 0: only the high multiply rounds, and its ties go toward +inf.
+                                                            // Shift 0: only the high multiply rounds, and its ties go toward +inf.
         assert_eq!(requantize(-3, m, s, 10, -128, 127), 9); // -1.5 → -1, +10
-        // 0.25 = 0.5 · 2^-1: the exact -3 is divided by 2 with ties away from 0.
+                                                            // 0.25 = 0.5 · 2^-1: the exact -3 is divided by 2 with ties away from 0.
         let (m4, s4) = quantize_multiplier(0.25).unwrap();
         assert_eq!(requantize(-6, m4, s4, 0, -128, 127), -2); // -1.5 → -2
         assert_eq!(requantize(6, m4, s4, 0, -128, 127), 2); // 1.5 → 2

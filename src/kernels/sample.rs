@@ -65,20 +65,32 @@ impl Taps {
         let (fr, fc) = (r - r0, c - c0);
         let (r0, c0) = (r0 as i64, c0 as i64);
         // (offset, weight, d weight / d coordinate) along one axis.
-        let axis = |second: bool, f: f32| if second { (1, f, 1.0) } else { (0, 1.0 - f, -1.0) };
-        Taps([(false, false), (false, true), (true, false), (true, true)].map(|(dy, dx)| {
-            let (oy, wy, dwy) = axis(dy, fr);
-            let (ox, wx, dwx) = axis(dx, fc);
-            let (rr, cc) = (r0 + oy, c0 + ox);
-            let valid = rr >= 0 && cc >= 0 && (rr as usize) < h && (cc as usize) < w;
-            Tap {
-                idx: if valid { rr as usize * w + cc as usize } else { 0 },
-                valid,
-                wt: wy * wx,
-                d_r: dwy * wx,
-                d_c: wy * dwx,
+        let axis = |second: bool, f: f32| {
+            if second {
+                (1, f, 1.0)
+            } else {
+                (0, 1.0 - f, -1.0)
             }
-        }))
+        };
+        Taps(
+            [(false, false), (false, true), (true, false), (true, true)].map(|(dy, dx)| {
+                let (oy, wy, dwy) = axis(dy, fr);
+                let (ox, wx, dwx) = axis(dx, fc);
+                let (rr, cc) = (r0 + oy, c0 + ox);
+                let valid = rr >= 0 && cc >= 0 && (rr as usize) < h && (cc as usize) < w;
+                Tap {
+                    idx: if valid {
+                        rr as usize * w + cc as usize
+                    } else {
+                        0
+                    },
+                    valid,
+                    wt: wy * wx,
+                    d_r: dwy * wx,
+                    d_c: wy * dwx,
+                }
+            }),
+        )
     }
 
     /// `Σ_valid coef(tap) · val(tap.idx)` in tap order.
@@ -92,7 +104,12 @@ impl Taps {
 }
 
 /// Checks `points`/output lengths for a `[n][c]` output.
-fn check_points(map: &MapShape, fmap: usize, points: usize, out: usize) -> Result<usize, KernelError> {
+fn check_points(
+    map: &MapShape,
+    fmap: usize,
+    points: usize,
+    out: usize,
+) -> Result<usize, KernelError> {
     let hw = map.check(fmap)?;
     expect_len(out, mul(points, map.c)?, KernelError::OutputLen)?;
     Ok(hw)
@@ -100,7 +117,12 @@ fn check_points(map: &MapShape, fmap: usize, points: usize, out: usize) -> Resul
 
 /// f32 bilinear sampling: `out[p][ch] = bilinear(fmap[ch], points[p])`.
 #[allow(clippy::indexing_slicing)] // ch·hw + idx < c·hw: idx < hw by construction
-pub fn bilinear_f32(fmap: &[f32], map: MapShape, points: &[[f32; 2]], out: &mut [f32]) -> Result<(), KernelError> {
+pub fn bilinear_f32(
+    fmap: &[f32],
+    map: MapShape,
+    points: &[[f32; 2]],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
     let hw = check_points(&map, fmap.len(), points.len(), out.len())?;
     for (&p, row) in points.iter().zip(out.chunks_exact_mut(map.c)) {
         let t = Taps::new(p, map.h, map.w);
@@ -149,7 +171,11 @@ pub fn bilinear_grad_features(
         KernelError::InputLen => KernelError::OutputLen,
         e => e,
     })?;
-    expect_len(grad_out.len(), mul(points.len(), map.c)?, KernelError::InputLen)?;
+    expect_len(
+        grad_out.len(),
+        mul(points.len(), map.c)?,
+        KernelError::InputLen,
+    )?;
     for (&p, g) in points.iter().zip(grad_out.chunks_exact(map.c)) {
         let t = Taps::new(p, map.h, map.w);
         for (ch, &gv) in g.iter().enumerate() {
@@ -175,9 +201,17 @@ pub fn bilinear_grad_locations(
     grad_points: &mut [[f32; 2]],
 ) -> Result<(), KernelError> {
     let hw = map.check(fmap.len())?;
-    expect_len(grad_out.len(), mul(points.len(), map.c)?, KernelError::ParamLen)?;
+    expect_len(
+        grad_out.len(),
+        mul(points.len(), map.c)?,
+        KernelError::ParamLen,
+    )?;
     expect_len(grad_points.len(), points.len(), KernelError::OutputLen)?;
-    for ((&p, g), gp) in points.iter().zip(grad_out.chunks_exact(map.c)).zip(grad_points.iter_mut()) {
+    for ((&p, g), gp) in points
+        .iter()
+        .zip(grad_out.chunks_exact(map.c))
+        .zip(grad_points.iter_mut())
+    {
         let t = Taps::new(p, map.h, map.w);
         let (mut gr, mut gc) = (0.0f32, 0.0f32);
         for (ch, &gv) in g.iter().enumerate() {
@@ -203,18 +237,27 @@ pub struct DeformShape {
 }
 
 impl DeformShape {
-    /// Validates all lengths; returns (hw, channels per head).
-    fn check(&self, map: &MapShape, fmap: usize, refs: usize, offs: usize, wts: usize, out: usize) -> Result<(usize, usize), KernelError> {
+    /// Validates all lengths; returns (hw, channels per head, points per query).
+    fn check(
+        &self,
+        map: &MapShape,
+        fmap: usize,
+        refs: usize,
+        offs: usize,
+        wts: usize,
+        out: usize,
+    ) -> Result<(usize, usize, usize), KernelError> {
         let hw = map.check(fmap)?;
         if self.heads == 0 || self.points == 0 || map.c % self.heads != 0 {
             return Err(KernelError::BadShape);
         }
-        let n = mul(mul(self.nq, self.heads)?, self.points)?;
+        let per_q = mul(self.heads, self.points)?;
+        let n = mul(self.nq, per_q)?;
         expect_len(refs, self.nq, KernelError::ParamLen)?;
         expect_len(offs, n, KernelError::ParamLen)?;
         expect_len(wts, n, KernelError::ParamLen)?;
         expect_len(out, mul(self.nq, map.c)?, KernelError::OutputLen)?;
-        Ok((hw, map.c / self.heads))
+        Ok((hw, map.c / self.heads, per_q))
     }
 }
 
@@ -237,7 +280,10 @@ fn deform_query(
     acc: &mut [f32],
 ) {
     acc.iter_mut().for_each(|a| *a = 0.0);
-    let per_head = acc.chunks_exact_mut(ch).zip(offs.chunks_exact(ds.points).zip(wts.chunks_exact(ds.points)));
+    let per_head = acc.chunks_exact_mut(ch).zip(
+        offs.chunks_exact(ds.points)
+            .zip(wts.chunks_exact(ds.points)),
+    );
     for (h, (acc_h, (offs_h, wts_h))) in per_head.enumerate() {
         for (o, &wp) in offs_h.iter().zip(wts_h) {
             let t = Taps::new([r[0] + o[0], r[1] + o[1]], map.h, map.w);
@@ -263,15 +309,30 @@ pub fn deformable_f32(
     weights: &[f32],
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    let (hw, ch) = ds.check(&map, fmap.len(), refs.len(), offsets.len(), weights.len(), out.len())?;
-    let per_q = ds.heads * ds.points;
+    let (hw, ch, per_q) = ds.check(
+        &map,
+        fmap.len(),
+        refs.len(),
+        offsets.len(),
+        weights.len(),
+        out.len(),
+    )?;
     for (((&r, offs), wts), row) in refs
         .iter()
         .zip(offsets.chunks_exact(per_q))
         .zip(weights.chunks_exact(per_q))
         .zip(out.chunks_exact_mut(map.c))
     {
-        deform_query(&ds, &map, ch, r, offs, wts, |c, t| t.sum(|t| t.wt, |i| fmap[c * hw + i]), row);
+        deform_query(
+            &ds,
+            &map,
+            ch,
+            r,
+            offs,
+            wts,
+            |c, t| t.sum(|t| t.wt, |i| fmap[c * hw + i]),
+            row,
+        );
     }
     Ok(())
 }
@@ -292,19 +353,29 @@ pub fn deformable_s8(
     out_q: QParams,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
-    let (hw, ch) = ds.check(&map, fmap.len(), refs.len(), offsets.len(), weights.len(), out.len())?;
+    let (hw, ch, per_q) = ds.check(
+        &map,
+        fmap.len(),
+        refs.len(),
+        offsets.len(),
+        weights.len(),
+        out.len(),
+    )?;
     fq.check()?;
     out_q.check()?;
-    let acc = scratch.get_mut(..deformable_s8_scratch_len(map.c)).ok_or(KernelError::ScratchLen)?;
+    let acc = scratch
+        .get_mut(..deformable_s8_scratch_len(map.c))
+        .ok_or(KernelError::ScratchLen)?;
     let zp = i32::from(fq.zero_point);
-    let per_q = ds.heads * ds.points;
     for (((&r, offs), wts), row) in refs
         .iter()
         .zip(offsets.chunks_exact(per_q))
         .zip(weights.chunks_exact(per_q))
         .zip(out.chunks_exact_mut(map.c))
     {
-        let sample = |c: usize, t: &Taps| fq.scale * t.sum(|t| t.wt, |i| (i32::from(fmap[c * hw + i]) - zp) as f32);
+        let sample = |c: usize, t: &Taps| {
+            fq.scale * t.sum(|t| t.wt, |i| (i32::from(fmap[c * hw + i]) - zp) as f32)
+        };
         deform_query(&ds, &map, ch, r, offs, wts, sample, acc);
         for (o, &a) in row.iter_mut().zip(acc.iter()) {
             *o = quantize_f32(a, out_q.scale, out_q.zero_point);
@@ -314,6 +385,7 @@ pub fn deformable_s8(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     extern crate std;
     use super::*;
@@ -341,7 +413,12 @@ mod tests {
 
     fn random_points(rng: &mut Rng, n: usize, map: MapShape) -> Vec<[f32; 2]> {
         let mut p: Vec<[f32; 2]> = (0..n)
-            .map(|_| [rng.f32(-2.5, map.h as f32 + 1.5), rng.f32(-2.5, map.w as f32 + 1.5)])
+            .map(|_| {
+                [
+                    rng.f32(-2.5, map.h as f32 + 1.5),
+                    rng.f32(-2.5, map.w as f32 + 1.5),
+                ]
+            })
             .collect();
         // Exact cell centres, borders, far outside, non-finite.
         p.extend_from_slice(&[
@@ -365,7 +442,11 @@ mod tests {
     fn f32_and_s8_match_tent_reference() {
         let mut rng = Rng::new(11);
         for _ in 0..30 {
-            let map = MapShape { c: rng.range_usize(1, 4), h: rng.range_usize(1, 9), w: rng.range_usize(1, 9) };
+            let map = MapShape {
+                c: rng.range_usize(1, 4),
+                h: rng.range_usize(1, 9),
+                w: rng.range_usize(1, 9),
+            };
             let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
             let pts = random_points(&mut rng, 40, map);
             let mut out = vec![0.0; pts.len() * map.c];
@@ -379,10 +460,15 @@ mod tests {
                 }
             }
             let q = rng.vec_i8(f.len());
-            let fq = QParams { scale: rng.f32(0.01, 0.1), zero_point: rng.i8() };
+            let fq = QParams {
+                scale: rng.f32(0.01, 0.1),
+                zero_point: rng.i8(),
+            };
             bilinear_s8(&q, fq, map, &pts, &mut out).unwrap();
-            let deq: Vec<f64> =
-                q.iter().map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point))).collect();
+            let deq: Vec<f64> = q
+                .iter()
+                .map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point)))
+                .collect();
             for (pi, &p) in pts.iter().enumerate() {
                 for ch in 0..map.c {
                     let e = ref_sample(&deq, map, ch, p);
@@ -398,7 +484,9 @@ mod tests {
         // position of a BEV point interpolates its x exactly (inside the map).
         use crate::config::{bev_cell_center, bev_point_to_grid};
         let map = MapShape { c: 1, h: 16, w: 16 };
-        let f: Vec<f32> = (0..256).map(|i| bev_cell_center(i / 16, i % 16, 16, 16).0).collect();
+        let f: Vec<f32> = (0..256)
+            .map(|i| bev_cell_center(i / 16, i % 16, 16, 16).0)
+            .collect();
         for &(x, y) in &[(10.0f32, 3.0f32), (-2.3, -7.7), (40.1, 20.2)] {
             let (r, c) = bev_point_to_grid(x, y, 16, 16);
             let mut out = [0.0];
@@ -411,7 +499,11 @@ mod tests {
     fn gradients_match_finite_differences() {
         let mut rng = Rng::new(12);
         for _ in 0..20 {
-            let map = MapShape { c: rng.range_usize(1, 3), h: rng.range_usize(2, 7), w: rng.range_usize(2, 7) };
+            let map = MapShape {
+                c: rng.range_usize(1, 3),
+                h: rng.range_usize(2, 7),
+                w: rng.range_usize(2, 7),
+            };
             let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
             // Fractional parts in [0.2, 0.8] so ±eps stays within one cell
             // (bilinear sampling is piecewise linear); some points straddle
@@ -428,7 +520,10 @@ mod tests {
             let loss = |f: &[f32], pts: &[[f32; 2]]| -> f64 {
                 let mut out = vec![0.0; pts.len() * map.c];
                 bilinear_f32(f, map, pts, &mut out).unwrap();
-                out.iter().zip(&g).map(|(&a, &b)| f64::from(a) * f64::from(b)).sum()
+                out.iter()
+                    .zip(&g)
+                    .map(|(&a, &b)| f64::from(a) * f64::from(b))
+                    .sum()
             };
             let mut gp = vec![[0.0f32; 2]; pts.len()];
             bilinear_grad_locations(&f, map, &pts, &g, &mut gp).unwrap();
@@ -439,7 +534,11 @@ mod tests {
                     a[i][axis] += eps;
                     b[i][axis] -= eps;
                     let fd = (loss(&f, &a) - loss(&f, &b)) / (2.0 * f64::from(eps));
-                    assert!((fd - f64::from(gp[i][axis])).abs() < 1e-3, "{fd} vs {}", gp[i][axis]);
+                    assert!(
+                        (fd - f64::from(gp[i][axis])).abs() < 1e-3,
+                        "{fd} vs {}",
+                        gp[i][axis]
+                    );
                 }
             }
             let mut gf = vec![0.0f32; f.len()];
@@ -459,15 +558,31 @@ mod tests {
         let mut rng = Rng::new(13);
         for _ in 0..30 {
             let heads = rng.range_usize(1, 3);
-            let map = MapShape { c: heads * rng.range_usize(1, 3), h: rng.range_usize(1, 8), w: rng.range_usize(1, 8) };
-            let ds = DeformShape { nq: rng.range_usize(0, 4), heads, points: rng.range_usize(1, 5) };
+            let map = MapShape {
+                c: heads * rng.range_usize(1, 3),
+                h: rng.range_usize(1, 8),
+                w: rng.range_usize(1, 8),
+            };
+            let ds = DeformShape {
+                nq: rng.range_usize(0, 4),
+                heads,
+                points: rng.range_usize(1, 5),
+            };
             let n = ds.nq * heads * ds.points;
             let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
             let refs = random_points(&mut rng, ds.nq, map)[..ds.nq].to_vec();
-            let offs: Vec<[f32; 2]> = (0..n).map(|_| [rng.f32(-2.0, 2.0), rng.f32(-2.0, 2.0)]).collect();
+            let offs: Vec<[f32; 2]> = (0..n)
+                .map(|_| [rng.f32(-2.0, 2.0), rng.f32(-2.0, 2.0)])
+                .collect();
             let mut wts = rng.vec_f32(n, -3.0, 3.0);
-            crate::kernels::softmax_rows_f32(crate::kernels::RowsShape { rows: ds.nq * heads, cols: ds.points }, &mut wts)
-                .unwrap();
+            crate::kernels::softmax_rows_f32(
+                crate::kernels::RowsShape {
+                    rows: ds.nq * heads,
+                    cols: ds.points,
+                },
+                &mut wts,
+            )
+            .unwrap();
             let mut out = vec![0.0; ds.nq * map.c];
             deformable_f32(&f, map, ds, &refs, &offs, &wts, &mut out).unwrap();
             let f64m = to64(&f);
@@ -489,13 +604,33 @@ mod tests {
                 }
             }
             let q = rng.vec_i8(f.len());
-            let fq = QParams { scale: rng.f32(0.01, 0.1), zero_point: rng.i8() };
-            let oq = QParams { scale: rng.f32(0.005, 0.02), zero_point: rng.i8() };
+            let fq = QParams {
+                scale: rng.f32(0.01, 0.1),
+                zero_point: rng.i8(),
+            };
+            let oq = QParams {
+                scale: rng.f32(0.005, 0.02),
+                zero_point: rng.i8(),
+            };
             let mut scratch = vec![0.0; deformable_s8_scratch_len(map.c)];
             let mut out8 = vec![0i8; ds.nq * map.c];
-            deformable_s8(&q, fq, map, ds, &refs, &offs, &wts, &mut scratch, oq, &mut out8).unwrap();
-            let deq: Vec<f64> =
-                q.iter().map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point))).collect();
+            deformable_s8(
+                &q,
+                fq,
+                map,
+                ds,
+                &refs,
+                &offs,
+                &wts,
+                &mut scratch,
+                oq,
+                &mut out8,
+            )
+            .unwrap();
+            let deq: Vec<f64> = q
+                .iter()
+                .map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point)))
+                .collect();
             for qi in 0..ds.nq {
                 for c in 0..map.c {
                     let e = expect(&deq, qi, c) / f64::from(oq.scale) + f64::from(oq.zero_point);
@@ -513,25 +648,73 @@ mod tests {
         let pts = [[0.0f32; 2]; 3];
         let mut out = [0.0f32; 6];
         assert_eq!(bilinear_f32(&f, map, &pts, &mut out), Ok(()));
-        assert_eq!(bilinear_f32(&f[1..], map, &pts, &mut out), Err(KernelError::InputLen));
-        assert_eq!(bilinear_f32(&f, map, &pts[1..], &mut out), Err(KernelError::OutputLen));
-        assert_eq!(bilinear_f32(&f, MapShape { c: 0, ..map }, &pts, &mut out), Err(KernelError::BadShape));
+        assert_eq!(
+            bilinear_f32(&f[1..], map, &pts, &mut out),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            bilinear_f32(&f, map, &pts[1..], &mut out),
+            Err(KernelError::OutputLen)
+        );
+        assert_eq!(
+            bilinear_f32(&f, MapShape { c: 0, ..map }, &pts, &mut out),
+            Err(KernelError::BadShape)
+        );
         let mut gp = [[0.0f32; 2]; 2];
-        assert_eq!(bilinear_grad_locations(&f, map, &pts, &out, &mut gp), Err(KernelError::OutputLen));
-        assert_eq!(bilinear_grad_locations(&f, map, &pts, &out[1..], &mut gp), Err(KernelError::ParamLen));
+        assert_eq!(
+            bilinear_grad_locations(&f, map, &pts, &out, &mut gp),
+            Err(KernelError::OutputLen)
+        );
+        assert_eq!(
+            bilinear_grad_locations(&f, map, &pts, &out[1..], &mut gp),
+            Err(KernelError::ParamLen)
+        );
         let mut gf = [0.0f32; 23];
-        assert_eq!(bilinear_grad_features(map, &pts, &out, &mut gf), Err(KernelError::OutputLen));
-        let ds = DeformShape { nq: 1, heads: 2, points: 2 };
+        assert_eq!(
+            bilinear_grad_features(map, &pts, &out, &mut gf),
+            Err(KernelError::OutputLen)
+        );
+        let ds = DeformShape {
+            nq: 1,
+            heads: 2,
+            points: 2,
+        };
         let (r, o, w) = ([[0.0f32; 2]; 1], [[0.0f32; 2]; 4], [0.25f32; 4]);
         let mut out2 = [0.0f32; 2];
         assert_eq!(deformable_f32(&f, map, ds, &r, &o, &w, &mut out2), Ok(()));
-        assert_eq!(deformable_f32(&f, map, ds, &r, &o[1..], &w, &mut out2), Err(KernelError::ParamLen));
-        assert_eq!(deformable_f32(&f, map, ds, &r, &o, &w[1..], &mut out2), Err(KernelError::ParamLen));
-        assert_eq!(deformable_f32(&f, map, DeformShape { heads: 3, ..ds }, &r, &o, &w, &mut out2), Err(KernelError::BadShape));
+        assert_eq!(
+            deformable_f32(&f, map, ds, &r, &o[1..], &w, &mut out2),
+            Err(KernelError::ParamLen)
+        );
+        assert_eq!(
+            deformable_f32(&f, map, ds, &r, &o, &w[1..], &mut out2),
+            Err(KernelError::ParamLen)
+        );
+        assert_eq!(
+            deformable_f32(
+                &f,
+                map,
+                DeformShape { heads: 3, ..ds },
+                &r,
+                &o,
+                &w,
+                &mut out2
+            ),
+            Err(KernelError::BadShape)
+        );
         let q = [0i8; 24];
-        let p = QParams { scale: 0.1, zero_point: 0 };
+        let p = QParams {
+            scale: 0.1,
+            zero_point: 0,
+        };
         let mut o8 = [0i8; 2];
-        assert_eq!(deformable_s8(&q, p, map, ds, &r, &o, &w, &mut [0.0; 1], p, &mut o8), Err(KernelError::ScratchLen));
-        assert_eq!(deformable_s8(&q, p, map, ds, &r, &o, &w, &mut [0.0; 2], p, &mut o8), Ok(()));
+        assert_eq!(
+            deformable_s8(&q, p, map, ds, &r, &o, &w, &mut [0.0; 1], p, &mut o8),
+            Err(KernelError::ScratchLen)
+        );
+        assert_eq!(
+            deformable_s8(&q, p, map, ds, &r, &o, &w, &mut [0.0; 2], p, &mut o8),
+            Ok(())
+        );
     }
 }

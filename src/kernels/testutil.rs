@@ -70,7 +70,11 @@ pub(crate) fn ref_mbqm(acc: i32, mult: i32, shift: i32) -> i32 {
         return hi as i32;
     }
     let d = 1i128 << right;
-    let r = if hi >= 0 { (hi + d / 2) / d } else { -((-hi + d / 2) / d) };
+    let r = if hi >= 0 {
+        (hi + d / 2) / d
+    } else {
+        -((-hi + d / 2) / d)
+    };
     r as i32
 }
 
