@@ -112,7 +112,9 @@ impl EgoStatus {
         f[1] = self.velocity[1];
         f[2] = self.acceleration[0];
         f[3] = self.acceleration[1];
-        f[4 + self.command.index()] = 1.0;
+        if let Some(slot) = f.get_mut(4 + self.command.index()) {
+            *slot = 1.0;
+        }
         f
     }
 }
