@@ -113,6 +113,61 @@ pub const EGO_WHEELBASE_M: f32 = 2.8;
 /// Highest ego speed the world generates and the planner is trained for (m/s).
 pub const EGO_MAX_SPEED: f32 = 15.0;
 
+// ---------------------------------------------------------------- fingerprint
+
+/// Fingerprint of every constant above that shapes the network or gives its
+/// inputs and outputs their meaning. Every weight blob stores it and the
+/// loader rejects a blob whose fingerprint differs, so weights trained for
+/// another configuration can never be bound silently (docs/WEIGHT_FORMAT.md).
+/// Whoever adds a network constant (a width, a layer count, ...) appends it
+/// here; the ego vehicle's size and the scorer's constants are left out on
+/// purpose (they change no weight).
+pub const FINGERPRINT: u64 = fingerprint(&[
+    RASTER_CHANNELS as u64,
+    RASTER_H as u64,
+    RASTER_W as u64,
+    RASTER_RES_M.to_bits() as u64,
+    BEV_X_MIN.to_bits() as u64,
+    BEV_X_MAX.to_bits() as u64,
+    BEV_Y_MIN.to_bits() as u64,
+    BEV_Y_MAX.to_bits() as u64,
+    NUM_SEM_CLASSES as u64,
+    SEG_H as u64,
+    SEG_W as u64,
+    EGO_STATUS_LEN as u64,
+    NUM_COMMANDS as u64,
+    TRAJ_POSES as u64,
+    TRAJ_DT.to_bits() as u64,
+    NUM_ANCHORS as u64,
+    NORM_X_OFFSET.to_bits() as u64,
+    NORM_X_RANGE.to_bits() as u64,
+    NORM_Y_OFFSET.to_bits() as u64,
+    NORM_Y_RANGE.to_bits() as u64,
+    NUM_AGENT_QUERIES as u64,
+    NUM_AGENT_CLASSES as u64,
+    AGENT_XY_RANGE.to_bits() as u64,
+]);
+
+/// 64-bit FNV-1a over the 8 little-endian bytes of each word in order
+/// (integers as `u64`, `f32` as their IEEE bits), evaluated at compile time.
+pub const fn fingerprint(words: &[u64]) -> u64 {
+    const OFFSET_BASIS: u64 = 0xcbf2_9ce4_8422_2325;
+    const PRIME: u64 = 0x0000_0100_0000_01b3;
+    let mut h = OFFSET_BASIS;
+    let mut i = 0;
+    while i < words.len() {
+        let bytes = words[i].to_le_bytes();
+        let mut k = 0;
+        while k < 8 {
+            h ^= bytes[k] as u64;
+            h = h.wrapping_mul(PRIME);
+            k += 1;
+        }
+        i += 1;
+    }
+    h
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -136,5 +191,22 @@ mod tests {
         assert!((c - 63.5).abs() < 1e-4, "col {c}");
         assert_eq!(SIM_STATES, 41);
         assert!((SEG_RES_M - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fingerprint_is_fnv1a_and_sensitive() {
+        // FNV-1a 64 reference: the empty input hashes to the offset basis, and
+        // the single byte 'a' to 0xaf63dc4c8601ec8c (published test vector);
+        // a word is its 8 LE bytes, so [0x61] as u64 is 'a' followed by 7 zeros.
+        assert_eq!(fingerprint(&[]), 0xcbf2_9ce4_8422_2325);
+        let mut h: u64 = 0xaf63_dc4c_8601_ec8c;
+        for _ in 0..7 {
+            h = h.wrapping_mul(0x0000_0100_0000_01b3); // xor with 0 is a no-op
+        }
+        assert_eq!(fingerprint(&[0x61]), h);
+        // Changing or reordering one constant changes the fingerprint.
+        assert_ne!(fingerprint(&[1, 2]), fingerprint(&[2, 1]));
+        assert_ne!(fingerprint(&[NUM_ANCHORS as u64]), fingerprint(&[NUM_ANCHORS as u64 + 1]));
+        assert_ne!(FINGERPRINT, 0);
     }
 }

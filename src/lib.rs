@@ -8,10 +8,12 @@
 //! ([`config`]) and for the plain data types shared with the companion training
 //! crate ([`types`]).
 #![no_std]
-#![forbid(unsafe_code)]
+// `deny`, not `forbid`: `format` has the one audited `unsafe` (`&[u8]` -> `&[i8]`).
+#![deny(unsafe_code)]
 #![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 pub mod config;
+pub mod format;
 pub mod types;
 
 pub use types::{AgentClass, Command, EgoStatus, Pose, SemanticClass, Trajectory, TypeError};
