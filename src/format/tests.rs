@@ -1,6 +1,9 @@
 //! Core-side tests on blobs built by hand in fixed arrays (no std, no writer:
 //! the trainer's writer is tested against this reader separately).
 
+// Tests may unwrap and panic: a failure is the point.
+#![allow(clippy::unwrap_used, clippy::panic)]
+
 use super::*;
 
 struct Spec<'s> {
@@ -263,12 +266,15 @@ fn header_checks_in_order() {
     assert!(matches!(Blob::parse(&b[..n]), Err(FormatError::PayloadCrc { .. })));
 }
 
+/// Specs of a blob and a predicate its parse error must satisfy.
+type Case<'s> = (&'s [Spec<'s>], fn(&FormatError) -> bool);
+
 #[test]
 fn table_entry_errors() {
     let data = [0u8; 64];
     let mut buf = [0u8; 1024];
 
-    let cases: [(&[Spec], fn(&FormatError) -> bool); 5] = [
+    let cases: [Case; 5] = [
         (&[Spec { name: "", dtype: DType::I8, dims: &[1], data: &data[..1] }], |e| {
             matches!(e, FormatError::BadName { index: 0, len: 0 })
         }),
