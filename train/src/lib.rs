@@ -6,6 +6,7 @@
 //! the BEV renderer ([`render`]). Shapes and constants come from
 //! `diffrefiner::config`, the single source of truth shared with the runtime.
 
+pub mod blob;
 pub mod geom;
 pub mod labels;
 pub mod render;
