@@ -206,7 +206,10 @@ mod tests {
         assert_eq!(fingerprint(&[0x61]), h);
         // Changing or reordering one constant changes the fingerprint.
         assert_ne!(fingerprint(&[1, 2]), fingerprint(&[2, 1]));
-        assert_ne!(fingerprint(&[NUM_ANCHORS as u64]), fingerprint(&[NUM_ANCHORS as u64 + 1]));
+        assert_ne!(
+            fingerprint(&[NUM_ANCHORS as u64]),
+            fingerprint(&[NUM_ANCHORS as u64 + 1])
+        );
         assert_ne!(FINGERPRINT, 0);
     }
 }

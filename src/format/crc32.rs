@@ -91,7 +91,10 @@ mod tests {
         assert_eq!(crc32(b""), 0);
         // zlib.crc32(b"a") and zlib.crc32(b"The quick brown fox jumps over the lazy dog").
         assert_eq!(crc32(b"a"), 0xE8B7_BE43);
-        assert_eq!(crc32(b"The quick brown fox jumps over the lazy dog"), 0x414F_A339);
+        assert_eq!(
+            crc32(b"The quick brown fox jumps over the lazy dog"),
+            0x414F_A339
+        );
     }
 
     #[test]

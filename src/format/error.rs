@@ -23,7 +23,11 @@ impl TensorName {
 
     /// Copies `a` followed by `b` (a base name and a suffix), cut to fit.
     pub fn concat(a: &str, b: &str) -> Self {
-        let mut out = Self { bytes: [0; MAX_NAME_LEN], len: 0, truncated: false };
+        let mut out = Self {
+            bytes: [0; MAX_NAME_LEN],
+            len: 0,
+            truncated: false,
+        };
         for ch in a.chars().chain(b.chars()) {
             let mut buf = [0u8; 4];
             let enc = ch.encode_utf8(&mut buf).as_bytes();
@@ -56,13 +60,23 @@ impl TensorName {
 
 impl fmt::Debug for TensorName {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{:?}{}", self.as_str(), if self.truncated { "…" } else { "" })
+        write!(
+            f,
+            "{:?}{}",
+            self.as_str(),
+            if self.truncated { "…" } else { "" }
+        )
     }
 }
 
 impl fmt::Display for TensorName {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}{}", self.as_str(), if self.truncated { "…" } else { "" })
+        write!(
+            f,
+            "{}{}",
+            self.as_str(),
+            if self.truncated { "…" } else { "" }
+        )
     }
 }
 
@@ -78,7 +92,10 @@ pub struct Shape {
 impl Shape {
     /// A shape from at most [`MAX_RANK`] dimensions; `None` for more.
     pub fn new(dims: &[u32]) -> Option<Self> {
-        let mut s = Self { rank: 0, dims: [0; MAX_RANK] };
+        let mut s = Self {
+            rank: 0,
+            dims: [0; MAX_RANK],
+        };
         s.dims.get_mut(..dims.len())?.copy_from_slice(dims);
         s.rank = dims.len() as u8;
         Some(s)
@@ -87,7 +104,10 @@ impl Shape {
     /// Lossy record of a caller's expected shape (see the type's doc);
     /// dimensions beyond `u32` saturate.
     pub(crate) fn from_expected(dims: &[usize]) -> Self {
-        let mut s = Self { rank: dims.len().min(usize::from(u8::MAX)) as u8, dims: [0; MAX_RANK] };
+        let mut s = Self {
+            rank: dims.len().min(usize::from(u8::MAX)) as u8,
+            dims: [0; MAX_RANK],
+        };
         for (d, &e) in s.dims.iter_mut().zip(dims) {
             *d = u32::try_from(e).unwrap_or(u32::MAX);
         }
@@ -107,13 +127,19 @@ impl Shape {
 
     /// Product of the dimensions (1 for rank 0), `None` on `u64` overflow.
     pub fn num_elements(&self) -> Option<u64> {
-        self.dims().iter().try_fold(1u64, |acc, &d| acc.checked_mul(u64::from(d)))
+        self.dims()
+            .iter()
+            .try_fold(1u64, |acc, &d| acc.checked_mul(u64::from(d)))
     }
 
     /// True when this shape equals `expected` exactly.
     pub fn matches(&self, expected: &[usize]) -> bool {
         self.rank() == expected.len()
-            && self.dims().iter().zip(expected).all(|(&d, &e)| usize::try_from(d) == Ok(e))
+            && self
+                .dims()
+                .iter()
+                .zip(expected)
+                .all(|(&d, &e)| usize::try_from(d) == Ok(e))
     }
 }
 

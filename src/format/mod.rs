@@ -152,15 +152,21 @@ pub struct Header {
 }
 
 fn le_u16(h: &[u8; HEADER_LEN], at: usize) -> u16 {
-    h.get(at..at + 2).and_then(|s| s.try_into().ok()).map_or(0, u16::from_le_bytes)
+    h.get(at..at + 2)
+        .and_then(|s| s.try_into().ok())
+        .map_or(0, u16::from_le_bytes)
 }
 
 fn le_u32(h: &[u8; HEADER_LEN], at: usize) -> u32 {
-    h.get(at..at + 4).and_then(|s| s.try_into().ok()).map_or(0, u32::from_le_bytes)
+    h.get(at..at + 4)
+        .and_then(|s| s.try_into().ok())
+        .map_or(0, u32::from_le_bytes)
 }
 
 fn le_u64(h: &[u8; HEADER_LEN], at: usize) -> u64 {
-    h.get(at..at + 8).and_then(|s| s.try_into().ok()).map_or(0, u64::from_le_bytes)
+    h.get(at..at + 8)
+        .and_then(|s| s.try_into().ok())
+        .map_or(0, u64::from_le_bytes)
 }
 
 fn put(h: &mut [u8; HEADER_LEN], at: usize, src: &[u8]) {
@@ -193,9 +199,10 @@ impl Header {
     /// layout at all.) Nothing beyond the header is looked at.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, FormatError> {
         use header_field as f;
-        let h: &[u8; HEADER_LEN] = bytes
-            .first_chunk()
-            .ok_or(FormatError::TooShort { len: bytes.len(), need: HEADER_LEN })?;
+        let h: &[u8; HEADER_LEN] = bytes.first_chunk().ok_or(FormatError::TooShort {
+            len: bytes.len(),
+            need: HEADER_LEN,
+        })?;
         let mut magic = [0u8; 4];
         magic.copy_from_slice(h.get(..4).unwrap_or(&[0; 4]));
         if magic != MAGIC {
@@ -203,7 +210,10 @@ impl Header {
         }
         let version = le_u16(h, f::VERSION);
         if version != VERSION {
-            return Err(FormatError::UnsupportedVersion { found: version, supported: VERSION });
+            return Err(FormatError::UnsupportedVersion {
+                found: version,
+                supported: VERSION,
+            });
         }
         let stored = le_u32(h, f::HEADER_CRC);
         let computed = crc32(h.get(..f::HEADER_CRC).unwrap_or(&[]));
@@ -305,14 +315,23 @@ impl<'a> Blob<'a> {
         let payload = bytes.get(HEADER_LEN..).unwrap_or(&[]);
         let declared = header.payload_len as usize;
         if payload.len() < declared {
-            return Err(FormatError::Truncated { declared, actual: payload.len() });
+            return Err(FormatError::Truncated {
+                declared,
+                actual: payload.len(),
+            });
         }
         if payload.len() > declared {
-            return Err(FormatError::TrailingBytes { declared, actual: payload.len() });
+            return Err(FormatError::TrailingBytes {
+                declared,
+                actual: payload.len(),
+            });
         }
         let computed = crc32(payload);
         if computed != header.payload_crc {
-            return Err(FormatError::PayloadCrc { stored: header.payload_crc, computed });
+            return Err(FormatError::PayloadCrc {
+                stored: header.payload_crc,
+                computed,
+            });
         }
         let blob = Self { bytes, header };
         let table = blob.table_bytes()?;
@@ -327,10 +346,16 @@ impl<'a> Blob<'a> {
             let view = blob.view(&entry, index, range)?;
             if let Some(prev) = prev_name {
                 if view.name == prev {
-                    return Err(FormatError::DuplicateName { index, name: TensorName::new(view.name) });
+                    return Err(FormatError::DuplicateName {
+                        index,
+                        name: TensorName::new(view.name),
+                    });
                 }
                 if view.name.as_bytes() < prev.as_bytes() {
-                    return Err(FormatError::UnsortedNames { index, name: TensorName::new(view.name) });
+                    return Err(FormatError::UnsortedNames {
+                        index,
+                        name: TensorName::new(view.name),
+                    });
                 }
             }
             if !view.bytes.is_empty() {
@@ -353,7 +378,10 @@ impl<'a> Blob<'a> {
 
     fn table_range(&self) -> TableRange {
         let start = self.header.table_offset as usize;
-        TableRange { start, end: start.saturating_add(self.header.table_len as usize) }
+        TableRange {
+            start,
+            end: start.saturating_add(self.header.table_len as usize),
+        }
     }
 
     fn table_bytes(&self) -> Result<&'a [u8], FormatError> {
@@ -361,7 +389,9 @@ impl<'a> Blob<'a> {
         if r.start < HEADER_LEN {
             return Err(self.table_out_of_range());
         }
-        self.bytes.get(r.start..r.end).ok_or_else(|| self.table_out_of_range())
+        self.bytes
+            .get(r.start..r.end)
+            .ok_or_else(|| self.table_out_of_range())
     }
 
     fn table_out_of_range(&self) -> FormatError {
@@ -373,28 +403,51 @@ impl<'a> Blob<'a> {
     }
 
     /// Validates one entry on its own (everything but ordering) and views it.
-    fn view(&self, e: &TableEntry<'a>, index: u32, table: TableRange) -> Result<TensorView<'a>, FormatError> {
+    fn view(
+        &self,
+        e: &TableEntry<'a>,
+        index: u32,
+        table: TableRange,
+    ) -> Result<TensorView<'a>, FormatError> {
         if e.name.is_empty() || e.name.len() > MAX_NAME_LEN {
-            return Err(FormatError::BadName { index, len: e.name.len() });
+            return Err(FormatError::BadName {
+                index,
+                len: e.name.len(),
+            });
         }
         let name = || TensorName::new(e.name);
-        let dtype = DType::from_code(e.dtype).ok_or(FormatError::UnknownDType { index, code: e.dtype })?;
+        let dtype = DType::from_code(e.dtype).ok_or(FormatError::UnknownDType {
+            index,
+            code: e.dtype,
+        })?;
         let rank = usize::from(e.rank);
         let shape = e
             .dims
             .get(..rank)
             .and_then(Shape::new)
             .filter(|_| e.dims.iter().skip(rank).all(|&d| d == 0))
-            .ok_or(FormatError::BadShape { index, rank: e.rank })?;
+            .ok_or(FormatError::BadShape {
+                index,
+                rank: e.rank,
+            })?;
         let expected = shape
             .num_elements()
             .and_then(|n| n.checked_mul(dtype.size() as u64))
             .unwrap_or(u64::MAX);
         if expected != u64::from(e.len) {
-            return Err(FormatError::ByteLength { index, name: name(), expected, actual: e.len });
+            return Err(FormatError::ByteLength {
+                index,
+                name: name(),
+                expected,
+                actual: e.len,
+            });
         }
         if e.offset as usize % ALIGN != 0 {
-            return Err(FormatError::Misaligned { index, name: name(), offset: e.offset });
+            return Err(FormatError::Misaligned {
+                index,
+                name: name(),
+                offset: e.offset,
+            });
         }
         let start = e.offset as usize;
         let end = start.saturating_add(e.len as usize);
@@ -410,9 +463,19 @@ impl<'a> Blob<'a> {
                 blob_len: self.bytes.len(),
             })?;
         if !data.is_empty() && start < table.end && table.start < end {
-            return Err(FormatError::Overlap { index, name: name(), offset: e.offset });
+            return Err(FormatError::Overlap {
+                index,
+                name: name(),
+                offset: e.offset,
+            });
         }
-        Ok(TensorView { name: e.name, dtype, shape, index, bytes: data })
+        Ok(TensorView {
+            name: e.name,
+            dtype,
+            shape,
+            index,
+            bytes: data,
+        })
     }
 
     /// The decoded header.
@@ -432,7 +495,11 @@ impl<'a> Blob<'a> {
 
     /// All tensors in table (name) order.
     pub fn tensors(&self) -> Tensors<'a> {
-        Tensors { blob: *self, rest: self.table_bytes().unwrap_or(&[]), index: 0 }
+        Tensors {
+            blob: *self,
+            rest: self.table_bytes().unwrap_or(&[]),
+            index: 0,
+        }
     }
 
     fn find(&self, matches: impl Fn(&str) -> bool) -> Option<TensorView<'a>> {
@@ -442,15 +509,23 @@ impl<'a> Blob<'a> {
     /// The tensor named `name`, or [`FormatError::NotFound`]. A linear scan
     /// of the table (no allocation): bind views once at load, not per call.
     pub fn tensor(&self, name: &str) -> Result<TensorView<'a>, FormatError> {
-        self.find(|n| n == name).ok_or(FormatError::NotFound { name: TensorName::new(name) })
+        self.find(|n| n == name).ok_or(FormatError::NotFound {
+            name: TensorName::new(name),
+        })
     }
 
     /// The tensor named `base` followed by `suffix`, without building the string.
-    pub fn tensor_with_suffix(&self, base: &str, suffix: &str) -> Result<TensorView<'a>, FormatError> {
+    pub fn tensor_with_suffix(
+        &self,
+        base: &str,
+        suffix: &str,
+    ) -> Result<TensorView<'a>, FormatError> {
         self.find(|n| {
             n.len() == base.len() + suffix.len() && n.starts_with(base) && n.ends_with(suffix)
         })
-        .ok_or(FormatError::NotFound { name: TensorName::concat(base, suffix) })
+        .ok_or(FormatError::NotFound {
+            name: TensorName::concat(base, suffix),
+        })
     }
 
     /// The `I8` tensor `name` with its per-output-channel companions
@@ -477,7 +552,8 @@ impl<'a> Blob<'a> {
 }
 
 fn decode_entry(bytes: &[u8], index: u32) -> Result<(TableEntry<'_>, &[u8]), FormatError> {
-    postcard::take_from_bytes::<TableEntry<'_>>(bytes).map_err(|_| FormatError::TableDecode { index })
+    postcard::take_from_bytes::<TableEntry<'_>>(bytes)
+        .map_err(|_| FormatError::TableDecode { index })
 }
 
 /// Iterator over a parsed blob's tensors, in table order.
@@ -498,7 +574,10 @@ impl<'a> Iterator for Tensors<'a> {
         // Parse validated every entry, so neither step fails here; stop
         // quietly rather than panic if that were ever violated.
         let (entry, tail) = decode_entry(self.rest, self.index).ok()?;
-        let view = self.blob.view(&entry, self.index, self.blob.table_range()).ok()?;
+        let view = self
+            .blob
+            .view(&entry, self.index, self.blob.table_range())
+            .ok()?;
         self.rest = tail;
         self.index += 1;
         Some(view)
@@ -556,7 +635,11 @@ impl<'a> TensorView<'a> {
         if self.dtype == dtype {
             Ok(())
         } else {
-            Err(FormatError::WrongDType { name: TensorName::new(self.name), expected: dtype, actual: self.dtype })
+            Err(FormatError::WrongDType {
+                name: TensorName::new(self.name),
+                expected: dtype,
+                actual: self.dtype,
+            })
         }
     }
 
@@ -580,10 +663,13 @@ impl<'a> TensorView<'a> {
         Ok(bytes_as_i8(self.bytes))
     }
 
-    /// Typed little-endian element access (`f32`, [`f16`] or `i32`).
+    /// Typed little-endian element access (`f32`, [`struct@f16`] or `i32`).
     pub fn typed<T: LeScalar>(&self) -> Result<LeSlice<'a, T>, FormatError> {
         self.expect_dtype(T::DTYPE)?;
-        Ok(LeSlice { bytes: self.bytes, _elem: PhantomData })
+        Ok(LeSlice {
+            bytes: self.bytes,
+            _elem: PhantomData,
+        })
     }
 
     /// The `F32` data.
@@ -681,7 +767,10 @@ impl<'a, T: LeScalar> LeSlice<'a, T> {
     pub fn range(&self, start: usize, len: usize) -> Option<LeSlice<'a, T>> {
         let a = start.checked_mul(T::SIZE)?;
         let b = start.checked_add(len)?.checked_mul(T::SIZE)?;
-        Some(LeSlice { bytes: self.bytes.get(a..b)?, _elem: PhantomData })
+        Some(LeSlice {
+            bytes: self.bytes.get(a..b)?,
+            _elem: PhantomData,
+        })
     }
 
     /// The raw bytes.
@@ -697,7 +786,7 @@ pub struct QuantizedView<'a> {
     pub weight: &'a [i8],
     /// Its shape (first dimension = output channels).
     pub shape: Shape,
-    /// Per-channel dequantisation scale: real = scale[c] × q.
+    /// Per-channel dequantisation scale: `real = scale[c] × q`.
     pub scale: LeSlice<'a, f32>,
     /// Per-channel requantisation multiplier (Q31).
     pub mult: LeSlice<'a, i32>,

@@ -20,7 +20,11 @@ fn align_up(x: usize) -> usize {
 /// Minimal independent writer: data from `data_start` (or right after the
 /// header when the table goes last), each tensor 16-aligned, then header.
 fn build(out: &mut [u8], specs: &[Spec], table_first: bool) -> usize {
-    let data_start = if table_first { HEADER_LEN + 256 } else { HEADER_LEN };
+    let data_start = if table_first {
+        HEADER_LEN + 256
+    } else {
+        HEADER_LEN
+    };
     let mut pos = data_start;
     let mut offsets = [0u32; 16];
     for (i, s) in specs.iter().enumerate() {
@@ -97,16 +101,56 @@ fn sample(out: &mut [u8], table_first: bool) -> usize {
     mult[..4].copy_from_slice(&1_073_741_824i32.to_le_bytes());
     mult[4..].copy_from_slice(&2_000_000_000i32.to_le_bytes());
     let shift: [u8; 8] = [0xF9, 0xFF, 0xFF, 0xFF, 3, 0, 0, 0]; // -7, 3
-    // Sorted by name bytes.
+                                                               // Sorted by name bytes.
     let specs = [
-        Spec { name: "a.bias", dtype: DType::I32, dims: &[3], data: &i32b },
-        Spec { name: "a.half", dtype: DType::F16, dims: &[2, 2], data: &f16b },
-        Spec { name: "a.weight", dtype: DType::F32, dims: &[2, 3], data: &f32b },
-        Spec { name: "q", dtype: DType::I8, dims: &[2, 2, 2], data: &i8b },
-        Spec { name: "q.mult", dtype: DType::I32, dims: &[2], data: &mult },
-        Spec { name: "q.scale", dtype: DType::F32, dims: &[2], data: &scale },
-        Spec { name: "q.shift", dtype: DType::I32, dims: &[2], data: &shift },
-        Spec { name: "scalar", dtype: DType::F32, dims: &[], data: &[0, 0, 0x80, 0x3F] },
+        Spec {
+            name: "a.bias",
+            dtype: DType::I32,
+            dims: &[3],
+            data: &i32b,
+        },
+        Spec {
+            name: "a.half",
+            dtype: DType::F16,
+            dims: &[2, 2],
+            data: &f16b,
+        },
+        Spec {
+            name: "a.weight",
+            dtype: DType::F32,
+            dims: &[2, 3],
+            data: &f32b,
+        },
+        Spec {
+            name: "q",
+            dtype: DType::I8,
+            dims: &[2, 2, 2],
+            data: &i8b,
+        },
+        Spec {
+            name: "q.mult",
+            dtype: DType::I32,
+            dims: &[2],
+            data: &mult,
+        },
+        Spec {
+            name: "q.scale",
+            dtype: DType::F32,
+            dims: &[2],
+            data: &scale,
+        },
+        Spec {
+            name: "q.shift",
+            dtype: DType::I32,
+            dims: &[2],
+            data: &shift,
+        },
+        Spec {
+            name: "scalar",
+            dtype: DType::F32,
+            dims: &[],
+            data: &[0, 0, 0x80, 0x3F],
+        },
     ];
     build(out, &specs, table_first)
 }
@@ -130,10 +174,19 @@ fn hand_built_blob_reads_back_in_both_layouts() {
         assert_eq!(f.get(6), None);
         assert!(f.range(3, 3).unwrap().iter().eq(W_F32[3..].iter().copied()));
         assert!(f.range(4, 3).is_none());
-        assert_eq!((w.bytes().as_ptr() as usize - blob.as_bytes().as_ptr() as usize) % ALIGN, 0);
+        assert_eq!(
+            (w.bytes().as_ptr() as usize - blob.as_bytes().as_ptr() as usize) % ALIGN,
+            0
+        );
 
         assert_eq!(blob.tensor("q").unwrap().as_i8().unwrap(), &W_I8);
-        assert!(blob.tensor("a.bias").unwrap().i32().unwrap().iter().eq(W_I32.iter().copied()));
+        assert!(blob
+            .tensor("a.bias")
+            .unwrap()
+            .i32()
+            .unwrap()
+            .iter()
+            .eq(W_I32.iter().copied()));
         let h = blob.tensor("a.half").unwrap().f16().unwrap();
         assert!(h.iter().map(f16::to_f32).eq(W_F16.iter().copied()));
         let s = blob.tensor("scalar").unwrap();
@@ -162,18 +215,37 @@ fn lookup_errors_are_precise() {
     let blob = Blob::parse(&buf[..n]).unwrap();
     assert_eq!(
         blob.tensor("nope").unwrap_err(),
-        FormatError::NotFound { name: TensorName::new("nope") }
+        FormatError::NotFound {
+            name: TensorName::new("nope")
+        }
     );
     // A prefix of an existing name is not a match.
-    assert!(matches!(blob.tensor("a.weigh"), Err(FormatError::NotFound { .. })));
+    assert!(matches!(
+        blob.tensor("a.weigh"),
+        Err(FormatError::NotFound { .. })
+    ));
     let w = blob.tensor("a.weight").unwrap();
     assert_eq!(
         w.as_i8().unwrap_err(),
-        FormatError::WrongDType { name: TensorName::new("a.weight"), expected: DType::I8, actual: DType::F32 }
+        FormatError::WrongDType {
+            name: TensorName::new("a.weight"),
+            expected: DType::I8,
+            actual: DType::F32
+        }
     );
-    assert!(matches!(w.i32(), Err(FormatError::WrongDType { expected: DType::I32, .. })));
+    assert!(matches!(
+        w.i32(),
+        Err(FormatError::WrongDType {
+            expected: DType::I32,
+            ..
+        })
+    ));
     match w.shape_check(&[3, 2]).unwrap_err() {
-        FormatError::ShapeMismatch { name, expected, actual } => {
+        FormatError::ShapeMismatch {
+            name,
+            expected,
+            actual,
+        } => {
             assert_eq!(name.as_str(), "a.weight");
             assert_eq!(expected.dims(), &[3, 2]);
             assert_eq!(actual.dims(), &[2, 3]);
@@ -182,15 +254,32 @@ fn lookup_errors_are_precise() {
     }
     assert!(w.shape_check(&[2, 3, 1]).is_err());
     assert!(w.shape_check(&[6]).is_err());
-    assert!(matches!(w.shape_check(&[2, 3, 1, 1, 1]), Err(FormatError::ShapeMismatch { .. })));
+    assert!(matches!(
+        w.shape_check(&[2, 3, 1, 1, 1]),
+        Err(FormatError::ShapeMismatch { .. })
+    ));
     // `a.weight` is F32, so it is no quantised tensor; `a.bias` has no `.scale`.
-    assert!(matches!(blob.quantized("a.weight"), Err(FormatError::WrongDType { .. })));
+    assert!(matches!(
+        blob.quantized("a.weight"),
+        Err(FormatError::WrongDType { .. })
+    ));
     let mut i8buf = [0u8; 512];
-    let n2 = build(&mut i8buf, &[Spec { name: "lonely", dtype: DType::I8, dims: &[2], data: &[1, 2] }], true);
+    let n2 = build(
+        &mut i8buf,
+        &[Spec {
+            name: "lonely",
+            dtype: DType::I8,
+            dims: &[2],
+            data: &[1, 2],
+        }],
+        true,
+    );
     let b2 = Blob::parse(&i8buf[..n2]).unwrap();
     assert_eq!(
         b2.quantized("lonely").unwrap_err(),
-        FormatError::NotFound { name: TensorName::concat("lonely", SUFFIX_SCALE) }
+        FormatError::NotFound {
+            name: TensorName::concat("lonely", SUFFIX_SCALE)
+        }
     );
 }
 
@@ -201,16 +290,40 @@ fn quantized_companion_shape_checked() {
     let n = build(
         &mut buf,
         &[
-            Spec { name: "q", dtype: DType::I8, dims: &[2, 1], data: &[1, 2] },
-            Spec { name: "q.mult", dtype: DType::I32, dims: &[2], data: &[0; 8] },
-            Spec { name: "q.scale", dtype: DType::F32, dims: &[3], data: &scale3 },
-            Spec { name: "q.shift", dtype: DType::I32, dims: &[2], data: &[0; 8] },
+            Spec {
+                name: "q",
+                dtype: DType::I8,
+                dims: &[2, 1],
+                data: &[1, 2],
+            },
+            Spec {
+                name: "q.mult",
+                dtype: DType::I32,
+                dims: &[2],
+                data: &[0; 8],
+            },
+            Spec {
+                name: "q.scale",
+                dtype: DType::F32,
+                dims: &[3],
+                data: &scale3,
+            },
+            Spec {
+                name: "q.shift",
+                dtype: DType::I32,
+                dims: &[2],
+                data: &[0; 8],
+            },
         ],
         false,
     );
     let blob = Blob::parse(&buf[..n]).unwrap();
     match blob.quantized("q").unwrap_err() {
-        FormatError::ShapeMismatch { name, expected, actual } => {
+        FormatError::ShapeMismatch {
+            name,
+            expected,
+            actual,
+        } => {
             assert_eq!(name.as_str(), "q.scale");
             assert_eq!(expected.dims(), &[2]);
             assert_eq!(actual.dims(), &[3]);
@@ -224,17 +337,32 @@ fn header_checks_in_order() {
     let mut buf = [0u8; 1024];
     let n = sample(&mut buf, true);
     let good = &buf[..n];
-    assert_eq!(Blob::parse(&good[..10]).unwrap_err(), FormatError::TooShort { len: 10, need: 64 });
-    assert!(matches!(Blob::parse(&[]), Err(FormatError::TooShort { len: 0, .. })));
+    assert_eq!(
+        Blob::parse(&good[..10]).unwrap_err(),
+        FormatError::TooShort { len: 10, need: 64 }
+    );
+    assert!(matches!(
+        Blob::parse(&[]),
+        Err(FormatError::TooShort { len: 0, .. })
+    ));
 
     let mut b = [0u8; 1024];
     b[..n].copy_from_slice(good);
     b[0] = b'X';
-    assert_eq!(Blob::parse(&b[..n]).unwrap_err(), FormatError::BadMagic { found: *b"XFRW" });
+    assert_eq!(
+        Blob::parse(&b[..n]).unwrap_err(),
+        FormatError::BadMagic { found: *b"XFRW" }
+    );
 
     b[..n].copy_from_slice(good);
     b[4] = 2;
-    assert_eq!(Blob::parse(&b[..n]).unwrap_err(), FormatError::UnsupportedVersion { found: 2, supported: 1 });
+    assert_eq!(
+        Blob::parse(&b[..n]).unwrap_err(),
+        FormatError::UnsupportedVersion {
+            found: 2,
+            supported: 1
+        }
+    );
 
     // A wrong fingerprint with a valid header CRC: a blob for another config.
     let mut h = Header::from_bytes(good).unwrap();
@@ -242,28 +370,43 @@ fn header_checks_in_order() {
     b[..HEADER_LEN].copy_from_slice(&h.to_bytes());
     assert_eq!(
         Blob::parse(&b[..n]).unwrap_err(),
-        FormatError::FingerprintMismatch { blob: config::FINGERPRINT ^ 1, expected: config::FINGERPRINT }
+        FormatError::FingerprintMismatch {
+            blob: config::FINGERPRINT ^ 1,
+            expected: config::FINGERPRINT
+        }
     );
     assert!(Blob::parse_with_fingerprint(&b[..n], config::FINGERPRINT ^ 1).is_ok());
 
     // The same field corrupted in place is caught by the header CRC first.
     b[..n].copy_from_slice(good);
     b[header_field::FINGERPRINT] ^= 1;
-    assert!(matches!(Blob::parse(&b[..n]), Err(FormatError::HeaderCrc { .. })));
+    assert!(matches!(
+        Blob::parse(&b[..n]),
+        Err(FormatError::HeaderCrc { .. })
+    ));
 
     // Payload length: one byte short / one trailing byte.
     assert_eq!(
         Blob::parse(&good[..n - 1]).unwrap_err(),
-        FormatError::Truncated { declared: n - 64, actual: n - 65 }
+        FormatError::Truncated {
+            declared: n - 64,
+            actual: n - 65
+        }
     );
     b[..n].copy_from_slice(good);
     assert_eq!(
         Blob::parse(&b[..n + 1]).unwrap_err(),
-        FormatError::TrailingBytes { declared: n - 64, actual: n - 63 }
+        FormatError::TrailingBytes {
+            declared: n - 64,
+            actual: n - 63
+        }
     );
     // A payload bit flip.
     b[n - 1] ^= 0x10;
-    assert!(matches!(Blob::parse(&b[..n]), Err(FormatError::PayloadCrc { .. })));
+    assert!(matches!(
+        Blob::parse(&b[..n]),
+        Err(FormatError::PayloadCrc { .. })
+    ));
 }
 
 /// Specs of a blob and a predicate its parse error must satisfy.
@@ -275,30 +418,77 @@ fn table_entry_errors() {
     let mut buf = [0u8; 1024];
 
     let cases: [Case; 5] = [
-        (&[Spec { name: "", dtype: DType::I8, dims: &[1], data: &data[..1] }], |e| {
-            matches!(e, FormatError::BadName { index: 0, len: 0 })
-        }),
         (
-            &[Spec { name: "0123456789012345678901234567890123456789012345678", dtype: DType::I8, dims: &[1], data: &data[..1] }],
+            &[Spec {
+                name: "",
+                dtype: DType::I8,
+                dims: &[1],
+                data: &data[..1],
+            }],
+            |e| matches!(e, FormatError::BadName { index: 0, len: 0 }),
+        ),
+        (
+            &[Spec {
+                name: "0123456789012345678901234567890123456789012345678",
+                dtype: DType::I8,
+                dims: &[1],
+                data: &data[..1],
+            }],
             |e| matches!(e, FormatError::BadName { index: 0, len: 49 }),
         ),
         (
             &[
-                Spec { name: "b", dtype: DType::I8, dims: &[1], data: &data[..1] },
-                Spec { name: "a", dtype: DType::I8, dims: &[1], data: &data[..1] },
+                Spec {
+                    name: "b",
+                    dtype: DType::I8,
+                    dims: &[1],
+                    data: &data[..1],
+                },
+                Spec {
+                    name: "a",
+                    dtype: DType::I8,
+                    dims: &[1],
+                    data: &data[..1],
+                },
             ],
             |e| matches!(e, FormatError::UnsortedNames { index: 1, .. }),
         ),
         (
             &[
-                Spec { name: "a", dtype: DType::I8, dims: &[1], data: &data[..1] },
-                Spec { name: "a", dtype: DType::I8, dims: &[1], data: &data[..1] },
+                Spec {
+                    name: "a",
+                    dtype: DType::I8,
+                    dims: &[1],
+                    data: &data[..1],
+                },
+                Spec {
+                    name: "a",
+                    dtype: DType::I8,
+                    dims: &[1],
+                    data: &data[..1],
+                },
             ],
             |e| matches!(e, FormatError::DuplicateName { index: 1, name } if name.as_str() == "a"),
         ),
-        (&[Spec { name: "a", dtype: DType::F32, dims: &[3], data: &data[..8] }], |e| {
-            matches!(e, FormatError::ByteLength { index: 0, expected: 12, actual: 8, .. })
-        }),
+        (
+            &[Spec {
+                name: "a",
+                dtype: DType::F32,
+                dims: &[3],
+                data: &data[..8],
+            }],
+            |e| {
+                matches!(
+                    e,
+                    FormatError::ByteLength {
+                        index: 0,
+                        expected: 12,
+                        actual: 8,
+                        ..
+                    }
+                )
+            },
+        ),
     ];
     for (specs, ok) in cases {
         let n = build(&mut buf, specs, true);
@@ -308,7 +498,12 @@ fn table_entry_errors() {
     // A name of exactly MAX_NAME_LEN bytes is fine.
     let n = build(
         &mut buf,
-        &[Spec { name: "012345678901234567890123456789012345678901234567", dtype: DType::I8, dims: &[1], data: &data[..1] }],
+        &[Spec {
+            name: "012345678901234567890123456789012345678901234567",
+            dtype: DType::I8,
+            dims: &[1],
+            data: &data[..1],
+        }],
         true,
     );
     assert!(Blob::parse(&buf[..n]).is_ok());
@@ -317,7 +512,16 @@ fn table_entry_errors() {
 /// Edits the one entry of a single-tensor blob (table first) and reseals it.
 fn with_entry(edit: impl Fn(&mut TableEntry)) -> Result<(), FormatError> {
     let mut buf = [0u8; 1024];
-    let n = build(&mut buf, &[Spec { name: "t", dtype: DType::I32, dims: &[2, 2], data: &[7; 16] }], true);
+    let n = build(
+        &mut buf,
+        &[Spec {
+            name: "t",
+            dtype: DType::I32,
+            dims: &[2, 2],
+            data: &[7; 16],
+        }],
+        true,
+    );
     let header = Header::from_bytes(&buf).unwrap();
     let (mut e, _) = postcard::take_from_bytes::<TableEntry>(&buf[64..]).unwrap();
     edit(&mut e);
@@ -335,10 +539,26 @@ fn with_entry(edit: impl Fn(&mut TableEntry)) -> Result<(), FormatError> {
 #[test]
 fn entry_field_errors_with_valid_crc() {
     assert_eq!(with_entry(|_| {}), Ok(()));
-    assert!(matches!(with_entry(|e| e.dtype = 9), Err(FormatError::UnknownDType { index: 0, code: 9 })));
-    assert!(matches!(with_entry(|e| e.rank = 5), Err(FormatError::BadShape { rank: 5, .. })));
-    assert!(matches!(with_entry(|e| e.dims[3] = 1), Err(FormatError::BadShape { rank: 2, .. })));
-    assert!(matches!(with_entry(|e| e.dtype = DType::F16.code()), Err(FormatError::ByteLength { expected: 8, actual: 16, .. })));
+    assert!(matches!(
+        with_entry(|e| e.dtype = 9),
+        Err(FormatError::UnknownDType { index: 0, code: 9 })
+    ));
+    assert!(matches!(
+        with_entry(|e| e.rank = 5),
+        Err(FormatError::BadShape { rank: 5, .. })
+    ));
+    assert!(matches!(
+        with_entry(|e| e.dims[3] = 1),
+        Err(FormatError::BadShape { rank: 2, .. })
+    ));
+    assert!(matches!(
+        with_entry(|e| e.dtype = DType::F16.code()),
+        Err(FormatError::ByteLength {
+            expected: 8,
+            actual: 16,
+            ..
+        })
+    ));
     assert!(matches!(
         with_entry(|e| e.dims = [u32::MAX; 4]),
         Err(FormatError::BadShape { .. }) // dims beyond rank 2 nonzero
@@ -348,41 +568,85 @@ fn entry_field_errors_with_valid_crc() {
             e.rank = 4;
             e.dims = [u32::MAX; 4];
         }),
-        Err(FormatError::ByteLength { expected: u64::MAX, .. })
+        Err(FormatError::ByteLength {
+            expected: u64::MAX,
+            ..
+        })
     ));
-    assert!(matches!(with_entry(|e| e.offset += 1), Err(FormatError::Misaligned { .. })));
-    assert!(matches!(with_entry(|e| e.offset += 16), Err(FormatError::OutOfRange { .. })));
-    assert!(matches!(with_entry(|e| e.offset = 0), Err(FormatError::OutOfRange { offset: 0, .. })));
-    assert!(matches!(with_entry(|e| e.offset = 64), Err(FormatError::Overlap { offset: 64, .. })));
-    assert!(matches!(with_entry(|e| e.offset = u32::MAX - 15), Err(FormatError::OutOfRange { .. })));
+    assert!(matches!(
+        with_entry(|e| e.offset += 1),
+        Err(FormatError::Misaligned { .. })
+    ));
+    assert!(matches!(
+        with_entry(|e| e.offset += 16),
+        Err(FormatError::OutOfRange { .. })
+    ));
+    assert!(matches!(
+        with_entry(|e| e.offset = 0),
+        Err(FormatError::OutOfRange { offset: 0, .. })
+    ));
+    assert!(matches!(
+        with_entry(|e| e.offset = 64),
+        Err(FormatError::Overlap { offset: 64, .. })
+    ));
+    assert!(matches!(
+        with_entry(|e| e.offset = u32::MAX - 15),
+        Err(FormatError::OutOfRange { .. })
+    ));
 }
 
 #[test]
 fn table_level_errors() {
     let mut buf = [0u8; 1024];
-    let n = build(&mut buf, &[Spec { name: "t", dtype: DType::I8, dims: &[1], data: &[1] }], true);
+    let n = build(
+        &mut buf,
+        &[Spec {
+            name: "t",
+            dtype: DType::I8,
+            dims: &[1],
+            data: &[1],
+        }],
+        true,
+    );
     let h0 = Header::from_bytes(&buf).unwrap();
     let mut h = h0;
     h.tensor_count = 2;
     buf[..64].copy_from_slice(&h.to_bytes());
-    assert_eq!(Blob::parse(&buf[..n]).unwrap_err(), FormatError::TableDecode { index: 1 });
+    assert_eq!(
+        Blob::parse(&buf[..n]).unwrap_err(),
+        FormatError::TableDecode { index: 1 }
+    );
     let mut h = h0;
     h.tensor_count = 0;
     buf[..64].copy_from_slice(&h.to_bytes());
-    assert_eq!(Blob::parse(&buf[..n]).unwrap_err(), FormatError::TableTrailing { unused: h0.table_len as usize });
+    assert_eq!(
+        Blob::parse(&buf[..n]).unwrap_err(),
+        FormatError::TableTrailing {
+            unused: h0.table_len as usize
+        }
+    );
     let mut h = h0;
     h.table_offset = 0;
     buf[..64].copy_from_slice(&h.to_bytes());
-    assert!(matches!(Blob::parse(&buf[..n]), Err(FormatError::TableOutOfRange { offset: 0, .. })));
+    assert!(matches!(
+        Blob::parse(&buf[..n]),
+        Err(FormatError::TableOutOfRange { offset: 0, .. })
+    ));
     let mut h = h0;
     h.table_len = n as u32;
     buf[..64].copy_from_slice(&h.to_bytes());
-    assert!(matches!(Blob::parse(&buf[..n]), Err(FormatError::TableOutOfRange { .. })));
+    assert!(matches!(
+        Blob::parse(&buf[..n]),
+        Err(FormatError::TableOutOfRange { .. })
+    ));
     // Invalid UTF-8 in a name is a decode failure.
     buf[..64].copy_from_slice(&h0.to_bytes());
     buf[65] = 0xFF; // the name's single byte (after its 1-byte length)
     reseal(&mut buf[..n], h0);
-    assert_eq!(Blob::parse(&buf[..n]).unwrap_err(), FormatError::TableDecode { index: 0 });
+    assert_eq!(
+        Blob::parse(&buf[..n]).unwrap_err(),
+        FormatError::TableDecode { index: 0 }
+    );
 }
 
 #[test]
@@ -484,9 +748,21 @@ fn parse_never_panics_on_random_input() {
     for len in 0..n {
         let e = Blob::parse(&good[..len]).unwrap_err();
         if len < HEADER_LEN {
-            assert_eq!(e, FormatError::TooShort { len, need: HEADER_LEN });
+            assert_eq!(
+                e,
+                FormatError::TooShort {
+                    len,
+                    need: HEADER_LEN
+                }
+            );
         } else {
-            assert_eq!(e, FormatError::Truncated { declared: n - HEADER_LEN, actual: len - HEADER_LEN });
+            assert_eq!(
+                e,
+                FormatError::Truncated {
+                    declared: n - HEADER_LEN,
+                    actual: len - HEADER_LEN
+                }
+            );
         }
     }
 
@@ -497,7 +773,11 @@ fn parse_never_panics_on_random_input() {
         let flips = 1 + rng.below(4);
         for _ in 0..flips {
             // Mostly the table (bytes 64..~220), sometimes anywhere.
-            let at = if rng.below(4) == 0 { HEADER_LEN + rng.below(n - HEADER_LEN) } else { HEADER_LEN + rng.below(160) };
+            let at = if rng.below(4) == 0 {
+                HEADER_LEN + rng.below(n - HEADER_LEN)
+            } else {
+                HEADER_LEN + rng.below(160)
+            };
             b[at] ^= 1 << rng.below(8);
         }
         let mut h = h0;
@@ -523,7 +803,10 @@ fn aligned_bytes_macro_aligns_and_matches_include_bytes() {
 
 #[test]
 fn i8_view_reinterprets_twos_complement() {
-    assert_eq!(bytes_as_i8(&[0x00, 0x01, 0x7F, 0x80, 0xFF]), &[0, 1, 127, -128, -1]);
+    assert_eq!(
+        bytes_as_i8(&[0x00, 0x01, 0x7F, 0x80, 0xFF]),
+        &[0, 1, 127, -128, -1]
+    );
     assert_eq!(bytes_as_i8(&[]), &[] as &[i8]);
 }
 

@@ -114,7 +114,11 @@ impl BlobWriter {
 
     /// A writer stamping another fingerprint (tests, cross-config tools).
     pub fn with_fingerprint(fingerprint: u64) -> Self {
-        Self { fingerprint, tensors: BTreeMap::new(), bound: HEADER_LEN as u64 + ALIGN as u64 }
+        Self {
+            fingerprint,
+            tensors: BTreeMap::new(),
+            bound: HEADER_LEN as u64 + ALIGN as u64,
+        }
     }
 
     /// Number of tensors added.
@@ -139,11 +143,18 @@ impl BlobWriter {
             return Err(WriteError::BadName(name.to_owned()));
         }
         if shape.len() > MAX_RANK {
-            return Err(WriteError::RankTooHigh { name: name.to_owned(), rank: shape.len() });
+            return Err(WriteError::RankTooHigh {
+                name: name.to_owned(),
+                rank: shape.len(),
+            });
         }
         let elements = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         if elements != Some(count) {
-            return Err(WriteError::LengthMismatch { name: name.to_owned(), shape: shape.to_vec(), got: count });
+            return Err(WriteError::LengthMismatch {
+                name: name.to_owned(),
+                shape: shape.to_vec(),
+                got: count,
+            });
         }
         let bound = self.bound + MAX_ENTRY_LEN + 2 * ALIGN as u64 + data.len() as u64;
         if bound > u64::from(u32::MAX) {
@@ -158,36 +169,69 @@ impl BlobWriter {
             return Err(WriteError::Duplicate(name.to_owned()));
         }
         self.bound = bound;
-        self.tensors.insert(name.to_owned(), Pending { dtype, dims, rank: shape.len() as u8, data });
+        self.tensors.insert(
+            name.to_owned(),
+            Pending {
+                dtype,
+                dims,
+                rank: shape.len() as u8,
+                data,
+            },
+        );
         Ok(self)
     }
 
     /// Adds an `F32` tensor.
-    pub fn add_f32(&mut self, name: &str, shape: &[usize], data: &[f32]) -> Result<&mut Self, WriteError> {
+    pub fn add_f32(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[f32],
+    ) -> Result<&mut Self, WriteError> {
         let bytes = data.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.add(name, shape, DType::F32, data.len(), bytes)
     }
 
     /// Adds an `F16` tensor.
-    pub fn add_f16(&mut self, name: &str, shape: &[usize], data: &[f16]) -> Result<&mut Self, WriteError> {
+    pub fn add_f16(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[f16],
+    ) -> Result<&mut Self, WriteError> {
         let bytes = data.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.add(name, shape, DType::F16, data.len(), bytes)
     }
 
     /// Adds `f32` values stored as `F16` (round to nearest even, as `half` does).
-    pub fn add_f32_as_f16(&mut self, name: &str, shape: &[usize], data: &[f32]) -> Result<&mut Self, WriteError> {
+    pub fn add_f32_as_f16(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[f32],
+    ) -> Result<&mut Self, WriteError> {
         let h: Vec<f16> = data.iter().map(|&v| f16::from_f32(v)).collect();
         self.add_f16(name, shape, &h)
     }
 
     /// Adds an `I8` tensor.
-    pub fn add_i8(&mut self, name: &str, shape: &[usize], data: &[i8]) -> Result<&mut Self, WriteError> {
+    pub fn add_i8(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[i8],
+    ) -> Result<&mut Self, WriteError> {
         let bytes = data.iter().map(|&v| v as u8).collect();
         self.add(name, shape, DType::I8, data.len(), bytes)
     }
 
     /// Adds an `I32` tensor.
-    pub fn add_i32(&mut self, name: &str, shape: &[usize], data: &[i32]) -> Result<&mut Self, WriteError> {
+    pub fn add_i32(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[i32],
+    ) -> Result<&mut Self, WriteError> {
         let bytes = data.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.add(name, shape, DType::I32, data.len(), bytes)
     }
@@ -210,7 +254,11 @@ impl BlobWriter {
         let mult_name = format!("{name}{SUFFIX_MULT}");
         let shift_name = format!("{name}{SUFFIX_SHIFT}");
         // Validate everything on a scratch writer first so a failure adds nothing.
-        let mut scratch = Self { fingerprint: self.fingerprint, tensors: BTreeMap::new(), bound: self.bound };
+        let mut scratch = Self {
+            fingerprint: self.fingerprint,
+            tensors: BTreeMap::new(),
+            bound: self.bound,
+        };
         scratch
             .add_i8(name, shape, q)?
             .add_f32(&scale_name, &[channels], scale)?
@@ -263,7 +311,9 @@ impl BlobWriter {
             }
             data_start = need;
         };
-        let end = entries.last().map_or(data_start, |e| (e.offset + e.len) as usize);
+        let end = entries
+            .last()
+            .map_or(data_start, |e| (e.offset + e.len) as usize);
         let mut out = vec![0u8; align_up(end)];
         out[HEADER_LEN..HEADER_LEN + table.len()].copy_from_slice(&table);
         for (e, t) in entries.iter().zip(self.tensors.values()) {
@@ -283,7 +333,6 @@ impl BlobWriter {
         out
     }
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -323,7 +372,14 @@ mod tests {
             .unwrap()
             .add_f32_as_f16("half.w", &[2, 3], &f16s)
             .unwrap()
-            .add_quantized("q.w", &[3, 4], &i8s, &[0.5, 0.25, 0.125], &[1 << 30, 3, -4], &[-1, 0, 5])
+            .add_quantized(
+                "q.w",
+                &[3, 4],
+                &i8s,
+                &[0.5, 0.25, 0.125],
+                &[1 << 30, 3, -4],
+                &[-1, 0, 5],
+            )
             .unwrap()
             .add_f32("scalar", &[], &[42.0])
             .unwrap()
@@ -331,7 +387,13 @@ mod tests {
             .unwrap()
             .add_i8(LONG, &[1], &[-3])
             .unwrap();
-        Sample { bytes: w.finish(), f32s, f16s, i8s, i32s }
+        Sample {
+            bytes: w.finish(),
+            f32s,
+            f16s,
+            i8s,
+            i32s,
+        }
     }
 
     fn header(b: &[u8]) -> Header {
@@ -363,7 +425,10 @@ mod tests {
         for e in &entries {
             table = postcard::to_extend(e, table).unwrap();
         }
-        assert!(HEADER_LEN + table.len() <= first_data, "edited table overruns data");
+        assert!(
+            HEADER_LEN + table.len() <= first_data,
+            "edited table overruns data"
+        );
         let mut out = bytes.to_vec();
         out[HEADER_LEN..first_data].fill(0);
         out[HEADER_LEN..HEADER_LEN + table.len()].copy_from_slice(&table);
@@ -392,7 +457,10 @@ mod tests {
 
         let h = blob.tensor("half.w").unwrap();
         h.shape_check(&[2, 3]).unwrap();
-        assert_eq!(h.f16().unwrap().iter().map(f16::to_f32).collect::<Vec<_>>(), s.f16s);
+        assert_eq!(
+            h.f16().unwrap().iter().map(f16::to_f32).collect::<Vec<_>>(),
+            s.f16s
+        );
 
         let q = blob.quantized("q.w").unwrap();
         assert_eq!(q.weight, &s.i8s[..]);
@@ -401,7 +469,10 @@ mod tests {
         assert_eq!(q.mult.iter().collect::<Vec<_>>(), [1 << 30, 3, -4]);
         assert_eq!(q.shift.iter().collect::<Vec<_>>(), [-1, 0, 5]);
 
-        assert_eq!(blob.tensor("scalar").unwrap().f32().unwrap().get(0), Some(42.0));
+        assert_eq!(
+            blob.tensor("scalar").unwrap().f32().unwrap().get(0),
+            Some(42.0)
+        );
         let e = blob.tensor("empty").unwrap();
         assert!(e.is_empty());
         e.shape_check(&[0, 7]).unwrap();
@@ -414,7 +485,12 @@ mod tests {
         assert_eq!(names, sorted);
         let base = s.bytes.as_ptr() as usize;
         for t in blob.tensors() {
-            assert_eq!((t.bytes().as_ptr() as usize - base) % ALIGN, 0, "{}", t.name());
+            assert_eq!(
+                (t.bytes().as_ptr() as usize - base) % ALIGN,
+                0,
+                "{}",
+                t.name()
+            );
         }
     }
 
@@ -427,15 +503,24 @@ mod tests {
         assert_eq!(stored, crc32fast::hash(&s.bytes[..60]));
         assert_eq!(&s.bytes[..4], b"DFRW");
         assert_eq!(u16::from_le_bytes([s.bytes[4], s.bytes[5]]), 1);
-        assert_eq!(u64::from_le_bytes(s.bytes[8..16].try_into().unwrap()), config::FINGERPRINT);
+        assert_eq!(
+            u64::from_le_bytes(s.bytes[8..16].try_into().unwrap()),
+            config::FINGERPRINT
+        );
     }
 
     #[test]
     fn output_is_canonical() {
         let mut a = BlobWriter::new();
-        a.add_i8("x", &[2], &[1, 2]).unwrap().add_f32("y", &[1], &[3.0]).unwrap();
+        a.add_i8("x", &[2], &[1, 2])
+            .unwrap()
+            .add_f32("y", &[1], &[3.0])
+            .unwrap();
         let mut b = BlobWriter::new();
-        b.add_f32("y", &[1], &[3.0]).unwrap().add_i8("x", &[2], &[1, 2]).unwrap();
+        b.add_f32("y", &[1], &[3.0])
+            .unwrap()
+            .add_i8("x", &[2], &[1, 2])
+            .unwrap();
         assert_eq!(a.finish(), b.finish());
         assert_eq!(a.finish(), a.finish());
     }
@@ -446,7 +531,10 @@ mod tests {
         assert_eq!(bytes.len(), HEADER_LEN);
         let blob = Blob::parse(&bytes).unwrap();
         assert_eq!(blob.tensor_count(), 0);
-        assert!(matches!(blob.tensor("x"), Err(FormatError::NotFound { .. })));
+        assert!(matches!(
+            blob.tensor("x"),
+            Err(FormatError::NotFound { .. })
+        ));
     }
 
     #[test]
@@ -456,7 +544,8 @@ mod tests {
         let mut w = BlobWriter::new();
         for i in 0..300 {
             let v: Vec<f32> = (0..1000).map(|k| (i * 1000 + k) as f32).collect();
-            w.add_f32(&format!("layer{i:03}.w"), &[10, 100], &v).unwrap();
+            w.add_f32(&format!("layer{i:03}.w"), &[10, 100], &v)
+                .unwrap();
         }
         let bytes = w.finish();
         let blob = Blob::parse(&bytes).unwrap();
@@ -476,17 +565,36 @@ mod tests {
     fn writer_rejects_bad_tensors() {
         let mut w = BlobWriter::new();
         w.add_i8("a", &[1], &[0]).unwrap();
-        assert_eq!(w.add_i8("a", &[1], &[0]).unwrap_err(), WriteError::Duplicate("a".into()));
-        assert_eq!(w.add_i8("", &[1], &[0]).unwrap_err(), WriteError::BadName(String::new()));
+        assert_eq!(
+            w.add_i8("a", &[1], &[0]).unwrap_err(),
+            WriteError::Duplicate("a".into())
+        );
+        assert_eq!(
+            w.add_i8("", &[1], &[0]).unwrap_err(),
+            WriteError::BadName(String::new())
+        );
         let long = "x".repeat(MAX_NAME_LEN + 1);
-        assert_eq!(w.add_i8(&long, &[1], &[0]).unwrap_err(), WriteError::BadName(long.clone()));
-        assert!(matches!(w.add_i8("r", &[1, 1, 1, 1, 1], &[0]), Err(WriteError::RankTooHigh { rank: 5, .. })));
-        assert!(matches!(w.add_f32("m", &[2, 2], &[0.0; 3]), Err(WriteError::LengthMismatch { got: 3, .. })));
-        assert!(matches!(w.add_i8("z", &[0, 1 << 33], &[]), Err(WriteError::TooLarge(_))));
+        assert_eq!(
+            w.add_i8(&long, &[1], &[0]).unwrap_err(),
+            WriteError::BadName(long.clone())
+        );
+        assert!(matches!(
+            w.add_i8("r", &[1, 1, 1, 1, 1], &[0]),
+            Err(WriteError::RankTooHigh { rank: 5, .. })
+        ));
+        assert!(matches!(
+            w.add_f32("m", &[2, 2], &[0.0; 3]),
+            Err(WriteError::LengthMismatch { got: 3, .. })
+        ));
+        assert!(matches!(
+            w.add_i8("z", &[0, 1 << 33], &[]),
+            Err(WriteError::TooLarge(_))
+        ));
         // A quantised tensor whose companion collides adds nothing.
         w.add_f32("q.scale", &[1], &[1.0]).unwrap();
         assert_eq!(
-            w.add_quantized("q", &[1], &[1], &[1.0], &[1], &[0]).unwrap_err(),
+            w.add_quantized("q", &[1], &[1], &[1.0], &[1], &[0])
+                .unwrap_err(),
             WriteError::Duplicate("q.scale".into())
         );
         assert!(matches!(
@@ -504,18 +612,30 @@ mod tests {
         let good = sample().bytes;
         let mut b = good.clone();
         b[1] ^= 0x20;
-        assert_eq!(Blob::parse(&b).unwrap_err(), FormatError::BadMagic { found: *b"DfRW" });
+        assert_eq!(
+            Blob::parse(&b).unwrap_err(),
+            FormatError::BadMagic { found: *b"DfRW" }
+        );
 
         let mut b = good.clone();
         b[header_field::VERSION..header_field::VERSION + 2].copy_from_slice(&7u16.to_le_bytes());
-        assert_eq!(Blob::parse(&b).unwrap_err(), FormatError::UnsupportedVersion { found: 7, supported: VERSION });
+        assert_eq!(
+            Blob::parse(&b).unwrap_err(),
+            FormatError::UnsupportedVersion {
+                found: 7,
+                supported: VERSION
+            }
+        );
 
         let other = config::FINGERPRINT.wrapping_add(1);
         let mut w = BlobWriter::with_fingerprint(other);
         w.add_i8("a", &[1], &[1]).unwrap();
         assert_eq!(
             Blob::parse(&w.finish()).unwrap_err(),
-            FormatError::FingerprintMismatch { blob: other, expected: config::FINGERPRINT }
+            FormatError::FingerprintMismatch {
+                blob: other,
+                expected: config::FINGERPRINT
+            }
         );
 
         // Every single-bit flip in the header is a header error.
@@ -539,9 +659,15 @@ mod tests {
         for len in 0..n {
             let e = Blob::parse(&good[..len]).unwrap_err();
             let want = if len < HEADER_LEN {
-                FormatError::TooShort { len, need: HEADER_LEN }
+                FormatError::TooShort {
+                    len,
+                    need: HEADER_LEN,
+                }
             } else {
-                FormatError::Truncated { declared: n - HEADER_LEN, actual: len - HEADER_LEN }
+                FormatError::Truncated {
+                    declared: n - HEADER_LEN,
+                    actual: len - HEADER_LEN,
+                }
             };
             assert_eq!(e, want, "len {len}");
         }
@@ -549,7 +675,10 @@ mod tests {
         b.push(0);
         assert_eq!(
             Blob::parse(&b).unwrap_err(),
-            FormatError::TrailingBytes { declared: n - HEADER_LEN, actual: n - HEADER_LEN + 1 }
+            FormatError::TrailingBytes {
+                declared: n - HEADER_LEN,
+                actual: n - HEADER_LEN + 1
+            }
         );
         // One flipped bit anywhere in the payload (table, padding or data).
         for at in HEADER_LEN..n {
@@ -570,26 +699,49 @@ mod tests {
         assert!(Blob::parse(&edit_table(&good, |_| {})).is_ok());
 
         let b = edit_table(&good, |es| es[2].offset = good.len() as u32);
-        assert!(matches!(Blob::parse(&b), Err(FormatError::OutOfRange { index: 2, .. })), "{:?}", Blob::parse(&b));
+        assert!(
+            matches!(
+                Blob::parse(&b),
+                Err(FormatError::OutOfRange { index: 2, .. })
+            ),
+            "{:?}",
+            Blob::parse(&b)
+        );
         let b = edit_table(&good, |es| es[2].len += 4); // no longer dtype size × elements
-        assert!(matches!(Blob::parse(&b), Err(FormatError::ByteLength { index: 2, .. })));
+        assert!(matches!(
+            Blob::parse(&b),
+            Err(FormatError::ByteLength { index: 2, .. })
+        ));
         let b = edit_table(&good, |es| es[2].offset += 4);
-        assert!(matches!(Blob::parse(&b), Err(FormatError::Misaligned { index: 2, offset, .. }) if offset % 16 == 4));
+        assert!(
+            matches!(Blob::parse(&b), Err(FormatError::Misaligned { index: 2, offset, .. }) if offset % 16 == 4)
+        );
         // Two tensors given the same name (`q.w.scale` renamed to `q.w.mult`).
         let b = edit_table(&good, |es| {
-            let (i, j) = (es.iter().position(|e| e.name == "q.w.mult").unwrap(), es.iter().position(|e| e.name == "q.w.shift").unwrap());
+            let (i, j) = (
+                es.iter().position(|e| e.name == "q.w.mult").unwrap(),
+                es.iter().position(|e| e.name == "q.w.shift").unwrap(),
+            );
             assert_eq!(j, i + 2); // q.w.mult, q.w.scale, q.w.shift
             es[i + 1].name = es[i].name;
         });
         match Blob::parse(&b).unwrap_err() {
-            FormatError::DuplicateName { name, .. } => assert_eq!(name, TensorName::new("q.w.mult")),
+            FormatError::DuplicateName { name, .. } => {
+                assert_eq!(name, TensorName::new("q.w.mult"))
+            }
             e => panic!("{e:?}"),
         }
         let b = edit_table(&good, |es| es.swap(0, 1));
-        assert!(matches!(Blob::parse(&b), Err(FormatError::UnsortedNames { index: 1, .. })));
+        assert!(matches!(
+            Blob::parse(&b),
+            Err(FormatError::UnsortedNames { index: 1, .. })
+        ));
         // Data pointing into the table.
         let b = edit_table(&good, |es| es[0].offset = HEADER_LEN as u32);
-        assert!(matches!(Blob::parse(&b), Err(FormatError::Overlap { index: 0, .. })));
+        assert!(matches!(
+            Blob::parse(&b),
+            Err(FormatError::Overlap { index: 0, .. })
+        ));
         // Two tensors sharing bytes.
         let b = edit_table(&good, |es| {
             es[3].offset = es[2].offset;
@@ -598,9 +750,15 @@ mod tests {
             es[3].dims = es[2].dims;
             es[3].len = es[2].len;
         });
-        assert!(matches!(Blob::parse(&b), Err(FormatError::Overlap { index: 3, .. })));
+        assert!(matches!(
+            Blob::parse(&b),
+            Err(FormatError::Overlap { index: 3, .. })
+        ));
         let b = edit_table(&good, |es| es[0].dtype = 4);
-        assert!(matches!(Blob::parse(&b), Err(FormatError::UnknownDType { index: 0, code: 4 })));
+        assert!(matches!(
+            Blob::parse(&b),
+            Err(FormatError::UnknownDType { index: 0, code: 4 })
+        ));
         let b = edit_table(&good, |es| {
             es.pop();
         });
@@ -624,7 +782,11 @@ mod tests {
             match Blob::parse(&b) {
                 Ok(blob) => {
                     for t in blob.tensors() {
-                        let _ = (t.as_i8(), t.f32().map(|f| f.iter().count()), blob.quantized(t.name()));
+                        let _ = (
+                            t.as_i8(),
+                            t.f32().map(|f| f.iter().count()),
+                            blob.quantized(t.name()),
+                        );
                     }
                     *kinds.entry("ok".to_string()).or_insert(0) += 1;
                 }

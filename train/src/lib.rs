@@ -2,9 +2,10 @@
 //!
 //! It owns the synthetic driving world ([`world`]), the expert planner that
 //! gives ground truth, the sensor renderer ([`sensor`], [`labels`]), the
-//! NAVSIM-style scorer ([`scorer`]), the JSON scene format ([`scene_json`]) and
-//! the BEV renderer ([`render`]). Shapes and constants come from
-//! `diffrefiner::config`, the single source of truth shared with the runtime.
+//! NAVSIM-style scorer ([`scorer`]), the JSON scene format ([`scene_json`]),
+//! the BEV renderer ([`render`]) and the weight-blob writer ([`blob`]). Shapes
+//! and constants come from `diffrefiner::config`, the single source of truth
+//! shared with the runtime.
 
 pub mod blob;
 pub mod geom;
