@@ -172,6 +172,9 @@ fn hand_built_blob_reads_back_in_both_layouts() {
         assert!(f.iter().eq(W_F32.iter().copied()));
         assert_eq!(f.get(3), Some(3.25));
         assert_eq!(f.get(6), None);
+        assert_eq!(f.get(usize::MAX), None);
+        assert_eq!(f.get(usize::MAX / 4), None);
+        assert!(f.range(usize::MAX, 2).is_none());
         assert!(f.range(3, 3).unwrap().iter().eq(W_F32[3..].iter().copied()));
         assert!(f.range(4, 3).is_none());
         assert_eq!(
