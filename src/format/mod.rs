@@ -296,8 +296,8 @@ impl<'a> Blob<'a> {
     /// [`config::FINGERPRINT`]. Checks, in order: header length, magic,
     /// version, header CRC, fingerprint, payload length (truncated /
     /// trailing bytes), payload CRC, table range, then every table entry
-    /// (decodes, name, dtype, shape, byte length, range, alignment, no
-    /// overlap, names sorted and unique), then no bytes left in the table.
+    /// (decodes, name, dtype, shape, byte length, alignment, range, no
+    /// overlap, names unique and sorted), then no bytes left in the table.
     pub fn parse(bytes: &'a [u8]) -> Result<Self, FormatError> {
         Self::parse_with_fingerprint(bytes, config::FINGERPRINT)
     }
@@ -344,6 +344,16 @@ impl<'a> Blob<'a> {
             let (entry, tail) = decode_entry(rest, index)?;
             rest = tail;
             let view = blob.view(&entry, index, range)?;
+            if !view.bytes.is_empty() {
+                if (entry.offset as usize) < prev_end {
+                    return Err(FormatError::Overlap {
+                        index,
+                        name: TensorName::new(view.name),
+                        offset: entry.offset,
+                    });
+                }
+                prev_end = entry.offset as usize + view.bytes.len();
+            }
             if let Some(prev) = prev_name {
                 if view.name == prev {
                     return Err(FormatError::DuplicateName {
@@ -357,16 +367,6 @@ impl<'a> Blob<'a> {
                         name: TensorName::new(view.name),
                     });
                 }
-            }
-            if !view.bytes.is_empty() {
-                if (entry.offset as usize) < prev_end {
-                    return Err(FormatError::Overlap {
-                        index,
-                        name: TensorName::new(view.name),
-                        offset: entry.offset,
-                    });
-                }
-                prev_end = entry.offset as usize + view.bytes.len();
             }
             prev_name = Some(view.name);
         }
