@@ -754,7 +754,9 @@ impl<'a, T: LeScalar> LeSlice<'a, T> {
     /// Element `i`, or `None` past the end.
     pub fn get(&self, i: usize) -> Option<T> {
         let start = i.checked_mul(T::SIZE)?;
-        self.bytes.get(start..start.checked_add(T::SIZE)?).map(T::from_le)
+        self.bytes
+            .get(start..start.checked_add(T::SIZE)?)
+            .map(T::from_le)
     }
 
     /// All elements in order.
