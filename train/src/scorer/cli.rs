@@ -1,10 +1,39 @@
 //! `diffrefiner-train score`.
 
+use super::{planners, score_scene, score_scenes_par, Metrics, Summary};
+use crate::world::{self, Scene};
+use anyhow::Context;
+use diffrefiner::Trajectory;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Built-in planners.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlannerKind {
+    /// The scene's expert trajectory (ground truth).
+    Expert,
+    /// Constant velocity along the current heading.
+    Cv,
+    /// Along the current heading, braking to a stop at 3 m/s².
+    CvStop,
+}
+
+impl PlannerKind {
+    pub fn plan(self, scene: &Scene) -> Trajectory {
+        match self {
+            PlannerKind::Expert => planners::expert(scene),
+            PlannerKind::Cv => planners::cv(scene),
+            PlannerKind::CvStop => planners::cv_stop(scene),
+        }
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct ScoreArgs {
     /// Planner to score.
-    #[arg(long, default_value = "expert")]
-    pub planner: String,
+    #[arg(long, value_enum, default_value = "expert")]
+    pub planner: PlannerKind,
     /// Split to score on.
     #[arg(long, value_enum, default_value = "test")]
     pub split: crate::world::Split,
@@ -17,8 +46,90 @@ pub struct ScoreArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Score these JSON scene files (or every `*.json` in a directory)
+    /// instead of generated scenes. Repeatable.
+    #[arg(long = "scene", value_name = "FILE.json")]
+    pub scenes: Vec<PathBuf>,
+}
+
+/// Scene files named by `--scene`: files as given, directories expanded to
+/// their `*.json` files in name order.
+fn scene_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("reading directory {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.is_file() && f.extension().is_some_and(|x| x == "json"))
+                .collect();
+            files.sort();
+            out.extend(files);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+fn progress(len: u64) -> ProgressBar {
+    let pb = ProgressBar::with_draw_target(Some(len), indicatif::ProgressDrawTarget::stderr());
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}") {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_message("scoring");
+    pb
+}
+
+/// Scores the scenes named by the arguments (generated or imported).
+pub fn score(args: &ScoreArgs) -> anyhow::Result<Summary> {
+    let kind = args.planner;
+    let metrics: Vec<Metrics> = if args.scenes.is_empty() {
+        let pb = progress(args.count);
+        let m = (0..args.count)
+            .into_par_iter()
+            .map(|i| {
+                let scene = world::generate(args.split, args.seed, i);
+                let m = score_scene(&scene, &mut |s: &Scene| kind.plan(s));
+                pb.inc(1);
+                m
+            })
+            .collect();
+        pb.finish_and_clear();
+        m
+    } else {
+        let files = scene_files(&args.scenes)?;
+        anyhow::ensure!(!files.is_empty(), "no scene files found in {:?}", args.scenes);
+        let scenes = files
+            .iter()
+            .map(|f: &PathBuf| crate::scene_json::read_scene(Path::new(f)).with_context(|| format!("reading scene {}", f.display())))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        score_scenes_par(&scenes, &|s: &Scene| kind.plan(s))
+    };
+    Ok(Summary::of(&metrics))
 }
 
 pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
-    anyhow::bail!("score is not implemented yet ({args:?})")
+    let s = score(args)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&s)?);
+        return Ok(());
+    }
+    println!("planner {:?}, {} scenes", args.planner, s.scenes);
+    println!("{:<8} {:>7}", "metric", "mean");
+    for (name, v) in [
+        ("NC", s.nc),
+        ("DAC", s.dac),
+        ("DDC", s.ddc),
+        ("TLC", s.tlc),
+        ("EP", s.ep),
+        ("TTC", s.ttc),
+        ("LK", s.lk),
+        ("HC", s.hc),
+        ("EC", s.ec),
+        ("EPDMS", s.epdms),
+    ] {
+        println!("{name:<8} {v:>7.4}");
+    }
+    Ok(())
 }

@@ -85,3 +85,36 @@ pub fn straight_plan(speed: f32, y: f32) -> Trajectory {
     }
     Trajectory { poses }
 }
+
+/// A trajectory through `f(t)` at t = 0.5 … 4 s, headings along the motion.
+pub fn plan_xy(f: impl Fn(f32) -> [f32; 2]) -> Trajectory {
+    let mut poses = [Pose::default(); TRAJ_POSES];
+    for (k, p) in poses.iter_mut().enumerate() {
+        let t = TRAJ_DT * (k + 1) as f32;
+        let ([x, y], a, b) = (f(t), f(t - 0.05), f(t + 0.05));
+        let heading = if crate::geom::dist(a, b) > 1e-6 { (b[1] - a[1]).atan2(b[0] - a[0]) } else { 0.0 };
+        *p = Pose { x, y, heading };
+    }
+    Trajectory { poses }
+}
+
+/// A traffic light on `lane_id` whose stop polygon is the rectangle
+/// `x0..x1` × `y0..y1`, red at every step.
+pub fn red_light(lane_id: u32, x: (f32, f32), y: (f32, f32)) -> TrafficLight {
+    TrafficLight {
+        lane_id,
+        stop_polygon: vec![[x.0, y.0], [x.1, y.0], [x.1, y.1], [x.0, y.1]],
+        red: vec![true; SIM_STATES],
+    }
+}
+
+/// Moves the whole map and route of `scene` sideways by `dy` (the ego stays
+/// at the origin), e.g. to put the ego on a lane boundary or in another lane.
+pub fn shift_map(mut scene: Scene, dy: f32) -> Scene {
+    let sh = |p: &mut [f32; 2]| p[1] += dy;
+    scene.map.lanes.iter_mut().for_each(|l| l.centerline.iter_mut().for_each(sh));
+    scene.map.areas.iter_mut().for_each(|a| a.polygon.iter_mut().for_each(sh));
+    scene.map.markings.iter_mut().for_each(|m| m.points.iter_mut().for_each(sh));
+    scene.route.iter_mut().for_each(sh);
+    scene
+}
