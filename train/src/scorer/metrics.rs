@@ -349,8 +349,12 @@ pub fn time_to_collision(scene: &Scene, states: &[EgoSim], steps: &[StepInfo], c
                 if !projected.intersects(&abox) {
                     continue;
                 }
-                let b = bearing(st.pos(), st.heading, abox.center);
-                if b < AHEAD_ANGLE || (exposed && b <= BEHIND_ANGLE) {
+                // Judged from the projected ego, and never for an agent that
+                // is behind the ego now: traffic closing in from behind is
+                // not the ego's time-to-collision.
+                let now_behind = agent_box(agent, k).is_some_and(|a| bearing(st.pos(), st.heading, a.center) > BEHIND_ANGLE);
+                let b = bearing(projected.center, st.heading, abox.center);
+                if !now_behind && (b < AHEAD_ANGLE || (exposed && b <= BEHIND_ANGLE)) {
                     return 0.0;
                 }
             }

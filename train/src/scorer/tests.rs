@@ -62,9 +62,10 @@ fn dac_fails_three_metres_off_the_road() {
 
 #[test]
 fn nc_stopped_car_hit_is_at_fault_and_stopping_before_it_passes() {
-    let s = with_agent(road(), AgentKind::Vehicle, [20.0, 0.0], 0.0, 0.0);
+    let s = with_agent(road(), AgentKind::Vehicle, [30.0, 0.0], 0.0, 0.0);
     assert_eq!(score(&s, &cv(&s)).nc, 0.0);
-    // 8 m/s at 3 m/s² stops after 10.7 m: front bumper at 13.0, car's rear at 17.75.
+    // cv-stop stops well short of the car's rear (27.75 m).
+    assert!(cv_stop(&s).poses[7].x + 2.3 < 26.0);
     assert_eq!(score(&s, &cv_stop(&s)).nc, 1.0);
     assert_eq!(contacts(&s, &cv_stop(&s)), vec![None]);
 }
@@ -114,8 +115,7 @@ fn ddc_fails_in_the_oncoming_lane() {
 
 #[test]
 fn ddc_short_incursion_is_half() {
-    // At 1 m/s the ego covers ≈ 4 m of oncoming lane in the whole horizon: ≥ 2 m in no 1 s window? No:
-    // at 3 m/s, 1 s covers 3 m ∈ [2, 6) → 0.5.
+    // At 3 m/s, 1 s of oncoming lane covers 3 m ∈ [2, 6) → 0.5.
     let s = shift_map(straight_road(1, 3.5, 3.0), -3.5);
     assert_eq!(score(&s, &straight_plan(3.0, 0.0)).ddc, 0.5);
 }
@@ -123,7 +123,9 @@ fn ddc_short_incursion_is_half() {
 #[test]
 fn tlc_fails_when_running_a_red_light() {
     let mut s = road();
-    s.traffic_lights.push(red_light(0, (15.0, 16.0), (-1.75, 1.75)));
+    // Stop polygon 1 m past where cv-stop's front bumper comes to rest.
+    let front = cv_stop(&s).poses[7].x + 2.3;
+    s.traffic_lights.push(red_light(0, (front + 1.0, front + 2.0), (-1.75, 1.75)));
     assert_eq!(score(&s, &cv(&s)).tlc, 0.0);
     assert_eq!(score(&s, &cv_stop(&s)).tlc, 1.0);
     s.traffic_lights[0].red = vec![false; s.traffic_lights[0].red.len()];
@@ -146,13 +148,15 @@ fn ep_stopping_plan_gets_little_progress() {
 #[test]
 fn ttc_stopped_car_close_ahead_triggers() {
     // Stops with 0.8 m to spare: no collision, but the 0.9 s projection meets the car.
-    let s = with_agent(road(), AgentKind::Vehicle, [16.0, 0.0], 0.0, 0.0);
-    let m = score(&s, &cv_stop(&s));
+    let stop = cv_stop(&road());
+    let s = with_agent(road(), AgentKind::Vehicle, [stop.poses[7].x + 2.3 + 0.8 + 2.25, 0.0], 0.0, 0.0);
+    let m = score(&s, &stop);
     assert_eq!((m.nc, m.ttc), (1.0, 0.0));
     // EPDMS is the weighted sum with TTC = 0 (NC, DAC, DDC, TLC, LK, HC, EC all 1).
     assert_eq!((m.dac, m.ddc, m.tlc, m.lk, m.hc, m.ec), (1.0, 1.0, 1.0, 1.0, 1.0, 1.0));
     assert!((m.epdms - (5.0 * m.ep + 6.0) / 16.0).abs() < 1e-12);
-    assert!(m.ep > 0.2 && m.ep < 0.5);
+    // The expert covers 32 m; the tracked stop about what the plan says.
+    assert!((m.ep - stop.poses[7].x as f64 / 32.0).abs() < 0.03, "ep {}", m.ep);
 }
 
 #[test]
@@ -229,3 +233,4 @@ fn summary_means() {
     assert_eq!(sum.scenes, 2);
     assert!((sum.dac - 0.5).abs() < 1e-12 && (sum.epdms - (good.epdms + bad.epdms) / 2.0).abs() < 1e-12);
 }
+

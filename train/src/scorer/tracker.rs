@@ -30,8 +30,6 @@ const LAT_OMEGA: f32 = 1.2;
 const LAT_ZETA: f32 = 0.9;
 const LON_KP: f32 = 1.0;
 const LON_KV: f32 = 2.0;
-/// Arc length over which reference curvature is estimated, metres.
-const CURVATURE_BASE: f32 = 1.0;
 
 /// One simulated ego state (box centre, ego frame of t = 0).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -114,25 +112,86 @@ pub fn reference(plan: &Trajectory, v0: f32) -> Reference {
     Reference { poses, s, v }
 }
 
-/// The reference path as a polyline without repeated points, extended
-/// straight past its end so an overshooting ego still projects smoothly.
-fn reference_path(r: &Reference) -> Vec<P2> {
-    let mut path: Vec<P2> = Vec::with_capacity(SIM_STATES + 1);
-    for (p, _) in &r.poses {
-        if path.last().is_none_or(|q| geom::dist(*q, *p) > 1e-3) {
-            path.push(*p);
+/// The reference path: the plan's knots (origin first, repeats dropped)
+/// read as circular arcs through the chords, with a curvature per knot from
+/// positions only (so plans with poor headings are still followed), and a
+/// straight extension past the end so an overshooting ego projects smoothly.
+struct Path {
+    points: Vec<P2>,
+    arc: Vec<f32>,
+    kappa: Vec<f32>,
+}
+
+impl Path {
+    fn new(plan: &Trajectory) -> Self {
+        let kappa_max = MAX_STEER.tan() / EGO_WHEELBASE_M;
+        let mut points: Vec<P2> = vec![[0.0, 0.0]];
+        for p in &plan.poses {
+            if points.last().is_some_and(|q| geom::dist(*q, [p.x, p.y]) > 1e-3) {
+                points.push([p.x, p.y]);
+            }
         }
-    }
-    let end_heading = match path.len() {
-        0 | 1 => r.poses[SIM_STATES - 1].1,
-        n => {
-            let d = geom::sub(path[n - 1], path[n - 2]);
+        let n = points.len();
+        let mut kappa = vec![0.0f32; n];
+        if n >= 2 {
+            // Start: the circle tangent to the ego heading (0) through the next knot.
+            let q = points[1];
+            kappa[0] = 2.0 * q[1] / geom::dot(q, q);
+        }
+        for i in 1..n.saturating_sub(1) {
+            // Menger curvature of three consecutive knots.
+            let (a, b, c) = (points[i - 1], points[i], points[i + 1]);
+            let den = geom::dist(a, b) * geom::dist(b, c) * geom::dist(a, c);
+            kappa[i] = if den > 1e-9 { 2.0 * geom::cross(geom::sub(b, a), geom::sub(c, a)) / den } else { 0.0 };
+        }
+        if n >= 2 {
+            kappa[n - 1] = kappa[n - 2];
+        }
+        for k in &mut kappa {
+            *k = k.clamp(-kappa_max, kappa_max);
+        }
+        let end_heading = if n >= 2 {
+            let d = geom::sub(points[n - 1], points[n - 2]);
             d[1].atan2(d[0])
-        }
-    };
-    let last = path.last().copied().unwrap_or([0.0, 0.0]);
-    path.push(geom::add(last, [20.0 * end_heading.cos(), 20.0 * end_heading.sin()]));
-    path
+        } else {
+            0.0
+        };
+        let last = points[n - 1];
+        points.push(geom::add(last, [20.0 * end_heading.cos(), 20.0 * end_heading.sin()]));
+        kappa.push(if n >= 2 { 0.0 } else { kappa[n - 1] });
+        let arc = geom::arc_lengths(&points);
+        Path { points, arc, kappa }
+    }
+
+    /// Segment index and distance into it at arc length `s`.
+    fn segment_at(&self, s: f32) -> (usize, f32) {
+        let last = self.points.len() - 2;
+        let i = self.arc.iter().rposition(|&a| a <= s).unwrap_or(0).min(last);
+        (i, s - self.arc[i])
+    }
+
+    /// Reference curvature at arc length `s` (linear between knots).
+    fn curvature(&self, s: f32) -> f32 {
+        let (i, u) = self.segment_at(s);
+        let c = (self.arc[i + 1] - self.arc[i]).max(1e-6);
+        let f = (u / c).clamp(0.0, 1.0);
+        self.kappa[i] + (self.kappa[i + 1] - self.kappa[i]) * f
+    }
+
+    /// Arc length, signed lateral error and heading error of an ego pose
+    /// relative to the arcs through the chords.
+    fn errors(&self, p: P2, heading: f32) -> (f32, f32, f32) {
+        let Some(pr) = geom::project(&self.points, p) else { return (0.0, 0.0, 0.0) };
+        let i = pr.segment.min(self.points.len() - 2);
+        let c = self.arc[i + 1] - self.arc[i];
+        let u = (pr.s - self.arc[i]).clamp(0.0, c);
+        let k = 0.5 * (self.kappa[i] + self.kappa[i + 1]);
+        // A left-turning arc lies right of its chord by κ·u·(c−u)/2, and its
+        // tangent turns by κ·(u − c/2) from the chord direction.
+        let lateral = pr.lateral + 0.5 * k * u * (c - u);
+        let path_heading = pr.heading + k * (u - 0.5 * c);
+        (pr.s, lateral, geom::wrap_angle(heading - path_heading))
+    }
 }
 
 /// Tracks `plan` from the current ego state of `scene`.
@@ -143,47 +202,40 @@ pub fn track(scene: &Scene, plan: &Trajectory) -> Vec<EgoSim> {
 /// Tracks `plan` from the origin with speed `v0` and acceleration `a0`.
 pub fn track_from(plan: &Trajectory, v0: f32, a0: f32) -> Vec<EgoSim> {
     let r = reference(plan, v0);
-    let path = reference_path(&r);
+    let path = Path::new(plan);
     let l = EGO_WHEELBASE_M;
-    let curvature_at = |s: f32| -> f32 {
-        let h = |s: f32| geom::point_at(&path, s).map_or(0.0, |p| p.1);
-        geom::wrap_angle(h(s + CURVATURE_BASE) - h(s - CURVATURE_BASE)) / (2.0 * CURVATURE_BASE)
-    };
     // Start on the reference curvature: the scene gives no yaw rate, and a
     // straight-wheeled start on a curve would be an artefact of the tracker.
     let mut st = EgoSim {
         speed: v0.max(0.0),
         accel: a0.clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1),
-        steer: (l * curvature_at(0.0)).atan().clamp(-MAX_STEER, MAX_STEER),
+        steer: (l * path.curvature(0.0)).atan().clamp(-MAX_STEER, MAX_STEER),
         ..EgoSim::default()
     };
     let alpha_a = DT / (DT + ACCEL_TIME_CONSTANT);
     let alpha_s = DT / (DT + STEER_TIME_CONSTANT);
     let mut out = Vec::with_capacity(SIM_STATES);
     for k in 0..SIM_STATES {
-        let proj = geom::project(&path, st.pos());
-        let (s_ego, lat, path_h) = proj.map_or((0.0, 0.0, st.heading), |p| (p.s, p.lateral, p.heading));
+        let (s_ego, lat, e_h) = path.errors(st.pos(), st.heading);
 
         // Longitudinal: time-indexed reference with speed feed-forward.
         let kn = (k + 1).min(SIM_STATES - 1);
         let a_ff = (r.v[kn] - r.v[k]) / DT;
-        let mut a_cmd = a_ff + LON_KP * (r.s[k] - s_ego) + LON_KV * (r.v[k] - st.speed);
-        a_cmd = a_cmd.clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1);
+        let a_cmd = (a_ff + LON_KP * (r.s[k] - s_ego) + LON_KV * (r.v[k] - st.speed)).clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1);
 
-        // Lateral: second-order error dynamics in time, e'' = −ω² e − 2ζω e'.
+        // Lateral: curvature feed-forward (previewed by half a step) plus
+        // second-order error dynamics in time, e'' = −ω² e − 2ζω e'.
         let v_eff = st.speed.max(2.0);
-        let preview = st.speed * DT * 0.5;
-        let kappa_ref = curvature_at(s_ego + preview);
-        let e_h = geom::wrap_angle(st.heading - path_h);
+        let kappa_ref = path.curvature(s_ego + st.speed * DT * 0.5);
         let kappa = kappa_ref - (LAT_OMEGA / v_eff).powi(2) * lat - 2.0 * LAT_ZETA * LAT_OMEGA / v_eff * e_h.sin();
         let steer_cmd = (l * kappa).atan().clamp(-MAX_STEER, MAX_STEER);
 
         st.accel += alpha_a * (a_cmd - st.accel);
         st.steer += alpha_s * (steer_cmd - st.steer);
-        st.yaw_rate = st.speed * st.steer.tan() / l;
         if st.speed <= 0.0 && st.accel < 0.0 {
             st.accel = 0.0;
         }
+        st.yaw_rate = st.speed * st.steer.tan() / l;
         out.push(st);
         if k + 1 == SIM_STATES {
             break;
