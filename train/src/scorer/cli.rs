@@ -115,7 +115,8 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&s)?);
         return Ok(());
     }
-    println!("planner {:?}, {} scenes", args.planner, s.scenes);
+    let name = clap::ValueEnum::to_possible_value(&args.planner).map_or_else(String::new, |v| v.get_name().to_string());
+    println!("planner {name}, {} scenes", s.scenes);
     println!("{:<8} {:>7}", "metric", "mean");
     for (name, v) in [
         ("NC", s.nc),
@@ -132,4 +133,48 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
         println!("{name:<8} {v:>7.4}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::fixtures;
+
+    fn args(planner: PlannerKind, scenes: Vec<PathBuf>) -> ScoreArgs {
+        ScoreArgs { planner, split: world::Split::Test, count: 3, seed: 0, json: true, scenes }
+    }
+
+    #[test]
+    fn scores_json_scene_files_and_directories() {
+        let dir = std::env::temp_dir().join(format!("diffrefiner-score-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = fixtures::straight_road(1, 3.5, 8.0);
+        let mut bad = good.clone();
+        bad.agents.push(fixtures::straight_agent(1, world::AgentKind::Vehicle, [20.0, 0.0], 0.0, 0.0));
+        std::fs::write(dir.join("a.json"), serde_json::to_string(&good).unwrap()).unwrap();
+        std::fs::write(dir.join("b.json"), serde_json::to_string(&bad).unwrap()).unwrap();
+        std::fs::write(dir.join("notes.txt"), "ignored").unwrap();
+        // cv drives into the stopped car of b.json only.
+        let s = score(&args(PlannerKind::Cv, vec![dir.clone()])).unwrap();
+        assert_eq!(s.scenes, 2);
+        assert!((s.nc - 0.5).abs() < 1e-12, "{s:?}");
+        let one = score(&args(PlannerKind::Cv, vec![dir.join("a.json")])).unwrap();
+        assert_eq!((one.scenes, one.nc), (1, 1.0));
+        assert!(score(&args(PlannerKind::Cv, vec![dir.join("missing.json")])).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn generated_scenes_are_scored_deterministically() {
+        let a = score(&args(PlannerKind::Expert, vec![])).unwrap();
+        let b = score(&args(PlannerKind::Expert, vec![])).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(a.scenes, 3);
+        let json = serde_json::to_value(a).unwrap();
+        let keys: Vec<&str> = json.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        for k in ["scenes", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms"] {
+            assert!(keys.contains(&k), "{k}");
+        }
+        assert_eq!(keys.len(), 11);
+    }
 }

@@ -76,7 +76,11 @@ pub fn epdms(nc: f64, dac: f64, ddc: f64, tlc: f64, ep: f64, ttc: f64, lk: f64, 
 
 /// Scores `plan` on `scene`. `next_plan` is the plan made 0.5 s later on
 /// `scene.next_frame` (in that frame's ego coordinates); EC is 1 without it.
+/// A non-finite plan scores 0 everywhere; a non-finite next plan gets EC 0.
 pub fn score_plan(scene: &Scene, plan: &Trajectory, next_plan: Option<&Trajectory>) -> Metrics {
+    if !plan.is_finite() {
+        return Metrics { nc: 0.0, dac: 0.0, ddc: 0.0, tlc: 0.0, ep: 0.0, ttc: 0.0, lk: 0.0, hc: 0.0, ec: 0.0, epdms: 0.0 };
+    }
     let states = tracker::track(scene, plan);
     let reference = tracker::track(scene, &scene.expert);
     let map = MapIndex::new(scene);
@@ -92,6 +96,7 @@ pub fn score_plan(scene: &Scene, plan: &Trajectory, next_plan: Option<&Trajector
     let kin = Kinematics::of(&states);
     let hc = if kin.comfortable() { 1.0 } else { 0.0 };
     let ec = match (next_plan, scene.next_frame.as_deref()) {
+        (Some(np), Some(_)) if !np.is_finite() => 0.0,
         (Some(np), Some(next)) => extended_comfort(scene, &kin, &Kinematics::of(&tracker::track(next, np))),
         _ => 1.0,
     };
@@ -142,11 +147,29 @@ fn bearing(from: P2, heading: f32, to: P2) -> f32 {
     geom::wrap_angle(d[1].atan2(d[0]) - heading).abs()
 }
 
+/// A polygon with its bounds, so most point tests end at the bounds check.
+struct Poly<'a> {
+    ring: std::borrow::Cow<'a, [P2]>,
+    lo: P2,
+    hi: P2,
+}
+
+impl<'a> Poly<'a> {
+    fn new(ring: std::borrow::Cow<'a, [P2]>) -> Self {
+        let (lo, hi) = geom::bounds(&ring);
+        Poly { ring, lo, hi }
+    }
+
+    fn contains(&self, p: P2) -> bool {
+        p[0] >= self.lo[0] && p[0] <= self.hi[0] && p[1] >= self.lo[1] && p[1] <= self.hi[1] && geom::point_in_polygon(&self.ring, p)
+    }
+}
+
 /// Lanes as polygons, plus the drivable and intersection areas of a scene.
 pub struct MapIndex<'a> {
-    lanes: Vec<(&'a Lane, Vec<P2>)>,
-    drivable: Vec<&'a [P2]>,
-    intersections: Vec<&'a [P2]>,
+    lanes: Vec<(&'a Lane, Poly<'a>)>,
+    drivable: Vec<Poly<'a>>,
+    intersections: Vec<Poly<'a>>,
 }
 
 /// What the ego box touches at one step.
@@ -171,26 +194,25 @@ impl<'a> MapIndex<'a> {
             .map(|l| {
                 let mut poly = geom::offset_polyline(&l.centerline, l.width / 2.0);
                 poly.extend(geom::offset_polyline(&l.centerline, -l.width / 2.0).into_iter().rev());
-                (l, poly)
+                (l, Poly::new(poly.into()))
             })
             .collect();
-        let areas = |f: fn(AreaClass) -> bool| scene.map.areas.iter().filter(|a| f(a.class)).map(|a| a.polygon.as_slice()).collect();
+        let areas = |f: fn(AreaClass) -> bool| scene.map.areas.iter().filter(|a| f(a.class)).map(|a| Poly::new(a.polygon.as_slice().into())).collect();
         MapIndex { lanes, drivable: areas(AreaClass::drivable), intersections: areas(|c| c == AreaClass::Intersection) }
     }
 
     fn on_drivable(&self, p: P2) -> bool {
-        self.drivable.iter().any(|poly| geom::point_in_polygon(poly, p))
+        self.drivable.iter().any(|poly| poly.contains(p))
     }
 
     /// Whether `p` is in an intersection (area or connector lane).
     pub fn in_intersection(&self, p: P2) -> bool {
-        self.intersections.iter().any(|poly| geom::point_in_polygon(poly, p))
-            || self.lanes.iter().any(|(l, poly)| l.in_intersection && geom::point_in_polygon(poly, p))
+        self.intersections.iter().any(|poly| poly.contains(p)) || self.lanes.iter().any(|(l, poly)| l.in_intersection && poly.contains(p))
     }
 
     /// Non-intersection lanes containing `p`, with whether each runs against `heading`.
     fn lanes_at(&self, p: P2, heading: f32) -> impl Iterator<Item = (&'a Lane, bool)> + '_ {
-        self.lanes.iter().filter(move |(l, poly)| !l.in_intersection && geom::point_in_polygon(poly, p)).filter_map(move |(l, _)| {
+        self.lanes.iter().filter(move |(l, poly)| !l.in_intersection && poly.contains(p)).filter_map(move |(l, _)| {
             let pr = geom::project(&l.centerline, p)?;
             Some((*l, geom::wrap_angle(pr.heading - heading).abs() > FRAC_PI_2))
         })
@@ -200,8 +222,8 @@ impl<'a> MapIndex<'a> {
         let ego = ego_box(scene, s);
         let corners = ego.corners();
         let off_road = corners.iter().any(|c| !self.on_drivable(*c));
-        let lanes_touched = self.lanes.iter().filter(|(_, poly)| corners.iter().any(|c| geom::point_in_polygon(poly, *c))).count();
-        let lane_holds_all = self.lanes.iter().any(|(_, poly)| corners.iter().all(|c| geom::point_in_polygon(poly, *c)));
+        let lanes_touched = self.lanes.iter().filter(|(_, poly)| corners.iter().any(|c| poly.contains(*c))).count();
+        let lane_holds_all = self.lanes.iter().any(|(_, poly)| corners.iter().all(|c| poly.contains(*c)));
         StepInfo { ego, off_road, multiple_lanes: lanes_touched > 1 && !lane_holds_all, in_intersection: self.in_intersection(s.pos()) }
     }
 }
@@ -531,5 +553,50 @@ pub fn extended_comfort(scene: &Scene, cur: &Kinematics, next: &Kinematics) -> f
         1.0
     } else {
         0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn savgol_is_exact_on_quadratics() {
+        // y = 3 + 2t − 0.5t² sampled at 0.1 s: value and derivative 2 − t everywhere, edges included.
+        let y: Vec<f32> = (0..41).map(|k| {
+            let t = k as f32 * 0.1;
+            3.0 + 2.0 * t - 0.5 * t * t
+        }).collect();
+        let v = savgol(&y, DERIV_WINDOW, 0, 0.1);
+        let d = savgol(&y, DERIV_WINDOW, 1, 0.1);
+        for k in 0..41 {
+            let t = k as f32 * 0.1;
+            assert!((v[k] - y[k]).abs() < 1e-4, "value at {k}");
+            assert!((d[k] - (2.0 - t)).abs() < 1e-3, "derivative at {k}: {}", d[k]);
+        }
+    }
+
+    #[test]
+    fn savgol_smooths_noise() {
+        let y: Vec<f32> = (0..41).map(|k| if k % 2 == 0 { 1.0 } else { -1.0 }).collect();
+        let v = savgol(&y, SMOOTH_WINDOW, 0, 0.1);
+        assert!(v[10..30].iter().all(|x| x.abs() < 0.3), "{v:?}");
+    }
+
+    #[test]
+    fn box_polygon_overlap() {
+        let b = Obb { center: [0.0, 0.0], heading: 0.3, length: 4.0, width: 2.0 };
+        let far = [[5.0, -1.0], [6.0, -1.0], [6.0, 1.0], [5.0, 1.0]];
+        let thin = [[1.0, -10.0], [1.2, -10.0], [1.2, 10.0], [1.0, 10.0]]; // crosses, no vertex inside either
+        assert!(!box_overlaps_polygon(&b, &far));
+        assert!(box_overlaps_polygon(&b, &thin));
+    }
+
+    #[test]
+    fn non_finite_plan_scores_zero() {
+        let s = crate::world::fixtures::straight_road(1, 3.5, 8.0);
+        let mut p = s.expert;
+        p.poses[3].y = f32::NAN;
+        assert_eq!(score_plan(&s, &p, None).epdms, 0.0);
     }
 }
