@@ -234,3 +234,29 @@ fn summary_means() {
     assert!((sum.dac - 0.5).abs() < 1e-12 && (sum.epdms - (good.epdms + bad.epdms) / 2.0).abs() < 1e-12);
 }
 
+
+#[test]
+fn expert_on_a_curved_road_scores_one() {
+    // A single left-curving lane (radius 40 m) with its road area; the expert follows it at 8 m/s.
+    let r = 40.0f32;
+    let centre: Vec<[f32; 2]> = (-5..=60)
+        .map(|i| {
+            let th = i as f32 / r;
+            [r * th.sin(), r * (1.0 - th.cos())]
+        })
+        .collect();
+    let mut s = road();
+    s.map.lanes = vec![crate::world::Lane { id: 0, centerline: centre.clone(), width: 3.5, in_intersection: false, successors: vec![] }];
+    let mut poly = crate::geom::offset_polyline(&centre, 2.5);
+    poly.extend(crate::geom::offset_polyline(&centre, -2.5).into_iter().rev());
+    s.map.areas = vec![crate::world::Area { class: crate::world::AreaClass::Road, polygon: poly }];
+    s.map.markings.clear();
+    s.route = centre;
+    s.expert = arc_plan(r, 8.0);
+    s.next_frame = Some(Box::new(s.clone()));
+    let m = score_scene(&s, &mut |sc: &Scene| sc.expert);
+    assert_eq!(m.epdms, 1.0, "{m:?}");
+    // Going straight leaves the lane and, within 4 s, the road.
+    let straight = score(&s, &cv(&s));
+    assert_eq!((straight.dac, straight.lk), (0.0, 0.0));
+}
