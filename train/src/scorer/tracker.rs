@@ -28,8 +28,8 @@ const SUBSTEPS: usize = 5;
 /// Closed-loop bandwidth of the lateral (rad/s) and longitudinal controllers.
 const LAT_OMEGA: f32 = 1.2;
 const LAT_ZETA: f32 = 0.9;
-const LON_KP: f32 = 1.0;
-const LON_KV: f32 = 2.0;
+const LON_KP: f32 = 0.5;
+const LON_KV: f32 = 1.5;
 
 /// One simulated ego state (box centre, ego frame of t = 0).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -58,58 +58,62 @@ pub fn ego_speed(scene: &Scene) -> f32 {
     geom::norm(scene.ego.velocity)
 }
 
-/// The reference: the plan with the origin prepended, at 10 Hz.
+/// The time-indexed longitudinal reference at 10 Hz: arc length along the
+/// plan's knots (origin prepended), speed and acceleration.
 #[derive(Debug, Clone)]
 pub struct Reference {
-    /// Interpolated positions and headings at t = k·DT.
-    pub poses: Vec<(P2, f32)>,
-    /// Arc length travelled by the reference at each step.
+    /// Arc length of the reference at t = k·DT.
     pub s: Vec<f32>,
     /// Reference speed at each step.
     pub v: Vec<f32>,
+    /// Reference acceleration at each step.
+    pub a: Vec<f32>,
 }
 
-/// Interpolates the plan (origin prepended) to `SIM_STATES` states.
+/// Interpolates the knots' arc length in time with a monotone cubic
+/// (Fritsch–Carlson) Hermite spline through every knot, starting at the
+/// current speed `v0`: positions are reached on time, the speed is
+/// continuous and a constant-acceleration plan is reproduced exactly.
 pub fn reference(plan: &Trajectory, v0: f32) -> Reference {
-    let mut knots: Vec<(P2, f32)> = vec![([0.0, 0.0], 0.0)];
-    let mut prev_h = 0.0;
-    for p in &plan.poses {
-        // Unwrap headings so interpolation never spins the long way round.
-        let h = prev_h + geom::wrap_angle(p.heading - prev_h);
-        knots.push(([p.x, p.y], h));
-        prev_h = h;
+    let mut knots_s = [0.0f32; TRAJ_POSES + 1];
+    let mut prev = [0.0f32, 0.0];
+    for (i, p) in plan.poses.iter().enumerate() {
+        knots_s[i + 1] = knots_s[i] + geom::dist(prev, [p.x, p.y]);
+        prev = [p.x, p.y];
+    }
+    let d: Vec<f32> = knots_s.windows(2).map(|w| (w[1] - w[0]) / TRAJ_DT).collect();
+    let mut m = [0.0f32; TRAJ_POSES + 1];
+    m[0] = v0.max(0.0);
+    for i in 1..TRAJ_POSES {
+        m[i] = 0.5 * (d[i - 1] + d[i]);
+    }
+    // End slope from a quadratic through the last two segments.
+    m[TRAJ_POSES] = (1.5 * d[TRAJ_POSES - 1] - 0.5 * d[TRAJ_POSES - 2]).max(0.0);
+    // Monotonicity: no reverse motion between knots.
+    for i in 0..TRAJ_POSES {
+        if d[i] <= 1e-6 {
+            m[i] = 0.0;
+            m[i + 1] = 0.0;
+        } else {
+            m[i] = m[i].min(3.0 * d[i]);
+            m[i + 1] = m[i + 1].min(3.0 * d[i]);
+        }
     }
     let per_knot = (TRAJ_DT * SIM_HZ as f32).round() as usize;
-    let mut poses = Vec::with_capacity(SIM_STATES);
+    let (mut s, mut v, mut a) = (Vec::with_capacity(SIM_STATES), Vec::with_capacity(SIM_STATES), Vec::with_capacity(SIM_STATES));
     for k in 0..SIM_STATES {
         let seg = (k / per_knot).min(TRAJ_POSES - 1);
-        let t = (k - seg * per_knot) as f32 / per_knot as f32;
-        let (a, b) = (knots[seg], knots[seg + 1]);
-        poses.push((geom::lerp(a.0, b.0, t), a.1 + (b.1 - a.1) * t));
+        let u = (k - seg * per_knot) as f32 / per_knot as f32;
+        let (h, p0, p1) = (TRAJ_DT, knots_s[seg], knots_s[seg + 1]);
+        let (m0, m1) = (m[seg] * h, m[seg + 1] * h);
+        let (u2, u3) = (u * u, u * u * u);
+        s.push((2.0 * u3 - 3.0 * u2 + 1.0) * p0 + (u3 - 2.0 * u2 + u) * m0 + (-2.0 * u3 + 3.0 * u2) * p1 + (u3 - u2) * m1);
+        let ds = (6.0 * u2 - 6.0 * u) * p0 + (3.0 * u2 - 4.0 * u + 1.0) * m0 + (-6.0 * u2 + 6.0 * u) * p1 + (3.0 * u2 - 2.0 * u) * m1;
+        let dds = (12.0 * u - 6.0) * p0 + (6.0 * u - 4.0) * m0 + (-12.0 * u + 6.0) * p1 + (6.0 * u - 2.0) * m1;
+        v.push((ds / h).max(0.0));
+        a.push(dds / (h * h));
     }
-    let s = geom::arc_lengths(&poses.iter().map(|p| p.0).collect::<Vec<_>>());
-    // Segment speeds belong to segment mid-times; interpolate between them,
-    // starting from the current speed, so the reference speed is continuous.
-    let seg_v: Vec<f32> = (0..TRAJ_POSES).map(|i| geom::dist(knots[i].0, knots[i + 1].0) / TRAJ_DT).collect();
-    let mut times = vec![0.0f32];
-    let mut vals = vec![v0];
-    for (i, v) in seg_v.iter().enumerate() {
-        times.push((i as f32 + 0.5) * TRAJ_DT);
-        vals.push(*v);
-    }
-    let v = (0..SIM_STATES)
-        .map(|k| {
-            let t = k as f32 * DT;
-            match times.iter().rposition(|&tt| tt <= t) {
-                Some(i) if i + 1 < times.len() => {
-                    let f = (t - times[i]) / (times[i + 1] - times[i]);
-                    vals[i] + (vals[i + 1] - vals[i]) * f
-                }
-                _ => vals[vals.len() - 1],
-            }
-        })
-        .collect();
-    Reference { poses, s, v }
+    Reference { s, v, a }
 }
 
 /// The reference path: the plan's knots (origin first, repeats dropped)
@@ -218,9 +222,10 @@ pub fn track_from(plan: &Trajectory, v0: f32, a0: f32) -> Vec<EgoSim> {
     for k in 0..SIM_STATES {
         let (s_ego, lat, e_h) = path.errors(st.pos(), st.heading);
 
-        // Longitudinal: time-indexed reference with speed feed-forward.
-        let kn = (k + 1).min(SIM_STATES - 1);
-        let a_ff = (r.v[kn] - r.v[k]) / DT;
+        // Longitudinal: time-indexed reference; the acceleration feed-forward
+        // looks ahead by the actuator lag so the lagged response lands on time.
+        let lead = (ACCEL_TIME_CONSTANT / DT).round() as usize;
+        let a_ff = r.a[(k + lead).min(SIM_STATES - 1)];
         let a_cmd = (a_ff + LON_KP * (r.s[k] - s_ego) + LON_KV * (r.v[k] - st.speed)).clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1);
 
         // Lateral: curvature feed-forward (previewed by half a step) plus
@@ -299,6 +304,24 @@ mod tests {
     }
 
     #[test]
+    fn lane_change_and_tight_turn_are_tracked_closely() {
+        // 3.5 m smoothstep lane change over 3 s at 10 m/s.
+        let lc = fixtures::plan_xy(|t| {
+            let u = (t / 3.0).min(1.0);
+            [10.0 * t, 3.5 * (3.0 * u * u - 2.0 * u * u * u)]
+        });
+        let err = max_pose_error(&lc, &track_from(&lc, 10.0, 0.0));
+        assert!(err < 0.15, "lane change error {err}");
+        // Quarter turn of radius 12 m at 5 m/s.
+        let turn = fixtures::plan_xy(|t| {
+            let th = 5.0 * t / 12.0;
+            [12.0 * th.sin(), 12.0 * (1.0 - th.cos())]
+        });
+        let err = max_pose_error(&turn, &track_from(&turn, 5.0, 0.0));
+        assert!(err < 0.1, "turn error {err}");
+    }
+
+    #[test]
     fn stopping_plan_stops_without_reversing() {
         let plan = Trajectory { poses: [Pose::default(); TRAJ_POSES] };
         let states = track_from(&plan, 5.0, 0.0);
@@ -310,12 +333,18 @@ mod tests {
     }
 
     #[test]
-    fn reference_speed_is_continuous_from_current_speed() {
-        let r = reference(&fixtures::straight_plan(6.0, 0.0), 10.0);
-        assert!((r.v[0] - 10.0).abs() < 1e-5);
-        assert!((r.v[40] - 6.0).abs() < 1e-5);
-        // From 10 m/s at t = 0 to the first segment's 6 m/s at its mid-time 0.25 s.
-        assert!((r.v[2] - 6.8).abs() < 1e-4, "v {}", r.v[2]);
-        assert!(r.v.windows(2).all(|w| w[1] <= w[0] + 1e-5));
+    fn reference_reaches_every_knot_from_current_speed() {
+        let plan = fixtures::straight_plan(6.0, 0.0);
+        let r = reference(&plan, 10.0);
+        assert!((r.v[0] - 10.0).abs() < 1e-4 && (r.v[40] - 6.0).abs() < 1e-4);
+        for (i, p) in plan.poses.iter().enumerate() {
+            assert!((r.s[(i + 1) * 5] - p.x).abs() < 1e-4, "knot {i}");
+        }
+        // Constant acceleration is reproduced exactly: s = t², v = 2t, a = 2.
+        let r = reference(&fixtures::plan_xy(|t| [t * t, 0.0]), 0.0);
+        for k in 0..SIM_STATES {
+            let t = k as f32 * DT;
+            assert!((r.s[k] - t * t).abs() < 1e-3 && (r.v[k] - 2.0 * t).abs() < 1e-3 && (r.a[k] - 2.0).abs() < 1e-2, "step {k}");
+        }
     }
 }
