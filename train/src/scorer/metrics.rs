@@ -68,10 +68,13 @@ pub struct Metrics {
     pub epdms: f64,
 }
 
-/// EPDMS = NC·DAC·DDC·TLC × (5·EP + 5·TTC + 2·LK + 2·HC + 2·EC) / 16.
-#[allow(clippy::too_many_arguments)]
-pub fn epdms(nc: f64, dac: f64, ddc: f64, tlc: f64, ep: f64, ttc: f64, lk: f64, hc: f64, ec: f64) -> f64 {
-    nc * dac * ddc * tlc * (5.0 * ep + 5.0 * ttc + 2.0 * lk + 2.0 * hc + 2.0 * ec) / 16.0
+impl Metrics {
+    /// Sub-scores with EPDMS = NC·DAC·DDC·TLC × (5·EP + 5·TTC + 2·LK + 2·HC + 2·EC) / 16 filled in.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(nc: f64, dac: f64, ddc: f64, tlc: f64, ep: f64, ttc: f64, lk: f64, hc: f64, ec: f64) -> Self {
+        let epdms = nc * dac * ddc * tlc * (5.0 * ep + 5.0 * ttc + 2.0 * lk + 2.0 * hc + 2.0 * ec) / 16.0;
+        Metrics { nc, dac, ddc, tlc, ep, ttc, lk, hc, ec, epdms }
+    }
 }
 
 /// Scores `plan` on `scene`. `next_plan` is the plan made 0.5 s later on
@@ -79,7 +82,7 @@ pub fn epdms(nc: f64, dac: f64, ddc: f64, tlc: f64, ep: f64, ttc: f64, lk: f64, 
 /// A non-finite plan scores 0 everywhere; a non-finite next plan gets EC 0.
 pub fn score_plan(scene: &Scene, plan: &Trajectory, next_plan: Option<&Trajectory>) -> Metrics {
     if !plan.is_finite() {
-        return Metrics { nc: 0.0, dac: 0.0, ddc: 0.0, tlc: 0.0, ep: 0.0, ttc: 0.0, lk: 0.0, hc: 0.0, ec: 0.0, epdms: 0.0 };
+        return Metrics::new(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     }
     let states = tracker::track(scene, plan);
     let reference = tracker::track(scene, &scene.expert);
@@ -100,7 +103,7 @@ pub fn score_plan(scene: &Scene, plan: &Trajectory, next_plan: Option<&Trajector
         (Some(np), Some(next)) => extended_comfort(scene, &kin, &Kinematics::of(&tracker::track(next, np))),
         _ => 1.0,
     };
-    Metrics { nc, dac, ddc, tlc, ep, ttc, lk, hc, ec, epdms: epdms(nc, dac, ddc, tlc, ep, ttc, lk, hc, ec) }
+    Metrics::new(nc, dac, ddc, tlc, ep, ttc, lk, hc, ec)
 }
 
 // ------------------------------------------------------------------ geometry
@@ -339,7 +342,8 @@ pub fn route_progress(route: &[P2], states: &[EgoSim]) -> f32 {
 /// Progress ratio to the reference (the tracked expert).
 pub fn ego_progress(scene: &Scene, states: &[EgoSim], reference: &[EgoSim]) -> f64 {
     let r = route_progress(&scene.route, reference);
-    if r <= EP_MIN_REFERENCE {
+    // NaN (a non-finite expert) counts as no reference.
+    if r.is_nan() || r <= EP_MIN_REFERENCE {
         return 1.0;
     }
     (route_progress(&scene.route, states) as f64 / r as f64).clamp(0.0, 1.0)

@@ -205,8 +205,9 @@ fn ec_compares_consecutive_plans() {
 #[test]
 fn epdms_formula() {
     // 0.5·1·0.5·1 × (5·0.8 + 0 + 2 + 2 + 0)/16 = 0.25 × 8/16.
-    assert!((metrics::epdms(0.5, 1.0, 0.5, 1.0, 0.8, 0.0, 1.0, 1.0, 0.0) - 0.125).abs() < 1e-12);
-    assert_eq!(metrics::epdms(1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0), 0.0);
+    assert!((Metrics::new(0.5, 1.0, 0.5, 1.0, 0.8, 0.0, 1.0, 1.0, 0.0).epdms - 0.125).abs() < 1e-12);
+    assert_eq!(Metrics::new(1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0).epdms, 0.0);
+    assert_eq!(Metrics::new(1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0).epdms, 0.0);
 }
 
 #[test]
