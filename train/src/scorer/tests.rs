@@ -261,3 +261,24 @@ fn expert_on_a_curved_road_scores_one() {
     let straight = score(&s, &cv(&s));
     assert_eq!((straight.dac, straight.lk), (0.0, 0.0));
 }
+
+fn with_intersection(mut scene: Scene, x: (f32, f32)) -> Scene {
+    let rect = vec![[x.0, -1.75], [x.1, -1.75], [x.1, 12.25], [x.0, 12.25]];
+    scene.map.areas.push(crate::world::Area { class: crate::world::AreaClass::Intersection, polygon: rect });
+    scene
+}
+
+#[test]
+fn intersections_reset_lane_keeping_and_excuse_direction() {
+    // 1 m off centre throughout, but the 8 m junction at x 12..20 splits the
+    // deviation into stretches shorter than 2 s each.
+    let plan = straight_plan(8.0, 1.0);
+    let s = straight_road(2, 3.5, 8.0);
+    assert_eq!(score(&s, &plan).lk, 0.0);
+    assert_eq!(score(&with_intersection(s, (12.0, 20.0)), &plan).lk, 1.0);
+    // In the oncoming lane, but all of it inside a junction.
+    let oncoming = shift_map(road(), -3.5);
+    let all_junction = with_intersection(oncoming.clone(), (-50.0, 200.0));
+    assert_eq!(score(&oncoming, &straight_plan(8.0, 0.0)).ddc, 0.0);
+    assert_eq!(score(&all_junction, &straight_plan(8.0, 0.0)).ddc, 1.0);
+}
