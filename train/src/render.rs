@@ -1,4 +1,18 @@
 //! `diffrefiner-train render`: a scene drawn in BEV as PNG.
+//!
+//! Panels, left to right: the map (areas, paint, lane centrelines, route,
+//! agents with their future trails, ego, expert and any overlay
+//! trajectories), the sensor raster in false colour (ground intensity grey,
+//! above-ground returns orange), the ground-truth semantic map, and — when
+//! given — a predicted semantic map. [`render_scene`] is the entry point for
+//! later tooling that overlays anchors, proposals or refined candidates.
+
+use crate::labels::{self, agent_obb_t0};
+use crate::sensor;
+use crate::world::{self, AgentKind, AreaClass, MarkingClass, Scene};
+use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, RASTER_H, RASTER_W, SEG_H, SEG_W};
+use diffrefiner::Pose;
+use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, PremultipliedColorU8, Rect, Stroke, StrokeDash, Transform};
 
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
@@ -17,8 +31,353 @@ pub struct RenderArgs {
     /// Output PNG.
     #[arg(long)]
     pub out: std::path::PathBuf,
+    /// Seed of the sensor noise in the raster panel.
+    #[arg(long, default_value_t = 0)]
+    pub sensor_seed: u64,
+}
+
+/// Pixels per metre of the map panel (all panels are the same size).
+pub const PX_PER_M: f32 = 8.0;
+/// Side of one panel in pixels (the BEV is square: 64 m × 64 m).
+pub const PANEL_PX: u32 = ((BEV_X_MAX - BEV_X_MIN) * PX_PER_M) as u32;
+/// Gap around and between panels, pixels.
+pub const MARGIN_PX: u32 = 8;
+
+/// How an overlay trajectory is drawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TrajStyle {
+    /// Clustered anchors: thin, faint.
+    Anchor,
+    /// Proposal decoder outputs.
+    Proposal,
+    /// Refined candidates.
+    Refined,
+    /// The selected plan: thick, bright.
+    Selected,
+    /// Any other colour (RGBA) and line width (metres).
+    Custom { rgba: [u8; 4], width_m: f32 },
+}
+
+impl TrajStyle {
+    /// RGBA colour and line width in metres.
+    pub fn look(self) -> ([u8; 4], f32) {
+        match self {
+            TrajStyle::Anchor => ([150, 150, 150, 140], 0.12),
+            TrajStyle::Proposal => ([80, 200, 255, 200], 0.15),
+            TrajStyle::Refined => ([255, 230, 60, 220], 0.18),
+            TrajStyle::Selected => ([0, 255, 120, 255], 0.35),
+            TrajStyle::Custom { rgba, width_m } => (rgba, width_m),
+        }
+    }
+}
+
+/// One extra trajectory to draw on the map panel (poses after t = 0; the
+/// line starts at the ego origin).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajOverlay {
+    pub poses: Vec<Pose>,
+    pub style: TrajStyle,
+}
+
+/// Extra things to draw over a scene.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Overlays {
+    /// Drawn in order, after the expert (so later ones are on top).
+    pub trajectories: Vec<TrajOverlay>,
+    /// A predicted `SEG_H` × `SEG_W` semantic map (class indices), drawn as a
+    /// fourth panel beside the ground truth.
+    pub predicted_semantic: Option<Vec<u8>>,
+}
+
+/// Colour of each semantic class in the label panels.
+pub const CLASS_RGB: [[u8; 3]; 7] = [
+    [30, 30, 30],    // background
+    [90, 90, 100],   // road
+    [170, 150, 110], // walkway
+    [90, 170, 255],  // centerline
+    [200, 120, 40],  // static object
+    [60, 110, 240],  // vehicle
+    [250, 70, 70],   // pedestrian
+];
+
+const AGENT_RGB: [(AgentKind, [u8; 3]); 3] =
+    [(AgentKind::Vehicle, [60, 110, 240]), (AgentKind::Pedestrian, [250, 70, 70]), (AgentKind::StaticObject, [200, 120, 40])];
+const EXPERT_RGBA: [u8; 4] = [255, 60, 220, 255];
+
+fn paint(rgba: [u8; 4]) -> Paint<'static> {
+    let mut p = Paint::default();
+    p.set_color_rgba8(rgba[0], rgba[1], rgba[2], rgba[3]);
+    p.anti_alias = true;
+    p
+}
+
+fn stroke(width_m: f32) -> Stroke {
+    Stroke { width: width_m, line_cap: tiny_skia::LineCap::Round, line_join: tiny_skia::LineJoin::Round, ..Stroke::default() }
+}
+
+/// Ego frame (metres) → panel pixels, with the panel's top-left at (ox, oy).
+/// Rows run along −x, columns along −y (the BEV grid convention).
+fn bev_transform(ox: f32, oy: f32) -> Transform {
+    Transform::from_row(0.0, -PX_PER_M, -PX_PER_M, 0.0, ox + BEV_Y_MAX * PX_PER_M, oy + BEV_X_MAX * PX_PER_M)
+}
+
+fn polyline_path(pts: impl IntoIterator<Item = [f32; 2]>, close: bool) -> Option<tiny_skia::Path> {
+    let mut pb = PathBuilder::new();
+    for (i, p) in pts.into_iter().enumerate() {
+        if i == 0 {
+            pb.move_to(p[0], p[1]);
+        } else {
+            pb.line_to(p[0], p[1]);
+        }
+    }
+    if close {
+        pb.close();
+    }
+    pb.finish()
+}
+
+fn draw_trajectory(pm: &mut Pixmap, tf: Transform, poses: &[Pose], rgba: [u8; 4], width_m: f32) {
+    let pts = std::iter::once([0.0, 0.0]).chain(poses.iter().map(|p| [p.x, p.y]));
+    if let Some(path) = polyline_path(pts, false) {
+        pm.stroke_path(&path, &paint(rgba), &stroke(width_m), tf, None);
+    }
+    for p in poses {
+        if let Some(c) = PathBuilder::from_circle(p.x, p.y, width_m * 1.2 + 0.1) {
+            pm.fill_path(&c, &paint(rgba), FillRule::Winding, tf, None);
+        }
+    }
+}
+
+fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, oy: f32) {
+    let tf = bev_transform(ox, oy);
+    if let Some(r) = Rect::from_xywh(ox, oy, PANEL_PX as f32, PANEL_PX as f32) {
+        pm.fill_rect(r, &paint([45, 60, 40, 255]), Transform::identity(), None);
+    }
+    // Clip everything to the panel.
+    let mut mask = tiny_skia::Mask::new(pm.width(), pm.height());
+    if let (Some(m), Some(r)) = (mask.as_mut(), Rect::from_xywh(ox, oy, PANEL_PX as f32, PANEL_PX as f32)) {
+        m.fill_path(&PathBuilder::from_rect(r), FillRule::Winding, false, Transform::identity());
+    }
+    let mask = mask.as_ref();
+
+    let area_rgb = |c: AreaClass| match c {
+        AreaClass::Road => [80, 80, 86, 255],
+        AreaClass::Intersection => [88, 88, 94, 255],
+        AreaClass::Parking => [72, 72, 92, 255],
+        AreaClass::Walkway => [150, 135, 105, 255],
+        AreaClass::Crosswalk => [105, 105, 112, 255],
+    };
+    // Walkways on top of road surfaces, crosswalks on top of both.
+    for pass in [0, 1, 2] {
+        for a in &scene.map.areas {
+            let layer = match a.class {
+                AreaClass::Walkway => 1,
+                AreaClass::Crosswalk => 2,
+                _ => 0,
+            };
+            if layer == pass {
+                if let Some(p) = polyline_path(a.polygon.iter().copied(), true) {
+                    pm.fill_path(&p, &paint(area_rgb(a.class)), FillRule::EvenOdd, tf, mask);
+                }
+            }
+        }
+    }
+    for m in &scene.map.markings {
+        let (rgba, w) = match m.class {
+            MarkingClass::CenterDivider => ([240, 200, 40, 255], 0.2),
+            MarkingClass::LaneDivider | MarkingClass::RoadEdge => ([235, 235, 235, 255], 0.15),
+            MarkingClass::StopLine => ([250, 250, 250, 255], 0.4),
+            MarkingClass::CrosswalkStripe => ([240, 240, 240, 255], 0.5),
+        };
+        let mut st = stroke(w);
+        st.line_cap = tiny_skia::LineCap::Butt;
+        if m.dashed {
+            st.dash = StrokeDash::new(vec![sensor::DASH_M.0, sensor::DASH_M.1], 0.0);
+        }
+        if let Some(p) = polyline_path(m.points.iter().copied(), false) {
+            pm.stroke_path(&p, &paint(rgba), &st, tf, mask);
+        }
+    }
+    for lane in &scene.map.lanes {
+        if let Some(p) = polyline_path(lane.centerline.iter().copied(), false) {
+            pm.stroke_path(&p, &paint([90, 170, 255, 150]), &stroke(0.08), tf, mask);
+        }
+    }
+    if let Some(p) = polyline_path(scene.route.iter().copied(), false) {
+        pm.stroke_path(&p, &paint([0, 255, 120, 45]), &stroke(2.0), tf, mask);
+    }
+    for tl in &scene.traffic_lights {
+        let red = tl.red.first().copied().unwrap_or(false);
+        let rgba = if red { [255, 40, 40, 200] } else { [40, 255, 80, 200] };
+        if let Some(p) = polyline_path(tl.stop_polygon.iter().copied(), true) {
+            pm.fill_path(&p, &paint(rgba), FillRule::Winding, tf, mask);
+        }
+    }
+    for agent in &scene.agents {
+        let Some(obb) = agent_obb_t0(agent) else { continue };
+        let rgb = AGENT_RGB.iter().find(|(k, _)| *k == agent.kind).map(|(_, c)| *c).unwrap_or([255; 3]);
+        // Future trail: the box centre every 0.5 s.
+        if agent.states.iter().any(|s| s.speed.abs() > 0.05) {
+            let trail = agent.states.iter().step_by(5).map(|s| [s.x, s.y]);
+            if let Some(p) = polyline_path(trail, false) {
+                pm.stroke_path(&p, &paint([rgb[0], rgb[1], rgb[2], 130]), &stroke(0.15), tf, mask);
+            }
+        }
+        if let Some(p) = polyline_path(obb.corners(), true) {
+            pm.fill_path(&p, &paint([rgb[0], rgb[1], rgb[2], 230]), FillRule::Winding, tf, mask);
+            pm.stroke_path(&p, &paint([255, 255, 255, 200]), &stroke(0.08), tf, mask);
+        }
+        draw_heading_arrow(pm, tf, obb.center, obb.heading, obb.length * 0.5 + 0.6, mask);
+    }
+    let ego = crate::geom::Obb { center: [0.0, 0.0], heading: 0.0, length: scene.ego.length, width: scene.ego.width };
+    if let Some(p) = polyline_path(ego.corners(), true) {
+        pm.fill_path(&p, &paint([245, 245, 245, 255]), FillRule::Winding, tf, mask);
+    }
+    draw_heading_arrow(pm, tf, [0.0, 0.0], 0.0, ego.length * 0.5 + 0.8, mask);
+    draw_trajectory(pm, tf, &scene.expert.poses, EXPERT_RGBA, 0.2);
+    for o in &overlays.trajectories {
+        let (rgba, w) = o.style.look();
+        draw_trajectory(pm, tf, &o.poses, rgba, w);
+    }
+}
+
+fn draw_heading_arrow(pm: &mut Pixmap, tf: Transform, c: [f32; 2], heading: f32, len: f32, mask: Option<&tiny_skia::Mask>) {
+    let (s, co) = heading.sin_cos();
+    let tip = [c[0] + co * len, c[1] + s * len];
+    if let Some(p) = polyline_path([c, tip], false) {
+        pm.stroke_path(&p, &paint([255, 255, 255, 230]), &stroke(0.12), tf, mask);
+    }
+}
+
+/// Writes an `h` × `w` grid of colours into the pixmap as square blocks.
+fn blit_grid(pm: &mut Pixmap, ox: u32, oy: u32, h: usize, w: usize, colour: impl Fn(usize) -> [u8; 3]) {
+    let (cell_h, cell_w) = (PANEL_PX as usize / h, PANEL_PX as usize / w);
+    let width = pm.width() as usize;
+    let px = pm.pixels_mut();
+    for r in 0..h {
+        for c in 0..w {
+            let [red, g, b] = colour(r * w + c);
+            let Some(col) = PremultipliedColorU8::from_rgba(red, g, b, 255) else { continue };
+            for y in 0..cell_h {
+                let row0 = (oy as usize + r * cell_h + y) * width + ox as usize + c * cell_w;
+                px[row0..row0 + cell_w].fill(col);
+            }
+        }
+    }
+}
+
+/// False colour of one raster cell: ground intensity as grey, above-ground
+/// return density blended towards orange.
+pub fn raster_rgb(returns: u8, intensity: u8) -> [u8; 3] {
+    let a = returns as f32 / 255.0;
+    let g = intensity as f32;
+    let orange = [255.0, 150.0, 20.0];
+    let mix = |o: f32| (g * (1.0 - a) + o * a).round().clamp(0.0, 255.0) as u8;
+    [mix(orange[0]), mix(orange[1]), mix(orange[2])]
+}
+
+fn semantic_rgb(map: &[u8], i: usize) -> [u8; 3] {
+    map.get(i).and_then(|&v| CLASS_RGB.get(v as usize)).copied().unwrap_or([255, 0, 255])
+}
+
+/// Renders `scene` (with the sensor raster drawn with noise seed `sensor_seed`)
+/// and `overlays` into one image.
+pub fn render_scene(scene: &Scene, sensor_seed: u64, overlays: &Overlays) -> anyhow::Result<Pixmap> {
+    let panels = if overlays.predicted_semantic.is_some() { 4 } else { 3 };
+    let w = MARGIN_PX + panels * (PANEL_PX + MARGIN_PX);
+    let h = PANEL_PX + 2 * MARGIN_PX;
+    let mut pm = Pixmap::new(w, h).ok_or_else(|| anyhow::anyhow!("cannot allocate a {w}x{h} image"))?;
+    pm.fill(Color::from_rgba8(15, 15, 18, 255));
+    let x_of = |k: u32| MARGIN_PX + k * (PANEL_PX + MARGIN_PX);
+
+    draw_map_panel(&mut pm, scene, overlays, x_of(0) as f32, MARGIN_PX as f32);
+
+    let raster = sensor::render_raster(scene, sensor_seed);
+    let n = RASTER_H * RASTER_W;
+    blit_grid(&mut pm, x_of(1), MARGIN_PX, RASTER_H, RASTER_W, |i| raster_rgb(raster[i], raster[n + i]));
+
+    let gt = labels::semantic_map(scene);
+    blit_grid(&mut pm, x_of(2), MARGIN_PX, SEG_H, SEG_W, |i| semantic_rgb(&gt, i));
+    if let Some(pred) = &overlays.predicted_semantic {
+        anyhow::ensure!(pred.len() == SEG_H * SEG_W, "predicted semantic map has {} cells, expected {}", pred.len(), SEG_H * SEG_W);
+        blit_grid(&mut pm, x_of(3), MARGIN_PX, SEG_H, SEG_W, |i| semantic_rgb(pred, i));
+    }
+    Ok(pm)
+}
+
+/// Pixel (x, y) of ego-frame point `p` in panel `k` of an image from [`render_scene`].
+pub fn panel_pixel(k: u32, p: [f32; 2]) -> (u32, u32) {
+    let ox = (MARGIN_PX + k * (PANEL_PX + MARGIN_PX)) as f32;
+    let x = ox + (BEV_Y_MAX - p[1]) * PX_PER_M;
+    let y = MARGIN_PX as f32 + (BEV_X_MAX - p[0]) * PX_PER_M;
+    (x.floor() as u32, y.floor() as u32)
 }
 
 pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
-    anyhow::bail!("render is not implemented yet ({args:?})")
+    let scene = match &args.scene {
+        Some(path) => crate::scene_json::read_scene(path)?,
+        None => world::generate(args.split, args.seed, args.index),
+    };
+    let pm = render_scene(&scene, args.sensor_seed, &Overlays::default())?;
+    pm.save_png(&args.out).map_err(|e| anyhow::anyhow!("{}: {e}", args.out.display()))?;
+    println!("wrote {} ({}, {}x{})", args.out.display(), scene.name, pm.width(), pm.height());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::fixtures;
+
+    fn rgb_at(pm: &Pixmap, (x, y): (u32, u32)) -> [u8; 3] {
+        let c = pm.pixel(x, y).unwrap().demultiply();
+        [c.red(), c.green(), c.blue()]
+    }
+
+    fn close(a: [u8; 3], b: [u8; 3]) -> bool {
+        a.iter().zip(&b).all(|(x, y)| (*x as i32 - *y as i32).abs() <= 12)
+    }
+
+    #[test]
+    fn overlay_trajectory_is_drawn() {
+        let scene = fixtures::occlusion_scene();
+        // A plan swerving to y = -10 (off-road, where nothing else is drawn).
+        let poses: Vec<Pose> = (1..=8).map(|k| Pose { x: 5.0 * k as f32, y: -10.0, heading: 0.0 }).collect();
+        let overlays = Overlays { trajectories: vec![TrajOverlay { poses, style: TrajStyle::Selected }], predicted_semantic: None };
+        let plain = render_scene(&scene, 0, &Overlays::default()).unwrap();
+        let with = render_scene(&scene, 0, &overlays).unwrap();
+        let (want, _) = TrajStyle::Selected.look();
+        let want = [want[0], want[1], want[2]];
+        for x in [12.5f32, 22.5, 32.5] {
+            let px = panel_pixel(0, [x, -10.0]);
+            assert!(close(rgb_at(&with, px), want), "overlay missing at x={x}: {:?}", rgb_at(&with, px));
+            assert!(!close(rgb_at(&plain, px), want));
+        }
+        // Away from the line the overlay changes nothing.
+        let px = panel_pixel(0, [30.0, -20.0]);
+        assert_eq!(rgb_at(&with, px), rgb_at(&plain, px));
+    }
+
+    #[test]
+    fn panels_show_agents_labels_and_prediction() {
+        let scene = fixtures::occlusion_scene();
+        let pred = vec![diffrefiner::SemanticClass::Pedestrian as u8; SEG_H * SEG_W];
+        let pm = render_scene(&scene, 0, &Overlays { trajectories: vec![], predicted_semantic: Some(pred) }).unwrap();
+        assert_eq!(pm.width(), MARGIN_PX + 4 * (PANEL_PX + MARGIN_PX));
+        // Car 1 at (15, 0) is blue-ish in the map panel and class-5 coloured in the label panel.
+        let map_px = rgb_at(&pm, panel_pixel(0, [14.0, 0.5]));
+        assert!(map_px[2] > map_px[0] + 80, "{map_px:?}");
+        assert_eq!(rgb_at(&pm, panel_pixel(2, [14.5, 0.5])), CLASS_RGB[5]);
+        assert_eq!(rgb_at(&pm, panel_pixel(2, [40.0, -10.0])), CLASS_RGB[0]);
+        assert_eq!(rgb_at(&pm, panel_pixel(3, [40.0, -10.0])), CLASS_RGB[6]);
+        // A wrongly sized prediction is an error, not a panic.
+        let bad = Overlays { trajectories: vec![], predicted_semantic: Some(vec![0; 5]) };
+        assert!(render_scene(&scene, 0, &bad).is_err());
+    }
+
+    #[test]
+    fn raster_false_colour() {
+        assert_eq!(raster_rgb(0, 100), [100, 100, 100]);
+        assert_eq!(raster_rgb(255, 100), [255, 150, 20]);
+    }
 }

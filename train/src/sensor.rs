@@ -1,13 +1,428 @@
 //! The LiDAR-like BEV sensor raster rendered from a scene.
+//!
+//! A spinning LiDAR sits `SENSOR_HEIGHT_M` above the ego origin with
+//! `N_BEAMS` elevation channels; its horizontal resolution is `N_AZIMUTH`
+//! bins. Per scene:
+//!
+//! 1. The map is rasterised once (shared [`Grid`] scanline fill) into a
+//!    ground-reflectance buffer: off-road, asphalt, walkway, paint.
+//! 2. Every agent box at t = 0 is ray cast per azimuth bin (edges via
+//!    `geom::ray_segment`), keeping the nearest hit: that is the first visible
+//!    surface; anything behind it in the same bin is occluded.
+//! 3. Channel 0 (above-ground returns): each bin's hit cell gets one count per
+//!    elevation beam that meets the object's face (fewer with range), minus
+//!    dropped returns, plus spurious returns; counts are clipped at 5 and
+//!    scaled to 0..255 (DiffusionDrive's histogram).
+//! 4. Channel 1 (ground intensity): a cell returns iff it is beyond the
+//!    LiDAR's near blind ring, not shadowed by the bin's occluder and its
+//!    bin is not dropped, with a return probability falling with range; the
+//!    value is the noisy reflectance (0 = no return).
 
-use crate::world::Scene;
-use diffrefiner::config::RASTER_LEN;
+use crate::geom::{self, P2};
+use crate::labels::{agent_obb_t0, Grid};
+use crate::world::{AgentKind, AreaClass, MarkingClass, Scene};
+use diffrefiner::config::{bev_cell_center, RASTER_H, RASTER_LEN, RASTER_W};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::sync::OnceLock;
+
+/// LiDAR mounting height above the ground, metres.
+pub const SENSOR_HEIGHT_M: f32 = 1.8;
+/// Azimuth bins per revolution.
+pub const N_AZIMUTH: usize = 1024;
+/// Elevation channels, evenly spaced from `ELEV_MIN` to `ELEV_MAX`.
+pub const N_BEAMS: usize = 32;
+const ELEV_MIN: f32 = -24.8 * std::f32::consts::PI / 180.0;
+const ELEV_MAX: f32 = 2.0 * std::f32::consts::PI / 180.0;
+/// Histogram clip of channel 0 (DiffusionDrive / Transfuser: 5 points per pixel).
+pub const HIST_MAX: u8 = 5;
+
+/// Ground reflectances (0..1) the intensity channel shows before noise.
+pub const REFL_OFF_ROAD: f32 = 0.12;
+/// Asphalt of drivable areas.
+pub const REFL_ASPHALT: f32 = 0.30;
+/// Walkways (concrete / paving).
+pub const REFL_WALKWAY: f32 = 0.48;
+/// Road paint.
+pub const REFL_PAINT: f32 = 0.90;
+/// Dash pattern (painted, gap) of dashed markings, metres.
+pub const DASH_M: (f32, f32) = (3.0, 6.0);
+
+/// Object heights by kind (the scene model has no heights).
+fn object_height(kind: AgentKind) -> f32 {
+    match kind {
+        AgentKind::Vehicle => 1.6,
+        AgentKind::Pedestrian => 1.7,
+        AgentKind::StaticObject => 0.9,
+    }
+}
+
+/// Noise and dropout settings (the defaults are what `render_raster` uses).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorNoise {
+    /// Probability a whole azimuth bin returns nothing (both channels).
+    pub ray_dropout: f32,
+    /// Probability a single object return (one beam) is lost.
+    pub return_dropout: f32,
+    /// Spurious above-ground returns per scene: uniform in [min, max).
+    pub spurious: (u32, u32),
+    /// Ground return probability at range r: min(1, ground_r0 / r) · (1 − ray loss).
+    pub ground_r0: f32,
+    /// Relative (multiplicative) intensity noise, σ.
+    pub intensity_rel: f32,
+    /// Additive intensity noise, σ.
+    pub intensity_abs: f32,
+}
+
+impl Default for SensorNoise {
+    fn default() -> Self {
+        SensorNoise { ray_dropout: 0.02, return_dropout: 0.1, spurious: (20, 60), ground_r0: 22.0, intensity_rel: 0.12, intensity_abs: 0.02 }
+    }
+}
+
+impl SensorNoise {
+    /// No noise at all: the ideal sensor (for structural tests).
+    pub fn none() -> Self {
+        SensorNoise { ray_dropout: 0.0, return_dropout: 0.0, spurious: (0, 0), ground_r0: 1e9, intensity_rel: 0.0, intensity_abs: 0.0 }
+    }
+}
+
+/// Per-cell and per-bin geometry that never changes (the sensor is always at
+/// the origin): computed once per process.
+struct Tables {
+    /// Horizontal range of each raster cell centre.
+    cell_range: Vec<f32>,
+    /// Azimuth bin of each raster cell centre.
+    cell_bin: Vec<u16>,
+    /// Unit direction of each bin centre.
+    bin_dir: Vec<P2>,
+}
+
+fn bin_width() -> f32 {
+    std::f32::consts::TAU / N_AZIMUTH as f32
+}
+
+/// Azimuth bin containing angle `a` (radians, any range).
+fn bin_of(a: f32) -> usize {
+    let k = ((a + std::f32::consts::PI) / bin_width()).floor() as i64;
+    k.rem_euclid(N_AZIMUTH as i64) as usize
+}
+
+fn tables() -> &'static Tables {
+    static T: OnceLock<Tables> = OnceLock::new();
+    T.get_or_init(|| {
+        let n = RASTER_H * RASTER_W;
+        let mut cell_range = Vec::with_capacity(n);
+        let mut cell_bin = Vec::with_capacity(n);
+        for i in 0..n {
+            let (x, y) = bev_cell_center(i / RASTER_W, i % RASTER_W, RASTER_H, RASTER_W);
+            cell_range.push(geom::norm([x, y]));
+            cell_bin.push(bin_of(y.atan2(x)) as u16);
+        }
+        let bin_dir = (0..N_AZIMUTH)
+            .map(|k| {
+                let a = -std::f32::consts::PI + (k as f32 + 0.5) * bin_width();
+                [a.cos(), a.sin()]
+            })
+            .collect();
+        Tables { cell_range, cell_bin, bin_dir }
+    })
+}
+
+/// Ground reflectance of every raster cell (before noise and visibility).
+pub fn ground_reflectance(scene: &Scene) -> Vec<f32> {
+    let grid = Grid { h: RASTER_H, w: RASTER_W };
+    let mut g = vec![REFL_OFF_ROAD; RASTER_H * RASTER_W];
+    // Asphalt first (crosswalks are asphalt under their stripes), walkways over it.
+    for area in scene.map.areas.iter().filter(|a| a.class != AreaClass::Walkway) {
+        grid.fill_polygon(&area.polygon, |i| g[i] = REFL_ASPHALT);
+    }
+    for area in scene.map.areas.iter().filter(|a| a.class == AreaClass::Walkway) {
+        grid.fill_polygon(&area.polygon, |i| g[i] = REFL_WALKWAY);
+    }
+    for m in &scene.map.markings {
+        let dash = m.dashed.then_some(DASH_M);
+        // Road edges are thin lines at the asphalt border: same paint.
+        let _: MarkingClass = m.class;
+        grid.draw_polyline(&m.points, dash, |i| g[i] = REFL_PAINT);
+    }
+    g
+}
+
+/// Nearest object surface per azimuth bin: (distance, occluder height, kind).
+struct Hits {
+    dist: Vec<f32>,
+    height: Vec<f32>,
+}
+
+fn cast_objects(scene: &Scene, t: &Tables) -> Hits {
+    let mut hits = Hits { dist: vec![f32::INFINITY; N_AZIMUTH], height: vec![0.0; N_AZIMUTH] };
+    let bw = bin_width();
+    for agent in &scene.agents {
+        let Some(obb) = agent_obb_t0(agent) else { continue };
+        if obb.contains([0.0, 0.0]) {
+            // Overlapping the sensor: no meaningful surface to see.
+            continue;
+        }
+        let h = object_height(agent.kind);
+        let c = obb.corners();
+        for e in 0..4 {
+            let (a, b) = (c[e], c[(e + 1) % 4]);
+            let (ta, tb) = (a[1].atan2(a[0]), b[1].atan2(b[0]));
+            let diff = geom::wrap_angle(tb - ta);
+            let start = if diff >= 0.0 { ta } else { tb };
+            // Bins whose centre angle lies within [start, start + |diff|].
+            let k0 = ((start + std::f32::consts::PI) / bw - 0.5).ceil() as i64;
+            let k1 = ((start + diff.abs() + std::f32::consts::PI) / bw - 0.5).floor() as i64;
+            for k in k0..=k1 {
+                let bin = k.rem_euclid(N_AZIMUTH as i64) as usize;
+                if let Some(d) = geom::ray_segment([0.0, 0.0], t.bin_dir[bin], a, b) {
+                    if d < hits.dist[bin] {
+                        hits.dist[bin] = d;
+                        hits.height[bin] = h;
+                    }
+                }
+            }
+        }
+    }
+    hits
+}
+
+/// Elevation beams meeting a vertical face of height `h` at horizontal range `d`.
+fn beams_on_face(d: f32, h: f32) -> std::ops::RangeInclusive<usize> {
+    let step = (ELEV_MAX - ELEV_MIN) / (N_BEAMS - 1) as f32;
+    let lo = (-SENSOR_HEIGHT_M).atan2(d);
+    let hi = (h - SENSOR_HEIGHT_M).atan2(d);
+    let k0 = ((lo - ELEV_MIN) / step).ceil().max(0.0) as usize;
+    let k1 = ((hi - ELEV_MIN) / step).floor();
+    if k1 < 0.0 {
+        return 1..=0;
+    }
+    k0..=(k1 as usize).min(N_BEAMS - 1)
+}
+
+/// Approximately standard normal (Irwin–Hall of 4 uniforms): cheap, deterministic.
+fn gauss(rng: &mut ChaCha8Rng) -> f32 {
+    let s: f32 = (0..4).map(|_| rng.gen::<f32>()).sum();
+    (s - 2.0) * 3.0f32.sqrt()
+}
+
+fn quantise(v: f32) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0).round() as u8
+}
 
 /// Renders the 2-channel u8 raster (`config::RASTER_LEN` values, channel-major,
 /// grid convention of `config::bev_cell_center`) of `scene`; `seed` drives the
 /// sensor noise and dropout.
 pub fn render_raster(scene: &Scene, seed: u64) -> Vec<u8> {
-    // Placeholder until the renderer lands.
-    let _ = (scene, seed);
-    vec![0; RASTER_LEN]
+    render_raster_with(scene, seed, &SensorNoise::default())
+}
+
+/// [`render_raster`] with explicit noise settings.
+pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorNoise) -> Vec<u8> {
+    let t = tables();
+    let grid = Grid { h: RASTER_H, w: RASTER_W };
+    let n = RASTER_H * RASTER_W;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let hits = cast_objects(scene, t);
+    let dropped: Vec<bool> = (0..N_AZIMUTH).map(|_| rng.gen::<f32>() < noise.ray_dropout).collect();
+
+    // Channel 0: histogram of above-ground returns.
+    let mut counts = vec![0u8; n];
+    for bin in 0..N_AZIMUTH {
+        let d = hits.dist[bin];
+        if !d.is_finite() || dropped[bin] {
+            continue;
+        }
+        let Some(cell) = grid.cell_of(geom::scale(t.bin_dir[bin], d)) else { continue };
+        let mut kept = 0u8;
+        for _ in beams_on_face(d, hits.height[bin]) {
+            if noise.return_dropout <= 0.0 || rng.gen::<f32>() >= noise.return_dropout {
+                kept = kept.saturating_add(1);
+            }
+        }
+        counts[cell] = counts[cell].saturating_add(kept);
+    }
+    let spurious = if noise.spurious.1 > noise.spurious.0 { rng.gen_range(noise.spurious.0..noise.spurious.1) } else { noise.spurious.0 };
+    for _ in 0..spurious {
+        let cell = rng.gen_range(0..n);
+        counts[cell] = counts[cell].saturating_add(rng.gen_range(1..=2));
+    }
+
+    // Channel 1: ground intensity, shadowed by the bin's occluder.
+    let refl = ground_reflectance(scene);
+    let r_min = SENSOR_HEIGHT_M / (-ELEV_MIN).tan();
+    let mut out = vec![0u8; RASTER_LEN];
+    for (o, &c) in out[..n].iter_mut().zip(&counts) {
+        *o = ((c.min(HIST_MAX) as u32 * 255 + HIST_MAX as u32 / 2) / HIST_MAX as u32) as u8;
+    }
+    for i in 0..n {
+        let r = t.cell_range[i];
+        let bin = t.cell_bin[i] as usize;
+        // Noise draws happen for every cell so one cell's visibility never
+        // shifts the random stream of the others.
+        let (u, g1, g2) = (rng.gen::<f32>(), gauss(&mut rng), gauss(&mut rng));
+        if r < r_min || dropped[bin] {
+            continue;
+        }
+        let (occ_d, occ_h) = (hits.dist[bin], hits.height[bin]);
+        // Beams passing over a low occluder reach the ground again beyond it.
+        let shadow_end = if occ_h < SENSOR_HEIGHT_M { occ_d * SENSOR_HEIGHT_M / (SENSOR_HEIGHT_M - occ_h) } else { f32::INFINITY };
+        if r >= occ_d && r <= shadow_end {
+            continue;
+        }
+        if u >= (noise.ground_r0 / r).min(1.0) {
+            continue;
+        }
+        let v = refl[i] * (1.0 + noise.intensity_rel * g1) + noise.intensity_abs * g2;
+        // A return is never 0 (0 means "no return").
+        out[n + i] = quantise(v).max(1);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::fixtures;
+    use diffrefiner::config::bev_point_to_grid;
+
+    const N: usize = RASTER_H * RASTER_W;
+
+    /// Raster cell (row, col) containing ego-frame point (x, y), computed from
+    /// the config's continuous grid mapping (independent of `Grid::cell_of`).
+    fn rc(x: f32, y: f32) -> (usize, usize) {
+        let (r, c) = bev_point_to_grid(x, y, RASTER_H, RASTER_W);
+        ((r + 0.5).floor() as usize, (c + 0.5).floor() as usize)
+    }
+
+    fn ch(raster: &[u8], c: usize, row: usize, col: usize) -> u8 {
+        raster[c * N + row * RASTER_W + col]
+    }
+
+    #[test]
+    fn near_face_returns_and_full_occlusion() {
+        let scene = fixtures::occlusion_scene();
+        let raster = render_raster_with(&scene, 3, &SensorNoise::none());
+        assert_eq!(raster.len(), RASTER_LEN);
+        // Car 1's rear face is at x = 12.75 for y ∈ [-0.95, 0.95].
+        let (r_face, _) = rc(12.75 - 0.01, 0.0);
+        let (_, c_left) = rc(12.75, 0.9);
+        let (_, c_right) = rc(12.75, -0.9);
+        for c in c_left..=c_right {
+            assert!(ch(&raster, 0, r_face, c) > 0, "no return on the near face at col {c}");
+        }
+        // Nothing on the body of car 1 behind its face, nor anywhere on car 2
+        // (x ∈ [22.75, 27.25]), which car 1 hides completely.
+        for x10 in (131..=172).chain(226..=274) {
+            for y10 in -9..=9 {
+                let (r, c) = rc(x10 as f32 / 10.0, y10 as f32 / 10.0);
+                assert_eq!(ch(&raster, 0, r, c), 0, "return at x={} y={}", x10 as f32 / 10.0, y10 as f32 / 10.0);
+            }
+        }
+        // Ground behind car 1 is shadowed; ground beside it is visible.
+        let (r, c) = rc(20.0, 0.0);
+        assert_eq!(ch(&raster, 1, r, c), 0);
+        let (r, c) = rc(20.0, 2.5);
+        assert!(ch(&raster, 1, r, c) > 0);
+        // The pedestrian at (10, -3) and the cone at (30, 3.5) are seen.
+        let (r, c) = rc(10.0 - 0.3 + 0.01, -3.0);
+        assert!(ch(&raster, 0, r, c) > 0 || ch(&raster, 0, r + 1, c) > 0);
+        assert!((0..N).any(|i| {
+            let (x, y) = bev_cell_center(i / RASTER_W, i % RASTER_W, RASTER_H, RASTER_W);
+            raster[i] > 0 && (x - 29.5).abs() < 0.6 && (y - 3.5).abs() < 0.6
+        }));
+    }
+
+    #[test]
+    fn returns_thin_out_with_range() {
+        // The same car face seen near and far: fewer counts per cell far away.
+        let face_sum = |x: f32| {
+            let mut scene = fixtures::straight_road(2, 3.5, 8.0);
+            scene.agents = vec![fixtures::straight_agent(1, AgentKind::Vehicle, [x + 2.25, 3.5], 0.0, 0.0)];
+            let raster = render_raster_with(&scene, 0, &SensorNoise::none());
+            let counts: Vec<u8> = raster[..N].iter().copied().filter(|&v| v > 0).collect();
+            counts.iter().map(|&v| v as u32).sum::<u32>() as f32 / counts.len().max(1) as f32
+        };
+        assert!(face_sum(48.0) < face_sum(8.0));
+    }
+
+    #[test]
+    fn paint_is_brighter_than_asphalt() {
+        let scene = fixtures::straight_road(2, 3.5, 8.0);
+        let raster = render_raster(&scene, 11);
+        // Solid centre divider at y = 5.25; plain asphalt of lane 1 at y = 2.5.
+        let mean = |y: f32| {
+            let vals: Vec<f32> = (0..RASTER_H)
+                .map(|r| {
+                    let (_, c) = rc(0.0, y);
+                    ch(&raster, 1, r, c) as f32
+                })
+                .filter(|&v| v > 0.0)
+                .collect();
+            assert!(vals.len() > 20, "too few returns at y={y}");
+            vals.iter().sum::<f32>() / vals.len() as f32
+        };
+        let (paint, asphalt, walkway) = (mean(5.25 - 0.01), mean(2.5), mean(-3.0));
+        assert!(paint > asphalt + 80.0, "paint {paint} asphalt {asphalt}");
+        assert!(walkway > asphalt, "walkway {walkway} asphalt {asphalt}");
+        let off_road = mean(-10.0);
+        assert!(off_road < asphalt, "off-road {off_road} asphalt {asphalt}");
+    }
+
+    #[test]
+    fn seed_changes_noise_not_structure() {
+        let scene = fixtures::occlusion_scene();
+        let a = render_raster(&scene, 1);
+        let b = render_raster(&scene, 2);
+        assert_eq!(a, render_raster(&scene, 1), "same seed must give identical bytes");
+        assert_ne!(a, b);
+        // Structure: the ideal raster's object returns and visible ground are
+        // mostly present in both noisy ones.
+        let ideal = render_raster_with(&scene, 0, &SensorNoise::none());
+        for noisy in [&a, &b] {
+            let faces = (0..N).filter(|&i| ideal[i] > 0).count();
+            let kept = (0..N).filter(|&i| ideal[i] > 0 && noisy[i] > 0).count();
+            assert!(kept * 10 >= faces * 8, "object returns kept {kept}/{faces}");
+            // Ground cells the ideal sensor cannot see stay empty under noise.
+            assert!((N..RASTER_LEN).all(|i| ideal[i] > 0 || noisy[i] == 0));
+            // Mean ground intensity differs little.
+            let m = |r: &[u8]| {
+                let v: Vec<f32> = r[N..].iter().filter(|&&v| v > 0).map(|&v| v as f32).collect();
+                v.iter().sum::<f32>() / v.len() as f32
+            };
+            assert!((m(noisy) - m(&ideal)).abs() < 10.0);
+        }
+    }
+
+    #[test]
+    fn raster_is_not_the_label_map() {
+        // The above-ground channel shows only visible faces, so it marks far
+        // fewer cells than the object footprints in the label map would.
+        let scene = fixtures::occlusion_scene();
+        let raster = render_raster_with(&scene, 0, &SensorNoise::none());
+        let grid = Grid { h: RASTER_H, w: RASTER_W };
+        let mut footprint = vec![false; N];
+        for obb in scene.agents.iter().filter_map(agent_obb_t0) {
+            grid.fill_obb(&obb, |i| footprint[i] = true);
+        }
+        let occupied = raster[..N].iter().filter(|&&v| v > 0).count();
+        assert!(occupied > 0 && occupied * 3 < footprint.iter().filter(|&&f| f).count());
+    }
+
+    /// `cargo test -p diffrefiner-train --release bench_raster -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn bench_raster() {
+        let scene = fixtures::occlusion_scene();
+        let _ = render_raster(&scene, 0);
+        let n = 500;
+        let t0 = std::time::Instant::now();
+        let mut acc = 0u64;
+        for s in 0..n {
+            acc += render_raster(&scene, s)[N + 5000] as u64;
+        }
+        let ms = t0.elapsed().as_secs_f64() * 1000.0 / n as f64;
+        println!("render_raster: {ms:.3} ms/scene ({n} scenes, checksum {acc})");
+    }
 }
