@@ -371,6 +371,17 @@ mod tests {
     }
 
     #[test]
+    fn documented_example_is_valid() {
+        let doc = include_str!("../../docs/SCENE_FORMAT.md");
+        let start = doc.find("## Example").and_then(|i| doc[i..].find("```json\n").map(|j| i + j + 8)).unwrap();
+        let len = doc[start..].find("```").unwrap();
+        let scene = parse_scene(&doc[start..start + len]).unwrap();
+        assert_eq!(scene.map.lanes.len(), 2);
+        assert_eq!(scene.traffic_lights[0].red.len(), SIM_STATES);
+        assert!(scene.agents.is_empty());
+    }
+
+    #[test]
     fn garbage_never_panics() {
         let good = scene_to_json(&rich_scene());
         // Every prefix length class and some byte flips: errors, no panics.
