@@ -213,6 +213,14 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
             pm.fill_path(&p, &paint(rgba), FillRule::Winding, tf, mask);
         }
     }
+    // The sensor's roadside clutter (unlabelled), so the raster panel's
+    // off-road returns have a visible cause.
+    let refl = sensor::ground_reflectance(scene);
+    for (obb, _) in sensor::roadside_clutter(scene, &refl, sensor::SensorParams::default().clutter_candidates) {
+        if let Some(p) = polyline_path(obb.corners(), true) {
+            pm.fill_path(&p, &paint([95, 125, 60, 255]), FillRule::Winding, tf, mask);
+        }
+    }
     for agent in &scene.agents {
         let Some(obb) = agent_obb_t0(agent) else { continue };
         let rgb = AGENT_RGB.iter().find(|(k, _)| *k == agent.kind).map(|(_, c)| *c).unwrap_or([255; 3]);

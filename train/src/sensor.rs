@@ -18,10 +18,10 @@
 //!    bin is not dropped, with a return probability falling with range; the
 //!    value is the noisy reflectance (0 = no return).
 
-use crate::geom::{self, P2};
+use crate::geom::{self, Obb, P2};
 use crate::labels::{agent_obb_t0, Grid};
 use crate::world::{AgentKind, AreaClass, MarkingClass, Scene};
-use diffrefiner::config::{bev_cell_center, RASTER_H, RASTER_LEN, RASTER_W};
+use diffrefiner::config::{bev_cell_center, BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_H, RASTER_LEN, RASTER_W};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::OnceLock;
@@ -57,9 +57,9 @@ fn object_height(kind: AgentKind) -> f32 {
     }
 }
 
-/// Noise and dropout settings (the defaults are what `render_raster` uses).
+/// Noise, dropout and clutter settings (the defaults are what `render_raster` uses).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SensorNoise {
+pub struct SensorParams {
     /// Probability a whole azimuth bin returns nothing (both channels).
     pub ray_dropout: f32,
     /// Probability a single object return (one beam) is lost.
@@ -72,18 +72,21 @@ pub struct SensorNoise {
     pub intensity_rel: f32,
     /// Additive intensity noise, σ.
     pub intensity_abs: f32,
+    /// Candidate positions for roadside clutter (poles, bushes); those on
+    /// open ground away from roads and walkways are kept.
+    pub clutter_candidates: u32,
 }
 
-impl Default for SensorNoise {
+impl Default for SensorParams {
     fn default() -> Self {
-        SensorNoise { ray_dropout: 0.02, return_dropout: 0.1, spurious: (20, 60), ground_r0: 22.0, intensity_rel: 0.12, intensity_abs: 0.02 }
+        SensorParams { ray_dropout: 0.02, return_dropout: 0.1, spurious: (20, 60), ground_r0: 22.0, intensity_rel: 0.12, intensity_abs: 0.02, clutter_candidates: 40 }
     }
 }
 
-impl SensorNoise {
-    /// No noise at all: the ideal sensor (for structural tests).
+impl SensorParams {
+    /// No noise and no clutter: the ideal sensor seeing only the scene's agents.
     pub fn none() -> Self {
-        SensorNoise { ray_dropout: 0.0, return_dropout: 0.0, spurious: (0, 0), ground_r0: 1e9, intensity_rel: 0.0, intensity_abs: 0.0 }
+        SensorParams { ray_dropout: 0.0, return_dropout: 0.0, spurious: (0, 0), ground_r0: 1e9, intensity_rel: 0.0, intensity_abs: 0.0, clutter_candidates: 0 }
     }
 }
 
@@ -155,16 +158,52 @@ struct Hits {
     height: Vec<f32>,
 }
 
-fn cast_objects(scene: &Scene, t: &Tables) -> Hits {
+/// Things the LiDAR sees above ground: agent boxes at t = 0 and clutter,
+/// each with its height.
+fn occluders(scene: &Scene, clutter: &[(Obb, f32)]) -> Vec<(Obb, f32)> {
+    let agents = scene.agents.iter().filter_map(|a| agent_obb_t0(a).map(|o| (o, object_height(a.kind))));
+    agents.chain(clutter.iter().copied()).collect()
+}
+
+/// Roadside clutter of a scene: poles and bushes on open ground (no road or
+/// walkway within a cell of their corners). Derived from the scene name and map only,
+/// never from the noise seed: it is part of the world, the same under any
+/// sensor noise. Not labelled (semantic class background).
+pub fn roadside_clutter(scene: &Scene, refl: &[f32], candidates: u32) -> Vec<(Obb, f32)> {
+    // FNV-1a of the name: a stable per-scene seed.
+    let h = scene.name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+    let mut rng = ChaCha8Rng::seed_from_u64(h);
+    let grid = Grid { h: RASTER_H, w: RASTER_W };
+    let open = |p: P2| {
+        (-1..=1).all(|dr| {
+            (-1..=1).all(|dc| {
+                let q = [p[0] + dr as f32 * grid.dx(), p[1] + dc as f32 * grid.dy()];
+                grid.cell_of(q).is_none_or(|i| refl[i] == REFL_OFF_ROAD)
+            })
+        })
+    };
+    let mut out = Vec::new();
+    for _ in 0..candidates {
+        let p = [rng.gen_range(BEV_X_MIN..BEV_X_MAX), rng.gen_range(BEV_Y_MIN..BEV_Y_MAX)];
+        let (pole, size, heading) = (rng.gen::<f32>() < 0.3, rng.gen_range(0.8..2.2), rng.gen_range(0.0..std::f32::consts::PI));
+        let (len, wid, height) = if pole { (0.3, 0.3, 5.0) } else { (size, size * 0.7, 1.2) };
+        let obb = Obb { center: p, heading, length: len, width: wid };
+        if geom::norm(p) < 3.0 || !open(p) || !obb.corners().iter().all(|&c| open(c)) {
+            continue;
+        }
+        out.push((obb, height));
+    }
+    out
+}
+
+fn cast_objects(objects: &[(Obb, f32)], t: &Tables) -> Hits {
     let mut hits = Hits { dist: vec![f32::INFINITY; N_AZIMUTH], height: vec![0.0; N_AZIMUTH] };
     let bw = bin_width();
-    for agent in &scene.agents {
-        let Some(obb) = agent_obb_t0(agent) else { continue };
+    for &(obb, h) in objects {
         if obb.contains([0.0, 0.0]) {
             // Overlapping the sensor: no meaningful surface to see.
             continue;
         }
-        let h = object_height(agent.kind);
         let c = obb.corners();
         for e in 0..4 {
             let (a, b) = (c[e], c[(e + 1) % 4]);
@@ -215,16 +254,18 @@ fn quantise(v: f32) -> u8 {
 /// grid convention of `config::bev_cell_center`) of `scene`; `seed` drives the
 /// sensor noise and dropout.
 pub fn render_raster(scene: &Scene, seed: u64) -> Vec<u8> {
-    render_raster_with(scene, seed, &SensorNoise::default())
+    render_raster_with(scene, seed, &SensorParams::default())
 }
 
 /// [`render_raster`] with explicit noise settings.
-pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorNoise) -> Vec<u8> {
+pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec<u8> {
     let t = tables();
     let grid = Grid { h: RASTER_H, w: RASTER_W };
     let n = RASTER_H * RASTER_W;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let hits = cast_objects(scene, t);
+    let refl = ground_reflectance(scene);
+    let clutter = roadside_clutter(scene, &refl, noise.clutter_candidates);
+    let hits = cast_objects(&occluders(scene, &clutter), t);
     let dropped: Vec<bool> = (0..N_AZIMUTH).map(|_| rng.gen::<f32>() < noise.ray_dropout).collect();
 
     // Channel 0: histogram of above-ground returns.
@@ -250,7 +291,6 @@ pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorNoise) -> Vec<
     }
 
     // Channel 1: ground intensity, shadowed by the bin's occluder.
-    let refl = ground_reflectance(scene);
     let r_min = SENSOR_HEIGHT_M / (-ELEV_MIN).tan();
     let mut out = vec![0u8; RASTER_LEN];
     for (o, &c) in out[..n].iter_mut().zip(&counts) {
@@ -303,7 +343,7 @@ mod tests {
     #[test]
     fn near_face_returns_and_full_occlusion() {
         let scene = fixtures::occlusion_scene();
-        let raster = render_raster_with(&scene, 3, &SensorNoise::none());
+        let raster = render_raster_with(&scene, 3, &SensorParams::none());
         assert_eq!(raster.len(), RASTER_LEN);
         // Car 1's rear face is at x = 12.75 for y ∈ [-0.95, 0.95].
         let (r_face, _) = rc(12.75 - 0.01, 0.0);
@@ -340,7 +380,7 @@ mod tests {
         let face_sum = |x: f32| {
             let mut scene = fixtures::straight_road(2, 3.5, 8.0);
             scene.agents = vec![fixtures::straight_agent(1, AgentKind::Vehicle, [x + 2.25, 3.5], 0.0, 0.0)];
-            let raster = render_raster_with(&scene, 0, &SensorNoise::none());
+            let raster = render_raster_with(&scene, 0, &SensorParams::none());
             let counts: Vec<u8> = raster[..N].iter().copied().filter(|&v| v > 0).collect();
             counts.iter().map(|&v| v as u32).sum::<u32>() as f32 / counts.len().max(1) as f32
         };
@@ -379,7 +419,7 @@ mod tests {
         assert_ne!(a, b);
         // Structure: the ideal raster's object returns and visible ground are
         // mostly present in both noisy ones.
-        let ideal = render_raster_with(&scene, 0, &SensorNoise::none());
+        let ideal = render_raster_with(&scene, 0, &SensorParams::none());
         for noisy in [&a, &b] {
             let faces = (0..N).filter(|&i| ideal[i] > 0).count();
             let kept = (0..N).filter(|&i| ideal[i] > 0 && noisy[i] > 0).count();
@@ -400,7 +440,7 @@ mod tests {
         // The above-ground channel shows only visible faces, so it marks far
         // fewer cells than the object footprints in the label map would.
         let scene = fixtures::occlusion_scene();
-        let raster = render_raster_with(&scene, 0, &SensorNoise::none());
+        let raster = render_raster_with(&scene, 0, &SensorParams::none());
         let grid = Grid { h: RASTER_H, w: RASTER_W };
         let mut footprint = vec![false; N];
         for obb in scene.agents.iter().filter_map(agent_obb_t0) {
@@ -410,17 +450,45 @@ mod tests {
         assert!(occupied > 0 && occupied * 3 < footprint.iter().filter(|&&f| f).count());
     }
 
+    #[test]
+    fn clutter_is_off_road_and_seed_independent() {
+        let scene = fixtures::straight_road(2, 3.5, 8.0);
+        let refl = ground_reflectance(&scene);
+        let clutter = roadside_clutter(&scene, &refl, 40);
+        assert!(!clutter.is_empty());
+        assert_eq!(clutter, roadside_clutter(&scene, &refl, 40));
+        // Fixture: road and walkways span y ∈ [-4.25, 14.75]; clutter keeps a cell clear.
+        assert!(clutter.iter().all(|(o, _)| o.center[1] < -4.25 - 0.5 || o.center[1] > 14.75 + 0.5));
+        // Its returns show in channel 0 (no agents in this scene), identically
+        // for any noise seed, and never on the road.
+        let params = SensorParams { clutter_candidates: 40, ..SensorParams::none() };
+        let a = render_raster_with(&scene, 1, &params);
+        assert_eq!(a[..N], render_raster_with(&scene, 2, &params)[..N]);
+        assert!(a[..N].iter().any(|&v| v > 0));
+        for (i, &v) in a[..N].iter().enumerate() {
+            let (_, y) = bev_cell_center(i / RASTER_W, i % RASTER_W, RASTER_H, RASTER_W);
+            assert!(v == 0 || !(-4.25..=14.75).contains(&y), "clutter return on the road at cell {i}");
+        }
+    }
+
     /// `cargo test -p diffrefiner-train --release bench_raster -- --ignored --nocapture`
     #[test]
     #[ignore]
     fn bench_raster() {
-        let scene = fixtures::occlusion_scene();
+        // The occlusion fixture plus 20 more vehicles and 10 pedestrians.
+        let mut scene = fixtures::occlusion_scene();
+        for k in 0..20 {
+            scene.agents.push(fixtures::straight_agent(10 + k, AgentKind::Vehicle, [-5.0 + 3.0 * k as f32, if k % 2 == 0 { 7.0 } else { 10.5 }], 3.1, 8.0));
+        }
+        for k in 0..10 {
+            scene.agents.push(fixtures::straight_agent(40 + k, AgentKind::Pedestrian, [4.0 * k as f32, 13.5], 0.0, 1.3));
+        }
         let _ = render_raster(&scene, 0);
         let n = 500;
         let t0 = std::time::Instant::now();
         let mut acc = 0u64;
         for s in 0..n {
-            acc += render_raster(&scene, s)[N + 5000] as u64;
+            acc += render_raster(&scene, s).iter().map(|&v| v as u64).sum::<u64>();
         }
         let ms = t0.elapsed().as_secs_f64() * 1000.0 / n as f64;
         println!("render_raster: {ms:.3} ms/scene ({n} scenes, checksum {acc})");
