@@ -227,17 +227,17 @@ fn cast_objects(objects: &[(Obb, f32)], t: &Tables) -> Hits {
     hits
 }
 
-/// Elevation beams meeting a vertical face of height `h` at horizontal range `d`.
-fn beams_on_face(d: f32, h: f32) -> std::ops::RangeInclusive<usize> {
+/// Number of elevation beams meeting a vertical face of height `h` at horizontal range `d`.
+fn beams_on_face(d: f32, h: f32) -> usize {
     let step = (ELEV_MAX - ELEV_MIN) / (N_BEAMS - 1) as f32;
     let lo = (-SENSOR_HEIGHT_M).atan2(d);
     let hi = (h - SENSOR_HEIGHT_M).atan2(d);
     let k0 = ((lo - ELEV_MIN) / step).ceil().max(0.0) as usize;
     let k1 = ((hi - ELEV_MIN) / step).floor();
     if k1 < 0.0 {
-        return 1..=0;
+        return 0;
     }
-    k0..=(k1 as usize).min(N_BEAMS - 1)
+    ((k1 as usize).min(N_BEAMS - 1) + 1).saturating_sub(k0)
 }
 
 /// Approximately standard normal (Irwin–Hall of 4 uniforms): cheap, deterministic.
@@ -270,14 +270,13 @@ pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec
 
     // Channel 0: histogram of above-ground returns.
     let mut counts = vec![0u8; n];
-    for bin in 0..N_AZIMUTH {
-        let d = hits.dist[bin];
-        if !d.is_finite() || dropped[bin] {
+    for (((&d, &h), &drop), &dir) in hits.dist.iter().zip(&hits.height).zip(&dropped).zip(&t.bin_dir) {
+        if !d.is_finite() || drop {
             continue;
         }
-        let Some(cell) = grid.cell_of(geom::scale(t.bin_dir[bin], d)) else { continue };
+        let Some(cell) = grid.cell_of(geom::scale(dir, d)) else { continue };
         let mut kept = 0u8;
-        for _ in beams_on_face(d, hits.height[bin]) {
+        for _ in 0..beams_on_face(d, h) {
             if noise.return_dropout <= 0.0 || rng.gen::<f32>() >= noise.return_dropout {
                 kept = kept.saturating_add(1);
             }
