@@ -42,6 +42,12 @@ pub const PX_PER_M: f32 = 8.0;
 pub const PANEL_PX: u32 = ((BEV_X_MAX - BEV_X_MIN) * PX_PER_M) as u32;
 /// Gap around and between panels, pixels.
 pub const MARGIN_PX: u32 = 8;
+/// Height of the title strip above the panels and the legend strip below.
+pub const STRIP_PX: u32 = 26;
+/// Top edge of the panels.
+const TOP_PX: u32 = STRIP_PX;
+/// Font scale of titles and legends (glyphs are 3 × 5 cells).
+const FONT_SCALE: u32 = 3;
 
 /// How an overlay trajectory is drawn.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -293,31 +299,122 @@ fn semantic_rgb(map: &[u8], i: usize) -> [u8; 3] {
 pub fn render_scene(scene: &Scene, sensor_seed: u64, overlays: &Overlays) -> anyhow::Result<Pixmap> {
     let panels = if overlays.predicted_semantic.is_some() { 4 } else { 3 };
     let w = MARGIN_PX + panels * (PANEL_PX + MARGIN_PX);
-    let h = PANEL_PX + 2 * MARGIN_PX;
+    let h = TOP_PX + PANEL_PX + STRIP_PX;
     let mut pm = Pixmap::new(w, h).ok_or_else(|| anyhow::anyhow!("cannot allocate a {w}x{h} image"))?;
     pm.fill(Color::from_rgba8(15, 15, 18, 255));
     let x_of = |k: u32| MARGIN_PX + k * (PANEL_PX + MARGIN_PX);
 
-    draw_map_panel(&mut pm, scene, overlays, x_of(0) as f32, MARGIN_PX as f32);
+    draw_map_panel(&mut pm, scene, overlays, x_of(0) as f32, TOP_PX as f32);
 
     let raster = sensor::render_raster(scene, sensor_seed);
     let n = RASTER_H * RASTER_W;
-    blit_grid(&mut pm, x_of(1), MARGIN_PX, RASTER_H, RASTER_W, |i| raster_rgb(raster[i], raster[n + i]));
+    blit_grid(&mut pm, x_of(1), TOP_PX, RASTER_H, RASTER_W, |i| raster_rgb(raster[i], raster[n + i]));
 
     let gt = labels::semantic_map(scene);
-    blit_grid(&mut pm, x_of(2), MARGIN_PX, SEG_H, SEG_W, |i| semantic_rgb(&gt, i));
+    blit_grid(&mut pm, x_of(2), TOP_PX, SEG_H, SEG_W, |i| semantic_rgb(&gt, i));
     if let Some(pred) = &overlays.predicted_semantic {
         anyhow::ensure!(pred.len() == SEG_H * SEG_W, "predicted semantic map has {} cells, expected {}", pred.len(), SEG_H * SEG_W);
-        blit_grid(&mut pm, x_of(3), MARGIN_PX, SEG_H, SEG_W, |i| semantic_rgb(pred, i));
+        blit_grid(&mut pm, x_of(3), TOP_PX, SEG_H, SEG_W, |i| semantic_rgb(pred, i));
+        draw_text(&mut pm, x_of(3), 6, "PREDICTED LABELS", [230, 230, 230]);
+    }
+    draw_text(&mut pm, x_of(0), 6, scene_title(scene).as_str(), [230, 230, 230]);
+    draw_text(&mut pm, x_of(1), 6, "SENSOR GROUND AND RETURNS", [230, 230, 230]);
+    draw_text(&mut pm, x_of(2), 6, "LABELS", [230, 230, 230]);
+    let legend_y = TOP_PX + PANEL_PX + 6;
+    let mut x = x_of(0);
+    let mut keys: Vec<(&str, [u8; 3])> = vec![("EXPERT", [EXPERT_RGBA[0], EXPERT_RGBA[1], EXPERT_RGBA[2]])];
+    for (name, style) in [("ANCHOR", TrajStyle::Anchor), ("PROPOSAL", TrajStyle::Proposal), ("REFINED", TrajStyle::Refined), ("SELECTED", TrajStyle::Selected)] {
+        if overlays.trajectories.iter().any(|o| o.style == style) {
+            let (c, _) = style.look();
+            keys.push((name, [c[0], c[1], c[2]]));
+        }
+    }
+    for (name, rgb) in keys {
+        x = draw_text(&mut pm, x, legend_y, name, rgb) + 4 * FONT_SCALE;
+    }
+    let mut x = x_of(2);
+    for (name, rgb) in ["BG", "ROAD", "WALK", "CL", "STATIC", "VEH", "PED"].iter().zip(CLASS_RGB) {
+        // The background colour is too dark to read on the dark strip.
+        let rgb = if rgb == CLASS_RGB[0] { [140, 140, 140] } else { rgb };
+        x = draw_text(&mut pm, x, legend_y, name, rgb) + 4 * FONT_SCALE;
     }
     Ok(pm)
+}
+
+/// Title of the map panel: the scene's command (the name may hold characters
+/// the tiny font lacks).
+fn scene_title(scene: &Scene) -> String {
+    let cmd = match scene.command {
+        diffrefiner::Command::Left => "LEFT",
+        diffrefiner::Command::Straight => "STRAIGHT",
+        diffrefiner::Command::Right => "RIGHT",
+        diffrefiner::Command::Unknown => "UNKNOWN",
+    };
+    format!("MAP  COMMAND {cmd}")
+}
+
+/// 3 × 5 glyphs (rows top to bottom, 3 bits each, MSB left) of the letters
+/// the titles and legends use; anything else draws as a space.
+fn glyph(ch: char) -> [u8; 5] {
+    match ch {
+        'A' => [2, 5, 7, 5, 5],
+        'B' => [6, 5, 6, 5, 6],
+        'C' => [3, 4, 4, 4, 3],
+        'D' => [6, 5, 5, 5, 6],
+        'E' => [7, 4, 6, 4, 7],
+        'F' => [7, 4, 6, 4, 4],
+        'G' => [3, 4, 5, 5, 3],
+        'H' => [5, 5, 7, 5, 5],
+        'I' => [7, 2, 2, 2, 7],
+        'K' => [5, 5, 6, 5, 5],
+        'L' => [4, 4, 4, 4, 7],
+        'M' => [5, 7, 7, 5, 5],
+        'N' => [6, 5, 5, 5, 5],
+        'O' => [2, 5, 5, 5, 2],
+        'P' => [6, 5, 6, 4, 4],
+        'R' => [6, 5, 6, 5, 5],
+        'S' => [3, 4, 2, 1, 6],
+        'T' => [7, 2, 2, 2, 2],
+        'U' => [5, 5, 5, 5, 7],
+        'V' => [5, 5, 5, 5, 2],
+        'W' => [5, 5, 7, 7, 5],
+        'X' => [5, 5, 2, 5, 5],
+        'Y' => [5, 5, 2, 2, 2],
+        _ => [0; 5],
+    }
+}
+
+/// Draws `text` with the tiny font at (x, y); returns the x after it.
+fn draw_text(pm: &mut Pixmap, x: u32, y: u32, text: &str, rgb: [u8; 3]) -> u32 {
+    let Some(col) = PremultipliedColorU8::from_rgba(rgb[0], rgb[1], rgb[2], 255) else { return x };
+    let (w, h) = (pm.width(), pm.height());
+    let mut cx = x;
+    for ch in text.chars() {
+        for (row, bits) in glyph(ch).iter().enumerate() {
+            for bit in 0..3u32 {
+                if bits & (4 >> bit) == 0 {
+                    continue;
+                }
+                for dy in 0..FONT_SCALE {
+                    for dx in 0..FONT_SCALE {
+                        let (px, py) = (cx + bit * FONT_SCALE + dx, y + row as u32 * FONT_SCALE + dy);
+                        if px < w && py < h {
+                            pm.pixels_mut()[(py * w + px) as usize] = col;
+                        }
+                    }
+                }
+            }
+        }
+        cx += 4 * FONT_SCALE;
+    }
+    cx
 }
 
 /// Pixel (x, y) of ego-frame point `p` in panel `k` of an image from [`render_scene`].
 pub fn panel_pixel(k: u32, p: [f32; 2]) -> (u32, u32) {
     let ox = (MARGIN_PX + k * (PANEL_PX + MARGIN_PX)) as f32;
     let x = ox + (BEV_Y_MAX - p[1]) * PX_PER_M;
-    let y = MARGIN_PX as f32 + (BEV_X_MAX - p[0]) * PX_PER_M;
+    let y = TOP_PX as f32 + (BEV_X_MAX - p[0]) * PX_PER_M;
     (x.floor() as u32, y.floor() as u32)
 }
 
@@ -378,6 +475,14 @@ mod tests {
         assert_eq!(rgb_at(&pm, panel_pixel(2, [14.5, 0.5])), CLASS_RGB[5]);
         assert_eq!(rgb_at(&pm, panel_pixel(2, [40.0, -10.0])), CLASS_RGB[0]);
         assert_eq!(rgb_at(&pm, panel_pixel(3, [40.0, -10.0])), CLASS_RGB[6]);
+        // Set DIFFREFINER_RENDER_OUT=file.png to look at an overlay picture.
+        if let Ok(out) = std::env::var("DIFFREFINER_RENDER_OUT") {
+            let fan = |style, dy: f32| TrajOverlay { poses: (1..=8).map(|k| Pose { x: 4.0 * k as f32, y: dy * (k * k) as f32 / 16.0, heading: 0.0 }).collect(), style };
+            let trajectories = vec![fan(TrajStyle::Anchor, 3.0), fan(TrajStyle::Proposal, 2.0), fan(TrajStyle::Refined, 1.0), fan(TrajStyle::Selected, 0.5)];
+            let pred = labels::semantic_map(&fixtures::straight_road(2, 3.5, 8.0));
+            let pm = render_scene(&scene, 0, &Overlays { trajectories, predicted_semantic: Some(pred) }).unwrap();
+            pm.save_png(out).unwrap();
+        }
         // A wrongly sized prediction is an error, not a panic.
         let bad = Overlays { trajectories: vec![], predicted_semantic: Some(vec![0; 5]) };
         assert!(render_scene(&scene, 0, &bad).is_err());

@@ -490,6 +490,13 @@ mod tests {
             acc += render_raster(&scene, s).iter().map(|&v| v as u64).sum::<u64>();
         }
         let ms = t0.elapsed().as_secs_f64() * 1000.0 / n as f64;
-        println!("render_raster: {ms:.3} ms/scene ({n} scenes, checksum {acc})");
+        println!("render_raster: {ms:.3} ms/scene ({n} scenes, {} agents, checksum {acc})", scene.agents.len());
+        let t0 = std::time::Instant::now();
+        let mut cells = 0usize;
+        for _ in 0..n {
+            cells += crate::labels::semantic_map(&scene).iter().filter(|&&v| v > 0).count() + crate::labels::agent_boxes(&scene).len();
+        }
+        let ms = t0.elapsed().as_secs_f64() * 1000.0 / n as f64;
+        println!("semantic_map + agent_boxes: {ms:.3} ms/scene (checksum {cells})");
     }
 }
