@@ -213,24 +213,29 @@ mod tests {
 
     #[test]
     fn vehicle_ahead_lands_on_expected_cells() {
-        // Car centred at x = 15, y = 0, 4.5 × 1.9: covers x ∈ [12.75, 17.25],
-        // y ∈ [-0.95, 0.95]. Cell centres x = 55.5 - r, y = 31.5 - c, so rows
-        // 39..=42 and columns 31..=32 and nothing outside.
+        // Van centred at x = 15, y = 0, 6 × 2.2: covers x ∈ [12, 18],
+        // y ∈ [-1.1, 1.1]. Cell centres x = 55.5 - r, y = 31.5 - c, so rows
+        // 38..=43 and columns 31..=32 and nothing outside.
         let scene = fixtures::occlusion_scene();
         let map = semantic_map(&scene);
         let v = SemanticClass::Vehicle as u8;
-        for r in 39..=42 {
+        for r in 38..=43 {
             for c in 31..=32 {
                 assert_eq!(at(&map, r, c), v, "({r},{c})");
             }
         }
         for c in 29..=34 {
-            assert_ne!(at(&map, 38, c), v);
-            assert_ne!(at(&map, 43, c), v);
+            assert_ne!(at(&map, 37, c), v);
+            assert_ne!(at(&map, 44, c), v);
         }
-        for r in 39..=42 {
+        for r in 38..=43 {
             assert_ne!(at(&map, r, 30), v);
             assert_ne!(at(&map, r, 33), v);
+        }
+        // The hidden car behind (x ∈ [22.75, 27.25]) is labelled all the same:
+        // labels are not occluded. Rows 29..=32.
+        for r in 29..=32 {
+            assert_eq!(at(&map, r, 31), v, "row {r}");
         }
     }
 

@@ -6,15 +6,16 @@
 //!
 //! 1. The map is rasterised once (shared [`Grid`] scanline fill) into a
 //!    ground-reflectance buffer: off-road, asphalt, walkway, paint.
-//! 2. Every agent box at t = 0 is ray cast per azimuth bin (edges via
-//!    `geom::ray_segment`), keeping the nearest hit: that is the first visible
-//!    surface; anything behind it in the same bin is occluded.
+//! 2. Every agent box at t = 0 (and roadside clutter) is ray cast per azimuth
+//!    bin (edges via `geom::ray_segment`), keeping the two nearest faces: the
+//!    first visible surface, and what shows above it when it is lower than the
+//!    line of sight (a car behind a cone); anything else behind is occluded.
 //! 3. Channel 0 (above-ground returns): each bin's hit cell gets one count per
 //!    elevation beam that meets the object's face (fewer with range), minus
 //!    dropped returns, plus spurious returns; counts are clipped at 5 and
 //!    scaled to 0..255 (DiffusionDrive's histogram).
 //! 4. Channel 1 (ground intensity): a cell returns iff it is beyond the
-//!    LiDAR's near blind ring, not shadowed by the bin's occluder and its
+//!    LiDAR's near blind ring, not shadowed by the bin's occluders and its
 //!    bin is not dropped, with a return probability falling with range; the
 //!    value is the noisy reflectance (0 = no return).
 
@@ -48,10 +49,11 @@ pub const REFL_PAINT: f32 = 0.90;
 /// Dash pattern (painted, gap) of dashed markings, metres.
 pub const DASH_M: (f32, f32) = (3.0, 6.0);
 
-/// Object heights by kind (the scene model has no heights).
-fn object_height(kind: AgentKind) -> f32 {
+/// Object heights (the scene model has none): cars 1.5 m, longer vehicles
+/// taller (vans ≈ 2 m, buses and trucks up to 3.5 m).
+fn object_height(kind: AgentKind, length: f32) -> f32 {
     match kind {
-        AgentKind::Vehicle => 1.6,
+        AgentKind::Vehicle => (1.5 + 0.25 * (length - 4.5).max(0.0)).min(3.5),
         AgentKind::Pedestrian => 1.7,
         AgentKind::StaticObject => 0.9,
     }
@@ -153,15 +155,27 @@ pub fn ground_reflectance(scene: &Scene) -> Vec<f32> {
 }
 
 /// Nearest object surface per azimuth bin: (distance, occluder height, kind).
+/// The two nearest object surfaces per azimuth bin (distance, height): the
+/// second one shows above a first one that is lower than the line of sight
+/// (a car behind a cone). Anything further is treated as hidden.
 struct Hits {
     dist: Vec<f32>,
     height: Vec<f32>,
+    dist2: Vec<f32>,
+    height2: Vec<f32>,
+}
+
+/// Whether the ground point at range `r` is seen past an object face at
+/// range `d` of height `h`: the ray to it passes over the object iff
+/// H (1 − d / r) > h.
+fn ground_clear(r: f32, d: f32, h: f32) -> bool {
+    r < d || (h < SENSOR_HEIGHT_M && r > d * SENSOR_HEIGHT_M / (SENSOR_HEIGHT_M - h))
 }
 
 /// Things the LiDAR sees above ground: agent boxes at t = 0 and clutter,
 /// each with its height.
 fn occluders(scene: &Scene, clutter: &[(Obb, f32)]) -> Vec<(Obb, f32)> {
-    let agents = scene.agents.iter().filter_map(|a| agent_obb_t0(a).map(|o| (o, object_height(a.kind))));
+    let agents = scene.agents.iter().filter_map(|a| agent_obb_t0(a).map(|o| (o, object_height(a.kind, a.length))));
     agents.chain(clutter.iter().copied()).collect()
 }
 
@@ -197,13 +211,16 @@ pub fn roadside_clutter(scene: &Scene, refl: &[f32], candidates: u32) -> Vec<(Ob
 }
 
 fn cast_objects(objects: &[(Obb, f32)], t: &Tables) -> Hits {
-    let mut hits = Hits { dist: vec![f32::INFINITY; N_AZIMUTH], height: vec![0.0; N_AZIMUTH] };
+    let inf = vec![f32::INFINITY; N_AZIMUTH];
+    let mut hits = Hits { dist: inf.clone(), height: vec![0.0; N_AZIMUTH], dist2: inf, height2: vec![0.0; N_AZIMUTH] };
     let bw = bin_width();
+    let mut own: Vec<(usize, f32)> = Vec::new();
     for &(obb, h) in objects {
         if obb.contains([0.0, 0.0]) {
             // Overlapping the sensor: no meaningful surface to see.
             continue;
         }
+        own.clear();
         let c = obb.corners();
         for e in 0..4 {
             let (a, b) = (c[e], c[(e + 1) % 4]);
@@ -216,21 +233,34 @@ fn cast_objects(objects: &[(Obb, f32)], t: &Tables) -> Hits {
             for k in k0..=k1 {
                 let bin = k.rem_euclid(N_AZIMUTH as i64) as usize;
                 if let Some(d) = geom::ray_segment([0.0, 0.0], t.bin_dir[bin], a, b) {
-                    if d < hits.dist[bin] {
-                        hits.dist[bin] = d;
-                        hits.height[bin] = h;
-                    }
+                    own.push((bin, d));
                 }
+            }
+        }
+        // This object's visible face per bin is its nearest edge hit.
+        own.sort_by(|x, y| x.0.cmp(&y.0).then(x.1.total_cmp(&y.1)));
+        own.dedup_by_key(|x| x.0);
+        for &(bin, d) in &own {
+            if d < hits.dist[bin] {
+                hits.dist2[bin] = hits.dist[bin];
+                hits.height2[bin] = hits.height[bin];
+                hits.dist[bin] = d;
+                hits.height[bin] = h;
+            } else if d < hits.dist2[bin] {
+                hits.dist2[bin] = d;
+                hits.height2[bin] = h;
             }
         }
     }
     hits
 }
 
-/// Number of elevation beams meeting a vertical face of height `h` at horizontal range `d`.
-fn beams_on_face(d: f32, h: f32) -> usize {
+/// Number of elevation beams meeting a vertical face of height `h` at
+/// horizontal range `d`, counting only beams above elevation `above` (the top
+/// of a nearer, lower object; −∞ for none).
+fn beams_on_face(d: f32, h: f32, above: f32) -> usize {
     let step = (ELEV_MAX - ELEV_MIN) / (N_BEAMS - 1) as f32;
-    let lo = (-SENSOR_HEIGHT_M).atan2(d);
+    let lo = (-SENSOR_HEIGHT_M).atan2(d).max(above);
     let hi = (h - SENSOR_HEIGHT_M).atan2(d);
     let k0 = ((lo - ELEV_MIN) / step).ceil().max(0.0) as usize;
     let k1 = ((hi - ELEV_MIN) / step).floor();
@@ -270,18 +300,27 @@ pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec
 
     // Channel 0: histogram of above-ground returns.
     let mut counts = vec![0u8; n];
-    for (((&d, &h), &drop), &dir) in hits.dist.iter().zip(&hits.height).zip(&dropped).zip(&t.bin_dir) {
-        if !d.is_finite() || drop {
+    for (bin, (&drop, &dir)) in dropped.iter().zip(&t.bin_dir).enumerate() {
+        let (d1, h1) = (hits.dist[bin], hits.height[bin]);
+        if !d1.is_finite() || drop {
             continue;
         }
-        let Some(cell) = grid.cell_of(geom::scale(dir, d)) else { continue };
-        let mut kept = 0u8;
-        for _ in 0..beams_on_face(d, h) {
-            if noise.return_dropout <= 0.0 || rng.gen::<f32>() >= noise.return_dropout {
-                kept = kept.saturating_add(1);
+        // The nearest face, then what shows above it.
+        let top1 = (h1 - SENSOR_HEIGHT_M).atan2(d1);
+        let faces = [(d1, h1, f32::NEG_INFINITY), (hits.dist2[bin], hits.height2[bin], top1)];
+        for (d, h, above) in faces {
+            if !d.is_finite() {
+                continue;
             }
+            let Some(cell) = grid.cell_of(geom::scale(dir, d)) else { continue };
+            let mut kept = 0u8;
+            for _ in 0..beams_on_face(d, h, above) {
+                if noise.return_dropout <= 0.0 || rng.gen::<f32>() >= noise.return_dropout {
+                    kept = kept.saturating_add(1);
+                }
+            }
+            counts[cell] = counts[cell].saturating_add(kept);
         }
-        counts[cell] = counts[cell].saturating_add(kept);
     }
     let spurious = if noise.spurious.1 > noise.spurious.0 { rng.gen_range(noise.spurious.0..noise.spurious.1) } else { noise.spurious.0 };
     for _ in 0..spurious {
@@ -304,10 +343,8 @@ pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec
         if r < r_min || dropped[bin] {
             continue;
         }
-        let (occ_d, occ_h) = (hits.dist[bin], hits.height[bin]);
-        // Beams passing over a low occluder reach the ground again beyond it.
-        let shadow_end = if occ_h < SENSOR_HEIGHT_M { occ_d * SENSOR_HEIGHT_M / (SENSOR_HEIGHT_M - occ_h) } else { f32::INFINITY };
-        if r >= occ_d && r <= shadow_end {
+        // Beams passing over low objects reach the ground again beyond them.
+        if !ground_clear(r, hits.dist[bin], hits.height[bin]) || !ground_clear(r, hits.dist2[bin], hits.height2[bin]) {
             continue;
         }
         if u >= (noise.ground_r0 / r).min(1.0) {
@@ -344,25 +381,25 @@ mod tests {
         let scene = fixtures::occlusion_scene();
         let raster = render_raster_with(&scene, 3, &SensorParams::none());
         assert_eq!(raster.len(), RASTER_LEN);
-        // Car 1's rear face is at x = 12.75 for y ∈ [-0.95, 0.95].
-        let (r_face, _) = rc(12.75 - 0.01, 0.0);
-        let (_, c_left) = rc(12.75, 0.9);
-        let (_, c_right) = rc(12.75, -0.9);
+        // The van's rear face is at x = 12 for y ∈ [-1.1, 1.1].
+        let (r_face, _) = rc(12.0 - 0.01, 0.0);
+        let (_, c_left) = rc(12.0, 1.0);
+        let (_, c_right) = rc(12.0, -1.0);
         for c in c_left..=c_right {
             assert!(ch(&raster, 0, r_face, c) > 0, "no return on the near face at col {c}");
         }
-        // Nothing on the body of car 1 behind its face, nor anywhere on car 2
-        // (x ∈ [22.75, 27.25]), which car 1 hides completely.
-        for x10 in (131..=172).chain(226..=274) {
+        // Nothing on the van's body behind its face, nor anywhere on the car
+        // (x ∈ [22.75, 27.25]), which the van (taller than the sensor) hides completely.
+        for x10 in (121..=178).chain(226..=274) {
             for y10 in -9..=9 {
                 let (r, c) = rc(x10 as f32 / 10.0, y10 as f32 / 10.0);
                 assert_eq!(ch(&raster, 0, r, c), 0, "return at x={} y={}", x10 as f32 / 10.0, y10 as f32 / 10.0);
             }
         }
-        // Ground behind car 1 is shadowed; ground beside it is visible.
+        // Ground behind the van is shadowed; ground beside it is visible.
         let (r, c) = rc(20.0, 0.0);
         assert_eq!(ch(&raster, 1, r, c), 0);
-        let (r, c) = rc(20.0, 2.5);
+        let (r, c) = rc(20.0, 3.0);
         assert!(ch(&raster, 1, r, c) > 0);
         // The pedestrian at (10, -3) and the cone at (30, 3.5) are seen.
         let (r, c) = rc(10.0 - 0.3 + 0.01, -3.0);
@@ -371,6 +408,30 @@ mod tests {
             let (x, y) = bev_cell_center(i / RASTER_W, i % RASTER_W, RASTER_H, RASTER_W);
             raster[i] > 0 && (x - 29.5).abs() < 0.6 && (y - 3.5).abs() < 0.6
         }));
+    }
+
+    #[test]
+    fn car_shows_above_a_cone() {
+        // A cone (0.9 m, x ∈ [9.5, 10.5]) in front of a car at x = 20: beams
+        // above the cone still reach the car's rear face at x = 17.75, while
+        // the ground just behind the cone is in its shadow.
+        let look = |front: Option<AgentKind>| {
+            let mut scene = fixtures::straight_road(2, 3.5, 8.0);
+            scene.agents = vec![fixtures::straight_agent(2, AgentKind::Vehicle, [20.0, 0.0], 0.0, 0.0)];
+            scene.agents.extend(front.map(|k| fixtures::straight_agent(1, k, [10.0, 0.0], 0.0, 0.0)));
+            let raster = render_raster_with(&scene, 0, &SensorParams::none());
+            let (r, _) = rc(17.75 - 0.01, 0.0);
+            let (c0, c1) = (rc(17.75, 0.4).1, rc(17.75, -0.4).1);
+            let face = (c0..=c1).map(|c| ch(&raster, 0, r, c) as u32).sum::<u32>();
+            let (gr, gc) = rc(12.0, 0.0);
+            (face, ch(&raster, 1, gr, gc))
+        };
+        let (face_open, ground_open) = look(None);
+        let (face_cone, ground_cone) = look(Some(AgentKind::StaticObject));
+        assert!(face_open > 0 && face_cone > 0, "car face: open {face_open}, behind the cone {face_cone}");
+        assert!(ground_open > 0 && ground_cone == 0);
+        // Behind a car instead of a cone, the ground is shadowed too.
+        assert_eq!(look(Some(AgentKind::Vehicle)).1, 0);
     }
 
     #[test]

@@ -87,14 +87,15 @@ pub fn straight_plan(speed: f32, y: f32) -> Trajectory {
 }
 
 /// `straight_road(2, 3.5, 8.0)` with objects for sensor and label tests: a
-/// parked car 15 m ahead in the ego lane (id 1), a second car (id 2) right
-/// behind it at x = 25 that it fully hides from the ego, a pedestrian standing
-/// on the right walkway at (10, -3) (id 3) and a static cone at (30, 3.5) (id 4).
+/// parked van (6 × 2.2 m) centred 15 m ahead in the ego lane (id 1), a car
+/// (id 2) right behind it at x = 25 that it fully hides from the ego, a
+/// pedestrian standing on the right walkway at (10, -3) (id 3) and a static
+/// cone at (30, 3.5) (id 4).
 pub fn occlusion_scene() -> Scene {
     let mut scene = straight_road(2, 3.5, 8.0);
     scene.name = "fixture-occlusion".into();
     scene.agents = vec![
-        straight_agent(1, AgentKind::Vehicle, [15.0, 0.0], 0.0, 0.0),
+        Agent { length: 6.0, width: 2.2, ..straight_agent(1, AgentKind::Vehicle, [15.0, 0.0], 0.0, 0.0) },
         straight_agent(2, AgentKind::Vehicle, [25.0, 0.0], 0.0, 0.0),
         straight_agent(3, AgentKind::Pedestrian, [10.0, -3.0], 0.0, 0.0),
         straight_agent(4, AgentKind::StaticObject, [30.0, 3.5], 0.0, 0.0),
