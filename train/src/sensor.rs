@@ -21,7 +21,7 @@
 
 use crate::geom::{self, Obb, P2};
 use crate::labels::{agent_obb_t0, Grid};
-use crate::world::{AgentKind, AreaClass, MarkingClass, Scene};
+use crate::world::{AgentKind, AreaClass, Scene};
 use diffrefiner::config::{bev_cell_center, BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_H, RASTER_LEN, RASTER_W};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -146,9 +146,9 @@ pub fn ground_reflectance(scene: &Scene) -> Vec<f32> {
         grid.fill_polygon(&area.polygon, |i| g[i] = REFL_WALKWAY);
     }
     for m in &scene.map.markings {
+        // Every class is the same white/yellow paint to a LiDAR; lines are one
+        // pixel (0.5 m) wide, about a stripe's or stop line's real width.
         let dash = m.dashed.then_some(DASH_M);
-        // Road edges are thin lines at the asphalt border: same paint.
-        let _: MarkingClass = m.class;
         grid.draw_polyline(&m.points, dash, |i| g[i] = REFL_PAINT);
     }
     g
