@@ -1,10 +1,19 @@
 //! The synthetic driving world: procedurally generated scenes and the expert.
 
+pub mod agents;
+pub mod expert;
 pub mod fixtures;
 pub mod gen;
+pub mod idm;
+pub mod roads;
 pub mod scene;
+pub mod sim;
 
 pub use scene::*;
+
+use crate::geom::{self, add, Obb, P2};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 /// Dataset split. Scenes of different splits are generated from disjoint
 /// seed streams, so the splits never share a scene.
@@ -29,7 +38,378 @@ impl Split {
 /// Generates scene `index` of `split` from `seed`, with its `next_frame`.
 /// Deterministic: the same arguments give the same scene on any machine.
 pub fn generate(split: Split, seed: u64, index: u64) -> Scene {
-    // Placeholder until the procedural generator lands: a fixture road.
-    let _ = (split, seed, index);
-    fixtures::straight_road(2, 3.5, 8.0)
+    generate_counted(split, seed, index).0
+}
+
+/// [`generate`], also returning how many drafts were rejected before it (a
+/// draft is rejected when the expert's 4.5 s touch an agent or leave the
+/// drivable area, which the generator cannot rule out in advance).
+pub fn generate_counted(split: Split, seed: u64, index: u64) -> (Scene, u32) {
+    let base = scene_seed(split, seed, index);
+    let name = format!("{}-s{seed}-{index:06}", split.as_str());
+    let mut last = None;
+    for attempt in 0..MAX_DRAFTS {
+        let mut rng = ChaCha8Rng::seed_from_u64(splitmix64(base ^ (attempt as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)));
+        let draft = draft(&mut rng);
+        let trace = sim::simulate(&draft.world, draft.ego.clone(), draft.agents.clone());
+        if draft_ok(&draft, &trace) {
+            return (build_scene(&draft, &trace, &name), attempt);
+        }
+        last = Some((draft, trace));
+    }
+    let (draft, trace) = last.expect("MAX_DRAFTS > 0");
+    (build_scene(&draft, &trace, &name), MAX_DRAFTS)
+}
+
+/// Drafts tried per scene before the last one is kept regardless.
+const MAX_DRAFTS: u32 = 12;
+
+/// SplitMix64 finaliser: decorrelates nearby seeds.
+pub fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The RNG seed of one scene: split tag, dataset seed and index mixed so each
+/// split draws from its own stream.
+pub fn scene_seed(split: Split, seed: u64, index: u64) -> u64 {
+    let tag = match split {
+        Split::Train => 0x7472_6169_6e00_0001u64,
+        Split::Val => 0x7661_6c00_0000_0002,
+        Split::Test => 0x7465_7374_0000_0003,
+    };
+    splitmix64(splitmix64(splitmix64(tag) ^ seed) ^ index)
+}
+
+/// A world with the ego and agents at t = 0, before simulation.
+#[derive(Debug, Clone)]
+pub struct Draft {
+    pub world: roads::World,
+    pub route_lanes: Vec<u32>,
+    pub command: diffrefiner::Command,
+    pub ego: sim::Ego,
+    pub agents: Vec<sim::SimAgent>,
+}
+
+fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> roads::Section {
+    let pick = |rng: &mut ChaCha8Rng| match rng.gen_range(0..20) {
+        0..=8 => 1,
+        9..=16 => 2,
+        _ => 3,
+    };
+    let n_fwd = pick(rng).max(min_fwd);
+    let n_bwd = if rng.gen_bool(0.75) { n_fwd } else { pick(rng) };
+    roads::Section {
+        n_fwd,
+        n_bwd,
+        width: (rng.gen_range(3.0f32..3.8) * 20.0).round() / 20.0,
+        walk_w: rng.gen_range(1.8..3.0),
+        park_fwd: parking && rng.gen_bool(0.4),
+        park_bwd: parking && rng.gen_bool(0.3),
+    }
+}
+
+/// Samples a road layout.
+pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
+    use roads::{JunctionKind, JunctionSpec, Topology};
+    let topo = match rng.gen_range(0..100) {
+        0..=16 => Topology::Straight,
+        17..=36 => Topology::Curve,
+        37..=58 => Topology::FourWay,
+        59..=71 => Topology::TeeStem,
+        72..=84 => Topology::TeeSide,
+        _ => Topology::Merge,
+    };
+    let limit = rng.gen_range(8.5..15.0);
+    match topo {
+        Topology::Straight => {
+            let sec = section(rng, 1, true);
+            let cw = rng.gen_bool(0.45).then(|| rng.gen_range(12.0..75.0));
+            roads::straight(sec, limit, cw)
+        }
+        Topology::Curve => {
+            let sec = section(rng, 1, false);
+            let radius = (rng.gen_range(30.0f32.ln()..300.0f32.ln())).exp();
+            let max_angle = (150.0 / radius).min(1.7);
+            let angle = rng.gen_range(0.35f32.min(max_angle * 0.9)..max_angle) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+            roads::curve(sec, limit, rng.gen_range(-25.0..50.0), radius, angle)
+        }
+        Topology::Merge => {
+            let sec = section(rng, 2, false);
+            roads::merge(sec, limit, rng.gen_range(-10.0..50.0), rng.gen_range(30.0..60.0), rng.gen_bool(0.4))
+        }
+        _ => {
+            let kind = match topo {
+                Topology::FourWay => JunctionKind::FourWay,
+                Topology::TeeStem => JunctionKind::TeeStem,
+                _ => JunctionKind::TeeSide { side_left: rng.gen_bool(0.5) },
+            };
+            let main_major = match kind {
+                JunctionKind::FourWay => rng.gen_bool(0.8),
+                JunctionKind::TeeStem => rng.gen_bool(0.1),
+                JunctionKind::TeeSide { .. } => rng.gen_bool(0.9),
+            };
+            let spec = JunctionSpec {
+                kind,
+                main: section(rng, 1, true),
+                cross: section(rng, 1, true),
+                box_dist: rng.gen_range(5.0..70.0),
+                margin: rng.gen_range(3.0..6.5),
+                speed_limit: limit.min(13.9),
+                main_major,
+            };
+            roads::junction(&spec)
+        }
+    }
+}
+
+/// Samples a complete initial situation.
+pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
+    use diffrefiner::config::{EGO_LENGTH_M, EGO_MAX_SPEED, EGO_WIDTH_M};
+    let world = sample_world(rng);
+    // Command first (so turns are as common as straight driving at junctions), then a lane for it.
+    let mut commands: Vec<diffrefiner::Command> = world.ego_routes.iter().map(|r| r.1).collect();
+    commands.dedup();
+    commands.sort_by_key(|c| c.index());
+    commands.dedup();
+    let command = commands[rng.gen_range(0..commands.len())];
+    let options: Vec<&(Vec<u32>, diffrefiner::Command)> = world.ego_routes.iter().filter(|r| r.1 == command).collect();
+    let route_lanes = options[rng.gen_range(0..options.len())].0.clone();
+    let route = roads::chain(&world, &route_lanes);
+    let plain = sim::Path::new(&route, world.speed_limit, &world, &route_lanes);
+    let s0 = roads::BACK_M;
+    let (p, h) = plain.at(s0);
+    let lat = rng.gen_range(-0.3..0.3);
+    let h = h + rng.gen_range(-0.03..0.03);
+    let ego_pos = add(p, [-h.sin() * lat, h.cos() * lat]);
+    let v = match rng.gen_range(0..100) {
+        0..=11 => 0.0,
+        12..=24 => rng.gen_range(0.0..3.0),
+        _ => rng.gen_range(3.0..EGO_MAX_SPEED),
+    };
+    let v = v.min(plain.vcap(s0)).min(world.speed_limit + 1.5);
+    let ego_obb = Obb { center: ego_pos, heading: h, length: EGO_LENGTH_M, width: EGO_WIDTH_M };
+    let mut placed = vec![agents::Placed { obb: ego_obb, v, path: Some((plain.clone(), s0)) }];
+    let mut actors = vec![];
+    // Static things first: the ego's path bends around them.
+    let block = rng.gen_bool(0.5);
+    agents::parked_cars(&world, rng, block, &mut placed, &mut actors);
+    if rng.gen_bool(0.25) {
+        let s_lo = s0 + v * v / 5.0 + 12.0;
+        agents::kerb_obstacles(&world, world.kerb_lane, s_lo, s_lo + 50.0, rng, &mut placed, &mut actors);
+    }
+    if rng.gen_bool(0.12) {
+        let s_lo = s0 + v * v / 5.0 + 12.0;
+        agents::stopped_ahead(&plain, s_lo, s_lo + 40.0, rng, &mut placed, &mut actors);
+    }
+    let lane_w = world.lane(route_lanes[0]).width;
+    let obstacles: Vec<Obb> = actors
+        .iter()
+        .filter_map(|a| match &a.actor {
+            sim::Actor::Still(o) => Some(*o),
+            _ => None,
+        })
+        .collect();
+    let nudged = expert::nudged_route(&route, s0, &obstacles, lane_w, world.speed_limit);
+    let path = sim::Path::new(&nudged, world.speed_limit, &world, &route_lanes);
+    let s = path.project(ego_pos, s0 - 5.0, s0 + 5.0).map_or(s0, |q| q.0);
+    placed[0].path = Some((path.clone(), s));
+    let n_veh = rng.gen_range(0..=10);
+    agents::vehicles(&world, n_veh, 0.08, rng, &mut placed, &mut actors);
+    agents::pedestrians(&world, rng.gen_range(0..=6), 0.55, rng, &mut actors);
+    let a0 = if v > 0.5 { rng.gen_range(-0.8..0.8) } else { 0.0 };
+    let state = expert::EgoState { x: ego_pos[0], y: ego_pos[1], h, v, a: a0, kappa: path.kappa(s) };
+    Draft { world, route_lanes, command, ego: sim::Ego { state, path, s, committed: false }, agents: actors }
+}
+
+fn ego_box(e: &expert::EgoState) -> Obb {
+    use diffrefiner::config::{EGO_LENGTH_M, EGO_WIDTH_M};
+    Obb { center: [e.x, e.y], heading: e.h, length: EGO_LENGTH_M, width: EGO_WIDTH_M }
+}
+
+/// A draft is kept when the expert never touches an agent, and its box stays
+/// on drivable ground (10 cm tolerance) over the whole simulation.
+fn draft_ok(d: &Draft, t: &sim::Trace) -> bool {
+    let drivable: Vec<&Vec<P2>> = d.world.areas.iter().filter(|a| a.class.drivable()).map(|a| &a.polygon).collect();
+    for (k, e) in t.ego.iter().enumerate() {
+        if !(e.x.is_finite() && e.y.is_finite() && e.h.is_finite()) {
+            return false;
+        }
+        let b = ego_box(e);
+        let shrunk = Obb { length: b.length - 0.2, width: b.width - 0.2, ..b };
+        if shrunk.corners().iter().any(|c| !drivable.iter().any(|poly| geom::point_in_polygon(poly, *c))) {
+            return false;
+        }
+        for (a, states) in d.agents.iter().zip(t.agents.iter()) {
+            let s = states[k];
+            if b.intersects(&Obb { center: [s.x, s.y], heading: s.heading, length: a.length, width: a.width }) {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+/// Keeps scene content near the BEV (ego frame at t = 0).
+fn in_scene_area(p: P2) -> bool {
+    (-30.0..=120.0).contains(&p[0]) && (-60.0..=60.0).contains(&p[1])
+}
+
+/// Re-expresses the simulated world in the ego frame of step `k0`.
+fn frame(d: &Draft, t: &sim::Trace, keep: &[bool], k0: usize, name: String) -> Scene {
+    use diffrefiner::config::{EGO_LENGTH_M, EGO_WIDTH_M, SIM_STATES, SIM_HZ, TRAJ_DT, TRAJ_POSES};
+    let e = t.ego[k0];
+    let tf = Frame { origin: [e.x, e.y], heading: e.h };
+    let w = &d.world;
+    let lanes = w
+        .lanes
+        .iter()
+        .map(|l| Lane { centerline: tf.line(&l.centerline), ..l.clone() })
+        .collect();
+    let areas = w.areas.iter().map(|a| Area { class: a.class, polygon: tf.line(&a.polygon) }).collect();
+    let markings = w.markings.iter().map(|m| Marking { points: tf.line(&m.points), ..m.clone() }).collect();
+    let mut agents = vec![];
+    for (i, (a, states)) in d.agents.iter().zip(t.agents.iter()).enumerate() {
+        if !keep[i] {
+            continue;
+        }
+        agents.push(Agent {
+            id: i as u32 + 1,
+            kind: a.kind,
+            length: a.length,
+            width: a.width,
+            states: states[k0..k0 + SIM_STATES]
+                .iter()
+                .map(|s| {
+                    let p = tf.point([s.x, s.y]);
+                    AgentState { x: p[0], y: p[1], heading: geom::wrap_angle(s.heading - e.h), speed: s.speed }
+                })
+                .collect(),
+        });
+    }
+    let step = (TRAJ_DT * SIM_HZ as f32).round() as usize;
+    let mut expert = diffrefiner::Trajectory::default();
+    for (i, pose) in expert.poses.iter_mut().enumerate().take(TRAJ_POSES) {
+        let s = t.ego[k0 + step * (i + 1)];
+        let p = tf.point([s.x, s.y]);
+        *pose = diffrefiner::Pose { x: p[0], y: p[1], heading: geom::wrap_angle(s.h - e.h) };
+    }
+    Scene {
+        format_version: SCENE_FORMAT_VERSION,
+        name,
+        ego: EgoState { velocity: [e.v, 0.0], acceleration: [e.a, e.v * e.v * e.kappa], length: EGO_LENGTH_M, width: EGO_WIDTH_M },
+        command: d.command,
+        map: Map { lanes, areas, markings },
+        agents,
+        traffic_lights: vec![],
+        route: tf.line(&roads::chain(w, &d.route_lanes)),
+        expert,
+        next_frame: None,
+    }
+}
+
+fn build_scene(d: &Draft, t: &sim::Trace, name: &str) -> Scene {
+    use diffrefiner::config::{SIM_HZ, SIM_STATES, TRAJ_DT};
+    let e = t.ego[0];
+    let tf = Frame { origin: [e.x, e.y], heading: e.h };
+    let keep: Vec<bool> = t.agents.iter().map(|s| s[..SIM_STATES].iter().any(|q| in_scene_area(tf.point([q.x, q.y])))).collect();
+    let mut scene = frame(d, t, &keep, 0, name.to_string());
+    let k1 = (TRAJ_DT * SIM_HZ as f32).round() as usize;
+    scene.next_frame = Some(Box::new(frame(d, t, &keep, k1, format!("{name}-next"))));
+    scene
+}
+
+/// A rigid transform into the frame of a pose (origin, heading).
+#[derive(Debug, Clone, Copy)]
+pub struct Frame {
+    pub origin: P2,
+    pub heading: f32,
+}
+
+impl Frame {
+    pub fn point(&self, p: P2) -> P2 {
+        geom::rotate(geom::sub(p, self.origin), -self.heading)
+    }
+    pub fn line(&self, l: &[P2]) -> Vec<P2> {
+        l.iter().map(|p| self.point(*p)).collect()
+    }
+}
+
+#[cfg(test)]
+mod explore {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn stats() {
+        let t0 = std::time::Instant::now();
+        let mut rej = 0;
+        let mut fails = 0;
+        let n = 300;
+        for i in 0..n {
+            let (s, r) = generate_counted(Split::Train, 0, i);
+            rej += r;
+            if r == MAX_DRAFTS { fails += 1; eprintln!("fail {i}"); }
+            let _ = s;
+        }
+        eprintln!("{n} scenes, {rej} rejected drafts, {fails} total fails, {:?}/scene", t0.elapsed() / n as u32);
+    }
+}
+
+#[cfg(test)]
+mod draw {
+    use super::*;
+    use tiny_skia::*;
+    fn poly(pb: &mut PathBuilder, pts: &[P2], close: bool, m: &dyn Fn(P2) -> (f32, f32)) {
+        for (i, p) in pts.iter().enumerate() {
+            let (x, y) = m(*p);
+            if i == 0 { pb.move_to(x, y) } else { pb.line_to(x, y) }
+        }
+        if close { pb.close() }
+    }
+    #[test]
+    #[ignore]
+    fn pngs() {
+        std::fs::create_dir_all("/tmp/world_dbg").unwrap();
+        let n: u64 = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(12);
+        for i in 0..n {
+            let scene = generate(Split::Train, 0, i);
+            let sc = 4.0;
+            let mut pm = Pixmap::new(600, 600).unwrap();
+            pm.fill(Color::from_rgba8(30, 30, 30, 255));
+            let m = |p: P2| ((60.0 - p[1]) * sc * 600.0 / 480.0, (120.0 - p[0]) * sc * 600.0 / 600.0);
+            let m = &m;
+            for a in &scene.map.areas {
+                let c = match a.class { AreaClass::Road => (90, 90, 90), AreaClass::Intersection => (110, 100, 90), AreaClass::Parking => (70, 70, 110), AreaClass::Walkway => (60, 120, 60), AreaClass::Crosswalk => (140, 140, 60) };
+                let mut pb = PathBuilder::new(); poly(&mut pb, &a.polygon, true, m);
+                let mut paint = Paint::default(); paint.set_color_rgba8(c.0, c.1, c.2, 200);
+                if let Some(p) = pb.finish() { pm.fill_path(&p, &paint, FillRule::Winding, Transform::identity(), None); }
+            }
+            let stroke = |pm: &mut Pixmap, pts: &[P2], c: (u8, u8, u8), w: f32| {
+                let mut pb = PathBuilder::new(); poly(&mut pb, pts, false, m);
+                let mut paint = Paint::default(); paint.set_color_rgba8(c.0, c.1, c.2, 255);
+                if let Some(p) = pb.finish() { pm.stroke_path(&p, &paint, &Stroke { width: w, ..Default::default() }, Transform::identity(), None); }
+            };
+            for mk in &scene.map.markings { stroke(&mut pm, &mk.points, (230, 230, 230), 1.0); }
+            for l in &scene.map.lanes { stroke(&mut pm, &l.centerline, if l.in_intersection { (200, 120, 0) } else { (0, 160, 220) }, 0.7); }
+            stroke(&mut pm, &scene.route, (255, 0, 255), 2.0);
+            for a in &scene.agents {
+                for (k, s) in a.states.iter().enumerate().step_by(10) {
+                    let o = Obb { center: [s.x, s.y], heading: s.heading, length: a.length, width: a.width };
+                    let c = match a.kind { AgentKind::Vehicle => (255, 60, 60), AgentKind::Pedestrian => (255, 255, 0), AgentKind::StaticObject => (255, 140, 0) };
+                    let mut pb = PathBuilder::new(); poly(&mut pb, &o.corners(), true, m);
+                    let mut paint = Paint::default(); paint.set_color_rgba8(c.0, c.1, c.2, if k == 0 { 255 } else { 90 });
+                    if let Some(p) = pb.finish() { pm.fill_path(&p, &paint, FillRule::Winding, Transform::identity(), None); }
+                }
+            }
+            let ego = Obb { center: [0.0, 0.0], heading: 0.0, length: 4.6, width: 1.9 };
+            let mut pts = vec![[0.0, 0.0]];
+            pts.extend(scene.expert.poses.iter().map(|p| [p.x, p.y]));
+            stroke(&mut pm, &ego.corners(), (0, 255, 0), 2.0);
+            stroke(&mut pm, &pts, (0, 255, 0), 2.5);
+            eprintln!("{i}: {:?} v={:.1} cmd={:?} agents={} lanes={}", scene.name, scene.ego.velocity[0], scene.command, scene.agents.len(), scene.map.lanes.len());
+            pm.save_png(format!("/tmp/world_dbg/{i:03}.png")).unwrap();
+        }
+    }
 }

@@ -1,0 +1,262 @@
+//! Placing agents in a world: parked cars, static obstacles, stopped and
+//! moving vehicles on lanes (through junctions too), walking and crossing
+//! pedestrians. Placement keeps initial situations physically possible: no
+//! overlaps, and a follower always has room to brake comfortably for what
+//! is ahead of it in its lane.
+
+use super::roads::{self, World};
+use super::scene::AgentKind;
+use super::sim::{Actor, Path, Pedestrian, SimAgent, Vehicle};
+use crate::geom::{self, add, point_at, scale, Obb, P2};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// An object already placed, for the placement checks.
+pub struct Placed {
+    pub obb: Obb,
+    pub v: f32,
+    /// Path and arc length for objects that drive.
+    pub path: Option<(Path, f32)>,
+}
+
+/// Whether `b` sits ahead in `a`'s path closer than `a` can comfortably stop for it.
+fn too_close_ahead(a: &Placed, b: &Placed) -> bool {
+    let Some((path, s)) = &a.path else { return false };
+    let s = *s;
+    let Some((sb, lat)) = path.project(b.obb.center, s, s + 90.0) else { return false };
+    if sb <= s || lat.abs() > a.obb.width / 2.0 + b.obb.width.max(b.obb.length * 0.5) / 2.0 + 0.6 {
+        return false;
+    }
+    let gap = sb - s - (a.obb.length + b.obb.length) / 2.0;
+    let need = (a.v * a.v - b.v * b.v).max(0.0) / (2.0 * 2.5) + 4.0 + 0.8 * a.v;
+    gap < need
+}
+
+/// Whether `cand` can be added next to `placed`.
+pub fn fits(cand: &Placed, placed: &[Placed]) -> bool {
+    let grown = Obb { length: cand.obb.length + 1.5, width: cand.obb.width + 0.6, ..cand.obb };
+    placed.iter().all(|p| !grown.intersects(&p.obb) && !too_close_ahead(cand, p) && !too_close_ahead(p, cand))
+}
+
+fn vehicle_size(rng: &mut ChaCha8Rng) -> (f32, f32) {
+    if rng.gen_bool(0.1) {
+        (rng.gen_range(7.0..10.5), rng.gen_range(2.3..2.55))
+    } else {
+        (rng.gen_range(4.0..5.2), rng.gen_range(1.7..2.0))
+    }
+}
+
+/// Parked cars along the parking strips; in the ego's strip one may stick out
+/// into the lane by up to ~1.2 m when `block` is set.
+pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block: bool, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+    let mut blocked = !block;
+    for (k, strip) in world.parking.iter().enumerate() {
+        let ego_strip = world.ego_strip == Some(k);
+        let occupancy = rng.gen_range(0.2..0.8);
+        let len = geom::polyline_length(&strip.line);
+        let mut s = rng.gen_range(1.0..8.0);
+        while s < len - 4.0 {
+            let (l, w) = (rng.gen_range(4.0..5.0), rng.gen_range(1.75..1.95));
+            let c_s = s + l / 2.0;
+            s += l + rng.gen_range(0.8..3.0);
+            if !rng.gen_bool(occupancy) {
+                continue;
+            }
+            let Some((p, h)) = point_at(&strip.line, c_s) else { continue };
+            if world.crosswalks.iter().any(|c| geom::project(&[c.a, c.b], p).is_some_and(|q| q.distance < 5.0)) {
+                continue;
+            }
+            let shift = if !blocked && ego_strip && rng.gen_bool(0.5) {
+                blocked = true;
+                rng.gen_range(0.6..1.5)
+            } else {
+                rng.gen_range(-0.15..0.15)
+            };
+            let c = add(p, scale([-h.sin(), h.cos()], shift));
+            let obb = Obb { center: c, heading: h + rng.gen_range(-0.03..0.03), length: l, width: w };
+            let cand = Placed { obb, v: 0.0, path: None };
+            if fits(&cand, placed) {
+                placed.push(cand);
+                out.push(SimAgent { kind: AgentKind::Vehicle, length: l, width: w, actor: Actor::Still(obb) });
+            }
+        }
+    }
+}
+
+/// Cones or a barrier at the kerb of `lane`, sticking into it by 0.2–0.9 m,
+/// between `s_lo` and `s_hi` along it.
+pub fn kerb_obstacles(world: &World, lane: u32, s_lo: f32, s_hi: f32, rng: &mut ChaCha8Rng, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+    let ln = world.lane(lane);
+    let len = geom::polyline_length(&ln.centerline);
+    if s_hi.min(len - 5.0) <= s_lo {
+        return;
+    }
+    let s0 = rng.gen_range(s_lo..s_hi.min(len - 5.0));
+    let intrude = rng.gen_range(0.2..0.9);
+    let (items, size, step) = if rng.gen_bool(0.6) {
+        (rng.gen_range(3..=5), (0.4, 0.4), rng.gen_range(1.5..3.0))
+    } else {
+        (1, (2.5, 0.45), 0.0)
+    };
+    for i in 0..items {
+        let Some((p, h)) = point_at(&ln.centerline, s0 + i as f32 * step) else { continue };
+        let lat = -ln.width / 2.0 + intrude - size.1 / 2.0;
+        let obb = Obb { center: add(p, scale([-h.sin(), h.cos()], lat)), heading: h, length: size.0, width: size.1 };
+        let cand = Placed { obb, v: 0.0, path: None };
+        if fits(&cand, placed) {
+            placed.push(cand);
+            out.push(SimAgent { kind: AgentKind::StaticObject, length: size.0, width: size.1, actor: Actor::Still(obb) });
+        }
+    }
+}
+
+/// A random lane sequence starting with `first`, long enough for `needed` metres.
+pub fn random_lanes(world: &World, first: u32, needed: f32, rng: &mut ChaCha8Rng) -> Vec<u32> {
+    let mut lanes = vec![first];
+    let mut total = roads::lane_length(world, first);
+    while total < needed && lanes.len() < 6 {
+        let succ = &world.lane(lanes[lanes.len() - 1]).successors;
+        if succ.is_empty() {
+            break;
+        }
+        let next = succ[rng.gen_range(0..succ.len())];
+        total += roads::lane_length(world, next);
+        lanes.push(next);
+    }
+    lanes
+}
+
+/// Whether a world point is inside the area scenes keep (ego near the origin).
+fn in_area(p: P2) -> bool {
+    (-35.0..125.0).contains(&p[0]) && p[1].abs() < 62.0
+}
+
+/// Up to `count` moving (or, with `stopped_prob`, stopped) vehicles on random lanes.
+pub fn vehicles(world: &World, count: usize, stopped_prob: f64, rng: &mut ChaCha8Rng, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+    let lanes: Vec<u32> = world.lanes.iter().filter(|l| !l.in_intersection).map(|l| l.id).collect();
+    if lanes.is_empty() {
+        return;
+    }
+    let mut made = 0;
+    for _ in 0..count * 4 {
+        if made >= count {
+            break;
+        }
+        let lane = lanes[rng.gen_range(0..lanes.len())];
+        let len = roads::lane_length(world, lane);
+        if len < 12.0 {
+            continue;
+        }
+        let s = rng.gen_range(3.0..len - 3.0);
+        let ids = random_lanes(world, lane, s + 100.0, rng);
+        let line = roads::chain(world, &ids);
+        let (l, w) = vehicle_size(rng);
+        let v0 = world.speed_limit * rng.gen_range(0.7..1.05);
+        let path = Path::new(&line, v0, world, &ids);
+        let (p, h) = path.at(s);
+        if !in_area(p) {
+            continue;
+        }
+        if let Some(j) = &world.junction {
+            if geom::point_in_polygon(&j.polygon, p) {
+                continue;
+            }
+        }
+        let stopped = rng.gen_bool(stopped_prob);
+        let v = if stopped || rng.gen_bool(0.1) { 0.0 } else { (v0 * rng.gen_range(0.5..1.0)).min(path.vcap(s)) };
+        let obb = Obb { center: p, heading: h, length: l, width: w };
+        let cand = Placed { obb, v, path: if stopped { None } else { Some((path.clone(), s)) } };
+        if !fits(&cand, placed) {
+            continue;
+        }
+        made += 1;
+        if stopped {
+            placed.push(cand);
+            out.push(SimAgent { kind: AgentKind::Vehicle, length: l, width: w, actor: Actor::Still(obb) });
+        } else {
+            placed.push(cand);
+            out.push(SimAgent {
+                kind: AgentKind::Vehicle,
+                length: l,
+                width: w,
+                actor: Actor::Vehicle(Vehicle { path, s, v, v0, length: l, width: w, committed: false }),
+            });
+        }
+    }
+}
+
+/// A stopped vehicle ahead of the ego in its lane (`path` at arc length `s_lo..s_hi`).
+pub fn stopped_ahead(path: &Path, s_lo: f32, s_hi: f32, rng: &mut ChaCha8Rng, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+    if s_hi <= s_lo {
+        return;
+    }
+    let s = rng.gen_range(s_lo..s_hi);
+    let (l, w) = vehicle_size(rng);
+    let (p, h) = path.at(s);
+    let obb = Obb { center: p, heading: h, length: l, width: w };
+    let cand = Placed { obb, v: 0.0, path: None };
+    if fits(&cand, placed) {
+        placed.push(cand);
+        out.push(SimAgent { kind: AgentKind::Vehicle, length: l, width: w, actor: Actor::Still(obb) });
+    }
+}
+
+/// Pedestrians: `walkers` along walkways, and at each crosswalk with
+/// probability `cross_prob` one to three who cross after a delay.
+pub fn pedestrians(world: &World, walkers: usize, cross_prob: f64, rng: &mut ChaCha8Rng, out: &mut Vec<SimAgent>) {
+    let size = |rng: &mut ChaCha8Rng| rng.gen_range(0.45..0.7);
+    for _ in 0..walkers {
+        if world.walkways.is_empty() {
+            break;
+        }
+        let mut line = world.walkways[rng.gen_range(0..world.walkways.len())].clone();
+        if rng.gen_bool(0.5) {
+            line.reverse();
+        }
+        let len = geom::polyline_length(&line);
+        if len < 6.0 {
+            continue;
+        }
+        let s = rng.gen_range(1.0..len - 2.0);
+        if !point_at(&line, s).is_some_and(|(p, _)| in_area(p)) {
+            continue;
+        }
+        let d = size(rng);
+        let speed = if rng.gen_bool(0.15) { 0.0 } else { rng.gen_range(0.9..1.7) };
+        out.push(SimAgent {
+            kind: AgentKind::Pedestrian,
+            length: d,
+            width: d,
+            actor: Actor::Pedestrian(Pedestrian { line, s, speed, t_start: 0.0, crosswalk: None, started: true }),
+        });
+    }
+    for (ci, c) in world.crosswalks.iter().enumerate() {
+        if !rng.gen_bool(cross_prob) || !in_area(c.a) {
+            continue;
+        }
+        let n = rng.gen_range(1..=3);
+        let dir = geom::sub(c.b, c.a);
+        let nrm = scale([-dir[1], dir[0]], 1.0 / geom::norm(dir).max(1e-6));
+        for k in 0..n {
+            let off = scale(nrm, rng.gen_range(-1.0..1.0));
+            let along = scale(dir, 1.0 / geom::norm(dir).max(1e-6));
+            let (a, b) = if rng.gen_bool(0.5) { (c.a, c.b) } else { (c.b, c.a) };
+            let back = if a == c.a { -0.8 * k as f32 } else { 0.8 * k as f32 };
+            let start = add(add(a, off), scale(along, back));
+            let d = size(rng);
+            out.push(SimAgent {
+                kind: AgentKind::Pedestrian,
+                length: d,
+                width: d,
+                actor: Actor::Pedestrian(Pedestrian {
+                    line: vec![start, add(b, off)],
+                    s: 0.0,
+                    speed: rng.gen_range(1.0..1.6),
+                    t_start: rng.gen_range(0.0..3.5),
+                    crosswalk: Some(ci),
+                    started: false,
+                }),
+            });
+        }
+    }
+}

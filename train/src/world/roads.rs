@@ -1,0 +1,645 @@
+//! Road geometry in the world frame: straight roads, curves, merges and
+//! junctions (4-way, T), with lanes, drivable areas, walkways, crosswalks and
+//! paint. The ego's approach always runs along +x from near the world origin;
+//! `mod.rs` re-expresses everything in the ego frame at the end.
+
+use super::scene::*;
+use crate::geom::{self, add, dist, offset_polyline, point_at, polyline_length, rotate, scale, sub, wrap_angle, P2};
+use diffrefiner::Command;
+use std::f32::consts::{FRAC_PI_2, PI};
+
+/// Metres of road kept behind the ego (the ego starts this far along its lane).
+pub const BACK_M: f32 = 45.0;
+/// Depth of a crosswalk (along the road), metres.
+pub const CROSSWALK_DEPTH: f32 = 3.0;
+/// Width of a parking strip at the kerb, metres.
+pub const PARKING_W: f32 = 2.4;
+
+/// Road layouts the generator produces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Topology {
+    Straight,
+    Curve,
+    FourWay,
+    /// The ego's road ends at a T: turn left or right.
+    TeeStem,
+    /// The ego drives on the through road of a T; a side road leaves it.
+    TeeSide,
+    /// A lane of the ego's direction ends (lane drop) or begins (lane gain).
+    Merge,
+}
+
+impl Topology {
+    pub const ALL: [Topology; 6] =
+        [Topology::Straight, Topology::Curve, Topology::FourWay, Topology::TeeStem, Topology::TeeSide, Topology::Merge];
+}
+
+/// A crosswalk: pedestrians walk from `a` to `b` (or back); both ends lie on walkways.
+#[derive(Debug, Clone)]
+pub struct Crosswalk {
+    pub a: P2,
+    pub b: P2,
+}
+
+/// A kerbside strip where cars park; `line` runs in the direction of the
+/// adjacent traffic, the road is on its left.
+#[derive(Debug, Clone)]
+pub struct ParkingStrip {
+    pub line: Vec<P2>,
+}
+
+/// Per-lane facts the simulation needs beyond the scene's `Lane`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LaneInfo {
+    /// Junction arm this lane approaches (incoming lanes) or, for connectors, comes from.
+    pub arm: Option<usize>,
+    /// Turn a connector makes.
+    pub turn: Option<Command>,
+    /// Lane of a road the ego may be placed on (its own direction).
+    pub ego_side: bool,
+}
+
+/// A junction arm.
+#[derive(Debug, Clone)]
+pub struct Arm {
+    /// Heading pointing away from the junction.
+    pub heading: f32,
+    /// Major-road arms have priority over minor ones.
+    pub major: bool,
+    /// Lanes driving toward the junction, index 0 = rightmost.
+    pub incoming: Vec<u32>,
+    /// Lanes driving away, index 0 = rightmost.
+    pub outgoing: Vec<u32>,
+}
+
+/// An axis-aligned junction box with its arms.
+#[derive(Debug, Clone)]
+pub struct Junction {
+    pub center: P2,
+    pub half: [f32; 2],
+    pub arms: Vec<Arm>,
+    pub polygon: Vec<P2>,
+}
+
+/// The static world.
+#[derive(Debug, Clone)]
+pub struct World {
+    pub topology: Topology,
+    pub lanes: Vec<Lane>,
+    pub info: Vec<LaneInfo>,
+    pub areas: Vec<Area>,
+    pub markings: Vec<Marking>,
+    pub crosswalks: Vec<Crosswalk>,
+    /// Centre lines of walkway strips (pedestrians walk along them).
+    pub walkways: Vec<Vec<P2>>,
+    pub parking: Vec<ParkingStrip>,
+    /// Parking strip along the ego's lanes, if any.
+    pub ego_strip: Option<usize>,
+    /// Rightmost lane of the ego's direction on its road.
+    pub kerb_lane: u32,
+    pub junction: Option<Junction>,
+    /// Ego placements: lane sequence of the route (the ego starts `BACK_M`
+    /// along the first lane) and the matching command.
+    pub ego_routes: Vec<(Vec<u32>, Command)>,
+    /// Speed limit, m/s.
+    pub speed_limit: f32,
+}
+
+/// Parameters of one road.
+#[derive(Debug, Clone)]
+pub struct RoadSpec {
+    /// Centre divider, in the forward direction.
+    pub reference: Vec<P2>,
+    pub n_fwd: usize,
+    pub n_bwd: usize,
+    pub width: f32,
+    pub walk_w: f32,
+    /// Parking strip on the kerb of the forward (right) / backward (left) side.
+    pub park_fwd: bool,
+    pub park_bwd: bool,
+    /// Forward lanes are the ego's direction.
+    pub ego_fwd: bool,
+    /// Backward lanes are the ego's direction.
+    pub ego_bwd: bool,
+}
+
+/// Lane ids a road created, index 0 = rightmost of its direction.
+#[derive(Debug, Clone, Default)]
+pub struct RoadLanes {
+    pub fwd: Vec<u32>,
+    pub bwd: Vec<u32>,
+}
+
+/// Ring of the strip between lateral offsets `d0` and `d1` of `line`.
+pub fn strip(line: &[P2], d0: f32, d1: f32) -> Vec<P2> {
+    let mut ring = offset_polyline(line, d0);
+    let mut other = offset_polyline(line, d1);
+    other.reverse();
+    ring.extend(other);
+    ring
+}
+
+/// Part of `line` between arc lengths `s0` and `s1`, sampled every `step` metres.
+pub fn sub_line(line: &[P2], s0: f32, s1: f32, step: f32) -> Vec<P2> {
+    let n = ((s1 - s0) / step).ceil().max(1.0) as usize;
+    (0..=n).filter_map(|k| point_at(line, s0 + (s1 - s0) * k as f32 / n as f32).map(|(p, _)| p)).collect()
+}
+
+/// Polyline offset by a lateral distance that varies with arc length.
+fn offset_var(line: &[P2], d: impl Fn(f32) -> f32) -> Vec<P2> {
+    let s = geom::arc_lengths(line);
+    let n = line.len();
+    (0..n)
+        .map(|i| {
+            let t = sub(line[(i + 1).min(n - 1)], line[i.saturating_sub(1)]);
+            let l = geom::norm(t).max(1e-9);
+            add(line[i], scale([-t[1] / l, t[0] / l], d(s[i])))
+        })
+        .collect()
+}
+
+fn reversed(mut v: Vec<P2>) -> Vec<P2> {
+    v.reverse();
+    v
+}
+
+/// Cubic Bézier from `p0` (heading `h0`) to `p3` (heading `h3`), `n` + 1 points.
+fn bezier(p0: P2, h0: f32, p3: P2, h3: f32, n: usize) -> Vec<P2> {
+    let k = 0.39 * dist(p0, p3);
+    let p1 = add(p0, scale([h0.cos(), h0.sin()], k));
+    let p2 = sub(p3, scale([h3.cos(), h3.sin()], k));
+    (0..=n)
+        .map(|i| {
+            let t = i as f32 / n as f32;
+            let u = 1.0 - t;
+            let c = [u * u * u, 3.0 * u * u * t, 3.0 * u * t * t, t * t * t];
+            [
+                c[0] * p0[0] + c[1] * p1[0] + c[2] * p2[0] + c[3] * p3[0],
+                c[0] * p0[1] + c[1] * p1[1] + c[2] * p2[1] + c[3] * p3[1],
+            ]
+        })
+        .collect()
+}
+
+impl World {
+    fn new(topology: Topology, speed_limit: f32) -> Self {
+        World {
+            topology,
+            lanes: vec![],
+            info: vec![],
+            areas: vec![],
+            markings: vec![],
+            crosswalks: vec![],
+            walkways: vec![],
+            parking: vec![],
+            ego_strip: None,
+            kerb_lane: 0,
+            junction: None,
+            ego_routes: vec![],
+            speed_limit,
+        }
+    }
+
+    fn add_lane(&mut self, centerline: Vec<P2>, width: f32, info: LaneInfo) -> u32 {
+        let id = self.lanes.len() as u32;
+        self.lanes.push(Lane { id, centerline, width, in_intersection: false, successors: vec![] });
+        self.info.push(info);
+        id
+    }
+
+    pub fn lane(&self, id: u32) -> &Lane {
+        &self.lanes[id as usize]
+    }
+
+    fn mark(&mut self, class: MarkingClass, dashed: bool, points: Vec<P2>) {
+        if points.len() >= 2 {
+            self.markings.push(Marking { class, dashed, points });
+        }
+    }
+
+    fn area(&mut self, class: AreaClass, polygon: Vec<P2>) {
+        if polygon.len() >= 3 {
+            self.areas.push(Area { class, polygon });
+        }
+    }
+
+    /// Adds a two-way road: lanes, road/parking/walkway areas and paint.
+    pub fn add_road(&mut self, r: &RoadSpec) -> RoadLanes {
+        let w = r.width;
+        let line = &r.reference;
+        let mut out = RoadLanes::default();
+        for k in 0..r.n_fwd {
+            let c = offset_polyline(line, -(r.n_fwd as f32 - 0.5 - k as f32) * w);
+            out.fwd.push(self.add_lane(c, w, LaneInfo { ego_side: r.ego_fwd, ..Default::default() }));
+        }
+        for k in 0..r.n_bwd {
+            let c = reversed(offset_polyline(line, (r.n_bwd as f32 - 0.5 - k as f32) * w));
+            out.bwd.push(self.add_lane(c, w, LaneInfo { ego_side: r.ego_bwd, ..Default::default() }));
+        }
+        let right = -(r.n_fwd as f32) * w;
+        let left = r.n_bwd as f32 * w;
+        self.area(AreaClass::Road, strip(line, right, left));
+        self.mark(MarkingClass::CenterDivider, false, line.clone());
+        for j in 1..r.n_fwd {
+            self.mark(MarkingClass::LaneDivider, true, offset_polyline(line, -(j as f32) * w));
+        }
+        for j in 1..r.n_bwd {
+            self.mark(MarkingClass::LaneDivider, true, offset_polyline(line, j as f32 * w));
+        }
+        self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, right));
+        self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, left));
+        let mut walk_right = right;
+        if r.park_fwd {
+            if r.ego_fwd {
+                self.ego_strip = Some(self.parking.len());
+            }
+            self.area(AreaClass::Parking, strip(line, right - PARKING_W, right));
+            self.parking.push(ParkingStrip { line: offset_polyline(line, right - PARKING_W / 2.0) });
+            walk_right -= PARKING_W;
+        }
+        let mut walk_left = left;
+        if r.park_bwd {
+            if r.ego_bwd {
+                self.ego_strip = Some(self.parking.len());
+            }
+            self.area(AreaClass::Parking, strip(line, left, left + PARKING_W));
+            self.parking.push(ParkingStrip { line: reversed(offset_polyline(line, left + PARKING_W / 2.0)) });
+            walk_left += PARKING_W;
+        }
+        self.area(AreaClass::Walkway, strip(line, walk_right - r.walk_w, walk_right));
+        self.area(AreaClass::Walkway, strip(line, walk_left, walk_left + r.walk_w));
+        self.walkways.push(offset_polyline(line, walk_right - r.walk_w / 2.0));
+        self.walkways.push(reversed(offset_polyline(line, walk_left + r.walk_w / 2.0)));
+        out
+    }
+
+    /// A crosswalk across road `r` at arc length `s` of its reference line.
+    pub fn add_crosswalk(&mut self, r: &RoadSpec, s: f32) {
+        let Some((c, h)) = point_at(&r.reference, s) else { return };
+        let dir = [h.cos(), h.sin()];
+        let nrm = [-h.sin(), h.cos()];
+        let right = -(r.n_fwd as f32) * r.width - if r.park_fwd { PARKING_W } else { 0.0 };
+        let left = r.n_bwd as f32 * r.width + if r.park_bwd { PARKING_W } else { 0.0 };
+        let at = |lat: f32, lon: f32| add(add(c, scale(nrm, lat)), scale(dir, lon));
+        let d = CROSSWALK_DEPTH / 2.0;
+        self.area(AreaClass::Crosswalk, vec![at(right, -d), at(right, d), at(left, d), at(left, -d)]);
+        let mut lat = right + 0.5;
+        while lat < left - 0.3 {
+            self.mark(MarkingClass::CrosswalkStripe, false, vec![at(lat, -d + 0.2), at(lat, d - 0.2)]);
+            lat += 1.1;
+        }
+        self.crosswalks.push(Crosswalk { a: at(right - r.walk_w / 2.0, 0.0), b: at(left + r.walk_w / 2.0, 0.0) });
+    }
+
+    /// Stop line across the backward (incoming) lanes of `r` at arc length `s`.
+    fn stop_line_bwd(&mut self, r: &RoadSpec, s: f32) {
+        let l = sub_line(&r.reference, s, s + 0.01, 1.0);
+        let a = offset_polyline(&l, 0.0)[0];
+        let b = offset_polyline(&l, r.n_bwd as f32 * r.width)[0];
+        self.mark(MarkingClass::StopLine, false, vec![a, b]);
+    }
+
+    /// Adds a connector lane in the junction from the end of `from` to the start of `to`.
+    fn connect(&mut self, from: u32, to: u32, turn: Command, arm: usize) -> u32 {
+        let a = self.lane(from).centerline.clone();
+        let b = self.lane(to).centerline.clone();
+        let p0 = a[a.len() - 1];
+        let h0 = { let d = sub(p0, a[a.len() - 2]); d[1].atan2(d[0]) };
+        let p3 = b[0];
+        let h3 = { let d = sub(b[1], b[0]); d[1].atan2(d[0]) };
+        let straight = wrap_angle(h3 - h0).abs() < 0.05 && geom::project(&[p0, add(p0, [h0.cos(), h0.sin()])], p3).is_some_and(|p| p.lateral.abs() < 0.05);
+        let line = if straight { vec![p0, p3] } else { bezier(p0, h0, p3, h3, 14) };
+        let w = self.lane(from).width.min(self.lane(to).width);
+        let id = self.add_lane(line, w, LaneInfo { arm: Some(arm), turn: Some(turn), ego_side: false });
+        self.lanes[id as usize].in_intersection = true;
+        self.lanes[id as usize].successors.push(to);
+        self.lanes[from as usize].successors.push(id);
+        id
+    }
+}
+
+/// Random parameters of a road cross-section.
+#[derive(Debug, Clone, Copy)]
+pub struct Section {
+    pub n_fwd: usize,
+    pub n_bwd: usize,
+    pub width: f32,
+    pub walk_w: f32,
+    pub park_fwd: bool,
+    pub park_bwd: bool,
+}
+
+impl Section {
+    fn spec(&self, reference: Vec<P2>, ego_fwd: bool, ego_bwd: bool) -> RoadSpec {
+        RoadSpec {
+            reference,
+            n_fwd: self.n_fwd,
+            n_bwd: self.n_bwd,
+            width: self.width,
+            walk_w: self.walk_w,
+            park_fwd: self.park_fwd,
+            park_bwd: self.park_bwd,
+            ego_fwd,
+            ego_bwd,
+        }
+    }
+}
+
+/// A straight road along +x, optionally with a mid-block crosswalk at x = `crosswalk_x`.
+pub fn straight(sec: Section, speed_limit: f32, crosswalk_x: Option<f32>) -> World {
+    let mut w = World::new(Topology::Straight, speed_limit);
+    let spec = sec.spec(vec![[-BACK_M, 0.0], [135.0, 0.0]], true, false);
+    let lanes = w.add_road(&spec);
+    if let Some(x) = crosswalk_x {
+        w.add_crosswalk(&spec, x + BACK_M);
+    }
+    w.kerb_lane = lanes.fwd[0];
+    w.ego_routes = lanes.fwd.iter().map(|&l| (vec![l], Command::Straight)).collect();
+    w
+}
+
+/// A road that runs straight for `lead` metres past the ego, then bends by
+/// `angle` (positive = left) with radius `radius`, then runs straight.
+pub fn curve(sec: Section, speed_limit: f32, lead: f32, radius: f32, angle: f32) -> World {
+    let mut w = World::new(Topology::Curve, speed_limit);
+    let mut line = vec![[-BACK_M, 0.0], [lead, 0.0]];
+    let arc = radius * angle.abs();
+    let n = ((arc / 2.5).ceil() as usize).max(4);
+    let sign = angle.signum();
+    let centre = [lead, sign * radius];
+    for k in 1..=n {
+        let a = angle.abs() * k as f32 / n as f32;
+        // Point on the circle about `centre`, starting at (lead, 0) heading +x.
+        line.push(add(centre, [radius * a.sin(), -sign * radius * a.cos()]));
+    }
+    let remaining = (180.0 - BACK_M - lead - arc).max(10.0);
+    let end = line[line.len() - 1];
+    line.push(add(end, scale([angle.cos(), angle.sin()], remaining)));
+    // Keep the content near the BEV: stop where the road leaves the area of interest.
+    let mut kept = vec![line[0]];
+    for p in line.iter().skip(1) {
+        kept.push(*p);
+        if p[1].abs() > 75.0 || p[0] > 140.0 || p[0] < -BACK_M - 1.0 {
+            break;
+        }
+    }
+    let spec = sec.spec(kept, true, false);
+    let lanes = w.add_road(&spec);
+    w.kerb_lane = lanes.fwd[0];
+    w.ego_routes = lanes.fwd.iter().map(|&l| (vec![l], Command::Straight)).collect();
+    w
+}
+
+/// Lane drop (`gain` = false: the rightmost lane ends, tapering into the next
+/// one between x0 and x0 + taper) or lane gain (a rightmost lane appears there).
+pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) -> World {
+    let mut w = World::new(Topology::Merge, speed_limit);
+    let n = sec.n_fwd.max(2);
+    let lw = sec.width;
+    let reference = vec![[-BACK_M, 0.0], [135.0, 0.0]];
+    let fine = geom::resample(&reference, 2.0);
+    // Fraction of the outer lane present at arc length s.
+    let present = move |s: f32| {
+        let x = s - BACK_M;
+        let t = ((x - x0) / taper).clamp(0.0, 1.0);
+        let smooth = 0.5 - 0.5 * (PI * t).cos();
+        if gain {
+            smooth
+        } else {
+            1.0 - smooth
+        }
+    };
+    let right_of_inner = -((n - 1) as f32) * lw;
+    let mut ids = vec![];
+    // Outer lane: its centre moves from the inner neighbour's centre out to its own.
+    let outer_full = offset_var(&fine, |s| right_of_inner + lw * 0.5 - lw * present(s));
+    let (s_a, s_b) = if gain { (x0 + BACK_M, 180.0) } else { (0.0, x0 + taper + BACK_M) };
+    let outer: Vec<P2> = geom::arc_lengths(&fine)
+        .iter()
+        .zip(outer_full.iter())
+        .filter(|(s, _)| **s >= s_a - 1e-3 && **s <= s_b + 1e-3)
+        .map(|(_, p)| *p)
+        .collect();
+    ids.push(w.add_lane(outer, lw, LaneInfo { ego_side: true, ..Default::default() }));
+    for k in 1..n {
+        let c = offset_polyline(&reference, -(n as f32 - 0.5 - k as f32) * lw);
+        ids.push(w.add_lane(c, lw, LaneInfo { ego_side: true, ..Default::default() }));
+    }
+    if !gain {
+        w.lanes[ids[0] as usize].successors.push(ids[1]);
+    } else {
+        w.lanes[ids[1] as usize].successors.push(ids[0]);
+    }
+    for k in 0..sec.n_bwd {
+        let c = reversed(offset_polyline(&reference, (sec.n_bwd as f32 - 0.5 - k as f32) * lw));
+        w.add_lane(c, lw, LaneInfo::default());
+    }
+    let left = sec.n_bwd as f32 * lw;
+    let right_edge = offset_var(&fine, |s| right_of_inner - lw * present(s));
+    let mut ring = right_edge.clone();
+    ring.extend(reversed(offset_polyline(&reference, left)));
+    w.area(AreaClass::Road, ring);
+    w.mark(MarkingClass::CenterDivider, false, reference.clone());
+    for j in 1..n - 1 {
+        w.mark(MarkingClass::LaneDivider, true, offset_polyline(&reference, -(j as f32) * lw));
+    }
+    for j in 1..sec.n_bwd {
+        w.mark(MarkingClass::LaneDivider, true, offset_polyline(&reference, j as f32 * lw));
+    }
+    // The divider of the outer lane is painted where the lane is at full width.
+    let div: Vec<P2> = geom::arc_lengths(&fine)
+        .iter()
+        .zip(offset_polyline(&fine, right_of_inner).iter())
+        .filter(|(s, _)| present(**s) > 0.999)
+        .map(|(_, p)| *p)
+        .collect();
+    w.mark(MarkingClass::LaneDivider, true, div);
+    w.mark(MarkingClass::RoadEdge, false, right_edge.clone());
+    w.mark(MarkingClass::RoadEdge, false, offset_polyline(&reference, left));
+    let walk_in = right_edge;
+    let walk_out = offset_var(&fine, |s| right_of_inner - lw * present(s) - sec.walk_w);
+    let mut wring = walk_out.clone();
+    wring.extend(reversed(walk_in));
+    w.area(AreaClass::Walkway, wring);
+    w.walkways.push(offset_var(&fine, |s| right_of_inner - lw * present(s) - sec.walk_w / 2.0));
+    w.area(AreaClass::Walkway, strip(&reference, left, left + sec.walk_w));
+    w.walkways.push(reversed(offset_polyline(&reference, left + sec.walk_w / 2.0)));
+    w.kerb_lane = ids[0];
+    w.ego_routes = ids
+        .iter()
+        .enumerate()
+        .map(|(k, &l)| {
+            if k == 0 && !gain {
+                (vec![ids[0], ids[1]], Command::Straight)
+            } else {
+                (vec![l], Command::Straight)
+            }
+        })
+        .collect();
+    w
+}
+
+/// Junction layouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JunctionKind {
+    FourWay,
+    /// Arms W (ego), N, S.
+    TeeStem,
+    /// Arms W (ego), E and one side arm (N when `side_left`).
+    TeeSide { side_left: bool },
+}
+
+/// Parameters of a junction scene.
+#[derive(Debug, Clone, Copy)]
+pub struct JunctionSpec {
+    pub kind: JunctionKind,
+    /// Cross-section of the ego's road (W and E arms).
+    pub main: Section,
+    /// Cross-section of the crossing road (N and S arms).
+    pub cross: Section,
+    /// Distance from the ego to the junction box, metres.
+    pub box_dist: f32,
+    /// Extra room around the lanes inside the box (turn radius), metres.
+    pub margin: f32,
+    pub speed_limit: f32,
+    /// The W/E road has priority (else the N/S road does).
+    pub main_major: bool,
+}
+
+/// A junction with the ego approaching along +x on the W arm.
+pub fn junction(j: &JunctionSpec) -> World {
+    let topo = match j.kind {
+        JunctionKind::FourWay => Topology::FourWay,
+        JunctionKind::TeeStem => Topology::TeeStem,
+        JunctionKind::TeeSide { .. } => Topology::TeeSide,
+    };
+    let mut w = World::new(topo, j.speed_limit);
+    let half_of = |s: &Section| s.n_fwd.max(s.n_bwd) as f32 * s.width;
+    let hx = half_of(&j.cross) + j.margin;
+    let hy = half_of(&j.main) + j.margin;
+    let center = [j.box_dist + hx, 0.0];
+    let (e, n, s) = match j.kind {
+        JunctionKind::FourWay => (true, true, true),
+        JunctionKind::TeeStem => (false, true, true),
+        JunctionKind::TeeSide { side_left } => (true, side_left, !side_left),
+    };
+    // (heading, half-size toward the arm, section, length, major)
+    let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> = vec![(PI, hx, j.main, center[0] - hx + BACK_M, j.main_major)];
+    let cross_major = !j.main_major;
+    if n {
+        arms_spec.push((FRAC_PI_2, hy, j.cross, 75.0 - hy, cross_major));
+    }
+    if e {
+        arms_spec.push((0.0, hx, j.main, (150.0 - center[0] - hx).max(40.0), j.main_major));
+    }
+    if s {
+        arms_spec.push((-FRAC_PI_2, hy, j.cross, 75.0 - hy, cross_major));
+    }
+    for (ai, &(h, half, sec, len, major)) in arms_spec.iter().enumerate() {
+        let dir = [h.cos(), h.sin()];
+        let start = add(center, scale(dir, half));
+        let reference = vec![start, add(start, scale(dir, len))];
+        // The ego drives toward the junction on the W arm: its backward lanes.
+        let spec = sec.spec(reference, false, ai == 0);
+        let lanes = w.add_road(&spec);
+        for &l in &lanes.bwd {
+            w.info[l as usize].arm = Some(ai);
+        }
+        w.add_crosswalk(&spec, 0.6 + CROSSWALK_DEPTH / 2.0);
+        w.stop_line_bwd(&spec, CROSSWALK_DEPTH + 1.2);
+        w.junction.get_or_insert_with(|| Junction { center, half: [hx, hy], arms: vec![], polygon: vec![] }).arms.push(Arm {
+            heading: h,
+            major,
+            incoming: lanes.bwd.clone(),
+            outgoing: lanes.fwd.clone(),
+        });
+    }
+    let polygon = vec![
+        add(center, [-hx, -hy]),
+        add(center, [hx, -hy]),
+        add(center, [hx, hy]),
+        add(center, [-hx, hy]),
+    ];
+    w.area(AreaClass::Intersection, polygon.clone());
+    // A missing arm leaves a walkway along that side of the box.
+    let ww = j.main.walk_w.max(j.cross.walk_w);
+    let side_walk = |h: f32| -> Vec<P2> {
+        let (half_n, half_t) = if h.cos().abs() > 0.5 { (hx, hy) } else { (hy, hx) };
+        let r = |p: P2| add(center, rotate(p, h));
+        vec![r([half_n, -half_t - ww]), r([half_n + ww, -half_t - ww]), r([half_n + ww, half_t + ww]), r([half_n, half_t + ww])]
+    };
+    for (present, h) in [(e, 0.0), (n, FRAC_PI_2), (s, -FRAC_PI_2)] {
+        if !present {
+            let ring = side_walk(h);
+            let walk_line = vec![geom::lerp(ring[0], ring[1], 0.5), geom::lerp(ring[3], ring[2], 0.5)];
+            w.area(AreaClass::Walkway, ring);
+            w.walkways.push(walk_line);
+            let c = polygon.clone();
+            let edge = match h {
+                h if h == 0.0 => vec![c[1], c[2]],
+                h if h > 0.0 => vec![c[2], c[3]],
+                _ => vec![c[0], c[1]],
+            };
+            w.mark(MarkingClass::RoadEdge, false, edge);
+        }
+    }
+    let mut junc = w.junction.take().unwrap_or(Junction { center, half: [hx, hy], arms: vec![], polygon: vec![] });
+    junc.polygon = polygon;
+    // Connectors: right turns from/to the rightmost lanes, left turns between
+    // the leftmost lanes, straight lane k to lane k.
+    let arms = junc.arms.clone();
+    let mut ego_routes = vec![];
+    for (ai, a) in arms.iter().enumerate() {
+        for (bi, b) in arms.iter().enumerate() {
+            if ai == bi || a.incoming.is_empty() || b.outgoing.is_empty() {
+                continue;
+            }
+            let rel = wrap_angle(b.heading - (a.heading + PI));
+            let turn = if rel.abs() < 0.3 {
+                Command::Straight
+            } else if rel > 0.0 {
+                Command::Left
+            } else {
+                Command::Right
+            };
+            let pairs: Vec<(usize, usize)> = match turn {
+                Command::Right => vec![(0, 0)],
+                Command::Left => vec![(a.incoming.len() - 1, b.outgoing.len() - 1)],
+                _ => (0..a.incoming.len()).map(|k| (k, k.min(b.outgoing.len() - 1))).collect(),
+            };
+            for (ka, kb) in pairs {
+                let c = w.connect(a.incoming[ka], b.outgoing[kb], turn, ai);
+                if ai == 0 {
+                    ego_routes.push((vec![a.incoming[ka], c, b.outgoing[kb]], turn));
+                }
+            }
+        }
+    }
+    w.kerb_lane = arms[0].incoming[0];
+    w.ego_routes = ego_routes;
+    w.junction = Some(junc);
+    w
+}
+
+/// Concatenates lane centrelines into one polyline; a successor that is
+/// joined mid-lane (lane drop) contributes only its part past the join.
+pub fn chain(world: &World, lanes: &[u32]) -> Vec<P2> {
+    let mut out: Vec<P2> = vec![];
+    for &id in lanes {
+        let c = &world.lane(id).centerline;
+        if out.is_empty() {
+            out.extend_from_slice(c);
+            continue;
+        }
+        let last = out[out.len() - 1];
+        let s_join = geom::project(c, last).map_or(0.0, |p| p.s);
+        let arc = geom::arc_lengths(c);
+        out.extend(c.iter().zip(arc.iter()).filter(|(_, s)| **s > s_join + 0.5).map(|(p, _)| *p));
+    }
+    out
+}
+
+/// Total arc length of a lane.
+pub fn lane_length(world: &World, id: u32) -> f32 {
+    polyline_length(&world.lane(id).centerline)
+}
