@@ -278,13 +278,13 @@ fn frame(d: &Draft, t: &sim::Trace, keep: &[bool], k0: usize, name: String) -> S
         agents.push(Agent {
             id: i as u32 + 1,
             kind: a.kind,
-            length: a.length,
-            width: a.width,
+            length: q1(a.length, 1000.0),
+            width: q1(a.width, 1000.0),
             states: states[k0..k0 + SIM_STATES]
                 .iter()
                 .map(|s| {
-                    let p = tf.point([s.x, s.y]);
-                    AgentState { x: p[0], y: p[1], heading: geom::wrap_angle(s.heading - e.h), speed: s.speed }
+                    let p = q(tf.point([s.x, s.y]), 1000.0);
+                    AgentState { x: p[0], y: p[1], heading: q1(geom::wrap_angle(s.heading - e.h), 1e4), speed: q1(s.speed, 1000.0) }
                 })
                 .collect(),
         });
@@ -321,6 +321,15 @@ fn build_scene(d: &Draft, t: &sim::Trace, name: &str) -> Scene {
     scene
 }
 
+/// Rounds a point to 1/`per_m` metres: keeps the JSON form short.
+fn q(p: P2, per_m: f32) -> P2 {
+    [(p[0] * per_m).round() / per_m, (p[1] * per_m).round() / per_m]
+}
+
+fn q1(x: f32, per: f32) -> f32 {
+    (x * per).round() / per
+}
+
 /// A rigid transform into the frame of a pose (origin, heading).
 #[derive(Debug, Clone, Copy)]
 pub struct Frame {
@@ -333,7 +342,7 @@ impl Frame {
         geom::rotate(geom::sub(p, self.origin), -self.heading)
     }
     pub fn line(&self, l: &[P2]) -> Vec<P2> {
-        l.iter().map(|p| self.point(*p)).collect()
+        l.iter().map(|p| q(self.point(*p), 100.0)).collect()
     }
 }
 
