@@ -4,7 +4,8 @@
 //! lines, crossing pedestrians, curve speed) into an acceleration that stays
 //! within the comfort limits of NAVSIM's history comfort (ANCHORS.md).
 
-use super::sim::{Path, DT};
+use super::roads::{self, World};
+use super::sim::{Ego, Path, DT};
 use crate::geom::{self, add, scale, wrap_angle, Obb, P2};
 use diffrefiner::config::EGO_WIDTH_M;
 
@@ -139,4 +140,175 @@ pub fn nudged_route(route: &[P2], s_ego: f32, obstacles: &[Obb], lane_width: f32
             add(pts[i], scale([-t[1] / l, t[0] / l], offset_at(arc[i])))
         })
         .collect()
+}
+
+/// The ego at arc length `s0` of the route through `lanes`, offset by
+/// `lateral` (left) and `dh` (heading), driving at `v`; it tracks the route
+/// nudged around `obstacles`.
+pub fn start(world: &World, lanes: &[u32], s0: f32, lateral: f32, dh: f32, v: f32, obstacles: &[Obb]) -> Ego {
+    let route = roads::chain(world, lanes);
+    let lane_w = world.lane(lanes[0]).width;
+    let nudged = nudged_route(&route, s0, obstacles, lane_w, world.speed_limit);
+    let path = Path::new(&nudged, world.speed_limit, world, lanes);
+    let (p, h) = Path::new(&route, world.speed_limit, world, lanes).at(s0);
+    let pos = add(p, scale([-h.sin(), h.cos()], lateral));
+    let s = path.project(pos, s0 - 5.0, s0 + 5.0).map_or(s0, |q| q.0);
+    let state = EgoState { x: pos[0], y: pos[1], h: h + dh, v, a: 0.0, kappa: path.kappa(s) };
+    Ego { state, path, s, committed: false }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::{point_in_polygon, project};
+    use crate::world::roads::{self, JunctionKind, JunctionSpec, Section};
+    use crate::world::scene::{AgentKind, AreaClass};
+    use crate::world::sim::{simulate_steps, Actor, Pedestrian, SimAgent};
+    use diffrefiner::config::EGO_LENGTH_M;
+    use diffrefiner::Command;
+
+    fn section(n: usize, width: f32) -> Section {
+        Section { n_fwd: n, n_bwd: n, width, walk_w: 2.5, park_fwd: false, park_bwd: false }
+    }
+
+    fn ego_box(e: &EgoState) -> Obb {
+        Obb { center: [e.x, e.y], heading: e.h, length: EGO_LENGTH_M, width: EGO_WIDTH_M }
+    }
+
+    fn still(kind: AgentKind, obb: Obb) -> SimAgent {
+        SimAgent { kind, length: obb.length, width: obb.width, actor: Actor::Still(obb) }
+    }
+
+    #[test]
+    fn stops_behind_a_stopped_car_without_touching_it() {
+        let world = roads::straight(section(1, 3.5), 12.0, None);
+        let lane = world.ego_routes[0].0.clone();
+        let (p, h) = geom::point_at(&world.lane(lane[0]).centerline, roads::BACK_M + 40.0).unwrap();
+        let car = Obb { center: p, heading: h, length: 4.5, width: 1.9 };
+        let ego = start(&world, &lane, roads::BACK_M, 0.0, 0.0, 10.0, &[car]);
+        let trace = simulate_steps(&world, ego, vec![still(AgentKind::Vehicle, car)], 120);
+        assert!(trace.ego.iter().all(|e| !ego_box(e).intersects(&car)));
+        let last = trace.ego.last().unwrap();
+        assert!(last.v < 0.2, "still moving at {}", last.v);
+        let gap = (p[0] - car.length / 2.0) - (last.x + EGO_LENGTH_M / 2.0);
+        assert!((0.5..6.0).contains(&gap), "stopped {gap} m behind");
+    }
+
+    #[test]
+    fn stops_for_a_pedestrian_on_the_crosswalk_then_goes() {
+        // Two lanes each way: the pedestrian needs ~5 s to clear the ego's lane.
+        let world = roads::straight(section(2, 3.5), 12.0, Some(35.0));
+        let lane = world.ego_routes[0].0.clone();
+        let cw = world.crosswalks[0].clone();
+        let lane_y = world.lane(lane[0]).centerline[0][1];
+        let ego = start(&world, &lane, roads::BACK_M, 0.0, 0.0, 8.0, &[]);
+        // A slow pedestrian already on the crosswalk, walking right, 1.5 m left of the ego's lane centre.
+        let s_in = cw.b[1] - (lane_y + 1.5);
+        let ped = Pedestrian { line: vec![cw.b, cw.a], s: s_in, speed: 0.4, t_start: 0.0, crosswalk: Some(0), started: true };
+        let agents = vec![SimAgent { kind: AgentKind::Pedestrian, length: 0.6, width: 0.6, actor: Actor::Pedestrian(ped) }];
+        let trace = simulate_steps(&world, ego, agents, 200);
+        let crosswalk = world.areas.iter().find(|a| a.class == AreaClass::Crosswalk).unwrap();
+        let mut stopped = false;
+        for (e, p) in trace.ego.iter().zip(trace.agents[0].iter()) {
+            let b = ego_box(e);
+            assert!(!b.intersects(&Obb { center: [p.x, p.y], heading: p.heading, length: 0.6, width: 0.6 }));
+            // While the pedestrian is within about a metre of the ego's sides, the ego stays off the crosswalk.
+            if (p.y - lane_y).abs() < EGO_WIDTH_M / 2.0 + 1.0 && p.speed > 0.0 {
+                assert!(b.corners().iter().all(|c| !point_in_polygon(&crosswalk.polygon, *c)), "on the crosswalk at x={}", e.x);
+            }
+            stopped |= e.v < 0.1;
+        }
+        assert!(stopped, "never stopped");
+        assert!(trace.ego.last().unwrap().v > 2.0, "did not go on after the pedestrian crossed");
+        assert!(trace.ego.last().unwrap().x > cw.a[0] + 5.0);
+    }
+
+    #[test]
+    fn pedestrian_waits_for_a_car_that_cannot_stop() {
+        let world = roads::straight(section(1, 3.5), 14.0, Some(20.0));
+        let lane = world.ego_routes[0].0.clone();
+        let cw = world.crosswalks[0].clone();
+        let ego = start(&world, &lane, roads::BACK_M, 0.0, 0.0, 12.0, &[]);
+        let ped = Pedestrian { line: vec![cw.a, cw.b], s: 0.0, speed: 1.2, t_start: 0.0, crosswalk: Some(0), started: false };
+        let agents = vec![SimAgent { kind: AgentKind::Pedestrian, length: 0.6, width: 0.6, actor: Actor::Pedestrian(ped) }];
+        let trace = simulate_steps(&world, ego, agents, 60);
+        // The pedestrian starts only once the ego's rear has passed the crosswalk, and the ego never brakes hard.
+        let first_move = trace.agents[0].iter().position(|p| p.speed > 0.0).expect("pedestrian never crossed");
+        assert!(trace.ego[first_move].x - EGO_LENGTH_M / 2.0 > cw.a[0] + 1.5);
+        assert!(trace.ego.iter().all(|e| e.a > -1.0));
+    }
+
+    #[test]
+    fn follows_a_curve_within_half_a_metre() {
+        for (radius, angle) in [(35.0, 1.3), (80.0, -1.0), (250.0, 0.5)] {
+            let world = roads::curve(section(2, 3.4), 14.0, 5.0, radius, angle);
+            let lanes = world.ego_routes[0].0.clone();
+            let centre = world.lane(lanes[0]).centerline.clone();
+            let ego = start(&world, &lanes, roads::BACK_M, 0.0, 0.0, 12.0, &[]);
+            // Enter at most as fast as the curve allows (the generator caps the same way).
+            let ego = Ego { state: EgoState { v: ego.state.v.min(ego.path.vcap(ego.s)), ..ego.state }, ..ego };
+            let trace = simulate_steps(&world, ego, vec![], 80);
+            for e in &trace.ego {
+                let d = project(&centre, [e.x, e.y]).unwrap().distance;
+                assert!(d < 0.5, "R={radius}: {d} m off the centreline");
+                assert!(e.v * e.v * e.kappa.abs() < 2.3, "R={radius}: lateral accel {}", e.v * e.v * e.kappa);
+            }
+            let turned = geom::wrap_angle(trace.ego.last().unwrap().h);
+            assert!(turned * angle > 0.0, "R={radius}: heading {turned} for a bend of {angle}");
+        }
+    }
+
+    #[test]
+    fn turns_at_the_junction_as_commanded() {
+        let spec = JunctionSpec {
+            kind: JunctionKind::FourWay,
+            main: section(2, 3.5),
+            cross: section(1, 3.2),
+            box_dist: 15.0,
+            margin: 5.0,
+            speed_limit: 11.0,
+            main_major: true,
+        };
+        let world = roads::junction(&spec);
+        let j = world.junction.clone().unwrap();
+        for (cmd, heading) in [(Command::Left, std::f32::consts::FRAC_PI_2), (Command::Straight, 0.0), (Command::Right, -std::f32::consts::FRAC_PI_2)] {
+            let (lanes, _) = world.ego_routes.iter().find(|r| r.1 == cmd).unwrap().clone();
+            let ego = start(&world, &lanes, roads::BACK_M, 0.0, 0.0, 7.0, &[]);
+            let trace = simulate_steps(&world, ego, vec![], 100);
+            let last = trace.ego.last().unwrap();
+            assert!(geom::wrap_angle(last.h - heading).abs() < 0.15, "{cmd:?}: heading {}", last.h);
+            let rel = geom::sub([last.x, last.y], j.center);
+            match cmd {
+                Command::Left => assert!(rel[1] > j.half[1], "{cmd:?} ended at {rel:?}"),
+                Command::Right => assert!(rel[1] < -j.half[1], "{cmd:?} ended at {rel:?}"),
+                _ => assert!(rel[0] > j.half[0] && rel[1].abs() < 8.0, "{cmd:?} ended at {rel:?}"),
+            }
+            // On the exit lane's centreline by the end.
+            let exit = world.lane(lanes[2]).centerline.clone();
+            let d = project(&exit, [last.x, last.y]).unwrap().distance;
+            assert!(d < 0.5, "{cmd:?}: {d} m off the exit lane");
+        }
+    }
+
+    #[test]
+    fn nudges_around_a_parked_car_that_sticks_into_the_lane() {
+        let world = roads::straight(section(2, 3.5), 12.0, None);
+        let lanes = world.ego_routes[0].0.clone();
+        let lane_y = world.lane(lanes[0]).centerline[0][1];
+        // The car sticks 0.7 m over the kerb into the ego lane.
+        let car = Obb { center: [40.0, lane_y - 1.75 - 0.95 + 0.7], heading: 0.0, length: 4.6, width: 1.9 };
+        let ego = start(&world, &lanes, roads::BACK_M, 0.0, 0.0, 9.0, &[car]);
+        let trace = simulate_steps(&world, ego, vec![still(AgentKind::Vehicle, car)], 80);
+        let mut max_y: f32 = 0.0;
+        for e in &trace.ego {
+            assert!(!ego_box(e).intersects(&car));
+            max_y = max_y.max(e.y - lane_y);
+            // Stays near its lane: its box crosses the lane line by at most ~0.6 m.
+            assert!(e.y - lane_y < 1.75 - EGO_WIDTH_M / 2.0 + 0.65, "y offset {}", e.y - lane_y);
+        }
+        assert!(max_y > 0.3, "did not move over ({max_y})");
+        let last = trace.ego.last().unwrap();
+        assert!(last.x > 50.0 && last.v > 7.0, "did not pass: x={} v={}", last.x, last.v);
+        assert!((last.y - lane_y).abs() < 0.3, "did not return to its lane: y={}", last.y - lane_y);
+    }
 }

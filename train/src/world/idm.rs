@@ -21,8 +21,15 @@ impl Idm {
     /// leader at bumper gap `gap` moving at `v_lead` along our path.
     pub fn accel(&self, v: f32, v0: f32, leader: Option<(f32, f32)>) -> f32 {
         let v = v.max(0.0);
-        let free = if v0 <= 0.05 { -self.b } else { self.a_max * (1.0 - (v / v0).powi(4)) };
-        let free = free.max(-self.b * 2.0);
+        // Above the desired speed (e.g. before a curve) IDM's free term brakes
+        // too weakly; a proportional term keeps to the speed cap.
+        let free = if v0 <= 0.05 {
+            -self.b
+        } else if v > v0 {
+            -(1.5 * (v - v0)).min(self.b * 1.5)
+        } else {
+            self.a_max * (1.0 - (v / v0).powi(4))
+        };
         match leader {
             None => free,
             Some((gap, v_lead)) => {
@@ -44,7 +51,8 @@ mod tests {
         let m = Idm::CAR;
         assert!((m.accel(0.0, 10.0, None) - m.a_max).abs() < 1e-6);
         assert!(m.accel(10.0, 10.0, None).abs() < 1e-6);
-        assert!(m.accel(12.0, 10.0, None) < 0.0);
+        assert!(m.accel(12.0, 10.0, None) < -1.0);
+        assert!(m.accel(10.01, 10.0, None) > -0.1);
     }
 
     #[test]

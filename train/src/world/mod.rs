@@ -11,7 +11,7 @@ pub mod sim;
 
 pub use scene::*;
 
-use crate::geom::{self, add, Obb, P2};
+use crate::geom::{self, Obb, P2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -45,20 +45,35 @@ pub fn generate(split: Split, seed: u64, index: u64) -> Scene {
 /// draft is rejected when the expert's 4.5 s touch an agent or leave the
 /// drivable area, which the generator cannot rule out in advance).
 pub fn generate_counted(split: Split, seed: u64, index: u64) -> (Scene, u32) {
+    let g = generate_full(split, seed, index);
+    (g.scene, g.rejected)
+}
+
+/// A generated scene with what produced it (for tests and diagnostics).
+pub struct Generated {
+    pub scene: Scene,
+    pub draft: Draft,
+    /// The simulation in the world frame (10 Hz, `sim::STEPS` states).
+    pub trace: sim::Trace,
+    pub rejected: u32,
+}
+
+/// [`generate`] with the draft, the 10 Hz trace and the rejection count.
+pub fn generate_full(split: Split, seed: u64, index: u64) -> Generated {
     let base = scene_seed(split, seed, index);
     let name = format!("{}-s{seed}-{index:06}", split.as_str());
-    let mut last = None;
-    for attempt in 0..MAX_DRAFTS {
+    let mut attempt = 0;
+    loop {
         let mut rng = ChaCha8Rng::seed_from_u64(splitmix64(base ^ (attempt as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)));
         let draft = draft(&mut rng);
         let trace = sim::simulate(&draft.world, draft.ego.clone(), draft.agents.clone());
-        if draft_ok(&draft, &trace) {
-            return (build_scene(&draft, &trace, &name), attempt);
+        let ok = draft_ok(&draft, &trace);
+        if ok || attempt + 1 >= MAX_DRAFTS {
+            let scene = build_scene(&draft, &trace, &name);
+            return Generated { scene, draft, trace, rejected: attempt + u32::from(!ok) };
         }
-        last = Some((draft, trace));
+        attempt += 1;
     }
-    let (draft, trace) = last.expect("MAX_DRAFTS > 0");
-    (build_scene(&draft, &trace, &name), MAX_DRAFTS)
 }
 
 /// Drafts tried per scene before the last one is kept regardless.
@@ -167,7 +182,7 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
 
 /// Samples a complete initial situation.
 pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
-    use diffrefiner::config::{EGO_LENGTH_M, EGO_MAX_SPEED, EGO_WIDTH_M};
+    use diffrefiner::config::EGO_MAX_SPEED;
     let world = sample_world(rng);
     // Command first (so turns are as common as straight driving at junctions), then a lane for it.
     let mut commands: Vec<diffrefiner::Command> = world.ego_routes.iter().map(|r| r.1).collect();
@@ -180,18 +195,16 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let route = roads::chain(&world, &route_lanes);
     let plain = sim::Path::new(&route, world.speed_limit, &world, &route_lanes);
     let s0 = roads::BACK_M;
-    let (p, h) = plain.at(s0);
     let lat = rng.gen_range(-0.3..0.3);
-    let h = h + rng.gen_range(-0.03..0.03);
-    let ego_pos = add(p, [-h.sin() * lat, h.cos() * lat]);
+    let dh = rng.gen_range(-0.03..0.03);
     let v = match rng.gen_range(0..100) {
         0..=11 => 0.0,
         12..=24 => rng.gen_range(0.0..3.0),
         _ => rng.gen_range(3.0..EGO_MAX_SPEED),
     };
     let v = v.min(plain.vcap(s0)).min(world.speed_limit + 1.5);
-    let ego_obb = Obb { center: ego_pos, heading: h, length: EGO_LENGTH_M, width: EGO_WIDTH_M };
-    let mut placed = vec![agents::Placed { obb: ego_obb, v, path: Some((plain.clone(), s0)) }];
+    let probe = expert::start(&world, &route_lanes, s0, lat, dh, v, &[]);
+    let mut placed = vec![agents::Placed { obb: ego_box(&probe.state), v, path: Some((plain.clone(), s0)) }];
     let mut actors = vec![];
     // Static things first: the ego's path bends around them.
     let block = rng.gen_bool(0.5);
@@ -204,7 +217,6 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
         let s_lo = s0 + v * v / 5.0 + 12.0;
         agents::stopped_ahead(&plain, s_lo, s_lo + 40.0, rng, &mut placed, &mut actors);
     }
-    let lane_w = world.lane(route_lanes[0]).width;
     let obstacles: Vec<Obb> = actors
         .iter()
         .filter_map(|a| match &a.actor {
@@ -212,16 +224,13 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
             _ => None,
         })
         .collect();
-    let nudged = expert::nudged_route(&route, s0, &obstacles, lane_w, world.speed_limit);
-    let path = sim::Path::new(&nudged, world.speed_limit, &world, &route_lanes);
-    let s = path.project(ego_pos, s0 - 5.0, s0 + 5.0).map_or(s0, |q| q.0);
-    placed[0].path = Some((path.clone(), s));
+    let mut ego = expert::start(&world, &route_lanes, s0, lat, dh, v, &obstacles);
+    placed[0].path = Some((ego.path.clone(), ego.s));
     let n_veh = rng.gen_range(0..=10);
     agents::vehicles(&world, n_veh, 0.08, rng, &mut placed, &mut actors);
     agents::pedestrians(&world, rng.gen_range(0..=6), 0.55, rng, &mut actors);
-    let a0 = if v > 0.5 { rng.gen_range(-0.8..0.8) } else { 0.0 };
-    let state = expert::EgoState { x: ego_pos[0], y: ego_pos[1], h, v, a: a0, kappa: path.kappa(s) };
-    Draft { world, route_lanes, command, ego: sim::Ego { state, path, s, committed: false }, agents: actors }
+    ego.state.a = if v > 0.5 { rng.gen_range(-0.8..0.8) } else { 0.0 };
+    Draft { world, route_lanes, command, ego, agents: actors }
 }
 
 fn ego_box(e: &expert::EgoState) -> Obb {

@@ -377,20 +377,25 @@ fn crossing_clear(cw: usize, gates: &[Gate], paths: &[&Path]) -> bool {
 }
 
 /// Runs the world for `STEPS` steps from the given initial states.
-pub fn simulate(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>) -> Trace {
+pub fn simulate(world: &World, ego: Ego, agents: Vec<SimAgent>) -> Trace {
+    simulate_steps(world, ego, agents, STEPS)
+}
+
+/// [`simulate`] for `steps` states.
+pub fn simulate_steps(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>, steps: usize) -> Trace {
     let ego_idm = Idm { a_max: 1.5, b: 2.0, s0: 3.0, headway: 1.4 };
-    let mut trace = Trace { ego: Vec::with_capacity(STEPS), agents: vec![Vec::with_capacity(STEPS); agents.len()] };
+    let mut trace = Trace { ego: Vec::with_capacity(steps), agents: vec![Vec::with_capacity(steps); agents.len()] };
     let veh_idx: Vec<usize> = (0..agents.len()).filter(|&i| matches!(agents[i].actor, Actor::Vehicle(_))).collect();
     let mut committed: Vec<bool> = vec![ego.committed];
     committed.extend(veh_idx.iter().map(|&i| matches!(&agents[i].actor, Actor::Vehicle(v) if v.committed)));
-    for step in 0..STEPS {
+    for step in 0..steps {
         let t = step as f32 * DT;
         trace.ego.push(ego.state);
         let states: Vec<AgentState> = agents.iter().map(agent_state).collect();
         for (k, st) in states.iter().enumerate() {
             trace.agents[k].push(*st);
         }
-        if step + 1 == STEPS {
+        if step + 1 == steps {
             break;
         }
         // Snapshot: index 0 is the ego, then agents in order.
