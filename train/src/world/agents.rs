@@ -46,10 +46,11 @@ fn vehicle_size(rng: &mut ChaCha8Rng) -> (f32, f32) {
     }
 }
 
-/// Parked cars along the parking strips; in the ego's strip one may stick out
-/// into the lane by up to ~1.2 m when `block` is set.
-pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block: bool, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
-    let mut blocked = !block;
+/// Parked cars along the parking strips; with `block_from` = Some(s), one car
+/// in the ego's strip past arc length s sticks out into the lane by 0.35–1.25 m.
+pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block_from: Option<f32>, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+    let mut blocked = block_from.is_none();
+    let block_from = block_from.unwrap_or(f32::INFINITY);
     for (k, strip) in world.parking.iter().enumerate() {
         let ego_strip = world.ego_strip == Some(k);
         let occupancy = rng.gen_range(0.2..0.8);
@@ -66,7 +67,7 @@ pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block: bool, placed: &mu
             if world.crosswalks.iter().any(|c| geom::project(&[c.a, c.b], p).is_some_and(|q| q.distance < 5.0)) {
                 continue;
             }
-            let shift = if !blocked && ego_strip && rng.gen_bool(0.5) {
+            let shift = if !blocked && ego_strip && c_s > block_from && rng.gen_bool(0.5) {
                 blocked = true;
                 rng.gen_range(0.6..1.5)
             } else {

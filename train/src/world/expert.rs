@@ -20,6 +20,8 @@ pub const YAW_RATE_MAX: f32 = 0.85;
 pub const YAW_ACCEL_MAX: f32 = 1.6;
 /// Lateral-acceleration bound, m/s² (NAVSIM: 4.89).
 pub const LAT_ACCEL_MAX: f32 = 3.8;
+/// Time constant of the final approach to a standstill, s.
+const STOP_TAU: f32 = 1.1;
 /// Tightest turn the vehicle can make, 1/m.
 const KAPPA_MAX: f32 = 0.2;
 /// Lateral clearance kept to parked cars and obstacles when nudging, m.
@@ -44,9 +46,11 @@ pub struct EgoState {
 /// the new state and the new arc length along `path`.
 pub fn ego_step(st: &EgoState, path: &Path, s_prev: f32, a_des: f32) -> (EgoState, f32) {
     // Longitudinal: clamp, rate-limit (jerk), never reverse.
-    let mut a = a_des.clamp(ACCEL_MIN, ACCEL_MAX);
+    // Braking fades out as the speed drops (v' >= -v / STOP_TAU), so coming to
+    // a standstill needs no jerk beyond |a| / STOP_TAU.
+    let mut a = a_des.clamp(ACCEL_MIN, ACCEL_MAX).max(-st.v / STOP_TAU);
     a = st.a + (a - st.a).clamp(-JERK_MAX * DT, JERK_MAX * DT);
-    if st.v + a * DT < 0.0 {
+    if st.v + a * DT < 0.02 && a < 0.0 {
         a = -st.v / DT;
     }
     let v_new = st.v + a * DT;

@@ -207,7 +207,7 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let mut placed = vec![agents::Placed { obb: ego_box(&probe.state), v, path: Some((plain.clone(), s0)) }];
     let mut actors = vec![];
     // Static things first: the ego's path bends around them.
-    let block = rng.gen_bool(0.5);
+    let block = rng.gen_bool(0.7).then_some(s0 + v * v / 5.0 + 12.0);
     agents::parked_cars(&world, rng, block, &mut placed, &mut actors);
     if rng.gen_bool(0.25) {
         let s_lo = s0 + v * v / 5.0 + 12.0;
@@ -354,6 +354,9 @@ impl Frame {
         l.iter().map(|p| q(self.point(*p), 100.0)).collect()
     }
 }
+
+#[cfg(test)]
+mod tests;
 
 #[cfg(test)]
 mod explore {

@@ -103,6 +103,8 @@ pub struct World {
     pub ego_routes: Vec<(Vec<u32>, Command)>,
     /// Speed limit, m/s.
     pub speed_limit: f32,
+    /// Cross-sections of the roads: (lanes forward, lanes backward, lane width).
+    pub sections: Vec<(usize, usize, f32)>,
 }
 
 /// Parameters of one road.
@@ -197,6 +199,7 @@ impl World {
             junction: None,
             ego_routes: vec![],
             speed_limit,
+            sections: vec![],
         }
     }
 
@@ -227,6 +230,7 @@ impl World {
     pub fn add_road(&mut self, r: &RoadSpec) -> RoadLanes {
         let w = r.width;
         let line = &r.reference;
+        self.sections.push((r.n_fwd, r.n_bwd, w));
         let mut out = RoadLanes::default();
         for k in 0..r.n_fwd {
             let c = offset_polyline(line, -(r.n_fwd as f32 - 0.5 - k as f32) * w);
@@ -409,6 +413,7 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
             1.0 - smooth
         }
     };
+    w.sections.push((n, sec.n_bwd, lw));
     let right_of_inner = -((n - 1) as f32) * lw;
     let mut ids = vec![];
     // Outer lane: its centre moves from the inner neighbour's centre out to its own.
@@ -465,16 +470,12 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
     w.area(AreaClass::Walkway, strip(&reference, left, left + sec.walk_w));
     w.walkways.push(reversed(offset_polyline(&reference, left + sec.walk_w / 2.0)));
     w.kerb_lane = ids[0];
+    // The ego starts `BACK_M` along its lane: not in a lane that only begins ahead.
     w.ego_routes = ids
         .iter()
         .enumerate()
-        .map(|(k, &l)| {
-            if k == 0 && !gain {
-                (vec![ids[0], ids[1]], Command::Straight)
-            } else {
-                (vec![l], Command::Straight)
-            }
-        })
+        .filter(|(k, _)| !(gain && *k == 0))
+        .map(|(k, &l)| if k == 0 { (vec![ids[0], ids[1]], Command::Straight) } else { (vec![l], Command::Straight) })
         .collect();
     w
 }
@@ -526,14 +527,17 @@ pub fn junction(j: &JunctionSpec) -> World {
     // (heading, half-size toward the arm, section, length, major)
     let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> = vec![(PI, hx, j.main, center[0] - hx + BACK_M, j.main_major)];
     let cross_major = !j.main_major;
+    // Side arms reach ~75 m out, further when the junction is close so that
+    // a turning route still runs ≥ 80 m ahead of the ego (next frame included).
+    let side_len = (75.0 - hy).max(92.0 - j.box_dist);
     if n {
-        arms_spec.push((FRAC_PI_2, hy, j.cross, 75.0 - hy, cross_major));
+        arms_spec.push((FRAC_PI_2, hy, j.cross, side_len, cross_major));
     }
     if e {
         arms_spec.push((0.0, hx, j.main, (150.0 - center[0] - hx).max(40.0), j.main_major));
     }
     if s {
-        arms_spec.push((-FRAC_PI_2, hy, j.cross, 75.0 - hy, cross_major));
+        arms_spec.push((-FRAC_PI_2, hy, j.cross, side_len, cross_major));
     }
     for (ai, &(h, half, sec, len, major)) in arms_spec.iter().enumerate() {
         let dir = [h.cos(), h.sin()];

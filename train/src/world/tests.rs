@@ -1,0 +1,243 @@
+//! Properties of generated scenes: determinism, disjoint splits, the next
+//! frame, expert safety and comfort, and the variety of the content.
+
+use super::roads::Topology;
+use super::*;
+use crate::geom::{point_in_polygon, polyline_length, project, rotate, sub, wrap_angle};
+use diffrefiner::config::{EGO_LENGTH_M, EGO_WIDTH_M, SIM_STATES};
+use diffrefiner::Command;
+use std::collections::BTreeSet;
+
+fn without_names(mut s: Scene) -> String {
+    s.name.clear();
+    if let Some(n) = s.next_frame.as_mut() {
+        n.name.clear();
+    }
+    serde_json::to_string(&s).unwrap()
+}
+
+#[test]
+fn deterministic_and_splits_disjoint() {
+    let mut seen = BTreeSet::new();
+    for split in [Split::Train, Split::Val, Split::Test] {
+        for i in 0..200 {
+            let a = serde_json::to_string(&generate(split, 7, i)).unwrap();
+            if i % 40 == 0 {
+                assert_eq!(a, serde_json::to_string(&generate(split, 7, i)).unwrap(), "{split:?} {i} not reproducible");
+            }
+            let key = without_names(serde_json::from_str(&a).unwrap());
+            assert!(seen.insert(key), "{split:?} scene {i} duplicates an earlier one");
+        }
+    }
+    // Another dataset seed gives other scenes.
+    assert_ne!(without_names(generate(Split::Train, 8, 0)), without_names(generate(Split::Train, 7, 0)));
+}
+
+/// World-frame point of an ego-frame point of pose (x, y, heading).
+fn from_pose(p: [f32; 2], pose: &diffrefiner::Pose) -> [f32; 2] {
+    let r = rotate(p, pose.heading);
+    [r[0] + pose.x, r[1] + pose.y]
+}
+
+#[test]
+fn next_frame_is_the_same_world_half_a_second_later() {
+    for i in 0..30 {
+        let s = generate(Split::Val, 1, i);
+        let n = s.next_frame.as_deref().expect("next_frame");
+        assert!(n.next_frame.is_none());
+        assert_eq!(n.command, s.command);
+        assert_eq!(n.agents.len(), s.agents.len());
+        let p0 = s.expert.poses[0];
+        // The map: every lane vertex of the next frame maps back onto frame 0 (1 cm rounding).
+        for (a, b) in s.map.lanes.iter().zip(n.map.lanes.iter()) {
+            for (pa, pb) in a.centerline.iter().zip(b.centerline.iter()) {
+                assert!(dist(from_pose(*pb, &p0), *pa) < 0.03, "scene {i}: lane vertex moved");
+            }
+        }
+        // Agents: state k of the next frame is state k + 5 of frame 0.
+        for (a, b) in s.agents.iter().zip(n.agents.iter()) {
+            assert_eq!(a.id, b.id);
+            for k in 0..SIM_STATES - 5 {
+                let pa = [a.states[k + 5].x, a.states[k + 5].y];
+                let pb = from_pose([b.states[k].x, b.states[k].y], &p0);
+                assert!(dist(pa, pb) < 0.01, "scene {i} agent {} state {k}", a.id);
+            }
+        }
+        // The expert continues: next poses 0..7 are frame-0 poses 1..8.
+        for k in 0..7 {
+            let q = n.expert.poses[k];
+            let w = from_pose([q.x, q.y], &p0);
+            let e = s.expert.poses[k + 1];
+            assert!(dist(w, [e.x, e.y]) < 1e-3, "scene {i} pose {k}");
+            assert!(wrap_angle(q.heading + p0.heading - e.heading).abs() < 1e-3);
+        }
+        // Ego speed in the next frame matches the distance covered around t = 0.5 s.
+        let v_fd = dist([p0.x, p0.y], [s.expert.poses[1].x, s.expert.poses[1].y]) / 0.5;
+        assert!((n.ego.velocity[0] - v_fd).abs() < 2.0);
+    }
+}
+
+fn ego_corners(x: f32, y: f32, h: f32, shrink: f32) -> [[f32; 2]; 4] {
+    Obb { center: [x, y], heading: h, length: EGO_LENGTH_M - shrink, width: EGO_WIDTH_M - shrink }.corners()
+}
+
+/// Comfort metrics from 10 Hz poses by finite differences: the largest
+/// (lon accel min, lon accel max, |lat accel|, |jerk|, |lon jerk|, |yaw rate|, |yaw accel|).
+fn comfort(poses: &[(f32, f32, f32)]) -> [f32; 7] {
+    let dt = 0.1;
+    let n = poses.len();
+    let p: Vec<[f32; 2]> = poses.iter().map(|q| [q.0, q.1]).collect();
+    let v: Vec<f32> = (0..n - 1).map(|k| dist(p[k + 1], p[k]) / dt).collect();
+    let a: Vec<f32> = (0..v.len() - 1).map(|k| (v[k + 1] - v[k]) / dt).collect();
+    let r: Vec<f32> = (0..n - 1).map(|k| wrap_angle(poses[k + 1].2 - poses[k].2) / dt).collect();
+    let acc: Vec<[f32; 2]> = (0..n - 2).map(|k| [(p[k + 2][0] - 2.0 * p[k + 1][0] + p[k][0]) / (dt * dt), (p[k + 2][1] - 2.0 * p[k + 1][1] + p[k][1]) / (dt * dt)]).collect();
+    let mx = |it: &mut dyn Iterator<Item = f32>| it.fold(0.0f32, |m, x| m.max(x));
+    [
+        a.iter().cloned().fold(0.0, f32::min),
+        a.iter().cloned().fold(0.0, f32::max),
+        mx(&mut (0..r.len()).map(|k| (v[k] * r[k]).abs())),
+        mx(&mut (0..acc.len() - 1).map(|k| dist(acc[k + 1], acc[k]) / dt)),
+        mx(&mut (0..a.len() - 1).map(|k| ((a[k + 1] - a[k]) / dt).abs())),
+        mx(&mut r.iter().map(|x| x.abs())),
+        mx(&mut (0..r.len() - 1).map(|k| ((r[k + 1] - r[k]) / dt).abs())),
+    ]
+}
+
+#[test]
+fn comfort_metric_detects_hard_braking() {
+    // Independent check of the finite differences: 10 m/s braking at 5 m/s².
+    let poses: Vec<(f32, f32, f32)> = (0..20).map(|k| { let t = k as f32 * 0.1; (10.0 * t - 2.5 * t * t, 0.0, 0.0) }).collect();
+    let c = comfort(&poses);
+    assert!((c[0] + 5.0).abs() < 0.01 && c[2] < 1e-3 && c[5] < 1e-6, "{c:?}");
+}
+
+#[test]
+fn expert_is_safe_on_road_and_comfortable() {
+    let mut worst = [0.0f32; 7];
+    let mut rejected = 0;
+    for i in 0..300 {
+        let g = generate_full(Split::Test, 2, i);
+        rejected += g.rejected;
+        let s = &g.scene;
+        assert!(s.expert.is_finite());
+        // Expert poses: on drivable ground (10 cm tolerance) and clear of every agent.
+        let drivable: Vec<&Vec<[f32; 2]>> = s.map.areas.iter().filter(|a| a.class.drivable()).map(|a| &a.polygon).collect();
+        for (k, p) in s.expert.poses.iter().enumerate() {
+            for c in ego_corners(p.x, p.y, p.heading, 0.2) {
+                assert!(drivable.iter().any(|poly| point_in_polygon(poly, c)), "scene {i} pose {k} leaves the drivable area at {c:?}");
+            }
+            let ego = Obb { center: [p.x, p.y], heading: p.heading, length: EGO_LENGTH_M, width: EGO_WIDTH_M };
+            for a in &s.agents {
+                let st = a.states[5 * (k + 1)];
+                let b = Obb { center: [st.x, st.y], heading: st.heading, length: a.length, width: a.width };
+                assert!(!ego.intersects(&b), "scene {i} pose {k} hits agent {}", a.id);
+            }
+        }
+        // The 10 Hz drive of frame 0 (t = 0..4 s) plus the next frame's.
+        let poses: Vec<(f32, f32, f32)> = g.trace.ego.iter().map(|e| (e.x, e.y, e.h)).collect();
+        let c = comfort(&poses);
+        worst[0] = worst[0].min(c[0]);
+        for k in 1..7 {
+            worst[k] = worst[k].max(c[k]);
+        }
+    }
+    eprintln!("worst comfort over 300 scenes: {worst:?}; {rejected} drafts rejected");
+    assert!(worst[0] > -4.05 && worst[1] < 2.40, "lon accel {worst:?}");
+    assert!(worst[2] < 4.89, "lat accel {worst:?}");
+    assert!(worst[3] < 8.37, "jerk {worst:?}");
+    assert!(worst[4] < 4.13, "lon jerk {worst:?}");
+    assert!(worst[5] < 0.95, "yaw rate {worst:?}");
+    assert!(worst[6] < 1.93, "yaw accel {worst:?}");
+    // Rejections are a safety net, not the mechanism.
+    assert!(rejected < 30, "{rejected} drafts rejected");
+}
+
+#[test]
+fn scenes_are_varied_and_well_formed() {
+    let mut topologies = BTreeSet::new();
+    let mut lane_counts = BTreeSet::new();
+    let (mut w_min, mut w_max) = (f32::MAX, f32::MIN);
+    let mut commands = BTreeSet::new();
+    let (mut v_min, mut v_max, mut slow) = (f32::MAX, f32::MIN, 0);
+    let (mut parked, mut blocking, mut crossing, mut moving, mut statics, mut oncoming, mut in_junction) = (0, 0, 0, 0, 0, 0, 0);
+    for i in 0..500 {
+        let g = generate_full(Split::Train, 11, i);
+        let s = &g.scene;
+        topologies.insert(format!("{:?}", g.draft.world.topology));
+        for &(f, b, w) in &g.draft.world.sections {
+            lane_counts.insert(f);
+            lane_counts.insert(b);
+            w_min = w_min.min(w);
+            w_max = w_max.max(w);
+            assert!((3.0..=3.8).contains(&w));
+        }
+        commands.insert(s.command.index());
+        let v = s.ego.velocity[0];
+        v_min = v_min.min(v);
+        v_max = v_max.max(v);
+        slow += usize::from(v > 0.0 && v < 3.0);
+        // Commands follow the route: left/right only where it turns at a junction.
+        let (_, h_end) = crate::geom::point_at(&s.route, polyline_length(&s.route)).unwrap();
+        let turn = wrap_angle(h_end);
+        match s.command {
+            Command::Left => assert!(turn > 1.0, "scene {i}: left but route ends at {turn}"),
+            Command::Right => assert!(turn < -1.0, "scene {i}: right but route ends at {turn}"),
+            Command::Straight => assert!(
+                turn.abs() < 0.3 || g.draft.world.topology == Topology::Curve,
+                "scene {i}: straight but the route turns by {turn}"
+            ),
+            Command::Unknown => panic!("unknown command"),
+        }
+        if matches!(g.draft.world.topology, Topology::Straight | Topology::Curve | Topology::Merge) {
+            assert_eq!(s.command, Command::Straight);
+        }
+        // Route: from behind the ego to at least 80 m ahead.
+        let pr = project(&s.route, [0.0, 0.0]).unwrap();
+        assert!(pr.s > 0.0 && polyline_length(&s.route) - pr.s >= 80.0, "scene {i} ({:?} {:?}): route {} m ahead", g.draft.world.topology, s.command, polyline_length(&s.route) - pr.s);
+        assert!(pr.distance < 0.5);
+        for l in &s.map.lanes {
+            assert!(l.centerline.len() >= 2 && l.centerline.iter().all(|p| p[0].is_finite() && p[1].is_finite()));
+        }
+        for a in s.map.areas.iter() {
+            assert!(a.polygon.len() >= 3);
+        }
+        let area = |class: AreaClass, p: [f32; 2]| s.map.areas.iter().any(|a| a.class == class && point_in_polygon(&a.polygon, p));
+        for a in &s.agents {
+            assert_eq!(a.states.len(), SIM_STATES);
+            assert!(a.states.iter().all(|q| q.x.is_finite() && q.y.is_finite() && q.heading.is_finite() && q.speed.is_finite()));
+            let max_v = a.states.iter().map(|q| q.speed).fold(0.0, f32::max);
+            let p0 = [a.states[0].x, a.states[0].y];
+            match a.kind {
+                AgentKind::Vehicle if max_v == 0.0 && area(AreaClass::Parking, p0) => {
+                    parked += 1;
+                    // Sticks into a lane when a corner leaves the parking strip onto the road.
+                    let o = Obb { center: p0, heading: a.states[0].heading, length: a.length, width: a.width };
+                    blocking += usize::from(o.corners().iter().any(|c| !area(AreaClass::Parking, *c) && area(AreaClass::Road, *c)));
+                }
+                AgentKind::Vehicle if max_v > 1.0 => {
+                    moving += 1;
+                    oncoming += usize::from(wrap_angle(a.states[0].heading).abs() > 2.5);
+                    in_junction += usize::from(a.states.iter().any(|q| area(AreaClass::Intersection, [q.x, q.y])));
+                }
+                AgentKind::Pedestrian => {
+                    crossing += usize::from(a.states.iter().any(|q| q.speed > 0.0 && area(AreaClass::Crosswalk, [q.x, q.y])));
+                }
+                AgentKind::StaticObject => statics += 1,
+                _ => {}
+            }
+        }
+    }
+    for t in Topology::ALL {
+        assert!(topologies.contains(&format!("{t:?}")), "no {t:?} in {topologies:?}");
+    }
+    assert_eq!(lane_counts, BTreeSet::from([1, 2, 3]));
+    assert!(w_min < 3.15 && w_max > 3.65, "widths {w_min}..{w_max}");
+    assert_eq!(commands, BTreeSet::from([0, 1, 2]));
+    assert!(v_min == 0.0 && v_max > 13.5 && slow > 10, "ego speeds {v_min}..{v_max}, {slow} slow");
+    eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}");
+    assert!(parked > 100 && blocking > 10 && crossing > 30 && moving > 300 && oncoming > 50 && in_junction > 30 && statics > 20);
+}
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    crate::geom::norm(sub(a, b))
+}
