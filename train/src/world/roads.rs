@@ -572,19 +572,13 @@ pub fn junction(j: &JunctionSpec) -> World {
         let r = |p: P2| add(center, rotate(p, h));
         vec![r([half_n, -half_t - ww]), r([half_n + ww, -half_t - ww]), r([half_n + ww, half_t + ww]), r([half_n, half_t + ww])]
     };
-    for (present, h) in [(e, 0.0), (n, FRAC_PI_2), (s, -FRAC_PI_2)] {
+    for (present, h, side) in [(e, 0.0, [1, 2]), (n, FRAC_PI_2, [2, 3]), (s, -FRAC_PI_2, [0, 1])] {
         if !present {
             let ring = side_walk(h);
             let walk_line = vec![geom::lerp(ring[0], ring[1], 0.5), geom::lerp(ring[3], ring[2], 0.5)];
             w.area(AreaClass::Walkway, ring);
             w.walkways.push(walk_line);
-            let c = polygon.clone();
-            let edge = match h {
-                h if h == 0.0 => vec![c[1], c[2]],
-                h if h > 0.0 => vec![c[2], c[3]],
-                _ => vec![c[0], c[1]],
-            };
-            w.mark(MarkingClass::RoadEdge, false, edge);
+            w.mark(MarkingClass::RoadEdge, false, vec![polygon[side[0]], polygon[side[1]]]);
         }
     }
     let mut junc = w.junction.take().unwrap_or(Junction { center, half: [hx, hy], arms: vec![], polygon: vec![] });

@@ -70,10 +70,10 @@ impl Path {
         // Smooth joints between lane pieces (two passes of a 5-tap box).
         for _ in 0..2 {
             let k0 = kap.clone();
-            for i in 0..n {
+            for (i, k) in kap.iter_mut().enumerate() {
                 let lo = i.saturating_sub(2);
                 let hi = (i + 2).min(n - 1);
-                kap[i] = k0[lo..=hi].iter().sum::<f32>() / (hi - lo + 1) as f32;
+                *k = k0[lo..=hi].iter().sum::<f32>() / (hi - lo + 1) as f32;
             }
         }
         let mut vcap: Vec<f32> = kap.iter().map(|k| v_limit.min((LAT_ACCEL / k.abs().max(1e-4)).sqrt())).collect();
