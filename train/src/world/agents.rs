@@ -165,6 +165,7 @@ pub fn vehicles(world: &World, count: usize, stopped_prob: f64, rng: &mut ChaCha
         }
         let stopped = rng.gen_bool(stopped_prob);
         let v = if stopped || rng.gen_bool(0.1) { 0.0 } else { (v0 * rng.gen_range(0.5..1.0)).min(path.vcap(s)) };
+        let v = super::sim::signal_speed_cap(world, &path, s, l, v);
         let obb = Obb { center: p, heading: h, length: l, width: w };
         let cand = Placed { obb, v, path: if stopped { None } else { Some((path.clone(), s)) } };
         if !fits(&cand, placed) {

@@ -21,7 +21,7 @@ pub const YAW_ACCEL_MAX: f32 = 1.6;
 /// Lateral-acceleration bound, m/s² (NAVSIM: 4.89).
 pub const LAT_ACCEL_MAX: f32 = 3.8;
 /// Time constant of the final approach to a standstill, s.
-const STOP_TAU: f32 = 1.1;
+pub const STOP_TAU: f32 = 1.1;
 /// Tightest turn the vehicle can make, 1/m.
 const KAPPA_MAX: f32 = 0.2;
 /// Lateral clearance kept to parked cars and obstacles when nudging, m.
@@ -272,6 +272,7 @@ mod tests {
             margin: 5.0,
             speed_limit: 11.0,
             main_major: true,
+            signals: None,
         };
         let world = roads::junction(&spec);
         let j = world.junction.clone().unwrap();
@@ -292,6 +293,40 @@ mod tests {
             let d = project(&exit, [last.x, last.y]).unwrap().distance;
             assert!(d < 0.5, "{cmd:?}: {d} m off the exit lane");
         }
+    }
+
+    #[test]
+    fn waits_at_a_red_light_and_goes_on_green() {
+        // Main road red for the first 9 s (cycle 30 s, t = 0 is 21 s into it).
+        let plan = roads::SignalPlan { green_main: 10.0, green_cross: 8.0, offset: 21.0 };
+        assert_eq!(plan.aspect(true, 0.0), roads::Aspect::Red);
+        assert_eq!(plan.aspect(false, 0.0), roads::Aspect::Green);
+        assert_eq!(plan.aspect(false, 4.5), roads::Aspect::Amber);
+        assert_eq!(plan.aspect(false, 8.5), roads::Aspect::Red);
+        assert_eq!(plan.aspect(true, 9.1), roads::Aspect::Green);
+        let spec = JunctionSpec {
+            kind: JunctionKind::FourWay,
+            main: section(1, 3.5),
+            cross: section(1, 3.5),
+            box_dist: 30.0,
+            margin: 4.0,
+            speed_limit: 11.0,
+            main_major: true,
+            signals: Some(plan),
+        };
+        let world = roads::junction(&spec);
+        let j = world.junction.clone().unwrap();
+        let stop_x = j.center[0] - j.half[0] - roads::STOP_LINE_DIST;
+        let (lanes, _) = world.ego_routes.iter().find(|r| r.1 == Command::Straight).unwrap().clone();
+        let ego = start(&world, &lanes, roads::BACK_M, 0.0, 0.0, 9.0, &[]);
+        let trace = simulate_steps(&world, ego, vec![], 180);
+        for (k, e) in trace.ego.iter().enumerate() {
+            if k < 90 {
+                assert!(e.x + EGO_LENGTH_M / 2.0 < stop_x, "past the stop line at red (step {k})");
+            }
+        }
+        assert!(trace.ego[88].v < 0.1, "not stopped at red");
+        assert!(trace.ego.last().unwrap().x > j.center[0] + j.half[0], "did not go on green");
     }
 
     #[test]

@@ -170,10 +170,19 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                 kind,
                 main: section(rng, 1, true),
                 cross: section(rng, 1, true),
-                box_dist: rng.gen_range(5.0..70.0),
+                // The ego's front starts before the stop line.
+                box_dist: rng.gen_range(roads::STOP_LINE_DIST + 3.5..70.0),
                 margin: rng.gen_range(3.0..6.5),
                 speed_limit: limit.min(13.9),
                 main_major,
+                signals: rng.gen_bool(if kind == JunctionKind::FourWay { 0.4 } else { 0.2 }).then(|| {
+                    let (green_main, green_cross) = (rng.gen_range(5.0..20.0), rng.gen_range(5.0..20.0));
+                    let cycle = green_main + green_cross + 2.0 * (roads::SignalPlan::AMBER + roads::SignalPlan::ALL_RED);
+                    // Half of the time the ego's road has red for at least 5 s from t = 0.
+                    let red_from = green_main + roads::SignalPlan::AMBER;
+                    let offset = if rng.gen_bool(0.5) { rng.gen_range(red_from..cycle - 5.0) } else { rng.gen_range(0.0..cycle) };
+                    roads::SignalPlan { green_main, green_cross, offset }
+                }),
             };
             roads::junction(&spec)
         }
@@ -203,6 +212,7 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
         _ => rng.gen_range(3.0..EGO_MAX_SPEED),
     };
     let v = v.min(plain.vcap(s0)).min(world.speed_limit + 1.5);
+    let v = sim::signal_speed_cap(&world, &plain, s0, diffrefiner::config::EGO_LENGTH_M, v);
     let probe = expert::start(&world, &route_lanes, s0, lat, dh, v, &[]);
     let mut placed = vec![agents::Placed { obb: ego_box(&probe.state), v, path: Some((plain.clone(), s0)) }];
     let mut actors = vec![];
@@ -312,11 +322,25 @@ fn frame(d: &Draft, t: &sim::Trace, keep: &[bool], k0: usize, name: String) -> S
         command: d.command,
         map: Map { lanes, areas, markings },
         agents,
-        traffic_lights: vec![],
+        traffic_lights: lights(w, &tf, k0),
         route: tf.line(&roads::chain(w, &d.route_lanes)),
         expert,
         next_frame: None,
     }
+}
+
+/// Traffic lights of the incoming lanes of a signalised junction, red from step `k0` on.
+fn lights(w: &roads::World, tf: &Frame, k0: usize) -> Vec<TrafficLight> {
+    use diffrefiner::config::{SIM_HZ, SIM_STATES};
+    let Some(j) = w.junction.as_ref().filter(|j| j.signals.is_some()) else { return vec![] };
+    let mut out = vec![];
+    for (ai, arm) in j.arms.iter().enumerate() {
+        for &l in &arm.incoming {
+            let red = (k0..k0 + SIM_STATES).map(|k| j.aspect(ai, k as f32 / SIM_HZ as f32) == Some(roads::Aspect::Red)).collect();
+            out.push(TrafficLight { lane_id: l, stop_polygon: tf.line(&j.stop_polygon(w.lane(l))), red });
+        }
+    }
+    out
 }
 
 fn build_scene(d: &Draft, t: &sim::Trace, name: &str) -> Scene {

@@ -12,6 +12,8 @@ use std::f32::consts::{FRAC_PI_2, PI};
 pub const BACK_M: f32 = 45.0;
 /// Depth of a crosswalk (along the road), metres.
 pub const CROSSWALK_DEPTH: f32 = 3.0;
+/// Distance of the stop lines before the junction box, metres.
+pub const STOP_LINE_DIST: f32 = CROSSWALK_DEPTH + 1.2;
 /// Width of a parking strip at the kerb, metres.
 pub const PARKING_W: f32 = 2.4;
 
@@ -72,6 +74,48 @@ pub struct Arm {
     pub outgoing: Vec<u32>,
 }
 
+/// Signal aspect of a junction arm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Aspect {
+    Green,
+    /// Stop if you comfortably can; not "red" for the scorer.
+    Amber,
+    Red,
+}
+
+/// Fixed-time signal plan: the W/E arms and the N/S arms take turns
+/// (green, 4 s amber, 2 s all-red).
+#[derive(Debug, Clone, Copy)]
+pub struct SignalPlan {
+    pub green_main: f32,
+    pub green_cross: f32,
+    /// Seconds into the cycle at t = 0.
+    pub offset: f32,
+}
+
+impl SignalPlan {
+    pub const AMBER: f32 = 4.0;
+    pub const ALL_RED: f32 = 2.0;
+
+    /// Aspect for the main (W/E) or cross (N/S) arms at time `t`.
+    pub fn aspect(&self, main: bool, t: f32) -> Aspect {
+        let a = Self::AMBER;
+        let r = Self::ALL_RED;
+        let cycle = self.green_main + self.green_cross + 2.0 * (a + r);
+        let x = (t + self.offset).rem_euclid(cycle);
+        // Main phase first, then the cross phase.
+        let (start, green) = if main { (0.0, self.green_main) } else { (self.green_main + a + r, self.green_cross) };
+        let y = (x - start).rem_euclid(cycle);
+        if y < green {
+            Aspect::Green
+        } else if y < green + a {
+            Aspect::Amber
+        } else {
+            Aspect::Red
+        }
+    }
+}
+
 /// An axis-aligned junction box with its arms.
 #[derive(Debug, Clone)]
 pub struct Junction {
@@ -79,6 +123,29 @@ pub struct Junction {
     pub half: [f32; 2],
     pub arms: Vec<Arm>,
     pub polygon: Vec<P2>,
+    /// Traffic signals, when the junction has them.
+    pub signals: Option<SignalPlan>,
+}
+
+impl Junction {
+    /// Aspect of arm `arm` at time `t` (None without signals).
+    pub fn aspect(&self, arm: usize, t: f32) -> Option<Aspect> {
+        let plan = self.signals?;
+        let main = self.arms[arm].heading.cos().abs() > 0.5;
+        Some(plan.aspect(main, t))
+    }
+
+    /// Stop geometry of an incoming lane: from its stop line to the box.
+    pub fn stop_polygon(&self, lane: &Lane) -> Vec<P2> {
+        let c = &lane.centerline;
+        let end = c[c.len() - 1];
+        let d = sub(end, c[c.len() - 2]);
+        let h = d[1].atan2(d[0]);
+        let f = [h.cos(), h.sin()];
+        let l = scale([-h.sin(), h.cos()], lane.width / 2.0);
+        let back = scale(f, -STOP_LINE_DIST);
+        vec![add(end, l), add(add(end, l), back), sub(add(end, back), l), sub(end, l)]
+    }
 }
 
 /// The static world.
@@ -503,8 +570,10 @@ pub struct JunctionSpec {
     /// Extra room around the lanes inside the box (turn radius), metres.
     pub margin: f32,
     pub speed_limit: f32,
-    /// The W/E road has priority (else the N/S road does).
+    /// The W/E road has priority (else the N/S road does); ignored with signals.
     pub main_major: bool,
+    /// Traffic signals (then no arm yields to another except left turns to oncoming traffic).
+    pub signals: Option<SignalPlan>,
 }
 
 /// A junction with the ego approaching along +x on the W arm.
@@ -525,8 +594,9 @@ pub fn junction(j: &JunctionSpec) -> World {
         JunctionKind::TeeSide { side_left } => (true, side_left, !side_left),
     };
     // (heading, half-size toward the arm, section, length, major)
-    let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> = vec![(PI, hx, j.main, center[0] - hx + BACK_M, j.main_major)];
-    let cross_major = !j.main_major;
+    let main_major = j.main_major || j.signals.is_some();
+    let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> = vec![(PI, hx, j.main, center[0] - hx + BACK_M, main_major)];
+    let cross_major = !j.main_major || j.signals.is_some();
     // Side arms reach ~75 m out, further when the junction is close so that
     // a turning route still runs ≥ 80 m ahead of the ego (next frame included).
     let side_len = (75.0 - hy).max(92.0 - j.box_dist);
@@ -534,7 +604,7 @@ pub fn junction(j: &JunctionSpec) -> World {
         arms_spec.push((FRAC_PI_2, hy, j.cross, side_len, cross_major));
     }
     if e {
-        arms_spec.push((0.0, hx, j.main, (150.0 - center[0] - hx).max(40.0), j.main_major));
+        arms_spec.push((0.0, hx, j.main, (150.0 - center[0] - hx).max(40.0), main_major));
     }
     if s {
         arms_spec.push((-FRAC_PI_2, hy, j.cross, side_len, cross_major));
@@ -550,8 +620,8 @@ pub fn junction(j: &JunctionSpec) -> World {
             w.info[l as usize].arm = Some(ai);
         }
         w.add_crosswalk(&spec, 0.6 + CROSSWALK_DEPTH / 2.0);
-        w.stop_line_bwd(&spec, CROSSWALK_DEPTH + 1.2);
-        w.junction.get_or_insert_with(|| Junction { center, half: [hx, hy], arms: vec![], polygon: vec![] }).arms.push(Arm {
+        w.stop_line_bwd(&spec, STOP_LINE_DIST);
+        w.junction.get_or_insert_with(|| Junction { center, half: [hx, hy], arms: vec![], polygon: vec![], signals: j.signals }).arms.push(Arm {
             heading: h,
             major,
             incoming: lanes.bwd.clone(),
@@ -581,7 +651,7 @@ pub fn junction(j: &JunctionSpec) -> World {
             w.mark(MarkingClass::RoadEdge, false, vec![polygon[side[0]], polygon[side[1]]]);
         }
     }
-    let mut junc = w.junction.take().unwrap_or(Junction { center, half: [hx, hy], arms: vec![], polygon: vec![] });
+    let mut junc = w.junction.take().unwrap_or(Junction { center, half: [hx, hy], arms: vec![], polygon: vec![], signals: j.signals });
     junc.polygon = polygon;
     // Connectors: right turns from/to the rightmost lanes, left turns between
     // the leftmost lanes, straight lane k to lane k.

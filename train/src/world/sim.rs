@@ -4,7 +4,7 @@
 
 use super::expert::{self, EgoState};
 use super::idm::Idm;
-use super::roads::{World, CROSSWALK_DEPTH};
+use super::roads::{Aspect, World, CROSSWALK_DEPTH, STOP_LINE_DIST};
 use super::scene::{AgentKind, AgentState};
 use crate::geom::{self, add, cross, dist, lerp, scale, sub, wrap_angle, Obb, P2};
 use diffrefiner::Command;
@@ -18,7 +18,9 @@ pub const LAT_ACCEL: f32 = 2.0;
 /// Deceleration the curve speed profile plans with, m/s².
 const CURVE_DECEL: f32 = 1.5;
 /// Stop-line distance before the junction box (crosswalk plus a gap).
-const STOP_BEFORE_BOX: f32 = CROSSWALK_DEPTH + 1.2;
+const STOP_BEFORE_BOX: f32 = STOP_LINE_DIST;
+/// Deceleration up to which a vehicle stops for amber, m/s².
+const AMBER_DECEL: f32 = 3.0;
 /// How far ahead vehicles look for leaders, metres.
 const LOOKAHEAD: f32 = 70.0;
 
@@ -337,25 +339,62 @@ fn may_enter(i: usize, gates: &[Gate], world: &World) -> bool {
     true
 }
 
+/// Distance needed to stop from `v` braking at up to `decel`: the expert's
+/// braking ramps up with limited jerk and fades near standstill
+/// (`expert::STOP_TAU`), so it needs more than v²/2a.
+fn stop_distance(v: f32, decel: f32) -> f32 {
+    v * decel / expert::JERK_MAX + (v * v / (2.0 * decel)).max(v * expert::STOP_TAU) + 0.3
+}
+
+/// Highest initial speed (≤ `v`) of a vehicle on `path` at arc length `s`
+/// (box centre, `length`) that can still stop comfortably for a signal that
+/// is not green at t = 0: nobody starts out already committed to a red.
+pub fn signal_speed_cap(world: &World, path: &Path, s: f32, length: f32, v: f32) -> f32 {
+    let Some(pass) = path.pass else { return v };
+    let Some(aspect) = world.junction.as_ref().and_then(|j| j.aspect(pass.arm, 0.0)) else { return v };
+    let to_stop = pass.s_in - STOP_BEFORE_BOX - (s + length / 2.0);
+    if aspect == Aspect::Green || to_stop < 0.0 {
+        return v;
+    }
+    let mut cap = v;
+    while cap > 0.0 && stop_distance(cap, 2.5) > to_stop - 1.0 {
+        cap -= 0.25;
+    }
+    cap.max(0.0)
+}
+
 /// Junction gating for one vehicle: returns a virtual stopped leader at the
 /// stop line (bumper gap) while it must wait, and updates `committed`.
-fn gate(i: usize, gates: &mut [Gate], world: &World) -> Option<f32> {
+fn gate(i: usize, gates: &mut [Gate], world: &World, t: f32) -> Option<f32> {
     let g = gates[i];
     let pass = g.pass?;
+    let to_stop = pass.s_in - STOP_BEFORE_BOX - g.front;
+    // Signals: before the stop line, stop for amber and red when it can be
+    // done comfortably (else drive on: amber lasts long enough to clear).
+    // A vehicle that has not committed to go keeps stopping.
+    if let Some(aspect) = world.junction.as_ref().and_then(|j| j.aspect(pass.arm, t)) {
+        if to_stop > -0.5 && aspect != Aspect::Green {
+            if !g.committed || stop_distance(g.v, AMBER_DECEL) <= to_stop {
+                gates[i].committed = false;
+                return Some(to_stop + 1.0);
+            }
+            gates[i].committed = true;
+            return None;
+        }
+    }
     if g.committed || g.front > pass.s_in {
         gates[i].committed = true;
         return None;
     }
-    let to_stop = pass.s_in - STOP_BEFORE_BOX - g.front;
     if to_stop > g.v * g.v / (2.0 * 2.0) + 8.0 {
         return None;
     }
     // Too close to stop comfortably: go (the other side yields to us).
-    if g.v * g.v / (2.0 * 3.5) > to_stop + 0.5 || may_enter(i, gates, world) {
+    if stop_distance(g.v, 3.5) > to_stop + 0.5 || may_enter(i, gates, world) {
         gates[i].committed = true;
         return None;
     }
-    Some(to_stop + 2.0)
+    Some(to_stop + 1.0)
 }
 
 /// Whether traffic lets pedestrian `p` step onto crosswalk `cw`.
@@ -428,7 +467,7 @@ pub fn simulate_steps(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>, st
         }
         // Ego: IDM on its path toward the nearest of leader and stop line.
         let mut lead = leader(&ego.path, ego.s, el, diffrefiner::config::EGO_WIDTH_M, 0, &objs);
-        if let Some(stop) = gate(0, &mut gates, world) {
+        if let Some(stop) = gate(0, &mut gates, world, t) {
             if lead.is_none_or(|l| stop < l.0) {
                 lead = Some((stop, 0.0));
             }
@@ -440,7 +479,7 @@ pub fn simulate_steps(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>, st
         for (gi, &i) in veh_idx.iter().enumerate() {
             let Actor::Vehicle(v) = &agents[i].actor else { continue };
             let mut lead = leader(&v.path, v.s, v.length, v.width, i + 1, &objs);
-            if let Some(stop) = gate(gi + 1, &mut gates, world) {
+            if let Some(stop) = gate(gi + 1, &mut gates, world, t) {
                 if lead.is_none_or(|l| stop < l.0) {
                     lead = Some((stop, 0.0));
                 }

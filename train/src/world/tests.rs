@@ -115,6 +115,7 @@ fn comfort_metric_detects_hard_braking() {
 fn expert_is_safe_on_road_and_comfortable() {
     let mut worst = [0.0f32; 7];
     let mut rejected = 0;
+    let (mut lights, mut stopped_at_red) = (0, 0);
     for i in 0..300 {
         let g = generate_full(Split::Test, 2, i);
         rejected += g.rejected;
@@ -133,6 +134,20 @@ fn expert_is_safe_on_road_and_comfortable() {
                 assert!(!ego.intersects(&b), "scene {i} pose {k} hits agent {}", a.id);
             }
         }
+        // Never inside a red light's stop geometry (centre or front corners).
+        for tl in &s.traffic_lights {
+            for (k, p) in s.expert.poses.iter().enumerate() {
+                let c = ego_corners(p.x, p.y, p.heading, 0.0);
+                let inside = [[p.x, p.y], c[0], c[3]].iter().any(|q| point_in_polygon(&tl.stop_polygon, *q));
+                assert!(!(inside && tl.red[5 * (k + 1)]), "scene {i} pose {k} runs the red light of lane {}", tl.lane_id);
+            }
+        }
+        lights += usize::from(!s.traffic_lights.is_empty());
+        if let Some(tl) = s.traffic_lights.iter().find(|tl| tl.lane_id == g.draft.route_lanes[0]) {
+            let (a, b) = (s.expert.poses[6], s.expert.poses[7]);
+            let v_end = dist([a.x, a.y], [b.x, b.y]) / 0.5;
+            stopped_at_red += usize::from(tl.red.iter().all(|r| *r) && (v_end < 0.5 || v_end < s.ego.velocity[0] - 2.0));
+        }
         // The 10 Hz drive of frame 0 (t = 0..4 s) plus the next frame's.
         let poses: Vec<(f32, f32, f32)> = g.trace.ego.iter().map(|e| (e.x, e.y, e.h)).collect();
         let c = comfort(&poses);
@@ -141,13 +156,14 @@ fn expert_is_safe_on_road_and_comfortable() {
             worst[k] = worst[k].max(c[k]);
         }
     }
-    eprintln!("worst comfort over 300 scenes: {worst:?}; {rejected} drafts rejected");
+    eprintln!("worst comfort over 300 scenes: {worst:?}; {rejected} drafts rejected; {lights} with lights, {stopped_at_red}");
     assert!(worst[0] > -4.05 && worst[1] < 2.40, "lon accel {worst:?}");
     assert!(worst[2] < 4.89, "lat accel {worst:?}");
     assert!(worst[3] < 8.37, "jerk {worst:?}");
     assert!(worst[4] < 4.13, "lon jerk {worst:?}");
     assert!(worst[5] < 0.95, "yaw rate {worst:?}");
     assert!(worst[6] < 1.93, "yaw accel {worst:?}");
+    assert!(lights > 20 && stopped_at_red > 3, "{lights} scenes with lights, {stopped_at_red} stopped at red");
     // Rejections are a safety net, not the mechanism.
     assert!(rejected < 30, "{rejected} drafts rejected");
 }
