@@ -9,7 +9,9 @@ use diffrefiner::Command;
 use std::f32::consts::{FRAC_PI_2, PI};
 
 /// Metres of road kept behind the ego (the ego starts this far along its lane).
-pub const BACK_M: f32 = 45.0;
+pub const BACK_M: f32 = 32.0;
+/// Forward end (world x) of the roads along the ego's direction.
+const FRONT_X: f32 = 125.0;
 /// Depth of a crosswalk (along the road), metres.
 pub const CROSSWALK_DEPTH: f32 = 3.0;
 /// Distance of the stop lines before the junction box, metres.
@@ -419,7 +421,7 @@ impl Section {
 /// A straight road along +x, optionally with a mid-block crosswalk at x = `crosswalk_x`.
 pub fn straight(sec: Section, speed_limit: f32, crosswalk_x: Option<f32>) -> World {
     let mut w = World::new(Topology::Straight, speed_limit);
-    let spec = sec.spec(vec![[-BACK_M, 0.0], [135.0, 0.0]], true, false);
+    let spec = sec.spec(vec![[-BACK_M, 0.0], [FRONT_X, 0.0]], true, false);
     let lanes = w.add_road(&spec);
     if let Some(x) = crosswalk_x {
         w.add_crosswalk(&spec, x + BACK_M);
@@ -443,14 +445,14 @@ pub fn curve(sec: Section, speed_limit: f32, lead: f32, radius: f32, angle: f32)
         // Point on the circle about `centre`, starting at (lead, 0) heading +x.
         line.push(add(centre, [radius * a.sin(), -sign * radius * a.cos()]));
     }
-    let remaining = (180.0 - BACK_M - lead - arc).max(10.0);
+    let remaining = (FRONT_X + 10.0 - lead - arc).max(10.0);
     let end = line[line.len() - 1];
     line.push(add(end, scale([angle.cos(), angle.sin()], remaining)));
     // Keep the content near the BEV: stop where the road leaves the area of interest.
     let mut kept = vec![line[0]];
     for p in line.iter().skip(1) {
         kept.push(*p);
-        if p[1].abs() > 75.0 || p[0] > 140.0 || p[0] < -BACK_M - 1.0 {
+        if p[1].abs() > 70.0 || p[0] > FRONT_X + 3.0 || p[0] < -BACK_M - 1.0 {
             break;
         }
     }
@@ -467,7 +469,7 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
     let mut w = World::new(Topology::Merge, speed_limit);
     let n = sec.n_fwd.max(2);
     let lw = sec.width;
-    let reference = vec![[-BACK_M, 0.0], [135.0, 0.0]];
+    let reference = vec![[-BACK_M, 0.0], [FRONT_X, 0.0]];
     let fine = geom::resample(&reference, 2.0);
     // Fraction of the outer lane present at arc length s.
     let present = move |s: f32| {
@@ -485,7 +487,7 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
     let mut ids = vec![];
     // Outer lane: its centre moves from the inner neighbour's centre out to its own.
     let outer_full = offset_var(&fine, |s| right_of_inner + lw * 0.5 - lw * present(s));
-    let (s_a, s_b) = if gain { (x0 + BACK_M, 180.0) } else { (0.0, x0 + taper + BACK_M) };
+    let (s_a, s_b) = if gain { (x0 + BACK_M, f32::INFINITY) } else { (0.0, x0 + taper + BACK_M) };
     let outer: Vec<P2> = geom::arc_lengths(&fine)
         .iter()
         .zip(outer_full.iter())
@@ -597,14 +599,14 @@ pub fn junction(j: &JunctionSpec) -> World {
     let main_major = j.main_major || j.signals.is_some();
     let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> = vec![(PI, hx, j.main, center[0] - hx + BACK_M, main_major)];
     let cross_major = !j.main_major || j.signals.is_some();
-    // Side arms reach ~75 m out, further when the junction is close so that
+    // Side arms reach ~62 m out, further when the junction is close so that
     // a turning route still runs ≥ 80 m ahead of the ego (next frame included).
-    let side_len = (75.0 - hy).max(92.0 - j.box_dist);
+    let side_len = (62.0 - hy).max(92.0 - j.box_dist - hx);
     if n {
         arms_spec.push((FRAC_PI_2, hy, j.cross, side_len, cross_major));
     }
     if e {
-        arms_spec.push((0.0, hx, j.main, (150.0 - center[0] - hx).max(40.0), main_major));
+        arms_spec.push((0.0, hx, j.main, (FRONT_X - center[0] - hx).max(45.0), main_major));
     }
     if s {
         arms_spec.push((-FRAC_PI_2, hy, j.cross, side_len, cross_major));
