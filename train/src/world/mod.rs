@@ -195,7 +195,6 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let world = sample_world(rng);
     // Command first (so turns are as common as straight driving at junctions), then a lane for it.
     let mut commands: Vec<diffrefiner::Command> = world.ego_routes.iter().map(|r| r.1).collect();
-    commands.dedup();
     commands.sort_by_key(|c| c.index());
     commands.dedup();
     let command = commands[rng.gen_range(0..commands.len())];
