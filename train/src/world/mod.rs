@@ -247,8 +247,9 @@ fn ego_box(e: &expert::EgoState) -> Obb {
     Obb { center: [e.x, e.y], heading: e.h, length: EGO_LENGTH_M, width: EGO_WIDTH_M }
 }
 
-/// A draft is kept when the expert never touches an agent, and its box stays
-/// on drivable ground (10 cm tolerance) over the whole simulation.
+/// A draft is kept when the expert never touches an agent, its box stays on
+/// drivable ground (10 cm tolerance) over the whole simulation, and agents
+/// do not run into each other (pedestrians may brush past pedestrians).
 fn draft_ok(d: &Draft, t: &sim::Trace) -> bool {
     let drivable: Vec<&Vec<P2>> = d.world.areas.iter().filter(|a| a.class.drivable()).map(|a| &a.polygon).collect();
     for (k, e) in t.ego.iter().enumerate() {
@@ -264,6 +265,21 @@ fn draft_ok(d: &Draft, t: &sim::Trace) -> bool {
             let s = states[k];
             if b.intersects(&Obb { center: [s.x, s.y], heading: s.heading, length: a.length, width: a.width }) {
                 return false;
+            }
+        }
+    }
+    let boxes = |k: usize| -> Vec<Obb> {
+        d.agents.iter().zip(t.agents.iter()).map(|(a, s)| Obb { center: [s[k].x, s[k].y], heading: s[k].heading, length: a.length, width: a.width }).collect()
+    };
+    for k in (0..t.ego.len()).step_by(2) {
+        let b = boxes(k);
+        for i in 0..b.len() {
+            for j in i + 1..b.len() {
+                let both_peds = d.agents[i].kind == AgentKind::Pedestrian && d.agents[j].kind == AgentKind::Pedestrian;
+                let reach = (b[i].length + b[j].length) / 2.0 + (b[i].width + b[j].width) / 2.0;
+                if !both_peds && geom::dist(b[i].center, b[j].center) < reach && b[i].intersects(&b[j]) {
+                    return false;
+                }
             }
         }
     }

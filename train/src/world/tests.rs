@@ -128,10 +128,16 @@ fn expert_is_safe_on_road_and_comfortable() {
                 assert!(drivable.iter().any(|poly| point_in_polygon(poly, c)), "scene {i} pose {k} leaves the drivable area at {c:?}");
             }
             let ego = Obb { center: [p.x, p.y], heading: p.heading, length: EGO_LENGTH_M, width: EGO_WIDTH_M };
-            for a in &s.agents {
-                let st = a.states[5 * (k + 1)];
-                let b = Obb { center: [st.x, st.y], heading: st.heading, length: a.length, width: a.width };
-                assert!(!ego.intersects(&b), "scene {i} pose {k} hits agent {}", a.id);
+            let boxes: Vec<Obb> = s.agents.iter().map(|a| { let st = a.states[5 * (k + 1)]; Obb { center: [st.x, st.y], heading: st.heading, length: a.length, width: a.width } }).collect();
+            for (a, b) in s.agents.iter().zip(boxes.iter()) {
+                assert!(!ego.intersects(b), "scene {i} pose {k} hits agent {}", a.id);
+            }
+            // Agents do not run into each other either (pedestrian pairs aside).
+            for x in 0..boxes.len() {
+                for y in x + 1..boxes.len() {
+                    let peds = s.agents[x].kind == AgentKind::Pedestrian && s.agents[y].kind == AgentKind::Pedestrian;
+                    assert!(peds || !boxes[x].intersects(&boxes[y]), "scene {i}: agents {} and {} overlap", s.agents[x].id, s.agents[y].id);
+                }
             }
         }
         // Never inside a red light's stop geometry (centre or front corners).
