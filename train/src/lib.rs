@@ -8,6 +8,7 @@
 //! shared with the runtime.
 
 pub mod blob;
+pub mod fmath;
 pub mod geom;
 pub mod labels;
 pub mod render;
