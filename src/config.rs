@@ -113,6 +113,90 @@ pub const EGO_WHEELBASE_M: f32 = 2.8;
 /// Highest ego speed the world generates and the planner is trained for (m/s).
 pub const EGO_MAX_SPEED: f32 = 15.0;
 
+// ---------------------------------------------------------------- network widths
+
+/// Model width d of every token (F_bev channels, queries, agent and ego tokens).
+pub const D_MODEL: usize = 64;
+/// Attention heads of every multi-head attention (head width D_MODEL / 4).
+pub const NUM_HEADS: usize = 4;
+/// Channels of the four BEV-encoder convolutions (3×3; the first three stride
+/// 2: 128 → 64 → 32 → 16, the last stride 1). The last is D_MODEL.
+pub const ENC_CHANNELS: [usize; 4] = [16, 32, 64, D_MODEL];
+/// F_bev rows (the raster downsampled 8×).
+pub const FBEV_H: usize = RASTER_H / 8;
+/// F_bev columns.
+pub const FBEV_W: usize = RASTER_W / 8;
+/// F_bev cells = tokens of the perception cross-attention.
+pub const FBEV_TOKENS: usize = FBEV_H * FBEV_W;
+/// Transformer-decoder layers of the perception (agent queries + planning token).
+pub const PERCEPTION_LAYERS: usize = 2;
+/// Hidden width of every transformer feed-forward network.
+pub const FFN_DIM: usize = 128;
+/// Sinusoidal frequencies per coordinate of the trajectory positional encoding
+/// (sin and cos each): a pose's (x, y) gives 4·POSENC_FREQS values.
+pub const POSENC_FREQS: usize = 8;
+/// Width of a whole trajectory's positional encoding (8 poses).
+pub const TRAJ_POSENC_DIM: usize = TRAJ_POSES * 4 * POSENC_FREQS;
+/// Regions (F_bev cells with the highest predicted mask probability) each
+/// FGSIM attends to globally.
+pub const FGSIM_REGIONS: usize = 32;
+/// Learned sampling offsets per waypoint of the FGSIM local deformable attention.
+pub const DEFORM_POINTS: usize = 4;
+/// Semantic classes forming the FGSIM drivable-area mask (road, centerline).
+pub const FGSIM_DRIVABLE_CLASSES: [usize; 2] = [1, 3];
+/// Semantic classes forming the FGSIM traffic-participant mask (vehicle, pedestrian).
+pub const FGSIM_AGENT_CLASSES: [usize; 2] = [5, 6];
+/// Scale applied to `EgoStatus::features` before the ego encoder (velocity by
+/// the top speed, acceleration by 4 m/s², command one-hot unchanged).
+pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] =
+    [1.0 / EGO_MAX_SPEED, 1.0 / EGO_MAX_SPEED, 0.25, 0.25, 1.0, 1.0, 1.0, 1.0];
+/// Detection-head box values: x, y, heading, length, width.
+pub const AGENT_BOX_LEN: usize = 5;
+
+/// Diffusion training steps of the full schedule.
+pub const DDIM_TRAIN_STEPS: usize = 1000;
+/// First beta of the scaled-linear schedule (diffusers' `scaled_linear`:
+/// betas = linspace(√start, √end, T)²).
+pub const DDIM_BETA_START: f64 = 0.00085;
+/// Last beta of the scaled-linear schedule.
+pub const DDIM_BETA_END: f64 = 0.012;
+/// Truncated diffusion: training draws t ∈ 0..DDIM_TRUNC_STEPS, and sampling
+/// runs inside that range too.
+pub const DDIM_TRUNC_STEPS: usize = 50;
+/// Most DDIM refinement steps the planner accepts (1 is the default).
+pub const DDIM_MAX_STEPS: usize = 5;
+
+/// ᾱ_t = ∏_{i ≤ t} (1 − β_i) of the scaled-linear schedule, computed in f64
+/// with a fixed loop so trainer and runtime agree bit for bit. `None` when
+/// t ≥ DDIM_TRAIN_STEPS.
+pub fn ddim_alpha_cumprod(t: usize) -> Option<f64> {
+    if t >= DDIM_TRAIN_STEPS {
+        return None;
+    }
+    let (s0, s1) = (libm::sqrt(DDIM_BETA_START), libm::sqrt(DDIM_BETA_END));
+    let mut prod = 1.0f64;
+    let mut i = 0;
+    while i <= t {
+        let s = s0 + (s1 - s0) * i as f64 / (DDIM_TRAIN_STEPS - 1) as f64;
+        prod *= 1.0 - s * s;
+        i += 1;
+    }
+    Some(prod)
+}
+
+/// Timestep of DDIM refinement step `k` (0-based, in execution order) of a
+/// `steps`-step run over the truncated schedule: t_k = ⌊(steps−1−k)·T'/steps⌋
+/// with T' = DDIM_TRUNC_STEPS, so 1 step = [0], 2 = [25, 0], 5 = [40, 30, 20,
+/// 10, 0]. The run starts from the proposals, unnoised, at t_0, and the last
+/// step always predicts x0 at t = 0. `None` for steps ∉ 1..=DDIM_MAX_STEPS or
+/// k ≥ steps.
+pub fn ddim_timestep(steps: usize, k: usize) -> Option<usize> {
+    if steps == 0 || steps > DDIM_MAX_STEPS || k >= steps {
+        return None;
+    }
+    Some((steps - 1 - k) * DDIM_TRUNC_STEPS / steps)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

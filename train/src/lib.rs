@@ -8,6 +8,7 @@
 
 pub mod geom;
 pub mod labels;
+pub mod model;
 pub mod render;
 pub mod scene_json;
 pub mod scorer;

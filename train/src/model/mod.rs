@@ -1,0 +1,192 @@
+//! The float DiffRefiner network in candle (CPU): perception → anchor
+//! proposal decoder → diffusion refiner with FGSIM. Shapes and widths come
+//! from `diffrefiner::config` ("network widths"); parameters are created
+//! deterministically from a seed ([`init`]) under stable names that are also
+//! the safetensors checkpoint names.
+//!
+//! ```text
+//! raster [B,2,128,128], ego [B,8]
+//!   └─ perception: F_bev [B,64,16,16], seg [B,7,64,64], agent tokens [B,16,64], planning token [B,64]
+//!        └─ proposal(anchors [20,8,2]): proposals [B,20,8,3] + scores
+//!             └─ refiner × DDIM steps (train: one pass on q(x_t | proposals)): refined [B,20,8,3] + scores
+//! ```
+
+pub mod cost;
+pub mod ddim;
+pub mod init;
+pub mod layers;
+pub mod loss;
+pub mod perception;
+pub mod proposal;
+pub mod refiner;
+pub mod sample;
+
+use candle_core::{Device, Result, Tensor, D};
+use candle_nn::VarMap;
+use diffrefiner::config::{
+    ddim_timestep, FGSIM_AGENT_CLASSES, FGSIM_DRIVABLE_CLASSES, NUM_ANCHORS, RASTER_CHANNELS, RASTER_H, RASTER_W,
+    TRAJ_POSES,
+};
+use init::{ParamInit, Scope};
+use layers::normalise_xy;
+use perception::Perception;
+use proposal::ProposalDecoder;
+use refiner::{gather_tokens, select_regions, RefineContext, Refiner};
+use sample::BevSampler;
+
+/// How the refiner runs.
+#[derive(Clone, Debug)]
+pub enum RefineMode {
+    /// Training: one refiner pass on q(x_t | proposals), t per batch element
+    /// (each in 0..DDIM_TRUNC_STEPS), `noise` [B, 20, 8, 2] standard normal
+    /// drawn by the caller's seeded RNG.
+    Train { timesteps: Vec<usize>, noise: Tensor },
+    /// Inference: deterministic DDIM with 1..=DDIM_MAX_STEPS steps starting
+    /// from the unnoised proposals (`config::ddim_timestep`).
+    Sample { steps: usize },
+}
+
+/// Everything the network outputs.
+#[derive(Clone)]
+pub struct Outputs {
+    /// [B, 7, 64, 64] semantic logits.
+    pub seg_logits: Tensor,
+    /// [B, 16, 5] agent boxes (x, y, heading, length, width).
+    pub agent_boxes: Tensor,
+    /// [B, 16, 2] agent class logits.
+    pub agent_logits: Tensor,
+    /// [B, 64].
+    pub planning_token: Tensor,
+    /// [B, 64, 16, 16].
+    pub f_bev: Tensor,
+    /// [B, 20, 8, 3] anchor + δ.
+    pub proposals: Tensor,
+    /// [B, 20] proposal score logits.
+    pub proposal_scores: Tensor,
+    /// [B, 20, 8, 3] refined candidates (the last DDIM step's x0 prediction).
+    pub refined: Tensor,
+    /// [B, 20] refined confidence logits.
+    pub refined_scores: Tensor,
+}
+
+impl Outputs {
+    /// Index of the plan (argmax of the refined scores) per batch element.
+    pub fn plan_index(&self) -> Result<Vec<usize>> {
+        let s = self.refined_scores.to_vec2::<f32>()?;
+        Ok(s.iter()
+            .map(|r| r.iter().enumerate().fold(0, |best, (i, v)| if *v > r[best] { i } else { best }))
+            .collect())
+    }
+}
+
+/// The whole network.
+#[derive(Clone)]
+pub struct DiffRefiner {
+    pub perception: Perception,
+    pub proposal: ProposalDecoder,
+    pub refiner: Refiner,
+    varmap: VarMap,
+}
+
+impl DiffRefiner {
+    /// A network with every parameter drawn from `seed` (see [`init`]).
+    pub fn new(seed: u64) -> Result<Self> {
+        let init = ParamInit::new(seed);
+        let s = Scope::root(&init);
+        let perception = Perception::new(&s)?;
+        let proposal = ProposalDecoder::new(&s)?;
+        let refiner = Refiner::new(&s)?;
+        Ok(Self { perception, proposal, refiner, varmap: init.varmap().clone() })
+    }
+
+    /// The parameters (for the optimiser, `save`/`load` as safetensors).
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// Parameter names in sorted order.
+    pub fn param_names(&self) -> Result<Vec<String>> {
+        let data = self.varmap.data().lock().map_err(|_| candle_core::Error::Msg("varmap lock".into()))?;
+        let mut n: Vec<String> = data.keys().cloned().collect();
+        n.sort();
+        Ok(n)
+    }
+
+    /// Total number of scalar parameters.
+    pub fn num_params(&self) -> usize {
+        self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Runs the network. `raster` [B, 2, 128, 128] f32 (u8 / 255), `ego`
+    /// [B, 8] (`EgoStatus::features`), `anchors` [20, 8, 2] metres.
+    pub fn forward(&self, raster: &Tensor, ego: &Tensor, anchors: &Tensor, mode: &RefineMode) -> Result<Outputs> {
+        let b = raster.dim(0)?;
+        if raster.dims() != [b, RASTER_CHANNELS, RASTER_H, RASTER_W] || ego.dims() != [b, 8] {
+            candle_core::bail!("bad input shapes {:?} {:?}", raster.dims(), ego.dims());
+        }
+        if anchors.dims() != [NUM_ANCHORS, TRAJ_POSES, 2] {
+            candle_core::bail!("bad anchors shape {:?}", anchors.dims());
+        }
+        let p = self.perception.forward(raster, ego)?;
+        let props = self.proposal.forward(anchors, &p.planning_token, &p.agent_tokens)?;
+
+        let bev = BevSampler::new(&p.f_bev)?;
+        let drive_idx = select_regions(&p.seg_logits, &FGSIM_DRIVABLE_CLASSES)?;
+        let agent_idx = select_regions(&p.seg_logits, &FGSIM_AGENT_CLASSES)?;
+        let pos = self.perception.bev_pos.unsqueeze(0)?.broadcast_as((b, self.perception.bev_pos.dim(0)?, self.perception.bev_pos.dim(1)?))?;
+        let ctx = RefineContext {
+            bev: &bev,
+            agent_tokens: &p.agent_tokens,
+            planning_token: &p.planning_token,
+            drivable_regions: gather_tokens(&p.bev_tokens, &drive_idx)?,
+            drivable_pos: gather_tokens(&pos, &drive_idx)?,
+            agent_regions: gather_tokens(&p.bev_tokens, &agent_idx)?,
+            agent_pos: gather_tokens(&pos, &agent_idx)?,
+        };
+        // The refiner starts from the proposals as data: its loss does not
+        // flow back into the proposal offsets through x_t.
+        let x0 = normalise_xy(&props.traj.narrow(D::Minus1, 0, 2)?.detach())?.clamp(-1f32, 1f32)?;
+        let refined = match mode {
+            RefineMode::Train { timesteps, noise } => {
+                let xt = ddim::q_sample(&x0, noise, timesteps)?;
+                self.refiner.forward(&xt, timesteps, &ctx)?
+            }
+            RefineMode::Sample { steps } => {
+                let sched = ddim::schedule(*steps)?;
+                let mut x = x0;
+                let mut out = None;
+                for (k, &t) in sched.iter().enumerate() {
+                    let c = self.refiner.forward(&x, &vec![t; b], &ctx)?;
+                    let x0_hat = normalise_xy(&c.traj.narrow(D::Minus1, 0, 2)?)?.clamp(-1f32, 1f32)?;
+                    x = ddim::ddim_step(&x, &x0_hat, t, ddim_timestep(*steps, k + 1))?;
+                    out = Some(c);
+                }
+                out.ok_or_else(|| candle_core::Error::Msg("no DDIM step".into()))?
+            }
+        };
+        Ok(Outputs {
+            seg_logits: p.seg_logits,
+            agent_boxes: p.agent_boxes,
+            agent_logits: p.agent_logits,
+            planning_token: p.planning_token,
+            f_bev: p.f_bev,
+            proposals: props.traj,
+            proposal_scores: props.scores,
+            refined: refined.traj,
+            refined_scores: refined.scores,
+        })
+    }
+}
+
+/// Raster bytes (`RASTER_LEN` per sample, channel-major) → [B, 2, 128, 128] f32 in [0, 1].
+pub fn raster_tensor(bytes: &[u8], device: &Device) -> Result<Tensor> {
+    let per = RASTER_CHANNELS * RASTER_H * RASTER_W;
+    if bytes.is_empty() || bytes.len() % per != 0 {
+        candle_core::bail!("raster length {} not a multiple of {per}", bytes.len());
+    }
+    let v: Vec<f32> = bytes.iter().map(|&b| b as f32 / 255.0).collect();
+    Tensor::from_vec(v, (bytes.len() / per, RASTER_CHANNELS, RASTER_H, RASTER_W), device)
+}
+
+#[cfg(test)]
+mod tests;

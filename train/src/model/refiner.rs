@@ -1,0 +1,179 @@
+//! The diffusion refiner's decoder layer: trajectory + time encoding, BEV
+//! modulation, FGSIM ×2 (drivable area, then traffic participants), cross-
+//! attention to agents and ego, FFN, time modulation, trajectory and
+//! confidence heads.
+
+use super::init::{InitKind, Scope};
+use super::layers::{denormalise_xy, mish, timestep_embedding, traj_posenc, Act, AttnBlock, FfnBlock, LayerNorm, Linear, Mha, Mlp};
+use super::proposal::{apply_reg_head, Candidates, OFFSET_HEAD_INIT};
+use super::sample::BevSampler;
+use candle_core::{Result, Tensor, D};
+use diffrefiner::config::{
+    DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_TOKENS, FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_HEADS, SEG_H, SEG_W,
+    TRAJ_POSENC_DIM, TRAJ_POSES,
+};
+
+/// Indices (row-major F_bev cells) of the `FGSIM_REGIONS` cells with the
+/// highest mask probability, per batch element: the mask is the summed
+/// softmax probability of `classes` at the seg resolution, averaged over each
+/// F_bev cell's 4×4 block. Order: descending probability, ties by lower index
+/// (deterministic; the runtime must use the same rule). Not differentiable
+/// (a selection), so computed on detached values.
+pub fn select_regions(seg_logits: &Tensor, classes: &[usize]) -> Result<Vec<Vec<usize>>> {
+    let (b, _, h, w) = seg_logits.dims4()?;
+    if (h, w) != (SEG_H, SEG_W) {
+        candle_core::bail!("seg logits {h}x{w}");
+    }
+    let p = candle_nn::ops::softmax(&seg_logits.detach(), 1)?;
+    let mut m: Option<Tensor> = None;
+    for &c in classes {
+        let pc = p.narrow(1, c, 1)?;
+        m = Some(match m {
+            None => pc,
+            Some(acc) => (acc + pc)?,
+        });
+    }
+    let m = m.ok_or_else(|| candle_core::Error::Msg("empty class list".into()))?;
+    let (kh, kw) = (SEG_H / FBEV_H, SEG_W / FBEV_W);
+    let pooled = m.reshape((b, FBEV_H, kh, FBEV_W, kw))?.mean(4)?.mean(2)?; // [B, 16, 16]
+    let v = pooled.reshape((b, FBEV_TOKENS))?.to_vec2::<f32>()?;
+    Ok(v.into_iter()
+        .map(|row| {
+            let mut idx: Vec<usize> = (0..FBEV_TOKENS).collect();
+            idx.sort_by(|&i, &j| row[j].total_cmp(&row[i]).then(i.cmp(&j)));
+            idx.truncate(FGSIM_REGIONS);
+            idx
+        })
+        .collect())
+}
+
+/// Gathers rows `idx` (per batch) of `tokens` [B, N, D] → [B, R, D].
+pub fn gather_tokens(tokens: &Tensor, idx: &[Vec<usize>]) -> Result<Tensor> {
+    let (b, n, d) = tokens.dims3()?;
+    let r = idx.first().map_or(0, |v| v.len());
+    let flat: Vec<u32> = idx.iter().enumerate().flat_map(|(bi, v)| v.iter().map(move |&i| (bi * n + i) as u32)).collect();
+    let t = Tensor::from_vec(flat, b * r, tokens.device())?;
+    tokens.reshape((b * n, d))?.index_select(&t, 0)?.reshape((b, r, d))
+}
+
+/// Fine-grained semantic interaction module (one mask).
+#[derive(Clone)]
+pub struct Fgsim {
+    pub global_attn: Mha,
+    pub offsets: Linear,
+    pub weights: Linear,
+    pub deform_out: Linear,
+    pub gate: Linear,
+    pub norm: LayerNorm,
+}
+
+impl Fgsim {
+    fn new(s: &Scope, name: &str) -> Result<Self> {
+        let s = s.pp(name);
+        let np = TRAJ_POSES * DEFORM_POINTS;
+        Ok(Self {
+            global_attn: Mha::new(&s, "global_attn", D_MODEL, NUM_HEADS)?,
+            // Offsets in metres; a small initial spread around each waypoint.
+            offsets: Linear::with_init(&s, "deform.offsets", D_MODEL, np * 2, InitKind::Uniform(0.05))?,
+            weights: Linear::new(&s, "deform.weights", D_MODEL, np)?,
+            deform_out: Linear::new(&s, "deform.out", D_MODEL, D_MODEL)?,
+            gate: Linear::new(&s, "gate", 2 * D_MODEL, D_MODEL)?,
+            norm: LayerNorm::new(&s, "norm", D_MODEL)?,
+        })
+    }
+
+    /// `q` [B, K, D]; `pts` [B, K, 8, 2] metres; `regions`/`region_pos` [B, R, D].
+    fn forward(&self, q: &Tensor, pts: &Tensor, bev: &BevSampler, regions: &Tensor, region_pos: &Tensor) -> Result<Tensor> {
+        let (b, k, d) = q.dims3()?;
+        // Global: cross-attention over the selected regions.
+        let q_c = self.global_attn.forward(q, &(regions + region_pos)?, regions)?;
+        // Local: deformable attention around each waypoint.
+        let off = self.offsets.forward(q)?.reshape((b, k, TRAJ_POSES, DEFORM_POINTS, 2))?;
+        let loc = pts.unsqueeze(3)?.broadcast_add(&off)?;
+        let samp = bev.sample_points(&loc)?.reshape((b, k, TRAJ_POSES * DEFORM_POINTS, d))?;
+        let aw = candle_nn::ops::softmax(&self.weights.forward(q)?, D::Minus1)?;
+        let q_d = self.deform_out.forward(&samp.broadcast_mul(&aw.unsqueeze(3)?)?.sum(2)?)?;
+        // Gate: g = σ(W [Q_c; Q_d]).
+        let g = candle_nn::ops::sigmoid(&self.gate.forward(&Tensor::cat(&[&q_c, &q_d], D::Minus1)?)?)?;
+        let fused = ((&q_c * &g)? + (&q_d * g.affine(-1.0, 1.0)?)?)?;
+        self.norm.forward(&(q + fused)?)
+    }
+}
+
+/// Per-forward context the refiner reads (fixed across DDIM steps).
+pub struct RefineContext<'a> {
+    pub bev: &'a BevSampler,
+    pub agent_tokens: &'a Tensor,
+    pub planning_token: &'a Tensor,
+    pub drivable_regions: Tensor,
+    pub drivable_pos: Tensor,
+    pub agent_regions: Tensor,
+    pub agent_pos: Tensor,
+}
+
+/// The refiner decoder layer. Parameter names under `refiner.`.
+#[derive(Clone)]
+pub struct Refiner {
+    pub traj_enc: Mlp,
+    pub time_mlp: Mlp,
+    pub bev_weights: Linear,
+    pub bev_out: Linear,
+    pub bev_norm: LayerNorm,
+    pub fgsim_drivable: Fgsim,
+    pub fgsim_agents: Fgsim,
+    pub agent_attn: AttnBlock,
+    pub ego_attn: AttnBlock,
+    pub ffn: FfnBlock,
+    pub time_mod: Linear,
+    pub reg_head: Mlp,
+    pub score_head: Mlp,
+}
+
+impl Refiner {
+    pub fn new(s: &Scope) -> Result<Self> {
+        let s = s.pp("refiner");
+        Ok(Self {
+            traj_enc: Mlp::new(&s, "traj_encoder", TRAJ_POSENC_DIM, D_MODEL, D_MODEL, Act::Relu)?,
+            time_mlp: Mlp::new(&s, "time_mlp", D_MODEL, FFN_DIM, D_MODEL, Act::Mish)?,
+            bev_weights: Linear::new(&s, "bev_mod.weights", D_MODEL, TRAJ_POSES)?,
+            bev_out: Linear::new(&s, "bev_mod.out", D_MODEL, D_MODEL)?,
+            bev_norm: LayerNorm::new(&s, "bev_mod.norm", D_MODEL)?,
+            fgsim_drivable: Fgsim::new(&s, "fgsim_drivable")?,
+            fgsim_agents: Fgsim::new(&s, "fgsim_agents")?,
+            agent_attn: AttnBlock::new(&s, "agent_attn", D_MODEL, NUM_HEADS)?,
+            ego_attn: AttnBlock::new(&s, "ego_attn", D_MODEL, NUM_HEADS)?,
+            ffn: FfnBlock::new(&s, "ffn", D_MODEL, FFN_DIM)?,
+            time_mod: Linear::new(&s, "time_mod", D_MODEL, 2 * D_MODEL)?,
+            reg_head: Mlp::small_out(&s, "reg_head", D_MODEL, D_MODEL, TRAJ_POSES * 3, OFFSET_HEAD_INIT)?,
+            score_head: Mlp::new(&s, "score_head", D_MODEL, D_MODEL, 1, Act::Relu)?,
+        })
+    }
+
+    /// One pass: `x_norm` [B, K, 8, 2] normalised (noisy) points, `ts` one
+    /// timestep per batch element → candidates (offsets on the denormalised
+    /// input points, heading = tanh·π) and confidence logits.
+    pub fn forward(&self, x_norm: &Tensor, ts: &[usize], ctx: &RefineContext) -> Result<Candidates> {
+        let pts = denormalise_xy(x_norm)?; // metres
+        let temb = self.time_mlp.forward(&timestep_embedding(ts, D_MODEL, x_norm.device())?)?; // [B, D]
+        let q = self.traj_enc.forward(&traj_posenc(x_norm)?)?.broadcast_add(&temb.unsqueeze(1)?)?;
+        // BEV modulation: F_bev at the 8 waypoints, softmax-weighted over points.
+        let f = ctx.bev.sample_points(&pts)?; // [B, K, 8, D]
+        let w = candle_nn::ops::softmax(&self.bev_weights.forward(&q)?, D::Minus1)?;
+        let m = self.bev_out.forward(&f.broadcast_mul(&w.unsqueeze(3)?)?.sum(2)?)?;
+        let q = self.bev_norm.forward(&(q + m)?)?;
+        let q = self.fgsim_drivable.forward(&q, &pts, ctx.bev, &ctx.drivable_regions, &ctx.drivable_pos)?;
+        let q = self.fgsim_agents.forward(&q, &pts, ctx.bev, &ctx.agent_regions, &ctx.agent_pos)?;
+        let q = self.agent_attn.forward(&q, ctx.agent_tokens, ctx.agent_tokens)?;
+        let ego = ctx.planning_token.unsqueeze(1)?;
+        let q = self.ego_attn.forward(&q, &ego, &ego)?;
+        let q = self.ffn.forward(&q)?;
+        // Time modulation: Mish → Linear → (scale, shift); f·(1 + scale) + shift.
+        let ss = self.time_mod.forward(&mish(&temb)?)?.unsqueeze(1)?;
+        let scale = ss.narrow(D::Minus1, 0, D_MODEL)?;
+        let shift = ss.narrow(D::Minus1, D_MODEL, D_MODEL)?;
+        let q = q.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(&shift)?;
+        let traj = apply_reg_head(&self.reg_head.forward(&q)?, &pts)?;
+        let scores = self.score_head.forward(&q)?.squeeze(D::Minus1)?;
+        Ok(Candidates { traj, scores })
+    }
+}
