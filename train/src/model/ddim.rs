@@ -13,6 +13,9 @@ pub fn alpha_bar(t: usize) -> Result<f64> {
 
 /// The timesteps of a `steps`-step refinement, in execution order.
 pub fn schedule(steps: usize) -> Result<Vec<usize>> {
+    if steps == 0 {
+        candle_core::bail!("unsupported DDIM steps 0");
+    }
     (0..steps)
         .map(|k| ddim_timestep(steps, k).ok_or_else(|| candle_core::Error::Msg(format!("unsupported DDIM steps {steps}"))))
         .collect()

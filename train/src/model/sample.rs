@@ -136,7 +136,7 @@ mod tests {
         assert!((out[0] - at(0, 2, 3)).abs() < 1e-5 && (out[1] - at(1, 2, 3)).abs() < 1e-5);
         // Midpoint of four cells, a quarter point, and locations half / fully outside.
         let rows = Tensor::new(&[[1.5f32, 0.25, -0.5, 3.5, -3.0]], &Device::Cpu).unwrap();
-        let cols = Tensor::new(&[[2.5f32, 1.0, 0.0, 4.0, 1.0]], &Device::Cpu).unwrap();
+        let cols = Tensor::new(&[[2.5f32, 1.0, 0.0, 4.5, 1.0]], &Device::Cpu).unwrap();
         let out = s.sample_grid(&rows, &cols).unwrap().to_vec3::<f32>().unwrap();
         let mid = (at(0, 1, 2) + at(0, 1, 3) + at(0, 2, 2) + at(0, 2, 3)) / 4.0;
         assert!((out[0][0][0] - mid).abs() < 1e-5);

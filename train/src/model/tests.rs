@@ -223,9 +223,8 @@ fn tiny_overfit() {
     let (traj, seg, boxes) = targets_for(2, 22);
     let t = Targets { traj: &traj, seg: &seg, boxes: &boxes };
     let params = candle_nn::ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() };
-    let mut vars = net.varmap().all_vars();
-    vars.sort_by_key(|v| v.as_tensor().id()); // creation order; the optimiser itself is order-free
-    let mut opt = <candle_nn::AdamW as candle_nn::Optimizer>::new(vars, params).unwrap();
+    // AdamW updates each variable independently, so the VarMap's order is irrelevant.
+    let mut opt = <candle_nn::AdamW as candle_nn::Optimizer>::new(net.varmap().all_vars(), params).unwrap();
     let mut first = None;
     let mut last = 0f32;
     for step in 0..30u64 {
