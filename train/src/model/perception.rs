@@ -28,16 +28,57 @@ impl Conv3 {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// Channels-last convolution `x` [B, H, W, C_in] → [B, Ho, Wo, C_out],
+    /// as im2col (an `index_select` gather of the 3×3 patches, zero padding via
+    /// an appended zero row) and one matmul. Same result as `conv2d` with
+    /// padding 1, but its backward is a scatter-add and a matmul, several
+    /// times faster on the CPU than candle's transposed-convolution backward.
+    fn forward_nhwc(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, h, w, c) = x.dims4()?;
+        let c_out = self.weight.dim(0)?;
+        let (ho, wo) = ((h - 1) / self.stride + 1, (w - 1) / self.stride + 1);
+        let zero_row = (b * h * w) as u32;
+        let mut idx = Vec::with_capacity(b * ho * wo * 9);
+        for bi in 0..b {
+            for r in 0..ho {
+                for q in 0..wo {
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            let (ir, ic) = ((r * self.stride + ky) as isize - 1, (q * self.stride + kx) as isize - 1);
+                            let inside = ir >= 0 && ic >= 0 && (ir as usize) < h && (ic as usize) < w;
+                            idx.push(if inside { (bi * h * w + ir as usize * w + ic as usize) as u32 } else { zero_row });
+                        }
+                    }
+                }
+            }
+        }
+        let flat = Tensor::cat(&[x.reshape((b * h * w, c))?, Tensor::zeros((1, c), x.dtype(), x.device())?], 0)?;
+        let idx = Tensor::from_vec(idx, b * ho * wo * 9, x.device())?;
+        let patches = flat.index_select(&idx, 0)?.reshape((b * ho * wo, 9 * c))?; // (ky, kx, c) order
+        let wmat = self.weight.permute((0, 2, 3, 1))?.reshape((c_out, 9 * c))?;
+        patches.matmul(&wmat.t()?)?.broadcast_add(&self.bias)?.reshape((b, ho, wo, c_out))
+    }
+
+    /// Reference NCHW convolution (candle's `conv2d`), for the equivalence test.
+    #[cfg(test)]
+    pub fn forward_reference(&self, x: &Tensor) -> Result<Tensor> {
         x.conv2d(&self.weight, 1, self.stride, 1, 1)?.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+    }
+
+    /// NCHW wrapper of [`Conv3::forward_nhwc`].
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_nhwc(&x.permute((0, 2, 3, 1))?.contiguous()?)?.permute((0, 3, 1, 2))?.contiguous()
     }
 }
 
-/// 1×1 convolution = a linear map over channels.
+/// Channels-last [B, H, W, C] → NCHW.
+fn to_nchw(x: &Tensor) -> Result<Tensor> {
+    x.permute((0, 3, 1, 2))?.contiguous()
+}
+
+/// 1×1 convolution of a channels-last map = a linear map over channels → NCHW.
 fn conv1x1(lin: &Linear, x: &Tensor) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    let y = lin.forward(&x.permute((0, 2, 3, 1))?.reshape((b, h * w, c))?)?;
-    y.reshape((b, h, w, ()))?.permute((0, 3, 1, 2))?.contiguous()
+    to_nchw(&lin.forward(x)?)
 }
 
 /// Nearest-neighbour upsampling by an integer factor (broadcast + reshape, so
@@ -129,16 +170,19 @@ impl Perception {
     /// `raster` [B, 2, 128, 128] (u8 / 255), `ego` [B, 8] (EgoStatus::features).
     pub fn forward(&self, raster: &Tensor, ego: &Tensor) -> Result<PerceptionOut> {
         let b = raster.dim(0)?;
-        let s64 = self.convs[0].forward(raster)?.relu()?;
-        let s32 = self.convs[1].forward(&s64)?.relu()?;
-        let s16 = self.convs[2].forward(&s32)?.relu()?;
-        let f_bev = self.convs[3].forward(&s16)?.relu()?;
+        // The encoder runs channels-last (im2col convolutions).
+        let x = raster.permute((0, 2, 3, 1))?.contiguous()?;
+        let s64 = self.convs[0].forward_nhwc(&x)?.relu()?;
+        let s32 = self.convs[1].forward_nhwc(&s64)?.relu()?;
+        let s16 = self.convs[2].forward_nhwc(&s32)?.relu()?;
+        let f_last = self.convs[3].forward_nhwc(&s16)?.relu()?;
+        let bev_tokens = f_last.reshape((b, FBEV_TOKENS, D_MODEL))?; // row-major cells
+        let f_bev = to_nchw(&f_last)?;
         // FPN-style head: 1×1 logits at 16, 32 and 64 cells, upsampled and summed.
-        let seg_logits = ((upsample(&conv1x1(&self.seg_fbev, &f_bev)?, 4)?
+        let seg_logits = ((upsample(&conv1x1(&self.seg_fbev, &f_last)?, 4)?
             + upsample(&conv1x1(&self.seg_s32, &s32)?, 2)?)?
             + conv1x1(&self.seg_s64, &s64)?)?;
 
-        let bev_tokens = f_bev.flatten_from(2)?.transpose(1, 2)?.contiguous()?; // [B, 256, D]
         let keys = bev_tokens.broadcast_add(&self.bev_pos)?;
         let scale = Tensor::new(&EGO_FEATURE_SCALE, ego.device())?;
         let ego_tok = self.ego_enc.forward(&ego.broadcast_mul(&scale)?)?.unsqueeze(1)?; // [B, 1, D]
@@ -160,5 +204,37 @@ impl Perception {
         let agent_boxes = Tensor::cat(&[xy, heading, lw], D::Minus1)?;
         let agent_logits = det.narrow(D::Minus1, AGENT_BOX_LEN, NUM_AGENT_CLASSES)?;
         Ok(PerceptionOut { f_bev, bev_tokens, seg_logits, agent_tokens, planning_token, agent_boxes, agent_logits })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use super::super::init::ParamInit;
+    use candle_core::{Device, Var};
+
+    /// The im2col convolution equals candle's conv2d, forward and backward.
+    #[test]
+    fn im2col_conv_matches_conv2d() {
+        let init = ParamInit::new(5);
+        let s = Scope::root(&init);
+        for (i, (c_in, c_out, stride, hw)) in [(2usize, 4usize, 2usize, 9usize), (3, 5, 1, 6), (4, 3, 2, 8)].into_iter().enumerate() {
+            let conv = Conv3::new(&s, &format!("c{i}"), c_in, c_out, stride).unwrap();
+            let n = 2 * c_in * hw * hw;
+            let v: Vec<f32> = (0..n).map(|k| (k * 7919 % 97) as f32 / 48.0 - 1.0).collect();
+            let x = Var::from_tensor(&Tensor::from_vec(v, (2, c_in, hw, hw), &Device::Cpu).unwrap()).unwrap();
+            let a = conv.forward(x.as_tensor()).unwrap();
+            let r = conv.forward_reference(x.as_tensor()).unwrap();
+            assert_eq!(a.dims(), r.dims());
+            let diff = (&a - &r).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-5, "forward diff {diff}");
+            let wts = Tensor::from_vec((0..a.elem_count()).map(|k| (k % 13) as f32 / 13.0).collect::<Vec<_>>(), a.dims(), &Device::Cpu).unwrap();
+            let ga = (&a * &wts).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (&r * &wts).unwrap().sum_all().unwrap().backward().unwrap();
+            for t in [x.as_tensor(), &conv.weight, &conv.bias] {
+                let d = (ga.get(t).unwrap() - gr.get(t).unwrap()).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                assert!(d < 1e-4, "grad diff {d}");
+            }
+        }
     }
 }

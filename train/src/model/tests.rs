@@ -272,3 +272,35 @@ fn timing() {
     let per = el / n as f64;
     println!("forward+backward+AdamW B=8: {:.1} ms  ({:.1} samples/s)", per * 1e3, 8.0 / per);
 }
+
+/// Where the training step's time goes (diagnostic, ignored).
+#[test]
+#[ignore]
+fn timing_breakdown() {
+    let net = DiffRefiner::new(1).unwrap();
+    let anchors = test_anchors();
+    let (r8, e8) = random_inputs(8, 2);
+    let time = |what: &str, f: &dyn Fn()| {
+        f();
+        let t0 = std::time::Instant::now();
+        for _ in 0..3 {
+            f();
+        }
+        println!("{what}: {:.1} ms", t0.elapsed().as_secs_f64() * 1e3 / 3.0);
+    };
+    time("forward B=8 train", &|| {
+        net.forward(&r8, &e8, &anchors, &train_mode(8, 1)).unwrap();
+    });
+    time("encoder fwd+bwd B=8", &|| {
+        let p = net.perception.forward(&r8, &e8).unwrap();
+        p.f_bev.sum_all().unwrap().backward().unwrap();
+    });
+    time("perception fwd+bwd B=8", &|| {
+        let p = net.perception.forward(&r8, &e8).unwrap();
+        (p.seg_logits.sum_all().unwrap() + p.planning_token.sum_all().unwrap()).unwrap().backward().unwrap();
+    });
+    time("all fwd+bwd B=8", &|| {
+        let o = net.forward(&r8, &e8, &anchors, &train_mode(8, 1)).unwrap();
+        (o.refined.sum_all().unwrap() + o.seg_logits.sum_all().unwrap()).unwrap().backward().unwrap();
+    });
+}
