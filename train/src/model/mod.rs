@@ -104,6 +104,12 @@ impl DiffRefiner {
         &self.varmap
     }
 
+    /// Loads a safetensors checkpoint (tensor names = parameter names) into
+    /// this network's variables, in place.
+    pub fn load(&mut self, path: &std::path::Path) -> Result<()> {
+        self.varmap.load(path)
+    }
+
     /// Parameter names in sorted order.
     pub fn param_names(&self) -> Result<Vec<String>> {
         let data = self.varmap.data().lock().map_err(|_| candle_core::Error::Msg("varmap lock".into()))?;

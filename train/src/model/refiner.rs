@@ -177,3 +177,54 @@ impl Refiner {
         Ok(Candidates { traj, scores })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use diffrefiner::config::NUM_SEM_CLASSES;
+
+    #[test]
+    fn regions_follow_the_mask_and_break_ties_by_index() {
+        // Background everywhere except: road in F_bev cell (3, 5), centerline in
+        // cell (10, 2) (half of its 4×4 block), vehicle in cell (0, 15).
+        let mut v = vec![0f32; NUM_SEM_CLASSES * SEG_H * SEG_W];
+        let set = |v: &mut Vec<f32>, c: usize, r: usize, q: usize| v[(c * SEG_H + r) * SEG_W + q] = 20.0;
+        for r in 0..SEG_H {
+            for q in 0..SEG_W {
+                set(&mut v, 0, r, q);
+            }
+        }
+        for r in 12..16 {
+            for q in 20..24 {
+                v[r * SEG_W + q] = 0.0;
+                set(&mut v, 1, r, q);
+            }
+        }
+        for r in 40..42 {
+            for q in 8..12 {
+                v[r * SEG_W + q] = 0.0;
+                set(&mut v, 3, r, q);
+            }
+        }
+        for r in 0..4 {
+            for q in 60..64 {
+                v[r * SEG_W + q] = 0.0;
+                set(&mut v, 5, r, q);
+            }
+        }
+        let logits = Tensor::from_vec(v, (1, NUM_SEM_CLASSES, SEG_H, SEG_W), &Device::Cpu).unwrap();
+        let d = select_regions(&logits, &[1, 3]).unwrap();
+        assert_eq!(d[0].len(), FGSIM_REGIONS);
+        assert_eq!(&d[0][..2], &[3 * 16 + 5, 10 * 16 + 2]);
+        // The rest are equal-probability cells: ascending index, skipping the two.
+        let rest: Vec<usize> = (0..FBEV_TOKENS).filter(|&i| i != 53 && i != 162).take(FGSIM_REGIONS - 2).collect();
+        assert_eq!(&d[0][2..], rest.as_slice());
+        let a = select_regions(&logits, &[5, 6]).unwrap();
+        assert_eq!(a[0][0], 15);
+        // Gathering picks those token rows.
+        let tokens = Tensor::arange(0f32, (FBEV_TOKENS * 2) as f32, &Device::Cpu).unwrap().reshape((1, FBEV_TOKENS, 2)).unwrap();
+        let g = gather_tokens(&tokens, &a).unwrap().to_vec3::<f32>().unwrap();
+        assert_eq!(g[0][0], vec![30.0, 31.0]);
+    }
+}

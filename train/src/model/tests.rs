@@ -78,7 +78,7 @@ fn output_shapes() {
         assert_eq!(o.plan_index().unwrap().len(), 2);
         // Box ranges from the tanh heads.
         let bx = o.agent_boxes.to_vec3::<f32>().unwrap();
-        assert!(bx.iter().flatten().all(|b| b[0].abs() <= 32.0 && b[1].abs() <= 32.0 && b[2].abs() <= 3.1416));
+        assert!(bx.iter().flatten().all(|b| b[0].abs() <= 32.0 && b[1].abs() <= 32.0 && b[2].abs() <= std::f32::consts::PI + 1e-6));
         let r = o.refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!(r.iter().all(|v| v.is_finite()));
     }
@@ -303,4 +303,20 @@ fn timing_breakdown() {
         let o = net.forward(&r8, &e8, &anchors, &train_mode(8, 1)).unwrap();
         (o.refined.sum_all().unwrap() + o.seg_logits.sum_all().unwrap()).unwrap().backward().unwrap();
     });
+}
+
+#[test]
+fn checkpoint_round_trip_by_name() {
+    let a = DiffRefiner::new(5).unwrap();
+    let mut b = DiffRefiner::new(6).unwrap();
+    let path = std::env::temp_dir().join(format!("diffrefiner-model-test-{}.safetensors", std::process::id()));
+    a.varmap().save(&path).unwrap();
+    b.load(&path).unwrap();
+    std::fs::remove_file(&path).unwrap();
+    let (raster, ego) = random_inputs(1, 8);
+    let anchors = test_anchors();
+    let mode = RefineMode::Sample { steps: 1 };
+    let oa = a.forward(&raster, &ego, &anchors, &mode).unwrap().refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let ob = b.forward(&raster, &ego, &anchors, &mode).unwrap().refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(oa, ob);
 }
