@@ -144,6 +144,7 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
     let (r_reg, r_cls) = stage(&out.refined, &out.refined_scores, &winners(&out.proposals, t.traj)?, t.traj)?;
 
     // Segmentation CE.
+    // Channels-last so the softmax reduces over the contiguous last dimension.
     let mut seg_oh = vec![0f32; b * NUM_SEM_CLASSES * SEG_H * SEG_W];
     for (bi, m) in t.seg.iter().enumerate() {
         if m.len() != SEG_H * SEG_W {
@@ -154,11 +155,11 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
             if c >= NUM_SEM_CLASSES {
                 candle_core::bail!("semantic class {c} out of range");
             }
-            seg_oh[(bi * NUM_SEM_CLASSES + c) * SEG_H * SEG_W + cell] = 1.0;
+            seg_oh[(bi * SEG_H * SEG_W + cell) * NUM_SEM_CLASSES + c] = 1.0;
         }
     }
-    let seg_oh = Tensor::from_vec(seg_oh, (b, NUM_SEM_CLASSES, SEG_H, SEG_W), dev)?;
-    let logp = candle_nn::ops::log_softmax(&out.seg_logits, 1)?;
+    let seg_oh = Tensor::from_vec(seg_oh, (b, SEG_H, SEG_W, NUM_SEM_CLASSES), dev)?;
+    let logp = candle_nn::ops::log_softmax(&out.seg_logits.permute((0, 2, 3, 1))?.contiguous()?, D::Minus1)?;
     let seg = ((logp * seg_oh)?.sum_all()?.neg()? / (b * SEG_H * SEG_W) as f64)?;
 
     // Agents.

@@ -67,31 +67,43 @@ impl BevSampler {
         let cv = cols.detach().flatten_all()?.to_vec1::<f32>()?;
         let mut r0 = Vec::with_capacity(rv.len());
         let mut c0 = Vec::with_capacity(rv.len());
-        let mut idx = Vec::with_capacity(rv.len() * 4);
-        let mut valid = Vec::with_capacity(rv.len() * 4);
+        // Per neighbour k (order (r0,c0), (r0,c0+1), (r0+1,c0), (r0+1,c0+1)):
+        // flat cell indices and in-grid masks.
+        let mut idx: [Vec<u32>; 4] = std::array::from_fn(|_| Vec::with_capacity(rv.len()));
+        let mut valid: [Vec<f32>; 4] = std::array::from_fn(|_| Vec::with_capacity(rv.len()));
         for (i, (&r, &c)) in rv.iter().zip(cv.iter()).enumerate() {
             let (fr, fc) = if r.is_finite() && c.is_finite() { (r.floor(), c.floor()) } else { (-2.0, -2.0) };
             r0.push(fr);
             c0.push(fc);
             let base = (i / n) * self.h * self.w;
-            for (dr, dc) in [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)] {
+            for (k, (dr, dc)) in [(0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)].into_iter().enumerate() {
                 let (rr, cc) = (fr + dr, fc + dc);
                 let inside = rr >= 0.0 && cc >= 0.0 && rr < self.h as f32 && cc < self.w as f32;
-                idx.push(if inside { (base + rr as usize * self.w + cc as usize) as u32 } else { 0 });
-                valid.push(if inside { 1f32 } else { 0.0 });
+                idx[k].push(if inside { (base + rr as usize * self.w + cc as usize) as u32 } else { 0 });
+                valid[k].push(if inside { 1f32 } else { 0.0 });
             }
         }
         let dev = rows.device();
-        let r0 = Tensor::from_vec(r0, (self.b, n), dev)?;
-        let c0 = Tensor::from_vec(c0, (self.b, n), dev)?;
-        let fr = (&rows - r0)?;
-        let fc = (&cols - c0)?;
+        let m = self.b * n;
+        let r0 = Tensor::from_vec(r0, m, dev)?;
+        let c0 = Tensor::from_vec(c0, m, dev)?;
+        let fr = (rows.reshape(m)? - r0)?;
+        let fc = (cols.reshape(m)? - c0)?;
         let (gr, gc) = (fr.affine(-1.0, 1.0)?, fc.affine(-1.0, 1.0)?);
-        let wts = Tensor::stack(&[(&gr * &gc)?, (&gr * &fc)?, (&fr * &gc)?, (&fr * &fc)?], 2)?; // [B, n, 4]
-        let wts = (wts * Tensor::from_vec(valid, (self.b, n, 4), dev)?)?;
-        let idx = Tensor::from_vec(idx, self.b * n * 4, dev)?;
-        let g = self.flat.index_select(&idx, 0)?.reshape((self.b, n, 4, self.c))?;
-        let out = g.broadcast_mul(&wts.unsqueeze(3)?)?.sum(2)?;
+        let wts = [(&gr * &gc)?, (&gr * &fc)?, (&fr * &gc)?, (&fr * &fc)?];
+        // Four contiguous gathers weighted by [m, 1] columns: every op stays on
+        // candle's fast contiguous / last-dim-broadcast paths.
+        let mut out: Option<Tensor> = None;
+        for k in 0..4 {
+            let w = (&wts[k] * Tensor::from_vec(std::mem::take(&mut valid[k]), m, dev)?)?.reshape((m, 1))?;
+            let ik = Tensor::from_vec(std::mem::take(&mut idx[k]), m, dev)?;
+            let term = self.flat.index_select(&ik, 0)?.broadcast_mul(&w)?;
+            out = Some(match out {
+                None => term,
+                Some(acc) => (acc + term)?,
+            });
+        }
+        let out = out.ok_or_else(|| candle_core::Error::Msg("no neighbours".into()))?;
         let mut shape = lead;
         shape.push(self.c);
         out.reshape(shape)
