@@ -148,8 +148,16 @@ pub const FGSIM_DRIVABLE_CLASSES: [usize; 2] = [1, 3];
 pub const FGSIM_AGENT_CLASSES: [usize; 2] = [5, 6];
 /// Scale applied to `EgoStatus::features` before the ego encoder (velocity by
 /// the top speed, acceleration by 4 m/s², command one-hot unchanged).
-pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] =
-    [1.0 / EGO_MAX_SPEED, 1.0 / EGO_MAX_SPEED, 0.25, 0.25, 1.0, 1.0, 1.0, 1.0];
+pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] = [
+    1.0 / EGO_MAX_SPEED,
+    1.0 / EGO_MAX_SPEED,
+    0.25,
+    0.25,
+    1.0,
+    1.0,
+    1.0,
+    1.0,
+];
 /// Detection-head box values: x, y, heading, length, width.
 pub const AGENT_BOX_LEN: usize = 5;
 

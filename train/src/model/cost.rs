@@ -10,9 +10,10 @@
 //! measurements instead).
 
 use diffrefiner::config::{
-    AGENT_BOX_LEN, DEFORM_POINTS, D_MODEL, EGO_STATUS_LEN, ENC_CHANNELS, FBEV_H, FBEV_TOKENS, FBEV_W, FFN_DIM,
-    FGSIM_REGIONS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_ANCHORS, NUM_SEM_CLASSES, PERCEPTION_LAYERS,
-    RASTER_CHANNELS, RASTER_H, RASTER_W, TRAJ_POSENC_DIM, TRAJ_POSES,
+    AGENT_BOX_LEN, DEFORM_POINTS, D_MODEL, EGO_STATUS_LEN, ENC_CHANNELS, FBEV_H, FBEV_TOKENS,
+    FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_ANCHORS,
+    NUM_SEM_CLASSES, PERCEPTION_LAYERS, RASTER_CHANNELS, RASTER_H, RASTER_W, TRAJ_POSENC_DIM,
+    TRAJ_POSES,
 };
 
 /// Parameters and MACs of one component.
@@ -25,16 +26,25 @@ pub struct Cost {
 impl core::ops::Add for Cost {
     type Output = Cost;
     fn add(self, o: Cost) -> Cost {
-        Cost { params: self.params + o.params, macs: self.macs + o.macs }
+        Cost {
+            params: self.params + o.params,
+            macs: self.macs + o.macs,
+        }
     }
 }
 
 /// A linear map applied to `rows` rows.
 fn lin(i: usize, o: usize, rows: usize) -> Cost {
-    Cost { params: i * o + o, macs: rows * i * o }
+    Cost {
+        params: i * o + o,
+        macs: rows * i * o,
+    }
 }
 fn ln(d: usize) -> Cost {
-    Cost { params: 2 * d, macs: 0 }
+    Cost {
+        params: 2 * d,
+        macs: 0,
+    }
 }
 fn macs(m: usize) -> Cost {
     Cost { params: 0, macs: m }
@@ -90,13 +100,18 @@ impl NetworkCost {
 /// The counts for the configuration in `diffrefiner::config`.
 pub fn network_cost() -> NetworkCost {
     let d = D_MODEL;
-    let (mut encoder, mut c_in, mut h, mut w) = (Cost::default(), RASTER_CHANNELS, RASTER_H, RASTER_W);
+    let (mut encoder, mut c_in, mut h, mut w) =
+        (Cost::default(), RASTER_CHANNELS, RASTER_H, RASTER_W);
     for (i, &c) in ENC_CHANNELS.iter().enumerate() {
         if i < 3 {
             h /= 2;
             w /= 2;
         }
-        encoder = encoder + Cost { params: c * c_in * 9 + c, macs: h * w * c * c_in * 9 };
+        encoder = encoder
+            + Cost {
+                params: c * c_in * 9 + c,
+                macs: h * w * c * c_in * 9,
+            };
         c_in = c;
     }
     debug_assert_eq!((h, w), (FBEV_H, FBEV_W));
@@ -143,5 +158,13 @@ pub fn network_cost() -> NetworkCost {
         + macs(kq * d)
         + mlp(d, d, TRAJ_POSES * 3, kq)
         + mlp(d, d, 1, kq);
-    NetworkCost { encoder, seg_head, ego_encoder, decoder, det_head, proposal, refiner_step }
+    NetworkCost {
+        encoder,
+        seg_head,
+        ego_encoder,
+        decoder,
+        det_head,
+        proposal,
+        refiner_step,
+    }
 }

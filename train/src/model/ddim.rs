@@ -8,7 +8,8 @@ use diffrefiner::config::{ddim_alpha_cumprod, ddim_timestep, DDIM_TRUNC_STEPS};
 
 /// ᾱ_t as f64 (`config::ddim_alpha_cumprod`), an error for t out of range.
 pub fn alpha_bar(t: usize) -> Result<f64> {
-    ddim_alpha_cumprod(t).ok_or_else(|| candle_core::Error::Msg(format!("timestep {t} out of range")))
+    ddim_alpha_cumprod(t)
+        .ok_or_else(|| candle_core::Error::Msg(format!("timestep {t} out of range")))
 }
 
 /// The timesteps of a `steps`-step refinement, in execution order.
@@ -17,7 +18,10 @@ pub fn schedule(steps: usize) -> Result<Vec<usize>> {
         candle_core::bail!("unsupported DDIM steps 0");
     }
     (0..steps)
-        .map(|k| ddim_timestep(steps, k).ok_or_else(|| candle_core::Error::Msg(format!("unsupported DDIM steps {steps}"))))
+        .map(|k| {
+            ddim_timestep(steps, k)
+                .ok_or_else(|| candle_core::Error::Msg(format!("unsupported DDIM steps {steps}")))
+        })
         .collect()
 }
 
@@ -70,7 +74,11 @@ mod tests {
         assert!((alpha_bar(0).unwrap() - (1.0 - 0.00085)).abs() < 1e-12);
         let b1 = ((0.00085f64.sqrt() * 998.0 + 0.012f64.sqrt()) / 999.0).powi(2);
         assert!((alpha_bar(1).unwrap() - (1.0 - 0.00085) * (1.0 - b1)).abs() < 1e-12);
-        assert!((alpha_bar(999).unwrap() - 0.00466).abs() < 2e-4, "{}", alpha_bar(999).unwrap());
+        assert!(
+            (alpha_bar(999).unwrap() - 0.00466).abs() < 2e-4,
+            "{}",
+            alpha_bar(999).unwrap()
+        );
         assert!(alpha_bar(1000).is_err());
         assert!(alpha_bar(49).unwrap() > 0.9 && alpha_bar(49).unwrap() < alpha_bar(48).unwrap());
     }
@@ -95,12 +103,21 @@ mod tests {
         let x0 = Tensor::new(&[[0.1f32, -0.3, 0.5, 0.2]], &dev).unwrap();
         let eps = Tensor::new(&[[0.5f32, 1.0, -0.7, 0.1]], &dev).unwrap();
         let xt = q_sample(&x0, &eps, &[40]).unwrap();
-        let prev = ddim_step(&xt, &x0, 40, Some(10)).unwrap().to_vec2::<f32>().unwrap();
-        let want = q_sample(&x0, &eps, &[10]).unwrap().to_vec2::<f32>().unwrap();
+        let prev = ddim_step(&xt, &x0, 40, Some(10))
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let want = q_sample(&x0, &eps, &[10])
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         for (a, b) in prev[0].iter().zip(want[0].iter()) {
             assert!((a - b).abs() < 1e-5);
         }
-        let end = ddim_step(&xt, &x0, 40, None).unwrap().to_vec2::<f32>().unwrap();
+        let end = ddim_step(&xt, &x0, 40, None)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         assert!((end[0][2] - 0.5).abs() < 1e-6);
         assert!(q_sample(&x0, &eps, &[50]).is_err());
     }

@@ -34,13 +34,19 @@ pub struct ParamInit {
 
 /// FNV-1a of a name: the ChaCha stream of that tensor.
 fn name_stream(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 impl ParamInit {
     /// A fresh, empty map filled from `seed`.
     pub fn new(seed: u64) -> Self {
-        Self { varmap: VarMap::new(), seed, device: Device::Cpu }
+        Self {
+            varmap: VarMap::new(),
+            seed,
+            device: Device::Cpu,
+        }
     }
 
     /// The map holding every parameter created so far.
@@ -90,7 +96,10 @@ pub struct Scope<'a> {
 impl<'a> Scope<'a> {
     /// The root scope (no prefix).
     pub fn root(init: &'a ParamInit) -> Self {
-        Self { init, prefix: String::new() }
+        Self {
+            init,
+            prefix: String::new(),
+        }
     }
 
     /// Full name of `leaf` in this scope.
@@ -104,7 +113,10 @@ impl<'a> Scope<'a> {
 
     /// The child scope `prefix.child`.
     pub fn pp(&self, child: &str) -> Scope<'a> {
-        Scope { init: self.init, prefix: self.name(child) }
+        Scope {
+            init: self.init,
+            prefix: self.name(child),
+        }
     }
 
     /// Creates `leaf` under this scope.

@@ -17,7 +17,13 @@ pub struct Linear {
 impl Linear {
     /// Xavier-initialised `name.weight`, zero `name.bias`.
     pub fn new(s: &Scope, name: &str, fan_in: usize, fan_out: usize) -> Result<Self> {
-        Self::with_init(s, name, fan_in, fan_out, InitKind::Xavier { fan_in, fan_out })
+        Self::with_init(
+            s,
+            name,
+            fan_in,
+            fan_out,
+            InitKind::Xavier { fan_in, fan_out },
+        )
     }
 
     /// Kaiming-initialised (the layer feeds a ReLU / Mish).
@@ -26,7 +32,13 @@ impl Linear {
     }
 
     /// Explicit weight initialisation, zero bias.
-    pub fn with_init(s: &Scope, name: &str, fan_in: usize, fan_out: usize, kind: InitKind) -> Result<Self> {
+    pub fn with_init(
+        s: &Scope,
+        name: &str,
+        fan_in: usize,
+        fan_out: usize,
+        kind: InitKind,
+    ) -> Result<Self> {
         let s = s.pp(name);
         Ok(Self {
             weight: s.param("weight", &[fan_out, fan_in], kind)?,
@@ -39,7 +51,10 @@ impl Linear {
         let dims = x.dims().to_vec();
         let fan_in = dims[dims.len() - 1];
         let rows = x.elem_count() / fan_in;
-        let y = x.reshape((rows, fan_in))?.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        let y = x
+            .reshape((rows, fan_in))?
+            .matmul(&self.weight.t()?)?
+            .broadcast_add(&self.bias)?;
         let mut out = dims;
         let last = out.len() - 1;
         out[last] = self.weight.dim(0)?;
@@ -70,7 +85,9 @@ impl LayerNorm {
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        xc.broadcast_div(&(var + LN_EPS)?.sqrt()?)?.broadcast_mul(&self.gain)?.broadcast_add(&self.bias)
+        xc.broadcast_div(&(var + LN_EPS)?.sqrt()?)?
+            .broadcast_mul(&self.gain)?
+            .broadcast_add(&self.bias)
     }
 }
 
@@ -102,7 +119,9 @@ impl Mha {
         let nk = k.dim(1)?;
         let dh = d / self.heads;
         let split = |x: Tensor, n: usize| -> Result<Tensor> {
-            x.reshape((b, n, self.heads, dh))?.transpose(1, 2)?.contiguous()
+            x.reshape((b, n, self.heads, dh))?
+                .transpose(1, 2)?
+                .contiguous()
         };
         let qh = split(self.q.forward(q)?, nq)?;
         let kh = split(self.k.forward(k)?, nk)?;
@@ -131,7 +150,14 @@ pub enum Act {
 
 impl Mlp {
     /// Kaiming first layer, Xavier second.
-    pub fn new(s: &Scope, name: &str, d_in: usize, d_hidden: usize, d_out: usize, act: Act) -> Result<Self> {
+    pub fn new(
+        s: &Scope,
+        name: &str,
+        d_in: usize,
+        d_hidden: usize,
+        d_out: usize,
+        act: Act,
+    ) -> Result<Self> {
         let s = s.pp(name);
         Ok(Self {
             fc1: Linear::kaiming(&s, "fc1", d_in, d_hidden)?,
@@ -142,7 +168,14 @@ impl Mlp {
 
     /// Like [`Mlp::new`] but the output layer starts small (scale `out_bound`),
     /// so heads begin near their neutral output (offsets ≈ 0).
-    pub fn small_out(s: &Scope, name: &str, d_in: usize, d_hidden: usize, d_out: usize, out_bound: f32) -> Result<Self> {
+    pub fn small_out(
+        s: &Scope,
+        name: &str,
+        d_in: usize,
+        d_hidden: usize,
+        d_out: usize,
+        out_bound: f32,
+    ) -> Result<Self> {
         let s = s.pp(name);
         Ok(Self {
             fc1: Linear::kaiming(&s, "fc1", d_in, d_hidden)?,
@@ -178,7 +211,10 @@ pub struct FfnBlock {
 impl FfnBlock {
     pub fn new(s: &Scope, name: &str, d: usize, hidden: usize) -> Result<Self> {
         let s = s.pp(name);
-        Ok(Self { mlp: Mlp::new(&s, "mlp", d, hidden, d, Act::Relu)?, norm: LayerNorm::new(&s, "norm", d)? })
+        Ok(Self {
+            mlp: Mlp::new(&s, "mlp", d, hidden, d, Act::Relu)?,
+            norm: LayerNorm::new(&s, "norm", d)?,
+        })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -196,7 +232,10 @@ pub struct AttnBlock {
 impl AttnBlock {
     pub fn new(s: &Scope, name: &str, d: usize, heads: usize) -> Result<Self> {
         let s = s.pp(name);
-        Ok(Self { attn: Mha::new(&s, "attn", d, heads)?, norm: LayerNorm::new(&s, "norm", d)? })
+        Ok(Self {
+            attn: Mha::new(&s, "attn", d, heads)?,
+            norm: LayerNorm::new(&s, "norm", d)?,
+        })
     }
 
     pub fn forward(&self, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
@@ -208,7 +247,9 @@ impl AttnBlock {
 /// i < POSENC_FREQS (wavelengths from 4 normalised units, beyond the [−1, 1]
 /// range, down to 1/16 unit ≈ 1.8 m along x).
 pub fn posenc_freqs() -> Vec<f32> {
-    (0..POSENC_FREQS).map(|i| core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32).collect()
+    (0..POSENC_FREQS)
+        .map(|i| core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32)
+        .collect()
 }
 
 /// Sinusoidal encoding of normalised trajectory points `xy` [..., P, 2] →
@@ -227,11 +268,17 @@ pub fn traj_posenc(xy: &Tensor) -> Result<Tensor> {
 /// Sinusoidal timestep embedding (diffusers' `get_timestep_embedding`,
 /// flip_sin_to_cos = false, shift 0): [sin(t·f_i), cos(t·f_i)], f_i = 10000^(−i/half).
 /// `ts` gives one timestep per batch element; returns [B, dim].
-pub fn timestep_embedding(ts: &[usize], dim: usize, device: &candle_core::Device) -> Result<Tensor> {
+pub fn timestep_embedding(
+    ts: &[usize],
+    dim: usize,
+    device: &candle_core::Device,
+) -> Result<Tensor> {
     let half = dim / 2;
     let mut v = Vec::with_capacity(ts.len() * dim);
     for &t in ts {
-        let f: Vec<f64> = (0..half).map(|i| (-(10000f64.ln()) * i as f64 / half as f64).exp() * t as f64).collect();
+        let f: Vec<f64> = (0..half)
+            .map(|i| (-(10000f64.ln()) * i as f64 / half as f64).exp() * t as f64)
+            .collect();
         v.extend(f.iter().map(|a| a.sin() as f32));
         v.extend(f.iter().map(|a| a.cos() as f32));
     }
@@ -242,8 +289,14 @@ pub fn timestep_embedding(ts: &[usize], dim: usize, device: &candle_core::Device
 pub fn normalise_xy(xy: &Tensor) -> Result<Tensor> {
     let x = xy.narrow(D::Minus1, 0, 1)?;
     let y = xy.narrow(D::Minus1, 1, 1)?;
-    let xn = x.affine(2.0 / NORM_X_RANGE as f64, 2.0 * NORM_X_OFFSET as f64 / NORM_X_RANGE as f64 - 1.0)?;
-    let yn = y.affine(2.0 / NORM_Y_RANGE as f64, 2.0 * NORM_Y_OFFSET as f64 / NORM_Y_RANGE as f64 - 1.0)?;
+    let xn = x.affine(
+        2.0 / NORM_X_RANGE as f64,
+        2.0 * NORM_X_OFFSET as f64 / NORM_X_RANGE as f64 - 1.0,
+    )?;
+    let yn = y.affine(
+        2.0 / NORM_Y_RANGE as f64,
+        2.0 * NORM_Y_OFFSET as f64 / NORM_Y_RANGE as f64 - 1.0,
+    )?;
     Tensor::cat(&[xn, yn], D::Minus1)
 }
 
@@ -251,7 +304,13 @@ pub fn normalise_xy(xy: &Tensor) -> Result<Tensor> {
 pub fn denormalise_xy(xy: &Tensor) -> Result<Tensor> {
     let x = xy.narrow(D::Minus1, 0, 1)?;
     let y = xy.narrow(D::Minus1, 1, 1)?;
-    let xm = x.affine(NORM_X_RANGE as f64 / 2.0, NORM_X_RANGE as f64 / 2.0 - NORM_X_OFFSET as f64)?;
-    let ym = y.affine(NORM_Y_RANGE as f64 / 2.0, NORM_Y_RANGE as f64 / 2.0 - NORM_Y_OFFSET as f64)?;
+    let xm = x.affine(
+        NORM_X_RANGE as f64 / 2.0,
+        NORM_X_RANGE as f64 / 2.0 - NORM_X_OFFSET as f64,
+    )?;
+    let ym = y.affine(
+        NORM_Y_RANGE as f64 / 2.0,
+        NORM_Y_RANGE as f64 / 2.0 - NORM_Y_OFFSET as f64,
+    )?;
     Tensor::cat(&[xm, ym], D::Minus1)
 }

@@ -20,7 +20,9 @@
 use super::Outputs;
 use crate::labels::AgentBox;
 use candle_core::{Result, Tensor, D};
-use diffrefiner::config::{AGENT_BOX_LEN, NUM_AGENT_CLASSES, NUM_SEM_CLASSES, SEG_H, SEG_W, TRAJ_POSES};
+use diffrefiner::config::{
+    AGENT_BOX_LEN, NUM_AGENT_CLASSES, NUM_SEM_CLASSES, SEG_H, SEG_W, TRAJ_POSES,
+};
 
 /// Loss weights (defaults: the paper's).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -36,7 +38,15 @@ pub struct LossWeights {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        Self { reg: 8.0, cls: 10.0, proposal: 12.0, refine: 12.0, seg: 14.0, agent_cls: 10.0, agent_box: 1.0 }
+        Self {
+            reg: 8.0,
+            cls: 10.0,
+            proposal: 12.0,
+            refine: 12.0,
+            seg: 14.0,
+            agent_cls: 10.0,
+            agent_box: 1.0,
+        }
     }
 }
 
@@ -64,12 +74,24 @@ pub struct Losses {
 
 /// Index of the candidate (`cands` [B, K, 8, ≥2]) closest to `gt` [B, 8, ≥2] per batch element.
 pub fn winners(cands: &Tensor, gt: &Tensor) -> Result<Vec<usize>> {
-    let c = cands.narrow(D::Minus1, 0, 2)?.detach().to_dtype(candle_core::DType::F32)?;
+    let c = cands
+        .narrow(D::Minus1, 0, 2)?
+        .detach()
+        .to_dtype(candle_core::DType::F32)?;
     let g = gt.narrow(D::Minus1, 0, 2)?.detach().unsqueeze(1)?;
-    let d = c.broadcast_sub(&g)?.sqr()?.sum(D::Minus1)?.sqrt()?.mean(D::Minus1)?; // [B, K]
+    let d = c
+        .broadcast_sub(&g)?
+        .sqr()?
+        .sum(D::Minus1)?
+        .sqrt()?
+        .mean(D::Minus1)?; // [B, K]
     Ok(d.to_vec2::<f32>()?
         .iter()
-        .map(|r| r.iter().enumerate().fold(0, |best, (i, v)| if *v < r[best] { i } else { best }))
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .fold(0, |best, (i, v)| if *v < r[best] { i } else { best })
+        })
         .collect())
 }
 
@@ -106,7 +128,10 @@ fn stage(traj: &Tensor, scores: &Tensor, win: &[usize], gt: &Tensor) -> Result<(
 
 /// Greedy query ↔ GT matching (see the module doc). Returns, per sample, the
 /// GT index matched to each query.
-pub fn match_agents(pred_boxes: &Tensor, boxes: &[Vec<AgentBox>]) -> Result<Vec<Vec<Option<usize>>>> {
+pub fn match_agents(
+    pred_boxes: &Tensor,
+    boxes: &[Vec<AgentBox>],
+) -> Result<Vec<Vec<Option<usize>>>> {
     let p = pred_boxes.detach().to_vec3::<f32>()?;
     Ok(p.iter()
         .zip(boxes)
@@ -139,9 +164,21 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
         candle_core::bail!("targets do not match batch {b}");
     }
     // Planning.
-    let anchors_b = anchors.unsqueeze(0)?.broadcast_as((b, anchors.dim(0)?, TRAJ_POSES, 2))?;
-    let (p_reg, p_cls) = stage(&out.proposals, &out.proposal_scores, &winners(&anchors_b, t.traj)?, t.traj)?;
-    let (r_reg, r_cls) = stage(&out.refined, &out.refined_scores, &winners(&out.proposals, t.traj)?, t.traj)?;
+    let anchors_b = anchors
+        .unsqueeze(0)?
+        .broadcast_as((b, anchors.dim(0)?, TRAJ_POSES, 2))?;
+    let (p_reg, p_cls) = stage(
+        &out.proposals,
+        &out.proposal_scores,
+        &winners(&anchors_b, t.traj)?,
+        t.traj,
+    )?;
+    let (r_reg, r_cls) = stage(
+        &out.refined,
+        &out.refined_scores,
+        &winners(&out.proposals, t.traj)?,
+        t.traj,
+    )?;
 
     // Segmentation CE.
     // Channels-last so the softmax reduces over the contiguous last dimension.
@@ -159,7 +196,10 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
         }
     }
     let seg_oh = Tensor::from_vec(seg_oh, (b, SEG_H, SEG_W, NUM_SEM_CLASSES), dev)?;
-    let logp = candle_nn::ops::log_softmax(&out.seg_logits.permute((0, 2, 3, 1))?.contiguous()?, D::Minus1)?;
+    let logp = candle_nn::ops::log_softmax(
+        &out.seg_logits.permute((0, 2, 3, 1))?.contiguous()?,
+        D::Minus1,
+    )?;
     let seg = ((logp * seg_oh)?.sum_all()?.neg()? / (b * SEG_H * SEG_W) as f64)?;
 
     // Agents.
@@ -174,7 +214,8 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
                 let gb = &t.boxes[bi][*gi];
                 let q = bi * nq + qi;
                 cls_t[q * NUM_AGENT_CLASSES + gb.class as usize] = 1.0;
-                box_t[q * AGENT_BOX_LEN..(q + 1) * AGENT_BOX_LEN].copy_from_slice(&[gb.x, gb.y, gb.heading, gb.length, gb.width]);
+                box_t[q * AGENT_BOX_LEN..(q + 1) * AGENT_BOX_LEN]
+                    .copy_from_slice(&[gb.x, gb.y, gb.heading, gb.length, gb.width]);
                 box_m[q] = 1.0;
                 matched += 1;
             }
@@ -184,12 +225,16 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
     let agent_cls = bce_logits(&out.agent_logits, &cls_t)?.mean_all()?;
     let box_t = Tensor::from_vec(box_t, (b, nq, AGENT_BOX_LEN), dev)?;
     let box_m = Tensor::from_vec(box_m, (b, nq, 1), dev)?;
-    let agent_box = ((out.agent_boxes.clone() - box_t)?.abs()?.broadcast_mul(&box_m)?.sum_all()?
+    let agent_box = ((out.agent_boxes.clone() - box_t)?
+        .abs()?
+        .broadcast_mul(&box_m)?
+        .sum_all()?
         / (matched.max(1) * AGENT_BOX_LEN) as f64)?;
 
     let total = ((((&p_reg * w.reg)? + (&p_cls * w.cls)?)? * w.proposal)?
         + (((&r_reg * w.reg)? + (&r_cls * w.cls)?)? * w.refine)?)?;
-    let total = ((total + (&seg * w.seg)?)? + ((&agent_cls * w.agent_cls)? + (&agent_box * w.agent_box)?)?)?;
+    let total = ((total + (&seg * w.seg)?)?
+        + ((&agent_cls * w.agent_cls)? + (&agent_box * w.agent_box)?)?)?;
     Ok(Losses {
         total,
         proposal_reg: p_reg,

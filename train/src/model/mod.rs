@@ -24,8 +24,8 @@ pub mod sample;
 use candle_core::{Device, Result, Tensor, D};
 use candle_nn::VarMap;
 use diffrefiner::config::{
-    ddim_timestep, FGSIM_AGENT_CLASSES, FGSIM_DRIVABLE_CLASSES, NUM_ANCHORS, RASTER_CHANNELS, RASTER_H, RASTER_W,
-    TRAJ_POSES,
+    ddim_timestep, EGO_STATUS_LEN, FGSIM_AGENT_CLASSES, FGSIM_DRIVABLE_CLASSES, NUM_ANCHORS,
+    RASTER_CHANNELS, RASTER_H, RASTER_W, TRAJ_POSES,
 };
 use init::{ParamInit, Scope};
 use layers::normalise_xy;
@@ -40,7 +40,10 @@ pub enum RefineMode {
     /// Training: one refiner pass on q(x_t | proposals), t per batch element
     /// (each in 0..DDIM_TRUNC_STEPS), `noise` [B, 20, 8, 2] standard normal
     /// drawn by the caller's seeded RNG.
-    Train { timesteps: Vec<usize>, noise: Tensor },
+    Train {
+        timesteps: Vec<usize>,
+        noise: Tensor,
+    },
     /// Inference: deterministic DDIM with 1..=DDIM_MAX_STEPS steps starting
     /// from the unnoised proposals (`config::ddim_timestep`).
     Sample { steps: usize },
@@ -74,7 +77,11 @@ impl Outputs {
     pub fn plan_index(&self) -> Result<Vec<usize>> {
         let s = self.refined_scores.to_vec2::<f32>()?;
         Ok(s.iter()
-            .map(|r| r.iter().enumerate().fold(0, |best, (i, v)| if *v > r[best] { i } else { best }))
+            .map(|r| {
+                r.iter()
+                    .enumerate()
+                    .fold(0, |best, (i, v)| if *v > r[best] { i } else { best })
+            })
             .collect())
     }
 }
@@ -96,7 +103,12 @@ impl DiffRefiner {
         let perception = Perception::new(&s)?;
         let proposal = ProposalDecoder::new(&s)?;
         let refiner = Refiner::new(&s)?;
-        Ok(Self { perception, proposal, refiner, varmap: init.varmap().clone() })
+        Ok(Self {
+            perception,
+            proposal,
+            refiner,
+            varmap: init.varmap().clone(),
+        })
     }
 
     /// The parameters (for the optimiser, `save`/`load` as safetensors).
@@ -112,7 +124,11 @@ impl DiffRefiner {
 
     /// Parameter names in sorted order.
     pub fn param_names(&self) -> Result<Vec<String>> {
-        let data = self.varmap.data().lock().map_err(|_| candle_core::Error::Msg("varmap lock".into()))?;
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("varmap lock".into()))?;
         let mut n: Vec<String> = data.keys().cloned().collect();
         n.sort();
         Ok(n)
@@ -125,21 +141,35 @@ impl DiffRefiner {
 
     /// Runs the network. `raster` [B, 2, 128, 128] f32 (u8 / 255), `ego`
     /// [B, 8] (`EgoStatus::features`), `anchors` [20, 8, 2] metres.
-    pub fn forward(&self, raster: &Tensor, ego: &Tensor, anchors: &Tensor, mode: &RefineMode) -> Result<Outputs> {
+    pub fn forward(
+        &self,
+        raster: &Tensor,
+        ego: &Tensor,
+        anchors: &Tensor,
+        mode: &RefineMode,
+    ) -> Result<Outputs> {
         let b = raster.dim(0)?;
-        if raster.dims() != [b, RASTER_CHANNELS, RASTER_H, RASTER_W] || ego.dims() != [b, 8] {
+        if raster.dims() != [b, RASTER_CHANNELS, RASTER_H, RASTER_W]
+            || ego.dims() != [b, EGO_STATUS_LEN]
+        {
             candle_core::bail!("bad input shapes {:?} {:?}", raster.dims(), ego.dims());
         }
         if anchors.dims() != [NUM_ANCHORS, TRAJ_POSES, 2] {
             candle_core::bail!("bad anchors shape {:?}", anchors.dims());
         }
         let p = self.perception.forward(raster, ego)?;
-        let props = self.proposal.forward(anchors, &p.planning_token, &p.agent_tokens)?;
+        let props = self
+            .proposal
+            .forward(anchors, &p.planning_token, &p.agent_tokens)?;
 
         let bev = BevSampler::new(&p.f_bev)?;
         let drive_idx = select_regions(&p.seg_logits, &FGSIM_DRIVABLE_CLASSES)?;
         let agent_idx = select_regions(&p.seg_logits, &FGSIM_AGENT_CLASSES)?;
-        let pos = self.perception.bev_pos.unsqueeze(0)?.broadcast_as((b, self.perception.bev_pos.dim(0)?, self.perception.bev_pos.dim(1)?))?;
+        let pos = self.perception.bev_pos.unsqueeze(0)?.broadcast_as((
+            b,
+            self.perception.bev_pos.dim(0)?,
+            self.perception.bev_pos.dim(1)?,
+        ))?;
         let ctx = RefineContext {
             bev: &bev,
             agent_tokens: &p.agent_tokens,
@@ -163,7 +193,8 @@ impl DiffRefiner {
                 let mut out = None;
                 for (k, &t) in sched.iter().enumerate() {
                     let c = self.refiner.forward(&x, &vec![t; b], &ctx)?;
-                    let x0_hat = normalise_xy(&c.traj.narrow(D::Minus1, 0, 2)?)?.clamp(-1f32, 1f32)?;
+                    let x0_hat =
+                        normalise_xy(&c.traj.narrow(D::Minus1, 0, 2)?)?.clamp(-1f32, 1f32)?;
                     x = ddim::ddim_step(&x, &x0_hat, t, ddim_timestep(*steps, k + 1))?;
                     out = Some(c);
                 }
@@ -191,7 +222,11 @@ pub fn raster_tensor(bytes: &[u8], device: &Device) -> Result<Tensor> {
         candle_core::bail!("raster length {} not a multiple of {per}", bytes.len());
     }
     let v: Vec<f32> = bytes.iter().map(|&b| b as f32 / 255.0).collect();
-    Tensor::from_vec(v, (bytes.len() / per, RASTER_CHANNELS, RASTER_H, RASTER_W), device)
+    Tensor::from_vec(
+        v,
+        (bytes.len() / per, RASTER_CHANNELS, RASTER_H, RASTER_W),
+        device,
+    )
 }
 
 #[cfg(test)]

@@ -5,9 +5,9 @@ use super::init::{InitKind, Scope};
 use super::layers::{AttnBlock, FfnBlock, Linear, Mlp};
 use candle_core::{Result, Tensor, D};
 use diffrefiner::config::{
-    AGENT_BOX_LEN, AGENT_XY_RANGE, D_MODEL, EGO_FEATURE_SCALE, EGO_STATUS_LEN, ENC_CHANNELS, FBEV_TOKENS,
-    FFN_DIM, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_HEADS, NUM_SEM_CLASSES, PERCEPTION_LAYERS,
-    RASTER_CHANNELS,
+    AGENT_BOX_LEN, AGENT_XY_RANGE, D_MODEL, EGO_FEATURE_SCALE, EGO_STATUS_LEN, ENC_CHANNELS,
+    FBEV_TOKENS, FFN_DIM, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_HEADS, NUM_SEM_CLASSES,
+    PERCEPTION_LAYERS, RASTER_CHANNELS,
 };
 
 /// 3×3 convolution, padding 1.
@@ -22,7 +22,11 @@ impl Conv3 {
     fn new(s: &Scope, name: &str, c_in: usize, c_out: usize, stride: usize) -> Result<Self> {
         let s = s.pp(name);
         Ok(Self {
-            weight: s.param("weight", &[c_out, c_in, 3, 3], InitKind::Kaiming { fan_in: c_in * 9 })?,
+            weight: s.param(
+                "weight",
+                &[c_out, c_in, 3, 3],
+                InitKind::Kaiming { fan_in: c_in * 9 },
+            )?,
             bias: s.param("bias", &[c_out], InitKind::Const(0.0))?,
             stride,
         })
@@ -44,30 +48,50 @@ impl Conv3 {
                 for q in 0..wo {
                     for ky in 0..3 {
                         for kx in 0..3 {
-                            let (ir, ic) = ((r * self.stride + ky) as isize - 1, (q * self.stride + kx) as isize - 1);
-                            let inside = ir >= 0 && ic >= 0 && (ir as usize) < h && (ic as usize) < w;
-                            idx.push(if inside { (bi * h * w + ir as usize * w + ic as usize) as u32 } else { zero_row });
+                            let (ir, ic) = (
+                                (r * self.stride + ky) as isize - 1,
+                                (q * self.stride + kx) as isize - 1,
+                            );
+                            let inside =
+                                ir >= 0 && ic >= 0 && (ir as usize) < h && (ic as usize) < w;
+                            idx.push(if inside {
+                                (bi * h * w + ir as usize * w + ic as usize) as u32
+                            } else {
+                                zero_row
+                            });
                         }
                     }
                 }
             }
         }
-        let flat = Tensor::cat(&[x.reshape((b * h * w, c))?, Tensor::zeros((1, c), x.dtype(), x.device())?], 0)?;
+        let flat = Tensor::cat(
+            &[
+                x.reshape((b * h * w, c))?,
+                Tensor::zeros((1, c), x.dtype(), x.device())?,
+            ],
+            0,
+        )?;
         let idx = Tensor::from_vec(idx, b * ho * wo * 9, x.device())?;
         let patches = flat.index_select(&idx, 0)?.reshape((b * ho * wo, 9 * c))?; // (ky, kx, c) order
         let wmat = self.weight.permute((0, 2, 3, 1))?.reshape((c_out, 9 * c))?;
-        patches.matmul(&wmat.t()?)?.broadcast_add(&self.bias)?.reshape((b, ho, wo, c_out))
+        patches
+            .matmul(&wmat.t()?)?
+            .broadcast_add(&self.bias)?
+            .reshape((b, ho, wo, c_out))
     }
 
     /// Reference NCHW convolution (candle's `conv2d`), for the equivalence test.
     #[cfg(test)]
     pub fn forward_reference(&self, x: &Tensor) -> Result<Tensor> {
-        x.conv2d(&self.weight, 1, self.stride, 1, 1)?.broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
+        x.conv2d(&self.weight, 1, self.stride, 1, 1)?
+            .broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
     }
 
     /// NCHW wrapper of [`Conv3::forward_nhwc`].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_nhwc(&x.permute((0, 2, 3, 1))?.contiguous()?)?.permute((0, 3, 1, 2))?.contiguous()
+        self.forward_nhwc(&x.permute((0, 2, 3, 1))?.contiguous()?)?
+            .permute((0, 3, 1, 2))?
+            .contiguous()
     }
 }
 
@@ -85,7 +109,9 @@ fn conv1x1(lin: &Linear, x: &Tensor) -> Result<Tensor> {
 /// autograd is trivially exact).
 fn upsample(x: &Tensor, k: usize) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
-    x.reshape((b, c, h, 1, w, 1))?.broadcast_as((b, c, h, k, w, k))?.reshape((b, c, h * k, w * k))
+    x.reshape((b, c, h, 1, w, 1))?
+        .broadcast_as((b, c, h, k, w, k))?
+        .reshape((b, c, h * k, w * k))
 }
 
 /// One post-norm transformer decoder layer: self-attention, cross-attention to
@@ -163,7 +189,14 @@ impl Perception {
             bev_pos: s.param("bev_pos", &[FBEV_TOKENS, D_MODEL], emb)?,
             queries: s.param("queries", &[NUM_AGENT_QUERIES + 1, D_MODEL], emb)?,
             layers,
-            det_head: Mlp::new(&s, "det_head", D_MODEL, D_MODEL, AGENT_BOX_LEN + NUM_AGENT_CLASSES, super::layers::Act::Relu)?,
+            det_head: Mlp::new(
+                &s,
+                "det_head",
+                D_MODEL,
+                D_MODEL,
+                AGENT_BOX_LEN + NUM_AGENT_CLASSES,
+                super::layers::Act::Relu,
+            )?,
         })
     }
 
@@ -185,10 +218,22 @@ impl Perception {
 
         let keys = bev_tokens.broadcast_add(&self.bev_pos)?;
         let scale = Tensor::new(&EGO_FEATURE_SCALE, ego.device())?;
-        let ego_tok = self.ego_enc.forward(&ego.broadcast_mul(&scale)?)?.unsqueeze(1)?; // [B, 1, D]
-        let q0 = self.queries.unsqueeze(0)?.broadcast_as((b, NUM_AGENT_QUERIES + 1, D_MODEL))?;
+        let ego_tok = self
+            .ego_enc
+            .forward(&ego.broadcast_mul(&scale)?)?
+            .unsqueeze(1)?; // [B, 1, D]
+        let q0 = self
+            .queries
+            .unsqueeze(0)?
+            .broadcast_as((b, NUM_AGENT_QUERIES + 1, D_MODEL))?;
         // The ego encoding is added to the planning query only.
-        let ego_pad = Tensor::cat(&[Tensor::zeros((b, NUM_AGENT_QUERIES, D_MODEL), ego.dtype(), ego.device())?, ego_tok], 1)?;
+        let ego_pad = Tensor::cat(
+            &[
+                Tensor::zeros((b, NUM_AGENT_QUERIES, D_MODEL), ego.dtype(), ego.device())?,
+                ego_tok,
+            ],
+            1,
+        )?;
         let mut x = (q0 + ego_pad)?;
         for l in &self.layers {
             x = l.self_attn.forward(&x, &x, &x)?;
@@ -203,14 +248,22 @@ impl Perception {
         let lw = det.narrow(D::Minus1, 3, 2)?;
         let agent_boxes = Tensor::cat(&[xy, heading, lw], D::Minus1)?;
         let agent_logits = det.narrow(D::Minus1, AGENT_BOX_LEN, NUM_AGENT_CLASSES)?;
-        Ok(PerceptionOut { f_bev, bev_tokens, seg_logits, agent_tokens, planning_token, agent_boxes, agent_logits })
+        Ok(PerceptionOut {
+            f_bev,
+            bev_tokens,
+            seg_logits,
+            agent_tokens,
+            planning_token,
+            agent_boxes,
+            agent_logits,
+        })
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use super::super::init::ParamInit;
+    use super::*;
     use candle_core::{Device, Var};
 
     /// The im2col convolution equals candle's conv2d, forward and backward.
@@ -218,21 +271,54 @@ mod tests {
     fn im2col_conv_matches_conv2d() {
         let init = ParamInit::new(5);
         let s = Scope::root(&init);
-        for (i, (c_in, c_out, stride, hw)) in [(2usize, 4usize, 2usize, 9usize), (3, 5, 1, 6), (4, 3, 2, 8)].into_iter().enumerate() {
+        for (i, (c_in, c_out, stride, hw)) in
+            [(2usize, 4usize, 2usize, 9usize), (3, 5, 1, 6), (4, 3, 2, 8)]
+                .into_iter()
+                .enumerate()
+        {
             let conv = Conv3::new(&s, &format!("c{i}"), c_in, c_out, stride).unwrap();
             let n = 2 * c_in * hw * hw;
-            let v: Vec<f32> = (0..n).map(|k| (k * 7919 % 97) as f32 / 48.0 - 1.0).collect();
-            let x = Var::from_tensor(&Tensor::from_vec(v, (2, c_in, hw, hw), &Device::Cpu).unwrap()).unwrap();
+            let v: Vec<f32> = (0..n)
+                .map(|k| (k * 7919 % 97) as f32 / 48.0 - 1.0)
+                .collect();
+            let x =
+                Var::from_tensor(&Tensor::from_vec(v, (2, c_in, hw, hw), &Device::Cpu).unwrap())
+                    .unwrap();
             let a = conv.forward(x.as_tensor()).unwrap();
             let r = conv.forward_reference(x.as_tensor()).unwrap();
             assert_eq!(a.dims(), r.dims());
-            let diff = (&a - &r).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let diff = (&a - &r)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(diff < 1e-5, "forward diff {diff}");
-            let wts = Tensor::from_vec((0..a.elem_count()).map(|k| (k % 13) as f32 / 13.0).collect::<Vec<_>>(), a.dims(), &Device::Cpu).unwrap();
+            let wts = Tensor::from_vec(
+                (0..a.elem_count())
+                    .map(|k| (k % 13) as f32 / 13.0)
+                    .collect::<Vec<_>>(),
+                a.dims(),
+                &Device::Cpu,
+            )
+            .unwrap();
             let ga = (&a * &wts).unwrap().sum_all().unwrap().backward().unwrap();
             let gr = (&r * &wts).unwrap().sum_all().unwrap().backward().unwrap();
             for t in [x.as_tensor(), &conv.weight, &conv.bias] {
-                let d = (ga.get(t).unwrap() - gr.get(t).unwrap()).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                let d = (ga.get(t).unwrap() - gr.get(t).unwrap())
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .max(0)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
                 assert!(d < 1e-4, "grad diff {d}");
             }
         }

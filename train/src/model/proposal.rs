@@ -39,25 +39,46 @@ impl ProposalDecoder {
     pub fn new(s: &Scope) -> Result<Self> {
         let s = s.pp("proposal");
         Ok(Self {
-            anchor_enc: Mlp::new(&s, "anchor_encoder", TRAJ_POSENC_DIM, D_MODEL, D_MODEL, Act::Relu)?,
+            anchor_enc: Mlp::new(
+                &s,
+                "anchor_encoder",
+                TRAJ_POSENC_DIM,
+                D_MODEL,
+                D_MODEL,
+                Act::Relu,
+            )?,
             cross_attn: AttnBlock::new(&s, "cross_attn", D_MODEL, NUM_HEADS)?,
             ffn: FfnBlock::new(&s, "ffn", D_MODEL, FFN_DIM)?,
-            reg_head: Mlp::small_out(&s, "reg_head", D_MODEL, D_MODEL, TRAJ_POSES * 3, OFFSET_HEAD_INIT)?,
+            reg_head: Mlp::small_out(
+                &s,
+                "reg_head",
+                D_MODEL,
+                D_MODEL,
+                TRAJ_POSES * 3,
+                OFFSET_HEAD_INIT,
+            )?,
             score_head: Linear::new(&s, "score_head", D_MODEL, 1)?,
         })
     }
 
     /// `anchors` [K, 8, 2] metres; `planning_token` [B, D]; `agent_tokens` [B, Q, D].
-    pub fn forward(&self, anchors: &Tensor, planning_token: &Tensor, agent_tokens: &Tensor) -> Result<Candidates> {
+    pub fn forward(
+        &self,
+        anchors: &Tensor,
+        planning_token: &Tensor,
+        agent_tokens: &Tensor,
+    ) -> Result<Candidates> {
         let b = planning_token.dim(0)?;
         let k = anchors.dim(0)?;
         if k != NUM_ANCHORS {
             candle_core::bail!("expected {NUM_ANCHORS} anchors, got {k}");
         }
-        let enc = self.anchor_enc.forward(&traj_posenc(&normalise_xy(anchors)?)?)?; // [K, D]
+        let enc = self
+            .anchor_enc
+            .forward(&traj_posenc(&normalise_xy(anchors)?)?)?; // [K, D]
         let plan = planning_token.unsqueeze(1)?; // [B, 1, D]
-        // The planning token is also added to every query, so each proposal is
-        // conditioned on the command / ego state even before attention.
+                                                 // The planning token is also added to every query, so each proposal is
+                                                 // conditioned on the command / ego state even before attention.
         let q = enc.unsqueeze(0)?.broadcast_add(&plan)?;
         let keys = Tensor::cat(&[&plan, agent_tokens], 1)?;
         let q = self.cross_attn.forward(&q, &keys, &keys)?;

@@ -4,13 +4,16 @@
 //! confidence heads.
 
 use super::init::{InitKind, Scope};
-use super::layers::{denormalise_xy, mish, timestep_embedding, traj_posenc, Act, AttnBlock, FfnBlock, LayerNorm, Linear, Mha, Mlp};
+use super::layers::{
+    denormalise_xy, mish, timestep_embedding, traj_posenc, Act, AttnBlock, FfnBlock, LayerNorm,
+    Linear, Mha, Mlp,
+};
 use super::proposal::{apply_reg_head, Candidates, OFFSET_HEAD_INIT};
 use super::sample::BevSampler;
 use candle_core::{Result, Tensor, D};
 use diffrefiner::config::{
-    DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_TOKENS, FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_HEADS, SEG_H, SEG_W,
-    TRAJ_POSENC_DIM, TRAJ_POSES,
+    DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_TOKENS, FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_HEADS, SEG_H,
+    SEG_W, TRAJ_POSENC_DIM, TRAJ_POSES,
 };
 
 /// Indices (row-major F_bev cells) of the `FGSIM_REGIONS` cells with the
@@ -51,9 +54,16 @@ pub fn select_regions(seg_logits: &Tensor, classes: &[usize]) -> Result<Vec<Vec<
 pub fn gather_tokens(tokens: &Tensor, idx: &[Vec<usize>]) -> Result<Tensor> {
     let (b, n, d) = tokens.dims3()?;
     let r = idx.first().map_or(0, |v| v.len());
-    let flat: Vec<u32> = idx.iter().enumerate().flat_map(|(bi, v)| v.iter().map(move |&i| (bi * n + i) as u32)).collect();
+    let flat: Vec<u32> = idx
+        .iter()
+        .enumerate()
+        .flat_map(|(bi, v)| v.iter().map(move |&i| (bi * n + i) as u32))
+        .collect();
     let t = Tensor::from_vec(flat, b * r, tokens.device())?;
-    tokens.reshape((b * n, d))?.index_select(&t, 0)?.reshape((b, r, d))
+    tokens
+        .reshape((b * n, d))?
+        .index_select(&t, 0)?
+        .reshape((b, r, d))
 }
 
 /// Fine-grained semantic interaction module (one mask).
@@ -74,7 +84,13 @@ impl Fgsim {
         Ok(Self {
             global_attn: Mha::new(&s, "global_attn", D_MODEL, NUM_HEADS)?,
             // Offsets in metres; a small initial spread around each waypoint.
-            offsets: Linear::with_init(&s, "deform.offsets", D_MODEL, np * 2, InitKind::Uniform(0.05))?,
+            offsets: Linear::with_init(
+                &s,
+                "deform.offsets",
+                D_MODEL,
+                np * 2,
+                InitKind::Uniform(0.05),
+            )?,
             weights: Linear::new(&s, "deform.weights", D_MODEL, np)?,
             deform_out: Linear::new(&s, "deform.out", D_MODEL, D_MODEL)?,
             gate: Linear::new(&s, "gate", 2 * D_MODEL, D_MODEL)?,
@@ -83,18 +99,35 @@ impl Fgsim {
     }
 
     /// `q` [B, K, D]; `pts` [B, K, 8, 2] metres; `regions`/`region_pos` [B, R, D].
-    fn forward(&self, q: &Tensor, pts: &Tensor, bev: &BevSampler, regions: &Tensor, region_pos: &Tensor) -> Result<Tensor> {
+    fn forward(
+        &self,
+        q: &Tensor,
+        pts: &Tensor,
+        bev: &BevSampler,
+        regions: &Tensor,
+        region_pos: &Tensor,
+    ) -> Result<Tensor> {
         let (b, k, d) = q.dims3()?;
         // Global: cross-attention over the selected regions.
-        let q_c = self.global_attn.forward(q, &(regions + region_pos)?, regions)?;
+        let q_c = self
+            .global_attn
+            .forward(q, &(regions + region_pos)?, regions)?;
         // Local: deformable attention around each waypoint.
-        let off = self.offsets.forward(q)?.reshape((b, k, TRAJ_POSES, DEFORM_POINTS, 2))?;
+        let off = self
+            .offsets
+            .forward(q)?
+            .reshape((b, k, TRAJ_POSES, DEFORM_POINTS, 2))?;
         let loc = pts.unsqueeze(3)?.broadcast_add(&off)?;
-        let samp = bev.sample_points(&loc)?.reshape((b, k, TRAJ_POSES * DEFORM_POINTS, d))?;
+        let samp = bev
+            .sample_points(&loc)?
+            .reshape((b, k, TRAJ_POSES * DEFORM_POINTS, d))?;
         let aw = candle_nn::ops::softmax(&self.weights.forward(q)?, D::Minus1)?;
-        let q_d = self.deform_out.forward(&samp.broadcast_mul(&aw.unsqueeze(3)?)?.sum(2)?)?;
+        let q_d = self
+            .deform_out
+            .forward(&samp.broadcast_mul(&aw.unsqueeze(3)?)?.sum(2)?)?;
         // Gate: g = σ(W [Q_c; Q_d]).
-        let g = candle_nn::ops::sigmoid(&self.gate.forward(&Tensor::cat(&[&q_c, &q_d], D::Minus1)?)?)?;
+        let g =
+            candle_nn::ops::sigmoid(&self.gate.forward(&Tensor::cat(&[&q_c, &q_d], D::Minus1)?)?)?;
         let fused = ((&q_c * &g)? + (&q_d * g.affine(-1.0, 1.0)?)?)?;
         self.norm.forward(&(q + fused)?)
     }
@@ -133,7 +166,14 @@ impl Refiner {
     pub fn new(s: &Scope) -> Result<Self> {
         let s = s.pp("refiner");
         Ok(Self {
-            traj_enc: Mlp::new(&s, "traj_encoder", TRAJ_POSENC_DIM, D_MODEL, D_MODEL, Act::Relu)?,
+            traj_enc: Mlp::new(
+                &s,
+                "traj_encoder",
+                TRAJ_POSENC_DIM,
+                D_MODEL,
+                D_MODEL,
+                Act::Relu,
+            )?,
             time_mlp: Mlp::new(&s, "time_mlp", D_MODEL, FFN_DIM, D_MODEL, Act::Mish)?,
             bev_weights: Linear::new(&s, "bev_mod.weights", D_MODEL, TRAJ_POSES)?,
             bev_out: Linear::new(&s, "bev_mod.out", D_MODEL, D_MODEL)?,
@@ -144,7 +184,14 @@ impl Refiner {
             ego_attn: AttnBlock::new(&s, "ego_attn", D_MODEL, NUM_HEADS)?,
             ffn: FfnBlock::new(&s, "ffn", D_MODEL, FFN_DIM)?,
             time_mod: Linear::new(&s, "time_mod", D_MODEL, 2 * D_MODEL)?,
-            reg_head: Mlp::small_out(&s, "reg_head", D_MODEL, D_MODEL, TRAJ_POSES * 3, OFFSET_HEAD_INIT)?,
+            reg_head: Mlp::small_out(
+                &s,
+                "reg_head",
+                D_MODEL,
+                D_MODEL,
+                TRAJ_POSES * 3,
+                OFFSET_HEAD_INIT,
+            )?,
             score_head: Mlp::new(&s, "score_head", D_MODEL, D_MODEL, 1, Act::Relu)?,
         })
     }
@@ -152,18 +199,40 @@ impl Refiner {
     /// One pass: `x_norm` [B, K, 8, 2] normalised (noisy) points, `ts` one
     /// timestep per batch element → candidates (offsets on the denormalised
     /// input points, heading = tanh·π) and confidence logits.
-    pub fn forward(&self, x_norm: &Tensor, ts: &[usize], ctx: &RefineContext) -> Result<Candidates> {
+    pub fn forward(
+        &self,
+        x_norm: &Tensor,
+        ts: &[usize],
+        ctx: &RefineContext,
+    ) -> Result<Candidates> {
         let pts = denormalise_xy(x_norm)?; // metres
-        let temb = self.time_mlp.forward(&timestep_embedding(ts, D_MODEL, x_norm.device())?)?; // [B, D]
-        let q = self.traj_enc.forward(&traj_posenc(x_norm)?)?.broadcast_add(&temb.unsqueeze(1)?)?;
+        let temb = self
+            .time_mlp
+            .forward(&timestep_embedding(ts, D_MODEL, x_norm.device())?)?; // [B, D]
+        let q = self
+            .traj_enc
+            .forward(&traj_posenc(x_norm)?)?
+            .broadcast_add(&temb.unsqueeze(1)?)?;
         // BEV modulation: F_bev at the 8 waypoints, softmax-weighted over points.
         let f = ctx.bev.sample_points(&pts)?; // [B, K, 8, D]
         let w = candle_nn::ops::softmax(&self.bev_weights.forward(&q)?, D::Minus1)?;
-        let m = self.bev_out.forward(&f.broadcast_mul(&w.unsqueeze(3)?)?.sum(2)?)?;
+        let m = self
+            .bev_out
+            .forward(&f.broadcast_mul(&w.unsqueeze(3)?)?.sum(2)?)?;
         let q = self.bev_norm.forward(&(q + m)?)?;
-        let q = self.fgsim_drivable.forward(&q, &pts, ctx.bev, &ctx.drivable_regions, &ctx.drivable_pos)?;
-        let q = self.fgsim_agents.forward(&q, &pts, ctx.bev, &ctx.agent_regions, &ctx.agent_pos)?;
-        let q = self.agent_attn.forward(&q, ctx.agent_tokens, ctx.agent_tokens)?;
+        let q = self.fgsim_drivable.forward(
+            &q,
+            &pts,
+            ctx.bev,
+            &ctx.drivable_regions,
+            &ctx.drivable_pos,
+        )?;
+        let q = self
+            .fgsim_agents
+            .forward(&q, &pts, ctx.bev, &ctx.agent_regions, &ctx.agent_pos)?;
+        let q = self
+            .agent_attn
+            .forward(&q, ctx.agent_tokens, ctx.agent_tokens)?;
         let ego = ctx.planning_token.unsqueeze(1)?;
         let q = self.ego_attn.forward(&q, &ego, &ego)?;
         let q = self.ffn.forward(&q)?;
@@ -189,7 +258,8 @@ mod tests {
         // Background everywhere except: road in F_bev cell (3, 5), centerline in
         // cell (10, 2) (half of its 4×4 block), vehicle in cell (0, 15).
         let mut v = vec![0f32; NUM_SEM_CLASSES * SEG_H * SEG_W];
-        let set = |v: &mut Vec<f32>, c: usize, r: usize, q: usize| v[(c * SEG_H + r) * SEG_W + q] = 20.0;
+        let set =
+            |v: &mut Vec<f32>, c: usize, r: usize, q: usize| v[(c * SEG_H + r) * SEG_W + q] = 20.0;
         for r in 0..SEG_H {
             for q in 0..SEG_W {
                 set(&mut v, 0, r, q);
@@ -218,13 +288,22 @@ mod tests {
         assert_eq!(d[0].len(), FGSIM_REGIONS);
         assert_eq!(&d[0][..2], &[3 * 16 + 5, 10 * 16 + 2]);
         // The rest are equal-probability cells: ascending index, skipping the two.
-        let rest: Vec<usize> = (0..FBEV_TOKENS).filter(|&i| i != 53 && i != 162).take(FGSIM_REGIONS - 2).collect();
+        let rest: Vec<usize> = (0..FBEV_TOKENS)
+            .filter(|&i| i != 53 && i != 162)
+            .take(FGSIM_REGIONS - 2)
+            .collect();
         assert_eq!(&d[0][2..], rest.as_slice());
         let a = select_regions(&logits, &[5, 6]).unwrap();
         assert_eq!(a[0][0], 15);
         // Gathering picks those token rows.
-        let tokens = Tensor::arange(0f32, (FBEV_TOKENS * 2) as f32, &Device::Cpu).unwrap().reshape((1, FBEV_TOKENS, 2)).unwrap();
-        let g = gather_tokens(&tokens, &a).unwrap().to_vec3::<f32>().unwrap();
+        let tokens = Tensor::arange(0f32, (FBEV_TOKENS * 2) as f32, &Device::Cpu)
+            .unwrap()
+            .reshape((1, FBEV_TOKENS, 2))
+            .unwrap();
+        let g = gather_tokens(&tokens, &a)
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
         assert_eq!(g[0][0], vec![30.0, 31.0]);
     }
 }

@@ -55,8 +55,13 @@ fn train_mode(b: usize, seed: u64) -> RefineMode {
             (-2.0 * u1.ln()).sqrt() * (core::f32::consts::TAU * u2).cos()
         })
         .collect();
-    let timesteps = (0..b).map(|_| rng.gen_range(0..diffrefiner::config::DDIM_TRUNC_STEPS)).collect();
-    RefineMode::Train { timesteps, noise: Tensor::from_vec(noise, (b, NUM_ANCHORS, TRAJ_POSES, 2), &Device::Cpu).unwrap() }
+    let timesteps = (0..b)
+        .map(|_| rng.gen_range(0..diffrefiner::config::DDIM_TRUNC_STEPS))
+        .collect();
+    RefineMode::Train {
+        timesteps,
+        noise: Tensor::from_vec(noise, (b, NUM_ANCHORS, TRAJ_POSES, 2), &Device::Cpu).unwrap(),
+    }
 }
 
 #[test]
@@ -64,11 +69,18 @@ fn output_shapes() {
     let net = DiffRefiner::new(1).unwrap();
     let (raster, ego) = random_inputs(2, 5);
     let anchors = test_anchors();
-    for mode in [RefineMode::Sample { steps: 1 }, RefineMode::Sample { steps: 3 }, train_mode(2, 9)] {
+    for mode in [
+        RefineMode::Sample { steps: 1 },
+        RefineMode::Sample { steps: 3 },
+        train_mode(2, 9),
+    ] {
         let o = net.forward(&raster, &ego, &anchors, &mode).unwrap();
         assert_eq!(o.seg_logits.dims(), [2, NUM_SEM_CLASSES, SEG_H, SEG_W]);
         assert_eq!(o.agent_boxes.dims(), [2, NUM_AGENT_QUERIES, 5]);
-        assert_eq!(o.agent_logits.dims(), [2, NUM_AGENT_QUERIES, NUM_AGENT_CLASSES]);
+        assert_eq!(
+            o.agent_logits.dims(),
+            [2, NUM_AGENT_QUERIES, NUM_AGENT_CLASSES]
+        );
         assert_eq!(o.planning_token.dims(), [2, 64]);
         assert_eq!(o.f_bev.dims(), [2, 64, 16, 16]);
         assert_eq!(o.proposals.dims(), [2, NUM_ANCHORS, TRAJ_POSES, 3]);
@@ -78,17 +90,39 @@ fn output_shapes() {
         assert_eq!(o.plan_index().unwrap().len(), 2);
         // Box ranges from the tanh heads.
         let bx = o.agent_boxes.to_vec3::<f32>().unwrap();
-        assert!(bx.iter().flatten().all(|b| b[0].abs() <= 32.0 && b[1].abs() <= 32.0 && b[2].abs() <= std::f32::consts::PI + 1e-6));
+        assert!(bx.iter().flatten().all(|b| b[0].abs() <= 32.0
+            && b[1].abs() <= 32.0
+            && b[2].abs() <= std::f32::consts::PI + 1e-6));
         let r = o.refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!(r.iter().all(|v| v.is_finite()));
     }
     // Proposals start near the anchors (small offset-head init).
-    let o = net.forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 1 }).unwrap();
-    let d = (o.proposals.narrow(3, 0, 2).unwrap().broadcast_sub(&anchors.unsqueeze(0).unwrap()).unwrap())
-        .abs().unwrap().max_keepdim(3).unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let o = net
+        .forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 1 })
+        .unwrap();
+    let d = (o
+        .proposals
+        .narrow(3, 0, 2)
+        .unwrap()
+        .broadcast_sub(&anchors.unsqueeze(0).unwrap())
+        .unwrap())
+    .abs()
+    .unwrap()
+    .max_keepdim(3)
+    .unwrap()
+    .flatten_all()
+    .unwrap()
+    .max(0)
+    .unwrap()
+    .to_scalar::<f32>()
+    .unwrap();
     assert!(d < 2.0, "initial proposal offset {d}");
-    assert!(net.forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 0 }).is_err());
-    assert!(net.forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 6 }).is_err());
+    assert!(net
+        .forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 0 })
+        .is_err());
+    assert!(net
+        .forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 6 })
+        .is_err());
 }
 
 #[test]
@@ -97,10 +131,24 @@ fn forward_is_deterministic() {
     let anchors = test_anchors();
     let run = || {
         let net = DiffRefiner::new(7).unwrap();
-        let o = net.forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 2 }).unwrap();
+        let o = net
+            .forward(&raster, &ego, &anchors, &RefineMode::Sample { steps: 2 })
+            .unwrap();
         let mut v = o.refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        v.extend(o.refined_scores.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-        v.extend(o.seg_logits.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        v.extend(
+            o.refined_scores
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+        );
+        v.extend(
+            o.seg_logits
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap(),
+        );
         v.into_iter().map(f32::to_bits).collect::<Vec<_>>()
     };
     assert_eq!(run(), run());
@@ -113,13 +161,22 @@ fn seeded_init_is_reproducible_and_named() {
     let c = DiffRefiner::new(43).unwrap();
     let names = a.param_names().unwrap();
     assert_eq!(names, b.param_names().unwrap());
-    for n in ["perception.encoder.conv1.weight", "perception.decoder.layer1.cross_attn.attn.k.weight",
-        "proposal.reg_head.fc2.bias", "refiner.fgsim_agents.deform.offsets.weight", "refiner.time_mod.weight"] {
+    for n in [
+        "perception.encoder.conv1.weight",
+        "perception.decoder.layer1.cross_attn.attn.k.weight",
+        "proposal.reg_head.fc2.bias",
+        "refiner.fgsim_agents.deform.offsets.weight",
+        "refiner.time_mod.weight",
+    ] {
         assert!(names.iter().any(|x| x == n), "missing {n}");
     }
     let get = |m: &DiffRefiner, n: &str| {
         let d = m.varmap().data().lock().unwrap();
-        d[n].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        d[n].as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
     };
     let mut differ = 0;
     for n in &names {
@@ -146,11 +203,23 @@ fn cost_within_budgets() {
     // The formula and the real parameter set agree (independent counts).
     assert_eq!(c.params(), net.num_params());
     println!("stage            params       MACs");
-    for (name, s) in [("encoder", c.encoder), ("seg head", c.seg_head), ("ego encoder", c.ego_encoder),
-        ("decoder", c.decoder), ("det head", c.det_head), ("proposal", c.proposal), ("refiner/step", c.refiner_step)] {
+    for (name, s) in [
+        ("encoder", c.encoder),
+        ("seg head", c.seg_head),
+        ("ego encoder", c.ego_encoder),
+        ("decoder", c.decoder),
+        ("det head", c.det_head),
+        ("proposal", c.proposal),
+        ("refiner/step", c.refiner_step),
+    ] {
         println!("{name:<14} {:>8} {:>10}", s.params, s.macs);
     }
-    println!("total params {}  MACs 1 step {}  5 steps {}", c.params(), c.macs(1), c.macs(5));
+    println!(
+        "total params {}  MACs 1 step {}  5 steps {}",
+        c.params(),
+        c.macs(1),
+        c.macs(5)
+    );
     assert!(c.params() <= 1 << 20, "int8 weights exceed 1 MiB");
     assert!(c.macs(1) <= 40_000_000, "MACs per plan {}", c.macs(1));
 }
@@ -166,7 +235,19 @@ fn targets_for(b: usize, seed: u64) -> (Tensor, Vec<Vec<u8>>, Vec<Vec<AgentBox>>
             traj.extend([s, 0.5 * curv * s * s, curv * s]);
         }
     }
-    let seg = (0..b).map(|_| (0..SEG_H * SEG_W).map(|c| if (c % SEG_W) / 20 == 1 { 1 } else { rng.gen_range(0..7) }).collect()).collect();
+    let seg = (0..b)
+        .map(|_| {
+            (0..SEG_H * SEG_W)
+                .map(|c| {
+                    if (c % SEG_W) / 20 == 1 {
+                        1
+                    } else {
+                        rng.gen_range(0..7)
+                    }
+                })
+                .collect()
+        })
+        .collect();
     let boxes = (0..b)
         .map(|i| {
             (0..3 + i)
@@ -176,12 +257,20 @@ fn targets_for(b: usize, seed: u64) -> (Tensor, Vec<Vec<u8>>, Vec<Vec<AgentBox>>
                     heading: 0.1 * j as f32,
                     length: 4.5,
                     width: 1.9,
-                    class: if j == 2 { AgentClass::Pedestrian } else { AgentClass::Vehicle },
+                    class: if j == 2 {
+                        AgentClass::Pedestrian
+                    } else {
+                        AgentClass::Vehicle
+                    },
                 })
                 .collect()
         })
         .collect();
-    (Tensor::from_vec(traj, (b, TRAJ_POSES, 3), &Device::Cpu).unwrap(), seg, boxes)
+    (
+        Tensor::from_vec(traj, (b, TRAJ_POSES, 3), &Device::Cpu).unwrap(),
+        seg,
+        boxes,
+    )
 }
 
 #[test]
@@ -189,11 +278,32 @@ fn losses_are_finite_and_matching_is_greedy() {
     let net = DiffRefiner::new(3).unwrap();
     let (raster, ego) = random_inputs(2, 1);
     let anchors = test_anchors();
-    let o = net.forward(&raster, &ego, &anchors, &train_mode(2, 2)).unwrap();
+    let o = net
+        .forward(&raster, &ego, &anchors, &train_mode(2, 2))
+        .unwrap();
     let (traj, seg, boxes) = targets_for(2, 4);
-    let l = losses(&o, &anchors, &Targets { traj: &traj, seg: &seg, boxes: &boxes }, &LossWeights::default()).unwrap();
+    let l = losses(
+        &o,
+        &anchors,
+        &Targets {
+            traj: &traj,
+            seg: &seg,
+            boxes: &boxes,
+        },
+        &LossWeights::default(),
+    )
+    .unwrap();
     let s = |t: &Tensor| t.to_dtype(DType::F32).unwrap().to_scalar::<f32>().unwrap();
-    for t in [&l.total, &l.proposal_reg, &l.proposal_cls, &l.refine_reg, &l.refine_cls, &l.seg, &l.agent_cls, &l.agent_box] {
+    for t in [
+        &l.total,
+        &l.proposal_reg,
+        &l.proposal_cls,
+        &l.refine_reg,
+        &l.refine_cls,
+        &l.seg,
+        &l.agent_cls,
+        &l.agent_box,
+    ] {
         assert!(s(t).is_finite() && s(t) >= 0.0);
     }
     // Random init over 7 classes: CE near ln 7.
@@ -206,12 +316,33 @@ fn losses_are_finite_and_matching_is_greedy() {
         assert_eq!(got, (0..gts.len()).collect::<Vec<_>>());
     }
     // A hand case: the cheapest pair is taken first, then the next free one.
-    let pred = Tensor::new(&[[[0f32, 0., 0., 0., 0.], [9., 0., 0., 0., 0.]]], &Device::Cpu).unwrap();
+    let pred = Tensor::new(
+        &[[[0f32, 0., 0., 0., 0.], [9., 0., 0., 0., 0.]]],
+        &Device::Cpu,
+    )
+    .unwrap();
     let gt = vec![vec![
-        AgentBox { x: 5.0, y: 0.0, heading: 0.0, length: 1.0, width: 1.0, class: AgentClass::Vehicle },
-        AgentBox { x: 8.0, y: 0.0, heading: 0.0, length: 1.0, width: 1.0, class: AgentClass::Vehicle },
+        AgentBox {
+            x: 5.0,
+            y: 0.0,
+            heading: 0.0,
+            length: 1.0,
+            width: 1.0,
+            class: AgentClass::Vehicle,
+        },
+        AgentBox {
+            x: 8.0,
+            y: 0.0,
+            heading: 0.0,
+            length: 1.0,
+            width: 1.0,
+            class: AgentClass::Vehicle,
+        },
     ]];
-    assert_eq!(loss::match_agents(&pred, &gt).unwrap(), vec![vec![Some(0), Some(1)]]);
+    assert_eq!(
+        loss::match_agents(&pred, &gt).unwrap(),
+        vec![vec![Some(0), Some(1)]]
+    );
 }
 
 /// 30 AdamW steps on 2 fixed samples reduce the total loss substantially.
@@ -221,14 +352,25 @@ fn tiny_overfit() {
     let (raster, ego) = random_inputs(2, 21);
     let anchors = test_anchors();
     let (traj, seg, boxes) = targets_for(2, 22);
-    let t = Targets { traj: &traj, seg: &seg, boxes: &boxes };
-    let params = candle_nn::ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() };
+    let t = Targets {
+        traj: &traj,
+        seg: &seg,
+        boxes: &boxes,
+    };
+    let params = candle_nn::ParamsAdamW {
+        lr: 3e-3,
+        weight_decay: 0.0,
+        ..Default::default()
+    };
     // AdamW updates each variable independently, so the VarMap's order is irrelevant.
-    let mut opt = <candle_nn::AdamW as candle_nn::Optimizer>::new(net.varmap().all_vars(), params).unwrap();
+    let mut opt =
+        <candle_nn::AdamW as candle_nn::Optimizer>::new(net.varmap().all_vars(), params).unwrap();
     let mut first = None;
     let mut last = 0f32;
     for step in 0..30u64 {
-        let o = net.forward(&raster, &ego, &anchors, &train_mode(2, 100 + step)).unwrap();
+        let o = net
+            .forward(&raster, &ego, &anchors, &train_mode(2, 100 + step))
+            .unwrap();
         let l = losses(&o, &anchors, &t, &LossWeights::default()).unwrap();
         last = l.total.to_scalar::<f32>().unwrap();
         first.get_or_insert(last);
@@ -253,11 +395,22 @@ fn timing() {
     for _ in 0..n {
         net.forward(&r1, &e1, &anchors, &mode).unwrap();
     }
-    println!("forward B=1, 1 DDIM step: {:.2} ms", t0.elapsed().as_secs_f64() * 1e3 / n as f64);
+    println!(
+        "forward B=1, 1 DDIM step: {:.2} ms",
+        t0.elapsed().as_secs_f64() * 1e3 / n as f64
+    );
     let (r8, e8) = random_inputs(8, 2);
     let (traj, seg, boxes) = targets_for(8, 3);
-    let t = Targets { traj: &traj, seg: &seg, boxes: &boxes };
-    let mut opt = <candle_nn::AdamW as candle_nn::Optimizer>::new(net.varmap().all_vars(), Default::default()).unwrap();
+    let t = Targets {
+        traj: &traj,
+        seg: &seg,
+        boxes: &boxes,
+    };
+    let mut opt = <candle_nn::AdamW as candle_nn::Optimizer>::new(
+        net.varmap().all_vars(),
+        Default::default(),
+    )
+    .unwrap();
     let n = 5;
     let mut el = 0.0;
     for i in 0..n + 1 {
@@ -270,7 +423,11 @@ fn timing() {
         }
     }
     let per = el / n as f64;
-    println!("forward+backward+AdamW B=8: {:.1} ms  ({:.1} samples/s)", per * 1e3, 8.0 / per);
+    println!(
+        "forward+backward+AdamW B=8: {:.1} ms  ({:.1} samples/s)",
+        per * 1e3,
+        8.0 / per
+    );
 }
 
 /// Where the training step's time goes (diagnostic, ignored).
@@ -297,11 +454,17 @@ fn timing_breakdown() {
     });
     time("perception fwd+bwd B=8", &|| {
         let p = net.perception.forward(&r8, &e8).unwrap();
-        (p.seg_logits.sum_all().unwrap() + p.planning_token.sum_all().unwrap()).unwrap().backward().unwrap();
+        (p.seg_logits.sum_all().unwrap() + p.planning_token.sum_all().unwrap())
+            .unwrap()
+            .backward()
+            .unwrap();
     });
     time("all fwd+bwd B=8", &|| {
         let o = net.forward(&r8, &e8, &anchors, &train_mode(8, 1)).unwrap();
-        (o.refined.sum_all().unwrap() + o.seg_logits.sum_all().unwrap()).unwrap().backward().unwrap();
+        (o.refined.sum_all().unwrap() + o.seg_logits.sum_all().unwrap())
+            .unwrap()
+            .backward()
+            .unwrap();
     });
 }
 
@@ -309,14 +472,31 @@ fn timing_breakdown() {
 fn checkpoint_round_trip_by_name() {
     let a = DiffRefiner::new(5).unwrap();
     let mut b = DiffRefiner::new(6).unwrap();
-    let path = std::env::temp_dir().join(format!("diffrefiner-model-test-{}.safetensors", std::process::id()));
+    let path = std::env::temp_dir().join(format!(
+        "diffrefiner-model-test-{}.safetensors",
+        std::process::id()
+    ));
     a.varmap().save(&path).unwrap();
     b.load(&path).unwrap();
     std::fs::remove_file(&path).unwrap();
     let (raster, ego) = random_inputs(1, 8);
     let anchors = test_anchors();
     let mode = RefineMode::Sample { steps: 1 };
-    let oa = a.forward(&raster, &ego, &anchors, &mode).unwrap().refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let ob = b.forward(&raster, &ego, &anchors, &mode).unwrap().refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let oa = a
+        .forward(&raster, &ego, &anchors, &mode)
+        .unwrap()
+        .refined
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let ob = b
+        .forward(&raster, &ego, &anchors, &mode)
+        .unwrap()
+        .refined
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     assert_eq!(oa, ob);
 }
