@@ -100,18 +100,21 @@ fn to_nchw(x: &Tensor) -> Result<Tensor> {
     x.permute((0, 3, 1, 2))?.contiguous()
 }
 
-/// 1×1 convolution of a channels-last map = a linear map over channels → NCHW.
-fn conv1x1(lin: &Linear, x: &Tensor) -> Result<Tensor> {
-    to_nchw(&lin.forward(x)?)
-}
 
-/// Nearest-neighbour upsampling by an integer factor (broadcast + reshape, so
-/// autograd is trivially exact).
-fn upsample(x: &Tensor, k: usize) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    x.reshape((b, c, h, 1, w, 1))?
-        .broadcast_as((b, c, h, k, w, k))?
-        .reshape((b, c, h * k, w * k))
+/// Nearest-neighbour upsampling of a channels-last map [B, H, W, C] by an
+/// integer factor, as a row gather (its backward is a contiguous scatter-add,
+/// much cheaper in candle than reducing a broadcast).
+fn upsample_nhwc(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    let (ho, wo) = (h * k, w * k);
+    let idx: Vec<u32> = (0..b * ho * wo)
+        .map(|i| {
+            let (bi, r, q) = (i / (ho * wo), i / wo % ho, i % wo);
+            (bi * h * w + (r / k) * w + q / k) as u32
+        })
+        .collect();
+    let idx = Tensor::from_vec(idx, b * ho * wo, x.device())?;
+    x.reshape((b * h * w, c))?.index_select(&idx, 0)?.reshape((b, ho, wo, c))
 }
 
 /// One post-norm transformer decoder layer: self-attention, cross-attention to
@@ -212,9 +215,11 @@ impl Perception {
         let bev_tokens = f_last.reshape((b, FBEV_TOKENS, D_MODEL))?; // row-major cells
         let f_bev = to_nchw(&f_last)?;
         // FPN-style head: 1×1 logits at 16, 32 and 64 cells, upsampled and summed.
-        let seg_logits = ((upsample(&conv1x1(&self.seg_fbev, &f_last)?, 4)?
-            + upsample(&conv1x1(&self.seg_s32, &s32)?, 2)?)?
-            + conv1x1(&self.seg_s64, &s64)?)?;
+        // 1×1 convolutions of channels-last maps are linear maps over channels.
+        let seg = ((upsample_nhwc(&self.seg_fbev.forward(&f_last)?, 4)?
+            + upsample_nhwc(&self.seg_s32.forward(&s32)?, 2)?)?
+            + self.seg_s64.forward(&s64)?)?;
+        let seg_logits = to_nchw(&seg)?;
 
         let keys = bev_tokens.broadcast_add(&self.bev_pos)?;
         let scale = Tensor::new(&EGO_FEATURE_SCALE, ego.device())?;
@@ -265,6 +270,20 @@ mod tests {
     use super::super::init::ParamInit;
     use super::*;
     use candle_core::{Device, Var};
+
+    #[test]
+    fn upsample_repeats_cells() {
+        let x = Tensor::arange(0f32, 8.0, &Device::Cpu).unwrap().reshape((1, 2, 2, 2)).unwrap();
+        let u = upsample_nhwc(&x, 2).unwrap().squeeze(0).unwrap().to_vec3::<f32>().unwrap();
+        // Output cell (r, q) holds input cell (r / 2, q / 2), both channels.
+        for (r, row) in u.iter().enumerate() {
+            for (q, cell) in row.iter().enumerate() {
+                let src = ((r / 2) * 2 + q / 2) as f32 * 2.0;
+                assert_eq!(cell, &vec![src, src + 1.0]);
+            }
+        }
+        assert_eq!(u.len(), 4);
+    }
 
     /// The im2col convolution equals candle's conv2d, forward and backward.
     #[test]
