@@ -100,7 +100,6 @@ fn to_nchw(x: &Tensor) -> Result<Tensor> {
     x.permute((0, 3, 1, 2))?.contiguous()
 }
 
-
 /// Nearest-neighbour upsampling of a channels-last map [B, H, W, C] by an
 /// integer factor, as a row gather (its backward is a contiguous scatter-add,
 /// much cheaper in candle than reducing a broadcast).
@@ -114,7 +113,9 @@ fn upsample_nhwc(x: &Tensor, k: usize) -> Result<Tensor> {
         })
         .collect();
     let idx = Tensor::from_vec(idx, b * ho * wo, x.device())?;
-    x.reshape((b * h * w, c))?.index_select(&idx, 0)?.reshape((b, ho, wo, c))
+    x.reshape((b * h * w, c))?
+        .index_select(&idx, 0)?
+        .reshape((b, ho, wo, c))
 }
 
 /// One post-norm transformer decoder layer: self-attention, cross-attention to
@@ -273,8 +274,16 @@ mod tests {
 
     #[test]
     fn upsample_repeats_cells() {
-        let x = Tensor::arange(0f32, 8.0, &Device::Cpu).unwrap().reshape((1, 2, 2, 2)).unwrap();
-        let u = upsample_nhwc(&x, 2).unwrap().squeeze(0).unwrap().to_vec3::<f32>().unwrap();
+        let x = Tensor::arange(0f32, 8.0, &Device::Cpu)
+            .unwrap()
+            .reshape((1, 2, 2, 2))
+            .unwrap();
+        let u = upsample_nhwc(&x, 2)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
         // Output cell (r, q) holds input cell (r / 2, q / 2), both channels.
         for (r, row) in u.iter().enumerate() {
             for (q, cell) in row.iter().enumerate() {

@@ -400,6 +400,21 @@ fn timing() {
         t0.elapsed().as_secs_f64() * 1e3 / n as f64
     );
     let (r8, e8) = random_inputs(8, 2);
+    // Bit-pattern digest of B = 8 outputs, to compare runs with different
+    // RAYON_NUM_THREADS (thread-count independence).
+    let o = net.forward(&r8, &e8, &anchors, &mode).unwrap();
+    let mut bits = o.refined.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    bits.extend(
+        o.seg_logits
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+    );
+    let digest = bits.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, v| {
+        (h ^ v.to_bits() as u64).wrapping_mul(0x0100_0000_01b3)
+    });
+    println!("output digest B=8: {digest:016x}");
     let (traj, seg, boxes) = targets_for(8, 3);
     let t = Targets {
         traj: &traj,
