@@ -113,6 +113,98 @@ pub const EGO_WHEELBASE_M: f32 = 2.8;
 /// Highest ego speed the world generates and the planner is trained for (m/s).
 pub const EGO_MAX_SPEED: f32 = 15.0;
 
+// ---------------------------------------------------------------- network widths
+
+/// Model width d of every token (F_bev channels, queries, agent and ego tokens).
+pub const D_MODEL: usize = 64;
+/// Attention heads of every multi-head attention (head width D_MODEL / 4).
+pub const NUM_HEADS: usize = 4;
+/// Channels of the four BEV-encoder convolutions (3×3; the first three stride
+/// 2: 128 → 64 → 32 → 16, the last stride 1). The last is D_MODEL.
+pub const ENC_CHANNELS: [usize; 4] = [16, 32, 64, D_MODEL];
+/// F_bev rows (the raster downsampled 8×).
+pub const FBEV_H: usize = RASTER_H / 8;
+/// F_bev columns.
+pub const FBEV_W: usize = RASTER_W / 8;
+/// F_bev cells = tokens of the perception cross-attention.
+pub const FBEV_TOKENS: usize = FBEV_H * FBEV_W;
+/// Transformer-decoder layers of the perception (agent queries + planning token).
+pub const PERCEPTION_LAYERS: usize = 2;
+/// Hidden width of every transformer feed-forward network.
+pub const FFN_DIM: usize = 128;
+/// Sinusoidal frequencies per coordinate of the trajectory positional encoding
+/// (sin and cos each): a pose's (x, y) gives 4·POSENC_FREQS values.
+pub const POSENC_FREQS: usize = 8;
+/// Width of a whole trajectory's positional encoding (8 poses).
+pub const TRAJ_POSENC_DIM: usize = TRAJ_POSES * 4 * POSENC_FREQS;
+/// Regions (F_bev cells with the highest predicted mask probability) each
+/// FGSIM attends to globally.
+pub const FGSIM_REGIONS: usize = 32;
+/// Learned sampling offsets per waypoint of the FGSIM local deformable attention.
+pub const DEFORM_POINTS: usize = 4;
+/// Semantic classes forming the FGSIM drivable-area mask (road, centerline).
+pub const FGSIM_DRIVABLE_CLASSES: [usize; 2] = [1, 3];
+/// Semantic classes forming the FGSIM traffic-participant mask (vehicle, pedestrian).
+pub const FGSIM_AGENT_CLASSES: [usize; 2] = [5, 6];
+/// Scale applied to `EgoStatus::features` before the ego encoder (velocity by
+/// the top speed, acceleration by 4 m/s², command one-hot unchanged).
+pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] = [
+    1.0 / EGO_MAX_SPEED,
+    1.0 / EGO_MAX_SPEED,
+    0.25,
+    0.25,
+    1.0,
+    1.0,
+    1.0,
+    1.0,
+];
+/// Detection-head box values: x, y, heading, length, width.
+pub const AGENT_BOX_LEN: usize = 5;
+
+/// Diffusion training steps of the full schedule.
+pub const DDIM_TRAIN_STEPS: usize = 1000;
+/// First beta of the scaled-linear schedule (diffusers' `scaled_linear`:
+/// betas = linspace(√start, √end, T)²).
+pub const DDIM_BETA_START: f64 = 0.00085;
+/// Last beta of the scaled-linear schedule.
+pub const DDIM_BETA_END: f64 = 0.012;
+/// Truncated diffusion: training draws t ∈ 0..DDIM_TRUNC_STEPS, and sampling
+/// runs inside that range too.
+pub const DDIM_TRUNC_STEPS: usize = 50;
+/// Most DDIM refinement steps the planner accepts (1 is the default).
+pub const DDIM_MAX_STEPS: usize = 5;
+
+/// ᾱ_t = ∏_{i ≤ t} (1 − β_i) of the scaled-linear schedule, computed in f64
+/// with a fixed loop so trainer and runtime agree bit for bit. `None` when
+/// t ≥ DDIM_TRAIN_STEPS.
+pub fn ddim_alpha_cumprod(t: usize) -> Option<f64> {
+    if t >= DDIM_TRAIN_STEPS {
+        return None;
+    }
+    let (s0, s1) = (libm::sqrt(DDIM_BETA_START), libm::sqrt(DDIM_BETA_END));
+    let mut prod = 1.0f64;
+    let mut i = 0;
+    while i <= t {
+        let s = s0 + (s1 - s0) * i as f64 / (DDIM_TRAIN_STEPS - 1) as f64;
+        prod *= 1.0 - s * s;
+        i += 1;
+    }
+    Some(prod)
+}
+
+/// Timestep of DDIM refinement step `k` (0-based, in execution order) of a
+/// `steps`-step run over the truncated schedule: t_k = ⌊(steps−1−k)·T'/steps⌋
+/// with T' = DDIM_TRUNC_STEPS, so 1 step = [0], 2 = [25, 0], 5 = [40, 30, 20,
+/// 10, 0]. The run starts from the proposals, unnoised, at t_0, and the last
+/// step always predicts x0 at t = 0. `None` for steps ∉ 1..=DDIM_MAX_STEPS or
+/// k ≥ steps.
+pub fn ddim_timestep(steps: usize, k: usize) -> Option<usize> {
+    if steps == 0 || steps > DDIM_MAX_STEPS || k >= steps {
+        return None;
+    }
+    Some((steps - 1 - k) * DDIM_TRUNC_STEPS / steps)
+}
+
 // ---------------------------------------------------------------- fingerprint
 
 /// Fingerprint of every constant above that shapes the network or gives its
@@ -146,6 +238,37 @@ pub const FINGERPRINT: u64 = fingerprint(&[
     NUM_AGENT_QUERIES as u64,
     NUM_AGENT_CLASSES as u64,
     AGENT_XY_RANGE.to_bits() as u64,
+    D_MODEL as u64,
+    NUM_HEADS as u64,
+    ENC_CHANNELS[0] as u64,
+    ENC_CHANNELS[1] as u64,
+    ENC_CHANNELS[2] as u64,
+    ENC_CHANNELS[3] as u64,
+    FBEV_H as u64,
+    FBEV_W as u64,
+    PERCEPTION_LAYERS as u64,
+    FFN_DIM as u64,
+    POSENC_FREQS as u64,
+    FGSIM_REGIONS as u64,
+    DEFORM_POINTS as u64,
+    FGSIM_DRIVABLE_CLASSES[0] as u64,
+    FGSIM_DRIVABLE_CLASSES[1] as u64,
+    FGSIM_AGENT_CLASSES[0] as u64,
+    FGSIM_AGENT_CLASSES[1] as u64,
+    EGO_FEATURE_SCALE[0].to_bits() as u64,
+    EGO_FEATURE_SCALE[1].to_bits() as u64,
+    EGO_FEATURE_SCALE[2].to_bits() as u64,
+    EGO_FEATURE_SCALE[3].to_bits() as u64,
+    EGO_FEATURE_SCALE[4].to_bits() as u64,
+    EGO_FEATURE_SCALE[5].to_bits() as u64,
+    EGO_FEATURE_SCALE[6].to_bits() as u64,
+    EGO_FEATURE_SCALE[7].to_bits() as u64,
+    AGENT_BOX_LEN as u64,
+    DDIM_TRAIN_STEPS as u64,
+    DDIM_BETA_START.to_bits(),
+    DDIM_BETA_END.to_bits(),
+    DDIM_TRUNC_STEPS as u64,
+    DDIM_MAX_STEPS as u64,
 ]);
 
 /// 64-bit FNV-1a over the 8 little-endian bytes of each word in order

@@ -11,6 +11,7 @@ pub mod blob;
 pub mod fmath;
 pub mod geom;
 pub mod labels;
+pub mod model;
 pub mod render;
 pub mod scene_json;
 pub mod scorer;
