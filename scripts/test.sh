@@ -14,5 +14,11 @@ cargo +nightly build -p diffrefiner --release -Z build-std=core --target thumbv7
 echo "== clippy: no unwrap/expect/panic in the core"
 cargo clippy -p diffrefiner --lib -- -D warnings -D clippy::unwrap_used -D clippy::expect_used -D clippy::panic
 
+echo "== formatting"
+cargo fmt --all --check
+
+echo "== clippy: the trainer uses deterministic float math only (clippy.toml)"
+cargo clippy -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
+
 echo "== workspace tests"
 cargo test --workspace

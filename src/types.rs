@@ -60,12 +60,19 @@ pub enum Command {
 
 impl Command {
     /// Every command, in one-hot index order.
-    pub const ALL: [Command; NUM_COMMANDS] =
-        [Command::Left, Command::Straight, Command::Right, Command::Unknown];
+    pub const ALL: [Command; NUM_COMMANDS] = [
+        Command::Left,
+        Command::Straight,
+        Command::Right,
+        Command::Unknown,
+    ];
 
     /// The command with one-hot index `i`.
     pub fn from_index(i: usize) -> Result<Self, TypeError> {
-        Self::ALL.get(i).copied().ok_or(TypeError::CommandOutOfRange)
+        Self::ALL
+            .get(i)
+            .copied()
+            .ok_or(TypeError::CommandOutOfRange)
     }
 
     /// One-hot index.
@@ -98,7 +105,10 @@ impl EgoStatus {
             return Err(TypeError::NonFinite);
         }
         if self.velocity.iter().any(|x| x.abs() > EGO_MAX_ABS_VELOCITY)
-            || self.acceleration.iter().any(|x| x.abs() > EGO_MAX_ABS_ACCEL)
+            || self
+                .acceleration
+                .iter()
+                .any(|x| x.abs() > EGO_MAX_ABS_ACCEL)
         {
             return Err(TypeError::OutOfRange);
         }
@@ -184,14 +194,22 @@ mod tests {
 
     #[test]
     fn ego_features_layout() {
-        let e = EgoStatus { velocity: [5.0, -0.5], acceleration: [0.25, 0.0], command: Command::Right };
+        let e = EgoStatus {
+            velocity: [5.0, -0.5],
+            acceleration: [0.25, 0.0],
+            command: Command::Right,
+        };
         assert_eq!(e.features(), [5.0, -0.5, 0.25, 0.0, 0.0, 0.0, 1.0, 0.0]);
         assert!(e.validate().is_ok());
     }
 
     #[test]
     fn ego_validation_rejects_bad_values() {
-        let mut e = EgoStatus { velocity: [f32::NAN, 0.0], acceleration: [0.0; 2], command: Command::Left };
+        let mut e = EgoStatus {
+            velocity: [f32::NAN, 0.0],
+            acceleration: [0.0; 2],
+            command: Command::Left,
+        };
         assert_eq!(e.validate(), Err(TypeError::NonFinite));
         e.velocity = [0.0, f32::INFINITY];
         assert_eq!(e.validate(), Err(TypeError::NonFinite));

@@ -442,7 +442,7 @@ impl<'a> Blob<'a> {
                 actual: e.len,
             });
         }
-        if e.offset as usize % ALIGN != 0 {
+        if !(e.offset as usize).is_multiple_of(ALIGN) {
             return Err(FormatError::Misaligned {
                 index,
                 name: name(),

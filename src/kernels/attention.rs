@@ -49,7 +49,7 @@ impl AttnShape {
         scratch: usize,
         out: usize,
     ) -> Result<usize, KernelError> {
-        if self.nk == 0 || self.d == 0 || self.heads == 0 || self.d % self.heads != 0 {
+        if self.nk == 0 || self.d == 0 || self.heads == 0 || !self.d.is_multiple_of(self.heads) {
             return Err(KernelError::BadShape);
         }
         let qn = mul(self.nq, self.d)?;
@@ -186,6 +186,7 @@ pub fn attention_s8(
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::disallowed_methods)] // an independent std-math reference
 mod tests {
     extern crate std;
     use super::*;

@@ -133,7 +133,11 @@ impl Conv2dShape {
     fn dims(&self) -> Result<Dims, KernelError> {
         let (oh, ow) = self.out_hw().ok_or(KernelError::BadShape)?;
         let g = self.groups;
-        if g == 0 || self.in_c == 0 || self.out_c == 0 || self.in_c % g != 0 || self.out_c % g != 0
+        if g == 0
+            || self.in_c == 0
+            || self.out_c == 0
+            || !self.in_c.is_multiple_of(g)
+            || !self.out_c.is_multiple_of(g)
         {
             return Err(KernelError::BadShape);
         }

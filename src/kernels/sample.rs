@@ -248,7 +248,7 @@ impl DeformShape {
         out: usize,
     ) -> Result<(usize, usize, usize), KernelError> {
         let hw = map.check(fmap)?;
-        if self.heads == 0 || self.points == 0 || map.c % self.heads != 0 {
+        if self.heads == 0 || self.points == 0 || !map.c.is_multiple_of(self.heads) {
             return Err(KernelError::BadShape);
         }
         let per_q = mul(self.heads, self.points)?;

@@ -31,34 +31,71 @@ macro_rules! impl_det {
     ($t:ty, $sin:ident, $cos:ident, $tan:ident, $asin:ident, $acos:ident, $atan:ident, $atan2:ident,
      $exp:ident, $ln:ident, $log10:ident, $pow:ident, $hypot:ident, $tanh:ident, $cbrt:ident) => {
         impl DetMath for $t {
-            fn dsin(self) -> Self { libm::$sin(self) }
-            fn dcos(self) -> Self { libm::$cos(self) }
-            fn dsin_cos(self) -> (Self, Self) { (libm::$sin(self), libm::$cos(self)) }
-            fn dtan(self) -> Self { libm::$tan(self) }
-            fn dasin(self) -> Self { libm::$asin(self) }
-            fn dacos(self) -> Self { libm::$acos(self) }
-            fn datan(self) -> Self { libm::$atan(self) }
-            fn datan2(self, x: Self) -> Self { libm::$atan2(self, x) }
-            fn dexp(self) -> Self { libm::$exp(self) }
-            fn dln(self) -> Self { libm::$ln(self) }
-            fn dlog10(self) -> Self { libm::$log10(self) }
-            fn dpowf(self, e: Self) -> Self { libm::$pow(self, e) }
+            fn dsin(self) -> Self {
+                libm::$sin(self)
+            }
+            fn dcos(self) -> Self {
+                libm::$cos(self)
+            }
+            fn dsin_cos(self) -> (Self, Self) {
+                (libm::$sin(self), libm::$cos(self))
+            }
+            fn dtan(self) -> Self {
+                libm::$tan(self)
+            }
+            fn dasin(self) -> Self {
+                libm::$asin(self)
+            }
+            fn dacos(self) -> Self {
+                libm::$acos(self)
+            }
+            fn datan(self) -> Self {
+                libm::$atan(self)
+            }
+            fn datan2(self, x: Self) -> Self {
+                libm::$atan2(self, x)
+            }
+            fn dexp(self) -> Self {
+                libm::$exp(self)
+            }
+            fn dln(self) -> Self {
+                libm::$ln(self)
+            }
+            fn dlog10(self) -> Self {
+                libm::$log10(self)
+            }
+            fn dpowf(self, e: Self) -> Self {
+                libm::$pow(self, e)
+            }
             fn dpowi(self, e: i32) -> Self {
                 // Repeated multiplication in a fixed order: exact same result everywhere.
                 let mut r: Self = 1.0;
                 for _ in 0..e.unsigned_abs() {
                     r *= self;
                 }
-                if e < 0 { 1.0 / r } else { r }
+                if e < 0 {
+                    1.0 / r
+                } else {
+                    r
+                }
             }
-            fn dhypot(self, o: Self) -> Self { libm::$hypot(self, o) }
-            fn dtanh(self) -> Self { libm::$tanh(self) }
-            fn dcbrt(self) -> Self { libm::$cbrt(self) }
+            fn dhypot(self, o: Self) -> Self {
+                libm::$hypot(self, o)
+            }
+            fn dtanh(self) -> Self {
+                libm::$tanh(self)
+            }
+            fn dcbrt(self) -> Self {
+                libm::$cbrt(self)
+            }
         }
     };
 }
 
-impl_det!(f32, sinf, cosf, tanf, asinf, acosf, atanf, atan2f, expf, logf, log10f, powf, hypotf, tanhf, cbrtf);
+impl_det!(
+    f32, sinf, cosf, tanf, asinf, acosf, atanf, atan2f, expf, logf, log10f, powf, hypotf, tanhf,
+    cbrtf
+);
 impl_det!(f64, sin, cos, tan, asin, acos, atan, atan2, exp, log, log10, pow, hypot, tanh, cbrt);
 
 #[cfg(test)]

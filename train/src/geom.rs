@@ -2,6 +2,7 @@
 //! and the scorer: polylines, polygons, oriented boxes, angles. One copy, so the
 //! scorer and the world agree on what "on the road" means.
 
+use crate::fmath::DetMath;
 /// A point in the ego frame (x forward, y left), metres.
 pub type P2 = [f32; 2];
 
@@ -43,7 +44,7 @@ pub fn lerp(a: P2, b: P2, t: f32) -> P2 {
 }
 /// Rotates `p` by `theta` (CCW) about the origin.
 pub fn rotate(p: P2, theta: f32) -> P2 {
-    let (s, c) = theta.sin_cos();
+    let (s, c) = theta.dsin_cos();
     [c * p[0] - s * p[1], s * p[0] + c * p[1]]
 }
 
@@ -105,7 +106,7 @@ pub fn project(line: &[P2], p: P2) -> Option<Projection> {
             best = Some(Projection {
                 s: s0 + t * len,
                 lateral: if side >= 0.0 { distance } else { -distance },
-                heading: d[1].atan2(d[0]),
+                heading: d[1].datan2(d[0]),
                 foot,
                 distance,
                 segment: i,
@@ -132,8 +133,12 @@ pub fn point_at(line: &[P2], s: f32) -> Option<(P2, f32)> {
         }
         let last = i == n - 2;
         if s <= acc + len || last {
-            let t = if s < 0.0 && i == 0 { s / len } else { (s - acc) / len };
-            let h = d[1].atan2(d[0]);
+            let t = if s < 0.0 && i == 0 {
+                s / len
+            } else {
+                (s - acc) / len
+            };
+            let h = d[1].datan2(d[0]);
             return Some((add(w[0], scale(d, t)), h));
         }
         acc += len;
@@ -211,7 +216,7 @@ pub struct Obb {
 impl Obb {
     /// Corners in CCW order: front-left, rear-left, rear-right, front-right.
     pub fn corners(&self) -> [P2; 4] {
-        let (s, c) = self.heading.sin_cos();
+        let (s, c) = self.heading.dsin_cos();
         let f = [c * self.length / 2.0, s * self.length / 2.0];
         let l = [-s * self.width / 2.0, c * self.width / 2.0];
         let p = self.center;
@@ -227,8 +232,13 @@ impl Obb {
     pub fn intersects(&self, other: &Obb) -> bool {
         let a = self.corners();
         let b = other.corners();
-        for axis_angle in [self.heading, self.heading + std::f32::consts::FRAC_PI_2, other.heading, other.heading + std::f32::consts::FRAC_PI_2] {
-            let ax = [axis_angle.cos(), axis_angle.sin()];
+        for axis_angle in [
+            self.heading,
+            self.heading + std::f32::consts::FRAC_PI_2,
+            other.heading,
+            other.heading + std::f32::consts::FRAC_PI_2,
+        ] {
+            let ax = [axis_angle.dcos(), axis_angle.dsin()];
             let (mut amin, mut amax) = (f32::INFINITY, f32::NEG_INFINITY);
             let (mut bmin, mut bmax) = (f32::INFINITY, f32::NEG_INFINITY);
             for p in &a {
@@ -304,9 +314,24 @@ mod tests {
         let sq = [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]];
         assert!(point_in_polygon(&sq, [2.0, 2.0]));
         assert!(!point_in_polygon(&sq, [5.0, 2.0]));
-        let a = Obb { center: [0.0, 0.0], heading: 0.0, length: 4.0, width: 2.0 };
-        let b = Obb { center: [3.9, 0.0], heading: 0.3, length: 4.0, width: 2.0 };
-        let c = Obb { center: [0.0, 3.0], heading: 0.0, length: 4.0, width: 2.0 };
+        let a = Obb {
+            center: [0.0, 0.0],
+            heading: 0.0,
+            length: 4.0,
+            width: 2.0,
+        };
+        let b = Obb {
+            center: [3.9, 0.0],
+            heading: 0.3,
+            length: 4.0,
+            width: 2.0,
+        };
+        let c = Obb {
+            center: [0.0, 3.0],
+            heading: 0.0,
+            length: 4.0,
+            width: 2.0,
+        };
         assert!(a.intersects(&b) && b.intersects(&a));
         assert!(!a.intersects(&c));
         assert!(a.contains([1.9, 0.9]) && !a.contains([2.1, 0.0]));

@@ -4,7 +4,9 @@
 
 use crate::geom::{self, Obb, P2};
 use crate::world::{AgentKind, AreaClass, Scene};
-use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, NUM_AGENT_QUERIES, SEG_H, SEG_W};
+use diffrefiner::config::{
+    BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, NUM_AGENT_QUERIES, SEG_H, SEG_W,
+};
 use diffrefiner::{AgentClass, SemanticClass};
 
 /// A ground-truth agent box in the ego frame.
@@ -80,7 +82,9 @@ impl Grid {
             for pair in ys.chunks_exact(2) {
                 // Columns whose centre y = Y_MAX - (c + 0.5) dy lies in [y0, y1].
                 let c0 = ((BEV_Y_MAX - pair[1]) / dy - 0.5).ceil().max(0.0);
-                let c1 = ((BEV_Y_MAX - pair[0]) / dy - 0.5).floor().min(self.w as f32 - 1.0);
+                let c1 = ((BEV_Y_MAX - pair[0]) / dy - 0.5)
+                    .floor()
+                    .min(self.w as f32 - 1.0);
                 if c1 < c0 {
                     continue;
                 }
@@ -127,7 +131,10 @@ impl Grid {
 
     /// Cheap reject of segments entirely outside the BEV.
     fn segment_may_touch(&self, a: P2, b: P2) -> bool {
-        !(a[0].max(b[0]) < BEV_X_MIN || a[0].min(b[0]) > BEV_X_MAX || a[1].max(b[1]) < BEV_Y_MIN || a[1].min(b[1]) > BEV_Y_MAX)
+        !(a[0].max(b[0]) < BEV_X_MIN
+            || a[0].min(b[0]) > BEV_X_MAX
+            || a[1].max(b[1]) < BEV_Y_MIN
+            || a[1].min(b[1]) > BEV_Y_MAX)
     }
 
     /// Calls `f(index)` for the cells covered by an oriented box; a box smaller
@@ -142,7 +149,12 @@ impl Grid {
 
 /// The oriented box of an agent at t = 0 (agents are validated to have states).
 pub fn agent_obb_t0(agent: &crate::world::Agent) -> Option<Obb> {
-    agent.states.first().map(|s| Obb { center: [s.x, s.y], heading: s.heading, length: agent.length, width: agent.width })
+    agent.states.first().map(|s| Obb {
+        center: [s.x, s.y],
+        heading: s.heading,
+        length: agent.length,
+        width: agent.width,
+    })
 }
 
 // ---------------------------------------------------------------- labels
@@ -156,20 +168,36 @@ pub fn semantic_map(scene: &Scene) -> Vec<u8> {
     let mut map = vec![SemanticClass::Background as u8; SEG_H * SEG_W];
     let is_walk = |c: AreaClass| matches!(c, AreaClass::Walkway | AreaClass::Crosswalk);
     for pass_walk in [false, true] {
-        for area in scene.map.areas.iter().filter(|a| is_walk(a.class) == pass_walk) {
-            let v = if pass_walk { SemanticClass::Walkway } else { SemanticClass::Road } as u8;
+        for area in scene
+            .map
+            .areas
+            .iter()
+            .filter(|a| is_walk(a.class) == pass_walk)
+        {
+            let v = if pass_walk {
+                SemanticClass::Walkway
+            } else {
+                SemanticClass::Road
+            } as u8;
             grid.fill_polygon(&area.polygon, |i| map[i] = v);
         }
     }
     for lane in &scene.map.lanes {
-        grid.draw_polyline(&lane.centerline, None, |i| map[i] = SemanticClass::Centerline as u8);
+        grid.draw_polyline(&lane.centerline, None, |i| {
+            map[i] = SemanticClass::Centerline as u8
+        });
     }
     for (kind, class) in [
         (AgentKind::StaticObject, SemanticClass::StaticObject),
         (AgentKind::Vehicle, SemanticClass::Vehicle),
         (AgentKind::Pedestrian, SemanticClass::Pedestrian),
     ] {
-        for obb in scene.agents.iter().filter(|a| a.kind == kind).filter_map(agent_obb_t0) {
+        for obb in scene
+            .agents
+            .iter()
+            .filter(|a| a.kind == kind)
+            .filter_map(agent_obb_t0)
+        {
             grid.fill_obb(&obb, |i| map[i] = class as u8);
         }
     }
@@ -189,16 +217,28 @@ pub fn agent_boxes(scene: &Scene) -> Vec<AgentBox> {
                 AgentKind::StaticObject => return None,
             };
             let s = a.states.first()?;
-            let inside = (BEV_X_MIN..BEV_X_MAX).contains(&s.x) && (BEV_Y_MIN..BEV_Y_MAX).contains(&s.y);
+            let inside =
+                (BEV_X_MIN..BEV_X_MAX).contains(&s.x) && (BEV_Y_MIN..BEV_Y_MAX).contains(&s.y);
             inside.then(|| {
-                let b = AgentBox { x: s.x, y: s.y, heading: s.heading, length: a.length, width: a.width, class };
+                let b = AgentBox {
+                    x: s.x,
+                    y: s.y,
+                    heading: s.heading,
+                    length: a.length,
+                    width: a.width,
+                    class,
+                };
                 (geom::norm([s.x, s.y]), a.id, b)
             })
         })
         .collect();
     // Ties broken by id so the order never depends on the input order.
     boxes.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    boxes.into_iter().take(NUM_AGENT_QUERIES).map(|(_, _, b)| b).collect()
+    boxes
+        .into_iter()
+        .take(NUM_AGENT_QUERIES)
+        .map(|(_, _, b)| b)
+        .collect()
 }
 
 #[cfg(test)]
@@ -249,9 +289,15 @@ mod tests {
         for r in [0, 20, 50, 63] {
             for c in 0..SEG_W {
                 let (_, y) = bev_cell_center(r, c, SEG_H, SEG_W);
-                let on_centerline = [0.0f32, 3.5, 7.0, 10.5].iter().any(|&yl| (y - yl).abs() <= 0.5);
+                let on_centerline = [0.0f32, 3.5, 7.0, 10.5]
+                    .iter()
+                    .any(|&yl| (y - yl).abs() <= 0.5);
                 let want = if (-1.75..=12.25).contains(&y) {
-                    if on_centerline { 3 } else { 1 }
+                    if on_centerline {
+                        3
+                    } else {
+                        1
+                    }
                 } else if (-4.25..=14.75).contains(&y) {
                     2
                 } else {
@@ -259,20 +305,35 @@ mod tests {
                 };
                 if on_centerline {
                     // A centreline on a cell border lands in exactly one of the two cells.
-                    assert!(at(&map, r, c) == 3 || at(&map, r, c) == 1, "({r},{c}) y={y}");
+                    assert!(
+                        at(&map, r, c) == 3 || at(&map, r, c) == 1,
+                        "({r},{c}) y={y}"
+                    );
                 } else {
                     assert_eq!(at(&map, r, c), want, "({r},{c}) y={y}");
                 }
             }
             // Each centreline is exactly one cell wide.
-            assert_eq!(map[r * SEG_W..(r + 1) * SEG_W].iter().filter(|&&v| v == 3).count(), 4);
+            assert_eq!(
+                map[r * SEG_W..(r + 1) * SEG_W]
+                    .iter()
+                    .filter(|&&v| v == 3)
+                    .count(),
+                4
+            );
         }
     }
 
     #[test]
     fn pedestrian_smaller_than_a_cell_is_marked() {
         let mut scene = fixtures::straight_road(1, 3.5, 0.0);
-        scene.agents.push(fixtures::straight_agent(7, AgentKind::Pedestrian, [20.3, -3.0], 0.0, 0.0));
+        scene.agents.push(fixtures::straight_agent(
+            7,
+            AgentKind::Pedestrian,
+            [20.3, -3.0],
+            0.0,
+            0.0,
+        ));
         let map = semantic_map(&scene);
         let i = Grid { h: SEG_H, w: SEG_W }.cell_of([20.3, -3.0]).unwrap();
         assert_eq!(map[i], SemanticClass::Pedestrian as u8);
@@ -283,13 +344,28 @@ mod tests {
     fn agent_boxes_sorted_filtered_and_capped() {
         let mut scene = fixtures::occlusion_scene();
         // Outside the BEV (behind), and 20 extra cars to exceed the cap.
-        scene.agents.push(fixtures::straight_agent(50, AgentKind::Vehicle, [-20.0, 0.0], 0.0, 0.0));
+        scene.agents.push(fixtures::straight_agent(
+            50,
+            AgentKind::Vehicle,
+            [-20.0, 0.0],
+            0.0,
+            0.0,
+        ));
         for k in 0..20 {
-            scene.agents.push(fixtures::straight_agent(60 + k, AgentKind::Vehicle, [54.0 - k as f32, 20.0], 0.0, 0.0));
+            scene.agents.push(fixtures::straight_agent(
+                60 + k,
+                AgentKind::Vehicle,
+                [54.0 - k as f32, 20.0],
+                0.0,
+                0.0,
+            ));
         }
         let boxes = agent_boxes(&scene);
         assert_eq!(boxes.len(), NUM_AGENT_QUERIES);
-        let d: Vec<f32> = boxes.iter().map(|b| (b.x * b.x + b.y * b.y).sqrt()).collect();
+        let d: Vec<f32> = boxes
+            .iter()
+            .map(|b| (b.x * b.x + b.y * b.y).sqrt())
+            .collect();
         assert!(d.windows(2).all(|w| w[0] <= w[1]));
         assert!(boxes.iter().all(|b| b.x >= BEV_X_MIN));
         // The pedestrian (10, -3) is the nearest; the static cone never appears.
@@ -302,12 +378,22 @@ mod tests {
         // Independent check of the scanline fill against the even-odd test.
         let grid = Grid { h: 128, w: 128 };
         // Off-grid vertices so no cell centre lies exactly on an edge.
-        let poly = [[3.1, -10.3], [40.3, 5.1], [20.2, 25.7], [10.1, 2.3], [-5.3, 12.1]];
+        let poly = [
+            [3.1, -10.3],
+            [40.3, 5.1],
+            [20.2, 25.7],
+            [10.1, 2.3],
+            [-5.3, 12.1],
+        ];
         let mut filled = vec![false; 128 * 128];
         grid.fill_polygon(&poly, |i| filled[i] = true);
         for (i, &got) in filled.iter().enumerate() {
             let (x, y) = bev_cell_center(i / 128, i % 128, 128, 128);
-            assert_eq!(got, geom::point_in_polygon(&poly, [x, y]), "cell {i} ({x},{y})");
+            assert_eq!(
+                got,
+                geom::point_in_polygon(&poly, [x, y]),
+                "cell {i} ({x},{y})"
+            );
         }
     }
 }

@@ -4,7 +4,11 @@ use clap::{Parser, Subcommand};
 use diffrefiner_train::{render, scene_json, scorer, world};
 
 #[derive(Parser)]
-#[command(name = "diffrefiner-train", version, about = "Synthetic driving world, expert, scorer and trainer for diffrefiner")]
+#[command(
+    name = "diffrefiner-train",
+    version,
+    about = "Synthetic driving world, expert, scorer and trainer for diffrefiner"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,

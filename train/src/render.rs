@@ -7,12 +7,16 @@
 //! given — a predicted semantic map. [`render_scene`] is the entry point for
 //! later tooling that overlays anchors, proposals or refined candidates.
 
+use crate::fmath::DetMath;
 use crate::labels::{self, agent_obb_t0};
 use crate::sensor;
 use crate::world::{self, AgentKind, AreaClass, MarkingClass, Scene};
 use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, RASTER_H, RASTER_W, SEG_H, SEG_W};
 use diffrefiner::Pose;
-use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, PremultipliedColorU8, Rect, Stroke, StrokeDash, Transform};
+use tiny_skia::{
+    Color, FillRule, Paint, PathBuilder, Pixmap, PremultipliedColorU8, Rect, Stroke, StrokeDash,
+    Transform,
+};
 
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
@@ -106,8 +110,11 @@ pub const CLASS_RGB: [[u8; 3]; 7] = [
     [250, 70, 70],   // pedestrian
 ];
 
-const AGENT_RGB: [(AgentKind, [u8; 3]); 3] =
-    [(AgentKind::Vehicle, [60, 110, 240]), (AgentKind::Pedestrian, [250, 70, 70]), (AgentKind::StaticObject, [200, 120, 40])];
+const AGENT_RGB: [(AgentKind, [u8; 3]); 3] = [
+    (AgentKind::Vehicle, [60, 110, 240]),
+    (AgentKind::Pedestrian, [250, 70, 70]),
+    (AgentKind::StaticObject, [200, 120, 40]),
+];
 const EXPERT_RGBA: [u8; 4] = [255, 60, 220, 255];
 
 fn paint(rgba: [u8; 4]) -> Paint<'static> {
@@ -118,13 +125,25 @@ fn paint(rgba: [u8; 4]) -> Paint<'static> {
 }
 
 fn stroke(width_m: f32) -> Stroke {
-    Stroke { width: width_m, line_cap: tiny_skia::LineCap::Round, line_join: tiny_skia::LineJoin::Round, ..Stroke::default() }
+    Stroke {
+        width: width_m,
+        line_cap: tiny_skia::LineCap::Round,
+        line_join: tiny_skia::LineJoin::Round,
+        ..Stroke::default()
+    }
 }
 
 /// Ego frame (metres) → panel pixels, with the panel's top-left at (ox, oy).
 /// Rows run along −x, columns along −y (the BEV grid convention).
 fn bev_transform(ox: f32, oy: f32) -> Transform {
-    Transform::from_row(0.0, -PX_PER_M, -PX_PER_M, 0.0, ox + BEV_Y_MAX * PX_PER_M, oy + BEV_X_MAX * PX_PER_M)
+    Transform::from_row(
+        0.0,
+        -PX_PER_M,
+        -PX_PER_M,
+        0.0,
+        ox + BEV_Y_MAX * PX_PER_M,
+        oy + BEV_X_MAX * PX_PER_M,
+    )
 }
 
 fn polyline_path(pts: impl IntoIterator<Item = [f32; 2]>, close: bool) -> Option<tiny_skia::Path> {
@@ -161,8 +180,16 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
     }
     // Clip everything to the panel.
     let mut mask = tiny_skia::Mask::new(pm.width(), pm.height());
-    if let (Some(m), Some(r)) = (mask.as_mut(), Rect::from_xywh(ox, oy, PANEL_PX as f32, PANEL_PX as f32)) {
-        m.fill_path(&PathBuilder::from_rect(r), FillRule::Winding, false, Transform::identity());
+    if let (Some(m), Some(r)) = (
+        mask.as_mut(),
+        Rect::from_xywh(ox, oy, PANEL_PX as f32, PANEL_PX as f32),
+    ) {
+        m.fill_path(
+            &PathBuilder::from_rect(r),
+            FillRule::Winding,
+            false,
+            Transform::identity(),
+        );
     }
     let mask = mask.as_ref();
 
@@ -214,7 +241,11 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
     }
     for tl in &scene.traffic_lights {
         let red = tl.red.first().copied().unwrap_or(false);
-        let rgba = if red { [255, 40, 40, 200] } else { [40, 255, 80, 200] };
+        let rgba = if red {
+            [255, 40, 40, 200]
+        } else {
+            [40, 255, 80, 200]
+        };
         if let Some(p) = polyline_path(tl.stop_polygon.iter().copied(), true) {
             pm.fill_path(&p, &paint(rgba), FillRule::Winding, tf, mask);
         }
@@ -222,30 +253,70 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
     // The sensor's roadside clutter (unlabelled), so the raster panel's
     // off-road returns have a visible cause.
     let refl = sensor::ground_reflectance(scene);
-    for (obb, _) in sensor::roadside_clutter(scene, &refl, sensor::SensorParams::default().clutter_candidates) {
+    for (obb, _) in sensor::roadside_clutter(
+        scene,
+        &refl,
+        sensor::SensorParams::default().clutter_candidates,
+    ) {
         if let Some(p) = polyline_path(obb.corners(), true) {
             pm.fill_path(&p, &paint([95, 125, 60, 255]), FillRule::Winding, tf, mask);
         }
     }
     for agent in &scene.agents {
-        let Some(obb) = agent_obb_t0(agent) else { continue };
-        let rgb = AGENT_RGB.iter().find(|(k, _)| *k == agent.kind).map(|(_, c)| *c).unwrap_or([255; 3]);
+        let Some(obb) = agent_obb_t0(agent) else {
+            continue;
+        };
+        let rgb = AGENT_RGB
+            .iter()
+            .find(|(k, _)| *k == agent.kind)
+            .map(|(_, c)| *c)
+            .unwrap_or([255; 3]);
         // Future trail: the box centre every 0.5 s.
         if agent.states.iter().any(|s| s.speed.abs() > 0.05) {
             let trail = agent.states.iter().step_by(5).map(|s| [s.x, s.y]);
             if let Some(p) = polyline_path(trail, false) {
-                pm.stroke_path(&p, &paint([rgb[0], rgb[1], rgb[2], 130]), &stroke(0.15), tf, mask);
+                pm.stroke_path(
+                    &p,
+                    &paint([rgb[0], rgb[1], rgb[2], 130]),
+                    &stroke(0.15),
+                    tf,
+                    mask,
+                );
             }
         }
         if let Some(p) = polyline_path(obb.corners(), true) {
-            pm.fill_path(&p, &paint([rgb[0], rgb[1], rgb[2], 230]), FillRule::Winding, tf, mask);
+            pm.fill_path(
+                &p,
+                &paint([rgb[0], rgb[1], rgb[2], 230]),
+                FillRule::Winding,
+                tf,
+                mask,
+            );
             pm.stroke_path(&p, &paint([255, 255, 255, 200]), &stroke(0.08), tf, mask);
         }
-        draw_heading_arrow(pm, tf, obb.center, obb.heading, obb.length * 0.5 + 0.6, mask);
+        draw_heading_arrow(
+            pm,
+            tf,
+            obb.center,
+            obb.heading,
+            obb.length * 0.5 + 0.6,
+            mask,
+        );
     }
-    let ego = crate::geom::Obb { center: [0.0, 0.0], heading: 0.0, length: scene.ego.length, width: scene.ego.width };
+    let ego = crate::geom::Obb {
+        center: [0.0, 0.0],
+        heading: 0.0,
+        length: scene.ego.length,
+        width: scene.ego.width,
+    };
     if let Some(p) = polyline_path(ego.corners(), true) {
-        pm.fill_path(&p, &paint([245, 245, 245, 255]), FillRule::Winding, tf, mask);
+        pm.fill_path(
+            &p,
+            &paint([245, 245, 245, 255]),
+            FillRule::Winding,
+            tf,
+            mask,
+        );
     }
     draw_heading_arrow(pm, tf, [0.0, 0.0], 0.0, ego.length * 0.5 + 0.8, mask);
     draw_trajectory(pm, tf, &scene.expert.poses, EXPERT_RGBA, 0.2);
@@ -255,8 +326,15 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
     }
 }
 
-fn draw_heading_arrow(pm: &mut Pixmap, tf: Transform, c: [f32; 2], heading: f32, len: f32, mask: Option<&tiny_skia::Mask>) {
-    let (s, co) = heading.sin_cos();
+fn draw_heading_arrow(
+    pm: &mut Pixmap,
+    tf: Transform,
+    c: [f32; 2],
+    heading: f32,
+    len: f32,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    let (s, co) = heading.dsin_cos();
     let tip = [c[0] + co * len, c[1] + s * len];
     if let Some(p) = polyline_path([c, tip], false) {
         pm.stroke_path(&p, &paint([255, 255, 255, 230]), &stroke(0.12), tf, mask);
@@ -264,14 +342,23 @@ fn draw_heading_arrow(pm: &mut Pixmap, tf: Transform, c: [f32; 2], heading: f32,
 }
 
 /// Writes an `h` × `w` grid of colours into the pixmap as square blocks.
-fn blit_grid(pm: &mut Pixmap, ox: u32, oy: u32, h: usize, w: usize, colour: impl Fn(usize) -> [u8; 3]) {
+fn blit_grid(
+    pm: &mut Pixmap,
+    ox: u32,
+    oy: u32,
+    h: usize,
+    w: usize,
+    colour: impl Fn(usize) -> [u8; 3],
+) {
     let (cell_h, cell_w) = (PANEL_PX as usize / h, PANEL_PX as usize / w);
     let width = pm.width() as usize;
     let px = pm.pixels_mut();
     for r in 0..h {
         for c in 0..w {
             let [red, g, b] = colour(r * w + c);
-            let Some(col) = PremultipliedColorU8::from_rgba(red, g, b, 255) else { continue };
+            let Some(col) = PremultipliedColorU8::from_rgba(red, g, b, 255) else {
+                continue;
+            };
             for y in 0..cell_h {
                 let row0 = (oy as usize + r * cell_h + y) * width + ox as usize + c * cell_w;
                 px[row0..row0 + cell_w].fill(col);
@@ -291,16 +378,28 @@ pub fn raster_rgb(returns: u8, intensity: u8) -> [u8; 3] {
 }
 
 fn semantic_rgb(map: &[u8], i: usize) -> [u8; 3] {
-    map.get(i).and_then(|&v| CLASS_RGB.get(v as usize)).copied().unwrap_or([255, 0, 255])
+    map.get(i)
+        .and_then(|&v| CLASS_RGB.get(v as usize))
+        .copied()
+        .unwrap_or([255, 0, 255])
 }
 
 /// Renders `scene` (with the sensor raster drawn with noise seed `sensor_seed`)
 /// and `overlays` into one image.
-pub fn render_scene(scene: &Scene, sensor_seed: u64, overlays: &Overlays) -> anyhow::Result<Pixmap> {
-    let panels = if overlays.predicted_semantic.is_some() { 4 } else { 3 };
+pub fn render_scene(
+    scene: &Scene,
+    sensor_seed: u64,
+    overlays: &Overlays,
+) -> anyhow::Result<Pixmap> {
+    let panels = if overlays.predicted_semantic.is_some() {
+        4
+    } else {
+        3
+    };
     let w = MARGIN_PX + panels * (PANEL_PX + MARGIN_PX);
     let h = TOP_PX + PANEL_PX + STRIP_PX;
-    let mut pm = Pixmap::new(w, h).ok_or_else(|| anyhow::anyhow!("cannot allocate a {w}x{h} image"))?;
+    let mut pm =
+        Pixmap::new(w, h).ok_or_else(|| anyhow::anyhow!("cannot allocate a {w}x{h} image"))?;
     pm.fill(Color::from_rgba8(15, 15, 18, 255));
     let x_of = |k: u32| MARGIN_PX + k * (PANEL_PX + MARGIN_PX);
 
@@ -308,22 +407,51 @@ pub fn render_scene(scene: &Scene, sensor_seed: u64, overlays: &Overlays) -> any
 
     let raster = sensor::render_raster(scene, sensor_seed);
     let n = RASTER_H * RASTER_W;
-    blit_grid(&mut pm, x_of(1), TOP_PX, RASTER_H, RASTER_W, |i| raster_rgb(raster[i], raster[n + i]));
+    blit_grid(&mut pm, x_of(1), TOP_PX, RASTER_H, RASTER_W, |i| {
+        raster_rgb(raster[i], raster[n + i])
+    });
 
     let gt = labels::semantic_map(scene);
-    blit_grid(&mut pm, x_of(2), TOP_PX, SEG_H, SEG_W, |i| semantic_rgb(&gt, i));
+    blit_grid(&mut pm, x_of(2), TOP_PX, SEG_H, SEG_W, |i| {
+        semantic_rgb(&gt, i)
+    });
     if let Some(pred) = &overlays.predicted_semantic {
-        anyhow::ensure!(pred.len() == SEG_H * SEG_W, "predicted semantic map has {} cells, expected {}", pred.len(), SEG_H * SEG_W);
-        blit_grid(&mut pm, x_of(3), TOP_PX, SEG_H, SEG_W, |i| semantic_rgb(pred, i));
+        anyhow::ensure!(
+            pred.len() == SEG_H * SEG_W,
+            "predicted semantic map has {} cells, expected {}",
+            pred.len(),
+            SEG_H * SEG_W
+        );
+        blit_grid(&mut pm, x_of(3), TOP_PX, SEG_H, SEG_W, |i| {
+            semantic_rgb(pred, i)
+        });
         draw_text(&mut pm, x_of(3), 6, "PREDICTED LABELS", [230, 230, 230]);
     }
-    draw_text(&mut pm, x_of(0), 6, scene_title(scene).as_str(), [230, 230, 230]);
-    draw_text(&mut pm, x_of(1), 6, "SENSOR GROUND AND RETURNS", [230, 230, 230]);
+    draw_text(
+        &mut pm,
+        x_of(0),
+        6,
+        scene_title(scene).as_str(),
+        [230, 230, 230],
+    );
+    draw_text(
+        &mut pm,
+        x_of(1),
+        6,
+        "SENSOR GROUND AND RETURNS",
+        [230, 230, 230],
+    );
     draw_text(&mut pm, x_of(2), 6, "LABELS", [230, 230, 230]);
     let legend_y = TOP_PX + PANEL_PX + 6;
     let mut x = x_of(0);
-    let mut keys: Vec<(&str, [u8; 3])> = vec![("EXPERT", [EXPERT_RGBA[0], EXPERT_RGBA[1], EXPERT_RGBA[2]])];
-    for (name, style) in [("ANCHOR", TrajStyle::Anchor), ("PROPOSAL", TrajStyle::Proposal), ("REFINED", TrajStyle::Refined), ("SELECTED", TrajStyle::Selected)] {
+    let mut keys: Vec<(&str, [u8; 3])> =
+        vec![("EXPERT", [EXPERT_RGBA[0], EXPERT_RGBA[1], EXPERT_RGBA[2]])];
+    for (name, style) in [
+        ("ANCHOR", TrajStyle::Anchor),
+        ("PROPOSAL", TrajStyle::Proposal),
+        ("REFINED", TrajStyle::Refined),
+        ("SELECTED", TrajStyle::Selected),
+    ] {
         if overlays.trajectories.iter().any(|o| o.style == style) {
             let (c, _) = style.look();
             keys.push((name, [c[0], c[1], c[2]]));
@@ -333,9 +461,16 @@ pub fn render_scene(scene: &Scene, sensor_seed: u64, overlays: &Overlays) -> any
         x = draw_text(&mut pm, x, legend_y, name, rgb) + 4 * FONT_SCALE;
     }
     let mut x = x_of(2);
-    for (name, rgb) in ["BG", "ROAD", "WALK", "CL", "STATIC", "VEH", "PED"].iter().zip(CLASS_RGB) {
+    for (name, rgb) in ["BG", "ROAD", "WALK", "CL", "STATIC", "VEH", "PED"]
+        .iter()
+        .zip(CLASS_RGB)
+    {
         // The background colour is too dark to read on the dark strip.
-        let rgb = if rgb == CLASS_RGB[0] { [140, 140, 140] } else { rgb };
+        let rgb = if rgb == CLASS_RGB[0] {
+            [140, 140, 140]
+        } else {
+            rgb
+        };
         x = draw_text(&mut pm, x, legend_y, name, rgb) + 4 * FONT_SCALE;
     }
     Ok(pm)
@@ -386,7 +521,9 @@ fn glyph(ch: char) -> [u8; 5] {
 
 /// Draws `text` with the tiny font at (x, y); returns the x after it.
 fn draw_text(pm: &mut Pixmap, x: u32, y: u32, text: &str, rgb: [u8; 3]) -> u32 {
-    let Some(col) = PremultipliedColorU8::from_rgba(rgb[0], rgb[1], rgb[2], 255) else { return x };
+    let Some(col) = PremultipliedColorU8::from_rgba(rgb[0], rgb[1], rgb[2], 255) else {
+        return x;
+    };
     let (w, h) = (pm.width(), pm.height());
     let mut cx = x;
     for ch in text.chars() {
@@ -397,7 +534,8 @@ fn draw_text(pm: &mut Pixmap, x: u32, y: u32, text: &str, rgb: [u8; 3]) -> u32 {
                 }
                 for dy in 0..FONT_SCALE {
                     for dx in 0..FONT_SCALE {
-                        let (px, py) = (cx + bit * FONT_SCALE + dx, y + row as u32 * FONT_SCALE + dy);
+                        let (px, py) =
+                            (cx + bit * FONT_SCALE + dx, y + row as u32 * FONT_SCALE + dy);
                         if px < w && py < h {
                             pm.pixels_mut()[(py * w + px) as usize] = col;
                         }
@@ -424,8 +562,15 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         None => world::generate(args.split, args.seed, args.index),
     };
     let pm = render_scene(&scene, args.sensor_seed, &Overlays::default())?;
-    pm.save_png(&args.out).map_err(|e| anyhow::anyhow!("{}: {e}", args.out.display()))?;
-    println!("wrote {} ({}, {}x{})", args.out.display(), scene.name, pm.width(), pm.height());
+    pm.save_png(&args.out)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", args.out.display()))?;
+    println!(
+        "wrote {} ({}, {}x{})",
+        args.out.display(),
+        scene.name,
+        pm.width(),
+        pm.height()
+    );
     Ok(())
 }
 
@@ -440,22 +585,40 @@ mod tests {
     }
 
     fn close(a: [u8; 3], b: [u8; 3]) -> bool {
-        a.iter().zip(&b).all(|(x, y)| (*x as i32 - *y as i32).abs() <= 12)
+        a.iter()
+            .zip(&b)
+            .all(|(x, y)| (*x as i32 - *y as i32).abs() <= 12)
     }
 
     #[test]
     fn overlay_trajectory_is_drawn() {
         let scene = fixtures::occlusion_scene();
         // A plan swerving to y = -10 (off-road, where nothing else is drawn).
-        let poses: Vec<Pose> = (1..=8).map(|k| Pose { x: 5.0 * k as f32, y: -10.0, heading: 0.0 }).collect();
-        let overlays = Overlays { trajectories: vec![TrajOverlay { poses, style: TrajStyle::Selected }], predicted_semantic: None };
+        let poses: Vec<Pose> = (1..=8)
+            .map(|k| Pose {
+                x: 5.0 * k as f32,
+                y: -10.0,
+                heading: 0.0,
+            })
+            .collect();
+        let overlays = Overlays {
+            trajectories: vec![TrajOverlay {
+                poses,
+                style: TrajStyle::Selected,
+            }],
+            predicted_semantic: None,
+        };
         let plain = render_scene(&scene, 0, &Overlays::default()).unwrap();
         let with = render_scene(&scene, 0, &overlays).unwrap();
         let (want, _) = TrajStyle::Selected.look();
         let want = [want[0], want[1], want[2]];
         for x in [12.5f32, 22.5, 32.5] {
             let px = panel_pixel(0, [x, -10.0]);
-            assert!(close(rgb_at(&with, px), want), "overlay missing at x={x}: {:?}", rgb_at(&with, px));
+            assert!(
+                close(rgb_at(&with, px), want),
+                "overlay missing at x={x}: {:?}",
+                rgb_at(&with, px)
+            );
             assert!(!close(rgb_at(&plain, px), want));
         }
         // Away from the line the overlay changes nothing.
@@ -467,7 +630,15 @@ mod tests {
     fn panels_show_agents_labels_and_prediction() {
         let scene = fixtures::occlusion_scene();
         let pred = vec![diffrefiner::SemanticClass::Pedestrian as u8; SEG_H * SEG_W];
-        let pm = render_scene(&scene, 0, &Overlays { trajectories: vec![], predicted_semantic: Some(pred) }).unwrap();
+        let pm = render_scene(
+            &scene,
+            0,
+            &Overlays {
+                trajectories: vec![],
+                predicted_semantic: Some(pred),
+            },
+        )
+        .unwrap();
         assert_eq!(pm.width(), MARGIN_PX + 4 * (PANEL_PX + MARGIN_PX));
         // Car 1 at (15, 0) is blue-ish in the map panel and class-5 coloured in the label panel.
         let map_px = rgb_at(&pm, panel_pixel(0, [14.0, 0.5]));
@@ -477,14 +648,39 @@ mod tests {
         assert_eq!(rgb_at(&pm, panel_pixel(3, [40.0, -10.0])), CLASS_RGB[6]);
         // Set DIFFREFINER_RENDER_OUT=file.png to look at an overlay picture.
         if let Ok(out) = std::env::var("DIFFREFINER_RENDER_OUT") {
-            let fan = |style, dy: f32| TrajOverlay { poses: (1..=8).map(|k| Pose { x: 4.0 * k as f32, y: dy * (k * k) as f32 / 16.0, heading: 0.0 }).collect(), style };
-            let trajectories = vec![fan(TrajStyle::Anchor, 3.0), fan(TrajStyle::Proposal, 2.0), fan(TrajStyle::Refined, 1.0), fan(TrajStyle::Selected, 0.5)];
+            let fan = |style, dy: f32| TrajOverlay {
+                poses: (1..=8)
+                    .map(|k| Pose {
+                        x: 4.0 * k as f32,
+                        y: dy * (k * k) as f32 / 16.0,
+                        heading: 0.0,
+                    })
+                    .collect(),
+                style,
+            };
+            let trajectories = vec![
+                fan(TrajStyle::Anchor, 3.0),
+                fan(TrajStyle::Proposal, 2.0),
+                fan(TrajStyle::Refined, 1.0),
+                fan(TrajStyle::Selected, 0.5),
+            ];
             let pred = labels::semantic_map(&fixtures::straight_road(2, 3.5, 8.0));
-            let pm = render_scene(&scene, 0, &Overlays { trajectories, predicted_semantic: Some(pred) }).unwrap();
+            let pm = render_scene(
+                &scene,
+                0,
+                &Overlays {
+                    trajectories,
+                    predicted_semantic: Some(pred),
+                },
+            )
+            .unwrap();
             pm.save_png(out).unwrap();
         }
         // A wrongly sized prediction is an error, not a panic.
-        let bad = Overlays { trajectories: vec![], predicted_semantic: Some(vec![0; 5]) };
+        let bad = Overlays {
+            trajectories: vec![],
+            predicted_semantic: Some(vec![0; 5]),
+        };
         assert!(render_scene(&scene, 0, &bad).is_err());
     }
 

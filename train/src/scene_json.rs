@@ -57,13 +57,17 @@ impl fmt::Display for SceneError {
 impl std::error::Error for SceneError {}
 
 fn err(path: impl Into<String>, message: impl Into<String>) -> SceneError {
-    SceneError { path: path.into(), message: message.into() }
+    SceneError {
+        path: path.into(),
+        message: message.into(),
+    }
 }
 
 /// Parses and validates a scene from JSON text.
 pub fn parse_scene(text: &str) -> Result<Scene, SceneError> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let scene: Scene = serde_path_to_error::deserialize(&mut de).map_err(|e| err(e.path().to_string(), e.inner().to_string()))?;
+    let scene: Scene = serde_path_to_error::deserialize(&mut de)
+        .map_err(|e| err(e.path().to_string(), e.inner().to_string()))?;
     de.end().map_err(|e| err("", e.to_string()))?;
     validate(&scene)?;
     Ok(scene)
@@ -71,7 +75,8 @@ pub fn parse_scene(text: &str) -> Result<Scene, SceneError> {
 
 /// Reads and validates a JSON scene file; errors name the offending field.
 pub fn read_scene(path: &std::path::Path) -> anyhow::Result<crate::world::Scene> {
-    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     parse_scene(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
@@ -86,7 +91,8 @@ pub fn scene_to_json(scene: &Scene) -> String {
 
 /// Writes `scene` as pretty JSON.
 pub fn write_scene(path: &std::path::Path, scene: &Scene) -> anyhow::Result<()> {
-    std::fs::write(path, scene_to_json(scene)).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    std::fs::write(path, scene_to_json(scene))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 // ---------------------------------------------------------------- validation
@@ -110,7 +116,10 @@ fn positive(path: &str, v: f32) -> Result<(), SceneError> {
 
 fn points(path: &str, pts: &[P2], min: usize) -> Result<(), SceneError> {
     if pts.len() < min {
-        return Err(err(path, format!("needs at least {min} vertices, got {}", pts.len())));
+        return Err(err(
+            path,
+            format!("needs at least {min} vertices, got {}", pts.len()),
+        ));
     }
     for (i, p) in pts.iter().enumerate() {
         finite(&format!("{path}[{i}][0]"), p[0])?;
@@ -125,7 +134,10 @@ pub fn validate(scene: &Scene) -> Result<(), SceneError> {
     let mut frames: Vec<(&Scene, String)> = vec![(scene, String::new())];
     if let Some(next) = &scene.next_frame {
         if next.next_frame.is_some() {
-            return Err(err("next_frame.next_frame", "a next_frame must not have its own next_frame"));
+            return Err(err(
+                "next_frame.next_frame",
+                "a next_frame must not have its own next_frame",
+            ));
         }
         frames.push((next, "next_frame.".into()));
     }
@@ -137,10 +149,20 @@ pub fn validate(scene: &Scene) -> Result<(), SceneError> {
 
 fn validate_frame(s: &Scene, pre: &str) -> Result<(), SceneError> {
     if s.format_version != SCENE_FORMAT_VERSION {
-        return Err(err(format!("{pre}format_version"), format!("unsupported version {}, expected {SCENE_FORMAT_VERSION}", s.format_version)));
+        return Err(err(
+            format!("{pre}format_version"),
+            format!(
+                "unsupported version {}, expected {SCENE_FORMAT_VERSION}",
+                s.format_version
+            ),
+        ));
     }
     for (i, v) in s.ego.velocity.iter().chain(&s.ego.acceleration).enumerate() {
-        let field = if i < 2 { format!("velocity[{i}]") } else { format!("acceleration[{}]", i - 2) };
+        let field = if i < 2 {
+            format!("velocity[{i}]")
+        } else {
+            format!("acceleration[{}]", i - 2)
+        };
         finite(&format!("{pre}ego.{field}"), *v)?;
     }
     positive(&format!("{pre}ego.length"), s.ego.length)?;
@@ -152,13 +174,19 @@ fn validate_frame(s: &Scene, pre: &str) -> Result<(), SceneError> {
         points(&format!("{p}.centerline"), &lane.centerline, 2)?;
         positive(&format!("{p}.width"), lane.width)?;
         if !ids.insert(lane.id) {
-            return Err(err(format!("{p}.id"), format!("duplicate lane id {}", lane.id)));
+            return Err(err(
+                format!("{p}.id"),
+                format!("duplicate lane id {}", lane.id),
+            ));
         }
     }
     for (i, lane) in s.map.lanes.iter().enumerate() {
         for (j, succ) in lane.successors.iter().enumerate() {
             if !ids.contains(succ) {
-                return Err(err(format!("{pre}map.lanes[{i}].successors[{j}]"), format!("unknown lane id {succ}")));
+                return Err(err(
+                    format!("{pre}map.lanes[{i}].successors[{j}]"),
+                    format!("unknown lane id {succ}"),
+                ));
             }
         }
     }
@@ -173,15 +201,29 @@ fn validate_frame(s: &Scene, pre: &str) -> Result<(), SceneError> {
     for (i, a) in s.agents.iter().enumerate() {
         let p = format!("{pre}agents[{i}]");
         if !agent_ids.insert(a.id) {
-            return Err(err(format!("{p}.id"), format!("duplicate agent id {}", a.id)));
+            return Err(err(
+                format!("{p}.id"),
+                format!("duplicate agent id {}", a.id),
+            ));
         }
         positive(&format!("{p}.length"), a.length)?;
         positive(&format!("{p}.width"), a.width)?;
         if a.states.len() != SIM_STATES {
-            return Err(err(format!("{p}.states"), format!("needs exactly {SIM_STATES} states (10 Hz, 0..4 s), got {}", a.states.len())));
+            return Err(err(
+                format!("{p}.states"),
+                format!(
+                    "needs exactly {SIM_STATES} states (10 Hz, 0..4 s), got {}",
+                    a.states.len()
+                ),
+            ));
         }
         for (k, st) in a.states.iter().enumerate() {
-            for (name, v) in [("x", st.x), ("y", st.y), ("heading", st.heading), ("speed", st.speed)] {
+            for (name, v) in [
+                ("x", st.x),
+                ("y", st.y),
+                ("heading", st.heading),
+                ("speed", st.speed),
+            ] {
                 finite(&format!("{p}.states[{k}].{name}"), v)?;
             }
         }
@@ -190,11 +232,17 @@ fn validate_frame(s: &Scene, pre: &str) -> Result<(), SceneError> {
     for (i, tl) in s.traffic_lights.iter().enumerate() {
         let p = format!("{pre}traffic_lights[{i}]");
         if !ids.contains(&tl.lane_id) {
-            return Err(err(format!("{p}.lane_id"), format!("unknown lane id {}", tl.lane_id)));
+            return Err(err(
+                format!("{p}.lane_id"),
+                format!("unknown lane id {}", tl.lane_id),
+            ));
         }
         points(&format!("{p}.stop_polygon"), &tl.stop_polygon, 3)?;
         if tl.red.len() != SIM_STATES {
-            return Err(err(format!("{p}.red"), format!("needs exactly {SIM_STATES} entries, got {}", tl.red.len())));
+            return Err(err(
+                format!("{p}.red"),
+                format!("needs exactly {SIM_STATES} entries, got {}", tl.red.len()),
+            ));
         }
     }
 
@@ -295,7 +343,10 @@ mod tests {
     /// Parses `text`, expecting an error whose path mentions `field`.
     fn expect_err(text: &str, field: &str) -> SceneError {
         let e = parse_scene(text).expect_err("should be rejected");
-        assert!(e.to_string().contains(field), "error {e:?} does not name {field}");
+        assert!(
+            e.to_string().contains(field),
+            "error {e:?} does not name {field}"
+        );
         e
     }
 
@@ -316,20 +367,45 @@ mod tests {
         assert!(parse_scene("").is_err());
         assert!(parse_scene(&format!("{good} 1")).is_err(), "trailing data");
         // Wrong type.
-        let e = expect_err(&edited(|v| v["agents"][2]["states"][5]["heading"] = "x".into()), "agents[2].states[5].heading");
+        let e = expect_err(
+            &edited(|v| v["agents"][2]["states"][5]["heading"] = "x".into()),
+            "agents[2].states[5].heading",
+        );
         assert!(e.message.contains("invalid type"), "{e}");
         // Missing field.
-        expect_err(&edited(|v| drop(v["ego"].as_object_mut().unwrap().remove("width"))), "ego");
-        let e = expect_err(&edited(|v| drop(v["map"]["lanes"][1].as_object_mut().unwrap().remove("centerline"))), "map.lanes[1]");
+        expect_err(
+            &edited(|v| drop(v["ego"].as_object_mut().unwrap().remove("width"))),
+            "ego",
+        );
+        let e = expect_err(
+            &edited(|v| {
+                drop(
+                    v["map"]["lanes"][1]
+                        .as_object_mut()
+                        .unwrap()
+                        .remove("centerline"),
+                )
+            }),
+            "map.lanes[1]",
+        );
         assert!(e.message.contains("centerline"), "{e}");
         // Unknown field.
-        let e = expect_err(&edited(|v| v["agents"][0]["colour"] = "red".into()), "agents[0]");
+        let e = expect_err(
+            &edited(|v| v["agents"][0]["colour"] = "red".into()),
+            "agents[0]",
+        );
         assert!(e.message.contains("colour"), "{e}");
         // Unknown enum value.
-        expect_err(&edited(|v| v["agents"][1]["kind"] = "bicycle".into()), "agents[1].kind");
+        expect_err(
+            &edited(|v| v["agents"][1]["kind"] = "bicycle".into()),
+            "agents[1].kind",
+        );
         expect_err(&edited(|v| v["command"] = "backwards".into()), "command");
         // Wrong fixed length of the expert.
-        expect_err(&edited(|v| drop(v["expert"]["poses"].as_array_mut().unwrap().pop())), "expert.poses");
+        expect_err(
+            &edited(|v| drop(v["expert"]["poses"].as_array_mut().unwrap().pop())),
+            "expert.poses",
+        );
     }
 
     #[test]
@@ -346,23 +422,67 @@ mod tests {
 
     #[test]
     fn semantic_errors_name_the_field() {
-        expect_err(&edited(|v| v["format_version"] = 99.into()), "format_version");
-        expect_err(&edited(|v| drop(v["agents"][3]["states"].as_array_mut().unwrap().pop())), "agents[3].states");
-        expect_err(&edited(|v| v["agents"][1]["width"] = 0.0.into()), "agents[1].width");
-        expect_err(&edited(|v| v["map"]["lanes"][0]["width"] = (-1.0).into()), "map.lanes[0].width");
-        expect_err(&edited(|v| v["map"]["lanes"][3]["id"] = 0.into()), "map.lanes[3].id");
-        expect_err(&edited(|v| v["map"]["lanes"][0]["successors"] = serde_json::json!([1, 999])), "map.lanes[0].successors[1]");
-        expect_err(&edited(|v| v["map"]["lanes"][0]["centerline"] = serde_json::json!([[0.0, 0.0]])), "map.lanes[0].centerline");
-        expect_err(&edited(|v| v["map"]["areas"][1]["polygon"] = serde_json::json!([[0.0, 0.0], [1.0, 0.0]])), "map.areas[1].polygon");
-        expect_err(&edited(|v| v["map"]["markings"][0]["points"] = serde_json::json!([[0.0, 0.0]])), "map.markings[0].points");
-        expect_err(&edited(|v| v["traffic_lights"][0]["red"] = serde_json::json!([true])), "traffic_lights[0].red");
-        expect_err(&edited(|v| v["traffic_lights"][0]["lane_id"] = 555.into()), "traffic_lights[0].lane_id");
-        expect_err(&edited(|v| v["route"] = serde_json::json!([[0.0, 0.0]])), "route");
+        expect_err(
+            &edited(|v| v["format_version"] = 99.into()),
+            "format_version",
+        );
+        expect_err(
+            &edited(|v| drop(v["agents"][3]["states"].as_array_mut().unwrap().pop())),
+            "agents[3].states",
+        );
+        expect_err(
+            &edited(|v| v["agents"][1]["width"] = 0.0.into()),
+            "agents[1].width",
+        );
+        expect_err(
+            &edited(|v| v["map"]["lanes"][0]["width"] = (-1.0).into()),
+            "map.lanes[0].width",
+        );
+        expect_err(
+            &edited(|v| v["map"]["lanes"][3]["id"] = 0.into()),
+            "map.lanes[3].id",
+        );
+        expect_err(
+            &edited(|v| v["map"]["lanes"][0]["successors"] = serde_json::json!([1, 999])),
+            "map.lanes[0].successors[1]",
+        );
+        expect_err(
+            &edited(|v| v["map"]["lanes"][0]["centerline"] = serde_json::json!([[0.0, 0.0]])),
+            "map.lanes[0].centerline",
+        );
+        expect_err(
+            &edited(|v| {
+                v["map"]["areas"][1]["polygon"] = serde_json::json!([[0.0, 0.0], [1.0, 0.0]])
+            }),
+            "map.areas[1].polygon",
+        );
+        expect_err(
+            &edited(|v| v["map"]["markings"][0]["points"] = serde_json::json!([[0.0, 0.0]])),
+            "map.markings[0].points",
+        );
+        expect_err(
+            &edited(|v| v["traffic_lights"][0]["red"] = serde_json::json!([true])),
+            "traffic_lights[0].red",
+        );
+        expect_err(
+            &edited(|v| v["traffic_lights"][0]["lane_id"] = 555.into()),
+            "traffic_lights[0].lane_id",
+        );
+        expect_err(
+            &edited(|v| v["route"] = serde_json::json!([[0.0, 0.0]])),
+            "route",
+        );
         // The later of two equal ids is the one reported.
         expect_err(&edited(|v| v["agents"][0]["id"] = 2.into()), "agents[1].id");
         // The next frame is validated with its own prefix, and may not nest.
-        expect_err(&edited(|v| v["next_frame"]["format_version"] = 0.into()), "next_frame.format_version");
-        expect_err(&edited(|v| v["next_frame"]["agents"][0]["states"][40]["speed"] = "fast".into()), "next_frame.agents[0].states[40].speed");
+        expect_err(
+            &edited(|v| v["next_frame"]["format_version"] = 0.into()),
+            "next_frame.format_version",
+        );
+        expect_err(
+            &edited(|v| v["next_frame"]["agents"][0]["states"][40]["speed"] = "fast".into()),
+            "next_frame.agents[0].states[40].speed",
+        );
         let nested = edited(|v| {
             let inner = v["next_frame"].clone();
             v["next_frame"]["next_frame"] = inner;
@@ -373,7 +493,10 @@ mod tests {
     #[test]
     fn documented_example_is_valid() {
         let doc = include_str!("../../docs/SCENE_FORMAT.md");
-        let start = doc.find("## Example").and_then(|i| doc[i..].find("```json\n").map(|j| i + j + 8)).unwrap();
+        let start = doc
+            .find("## Example")
+            .and_then(|i| doc[i..].find("```json\n").map(|j| i + j + 8))
+            .unwrap();
         let len = doc[start..].find("```").unwrap();
         let scene = parse_scene(&doc[start..start + len]).unwrap();
         assert_eq!(scene.map.lanes.len(), 2);

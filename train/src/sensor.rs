@@ -19,10 +19,13 @@
 //!    bin is not dropped, with a return probability falling with range; the
 //!    value is the noisy reflectance (0 = no return).
 
+use crate::fmath::DetMath;
 use crate::geom::{self, Obb, P2};
 use crate::labels::{agent_obb_t0, Grid};
 use crate::world::{AgentKind, AreaClass, Scene};
-use diffrefiner::config::{bev_cell_center, BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_H, RASTER_LEN, RASTER_W};
+use diffrefiner::config::{
+    bev_cell_center, BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_H, RASTER_LEN, RASTER_W,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::OnceLock;
@@ -81,14 +84,30 @@ pub struct SensorParams {
 
 impl Default for SensorParams {
     fn default() -> Self {
-        SensorParams { ray_dropout: 0.02, return_dropout: 0.1, spurious: (20, 60), ground_r0: 22.0, intensity_rel: 0.12, intensity_abs: 0.02, clutter_candidates: 40 }
+        SensorParams {
+            ray_dropout: 0.02,
+            return_dropout: 0.1,
+            spurious: (20, 60),
+            ground_r0: 22.0,
+            intensity_rel: 0.12,
+            intensity_abs: 0.02,
+            clutter_candidates: 40,
+        }
     }
 }
 
 impl SensorParams {
     /// No noise and no clutter: the ideal sensor seeing only the scene's agents.
     pub fn none() -> Self {
-        SensorParams { ray_dropout: 0.0, return_dropout: 0.0, spurious: (0, 0), ground_r0: 1e9, intensity_rel: 0.0, intensity_abs: 0.0, clutter_candidates: 0 }
+        SensorParams {
+            ray_dropout: 0.0,
+            return_dropout: 0.0,
+            spurious: (0, 0),
+            ground_r0: 1e9,
+            intensity_rel: 0.0,
+            intensity_abs: 0.0,
+            clutter_candidates: 0,
+        }
     }
 }
 
@@ -122,27 +141,44 @@ fn tables() -> &'static Tables {
         for i in 0..n {
             let (x, y) = bev_cell_center(i / RASTER_W, i % RASTER_W, RASTER_H, RASTER_W);
             cell_range.push(geom::norm([x, y]));
-            cell_bin.push(bin_of(y.atan2(x)) as u16);
+            cell_bin.push(bin_of(y.datan2(x)) as u16);
         }
         let bin_dir = (0..N_AZIMUTH)
             .map(|k| {
                 let a = -std::f32::consts::PI + (k as f32 + 0.5) * bin_width();
-                [a.cos(), a.sin()]
+                [a.dcos(), a.dsin()]
             })
             .collect();
-        Tables { cell_range, cell_bin, bin_dir }
+        Tables {
+            cell_range,
+            cell_bin,
+            bin_dir,
+        }
     })
 }
 
 /// Ground reflectance of every raster cell (before noise and visibility).
 pub fn ground_reflectance(scene: &Scene) -> Vec<f32> {
-    let grid = Grid { h: RASTER_H, w: RASTER_W };
+    let grid = Grid {
+        h: RASTER_H,
+        w: RASTER_W,
+    };
     let mut g = vec![REFL_OFF_ROAD; RASTER_H * RASTER_W];
     // Asphalt first (crosswalks are asphalt under their stripes), walkways over it.
-    for area in scene.map.areas.iter().filter(|a| a.class != AreaClass::Walkway) {
+    for area in scene
+        .map
+        .areas
+        .iter()
+        .filter(|a| a.class != AreaClass::Walkway)
+    {
         grid.fill_polygon(&area.polygon, |i| g[i] = REFL_ASPHALT);
     }
-    for area in scene.map.areas.iter().filter(|a| a.class == AreaClass::Walkway) {
+    for area in scene
+        .map
+        .areas
+        .iter()
+        .filter(|a| a.class == AreaClass::Walkway)
+    {
         grid.fill_polygon(&area.polygon, |i| g[i] = REFL_WALKWAY);
     }
     for m in &scene.map.markings {
@@ -175,7 +211,10 @@ fn ground_clear(r: f32, d: f32, h: f32) -> bool {
 /// Things the LiDAR sees above ground: agent boxes at t = 0 and clutter,
 /// each with its height.
 fn occluders(scene: &Scene, clutter: &[(Obb, f32)]) -> Vec<(Obb, f32)> {
-    let agents = scene.agents.iter().filter_map(|a| agent_obb_t0(a).map(|o| (o, object_height(a.kind, a.length))));
+    let agents = scene
+        .agents
+        .iter()
+        .filter_map(|a| agent_obb_t0(a).map(|o| (o, object_height(a.kind, a.length))));
     agents.chain(clutter.iter().copied()).collect()
 }
 
@@ -185,9 +224,14 @@ fn occluders(scene: &Scene, clutter: &[(Obb, f32)]) -> Vec<(Obb, f32)> {
 /// sensor noise. Not labelled (semantic class background).
 pub fn roadside_clutter(scene: &Scene, refl: &[f32], candidates: u32) -> Vec<(Obb, f32)> {
     // FNV-1a of the name: a stable per-scene seed.
-    let h = scene.name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+    let h = scene.name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(h);
-    let grid = Grid { h: RASTER_H, w: RASTER_W };
+    let grid = Grid {
+        h: RASTER_H,
+        w: RASTER_W,
+    };
     let open = |p: P2| {
         (-1..=1).all(|dr| {
             (-1..=1).all(|dc| {
@@ -198,10 +242,26 @@ pub fn roadside_clutter(scene: &Scene, refl: &[f32], candidates: u32) -> Vec<(Ob
     };
     let mut out = Vec::new();
     for _ in 0..candidates {
-        let p = [rng.gen_range(BEV_X_MIN..BEV_X_MAX), rng.gen_range(BEV_Y_MIN..BEV_Y_MAX)];
-        let (pole, size, heading) = (rng.gen::<f32>() < 0.3, rng.gen_range(0.8..2.2), rng.gen_range(0.0..std::f32::consts::PI));
-        let (len, wid, height) = if pole { (0.3, 0.3, 5.0) } else { (size, size * 0.7, 1.2) };
-        let obb = Obb { center: p, heading, length: len, width: wid };
+        let p = [
+            rng.gen_range(BEV_X_MIN..BEV_X_MAX),
+            rng.gen_range(BEV_Y_MIN..BEV_Y_MAX),
+        ];
+        let (pole, size, heading) = (
+            rng.gen::<f32>() < 0.3,
+            rng.gen_range(0.8..2.2),
+            rng.gen_range(0.0..std::f32::consts::PI),
+        );
+        let (len, wid, height) = if pole {
+            (0.3, 0.3, 5.0)
+        } else {
+            (size, size * 0.7, 1.2)
+        };
+        let obb = Obb {
+            center: p,
+            heading,
+            length: len,
+            width: wid,
+        };
         if geom::norm(p) < 3.0 || !open(p) || !obb.corners().iter().all(|&c| open(c)) {
             continue;
         }
@@ -212,7 +272,12 @@ pub fn roadside_clutter(scene: &Scene, refl: &[f32], candidates: u32) -> Vec<(Ob
 
 fn cast_objects(objects: &[(Obb, f32)], t: &Tables) -> Hits {
     let inf = vec![f32::INFINITY; N_AZIMUTH];
-    let mut hits = Hits { dist: inf.clone(), height: vec![0.0; N_AZIMUTH], dist2: inf, height2: vec![0.0; N_AZIMUTH] };
+    let mut hits = Hits {
+        dist: inf.clone(),
+        height: vec![0.0; N_AZIMUTH],
+        dist2: inf,
+        height2: vec![0.0; N_AZIMUTH],
+    };
     let bw = bin_width();
     let mut own: Vec<(usize, f32)> = Vec::new();
     for &(obb, h) in objects {
@@ -224,7 +289,7 @@ fn cast_objects(objects: &[(Obb, f32)], t: &Tables) -> Hits {
         let c = obb.corners();
         for e in 0..4 {
             let (a, b) = (c[e], c[(e + 1) % 4]);
-            let (ta, tb) = (a[1].atan2(a[0]), b[1].atan2(b[0]));
+            let (ta, tb) = (a[1].datan2(a[0]), b[1].datan2(b[0]));
             let diff = geom::wrap_angle(tb - ta);
             let start = if diff >= 0.0 { ta } else { tb };
             // Bins whose centre angle lies within [start, start + |diff|].
@@ -260,8 +325,8 @@ fn cast_objects(objects: &[(Obb, f32)], t: &Tables) -> Hits {
 /// of a nearer, lower object; −∞ for none).
 fn beams_on_face(d: f32, h: f32, above: f32) -> usize {
     let step = (ELEV_MAX - ELEV_MIN) / (N_BEAMS - 1) as f32;
-    let lo = (-SENSOR_HEIGHT_M).atan2(d).max(above);
-    let hi = (h - SENSOR_HEIGHT_M).atan2(d);
+    let lo = (-SENSOR_HEIGHT_M).datan2(d).max(above);
+    let hi = (h - SENSOR_HEIGHT_M).datan2(d);
     let k0 = ((lo - ELEV_MIN) / step).ceil().max(0.0) as usize;
     let k1 = ((hi - ELEV_MIN) / step).floor();
     if k1 < 0.0 {
@@ -290,13 +355,18 @@ pub fn render_raster(scene: &Scene, seed: u64) -> Vec<u8> {
 /// [`render_raster`] with explicit noise settings.
 pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec<u8> {
     let t = tables();
-    let grid = Grid { h: RASTER_H, w: RASTER_W };
+    let grid = Grid {
+        h: RASTER_H,
+        w: RASTER_W,
+    };
     let n = RASTER_H * RASTER_W;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let refl = ground_reflectance(scene);
     let clutter = roadside_clutter(scene, &refl, noise.clutter_candidates);
     let hits = cast_objects(&occluders(scene, &clutter), t);
-    let dropped: Vec<bool> = (0..N_AZIMUTH).map(|_| rng.gen::<f32>() < noise.ray_dropout).collect();
+    let dropped: Vec<bool> = (0..N_AZIMUTH)
+        .map(|_| rng.gen::<f32>() < noise.ray_dropout)
+        .collect();
 
     // Channel 0: histogram of above-ground returns.
     let mut counts = vec![0u8; n];
@@ -306,13 +376,18 @@ pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec
             continue;
         }
         // The nearest face, then what shows above it.
-        let top1 = (h1 - SENSOR_HEIGHT_M).atan2(d1);
-        let faces = [(d1, h1, f32::NEG_INFINITY), (hits.dist2[bin], hits.height2[bin], top1)];
+        let top1 = (h1 - SENSOR_HEIGHT_M).datan2(d1);
+        let faces = [
+            (d1, h1, f32::NEG_INFINITY),
+            (hits.dist2[bin], hits.height2[bin], top1),
+        ];
         for (d, h, above) in faces {
             if !d.is_finite() {
                 continue;
             }
-            let Some(cell) = grid.cell_of(geom::scale(dir, d)) else { continue };
+            let Some(cell) = grid.cell_of(geom::scale(dir, d)) else {
+                continue;
+            };
             let mut kept = 0u8;
             for _ in 0..beams_on_face(d, h, above) {
                 if noise.return_dropout <= 0.0 || rng.gen::<f32>() >= noise.return_dropout {
@@ -322,14 +397,18 @@ pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec
             counts[cell] = counts[cell].saturating_add(kept);
         }
     }
-    let spurious = if noise.spurious.1 > noise.spurious.0 { rng.gen_range(noise.spurious.0..noise.spurious.1) } else { noise.spurious.0 };
+    let spurious = if noise.spurious.1 > noise.spurious.0 {
+        rng.gen_range(noise.spurious.0..noise.spurious.1)
+    } else {
+        noise.spurious.0
+    };
     for _ in 0..spurious {
         let cell = rng.gen_range(0..n);
         counts[cell] = counts[cell].saturating_add(rng.gen_range(1..=2));
     }
 
     // Channel 1: ground intensity, shadowed by the bin's occluder.
-    let r_min = SENSOR_HEIGHT_M / (-ELEV_MIN).tan();
+    let r_min = SENSOR_HEIGHT_M / (-ELEV_MIN).dtan();
     let mut out = vec![0u8; RASTER_LEN];
     for (o, &c) in out[..n].iter_mut().zip(&counts) {
         *o = ((c.min(HIST_MAX) as u32 * 255 + HIST_MAX as u32 / 2) / HIST_MAX as u32) as u8;
@@ -344,7 +423,9 @@ pub fn render_raster_with(scene: &Scene, seed: u64, noise: &SensorParams) -> Vec
             continue;
         }
         // Beams passing over low objects reach the ground again beyond them.
-        if !ground_clear(r, hits.dist[bin], hits.height[bin]) || !ground_clear(r, hits.dist2[bin], hits.height2[bin]) {
+        if !ground_clear(r, hits.dist[bin], hits.height[bin])
+            || !ground_clear(r, hits.dist2[bin], hits.height2[bin])
+        {
             continue;
         }
         if u >= (noise.ground_r0 / r).min(1.0) {
@@ -386,14 +467,23 @@ mod tests {
         let (_, c_left) = rc(12.0, 1.0);
         let (_, c_right) = rc(12.0, -1.0);
         for c in c_left..=c_right {
-            assert!(ch(&raster, 0, r_face, c) > 0, "no return on the near face at col {c}");
+            assert!(
+                ch(&raster, 0, r_face, c) > 0,
+                "no return on the near face at col {c}"
+            );
         }
         // Nothing on the van's body behind its face, nor anywhere on the car
         // (x ∈ [22.75, 27.25]), which the van (taller than the sensor) hides completely.
         for x10 in (121..=178).chain(226..=274) {
             for y10 in -9..=9 {
                 let (r, c) = rc(x10 as f32 / 10.0, y10 as f32 / 10.0);
-                assert_eq!(ch(&raster, 0, r, c), 0, "return at x={} y={}", x10 as f32 / 10.0, y10 as f32 / 10.0);
+                assert_eq!(
+                    ch(&raster, 0, r, c),
+                    0,
+                    "return at x={} y={}",
+                    x10 as f32 / 10.0,
+                    y10 as f32 / 10.0
+                );
             }
         }
         // Ground behind the van is shadowed; ground beside it is visible.
@@ -417,8 +507,16 @@ mod tests {
         // the ground just behind the cone is in its shadow.
         let look = |front: Option<AgentKind>| {
             let mut scene = fixtures::straight_road(2, 3.5, 8.0);
-            scene.agents = vec![fixtures::straight_agent(2, AgentKind::Vehicle, [20.0, 0.0], 0.0, 0.0)];
-            scene.agents.extend(front.map(|k| fixtures::straight_agent(1, k, [10.0, 0.0], 0.0, 0.0)));
+            scene.agents = vec![fixtures::straight_agent(
+                2,
+                AgentKind::Vehicle,
+                [20.0, 0.0],
+                0.0,
+                0.0,
+            )];
+            scene
+                .agents
+                .extend(front.map(|k| fixtures::straight_agent(1, k, [10.0, 0.0], 0.0, 0.0)));
             let raster = render_raster_with(&scene, 0, &SensorParams::none());
             let (r, _) = rc(17.75 - 0.01, 0.0);
             let (c0, c1) = (rc(17.75, 0.4).1, rc(17.75, -0.4).1);
@@ -428,7 +526,10 @@ mod tests {
         };
         let (face_open, ground_open) = look(None);
         let (face_cone, ground_cone) = look(Some(AgentKind::StaticObject));
-        assert!(face_open > 0 && face_cone > 0, "car face: open {face_open}, behind the cone {face_cone}");
+        assert!(
+            face_open > 0 && face_cone > 0,
+            "car face: open {face_open}, behind the cone {face_cone}"
+        );
         assert!(ground_open > 0 && ground_cone == 0);
         // Behind a car instead of a cone, the ground is shadowed too.
         assert_eq!(look(Some(AgentKind::Vehicle)).1, 0);
@@ -439,7 +540,13 @@ mod tests {
         // The same car face seen near and far: fewer counts per cell far away.
         let face_sum = |x: f32| {
             let mut scene = fixtures::straight_road(2, 3.5, 8.0);
-            scene.agents = vec![fixtures::straight_agent(1, AgentKind::Vehicle, [x + 2.25, 3.5], 0.0, 0.0)];
+            scene.agents = vec![fixtures::straight_agent(
+                1,
+                AgentKind::Vehicle,
+                [x + 2.25, 3.5],
+                0.0,
+                0.0,
+            )];
             let raster = render_raster_with(&scene, 0, &SensorParams::none());
             let counts: Vec<u8> = raster[..N].iter().copied().filter(|&v| v > 0).collect();
             counts.iter().map(|&v| v as u32).sum::<u32>() as f32 / counts.len().max(1) as f32
@@ -475,7 +582,11 @@ mod tests {
         let scene = fixtures::occlusion_scene();
         let a = render_raster(&scene, 1);
         let b = render_raster(&scene, 2);
-        assert_eq!(a, render_raster(&scene, 1), "same seed must give identical bytes");
+        assert_eq!(
+            a,
+            render_raster(&scene, 1),
+            "same seed must give identical bytes"
+        );
         assert_ne!(a, b);
         // Structure: the ideal raster's object returns and visible ground are
         // mostly present in both noisy ones.
@@ -488,7 +599,11 @@ mod tests {
             assert!((N..RASTER_LEN).all(|i| ideal[i] > 0 || noisy[i] == 0));
             // Mean ground intensity differs little.
             let m = |r: &[u8]| {
-                let v: Vec<f32> = r[N..].iter().filter(|&&v| v > 0).map(|&v| v as f32).collect();
+                let v: Vec<f32> = r[N..]
+                    .iter()
+                    .filter(|&&v| v > 0)
+                    .map(|&v| v as f32)
+                    .collect();
                 v.iter().sum::<f32>() / v.len() as f32
             };
             assert!((m(noisy) - m(&ideal)).abs() < 10.0);
@@ -501,7 +616,10 @@ mod tests {
         // fewer cells than the object footprints in the label map would.
         let scene = fixtures::occlusion_scene();
         let raster = render_raster_with(&scene, 0, &SensorParams::none());
-        let grid = Grid { h: RASTER_H, w: RASTER_W };
+        let grid = Grid {
+            h: RASTER_H,
+            w: RASTER_W,
+        };
         let mut footprint = vec![false; N];
         for obb in scene.agents.iter().filter_map(agent_obb_t0) {
             grid.fill_obb(&obb, |i| footprint[i] = true);
@@ -518,16 +636,24 @@ mod tests {
         assert!(!clutter.is_empty());
         assert_eq!(clutter, roadside_clutter(&scene, &refl, 40));
         // Fixture: road and walkways span y ∈ [-4.25, 14.75]; clutter keeps a cell clear.
-        assert!(clutter.iter().all(|(o, _)| o.center[1] < -4.25 - 0.5 || o.center[1] > 14.75 + 0.5));
+        assert!(clutter
+            .iter()
+            .all(|(o, _)| o.center[1] < -4.25 - 0.5 || o.center[1] > 14.75 + 0.5));
         // Its returns show in channel 0 (no agents in this scene), identically
         // for any noise seed, and never on the road.
-        let params = SensorParams { clutter_candidates: 40, ..SensorParams::none() };
+        let params = SensorParams {
+            clutter_candidates: 40,
+            ..SensorParams::none()
+        };
         let a = render_raster_with(&scene, 1, &params);
         assert_eq!(a[..N], render_raster_with(&scene, 2, &params)[..N]);
         assert!(a[..N].iter().any(|&v| v > 0));
         for (i, &v) in a[..N].iter().enumerate() {
             let (_, y) = bev_cell_center(i / RASTER_W, i % RASTER_W, RASTER_H, RASTER_W);
-            assert!(v == 0 || !(-4.25..=14.75).contains(&y), "clutter return on the road at cell {i}");
+            assert!(
+                v == 0 || !(-4.25..=14.75).contains(&y),
+                "clutter return on the road at cell {i}"
+            );
         }
     }
 
@@ -538,24 +664,46 @@ mod tests {
         // The occlusion fixture plus 20 more vehicles and 10 pedestrians.
         let mut scene = fixtures::occlusion_scene();
         for k in 0..20 {
-            scene.agents.push(fixtures::straight_agent(10 + k, AgentKind::Vehicle, [-5.0 + 3.0 * k as f32, if k % 2 == 0 { 7.0 } else { 10.5 }], 3.1, 8.0));
+            scene.agents.push(fixtures::straight_agent(
+                10 + k,
+                AgentKind::Vehicle,
+                [-5.0 + 3.0 * k as f32, if k % 2 == 0 { 7.0 } else { 10.5 }],
+                3.1,
+                8.0,
+            ));
         }
         for k in 0..10 {
-            scene.agents.push(fixtures::straight_agent(40 + k, AgentKind::Pedestrian, [4.0 * k as f32, 13.5], 0.0, 1.3));
+            scene.agents.push(fixtures::straight_agent(
+                40 + k,
+                AgentKind::Pedestrian,
+                [4.0 * k as f32, 13.5],
+                0.0,
+                1.3,
+            ));
         }
         let _ = render_raster(&scene, 0);
         let n = 500;
         let t0 = std::time::Instant::now();
         let mut acc = 0u64;
         for s in 0..n {
-            acc += render_raster(&scene, s).iter().map(|&v| v as u64).sum::<u64>();
+            acc += render_raster(&scene, s)
+                .iter()
+                .map(|&v| v as u64)
+                .sum::<u64>();
         }
         let ms = t0.elapsed().as_secs_f64() * 1000.0 / n as f64;
-        println!("render_raster: {ms:.3} ms/scene ({n} scenes, {} agents, checksum {acc})", scene.agents.len());
+        println!(
+            "render_raster: {ms:.3} ms/scene ({n} scenes, {} agents, checksum {acc})",
+            scene.agents.len()
+        );
         let t0 = std::time::Instant::now();
         let mut cells = 0usize;
         for _ in 0..n {
-            cells += crate::labels::semantic_map(&scene).iter().filter(|&&v| v > 0).count() + crate::labels::agent_boxes(&scene).len();
+            cells += crate::labels::semantic_map(&scene)
+                .iter()
+                .filter(|&&v| v > 0)
+                .count()
+                + crate::labels::agent_boxes(&scene).len();
         }
         let ms = t0.elapsed().as_secs_f64() * 1000.0 / n as f64;
         println!("semantic_map + agent_boxes: {ms:.3} ms/scene (checksum {cells})");

@@ -65,6 +65,7 @@ pub fn ddim_step(x_t: &Tensor, x0_hat: &Tensor, t: usize, t_prev: Option<usize>)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fmath::DetMath;
     use candle_core::Device;
 
     #[test]
@@ -72,7 +73,7 @@ mod tests {
         // Independent expectations: ᾱ_0 = 1 − β_0, and the known end of the
         // Stable-Diffusion schedule, ᾱ_999 ≈ 0.00466.
         assert!((alpha_bar(0).unwrap() - (1.0 - 0.00085)).abs() < 1e-12);
-        let b1 = ((0.00085f64.sqrt() * 998.0 + 0.012f64.sqrt()) / 999.0).powi(2);
+        let b1 = ((0.00085f64.sqrt() * 998.0 + 0.012f64.sqrt()) / 999.0).dpowi(2);
         assert!((alpha_bar(1).unwrap() - (1.0 - 0.00085) * (1.0 - b1)).abs() < 1e-12);
         assert!(
             (alpha_bar(999).unwrap() - 0.00466).abs() < 2e-4,

@@ -4,6 +4,7 @@
 //! one formula at a time.
 
 use super::init::{InitKind, Scope};
+use crate::fmath::DetMath;
 use candle_core::{Result, Tensor, D};
 use diffrefiner::config::{NORM_X_OFFSET, NORM_X_RANGE, NORM_Y_OFFSET, NORM_Y_RANGE, POSENC_FREQS};
 
@@ -277,10 +278,10 @@ pub fn timestep_embedding(
     let mut v = Vec::with_capacity(ts.len() * dim);
     for &t in ts {
         let f: Vec<f64> = (0..half)
-            .map(|i| (-(10000f64.ln()) * i as f64 / half as f64).exp() * t as f64)
+            .map(|i| (-(10000f64.dln()) * i as f64 / half as f64).dexp() * t as f64)
             .collect();
-        v.extend(f.iter().map(|a| a.sin() as f32));
-        v.extend(f.iter().map(|a| a.cos() as f32));
+        v.extend(f.iter().map(|a| a.dsin() as f32));
+        v.extend(f.iter().map(|a| a.dcos() as f32));
     }
     Tensor::from_vec(v, (ts.len(), dim), device)
 }

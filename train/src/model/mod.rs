@@ -218,7 +218,7 @@ impl DiffRefiner {
 /// Raster bytes (`RASTER_LEN` per sample, channel-major) → [B, 2, 128, 128] f32 in [0, 1].
 pub fn raster_tensor(bytes: &[u8], device: &Device) -> Result<Tensor> {
     let per = RASTER_CHANNELS * RASTER_H * RASTER_W;
-    if bytes.is_empty() || bytes.len() % per != 0 {
+    if bytes.is_empty() || !bytes.len().is_multiple_of(per) {
         candle_core::bail!("raster length {} not a multiple of {per}", bytes.len());
     }
     let v: Vec<f32> = bytes.iter().map(|&b| b as f32 / 255.0).collect();

@@ -125,13 +125,14 @@ impl BevSampler {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fmath::DetMath;
     use candle_core::{Device, Var};
     use diffrefiner::config::{bev_cell_center, bev_point_to_grid};
 
     fn feat(b: usize, c: usize, h: usize, w: usize) -> Vec<f32> {
         // Smooth-ish but non-linear values so bilinear errors would show.
         (0..b * c * h * w)
-            .map(|i| ((i * 37 % 101) as f32 / 50.0 - 1.0) + (i as f32 * 0.01).sin())
+            .map(|i| ((i * 37 % 101) as f32 / 50.0 - 1.0) + (i as f32 * 0.01).dsin())
             .collect()
     }
 

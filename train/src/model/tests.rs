@@ -1,6 +1,7 @@
 use super::cost::network_cost;
 use super::loss::{losses, LossWeights, Targets};
 use super::*;
+use crate::fmath::DetMath;
 use crate::labels::AgentBox;
 use candle_core::{DType, Device, Tensor};
 use diffrefiner::config::{NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_SEM_CLASSES, SEG_H, SEG_W};
@@ -20,7 +21,7 @@ pub(crate) fn test_anchors() -> Tensor {
                 (speed * t, 0.0)
             } else {
                 let r = speed / yaw_rate;
-                (r * (yaw_rate * t).sin(), r * (1.0 - (yaw_rate * t).cos()))
+                (r * (yaw_rate * t).dsin(), r * (1.0 - (yaw_rate * t).dcos()))
             };
             v.extend([x, y]);
         }
@@ -52,7 +53,7 @@ fn train_mode(b: usize, seed: u64) -> RefineMode {
     let noise: Vec<f32> = (0..b * NUM_ANCHORS * TRAJ_POSES * 2)
         .map(|_| {
             let (u1, u2): (f32, f32) = (rng.gen_range(1e-7..1.0), rng.gen());
-            (-2.0 * u1.ln()).sqrt() * (core::f32::consts::TAU * u2).cos()
+            (-2.0 * u1.dln()).sqrt() * (core::f32::consts::TAU * u2).dcos()
         })
         .collect();
     let timesteps = (0..b)
@@ -307,7 +308,7 @@ fn losses_are_finite_and_matching_is_greedy() {
         assert!(s(t).is_finite() && s(t) >= 0.0);
     }
     // Random init over 7 classes: CE near ln 7.
-    assert!((s(&l.seg) - 7f32.ln()).abs() < 1.0, "seg CE {}", s(&l.seg));
+    assert!((s(&l.seg) - 7f32.dln()).abs() < 1.0, "seg CE {}", s(&l.seg));
     // Greedy matching: every GT matched once while queries suffice.
     let m = loss::match_agents(&o.agent_boxes, &boxes).unwrap();
     for (mi, gts) in m.iter().zip(&boxes) {

@@ -74,7 +74,9 @@ fn scene_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
 
 fn progress(len: u64) -> ProgressBar {
     let pb = ProgressBar::with_draw_target(Some(len), indicatif::ProgressDrawTarget::stderr());
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}") {
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
+    {
         pb.set_style(style.progress_chars("=> "));
     }
     pb.set_message("scoring");
@@ -99,10 +101,17 @@ pub fn score(args: &ScoreArgs) -> anyhow::Result<Summary> {
         m
     } else {
         let files = scene_files(&args.scenes)?;
-        anyhow::ensure!(!files.is_empty(), "no scene files found in {:?}", args.scenes);
+        anyhow::ensure!(
+            !files.is_empty(),
+            "no scene files found in {:?}",
+            args.scenes
+        );
         let scenes = files
             .iter()
-            .map(|f: &PathBuf| crate::scene_json::read_scene(Path::new(f)).with_context(|| format!("reading scene {}", f.display())))
+            .map(|f: &PathBuf| {
+                crate::scene_json::read_scene(Path::new(f))
+                    .with_context(|| format!("reading scene {}", f.display()))
+            })
             .collect::<anyhow::Result<Vec<_>>>()?;
         score_scenes_par(&scenes, &|s: &Scene| kind.plan(s))
     };
@@ -115,7 +124,8 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&s)?);
         return Ok(());
     }
-    let name = clap::ValueEnum::to_possible_value(&args.planner).map_or_else(String::new, |v| v.get_name().to_string());
+    let name = clap::ValueEnum::to_possible_value(&args.planner)
+        .map_or_else(String::new, |v| v.get_name().to_string());
     println!("planner {name}, {} scenes", s.scenes);
     println!("{:<8} {:>7}", "metric", "mean");
     for (name, v) in [
@@ -141,16 +151,30 @@ mod tests {
     use crate::world::fixtures;
 
     fn args(planner: PlannerKind, scenes: Vec<PathBuf>) -> ScoreArgs {
-        ScoreArgs { planner, split: world::Split::Test, count: 3, seed: 0, json: true, scenes }
+        ScoreArgs {
+            planner,
+            split: world::Split::Test,
+            count: 3,
+            seed: 0,
+            json: true,
+            scenes,
+        }
     }
 
     #[test]
     fn scores_json_scene_files_and_directories() {
-        let dir = std::env::temp_dir().join(format!("diffrefiner-score-test-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("diffrefiner-score-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let good = fixtures::straight_road(1, 3.5, 8.0);
         let mut bad = good.clone();
-        bad.agents.push(fixtures::straight_agent(1, world::AgentKind::Vehicle, [20.0, 0.0], 0.0, 0.0));
+        bad.agents.push(fixtures::straight_agent(
+            1,
+            world::AgentKind::Vehicle,
+            [20.0, 0.0],
+            0.0,
+            0.0,
+        ));
         std::fs::write(dir.join("a.json"), serde_json::to_string(&good).unwrap()).unwrap();
         std::fs::write(dir.join("b.json"), serde_json::to_string(&bad).unwrap()).unwrap();
         std::fs::write(dir.join("notes.txt"), "ignored").unwrap();
@@ -171,8 +195,15 @@ mod tests {
         assert_eq!(a, b);
         assert_eq!(a.scenes, 3);
         let json = serde_json::to_value(a).unwrap();
-        let keys: Vec<&str> = json.as_object().unwrap().keys().map(|k| k.as_str()).collect();
-        for k in ["scenes", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms"] {
+        let keys: Vec<&str> = json
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        for k in [
+            "scenes", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms",
+        ] {
             assert!(keys.contains(&k), "{k}");
         }
         assert_eq!(keys.len(), 11);

@@ -2,6 +2,7 @@
 //! (see `docs/SCORER.md` for every rule and how it differs from NAVSIM).
 
 use super::tracker::{self, EgoSim, DT};
+use crate::fmath::DetMath;
 use crate::geom::{self, Obb, P2};
 use crate::world::{Agent, AgentKind, AreaClass, Lane, Scene};
 use diffrefiner::config::SIM_STATES;
@@ -71,9 +72,31 @@ pub struct Metrics {
 impl Metrics {
     /// Sub-scores with EPDMS = NC·DAC·DDC·TLC × (5·EP + 5·TTC + 2·LK + 2·HC + 2·EC) / 16 filled in.
     #[allow(clippy::too_many_arguments)]
-    pub fn new(nc: f64, dac: f64, ddc: f64, tlc: f64, ep: f64, ttc: f64, lk: f64, hc: f64, ec: f64) -> Self {
-        let epdms = nc * dac * ddc * tlc * (5.0 * ep + 5.0 * ttc + 2.0 * lk + 2.0 * hc + 2.0 * ec) / 16.0;
-        Metrics { nc, dac, ddc, tlc, ep, ttc, lk, hc, ec, epdms }
+    pub fn new(
+        nc: f64,
+        dac: f64,
+        ddc: f64,
+        tlc: f64,
+        ep: f64,
+        ttc: f64,
+        lk: f64,
+        hc: f64,
+        ec: f64,
+    ) -> Self {
+        let epdms =
+            nc * dac * ddc * tlc * (5.0 * ep + 5.0 * ttc + 2.0 * lk + 2.0 * hc + 2.0 * ec) / 16.0;
+        Metrics {
+            nc,
+            dac,
+            ddc,
+            tlc,
+            ep,
+            ttc,
+            lk,
+            hc,
+            ec,
+            epdms,
+        }
     }
 }
 
@@ -90,7 +113,11 @@ pub fn score_plan(scene: &Scene, plan: &Trajectory, next_plan: Option<&Trajector
     let steps: Vec<StepInfo> = states.iter().map(|s| map.step_info(scene, s)).collect();
 
     let (nc, collided_at) = no_at_fault_collision(scene, &states, &steps);
-    let dac = if steps.iter().all(|s| !s.off_road) { 1.0 } else { 0.0 };
+    let dac = if steps.iter().all(|s| !s.off_road) {
+        1.0
+    } else {
+        0.0
+    };
     let ddc = driving_direction(&map, &states);
     let tlc = traffic_lights(scene, &steps);
     let ep = ego_progress(scene, &states, &reference);
@@ -100,7 +127,9 @@ pub fn score_plan(scene: &Scene, plan: &Trajectory, next_plan: Option<&Trajector
     let hc = if kin.comfortable() { 1.0 } else { 0.0 };
     let ec = match (next_plan, scene.next_frame.as_deref()) {
         (Some(np), Some(_)) if !np.is_finite() => 0.0,
-        (Some(np), Some(next)) => extended_comfort(scene, &kin, &Kinematics::of(&tracker::track(next, np))),
+        (Some(np), Some(next)) => {
+            extended_comfort(scene, &kin, &Kinematics::of(&tracker::track(next, np)))
+        }
         _ => 1.0,
     };
     Metrics::new(nc, dac, ddc, tlc, ep, ttc, lk, hc, ec)
@@ -110,13 +139,25 @@ pub fn score_plan(scene: &Scene, plan: &Trajectory, next_plan: Option<&Trajector
 
 /// The ego box of a tracked state.
 pub fn ego_box(scene: &Scene, s: &EgoSim) -> Obb {
-    Obb { center: s.pos(), heading: s.heading, length: scene.ego.length, width: scene.ego.width }
+    Obb {
+        center: s.pos(),
+        heading: s.heading,
+        length: scene.ego.length,
+        width: scene.ego.width,
+    }
 }
 
 /// An agent's box at step `k` (its last state beyond its future).
 pub fn agent_box(agent: &Agent, k: usize) -> Option<Obb> {
-    let st = agent.states.get(k.min(agent.states.len().saturating_sub(1)))?;
-    Some(Obb { center: [st.x, st.y], heading: st.heading, length: agent.length, width: agent.width })
+    let st = agent
+        .states
+        .get(k.min(agent.states.len().saturating_sub(1)))?;
+    Some(Obb {
+        center: [st.x, st.y],
+        heading: st.heading,
+        length: agent.length,
+        width: agent.width,
+    })
 }
 
 /// Proper or touching intersection of segments a–b and c–d.
@@ -135,7 +176,9 @@ fn segments_intersect(a: P2, b: P2, c: P2, d: P2) -> bool {
 /// Whether an oriented box and a polygon (vertex ring) overlap.
 pub fn box_overlaps_polygon(b: &Obb, poly: &[P2]) -> bool {
     let corners = b.corners();
-    if corners.iter().any(|c| geom::point_in_polygon(poly, *c)) || poly.iter().any(|p| b.contains(*p)) {
+    if corners.iter().any(|c| geom::point_in_polygon(poly, *c))
+        || poly.iter().any(|p| b.contains(*p))
+    {
         return true;
     }
     (0..4).any(|i| {
@@ -147,7 +190,7 @@ pub fn box_overlaps_polygon(b: &Obb, poly: &[P2]) -> bool {
 /// Angle between the heading of `from` and the direction to `to`.
 fn bearing(from: P2, heading: f32, to: P2) -> f32 {
     let d = geom::sub(to, from);
-    geom::wrap_angle(d[1].atan2(d[0]) - heading).abs()
+    geom::wrap_angle(d[1].datan2(d[0]) - heading).abs()
 }
 
 /// A polygon with its bounds, so most point tests end at the bounds check.
@@ -164,7 +207,11 @@ impl<'a> Poly<'a> {
     }
 
     fn contains(&self, p: P2) -> bool {
-        p[0] >= self.lo[0] && p[0] <= self.hi[0] && p[1] >= self.lo[1] && p[1] <= self.hi[1] && geom::point_in_polygon(&self.ring, p)
+        p[0] >= self.lo[0]
+            && p[0] <= self.hi[0]
+            && p[1] >= self.lo[1]
+            && p[1] <= self.hi[1]
+            && geom::point_in_polygon(&self.ring, p)
     }
 }
 
@@ -196,12 +243,28 @@ impl<'a> MapIndex<'a> {
             .filter(|l| l.centerline.len() >= 2)
             .map(|l| {
                 let mut poly = geom::offset_polyline(&l.centerline, l.width / 2.0);
-                poly.extend(geom::offset_polyline(&l.centerline, -l.width / 2.0).into_iter().rev());
+                poly.extend(
+                    geom::offset_polyline(&l.centerline, -l.width / 2.0)
+                        .into_iter()
+                        .rev(),
+                );
                 (l, Poly::new(poly.into()))
             })
             .collect();
-        let areas = |f: fn(AreaClass) -> bool| scene.map.areas.iter().filter(|a| f(a.class)).map(|a| Poly::new(a.polygon.as_slice().into())).collect();
-        MapIndex { lanes, drivable: areas(AreaClass::drivable), intersections: areas(|c| c == AreaClass::Intersection) }
+        let areas = |f: fn(AreaClass) -> bool| {
+            scene
+                .map
+                .areas
+                .iter()
+                .filter(|a| f(a.class))
+                .map(|a| Poly::new(a.polygon.as_slice().into()))
+                .collect()
+        };
+        MapIndex {
+            lanes,
+            drivable: areas(AreaClass::drivable),
+            intersections: areas(|c| c == AreaClass::Intersection),
+        }
     }
 
     fn on_drivable(&self, p: P2) -> bool {
@@ -210,31 +273,54 @@ impl<'a> MapIndex<'a> {
 
     /// Whether `p` is in an intersection (area or connector lane).
     pub fn in_intersection(&self, p: P2) -> bool {
-        self.intersections.iter().any(|poly| poly.contains(p)) || self.lanes.iter().any(|(l, poly)| l.in_intersection && poly.contains(p))
+        self.intersections.iter().any(|poly| poly.contains(p))
+            || self
+                .lanes
+                .iter()
+                .any(|(l, poly)| l.in_intersection && poly.contains(p))
     }
 
     /// Non-intersection lanes containing `p`, with whether each runs against `heading`.
     fn lanes_at(&self, p: P2, heading: f32) -> impl Iterator<Item = (&'a Lane, bool)> + '_ {
-        self.lanes.iter().filter(move |(l, poly)| !l.in_intersection && poly.contains(p)).filter_map(move |(l, _)| {
-            let pr = geom::project(&l.centerline, p)?;
-            Some((*l, geom::wrap_angle(pr.heading - heading).abs() > FRAC_PI_2))
-        })
+        self.lanes
+            .iter()
+            .filter(move |(l, poly)| !l.in_intersection && poly.contains(p))
+            .filter_map(move |(l, _)| {
+                let pr = geom::project(&l.centerline, p)?;
+                Some((*l, geom::wrap_angle(pr.heading - heading).abs() > FRAC_PI_2))
+            })
     }
 
     pub fn step_info(&self, scene: &Scene, s: &EgoSim) -> StepInfo {
         let ego = ego_box(scene, s);
         let corners = ego.corners();
         let off_road = corners.iter().any(|c| !self.on_drivable(*c));
-        let lanes_touched = self.lanes.iter().filter(|(_, poly)| corners.iter().any(|c| poly.contains(*c))).count();
-        let lane_holds_all = self.lanes.iter().any(|(_, poly)| corners.iter().all(|c| poly.contains(*c)));
-        StepInfo { ego, off_road, multiple_lanes: lanes_touched > 1 && !lane_holds_all, in_intersection: self.in_intersection(s.pos()) }
+        let lanes_touched = self
+            .lanes
+            .iter()
+            .filter(|(_, poly)| corners.iter().any(|c| poly.contains(*c)))
+            .count();
+        let lane_holds_all = self
+            .lanes
+            .iter()
+            .any(|(_, poly)| corners.iter().all(|c| poly.contains(*c)));
+        StepInfo {
+            ego,
+            off_road,
+            multiple_lanes: lanes_touched > 1 && !lane_holds_all,
+            in_intersection: self.in_intersection(s.pos()),
+        }
     }
 }
 
 // ------------------------------------------------------------------ NC
 
 /// NC and, per agent, the step of its first collision with the ego.
-pub fn no_at_fault_collision(scene: &Scene, states: &[EgoSim], steps: &[StepInfo]) -> (f64, Vec<Option<usize>>) {
+pub fn no_at_fault_collision(
+    scene: &Scene,
+    states: &[EgoSim],
+    steps: &[StepInfo],
+) -> (f64, Vec<Option<usize>>) {
     let mut nc = 1.0f64;
     let mut collided_at = vec![None; scene.agents.len()];
     for (k, (st, info)) in states.iter().zip(steps).enumerate() {
@@ -242,7 +328,9 @@ pub fn no_at_fault_collision(scene: &Scene, states: &[EgoSim], steps: &[StepInfo
             if collided_at[ai].is_some() {
                 continue;
             }
-            let Some(abox) = agent_box(agent, k) else { continue };
+            let Some(abox) = agent_box(agent, k) else {
+                continue;
+            };
             if !info.ego.intersects(&abox) {
                 continue;
             }
@@ -260,7 +348,11 @@ pub fn no_at_fault_collision(scene: &Scene, states: &[EgoSim], steps: &[StepInfo
                 info.multiple_lanes || info.off_road // lateral
             };
             if at_fault {
-                nc = nc.min(if agent.kind == AgentKind::StaticObject { 0.5 } else { 0.0 });
+                nc = nc.min(if agent.kind == AgentKind::StaticObject {
+                    0.5
+                } else {
+                    0.0
+                });
             }
         }
     }
@@ -272,7 +364,9 @@ fn front_hit(ego: &Obb, other: &Obb) -> bool {
     let c = ego.corners();
     let (fl, fr) = (c[0], c[3]);
     let oc = other.corners();
-    other.contains(fl) || other.contains(fr) || (0..4).any(|i| segments_intersect(fl, fr, oc[i], oc[(i + 1) % 4]))
+    other.contains(fl)
+        || other.contains(fr)
+        || (0..4).any(|i| segments_intersect(fl, fr, oc[i], oc[(i + 1) % 4]))
 }
 
 // ------------------------------------------------------------------ DDC
@@ -299,7 +393,10 @@ pub fn driving_direction(map: &MapIndex, states: &[EgoSim]) -> f64 {
             }
         })
         .collect();
-    let worst = progress.windows(DDC_WINDOW.min(progress.len()).max(1)).map(|w| w.iter().sum::<f32>()).fold(0.0, f32::max);
+    let worst = progress
+        .windows(DDC_WINDOW.min(progress.len()).max(1))
+        .map(|w| w.iter().sum::<f32>())
+        .fold(0.0, f32::max);
     if worst < DDC_LIMITS.0 {
         1.0
     } else if worst < DDC_LIMITS.1 {
@@ -315,10 +412,17 @@ pub fn driving_direction(map: &MapIndex, states: &[EgoSim]) -> f64 {
 /// already over the polygon at t = 0 are not entering).
 pub fn traffic_lights(scene: &Scene, steps: &[StepInfo]) -> f64 {
     for light in &scene.traffic_lights {
-        if light.stop_polygon.len() < 3 || steps.first().is_some_and(|s| box_overlaps_polygon(&s.ego, &light.stop_polygon)) {
+        if light.stop_polygon.len() < 3
+            || steps
+                .first()
+                .is_some_and(|s| box_overlaps_polygon(&s.ego, &light.stop_polygon))
+        {
             continue;
         }
-        let entered = steps.iter().enumerate().skip(1).any(|(k, s)| light.red.get(k).copied().unwrap_or(false) && box_overlaps_polygon(&s.ego, &light.stop_polygon));
+        let entered = steps.iter().enumerate().skip(1).any(|(k, s)| {
+            light.red.get(k).copied().unwrap_or(false)
+                && box_overlaps_polygon(&s.ego, &light.stop_polygon)
+        });
         if entered {
             return 0.0;
         }
@@ -331,10 +435,12 @@ pub fn traffic_lights(scene: &Scene, steps: &[StepInfo]) -> f64 {
 /// Route progress (≥ 0) of the tracked states.
 pub fn route_progress(route: &[P2], states: &[EgoSim]) -> f32 {
     match (states.first(), states.last()) {
-        (Some(a), Some(b)) => match (geom::project(route, a.pos()), geom::project(route, b.pos())) {
-            (Some(pa), Some(pb)) => (pb.s - pa.s).max(0.0),
-            _ => 0.0,
-        },
+        (Some(a), Some(b)) => {
+            match (geom::project(route, a.pos()), geom::project(route, b.pos())) {
+                (Some(pa), Some(pb)) => (pb.s - pa.s).max(0.0),
+                _ => 0.0,
+            }
+        }
         _ => 0.0,
     }
 }
@@ -354,31 +460,42 @@ pub fn ego_progress(scene: &Scene, states: &[EgoSim], reference: &[EgoSim]) -> f
 /// 0 when the ego box, projected ahead at its current speed and heading,
 /// meets an agent ahead of it (or not behind it while in an intersection,
 /// off-road or straddling lanes). Agents already collided with are skipped.
-pub fn time_to_collision(scene: &Scene, states: &[EgoSim], steps: &[StepInfo], collided_at: &[Option<usize>]) -> f64 {
+pub fn time_to_collision(
+    scene: &Scene,
+    states: &[EgoSim],
+    steps: &[StepInfo],
+    collided_at: &[Option<usize>],
+) -> f64 {
     for (k, (st, info)) in states.iter().zip(steps).enumerate() {
         if st.speed < TTC_MIN_SPEED {
             continue;
         }
         let exposed = info.in_intersection || info.off_road || info.multiple_lanes;
-        let dir = [st.heading.cos(), st.heading.sin()];
+        let dir = [st.heading.dcos(), st.heading.dsin()];
         for dk in TTC_STEPS {
             let kf = k + dk;
             if kf >= SIM_STATES {
                 break;
             }
-            let projected = Obb { center: geom::add(st.pos(), geom::scale(dir, st.speed * dk as f32 * DT)), ..info.ego };
+            let projected = Obb {
+                center: geom::add(st.pos(), geom::scale(dir, st.speed * dk as f32 * DT)),
+                ..info.ego
+            };
             for (ai, agent) in scene.agents.iter().enumerate() {
                 if collided_at[ai].is_some_and(|c| c <= k) {
                     continue;
                 }
-                let Some(abox) = agent_box(agent, kf) else { continue };
+                let Some(abox) = agent_box(agent, kf) else {
+                    continue;
+                };
                 if !projected.intersects(&abox) {
                     continue;
                 }
                 // Judged from the projected ego, and never for an agent that
                 // is behind the ego now: traffic closing in from behind is
                 // not the ego's time-to-collision.
-                let now_behind = agent_box(agent, k).is_some_and(|a| bearing(st.pos(), st.heading, a.center) > BEHIND_ANGLE);
+                let now_behind = agent_box(agent, k)
+                    .is_some_and(|a| bearing(st.pos(), st.heading, a.center) > BEHIND_ANGLE);
                 let b = bearing(projected.center, st.heading, abox.center);
                 if !now_behind && (b < AHEAD_ANGLE || (exposed && b <= BEHIND_ANGLE)) {
                     return 0.0;
@@ -463,7 +580,9 @@ pub fn savgol(y: &[f32], window: usize, deriv: usize, dt: f32) -> Vec<f32> {
 /// Solves a 3×3 linear system by Gaussian elimination with partial pivoting.
 fn solve3(mut m: [[f64; 3]; 3], mut r: [f64; 3]) -> [f64; 3] {
     for col in 0..3 {
-        let piv = (col..3).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs())).unwrap_or(col);
+        let piv = (col..3)
+            .max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))
+            .unwrap_or(col);
         m.swap(col, piv);
         r.swap(col, piv);
         if m[col][col].abs() < 1e-12 {
@@ -506,12 +625,30 @@ impl Kinematics {
         let lon_raw: Vec<f32> = states.iter().map(|s| s.accel).collect();
         let lat_raw: Vec<f32> = states.iter().map(|s| s.speed * s.yaw_rate).collect();
         let yaw_raw: Vec<f32> = states.iter().map(|s| s.yaw_rate).collect();
-        let mag_raw: Vec<f32> = lon_raw.iter().zip(&lat_raw).map(|(a, b)| a.hypot(*b)).collect();
+        let mag_raw: Vec<f32> = lon_raw
+            .iter()
+            .zip(&lat_raw)
+            .map(|(a, b)| a.dhypot(*b))
+            .collect();
         let lon_accel = savgol(&lon_raw, SMOOTH_WINDOW, 0, DT);
         let lat_accel = savgol(&lat_raw, SMOOTH_WINDOW, 0, DT);
-        let accel_vec: Vec<P2> = states.iter().zip(lon_accel.iter().zip(&lat_accel)).map(|(s, (lo, la))| geom::rotate([*lo, *la], s.heading)).collect();
-        let ax = savgol(&accel_vec.iter().map(|a| a[0]).collect::<Vec<_>>(), DERIV_WINDOW, 1, DT);
-        let ay = savgol(&accel_vec.iter().map(|a| a[1]).collect::<Vec<_>>(), DERIV_WINDOW, 1, DT);
+        let accel_vec: Vec<P2> = states
+            .iter()
+            .zip(lon_accel.iter().zip(&lat_accel))
+            .map(|(s, (lo, la))| geom::rotate([*lo, *la], s.heading))
+            .collect();
+        let ax = savgol(
+            &accel_vec.iter().map(|a| a[0]).collect::<Vec<_>>(),
+            DERIV_WINDOW,
+            1,
+            DT,
+        );
+        let ay = savgol(
+            &accel_vec.iter().map(|a| a[1]).collect::<Vec<_>>(),
+            DERIV_WINDOW,
+            1,
+            DT,
+        );
         Kinematics {
             jerk: savgol(&mag_raw, DERIV_WINDOW, 1, DT),
             lon_jerk: savgol(&lon_raw, DERIV_WINDOW, 1, DT),
@@ -527,8 +664,9 @@ impl Kinematics {
     /// NAVSIM's history-comfort limits, all satisfied at every step.
     pub fn comfortable(&self) -> bool {
         let all = |v: &[f32], ok: &dyn Fn(f32) -> bool| v.iter().all(|x| ok(*x));
-        all(&self.lon_accel, &|a| a > HC_LON_ACCEL.0 && a < HC_LON_ACCEL.1)
-            && all(&self.lat_accel, &|a| a.abs() < HC_LAT_ACCEL)
+        all(&self.lon_accel, &|a| {
+            a > HC_LON_ACCEL.0 && a < HC_LON_ACCEL.1
+        }) && all(&self.lat_accel, &|a| a.abs() < HC_LAT_ACCEL)
             && all(&self.jerk, &|j| j.abs() < HC_JERK)
             && all(&self.lon_jerk, &|j| j.abs() < HC_LON_JERK)
             && all(&self.yaw_accel, &|a| a.abs() < HC_YAW_ACCEL)
@@ -541,15 +679,27 @@ impl Kinematics {
 /// the current frame is the expert's at 0.5 s, as `next_frame` is defined).
 pub fn extended_comfort(scene: &Scene, cur: &Kinematics, next: &Kinematics) -> f64 {
     let h0 = scene.expert.poses[0].heading;
-    let n = cur.accel_vec.len().saturating_sub(EC_SHIFT).min(next.accel_vec.len());
+    let n = cur
+        .accel_vec
+        .len()
+        .saturating_sub(EC_SHIFT)
+        .min(next.accel_vec.len());
     if n == 0 {
         return 1.0;
     }
     let rms_vec = |a: &[P2], b: &[P2]| {
-        let s: f32 = (0..n).map(|i| geom::dist(geom::rotate(a[i + EC_SHIFT], -h0), b[i]).powi(2)).sum();
+        let s: f32 = (0..n)
+            .map(|i| geom::dist(geom::rotate(a[i + EC_SHIFT], -h0), b[i]).dpowi(2))
+            .sum();
         (s / n as f32).sqrt()
     };
-    let rms = |a: &[f32], b: &[f32]| ((0..n).map(|i| (a[i + EC_SHIFT] - b[i]).powi(2)).sum::<f32>() / n as f32).sqrt();
+    let rms = |a: &[f32], b: &[f32]| {
+        ((0..n)
+            .map(|i| (a[i + EC_SHIFT] - b[i]).dpowi(2))
+            .sum::<f32>()
+            / n as f32)
+            .sqrt()
+    };
     let ok = rms_vec(&cur.accel_vec, &next.accel_vec) <= EC_ACCEL
         && rms_vec(&cur.jerk_vec, &next.jerk_vec) <= EC_JERK
         && rms(&cur.yaw_rate, &next.yaw_rate) <= EC_YAW_RATE
@@ -568,29 +718,42 @@ mod tests {
     #[test]
     fn savgol_is_exact_on_quadratics() {
         // y = 3 + 2t − 0.5t² sampled at 0.1 s: value and derivative 2 − t everywhere, edges included.
-        let y: Vec<f32> = (0..41).map(|k| {
-            let t = k as f32 * 0.1;
-            3.0 + 2.0 * t - 0.5 * t * t
-        }).collect();
+        let y: Vec<f32> = (0..41)
+            .map(|k| {
+                let t = k as f32 * 0.1;
+                3.0 + 2.0 * t - 0.5 * t * t
+            })
+            .collect();
         let v = savgol(&y, DERIV_WINDOW, 0, 0.1);
         let d = savgol(&y, DERIV_WINDOW, 1, 0.1);
         for k in 0..41 {
             let t = k as f32 * 0.1;
             assert!((v[k] - y[k]).abs() < 1e-4, "value at {k}");
-            assert!((d[k] - (2.0 - t)).abs() < 1e-3, "derivative at {k}: {}", d[k]);
+            assert!(
+                (d[k] - (2.0 - t)).abs() < 1e-3,
+                "derivative at {k}: {}",
+                d[k]
+            );
         }
     }
 
     #[test]
     fn savgol_smooths_noise() {
-        let y: Vec<f32> = (0..41).map(|k| if k % 2 == 0 { 1.0 } else { -1.0 }).collect();
+        let y: Vec<f32> = (0..41)
+            .map(|k| if k % 2 == 0 { 1.0 } else { -1.0 })
+            .collect();
         let v = savgol(&y, SMOOTH_WINDOW, 0, 0.1);
         assert!(v[10..30].iter().all(|x| x.abs() < 0.3), "{v:?}");
     }
 
     #[test]
     fn box_polygon_overlap() {
-        let b = Obb { center: [0.0, 0.0], heading: 0.3, length: 4.0, width: 2.0 };
+        let b = Obb {
+            center: [0.0, 0.0],
+            heading: 0.3,
+            length: 4.0,
+            width: 2.0,
+        };
         let far = [[5.0, -1.0], [6.0, -1.0], [6.0, 1.0], [5.0, 1.0]];
         let thin = [[1.0, -10.0], [1.2, -10.0], [1.2, 10.0], [1.0, 10.0]]; // crosses, no vertex inside either
         assert!(!box_overlaps_polygon(&b, &far));

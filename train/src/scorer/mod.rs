@@ -5,9 +5,9 @@
 pub mod cli;
 pub mod metrics;
 pub mod planners;
-pub mod tracker;
 #[cfg(test)]
 mod tests;
+pub mod tracker;
 
 pub use metrics::{score_plan, Metrics};
 
@@ -55,7 +55,19 @@ impl Summary {
     /// Means of `metrics`, accumulated in the given order (so sequential and
     /// parallel scoring give bit-identical summaries). All zeros when empty.
     pub fn of(metrics: &[Metrics]) -> Self {
-        let mut s = Summary { scenes: metrics.len(), nc: 0.0, dac: 0.0, ddc: 0.0, tlc: 0.0, ep: 0.0, ttc: 0.0, lk: 0.0, hc: 0.0, ec: 0.0, epdms: 0.0 };
+        let mut s = Summary {
+            scenes: metrics.len(),
+            nc: 0.0,
+            dac: 0.0,
+            ddc: 0.0,
+            tlc: 0.0,
+            ep: 0.0,
+            ttc: 0.0,
+            lk: 0.0,
+            hc: 0.0,
+            ec: 0.0,
+            epdms: 0.0,
+        };
         for m in metrics {
             s.nc += m.nc;
             s.dac += m.dac;
@@ -69,7 +81,18 @@ impl Summary {
             s.epdms += m.epdms;
         }
         let n = metrics.len().max(1) as f64;
-        for v in [&mut s.nc, &mut s.dac, &mut s.ddc, &mut s.tlc, &mut s.ep, &mut s.ttc, &mut s.lk, &mut s.hc, &mut s.ec, &mut s.epdms] {
+        for v in [
+            &mut s.nc,
+            &mut s.dac,
+            &mut s.ddc,
+            &mut s.tlc,
+            &mut s.ep,
+            &mut s.ttc,
+            &mut s.lk,
+            &mut s.hc,
+            &mut s.ec,
+            &mut s.epdms,
+        ] {
             *v /= n;
         }
         s
@@ -84,11 +107,20 @@ pub fn score_planner<P: Planner + ?Sized>(scenes: &[Scene], planner: &mut P) -> 
 
 /// Per-scene metrics of a thread-safe planner, scored in parallel (results
 /// in scene order).
-pub fn score_scenes_par<F: Fn(&Scene) -> Trajectory + Sync>(scenes: &[Scene], planner: &F) -> Vec<Metrics> {
-    scenes.par_iter().map(|s| score_scene(s, &mut |sc: &Scene| planner(sc))).collect()
+pub fn score_scenes_par<F: Fn(&Scene) -> Trajectory + Sync>(
+    scenes: &[Scene],
+    planner: &F,
+) -> Vec<Metrics> {
+    scenes
+        .par_iter()
+        .map(|s| score_scene(s, &mut |sc: &Scene| planner(sc)))
+        .collect()
 }
 
 /// [`score_planner`] in parallel with rayon; identical results.
-pub fn score_planner_par<F: Fn(&Scene) -> Trajectory + Sync>(scenes: &[Scene], planner: &F) -> Summary {
+pub fn score_planner_par<F: Fn(&Scene) -> Trajectory + Sync>(
+    scenes: &[Scene],
+    planner: &F,
+) -> Summary {
     Summary::of(&score_scenes_par(scenes, planner))
 }

@@ -63,14 +63,21 @@ mod tests {
     fn baselines_move_as_specified() {
         let scene = fixtures::straight_road(1, 3.5, 6.0);
         let c = cv(&scene);
-        assert!((c.poses[7].x - 24.0).abs() < 1e-4 && c.poses.iter().all(|p| p.y == 0.0 && p.heading == 0.0));
+        assert!(
+            (c.poses[7].x - 24.0).abs() < 1e-4
+                && c.poses.iter().all(|p| p.y == 0.0 && p.heading == 0.0)
+        );
         let s = cv_stop(&scene);
         // Slower than cv from the start, monotone, and stopped before 4 s.
         assert!(s.poses[0].x < 3.0 && s.poses[0].x > 2.5);
         assert!(s.poses.windows(2).all(|w| w[1].x >= w[0].x));
         assert!((s.poses[7].x - s.poses[6].x).abs() < 1e-4);
         // A hard 3 m/s² stop from 6 m/s takes 6 m; the jerk-limited one takes longer but not much.
-        assert!(s.poses[7].x > 6.0 && s.poses[7].x < 10.0, "{}", s.poses[7].x);
+        assert!(
+            s.poses[7].x > 6.0 && s.poses[7].x < 10.0,
+            "{}",
+            s.poses[7].x
+        );
         assert_eq!(expert(&scene), scene.expert);
     }
 }

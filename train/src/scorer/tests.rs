@@ -3,6 +3,7 @@
 use super::metrics::{self, MapIndex};
 use super::planners::{cv, cv_stop};
 use super::*;
+use crate::fmath::DetMath;
 use crate::world::fixtures::*;
 use crate::world::{AgentKind, Scene};
 use diffrefiner::{Pose, Trajectory};
@@ -25,7 +26,13 @@ fn contacts(scene: &Scene, plan: &Trajectory) -> Vec<Option<usize>> {
 }
 
 fn with_agent(mut scene: Scene, kind: AgentKind, at: [f32; 2], heading: f32, speed: f32) -> Scene {
-    scene.agents.push(straight_agent(scene.agents.len() as u32, kind, at, heading, speed));
+    scene.agents.push(straight_agent(
+        scene.agents.len() as u32,
+        kind,
+        at,
+        heading,
+        speed,
+    ));
     scene
 }
 
@@ -40,7 +47,7 @@ fn braking_plan(v: f32, d: f32) -> Trajectory {
 fn arc_plan(r: f32, v: f32) -> Trajectory {
     plan_xy(|t| {
         let th = v * t / r;
-        [r * th.sin(), r * (1.0 - th.cos())]
+        [r * th.dsin(), r * (1.0 - th.dcos())]
     })
 }
 
@@ -48,7 +55,9 @@ fn arc_plan(r: f32, v: f32) -> Trajectory {
 fn expert_on_empty_road_scores_one_everywhere() {
     let s = road();
     let m = score(&s, &s.expert);
-    for v in [m.nc, m.dac, m.ddc, m.tlc, m.ep, m.ttc, m.lk, m.hc, m.ec, m.epdms] {
+    for v in [
+        m.nc, m.dac, m.ddc, m.tlc, m.ep, m.ttc, m.lk, m.hc, m.ec, m.epdms,
+    ] {
         assert_eq!(v, 1.0, "{m:?}");
     }
 }
@@ -80,9 +89,18 @@ fn nc_static_object_gives_half_and_pedestrian_zero() {
 
 #[test]
 fn nc_rear_ended_ego_is_not_at_fault() {
-    let s = with_agent(straight_road(1, 3.5, 5.0), AgentKind::Vehicle, [-10.0, 0.0], 0.0, 15.0);
+    let s = with_agent(
+        straight_road(1, 3.5, 5.0),
+        AgentKind::Vehicle,
+        [-10.0, 0.0],
+        0.0,
+        15.0,
+    );
     let plan = cv(&s);
-    assert!(contacts(&s, &plan)[0].is_some(), "the car must actually hit the ego");
+    assert!(
+        contacts(&s, &plan)[0].is_some(),
+        "the car must actually hit the ego"
+    );
     let m = score(&s, &plan);
     assert_eq!(m.nc, 1.0);
     // Coming from behind is not a TTC violation either.
@@ -98,7 +116,13 @@ fn nc_lateral_hit_is_at_fault_only_when_straddling_lanes() {
     assert!(contacts(&in_lane, &plan)[0].is_some());
     assert_eq!(score(&in_lane, &plan).nc, 1.0);
     // Same relative geometry, but the ego drives on the lane divider.
-    let straddling = with_agent(shift_map(base, -1.75), AgentKind::Vehicle, [-1.0, 3.5], -0.3, 8.0);
+    let straddling = with_agent(
+        shift_map(base, -1.75),
+        AgentKind::Vehicle,
+        [-1.0, 3.5],
+        -0.3,
+        8.0,
+    );
     assert!(contacts(&straddling, &plan)[0].is_some());
     assert_eq!(score(&straddling, &plan).nc, 0.0);
 }
@@ -125,7 +149,8 @@ fn tlc_fails_when_running_a_red_light() {
     let mut s = road();
     // Stop polygon 1 m past where cv-stop's front bumper comes to rest.
     let front = cv_stop(&s).poses[7].x + 2.3;
-    s.traffic_lights.push(red_light(0, (front + 1.0, front + 2.0), (-1.75, 1.75)));
+    s.traffic_lights
+        .push(red_light(0, (front + 1.0, front + 2.0), (-1.75, 1.75)));
     assert_eq!(score(&s, &cv(&s)).tlc, 0.0);
     assert_eq!(score(&s, &cv_stop(&s)).tlc, 1.0);
     s.traffic_lights[0].red = vec![false; s.traffic_lights[0].red.len()];
@@ -135,7 +160,9 @@ fn tlc_fails_when_running_a_red_light() {
 #[test]
 fn ep_stopping_plan_gets_little_progress() {
     let s = road();
-    let stop = Trajectory { poses: [Pose::default(); 8] };
+    let stop = Trajectory {
+        poses: [Pose::default(); 8],
+    };
     let m = score(&s, &stop);
     // Braking from 8 m/s takes at most ~6 m of the expert's 32 m.
     assert!(m.ep < 0.25, "ep {}", m.ep);
@@ -149,21 +176,46 @@ fn ep_stopping_plan_gets_little_progress() {
 fn ttc_stopped_car_close_ahead_triggers() {
     // Stops with 0.8 m to spare: no collision, but the 0.9 s projection meets the car.
     let stop = cv_stop(&road());
-    let s = with_agent(road(), AgentKind::Vehicle, [stop.poses[7].x + 2.3 + 0.8 + 2.25, 0.0], 0.0, 0.0);
+    let s = with_agent(
+        road(),
+        AgentKind::Vehicle,
+        [stop.poses[7].x + 2.3 + 0.8 + 2.25, 0.0],
+        0.0,
+        0.0,
+    );
     let m = score(&s, &stop);
     assert_eq!((m.nc, m.ttc), (1.0, 0.0));
     // EPDMS is the weighted sum with TTC = 0 (NC, DAC, DDC, TLC, LK, HC, EC all 1).
-    assert_eq!((m.dac, m.ddc, m.tlc, m.lk, m.hc, m.ec), (1.0, 1.0, 1.0, 1.0, 1.0, 1.0));
+    assert_eq!(
+        (m.dac, m.ddc, m.tlc, m.lk, m.hc, m.ec),
+        (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    );
     assert!((m.epdms - (5.0 * m.ep + 6.0) / 16.0).abs() < 1e-12);
     // The expert covers 32 m; the tracked stop about what the plan says.
-    assert!((m.ep - stop.poses[7].x as f64 / 32.0).abs() < 0.03, "ep {}", m.ep);
+    assert!(
+        (m.ep - stop.poses[7].x as f64 / 32.0).abs() < 0.03,
+        "ep {}",
+        m.ep
+    );
 }
 
 #[test]
 fn ttc_head_on_car_in_ego_lane_triggers_but_not_in_its_own_lane() {
-    let s = with_agent(road(), AgentKind::Vehicle, [45.0, 0.0], std::f32::consts::PI, 8.0);
+    let s = with_agent(
+        road(),
+        AgentKind::Vehicle,
+        [45.0, 0.0],
+        std::f32::consts::PI,
+        8.0,
+    );
     assert_eq!(score(&s, &cv(&s)).ttc, 0.0);
-    let passing = with_agent(road(), AgentKind::Vehicle, [45.0, 3.5], std::f32::consts::PI, 8.0);
+    let passing = with_agent(
+        road(),
+        AgentKind::Vehicle,
+        [45.0, 3.5],
+        std::f32::consts::PI,
+        8.0,
+    );
     let m = score(&passing, &cv(&passing));
     assert_eq!((m.ttc, m.nc), (1.0, 1.0));
 }
@@ -178,7 +230,7 @@ fn lk_fails_one_metre_off_centre_and_passes_at_30cm() {
 #[test]
 fn hc_fails_on_swerve_and_hard_brake() {
     let s = straight_road(2, 3.5, 8.0);
-    let swerve = plan_xy(|t| [8.0 * t, 1.5 * (std::f32::consts::TAU * t / 1.5).sin()]);
+    let swerve = plan_xy(|t| [8.0 * t, 1.5 * (std::f32::consts::TAU * t / 1.5).dsin()]);
     assert_eq!(score(&s, &swerve).hc, 0.0);
     let fast = straight_road(2, 3.5, 10.0);
     assert_eq!(score(&fast, &braking_plan(10.0, 7.0)).hc, 0.0);
@@ -197,7 +249,10 @@ fn ec_compares_consecutive_plans() {
     // A steady curve continued 0.5 s later is consistent in the next frame.
     let arc = arc_plan(40.0, 8.0);
     s.expert = arc;
-    s.next_frame = Some(Box::new(Scene { expert: arc, ..road() }));
+    s.next_frame = Some(Box::new(Scene {
+        expert: arc,
+        ..road()
+    }));
     assert_eq!(score_plan(&s, &arc, Some(&arc)).ec, 1.0);
     assert_eq!(score_plan(&s, &arc, Some(&cv(&s))).ec, 0.0);
 }
@@ -205,9 +260,17 @@ fn ec_compares_consecutive_plans() {
 #[test]
 fn epdms_formula() {
     // 0.5·1·0.5·1 × (5·0.8 + 0 + 2 + 2 + 0)/16 = 0.25 × 8/16.
-    assert!((Metrics::new(0.5, 1.0, 0.5, 1.0, 0.8, 0.0, 1.0, 1.0, 0.0).epdms - 0.125).abs() < 1e-12);
-    assert_eq!(Metrics::new(1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0).epdms, 0.0);
-    assert_eq!(Metrics::new(1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0).epdms, 0.0);
+    assert!(
+        (Metrics::new(0.5, 1.0, 0.5, 1.0, 0.8, 0.0, 1.0, 1.0, 0.0).epdms - 0.125).abs() < 1e-12
+    );
+    assert_eq!(
+        Metrics::new(1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0).epdms,
+        0.0
+    );
+    assert_eq!(
+        Metrics::new(1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0).epdms,
+        0.0
+    );
 }
 
 #[test]
@@ -215,7 +278,13 @@ fn parallel_scoring_matches_sequential() {
     let scenes: Vec<Scene> = (0..6)
         .map(|i| {
             let s = straight_road(1 + i % 2, 3.5, 4.0 + i as f32);
-            with_agent(s, AgentKind::Vehicle, [15.0 + 3.0 * i as f32, 0.0], 0.0, i as f32)
+            with_agent(
+                s,
+                AgentKind::Vehicle,
+                [15.0 + 3.0 * i as f32, 0.0],
+                0.0,
+                i as f32,
+            )
         })
         .collect();
     let seq = score_planner(&scenes, &mut |s: &Scene| cv(s));
@@ -232,9 +301,10 @@ fn summary_means() {
     let bad = score(&s, &straight_plan(8.0, -3.0));
     let sum = Summary::of(&[good, bad]);
     assert_eq!(sum.scenes, 2);
-    assert!((sum.dac - 0.5).abs() < 1e-12 && (sum.epdms - (good.epdms + bad.epdms) / 2.0).abs() < 1e-12);
+    assert!(
+        (sum.dac - 0.5).abs() < 1e-12 && (sum.epdms - (good.epdms + bad.epdms) / 2.0).abs() < 1e-12
+    );
 }
-
 
 #[test]
 fn expert_on_a_curved_road_scores_one() {
@@ -243,14 +313,27 @@ fn expert_on_a_curved_road_scores_one() {
     let centre: Vec<[f32; 2]> = (-5..=60)
         .map(|i| {
             let th = i as f32 / r;
-            [r * th.sin(), r * (1.0 - th.cos())]
+            [r * th.dsin(), r * (1.0 - th.dcos())]
         })
         .collect();
     let mut s = road();
-    s.map.lanes = vec![crate::world::Lane { id: 0, centerline: centre.clone(), width: 3.5, in_intersection: false, successors: vec![] }];
+    s.map.lanes = vec![crate::world::Lane {
+        id: 0,
+        centerline: centre.clone(),
+        width: 3.5,
+        in_intersection: false,
+        successors: vec![],
+    }];
     let mut poly = crate::geom::offset_polyline(&centre, 2.5);
-    poly.extend(crate::geom::offset_polyline(&centre, -2.5).into_iter().rev());
-    s.map.areas = vec![crate::world::Area { class: crate::world::AreaClass::Road, polygon: poly }];
+    poly.extend(
+        crate::geom::offset_polyline(&centre, -2.5)
+            .into_iter()
+            .rev(),
+    );
+    s.map.areas = vec![crate::world::Area {
+        class: crate::world::AreaClass::Road,
+        polygon: poly,
+    }];
     s.map.markings.clear();
     s.route = centre;
     s.expert = arc_plan(r, 8.0);
@@ -264,7 +347,10 @@ fn expert_on_a_curved_road_scores_one() {
 
 fn with_intersection(mut scene: Scene, x: (f32, f32)) -> Scene {
     let rect = vec![[x.0, -1.75], [x.1, -1.75], [x.1, 12.25], [x.0, 12.25]];
-    scene.map.areas.push(crate::world::Area { class: crate::world::AreaClass::Intersection, polygon: rect });
+    scene.map.areas.push(crate::world::Area {
+        class: crate::world::AreaClass::Intersection,
+        polygon: rect,
+    });
     scene
 }
 

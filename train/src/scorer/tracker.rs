@@ -9,6 +9,7 @@
 //! Velocities implied by the plan are only used as the reference; what the
 //! metrics see is what the bicycle actually did.
 
+use crate::fmath::DetMath;
 use crate::geom::{self, P2};
 use crate::world::Scene;
 use diffrefiner::config::{EGO_WHEELBASE_M, SIM_HZ, SIM_STATES, TRAJ_DT, TRAJ_POSES};
@@ -81,7 +82,10 @@ pub fn reference(plan: &Trajectory, v0: f32) -> Reference {
         knots_s[i + 1] = knots_s[i] + geom::dist(prev, [p.x, p.y]);
         prev = [p.x, p.y];
     }
-    let d: Vec<f32> = knots_s.windows(2).map(|w| (w[1] - w[0]) / TRAJ_DT).collect();
+    let d: Vec<f32> = knots_s
+        .windows(2)
+        .map(|w| (w[1] - w[0]) / TRAJ_DT)
+        .collect();
     let mut m = [0.0f32; TRAJ_POSES + 1];
     m[0] = v0.max(0.0);
     for i in 1..TRAJ_POSES {
@@ -100,16 +104,31 @@ pub fn reference(plan: &Trajectory, v0: f32) -> Reference {
         }
     }
     let per_knot = (TRAJ_DT * SIM_HZ as f32).round() as usize;
-    let (mut s, mut v, mut a) = (Vec::with_capacity(SIM_STATES), Vec::with_capacity(SIM_STATES), Vec::with_capacity(SIM_STATES));
+    let (mut s, mut v, mut a) = (
+        Vec::with_capacity(SIM_STATES),
+        Vec::with_capacity(SIM_STATES),
+        Vec::with_capacity(SIM_STATES),
+    );
     for k in 0..SIM_STATES {
         let seg = (k / per_knot).min(TRAJ_POSES - 1);
         let u = (k - seg * per_knot) as f32 / per_knot as f32;
         let (h, p0, p1) = (TRAJ_DT, knots_s[seg], knots_s[seg + 1]);
         let (m0, m1) = (m[seg] * h, m[seg + 1] * h);
         let (u2, u3) = (u * u, u * u * u);
-        s.push((2.0 * u3 - 3.0 * u2 + 1.0) * p0 + (u3 - 2.0 * u2 + u) * m0 + (-2.0 * u3 + 3.0 * u2) * p1 + (u3 - u2) * m1);
-        let ds = (6.0 * u2 - 6.0 * u) * p0 + (3.0 * u2 - 4.0 * u + 1.0) * m0 + (-6.0 * u2 + 6.0 * u) * p1 + (3.0 * u2 - 2.0 * u) * m1;
-        let dds = (12.0 * u - 6.0) * p0 + (6.0 * u - 4.0) * m0 + (-12.0 * u + 6.0) * p1 + (6.0 * u - 2.0) * m1;
+        s.push(
+            (2.0 * u3 - 3.0 * u2 + 1.0) * p0
+                + (u3 - 2.0 * u2 + u) * m0
+                + (-2.0 * u3 + 3.0 * u2) * p1
+                + (u3 - u2) * m1,
+        );
+        let ds = (6.0 * u2 - 6.0 * u) * p0
+            + (3.0 * u2 - 4.0 * u + 1.0) * m0
+            + (-6.0 * u2 + 6.0 * u) * p1
+            + (3.0 * u2 - 2.0 * u) * m1;
+        let dds = (12.0 * u - 6.0) * p0
+            + (6.0 * u - 4.0) * m0
+            + (-12.0 * u + 6.0) * p1
+            + (6.0 * u - 2.0) * m1;
         v.push((ds / h).max(0.0));
         a.push(dds / (h * h));
     }
@@ -128,10 +147,13 @@ struct Path {
 
 impl Path {
     fn new(plan: &Trajectory) -> Self {
-        let kappa_max = MAX_STEER.tan() / EGO_WHEELBASE_M;
+        let kappa_max = MAX_STEER.dtan() / EGO_WHEELBASE_M;
         let mut points: Vec<P2> = vec![[0.0, 0.0]];
         for p in &plan.poses {
-            if points.last().is_some_and(|q| geom::dist(*q, [p.x, p.y]) > 1e-3) {
+            if points
+                .last()
+                .is_some_and(|q| geom::dist(*q, [p.x, p.y]) > 1e-3)
+            {
                 points.push([p.x, p.y]);
             }
         }
@@ -146,7 +168,11 @@ impl Path {
             // Menger curvature of three consecutive knots.
             let (a, b, c) = (points[i - 1], points[i], points[i + 1]);
             let den = geom::dist(a, b) * geom::dist(b, c) * geom::dist(a, c);
-            kappa[i] = if den > 1e-9 { 2.0 * geom::cross(geom::sub(b, a), geom::sub(c, a)) / den } else { 0.0 };
+            kappa[i] = if den > 1e-9 {
+                2.0 * geom::cross(geom::sub(b, a), geom::sub(c, a)) / den
+            } else {
+                0.0
+            };
         }
         if n >= 2 {
             kappa[n - 1] = kappa[n - 2];
@@ -156,12 +182,15 @@ impl Path {
         }
         let end_heading = if n >= 2 {
             let d = geom::sub(points[n - 1], points[n - 2]);
-            d[1].atan2(d[0])
+            d[1].datan2(d[0])
         } else {
             0.0
         };
         let last = points[n - 1];
-        points.push(geom::add(last, [20.0 * end_heading.cos(), 20.0 * end_heading.sin()]));
+        points.push(geom::add(
+            last,
+            [20.0 * end_heading.dcos(), 20.0 * end_heading.dsin()],
+        ));
         kappa.push(if n >= 2 { 0.0 } else { kappa[n - 1] });
         let arc = geom::arc_lengths(&points);
         Path { points, arc, kappa }
@@ -170,7 +199,12 @@ impl Path {
     /// Segment index and distance into it at arc length `s`.
     fn segment_at(&self, s: f32) -> (usize, f32) {
         let last = self.points.len() - 2;
-        let i = self.arc.iter().rposition(|&a| a <= s).unwrap_or(0).min(last);
+        let i = self
+            .arc
+            .iter()
+            .rposition(|&a| a <= s)
+            .unwrap_or(0)
+            .min(last);
         (i, s - self.arc[i])
     }
 
@@ -185,7 +219,9 @@ impl Path {
     /// Arc length, signed lateral error and heading error of an ego pose
     /// relative to the arcs through the chords.
     fn errors(&self, p: P2, heading: f32) -> (f32, f32, f32) {
-        let Some(pr) = geom::project(&self.points, p) else { return (0.0, 0.0, 0.0) };
+        let Some(pr) = geom::project(&self.points, p) else {
+            return (0.0, 0.0, 0.0);
+        };
         let i = pr.segment.min(self.points.len() - 2);
         let c = self.arc[i + 1] - self.arc[i];
         let u = (pr.s - self.arc[i]).clamp(0.0, c);
@@ -213,7 +249,9 @@ pub fn track_from(plan: &Trajectory, v0: f32, a0: f32) -> Vec<EgoSim> {
     let mut st = EgoSim {
         speed: v0.max(0.0),
         accel: a0.clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1),
-        steer: (l * path.curvature(0.0)).atan().clamp(-MAX_STEER, MAX_STEER),
+        steer: (l * path.curvature(0.0))
+            .datan()
+            .clamp(-MAX_STEER, MAX_STEER),
         ..EgoSim::default()
     };
     let alpha_a = DT / (DT + ACCEL_TIME_CONSTANT);
@@ -226,21 +264,24 @@ pub fn track_from(plan: &Trajectory, v0: f32, a0: f32) -> Vec<EgoSim> {
         // looks ahead by the actuator lag so the lagged response lands on time.
         let lead = (ACCEL_TIME_CONSTANT / DT).round() as usize;
         let a_ff = r.a[(k + lead).min(SIM_STATES - 1)];
-        let a_cmd = (a_ff + LON_KP * (r.s[k] - s_ego) + LON_KV * (r.v[k] - st.speed)).clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1);
+        let a_cmd = (a_ff + LON_KP * (r.s[k] - s_ego) + LON_KV * (r.v[k] - st.speed))
+            .clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1);
 
         // Lateral: curvature feed-forward (previewed by half a step) plus
         // second-order error dynamics in time, e'' = −ω² e − 2ζω e'.
         let v_eff = st.speed.max(2.0);
         let kappa_ref = path.curvature(s_ego + st.speed * DT * 0.5);
-        let kappa = kappa_ref - (LAT_OMEGA / v_eff).powi(2) * lat - 2.0 * LAT_ZETA * LAT_OMEGA / v_eff * e_h.sin();
-        let steer_cmd = (l * kappa).atan().clamp(-MAX_STEER, MAX_STEER);
+        let kappa = kappa_ref
+            - (LAT_OMEGA / v_eff).dpowi(2) * lat
+            - 2.0 * LAT_ZETA * LAT_OMEGA / v_eff * e_h.dsin();
+        let steer_cmd = (l * kappa).datan().clamp(-MAX_STEER, MAX_STEER);
 
         st.accel += alpha_a * (a_cmd - st.accel);
         st.steer += alpha_s * (steer_cmd - st.steer);
         if st.speed <= 0.0 && st.accel < 0.0 {
             st.accel = 0.0;
         }
-        st.yaw_rate = st.speed * st.steer.tan() / l;
+        st.yaw_rate = st.speed * st.steer.dtan() / l;
         out.push(st);
         if k + 1 == SIM_STATES {
             break;
@@ -249,10 +290,10 @@ pub fn track_from(plan: &Trajectory, v0: f32, a0: f32) -> Vec<EgoSim> {
         for _ in 0..SUBSTEPS {
             let v_next = (st.speed + st.accel * h).max(0.0);
             let v_mid = 0.5 * (st.speed + v_next);
-            let w = v_mid * st.steer.tan() / l;
+            let w = v_mid * st.steer.dtan() / l;
             let h_mid = st.heading + 0.5 * w * h;
-            st.x += v_mid * h_mid.cos() * h;
-            st.y += v_mid * h_mid.sin() * h;
+            st.x += v_mid * h_mid.dcos() * h;
+            st.y += v_mid * h_mid.dsin() * h;
             st.heading += w * h;
             st.speed = v_next;
         }
@@ -283,7 +324,9 @@ mod tests {
         assert_eq!(states.len(), SIM_STATES);
         let err = max_pose_error(&plan, &states);
         assert!(err < 0.03, "error {err}");
-        assert!(states.iter().all(|s| (s.speed - 10.0).abs() < 0.02 && s.heading.abs() < 1e-4));
+        assert!(states
+            .iter()
+            .all(|s| (s.speed - 10.0).abs() < 0.02 && s.heading.abs() < 1e-4));
     }
 
     #[test]
@@ -293,14 +336,22 @@ mod tests {
         let mut poses = [Pose::default(); TRAJ_POSES];
         for (i, p) in poses.iter_mut().enumerate() {
             let th = v * TRAJ_DT * (i + 1) as f32 / r;
-            *p = Pose { x: r * th.sin(), y: r * (1.0 - th.cos()), heading: th };
+            *p = Pose {
+                x: r * th.dsin(),
+                y: r * (1.0 - th.dcos()),
+                heading: th,
+            };
         }
         let plan = Trajectory { poses };
         let states = track_from(&plan, v, 0.0);
         let err = max_pose_error(&plan, &states);
         assert!(err < 0.3, "error {err}");
         let yaw_rate = v / r;
-        assert!((states[30].yaw_rate - yaw_rate).abs() < 0.05, "yaw rate {}", states[30].yaw_rate);
+        assert!(
+            (states[30].yaw_rate - yaw_rate).abs() < 0.05,
+            "yaw rate {}",
+            states[30].yaw_rate
+        );
     }
 
     #[test]
@@ -315,7 +366,7 @@ mod tests {
         // Quarter turn of radius 12 m at 5 m/s.
         let turn = fixtures::plan_xy(|t| {
             let th = 5.0 * t / 12.0;
-            [12.0 * th.sin(), 12.0 * (1.0 - th.cos())]
+            [12.0 * th.dsin(), 12.0 * (1.0 - th.dcos())]
         });
         let err = max_pose_error(&turn, &track_from(&turn, 5.0, 0.0));
         assert!(err < 0.1, "turn error {err}");
@@ -323,7 +374,9 @@ mod tests {
 
     #[test]
     fn stopping_plan_stops_without_reversing() {
-        let plan = Trajectory { poses: [Pose::default(); TRAJ_POSES] };
+        let plan = Trajectory {
+            poses: [Pose::default(); TRAJ_POSES],
+        };
         let states = track_from(&plan, 5.0, 0.0);
         assert!(states.iter().all(|s| s.speed >= 0.0));
         let last = states[SIM_STATES - 1];
@@ -344,7 +397,12 @@ mod tests {
         let r = reference(&fixtures::plan_xy(|t| [t * t, 0.0]), 0.0);
         for k in 0..SIM_STATES {
             let t = k as f32 * DT;
-            assert!((r.s[k] - t * t).abs() < 1e-3 && (r.v[k] - 2.0 * t).abs() < 1e-3 && (r.a[k] - 2.0).abs() < 1e-2, "step {k}");
+            assert!(
+                (r.s[k] - t * t).abs() < 1e-3
+                    && (r.v[k] - 2.0 * t).abs() < 1e-3
+                    && (r.a[k] - 2.0).abs() < 1e-2,
+                "step {k}"
+            );
         }
     }
 }

@@ -7,6 +7,7 @@
 use super::roads::{self, World};
 use super::scene::AgentKind;
 use super::sim::{Actor, Path, Pedestrian, SimAgent, Vehicle};
+use crate::fmath::DetMath;
 use crate::geom::{self, add, point_at, scale, Obb, P2};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -21,9 +22,13 @@ pub struct Placed {
 
 /// Whether `b` sits ahead in `a`'s path closer than `a` can comfortably stop for it.
 fn too_close_ahead(a: &Placed, b: &Placed) -> bool {
-    let Some((path, s)) = &a.path else { return false };
+    let Some((path, s)) = &a.path else {
+        return false;
+    };
     let s = *s;
-    let Some((sb, lat)) = path.project(b.obb.center, s, s + 90.0) else { return false };
+    let Some((sb, lat)) = path.project(b.obb.center, s, s + 90.0) else {
+        return false;
+    };
     if sb <= s || lat.abs() > a.obb.width / 2.0 + b.obb.width.max(b.obb.length * 0.5) / 2.0 + 0.6 {
         return false;
     }
@@ -34,8 +39,14 @@ fn too_close_ahead(a: &Placed, b: &Placed) -> bool {
 
 /// Whether `cand` can be added next to `placed`.
 pub fn fits(cand: &Placed, placed: &[Placed]) -> bool {
-    let grown = Obb { length: cand.obb.length + 1.5, width: cand.obb.width + 0.6, ..cand.obb };
-    placed.iter().all(|p| !grown.intersects(&p.obb) && !too_close_ahead(cand, p) && !too_close_ahead(p, cand))
+    let grown = Obb {
+        length: cand.obb.length + 1.5,
+        width: cand.obb.width + 0.6,
+        ..cand.obb
+    };
+    placed.iter().all(|p| {
+        !grown.intersects(&p.obb) && !too_close_ahead(cand, p) && !too_close_ahead(p, cand)
+    })
 }
 
 fn vehicle_size(rng: &mut ChaCha8Rng) -> (f32, f32) {
@@ -48,7 +59,13 @@ fn vehicle_size(rng: &mut ChaCha8Rng) -> (f32, f32) {
 
 /// Parked cars along the parking strips; with `block_from` = Some(s), one car
 /// in the ego's strip past arc length s sticks out into the lane by 0.35–1.25 m.
-pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block_from: Option<f32>, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+pub fn parked_cars(
+    world: &World,
+    rng: &mut ChaCha8Rng,
+    block_from: Option<f32>,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) {
     let mut blocked = block_from.is_none();
     let block_from = block_from.unwrap_or(f32::INFINITY);
     for (k, strip) in world.parking.iter().enumerate() {
@@ -63,8 +80,14 @@ pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block_from: Option<f32>,
             if !rng.gen_bool(occupancy) {
                 continue;
             }
-            let Some((p, h)) = point_at(&strip.line, c_s) else { continue };
-            if world.crosswalks.iter().any(|c| geom::project(&[c.a, c.b], p).is_some_and(|q| q.distance < 5.0)) {
+            let Some((p, h)) = point_at(&strip.line, c_s) else {
+                continue;
+            };
+            if world
+                .crosswalks
+                .iter()
+                .any(|c| geom::project(&[c.a, c.b], p).is_some_and(|q| q.distance < 5.0))
+            {
                 continue;
             }
             let shift = if !blocked && ego_strip && c_s > block_from && rng.gen_bool(0.5) {
@@ -73,12 +96,26 @@ pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block_from: Option<f32>,
             } else {
                 rng.gen_range(-0.15..0.15)
             };
-            let c = add(p, scale([-h.sin(), h.cos()], shift));
-            let obb = Obb { center: c, heading: h + rng.gen_range(-0.03..0.03), length: l, width: w };
-            let cand = Placed { obb, v: 0.0, path: None };
+            let c = add(p, scale([-h.dsin(), h.dcos()], shift));
+            let obb = Obb {
+                center: c,
+                heading: h + rng.gen_range(-0.03..0.03),
+                length: l,
+                width: w,
+            };
+            let cand = Placed {
+                obb,
+                v: 0.0,
+                path: None,
+            };
             if fits(&cand, placed) {
                 placed.push(cand);
-                out.push(SimAgent { kind: AgentKind::Vehicle, length: l, width: w, actor: Actor::Still(obb) });
+                out.push(SimAgent {
+                    kind: AgentKind::Vehicle,
+                    length: l,
+                    width: w,
+                    actor: Actor::Still(obb),
+                });
             }
         }
     }
@@ -86,7 +123,15 @@ pub fn parked_cars(world: &World, rng: &mut ChaCha8Rng, block_from: Option<f32>,
 
 /// Cones or a barrier at the kerb of `lane`, sticking into it by 0.2–0.9 m,
 /// between `s_lo` and `s_hi` along it.
-pub fn kerb_obstacles(world: &World, lane: u32, s_lo: f32, s_hi: f32, rng: &mut ChaCha8Rng, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+pub fn kerb_obstacles(
+    world: &World,
+    lane: u32,
+    s_lo: f32,
+    s_hi: f32,
+    rng: &mut ChaCha8Rng,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) {
     let ln = world.lane(lane);
     let len = geom::polyline_length(&ln.centerline);
     if s_hi.min(len - 5.0) <= s_lo {
@@ -100,13 +145,29 @@ pub fn kerb_obstacles(world: &World, lane: u32, s_lo: f32, s_hi: f32, rng: &mut 
         (1, (2.5, 0.45), 0.0)
     };
     for i in 0..items {
-        let Some((p, h)) = point_at(&ln.centerline, s0 + i as f32 * step) else { continue };
+        let Some((p, h)) = point_at(&ln.centerline, s0 + i as f32 * step) else {
+            continue;
+        };
         let lat = -ln.width / 2.0 + intrude - size.1 / 2.0;
-        let obb = Obb { center: add(p, scale([-h.sin(), h.cos()], lat)), heading: h, length: size.0, width: size.1 };
-        let cand = Placed { obb, v: 0.0, path: None };
+        let obb = Obb {
+            center: add(p, scale([-h.dsin(), h.dcos()], lat)),
+            heading: h,
+            length: size.0,
+            width: size.1,
+        };
+        let cand = Placed {
+            obb,
+            v: 0.0,
+            path: None,
+        };
         if fits(&cand, placed) {
             placed.push(cand);
-            out.push(SimAgent { kind: AgentKind::StaticObject, length: size.0, width: size.1, actor: Actor::Still(obb) });
+            out.push(SimAgent {
+                kind: AgentKind::StaticObject,
+                length: size.0,
+                width: size.1,
+                actor: Actor::Still(obb),
+            });
         }
     }
 }
@@ -133,8 +194,20 @@ fn in_area(p: P2) -> bool {
 }
 
 /// Up to `count` moving (or, with `stopped_prob`, stopped) vehicles on random lanes.
-pub fn vehicles(world: &World, count: usize, stopped_prob: f64, rng: &mut ChaCha8Rng, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
-    let lanes: Vec<u32> = world.lanes.iter().filter(|l| !l.in_intersection).map(|l| l.id).collect();
+pub fn vehicles(
+    world: &World,
+    count: usize,
+    stopped_prob: f64,
+    rng: &mut ChaCha8Rng,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) {
+    let lanes: Vec<u32> = world
+        .lanes
+        .iter()
+        .filter(|l| !l.in_intersection)
+        .map(|l| l.id)
+        .collect();
     if lanes.is_empty() {
         return;
     }
@@ -164,48 +237,105 @@ pub fn vehicles(world: &World, count: usize, stopped_prob: f64, rng: &mut ChaCha
             }
         }
         let stopped = rng.gen_bool(stopped_prob);
-        let v = if stopped || rng.gen_bool(0.1) { 0.0 } else { (v0 * rng.gen_range(0.5..1.0)).min(path.vcap(s)) };
+        let v = if stopped || rng.gen_bool(0.1) {
+            0.0
+        } else {
+            (v0 * rng.gen_range(0.5..1.0)).min(path.vcap(s))
+        };
         let v = super::sim::signal_speed_cap(world, &path, s, l, v);
-        let obb = Obb { center: p, heading: h, length: l, width: w };
-        let cand = Placed { obb, v, path: if stopped { None } else { Some((path.clone(), s)) } };
+        let obb = Obb {
+            center: p,
+            heading: h,
+            length: l,
+            width: w,
+        };
+        let cand = Placed {
+            obb,
+            v,
+            path: if stopped {
+                None
+            } else {
+                Some((path.clone(), s))
+            },
+        };
         if !fits(&cand, placed) {
             continue;
         }
         made += 1;
         if stopped {
             placed.push(cand);
-            out.push(SimAgent { kind: AgentKind::Vehicle, length: l, width: w, actor: Actor::Still(obb) });
+            out.push(SimAgent {
+                kind: AgentKind::Vehicle,
+                length: l,
+                width: w,
+                actor: Actor::Still(obb),
+            });
         } else {
             placed.push(cand);
             out.push(SimAgent {
                 kind: AgentKind::Vehicle,
                 length: l,
                 width: w,
-                actor: Actor::Vehicle(Vehicle { path, s, v, v0, length: l, width: w, committed: false }),
+                actor: Actor::Vehicle(Vehicle {
+                    path,
+                    s,
+                    v,
+                    v0,
+                    length: l,
+                    width: w,
+                    committed: false,
+                }),
             });
         }
     }
 }
 
 /// A stopped vehicle ahead of the ego in its lane (`path` at arc length `s_lo..s_hi`).
-pub fn stopped_ahead(path: &Path, s_lo: f32, s_hi: f32, rng: &mut ChaCha8Rng, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
+pub fn stopped_ahead(
+    path: &Path,
+    s_lo: f32,
+    s_hi: f32,
+    rng: &mut ChaCha8Rng,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) {
     if s_hi <= s_lo {
         return;
     }
     let s = rng.gen_range(s_lo..s_hi);
     let (l, w) = vehicle_size(rng);
     let (p, h) = path.at(s);
-    let obb = Obb { center: p, heading: h, length: l, width: w };
-    let cand = Placed { obb, v: 0.0, path: None };
+    let obb = Obb {
+        center: p,
+        heading: h,
+        length: l,
+        width: w,
+    };
+    let cand = Placed {
+        obb,
+        v: 0.0,
+        path: None,
+    };
     if fits(&cand, placed) {
         placed.push(cand);
-        out.push(SimAgent { kind: AgentKind::Vehicle, length: l, width: w, actor: Actor::Still(obb) });
+        out.push(SimAgent {
+            kind: AgentKind::Vehicle,
+            length: l,
+            width: w,
+            actor: Actor::Still(obb),
+        });
     }
 }
 
 /// Pedestrians: `walkers` along walkways, and at each crosswalk with
 /// probability `cross_prob` one to three who cross after a delay.
-pub fn pedestrians(world: &World, walkers: usize, cross_prob: f64, rng: &mut ChaCha8Rng, out: &mut Vec<SimAgent>) {
+pub fn pedestrians(
+    world: &World,
+    walkers: usize,
+    cross_prob: f64,
+    rng: &mut ChaCha8Rng,
+    out: &mut Vec<SimAgent>,
+) {
     let size = |rng: &mut ChaCha8Rng| rng.gen_range(0.45..0.7);
     for _ in 0..walkers {
         if world.walkways.is_empty() {
@@ -224,12 +354,23 @@ pub fn pedestrians(world: &World, walkers: usize, cross_prob: f64, rng: &mut Cha
             continue;
         }
         let d = size(rng);
-        let speed = if rng.gen_bool(0.15) { 0.0 } else { rng.gen_range(0.9..1.7) };
+        let speed = if rng.gen_bool(0.15) {
+            0.0
+        } else {
+            rng.gen_range(0.9..1.7)
+        };
         out.push(SimAgent {
             kind: AgentKind::Pedestrian,
             length: d,
             width: d,
-            actor: Actor::Pedestrian(Pedestrian { line, s, speed, t_start: 0.0, crosswalk: None, started: true }),
+            actor: Actor::Pedestrian(Pedestrian {
+                line,
+                s,
+                speed,
+                t_start: 0.0,
+                crosswalk: None,
+                started: true,
+            }),
         });
     }
     for (ci, c) in world.crosswalks.iter().enumerate() {
@@ -242,8 +383,16 @@ pub fn pedestrians(world: &World, walkers: usize, cross_prob: f64, rng: &mut Cha
         for k in 0..n {
             let off = scale(nrm, rng.gen_range(-1.0..1.0));
             let along = scale(dir, 1.0 / geom::norm(dir).max(1e-6));
-            let (a, b) = if rng.gen_bool(0.5) { (c.a, c.b) } else { (c.b, c.a) };
-            let back = if a == c.a { -0.8 * k as f32 } else { 0.8 * k as f32 };
+            let (a, b) = if rng.gen_bool(0.5) {
+                (c.a, c.b)
+            } else {
+                (c.b, c.a)
+            };
+            let back = if a == c.a {
+                -0.8 * k as f32
+            } else {
+                0.8 * k as f32
+            };
             let start = add(add(a, off), scale(along, back));
             let d = size(rng);
             out.push(SimAgent {

@@ -4,7 +4,9 @@
 use super::{generate_counted, scene_seed, splitmix64, Scene, Split};
 use crate::labels::{self, AgentBox};
 use anyhow::{bail, ensure, Context};
-use diffrefiner::config::{EGO_STATUS_LEN, NUM_AGENT_QUERIES, RASTER_LEN, SEG_H, SEG_W, TRAJ_POSES};
+use diffrefiner::config::{
+    EGO_STATUS_LEN, NUM_AGENT_QUERIES, RASTER_LEN, SEG_H, SEG_W, TRAJ_POSES,
+};
 use diffrefiner::{AgentClass, EgoStatus, Pose, Trajectory};
 use rayon::prelude::*;
 use std::fs::File;
@@ -32,8 +34,11 @@ pub const DATASET_FORMAT_VERSION: u32 = 1;
 /// f32 values per agent slot: x, y, heading, length, width, class, valid.
 pub const AGENT_FIELDS: usize = 7;
 /// Bytes of one sample record in `samples.bin`.
-pub const RECORD_BYTES: usize =
-    RASTER_LEN + 4 * EGO_STATUS_LEN + SEG_H * SEG_W + 4 * NUM_AGENT_QUERIES * AGENT_FIELDS + 4 * TRAJ_POSES * 3;
+pub const RECORD_BYTES: usize = RASTER_LEN
+    + 4 * EGO_STATUS_LEN
+    + SEG_H * SEG_W
+    + 4 * NUM_AGENT_QUERIES * AGENT_FIELDS
+    + 4 * TRAJ_POSES * 3;
 
 const MANIFEST: &str = "manifest.json";
 const SAMPLES: &str = "samples.bin";
@@ -109,7 +114,11 @@ pub fn sensor_seed(split: Split, seed: u64, index: u64) -> u64 {
 impl Sample {
     /// Renders the sample of a scene.
     pub fn from_scene(scene: &Scene, sensor_seed: u64) -> Sample {
-        let status = EgoStatus { velocity: scene.ego.velocity, acceleration: scene.ego.acceleration, command: scene.command };
+        let status = EgoStatus {
+            velocity: scene.ego.velocity,
+            acceleration: scene.ego.acceleration,
+            command: scene.command,
+        };
         let mut agents = labels::agent_boxes(scene);
         agents.truncate(NUM_AGENT_QUERIES);
         Sample {
@@ -123,16 +132,35 @@ impl Sample {
 
     /// The fixed-size little-endian record.
     pub fn encode(&self) -> anyhow::Result<Vec<u8>> {
-        ensure!(self.raster.len() == RASTER_LEN, "raster has {} bytes", self.raster.len());
-        ensure!(self.semantic.len() == SEG_H * SEG_W, "semantic map has {} bytes", self.semantic.len());
+        ensure!(
+            self.raster.len() == RASTER_LEN,
+            "raster has {} bytes",
+            self.raster.len()
+        );
+        ensure!(
+            self.semantic.len() == SEG_H * SEG_W,
+            "semantic map has {} bytes",
+            self.semantic.len()
+        );
         let mut out = Vec::with_capacity(RECORD_BYTES);
         out.extend_from_slice(&self.raster);
-        let f32s = |out: &mut Vec<u8>, v: &[f32]| v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+        let f32s = |out: &mut Vec<u8>, v: &[f32]| {
+            v.iter()
+                .for_each(|x| out.extend_from_slice(&x.to_le_bytes()))
+        };
         f32s(&mut out, &self.ego);
         out.extend_from_slice(&self.semantic);
         for k in 0..NUM_AGENT_QUERIES {
             let slot = match self.agents.get(k) {
-                Some(b) => [b.x, b.y, b.heading, b.length, b.width, b.class as usize as f32, 1.0],
+                Some(b) => [
+                    b.x,
+                    b.y,
+                    b.heading,
+                    b.length,
+                    b.width,
+                    b.class as usize as f32,
+                    1.0,
+                ],
                 None => [0.0; AGENT_FIELDS],
             };
             f32s(&mut out, &slot);
@@ -146,14 +174,20 @@ impl Sample {
 
     /// Parses a record written by [`Sample::encode`].
     pub fn decode(rec: &[u8]) -> anyhow::Result<Sample> {
-        ensure!(rec.len() == RECORD_BYTES, "record has {} bytes, expected {RECORD_BYTES}", rec.len());
+        ensure!(
+            rec.len() == RECORD_BYTES,
+            "record has {} bytes, expected {RECORD_BYTES}",
+            rec.len()
+        );
         let mut at = 0;
         let mut take = |n: usize| {
             let s = &rec[at..at + n];
             at += n;
             s
         };
-        let f32_at = |b: &[u8], i: usize| f32::from_le_bytes([b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]]);
+        let f32_at = |b: &[u8], i: usize| {
+            f32::from_le_bytes([b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]])
+        };
         let raster = take(RASTER_LEN).to_vec();
         let eb = take(4 * EGO_STATUS_LEN);
         let mut ego = [0.0; EGO_STATUS_LEN];
@@ -168,20 +202,44 @@ impl Sample {
             if f(6) == 0.0 {
                 continue;
             }
-            let class = AgentClass::from_index(f(5) as usize).map_err(|e| anyhow::anyhow!("agent slot {k}: {e:?}"))?;
-            agents.push(AgentBox { x: f(0), y: f(1), heading: f(2), length: f(3), width: f(4), class });
+            let class = AgentClass::from_index(f(5) as usize)
+                .map_err(|e| anyhow::anyhow!("agent slot {k}: {e:?}"))?;
+            agents.push(AgentBox {
+                x: f(0),
+                y: f(1),
+                heading: f(2),
+                length: f(3),
+                width: f(4),
+                class,
+            });
         }
         let tb = take(4 * TRAJ_POSES * 3);
         let mut expert = Trajectory::default();
         for (i, p) in expert.poses.iter_mut().enumerate() {
-            *p = Pose { x: f32_at(tb, 3 * i), y: f32_at(tb, 3 * i + 1), heading: f32_at(tb, 3 * i + 2) };
+            *p = Pose {
+                x: f32_at(tb, 3 * i),
+                y: f32_at(tb, 3 * i + 1),
+                heading: f32_at(tb, 3 * i + 2),
+            };
         }
-        Ok(Sample { raster, ego, semantic, agents, expert })
+        Ok(Sample {
+            raster,
+            ego,
+            semantic,
+            agents,
+            expert,
+        })
     }
 }
 
 /// Writes `count` scenes of `split` to `dir`; returns the number of rejected drafts.
-pub fn write_dataset(dir: &Path, split: Split, seed: u64, count: u64, progress: &indicatif::ProgressBar) -> anyhow::Result<u64> {
+pub fn write_dataset(
+    dir: &Path,
+    split: Split,
+    seed: u64,
+    count: u64,
+    progress: &indicatif::ProgressBar,
+) -> anyhow::Result<u64> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut samples = BufWriter::new(File::create(dir.join(SAMPLES))?);
     let mut scenes = BufWriter::new(File::create(dir.join(SCENES))?);
@@ -220,7 +278,10 @@ pub fn write_dataset(dir: &Path, split: Split, seed: u64, count: u64, progress: 
     index.flush()?;
     // The manifest goes last: its presence marks a complete directory.
     let manifest = Manifest::new(split, seed, count);
-    std::fs::write(dir.join(MANIFEST), serde_json::to_string_pretty(&manifest)? + "\n")?;
+    std::fs::write(
+        dir.join(MANIFEST),
+        serde_json::to_string_pretty(&manifest)? + "\n",
+    )?;
     Ok(rejected)
 }
 
@@ -228,8 +289,10 @@ pub fn run(args: &GenArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     let bar = indicatif::ProgressBar::new(args.count);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} scenes ({per_sec}, eta {eta})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:40}] {pos}/{len} scenes ({per_sec}, eta {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let rejected = write_dataset(&args.out, args.split, args.seed, args.count, &bar)?;
     bar.finish_and_clear();
@@ -260,21 +323,39 @@ impl Dataset {
     /// Opens `dir`, checking the manifest against this build's shapes.
     pub fn open(dir: impl AsRef<Path>) -> anyhow::Result<Dataset> {
         let dir = dir.as_ref().to_path_buf();
-        let text = std::fs::read_to_string(dir.join(MANIFEST)).with_context(|| format!("reading {}/{MANIFEST}", dir.display()))?;
-        let manifest: Manifest = serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(&text))
-            .with_context(|| format!("parsing {}/{MANIFEST}", dir.display()))?;
+        let text = std::fs::read_to_string(dir.join(MANIFEST))
+            .with_context(|| format!("reading {}/{MANIFEST}", dir.display()))?;
+        let manifest: Manifest =
+            serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(&text))
+                .with_context(|| format!("parsing {}/{MANIFEST}", dir.display()))?;
         let expect = Manifest::new(manifest.split, manifest.seed, manifest.count);
         if manifest != expect {
             bail!("{}: written with other shapes or format ({manifest:?}), this build expects {expect:?}", dir.display());
         }
         let samples = File::open(dir.join(SAMPLES))?;
         let len = samples.metadata()?.len();
-        ensure!(len == manifest.count * RECORD_BYTES as u64, "{SAMPLES} has {len} bytes, expected {} records", manifest.count);
+        ensure!(
+            len == manifest.count * RECORD_BYTES as u64,
+            "{SAMPLES} has {len} bytes, expected {} records",
+            manifest.count
+        );
         let mut raw = vec![];
         File::open(dir.join(SCENE_INDEX))?.read_to_end(&mut raw)?;
-        ensure!(raw.len() as u64 == 8 * manifest.count, "{SCENE_INDEX} has {} bytes", raw.len());
-        let offsets = raw.chunks_exact(8).map(|c| u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect();
-        Ok(Dataset { dir, manifest, samples, offsets })
+        ensure!(
+            raw.len() as u64 == 8 * manifest.count,
+            "{SCENE_INDEX} has {} bytes",
+            raw.len()
+        );
+        let offsets = raw
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+            .collect();
+        Ok(Dataset {
+            dir,
+            manifest,
+            samples,
+            offsets,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -287,21 +368,31 @@ impl Dataset {
 
     /// Sample `i`.
     pub fn get(&mut self, i: usize) -> anyhow::Result<Sample> {
-        ensure!(i < self.len(), "sample {i} out of range (dataset has {})", self.len());
+        ensure!(
+            i < self.len(),
+            "sample {i} out of range (dataset has {})",
+            self.len()
+        );
         let mut rec = vec![0u8; RECORD_BYTES];
-        self.samples.seek(SeekFrom::Start(i as u64 * RECORD_BYTES as u64))?;
+        self.samples
+            .seek(SeekFrom::Start(i as u64 * RECORD_BYTES as u64))?;
         self.samples.read_exact(&mut rec)?;
         Sample::decode(&rec)
     }
 
     /// Scene `i` (with its next frame), for scoring.
     pub fn scene(&self, i: usize) -> anyhow::Result<Scene> {
-        ensure!(i < self.len(), "scene {i} out of range (dataset has {})", self.len());
+        ensure!(
+            i < self.len(),
+            "scene {i} out of range (dataset has {})",
+            self.len()
+        );
         let mut f = BufReader::new(File::open(self.dir.join(SCENES))?);
         f.seek(SeekFrom::Start(self.offsets[i]))?;
         let mut line = String::new();
         f.read_line(&mut line)?;
-        serde_json::from_str(line.trim_end()).with_context(|| format!("scene {i} of {}", self.dir.display()))
+        serde_json::from_str(line.trim_end())
+            .with_context(|| format!("scene {i} of {}", self.dir.display()))
     }
 
     /// Every sample in order.
@@ -321,8 +412,22 @@ mod tests {
         s.raster[5] = 200;
         s.semantic[17] = 4;
         s.agents = vec![
-            AgentBox { x: 1.5, y: -2.0, heading: 0.3, length: 4.5, width: 1.9, class: AgentClass::Vehicle },
-            AgentBox { x: 10.0, y: 3.0, heading: -1.0, length: 0.6, width: 0.6, class: AgentClass::Pedestrian },
+            AgentBox {
+                x: 1.5,
+                y: -2.0,
+                heading: 0.3,
+                length: 4.5,
+                width: 1.9,
+                class: AgentClass::Vehicle,
+            },
+            AgentBox {
+                x: 10.0,
+                y: 3.0,
+                heading: -1.0,
+                length: 0.6,
+                width: 0.6,
+                class: AgentClass::Pedestrian,
+            },
         ];
         let rec = s.encode().unwrap();
         assert_eq!(rec.len(), RECORD_BYTES);
@@ -348,10 +453,18 @@ mod tests {
         assert!(ds.get(6).is_err());
         // Same bytes with a single thread.
         let single = dir.join("single");
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-        pool.install(|| write_dataset(&single, Split::Test, 5, 6, &bar)).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        pool.install(|| write_dataset(&single, Split::Test, 5, 6, &bar))
+            .unwrap();
         for f in [SAMPLES, SCENES, SCENE_INDEX, MANIFEST] {
-            assert_eq!(std::fs::read(dir.join(f)).unwrap(), std::fs::read(single.join(f)).unwrap(), "{f}");
+            assert_eq!(
+                std::fs::read(dir.join(f)).unwrap(),
+                std::fs::read(single.join(f)).unwrap(),
+                "{f}"
+            );
         }
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -360,7 +473,12 @@ mod tests {
     fn open_rejects_mismatched_manifest() {
         let dir = std::env::temp_dir().join(format!("diffrefiner-gen-bad-{}", std::process::id()));
         write_dataset(&dir, Split::Train, 0, 1, &indicatif::ProgressBar::hidden()).unwrap();
-        let text = std::fs::read_to_string(dir.join(MANIFEST)).unwrap().replace(&format!("\"record_bytes\": {RECORD_BYTES}"), "\"record_bytes\": 7");
+        let text = std::fs::read_to_string(dir.join(MANIFEST))
+            .unwrap()
+            .replace(
+                &format!("\"record_bytes\": {RECORD_BYTES}"),
+                "\"record_bytes\": 7",
+            );
         std::fs::write(dir.join(MANIFEST), text).unwrap();
         assert!(Dataset::open(&dir).is_err());
         std::fs::remove_dir_all(&dir).unwrap();

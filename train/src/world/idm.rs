@@ -1,6 +1,7 @@
 //! The Intelligent Driver Model (Treiber et al.): longitudinal acceleration
 //! from own speed, desired speed and the gap to a leader.
 
+use crate::fmath::DetMath;
 /// IDM parameters.
 #[derive(Debug, Clone, Copy)]
 pub struct Idm {
@@ -15,7 +16,12 @@ pub struct Idm {
 }
 
 impl Idm {
-    pub const CAR: Idm = Idm { a_max: 1.4, b: 2.0, s0: 2.5, headway: 1.3 };
+    pub const CAR: Idm = Idm {
+        a_max: 1.4,
+        b: 2.0,
+        s0: 2.5,
+        headway: 1.3,
+    };
 
     /// Acceleration at speed `v` toward desired speed `v0`, with an optional
     /// leader at bumper gap `gap` moving at `v_lead` along our path.
@@ -28,15 +34,16 @@ impl Idm {
         } else if v > v0 {
             -(1.5 * (v - v0)).min(self.b * 1.5)
         } else {
-            self.a_max * (1.0 - (v / v0).powi(4))
+            self.a_max * (1.0 - (v / v0).dpowi(4))
         };
         match leader {
             None => free,
             Some((gap, v_lead)) => {
                 let dv = v - v_lead;
-                let s_star = self.s0 + (v * self.headway + v * dv / (2.0 * (self.a_max * self.b).sqrt())).max(0.0);
+                let s_star = self.s0
+                    + (v * self.headway + v * dv / (2.0 * (self.a_max * self.b).sqrt())).max(0.0);
                 let gap = gap.max(0.1);
-                free.min(self.a_max) - self.a_max * (s_star / gap).powi(2)
+                free.min(self.a_max) - self.a_max * (s_star / gap).dpowi(2)
             }
         }
     }

@@ -4,7 +4,10 @@
 //! `mod.rs` re-expresses everything in the ego frame at the end.
 
 use super::scene::*;
-use crate::geom::{self, add, dist, offset_polyline, point_at, polyline_length, rotate, scale, sub, wrap_angle, P2};
+use crate::fmath::DetMath;
+use crate::geom::{
+    self, add, dist, offset_polyline, point_at, polyline_length, rotate, scale, sub, wrap_angle, P2,
+};
 use diffrefiner::Command;
 use std::f32::consts::{FRAC_PI_2, PI};
 
@@ -34,8 +37,14 @@ pub enum Topology {
 }
 
 impl Topology {
-    pub const ALL: [Topology; 6] =
-        [Topology::Straight, Topology::Curve, Topology::FourWay, Topology::TeeStem, Topology::TeeSide, Topology::Merge];
+    pub const ALL: [Topology; 6] = [
+        Topology::Straight,
+        Topology::Curve,
+        Topology::FourWay,
+        Topology::TeeStem,
+        Topology::TeeSide,
+        Topology::Merge,
+    ];
 }
 
 /// A crosswalk: pedestrians walk from `a` to `b` (or back); both ends lie on walkways.
@@ -106,7 +115,11 @@ impl SignalPlan {
         let cycle = self.green_main + self.green_cross + 2.0 * (a + r);
         let x = (t + self.offset).rem_euclid(cycle);
         // Main phase first, then the cross phase.
-        let (start, green) = if main { (0.0, self.green_main) } else { (self.green_main + a + r, self.green_cross) };
+        let (start, green) = if main {
+            (0.0, self.green_main)
+        } else {
+            (self.green_main + a + r, self.green_cross)
+        };
         let y = (x - start).rem_euclid(cycle);
         if y < green {
             Aspect::Green
@@ -133,7 +146,7 @@ impl Junction {
     /// Aspect of arm `arm` at time `t` (None without signals).
     pub fn aspect(&self, arm: usize, t: f32) -> Option<Aspect> {
         let plan = self.signals?;
-        let main = self.arms[arm].heading.cos().abs() > 0.5;
+        let main = self.arms[arm].heading.dcos().abs() > 0.5;
         Some(plan.aspect(main, t))
     }
 
@@ -142,11 +155,16 @@ impl Junction {
         let c = &lane.centerline;
         let end = c[c.len() - 1];
         let d = sub(end, c[c.len() - 2]);
-        let h = d[1].atan2(d[0]);
-        let f = [h.cos(), h.sin()];
-        let l = scale([-h.sin(), h.cos()], lane.width / 2.0);
+        let h = d[1].datan2(d[0]);
+        let f = [h.dcos(), h.dsin()];
+        let l = scale([-h.dsin(), h.dcos()], lane.width / 2.0);
         let back = scale(f, -STOP_LINE_DIST);
-        vec![add(end, l), add(add(end, l), back), sub(add(end, back), l), sub(end, l)]
+        vec![
+            add(end, l),
+            add(add(end, l), back),
+            sub(add(end, back), l),
+            sub(end, l),
+        ]
     }
 }
 
@@ -213,7 +231,9 @@ pub fn strip(line: &[P2], d0: f32, d1: f32) -> Vec<P2> {
 /// Part of `line` between arc lengths `s0` and `s1`, sampled every `step` metres.
 pub fn sub_line(line: &[P2], s0: f32, s1: f32, step: f32) -> Vec<P2> {
     let n = ((s1 - s0) / step).ceil().max(1.0) as usize;
-    (0..=n).filter_map(|k| point_at(line, s0 + (s1 - s0) * k as f32 / n as f32).map(|(p, _)| p)).collect()
+    (0..=n)
+        .filter_map(|k| point_at(line, s0 + (s1 - s0) * k as f32 / n as f32).map(|(p, _)| p))
+        .collect()
 }
 
 /// Polyline offset by a lateral distance that varies with arc length.
@@ -237,8 +257,8 @@ fn reversed(mut v: Vec<P2>) -> Vec<P2> {
 /// Cubic Bézier from `p0` (heading `h0`) to `p3` (heading `h3`), `n` + 1 points.
 fn bezier(p0: P2, h0: f32, p3: P2, h3: f32, n: usize) -> Vec<P2> {
     let k = 0.39 * dist(p0, p3);
-    let p1 = add(p0, scale([h0.cos(), h0.sin()], k));
-    let p2 = sub(p3, scale([h3.cos(), h3.sin()], k));
+    let p1 = add(p0, scale([h0.dcos(), h0.dsin()], k));
+    let p2 = sub(p3, scale([h3.dcos(), h3.dsin()], k));
     (0..=n)
         .map(|i| {
             let t = i as f32 / n as f32;
@@ -274,7 +294,13 @@ impl World {
 
     fn add_lane(&mut self, centerline: Vec<P2>, width: f32, info: LaneInfo) -> u32 {
         let id = self.lanes.len() as u32;
-        self.lanes.push(Lane { id, centerline, width, in_intersection: false, successors: vec![] });
+        self.lanes.push(Lane {
+            id,
+            centerline,
+            width,
+            in_intersection: false,
+            successors: vec![],
+        });
         self.info.push(info);
         id
     }
@@ -285,7 +311,11 @@ impl World {
 
     fn mark(&mut self, class: MarkingClass, dashed: bool, points: Vec<P2>) {
         if points.len() >= 2 {
-            self.markings.push(Marking { class, dashed, points });
+            self.markings.push(Marking {
+                class,
+                dashed,
+                points,
+            });
         }
     }
 
@@ -303,21 +333,43 @@ impl World {
         let mut out = RoadLanes::default();
         for k in 0..r.n_fwd {
             let c = offset_polyline(line, -(r.n_fwd as f32 - 0.5 - k as f32) * w);
-            out.fwd.push(self.add_lane(c, w, LaneInfo { ego_side: r.ego_fwd, ..Default::default() }));
+            out.fwd.push(self.add_lane(
+                c,
+                w,
+                LaneInfo {
+                    ego_side: r.ego_fwd,
+                    ..Default::default()
+                },
+            ));
         }
         for k in 0..r.n_bwd {
             let c = reversed(offset_polyline(line, (r.n_bwd as f32 - 0.5 - k as f32) * w));
-            out.bwd.push(self.add_lane(c, w, LaneInfo { ego_side: r.ego_bwd, ..Default::default() }));
+            out.bwd.push(self.add_lane(
+                c,
+                w,
+                LaneInfo {
+                    ego_side: r.ego_bwd,
+                    ..Default::default()
+                },
+            ));
         }
         let right = -(r.n_fwd as f32) * w;
         let left = r.n_bwd as f32 * w;
         self.area(AreaClass::Road, strip(line, right, left));
         self.mark(MarkingClass::CenterDivider, false, line.clone());
         for j in 1..r.n_fwd {
-            self.mark(MarkingClass::LaneDivider, true, offset_polyline(line, -(j as f32) * w));
+            self.mark(
+                MarkingClass::LaneDivider,
+                true,
+                offset_polyline(line, -(j as f32) * w),
+            );
         }
         for j in 1..r.n_bwd {
-            self.mark(MarkingClass::LaneDivider, true, offset_polyline(line, j as f32 * w));
+            self.mark(
+                MarkingClass::LaneDivider,
+                true,
+                offset_polyline(line, j as f32 * w),
+            );
         }
         self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, right));
         self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, left));
@@ -327,7 +379,9 @@ impl World {
                 self.ego_strip = Some(self.parking.len());
             }
             self.area(AreaClass::Parking, strip(line, right - PARKING_W, right));
-            self.parking.push(ParkingStrip { line: offset_polyline(line, right - PARKING_W / 2.0) });
+            self.parking.push(ParkingStrip {
+                line: offset_polyline(line, right - PARKING_W / 2.0),
+            });
             walk_right -= PARKING_W;
         }
         let mut walk_left = left;
@@ -336,32 +390,54 @@ impl World {
                 self.ego_strip = Some(self.parking.len());
             }
             self.area(AreaClass::Parking, strip(line, left, left + PARKING_W));
-            self.parking.push(ParkingStrip { line: reversed(offset_polyline(line, left + PARKING_W / 2.0)) });
+            self.parking.push(ParkingStrip {
+                line: reversed(offset_polyline(line, left + PARKING_W / 2.0)),
+            });
             walk_left += PARKING_W;
         }
-        self.area(AreaClass::Walkway, strip(line, walk_right - r.walk_w, walk_right));
-        self.area(AreaClass::Walkway, strip(line, walk_left, walk_left + r.walk_w));
-        self.walkways.push(offset_polyline(line, walk_right - r.walk_w / 2.0));
-        self.walkways.push(reversed(offset_polyline(line, walk_left + r.walk_w / 2.0)));
+        self.area(
+            AreaClass::Walkway,
+            strip(line, walk_right - r.walk_w, walk_right),
+        );
+        self.area(
+            AreaClass::Walkway,
+            strip(line, walk_left, walk_left + r.walk_w),
+        );
+        self.walkways
+            .push(offset_polyline(line, walk_right - r.walk_w / 2.0));
+        self.walkways
+            .push(reversed(offset_polyline(line, walk_left + r.walk_w / 2.0)));
         out
     }
 
     /// A crosswalk across road `r` at arc length `s` of its reference line.
     pub fn add_crosswalk(&mut self, r: &RoadSpec, s: f32) {
-        let Some((c, h)) = point_at(&r.reference, s) else { return };
-        let dir = [h.cos(), h.sin()];
-        let nrm = [-h.sin(), h.cos()];
+        let Some((c, h)) = point_at(&r.reference, s) else {
+            return;
+        };
+        let dir = [h.dcos(), h.dsin()];
+        let nrm = [-h.dsin(), h.dcos()];
         let right = -(r.n_fwd as f32) * r.width - if r.park_fwd { PARKING_W } else { 0.0 };
         let left = r.n_bwd as f32 * r.width + if r.park_bwd { PARKING_W } else { 0.0 };
         let at = |lat: f32, lon: f32| add(add(c, scale(nrm, lat)), scale(dir, lon));
         let d = CROSSWALK_DEPTH / 2.0;
-        self.area(AreaClass::Crosswalk, vec![at(right, -d), at(right, d), at(left, d), at(left, -d)]);
+        self.area(
+            AreaClass::Crosswalk,
+            vec![at(right, -d), at(right, d), at(left, d), at(left, -d)],
+        );
         let mut lat = right + 0.5;
         while lat < left - 0.3 {
-            self.mark(MarkingClass::CrosswalkStripe, false, vec![at(lat, -d + 0.2), at(lat, d - 0.2)]);
+            self.mark(
+                MarkingClass::CrosswalkStripe,
+                false,
+                vec![at(lat, -d + 0.2), at(lat, d - 0.2)],
+            );
             lat += 1.1;
         }
-        self.crosswalks.push(Crosswalk { a: at(right - r.walk_w / 2.0, 0.0), b: at(left + r.walk_w / 2.0, 0.0) });
+        self.crosswalks.push(Crosswalk {
+            a: at(right - r.walk_w / 2.0, 0.0),
+            b: at(left + r.walk_w / 2.0, 0.0),
+        });
     }
 
     /// Stop line across the backward (incoming) lanes of `r` at arc length `s`.
@@ -377,13 +453,33 @@ impl World {
         let a = self.lane(from).centerline.clone();
         let b = self.lane(to).centerline.clone();
         let p0 = a[a.len() - 1];
-        let h0 = { let d = sub(p0, a[a.len() - 2]); d[1].atan2(d[0]) };
+        let h0 = {
+            let d = sub(p0, a[a.len() - 2]);
+            d[1].datan2(d[0])
+        };
         let p3 = b[0];
-        let h3 = { let d = sub(b[1], b[0]); d[1].atan2(d[0]) };
-        let straight = wrap_angle(h3 - h0).abs() < 0.05 && geom::project(&[p0, add(p0, [h0.cos(), h0.sin()])], p3).is_some_and(|p| p.lateral.abs() < 0.05);
-        let line = if straight { vec![p0, p3] } else { bezier(p0, h0, p3, h3, 14) };
+        let h3 = {
+            let d = sub(b[1], b[0]);
+            d[1].datan2(d[0])
+        };
+        let straight = wrap_angle(h3 - h0).abs() < 0.05
+            && geom::project(&[p0, add(p0, [h0.dcos(), h0.dsin()])], p3)
+                .is_some_and(|p| p.lateral.abs() < 0.05);
+        let line = if straight {
+            vec![p0, p3]
+        } else {
+            bezier(p0, h0, p3, h3, 14)
+        };
         let w = self.lane(from).width.min(self.lane(to).width);
-        let id = self.add_lane(line, w, LaneInfo { arm: Some(arm), turn: Some(turn), ego_side: false });
+        let id = self.add_lane(
+            line,
+            w,
+            LaneInfo {
+                arm: Some(arm),
+                turn: Some(turn),
+                ego_side: false,
+            },
+        );
         self.lanes[id as usize].in_intersection = true;
         self.lanes[id as usize].successors.push(to);
         self.lanes[from as usize].successors.push(id);
@@ -427,7 +523,11 @@ pub fn straight(sec: Section, speed_limit: f32, crosswalk_x: Option<f32>) -> Wor
         w.add_crosswalk(&spec, x + BACK_M);
     }
     w.kerb_lane = lanes.fwd[0];
-    w.ego_routes = lanes.fwd.iter().map(|&l| (vec![l], Command::Straight)).collect();
+    w.ego_routes = lanes
+        .fwd
+        .iter()
+        .map(|&l| (vec![l], Command::Straight))
+        .collect();
     w
 }
 
@@ -443,11 +543,11 @@ pub fn curve(sec: Section, speed_limit: f32, lead: f32, radius: f32, angle: f32)
     for k in 1..=n {
         let a = angle.abs() * k as f32 / n as f32;
         // Point on the circle about `centre`, starting at (lead, 0) heading +x.
-        line.push(add(centre, [radius * a.sin(), -sign * radius * a.cos()]));
+        line.push(add(centre, [radius * a.dsin(), -sign * radius * a.dcos()]));
     }
     let remaining = (FRONT_X + 10.0 - lead - arc).max(10.0);
     let end = line[line.len() - 1];
-    line.push(add(end, scale([angle.cos(), angle.sin()], remaining)));
+    line.push(add(end, scale([angle.dcos(), angle.dsin()], remaining)));
     // Keep the content near the BEV: stop where the road leaves the area of interest.
     let mut kept = vec![line[0]];
     for p in line.iter().skip(1) {
@@ -459,7 +559,11 @@ pub fn curve(sec: Section, speed_limit: f32, lead: f32, radius: f32, angle: f32)
     let spec = sec.spec(kept, true, false);
     let lanes = w.add_road(&spec);
     w.kerb_lane = lanes.fwd[0];
-    w.ego_routes = lanes.fwd.iter().map(|&l| (vec![l], Command::Straight)).collect();
+    w.ego_routes = lanes
+        .fwd
+        .iter()
+        .map(|&l| (vec![l], Command::Straight))
+        .collect();
     w
 }
 
@@ -475,7 +579,7 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
     let present = move |s: f32| {
         let x = s - BACK_M;
         let t = ((x - x0) / taper).clamp(0.0, 1.0);
-        let smooth = 0.5 - 0.5 * (PI * t).cos();
+        let smooth = 0.5 - 0.5 * (PI * t).dcos();
         if gain {
             smooth
         } else {
@@ -487,17 +591,35 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
     let mut ids = vec![];
     // Outer lane: its centre moves from the inner neighbour's centre out to its own.
     let outer_full = offset_var(&fine, |s| right_of_inner + lw * 0.5 - lw * present(s));
-    let (s_a, s_b) = if gain { (x0 + BACK_M, f32::INFINITY) } else { (0.0, x0 + taper + BACK_M) };
+    let (s_a, s_b) = if gain {
+        (x0 + BACK_M, f32::INFINITY)
+    } else {
+        (0.0, x0 + taper + BACK_M)
+    };
     let outer: Vec<P2> = geom::arc_lengths(&fine)
         .iter()
         .zip(outer_full.iter())
         .filter(|(s, _)| **s >= s_a - 1e-3 && **s <= s_b + 1e-3)
         .map(|(_, p)| *p)
         .collect();
-    ids.push(w.add_lane(outer, lw, LaneInfo { ego_side: true, ..Default::default() }));
+    ids.push(w.add_lane(
+        outer,
+        lw,
+        LaneInfo {
+            ego_side: true,
+            ..Default::default()
+        },
+    ));
     for k in 1..n {
         let c = offset_polyline(&reference, -(n as f32 - 0.5 - k as f32) * lw);
-        ids.push(w.add_lane(c, lw, LaneInfo { ego_side: true, ..Default::default() }));
+        ids.push(w.add_lane(
+            c,
+            lw,
+            LaneInfo {
+                ego_side: true,
+                ..Default::default()
+            },
+        ));
     }
     if !gain {
         w.lanes[ids[0] as usize].successors.push(ids[1]);
@@ -505,7 +627,10 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
         w.lanes[ids[1] as usize].successors.push(ids[0]);
     }
     for k in 0..sec.n_bwd {
-        let c = reversed(offset_polyline(&reference, (sec.n_bwd as f32 - 0.5 - k as f32) * lw));
+        let c = reversed(offset_polyline(
+            &reference,
+            (sec.n_bwd as f32 - 0.5 - k as f32) * lw,
+        ));
         w.add_lane(c, lw, LaneInfo::default());
     }
     let left = sec.n_bwd as f32 * lw;
@@ -515,10 +640,18 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
     w.area(AreaClass::Road, ring);
     w.mark(MarkingClass::CenterDivider, false, reference.clone());
     for j in 1..n - 1 {
-        w.mark(MarkingClass::LaneDivider, true, offset_polyline(&reference, -(j as f32) * lw));
+        w.mark(
+            MarkingClass::LaneDivider,
+            true,
+            offset_polyline(&reference, -(j as f32) * lw),
+        );
     }
     for j in 1..sec.n_bwd {
-        w.mark(MarkingClass::LaneDivider, true, offset_polyline(&reference, j as f32 * lw));
+        w.mark(
+            MarkingClass::LaneDivider,
+            true,
+            offset_polyline(&reference, j as f32 * lw),
+        );
     }
     // The divider of the outer lane is painted where the lane is at full width.
     let div: Vec<P2> = geom::arc_lengths(&fine)
@@ -529,22 +662,40 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
         .collect();
     w.mark(MarkingClass::LaneDivider, true, div);
     w.mark(MarkingClass::RoadEdge, false, right_edge.clone());
-    w.mark(MarkingClass::RoadEdge, false, offset_polyline(&reference, left));
+    w.mark(
+        MarkingClass::RoadEdge,
+        false,
+        offset_polyline(&reference, left),
+    );
     let walk_in = right_edge;
     let walk_out = offset_var(&fine, |s| right_of_inner - lw * present(s) - sec.walk_w);
     let mut wring = walk_out.clone();
     wring.extend(reversed(walk_in));
     w.area(AreaClass::Walkway, wring);
-    w.walkways.push(offset_var(&fine, |s| right_of_inner - lw * present(s) - sec.walk_w / 2.0));
-    w.area(AreaClass::Walkway, strip(&reference, left, left + sec.walk_w));
-    w.walkways.push(reversed(offset_polyline(&reference, left + sec.walk_w / 2.0)));
+    w.walkways.push(offset_var(&fine, |s| {
+        right_of_inner - lw * present(s) - sec.walk_w / 2.0
+    }));
+    w.area(
+        AreaClass::Walkway,
+        strip(&reference, left, left + sec.walk_w),
+    );
+    w.walkways.push(reversed(offset_polyline(
+        &reference,
+        left + sec.walk_w / 2.0,
+    )));
     w.kerb_lane = ids[0];
     // The ego starts `BACK_M` along its lane: not in a lane that only begins ahead.
     w.ego_routes = ids
         .iter()
         .enumerate()
         .filter(|(k, _)| !(gain && *k == 0))
-        .map(|(k, &l)| if k == 0 { (vec![ids[0], ids[1]], Command::Straight) } else { (vec![l], Command::Straight) })
+        .map(|(k, &l)| {
+            if k == 0 {
+                (vec![ids[0], ids[1]], Command::Straight)
+            } else {
+                (vec![l], Command::Straight)
+            }
+        })
         .collect();
     w
 }
@@ -556,7 +707,9 @@ pub enum JunctionKind {
     /// Arms W (ego), N, S.
     TeeStem,
     /// Arms W (ego), E and one side arm (N when `side_left`).
-    TeeSide { side_left: bool },
+    TeeSide {
+        side_left: bool,
+    },
 }
 
 /// Parameters of a junction scene.
@@ -597,7 +750,8 @@ pub fn junction(j: &JunctionSpec) -> World {
     };
     // (heading, half-size toward the arm, section, length, major)
     let main_major = j.main_major || j.signals.is_some();
-    let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> = vec![(PI, hx, j.main, center[0] - hx + BACK_M, main_major)];
+    let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> =
+        vec![(PI, hx, j.main, center[0] - hx + BACK_M, main_major)];
     let cross_major = !j.main_major || j.signals.is_some();
     // Side arms reach ~62 m out, further when the junction is close so that
     // a turning route still runs ≥ 80 m ahead of the ego (next frame included).
@@ -606,13 +760,19 @@ pub fn junction(j: &JunctionSpec) -> World {
         arms_spec.push((FRAC_PI_2, hy, j.cross, side_len, cross_major));
     }
     if e {
-        arms_spec.push((0.0, hx, j.main, (FRONT_X - center[0] - hx).max(45.0), main_major));
+        arms_spec.push((
+            0.0,
+            hx,
+            j.main,
+            (FRONT_X - center[0] - hx).max(45.0),
+            main_major,
+        ));
     }
     if s {
         arms_spec.push((-FRAC_PI_2, hy, j.cross, side_len, cross_major));
     }
     for (ai, &(h, half, sec, len, major)) in arms_spec.iter().enumerate() {
-        let dir = [h.cos(), h.sin()];
+        let dir = [h.dcos(), h.dsin()];
         let start = add(center, scale(dir, half));
         let reference = vec![start, add(start, scale(dir, len))];
         // The ego drives toward the junction on the W arm: its backward lanes.
@@ -623,12 +783,21 @@ pub fn junction(j: &JunctionSpec) -> World {
         }
         w.add_crosswalk(&spec, 0.6 + CROSSWALK_DEPTH / 2.0);
         w.stop_line_bwd(&spec, STOP_LINE_DIST);
-        w.junction.get_or_insert_with(|| Junction { center, half: [hx, hy], arms: vec![], polygon: vec![], signals: j.signals }).arms.push(Arm {
-            heading: h,
-            major,
-            incoming: lanes.bwd.clone(),
-            outgoing: lanes.fwd.clone(),
-        });
+        w.junction
+            .get_or_insert_with(|| Junction {
+                center,
+                half: [hx, hy],
+                arms: vec![],
+                polygon: vec![],
+                signals: j.signals,
+            })
+            .arms
+            .push(Arm {
+                heading: h,
+                major,
+                incoming: lanes.bwd.clone(),
+                outgoing: lanes.fwd.clone(),
+            });
     }
     let polygon = vec![
         add(center, [-hx, -hy]),
@@ -640,20 +809,46 @@ pub fn junction(j: &JunctionSpec) -> World {
     // A missing arm leaves a walkway along that side of the box.
     let ww = j.main.walk_w.max(j.cross.walk_w);
     let side_walk = |h: f32| -> Vec<P2> {
-        let (half_n, half_t) = if h.cos().abs() > 0.5 { (hx, hy) } else { (hy, hx) };
+        let (half_n, half_t) = if h.dcos().abs() > 0.5 {
+            (hx, hy)
+        } else {
+            (hy, hx)
+        };
         let r = |p: P2| add(center, rotate(p, h));
-        vec![r([half_n, -half_t - ww]), r([half_n + ww, -half_t - ww]), r([half_n + ww, half_t + ww]), r([half_n, half_t + ww])]
+        vec![
+            r([half_n, -half_t - ww]),
+            r([half_n + ww, -half_t - ww]),
+            r([half_n + ww, half_t + ww]),
+            r([half_n, half_t + ww]),
+        ]
     };
-    for (present, h, side) in [(e, 0.0, [1, 2]), (n, FRAC_PI_2, [2, 3]), (s, -FRAC_PI_2, [0, 1])] {
+    for (present, h, side) in [
+        (e, 0.0, [1, 2]),
+        (n, FRAC_PI_2, [2, 3]),
+        (s, -FRAC_PI_2, [0, 1]),
+    ] {
         if !present {
             let ring = side_walk(h);
-            let walk_line = vec![geom::lerp(ring[0], ring[1], 0.5), geom::lerp(ring[3], ring[2], 0.5)];
+            let walk_line = vec![
+                geom::lerp(ring[0], ring[1], 0.5),
+                geom::lerp(ring[3], ring[2], 0.5),
+            ];
             w.area(AreaClass::Walkway, ring);
             w.walkways.push(walk_line);
-            w.mark(MarkingClass::RoadEdge, false, vec![polygon[side[0]], polygon[side[1]]]);
+            w.mark(
+                MarkingClass::RoadEdge,
+                false,
+                vec![polygon[side[0]], polygon[side[1]]],
+            );
         }
     }
-    let mut junc = w.junction.take().unwrap_or(Junction { center, half: [hx, hy], arms: vec![], polygon: vec![], signals: j.signals });
+    let mut junc = w.junction.take().unwrap_or(Junction {
+        center,
+        half: [hx, hy],
+        arms: vec![],
+        polygon: vec![],
+        signals: j.signals,
+    });
     junc.polygon = polygon;
     // Connectors: right turns from/to the rightmost lanes, left turns between
     // the leftmost lanes, straight lane k to lane k.
@@ -675,7 +870,9 @@ pub fn junction(j: &JunctionSpec) -> World {
             let pairs: Vec<(usize, usize)> = match turn {
                 Command::Right => vec![(0, 0)],
                 Command::Left => vec![(a.incoming.len() - 1, b.outgoing.len() - 1)],
-                _ => (0..a.incoming.len()).map(|k| (k, k.min(b.outgoing.len() - 1))).collect(),
+                _ => (0..a.incoming.len())
+                    .map(|k| (k, k.min(b.outgoing.len() - 1)))
+                    .collect(),
             };
             for (ka, kb) in pairs {
                 let c = w.connect(a.incoming[ka], b.outgoing[kb], turn, ai);
@@ -704,7 +901,12 @@ pub fn chain(world: &World, lanes: &[u32]) -> Vec<P2> {
         let last = out[out.len() - 1];
         let s_join = geom::project(c, last).map_or(0.0, |p| p.s);
         let arc = geom::arc_lengths(c);
-        out.extend(c.iter().zip(arc.iter()).filter(|(_, s)| **s > s_join + 0.5).map(|(p, _)| *p));
+        out.extend(
+            c.iter()
+                .zip(arc.iter())
+                .filter(|(_, s)| **s > s_join + 0.5)
+                .map(|(p, _)| *p),
+        );
     }
     out
 }

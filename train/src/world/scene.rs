@@ -105,7 +105,10 @@ pub enum AreaClass {
 impl AreaClass {
     /// Whether the ego may drive on this area (NAVSIM: lanes, intersections, car parks).
     pub fn drivable(self) -> bool {
-        matches!(self, AreaClass::Road | AreaClass::Intersection | AreaClass::Parking | AreaClass::Crosswalk)
+        matches!(
+            self,
+            AreaClass::Road | AreaClass::Intersection | AreaClass::Parking | AreaClass::Crosswalk
+        )
     }
 }
 

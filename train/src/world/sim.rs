@@ -6,6 +6,7 @@ use super::expert::{self, EgoState};
 use super::idm::Idm;
 use super::roads::{Aspect, World, CROSSWALK_DEPTH, STOP_LINE_DIST};
 use super::scene::{AgentKind, AgentState};
+use crate::fmath::DetMath;
 use crate::geom::{self, add, cross, dist, lerp, scale, sub, wrap_angle, Obb, P2};
 use diffrefiner::Command;
 
@@ -54,7 +55,13 @@ impl Path {
         let pts = geom::resample(line, 1.0);
         let n = pts.len();
         let ds = geom::polyline_length(&pts) / (n.max(2) - 1) as f32;
-        let seg: Vec<f32> = pts.windows(2).map(|w| { let d = sub(w[1], w[0]); d[1].atan2(d[0]) }).collect();
+        let seg: Vec<f32> = pts
+            .windows(2)
+            .map(|w| {
+                let d = sub(w[1], w[0]);
+                d[1].datan2(d[0])
+            })
+            .collect();
         let mut hdg = Vec::with_capacity(n);
         for i in 0..n {
             let h = if i == 0 {
@@ -67,7 +74,13 @@ impl Path {
             hdg.push(h);
         }
         let mut kap: Vec<f32> = (0..n)
-            .map(|i| if i == 0 || i == n - 1 { 0.0 } else { wrap_angle(seg[i] - seg[i - 1]) / ds })
+            .map(|i| {
+                if i == 0 || i == n - 1 {
+                    0.0
+                } else {
+                    wrap_angle(seg[i] - seg[i - 1]) / ds
+                }
+            })
             .collect();
         // Smooth joints between lane pieces (two passes of a 5-tap box).
         for _ in 0..2 {
@@ -78,11 +91,22 @@ impl Path {
                 *k = k0[lo..=hi].iter().sum::<f32>() / (hi - lo + 1) as f32;
             }
         }
-        let mut vcap: Vec<f32> = kap.iter().map(|k| v_limit.min((LAT_ACCEL / k.abs().max(1e-4)).sqrt())).collect();
+        let mut vcap: Vec<f32> = kap
+            .iter()
+            .map(|k| v_limit.min((LAT_ACCEL / k.abs().max(1e-4)).sqrt()))
+            .collect();
         for i in (0..n.saturating_sub(1)).rev() {
             vcap[i] = vcap[i].min((vcap[i + 1] * vcap[i + 1] + 2.0 * CURVE_DECEL * ds).sqrt());
         }
-        let mut p = Path { pts, hdg, kap, vcap, ds, pass: None, crossings: vec![] };
+        let mut p = Path {
+            pts,
+            hdg,
+            kap,
+            vcap,
+            ds,
+            pass: None,
+            crossings: vec![],
+        };
         p.pass = p.junction_pass(world, lanes);
         p.crossings = world
             .crosswalks
@@ -98,7 +122,9 @@ impl Path {
         let conn = lanes.iter().find(|&&l| world.lane(l).in_intersection)?;
         let info = world.info[*conn as usize];
         let arm = info.arm?;
-        let inside: Vec<usize> = (0..self.pts.len()).filter(|&i| geom::point_in_polygon(&j.polygon, self.pts[i])).collect();
+        let inside: Vec<usize> = (0..self.pts.len())
+            .filter(|&i| geom::point_in_polygon(&j.polygon, self.pts[i]))
+            .collect();
         let (first, last) = (*inside.first()?, *inside.last()?);
         Some(JunctionPass {
             s_in: first as f32 * self.ds,
@@ -266,19 +292,41 @@ fn agent_state(a: &SimAgent) -> AgentState {
     match &a.actor {
         Actor::Vehicle(v) => {
             let (p, h) = v.path.at(v.s);
-            AgentState { x: p[0], y: p[1], heading: h, speed: v.v }
+            AgentState {
+                x: p[0],
+                y: p[1],
+                heading: h,
+                speed: v.v,
+            }
         }
         Actor::Pedestrian(p) => {
             let (q, h) = geom::point_at(&p.line, p.s).unwrap_or((p.line[0], 0.0));
             let moving = p.started && p.s < geom::polyline_length(&p.line);
-            AgentState { x: q[0], y: q[1], heading: h, speed: if moving { p.speed } else { 0.0 } }
+            AgentState {
+                x: q[0],
+                y: q[1],
+                heading: h,
+                speed: if moving { p.speed } else { 0.0 },
+            }
         }
-        Actor::Still(o) => AgentState { x: o.center[0], y: o.center[1], heading: o.heading, speed: 0.0 },
+        Actor::Still(o) => AgentState {
+            x: o.center[0],
+            y: o.center[1],
+            heading: o.heading,
+            speed: 0.0,
+        },
     }
 }
 
 /// Nearest object ahead in the corridor of `path` (bumper gap, speed along the path).
-fn leader(path: &Path, s: f32, length: f32, width: f32, me: usize, objs: &[Obj]) -> Option<(f32, f32)> {
+fn leader(
+    path: &Path,
+    s: f32,
+    length: f32,
+    width: f32,
+    me: usize,
+    objs: &[Obj],
+) -> Option<(f32, f32)> {
     let (pos, _) = path.at(s);
     let mut best: Option<(f32, f32)> = None;
     for (j, o) in objs.iter().enumerate() {
@@ -286,22 +334,32 @@ fn leader(path: &Path, s: f32, length: f32, width: f32, me: usize, objs: &[Obj])
             continue;
         }
         let margin = if o.crossing_ped { 0.9 } else { 0.3 };
-        let probes: &[f32] = if o.crossing_ped { &[0.0, 0.8, 1.6] } else { &[0.0] };
+        let probes: &[f32] = if o.crossing_ped {
+            &[0.0, 0.8, 1.6]
+        } else {
+            &[0.0]
+        };
         for &dt in probes {
             let c = add(o.obb.center, scale(o.vel, dt));
-            let Some((sj, lat)) = path.project(c, s, s + LOOKAHEAD) else { continue };
+            let Some((sj, lat)) = path.project(c, s, s + LOOKAHEAD) else {
+                continue;
+            };
             if sj <= s + 0.1 {
                 continue;
             }
             let dh = o.obb.heading - path.at(sj).1;
-            let (sn, cs) = (dh.sin().abs(), dh.cos().abs());
+            let (sn, cs) = (dh.dsin().abs(), dh.dcos().abs());
             let lat_half = sn * o.obb.length / 2.0 + cs * o.obb.width / 2.0;
             if lat.abs() - lat_half > width / 2.0 + margin {
                 continue;
             }
             let lon_half = cs * o.obb.length / 2.0 + sn * o.obb.width / 2.0;
             let gap = sj - s - length / 2.0 - lon_half;
-            let v_lead = if o.crossing_ped { 0.0 } else { (o.speed * dh.cos()).max(0.0) };
+            let v_lead = if o.crossing_ped {
+                0.0
+            } else {
+                (o.speed * dh.dcos()).max(0.0)
+            };
             if best.is_none_or(|b| gap < b.0) {
                 best = Some((gap, v_lead));
             }
@@ -314,22 +372,32 @@ fn leader(path: &Path, s: f32, length: f32, width: f32, me: usize, objs: &[Obj])
 /// Whether vehicle `i` may enter the junction now (right of way).
 fn may_enter(i: usize, gates: &[Gate], world: &World) -> bool {
     let Some(me) = gates[i].pass else { return true };
-    let Some(j) = world.junction.as_ref() else { return true };
+    let Some(j) = world.junction.as_ref() else {
+        return true;
+    };
     for (k, g) in gates.iter().enumerate() {
         let Some(other) = g.pass else { continue };
         if k == i || other.arm == me.arm {
             continue;
         }
         let in_box = g.committed && g.rear < other.s_out;
-        let tte = if g.front < other.s_in { (other.s_in - g.front) / g.v.max(0.5) } else { 0.0 };
-        let approaching = !g.committed && g.front < other.s_in && tte < 7.0 && other.s_in - g.front < 90.0;
+        let tte = if g.front < other.s_in {
+            (other.s_in - g.front) / g.v.max(0.5)
+        } else {
+            0.0
+        };
+        let approaching =
+            !g.committed && g.front < other.s_in && tte < 7.0 && other.s_in - g.front < 90.0;
         if !me.major {
             if in_box || (other.major && approaching) {
                 return false;
             }
         } else if me.turn == Command::Left {
-            let opposite = wrap_angle(j.arms[other.arm].heading - j.arms[me.arm].heading).abs() > 3.0;
-            if (other.major && opposite && (in_box || (approaching && tte < 6.0))) || (!other.major && in_box) {
+            let opposite =
+                wrap_angle(j.arms[other.arm].heading - j.arms[me.arm].heading).abs() > 3.0;
+            if (other.major && opposite && (in_box || (approaching && tte < 6.0)))
+                || (!other.major && in_box)
+            {
                 return false;
             }
         } else if !other.major && in_box {
@@ -351,7 +419,13 @@ fn stop_distance(v: f32, decel: f32) -> f32 {
 /// is not green at t = 0: nobody starts out already committed to a red.
 pub fn signal_speed_cap(world: &World, path: &Path, s: f32, length: f32, v: f32) -> f32 {
     let Some(pass) = path.pass else { return v };
-    let Some(aspect) = world.junction.as_ref().and_then(|j| j.aspect(pass.arm, 0.0)) else { return v };
+    let Some(aspect) = world
+        .junction
+        .as_ref()
+        .and_then(|j| j.aspect(pass.arm, 0.0))
+    else {
+        return v;
+    };
     let to_stop = pass.s_in - STOP_BEFORE_BOX - (s + length / 2.0);
     if aspect == Aspect::Green || to_stop < 0.0 {
         return v;
@@ -421,12 +495,31 @@ pub fn simulate(world: &World, ego: Ego, agents: Vec<SimAgent>) -> Trace {
 }
 
 /// [`simulate`] for `steps` states.
-pub fn simulate_steps(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>, steps: usize) -> Trace {
-    let ego_idm = Idm { a_max: 1.5, b: 2.0, s0: 3.0, headway: 1.4 };
-    let mut trace = Trace { ego: Vec::with_capacity(steps), agents: vec![Vec::with_capacity(steps); agents.len()] };
-    let veh_idx: Vec<usize> = (0..agents.len()).filter(|&i| matches!(agents[i].actor, Actor::Vehicle(_))).collect();
+pub fn simulate_steps(
+    world: &World,
+    mut ego: Ego,
+    mut agents: Vec<SimAgent>,
+    steps: usize,
+) -> Trace {
+    let ego_idm = Idm {
+        a_max: 1.5,
+        b: 2.0,
+        s0: 3.0,
+        headway: 1.4,
+    };
+    let mut trace = Trace {
+        ego: Vec::with_capacity(steps),
+        agents: vec![Vec::with_capacity(steps); agents.len()],
+    };
+    let veh_idx: Vec<usize> = (0..agents.len())
+        .filter(|&i| matches!(agents[i].actor, Actor::Vehicle(_)))
+        .collect();
     let mut committed: Vec<bool> = vec![ego.committed];
-    committed.extend(veh_idx.iter().map(|&i| matches!(&agents[i].actor, Actor::Vehicle(v) if v.committed)));
+    committed.extend(
+        veh_idx
+            .iter()
+            .map(|&i| matches!(&agents[i].actor, Actor::Vehicle(v) if v.committed)),
+    );
     for step in 0..steps {
         let t = step as f32 * DT;
         trace.ego.push(ego.state);
@@ -441,32 +534,61 @@ pub fn simulate_steps(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>, st
         let mut objs = Vec::with_capacity(agents.len() + 1);
         let es = ego.state;
         objs.push(Obj {
-            obb: Obb { center: [es.x, es.y], heading: es.h, length: diffrefiner::config::EGO_LENGTH_M, width: diffrefiner::config::EGO_WIDTH_M },
+            obb: Obb {
+                center: [es.x, es.y],
+                heading: es.h,
+                length: diffrefiner::config::EGO_LENGTH_M,
+                width: diffrefiner::config::EGO_WIDTH_M,
+            },
             speed: es.v,
             crossing_ped: false,
-            vel: [es.v * es.h.cos(), es.v * es.h.sin()],
+            vel: [es.v * es.h.dcos(), es.v * es.h.dsin()],
         });
         for (a, st) in agents.iter().zip(states.iter()) {
             let crossing_ped = matches!(&a.actor, Actor::Pedestrian(p) if p.crosswalk.is_some() && p.started && st.speed > 0.0);
             objs.push(Obj {
-                obb: Obb { center: [st.x, st.y], heading: st.heading, length: a.length, width: a.width },
+                obb: Obb {
+                    center: [st.x, st.y],
+                    heading: st.heading,
+                    length: a.length,
+                    width: a.width,
+                },
                 speed: st.speed,
                 crossing_ped,
-                vel: [st.speed * st.heading.cos(), st.speed * st.heading.sin()],
+                vel: [st.speed * st.heading.dcos(), st.speed * st.heading.dsin()],
             });
         }
         // Junction participants: ego first, then vehicles.
         let el = diffrefiner::config::EGO_LENGTH_M;
-        let mut gates = vec![Gate { pass: ego.path.pass, front: ego.s + el / 2.0, rear: ego.s - el / 2.0, v: es.v, committed: committed[0] }];
+        let mut gates = vec![Gate {
+            pass: ego.path.pass,
+            front: ego.s + el / 2.0,
+            rear: ego.s - el / 2.0,
+            v: es.v,
+            committed: committed[0],
+        }];
         let mut paths: Vec<&Path> = vec![&ego.path];
         for (gi, &i) in veh_idx.iter().enumerate() {
             if let Actor::Vehicle(v) = &agents[i].actor {
-                gates.push(Gate { pass: v.path.pass, front: v.s + v.length / 2.0, rear: v.s - v.length / 2.0, v: v.v, committed: committed[gi + 1] });
+                gates.push(Gate {
+                    pass: v.path.pass,
+                    front: v.s + v.length / 2.0,
+                    rear: v.s - v.length / 2.0,
+                    v: v.v,
+                    committed: committed[gi + 1],
+                });
                 paths.push(&v.path);
             }
         }
         // Ego: IDM on its path toward the nearest of leader and stop line.
-        let mut lead = leader(&ego.path, ego.s, el, diffrefiner::config::EGO_WIDTH_M, 0, &objs);
+        let mut lead = leader(
+            &ego.path,
+            ego.s,
+            el,
+            diffrefiner::config::EGO_WIDTH_M,
+            0,
+            &objs,
+        );
         if let Some(stop) = gate(0, &mut gates, world, t) {
             if lead.is_none_or(|l| stop < l.0) {
                 lead = Some((stop, 0.0));
@@ -477,7 +599,9 @@ pub fn simulate_steps(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>, st
         // Vehicles.
         let mut accels = vec![0.0; veh_idx.len()];
         for (gi, &i) in veh_idx.iter().enumerate() {
-            let Actor::Vehicle(v) = &agents[i].actor else { continue };
+            let Actor::Vehicle(v) = &agents[i].actor else {
+                continue;
+            };
             let mut lead = leader(&v.path, v.s, v.length, v.width, i + 1, &objs);
             if let Some(stop) = gate(gi + 1, &mut gates, world, t) {
                 if lead.is_none_or(|l| stop < l.0) {
@@ -488,7 +612,9 @@ pub fn simulate_steps(world: &World, mut ego: Ego, mut agents: Vec<SimAgent>, st
             accels[gi] = Idm::CAR.accel(v.v, v0, lead).clamp(-6.0, Idm::CAR.a_max);
         }
         // Pedestrians decide on this step's traffic.
-        let clear: Vec<bool> = (0..world.crosswalks.len()).map(|c| crossing_clear(c, &gates, &paths)).collect();
+        let clear: Vec<bool> = (0..world.crosswalks.len())
+            .map(|c| crossing_clear(c, &gates, &paths))
+            .collect();
         for (k, g) in gates.iter().enumerate() {
             committed[k] = g.committed;
         }

@@ -23,14 +23,24 @@ fn deterministic_and_splits_disjoint() {
         for i in 0..200 {
             let a = serde_json::to_string(&generate(split, 7, i)).unwrap();
             if i % 40 == 0 {
-                assert_eq!(a, serde_json::to_string(&generate(split, 7, i)).unwrap(), "{split:?} {i} not reproducible");
+                assert_eq!(
+                    a,
+                    serde_json::to_string(&generate(split, 7, i)).unwrap(),
+                    "{split:?} {i} not reproducible"
+                );
             }
             let key = without_names(serde_json::from_str(&a).unwrap());
-            assert!(seen.insert(key), "{split:?} scene {i} duplicates an earlier one");
+            assert!(
+                seen.insert(key),
+                "{split:?} scene {i} duplicates an earlier one"
+            );
         }
     }
     // Another dataset seed gives other scenes.
-    assert_ne!(without_names(generate(Split::Train, 8, 0)), without_names(generate(Split::Train, 7, 0)));
+    assert_ne!(
+        without_names(generate(Split::Train, 8, 0)),
+        without_names(generate(Split::Train, 7, 0))
+    );
 }
 
 /// World-frame point of an ego-frame point of pose (x, y, heading).
@@ -51,7 +61,10 @@ fn next_frame_is_the_same_world_half_a_second_later() {
         // The map: every lane vertex of the next frame maps back onto frame 0 (1 cm rounding).
         for (a, b) in s.map.lanes.iter().zip(n.map.lanes.iter()) {
             for (pa, pb) in a.centerline.iter().zip(b.centerline.iter()) {
-                assert!(dist(from_pose(*pb, &p0), *pa) < 0.03, "scene {i}: lane vertex moved");
+                assert!(
+                    dist(from_pose(*pb, &p0), *pa) < 0.03,
+                    "scene {i}: lane vertex moved"
+                );
             }
         }
         // Agents: state k of the next frame is state k + 5 of frame 0.
@@ -78,7 +91,13 @@ fn next_frame_is_the_same_world_half_a_second_later() {
 }
 
 fn ego_corners(x: f32, y: f32, h: f32, shrink: f32) -> [[f32; 2]; 4] {
-    Obb { center: [x, y], heading: h, length: EGO_LENGTH_M - shrink, width: EGO_WIDTH_M - shrink }.corners()
+    Obb {
+        center: [x, y],
+        heading: h,
+        length: EGO_LENGTH_M - shrink,
+        width: EGO_WIDTH_M - shrink,
+    }
+    .corners()
 }
 
 /// Comfort metrics from 10 Hz poses by finite differences: the largest
@@ -89,8 +108,17 @@ fn comfort(poses: &[(f32, f32, f32)]) -> [f32; 7] {
     let p: Vec<[f32; 2]> = poses.iter().map(|q| [q.0, q.1]).collect();
     let v: Vec<f32> = (0..n - 1).map(|k| dist(p[k + 1], p[k]) / dt).collect();
     let a: Vec<f32> = (0..v.len() - 1).map(|k| (v[k + 1] - v[k]) / dt).collect();
-    let r: Vec<f32> = (0..n - 1).map(|k| wrap_angle(poses[k + 1].2 - poses[k].2) / dt).collect();
-    let acc: Vec<[f32; 2]> = (0..n - 2).map(|k| [(p[k + 2][0] - 2.0 * p[k + 1][0] + p[k][0]) / (dt * dt), (p[k + 2][1] - 2.0 * p[k + 1][1] + p[k][1]) / (dt * dt)]).collect();
+    let r: Vec<f32> = (0..n - 1)
+        .map(|k| wrap_angle(poses[k + 1].2 - poses[k].2) / dt)
+        .collect();
+    let acc: Vec<[f32; 2]> = (0..n - 2)
+        .map(|k| {
+            [
+                (p[k + 2][0] - 2.0 * p[k + 1][0] + p[k][0]) / (dt * dt),
+                (p[k + 2][1] - 2.0 * p[k + 1][1] + p[k][1]) / (dt * dt),
+            ]
+        })
+        .collect();
     let mx = |it: &mut dyn Iterator<Item = f32>| it.fold(0.0f32, |m, x| m.max(x));
     [
         a.iter().cloned().fold(0.0, f32::min),
@@ -106,9 +134,17 @@ fn comfort(poses: &[(f32, f32, f32)]) -> [f32; 7] {
 #[test]
 fn comfort_metric_detects_hard_braking() {
     // Independent check of the finite differences: 10 m/s braking at 5 m/s².
-    let poses: Vec<(f32, f32, f32)> = (0..20).map(|k| { let t = k as f32 * 0.1; (10.0 * t - 2.5 * t * t, 0.0, 0.0) }).collect();
+    let poses: Vec<(f32, f32, f32)> = (0..20)
+        .map(|k| {
+            let t = k as f32 * 0.1;
+            (10.0 * t - 2.5 * t * t, 0.0, 0.0)
+        })
+        .collect();
     let c = comfort(&poses);
-    assert!((c[0] + 5.0).abs() < 0.01 && c[2] < 1e-3 && c[5] < 1e-6, "{c:?}");
+    assert!(
+        (c[0] + 5.0).abs() < 0.01 && c[2] < 1e-3 && c[5] < 1e-6,
+        "{c:?}"
+    );
 }
 
 #[test]
@@ -122,21 +158,53 @@ fn expert_is_safe_on_road_and_comfortable() {
         let s = &g.scene;
         assert!(s.expert.is_finite());
         // Expert poses: on drivable ground (10 cm tolerance) and clear of every agent.
-        let drivable: Vec<&Vec<[f32; 2]>> = s.map.areas.iter().filter(|a| a.class.drivable()).map(|a| &a.polygon).collect();
+        let drivable: Vec<&Vec<[f32; 2]>> = s
+            .map
+            .areas
+            .iter()
+            .filter(|a| a.class.drivable())
+            .map(|a| &a.polygon)
+            .collect();
         for (k, p) in s.expert.poses.iter().enumerate() {
             for c in ego_corners(p.x, p.y, p.heading, 0.2) {
-                assert!(drivable.iter().any(|poly| point_in_polygon(poly, c)), "scene {i} pose {k} leaves the drivable area at {c:?}");
+                assert!(
+                    drivable.iter().any(|poly| point_in_polygon(poly, c)),
+                    "scene {i} pose {k} leaves the drivable area at {c:?}"
+                );
             }
-            let ego = Obb { center: [p.x, p.y], heading: p.heading, length: EGO_LENGTH_M, width: EGO_WIDTH_M };
-            let boxes: Vec<Obb> = s.agents.iter().map(|a| { let st = a.states[5 * (k + 1)]; Obb { center: [st.x, st.y], heading: st.heading, length: a.length, width: a.width } }).collect();
+            let ego = Obb {
+                center: [p.x, p.y],
+                heading: p.heading,
+                length: EGO_LENGTH_M,
+                width: EGO_WIDTH_M,
+            };
+            let boxes: Vec<Obb> = s
+                .agents
+                .iter()
+                .map(|a| {
+                    let st = a.states[5 * (k + 1)];
+                    Obb {
+                        center: [st.x, st.y],
+                        heading: st.heading,
+                        length: a.length,
+                        width: a.width,
+                    }
+                })
+                .collect();
             for (a, b) in s.agents.iter().zip(boxes.iter()) {
                 assert!(!ego.intersects(b), "scene {i} pose {k} hits agent {}", a.id);
             }
             // Agents do not run into each other either (pedestrian pairs aside).
             for x in 0..boxes.len() {
                 for y in x + 1..boxes.len() {
-                    let peds = s.agents[x].kind == AgentKind::Pedestrian && s.agents[y].kind == AgentKind::Pedestrian;
-                    assert!(peds || !boxes[x].intersects(&boxes[y]), "scene {i}: agents {} and {} overlap", s.agents[x].id, s.agents[y].id);
+                    let peds = s.agents[x].kind == AgentKind::Pedestrian
+                        && s.agents[y].kind == AgentKind::Pedestrian;
+                    assert!(
+                        peds || !boxes[x].intersects(&boxes[y]),
+                        "scene {i}: agents {} and {} overlap",
+                        s.agents[x].id,
+                        s.agents[y].id
+                    );
                 }
             }
         }
@@ -144,15 +212,27 @@ fn expert_is_safe_on_road_and_comfortable() {
         for tl in &s.traffic_lights {
             for (k, p) in s.expert.poses.iter().enumerate() {
                 let c = ego_corners(p.x, p.y, p.heading, 0.0);
-                let inside = [[p.x, p.y], c[0], c[3]].iter().any(|q| point_in_polygon(&tl.stop_polygon, *q));
-                assert!(!(inside && tl.red[5 * (k + 1)]), "scene {i} pose {k} runs the red light of lane {}", tl.lane_id);
+                let inside = [[p.x, p.y], c[0], c[3]]
+                    .iter()
+                    .any(|q| point_in_polygon(&tl.stop_polygon, *q));
+                assert!(
+                    !(inside && tl.red[5 * (k + 1)]),
+                    "scene {i} pose {k} runs the red light of lane {}",
+                    tl.lane_id
+                );
             }
         }
         lights += usize::from(!s.traffic_lights.is_empty());
-        if let Some(tl) = s.traffic_lights.iter().find(|tl| tl.lane_id == g.draft.route_lanes[0]) {
+        if let Some(tl) = s
+            .traffic_lights
+            .iter()
+            .find(|tl| tl.lane_id == g.draft.route_lanes[0])
+        {
             let (a, b) = (s.expert.poses[6], s.expert.poses[7]);
             let v_end = dist([a.x, a.y], [b.x, b.y]) / 0.5;
-            stopped_at_red += usize::from(tl.red.iter().all(|r| *r) && (v_end < 0.5 || v_end < s.ego.velocity[0] - 2.0));
+            stopped_at_red += usize::from(
+                tl.red.iter().all(|r| *r) && (v_end < 0.5 || v_end < s.ego.velocity[0] - 2.0),
+            );
         }
         // The 10 Hz drive of frame 0 (t = 0..4 s) plus the next frame's.
         let poses: Vec<(f32, f32, f32)> = g.trace.ego.iter().map(|e| (e.x, e.y, e.h)).collect();
@@ -169,7 +249,10 @@ fn expert_is_safe_on_road_and_comfortable() {
     assert!(worst[4] < 4.13, "lon jerk {worst:?}");
     assert!(worst[5] < 0.95, "yaw rate {worst:?}");
     assert!(worst[6] < 1.93, "yaw accel {worst:?}");
-    assert!(lights > 20 && stopped_at_red > 3, "{lights} scenes with lights, {stopped_at_red} stopped at red");
+    assert!(
+        lights > 20 && stopped_at_red > 3,
+        "{lights} scenes with lights, {stopped_at_red} stopped at red"
+    );
     // Rejections are a safety net, not the mechanism.
     assert!(rejected < 30, "{rejected} drafts rejected");
 }
@@ -181,7 +264,15 @@ fn scenes_are_varied_and_well_formed() {
     let (mut w_min, mut w_max) = (f32::MAX, f32::MIN);
     let mut commands = BTreeSet::new();
     let (mut v_min, mut v_max, mut slow) = (f32::MAX, f32::MIN, 0);
-    let (mut parked, mut blocking, mut crossing, mut moving, mut statics, mut oncoming, mut in_junction) = (0, 0, 0, 0, 0, 0, 0);
+    let (
+        mut parked,
+        mut blocking,
+        mut crossing,
+        mut moving,
+        mut statics,
+        mut oncoming,
+        mut in_junction,
+    ) = (0, 0, 0, 0, 0, 0, 0);
     for i in 0..500 {
         let g = generate_full(Split::Train, 11, i);
         let s = &g.scene;
@@ -210,39 +301,78 @@ fn scenes_are_varied_and_well_formed() {
             ),
             Command::Unknown => panic!("unknown command"),
         }
-        if matches!(g.draft.world.topology, Topology::Straight | Topology::Curve | Topology::Merge) {
+        if matches!(
+            g.draft.world.topology,
+            Topology::Straight | Topology::Curve | Topology::Merge
+        ) {
             assert_eq!(s.command, Command::Straight);
         }
         // Route: from behind the ego to at least 80 m ahead.
         let pr = project(&s.route, [0.0, 0.0]).unwrap();
-        assert!(pr.s > 0.0 && polyline_length(&s.route) - pr.s >= 80.0, "scene {i} ({:?} {:?}): route {} m ahead", g.draft.world.topology, s.command, polyline_length(&s.route) - pr.s);
+        assert!(
+            pr.s > 0.0 && polyline_length(&s.route) - pr.s >= 80.0,
+            "scene {i} ({:?} {:?}): route {} m ahead",
+            g.draft.world.topology,
+            s.command,
+            polyline_length(&s.route) - pr.s
+        );
         assert!(pr.distance < 0.5);
         for l in &s.map.lanes {
-            assert!(l.centerline.len() >= 2 && l.centerline.iter().all(|p| p[0].is_finite() && p[1].is_finite()));
+            assert!(
+                l.centerline.len() >= 2
+                    && l.centerline
+                        .iter()
+                        .all(|p| p[0].is_finite() && p[1].is_finite())
+            );
         }
         for a in s.map.areas.iter() {
             assert!(a.polygon.len() >= 3);
         }
-        let area = |class: AreaClass, p: [f32; 2]| s.map.areas.iter().any(|a| a.class == class && point_in_polygon(&a.polygon, p));
+        let area = |class: AreaClass, p: [f32; 2]| {
+            s.map
+                .areas
+                .iter()
+                .any(|a| a.class == class && point_in_polygon(&a.polygon, p))
+        };
         for a in &s.agents {
             assert_eq!(a.states.len(), SIM_STATES);
-            assert!(a.states.iter().all(|q| q.x.is_finite() && q.y.is_finite() && q.heading.is_finite() && q.speed.is_finite()));
+            assert!(a.states.iter().all(|q| q.x.is_finite()
+                && q.y.is_finite()
+                && q.heading.is_finite()
+                && q.speed.is_finite()));
             let max_v = a.states.iter().map(|q| q.speed).fold(0.0, f32::max);
             let p0 = [a.states[0].x, a.states[0].y];
             match a.kind {
                 AgentKind::Vehicle if max_v == 0.0 && area(AreaClass::Parking, p0) => {
                     parked += 1;
                     // Sticks into a lane when a corner leaves the parking strip onto the road.
-                    let o = Obb { center: p0, heading: a.states[0].heading, length: a.length, width: a.width };
-                    blocking += usize::from(o.corners().iter().any(|c| !area(AreaClass::Parking, *c) && area(AreaClass::Road, *c)));
+                    let o = Obb {
+                        center: p0,
+                        heading: a.states[0].heading,
+                        length: a.length,
+                        width: a.width,
+                    };
+                    blocking += usize::from(
+                        o.corners()
+                            .iter()
+                            .any(|c| !area(AreaClass::Parking, *c) && area(AreaClass::Road, *c)),
+                    );
                 }
                 AgentKind::Vehicle if max_v > 1.0 => {
                     moving += 1;
                     oncoming += usize::from(wrap_angle(a.states[0].heading).abs() > 2.5);
-                    in_junction += usize::from(a.states.iter().any(|q| area(AreaClass::Intersection, [q.x, q.y])));
+                    in_junction += usize::from(
+                        a.states
+                            .iter()
+                            .any(|q| area(AreaClass::Intersection, [q.x, q.y])),
+                    );
                 }
                 AgentKind::Pedestrian => {
-                    crossing += usize::from(a.states.iter().any(|q| q.speed > 0.0 && area(AreaClass::Crosswalk, [q.x, q.y])));
+                    crossing += usize::from(
+                        a.states
+                            .iter()
+                            .any(|q| q.speed > 0.0 && area(AreaClass::Crosswalk, [q.x, q.y])),
+                    );
                 }
                 AgentKind::StaticObject => statics += 1,
                 _ => {}
@@ -250,14 +380,28 @@ fn scenes_are_varied_and_well_formed() {
         }
     }
     for t in Topology::ALL {
-        assert!(topologies.contains(&format!("{t:?}")), "no {t:?} in {topologies:?}");
+        assert!(
+            topologies.contains(&format!("{t:?}")),
+            "no {t:?} in {topologies:?}"
+        );
     }
     assert_eq!(lane_counts, BTreeSet::from([1, 2, 3]));
     assert!(w_min < 3.15 && w_max > 3.65, "widths {w_min}..{w_max}");
     assert_eq!(commands, BTreeSet::from([0, 1, 2]));
-    assert!(v_min == 0.0 && v_max > 13.5 && slow > 10, "ego speeds {v_min}..{v_max}, {slow} slow");
+    assert!(
+        v_min == 0.0 && v_max > 13.5 && slow > 10,
+        "ego speeds {v_min}..{v_max}, {slow} slow"
+    );
     eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}");
-    assert!(parked > 100 && blocking > 10 && crossing > 30 && moving > 300 && oncoming > 50 && in_junction > 30 && statics > 20);
+    assert!(
+        parked > 100
+            && blocking > 10
+            && crossing > 30
+            && moving > 300
+            && oncoming > 50
+            && in_junction > 30
+            && statics > 20
+    );
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
