@@ -8,10 +8,13 @@
 //! shared with the runtime.
 
 pub mod blob;
+pub mod eval;
+pub mod export;
 pub mod fmath;
 pub mod geom;
 pub mod labels;
 pub mod model;
+pub mod reference;
 pub mod render;
 pub mod scene_json;
 pub mod scorer;

@@ -1,7 +1,7 @@
 //! The `diffrefiner-train` command line.
 
 use clap::{Parser, Subcommand};
-use diffrefiner_train::{render, scene_json, scorer, world};
+use diffrefiner_train::{eval, export, render, scene_json, scorer, world};
 
 #[derive(Parser)]
 #[command(
@@ -26,6 +26,10 @@ enum Cmd {
     ExportJson(scene_json::ExportArgs),
     /// Read and validate a JSON scene file (and optionally write it back out).
     ImportJson(scene_json::ImportArgs),
+    /// Export the float weight blob, reference outputs and demo scenes.
+    Export(export::ExportArgs),
+    /// Score the model's stages (anchor, proposal, refined) and cv on test scenes.
+    Eval(eval::EvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -36,5 +40,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Render(a) => render::run(&a),
         Cmd::ExportJson(a) => scene_json::export_cmd(&a),
         Cmd::ImportJson(a) => scene_json::import_cmd(&a),
+        Cmd::Export(a) => export::run(&a),
+        Cmd::Eval(a) => eval::run(&a),
     }
 }
