@@ -82,6 +82,9 @@ pub fn model_plans(anchors: &[f32], o: &SceneOutputs) -> anyhow::Result<Vec<Traj
     Ok(plans)
 }
 
+/// A scene with the variant plans on it and on its next frame.
+type Planned<'a> = (&'a Scene, Vec<Trajectory>, Option<Vec<Trajectory>>);
+
 /// One scene with its model inputs (current frame, and next frame if any).
 struct Prepared {
     scene: Scene,
@@ -145,7 +148,7 @@ pub fn evaluate(
             .map(|o| model_plans(&model.anchors, o))
             .collect::<anyhow::Result<Vec<_>>>()?
             .into_iter();
-        let grouped: Vec<(&Scene, Vec<Trajectory>, Option<Vec<Trajectory>>)> = prepared
+        let grouped: Vec<Planned> = prepared
             .iter()
             .map(|p| {
                 let cur = plans.next().unwrap_or_default();

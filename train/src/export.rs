@@ -225,7 +225,7 @@ impl LoadedModel {
 fn rows(t: &Tensor, b: usize) -> anyhow::Result<Vec<Vec<f32>>> {
     let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
     ensure!(
-        !v.is_empty() && v.len() % b == 0,
+        !v.is_empty() && v.len().is_multiple_of(b),
         "tensor of {} values",
         v.len()
     );
