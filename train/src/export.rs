@@ -395,17 +395,20 @@ fn demo_kind(scene: &Scene) -> Option<&'static str> {
     let end_speed =
         crate::geom::dist([last.x, last.y], [e[TRAJ_POSES - 2].x, e[TRAJ_POSES - 2].y]) / TRAJ_DT;
     // Stopping behind a road user: ego was moving, the expert ends (almost)
-    // stopped, and a vehicle or pedestrian is just ahead of the stop at 4 s.
+    // stopped, a vehicle or pedestrian is just ahead of the stop at 4 s and
+    // no light turns red.
     let blocker = scene.agents.iter().any(|a| {
         let Some(s) = a.states.last() else {
             return false;
         };
         matches!(a.kind, AgentKind::Vehicle | AgentKind::Pedestrian)
             && s.x > last.x
-            && s.x < last.x + 15.0
-            && (s.y - last.y).abs() < 3.0
+            && s.x < last.x + 12.0
+            && (s.y - last.y).abs() < 1.8
     });
-    if speed > 3.0 && end_speed < 1.0 && blocker {
+    // A red light would make it a light stop rather than one behind a road user.
+    let red = scene.traffic_lights.iter().any(|l| l.red.iter().any(|&r| r));
+    if speed > 3.0 && end_speed < 1.0 && blocker && !red {
         return Some("stop");
     }
     if end_speed < 3.0 {
@@ -469,7 +472,7 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = 64)]
     pub reference_scenes: u64,
     /// Test scenes searched for the demo scenes.
-    #[arg(long, default_value_t = 400)]
+    #[arg(long, default_value_t = 1000)]
     pub demo_search: u64,
 }
 
