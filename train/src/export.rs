@@ -407,11 +407,15 @@ fn demo_kind(scene: &Scene) -> Option<&'static str> {
             && (s.y - last.y).abs() < 1.8
     });
     // A red light would make it a light stop rather than one behind a road user.
-    let red = scene.traffic_lights.iter().any(|l| l.red.iter().any(|&r| r));
+    let red = scene
+        .traffic_lights
+        .iter()
+        .any(|l| l.red.iter().any(|&r| r));
     if speed > 3.0 && end_speed < 1.0 && blocker && !red {
         return Some("stop");
     }
-    if end_speed < 3.0 {
+    // The driving demos start and end at speed (not a pull-away from rest).
+    if speed < 3.0 || end_speed < 3.0 {
         return None;
     }
     match scene.command {
