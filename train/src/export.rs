@@ -325,7 +325,8 @@ pub fn reference(
 
 /// Re-runs the model on a reference's inputs (same batching) and returns the
 /// largest absolute difference over every float output, or an error naming
-/// the first integer output (selected index, seg class) that differs.
+/// the first integer output that differs (seg class; selected index unless
+/// the two candidates' recomputed scores tie within 1e-5).
 pub fn check_reference(model: &LoadedModel, r: &Reference) -> anyhow::Result<f32> {
     ensure!(
         model.anchors == r.anchors,
@@ -370,8 +371,11 @@ pub fn check_reference(model: &LoadedModel, r: &Reference) -> anyhow::Result<f32
                 ensure!(a.steps == b.steps, "scene {at}: step counts differ");
                 worst = worst.max(diff(&a.refined, &b.refined)?);
                 worst = worst.max(diff(&a.refined_scores, &b.refined_scores)?);
+                // Another machine may break a near tie the other way.
+                let tie =
+                    (a.refined_scores[a.selected] - a.refined_scores[b.selected]).abs() <= 1e-5;
                 ensure!(
-                    a.selected == b.selected,
+                    a.selected == b.selected || tie,
                     "scene {at}, {} steps: selected {} vs {}",
                     a.steps,
                     a.selected,
