@@ -54,7 +54,7 @@ pub const HEADER_LEN: usize = 64;
 /// Every tensor's data start at a multiple of this many bytes from the blob start.
 pub const ALIGN: usize = 16;
 /// Longest tensor name, in UTF-8 bytes.
-pub const MAX_NAME_LEN: usize = 48;
+pub const MAX_NAME_LEN: usize = 64;
 /// Most dimensions a tensor may have.
 pub const MAX_RANK: usize = 4;
 /// Suffix of the per-output-channel `f32` scales of an `I8` tensor.

@@ -432,12 +432,12 @@ fn table_entry_errors() {
         ),
         (
             &[Spec {
-                name: "0123456789012345678901234567890123456789012345678",
+                name: "01234567890123456789012345678901234567890123456789012345678901234",
                 dtype: DType::I8,
                 dims: &[1],
                 data: &data[..1],
             }],
-            |e| matches!(e, FormatError::BadName { index: 0, len: 49 }),
+            |e| matches!(e, FormatError::BadName { index: 0, len: 65 }),
         ),
         (
             &[
@@ -502,7 +502,7 @@ fn table_entry_errors() {
     let n = build(
         &mut buf,
         &[Spec {
-            name: "012345678901234567890123456789012345678901234567",
+            name: "0123456789012345678901234567890123456789012345678901234567890123",
             dtype: DType::I8,
             dims: &[1],
             data: &data[..1],
@@ -815,10 +815,10 @@ fn i8_view_reinterprets_twos_complement() {
 
 #[test]
 fn tensor_name_truncates_on_char_boundary() {
-    let long = "ééééééééééééééééééééééééé"; // 25 × 2 bytes
+    let long = "ééééééééééééééééééééééééééééééééé"; // 33 × 2 bytes
     let t = TensorName::new(long);
     assert!(t.is_truncated());
-    assert_eq!(t.as_str().len(), 48);
+    assert_eq!(t.as_str().len(), MAX_NAME_LEN);
     let t = TensorName::concat("abc", ".scale");
     assert_eq!(t.as_str(), "abc.scale");
     assert!(!t.is_truncated());

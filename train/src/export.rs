@@ -27,27 +27,6 @@ pub const ANCHORS_NAME: &str = "anchors";
 /// Scenes per model forward.
 pub const BATCH: usize = 16;
 
-/// Dotted-path segments abbreviated in blob tensor names (whole segments only).
-pub const NAME_ABBREVIATIONS: [(&str, &str); 3] =
-    [("perception", "perc"), ("weight", "w"), ("bias", "b")];
-
-/// The blob tensor name of a parameter: its VarMap name with the segments of
-/// [`NAME_ABBREVIATIONS`] shortened. The longest VarMap names (52 bytes)
-/// exceed the format's 48-byte limit; shortened, every name stays at most
-/// 41 bytes, leaving room for the int8 variant's `.scale`/`.shift` suffixes.
-pub fn blob_name(param: &str) -> String {
-    param
-        .split('.')
-        .map(|seg| {
-            NAME_ABBREVIATIONS
-                .iter()
-                .find(|(long, _)| *long == seg)
-                .map_or(seg, |(_, short)| short)
-        })
-        .collect::<Vec<_>>()
-        .join(".")
-}
-
 /// A network with its anchor set ([20, 8, 2] metres, row-major).
 #[derive(Clone)]
 pub struct LoadedModel {
@@ -108,7 +87,7 @@ impl LoadedModel {
             vars.len()
         );
         for (name, var) in &vars {
-            let name = &blob_name(name);
+            let name = name.as_str();
             let t = blob
                 .tensor(name)
                 .map_err(|e| anyhow::anyhow!("weight blob, {name}: {e}"))?;
@@ -146,7 +125,7 @@ impl LoadedModel {
         let mut w = BlobWriter::new();
         for (name, var) in &vars {
             let v: Vec<f32> = var.flatten_all()?.to_vec1()?;
-            w.add_f32(&blob_name(name), var.dims(), &v)?;
+            w.add_f32(name, var.dims(), &v)?;
         }
         w.add_f32(ANCHORS_NAME, &[NUM_ANCHORS, TRAJ_POSES, 2], &self.anchors)?;
         Ok(w.finish())
@@ -563,7 +542,7 @@ mod tests {
         // The core reader sees every parameter (F32, its shape) plus anchors.
         let blob = Blob::parse(&bytes).unwrap();
         let params = original.net.param_names().unwrap();
-        let mut expected: Vec<String> = params.iter().map(|p| blob_name(p)).collect();
+        let mut expected: Vec<String> = params.to_vec();
         expected.push(ANCHORS_NAME.to_string());
         expected.sort();
         let names: Vec<&str> = blob.tensors().map(|t| t.name()).collect();
@@ -573,7 +552,7 @@ mod tests {
             assert_eq!(t.dtype(), DType::F32);
         }
         for p in &params {
-            let t = blob.tensor(&blob_name(p)).unwrap();
+            let t = blob.tensor(p).unwrap();
             assert!(t.shape().matches(data[p].dims()), "{p}");
         }
         // A fresh network from the blob equals the original parameter for
@@ -621,19 +600,10 @@ mod tests {
     }
 
     #[test]
-    fn blob_names_are_short_and_distinct() {
-        assert_eq!(
-            blob_name("perception.decoder.layer0.cross_attn.attn.out.weight"),
-            "perc.decoder.layer0.cross_attn.attn.out.w"
-        );
-        assert_eq!(blob_name("refiner.bias_head.bias"), "refiner.bias_head.b");
-        let names: Vec<String> = DiffRefiner::new(0)
-            .unwrap()
-            .param_names()
-            .unwrap()
-            .iter()
-            .map(|p| blob_name(p))
-            .collect();
+    fn parameter_names_fit_the_blob_format() {
+        // Blob names are the checkpoint names, unchanged: every one (plus the
+        // int8 variant's longest suffix) must fit the format's limit.
+        let names: Vec<String> = DiffRefiner::new(0).unwrap().param_names().unwrap();
         let mut uniq = names.clone();
         uniq.sort();
         uniq.dedup();
