@@ -7,6 +7,7 @@
 //! and constants come from `diffrefiner::config`, the single source of truth
 //! shared with the runtime.
 
+pub mod anchors;
 pub mod blob;
 pub mod fmath;
 pub mod geom;
@@ -16,4 +17,5 @@ pub mod render;
 pub mod scene_json;
 pub mod scorer;
 pub mod sensor;
+pub mod train;
 pub mod world;
