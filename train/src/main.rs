@@ -1,7 +1,7 @@
 //! The `diffrefiner-train` command line.
 
 use clap::{Parser, Subcommand};
-use diffrefiner_train::{render, scene_json, scorer, world};
+use diffrefiner_train::{render, scene_json, scorer, train, world};
 
 #[derive(Parser)]
 #[command(
@@ -26,6 +26,8 @@ enum Cmd {
     ExportJson(scene_json::ExportArgs),
     /// Read and validate a JSON scene file (and optionally write it back out).
     ImportJson(scene_json::ImportArgs),
+    /// Train the float DiffRefiner (k-means anchors, perception stage, end-to-end stage).
+    Train(train::TrainArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -36,5 +38,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Render(a) => render::run(&a),
         Cmd::ExportJson(a) => scene_json::export_cmd(&a),
         Cmd::ImportJson(a) => scene_json::import_cmd(&a),
+        Cmd::Train(a) => train::run(&a),
     }
 }
