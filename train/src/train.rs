@@ -100,8 +100,9 @@ pub struct Recipe {
 }
 
 impl Recipe {
-    /// The full recipe (defaults chosen to finish in about an hour on 2 cores)
-    /// or the smoke one, with the explicit overrides of `a`.
+    /// The full recipe (80 000 samples: about 35–40 min at the ~40 samples/s
+    /// measured on 2 shared cores, docs/RESULTS.md) or the smoke one, with the
+    /// explicit overrides of `a`.
     pub fn from_args(a: &TrainArgs) -> Recipe {
         let base = if a.smoke {
             Recipe {
@@ -118,14 +119,14 @@ impl Recipe {
         } else {
             Recipe {
                 seed: a.seed,
-                scenes: 6000,
-                stage1_steps: 1500,
-                stage2_steps: 3000,
+                scenes: 8000,
+                stage1_steps: 3000,
+                stage2_steps: 7000,
                 batch: 8,
                 lr: 1e-3,
                 weight_decay: 1e-4,
                 clip: 10.0,
-                ckpt_every: 250,
+                ckpt_every: 500,
             }
         };
         Recipe {
@@ -227,7 +228,7 @@ impl Order {
             p.shuffle(&mut rng);
             self.cache = Some((e, p));
         }
-        &self.cache.as_ref().map(|c| c.1.as_slice()).unwrap_or(&[])
+        self.cache.as_ref().map(|c| c.1.as_slice()).unwrap_or(&[])
     }
 
     fn batch(&mut self, step: u64, batch: usize) -> Vec<usize> {
@@ -622,7 +623,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                 sc(&l.refine_reg),
                 sc(&l.refine_cls),
             ));
-            if pb.is_hidden() && (state.step % 25 == 0 || state.step == end) {
+            if pb.is_hidden() && (state.step.is_multiple_of(25) || state.step == end) {
                 eprintln!("step {} stage {stage} {}", state.step, pb.message());
             }
         }
