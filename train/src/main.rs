@@ -1,7 +1,7 @@
 //! The `diffrefiner-train` command line.
 
 use clap::{Parser, Subcommand};
-use diffrefiner_train::{eval, export, render, scene_json, scorer, world};
+use diffrefiner_train::{eval, export, render, scene_json, scorer, train, world};
 
 #[derive(Parser)]
 #[command(
@@ -30,6 +30,8 @@ enum Cmd {
     Export(export::ExportArgs),
     /// Score the model's stages (anchor, proposal, refined) and cv on test scenes.
     Eval(eval::EvalArgs),
+    /// Train the float DiffRefiner (k-means anchors, perception stage, end-to-end stage).
+    Train(train::TrainArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -42,5 +44,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::ImportJson(a) => scene_json::import_cmd(&a),
         Cmd::Export(a) => export::run(&a),
         Cmd::Eval(a) => eval::run(&a),
+        Cmd::Train(a) => train::run(&a),
     }
 }
