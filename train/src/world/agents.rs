@@ -103,20 +103,7 @@ pub fn parked_cars(
                 length: l,
                 width: w,
             };
-            let cand = Placed {
-                obb,
-                v: 0.0,
-                path: None,
-            };
-            if fits(&cand, placed) {
-                placed.push(cand);
-                out.push(SimAgent {
-                    kind: AgentKind::Vehicle,
-                    length: l,
-                    width: w,
-                    actor: Actor::Still(obb),
-                });
-            }
+            place_still_vehicle(obb, placed, out);
         }
     }
 }
@@ -311,6 +298,11 @@ pub fn stopped_ahead(
         length: l,
         width: w,
     };
+    place_still_vehicle(obb, placed, out);
+}
+
+/// Adds a standing vehicle with box `obb` unless it overlaps what is placed.
+fn place_still_vehicle(obb: Obb, placed: &mut Vec<Placed>, out: &mut Vec<SimAgent>) {
     let cand = Placed {
         obb,
         v: 0.0,
@@ -320,8 +312,8 @@ pub fn stopped_ahead(
         placed.push(cand);
         out.push(SimAgent {
             kind: AgentKind::Vehicle,
-            length: l,
-            width: w,
+            length: obb.length,
+            width: obb.width,
             actor: Actor::Still(obb),
         });
     }
