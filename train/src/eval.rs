@@ -15,7 +15,7 @@
 use crate::export::{ego_features, LoadedModel, BATCH};
 use crate::fmath::DetMath;
 use crate::reference::{SceneOutputs, REFERENCE_STEPS};
-use crate::scorer::{planners, score_plan, score_scene, Metrics, Summary};
+use crate::scorer::{planners, score_plan, score_scene, Metrics, Summary, METRIC_NAMES};
 use crate::world::{self, Scene, Split};
 use anyhow::ensure;
 use diffrefiner::config::{EGO_STATUS_LEN, RASTER_LEN, TRAJ_POSES};
@@ -250,15 +250,17 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         args.seed,
         args.count
     );
-    println!(
-        "{:<10} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}",
-        "variant", "NC", "DAC", "DDC", "TLC", "EP", "TTC", "LK", "HC", "EC", "EPDMS"
-    );
+    print!("{:<10}", "variant");
+    for name in METRIC_NAMES {
+        print!(" {name:>6}");
+    }
+    println!();
     for (n, v) in &s {
-        println!(
-            "{n:<10} {:>6.4} {:>6.4} {:>6.4} {:>6.4} {:>6.4} {:>6.4} {:>6.4} {:>6.4} {:>6.4} {:>6.4}",
-            v.nc, v.dac, v.ddc, v.tlc, v.ep, v.ttc, v.lk, v.hc, v.ec, v.epdms
-        );
+        print!("{n:<10}");
+        for x in v.mean.values() {
+            print!(" {x:>6.4}");
+        }
+        println!();
     }
     Ok(())
 }
@@ -278,9 +280,7 @@ mod tests {
         assert_eq!(names, VARIANTS);
         for (n, v) in &s {
             assert_eq!(v.scenes, 18, "{n}");
-            for x in [
-                v.nc, v.dac, v.ddc, v.tlc, v.ep, v.ttc, v.lk, v.hc, v.ec, v.epdms,
-            ] {
+            for x in v.mean.values() {
                 assert!((0.0..=1.0).contains(&x), "{n}: {v:?}");
             }
         }

@@ -1,6 +1,6 @@
 //! `diffrefiner-train score`.
 
-use super::{planners, score_scene, score_scenes_par, Metrics, Summary};
+use super::{planners, score_scene, score_scenes_par, Metrics, Summary, METRIC_NAMES};
 use crate::world::{self, Scene};
 use anyhow::Context;
 use diffrefiner::Trajectory;
@@ -128,18 +128,7 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
         .map_or_else(String::new, |v| v.get_name().to_string());
     println!("planner {name}, {} scenes", s.scenes);
     println!("{:<8} {:>7}", "metric", "mean");
-    for (name, v) in [
-        ("NC", s.nc),
-        ("DAC", s.dac),
-        ("DDC", s.ddc),
-        ("TLC", s.tlc),
-        ("EP", s.ep),
-        ("TTC", s.ttc),
-        ("LK", s.lk),
-        ("HC", s.hc),
-        ("EC", s.ec),
-        ("EPDMS", s.epdms),
-    ] {
+    for (name, v) in METRIC_NAMES.iter().zip(s.mean.values()) {
         println!("{name:<8} {v:>7.4}");
     }
     Ok(())
@@ -181,9 +170,9 @@ mod tests {
         // cv drives into the stopped car of b.json only.
         let s = score(&args(PlannerKind::Cv, vec![dir.clone()])).unwrap();
         assert_eq!(s.scenes, 2);
-        assert!((s.nc - 0.5).abs() < 1e-12, "{s:?}");
+        assert!((s.mean.nc - 0.5).abs() < 1e-12, "{s:?}");
         let one = score(&args(PlannerKind::Cv, vec![dir.join("a.json")])).unwrap();
-        assert_eq!((one.scenes, one.nc), (1, 1.0));
+        assert_eq!((one.scenes, one.mean.nc), (1, 1.0));
         assert!(score(&args(PlannerKind::Cv, vec![dir.join("missing.json")])).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -69,7 +69,64 @@ pub struct Metrics {
     pub epdms: f64,
 }
 
+/// Printed names of the sub-scores, in the order of [`Metrics::values`].
+pub const METRIC_NAMES: [&str; 10] = [
+    "NC", "DAC", "DDC", "TLC", "EP", "TTC", "LK", "HC", "EC", "EPDMS",
+];
+
 impl Metrics {
+    /// Every sub-score zero (the start of a sum).
+    pub const ZERO: Metrics = Metrics {
+        nc: 0.0,
+        dac: 0.0,
+        ddc: 0.0,
+        tlc: 0.0,
+        ep: 0.0,
+        ttc: 0.0,
+        lk: 0.0,
+        hc: 0.0,
+        ec: 0.0,
+        epdms: 0.0,
+    };
+
+    /// The sub-scores in [`METRIC_NAMES`] order.
+    pub fn values(&self) -> [f64; 10] {
+        [
+            self.nc, self.dac, self.ddc, self.tlc, self.ep, self.ttc, self.lk, self.hc, self.ec,
+            self.epdms,
+        ]
+    }
+
+    fn values_mut(&mut self) -> [&mut f64; 10] {
+        [
+            &mut self.nc,
+            &mut self.dac,
+            &mut self.ddc,
+            &mut self.tlc,
+            &mut self.ep,
+            &mut self.ttc,
+            &mut self.lk,
+            &mut self.hc,
+            &mut self.ec,
+            &mut self.epdms,
+        ]
+    }
+
+    /// Means of `metrics`, accumulated in the given order (so sequential and
+    /// parallel scoring give bit-identical means). All zeros when empty.
+    pub fn mean(metrics: &[Metrics]) -> Metrics {
+        let mut sum = Metrics::ZERO;
+        for m in metrics {
+            for (acc, v) in sum.values_mut().into_iter().zip(m.values()) {
+                *acc += v;
+            }
+        }
+        let n = metrics.len().max(1) as f64;
+        for acc in sum.values_mut() {
+            *acc /= n;
+        }
+        sum
+    }
     /// Sub-scores with EPDMS = NC·DAC·DDC·TLC × (5·EP + 5·TTC + 2·LK + 2·HC + 2·EC) / 16 filled in.
     #[allow(clippy::too_many_arguments)]
     pub fn new(

@@ -9,7 +9,7 @@ pub mod planners;
 mod tests;
 pub mod tracker;
 
-pub use metrics::{score_plan, Metrics};
+pub use metrics::{score_plan, Metrics, METRIC_NAMES};
 
 use crate::world::Scene;
 use diffrefiner::Trajectory;
@@ -34,68 +34,24 @@ pub fn score_scene<P: Planner + ?Sized>(scene: &Scene, planner: &mut P) -> Metri
     score_plan(scene, &plan, next_plan.as_ref())
 }
 
-/// Mean metrics over a set of scenes.
+/// Mean metrics over a set of scenes. Serialises flat:
+/// `{"scenes": N, "nc": …, …, "epdms": …}`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Summary {
     /// Number of scenes scored.
     pub scenes: usize,
-    pub nc: f64,
-    pub dac: f64,
-    pub ddc: f64,
-    pub tlc: f64,
-    pub ep: f64,
-    pub ttc: f64,
-    pub lk: f64,
-    pub hc: f64,
-    pub ec: f64,
-    pub epdms: f64,
+    /// Mean of each sub-score (EPDMS is the mean of per-scene EPDMS).
+    #[serde(flatten)]
+    pub mean: Metrics,
 }
 
 impl Summary {
-    /// Means of `metrics`, accumulated in the given order (so sequential and
-    /// parallel scoring give bit-identical summaries). All zeros when empty.
+    /// Summary of `metrics` (see [`Metrics::mean`]).
     pub fn of(metrics: &[Metrics]) -> Self {
-        let mut s = Summary {
+        Summary {
             scenes: metrics.len(),
-            nc: 0.0,
-            dac: 0.0,
-            ddc: 0.0,
-            tlc: 0.0,
-            ep: 0.0,
-            ttc: 0.0,
-            lk: 0.0,
-            hc: 0.0,
-            ec: 0.0,
-            epdms: 0.0,
-        };
-        for m in metrics {
-            s.nc += m.nc;
-            s.dac += m.dac;
-            s.ddc += m.ddc;
-            s.tlc += m.tlc;
-            s.ep += m.ep;
-            s.ttc += m.ttc;
-            s.lk += m.lk;
-            s.hc += m.hc;
-            s.ec += m.ec;
-            s.epdms += m.epdms;
+            mean: Metrics::mean(metrics),
         }
-        let n = metrics.len().max(1) as f64;
-        for v in [
-            &mut s.nc,
-            &mut s.dac,
-            &mut s.ddc,
-            &mut s.tlc,
-            &mut s.ep,
-            &mut s.ttc,
-            &mut s.lk,
-            &mut s.hc,
-            &mut s.ec,
-            &mut s.epdms,
-        ] {
-            *v /= n;
-        }
-        s
     }
 }
 

@@ -291,7 +291,7 @@ fn parallel_scoring_matches_sequential() {
     let par = score_planner_par(&scenes, &|s: &Scene| cv(s));
     assert_eq!(seq, par);
     assert_eq!(seq.scenes, 6);
-    assert!(seq.nc < 1.0, "some scenes must collide: {seq:?}");
+    assert!(seq.mean.nc < 1.0, "some scenes must collide: {seq:?}");
 }
 
 #[test]
@@ -302,7 +302,8 @@ fn summary_means() {
     let sum = Summary::of(&[good, bad]);
     assert_eq!(sum.scenes, 2);
     assert!(
-        (sum.dac - 0.5).abs() < 1e-12 && (sum.epdms - (good.epdms + bad.epdms) / 2.0).abs() < 1e-12
+        (sum.mean.dac - 0.5).abs() < 1e-12
+            && (sum.mean.epdms - (good.epdms + bad.epdms) / 2.0).abs() < 1e-12
     );
 }
 
