@@ -142,6 +142,34 @@ pub const TRAJ_POSENC_DIM: usize = TRAJ_POSES * 4 * POSENC_FREQS;
 pub const FGSIM_REGIONS: usize = 32;
 /// Learned sampling offsets per waypoint of the FGSIM local deformable attention.
 pub const DEFORM_POINTS: usize = 4;
+/// Basis functions per coordinate of the refiner's trajectory offset head:
+/// the refiner moves each input point by a *smooth* correction
+/// Σ_j c_j·τ_i^(j+1) (τ_i = (i + 1)/TRAJ_POSES, zero at the ego) instead of
+/// 8 free per-waypoint offsets. Why: trained on i.i.d. per-waypoint noise, a
+/// free head learns per-waypoint "denoising" that turns clean proposals into
+/// jittery plans (docs/RESULTS.md, first training run).
+pub const REFINE_OFFSET_BASIS: usize = 4;
+
+/// `REFINE_BASIS[i][j]` = τ_i^(j+1) (exact in f32: τ_i is a multiple of 1/8).
+pub const REFINE_BASIS: [[f32; REFINE_OFFSET_BASIS]; TRAJ_POSES] = refine_basis();
+
+const fn refine_basis() -> [[f32; REFINE_OFFSET_BASIS]; TRAJ_POSES] {
+    let mut b = [[0.0; REFINE_OFFSET_BASIS]; TRAJ_POSES];
+    let mut i = 0;
+    while i < TRAJ_POSES {
+        let tau = (i + 1) as f32 / TRAJ_POSES as f32;
+        let mut p = tau;
+        let mut j = 0;
+        while j < REFINE_OFFSET_BASIS {
+            b[i][j] = p;
+            p *= tau;
+            j += 1;
+        }
+        i += 1;
+    }
+    b
+}
+
 /// Semantic classes forming the FGSIM drivable-area mask (road, centerline).
 pub const FGSIM_DRIVABLE_CLASSES: [usize; 2] = [1, 3];
 /// Semantic classes forming the FGSIM traffic-participant mask (vehicle, pedestrian).
@@ -251,6 +279,7 @@ pub const FINGERPRINT: u64 = fingerprint(&[
     POSENC_FREQS as u64,
     FGSIM_REGIONS as u64,
     DEFORM_POINTS as u64,
+    REFINE_OFFSET_BASIS as u64,
     FGSIM_DRIVABLE_CLASSES[0] as u64,
     FGSIM_DRIVABLE_CLASSES[1] as u64,
     FGSIM_AGENT_CLASSES[0] as u64,
@@ -334,5 +363,16 @@ mod tests {
             fingerprint(&[NUM_ANCHORS as u64 + 1])
         );
         assert_ne!(FINGERPRINT, 0);
+    }
+
+    #[test]
+    fn refine_basis_is_powers_of_time() {
+        // Independent: τ = 1/8 → 1/8, 1/64, 1/512, 1/4096; τ = 1 → all ones.
+        assert_eq!(
+            REFINE_BASIS[0],
+            [0.125, 0.015625, 0.001953125, 0.000244140625]
+        );
+        assert_eq!(REFINE_BASIS[TRAJ_POSES - 1], [1.0; REFINE_OFFSET_BASIS]);
+        assert_eq!(REFINE_BASIS[3][1], 0.25); // τ = 1/2, squared
     }
 }

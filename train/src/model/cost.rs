@@ -12,8 +12,8 @@
 use diffrefiner::config::{
     AGENT_BOX_LEN, DEFORM_POINTS, D_MODEL, EGO_STATUS_LEN, ENC_CHANNELS, FBEV_H, FBEV_TOKENS,
     FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_ANCHORS,
-    NUM_SEM_CLASSES, PERCEPTION_LAYERS, RASTER_CHANNELS, RASTER_H, RASTER_W, TRAJ_POSENC_DIM,
-    TRAJ_POSES,
+    NUM_SEM_CLASSES, PERCEPTION_LAYERS, RASTER_CHANNELS, RASTER_H, RASTER_W, REFINE_OFFSET_BASIS,
+    TRAJ_POSENC_DIM, TRAJ_POSES,
 };
 
 /// Parameters and MACs of one component.
@@ -156,7 +156,8 @@ pub fn network_cost() -> NetworkCost {
         + ffn_block(kq)
         + lin(d, 2 * d, 1)
         + macs(kq * d)
-        + mlp(d, d, TRAJ_POSES * 3, kq)
+        + mlp(d, d, crate::model::refiner::REFINE_HEAD_OUT, kq)
+        + macs(kq * 2 * TRAJ_POSES * REFINE_OFFSET_BASIS)
         + mlp(d, d, 1, kq);
     NetworkCost {
         encoder,

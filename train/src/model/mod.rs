@@ -174,6 +174,7 @@ impl DiffRefiner {
             bev: &bev,
             agent_tokens: &p.agent_tokens,
             planning_token: &p.planning_token,
+            proposal_scores: props.scores.detach(),
             drivable_regions: gather_tokens(&p.bev_tokens, &drive_idx)?,
             drivable_pos: gather_tokens(&pos, &drive_idx)?,
             agent_regions: gather_tokens(&p.bev_tokens, &agent_idx)?,

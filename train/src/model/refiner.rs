@@ -8,13 +8,42 @@ use super::layers::{
     denormalise_xy, mish, timestep_embedding, traj_posenc, Act, AttnBlock, FfnBlock, LayerNorm,
     Linear, Mha, Mlp,
 };
-use super::proposal::{apply_reg_head, Candidates, OFFSET_HEAD_INIT};
+use super::proposal::{Candidates, OFFSET_HEAD_INIT};
 use super::sample::BevSampler;
 use candle_core::{Result, Tensor, D};
 use diffrefiner::config::{
-    DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_TOKENS, FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_HEADS, SEG_H,
-    SEG_W, TRAJ_POSENC_DIM, TRAJ_POSES,
+    DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_TOKENS, FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_HEADS,
+    REFINE_BASIS, REFINE_OFFSET_BASIS, SEG_H, SEG_W, TRAJ_POSENC_DIM, TRAJ_POSES,
 };
+
+/// Width of the refiner's trajectory head: `REFINE_OFFSET_BASIS` coefficients
+/// for x, then for y, then one heading per pose.
+pub const REFINE_HEAD_OUT: usize = 2 * REFINE_OFFSET_BASIS + TRAJ_POSES;
+
+/// The refiner's trajectory head output `reg` [B, K, REFINE_HEAD_OUT] on the
+/// input points `base_xy` [B, K, 8, 2] (metres): xy + REFINE_BASIS·c per
+/// coordinate (a smooth correction, `config::REFINE_OFFSET_BASIS`), heading =
+/// tanh·π per pose.
+pub fn apply_refine_head(reg: &Tensor, base_xy: &Tensor) -> Result<Tensor> {
+    let (b, k, _) = reg.dims3()?;
+    let basis: Vec<f32> = REFINE_BASIS.iter().flatten().copied().collect();
+    let basis = Tensor::from_vec(basis, (TRAJ_POSES, REFINE_OFFSET_BASIS), reg.device())?;
+    // [B·K·2, NB] × [NB, 8] → offsets per coordinate and pose.
+    let coef = reg
+        .narrow(D::Minus1, 0, 2 * REFINE_OFFSET_BASIS)?
+        .reshape((b * k * 2, REFINE_OFFSET_BASIS))?;
+    let off = coef
+        .matmul(&basis.t()?)?
+        .reshape((b, k, 2, TRAJ_POSES))?
+        .transpose(2, 3)?; // [B, K, 8, 2]
+    let xy = (base_xy + off)?;
+    let heading = (reg
+        .narrow(D::Minus1, 2 * REFINE_OFFSET_BASIS, TRAJ_POSES)?
+        .tanh()?
+        * core::f64::consts::PI)?
+        .unsqueeze(3)?;
+    Tensor::cat(&[xy, heading], D::Minus1)
+}
 
 /// Indices (row-major F_bev cells) of the `FGSIM_REGIONS` cells with the
 /// highest mask probability, per batch element: the mask is the summed
@@ -138,6 +167,9 @@ pub struct RefineContext<'a> {
     pub bev: &'a BevSampler,
     pub agent_tokens: &'a Tensor,
     pub planning_token: &'a Tensor,
+    /// [B, K] proposal score logits (detached): the refined confidence is a
+    /// correction on them.
+    pub proposal_scores: Tensor,
     pub drivable_regions: Tensor,
     pub drivable_pos: Tensor,
     pub agent_regions: Tensor,
@@ -189,7 +221,7 @@ impl Refiner {
                 "reg_head",
                 D_MODEL,
                 D_MODEL,
-                TRAJ_POSES * 3,
+                REFINE_HEAD_OUT,
                 OFFSET_HEAD_INIT,
             )?,
             score_head: Mlp::new(&s, "score_head", D_MODEL, D_MODEL, 1, Act::Relu)?,
@@ -197,8 +229,10 @@ impl Refiner {
     }
 
     /// One pass: `x_norm` [B, K, 8, 2] normalised (noisy) points, `ts` one
-    /// timestep per batch element → candidates (offsets on the denormalised
-    /// input points, heading = tanh·π) and confidence logits.
+    /// timestep per batch element → candidates (smooth offsets on the
+    /// denormalised input points, [`apply_refine_head`]) and confidence logits
+    /// (proposal logit + the score head's correction, so the refiner starts
+    /// from the proposal decoder's ranking).
     pub fn forward(
         &self,
         x_norm: &Tensor,
@@ -241,8 +275,8 @@ impl Refiner {
         let scale = ss.narrow(D::Minus1, 0, D_MODEL)?;
         let shift = ss.narrow(D::Minus1, D_MODEL, D_MODEL)?;
         let q = q.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(&shift)?;
-        let traj = apply_reg_head(&self.reg_head.forward(&q)?, &pts)?;
-        let scores = self.score_head.forward(&q)?.squeeze(D::Minus1)?;
+        let traj = apply_refine_head(&self.reg_head.forward(&q)?, &pts)?;
+        let scores = (self.score_head.forward(&q)?.squeeze(D::Minus1)? + &ctx.proposal_scores)?;
         Ok(Candidates { traj, scores })
     }
 }
