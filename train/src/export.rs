@@ -15,7 +15,8 @@ use crate::world::{self, AgentKind, Scene, Split};
 use anyhow::{ensure, Context};
 use candle_core::{Device, Tensor};
 use diffrefiner::config::{
-    EGO_STATUS_LEN, NUM_ANCHORS, NUM_SEM_CLASSES, RASTER_LEN, SEG_H, SEG_W, TRAJ_DT, TRAJ_POSES,
+    EGO_STATUS_LEN, NUM_ANCHORS, NUM_SEM_CLASSES, RASTER_CHANNELS, RASTER_H, RASTER_LEN, RASTER_W,
+    SEG_H, SEG_W, TRAJ_DT, TRAJ_POSES,
 };
 use diffrefiner::format::{Blob, DType};
 use diffrefiner::{EgoStatus, Pose, Trajectory};
@@ -440,6 +441,62 @@ pub fn candidate(values: &[f32], k: usize) -> Trajectory {
     Trajectory { poses }
 }
 
+/// Tensor names of a scene input file (`weights/demo/NAME.bin`): what the
+/// runtime needs to plan a scene without the trainer's sensor simulation.
+pub const INPUT_RASTER: &str = "raster";
+pub const INPUT_EGO: &str = "ego";
+
+/// A scene input file: a blob (the weight format, this config's fingerprint)
+/// with `raster` (I8 [2, 128, 128]: the raster's u8 bytes) and `ego` (F32 [8],
+/// `EgoStatus::features`).
+pub fn input_blob(raster: &[u8], ego: &[f32; EGO_STATUS_LEN]) -> anyhow::Result<Vec<u8>> {
+    ensure!(
+        raster.len() == RASTER_LEN,
+        "raster of {} bytes, want {RASTER_LEN}",
+        raster.len()
+    );
+    let r: Vec<i8> = raster.iter().map(|&b| b as i8).collect();
+    let mut w = BlobWriter::new();
+    w.add_i8(INPUT_RASTER, &[RASTER_CHANNELS, RASTER_H, RASTER_W], &r)?
+        .add_f32(INPUT_EGO, &[EGO_STATUS_LEN], ego)?;
+    Ok(w.finish())
+}
+
+/// The input file of `scene` with the raster rendered from `sensor_seed`.
+pub fn scene_input(scene: &Scene, sensor_seed: u64) -> anyhow::Result<Vec<u8>> {
+    input_blob(
+        &crate::sensor::render_raster(scene, sensor_seed),
+        &ego_features(scene),
+    )
+}
+
+/// `diffrefiner-train input`: a JSON scene → the runtime's input file.
+#[derive(clap::Args, Debug)]
+pub struct InputArgs {
+    /// JSON scene (docs/SCENE_FORMAT.md).
+    #[arg(long)]
+    pub scene: PathBuf,
+    /// Output file (e.g. weights/demo/NAME.bin).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed of the sensor noise (0 = what `render --scene` shows by default).
+    #[arg(long, default_value_t = 0)]
+    pub sensor_seed: u64,
+}
+
+pub fn input_cmd(args: &InputArgs) -> anyhow::Result<()> {
+    let scene = crate::scene_json::read_scene(&args.scene)?;
+    let bytes = scene_input(&scene, args.sensor_seed)?;
+    std::fs::write(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
+    println!(
+        "{}: {} ({} bytes)",
+        args.out.display(),
+        scene.name,
+        bytes.len()
+    );
+    Ok(())
+}
+
 #[derive(clap::Args, Debug)]
 pub struct ExportArgs {
     /// Safetensors training checkpoint (parameters + `anchors`); without it a
@@ -508,7 +565,16 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
     for (kind, i, scene) in demo_scenes(args.seed, args.demo_search) {
         let p = args.out_dir.join(DEMO_DIR).join(format!("{kind}.json"));
         crate::scene_json::write_scene(&p, &scene)?;
-        println!("{}: test scene {i} ({})", p.display(), scene.name);
+        // Sensor seed 0: the raster `render --scene NAME.json` draws.
+        let ip = p.with_extension("bin");
+        std::fs::write(&ip, scene_input(&scene, 0)?)
+            .with_context(|| format!("writing {}", ip.display()))?;
+        println!(
+            "{} (+ {}): test scene {i} ({})",
+            p.display(),
+            ip.display(),
+            scene.name
+        );
     }
     Ok(())
 }
@@ -637,6 +703,24 @@ mod tests {
         );
         let worst = check_reference(&model, &reference).unwrap();
         assert!(worst <= 1e-5, "max deviation {worst}");
+    }
+
+    #[test]
+    fn scene_input_file_holds_the_scene_raster_and_ego() {
+        let (scene, _, _) = test_input(Split::Test, 0, 3);
+        let bytes = scene_input(&scene, 0).unwrap();
+        let blob = Blob::parse(&bytes).unwrap();
+        let r = blob.tensor(INPUT_RASTER).unwrap();
+        r.shape_check(&[RASTER_CHANNELS, RASTER_H, RASTER_W])
+            .unwrap();
+        assert_eq!(
+            r.bytes(),
+            crate::sensor::render_raster(&scene, 0).as_slice()
+        );
+        let e = blob.tensor(INPUT_EGO).unwrap();
+        let ego: Vec<f32> = e.f32().unwrap().iter().collect();
+        assert_eq!(ego, ego_features(&scene).to_vec());
+        assert!(input_blob(&[0; 5], &[0.0; EGO_STATUS_LEN]).is_err());
     }
 
     #[test]

@@ -28,6 +28,8 @@ enum Cmd {
     ImportJson(scene_json::ImportArgs),
     /// Export the float weight blob, reference outputs and demo scenes.
     Export(export::ExportArgs),
+    /// Write a JSON scene's model inputs (raster + ego) as a runtime input file.
+    Input(export::InputArgs),
     /// Score the model's stages (anchor, proposal, refined) and cv on test scenes.
     Eval(eval::EvalArgs),
     /// Train the float DiffRefiner (k-means anchors, perception stage, end-to-end stage).
@@ -43,6 +45,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::ExportJson(a) => scene_json::export_cmd(&a),
         Cmd::ImportJson(a) => scene_json::import_cmd(&a),
         Cmd::Export(a) => export::run(&a),
+        Cmd::Input(a) => export::input_cmd(&a),
         Cmd::Eval(a) => eval::run(&a),
         Cmd::Train(a) => train::run(&a),
     }

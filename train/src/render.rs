@@ -11,6 +11,7 @@ use crate::fmath::DetMath;
 use crate::labels::{self, agent_obb_t0};
 use crate::sensor;
 use crate::world::{self, AgentKind, AreaClass, MarkingClass, Scene};
+use anyhow::Context;
 use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, RASTER_H, RASTER_W, SEG_H, SEG_W};
 use diffrefiner::Pose;
 use tiny_skia::{
@@ -35,9 +36,23 @@ pub struct RenderArgs {
     /// Output PNG.
     #[arg(long)]
     pub out: std::path::PathBuf,
-    /// Seed of the sensor noise in the raster panel.
+    /// Seed of the sensor noise in the raster panel (and of the raster the
+    /// model sees with --weights).
     #[arg(long, default_value_t = 0)]
     pub sensor_seed: u64,
+    /// Float weight blob (`weights/diffrefiner-f32.bin`): run the candle model
+    /// on the scene's raster and overlay its 20 anchors, 20 proposals, 20
+    /// refined candidates and the selected plan, with the predicted semantic
+    /// map as a fourth panel.
+    #[arg(long)]
+    pub weights: Option<std::path::PathBuf>,
+    /// DDIM steps of the refiner with --weights.
+    #[arg(long, default_value_t = 1)]
+    pub steps: usize,
+    /// A plan printed by `cargo run --example plan -- --json` (the runtime's
+    /// output): overlay its candidates and selected plan.
+    #[arg(long)]
+    pub plan: Option<std::path::PathBuf>,
 }
 
 /// Pixels per metre of the map panel (all panels are the same size).
@@ -561,7 +576,19 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         Some(path) => crate::scene_json::read_scene(path)?,
         None => world::generate(args.split, args.seed, args.index),
     };
-    let pm = render_scene(&scene, args.sensor_seed, &Overlays::default())?;
+    let mut overlays = Overlays::default();
+    if let Some(w) = &args.weights {
+        let model = crate::export::LoadedModel::from_blob_file(w)?;
+        overlays = model_overlays(&model, &scene, args.sensor_seed, args.steps)?;
+    }
+    if let Some(p) = &args.plan {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        overlays
+            .trajectories
+            .extend(plan_overlays(&text).with_context(|| format!("plan {}", p.display()))?);
+    }
+    let pm = render_scene(&scene, args.sensor_seed, &overlays)?;
     pm.save_png(&args.out)
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.out.display()))?;
     println!(
@@ -572,6 +599,90 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         pm.height()
     );
     Ok(())
+}
+
+/// The paper's qualitative figure for one scene: the model's anchors,
+/// proposals, refined candidates (after `steps` DDIM steps) and selected plan,
+/// and its predicted semantic map, on the raster rendered with `sensor_seed`.
+pub fn model_overlays(
+    model: &crate::export::LoadedModel,
+    scene: &Scene,
+    sensor_seed: u64,
+    steps: usize,
+) -> anyhow::Result<Overlays> {
+    use crate::export::candidate;
+    use diffrefiner::config::NUM_ANCHORS;
+    let raster = sensor::render_raster(scene, sensor_seed);
+    let ego = crate::export::ego_features(scene);
+    let out = model.infer(&raster, &[ego], &[steps])?;
+    let o = out
+        .first()
+        .ok_or_else(|| anyhow::anyhow!("model returned no outputs"))?;
+    let st = o
+        .step(steps)
+        .ok_or_else(|| anyhow::anyhow!("no outputs for {steps} DDIM steps"))?;
+    let mut trajectories = Vec::with_capacity(3 * NUM_ANCHORS + 1);
+    let sets = [
+        (TrajStyle::Anchor, None),
+        (TrajStyle::Proposal, Some(&o.proposals)),
+        (TrajStyle::Refined, Some(&st.refined)),
+    ];
+    for (style, values) in sets {
+        for k in 0..NUM_ANCHORS {
+            let t = match values {
+                Some(v) => candidate(v, k),
+                None => crate::eval::anchor_plan(&model.anchors, k),
+            };
+            trajectories.push(TrajOverlay {
+                poses: t.poses.to_vec(),
+                style,
+            });
+        }
+    }
+    trajectories.push(TrajOverlay {
+        poses: candidate(&st.refined, st.selected).poses.to_vec(),
+        style: TrajStyle::Selected,
+    });
+    Ok(Overlays {
+        trajectories,
+        predicted_semantic: Some(o.seg_argmax.clone()),
+    })
+}
+
+/// Refined candidates and the selected plan from the runtime's JSON plan
+/// (`candidates`: [20][8][3] x, y, heading; `selected`: index).
+pub fn plan_overlays(json: &str) -> anyhow::Result<Vec<TrajOverlay>> {
+    #[derive(serde::Deserialize)]
+    struct PlanJson {
+        candidates: Vec<Vec<[f32; 3]>>,
+        selected: usize,
+    }
+    let p: PlanJson = serde_json::from_str(json)?;
+    let to_poses = |c: &Vec<[f32; 3]>| -> Vec<Pose> {
+        c.iter()
+            .map(|&[x, y, heading]| Pose { x, y, heading })
+            .collect()
+    };
+    let sel = p.candidates.get(p.selected).ok_or_else(|| {
+        anyhow::anyhow!(
+            "selected {} of {} candidates",
+            p.selected,
+            p.candidates.len()
+        )
+    })?;
+    let mut v: Vec<TrajOverlay> = p
+        .candidates
+        .iter()
+        .map(|c| TrajOverlay {
+            poses: to_poses(c),
+            style: TrajStyle::Refined,
+        })
+        .collect();
+    v.push(TrajOverlay {
+        poses: to_poses(sel),
+        style: TrajStyle::Selected,
+    });
+    Ok(v)
 }
 
 #[cfg(test)]
@@ -688,5 +799,46 @@ mod tests {
     fn raster_false_colour() {
         assert_eq!(raster_rgb(0, 100), [100, 100, 100]);
         assert_eq!(raster_rgb(255, 100), [255, 150, 20]);
+    }
+
+    #[test]
+    fn model_overlays_show_every_stage_and_the_predicted_map() {
+        let model = crate::export::LoadedModel::random(3).unwrap();
+        let scene = fixtures::occlusion_scene();
+        let o = model_overlays(&model, &scene, 0, 1).unwrap();
+        let count = |st: TrajStyle| o.trajectories.iter().filter(|t| t.style == st).count();
+        assert_eq!(count(TrajStyle::Anchor), 20);
+        assert_eq!(count(TrajStyle::Proposal), 20);
+        assert_eq!(count(TrajStyle::Refined), 20);
+        assert_eq!(count(TrajStyle::Selected), 1);
+        // The anchors drawn are the model's anchors (end point of anchor 7).
+        let a7 = &o.trajectories[7].poses[7];
+        assert_eq!(
+            [a7.x, a7.y],
+            [model.anchors[7 * 16 + 14], model.anchors[7 * 16 + 15]]
+        );
+        let seg = o.predicted_semantic.as_ref().unwrap();
+        assert_eq!(seg.len(), SEG_H * SEG_W);
+        assert!(seg.iter().all(|&c| (c as usize) < CLASS_RGB.len()));
+        let pm = render_scene(&scene, 0, &o).unwrap();
+        let three = render_scene(&scene, 0, &Overlays::default()).unwrap();
+        assert!(pm.width() > three.width(), "predicted map panel missing");
+    }
+
+    #[test]
+    fn plan_json_overlays_candidates_and_the_selected_one() {
+        let cand = |y: f32| -> Vec<[f32; 3]> { (1..=8).map(|k| [k as f32, y, 0.0]).collect() };
+        let cands: Vec<Vec<[f32; 3]>> = (0..20).map(|k| cand(k as f32)).collect();
+        let json = serde_json::json!({"candidates": cands, "selected": 4, "other": 1}).to_string();
+        let v = plan_overlays(&json).unwrap();
+        assert_eq!(v.len(), 21);
+        assert_eq!(v[20].style, TrajStyle::Selected);
+        assert_eq!(v[20].poses[3].y, 4.0);
+        let bad = serde_json::json!({"candidates": cands, "selected": 20}).to_string();
+        assert!(plan_overlays(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("selected 20"));
+        assert!(plan_overlays("{}").is_err());
     }
 }
