@@ -243,7 +243,7 @@ impl Order {
 }
 
 /// Standard normals by Box–Muller from the seeded stream.
-fn normals(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+pub fn normals(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n)
         .map(|_| {
             let u1: f32 = rng.gen_range(1e-7..1.0);
