@@ -196,11 +196,17 @@ pub const DDIM_TRAIN_STEPS: usize = 1000;
 pub const DDIM_BETA_START: f64 = 0.00085;
 /// Last beta of the scaled-linear schedule.
 pub const DDIM_BETA_END: f64 = 0.012;
-/// Truncated diffusion: training draws t ∈ 0..DDIM_TRUNC_STEPS, and sampling
-/// runs inside that range too.
+/// Truncated diffusion: training draws t ∈ 0..DDIM_TRUNC_STEPS (sampling uses
+/// the narrower `DDIM_SAMPLE_SPAN`).
 pub const DDIM_TRUNC_STEPS: usize = 50;
 /// Most DDIM refinement steps the planner accepts (1 is the default).
 pub const DDIM_MAX_STEPS: usize = 5;
+/// Sampling timesteps lie in 0..DDIM_SAMPLE_SPAN, spaced by
+/// DDIM_SAMPLE_SPAN / steps — DiffusionDrive's inference schedule
+/// (`step_ratio = 20 / step_num`), narrower than the training range: spread
+/// over the whole 0..50, 2 and 5 steps started the clean proposals at t = 25
+/// and 40 and scored 0.04–0.06 EPDMS below 1 step (docs/RESULTS.md).
+pub const DDIM_SAMPLE_SPAN: usize = 20;
 
 /// ᾱ_t = ∏_{i ≤ t} (1 − β_i) of the scaled-linear schedule, computed in f64
 /// with a fixed loop so trainer and runtime agree bit for bit. `None` when
@@ -221,16 +227,17 @@ pub fn ddim_alpha_cumprod(t: usize) -> Option<f64> {
 }
 
 /// Timestep of DDIM refinement step `k` (0-based, in execution order) of a
-/// `steps`-step run over the truncated schedule: t_k = ⌊(steps−1−k)·T'/steps⌋
-/// with T' = DDIM_TRUNC_STEPS, so 1 step = [0], 2 = [25, 0], 5 = [40, 30, 20,
-/// 10, 0]. The run starts from the proposals, unnoised, at t_0, and the last
-/// step always predicts x0 at t = 0. `None` for steps ∉ 1..=DDIM_MAX_STEPS or
-/// k ≥ steps.
+/// `steps`-step run: t_k = round((steps−1−k)·S/steps) with S =
+/// DDIM_SAMPLE_SPAN (no ties occur for steps ≤ 5), so 1 step = [0], 2 = [10,
+/// 0], 3 = [13, 7, 0], 5 = [16, 12, 8, 4, 0]. The run starts from the
+/// proposals, unnoised, at t_0, and the last step always predicts x0 at t = 0.
+/// `None` for steps ∉ 1..=DDIM_MAX_STEPS or k ≥ steps.
 pub fn ddim_timestep(steps: usize, k: usize) -> Option<usize> {
     if steps == 0 || steps > DDIM_MAX_STEPS || k >= steps {
         return None;
     }
-    Some((steps - 1 - k) * DDIM_TRUNC_STEPS / steps)
+    let j = steps - 1 - k;
+    Some((2 * j * DDIM_SAMPLE_SPAN + steps) / (2 * steps))
 }
 
 // ---------------------------------------------------------------- fingerprint
@@ -298,6 +305,7 @@ pub const FINGERPRINT: u64 = fingerprint(&[
     DDIM_BETA_END.to_bits(),
     DDIM_TRUNC_STEPS as u64,
     DDIM_MAX_STEPS as u64,
+    DDIM_SAMPLE_SPAN as u64,
 ]);
 
 /// 64-bit FNV-1a over the 8 little-endian bytes of each word in order

@@ -87,8 +87,11 @@ mod tests {
     #[test]
     fn schedules_descend_to_zero() {
         assert_eq!(schedule(1).unwrap(), vec![0]);
-        assert_eq!(schedule(2).unwrap(), vec![25, 0]);
-        assert_eq!(schedule(5).unwrap(), vec![40, 30, 20, 10, 0]);
+        // DiffusionDrive: round(arange(steps) · 20 / steps)[::-1].
+        assert_eq!(schedule(2).unwrap(), vec![10, 0]);
+        assert_eq!(schedule(3).unwrap(), vec![13, 7, 0]);
+        assert_eq!(schedule(4).unwrap(), vec![15, 10, 5, 0]);
+        assert_eq!(schedule(5).unwrap(), vec![16, 12, 8, 4, 0]);
         for n in 1..=5 {
             let s = schedule(n).unwrap();
             assert!(s.windows(2).all(|w| w[0] > w[1]) && s[n - 1] == 0 && s[0] < DDIM_TRUNC_STEPS);
