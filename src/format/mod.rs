@@ -741,6 +741,15 @@ pub struct LeSlice<'a, T> {
 }
 
 impl<'a, T: LeScalar> LeSlice<'a, T> {
+    /// Elements stored in `bytes` (outside a blob: tests, inputs read from
+    /// files), or `None` when the length is not a multiple of the element size.
+    pub fn from_le_bytes(bytes: &'a [u8]) -> Option<Self> {
+        bytes.len().is_multiple_of(T::SIZE).then_some(LeSlice {
+            bytes,
+            _elem: PhantomData,
+        })
+    }
+
     /// Number of elements.
     pub fn len(&self) -> usize {
         self.bytes.len() / T::SIZE

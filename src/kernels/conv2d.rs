@@ -10,6 +10,7 @@
 //! Accumulation order: input channel, then kernel row, then kernel column.
 
 use super::requant::requantize;
+use super::source::F32Source;
 use super::{expect_len, mul, KernelError, Requant, MAX_DOT_LEN};
 
 /// Shape of a conv2d call.
@@ -181,16 +182,18 @@ fn tap_range(o: usize, stride: usize, pad: usize, k: usize, n: usize) -> (usize,
 /// Index proof: `oc < out_c`, `ic = g·cin_g + icl < in_c`, `iy < in_h`,
 /// `ix < in_w` by `tap_range`, so `x_index < in_c·in_h·in_w = x.len()`;
 /// `w_index < out_c·cin_g·k·k = w.len()`; `out_index < out_c·oh·ow`.
+/// `ocs` restricts the output channels (all of them: `0..out_c`).
 #[inline]
 fn conv_loop<A: Copy>(
     s: &Conv2dShape,
     d: &Dims,
+    ocs: core::ops::Range<usize>,
     init: A,
     mut mac: impl FnMut(A, usize, usize) -> A,
     mut store: impl FnMut(usize, usize, A),
 ) {
     let k = s.k;
-    for oc in 0..s.out_c {
+    for oc in ocs.start..ocs.end.min(s.out_c) {
         let ic0 = (oc / d.cout_g) * d.cin_g;
         for oy in 0..d.oh {
             let (ky0, ky1) = tap_range(oy, s.stride, s.pad, k, s.in_h);
@@ -229,6 +232,7 @@ pub fn conv2d_f32(
     conv_loop(
         &s,
         &d,
+        0..s.out_c,
         0.0f32,
         |acc, xi, wi| acc + x[xi] * w[wi],
         |oc, oi, acc| {
@@ -263,6 +267,7 @@ pub fn conv2d_s8(
     conv_loop(
         &s,
         &d,
+        0..s.out_c,
         0i32,
         |acc, xi, wi| acc + (i32::from(x[xi]) - zp) * i32::from(w[wi]),
         |oc, oi, acc| {
@@ -277,6 +282,44 @@ pub fn conv2d_s8(
             );
         },
     );
+    Ok(())
+}
+
+/// [`conv2d_f32`] over weights and bias read from a [`F32Source`] (an F32
+/// or F16 blob tensor in place): each output channel's `in_c/groups · k · k`
+/// weights are decoded once into `row` and the channel is computed exactly
+/// as [`conv2d_f32`] does (same tap order) — bit-identical for f32 weights.
+#[allow(clippy::indexing_slicing)] // indices proven in range, see `conv_loop`
+pub fn conv2d_src<W: F32Source>(
+    s: Conv2dShape,
+    x: &[f32],
+    w: W,
+    bias: Option<W>,
+    row: &mut [f32],
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    let d = s.check(x.len(), w.len(), bias.map(|b| b.len()), y.len())?;
+    let per_oc = mul(d.cin_g, mul(s.k, s.k)?)?;
+    let wrow = row.get_mut(..per_oc).ok_or(KernelError::ScratchLen)?;
+    for oc in 0..s.out_c {
+        w.decode(oc * per_oc, wrow)?;
+        let b = bias.map(|b| b.at(oc));
+        let base = oc * per_oc; // `conv_loop` passes w indices of this channel only
+        let wr = &*wrow;
+        conv_loop(
+            &s,
+            &d,
+            oc..oc + 1,
+            0.0f32,
+            |acc, xi, wi| acc + x[xi] * wr[wi - base],
+            |_, oi, acc| {
+                y[oi] = match b {
+                    Some(b) => acc + b,
+                    None => acc,
+                }
+            },
+        );
+    }
     Ok(())
 }
 
@@ -390,6 +433,52 @@ mod tests {
                 assert!(
                     (f64::from(*a) - e).abs() < 1e-5,
                     "case {case} {s:?} i {i}: {a} vs {e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn src_equals_slice_kernel_and_f16_rounds_weights() {
+        use crate::format::{f16, LeSlice};
+        let mut rng = Rng::new(17);
+        for case in 0..60 {
+            let s = random_shape(&mut rng, case);
+            let (oh, ow) = s.out_hw().unwrap();
+            let x = rng.vec_f32(s.in_c * s.in_h * s.in_w, -1.0, 1.0);
+            let w = rng.vec_f32(s.out_c * (s.in_c / s.groups) * s.k * s.k, -1.0, 1.0);
+            let b = rng.vec_f32(s.out_c, -1.0, 1.0);
+            let mut want = vec![0.0f32; s.out_c * oh * ow];
+            conv2d_f32(s, &x, &w, Some(&b), &mut want).unwrap();
+            let mut row = vec![0.0f32; w.len() / s.out_c];
+            let mut y = vec![0.0f32; want.len()];
+            conv2d_src(s, &x, &w[..], Some(&b[..]), &mut row, &mut y).unwrap();
+            assert_eq!(y, want, "case {case}");
+            let wb: Vec<u8> = w.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let bb: Vec<u8> = b.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let (wl, bl) = (
+                LeSlice::<f32>::from_le_bytes(&wb).unwrap(),
+                LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
+            );
+            conv2d_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want, "case {case}");
+            let round = |v: &[f32]| -> Vec<f32> {
+                v.iter().map(|&a| f16::from_f32(a).to_f32()).collect()
+            };
+            conv2d_f32(s, &x, &round(&w), Some(&round(&b)), &mut want).unwrap();
+            let wh: Vec<u8> = w.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect();
+            let bh: Vec<u8> = b.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect();
+            let (wl, bl) = (
+                LeSlice::<f16>::from_le_bytes(&wh).unwrap(),
+                LeSlice::<f16>::from_le_bytes(&bh).unwrap(),
+            );
+            conv2d_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want, "case {case}");
+            if !row.is_empty() {
+                let short = row.len() - 1;
+                assert_eq!(
+                    conv2d_src(s, &x, &w[..], None, &mut row[..short], &mut y),
+                    Err(KernelError::ScratchLen)
                 );
             }
         }

@@ -3,6 +3,7 @@
 //! `[rows][out_dim]` (one token per row; `rows = 1` is the plain vector form).
 
 use super::requant::requantize;
+use super::source::F32Source;
 use super::{expect_len, mul, KernelError, Requant, MAX_DOT_LEN};
 
 /// Shape of a (batched) linear layer.
@@ -111,6 +112,39 @@ pub fn linear_s8(
     Ok(())
 }
 
+/// [`linear_f32`] over weights and bias read from a [`F32Source`] (an F32
+/// or F16 blob tensor in place): each output channel's weight row is decoded
+/// once into `row` (≥ `in_dim` floats) and dotted with every input row, in
+/// the same order as [`linear_f32`] — bit-identical for f32 weights.
+pub fn linear_src<W: F32Source>(
+    shape: LinearShape,
+    x: &[f32],
+    w: W,
+    bias: Option<W>,
+    row: &mut [f32],
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    shape.check(x.len(), w.len(), bias.map(|b| b.len()), y.len())?;
+    let wrow = row.get_mut(..shape.in_dim).ok_or(KernelError::ScratchLen)?;
+    for o in 0..shape.out_dim {
+        w.decode(o * shape.in_dim, wrow)?;
+        let b = bias.map(|b| b.at(o));
+        for (xr, yr) in x
+            .chunks_exact(shape.in_dim)
+            .zip(y.chunks_exact_mut(shape.out_dim))
+        {
+            let acc = dot_f32(xr, wrow);
+            if let Some(yo) = yr.get_mut(o) {
+                *yo = match b {
+                    Some(b) => acc + b,
+                    None => acc,
+                };
+            }
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
@@ -163,6 +197,68 @@ mod tests {
                 assert!((f64::from(*a) - e).abs() <= tol);
             }
         }
+    }
+
+    #[test]
+    fn src_equals_slice_kernel_and_f16_rounds_weights() {
+        use crate::format::{f16, LeSlice};
+        let mut rng = Rng::new(3);
+        for _ in 0..20 {
+            let s = LinearShape {
+                rows: rng.range_usize(0, 5),
+                in_dim: rng.range_usize(1, 70),
+                out_dim: rng.range_usize(1, 40),
+            };
+            let x = rng.vec_f32(s.rows * s.in_dim, -2.0, 2.0);
+            let w = rng.vec_f32(s.out_dim * s.in_dim, -1.0, 1.0);
+            let b = rng.vec_f32(s.out_dim, -1.0, 1.0);
+            let mut want = vec![0.0f32; s.rows * s.out_dim];
+            linear_f32(s, &x, &w, Some(&b), &mut want).unwrap();
+            let mut row = vec![0.0f32; s.in_dim];
+            let mut y = vec![0.0f32; s.rows * s.out_dim];
+            linear_src(s, &x, &w[..], Some(&b[..]), &mut row, &mut y).unwrap();
+            assert_eq!(y, want);
+            let (wb, bb): (Vec<u8>, Vec<u8>) = (
+                w.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                b.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            );
+            let (wl, bl) = (
+                LeSlice::<f32>::from_le_bytes(&wb).unwrap(),
+                LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
+            );
+            linear_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want);
+            // F16 storage = f32 compute on the f16-rounded values.
+            let round = |v: &[f32]| -> Vec<f32> {
+                v.iter().map(|&a| f16::from_f32(a).to_f32()).collect()
+            };
+            let (wr, br) = (round(&w), round(&b));
+            linear_f32(s, &x, &wr, Some(&br), &mut want).unwrap();
+            let (wh, bh): (Vec<u8>, Vec<u8>) = (
+                w.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect(),
+                b.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect(),
+            );
+            let (wl, bl) = (
+                LeSlice::<f16>::from_le_bytes(&wh).unwrap(),
+                LeSlice::<f16>::from_le_bytes(&bh).unwrap(),
+            );
+            linear_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want);
+        }
+        let s = LinearShape {
+            rows: 1,
+            in_dim: 4,
+            out_dim: 2,
+        };
+        let mut y = [0.0f32; 2];
+        assert_eq!(
+            linear_src(s, &[0.0; 4], &[0.0f32; 8][..], None, &mut [0.0; 3], &mut y),
+            Err(KernelError::ScratchLen)
+        );
+        assert_eq!(
+            linear_src(s, &[0.0; 4], &[0.0f32; 7][..], None, &mut [0.0; 4], &mut y),
+            Err(KernelError::WeightLen)
+        );
     }
 
     #[test]

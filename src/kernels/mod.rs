@@ -55,6 +55,7 @@ pub mod linear;
 pub mod norm;
 pub mod requant;
 pub mod sample;
+pub mod source;
 
 #[cfg(test)]
 #[allow(clippy::indexing_slicing)]
@@ -64,8 +65,8 @@ pub use activation::{
     gelu_f32, mish_f32, relu_f32, relu_s8, sigmoid_f32, softmax_rows_f32, softplus, tanh_f32,
 };
 pub use attention::{attention_f32, attention_s8, attention_scratch_len, AttnShape};
-pub use conv2d::{conv2d_f32, conv2d_s8, Conv2dShape};
-pub use linear::{linear_f32, linear_s8, LinearShape};
+pub use conv2d::{conv2d_f32, conv2d_s8, conv2d_src, Conv2dShape};
+pub use linear::{linear_f32, linear_s8, linear_src, LinearShape};
 pub use norm::{layer_norm_f32, layer_norm_s8};
 pub use requant::{
     multiply_by_quantized_multiplier, quantize_f32, quantize_multiplier, requantize,
@@ -75,6 +76,7 @@ pub use sample::{
     bilinear_f32, bilinear_grad_features, bilinear_grad_locations, bilinear_s8, deformable_f32,
     deformable_s8, deformable_s8_scratch_len, DeformShape, MapShape,
 };
+pub use source::{pointwise_row_src, F32Source};
 
 /// Longest int8 dot product a kernel accepts: with |x − zp| ≤ 255 and
 /// |w| ≤ 128 (or |k − zp| ≤ 255), `32767 · 65025 < 2³¹`, so the int32

@@ -1,0 +1,217 @@
+//! Float weights read in place: a [`F32Source`] is anything that can decode
+//! a range of f32 values — a plain `&[f32]`, or the little-endian F32 / F16
+//! bytes of a weight blob ([`LeSlice`]), which need no alignment and are
+//! never copied as a whole. Kernels over a source ([`super::linear_src`],
+//! [`super::conv2d_src`], [`pointwise_row_src`]) decode one output channel's
+//! weights at a time into a small caller scratch row and then compute exactly
+//! as their `&[f32]` counterparts (same accumulation order), so an F32 blob
+//! gives bit-identical results to `linear_f32` / `conv2d_f32`, and an F16
+//! blob the results of f32 compute on the f16-rounded weights.
+
+use super::{expect_len, mul, KernelError, MapShape};
+use crate::format::{f16, LeSlice};
+
+/// Read access to f32 values (see the module docs).
+pub trait F32Source: Copy {
+    /// Number of values.
+    fn len(&self) -> usize;
+
+    /// True when there are no values.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Decodes values `start .. start + out.len()` into `out`;
+    /// [`KernelError::WeightLen`] when that range is out of bounds.
+    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError>;
+
+    /// Value `i` (0.0 past the end; callers check lengths first).
+    fn at(&self, i: usize) -> f32 {
+        let mut v = [0.0];
+        match self.decode(i, &mut v) {
+            Ok(()) => v[0],
+            Err(_) => 0.0,
+        }
+    }
+}
+
+impl F32Source for &[f32] {
+    fn len(&self) -> usize {
+        <[f32]>::len(self)
+    }
+
+    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
+        let end = start.checked_add(out.len()).ok_or(KernelError::WeightLen)?;
+        let src = self.get(start..end).ok_or(KernelError::WeightLen)?;
+        out.copy_from_slice(src);
+        Ok(())
+    }
+}
+
+impl F32Source for LeSlice<'_, f32> {
+    fn len(&self) -> usize {
+        LeSlice::len(self)
+    }
+
+    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
+        let src = self
+            .range(start, out.len())
+            .ok_or(KernelError::WeightLen)?;
+        for (o, v) in out.iter_mut().zip(src.iter()) {
+            *o = v;
+        }
+        Ok(())
+    }
+}
+
+impl F32Source for LeSlice<'_, f16> {
+    fn len(&self) -> usize {
+        LeSlice::len(self)
+    }
+
+    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
+        let src = self
+            .range(start, out.len())
+            .ok_or(KernelError::WeightLen)?;
+        for (o, v) in out.iter_mut().zip(src.iter()) {
+            *o = v.to_f32();
+        }
+        Ok(())
+    }
+}
+
+/// One row of a 1×1 convolution over a CHW map, f32 out:
+/// `y[oc][col] = Σ_ic w[oc][ic] · x[ic][row][col] + bias[oc]` for every
+/// column of map row `row`; `y` is `[out_c][map.w]`, `w` `[out_c][map.c]`.
+/// Same accumulation order as [`super::linear_f32`] on the channels-last
+/// cell (the candle model applies its 1×1 heads as linear maps over
+/// channels). Lets a caller consume a large logit map row by row instead of
+/// storing it. `row_buf` holds ≥ `map.c` floats.
+pub fn pointwise_row_src<W: F32Source>(
+    map: MapShape,
+    x: &[f32],
+    row: usize,
+    w: W,
+    bias: Option<W>,
+    row_buf: &mut [f32],
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    if map.c == 0 || map.h == 0 || map.w == 0 || row >= map.h || y.is_empty() {
+        return Err(KernelError::BadShape);
+    }
+    let hw = mul(map.h, map.w)?;
+    expect_len(x.len(), mul(map.c, hw)?, KernelError::InputLen)?;
+    if !y.len().is_multiple_of(map.w) {
+        return Err(KernelError::OutputLen);
+    }
+    let out_c = y.len() / map.w;
+    expect_len(w.len(), mul(out_c, map.c)?, KernelError::WeightLen)?;
+    if let Some(b) = bias {
+        expect_len(b.len(), out_c, KernelError::BiasLen)?;
+    }
+    let wrow = row_buf.get_mut(..map.c).ok_or(KernelError::ScratchLen)?;
+    // The cells of this map row start at x[ic·hw + row·w].
+    let cells = x.get(row * map.w..).unwrap_or(&[]);
+    for (oc, yr) in y.chunks_exact_mut(map.w).enumerate() {
+        w.decode(oc * map.c, wrow)?;
+        let b = bias.map(|b| b.at(oc));
+        for (col, yo) in yr.iter_mut().enumerate() {
+            let xs = cells.iter().skip(col).step_by(hw);
+            let acc = wrow
+                .iter()
+                .zip(xs)
+                .fold(0.0f32, |acc, (&wv, &xv)| acc + xv * wv);
+            *yo = match b {
+                Some(b) => acc + b,
+                None => acc,
+            };
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::testutil::Rng;
+    use crate::kernels::{conv2d_f32, Conv2dShape};
+    use std::vec;
+    use std::vec::Vec;
+
+    /// Little-endian bytes of `v` as a blob would store them.
+    pub(crate) fn le_f32(v: &[f32]) -> Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn sources_decode_ranges() {
+        let v = [1.5f32, -2.0, 3.25, 4.0];
+        let bytes = le_f32(&v);
+        let le: LeSlice<'_, f32> = LeSlice::from_le_bytes(&bytes).unwrap();
+        let halves: Vec<u8> = v
+            .iter()
+            .flat_map(|&x| f16::from_f32(x).to_le_bytes())
+            .collect();
+        let h: LeSlice<'_, f16> = LeSlice::from_le_bytes(&halves).unwrap();
+        assert!(LeSlice::<f32>::from_le_bytes(&bytes[..3]).is_none());
+        let sl: &[f32] = &v;
+        let mut out = [0.0f32; 2];
+        type Decode<'a> = &'a dyn Fn(usize, &mut [f32]) -> Result<(), KernelError>;
+        let sources: [Decode<'_>; 3] = [
+            &|s, o| sl.decode(s, o),
+            &|s, o| le.decode(s, o),
+            &|s, o| h.decode(s, o),
+        ];
+        for src in sources {
+            src(1, &mut out).unwrap();
+            // All four values are exact in f16 too.
+            assert_eq!(out, [-2.0, 3.25]);
+            assert_eq!(src(3, &mut out), Err(KernelError::WeightLen));
+            assert_eq!(src(usize::MAX, &mut out), Err(KernelError::WeightLen));
+        }
+        assert_eq!((le.at(2), h.at(3), sl.at(9)), (3.25, 4.0, 0.0));
+        assert_eq!((F32Source::len(&le), F32Source::len(&h)), (4, 4));
+    }
+
+    #[test]
+    fn pointwise_row_equals_one_by_one_conv() {
+        let mut rng = Rng::new(31);
+        let map = MapShape { c: 5, h: 6, w: 7 };
+        let out_c = 3;
+        let x = rng.vec_f32(map.c * map.h * map.w, -2.0, 2.0);
+        let w = rng.vec_f32(out_c * map.c, -1.0, 1.0);
+        let b = rng.vec_f32(out_c, -1.0, 1.0);
+        let mut full = vec![0.0f32; out_c * map.h * map.w];
+        let s = Conv2dShape::dense(map.c, map.h, map.w, out_c, 1, 1, 0);
+        conv2d_f32(s, &x, &w, Some(&b), &mut full).unwrap();
+        let mut buf = [0.0f32; 8];
+        for row in 0..map.h {
+            let mut y = vec![0.0f32; out_c * map.w];
+            pointwise_row_src(map, &x, row, &w[..], Some(&b[..]), &mut buf, &mut y).unwrap();
+            for oc in 0..out_c {
+                for col in 0..map.w {
+                    // Same order of operations: bit-identical.
+                    assert_eq!(
+                        y[oc * map.w + col],
+                        full[(oc * map.h + row) * map.w + col]
+                    );
+                }
+            }
+        }
+        let mut y = vec![0.0f32; out_c * map.w];
+        assert_eq!(
+            pointwise_row_src(map, &x, map.h, &w[..], None, &mut buf, &mut y),
+            Err(KernelError::BadShape)
+        );
+        assert_eq!(
+            pointwise_row_src(map, &x, 0, &w[..], None, &mut buf[..4], &mut y),
+            Err(KernelError::ScratchLen)
+        );
+        assert_eq!(
+            pointwise_row_src(map, &x, 0, &w[..5], None, &mut buf, &mut y),
+            Err(KernelError::WeightLen)
+        );
+    }
+}
