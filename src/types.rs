@@ -115,6 +115,29 @@ impl EgoStatus {
         Ok(())
     }
 
+    /// The status whose [`EgoStatus::features`] are `f` (a command one-hot
+    /// with exactly one 1.0; values are not range-checked here: see
+    /// [`EgoStatus::validate`]).
+    pub fn from_features(f: &[f32; EGO_STATUS_LEN]) -> Result<Self, TypeError> {
+        let (motion, onehot) = f.split_at(4);
+        let mut command = None;
+        for (i, &v) in onehot.iter().enumerate() {
+            match (v, command) {
+                (1.0, None) => command = Some(Command::from_index(i)?),
+                (0.0, _) => {}
+                _ => return Err(TypeError::CommandOutOfRange),
+            }
+        }
+        match (motion, command) {
+            (&[vx, vy, ax, ay], Some(command)) => Ok(Self {
+                velocity: [vx, vy],
+                acceleration: [ax, ay],
+                command,
+            }),
+            _ => Err(TypeError::CommandOutOfRange),
+        }
+    }
+
     /// Feature vector: vx, vy, ax, ay, command one-hot (left, straight, right, unknown).
     pub fn features(&self) -> [f32; EGO_STATUS_LEN] {
         let mut f = [0.0; EGO_STATUS_LEN];
@@ -188,6 +211,47 @@ impl AgentClass {
     }
 }
 
+/// A detected agent (one per agent query of the perception decoder).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Agent {
+    /// Box centre, forward (m, |x| ≤ `AGENT_XY_RANGE`).
+    pub x: f32,
+    /// Box centre, left (m).
+    pub y: f32,
+    /// Heading, CCW radians.
+    pub heading: f32,
+    /// Length (m, as regressed).
+    pub length: f32,
+    /// Width (m, as regressed).
+    pub width: f32,
+    /// The more likely class (first on ties).
+    pub class: AgentClass,
+    /// Class logits (independent sigmoids; both low = no agent).
+    pub logits: [f32; crate::config::NUM_AGENT_CLASSES],
+}
+
+impl Default for Agent {
+    fn default() -> Self {
+        Self {
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            length: 0.0,
+            width: 0.0,
+            class: AgentClass::Vehicle,
+            logits: [0.0; crate::config::NUM_AGENT_CLASSES],
+        }
+    }
+}
+
+impl Agent {
+    /// Probability that this query is an agent of its class: σ(logit).
+    pub fn confidence(&self) -> f32 {
+        let l = self.logits.get(self.class as usize).copied().unwrap_or(0.0);
+        1.0 / (1.0 + libm::expf(-l))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -201,6 +265,33 @@ mod tests {
         };
         assert_eq!(e.features(), [5.0, -0.5, 0.25, 0.0, 0.0, 0.0, 1.0, 0.0]);
         assert!(e.validate().is_ok());
+    }
+
+    #[test]
+    fn ego_from_features_inverts_features() {
+        let e = EgoStatus {
+            velocity: [3.0, 0.5],
+            acceleration: [-1.0, 0.25],
+            command: Command::Unknown,
+        };
+        assert_eq!(EgoStatus::from_features(&e.features()), Ok(e));
+        let mut f = e.features();
+        f[4] = 1.0; // two commands
+        assert_eq!(
+            EgoStatus::from_features(&f),
+            Err(TypeError::CommandOutOfRange)
+        );
+        f[4] = 0.5;
+        f[7] = 0.0;
+        assert_eq!(
+            EgoStatus::from_features(&f),
+            Err(TypeError::CommandOutOfRange)
+        );
+        f[4] = 0.0; // none
+        assert_eq!(
+            EgoStatus::from_features(&f),
+            Err(TypeError::CommandOutOfRange)
+        );
     }
 
     #[test]

@@ -462,12 +462,17 @@ mod tests {
             );
             conv2d_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
             assert_eq!(y, want, "case {case}");
-            let round = |v: &[f32]| -> Vec<f32> {
-                v.iter().map(|&a| f16::from_f32(a).to_f32()).collect()
-            };
+            let round =
+                |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| f16::from_f32(a).to_f32()).collect() };
             conv2d_f32(s, &x, &round(&w), Some(&round(&b)), &mut want).unwrap();
-            let wh: Vec<u8> = w.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect();
-            let bh: Vec<u8> = b.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect();
+            let wh: Vec<u8> = w
+                .iter()
+                .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                .collect();
+            let bh: Vec<u8> = b
+                .iter()
+                .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                .collect();
             let (wl, bl) = (
                 LeSlice::<f16>::from_le_bytes(&wh).unwrap(),
                 LeSlice::<f16>::from_le_bytes(&bh).unwrap(),

@@ -229,14 +229,17 @@ mod tests {
             linear_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
             assert_eq!(y, want);
             // F16 storage = f32 compute on the f16-rounded values.
-            let round = |v: &[f32]| -> Vec<f32> {
-                v.iter().map(|&a| f16::from_f32(a).to_f32()).collect()
-            };
+            let round =
+                |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| f16::from_f32(a).to_f32()).collect() };
             let (wr, br) = (round(&w), round(&b));
             linear_f32(s, &x, &wr, Some(&br), &mut want).unwrap();
             let (wh, bh): (Vec<u8>, Vec<u8>) = (
-                w.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect(),
-                b.iter().flat_map(|&v| f16::from_f32(v).to_le_bytes()).collect(),
+                w.iter()
+                    .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                    .collect(),
+                b.iter()
+                    .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                    .collect(),
             );
             let (wl, bl) = (
                 LeSlice::<f16>::from_le_bytes(&wh).unwrap(),

@@ -9,7 +9,7 @@
 //! blob the results of f32 compute on the f16-rounded weights.
 
 use super::{expect_len, mul, KernelError, MapShape};
-use crate::format::{f16, LeSlice};
+use crate::format::{f16, LeScalar, LeSlice};
 
 /// Read access to f32 values (see the module docs).
 pub trait F32Source: Copy {
@@ -48,31 +48,34 @@ impl F32Source for &[f32] {
     }
 }
 
-impl F32Source for LeSlice<'_, f32> {
-    fn len(&self) -> usize {
-        LeSlice::len(self)
-    }
+/// A float element type stored in blobs (`f32`, `f16`): what the float
+/// backend's weights may be.
+pub trait FloatElem: LeScalar {
+    /// The value as f32 (exact for both types).
+    fn to_f32(self) -> f32;
+}
 
-    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
-        let src = self
-            .range(start, out.len())
-            .ok_or(KernelError::WeightLen)?;
-        for (o, v) in out.iter_mut().zip(src.iter()) {
-            *o = v;
-        }
-        Ok(())
+impl FloatElem for f32 {
+    #[inline]
+    fn to_f32(self) -> f32 {
+        self
     }
 }
 
-impl F32Source for LeSlice<'_, f16> {
+impl FloatElem for f16 {
+    #[inline]
+    fn to_f32(self) -> f32 {
+        f16::to_f32(self)
+    }
+}
+
+impl<T: FloatElem> F32Source for LeSlice<'_, T> {
     fn len(&self) -> usize {
         LeSlice::len(self)
     }
 
     fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
-        let src = self
-            .range(start, out.len())
-            .ok_or(KernelError::WeightLen)?;
+        let src = self.range(start, out.len()).ok_or(KernelError::WeightLen)?;
         for (o, v) in out.iter_mut().zip(src.iter()) {
             *o = v.to_f32();
         }
@@ -159,11 +162,10 @@ mod tests {
         let sl: &[f32] = &v;
         let mut out = [0.0f32; 2];
         type Decode<'a> = &'a dyn Fn(usize, &mut [f32]) -> Result<(), KernelError>;
-        let sources: [Decode<'_>; 3] = [
-            &|s, o| sl.decode(s, o),
-            &|s, o| le.decode(s, o),
-            &|s, o| h.decode(s, o),
-        ];
+        let sources: [Decode<'_>; 3] =
+            [&|s, o| sl.decode(s, o), &|s, o| le.decode(s, o), &|s, o| {
+                h.decode(s, o)
+            }];
         for src in sources {
             src(1, &mut out).unwrap();
             // All four values are exact in f16 too.
@@ -193,10 +195,7 @@ mod tests {
             for oc in 0..out_c {
                 for col in 0..map.w {
                     // Same order of operations: bit-identical.
-                    assert_eq!(
-                        y[oc * map.w + col],
-                        full[(oc * map.h + row) * map.w + col]
-                    );
+                    assert_eq!(y[oc * map.w + col], full[(oc * map.h + row) * map.w + col]);
                 }
             }
         }

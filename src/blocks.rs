@@ -1,0 +1,491 @@
+//! Building blocks shared by every stage, mirroring the trainer's
+//! `model/layers.rs`: multi-head attention, post-norm attention and FFN
+//! blocks, 2-layer MLPs, the sinusoidal encodings and the trajectory
+//! normalisation. Parameter structs hold backend handles resolved at load;
+//! the forward functions run through a [`Cx`] (backend + resolved points +
+//! scratch) over buffers carved from the workspace.
+
+use crate::backend::points::{AttnPoints, FfnPoints};
+use crate::backend::{Activation, Backend, Point};
+use crate::config::{
+    D_MODEL, FFN_DIM, NORM_X_OFFSET, NORM_X_RANGE, NORM_Y_OFFSET, NORM_Y_RANGE, NUM_HEADS,
+    POSENC_FREQS, TRAJ_POSES,
+};
+use crate::error::Error;
+use crate::format::{Blob, FormatError, TensorName};
+use crate::kernels::{AttnShape, KernelError};
+use crate::workspace::carve;
+
+/// Everything an op call needs besides its buffers.
+pub(crate) struct Cx<'a, 'w, B: Backend<'w>> {
+    /// The backend (observer state for the float path).
+    pub b: &'a mut B,
+    /// Resolved activation points, by [`Point::index`].
+    pub points: &'a [B::Point; Point::COUNT],
+    /// Scratch floats of every op ([`crate::backend::SCRATCH_LEN`]).
+    pub scratch: &'a mut [f32],
+}
+
+impl<'w, B: Backend<'w>> Cx<'_, 'w, B> {
+    /// The resolved handle of point `p`.
+    #[inline]
+    pub fn p(&self, p: Point) -> B::Point {
+        self.points.get(p.index()).copied().unwrap_or_default()
+    }
+
+    /// `y = act(x Wᵀ + b)` between activation points.
+    pub fn linear(
+        &mut self,
+        l: &B::Linear,
+        x: &[B::Act],
+        xp: Point,
+        y: &mut [B::Act],
+        yp: Point,
+        act: Activation,
+    ) -> Result<(), Error> {
+        let (xp, yp) = (self.p(xp), self.p(yp));
+        self.b.linear(l, x, xp, y, yp, act, self.scratch)
+    }
+
+    /// Linear map of float inputs.
+    pub fn linear_from_f32(
+        &mut self,
+        l: &B::Linear,
+        x: &[f32],
+        xp: Point,
+        y: &mut [B::Act],
+        yp: Point,
+        act: Activation,
+    ) -> Result<(), Error> {
+        let (xp, yp) = (self.p(xp), self.p(yp));
+        self.b.linear_from_f32(l, x, xp, y, yp, act, self.scratch)
+    }
+
+    /// Linear map with float outputs.
+    pub fn linear_to_f32(
+        &mut self,
+        l: &B::Linear,
+        x: &[B::Act],
+        xp: Point,
+        y: &mut [f32],
+        yp: Point,
+    ) -> Result<(), Error> {
+        let (xp, yp) = (self.p(xp), self.p(yp));
+        self.b.linear_to_f32(l, x, xp, y, yp, self.scratch)
+    }
+
+    /// `x ← LayerNorm(x + r)`.
+    pub fn add_norm(
+        &mut self,
+        n: &B::Norm,
+        x: &mut [B::Act],
+        xp: Point,
+        r: &[B::Act],
+        rp: Point,
+        yp: Point,
+    ) -> Result<(), Error> {
+        let (xp, rp, yp) = (self.p(xp), self.p(rp), self.p(yp));
+        self.b.add_norm(n, x, xp, r, rp, yp, self.scratch)
+    }
+
+    /// `x[i] += r[i mod r.len()]`.
+    pub fn add(
+        &mut self,
+        x: &mut [B::Act],
+        xp: Point,
+        r: &[B::Act],
+        rp: Point,
+        yp: Point,
+    ) -> Result<(), Error> {
+        let (xp, rp, yp) = (self.p(xp), self.p(rp), self.p(yp));
+        self.b.add(x, xp, r, rp, yp)
+    }
+
+    /// `y = x` at another point.
+    pub fn copy(
+        &mut self,
+        x: &[B::Act],
+        xp: Point,
+        y: &mut [B::Act],
+        yp: Point,
+    ) -> Result<(), Error> {
+        let (xp, yp) = (self.p(xp), self.p(yp));
+        self.b.copy(x, xp, y, yp)
+    }
+
+    /// Float values of `x`.
+    pub fn to_f32(&mut self, x: &[B::Act], xp: Point, y: &mut [f32]) -> Result<(), Error> {
+        let xp = self.p(xp);
+        self.b.to_f32(x, xp, y)
+    }
+
+    /// Reports network-computed float values.
+    pub fn observe(&mut self, p: Point, v: &[f32]) {
+        let p = self.p(p);
+        self.b.observe_f32(p, v);
+    }
+}
+
+/// `a` followed by every part, as a tensor name (a too-long name comes out
+/// truncated, is then not found, and the error says so).
+pub(crate) fn join(parts: &[&str]) -> TensorName {
+    parts.iter().fold(TensorName::new(""), |n, p| {
+        TensorName::concat(n.as_str(), p)
+    })
+}
+
+/// Loads `prefix + suffix` as a `[out, in]` linear layer.
+pub(crate) fn load_linear<'w, B: Backend<'w>>(
+    blob: &Blob<'w>,
+    prefix: &str,
+    suffix: &str,
+    in_dim: usize,
+    out_dim: usize,
+) -> Result<B::Linear, FormatError> {
+    B::load_linear(blob, join(&[prefix, suffix]).as_str(), &[out_dim, in_dim])
+}
+
+/// Loads `prefix + suffix` as a LayerNorm of width `D_MODEL`.
+pub(crate) fn load_norm<'w, B: Backend<'w>>(
+    blob: &Blob<'w>,
+    prefix: &str,
+    suffix: &str,
+) -> Result<B::Norm, FormatError> {
+    B::load_norm(blob, join(&[prefix, suffix]).as_str(), D_MODEL)
+}
+
+/// Multi-head attention projections (`q`, `k`, `v`, `out`), trainer `Mha`.
+pub(crate) struct Mha<'w, B: Backend<'w>> {
+    pub q: B::Linear,
+    pub k: B::Linear,
+    pub v: B::Linear,
+    pub out: B::Linear,
+}
+
+impl<'w, B: Backend<'w>> Mha<'w, B> {
+    /// `prefix.{q,k,v,out}`, each `[D, D]`.
+    pub fn load(blob: &Blob<'w>, prefix: &str) -> Result<Self, FormatError> {
+        let l = |s| load_linear::<B>(blob, prefix, s, D_MODEL, D_MODEL);
+        Ok(Self {
+            q: l(".q")?,
+            k: l(".k")?,
+            v: l(".v")?,
+            out: l(".out")?,
+        })
+    }
+
+    /// Key and value projections of `keys` / `values` (`[nk][D]`) into `k`, `v`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn project_kv(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        keys: &[B::Act],
+        kp: Point,
+        values: &[B::Act],
+        vp: Point,
+        k: &mut [B::Act],
+        v: &mut [B::Act],
+    ) -> Result<(), Error> {
+        cx.linear(&self.k, keys, kp, k, pts.k, Activation::None)?;
+        cx.linear(&self.v, values, vp, v, pts.v, Activation::None)
+    }
+
+    /// `out = W_o · attention(W_q x, k, v)` for projected `k`, `v` `[nk][D]`;
+    /// `tmp` holds ≥ 2·len(x) elements.
+    #[allow(clippy::too_many_arguments)]
+    pub fn attend(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        x: &[B::Act],
+        xp: Point,
+        k: &[B::Act],
+        v: &[B::Act],
+        out: &mut [B::Act],
+        tmp: &mut [B::Act],
+    ) -> Result<(), Error> {
+        let n = x.len();
+        let (q, rest) = carve(tmp, n)?;
+        let (a, _) = carve(rest, n)?;
+        cx.linear(&self.q, x, xp, q, pts.q, Activation::None)?;
+        let s = AttnShape {
+            nq: n / D_MODEL,
+            nk: k.len() / D_MODEL,
+            d: D_MODEL,
+            heads: NUM_HEADS,
+        };
+        let (qp, kp, vp, ap) = (cx.p(pts.q), cx.p(pts.k), cx.p(pts.v), cx.p(pts.attn));
+        cx.b.attention(s, q, qp, k, kp, v, vp, a, ap, cx.scratch)?;
+        cx.linear(&self.out, a, pts.attn, out, pts.out, Activation::None)
+    }
+}
+
+/// Post-norm attention block `x ← LN(x + MHA(x, k, v))`, trainer `AttnBlock`.
+pub(crate) struct AttnBlock<'w, B: Backend<'w>> {
+    pub attn: Mha<'w, B>,
+    pub norm: B::Norm,
+}
+
+impl<'w, B: Backend<'w>> AttnBlock<'w, B> {
+    /// `prefix.attn.*` and `prefix.norm`.
+    pub fn load(blob: &Blob<'w>, prefix: &str) -> Result<Self, FormatError> {
+        Ok(Self {
+            attn: Mha::load(blob, join(&[prefix, ".attn"]).as_str())?,
+            norm: load_norm::<B>(blob, prefix, ".norm")?,
+        })
+    }
+
+    /// `x ← LN(x + MHA(x; k, v))` with `k`, `v` already projected
+    /// ([`Mha::project_kv`]); `tmp` ≥ 3·len(x).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_kv(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        x: &mut [B::Act],
+        xp: Point,
+        k: &[B::Act],
+        v: &[B::Act],
+        tmp: &mut [B::Act],
+    ) -> Result<(), Error> {
+        let (o, rest) = carve(tmp, x.len())?;
+        self.attn.attend(cx, pts, x, xp, k, v, o, rest)?;
+        cx.add_norm(&self.norm, x, xp, o, pts.out, pts.norm)
+    }
+
+    /// `x ← LN(x + MHA(x, keys, values))`; `tmp` ≥ 3·len(x) + 2·len(keys).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        x: &mut [B::Act],
+        xp: Point,
+        keys: &[B::Act],
+        kp: Point,
+        values: &[B::Act],
+        vp: Point,
+        tmp: &mut [B::Act],
+    ) -> Result<(), Error> {
+        let (k, rest) = carve(tmp, keys.len())?;
+        let (v, rest) = carve(rest, values.len())?;
+        self.attn.project_kv(cx, pts, keys, kp, values, vp, k, v)?;
+        self.forward_kv(cx, pts, x, xp, k, v, rest)
+    }
+
+    /// Self-attention `x ← LN(x + MHA(x, x, x))`; `tmp` ≥ 5·len(x).
+    pub fn forward_self(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        x: &mut [B::Act],
+        xp: Point,
+        tmp: &mut [B::Act],
+    ) -> Result<(), Error> {
+        let (k, rest) = carve(tmp, x.len())?;
+        let (v, rest) = carve(rest, x.len())?;
+        self.attn.project_kv(cx, pts, x, xp, x, xp, k, v)?;
+        self.forward_kv(cx, pts, x, xp, k, v, rest)
+    }
+}
+
+/// 2-layer MLP `fc2(act(fc1 x))`, trainer `Mlp`.
+pub(crate) struct Mlp<'w, B: Backend<'w>> {
+    pub fc1: B::Linear,
+    pub fc2: B::Linear,
+}
+
+impl<'w, B: Backend<'w>> Mlp<'w, B> {
+    /// `prefix.fc1` `[hidden, in]`, `prefix.fc2` `[out, hidden]`.
+    pub fn load(
+        blob: &Blob<'w>,
+        prefix: &str,
+        d_in: usize,
+        hidden: usize,
+        d_out: usize,
+    ) -> Result<Self, FormatError> {
+        Ok(Self {
+            fc1: load_linear::<B>(blob, prefix, ".fc1", d_in, hidden)?,
+            fc2: load_linear::<B>(blob, prefix, ".fc2", hidden, d_out)?,
+        })
+    }
+}
+
+/// Post-norm FFN block `x ← LN(x + fc2(ReLU(fc1 x)))`, trainer `FfnBlock`.
+pub(crate) struct Ffn<'w, B: Backend<'w>> {
+    pub mlp: Mlp<'w, B>,
+    pub norm: B::Norm,
+}
+
+impl<'w, B: Backend<'w>> Ffn<'w, B> {
+    /// `prefix.mlp.fc{1,2}` (D → FFN_DIM → D) and `prefix.norm`.
+    pub fn load(blob: &Blob<'w>, prefix: &str) -> Result<Self, FormatError> {
+        Ok(Self {
+            mlp: Mlp::load(
+                blob,
+                join(&[prefix, ".mlp"]).as_str(),
+                D_MODEL,
+                FFN_DIM,
+                D_MODEL,
+            )?,
+            norm: load_norm::<B>(blob, prefix, ".norm")?,
+        })
+    }
+
+    /// The block on `x` (`[n][D]`); `tmp` ≥ len(x)·(FFN_DIM/D + 1).
+    pub fn forward(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &FfnPoints,
+        x: &mut [B::Act],
+        xp: Point,
+        tmp: &mut [B::Act],
+    ) -> Result<(), Error> {
+        let rows = x.len() / D_MODEL;
+        let (h, rest) = carve(tmp, rows * FFN_DIM)?;
+        let (o, _) = carve(rest, x.len())?;
+        cx.linear(&self.mlp.fc1, x, xp, h, pts.hidden, Activation::Relu)?;
+        cx.linear(&self.mlp.fc2, h, pts.hidden, o, pts.out, Activation::None)?;
+        cx.add_norm(&self.norm, x, xp, o, pts.out, pts.norm)
+    }
+}
+
+/// Elements of `tmp` [`AttnBlock::forward`] needs for `nq` queries and `nk` keys.
+pub(crate) const fn attn_tmp(nq: usize, nk: usize) -> usize {
+    (3 * nq + 2 * nk) * D_MODEL
+}
+
+/// Elements of `tmp` [`Ffn::forward`] needs for `n` rows.
+pub(crate) const fn ffn_tmp(n: usize) -> usize {
+    n * (FFN_DIM + D_MODEL)
+}
+
+// ---------------------------------------------------------------- encodings
+
+/// Width of one pose's positional encoding.
+const POSE_ENC: usize = 4 * POSENC_FREQS;
+
+/// Sinusoidal encoding of normalised trajectories `xy` (`[n][TRAJ_POSES]`
+/// points) into `out` (`[n][TRAJ_POSES·4·F]`): per pose sin(ω x) (F values),
+/// cos(ω x), sin(ω y), cos(ω y), ω_i = (π/2)·2^i (trainer `traj_posenc`).
+pub(crate) fn traj_posenc(xy: &[[f32; 2]], out: &mut [f32]) -> Result<(), Error> {
+    if out.len() != xy.len() * POSE_ENC || !xy.len().is_multiple_of(TRAJ_POSES) {
+        return Err(KernelError::OutputLen.into());
+    }
+    for (p, enc) in xy.iter().zip(out.chunks_exact_mut(POSE_ENC)) {
+        let (ex, ey) = enc.split_at_mut(2 * POSENC_FREQS);
+        for (&v, e) in p.iter().zip([ex, ey]) {
+            let (s, c) = e.split_at_mut(POSENC_FREQS);
+            for (i, (sv, cv)) in s.iter_mut().zip(c.iter_mut()).enumerate() {
+                let a = v * (core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32);
+                *sv = libm::sinf(a);
+                *cv = libm::cosf(a);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Sinusoidal timestep embedding (trainer `timestep_embedding`, diffusers'
+/// `get_timestep_embedding`): `[sin(t·f_i), cos(t·f_i)]`, `f_i =
+/// 10000^(−i/half)`, computed in f64 with `libm` exactly as the trainer does.
+pub(crate) fn timestep_embedding(t: usize, out: &mut [f32]) {
+    let half = out.len() / 2;
+    let (s, c) = out.split_at_mut(half);
+    for (i, (sv, cv)) in s.iter_mut().zip(c.iter_mut()).enumerate() {
+        let f = libm::exp(-libm::log(10000.0) * i as f64 / half as f64) * t as f64;
+        *sv = libm::sin(f) as f32;
+        *cv = libm::cos(f) as f32;
+    }
+}
+
+/// The trainer's `affine(mul, add)` on f32 data: constants rounded from
+/// f64, then `v·mul + add` (candle's CPU affine).
+#[inline]
+fn affine(v: f32, mul: f64, add: f64) -> f32 {
+    v * mul as f32 + add as f32
+}
+
+/// Ego-frame metres → DiffusionDrive's normalised [−1, 1] coordinates
+/// (trainer `normalise_xy`).
+pub(crate) fn normalise(p: [f32; 2]) -> [f32; 2] {
+    let (xr, yr) = (f64::from(NORM_X_RANGE), f64::from(NORM_Y_RANGE));
+    [
+        affine(p[0], 2.0 / xr, 2.0 * f64::from(NORM_X_OFFSET) / xr - 1.0),
+        affine(p[1], 2.0 / yr, 2.0 * f64::from(NORM_Y_OFFSET) / yr - 1.0),
+    ]
+}
+
+/// Inverse of [`normalise`] (trainer `denormalise_xy`).
+pub(crate) fn denormalise(p: [f32; 2]) -> [f32; 2] {
+    let (xr, yr) = (f64::from(NORM_X_RANGE), f64::from(NORM_Y_RANGE));
+    [
+        affine(p[0], xr / 2.0, xr / 2.0 - f64::from(NORM_X_OFFSET)),
+        affine(p[1], yr / 2.0, yr / 2.0 - f64::from(NORM_Y_OFFSET)),
+    ]
+}
+
+/// `v · π` as the trainer's `tensor * PI` (affine with f64 π).
+#[inline]
+pub(crate) fn times_pi(v: f32) -> f32 {
+    affine(v, core::f64::consts::PI, 0.0)
+}
+
+/// `v · k` as the trainer's `tensor * k` for an f64 constant.
+#[inline]
+pub(crate) fn times(v: f32, k: f64) -> f32 {
+    affine(v, k, 0.0)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalisation_maps_the_documented_box_and_round_trips() {
+        // x' = 2 (x + 1.2) / 56.9 − 1: x = −1.2 → −1, x = 55.7 → 1; y likewise.
+        let lo = normalise([-NORM_X_OFFSET, -NORM_Y_OFFSET]);
+        let hi = normalise([NORM_X_RANGE - NORM_X_OFFSET, NORM_Y_RANGE - NORM_Y_OFFSET]);
+        for v in lo {
+            assert!((v + 1.0).abs() < 1e-6);
+        }
+        for v in hi {
+            assert!((v - 1.0).abs() < 1e-6);
+        }
+        let p = [12.5f32, -3.25];
+        let q = denormalise(normalise(p));
+        assert!((q[0] - p[0]).abs() < 1e-5 && (q[1] - p[1]).abs() < 1e-5);
+    }
+
+    #[test]
+    fn posenc_layout_and_values() {
+        let mut xy = [[0.0f32; 2]; TRAJ_POSES];
+        xy[1] = [0.5, -1.0];
+        let mut out = [0.0f32; TRAJ_POSES * POSE_ENC];
+        traj_posenc(&xy, &mut out).unwrap();
+        // Pose 0 at the origin: sines 0, cosines 1.
+        assert!(out[..POSENC_FREQS].iter().all(|&v| v == 0.0));
+        assert!(out[POSENC_FREQS..2 * POSENC_FREQS]
+            .iter()
+            .all(|&v| v == 1.0));
+        // Pose 1: sin(π/2 · 0.5) = sin(π/4); cos(π/2 · 2 · −1) = cos(−π) = −1.
+        let p1 = &out[POSE_ENC..2 * POSE_ENC];
+        assert!((p1[0] - core::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6);
+        assert!((p1[3 * POSENC_FREQS + 1] + 1.0).abs() < 1e-6);
+        assert!(traj_posenc(&xy[..3], &mut out[..3 * POSE_ENC]).is_err());
+    }
+
+    #[test]
+    fn timestep_embedding_matches_its_definition() {
+        let mut e = [0.0f32; 8];
+        timestep_embedding(0, &mut e);
+        assert_eq!(e, [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
+        timestep_embedding(25, &mut e);
+        // f_1 = 10000^(−1/4) = 0.1, so sin(2.5), cos(2.5).
+        assert!((f64::from(e[1]) - libm::sin(2.5)).abs() < 1e-6);
+        assert!((f64::from(e[5]) - libm::cos(2.5)).abs() < 1e-6);
+        assert!((f64::from(e[0]) - libm::sin(25.0)).abs() < 1e-6);
+    }
+}

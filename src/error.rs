@@ -1,0 +1,103 @@
+//! The runtime's error type: every way loading or planning can fail, each
+//! with the values needed to diagnose it (no allocation).
+
+use crate::format::{DType, FormatError};
+use crate::kernels::KernelError;
+use crate::types::TypeError;
+use core::fmt;
+
+/// A pipeline stage, for [`Error::StageOrder`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// BEV perception.
+    Perception,
+    /// Anchor proposal decoder.
+    Proposal,
+}
+
+/// Errors of [`crate::Model::from_bytes`] and the planning functions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Error {
+    /// The weight blob is invalid (header, CRC, fingerprint of another
+    /// configuration, table), or a tensor the network needs is missing or
+    /// has another dtype or shape — the [`FormatError`] names the tensor.
+    Format(FormatError),
+    /// The network's weights are stored as `dtype`, for which this build has
+    /// no backend (F32 and F16 are supported).
+    UnsupportedWeights {
+        /// Dtype of `perception.encoder.conv1.weight`.
+        dtype: DType,
+    },
+    /// The raster is not `RASTER_LEN` bytes.
+    RasterLength {
+        /// Bytes given.
+        len: usize,
+        /// `config::RASTER_LEN`.
+        expected: usize,
+    },
+    /// The ego status is non-finite or out of range.
+    Ego(TypeError),
+    /// DDIM steps outside `1..=config::DDIM_MAX_STEPS`.
+    Steps {
+        /// Steps asked for.
+        steps: usize,
+    },
+    /// A stage ran before the stage it reads ([`Stage`]), or the workspace
+    /// holds that stage's outputs from another model.
+    StageOrder {
+        /// The stage whose outputs are missing.
+        missing: Stage,
+    },
+    /// A kernel rejected a shape or length. Unreachable through the public
+    /// API (every buffer has a compile-time size); reported rather than
+    /// panicking.
+    Kernel(KernelError),
+}
+
+impl From<FormatError> for Error {
+    fn from(e: FormatError) -> Self {
+        Error::Format(e)
+    }
+}
+
+impl From<KernelError> for Error {
+    fn from(e: KernelError) -> Self {
+        Error::Kernel(e)
+    }
+}
+
+impl From<TypeError> for Error {
+    fn from(e: TypeError) -> Self {
+        Error::Ego(e)
+    }
+}
+
+impl fmt::Display for Error {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Error::Format(e) => write!(f, "weight blob: {e}"),
+            Error::UnsupportedWeights { dtype } => {
+                write!(
+                    f,
+                    "network weights stored as {dtype:?}: no backend in this build"
+                )
+            }
+            Error::RasterLength { len, expected } => {
+                write!(f, "raster has {len} bytes, expected {expected}")
+            }
+            Error::Ego(e) => write!(f, "ego status: {e:?}"),
+            Error::Steps { steps } => write!(
+                f,
+                "{steps} DDIM steps requested, supported 1..={}",
+                crate::config::DDIM_MAX_STEPS
+            ),
+            Error::StageOrder { missing } => write!(
+                f,
+                "the workspace holds no {missing:?} outputs of this model: run that stage first"
+            ),
+            Error::Kernel(e) => write!(f, "internal kernel shape error: {e:?}"),
+        }
+    }
+}
+
+impl core::error::Error for Error {}

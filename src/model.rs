@@ -1,0 +1,328 @@
+//! Model loading: a weight blob is validated ([`Blob::parse`]: magic,
+//! version, fingerprint, lengths, CRCs, table) and then every tensor the
+//! network needs is resolved up front — name, dtype and shape — so planning
+//! can never meet a missing or malformed tensor. Weights stay in the blob
+//! and are read in place.
+
+use crate::backend::{Backend, FloatBackend, Point};
+use crate::blocks::Cx;
+use crate::config::{NUM_ANCHORS, RASTER_LEN, TRAJ_POSES};
+use crate::error::{Error, Stage};
+use crate::format::{f16, Blob, DType, FormatError, LeSlice};
+use crate::kernels::{F32Source, KernelError};
+use crate::perception::{argmax, Perception};
+use crate::plan::{Plan, PlanOptions};
+use crate::proposal::Proposal;
+use crate::refiner::ddim::DdimStep;
+use crate::refiner::Refiner;
+use crate::types::EgoStatus;
+use crate::workspace::{ModelId, State, WorkspaceOf};
+
+/// Name of the anchor tensor (`[20, 8, 2]` metres, F32 or F16).
+pub const ANCHORS_NAME: &str = "anchors";
+/// The tensor whose dtype selects the numeric path.
+pub const PROBE_NAME: &str = "perception.encoder.conv1.weight";
+
+/// A float tensor of either storage type, read in place.
+#[derive(Debug, Clone, Copy)]
+pub enum Floats<'w> {
+    /// F32 storage.
+    F32(LeSlice<'w, f32>),
+    /// F16 storage.
+    F16(LeSlice<'w, f16>),
+}
+
+impl<'w> Floats<'w> {
+    /// The F32 or F16 tensor `name` of shape `shape`.
+    pub fn load(blob: &Blob<'w>, name: &str, shape: &[usize]) -> Result<Self, FormatError> {
+        let t = blob.tensor(name)?;
+        t.shape_check(shape)?;
+        match t.dtype() {
+            DType::F16 => Ok(Floats::F16(t.f16()?)),
+            _ => Ok(Floats::F32(t.f32()?)),
+        }
+    }
+}
+
+impl F32Source for Floats<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Floats::F32(s) => s.len(),
+            Floats::F16(s) => s.len(),
+        }
+    }
+
+    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
+        match self {
+            Floats::F32(s) => s.decode(start, out),
+            Floats::F16(s) => s.decode(start, out),
+        }
+    }
+}
+
+/// The whole network for backend `B`: every parameter resolved. Use
+/// [`Model`] for the float paths; `Net` directly to run with another
+/// backend value (e.g. a [`FloatBackend`] with a calibration
+/// [`Observer`](crate::backend::Observer)).
+pub struct Net<'w, B: Backend<'w>> {
+    perception: Perception<'w, B>,
+    proposal: Proposal<'w, B>,
+    refiner: Refiner<'w, B>,
+    anchors: Floats<'w>,
+    points: [B::Point; Point::COUNT],
+    id: ModelId,
+    weights_bytes: usize,
+}
+
+impl<'w, B: Backend<'w>> Net<'w, B> {
+    /// Parses `bytes` and resolves every tensor for backend `B`.
+    pub fn load(bytes: &'w [u8]) -> Result<Self, Error> {
+        Self::from_blob(&Blob::parse(bytes)?)
+    }
+
+    /// Resolves every tensor of a parsed blob for backend `B`.
+    pub fn from_blob(blob: &Blob<'w>) -> Result<Self, Error> {
+        let mut points = [B::Point::default(); Point::COUNT];
+        for (slot, &p) in points.iter_mut().zip(Point::ALL.iter()) {
+            *slot = B::load_point(blob, p)?;
+        }
+        let probe = blob.tensor(PROBE_NAME)?;
+        Ok(Self {
+            perception: Perception::load(blob)?,
+            proposal: Proposal::load(blob)?,
+            refiner: Refiner::load(blob)?,
+            anchors: Floats::load(blob, ANCHORS_NAME, &[NUM_ANCHORS, TRAJ_POSES, 2])?,
+            points,
+            id: ModelId {
+                crc: blob.header().payload_crc,
+                dtype: probe.dtype().code(),
+            },
+            weights_bytes: blob.as_bytes().len(),
+        })
+    }
+
+    /// Size of the weight blob in bytes.
+    pub fn weights_bytes(&self) -> usize {
+        self.weights_bytes
+    }
+
+    /// The blob's payload CRC (identifies the weights).
+    pub fn payload_crc(&self) -> u32 {
+        self.id.crc
+    }
+
+    /// Perception on `raster` (`RASTER_LEN` bytes, channel-major) and the
+    /// ego status; its outputs stay in `ws` for [`Net::proposal`].
+    pub fn perception(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        raster: &[u8],
+        ego: &EgoStatus,
+    ) -> Result<(), Error> {
+        if raster.len() != RASTER_LEN {
+            return Err(Error::RasterLength {
+                len: raster.len(),
+                expected: RASTER_LEN,
+            });
+        }
+        ego.validate()?;
+        ws.state = State::default();
+        let WorkspaceOf {
+            perceived,
+            act,
+            f,
+            scratch,
+            ..
+        } = ws;
+        let mut cx = Cx {
+            b,
+            points: &self.points,
+            scratch,
+        };
+        self.perception
+            .forward(&mut cx, raster, &ego.features(), perceived, act, f)?;
+        ws.state.perceived = Some(self.id);
+        Ok(())
+    }
+
+    /// The proposal decoder on the perception outputs in `ws`.
+    pub fn proposal(&self, b: &mut B, ws: &mut WorkspaceOf<B::Act>) -> Result<(), Error> {
+        if ws.state.perceived != Some(self.id) {
+            return Err(Error::StageOrder {
+                missing: Stage::Perception,
+            });
+        }
+        ws.state.proposed = None;
+        let WorkspaceOf {
+            perceived,
+            proposed,
+            act,
+            f,
+            scratch,
+            ..
+        } = ws;
+        let mut cx = Cx {
+            b,
+            points: &self.points,
+            scratch,
+        };
+        self.proposal
+            .forward(&mut cx, &self.anchors, perceived, proposed, act, f)?;
+        ws.state.proposed = Some(self.id);
+        Ok(())
+    }
+
+    /// The diffusion refiner on the proposals in `ws`.
+    pub fn refine(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        opts: &PlanOptions,
+    ) -> Result<Plan, Error> {
+        DdimStep::new(opts.ddim_steps, 0)?;
+        if ws.state.perceived != Some(self.id) || ws.state.proposed != Some(self.id) {
+            return Err(Error::StageOrder {
+                missing: Stage::Proposal,
+            });
+        }
+        let WorkspaceOf {
+            perceived,
+            proposed,
+            act,
+            f,
+            scratch,
+            ..
+        } = ws;
+        let mut cx = Cx {
+            b,
+            points: &self.points,
+            scratch,
+        };
+        let mut plan = Plan::empty(opts.ddim_steps);
+        self.refiner.forward(
+            &mut cx,
+            perceived,
+            proposed,
+            opts.ddim_steps,
+            &mut plan,
+            act,
+            f,
+        )?;
+        plan.selected = argmax(&plan.scores);
+        Ok(plan)
+    }
+
+    /// Perception, proposals and refinement in one call (inputs are all
+    /// checked before any work).
+    pub fn plan(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        raster: &[u8],
+        ego: &EgoStatus,
+        opts: &PlanOptions,
+    ) -> Result<Plan, Error> {
+        DdimStep::new(opts.ddim_steps, 0)?;
+        self.perception(b, ws, raster, ego)?;
+        self.proposal(b, ws)?;
+        self.refine(b, ws, opts)
+    }
+}
+
+enum Inner<'w> {
+    F32(Net<'w, FloatBackend<f32>>),
+    F16(Net<'w, FloatBackend<f16>>),
+}
+
+/// A loaded model on the float paths: F32 weights, or F16 weights with f32
+/// compute (the path follows the weights' dtype).
+pub struct Model<'w>(Inner<'w>);
+
+impl<'w> Model<'w> {
+    /// Validates the blob and resolves every tensor the network needs.
+    /// Errors name the tensor and what is wrong with it
+    /// ([`FormatError::NotFound`], `WrongDType`, `ShapeMismatch`), or the
+    /// blob-level problem (CRC, another configuration's fingerprint, ...).
+    pub fn from_bytes(bytes: &'w [u8]) -> Result<Self, Error> {
+        let blob = Blob::parse(bytes)?;
+        match blob.tensor(PROBE_NAME)?.dtype() {
+            DType::F32 => Ok(Model(Inner::F32(Net::from_blob(&blob)?))),
+            DType::F16 => Ok(Model(Inner::F16(Net::from_blob(&blob)?))),
+            dtype => Err(Error::UnsupportedWeights { dtype }),
+        }
+    }
+
+    /// Storage type of the weights.
+    pub fn dtype(&self) -> DType {
+        match &self.0 {
+            Inner::F32(_) => DType::F32,
+            Inner::F16(_) => DType::F16,
+        }
+    }
+
+    /// Size of the weight blob in bytes.
+    pub fn weights_bytes(&self) -> usize {
+        match &self.0 {
+            Inner::F32(n) => n.weights_bytes(),
+            Inner::F16(n) => n.weights_bytes(),
+        }
+    }
+
+    /// The blob's payload CRC.
+    pub fn payload_crc(&self) -> u32 {
+        match &self.0 {
+            Inner::F32(n) => n.payload_crc(),
+            Inner::F16(n) => n.payload_crc(),
+        }
+    }
+}
+
+/// See [`Net::perception`].
+pub fn perception(
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<f32>,
+    raster: &[u8],
+    ego: &EgoStatus,
+) -> Result<(), Error> {
+    match &model.0 {
+        Inner::F32(n) => n.perception(&mut FloatBackend::default(), ws, raster, ego),
+        Inner::F16(n) => n.perception(&mut FloatBackend::default(), ws, raster, ego),
+    }
+}
+
+/// See [`Net::proposal`].
+pub fn proposal(model: &Model<'_>, ws: &mut WorkspaceOf<f32>) -> Result<(), Error> {
+    match &model.0 {
+        Inner::F32(n) => n.proposal(&mut FloatBackend::default(), ws),
+        Inner::F16(n) => n.proposal(&mut FloatBackend::default(), ws),
+    }
+}
+
+/// See [`Net::refine`].
+pub fn refine(
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<f32>,
+    opts: &PlanOptions,
+) -> Result<Plan, Error> {
+    match &model.0 {
+        Inner::F32(n) => n.refine(&mut FloatBackend::default(), ws, opts),
+        Inner::F16(n) => n.refine(&mut FloatBackend::default(), ws, opts),
+    }
+}
+
+/// Plans: perception → proposals → `opts.ddim_steps` refinement steps.
+/// Every input is checked first (raster length, ego status, step count);
+/// a bad input is an error, never a panic.
+pub fn plan(
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<f32>,
+    raster: &[u8],
+    ego: &EgoStatus,
+    opts: &PlanOptions,
+) -> Result<Plan, Error> {
+    match &model.0 {
+        Inner::F32(n) => n.plan(&mut FloatBackend::default(), ws, raster, ego, opts),
+        Inner::F16(n) => n.plan(&mut FloatBackend::default(), ws, raster, ego, opts),
+    }
+}

@@ -1,0 +1,545 @@
+//! Perception (trainer `model/perception.rs`): BEV encoder → F_bev; the
+//! semantic head (consumed row by row: argmax map and the two FGSIM mask
+//! poolings, never stored whole); the top-32 region selection; ego encoder;
+//! transformer decoder over the agent queries + planning token; detection
+//! head. Outputs stay in the workspace for the proposal and refiner stages.
+
+use crate::backend::points::{attn_points, AttnPoints, FfnPoints};
+use crate::backend::{Activation, Backend, Point};
+use crate::blocks::{attn_tmp, ffn_tmp, join, load_linear, AttnBlock, Cx, Ffn, Mlp};
+use crate::config::{
+    AGENT_BOX_LEN, AGENT_XY_RANGE, D_MODEL, EGO_FEATURE_SCALE, EGO_STATUS_LEN, ENC_CHANNELS,
+    FBEV_H, FBEV_TOKENS, FBEV_W, FGSIM_AGENT_CLASSES, FGSIM_DRIVABLE_CLASSES, FGSIM_REGIONS,
+    NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_SEM_CLASSES, PERCEPTION_LAYERS, RASTER_CHANNELS,
+    RASTER_H, RASTER_LEN, RASTER_W, SEG_H, SEG_W,
+};
+use crate::error::Error;
+use crate::format::{Blob, FormatError};
+use crate::kernels::{softmax_rows_f32, Conv2dShape, KernelError, MapShape, RowsShape};
+use crate::workspace::{carve, Perceived};
+
+/// Queries of the decoder: the agent queries, then the planning query.
+const NQ: usize = NUM_AGENT_QUERIES + 1;
+/// Output width of the detection head.
+const DET_OUT: usize = AGENT_BOX_LEN + NUM_AGENT_CLASSES;
+
+/// The encoder's feature maps (CHW): channels and side of each conv output.
+const S64: MapShape = MapShape {
+    c: ENC_CHANNELS[0],
+    h: RASTER_H / 2,
+    w: RASTER_W / 2,
+};
+const S32: MapShape = MapShape {
+    c: ENC_CHANNELS[1],
+    h: RASTER_H / 4,
+    w: RASTER_W / 4,
+};
+const S16: MapShape = MapShape {
+    c: ENC_CHANNELS[2],
+    h: FBEV_H,
+    w: FBEV_W,
+};
+/// F_bev.
+pub(crate) const FBEV: MapShape = MapShape {
+    c: D_MODEL,
+    h: FBEV_H,
+    w: FBEV_W,
+};
+const fn len(m: MapShape) -> usize {
+    m.c * m.h * m.w
+}
+
+// The seg head sums 1×1 logits at the 16, 32 and 64 grids (nearest
+// upsampling by 4 and 2): the 64-cell map must be the first encoder map.
+const _: () = assert!(S64.h == SEG_H && S64.w == SEG_W && 2 * S32.h == SEG_H);
+const _: () = assert!(FBEV_H * 4 == SEG_H && FBEV_W * 4 == SEG_W);
+
+/// Activation-arena elements of the encoder: s64, then raster / s32, then s16.
+const ENC_ACT: usize = len(S64) + RASTER_LEN + len(S16);
+// s32 reuses the raster's buffer.
+const _: () = assert!(RASTER_LEN == len(S32));
+/// Activation-arena elements of the decoder.
+const DEC_ACT: usize = 2 * FBEV_TOKENS * D_MODEL
+    + D_MODEL
+    + NQ * D_MODEL
+    + max3(
+        attn_tmp(NQ, NQ),
+        attn_tmp(NQ, FBEV_TOKENS),
+        ffn_tmp(NQ) + NUM_AGENT_QUERIES * D_MODEL,
+    );
+/// Activation-arena elements perception needs.
+pub(crate) const ACT_NEED: usize = max(ENC_ACT, DEC_ACT);
+/// Float-arena elements: logits at 16 and 32 cells, one 64-cell row of
+/// logits, two pooled masks; or the detection head output.
+pub(crate) const F_NEED: usize = max(
+    NUM_SEM_CLASSES * (FBEV_TOKENS + S32.h * S32.w + SEG_W) + 2 * FBEV_TOKENS,
+    NUM_AGENT_QUERIES * DET_OUT + EGO_STATUS_LEN,
+);
+
+pub(crate) const fn max(a: usize, b: usize) -> usize {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+const fn max3(a: usize, b: usize, c: usize) -> usize {
+    max(a, max(b, c))
+}
+
+/// One transformer decoder layer: self-attention, cross-attention to the
+/// F_bev tokens, FFN (all post-norm).
+pub(crate) struct DecoderLayer<'w, B: Backend<'w>> {
+    self_attn: AttnBlock<'w, B>,
+    cross_attn: AttnBlock<'w, B>,
+    ffn: Ffn<'w, B>,
+}
+
+/// Points of one decoder layer.
+struct LayerPoints {
+    sa: AttnPoints,
+    ca: AttnPoints,
+    ffn: FfnPoints,
+}
+
+const LAYER_PREFIX: [&str; PERCEPTION_LAYERS] =
+    ["perception.decoder.layer0", "perception.decoder.layer1"];
+const LAYER_POINTS: [LayerPoints; PERCEPTION_LAYERS] = [
+    LayerPoints {
+        sa: attn_points!(L0SaQ, L0SaK, L0SaV, L0SaAttn, L0SaOut, L0SaNorm),
+        ca: attn_points!(L0CaQ, L0CaK, L0CaV, L0CaAttn, L0CaOut, L0CaNorm),
+        ffn: FfnPoints {
+            hidden: Point::L0FfnHidden,
+            out: Point::L0FfnOut,
+            norm: Point::L0FfnNorm,
+        },
+    },
+    LayerPoints {
+        sa: attn_points!(L1SaQ, L1SaK, L1SaV, L1SaAttn, L1SaOut, L1SaNorm),
+        ca: attn_points!(L1CaQ, L1CaK, L1CaV, L1CaAttn, L1CaOut, L1CaNorm),
+        ffn: FfnPoints {
+            hidden: Point::L1FfnHidden,
+            out: Point::L1FfnOut,
+            norm: Point::L1FfnNorm,
+        },
+    },
+];
+/// The decoder's output point (agent and planning tokens).
+pub(crate) const TOKENS_POINT: Point = LAYER_POINTS[PERCEPTION_LAYERS - 1].ffn.norm;
+
+const CONV_NAMES: [&str; 4] = [
+    "perception.encoder.conv1",
+    "perception.encoder.conv2",
+    "perception.encoder.conv3",
+    "perception.encoder.conv4",
+];
+const CONV_POINTS: [Point; 4] = [Point::Enc1, Point::Enc2, Point::Enc3, Point::Enc4];
+/// F_bev's point (its tokens and the FGSIM regions share it).
+pub(crate) const FBEV_POINT: Point = Point::Enc4;
+
+/// Perception parameters (names under `perception.`).
+pub(crate) struct Perception<'w, B: Backend<'w>> {
+    convs: [B::Linear; 4],
+    seg_fbev: B::Linear,
+    seg_s32: B::Linear,
+    seg_s64: B::Linear,
+    ego_enc: B::Linear,
+    /// Positional embedding of the F_bev cells `[256, D]` (also the FGSIM
+    /// region embedding).
+    pub bev_pos: B::Table,
+    queries: B::Table,
+    layers: [DecoderLayer<'w, B>; PERCEPTION_LAYERS],
+    det_head: Mlp<'w, B>,
+}
+
+impl<'w, B: Backend<'w>> Perception<'w, B> {
+    pub fn load(blob: &Blob<'w>) -> Result<Self, FormatError> {
+        let conv = |i: usize| {
+            let c_in = if i == 0 {
+                RASTER_CHANNELS
+            } else {
+                ENC_CHANNELS[i - 1]
+            };
+            B::load_linear(blob, CONV_NAMES[i], &[ENC_CHANNELS[i], c_in, 3, 3])
+        };
+        let layer = |i: usize| -> Result<DecoderLayer<'w, B>, FormatError> {
+            let p = LAYER_PREFIX[i];
+            Ok(DecoderLayer {
+                self_attn: AttnBlock::load(blob, join(&[p, ".self_attn"]).as_str())?,
+                cross_attn: AttnBlock::load(blob, join(&[p, ".cross_attn"]).as_str())?,
+                ffn: Ffn::load(blob, join(&[p, ".ffn"]).as_str())?,
+            })
+        };
+        let seg = |s, c_in| load_linear::<B>(blob, "perception.seg.", s, c_in, NUM_SEM_CLASSES);
+        Ok(Self {
+            convs: [conv(0)?, conv(1)?, conv(2)?, conv(3)?],
+            seg_fbev: seg("fbev", ENC_CHANNELS[3])?,
+            seg_s32: seg("skip32", ENC_CHANNELS[1])?,
+            seg_s64: seg("skip64", ENC_CHANNELS[0])?,
+            ego_enc: load_linear::<B>(blob, "perception.ego_encoder", "", EGO_STATUS_LEN, D_MODEL)?,
+            bev_pos: B::load_table(blob, "perception.bev_pos", FBEV_TOKENS, D_MODEL)?,
+            queries: B::load_table(blob, "perception.queries", NQ, D_MODEL)?,
+            layers: [layer(0)?, layer(1)?],
+            det_head: Mlp::load(blob, "perception.det_head", D_MODEL, D_MODEL, DET_OUT)?,
+        })
+    }
+
+    /// Runs perception on `raster` and the ego `features`
+    /// (`EgoStatus::features`), writing every output into `out`; `act` and
+    /// `f` are the workspace arenas.
+    pub fn forward(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        raster: &[u8],
+        features: &[f32; EGO_STATUS_LEN],
+        out: &mut Perceived<B::Act>,
+        act: &mut [B::Act],
+        f: &mut [f32],
+    ) -> Result<(), Error> {
+        self.encoder_and_seg(cx, raster, out, act, f)?;
+        self.decoder(cx, features, out, act, f)
+    }
+
+    /// Encoder, semantic head (argmax map, FGSIM masks), region selection.
+    fn encoder_and_seg(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        raster: &[u8],
+        out: &mut Perceived<B::Act>,
+        act: &mut [B::Act],
+        f: &mut [f32],
+    ) -> Result<(), Error> {
+        let (s64, rest) = carve(act, len(S64))?;
+        let (x32, rest) = carve(rest, RASTER_LEN)?;
+        let (s16, _) = carve(rest, len(S16))?;
+        cx.b.raster(raster, x32, cx.p(Point::Raster))?;
+        let shapes = [
+            Conv2dShape::dense(RASTER_CHANNELS, RASTER_H, RASTER_W, S64.c, 3, 2, 1),
+            Conv2dShape::dense(S64.c, S64.h, S64.w, S32.c, 3, 2, 1),
+            Conv2dShape::dense(S32.c, S32.h, S32.w, S16.c, 3, 2, 1),
+            Conv2dShape::dense(S16.c, S16.h, S16.w, FBEV.c, 3, 1, 1),
+        ];
+        // Logits at the 16- and 32-cell grids, `[row][class][col]`.
+        let (a16, rest) = carve(f, NUM_SEM_CLASSES * FBEV_TOKENS)?;
+        let (a32, rest) = carve(rest, NUM_SEM_CLASSES * S32.h * S32.w)?;
+        let (g64, rest) = carve(rest, NUM_SEM_CLASSES * SEG_W)?;
+        let (pooled, _) = carve(rest, 2 * FBEV_TOKENS)?;
+
+        self.conv(cx, 0, shapes[0], x32, s64, Point::Raster)?;
+        // conv1's input is dead: s32 reuses its buffer.
+        let s32 = x32;
+        self.conv(cx, 1, shapes[1], s64, s32, CONV_POINTS[0])?;
+        self.seg_rows(cx, &self.seg_s32, S32, s32, CONV_POINTS[1], a32)?;
+        self.conv(cx, 2, shapes[2], s32, s16, CONV_POINTS[1])?;
+        self.conv(cx, 3, shapes[3], s16, &mut out.f_bev, CONV_POINTS[2])?;
+        self.seg_rows(cx, &self.seg_fbev, FBEV, &out.f_bev, FBEV_POINT, a16)?;
+
+        // The 64-cell head row by row: logits = (up4(a16) + up2(a32)) + g64
+        // (the trainer's order), then argmax and the pooled FGSIM masks.
+        pooled.iter_mut().for_each(|v| *v = 0.0);
+        let (pool_d, pool_a) = pooled.split_at_mut(FBEV_TOKENS);
+        let ncls = NUM_SEM_CLASSES;
+        for (r, arg_row) in out.seg_argmax.chunks_exact_mut(SEG_W).enumerate() {
+            let (xp, sp) = (cx.p(CONV_POINTS[0]), cx.p(Point::SegLogits));
+            cx.b.pointwise_row_to_f32(&self.seg_s64, S64, s64, xp, r, g64, sp, cx.scratch)?;
+            let row16 = a16.get((r / 4) * ncls * FBEV_W..).unwrap_or(&[]);
+            let row32 = a32.get((r / 2) * ncls * S32.w..).unwrap_or(&[]);
+            let mut rowmask = [[0.0f32; FBEV_W]; 2];
+            for (q, arg) in arg_row.iter_mut().enumerate() {
+                let mut logits = [0.0f32; NUM_SEM_CLASSES];
+                for (c, l) in logits.iter_mut().enumerate() {
+                    let at = |m: &[f32], w: usize, col: usize| m.get(c * w + col).copied();
+                    let (a, b, g) = (
+                        at(row16, FBEV_W, q / 4),
+                        at(row32, S32.w, q / 2),
+                        at(g64, SEG_W, q),
+                    );
+                    *l = match (a, b, g) {
+                        (Some(a), Some(b), Some(g)) => (a + b) + g,
+                        _ => return Err(KernelError::InputLen.into()),
+                    };
+                }
+                *arg = argmax(&logits) as u8;
+                softmax_rows_f32(
+                    RowsShape {
+                        rows: 1,
+                        cols: ncls,
+                    },
+                    &mut logits,
+                )?;
+                let mask = |cls: [usize; 2]| {
+                    let p = |c: usize| logits.get(c).copied().unwrap_or(0.0);
+                    p(cls[0]) + p(cls[1])
+                };
+                // Sum of 4 columns, ×0.25 (the trainer's mean over a cell's columns).
+                if let Some(m) = rowmask[0].get_mut(q / 4) {
+                    *m += mask(FGSIM_DRIVABLE_CLASSES);
+                }
+                if let Some(m) = rowmask[1].get_mut(q / 4) {
+                    *m += mask(FGSIM_AGENT_CLASSES);
+                }
+            }
+            let cells = (r / 4) * FBEV_W;
+            for (pool, rm) in [&mut *pool_d, &mut *pool_a].into_iter().zip(rowmask) {
+                for (p, m) in pool.iter_mut().skip(cells).zip(rm) {
+                    *p += m * 0.25;
+                }
+            }
+        }
+        for (idx, pool) in out.region_idx.iter_mut().zip([&mut *pool_d, &mut *pool_a]) {
+            // … then the mean over the cell's 4 rows.
+            pool.iter_mut().for_each(|p| *p *= 0.25);
+            select_regions(pool, idx);
+        }
+        Ok(())
+    }
+
+    /// Encoder convolution `i` + ReLU.
+    fn conv(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        i: usize,
+        s: Conv2dShape,
+        x: &[B::Act],
+        y: &mut [B::Act],
+        xp: Point,
+    ) -> Result<(), Error> {
+        let l = self.convs.get(i).ok_or(KernelError::BadShape)?;
+        let (xp, yp) = (
+            cx.p(xp),
+            cx.p(CONV_POINTS.get(i).copied().unwrap_or_default()),
+        );
+        cx.b.conv(l, s, x, xp, y, yp, Activation::Relu, cx.scratch)
+    }
+
+    /// A 1×1 seg head over every row of `map` into `y` (`[row][class][col]`).
+    fn seg_rows(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        l: &B::Linear,
+        map: MapShape,
+        x: &[B::Act],
+        xp: Point,
+        y: &mut [f32],
+    ) -> Result<(), Error> {
+        let (xp, sp) = (cx.p(xp), cx.p(Point::SegLogits));
+        for (r, yr) in y.chunks_exact_mut(NUM_SEM_CLASSES * map.w).enumerate() {
+            cx.b.pointwise_row_to_f32(l, map, x, xp, r, yr, sp, cx.scratch)?;
+        }
+        Ok(())
+    }
+
+    /// Ego encoder, decoder layers, detection head, region gathering.
+    fn decoder(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        features: &[f32; EGO_STATUS_LEN],
+        out: &mut Perceived<B::Act>,
+        act: &mut [B::Act],
+        f: &mut [f32],
+    ) -> Result<(), Error> {
+        let n = FBEV_TOKENS * D_MODEL;
+        let (tokens, rest) = carve(act, n)?;
+        let (keys, rest) = carve(rest, n)?;
+        let (ego_tok, rest) = carve(rest, D_MODEL)?;
+        let (x, tmp) = carve(rest, NQ * D_MODEL)?;
+        // Tokens = F_bev cells row-major, channels last.
+        for (i, t) in tokens.chunks_exact_mut(D_MODEL).enumerate() {
+            for (c, v) in t.iter_mut().enumerate() {
+                *v = out
+                    .f_bev
+                    .get(c * FBEV_TOKENS + i)
+                    .copied()
+                    .unwrap_or_default();
+            }
+        }
+        cx.copy(tokens, FBEV_POINT, keys, Point::BevKeys)?;
+        let (kp, bp) = (cx.p(Point::BevKeys), cx.p(Point::BevKeys));
+        cx.b.add_rows(&self.bev_pos, None, keys, kp, bp)?;
+
+        let (feat, rest) = carve(f, EGO_STATUS_LEN)?;
+        for ((o, &v), &s) in feat.iter_mut().zip(features).zip(&EGO_FEATURE_SCALE) {
+            *o = v * s;
+        }
+        cx.linear_from_f32(
+            &self.ego_enc,
+            feat,
+            Point::EgoFeatures,
+            ego_tok,
+            Point::EgoToken,
+            Activation::None,
+        )?;
+        let qp = cx.p(Point::Queries);
+        cx.b.load_rows(&self.queries, None, x, qp)?;
+        // The ego encoding is added to the planning query only.
+        let plan_q = x
+            .get_mut(NUM_AGENT_QUERIES * D_MODEL..)
+            .ok_or(KernelError::InputLen)?;
+        cx.add(
+            plan_q,
+            Point::Queries,
+            ego_tok,
+            Point::EgoToken,
+            Point::Queries,
+        )?;
+
+        let mut xp = Point::Queries;
+        for (l, pts) in self.layers.iter().zip(&LAYER_POINTS) {
+            l.self_attn.forward_self(cx, &pts.sa, x, xp, tmp)?;
+            l.cross_attn.forward(
+                cx,
+                &pts.ca,
+                x,
+                pts.sa.norm,
+                keys,
+                Point::BevKeys,
+                tokens,
+                FBEV_POINT,
+                tmp,
+            )?;
+            l.ffn.forward(cx, &pts.ffn, x, pts.ca.norm, tmp)?;
+            xp = pts.ffn.norm;
+        }
+        let (agents, plan) = x.split_at(NUM_AGENT_QUERIES * D_MODEL);
+        out.agent_tokens.copy_from_slice(agents);
+        out.planning_token.copy_from_slice(plan);
+
+        // Detection head: x, y = tanh·32, heading = tanh·π, length, width, logits.
+        let (hidden, _) = carve(tmp, NUM_AGENT_QUERIES * D_MODEL)?;
+        let (det, _) = carve(rest, NUM_AGENT_QUERIES * DET_OUT)?;
+        cx.linear(
+            &self.det_head.fc1,
+            agents,
+            xp,
+            hidden,
+            Point::DetHidden,
+            Activation::Relu,
+        )?;
+        cx.linear_to_f32(
+            &self.det_head.fc2,
+            hidden,
+            Point::DetHidden,
+            det,
+            Point::DetOut,
+        )?;
+        for ((d, b), l) in det
+            .chunks_exact(DET_OUT)
+            .zip(out.agent_boxes.iter_mut())
+            .zip(out.agent_logits.iter_mut())
+        {
+            for (k, (bv, &dv)) in b.iter_mut().zip(d).enumerate() {
+                *bv = match k {
+                    0 | 1 => crate::blocks::times(libm::tanhf(dv), f64::from(AGENT_XY_RANGE)),
+                    2 => crate::blocks::times_pi(libm::tanhf(dv)),
+                    _ => dv,
+                };
+            }
+            for (lv, &dv) in l.iter_mut().zip(d.iter().skip(AGENT_BOX_LEN)) {
+                *lv = dv;
+            }
+        }
+
+        // FGSIM regions: the selected tokens, and tokens + positional embedding.
+        for m in 0..2 {
+            let (regions, keys_m, idx) = match m {
+                0 => (
+                    &mut out.regions[0],
+                    &mut out.region_keys[0],
+                    &out.region_idx[0],
+                ),
+                _ => (
+                    &mut out.regions[1],
+                    &mut out.region_keys[1],
+                    &out.region_idx[1],
+                ),
+            };
+            for (r, &i) in regions.chunks_exact_mut(D_MODEL).zip(idx.iter()) {
+                let src = tokens
+                    .get(usize::from(i) * D_MODEL..(usize::from(i) + 1) * D_MODEL)
+                    .ok_or(KernelError::InputLen)?;
+                r.copy_from_slice(src);
+            }
+            let kp = if m == 0 {
+                Point::FdRegionKeys
+            } else {
+                Point::FaRegionKeys
+            };
+            cx.copy(regions, FBEV_POINT, keys_m, kp)?;
+            let kh = cx.p(kp);
+            cx.b.add_rows(&self.bev_pos, Some(idx), keys_m, kh, kh)?;
+        }
+        Ok(())
+    }
+}
+
+/// Index of the largest value, first on ties (the trainer's argmax).
+pub(crate) fn argmax(v: &[f32]) -> usize {
+    v.iter()
+        .enumerate()
+        .fold(0, |best, (i, &x)| match v.get(best) {
+            Some(&b) if x > b => i,
+            _ => best,
+        })
+}
+
+/// The `FGSIM_REGIONS` cells of highest mask probability, descending, ties
+/// by lower index (the trainer's `select_regions`). Fixed work: every round
+/// scans all cells.
+pub(crate) fn select_regions(mask: &[f32], idx: &mut [u16; FGSIM_REGIONS]) {
+    let mut taken = [false; FBEV_TOKENS];
+    for slot in idx.iter_mut() {
+        let mut best: Option<(usize, f32)> = None;
+        for ((i, &v), t) in mask.iter().enumerate().zip(taken.iter()) {
+            // Strictly greater in the total order: equal values keep the lower index.
+            let better = match best {
+                None => !*t,
+                Some((_, b)) => !*t && v.total_cmp(&b).is_gt(),
+            };
+            if better {
+                best = Some((i, v));
+            }
+        }
+        let i = best.map_or(0, |b| b.0);
+        if let Some(t) = taken.get_mut(i) {
+            *t = true;
+        }
+        *slot = i as u16;
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn regions_descend_and_break_ties_by_index() {
+        let mut m = [0.5f32; FBEV_TOKENS];
+        m[200] = 0.9;
+        m[7] = 0.9;
+        m[100] = 0.95;
+        m[3] = 0.1;
+        let mut idx = [0u16; FGSIM_REGIONS];
+        select_regions(&m, &mut idx);
+        assert_eq!(&idx[..3], &[100, 7, 200]);
+        // Then the 0.5 cells in index order, skipping 3 (lower) and 7 (taken).
+        let rest: [u16; 5] = [0, 1, 2, 4, 5];
+        assert_eq!(&idx[3..8], &rest);
+        let mut all: [u16; FGSIM_REGIONS] = idx;
+        all.sort();
+        assert!(all.windows(2).all(|w| w[0] < w[1]), "no cell twice");
+    }
+
+    #[test]
+    fn argmax_takes_the_first_maximum() {
+        assert_eq!(argmax(&[0.0, 2.0, 2.0, 1.0]), 1);
+        assert_eq!(argmax(&[3.0, 2.0]), 0);
+        assert_eq!(argmax(&[f32::NAN, 1.0]), 0);
+    }
+
+    #[test]
+    fn arena_needs_cover_the_encoder() {
+        assert_eq!(ENC_ACT, 65536 + 32768 + 16384);
+        assert!(ACT_NEED >= DEC_ACT && ACT_NEED >= ENC_ACT);
+    }
+}

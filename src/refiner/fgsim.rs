@@ -1,0 +1,174 @@
+//! Fine-grained semantic interaction (trainer `Fgsim`): global
+//! cross-attention over the regions the semantic mask selected, local
+//! deformable attention around each waypoint, and the gate
+//! g = σ(W [Q_c; Q_d]), Q = LN(q + Q_c·g + Q_d·(1 − g)).
+
+use crate::backend::points::{attn_points, AttnPoints};
+use crate::backend::{Activation, Backend, Point};
+use crate::blocks::{join, load_linear, load_norm, Cx, Mha};
+use crate::config::{
+    bev_point_to_grid, DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_W, NUM_ANCHORS, TRAJ_POSES,
+};
+use crate::error::Error;
+use crate::format::{Blob, FormatError};
+use crate::kernels::{sigmoid_f32, softmax_rows_f32, DeformShape, RowsShape};
+use crate::perception::FBEV;
+use crate::workspace::{carve, carve_points};
+
+/// Deformable sampling points per candidate.
+const NP: usize = TRAJ_POSES * DEFORM_POINTS;
+/// Queries (candidates) × model width.
+const QD: usize = NUM_ANCHORS * D_MODEL;
+
+/// Points of one FGSIM module.
+pub(crate) struct FgsimPoints {
+    pub global: AttnPoints,
+    pub offsets: Point,
+    pub weights: Point,
+    pub sample: Point,
+    pub deform: Point,
+    pub concat: Point,
+    pub gate: Point,
+    pub fused: Point,
+    pub region_keys: Point,
+}
+
+/// Drivable-area FGSIM points.
+pub(crate) const DRIVABLE: FgsimPoints = FgsimPoints {
+    // `norm` of the block is the module output.
+    global: attn_points!(FdGQ, FdGK, FdGV, FdGAttn, FdGOut, FdNorm),
+    offsets: Point::FdOffsets,
+    weights: Point::FdWeights,
+    sample: Point::FdSample,
+    deform: Point::FdDeform,
+    concat: Point::FdConcat,
+    gate: Point::FdGate,
+    fused: Point::FdFused,
+    region_keys: Point::FdRegionKeys,
+};
+
+/// Traffic-participant FGSIM points.
+pub(crate) const AGENTS: FgsimPoints = FgsimPoints {
+    global: attn_points!(FaGQ, FaGK, FaGV, FaGAttn, FaGOut, FaNorm),
+    offsets: Point::FaOffsets,
+    weights: Point::FaWeights,
+    sample: Point::FaSample,
+    deform: Point::FaDeform,
+    concat: Point::FaConcat,
+    gate: Point::FaGate,
+    fused: Point::FaFused,
+    region_keys: Point::FaRegionKeys,
+};
+
+/// Activation-arena elements of one forward: Q_c, samples, Q_d, the
+/// concatenation, the fused value, and the global attention's temporaries.
+pub(crate) const ACT_NEED: usize = 6 * QD + 2 * QD;
+/// Float-arena elements: offsets, weights, sampling locations, gate.
+pub(crate) const F_NEED: usize = NUM_ANCHORS * (2 * NP + NP + 2 * NP + D_MODEL);
+
+/// One FGSIM module's parameters.
+pub(crate) struct Fgsim<'w, B: Backend<'w>> {
+    pub global_attn: Mha<'w, B>,
+    offsets: B::Linear,
+    weights: B::Linear,
+    deform_out: B::Linear,
+    gate: B::Linear,
+    norm: B::Norm,
+}
+
+impl<'w, B: Backend<'w>> Fgsim<'w, B> {
+    pub fn load(blob: &Blob<'w>, prefix: &str) -> Result<Self, FormatError> {
+        Ok(Self {
+            global_attn: Mha::load(blob, join(&[prefix, ".global_attn"]).as_str())?,
+            offsets: load_linear::<B>(blob, prefix, ".deform.offsets", D_MODEL, 2 * NP)?,
+            weights: load_linear::<B>(blob, prefix, ".deform.weights", D_MODEL, NP)?,
+            deform_out: load_linear::<B>(blob, prefix, ".deform.out", D_MODEL, D_MODEL)?,
+            gate: load_linear::<B>(blob, prefix, ".gate", 2 * D_MODEL, D_MODEL)?,
+            norm: load_norm::<B>(blob, prefix, ".norm")?,
+        })
+    }
+
+    /// `q ← FGSIM(q)` for queries `q` (`[20][D]` at `xp`) with waypoints
+    /// `pts` (`[20·8]`, metres); `k`, `v` are the regions' projected keys and
+    /// values.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        p: &FgsimPoints,
+        q: &mut [B::Act],
+        xp: Point,
+        pts: &[[f32; 2]],
+        k: &[B::Act],
+        v: &[B::Act],
+        f_bev: &[B::Act],
+        act: &mut [B::Act],
+        f: &mut [f32],
+    ) -> Result<(), Error> {
+        let (qc, rest) = carve(act, QD)?;
+        let (samp, rest) = carve(rest, QD)?;
+        let (qd, rest) = carve(rest, QD)?;
+        let (cat, rest) = carve(rest, 2 * QD)?;
+        let (fused, tmp) = carve(rest, QD)?;
+        // Global: cross-attention over the selected regions.
+        self.global_attn
+            .attend(cx, &p.global, q, xp, k, v, qc, tmp)?;
+
+        // Local: deformable attention around each waypoint (offsets in metres).
+        let (off, rest) = carve(f, NUM_ANCHORS * 2 * NP)?;
+        let (aw, rest) = carve(rest, NUM_ANCHORS * NP)?;
+        let (locs, rest) = carve_points(rest, NUM_ANCHORS * NP)?;
+        let (g, _) = carve(rest, QD)?;
+        cx.linear_to_f32(&self.offsets, q, xp, off, p.offsets)?;
+        for ((loc, o), &wp) in locs
+            .iter_mut()
+            .zip(off.as_chunks::<2>().0)
+            .zip(pts.iter().flat_map(|w| [w; DEFORM_POINTS]))
+        {
+            let (r, c) = bev_point_to_grid(wp[0] + o[0], wp[1] + o[1], FBEV_H, FBEV_W);
+            *loc = [r, c];
+        }
+        cx.linear_to_f32(&self.weights, q, xp, aw, p.weights)?;
+        softmax_rows_f32(
+            RowsShape {
+                rows: NUM_ANCHORS,
+                cols: NP,
+            },
+            aw,
+        )?;
+        cx.observe(p.weights, aw);
+        let refs = [[0.0f32; 2]; NUM_ANCHORS];
+        let ds = DeformShape {
+            nq: NUM_ANCHORS,
+            heads: 1,
+            points: NP,
+        };
+        let (fp, sp) = (cx.p(crate::perception::FBEV_POINT), cx.p(p.sample));
+        cx.b.sample(f_bev, fp, FBEV, ds, &refs, locs, aw, samp, sp)?;
+        cx.linear(
+            &self.deform_out,
+            samp,
+            p.sample,
+            qd,
+            p.deform,
+            Activation::None,
+        )?;
+
+        // Gate g = σ(W [Q_c; Q_d]).
+        for ((c, a), b) in cat
+            .chunks_exact_mut(2 * D_MODEL)
+            .zip(qc.chunks_exact(D_MODEL))
+            .zip(qd.chunks_exact(D_MODEL))
+        {
+            let (ca, cb) = c.split_at_mut(D_MODEL);
+            cx.copy(a, p.global.out, ca, p.concat)?;
+            cx.copy(b, p.deform, cb, p.concat)?;
+        }
+        cx.linear_to_f32(&self.gate, cat, p.concat, g, p.gate)?;
+        sigmoid_f32(g);
+        cx.observe(p.gate, g);
+        let (ap, bp, fp) = (cx.p(p.global.out), cx.p(p.deform), cx.p(p.fused));
+        cx.b.gate_mix(qc, ap, qd, bp, g, fused, fp)?;
+        cx.add_norm(&self.norm, q, xp, fused, p.fused, p.global.norm)
+    }
+}
