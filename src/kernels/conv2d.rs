@@ -182,18 +182,16 @@ fn tap_range(o: usize, stride: usize, pad: usize, k: usize, n: usize) -> (usize,
 /// Index proof: `oc < out_c`, `ic = g·cin_g + icl < in_c`, `iy < in_h`,
 /// `ix < in_w` by `tap_range`, so `x_index < in_c·in_h·in_w = x.len()`;
 /// `w_index < out_c·cin_g·k·k = w.len()`; `out_index < out_c·oh·ow`.
-/// `ocs` restricts the output channels (all of them: `0..out_c`).
 #[inline]
 fn conv_loop<A: Copy>(
     s: &Conv2dShape,
     d: &Dims,
-    ocs: core::ops::Range<usize>,
     init: A,
     mut mac: impl FnMut(A, usize, usize) -> A,
     mut store: impl FnMut(usize, usize, A),
 ) {
     let k = s.k;
-    for oc in ocs.start..ocs.end.min(s.out_c) {
+    for oc in 0..s.out_c {
         let ic0 = (oc / d.cout_g) * d.cin_g;
         for oy in 0..d.oh {
             let (ky0, ky1) = tap_range(oy, s.stride, s.pad, k, s.in_h);
@@ -232,7 +230,6 @@ pub fn conv2d_f32(
     conv_loop(
         &s,
         &d,
-        0..s.out_c,
         0.0f32,
         |acc, xi, wi| acc + x[xi] * w[wi],
         |oc, oi, acc| {
@@ -267,7 +264,6 @@ pub fn conv2d_s8(
     conv_loop(
         &s,
         &d,
-        0..s.out_c,
         0i32,
         |acc, xi, wi| acc + (i32::from(x[xi]) - zp) * i32::from(w[wi]),
         |oc, oi, acc| {
@@ -285,42 +281,98 @@ pub fn conv2d_s8(
     Ok(())
 }
 
+/// Scratch floats [`conv2d_src`] needs: one kernel row of every output
+/// channel of a group, and one input row split by stride phase.
+pub const fn conv2d_src_scratch_len(s: &Conv2dShape) -> usize {
+    let cout_g = if s.groups == 0 { 0 } else { s.out_c / s.groups };
+    let stride = if s.stride == 0 { 1 } else { s.stride };
+    cout_g.saturating_mul(s.k) + s.in_w.div_ceil(stride).saturating_mul(stride)
+}
+
 /// [`conv2d_f32`] over weights and bias read from a [`F32Source`] (an F32
-/// or F16 blob tensor in place): each output channel's `in_c/groups · k · k`
-/// weights are decoded once into `row` and the channel is computed exactly
-/// as [`conv2d_f32`] does (same tap order) — bit-identical for f32 weights.
-#[allow(clippy::indexing_slicing)] // indices proven in range, see `conv_loop`
+/// or F16 blob tensor in place), with `scratch` of
+/// [`conv2d_src_scratch_len`] floats. The loop nest is input-row-stationary:
+/// for each input channel and kernel row it decodes that kernel row of every
+/// output channel, splits each input row by stride phase (so strided taps
+/// read contiguously), and adds one tap to a whole output row at a time,
+/// which vectorises. Every output element still receives its taps in
+/// [`conv2d_f32`]'s order (input channel, kernel row, kernel column, from
+/// 0.0, then the bias): the result is bit-identical for f32 weights.
 pub fn conv2d_src<W: F32Source>(
     s: Conv2dShape,
     x: &[f32],
     w: W,
     bias: Option<W>,
-    row: &mut [f32],
+    scratch: &mut [f32],
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     let d = s.check(x.len(), w.len(), bias.map(|b| b.len()), y.len())?;
-    let per_oc = mul(d.cin_g, mul(s.k, s.k)?)?;
-    let wrow = row.get_mut(..per_oc).ok_or(KernelError::ScratchLen)?;
-    for oc in 0..s.out_c {
-        w.decode(oc * per_oc, wrow)?;
-        let b = bias.map(|b| b.at(oc));
-        let base = oc * per_oc; // `conv_loop` passes w indices of this channel only
-        let wr = &*wrow;
-        conv_loop(
-            &s,
-            &d,
-            oc..oc + 1,
-            0.0f32,
-            |acc, xi, wi| acc + x[xi] * wr[wi - base],
-            |_, oi, acc| {
-                y[oi] = match b {
-                    Some(b) => acc + b,
-                    None => acc,
+    let (k, stride) = (s.k, s.stride);
+    let phase_len = s.in_w.div_ceil(stride);
+    let (wbuf, rest) = scratch
+        .split_at_mut_checked(mul(d.cout_g, k)?)
+        .ok_or(KernelError::ScratchLen)?;
+    let xrow = rest
+        .get_mut(..mul(phase_len, stride)?)
+        .ok_or(KernelError::ScratchLen)?;
+    let in_plane = mul(s.in_h, s.in_w)?;
+    y.iter_mut().for_each(|v| *v = 0.0);
+    for ic in 0..s.in_c {
+        let (g, icl) = (ic / d.cin_g, ic % d.cin_g);
+        let xp = x.get(ic * in_plane..(ic + 1) * in_plane).unwrap_or(&[]);
+        for ky in 0..k {
+            // Kernel row `ky` of input channel `icl` for each output channel of group g.
+            for (j, wk) in wbuf.chunks_exact_mut(k).enumerate() {
+                let oc = g * d.cout_g + j;
+                w.decode(((oc * d.cin_g + icl) * k + ky) * k, wk)?;
+            }
+            let (oy0, oy1) = tap_outputs(ky, stride, s.pad, s.in_h, d.oh);
+            for oy in oy0..oy1 {
+                let iy = oy * stride + ky - s.pad; // in range by `tap_outputs`
+                let src = xp.get(iy * s.in_w..(iy + 1) * s.in_w).unwrap_or(&[]);
+                for (i, &v) in src.iter().enumerate() {
+                    if let Some(o) = xrow.get_mut((i % stride) * phase_len + i / stride) {
+                        *o = v;
+                    }
                 }
-            },
-        );
+                // Kernel columns outermost (each output element still gets
+                // them in order): the column's range is computed once.
+                for kx in 0..k {
+                    let (ox0, ox1) = tap_outputs(kx, stride, s.pad, s.in_w, d.ow);
+                    // Input column ox·stride + kx − pad = (ox + base)·stride + phase.
+                    let q = kx as isize - s.pad as isize;
+                    let (phase, base) =
+                        (q.rem_euclid(stride as isize), q.div_euclid(stride as isize));
+                    let start = (phase as usize * phase_len) as isize + ox0 as isize + base;
+                    let xs = xrow.get(start.max(0) as usize..).unwrap_or(&[]);
+                    for (j, wk) in wbuf.chunks_exact(k).enumerate() {
+                        let wv = wk.get(kx).copied().unwrap_or(0.0);
+                        let at = ((g * d.cout_g + j) * d.oh + oy) * d.ow;
+                        let ys = y.get_mut(at + ox0..at + ox1).unwrap_or(&mut []);
+                        for (yv, &xv) in ys.iter_mut().zip(xs) {
+                            *yv += xv * wv;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if let Some(b) = bias {
+        for (oc, yp) in y.chunks_exact_mut(d.oh * d.ow).enumerate() {
+            let b = b.at(oc);
+            yp.iter_mut().for_each(|v| *v = *v + b);
+        }
     }
     Ok(())
+}
+
+/// Range of outputs `o` (of `n_out`) whose input index `o·stride + t − pad`
+/// lies in `0..n_in`: the transpose of [`tap_range`].
+#[inline]
+fn tap_outputs(t: usize, stride: usize, pad: usize, n_in: usize, n_out: usize) -> (usize, usize) {
+    let lo = pad.saturating_sub(t).div_ceil(stride);
+    let hi = (n_in + pad).saturating_sub(t).div_ceil(stride).min(n_out);
+    (lo.min(hi), hi)
 }
 
 #[cfg(test)]
@@ -450,7 +502,7 @@ mod tests {
             let b = rng.vec_f32(s.out_c, -1.0, 1.0);
             let mut want = vec![0.0f32; s.out_c * oh * ow];
             conv2d_f32(s, &x, &w, Some(&b), &mut want).unwrap();
-            let mut row = vec![0.0f32; w.len() / s.out_c];
+            let mut row = vec![0.0f32; conv2d_src_scratch_len(&s)];
             let mut y = vec![0.0f32; want.len()];
             conv2d_src(s, &x, &w[..], Some(&b[..]), &mut row, &mut y).unwrap();
             assert_eq!(y, want, "case {case}");

@@ -125,20 +125,42 @@ pub fn linear_src<W: F32Source>(
     y: &mut [f32],
 ) -> Result<(), KernelError> {
     shape.check(x.len(), w.len(), bias.map(|b| b.len()), y.len())?;
-    let wrow = row.get_mut(..shape.in_dim).ok_or(KernelError::ScratchLen)?;
-    for o in 0..shape.out_dim {
-        w.decode(o * shape.in_dim, wrow)?;
+    let (n, m) = (shape.in_dim, shape.out_dim);
+    let wrow = row.get_mut(..n).ok_or(KernelError::ScratchLen)?;
+    let with_bias = |acc: f32, b: Option<f32>| match b {
+        Some(b) => acc + b,
+        None => acc,
+    };
+    for o in 0..m {
+        w.decode(o * n, wrow)?;
         let b = bias.map(|b| b.at(o));
-        for (xr, yr) in x
-            .chunks_exact(shape.in_dim)
-            .zip(y.chunks_exact_mut(shape.out_dim))
+        // Four input rows at a time: four independent sums, each still in
+        // index order from 0.0 (as `dot_f32`), so results are unchanged.
+        let mut xb = x.chunks_exact(4 * n);
+        let mut yb = y.chunks_exact_mut(4 * m);
+        for (xs, ys) in (&mut xb).zip(&mut yb) {
+            let (x01, x23) = xs.split_at(2 * n);
+            let ((x0, x1), (x2, x3)) = (x01.split_at(n), x23.split_at(n));
+            let mut acc = [0.0f32; 4];
+            for ((((&wv, &a), &b1), &c), &d) in wrow.iter().zip(x0).zip(x1).zip(x2).zip(x3) {
+                acc[0] += a * wv;
+                acc[1] += b1 * wv;
+                acc[2] += c * wv;
+                acc[3] += d * wv;
+            }
+            for (yr, a) in ys.chunks_exact_mut(m).zip(acc) {
+                if let Some(yo) = yr.get_mut(o) {
+                    *yo = with_bias(a, b);
+                }
+            }
+        }
+        for (xr, yr) in xb
+            .remainder()
+            .chunks_exact(n)
+            .zip(yb.into_remainder().chunks_exact_mut(m))
         {
-            let acc = dot_f32(xr, wrow);
             if let Some(yo) = yr.get_mut(o) {
-                *yo = match b {
-                    Some(b) => acc + b,
-                    None => acc,
-                };
+                *yo = with_bias(dot_f32(xr, wrow), b);
             }
         }
     }

@@ -65,7 +65,7 @@ pub use activation::{
     gelu_f32, mish_f32, relu_f32, relu_s8, sigmoid_f32, softmax_rows_f32, softplus, tanh_f32,
 };
 pub use attention::{attention_f32, attention_s8, attention_scratch_len, AttnShape};
-pub use conv2d::{conv2d_f32, conv2d_s8, conv2d_src, Conv2dShape};
+pub use conv2d::{conv2d_f32, conv2d_s8, conv2d_src, conv2d_src_scratch_len, Conv2dShape};
 pub use linear::{linear_f32, linear_s8, linear_src, LinearShape};
 pub use norm::{layer_norm_f32, layer_norm_s8};
 pub use requant::{

@@ -1,0 +1,187 @@
+//! Plans one scene with the runtime and prints the selected trajectory,
+//! the candidates' scores and the timing (median of several runs).
+//!
+//! ```text
+//! cargo run --release --example plan -- [--weights F] [--scene F] [--json] [--steps N]
+//! ```
+//!
+//! `--weights`: a weight blob (default `weights/diffrefiner-int8.bin` when
+//! it exists, else `weights/diffrefiner-f32.bin`). `--scene`: a scene input
+//! blob with tensors `raster` (I8 [2, 128, 128], the raster's u8 bytes) and
+//! `ego` (F32 [8], `EgoStatus::features`), default `weights/demo/straight.bin`.
+
+use clap::Parser;
+use diffrefiner::config::{EGO_STATUS_LEN, RASTER_CHANNELS, RASTER_H, RASTER_W};
+use diffrefiner::format::Blob;
+use diffrefiner::{perception, plan, proposal, refine, EgoStatus, Model, PlanOptions, Workspace};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(about = "Plan one scene with the diffrefiner runtime")]
+struct Args {
+    /// Weight blob (default: weights/diffrefiner-int8.bin if present, else weights/diffrefiner-f32.bin).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Scene input blob (`raster` I8 [2,128,128], `ego` F32 [8]).
+    #[arg(long, default_value = "weights/demo/straight.bin")]
+    scene: PathBuf,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+    /// DDIM refinement steps (1..=5).
+    #[arg(long, default_value_t = 1)]
+    steps: usize,
+    /// Timed runs (the median is reported).
+    #[arg(long, default_value_t = 11)]
+    runs: usize,
+}
+
+fn default_weights() -> PathBuf {
+    let int8 = PathBuf::from("weights/diffrefiner-int8.bin");
+    if int8.exists() {
+        int8
+    } else {
+        PathBuf::from("weights/diffrefiner-f32.bin")
+    }
+}
+
+fn read(path: &PathBuf) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))
+}
+
+/// The scene's raster bytes and ego status.
+fn scene(bytes: &[u8]) -> Result<(Vec<u8>, EgoStatus), String> {
+    let blob = Blob::parse(bytes).map_err(|e| format!("scene blob: {e}"))?;
+    let raster = blob.tensor("raster").map_err(|e| e.to_string())?;
+    raster
+        .shape_check(&[RASTER_CHANNELS, RASTER_H, RASTER_W])
+        .map_err(|e| e.to_string())?;
+    let ego = blob.tensor("ego").map_err(|e| e.to_string())?;
+    ego.shape_check(&[EGO_STATUS_LEN])
+        .map_err(|e| e.to_string())?;
+    let f: Vec<f32> = ego.f32().map_err(|e| e.to_string())?.iter().collect();
+    let f: [f32; EGO_STATUS_LEN] = f.try_into().map_err(|_| "ego length".to_string())?;
+    let ego = EgoStatus::from_features(&f).map_err(|e| format!("ego features: {e:?}"))?;
+    Ok((raster.bytes().to_vec(), ego))
+}
+
+/// Median of `runs` timings of `f`, in microseconds.
+fn median_us(
+    runs: usize,
+    mut f: impl FnMut() -> Result<(), diffrefiner::Error>,
+) -> Result<f64, String> {
+    let mut t = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let start = Instant::now();
+        f().map_err(|e| e.to_string())?;
+        t.push(start.elapsed().as_secs_f64() * 1e6);
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+fn run(args: &Args) -> Result<(), String> {
+    let wpath = args.weights.clone().unwrap_or_else(default_weights);
+    let weights = read(&wpath)?;
+    let load = Instant::now();
+    let model = Model::from_bytes(&weights).map_err(|e| format!("{}: {e}", wpath.display()))?;
+    let load_us = load.elapsed().as_secs_f64() * 1e6;
+    let (raster, ego) = scene(&read(&args.scene)?)?;
+    let opts = PlanOptions {
+        ddim_steps: args.steps,
+    };
+    let mut ws = Box::new(Workspace::new());
+    let p = plan(&model, &mut ws, &raster, &ego, &opts).map_err(|e| e.to_string())?;
+
+    let runs = args.runs;
+    let plan_us = median_us(runs, || {
+        plan(&model, &mut ws, &raster, &ego, &opts).map(|_| ())
+    })?;
+    let perc_us = median_us(runs, || perception(&model, &mut ws, &raster, &ego))?;
+    let prop_us = median_us(runs, || proposal(&model, &mut ws))?;
+    let refine_us = median_us(runs, || refine(&model, &mut ws, &opts).map(|_| ()))?;
+
+    let best = p.trajectory();
+    if args.json {
+        let cand: Vec<Vec<[f32; 3]>> = p
+            .candidates
+            .iter()
+            .map(|t| t.poses.iter().map(|q| [q.x, q.y, q.heading]).collect())
+            .collect();
+        let agents: Vec<serde_json::Value> = ws
+            .agents()
+            .unwrap_or_default()
+            .iter()
+            .map(|a| {
+                serde_json::json!({
+                    "x": a.x, "y": a.y, "heading": a.heading, "length": a.length,
+                    "width": a.width, "class": format!("{:?}", a.class), "confidence": a.confidence(),
+                })
+            })
+            .collect();
+        let out = serde_json::json!({
+            "weights": wpath.display().to_string(),
+            "scene": args.scene.display().to_string(),
+            "dtype": format!("{:?}", model.dtype()),
+            "steps": p.steps,
+            "selected": p.selected,
+            "trajectory": cand[p.selected],
+            "candidates": cand,
+            "scores": p.scores,
+            "agents": agents,
+            "workspace_bytes": Workspace::BYTES,
+            "weights_bytes": model.weights_bytes(),
+            "timing_us": {
+                "load": load_us,
+                "plan": plan_us,
+                "perception": perc_us,
+                "proposal": prop_us,
+                "refine": refine_us,
+                "runs": runs,
+            },
+        });
+        println!("{out}");
+        return Ok(());
+    }
+    println!(
+        "weights {} ({:?}, {} bytes), scene {}, {} DDIM step(s)",
+        wpath.display(),
+        model.dtype(),
+        model.weights_bytes(),
+        args.scene.display(),
+        p.steps
+    );
+    println!(
+        "ego: v = ({:.2}, {:.2}) m/s, a = ({:.2}, {:.2}) m/s², command {:?}",
+        ego.velocity[0], ego.velocity[1], ego.acceleration[0], ego.acceleration[1], ego.command
+    );
+    println!(
+        "selected candidate {} (score {:.4}):",
+        p.selected, p.scores[p.selected]
+    );
+    for (i, q) in best.poses.iter().enumerate() {
+        println!(
+            "  t = {:.1} s: x {:7.2} m, y {:6.2} m, heading {:6.3} rad",
+            (i + 1) as f32 * diffrefiner::config::TRAJ_DT,
+            q.x,
+            q.y,
+            q.heading
+        );
+    }
+    let scores: Vec<String> = p.scores.iter().map(|s| format!("{s:.3}")).collect();
+    println!("scores: [{}]", scores.join(", "));
+    println!("workspace {} bytes", Workspace::BYTES);
+    println!(
+        "timing (median of {runs}): plan {plan_us:.0} µs = perception {perc_us:.0} + proposal {prop_us:.0} + refine {refine_us:.0}; load {load_us:.0} µs"
+    );
+    Ok(())
+}
+
+fn main() {
+    let args = Args::parse();
+    if let Err(e) = run(&args) {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}
