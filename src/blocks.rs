@@ -114,9 +114,9 @@ impl<'w, B: Backend<'w>> Cx<'_, 'w, B> {
     }
 
     /// Float values of `x`.
-    pub fn to_f32(&mut self, x: &[B::Act], xp: Point, y: &mut [f32]) -> Result<(), Error> {
+    pub fn read_f32(&mut self, x: &[B::Act], xp: Point, y: &mut [f32]) -> Result<(), Error> {
         let xp = self.p(xp);
-        self.b.to_f32(x, xp, y)
+        self.b.read_f32(x, xp, y)
     }
 
     /// Reports network-computed float values.

@@ -224,3 +224,32 @@ pub(crate) fn trajectories(v: &[[[f32; 3]; TRAJ_POSES]; NUM_ANCHORS]) -> [Trajec
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+
+    #[test]
+    fn sizes_are_compile_time_and_int8_fits_its_budget() {
+        // The largest stage is the encoder: its three feature maps
+        // (16×64×64, raster 2×128×128 reused by 32×32×32, 64×16×16).
+        assert_eq!(ACT_ARENA, 16 * 64 * 64 + 2 * 128 * 128 + 64 * 16 * 16);
+        assert_eq!(Workspace::BYTES, core::mem::size_of::<Workspace>());
+        // DESIGN §3: the int8 path's workspace ≤ 256 KiB; the same layout
+        // with i8 activations fits.
+        let int8 = WorkspaceOf::<i8>::BYTES;
+        assert!(int8 <= 256 * 1024, "{int8}");
+        std::println!(
+            "Workspace (f32) {} bytes: activations {} + floats {} + scratch {}; WorkspaceOf<i8> {int8} bytes",
+            Workspace::BYTES,
+            ACT_ARENA * 4,
+            F_ARENA * 4,
+            SCRATCH_LEN * 4
+        );
+        std::println!(
+            "Model (resolved handles, in place over the blob) {} bytes",
+            core::mem::size_of::<crate::Model<'static>>()
+        );
+    }
+}

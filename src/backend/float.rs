@@ -378,7 +378,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         Ok(())
     }
 
-    fn to_f32(&mut self, x: &[f32], _: Point, y: &mut [f32]) -> Result<(), Error> {
+    fn read_f32(&mut self, x: &[f32], _: Point, y: &mut [f32]) -> Result<(), Error> {
         same_len(x.len(), y.len())?;
         y.copy_from_slice(x);
         Ok(())
@@ -419,8 +419,8 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         same_len(b.len(), y.len())?;
         same_len(g.len(), y.len())?;
         for (((o, &a), &b), &g) in y.iter_mut().zip(a).zip(b).zip(g) {
-            // The trainer: q_c·g + q_d·(g·(−1) + 1).
-            *o = a * g + b * (g * -1.0 + 1.0);
+            // The trainer: q_c·g + q_d·(g·(−1) + 1), and −g + 1 is exactly 1 − g.
+            *o = a * g + b * (1.0 - g);
         }
         self.observer.observe(yp, y);
         Ok(())

@@ -26,7 +26,7 @@
 //! Values that are float by nature (positional encodings, softmax weights,
 //! sampling offsets, gates, boxes, trajectories) cross the boundary through
 //! the `*_f32` ops ([`Backend::linear_to_f32`], [`Backend::linear_from_f32`],
-//! [`Backend::to_f32`]), which are copies (or nothing) for the float backend
+//! [`Backend::read_f32`]), which are copies (or nothing) for the float backend
 //! and (de)quantisation for int8. The network never inspects `Act` values.
 
 mod float;
@@ -266,7 +266,7 @@ pub trait Backend<'w> {
     ) -> Result<(), Error>;
 
     /// The float values of `x`.
-    fn to_f32(&mut self, x: &[Self::Act], xp: Self::Point, y: &mut [f32]) -> Result<(), Error>;
+    fn read_f32(&mut self, x: &[Self::Act], xp: Self::Point, y: &mut [f32]) -> Result<(), Error>;
 
     /// Reports float values computed by the network itself at `p`
     /// (encodings, softmax weights; inputs of `*_from_f32` ops are reported

@@ -284,7 +284,10 @@ pub fn conv2d_s8(
 /// Scratch floats [`conv2d_src`] needs: one kernel row of every output
 /// channel of a group, and one input row split by stride phase.
 pub const fn conv2d_src_scratch_len(s: &Conv2dShape) -> usize {
-    let cout_g = if s.groups == 0 { 0 } else { s.out_c / s.groups };
+    let cout_g = match s.out_c.checked_div(s.groups) {
+        Some(c) => c,
+        None => 0,
+    };
     let stride = if s.stride == 0 { 1 } else { s.stride };
     cout_g.saturating_mul(s.k) + s.in_w.div_ceil(stride).saturating_mul(stride)
 }
@@ -360,7 +363,7 @@ pub fn conv2d_src<W: F32Source>(
     if let Some(b) = bias {
         for (oc, yp) in y.chunks_exact_mut(d.oh * d.ow).enumerate() {
             let b = b.at(oc);
-            yp.iter_mut().for_each(|v| *v = *v + b);
+            yp.iter_mut().for_each(|v| *v += b);
         }
     }
     Ok(())

@@ -90,6 +90,9 @@ pub(crate) struct Refiner<'w, B: Backend<'w>> {
     score_head: Mlp<'w, B>,
 }
 
+/// The cache and the rest of the activation arena.
+type CacheAndRest<'a, A> = (Cache<'a, A>, &'a mut [A]);
+
 /// The step-invariant projected keys and values.
 struct Cache<'a, A> {
     region_k: [&'a [A]; 2],
@@ -163,7 +166,7 @@ impl<'w, B: Backend<'w>> Refiner<'w, B> {
         cx: &mut Cx<'_, 'w, B>,
         perc: &Perceived<B::Act>,
         act: &'a mut [B::Act],
-    ) -> Result<(Cache<'a, B::Act>, &'a mut [B::Act]), Error> {
+    ) -> Result<CacheAndRest<'a, B::Act>, Error> {
         let r = FGSIM_REGIONS * D_MODEL;
         let a = NUM_AGENT_QUERIES * D_MODEL;
         let (rk0, rest) = carve(act, r)?;

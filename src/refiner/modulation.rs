@@ -96,7 +96,7 @@ pub(crate) fn time_modulation<'w, B: Backend<'w>>(
 ) -> Result<(), Error> {
     let (t, rest) = carve(f, D_MODEL)?;
     let (ss, _) = carve(rest, 2 * D_MODEL)?;
-    cx.to_f32(temb, Point::TimeOut, t)?;
+    cx.read_f32(temb, Point::TimeOut, t)?;
     mish_f32(t);
     let (tp, sp) = (cx.p(Point::TimeModIn), cx.p(Point::TimeMod));
     cx.b.linear_f32(time_mod, t, tp, ss, sp, cx.scratch)?;

@@ -589,3 +589,32 @@ fn write_example_inputs() {
     std::fs::write(dir.join("straight.bin"), w.finish()).unwrap();
     println!("wrote {}", dir.display());
 }
+
+/// The whole plan (all 5 DDIM steps) runs on a small thread stack: no large
+/// arrays live on the stack, everything is in the workspace. The size can be
+/// overridden (`DIFFREFINER_STACK=bytes`) to measure the smallest that works.
+#[test]
+fn plan_runs_on_a_small_stack() {
+    let stack: usize = std::env::var("DIFFREFINER_STACK")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(64 * 1024);
+    let blob = LoadedModel::random(6).unwrap().to_blob().unwrap();
+    let (_, raster, ego) = test_input(Split::Test, 0, 1);
+    let ego = EgoStatus::from_features(&ego).unwrap();
+    // Built on this thread; the small thread only borrows them.
+    let mut ws = workspace();
+    let model = Model::from_bytes(&blob).unwrap();
+    let opts = PlanOptions { ddim_steps: 5 };
+    let p = std::thread::scope(|s| {
+        std::thread::Builder::new()
+            .stack_size(stack)
+            .spawn_scoped(s, || plan(&model, &mut ws, &raster, &ego, &opts))
+            .unwrap()
+            .join()
+            .unwrap()
+    })
+    .unwrap();
+    assert!(p.scores.iter().all(|v| v.is_finite()));
+    println!("plan with 5 DDIM steps ran on a {stack}-byte thread stack");
+}
