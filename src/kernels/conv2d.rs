@@ -10,6 +10,7 @@
 //! Accumulation order: input channel, then kernel row, then kernel column.
 
 use super::requant::requantize;
+use super::source::F32Source;
 use super::{expect_len, mul, KernelError, Requant, MAX_DOT_LEN};
 
 /// Shape of a conv2d call.
@@ -280,6 +281,103 @@ pub fn conv2d_s8(
     Ok(())
 }
 
+/// Scratch floats [`conv2d_src`] needs: one kernel row of every output
+/// channel of a group, and one input row split by stride phase.
+pub const fn conv2d_src_scratch_len(s: &Conv2dShape) -> usize {
+    let cout_g = match s.out_c.checked_div(s.groups) {
+        Some(c) => c,
+        None => 0,
+    };
+    let stride = if s.stride == 0 { 1 } else { s.stride };
+    cout_g.saturating_mul(s.k) + s.in_w.div_ceil(stride).saturating_mul(stride)
+}
+
+/// [`conv2d_f32`] over weights and bias read from a [`F32Source`] (an F32
+/// or F16 blob tensor in place), with `scratch` of
+/// [`conv2d_src_scratch_len`] floats. The loop nest is input-row-stationary:
+/// for each input channel and kernel row it decodes that kernel row of every
+/// output channel, splits each input row by stride phase (so strided taps
+/// read contiguously), and adds one tap to a whole output row at a time,
+/// which vectorises. Every output element still receives its taps in
+/// [`conv2d_f32`]'s order (input channel, kernel row, kernel column, from
+/// 0.0, then the bias): the result is bit-identical for f32 weights.
+pub fn conv2d_src<W: F32Source>(
+    s: Conv2dShape,
+    x: &[f32],
+    w: W,
+    bias: Option<W>,
+    scratch: &mut [f32],
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    let d = s.check(x.len(), w.len(), bias.map(|b| b.len()), y.len())?;
+    let (k, stride) = (s.k, s.stride);
+    let phase_len = s.in_w.div_ceil(stride);
+    let (wbuf, rest) = scratch
+        .split_at_mut_checked(mul(d.cout_g, k)?)
+        .ok_or(KernelError::ScratchLen)?;
+    let xrow = rest
+        .get_mut(..mul(phase_len, stride)?)
+        .ok_or(KernelError::ScratchLen)?;
+    let in_plane = mul(s.in_h, s.in_w)?;
+    y.iter_mut().for_each(|v| *v = 0.0);
+    for ic in 0..s.in_c {
+        let (g, icl) = (ic / d.cin_g, ic % d.cin_g);
+        let xp = x.get(ic * in_plane..(ic + 1) * in_plane).unwrap_or(&[]);
+        for ky in 0..k {
+            // Kernel row `ky` of input channel `icl` for each output channel of group g.
+            for (j, wk) in wbuf.chunks_exact_mut(k).enumerate() {
+                let oc = g * d.cout_g + j;
+                w.decode(((oc * d.cin_g + icl) * k + ky) * k, wk)?;
+            }
+            let (oy0, oy1) = tap_outputs(ky, stride, s.pad, s.in_h, d.oh);
+            for oy in oy0..oy1 {
+                let iy = oy * stride + ky - s.pad; // in range by `tap_outputs`
+                let src = xp.get(iy * s.in_w..(iy + 1) * s.in_w).unwrap_or(&[]);
+                for (i, &v) in src.iter().enumerate() {
+                    if let Some(o) = xrow.get_mut((i % stride) * phase_len + i / stride) {
+                        *o = v;
+                    }
+                }
+                // Kernel columns outermost (each output element still gets
+                // them in order): the column's range is computed once.
+                for kx in 0..k {
+                    let (ox0, ox1) = tap_outputs(kx, stride, s.pad, s.in_w, d.ow);
+                    // Input column ox·stride + kx − pad = (ox + base)·stride + phase.
+                    let q = kx as isize - s.pad as isize;
+                    let (phase, base) =
+                        (q.rem_euclid(stride as isize), q.div_euclid(stride as isize));
+                    let start = (phase as usize * phase_len) as isize + ox0 as isize + base;
+                    let xs = xrow.get(start.max(0) as usize..).unwrap_or(&[]);
+                    for (j, wk) in wbuf.chunks_exact(k).enumerate() {
+                        let wv = wk.get(kx).copied().unwrap_or(0.0);
+                        let at = ((g * d.cout_g + j) * d.oh + oy) * d.ow;
+                        let ys = y.get_mut(at + ox0..at + ox1).unwrap_or(&mut []);
+                        for (yv, &xv) in ys.iter_mut().zip(xs) {
+                            *yv += xv * wv;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if let Some(b) = bias {
+        for (oc, yp) in y.chunks_exact_mut(d.oh * d.ow).enumerate() {
+            let b = b.at(oc);
+            yp.iter_mut().for_each(|v| *v += b);
+        }
+    }
+    Ok(())
+}
+
+/// Range of outputs `o` (of `n_out`) whose input index `o·stride + t − pad`
+/// lies in `0..n_in`: the transpose of [`tap_range`].
+#[inline]
+fn tap_outputs(t: usize, stride: usize, pad: usize, n_in: usize, n_out: usize) -> (usize, usize) {
+    let lo = pad.saturating_sub(t).div_ceil(stride);
+    let hi = (n_in + pad).saturating_sub(t).div_ceil(stride).min(n_out);
+    (lo.min(hi), hi)
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
@@ -390,6 +488,57 @@ mod tests {
                 assert!(
                     (f64::from(*a) - e).abs() < 1e-5,
                     "case {case} {s:?} i {i}: {a} vs {e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn src_equals_slice_kernel_and_f16_rounds_weights() {
+        use crate::format::{f16, LeSlice};
+        let mut rng = Rng::new(17);
+        for case in 0..60 {
+            let s = random_shape(&mut rng, case);
+            let (oh, ow) = s.out_hw().unwrap();
+            let x = rng.vec_f32(s.in_c * s.in_h * s.in_w, -1.0, 1.0);
+            let w = rng.vec_f32(s.out_c * (s.in_c / s.groups) * s.k * s.k, -1.0, 1.0);
+            let b = rng.vec_f32(s.out_c, -1.0, 1.0);
+            let mut want = vec![0.0f32; s.out_c * oh * ow];
+            conv2d_f32(s, &x, &w, Some(&b), &mut want).unwrap();
+            let mut row = vec![0.0f32; conv2d_src_scratch_len(&s)];
+            let mut y = vec![0.0f32; want.len()];
+            conv2d_src(s, &x, &w[..], Some(&b[..]), &mut row, &mut y).unwrap();
+            assert_eq!(y, want, "case {case}");
+            let wb: Vec<u8> = w.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let bb: Vec<u8> = b.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let (wl, bl) = (
+                LeSlice::<f32>::from_le_bytes(&wb).unwrap(),
+                LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
+            );
+            conv2d_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want, "case {case}");
+            let round =
+                |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| f16::from_f32(a).to_f32()).collect() };
+            conv2d_f32(s, &x, &round(&w), Some(&round(&b)), &mut want).unwrap();
+            let wh: Vec<u8> = w
+                .iter()
+                .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                .collect();
+            let bh: Vec<u8> = b
+                .iter()
+                .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                .collect();
+            let (wl, bl) = (
+                LeSlice::<f16>::from_le_bytes(&wh).unwrap(),
+                LeSlice::<f16>::from_le_bytes(&bh).unwrap(),
+            );
+            conv2d_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want, "case {case}");
+            if !row.is_empty() {
+                let short = row.len() - 1;
+                assert_eq!(
+                    conv2d_src(s, &x, &w[..], None, &mut row[..short], &mut y),
+                    Err(KernelError::ScratchLen)
                 );
             }
         }

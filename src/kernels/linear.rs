@@ -3,6 +3,7 @@
 //! `[rows][out_dim]` (one token per row; `rows = 1` is the plain vector form).
 
 use super::requant::requantize;
+use super::source::F32Source;
 use super::{expect_len, mul, KernelError, Requant, MAX_DOT_LEN};
 
 /// Shape of a (batched) linear layer.
@@ -111,6 +112,61 @@ pub fn linear_s8(
     Ok(())
 }
 
+/// [`linear_f32`] over weights and bias read from a [`F32Source`] (an F32
+/// or F16 blob tensor in place): each output channel's weight row is decoded
+/// once into `row` (≥ `in_dim` floats) and dotted with every input row, in
+/// the same order as [`linear_f32`] — bit-identical for f32 weights.
+pub fn linear_src<W: F32Source>(
+    shape: LinearShape,
+    x: &[f32],
+    w: W,
+    bias: Option<W>,
+    row: &mut [f32],
+    y: &mut [f32],
+) -> Result<(), KernelError> {
+    shape.check(x.len(), w.len(), bias.map(|b| b.len()), y.len())?;
+    let (n, m) = (shape.in_dim, shape.out_dim);
+    let wrow = row.get_mut(..n).ok_or(KernelError::ScratchLen)?;
+    let with_bias = |acc: f32, b: Option<f32>| match b {
+        Some(b) => acc + b,
+        None => acc,
+    };
+    for o in 0..m {
+        w.decode(o * n, wrow)?;
+        let b = bias.map(|b| b.at(o));
+        // Four input rows at a time: four independent sums, each still in
+        // index order from 0.0 (as `dot_f32`), so results are unchanged.
+        let mut xb = x.chunks_exact(4 * n);
+        let mut yb = y.chunks_exact_mut(4 * m);
+        for (xs, ys) in (&mut xb).zip(&mut yb) {
+            let (x01, x23) = xs.split_at(2 * n);
+            let ((x0, x1), (x2, x3)) = (x01.split_at(n), x23.split_at(n));
+            let mut acc = [0.0f32; 4];
+            for ((((&wv, &a), &b1), &c), &d) in wrow.iter().zip(x0).zip(x1).zip(x2).zip(x3) {
+                acc[0] += a * wv;
+                acc[1] += b1 * wv;
+                acc[2] += c * wv;
+                acc[3] += d * wv;
+            }
+            for (yr, a) in ys.chunks_exact_mut(m).zip(acc) {
+                if let Some(yo) = yr.get_mut(o) {
+                    *yo = with_bias(a, b);
+                }
+            }
+        }
+        for (xr, yr) in xb
+            .remainder()
+            .chunks_exact(n)
+            .zip(yb.into_remainder().chunks_exact_mut(m))
+        {
+            if let Some(yo) = yr.get_mut(o) {
+                *yo = with_bias(dot_f32(xr, wrow), b);
+            }
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
@@ -163,6 +219,71 @@ mod tests {
                 assert!((f64::from(*a) - e).abs() <= tol);
             }
         }
+    }
+
+    #[test]
+    fn src_equals_slice_kernel_and_f16_rounds_weights() {
+        use crate::format::{f16, LeSlice};
+        let mut rng = Rng::new(3);
+        for _ in 0..20 {
+            let s = LinearShape {
+                rows: rng.range_usize(0, 5),
+                in_dim: rng.range_usize(1, 70),
+                out_dim: rng.range_usize(1, 40),
+            };
+            let x = rng.vec_f32(s.rows * s.in_dim, -2.0, 2.0);
+            let w = rng.vec_f32(s.out_dim * s.in_dim, -1.0, 1.0);
+            let b = rng.vec_f32(s.out_dim, -1.0, 1.0);
+            let mut want = vec![0.0f32; s.rows * s.out_dim];
+            linear_f32(s, &x, &w, Some(&b), &mut want).unwrap();
+            let mut row = vec![0.0f32; s.in_dim];
+            let mut y = vec![0.0f32; s.rows * s.out_dim];
+            linear_src(s, &x, &w[..], Some(&b[..]), &mut row, &mut y).unwrap();
+            assert_eq!(y, want);
+            let (wb, bb): (Vec<u8>, Vec<u8>) = (
+                w.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                b.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            );
+            let (wl, bl) = (
+                LeSlice::<f32>::from_le_bytes(&wb).unwrap(),
+                LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
+            );
+            linear_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want);
+            // F16 storage = f32 compute on the f16-rounded values.
+            let round =
+                |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| f16::from_f32(a).to_f32()).collect() };
+            let (wr, br) = (round(&w), round(&b));
+            linear_f32(s, &x, &wr, Some(&br), &mut want).unwrap();
+            let (wh, bh): (Vec<u8>, Vec<u8>) = (
+                w.iter()
+                    .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                    .collect(),
+                b.iter()
+                    .flat_map(|&v| f16::from_f32(v).to_le_bytes())
+                    .collect(),
+            );
+            let (wl, bl) = (
+                LeSlice::<f16>::from_le_bytes(&wh).unwrap(),
+                LeSlice::<f16>::from_le_bytes(&bh).unwrap(),
+            );
+            linear_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            assert_eq!(y, want);
+        }
+        let s = LinearShape {
+            rows: 1,
+            in_dim: 4,
+            out_dim: 2,
+        };
+        let mut y = [0.0f32; 2];
+        assert_eq!(
+            linear_src(s, &[0.0; 4], &[0.0f32; 8][..], None, &mut [0.0; 3], &mut y),
+            Err(KernelError::ScratchLen)
+        );
+        assert_eq!(
+            linear_src(s, &[0.0; 4], &[0.0f32; 7][..], None, &mut [0.0; 4], &mut y),
+            Err(KernelError::WeightLen)
+        );
     }
 
     #[test]
