@@ -516,3 +516,39 @@ fn checkpoint_round_trip_by_name() {
         .unwrap();
     assert_eq!(oa, ob);
 }
+
+/// docs/CHECKPOINT.md lists every parameter with its shape (for ports of
+/// the architecture): the list must be exactly the network's.
+#[test]
+fn checkpoint_doc_lists_every_parameter() {
+    let doc = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../docs/CHECKPOINT.md"
+    ))
+    .unwrap();
+    let mut listed: Vec<(String, Vec<usize>)> = doc
+        .lines()
+        .filter_map(|l| {
+            let (name, shape) = l.split_once(char::is_whitespace)?;
+            let shape = shape.trim();
+            if !name.contains('.') || !shape.starts_with('[') || !shape.ends_with(']') {
+                return None;
+            }
+            let dims = shape[1..shape.len() - 1]
+                .split(',')
+                .map(|d| d.trim().parse::<usize>())
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .ok()?;
+            Some((name.to_string(), dims))
+        })
+        .collect();
+    listed.sort();
+    let net = DiffRefiner::new(0).unwrap();
+    let data = net.varmap().data().lock().unwrap();
+    let mut actual: Vec<(String, Vec<usize>)> = data
+        .iter()
+        .map(|(n, v)| (n.clone(), v.dims().to_vec()))
+        .collect();
+    actual.sort();
+    assert_eq!(listed, actual, "docs/CHECKPOINT.md is out of date");
+}
