@@ -2,8 +2,7 @@
 //! written by `diffrefiner-train export` from `weights/diffrefiner-f32.bin`,
 //! layout in docs/WEIGHT_FORMAT.md): every scene's proposals, refined
 //! candidates and scores for each recorded DDIM step count, selected index,
-//! F_bev, planning token, detections and seg argmax. Skips (with a note)
-//! while the files are not committed.
+//! F_bev, planning token, detections and seg argmax.
 
 use diffrefiner::config::{
     AGENT_BOX_LEN, D_MODEL, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_ANCHORS, RASTER_LEN, SEG_H,
@@ -48,14 +47,12 @@ fn close(what: &str, got: &[f32], want: &[f32], abs: Option<f32>, worst: &mut f3
 fn runtime_reproduces_the_committed_reference() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights");
     let (wpath, rpath) = (dir.join("diffrefiner-f32.bin"), dir.join("reference.bin"));
-    if !wpath.exists() || !rpath.exists() {
-        println!(
-            "note: {} or {} not committed yet, skipping",
-            wpath.display(),
-            rpath.display()
-        );
-        return;
-    }
+    assert!(
+        wpath.exists() && rpath.exists(),
+        "{} and {} are committed: both must exist",
+        wpath.display(),
+        rpath.display()
+    );
     let wbytes = std::fs::read(&wpath).unwrap();
     let rbytes = std::fs::read(&rpath).unwrap();
     let model = Model::from_bytes(&wbytes).unwrap();

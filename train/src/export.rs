@@ -705,14 +705,10 @@ mod tests {
             .join("..")
             .join("weights");
         let (w, r) = (dir.join(WEIGHTS_FILE), dir.join(REFERENCE_FILE));
-        if !w.exists() || !r.exists() {
-            println!(
-                "note: {} or {} not committed yet, skipping",
-                w.display(),
-                r.display()
-            );
-            return;
-        }
+        assert!(
+            w.exists() && r.exists(),
+            "the shipped weights are committed"
+        );
         let bytes = std::fs::read(&w).unwrap();
         let model = LoadedModel::from_blob(&bytes).unwrap();
         let reference = Reference::from_blob(&std::fs::read(&r).unwrap()).unwrap();

@@ -1,0 +1,263 @@
+//! Hostile inputs: corrupt weights and arbitrary plan inputs. Every case is
+//! a plan or a precise error, never a panic, and any plan is finite and
+//! inside the documented ranges (docs/RUNTIME.md, "Output ranges").
+
+use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_LEN};
+use diffrefiner::format::{FormatError, HEADER_LEN};
+use diffrefiner::{plan, Command, EgoStatus, Error, Model, PlanOptions, Workspace};
+use std::path::Path;
+
+/// splitmix64: a fixed-seed stream for the test cases (no dependency).
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n as u64) as usize
+    }
+}
+
+/// The weights the corruption test attacks: the int8 blob (the embedded
+/// product) when shipped, else the float one.
+fn shipped_weights() -> (String, Vec<u8>) {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights");
+    for name in ["diffrefiner-int8.bin", "diffrefiner-f32.bin"] {
+        if let Ok(b) = std::fs::read(dir.join(name)) {
+            return (name.to_string(), b);
+        }
+    }
+    panic!("no shipped weights in {}", dir.display());
+}
+
+/// 16-byte aligned copy (the blob's tensors are read in place).
+fn aligned(bytes: &[u8]) -> Vec<u128> {
+    let mut v = vec![0u128; bytes.len().div_ceil(16)];
+    for (d, s) in bytemuck_bytes(&mut v).iter_mut().zip(bytes) {
+        *d = *s;
+    }
+    v
+}
+
+fn bytemuck_bytes(v: &mut [u128]) -> &mut [u8] {
+    // SAFETY: u128 has no padding and every byte pattern is a valid u8; the
+    // slice covers exactly the vector's memory.
+    #[allow(unsafe_code)]
+    unsafe {
+        std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<u8>(), v.len() * 16)
+    }
+}
+
+fn view(v: &[u128], len: usize) -> &[u8] {
+    // SAFETY: as in `bytemuck_bytes`, read-only, len ≤ the vector's bytes.
+    #[allow(unsafe_code)]
+    unsafe {
+        std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), len.min(v.len() * 16))
+    }
+}
+
+#[test]
+fn every_single_bit_flip_and_truncation_is_rejected_precisely() {
+    let (name, bytes) = shipped_weights();
+    let mut buf = aligned(&bytes);
+    assert!(
+        Model::from_bytes(view(&buf, bytes.len())).is_ok(),
+        "{name} must load"
+    );
+    let mut rng = Rng(0x5EED_0001);
+    // Every bit of the header, then 10 000 random bits of the whole blob.
+    let flips = HEADER_LEN * 8 + 10_000;
+    let (mut header, mut payload) = (0, 0);
+    for n in 0..flips {
+        let bit = if n < HEADER_LEN * 8 {
+            n
+        } else {
+            rng.below(bytes.len() * 8)
+        };
+        let (byte, mask) = (bit / 8, 1u8 << (bit % 8));
+        bytemuck_bytes(&mut buf)[byte] ^= mask;
+        let e = match Model::from_bytes(view(&buf, bytes.len())) {
+            Ok(_) => panic!("{name}: flipping bit {bit} (byte {byte}) loaded silently"),
+            Err(Error::Format(e)) => e,
+            Err(e) => panic!("{name}: bit {bit}: not a format error: {e}"),
+        };
+        bytemuck_bytes(&mut buf)[byte] ^= mask;
+        if byte < HEADER_LEN {
+            header += 1;
+            assert!(
+                matches!(
+                    e,
+                    FormatError::BadMagic { .. }
+                        | FormatError::UnsupportedVersion { .. }
+                        | FormatError::HeaderCrc { .. }
+                ),
+                "header byte {byte}: {e}"
+            );
+        } else {
+            payload += 1;
+            // CRC-32 detects every single-bit error of the payload.
+            assert!(
+                matches!(e, FormatError::PayloadCrc { .. }),
+                "byte {byte}: {e}"
+            );
+        }
+    }
+    assert!(header >= HEADER_LEN * 8 && payload > 0);
+    // Truncations: every length below 256, then a sample of the rest.
+    let mut lens: Vec<usize> = (0..256.min(bytes.len())).collect();
+    lens.extend((0..200).map(|_| rng.below(bytes.len())));
+    lens.push(bytes.len() - 1);
+    for len in lens {
+        match Model::from_bytes(view(&buf, len)) {
+            Err(Error::Format(FormatError::TooShort { .. } | FormatError::Truncated { .. })) => {}
+            Ok(_) => panic!("{name} truncated to {len}: loaded"),
+            Err(e) => panic!("{name} truncated to {len}: {e}"),
+        }
+    }
+    println!("{name}: {flips} single-bit flips ({header} in the header, {payload} in the payload) and 457 truncations rejected");
+}
+
+/// The documented output ranges: finite; x in [BEV_X_MIN − 8, BEV_X_MAX + 8],
+/// y in [BEV_Y_MIN − 8, BEV_Y_MAX + 8] (metres), heading in [−π, π]; finite scores;
+/// selected < 20.
+fn assert_in_range(p: &diffrefiner::Plan, what: &str) {
+    assert!(
+        p.selected < p.candidates.len(),
+        "{what}: selected {}",
+        p.selected
+    );
+    for (k, c) in p.candidates.iter().enumerate() {
+        for (i, pose) in c.poses.iter().enumerate() {
+            let ok = (BEV_X_MIN - 8.0..=BEV_X_MAX + 8.0).contains(&pose.x)
+                && (BEV_Y_MIN - 8.0..=BEV_Y_MAX + 8.0).contains(&pose.y)
+                && (-core::f32::consts::PI..=core::f32::consts::PI).contains(&pose.heading);
+            assert!(ok, "{what}: candidate {k} pose {i} = {pose:?}");
+        }
+    }
+    assert!(
+        p.scores.iter().all(|s| s.is_finite()),
+        "{what}: scores {:?}",
+        p.scores
+    );
+}
+
+#[test]
+fn hostile_plan_inputs_give_a_plan_in_range_or_an_error() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights");
+    let mut ws = Box::new(Workspace::new());
+    let mut rng = Rng(0x5EED_0002);
+    let commands = [
+        Command::Left,
+        Command::Straight,
+        Command::Right,
+        Command::Unknown,
+    ];
+    let weird = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        -1e30,
+        1e30,
+        -5.0,
+        0.0,
+        f32::MIN_POSITIVE,
+        3.0,
+        40.0,
+    ];
+    for name in [
+        "diffrefiner-f32.bin",
+        "diffrefiner-f16.bin",
+        "diffrefiner-int8.bin",
+    ] {
+        let Ok(bytes) = std::fs::read(dir.join(name)) else {
+            continue;
+        };
+        let buf = aligned(&bytes);
+        let Ok(model) = Model::from_bytes(view(&buf, bytes.len())) else {
+            // A path this runtime build cannot plan with (yet) is not this test's subject.
+            continue;
+        };
+        let (mut plans, mut errors) = (0, 0);
+        for case in 0..48 {
+            // Rasters: random bytes, all 0, all 255, sparse spikes.
+            let raster: Vec<u8> = match case % 4 {
+                0 => (0..RASTER_LEN).map(|_| rng.next() as u8).collect(),
+                1 => vec![0; RASTER_LEN],
+                2 => vec![255; RASTER_LEN],
+                _ => (0..RASTER_LEN)
+                    .map(|_| if rng.below(50) == 0 { 255 } else { 0 })
+                    .collect(),
+            };
+            let ego = EgoStatus {
+                velocity: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
+                acceleration: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
+                command: commands[case % 4],
+            };
+            let steps = [0usize, 1, 2, 5, 6, usize::MAX][case % 6];
+            match plan(
+                &model,
+                &mut ws,
+                &raster,
+                &ego,
+                &PlanOptions { ddim_steps: steps },
+            ) {
+                Ok(p) => {
+                    plans += 1;
+                    assert!((1..=5).contains(&steps));
+                    assert!(
+                        ego.validate().is_ok(),
+                        "{name}: planned with invalid ego {ego:?}"
+                    );
+                    assert_in_range(&p, &format!("{name} case {case}"));
+                }
+                Err(Error::Steps { steps: s }) => {
+                    errors += 1;
+                    assert_eq!(s, steps);
+                    assert!(!(1..=5).contains(&steps));
+                }
+                Err(Error::Ego(_)) => {
+                    errors += 1;
+                    assert!(ego.validate().is_err());
+                }
+                Err(e) => panic!("{name} case {case}: unexpected {e}"),
+            }
+            // Wrong raster lengths.
+            let short = &raster[..rng.below(RASTER_LEN)];
+            assert!(matches!(
+                plan(&model, &mut ws, short, &ego, &PlanOptions::default()),
+                Err(Error::RasterLength { .. } | Error::Ego(_))
+            ));
+        }
+        // Valid ego at the edges of its range, random rasters: always a plan.
+        for case in 0..24 {
+            let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
+            let v = [0.0, 0.1, 15.0, 20.0][case % 4];
+            let ego = EgoStatus {
+                velocity: [v, [0.0, -2.0, 2.0][case % 3]],
+                acceleration: [[-8.0, 0.0, 4.0][case % 3], 0.0],
+                command: commands[case % 4],
+            };
+            if ego.validate().is_err() {
+                continue;
+            }
+            let p = plan(
+                &model,
+                &mut ws,
+                &raster,
+                &ego,
+                &PlanOptions {
+                    ddim_steps: 1 + case % 5,
+                },
+            )
+            .unwrap_or_else(|e| panic!("{name}: valid input refused: {e}"));
+            plans += 1;
+            assert_in_range(&p, &format!("{name} valid case {case}"));
+        }
+        println!("{name}: {plans} plans in range, {errors} precise errors");
+        assert!(plans > 0 && errors > 0);
+    }
+}
