@@ -6,3 +6,16 @@ rustup toolchain list | grep -q '^nightly' || rustup toolchain install nightly -
 rustup target add thumbv7em-none-eabihf
 rustup +nightly component add rust-src
 rustup component add clippy rustfmt
+# Embedded and cross targets (scripts/cross-build.sh, scripts/test-aarch64.sh).
+rustup target add thumbv8m.main-none-eabihf riscv32imac-unknown-none-elf aarch64-unknown-none aarch64-unknown-linux-gnu
+# QEMU for the Cortex-M7 firmware and aarch64 user mode, and the aarch64 linker.
+need=()
+command -v qemu-system-arm >/dev/null || need+=(qemu-system-arm)
+command -v qemu-aarch64 >/dev/null || need+=(qemu-user)
+command -v aarch64-linux-gnu-gcc >/dev/null || need+=(gcc-aarch64-linux-gnu libc6-dev-arm64-cross)
+if [ "${#need[@]}" -gt 0 ]; then
+  sudo=()
+  [ "$(id -u)" -eq 0 ] || sudo=(sudo)
+  "${sudo[@]}" apt-get update
+  DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y --no-install-recommends "${need[@]}"
+fi

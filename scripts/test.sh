@@ -11,6 +11,9 @@ cargo build -p diffrefiner --release --target thumbv7em-none-eabihf
 echo "== core builds with -Z build-std=core (no alloc, no std)"
 cargo +nightly build -p diffrefiner --release -Z build-std=core --target thumbv7em-none-eabihf
 
+echo "== core cross builds: thumbv7em, thumbv8m.main, riscv32imac, aarch64-unknown-none"
+bash scripts/cross-build.sh
+
 echo "== clippy: no unwrap/expect/panic in the core"
 cargo clippy -p diffrefiner --lib -- -D warnings -D clippy::unwrap_used -D clippy::expect_used -D clippy::panic
 
@@ -22,3 +25,17 @@ cargo clippy -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
 
 echo "== workspace tests"
 cargo test --workspace
+
+echo "== firmware: Cortex-M7 under QEMU mps2-an500 (hashes, instructions, stack)"
+(cd firmware/cortex-m7 && cargo fmt --check)
+bash scripts/qemu-cortex-m7.sh > target/firmware-cortex-m7.txt
+cat target/firmware-cortex-m7.txt
+
+echo "== firmware hashes equal the host's, bit for bit"
+DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
+  cargo test -p diffrefiner --test firmware_hash -- --include-ignored
+
+echo "== aarch64: core tests under qemu-aarch64, workload hashes vs the firmware"
+bash scripts/test-aarch64.sh
+DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
+  bash scripts/test-aarch64.sh --test firmware_hash -- --include-ignored

@@ -14,6 +14,7 @@
 
 pub mod config;
 pub mod format;
+pub mod hash;
 pub mod kernels;
 pub mod types;
 

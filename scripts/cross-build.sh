@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Builds the core (`-p diffrefiner --release`) for every embedded target it
+# supports: Cortex-M7/M4F, Cortex-M33, RISC-V without FPU, bare-metal AArch64.
+# The rustup targets come from .ci/install.sh.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+TARGETS=(
+  thumbv7em-none-eabihf
+  thumbv8m.main-none-eabihf
+  riscv32imac-unknown-none-elf
+  aarch64-unknown-none
+)
+for t in "${TARGETS[@]}"; do
+  echo "-- $t" >&2
+  nice -n 19 cargo build -q -p diffrefiner --release --target "$t"
+done

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Builds the Cortex-M7 firmware (firmware/cortex-m7, release) and runs it under
+# QEMU's mps2-an500 machine. Prints only the per-scene lines on stdout
+#   scene=<name> hash=<hex> instructions=<n> stack_bytes=<n>
+# (build output and the firmware's diagnostics go to stderr) and fails if
+# the build or QEMU fails, QEMU times out, or no scene line was printed.
+# The firmware itself checks every scene ran (it exits non-zero otherwise).
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+FW="$ROOT/firmware/cortex-m7"
+ELF="$ROOT/target/firmware/thumbv7em-none-eabihf/release/diffrefiner-cortex-m7"
+TIMEOUT="${QEMU_TIMEOUT:-300}"
+
+command -v qemu-system-arm >/dev/null || { echo "qemu-system-arm missing: bash .ci/install.sh" >&2; exit 1; }
+(cd "$FW" && nice -n 19 cargo build --release --locked >&2)
+
+out="$(mktemp)"
+trap 'rm -f "$out"' EXIT
+status=0
+nice -n 19 timeout "$TIMEOUT" qemu-system-arm -machine mps2-an500 -cpu cortex-m7 -nographic \
+  -semihosting-config enable=on,target=native -icount shift=0 -kernel "$ELF" \
+  </dev/null >"$out" || status=$?
+grep -v '^scene=' "$out" >&2 || true
+grep '^scene=' "$out" || true
+if [ "$status" -ne 0 ]; then
+  echo "qemu-cortex-m7: QEMU exited with status $status (124 = timeout)" >&2
+  exit 1
+fi
+if ! grep -Eq '^scene=[a-z0-9_]+ hash=[0-9a-f]{16} instructions=[0-9]+ stack_bytes=[0-9]+$' "$out"; then
+  echo "qemu-cortex-m7: no scene line in the firmware's output" >&2
+  exit 1
+fi
