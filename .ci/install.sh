@@ -8,6 +8,8 @@ rustup +nightly component add rust-src
 rustup component add clippy rustfmt
 # Embedded and cross targets (scripts/cross-build.sh, scripts/test-aarch64.sh).
 rustup target add thumbv8m.main-none-eabihf riscv32imac-unknown-none-elf aarch64-unknown-none aarch64-unknown-linux-gnu
+# llvm-size of the firmware image (docs/EMBEDDED.md).
+rustup component add llvm-tools
 # QEMU for the Cortex-M7 firmware and aarch64 user mode, and the aarch64 linker.
 need=()
 command -v qemu-system-arm >/dev/null || need+=(qemu-system-arm)

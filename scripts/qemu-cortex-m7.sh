@@ -13,6 +13,10 @@ TIMEOUT="${QEMU_TIMEOUT:-300}"
 
 command -v qemu-system-arm >/dev/null || { echo "qemu-system-arm missing: bash .ci/install.sh" >&2; exit 1; }
 (cd "$FW" && nice -n 19 cargo build --release --locked >&2)
+# Flash (text = vectors + code + weights) and RAM (bss) of the image, if
+# rustup's llvm-tools are installed.
+SIZE="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/bin/llvm-size"
+[ -x "$SIZE" ] && "$SIZE" "$ELF" >&2
 
 out="$(mktemp)"
 trap 'rm -f "$out"' EXIT

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Runs every check of the project: the no_std builds of the core, clippy's
-# panic-freedom lints on the core, and the whole workspace's tests.
+# Runs every check of the project: the no_std builds of the core (also for
+# the other embedded targets), clippy's panic-freedom lints on the core, the
+# whole workspace's tests, the Cortex-M7 firmware under QEMU compared bit for
+# bit with the host, and the core's tests on aarch64 under qemu-aarch64.
 # Needs the rustup components that .ci/run installs (`bash .ci/install.sh`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
