@@ -35,6 +35,7 @@ pub(crate) mod blocks;
 pub mod config;
 pub mod error;
 pub mod format;
+pub mod hash;
 pub mod kernels;
 pub mod model;
 pub mod perception;
