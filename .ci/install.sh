@@ -21,3 +21,8 @@ if [ "${#need[@]}" -gt 0 ]; then
   "${sudo[@]}" apt-get update
   "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${need[@]}"
 fi
+
+# Robustness (issue 7): Miri runs a subset of the core's unit tests; cargo-fuzz
+# builds and briefly runs the fuzz targets (both on nightly).
+rustup +nightly component add miri
+command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --version 0.13.2 --locked

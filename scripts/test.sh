@@ -41,3 +41,14 @@ echo "== aarch64: core tests under qemu-aarch64, workload hashes vs the firmware
 bash scripts/test-aarch64.sh
 DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
   bash scripts/test-aarch64.sh --test firmware_hash -- --include-ignored
+
+echo "== Miri: the core's unit tests that are fast enough when interpreted"
+# The kernel tests over whole layers and the runtime's network tests take
+# hours under Miri; these cover the unsafe slice reinterpretation (format),
+# CRC, hashing, config, types, the backend and requantisation.
+cargo +nightly miri test -p diffrefiner --lib -- config:: format:: hash:: types:: kernels::requant backend::
+
+echo "== fuzz targets build and run briefly (docs/ROBUSTNESS.md has the long runs)"
+for t in load plan; do
+  (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=30 -rss_limit_mb=4096)
+done

@@ -32,7 +32,7 @@
 //! precomputed requantisation multiplier and shift), each of shape
 //! `[channels]`; see [`Blob::quantized`].
 
-mod crc32;
+pub mod crc32;
 mod error;
 #[cfg(test)]
 mod tests;

@@ -734,7 +734,9 @@ fn parse_never_panics_on_random_input() {
     let mut accepted = 0;
 
     // Pure noise, some of it behind a valid magic and version.
-    for i in 0..2000 {
+    // Miri runs a fraction of the cases (it interprets every instruction).
+    let scale = if cfg!(miri) { 50 } else { 1 };
+    for i in 0..2000 / scale {
         let mut b = [0u8; 512];
         let len = rng.below(b.len() + 1);
         for x in b.iter_mut() {
@@ -748,7 +750,7 @@ fn parse_never_panics_on_random_input() {
     assert_eq!(accepted, 0);
 
     // Every truncation of a valid blob is an exact length error.
-    for len in 0..n {
+    for len in (0..n).step_by(scale) {
         let e = Blob::parse(&good[..len]).unwrap_err();
         if len < HEADER_LEN {
             assert_eq!(
@@ -770,7 +772,7 @@ fn parse_never_panics_on_random_input() {
     }
 
     // Random payload corruption, resealed so it reaches the table checks.
-    for _ in 0..3000 {
+    for _ in 0..3000 / scale {
         let mut b = [0u8; 1024];
         b[..n].copy_from_slice(&good[..n]);
         let flips = 1 + rng.below(4);
