@@ -23,7 +23,7 @@ pub enum Error {
     /// has another dtype or shape — the [`FormatError`] names the tensor.
     Format(FormatError),
     /// The network's weights are stored as `dtype`, for which this build has
-    /// no backend (F32 and F16 are supported).
+    /// no backend (F32, F16 and I8 are supported).
     UnsupportedWeights {
         /// Dtype of `perception.encoder.conv1.weight`.
         dtype: DType,
@@ -47,6 +47,12 @@ pub enum Error {
     StageOrder {
         /// The stage whose outputs are missing.
         missing: Stage,
+    },
+    /// The workspace's activation type does not match the model's path.
+    WrongWorkspace {
+        /// The model is int8 (it needs an `Int8Workspace`); else it is a
+        /// float model given an int8 workspace.
+        int8: bool,
     },
     /// A kernel rejected a shape or length. Unreachable through the public
     /// API (every buffer has a compile-time size); reported rather than
@@ -95,6 +101,12 @@ impl fmt::Display for Error {
                 f,
                 "the workspace holds no {missing:?} outputs of this model: run that stage first"
             ),
+            Error::WrongWorkspace { int8: true } => {
+                write!(f, "int8 weights need an Int8Workspace (WorkspaceOf<i8>)")
+            }
+            Error::WrongWorkspace { int8: false } => {
+                write!(f, "float weights need a Workspace (WorkspaceOf<f32>)")
+            }
             Error::Kernel(e) => write!(f, "internal kernel shape error: {e:?}"),
         }
     }

@@ -35,6 +35,7 @@ pub(crate) mod blocks;
 pub mod config;
 pub mod error;
 pub mod format;
+pub mod hash;
 pub mod kernels;
 pub mod model;
 pub mod perception;
@@ -50,4 +51,4 @@ pub use plan::{Plan, PlanOptions};
 pub use types::{
     Agent, AgentClass, Command, EgoStatus, Pose, SemanticClass, Trajectory, TypeError,
 };
-pub use workspace::{Workspace, WorkspaceOf};
+pub use workspace::{Int8Workspace, Workspace, WorkspaceOf};

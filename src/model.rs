@@ -4,7 +4,7 @@
 //! can never meet a missing or malformed tensor. Weights stay in the blob
 //! and are read in place.
 
-use crate::backend::{Backend, FloatBackend, Point};
+use crate::backend::{ActElem, Backend, FloatBackend, Int8Backend, Point};
 use crate::blocks::Cx;
 use crate::config::{NUM_ANCHORS, RASTER_LEN, TRAJ_POSES};
 use crate::error::{Error, Stage};
@@ -233,31 +233,77 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
 enum Inner<'w> {
     F32(Net<'w, FloatBackend<f32>>),
     F16(Net<'w, FloatBackend<f16>>),
+    I8(Net<'w, Int8Backend>),
 }
 
-/// A loaded model on the float paths: F32 weights, or F16 weights with f32
-/// compute (the path follows the weights' dtype).
+/// Runs `$body` with `$n` bound to the network and `$ws` to the matching
+/// workspace, or returns [`Error::WrongWorkspace`].
+macro_rules! dispatch {
+    ($model:expr, $ws:expr, |$n:ident, $b:ident, $w:ident| $body:expr) => {
+        match &$model.0 {
+            Inner::F32($n) => {
+                let $w = A::float_ws($ws).ok_or(Error::WrongWorkspace { int8: false })?;
+                let $b = &mut FloatBackend::default();
+                $body
+            }
+            Inner::F16($n) => {
+                let $w = A::float_ws($ws).ok_or(Error::WrongWorkspace { int8: false })?;
+                let $b = &mut FloatBackend::default();
+                $body
+            }
+            Inner::I8($n) => {
+                let $w = A::int8_ws($ws).ok_or(Error::WrongWorkspace { int8: true })?;
+                let $b = &mut Int8Backend;
+                $body
+            }
+        }
+    };
+}
+
+/// A loaded model: F32 weights, F16 weights with f32 compute, or int8
+/// weights on the int8 path (the path follows the dtype of
+/// [`PROBE_NAME`]). The float paths plan in a [`crate::Workspace`], the
+/// int8 path in an [`crate::Int8Workspace`]; the planning functions take
+/// either and return [`Error::WrongWorkspace`] on a mismatch.
 pub struct Model<'w>(Inner<'w>);
 
 impl<'w> Model<'w> {
-    /// Validates the blob and resolves every tensor the network needs.
-    /// Errors name the tensor and what is wrong with it
-    /// ([`FormatError::NotFound`], `WrongDType`, `ShapeMismatch`), or the
-    /// blob-level problem (CRC, another configuration's fingerprint, ...).
+    /// Validates the blob and resolves every tensor the network needs
+    /// (for int8 weights also every activation point's scale and zero
+    /// point). Errors name the tensor and what is wrong with it
+    /// ([`FormatError::NotFound`], `WrongDType`, `ShapeMismatch`,
+    /// `BadQuantParam`), or the blob-level problem (CRC, another
+    /// configuration's fingerprint, ...).
     pub fn from_bytes(bytes: &'w [u8]) -> Result<Self, Error> {
         let blob = Blob::parse(bytes)?;
         match blob.tensor(PROBE_NAME)?.dtype() {
             DType::F32 => Ok(Model(Inner::F32(Net::from_blob(&blob)?))),
             DType::F16 => Ok(Model(Inner::F16(Net::from_blob(&blob)?))),
+            DType::I8 => Ok(Model(Inner::I8(Net::from_blob(&blob)?))),
             dtype => Err(Error::UnsupportedWeights { dtype }),
         }
     }
 
-    /// Storage type of the weights.
+    /// Storage type of the weights (`I8`: the int8 path).
     pub fn dtype(&self) -> DType {
         match &self.0 {
             Inner::F32(_) => DType::F32,
             Inner::F16(_) => DType::F16,
+            Inner::I8(_) => DType::I8,
+        }
+    }
+
+    /// True for the int8 path (plan with an [`crate::Int8Workspace`]).
+    pub fn is_int8(&self) -> bool {
+        matches!(self.0, Inner::I8(_))
+    }
+
+    /// Bytes of the workspace this model plans in.
+    pub fn workspace_bytes(&self) -> usize {
+        if self.is_int8() {
+            WorkspaceOf::<i8>::BYTES
+        } else {
+            WorkspaceOf::<f32>::BYTES
         }
     }
 
@@ -266,6 +312,7 @@ impl<'w> Model<'w> {
         match &self.0 {
             Inner::F32(n) => n.weights_bytes(),
             Inner::F16(n) => n.weights_bytes(),
+            Inner::I8(n) => n.weights_bytes(),
         }
     }
 
@@ -274,55 +321,46 @@ impl<'w> Model<'w> {
         match &self.0 {
             Inner::F32(n) => n.payload_crc(),
             Inner::F16(n) => n.payload_crc(),
+            Inner::I8(n) => n.payload_crc(),
         }
     }
 }
 
-/// See [`Net::perception`].
-pub fn perception(
+/// See [`Net::perception`]. `ws`: a [`crate::Workspace`] for float
+/// weights, an [`crate::Int8Workspace`] for int8 weights.
+pub fn perception<A: ActElem>(
     model: &Model<'_>,
-    ws: &mut WorkspaceOf<f32>,
+    ws: &mut WorkspaceOf<A>,
     raster: &[u8],
     ego: &EgoStatus,
 ) -> Result<(), Error> {
-    match &model.0 {
-        Inner::F32(n) => n.perception(&mut FloatBackend::default(), ws, raster, ego),
-        Inner::F16(n) => n.perception(&mut FloatBackend::default(), ws, raster, ego),
-    }
+    dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego))
 }
 
 /// See [`Net::proposal`].
-pub fn proposal(model: &Model<'_>, ws: &mut WorkspaceOf<f32>) -> Result<(), Error> {
-    match &model.0 {
-        Inner::F32(n) => n.proposal(&mut FloatBackend::default(), ws),
-        Inner::F16(n) => n.proposal(&mut FloatBackend::default(), ws),
-    }
+pub fn proposal<A: ActElem>(model: &Model<'_>, ws: &mut WorkspaceOf<A>) -> Result<(), Error> {
+    dispatch!(model, ws, |n, b, w| n.proposal(b, w))
 }
 
 /// See [`Net::refine`].
-pub fn refine(
+pub fn refine<A: ActElem>(
     model: &Model<'_>,
-    ws: &mut WorkspaceOf<f32>,
+    ws: &mut WorkspaceOf<A>,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    match &model.0 {
-        Inner::F32(n) => n.refine(&mut FloatBackend::default(), ws, opts),
-        Inner::F16(n) => n.refine(&mut FloatBackend::default(), ws, opts),
-    }
+    dispatch!(model, ws, |n, b, w| n.refine(b, w, opts))
 }
 
 /// Plans: perception → proposals → `opts.ddim_steps` refinement steps.
 /// Every input is checked first (raster length, ego status, step count);
-/// a bad input is an error, never a panic.
-pub fn plan(
+/// a bad input is an error, never a panic. `ws` must match the model's
+/// path ([`Model::is_int8`]), else [`Error::WrongWorkspace`].
+pub fn plan<A: ActElem>(
     model: &Model<'_>,
-    ws: &mut WorkspaceOf<f32>,
+    ws: &mut WorkspaceOf<A>,
     raster: &[u8],
     ego: &EgoStatus,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    match &model.0 {
-        Inner::F32(n) => n.plan(&mut FloatBackend::default(), ws, raster, ego, opts),
-        Inner::F16(n) => n.plan(&mut FloatBackend::default(), ws, raster, ego, opts),
-    }
+    dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts))
 }

@@ -45,6 +45,23 @@ impl Plan {
         }
     }
 
+    /// 64-bit FNV-1a ([`crate::hash`]) over, in order, every candidate's
+    /// 8 × (x, y, heading) as f32 LE bytes, the 20 scores as f32 LE, and
+    /// `selected` as u32 LE: pins outputs byte-for-byte across machines.
+    pub fn output_hash(&self) -> u64 {
+        let mut h = crate::hash::Fnv1a64::new();
+        for p in self.candidates.iter().flat_map(|t| t.poses.iter()) {
+            for v in [p.x, p.y, p.heading] {
+                h.write(&v.to_le_bytes());
+            }
+        }
+        for s in &self.scores {
+            h.write(&s.to_le_bytes());
+        }
+        h.write(&(self.selected as u32).to_le_bytes());
+        h.finish()
+    }
+
     /// The selected trajectory.
     pub fn trajectory(&self) -> Trajectory {
         self.candidates

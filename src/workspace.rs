@@ -106,6 +106,9 @@ pub struct WorkspaceOf<A> {
 
 /// The workspace of the float paths (F32 and F16 weights).
 pub type Workspace = WorkspaceOf<f32>;
+/// The workspace of the int8 path (I8 weights): the same layout with i8
+/// activations, ≤ 256 KiB.
+pub type Int8Workspace = WorkspaceOf<i8>;
 
 impl<A: ActElem> Default for WorkspaceOf<A> {
     fn default() -> Self {

@@ -49,6 +49,8 @@ pub struct FloatLinear<'w, E> {
     out: usize,
     /// Weights per output channel (`in`, or `in·k·k`).
     per_out: usize,
+    /// Parameter prefix (reported to [`Observer::layer`]).
+    name: &'w str,
 }
 
 /// A LayerNorm of the float backend.
@@ -89,10 +91,12 @@ fn activate(act: Activation, y: &mut [f32]) {
 impl<E: WeightElem, O: Observer> FloatBackend<E, O> {
     /// The shared linear body (the four `linear*` ops differ only in how
     /// int8 would (de)quantise their input and output).
+    #[allow(clippy::too_many_arguments)]
     fn linear_any(
         &mut self,
         l: &FloatLinear<'_, E>,
         x: &[f32],
+        xp: Point,
         y: &mut [f32],
         yp: Point,
         act: Activation,
@@ -106,6 +110,7 @@ impl<E: WeightElem, O: Observer> FloatBackend<E, O> {
             in_dim: l.per_out,
             out_dim: l.out,
         };
+        self.observer.layer(l.name, xp, yp);
         linear_src(shape, x, l.w, Some(l.b), scratch, y)?;
         activate(act, y);
         self.observer.observe(yp, y);
@@ -135,8 +140,10 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
     ) -> Result<Self::Linear, FormatError> {
         let out = weight.first().copied().unwrap_or(0);
         let per_out = weight.iter().skip(1).product();
+        let wt = blob.tensor_with_suffix(name, ".weight")?;
         Ok(FloatLinear {
-            w: typed(blob.tensor_with_suffix(name, ".weight")?, weight)?,
+            name: wt.name().strip_suffix(".weight").unwrap_or(""),
+            w: typed(wt, weight)?,
             b: typed(blob.tensor_with_suffix(name, ".bias")?, &[out])?,
             out,
             per_out,
@@ -182,12 +189,13 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         l: &Self::Linear,
         s: Conv2dShape,
         x: &[f32],
-        _: Point,
+        xp: Point,
         y: &mut [f32],
         yp: Point,
         act: Activation,
         scratch: &mut [f32],
     ) -> Result<(), Error> {
+        self.observer.layer(l.name, xp, yp);
         conv2d_src(s, x, l.w, Some(l.b), scratch, y)?;
         activate(act, y);
         self.observer.observe(yp, y);
@@ -199,7 +207,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         l: &Self::Linear,
         map: MapShape,
         x: &[f32],
-        _: Point,
+        xp: Point,
         row: usize,
         y: &mut [f32],
         yp: Point,
@@ -208,6 +216,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         if l.per_out != map.c || y.len() != l.out * map.w {
             return Err(KernelError::BadShape.into());
         }
+        self.observer.layer(l.name, xp, yp);
         pointwise_row_src(map, x, row, l.w, Some(l.b), scratch, y)?;
         self.observer.observe(yp, y);
         Ok(())
@@ -217,13 +226,13 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         &mut self,
         l: &Self::Linear,
         x: &[f32],
-        _: Point,
+        xp: Point,
         y: &mut [f32],
         yp: Point,
         act: Activation,
         scratch: &mut [f32],
     ) -> Result<(), Error> {
-        self.linear_any(l, x, y, yp, act, scratch)
+        self.linear_any(l, x, xp, y, yp, act, scratch)
     }
 
     fn linear_from_f32(
@@ -237,19 +246,19 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         scratch: &mut [f32],
     ) -> Result<(), Error> {
         self.observer.observe(xp, x);
-        self.linear_any(l, x, y, yp, act, scratch)
+        self.linear_any(l, x, xp, y, yp, act, scratch)
     }
 
     fn linear_to_f32(
         &mut self,
         l: &Self::Linear,
         x: &[f32],
-        _: Point,
+        xp: Point,
         y: &mut [f32],
         yp: Point,
         scratch: &mut [f32],
     ) -> Result<(), Error> {
-        self.linear_any(l, x, y, yp, Activation::None, scratch)
+        self.linear_any(l, x, xp, y, yp, Activation::None, scratch)
     }
 
     fn linear_f32(
@@ -262,7 +271,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         scratch: &mut [f32],
     ) -> Result<(), Error> {
         self.observer.observe(xp, x);
-        self.linear_any(l, x, y, yp, Activation::None, scratch)
+        self.linear_any(l, x, xp, y, yp, Activation::None, scratch)
     }
 
     fn add_norm(
@@ -510,6 +519,7 @@ mod tests {
             b: LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
             out: 3,
             per_out: 2,
+            name: "test",
         };
         let mut be = FloatBackend::<f32, Log>::new(Log::default());
         let mut scratch = [0.0f32; 8];

@@ -30,27 +30,47 @@
 //! and (de)quantisation for int8. The network never inspects `Act` values.
 
 mod float;
+mod int8;
 pub(crate) mod points;
 
 pub use float::{FloatBackend, WeightElem};
+pub use int8::{Int8Backend, Int8Point, ACT_PREFIX, ACT_SCALE_SUFFIX, ACT_ZP_SUFFIX};
 pub use points::Point;
 
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
 use crate::kernels::{AttnShape, Conv2dShape, DeformShape, MapShape};
+use crate::workspace::WorkspaceOf;
 
-/// Elements of activation buffers (`f32`, later `i8`).
+/// Elements of activation buffers (`f32` for the float paths, `i8`).
 pub trait ActElem: Copy + Default + PartialEq + core::fmt::Debug + 'static {
     /// The zero value (for `const` workspace construction).
     const ZERO: Self;
+    /// The workspace as the float paths' (`None` for `i8`): lets the
+    /// planning functions take any workspace and report a mismatch.
+    fn float_ws(ws: &mut WorkspaceOf<Self>) -> Option<&mut WorkspaceOf<f32>>;
+    /// The workspace as the int8 path's (`None` for `f32`).
+    fn int8_ws(ws: &mut WorkspaceOf<Self>) -> Option<&mut WorkspaceOf<i8>>;
 }
 
 impl ActElem for f32 {
     const ZERO: Self = 0.0;
+    fn float_ws(ws: &mut WorkspaceOf<f32>) -> Option<&mut WorkspaceOf<f32>> {
+        Some(ws)
+    }
+    fn int8_ws(_: &mut WorkspaceOf<f32>) -> Option<&mut WorkspaceOf<i8>> {
+        None
+    }
 }
 
 impl ActElem for i8 {
     const ZERO: Self = 0;
+    fn float_ws(_: &mut WorkspaceOf<i8>) -> Option<&mut WorkspaceOf<f32>> {
+        None
+    }
+    fn int8_ws(ws: &mut WorkspaceOf<i8>) -> Option<&mut WorkspaceOf<i8>> {
+        Some(ws)
+    }
 }
 
 /// Activation function fused after a linear / conv op.
@@ -70,6 +90,14 @@ pub enum Activation {
 pub trait Observer {
     /// Called after `point` was computed.
     fn observe(&mut self, point: Point, values: &[f32]);
+
+    /// Called when the linear layer or convolution `name` (its parameter
+    /// prefix, without `.weight`) runs from input point `x` to output point
+    /// `y` (the quantiser folds both points' scales into the layer's
+    /// requantisation). Ignored by default.
+    fn layer(&mut self, name: &str, x: Point, y: Point) {
+        let _ = (name, x, y);
+    }
 }
 
 /// The observer that ignores everything (the default; compiles to nothing).

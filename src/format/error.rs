@@ -345,6 +345,12 @@ pub enum FormatError {
         /// Stored shape.
         actual: Shape,
     },
+    /// A quantisation parameter tensor holds an invalid value (a scale not
+    /// finite and positive, a zero point outside −128..=127).
+    BadQuantParam {
+        /// Tensor name.
+        name: TensorName,
+    },
 }
 
 impl fmt::Display for FormatError {
@@ -414,6 +420,7 @@ impl fmt::Display for FormatError {
             ShapeMismatch { name, expected, actual } => {
                 write!(f, "tensor {name}: shape {actual}, expected {expected}")
             }
+            BadQuantParam { name } => write!(f, "tensor {name}: invalid quantisation parameter"),
         }
     }
 }

@@ -15,6 +15,7 @@ pub mod fmath;
 pub mod geom;
 pub mod labels;
 pub mod model;
+pub mod quantize;
 pub mod reference;
 pub mod render;
 pub mod scene_json;

@@ -1,7 +1,7 @@
 //! The `diffrefiner-train` command line.
 
 use clap::{Parser, Subcommand};
-use diffrefiner_train::{eval, export, render, scene_json, scorer, train, world};
+use diffrefiner_train::{eval, export, quantize, render, scene_json, scorer, train, world};
 
 #[derive(Parser)]
 #[command(
@@ -32,6 +32,8 @@ enum Cmd {
     Input(export::InputArgs),
     /// Score the model's stages (anchor, proposal, refined) and cv on test scenes.
     Eval(eval::EvalArgs),
+    /// Calibrate on Train-split scenes and write the int8 weight blob.
+    Quantize(quantize::QuantizeArgs),
     /// Train the float DiffRefiner (k-means anchors, perception stage, end-to-end stage).
     Train(train::TrainArgs),
 }
@@ -47,6 +49,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Export(a) => export::run(&a),
         Cmd::Input(a) => export::input_cmd(&a),
         Cmd::Eval(a) => eval::run(&a),
+        Cmd::Quantize(a) => quantize::run(&a),
         Cmd::Train(a) => train::run(&a),
     }
 }

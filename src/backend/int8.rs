@@ -1,0 +1,665 @@
+//! The int8 backend (DESIGN §4): int8 activations with per-tensor affine
+//! [`QParams`] per activation point, int8 weights symmetric per output
+//! channel, int32 biases at `s_in · s_w[c]`, exact int32 accumulation and
+//! TFLM requantisation by the blob's precomputed `W.mult` / `W.shift`
+//! (`s_in · s_w[c] / s_out`, folded offline for the layer's fixed input and
+//! output points). Every matmul and convolution is int8 × int8 → int32;
+//! LayerNorm, softmax, Mish, bilinear weights and the element-wise
+//! residual / gate / modulation ops dequantise to f32 and requantise (the
+//! kernels' `_s8` variants). LayerNorm gains, tables (positional
+//! embeddings, queries) and anchors stay F32 in the blob.
+//!
+//! Blob tensors (docs/WEIGHT_FORMAT.md): `X.weight` I8 + `X.weight.scale`
+//! (F32) / `.mult` / `.shift` (I32) per output channel, `X.bias` I32, and for
+//! every activation point `act.<point name>.scale` (F32 `[1]`) and
+//! `act.<point name>.zero_point` (I32 `[1]`, in −128..=127).
+
+use super::{Activation, Backend, Point};
+use crate::blocks::join;
+use crate::error::Error;
+use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
+use crate::kernels::linear::dot_s8;
+use crate::kernels::{
+    attention_s8, conv2d_s8, deformable_s8, mish_f32, quantize_f32, requantize, AttnShape,
+    Conv2dShape, DeformShape, KernelError, MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
+};
+use crate::kernels::layer_norm_f32;
+
+use super::float::{typed, LN_EPS};
+
+/// Widest input row of a `*_from_f32` / `linear_f32` op (quantised on the
+/// stack one row at a time; the widest is the trajectory encoding, 256).
+const ROW_MAX: usize = 576;
+/// Most output channels of a convolution (its requantisation parameters
+/// are copied to the stack for [`conv2d_s8`]).
+const CONV_OUT_MAX: usize = 128;
+
+/// Suffix of a point's scale tensor.
+pub const ACT_SCALE_SUFFIX: &str = ".scale";
+/// Suffix of a point's zero-point tensor.
+pub const ACT_ZP_SUFFIX: &str = ".zero_point";
+/// Prefix of activation-point tensors.
+pub const ACT_PREFIX: &str = "act.";
+
+/// The int8 backend (stateless: every parameter lives in the blob).
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Int8Backend;
+
+/// A quantised linear layer or convolution.
+#[derive(Debug, Clone, Copy)]
+pub struct Int8Linear<'w> {
+    w: &'w [i8],
+    /// Per-channel weight scale.
+    scale: LeSlice<'w, f32>,
+    mult: LeSlice<'w, i32>,
+    shift: LeSlice<'w, i32>,
+    /// int32 bias at `s_in · s_w[c]`.
+    bias: LeSlice<'w, i32>,
+    out: usize,
+    per_out: usize,
+}
+
+/// A LayerNorm (F32 gain and bias).
+#[derive(Debug, Clone, Copy)]
+pub struct Int8Norm<'w> {
+    g: LeSlice<'w, f32>,
+    b: LeSlice<'w, f32>,
+    d: usize,
+}
+
+/// A parameter table (F32, quantised when loaded into activations).
+#[derive(Debug, Clone, Copy)]
+pub struct Int8Table<'w> {
+    t: LeSlice<'w, f32>,
+    rows: usize,
+    cols: usize,
+}
+
+/// A resolved activation point: its per-tensor quantisation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Int8Point {
+    /// Real value of one step.
+    pub scale: f32,
+    /// Code of real 0.
+    pub zero_point: i8,
+}
+
+impl Default for Int8Point {
+    fn default() -> Self {
+        Self {
+            scale: 1.0,
+            zero_point: 0,
+        }
+    }
+}
+
+impl Int8Point {
+    fn q(self) -> QParams {
+        QParams {
+            scale: self.scale,
+            zero_point: self.zero_point,
+        }
+    }
+
+    #[inline]
+    fn deq(self, q: i8) -> f32 {
+        self.q().dequantize(q)
+    }
+
+    #[inline]
+    fn quant(self, v: f32) -> i8 {
+        quantize_f32(v, self.scale, self.zero_point)
+    }
+}
+
+fn same_len(a: usize, b: usize) -> Result<(), Error> {
+    if a == b {
+        Ok(())
+    } else {
+        Err(KernelError::OutputLen.into())
+    }
+}
+
+fn i32_of<'w>(t: TensorView<'w>, shape: &[usize]) -> Result<LeSlice<'w, i32>, FormatError> {
+    t.expect_dtype(DType::I32)?;
+    t.shape_check(shape)?;
+    t.i32()
+}
+
+/// How a linear op emits each accumulator (`acc` includes the bias).
+#[derive(Clone, Copy)]
+enum Emit {
+    /// Requantise to the output point, clamped to `[lo, 127]`.
+    Requant { zp: i8, lo: i8 },
+    /// Real value `acc · s_in · s_w[c]`, then Mish, quantised to the output.
+    Mish(Int8Point),
+}
+
+impl<'w> Int8Linear<'w> {
+    fn check_rows(&self, n: usize) -> Result<usize, Error> {
+        if self.per_out == 0 || self.per_out > MAX_DOT_LEN || !n.is_multiple_of(self.per_out) {
+            return Err(KernelError::InputLen.into());
+        }
+        Ok(n / self.per_out)
+    }
+
+    /// Channel `o`: weight row, bias, mult, shift, weight scale.
+    #[inline]
+    fn channel(&self, o: usize) -> Result<(&'w [i8], i32, i32, i32, f32), Error> {
+        let w = self
+            .w
+            .get(o * self.per_out..(o + 1) * self.per_out)
+            .ok_or(KernelError::WeightLen)?;
+        let get = |s: &LeSlice<'w, i32>| s.get(o).ok_or(KernelError::ParamLen);
+        let sc = self.scale.get(o).ok_or(KernelError::ParamLen)?;
+        Ok((w, get(&self.bias)?, get(&self.mult)?, get(&self.shift)?, sc))
+    }
+
+    /// int8 rows `x` (zero point `x_zp`) to int8 rows `y`.
+    fn rows_s8(&self, x: &[i8], xp: Int8Point, y: &mut [i8], e: Emit) -> Result<(), Error> {
+        let rows = self.check_rows(x.len())?;
+        same_len(y.len(), rows * self.out)?;
+        for o in 0..self.out {
+            let (w, b, m, s, sw) = self.channel(o)?;
+            for (xr, yr) in x.chunks_exact(self.per_out).zip(y.chunks_exact_mut(self.out)) {
+                let acc = dot_s8(xr, xp.zero_point, w).saturating_add(b);
+                if let Some(yo) = yr.get_mut(o) {
+                    *yo = match e {
+                        Emit::Requant { zp, lo } => requantize(acc, m, s, zp, lo, i8::MAX),
+                        Emit::Mish(yp) => {
+                            let mut v = [acc as f32 * (xp.scale * sw)];
+                            mish_f32(&mut v);
+                            yp.quant(v[0])
+                        }
+                    };
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// int8 rows `x` to the real values of the accumulators (no activation).
+    fn rows_to_f32(&self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
+        let rows = self.check_rows(x.len())?;
+        same_len(y.len(), rows * self.out)?;
+        for o in 0..self.out {
+            let (w, b, _, _, sw) = self.channel(o)?;
+            let deq = xp.scale * sw;
+            for (xr, yr) in x.chunks_exact(self.per_out).zip(y.chunks_exact_mut(self.out)) {
+                let acc = dot_s8(xr, xp.zero_point, w).saturating_add(b);
+                if let Some(yo) = yr.get_mut(o) {
+                    *yo = acc as f32 * deq;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Float rows: each quantised at `xp` on the stack, then `f(row_q, k)`.
+    fn per_f32_row(
+        &self,
+        x: &[f32],
+        xp: Int8Point,
+        mut f: impl FnMut(&[i8], usize) -> Result<(), Error>,
+    ) -> Result<(), Error> {
+        self.check_rows(x.len())?;
+        let mut buf = [0i8; ROW_MAX];
+        let row = buf.get_mut(..self.per_out).ok_or(KernelError::BadShape)?;
+        for (k, xr) in x.chunks_exact(self.per_out).enumerate() {
+            for (q, &v) in row.iter_mut().zip(xr) {
+                *q = xp.quant(v);
+            }
+            f(row, k)?;
+        }
+        Ok(())
+    }
+}
+
+fn emit_for(act: Activation, yp: Int8Point) -> Emit {
+    match act {
+        Activation::None => Emit::Requant {
+            zp: yp.zero_point,
+            lo: i8::MIN,
+        },
+        // ReLU in the quantised domain: clamp at the code of real 0.
+        Activation::Relu => Emit::Requant {
+            zp: yp.zero_point,
+            lo: yp.zero_point,
+        },
+        Activation::Mish => Emit::Mish(yp),
+    }
+}
+
+/// Name `act.<point>.<suffix>`.
+fn point_tensor<'w>(blob: &Blob<'w>, p: Point, suffix: &str) -> Result<TensorView<'w>, FormatError> {
+    let (a, b) = p.name_parts();
+    blob.tensor(join(&[ACT_PREFIX, a, b, suffix]).as_str())
+}
+
+impl<'w> Backend<'w> for Int8Backend {
+    type Act = i8;
+    type Linear = Int8Linear<'w>;
+    type Norm = Int8Norm<'w>;
+    type Table = Int8Table<'w>;
+    type Point = Int8Point;
+
+    fn load_linear(
+        blob: &Blob<'w>,
+        name: &str,
+        weight: &[usize],
+    ) -> Result<Self::Linear, FormatError> {
+        let out = weight.first().copied().unwrap_or(0);
+        let per_out = weight.iter().skip(1).product();
+        let wname = join(&[name, ".weight"]);
+        let q = blob.quantized(wname.as_str())?;
+        blob.tensor(wname.as_str())?.shape_check(weight)?;
+        Ok(Int8Linear {
+            w: q.weight,
+            scale: q.scale,
+            mult: q.mult,
+            shift: q.shift,
+            bias: i32_of(blob.tensor_with_suffix(name, ".bias")?, &[out])?,
+            out,
+            per_out,
+        })
+    }
+
+    fn load_norm(blob: &Blob<'w>, name: &str, d: usize) -> Result<Self::Norm, FormatError> {
+        Ok(Int8Norm {
+            g: typed(blob.tensor_with_suffix(name, ".weight")?, &[d])?,
+            b: typed(blob.tensor_with_suffix(name, ".bias")?, &[d])?,
+            d,
+        })
+    }
+
+    fn load_table(
+        blob: &Blob<'w>,
+        name: &str,
+        rows: usize,
+        cols: usize,
+    ) -> Result<Self::Table, FormatError> {
+        Ok(Int8Table {
+            t: typed(blob.tensor(name)?, &[rows, cols])?,
+            rows,
+            cols,
+        })
+    }
+
+    fn load_point(blob: &Blob<'w>, p: Point) -> Result<Int8Point, FormatError> {
+        let st = point_tensor(blob, p, ACT_SCALE_SUFFIX)?;
+        let scale = typed::<f32>(st, &[1])?.get(0).unwrap_or(0.0);
+        let zt = point_tensor(blob, p, ACT_ZP_SUFFIX)?;
+        let zp = i32_of(zt, &[1])?.get(0).unwrap_or(i32::MAX);
+        let bad = |t: TensorView<'_>| FormatError::BadQuantParam {
+            name: crate::format::TensorName::new(t.name()),
+        };
+        let zero_point = i8::try_from(zp).map_err(|_| bad(zt))?;
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(bad(st));
+        }
+        Ok(Int8Point { scale, zero_point })
+    }
+
+    fn raster(&mut self, raster: &[u8], y: &mut [i8], yp: Int8Point) -> Result<(), Error> {
+        same_len(raster.len(), y.len())?;
+        for (o, &b) in y.iter_mut().zip(raster) {
+            *o = yp.quant(f32::from(b) / 255.0);
+        }
+        Ok(())
+    }
+
+    fn conv(
+        &mut self,
+        l: &Self::Linear,
+        s: Conv2dShape,
+        x: &[i8],
+        xp: Int8Point,
+        y: &mut [i8],
+        yp: Int8Point,
+        act: Activation,
+        _: &mut [f32],
+    ) -> Result<(), Error> {
+        let n = l.out;
+        if n > CONV_OUT_MAX || n != s.out_c {
+            return Err(KernelError::BadShape.into());
+        }
+        let (mut b, mut m, mut sh) = ([0i32; CONV_OUT_MAX], [0i32; CONV_OUT_MAX], [0i32; CONV_OUT_MAX]);
+        for (o, ((b, m), sh)) in b.iter_mut().zip(&mut m).zip(&mut sh).take(n).enumerate() {
+            let (_, bo, mo, so, _) = l.channel(o)?;
+            (*b, *m, *sh) = (bo, mo, so);
+        }
+        let lo = match act {
+            Activation::None => i8::MIN,
+            Activation::Relu => yp.zero_point,
+            Activation::Mish => return Err(KernelError::BadShape.into()),
+        };
+        let rq = Requant {
+            mult: m.get(..n).ok_or(KernelError::ParamLen)?,
+            shift: sh.get(..n).ok_or(KernelError::ParamLen)?,
+            out_zp: yp.zero_point,
+            act_min: lo,
+            act_max: i8::MAX,
+        };
+        let bias = b.get(..n).ok_or(KernelError::ParamLen)?;
+        conv2d_s8(s, x, xp.zero_point, l.w, Some(bias), &rq, y)?;
+        Ok(())
+    }
+
+    fn pointwise_row_to_f32(
+        &mut self,
+        l: &Self::Linear,
+        map: MapShape,
+        x: &[i8],
+        xp: Int8Point,
+        row: usize,
+        y: &mut [f32],
+        _: Int8Point,
+        _: &mut [f32],
+    ) -> Result<(), Error> {
+        let hw = map.h * map.w;
+        if l.per_out != map.c || y.len() != l.out * map.w || row >= map.h || x.len() != map.c * hw
+        {
+            return Err(KernelError::BadShape.into());
+        }
+        let zp = i32::from(xp.zero_point);
+        for (o, yo) in y.chunks_exact_mut(map.w).enumerate() {
+            let (w, b, _, _, sw) = l.channel(o)?;
+            let deq = xp.scale * sw;
+            for (col, v) in yo.iter_mut().enumerate() {
+                let at = row * map.w + col;
+                // Channel c of pixel (row, col) is x[c·hw + at].
+                let acc = x
+                    .iter()
+                    .skip(at)
+                    .step_by(hw)
+                    .zip(w)
+                    .fold(0i32, |a, (&q, &wv)| a + (i32::from(q) - zp) * i32::from(wv));
+                *v = acc.saturating_add(b) as f32 * deq;
+            }
+        }
+        Ok(())
+    }
+
+    fn linear(
+        &mut self,
+        l: &Self::Linear,
+        x: &[i8],
+        xp: Int8Point,
+        y: &mut [i8],
+        yp: Int8Point,
+        act: Activation,
+        _: &mut [f32],
+    ) -> Result<(), Error> {
+        l.rows_s8(x, xp, y, emit_for(act, yp))
+    }
+
+    fn linear_from_f32(
+        &mut self,
+        l: &Self::Linear,
+        x: &[f32],
+        xp: Int8Point,
+        y: &mut [i8],
+        yp: Int8Point,
+        act: Activation,
+        _: &mut [f32],
+    ) -> Result<(), Error> {
+        let rows = l.check_rows(x.len())?;
+        same_len(y.len(), rows * l.out)?;
+        let e = emit_for(act, yp);
+        l.per_f32_row(x, xp, |q, k| {
+            let yr = y
+                .get_mut(k * l.out..(k + 1) * l.out)
+                .ok_or(KernelError::OutputLen)?;
+            l.rows_s8(q, xp, yr, e)
+        })
+    }
+
+    fn linear_to_f32(
+        &mut self,
+        l: &Self::Linear,
+        x: &[i8],
+        xp: Int8Point,
+        y: &mut [f32],
+        _: Int8Point,
+        _: &mut [f32],
+    ) -> Result<(), Error> {
+        l.rows_to_f32(x, xp, y)
+    }
+
+    fn linear_f32(
+        &mut self,
+        l: &Self::Linear,
+        x: &[f32],
+        xp: Int8Point,
+        y: &mut [f32],
+        _: Int8Point,
+        _: &mut [f32],
+    ) -> Result<(), Error> {
+        let rows = l.check_rows(x.len())?;
+        same_len(y.len(), rows * l.out)?;
+        l.per_f32_row(x, xp, |q, k| {
+            let yr = y
+                .get_mut(k * l.out..(k + 1) * l.out)
+                .ok_or(KernelError::OutputLen)?;
+            l.rows_to_f32(q, xp, yr)
+        })
+    }
+
+    fn add_norm(
+        &mut self,
+        n: &Self::Norm,
+        x: &mut [i8],
+        xp: Int8Point,
+        r: &[i8],
+        rp: Int8Point,
+        yp: Int8Point,
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        same_len(x.len(), r.len())?;
+        let d = n.d;
+        if d == 0 || !x.len().is_multiple_of(d) {
+            return Err(KernelError::BadShape.into());
+        }
+        // Scratch: the summed row, its normalisation, gain, bias.
+        let (sum, rest) = scratch
+            .split_at_mut_checked(d)
+            .ok_or(KernelError::ScratchLen)?;
+        let (out, rest) = rest
+            .split_at_mut_checked(d)
+            .ok_or(KernelError::ScratchLen)?;
+        let (g, rest) = rest
+            .split_at_mut_checked(d)
+            .ok_or(KernelError::ScratchLen)?;
+        let b = rest.get_mut(..d).ok_or(KernelError::ScratchLen)?;
+        crate::kernels::F32Source::decode(&n.g, 0, g)?;
+        crate::kernels::F32Source::decode(&n.b, 0, b)?;
+        let row = RowsShape { rows: 1, cols: d };
+        for (xr, rr) in x.chunks_exact_mut(d).zip(r.chunks_exact(d)) {
+            for ((s, &a), &c) in sum.iter_mut().zip(xr.iter()).zip(rr) {
+                *s = xp.deq(a) + rp.deq(c);
+            }
+            layer_norm_f32(row, sum, g, b, LN_EPS, out)?;
+            for (q, &v) in xr.iter_mut().zip(out.iter()) {
+                *q = yp.quant(v);
+            }
+        }
+        Ok(())
+    }
+
+    fn attention(
+        &mut self,
+        s: AttnShape,
+        q: &[i8],
+        qp: Int8Point,
+        k: &[i8],
+        kp: Int8Point,
+        v: &[i8],
+        vp: Int8Point,
+        out: &mut [i8],
+        op: Int8Point,
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        attention_s8(s, q, qp.q(), k, kp.q(), v, vp.q(), scratch, op.q(), out)?;
+        Ok(())
+    }
+
+    fn add(
+        &mut self,
+        x: &mut [i8],
+        xp: Int8Point,
+        r: &[i8],
+        rp: Int8Point,
+        yp: Int8Point,
+    ) -> Result<(), Error> {
+        if r.is_empty() || !x.len().is_multiple_of(r.len()) {
+            return Err(KernelError::InputLen.into());
+        }
+        for xr in x.chunks_exact_mut(r.len()) {
+            for (a, &b) in xr.iter_mut().zip(r) {
+                *a = yp.quant(xp.deq(*a) + rp.deq(b));
+            }
+        }
+        Ok(())
+    }
+
+    fn load_rows(
+        &mut self,
+        t: &Self::Table,
+        rows: Option<&[u16]>,
+        y: &mut [i8],
+        yp: Int8Point,
+    ) -> Result<(), Error> {
+        table_rows(t, rows, y, |_, v| yp.quant(v))
+    }
+
+    fn add_rows(
+        &mut self,
+        t: &Self::Table,
+        rows: Option<&[u16]>,
+        x: &mut [i8],
+        xp: Int8Point,
+        yp: Int8Point,
+    ) -> Result<(), Error> {
+        table_rows(t, rows, x, |q, v| yp.quant(xp.deq(q) + v))
+    }
+
+    fn copy(&mut self, x: &[i8], xp: Int8Point, y: &mut [i8], yp: Int8Point) -> Result<(), Error> {
+        same_len(x.len(), y.len())?;
+        if xp == yp {
+            y.copy_from_slice(x);
+        } else {
+            for (o, &q) in y.iter_mut().zip(x) {
+                *o = yp.quant(xp.deq(q));
+            }
+        }
+        Ok(())
+    }
+
+    fn read_f32(&mut self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
+        same_len(x.len(), y.len())?;
+        for (o, &q) in y.iter_mut().zip(x) {
+            *o = xp.deq(q);
+        }
+        Ok(())
+    }
+
+    fn observe_f32(&mut self, _: Int8Point, _: &[f32]) {}
+
+    fn sample(
+        &mut self,
+        fmap: &[i8],
+        fp: Int8Point,
+        map: MapShape,
+        ds: DeformShape,
+        refs: &[[f32; 2]],
+        offsets: &[[f32; 2]],
+        weights: &[f32],
+        out: &mut [i8],
+        op: Int8Point,
+    ) -> Result<(), Error> {
+        // One f32 accumulator row per query (map.c ≤ D_MODEL).
+        let mut acc = [0.0f32; crate::config::D_MODEL];
+        deformable_s8(
+            fmap,
+            fp.q(),
+            map,
+            ds,
+            refs,
+            offsets,
+            weights,
+            &mut acc,
+            op.q(),
+            out,
+        )?;
+        Ok(())
+    }
+
+    fn gate_mix(
+        &mut self,
+        a: &[i8],
+        ap: Int8Point,
+        b: &[i8],
+        bp: Int8Point,
+        g: &[f32],
+        y: &mut [i8],
+        yp: Int8Point,
+    ) -> Result<(), Error> {
+        same_len(a.len(), y.len())?;
+        same_len(b.len(), y.len())?;
+        same_len(g.len(), y.len())?;
+        for (((o, &a), &b), &g) in y.iter_mut().zip(a).zip(b).zip(g) {
+            *o = yp.quant(ap.deq(a) * g + bp.deq(b) * (1.0 - g));
+        }
+        Ok(())
+    }
+
+    fn modulate(
+        &mut self,
+        x: &mut [i8],
+        xp: Int8Point,
+        scale: &[f32],
+        shift: &[f32],
+        yp: Int8Point,
+    ) -> Result<(), Error> {
+        same_len(scale.len(), shift.len())?;
+        if scale.is_empty() || !x.len().is_multiple_of(scale.len()) {
+            return Err(KernelError::InputLen.into());
+        }
+        for xr in x.chunks_exact_mut(scale.len()) {
+            for ((v, &s), &t) in xr.iter_mut().zip(scale).zip(shift) {
+                *v = yp.quant(xp.deq(*v) * (s + 1.0) + t);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `y` row `k` ← `f(y, table row rows[k])` element-wise (row `k` for `None`).
+fn table_rows(
+    t: &Int8Table<'_>,
+    rows: Option<&[u16]>,
+    y: &mut [i8],
+    f: impl Fn(i8, f32) -> i8,
+) -> Result<(), Error> {
+    let n = rows.map_or(t.rows, <[u16]>::len);
+    if t.cols == 0 || y.len() != n * t.cols {
+        return Err(KernelError::OutputLen.into());
+    }
+    for (k, yr) in y.chunks_exact_mut(t.cols).enumerate() {
+        let r = match rows {
+            Some(idx) => usize::from(idx.get(k).copied().unwrap_or(u16::MAX)),
+            None => k,
+        };
+        if r >= t.rows {
+            return Err(KernelError::InputLen.into());
+        }
+        let src = t
+            .t
+            .range(r * t.cols, t.cols)
+            .ok_or(KernelError::InputLen)?;
+        for (q, v) in yr.iter_mut().zip(src.iter()) {
+            *q = f(*q, v);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,233 @@
+//! The int8 path (and the f16 path) against the f32 path on the committed
+//! reference scenes, the int8 workspace budget, workspace mismatches, and
+//! the pinned output hashes of the int8 plan (the Cortex-M7 firmware is
+//! compared with them).
+
+use diffrefiner::config::{EGO_STATUS_LEN, NUM_ANCHORS, RASTER_LEN};
+use diffrefiner::format::{Blob, DType};
+use diffrefiner::{
+    plan, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Workspace, WorkspaceOf,
+};
+use std::path::{Path, PathBuf};
+
+fn weights_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("weights")
+}
+
+fn read(name: &str) -> Option<Vec<u8>> {
+    let p = weights_dir().join(name);
+    let b = std::fs::read(&p).ok();
+    if b.is_none() {
+        println!("note: {} not committed yet, skipping", p.display());
+    }
+    b
+}
+
+/// The reference scenes' inputs.
+fn reference_inputs(bytes: &[u8]) -> Vec<(Vec<u8>, EgoStatus)> {
+    let r = Blob::parse(bytes).unwrap();
+    let scenes = r.tensor("meta.scenes").unwrap().i32().unwrap().get(0).unwrap() as usize;
+    (0..scenes)
+        .map(|s| {
+            let raster = r.tensor(&format!("scene{s:03}.raster")).unwrap();
+            assert_eq!(raster.bytes().len(), RASTER_LEN);
+            let ego: Vec<f32> = r
+                .tensor(&format!("scene{s:03}.ego"))
+                .unwrap()
+                .f32()
+                .unwrap()
+                .iter()
+                .collect();
+            let ego: [f32; EGO_STATUS_LEN] = ego.try_into().unwrap();
+            (
+                raster.bytes().to_vec(),
+                EgoStatus::from_features(&ego).unwrap(),
+            )
+        })
+        .collect()
+}
+
+fn plan_all<A: diffrefiner::backend::ActElem>(
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<A>,
+    inputs: &[(Vec<u8>, EgoStatus)],
+) -> Vec<Plan> {
+    inputs
+        .iter()
+        .map(|(r, e)| plan(model, ws, r, e, &PlanOptions { ddim_steps: 1 }).unwrap())
+        .collect()
+}
+
+/// (mean selected displacement, same-index rate, max |Δ score|).
+fn agreement(got: &[Plan], want: &[Plan]) -> (f64, f64, f32) {
+    let mut disp = 0.0f64;
+    let mut same = 0usize;
+    let mut dscore = 0.0f32;
+    for (g, w) in got.iter().zip(want) {
+        let (a, b) = (g.trajectory(), w.trajectory());
+        let d: f64 = a
+            .poses
+            .iter()
+            .zip(&b.poses)
+            .map(|(p, q)| f64::from((p.x - q.x).hypot(p.y - q.y)))
+            .sum::<f64>()
+            / a.poses.len() as f64;
+        disp += d;
+        same += usize::from(g.selected == w.selected);
+        for (s, t) in g.scores.iter().zip(&w.scores) {
+            dscore = dscore.max((s - t).abs());
+        }
+    }
+    let n = got.len() as f64;
+    (disp / n, same as f64 / n, dscore)
+}
+
+#[test]
+fn int8_workspace_fits_256_kib() {
+    let n = std::mem::size_of::<Int8Workspace>();
+    assert_eq!(n, Int8Workspace::BYTES);
+    assert!(n <= 256 * 1024, "{n}");
+    println!("Int8Workspace: {n} bytes");
+}
+
+#[test]
+fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
+    let (Some(f32b), Some(refb)) = (read("diffrefiner-f32.bin"), read("reference.bin")) else {
+        return;
+    };
+    let inputs = reference_inputs(&refb);
+    let f32m = Model::from_bytes(&f32b).unwrap();
+    let mut ws = Box::new(Workspace::new());
+    let base = plan_all(&f32m, &mut ws, &inputs);
+
+    if let Some(b) = read("diffrefiner-f16.bin") {
+        let m = Model::from_bytes(&b).unwrap();
+        assert_eq!(m.dtype(), DType::F16);
+        let (disp, same, ds) = agreement(&plan_all(&m, &mut ws, &inputs), &base);
+        println!(
+            "f16 vs f32 over {} scenes: mean selected displacement {disp:.5} m, same index {:.1} %, max |Δscore| {ds:.5}",
+            inputs.len(),
+            100.0 * same
+        );
+        assert!(disp <= 0.10 && same >= 0.95);
+    }
+    let Some(b) = read("diffrefiner-int8.bin") else {
+        return;
+    };
+    let m = Model::from_bytes(&b).unwrap();
+    assert_eq!(m.dtype(), DType::I8);
+    assert!(m.is_int8());
+    let mut ws8 = Box::new(Int8Workspace::new());
+    let (disp, same, ds) = agreement(&plan_all(&m, &mut ws8, &inputs), &base);
+    println!(
+        "int8 vs f32 over {} scenes: mean selected displacement {disp:.5} m, same index {:.1} %, max |Δscore| {ds:.5}; weights {} bytes, workspace {} bytes",
+        inputs.len(),
+        100.0 * same,
+        m.weights_bytes(),
+        m.workspace_bytes()
+    );
+    assert!(disp <= 0.10, "mean selected displacement {disp} m");
+    assert!(same >= 0.95, "same selected index in {same}");
+}
+
+#[test]
+fn a_mismatched_workspace_is_an_error() {
+    let (Some(f32b), Some(i8b)) = (read("diffrefiner-f32.bin"), read("diffrefiner-int8.bin"))
+    else {
+        return;
+    };
+    let raster = vec![0u8; RASTER_LEN];
+    let ego = EgoStatus::from_features(&[5.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]).unwrap();
+    let o = PlanOptions::default();
+    let f = Model::from_bytes(&f32b).unwrap();
+    let q = Model::from_bytes(&i8b).unwrap();
+    assert_eq!(
+        plan(&q, &mut Box::new(Workspace::new()), &raster, &ego, &o),
+        Err(Error::WrongWorkspace { int8: true })
+    );
+    assert_eq!(
+        plan(&f, &mut Box::new(Int8Workspace::new()), &raster, &ego, &o),
+        Err(Error::WrongWorkspace { int8: false })
+    );
+}
+
+/// FNV-1a of the int8 plans' output hashes (each as u64 LE), scene order.
+fn combined(plans: &[Plan]) -> u64 {
+    let mut h = diffrefiner::hash::Fnv1a64::new();
+    for p in plans {
+        h.write(&p.output_hash().to_le_bytes());
+    }
+    h.finish()
+}
+
+/// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
+/// only when the int8 blob, the int8 arithmetic or the reference inputs do.
+const REFERENCE_HASH: u64 = 0;
+/// Pinned: the int8 plan (1 step) of each demo input, by name.
+const DEMO_HASHES: [(&str, u64); 5] = [
+    ("curve", 0),
+    ("left_turn", 0),
+    ("right_turn", 0),
+    ("stop", 0),
+    ("straight", 0),
+];
+
+#[test]
+fn int8_output_hashes_are_pinned() {
+    let (Some(i8b), Some(refb)) = (read("diffrefiner-int8.bin"), read("reference.bin")) else {
+        return;
+    };
+    let m = Model::from_bytes(&i8b).unwrap();
+    let mut ws = Box::new(Int8Workspace::new());
+    let inputs = reference_inputs(&refb);
+    let plans = plan_all(&m, &mut ws, &inputs);
+    assert!(plans.iter().all(|p| p.selected < NUM_ANCHORS));
+    // Planning is a pure function of the inputs: a second pass agrees.
+    assert_eq!(plans, plan_all(&m, &mut ws, &inputs));
+    let h = combined(&plans);
+    println!("int8 reference hash {h:#018x}");
+    for (name, want) in DEMO_HASHES {
+        let b = std::fs::read(weights_dir().join("demo").join(format!("{name}.bin"))).unwrap();
+        let blob = Blob::parse(&b).unwrap();
+        let raster = blob.tensor("raster").unwrap().bytes().to_vec();
+        let ego: Vec<f32> = blob.tensor("ego").unwrap().f32().unwrap().iter().collect();
+        let ego = EgoStatus::from_features(&ego.try_into().unwrap()).unwrap();
+        let p = plan(&m, &mut ws, &raster, &ego, &PlanOptions { ddim_steps: 1 }).unwrap();
+        println!("demo {name}: {:#018x}", p.output_hash());
+        assert_eq!(p.output_hash(), want, "demo {name}");
+    }
+    assert_eq!(h, REFERENCE_HASH);
+}
+
+#[test]
+fn output_hash_follows_its_definition() {
+    // An independent FNV-1a over the documented byte order.
+    let mut p = Plan {
+        candidates: [diffrefiner::Trajectory::default(); NUM_ANCHORS],
+        scores: [0.0; NUM_ANCHORS],
+        selected: 3,
+        steps: 1,
+    };
+    p.candidates[1].poses[2].y = 1.5;
+    p.scores[4] = -2.0;
+    let mut bytes = Vec::new();
+    for t in &p.candidates {
+        for q in &t.poses {
+            for v in [q.x, q.y, q.heading] {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+    }
+    for s in &p.scores {
+        bytes.extend_from_slice(&s.to_le_bytes());
+    }
+    bytes.extend_from_slice(&3u32.to_le_bytes());
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    assert_eq!(p.output_hash(), h);
+    p.selected = 4;
+    assert_ne!(p.output_hash(), h);
+}
