@@ -11,9 +11,13 @@
 //! `ego` (F32 [8], `EgoStatus::features`), default `weights/demo/straight.bin`.
 
 use clap::Parser;
+use diffrefiner::backend::ActElem;
 use diffrefiner::config::{EGO_STATUS_LEN, RASTER_CHANNELS, RASTER_H, RASTER_W};
 use diffrefiner::format::Blob;
-use diffrefiner::{perception, plan, proposal, refine, EgoStatus, Model, PlanOptions, Workspace};
+use diffrefiner::{
+    perception, plan, proposal, refine, EgoStatus, Int8Workspace, Model, PlanOptions, Workspace,
+    WorkspaceOf,
+};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -87,20 +91,44 @@ fn run(args: &Args) -> Result<(), String> {
     let load = Instant::now();
     let model = Model::from_bytes(&weights).map_err(|e| format!("{}: {e}", wpath.display()))?;
     let load_us = load.elapsed().as_secs_f64() * 1e6;
+    // The int8 path plans in an int8 workspace.
+    if model.is_int8() {
+        go(
+            args,
+            &wpath,
+            &model,
+            load_us,
+            &mut Box::new(Int8Workspace::new()),
+        )
+    } else {
+        go(
+            args,
+            &wpath,
+            &model,
+            load_us,
+            &mut Box::new(Workspace::new()),
+        )
+    }
+}
+
+fn go<A: ActElem>(
+    args: &Args,
+    wpath: &std::path::Path,
+    model: &Model<'_>,
+    load_us: f64,
+    ws: &mut WorkspaceOf<A>,
+) -> Result<(), String> {
     let (raster, ego) = scene(&read(&args.scene)?)?;
     let opts = PlanOptions {
         ddim_steps: args.steps,
     };
-    let mut ws = Box::new(Workspace::new());
-    let p = plan(&model, &mut ws, &raster, &ego, &opts).map_err(|e| e.to_string())?;
+    let p = plan(model, ws, &raster, &ego, &opts).map_err(|e| e.to_string())?;
 
     let runs = args.runs;
-    let plan_us = median_us(runs, || {
-        plan(&model, &mut ws, &raster, &ego, &opts).map(|_| ())
-    })?;
-    let perc_us = median_us(runs, || perception(&model, &mut ws, &raster, &ego))?;
-    let prop_us = median_us(runs, || proposal(&model, &mut ws))?;
-    let refine_us = median_us(runs, || refine(&model, &mut ws, &opts).map(|_| ()))?;
+    let plan_us = median_us(runs, || plan(model, ws, &raster, &ego, &opts).map(|_| ()))?;
+    let perc_us = median_us(runs, || perception(model, ws, &raster, &ego))?;
+    let prop_us = median_us(runs, || proposal(model, ws))?;
+    let refine_us = median_us(runs, || refine(model, ws, &opts).map(|_| ()))?;
 
     let best = p.trajectory();
     if args.json {
@@ -130,7 +158,7 @@ fn run(args: &Args) -> Result<(), String> {
             "candidates": cand,
             "scores": p.scores,
             "agents": agents,
-            "workspace_bytes": Workspace::BYTES,
+            "workspace_bytes": model.workspace_bytes(),
             "weights_bytes": model.weights_bytes(),
             "timing_us": {
                 "load": load_us,
@@ -171,7 +199,7 @@ fn run(args: &Args) -> Result<(), String> {
     }
     let scores: Vec<String> = p.scores.iter().map(|s| format!("{s:.3}")).collect();
     println!("scores: [{}]", scores.join(", "));
-    println!("workspace {} bytes", Workspace::BYTES);
+    println!("workspace {} bytes", model.workspace_bytes());
     println!(
         "timing (median of {runs}): plan {plan_us:.0} µs = perception {perc_us:.0} + proposal {prop_us:.0} + refine {refine_us:.0}; load {load_us:.0} µs"
     );

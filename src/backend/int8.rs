@@ -18,12 +18,12 @@ use super::{Activation, Backend, Point};
 use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
+use crate::kernels::layer_norm_f32;
 use crate::kernels::linear::dot_s8;
 use crate::kernels::{
     attention_s8, conv2d_s8, deformable_s8, mish_f32, quantize_f32, requantize, AttnShape,
     Conv2dShape, DeformShape, KernelError, MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
 };
-use crate::kernels::layer_norm_f32;
 
 use super::float::{typed, LN_EPS};
 
@@ -161,7 +161,10 @@ impl<'w> Int8Linear<'w> {
         same_len(y.len(), rows * self.out)?;
         for o in 0..self.out {
             let (w, b, m, s, sw) = self.channel(o)?;
-            for (xr, yr) in x.chunks_exact(self.per_out).zip(y.chunks_exact_mut(self.out)) {
+            for (xr, yr) in x
+                .chunks_exact(self.per_out)
+                .zip(y.chunks_exact_mut(self.out))
+            {
                 let acc = dot_s8(xr, xp.zero_point, w).saturating_add(b);
                 if let Some(yo) = yr.get_mut(o) {
                     *yo = match e {
@@ -185,7 +188,10 @@ impl<'w> Int8Linear<'w> {
         for o in 0..self.out {
             let (w, b, _, _, sw) = self.channel(o)?;
             let deq = xp.scale * sw;
-            for (xr, yr) in x.chunks_exact(self.per_out).zip(y.chunks_exact_mut(self.out)) {
+            for (xr, yr) in x
+                .chunks_exact(self.per_out)
+                .zip(y.chunks_exact_mut(self.out))
+            {
                 let acc = dot_s8(xr, xp.zero_point, w).saturating_add(b);
                 if let Some(yo) = yr.get_mut(o) {
                     *yo = acc as f32 * deq;
@@ -231,7 +237,11 @@ fn emit_for(act: Activation, yp: Int8Point) -> Emit {
 }
 
 /// Name `act.<point>.<suffix>`.
-fn point_tensor<'w>(blob: &Blob<'w>, p: Point, suffix: &str) -> Result<TensorView<'w>, FormatError> {
+fn point_tensor<'w>(
+    blob: &Blob<'w>,
+    p: Point,
+    suffix: &str,
+) -> Result<TensorView<'w>, FormatError> {
     let (a, b) = p.name_parts();
     blob.tensor(join(&[ACT_PREFIX, a, b, suffix]).as_str())
 }
@@ -323,7 +333,11 @@ impl<'w> Backend<'w> for Int8Backend {
         if n > CONV_OUT_MAX || n != s.out_c {
             return Err(KernelError::BadShape.into());
         }
-        let (mut b, mut m, mut sh) = ([0i32; CONV_OUT_MAX], [0i32; CONV_OUT_MAX], [0i32; CONV_OUT_MAX]);
+        let (mut b, mut m, mut sh) = (
+            [0i32; CONV_OUT_MAX],
+            [0i32; CONV_OUT_MAX],
+            [0i32; CONV_OUT_MAX],
+        );
         for (o, ((b, m), sh)) in b.iter_mut().zip(&mut m).zip(&mut sh).take(n).enumerate() {
             let (_, bo, mo, so, _) = l.channel(o)?;
             (*b, *m, *sh) = (bo, mo, so);
@@ -357,8 +371,7 @@ impl<'w> Backend<'w> for Int8Backend {
         _: &mut [f32],
     ) -> Result<(), Error> {
         let hw = map.h * map.w;
-        if l.per_out != map.c || y.len() != l.out * map.w || row >= map.h || x.len() != map.c * hw
-        {
+        if l.per_out != map.c || y.len() != l.out * map.w || row >= map.h || x.len() != map.c * hw {
             return Err(KernelError::BadShape.into());
         }
         let zp = i32::from(xp.zero_point);
@@ -653,13 +666,111 @@ fn table_rows(
         if r >= t.rows {
             return Err(KernelError::InputLen.into());
         }
-        let src = t
-            .t
-            .range(r * t.cols, t.cols)
-            .ok_or(KernelError::InputLen)?;
+        let src = t.t.range(r * t.cols, t.cols).ok_or(KernelError::InputLen)?;
         for (q, v) in yr.iter_mut().zip(src.iter()) {
             *q = f(*q, v);
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::{linear_s8, quantize_multiplier, LinearShape};
+    use std::vec::Vec;
+
+    fn le32(v: &[i32]) -> Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+    fn lef(v: &[f32]) -> Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn linear_matches_the_kernel_and_pointwise_row_an_integer_reference() {
+        // 3 → 2 layer; input point (0.05, zp 3), output point (0.1, zp −7).
+        let w: [i8; 6] = [10, -20, 127, -128, 5, 0];
+        let sw = [0.01f32, 0.02];
+        let (xp, yp) = (
+            Int8Point {
+                scale: 0.05,
+                zero_point: 3,
+            },
+            Int8Point {
+                scale: 0.1,
+                zero_point: -7,
+            },
+        );
+        let mut m = [0i32; 2];
+        let mut sh = [0i32; 2];
+        for c in 0..2 {
+            let r = f64::from(xp.scale) * f64::from(sw[c]) / f64::from(yp.scale);
+            (m[c], sh[c]) = quantize_multiplier(r).unwrap();
+        }
+        let bias = [100i32, -3000];
+        let (sb, mb, shb, bb) = (lef(&sw), le32(&m), le32(&sh), le32(&bias));
+        let l = Int8Linear {
+            w: &w,
+            scale: LeSlice::from_le_bytes(&sb).unwrap(),
+            mult: LeSlice::from_le_bytes(&mb).unwrap(),
+            shift: LeSlice::from_le_bytes(&shb).unwrap(),
+            bias: LeSlice::from_le_bytes(&bb).unwrap(),
+            out: 2,
+            per_out: 3,
+        };
+        let x: [i8; 6] = [-128, 127, 0, 50, -60, 3];
+        let mut be = Int8Backend;
+        for (act, lo) in [
+            (Activation::None, i8::MIN),
+            (Activation::Relu, yp.zero_point),
+        ] {
+            let mut got = [0i8; 4];
+            be.linear(&l, &x, xp, &mut got, yp, act, &mut []).unwrap();
+            let mut want = [0i8; 4];
+            let rq = Requant {
+                mult: &m,
+                shift: &sh,
+                out_zp: yp.zero_point,
+                act_min: lo,
+                act_max: 127,
+            };
+            let s = LinearShape {
+                rows: 2,
+                in_dim: 3,
+                out_dim: 2,
+            };
+            linear_s8(s, &x, xp.zero_point, &w, Some(&bias), &rq, &mut want).unwrap();
+            assert_eq!(got, want);
+        }
+        // Float output: exactly (Σ (x − zp)·w + b) · s_in · s_w, by hand.
+        let mut f = [0.0f32; 4];
+        be.linear_to_f32(&l, &x, xp, &mut f, yp, &mut []).unwrap();
+        for r in 0..2 {
+            for o in 0..2 {
+                let acc: i32 = (0..3)
+                    .map(|i| (i32::from(x[r * 3 + i]) - 3) * i32::from(w[o * 3 + i]))
+                    .sum::<i32>()
+                    + bias[o];
+                assert_eq!(f[r * 2 + o], acc as f32 * (xp.scale * sw[o]));
+            }
+        }
+        // Pointwise row over a CHW map (c = 3, h = 2, w = 2): row 1.
+        let map = MapShape { c: 3, h: 2, w: 2 };
+        let fm: [i8; 12] = [1, 2, 3, 4, -5, -6, -7, -8, 9, 10, 11, 12];
+        let mut y = [0.0f32; 4];
+        be.pointwise_row_to_f32(&l, map, &fm, xp, 1, &mut y, yp, &mut [])
+            .unwrap();
+        for o in 0..2 {
+            for col in 0..2 {
+                let acc: i32 = (0..3)
+                    .map(|c| (i32::from(fm[c * 4 + 2 + col]) - 3) * i32::from(w[o * 3 + c]))
+                    .sum::<i32>()
+                    + bias[o];
+                assert_eq!(y[o * 2 + col], acc as f32 * (xp.scale * sw[o]));
+            }
+        }
+    }
 }

@@ -11,6 +11,8 @@
 //!   predicted headings), the proposal decoder alone.
 //! - `refined_S`: the refiner's selected candidate (argmax of the refined
 //!   scores) after S = 1, 2, 5 DDIM steps.
+//! - `int8_refined_1` (with an int8 blob): `refined_1` planned by the core
+//!   crate's int8 path on the same rasters.
 
 use crate::export::{ego_features, LoadedModel, BATCH};
 use crate::fmath::DetMath;
@@ -33,6 +35,9 @@ pub const VARIANTS: [&str; 6] = [
     "refined_2",
     "refined_5",
 ];
+
+/// The int8 variant, reported after `VARIANTS` when an int8 blob is given.
+pub const INT8_VARIANT: &str = "int8_refined_1";
 
 /// Sensor seed of a scene's `next_frame` (the dataset renders only the
 /// current frame; the next frame gets its own noise, derived from the
@@ -111,6 +116,46 @@ pub fn evaluate(
     count: u64,
     progress: bool,
 ) -> anyhow::Result<Vec<Vec<Metrics>>> {
+    evaluate_with(model, None, split, seed, count, progress)
+}
+
+/// The selected trajectory of the core crate's int8 path (1 DDIM step).
+fn int8_plan(
+    m: &diffrefiner::Model<'_>,
+    raster: &[u8],
+    ego: &[f32; EGO_STATUS_LEN],
+) -> anyhow::Result<Trajectory> {
+    let ego = diffrefiner::EgoStatus::from_features(ego).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let mut ws = Box::new(diffrefiner::Int8Workspace::new());
+    let p = diffrefiner::plan(
+        m,
+        &mut ws,
+        raster,
+        &ego,
+        &diffrefiner::PlanOptions { ddim_steps: 1 },
+    )
+    .map_err(|e| anyhow::anyhow!("int8 plan: {e}"))?;
+    Ok(p.trajectory())
+}
+
+/// [`evaluate`], plus [`INT8_VARIANT`] (last) when `int8` holds an int8 blob.
+pub fn evaluate_with(
+    model: &LoadedModel,
+    int8: Option<&[u8]>,
+    split: Split,
+    seed: u64,
+    count: u64,
+    progress: bool,
+) -> anyhow::Result<Vec<Vec<Metrics>>> {
+    let int8 = int8
+        .map(diffrefiner::Model::from_bytes)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("int8 blob: {e}"))?;
+    ensure!(
+        int8.as_ref().is_none_or(|m| m.is_int8()),
+        "--int8 is not an int8 blob"
+    );
+    let variants = VARIANTS.len() + usize::from(int8.is_some());
     ensure!(split != Split::Train, "eval never scores train scenes");
     let pb = if progress {
         let pb =
@@ -125,8 +170,7 @@ pub fn evaluate(
     } else {
         ProgressBar::hidden()
     };
-    let mut per_variant: Vec<Vec<Metrics>> =
-        vec![Vec::with_capacity(count as usize); VARIANTS.len()];
+    let mut per_variant: Vec<Vec<Metrics>> = vec![Vec::with_capacity(count as usize); variants];
     let mut start = 0u64;
     while start < count {
         let end = (start + BATCH as u64).min(count);
@@ -146,8 +190,17 @@ pub fn evaluate(
         let mut plans = outs
             .iter()
             .map(|o| model_plans(&model.anchors, o))
-            .collect::<anyhow::Result<Vec<_>>>()?
-            .into_iter();
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        if let Some(m) = &int8 {
+            let q: Vec<Trajectory> = frames
+                .par_iter()
+                .map(|f| int8_plan(m, &f.0, &f.1))
+                .collect::<anyhow::Result<_>>()?;
+            for (p, t) in plans.iter_mut().zip(q) {
+                p.push(t);
+            }
+        }
+        let mut plans = plans.into_iter();
         let grouped: Vec<Planned> = prepared
             .iter()
             .map(|p| {
@@ -171,7 +224,7 @@ pub fn evaluate(
             })
             .collect();
         for m in scored {
-            ensure!(m.len() == VARIANTS.len(), "variant count");
+            ensure!(m.len() == variants, "variant count");
             for (v, x) in m.into_iter().enumerate() {
                 per_variant[v].push(x);
             }
@@ -187,6 +240,7 @@ pub fn evaluate(
 pub fn summaries(per_variant: &[Vec<Metrics>]) -> Vec<(&'static str, Summary)> {
     VARIANTS
         .iter()
+        .chain(std::iter::once(&INT8_VARIANT))
         .zip(per_variant)
         .map(|(n, m)| (*n, Summary::of(m)))
         .collect()
@@ -225,6 +279,10 @@ pub struct EvalArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Int8 blob for the `int8_refined_1` variant (default:
+    /// `diffrefiner-int8.bin` next to --weights, when it exists).
+    #[arg(long)]
+    pub int8: Option<PathBuf>,
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
@@ -239,7 +297,26 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
             LoadedModel::random(args.init_seed)?
         }
     };
-    let s = summaries(&evaluate(&model, args.split, args.seed, args.count, true)?);
+    let int8_path = args.int8.clone().or_else(|| {
+        let p = args
+            .weights
+            .as_ref()?
+            .with_file_name("diffrefiner-int8.bin");
+        p.exists().then_some(p)
+    });
+    let int8 = int8_path
+        .as_ref()
+        .map(|p| std::fs::read(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display())))
+        .transpose()?;
+    let per = evaluate_with(
+        &model,
+        int8.as_deref(),
+        args.split,
+        args.seed,
+        args.count,
+        true,
+    )?;
+    let s = summaries(&per);
     if args.json {
         println!("{}", serde_json::to_string(&to_json(&s)?)?);
         return Ok(());
@@ -250,13 +327,13 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         args.seed,
         args.count
     );
-    print!("{:<10}", "variant");
+    print!("{:<14}", "variant");
     for name in METRIC_NAMES {
         print!(" {name:>6}");
     }
     println!();
     for (n, v) in &s {
-        print!("{n:<10}");
+        print!("{n:<14}");
         for x in v.mean.values() {
             print!(" {x:>6.4}");
         }

@@ -542,6 +542,7 @@ pub struct ExportArgs {
 
 /// File names inside the output directory.
 pub const WEIGHTS_FILE: &str = "diffrefiner-f32.bin";
+pub const WEIGHTS_F16_FILE: &str = "diffrefiner-f16.bin";
 pub const REFERENCE_FILE: &str = "reference.bin";
 pub const DEMO_DIR: &str = "demo";
 
@@ -571,6 +572,10 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
         model.net.num_params(),
         weights.len()
     );
+    let f16 = model.to_blob_f16()?;
+    let hpath = args.out_dir.join(WEIGHTS_F16_FILE);
+    std::fs::write(&hpath, &f16).with_context(|| format!("writing {}", hpath.display()))?;
+    println!("{}: f16 weights, {} bytes", hpath.display(), f16.len());
     let r = reference(&model, Split::Test, args.seed, args.reference_scenes, crc)?;
     let rpath = args.out_dir.join(REFERENCE_FILE);
     let rbytes = r.to_blob()?;

@@ -47,6 +47,10 @@ pub struct QuantizeArgs {
     /// per-scene lower/upper percentile, averaged over scenes.
     #[arg(long, default_value_t = 100.0)]
     pub percentile: f64,
+    /// Also write the f16-weight blob of the same float weights here
+    /// (`LoadedModel::to_blob_f16`, as `export` does).
+    #[arg(long)]
+    pub f16_out: Option<PathBuf>,
 }
 
 /// Per-scene statistics of one point.
@@ -67,7 +71,10 @@ struct Calib {
 
 impl Observer for Calib {
     fn observe(&mut self, point: Point, values: &[f32]) {
-        self.values.entry(point).or_default().extend_from_slice(values);
+        self.values
+            .entry(point)
+            .or_default()
+            .extend_from_slice(values);
     }
 
     fn layer(&mut self, name: &str, x: Point, y: Point) {
@@ -133,18 +140,27 @@ fn calibrate(
 ) -> anyhow::Result<(BTreeMap<Point, Range>, BTreeMap<String, (Point, Point)>)> {
     // Check the blob once up front for a readable error.
     Net::<FloatBackend<f32>>::load(bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
-    type Scene = (BTreeMap<Point, Range>, BTreeMap<String, Vec<(Point, Point)>>);
+    type Scene = (
+        BTreeMap<Point, Range>,
+        BTreeMap<String, Vec<(Point, Point)>>,
+    );
     let per_scene: Vec<anyhow::Result<Scene>> = (0..args.calib_scenes)
         .into_par_iter()
         .map(|i| {
-            let net = Net::<FloatBackend<f32, Calib>>::load(bytes)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let net =
+                Net::<FloatBackend<f32, Calib>>::load(bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
             let (_, raster, ego) = test_input(Split::Train, args.seed, i);
             let ego = EgoStatus::from_features(&ego).map_err(|e| anyhow::anyhow!("{e:?}"))?;
             let mut ws = Box::new(Workspace::new());
             let mut b = FloatBackend::<f32, Calib>::new(Calib::default());
-            net.plan(&mut b, &mut ws, &raster, &ego, &PlanOptions { ddim_steps: 1 })
-                .map_err(|e| anyhow::anyhow!("calibration scene {i}: {e}"))?;
+            net.plan(
+                &mut b,
+                &mut ws,
+                &raster,
+                &ego,
+                &PlanOptions { ddim_steps: 1 },
+            )
+            .map_err(|e| anyhow::anyhow!("calibration scene {i}: {e}"))?;
             let mut c = b.observer;
             let ranges = c
                 .values
@@ -222,7 +238,10 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
             .map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
         ensure!(t.dtype() == DType::F32, "{name}: not F32");
         let v = t.f32().map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
-        Ok((v.iter().collect(), t.shape().dims().iter().map(|&d| d as usize).collect()))
+        Ok((
+            v.iter().collect(),
+            t.shape().dims().iter().map(|&d| d as usize).collect(),
+        ))
     };
     let mut done = std::collections::BTreeSet::new();
     for (name, &(xp, yp)) in &layers {
@@ -261,6 +280,11 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
 pub fn run(args: &QuantizeArgs) -> anyhow::Result<()> {
     let bytes = std::fs::read(&args.weights)
         .with_context(|| format!("reading {}", args.weights.display()))?;
+    if let Some(p) = &args.f16_out {
+        let f16 = crate::export::LoadedModel::from_blob(&bytes)?.to_blob_f16()?;
+        std::fs::write(p, &f16).with_context(|| format!("writing {}", p.display()))?;
+        println!("{}: {} bytes (f16 weights)", p.display(), f16.len());
+    }
     let out = quantize(&bytes, args)?;
     std::fs::write(&args.out, &out).with_context(|| format!("writing {}", args.out.display()))?;
     println!(

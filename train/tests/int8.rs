@@ -1,0 +1,72 @@
+//! `quantize`: deterministic bytes, an int8 blob the core loads and plans
+//! with, weights within half a step of the float weights, and activation
+//! parameters that cover their range with an exact zero.
+
+use diffrefiner::format::{Blob, DType};
+use diffrefiner::{EgoStatus, Int8Workspace, Model, PlanOptions};
+use diffrefiner_train::export::{test_input, LoadedModel};
+use diffrefiner_train::quantize::{act_qparams, quantize, quantize_weights, QuantizeArgs};
+use diffrefiner_train::world::Split;
+
+fn args(n: u64) -> QuantizeArgs {
+    QuantizeArgs {
+        weights: "unused".into(),
+        out: "unused".into(),
+        calib_scenes: n,
+        seed: 1,
+        percentile: 100.0,
+        f16_out: None,
+    }
+}
+
+#[test]
+fn quantize_is_deterministic_and_the_core_plans_with_it() {
+    let f32b = LoadedModel::random(3).unwrap().to_blob().unwrap();
+    let a = quantize(&f32b, &args(3)).unwrap();
+    let b = quantize(&f32b, &args(3)).unwrap();
+    assert_eq!(a, b, "same inputs, same bytes");
+    assert!(a.len() <= 1 << 20, "{} bytes", a.len());
+    let m = Model::from_bytes(&a).unwrap();
+    assert!(m.is_int8());
+    let (_, raster, ego) = test_input(Split::Test, 0, 0);
+    let ego = EgoStatus::from_features(&ego).unwrap();
+    let mut ws = Box::new(Int8Workspace::new());
+    let p = diffrefiner::plan(&m, &mut ws, &raster, &ego, &PlanOptions::default()).unwrap();
+    assert!(p.scores.iter().all(|s| s.is_finite()));
+
+    // Every int8 weight dequantises to within half a step of the float one.
+    let fb = Blob::parse(&f32b).unwrap();
+    let qb = Blob::parse(&a).unwrap();
+    let mut checked = 0;
+    for t in qb.tensors().filter(|t| t.dtype() == DType::I8) {
+        let q = qb.quantized(t.name()).unwrap();
+        let w: Vec<f32> = fb.tensor(t.name()).unwrap().f32().unwrap().iter().collect();
+        let per = w.len() / q.scale.len();
+        for (i, (&qi, &wi)) in q.weight.iter().zip(&w).enumerate() {
+            let s = q.scale.get(i / per).unwrap();
+            assert!(
+                (f32::from(qi) * s - wi).abs() <= 0.5 * s * 1.0001,
+                "{}",
+                t.name()
+            );
+        }
+        checked += 1;
+    }
+    assert!(checked > 10, "{checked} quantised weights");
+}
+
+#[test]
+fn quantisation_parameters() {
+    // Range [-1, 3]: 255 steps over 4, zero exactly a code.
+    let (s, z) = act_qparams(-1.0, 3.0);
+    assert!((s - 4.0 / 255.0).abs() < 1e-7);
+    assert!(((-1.0f32) / s + f32::from(z)).round() >= -128.0);
+    assert!((3.0f32 / s + f32::from(z)).round() <= 127.0);
+    // A non-negative range (after ReLU) puts zero at the lowest code.
+    assert_eq!(act_qparams(0.0, 6.0).1, -128);
+    // Ranges that exclude zero are widened to include it.
+    assert_eq!(act_qparams(2.0, 5.0).1, -128);
+    let (q, s) = quantize_weights(&[0.5, -1.0, 0.0, 0.0, 2.0, 1.0], 2);
+    assert_eq!(s, [1.0 / 127.0, 2.0 / 127.0]);
+    assert_eq!(q, [64, -127, 0, 0, 127, 64]);
+}
