@@ -230,6 +230,8 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
     }
 }
 
+// Variants differ in handle sizes; a no_std crate cannot box them.
+#[allow(clippy::large_enum_variant)]
 enum Inner<'w> {
     F32(Net<'w, FloatBackend<f32>>),
     F16(Net<'w, FloatBackend<f16>>),

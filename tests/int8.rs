@@ -75,7 +75,7 @@ fn agreement(got: &[Plan], want: &[Plan]) -> (f64, f64, f32) {
             .poses
             .iter()
             .zip(&b.poses)
-            .map(|(p, q)| f64::from((p.x - q.x).hypot(p.y - q.y)))
+            .map(|(p, q)| libm::hypot(f64::from(p.x - q.x), f64::from(p.y - q.y)))
             .sum::<f64>()
             / a.poses.len() as f64;
         disp += d;

@@ -133,11 +133,11 @@ pub fn quantize_weights(w: &[f32], channels: usize) -> (Vec<i8>, Vec<f32>) {
     (q, scales)
 }
 
-/// Runs the calibration: per point (lo, hi), and each layer's points.
-fn calibrate(
-    bytes: &[u8],
-    args: &QuantizeArgs,
-) -> anyhow::Result<(BTreeMap<Point, Range>, BTreeMap<String, (Point, Point)>)> {
+/// Per point (lo, hi), and each layer's (input, output) points.
+type Calibration = (BTreeMap<Point, Range>, BTreeMap<String, (Point, Point)>);
+
+/// Runs the calibration.
+fn calibrate(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Calibration> {
     // Check the blob once up front for a readable error.
     Net::<FloatBackend<f32>>::load(bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
     type Scene = (
