@@ -51,4 +51,4 @@ pub use plan::{Plan, PlanOptions};
 pub use types::{
     Agent, AgentClass, Command, EgoStatus, Pose, SemanticClass, Trajectory, TypeError,
 };
-pub use workspace::{Workspace, WorkspaceOf};
+pub use workspace::{Int8Workspace, Workspace, WorkspaceOf};
