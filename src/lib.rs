@@ -34,6 +34,7 @@ pub mod backend;
 pub(crate) mod blocks;
 pub mod config;
 pub mod error;
+pub mod fallback;
 pub mod format;
 pub mod kernels;
 pub mod model;
