@@ -6,3 +6,9 @@ rustup toolchain list | grep -q '^nightly' || rustup toolchain install nightly -
 rustup target add thumbv7em-none-eabihf
 rustup +nightly component add rust-src
 rustup component add clippy rustfmt
+
+# --- ffi (C/C++ examples, CMake example): compilers and cmake ---
+if ! command -v cmake >/dev/null || ! command -v gcc >/dev/null || ! command -v g++ >/dev/null; then
+  apt-get update -qq && apt-get install -y -qq cmake gcc g++
+fi
+# --- end ffi ---

@@ -20,5 +20,13 @@ cargo fmt --all --check
 echo "== clippy: the trainer uses deterministic float math only (clippy.toml)"
 cargo clippy -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
 
+# --- ffi ---
+echo "== ffi staticlib builds for thumbv7em-none-eabihf"
+cargo build -p diffrefiner-ffi --release --target thumbv7em-none-eabihf
+
+echo "== ffi: CMake example (cargo-built staticlib + C99 control loop)"
+scripts/test-cmake.sh
+# --- end ffi ---
+
 echo "== workspace tests"
 cargo test --workspace

@@ -1,0 +1,98 @@
+// diffrefiner C++17 wrapper over the C API (include/diffrefiner.h).
+//
+// diffrefiner::Planner owns aligned storage for one context. Errors:
+//  - the constructor throws diffrefiner::Error (status in .status()) when
+//    dr_init fails: a Planner always holds a usable context;
+//  - plan() / refine() never throw: a control loop must always get a
+//    trajectory. They return the dr_plan_output, which on any error holds
+//    the braking fallback (out.flags & DR_FLAG_FALLBACK, out.status = the error).
+//  - perception() / proposal() return the status.
+// The weight bytes are read in place: they must outlive the Planner.
+// A Planner is movable, not copyable; one Planner per thread at a time.
+#ifndef DIFFREFINER_HPP
+#define DIFFREFINER_HPP
+
+#include "diffrefiner.h"
+
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <new>
+#include <stdexcept>
+#include <string>
+#include <utility>
+
+namespace diffrefiner {
+
+class Error : public std::runtime_error {
+  public:
+    explicit Error(dr_status s) : std::runtime_error(dr_status_str(s)), status_(s) {}
+    dr_status status() const noexcept { return status_; }
+
+  private:
+    dr_status status_;
+};
+
+class Planner {
+  public:
+    Planner(const std::uint8_t *weights, std::size_t weights_len)
+        : mem_(static_cast<unsigned char *>(
+                   ::operator new(dr_context_size(), std::align_val_t(dr_context_align()))),
+               Free{}) {
+        dr_status s = dr_init(mem_.get(), dr_context_size(), weights, weights_len, &ctx_);
+        if (s != DR_OK) throw Error(s);
+    }
+
+    // The context does not move (its memory does not): moving hands over
+    // the storage and leaves the source empty.
+    Planner(Planner &&o) noexcept : mem_(std::move(o.mem_)), ctx_(o.ctx_) { o.ctx_ = nullptr; }
+    Planner &operator=(Planner &&o) noexcept {
+        if (this != &o) {
+            if (ctx_) dr_release(ctx_);
+            mem_ = std::move(o.mem_);
+            ctx_ = o.ctx_;
+            o.ctx_ = nullptr;
+        }
+        return *this;
+    }
+    Planner(const Planner &) = delete;
+    Planner &operator=(const Planner &) = delete;
+    ~Planner() {
+        if (ctx_) dr_release(ctx_);
+    }
+
+    dr_plan_output plan(const std::uint8_t *raster, std::size_t raster_len, const dr_ego_status &ego,
+                        std::uint32_t ddim_steps = 1) noexcept {
+        dr_plan_output out;
+        dr_plan_options opts{ddim_steps};
+        dr_plan(ctx_, raster, raster_len, &ego, &opts, &out);
+        return out;
+    }
+
+    dr_status perception(const std::uint8_t *raster, std::size_t raster_len,
+                         const dr_ego_status &ego) noexcept {
+        return dr_perception(ctx_, raster, raster_len, &ego);
+    }
+    dr_status proposal() noexcept { return dr_proposal(ctx_); }
+    dr_plan_output refine(std::uint32_t ddim_steps = 1) noexcept {
+        dr_plan_output out;
+        dr_plan_options opts{ddim_steps};
+        dr_refine(ctx_, &opts, &out);
+        return out;
+    }
+
+    static std::string version() { return dr_version(nullptr, nullptr, nullptr); }
+
+  private:
+    struct Free {
+        void operator()(unsigned char *p) const noexcept {
+            ::operator delete(p, std::align_val_t(dr_context_align()));
+        }
+    };
+    std::unique_ptr<unsigned char, Free> mem_;
+    dr_context *ctx_ = nullptr;
+};
+
+}  // namespace diffrefiner
+
+#endif

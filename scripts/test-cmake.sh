@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Configures, builds and runs the CMake example (examples/cmake): cargo
+# builds the staticlib, CMake links examples/c/control_loop.c against it.
+# Needs cmake, gcc (.ci/install.sh). PROFILE=test reuses the test build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+build="${BUILD_DIR:-target/cmake-example}"
+cmake -S examples/cmake -B "$build" -DDIFFREFINER_CARGO_PROFILE="${PROFILE:-release}" >/dev/null
+cmake --build "$build"
+out="$("$build/control_loop" weights/diffrefiner-f32.bin weights/demo)"
+echo "$out" | head -4
+# 20 ticks planned and the fallback shown.
+test "$(echo "$out" | grep -c '^tick .* status 0 (ok) flags 0 ')" -eq 20
+echo "$out" | grep -q '^tick 20 .* status 7 .* flags 1 '
+echo "cmake example: ok"
