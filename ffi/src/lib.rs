@@ -35,10 +35,14 @@ fn panic(_: &core::panic::PanicInfo) -> ! {
 use core::ffi::c_char;
 use core::mem::{align_of, size_of};
 use core::ptr;
-use diffrefiner::config::{NUM_ANCHORS, RASTER_CHANNELS, RASTER_H, RASTER_LEN, RASTER_W, TRAJ_POSES};
+use diffrefiner::config::{
+    NUM_ANCHORS, RASTER_CHANNELS, RASTER_H, RASTER_LEN, RASTER_W, TRAJ_POSES,
+};
 use diffrefiner::fallback::braking_trajectory;
 use diffrefiner::format::{Blob, FormatError};
-use diffrefiner::{Command, EgoStatus, Error, Model, Plan, PlanOptions, Trajectory, TypeError, Workspace};
+use diffrefiner::{
+    Command, EgoStatus, Error, Model, Plan, PlanOptions, Trajectory, TypeError, Workspace,
+};
 
 // ------------------------------------------------------------------ status codes
 
@@ -266,7 +270,9 @@ pub extern "C" fn dr_status_str(status: dr_status) -> *const c_char {
         DR_ERR_WEIGHTS_OTHER_CONFIG => {
             b"weight blob made for another network configuration (fingerprint)\0"
         }
-        DR_ERR_WEIGHTS_UNSUPPORTED => b"weight format version or dtype not supported by this build\0",
+        DR_ERR_WEIGHTS_UNSUPPORTED => {
+            b"weight format version or dtype not supported by this build\0"
+        }
         DR_ERR_RASTER_LENGTH => b"raster is not DR_RASTER_LEN bytes\0",
         DR_ERR_EGO_NON_FINITE => b"ego status not finite\0",
         DR_ERR_EGO_OUT_OF_RANGE => b"ego status or command out of range\0",
@@ -309,7 +315,11 @@ const VERSION_NUM: [u32; 3] = [
 /// # Safety
 /// Each pointer is NULL or valid for writing a `uint32_t`.
 #[no_mangle]
-pub unsafe extern "C" fn dr_version(major: *mut u32, minor: *mut u32, patch: *mut u32) -> *const c_char {
+pub unsafe extern "C" fn dr_version(
+    major: *mut u32,
+    minor: *mut u32,
+    patch: *mut u32,
+) -> *const c_char {
     for (p, v) in [major, minor, patch].into_iter().zip(VERSION_NUM) {
         if !p.is_null() && p.is_aligned() {
             // SAFETY: non-NULL and aligned; the caller promises validity.
@@ -591,7 +601,11 @@ unsafe fn finish(
         Err(status) => fallback_output(status, speed.0, speed.1),
     };
     if out.is_null() {
-        return if o.status == DR_OK { DR_ERR_NULL_POINTER } else { o.status };
+        return if o.status == DR_OK {
+            DR_ERR_NULL_POINTER
+        } else {
+            o.status
+        };
     }
     if !out.is_aligned() {
         return DR_ERR_MISALIGNED;
@@ -632,7 +646,9 @@ pub unsafe extern "C" fn dr_plan(
         let ego = ego_of(&ego_c?)?;
         let opts = unsafe { read_opts(opts) }?;
         c.last_speed = ego.velocity[0];
-        c.engine.plan(raster, &ego, &opts).map_err(|e| status_of(&e))
+        c.engine
+            .plan(raster, &ego, &opts)
+            .map_err(|e| status_of(&e))
     })();
     // SAFETY: `out` per the contract.
     unsafe { finish(out, result, speed) }

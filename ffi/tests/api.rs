@@ -16,7 +16,12 @@ fn shipped() -> &'static [u8] {
     W.get_or_init(weights)
 }
 
-fn plan(ctx: *mut dr_context, raster: &[u8], ego: &dr_ego_status, steps: u32) -> (dr_status, dr_plan_output) {
+fn plan(
+    ctx: *mut dr_context,
+    raster: &[u8],
+    ego: &dr_ego_status,
+    steps: u32,
+) -> (dr_status, dr_plan_output) {
     let mut out = zero_output();
     let opts = dr_plan_options { ddim_steps: steps };
     let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), ego, &opts, &mut out) };
@@ -58,7 +63,15 @@ fn leak(v: Vec<u8>) -> &'static [u8] {
 
 fn init_status(mem: &Mem, weights: &[u8]) -> (dr_status, *mut dr_context) {
     let mut ctx = 1usize as *mut dr_context; // must be overwritten with NULL on failure
-    let s = unsafe { dr_init(mem.ptr(), mem.len(), weights.as_ptr(), weights.len(), &mut ctx) };
+    let s = unsafe {
+        dr_init(
+            mem.ptr(),
+            mem.len(),
+            weights.as_ptr(),
+            weights.len(),
+            &mut ctx,
+        )
+    };
     (s, ctx)
 }
 
@@ -92,17 +105,35 @@ fn init_rejects_bad_arguments() {
     let w = shipped();
     let mem = Mem::new(64);
     unsafe {
-        assert_eq!(dr_init(mem.ptr(), mem.len(), w.as_ptr(), w.len(), null_mut()), DR_ERR_NULL_POINTER);
-        let mut ctx = 1usize as *mut dr_context;
-        assert_eq!(dr_init(null_mut(), mem.len(), w.as_ptr(), w.len(), &mut ctx), DR_ERR_NULL_POINTER);
-        assert!(ctx.is_null());
-        assert_eq!(dr_init(mem.ptr(), mem.len(), null(), w.len(), &mut ctx), DR_ERR_NULL_POINTER);
         assert_eq!(
-            dr_init(mem.ptr(), dr_context_size() - 1, w.as_ptr(), w.len(), &mut ctx),
+            dr_init(mem.ptr(), mem.len(), w.as_ptr(), w.len(), null_mut()),
+            DR_ERR_NULL_POINTER
+        );
+        let mut ctx = 1usize as *mut dr_context;
+        assert_eq!(
+            dr_init(null_mut(), mem.len(), w.as_ptr(), w.len(), &mut ctx),
+            DR_ERR_NULL_POINTER
+        );
+        assert!(ctx.is_null());
+        assert_eq!(
+            dr_init(mem.ptr(), mem.len(), null(), w.len(), &mut ctx),
+            DR_ERR_NULL_POINTER
+        );
+        assert_eq!(
+            dr_init(
+                mem.ptr(),
+                dr_context_size() - 1,
+                w.as_ptr(),
+                w.len(),
+                &mut ctx
+            ),
             DR_ERR_MEMORY_TOO_SMALL
         );
         let odd = mem.ptr().cast::<u8>().add(1).cast();
-        assert_eq!(dr_init(odd, mem.len() - 1, w.as_ptr(), w.len(), &mut ctx), DR_ERR_MISALIGNED);
+        assert_eq!(
+            dr_init(odd, mem.len() - 1, w.as_ptr(), w.len(), &mut ctx),
+            DR_ERR_MISALIGNED
+        );
         assert!(ctx.is_null());
     }
 }
@@ -120,7 +151,10 @@ fn init_rejects_bad_weights_and_poisons_the_context() {
         (w[..w.len() / 2].to_vec(), DR_ERR_WEIGHTS_INVALID),
         (b"not a weight blob".to_vec(), DR_ERR_WEIGHTS_INVALID),
         (std::mem::take(&mut other), DR_ERR_WEIGHTS_OTHER_CONFIG),
-        (reencode(w.clone(), |h, _| h.version += 1), DR_ERR_WEIGHTS_UNSUPPORTED),
+        (
+            reencode(w.clone(), |h, _| h.version += 1),
+            DR_ERR_WEIGHTS_UNSUPPORTED,
+        ),
     ];
     let (raster, ego) = scene("straight");
     for (bytes, want) in cases {
@@ -228,7 +262,10 @@ fn stages_check_their_order() {
         // No ego status seen yet: the fallback assumes standstill.
         assert_eq!(dr_refine(ctx, null(), &mut out), DR_ERR_STAGE_ORDER);
         assert_fallback(&out, DR_ERR_STAGE_ORDER, 0.0, true);
-        assert_eq!(dr_perception(ctx, raster.as_ptr(), raster.len(), &ego), DR_OK);
+        assert_eq!(
+            dr_perception(ctx, raster.as_ptr(), raster.len(), &ego),
+            DR_OK
+        );
         assert_eq!(dr_refine(ctx, null(), &mut out), DR_ERR_STAGE_ORDER);
         assert_fallback(&out, DR_ERR_STAGE_ORDER, ego.velocity[0], false);
         assert_eq!(dr_proposal(ctx), DR_OK);
@@ -240,8 +277,14 @@ fn stages_check_their_order() {
             assert_eq!(out_hash(&out), out_hash(&whole));
             assert_eq!(out.steps, steps);
         }
-        assert_eq!(dr_perception(ctx, raster.as_ptr(), 5, &ego), DR_ERR_RASTER_LENGTH);
-        assert_eq!(dr_perception(ctx, raster.as_ptr(), raster.len(), null()), DR_ERR_NULL_POINTER);
+        assert_eq!(
+            dr_perception(ctx, raster.as_ptr(), 5, &ego),
+            DR_ERR_RASTER_LENGTH
+        );
+        assert_eq!(
+            dr_perception(ctx, raster.as_ptr(), raster.len(), null()),
+            DR_ERR_NULL_POINTER
+        );
         assert_eq!(dr_proposal(null_mut()), DR_ERR_NULL_POINTER);
     }
 }
@@ -281,8 +324,15 @@ fn nan_weights_give_the_non_finite_fallback() {
     let base = w.as_ptr() as usize;
     let ranges: Vec<(usize, usize)> = blob
         .tensors()
-        .filter(|t| t.name().starts_with("refiner.") && t.dtype() == diffrefiner::format::DType::F32)
-        .map(|t| (t.bytes().as_ptr() as usize - base - HEADER_LEN, t.bytes().len()))
+        .filter(|t| {
+            t.name().starts_with("refiner.") && t.dtype() == diffrefiner::format::DType::F32
+        })
+        .map(|t| {
+            (
+                t.bytes().as_ptr() as usize - base - HEADER_LEN,
+                t.bytes().len(),
+            )
+        })
         .collect();
     assert!(!ranges.is_empty());
     let bad = leak(reencode(w.clone(), |_, payload| {
@@ -308,7 +358,10 @@ fn scene_reader_matches_the_core() {
     let mut len = 0usize;
     let mut ego = dr_ego_status::default();
     unsafe {
-        assert_eq!(dr_scene_from_blob(bytes.as_ptr(), bytes.len(), &mut r, &mut len, &mut ego), DR_OK);
+        assert_eq!(
+            dr_scene_from_blob(bytes.as_ptr(), bytes.len(), &mut r, &mut len, &mut ego),
+            DR_OK
+        );
         assert_eq!(std::slice::from_raw_parts(r, len), &want_raster[..]);
         assert_eq!(ego, want_ego);
         assert_eq!(
@@ -317,15 +370,22 @@ fn scene_reader_matches_the_core() {
         );
         // The weights are a valid blob without a `raster` tensor.
         let w = shipped();
-        assert_eq!(dr_scene_from_blob(w.as_ptr(), w.len(), &mut r, &mut len, &mut ego), DR_ERR_SCENE_INVALID);
-        assert_eq!(dr_scene_from_blob(bytes.as_ptr(), bytes.len(), null_mut(), &mut len, &mut ego), DR_ERR_NULL_POINTER);
+        assert_eq!(
+            dr_scene_from_blob(w.as_ptr(), w.len(), &mut r, &mut len, &mut ego),
+            DR_ERR_SCENE_INVALID
+        );
+        assert_eq!(
+            dr_scene_from_blob(bytes.as_ptr(), bytes.len(), null_mut(), &mut len, &mut ego),
+            DR_ERR_NULL_POINTER
+        );
     }
 }
 
 #[test]
 fn contexts_plan_concurrently_like_sequentially() {
     let scenes: Vec<_> = SCENES.iter().map(|n| scene(n)).collect();
-    let order = |t: usize| -> Vec<usize> { (0..6).map(|k| (k * (t + 1) + t) % scenes.len()).collect() };
+    let order =
+        |t: usize| -> Vec<usize> { (0..6).map(|k| (k * (t + 1) + t) % scenes.len()).collect() };
     // Sequential reference: one context, every (thread, tick) plan.
     let mem = Mem::new(0);
     let ctx = init(&mem, shipped());
@@ -347,7 +407,9 @@ fn contexts_plan_concurrently_like_sequentially() {
                     let ctx = init(&mem, shipped());
                     order
                         .into_iter()
-                        .map(|i| out_hash(&plan(ctx, &scenes[i].0, &scenes[i].1, 1 + (i as u32 % 2)).1))
+                        .map(|i| {
+                            out_hash(&plan(ctx, &scenes[i].0, &scenes[i].1, 1 + (i as u32 % 2)).1)
+                        })
                         .collect::<Vec<_>>()
                 })
             })
@@ -355,4 +417,21 @@ fn contexts_plan_concurrently_like_sequentially() {
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     assert_eq!(got, want);
+}
+
+#[test]
+fn init_and_plan_run_on_a_small_stack() {
+    // dr_init writes the ~600 KB workspace in place: no stack temporary of
+    // its size in an optimised build (the test profile is opt-level 2).
+    let (raster, ego) = scene("stop");
+    std::thread::Builder::new()
+        .stack_size(64 * 1024)
+        .spawn(move || {
+            let mem = Mem::new(0);
+            let ctx = init(&mem, shipped());
+            assert_eq!(plan(ctx, &raster, &ego, 5).0, DR_OK);
+        })
+        .unwrap()
+        .join()
+        .unwrap();
 }

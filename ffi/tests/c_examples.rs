@@ -17,12 +17,32 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// Libraries a Rust staticlib needs on Linux (`--print native-static-libs`).
-const NATIVE_LIBS: [&str; 7] = ["-lgcc_s", "-lutil", "-lrt", "-lpthread", "-lm", "-ldl", "-lc"];
+const NATIVE_LIBS: [&str; 7] = [
+    "-lgcc_s",
+    "-lutil",
+    "-lrt",
+    "-lpthread",
+    "-lm",
+    "-ldl",
+    "-lc",
+];
 
 fn staticlib() -> PathBuf {
-    let target = Path::new(env!("CARGO_TARGET_TMPDIR")).parent().expect("target dir").to_path_buf();
+    let target = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .parent()
+        .expect("target dir")
+        .to_path_buf();
     let status = Command::new(env!("CARGO"))
-        .args(["build", "-q", "-p", "diffrefiner-ffi", "--lib", "--profile", "test", "--target-dir"])
+        .args([
+            "build",
+            "-q",
+            "-p",
+            "diffrefiner-ffi",
+            "--lib",
+            "--profile",
+            "test",
+            "--target-dir",
+        ])
         .arg(&target)
         .current_dir(repo())
         .status()
@@ -59,12 +79,20 @@ fn run(exe: &Path) -> String {
         .current_dir(repo())
         .output()
         .expect("running the example");
-    assert!(out.status.success(), "{} failed: {}", exe.display(), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{} failed: {}",
+        exe.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8(out.stdout).expect("utf-8 output")
 }
 
 fn field<'a>(words: &'a [&'a str], key: &str) -> &'a str {
-    let i = words.iter().position(|w| *w == key).unwrap_or_else(|| panic!("no {key}"));
+    let i = words
+        .iter()
+        .position(|w| *w == key)
+        .unwrap_or_else(|| panic!("no {key}"));
     words[i + 1]
 }
 
@@ -72,9 +100,16 @@ fn field<'a>(words: &'a [&'a str], key: &str) -> &'a str {
 fn check_output(text: &str) -> usize {
     let w = weights();
     let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(lines[0], format!("diffrefiner {}", env!("CARGO_PKG_VERSION")));
+    assert_eq!(
+        lines[0],
+        format!("diffrefiner {}", env!("CARGO_PKG_VERSION"))
+    );
     let mut plans = 0;
-    for (i, line) in lines.iter().enumerate().filter(|(_, l)| l.starts_with("tick ")) {
+    for (i, line) in lines
+        .iter()
+        .enumerate()
+        .filter(|(_, l)| l.starts_with("tick "))
+    {
         let words: Vec<&str> = line.split_whitespace().collect();
         let tick: usize = field(&words, "tick").parse().unwrap();
         let scene_name = field(&words, "scene");
@@ -87,21 +122,32 @@ fn check_output(text: &str) -> usize {
             .split_whitespace()
             .skip(1)
             .map(|p| {
-                let v: Vec<u32> = p.split(',').map(|h| u32::from_str_radix(h, 16).unwrap()).collect();
+                let v: Vec<u32> = p
+                    .split(',')
+                    .map(|h| u32::from_str_radix(h, 16).unwrap())
+                    .collect();
                 [v[0], v[1], v[2]]
             })
             .collect();
         assert_eq!(traj.len(), 8, "{line}");
         let bits = |t: &diffrefiner::Trajectory| -> Vec<[u32; 3]> {
-            t.poses.iter().map(|q| [q.x.to_bits(), q.y.to_bits(), q.heading.to_bits()]).collect()
+            t.poses
+                .iter()
+                .map(|q| [q.x.to_bits(), q.y.to_bits(), q.heading.to_bits()])
+                .collect()
         };
         if let Some(base) = scene_name.strip_suffix("/truncated") {
             // The fallback: braking from the scene's forward speed.
             let (_, ego) = scene(base);
-            assert_eq!((status, flags, selected, steps), (DR_ERR_RASTER_LENGTH, DR_FLAG_FALLBACK, 0, 0));
+            assert_eq!(
+                (status, flags, selected, steps),
+                (DR_ERR_RASTER_LENGTH, DR_FLAG_FALLBACK, 0, 0)
+            );
             let t = braking_trajectory(ego.velocity[0]);
             assert_eq!(traj, bits(&t), "{line}");
-            let cands = std::iter::repeat_n(t, 20).flat_map(|t| t.poses).map(|q| [q.x, q.y, q.heading]);
+            let cands = std::iter::repeat_n(t, 20)
+                .flat_map(|t| t.poses)
+                .map(|q| [q.x, q.y, q.heading]);
             assert_eq!(hash, output_hash(cands, &[0.0; 20], 0));
         } else {
             let (raster, ego) = scene(scene_name);
@@ -124,10 +170,25 @@ fn c_and_cpp_examples_plan_like_the_rust_api() {
     std::fs::create_dir_all(&dir).unwrap();
     let c_exe = dir.join("control_loop");
     let cpp_exe = dir.join("control_loop_cpp");
-    compile("gcc", &["-std=c99", "-pedantic"], "examples/c/control_loop.c", &c_exe, &lib);
-    compile("g++", &["-std=c++17"], "examples/cpp/main.cpp", &cpp_exe, &lib);
+    compile(
+        "gcc",
+        &["-std=c99", "-pedantic"],
+        "examples/c/control_loop.c",
+        &c_exe,
+        &lib,
+    );
+    compile(
+        "g++",
+        &["-std=c++17"],
+        "examples/cpp/main.cpp",
+        &cpp_exe,
+        &lib,
+    );
     let c_out = run(&c_exe);
     assert_eq!(check_output(&c_out), 21);
     let cpp_out = run(&cpp_exe);
-    assert_eq!(cpp_out, c_out, "the C++ example prints what the C example prints");
+    assert_eq!(
+        cpp_out, c_out,
+        "the C++ example prints what the C example prints"
+    );
 }

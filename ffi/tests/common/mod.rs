@@ -23,11 +23,21 @@ pub fn scene(name: &str) -> (Vec<u8>, dr_ego_status) {
     let bytes = std::fs::read(repo().join(format!("weights/demo/{name}.bin"))).expect("demo scene");
     let blob = Blob::parse(&bytes).expect("scene blob");
     let raster = blob.tensor("raster").expect("raster").bytes().to_vec();
-    let f: Vec<f32> = blob.tensor("ego").expect("ego").f32().expect("f32").iter().collect();
+    let f: Vec<f32> = blob
+        .tensor("ego")
+        .expect("ego")
+        .f32()
+        .expect("f32")
+        .iter()
+        .collect();
     let command = f[4..].iter().position(|&v| v == 1.0).expect("one-hot") as u32;
     (
         raster,
-        dr_ego_status { velocity: [f[0], f[1]], acceleration: [f[2], f[3]], command },
+        dr_ego_status {
+            velocity: [f[0], f[1]],
+            acceleration: [f[2], f[3]],
+            command,
+        },
     )
 }
 
@@ -42,7 +52,8 @@ unsafe impl Send for Mem {}
 
 impl Mem {
     pub fn new(extra: usize) -> Self {
-        let layout = Layout::from_size_align(dr_context_size() + extra, dr_context_align()).unwrap();
+        let layout =
+            Layout::from_size_align(dr_context_size() + extra, dr_context_align()).unwrap();
         let ptr = unsafe { alloc_zeroed(layout) };
         assert!(!ptr.is_null());
         Mem { ptr, layout }
@@ -64,7 +75,15 @@ impl Drop for Mem {
 /// A context over `weights` (leaked for the test's duration).
 pub fn init(mem: &Mem, weights: &'static [u8]) -> *mut dr_context {
     let mut ctx = std::ptr::null_mut();
-    let s = unsafe { dr_init(mem.ptr(), mem.len(), weights.as_ptr(), weights.len(), &mut ctx) };
+    let s = unsafe {
+        dr_init(
+            mem.ptr(),
+            mem.len(),
+            weights.as_ptr(),
+            weights.len(),
+            &mut ctx,
+        )
+    };
     assert_eq!(s, DR_OK);
     assert!(!ctx.is_null());
     ctx
@@ -83,7 +102,11 @@ pub fn zero_output() -> dr_plan_output {
 
 /// 64-bit FNV-1a over every candidate's 8 × (x, y, heading) f32 LE, the 20
 /// scores f32 LE and `selected` u32 LE.
-pub fn output_hash(candidates: impl IntoIterator<Item = [f32; 3]>, scores: &[f32], selected: u32) -> u64 {
+pub fn output_hash(
+    candidates: impl IntoIterator<Item = [f32; 3]>,
+    scores: &[f32],
+    selected: u32,
+) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     let mut eat = |bytes: [u8; 4]| {
         for b in bytes {
@@ -105,7 +128,9 @@ pub fn output_hash(candidates: impl IntoIterator<Item = [f32; 3]>, scores: &[f32
 
 pub fn plan_hash(p: &diffrefiner::Plan) -> u64 {
     output_hash(
-        p.candidates.iter().flat_map(|t| t.poses.iter().map(|q| [q.x, q.y, q.heading])),
+        p.candidates
+            .iter()
+            .flat_map(|t| t.poses.iter().map(|q| [q.x, q.y, q.heading])),
         &p.scores,
         p.selected as u32,
     )
@@ -113,14 +138,21 @@ pub fn plan_hash(p: &diffrefiner::Plan) -> u64 {
 
 pub fn out_hash(o: &dr_plan_output) -> u64 {
     output_hash(
-        o.candidates.iter().flat_map(|t| t.iter().map(|q| [q.x, q.y, q.heading])),
+        o.candidates
+            .iter()
+            .flat_map(|t| t.iter().map(|q| [q.x, q.y, q.heading])),
         &o.scores,
         o.selected,
     )
 }
 
 /// The Rust API's plan of a scene.
-pub fn rust_plan(weights: &[u8], raster: &[u8], ego: &dr_ego_status, steps: usize) -> diffrefiner::Plan {
+pub fn rust_plan(
+    weights: &[u8],
+    raster: &[u8],
+    ego: &dr_ego_status,
+    steps: usize,
+) -> diffrefiner::Plan {
     let model = diffrefiner::Model::from_bytes(weights).unwrap();
     let mut ws = Box::new(diffrefiner::Workspace::new());
     let ego = diffrefiner::EgoStatus {
@@ -128,5 +160,12 @@ pub fn rust_plan(weights: &[u8], raster: &[u8], ego: &dr_ego_status, steps: usiz
         acceleration: ego.acceleration,
         command: diffrefiner::Command::from_index(ego.command as usize).unwrap(),
     };
-    diffrefiner::plan(&model, &mut ws, raster, &ego, &diffrefiner::PlanOptions { ddim_steps: steps }).unwrap()
+    diffrefiner::plan(
+        &model,
+        &mut ws,
+        raster,
+        &ego,
+        &diffrefiner::PlanOptions { ddim_steps: steps },
+    )
+    .unwrap()
 }
