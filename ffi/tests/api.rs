@@ -62,7 +62,7 @@ fn leak(v: Vec<u8>) -> &'static [u8] {
 }
 
 fn init_status(mem: &Mem, weights: &[u8]) -> (dr_status, *mut dr_context) {
-    let mut ctx = 1usize as *mut dr_context; // must be overwritten with NULL on failure
+    let mut ctx = std::ptr::dangling_mut::<dr_context>(); // must be overwritten with NULL on failure
     let s = unsafe {
         dr_init(
             mem.ptr(),
@@ -84,6 +84,11 @@ fn version_and_sizes() {
     assert!(!unsafe { dr_version(null_mut(), null_mut(), null_mut()) }.is_null());
     assert!(dr_context_size() >= diffrefiner::Workspace::BYTES);
     assert!(dr_context_align().is_power_of_two());
+    eprintln!(
+        "context: {} bytes, align {}",
+        dr_context_size(),
+        dr_context_align()
+    );
 }
 
 #[test]
@@ -109,7 +114,7 @@ fn init_rejects_bad_arguments() {
             dr_init(mem.ptr(), mem.len(), w.as_ptr(), w.len(), null_mut()),
             DR_ERR_NULL_POINTER
         );
-        let mut ctx = 1usize as *mut dr_context;
+        let mut ctx = std::ptr::dangling_mut::<dr_context>();
         assert_eq!(
             dr_init(null_mut(), mem.len(), w.as_ptr(), w.len(), &mut ctx),
             DR_ERR_NULL_POINTER
