@@ -190,40 +190,35 @@ pub struct dr_context {
     engine: Engine,
 }
 
-/// The runtime behind a context. An int8 model plugs in as a second
-/// variant (`Int8 { model, ws: WorkspaceOf<i8> }`) with its arms in
-/// `Engine::{perception, proposal, refine}` and `load_engine`; the context
-/// size follows (the larger variant).
-enum Engine {
-    Float {
-        model: Model<'static>,
-        ws: Workspace,
-    },
+/// The runtime behind a context: the model's views and its workspace, as
+/// plain fields so that `dr_init` can write each in place (an enum value
+/// would be built on the stack first: 600 KB). An int8 model plugs in as a
+/// `kind` tag plus a `union` of the float and int8 (`WorkspaceOf<i8>`)
+/// fields, each method matching on `kind`; the context size follows.
+struct Engine {
+    model: Model<'static>,
+    ws: Workspace,
 }
+
+/// The empty workspace, written in place by `dr_init` (all zero bytes, so
+/// the copy compiles to a memset in optimised builds).
+const EMPTY_WS: Workspace = Workspace::new();
 
 impl Engine {
     fn perception(&mut self, raster: &[u8], ego: &EgoStatus) -> Result<(), Error> {
-        match self {
-            Engine::Float { model, ws } => diffrefiner::perception(model, ws, raster, ego),
-        }
+        diffrefiner::perception(&self.model, &mut self.ws, raster, ego)
     }
 
     fn proposal(&mut self) -> Result<(), Error> {
-        match self {
-            Engine::Float { model, ws } => diffrefiner::proposal(model, ws),
-        }
+        diffrefiner::proposal(&self.model, &mut self.ws)
     }
 
     fn refine(&mut self, opts: &PlanOptions) -> Result<Plan, Error> {
-        match self {
-            Engine::Float { model, ws } => diffrefiner::refine(model, ws, opts),
-        }
+        diffrefiner::refine(&self.model, &mut self.ws, opts)
     }
 
     fn plan(&mut self, raster: &[u8], ego: &EgoStatus, opts: &PlanOptions) -> Result<Plan, Error> {
-        match self {
-            Engine::Float { model, ws } => diffrefiner::plan(model, ws, raster, ego, opts),
-        }
+        diffrefiner::plan(&self.model, &mut self.ws, raster, ego, opts)
     }
 }
 
@@ -399,14 +394,11 @@ pub unsafe extern "C" fn dr_init(
     };
     match result {
         Ok(model) => {
-            // SAFETY: the fields lie inside the checked memory. The engine is
-            // written in place (an optimising build stores the zeroed
-            // workspace directly, no stack temporary of its size).
+            // SAFETY: the fields lie inside the checked memory; each is
+            // written in place (no stack temporary of the workspace's size).
             unsafe {
-                ptr::addr_of_mut!((*ctx).engine).write(Engine::Float {
-                    model,
-                    ws: Workspace::new(),
-                });
+                ptr::addr_of_mut!((*ctx).engine.ws).write(EMPTY_WS);
+                ptr::addr_of_mut!((*ctx).engine.model).write(model);
                 ptr::addr_of_mut!((*ctx).init_status).write(DR_OK);
                 ptr::addr_of_mut!((*ctx).last_speed).write(f32::NAN);
                 ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_READY);
