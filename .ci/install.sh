@@ -26,3 +26,12 @@ fi
 # builds and briefly runs the fuzz targets (both on nightly).
 rustup +nightly component add miri
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --version 0.13.2 --locked
+
+# --- ffi (C/C++ examples, CMake example): compilers and cmake ---
+if ! command -v cmake >/dev/null || ! command -v gcc >/dev/null || ! command -v g++ >/dev/null; then
+  sudo=()
+  [ "$(id -u)" -eq 0 ] || sudo=(sudo)
+  "${sudo[@]}" apt-get update -qq
+  "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends cmake gcc g++
+fi
+# --- end ffi ---
