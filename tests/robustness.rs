@@ -2,9 +2,12 @@
 //! a plan or a precise error, never a panic, and any plan is finite and
 //! inside the documented ranges (docs/RUNTIME.md, "Output ranges").
 
+use diffrefiner::backend::ActElem;
 use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_LEN};
 use diffrefiner::format::{FormatError, HEADER_LEN};
-use diffrefiner::{plan, Command, EgoStatus, Error, Model, PlanOptions, Workspace};
+use diffrefiner::{
+    plan, Command, EgoStatus, Error, Int8Workspace, Model, PlanOptions, Workspace, WorkspaceOf,
+};
 use std::path::Path;
 
 /// splitmix64: a fixed-seed stream for the test cases (no dependency).
@@ -149,7 +152,37 @@ fn assert_in_range(p: &diffrefiner::Plan, what: &str) {
 fn hostile_plan_inputs_give_a_plan_in_range_or_an_error() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights");
     let mut ws = Box::new(Workspace::new());
+    let mut ws8 = Box::new(Int8Workspace::new());
     let mut rng = Rng(0x5EED_0002);
+    let mut paths = 0;
+    for name in [
+        "diffrefiner-f32.bin",
+        "diffrefiner-f16.bin",
+        "diffrefiner-int8.bin",
+    ] {
+        let bytes = std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let buf = aligned(&bytes);
+        let model = Model::from_bytes(view(&buf, bytes.len()))
+            .unwrap_or_else(|e| panic!("{name} does not load: {e}"));
+        let (plans, errors) = if model.is_int8() {
+            hostile(name, &model, &mut ws8, &mut rng)
+        } else {
+            hostile(name, &model, &mut ws, &mut rng)
+        };
+        println!("{name}: {plans} plans in range, {errors} precise errors");
+        assert!(plans > 0 && errors > 0);
+        paths += 1;
+    }
+    assert_eq!(paths, 3);
+}
+
+/// The hostile cases on one model, in its path's workspace: (plans, errors).
+fn hostile<A: ActElem>(
+    name: &str,
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<A>,
+    rng: &mut Rng,
+) -> (usize, usize) {
     let commands = [
         Command::Left,
         Command::Straight,
@@ -168,96 +201,70 @@ fn hostile_plan_inputs_give_a_plan_in_range_or_an_error() {
         3.0,
         40.0,
     ];
-    for name in [
-        "diffrefiner-f32.bin",
-        "diffrefiner-f16.bin",
-        "diffrefiner-int8.bin",
-    ] {
-        let Ok(bytes) = std::fs::read(dir.join(name)) else {
-            continue;
+    let (mut plans, mut errors) = (0, 0);
+    for case in 0..48 {
+        // Rasters: random bytes, all 0, all 255, sparse spikes.
+        let raster: Vec<u8> = match case % 4 {
+            0 => (0..RASTER_LEN).map(|_| rng.next() as u8).collect(),
+            1 => vec![0; RASTER_LEN],
+            2 => vec![255; RASTER_LEN],
+            _ => (0..RASTER_LEN)
+                .map(|_| if rng.below(50) == 0 { 255 } else { 0 })
+                .collect(),
         };
-        let buf = aligned(&bytes);
-        let Ok(model) = Model::from_bytes(view(&buf, bytes.len())) else {
-            // A path this runtime build cannot plan with (yet) is not this test's subject.
-            continue;
+        let ego = EgoStatus {
+            velocity: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
+            acceleration: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
+            command: commands[case % 4],
         };
-        let (mut plans, mut errors) = (0, 0);
-        for case in 0..48 {
-            // Rasters: random bytes, all 0, all 255, sparse spikes.
-            let raster: Vec<u8> = match case % 4 {
-                0 => (0..RASTER_LEN).map(|_| rng.next() as u8).collect(),
-                1 => vec![0; RASTER_LEN],
-                2 => vec![255; RASTER_LEN],
-                _ => (0..RASTER_LEN)
-                    .map(|_| if rng.below(50) == 0 { 255 } else { 0 })
-                    .collect(),
-            };
-            let ego = EgoStatus {
-                velocity: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
-                acceleration: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
-                command: commands[case % 4],
-            };
-            let steps = [0usize, 1, 2, 5, 6, usize::MAX][case % 6];
-            match plan(
-                &model,
-                &mut ws,
-                &raster,
-                &ego,
-                &PlanOptions { ddim_steps: steps },
-            ) {
-                Ok(p) => {
-                    plans += 1;
-                    assert!((1..=5).contains(&steps));
-                    assert!(
-                        ego.validate().is_ok(),
-                        "{name}: planned with invalid ego {ego:?}"
-                    );
-                    assert_in_range(&p, &format!("{name} case {case}"));
-                }
-                Err(Error::Steps { steps: s }) => {
-                    errors += 1;
-                    assert_eq!(s, steps);
-                    assert!(!(1..=5).contains(&steps));
-                }
-                Err(Error::Ego(_)) => {
-                    errors += 1;
-                    assert!(ego.validate().is_err());
-                }
-                Err(e) => panic!("{name} case {case}: unexpected {e}"),
+        let steps = [0usize, 1, 2, 5, 6, usize::MAX][case % 6];
+        match plan(model, ws, &raster, &ego, &PlanOptions { ddim_steps: steps }) {
+            Ok(p) => {
+                plans += 1;
+                assert!((1..=5).contains(&steps));
+                assert!(
+                    ego.validate().is_ok(),
+                    "{name}: planned with invalid ego {ego:?}"
+                );
+                assert_in_range(&p, &format!("{name} case {case}"));
             }
-            // Wrong raster lengths.
-            let short = &raster[..rng.below(RASTER_LEN)];
-            assert!(matches!(
-                plan(&model, &mut ws, short, &ego, &PlanOptions::default()),
-                Err(Error::RasterLength { .. } | Error::Ego(_))
-            ));
-        }
-        // Valid ego at the edges of its range, random rasters: always a plan.
-        for case in 0..24 {
-            let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
-            let v = [0.0, 0.1, 15.0, 20.0][case % 4];
-            let ego = EgoStatus {
-                velocity: [v, [0.0, -2.0, 2.0][case % 3]],
-                acceleration: [[-8.0, 0.0, 4.0][case % 3], 0.0],
-                command: commands[case % 4],
-            };
-            if ego.validate().is_err() {
-                continue;
+            Err(Error::Steps { steps: s }) => {
+                errors += 1;
+                assert_eq!(s, steps);
+                assert!(!(1..=5).contains(&steps));
             }
-            let p = plan(
-                &model,
-                &mut ws,
-                &raster,
-                &ego,
-                &PlanOptions {
-                    ddim_steps: 1 + case % 5,
-                },
-            )
-            .unwrap_or_else(|e| panic!("{name}: valid input refused: {e}"));
-            plans += 1;
-            assert_in_range(&p, &format!("{name} valid case {case}"));
+            Err(Error::Ego(_)) => {
+                errors += 1;
+                assert!(ego.validate().is_err());
+            }
+            Err(e) => panic!("{name} case {case}: unexpected {e}"),
         }
-        println!("{name}: {plans} plans in range, {errors} precise errors");
-        assert!(plans > 0 && errors > 0);
+        // Wrong raster lengths.
+        let short = &raster[..rng.below(RASTER_LEN)];
+        assert!(matches!(
+            plan(model, ws, short, &ego, &PlanOptions::default()),
+            Err(Error::RasterLength { .. } | Error::Ego(_))
+        ));
     }
+    // Valid ego at the edges of its range, random rasters: always a plan.
+    for case in 0..24 {
+        let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
+        let v = [0.0, 0.1, 15.0, 20.0][case % 4];
+        let ego = EgoStatus {
+            velocity: [v, [0.0, -2.0, 2.0][case % 3]],
+            acceleration: [[-8.0, 0.0, 4.0][case % 3], 0.0],
+            command: commands[case % 4],
+        };
+        if ego.validate().is_err() {
+            continue;
+        }
+        let opts = PlanOptions {
+            ddim_steps: 1 + case % 5,
+        };
+        let p = plan(model, ws, &raster, &ego, &opts)
+            .unwrap_or_else(|e| panic!("{name}: valid input refused: {e}"));
+        plans += 1;
+        assert_in_range(&p, &format!("{name} valid case {case}"));
+    }
+    (plans, errors)
 }

@@ -239,6 +239,7 @@ fn status_of(e: &Error) -> dr_status {
         Error::Ego(e) => ego_status_of(*e),
         Error::Steps { .. } => DR_ERR_STEPS,
         Error::StageOrder { .. } => DR_ERR_STAGE_ORDER,
+        Error::WrongWorkspace { .. } => DR_ERR_WEIGHTS_UNSUPPORTED,
         Error::Kernel(_) => DR_ERR_INTERNAL,
     }
 }
@@ -339,7 +340,13 @@ pub extern "C" fn dr_context_align() -> usize {
 }
 
 fn load_engine(weights: &'static [u8]) -> Result<Model<'static>, dr_status> {
-    Model::from_bytes(weights).map_err(|e| status_of(&e))
+    let model = Model::from_bytes(weights).map_err(|e| status_of(&e))?;
+    // The context holds the float path's workspace; int8 blobs need the
+    // smaller int8 workspace, which the C API does not carry yet.
+    if model.is_int8() {
+        return Err(DR_ERR_WEIGHTS_UNSUPPORTED);
+    }
+    Ok(model)
 }
 
 /// Initialises a context in `mem` (`mem_len` ≥ `dr_context_size()` bytes,
