@@ -8,6 +8,7 @@
 //! shared with the runtime.
 
 pub mod anchors;
+pub mod bench_peer;
 pub mod blob;
 pub mod eval;
 pub mod export;

@@ -1,7 +1,7 @@
 //! The `diffrefiner-train` command line.
 
 use clap::{Parser, Subcommand};
-use diffrefiner_train::{eval, export, render, scene_json, scorer, train, world};
+use diffrefiner_train::{bench_peer, eval, export, render, scene_json, scorer, train, world};
 
 #[derive(Parser)]
 #[command(
@@ -34,6 +34,8 @@ enum Cmd {
     Eval(eval::EvalArgs),
     /// Train the float DiffRefiner (k-means anchors, perception stage, end-to-end stage).
     Train(train::TrainArgs),
+    /// Time the runtime's plans against candle's forward pass (interleaved medians).
+    BenchPeer(bench_peer::BenchPeerArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -48,5 +50,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Input(a) => export::input_cmd(&a),
         Cmd::Eval(a) => eval::run(&a),
         Cmd::Train(a) => train::run(&a),
+        Cmd::BenchPeer(a) => bench_peer::run(&a),
     }
 }
