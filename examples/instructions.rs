@@ -19,6 +19,7 @@
 //! `callgrind_annotate` on the cheapest and the dearest plan and prints the
 //! functions whose instruction counts differ most (the input-dependent work).
 
+#[path = "../benches/common/mod.rs"]
 mod common;
 
 use common::{Scene, Weights};

@@ -51,10 +51,9 @@ pub struct BenchPeerArgs {
     pub write_f16: Option<PathBuf>,
 }
 
-/// One core path: its blob and per-round timings (µs).
+/// Per-round timings (µs) of one core path.
 struct CorePath {
     label: &'static str,
-    bytes: Vec<u8>,
     plan: Vec<f64>,
     stages: [Vec<f64>; 3],
 }
@@ -114,18 +113,19 @@ pub fn run(args: &BenchPeerArgs) -> anyhow::Result<()> {
     let ego = EgoStatus::from_features(&rec.ego).map_err(|e| anyhow::anyhow!("ego: {e:?}"))?;
     let opts = PlanOptions { ddim_steps: 1 };
 
-    let mut paths = vec![
-        CorePath::new("f32", std::fs::read(&args.weights)?),
-        CorePath::new("f16", loaded.to_blob_f16()?),
+    let mut blobs = vec![
+        ("f32", std::fs::read(&args.weights)?),
+        ("f16", loaded.to_blob_f16()?),
     ];
     if let Some(b) = int8_blob(&args.int8, &rec.raster, &ego) {
-        paths.push(CorePath::new("int8", b));
+        blobs.push(("int8", b));
     }
-    let models: Vec<Model<'_>> = paths
+    let models: Vec<Model<'_>> = blobs
         .iter()
-        .map(|p| Model::from_bytes(&p.bytes))
+        .map(|(_, b)| Model::from_bytes(b))
         .collect::<Result<_, _>>()
         .map_err(|e| anyhow::anyhow!("runtime load: {e}"))?;
+    let mut paths: Vec<CorePath> = blobs.iter().map(|(l, _)| CorePath::new(l)).collect();
     let mut ws = Box::new(Workspace::new());
 
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -209,10 +209,9 @@ pub fn run(args: &BenchPeerArgs) -> anyhow::Result<()> {
 }
 
 impl CorePath {
-    fn new(label: &'static str, bytes: Vec<u8>) -> Self {
+    fn new(label: &'static str) -> Self {
         Self {
             label,
-            bytes,
             plan: Vec::new(),
             stages: [Vec::new(), Vec::new(), Vec::new()],
         }
