@@ -8,7 +8,7 @@
 //! ```
 //!
 //! How it counts: the example re-runs itself under
-//! `valgrind --tool=callgrind --collect-atstart=no --toggle-collect=*measured_* --dump-after=*measured_*`.
+//! `valgrind --tool=callgrind --collect-atstart=no --toggle-collect=*measured_* --dump-after=*::measured_*`.
 //! The child calls one `#[inline(never)]` wrapper per measurement
 //! (`measured_plan`, `measured_perception`, ...); collection is on only
 //! inside them and a profile part is dumped when each returns, so part `i`
@@ -29,7 +29,12 @@ use std::hint::black_box;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-const PATTERN: &str = "*measured_*";
+/// Collection is toggled on entry/exit of these functions...
+const TOGGLE: &str = "*measured_*";
+/// ...and a part dumped after each returns. Valgrind 3.19 keeps one setting
+/// per pattern string: the same string for both options loses the dump, so
+/// the two patterns differ (and match the same four functions).
+const DUMP: &str = "*::measured_*";
 
 #[inline(never)]
 fn measured_plan(m: &Model<'_>, ws: &mut Workspace, s: &Scene, o: &PlanOptions) -> bool {
@@ -91,8 +96,8 @@ fn callgrind(w: &Weights, n: usize, dir: &Path) -> Result<Vec<PathBuf>, String> 
         .args([
             "--tool=callgrind",
             "--collect-atstart=no",
-            &format!("--toggle-collect={PATTERN}"),
-            &format!("--dump-after={PATTERN}"),
+            &format!("--toggle-collect={TOGGLE}"),
+            &format!("--dump-after={DUMP}"),
             &format!("--callgrind-out-file={}", out.display()),
             "--quiet",
         ])
@@ -130,13 +135,22 @@ fn per_function(path: &Path) -> BTreeMap<String, i64> {
     else {
         return m;
     };
+    // Self-cost lines: `Ir (p%) file:function [object]`; keyed by function
+    // (summing the inlined source files), lines without a share skipped.
     for line in String::from_utf8_lossy(&out.stdout).lines() {
-        let mut it = line.split_whitespace();
-        let (Some(ir), Some(rest)) = (it.next(), it.last()) else {
+        let line = line.trim_start();
+        let Some((ir, rest)) = line.split_once(' ') else {
             continue;
         };
-        if let Ok(ir) = ir.replace(',', "").parse::<i64>() {
-            *m.entry(rest.to_string()).or_insert(0) += ir;
+        let (Ok(ir), Some((_, rest))) = (ir.replace(',', "").parse::<i64>(), rest.split_once(')'))
+        else {
+            continue;
+        };
+        let rest = rest.trim();
+        let rest = rest.rsplit_once(" [").map_or(rest, |(f, _)| f);
+        let func = rest.split_once(':').map_or(rest, |(_, f)| f);
+        if func != "PROGRAM TOTALS" && !rest.ends_with("TOTALS") {
+            *m.entry(func.to_string()).or_insert(0) += ir;
         }
     }
     m
