@@ -142,10 +142,16 @@ fn per_function(path: &Path) -> BTreeMap<String, i64> {
         let Some((ir, rest)) = line.split_once(' ') else {
             continue;
         };
-        let (Ok(ir), Some((_, rest))) = (ir.replace(',', "").parse::<i64>(), rest.split_once(')'))
+        // Lines without a `(p%)` share are the call chain above the toggled
+        // functions (main, …), not self costs.
+        let (Ok(ir), Some((share, rest))) =
+            (ir.replace(',', "").parse::<i64>(), rest.split_once(')'))
         else {
             continue;
         };
+        if !(share.trim_start().starts_with('(') && share.ends_with('%')) {
+            continue;
+        }
         let rest = rest.trim();
         let rest = rest.rsplit_once(" [").map_or(rest, |(f, _)| f);
         let func = rest.split_once(':').map_or(rest, |(_, f)| f);
