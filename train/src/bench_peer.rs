@@ -261,3 +261,16 @@ fn print_macs(paths: &[CorePath]) {
     }
     println!();
 }
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    #[test]
+    fn median_is_the_middle_of_the_sorted_timings() {
+        assert_eq!(median(&[5.0, 1.0, 3.0]), Some(3.0));
+        // Even count: the upper of the two middle values.
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), Some(3.0));
+        assert_eq!(median(&[]), None);
+    }
+}
