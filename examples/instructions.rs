@@ -142,8 +142,9 @@ fn per_function(path: &Path) -> BTreeMap<String, i64> {
         let Some((ir, rest)) = line.split_once(' ') else {
             continue;
         };
-        // Lines without a `(p%)` share are the call chain above the toggled
-        // functions (main, …), not self costs.
+        // Lines without a `(p%)` share are zero-cost entries. The frames
+        // above the measured wrapper (main, `(below main)`, …) are charged the
+        // whole difference and show up first: read them as the total.
         let (Ok(ir), Some((share, rest))) =
             (ir.replace(',', "").parse::<i64>(), rest.split_once(')'))
         else {
