@@ -1,7 +1,9 @@
 //! The `diffrefiner-train` command line.
 
 use clap::{Parser, Subcommand};
-use diffrefiner_train::{eval, export, quantize, render, scene_json, scorer, train, world};
+use diffrefiner_train::{
+    bench_peer, eval, export, quantize, render, scene_json, scorer, train, world,
+};
 
 #[derive(Parser)]
 #[command(
@@ -36,6 +38,8 @@ enum Cmd {
     Quantize(quantize::QuantizeArgs),
     /// Train the float DiffRefiner (k-means anchors, perception stage, end-to-end stage).
     Train(train::TrainArgs),
+    /// Time the runtime's plans against candle's forward pass (interleaved medians).
+    BenchPeer(bench_peer::BenchPeerArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -51,5 +55,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Eval(a) => eval::run(&a),
         Cmd::Quantize(a) => quantize::run(&a),
         Cmd::Train(a) => train::run(&a),
+        Cmd::BenchPeer(a) => bench_peer::run(&a),
     }
 }
