@@ -451,7 +451,8 @@ fn loading_errors_name_the_problem() {
         }
         r => panic!("expected WrongDType, got {:?}", r.err()),
     }
-    // Int8 weights: no backend in this build yet.
+    // An I8 first weight selects the int8 path, which then names the first
+    // int8 tensor this float blob lacks (its activation scales).
     let i8_blob = rebuild(&blob, None, |n| {
         if n == "perception.encoder.conv1.weight" {
             Edit::AsI8
@@ -459,10 +460,12 @@ fn loading_errors_name_the_problem() {
             Edit::Keep
         }
     });
-    assert_eq!(
-        Model::from_bytes(&i8_blob).err(),
-        Some(Error::UnsupportedWeights { dtype: DType::I8 })
-    );
+    match Model::from_bytes(&i8_blob).err() {
+        Some(Error::Format(diffrefiner::format::FormatError::NotFound { name })) => {
+            assert!(name.as_str().starts_with("act."), "{name}")
+        }
+        r => panic!("expected a missing activation scale, got {r:?}"),
+    }
     // F16 weights with F16 anchors also load (anchors may be either).
     let all16 = rebuild(&blob, None, |_| Edit::AsF16);
     assert_eq!(Model::from_bytes(&all16).unwrap().dtype(), DType::F16);
