@@ -493,21 +493,38 @@ fn table_rows<E: WeightElem>(
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
-    use std::vec::Vec;
 
-    /// Records which points were reported and how many values each time.
+    /// Records which points were reported and how many values each time
+    /// (the first 16 reports; fixed storage, the core has no alloc).
     #[derive(Default)]
-    struct Log(Vec<(Point, usize, f32)>);
+    struct Log {
+        seen: [Option<(Point, usize, f32)>; 16],
+        n: usize,
+    }
     impl Observer for Log {
         fn observe(&mut self, p: Point, v: &[f32]) {
-            self.0.push((p, v.len(), v.iter().sum()));
+            if let Some(slot) = self.seen.get_mut(self.n) {
+                *slot = Some((p, v.len(), v.iter().sum()));
+            }
+            self.n += 1;
         }
     }
 
-    fn le(v: &[f32]) -> Vec<u8> {
-        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    /// Little-endian bytes of up to 16 f32 values, in fixed storage.
+    struct Le([u8; 64], usize);
+    impl core::ops::Deref for Le {
+        type Target = [u8];
+        fn deref(&self) -> &[u8] {
+            &self.0[..self.1]
+        }
+    }
+    fn le(v: &[f32]) -> Le {
+        let mut out = Le([0u8; 64], 4 * v.len());
+        for (o, x) in out.0.chunks_exact_mut(4).zip(v) {
+            o.copy_from_slice(&x.to_le_bytes());
+        }
+        out
     }
 
     #[test]
@@ -560,13 +577,16 @@ mod tests {
             ),
             Err(Error::Kernel(KernelError::InputLen))
         );
-        let log: Vec<(Point, usize)> = be.observer.0.iter().map(|e| (e.0, e.1)).collect();
+        let log = &be.observer;
+        assert_eq!(log.n, 3);
+        let seen: [Option<(Point, usize)>; 3] =
+            core::array::from_fn(|i| log.seen[i].map(|e| (e.0, e.1)));
         assert_eq!(
-            log,
+            seen,
             [
-                (Point::DetHidden, 6),
-                (Point::EgoFeatures, 2),
-                (Point::EgoToken, 3)
+                Some((Point::DetHidden, 6)),
+                Some((Point::EgoFeatures, 2)),
+                Some((Point::EgoToken, 3))
             ]
         );
 
