@@ -115,6 +115,17 @@ impl LoadedModel {
     /// The float weight blob: every parameter under its name as F32, plus
     /// `anchors` [20, 8, 2]. Canonical: the same model gives the same bytes.
     pub fn to_blob(&self) -> anyhow::Result<Vec<u8>> {
+        self.write_blob(false)
+    }
+
+    /// The f16-weight blob: every parameter under its name as F16 (rounded
+    /// to nearest even), `anchors` kept F32 (coordinates, not weights: an
+    /// f16 ulp at 50 m is 3 cm). The runtime runs it on its f16-weight path.
+    pub fn to_blob_f16(&self) -> anyhow::Result<Vec<u8>> {
+        self.write_blob(true)
+    }
+
+    fn write_blob(&self, f16: bool) -> anyhow::Result<Vec<u8>> {
         let vars = self
             .net
             .varmap()
@@ -126,27 +137,11 @@ impl LoadedModel {
         let mut w = BlobWriter::new();
         for (name, var) in &vars {
             let v: Vec<f32> = var.flatten_all()?.to_vec1()?;
-            w.add_f32(name, var.dims(), &v)?;
-        }
-        w.add_f32(ANCHORS_NAME, &[NUM_ANCHORS, TRAJ_POSES, 2], &self.anchors)?;
-        Ok(w.finish())
-    }
-
-    /// The f16-weight blob: every parameter under its name as F16 (rounded
-    /// to nearest even), `anchors` kept F32 (coordinates, not weights: an
-    /// f16 ulp at 50 m is 3 cm). The runtime runs it on its f16-weight path.
-    pub fn to_blob_f16(&self) -> anyhow::Result<Vec<u8>> {
-        let vars = self
-            .net
-            .varmap()
-            .data()
-            .lock()
-            .map_err(|_| anyhow::anyhow!("varmap lock poisoned"))?
-            .clone();
-        let mut w = BlobWriter::new();
-        for (name, var) in &vars {
-            let v: Vec<f32> = var.flatten_all()?.to_vec1()?;
-            w.add_f32_as_f16(name, var.dims(), &v)?;
+            if f16 {
+                w.add_f32_as_f16(name, var.dims(), &v)?;
+            } else {
+                w.add_f32(name, var.dims(), &v)?;
+            }
         }
         w.add_f32(ANCHORS_NAME, &[NUM_ANCHORS, TRAJ_POSES, 2], &self.anchors)?;
         Ok(w.finish())
