@@ -1,4 +1,5 @@
-//! The `train` subcommand: the two-stage DiffRefiner recipe.
+//! The `train` subcommand: the DiffRefiner recipe (the paper's two stages,
+//! then a short multi-step consistency stage).
 //!
 //! 1. Generate `scenes` Train-split samples into memory (rayon, index order)
 //!    and cluster their expert trajectories into the planning anchors
@@ -7,6 +8,15 @@
 //! 3. Stage 2 (end to end): every loss with the paper's weights
 //!    (`LossWeights::default()`), fresh AdamW moments over all parameters,
 //!    refiner trained on q(x_t | proposals), t ~ U{0..DDIM_TRUNC_STEPS}.
+//! 4. Stage 3 (multi-step consistency, `stage3_steps`): the refiner alone
+//!    (fresh AdamW over `refiner.*`, peak lr × [`STAGE3_LR_SCALE`]) on the
+//!    inference DDIM chain itself ([`RefineMode::Unrolled`]): per step a
+//!    step count n ~ U{1..=DDIM_MAX_STEPS}, each sample started from the
+//!    unnoised proposals or (half the time) from q(x_{t_0} | proposals), the
+//!    refinement loss averaged over the n passes. Stage 2 only ever shows
+//!    the refiner proposals, so at inference its later passes correct
+//!    already-refined candidates as if they were proposals and overshoot
+//!    (docs/RESULTS.md); this stage trains it on its own outputs.
 //!
 //! Determinism and resume: all training randomness (sample order, t, noise)
 //! is a pure function of (seed, global step) — each step draws from its own
@@ -25,7 +35,7 @@ use crate::world::gen::{sensor_seed, Sample};
 use crate::world::{self, splitmix64, Split};
 use anyhow::{ensure, Context, Result};
 use candle_core::{backprop::GradStore, Device, Tensor, Var};
-use diffrefiner::config::{DDIM_TRUNC_STEPS, NUM_ANCHORS, TRAJ_POSES};
+use diffrefiner::config::{DDIM_MAX_STEPS, DDIM_TRUNC_STEPS, NUM_ANCHORS, TRAJ_POSES};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -41,6 +51,10 @@ use std::time::Instant;
 pub const STATE_VERSION: u32 = 1;
 /// Checkpoint tensor holding the k-means anchors [20, 8, 2].
 pub const ANCHORS_TENSOR: &str = "anchors";
+/// Stage 3's peak learning rate relative to `Recipe::lr` (a fine-tune).
+pub const STAGE3_LR_SCALE: f64 = 0.3;
+/// Stage 3's length in the full recipe.
+pub const STAGE3_STEPS: u64 = 1500;
 
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct TrainArgs {
@@ -59,6 +73,9 @@ pub struct TrainArgs {
     /// End-to-end steps.
     #[arg(long)]
     pub stage2_steps: Option<u64>,
+    /// Multi-step consistency steps (refiner only, on the DDIM chain).
+    #[arg(long)]
+    pub stage3_steps: Option<u64>,
     /// Samples per step.
     #[arg(long)]
     pub batch: Option<usize>,
@@ -77,7 +94,8 @@ pub struct TrainArgs {
     /// Tiny recipe for tests and a quick check (64 scenes, 10 + 10 steps, batch 4).
     #[arg(long)]
     pub smoke: bool,
-    /// Continue from the checkpoint in --out (the recipe must match).
+    /// Continue from the checkpoint in --out (the recipe must match, except
+    /// that a run that has not entered stage 3 may be given more stage-3 steps).
     #[arg(long)]
     pub resume: bool,
     /// Stop (with a checkpoint) once this many steps in total are done.
@@ -92,6 +110,9 @@ pub struct Recipe {
     pub scenes: u64,
     pub stage1_steps: u64,
     pub stage2_steps: u64,
+    /// Absent in runs made before stage 3 existed (= 0).
+    #[serde(default)]
+    pub stage3_steps: u64,
     pub batch: usize,
     pub lr: f64,
     pub weight_decay: f64,
@@ -110,6 +131,7 @@ impl Recipe {
                 scenes: 64,
                 stage1_steps: 10,
                 stage2_steps: 10,
+                stage3_steps: 6,
                 batch: 4,
                 lr: 2e-3,
                 weight_decay: 1e-4,
@@ -122,6 +144,7 @@ impl Recipe {
                 scenes: 8000,
                 stage1_steps: 3000,
                 stage2_steps: 7000,
+                stage3_steps: STAGE3_STEPS,
                 batch: 8,
                 lr: 1e-3,
                 weight_decay: 1e-4,
@@ -133,6 +156,7 @@ impl Recipe {
             scenes: a.scenes.unwrap_or(base.scenes),
             stage1_steps: a.stage1_steps.unwrap_or(base.stage1_steps),
             stage2_steps: a.stage2_steps.unwrap_or(base.stage2_steps),
+            stage3_steps: a.stage3_steps.unwrap_or(base.stage3_steps),
             batch: a.batch.unwrap_or(base.batch),
             lr: a.lr.unwrap_or(base.lr),
             weight_decay: a.weight_decay.unwrap_or(base.weight_decay),
@@ -143,32 +167,62 @@ impl Recipe {
     }
 
     fn total_steps(&self) -> u64 {
-        self.stage1_steps + self.stage2_steps
+        self.stage1_steps + self.stage2_steps + self.stage3_steps
+    }
+
+    /// (first global step, length) of stage 1, 2, 3.
+    fn stages(&self) -> [(u64, u64); 3] {
+        let s2 = self.stage1_steps;
+        let s3 = s2 + self.stage2_steps;
+        [
+            (0, self.stage1_steps),
+            (s2, self.stage2_steps),
+            (s3, self.stage3_steps),
+        ]
     }
 
     fn stage_of(&self, step: u64) -> u8 {
-        if step < self.stage1_steps {
+        let [_, (s2, _), (s3, _)] = self.stages();
+        if step < s2 {
             1
-        } else {
+        } else if step < s3 {
             2
+        } else {
+            3
         }
     }
 
     /// Learning rate of global `step`: per stage, linear warm-up over 5 % of
-    /// its steps, then cosine decay to 5 % of the peak.
+    /// its steps, then cosine decay to 5 % of the peak (stage 3's peak is
+    /// scaled by [`STAGE3_LR_SCALE`]).
     pub fn lr_at(&self, step: u64) -> f64 {
-        let (i, n) = if step < self.stage1_steps {
-            (step, self.stage1_steps)
+        let stage = self.stage_of(step);
+        let (first, n) = self.stages()[usize::from(stage - 1)];
+        let i = step - first;
+        let peak = if stage == 3 {
+            self.lr * STAGE3_LR_SCALE
         } else {
-            (step - self.stage1_steps, self.stage2_steps)
+            self.lr
         };
         let warm = (n / 20).max(1);
         if i < warm {
-            return self.lr * (i + 1) as f64 / warm as f64;
+            return peak * (i + 1) as f64 / warm as f64;
         }
         let p = (i - warm) as f64 / (n - warm).max(1) as f64;
         let floor = 0.05;
-        self.lr * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * p).dcos()))
+        peak * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * p).dcos()))
+    }
+
+    /// Whether a checkpoint of `self` can be continued under `new`: the same
+    /// recipe, or only more stage-3 steps while stage 3 has not started.
+    fn continues_as(&self, new: &Recipe, step: u64) -> bool {
+        self == new
+            || (self.stage3_steps == 0
+                && step <= self.stage1_steps + self.stage2_steps
+                && Recipe {
+                    stage3_steps: new.stage3_steps,
+                    ..self.clone()
+                } == *new)
     }
 }
 
@@ -462,12 +516,18 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             s.version
         );
         ensure!(
-            s.recipe == recipe,
+            s.recipe.continues_as(&recipe, s.step),
             "--resume with a different recipe: checkpoint {:?}, now {:?}",
             s.recipe,
             recipe
         );
-        Some(s)
+        // An extension by stage 3 (same stages 1-2, so the same weights so
+        // far) continues where the shorter run ended.
+        Some(State {
+            finished: s.step == recipe.total_steps(),
+            recipe: recipe.clone(),
+            ..s
+        })
     } else {
         None
     };
@@ -505,7 +565,11 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         order_seed: order_seed(recipe.seed),
         finished: false,
     };
-    let prefix = |stage: u8| if stage == 1 { "perception." } else { "" };
+    let prefix = |stage: u8| match stage {
+        1 => "perception.",
+        2 => "",
+        _ => "refiner.",
+    };
     let mut opt = AdamW::new(&net, prefix(1), recipe.weight_decay)?;
     if let Some(s) = resume_state {
         net.load(&out.join("model.safetensors"))?;
@@ -529,6 +593,13 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         refine: 0.0,
         ..LossWeights::default()
     };
+    let refine_only = LossWeights {
+        proposal: 0.0,
+        seg: 0.0,
+        agent_cls: 0.0,
+        agent_box: 0.0,
+        ..LossWeights::default()
+    };
     let end = args
         .stop_after
         .map_or(recipe.total_steps(), |s| s.min(recipe.total_steps()));
@@ -548,17 +619,13 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             if let Some((_, b)) = bar.take() {
                 b.finish();
             }
-            let (first, len) = if stage == 1 {
-                (0, recipe.stage1_steps)
-            } else {
-                (recipe.stage1_steps, recipe.stage2_steps)
-            };
+            let (first, len) = recipe.stages()[usize::from(stage - 1)];
             let b = ProgressBar::new(len)
                 .with_style(style.clone())
-                .with_prefix(if stage == 1 {
-                    "stage 1 perception"
-                } else {
-                    "stage 2 end-to-end"
+                .with_prefix(match stage {
+                    1 => "stage 1 perception",
+                    2 => "stage 2 end-to-end",
+                    _ => "stage 3 multi-step",
                 });
             b.set_position(step - first);
             bar = Some((stage, b));
@@ -569,18 +636,26 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let idx = order.batch(step, recipe.batch);
         let b = make_batch(&samples, &idx, &dev)?;
         let noise = normals(&mut rng, recipe.batch * NUM_ANCHORS * TRAJ_POSES * 2);
-        let timesteps: Vec<usize> = (0..recipe.batch)
-            .map(|_| rng.gen_range(0..DDIM_TRUNC_STEPS))
-            .collect();
-        let mode = RefineMode::Train {
-            timesteps,
-            noise: Tensor::from_vec(noise, (recipe.batch, NUM_ANCHORS, TRAJ_POSES, 2), &dev)?,
+        let noise = Tensor::from_vec(noise, (recipe.batch, NUM_ANCHORS, TRAJ_POSES, 2), &dev)?;
+        let mode = if stage == 3 {
+            RefineMode::Unrolled {
+                steps: rng.gen_range(1..=DDIM_MAX_STEPS),
+                noise,
+                noised: (0..recipe.batch).map(|_| rng.gen_bool(0.5)).collect(),
+            }
+        } else {
+            RefineMode::Train {
+                timesteps: (0..recipe.batch)
+                    .map(|_| rng.gen_range(0..DDIM_TRUNC_STEPS))
+                    .collect(),
+                noise,
+            }
         };
         let o = net.forward(&b.raster, &b.ego, &anchors, &mode)?;
-        let w = if stage == 1 {
-            perception_only
-        } else {
-            LossWeights::default()
+        let w = match stage {
+            1 => perception_only,
+            2 => LossWeights::default(),
+            _ => refine_only,
         };
         let l = losses(
             &o,
@@ -631,15 +706,20 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             window = (Instant::now(), 0);
         }
 
-        let stage_end = state.step == recipe.stage1_steps || state.step == recipe.total_steps();
+        let stage_end = state.step == recipe.stage1_steps
+            || state.step == recipe.stage1_steps + recipe.stage2_steps
+            || state.step == recipe.total_steps();
         state.finished = state.step == recipe.total_steps();
         if state.step.is_multiple_of(recipe.ckpt_every.max(1)) || stage_end || state.step == end {
             checkpoint(out, &net, &anchors, &opt, &state)?;
-            if state.step == recipe.stage1_steps {
-                std::fs::copy(
-                    out.join("model.safetensors"),
-                    out.join("stage1.safetensors"),
-                )?;
+            // The end of each stage is kept (stage2 = the paper's recipe).
+            for (k, (first, len)) in recipe.stages().into_iter().enumerate().take(2) {
+                if state.step == first + len {
+                    std::fs::copy(
+                        out.join("model.safetensors"),
+                        out.join(format!("stage{}.safetensors", k + 1)),
+                    )?;
+                }
             }
         }
     }
@@ -686,11 +766,11 @@ mod tests {
     }
 
     /// An interrupted + resumed smoke run reaches the same bytes as an
-    /// uninterrupted one (so the run is also reproducible), and the stages
-    /// train what they should.
+    /// uninterrupted one (so the run is also reproducible), so does a run
+    /// without stage 3 extended by it, and the stages train what they should.
     #[test]
     fn resume_reproduces_uninterrupted_run() {
-        let (a, b) = (tmp("full"), tmp("split"));
+        let (a, b, c) = (tmp("full"), tmp("split"), tmp("extended"));
         run(&smoke(&a)).unwrap();
         let half = TrainArgs {
             stop_after: Some(7),
@@ -704,16 +784,31 @@ mod tests {
             ..smoke(&b)
         })
         .unwrap();
+        // Stages 1-2 only, then the same run given its stage 3.
+        run(&TrainArgs {
+            stage3_steps: Some(0),
+            ..smoke(&c)
+        })
+        .unwrap();
+        let st: State = serde_json::from_slice(&read(c.join("state.json"))).unwrap();
+        assert_eq!((st.step, st.finished), (20, true));
+        run(&TrainArgs {
+            resume: true,
+            ..smoke(&c)
+        })
+        .unwrap();
         for f in [
             "model.safetensors",
             "optim.safetensors",
             "stage1.safetensors",
+            "stage2.safetensors",
             "state.json",
         ] {
             assert!(read(a.join(f)) == read(b.join(f)), "{f} differs");
+            assert!(read(a.join(f)) == read(c.join(f)), "{f} differs (extended)");
         }
         let st: State = serde_json::from_slice(&read(a.join("state.json"))).unwrap();
-        assert!(st.finished && st.step == 20 && st.opt_stage == 2);
+        assert!(st.finished && st.step == 26 && st.opt_stage == 3);
 
         // Stage 1 moved perception only; stage 2 moved the planner too.
         let init_net = DiffRefiner::new(3).unwrap();
@@ -727,6 +822,8 @@ mod tests {
             .collect();
         let s1 =
             candle_core::safetensors::load(a.join("stage1.safetensors"), &Device::Cpu).unwrap();
+        let s2 =
+            candle_core::safetensors::load(a.join("stage2.safetensors"), &Device::Cpu).unwrap();
         let fin =
             candle_core::safetensors::load(a.join("model.safetensors"), &Device::Cpu).unwrap();
         let same = |x: &Tensor, y: &Tensor| {
@@ -743,9 +840,19 @@ mod tests {
         let planner_moved = init
             .iter()
             .filter(|(n, _)| n.starts_with("refiner.") || n.starts_with("proposal."))
-            .filter(|(n, t0)| !same(t0, &fin[n.as_str()]))
+            .filter(|(n, t0)| !same(t0, &s2[n.as_str()]))
             .count();
         assert!(planner_moved > 0, "stage 2 did not train the planner");
+        // Stage 3 moved the refiner only.
+        let mut refiner_moved = 0;
+        for (n, t2) in &s2 {
+            if n.starts_with("refiner.") {
+                refiner_moved += usize::from(!same(t2, &fin[n]));
+            } else {
+                assert!(same(t2, &fin[n]), "{n} changed in stage 3");
+            }
+        }
+        assert!(refiner_moved > 0, "stage 3 did not train the refiner");
         // The stored anchors are the k-means of the training experts.
         let pb = ProgressBar::hidden();
         let trajs: Vec<_> = training_samples(3, 64, &pb)
@@ -759,8 +866,9 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         assert_eq!(got, want.as_flattened().as_flattened());
-        let _ = std::fs::remove_dir_all(&a);
-        let _ = std::fs::remove_dir_all(&b);
+        for d in [a, b, c] {
+            let _ = std::fs::remove_dir_all(&d);
+        }
     }
 
     #[test]
@@ -808,6 +916,34 @@ mod tests {
         assert!((r.lr_at(warm) - r.lr).abs() < 1e-12);
         assert!((r.lr_at(r.stage1_steps - 1) - 0.05 * r.lr).abs() < 1e-3 * r.lr);
         assert!(r.lr_at(r.stage1_steps) < 0.1 * r.lr);
-        assert!((r.lr_at(r.total_steps() - 1) - 0.05 * r.lr).abs() < 1e-3 * r.lr);
+        let s3 = r.stage1_steps + r.stage2_steps;
+        assert!((r.lr_at(s3 - 1) - 0.05 * r.lr).abs() < 1e-3 * r.lr);
+        // Stage 3 warms up again to its scaled peak and decays.
+        assert!(r.lr_at(s3) < 0.1 * r.lr);
+        let peak3 = r.lr * STAGE3_LR_SCALE;
+        assert!((r.lr_at(s3 + r.stage3_steps / 20) - peak3).abs() < 1e-12);
+        assert!((r.lr_at(r.total_steps() - 1) - 0.05 * peak3).abs() < 1e-3 * peak3);
+    }
+
+    #[test]
+    fn resume_may_add_stage3_only_before_it_starts() {
+        let r = Recipe::from_args(&TrainArgs::default());
+        let old = Recipe {
+            stage3_steps: 0,
+            ..r.clone()
+        };
+        let two = r.stage1_steps + r.stage2_steps;
+        assert!(old.continues_as(&r, two) && old.continues_as(&r, 5));
+        assert!(r.continues_as(&r, two + 3));
+        let other = Recipe {
+            lr: 0.5,
+            ..r.clone()
+        };
+        assert!(!old.continues_as(&other, two));
+        let started = Recipe {
+            stage3_steps: 4,
+            ..r.clone()
+        };
+        assert!(!started.continues_as(&r, two + 2));
     }
 }

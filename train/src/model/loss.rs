@@ -8,7 +8,8 @@
 //!   poses, ties → lower index. Stage loss = `reg`·L1(winner, GT over x, y,
 //!   heading; mean) + `cls`·focal(scores, one-hot winner; α 0.25, γ 2, summed
 //!   over candidates, mean over batch). Total planning = `proposal`·stage +
-//!   `refine`·stage.
+//!   `refine`·stage, the refinement stage averaged over the refiner passes
+//!   of the forward (one, or the unrolled DDIM chain of training stage 3).
 //! * Perception: `seg`·CE over the 7-class 64×64 map (mean over cells);
 //!   agents matched to queries greedily (no Hungarian): repeatedly take the
 //!   globally cheapest unmatched (query, GT) pair by L1 distance of the
@@ -173,12 +174,24 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
         &winners(&anchors_b, t.traj)?,
         t.traj,
     )?;
-    let (r_reg, r_cls) = stage(
-        &out.refined,
-        &out.refined_scores,
-        &winners(&out.proposals, t.traj)?,
-        t.traj,
-    )?;
+    // Refinement: the mean over the refiner passes the forward ran (one in
+    // stage 2, the unrolled DDIM chain in stage 3), all with the winner
+    // picked from the proposals the chain started from.
+    let r_win = winners(&out.proposals, t.traj)?;
+    if out.passes.is_empty() {
+        candle_core::bail!("no refiner pass to score");
+    }
+    let (mut r_reg, mut r_cls) = (
+        Tensor::zeros((), candle_core::DType::F32, dev)?,
+        Tensor::zeros((), candle_core::DType::F32, dev)?,
+    );
+    for (traj, scores) in &out.passes {
+        let (reg, cls) = stage(traj, scores, &r_win, t.traj)?;
+        r_reg = (r_reg + reg)?;
+        r_cls = (r_cls + cls)?;
+    }
+    let n = out.passes.len() as f64;
+    let (r_reg, r_cls) = ((r_reg / n)?, (r_cls / n)?);
 
     // Segmentation CE.
     // Channels-last so the softmax reduces over the contiguous last dimension.

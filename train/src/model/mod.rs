@@ -47,6 +47,18 @@ pub enum RefineMode {
     /// Inference: deterministic DDIM with 1..=DDIM_MAX_STEPS steps starting
     /// from the unnoised proposals (`config::ddim_timestep`).
     Sample { steps: usize },
+    /// Training stage 3 (multi-step consistency): the inference chain of
+    /// `steps` DDIM passes, started per batch element either from the
+    /// unnoised proposals (as inference does) or, where `noised[b]`, from
+    /// q(x_{t_0} | proposals) with `noise` [B, 20, 8, 2]. Perception and
+    /// proposals are detached (only the refiner learns) and so is each
+    /// pass's input (truncated backprop): every pass learns to map what the
+    /// previous pass really hands it to the ground truth.
+    Unrolled {
+        steps: usize,
+        noise: Tensor,
+        noised: Vec<bool>,
+    },
 }
 
 /// Everything the network outputs.
@@ -70,6 +82,9 @@ pub struct Outputs {
     pub refined: Tensor,
     /// [B, 20] refined confidence logits.
     pub refined_scores: Tensor,
+    /// (candidates, confidence logits) of every refiner pass in order; the
+    /// last is (`refined`, `refined_scores`).
+    pub passes: Vec<(Tensor, Tensor)>,
 }
 
 impl Outputs {
@@ -161,8 +176,18 @@ impl DiffRefiner {
         let props = self
             .proposal
             .forward(anchors, &p.planning_token, &p.agent_tokens)?;
+        // Stage 3 trains the refiner alone: cut the graph at its inputs.
+        let cut = |t: &Tensor| {
+            if matches!(mode, RefineMode::Unrolled { .. }) {
+                t.detach()
+            } else {
+                t.clone()
+            }
+        };
+        let (f_bev, bev_tokens) = (cut(&p.f_bev), cut(&p.bev_tokens));
+        let (agent_tokens, planning_token) = (cut(&p.agent_tokens), cut(&p.planning_token));
 
-        let bev = BevSampler::new(&p.f_bev)?;
+        let bev = BevSampler::new(&f_bev)?;
         let drive_idx = select_regions(&p.seg_logits, &FGSIM_DRIVABLE_CLASSES)?;
         let agent_idx = select_regions(&p.seg_logits, &FGSIM_AGENT_CLASSES)?;
         let pos = self.perception.bev_pos.unsqueeze(0)?.broadcast_as((
@@ -172,36 +197,47 @@ impl DiffRefiner {
         ))?;
         let ctx = RefineContext {
             bev: &bev,
-            agent_tokens: &p.agent_tokens,
-            planning_token: &p.planning_token,
+            agent_tokens: &agent_tokens,
+            planning_token: &planning_token,
             proposal_scores: props.scores.detach(),
-            drivable_regions: gather_tokens(&p.bev_tokens, &drive_idx)?,
+            drivable_regions: gather_tokens(&bev_tokens, &drive_idx)?,
             drivable_pos: gather_tokens(&pos, &drive_idx)?,
-            agent_regions: gather_tokens(&p.bev_tokens, &agent_idx)?,
+            agent_regions: gather_tokens(&bev_tokens, &agent_idx)?,
             agent_pos: gather_tokens(&pos, &agent_idx)?,
         };
         // The refiner starts from the proposals as data: its loss does not
         // flow back into the proposal offsets through x_t.
         let x0 = normalise_xy(&props.traj.narrow(D::Minus1, 0, 2)?.detach())?.clamp(-1f32, 1f32)?;
-        let refined = match mode {
+        let mut passes = Vec::new();
+        match mode {
             RefineMode::Train { timesteps, noise } => {
                 let xt = ddim::q_sample(&x0, noise, timesteps)?;
-                self.refiner.forward(&xt, timesteps, &ctx)?
+                let c = self.refiner.forward(&xt, timesteps, &ctx)?;
+                passes.push((c.traj, c.scores));
             }
             RefineMode::Sample { steps } => {
-                let sched = ddim::schedule(*steps)?;
-                let mut x = x0;
-                let mut out = None;
-                for (k, &t) in sched.iter().enumerate() {
-                    let c = self.refiner.forward(&x, &vec![t; b], &ctx)?;
-                    let x0_hat =
-                        normalise_xy(&c.traj.narrow(D::Minus1, 0, 2)?)?.clamp(-1f32, 1f32)?;
-                    x = ddim::ddim_step(&x, &x0_hat, t, ddim_timestep(*steps, k + 1))?;
-                    out = Some(c);
-                }
-                out.ok_or_else(|| candle_core::Error::Msg("no DDIM step".into()))?
+                self.ddim_chain(x0, *steps, &ctx, &mut passes)?;
             }
-        };
+            RefineMode::Unrolled {
+                steps,
+                noise,
+                noised,
+            } => {
+                if noised.len() != b {
+                    candle_core::bail!("{} noise flags for batch {b}", noised.len());
+                }
+                let t0 = ddim::schedule(*steps)?[0];
+                let xt = ddim::q_sample(&x0, noise, &vec![t0; b])?;
+                let m: Vec<f32> = noised.iter().map(|&n| f32::from(u8::from(n))).collect();
+                let m = Tensor::from_vec(m, (b, 1, 1, 1), x0.device())?;
+                let start = (&x0 + (xt - &x0)?.broadcast_mul(&m)?)?;
+                self.ddim_chain(start, *steps, &ctx, &mut passes)?;
+            }
+        }
+        let (refined, refined_scores) = passes
+            .last()
+            .cloned()
+            .ok_or_else(|| candle_core::Error::Msg("no refiner pass".into()))?;
         Ok(Outputs {
             seg_logits: p.seg_logits,
             agent_boxes: p.agent_boxes,
@@ -210,9 +246,29 @@ impl DiffRefiner {
             f_bev: p.f_bev,
             proposals: props.traj,
             proposal_scores: props.scores,
-            refined: refined.traj,
-            refined_scores: refined.scores,
+            refined,
+            refined_scores,
+            passes,
         })
+    }
+
+    /// The `steps`-pass DDIM chain from `x` (normalised), each pass's input
+    /// detached; appends every pass's (candidates, scores) to `passes`.
+    fn ddim_chain(
+        &self,
+        mut x: Tensor,
+        steps: usize,
+        ctx: &RefineContext,
+        passes: &mut Vec<(Tensor, Tensor)>,
+    ) -> Result<()> {
+        let b = x.dim(0)?;
+        for (k, &t) in ddim::schedule(steps)?.iter().enumerate() {
+            let c = self.refiner.forward(&x.detach(), &vec![t; b], ctx)?;
+            let x0_hat = normalise_xy(&c.traj.narrow(D::Minus1, 0, 2)?)?.clamp(-1f32, 1f32)?;
+            x = ddim::ddim_step(&x, &x0_hat, t, ddim_timestep(steps, k + 1))?;
+            passes.push((c.traj, c.scores));
+        }
+        Ok(())
     }
 }
 

@@ -126,6 +126,64 @@ fn output_shapes() {
         .is_err());
 }
 
+/// Stage 3's unrolled chain is inference's chain: unnoised starts give the
+/// Sample outputs pass for pass; a noised start differs, and only in the
+/// elements that were noised.
+#[test]
+fn unrolled_chain_is_the_inference_chain() {
+    let net = DiffRefiner::new(4).unwrap();
+    let (raster, ego) = random_inputs(2, 8);
+    let anchors = test_anchors();
+    let noise = match train_mode(2, 3) {
+        RefineMode::Train { noise, .. } => noise,
+        _ => unreachable!(),
+    };
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for steps in [1, 3] {
+        let s = net
+            .forward(&raster, &ego, &anchors, &RefineMode::Sample { steps })
+            .unwrap();
+        let unrolled = |noised: Vec<bool>| {
+            net.forward(
+                &raster,
+                &ego,
+                &anchors,
+                &RefineMode::Unrolled {
+                    steps,
+                    noise: noise.clone(),
+                    noised,
+                },
+            )
+            .unwrap()
+        };
+        let u = unrolled(vec![false, false]);
+        assert_eq!(s.passes.len(), steps);
+        assert_eq!(u.passes.len(), steps);
+        for ((a, sa), (b, sb)) in s.passes.iter().zip(&u.passes) {
+            assert_eq!(flat(a), flat(b));
+            assert_eq!(flat(sa), flat(sb));
+        }
+        assert_eq!(flat(&s.refined), flat(&u.refined));
+        let n = unrolled(vec![false, true]);
+        let (r0, n0) = (
+            flat(&s.refined.get(0).unwrap()),
+            flat(&n.refined.get(0).unwrap()),
+        );
+        let (r1, n1) = (
+            flat(&s.refined.get(1).unwrap()),
+            flat(&n.refined.get(1).unwrap()),
+        );
+        assert_eq!(r0, n0);
+        assert_ne!(r1, n1);
+    }
+    let bad = RefineMode::Unrolled {
+        steps: 2,
+        noise,
+        noised: vec![true],
+    };
+    assert!(net.forward(&raster, &ego, &anchors, &bad).is_err());
+}
+
 #[test]
 fn forward_is_deterministic() {
     let (raster, ego) = random_inputs(1, 3);
