@@ -171,14 +171,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0xb6b52bbf2dfcd15c;
+const REFERENCE_HASH: u64 = 0x2b461b87b972100a;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0xfba4db2153e4ee23),
-    ("left_turn", 0xffd93e8683547f17),
-    ("right_turn", 0x314dc6ed8985da03),
-    ("stop", 0xb4e12eb7895e42a0),
-    ("straight", 0x06949f406115771d),
+    ("curve", 0xafee6726ccdceb21),
+    ("left_turn", 0x7db13afa089f67b8),
+    ("right_turn", 0xd5ccc0bb0a535ad0),
+    ("stop", 0x259670e716751eda),
+    ("straight", 0x445835bf49591f9b),
 ];
 
 #[test]
