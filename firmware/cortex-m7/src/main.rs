@@ -1,29 +1,35 @@
-//! Cortex-M7 firmware example for QEMU `mps2-an500`: runs the stand-in
-//! workload (`firmware/workload`) on every scene and prints, over
+//! Cortex-M7 firmware example for QEMU `mps2-an500`: runs the int8
+//! planner (`diffrefiner::plan`, 1 DDIM step) on the five demo scenes
+//! (`firmware/demo`: weights and inputs embedded in flash) and prints, over
 //! semihosting, one line per scene on stdout:
 //!
 //! `scene=<name> hash=<16 hex> instructions=<n> stack_bytes=<n>`
 //!
 //! Diagnostics go to stderr. Exits QEMU with status 0 on success, 1 on any
-//! error (bad calibration, weight blob, kernel error, fault or panic).
+//! error (bad calibration, weight blob, scene input, plan error, fault or
+//! panic).
 //! Run: `bash scripts/qemu-cortex-m7.sh` (see `docs/EMBEDDED.md`).
 #![no_std]
 #![no_main]
 
+#[path = "../../demo/mod.rs"]
+mod demo;
 mod meter;
 mod stack;
-#[path = "../../workload/mod.rs"]
-mod workload;
 
 use cortex_m_rt::{entry, exception, ExceptionFrame};
 use cortex_m_semihosting::{debug, heprintln, hprintln};
+use diffrefiner::{Int8Workspace, Model};
 use panic_semihosting as _;
 use static_cell::{ConstStaticCell, StaticCell};
-use workload::{Model, Workspace, SCENES};
 
-/// The workload's buffers: zero-initialised `.bss`, handed out once as
+/// Stack a plan may use, counted from reset (docs/EMBEDDED.md): the
+/// firmware fails beyond it, so a deeper stack cannot pass unnoticed.
+const STACK_BUDGET: usize = 16 * 1024;
+
+/// The int8 plan's workspace: zero-initialised `.bss`, handed out once as
 /// `&'static mut` (no `static mut`, no copy through the stack).
-static WORKSPACE: ConstStaticCell<Workspace> = ConstStaticCell::new(Workspace::new());
+static WORKSPACE: ConstStaticCell<Int8Workspace> = ConstStaticCell::new(Int8Workspace::new());
 
 #[entry]
 fn main() -> ! {
@@ -44,26 +50,33 @@ fn run() -> Result<(), &'static str> {
     let mut meter = meter::Meter::new(cp.SYST, meter::RELOAD_MAX);
     calibrate(&mut meter)?;
     let ws = WORKSPACE.try_take().ok_or("workspace taken twice")?;
-    let model = bind_model()?;
+    let model = load_model()?;
     heprintln!(
         "workspace: {} bytes at {:#010x}; stack: {} bytes, {} in use when a scene starts",
-        core::mem::size_of::<Workspace>(),
+        Int8Workspace::BYTES,
         &raw const *ws as usize,
         stack::capacity(),
         stack::in_use()
     );
-    for scene in &SCENES {
+    for scene in &demo::scenes() {
         stack::paint();
-        let (ticks, result) = meter.measure(|| workload::run_scene(model, ws, scene));
+        let (ticks, result) = meter.measure(|| demo::plan_scene(model, ws, scene));
         let stack_bytes = stack::used_bytes();
-        if let Err(e) = result {
-            heprintln!("scene {}: {}", scene.name, e);
-            return Err("a scene failed");
+        let plan = match result {
+            Ok(p) => p,
+            Err(e) => {
+                heprintln!("scene {}: {}", scene.name, e);
+                return Err("a scene failed");
+            }
+        };
+        if stack_bytes > STACK_BUDGET {
+            heprintln!("scene {}: stack {} bytes", scene.name, stack_bytes);
+            return Err("the stack exceeds STACK_BUDGET");
         }
         hprintln!(
             "scene={} hash={:016x} instructions={} stack_bytes={}",
             scene.name,
-            ws.output_hash(),
+            plan.output_hash(),
             ticks * meter::INSTRUCTIONS_PER_TICK,
             stack_bytes
         );
@@ -90,23 +103,22 @@ fn calibrate(meter: &mut meter::Meter) -> Result<(), &'static str> {
     Ok(())
 }
 
-/// The bound model: weights stay in flash, per-channel parameters go to a
-/// `static` (the real runtime's `Model` takes the same place).
+/// The loaded model: views into the weights in flash, kept in a `static`.
 static MODEL: StaticCell<Model<'static>> = StaticCell::new();
 
-#[inline(never)] // binding's temporaries leave the stack before the scenes run
-fn bind_model() -> Result<&'static Model<'static>, &'static str> {
-    let blob = workload::blob();
+#[inline(never)] // loading's temporaries leave the stack before the scenes run
+fn load_model() -> Result<&'static Model<'static>, &'static str> {
+    let blob = demo::weights();
     heprintln!(
         "weights: {} bytes at {:#010x} (flash, read in place)",
         blob.len(),
         blob.as_ptr() as usize
     );
-    match Model::bind(blob) {
-        Ok(m) => MODEL.try_init(m).map(|m| &*m).ok_or("model bound twice"),
+    match Model::from_bytes(blob) {
+        Ok(m) => MODEL.try_init(m).map(|m| &*m).ok_or("model loaded twice"),
         Err(e) => {
             heprintln!("{}", e);
-            Err("binding the weight blob failed")
+            Err("loading the weight blob failed")
         }
     }
 }
