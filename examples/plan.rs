@@ -3,17 +3,24 @@
 //!
 //! ```text
 //! cargo run --release --example plan -- [--weights F] [--scene F] [--json] [--steps N]
+//! cargo run --release --example plan -- --hash [--weights F] [--scene F] [--steps N]
 //! ```
 //!
 //! `--weights`: a weight blob (default `weights/diffrefiner-int8.bin` when
 //! it exists, else `weights/diffrefiner-f32.bin`). `--scene`: a scene input
 //! blob with tensors `raster` (I8 [2, 128, 128], the raster's u8 bytes) and
 //! `ego` (F32 [8], `EgoStatus::features`), default `weights/demo/straight.bin`.
+//! `--hash`: only `scene=<name> hash=<hex>` (`Plan::output_hash`) per scene,
+//! for `--scene` or else every demo scene in the firmware's order
+//! (`firmware/demo`): with the default int8 weights and 1 step, the lines
+//! the Cortex-M7 firmware prints (`scripts/qemu-cortex-m7.sh`) minus the
+//! instruction and stack counts.
+
+#[path = "../firmware/demo/mod.rs"]
+mod demo;
 
 use clap::Parser;
 use diffrefiner::backend::ActElem;
-use diffrefiner::config::{EGO_STATUS_LEN, RASTER_CHANNELS, RASTER_H, RASTER_W};
-use diffrefiner::format::Blob;
 use diffrefiner::{
     perception, plan, proposal, refine, EgoStatus, Int8Workspace, Model, PlanOptions, Workspace,
     WorkspaceOf,
@@ -27,15 +34,19 @@ struct Args {
     /// Weight blob (default: weights/diffrefiner-int8.bin if present, else weights/diffrefiner-f32.bin).
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// Scene input blob (`raster` I8 [2,128,128], `ego` F32 [8]).
-    #[arg(long, default_value = "weights/demo/straight.bin")]
-    scene: PathBuf,
+    /// Scene input blob (`raster` I8 [2,128,128], `ego` F32 [8]; default:
+    /// weights/demo/straight.bin, with --hash every demo scene).
+    #[arg(long)]
+    scene: Option<PathBuf>,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
     /// DDIM refinement steps (1..=5).
     #[arg(long, default_value_t = 1)]
     steps: usize,
+    /// Print only `scene=<name> hash=<hex>` per scene (no timing).
+    #[arg(long, conflicts_with = "json")]
+    hash: bool,
     /// Timed runs (the median is reported).
     #[arg(long, default_value_t = 11)]
     runs: usize,
@@ -55,19 +66,35 @@ fn read(path: &PathBuf) -> Result<Vec<u8>, String> {
 }
 
 /// The scene's raster bytes and ego status.
-fn scene(bytes: &[u8]) -> Result<(Vec<u8>, EgoStatus), String> {
-    let blob = Blob::parse(bytes).map_err(|e| format!("scene blob: {e}"))?;
-    let raster = blob.tensor("raster").map_err(|e| e.to_string())?;
-    raster
-        .shape_check(&[RASTER_CHANNELS, RASTER_H, RASTER_W])
-        .map_err(|e| e.to_string())?;
-    let ego = blob.tensor("ego").map_err(|e| e.to_string())?;
-    ego.shape_check(&[EGO_STATUS_LEN])
-        .map_err(|e| e.to_string())?;
-    let f: Vec<f32> = ego.f32().map_err(|e| e.to_string())?.iter().collect();
-    let f: [f32; EGO_STATUS_LEN] = f.try_into().map_err(|_| "ego length".to_string())?;
-    let ego = EgoStatus::from_features(&f).map_err(|e| format!("ego features: {e:?}"))?;
-    Ok((raster.bytes().to_vec(), ego))
+fn scene(bytes: &[u8]) -> Result<(&[u8], EgoStatus), String> {
+    demo::scene_input(bytes).map_err(|e| format!("scene blob: {e}"))
+}
+
+/// `--hash`: one `scene=<name> hash=<hex>` line per scene.
+fn print_hashes<A: ActElem>(
+    args: &Args,
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<A>,
+) -> Result<(), String> {
+    let inputs: Vec<(String, Vec<u8>)> = match &args.scene {
+        Some(path) => {
+            let name = path.file_stem().unwrap_or_default().to_string_lossy();
+            vec![(name.into_owned(), read(path)?)]
+        }
+        None => demo::scenes()
+            .iter()
+            .map(|s| (s.name.to_owned(), s.input.to_vec()))
+            .collect(),
+    };
+    let opts = PlanOptions {
+        ddim_steps: args.steps,
+    };
+    for (name, bytes) in &inputs {
+        let (raster, ego) = scene(bytes)?;
+        let p = plan(model, ws, raster, &ego, &opts).map_err(|e| format!("{name}: {e}"))?;
+        println!("scene={name} hash={:016x}", p.output_hash());
+    }
+    Ok(())
 }
 
 /// Median of `runs` timings of `f`, in microseconds.
@@ -118,7 +145,15 @@ fn go<A: ActElem>(
     load_us: f64,
     ws: &mut WorkspaceOf<A>,
 ) -> Result<(), String> {
-    let (raster, ego) = scene(&read(&args.scene)?)?;
+    if args.hash {
+        return print_hashes(args, model, ws);
+    }
+    let scene_path = args
+        .scene
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("weights/demo/straight.bin"));
+    let scene_bytes = read(&scene_path)?;
+    let (raster, ego) = scene(&scene_bytes)?;
     let opts = PlanOptions {
         ddim_steps: args.steps,
     };
@@ -150,7 +185,7 @@ fn go<A: ActElem>(
             .collect();
         let out = serde_json::json!({
             "weights": wpath.display().to_string(),
-            "scene": args.scene.display().to_string(),
+            "scene": scene_path.display().to_string(),
             "dtype": format!("{:?}", model.dtype()),
             "steps": p.steps,
             "selected": p.selected,
@@ -177,7 +212,7 @@ fn go<A: ActElem>(
         wpath.display(),
         model.dtype(),
         model.weights_bytes(),
-        args.scene.display(),
+        scene_path.display(),
         p.steps
     );
     println!(

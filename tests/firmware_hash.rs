@@ -31,7 +31,10 @@ fn hashes(order: impl Iterator<Item = usize>) -> Vec<(&'static str, u64)> {
 fn embedded_files_are_the_shipped_ones_aligned_and_int8() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let w = demo::weights();
-    assert_eq!(w, std::fs::read(root.join("weights/diffrefiner-int8.bin")).unwrap());
+    assert_eq!(
+        w,
+        std::fs::read(root.join("weights/diffrefiner-int8.bin")).unwrap()
+    );
     assert!(Model::from_bytes(w).unwrap().is_int8());
     for s in demo::scenes() {
         let file = root.join(format!("weights/demo/{}.bin", s.name));
