@@ -42,7 +42,8 @@
 #define DR_COMMAND_UNKNOWN 3
 
 // Opaque planning context, placed by `dr_init` in caller memory of
-// `dr_context_size()` bytes aligned to `dr_context_align()`.
+// `dr_context_size()` bytes (or `dr_context_size_for(weights)`) aligned to
+// `dr_context_align()`.
 typedef struct dr_context dr_context;
 
 // Result of every `dr_*` call: `DR_OK` (0) or one of the `DR_ERR_*` codes.
@@ -98,7 +99,8 @@ typedef struct {
 // A required pointer argument is NULL.
 #define DR_ERR_NULL_POINTER 1
 
-// The memory given to `dr_init` is smaller than `dr_context_size()`.
+// The memory given to `dr_init` is smaller than the blob needs
+// (`dr_context_size_for`; `dr_context_size()` is enough for any blob).
 #define DR_ERR_MEMORY_TOO_SMALL 2
 
 // A pointer is not aligned for its type (context: `dr_context_align()`).
@@ -112,7 +114,7 @@ typedef struct {
 #define DR_ERR_WEIGHTS_OTHER_CONFIG 5
 
 // The weights are valid but this build cannot run them (format version or
-// weight dtype without a backend).
+// weight dtype without a backend: F32, F16 and I8 are supported).
 #define DR_ERR_WEIGHTS_UNSUPPORTED 6
 
 // The raster is not `DR_RASTER_LEN` bytes.
@@ -163,16 +165,27 @@ const char *dr_status_str(dr_status status);
 // Each pointer is NULL or valid for writing a `uint32_t`.
 const char *dr_version(uint32_t *major, uint32_t *minor, uint32_t *patch);
 
-// Bytes of memory `dr_init` needs for one context.
+// Bytes of memory `dr_init` needs for one context, whatever the blob
+// (F32, F16 or I8 weights).
 size_t dr_context_size(void);
+
+// Bytes of memory `dr_init` needs for a context over this weight blob
+// (smaller than `dr_context_size()` for int8 weights). Validates the blob
+// as `dr_init` does and returns its status; `*size` (required) receives
+// the size on `DR_OK`.
+//
+// # Safety
+// `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
+// NULL or valid for writing a `size_t`.
+dr_status dr_context_size_for(const uint8_t *weights, size_t weights_len, size_t *size);
 
 // Alignment (bytes) that memory for a context needs.
 size_t dr_context_align(void);
 
-// Initialises a context in `mem` (`mem_len` ≥ `dr_context_size()` bytes,
-// aligned to `dr_context_align()`) for the weight blob `weights`, which is
-// read in place: it must stay valid and unchanged while the context is
-// used. On success `*out` = the context (at `mem`); on failure `*out` =
+// Initialises a context in `mem` (`mem_len` ≥ `dr_context_size()` bytes
+// or `dr_context_size_for(weights)`, aligned to `dr_context_align()`) for
+// the weight blob `weights` (F32, F16 or I8), which is read in place: it
+// must stay valid and unchanged while the context is used. On success `*out` = the context (at `mem`); on failure `*out` =
 // NULL, and if `mem` itself was usable the memory is marked so that later
 // calls on it return `DR_ERR_INIT_FAILED`. Initialising a context again is
 // allowed (it forgets the previous model).

@@ -35,20 +35,25 @@ class Error : public std::runtime_error {
 
 class Planner {
   public:
+    // Any blob (F32, F16, I8); the storage is what this blob needs.
     Planner(const std::uint8_t *weights, std::size_t weights_len)
-        : mem_(static_cast<unsigned char *>(
-                   ::operator new(dr_context_size(), std::align_val_t(dr_context_align()))),
+        : size_(context_size(weights, weights_len)),
+          mem_(static_cast<unsigned char *>(
+                   ::operator new(size_, std::align_val_t(dr_context_align()))),
                Free{}) {
-        dr_status s = dr_init(mem_.get(), dr_context_size(), weights, weights_len, &ctx_);
+        dr_status s = dr_init(mem_.get(), size_, weights, weights_len, &ctx_);
         if (s != DR_OK) throw Error(s);
     }
 
     // The context does not move (its memory does not): moving hands over
     // the storage and leaves the source empty.
-    Planner(Planner &&o) noexcept : mem_(std::move(o.mem_)), ctx_(o.ctx_) { o.ctx_ = nullptr; }
+    Planner(Planner &&o) noexcept : size_(o.size_), mem_(std::move(o.mem_)), ctx_(o.ctx_) {
+        o.ctx_ = nullptr;
+    }
     Planner &operator=(Planner &&o) noexcept {
         if (this != &o) {
             if (ctx_) dr_release(ctx_);
+            size_ = o.size_;
             mem_ = std::move(o.mem_);
             ctx_ = o.ctx_;
             o.ctx_ = nullptr;
@@ -84,11 +89,18 @@ class Planner {
     static std::string version() { return dr_version(nullptr, nullptr, nullptr); }
 
   private:
+    static std::size_t context_size(const std::uint8_t *weights, std::size_t weights_len) {
+        std::size_t n = 0;
+        dr_status s = dr_context_size_for(weights, weights_len, &n);
+        if (s != DR_OK) throw Error(s);
+        return n;
+    }
     struct Free {
         void operator()(unsigned char *p) const noexcept {
             ::operator delete(p, std::align_val_t(dr_context_align()));
         }
     };
+    std::size_t size_;
     std::unique_ptr<unsigned char, Free> mem_;
     dr_context *ctx_ = nullptr;
 };

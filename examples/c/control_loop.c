@@ -4,7 +4,8 @@
  * counter), prints every plan, then shows the fallback on a bad input.
  *
  *   control_loop [WEIGHTS [DEMO_DIR]]
- *   (defaults: weights/diffrefiner-f32.bin, weights/demo)
+ *   (defaults: weights/diffrefiner-f32.bin, weights/demo; any blob works:
+ *   F32, F16 or I8 weights, e.g. weights/diffrefiner-int8.bin)
  *
  * Floats are printed as IEEE-754 bit patterns (hex) next to decimals, so
  * the output can be compared bit for bit (ffi/tests/c_examples.rs).
@@ -88,7 +89,7 @@ int main(int argc, char **argv) {
     const char *weights_path = argc > 1 ? argv[1] : "weights/diffrefiner-f32.bin";
     const char *demo_dir = argc > 2 ? argv[2] : "weights/demo";
     uint8_t *scene_bytes[NUM_SCENES];
-    size_t scene_len[NUM_SCENES], weights_len = 0, align = dr_context_align(), size = dr_context_size();
+    size_t scene_len[NUM_SCENES], weights_len = 0, align = dr_context_align(), size = 0;
     uint8_t *weights, *raw;
     void *mem;
     dr_context *ctx = NULL;
@@ -113,6 +114,13 @@ int main(int argc, char **argv) {
             fprintf(stderr, "cannot read %s\n", path);
             return 1;
         }
+    }
+    /* The memory this blob needs (int8 weights: a smaller workspace);
+     * dr_context_size() would fit any blob. */
+    s = dr_context_size_for(weights, weights_len, &size);
+    if (s != DR_OK) {
+        fprintf(stderr, "%s: %s\n", weights_path, dr_status_str(s));
+        return 1;
     }
     /* C99 has no aligned_alloc: over-allocate and align by hand. */
     raw = malloc(size + align);

@@ -4,8 +4,10 @@
 //! generated from this file by cbindgen; see `docs/FFI.md`).
 //!
 //! A context (the loaded model's views into the caller's weight bytes plus
-//! the workspace) lives in caller memory of [`dr_context_size`] bytes,
-//! aligned to [`dr_context_align`]. Nothing is global and nothing is
+//! the workspace) lives in caller memory of [`dr_context_size`] bytes (any
+//! blob; [`dr_context_size_for`] gives one blob's smaller need: the int8
+//! path's workspace is a third of the float one's), aligned to
+//! [`dr_context_align`]. Nothing is global and nothing is
 //! allocated, so contexts on different threads plan concurrently. Every
 //! misuse is a status code ([`DR_OK`] = 0, errors > 0); a failed plan with a
 //! valid output pointer still fills the output with the braking fallback of
@@ -41,7 +43,8 @@ use diffrefiner::config::{
 use diffrefiner::fallback::braking_trajectory;
 use diffrefiner::format::{Blob, FormatError};
 use diffrefiner::{
-    Command, EgoStatus, Error, Model, Plan, PlanOptions, Trajectory, TypeError, Workspace,
+    Command, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Trajectory, TypeError,
+    Workspace,
 };
 
 // ------------------------------------------------------------------ status codes
@@ -53,7 +56,8 @@ pub type dr_status = i32;
 pub const DR_OK: dr_status = 0;
 /// A required pointer argument is NULL.
 pub const DR_ERR_NULL_POINTER: dr_status = 1;
-/// The memory given to `dr_init` is smaller than `dr_context_size()`.
+/// The memory given to `dr_init` is smaller than the blob needs
+/// (`dr_context_size_for`; `dr_context_size()` is enough for any blob).
 pub const DR_ERR_MEMORY_TOO_SMALL: dr_status = 2;
 /// A pointer is not aligned for its type (context: `dr_context_align()`).
 pub const DR_ERR_MISALIGNED: dr_status = 3;
@@ -63,7 +67,7 @@ pub const DR_ERR_WEIGHTS_INVALID: dr_status = 4;
 /// The weight blob was made for another network configuration (fingerprint).
 pub const DR_ERR_WEIGHTS_OTHER_CONFIG: dr_status = 5;
 /// The weights are valid but this build cannot run them (format version or
-/// weight dtype without a backend).
+/// weight dtype without a backend: F32, F16 and I8 are supported).
 pub const DR_ERR_WEIGHTS_UNSUPPORTED: dr_status = 6;
 /// The raster is not `DR_RASTER_LEN` bytes.
 pub const DR_ERR_RASTER_LENGTH: dr_status = 7;
@@ -180,7 +184,8 @@ pub struct dr_plan_output {
 }
 
 /// Opaque planning context, placed by `dr_init` in caller memory of
-/// `dr_context_size()` bytes aligned to `dr_context_align()`.
+/// `dr_context_size()` bytes (or `dr_context_size_for(weights)`) aligned to
+/// `dr_context_align()`.
 pub struct dr_context {
     magic: u64,
     init_status: dr_status,
@@ -190,37 +195,85 @@ pub struct dr_context {
     engine: Engine,
 }
 
-/// The runtime behind a context: the model's views and its workspace, as
-/// plain fields so that `dr_init` can write each in place (an enum value
-/// would be built on the stack first: 600 KB). An int8 model plugs in as a
-/// `kind` tag plus a `union` of the float and int8 (`WorkspaceOf<i8>`)
-/// fields, each method matching on `kind`; the context size follows.
+/// The runtime behind a context: the model's views, and the workspace of
+/// its path (`Workspace` for F32 / F16 weights, `Int8Workspace` for I8),
+/// which lies in the caller's memory right after the context, at
+/// [`WS_OFFSET`]. Plain fields, so that `dr_init` writes each in place (a
+/// workspace value would be built on the stack first: 600 KB).
 struct Engine {
     model: Model<'static>,
-    ws: Workspace,
+    /// The workspace, derived from the caller's whole memory block (not
+    /// from a reference to the context, which covers only its own bytes).
+    ws: *mut u8,
 }
 
-/// The empty workspace, written in place by `dr_init` (all zero bytes, so
-/// the copy compiles to a memset in optimised builds).
-const EMPTY_WS: Workspace = Workspace::new();
+/// Alignment of either workspace.
+const WS_ALIGN: usize = max(align_of::<Workspace>(), align_of::<Int8Workspace>());
+/// Offset of the workspace from the start of the context memory.
+const WS_OFFSET: usize = size_of::<dr_context>().next_multiple_of(WS_ALIGN);
+/// Alignment of the context memory: the context's and the workspaces'.
+const CONTEXT_ALIGN: usize = max(align_of::<dr_context>(), WS_ALIGN);
+
+const fn max(a: usize, b: usize) -> usize {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// Context memory for a model on the int8 (`true`) or a float path.
+const fn context_bytes(int8: bool) -> usize {
+    WS_OFFSET
+        + if int8 {
+            Int8Workspace::BYTES
+        } else {
+            Workspace::BYTES
+        }
+}
+
+/// Runs `$body` with `$m` = the model and `$w` = its workspace, typed by
+/// the model's path.
+macro_rules! with_ws {
+    ($engine:expr, |$m:ident, $w:ident| $body:expr) => {{
+        let e: &mut Engine = $engine;
+        let $m = &e.model;
+        if $m.is_int8() {
+            // SAFETY: `dr_init` checked the memory holds an `Int8Workspace`
+            // at `ws` (aligned, initialised) for an int8 model; the context
+            // is borrowed mutably, so nothing else uses the workspace.
+            let $w = unsafe { &mut *e.ws.cast::<Int8Workspace>() };
+            $body
+        } else {
+            // SAFETY: as above, a `Workspace` for a float model.
+            let $w = unsafe { &mut *e.ws.cast::<Workspace>() };
+            $body
+        }
+    }};
+}
 
 impl Engine {
     fn perception(&mut self, raster: &[u8], ego: &EgoStatus) -> Result<(), Error> {
-        diffrefiner::perception(&self.model, &mut self.ws, raster, ego)
+        with_ws!(self, |m, w| diffrefiner::perception(m, w, raster, ego))
     }
 
     fn proposal(&mut self) -> Result<(), Error> {
-        diffrefiner::proposal(&self.model, &mut self.ws)
+        with_ws!(self, |m, w| diffrefiner::proposal(m, w))
     }
 
     fn refine(&mut self, opts: &PlanOptions) -> Result<Plan, Error> {
-        diffrefiner::refine(&self.model, &mut self.ws, opts)
+        with_ws!(self, |m, w| diffrefiner::refine(m, w, opts))
     }
 
     fn plan(&mut self, raster: &[u8], ego: &EgoStatus, opts: &PlanOptions) -> Result<Plan, Error> {
-        diffrefiner::plan(&self.model, &mut self.ws, raster, ego, opts)
+        with_ws!(self, |m, w| diffrefiner::plan(m, w, raster, ego, opts))
     }
 }
+
+/// The empty workspaces, written in place by `dr_init` (all zero bytes, so
+/// the copy compiles to a memset in optimised builds).
+const EMPTY_WS: Workspace = Workspace::new();
+const EMPTY_WS_INT8: Int8Workspace = Int8Workspace::new();
 
 /// "DRCTXRDY": a context `dr_init` completed.
 const MAGIC_READY: u64 = u64::from_le_bytes(*b"DRCTXRDY");
@@ -327,32 +380,55 @@ pub unsafe extern "C" fn dr_version(
 
 // ------------------------------------------------------------------ context
 
-/// Bytes of memory `dr_init` needs for one context.
+/// Bytes of memory `dr_init` needs for one context, whatever the blob
+/// (F32, F16 or I8 weights).
 #[no_mangle]
 pub extern "C" fn dr_context_size() -> usize {
-    size_of::<dr_context>()
+    max(context_bytes(false), context_bytes(true))
+}
+
+/// Bytes of memory `dr_init` needs for a context over this weight blob
+/// (smaller than `dr_context_size()` for int8 weights). Validates the blob
+/// as `dr_init` does and returns its status; `*size` (required) receives
+/// the size on `DR_OK`.
+///
+/// # Safety
+/// `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
+/// NULL or valid for writing a `size_t`.
+#[no_mangle]
+pub unsafe extern "C" fn dr_context_size_for(
+    weights: *const u8,
+    weights_len: usize,
+    size: *mut usize,
+) -> dr_status {
+    if weights.is_null() || size.is_null() {
+        return DR_ERR_NULL_POINTER;
+    }
+    if !size.is_aligned() {
+        return DR_ERR_MISALIGNED;
+    }
+    // SAFETY: non-NULL and valid for `weights_len` reads per the contract.
+    let bytes = unsafe { core::slice::from_raw_parts(weights, weights_len) };
+    match Model::from_bytes(bytes) {
+        Ok(model) => {
+            // SAFETY: non-NULL, aligned, writable per the contract.
+            unsafe { size.write(context_bytes(model.is_int8())) };
+            DR_OK
+        }
+        Err(e) => status_of(&e),
+    }
 }
 
 /// Alignment (bytes) that memory for a context needs.
 #[no_mangle]
 pub extern "C" fn dr_context_align() -> usize {
-    align_of::<dr_context>()
+    CONTEXT_ALIGN
 }
 
-fn load_engine(weights: &'static [u8]) -> Result<Model<'static>, dr_status> {
-    let model = Model::from_bytes(weights).map_err(|e| status_of(&e))?;
-    // The context holds the float path's workspace; int8 blobs need the
-    // smaller int8 workspace, which the C API does not carry yet.
-    if model.is_int8() {
-        return Err(DR_ERR_WEIGHTS_UNSUPPORTED);
-    }
-    Ok(model)
-}
-
-/// Initialises a context in `mem` (`mem_len` ≥ `dr_context_size()` bytes,
-/// aligned to `dr_context_align()`) for the weight blob `weights`, which is
-/// read in place: it must stay valid and unchanged while the context is
-/// used. On success `*out` = the context (at `mem`); on failure `*out` =
+/// Initialises a context in `mem` (`mem_len` ≥ `dr_context_size()` bytes
+/// or `dr_context_size_for(weights)`, aligned to `dr_context_align()`) for
+/// the weight blob `weights` (F32, F16 or I8), which is read in place: it
+/// must stay valid and unchanged while the context is used. On success `*out` = the context (at `mem`); on failure `*out` =
 /// NULL, and if `mem` itself was usable the memory is marked so that later
 /// calls on it return `DR_ERR_INIT_FAILED`. Initialising a context again is
 /// allowed (it forgets the previous model).
@@ -384,7 +460,7 @@ pub unsafe extern "C" fn dr_init(
     if mem_len < size_of::<dr_context>() {
         return DR_ERR_MEMORY_TOO_SMALL;
     }
-    if !ctx.is_aligned() {
+    if mem.addr() % CONTEXT_ALIGN != 0 {
         return DR_ERR_MISALIGNED;
     }
     // From here on `mem` holds a context: mark it poisoned until the end.
@@ -392,33 +468,73 @@ pub unsafe extern "C" fn dr_init(
     unsafe {
         ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_POISONED);
     }
-    let result = if weights.is_null() {
+    let loaded = if weights.is_null() {
         Err(DR_ERR_NULL_POINTER)
     } else {
-        // SAFETY: non-NULL and valid for `weights_len` reads for the
-        // context's lifetime (the caller's contract, documented above).
-        load_engine(unsafe { core::slice::from_raw_parts(weights, weights_len) })
+        // SAFETY: `weights` is non-NULL and valid for `weights_len` reads for
+        // the context's lifetime (the caller's contract, documented above);
+        // the model field lies inside the checked memory.
+        unsafe {
+            load_into(
+                ptr::addr_of_mut!((*ctx).engine.model),
+                core::slice::from_raw_parts(weights, weights_len),
+            )
+        }
     };
-    match result {
-        Ok(model) => {
-            // SAFETY: the fields lie inside the checked memory; each is
-            // written in place (no stack temporary of the workspace's size).
+    let status = match loaded {
+        Ok(int8) if mem_len >= context_bytes(int8) => {
+            // SAFETY: `mem` is valid for `context_bytes(int8)` ≥ WS_OFFSET +
+            // the workspace's size (checked above), aligned to CONTEXT_ALIGN,
+            // so `ws` is aligned for either workspace.
+            let ws = unsafe { mem.cast::<u8>().add(WS_OFFSET) };
+            // SAFETY: every field lies inside the checked memory; each is
+            // written in place (the workspaces' all-zero constants compile
+            // to a memset: no stack temporary of their size).
             unsafe {
-                ptr::addr_of_mut!((*ctx).engine.ws).write(EMPTY_WS);
-                ptr::addr_of_mut!((*ctx).engine.model).write(model);
-                ptr::addr_of_mut!((*ctx).init_status).write(DR_OK);
+                if int8 {
+                    ws.cast::<Int8Workspace>().write(EMPTY_WS_INT8);
+                } else {
+                    ws.cast::<Workspace>().write(EMPTY_WS);
+                }
+                ptr::addr_of_mut!((*ctx).engine.ws).write(ws);
                 ptr::addr_of_mut!((*ctx).last_speed).write(f32::NAN);
-                ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_READY);
-                out.write(ctx);
             }
             DR_OK
         }
-        Err(status) => {
-            // SAFETY: as above; the engine is left unwritten (never read
-            // while the magic is not MAGIC_READY).
-            unsafe { ptr::addr_of_mut!((*ctx).init_status).write(status) };
-            status
+        Ok(_) => DR_ERR_MEMORY_TOO_SMALL,
+        Err(status) => status,
+    };
+    // SAFETY: as above. On failure the engine is never read (the magic
+    // stays MAGIC_POISONED).
+    unsafe {
+        ptr::addr_of_mut!((*ctx).init_status).write(status);
+        if status == DR_OK {
+            ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_READY);
+            out.write(ctx);
         }
+    }
+    status
+}
+
+/// Loads `weights` straight into `*dst` and returns whether the model is
+/// on the int8 path.
+///
+/// # Safety
+/// `dst` is valid for writing a `Model` (the old value is not dropped).
+unsafe fn load_into(dst: *mut Model<'static>, weights: &'static [u8]) -> Result<bool, dr_status> {
+    // Called through an opaque pointer: inlined here, `from_bytes` brings
+    // its model-sized stack slots (one per dtype) into this frame, and
+    // `dr_init` must run on a 64 KiB thread (ffi/tests/api.rs).
+    let from_bytes: fn(&'static [u8]) -> Result<Model<'static>, Error> = Model::from_bytes;
+    // Matched, not mapped: `map_err` would make a second model-sized slot.
+    match core::hint::black_box(from_bytes)(weights) {
+        Ok(model) => {
+            let int8 = model.is_int8();
+            // SAFETY: per the contract.
+            unsafe { dst.write(model) };
+            Ok(int8)
+        }
+        Err(e) => Err(status_of(&e)),
     }
 }
 

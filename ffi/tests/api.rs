@@ -16,6 +16,21 @@ fn shipped() -> &'static [u8] {
     W.get_or_init(weights)
 }
 
+/// The shipped int8 blob (`weights/diffrefiner-int8.bin`).
+fn shipped_int8() -> &'static [u8] {
+    static W: OnceLock<Vec<u8>> = OnceLock::new();
+    W.get_or_init(|| weights_named("diffrefiner-int8.bin"))
+}
+
+/// `dr_context_size_for(weights)`.
+fn size_for(weights: &[u8]) -> Result<usize, dr_status> {
+    let mut n = 0;
+    match unsafe { dr_context_size_for(weights.as_ptr(), weights.len(), &mut n) } {
+        DR_OK => Ok(n),
+        s => Err(s),
+    }
+}
+
 fn plan(
     ctx: *mut dr_context,
     raster: &[u8],
@@ -296,14 +311,25 @@ fn stages_check_their_order() {
 
 #[test]
 fn plans_equal_the_rust_api_bit_for_bit() {
-    let mem = Mem::new(0);
-    let ctx = init(&mem, shipped());
+    plans_equal_rust(shipped());
+}
+
+#[test]
+fn int8_plans_equal_the_rust_api_bit_for_bit() {
+    plans_equal_rust(shipped_int8());
+}
+
+/// Every demo scene, 1 and 5 steps, through a context over `weights` in
+/// memory of exactly `dr_context_size_for(weights)` bytes.
+fn plans_equal_rust(weights: &'static [u8]) {
+    let mem = Mem::sized(size_for(weights).unwrap());
+    let ctx = init(&mem, weights);
     for name in SCENES {
         let (raster, ego) = scene(name);
         for steps in [1, 5] {
             let (s, out) = plan(ctx, &raster, &ego, steps);
             assert_eq!((s, out.status, out.flags), (DR_OK, DR_OK, 0), "{name}");
-            let p = rust_plan(shipped(), &raster, &ego, steps as usize);
+            let p = rust_plan(weights, &raster, &ego, steps as usize);
             assert_eq!(out.selected as usize, p.selected);
             assert_eq!(out.steps as usize, p.steps);
             for (c, t) in out.candidates.iter().zip(p.candidates.iter()) {
@@ -426,17 +452,73 @@ fn contexts_plan_concurrently_like_sequentially() {
 
 #[test]
 fn init_and_plan_run_on_a_small_stack() {
-    // dr_init writes the ~600 KB workspace in place: no stack temporary of
-    // its size in an optimised build (the test profile is opt-level 2).
+    // dr_init writes the ~600 KB (f32) or ~190 KB (int8) workspace in place:
+    // no stack temporary of its size in an optimised build (the test
+    // profile is opt-level 2).
     let (raster, ego) = scene("stop");
     std::thread::Builder::new()
         .stack_size(64 * 1024)
         .spawn(move || {
-            let mem = Mem::new(0);
-            let ctx = init(&mem, shipped());
-            assert_eq!(plan(ctx, &raster, &ego, 5).0, DR_OK);
+            for w in [shipped(), shipped_int8()] {
+                let mem = Mem::new(0);
+                let ctx = init(&mem, w);
+                assert_eq!(plan(ctx, &raster, &ego, 5).0, DR_OK);
+            }
         })
         .unwrap()
         .join()
         .unwrap();
+}
+
+#[test]
+fn context_size_follows_the_blob() {
+    let (f32_size, i8_size) = (
+        size_for(shipped()).unwrap(),
+        size_for(shipped_int8()).unwrap(),
+    );
+    // Any blob fits dr_context_size(); the int8 path needs its own, smaller
+    // workspace, the float path the larger one.
+    assert_eq!(f32_size, dr_context_size());
+    use diffrefiner::{Int8Workspace, Workspace};
+    assert_eq!(f32_size - i8_size, Workspace::BYTES - Int8Workspace::BYTES);
+    let f16 = weights_named("diffrefiner-f16.bin");
+    assert_eq!(size_for(&f16), Ok(f32_size));
+    eprintln!("context: f32/f16 {f32_size} bytes, int8 {i8_size} bytes");
+
+    // size_for validates like dr_init.
+    let mut bad = shipped_int8().to_vec();
+    let last = bad.len() - 1;
+    bad[last] ^= 1;
+    assert_eq!(size_for(&bad), Err(DR_ERR_WEIGHTS_INVALID));
+    let mut n = 0;
+    unsafe {
+        assert_eq!(dr_context_size_for(null(), 0, &mut n), DR_ERR_NULL_POINTER);
+        let w = shipped_int8();
+        assert_eq!(
+            dr_context_size_for(w.as_ptr(), w.len(), null_mut()),
+            DR_ERR_NULL_POINTER
+        );
+    }
+
+    // Memory one byte short of a blob's need is refused, and poisoned.
+    let (raster, ego) = scene("curve");
+    for (w, need) in [(shipped_int8(), i8_size), (shipped(), f32_size)] {
+        let mem = Mem::sized(need - 1);
+        assert_eq!(init_status(&mem, w), (DR_ERR_MEMORY_TOO_SMALL, null_mut()));
+        assert_eq!(
+            plan(mem.ptr().cast(), &raster, &ego, 1).0,
+            DR_ERR_INIT_FAILED
+        );
+    }
+    // A float blob does not fit memory sized for the int8 one.
+    let mem = Mem::sized(i8_size);
+    assert_eq!(init_status(&mem, shipped()).0, DR_ERR_MEMORY_TOO_SMALL);
+    // Re-initialising a context with the other path's blob switches workspace.
+    let mem = Mem::new(0);
+    for w in [shipped_int8(), shipped(), shipped_int8()] {
+        let ctx = init(&mem, w);
+        let (s, out) = plan(ctx, &raster, &ego, 1);
+        assert_eq!(s, DR_OK);
+        assert_eq!(out_hash(&out), plan_hash(&rust_plan(w, &raster, &ego, 1)));
+    }
 }

@@ -1,6 +1,7 @@
 //! Builds examples/c/control_loop.c (C99) and examples/cpp/main.cpp (C++17,
-//! through include/diffrefiner.hpp) against the staticlib, runs them, and
-//! checks every printed plan against the Rust API bit for bit.
+//! through include/diffrefiner.hpp) against the staticlib, runs them over
+//! the f32 and the int8 blob, and checks every printed plan against the
+//! Rust API bit for bit.
 //!
 //! The staticlib: this test runs `cargo build -p diffrefiner-ffi --lib
 //! --profile test` into the same target directory (cargo has finished
@@ -72,9 +73,9 @@ fn compile(compiler: &str, std_flags: &[&str], source: &str, exe: &Path, lib: &P
     );
 }
 
-fn run(exe: &Path) -> String {
+fn run(exe: &Path, weights: &str) -> String {
     let out = Command::new(exe)
-        .arg("weights/diffrefiner-f32.bin")
+        .arg(format!("weights/{weights}"))
         .arg("weights/demo")
         .current_dir(repo())
         .output()
@@ -96,9 +97,9 @@ fn field<'a>(words: &'a [&'a str], key: &str) -> &'a str {
     words[i + 1]
 }
 
-/// Checks every plan the example printed; returns how many.
-fn check_output(text: &str) -> usize {
-    let w = weights();
+/// Checks every plan the example printed over `weights/NAME`; returns how many.
+fn check_output(text: &str, weights: &str) -> usize {
+    let w = weights_named(weights);
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(
         lines[0],
@@ -184,11 +185,13 @@ fn c_and_cpp_examples_plan_like_the_rust_api() {
         &cpp_exe,
         &lib,
     );
-    let c_out = run(&c_exe);
-    assert_eq!(check_output(&c_out), 21);
-    let cpp_out = run(&cpp_exe);
-    assert_eq!(
-        cpp_out, c_out,
-        "the C++ example prints what the C example prints"
-    );
+    for weights in ["diffrefiner-f32.bin", "diffrefiner-int8.bin"] {
+        let c_out = run(&c_exe, weights);
+        assert_eq!(check_output(&c_out, weights), 21, "{weights}");
+        let cpp_out = run(&cpp_exe, weights);
+        assert_eq!(
+            cpp_out, c_out,
+            "{weights}: the C++ example prints what the C example prints"
+        );
+    }
 }

@@ -11,7 +11,13 @@ pub fn repo() -> PathBuf {
 }
 
 pub fn weights() -> Vec<u8> {
-    std::fs::read(repo().join("weights/diffrefiner-f32.bin")).expect("weights/diffrefiner-f32.bin")
+    weights_named("diffrefiner-f32.bin")
+}
+
+/// `weights/NAME` (e.g. `diffrefiner-int8.bin`).
+pub fn weights_named(name: &str) -> Vec<u8> {
+    std::fs::read(repo().join("weights").join(name))
+        .unwrap_or_else(|e| panic!("weights/{name}: {e}"))
 }
 
 pub const SCENES: [&str; 5] = ["straight", "left_turn", "right_turn", "curve", "stop"];
@@ -52,8 +58,11 @@ unsafe impl Send for Mem {}
 
 impl Mem {
     pub fn new(extra: usize) -> Self {
-        let layout =
-            Layout::from_size_align(dr_context_size() + extra, dr_context_align()).unwrap();
+        Self::sized(dr_context_size() + extra)
+    }
+    /// Exactly `len` bytes, aligned to `dr_context_align()`.
+    pub fn sized(len: usize) -> Self {
+        let layout = Layout::from_size_align(len, dr_context_align()).unwrap();
         let ptr = unsafe { alloc_zeroed(layout) };
         assert!(!ptr.is_null());
         Mem { ptr, layout }
@@ -154,18 +163,18 @@ pub fn rust_plan(
     steps: usize,
 ) -> diffrefiner::Plan {
     let model = diffrefiner::Model::from_bytes(weights).unwrap();
-    let mut ws = Box::new(diffrefiner::Workspace::new());
     let ego = diffrefiner::EgoStatus {
         velocity: ego.velocity,
         acceleration: ego.acceleration,
         command: diffrefiner::Command::from_index(ego.command as usize).unwrap(),
     };
-    diffrefiner::plan(
-        &model,
-        &mut ws,
-        raster,
-        &ego,
-        &diffrefiner::PlanOptions { ddim_steps: steps },
-    )
-    .unwrap()
+    let opts = diffrefiner::PlanOptions { ddim_steps: steps };
+    // Each path plans in its own workspace type.
+    if model.is_int8() {
+        let mut ws = Box::new(diffrefiner::Int8Workspace::new());
+        diffrefiner::plan(&model, &mut ws, raster, &ego, &opts).unwrap()
+    } else {
+        let mut ws = Box::new(diffrefiner::Workspace::new());
+        diffrefiner::plan(&model, &mut ws, raster, &ego, &opts).unwrap()
+    }
 }
