@@ -7,9 +7,12 @@ cd "$(dirname "$0")/.."
 build="${BUILD_DIR:-target/cmake-example}"
 cmake -S examples/cmake -B "$build" -DDIFFREFINER_CARGO_PROFILE="${PROFILE:-release}" >/dev/null
 cmake --build "$build"
-out="$("$build/control_loop" weights/diffrefiner-f32.bin weights/demo)"
-echo "$out" | head -4
-# 20 ticks planned and the fallback shown.
-test "$(echo "$out" | grep -c '^tick .* status 0 (ok) flags 0 ')" -eq 20
-echo "$out" | grep -q '^tick 20 .* status 7 .* flags 1 '
+# The float and the int8 blob: 20 ticks planned and the fallback shown.
+for weights in weights/diffrefiner-f32.bin weights/diffrefiner-int8.bin; do
+  out="$("$build/control_loop" "$weights" weights/demo)"
+  echo "$weights:"
+  echo "$out" | head -4
+  test "$(echo "$out" | grep -c '^tick .* status 0 (ok) flags 0 ')" -eq 20
+  echo "$out" | grep -q '^tick 20 .* status 7 .* flags 1 '
+done
 echo "cmake example: ok"

@@ -72,6 +72,13 @@ fn head<T>(row: &[T], h: usize, dh: usize) -> &[T] {
     row.get(h * dh..(h + 1) * dh).unwrap_or(&[])
 }
 
+/// Row `i` of a `[n][d]` matrix (in range after `check`; like [`head`],
+/// the empty fallback only keeps a panic path out of the firmware).
+#[inline]
+fn row<T>(m: &[T], i: usize, d: usize) -> &[T] {
+    m.get(i * d..(i + 1) * d).unwrap_or(&[])
+}
+
 /// The shared driver: for every (query, head) fills `scores` via `score`,
 /// applies the softmax, then stores each output feature via `emit(i, c, p)`
 /// where `p` are the probabilities and `c` the absolute feature index.
@@ -142,7 +149,7 @@ fn dot_s8_asym(a: &[i8], za: i8, b: &[i8], zb: i8) -> i32 {
 /// head dot products `Σ (q − zq)(k − zk)`, scores
 /// `dot as f32 · ((sq · sk) · (1 / sqrtf(dh)))` in f32, f32 softmax, output
 /// `o = Σ_j p_j · (v_j − zv) as f32` then `quantize_f32(o · sv, out_q)`.
-#[allow(clippy::too_many_arguments, clippy::indexing_slicing)] // indices in range after `check`
+#[allow(clippy::too_many_arguments)]
 pub fn attention_s8(
     s: AttnShape,
     q: &[i8],
@@ -170,15 +177,18 @@ pub fn attention_s8(
         dh,
         scratch,
         |i, h, j| {
-            let qi = head(&q[i * d..(i + 1) * d], h, dh);
-            let kj = head(&k[j * d..(j + 1) * d], h, dh);
+            let qi = head(row(q, i, d), h, dh);
+            let kj = head(row(k, j, d), h, dh);
             dot_s8_asym(qi, q_q.zero_point, kj, k_q.zero_point) as f32 * alpha
         },
         |i, c, p| {
             let o = p.iter().enumerate().fold(0.0f32, |acc, (j, &pj)| {
-                acc + pj * (i32::from(v[j * d + c]) - zv) as f32
+                let vj = v.get(j * d + c).map_or(0, |&x| i32::from(x) - zv);
+                acc + pj * vj as f32
             });
-            out[i * d + c] = quantize_f32(o * v_q.scale, out_q.scale, out_q.zero_point);
+            if let Some(o_ic) = out.get_mut(i * d + c) {
+                *o_ic = quantize_f32(o * v_q.scale, out_q.scale, out_q.zero_point);
+            }
         },
     );
     Ok(())

@@ -52,6 +52,18 @@ struct Tap {
 #[derive(Debug, Clone, Copy)]
 struct Taps([Tap; 4]);
 
+/// `f32::clamp`'s arithmetic without its `min > max` panic path (which
+/// the compiler cannot rule out for a runtime bound).
+#[inline]
+fn clamp(x: f32, lo: f32, hi: f32) -> f32 {
+    let x = if x < lo { lo } else { x };
+    if x > hi {
+        hi
+    } else {
+        x
+    }
+}
+
 impl Taps {
     fn new(p: [f32; 2], h: usize, w: usize) -> Taps {
         let [r, c] = p;
@@ -59,8 +71,8 @@ impl Taps {
             return Taps([Tap::default(); 4]);
         }
         // Clamping to [-2, n+1] changes no tap value: beyond it all taps are outside.
-        let r = r.clamp(-2.0, h as f32 + 1.0);
-        let c = c.clamp(-2.0, w as f32 + 1.0);
+        let r = clamp(r, -2.0, h as f32 + 1.0);
+        let c = clamp(c, -2.0, w as f32 + 1.0);
         let (r0, c0) = (libm::floorf(r), libm::floorf(c));
         let (fr, fc) = (r - r0, c - c0);
         let (r0, c0) = (r0 as i64, c0 as i64);
@@ -363,6 +375,10 @@ pub fn deformable_s8(
     )?;
     fq.check()?;
     out_q.check()?;
+    // Zero channels: nothing to sample (and no zero chunk size below).
+    if ch == 0 || per_q == 0 {
+        return Err(KernelError::BadShape);
+    }
     let acc = scratch
         .get_mut(..deformable_s8_scratch_len(map.c))
         .ok_or(KernelError::ScratchLen)?;
@@ -374,7 +390,8 @@ pub fn deformable_s8(
         .zip(out.chunks_exact_mut(map.c))
     {
         let sample = |c: usize, t: &Taps| {
-            fq.scale * t.sum(|t| t.wt, |i| (i32::from(fmap[c * hw + i]) - zp) as f32)
+            let q = |i: usize| fmap.get(c * hw + i).map_or(0, |&v| i32::from(v) - zp);
+            fq.scale * t.sum(|t| t.wt, |i| q(i) as f32)
         };
         deform_query(&ds, &map, ch, r, offs, wts, sample, acc);
         for (o, &a) in row.iter_mut().zip(acc.iter()) {

@@ -160,7 +160,9 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
             .zip(qc.chunks_exact(D_MODEL))
             .zip(qd.chunks_exact(D_MODEL))
         {
-            let (ca, cb) = c.split_at_mut(D_MODEL);
+            let Some((ca, cb)) = c.split_at_mut_checked(D_MODEL) else {
+                continue; // unreachable: chunks_exact_mut(2 · D_MODEL)
+            };
             cx.copy(a, p.global.out, ca, p.concat)?;
             cx.copy(b, p.deform, cb, p.concat)?;
         }

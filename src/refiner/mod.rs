@@ -290,8 +290,8 @@ impl<'w, B: Backend<'w>> Refiner<'w, B> {
         self.bev_mod
             .forward(cx, q, Point::RefQuery, pts, &perc.f_bev, tmp, f)?;
         let mut xp = Point::BevModNorm;
-        for (i, (m, p)) in self.fgsim.iter().zip([&DRIVABLE, &AGENTS]).enumerate() {
-            let (k, v) = (cache.region_k[i], cache.region_v[i]);
+        let kv = cache.region_k.iter().zip(&cache.region_v);
+        for ((m, p), (&k, &v)) in self.fgsim.iter().zip([&DRIVABLE, &AGENTS]).zip(kv) {
             m.forward(cx, p, q, xp, pts, k, v, &perc.f_bev, tmp, f)?;
             xp = p.global.norm;
         }
