@@ -157,11 +157,11 @@ fn go<A: ActElem>(
     let opts = PlanOptions {
         ddim_steps: args.steps,
     };
-    let p = plan(model, ws, &raster, &ego, &opts).map_err(|e| e.to_string())?;
+    let p = plan(model, ws, raster, &ego, &opts).map_err(|e| e.to_string())?;
 
     let runs = args.runs;
-    let plan_us = median_us(runs, || plan(model, ws, &raster, &ego, &opts).map(|_| ()))?;
-    let perc_us = median_us(runs, || perception(model, ws, &raster, &ego))?;
+    let plan_us = median_us(runs, || plan(model, ws, raster, &ego, &opts).map(|_| ()))?;
+    let perc_us = median_us(runs, || perception(model, ws, raster, &ego))?;
     let prop_us = median_us(runs, || proposal(model, ws))?;
     let refine_us = median_us(runs, || refine(model, ws, &opts).map(|_| ()))?;
 

@@ -460,7 +460,7 @@ pub unsafe extern "C" fn dr_init(
     if mem_len < size_of::<dr_context>() {
         return DR_ERR_MEMORY_TOO_SMALL;
     }
-    if mem.addr() % CONTEXT_ALIGN != 0 {
+    if !mem.addr().is_multiple_of(CONTEXT_ALIGN) {
         return DR_ERR_MISALIGNED;
     }
     // From here on `mem` holds a context: mark it poisoned until the end.
