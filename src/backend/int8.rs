@@ -677,16 +677,16 @@ fn table_rows(
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
     use crate::kernels::{linear_s8, quantize_multiplier, LinearShape};
-    use std::vec::Vec;
 
-    fn le32(v: &[i32]) -> Vec<u8> {
-        v.iter().flat_map(|x| x.to_le_bytes()).collect()
-    }
-    fn lef(v: &[f32]) -> Vec<u8> {
-        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    /// The little-endian bytes of two 4-byte values.
+    fn le<T: Copy>(v: [T; 2], bytes: fn(T) -> [u8; 4]) -> [u8; 8] {
+        let mut out = [0u8; 8];
+        for (o, x) in out.chunks_exact_mut(4).zip(v) {
+            o.copy_from_slice(&bytes(x));
+        }
+        out
     }
 
     #[test]
@@ -711,7 +711,12 @@ mod tests {
             (m[c], sh[c]) = quantize_multiplier(r).unwrap();
         }
         let bias = [100i32, -3000];
-        let (sb, mb, shb, bb) = (lef(&sw), le32(&m), le32(&sh), le32(&bias));
+        let (sb, mb, shb, bb) = (
+            le(sw, f32::to_le_bytes),
+            le(m, i32::to_le_bytes),
+            le(sh, i32::to_le_bytes),
+            le(bias, i32::to_le_bytes),
+        );
         let l = Int8Linear {
             w: &w,
             scale: LeSlice::from_le_bytes(&sb).unwrap(),
