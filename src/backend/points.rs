@@ -333,35 +333,65 @@ points! {
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
-    use std::string::{String, ToString};
-    use std::vec::Vec;
+    use core::fmt::Write;
+
+    /// A name in fixed storage (twice the format's name limit: a longer
+    /// name fails the write, so the test).
+    #[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+    struct Name([u8; 2 * crate::format::MAX_NAME_LEN], usize);
+
+    impl Name {
+        const EMPTY: Name = Name([0; 2 * crate::format::MAX_NAME_LEN], 0);
+        fn as_str(&self) -> &str {
+            core::str::from_utf8(&self.0[..self.1]).unwrap()
+        }
+    }
+
+    impl Write for Name {
+        fn write_str(&mut self, s: &str) -> core::fmt::Result {
+            let end = self.1 + s.len();
+            self.0
+                .get_mut(self.1..end)
+                .ok_or(core::fmt::Error)?
+                .copy_from_slice(s.as_bytes());
+            self.1 = end;
+            Ok(())
+        }
+    }
+
+    fn display(p: Point) -> Name {
+        let mut n = Name::EMPTY;
+        write!(n, "{p}").unwrap();
+        n
+    }
 
     #[test]
     fn ids_are_dense_and_names_unique_and_fit_the_format() {
         assert_eq!(Point::ALL.len(), Point::COUNT);
-        let mut names: Vec<String> = Vec::new();
-        for (i, p) in Point::ALL.iter().enumerate() {
+        let mut names = [Name::EMPTY; Point::COUNT];
+        for ((i, p), slot) in Point::ALL.iter().enumerate().zip(names.iter_mut()) {
             assert_eq!(p.index(), i);
-            let n = p.to_string();
-            let mut w = String::new();
+            let n = display(*p);
+            let mut w = Name::EMPTY;
             p.write_name(&mut w).unwrap();
-            assert_eq!(n, w);
+            assert_eq!(n.as_str(), w.as_str());
+            let n = n.as_str();
             // An int8 blob stores `act.<name>.zero_point`: must fit 64 bytes.
             assert!(
                 "act.".len() + n.len() + ".zero_point".len() <= crate::format::MAX_NAME_LEN,
                 "{n}"
             );
-            names.push(n);
+            *slot = display(*p);
         }
-        let mut sorted = names.clone();
-        sorted.sort();
-        sorted.dedup();
-        assert_eq!(sorted.len(), names.len());
-        assert_eq!(Point::Raster.to_string(), "perception.raster");
+        names.sort_unstable();
+        assert!(
+            names.windows(2).all(|w| w[0].as_str() != w[1].as_str()),
+            "duplicate names"
+        );
+        assert_eq!(display(Point::Raster).as_str(), "perception.raster");
         assert_eq!(
-            Point::L1CaK.to_string(),
+            display(Point::L1CaK).as_str(),
             "perception.decoder.layer1.cross_attn.k"
         );
     }
