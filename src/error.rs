@@ -54,6 +54,15 @@ pub enum Error {
         /// float model given an int8 workspace.
         int8: bool,
     },
+    /// The network's plan is not finite or leaves the documented output
+    /// ranges ([`crate::Plan::check`]: poses within 8 m of the BEV grid,
+    /// headings in [−π, π], finite scores) — only pathological weights get
+    /// here; the plan is withheld (the C API returns its braking fallback).
+    OutputOutOfRange {
+        /// The first offending candidate (its pose or score), or the
+        /// out-of-range `selected` index.
+        candidate: usize,
+    },
     /// A kernel rejected a shape or length. Unreachable through the public
     /// API (every buffer has a compile-time size); reported rather than
     /// panicking.
@@ -107,6 +116,10 @@ impl fmt::Display for Error {
             Error::WrongWorkspace { int8: false } => {
                 write!(f, "float weights need a Workspace (WorkspaceOf<f32>)")
             }
+            Error::OutputOutOfRange { candidate } => write!(
+                f,
+                "plan candidate {candidate} is not finite or outside the documented output range"
+            ),
             Error::Kernel(e) => write!(f, "internal kernel shape error: {e:?}"),
         }
     }

@@ -210,6 +210,7 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
             f,
         )?;
         plan.selected = argmax(&plan.scores);
+        plan.check()?;
         Ok(plan)
     }
 

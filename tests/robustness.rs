@@ -268,3 +268,67 @@ fn hostile<A: ActElem>(
     }
     (plans, errors)
 }
+
+/// The float blob with the F32 tensor `name` (which must have `len`
+/// values) overwritten by `edit`, CRCs recomputed: valid, absurd weights.
+fn crafted(bytes: &[u8], name: &str, len: usize, edit: impl Fn(&mut [f32])) -> Vec<u128> {
+    use diffrefiner::format::{crc32, Blob, DType, Header};
+    let blob = Blob::parse(bytes).unwrap();
+    let t = blob.tensor(name).unwrap();
+    assert_eq!(
+        (t.dtype(), t.bytes().len()),
+        (DType::F32, 4 * len),
+        "{name}"
+    );
+    let at = t.bytes().as_ptr() as usize - bytes.as_ptr() as usize;
+    let mut v: Vec<f32> = t.f32().unwrap().iter().collect();
+    edit(&mut v);
+    let mut out = bytes.to_vec();
+    for (d, x) in out[at..at + 4 * len].chunks_exact_mut(4).zip(&v) {
+        d.copy_from_slice(&x.to_le_bytes());
+    }
+    let mut h = Header::from_bytes(&out).unwrap();
+    h.payload_crc = crc32(&out[HEADER_LEN..]);
+    out[..HEADER_LEN].copy_from_slice(&h.to_bytes());
+    aligned(&out)
+}
+
+#[test]
+fn absurd_weights_give_the_output_guard_error_not_a_plan() {
+    use diffrefiner::config::{REFINE_OFFSET_BASIS, TRAJ_POSES};
+    use diffrefiner::{perception, proposal, refine};
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/diffrefiner-f32.bin");
+    let bytes = std::fs::read(path).unwrap();
+    let buf = aligned(&bytes);
+    let bytes = view(&buf, bytes.len());
+    let head = 2 * REFINE_OFFSET_BASIS + TRAJ_POSES;
+    // The x coefficients of the trajectory head's output bias: finite but
+    // kilometres away; then large enough that the sums overflow to inf;
+    // and a NaN confidence bias (finite poses, NaN scores).
+    let cases: [(&str, usize, fn(&mut [f32])); 3] = [
+        ("refiner.reg_head.fc2.bias", head, |b| b[0] = 1e4),
+        ("refiner.reg_head.fc2.bias", head, |b| b[..4].fill(3e38)),
+        ("refiner.score_head.fc2.bias", 1, |b| b[0] = f32::NAN),
+    ];
+    let mut rng = Rng(0x5EED_0003);
+    let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
+    let ego = EgoStatus {
+        velocity: [8.0, 0.0],
+        acceleration: [0.0, 0.0],
+        command: Command::Straight,
+    };
+    let mut ws = Box::new(Workspace::new());
+    for (name, len, edit) in cases {
+        let buf = crafted(bytes, name, len, edit);
+        let m = Model::from_bytes(view(&buf, bytes.len())).unwrap();
+        for steps in 1..=5 {
+            let o = PlanOptions { ddim_steps: steps };
+            let e = plan(&m, &mut ws, &raster, &ego, &o).unwrap_err();
+            assert!(matches!(e, Error::OutputOutOfRange { .. }), "{name}: {e}");
+            // The stage API is guarded the same way.
+            perception(&m, &mut ws, &raster, &ego).unwrap();
+            proposal(&m, &mut ws).unwrap();
+            assert_eq!(refine(&m, &mut ws, &o), Err(e));
+        }
+    }
+}
