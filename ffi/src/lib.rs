@@ -81,8 +81,9 @@ pub const DR_ERR_INIT_FAILED: dr_status = 12;
 /// A stage ran before the stage whose outputs it reads
 /// (`dr_proposal` before `dr_perception`, `dr_refine` before `dr_proposal`).
 pub const DR_ERR_STAGE_ORDER: dr_status = 13;
-/// The network produced a non-finite selected trajectory or score (only
-/// possible with pathological weights); the output holds the fallback.
+/// The network produced a non-finite or out-of-range plan (the core's
+/// output guard, `Plan::check`; only possible with pathological weights);
+/// the output holds the fallback.
 pub const DR_ERR_NON_FINITE_OUTPUT: dr_status = 14;
 /// A scene input blob (`dr_scene_from_blob`) is invalid.
 pub const DR_ERR_SCENE_INVALID: dr_status = 15;
@@ -240,6 +241,7 @@ fn status_of(e: &Error) -> dr_status {
         Error::Steps { .. } => DR_ERR_STEPS,
         Error::StageOrder { .. } => DR_ERR_STAGE_ORDER,
         Error::WrongWorkspace { .. } => DR_ERR_WEIGHTS_UNSUPPORTED,
+        Error::OutputOutOfRange { .. } => DR_ERR_NON_FINITE_OUTPUT,
         Error::Kernel(_) => DR_ERR_INTERNAL,
     }
 }
@@ -276,7 +278,7 @@ pub extern "C" fn dr_status_str(status: dr_status) -> *const c_char {
         DR_ERR_NOT_INITIALISED => b"context not initialised\0",
         DR_ERR_INIT_FAILED => b"context initialisation failed\0",
         DR_ERR_STAGE_ORDER => b"stage called before the stage it reads\0",
-        DR_ERR_NON_FINITE_OUTPUT => b"network output not finite\0",
+        DR_ERR_NON_FINITE_OUTPUT => b"network output not finite or out of range\0",
         DR_ERR_SCENE_INVALID => b"scene blob invalid\0",
         DR_ERR_INTERNAL => b"internal error\0",
         _ => b"unknown status\0",
