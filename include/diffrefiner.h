@@ -138,8 +138,9 @@ typedef struct {
 // (`dr_proposal` before `dr_perception`, `dr_refine` before `dr_proposal`).
 #define DR_ERR_STAGE_ORDER 13
 
-// The network produced a non-finite selected trajectory or score (only
-// possible with pathological weights); the output holds the fallback.
+// The network produced a non-finite or out-of-range plan (the core's
+// output guard, `Plan::check`; only possible with pathological weights);
+// the output holds the fallback.
 #define DR_ERR_NON_FINITE_OUTPUT 14
 
 // A scene input blob (`dr_scene_from_blob`) is invalid.

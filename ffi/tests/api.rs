@@ -356,6 +356,25 @@ fn nan_weights_give_the_non_finite_fallback() {
 }
 
 #[test]
+fn out_of_range_plans_give_the_fallback() {
+    // A finite but absurd trajectory-head bias (valid CRCs): the core's
+    // output guard refuses the plan, the C API returns the fallback.
+    let w = shipped().to_vec();
+    let blob = diffrefiner::format::Blob::parse(&w).unwrap();
+    let t = blob.tensor("refiner.reg_head.fc2.bias").unwrap();
+    let at = t.bytes().as_ptr() as usize - w.as_ptr() as usize - HEADER_LEN;
+    let bad = leak(reencode(w.clone(), |_, payload| {
+        payload[at..at + 4].copy_from_slice(&1e4f32.to_le_bytes());
+    }));
+    let mem = Mem::new(0);
+    let ctx = init(&mem, bad);
+    let (raster, ego) = scene("straight");
+    let (s, out) = plan(ctx, &raster, &ego, 1);
+    assert_eq!(s, DR_ERR_NON_FINITE_OUTPUT);
+    assert_fallback(&out, s, ego.velocity[0], false);
+}
+
+#[test]
 fn scene_reader_matches_the_core() {
     let bytes = std::fs::read(repo().join("weights/demo/stop.bin")).unwrap();
     let (want_raster, want_ego) = scene("stop");
