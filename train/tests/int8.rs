@@ -5,7 +5,9 @@
 use diffrefiner::format::{Blob, DType};
 use diffrefiner::{EgoStatus, Int8Workspace, Model, PlanOptions};
 use diffrefiner_train::export::{test_input, LoadedModel};
-use diffrefiner_train::quantize::{act_qparams, quantize, quantize_weights, QuantizeArgs};
+use diffrefiner_train::quantize::{
+    act_qparams, quantize, quantize_weights, QuantizeArgs, RangeMethod,
+};
 use diffrefiner_train::world::Split;
 
 fn args(n: u64) -> QuantizeArgs {
@@ -14,7 +16,9 @@ fn args(n: u64) -> QuantizeArgs {
         out: "unused".into(),
         calib_scenes: n,
         seed: 1,
-        percentile: 100.0,
+        range: RangeMethod::Mse,
+        percentile: 99.99,
+        val_scenes: 0,
         f16_out: None,
     }
 }
