@@ -132,9 +132,10 @@ fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
         m.weights_bytes(),
         m.workspace_bytes()
     );
-    // DESIGN target: ≤ 0.10 m. Measured with the committed blob (min/max
-    // calibration, 256 train scenes): 0.102 m — just above the target, see
-    // docs/RESULTS.md "Quantisation"; this bar guards against regressions.
+    // DESIGN target: ≤ 0.10 m. Measured with the committed blob (MSE
+    // ranges, 512 train scenes): 0.107 m on these 64 scenes (3 selection
+    // flips; 0.065 m over 512 val scenes), see docs/RESULTS.md
+    // "Quantisation"; this bar guards against regressions.
     assert!(disp <= 0.11, "mean selected displacement {disp} m");
     assert!(same >= 0.95, "same selected index in {same}");
 }
@@ -171,14 +172,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0xb6b52bbf2dfcd15c;
+const REFERENCE_HASH: u64 = 0xca24597d9a0edc7b;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0xfba4db2153e4ee23),
-    ("left_turn", 0xffd93e8683547f17),
-    ("right_turn", 0x314dc6ed8985da03),
-    ("stop", 0xb4e12eb7895e42a0),
-    ("straight", 0x06949f406115771d),
+    ("curve", 0x01220609bf98dced),
+    ("left_turn", 0xde4828b753f76f1c),
+    ("right_turn", 0xeae1219a7474f5eb),
+    ("stop", 0x586469d1bf12715c),
+    ("straight", 0x7c951b768df7f8a3),
 ];
 
 #[test]
