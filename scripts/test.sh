@@ -57,6 +57,6 @@ echo "== Miri: the core's unit tests that are fast enough when interpreted"
 cargo +nightly miri test -p diffrefiner --lib -- config:: format:: hash:: types:: kernels::requant backend::
 
 echo "== fuzz targets build and run briefly (docs/ROBUSTNESS.md has the long runs)"
-for t in load plan; do
+for t in load plan ffi; do
   (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=30 -rss_limit_mb=4096)
 done
