@@ -141,7 +141,9 @@ mod tests {
         bad(6, |q, c| q.candidates[c].poses[7].x = -16.01);
         bad(7, |q, c| q.candidates[c].poses[0].y = 40.01);
         bad(8, |q, c| q.candidates[c].poses[4].y = f32::NEG_INFINITY);
-        bad(9, |q, c| q.candidates[c].poses[5].heading = 3.1416);
+        bad(9, |q, c| {
+            q.candidates[c].poses[5].heading = f32::from_bits(core::f32::consts::PI.to_bits() + 1)
+        });
         bad(10, |q, c| q.candidates[c].poses[5].x = f32::NAN);
         bad(11, |q, c| q.candidates[c].poses[6].heading = f32::NAN);
         bad(12, |q, c| q.scores[c] = f32::INFINITY);

@@ -305,7 +305,8 @@ fn absurd_weights_give_the_output_guard_error_not_a_plan() {
     // The x coefficients of the trajectory head's output bias: finite but
     // kilometres away; then large enough that the sums overflow to inf;
     // and a NaN confidence bias (finite poses, NaN scores).
-    let cases: [(&str, usize, fn(&mut [f32])); 3] = [
+    type Edit = fn(&mut [f32]);
+    let cases: [(&str, usize, Edit); 3] = [
         ("refiner.reg_head.fc2.bias", head, |b| b[0] = 1e4),
         ("refiner.reg_head.fc2.bias", head, |b| b[..4].fill(3e38)),
         ("refiner.score_head.fc2.bias", 1, |b| b[0] = f32::NAN),
