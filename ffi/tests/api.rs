@@ -321,6 +321,16 @@ fn plans_equal_the_rust_api_bit_for_bit() {
     }
 }
 
+/// Planning the straight demo with `weights` gives the non-finite fallback.
+fn assert_non_finite_fallback(weights: &'static [u8]) {
+    let mem = Mem::new(0);
+    let ctx = init(&mem, weights);
+    let (raster, ego) = scene("straight");
+    let (s, out) = plan(ctx, &raster, &ego, 1);
+    assert_eq!(s, DR_ERR_NON_FINITE_OUTPUT);
+    assert_fallback(&out, s, ego.velocity[0], false);
+}
+
 #[test]
 fn nan_weights_give_the_non_finite_fallback() {
     // Every refiner float parameter NaN (valid CRCs): the plan is NaN.
@@ -347,12 +357,7 @@ fn nan_weights_give_the_non_finite_fallback() {
             }
         }
     }));
-    let mem = Mem::new(0);
-    let ctx = init(&mem, bad);
-    let (raster, ego) = scene("straight");
-    let (s, out) = plan(ctx, &raster, &ego, 1);
-    assert_eq!(s, DR_ERR_NON_FINITE_OUTPUT);
-    assert_fallback(&out, s, ego.velocity[0], false);
+    assert_non_finite_fallback(bad);
 }
 
 #[test]
@@ -366,12 +371,7 @@ fn out_of_range_plans_give_the_fallback() {
     let bad = leak(reencode(w.clone(), |_, payload| {
         payload[at..at + 4].copy_from_slice(&1e4f32.to_le_bytes());
     }));
-    let mem = Mem::new(0);
-    let ctx = init(&mem, bad);
-    let (raster, ego) = scene("straight");
-    let (s, out) = plan(ctx, &raster, &ego, 1);
-    assert_eq!(s, DR_ERR_NON_FINITE_OUTPUT);
-    assert_fallback(&out, s, ego.velocity[0], false);
+    assert_non_finite_fallback(bad);
 }
 
 #[test]
