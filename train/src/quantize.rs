@@ -99,7 +99,7 @@ impl Range {
     /// Bin of `v` among [`HIST_BINS`] equal bins over the range.
     fn bin(&self, v: f32) -> usize {
         let span = f64::from(self.hi) - f64::from(self.lo);
-        if !(span > 0.0) {
+        if span.is_nan() || span <= 0.0 {
             return 0;
         }
         let t = (f64::from(v) - f64::from(self.lo)) / span * HIST_BINS as f64;
