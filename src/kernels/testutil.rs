@@ -47,6 +47,19 @@ impl Rng {
         self.next_u32() as i8
     }
 
+    /// Fills `out` as [`Rng::vec_f32`] would (the same draws), in the
+    /// caller's fixed storage.
+    pub(crate) fn fill_f32<'a>(&mut self, out: &'a mut [f32], lo: f32, hi: f32) -> &'a [f32] {
+        out.iter_mut().for_each(|v| *v = self.f32(lo, hi));
+        out
+    }
+
+    /// Fills `out` as [`Rng::vec_i8`] would.
+    pub(crate) fn fill_i8<'a>(&mut self, out: &'a mut [i8]) -> &'a [i8] {
+        out.iter_mut().for_each(|v| *v = self.i8());
+        out
+    }
+
     pub(crate) fn vec_f32(&mut self, n: usize, lo: f32, hi: f32) -> std::vec::Vec<f32> {
         (0..n).map(|_| self.f32(lo, hi)).collect()
     }
