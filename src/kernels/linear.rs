@@ -170,15 +170,24 @@ pub fn linear_src<W: F32Source>(
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
     use crate::kernels::requant::quantize_multiplier;
     use crate::kernels::testutil::{ref_requant, Rng};
-    use std::vec;
-    use std::vec::Vec;
 
-    fn ref_linear_f64(s: LinearShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f64> {
-        let mut y = vec![0.0f64; s.rows * s.out_dim];
+    // Fixed test storage: the largest random shapes below (rows ≤ 5,
+    // in ≤ 90, out ≤ 40).
+    const ROWS: usize = 5;
+    const IN: usize = 90;
+    const OUT: usize = 40;
+
+    fn ref_linear_f64<'a>(
+        s: LinearShape,
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        y: &'a mut [f64; ROWS * OUT],
+    ) -> &'a [f64] {
+        let y = &mut y[..s.rows * s.out_dim];
         for r in 0..s.rows {
             for o in 0..s.out_dim {
                 let mut acc = f64::from(b[o]);
@@ -200,22 +209,26 @@ mod tests {
                 in_dim: rng.range_usize(1, 70),
                 out_dim: rng.range_usize(1, 40),
             };
-            let x = rng.vec_f32(s.rows * s.in_dim, -2.0, 2.0);
-            let w = rng.vec_f32(s.out_dim * s.in_dim, -1.0, 1.0);
-            let b = rng.vec_f32(s.out_dim, -1.0, 1.0);
-            let mut y = vec![0.0f32; s.rows * s.out_dim];
-            linear_f32(s, &x, &w, Some(&b), &mut y).unwrap();
-            let r = ref_linear_f64(s, &x, &w, &b);
+            let (mut xs, mut ws, mut bs) = ([0.0; ROWS * IN], [0.0; OUT * IN], [0.0; OUT]);
+            let x = rng.fill_f32(&mut xs[..s.rows * s.in_dim], -2.0, 2.0);
+            let w = rng.fill_f32(&mut ws[..s.out_dim * s.in_dim], -1.0, 1.0);
+            let b = rng.fill_f32(&mut bs[..s.out_dim], -1.0, 1.0);
+            let mut ys = [0.0f32; ROWS * OUT];
+            let y = &mut ys[..s.rows * s.out_dim];
+            linear_f32(s, x, w, Some(b), y).unwrap();
+            let mut rs = [0.0f64; ROWS * OUT];
+            let r = ref_linear_f64(s, x, w, b, &mut rs);
             // Error of a sequential f32 sum ≲ n·eps·Σ|terms|.
             let tol = 1e-6 * (s.in_dim as f64 + 1.0) * 2.0 + 1e-6;
-            for (a, e) in y.iter().zip(&r) {
+            for (a, e) in y.iter().zip(r) {
                 assert!((f64::from(*a) - e).abs() <= tol, "{a} vs {e}");
             }
-            let mut y2 = vec![0.0f32; s.rows * s.out_dim];
-            linear_f32(s, &x, &w, None, &mut y2).unwrap();
-            let zero = vec![0.0f32; s.out_dim];
-            let r2 = ref_linear_f64(s, &x, &w, &zero);
-            for (a, e) in y2.iter().zip(&r2) {
+            let mut y2s = [0.0f32; ROWS * OUT];
+            let y2 = &mut y2s[..s.rows * s.out_dim];
+            linear_f32(s, x, w, None, y2).unwrap();
+            let zero = [0.0f32; OUT];
+            let r2 = ref_linear_f64(s, x, w, &zero[..s.out_dim], &mut rs);
+            for (a, e) in y2.iter().zip(r2) {
                 assert!((f64::from(*a) - e).abs() <= tol);
             }
         }
@@ -231,43 +244,52 @@ mod tests {
                 in_dim: rng.range_usize(1, 70),
                 out_dim: rng.range_usize(1, 40),
             };
-            let x = rng.vec_f32(s.rows * s.in_dim, -2.0, 2.0);
-            let w = rng.vec_f32(s.out_dim * s.in_dim, -1.0, 1.0);
-            let b = rng.vec_f32(s.out_dim, -1.0, 1.0);
-            let mut want = vec![0.0f32; s.rows * s.out_dim];
-            linear_f32(s, &x, &w, Some(&b), &mut want).unwrap();
-            let mut row = vec![0.0f32; s.in_dim];
-            let mut y = vec![0.0f32; s.rows * s.out_dim];
-            linear_src(s, &x, &w[..], Some(&b[..]), &mut row, &mut y).unwrap();
+            let (mut xs, mut ws, mut bs) = ([0.0; ROWS * IN], [0.0; OUT * IN], [0.0; OUT]);
+            let x = rng.fill_f32(&mut xs[..s.rows * s.in_dim], -2.0, 2.0);
+            let w = rng.fill_f32(&mut ws[..s.out_dim * s.in_dim], -1.0, 1.0);
+            let b = rng.fill_f32(&mut bs[..s.out_dim], -1.0, 1.0);
+            let (mut wants, mut rows, mut ys) =
+                ([0.0f32; ROWS * OUT], [0.0f32; IN], [0.0f32; ROWS * OUT]);
+            let want = &mut wants[..s.rows * s.out_dim];
+            linear_f32(s, x, w, Some(b), want).unwrap();
+            let row = &mut rows[..s.in_dim];
+            let y = &mut ys[..s.rows * s.out_dim];
+            linear_src(s, x, w, Some(b), row, y).unwrap();
             assert_eq!(y, want);
-            let (wb, bb): (Vec<u8>, Vec<u8>) = (
-                w.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                b.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            );
+            // Little-endian bytes of `v` (4 or 2 per value) in fixed storage.
+            fn le<'a, const N: usize>(
+                v: &[f32],
+                bytes: fn(f32) -> [u8; N],
+                out: &'a mut [u8],
+            ) -> &'a [u8] {
+                for (o, &x) in out.chunks_exact_mut(N).zip(v) {
+                    o.copy_from_slice(&bytes(x));
+                }
+                &out[..N * v.len()]
+            }
+            let (mut wb, mut bb) = ([0u8; 4 * OUT * IN], [0u8; 4 * OUT]);
             let (wl, bl) = (
-                LeSlice::<f32>::from_le_bytes(&wb).unwrap(),
-                LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
+                LeSlice::<f32>::from_le_bytes(le(w, f32::to_le_bytes, &mut wb)).unwrap(),
+                LeSlice::<f32>::from_le_bytes(le(b, f32::to_le_bytes, &mut bb)).unwrap(),
             );
-            linear_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            linear_src(s, x, wl, Some(bl), row, y).unwrap();
             assert_eq!(y, want);
             // F16 storage = f32 compute on the f16-rounded values.
-            let round =
-                |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| f16::from_f32(a).to_f32()).collect() };
-            let (wr, br) = (round(&w), round(&b));
-            linear_f32(s, &x, &wr, Some(&br), &mut want).unwrap();
-            let (wh, bh): (Vec<u8>, Vec<u8>) = (
-                w.iter()
-                    .flat_map(|&v| f16::from_f32(v).to_le_bytes())
-                    .collect(),
-                b.iter()
-                    .flat_map(|&v| f16::from_f32(v).to_le_bytes())
-                    .collect(),
-            );
+            let (mut wr, mut br) = ([0.0f32; OUT * IN], [0.0f32; OUT]);
+            let round = |v: &[f32], out: &mut [f32]| {
+                for (o, &a) in out.iter_mut().zip(v) {
+                    *o = f16::from_f32(a).to_f32();
+                }
+            };
+            round(w, &mut wr);
+            round(b, &mut br);
+            linear_f32(s, x, &wr[..w.len()], Some(&br[..b.len()]), want).unwrap();
+            let half = |v: f32| f16::from_f32(v).to_le_bytes();
             let (wl, bl) = (
-                LeSlice::<f16>::from_le_bytes(&wh).unwrap(),
-                LeSlice::<f16>::from_le_bytes(&bh).unwrap(),
+                LeSlice::<f16>::from_le_bytes(le(w, half, &mut wb)).unwrap(),
+                LeSlice::<f16>::from_le_bytes(le(b, half, &mut bb)).unwrap(),
             );
-            linear_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            linear_src(s, x, wl, Some(bl), row, y).unwrap();
             assert_eq!(y, want);
         }
         let s = LinearShape {
@@ -295,32 +317,34 @@ mod tests {
                 in_dim: rng.range_usize(1, 90),
                 out_dim: rng.range_usize(1, 24),
             };
-            let x = rng.vec_i8(s.rows * s.in_dim);
-            let w = rng.vec_i8(s.out_dim * s.in_dim);
-            let b: Vec<i32> = (0..s.out_dim)
-                .map(|_| rng.range_i32(-20_000, 20_000))
-                .collect();
+            let (mut xs, mut ws) = ([0i8; ROWS * IN], [0i8; OUT * IN]);
+            let x = rng.fill_i8(&mut xs[..s.rows * s.in_dim]);
+            let w = rng.fill_i8(&mut ws[..s.out_dim * s.in_dim]);
+            let mut bs = [0i32; OUT];
+            let b = &mut bs[..s.out_dim];
+            b.iter_mut()
+                .for_each(|v| *v = rng.range_i32(-20_000, 20_000));
             let x_zp = rng.i8();
-            let (mut mult, mut shift) = (Vec::new(), Vec::new());
-            for _ in 0..s.out_dim {
-                let (m, sh) = quantize_multiplier(rng.range_f64(1e-4, 0.05)).unwrap();
-                mult.push(m);
-                shift.push(sh);
+            let (mut ms, mut shs) = ([0i32; OUT], [0i32; OUT]);
+            for (m, sh) in ms.iter_mut().zip(shs.iter_mut()).take(s.out_dim) {
+                (*m, *sh) = quantize_multiplier(rng.range_f64(1e-4, 0.05)).unwrap();
             }
+            let (mult, shift) = (&ms[..s.out_dim], &shs[..s.out_dim]);
             let (lo, hi) = if case % 3 == 0 {
                 (rng.range_i32(-128, 0) as i8, 127)
             } else {
                 (-128, 127)
             };
             let rq = Requant {
-                mult: &mult,
-                shift: &shift,
+                mult,
+                shift,
                 out_zp: rng.i8(),
                 act_min: lo,
                 act_max: hi,
             };
-            let mut y = vec![0i8; s.rows * s.out_dim];
-            linear_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
+            let mut ys = [0i8; ROWS * OUT];
+            let y = &mut ys[..s.rows * s.out_dim];
+            linear_s8(s, x, x_zp, w, Some(b), &rq, y).unwrap();
             for r in 0..s.rows {
                 for o in 0..s.out_dim {
                     let mut acc = i64::from(b[o]);
@@ -344,9 +368,9 @@ mod tests {
             in_dim: n,
             out_dim: 2,
         };
-        let x = vec![-128i8; n];
-        let mut w = vec![-128i8; n];
-        w.extend(vec![127i8; n]);
+        let x = [-128i8; MAX_DOT_LEN];
+        let mut w = [127i8; 2 * MAX_DOT_LEN];
+        w[..n].fill(-128);
         let (m, sh) = quantize_multiplier(0.5).unwrap();
         let rq = Requant {
             mult: &[m, m],
@@ -444,7 +468,7 @@ mod tests {
             in_dim: MAX_DOT_LEN + 1,
             out_dim: 1,
         };
-        let wl = vec![0i8; MAX_DOT_LEN + 1];
+        let wl = [0i8; MAX_DOT_LEN + 1];
         let ok1 = Requant {
             mult: &m[..1],
             shift: &sh[..1],
