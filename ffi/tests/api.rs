@@ -405,6 +405,14 @@ fn scene_reader_matches_the_core() {
     }
 }
 
+/// The output hash of a plan that must succeed (a fallback would hash
+/// equal on both sides and hide a difference).
+fn planned_hash(ctx: *mut dr_context, scene: &(Vec<u8>, dr_ego_status), steps: u32) -> u64 {
+    let (s, out) = plan(ctx, &scene.0, &scene.1, steps);
+    assert_eq!(s, DR_OK);
+    out_hash(&out)
+}
+
 #[test]
 fn contexts_plan_concurrently_like_sequentially() {
     let scenes: Vec<_> = SCENES.iter().map(|n| scene(n)).collect();
@@ -417,7 +425,7 @@ fn contexts_plan_concurrently_like_sequentially() {
         .map(|t| {
             order(t)
                 .into_iter()
-                .map(|i| out_hash(&plan(ctx, &scenes[i].0, &scenes[i].1, 1 + (i as u32 % 2)).1))
+                .map(|i| planned_hash(ctx, &scenes[i], 1 + (i as u32 % 2)))
                 .collect()
         })
         .collect();
@@ -431,9 +439,7 @@ fn contexts_plan_concurrently_like_sequentially() {
                     let ctx = init(&mem, shipped());
                     order
                         .into_iter()
-                        .map(|i| {
-                            out_hash(&plan(ctx, &scenes[i].0, &scenes[i].1, 1 + (i as u32 % 2)).1)
-                        })
+                        .map(|i| planned_hash(ctx, &scenes[i], 1 + (i as u32 % 2)))
                         .collect::<Vec<_>>()
                 })
             })
