@@ -132,9 +132,10 @@ fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
         m.weights_bytes(),
         m.workspace_bytes()
     );
-    // DESIGN target: ≤ 0.10 m. Measured with the committed blob (min/max
-    // calibration, 256 train scenes): 0.102 m — just above the target, see
-    // docs/RESULTS.md "Quantisation"; this bar guards against regressions.
+    // DESIGN target: ≤ 0.10 m. Measured with the committed blob (MSE
+    // ranges, 512 train scenes): 0.107 m on these 64 scenes (3 selection
+    // flips; 0.065 m over 512 val scenes), see docs/RESULTS.md
+    // "Quantisation"; this bar guards against regressions.
     assert!(disp <= 0.11, "mean selected displacement {disp} m");
     assert!(same >= 0.95, "same selected index in {same}");
 }
@@ -171,14 +172,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0x2b461b87b972100a;
+const REFERENCE_HASH: u64 = 0x0354e59019e02ffa;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0xafee6726ccdceb21),
-    ("left_turn", 0x7db13afa089f67b8),
-    ("right_turn", 0xd5ccc0bb0a535ad0),
-    ("stop", 0x259670e716751eda),
-    ("straight", 0x445835bf49591f9b),
+    ("curve", 0x0754a6e9a61a3cf2),
+    ("left_turn", 0xd2a6e4f021dcdf17),
+    ("right_turn", 0x072bb8c8108d4cc4),
+    ("stop", 0x695efb143afa9375),
+    ("straight", 0xb205efca2bb5bfd8),
 ];
 
 #[test]

@@ -347,6 +347,16 @@ fn plans_equal_rust(weights: &'static [u8]) {
     }
 }
 
+/// Planning the straight demo with `weights` gives the non-finite fallback.
+fn assert_non_finite_fallback(weights: &'static [u8]) {
+    let mem = Mem::new(0);
+    let ctx = init(&mem, weights);
+    let (raster, ego) = scene("straight");
+    let (s, out) = plan(ctx, &raster, &ego, 1);
+    assert_eq!(s, DR_ERR_NON_FINITE_OUTPUT);
+    assert_fallback(&out, s, ego.velocity[0], false);
+}
+
 #[test]
 fn nan_weights_give_the_non_finite_fallback() {
     // Every refiner float parameter NaN (valid CRCs): the plan is NaN.
@@ -373,12 +383,21 @@ fn nan_weights_give_the_non_finite_fallback() {
             }
         }
     }));
-    let mem = Mem::new(0);
-    let ctx = init(&mem, bad);
-    let (raster, ego) = scene("straight");
-    let (s, out) = plan(ctx, &raster, &ego, 1);
-    assert_eq!(s, DR_ERR_NON_FINITE_OUTPUT);
-    assert_fallback(&out, s, ego.velocity[0], false);
+    assert_non_finite_fallback(bad);
+}
+
+#[test]
+fn out_of_range_plans_give_the_fallback() {
+    // A finite but absurd trajectory-head bias (valid CRCs): the core's
+    // output guard refuses the plan, the C API returns the fallback.
+    let w = shipped().to_vec();
+    let blob = diffrefiner::format::Blob::parse(&w).unwrap();
+    let t = blob.tensor("refiner.reg_head.fc2.bias").unwrap();
+    let at = t.bytes().as_ptr() as usize - w.as_ptr() as usize - HEADER_LEN;
+    let bad = leak(reencode(w.clone(), |_, payload| {
+        payload[at..at + 4].copy_from_slice(&1e4f32.to_le_bytes());
+    }));
+    assert_non_finite_fallback(bad);
 }
 
 #[test]
@@ -412,6 +431,14 @@ fn scene_reader_matches_the_core() {
     }
 }
 
+/// The output hash of a plan that must succeed (a fallback would hash
+/// equal on both sides and hide a difference).
+fn planned_hash(ctx: *mut dr_context, scene: &(Vec<u8>, dr_ego_status), steps: u32) -> u64 {
+    let (s, out) = plan(ctx, &scene.0, &scene.1, steps);
+    assert_eq!(s, DR_OK);
+    out_hash(&out)
+}
+
 #[test]
 fn contexts_plan_concurrently_like_sequentially() {
     let scenes: Vec<_> = SCENES.iter().map(|n| scene(n)).collect();
@@ -424,7 +451,7 @@ fn contexts_plan_concurrently_like_sequentially() {
         .map(|t| {
             order(t)
                 .into_iter()
-                .map(|i| out_hash(&plan(ctx, &scenes[i].0, &scenes[i].1, 1 + (i as u32 % 2)).1))
+                .map(|i| planned_hash(ctx, &scenes[i], 1 + (i as u32 % 2)))
                 .collect()
         })
         .collect();
@@ -438,9 +465,7 @@ fn contexts_plan_concurrently_like_sequentially() {
                     let ctx = init(&mem, shipped());
                     order
                         .into_iter()
-                        .map(|i| {
-                            out_hash(&plan(ctx, &scenes[i].0, &scenes[i].1, 1 + (i as u32 % 2)).1)
-                        })
+                        .map(|i| planned_hash(ctx, &scenes[i], 1 + (i as u32 % 2)))
                         .collect::<Vec<_>>()
                 })
             })

@@ -25,16 +25,32 @@ fn u32_at(b: &[u8], at: usize) -> usize {
 fn try_plan(blob: &[u8]) {
     if let Ok(model) = Model::from_bytes(blob) {
         let mut ws = Box::new(Workspace::new());
-        let ego = EgoStatus { velocity: [5.0, 0.0], acceleration: [0.0; 2], command: Command::Straight };
-        if let Ok(p) = plan(&model, &mut ws, &[0u8; RASTER_LEN], &ego, &PlanOptions::default()) {
+        let ego = EgoStatus {
+            velocity: [5.0, 0.0],
+            acceleration: [0.0; 2],
+            command: Command::Straight,
+        };
+        if let Ok(p) = plan(
+            &model,
+            &mut ws,
+            &[0u8; RASTER_LEN],
+            &ego,
+            &PlanOptions::default(),
+        ) {
             assert!(p.selected < p.candidates.len());
         }
     }
 }
 
 fuzz_target!(|data: &[u8]| {
-    let Some((&mode, rest)) = data.split_first() else { return };
-    let len = if mode & 1 == 0 { rest.len() } else { WEIGHTS.len() };
+    let Some((&mode, rest)) = data.split_first() else {
+        return;
+    };
+    let len = if mode & 1 == 0 {
+        rest.len()
+    } else {
+        WEIGHTS.len()
+    };
     // 16-byte aligned storage (tensors are read in place); raw mode may start
     // one byte off to exercise the misalignment errors.
     let shift = usize::from(mode & 1 == 0 && mode & 2 != 0);
