@@ -172,14 +172,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0x0354e59019e02ffa;
+const REFERENCE_HASH: u64 = 0x2b461b87b972100a;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0x0754a6e9a61a3cf2),
-    ("left_turn", 0xd2a6e4f021dcdf17),
-    ("right_turn", 0x072bb8c8108d4cc4),
-    ("stop", 0x695efb143afa9375),
-    ("straight", 0xb205efca2bb5bfd8),
+    ("curve", 0xafee6726ccdceb21),
+    ("left_turn", 0x7db13afa089f67b8),
+    ("right_turn", 0xd5ccc0bb0a535ad0),
+    ("stop", 0x259670e716751eda),
+    ("straight", 0x445835bf49591f9b),
 ];
 
 #[test]

@@ -43,13 +43,15 @@ pub struct QuantizeArgs {
     #[arg(long, default_value = "weights/diffrefiner-int8.bin")]
     pub out: PathBuf,
     /// Train-split scenes to calibrate on.
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = 256)]
     pub calib_scenes: u64,
     /// Dataset seed of the calibration scenes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// How each point's range is chosen from its calibration values.
-    #[arg(long, value_enum, default_value_t = RangeMethod::Mse)]
+    /// How each point's range is chosen from its calibration values
+    /// (default: what measured best on Val-split scenes for the shipped
+    /// weights, docs/RESULTS.md).
+    #[arg(long, value_enum, default_value_t = RangeMethod::Minmax)]
     pub range: RangeMethod,
     /// For `--range percentile`: the lower / upper percentile of all the
     /// point's values pooled over the scenes.
