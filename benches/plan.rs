@@ -1,6 +1,7 @@
 //! Wall-clock benches of the runtime, batch 1, on the first reference
 //! scene: perception, proposal, one refiner step and the whole plan, for
-//! every weight path that loads (f32, f16, int8 when present).
+//! every weight path that loads (f32, f16, int8), each in the workspace
+//! type its model plans in (`common::workspace`).
 //!
 //! ```text
 //! nice -n 10 cargo bench --bench plan            # all cases
@@ -10,7 +11,7 @@
 mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use diffrefiner::{perception, plan, proposal, refine, Model, PlanOptions};
+use diffrefiner::{Model, PlanOptions};
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -28,21 +29,21 @@ fn benches(c: &mut Criterion) {
         let Ok(model) = Model::from_bytes(&w.bytes) else {
             continue; // `weights` only returns loadable blobs
         };
-        let mut ws = common::workspace();
+        let mut ws = common::workspace(&model);
         let label = w.label;
         // Each stage reads the previous stage's outputs, which persist in `ws`
         // (common::weights checked that a plan succeeds).
         c.bench_function(&format!("perception/{label}"), |b| {
-            b.iter(|| perception(&model, &mut ws, black_box(&scene.raster), &scene.ego))
+            b.iter(|| ws.perception(&model, black_box(&scene.raster), &scene.ego))
         });
         c.bench_function(&format!("proposal/{label}"), |b| {
-            b.iter(|| proposal(&model, &mut ws))
+            b.iter(|| ws.proposal(&model))
         });
         c.bench_function(&format!("refine1/{label}"), |b| {
-            b.iter(|| refine(&model, &mut ws, black_box(&opts)))
+            b.iter(|| ws.refine(&model, black_box(&opts)))
         });
         c.bench_function(&format!("plan/{label}"), |b| {
-            b.iter(|| plan(&model, &mut ws, black_box(&scene.raster), &scene.ego, &opts))
+            b.iter(|| ws.plan(&model, black_box(&scene.raster), &scene.ego, &opts))
         });
     }
 }

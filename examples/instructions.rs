@@ -22,8 +22,8 @@
 #[path = "../benches/common/mod.rs"]
 mod common;
 
-use common::{Scene, Weights};
-use diffrefiner::{perception, plan, proposal, refine, Model, PlanOptions, Workspace};
+use common::{AnyWorkspace, Scene, Weights};
+use diffrefiner::{Model, PlanOptions};
 use std::collections::BTreeMap;
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
@@ -37,23 +37,23 @@ const TOGGLE: &str = "*measured_*";
 const DUMP: &str = "*::measured_*";
 
 #[inline(never)]
-fn measured_plan(m: &Model<'_>, ws: &mut Workspace, s: &Scene, o: &PlanOptions) -> bool {
-    black_box(plan(m, ws, black_box(&s.raster), &s.ego, o)).is_ok()
+fn measured_plan(m: &Model<'_>, ws: &mut AnyWorkspace, s: &Scene, o: &PlanOptions) -> bool {
+    black_box(ws.plan(m, black_box(&s.raster), &s.ego, o)).is_ok()
 }
 
 #[inline(never)]
-fn measured_perception(m: &Model<'_>, ws: &mut Workspace, s: &Scene) -> bool {
-    black_box(perception(m, ws, black_box(&s.raster), &s.ego)).is_ok()
+fn measured_perception(m: &Model<'_>, ws: &mut AnyWorkspace, s: &Scene) -> bool {
+    black_box(ws.perception(m, black_box(&s.raster), &s.ego)).is_ok()
 }
 
 #[inline(never)]
-fn measured_proposal(m: &Model<'_>, ws: &mut Workspace) -> bool {
-    black_box(proposal(m, ws)).is_ok()
+fn measured_proposal(m: &Model<'_>, ws: &mut AnyWorkspace) -> bool {
+    black_box(ws.proposal(m)).is_ok()
 }
 
 #[inline(never)]
-fn measured_refine(m: &Model<'_>, ws: &mut Workspace, o: &PlanOptions) -> bool {
-    black_box(refine(m, ws, o)).is_ok()
+fn measured_refine(m: &Model<'_>, ws: &mut AnyWorkspace, o: &PlanOptions) -> bool {
+    black_box(ws.refine(m, o)).is_ok()
 }
 
 /// The child: `n` plans (one per scene), then perception, proposal and one
@@ -64,7 +64,7 @@ fn child(weights: &Path, n: usize) -> Result<(), String> {
     let model = Model::from_bytes(&bytes).map_err(|e| e.to_string())?;
     let scenes = common::reference_scenes(n)?;
     let opts = PlanOptions { ddim_steps: 1 };
-    let mut ws = common::workspace();
+    let mut ws = common::workspace(&model);
     let mut ok = true;
     for s in &scenes {
         ok &= measured_plan(&model, &mut ws, s, &opts);

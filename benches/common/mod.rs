@@ -7,8 +7,12 @@
 
 use diffrefiner::config::{EGO_STATUS_LEN, RASTER_CHANNELS, RASTER_H, RASTER_W};
 use diffrefiner::format::Blob;
-use diffrefiner::{plan, EgoStatus, Model, PlanOptions, Workspace};
+use diffrefiner::{EgoStatus, Model, PlanOptions};
 use std::path::{Path, PathBuf};
+
+#[path = "any_ws.rs"]
+mod any_ws;
+pub use any_ws::AnyWorkspace;
 
 /// The repository root (benches and examples of the root package).
 pub fn root() -> PathBuf {
@@ -40,10 +44,9 @@ fn candidates() -> Vec<(&'static str, Vec<PathBuf>)> {
     ]
 }
 
-/// The workspace a model plans in. Today every loadable model is a float
-/// path; when the int8 backend lands, its model takes `Int8Workspace` here.
-pub fn workspace() -> Box<Workspace> {
-    Box::new(Workspace::new())
+/// The workspace `model` plans in (`Int8Workspace` for int8 weights).
+pub fn workspace(model: &Model<'_>) -> AnyWorkspace {
+    AnyWorkspace::for_model(model)
 }
 
 /// Every path whose blob exists, loads and plans scene 0; the others are
@@ -60,14 +63,9 @@ pub fn weights(scene: &Scene) -> Vec<Weights> {
             continue;
         };
         let ok = Model::from_bytes(&bytes).and_then(|m| {
-            plan(
-                &m,
-                &mut workspace(),
-                &scene.raster,
-                &scene.ego,
-                &PlanOptions::default(),
-            )
-            .map(|_| ())
+            workspace(&m)
+                .plan(&m, &scene.raster, &scene.ego, &PlanOptions::default())
+                .map(|_| ())
         });
         match ok {
             Ok(()) => out.push(Weights { label, path, bytes }),

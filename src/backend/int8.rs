@@ -20,9 +20,11 @@ use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::linear::dot_s8;
+use crate::kernels::opt::COLS;
 use crate::kernels::{
-    attention_s8, conv2d_s8, deformable_s8, mish_f32, quantize_f32, requantize, AttnShape,
-    Conv2dShape, DeformShape, KernelError, MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
+    attention_s8, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc,
+    linear_s8_fast_scratch_len, mish_f32, quantize_f32, requantize, AttnShape, Conv2dShape,
+    DeformShape, KernelError, MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
 };
 
 use super::float::{typed, LN_EPS};
@@ -31,8 +33,24 @@ use super::float::{typed, LN_EPS};
 /// stack one row at a time; the widest is the trajectory encoding, 256).
 const ROW_MAX: usize = 576;
 /// Most output channels of a convolution (its requantisation parameters
-/// are copied to the stack for [`conv2d_s8`]).
+/// are copied to the stack for [`conv2d_s8_fast`]).
 const CONV_OUT_MAX: usize = 128;
+/// int16 scratch of the optimised kernels (on the stack): [`COLS`]
+/// receptive fields of the widest convolution (64 · 3 · 3) or input rows
+/// of the widest linear layer.
+const FAST_SCRATCH: usize = COLS * ROW_MAX;
+const _: () = assert!(
+    conv2d_s8_fast_scratch_len(&Conv2dShape::dense(
+        crate::config::D_MODEL,
+        1,
+        1,
+        crate::config::D_MODEL,
+        3,
+        1,
+        1
+    )) <= FAST_SCRATCH
+        && linear_s8_fast_scratch_len(ROW_MAX) <= FAST_SCRATCH
+);
 
 /// Suffix of a point's scale tensor.
 pub const ACT_SCALE_SUFFIX: &str = ".scale";
@@ -355,7 +373,8 @@ impl<'w> Backend<'w> for Int8Backend {
             act_max: i8::MAX,
         };
         let bias = b.get(..n).ok_or(KernelError::ParamLen)?;
-        conv2d_s8(s, x, xp.zero_point, l.w, Some(bias), &rq, y)?;
+        let mut scratch = [0i16; FAST_SCRATCH];
+        conv2d_s8_fast(s, x, xp.zero_point, l.w, Some(bias), &rq, &mut scratch, y)?;
         Ok(())
     }
 

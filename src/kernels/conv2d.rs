@@ -36,11 +36,11 @@ pub struct Conv2dShape {
 
 /// Validated sizes derived from a [`Conv2dShape`].
 #[derive(Debug, Clone, Copy)]
-struct Dims {
-    oh: usize,
-    ow: usize,
-    cin_g: usize,
-    cout_g: usize,
+pub(crate) struct Dims {
+    pub(crate) oh: usize,
+    pub(crate) ow: usize,
+    pub(crate) cin_g: usize,
+    pub(crate) cout_g: usize,
     in_len: usize,
     w_len: usize,
     out_len: usize,
@@ -155,7 +155,13 @@ impl Conv2dShape {
         })
     }
 
-    fn check(&self, x: usize, w: usize, b: Option<usize>, y: usize) -> Result<Dims, KernelError> {
+    pub(crate) fn check(
+        &self,
+        x: usize,
+        w: usize,
+        b: Option<usize>,
+        y: usize,
+    ) -> Result<Dims, KernelError> {
         let d = self.dims()?;
         expect_len(x, d.in_len, KernelError::InputLen)?;
         expect_len(w, d.w_len, KernelError::WeightLen)?;
@@ -383,6 +389,7 @@ fn tap_outputs(t: usize, stride: usize, pad: usize, n_in: usize, n_out: usize) -
 mod tests {
     extern crate std;
     use super::*;
+    use crate::kernels::opt::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
     use crate::kernels::requant::quantize_multiplier;
     use crate::kernels::testutil::{ref_requant, Rng};
     use std::vec;
@@ -569,6 +576,11 @@ mod tests {
             };
             let mut y = vec![0i8; s.out_c * oh * ow];
             conv2d_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
+            // The optimised kernel: the same bits (so the same checks below).
+            let (mut yf, mut scratch) = ([0i8; 6 * 22 * 22], [0i16; 4 * 4 * 25]);
+            let yf = &mut yf[..y.len()];
+            conv2d_s8_fast(s, &x, x_zp, &w, Some(&b), &rq, &mut scratch, yf).unwrap();
+            assert_eq!(yf, &y[..], "case {case} {s:?}: fast kernel");
             // Padding with x_zp, as TFLM does; products exact in f64.
             let zp = f64::from(x_zp);
             let r = ref_conv(&s, &x, x_zp, &w, |a, b| (f64::from(a) - zp) * f64::from(b));
@@ -664,6 +676,37 @@ mod tests {
         assert_eq!(
             conv2d_s8(s, &xq, 0, &wq, None, &rq2, &mut yq),
             Err(KernelError::ParamLen)
+        );
+        // The optimised kernel refuses the same arguments, and a short scratch.
+        let mut scratch = [0i16; 4 * 2 * 9];
+        assert_eq!(conv2d_s8_fast_scratch_len(&s), scratch.len());
+        let fast = |s, x: &[i8], w: &[i8], rq: &Requant<'_>, sc: &mut [i16], y: &mut [i8]| {
+            conv2d_s8_fast(s, x, 0, w, None, rq, sc, y)
+        };
+        assert_eq!(fast(s, &xq, &wq, &rq, &mut scratch, &mut yq), Ok(()));
+        assert_eq!(
+            fast(s, &xq, &wq, &rq2, &mut scratch, &mut yq),
+            Err(KernelError::ParamLen)
+        );
+        assert_eq!(
+            fast(s, &xq, &wq, &rq, &mut scratch[1..], &mut yq),
+            Err(KernelError::ScratchLen)
+        );
+        assert_eq!(
+            fast(s, &xq[1..], &wq, &rq, &mut scratch, &mut yq),
+            Err(KernelError::InputLen)
+        );
+        assert_eq!(
+            fast(s, &xq, &wq[1..], &rq, &mut scratch, &mut yq),
+            Err(KernelError::WeightLen)
+        );
+        assert_eq!(
+            fast(s, &xq, &wq, &rq, &mut scratch, &mut yq[1..]),
+            Err(KernelError::OutputLen)
+        );
+        assert_eq!(
+            fast(Conv2dShape { k: 7, ..s }, &xq, &wq, &rq, &mut scratch, &mut yq),
+            Err(KernelError::BadShape)
         );
     }
 }

@@ -26,7 +26,13 @@ impl LinearShape {
     }
 
     /// Validates the shape and the slice lengths (`x`, `w`, bias, `y`).
-    fn check(&self, x: usize, w: usize, b: Option<usize>, y: usize) -> Result<(), KernelError> {
+    pub(crate) fn check(
+        &self,
+        x: usize,
+        w: usize,
+        b: Option<usize>,
+        y: usize,
+    ) -> Result<(), KernelError> {
         if self.in_dim == 0 || self.out_dim == 0 {
             return Err(KernelError::BadShape);
         }
@@ -172,6 +178,7 @@ pub fn linear_src<W: F32Source>(
 mod tests {
     extern crate std;
     use super::*;
+    use crate::kernels::opt::linear_s8_fast;
     use crate::kernels::requant::quantize_multiplier;
     use crate::kernels::testutil::{ref_requant, Rng};
     use std::vec;
@@ -321,6 +328,11 @@ mod tests {
             };
             let mut y = vec![0i8; s.rows * s.out_dim];
             linear_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
+            // The optimised kernel: the same bits (so the same checks below).
+            let (mut yf, mut scratch) = ([0i8; 4 * 24], [0i16; 4 * 90]);
+            let yf = &mut yf[..y.len()];
+            linear_s8_fast(s, &x, x_zp, &w, Some(&b), &rq, &mut scratch, yf).unwrap();
+            assert_eq!(yf, &y[..], "case {case}: fast kernel");
             for r in 0..s.rows {
                 for o in 0..s.out_dim {
                     let mut acc = i64::from(b[o]);
@@ -358,6 +370,38 @@ mod tests {
         let mut y = [0i8; 2];
         linear_s8(s, &x, 127, &w, Some(&[i32::MAX, i32::MIN]), &rq, &mut y).unwrap();
         assert_eq!(y, [127, -128]);
+        // Unbiased, the exact sums n·255·128 and −n·255·127 still fit i32.
+        let rq1 = Requant {
+            mult: &[1 << 30, 1 << 30],
+            shift: &[-20, -20],
+            ..rq
+        };
+        let (mut want, mut got) = ([0i8; 2], [0i8; 2]);
+        let mut scratch = [0i16; 4 * MAX_DOT_LEN];
+        linear_s8(s, &x, 127, &w, None, &rq1, &mut want).unwrap();
+        linear_s8_fast(s, &x, 127, &w, None, &rq1, &mut scratch[..], &mut got).unwrap();
+        assert_eq!(got, want);
+        let exact = |acc: i64| ref_requant(acc, 1 << 30, -20, 0, -128, 127);
+        assert_eq!(want, [exact(n as i64 * 255 * 128), exact(-(n as i64) * 255 * 127)]);
+    }
+
+    /// [`linear_s8`]'s result, after checking that [`linear_s8_fast`] gives
+    /// the same result and output.
+    fn s8_both(
+        s: LinearShape,
+        x: &[i8],
+        zp: i8,
+        w: &[i8],
+        b: Option<&[i32]>,
+        rq: &Requant<'_>,
+        y: &mut [i8],
+    ) -> Result<(), KernelError> {
+        let (mut yf, mut scratch) = ([0i8; 64], [0i16; 64]);
+        let yf = &mut yf[..y.len()];
+        let fast = linear_s8_fast(s, x, zp, w, b, rq, &mut scratch, yf);
+        let r = linear_s8(s, x, zp, w, b, rq, y);
+        assert_eq!((fast, &*yf), (r, &*y));
+        r
     }
 
     #[test]
@@ -412,13 +456,13 @@ mod tests {
             act_min: -128,
             act_max: 127,
         };
-        assert_eq!(linear_s8(s, &xq, 0, &wq, None, &ok, &mut yq), Ok(()));
+        assert_eq!(s8_both(s, &xq, 0, &wq, None, &ok, &mut yq), Ok(()));
         let short = Requant {
             mult: &m[..3],
             ..ok
         };
         assert_eq!(
-            linear_s8(s, &xq, 0, &wq, None, &short, &mut yq),
+            s8_both(s, &xq, 0, &wq, None, &short, &mut yq),
             Err(KernelError::ParamLen)
         );
         let bad = Requant {
@@ -427,7 +471,7 @@ mod tests {
             ..ok
         };
         assert_eq!(
-            linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq),
+            s8_both(s, &xq, 0, &wq, None, &bad, &mut yq),
             Err(KernelError::BadQuantParam)
         );
         let bad_shift = [0, 0, 32, 0];
@@ -436,7 +480,7 @@ mod tests {
             ..ok
         };
         assert_eq!(
-            linear_s8(s, &xq, 0, &wq, None, &bad, &mut yq),
+            s8_both(s, &xq, 0, &wq, None, &bad, &mut yq),
             Err(KernelError::BadQuantParam)
         );
         let long = LinearShape {
@@ -451,7 +495,7 @@ mod tests {
             ..ok
         };
         assert_eq!(
-            linear_s8(long, &[], 0, &wl, None, &ok1, &mut []),
+            s8_both(long, &[], 0, &wl, None, &ok1, &mut []),
             Err(KernelError::BadShape)
         );
     }

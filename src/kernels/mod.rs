@@ -47,12 +47,18 @@
 //!
 //! **Scratch.** Kernels that need scratch take it as a `&mut [f32]` sized by a
 //! `const fn *_scratch_len` (like CMSIS-NN's `*_get_buffer_size`).
+//!
+//! **Two implementations.** The files above are the reference kernels;
+//! [`opt`] holds optimised int8 kernels (`*_fast`, one per file, like
+//! CMSIS-NN beside the TFLM reference) that return the same bits for the
+//! same arguments, checked by running the reference tests on both.
 
 pub mod activation;
 pub mod attention;
 pub mod conv2d;
 pub mod linear;
 pub mod norm;
+pub mod opt;
 pub mod requant;
 pub mod sample;
 pub mod source;
@@ -68,6 +74,10 @@ pub use attention::{attention_f32, attention_s8, attention_scratch_len, AttnShap
 pub use conv2d::{conv2d_f32, conv2d_s8, conv2d_src, conv2d_src_scratch_len, Conv2dShape};
 pub use linear::{linear_f32, linear_s8, linear_src, LinearShape};
 pub use norm::{layer_norm_f32, layer_norm_s8};
+pub use opt::{
+    conv2d_s8_fast, conv2d_s8_fast_scratch_len, linear_s8_acc, linear_s8_fast,
+    linear_s8_fast_scratch_len,
+};
 pub use requant::{
     multiply_by_quantized_multiplier, quantize_f32, quantize_multiplier, requantize,
     rounding_divide_by_pot, saturate_i8, saturating_rounding_doubling_high_mul,

@@ -1,0 +1,103 @@
+//! Optimised [`conv2d_s8`](crate::kernels::conv2d_s8): same arguments and
+//! the same output bits, plus an int16 scratch of
+//! [`conv2d_s8_fast_scratch_len`] values.
+//!
+//! im2col into int16 (CMSIS-NN `arm_convolve_s8` style): for a block of
+//! [`COLS`] output pixels, each pixel's receptive field is written as one
+//! column in the weights' own `[in_c / groups][k][k]` order, holding
+//! `x − x_zp` for an in-range tap and 0 for a padded one (whose reference
+//! term is skipped, i.e. 0). The weight rows of the blob are then exactly
+//! the rows of a matrix product with those columns ([`gemm_s8`]): no weight
+//! re-layout. The sums are exact integers (see `gemm_s8`), then the same
+//! saturating bias add and [`requantize`] as the reference.
+
+use super::gemm_s8::{gemm_s8, COLS};
+use crate::kernels::conv2d::Conv2dShape;
+use crate::kernels::requant::requantize;
+use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
+
+/// Scratch int16 values [`conv2d_s8_fast`] needs: [`COLS`] receptive
+/// fields of `in_c / groups · k · k` (0 for an invalid shape).
+pub const fn conv2d_s8_fast_scratch_len(s: &Conv2dShape) -> usize {
+    match s.in_c.checked_div(s.groups) {
+        Some(c) => COLS.saturating_mul(c).saturating_mul(s.k).saturating_mul(s.k),
+        None => 0,
+    }
+}
+
+/// int8 conv2d, bit-identical to [`crate::kernels::conv2d_s8`] (same
+/// errors for the same arguments, plus `ScratchLen`).
+#[allow(clippy::too_many_arguments)] // conv2d_s8's arguments + scratch
+pub fn conv2d_s8_fast(
+    s: Conv2dShape,
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    bias: Option<&[i32]>,
+    rq: &Requant<'_>,
+    scratch: &mut [i16],
+    y: &mut [i8],
+) -> Result<(), KernelError> {
+    let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
+    let (k, stride, pad) = (s.k, s.stride, s.pad);
+    let len = mul(d.cin_g, mul(k, k)?)?;
+    if len > MAX_DOT_LEN {
+        return Err(KernelError::BadShape);
+    }
+    rq.check(s.out_c)?;
+    if scratch.len() < conv2d_s8_fast_scratch_len(&s) {
+        return Err(KernelError::ScratchLen);
+    }
+    let zp = i16::from(x_zp);
+    let npix = d.oh * d.ow;
+    let plane = s.in_h * s.in_w;
+    for g in 0..s.groups {
+        let xg = x
+            .get(g * d.cin_g * plane..(g + 1) * d.cin_g * plane)
+            .ok_or(KernelError::InputLen)?;
+        let wg = w
+            .get(g * d.cout_g * len..(g + 1) * d.cout_g * len)
+            .ok_or(KernelError::WeightLen)?;
+        let oc0 = g * d.cout_g;
+        let fill = |p: usize, col: &mut [i16]| {
+            let (oy, ox) = (p / d.ow, p % d.ow);
+            // Tap (ky, kx) reads row oy·stride + ky − pad, column
+            // ox·stride + kx − pad; out of 0..in_h / 0..in_w is padding.
+            let (y0, x0) = (oy * stride, ox * stride);
+            for (icl, cplane) in col.chunks_exact_mut(k * k).enumerate() {
+                let xp = xg.get(icl * plane..(icl + 1) * plane).unwrap_or(&[]);
+                for (ky, crow) in cplane.chunks_exact_mut(k).enumerate() {
+                    let iy = (y0 + ky).wrapping_sub(pad);
+                    let xrow = if iy < s.in_h {
+                        xp.get(iy * s.in_w..(iy + 1) * s.in_w).unwrap_or(&[])
+                    } else {
+                        &[]
+                    };
+                    for (kx, c) in crow.iter_mut().enumerate() {
+                        let ix = (x0 + kx).wrapping_sub(pad);
+                        *c = xrow.get(ix).map_or(0, |&v| i16::from(v) - zp);
+                    }
+                }
+            }
+        };
+        gemm_s8(wg, d.cout_g, len, npix, scratch, fill, |o, p, acc| {
+            let oc = oc0 + o;
+            let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
+            let (m, sh) = (
+                rq.mult.get(oc).copied().unwrap_or(0),
+                rq.shift.get(oc).copied().unwrap_or(0),
+            );
+            if let Some(out) = y.get_mut(oc * npix + p) {
+                *out = requantize(
+                    acc.saturating_add(b),
+                    m,
+                    sh,
+                    rq.out_zp,
+                    rq.act_min,
+                    rq.act_max,
+                );
+            }
+        })?;
+    }
+    Ok(())
+}

@@ -1,0 +1,231 @@
+//! The shared engine of the optimised int8 kernels: int8 weight rows (read
+//! in place, `[out][len]`) times int16 columns (the caller's `x − x_zp`,
+//! zero where a tap is padding), exact int32 sums, register-blocked 2 output
+//! channels × [`COLS`] columns (CMSIS-NN's `mat_mult` blocking; each loaded
+//! column serves two channels, each widened weight vector four columns).
+//!
+//! Exactness: every product `|w · c| ≤ 128 · 255` and a sum of at most
+//! [`MAX_DOT_LEN`](super::super::MAX_DOT_LEN) of them fits in i32, so the
+//! sum is the same integer whatever the order: the blocked SIMD sums equal
+//! the reference kernels' sequential ones bit for bit.
+//!
+//! On x86_64 the micro-kernel is SSE2 `pmaddwd` (part of the x86_64
+//! baseline, so always present); elsewhere a portable loop that LLVM
+//! vectorises. Both are compiled on x86_64 and compared by the tests.
+
+use crate::kernels::KernelError;
+
+/// Columns per block.
+pub const COLS: usize = 4;
+
+/// `acc[o][p] = Σ_i w[o][i] · c[p][i]` (o < 2, p < [`COLS`]), portable.
+/// All slices have the same length (callers guarantee it).
+#[inline(always)]
+pub(crate) fn dot_2x4_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
+    let mut a = [[0i32; COLS]; 2];
+    let it = w[0].iter().zip(w[1]).zip(c[0]).zip(c[1]).zip(c[2]).zip(c[3]);
+    for (((((&w0, &w1), &c0), &c1), &c2), &c3) in it {
+        let (w0, w1) = (i32::from(w0), i32::from(w1));
+        let c = [c0, c1, c2, c3].map(i32::from);
+        for p in 0..COLS {
+            a[0][p] = a[0][p].wrapping_add(w0 * c[p]);
+            a[1][p] = a[1][p].wrapping_add(w1 * c[p]);
+        }
+    }
+    a
+}
+
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+mod sse2 {
+    use super::COLS;
+    use core::arch::x86_64::{
+        __m128i, _mm_add_epi32, _mm_cvtsi128_si32, _mm_madd_epi16, _mm_set_epi16,
+        _mm_set_epi64x, _mm_setzero_si128, _mm_shuffle_epi32, _mm_srai_epi16, _mm_unpacklo_epi8,
+    };
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn load_i16(s: &[i16; 8]) -> __m128i {
+        _mm_set_epi16(s[7], s[6], s[5], s[4], s[3], s[2], s[1], s[0])
+    }
+
+    /// 8 weights sign-extended to i16 lanes (byte duplicated, then shifted).
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn load_i8(s: &[i8; 8]) -> __m128i {
+        let v = _mm_set_epi64x(0, i64::from_le_bytes(s.map(|b| b as u8)));
+        _mm_srai_epi16(_mm_unpacklo_epi8(v, v), 8)
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn hsum(v: __m128i) -> i32 {
+        let s = _mm_add_epi32(v, _mm_shuffle_epi32(v, 0b01_00_11_10));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b10_11_00_01));
+        _mm_cvtsi128_si32(s)
+    }
+
+    /// [`super::dot_2x4_portable`] with `pmaddwd` over 8 lanes at a time.
+    #[target_feature(enable = "sse2")]
+    pub(super) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
+        let (w0, w0t) = w[0].as_chunks::<8>();
+        let (w1, w1t) = w[1].as_chunks::<8>();
+        let cc = c.map(|c| c.as_chunks::<8>());
+        let z = _mm_setzero_si128();
+        let mut acc = [[z; COLS]; 2];
+        let [(c0, _), (c1, _), (c2, _), (c3, _)] = cc;
+        let it = w0.iter().zip(w1).zip(c0).zip(c1).zip(c2).zip(c3);
+        for (((((a, b), c0), c1), c2), c3) in it {
+            let (a, b) = (load_i8(a), load_i8(b));
+            for (p, v) in [c0, c1, c2, c3].into_iter().enumerate() {
+                let v = load_i16(v);
+                acc[0][p] = _mm_add_epi32(acc[0][p], _mm_madd_epi16(a, v));
+                acc[1][p] = _mm_add_epi32(acc[1][p], _mm_madd_epi16(b, v));
+            }
+        }
+        let tails = cc.map(|(_, t)| t);
+        let tail = super::dot_2x4_portable([w0t, w1t], tails);
+        let mut out = [[0i32; COLS]; 2];
+        for o in 0..2 {
+            for p in 0..COLS {
+                out[o][p] = hsum(acc[o][p]).wrapping_add(tail[o][p]);
+            }
+        }
+        out
+    }
+}
+
+/// `acc[o][p] = Σ_i w[o][i] · c[p][i]`: the fastest micro-kernel of the
+/// target. All slices have the same length (callers guarantee it).
+#[inline(always)]
+pub(crate) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
+    #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+    #[allow(unsafe_code)]
+    // SAFETY: `dot_2x4` only needs SSE2, which this cfg proves is enabled
+    // for the whole build (it is part of the x86_64 baseline).
+    return unsafe { sse2::dot_2x4(w, c) };
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
+    dot_2x4_portable(w, c)
+}
+
+/// The blocked product: for every block of [`COLS`] columns, `fill(j,
+/// col)` writes column `j` (`len` values; columns `j ≥ n_cols` of the last
+/// block are zeroed and never emitted), then every output channel `o <
+/// n_out` gets `emit(o, j, Σ_i w_row(o)[i] · col_j[i])`. `w` holds `n_out`
+/// rows of `len` weights. Work depends only on the sizes.
+pub(crate) fn gemm_s8(
+    w: &[i8],
+    n_out: usize,
+    len: usize,
+    n_cols: usize,
+    scratch: &mut [i16],
+    mut fill: impl FnMut(usize, &mut [i16]),
+    mut emit: impl FnMut(usize, usize, i32),
+) -> Result<(), KernelError> {
+    if len == 0 || n_out == 0 || w.len() != n_out * len {
+        return Err(KernelError::WeightLen);
+    }
+    let cols = scratch
+        .get_mut(..COLS * len)
+        .ok_or(KernelError::ScratchLen)?;
+    for j0 in (0..n_cols).step_by(COLS) {
+        for (p, col) in cols.chunks_exact_mut(len).enumerate() {
+            if j0 + p < n_cols {
+                fill(j0 + p, col);
+            } else {
+                col.iter_mut().for_each(|v| *v = 0);
+            }
+        }
+        let mut cs = cols.chunks_exact(len);
+        let c = [(); COLS].map(|_| cs.next().unwrap_or(&[]));
+        let mut wr = w.chunks_exact(len);
+        for o in (0..n_out).step_by(2) {
+            let w0 = wr.next().unwrap_or(&[]);
+            // An odd last channel is paired with itself; its twin is dropped.
+            let w1 = if o + 1 < n_out {
+                wr.next().unwrap_or(&[])
+            } else {
+                w0
+            };
+            let acc = dot_2x4([w0, w1], c);
+            for (dy, a) in acc.iter().enumerate().take((n_out - o).min(2)) {
+                for (p, &v) in a.iter().enumerate().take((n_cols - j0).min(COLS)) {
+                    emit(o + dy, j0 + p, v);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+    use crate::kernels::testutil::Rng;
+
+    /// The two micro-kernels and a textbook i64 dot agree on random data of
+    /// every length 0..=40 (all tail lengths), extreme values included.
+    #[test]
+    fn micro_kernels_equal_the_textbook_dot() {
+        let mut rng = Rng::new(61);
+        for len in 0..=40usize {
+            let mut w = [[0i8; 40]; 2];
+            let mut c = [[0i16; 40]; COLS];
+            for (i, r) in w.iter_mut().enumerate() {
+                for v in r.iter_mut() {
+                    *v = if len % 7 == 3 { [-128, 127][i] } else { rng.i8() };
+                }
+            }
+            for r in c.iter_mut() {
+                for v in r.iter_mut() {
+                    *v = if len % 7 == 3 { -255 } else { rng.range_i32(-255, 255) as i16 };
+                }
+            }
+            let ws = [&w[0][..len], &w[1][..len]];
+            let cs = [&c[0][..len], &c[1][..len], &c[2][..len], &c[3][..len]];
+            let (fast, port) = (dot_2x4(ws, cs), dot_2x4_portable(ws, cs));
+            for o in 0..2 {
+                for p in 0..COLS {
+                    let want: i64 = (0..len)
+                        .map(|i| i64::from(w[o][i]) * i64::from(c[p][i]))
+                        .sum();
+                    assert_eq!(i64::from(fast[o][p]), want, "len {len} o {o} p {p}");
+                    assert_eq!(i64::from(port[o][p]), want, "len {len} o {o} p {p}");
+                }
+            }
+        }
+    }
+
+    /// Odd channel and column counts: every (o, j) emitted once with its sum.
+    #[test]
+    fn gemm_emits_every_output_once() {
+        let mut rng = Rng::new(62);
+        let (n_out, len, n_cols) = (5usize, 11usize, 7usize);
+        let mut w = [0i8; 55];
+        w.iter_mut().for_each(|v| *v = rng.i8());
+        let mut x = [[0i16; 11]; 7];
+        for r in x.iter_mut() {
+            r.iter_mut().for_each(|v| *v = rng.range_i32(-255, 255) as i16);
+        }
+        let mut seen = [[None; 7]; 5];
+        let mut scratch = [0i16; COLS * 11];
+        gemm_s8(&w, n_out, len, n_cols, &mut scratch, |j, c| c.copy_from_slice(&x[j]), |o, j, a| {
+            assert!(seen[o][j].is_none());
+            seen[o][j] = Some(a);
+        })
+        .unwrap();
+        for o in 0..n_out {
+            for j in 0..n_cols {
+                let want: i32 = (0..len)
+                    .map(|i| i32::from(w[o * len + i]) * i32::from(x[j][i]))
+                    .sum();
+                assert_eq!(seen[o][j], Some(want));
+            }
+        }
+        assert_eq!(
+            gemm_s8(&w, n_out, len, n_cols, &mut scratch[1..], |_, _| (), |_, _, _| ()),
+            Err(KernelError::ScratchLen)
+        );
+    }
+}

@@ -1,0 +1,13 @@
+//! Optimised int8 kernels: a second implementation beside the reference
+//! kernels of [`super`], bit-identical to them (integer sums are exact, so
+//! only their order changes), portable Rust plus an SSE2 micro-kernel on
+//! x86_64. No allocation; int16 scratch sized by each `*_scratch_len`; the
+//! work depends only on the shapes (no skipping of zeros).
+
+mod conv2d_s8_fast;
+mod gemm_s8;
+mod linear_s8_fast;
+
+pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
+pub use gemm_s8::COLS;
+pub use linear_s8_fast::{linear_s8_acc, linear_s8_fast, linear_s8_fast_scratch_len};
