@@ -19,10 +19,9 @@ use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
-use crate::kernels::linear::dot_s8;
 use crate::kernels::opt::COLS;
 use crate::kernels::{
-    attention_s8, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc,
+    attention_s8, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc, pointwise_row_s8_acc,
     linear_s8_fast_scratch_len, mish_f32, quantize_f32, requantize, AttnShape, Conv2dShape,
     DeformShape, KernelError, MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
 };
@@ -173,67 +172,91 @@ impl<'w> Int8Linear<'w> {
         Ok((w, get(&self.bias)?, get(&self.mult)?, get(&self.shift)?, sc))
     }
 
-    /// int8 rows `x` (zero point `x_zp`) to int8 rows `y`.
-    fn rows_s8(&self, x: &[i8], xp: Int8Point, y: &mut [i8], e: Emit) -> Result<(), Error> {
-        let rows = self.check_rows(x.len())?;
-        same_len(y.len(), rows * self.out)?;
-        for o in 0..self.out {
-            let (w, b, m, s, sw) = self.channel(o)?;
-            for (xr, yr) in x
-                .chunks_exact(self.per_out)
-                .zip(y.chunks_exact_mut(self.out))
-            {
-                let acc = dot_s8(xr, xp.zero_point, w).saturating_add(b);
-                if let Some(yo) = yr.get_mut(o) {
-                    *yo = match e {
-                        Emit::Requant { zp, lo } => requantize(acc, m, s, zp, lo, i8::MAX),
-                        Emit::Mish(yp) => {
-                            let mut v = [acc as f32 * (xp.scale * sw)];
-                            mish_f32(&mut v);
-                            yp.quant(v[0])
-                        }
-                    };
-                }
-            }
+    /// Checks that every per-channel parameter has `out` entries (so the
+    /// output stages below may read them with defaults that never apply).
+    fn check_params(&self) -> Result<(), Error> {
+        let n = self.out;
+        if self.scale.len() < n || self.mult.len() < n || self.shift.len() < n {
+            return Err(KernelError::ParamLen.into());
+        }
+        if self.bias.len() < n || self.w.len() != n * self.per_out {
+            return Err(KernelError::WeightLen.into());
         }
         Ok(())
+    }
+
+    /// Every row of `x` times every weight row ([`linear_s8_acc`]):
+    /// `f(out_index, o, acc)` with the bias added (saturating, as the
+    /// reference kernels), `out_index = row · out + o`.
+    fn rows_acc(
+        &self,
+        x: &[i8],
+        xp: Int8Point,
+        out_len: usize,
+        mut f: impl FnMut(usize, usize, i32),
+    ) -> Result<(), Error> {
+        let rows = self.check_rows(x.len())?;
+        same_len(out_len, rows * self.out)?;
+        self.check_params()?;
+        let mut scratch = [0i16; FAST_SCRATCH];
+        let (n, bias) = (self.out, &self.bias);
+        linear_s8_acc(x, xp.zero_point, self.w, self.per_out, n, &mut scratch, |r, o, acc| {
+            f(r * n + o, o, acc.saturating_add(bias.get(o).unwrap_or(0)))
+        })?;
+        Ok(())
+    }
+
+    /// int8 rows `x` (zero point `x_zp`) to int8 rows `y`.
+    fn rows_s8(&self, x: &[i8], xp: Int8Point, y: &mut [i8], e: Emit) -> Result<(), Error> {
+        let (mult, shift, scale) = (&self.mult, &self.shift, &self.scale);
+        self.rows_acc(x, xp, y.len(), |i, o, acc| {
+            if let Some(yo) = y.get_mut(i) {
+                *yo = match e {
+                    Emit::Requant { zp, lo } => {
+                        let (m, s) = (mult.get(o).unwrap_or(0), shift.get(o).unwrap_or(0));
+                        requantize(acc, m, s, zp, lo, i8::MAX)
+                    }
+                    Emit::Mish(yp) => {
+                        let sw = scale.get(o).unwrap_or(0.0);
+                        let mut v = [acc as f32 * (xp.scale * sw)];
+                        mish_f32(&mut v);
+                        yp.quant(v[0])
+                    }
+                };
+            }
+        })
     }
 
     /// int8 rows `x` to the real values of the accumulators (no activation).
     fn rows_to_f32(&self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
-        let rows = self.check_rows(x.len())?;
-        same_len(y.len(), rows * self.out)?;
-        for o in 0..self.out {
-            let (w, b, _, _, sw) = self.channel(o)?;
-            let deq = xp.scale * sw;
-            for (xr, yr) in x
-                .chunks_exact(self.per_out)
-                .zip(y.chunks_exact_mut(self.out))
-            {
-                let acc = dot_s8(xr, xp.zero_point, w).saturating_add(b);
-                if let Some(yo) = yr.get_mut(o) {
-                    *yo = acc as f32 * deq;
-                }
+        let scale = &self.scale;
+        self.rows_acc(x, xp, y.len(), |i, o, acc| {
+            if let Some(yo) = y.get_mut(i) {
+                *yo = acc as f32 * (xp.scale * scale.get(o).unwrap_or(0.0));
             }
-        }
-        Ok(())
+        })
     }
 
-    /// Float rows: each quantised at `xp` on the stack, then `f(row_q, k)`.
-    fn per_f32_row(
+    /// Float rows, quantised at `xp` on the stack [`COLS`] rows at a time
+    /// (one block of the optimised kernels), then `f(rows_q, first_row)`.
+    fn per_f32_rows(
         &self,
         x: &[f32],
         xp: Int8Point,
         mut f: impl FnMut(&[i8], usize) -> Result<(), Error>,
     ) -> Result<(), Error> {
         self.check_rows(x.len())?;
-        let mut buf = [0i8; ROW_MAX];
-        let row = buf.get_mut(..self.per_out).ok_or(KernelError::BadShape)?;
-        for (k, xr) in x.chunks_exact(self.per_out).enumerate() {
-            for (q, &v) in row.iter_mut().zip(xr) {
+        let mut buf = [0i8; COLS * ROW_MAX];
+        let n = self.per_out;
+        if n > ROW_MAX {
+            return Err(KernelError::BadShape.into());
+        }
+        for (k, xr) in x.chunks(COLS * n).enumerate() {
+            let q = buf.get_mut(..xr.len()).ok_or(KernelError::BadShape)?;
+            for (q, &v) in q.iter_mut().zip(xr) {
                 *q = xp.quant(v);
             }
-            f(row, k)?;
+            f(q, k * COLS)?;
         }
         Ok(())
     }
@@ -393,22 +416,15 @@ impl<'w> Backend<'w> for Int8Backend {
         if l.per_out != map.c || y.len() != l.out * map.w || row >= map.h || x.len() != map.c * hw {
             return Err(KernelError::BadShape.into());
         }
-        let zp = i32::from(xp.zero_point);
-        for (o, yo) in y.chunks_exact_mut(map.w).enumerate() {
-            let (w, b, _, _, sw) = l.channel(o)?;
-            let deq = xp.scale * sw;
-            for (col, v) in yo.iter_mut().enumerate() {
-                let at = row * map.w + col;
-                // Channel c of pixel (row, col) is x[c·hw + at].
-                let acc = x
-                    .iter()
-                    .skip(at)
-                    .step_by(hw)
-                    .zip(w)
-                    .fold(0i32, |a, (&q, &wv)| a + (i32::from(q) - zp) * i32::from(wv));
-                *v = acc.saturating_add(b) as f32 * deq;
+        l.check_params()?;
+        let mut scratch = [0i16; FAST_SCRATCH];
+        let emit = |o: usize, col: usize, acc: i32| {
+            let (b, sw) = (l.bias.get(o).unwrap_or(0), l.scale.get(o).unwrap_or(0.0));
+            if let Some(v) = y.get_mut(o * map.w + col) {
+                *v = acc.saturating_add(b) as f32 * (xp.scale * sw);
             }
-        }
+        };
+        pointwise_row_s8_acc(map, x, xp.zero_point, l.w, l.out, row, &mut scratch, emit)?;
         Ok(())
     }
 
@@ -438,9 +454,9 @@ impl<'w> Backend<'w> for Int8Backend {
         let rows = l.check_rows(x.len())?;
         same_len(y.len(), rows * l.out)?;
         let e = emit_for(act, yp);
-        l.per_f32_row(x, xp, |q, k| {
+        l.per_f32_rows(x, xp, |q, k| {
             let yr = y
-                .get_mut(k * l.out..(k + 1) * l.out)
+                .get_mut(k * l.out..(k * l.out + q.len() / l.per_out * l.out))
                 .ok_or(KernelError::OutputLen)?;
             l.rows_s8(q, xp, yr, e)
         })
@@ -469,9 +485,9 @@ impl<'w> Backend<'w> for Int8Backend {
     ) -> Result<(), Error> {
         let rows = l.check_rows(x.len())?;
         same_len(y.len(), rows * l.out)?;
-        l.per_f32_row(x, xp, |q, k| {
+        l.per_f32_rows(x, xp, |q, k| {
             let yr = y
-                .get_mut(k * l.out..(k + 1) * l.out)
+                .get_mut(k * l.out..(k * l.out + q.len() / l.per_out * l.out))
                 .ok_or(KernelError::OutputLen)?;
             l.rows_to_f32(q, xp, yr)
         })

@@ -7,7 +7,9 @@
 mod conv2d_s8_fast;
 mod gemm_s8;
 mod linear_s8_fast;
+mod pointwise_row_s8_acc;
 
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use gemm_s8::COLS;
 pub use linear_s8_fast::{linear_s8_acc, linear_s8_fast, linear_s8_fast_scratch_len};
+pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};

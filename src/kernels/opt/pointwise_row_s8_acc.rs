@@ -1,0 +1,42 @@
+//! One map row of a 1×1 convolution over an int8 CHW map, exact int32
+//! sums handed to the caller's output stage (the int8 backend's semantic
+//! head, which dequantises them): column `col` of the row is the pixel's
+//! channel vector `x[c][row][col] − x_zp`, and the blob's `[out][c]` weight
+//! rows multiply it in place ([`gemm_s8`]).
+
+use super::gemm_s8::{gemm_s8, COLS};
+use crate::kernels::{mul, KernelError, MapShape, MAX_DOT_LEN};
+
+/// Scratch int16 values [`pointwise_row_s8_acc`] needs: [`COLS`] channel
+/// vectors.
+pub const fn pointwise_row_s8_scratch_len(map: &MapShape) -> usize {
+    COLS.saturating_mul(map.c)
+}
+
+/// For every column `col` of map row `row` and output channel `o`,
+/// `emit(o, col, Σ_c (x[c][row][col] − x_zp) · w[o][c])` (no bias). `w` is
+/// `[out][map.c]`.
+pub fn pointwise_row_s8_acc(
+    map: MapShape,
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    out: usize,
+    row: usize,
+    scratch: &mut [i16],
+    emit: impl FnMut(usize, usize, i32),
+) -> Result<(), KernelError> {
+    let hw = mul(map.h, map.w)?;
+    if map.c == 0 || map.c > MAX_DOT_LEN || row >= map.h || x.len() != mul(map.c, hw)? {
+        return Err(KernelError::InputLen);
+    }
+    let zp = i16::from(x_zp);
+    let fill = |col: usize, v: &mut [i16]| {
+        // Channel c of pixel (row, col) is x[c·hw + at].
+        let at = row * map.w + col;
+        for (v, &q) in v.iter_mut().zip(x.iter().skip(at).step_by(hw)) {
+            *v = i16::from(q) - zp;
+        }
+    };
+    gemm_s8(w, out, map.c, map.w, scratch, fill, emit)
+}
