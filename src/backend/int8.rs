@@ -21,7 +21,7 @@ use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::COLS;
 use crate::kernels::{
-    attention_s8, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc, pointwise_row_s8_acc,
+    attention_s8_fast, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc, pointwise_row_s8_acc,
     linear_s8_fast_scratch_len, mish_f32, quantize_f32, requantize, AttnShape, Conv2dShape,
     DeformShape, KernelError, MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
 };
@@ -547,7 +547,7 @@ impl<'w> Backend<'w> for Int8Backend {
         op: Int8Point,
         scratch: &mut [f32],
     ) -> Result<(), Error> {
-        attention_s8(s, q, qp.q(), k, kp.q(), v, vp.q(), scratch, op.q(), out)?;
+        attention_s8_fast(s, q, qp.q(), k, kp.q(), v, vp.q(), scratch, op.q(), out)?;
         Ok(())
     }
 

@@ -41,7 +41,7 @@ pub const fn attention_scratch_len(nq: usize, nk: usize, heads: usize) -> usize 
 
 impl AttnShape {
     /// Validates shape and lengths; returns the head width.
-    fn check(
+    pub(crate) fn check(
         &self,
         q: usize,
         k: usize,
@@ -131,7 +131,7 @@ pub fn attention_f32(
 
 /// Exact `Σ (a − za) · (b − zb)`; `len ≤ MAX_DOT_LEN` keeps it in int32.
 #[inline]
-fn dot_s8_asym(a: &[i8], za: i8, b: &[i8], zb: i8) -> i32 {
+pub(crate) fn dot_s8_asym(a: &[i8], za: i8, b: &[i8], zb: i8) -> i32 {
     let (za, zb) = (i32::from(za), i32::from(zb));
     a.iter().zip(b).fold(0i32, |acc, (&x, &y)| {
         acc + (i32::from(x) - za) * (i32::from(y) - zb)
@@ -190,6 +190,7 @@ pub fn attention_s8(
 mod tests {
     extern crate std;
     use super::*;
+    use crate::kernels::opt::attention_s8_fast;
     use crate::kernels::testutil::Rng;
     use std::vec;
     use std::vec::Vec;
@@ -269,6 +270,11 @@ mod tests {
             let mut scratch = vec![0.0; s.nk];
             let mut out = vec![0i8; s.nq * s.d];
             attention_s8(s, &q, qq, &k, kq, &v, vq, &mut scratch, oq, &mut out).unwrap();
+            // The optimised kernel: the same bits (so the same checks below).
+            let mut fast = [0i8; 6 * 64];
+            let fast = &mut fast[..out.len()];
+            attention_s8_fast(s, &q, qq, &k, kq, &v, vq, &mut scratch, oq, fast).unwrap();
+            assert_eq!(fast, &out[..], "{s:?}: fast kernel");
             let deq = |x: &[i8], p: QParams| -> Vec<f64> {
                 x.iter()
                     .map(|&a| f64::from(p.scale) * (f64::from(a) - f64::from(p.zero_point)))
@@ -371,6 +377,19 @@ mod tests {
         assert_eq!(
             attention_s8(s, &q8, p, &k8, z, &k8, p, &mut sc, p, &mut o8),
             Err(KernelError::BadQuantParam)
+        );
+        // The optimised kernel refuses the same arguments.
+        assert_eq!(
+            attention_s8_fast(s, &q8, p, &k8, p, &k8, p, &mut sc, p, &mut o8),
+            Ok(())
+        );
+        assert_eq!(
+            attention_s8_fast(s, &q8, p, &k8, z, &k8, p, &mut sc, p, &mut o8),
+            Err(KernelError::BadQuantParam)
+        );
+        assert_eq!(
+            attention_s8_fast(s, &q8[1..], p, &k8, p, &k8, p, &mut sc, p, &mut o8[1..]),
+            Err(KernelError::InputLen)
         );
     }
 }

@@ -175,7 +175,7 @@ impl Conv2dShape {
 
 /// Range of kernel offsets `t` with `0 ≤ o·stride + t − pad < n`.
 #[inline]
-fn tap_range(o: usize, stride: usize, pad: usize, k: usize, n: usize) -> (usize, usize) {
+pub(crate) fn tap_range(o: usize, stride: usize, pad: usize, k: usize, n: usize) -> (usize, usize) {
     let base = o * stride; // ≤ in + 2·pad − k, no overflow (checked by out_hw)
     let lo = pad.saturating_sub(base).min(k);
     let hi = (n + pad).saturating_sub(base).min(k);

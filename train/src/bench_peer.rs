@@ -21,9 +21,14 @@ use crate::model::cost::network_cost;
 use crate::reference::Reference;
 use anyhow::{ensure, Context};
 use clap::Args;
-use diffrefiner::{perception, plan, proposal, refine, EgoStatus, Model, PlanOptions, Workspace};
+use diffrefiner::{EgoStatus, Model, PlanOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+// The workspace of the type each model plans in, shared with the benches.
+#[path = "../../benches/common/any_ws.rs"]
+mod any_ws;
+use any_ws::AnyWorkspace;
 
 #[derive(Args, Debug)]
 pub struct BenchPeerArgs {
@@ -79,15 +84,8 @@ pub fn cpu_mhz() -> Option<f64> {
 
 fn int8_blob(path: &Path, raster: &[u8], ego: &EgoStatus) -> Option<Vec<u8>> {
     let bytes = std::fs::read(path).ok()?;
-    let ok = Model::from_bytes(&bytes).and_then(|m| {
-        plan(
-            &m,
-            &mut Box::new(Workspace::new()),
-            raster,
-            ego,
-            &PlanOptions::default(),
-        )
-    });
+    let ok = Model::from_bytes(&bytes)
+        .and_then(|m| AnyWorkspace::for_model(&m).plan(&m, raster, ego, &PlanOptions::default()));
     match ok {
         Ok(_) => Some(bytes),
         Err(e) => {
@@ -137,7 +135,7 @@ pub fn run(args: &BenchPeerArgs) -> anyhow::Result<()> {
         .collect::<Result<_, _>>()
         .map_err(|e| anyhow::anyhow!("runtime load: {e}"))?;
     let mut paths: Vec<CorePath> = blobs.iter().map(|(l, _)| CorePath::new(l)).collect();
-    let mut ws = Box::new(Workspace::new());
+    let mut wss: Vec<AnyWorkspace> = models.iter().map(AnyWorkspace::for_model).collect();
 
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let (pool1, pooln) = (pool(1)?, pool(threads)?);
@@ -157,18 +155,18 @@ pub fn run(args: &BenchPeerArgs) -> anyhow::Result<()> {
     for _ in 0..args.runs.max(1) {
         c1.push(candle(&pool1, 1)?);
         cn.push(candle(&pooln, threads)?);
-        for (p, m) in paths.iter_mut().zip(&models) {
+        for ((p, m), ws) in paths.iter_mut().zip(&models).zip(&mut wss) {
             let start = Instant::now();
-            plan(m, &mut ws, &rec.raster, &ego, &opts)?;
+            ws.plan(m, &rec.raster, &ego, &opts)?;
             p.plan.push(us(start));
             let start = Instant::now();
-            perception(m, &mut ws, &rec.raster, &ego)?;
+            ws.perception(m, &rec.raster, &ego)?;
             p.stages[0].push(us(start));
             let start = Instant::now();
-            proposal(m, &mut ws)?;
+            ws.proposal(m)?;
             p.stages[1].push(us(start));
             let start = Instant::now();
-            refine(m, &mut ws, &opts)?;
+            ws.refine(m, &opts)?;
             p.stages[2].push(us(start));
         }
     }

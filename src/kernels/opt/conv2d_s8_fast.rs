@@ -12,7 +12,7 @@
 //! saturating bias add and [`requantize`] as the reference.
 
 use super::gemm_s8::{gemm_s8, COLS};
-use crate::kernels::conv2d::Conv2dShape;
+use crate::kernels::conv2d::{tap_range, Conv2dShape};
 use crate::kernels::requant::requantize;
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
 
@@ -61,21 +61,23 @@ pub fn conv2d_s8_fast(
         let oc0 = g * d.cout_g;
         let fill = |p: usize, col: &mut [i16]| {
             let (oy, ox) = (p / d.ow, p % d.ow);
-            // Tap (ky, kx) reads row oy·stride + ky − pad, column
-            // ox·stride + kx − pad; out of 0..in_h / 0..in_w is padding.
-            let (y0, x0) = (oy * stride, ox * stride);
+            // In-range taps (a function of the position only): row
+            // oy·stride + ky − pad for ky in ky0..ky1, column ox·stride +
+            // kx − pad for kx in kx0..kx1; the rest is padding, 0.
+            let (ky0, ky1) = tap_range(oy, stride, pad, k, s.in_h);
+            let (kx0, kx1) = tap_range(ox, stride, pad, k, s.in_w);
+            col.iter_mut().for_each(|v| *v = 0);
+            let (iy0, ix0) = (oy * stride + ky0 - pad, ox * stride + kx0 - pad);
+            let nx = kx1 - kx0;
             for (icl, cplane) in col.chunks_exact_mut(k * k).enumerate() {
                 let xp = xg.get(icl * plane..(icl + 1) * plane).unwrap_or(&[]);
-                for (ky, crow) in cplane.chunks_exact_mut(k).enumerate() {
-                    let iy = (y0 + ky).wrapping_sub(pad);
-                    let xrow = if iy < s.in_h {
-                        xp.get(iy * s.in_w..(iy + 1) * s.in_w).unwrap_or(&[])
-                    } else {
-                        &[]
-                    };
-                    for (kx, c) in crow.iter_mut().enumerate() {
-                        let ix = (x0 + kx).wrapping_sub(pad);
-                        *c = xrow.get(ix).map_or(0, |&v| i16::from(v) - zp);
+                let rows = cplane.chunks_exact_mut(k).skip(ky0).take(ky1 - ky0);
+                for (r, crow) in rows.enumerate() {
+                    let at = (iy0 + r) * s.in_w + ix0;
+                    let src = xp.get(at..at + nx).unwrap_or(&[]);
+                    let dst = crow.get_mut(kx0..kx1).unwrap_or(&mut []);
+                    for (c, &v) in dst.iter_mut().zip(src) {
+                        *c = i16::from(v) - zp;
                     }
                 }
             }

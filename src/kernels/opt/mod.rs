@@ -4,11 +4,13 @@
 //! x86_64. No allocation; int16 scratch sized by each `*_scratch_len`; the
 //! work depends only on the shapes (no skipping of zeros).
 
+mod attention_s8_fast;
 mod conv2d_s8_fast;
 mod gemm_s8;
 mod linear_s8_fast;
 mod pointwise_row_s8_acc;
 
+pub use attention_s8_fast::attention_s8_fast;
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use gemm_s8::COLS;
 pub use linear_s8_fast::{linear_s8_acc, linear_s8_fast, linear_s8_fast_scratch_len};
