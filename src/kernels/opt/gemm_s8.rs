@@ -10,8 +10,10 @@
 //! the reference kernels' sequential ones bit for bit.
 //!
 //! On x86_64 the micro-kernel is SSE2 `pmaddwd` (part of the x86_64
-//! baseline, so always present); elsewhere a portable loop that LLVM
-//! vectorises. Both are compiled on x86_64 and compared by the tests.
+//! baseline, so always present), or AVX2 `vpmaddwd` when the build enables
+//! AVX2 (`-C target-cpu=x86-64-v3`); elsewhere a portable loop that LLVM
+//! vectorises. The selected one and the portable one are compared by the
+//! tests (run them with the same RUSTFLAGS to cover the AVX2 path).
 
 use crate::kernels::KernelError;
 
@@ -67,7 +69,7 @@ mod sse2 {
 
     /// [`super::dot_2x4_portable`] with `pmaddwd` over 8 lanes at a time.
     #[target_feature(enable = "sse2")]
-    pub(super) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
+    pub(crate) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
         let (w0, w0t) = w[0].as_chunks::<8>();
         let (w1, w1t) = w[1].as_chunks::<8>();
         let cc = c.map(|c| c.as_chunks::<8>());
@@ -95,14 +97,94 @@ mod sse2 {
     }
 }
 
-/// `acc[o][p] = Σ_i w[o][i] · c[p][i]`: the fastest micro-kernel of the
-/// target. All slices have the same length (callers guarantee it).
+/// AVX2 (builds with `-C target-cpu=x86-64-v3` or `native`): 16 lanes.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+mod avx2 {
+    use super::COLS;
+    use core::arch::x86_64::{
+        __m256i, _mm256_add_epi32, _mm256_castsi256_si128, _mm256_cvtepi8_epi16,
+        _mm256_extracti128_si256, _mm256_madd_epi16, _mm256_set_epi16, _mm256_setzero_si256,
+        _mm_add_epi32, _mm_cvtsi128_si32, _mm_set_epi64x, _mm_shuffle_epi32,
+    };
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn load_i16(s: &[i16; 16]) -> __m256i {
+        _mm256_set_epi16(
+            s[15], s[14], s[13], s[12], s[11], s[10], s[9], s[8], s[7], s[6], s[5], s[4], s[3],
+            s[2], s[1], s[0],
+        )
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn load_i8(s: &[i8; 16]) -> __m256i {
+        let b = s.map(|b| b as u8);
+        let (lo, hi) = b.split_at(8);
+        let word = |h: &[u8]| {
+            let mut a = [0u8; 8];
+            a.copy_from_slice(h);
+            i64::from_le_bytes(a)
+        };
+        _mm256_cvtepi8_epi16(_mm_set_epi64x(word(hi), word(lo)))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn hsum(v: __m256i) -> i32 {
+        let s = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b01_00_11_10));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b10_11_00_01));
+        _mm_cvtsi128_si32(s)
+    }
+
+    /// [`super::dot_2x4_portable`] with `vpmaddwd` over 16 lanes at a time.
+    #[target_feature(enable = "avx2")]
+    pub(super) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
+        let (w0, w0t) = w[0].as_chunks::<16>();
+        let (w1, w1t) = w[1].as_chunks::<16>();
+        let cc = c.map(|c| c.as_chunks::<16>());
+        let z = _mm256_setzero_si256();
+        let mut acc = [[z; COLS]; 2];
+        let [(c0, _), (c1, _), (c2, _), (c3, _)] = cc;
+        let it = w0.iter().zip(w1).zip(c0).zip(c1).zip(c2).zip(c3);
+        for (((((a, b), c0), c1), c2), c3) in it {
+            let (a, b) = (load_i8(a), load_i8(b));
+            for (p, v) in [c0, c1, c2, c3].into_iter().enumerate() {
+                let v = load_i16(v);
+                acc[0][p] = _mm256_add_epi32(acc[0][p], _mm256_madd_epi16(a, v));
+                acc[1][p] = _mm256_add_epi32(acc[1][p], _mm256_madd_epi16(b, v));
+            }
+        }
+        let tails = cc.map(|(_, t)| t);
+        let tail = super::sse2::dot_2x4([w0t, w1t], tails);
+        let mut out = [[0i32; COLS]; 2];
+        for o in 0..2 {
+            for p in 0..COLS {
+                out[o][p] = hsum(acc[o][p]).wrapping_add(tail[o][p]);
+            }
+        }
+        out
+    }
+}
+
+/// `acc[o][p] = Σ_i w[o][i] · c[p][i]`: the fastest micro-kernel the
+/// build's target features allow (AVX2, else SSE2, else portable). All
+/// slices have the same length (callers guarantee it).
 #[inline(always)]
 pub(crate) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
-    #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
     #[allow(unsafe_code)]
-    // SAFETY: `dot_2x4` only needs SSE2, which this cfg proves is enabled
-    // for the whole build (it is part of the x86_64 baseline).
+    // SAFETY: needs AVX2, which this cfg proves is enabled for the build.
+    return unsafe { avx2::dot_2x4(w, c) };
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "sse2",
+        not(target_feature = "avx2")
+    ))]
+    #[allow(unsafe_code)]
+    // SAFETY: needs SSE2, which this cfg proves is enabled for the build
+    // (it is part of the x86_64 baseline).
     return unsafe { sse2::dot_2x4(w, c) };
     #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
     dot_2x4_portable(w, c)
