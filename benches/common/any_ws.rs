@@ -51,7 +51,12 @@ impl AnyWorkspace {
 
     /// [`diffrefiner::perception`].
     #[inline]
-    pub fn perception(&mut self, m: &Model<'_>, raster: &[u8], ego: &EgoStatus) -> Result<(), Error> {
+    pub fn perception(
+        &mut self,
+        m: &Model<'_>,
+        raster: &[u8],
+        ego: &EgoStatus,
+    ) -> Result<(), Error> {
         with_ws!(self, |w| perception(m, w, raster, ego))
     }
 

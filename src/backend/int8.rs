@@ -21,9 +21,10 @@ use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::COLS;
 use crate::kernels::{
-    attention_s8_fast, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc, pointwise_row_s8_acc,
-    linear_s8_fast_scratch_len, mish_f32, quantize_f32, requantize, AttnShape, Conv2dShape,
-    DeformShape, KernelError, MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
+    attention_s8_fast, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc,
+    linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc, quantize_f32, requantize,
+    AttnShape, Conv2dShape, DeformShape, KernelError, MapShape, QParams, Requant, RowsShape,
+    MAX_DOT_LEN,
 };
 
 use super::float::{typed, LN_EPS};
@@ -200,9 +201,15 @@ impl<'w> Int8Linear<'w> {
         self.check_params()?;
         let mut scratch = [0i16; FAST_SCRATCH];
         let (n, bias) = (self.out, &self.bias);
-        linear_s8_acc(x, xp.zero_point, self.w, self.per_out, n, &mut scratch, |r, o, acc| {
-            f(r * n + o, o, acc.saturating_add(bias.get(o).unwrap_or(0)))
-        })?;
+        linear_s8_acc(
+            x,
+            xp.zero_point,
+            self.w,
+            self.per_out,
+            n,
+            &mut scratch,
+            |r, o, acc| f(r * n + o, o, acc.saturating_add(bias.get(o).unwrap_or(0))),
+        )?;
         Ok(())
     }
 

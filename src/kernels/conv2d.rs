@@ -705,7 +705,14 @@ mod tests {
             Err(KernelError::OutputLen)
         );
         assert_eq!(
-            fast(Conv2dShape { k: 7, ..s }, &xq, &wq, &rq, &mut scratch, &mut yq),
+            fast(
+                Conv2dShape { k: 7, ..s },
+                &xq,
+                &wq,
+                &rq,
+                &mut scratch,
+                &mut yq
+            ),
             Err(KernelError::BadShape)
         );
     }

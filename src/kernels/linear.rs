@@ -382,7 +382,10 @@ mod tests {
         linear_s8_fast(s, &x, 127, &w, None, &rq1, &mut scratch[..], &mut got).unwrap();
         assert_eq!(got, want);
         let exact = |acc: i64| ref_requant(acc, 1 << 30, -20, 0, -128, 127);
-        assert_eq!(want, [exact(n as i64 * 255 * 128), exact(-(n as i64) * 255 * 127)]);
+        assert_eq!(
+            want,
+            [exact(n as i64 * 255 * 128), exact(-(n as i64) * 255 * 127)]
+        );
     }
 
     /// [`linear_s8`]'s result, after checking that [`linear_s8_fast`] gives

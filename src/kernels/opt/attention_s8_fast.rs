@@ -31,7 +31,9 @@ pub fn attention_s8_fast(
     out: &mut [i8],
 ) -> Result<(), KernelError> {
     let dh = s.d.checked_div(s.heads).unwrap_or(0);
-    let valid = s.check(q.len(), k.len(), v.len(), scratch.len(), out.len()).is_ok()
+    let valid = s
+        .check(q.len(), k.len(), v.len(), scratch.len(), out.len())
+        .is_ok()
         && [q_q, k_q, v_q, out_q].iter().all(|p| p.check().is_ok());
     if !valid || dh > HEAD_MAX || dh > MAX_DOT_LEN {
         // The reference reports the error (or computes the rare wide head).

@@ -20,7 +20,10 @@ use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
 /// fields of `in_c / groups · k · k` (0 for an invalid shape).
 pub const fn conv2d_s8_fast_scratch_len(s: &Conv2dShape) -> usize {
     match s.in_c.checked_div(s.groups) {
-        Some(c) => COLS.saturating_mul(c).saturating_mul(s.k).saturating_mul(s.k),
+        Some(c) => COLS
+            .saturating_mul(c)
+            .saturating_mul(s.k)
+            .saturating_mul(s.k),
         None => 0,
     }
 }

@@ -25,7 +25,13 @@ pub const COLS: usize = 4;
 #[inline(always)]
 pub(crate) fn dot_2x4_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
     let mut a = [[0i32; COLS]; 2];
-    let it = w[0].iter().zip(w[1]).zip(c[0]).zip(c[1]).zip(c[2]).zip(c[3]);
+    let it = w[0]
+        .iter()
+        .zip(w[1])
+        .zip(c[0])
+        .zip(c[1])
+        .zip(c[2])
+        .zip(c[3]);
     for (((((&w0, &w1), &c0), &c1), &c2), &c3) in it {
         let (w0, w1) = (i32::from(w0), i32::from(w1));
         let c = [c0, c1, c2, c3].map(i32::from);
@@ -41,8 +47,8 @@ pub(crate) fn dot_2x4_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]
 mod sse2 {
     use super::COLS;
     use core::arch::x86_64::{
-        __m128i, _mm_add_epi32, _mm_cvtsi128_si32, _mm_madd_epi16, _mm_set_epi16,
-        _mm_set_epi64x, _mm_setzero_si128, _mm_shuffle_epi32, _mm_srai_epi16, _mm_unpacklo_epi8,
+        __m128i, _mm_add_epi32, _mm_cvtsi128_si32, _mm_madd_epi16, _mm_set_epi16, _mm_set_epi64x,
+        _mm_setzero_si128, _mm_shuffle_epi32, _mm_srai_epi16, _mm_unpacklo_epi8,
     };
 
     #[inline]
@@ -256,12 +262,20 @@ mod tests {
             let mut c = [[0i16; 40]; COLS];
             for (i, r) in w.iter_mut().enumerate() {
                 for v in r.iter_mut() {
-                    *v = if len % 7 == 3 { [-128, 127][i] } else { rng.i8() };
+                    *v = if len % 7 == 3 {
+                        [-128, 127][i]
+                    } else {
+                        rng.i8()
+                    };
                 }
             }
             for r in c.iter_mut() {
                 for v in r.iter_mut() {
-                    *v = if len % 7 == 3 { -255 } else { rng.range_i32(-255, 255) as i16 };
+                    *v = if len % 7 == 3 {
+                        -255
+                    } else {
+                        rng.range_i32(-255, 255) as i16
+                    };
                 }
             }
             let ws = [&w[0][..len], &w[1][..len]];
@@ -288,14 +302,23 @@ mod tests {
         w.iter_mut().for_each(|v| *v = rng.i8());
         let mut x = [[0i16; 11]; 7];
         for r in x.iter_mut() {
-            r.iter_mut().for_each(|v| *v = rng.range_i32(-255, 255) as i16);
+            r.iter_mut()
+                .for_each(|v| *v = rng.range_i32(-255, 255) as i16);
         }
         let mut seen = [[None; 7]; 5];
         let mut scratch = [0i16; COLS * 11];
-        gemm_s8(&w, n_out, len, n_cols, &mut scratch, |j, c| c.copy_from_slice(&x[j]), |o, j, a| {
-            assert!(seen[o][j].is_none());
-            seen[o][j] = Some(a);
-        })
+        gemm_s8(
+            &w,
+            n_out,
+            len,
+            n_cols,
+            &mut scratch,
+            |j, c| c.copy_from_slice(&x[j]),
+            |o, j, a| {
+                assert!(seen[o][j].is_none());
+                seen[o][j] = Some(a);
+            },
+        )
         .unwrap();
         for o in 0..n_out {
             for j in 0..n_cols {
@@ -306,7 +329,15 @@ mod tests {
             }
         }
         assert_eq!(
-            gemm_s8(&w, n_out, len, n_cols, &mut scratch[1..], |_, _| (), |_, _, _| ()),
+            gemm_s8(
+                &w,
+                n_out,
+                len,
+                n_cols,
+                &mut scratch[1..],
+                |_, _| (),
+                |_, _, _| ()
+            ),
             Err(KernelError::ScratchLen)
         );
     }

@@ -39,9 +39,15 @@ pub fn linear_s8_acc(
         }
     };
     let mut emit = emit;
-    gemm_s8(w, out_dim, in_dim, x.len() / in_dim, scratch, fill, |o, r, a| {
-        emit(r, o, a)
-    })
+    gemm_s8(
+        w,
+        out_dim,
+        in_dim,
+        x.len() / in_dim,
+        scratch,
+        fill,
+        |o, r, a| emit(r, o, a),
+    )
 }
 
 /// int8 linear layer, bit-identical to [`crate::kernels::linear_s8`] (same

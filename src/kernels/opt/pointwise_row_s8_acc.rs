@@ -16,6 +16,7 @@ pub const fn pointwise_row_s8_scratch_len(map: &MapShape) -> usize {
 /// For every column `col` of map row `row` and output channel `o`,
 /// `emit(o, col, Σ_c (x[c][row][col] − x_zp) · w[o][c])` (no bias). `w` is
 /// `[out][map.c]`.
+#[allow(clippy::too_many_arguments)] // the map, its row, the weights and the output stage
 pub fn pointwise_row_s8_acc(
     map: MapShape,
     x: &[i8],
