@@ -7,11 +7,11 @@
 //! column in the weights' own `[in_c / groups][k][k]` order, holding
 //! `x − x_zp` for an in-range tap and 0 for a padded one (whose reference
 //! term is skipped, i.e. 0). The weight rows of the blob are then exactly
-//! the rows of a matrix product with those columns ([`gemm_s8`]): no weight
-//! re-layout. The sums are exact integers (see `gemm_s8`), then the same
+//! the rows of a matrix product with those columns ([`gemm_s8_blocks`]): no weight
+//! re-layout. The sums are exact integers (see `gemm_s8_blocks`), then the same
 //! saturating bias add and [`requantize`] as the reference.
 
-use super::gemm_s8::{gemm_s8, COLS};
+use super::gemm_s8::{gemm_s8_blocks, COLS};
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
 use crate::kernels::requant::requantize;
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
@@ -85,22 +85,19 @@ pub fn conv2d_s8_fast(
                 }
             }
         };
-        gemm_s8(wg, d.cout_g, len, npix, scratch, fill, |o, p, acc| {
+        gemm_s8_blocks(wg, d.cout_g, len, npix, scratch, fill, |o, p0, acc| {
             let oc = oc0 + o;
+            // The channel's output stage, read once per block.
             let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
             let (m, sh) = (
                 rq.mult.get(oc).copied().unwrap_or(0),
                 rq.shift.get(oc).copied().unwrap_or(0),
             );
-            if let Some(out) = y.get_mut(oc * npix + p) {
-                *out = requantize(
-                    acc.saturating_add(b),
-                    m,
-                    sh,
-                    rq.out_zp,
-                    rq.act_min,
-                    rq.act_max,
-                );
+            let at = oc * npix + p0;
+            let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
+            for (out, &a) in out.iter_mut().zip(acc) {
+                let a = a.saturating_add(b);
+                *out = requantize(a, m, sh, rq.out_zp, rq.act_min, rq.act_max);
             }
         })?;
     }

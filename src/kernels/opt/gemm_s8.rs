@@ -207,8 +207,27 @@ pub(crate) fn gemm_s8(
     len: usize,
     n_cols: usize,
     scratch: &mut [i16],
-    mut fill: impl FnMut(usize, &mut [i16]),
+    fill: impl FnMut(usize, &mut [i16]),
     mut emit: impl FnMut(usize, usize, i32),
+) -> Result<(), KernelError> {
+    gemm_s8_blocks(w, n_out, len, n_cols, scratch, fill, |o, j0, acc| {
+        for (p, &v) in acc.iter().enumerate() {
+            emit(o, j0 + p, v);
+        }
+    })
+}
+
+/// [`gemm_s8`] emitting a channel's sums block by block: `emit(o, j0,
+/// sums)` with the sums of columns `j0 .. j0 + sums.len()` (so an output
+/// stage reads each channel's parameters once per block).
+pub(crate) fn gemm_s8_blocks(
+    w: &[i8],
+    n_out: usize,
+    len: usize,
+    n_cols: usize,
+    scratch: &mut [i16],
+    mut fill: impl FnMut(usize, &mut [i16]),
+    mut emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     if len == 0 || n_out == 0 || w.len() != n_out * len {
         return Err(KernelError::WeightLen);
@@ -226,6 +245,7 @@ pub(crate) fn gemm_s8(
         }
         let mut cs = cols.chunks_exact(len);
         let c = [(); COLS].map(|_| cs.next().unwrap_or(&[]));
+        let valid = (n_cols - j0).min(COLS);
         let mut wr = w.chunks_exact(len);
         for o in (0..n_out).step_by(2) {
             let w0 = wr.next().unwrap_or(&[]);
@@ -237,9 +257,7 @@ pub(crate) fn gemm_s8(
             };
             let acc = dot_2x4([w0, w1], c);
             for (dy, a) in acc.iter().enumerate().take((n_out - o).min(2)) {
-                for (p, &v) in a.iter().enumerate().take((n_cols - j0).min(COLS)) {
-                    emit(o + dy, j0 + p, v);
-                }
+                emit(o + dy, j0, a.get(..valid).unwrap_or(&[]));
             }
         }
     }
