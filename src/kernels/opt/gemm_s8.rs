@@ -43,6 +43,40 @@ pub(crate) fn dot_2x4_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]
     a
 }
 
+/// The body of a SIMD [`dot_2x4`]: `$lanes`-lane chunks, `$load_w` /
+/// `$load_c` widen a chunk of weights / columns to i16 lanes, `$madd` and
+/// `$add` accumulate pair products in i32 lanes, `$hsum` reduces a lane
+/// vector, `$tail` takes the elements past the last whole chunk.
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+macro_rules! simd_dot_2x4 {
+    ($w:expr, $c:expr, $lanes:literal, $zero:expr, $load_w:ident, $load_c:ident,
+     $madd:ident, $add:ident, $hsum:ident, $tail:path) => {{
+        let (w, c) = ($w, $c);
+        let (w0, w0t) = w[0].as_chunks::<$lanes>();
+        let (w1, w1t) = w[1].as_chunks::<$lanes>();
+        let cc = c.map(|c| c.as_chunks::<$lanes>());
+        let mut acc = [[$zero; COLS]; 2];
+        let [(c0, _), (c1, _), (c2, _), (c3, _)] = cc;
+        let it = w0.iter().zip(w1).zip(c0).zip(c1).zip(c2).zip(c3);
+        for (((((a, b), c0), c1), c2), c3) in it {
+            let (a, b) = ($load_w(a), $load_w(b));
+            for (p, v) in [c0, c1, c2, c3].into_iter().enumerate() {
+                let v = $load_c(v);
+                acc[0][p] = $add(acc[0][p], $madd(a, v));
+                acc[1][p] = $add(acc[1][p], $madd(b, v));
+            }
+        }
+        let tail = $tail([w0t, w1t], cc.map(|(_, t)| t));
+        let mut out = [[0i32; COLS]; 2];
+        for o in 0..2 {
+            for p in 0..COLS {
+                out[o][p] = $hsum(acc[o][p]).wrapping_add(tail[o][p]);
+            }
+        }
+        out
+    }};
+}
+
 #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
 mod sse2 {
     use super::COLS;
@@ -76,30 +110,18 @@ mod sse2 {
     /// [`super::dot_2x4_portable`] with `pmaddwd` over 8 lanes at a time.
     #[target_feature(enable = "sse2")]
     pub(crate) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
-        let (w0, w0t) = w[0].as_chunks::<8>();
-        let (w1, w1t) = w[1].as_chunks::<8>();
-        let cc = c.map(|c| c.as_chunks::<8>());
-        let z = _mm_setzero_si128();
-        let mut acc = [[z; COLS]; 2];
-        let [(c0, _), (c1, _), (c2, _), (c3, _)] = cc;
-        let it = w0.iter().zip(w1).zip(c0).zip(c1).zip(c2).zip(c3);
-        for (((((a, b), c0), c1), c2), c3) in it {
-            let (a, b) = (load_i8(a), load_i8(b));
-            for (p, v) in [c0, c1, c2, c3].into_iter().enumerate() {
-                let v = load_i16(v);
-                acc[0][p] = _mm_add_epi32(acc[0][p], _mm_madd_epi16(a, v));
-                acc[1][p] = _mm_add_epi32(acc[1][p], _mm_madd_epi16(b, v));
-            }
-        }
-        let tails = cc.map(|(_, t)| t);
-        let tail = super::dot_2x4_portable([w0t, w1t], tails);
-        let mut out = [[0i32; COLS]; 2];
-        for o in 0..2 {
-            for p in 0..COLS {
-                out[o][p] = hsum(acc[o][p]).wrapping_add(tail[o][p]);
-            }
-        }
-        out
+        simd_dot_2x4!(
+            w,
+            c,
+            8,
+            _mm_setzero_si128(),
+            load_i8,
+            load_i16,
+            _mm_madd_epi16,
+            _mm_add_epi32,
+            hsum,
+            super::dot_2x4_portable
+        )
     }
 }
 
@@ -147,30 +169,18 @@ mod avx2 {
     /// [`super::dot_2x4_portable`] with `vpmaddwd` over 16 lanes at a time.
     #[target_feature(enable = "avx2")]
     pub(super) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
-        let (w0, w0t) = w[0].as_chunks::<16>();
-        let (w1, w1t) = w[1].as_chunks::<16>();
-        let cc = c.map(|c| c.as_chunks::<16>());
-        let z = _mm256_setzero_si256();
-        let mut acc = [[z; COLS]; 2];
-        let [(c0, _), (c1, _), (c2, _), (c3, _)] = cc;
-        let it = w0.iter().zip(w1).zip(c0).zip(c1).zip(c2).zip(c3);
-        for (((((a, b), c0), c1), c2), c3) in it {
-            let (a, b) = (load_i8(a), load_i8(b));
-            for (p, v) in [c0, c1, c2, c3].into_iter().enumerate() {
-                let v = load_i16(v);
-                acc[0][p] = _mm256_add_epi32(acc[0][p], _mm256_madd_epi16(a, v));
-                acc[1][p] = _mm256_add_epi32(acc[1][p], _mm256_madd_epi16(b, v));
-            }
-        }
-        let tails = cc.map(|(_, t)| t);
-        let tail = super::sse2::dot_2x4([w0t, w1t], tails);
-        let mut out = [[0i32; COLS]; 2];
-        for o in 0..2 {
-            for p in 0..COLS {
-                out[o][p] = hsum(acc[o][p]).wrapping_add(tail[o][p]);
-            }
-        }
-        out
+        simd_dot_2x4!(
+            w,
+            c,
+            16,
+            _mm256_setzero_si256(),
+            load_i8,
+            load_i16,
+            _mm256_madd_epi16,
+            _mm256_add_epi32,
+            hsum,
+            super::sse2::dot_2x4
+        )
     }
 }
 
