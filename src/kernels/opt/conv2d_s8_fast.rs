@@ -1,0 +1,105 @@
+//! Optimised [`conv2d_s8`](crate::kernels::conv2d_s8): same arguments and
+//! the same output bits, plus an int16 scratch of
+//! [`conv2d_s8_fast_scratch_len`] values.
+//!
+//! im2col into int16 (CMSIS-NN `arm_convolve_s8` style): for a block of
+//! [`COLS`] output pixels, each pixel's receptive field is written as one
+//! column in the weights' own `[in_c / groups][k][k]` order, holding
+//! `x − x_zp` for an in-range tap and 0 for a padded one (whose reference
+//! term is skipped, i.e. 0). The weight rows of the blob are then exactly
+//! the rows of a matrix product with those columns ([`gemm_s8_blocks`]): no weight
+//! re-layout. The sums are exact integers (see `gemm_s8_blocks`), then the same
+//! saturating bias add and [`requantize`] as the reference.
+
+use super::gemm_s8::{gemm_s8_blocks, COLS};
+use crate::kernels::conv2d::{tap_range, Conv2dShape};
+use crate::kernels::requant::requantize;
+use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
+
+/// Scratch int16 values [`conv2d_s8_fast`] needs: [`COLS`] receptive
+/// fields of `in_c / groups · k · k` (0 for an invalid shape).
+pub const fn conv2d_s8_fast_scratch_len(s: &Conv2dShape) -> usize {
+    match s.in_c.checked_div(s.groups) {
+        Some(c) => COLS
+            .saturating_mul(c)
+            .saturating_mul(s.k)
+            .saturating_mul(s.k),
+        None => 0,
+    }
+}
+
+/// int8 conv2d, bit-identical to [`crate::kernels::conv2d_s8`] (same
+/// errors for the same arguments, plus `ScratchLen`).
+#[allow(clippy::too_many_arguments)] // conv2d_s8's arguments + scratch
+pub fn conv2d_s8_fast(
+    s: Conv2dShape,
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    bias: Option<&[i32]>,
+    rq: &Requant<'_>,
+    scratch: &mut [i16],
+    y: &mut [i8],
+) -> Result<(), KernelError> {
+    let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
+    let (k, stride, pad) = (s.k, s.stride, s.pad);
+    let len = mul(d.cin_g, mul(k, k)?)?;
+    if len > MAX_DOT_LEN {
+        return Err(KernelError::BadShape);
+    }
+    rq.check(s.out_c)?;
+    if scratch.len() < conv2d_s8_fast_scratch_len(&s) {
+        return Err(KernelError::ScratchLen);
+    }
+    let zp = i16::from(x_zp);
+    let npix = d.oh * d.ow;
+    let plane = s.in_h * s.in_w;
+    for g in 0..s.groups {
+        let xg = x
+            .get(g * d.cin_g * plane..(g + 1) * d.cin_g * plane)
+            .ok_or(KernelError::InputLen)?;
+        let wg = w
+            .get(g * d.cout_g * len..(g + 1) * d.cout_g * len)
+            .ok_or(KernelError::WeightLen)?;
+        let oc0 = g * d.cout_g;
+        let fill = |p: usize, col: &mut [i16]| {
+            let (oy, ox) = (p / d.ow, p % d.ow);
+            // In-range taps (a function of the position only): row
+            // oy·stride + ky − pad for ky in ky0..ky1, column ox·stride +
+            // kx − pad for kx in kx0..kx1; the rest is padding, 0.
+            let (ky0, ky1) = tap_range(oy, stride, pad, k, s.in_h);
+            let (kx0, kx1) = tap_range(ox, stride, pad, k, s.in_w);
+            col.iter_mut().for_each(|v| *v = 0);
+            let (iy0, ix0) = (oy * stride + ky0 - pad, ox * stride + kx0 - pad);
+            let nx = kx1 - kx0;
+            for (icl, cplane) in col.chunks_exact_mut(k * k).enumerate() {
+                let xp = xg.get(icl * plane..(icl + 1) * plane).unwrap_or(&[]);
+                let rows = cplane.chunks_exact_mut(k).skip(ky0).take(ky1 - ky0);
+                for (r, crow) in rows.enumerate() {
+                    let at = (iy0 + r) * s.in_w + ix0;
+                    let src = xp.get(at..at + nx).unwrap_or(&[]);
+                    let dst = crow.get_mut(kx0..kx1).unwrap_or(&mut []);
+                    for (c, &v) in dst.iter_mut().zip(src) {
+                        *c = i16::from(v) - zp;
+                    }
+                }
+            }
+        };
+        gemm_s8_blocks(wg, d.cout_g, len, npix, scratch, fill, |o, p0, acc| {
+            let oc = oc0 + o;
+            // The channel's output stage, read once per block.
+            let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
+            let (m, sh) = (
+                rq.mult.get(oc).copied().unwrap_or(0),
+                rq.shift.get(oc).copied().unwrap_or(0),
+            );
+            let at = oc * npix + p0;
+            let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
+            for (out, &a) in out.iter_mut().zip(acc) {
+                let a = a.saturating_add(b);
+                *out = requantize(a, m, sh, rq.out_zp, rq.act_min, rq.act_max);
+            }
+        })?;
+    }
+    Ok(())
+}
