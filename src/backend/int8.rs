@@ -529,7 +529,14 @@ impl<'w> Backend<'w> for Int8Backend {
         crate::kernels::F32Source::decode(&n.g, 0, g)?;
         crate::kernels::F32Source::decode(&n.b, 0, b)?;
         let row = RowsShape { rows: 1, cols: d };
-        for (xr, rr) in x.chunks_exact_mut(d).zip(r.chunks_exact(d)) {
+        // Rows by index (not `chunks_exact(d).zip(..)`, whose out-of-line
+        // `Zip::new` keeps a divide-by-zero panic path in the image).
+        let rows = x.len().checked_div(d).ok_or(KernelError::BadShape)?;
+        for i in 0..rows {
+            let span = i * d..(i + 1) * d;
+            let (Some(xr), Some(rr)) = (x.get_mut(span.clone()), r.get(span)) else {
+                return Err(KernelError::BadShape.into());
+            };
             for ((s, &a), &c) in sum.iter_mut().zip(xr.iter()).zip(rr) {
                 *s = xp.deq(a) + rp.deq(c);
             }

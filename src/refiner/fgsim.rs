@@ -155,13 +155,17 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
         )?;
 
         // Gate g = σ(W [Q_c; Q_d]).
+        // Fixed-size chunks: no runtime chunk length, so no divide-by-zero
+        // panic path is linked in (docs/EMBEDDED.md#panic-sites).
         for ((c, a), b) in cat
-            .chunks_exact_mut(2 * D_MODEL)
-            .zip(qc.chunks_exact(D_MODEL))
-            .zip(qd.chunks_exact(D_MODEL))
+            .as_chunks_mut::<{ 2 * D_MODEL }>()
+            .0
+            .iter_mut()
+            .zip(qc.as_chunks::<D_MODEL>().0)
+            .zip(qd.as_chunks::<D_MODEL>().0)
         {
             let Some((ca, cb)) = c.split_at_mut_checked(D_MODEL) else {
-                continue; // unreachable: chunks_exact_mut(2 · D_MODEL)
+                continue; // unreachable: the chunk holds 2 · D_MODEL
             };
             cx.copy(a, p.global.out, ca, p.concat)?;
             cx.copy(b, p.deform, cb, p.concat)?;
