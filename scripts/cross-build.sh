@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Builds the core (`-p diffrefiner --release`) for every embedded target it
+# Builds the core (`-p diffrefiner --release`) and the C ABI staticlib
+# (`-p diffrefiner-ffi`) for every embedded target it
 # supports: Cortex-M7/M4F, Cortex-M33, RISC-V without FPU, bare-metal AArch64.
 # The rustup targets come from .ci/install.sh.
 set -euo pipefail
@@ -14,4 +15,8 @@ TARGETS=(
 for t in "${TARGETS[@]}"; do
   echo "-- $t" >&2
   nice -n 19 cargo build -q -p diffrefiner --release --target "$t"
+  # The C ABI's staticlib too (cargo drops the cdylib on bare metal).
+  nice -n 19 cargo build -q -p diffrefiner-ffi --release --lib --target "$t" 2>&1 \
+    | { grep -v -e "dropping unsupported crate type .cdylib." -e "^$" || true; } >&2
+  test -f "target/$t/release/libdiffrefiner_ffi.a"
 done

@@ -13,7 +13,7 @@ cargo build -p diffrefiner --release --target thumbv7em-none-eabihf
 echo "== core builds with -Z build-std=core (no alloc, no std)"
 cargo +nightly build -p diffrefiner --release -Z build-std=core --target thumbv7em-none-eabihf
 
-echo "== core cross builds: thumbv7em, thumbv8m.main, riscv32imac, aarch64-unknown-none"
+echo "== core + ffi staticlib cross builds: thumbv7em, thumbv8m.main, riscv32imac, aarch64-unknown-none"
 bash scripts/cross-build.sh
 
 echo "== clippy: no unwrap/expect/panic in the core"
@@ -26,9 +26,6 @@ echo "== clippy: the trainer uses deterministic float math only (clippy.toml)"
 cargo clippy -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
 
 # --- ffi ---
-echo "== ffi staticlib builds for thumbv7em-none-eabihf"
-cargo build -p diffrefiner-ffi --release --target thumbv7em-none-eabihf
-
 echo "== ffi: CMake example (cargo-built staticlib + C99 control loop)"
 scripts/test-cmake.sh
 # --- end ffi ---
