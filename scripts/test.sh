@@ -43,7 +43,7 @@ DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
   cargo test -p diffrefiner --test firmware_hash -- --include-ignored
 
 echo "== firmware: panic sites kept in the image (none allowed beyond the count in docs/ROBUSTNESS.md on the plan path)"
-bash scripts/panic-sites.sh --no-build --max-plan 2
+bash scripts/panic-sites.sh --no-build --max-plan 0
 
 echo "== aarch64: core tests under qemu-aarch64, int8 plan hashes vs the firmware"
 bash scripts/test-aarch64.sh

@@ -15,6 +15,7 @@ use super::gemm_s8::{gemm_s8_blocks, COLS};
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
 use crate::kernels::requant::requantize;
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
+use core::num::NonZeroUsize;
 
 /// Scratch int16 values [`conv2d_s8_fast`] needs: [`COLS`] receptive
 /// fields of `in_c / groups · k · k` (0 for an invalid shape).
@@ -51,6 +52,11 @@ pub fn conv2d_s8_fast(
     if scratch.len() < conv2d_s8_fast_scratch_len(&s) {
         return Err(KernelError::ScratchLen);
     }
+    // Non-zero chunk lengths the compiler can see, so `chunks_exact_mut`
+    // links no zero-size panic (docs/EMBEDDED.md#panic-sites).
+    let (Some(kn), Some(kkn)) = (NonZeroUsize::new(k), NonZeroUsize::new(mul(k, k)?)) else {
+        return Err(KernelError::BadShape);
+    };
     let zp = i16::from(x_zp);
     let npix = d.oh * d.ow;
     let plane = s.in_h * s.in_w;
@@ -72,9 +78,9 @@ pub fn conv2d_s8_fast(
             col.iter_mut().for_each(|v| *v = 0);
             let (iy0, ix0) = (oy * stride + ky0 - pad, ox * stride + kx0 - pad);
             let nx = kx1 - kx0;
-            for (icl, cplane) in col.chunks_exact_mut(k * k).enumerate() {
+            for (icl, cplane) in col.chunks_exact_mut(kkn.get()).enumerate() {
                 let xp = xg.get(icl * plane..(icl + 1) * plane).unwrap_or(&[]);
-                let rows = cplane.chunks_exact_mut(k).skip(ky0).take(ky1 - ky0);
+                let rows = cplane.chunks_exact_mut(kn.get()).skip(ky0).take(ky1 - ky0);
                 for (r, crow) in rows.enumerate() {
                     let at = (iy0 + r) * s.in_w + ix0;
                     let src = xp.get(at..at + nx).unwrap_or(&[]);

@@ -6,6 +6,7 @@
 
 use super::gemm_s8::{gemm_s8, COLS};
 use crate::kernels::{mul, KernelError, MapShape, MAX_DOT_LEN};
+use core::num::NonZeroUsize;
 
 /// Scratch int16 values [`pointwise_row_s8_acc`] needs: [`COLS`] channel
 /// vectors.
@@ -31,13 +32,35 @@ pub fn pointwise_row_s8_acc(
     if map.c == 0 || map.c > MAX_DOT_LEN || row >= map.h || x.len() != mul(map.c, hw)? {
         return Err(KernelError::InputLen);
     }
+    // A stride the compiler knows is non-zero: `step_by` links no panic.
+    let Some(hwn) = NonZeroUsize::new(hw) else {
+        return Err(KernelError::InputLen);
+    };
     let zp = i16::from(x_zp);
     let fill = |col: usize, v: &mut [i16]| {
         // Channel c of pixel (row, col) is x[c·hw + at].
         let at = row * map.w + col;
-        for (v, &q) in v.iter_mut().zip(x.iter().skip(at).step_by(hw)) {
+        for (v, &q) in v.iter_mut().zip(x.iter().skip(at).step_by(hwn.get())) {
             *v = i16::from(q) - zp;
         }
     };
     gemm_s8(w, out, map.c, map.w, scratch, fill, emit)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// A map of zero columns (so a zero channel stride) is an error, not the
+    /// `step_by(0)` panic it used to reach.
+    #[test]
+    fn zero_width_map_is_an_error() {
+        let map = MapShape { c: 2, h: 3, w: 0 };
+        let (w, mut scratch) = ([1i8; 4], [0i16; 64]);
+        let mut called = false;
+        let r = pointwise_row_s8_acc(map, &[], 0, &w, 2, 0, &mut scratch, |_, _, _| called = true);
+        assert_eq!(r, Err(KernelError::InputLen));
+        assert!(!called);
+    }
 }
