@@ -15,6 +15,7 @@
 //! vectorises. The selected one and the portable one are compared by the
 //! tests (run them with the same RUSTFLAGS to cover the AVX2 path).
 
+use super::isa::{self, Isa};
 use crate::kernels::KernelError;
 
 /// Columns per block.
@@ -47,7 +48,7 @@ pub(crate) fn dot_2x4_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]
 /// `$load_c` widen a chunk of weights / columns to i16 lanes, `$madd` and
 /// `$add` accumulate pair products in i32 lanes, `$hsum` reduces a lane
 /// vector, `$tail` takes the elements past the last whole chunk.
-#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+#[cfg(target_arch = "x86_64")]
 macro_rules! simd_dot_2x4 {
     ($w:expr, $c:expr, $lanes:literal, $zero:expr, $load_w:ident, $load_c:ident,
      $madd:ident, $add:ident, $hsum:ident, $tail:path) => {{
@@ -77,7 +78,7 @@ macro_rules! simd_dot_2x4 {
     }};
 }
 
-#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+#[cfg(target_arch = "x86_64")]
 mod sse2 {
     use super::COLS;
     use core::arch::x86_64::{
@@ -125,8 +126,8 @@ mod sse2 {
     }
 }
 
-/// AVX2 (builds with `-C target-cpu=x86-64-v3` or `native`): 16 lanes.
-#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+/// AVX2: 16 lanes (chosen at run time by [`super::isa`]).
+#[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::COLS;
     use core::arch::x86_64::{
@@ -184,25 +185,22 @@ mod avx2 {
     }
 }
 
-/// `acc[o][p] = Σ_i w[o][i] · c[p][i]`: the fastest micro-kernel the
-/// build's target features allow (AVX2, else SSE2, else portable). All
-/// slices have the same length (callers guarantee it).
+/// `acc[o][p] = Σ_i w[o][i] · c[p][i]` with the micro-kernel of `isa`
+/// (callers pass [`isa::detected`] or a lower level). All slices have the
+/// same length (callers guarantee it).
 #[inline(always)]
-pub(crate) fn dot_2x4(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
-    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+pub(crate) fn dot_2x4(isa: Isa, w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
+    #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    // SAFETY: needs AVX2, which this cfg proves is enabled for the build.
-    return unsafe { avx2::dot_2x4(w, c) };
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "sse2",
-        not(target_feature = "avx2")
-    ))]
-    #[allow(unsafe_code)]
-    // SAFETY: needs SSE2, which this cfg proves is enabled for the build
-    // (it is part of the x86_64 baseline).
-    return unsafe { sse2::dot_2x4(w, c) };
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
+    match isa {
+        // SAFETY: `Isa::Avx2` is only ever at or below `isa::detected()`,
+        // which saw AVX2 in cpuid (and the OS saving YMM state).
+        Isa::Avx2 => return unsafe { avx2::dot_2x4(w, c) },
+        // SAFETY: SSE2 is part of the x86_64 baseline.
+        Isa::Sse2 => return unsafe { sse2::dot_2x4(w, c) },
+        Isa::Portable => {}
+    }
+    let _ = isa;
     dot_2x4_portable(w, c)
 }
 
@@ -245,6 +243,7 @@ pub(crate) fn gemm_s8_blocks(
     let cols = scratch
         .get_mut(..COLS * len)
         .ok_or(KernelError::ScratchLen)?;
+    let isa = isa::detected();
     for j0 in (0..n_cols).step_by(COLS) {
         for (p, col) in cols.chunks_exact_mut(len).enumerate() {
             if j0 + p < n_cols {
@@ -265,7 +264,7 @@ pub(crate) fn gemm_s8_blocks(
             } else {
                 w0
             };
-            let acc = dot_2x4([w0, w1], c);
+            let acc = dot_2x4(isa, [w0, w1], c);
             for (dy, a) in acc.iter().enumerate().take((n_out - o).min(2)) {
                 emit(o + dy, j0, a.get(..valid).unwrap_or(&[]));
             }
@@ -308,14 +307,15 @@ mod tests {
             }
             let ws = [&w[0][..len], &w[1][..len]];
             let cs = [&c[0][..len], &c[1][..len], &c[2][..len], &c[3][..len]];
-            let (fast, port) = (dot_2x4(ws, cs), dot_2x4_portable(ws, cs));
-            for o in 0..2 {
-                for p in 0..COLS {
-                    let want: i64 = (0..len)
-                        .map(|i| i64::from(w[o][i]) * i64::from(c[p][i]))
-                        .sum();
-                    assert_eq!(i64::from(fast[o][p]), want, "len {len} o {o} p {p}");
-                    assert_eq!(i64::from(port[o][p]), want, "len {len} o {o} p {p}");
+            for isa in Isa::available() {
+                let got = dot_2x4(isa, ws, cs);
+                for o in 0..2 {
+                    for p in 0..COLS {
+                        let want: i64 = (0..len)
+                            .map(|i| i64::from(w[o][i]) * i64::from(c[p][i]))
+                            .sum();
+                        assert_eq!(i64::from(got[o][p]), want, "{isa:?} len {len} o {o} p {p}");
+                    }
                 }
             }
         }

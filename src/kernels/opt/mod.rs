@@ -7,6 +7,7 @@
 mod attention_s8_fast;
 mod conv2d_s8_fast;
 mod gemm_s8;
+pub mod isa;
 mod linear_s8_fast;
 mod pointwise_row_s8_acc;
 
