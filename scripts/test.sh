@@ -16,6 +16,13 @@ cargo +nightly build -p diffrefiner --release -Z build-std=core --target thumbv7
 echo "== core + ffi staticlib cross builds: thumbv7em, thumbv8m.main, riscv32imac, aarch64-unknown-none"
 bash scripts/cross-build.sh
 
+echo "== core, tests included, uses neither std nor alloc (comment lines excepted)"
+if grep -rnE 'extern crate (std|alloc)|std::|alloc::|\bvec!|\bVec<' src/ \
+  | grep -vE '^[^:]+:[0-9]+:[[:space:]]*//'; then
+  echo "std/alloc in src/ (above): use fixed arrays and testutil's fill_* helpers" >&2
+  exit 1
+fi
+
 echo "== clippy: no unwrap/expect/panic in the core"
 cargo clippy -p diffrefiner --lib -- -D warnings -D clippy::unwrap_used -D clippy::expect_used -D clippy::panic
 

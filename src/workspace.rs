@@ -230,7 +230,6 @@ pub(crate) fn trajectories(v: &[[[f32; 3]; TRAJ_POSES]; NUM_ANCHORS]) -> [Trajec
 
 #[cfg(test)]
 mod tests {
-    extern crate std;
     use super::*;
 
     #[test]
@@ -243,16 +242,5 @@ mod tests {
         // with i8 activations fits.
         let int8 = WorkspaceOf::<i8>::BYTES;
         assert!(int8 <= 256 * 1024, "{int8}");
-        std::println!(
-            "Workspace (f32) {} bytes: activations {} + floats {} + scratch {}; WorkspaceOf<i8> {int8} bytes",
-            Workspace::BYTES,
-            ACT_ARENA * 4,
-            F_ARENA * 4,
-            SCRATCH_LEN * 4
-        );
-        std::println!(
-            "Model (resolved handles, in place over the blob) {} bytes",
-            core::mem::size_of::<crate::Model<'static>>()
-        );
     }
 }

@@ -102,10 +102,8 @@ pub(crate) fn softmax_row(row: &mut [f32]) {
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
     use crate::kernels::testutil::Rng;
-    use std::vec::Vec;
 
     // f64 references written from the textbook definitions.
     fn gelu64(x: f64) -> f64 {
@@ -119,10 +117,12 @@ mod tests {
     #[test]
     fn elementwise_match_f64() {
         let mut rng = Rng::new(3);
-        let mut xs = rng.vec_f32(2000, -12.0, 12.0);
-        xs.extend_from_slice(&[0.0, -0.0, 1e-6, -1e-6, 30.0, -30.0, 90.0, -90.0]);
+        const EXTREMES: [f32; 8] = [0.0, -0.0, 1e-6, -1e-6, 30.0, -30.0, 90.0, -90.0];
+        let mut xs = [0.0f32; 2000 + EXTREMES.len()];
+        rng.fill_f32(&mut xs[..2000], -12.0, 12.0);
+        xs[2000..].copy_from_slice(&EXTREMES);
         let check = |f: fn(&mut [f32]), r: fn(f64) -> f64, tol: f64| {
-            let mut y = xs.clone();
+            let mut y = xs;
             f(&mut y);
             for (&x, &v) in xs.iter().zip(&y) {
                 let e = r(f64::from(x));
@@ -145,7 +145,8 @@ mod tests {
 
     #[test]
     fn relu_s8_clamps_at_zero_point() {
-        let mut x: Vec<i8> = (-128..=127).collect();
+        let mut x = [0i8; 256];
+        x.iter_mut().zip(-128..=127).for_each(|(v, i)| *v = i);
         relu_s8(&mut x, -5);
         for (i, &v) in x.iter().enumerate() {
             let orig = i as i32 - 128;
@@ -161,13 +162,16 @@ mod tests {
                 rows: rng.range_usize(1, 6),
                 cols: rng.range_usize(1, 50),
             };
-            let mut x = rng.vec_f32(s.rows * s.cols, -30.0, 30.0);
+            let n = s.rows * s.cols;
+            let mut xa = [0.0f32; 6 * 50];
+            rng.fill_f32(&mut xa[..n], -30.0, 30.0);
             if rng.range_usize(0, 1) == 0 {
                 // All-negative, large-magnitude rows.
-                x.iter_mut().for_each(|v| *v = -1000.0 - v.abs());
+                xa[..n].iter_mut().for_each(|v| *v = -1000.0 - v.abs());
             }
-            let orig = x.clone();
-            softmax_rows_f32(s, &mut x).unwrap();
+            let orig = xa;
+            let (x, orig) = (&mut xa[..n], &orig[..n]);
+            softmax_rows_f32(s, x).unwrap();
             for (row, o) in x.chunks(s.cols).zip(orig.chunks(s.cols)) {
                 let m = o
                     .iter()

@@ -196,31 +196,41 @@ pub fn attention_s8(
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
-#[allow(clippy::disallowed_methods)] // an independent std-math reference
 mod tests {
-    extern crate std;
     use super::*;
     use crate::kernels::opt::attention_s8_fast;
-    use crate::kernels::testutil::Rng;
-    use std::vec;
-    use std::vec::Vec;
+    use crate::kernels::testutil::{dequant, widen, Rng};
 
-    /// Textbook f64 reference over real-valued Q, K, V.
-    fn ref_attn(s: AttnShape, q: &[f64], k: &[f64], v: &[f64]) -> Vec<f64> {
+    // Bounds of `random_shape`, for the tests' fixed storage.
+    const MAX_NQ: usize = 6;
+    const MAX_NK: usize = 12;
+    const MAX_D: usize = 4 * 16;
+
+    /// Textbook f64 reference over real-valued Q, K, V, into `out[..nq·d]`.
+    fn ref_attn<'a>(
+        s: AttnShape,
+        q: &[f64],
+        k: &[f64],
+        v: &[f64],
+        out: &'a mut [f64],
+    ) -> &'a [f64] {
         let dh = s.d / s.heads;
-        let mut out = vec![0.0; s.nq * s.d];
+        let out = &mut out[..s.nq * s.d];
+        out.fill(0.0);
+        let (mut sc, mut e) = ([0.0f64; MAX_NK], [0.0f64; MAX_NK]);
+        let (sc, e) = (&mut sc[..s.nk], &mut e[..s.nk]);
         for i in 0..s.nq {
             for h in 0..s.heads {
-                let sc: Vec<f64> = (0..s.nk)
-                    .map(|j| {
-                        (0..dh)
-                            .map(|c| q[i * s.d + h * dh + c] * k[j * s.d + h * dh + c])
-                            .sum::<f64>()
-                            / (dh as f64).sqrt()
-                    })
-                    .collect();
+                for (j, scj) in sc.iter_mut().enumerate() {
+                    *scj = (0..dh)
+                        .map(|c| q[i * s.d + h * dh + c] * k[j * s.d + h * dh + c])
+                        .sum::<f64>()
+                        / libm::sqrt(dh as f64);
+                }
                 let m = sc.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let e: Vec<f64> = sc.iter().map(|x| (x - m).exp()).collect();
+                for (ej, x) in e.iter_mut().zip(sc.iter()) {
+                    *ej = libm::exp(x - m);
+                }
                 let z: f64 = e.iter().sum();
                 for c in 0..dh {
                     out[i * s.d + h * dh + c] =
@@ -234,9 +244,9 @@ mod tests {
     fn random_shape(rng: &mut Rng) -> AttnShape {
         let heads = rng.range_usize(1, 4);
         AttnShape {
-            nq: rng.range_usize(0, 6),
-            nk: rng.range_usize(1, 12),
-            d: heads * rng.range_usize(1, 16),
+            nq: rng.range_usize(0, MAX_NQ),
+            nk: rng.range_usize(1, MAX_NK),
+            d: heads * rng.range_usize(1, MAX_D / 4),
             heads,
         }
     }
@@ -246,15 +256,33 @@ mod tests {
         let mut rng = Rng::new(9);
         for _ in 0..60 {
             let s = random_shape(&mut rng);
-            let q = rng.vec_f32(s.nq * s.d, -2.0, 2.0);
-            let k = rng.vec_f32(s.nk * s.d, -2.0, 2.0);
-            let v = rng.vec_f32(s.nk * s.d, -2.0, 2.0);
-            let mut scratch = vec![0.0; attention_scratch_len(s.nq, s.nk, s.heads)];
-            let mut out = vec![0.0; s.nq * s.d];
-            attention_f32(s, &q, &k, &v, &mut scratch, &mut out).unwrap();
-            let f = |x: &[f32]| x.iter().map(|&a| f64::from(a)).collect::<Vec<_>>();
-            let r = ref_attn(s, &f(&q), &f(&k), &f(&v));
-            for (a, e) in out.iter().zip(&r) {
+            let (mut q, mut k, mut v) = (
+                [0.0f32; MAX_NQ * MAX_D],
+                [0.0f32; MAX_NK * MAX_D],
+                [0.0f32; MAX_NK * MAX_D],
+            );
+            let q = rng.fill_f32(&mut q[..s.nq * s.d], -2.0, 2.0);
+            let k = rng.fill_f32(&mut k[..s.nk * s.d], -2.0, 2.0);
+            let v = rng.fill_f32(&mut v[..s.nk * s.d], -2.0, 2.0);
+            let mut scratch = [0.0; MAX_NK];
+            let scratch = &mut scratch[..attention_scratch_len(s.nq, s.nk, s.heads)];
+            let mut out = [0.0; MAX_NQ * MAX_D];
+            let out = &mut out[..s.nq * s.d];
+            attention_f32(s, q, k, v, scratch, out).unwrap();
+            let (mut q64, mut k64, mut v64) = (
+                [0.0; MAX_NQ * MAX_D],
+                [0.0; MAX_NK * MAX_D],
+                [0.0; MAX_NK * MAX_D],
+            );
+            let mut r = [0.0; MAX_NQ * MAX_D];
+            let r = ref_attn(
+                s,
+                widen(q, &mut q64),
+                widen(k, &mut k64),
+                widen(v, &mut v64),
+                &mut r,
+            );
+            for (a, e) in out.iter().zip(r) {
                 assert!((f64::from(*a) - e).abs() < 1e-5, "{s:?}: {a} vs {e}");
             }
         }
@@ -274,25 +302,39 @@ mod tests {
                 scale: rng.f32(0.005, 0.02),
                 zero_point: rng.i8(),
             };
-            let q = rng.vec_i8(s.nq * s.d);
-            let k = rng.vec_i8(s.nk * s.d);
-            let v = rng.vec_i8(s.nk * s.d);
-            let mut scratch = vec![0.0; s.nk];
-            let mut out = vec![0i8; s.nq * s.d];
-            attention_s8(s, &q, qq, &k, kq, &v, vq, &mut scratch, oq, &mut out).unwrap();
+            let (mut q, mut k, mut v) = (
+                [0i8; MAX_NQ * MAX_D],
+                [0i8; MAX_NK * MAX_D],
+                [0i8; MAX_NK * MAX_D],
+            );
+            let q = rng.fill_i8(&mut q[..s.nq * s.d]);
+            let k = rng.fill_i8(&mut k[..s.nk * s.d]);
+            let v = rng.fill_i8(&mut v[..s.nk * s.d]);
+            let mut scratch = [0.0; MAX_NK];
+            let scratch = &mut scratch[..s.nk];
+            let mut out = [0i8; MAX_NQ * MAX_D];
+            let out = &mut out[..s.nq * s.d];
+            attention_s8(s, q, qq, k, kq, v, vq, scratch, oq, out).unwrap();
             // The optimised kernel: the same bits (so the same checks below).
-            let mut fast = [0i8; 6 * 64];
+            let mut fast = [0i8; MAX_NQ * MAX_D];
             let fast = &mut fast[..out.len()];
-            attention_s8_fast(s, &q, qq, &k, kq, &v, vq, &mut scratch, oq, fast).unwrap();
+            attention_s8_fast(s, q, qq, k, kq, v, vq, scratch, oq, fast).unwrap();
             assert_eq!(fast, &out[..], "{s:?}: fast kernel");
-            let deq = |x: &[i8], p: QParams| -> Vec<f64> {
-                x.iter()
-                    .map(|&a| f64::from(p.scale) * (f64::from(a) - f64::from(p.zero_point)))
-                    .collect()
-            };
-            let r = ref_attn(s, &deq(&q, qq), &deq(&k, kq), &deq(&v, vq));
-            for (&a, e) in out.iter().zip(&r) {
-                let eq = ((e / f64::from(oq.scale)).round() + f64::from(oq.zero_point))
+            let (mut q64, mut k64, mut v64) = (
+                [0.0; MAX_NQ * MAX_D],
+                [0.0; MAX_NK * MAX_D],
+                [0.0; MAX_NK * MAX_D],
+            );
+            let mut r = [0.0; MAX_NQ * MAX_D];
+            let r = ref_attn(
+                s,
+                dequant(q, qq, &mut q64),
+                dequant(k, kq, &mut k64),
+                dequant(v, vq, &mut v64),
+                &mut r,
+            );
+            for (&a, e) in out.iter().zip(r) {
+                let eq = (libm::round(e / f64::from(oq.scale)) + f64::from(oq.zero_point))
                     .clamp(-128.0, 127.0);
                 assert!((f64::from(a) - eq).abs() <= 1.0, "{s:?}: {a} vs {eq}");
             }

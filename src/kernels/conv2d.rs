@@ -387,19 +387,26 @@ fn tap_outputs(t: usize, stride: usize, pad: usize, n_in: usize, n_out: usize) -
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
     use crate::kernels::opt::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
     use crate::kernels::requant::quantize_multiplier;
-    use crate::kernels::testutil::{ref_requant, Rng};
-    use std::vec;
-    use std::vec::Vec;
+    use crate::kernels::testutil::{le_f16, le_f32, ref_requant, Rng};
 
-    /// Independent reference: explicitly zero-padded copy of the input, then
-    /// the textbook 7-loop convolution in f64 / i64.
-    fn padded<T: Copy>(s: &Conv2dShape, x: &[T], fill: T) -> (Vec<T>, usize, usize) {
+    // Bounds of `random_shape` (k ≤ 5, pad ≤ k, in_h, in_w ≤ 12, in_c ≤ 6,
+    // out_c ≤ 9, dense weights ≤ 5·4·5·5), for the tests' fixed storage.
+    const MAX_IN_C: usize = 6;
+    const MAX_C: usize = 9;
+    const MAX_X: usize = MAX_IN_C * 12 * 12;
+    const MAX_W: usize = 5 * 4 * 5 * 5;
+    const MAX_PADDED: usize = MAX_IN_C * 22 * 22;
+    const MAX_Y: usize = MAX_C * 22 * 22;
+
+    /// Independent reference: explicitly zero-padded copy of the input into
+    /// `p`, then the textbook 7-loop convolution in f64 / i64.
+    fn padded<T: Copy>(s: &Conv2dShape, x: &[T], fill: T, p: &mut [T]) -> (usize, usize) {
         let (ph, pw) = (s.in_h + 2 * s.pad, s.in_w + 2 * s.pad);
-        let mut p = vec![fill; s.in_c * ph * pw];
+        let p = &mut p[..s.in_c * ph * pw];
+        p.fill(fill);
         for c in 0..s.in_c {
             for r in 0..s.in_h {
                 for q in 0..s.in_w {
@@ -407,22 +414,25 @@ mod tests {
                 }
             }
         }
-        (p, ph, pw)
+        (ph, pw)
     }
 
-    fn ref_conv<T: Copy, W: Copy>(
+    /// The reference convolution (bias-free) into `y[..out_c·oh·ow]`.
+    fn ref_conv<'a, T: Copy, W: Copy>(
         s: &Conv2dShape,
         x: &[T],
         fill: T,
         w: &[W],
         f: impl Fn(T, W) -> f64,
-    ) -> Vec<f64> {
-        let (p, ph, pw) = padded(s, x, fill);
+        y: &'a mut [f64],
+    ) -> &'a [f64] {
+        let mut p = [fill; MAX_PADDED];
+        let (ph, pw) = padded(s, x, fill, &mut p);
         let oh = (ph - s.k) / s.stride + 1;
         let ow = (pw - s.k) / s.stride + 1;
         let cin_g = s.in_c / s.groups;
         let cout_g = s.out_c / s.groups;
-        let mut y = vec![0.0; s.out_c * oh * ow];
+        let y = &mut y[..s.out_c * oh * ow];
         for oc in 0..s.out_c {
             for oy in 0..oh {
                 for ox in 0..ow {
@@ -478,19 +488,44 @@ mod tests {
         }
     }
 
+    /// Draws `x`, `w`, `b` of shape `s` in that order into the given storage.
+    fn random_f32<'a>(
+        rng: &mut Rng,
+        s: &Conv2dShape,
+        x: &'a mut [f32],
+        w: &'a mut [f32],
+        b: &'a mut [f32],
+    ) -> (&'a [f32], &'a [f32], &'a [f32]) {
+        let x = rng.fill_f32(&mut x[..s.in_c * s.in_h * s.in_w], -1.0, 1.0);
+        let w = rng.fill_f32(
+            &mut w[..s.out_c * (s.in_c / s.groups) * s.k * s.k],
+            -1.0,
+            1.0,
+        );
+        (x, w, rng.fill_f32(&mut b[..s.out_c], -1.0, 1.0))
+    }
+
+    /// Bound of [`conv2d_src_scratch_len`] over `random_shape`: 5·5 + 12.
+    const MAX_ROW: usize = 5 * 5 + 12;
+
     #[test]
     fn f32_matches_reference() {
         let mut rng = Rng::new(7);
         for case in 0..120 {
             let s = random_shape(&mut rng, case);
             let (oh, ow) = s.out_hw().unwrap();
-            let x = rng.vec_f32(s.in_c * s.in_h * s.in_w, -1.0, 1.0);
-            let w = rng.vec_f32(s.out_c * (s.in_c / s.groups) * s.k * s.k, -1.0, 1.0);
-            let b = rng.vec_f32(s.out_c, -1.0, 1.0);
-            let mut y = vec![0.0f32; s.out_c * oh * ow];
-            conv2d_f32(s, &x, &w, Some(&b), &mut y).unwrap();
-            let r = ref_conv(&s, &x, 0.0f32, &w, |a, b| f64::from(a) * f64::from(b));
-            for (i, (a, e)) in y.iter().zip(&r).enumerate() {
+            let (x, w, b) = (
+                &mut [0.0f32; MAX_X],
+                &mut [0.0f32; MAX_W],
+                &mut [0.0f32; MAX_C],
+            );
+            let (x, w, b) = random_f32(&mut rng, &s, x, w, b);
+            let mut y = [0.0f32; MAX_Y];
+            let y = &mut y[..s.out_c * oh * ow];
+            conv2d_f32(s, x, w, Some(b), y).unwrap();
+            let mut r = [0.0; MAX_Y];
+            let r = ref_conv(&s, x, 0.0f32, w, |a, b| f64::from(a) * f64::from(b), &mut r);
+            for (i, (a, e)) in y.iter().zip(r).enumerate() {
                 let e = e + f64::from(b[i / (oh * ow)]);
                 assert!(
                     (f64::from(*a) - e).abs() < 1e-5,
@@ -507,44 +542,48 @@ mod tests {
         for case in 0..60 {
             let s = random_shape(&mut rng, case);
             let (oh, ow) = s.out_hw().unwrap();
-            let x = rng.vec_f32(s.in_c * s.in_h * s.in_w, -1.0, 1.0);
-            let w = rng.vec_f32(s.out_c * (s.in_c / s.groups) * s.k * s.k, -1.0, 1.0);
-            let b = rng.vec_f32(s.out_c, -1.0, 1.0);
-            let mut want = vec![0.0f32; s.out_c * oh * ow];
-            conv2d_f32(s, &x, &w, Some(&b), &mut want).unwrap();
-            let mut row = vec![0.0f32; conv2d_src_scratch_len(&s)];
-            let mut y = vec![0.0f32; want.len()];
-            conv2d_src(s, &x, &w[..], Some(&b[..]), &mut row, &mut y).unwrap();
-            assert_eq!(y, want, "case {case}");
-            let wb: Vec<u8> = w.iter().flat_map(|v| v.to_le_bytes()).collect();
-            let bb: Vec<u8> = b.iter().flat_map(|v| v.to_le_bytes()).collect();
-            let (wl, bl) = (
-                LeSlice::<f32>::from_le_bytes(&wb).unwrap(),
-                LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
+            let (x, w, b) = (
+                &mut [0.0f32; MAX_X],
+                &mut [0.0f32; MAX_W],
+                &mut [0.0f32; MAX_C],
             );
-            conv2d_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            let (x, w, b) = random_f32(&mut rng, &s, x, w, b);
+            let mut want = [0.0f32; MAX_Y];
+            let want = &mut want[..s.out_c * oh * ow];
+            conv2d_f32(s, x, w, Some(b), want).unwrap();
+            let mut row = [0.0f32; MAX_ROW];
+            let row = &mut row[..conv2d_src_scratch_len(&s)];
+            let mut y = [0.0f32; MAX_Y];
+            let y = &mut y[..want.len()];
+            conv2d_src(s, x, w, Some(b), row, y).unwrap();
             assert_eq!(y, want, "case {case}");
-            let round =
-                |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| f16::from_f32(a).to_f32()).collect() };
-            conv2d_f32(s, &x, &round(&w), Some(&round(&b)), &mut want).unwrap();
-            let wh: Vec<u8> = w
-                .iter()
-                .flat_map(|&v| f16::from_f32(v).to_le_bytes())
-                .collect();
-            let bh: Vec<u8> = b
-                .iter()
-                .flat_map(|&v| f16::from_f32(v).to_le_bytes())
-                .collect();
+            let (mut wb, mut bb) = ([0u8; 4 * MAX_W], [0u8; 4 * MAX_C]);
             let (wl, bl) = (
-                LeSlice::<f16>::from_le_bytes(&wh).unwrap(),
-                LeSlice::<f16>::from_le_bytes(&bh).unwrap(),
+                LeSlice::<f32>::from_le_bytes(le_f32(w, &mut wb)).unwrap(),
+                LeSlice::<f32>::from_le_bytes(le_f32(b, &mut bb)).unwrap(),
             );
-            conv2d_src(s, &x, wl, Some(bl), &mut row, &mut y).unwrap();
+            conv2d_src(s, x, wl, Some(bl), row, y).unwrap();
+            assert_eq!(y, want, "case {case}");
+            let (mut wr, mut br) = ([0.0f32; MAX_W], [0.0f32; MAX_C]);
+            let round = |v: &[f32], out: &mut [f32]| {
+                out.iter_mut()
+                    .zip(v)
+                    .for_each(|(o, &a)| *o = f16::from_f32(a).to_f32());
+            };
+            round(w, &mut wr);
+            round(b, &mut br);
+            conv2d_f32(s, x, &wr[..w.len()], Some(&br[..b.len()]), want).unwrap();
+            let (mut wh, mut bh) = ([0u8; 2 * MAX_W], [0u8; 2 * MAX_C]);
+            let (wl, bl) = (
+                LeSlice::<f16>::from_le_bytes(le_f16(w, &mut wh)).unwrap(),
+                LeSlice::<f16>::from_le_bytes(le_f16(b, &mut bh)).unwrap(),
+            );
+            conv2d_src(s, x, wl, Some(bl), row, y).unwrap();
             assert_eq!(y, want, "case {case}");
             if !row.is_empty() {
                 let short = row.len() - 1;
                 assert_eq!(
-                    conv2d_src(s, &x, &w[..], None, &mut row[..short], &mut y),
+                    conv2d_src(s, x, w, None, &mut row[..short], y),
                     Err(KernelError::ScratchLen)
                 );
             }
@@ -557,34 +596,45 @@ mod tests {
         for case in 0..120 {
             let s = random_shape(&mut rng, case);
             let (oh, ow) = s.out_hw().unwrap();
-            let x = rng.vec_i8(s.in_c * s.in_h * s.in_w);
-            let w = rng.vec_i8(s.out_c * (s.in_c / s.groups) * s.k * s.k);
-            let b: Vec<i32> = (0..s.out_c).map(|_| rng.range_i32(-5000, 5000)).collect();
+            let (mut x, mut w) = ([0i8; MAX_X], [0i8; MAX_W]);
+            let x = rng.fill_i8(&mut x[..s.in_c * s.in_h * s.in_w]);
+            let w = rng.fill_i8(&mut w[..s.out_c * (s.in_c / s.groups) * s.k * s.k]);
+            let mut b = [0i32; MAX_C];
+            let b = &mut b[..s.out_c];
+            b.iter_mut().for_each(|v| *v = rng.range_i32(-5000, 5000));
             let x_zp = rng.i8();
-            let (mut mult, mut shift) = (Vec::new(), Vec::new());
-            for _ in 0..s.out_c {
-                let (m, sh) = quantize_multiplier(rng.range_f64(1e-3, 0.1)).unwrap();
-                mult.push(m);
-                shift.push(sh);
+            let (mut mult, mut shift) = ([0i32; MAX_C], [0i32; MAX_C]);
+            let (mult, shift) = (&mut mult[..s.out_c], &mut shift[..s.out_c]);
+            for (m, sh) in mult.iter_mut().zip(shift.iter_mut()) {
+                (*m, *sh) = quantize_multiplier(rng.range_f64(1e-3, 0.1)).unwrap();
             }
             let rq = Requant {
-                mult: &mult,
-                shift: &shift,
+                mult,
+                shift,
                 out_zp: rng.i8(),
                 act_min: -100,
                 act_max: 120,
             };
-            let mut y = vec![0i8; s.out_c * oh * ow];
-            conv2d_s8(s, &x, x_zp, &w, Some(&b), &rq, &mut y).unwrap();
+            let mut y = [0i8; MAX_Y];
+            let y = &mut y[..s.out_c * oh * ow];
+            conv2d_s8(s, x, x_zp, w, Some(b), &rq, y).unwrap();
             // The optimised kernel: the same bits (so the same checks below).
-            let (mut yf, mut scratch) = ([0i8; 6 * 22 * 22], [0i16; 4 * 4 * 25]);
+            let (mut yf, mut scratch) = ([0i8; MAX_Y], [0i16; 4 * 4 * 25]);
             let yf = &mut yf[..y.len()];
-            conv2d_s8_fast(s, &x, x_zp, &w, Some(&b), &rq, &mut scratch, yf).unwrap();
+            conv2d_s8_fast(s, x, x_zp, w, Some(b), &rq, &mut scratch, yf).unwrap();
             assert_eq!(yf, &y[..], "case {case} {s:?}: fast kernel");
             // Padding with x_zp, as TFLM does; products exact in f64.
             let zp = f64::from(x_zp);
-            let r = ref_conv(&s, &x, x_zp, &w, |a, b| (f64::from(a) - zp) * f64::from(b));
-            for (i, (&a, &e)) in y.iter().zip(&r).enumerate() {
+            let mut r = [0.0; MAX_Y];
+            let r = ref_conv(
+                &s,
+                x,
+                x_zp,
+                w,
+                |a, b| (f64::from(a) - zp) * f64::from(b),
+                &mut r,
+            );
+            for (i, (&a, &e)) in y.iter().zip(r).enumerate() {
                 let oc = i / (oh * ow);
                 let e = ref_requant(
                     e as i64 + i64::from(b[oc]),
@@ -619,12 +669,7 @@ mod tests {
     #[test]
     fn errors() {
         let s = Conv2dShape::dense(2, 4, 4, 3, 3, 1, 1);
-        let (x, w, b, mut y) = (
-            vec![0.0f32; 32],
-            vec![0.0f32; 54],
-            [0.0f32; 3],
-            vec![0.0f32; 48],
-        );
+        let (x, w, b, mut y) = ([0.0f32; 32], [0.0f32; 54], [0.0f32; 3], [0.0f32; 48]);
         assert_eq!(conv2d_f32(s, &x, &w, Some(&b), &mut y), Ok(()));
         assert_eq!(
             conv2d_f32(s, &x[1..], &w, None, &mut y),
@@ -659,7 +704,7 @@ mod tests {
                 "{bad:?}"
             );
         }
-        let (xq, wq, mut yq) = (vec![0i8; 32], vec![0i8; 54], vec![0i8; 48]);
+        let (xq, wq, mut yq) = ([0i8; 32], [0i8; 54], [0i8; 48]);
         let (m, sh) = ([1 << 30; 3], [0; 3]);
         let rq = Requant {
             mult: &m,

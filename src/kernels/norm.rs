@@ -94,20 +94,22 @@ pub fn layer_norm_s8(
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
-    use crate::kernels::testutil::Rng;
-    use std::vec;
-    use std::vec::Vec;
+    use crate::kernels::testutil::{dequant, widen, Rng};
 
-    fn ref_ln64(x: &[f64], g: &[f32], b: &[f32], eps: f64) -> Vec<f64> {
+    /// Widest row the tests draw.
+    const MAX_COLS: usize = 100;
+
+    /// f64 layer norm of one row `x` into `out[..x.len()]`.
+    fn ref_ln64<'a>(x: &[f64], g: &[f32], b: &[f32], eps: f64, out: &'a mut [f64]) -> &'a [f64] {
         let n = x.len() as f64;
         let mean = x.iter().sum::<f64>() / n;
         let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n;
-        x.iter()
-            .zip(g.iter().zip(b))
-            .map(|(v, (&g, &b))| (v - mean) / (var + eps).sqrt() * f64::from(g) + f64::from(b))
-            .collect()
+        let out = &mut out[..x.len()];
+        for (o, (v, (&g, &b))) in out.iter_mut().zip(x.iter().zip(g.iter().zip(b))) {
+            *o = (v - mean) / libm::sqrt(var + eps) * f64::from(g) + f64::from(b);
+        }
+        out
     }
 
     #[test]
@@ -118,14 +120,17 @@ mod tests {
                 rows: rng.range_usize(1, 5),
                 cols: rng.range_usize(1, 100),
             };
-            let x = rng.vec_f32(s.rows * s.cols, -3.0, 5.0);
-            let g = rng.vec_f32(s.cols, 0.5, 1.5);
-            let b = rng.vec_f32(s.cols, -0.5, 0.5);
-            let mut y = vec![0.0; x.len()];
-            layer_norm_f32(s, &x, &g, &b, 1e-5, &mut y).unwrap();
+            let (mut x, mut g, mut b) = ([0.0f32; 5 * MAX_COLS], [0.0; MAX_COLS], [0.0; MAX_COLS]);
+            let x = rng.fill_f32(&mut x[..s.rows * s.cols], -3.0, 5.0);
+            let g = rng.fill_f32(&mut g[..s.cols], 0.5, 1.5);
+            let b = rng.fill_f32(&mut b[..s.cols], -0.5, 0.5);
+            let mut y = [0.0; 5 * MAX_COLS];
+            let y = &mut y[..x.len()];
+            layer_norm_f32(s, x, g, b, 1e-5, y).unwrap();
+            let (mut x64, mut r) = ([0.0; MAX_COLS], [0.0; MAX_COLS]);
             for (xr, yr) in x.chunks(s.cols).zip(y.chunks(s.cols)) {
-                let x64: Vec<f64> = xr.iter().map(|&v| f64::from(v)).collect();
-                for (a, e) in yr.iter().zip(ref_ln64(&x64, &g, &b, 1e-5)) {
+                let x64 = widen(xr, &mut x64);
+                for (a, e) in yr.iter().zip(ref_ln64(x64, g, b, 1e-5, &mut r)) {
                     assert!(
                         (f64::from(*a) - e).abs() <= 2e-4 * (1.0 + e.abs()),
                         "{a} vs {e}"
@@ -155,7 +160,8 @@ mod tests {
                 rows: rng.range_usize(1, 4),
                 cols: rng.range_usize(2, 96),
             };
-            let x = rng.vec_i8(s.rows * s.cols);
+            let mut x = [0i8; 4 * MAX_COLS];
+            let x = rng.fill_i8(&mut x[..s.rows * s.cols]);
             let xq = QParams {
                 scale: rng.f32(0.01, 0.2),
                 zero_point: rng.i8(),
@@ -164,17 +170,17 @@ mod tests {
                 scale: rng.f32(0.01, 0.05),
                 zero_point: rng.i8(),
             };
-            let g = rng.vec_f32(s.cols, 0.5, 1.5);
-            let b = rng.vec_f32(s.cols, -0.5, 0.5);
-            let mut y = vec![0i8; x.len()];
-            layer_norm_s8(s, &x, xq, &g, &b, 1e-5, yq, &mut y).unwrap();
+            let (mut g, mut b) = ([0.0f32; MAX_COLS], [0.0f32; MAX_COLS]);
+            let g = rng.fill_f32(&mut g[..s.cols], 0.5, 1.5);
+            let b = rng.fill_f32(&mut b[..s.cols], -0.5, 0.5);
+            let mut y = [0i8; 4 * MAX_COLS];
+            let y = &mut y[..x.len()];
+            layer_norm_s8(s, x, xq, g, b, 1e-5, yq, y).unwrap();
+            let (mut x64, mut r) = ([0.0; MAX_COLS], [0.0; MAX_COLS]);
             for (xr, yr) in x.chunks(s.cols).zip(y.chunks(s.cols)) {
-                let x64: Vec<f64> = xr
-                    .iter()
-                    .map(|&q| f64::from(xq.scale) * (f64::from(q) - f64::from(xq.zero_point)))
-                    .collect();
-                for (&a, e) in yr.iter().zip(ref_ln64(&x64, &g, &b, 1e-5)) {
-                    let eq = (e / f64::from(yq.scale)).round() + f64::from(yq.zero_point);
+                let x64 = dequant(xr, xq, &mut x64);
+                for (&a, e) in yr.iter().zip(ref_ln64(x64, g, b, 1e-5, &mut r)) {
+                    let eq = libm::round(e / f64::from(yq.scale)) + f64::from(yq.zero_point);
                     let eq = eq.clamp(-128.0, 127.0);
                     assert!((f64::from(a) - eq).abs() <= 1.0, "{a} vs {eq}");
                 }

@@ -404,11 +404,11 @@ pub fn deformable_s8(
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
-    use crate::kernels::testutil::Rng;
-    use std::vec;
-    use std::vec::Vec;
+    use crate::kernels::testutil::{dequant, widen, Rng};
+
+    /// The special points [`random_points`] appends after its draws.
+    const EXTRA_POINTS: usize = 8;
 
     /// Independent reference: the tent-kernel form of bilinear interpolation,
     /// `Σ_{y,x} max(0, 1−|r−y|)·max(0, 1−|c−x|)·f[y][x]` over every cell, in f64.
@@ -428,17 +428,22 @@ mod tests {
         acc
     }
 
-    fn random_points(rng: &mut Rng, n: usize, map: MapShape) -> Vec<[f32; 2]> {
-        let mut p: Vec<[f32; 2]> = (0..n)
-            .map(|_| {
-                [
-                    rng.f32(-2.5, map.h as f32 + 1.5),
-                    rng.f32(-2.5, map.w as f32 + 1.5),
-                ]
-            })
-            .collect();
+    /// `n` random points, then the special ones, into `p[..n + EXTRA_POINTS]`.
+    fn random_points<'a>(
+        rng: &mut Rng,
+        n: usize,
+        map: MapShape,
+        p: &'a mut [[f32; 2]],
+    ) -> &'a [[f32; 2]] {
+        let p = &mut p[..n + EXTRA_POINTS];
+        for v in &mut p[..n] {
+            *v = [
+                rng.f32(-2.5, map.h as f32 + 1.5),
+                rng.f32(-2.5, map.w as f32 + 1.5),
+            ];
+        }
         // Exact cell centres, borders, far outside, non-finite.
-        p.extend_from_slice(&[
+        p[n..].copy_from_slice(&[
             [0.0, 0.0],
             [(map.h - 1) as f32, (map.w - 1) as f32],
             [-0.5, 0.25],
@@ -451,10 +456,6 @@ mod tests {
         p
     }
 
-    fn to64(x: &[f32]) -> Vec<f64> {
-        x.iter().map(|&v| f64::from(v)).collect()
-    }
-
     #[test]
     fn f32_and_s8_match_tent_reference() {
         let mut rng = Rng::new(11);
@@ -464,31 +465,36 @@ mod tests {
                 h: rng.range_usize(1, 9),
                 w: rng.range_usize(1, 9),
             };
-            let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
-            let pts = random_points(&mut rng, 40, map);
-            let mut out = vec![0.0; pts.len() * map.c];
-            bilinear_f32(&f, map, &pts, &mut out).unwrap();
-            let f64m = to64(&f);
+            const MAX_F: usize = 4 * 9 * 9;
+            const NP: usize = 40 + EXTRA_POINTS;
+            let mut f = [0.0f32; MAX_F];
+            let f = rng.fill_f32(&mut f[..map.c * map.h * map.w], -1.0, 1.0);
+            let mut pts = [[0.0f32; 2]; NP];
+            let pts = random_points(&mut rng, 40, map, &mut pts);
+            let mut out = [0.0; NP * 4];
+            let out = &mut out[..pts.len() * map.c];
+            bilinear_f32(f, map, pts, out).unwrap();
+            let mut f64m = [0.0; MAX_F];
+            let f64m = widen(f, &mut f64m);
             for (pi, &p) in pts.iter().enumerate() {
                 for ch in 0..map.c {
-                    let e = ref_sample(&f64m, map, ch, p);
+                    let e = ref_sample(f64m, map, ch, p);
                     let a = f64::from(out[pi * map.c + ch]);
                     assert!((a - e).abs() < 1e-5, "{map:?} {p:?}: {a} vs {e}");
                 }
             }
-            let q = rng.vec_i8(f.len());
+            let mut q = [0i8; MAX_F];
+            let q = rng.fill_i8(&mut q[..f.len()]);
             let fq = QParams {
                 scale: rng.f32(0.01, 0.1),
                 zero_point: rng.i8(),
             };
-            bilinear_s8(&q, fq, map, &pts, &mut out).unwrap();
-            let deq: Vec<f64> = q
-                .iter()
-                .map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point)))
-                .collect();
+            bilinear_s8(q, fq, map, pts, out).unwrap();
+            let mut deq = [0.0; MAX_F];
+            let deq = dequant(q, fq, &mut deq);
             for (pi, &p) in pts.iter().enumerate() {
                 for ch in 0..map.c {
-                    let e = ref_sample(&deq, map, ch, p);
+                    let e = ref_sample(deq, map, ch, p);
                     assert!((f64::from(out[pi * map.c + ch]) - e).abs() < 1e-4);
                 }
             }
@@ -501,9 +507,10 @@ mod tests {
         // position of a BEV point interpolates its x exactly (inside the map).
         use crate::config::{bev_cell_center, bev_point_to_grid};
         let map = MapShape { c: 1, h: 16, w: 16 };
-        let f: Vec<f32> = (0..256)
-            .map(|i| bev_cell_center(i / 16, i % 16, 16, 16).0)
-            .collect();
+        let mut f = [0.0f32; 256];
+        for (i, v) in f.iter_mut().enumerate() {
+            *v = bev_cell_center(i / 16, i % 16, 16, 16).0;
+        }
         for &(x, y) in &[(10.0f32, 3.0f32), (-2.3, -7.7), (40.1, 20.2)] {
             let (r, c) = bev_point_to_grid(x, y, 16, 16);
             let mut out = [0.0];
@@ -521,36 +528,42 @@ mod tests {
                 h: rng.range_usize(2, 7),
                 w: rng.range_usize(2, 7),
             };
-            let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
+            const MAX_F: usize = 3 * 7 * 7;
+            const NP: usize = 10;
+            let n_f = map.c * map.h * map.w;
+            let mut fa = [0.0f32; MAX_F];
+            rng.fill_f32(&mut fa[..n_f], -1.0, 1.0);
+            let f = &fa[..n_f];
             // Fractional parts in [0.2, 0.8] so ±eps stays within one cell
             // (bilinear sampling is piecewise linear); some points straddle
             // the border.
-            let pts: Vec<[f32; 2]> = (0..10)
-                .map(|_| {
-                    let r = rng.range_usize(0, map.h + 1) as f32 - 1.0 + rng.f32(0.2, 0.8);
-                    let c = rng.range_usize(0, map.w + 1) as f32 - 1.0 + rng.f32(0.2, 0.8);
-                    [r, c]
-                })
-                .collect();
-            let g = rng.vec_f32(pts.len() * map.c, -1.0, 1.0);
+            let mut pts = [[0.0f32; 2]; NP];
+            for p in &mut pts {
+                let r = rng.range_usize(0, map.h + 1) as f32 - 1.0 + rng.f32(0.2, 0.8);
+                let c = rng.range_usize(0, map.w + 1) as f32 - 1.0 + rng.f32(0.2, 0.8);
+                *p = [r, c];
+            }
+            let mut g = [0.0f32; NP * 3];
+            let g = rng.fill_f32(&mut g[..pts.len() * map.c], -1.0, 1.0);
             // Loss L = Σ g · sample.
             let loss = |f: &[f32], pts: &[[f32; 2]]| -> f64 {
-                let mut out = vec![0.0; pts.len() * map.c];
-                bilinear_f32(f, map, pts, &mut out).unwrap();
+                let mut out = [0.0; NP * 3];
+                let out = &mut out[..pts.len() * map.c];
+                bilinear_f32(f, map, pts, out).unwrap();
                 out.iter()
-                    .zip(&g)
+                    .zip(g)
                     .map(|(&a, &b)| f64::from(a) * f64::from(b))
                     .sum()
             };
-            let mut gp = vec![[0.0f32; 2]; pts.len()];
-            bilinear_grad_locations(&f, map, &pts, &g, &mut gp).unwrap();
+            let mut gp = [[0.0f32; 2]; NP];
+            bilinear_grad_locations(f, map, &pts, g, &mut gp).unwrap();
             let eps = 0.05f32;
             for i in 0..pts.len() {
                 for axis in 0..2 {
-                    let (mut a, mut b) = (pts.clone(), pts.clone());
+                    let (mut a, mut b) = (pts, pts);
                     a[i][axis] += eps;
                     b[i][axis] -= eps;
-                    let fd = (loss(&f, &a) - loss(&f, &b)) / (2.0 * f64::from(eps));
+                    let fd = (loss(f, &a) - loss(f, &b)) / (2.0 * f64::from(eps));
                     assert!(
                         (fd - f64::from(gp[i][axis])).abs() < 1e-3,
                         "{fd} vs {}",
@@ -558,13 +571,14 @@ mod tests {
                     );
                 }
             }
-            let mut gf = vec![0.0f32; f.len()];
-            bilinear_grad_features(map, &pts, &g, &mut gf).unwrap();
+            let mut gf = [0.0f32; MAX_F];
+            let gf = &mut gf[..n_f];
+            bilinear_grad_features(map, &pts, g, gf).unwrap();
             for j in 0..f.len() {
-                let (mut a, mut b) = (f.clone(), f.clone());
+                let (mut a, mut b) = (fa, fa);
                 a[j] += 0.25;
                 b[j] -= 0.25;
-                let fd = (loss(&a, &pts) - loss(&b, &pts)) / 0.5;
+                let fd = (loss(&a[..n_f], &pts) - loss(&b[..n_f], &pts)) / 0.5;
                 assert!((fd - f64::from(gf[j])).abs() < 1e-4, "{fd} vs {}", gf[j]);
             }
         }
@@ -585,24 +599,40 @@ mod tests {
                 heads,
                 points: rng.range_usize(1, 5),
             };
+            // Bounds of the draws above: heads ≤ 3, c ≤ 9, h, w ≤ 8, nq ≤ 4,
+            // points ≤ 5.
+            const MAX_F: usize = 9 * 8 * 8;
+            const MAX_NQ: usize = 4;
+            const MAX_N: usize = MAX_NQ * 3 * 5;
+            const MAX_OUT: usize = MAX_NQ * 9;
             let n = ds.nq * heads * ds.points;
-            let f = rng.vec_f32(map.c * map.h * map.w, -1.0, 1.0);
-            let refs = random_points(&mut rng, ds.nq, map)[..ds.nq].to_vec();
-            let offs: Vec<[f32; 2]> = (0..n)
-                .map(|_| [rng.f32(-2.0, 2.0), rng.f32(-2.0, 2.0)])
-                .collect();
-            let mut wts = rng.vec_f32(n, -3.0, 3.0);
+            let mut f = [0.0f32; MAX_F];
+            let f = rng.fill_f32(&mut f[..map.c * map.h * map.w], -1.0, 1.0);
+            let mut refs = [[0.0f32; 2]; MAX_NQ + EXTRA_POINTS];
+            let refs = &random_points(&mut rng, ds.nq, map, &mut refs)[..ds.nq];
+            let mut offs = [[0.0f32; 2]; MAX_N];
+            let offs = &mut offs[..n];
+            for o in offs.iter_mut() {
+                *o = [rng.f32(-2.0, 2.0), rng.f32(-2.0, 2.0)];
+            }
+            let offs = &*offs;
+            let mut wts = [0.0f32; MAX_N];
+            let wts = &mut wts[..n];
+            rng.fill_f32(wts, -3.0, 3.0);
             crate::kernels::softmax_rows_f32(
                 crate::kernels::RowsShape {
                     rows: ds.nq * heads,
                     cols: ds.points,
                 },
-                &mut wts,
+                wts,
             )
             .unwrap();
-            let mut out = vec![0.0; ds.nq * map.c];
-            deformable_f32(&f, map, ds, &refs, &offs, &wts, &mut out).unwrap();
-            let f64m = to64(&f);
+            let wts = &*wts;
+            let mut out = [0.0; MAX_OUT];
+            let out = &mut out[..ds.nq * map.c];
+            deformable_f32(f, map, ds, refs, offs, wts, out).unwrap();
+            let mut f64m = [0.0; MAX_F];
+            let f64m = widen(f, &mut f64m);
             let ch = map.c / heads;
             let expect = |fm: &[f64], qi: usize, c: usize| -> f64 {
                 let h = c / ch;
@@ -616,11 +646,12 @@ mod tests {
             };
             for qi in 0..ds.nq {
                 for c in 0..map.c {
-                    let e = expect(&f64m, qi, c);
+                    let e = expect(f64m, qi, c);
                     assert!((f64::from(out[qi * map.c + c]) - e).abs() < 1e-5);
                 }
             }
-            let q = rng.vec_i8(f.len());
+            let mut q = [0i8; MAX_F];
+            let q = rng.fill_i8(&mut q[..f.len()]);
             let fq = QParams {
                 scale: rng.f32(0.01, 0.1),
                 zero_point: rng.i8(),
@@ -629,29 +660,17 @@ mod tests {
                 scale: rng.f32(0.005, 0.02),
                 zero_point: rng.i8(),
             };
-            let mut scratch = vec![0.0; deformable_s8_scratch_len(map.c)];
-            let mut out8 = vec![0i8; ds.nq * map.c];
-            deformable_s8(
-                &q,
-                fq,
-                map,
-                ds,
-                &refs,
-                &offs,
-                &wts,
-                &mut scratch,
-                oq,
-                &mut out8,
-            )
-            .unwrap();
-            let deq: Vec<f64> = q
-                .iter()
-                .map(|&v| f64::from(fq.scale) * (f64::from(v) - f64::from(fq.zero_point)))
-                .collect();
+            let mut scratch = [0.0; 9];
+            let scratch = &mut scratch[..deformable_s8_scratch_len(map.c)];
+            let mut out8 = [0i8; MAX_OUT];
+            let out8 = &mut out8[..ds.nq * map.c];
+            deformable_s8(q, fq, map, ds, refs, offs, wts, scratch, oq, out8).unwrap();
+            let mut deq = [0.0; MAX_F];
+            let deq = dequant(q, fq, &mut deq);
             for qi in 0..ds.nq {
                 for c in 0..map.c {
-                    let e = expect(&deq, qi, c) / f64::from(oq.scale) + f64::from(oq.zero_point);
-                    let e = e.round().clamp(-128.0, 127.0);
+                    let e = expect(deq, qi, c) / f64::from(oq.scale) + f64::from(oq.zero_point);
+                    let e = libm::round(e).clamp(-128.0, 127.0);
                     assert!((f64::from(out8[qi * map.c + c]) - e).abs() <= 1.0);
                 }
             }

@@ -136,28 +136,17 @@ pub fn pointwise_row_src<W: F32Source>(
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
-    extern crate std;
     use super::*;
-    use crate::kernels::testutil::Rng;
+    use crate::kernels::testutil::{le_f16, le_f32, Rng};
     use crate::kernels::{conv2d_f32, Conv2dShape};
-    use std::vec;
-    use std::vec::Vec;
-
-    /// Little-endian bytes of `v` as a blob would store them.
-    pub(crate) fn le_f32(v: &[f32]) -> Vec<u8> {
-        v.iter().flat_map(|x| x.to_le_bytes()).collect()
-    }
 
     #[test]
     fn sources_decode_ranges() {
         let v = [1.5f32, -2.0, 3.25, 4.0];
-        let bytes = le_f32(&v);
-        let le: LeSlice<'_, f32> = LeSlice::from_le_bytes(&bytes).unwrap();
-        let halves: Vec<u8> = v
-            .iter()
-            .flat_map(|&x| f16::from_f32(x).to_le_bytes())
-            .collect();
-        let h: LeSlice<'_, f16> = LeSlice::from_le_bytes(&halves).unwrap();
+        let (mut bytes, mut halves) = ([0u8; 16], [0u8; 8]);
+        let bytes = le_f32(&v, &mut bytes);
+        let le: LeSlice<'_, f32> = LeSlice::from_le_bytes(bytes).unwrap();
+        let h: LeSlice<'_, f16> = LeSlice::from_le_bytes(le_f16(&v, &mut halves)).unwrap();
         assert!(LeSlice::<f32>::from_le_bytes(&bytes[..3]).is_none());
         let sl: &[f32] = &v;
         let mut out = [0.0f32; 2];
@@ -180,17 +169,22 @@ mod tests {
     #[test]
     fn pointwise_row_equals_one_by_one_conv() {
         let mut rng = Rng::new(31);
-        let map = MapShape { c: 5, h: 6, w: 7 };
-        let out_c = 3;
-        let x = rng.vec_f32(map.c * map.h * map.w, -2.0, 2.0);
-        let w = rng.vec_f32(out_c * map.c, -1.0, 1.0);
-        let b = rng.vec_f32(out_c, -1.0, 1.0);
-        let mut full = vec![0.0f32; out_c * map.h * map.w];
+        const C: usize = 5;
+        const H: usize = 6;
+        const W: usize = 7;
+        const OUT_C: usize = 3;
+        let map = MapShape { c: C, h: H, w: W };
+        let out_c = OUT_C;
+        let (mut x, mut w, mut b) = ([0.0; C * H * W], [0.0; OUT_C * C], [0.0; OUT_C]);
+        rng.fill_f32(&mut x, -2.0, 2.0);
+        rng.fill_f32(&mut w, -1.0, 1.0);
+        rng.fill_f32(&mut b, -1.0, 1.0);
+        let mut full = [0.0f32; OUT_C * H * W];
         let s = Conv2dShape::dense(map.c, map.h, map.w, out_c, 1, 1, 0);
         conv2d_f32(s, &x, &w, Some(&b), &mut full).unwrap();
         let mut buf = [0.0f32; 8];
         for row in 0..map.h {
-            let mut y = vec![0.0f32; out_c * map.w];
+            let mut y = [0.0f32; OUT_C * W];
             pointwise_row_src(map, &x, row, &w[..], Some(&b[..]), &mut buf, &mut y).unwrap();
             for oc in 0..out_c {
                 for col in 0..map.w {
@@ -199,7 +193,7 @@ mod tests {
                 }
             }
         }
-        let mut y = vec![0.0f32; out_c * map.w];
+        let mut y = [0.0f32; OUT_C * W];
         assert_eq!(
             pointwise_row_src(map, &x, map.h, &w[..], None, &mut buf, &mut y),
             Err(KernelError::BadShape)

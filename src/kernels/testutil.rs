@@ -1,6 +1,8 @@
-//! Test helpers: a small deterministic xorshift PRNG.
+//! Test helpers: a small deterministic xorshift PRNG, and conversions into
+//! the caller's fixed storage (the core's tests use no heap either).
 
-extern crate std;
+use crate::format::f16;
+use crate::kernels::QParams;
 
 /// xorshift64* generator; deterministic test data without dependencies.
 pub(crate) struct Rng(u64);
@@ -47,26 +49,51 @@ impl Rng {
         self.next_u32() as i8
     }
 
-    /// Fills `out` as [`Rng::vec_f32`] would (the same draws), in the
-    /// caller's fixed storage.
+    /// Fills `out` with uniform draws in `[lo, hi)`, in order.
     pub(crate) fn fill_f32<'a>(&mut self, out: &'a mut [f32], lo: f32, hi: f32) -> &'a [f32] {
         out.iter_mut().for_each(|v| *v = self.f32(lo, hi));
         out
     }
 
-    /// Fills `out` as [`Rng::vec_i8`] would.
+    /// Fills `out` with uniform `i8` draws, in order.
     pub(crate) fn fill_i8<'a>(&mut self, out: &'a mut [i8]) -> &'a [i8] {
         out.iter_mut().for_each(|v| *v = self.i8());
         out
     }
+}
 
-    pub(crate) fn vec_f32(&mut self, n: usize, lo: f32, hi: f32) -> std::vec::Vec<f32> {
-        (0..n).map(|_| self.f32(lo, hi)).collect()
-    }
+/// `x` widened to f64 into `out[..x.len()]`.
+pub(crate) fn widen<'a>(x: &[f32], out: &'a mut [f64]) -> &'a [f64] {
+    let out = &mut out[..x.len()];
+    out.iter_mut().zip(x).for_each(|(o, &v)| *o = f64::from(v));
+    out
+}
 
-    pub(crate) fn vec_i8(&mut self, n: usize) -> std::vec::Vec<i8> {
-        (0..n).map(|_| self.i8()).collect()
+/// Real value `scale · (q − zero_point)` of each `x` into `out[..x.len()]`.
+pub(crate) fn dequant<'a>(x: &[i8], p: QParams, out: &'a mut [f64]) -> &'a [f64] {
+    let out = &mut out[..x.len()];
+    for (o, &q) in out.iter_mut().zip(x) {
+        *o = f64::from(p.scale) * (f64::from(q) - f64::from(p.zero_point));
     }
+    out
+}
+
+/// Little-endian f32 bytes of `v`, as a blob stores them, into `out[..4·len]`.
+pub(crate) fn le_f32<'a>(v: &[f32], out: &'a mut [u8]) -> &'a [u8] {
+    let out = &mut out[..4 * v.len()];
+    for (o, x) in out.chunks_exact_mut(4).zip(v) {
+        o.copy_from_slice(&x.to_le_bytes());
+    }
+    out
+}
+
+/// Little-endian f16 bytes of `v` (rounded to nearest) into `out[..2·len]`.
+pub(crate) fn le_f16<'a>(v: &[f32], out: &'a mut [u8]) -> &'a [u8] {
+    let out = &mut out[..2 * v.len()];
+    for (o, &x) in out.chunks_exact_mut(2).zip(v) {
+        o.copy_from_slice(&f16::from_f32(x).to_le_bytes());
+    }
+    out
 }
 
 /// Independent exact reference of the requantisation: round(acc · mult ·
