@@ -199,21 +199,22 @@ pub fn attention_s8(
 mod tests {
     use super::*;
     use crate::kernels::opt::attention_s8_fast;
-    use crate::kernels::testutil::{dequant, widen, Rng};
+    use crate::kernels::testutil::{real, Rng};
 
     // Bounds of `random_shape`, for the tests' fixed storage.
     const MAX_NQ: usize = 6;
     const MAX_NK: usize = 12;
     const MAX_D: usize = 4 * 16;
 
-    /// Textbook f64 reference over real-valued Q, K, V, into `out[..nq·d]`.
-    fn ref_attn<'a>(
+    /// Textbook f64 reference over real-valued Q, K, V (element `i` of each
+    /// given by the closure), into `out[..nq·d]`.
+    fn ref_attn(
         s: AttnShape,
-        q: &[f64],
-        k: &[f64],
-        v: &[f64],
-        out: &'a mut [f64],
-    ) -> &'a [f64] {
+        q: impl Fn(usize) -> f64,
+        k: impl Fn(usize) -> f64,
+        v: impl Fn(usize) -> f64,
+        out: &mut [f64],
+    ) -> &[f64] {
         let dh = s.d / s.heads;
         let out = &mut out[..s.nq * s.d];
         out.fill(0.0);
@@ -223,7 +224,7 @@ mod tests {
             for h in 0..s.heads {
                 for (j, scj) in sc.iter_mut().enumerate() {
                     *scj = (0..dh)
-                        .map(|c| q[i * s.d + h * dh + c] * k[j * s.d + h * dh + c])
+                        .map(|c| q(i * s.d + h * dh + c) * k(j * s.d + h * dh + c))
                         .sum::<f64>()
                         / libm::sqrt(dh as f64);
                 }
@@ -234,7 +235,7 @@ mod tests {
                 let z: f64 = e.iter().sum();
                 for c in 0..dh {
                     out[i * s.d + h * dh + c] =
-                        (0..s.nk).map(|j| e[j] / z * v[j * s.d + h * dh + c]).sum();
+                        (0..s.nk).map(|j| e[j] / z * v(j * s.d + h * dh + c)).sum();
                 }
             }
         }
@@ -269,19 +270,9 @@ mod tests {
             let mut out = [0.0; MAX_NQ * MAX_D];
             let out = &mut out[..s.nq * s.d];
             attention_f32(s, q, k, v, scratch, out).unwrap();
-            let (mut q64, mut k64, mut v64) = (
-                [0.0; MAX_NQ * MAX_D],
-                [0.0; MAX_NK * MAX_D],
-                [0.0; MAX_NK * MAX_D],
-            );
             let mut r = [0.0; MAX_NQ * MAX_D];
-            let r = ref_attn(
-                s,
-                widen(q, &mut q64),
-                widen(k, &mut k64),
-                widen(v, &mut v64),
-                &mut r,
-            );
+            let f = |x: &[f32], i: usize| f64::from(x[i]);
+            let r = ref_attn(s, |i| f(q, i), |i| f(k, i), |i| f(v, i), &mut r);
             for (a, e) in out.iter().zip(r) {
                 assert!((f64::from(*a) - e).abs() < 1e-5, "{s:?}: {a} vs {e}");
             }
@@ -320,17 +311,12 @@ mod tests {
             let fast = &mut fast[..out.len()];
             attention_s8_fast(s, q, qq, k, kq, v, vq, scratch, oq, fast).unwrap();
             assert_eq!(fast, &out[..], "{s:?}: fast kernel");
-            let (mut q64, mut k64, mut v64) = (
-                [0.0; MAX_NQ * MAX_D],
-                [0.0; MAX_NK * MAX_D],
-                [0.0; MAX_NK * MAX_D],
-            );
             let mut r = [0.0; MAX_NQ * MAX_D];
             let r = ref_attn(
                 s,
-                dequant(q, qq, &mut q64),
-                dequant(k, kq, &mut k64),
-                dequant(v, vq, &mut v64),
+                |i| real(q[i], qq),
+                |i| real(k[i], kq),
+                |i| real(v[i], vq),
                 &mut r,
             );
             for (&a, e) in out.iter().zip(r) {

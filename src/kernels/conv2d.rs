@@ -488,21 +488,31 @@ mod tests {
         }
     }
 
-    /// Draws `x`, `w`, `b` of shape `s` in that order into the given storage.
-    fn random_f32<'a>(
-        rng: &mut Rng,
-        s: &Conv2dShape,
-        x: &'a mut [f32],
-        w: &'a mut [f32],
-        b: &'a mut [f32],
-    ) -> (&'a [f32], &'a [f32], &'a [f32]) {
-        let x = rng.fill_f32(&mut x[..s.in_c * s.in_h * s.in_w], -1.0, 1.0);
-        let w = rng.fill_f32(
-            &mut w[..s.out_c * (s.in_c / s.groups) * s.k * s.k],
-            -1.0,
-            1.0,
-        );
-        (x, w, rng.fill_f32(&mut b[..s.out_c], -1.0, 1.0))
+    /// Fixed storage for one case's f32 input, weights and bias.
+    struct F32Case {
+        x: [f32; MAX_X],
+        w: [f32; MAX_W],
+        b: [f32; MAX_C],
+    }
+
+    impl F32Case {
+        fn new() -> Self {
+            F32Case {
+                x: [0.0; MAX_X],
+                w: [0.0; MAX_W],
+                b: [0.0; MAX_C],
+            }
+        }
+
+        /// Draws `x`, `w`, `b` of shape `s`, in that order.
+        fn draw(&mut self, rng: &mut Rng, s: &Conv2dShape) -> (&[f32], &[f32], &[f32]) {
+            let wlen = s.out_c * (s.in_c / s.groups) * s.k * s.k;
+            (
+                rng.fill_f32(&mut self.x[..s.in_c * s.in_h * s.in_w], -1.0, 1.0),
+                rng.fill_f32(&mut self.w[..wlen], -1.0, 1.0),
+                rng.fill_f32(&mut self.b[..s.out_c], -1.0, 1.0),
+            )
+        }
     }
 
     /// Bound of [`conv2d_src_scratch_len`] over `random_shape`: 5·5 + 12.
@@ -514,12 +524,8 @@ mod tests {
         for case in 0..120 {
             let s = random_shape(&mut rng, case);
             let (oh, ow) = s.out_hw().unwrap();
-            let (x, w, b) = (
-                &mut [0.0f32; MAX_X],
-                &mut [0.0f32; MAX_W],
-                &mut [0.0f32; MAX_C],
-            );
-            let (x, w, b) = random_f32(&mut rng, &s, x, w, b);
+            let mut data = F32Case::new();
+            let (x, w, b) = data.draw(&mut rng, &s);
             let mut y = [0.0f32; MAX_Y];
             let y = &mut y[..s.out_c * oh * ow];
             conv2d_f32(s, x, w, Some(b), y).unwrap();
@@ -542,12 +548,8 @@ mod tests {
         for case in 0..60 {
             let s = random_shape(&mut rng, case);
             let (oh, ow) = s.out_hw().unwrap();
-            let (x, w, b) = (
-                &mut [0.0f32; MAX_X],
-                &mut [0.0f32; MAX_W],
-                &mut [0.0f32; MAX_C],
-            );
-            let (x, w, b) = random_f32(&mut rng, &s, x, w, b);
+            let mut data = F32Case::new();
+            let (x, w, b) = data.draw(&mut rng, &s);
             let mut want = [0.0f32; MAX_Y];
             let want = &mut want[..s.out_c * oh * ow];
             conv2d_f32(s, x, w, Some(b), want).unwrap();

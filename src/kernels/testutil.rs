@@ -69,12 +69,16 @@ pub(crate) fn widen<'a>(x: &[f32], out: &'a mut [f64]) -> &'a [f64] {
     out
 }
 
-/// Real value `scale · (q − zero_point)` of each `x` into `out[..x.len()]`.
+/// Real value `scale · (q − zero_point)` of `q`, in f64 (independent of the
+/// kernels' f32 dequantisation).
+pub(crate) fn real(q: i8, p: QParams) -> f64 {
+    f64::from(p.scale) * (f64::from(q) - f64::from(p.zero_point))
+}
+
+/// [`real`] of each `x` into `out[..x.len()]`.
 pub(crate) fn dequant<'a>(x: &[i8], p: QParams, out: &'a mut [f64]) -> &'a [f64] {
     let out = &mut out[..x.len()];
-    for (o, &q) in out.iter_mut().zip(x) {
-        *o = f64::from(p.scale) * (f64::from(q) - f64::from(p.zero_point));
-    }
+    out.iter_mut().zip(x).for_each(|(o, &q)| *o = real(q, p));
     out
 }
 
