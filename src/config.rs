@@ -378,7 +378,7 @@ mod tests {
         // Independent: τ = 1/8 → 1/8, 1/64, 1/512, 1/4096; τ = 1 → all ones.
         assert_eq!(
             REFINE_BASIS[0],
-            [0.125, 0.015625, 0.001953125, 0.000244140625]
+            [0.125, 0.015625, 0.001953125, 1.0 / 4096.0]
         );
         assert_eq!(REFINE_BASIS[TRAJ_POSES - 1], [1.0; REFINE_OFFSET_BASIS]);
         assert_eq!(REFINE_BASIS[3][1], 0.25); // τ = 1/2, squared
