@@ -25,6 +25,8 @@ fi
 
 echo "== clippy: no unwrap/expect/panic in the core"
 cargo clippy -p diffrefiner --lib -- -D warnings -D clippy::unwrap_used -D clippy::expect_used -D clippy::panic
+echo "== clippy: the core's unit tests are warning-free too"
+cargo clippy -p diffrefiner --lib --tests -- -D warnings
 
 echo "== formatting"
 cargo fmt --all --check
