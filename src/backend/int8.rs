@@ -19,13 +19,14 @@ use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
-use crate::kernels::opt::COLS;
+use crate::kernels::opt::{requant_padded, COLS};
 use crate::kernels::{
-    attention_s8_fast, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8, linear_s8_acc,
-    linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc, quantize_f32, requantize,
-    AttnShape, Conv2dShape, DeformShape, KernelError, MapShape, QParams, Requant, RowsShape,
-    MAX_DOT_LEN,
+    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8,
+    linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc, quantize_f32,
+    AttnShape, ChannelRequant, Conv2dShape, DeformShape, KernelError, MapShape, QParams, Requant,
+    RowsShape, MAX_DOT_LEN,
 };
+use core::num::NonZeroUsize;
 
 use super::float::{typed, LN_EPS};
 
@@ -186,60 +187,71 @@ impl<'w> Int8Linear<'w> {
         Ok(())
     }
 
-    /// Every row of `x` times every weight row ([`linear_s8_acc`]):
-    /// `f(out_index, o, acc)` with the bias added (saturating, as the
-    /// reference kernels), `out_index = row · out + o`.
-    fn rows_acc(
+    /// Every row of `x` times every weight row, by blocks
+    /// ([`linear_s8_acc_blocks`]): `f(o, r0, sums, n)` with channel `o`'s
+    /// sums (no bias) of rows `r0 ..`, whose outputs are `block_outputs(..,
+    /// n, o, r0)`.
+    fn rows_blocks(
         &self,
         x: &[i8],
         xp: Int8Point,
         out_len: usize,
-        mut f: impl FnMut(usize, usize, i32),
+        mut f: impl FnMut(usize, usize, &[i32], NonZeroUsize),
     ) -> Result<(), Error> {
         let rows = self.check_rows(x.len())?;
         same_len(out_len, rows * self.out)?;
         self.check_params()?;
+        let n = NonZeroUsize::new(self.out).ok_or(KernelError::BadShape)?;
         let mut scratch = [0i16; FAST_SCRATCH];
-        let (n, bias) = (self.out, &self.bias);
-        linear_s8_acc(
+        linear_s8_acc_blocks(
             x,
             xp.zero_point,
             self.w,
             self.per_out,
-            n,
+            n.get(),
             &mut scratch,
-            |r, o, acc| f(r * n + o, o, acc.saturating_add(bias.get(o).unwrap_or(0))),
+            |o, r0, acc| f(o, r0, acc, n),
         )?;
         Ok(())
     }
 
-    /// int8 rows `x` (zero point `x_zp`) to int8 rows `y`.
+    /// int8 rows `x` (zero point `x_zp`) to int8 rows `y`; each channel's
+    /// parameters are read once per block.
     fn rows_s8(&self, x: &[i8], xp: Int8Point, y: &mut [i8], e: Emit) -> Result<(), Error> {
-        let (mult, shift, scale) = (&self.mult, &self.shift, &self.scale);
-        self.rows_acc(x, xp, y.len(), |i, o, acc| {
-            if let Some(yo) = y.get_mut(i) {
-                *yo = match e {
-                    Emit::Requant { zp, lo } => {
-                        let (m, s) = (mult.get(o).unwrap_or(0), shift.get(o).unwrap_or(0));
-                        requantize(acc, m, s, zp, lo, i8::MAX)
+        let (mult, shift, scale, bias) = (&self.mult, &self.shift, &self.scale, &self.bias);
+        self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
+            let b = bias.get(o).unwrap_or(0);
+            let ys = block_outputs(y, n, o, r0).take(acc.len());
+            match e {
+                Emit::Requant { zp, lo } => {
+                    let (m, s) = (mult.get(o).unwrap_or(0), shift.get(o).unwrap_or(0));
+                    let q = requant_padded(&ChannelRequant::new(b, m, s, zp, lo, i8::MAX), acc);
+                    for (yo, &q) in ys.zip(&q) {
+                        *yo = q;
                     }
-                    Emit::Mish(yp) => {
-                        let sw = scale.get(o).unwrap_or(0.0);
-                        let mut v = [acc as f32 * (xp.scale * sw)];
+                }
+                Emit::Mish(yp) => {
+                    let s = xp.scale * scale.get(o).unwrap_or(0.0);
+                    for (yo, &a) in ys.zip(acc) {
+                        let mut v = [a.saturating_add(b) as f32 * s];
                         mish_f32(&mut v);
-                        yp.quant(v[0])
+                        *yo = yp.quant(v[0]);
                     }
-                };
+                }
             }
         })
     }
 
     /// int8 rows `x` to the real values of the accumulators (no activation).
     fn rows_to_f32(&self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
-        let scale = &self.scale;
-        self.rows_acc(x, xp, y.len(), |i, o, acc| {
-            if let Some(yo) = y.get_mut(i) {
-                *yo = acc as f32 * (xp.scale * scale.get(o).unwrap_or(0.0));
+        let (scale, bias) = (&self.scale, &self.bias);
+        self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
+            let (b, s) = (
+                bias.get(o).unwrap_or(0),
+                xp.scale * scale.get(o).unwrap_or(0.0),
+            );
+            for (yo, &a) in block_outputs(y, n, o, r0).zip(acc) {
+                *yo = a.saturating_add(b) as f32 * s;
             }
         })
     }
@@ -425,10 +437,17 @@ impl<'w> Backend<'w> for Int8Backend {
         }
         l.check_params()?;
         let mut scratch = [0i16; FAST_SCRATCH];
-        let emit = |o: usize, col: usize, acc: i32| {
+        let emit = |o: usize, col0: usize, acc: &[i32]| {
             let (b, sw) = (l.bias.get(o).unwrap_or(0), l.scale.get(o).unwrap_or(0.0));
-            if let Some(v) = y.get_mut(o * map.w + col) {
-                *v = acc.saturating_add(b) as f32 * (xp.scale * sw);
+            let s = xp.scale * sw;
+            let at = o * map.w + col0;
+            for (v, &a) in y
+                .get_mut(at..at + acc.len())
+                .unwrap_or(&mut [])
+                .iter_mut()
+                .zip(acc)
+            {
+                *v = a.saturating_add(b) as f32 * s;
             }
         };
         pointwise_row_s8_acc(map, x, xp.zero_point, l.w, l.out, row, &mut scratch, emit)?;

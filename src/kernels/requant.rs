@@ -100,11 +100,270 @@ pub fn quantize_f32(v: f32, scale: f32, zp: i8) -> i8 {
     saturate_i8(r.saturating_add(i32::from(zp)))
 }
 
+/// One output channel's [`requantize`] with its bias, decoded once so that
+/// each accumulator takes a short branch-free integer sequence (the same
+/// for every column of the channel, so [`ChannelRequant::apply_n`]
+/// vectorises over them). `apply(acc)` equals
+/// `requantize(acc.saturating_add(bias), mult, shift, out_zp, act_min,
+/// act_max)` bit for bit, for every `acc`, `bias`, `mult`, `shift` and
+/// `act_min ≤ act_max` (tests: edge values and ~10⁷ random ones).
+///
+/// Why each step is exact:
+/// - *Bias and saturating left shift.* `sat32(sat32(acc + b) · 2^left)`
+///   is `clamp(acc + b, MIN >> left, MAX >> left) · 2^left`, except that
+///   a value above `MAX >> left` must become `MAX`, whose low `left` bits
+///   are set: those bits (`fill`) are or-ed in exactly then. The clamp is
+///   taken on `acc` against bounds moved by `−b` (computed in i64, limited
+///   to the i32 range, where the limit is a no-op for an i32 `acc`), so
+///   the sum cannot overflow.
+/// - *SRDHM.* gemmlowp's `(p + nudge) / 2³¹`, truncating, with `p = a·m`
+///   and `nudge = 2³⁰` if `p ≥ 0` else `1 − 2³⁰`, equals
+///   `floor((p + 2³⁰) / 2³¹)`: for `p ≥ 0` the numerator is ≥ 0 and
+///   truncation is floor; for `p < 0`, `p + 1 − 2³⁰ < 0`, truncation is
+///   `ceil(n / d) = floor((n + d − 1) / d)` with `n + d − 1 = p + 2³⁰`.
+///   So it is one add and an arithmetic shift of the i64 product, whose
+///   result fits i32 unless `a = m = i32::MIN` (`p = 2⁶²`, result 2³¹,
+///   saturated to `MAX` by gemmlowp). That single case is kept apart: a
+///   channel with `mult = i32::MIN` takes the reference function.
+/// - *Rounding divide* (ties away from zero) is gemmlowp's own mask
+///   sequence with the mask, half mask and exponent precomputed;
+///   `half − (h >> 31)` is its threshold `half + (h < 0)`.
+/// - *Zero point and clamps.* `clamp(clamp(sat32(r + zp), −128, 127),
+///   act_min, act_max)` is `clamp(r + zp, act_min, act_max)` (nested
+///   clamps to nested ranges), i.e. `clamp(r, act_min − zp, act_max − zp)
+///   + zp`, which cannot overflow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChannelRequant {
+    /// `acc` is clamped to `[acc_lo, acc_hi]`, then `bias` added.
+    pub(crate) acc_lo: i32,
+    pub(crate) acc_hi: i32,
+    pub(crate) bias: i32,
+    /// Left shift and the bits a saturated positive value gets back.
+    pub(crate) left: u32,
+    pub(crate) fill: i32,
+    pub(crate) mult: i32,
+    /// Right shift of the rounding divide, its mask and half mask.
+    pub(crate) right: u32,
+    pub(crate) mask: i32,
+    pub(crate) half: i32,
+    /// Clamp bounds of the divided value (`act_min − zp`, `act_max − zp`).
+    pub(crate) lo: i32,
+    pub(crate) hi: i32,
+    pub(crate) zp: i32,
+    /// `mult == i32::MIN`: the reference computes this channel.
+    pub(crate) reference: bool,
+    /// The raw shift (for `reference`).
+    shift: i32,
+}
+
+impl ChannelRequant {
+    /// Decodes one channel's output stage (cheap: a few scalar operations).
+    pub fn new(bias: i32, mult: i32, shift: i32, out_zp: i8, act_min: i8, act_max: i8) -> Self {
+        let sh = shift.clamp(-31, 31);
+        let (left, right) = (sh.max(0) as u32, (-sh).max(0) as u32);
+        let (sat_lo, sat_hi) = (i32::MIN >> left, i32::MAX >> left);
+        let b = i64::from(bias);
+        let i32_range = |v: i64| v.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32;
+        let mask = ((1i64 << right) - 1) as i32;
+        let zp = i32::from(out_zp);
+        Self {
+            acc_lo: i32_range(i64::from(sat_lo) - b),
+            acc_hi: i32_range(i64::from(sat_hi) - b),
+            bias,
+            left,
+            fill: ((1i64 << left) - 1) as i32,
+            mult,
+            right,
+            mask,
+            half: mask >> 1,
+            lo: i32::from(act_min) - zp,
+            hi: i32::from(act_max) - zp,
+            zp,
+            reference: mult == i32::MIN,
+            shift,
+        }
+    }
+
+    /// The branch-free sequence (not for `reference` channels).
+    #[inline(always)]
+    fn fast(&self, acc: i32) -> i8 {
+        let over = -i32::from(acc > self.acc_hi);
+        let a =
+            ((acc.max(self.acc_lo).min(self.acc_hi) + self.bias) << self.left) | (self.fill & over);
+        // The low 32 bits are all that is kept, so LLVM may use a logical
+        // 64-bit shift (the value fits i32: see the type's comment).
+        let h = ((i64::from(a) * i64::from(self.mult) + (1 << 30)) >> 31) as i32;
+        let r = (h >> self.right) + i32::from((h & self.mask) > self.half - (h >> 31));
+        (r.max(self.lo).min(self.hi) + self.zp) as i8
+    }
+
+    /// The reference steps (the final clamp as in `fast`: no panic for
+    /// `act_min > act_max`).
+    #[inline]
+    fn slow(&self, acc: i32) -> i8 {
+        let r =
+            multiply_by_quantized_multiplier(acc.saturating_add(self.bias), self.mult, self.shift);
+        (r.max(self.lo).min(self.hi) + self.zp) as i8
+    }
+
+    /// `requantize(acc.saturating_add(bias), ..)` of the channel.
+    #[inline(always)]
+    pub fn apply(&self, acc: i32) -> i8 {
+        if self.reference {
+            self.slow(acc)
+        } else {
+            self.fast(acc)
+        }
+    }
+
+    /// [`ChannelRequant::apply`] on `N` accumulators of the channel (one
+    /// block of columns; written for LLVM to vectorise).
+    #[inline(always)]
+    pub fn apply_n<const N: usize>(&self, acc: [i32; N]) -> [i8; N] {
+        if self.reference {
+            acc.map(|a| self.slow(a))
+        } else {
+            acc.map(|a| self.fast(a))
+        }
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
     use crate::kernels::testutil::{ref_mbqm, Rng};
+
+    /// Random draws of the fast-path tests (fewer when interpreted by Miri).
+    const DRAWS: u32 = if cfg!(miri) { 2_000 } else { 10_000_000 };
+
+    /// Values at the boundaries of every step: 0, ±1, powers of two ± 1
+    /// around the shifts' and SRDHM's thresholds, the i32 extremes.
+    const EDGES: [i32; 21] = [
+        i32::MIN,
+        i32::MIN + 1,
+        -(1 << 30) - 1,
+        -(1 << 30),
+        -(1 << 30) + 1,
+        -65_537,
+        -256,
+        -129,
+        -2,
+        -1,
+        0,
+        1,
+        2,
+        127,
+        255,
+        65_536,
+        (1 << 30) - 1,
+        1 << 30,
+        (1 << 30) + 1,
+        i32::MAX - 1,
+        i32::MAX,
+    ];
+
+    /// `floor((a·b + 2³⁰) / 2³¹)` in i128: the closed form of SRDHM.
+    fn srdhm_floor(a: i32, b: i32) -> i64 {
+        ((i128::from(a) * i128::from(b) + (1 << 30)).div_euclid(1 << 31)) as i64
+    }
+
+    /// gemmlowp's sign-dependent nudge then truncation is the floor of the
+    /// product plus 2³⁰ over 2³¹, for every pair but `i32::MIN · i32::MIN`.
+    #[test]
+    fn srdhm_is_the_floor_of_the_nudged_product() {
+        let check = |a: i32, b: i32| {
+            let want = if a == i32::MIN && b == i32::MIN {
+                i64::from(i32::MAX)
+            } else {
+                srdhm_floor(a, b)
+            };
+            assert_eq!(
+                i64::from(saturating_rounding_doubling_high_mul(a, b)),
+                want,
+                "{a} · {b}"
+            );
+        };
+        for &a in &EDGES {
+            for &b in &EDGES {
+                check(a, b);
+            }
+        }
+        assert_eq!(srdhm_floor(i32::MIN, i32::MIN), 1 << 31); // the one overflow
+        let mut rng = Rng::new(0x5d4d);
+        for i in 0..DRAWS {
+            let a = rng.next_u32() as i32;
+            // Half the pairs near exact ties: b a power of two.
+            let b = if i % 2 == 0 {
+                rng.next_u32() as i32
+            } else {
+                1 << (i % 31)
+            };
+            check(a, b);
+        }
+    }
+
+    /// The reference output stage [`ChannelRequant`] replaces.
+    fn reference_stage(acc: i32, b: i32, m: i32, s: i32, zp: i8, lo: i8, hi: i8) -> i8 {
+        requantize(acc.saturating_add(b), m, s, zp, lo, hi)
+    }
+
+    /// [`ChannelRequant`] equals [`requantize`] after the saturating bias
+    /// add on every combination of edge values (all shifts, also out of
+    /// range) and on ~10⁷ random parameter sets; `apply_n` equals `apply`.
+    #[test]
+    fn channel_requant_equals_the_reference() {
+        let acts: [(i8, i8, i8); 4] = [
+            (0, -128, 127),
+            (-7, -7, 127),
+            (127, -128, 127),
+            (-128, -3, 5),
+        ];
+        for &m in &EDGES {
+            for shift in -33..=33 {
+                for &b in &EDGES {
+                    for &(zp, lo, hi) in &acts {
+                        let c = ChannelRequant::new(b, m, shift, zp, lo, hi);
+                        for &acc in &EDGES {
+                            assert_eq!(
+                                c.apply(acc),
+                                reference_stage(acc, b, m, shift, zp, lo, hi),
+                                "acc {acc} b {b} m {m} shift {shift} zp {zp} [{lo}, {hi}]"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        let mut rng = Rng::new(0xc4a2);
+        let pick = |rng: &mut Rng, small: i32| match rng.next_u32() % 4 {
+            0 => EDGES[rng.range_usize(0, EDGES.len() - 1)],
+            1 => rng.range_i32(-small, small),
+            _ => rng.next_u32() as i32,
+        };
+        for _ in 0..DRAWS / 4 {
+            let m = match rng.next_u32() % 3 {
+                0 => rng.range_i32(1 << 30, i32::MAX),
+                _ => pick(&mut rng, 1 << 20),
+            };
+            let shift = rng.range_i32(-35, 35);
+            let b = pick(&mut rng, 100_000);
+            let zp = rng.i8();
+            let (x, y) = (rng.i8(), rng.i8());
+            let (lo, hi) = (x.min(y), x.max(y));
+            let c = ChannelRequant::new(b, m, shift, zp, lo, hi);
+            let acc = [0; 4].map(|_| pick(&mut rng, 70_000));
+            let got = c.apply_n(acc);
+            for (&g, &a) in got.iter().zip(&acc) {
+                assert_eq!(g, c.apply(a));
+                assert_eq!(
+                    g,
+                    reference_stage(a, b, m, shift, zp, lo, hi),
+                    "acc {a} b {b} m {m} shift {shift} zp {zp} [{lo}, {hi}]"
+                );
+            }
+        }
+    }
 
     #[test]
     fn srdhm_edges() {

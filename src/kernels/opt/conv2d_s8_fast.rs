@@ -9,11 +9,13 @@
 //! term is skipped, i.e. 0). The weight rows of the blob are then exactly
 //! the rows of a matrix product with those columns ([`gemm_s8_blocks`]): no weight
 //! re-layout. The sums are exact integers (see `gemm_s8_blocks`), then the same
-//! saturating bias add and [`requantize`] as the reference.
+//! saturating bias add and requantisation as the reference, each channel's
+//! decoded once per block ([`ChannelRequant`], exact).
 
 use super::gemm_s8::{gemm_s8_blocks, COLS};
+use super::requant_block::requant_padded;
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
-use crate::kernels::requant::requantize;
+use crate::kernels::requant::ChannelRequant;
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
 
@@ -99,11 +101,12 @@ pub fn conv2d_s8_fast(
                 rq.mult.get(oc).copied().unwrap_or(0),
                 rq.shift.get(oc).copied().unwrap_or(0),
             );
+            let c = ChannelRequant::new(b, m, sh, rq.out_zp, rq.act_min, rq.act_max);
             let at = oc * npix + p0;
+            let q = requant_padded(&c, acc);
             let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
-            for (out, &a) in out.iter_mut().zip(acc) {
-                let a = a.saturating_add(b);
-                *out = requantize(a, m, sh, rq.out_zp, rq.act_min, rq.act_max);
+            for (o, &q) in out.iter_mut().zip(&q) {
+                *o = q;
             }
         })?;
     }

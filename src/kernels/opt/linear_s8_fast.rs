@@ -6,10 +6,12 @@
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
-use super::gemm_s8::{gemm_s8, COLS};
+use super::gemm_s8::{gemm_s8, gemm_s8_blocks, COLS};
+use super::requant_block::requant_padded;
 use crate::kernels::linear::LinearShape;
-use crate::kernels::requant::requantize;
+use crate::kernels::requant::ChannelRequant;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
+use core::num::NonZeroUsize;
 
 /// Scratch int16 values [`linear_s8_fast`] needs: [`COLS`] input rows.
 pub const fn linear_s8_fast_scratch_len(in_dim: usize) -> usize {
@@ -26,28 +28,61 @@ pub fn linear_s8_acc(
     in_dim: usize,
     out_dim: usize,
     scratch: &mut [i16],
-    emit: impl FnMut(usize, usize, i32),
+    mut emit: impl FnMut(usize, usize, i32),
 ) -> Result<(), KernelError> {
+    let fill = row_columns(x, x_zp, in_dim)?;
+    let emit = |o, r, a| emit(r, o, a);
+    gemm_s8(w, out_dim, in_dim, x.len() / in_dim, scratch, fill, emit)
+}
+
+/// [`linear_s8_acc`] by blocks of at most [`COLS`] rows: `emit(o, r0,
+/// sums)` with channel `o`'s sums of rows `r0 .. r0 + sums.len()` (so an
+/// output stage decodes each channel's parameters once per block).
+pub fn linear_s8_acc_blocks(
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    in_dim: usize,
+    out_dim: usize,
+    scratch: &mut [i16],
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
+    let fill = row_columns(x, x_zp, in_dim)?;
+    gemm_s8_blocks(w, out_dim, in_dim, x.len() / in_dim, scratch, fill, emit)
+}
+
+/// The outputs of channel `o` for rows `r0, r0 + 1, ..` of a `[rows][n]`
+/// output (strided by `n`), for a block of [`linear_s8_acc_blocks`].
+pub fn block_outputs<T>(
+    y: &mut [T],
+    n: NonZeroUsize,
+    o: usize,
+    r0: usize,
+) -> impl Iterator<Item = &mut T> {
+    let at = r0.saturating_mul(n.get()).saturating_add(o);
+    y.get_mut(at..)
+        .unwrap_or(&mut [])
+        .iter_mut()
+        .step_by(n.get())
+}
+
+/// Checks `x` against `in_dim`; the gemm's `fill`: row `r` as the column
+/// `x[r] − x_zp`.
+fn row_columns(
+    x: &[i8],
+    x_zp: i8,
+    in_dim: usize,
+) -> Result<impl Fn(usize, &mut [i16]) + '_, KernelError> {
     if in_dim == 0 || in_dim > MAX_DOT_LEN || !x.len().is_multiple_of(in_dim) {
         return Err(KernelError::InputLen);
     }
     let zp = i16::from(x_zp);
-    let fill = |r: usize, col: &mut [i16]| {
+    Ok(move |r: usize, col: &mut [i16]| {
         let xr = x.get(r * in_dim..(r + 1) * in_dim).unwrap_or(&[]);
         for (c, &v) in col.iter_mut().zip(xr) {
             *c = i16::from(v) - zp;
         }
-    };
-    let mut emit = emit;
-    gemm_s8(
-        w,
-        out_dim,
-        in_dim,
-        x.len() / in_dim,
-        scratch,
-        fill,
-        |o, r, a| emit(r, o, a),
-    )
+    })
 }
 
 /// int8 linear layer, bit-identical to [`crate::kernels::linear_s8`] (same
@@ -71,22 +106,22 @@ pub fn linear_s8_fast(
     if shape.rows == 0 {
         return Ok(());
     }
-    let m = shape.out_dim;
-    linear_s8_acc(x, x_zp, w, shape.in_dim, m, scratch, |r, o, acc| {
-        let b = bias.and_then(|b| b.get(o)).copied().unwrap_or(0);
-        let (mu, sh) = (
+    // A stride the compiler knows is non-zero: `step_by` links no panic.
+    let Some(m) = NonZeroUsize::new(shape.out_dim) else {
+        return Err(KernelError::BadShape);
+    };
+    linear_s8_acc_blocks(x, x_zp, w, shape.in_dim, m.get(), scratch, |o, r0, acc| {
+        let c = ChannelRequant::new(
+            bias.and_then(|b| b.get(o)).copied().unwrap_or(0),
             rq.mult.get(o).copied().unwrap_or(0),
             rq.shift.get(o).copied().unwrap_or(0),
+            rq.out_zp,
+            rq.act_min,
+            rq.act_max,
         );
-        if let Some(out) = y.get_mut(r * m + o) {
-            *out = requantize(
-                acc.saturating_add(b),
-                mu,
-                sh,
-                rq.out_zp,
-                rq.act_min,
-                rq.act_max,
-            );
+        let q = requant_padded(&c, acc);
+        for (yo, &q) in block_outputs(y, m, o, r0).zip(&q).take(acc.len()) {
+            *yo = q;
         }
     })
 }

@@ -2,9 +2,9 @@
 //! sums handed to the caller's output stage (the int8 backend's semantic
 //! head, which dequantises them): column `col` of the row is the pixel's
 //! channel vector `x[c][row][col] − x_zp`, and the blob's `[out][c]` weight
-//! rows multiply it in place ([`gemm_s8`]).
+//! rows multiply it in place ([`gemm_s8_blocks`]).
 
-use super::gemm_s8::{gemm_s8, COLS};
+use super::gemm_s8::{gemm_s8_blocks, COLS};
 use crate::kernels::{mul, KernelError, MapShape, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
 
@@ -14,8 +14,10 @@ pub const fn pointwise_row_s8_scratch_len(map: &MapShape) -> usize {
     COLS.saturating_mul(map.c)
 }
 
-/// For every column `col` of map row `row` and output channel `o`,
-/// `emit(o, col, Σ_c (x[c][row][col] − x_zp) · w[o][c])` (no bias). `w` is
+/// For every block of at most [`COLS`] columns `col0 ..` of map row `row`
+/// and output channel `o`, `emit(o, col0, sums)` with `sums[k] = Σ_c
+/// (x[c][row][col0 + k] − x_zp) · w[o][c]` (no bias; by blocks so that the
+/// output stage reads each channel's parameters once per block). `w` is
 /// `[out][map.c]`.
 #[allow(clippy::too_many_arguments)] // the map, its row, the weights and the output stage
 pub fn pointwise_row_s8_acc(
@@ -26,7 +28,7 @@ pub fn pointwise_row_s8_acc(
     out: usize,
     row: usize,
     scratch: &mut [i16],
-    emit: impl FnMut(usize, usize, i32),
+    emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     let hw = mul(map.h, map.w)?;
     if map.c == 0 || map.c > MAX_DOT_LEN || row >= map.h || x.len() != mul(map.c, hw)? {
@@ -44,7 +46,7 @@ pub fn pointwise_row_s8_acc(
             *v = i16::from(q) - zp;
         }
     };
-    gemm_s8(w, out, map.c, map.w, scratch, fill, emit)
+    gemm_s8_blocks(w, out, map.c, map.w, scratch, fill, emit)
 }
 
 #[cfg(test)]
@@ -59,7 +61,9 @@ mod tests {
         let map = MapShape { c: 2, h: 3, w: 0 };
         let (w, mut scratch) = ([1i8; 4], [0i16; 64]);
         let mut called = false;
-        let r = pointwise_row_s8_acc(map, &[], 0, &w, 2, 0, &mut scratch, |_, _, _| called = true);
+        let r = pointwise_row_s8_acc(map, &[], 0, &w, 2, 0, &mut scratch, |_, _, _: &[i32]| {
+            called = true
+        });
         assert_eq!(r, Err(KernelError::InputLen));
         assert!(!called);
     }
