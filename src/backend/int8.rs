@@ -19,12 +19,12 @@ use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
-use crate::kernels::opt::{requant_padded, COLS};
+use crate::kernels::opt::{requant_padded, Stage, COLS};
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8,
-    linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc, quantize_f32,
-    AttnShape, ChannelRequant, Conv2dShape, DeformShape, KernelError, MapShape, QParams, Requant,
-    RowsShape, MAX_DOT_LEN,
+    linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
+    quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError, MapShape, QParams,
+    Requant, RowsShape, MAX_DOT_LEN,
 };
 use core::num::NonZeroUsize;
 
@@ -36,6 +36,9 @@ const ROW_MAX: usize = 576;
 /// Most output channels of a convolution (its requantisation parameters
 /// are copied to the stack for [`conv2d_s8_fast`]).
 const CONV_OUT_MAX: usize = 128;
+/// Most channels of a pointwise map row (the semantic head reads F_bev and
+/// the encoder skips, at most `D_MODEL` channels).
+const POINTWISE_C_MAX: usize = crate::config::D_MODEL;
 /// int16 scratch of the optimised kernels (on the stack): [`COLS`]
 /// receptive fields of the widest convolution (64 · 3 · 3) or input rows
 /// of the widest linear layer.
@@ -125,9 +128,10 @@ impl Int8Point {
         self.q().dequantize(q)
     }
 
+    /// [`crate::kernels::quantize_f32`]'s bits, by its fast form.
     #[inline]
     fn quant(self, v: f32) -> i8 {
-        quantize_f32(v, self.scale, self.zero_point)
+        quantize_f32_fast(v, self.scale, self.zero_point)
     }
 }
 
@@ -224,8 +228,15 @@ impl<'w> Int8Linear<'w> {
             let ys = block_outputs(y, n, o, r0).take(acc.len());
             match e {
                 Emit::Requant { zp, lo } => {
-                    let (m, s) = (mult.get(o).unwrap_or(0), shift.get(o).unwrap_or(0));
-                    let q = requant_padded(&ChannelRequant::new(b, m, s, zp, lo, i8::MAX), acc);
+                    let st = Stage {
+                        bias: b,
+                        mult: mult.get(o).unwrap_or(0),
+                        shift: shift.get(o).unwrap_or(0),
+                        out_zp: zp,
+                        act_min: lo,
+                        act_max: i8::MAX,
+                    };
+                    let q = requant_padded(&st, acc);
                     for (yo, &q) in ys.zip(&q) {
                         *yo = q;
                     }
@@ -435,8 +446,13 @@ impl<'w> Backend<'w> for Int8Backend {
         if l.per_out != map.c || y.len() != l.out * map.w || row >= map.h || x.len() != map.c * hw {
             return Err(KernelError::BadShape.into());
         }
+        if map.c > POINTWISE_C_MAX {
+            return Err(KernelError::BadShape.into());
+        }
         l.check_params()?;
-        let mut scratch = [0i16; FAST_SCRATCH];
+        // Sized for these maps: zeroing the whole FAST_SCRATCH on each of the
+        // 112 rows per plan cost ~0.5 M instructions.
+        let mut scratch = [0i16; COLS * POINTWISE_C_MAX];
         let emit = |o: usize, col0: usize, acc: &[i32]| {
             let (b, sw) = (l.bias.get(o).unwrap_or(0), l.scale.get(o).unwrap_or(0.0));
             let s = xp.scale * sw;

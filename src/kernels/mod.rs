@@ -80,8 +80,9 @@ pub use opt::{
     pointwise_row_s8_scratch_len,
 };
 pub use requant::{
-    multiply_by_quantized_multiplier, quantize_f32, quantize_multiplier, requantize,
-    rounding_divide_by_pot, saturate_i8, saturating_rounding_doubling_high_mul, ChannelRequant,
+    multiply_by_quantized_multiplier, quantize_f32, quantize_f32_fast, quantize_multiplier,
+    requantize, rounding_divide_by_pot, saturate_i8, saturating_rounding_doubling_high_mul,
+    ChannelRequant,
 };
 pub use sample::{
     bilinear_f32, bilinear_grad_features, bilinear_grad_locations, bilinear_s8, deformable_f32,

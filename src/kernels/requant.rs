@@ -100,6 +100,26 @@ pub fn quantize_f32(v: f32, scale: f32, zp: i8) -> i8 {
     saturate_i8(r.saturating_add(i32::from(zp)))
 }
 
+/// [`quantize_f32`], bit for bit, without `libm::roundf` (a generic
+/// bit-manipulating `trunc`): `x = v / scale` is clamped to ±512 (any value
+/// beyond saturates the i8 result the same way, zero point included, and
+/// rounding commutes with a clamp to integers), where the truncation `t` and
+/// the fraction `x − t` are exact, so ties round away from zero by one
+/// comparison each. NaN maps to 0, as `as` does in the reference.
+#[inline(always)]
+pub fn quantize_f32_fast(v: f32, scale: f32, zp: i8) -> i8 {
+    let x = v / scale;
+    let x = if x.is_nan() {
+        0.0
+    } else {
+        x.clamp(-512.0, 512.0)
+    };
+    let t = x as i32;
+    let f = x - t as f32;
+    let r = t + i32::from(f >= 0.5) - i32::from(f <= -0.5);
+    saturate_i8(r + i32::from(zp))
+}
+
 /// One output channel's [`requantize`] with its bias, decoded once so that
 /// each accumulator takes a short branch-free integer sequence (the same
 /// for every column of the channel, so [`ChannelRequant::apply_n`]
@@ -362,6 +382,71 @@ mod tests {
                     "acc {a} b {b} m {m} shift {shift} zp {zp} [{lo}, {hi}]"
                 );
             }
+        }
+    }
+
+    /// [`quantize_f32_fast`] equals [`quantize_f32`] on every tie k + ½
+    /// in the i8 range and beyond, its float neighbours, the specials and
+    /// ~10⁷ random bit patterns (every class: subnormals, NaNs, ±∞).
+    #[test]
+    fn quantize_f32_fast_equals_the_reference() {
+        let check = |v: f32, scale: f32, zp: i8| {
+            assert_eq!(
+                quantize_f32_fast(v, scale, zp),
+                quantize_f32(v, scale, zp),
+                "{v:e} / {scale:e} + {zp}"
+            );
+        };
+        let zps = [0i8, -128, 127, 5, -77];
+        for k in -1100..=1100 {
+            let tie = k as f32 + 0.5;
+            for v in [
+                tie,
+                f32::from_bits(tie.to_bits() + 1),
+                f32::from_bits(tie.to_bits() - 1),
+            ] {
+                for &zp in &zps {
+                    check(v, 1.0, zp);
+                    check(v, 0.5, zp);
+                }
+            }
+        }
+        let specials = [
+            0.0,
+            -0.0,
+            f32::NAN,
+            -f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            f32::MIN,
+            f32::MIN_POSITIVE,
+            1e-45,
+            0.49999997,
+            -0.49999997,
+            511.5,
+            512.5,
+            -512.5,
+            8_388_609.0,
+            2.147_483_6e9,
+            -2.147_483_6e9,
+        ];
+        for &v in &specials {
+            for &zp in &zps {
+                for scale in [1.0, 1e-3, 3.0e38, 1e-38] {
+                    check(v, scale, zp);
+                }
+            }
+        }
+        let mut rng = Rng::new(0xf1);
+        for i in 0..DRAWS {
+            let v = if i % 2 == 0 {
+                f32::from_bits(rng.next_u32())
+            } else {
+                rng.f32(-300.0, 300.0)
+            };
+            let scale = if i % 3 == 0 { 1.0 } else { rng.f32(1e-4, 4.0) };
+            check(v, scale, rng.i8());
         }
     }
 

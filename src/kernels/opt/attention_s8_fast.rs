@@ -5,11 +5,12 @@
 //! features accumulate at once (contiguous, vectorisable). Each feature
 //! still receives the same f32 terms in the same key order from 0.0, so
 //! every sum is bit-identical; scores (exact int32 dots, then the same f32
-//! scaling) and the softmax are the reference's own functions.
+//! scaling) and the softmax are the reference's own functions; the output
+//! quantisation is [`quantize_f32_fast`] (the reference's bits).
 
 use crate::kernels::activation::softmax_row;
 use crate::kernels::attention::{attention_s8, dot_s8_asym};
-use crate::kernels::requant::quantize_f32;
+use crate::kernels::requant::quantize_f32_fast;
 use crate::kernels::{AttnShape, KernelError, QParams, MAX_DOT_LEN};
 
 /// Widest head the accumulator row holds; wider heads take the reference.
@@ -60,7 +61,7 @@ pub fn attention_s8_fast(
                 }
             }
             for (o, &a) in oh.iter_mut().zip(acc.iter()) {
-                *o = quantize_f32(a * v_q.scale, out_q.scale, out_q.zero_point);
+                *o = quantize_f32_fast(a * v_q.scale, out_q.scale, out_q.zero_point);
             }
         }
     }

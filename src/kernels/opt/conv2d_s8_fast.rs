@@ -10,12 +10,11 @@
 //! the rows of a matrix product with those columns ([`gemm_s8_blocks`]): no weight
 //! re-layout. The sums are exact integers (see `gemm_s8_blocks`), then the same
 //! saturating bias add and requantisation as the reference, each channel's
-//! decoded once per block ([`ChannelRequant`], exact).
+//! read once per block ([`requant_into`], exact).
 
 use super::gemm_s8::{gemm_s8_blocks, COLS};
-use super::requant_block::requant_padded;
+use super::requant_block::{requant_into, Stage};
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
-use crate::kernels::requant::ChannelRequant;
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
 
@@ -101,13 +100,16 @@ pub fn conv2d_s8_fast(
                 rq.mult.get(oc).copied().unwrap_or(0),
                 rq.shift.get(oc).copied().unwrap_or(0),
             );
-            let c = ChannelRequant::new(b, m, sh, rq.out_zp, rq.act_min, rq.act_max);
+            let st = Stage {
+                bias: b,
+                mult: m,
+                shift: sh,
+                out_zp: rq.out_zp,
+                act_min: rq.act_min,
+                act_max: rq.act_max,
+            };
             let at = oc * npix + p0;
-            let q = requant_padded(&c, acc);
-            let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
-            for (o, &q) in out.iter_mut().zip(&q) {
-                *o = q;
-            }
+            requant_into(&st, acc, y.get_mut(at..at + acc.len()).unwrap_or(&mut []));
         })?;
     }
     Ok(())

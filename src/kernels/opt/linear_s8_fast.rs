@@ -7,9 +7,8 @@
 //! outputs).
 
 use super::gemm_s8::{gemm_s8, gemm_s8_blocks, COLS};
-use super::requant_block::requant_padded;
+use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
-use crate::kernels::requant::ChannelRequant;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
 
@@ -111,15 +110,15 @@ pub fn linear_s8_fast(
         return Err(KernelError::BadShape);
     };
     linear_s8_acc_blocks(x, x_zp, w, shape.in_dim, m.get(), scratch, |o, r0, acc| {
-        let c = ChannelRequant::new(
-            bias.and_then(|b| b.get(o)).copied().unwrap_or(0),
-            rq.mult.get(o).copied().unwrap_or(0),
-            rq.shift.get(o).copied().unwrap_or(0),
-            rq.out_zp,
-            rq.act_min,
-            rq.act_max,
-        );
-        let q = requant_padded(&c, acc);
+        let st = Stage {
+            bias: bias.and_then(|b| b.get(o)).copied().unwrap_or(0),
+            mult: rq.mult.get(o).copied().unwrap_or(0),
+            shift: rq.shift.get(o).copied().unwrap_or(0),
+            out_zp: rq.out_zp,
+            act_min: rq.act_min,
+            act_max: rq.act_max,
+        };
+        let q = requant_padded(&st, acc);
         for (yo, &q) in block_outputs(y, m, o, r0).zip(&q).take(acc.len()) {
             *yo = q;
         }

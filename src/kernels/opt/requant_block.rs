@@ -9,8 +9,12 @@
 //!   lanes. The low 32 bits of the logical 64-bit shift are those of the
 //!   arithmetic one (the result fits i32). i32 min / max are compare and
 //!   select.
-//! - AVX2: the four accumulators widen to i64 lanes, one signed
-//!   `vpmuldq`, min / max in one instruction each.
+//! - AVX2: from the raw parameters (nothing decoded per block): the four
+//!   accumulators widen to i64 lanes, where `acc + bias` and the left
+//!   shift are exact (`|acc + bias| < 2³²`, `left ≤ 31`) and one clamp to
+//!   the i32 range does both saturations (`sat32(sat32(x)·2^left) =
+//!   sat32(x·2^left)`: both are monotone and saturate the same x); then
+//!   one signed `vpmuldq` (it reads the low dword of each lane).
 //! - Both: the zero point and the activation clamp run on i16 lanes after
 //!   a saturating pack (`clamp(r + zp, lo, hi)` equals
 //!   `clamp(sat16(sat16(r) + zp), lo, hi)`: the saturations are monotone
@@ -23,29 +27,50 @@ use crate::kernels::requant::ChannelRequant;
 
 const _: () = assert!(COLS == 4, "the SIMD output stages take 4 lanes");
 
-/// `c.apply_n(acc)` with the SIMD of `isa` (at most [`isa::detected`]).
+/// One channel's output stage as given (`requantize(acc.saturating_add(
+/// bias), mult, shift, out_zp, act_min, act_max)`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Stage {
+    pub bias: i32,
+    pub mult: i32,
+    pub shift: i32,
+    pub out_zp: i8,
+    pub act_min: i8,
+    pub act_max: i8,
+}
+
+impl Stage {
+    fn decoded(&self) -> ChannelRequant {
+        let s = self;
+        ChannelRequant::new(s.bias, s.mult, s.shift, s.out_zp, s.act_min, s.act_max)
+    }
+}
+
+/// The stage on one block with the SIMD of `isa` (at most
+/// [`isa::detected`]); equals `ChannelRequant::apply_n`.
 #[inline(always)]
-pub(crate) fn requant_block(isa: Isa, c: &ChannelRequant, acc: [i32; COLS]) -> [i8; COLS] {
+pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS] {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    if !c.reference {
+    // `mult = i32::MIN` is the one SRDHM overflow the SIMD does not take.
+    if st.mult != i32::MIN {
         match isa {
             // SAFETY: `Isa::Avx2` is only ever at or below `isa::detected()`,
             // which saw AVX2 in cpuid (and the OS saving YMM state).
-            Isa::Avx2 => return unsafe { x86::avx2(c, acc) },
+            Isa::Avx2 => return unsafe { x86::avx2(st, acc) },
             // SAFETY: SSE2 is part of the x86_64 baseline.
-            Isa::Sse2 => return unsafe { x86::sse2(c, acc) },
+            Isa::Sse2 => return unsafe { x86::sse2(&st.decoded(), acc) },
             Isa::Portable => {}
         }
     }
     let _ = isa;
-    c.apply_n(acc)
+    st.decoded().apply_n(acc)
 }
 
 /// [`requant_block`] on the first `acc.len() ≤ COLS` sums of a block
 /// (the rest of the result is padding), at [`isa::detected`]'s level.
 #[inline(always)]
-pub(crate) fn requant_padded(c: &ChannelRequant, acc: &[i32]) -> [i8; COLS] {
+pub(crate) fn requant_padded(st: &Stage, acc: &[i32]) -> [i8; COLS] {
     // Whole blocks without the element-wise copy (a `memcpy` call).
     let a = <[i32; COLS]>::try_from(acc).unwrap_or_else(|_| {
         let mut a = [0i32; COLS];
@@ -54,21 +79,36 @@ pub(crate) fn requant_padded(c: &ChannelRequant, acc: &[i32]) -> [i8; COLS] {
         }
         a
     });
-    requant_block(isa::detected(), c, a)
+    requant_block(isa::detected(), st, a)
+}
+
+/// [`requant_padded`] written to `out` (`out.len() == acc.len()`).
+#[inline(always)]
+pub(crate) fn requant_into(st: &Stage, acc: &[i32], out: &mut [i8]) {
+    let q = requant_padded(st, acc);
+    match <&mut [i8; COLS]>::try_from(&mut *out) {
+        Ok(o) => *o = q,
+        // A short last block, element by element.
+        Err(_) => {
+            for (o, &q) in out.iter_mut().zip(&q) {
+                *o = q;
+            }
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{ChannelRequant, COLS};
+    use super::{ChannelRequant, Stage, COLS};
     use core::arch::x86_64::{
-        __m128i, _mm256_add_epi64, _mm256_castsi256_si128, _mm256_cvtepi32_epi64, _mm256_mul_epi32,
-        _mm256_permutevar8x32_epi32, _mm256_set1_epi32, _mm256_set1_epi64x, _mm256_setr_epi32,
-        _mm256_srli_epi64, _mm_add_epi32, _mm_add_epi64, _mm_adds_epi16, _mm_and_si128,
-        _mm_andnot_si128, _mm_cmpgt_epi32, _mm_cvtsi128_si32, _mm_cvtsi32_si128, _mm_max_epi16,
-        _mm_max_epi32, _mm_min_epi16, _mm_min_epi32, _mm_mul_epu32, _mm_or_si128, _mm_packs_epi16,
-        _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32, _mm_set1_epi64x, _mm_setr_epi32,
-        _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32, _mm_srai_epi32, _mm_srli_epi64,
-        _mm_sub_epi32,
+        __m128i, _mm256_add_epi64, _mm256_blendv_epi8, _mm256_castsi256_si128, _mm256_cmpgt_epi64,
+        _mm256_cvtepi32_epi64, _mm256_mul_epi32, _mm256_permutevar8x32_epi32, _mm256_set1_epi64x,
+        _mm256_setr_epi32, _mm256_sll_epi64, _mm256_srli_epi64, _mm_add_epi32, _mm_add_epi64,
+        _mm_adds_epi16, _mm_and_si128, _mm_andnot_si128, _mm_cmpgt_epi32, _mm_cvtsi128_si32,
+        _mm_cvtsi32_si128, _mm_max_epi16, _mm_min_epi16, _mm_mul_epu32, _mm_or_si128,
+        _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32, _mm_set1_epi64x,
+        _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32, _mm_srai_epi32,
+        _mm_srli_epi64, _mm_sub_epi32,
     };
 
     #[inline]
@@ -78,19 +118,20 @@ mod x86 {
     }
 
     /// `(h >> right) + round`, the zero point, the clamps and the i8 pack
-    /// (shared by both levels; SSE2 only).
+    /// (shared by both levels; SSE2 only). `mask` is `2^right − 1`.
     #[inline]
     #[target_feature(enable = "sse2")]
-    fn finish(c: &ChannelRequant, h: __m128i) -> [i8; COLS] {
-        let q = _mm_sra_epi32(h, _mm_cvtsi32_si128(c.right as i32));
-        let rem = _mm_and_si128(h, _mm_set1_epi32(c.mask));
-        let thr = _mm_sub_epi32(_mm_set1_epi32(c.half), _mm_srai_epi32(h, 31));
+    fn finish(h: __m128i, right: i32, mask: i32, zp: i8, lo: i8, hi: i8) -> [i8; COLS] {
+        let q = _mm_sra_epi32(h, _mm_cvtsi32_si128(right));
+        let rem = _mm_and_si128(h, _mm_set1_epi32(mask));
+        let thr = _mm_sub_epi32(_mm_set1_epi32(mask >> 1), _mm_srai_epi32(h, 31));
         // `cmpgt` is −1 where the remainder rounds up.
         let r = _mm_sub_epi32(q, _mm_cmpgt_epi32(rem, thr));
-        // i8 bounds and zero point fit i16; `c.lo + c.zp` is `act_min`.
-        let (zp, lo, hi) = (c.zp as i16, (c.lo + c.zp) as i16, (c.hi + c.zp) as i16);
-        let v = _mm_adds_epi16(_mm_packs_epi32(r, r), _mm_set1_epi16(zp));
-        let v = _mm_min_epi16(_mm_max_epi16(v, _mm_set1_epi16(lo)), _mm_set1_epi16(hi));
+        let v = _mm_adds_epi16(_mm_packs_epi32(r, r), _mm_set1_epi16(zp.into()));
+        let v = _mm_min_epi16(
+            _mm_max_epi16(v, _mm_set1_epi16(lo.into())),
+            _mm_set1_epi16(hi.into()),
+        );
         _mm_cvtsi128_si32(_mm_packs_epi16(v, v))
             .to_le_bytes()
             .map(|b| b as i8)
@@ -127,27 +168,32 @@ mod x86 {
             _mm_and_si128(msign, a),
         );
         let h = _mm_sub_epi32(hu, _mm_add_epi32(corr, corr));
-        finish(c, h)
+        // i8 bounds: `c.lo + c.zp` is `act_min`.
+        let (zp, lo, hi) = (c.zp, c.lo + c.zp, c.hi + c.zp);
+        finish(h, c.right as i32, c.mask, zp as i8, lo as i8, hi as i8)
     }
 
-    /// AVX2 (with its SSE4.1 min / max on 128-bit lanes).
+    /// AVX2, from the raw parameters.
     #[target_feature(enable = "avx2")]
-    pub(super) fn avx2(c: &ChannelRequant, acc: [i32; COLS]) -> [i8; COLS] {
-        let x = load(acc);
-        let over = _mm_cmpgt_epi32(x, _mm_set1_epi32(c.acc_hi));
-        let x = _mm_max_epi32(
-            _mm_min_epi32(x, _mm_set1_epi32(c.acc_hi)),
-            _mm_set1_epi32(c.acc_lo),
+    pub(super) fn avx2(st: &Stage, acc: [i32; COLS]) -> [i8; COLS] {
+        let sh = st.shift.clamp(-31, 31);
+        let (left, right) = (sh.max(0), (-sh).max(0));
+        let x = _mm256_cvtepi32_epi64(load(acc));
+        let x = _mm256_add_epi64(x, _mm256_set1_epi64x(st.bias.into()));
+        let x = _mm256_sll_epi64(x, _mm_cvtsi32_si128(left));
+        let (max, min) = (
+            _mm256_set1_epi64x(i32::MAX.into()),
+            _mm256_set1_epi64x(i32::MIN.into()),
         );
-        let x = _mm_add_epi32(x, _mm_set1_epi32(c.bias));
-        let a = _mm_sll_epi32(x, _mm_cvtsi32_si128(c.left as i32));
-        let a = _mm_or_si128(a, _mm_and_si128(over, _mm_set1_epi32(c.fill)));
-        let p = _mm256_mul_epi32(_mm256_cvtepi32_epi64(a), _mm256_set1_epi32(c.mult));
+        let x = _mm256_blendv_epi8(x, max, _mm256_cmpgt_epi64(x, max));
+        let x = _mm256_blendv_epi8(x, min, _mm256_cmpgt_epi64(min, x));
+        let p = _mm256_mul_epi32(x, _mm256_set1_epi64x(st.mult.into()));
         let p = _mm256_srli_epi64(_mm256_add_epi64(p, _mm256_set1_epi64x(1 << 30)), 31);
         // The low dword of each 64-bit lane, in order.
         let idx = _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6);
         let h = _mm256_castsi256_si128(_mm256_permutevar8x32_epi32(p, idx));
-        finish(c, h)
+        let mask = ((1u32 << right) - 1) as i32;
+        finish(h, right, mask, st.out_zp, st.act_min, st.act_max)
     }
 }
 
@@ -190,18 +236,18 @@ mod tests {
                 pick(&mut rng)
             };
             let (x, y) = (rng.i8(), rng.i8());
-            let c = ChannelRequant::new(
-                pick(&mut rng),
-                m,
-                rng.range_i32(-34, 34),
-                rng.i8(),
-                x.min(y),
-                x.max(y),
-            );
+            let st = Stage {
+                bias: pick(&mut rng),
+                mult: m,
+                shift: rng.range_i32(-34, 34),
+                out_zp: rng.i8(),
+                act_min: x.min(y),
+                act_max: x.max(y),
+            };
             let acc = [0; COLS].map(|_| pick(&mut rng));
-            let want = c.apply_n(acc);
+            let want = st.decoded().apply_n(acc);
             for isa in Isa::available() {
-                assert_eq!(requant_block(isa, &c, acc), want, "{isa:?} {c:?} {acc:?}");
+                assert_eq!(requant_block(isa, &st, acc), want, "{isa:?} {st:?} {acc:?}");
             }
         }
     }
