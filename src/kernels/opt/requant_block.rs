@@ -54,13 +54,15 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
     #[allow(unsafe_code)]
     // `mult = i32::MIN` is the one SRDHM overflow the SIMD does not take.
     if st.mult != i32::MIN {
-        match isa {
-            // SAFETY: `Isa::Avx2` is only ever at or below `isa::detected()`,
-            // which saw AVX2 in cpuid (and the OS saving YMM state).
-            Isa::Avx2 => return unsafe { x86::avx2(st, acc) },
+        // Levels above AVX2 have it too.
+        if isa >= Isa::Avx2 {
+            // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
+            // cpuid (and the OS saving YMM state).
+            return unsafe { x86::avx2(st, acc) };
+        }
+        if isa == Isa::Sse2 {
             // SAFETY: SSE2 is part of the x86_64 baseline.
-            Isa::Sse2 => return unsafe { x86::sse2(&st.decoded(), acc) },
-            Isa::Portable => {}
+            return unsafe { x86::sse2(&st.decoded(), acc) };
         }
     }
     let _ = isa;
@@ -71,14 +73,8 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
 /// (the rest of the result is padding), at [`isa::detected`]'s level.
 #[inline(always)]
 pub(crate) fn requant_padded(st: &Stage, acc: &[i32]) -> [i8; COLS] {
-    // Whole blocks without the element-wise copy (a `memcpy` call).
-    let a = <[i32; COLS]>::try_from(acc).unwrap_or_else(|_| {
-        let mut a = [0i32; COLS];
-        for (d, &s) in a.iter_mut().zip(acc) {
-            *d = s;
-        }
-        a
-    });
+    // A fixed trip count: a copy of `acc.len()` values is a `memcpy` call.
+    let a: [i32; COLS] = core::array::from_fn(|p| acc.get(p).copied().unwrap_or(0));
     requant_block(isa::detected(), st, a)
 }
 
@@ -137,7 +133,9 @@ mod x86 {
             .map(|b| b as i8)
     }
 
-    /// Baseline x86_64.
+    /// Baseline x86_64. (`#[inline]`: callers compiled for the same
+    /// features, e.g. a gemm loop built for AVX2, inline it.)
+    #[inline]
     #[target_feature(enable = "sse2")]
     pub(super) fn sse2(c: &ChannelRequant, acc: [i32; COLS]) -> [i8; COLS] {
         let x = load(acc);
@@ -174,6 +172,7 @@ mod x86 {
     }
 
     /// AVX2, from the raw parameters.
+    #[inline]
     #[target_feature(enable = "avx2")]
     pub(super) fn avx2(st: &Stage, acc: [i32; COLS]) -> [i8; COLS] {
         let sh = st.shift.clamp(-31, 31);
