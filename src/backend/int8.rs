@@ -214,6 +214,7 @@ impl<'w> Int8Linear<'w> {
             self.per_out,
             n.get(),
             &mut scratch,
+            #[inline(always)]
             |o, r0, acc| f(o, r0, acc, n),
         )?;
         Ok(())
@@ -223,48 +224,61 @@ impl<'w> Int8Linear<'w> {
     /// parameters are read once per block.
     fn rows_s8(&self, x: &[i8], xp: Int8Point, y: &mut [i8], e: Emit) -> Result<(), Error> {
         let (mult, shift, scale, bias) = (&self.mult, &self.shift, &self.scale, &self.bias);
-        self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
-            let b = bias.get(o).unwrap_or(0);
-            let ys = block_outputs(y, n, o, r0).take(acc.len());
-            match e {
-                Emit::Requant { zp, lo } => {
-                    let st = Stage {
-                        bias: b,
-                        mult: mult.get(o).unwrap_or(0),
-                        shift: shift.get(o).unwrap_or(0),
-                        out_zp: zp,
-                        act_min: lo,
-                        act_max: i8::MAX,
-                    };
-                    let q = requant_padded(&st, acc);
-                    for (yo, &q) in ys.zip(&q) {
-                        *yo = q;
+        // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
+        self.rows_blocks(
+            x,
+            xp,
+            y.len(),
+            #[inline(always)]
+            |o, r0, acc, n| {
+                let b = bias.get(o).unwrap_or(0);
+                let ys = block_outputs(y, n, o, r0).take(acc.len());
+                match e {
+                    Emit::Requant { zp, lo } => {
+                        let st = Stage {
+                            bias: b,
+                            mult: mult.get(o).unwrap_or(0),
+                            shift: shift.get(o).unwrap_or(0),
+                            out_zp: zp,
+                            act_min: lo,
+                            act_max: i8::MAX,
+                        };
+                        let q = requant_padded(&st, acc);
+                        for (yo, &q) in ys.zip(&q) {
+                            *yo = q;
+                        }
+                    }
+                    Emit::Mish(yp) => {
+                        let s = xp.scale * scale.get(o).unwrap_or(0.0);
+                        for (yo, &a) in ys.zip(acc) {
+                            let mut v = [a.saturating_add(b) as f32 * s];
+                            mish_f32(&mut v);
+                            *yo = yp.quant(v[0]);
+                        }
                     }
                 }
-                Emit::Mish(yp) => {
-                    let s = xp.scale * scale.get(o).unwrap_or(0.0);
-                    for (yo, &a) in ys.zip(acc) {
-                        let mut v = [a.saturating_add(b) as f32 * s];
-                        mish_f32(&mut v);
-                        *yo = yp.quant(v[0]);
-                    }
-                }
-            }
-        })
+            },
+        )
     }
 
     /// int8 rows `x` to the real values of the accumulators (no activation).
     fn rows_to_f32(&self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
         let (scale, bias) = (&self.scale, &self.bias);
-        self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
-            let (b, s) = (
-                bias.get(o).unwrap_or(0),
-                xp.scale * scale.get(o).unwrap_or(0.0),
-            );
-            for (yo, &a) in block_outputs(y, n, o, r0).zip(acc) {
-                *yo = a.saturating_add(b) as f32 * s;
-            }
-        })
+        self.rows_blocks(
+            x,
+            xp,
+            y.len(),
+            #[inline(always)]
+            |o, r0, acc, n| {
+                let (b, s) = (
+                    bias.get(o).unwrap_or(0),
+                    xp.scale * scale.get(o).unwrap_or(0.0),
+                );
+                for (yo, &a) in block_outputs(y, n, o, r0).zip(acc) {
+                    *yo = a.saturating_add(b) as f32 * s;
+                }
+            },
+        )
     }
 
     /// Float rows, quantised at `xp` on the stack [`COLS`] rows at a time
@@ -453,20 +467,31 @@ impl<'w> Backend<'w> for Int8Backend {
         // Sized for these maps: zeroing the whole FAST_SCRATCH on each of the
         // 112 rows per plan cost ~0.5 M instructions.
         let mut scratch = [0i16; COLS * POINTWISE_C_MAX];
-        let emit = |o: usize, col0: usize, acc: &[i32]| {
-            let (b, sw) = (l.bias.get(o).unwrap_or(0), l.scale.get(o).unwrap_or(0.0));
-            let s = xp.scale * sw;
-            let at = o * map.w + col0;
-            for (v, &a) in y
-                .get_mut(at..at + acc.len())
-                .unwrap_or(&mut [])
-                .iter_mut()
-                .zip(acc)
-            {
-                *v = a.saturating_add(b) as f32 * s;
-            }
-        };
-        pointwise_row_s8_acc(map, x, xp.zero_point, l.w, l.out, row, &mut scratch, emit)?;
+        let (w, out, zp) = (l.w, l.out, xp.zero_point);
+        // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
+        pointwise_row_s8_acc(
+            map,
+            x,
+            zp,
+            w,
+            out,
+            row,
+            &mut scratch,
+            #[inline(always)]
+            |o: usize, col0: usize, acc: &[i32]| {
+                let (b, sw) = (l.bias.get(o).unwrap_or(0), l.scale.get(o).unwrap_or(0.0));
+                let s = xp.scale * sw;
+                let at = o * map.w + col0;
+                for (v, &a) in y
+                    .get_mut(at..at + acc.len())
+                    .unwrap_or(&mut [])
+                    .iter_mut()
+                    .zip(acc)
+                {
+                    *v = a.saturating_add(b) as f32 * s;
+                }
+            },
+        )?;
         Ok(())
     }
 

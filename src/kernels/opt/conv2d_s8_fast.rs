@@ -92,25 +92,35 @@ pub fn conv2d_s8_fast(
                 }
             }
         };
-        gemm_s8_blocks(wg, d.cout_g, len, npix, scratch, fill, |o, p0, acc| {
-            let oc = oc0 + o;
-            // The channel's output stage, read once per block.
-            let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
-            let (m, sh) = (
-                rq.mult.get(oc).copied().unwrap_or(0),
-                rq.shift.get(oc).copied().unwrap_or(0),
-            );
-            let st = Stage {
-                bias: b,
-                mult: m,
-                shift: sh,
-                out_zp: rq.out_zp,
-                act_min: rq.act_min,
-                act_max: rq.act_max,
-            };
-            let at = oc * npix + p0;
-            requant_into(&st, acc, y.get_mut(at..at + acc.len()).unwrap_or(&mut []));
-        })?;
+        // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
+        gemm_s8_blocks(
+            wg,
+            d.cout_g,
+            len,
+            npix,
+            scratch,
+            fill,
+            #[inline(always)]
+            |o, p0, acc| {
+                let oc = oc0 + o;
+                // The channel's output stage, read once per block.
+                let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
+                let (m, sh) = (
+                    rq.mult.get(oc).copied().unwrap_or(0),
+                    rq.shift.get(oc).copied().unwrap_or(0),
+                );
+                let st = Stage {
+                    bias: b,
+                    mult: m,
+                    shift: sh,
+                    out_zp: rq.out_zp,
+                    act_min: rq.act_min,
+                    act_max: rq.act_max,
+                };
+                let at = oc * npix + p0;
+                requant_into(&st, acc, y.get_mut(at..at + acc.len()).unwrap_or(&mut []));
+            },
+        )?;
     }
     Ok(())
 }

@@ -109,18 +109,28 @@ pub fn linear_s8_fast(
     let Some(m) = NonZeroUsize::new(shape.out_dim) else {
         return Err(KernelError::BadShape);
     };
-    linear_s8_acc_blocks(x, x_zp, w, shape.in_dim, m.get(), scratch, |o, r0, acc| {
-        let st = Stage {
-            bias: bias.and_then(|b| b.get(o)).copied().unwrap_or(0),
-            mult: rq.mult.get(o).copied().unwrap_or(0),
-            shift: rq.shift.get(o).copied().unwrap_or(0),
-            out_zp: rq.out_zp,
-            act_min: rq.act_min,
-            act_max: rq.act_max,
-        };
-        let q = requant_padded(&st, acc);
-        for (yo, &q) in block_outputs(y, m, o, r0).zip(&q).take(acc.len()) {
-            *yo = q;
-        }
-    })
+    // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
+    linear_s8_acc_blocks(
+        x,
+        x_zp,
+        w,
+        shape.in_dim,
+        m.get(),
+        scratch,
+        #[inline(always)]
+        |o, r0, acc| {
+            let st = Stage {
+                bias: bias.and_then(|b| b.get(o)).copied().unwrap_or(0),
+                mult: rq.mult.get(o).copied().unwrap_or(0),
+                shift: rq.shift.get(o).copied().unwrap_or(0),
+                out_zp: rq.out_zp,
+                act_min: rq.act_min,
+                act_max: rq.act_max,
+            };
+            let q = requant_padded(&st, acc);
+            for (yo, &q) in block_outputs(y, m, o, r0).zip(&q).take(acc.len()) {
+                *yo = q;
+            }
+        },
+    )
 }
