@@ -339,9 +339,11 @@ mod tests {
             (127, -128, 127),
             (-128, -3, 5),
         ];
-        for &m in &EDGES {
-            for shift in -33..=33 {
-                for &b in &EDGES {
+        // Under Miri every third edge value and shift (the grid is ~2.5 M calls).
+        let step = if cfg!(miri) { 3 } else { 1 };
+        for &m in EDGES.iter().step_by(step) {
+            for shift in (-33..=33).step_by(step) {
+                for &b in EDGES.iter().step_by(step) {
                     for &(zp, lo, hi) in &acts {
                         let c = ChannelRequant::new(b, m, shift, zp, lo, hi);
                         for &acc in &EDGES {
@@ -398,7 +400,8 @@ mod tests {
             );
         };
         let zps = [0i8, -128, 127, 5, -77];
-        for k in -1100..=1100 {
+        let step = if cfg!(miri) { 37 } else { 1 };
+        for k in (-1100..=1100).step_by(step) {
             let tie = k as f32 + 0.5;
             for v in [
                 tie,
