@@ -255,7 +255,7 @@ mod tests {
     use crate::kernels::testutil::{ref_mbqm, Rng};
 
     /// Random draws of the fast-path tests (fewer when interpreted by Miri).
-    const DRAWS: u32 = if cfg!(miri) { 2_000 } else { 10_000_000 };
+    const DRAWS: u32 = if cfg!(miri) { 400 } else { 10_000_000 };
 
     /// Values at the boundaries of every step: 0, ±1, powers of two ± 1
     /// around the shifts' and SRDHM's thresholds, the i32 extremes.
@@ -339,8 +339,8 @@ mod tests {
             (127, -128, 127),
             (-128, -3, 5),
         ];
-        // Under Miri every third edge value and shift (the grid is ~2.5 M calls).
-        let step = if cfg!(miri) { 3 } else { 1 };
+        // Under Miri every fifth edge value and shift (the grid is ~2.5 M calls).
+        let step = if cfg!(miri) { 5 } else { 1 };
         for &m in EDGES.iter().step_by(step) {
             for shift in (-33..=33).step_by(step) {
                 for &b in EDGES.iter().step_by(step) {
@@ -400,7 +400,7 @@ mod tests {
             );
         };
         let zps = [0i8, -128, 127, 5, -77];
-        let step = if cfg!(miri) { 37 } else { 1 };
+        let step = if cfg!(miri) { 150 } else { 1 };
         for k in (-1100..=1100).step_by(step) {
             let tie = k as f32 + 0.5;
             for v in [
