@@ -9,11 +9,12 @@
 //! term is skipped, i.e. 0). The weight rows of the blob are then exactly
 //! the rows of a matrix product with those columns ([`gemm_s8_blocks`]): no weight
 //! re-layout. The sums are exact integers (see `gemm_s8_blocks`), then the same
-//! saturating bias add and [`requantize`] as the reference.
+//! saturating bias add and requantisation as the reference, each channel's
+//! read once per block ([`requant_into`], exact).
 
 use super::gemm_s8::{gemm_s8_blocks, COLS};
+use super::requant_block::{requant_into, Stage};
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
-use crate::kernels::requant::requantize;
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
 
@@ -91,21 +92,35 @@ pub fn conv2d_s8_fast(
                 }
             }
         };
-        gemm_s8_blocks(wg, d.cout_g, len, npix, scratch, fill, |o, p0, acc| {
-            let oc = oc0 + o;
-            // The channel's output stage, read once per block.
-            let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
-            let (m, sh) = (
-                rq.mult.get(oc).copied().unwrap_or(0),
-                rq.shift.get(oc).copied().unwrap_or(0),
-            );
-            let at = oc * npix + p0;
-            let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
-            for (out, &a) in out.iter_mut().zip(acc) {
-                let a = a.saturating_add(b);
-                *out = requantize(a, m, sh, rq.out_zp, rq.act_min, rq.act_max);
-            }
-        })?;
+        // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
+        gemm_s8_blocks(
+            wg,
+            d.cout_g,
+            len,
+            npix,
+            scratch,
+            fill,
+            #[inline(always)]
+            |o, p0, acc| {
+                let oc = oc0 + o;
+                // The channel's output stage, read once per block.
+                let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
+                let (m, sh) = (
+                    rq.mult.get(oc).copied().unwrap_or(0),
+                    rq.shift.get(oc).copied().unwrap_or(0),
+                );
+                let st = Stage {
+                    bias: b,
+                    mult: m,
+                    shift: sh,
+                    out_zp: rq.out_zp,
+                    act_min: rq.act_min,
+                    act_max: rq.act_max,
+                };
+                let at = oc * npix + p0;
+                requant_into(&st, acc, y.get_mut(at..at + acc.len()).unwrap_or(&mut []));
+            },
+        )?;
     }
     Ok(())
 }

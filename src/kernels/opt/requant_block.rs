@@ -1,0 +1,253 @@
+//! [`ChannelRequant`] on one block of [`COLS`] accumulators with SIMD
+//! (x86_64): LLVM keeps the portable sequence scalar (the signed 32 × 32 →
+//! 64-bit products have no SSE2 instruction), so it is written out here.
+//! Same steps as [`ChannelRequant::apply_n`], so the same bytes:
+//!
+//! - SSE2 (baseline): `pmuludq` gives the unsigned products; the signed
+//!   one differs by `2³²·C`, `C = [a < 0]·m + [m < 0]·a` (mod 2⁶⁴), which
+//!   changes `(p + 2³⁰) >> 31` by exactly `2C`: subtracted in 32-bit
+//!   lanes. The low 32 bits of the logical 64-bit shift are those of the
+//!   arithmetic one (the result fits i32). i32 min / max are compare and
+//!   select.
+//! - AVX2: from the raw parameters (nothing decoded per block): the four
+//!   accumulators widen to i64 lanes, where `acc + bias` and the left
+//!   shift are exact (`|acc + bias| < 2³²`, `left ≤ 31`) and one clamp to
+//!   the i32 range does both saturations (`sat32(sat32(x)·2^left) =
+//!   sat32(x·2^left)`: both are monotone and saturate the same x); then
+//!   one signed `vpmuldq` (it reads the low dword of each lane).
+//! - Both: the zero point and the activation clamp run on i16 lanes after
+//!   a saturating pack (`clamp(r + zp, lo, hi)` equals
+//!   `clamp(sat16(sat16(r) + zp), lo, hi)`: the saturations are monotone
+//!   and only move values that lie outside `[lo, hi]` anyway), then a
+//!   saturating pack to i8.
+
+use super::gemm_s8::COLS;
+use super::isa::{self, Isa};
+use crate::kernels::requant::ChannelRequant;
+
+const _: () = assert!(COLS == 4, "the SIMD output stages take 4 lanes");
+
+/// One channel's output stage as given (`requantize(acc.saturating_add(
+/// bias), mult, shift, out_zp, act_min, act_max)`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Stage {
+    pub bias: i32,
+    pub mult: i32,
+    pub shift: i32,
+    pub out_zp: i8,
+    pub act_min: i8,
+    pub act_max: i8,
+}
+
+impl Stage {
+    fn decoded(&self) -> ChannelRequant {
+        let s = self;
+        ChannelRequant::new(s.bias, s.mult, s.shift, s.out_zp, s.act_min, s.act_max)
+    }
+}
+
+/// The stage on one block with the SIMD of `isa` (at most
+/// [`isa::detected`]); equals `ChannelRequant::apply_n`.
+#[inline(always)]
+pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS] {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    // `mult = i32::MIN` is the one SRDHM overflow the SIMD does not take.
+    if st.mult != i32::MIN {
+        // Levels above AVX2 have it too.
+        if isa >= Isa::Avx2 {
+            // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
+            // cpuid (and the OS saving YMM state).
+            return unsafe { x86::avx2(st, acc) };
+        }
+        if isa == Isa::Sse2 {
+            // SAFETY: SSE2 is part of the x86_64 baseline.
+            return unsafe { x86::sse2(&st.decoded(), acc) };
+        }
+    }
+    let _ = isa;
+    st.decoded().apply_n(acc)
+}
+
+/// [`requant_block`] on the first `acc.len() ≤ COLS` sums of a block
+/// (the rest of the result is padding), at [`isa::detected`]'s level.
+#[inline(always)]
+pub(crate) fn requant_padded(st: &Stage, acc: &[i32]) -> [i8; COLS] {
+    // A fixed trip count: a copy of `acc.len()` values is a `memcpy` call.
+    let a: [i32; COLS] = core::array::from_fn(|p| acc.get(p).copied().unwrap_or(0));
+    requant_block(isa::detected(), st, a)
+}
+
+/// [`requant_padded`] written to `out` (`out.len() == acc.len()`).
+#[inline(always)]
+pub(crate) fn requant_into(st: &Stage, acc: &[i32], out: &mut [i8]) {
+    let q = requant_padded(st, acc);
+    match <&mut [i8; COLS]>::try_from(&mut *out) {
+        Ok(o) => *o = q,
+        // A short last block, element by element.
+        Err(_) => {
+            for (o, &q) in out.iter_mut().zip(&q) {
+                *o = q;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{ChannelRequant, Stage, COLS};
+    use core::arch::x86_64::{
+        __m128i, _mm256_add_epi64, _mm256_blendv_epi8, _mm256_castsi256_si128, _mm256_cmpgt_epi64,
+        _mm256_cvtepi32_epi64, _mm256_mul_epi32, _mm256_permutevar8x32_epi32, _mm256_set1_epi64x,
+        _mm256_setr_epi32, _mm256_sll_epi64, _mm256_srli_epi64, _mm_add_epi32, _mm_add_epi64,
+        _mm_adds_epi16, _mm_and_si128, _mm_andnot_si128, _mm_cmpgt_epi32, _mm_cvtsi128_si32,
+        _mm_cvtsi32_si128, _mm_max_epi16, _mm_min_epi16, _mm_mul_epu32, _mm_or_si128,
+        _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32, _mm_set1_epi64x,
+        _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32, _mm_srai_epi32,
+        _mm_srli_epi64, _mm_sub_epi32,
+    };
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn load(acc: [i32; COLS]) -> __m128i {
+        _mm_setr_epi32(acc[0], acc[1], acc[2], acc[3])
+    }
+
+    /// `(h >> right) + round`, the zero point, the clamps and the i8 pack
+    /// (shared by both levels; SSE2 only). `mask` is `2^right − 1`.
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn finish(h: __m128i, right: i32, mask: i32, zp: i8, lo: i8, hi: i8) -> [i8; COLS] {
+        let q = _mm_sra_epi32(h, _mm_cvtsi32_si128(right));
+        let rem = _mm_and_si128(h, _mm_set1_epi32(mask));
+        let thr = _mm_sub_epi32(_mm_set1_epi32(mask >> 1), _mm_srai_epi32(h, 31));
+        // `cmpgt` is −1 where the remainder rounds up.
+        let r = _mm_sub_epi32(q, _mm_cmpgt_epi32(rem, thr));
+        let v = _mm_adds_epi16(_mm_packs_epi32(r, r), _mm_set1_epi16(zp.into()));
+        let v = _mm_min_epi16(
+            _mm_max_epi16(v, _mm_set1_epi16(lo.into())),
+            _mm_set1_epi16(hi.into()),
+        );
+        _mm_cvtsi128_si32(_mm_packs_epi16(v, v))
+            .to_le_bytes()
+            .map(|b| b as i8)
+    }
+
+    /// Baseline x86_64. (`#[inline]`: callers compiled for the same
+    /// features, e.g. a gemm loop built for AVX2, inline it.)
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    pub(super) fn sse2(c: &ChannelRequant, acc: [i32; COLS]) -> [i8; COLS] {
+        let x = load(acc);
+        let set = _mm_set1_epi32;
+        // min(x, acc_hi), max(.., acc_lo) by compare and select; `over`
+        // also marks the saturated positive values.
+        let hi = set(c.acc_hi);
+        let over = _mm_cmpgt_epi32(x, hi);
+        let x = _mm_or_si128(_mm_and_si128(over, hi), _mm_andnot_si128(over, x));
+        let lo = set(c.acc_lo);
+        let under = _mm_cmpgt_epi32(lo, x);
+        let x = _mm_or_si128(_mm_and_si128(under, lo), _mm_andnot_si128(under, x));
+        let x = _mm_add_epi32(x, set(c.bias));
+        let a = _mm_sll_epi32(x, _mm_cvtsi32_si128(c.left as i32));
+        let a = _mm_or_si128(a, _mm_and_si128(over, set(c.fill)));
+        // Unsigned products of lanes 0, 2 and 1, 3, + 2³⁰, >> 31.
+        let m = set(c.mult);
+        let nudge = _mm_set1_epi64x(1 << 30);
+        let even = _mm_srli_epi64(_mm_add_epi64(_mm_mul_epu32(a, m), nudge), 31);
+        let odd = _mm_mul_epu32(_mm_srli_epi64(a, 32), m);
+        let odd = _mm_srli_epi64(_mm_add_epi64(odd, nudge), 31);
+        let low = _mm_set1_epi64x(0xffff_ffff);
+        let hu = _mm_or_si128(_mm_and_si128(even, low), _mm_slli_epi64(odd, 32));
+        // The signed correction 2C.
+        let msign = set(c.mult >> 31);
+        let corr = _mm_add_epi32(
+            _mm_and_si128(_mm_srai_epi32(a, 31), m),
+            _mm_and_si128(msign, a),
+        );
+        let h = _mm_sub_epi32(hu, _mm_add_epi32(corr, corr));
+        // i8 bounds: `c.lo + c.zp` is `act_min`.
+        let (zp, lo, hi) = (c.zp, c.lo + c.zp, c.hi + c.zp);
+        finish(h, c.right as i32, c.mask, zp as i8, lo as i8, hi as i8)
+    }
+
+    /// AVX2, from the raw parameters.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn avx2(st: &Stage, acc: [i32; COLS]) -> [i8; COLS] {
+        let sh = st.shift.clamp(-31, 31);
+        let (left, right) = (sh.max(0), (-sh).max(0));
+        let x = _mm256_cvtepi32_epi64(load(acc));
+        let x = _mm256_add_epi64(x, _mm256_set1_epi64x(st.bias.into()));
+        let x = _mm256_sll_epi64(x, _mm_cvtsi32_si128(left));
+        let (max, min) = (
+            _mm256_set1_epi64x(i32::MAX.into()),
+            _mm256_set1_epi64x(i32::MIN.into()),
+        );
+        let x = _mm256_blendv_epi8(x, max, _mm256_cmpgt_epi64(x, max));
+        let x = _mm256_blendv_epi8(x, min, _mm256_cmpgt_epi64(min, x));
+        let p = _mm256_mul_epi32(x, _mm256_set1_epi64x(st.mult.into()));
+        let p = _mm256_srli_epi64(_mm256_add_epi64(p, _mm256_set1_epi64x(1 << 30)), 31);
+        // The low dword of each 64-bit lane, in order.
+        let idx = _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6);
+        let h = _mm256_castsi256_si128(_mm256_permutevar8x32_epi32(p, idx));
+        let mask = ((1u32 << right) - 1) as i32;
+        finish(h, right, mask, st.out_zp, st.act_min, st.act_max)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+    use crate::kernels::testutil::Rng;
+
+    /// Every available level equals the portable `apply_n` on edge and
+    /// random parameters (the latter equals the reference: requant.rs).
+    #[test]
+    fn every_isa_equals_the_portable_stage() {
+        const E: [i32; 13] = [
+            i32::MIN,
+            i32::MIN + 1,
+            -(1 << 30),
+            -65_537,
+            -129,
+            -1,
+            0,
+            1,
+            127,
+            65_536,
+            1 << 30,
+            i32::MAX - 1,
+            i32::MAX,
+        ];
+        let mut rng = Rng::new(0x51d);
+        let n = if cfg!(miri) { 200 } else { 2_000_000 };
+        for i in 0..n {
+            let pick = |rng: &mut Rng| match rng.next_u32() % 3 {
+                0 => E[rng.range_usize(0, E.len() - 1)],
+                1 => rng.range_i32(-100_000, 100_000),
+                _ => rng.next_u32() as i32,
+            };
+            let m = if i % 3 == 0 {
+                rng.range_i32(1 << 30, i32::MAX)
+            } else {
+                pick(&mut rng)
+            };
+            let (x, y) = (rng.i8(), rng.i8());
+            let st = Stage {
+                bias: pick(&mut rng),
+                mult: m,
+                shift: rng.range_i32(-34, 34),
+                out_zp: rng.i8(),
+                act_min: x.min(y),
+                act_max: x.max(y),
+            };
+            let acc = [0; COLS].map(|_| pick(&mut rng));
+            let want = st.decoded().apply_n(acc);
+            for isa in Isa::available() {
+                assert_eq!(requant_block(isa, &st, acc), want, "{isa:?} {st:?} {acc:?}");
+            }
+        }
+    }
+}
