@@ -57,6 +57,14 @@ pub struct QuantizeArgs {
     /// point's values pooled over the scenes.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
+    /// How each output channel's weight scale is chosen.
+    #[arg(long, value_enum, default_value_t = WeightScale::Maxabs)]
+    pub weight_scale: WeightScale,
+    /// Empirical bias correction (Nagel et al. 2019): subtract each
+    /// layer's expected output error from its quantised weights, on the
+    /// calibration scenes' mean input, from its bias.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    pub bias_correction: bool,
     /// Val-split scenes on which to report int8 vs f32 agreement (0: none).
     #[arg(long, default_value_t = 64)]
     pub val_scenes: u64,
@@ -76,6 +84,22 @@ pub enum RangeMethod {
     /// The clipping range that minimises the expected squared quantisation
     /// error of the pooled values (rounding inside, clipping outside).
     Mse,
+}
+
+/// How the per-output-channel weight scale `s` is chosen (codes
+/// `clamp(round(w / s), ±127)`).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightScale {
+    /// `max|w| / 127`: no weight clipped.
+    Maxabs,
+    /// Least squared weight error `Σ (w − s·q)²` over clipping scales
+    /// (the per-channel MSE observer of PyTorch / AIMET).
+    Mse,
+    /// Least expected squared output error: the weight errors weighted by
+    /// their input's mean square on the calibration scenes,
+    /// `Σ_j E[x_j²] (w_j − s·q_j)²` (the diagonal of the layer's output
+    /// error `E[(Δw·x)²]`).
+    OutputMse,
 }
 
 /// Histogram bins per point over its min..max (about 8 per int8 step).
@@ -109,24 +133,142 @@ impl Range {
     }
 }
 
-/// Calibration observer of one scene. Pass 1 (`bins` empty): min / max
-/// per point and the layers' points. Pass 2: histograms over `bins`.
+/// How a layer reads its input point's values: rows of `n` features, or
+/// a channel-major map of `n` channels (the encoder maps, below).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Layout {
+    Rows(usize),
+    Chw(usize),
+}
+
+impl Layout {
+    /// Of the input point `x` of a layer with weight shape `shape`.
+    fn of(x: Point, shape: &[usize]) -> Layout {
+        // The raster and the encoder maps are CHW (perception.rs): their
+        // convolutions and 1×1 seg heads read channel planes.
+        let chw = matches!(
+            x,
+            Point::Raster | Point::Enc1 | Point::Enc2 | Point::Enc3 | Point::Enc4
+        );
+        match (chw, shape.get(1)) {
+            (true, Some(&c)) => Layout::Chw(c),
+            _ => Layout::Rows(shape.iter().skip(1).product()),
+        }
+    }
+
+    fn channels(self) -> usize {
+        match self {
+            Layout::Rows(n) | Layout::Chw(n) => n,
+        }
+    }
+}
+
+/// Per channel: the sum, the sum of squares and the count of the values.
+#[derive(Clone, Debug, Default)]
+pub struct Moments {
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+    n: Vec<u64>,
+    /// Rows: the feature of the next value (a point may be observed in
+    /// pieces of a row, e.g. FGSIM's `[Q_c; Q_d]` one half at a time).
+    next: usize,
+}
+
+impl Moments {
+    fn new(channels: usize) -> Self {
+        Moments {
+            sum: vec![0.0; channels],
+            sq: vec![0.0; channels],
+            n: vec![0; channels],
+            next: 0,
+        }
+    }
+
+    /// Adds the values of one observation laid out as `l` (rows: the next
+    /// values of the row-major stream; a map: whole); false if their count
+    /// does not fit the layout.
+    fn add(&mut self, l: Layout, values: &[f32]) -> bool {
+        let c = l.channels();
+        let whole = matches!(l, Layout::Chw(_));
+        if c == 0 || (whole && !values.len().is_multiple_of(c)) {
+            return false;
+        }
+        let (block, first) = (values.len() / c, self.next);
+        self.next = (first + values.len()) % c;
+        for (i, &v) in values.iter().enumerate() {
+            let j = if whole { i / block } else { (first + i) % c };
+            let v = f64::from(v);
+            self.sum[j] += v;
+            self.sq[j] += v * v;
+            self.n[j] += 1;
+        }
+        true
+    }
+
+    fn merge(&mut self, o: &Moments) {
+        self.sum.iter_mut().zip(&o.sum).for_each(|(a, b)| *a += b);
+        self.sq.iter_mut().zip(&o.sq).for_each(|(a, b)| *a += b);
+        self.n.iter_mut().zip(&o.n).for_each(|(a, b)| *a += b);
+    }
+
+    /// Per channel (mean, mean square); 0 for a channel never seen.
+    fn means(&self) -> (Vec<f64>, Vec<f64>) {
+        let div = |s: &[f64]| -> Vec<f64> {
+            s.iter()
+                .zip(&self.n)
+                .map(|(&s, &n)| if n > 0 { s / n as f64 } else { 0.0 })
+                .collect()
+        };
+        (div(&self.sum), div(&self.sq))
+    }
+}
+
+/// Per-channel values `v` expanded to a weight row of `per_out` entries
+/// (weight `j` reads input channel `j / (per_out / channels)`).
+fn per_weight(v: &[f64], per_out: usize) -> Vec<f64> {
+    let group = (per_out / v.len().max(1)).max(1);
+    (0..per_out)
+        .map(|j| v.get(j / group).copied().unwrap_or(0.0))
+        .collect()
+}
+
+/// Calibration observer of one scene. Pass 1 (`second` false): min / max
+/// per point and the layers' points. Pass 2: histograms over `bins` and
+/// the per-channel moments of the layer inputs in `layouts`.
 #[derive(Default)]
 struct Calib {
     ranges: BTreeMap<Point, Range>,
+    second: bool,
     /// Pass 2: each point's histogram range, and its counts.
     bins: BTreeMap<Point, Range>,
     hist: BTreeMap<Point, Vec<u64>>,
+    /// Pass 2: the layouts in which layers read each point, and the
+    /// point's moments in each.
+    layouts: BTreeMap<Point, Vec<Layout>>,
+    moments: BTreeMap<(Point, Layout), Moments>,
+    /// A point observed with a length its layout does not divide.
+    misfit: Option<(Point, usize)>,
     /// Layer prefix → (input point, output point), every use.
     layers: BTreeMap<String, Vec<(Point, Point)>>,
 }
 
 impl Observer for Calib {
     fn observe(&mut self, point: Point, values: &[f32]) {
-        if let Some(r) = self.bins.get(&point) {
-            let h = self.hist.entry(point).or_insert_with(|| vec![0; HIST_BINS]);
-            for &v in values {
-                h[r.bin(v)] += 1;
+        if self.second {
+            if let Some(r) = self.bins.get(&point) {
+                let h = self.hist.entry(point).or_insert_with(|| vec![0; HIST_BINS]);
+                for &v in values {
+                    h[r.bin(v)] += 1;
+                }
+            }
+            for &l in self.layouts.get(&point).map_or(&[][..], |v| &v[..]) {
+                let m = self
+                    .moments
+                    .entry((point, l))
+                    .or_insert_with(|| Moments::new(l.channels()));
+                if !m.add(l, values) {
+                    self.misfit = Some((point, values.len()));
+                }
             }
             return;
         }
@@ -229,25 +371,127 @@ pub fn act_qparams(lo: f32, hi: f32) -> (f32, i8) {
     (scale as f32, zp as i8)
 }
 
-/// Per-output-channel symmetric int8 weights: `(q, scale)`.
+/// Codes of `row` at scale `s`: `clamp(round(w / s), ±127)`.
+fn weight_codes(row: &[f32], s: f32) -> impl Iterator<Item = i8> + '_ {
+    row.iter()
+        .map(move |&v| (v / s).round().clamp(-127.0, 127.0) as i8)
+}
+
+/// `Σ_j imp_j (w_j − s·q_j)²` of `row` quantised at scale `s`, the error
+/// of the dequantised weights as the runtime's f32 products see them.
+fn weight_error(row: &[f32], s: f32, imp: &[f64]) -> f64 {
+    row.iter()
+        .zip(weight_codes(row, s))
+        .zip(imp)
+        .map(|((&w, q), &i)| {
+            let d = f64::from(w) - f64::from(s) * f64::from(q);
+            i * d * d
+        })
+        .sum()
+}
+
+/// Clipping scales tried per channel by [`quantize_weights_search`]:
+/// `α · max|w| / 127` for `α = 1 − k / (2·CLIP_GRID)`, `k = 0..=CLIP_GRID`
+/// (down to half the max-abs scale, in steps of 0.5 %).
+pub const CLIP_GRID: usize = 100;
+
+/// Per-output-channel symmetric int8 weights at `max|w| / 127`: `(q, scale)`.
 pub fn quantize_weights(w: &[f32], channels: usize) -> (Vec<i8>, Vec<f32>) {
+    quantize_weights_by(w, channels, |_, m| m / 127.0)
+}
+
+/// Per-output-channel symmetric int8 weights at the scale of least
+/// [`weight_error`] with per-weight importance `imp` (one per weight of a
+/// row: all 1 for the weights' own MSE) among the [`CLIP_GRID`] clipping
+/// scales; ties keep the larger scale, so a channel without outliers keeps
+/// max-abs.
+pub fn quantize_weights_search(w: &[f32], channels: usize, imp: &[f64]) -> (Vec<i8>, Vec<f32>) {
+    quantize_weights_by(w, channels, |row, m| {
+        let base = m / 127.0;
+        let mut best = (weight_error(row, base, imp), base);
+        for k in 1..=CLIP_GRID {
+            let s = base * (1.0 - k as f32 / (2 * CLIP_GRID) as f32);
+            let e = weight_error(row, s, imp);
+            if e < best.0 {
+                best = (e, s);
+            }
+        }
+        best.1
+    })
+}
+
+/// Per channel `scale(row, max|w|)` (1 for an all-zero row) and the codes.
+fn quantize_weights_by(
+    w: &[f32],
+    channels: usize,
+    scale: impl Fn(&[f32], f32) -> f32,
+) -> (Vec<i8>, Vec<f32>) {
     let per = w.len() / channels.max(1);
     let mut q = Vec::with_capacity(w.len());
     let mut scales = Vec::with_capacity(channels);
     for row in w.chunks_exact(per.max(1)) {
         let m = row.iter().fold(0.0f32, |a, &v| a.max(v.abs()));
-        let s = if m > 0.0 { m / 127.0 } else { 1.0 };
+        let s = if m > 0.0 { scale(row, m) } else { 1.0 };
         scales.push(s);
-        q.extend(
-            row.iter()
-                .map(|&v| (v / s).round().clamp(-127.0, 127.0) as i8),
-        );
+        q.extend(weight_codes(row, s));
     }
     (q, scales)
 }
 
-/// Per point (lo, hi), and each layer's (input, output) points.
-type Calibration = (BTreeMap<Point, Range>, BTreeMap<String, (Point, Point)>);
+/// Bias correction (Nagel et al. 2019, §4.2): per output channel `c`, the
+/// float bias minus the expected error the quantised weights add to the
+/// layer's output, `b_c − Σ_j (s_c·q_cj − w_cj) · E[x_j]`, with `mean`
+/// the input's mean per weight of a row (so the int8 layer's output has
+/// the float layer's mean on the calibration inputs).
+pub fn corrected_bias(w: &[f32], q: &[i8], scales: &[f32], b: &[f32], mean: &[f64]) -> Vec<f64> {
+    let per = mean.len().max(1);
+    w.chunks_exact(per)
+        .zip(q.chunks_exact(per))
+        .zip(scales.iter().zip(b))
+        .map(|((wr, qr), (&s, &b))| {
+            let err: f64 = wr
+                .iter()
+                .zip(qr)
+                .zip(mean)
+                .map(|((&w, &q), &m)| (f64::from(s) * f64::from(q) - f64::from(w)) * m)
+                .sum();
+            f64::from(b) - err
+        })
+        .collect()
+}
+
+/// What calibration measured.
+struct Calibration {
+    /// Per point (lo, hi).
+    ranges: BTreeMap<Point, Range>,
+    /// Each layer's (input, output) points.
+    layers: BTreeMap<String, (Point, Point)>,
+    /// Pass 2 (when needed): per (input point, layout) of every layer, the
+    /// input's per-channel moments.
+    moments: BTreeMap<(Point, Layout), Moments>,
+}
+
+impl QuantizeArgs {
+    /// Whether calibration needs its second pass.
+    fn second_pass(&self) -> bool {
+        self.range != RangeMethod::Minmax
+            || self.bias_correction
+            || self.weight_scale == WeightScale::OutputMse
+    }
+}
+
+/// The shape of F32 tensor `name` of `blob`, and its values.
+fn f32_tensor(blob: &Blob<'_>, name: &str) -> anyhow::Result<(Vec<f32>, Vec<usize>)> {
+    let t = blob
+        .tensor(name)
+        .map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
+    ensure!(t.dtype() == DType::F32, "{name}: not F32");
+    let v = t.f32().map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+    Ok((
+        v.iter().collect(),
+        t.shape().dims().iter().map(|&d| d as usize).collect(),
+    ))
+}
 
 /// One calibration pass over `inputs`, observers made by `calib`; the
 /// scenes' observers in scene order.
@@ -271,11 +515,13 @@ fn run_pass(
         .collect()
 }
 
-/// Runs the calibration: min / max per point (pass 1), then for `--range
-/// mse|percentile` a histogram per point over that range (pass 2).
+/// Runs the calibration: min / max per point (pass 1), then if
+/// [`QuantizeArgs::second_pass`] a histogram per point over that range
+/// and the layer inputs' moments (pass 2).
 fn calibrate(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Calibration> {
     // Check the blob once up front for a readable error.
     Net::<FloatBackend<f32>>::load(bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let blob = Blob::parse(bytes).map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
     let inputs = (0..args.calib_scenes)
         .into_par_iter()
         .map(|i| {
@@ -306,45 +552,80 @@ fn calibrate(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Calibration> {
             }
         }
     }
-    if args.range == RangeMethod::Minmax {
-        return Ok((ranges, layers));
+    if !args.second_pass() {
+        return Ok(Calibration {
+            ranges,
+            layers,
+            moments: BTreeMap::new(),
+        });
     }
-    let bins: BTreeMap<Point, Range> = ranges.iter().map(|(&p, &r)| (p, r.with_zero())).collect();
+    let bins: BTreeMap<Point, Range> = if args.range == RangeMethod::Minmax {
+        BTreeMap::new()
+    } else {
+        ranges.iter().map(|(&p, &r)| (p, r.with_zero())).collect()
+    };
+    let mut layouts: BTreeMap<Point, Vec<Layout>> = BTreeMap::new();
+    for (name, &(xp, _)) in &layers {
+        let (_, shape) = f32_tensor(&blob, &format!("{name}.weight"))?;
+        let l = layouts.entry(xp).or_default();
+        let lay = Layout::of(xp, &shape);
+        if !l.contains(&lay) {
+            l.push(lay);
+        }
+    }
     let mut hist: BTreeMap<Point, Vec<u64>> = BTreeMap::new();
+    let mut moments: BTreeMap<(Point, Layout), Moments> = BTreeMap::new();
     let pass = run_pass(bytes, &inputs, || Calib {
+        second: true,
         bins: bins.clone(),
+        layouts: layouts.clone(),
         ..Calib::default()
     })?;
     for c in pass {
+        if let Some((p, n)) = c.misfit {
+            bail!("point {p} observed with {n} values, not a multiple of its layer's input width");
+        }
+        if let Some(((p, l), _)) = c.moments.iter().find(|(_, m)| m.next != 0) {
+            bail!("point {p} observed in a partial row of its layer's input width {l:?}");
+        }
         for (p, h) in c.hist {
             let acc = hist.entry(p).or_insert_with(|| vec![0; HIST_BINS]);
             acc.iter_mut().zip(&h).for_each(|(a, b)| *a += b);
         }
+        for (k, m) in c.moments {
+            moments
+                .entry(k)
+                .or_insert_with(|| Moments::new(k.1.channels()))
+                .merge(&m);
+        }
     }
-    let ranges = bins
-        .iter()
-        .map(|(&p, &r)| {
+    if args.range != RangeMethod::Minmax {
+        for (&p, &r) in &bins {
             let h = hist.get(&p).map_or(&[][..], |h| &h[..]);
             let c = match args.range {
                 RangeMethod::Percentile => percentile_range(h, r, args.percentile),
                 _ => mse_range(h, r),
             };
-            (p, c)
-        })
-        .collect();
-    Ok((ranges, layers))
+            ranges.insert(p, c);
+        }
+    }
+    Ok(Calibration {
+        ranges,
+        layers,
+        moments,
+    })
 }
 
 /// The int8 blob of the float blob `bytes`.
 pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
     ensure!(args.calib_scenes > 0, "--calib-scenes must be positive");
-    let (ranges, layers) = calibrate(bytes, args)?;
+    let cal = calibrate(bytes, args)?;
     let blob = Blob::parse(bytes).map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
     let mut qp: BTreeMap<Point, (f32, i8)> = BTreeMap::new();
     let mut w = BlobWriter::new();
     for p in Point::ALL {
         // The raster is byte/255 exactly: its codes are byte − 128.
-        let (s, z) = match (p, ranges.get(&p)) {
+        let (s, z) = match (p, cal.ranges.get(&p)) {
             (Point::Raster, _) => (1.0 / 255.0, -128),
             (_, Some(r)) => act_qparams(r.lo, r.hi),
             (_, None) => act_qparams(-1.0, 1.0),
@@ -354,34 +635,46 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
         w.add_f32(&format!("{name}{ACT_SCALE_SUFFIX}"), &[1], &[s])?;
         w.add_i32(&format!("{name}{ACT_ZP_SUFFIX}"), &[1], &[i32::from(z)])?;
     }
-    let f32s = |name: &str| -> anyhow::Result<(Vec<f32>, Vec<usize>)> {
-        let t = blob
-            .tensor(name)
-            .map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
-        ensure!(t.dtype() == DType::F32, "{name}: not F32");
-        let v = t.f32().map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
-        Ok((
-            v.iter().collect(),
-            t.shape().dims().iter().map(|&d| d as usize).collect(),
-        ))
-    };
     let mut done = std::collections::BTreeSet::new();
-    for (name, &(xp, yp)) in &layers {
-        let (wv, shape) = f32s(&format!("{name}.weight"))?;
-        let (bv, _) = f32s(&format!("{name}.bias"))?;
+    for (name, &(xp, yp)) in &cal.layers {
+        let (wv, shape) = f32_tensor(&blob, &format!("{name}.weight"))?;
+        let (bv, _) = f32_tensor(&blob, &format!("{name}.bias"))?;
         let ch = shape.first().copied().unwrap_or(1);
-        let (q, sw) = quantize_weights(&wv, ch);
+        let per_out = wv.len() / ch.max(1);
+        // The input's per-weight (mean, mean square), when measured.
+        let stats = cal
+            .moments
+            .get(&(xp, Layout::of(xp, &shape)))
+            .map(|m| {
+                let (mean, sq) = m.means();
+                (per_weight(&mean, per_out), per_weight(&sq, per_out))
+            });
+        let need = |what: &str| {
+            stats
+                .as_ref()
+                .with_context(|| format!("{name}: no input moments for {what}"))
+        };
+        let (q, sw) = match args.weight_scale {
+            WeightScale::Maxabs => quantize_weights(&wv, ch),
+            WeightScale::Mse => quantize_weights_search(&wv, ch, &vec![1.0; per_out]),
+            WeightScale::OutputMse => quantize_weights_search(&wv, ch, &need("output-mse")?.1),
+        };
+        let bias_f: Vec<f64> = if args.bias_correction {
+            corrected_bias(&wv, &q, &sw, &bv, &need("bias correction")?.0)
+        } else {
+            bv.iter().map(|&b| f64::from(b)).collect()
+        };
         let (s_in, s_out) = (qp[&xp].0, qp[&yp].0);
         let mut mult = Vec::with_capacity(ch);
         let mut shift = Vec::with_capacity(ch);
         let mut bias = Vec::with_capacity(ch);
-        for (&s, &b) in sw.iter().zip(&bv) {
+        for (&s, &b) in sw.iter().zip(&bias_f) {
             let (m, sh) = quantize_multiplier(f64::from(s_in) * f64::from(s) / f64::from(s_out))
                 .map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
             mult.push(m);
             shift.push(sh);
             // The runtime dequantises with the f32 product s_in·s_w.
-            let bq = (f64::from(b) / f64::from(s_in * s)).round();
+            let bq = (b / f64::from(s_in * s)).round();
             bias.push(bq.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32);
         }
         w.add_quantized(&format!("{name}.weight"), &shape, &q, &sw, &mult, &shift)?;
@@ -393,7 +686,7 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
         if done.contains(t.name()) {
             continue;
         }
-        let (v, shape) = f32s(t.name())?;
+        let (v, shape) = f32_tensor(&blob, t.name())?;
         w.add_f32(t.name(), &shape, &v)?;
     }
     Ok(w.finish())
@@ -464,12 +757,14 @@ pub fn run(args: &QuantizeArgs) -> anyhow::Result<()> {
     let out = quantize(&bytes, args)?;
     std::fs::write(&args.out, &out).with_context(|| format!("writing {}", args.out.display()))?;
     println!(
-        "{}: {} bytes ({} train scenes, seed {}, range {:?})",
+        "{}: {} bytes ({} train scenes, seed {}, range {:?}, weight scale {:?}, bias correction {})",
         args.out.display(),
         out.len(),
         args.calib_scenes,
         args.seed,
-        args.range
+        args.range,
+        args.weight_scale,
+        args.bias_correction
     );
     if args.val_scenes > 0 {
         let [d, same, dc, ds] = val_agreement(&bytes, &out, args.seed, args.val_scenes)?;
@@ -480,4 +775,108 @@ pub fn run(args: &QuantizeArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Error of `row` at scale `s`, written out independently.
+    fn err(row: &[f32], s: f32) -> f64 {
+        row.iter()
+            .map(|&w| {
+                let q = (f64::from(w) / f64::from(s)).round().clamp(-127.0, 127.0);
+                (f64::from(w) - q * f64::from(s)).powi(2)
+            })
+            .sum()
+    }
+
+    #[test]
+    fn clip_search_finds_the_known_optimum() {
+        // Values on a grid of step d, n = −126..=126, and one outlier M at
+        // 127·d / 0.975: near s = d (α = 0.975 on the grid) every grid value
+        // is almost exact and only the outlier clips, (M − 127 d)²; scales
+        // further off misalign the 253 grid values.
+        let d = 0.01f32;
+        let m = 127.0 * d / 0.975;
+        let mut row: Vec<f32> = (-126..=126).map(|n| n as f32 * d).collect();
+        row.push(m);
+        let n = row.len();
+        let (q, s) = quantize_weights_search(&row, 1, &vec![1.0; n]);
+        assert!((s[0] - d).abs() <= 1e-6 * d, "scale {} vs {d}", s[0]);
+        assert_eq!(q[0], -126);
+        assert_eq!(q[n - 1], 127);
+        let best = err(&row, s[0]);
+        assert!((best / f64::from(m - 127.0 * d).powi(2) - 1.0).abs() < 1e-3);
+        // A fine brute force over the whole searched span finds the same
+        // optimum (to 2 %: the grid's 0.5 % steps straddle it).
+        let fine = (0..=20_000)
+            .map(|k| err(&row, m / 127.0 * (0.5 + 0.5 * k as f32 / 20_000.0)))
+            .fold(f64::MAX, f64::min);
+        assert!(fine <= best && best <= 1.02 * fine, "{best} vs {fine}");
+        // …and max-abs is much worse.
+        assert!(err(&row, m / 127.0) > 1.5 * best);
+        // An outlier that matters most is not clipped.
+        let mut imp = vec![1.0; n];
+        imp[n - 1] = 1e6;
+        assert_eq!(quantize_weights_search(&row, 1, &imp).1[0], m / 127.0);
+        // A row without outliers keeps max-abs, exactly.
+        let row: Vec<f32> = (-127..=127).map(|n| n as f32 * d).collect();
+        let (_, s) = quantize_weights_search(&row, 1, &vec![1.0; row.len()]);
+        assert_eq!(s[0], quantize_weights(&row, 1).1[0]);
+    }
+
+    #[test]
+    fn bias_correction_removes_the_weight_error_on_the_mean_input() {
+        // 2 outputs × 3 inputs, weights off the int8 grid; inputs with a
+        // non-zero mean: the quantised layer's mean output is off by
+        // (ŵ − w)·E[x] until corrected.
+        let w = [1.0f32, 0.3, -0.77, -0.05, 0.499, 0.0123];
+        let b = [0.1f32, -0.2];
+        let xs = [[1.0f64, 2.0, 0.5], [3.0, -1.0, 2.5], [0.5, 4.0, 1.0]];
+        let (q, s) = quantize_weights(&w, 2);
+        let mean: Vec<f64> = (0..3).map(|j| xs.iter().map(|x| x[j]).sum::<f64>() / 3.0).collect();
+        let out = |wd: &dyn Fn(usize) -> f64, bias: &dyn Fn(usize) -> f64, c: usize| -> f64 {
+            xs.iter()
+                .map(|x| (0..3).map(|j| wd(c * 3 + j) * x[j]).sum::<f64>() + bias(c))
+                .sum::<f64>()
+                / 3.0
+        };
+        let deq = |i: usize| f64::from(s[i / 3]) * f64::from(q[i]);
+        let bc = corrected_bias(&w, &q, &s, &b, &mean);
+        for c in 0..2 {
+            let want = out(&|i| f64::from(w[i]), &|c| f64::from(b[c]), c);
+            let plain = out(&deq, &|c| f64::from(b[c]), c);
+            let fixed = out(&deq, &|c| bc[c], c);
+            assert!((plain - want).abs() > 1e-4, "channel {c}: no error to correct");
+            assert!((fixed - want).abs() < 1e-9, "channel {c}: {fixed} vs {want}");
+        }
+    }
+
+    #[test]
+    fn moments_follow_the_layout_and_expand_per_weight() {
+        // Rows of 2 features: columns; a 2-channel 1×2 map: planes.
+        let v = [1.0f32, 10.0, 3.0, 20.0];
+        let mut r = Moments::new(2);
+        assert!(r.add(Layout::Rows(2), &v));
+        assert_eq!(r.means(), (vec![2.0, 15.0], vec![5.0, 250.0]));
+        let mut c = Moments::new(2);
+        assert!(c.add(Layout::Chw(2), &v));
+        assert_eq!(c.means().0, vec![5.5, 11.5]);
+        assert!(!c.add(Layout::Chw(3), &v), "4 values are not 3 planes");
+        // Rows observed in pieces continue the row.
+        let mut p = Moments::new(2);
+        for piece in [&v[..1], &v[1..3], &v[3..]] {
+            assert!(p.add(Layout::Rows(2), piece));
+        }
+        assert_eq!((p.means(), p.next), (r.means(), 0));
+        // A conv row (2 channels × 2 taps) reads channel j / 2.
+        assert_eq!(per_weight(&[1.0, 2.0], 4), vec![1.0, 1.0, 2.0, 2.0]);
+        assert_eq!(
+            Layout::of(Point::Enc1, &[32, 16, 3, 3]),
+            Layout::Chw(16),
+            "encoder maps are channel-major"
+        );
+        assert_eq!(Layout::of(Point::RefQuery, &[64, 64]), Layout::Rows(64));
+    }
 }
