@@ -6,16 +6,21 @@
 //! output points (so the layer's requantisation can fold both scales). Then:
 //!
 //! - activations: asymmetric int8 per tensor over `[min(lo, 0), max(hi, 0)]`,
-//!   `lo`/`hi` the range (`--range`): min / max over all scenes, or (the
-//!   default, `mse`) the clipping range of least expected squared
+//!   `lo`/`hi` the range (`--range`): min / max over all scenes (the
+//!   default), or the clipping range of least expected squared
 //!   quantisation error over a histogram of every value the scenes produced
 //!   (the post-training practice of TensorRT / PyTorch's histogram
-//!   observer: a rare outlier no longer coarsens every other value's step),
-//!   or a pooled percentile;
-//! - weights: symmetric int8 per output channel (`max|w| / 127`), stored as
-//!   `W` I8 + `W.scale` / `W.mult` / `W.shift` with `mult/shift` =
-//!   `quantize_multiplier(s_in · s_w[c] / s_out)`;
-//! - biases: I32 at `s_in · s_w[c]`;
+//!   observer), or a pooled percentile;
+//! - weights: symmetric int8 per output channel, stored as `W` I8 +
+//!   `W.scale` / `W.mult` / `W.shift` with `mult/shift` =
+//!   `quantize_multiplier(s_in · s_w[c] / s_out)`; the scale `s_w[c]`
+//!   (`--weight-scale`) max-abs, or searched among clipping scales for the
+//!   least squared weight error, or (the default) the least expected
+//!   squared output error, each weight's error weighted by its input's
+//!   mean square on the calibration scenes;
+//! - biases: I32 at `s_in · s_w[c]`, optionally bias-corrected
+//!   (`--bias-correction`: minus the quantised weights' error on the mean
+//!   calibration input);
 //! - every other tensor (LayerNorm gains, tables, anchors) copied as F32;
 //! - every point: `act.<name>.scale` (F32 [1]) and `.zero_point` (I32 [1]).
 
@@ -42,8 +47,9 @@ pub struct QuantizeArgs {
     /// The int8 blob to write.
     #[arg(long, default_value = "weights/diffrefiner-int8.bin")]
     pub out: PathBuf,
-    /// Train-split scenes to calibrate on.
-    #[arg(long, default_value_t = 256)]
+    /// Train-split scenes to calibrate on (default: best on Val-split
+    /// scenes with the default methods, docs/RESULTS.md).
+    #[arg(long, default_value_t = 512)]
     pub calib_scenes: u64,
     /// Dataset seed of the calibration scenes.
     #[arg(long, default_value_t = 0)]
@@ -57,12 +63,14 @@ pub struct QuantizeArgs {
     /// point's values pooled over the scenes.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
-    /// How each output channel's weight scale is chosen.
-    #[arg(long, value_enum, default_value_t = WeightScale::Maxabs)]
+    /// How each output channel's weight scale is chosen (default: best on
+    /// Val-split scenes, docs/RESULTS.md).
+    #[arg(long, value_enum, default_value_t = WeightScale::OutputMse)]
     pub weight_scale: WeightScale,
     /// Empirical bias correction (Nagel et al. 2019): subtract each
     /// layer's expected output error from its quantised weights, on the
-    /// calibration scenes' mean input, from its bias.
+    /// calibration scenes' mean input, from its bias (off by default: no
+    /// gain on Val-split scenes, docs/RESULTS.md).
     #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
     pub bias_correction: bool,
     /// Val-split scenes on which to report int8 vs f32 agreement (0: none).
@@ -642,13 +650,10 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
         let ch = shape.first().copied().unwrap_or(1);
         let per_out = wv.len() / ch.max(1);
         // The input's per-weight (mean, mean square), when measured.
-        let stats = cal
-            .moments
-            .get(&(xp, Layout::of(xp, &shape)))
-            .map(|m| {
-                let (mean, sq) = m.means();
-                (per_weight(&mean, per_out), per_weight(&sq, per_out))
-            });
+        let stats = cal.moments.get(&(xp, Layout::of(xp, &shape))).map(|m| {
+            let (mean, sq) = m.means();
+            (per_weight(&mean, per_out), per_weight(&sq, per_out))
+        });
         let need = |what: &str| {
             stats
                 .as_ref()
@@ -835,7 +840,9 @@ mod tests {
         let b = [0.1f32, -0.2];
         let xs = [[1.0f64, 2.0, 0.5], [3.0, -1.0, 2.5], [0.5, 4.0, 1.0]];
         let (q, s) = quantize_weights(&w, 2);
-        let mean: Vec<f64> = (0..3).map(|j| xs.iter().map(|x| x[j]).sum::<f64>() / 3.0).collect();
+        let mean: Vec<f64> = (0..3)
+            .map(|j| xs.iter().map(|x| x[j]).sum::<f64>() / 3.0)
+            .collect();
         let out = |wd: &dyn Fn(usize) -> f64, bias: &dyn Fn(usize) -> f64, c: usize| -> f64 {
             xs.iter()
                 .map(|x| (0..3).map(|j| wd(c * 3 + j) * x[j]).sum::<f64>() + bias(c))
@@ -848,8 +855,14 @@ mod tests {
             let want = out(&|i| f64::from(w[i]), &|c| f64::from(b[c]), c);
             let plain = out(&deq, &|c| f64::from(b[c]), c);
             let fixed = out(&deq, &|c| bc[c], c);
-            assert!((plain - want).abs() > 1e-4, "channel {c}: no error to correct");
-            assert!((fixed - want).abs() < 1e-9, "channel {c}: {fixed} vs {want}");
+            assert!(
+                (plain - want).abs() > 1e-4,
+                "channel {c}: no error to correct"
+            );
+            assert!(
+                (fixed - want).abs() < 1e-9,
+                "channel {c}: {fixed} vs {want}"
+            );
         }
     }
 

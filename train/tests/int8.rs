@@ -6,7 +6,7 @@ use diffrefiner::format::{Blob, DType};
 use diffrefiner::{EgoStatus, Int8Workspace, Model, PlanOptions};
 use diffrefiner_train::export::{test_input, LoadedModel};
 use diffrefiner_train::quantize::{
-    act_qparams, quantize, quantize_weights, QuantizeArgs, RangeMethod,
+    act_qparams, quantize, quantize_weights, QuantizeArgs, RangeMethod, WeightScale,
 };
 use diffrefiner_train::world::Split;
 
@@ -18,6 +18,8 @@ fn args(n: u64) -> QuantizeArgs {
         seed: 1,
         range: RangeMethod::Mse,
         percentile: 99.99,
+        weight_scale: WeightScale::OutputMse,
+        bias_correction: true,
         val_scenes: 0,
         f16_out: None,
     }
@@ -38,7 +40,8 @@ fn quantize_is_deterministic_and_the_core_plans_with_it() {
     let p = diffrefiner::plan(&m, &mut ws, &raster, &ego, &PlanOptions::default()).unwrap();
     assert!(p.scores.iter().all(|s| s.is_finite()));
 
-    // Every int8 weight dequantises to within half a step of the float one.
+    // Every int8 weight dequantises to within half a step of the float
+    // one, or is clipped at ±127 (the scale search may clip outliers).
     let fb = Blob::parse(&f32b).unwrap();
     let qb = Blob::parse(&a).unwrap();
     let mut checked = 0;
@@ -48,8 +51,9 @@ fn quantize_is_deterministic_and_the_core_plans_with_it() {
         let per = w.len() / q.scale.len();
         for (i, (&qi, &wi)) in q.weight.iter().zip(&w).enumerate() {
             let s = q.scale.get(i / per).unwrap();
+            let clipped = qi.unsigned_abs() == 127 && wi.abs() > 127.0 * s;
             assert!(
-                (f32::from(qi) * s - wi).abs() <= 0.5 * s * 1.0001,
+                clipped || (f32::from(qi) * s - wi).abs() <= 0.5 * s * 1.0001,
                 "{}",
                 t.name()
             );
