@@ -791,7 +791,8 @@ mod tests {
         row.iter()
             .map(|&w| {
                 let q = (f64::from(w) / f64::from(s)).round().clamp(-127.0, 127.0);
-                (f64::from(w) - q * f64::from(s)).powi(2)
+                let e = f64::from(w) - q * f64::from(s);
+                e * e
             })
             .sum()
     }
@@ -812,7 +813,8 @@ mod tests {
         assert_eq!(q[0], -126);
         assert_eq!(q[n - 1], 127);
         let best = err(&row, s[0]);
-        assert!((best / f64::from(m - 127.0 * d).powi(2) - 1.0).abs() < 1e-3);
+        let clip = f64::from(m - 127.0 * d);
+        assert!((best / (clip * clip) - 1.0).abs() < 1e-3);
         // A fine brute force over the whole searched span finds the same
         // optimum (to 2 %: the grid's 0.5 % steps straddle it).
         let fine = (0..=20_000)
