@@ -17,13 +17,15 @@ pub enum Isa {
     Sse2,
     /// AVX2: `vpmaddwd` on 16 int16 lanes.
     Avx2,
+    /// AVX2 + AVX-VNNI: `vpdpwssd`, the multiply and the add fused.
+    AvxVnni,
 }
 
 impl Isa {
     /// Every level this machine can run, lowest first (tests run each).
     pub fn available() -> impl Iterator<Item = Isa> {
         let best = detected();
-        [Isa::Portable, Isa::Sse2, Isa::Avx2]
+        [Isa::Portable, Isa::Sse2, Isa::Avx2, Isa::AvxVnni]
             .into_iter()
             .filter(move |&i| i <= best)
     }
@@ -60,11 +62,13 @@ mod imp {
             Isa::Portable => 1,
             Isa::Sse2 => 2,
             Isa::Avx2 => 3,
+            Isa::AvxVnni => 4,
         }
     }
 
     fn from_code(c: u8) -> Isa {
         match c {
+            4 => Isa::AvxVnni,
             3 => Isa::Avx2,
             2 => Isa::Sse2,
             _ => Isa::Portable,
@@ -73,21 +77,34 @@ mod imp {
 
     /// `std_detect`'s rule for AVX2: the CPU has AVX and AVX2 (cpuid 1
     /// ecx[28], 7.0 ebx[5]), and the OS saves the YMM state (cpuid 1
-    /// ecx[27] OSXSAVE, then XCR0 bits 1 and 2).
+    /// ecx[27] OSXSAVE, then XCR0 bits 1 and 2); AVX-VNNI is cpuid 7.1
+    /// eax[4] on top of that (leaf 7.0 eax = the highest subleaf).
+    #[cfg(not(miri))]
     fn probe() -> Isa {
         use core::arch::x86_64::{__cpuid, __cpuid_count};
         let l0 = __cpuid(0);
         let l1 = __cpuid(1);
         let osxsave = l1.ecx & (1 << 27) != 0;
         let avx = l1.ecx & (1 << 28) != 0;
-        let avx2 = l0.eax >= 7 && __cpuid_count(7, 0).ebx & (1 << 5) != 0;
-        if osxsave && avx && avx2 && ymm_saved() {
-            Isa::Avx2
-        } else {
+        let l7 = (l0.eax >= 7).then(|| __cpuid_count(7, 0));
+        let avx2 = l7.is_some_and(|l| l.ebx & (1 << 5) != 0);
+        let vnni = l7.is_some_and(|l| l.eax >= 1 && __cpuid_count(7, 1).eax & (1 << 4) != 0);
+        if !(osxsave && avx && avx2 && ymm_saved()) {
             Isa::Sse2
+        } else if vnni {
+            Isa::AvxVnni
+        } else {
+            Isa::Avx2
         }
     }
 
+    /// Miri runs no `cpuid`: the baseline.
+    #[cfg(miri)]
+    fn probe() -> Isa {
+        Isa::Sse2
+    }
+
+    #[cfg(not(miri))]
     fn ymm_saved() -> bool {
         #[allow(unsafe_code)]
         // SAFETY: `xgetbv` needs XSAVE enabled by the OS, which cpuid's
