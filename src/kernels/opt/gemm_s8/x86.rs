@@ -26,14 +26,11 @@ use core::arch::x86_64::{
 };
 use core::num::NonZeroUsize;
 
-/// Channels per micro-kernel call of SSE2 (each loaded column serves
-/// both; 8 accumulators + 2 weight vectors fit the 16 xmm registers).
-const R_SSE2: usize = 2;
-
-/// Channels per micro-kernel call of AVX2 / AVX-VNNI: 2 as well, measured
-/// (4 × 4 blocks need 16 accumulators + 4 weight vectors > 16 ymm
-/// registers; the spills made a 256×64×128 product 15–25 % slower).
-const R_AVX: usize = 2;
+/// Channels per micro-kernel call (each loaded column serves both). 2 on
+/// every level, measured: AVX2 4 × 4 blocks need 16 accumulators + 4
+/// weight vectors > 16 ymm registers, and the spills made a 256×64×128
+/// product 15–25 % slower.
+const R: usize = 2;
 
 /// 16 zero lanes then 16 all-ones lanes: the `L` values from `MASK[16 − L
 /// + k]` keep the last `k` lanes of an `L`-lane chunk.
@@ -49,7 +46,7 @@ static MASK: [i16; 32] = {
 
 /// The slices' common length if they all have it, else `None`.
 #[inline(always)]
-fn common_len<const R: usize>(w: [&[i8]; R], c: [&[i16]; COLS]) -> Option<usize> {
+fn common_len(w: [&[i8]; R], c: [&[i16]; COLS]) -> Option<usize> {
     let len = c[0].len();
     let same = w.iter().all(|w| w.len() == len) && c.iter().all(|c| c.len() == len);
     same.then_some(len)
@@ -72,7 +69,7 @@ unsafe fn mac_sse2(acc: __m128i, w: __m128i, c: __m128i) -> __m128i {
 /// # Safety
 /// The CPU has SSE2 (every x86_64 does).
 #[inline(always)]
-unsafe fn dot_sse2<const R: usize>(w: [&[i8]; R], c: [&[i16]; COLS]) -> [[i32; COLS]; R] {
+unsafe fn dot_sse2(w: [&[i8]; R], c: [&[i16]; COLS]) -> [[i32; COLS]; R] {
     let Some(len) = common_len(w, c).filter(|&l| l >= 8) else {
         return dot_portable(w, c);
     };
@@ -144,8 +141,8 @@ pub(super) fn gemm_sse2(
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     // SAFETY: this function is compiled with SSE2 and only runs with it.
-    let dot = |w: [&[i8]; R_SSE2], c: [&[i16]; COLS]| unsafe { dot_sse2(w, c) };
-    blocks::<R_SSE2>(w, n_out, len, n_cols, cols, fill, emit, dot);
+    let dot = |w: [&[i8]; R], c: [&[i16]; COLS]| unsafe { dot_sse2(w, c) };
+    blocks::<R>(w, n_out, len, n_cols, cols, fill, emit, dot);
     Ok(())
 }
 
@@ -157,7 +154,7 @@ pub(super) fn gemm_sse2(
 /// # Safety
 /// The CPU has AVX2 and whatever `mac` uses.
 #[inline(always)]
-unsafe fn dot_avx<const R: usize>(
+unsafe fn dot_avx(
     w: [&[i8]; R],
     c: [&[i16]; COLS],
     mac: impl Fn(__m256i, __m256i, __m256i) -> __m256i,
@@ -229,8 +226,8 @@ pub(super) fn gemm_avx2(
 ) -> Result<(), KernelError> {
     let mac = |a, x, v| _mm256_add_epi32(a, _mm256_madd_epi16(x, v));
     // SAFETY: this function is compiled with AVX2 and only runs with it.
-    let dot = |w: [&[i8]; R_AVX], c: [&[i16]; COLS]| unsafe { dot_avx(w, c, mac) };
-    blocks::<R_AVX>(w, n_out, len, n_cols, cols, fill, emit, dot);
+    let dot = |w: [&[i8]; R], c: [&[i16]; COLS]| unsafe { dot_avx(w, c, mac) };
+    blocks::<R>(w, n_out, len, n_cols, cols, fill, emit, dot);
     Ok(())
 }
 
@@ -250,7 +247,7 @@ pub(super) fn gemm_vnni(
     let mac = |a, x, v| _mm256_dpwssd_avx_epi32(a, x, v);
     // SAFETY: this function is compiled with AVX2 + AVX-VNNI and only runs
     // with them.
-    let dot = |w: [&[i8]; R_AVX], c: [&[i16]; COLS]| unsafe { dot_avx(w, c, mac) };
-    blocks::<R_AVX>(w, n_out, len, n_cols, cols, fill, emit, dot);
+    let dot = |w: [&[i8]; R], c: [&[i16]; COLS]| unsafe { dot_avx(w, c, mac) };
+    blocks::<R>(w, n_out, len, n_cols, cols, fill, emit, dot);
     Ok(())
 }
