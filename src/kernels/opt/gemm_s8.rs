@@ -248,6 +248,28 @@ mod tests {
         }
     }
 
+    /// The longest dot a kernel accepts, all products at their extreme
+    /// (−128 · −255, or −128 · 255 for the second column): the exact sums
+    /// ±1 069 514 880 on every level (no pair-sum or accumulator overflow).
+    #[test]
+    fn the_longest_extreme_dot_is_exact_on_every_level() {
+        const LEN: usize = crate::kernels::MAX_DOT_LEN;
+        let w = [-128i8; LEN];
+        let mut scratch = [0i16; COLS * LEN];
+        let want = 128 * 255 * LEN as i64;
+        for isa in Isa::available() {
+            let mut got = [0i64; 2];
+            let fill = |j: usize, c: &mut [i16]| c.fill([-255, 255][j]);
+            gemm_s8_isa(isa, &w, 1, LEN, 2, &mut scratch, fill, |_, j0, acc| {
+                for (p, &a) in acc.iter().enumerate() {
+                    got[j0 + p] = i64::from(a);
+                }
+            })
+            .unwrap();
+            assert_eq!(got, [want, -want], "{isa:?}");
+        }
+    }
+
     /// Bad sizes are errors on every level, before any call of `fill`.
     #[test]
     fn bad_sizes_are_errors() {
