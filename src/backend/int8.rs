@@ -224,41 +224,40 @@ impl<'w> Int8Linear<'w> {
     /// parameters are read once per block.
     fn rows_s8(&self, x: &[i8], xp: Int8Point, y: &mut [i8], e: Emit) -> Result<(), Error> {
         let (mult, shift, scale, bias) = (&self.mult, &self.shift, &self.scale, &self.bias);
-        // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
-        self.rows_blocks(
-            x,
-            xp,
-            y.len(),
-            #[inline(always)]
-            |o, r0, acc, n| {
+        // One closure per emitter, so the small requantising one inlines
+        // into the gemm's per-ISA loop (`inline(always)`); with both arms
+        // in one closure it was too big and stayed a baseline-ISA call.
+        match e {
+            Emit::Requant { zp, lo } => self.rows_blocks(
+                x,
+                xp,
+                y.len(),
+                #[inline(always)]
+                |o, r0, acc, n| {
+                    let st = Stage {
+                        bias: bias.get(o).unwrap_or(0),
+                        mult: mult.get(o).unwrap_or(0),
+                        shift: shift.get(o).unwrap_or(0),
+                        out_zp: zp,
+                        act_min: lo,
+                        act_max: i8::MAX,
+                    };
+                    let q = requant_padded(&st, acc);
+                    for (yo, &q) in block_outputs(y, n, o, r0).take(acc.len()).zip(&q) {
+                        *yo = q;
+                    }
+                },
+            ),
+            Emit::Mish(yp) => self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
                 let b = bias.get(o).unwrap_or(0);
-                let ys = block_outputs(y, n, o, r0).take(acc.len());
-                match e {
-                    Emit::Requant { zp, lo } => {
-                        let st = Stage {
-                            bias: b,
-                            mult: mult.get(o).unwrap_or(0),
-                            shift: shift.get(o).unwrap_or(0),
-                            out_zp: zp,
-                            act_min: lo,
-                            act_max: i8::MAX,
-                        };
-                        let q = requant_padded(&st, acc);
-                        for (yo, &q) in ys.zip(&q) {
-                            *yo = q;
-                        }
-                    }
-                    Emit::Mish(yp) => {
-                        let s = xp.scale * scale.get(o).unwrap_or(0.0);
-                        for (yo, &a) in ys.zip(acc) {
-                            let mut v = [a.saturating_add(b) as f32 * s];
-                            mish_f32(&mut v);
-                            *yo = yp.quant(v[0]);
-                        }
-                    }
+                let s = xp.scale * scale.get(o).unwrap_or(0.0);
+                for (yo, &a) in block_outputs(y, n, o, r0).take(acc.len()).zip(acc) {
+                    let mut v = [a.saturating_add(b) as f32 * s];
+                    mish_f32(&mut v);
+                    *yo = yp.quant(v[0]);
                 }
-            },
-        )
+            }),
+        }
     }
 
     /// int8 rows `x` to the real values of the accumulators (no activation).
