@@ -139,18 +139,6 @@ mod tests {
         assert!(a >= Isa::Sse2);
     }
 
-    /// The hand-written cpuid rule agrees with std's detection.
-    #[cfg(all(target_arch = "x86_64", not(miri)))]
-    #[test]
-    fn detection_agrees_with_std() {
-        extern crate std;
-        let want = if !std::is_x86_feature_detected!("avx2") {
-            Isa::Sse2
-        } else if std::is_x86_feature_detected!("avxvnni") {
-            Isa::AvxVnni
-        } else {
-            Isa::Avx2
-        };
-        assert_eq!(detected(), want);
-    }
+    // The agreement with std's `is_x86_feature_detected!` is checked in
+    // tests/isa.rs (std is not available here).
 }
