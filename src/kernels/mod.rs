@@ -75,7 +75,7 @@ pub use conv2d::{conv2d_f32, conv2d_s8, conv2d_src, conv2d_src_scratch_len, Conv
 pub use linear::{linear_f32, linear_s8, linear_src, LinearShape};
 pub use norm::{layer_norm_f32, layer_norm_s8};
 pub use opt::{
-    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len, linear_s8_acc,
+    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
     linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len, pointwise_row_s8_acc,
     pointwise_row_s8_scratch_len,
 };

@@ -105,27 +105,10 @@ fn blocks<const R: usize>(
 /// The blocked product: for every block of [`COLS`] columns, `fill(j,
 /// col)` writes column `j` (`len` values; columns `j ≥ n_cols` of the last
 /// block are zeroed and never emitted), then every output channel `o <
-/// n_out` gets `emit(o, j, Σ_i w_row(o)[i] · col_j[i])`. `w` holds `n_out`
-/// rows of `len` weights. Work depends only on the sizes.
-pub(crate) fn gemm_s8(
-    w: &[i8],
-    n_out: usize,
-    len: usize,
-    n_cols: usize,
-    scratch: &mut [i16],
-    fill: impl FnMut(usize, &mut [i16]),
-    mut emit: impl FnMut(usize, usize, i32),
-) -> Result<(), KernelError> {
-    gemm_s8_blocks(w, n_out, len, n_cols, scratch, fill, |o, j0, acc| {
-        for (p, &v) in acc.iter().enumerate() {
-            emit(o, j0 + p, v);
-        }
-    })
-}
-
-/// [`gemm_s8`] emitting a channel's sums block by block: `emit(o, j0,
-/// sums)` with the sums of columns `j0 .. j0 + sums.len()` (so an output
-/// stage reads each channel's parameters once per block).
+/// n_out` gets `emit(o, j0, sums)` with `sums[p] = Σ_i w_row(o)[i] ·
+/// col_{j0+p}[i]` for the block's valid columns (so an output stage reads
+/// each channel's parameters once per block). `w` holds `n_out` rows of
+/// `len` weights. Work depends only on the sizes.
 pub(crate) fn gemm_s8_blocks(
     w: &[i8],
     n_out: usize,

@@ -2,11 +2,11 @@
 //! output bits, plus an int16 scratch of [`linear_s8_fast_scratch_len`]
 //! values. Input rows become int16 columns `x − x_zp` ([`COLS`] at a time)
 //! and the blob's `[out][in]` weight rows multiply them in place
-//! ([`gemm_s8`], exact int32 sums); [`linear_s8_acc`] hands the raw sums to
+//! ([`gemm_s8_blocks`], exact int32 sums); [`linear_s8_acc_blocks`] hands the raw sums to
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
-use super::gemm_s8::{gemm_s8, gemm_s8_blocks, COLS};
+use super::gemm_s8::{gemm_s8_blocks, COLS};
 use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
@@ -17,25 +17,9 @@ pub const fn linear_s8_fast_scratch_len(in_dim: usize) -> usize {
     COLS.saturating_mul(in_dim)
 }
 
-/// For every input row `r` and output channel `o`, `emit(r, o, Σ_i (x[r][i]
-/// − x_zp) · w[o][i])` (exact, no bias). `x` holds whole rows of `in_dim`;
-/// `w` is `[out_dim][in_dim]`.
-pub fn linear_s8_acc(
-    x: &[i8],
-    x_zp: i8,
-    w: &[i8],
-    in_dim: usize,
-    out_dim: usize,
-    scratch: &mut [i16],
-    mut emit: impl FnMut(usize, usize, i32),
-) -> Result<(), KernelError> {
-    let fill = row_columns(x, x_zp, in_dim)?;
-    let emit = |o, r, a| emit(r, o, a);
-    gemm_s8(w, out_dim, in_dim, x.len() / in_dim, scratch, fill, emit)
-}
-
-/// [`linear_s8_acc`] by blocks of at most [`COLS`] rows: `emit(o, r0,
-/// sums)` with channel `o`'s sums of rows `r0 .. r0 + sums.len()` (so an
+/// For blocks of at most [`COLS`] input rows and every output channel
+/// `o`: `emit(o, r0, sums)`, `sums[i] = Σ_k (x[r0 + i][k] − x_zp) · w[o][k]`
+/// (exact, no bias), channel `o`'s sums of rows `r0 .. r0 + sums.len()` (so an
 /// output stage decodes each channel's parameters once per block).
 pub fn linear_s8_acc_blocks(
     x: &[i8],

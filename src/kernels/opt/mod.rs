@@ -16,7 +16,7 @@ pub use attention_s8_fast::attention_s8_fast;
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use gemm_s8::COLS;
 pub use linear_s8_fast::{
-    block_outputs, linear_s8_acc, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
+    block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
 pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
 pub(crate) use requant_block::{requant_padded, Stage};
