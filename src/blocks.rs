@@ -88,6 +88,25 @@ impl<'w, B: Backend<'w>> Cx<'_, 'w, B> {
         self.b.add_norm(n, x, xp, r, rp, yp, self.scratch)
     }
 
+    /// `x ← LayerNorm(x + l(h))`, the branch output `op` kept at full
+    /// precision ([`Backend::linear_add_norm`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn linear_add_norm(
+        &mut self,
+        l: &B::Linear,
+        h: &[B::Act],
+        hp: Point,
+        n: &B::Norm,
+        x: &mut [B::Act],
+        xp: Point,
+        op: Point,
+        yp: Point,
+    ) -> Result<(), Error> {
+        let (hp, xp, op, yp) = (self.p(hp), self.p(xp), self.p(op), self.p(yp));
+        self.b
+            .linear_add_norm(l, h, hp, n, x, xp, op, yp, self.scratch)
+    }
+
     /// `x[i] += r[i mod r.len()]`.
     pub fn add(
         &mut self,
@@ -205,9 +224,27 @@ impl<'w, B: Backend<'w>> Mha<'w, B> {
         out: &mut [B::Act],
         tmp: &mut [B::Act],
     ) -> Result<(), Error> {
+        let (a, rest) = carve(tmp, x.len())?;
+        self.heads(cx, pts, x, xp, k, v, a, rest)?;
+        cx.linear(&self.out, a, pts.attn, out, pts.out, Activation::None)
+    }
+
+    /// The attention heads before the output projection: `a ← softmax(q kᵀ
+    /// / √dh) v` with `q` projected from `x`; `tmp` ≥ len(x).
+    #[allow(clippy::too_many_arguments)]
+    pub fn heads(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        x: &[B::Act],
+        xp: Point,
+        k: &[B::Act],
+        v: &[B::Act],
+        a: &mut [B::Act],
+        tmp: &mut [B::Act],
+    ) -> Result<(), Error> {
         let n = x.len();
-        let (q, rest) = carve(tmp, n)?;
-        let (a, _) = carve(rest, n)?;
+        let (q, _) = carve(tmp, n)?;
         cx.linear(&self.q, x, xp, q, pts.q, Activation::None)?;
         let s = AttnShape {
             nq: n / D_MODEL,
@@ -216,8 +253,7 @@ impl<'w, B: Backend<'w>> Mha<'w, B> {
             heads: NUM_HEADS,
         };
         let (qp, kp, vp, ap) = (cx.p(pts.q), cx.p(pts.k), cx.p(pts.v), cx.p(pts.attn));
-        cx.b.attention(s, q, qp, k, kp, v, vp, a, ap, cx.scratch)?;
-        cx.linear(&self.out, a, pts.attn, out, pts.out, Activation::None)
+        cx.b.attention(s, q, qp, k, kp, v, vp, a, ap, cx.scratch)
     }
 }
 
@@ -237,7 +273,7 @@ impl<'w, B: Backend<'w>> AttnBlock<'w, B> {
     }
 
     /// `x ← LN(x + MHA(x; k, v))` with `k`, `v` already projected
-    /// ([`Mha::project_kv`]); `tmp` ≥ 3·len(x).
+    /// ([`Mha::project_kv`]); `tmp` ≥ 2·len(x).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_kv(
         &self,
@@ -249,12 +285,13 @@ impl<'w, B: Backend<'w>> AttnBlock<'w, B> {
         v: &[B::Act],
         tmp: &mut [B::Act],
     ) -> Result<(), Error> {
-        let (o, rest) = carve(tmp, x.len())?;
-        self.attn.attend(cx, pts, x, xp, k, v, o, rest)?;
-        cx.add_norm(&self.norm, x, xp, o, pts.out, pts.norm)
+        let (a, rest) = carve(tmp, x.len())?;
+        self.attn.heads(cx, pts, x, xp, k, v, a, rest)?;
+        let out = &self.attn.out;
+        cx.linear_add_norm(out, a, pts.attn, &self.norm, x, xp, pts.out, pts.norm)
     }
 
-    /// `x ← LN(x + MHA(x, keys, values))`; `tmp` ≥ 3·len(x) + 2·len(keys).
+    /// `x ← LN(x + MHA(x, keys, values))`; `tmp` ≥ 2·len(x) + 2·len(keys).
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -333,7 +370,7 @@ impl<'w, B: Backend<'w>> Ffn<'w, B> {
         })
     }
 
-    /// The block on `x` (`[n][D]`); `tmp` ≥ len(x)·(FFN_DIM/D + 1).
+    /// The block on `x` (`[n][D]`); `tmp` ≥ len(x)·FFN_DIM/D.
     pub fn forward(
         &self,
         cx: &mut Cx<'_, 'w, B>,
@@ -343,22 +380,21 @@ impl<'w, B: Backend<'w>> Ffn<'w, B> {
         tmp: &mut [B::Act],
     ) -> Result<(), Error> {
         let rows = x.len() / D_MODEL;
-        let (h, rest) = carve(tmp, rows * FFN_DIM)?;
-        let (o, _) = carve(rest, x.len())?;
+        let (h, _) = carve(tmp, rows * FFN_DIM)?;
         cx.linear(&self.mlp.fc1, x, xp, h, pts.hidden, Activation::Relu)?;
-        cx.linear(&self.mlp.fc2, h, pts.hidden, o, pts.out, Activation::None)?;
-        cx.add_norm(&self.norm, x, xp, o, pts.out, pts.norm)
+        let fc2 = &self.mlp.fc2;
+        cx.linear_add_norm(fc2, h, pts.hidden, &self.norm, x, xp, pts.out, pts.norm)
     }
 }
 
 /// Elements of `tmp` [`AttnBlock::forward`] needs for `nq` queries and `nk` keys.
 pub(crate) const fn attn_tmp(nq: usize, nk: usize) -> usize {
-    (3 * nq + 2 * nk) * D_MODEL
+    (2 * nq + 2 * nk) * D_MODEL
 }
 
 /// Elements of `tmp` [`Ffn::forward`] needs for `n` rows.
 pub(crate) const fn ffn_tmp(n: usize) -> usize {
-    n * (FFN_DIM + D_MODEL)
+    n * FFN_DIM
 }
 
 // ---------------------------------------------------------------- encodings

@@ -138,14 +138,14 @@ fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
         m.weights_bytes(),
         m.workspace_bytes()
     );
-    // DESIGN target: ≤ 0.10 m. Measured with the committed blob (min/max
-    // ranges, output-MSE weight scales, 512 train scenes): 0.129 m on these
-    // 64 scenes, all but 0.04 m of it from 2 selection flips on
-    // near-tied scores (0.077 m over 2048 val scenes), see docs/RESULTS.md
-    // "Quantisation". These bars guard against regressions: the flips
-    // dominate the first, so the second (no flips) is the tight one.
-    assert!(disp <= 0.14, "mean selected displacement {disp} m");
-    assert!(kept <= 0.05, "selected displacement without flips {kept} m");
+    // Issue 4's bars: ≤ 0.10 m and ≥ 95 %. Measured with the committed
+    // blob on the fused residual branches (`Backend::linear_add_norm`):
+    // 0.055 m and 98.4 % on these 64 scenes (1 flip on a near tie; 0.066 m
+    // and 98.0 % over 2048 val scenes), docs/RESULTS.md "Quantisation".
+    // Flips dominate the first figure (one costs ≈ 0.045 m of the mean),
+    // so the flip-free one is the tight regression guard (0.031 m).
+    assert!(disp <= 0.10, "mean selected displacement {disp} m");
+    assert!(kept <= 0.04, "selected displacement without flips {kept} m");
     assert!(same >= 0.95, "same selected index in {same}");
 }
 
@@ -181,14 +181,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0x501781fc28870d8d;
+const REFERENCE_HASH: u64 = 0xc9ddc807c83e5335;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0x510a882d7d4742b8),
-    ("left_turn", 0xa2e09ad7632e027d),
-    ("right_turn", 0x29b97ef220366b3e),
-    ("stop", 0xf58826b5f800b663),
-    ("straight", 0xcfad21cbbc350975),
+    ("curve", 0x0e938977628ded06),
+    ("left_turn", 0x1d5401635483cc33),
+    ("right_turn", 0xba8de65d87b1caa4),
+    ("stop", 0x06e9c2d9b1181a33),
+    ("straight", 0x0a9dca0efc1f7d8c),
 ];
 
 #[test]

@@ -89,6 +89,13 @@ fn activate(act: Activation, y: &mut [f32]) {
 }
 
 impl<E: WeightElem, O: Observer> FloatBackend<E, O> {
+    /// Hands the computed output `p` to the observer (which may rewrite it).
+    #[inline(always)]
+    fn emit(&mut self, p: Point, y: &mut [f32]) {
+        self.observer.rewrite(p, y);
+        self.observer.observe(p, y);
+    }
+
     /// The shared linear body (the four `linear*` ops differ only in how
     /// int8 would (de)quantise their input and output).
     #[allow(clippy::too_many_arguments)]
@@ -113,7 +120,7 @@ impl<E: WeightElem, O: Observer> FloatBackend<E, O> {
         self.observer.layer(l.name, xp, yp);
         linear_src(shape, x, l.w, Some(l.b), scratch, y)?;
         activate(act, y);
-        self.observer.observe(yp, y);
+        self.emit(yp, y);
         Ok(())
     }
 }
@@ -180,7 +187,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         for (o, &b) in y.iter_mut().zip(raster) {
             *o = f32::from(b) / 255.0; // the trainer's `raster_tensor`
         }
-        self.observer.observe(yp, y);
+        self.emit(yp, y);
         Ok(())
     }
 
@@ -198,7 +205,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         self.observer.layer(l.name, xp, yp);
         conv2d_src(s, x, l.w, Some(l.b), scratch, y)?;
         activate(act, y);
-        self.observer.observe(yp, y);
+        self.emit(yp, y);
         Ok(())
     }
 
@@ -218,7 +225,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         }
         self.observer.layer(l.name, xp, yp);
         pointwise_row_src(map, x, row, l.w, Some(l.b), scratch, y)?;
-        self.observer.observe(yp, y);
+        self.emit(yp, y);
         Ok(())
     }
 
@@ -306,7 +313,41 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
             }
             layer_norm_f32(row, sum, g, b, LN_EPS, xr)?;
         }
-        self.observer.observe(yp, x);
+        self.emit(yp, x);
+        Ok(())
+    }
+
+    fn linear_add_norm(
+        &mut self,
+        l: &Self::Linear,
+        h: &[f32],
+        hp: Point,
+        n: &Self::Norm,
+        x: &mut [f32],
+        xp: Point,
+        op: Point,
+        yp: Point,
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
+        let (d, per) = (n.d, l.per_out);
+        if d == 0 || l.out != d || !x.len().is_multiple_of(d) {
+            return Err(KernelError::BadShape.into());
+        }
+        let rows = x.len() / d;
+        same_len(h.len(), rows * per)?;
+        // Row by row: the branch output needs only one row of scratch.
+        let (y, rest) = scratch
+            .split_at_mut_checked(d)
+            .ok_or(KernelError::ScratchLen)?;
+        for i in 0..rows {
+            let (Some(hr), Some(xr)) =
+                (h.get(i * per..(i + 1) * per), x.get_mut(i * d..(i + 1) * d))
+            else {
+                return Err(KernelError::BadShape.into());
+            };
+            self.linear_any(l, hr, hp, y, op, Activation::None, rest)?;
+            self.add_norm(n, xr, xp, y, op, yp, rest)?;
+        }
         Ok(())
     }
 
@@ -324,7 +365,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         scratch: &mut [f32],
     ) -> Result<(), Error> {
         attention_f32(s, q, k, v, scratch, out)?;
-        self.observer.observe(op, out);
+        self.emit(op, out);
         Ok(())
     }
 
@@ -344,7 +385,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
                 *a += b;
             }
         }
-        self.observer.observe(yp, x);
+        self.emit(yp, x);
         Ok(())
     }
 
@@ -356,7 +397,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         yp: Point,
     ) -> Result<(), Error> {
         table_rows(t, rows, y, |dst, src| dst.copy_from_slice(src), &mut [])?;
-        self.observer.observe(yp, y);
+        self.emit(yp, y);
         Ok(())
     }
 
@@ -376,14 +417,14 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         };
         let mut buf = [0.0f32; crate::config::D_MODEL];
         table_rows(t, rows, x, add, &mut buf)?;
-        self.observer.observe(yp, x);
+        self.emit(yp, x);
         Ok(())
     }
 
     fn copy(&mut self, x: &[f32], _: Point, y: &mut [f32], yp: Point) -> Result<(), Error> {
         same_len(x.len(), y.len())?;
         y.copy_from_slice(x);
-        self.observer.observe(yp, y);
+        self.emit(yp, y);
         Ok(())
     }
 
@@ -410,7 +451,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         op: Point,
     ) -> Result<(), Error> {
         deformable_f32(fmap, map, ds, refs, offsets, weights, out)?;
-        self.observer.observe(op, out);
+        self.emit(op, out);
         Ok(())
     }
 
@@ -431,7 +472,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
             // The trainer: q_c·g + q_d·(g·(−1) + 1), and −g + 1 is exactly 1 − g.
             *o = a * g + b * (1.0 - g);
         }
-        self.observer.observe(yp, y);
+        self.emit(yp, y);
         Ok(())
     }
 
@@ -452,7 +493,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
                 *v = *v * (s + 1.0) + t;
             }
         }
-        self.observer.observe(yp, x);
+        self.emit(yp, x);
         Ok(())
     }
 }
@@ -690,5 +731,53 @@ mod tests {
             .load_rows(&t, Some(&[3, 0]), &mut y, Point::FdRegionKeys)
             .is_err());
         assert!(be.load_rows(&t, None, &mut y, Point::FdRegionKeys).is_err());
+    }
+
+    #[test]
+    fn linear_add_norm_is_the_linear_then_add_norm() {
+        // 2 → 2 layer, d = 2, 3 rows: the fused op equals the two ops
+        // run one after the other, bit for bit, and reports the branch
+        // output to the observer like the linear op does.
+        let (wb, bb) = (le(&[1.0, -2.0, 0.5, 3.0]), le(&[0.25, -1.0]));
+        let l = FloatLinear {
+            w: LeSlice::<f32>::from_le_bytes(&wb).unwrap(),
+            b: LeSlice::<f32>::from_le_bytes(&bb).unwrap(),
+            out: 2,
+            per_out: 2,
+            name: "test",
+        };
+        let (gb, nb) = (le(&[1.5, -0.5]), le(&[0.1, 0.2]));
+        let n = FloatNorm {
+            g: LeSlice::<f32>::from_le_bytes(&gb).unwrap(),
+            b: LeSlice::<f32>::from_le_bytes(&nb).unwrap(),
+            d: 2,
+        };
+        let h = [0.3f32, -1.2, 2.0, 0.7, -0.4, 0.9];
+        let x0 = [1.0f32, -0.5, 0.25, 4.0, -3.0, 2.5];
+        let mut scratch = [0.0f32; 16];
+        let (hp, xp, op, yp) = (
+            Point::L0FfnHidden,
+            Point::L0CaNorm,
+            Point::L0FfnOut,
+            Point::L0FfnNorm,
+        );
+        let mut be = FloatBackend::<f32, Log>::new(Log::default());
+        let mut fused = x0;
+        be.linear_add_norm(&l, &h, hp, &n, &mut fused, xp, op, yp, &mut scratch)
+            .unwrap();
+        let mut y = [0.0f32; 6];
+        let mut plain = x0;
+        let mut be2 = FloatBackend::<f32>::default();
+        be2.linear(&l, &h, hp, &mut y, op, Activation::None, &mut scratch)
+            .unwrap();
+        be2.add_norm(&n, &mut plain, xp, &y, op, yp, &mut scratch)
+            .unwrap();
+        assert_eq!(fused, plain);
+        assert_ne!(fused, x0);
+        assert!(be.observer.seen.iter().flatten().any(|&(p, _, _)| p == op));
+        // A residual of another row count is an error.
+        assert!(be
+            .linear_add_norm(&l, &h, hp, &n, &mut [0.0; 4], xp, op, yp, &mut scratch)
+            .is_err());
     }
 }

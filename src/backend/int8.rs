@@ -570,39 +570,46 @@ impl<'w> Backend<'w> for Int8Backend {
         scratch: &mut [f32],
     ) -> Result<(), Error> {
         same_len(x.len(), r.len())?;
+        norm_rows(n, x, xp, |j| r.get(j).map(|&c| rp.deq(c)), yp, scratch)
+    }
+
+    fn linear_add_norm(
+        &mut self,
+        l: &Self::Linear,
+        h: &[i8],
+        hp: Int8Point,
+        n: &Self::Norm,
+        x: &mut [i8],
+        xp: Int8Point,
+        _: Int8Point,
+        yp: Int8Point,
+        scratch: &mut [f32],
+    ) -> Result<(), Error> {
         let d = n.d;
-        if d == 0 || !x.len().is_multiple_of(d) {
+        let rows = l.check_rows(h.len())?;
+        if l.out != d {
             return Err(KernelError::BadShape.into());
         }
-        // Scratch: the summed row, its normalisation, gain, bias.
-        let (sum, rest) = scratch
-            .split_at_mut_checked(d)
+        same_len(x.len(), rows * d)?;
+        // Scratch: the branch outputs of one engine block of rows, in f32
+        // straight from the accumulators, then norm_rows' own.
+        let (y, rest) = scratch
+            .split_at_mut_checked(COLS * d)
             .ok_or(KernelError::ScratchLen)?;
-        let (out, rest) = rest
-            .split_at_mut_checked(d)
-            .ok_or(KernelError::ScratchLen)?;
-        let (g, rest) = rest
-            .split_at_mut_checked(d)
-            .ok_or(KernelError::ScratchLen)?;
-        let b = rest.get_mut(..d).ok_or(KernelError::ScratchLen)?;
-        crate::kernels::F32Source::decode(&n.g, 0, g)?;
-        crate::kernels::F32Source::decode(&n.b, 0, b)?;
-        let row = RowsShape { rows: 1, cols: d };
-        // Rows by index (not `chunks_exact(d).zip(..)`, whose out-of-line
-        // `Zip::new` keeps a divide-by-zero panic path in the image).
-        let rows = x.len().checked_div(d).ok_or(KernelError::BadShape)?;
-        for i in 0..rows {
-            let span = i * d..(i + 1) * d;
-            let (Some(xr), Some(rr)) = (x.get_mut(span.clone()), r.get(span)) else {
+        let per = l.per_out;
+        let mut r0 = 0;
+        while r0 < rows {
+            let k = COLS.min(rows - r0);
+            let (Some(hr), Some(xr), Some(yr)) = (
+                h.get(r0 * per..(r0 + k) * per),
+                x.get_mut(r0 * d..(r0 + k) * d),
+                y.get_mut(..k * d),
+            ) else {
                 return Err(KernelError::BadShape.into());
             };
-            for ((s, &a), &c) in sum.iter_mut().zip(xr.iter()).zip(rr) {
-                *s = xp.deq(a) + rp.deq(c);
-            }
-            layer_norm_f32(row, sum, g, b, LN_EPS, out)?;
-            for (q, &v) in xr.iter_mut().zip(out.iter()) {
-                *q = yp.quant(v);
-            }
+            l.rows_to_f32(hr, hp, yr)?;
+            norm_rows(n, xr, xp, |j| yr.get(j).copied(), yp, rest)?;
+            r0 += COLS;
         }
         Ok(())
     }
@@ -782,6 +789,53 @@ fn table_rows(
     Ok(())
 }
 
+/// `x ← LayerNorm(x + r)` per row of `n.d`, `r(j)` the residual's value at
+/// flat index `j` (None: shape mismatch), the sum in f32, the result
+/// quantised at `yp`.
+fn norm_rows(
+    n: &Int8Norm<'_>,
+    x: &mut [i8],
+    xp: Int8Point,
+    r: impl Fn(usize) -> Option<f32>,
+    yp: Int8Point,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    let d = n.d;
+    if d == 0 || !x.len().is_multiple_of(d) {
+        return Err(KernelError::BadShape.into());
+    }
+    // Scratch: the summed row, its normalisation, gain, bias.
+    let (sum, rest) = scratch
+        .split_at_mut_checked(d)
+        .ok_or(KernelError::ScratchLen)?;
+    let (out, rest) = rest
+        .split_at_mut_checked(d)
+        .ok_or(KernelError::ScratchLen)?;
+    let (g, rest) = rest
+        .split_at_mut_checked(d)
+        .ok_or(KernelError::ScratchLen)?;
+    let b = rest.get_mut(..d).ok_or(KernelError::ScratchLen)?;
+    crate::kernels::F32Source::decode(&n.g, 0, g)?;
+    crate::kernels::F32Source::decode(&n.b, 0, b)?;
+    let row = RowsShape { rows: 1, cols: d };
+    // Rows by index (not `chunks_exact(d).zip(..)`, whose out-of-line
+    // `Zip::new` keeps a divide-by-zero panic path in the image).
+    let rows = x.len().checked_div(d).ok_or(KernelError::BadShape)?;
+    for i in 0..rows {
+        let Some(xr) = x.get_mut(i * d..(i + 1) * d) else {
+            return Err(KernelError::BadShape.into());
+        };
+        for (j, (s, &a)) in sum.iter_mut().zip(xr.iter()).enumerate() {
+            *s = xp.deq(a) + r(i * d + j).ok_or(KernelError::BadShape)?;
+        }
+        layer_norm_f32(row, sum, g, b, LN_EPS, out)?;
+        for (q, &v) in xr.iter_mut().zip(out.iter()) {
+            *q = yp.quant(v);
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
@@ -885,5 +939,91 @@ mod tests {
                 assert_eq!(y[o * 2 + col], acc as f32 * (xp.scale * sw[o]));
             }
         }
+    }
+
+    #[test]
+    fn linear_add_norm_sums_the_unrounded_branch_then_norms() {
+        // 3 → 4 layer, d = 4, 6 rows (one full engine block of COLS and a
+        // tail of 2). Reference by hand: the branch output
+        // (Σ (h − zp)·w + b)·s_in·s_w unrounded, plus the dequantised
+        // residual, LayerNorm in f64, quantised at the output point.
+        let w: [i8; 12] = [10, -20, 127, -128, 5, 0, 33, -1, 64, 7, -90, 45];
+        let sw = [0.01f32, 0.02, 0.005, 0.015];
+        let bias = [100i32, -3000, 7, 250];
+        let g = [1.0f32, 0.5, 2.0, -1.0];
+        let beta = [0.0f32, 0.1, -0.2, 0.3];
+        let bytes4 = |v: [f32; 4]| {
+            let mut o = [0u8; 16];
+            for (c, x) in o.chunks_exact_mut(4).zip(v) {
+                c.copy_from_slice(&x.to_le_bytes());
+            }
+            o
+        };
+        let mut bb = [0u8; 16];
+        for (c, x) in bb.chunks_exact_mut(4).zip(bias) {
+            c.copy_from_slice(&x.to_le_bytes());
+        }
+        let (sb, gb, betab, zeros) = (bytes4(sw), bytes4(g), bytes4(beta), [0u8; 16]);
+        let l = Int8Linear {
+            w: &w,
+            scale: LeSlice::from_le_bytes(&sb).unwrap(),
+            // Unused on this path: the branch output is never requantised.
+            mult: LeSlice::from_le_bytes(&zeros).unwrap(),
+            shift: LeSlice::from_le_bytes(&zeros).unwrap(),
+            bias: LeSlice::from_le_bytes(&bb).unwrap(),
+            out: 4,
+            per_out: 3,
+        };
+        let n = Int8Norm {
+            g: LeSlice::from_le_bytes(&gb).unwrap(),
+            b: LeSlice::from_le_bytes(&betab).unwrap(),
+            d: 4,
+        };
+        let pt = |scale, zero_point| Int8Point { scale, zero_point };
+        let (hp, xp, op, yp) = (pt(0.05, 3), pt(0.02, -5), pt(0.1, 0), pt(0.03, 2));
+        let h: [i8; 18] = [
+            -128, 127, 0, 50, -60, 3, 1, 2, 3, -7, 99, -100, 12, 13, -14, 88, 0, -1,
+        ];
+        let x0: [i8; 24] = [
+            5, -5, 100, -100, 0, 1, 2, 3, 127, -128, 64, -64, 9, 8, 7, 6, -1, -2, -3, -4, 30, -30,
+            60, -60,
+        ];
+        let mut x = x0;
+        let mut scratch = [0.0f32; crate::backend::SCRATCH_LEN];
+        Int8Backend
+            .linear_add_norm(&l, &h, hp, &n, &mut x, xp, op, yp, &mut scratch)
+            .unwrap();
+        let mut exact = 0;
+        for r in 0..6 {
+            let sum: [f64; 4] = core::array::from_fn(|o| {
+                let acc: i32 = (0..3)
+                    .map(|i| (i32::from(h[r * 3 + i]) - 3) * i32::from(w[o * 3 + i]))
+                    .sum::<i32>()
+                    + bias[o];
+                f64::from(acc as f32 * (hp.scale * sw[o]))
+                    + f64::from(i32::from(x0[r * 4 + o]) + 5) * 0.02f64
+            });
+            let mean = sum.iter().sum::<f64>() / 4.0;
+            let var = sum.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / 4.0;
+            for o in 0..4 {
+                let v = (sum[o] - mean) / libm::sqrt(var + f64::from(LN_EPS)) * f64::from(g[o])
+                    + f64::from(beta[o]);
+                let want = (libm::round(v / 0.03) + 2.0).clamp(-128.0, 127.0) as i32;
+                let got = i32::from(x[r * 4 + o]);
+                assert!((got - want).abs() <= 1, "row {r} out {o}: {got} vs {want}");
+                exact += usize::from(got == want);
+            }
+        }
+        assert!(exact >= 22, "{exact} of 24 codes exact");
+        // Wrong shapes are errors: a residual of another row count, a
+        // layer whose width is not the norm's.
+        let mut short = [0i8; 20];
+        assert!(Int8Backend
+            .linear_add_norm(&l, &h, hp, &n, &mut short, xp, op, yp, &mut scratch)
+            .is_err());
+        let n3 = Int8Norm { d: 3, ..n };
+        assert!(Int8Backend
+            .linear_add_norm(&l, &h, hp, &n3, &mut x, xp, op, yp, &mut scratch)
+            .is_err());
     }
 }

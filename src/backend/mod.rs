@@ -98,6 +98,14 @@ pub trait Observer {
     fn layer(&mut self, name: &str, x: Point, y: Point) {
         let _ = (name, x, y);
     }
+
+    /// Called on a computed output `point` just before [`Observer::observe`],
+    /// and may change its values in place (fake quantisation: the
+    /// quantiser's per-point sensitivity analysis runs the float path with
+    /// chosen points rounded to their int8 grid). Leaves them by default.
+    fn rewrite(&mut self, point: Point, values: &mut [f32]) {
+        let _ = (point, values);
+    }
 }
 
 /// The observer that ignores everything (the default; compiles to nothing).
@@ -234,6 +242,26 @@ pub trait Backend<'w> {
         xp: Self::Point,
         r: &[Self::Act],
         rp: Self::Point,
+        yp: Self::Point,
+        scratch: &mut [f32],
+    ) -> Result<(), Error>;
+
+    /// A residual branch's last linear layer fused with the post-norm:
+    /// `x ← LayerNorm(x + l(h))` per row. The branch output (point `op`,
+    /// observed for calibration) reaches the sum at the accumulator's
+    /// precision — int8 never rounds it to its own grid, which removes a
+    /// rounding on every residual branch (quant_diag: −22 % of the int8
+    /// score-margin error, docs/RESULTS.md).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_add_norm(
+        &mut self,
+        l: &Self::Linear,
+        h: &[Self::Act],
+        hp: Self::Point,
+        n: &Self::Norm,
+        x: &mut [Self::Act],
+        xp: Self::Point,
+        op: Self::Point,
         yp: Self::Point,
         scratch: &mut [f32],
     ) -> Result<(), Error>;

@@ -64,7 +64,7 @@ pub(crate) const ACT_NEED: usize = CACHE
     + D_MODEL
     + max(
         max(fgsim::ACT_NEED, modulation::ACT_NEED),
-        max(3 * QD, max(ffn_tmp(NUM_ANCHORS), NUM_ANCHORS * FFN_DIM)),
+        max(2 * QD, max(ffn_tmp(NUM_ANCHORS), NUM_ANCHORS * FFN_DIM)),
     );
 /// Float-arena elements: the DDIM state and waypoints, the largest phase.
 pub(crate) const F_NEED: usize = 2 * 2 * NUM_ANCHORS * TRAJ_POSES

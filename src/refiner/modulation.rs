@@ -3,7 +3,7 @@
 //! over the points, projected, q = LN(q + m) — and time modulation —
 //! Mish(temb) → linear → (scale, shift), q = q·(1 + scale) + shift.
 
-use crate::backend::{Activation, Backend, Point};
+use crate::backend::{Backend, Point};
 use crate::blocks::{load_linear, load_norm, Cx};
 use crate::config::{bev_point_to_grid, D_MODEL, FBEV_H, FBEV_W, NUM_ANCHORS, TRAJ_POSES};
 use crate::error::Error;
@@ -13,7 +13,7 @@ use crate::perception::{FBEV, FBEV_POINT};
 use crate::workspace::{carve, carve_points};
 
 /// Activation-arena elements of the BEV modulation (samples, projection).
-pub(crate) const ACT_NEED: usize = 2 * NUM_ANCHORS * D_MODEL;
+pub(crate) const ACT_NEED: usize = NUM_ANCHORS * D_MODEL;
 /// Float-arena elements (weights, sampling locations; or the time modulation).
 pub(crate) const F_NEED: usize = NUM_ANCHORS * TRAJ_POSES * 3;
 
@@ -47,8 +47,7 @@ impl<'w, B: Backend<'w>> BevMod<'w, B> {
         act: &mut [B::Act],
         f: &mut [f32],
     ) -> Result<(), Error> {
-        let (samp, rest) = carve(act, NUM_ANCHORS * D_MODEL)?;
-        let (m, _) = carve(rest, NUM_ANCHORS * D_MODEL)?;
+        let (samp, _) = carve(act, NUM_ANCHORS * D_MODEL)?;
         let (w, rest) = carve(f, NUM_ANCHORS * TRAJ_POSES)?;
         let (locs, _) = carve_points(rest, NUM_ANCHORS * TRAJ_POSES)?;
         cx.linear_to_f32(&self.weights, q, xp, w, Point::BevModWeights)?;
@@ -72,15 +71,8 @@ impl<'w, B: Backend<'w>> BevMod<'w, B> {
         };
         let (fp, sp) = (cx.p(FBEV_POINT), cx.p(Point::BevModSample));
         cx.b.sample(f_bev, fp, FBEV, ds, &refs, locs, w, samp, sp)?;
-        cx.linear(
-            &self.out,
-            samp,
-            Point::BevModSample,
-            m,
-            Point::BevModOut,
-            Activation::None,
-        )?;
-        cx.add_norm(&self.norm, q, xp, m, Point::BevModOut, Point::BevModNorm)
+        let (sp, op, np) = (Point::BevModSample, Point::BevModOut, Point::BevModNorm);
+        cx.linear_add_norm(&self.out, samp, sp, &self.norm, q, xp, op, np)
     }
 }
 
