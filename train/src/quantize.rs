@@ -34,12 +34,14 @@ use diffrefiner::backend::{
 };
 use diffrefiner::format::{Blob, DType};
 use diffrefiner::kernels::quantize_multiplier;
-use diffrefiner::{plan, EgoStatus, Int8Workspace, Model, Net, PlanOptions, Trajectory, Workspace};
+use diffrefiner::{
+    plan, EgoStatus, Int8Workspace, Model, Net, Plan, PlanOptions, Trajectory, Workspace,
+};
 use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Clone, Debug)]
 pub struct QuantizeArgs {
     /// The float weight blob.
     #[arg(long, default_value = "weights/diffrefiner-f32.bin")]
@@ -73,6 +75,12 @@ pub struct QuantizeArgs {
     /// gain on Val-split scenes, docs/RESULTS.md).
     #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
     pub bias_correction: bool,
+    /// Per-point range search: Val-split scenes (disjoint from the
+    /// reported ones) on which each point's range is chosen among clipped
+    /// versions of the calibrated one by the int8 plans' agreement with
+    /// the f32 plans (0: off). See `search_ranges`.
+    #[arg(long, default_value_t = 0)]
+    pub range_search_scenes: u64,
     /// Val-split scenes on which to report int8 vs f32 agreement (0: none).
     #[arg(long, default_value_t = 64)]
     pub val_scenes: u64,
@@ -624,29 +632,28 @@ fn calibrate(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Calibration> {
     })
 }
 
-/// The int8 blob of the float blob `bytes`.
-pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
-    ensure!(args.calib_scenes > 0, "--calib-scenes must be positive");
-    let cal = calibrate(bytes, args)?;
-    let blob = Blob::parse(bytes).map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
-    let mut qp: BTreeMap<Point, (f32, i8)> = BTreeMap::new();
-    let mut w = BlobWriter::new();
-    for p in Point::ALL {
-        // The raster is byte/255 exactly: its codes are byte − 128.
-        let (s, z) = match (p, cal.ranges.get(&p)) {
-            (Point::Raster, _) => (1.0 / 255.0, -128),
-            (_, Some(r)) => act_qparams(r.lo, r.hi),
-            (_, None) => act_qparams(-1.0, 1.0),
-        };
-        qp.insert(p, (s, z));
-        let name = format!("{ACT_PREFIX}{p}");
-        w.add_f32(&format!("{name}{ACT_SCALE_SUFFIX}"), &[1], &[s])?;
-        w.add_i32(&format!("{name}{ACT_ZP_SUFFIX}"), &[1], &[i32::from(z)])?;
-    }
-    let mut done = std::collections::BTreeSet::new();
+/// One layer's quantised weights (independent of the activation ranges).
+struct QuantLayer {
+    name: String,
+    shape: Vec<usize>,
+    q: Vec<i8>,
+    scales: Vec<f32>,
+    /// Float biases (bias-corrected when asked).
+    bias: Vec<f64>,
+    x: Point,
+    y: Point,
+}
+
+/// Every layer's weights quantised by `args.weight_scale`.
+fn quantize_layers(
+    blob: &Blob<'_>,
+    cal: &Calibration,
+    args: &QuantizeArgs,
+) -> anyhow::Result<Vec<QuantLayer>> {
+    let mut out = Vec::new();
     for (name, &(xp, yp)) in &cal.layers {
-        let (wv, shape) = f32_tensor(&blob, &format!("{name}.weight"))?;
-        let (bv, _) = f32_tensor(&blob, &format!("{name}.bias"))?;
+        let (wv, shape) = f32_tensor(blob, &format!("{name}.weight"))?;
+        let (bv, _) = f32_tensor(blob, &format!("{name}.bias"))?;
         let ch = shape.first().copied().unwrap_or(1);
         let per_out = wv.len() / ch.max(1);
         // The input's per-weight (mean, mean square), when measured.
@@ -659,30 +666,76 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
                 .as_ref()
                 .with_context(|| format!("{name}: no input moments for {what}"))
         };
-        let (q, sw) = match args.weight_scale {
+        let (q, scales) = match args.weight_scale {
             WeightScale::Maxabs => quantize_weights(&wv, ch),
             WeightScale::Mse => quantize_weights_search(&wv, ch, &vec![1.0; per_out]),
             WeightScale::OutputMse => quantize_weights_search(&wv, ch, &need("output-mse")?.1),
         };
-        let bias_f: Vec<f64> = if args.bias_correction {
-            corrected_bias(&wv, &q, &sw, &bv, &need("bias correction")?.0)
+        let bias: Vec<f64> = if args.bias_correction {
+            corrected_bias(&wv, &q, &scales, &bv, &need("bias correction")?.0)
         } else {
             bv.iter().map(|&b| f64::from(b)).collect()
         };
-        let (s_in, s_out) = (qp[&xp].0, qp[&yp].0);
+        out.push(QuantLayer {
+            name: name.clone(),
+            shape,
+            q,
+            scales,
+            bias,
+            x: xp,
+            y: yp,
+        });
+    }
+    Ok(out)
+}
+
+/// The int8 blob: `layers` with their requantisation for the activation
+/// `ranges` (a point without one gets ±1), every other tensor of `blob`
+/// copied as F32.
+fn assemble(
+    blob: &Blob<'_>,
+    layers: &[QuantLayer],
+    ranges: &BTreeMap<Point, Range>,
+) -> anyhow::Result<Vec<u8>> {
+    let mut qp: BTreeMap<Point, (f32, i8)> = BTreeMap::new();
+    let mut w = BlobWriter::new();
+    for p in Point::ALL {
+        // The raster is byte/255 exactly: its codes are byte − 128.
+        let (s, z) = match (p, ranges.get(&p)) {
+            (Point::Raster, _) => (1.0 / 255.0, -128),
+            (_, Some(r)) => act_qparams(r.lo, r.hi),
+            (_, None) => act_qparams(-1.0, 1.0),
+        };
+        qp.insert(p, (s, z));
+        let name = format!("{ACT_PREFIX}{p}");
+        w.add_f32(&format!("{name}{ACT_SCALE_SUFFIX}"), &[1], &[s])?;
+        w.add_i32(&format!("{name}{ACT_ZP_SUFFIX}"), &[1], &[i32::from(z)])?;
+    }
+    let mut done = std::collections::BTreeSet::new();
+    for l in layers {
+        let (s_in, s_out) = (qp[&l.x].0, qp[&l.y].0);
+        let ch = l.scales.len();
         let mut mult = Vec::with_capacity(ch);
         let mut shift = Vec::with_capacity(ch);
         let mut bias = Vec::with_capacity(ch);
-        for (&s, &b) in sw.iter().zip(&bias_f) {
+        for (&s, &b) in l.scales.iter().zip(&l.bias) {
             let (m, sh) = quantize_multiplier(f64::from(s_in) * f64::from(s) / f64::from(s_out))
-                .map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
+                .map_err(|e| anyhow::anyhow!("{}: {e:?}", l.name))?;
             mult.push(m);
             shift.push(sh);
             // The runtime dequantises with the f32 product s_in·s_w.
             let bq = (b / f64::from(s_in * s)).round();
             bias.push(bq.clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32);
         }
-        w.add_quantized(&format!("{name}.weight"), &shape, &q, &sw, &mult, &shift)?;
+        let name = &l.name;
+        w.add_quantized(
+            &format!("{name}.weight"),
+            &l.shape,
+            &l.q,
+            &l.scales,
+            &mult,
+            &shift,
+        )?;
         w.add_i32(&format!("{name}.bias"), &[ch], &bias)?;
         done.insert(format!("{name}.weight"));
         done.insert(format!("{name}.bias"));
@@ -691,10 +744,178 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
         if done.contains(t.name()) {
             continue;
         }
-        let (v, shape) = f32_tensor(&blob, t.name())?;
+        let (v, shape) = f32_tensor(blob, t.name())?;
         w.add_f32(t.name(), &shape, &v)?;
     }
     Ok(w.finish())
+}
+
+/// The int8 blob of the float blob `bytes`.
+pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
+    ensure!(args.calib_scenes > 0, "--calib-scenes must be positive");
+    let cal = calibrate(bytes, args)?;
+    let blob = Blob::parse(bytes).map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
+    let layers = quantize_layers(&blob, &cal, args)?;
+    let mut ranges = cal.ranges.clone();
+    if args.range_search_scenes > 0 {
+        ranges = search_ranges(bytes, &blob, &layers, ranges, args)?;
+    }
+    assemble(&blob, &layers, &ranges)
+}
+
+/// Clipping factors [`search_ranges`] tries per point: both ends of the
+/// calibrated range times `α` (1 = the calibrated range itself, first, so
+/// ties keep it).
+pub const RANGE_SEARCH_ALPHAS: [f32; 5] = [1.0, 0.85, 0.7, 0.55, 0.4];
+
+/// Metres of expected selected-plan displacement per unit of error in the
+/// f32 plan's top-two score margin, for [`search_cost`]: on 2048 Val-split
+/// scenes the min/max blob flipped the selection in 2.2 % of scenes at a
+/// mean top-two margin error of 0.10, each flip ≈ 2.9 m (docs/RESULTS.md),
+/// so 0.022 · 2.9 / 0.10.
+pub const FLIP_METRES_PER_MARGIN: f64 = 0.64;
+
+/// First Val-split scene index of the range search's scenes: disjoint from
+/// the `0..` scenes the agreement is reported on.
+pub const RANGE_SEARCH_FIRST_SCENE: u64 = 1 << 20;
+
+/// The search's cost of int8 plan `b` against f32 plan `a`: the xy
+/// displacement (mean over poses) of the candidate the f32 plan selects
+/// plus [`FLIP_METRES_PER_MARGIN`] × the error of its top-two score
+/// margin. Both are smooth in the quantisation error, unlike the
+/// selection itself (a flip costs metres on a near tie, so a few flips on
+/// a few hundred scenes are noise), and together estimate the expected
+/// selected-plan displacement.
+pub fn search_cost(a: &Plan, b: &Plan) -> f64 {
+    let (i, j) = top_two(&a.scores);
+    let margin = |p: &Plan| f64::from(p.scores[i]) - f64::from(p.scores[j]);
+    mean_xy_distance(&a.candidates[i], &b.candidates[i])
+        + FLIP_METRES_PER_MARGIN * (margin(a) - margin(b)).abs()
+}
+
+/// Indices of the largest and the second largest score (first on ties).
+fn top_two(s: &[f32]) -> (usize, usize) {
+    let mut best = (0, usize::MAX);
+    for (k, &v) in s.iter().enumerate().skip(1) {
+        if v > s[best.0] {
+            best = (k, best.0);
+        } else if best.1 == usize::MAX || v > s[best.1] {
+            best.1 = k;
+        }
+    }
+    (best.0, if best.1 == usize::MAX { 0 } else { best.1 })
+}
+
+/// Mean over poses of the xy distance between two trajectories.
+pub fn mean_xy_distance(ta: &Trajectory, tb: &Trajectory) -> f64 {
+    ta.poses
+        .iter()
+        .zip(&tb.poses)
+        .map(|(p, q)| f64::from(p.x - q.x).dhypot(f64::from(p.y - q.y)))
+        .sum::<f64>()
+        / ta.poses.len() as f64
+}
+
+/// Per-point range search (`--range-search-scenes`): one pass of
+/// coordinate descent over the points in network order, each point's
+/// range among [`RANGE_SEARCH_ALPHAS`] × its calibrated range, keeping the
+/// one of least mean [`search_cost`] of the int8 plans against the f32
+/// plans on Val-split scenes from [`RANGE_SEARCH_FIRST_SCENE`]. Clipping
+/// trades a point's rare large values for a finer step on the rest; which
+/// side wins depends on what the network downstream does with them, which
+/// only the end result shows.
+fn search_ranges(
+    bytes: &[u8],
+    blob: &Blob<'_>,
+    layers: &[QuantLayer],
+    mut ranges: BTreeMap<Point, Range>,
+    args: &QuantizeArgs,
+) -> anyhow::Result<BTreeMap<Point, Range>> {
+    let inputs = val_inputs(
+        args.seed,
+        RANGE_SEARCH_FIRST_SCENE,
+        args.range_search_scenes,
+    )?;
+    let fm = Model::from_bytes(bytes).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let reference = plans(&fm, &inputs, false)?;
+    let cost = |ranges: &BTreeMap<Point, Range>| -> anyhow::Result<f64> {
+        let q = assemble(blob, layers, ranges)?;
+        let qm = Model::from_bytes(&q).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let got = plans(&qm, &inputs, true)?;
+        Ok(reference
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| search_cost(a, b))
+            .sum::<f64>()
+            / reference.len().max(1) as f64)
+    };
+    let mut best = cost(&ranges)?;
+    println!(
+        "range search on {} val scenes: start cost {best:.5}",
+        inputs.len()
+    );
+    for p in Point::ALL {
+        let Some(&base) = ranges.get(&p) else {
+            continue;
+        };
+        if p == Point::Raster {
+            continue;
+        }
+        let mut keep = (best, base);
+        for &a in &RANGE_SEARCH_ALPHAS[1..] {
+            let r = Range {
+                lo: base.lo * a,
+                hi: base.hi * a,
+            };
+            ranges.insert(p, r);
+            let c = cost(&ranges)?;
+            if c == best && a == RANGE_SEARCH_ALPHAS[1] {
+                // Nothing quantised reads this point's grid: skip it.
+                break;
+            }
+            if c < keep.0 {
+                keep = (c, r);
+            }
+        }
+        ranges.insert(p, keep.1);
+        if keep.0 < best {
+            println!(
+                "  {p}: × {:.2} → cost {:.5}",
+                keep.1.hi.max(keep.1.lo.abs()) / base.hi.max(base.lo.abs()),
+                keep.0
+            );
+        }
+        best = keep.0;
+    }
+    Ok(ranges)
+}
+
+/// Val-split inputs `first..first + n`.
+fn val_inputs(seed: u64, first: u64, n: u64) -> anyhow::Result<Vec<(Vec<u8>, EgoStatus)>> {
+    (first..first + n)
+        .into_par_iter()
+        .map(|i| {
+            let (_, raster, ego) = test_input(Split::Val, seed, i);
+            let ego = EgoStatus::from_features(&ego).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            Ok((raster, ego))
+        })
+        .collect()
+}
+
+/// 1-step plans of `m` (int8 workspace when `int8`) on `inputs`.
+fn plans(m: &Model<'_>, inputs: &[(Vec<u8>, EgoStatus)], int8: bool) -> anyhow::Result<Vec<Plan>> {
+    let o = PlanOptions { ddim_steps: 1 };
+    inputs
+        .par_iter()
+        .map(|(raster, ego)| {
+            if int8 {
+                plan(m, &mut Box::new(Int8Workspace::new()), raster, ego, &o)
+            } else {
+                plan(m, &mut Box::new(Workspace::new()), raster, ego, &o)
+            }
+            .map_err(|e| anyhow::anyhow!("{e}"))
+        })
+        .collect()
 }
 
 /// Int8 (`q`) vs f32 (`f`) plans (1 DDIM step) on Val scenes `0..n`,
@@ -704,34 +925,20 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
 pub fn val_agreement(f: &[u8], q: &[u8], seed: u64, n: u64) -> anyhow::Result<[f64; 4]> {
     let fm = Model::from_bytes(f).map_err(|e| anyhow::anyhow!("{e}"))?;
     let qm = Model::from_bytes(q).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let per: Vec<[f64; 4]> = (0..n)
-        .into_par_iter()
-        .map(|i| {
-            let (_, raster, ego) = test_input(Split::Val, seed, i);
-            let ego = EgoStatus::from_features(&ego).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            let o = PlanOptions { ddim_steps: 1 };
-            let a = plan(&fm, &mut Box::new(Workspace::new()), &raster, &ego, &o);
-            let b = plan(&qm, &mut Box::new(Int8Workspace::new()), &raster, &ego, &o);
-            let (a, b) = (
-                a.map_err(|e| anyhow::anyhow!("{e}"))?,
-                b.map_err(|e| anyhow::anyhow!("{e}"))?,
-            );
-            let dist = |ta: &Trajectory, tb: &Trajectory| {
-                ta.poses
-                    .iter()
-                    .zip(&tb.poses)
-                    .map(|(p, q)| f64::from(p.x - q.x).dhypot(f64::from(p.y - q.y)))
-                    .sum::<f64>()
-                    / ta.poses.len() as f64
-            };
+    let inputs = val_inputs(seed, 0, n)?;
+    let (fa, qa) = (plans(&fm, &inputs, false)?, plans(&qm, &inputs, true)?);
+    let per: Vec<[f64; 4]> = fa
+        .iter()
+        .zip(&qa)
+        .map(|(a, b)| {
             let k = a.candidates.len() as f64;
-            Ok([
-                dist(&a.trajectory(), &b.trajectory()),
+            [
+                mean_xy_distance(&a.trajectory(), &b.trajectory()),
                 f64::from(u8::from(a.selected == b.selected)),
                 a.candidates
                     .iter()
                     .zip(&b.candidates)
-                    .map(|(x, y)| dist(x, y))
+                    .map(|(x, y)| mean_xy_distance(x, y))
                     .sum::<f64>()
                     / k,
                 a.scores
@@ -740,9 +947,9 @@ pub fn val_agreement(f: &[u8], q: &[u8], seed: u64, n: u64) -> anyhow::Result<[f
                     .map(|(x, y)| f64::from((x - y).abs()))
                     .sum::<f64>()
                     / k,
-            ])
+            ]
         })
-        .collect::<anyhow::Result<_>>()?;
+        .collect();
     let k = per.len().max(1) as f64;
     let mut m = [0.0; 4];
     for p in &per {

@@ -4,9 +4,11 @@
 
 use diffrefiner::format::{Blob, DType};
 use diffrefiner::{EgoStatus, Int8Workspace, Model, PlanOptions};
+use diffrefiner::{Plan, Workspace};
 use diffrefiner_train::export::{test_input, LoadedModel};
 use diffrefiner_train::quantize::{
-    act_qparams, quantize, quantize_weights, QuantizeArgs, RangeMethod, WeightScale,
+    act_qparams, quantize, quantize_weights, search_cost, QuantizeArgs, RangeMethod, WeightScale,
+    RANGE_SEARCH_FIRST_SCENE,
 };
 use diffrefiner_train::world::Split;
 
@@ -20,6 +22,7 @@ fn args(n: u64) -> QuantizeArgs {
         percentile: 99.99,
         weight_scale: WeightScale::OutputMse,
         bias_correction: true,
+        range_search_scenes: 0,
         val_scenes: 0,
         f16_out: None,
     }
@@ -77,4 +80,61 @@ fn quantisation_parameters() {
     let (q, s) = quantize_weights(&[0.5, -1.0, 0.0, 0.0, 2.0, 1.0], 2);
     assert_eq!(s, [1.0 / 127.0, 2.0 / 127.0]);
     assert_eq!(q, [64, -127, 0, 0, 127, 64]);
+}
+
+/// Mean [`search_cost`] of `q`'s int8 plans against `f`'s f32 plans on the
+/// range search's Val-split scenes.
+fn mean_search_cost(f: &[u8], q: &[u8], n: u64) -> f64 {
+    let (fm, qm) = (Model::from_bytes(f).unwrap(), Model::from_bytes(q).unwrap());
+    let o = PlanOptions::default();
+    let mut total = 0.0;
+    for i in RANGE_SEARCH_FIRST_SCENE..RANGE_SEARCH_FIRST_SCENE + n {
+        let (_, raster, ego) = test_input(Split::Val, 1, i);
+        let ego = EgoStatus::from_features(&ego).unwrap();
+        let a: Plan =
+            diffrefiner::plan(&fm, &mut Box::new(Workspace::new()), &raster, &ego, &o).unwrap();
+        let b: Plan =
+            diffrefiner::plan(&qm, &mut Box::new(Int8Workspace::new()), &raster, &ego, &o).unwrap();
+        total += search_cost(&a, &b);
+    }
+    total / n as f64
+}
+
+#[test]
+fn range_search_keeps_the_weights_is_deterministic_and_never_costs_more() {
+    let f32b = LoadedModel::random(3).unwrap().to_blob().unwrap();
+    let plain = QuantizeArgs {
+        range: RangeMethod::Minmax,
+        bias_correction: false,
+        ..args(3)
+    };
+    let searched = QuantizeArgs {
+        range_search_scenes: 3,
+        ..plain.clone()
+    };
+    let p = quantize(&f32b, &plain).unwrap();
+    let a = quantize(&f32b, &searched).unwrap();
+    assert_eq!(
+        a,
+        quantize(&f32b, &searched).unwrap(),
+        "same inputs, same bytes"
+    );
+    // Only activation parameters (and the requantisation folded from them)
+    // may move; the weight codes and scales stay.
+    let (pb, ab) = (Blob::parse(&p).unwrap(), Blob::parse(&a).unwrap());
+    for t in pb.tensors().filter(|t| t.dtype() == DType::I8) {
+        let (x, y) = (
+            pb.quantized(t.name()).unwrap(),
+            ab.quantized(t.name()).unwrap(),
+        );
+        assert_eq!(x.weight, y.weight, "{}", t.name());
+        assert!(x.scale.iter().eq(y.scale.iter()), "{}", t.name());
+    }
+    // Coordinate descent that starts at the calibrated ranges and keeps a
+    // change only when it lowers the cost ends no higher on its scenes.
+    let (before, after) = (
+        mean_search_cost(&f32b, &p, 3),
+        mean_search_cost(&f32b, &a, 3),
+    );
+    assert!(after <= before, "{after} > {before}");
 }
