@@ -42,7 +42,8 @@ impl Observer for FakeQuant {
     }
 }
 
-const RESIDUAL_BRANCH_OUTPUTS: [Point; 14] = [
+/// The points `Backend::linear_add_norm` keeps at accumulator precision.
+const RESIDUAL_BRANCH_OUTPUTS: [Point; 12] = [
     Point::L0SaOut,
     Point::L0CaOut,
     Point::L0FfnOut,
@@ -55,8 +56,6 @@ const RESIDUAL_BRANCH_OUTPUTS: [Point; 14] = [
     Point::EgoAttnOut,
     Point::RefFfnOut,
     Point::BevModOut,
-    Point::FdFused,
-    Point::FaFused,
 ];
 
 fn act_qparams(q: &Blob<'_>) -> anyhow::Result<Vec<(f32, i32)>> {
@@ -220,54 +219,45 @@ fn main() -> anyhow::Result<()> {
     };
     let mut all = off.clone();
     all.on.iter_mut().for_each(|o| *o = true);
-    // The raster is exact in int8 (byte − 128).
+    // The raster is exact in int8 (byte − 128); the residual branches'
+    // outputs reach their post-norm unrounded.
     all.on[Point::Raster.index()] = false;
+    for p in RESIDUAL_BRANCH_OUTPUTS {
+        all.on[p.index()] = false;
+    }
     let ins = inputs(n)?;
     let base = float_plans(&fb, &ins, &off)?;
     let wq = weights_rounded(&f, &q)?;
     match mode {
         "split" => {
-            row("int8 blob", compare(&base, &int8_plans(&qb, &ins)?));
-            row(
-                "weights rounded",
-                compare(&base, &float_plans(&wq, &ins, &off)?),
-            );
-            row(
-                "activations rounded",
-                compare(&base, &float_plans(&fb, &ins, &all)?),
-            );
-            row(
-                "both rounded",
-                compare(&base, &float_plans(&wq, &ins, &all)?),
-            );
-            // The residual branches' outputs, which add_norm reads back to f32.
-            let mut fused = all.clone();
+            // `all` as the int8 path rounds: every point but the raster
+            // (exact) and the residual branches' outputs (fused into their
+            // post-norm at accumulator precision, `Backend::linear_add_norm`).
+            let mut unfused = all.clone();
             for p in RESIDUAL_BRANCH_OUTPUTS {
-                fused.on[p.index()] = false;
+                unfused.on[p.index()] = true;
             }
-            row(
-                "both, residual branches f32",
-                compare(&base, &float_plans(&wq, &ins, &fused)?),
-            );
-            let mut stream = fused.clone();
+            let mut stream = all.clone();
             for p in Point::ALL {
                 if p.to_string().ends_with(".norm") {
                     stream.on[p.index()] = false;
                 }
             }
+            let wq_plans = |fq: &FakeQuant| float_plans(&wq, &ins, fq);
+            row("int8 blob", compare(&base, &int8_plans(&qb, &ins)?));
+            row("weights rounded", compare(&base, &wq_plans(&off)?));
             row(
-                "both, residual branches + norms f32",
-                compare(&base, &float_plans(&wq, &ins, &stream)?),
+                "activations rounded",
+                compare(&base, &float_plans(&fb, &ins, &all)?),
             );
-            let mut norms = all.clone();
-            for p in Point::ALL {
-                if p.to_string().ends_with(".norm") {
-                    norms.on[p.index()] = false;
-                }
-            }
+            row("both rounded", compare(&base, &wq_plans(&all)?));
             row(
-                "both, norms f32",
-                compare(&base, &float_plans(&wq, &ins, &norms)?),
+                "both, branch outputs rounded too",
+                compare(&base, &wq_plans(&unfused)?),
+            );
+            row(
+                "both, norm outputs f32 (what-if)",
+                compare(&base, &wq_plans(&stream)?),
             );
         }
         "points" => {
