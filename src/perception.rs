@@ -153,6 +153,9 @@ pub(crate) struct Perception<'w, B: Backend<'w>> {
 }
 
 impl<'w, B: Backend<'w>> Perception<'w, B> {
+    // Own frame: inlined, every part's temporaries share the loader's
+    // (ffi/tests/api.rs runs dr_init on a 64 KiB thread).
+    #[inline(never)]
     pub fn load(blob: &Blob<'w>) -> Result<Self, FormatError> {
         let conv = |i: usize| {
             let c_in = if i == 0 {

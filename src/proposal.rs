@@ -47,6 +47,9 @@ pub(crate) struct Proposal<'w, B: Backend<'w>> {
 }
 
 impl<'w, B: Backend<'w>> Proposal<'w, B> {
+    // Own frame: inlined, every part's temporaries share the loader's
+    // (ffi/tests/api.rs runs dr_init on a 64 KiB thread).
+    #[inline(never)]
     pub fn load(blob: &Blob<'w>) -> Result<Self, FormatError> {
         Ok(Self {
             anchor_enc: Mlp::load(

@@ -104,6 +104,9 @@ struct Cache<'a, A> {
 }
 
 impl<'w, B: Backend<'w>> Refiner<'w, B> {
+    // Own frame: inlined, every part's temporaries share the loader's
+    // (ffi/tests/api.rs runs dr_init on a 64 KiB thread).
+    #[inline(never)]
     pub fn load(blob: &Blob<'w>) -> Result<Self, FormatError> {
         let mlp = |p, i, h, o| Mlp::load(blob, p, i, h, o);
         Ok(Self {
