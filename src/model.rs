@@ -277,6 +277,8 @@ impl<'w> Model<'w> {
     /// ([`FormatError::NotFound`], `WrongDType`, `ShapeMismatch`,
     /// `BadQuantParam`), or the blob-level problem (CRC, another
     /// configuration's fingerprint, ...).
+    // Not inlined: scripts/panic-sites.sh walks the call graph from it.
+    #[inline(never)]
     pub fn from_bytes(bytes: &'w [u8]) -> Result<Self, Error> {
         let blob = Blob::parse(bytes)?;
         match blob.tensor(PROBE_NAME)?.dtype() {
