@@ -16,7 +16,7 @@ use diffrefiner::format::{Blob, DType};
 use diffrefiner::{plan, EgoStatus, Int8Workspace, Model, Net, Plan, PlanOptions, Workspace};
 use diffrefiner_train::blob::BlobWriter;
 use diffrefiner_train::export::test_input;
-use diffrefiner_train::quantize::mean_xy_distance;
+use diffrefiner_train::quantize::plan_agreement;
 use diffrefiner_train::world::Split;
 use rayon::prelude::*;
 
@@ -156,31 +156,14 @@ fn int8_plans(bytes: &[u8], ins: &[(Vec<u8>, EgoStatus)]) -> anyhow::Result<Vec<
 /// (selected displacement, same index, candidates' displacement, mean
 /// |Δscore|, mean |Δ(top-1 − top-2 margin)| of the reference's top two).
 fn compare(a: &[Plan], b: &[Plan]) -> [f64; 5] {
-    let dist = mean_xy_distance;
     let mut m = [0.0; 5];
     for (a, b) in a.iter().zip(b) {
-        let k = a.candidates.len() as f64;
         let mut order: Vec<usize> = (0..a.scores.len()).collect();
         order.sort_by(|&i, &j| a.scores[j].total_cmp(&a.scores[i]));
         let (i, j) = (order[0], order[1]);
         let margin = |p: &Plan| f64::from(p.scores[i] - p.scores[j]);
-        let v = [
-            dist(&a.candidates[a.selected], &b.candidates[b.selected]),
-            f64::from(u8::from(a.selected == b.selected)),
-            a.candidates
-                .iter()
-                .zip(&b.candidates)
-                .map(|(x, y)| dist(x, y))
-                .sum::<f64>()
-                / k,
-            a.scores
-                .iter()
-                .zip(&b.scores)
-                .map(|(x, y)| f64::from((x - y).abs()))
-                .sum::<f64>()
-                / k,
-            (margin(a) - margin(b)).abs(),
-        ];
+        let [d, same, c, s] = plan_agreement(a, b);
+        let v = [d, same, c, s, (margin(a) - margin(b)).abs()];
         m.iter_mut().zip(v).for_each(|(m, v)| *m += v);
     }
     let n = a.len().max(1) as f64;

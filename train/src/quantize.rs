@@ -918,6 +918,29 @@ fn plans(m: &Model<'_>, inputs: &[(Vec<u8>, EgoStatus)], int8: bool) -> anyhow::
         .collect()
 }
 
+/// One scene's int8 (`b`) vs f32 (`a`) figures: the selected trajectories'
+/// mean xy distance, the same selected index (0 or 1), the 20 candidates'
+/// mean xy distance and mean |Δscore|.
+pub fn plan_agreement(a: &Plan, b: &Plan) -> [f64; 4] {
+    let k = a.candidates.len() as f64;
+    [
+        mean_xy_distance(&a.trajectory(), &b.trajectory()),
+        f64::from(u8::from(a.selected == b.selected)),
+        a.candidates
+            .iter()
+            .zip(&b.candidates)
+            .map(|(x, y)| mean_xy_distance(x, y))
+            .sum::<f64>()
+            / k,
+        a.scores
+            .iter()
+            .zip(&b.scores)
+            .map(|(x, y)| f64::from((x - y).abs()))
+            .sum::<f64>()
+            / k,
+    ]
+}
+
 /// Int8 (`q`) vs f32 (`f`) plans (1 DDIM step) on Val scenes `0..n`,
 /// means over scenes of: the selected trajectories' mean xy distance, the
 /// same selected index (a share), the 20 candidates' mean xy distance and
@@ -930,25 +953,7 @@ pub fn val_agreement(f: &[u8], q: &[u8], seed: u64, n: u64) -> anyhow::Result<[f
     let per: Vec<[f64; 4]> = fa
         .iter()
         .zip(&qa)
-        .map(|(a, b)| {
-            let k = a.candidates.len() as f64;
-            [
-                mean_xy_distance(&a.trajectory(), &b.trajectory()),
-                f64::from(u8::from(a.selected == b.selected)),
-                a.candidates
-                    .iter()
-                    .zip(&b.candidates)
-                    .map(|(x, y)| mean_xy_distance(x, y))
-                    .sum::<f64>()
-                    / k,
-                a.scores
-                    .iter()
-                    .zip(&b.scores)
-                    .map(|(x, y)| f64::from((x - y).abs()))
-                    .sum::<f64>()
-                    / k,
-            ]
-        })
+        .map(|(a, b)| plan_agreement(a, b))
         .collect();
     let k = per.len().max(1) as f64;
     let mut m = [0.0; 4];
