@@ -388,7 +388,8 @@ fn tap_outputs(t: usize, stride: usize, pad: usize, n_in: usize, n_out: usize) -
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
-    use crate::kernels::opt::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
+    use crate::kernels::opt::isa::Isa;
+    use crate::kernels::opt::{conv2d_s8_fast, conv2d_s8_fast_isa, conv2d_s8_fast_scratch_len};
     use crate::kernels::requant::quantize_multiplier;
     use crate::kernels::testutil::{le_f16, le_f32, ref_requant, Rng};
 
@@ -620,11 +621,14 @@ mod tests {
             let mut y = [0i8; MAX_Y];
             let y = &mut y[..s.out_c * oh * ow];
             conv2d_s8(s, x, x_zp, w, Some(b), &rq, y).unwrap();
-            // The optimised kernel: the same bits (so the same checks below).
-            let (mut yf, mut scratch) = ([0i8; MAX_Y], [0i16; 4 * 4 * 25]);
-            let yf = &mut yf[..y.len()];
-            conv2d_s8_fast(s, x, x_zp, w, Some(b), &rq, &mut scratch, yf).unwrap();
-            assert_eq!(yf, &y[..], "case {case} {s:?}: fast kernel");
+            // The optimised kernel at every level: the same bits (so the
+            // same checks below).
+            for isa in Isa::available() {
+                let (mut yf, mut scratch) = ([0i8; MAX_Y], [0i16; 4 * 4 * 25]);
+                let yf = &mut yf[..y.len()];
+                conv2d_s8_fast_isa(isa, s, x, x_zp, w, Some(b), &rq, &mut scratch, yf).unwrap();
+                assert_eq!(yf, &y[..], "case {case} {s:?}: fast kernel, {isa:?}");
+            }
             // Padding with x_zp, as TFLM does; products exact in f64.
             let zp = f64::from(x_zp);
             let mut r = [0.0; MAX_Y];
@@ -647,6 +651,66 @@ mod tests {
                     120,
                 );
                 assert_eq!(a, e, "case {case} {s:?} i {i}");
+            }
+        }
+    }
+
+    /// The optimised kernel's 3×3 path (whole rows for pixels with every
+    /// tap in range, the general fill at the borders) on larger maps than
+    /// `random_shape`'s, the encoder's strides, odd sizes, both paddings,
+    /// groups, and the extreme values, at every level, against the
+    /// reference kernel (itself checked against the textbook above).
+    #[test]
+    fn fast_3x3_matches_the_reference_at_every_level() {
+        const X: usize = 3 * 21 * 23;
+        const Y: usize = 6 * 21 * 23;
+        let mut rng = Rng::new(33);
+        let shapes = [
+            Conv2dShape::dense(2, 21, 23, 5, 3, 2, 1),
+            Conv2dShape::dense(3, 17, 9, 6, 3, 1, 1),
+            Conv2dShape::dense(3, 8, 13, 4, 3, 1, 0),
+            Conv2dShape::dense(1, 20, 20, 3, 3, 2, 0),
+            Conv2dShape::dense(2, 3, 3, 2, 3, 1, 1),
+            Conv2dShape {
+                groups: 3,
+                ..Conv2dShape::dense(3, 11, 12, 6, 3, 2, 1)
+            },
+        ];
+        for (case, s) in shapes.into_iter().enumerate() {
+            let (oh, ow) = s.out_hw().unwrap();
+            let (mut x, mut w) = ([0i8; X], [0i8; 6 * 3 * 9]);
+            let x = &mut x[..s.in_c * s.in_h * s.in_w];
+            let w = &mut w[..s.out_c * (s.in_c / s.groups) * 9];
+            let extreme = case == 1;
+            if extreme {
+                x.fill(127);
+                w.fill(-128);
+            } else {
+                rng.fill_i8(x);
+                rng.fill_i8(w);
+            }
+            let x_zp = if extreme { -128 } else { rng.i8() };
+            let b = [-700, 0, 12, 3000, -1, 99];
+            let (mut mult, mut shift) = ([0i32; 6], [0i32; 6]);
+            for (m, sh) in mult.iter_mut().zip(shift.iter_mut()) {
+                (*m, *sh) = quantize_multiplier(rng.range_f64(1e-4, 0.05)).unwrap();
+            }
+            let rq = Requant {
+                mult: &mult[..s.out_c],
+                shift: &shift[..s.out_c],
+                out_zp: rng.i8(),
+                act_min: -128,
+                act_max: 127,
+            };
+            let b = Some(&b[..s.out_c]);
+            let mut y = [0i8; Y];
+            let y = &mut y[..s.out_c * oh * ow];
+            conv2d_s8(s, x, x_zp, w, b, &rq, y).unwrap();
+            for isa in Isa::available() {
+                let (mut yf, mut scratch) = ([0i8; Y], [0i16; 4 * 3 * 9]);
+                let yf = &mut yf[..y.len()];
+                conv2d_s8_fast_isa(isa, s, x, x_zp, w, b, &rq, &mut scratch, yf).unwrap();
+                assert_eq!(yf, &y[..], "case {case} {s:?} {isa:?}");
             }
         }
     }

@@ -7,12 +7,13 @@
 //! column in the weights' own `[in_c / groups][k][k]` order, holding
 //! `x − x_zp` for an in-range tap and 0 for a padded one (whose reference
 //! term is skipped, i.e. 0). The weight rows of the blob are then exactly
-//! the rows of a matrix product with those columns ([`gemm_s8_blocks`]): no weight
+//! the rows of a matrix product with those columns ([`gemm_s8_blocks`](super::gemm_s8)): no weight
 //! re-layout. The sums are exact integers (see `gemm_s8_blocks`), then the same
 //! saturating bias add and requantisation as the reference, each channel's
 //! read once per block ([`requant_into`], exact).
 
-use super::gemm_s8::{gemm_s8_blocks, COLS};
+use super::gemm_s8::{gemm_s8_isa, COLS};
+use super::isa::{self, Isa};
 use super::requant_block::{requant_into, Stage};
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
@@ -43,6 +44,24 @@ pub fn conv2d_s8_fast(
     scratch: &mut [i16],
     y: &mut [i8],
 ) -> Result<(), KernelError> {
+    conv2d_s8_fast_isa(isa::detected(), s, x, x_zp, w, bias, rq, scratch, y)
+}
+
+/// [`conv2d_s8_fast`] with the instruction set `isa` (clamped to
+/// [`isa::detected`]; the tests run every level).
+#[allow(clippy::too_many_arguments)] // conv2d_s8_fast's arguments + the level
+#[inline(always)]
+pub(crate) fn conv2d_s8_fast_isa(
+    isa: Isa,
+    s: Conv2dShape,
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    bias: Option<&[i32]>,
+    rq: &Requant<'_>,
+    scratch: &mut [i16],
+    y: &mut [i8],
+) -> Result<(), KernelError> {
     let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
     let (k, stride, pad) = (s.k, s.stride, s.pad);
     let len = mul(d.cin_g, mul(k, k)?)?;
@@ -53,11 +72,6 @@ pub fn conv2d_s8_fast(
     if scratch.len() < conv2d_s8_fast_scratch_len(&s) {
         return Err(KernelError::ScratchLen);
     }
-    // Non-zero chunk lengths the compiler can see, so `chunks_exact_mut`
-    // links no zero-size panic (docs/EMBEDDED.md#panic-sites).
-    let (Some(kn), Some(kkn)) = (NonZeroUsize::new(k), NonZeroUsize::new(mul(k, k)?)) else {
-        return Err(KernelError::BadShape);
-    };
     let zp = i16::from(x_zp);
     let npix = d.oh * d.ow;
     let plane = s.in_h * s.in_w;
@@ -69,37 +83,42 @@ pub fn conv2d_s8_fast(
             .get(g * d.cout_g * len..(g + 1) * d.cout_g * len)
             .ok_or(KernelError::WeightLen)?;
         let oc0 = g * d.cout_g;
-        let fill = |p: usize, col: &mut [i16]| {
-            let (oy, ox) = (p / d.ow, p % d.ow);
-            // In-range taps (a function of the position only): row
-            // oy·stride + ky − pad for ky in ky0..ky1, column ox·stride +
-            // kx − pad for kx in kx0..kx1; the rest is padding, 0.
-            let (ky0, ky1) = tap_range(oy, stride, pad, k, s.in_h);
-            let (kx0, kx1) = tap_range(ox, stride, pad, k, s.in_w);
-            col.iter_mut().for_each(|v| *v = 0);
-            let (iy0, ix0) = (oy * stride + ky0 - pad, ox * stride + kx0 - pad);
-            let nx = kx1 - kx0;
-            for (icl, cplane) in col.chunks_exact_mut(kkn.get()).enumerate() {
-                let xp = xg.get(icl * plane..(icl + 1) * plane).unwrap_or(&[]);
-                let rows = cplane.chunks_exact_mut(kn.get()).skip(ky0).take(ky1 - ky0);
-                for (r, crow) in rows.enumerate() {
-                    let at = (iy0 + r) * s.in_w + ix0;
-                    let src = xp.get(at..at + nx).unwrap_or(&[]);
-                    let dst = crow.get_mut(kx0..kx1).unwrap_or(&mut []);
-                    for (c, &v) in dst.iter_mut().zip(src) {
-                        *c = i16::from(v) - zp;
-                    }
-                }
-            }
+        let geo = Geometry {
+            k,
+            stride,
+            pad,
+            in_h: s.in_h,
+            in_w: s.in_w,
+            plane,
         };
+        // The engine asks for pixels in order: (oy, ox) follows `p` by
+        // increments (no per-pixel divide); any other `p` is recomputed.
+        let mut at = (usize::MAX, 0, 0);
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
-        gemm_s8_blocks(
+        gemm_s8_isa(
+            isa,
             wg,
             d.cout_g,
             len,
             npix,
             scratch,
-            fill,
+            |p: usize, col: &mut [i16]| {
+                let (oy, ox) = if p == at.0 {
+                    (at.1, at.2)
+                } else {
+                    (p / d.ow, p % d.ow)
+                };
+                at = if ox + 1 < d.ow {
+                    (p + 1, oy, ox + 1)
+                } else {
+                    (p + 1, oy + 1, 0)
+                };
+                if k == 3 {
+                    geo.fill::<3>(xg, zp, oy, ox, col);
+                } else {
+                    geo.fill::<0>(xg, zp, oy, ox, col);
+                }
+            },
             #[inline(always)]
             |o, p0, acc| {
                 let oc = oc0 + o;
@@ -123,4 +142,69 @@ pub fn conv2d_s8_fast(
         )?;
     }
     Ok(())
+}
+
+/// The input side of an im2col: kernel, stride, padding, input size.
+#[derive(Clone, Copy)]
+struct Geometry {
+    k: usize,
+    stride: usize,
+    pad: usize,
+    in_h: usize,
+    in_w: usize,
+    /// `in_h · in_w`.
+    plane: usize,
+}
+
+impl Geometry {
+    /// Writes output pixel `(oy, ox)`'s receptive field into `col` (`[in_c
+    /// / groups][k][k]`, `x − zp`, 0 for padding) from the group's input
+    /// `xg`. `K` is `k` made a constant (`0`: not one): a pixel whose taps
+    /// are all in range (most of them) then copies whole `K`-wide rows with
+    /// no zeroing or bounds per tap.
+    #[inline(always)]
+    fn fill<const K: usize>(&self, xg: &[i8], zp: i16, oy: usize, ox: usize, col: &mut [i16]) {
+        let (k, stride, pad) = (self.k, self.stride, self.pad);
+        // In-range taps (a function of the position only): row oy·stride +
+        // ky − pad for ky in ky0..ky1, column ox·stride + kx − pad for kx in
+        // kx0..kx1; the rest is padding, 0.
+        let (ky0, ky1) = tap_range(oy, stride, pad, k, self.in_h);
+        let (kx0, kx1) = tap_range(ox, stride, pad, k, self.in_w);
+        let (iy0, ix0) = (oy * stride + ky0 - pad, ox * stride + kx0 - pad);
+        let base = iy0 * self.in_w + ix0;
+        if K != 0 && ky0 == 0 && kx0 == 0 && ky1 == K && kx1 == K {
+            for (icl, cplane) in col.chunks_exact_mut(K * K).enumerate() {
+                let at = icl * self.plane + base;
+                for (ky, crow) in cplane.chunks_exact_mut(K).enumerate() {
+                    let a = at + ky * self.in_w;
+                    let src = xg.get(a..a + K).unwrap_or(&[]);
+                    for (c, &v) in crow.iter_mut().zip(src) {
+                        *c = i16::from(v) - zp;
+                    }
+                }
+            }
+            return;
+        }
+        col.iter_mut().for_each(|v| *v = 0);
+        // Non-zero chunk lengths the compiler can see, so `chunks_exact_mut`
+        // links no zero-size panic (docs/EMBEDDED.md#panic-sites).
+        let (Some(kn), Some(kkn)) = (NonZeroUsize::new(k), NonZeroUsize::new(k * k)) else {
+            return;
+        };
+        let nx = kx1 - kx0;
+        for (icl, cplane) in col.chunks_exact_mut(kkn.get()).enumerate() {
+            let xp = xg
+                .get(icl * self.plane..(icl + 1) * self.plane)
+                .unwrap_or(&[]);
+            let rows = cplane.chunks_exact_mut(kn.get()).skip(ky0).take(ky1 - ky0);
+            for (r, crow) in rows.enumerate() {
+                let at = base + r * self.in_w;
+                let src = xp.get(at..at + nx).unwrap_or(&[]);
+                let dst = crow.get_mut(kx0..kx1).unwrap_or(&mut []);
+                for (c, &v) in dst.iter_mut().zip(src) {
+                    *c = i16::from(v) - zp;
+                }
+            }
+        }
+    }
 }

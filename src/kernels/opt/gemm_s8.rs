@@ -124,7 +124,7 @@ pub(crate) fn gemm_s8_blocks(
 /// [`gemm_s8_blocks`] with the instruction set `isa` (clamped to
 /// [`isa::detected`]; the tests run every level).
 #[allow(clippy::too_many_arguments)] // gemm_s8_blocks' arguments + the level
-fn gemm_s8_isa(
+pub(crate) fn gemm_s8_isa(
     isa: Isa,
     w: &[i8],
     n_out: usize,
