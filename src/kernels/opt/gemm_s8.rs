@@ -69,35 +69,68 @@ fn blocks<const R: usize>(
     dot: impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
 ) {
     let len = len.get();
-    for j0 in (0..n_cols).step_by(COLS) {
-        for (p, col) in cols.chunks_exact_mut(len).enumerate() {
-            if j0 + p < n_cols {
-                fill(j0 + p, col);
-            } else {
-                col.iter_mut().for_each(|v| *v = 0);
-            }
+    let full = n_cols - n_cols % COLS;
+    // Every full block with a constant `COLS`, so the callers' closures
+    // are compiled for exactly `COLS` sums there (no per-block length
+    // logic); then the short last block.
+    for j0 in (0..full).step_by(COLS) {
+        block(w, n_out, len, cols, &mut fill, &mut emit, &dot, j0, COLS);
+    }
+    if full < n_cols {
+        block(
+            w,
+            n_out,
+            len,
+            cols,
+            &mut fill,
+            &mut emit,
+            &dot,
+            full,
+            n_cols - full,
+        );
+    }
+}
+
+/// One block of [`blocks`]: columns `j0 ..`, `valid ≤ COLS` of them real.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)] // blocks' state + the block
+fn block<const R: usize>(
+    w: &[i8],
+    n_out: usize,
+    len: usize,
+    cols: &mut [i16],
+    fill: &mut impl FnMut(usize, &mut [i16]),
+    emit: &mut impl FnMut(usize, usize, &[i32]),
+    dot: &impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
+    j0: usize,
+    valid: usize,
+) {
+    for (p, col) in cols.chunks_exact_mut(len).enumerate() {
+        if p < valid {
+            fill(j0 + p, col);
+        } else {
+            col.iter_mut().for_each(|v| *v = 0);
         }
-        // Plain loops, not `array::map`: it is not always inlined here.
-        let mut c: [&[i16]; COLS] = [&[]; COLS];
-        for (c, col) in c.iter_mut().zip(cols.chunks_exact(len)) {
-            *c = col;
+    }
+    // Plain loops, not `array::map`: it is not always inlined here.
+    let mut c: [&[i16]; COLS] = [&[]; COLS];
+    for (c, col) in c.iter_mut().zip(cols.chunks_exact(len)) {
+        *c = col;
+    }
+    let mut wr = w.chunks_exact(len);
+    let mut last: &[i8] = &[];
+    for o in (0..n_out).step_by(R) {
+        // A short last group repeats its last row; the twins are dropped.
+        let mut rows: [&[i8]; R] = [&[]; R];
+        for r in rows.iter_mut() {
+            if let Some(row) = wr.next() {
+                last = row;
+            }
+            *r = last;
         }
-        let valid = (n_cols - j0).min(COLS);
-        let mut wr = w.chunks_exact(len);
-        let mut last: &[i8] = &[];
-        for o in (0..n_out).step_by(R) {
-            // A short last group repeats its last row; the twins are dropped.
-            let mut rows: [&[i8]; R] = [&[]; R];
-            for r in rows.iter_mut() {
-                if let Some(row) = wr.next() {
-                    last = row;
-                }
-                *r = last;
-            }
-            let acc = dot(rows, c);
-            for (dy, a) in acc.iter().enumerate().take((n_out - o).min(R)) {
-                emit(o + dy, j0, a.get(..valid).unwrap_or(&[]));
-            }
+        let acc = dot(rows, c);
+        for (dy, a) in acc.iter().enumerate().take((n_out - o).min(R)) {
+            emit(o + dy, j0, a.get(..valid).unwrap_or(&[]));
         }
     }
 }
