@@ -198,7 +198,8 @@ pub fn attention_s8(
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
-    use crate::kernels::opt::attention_s8_fast;
+    use crate::kernels::opt::isa::Isa;
+    use crate::kernels::opt::{attention_s8_fast, attention_s8_fast_isa, AttnArgs};
     use crate::kernels::testutil::{real, Rng};
 
     // Bounds of `random_shape`, for the tests' fixed storage.
@@ -306,11 +307,24 @@ mod tests {
             let mut out = [0i8; MAX_NQ * MAX_D];
             let out = &mut out[..s.nq * s.d];
             attention_s8(s, q, qq, k, kq, v, vq, scratch, oq, out).unwrap();
-            // The optimised kernel: the same bits (so the same checks below).
-            let mut fast = [0i8; MAX_NQ * MAX_D];
-            let fast = &mut fast[..out.len()];
-            attention_s8_fast(s, q, qq, k, kq, v, vq, scratch, oq, fast).unwrap();
-            assert_eq!(fast, &out[..], "{s:?}: fast kernel");
+            // The optimised kernel at every level: the same bits (so the
+            // same checks below).
+            for isa in Isa::available() {
+                let mut fast = [0i8; MAX_NQ * MAX_D];
+                let fast = &mut fast[..out.len()];
+                let args = AttnArgs {
+                    s,
+                    q,
+                    q_q: qq,
+                    k,
+                    k_q: kq,
+                    v,
+                    v_q: vq,
+                    out_q: oq,
+                };
+                attention_s8_fast_isa(isa, args, scratch, fast).unwrap();
+                assert_eq!(fast, &out[..], "{s:?}: fast kernel, {isa:?}");
+            }
             let mut r = [0.0; MAX_NQ * MAX_D];
             let r = ref_attn(
                 s,
@@ -323,6 +337,54 @@ mod tests {
                 let eq = (libm::round(e / f64::from(oq.scale)) + f64::from(oq.zero_point))
                     .clamp(-128.0, 127.0);
                 assert!((f64::from(a) - eq).abs() <= 1.0, "{s:?}: {a} vs {eq}");
+            }
+        }
+    }
+
+    /// The widest head the fast kernel takes (64) and the model's (16, its
+    /// constant-width path) at the extremes of the score identity (|q − zq|
+    /// = 255, |k| = 128, zk = ±128 / 127), every level against the
+    /// reference.
+    #[test]
+    fn fast_extreme_heads_match_the_reference() {
+        let mut rng = Rng::new(12);
+        for case in 0..8 {
+            let s = AttnShape {
+                nq: 2,
+                nk: 3,
+                d: 128,
+                heads: [2, 8][case / 4],
+            };
+            let case = case % 4;
+            let (mut q, mut k, mut v) = ([-128i8; 256], [127i8; 384], [0i8; 384]);
+            if case % 2 == 1 {
+                k.iter_mut().step_by(3).for_each(|x| *x = -128);
+                rng.fill_i8(&mut q[128..]);
+            }
+            rng.fill_i8(&mut v);
+            let zp = [(127, -128), (127, 127), (-128, -128), (0, 5)][case];
+            let p = |zero_point| QParams {
+                scale: 0.002,
+                zero_point,
+            };
+            let (qq, kq, vq, oq) = (p(zp.0), p(zp.1), p(3), p(-1));
+            let mut sc = [0.0f32; 3];
+            let mut want = [0i8; 256];
+            attention_s8(s, &q, qq, &k, kq, &v, vq, &mut sc, oq, &mut want).unwrap();
+            for isa in Isa::available() {
+                let mut got = [0i8; 256];
+                let args = AttnArgs {
+                    s,
+                    q: &q,
+                    q_q: qq,
+                    k: &k,
+                    k_q: kq,
+                    v: &v,
+                    v_q: vq,
+                    out_q: oq,
+                };
+                attention_s8_fast_isa(isa, args, &mut sc, &mut got).unwrap();
+                assert_eq!(got, want, "case {case} {isa:?}");
             }
         }
     }

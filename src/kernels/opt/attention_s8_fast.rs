@@ -4,12 +4,20 @@
 //! one feature at a time); here the key index is outer and a whole head's
 //! features accumulate at once (contiguous, vectorisable). Each feature
 //! still receives the same f32 terms in the same key order from 0.0, so
-//! every sum is bit-identical; scores (exact int32 dots, then the same f32
-//! scaling) and the softmax are the reference's own functions; the output
+//! every sum is bit-identical; scores are the same exact int32 dots,
+//! formed as `Σ (q − zq) · k − zk · Σ (q − zq)` with `q − zq` widened once
+//! per query head (a plain product sum, which vectorises), then the same f32
+//! scaling; the softmax is the reference's own function; the output
 //! quantisation is [`quantize_f32_fast`] (the reference's bits).
+//!
+//! On x86_64 with AVX2 the whole loop is compiled for AVX2 (one
+//! `#[target_feature]` entry, like the gemm's): the dots and the value
+//! accumulation vectorise 8 lanes wide. No FMA is enabled, so every f32 op
+//! is the same one as in the portable build.
 
+use super::isa::{self, Isa};
 use crate::kernels::activation::softmax_row;
-use crate::kernels::attention::{attention_s8, dot_s8_asym};
+use crate::kernels::attention::attention_s8;
 use crate::kernels::requant::quantize_f32_fast;
 use crate::kernels::{AttnShape, KernelError, QParams, MAX_DOT_LEN};
 
@@ -31,37 +39,143 @@ pub fn attention_s8_fast(
     out_q: QParams,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
+    let args = Args {
+        s,
+        q,
+        q_q,
+        k,
+        k_q,
+        v,
+        v_q,
+        out_q,
+    };
+    attention_s8_fast_isa(isa::detected(), args, scratch, out)
+}
+
+/// [`attention_s8_fast`]'s inputs.
+#[derive(Clone, Copy)]
+pub(crate) struct Args<'a> {
+    pub s: AttnShape,
+    pub q: &'a [i8],
+    pub q_q: QParams,
+    pub k: &'a [i8],
+    pub k_q: QParams,
+    pub v: &'a [i8],
+    pub v_q: QParams,
+    pub out_q: QParams,
+}
+
+/// [`attention_s8_fast`] with the instruction set `isa` (clamped to
+/// [`isa::detected`]; the tests run every level).
+pub(crate) fn attention_s8_fast_isa(
+    isa: Isa,
+    a: Args<'_>,
+    scratch: &mut [f32],
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    let s = a.s;
     let dh = s.d.checked_div(s.heads).unwrap_or(0);
     let valid = s
-        .check(q.len(), k.len(), v.len(), scratch.len(), out.len())
+        .check(a.q.len(), a.k.len(), a.v.len(), scratch.len(), out.len())
         .is_ok()
-        && [q_q, k_q, v_q, out_q].iter().all(|p| p.check().is_ok());
+        && [a.q_q, a.k_q, a.v_q, a.out_q]
+            .iter()
+            .all(|p| p.check().is_ok());
     if !valid || dh > HEAD_MAX || dh > MAX_DOT_LEN {
         // The reference reports the error (or computes the rare wide head).
+        let Args {
+            s,
+            q,
+            q_q,
+            k,
+            k_q,
+            v,
+            v_q,
+            out_q,
+        } = a;
         return attention_s8(s, q, q_q, k, k_q, v, v_q, scratch, out_q, out);
     }
-    let alpha = (q_q.scale * k_q.scale) * (1.0 / libm::sqrtf(dh as f32));
-    let zv = i32::from(v_q.zero_point);
-    let d = s.d;
     let scores = scratch.get_mut(..s.nk).ok_or(KernelError::ScratchLen)?;
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::detected()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        return unsafe { heads_avx2(a, dh, scores, out) };
+    }
+    let _ = isa;
+    by_width(a, dh, scores, out)
+}
+
+/// [`heads`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn heads_avx2(
+    a: Args<'_>,
+    dh: usize,
+    scores: &mut [f32],
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    by_width(a, dh, scores, out)
+}
+
+/// Head width of the model (`D_MODEL / NUM_HEADS`), compiled as a constant.
+const DH_MODEL: usize = crate::config::D_MODEL / crate::config::NUM_HEADS;
+
+/// [`heads`] with the model's head width as a constant (its dots and rows
+/// then unroll into whole vectors), any other width as a variable.
+#[inline(always)]
+fn by_width(a: Args<'_>, dh: usize, scores: &mut [f32], out: &mut [i8]) -> Result<(), KernelError> {
+    if dh == DH_MODEL {
+        heads::<DH_MODEL>(a, dh, scores, out)
+    } else {
+        heads::<0>(a, dh, scores, out)
+    }
+}
+
+/// Every query row and head, for validated arguments (`dh ≤ HEAD_MAX`,
+/// `scores` `nk` long); `DH` is `dh` if not 0.
+#[inline(always)]
+fn heads<const DH: usize>(
+    x: Args<'_>,
+    dh: usize,
+    scores: &mut [f32],
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    let dh = if DH != 0 { DH } else { dh };
+    let alpha = (x.q_q.scale * x.k_q.scale) * (1.0 / libm::sqrtf(dh as f32));
+    let (zq, zk) = (i16::from(x.q_q.zero_point), i32::from(x.k_q.zero_point));
+    let zv = i32::from(x.v_q.zero_point);
+    let d = x.s.d;
     let mut acc = [0.0f32; HEAD_MAX];
     let acc = acc.get_mut(..dh).ok_or(KernelError::BadShape)?;
-    for (qr, orow) in q.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+    let mut qz = [0i16; HEAD_MAX];
+    let qz = qz.get_mut(..dh).ok_or(KernelError::BadShape)?;
+    for (qr, orow) in x.q.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
         for ((qh, oh), h) in qr.chunks_exact(dh).zip(orow.chunks_exact_mut(dh)).zip(0..) {
-            for (sc, kr) in scores.iter_mut().zip(k.chunks_exact(d)) {
+            // Σ (q − zq)(k − zk) = Σ (q − zq)·k − zk·Σ (q − zq), exact in
+            // i32 (|terms| ≤ 255 · 128, dh ≤ MAX_DOT_LEN).
+            for (z, &v) in qz.iter_mut().zip(qh) {
+                *z = i16::from(v) - zq;
+            }
+            let qsum = qz.iter().fold(0i32, |s, &z| s + i32::from(z));
+            for (sc, kr) in scores.iter_mut().zip(x.k.chunks_exact(d)) {
                 let kh = kr.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
-                *sc = dot_s8_asym(qh, q_q.zero_point, kh, k_q.zero_point) as f32 * alpha;
+                let dot = qz.iter().zip(kh).fold(0i32, |s, (&z, &k)| {
+                    s.wrapping_add(i32::from(z) * i32::from(k))
+                });
+                *sc = (dot - zk * qsum) as f32 * alpha;
             }
             softmax_row(scores);
             acc.iter_mut().for_each(|a| *a = 0.0);
-            for (&pj, vr) in scores.iter().zip(v.chunks_exact(d)) {
+            for (&pj, vr) in scores.iter().zip(x.v.chunks_exact(d)) {
                 let vh = vr.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
-                for (a, &x) in acc.iter_mut().zip(vh) {
-                    *a += pj * (i32::from(x) - zv) as f32;
+                for (a, &v) in acc.iter_mut().zip(vh) {
+                    *a += pj * (i32::from(v) - zv) as f32;
                 }
             }
             for (o, &a) in oh.iter_mut().zip(acc.iter()) {
-                *o = quantize_f32_fast(a * v_q.scale, out_q.scale, out_q.zero_point);
+                *o = quantize_f32_fast(a * x.v_q.scale, x.out_q.scale, x.out_q.zero_point);
             }
         }
     }

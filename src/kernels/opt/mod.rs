@@ -14,6 +14,8 @@ mod requant_block;
 
 pub use attention_s8_fast::attention_s8_fast;
 #[cfg(test)]
+pub(crate) use attention_s8_fast::{attention_s8_fast_isa, Args as AttnArgs};
+#[cfg(test)]
 pub(crate) use conv2d_s8_fast::conv2d_s8_fast_isa;
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use gemm_s8::COLS;
