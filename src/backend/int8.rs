@@ -19,7 +19,7 @@ use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
-use crate::kernels::opt::{requant_padded, Stage, COLS};
+use crate::kernels::opt::{isa, requant_padded, Stage, COLS};
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8,
     linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
@@ -228,26 +228,30 @@ impl<'w> Int8Linear<'w> {
         // into the gemm's per-ISA loop (`inline(always)`); with both arms
         // in one closure it was too big and stayed a baseline-ISA call.
         match e {
-            Emit::Requant { zp, lo } => self.rows_blocks(
-                x,
-                xp,
-                y.len(),
-                #[inline(always)]
-                |o, r0, acc, n| {
-                    let st = Stage {
-                        bias: bias.get(o).unwrap_or(0),
-                        mult: mult.get(o).unwrap_or(0),
-                        shift: shift.get(o).unwrap_or(0),
-                        out_zp: zp,
-                        act_min: lo,
-                        act_max: i8::MAX,
-                    };
-                    let q = requant_padded(&st, acc);
-                    for (yo, &q) in block_outputs(y, n, o, r0).take(acc.len()).zip(&q) {
-                        *yo = q;
-                    }
-                },
-            ),
+            Emit::Requant { zp, lo } => {
+                // Read once per product, not per block.
+                let isa = isa::detected();
+                self.rows_blocks(
+                    x,
+                    xp,
+                    y.len(),
+                    #[inline(always)]
+                    |o, r0, acc, n| {
+                        let st = Stage {
+                            bias: bias.get(o).unwrap_or(0),
+                            mult: mult.get(o).unwrap_or(0),
+                            shift: shift.get(o).unwrap_or(0),
+                            out_zp: zp,
+                            act_min: lo,
+                            act_max: i8::MAX,
+                        };
+                        let q = requant_padded(isa, &st, acc);
+                        for (yo, &q) in block_outputs(y, n, o, r0).take(acc.len()).zip(&q) {
+                            *yo = q;
+                        }
+                    },
+                )
+            }
             Emit::Mish(yp) => self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
                 let b = bias.get(o).unwrap_or(0);
                 let s = xp.scale * scale.get(o).unwrap_or(0.0);

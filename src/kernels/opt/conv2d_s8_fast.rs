@@ -63,6 +63,7 @@ pub(crate) fn conv2d_s8_fast_isa(
     y: &mut [i8],
 ) -> Result<(), KernelError> {
     let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
+    let isa = isa.min(isa::detected());
     let (k, stride, pad) = (s.k, s.stride, s.pad);
     let len = mul(d.cin_g, mul(k, k)?)?;
     if len > MAX_DOT_LEN {
@@ -137,7 +138,12 @@ pub(crate) fn conv2d_s8_fast_isa(
                     act_max: rq.act_max,
                 };
                 let at = oc * npix + p0;
-                requant_into(&st, acc, y.get_mut(at..at + acc.len()).unwrap_or(&mut []));
+                requant_into(
+                    isa,
+                    &st,
+                    acc,
+                    y.get_mut(at..at + acc.len()).unwrap_or(&mut []),
+                );
             },
         )?;
     }

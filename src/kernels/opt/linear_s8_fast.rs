@@ -7,6 +7,7 @@
 //! outputs).
 
 use super::gemm_s8::{gemm_s8_blocks, COLS};
+use super::isa;
 use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
@@ -93,6 +94,7 @@ pub fn linear_s8_fast(
     let Some(m) = NonZeroUsize::new(shape.out_dim) else {
         return Err(KernelError::BadShape);
     };
+    let isa = isa::detected();
     // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
     linear_s8_acc_blocks(
         x,
@@ -111,7 +113,7 @@ pub fn linear_s8_fast(
                 act_min: rq.act_min,
                 act_max: rq.act_max,
             };
-            let q = requant_padded(&st, acc);
+            let q = requant_padded(isa, &st, acc);
             for (yo, &q) in block_outputs(y, m, o, r0).zip(&q).take(acc.len()) {
                 *yo = q;
             }

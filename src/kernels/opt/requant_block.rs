@@ -22,7 +22,9 @@
 //!   saturating pack to i8.
 
 use super::gemm_s8::COLS;
-use super::isa::{self, Isa};
+#[cfg(doc)]
+use super::isa;
+use super::isa::Isa;
 use crate::kernels::requant::ChannelRequant;
 
 const _: () = assert!(COLS == 4, "the SIMD output stages take 4 lanes");
@@ -70,18 +72,19 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
 }
 
 /// [`requant_block`] on the first `acc.len() ≤ COLS` sums of a block
-/// (the rest of the result is padding), at [`isa::detected`]'s level.
+/// (the rest of the result is padding). `isa` is at most
+/// [`isa::detected`]: the callers read it once per product, not per block.
 #[inline(always)]
-pub(crate) fn requant_padded(st: &Stage, acc: &[i32]) -> [i8; COLS] {
+pub(crate) fn requant_padded(isa: Isa, st: &Stage, acc: &[i32]) -> [i8; COLS] {
     // A fixed trip count: a copy of `acc.len()` values is a `memcpy` call.
     let a: [i32; COLS] = core::array::from_fn(|p| acc.get(p).copied().unwrap_or(0));
-    requant_block(isa::detected(), st, a)
+    requant_block(isa, st, a)
 }
 
 /// [`requant_padded`] written to `out` (`out.len() == acc.len()`).
 #[inline(always)]
-pub(crate) fn requant_into(st: &Stage, acc: &[i32], out: &mut [i8]) {
-    let q = requant_padded(st, acc);
+pub(crate) fn requant_into(isa: Isa, st: &Stage, acc: &[i32], out: &mut [i8]) {
+    let q = requant_padded(isa, st, acc);
     match <&mut [i8; COLS]>::try_from(&mut *out) {
         Ok(o) => *o = q,
         // A short last block, element by element.
