@@ -378,7 +378,13 @@ pub fn conv2d_src<W: F32Source>(
 /// Range of outputs `o` (of `n_out`) whose input index `o·stride + t − pad`
 /// lies in `0..n_in`: the transpose of [`tap_range`].
 #[inline]
-fn tap_outputs(t: usize, stride: usize, pad: usize, n_in: usize, n_out: usize) -> (usize, usize) {
+pub(crate) fn tap_outputs(
+    t: usize,
+    stride: usize,
+    pad: usize,
+    n_in: usize,
+    n_out: usize,
+) -> (usize, usize) {
     let lo = pad.saturating_sub(t).div_ceil(stride);
     let hi = (n_in + pad).saturating_sub(t).div_ceil(stride).min(n_out);
     (lo.min(hi), hi)
@@ -655,22 +661,30 @@ mod tests {
         }
     }
 
-    /// The optimised kernel's 3×3 path (whole rows for pixels with every
-    /// tap in range, the general fill at the borders) on larger maps than
-    /// `random_shape`'s, the encoder's strides, odd sizes, both paddings,
-    /// groups, and the extreme values, at every level, against the
-    /// reference kernel (itself checked against the textbook above).
+    /// The optimised kernel's 3×3 paths on larger maps than
+    /// `random_shape`'s: the column engine (whole rows for pixels with
+    /// every tap in range, the general fill at the borders) and, on x86_64,
+    /// the row path of convs with at most 27 taps and 64 output columns
+    /// (the encoder's first layer), either side of both limits; the
+    /// encoder's strides, odd sizes, both paddings, groups, and the extreme
+    /// values, at every level, against the reference kernel (itself
+    /// checked against the textbook above).
     #[test]
     fn fast_3x3_matches_the_reference_at_every_level() {
-        const X: usize = 3 * 21 * 23;
+        const X: usize = 2 * 21 * 23;
         const Y: usize = 6 * 21 * 23;
         let mut rng = Rng::new(33);
         let shapes = [
             Conv2dShape::dense(2, 21, 23, 5, 3, 2, 1),
             Conv2dShape::dense(3, 17, 9, 6, 3, 1, 1),
             Conv2dShape::dense(3, 8, 13, 4, 3, 1, 0),
+            Conv2dShape::dense(4, 9, 10, 3, 3, 2, 1),
             Conv2dShape::dense(1, 20, 20, 3, 3, 2, 0),
             Conv2dShape::dense(2, 3, 3, 2, 3, 1, 1),
+            Conv2dShape::dense(2, 2, 128, 3, 3, 2, 1),
+            Conv2dShape::dense(2, 2, 130, 3, 3, 2, 1),
+            Conv2dShape::dense(1, 2, 65, 2, 3, 1, 1),
+            Conv2dShape::dense(2, 7, 11, 3, 3, 3, 1),
             Conv2dShape {
                 groups: 3,
                 ..Conv2dShape::dense(3, 11, 12, 6, 3, 2, 1)
@@ -678,7 +692,7 @@ mod tests {
         ];
         for (case, s) in shapes.into_iter().enumerate() {
             let (oh, ow) = s.out_hw().unwrap();
-            let (mut x, mut w) = ([0i8; X], [0i8; 6 * 3 * 9]);
+            let (mut x, mut w) = ([0i8; X], [0i8; 6 * 4 * 9]);
             let x = &mut x[..s.in_c * s.in_h * s.in_w];
             let w = &mut w[..s.out_c * (s.in_c / s.groups) * 9];
             let extreme = case == 1;
@@ -707,7 +721,7 @@ mod tests {
             let y = &mut y[..s.out_c * oh * ow];
             conv2d_s8(s, x, x_zp, w, b, &rq, y).unwrap();
             for isa in Isa::available() {
-                let (mut yf, mut scratch) = ([0i8; Y], [0i16; 4 * 3 * 9]);
+                let (mut yf, mut scratch) = ([0i8; Y], [0i16; 4 * 4 * 9]);
                 let yf = &mut yf[..y.len()];
                 conv2d_s8_fast_isa(isa, s, x, x_zp, w, b, &rq, &mut scratch, yf).unwrap();
                 assert_eq!(yf, &y[..], "case {case} {s:?} {isa:?}");

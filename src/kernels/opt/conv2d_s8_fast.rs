@@ -15,6 +15,8 @@
 use super::gemm_s8::{gemm_s8_isa, COLS};
 use super::isa::{self, Isa};
 use super::requant_block::{requant_into, Stage};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::conv2d::tap_outputs;
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
 use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -76,6 +78,29 @@ pub(crate) fn conv2d_s8_fast_isa(
     let zp = i16::from(x_zp);
     let npix = d.oh * d.ow;
     let plane = s.in_h * s.in_w;
+    #[cfg(target_arch = "x86_64")]
+    if s.groups == 1 && len <= ROW_TAPS_MAX && d.ow <= ROW_OW_MAX {
+        let r = RowConv {
+            s,
+            oh: d.oh,
+            ow: d.ow,
+            len,
+            x,
+            zp,
+            w,
+            bias,
+            rq,
+        };
+        #[allow(unsafe_code)]
+        if isa >= Isa::Avx2 {
+            // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2
+            // in cpuid (and the OS saving YMM state).
+            unsafe { r.run_avx2(isa, y) };
+        } else {
+            r.run(isa, y);
+        }
+        return Ok(());
+    }
     for g in 0..s.groups {
         let xg = x
             .get(g * d.cin_g * plane..(g + 1) * d.cin_g * plane)
@@ -124,19 +149,7 @@ pub(crate) fn conv2d_s8_fast_isa(
             |o, p0, acc| {
                 let oc = oc0 + o;
                 // The channel's output stage, read once per block.
-                let b = bias.and_then(|b| b.get(oc)).copied().unwrap_or(0);
-                let (m, sh) = (
-                    rq.mult.get(oc).copied().unwrap_or(0),
-                    rq.shift.get(oc).copied().unwrap_or(0),
-                );
-                let st = Stage {
-                    bias: b,
-                    mult: m,
-                    shift: sh,
-                    out_zp: rq.out_zp,
-                    act_min: rq.act_min,
-                    act_max: rq.act_max,
-                };
+                let st = stage(bias, rq, oc);
                 let at = oc * npix + p0;
                 requant_into(
                     isa,
@@ -211,6 +224,126 @@ impl Geometry {
                     *c = i16::from(v) - zp;
                 }
             }
+        }
+    }
+}
+
+/// Channel `oc`'s output stage.
+#[inline(always)]
+fn stage(bias: Option<&[i32]>, rq: &Requant<'_>, oc: usize) -> Stage {
+    Stage {
+        bias: bias.and_then(|b| b.get(oc)).copied().unwrap_or(0),
+        mult: rq.mult.get(oc).copied().unwrap_or(0),
+        shift: rq.shift.get(oc).copied().unwrap_or(0),
+        out_zp: rq.out_zp,
+        act_min: rq.act_min,
+        act_max: rq.act_max,
+    }
+}
+
+/// Most taps (`in_c · k · k`) of the row path: 3 input channels, 3 × 3.
+#[cfg(target_arch = "x86_64")]
+const ROW_TAPS_MAX: usize = 27;
+/// Most output columns of the row path (the encoder's first conv: 64).
+#[cfg(target_arch = "x86_64")]
+const ROW_OW_MAX: usize = 64;
+
+/// The row path (x86_64) for a dense conv with few taps, i.e. the encoder's
+/// first layer (2 input channels: 18-long dots, which the column engine
+/// blocks badly): per output row, the taps' input rows `x − x_zp` (0 for
+/// padding) are laid out `[tap][ox]`, then every channel's row of sums is
+/// `Σ_tap w · row_tap`, vectorised along the output row, and requantised
+/// four at a time ([`requant_into`]). The same exact integer sums, so the
+/// same bytes. Its `[tap][ox]` rows live on the stack (3.4 KiB), so the
+/// path is x86_64-only (Cortex-M7 keeps the column engine's small scratch).
+#[cfg(target_arch = "x86_64")]
+struct RowConv<'a> {
+    s: Conv2dShape,
+    oh: usize,
+    ow: usize,
+    /// Taps per output, `in_c · k · k`.
+    len: usize,
+    x: &'a [i8],
+    zp: i16,
+    w: &'a [i8],
+    bias: Option<&'a [i32]>,
+    rq: &'a Requant<'a>,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl RowConv<'_> {
+    /// [`Self::run`] compiled for AVX2.
+    #[target_feature(enable = "avx2")]
+    fn run_avx2(&self, isa: Isa, y: &mut [i8]) {
+        self.run(isa, y);
+    }
+
+    /// Every output row of every channel into `y` (`[out_c][oh][ow]`,
+    /// checked by the caller, as are `len` and `ow`).
+    #[inline(always)]
+    fn run(&self, isa: Isa, y: &mut [i8]) {
+        let (s, ow, len) = (&self.s, self.ow, self.len);
+        let (k, plane) = (s.k, s.in_h * s.in_w);
+        let npix = self.oh * ow;
+        let mut taps = [0i16; ROW_TAPS_MAX * ROW_OW_MAX];
+        for oy in 0..self.oh {
+            // Tap t = (ic, ky, kx) reads input row oy·stride + ky − pad at
+            // columns ox·stride + kx − pad: in range for ox in lo..hi.
+            for (t, row) in taps.chunks_exact_mut(ow).take(len).enumerate() {
+                let (ic, ky, kx) = (t / (k * k), t / k % k, t % k);
+                row.iter_mut().for_each(|v| *v = 0);
+                let (ky0, ky1) = tap_range(oy, s.stride, s.pad, k, s.in_h);
+                if ky < ky0 || ky >= ky1 {
+                    continue;
+                }
+                let iy = oy * s.stride + ky - s.pad;
+                let (lo, hi) = tap_outputs(kx, s.stride, s.pad, s.in_w, ow);
+                let at = ic * plane + iy * s.in_w;
+                let src = self.x.get(at..at + s.in_w).unwrap_or(&[]);
+                // ox = lo reads column lo·stride + kx − pad ≥ 0.
+                let first = (lo * s.stride + kx).saturating_sub(s.pad);
+                let (dst, src) = (row.get_mut(lo..hi).unwrap_or(&mut []), src.get(first..));
+                let src = src.unwrap_or(&[]);
+                // The encoder's strides as constants: the strided reads
+                // then vectorise (shuffles) instead of stepping an iterator.
+                match s.stride {
+                    1 => strided::<1>(dst, src, 1, self.zp),
+                    2 => strided::<2>(dst, src, 2, self.zp),
+                    st => strided::<0>(dst, src, st, self.zp),
+                }
+            }
+            for oc in 0..s.out_c {
+                let wr = self.w.get(oc * len..(oc + 1) * len).unwrap_or(&[]);
+                let mut acc = [0i32; ROW_OW_MAX];
+                let acc = acc.get_mut(..ow).unwrap_or(&mut []);
+                for (&wv, row) in wr.iter().zip(taps.chunks_exact(ow)) {
+                    let wv = i32::from(wv);
+                    for (a, &v) in acc.iter_mut().zip(row) {
+                        *a += wv * i32::from(v);
+                    }
+                }
+                let st = stage(self.bias, self.rq, oc);
+                let at = oc * npix + oy * ow;
+                let yr = y.get_mut(at..at + ow).unwrap_or(&mut []);
+                for (a, o) in acc.chunks(COLS).zip(yr.chunks_mut(COLS)) {
+                    requant_into(isa, &st, a, o);
+                }
+            }
+        }
+    }
+}
+
+/// `dst[j] = src[j · stride] − zp` for every `j` whose source exists;
+/// `S` is the stride if not 0.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn strided<const S: usize>(dst: &mut [i16], src: &[i8], stride: usize, zp: i16) {
+    let Some(stride) = NonZeroUsize::new(if S != 0 { S } else { stride }) else {
+        return;
+    };
+    for (v, c) in dst.iter_mut().zip(src.chunks(stride.get())) {
+        if let Some(&q) = c.first() {
+            *v = i16::from(q) - zp;
         }
     }
 }
