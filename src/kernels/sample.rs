@@ -389,9 +389,17 @@ pub fn deformable_s8(
         .zip(weights.chunks_exact(per_q))
         .zip(out.chunks_exact_mut(map.c))
     {
+        // `Taps::sum` without its branch per tap: an invalid tap adds
+        // `0.0 · (finite map value at index 0)` = +0.0, which leaves the
+        // partial sum as it was (it starts at +0.0, and a sum is −0.0 only
+        // if both terms are), so the bits are those of the filtered sum.
         let sample = |c: usize, t: &Taps| {
             let q = |i: usize| fmap.get(c * hw + i).map_or(0, |&v| i32::from(v) - zp);
-            fq.scale * t.sum(|t| t.wt, |i| q(i) as f32)
+            let v = t.0.iter().fold(0.0f32, |acc, t| {
+                let w = if t.valid { t.wt } else { 0.0 };
+                acc + w * q(t.idx) as f32
+            });
+            fq.scale * v
         };
         deform_query(&ds, &map, ch, r, offs, wts, sample, acc);
         for (o, &a) in row.iter_mut().zip(acc.iter()) {
@@ -674,6 +682,62 @@ mod tests {
                     assert!((f64::from(out8[qi * map.c + c]) - e).abs() <= 1.0);
                 }
             }
+        }
+    }
+
+    /// `deformable_s8` sums every tap (an invalid one with weight 0): the
+    /// same bits as the filtered f32 sums of `deformable_f32` over the map's
+    /// `q − zp` (scale 1, so the two paths do the same f32 operations), for
+    /// points inside, on and beyond every border, and non-finite ones.
+    #[test]
+    fn s8_taps_equal_the_filtered_f32_sums() {
+        let mut rng = Rng::new(77);
+        let map = MapShape { c: 4, h: 3, w: 5 };
+        let ds = DeformShape {
+            nq: 6,
+            heads: 2,
+            points: 3,
+        };
+        let mut q = [0i8; 60];
+        rng.fill_i8(&mut q);
+        q[0] = -128; // the index invalid taps read
+        let zp = 17i8;
+        let mut fz = [0.0f32; 60];
+        for (f, &v) in fz.iter_mut().zip(&q) {
+            *f = (i32::from(v) - i32::from(zp)) as f32;
+        }
+        let refs = [
+            [1.0, 2.0],
+            [-0.5, 4.7],
+            [2.9, -0.99],
+            [f32::NAN, 1.0],
+            [0.0, 0.0],
+            [2.0, 4.0],
+        ];
+        let mut offs = [[0.0f32; 2]; 36];
+        for o in offs.iter_mut() {
+            *o = [rng.f32(-3.0, 3.0), rng.f32(-3.0, 3.0)];
+        }
+        offs[5] = [f32::INFINITY, 0.0];
+        offs[7] = [-40.0, 2.0];
+        let mut wts = [0.0f32; 36];
+        rng.fill_f32(&mut wts, -1.0, 1.0);
+        let mut want = [0.0f32; 24];
+        deformable_f32(&fz, map, ds, &refs, &offs, &wts, &mut want).unwrap();
+        let fq = QParams {
+            scale: 1.0,
+            zero_point: zp,
+        };
+        let oq = QParams {
+            scale: 0.37,
+            zero_point: -3,
+        };
+        let mut got = [0i8; 24];
+        let mut acc = [0.0f32; 4];
+        deformable_s8(&q, fq, map, ds, &refs, &offs, &wts, &mut acc, oq, &mut got).unwrap();
+        for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+            let w = crate::kernels::quantize_f32(w, oq.scale, oq.zero_point);
+            assert_eq!(g, w, "output {i}");
         }
     }
 
