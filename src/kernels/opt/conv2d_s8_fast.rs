@@ -109,8 +109,15 @@ pub(crate) fn conv2d_s8_fast_isa(
             .get(g * d.cout_g * len..(g + 1) * d.cout_g * len)
             .ok_or(KernelError::WeightLen)?;
         let oc0 = g * d.cout_g;
+        // Non-zero chunk lengths the compiler can see, so `chunks_exact_mut`
+        // links no zero-size panic (docs/EMBEDDED.md#panic-sites).
+        let (Some(kn), Some(kkn)) = (NonZeroUsize::new(k), NonZeroUsize::new(mul(k, k)?)) else {
+            return Err(KernelError::BadShape);
+        };
         let geo = Geometry {
             k,
+            kn,
+            kkn,
             stride,
             pad,
             in_h: s.in_h,
@@ -118,7 +125,11 @@ pub(crate) fn conv2d_s8_fast_isa(
             plane,
         };
         // The engine asks for pixels in order: (oy, ox) follows `p` by
-        // increments (no per-pixel divide); any other `p` is recomputed.
+        // increments (no per-pixel divide); any other `p` is recomputed
+        // (by a width the compiler knows is non-zero: no panic path).
+        let Some(own) = NonZeroUsize::new(d.ow) else {
+            return Err(KernelError::BadShape);
+        };
         let mut at = (usize::MAX, 0, 0);
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
         gemm_s8_isa(
@@ -132,7 +143,7 @@ pub(crate) fn conv2d_s8_fast_isa(
                 let (oy, ox) = if p == at.0 {
                     (at.1, at.2)
                 } else {
-                    (p / d.ow, p % d.ow)
+                    (p / own, p % own)
                 };
                 at = if ox + 1 < d.ow {
                     (p + 1, oy, ox + 1)
@@ -167,6 +178,9 @@ pub(crate) fn conv2d_s8_fast_isa(
 #[derive(Clone, Copy)]
 struct Geometry {
     k: usize,
+    /// `k` and `k · k`, non-zero.
+    kn: NonZeroUsize,
+    kkn: NonZeroUsize,
     stride: usize,
     pad: usize,
     in_h: usize,
@@ -205,17 +219,15 @@ impl Geometry {
             return;
         }
         col.iter_mut().for_each(|v| *v = 0);
-        // Non-zero chunk lengths the compiler can see, so `chunks_exact_mut`
-        // links no zero-size panic (docs/EMBEDDED.md#panic-sites).
-        let (Some(kn), Some(kkn)) = (NonZeroUsize::new(k), NonZeroUsize::new(k * k)) else {
-            return;
-        };
         let nx = kx1 - kx0;
-        for (icl, cplane) in col.chunks_exact_mut(kkn.get()).enumerate() {
+        for (icl, cplane) in col.chunks_exact_mut(self.kkn.get()).enumerate() {
             let xp = xg
                 .get(icl * self.plane..(icl + 1) * self.plane)
                 .unwrap_or(&[]);
-            let rows = cplane.chunks_exact_mut(kn.get()).skip(ky0).take(ky1 - ky0);
+            let rows = cplane
+                .chunks_exact_mut(self.kn.get())
+                .skip(ky0)
+                .take(ky1 - ky0);
             for (r, crow) in rows.enumerate() {
                 let at = base + r * self.in_w;
                 let src = xp.get(at..at + nx).unwrap_or(&[]);
