@@ -282,24 +282,10 @@ impl<'w> Model<'w> {
     pub fn from_bytes(bytes: &'w [u8]) -> Result<Self, Error> {
         let blob = Blob::parse(bytes)?;
         match blob.tensor(PROBE_NAME)?.dtype() {
-            DType::F32 => Self::resolve(&blob, Inner::F32),
-            DType::F16 => Self::resolve(&blob, Inner::F16),
-            DType::I8 => Self::resolve(&blob, Inner::I8),
+            DType::F32 => Ok(Model(Inner::F32(Net::from_blob(&blob)?))),
+            DType::F16 => Ok(Model(Inner::F16(Net::from_blob(&blob)?))),
+            DType::I8 => Ok(Model(Inner::I8(Net::from_blob(&blob)?))),
             dtype => Err(Error::UnsupportedWeights { dtype }),
-        }
-    }
-
-    /// One dtype's network, in its own frame: inlined, the three arms'
-    /// model-sized slots would all sit in `from_bytes`' frame (dr_init
-    /// runs on a 64 KiB thread, ffi/tests/api.rs).
-    #[inline(never)]
-    fn resolve<B: Backend<'w>>(
-        blob: &Blob<'w>,
-        wrap: fn(Net<'w, B>) -> Inner<'w>,
-    ) -> Result<Self, Error> {
-        match Net::from_blob(blob) {
-            Ok(n) => Ok(Model(wrap(n))),
-            Err(e) => Err(e),
         }
     }
 
