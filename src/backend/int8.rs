@@ -19,7 +19,7 @@ use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
-use crate::kernels::opt::{isa, requant_padded, Stage, COLS};
+use crate::kernels::opt::{isa, requant_padded, store_block, Stage, COLS};
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8,
     linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
@@ -231,24 +231,26 @@ impl<'w> Int8Linear<'w> {
             Emit::Requant { zp, lo } => {
                 // Read once per product, not per block.
                 let isa = isa::detected();
+                // Whole little-endian words: one bounds check per parameter.
+                let (bias, mult, shift) = (words(bias), words(mult), words(shift));
+                let y = &mut *y;
                 self.rows_blocks(
                     x,
                     xp,
                     y.len(),
+                    // `move`: the small captures live in registers.
                     #[inline(always)]
-                    |o, r0, acc, n| {
+                    move |o, r0, acc, n| {
+                        let get = |w: &[[u8; 4]]| w.get(o).map_or(0, |b| i32::from_le_bytes(*b));
                         let st = Stage {
-                            bias: bias.get(o).unwrap_or(0),
-                            mult: mult.get(o).unwrap_or(0),
-                            shift: shift.get(o).unwrap_or(0),
+                            bias: get(bias),
+                            mult: get(mult),
+                            shift: get(shift),
                             out_zp: zp,
                             act_min: lo,
                             act_max: i8::MAX,
                         };
-                        let q = requant_padded(isa, &st, acc);
-                        for (yo, &q) in block_outputs(y, n, o, r0).take(acc.len()).zip(&q) {
-                            *yo = q;
-                        }
+                        store_block(y, n, o, r0, &requant_padded(isa, &st, acc), acc.len());
                     },
                 )
             }
@@ -277,9 +279,10 @@ impl<'w> Int8Linear<'w> {
                     bias.get(o).unwrap_or(0),
                     xp.scale * scale.get(o).unwrap_or(0.0),
                 );
-                for (yo, &a) in block_outputs(y, n, o, r0).zip(acc) {
-                    *yo = a.saturating_add(b) as f32 * s;
-                }
+                let v = core::array::from_fn(|p| {
+                    acc.get(p).map_or(0.0, |&a| a.saturating_add(b) as f32 * s)
+                });
+                store_block(y, n, o, r0, &v, acc.len());
             },
         )
     }
@@ -307,6 +310,11 @@ impl<'w> Int8Linear<'w> {
         }
         Ok(())
     }
+}
+
+/// An I32 parameter tensor as whole little-endian words.
+fn words<'w>(s: &LeSlice<'w, i32>) -> &'w [[u8; 4]] {
+    s.bytes().as_chunks::<4>().0
 }
 
 fn emit_for(act: Activation, yp: Int8Point) -> Emit {

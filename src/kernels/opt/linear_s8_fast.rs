@@ -50,6 +50,36 @@ pub fn block_outputs<T>(
         .step_by(n.get())
 }
 
+/// Writes `q` (the first `valid` of it) to [`block_outputs`]`(y, n, o,
+/// r0)`: a full block with one bounds check and four plain stores (the
+/// strided iterator cost more than the requantisation it follows).
+#[inline(always)]
+pub(crate) fn store_block<T: Copy>(
+    y: &mut [T],
+    n: NonZeroUsize,
+    o: usize,
+    r0: usize,
+    q: &[T; COLS],
+    valid: usize,
+) {
+    let k = n.get();
+    // Wrapping: a wrapped index fails the bounds check (shapes are checked
+    // far below usize::MAX); saturating cost a select per index.
+    let at = r0.wrapping_mul(k).wrapping_add(o);
+    let end = at.wrapping_add((COLS - 1).wrapping_mul(k));
+    if valid == COLS && at <= end && end < y.len() {
+        for (p, &q) in q.iter().enumerate() {
+            if let Some(v) = y.get_mut(at.wrapping_add(p.wrapping_mul(k))) {
+                *v = q;
+            }
+        }
+    } else {
+        for (yo, &q) in block_outputs(y, n, o, r0).zip(q).take(valid) {
+            *yo = q;
+        }
+    }
+}
+
 /// Checks `x` against `in_dim`; the gemm's `fill`: row `r` as the column
 /// `x[r] − x_zp`.
 fn row_columns(
@@ -113,10 +143,7 @@ pub fn linear_s8_fast(
                 act_min: rq.act_min,
                 act_max: rq.act_max,
             };
-            let q = requant_padded(isa, &st, acc);
-            for (yo, &q) in block_outputs(y, m, o, r0).zip(&q).take(acc.len()) {
-                *yo = q;
-            }
+            store_block(y, m, o, r0, &requant_padded(isa, &st, acc), acc.len());
         },
     )
 }

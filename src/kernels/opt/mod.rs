@@ -19,6 +19,7 @@ pub(crate) use attention_s8_fast::{attention_s8_fast_isa, Args as AttnArgs};
 pub(crate) use conv2d_s8_fast::conv2d_s8_fast_isa;
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use gemm_s8::COLS;
+pub(crate) use linear_s8_fast::store_block;
 pub use linear_s8_fast::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
