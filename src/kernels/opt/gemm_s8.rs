@@ -64,7 +64,7 @@ fn blocks<const R: usize>(
     len: NonZeroUsize,
     n_cols: usize,
     cols: &mut [i16],
-    mut fill: impl FnMut(usize, &mut [i16]),
+    mut fill: impl FnMut(usize, usize, &mut [i16]),
     mut emit: impl FnMut(usize, usize, &[i32]),
     dot: impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
 ) {
@@ -99,19 +99,13 @@ fn block<const R: usize>(
     n_out: usize,
     len: usize,
     cols: &mut [i16],
-    fill: &mut impl FnMut(usize, &mut [i16]),
+    fill: &mut impl FnMut(usize, usize, &mut [i16]),
     emit: &mut impl FnMut(usize, usize, &[i32]),
     dot: &impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
     j0: usize,
     valid: usize,
 ) {
-    for (p, col) in cols.chunks_exact_mut(len).enumerate() {
-        if p < valid {
-            fill(j0 + p, col);
-        } else {
-            col.iter_mut().for_each(|v| *v = 0);
-        }
-    }
+    fill(j0, valid, cols);
     // Plain loops, not `array::map`: it is not always inlined here.
     let mut c: [&[i16]; COLS] = [&[]; COLS];
     for (c, col) in c.iter_mut().zip(cols.chunks_exact(len)) {
@@ -164,7 +158,46 @@ pub(crate) fn gemm_s8_isa(
     len: usize,
     n_cols: usize,
     scratch: &mut [i16],
-    fill: impl FnMut(usize, &mut [i16]),
+    mut fill: impl FnMut(usize, &mut [i16]),
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
+    let Some(lenn) = NonZeroUsize::new(len) else {
+        return Err(KernelError::WeightLen);
+    };
+    gemm_s8_block_fill(
+        isa,
+        w,
+        n_out,
+        len,
+        n_cols,
+        scratch,
+        #[inline(always)]
+        move |j0: usize, valid: usize, cols: &mut [i16]| {
+            for (p, col) in cols.chunks_exact_mut(lenn.get()).enumerate() {
+                if p < valid {
+                    fill(j0 + p, col);
+                } else {
+                    col.iter_mut().for_each(|v| *v = 0);
+                }
+            }
+        },
+        emit,
+    )
+}
+
+/// [`gemm_s8_isa`] with a whole block's columns at once: `fill(j0, valid,
+/// cols)` writes columns `j0 .. j0 + valid` to the [`COLS`] × `len` values
+/// of `cols` (column `p` at `p · len`) and zeroes the other columns (for a
+/// gather that reads several columns from one contiguous run of the input).
+#[allow(clippy::too_many_arguments)] // gemm_s8_isa's arguments
+pub(crate) fn gemm_s8_block_fill(
+    isa: Isa,
+    w: &[i8],
+    n_out: usize,
+    len: usize,
+    n_cols: usize,
+    scratch: &mut [i16],
+    fill: impl FnMut(usize, usize, &mut [i16]),
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     let Some(lenn) = NonZeroUsize::new(len) else {

@@ -2,9 +2,10 @@
 //! sums handed to the caller's output stage (the int8 backend's semantic
 //! head, which dequantises them): column `col` of the row is the pixel's
 //! channel vector `x[c][row][col] − x_zp`, and the blob's `[out][c]` weight
-//! rows multiply it in place ([`gemm_s8_blocks`]).
+//! rows multiply it in place ([`super::gemm_s8::gemm_s8_blocks`]).
 
-use super::gemm_s8::{gemm_s8_blocks, COLS};
+use super::gemm_s8::{gemm_s8_block_fill, COLS};
+use super::isa::{self, Isa};
 use crate::kernels::{mul, KernelError, MapShape, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
 
@@ -30,29 +31,146 @@ pub fn pointwise_row_s8_acc(
     scratch: &mut [i16],
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
+    let isa = isa::detected();
+    pointwise_row_s8_acc_isa(isa, map, x, x_zp, w, out, row, scratch, emit)
+}
+
+/// [`pointwise_row_s8_acc`] with the instruction set `isa` (clamped to
+/// [`isa::detected`]; the tests run every level).
+#[allow(clippy::too_many_arguments)] // pointwise_row_s8_acc's arguments + the level
+pub(crate) fn pointwise_row_s8_acc_isa(
+    isa: Isa,
+    map: MapShape,
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    out: usize,
+    row: usize,
+    scratch: &mut [i16],
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
     let hw = mul(map.h, map.w)?;
     if map.c == 0 || map.c > MAX_DOT_LEN || row >= map.h || x.len() != mul(map.c, hw)? {
         return Err(KernelError::InputLen);
     }
-    // A stride the compiler knows is non-zero: `step_by` links no panic.
-    let Some(hwn) = NonZeroUsize::new(hw) else {
+    // Non-zero strides: `chunks_exact` links no panic.
+    let (Some(hwn), Some(cn)) = (NonZeroUsize::new(hw), NonZeroUsize::new(map.c)) else {
         return Err(KernelError::InputLen);
     };
     let zp = i16::from(x_zp);
-    let fill = |col: usize, v: &mut [i16]| {
-        // Channel c of pixel (row, col) is x[c·hw + at].
-        let at = row * map.w + col;
-        for (v, &q) in v.iter_mut().zip(x.iter().skip(at).step_by(hwn.get())) {
-            *v = i16::from(q) - zp;
-        }
-    };
-    gemm_s8_blocks(w, out, map.c, map.w, scratch, fill, emit)
+    // A block's COLS pixels are one contiguous run of each channel plane:
+    // one read per channel for all of them (column by column, the strided
+    // gather cost ~10 instructions a value).
+    gemm_s8_block_fill(
+        isa,
+        w,
+        out,
+        map.c,
+        map.w,
+        scratch,
+        #[inline(always)]
+        move |j0: usize, valid: usize, cols: &mut [i16]| {
+            let at = row * map.w + j0;
+            let mut cs = cols.chunks_exact_mut(cn.get());
+            let [c0, c1, c2, c3]: [&mut [i16]; COLS] =
+                core::array::from_fn(|_| cs.next().unwrap_or_default());
+            let planes = x.chunks_exact(hwn.get());
+            let it = planes.zip(c0.iter_mut().zip(c1).zip(c2.iter_mut().zip(c3.iter_mut())));
+            for (plane, ((d0, d1), (d2, d3))) in it {
+                let run: [i16; COLS] = match plane.get(at..at + COLS) {
+                    Some(r) if valid == COLS => {
+                        core::array::from_fn(|p| r.get(p).map_or(0, |&q| i16::from(q) - zp))
+                    }
+                    _ => core::array::from_fn(|p| {
+                        let q = plane.get(at + p).filter(|_| p < valid);
+                        q.map_or(0, |&q| i16::from(q) - zp)
+                    }),
+                };
+                [*d0, *d1, *d2, *d3] = run;
+            }
+        },
+        emit,
+    )
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
+    use crate::kernels::testutil::Rng;
+
+    /// Every level's sums equal a textbook i64 dot over the strided channel
+    /// vectors, each (channel, column) emitted once: widths that leave
+    /// every remainder of the column blocks, every row (the last block of
+    /// the last row ends at the end of its plane), channel counts across
+    /// the 8- / 16-lane tails, extreme values (−128 at zero point 127).
+    #[test]
+    fn every_level_equals_the_textbook_sums() {
+        const C: usize = 40;
+        const W: usize = 11;
+        const H: usize = 3;
+        const OUT: usize = 5;
+        let mut rng = Rng::new(0x9017);
+        let mut x = [0i8; C * H * W];
+        let mut w = [0i8; OUT * C];
+        let mut scratch = [0i16; COLS * C];
+        for case in 0..60usize {
+            let map = MapShape {
+                c: 1 + (case * 7) % C,
+                h: 1 + case % H,
+                w: 1 + (case * 5) % W,
+            };
+            let out = 1 + case % OUT;
+            let extreme = case % 11 == 3;
+            let zp = if extreme { 127 } else { rng.i8() };
+            let (n, hw) = (map.c * map.h * map.w, map.h * map.w);
+            for v in x[..n].iter_mut() {
+                *v = if extreme { -128 } else { rng.i8() };
+            }
+            for v in w[..out * map.c].iter_mut() {
+                *v = if extreme { -128 } else { rng.i8() };
+            }
+            for row in 0..map.h {
+                for isa in Isa::available() {
+                    let mut seen = [[None; W]; OUT];
+                    let (x, w) = (&x[..n], &w[..out * map.c]);
+                    pointwise_row_s8_acc_isa(
+                        isa,
+                        map,
+                        x,
+                        zp,
+                        w,
+                        out,
+                        row,
+                        &mut scratch,
+                        |o, c0, acc| {
+                            for (k, &a) in acc.iter().enumerate() {
+                                assert!(seen[o][c0 + k].is_none(), "{isa:?} twice");
+                                seen[o][c0 + k] = Some(i64::from(a));
+                            }
+                        },
+                    )
+                    .unwrap();
+                    for o in 0..out {
+                        for col in 0..map.w {
+                            let want: i64 = (0..map.c)
+                                .map(|c| {
+                                    let q = i64::from(x[c * hw + row * map.w + col]);
+                                    (q - i64::from(zp)) * i64::from(w[o * map.c + c])
+                                })
+                                .sum();
+                            assert_eq!(
+                                seen[o][col],
+                                Some(want),
+                                "{isa:?} {map:?} row {row} o {o} col {col}"
+                            );
+                        }
+                        assert!(seen[o][map.w..].iter().all(Option::is_none));
+                    }
+                }
+            }
+        }
+    }
 
     /// A map of zero columns (so a zero channel stride) is an error, not the
     /// `step_by(0)` panic it used to reach.

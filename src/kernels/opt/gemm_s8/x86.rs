@@ -125,7 +125,7 @@ macro_rules! entry {
             len: NonZeroUsize,
             n_cols: usize,
             cols: &mut [i16],
-            fill: impl FnMut(usize, &mut [i16]),
+            fill: impl FnMut(usize, usize, &mut [i16]),
             emit: impl FnMut(usize, usize, &[i32]),
         ) -> Result<(), KernelError> {
             blocks::<R>(w, n_out, len, n_cols, cols, fill, emit, $dot);
