@@ -64,7 +64,7 @@ fn blocks<const R: usize>(
     len: NonZeroUsize,
     n_cols: usize,
     cols: &mut [i16],
-    mut fill: impl FnMut(usize, usize, &mut [i16]),
+    mut fill: impl Fill,
     mut emit: impl FnMut(usize, usize, &[i32]),
     dot: impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
 ) {
@@ -99,13 +99,13 @@ fn block<const R: usize>(
     n_out: usize,
     len: usize,
     cols: &mut [i16],
-    fill: &mut impl FnMut(usize, usize, &mut [i16]),
+    fill: &mut impl Fill,
     emit: &mut impl FnMut(usize, usize, &[i32]),
     dot: &impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
     j0: usize,
     valid: usize,
 ) {
-    fill(j0, valid, cols);
+    fill.fill(j0, valid, len, cols);
     // Plain loops, not `array::map`: it is not always inlined here.
     let mut c: [&[i16]; COLS] = [&[]; COLS];
     for (c, col) in c.iter_mut().zip(cols.chunks_exact(len)) {
@@ -158,31 +158,10 @@ pub(crate) fn gemm_s8_isa(
     len: usize,
     n_cols: usize,
     scratch: &mut [i16],
-    mut fill: impl FnMut(usize, &mut [i16]),
+    fill: impl FnMut(usize, &mut [i16]),
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
-    let Some(lenn) = NonZeroUsize::new(len) else {
-        return Err(KernelError::WeightLen);
-    };
-    gemm_s8_block_fill(
-        isa,
-        w,
-        n_out,
-        len,
-        n_cols,
-        scratch,
-        #[inline(always)]
-        move |j0: usize, valid: usize, cols: &mut [i16]| {
-            for (p, col) in cols.chunks_exact_mut(lenn.get()).enumerate() {
-                if p < valid {
-                    fill(j0 + p, col);
-                } else {
-                    col.iter_mut().for_each(|v| *v = 0);
-                }
-            }
-        },
-        emit,
-    )
+    gemm_s8_fill(isa, w, n_out, len, n_cols, scratch, Columns(fill), emit)
 }
 
 /// [`gemm_s8_isa`] with a whole block's columns at once: `fill(j0, valid,
@@ -198,6 +177,56 @@ pub(crate) fn gemm_s8_block_fill(
     n_cols: usize,
     scratch: &mut [i16],
     fill: impl FnMut(usize, usize, &mut [i16]),
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
+    gemm_s8_fill(isa, w, n_out, len, n_cols, scratch, Block(fill), emit)
+}
+
+/// How a block's columns are written (the block-filling engine's `fill`).
+pub(crate) trait Fill {
+    /// Columns `j0 .. j0 + valid` into `cols` (`COLS` × `len`), the rest 0.
+    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]);
+}
+
+/// A column-at-a-time `fill(j, col)` (zeroes the padding columns itself).
+struct Columns<F>(F);
+
+impl<F: FnMut(usize, &mut [i16])> Fill for Columns<F> {
+    #[inline(always)]
+    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]) {
+        let Some(len) = NonZeroUsize::new(len) else {
+            return;
+        };
+        for (p, col) in cols.chunks_exact_mut(len.get()).enumerate() {
+            if p < valid {
+                (self.0)(j0 + p, col);
+            } else {
+                col.iter_mut().for_each(|v| *v = 0);
+            }
+        }
+    }
+}
+
+/// A whole-block `fill(j0, valid, cols)`.
+struct Block<F>(F);
+
+impl<F: FnMut(usize, usize, &mut [i16])> Fill for Block<F> {
+    #[inline(always)]
+    fn fill(&mut self, j0: usize, valid: usize, _: usize, cols: &mut [i16]) {
+        (self.0)(j0, valid, cols);
+    }
+}
+
+/// The engine behind [`gemm_s8_isa`] and [`gemm_s8_block_fill`].
+#[allow(clippy::too_many_arguments)] // gemm_s8_isa's arguments
+fn gemm_s8_fill(
+    isa: Isa,
+    w: &[i8],
+    n_out: usize,
+    len: usize,
+    n_cols: usize,
+    scratch: &mut [i16],
+    fill: impl Fill,
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     let Some(lenn) = NonZeroUsize::new(len) else {

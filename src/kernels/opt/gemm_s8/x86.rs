@@ -14,7 +14,7 @@
 
 #![allow(unsafe_code)]
 
-use super::{blocks, dot_portable, COLS};
+use super::{blocks, dot_portable, Fill, COLS};
 use crate::kernels::KernelError;
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128,
@@ -125,7 +125,7 @@ macro_rules! entry {
             len: NonZeroUsize,
             n_cols: usize,
             cols: &mut [i16],
-            fill: impl FnMut(usize, usize, &mut [i16]),
+            fill: impl Fill,
             emit: impl FnMut(usize, usize, &[i32]),
         ) -> Result<(), KernelError> {
             blocks::<R>(w, n_out, len, n_cols, cols, fill, emit, $dot);
