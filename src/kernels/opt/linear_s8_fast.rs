@@ -63,8 +63,8 @@ pub(crate) fn store_block<T: Copy>(
     valid: usize,
 ) {
     let k = n.get();
-    // Wrapping: a wrapped index fails the bounds check (shapes are checked
-    // far below usize::MAX); saturating cost a select per index.
+    // Wrapping, not saturating (a select per index): real blocks have
+    // `r0 · k + o < y.len()`, and `at <= end` rejects a wrapped span.
     let at = r0.wrapping_mul(k).wrapping_add(o);
     let end = at.wrapping_add((COLS - 1).wrapping_mul(k));
     if valid == COLS && at <= end && end < y.len() {
@@ -146,4 +146,45 @@ pub fn linear_s8_fast(
             store_block(y, m, o, r0, &requant_padded(isa, &st, acc), acc.len());
         },
     )
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+
+    /// `store_block` writes exactly `y[(r0 + p) · n + o]` for `p < valid`
+    /// and the indices in range (a full block whose span passes the end of
+    /// `y` takes the element-wise path), over strides 1..=5, row counts
+    /// 1..=9 (every block position and short last block).
+    #[test]
+    fn store_block_writes_the_block_outputs_and_nothing_else() {
+        const Y: usize = 5 * 9;
+        let q = [11i16, 22, 33, 44];
+        for n in 1..=5usize {
+            for rows in 1..=9usize {
+                for len in [rows * n, rows * n - 1] {
+                    for o in 0..n {
+                        for r0 in (0..rows).step_by(COLS) {
+                            for valid in [COLS, (rows - r0).min(COLS)] {
+                                let (mut got, mut want) = ([0i16; Y], [0i16; Y]);
+                                let nz = NonZeroUsize::new(n).unwrap();
+                                store_block(&mut got[..len], nz, o, r0, &q, valid);
+                                for (p, &v) in q.iter().enumerate().take(valid) {
+                                    let i = (r0 + p) * n + o;
+                                    if i < len {
+                                        want[i] = v;
+                                    }
+                                }
+                                assert_eq!(
+                                    got, want,
+                                    "n {n} len {len} o {o} r0 {r0} valid {valid}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
