@@ -50,6 +50,36 @@ pub fn block_outputs<T>(
         .step_by(n.get())
 }
 
+/// Writes `q` (the first `valid` of it) to [`block_outputs`]`(y, n, o,
+/// r0)`: a full block with one bounds check and four plain stores (the
+/// strided iterator cost more than the requantisation it follows).
+#[inline(always)]
+pub(crate) fn store_block<T: Copy>(
+    y: &mut [T],
+    n: NonZeroUsize,
+    o: usize,
+    r0: usize,
+    q: &[T; COLS],
+    valid: usize,
+) {
+    let k = n.get();
+    // Wrapping, not saturating (a select per index): real blocks have
+    // `r0 · k + o < y.len()`, and `at <= end` rejects a wrapped span.
+    let at = r0.wrapping_mul(k).wrapping_add(o);
+    let end = at.wrapping_add((COLS - 1).wrapping_mul(k));
+    if valid == COLS && at <= end && end < y.len() {
+        for (p, &q) in q.iter().enumerate() {
+            if let Some(v) = y.get_mut(at.wrapping_add(p.wrapping_mul(k))) {
+                *v = q;
+            }
+        }
+    } else {
+        for (yo, &q) in block_outputs(y, n, o, r0).zip(q).take(valid) {
+            *yo = q;
+        }
+    }
+}
+
 /// Checks `x` against `in_dim`; the gemm's `fill`: row `r` as the column
 /// `x[r] − x_zp`.
 fn row_columns(
@@ -113,10 +143,48 @@ pub fn linear_s8_fast(
                 act_min: rq.act_min,
                 act_max: rq.act_max,
             };
-            let q = requant_padded(isa, &st, acc);
-            for (yo, &q) in block_outputs(y, m, o, r0).zip(&q).take(acc.len()) {
-                *yo = q;
-            }
+            store_block(y, m, o, r0, &requant_padded(isa, &st, acc), acc.len());
         },
     )
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+
+    /// `store_block` writes exactly `y[(r0 + p) · n + o]` for `p < valid`
+    /// and the indices in range (a full block whose span passes the end of
+    /// `y` takes the element-wise path), over strides 1..=5, row counts
+    /// 1..=9 (every block position and short last block).
+    #[test]
+    fn store_block_writes_the_block_outputs_and_nothing_else() {
+        const Y: usize = 5 * 9;
+        let q = [11i16, 22, 33, 44];
+        for n in 1..=5usize {
+            for rows in 1..=9usize {
+                for len in [rows * n, rows * n - 1] {
+                    for o in 0..n {
+                        for r0 in (0..rows).step_by(COLS) {
+                            for valid in [COLS, (rows - r0).min(COLS)] {
+                                let (mut got, mut want) = ([0i16; Y], [0i16; Y]);
+                                let nz = NonZeroUsize::new(n).unwrap();
+                                store_block(&mut got[..len], nz, o, r0, &q, valid);
+                                for (p, &v) in q.iter().enumerate().take(valid) {
+                                    let i = (r0 + p) * n + o;
+                                    if i < len {
+                                        want[i] = v;
+                                    }
+                                }
+                                assert_eq!(
+                                    got, want,
+                                    "n {n} len {len} o {o} r0 {r0} valid {valid}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
