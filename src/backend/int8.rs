@@ -135,6 +135,17 @@ impl Int8Point {
     }
 }
 
+/// `f` of every byte, indexed by the byte: a map from 8-bit codes costs 256
+/// evaluations of the same expression (so the same bits) however long the
+/// input it is applied to.
+fn byte_lut(f: impl Fn(u8) -> i8) -> [i8; 256] {
+    let mut lut = [0i8; 256];
+    for (b, o) in (0..=u8::MAX).zip(lut.iter_mut()) {
+        *o = f(b);
+    }
+    lut
+}
+
 fn same_len(a: usize, b: usize) -> Result<(), Error> {
     if a == b {
         Ok(())
@@ -408,8 +419,9 @@ impl<'w> Backend<'w> for Int8Backend {
 
     fn raster(&mut self, raster: &[u8], y: &mut [i8], yp: Int8Point) -> Result<(), Error> {
         same_len(raster.len(), y.len())?;
+        let lut = byte_lut(|b| yp.quant(f32::from(b) / 255.0));
         for (o, &b) in y.iter_mut().zip(raster) {
-            *o = yp.quant(f32::from(b) / 255.0);
+            *o = lut[usize::from(b)];
         }
         Ok(())
     }
@@ -687,6 +699,12 @@ impl<'w> Backend<'w> for Int8Backend {
         same_len(x.len(), y.len())?;
         if xp == yp {
             y.copy_from_slice(x);
+        } else if x.len() > 256 {
+            // Long runs (F_bev's regions): each of the 256 codes once.
+            let lut = byte_lut(|b| yp.quant(xp.deq(b as i8)));
+            for (o, &q) in y.iter_mut().zip(x) {
+                *o = lut[usize::from(q as u8)];
+            }
         } else {
             for (o, &q) in y.iter_mut().zip(x) {
                 *o = yp.quant(xp.deq(q));
@@ -1037,5 +1055,49 @@ mod tests {
         assert!(Int8Backend
             .linear_add_norm(&l, &h, hp, &n3, &mut x, xp, op, yp, &mut scratch)
             .is_err());
+    }
+
+    #[test]
+    fn code_maps_equal_the_rounded_float_expression() {
+        // Every input code, long enough for the lookup table, against an
+        // f64 reference of round(x·s_x / s_y) + zp (away from ties: the
+        // scales are chosen so no value lands within 1e-4 of a half).
+        let (xp, yp) = (
+            Int8Point {
+                scale: 0.0371,
+                zero_point: -9,
+            },
+            Int8Point {
+                scale: 0.0523,
+                zero_point: 17,
+            },
+        );
+        let mut x = [0i8; 512];
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = (i as u8).wrapping_mul(37) as i8;
+        }
+        let refq = |v: f64, s: f64, zp: i8| {
+            let t = v / s;
+            assert!((t - libm::floor(t) - 0.5).abs() > 1e-4, "tie-ish {t}");
+            (libm::round(t) as i32 + i32::from(zp)).clamp(-128, 127) as i8
+        };
+        for n in [512, 200] {
+            let mut y = [0i8; 512];
+            Int8Backend.copy(&x[..n], xp, &mut y[..n], yp).unwrap();
+            for (&q, &o) in x.iter().zip(&y).take(n) {
+                let v = f64::from(i32::from(q) + 9) * 0.0371;
+                assert_eq!(o, refq(v, 0.0523, 17), "code {q}, len {n}");
+            }
+        }
+        // The raster: byte / 255 quantised.
+        let mut r = [0u8; 512];
+        for (i, v) in r.iter_mut().enumerate() {
+            *v = (i as u8).wrapping_mul(11);
+        }
+        let mut y = [0i8; 512];
+        Int8Backend.raster(&r, &mut y, yp).unwrap();
+        for (&b, &o) in r.iter().zip(&y) {
+            assert_eq!(o, refq(f64::from(b) / 255.0, 0.0523, 17), "byte {b}");
+        }
     }
 }
