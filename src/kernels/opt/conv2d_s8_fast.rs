@@ -12,7 +12,7 @@
 //! saturating bias add and requantisation as the reference, each channel's
 //! read once per block ([`requant_into`], exact).
 
-use super::gemm_s8::{gemm_s8_isa, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8, split, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 use super::requant_block::{requant_into, Stage};
 #[cfg(target_arch = "x86_64")]
@@ -75,6 +75,7 @@ pub(crate) fn conv2d_s8_fast_isa(
     if scratch.len() < conv2d_s8_fast_scratch_len(&s) {
         return Err(KernelError::ScratchLen);
     }
+    #[cfg(target_arch = "x86_64")]
     let zp = i16::from(x_zp);
     let npix = d.oh * d.ow;
     let plane = s.in_h * s.in_w;
@@ -124,38 +125,23 @@ pub(crate) fn conv2d_s8_fast_isa(
             in_w: s.in_w,
             plane,
         };
-        // The engine asks for pixels in order: (oy, ox) follows `p` by
-        // increments (no per-pixel divide); any other `p` is recomputed
-        // (by a width the compiler knows is non-zero: no panic path).
-        let Some(own) = NonZeroUsize::new(d.ow) else {
-            return Err(KernelError::BadShape);
+        let own = NonZeroUsize::new(d.ow).ok_or(KernelError::BadShape)?;
+        let fill = Im2col {
+            geo,
+            xg,
+            zp: x_zp,
+            own,
+            at: (usize::MAX, 0, 0),
         };
-        let mut at = (usize::MAX, 0, 0);
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
-        gemm_s8_isa(
+        gemm_s8(
             isa,
             wg,
             d.cout_g,
             len,
             npix,
             scratch,
-            |p: usize, col: &mut [i16]| {
-                let (oy, ox) = if p == at.0 {
-                    (at.1, at.2)
-                } else {
-                    (p / own, p % own)
-                };
-                at = if ox + 1 < d.ow {
-                    (p + 1, oy, ox + 1)
-                } else {
-                    (p + 1, oy + 1, 0)
-                };
-                if k == 3 {
-                    geo.fill::<3>(xg, zp, oy, ox, col);
-                } else {
-                    geo.fill::<0>(xg, zp, oy, ox, col);
-                }
-            },
+            fill,
             #[inline(always)]
             |o, p0, acc| {
                 let oc = oc0 + o;
@@ -191,12 +177,12 @@ struct Geometry {
 
 impl Geometry {
     /// Writes output pixel `(oy, ox)`'s receptive field into `col` (`[in_c
-    /// / groups][k][k]`, `x − zp`, 0 for padding) from the group's input
-    /// `xg`. `K` is `k` made a constant (`0`: not one): a pixel whose taps
-    /// are all in range (most of them) then copies whole `K`-wide rows with
-    /// no zeroing or bounds per tap.
+    /// / groups][k][k]`, in-range taps [`Tap::tap`], padding [`Tap::pad`])
+    /// from the group's input `xg`. `K` is `k` made a constant (`0`: not
+    /// one): a pixel whose taps are all in range (most of them) then copies
+    /// whole `K`-wide rows with no padding or bounds per tap.
     #[inline(always)]
-    fn fill<const K: usize>(&self, xg: &[i8], zp: i16, oy: usize, ox: usize, col: &mut [i16]) {
+    fn fill<const K: usize, T: Tap>(&self, xg: &[i8], zp: i8, oy: usize, ox: usize, col: &mut [T]) {
         let (k, stride, pad) = (self.k, self.stride, self.pad);
         // In-range taps (a function of the position only): row oy·stride +
         // ky − pad for ky in ky0..ky1, column ox·stride + kx − pad for kx in
@@ -212,13 +198,13 @@ impl Geometry {
                     let a = at + ky * self.in_w;
                     let src = xg.get(a..a + K).unwrap_or(&[]);
                     for (c, &v) in crow.iter_mut().zip(src) {
-                        *c = i16::from(v) - zp;
+                        *c = T::tap(v, zp);
                     }
                 }
             }
             return;
         }
-        col.iter_mut().for_each(|v| *v = 0);
+        col.iter_mut().for_each(|v| *v = T::pad(zp));
         let nx = kx1 - kx0;
         for (icl, cplane) in col.chunks_exact_mut(self.kkn.get()).enumerate() {
             let xp = xg
@@ -233,10 +219,74 @@ impl Geometry {
                 let src = xp.get(at..at + nx).unwrap_or(&[]);
                 let dst = crow.get_mut(kx0..kx1).unwrap_or(&mut []);
                 for (c, &v) in dst.iter_mut().zip(src) {
-                    *c = i16::from(v) - zp;
+                    *c = T::tap(v, zp);
                 }
             }
         }
+    }
+}
+
+/// The column engine's im2col over one group's input `xg`: column `p` is
+/// output pixel `p`'s receptive field ([`Geometry::fill`]).
+struct Im2col<'a> {
+    geo: Geometry,
+    xg: &'a [i8],
+    zp: i8,
+    /// The output width, non-zero.
+    own: NonZeroUsize,
+    /// The next pixel and its (oy, ox).
+    at: (usize, usize, usize),
+}
+
+impl Im2col<'_> {
+    /// Pixel `p`'s column: the engine asks for pixels in order, so (oy, ox)
+    /// follows `p` by increments (no per-pixel divide); any other `p` is
+    /// recomputed (by a width the compiler knows is non-zero: no panic
+    /// path).
+    #[inline(always)]
+    fn column<T: Tap>(&mut self, p: usize, col: &mut [T]) {
+        let ow = self.own.get();
+        let (oy, ox) = if p == self.at.0 {
+            (self.at.1, self.at.2)
+        } else {
+            (p / self.own, p % self.own)
+        };
+        self.at = if ox + 1 < ow {
+            (p + 1, oy, ox + 1)
+        } else {
+            (p + 1, oy + 1, 0)
+        };
+        if self.geo.k == 3 {
+            self.geo.fill::<3, T>(self.xg, self.zp, oy, ox, col);
+        } else {
+            self.geo.fill::<0, T>(self.xg, self.zp, oy, ox, col);
+        }
+    }
+}
+
+impl Fill for Im2col<'_> {
+    #[inline(always)]
+    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]) {
+        fill_columns(j0, valid, len, cols, |p, col| self.column(p, col));
+    }
+
+    fn raw_zp(&self) -> Option<i8> {
+        Some(self.zp)
+    }
+
+    #[inline(always)]
+    fn raw<'b>(
+        &'b mut self,
+        j0: usize,
+        valid: usize,
+        len: usize,
+        buf: &'b mut [i8],
+    ) -> [&'b [i8]; COLS] {
+        let (Some(lenn), Some(buf)) = (NonZeroUsize::new(len), buf.get_mut(..COLS * len)) else {
+            return [&[]; COLS];
+        };
+        fill_columns(j0, valid, len, buf, |p, col| self.column(p, col));
+        split(buf, lenn)
     }
 }
 

@@ -1,19 +1,27 @@
 //! The shared engine of the optimised int8 kernels: int8 weight rows (read
-//! in place, `[out][len]`) times int16 columns (the caller's `x − x_zp`,
-//! zero where a tap is padding), exact int32 sums, register-blocked `R`
-//! output channels × [`COLS`] columns (CMSIS-NN's `mat_mult` blocking; each
-//! loaded column serves `R` channels, each widened weight vector four
-//! columns).
+//! in place, `[out][len]`) times columns built from the input (the caller's
+//! [`Fill`]), exact int32 sums, register-blocked `R` output channels ×
+//! [`COLS`] columns (CMSIS-NN's `mat_mult` blocking; each loaded column
+//! serves `R` channels, each weight vector four columns).
 //!
-//! Exactness: every product `|w · c| ≤ 128 · 255` and a sum of at most
+//! Two column forms: int16 `x − x_zp` (zero where a tap is padding) for the
+//! portable, SSE2 and AVX2 levels, and on the AVX-VNNI level the raw int8
+//! inputs (a padding tap holds `x_zp`), which its `vpdpbusd` kernel reads
+//! as `u = x + 128` against the raw int8 weights, then subtracts `(128 +
+//! x_zp) · Σ_i w_i` per channel: `Σ w · (u − 128 − x_zp) = Σ w · (x −
+//! x_zp)`, the padding taps giving 0.
+//!
+//! Exactness: every product `|w · c| ≤ 128 · 255` (also `|w · u|`, and the
+//! correction is ≤ 255 · 128 per element) and a sum of at most
 //! [`MAX_DOT_LEN`](super::super::MAX_DOT_LEN) of them fits in i32, so the
-//! sum is the same integer whatever the order: the blocked SIMD sums equal
-//! the reference kernels' sequential ones bit for bit.
+//! sum is the same integer whatever the order (wrapping adds included):
+//! the blocked SIMD sums equal the reference kernels' sequential ones bit
+//! for bit.
 //!
 //! The instruction set is chosen once per product ([`isa::detected`]): the
 //! whole blocked loop is instantiated inside a `#[target_feature]` function
 //! of that level ([`x86`]), so the micro-kernel inlines into it and the
-//! caller's `fill` / `emit` closures (im2col, requantisation) are compiled
+//! caller's fill and `emit` closure (im2col, requantisation) are compiled
 //! for that level too. Elsewhere the portable loop (which LLVM vectorises).
 //! Every available level is compared with the textbook dot by the tests.
 
@@ -27,12 +35,53 @@ mod x86;
 /// Columns per block.
 pub const COLS: usize = 4;
 
-/// `acc[o][p] = Σ_i w[o][i] · c[p][i]` (o < 2, p < [`COLS`]), portable
-/// (one zipped pass: on the Cortex-M7 this form costs ~20 % fewer
+/// A column value as the fills write it: `i16` is `x − x_zp` (padding 0),
+/// `i8` the raw input `x` (padding `x_zp`: the byte engine's form).
+pub(crate) trait Tap: Copy {
+    /// An in-range tap of input `x`.
+    fn tap(x: i8, zp: i8) -> Self;
+    /// A padding tap.
+    fn pad(zp: i8) -> Self;
+    /// The value the byte kernels multiply (`x − x_zp`, resp. `x + 128`).
+    fn value(self) -> i32;
+}
+
+impl Tap for i16 {
+    #[inline(always)]
+    fn tap(x: i8, zp: i8) -> i16 {
+        i16::from(x) - i16::from(zp)
+    }
+    #[inline(always)]
+    fn pad(_: i8) -> i16 {
+        0
+    }
+    #[inline(always)]
+    fn value(self) -> i32 {
+        i32::from(self)
+    }
+}
+
+impl Tap for i8 {
+    #[inline(always)]
+    fn tap(x: i8, _: i8) -> i8 {
+        x
+    }
+    #[inline(always)]
+    fn pad(zp: i8) -> i8 {
+        zp
+    }
+    #[inline(always)]
+    fn value(self) -> i32 {
+        i32::from(self) + 128
+    }
+}
+
+/// `acc[o][p] = Σ_i w[o][i] · c[p][i].value()` (o < 2, p < [`COLS`]),
+/// portable (one zipped pass: on the Cortex-M7 this form costs ~20 % fewer
 /// instructions per plan than indexing the rows). All slices have the same
 /// length (callers guarantee it).
 #[inline(always)]
-pub(crate) fn dot_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2] {
+pub(crate) fn dot_portable<T: Tap>(w: [&[i8]; 2], c: [&[T]; COLS]) -> [[i32; COLS]; 2] {
     let mut a = [[0i32; COLS]; 2];
     let it = w[0]
         .iter()
@@ -43,7 +92,7 @@ pub(crate) fn dot_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2]
         .zip(c[3]);
     for (((((&w0, &w1), &c0), &c1), &c2), &c3) in it {
         let (w0, w1) = (i32::from(w0), i32::from(w1));
-        let c = [c0, c1, c2, c3].map(i32::from);
+        let c = [c0, c1, c2, c3].map(T::value);
         for p in 0..COLS {
             a[0][p] = a[0][p].wrapping_add(w0 * c[p]);
             a[1][p] = a[1][p].wrapping_add(w1 * c[p]);
@@ -52,37 +101,134 @@ pub(crate) fn dot_portable(w: [&[i8]; 2], c: [&[i16]; COLS]) -> [[i32; COLS]; 2]
     a
 }
 
-/// The blocked loop, generic over the micro-kernel `dot` (`R` channels ×
-/// [`COLS`] columns); `cols` is the [`COLS`] · `len` column scratch and
-/// `w` holds whole rows (checked by the callers). Inlined into each ISA's
-/// entry point so everything in it is compiled for that ISA.
+/// How a product's columns are made from its input.
+pub(crate) trait Fill {
+    /// Columns `j0 .. j0 + valid` into `cols` ([`COLS`] × `len`, column `p`
+    /// at `p · len`) as `x − x_zp` (padding 0), the other columns 0.
+    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]);
+
+    /// The input zero point if [`Self::raw`] gives the columns (then the
+    /// AVX-VNNI level uses its byte engine).
+    fn raw_zp(&self) -> Option<i8> {
+        None
+    }
+
+    /// The [`COLS`] columns of block `j0` as raw inputs (a padding tap:
+    /// `x_zp`), each `len` long (columns `≥ valid`: any `len` values, never
+    /// emitted): written to `buf` (≥ [`COLS`] × `len`) or borrowed from the
+    /// input. Only called when [`Self::raw_zp`] is `Some`.
+    fn raw<'a>(
+        &'a mut self,
+        j0: usize,
+        valid: usize,
+        len: usize,
+        buf: &'a mut [i8],
+    ) -> [&'a [i8]; COLS] {
+        let _ = (j0, valid, len, buf);
+        [&[]; COLS]
+    }
+}
+
+/// `cols` (`COLS` × `len`) as its [`COLS`] columns.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)] // the product's shape + its closures
-fn blocks<const R: usize>(
+pub(crate) fn split<T>(cols: &[T], len: NonZeroUsize) -> [&[T]; COLS] {
+    // Plain loops, not `array::map`: it is not always inlined here.
+    let mut c: [&[T]; COLS] = [&[]; COLS];
+    for (c, col) in c.iter_mut().zip(cols.chunks_exact(len.get())) {
+        *c = col;
+    }
+    c
+}
+
+/// A [`Fill`] by columns: `col(j, column)` for `j0 .. j0 + valid`, the
+/// block's other columns zeroed.
+#[inline(always)]
+pub(crate) fn fill_columns<T: Tap>(
+    j0: usize,
+    valid: usize,
+    len: usize,
+    cols: &mut [T],
+    mut col: impl FnMut(usize, &mut [T]),
+) {
+    let Some(len) = NonZeroUsize::new(len) else {
+        return;
+    };
+    for (p, c) in cols.chunks_exact_mut(len.get()).enumerate() {
+        if p < valid {
+            col(j0 + p, c);
+        } else {
+            c.iter_mut().for_each(|v| *v = T::pad(0));
+        }
+    }
+}
+
+/// Where a block's columns come from: a [`Fill`] into int16 scratch, or its
+/// raw form.
+trait Source {
+    type C;
+    fn cols(&mut self, j0: usize, valid: usize) -> [&[Self::C]; COLS];
+}
+
+/// The int16 columns of a [`Fill`], in `cols` (`COLS` × `len`).
+struct Wide<'s, F> {
+    fill: F,
+    len: NonZeroUsize,
+    cols: &'s mut [i16],
+}
+
+impl<F: Fill> Source for Wide<'_, F> {
+    type C = i16;
+    #[inline(always)]
+    fn cols(&mut self, j0: usize, valid: usize) -> [&[i16]; COLS] {
+        self.fill.fill(j0, valid, self.len.get(), self.cols);
+        split(self.cols, self.len)
+    }
+}
+
+/// The raw columns of a [`Fill`] ([`Fill::raw`]), `buf` its scratch.
+#[cfg(target_arch = "x86_64")]
+struct Raw<'s, F> {
+    fill: F,
+    len: NonZeroUsize,
+    buf: &'s mut [i8],
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<F: Fill> Source for Raw<'_, F> {
+    type C = i8;
+    #[inline(always)]
+    fn cols(&mut self, j0: usize, valid: usize) -> [&[i8]; COLS] {
+        self.fill.raw(j0, valid, self.len.get(), self.buf)
+    }
+}
+
+/// The blocked loop, generic over the column source and the micro-kernel
+/// `dot(o, rows, cols)` (`R` channels from `o` × [`COLS`] columns); `w`
+/// holds whole rows (checked by the callers). Inlined into each ISA's entry
+/// point so everything in it is compiled for that ISA.
+#[inline(always)]
+fn blocks<const R: usize, S: Source>(
     w: &[i8],
     n_out: usize,
     len: NonZeroUsize,
     n_cols: usize,
-    cols: &mut [i16],
-    mut fill: impl Fill,
+    mut src: S,
     mut emit: impl FnMut(usize, usize, &[i32]),
-    dot: impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
+    dot: impl Fn(usize, [&[i8]; R], [&[S::C]; COLS]) -> [[i32; COLS]; R],
 ) {
-    let len = len.get();
     let full = n_cols - n_cols % COLS;
     // Every full block with a constant `COLS`, so the callers' closures
     // are compiled for exactly `COLS` sums there (no per-block length
     // logic); then the short last block.
     for j0 in (0..full).step_by(COLS) {
-        block(w, n_out, len, cols, &mut fill, &mut emit, &dot, j0, COLS);
+        block(w, n_out, len, &mut src, &mut emit, &dot, j0, COLS);
     }
     if full < n_cols {
         block(
             w,
             n_out,
             len,
-            cols,
-            &mut fill,
+            &mut src,
             &mut emit,
             &dot,
             full,
@@ -94,24 +240,18 @@ fn blocks<const R: usize>(
 /// One block of [`blocks`]: columns `j0 ..`, `valid ≤ COLS` of them real.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)] // blocks' state + the block
-fn block<const R: usize>(
+fn block<const R: usize, S: Source>(
     w: &[i8],
     n_out: usize,
-    len: usize,
-    cols: &mut [i16],
-    fill: &mut impl Fill,
+    len: NonZeroUsize,
+    src: &mut S,
     emit: &mut impl FnMut(usize, usize, &[i32]),
-    dot: &impl Fn([&[i8]; R], [&[i16]; COLS]) -> [[i32; COLS]; R],
+    dot: &impl Fn(usize, [&[i8]; R], [&[S::C]; COLS]) -> [[i32; COLS]; R],
     j0: usize,
     valid: usize,
 ) {
-    fill.fill(j0, valid, len, cols);
-    // Plain loops, not `array::map`: it is not always inlined here.
-    let mut c: [&[i16]; COLS] = [&[]; COLS];
-    for (c, col) in c.iter_mut().zip(cols.chunks_exact(len)) {
-        *c = col;
-    }
-    let mut wr = w.chunks_exact(len);
+    let c = src.cols(j0, valid);
+    let mut wr = w.chunks_exact(len.get());
     let mut last: &[i8] = &[];
     for o in (0..n_out).step_by(R) {
         // A short last group repeats its last row; the twins are dropped.
@@ -122,104 +262,25 @@ fn block<const R: usize>(
             }
             *r = last;
         }
-        let acc = dot(rows, c);
+        let acc = dot(o, rows, c);
         for (dy, a) in acc.iter().enumerate().take((n_out - o).min(R)) {
             emit(o + dy, j0, a.get(..valid).unwrap_or(&[]));
         }
     }
 }
 
-/// The blocked product: for every block of [`COLS`] columns, `fill(j,
-/// col)` writes column `j` (`len` values; columns `j ≥ n_cols` of the last
-/// block are zeroed and never emitted), then every output channel `o <
-/// n_out` gets `emit(o, j0, sums)` with `sums[p] = Σ_i w_row(o)[i] ·
-/// col_{j0+p}[i]` for the block's valid columns (so an output stage reads
-/// each channel's parameters once per block). `w` holds `n_out` rows of
-/// `len` weights. Work depends only on the sizes.
-pub(crate) fn gemm_s8_blocks(
-    w: &[i8],
-    n_out: usize,
-    len: usize,
-    n_cols: usize,
-    scratch: &mut [i16],
-    fill: impl FnMut(usize, &mut [i16]),
-    emit: impl FnMut(usize, usize, &[i32]),
-) -> Result<(), KernelError> {
-    gemm_s8_isa(isa::detected(), w, n_out, len, n_cols, scratch, fill, emit)
-}
-
-/// [`gemm_s8_blocks`] with the instruction set `isa` (clamped to
-/// [`isa::detected`]; the tests run every level).
-#[allow(clippy::too_many_arguments)] // gemm_s8_blocks' arguments + the level
-pub(crate) fn gemm_s8_isa(
-    isa: Isa,
-    w: &[i8],
-    n_out: usize,
-    len: usize,
-    n_cols: usize,
-    scratch: &mut [i16],
-    fill: impl FnMut(usize, &mut [i16]),
-    emit: impl FnMut(usize, usize, &[i32]),
-) -> Result<(), KernelError> {
-    gemm_s8_fill(isa, w, n_out, len, n_cols, scratch, Columns(fill), emit)
-}
-
-/// [`gemm_s8_isa`] with a whole block's columns at once: `fill(j0, valid,
-/// cols)` writes columns `j0 .. j0 + valid` to the [`COLS`] × `len` values
-/// of `cols` (column `p` at `p · len`) and zeroes the other columns (for a
-/// gather that reads several columns from one contiguous run of the input).
-#[allow(clippy::too_many_arguments)] // gemm_s8_isa's arguments
-pub(crate) fn gemm_s8_block_fill(
-    isa: Isa,
-    w: &[i8],
-    n_out: usize,
-    len: usize,
-    n_cols: usize,
-    scratch: &mut [i16],
-    fill: impl FnMut(usize, usize, &mut [i16]),
-    emit: impl FnMut(usize, usize, &[i32]),
-) -> Result<(), KernelError> {
-    gemm_s8_fill(isa, w, n_out, len, n_cols, scratch, Block(fill), emit)
-}
-
-/// How a block's columns are written (the block-filling engine's `fill`).
-pub(crate) trait Fill {
-    /// Columns `j0 .. j0 + valid` into `cols` (`COLS` × `len`), the rest 0.
-    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]);
-}
-
-/// A column-at-a-time `fill(j, col)` (zeroes the padding columns itself).
-struct Columns<F>(F);
-
-impl<F: FnMut(usize, &mut [i16])> Fill for Columns<F> {
-    #[inline(always)]
-    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]) {
-        let Some(len) = NonZeroUsize::new(len) else {
-            return;
-        };
-        for (p, col) in cols.chunks_exact_mut(len.get()).enumerate() {
-            if p < valid {
-                (self.0)(j0 + p, col);
-            } else {
-                col.iter_mut().for_each(|v| *v = 0);
-            }
-        }
-    }
-}
-
-/// A whole-block `fill(j0, valid, cols)`.
-struct Block<F>(F);
-
-impl<F: FnMut(usize, usize, &mut [i16])> Fill for Block<F> {
-    #[inline(always)]
-    fn fill(&mut self, j0: usize, valid: usize, _: usize, cols: &mut [i16]) {
-        (self.0)(j0, valid, cols);
-    }
-}
-
-/// The engine behind [`gemm_s8_isa`] and [`gemm_s8_block_fill`].
-#[allow(clippy::too_many_arguments)] // gemm_s8_isa's arguments
-fn gemm_s8_fill(
+/// The blocked product with the instruction set `isa` (clamped to
+/// [`isa::detected`]; the tests run every level): for every block of
+/// [`COLS`] columns, `fill` makes the block's columns (`len` values each;
+/// columns `j ≥ n_cols` of the last block are never emitted), then every
+/// output channel `o < n_out` gets `emit(o, j0, sums)` with `sums[p] = Σ_i
+/// w_row(o)[i] · (x − x_zp)` over column `j0 + p`'s taps (padding: 0), for
+/// the block's valid columns (so an output stage reads each channel's
+/// parameters once per block). `w` holds `n_out` rows of `len` weights,
+/// `scratch` at least [`COLS`] × `len` values. Work depends only on the
+/// sizes.
+#[allow(clippy::too_many_arguments)] // the product's shape, scratch, fill and output stage
+pub(crate) fn gemm_s8(
     isa: Isa,
     w: &[i8],
     n_out: usize,
@@ -242,16 +303,30 @@ fn gemm_s8_fill(
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     match isa {
-        // SAFETY (all three): `isa` is at most `isa::detected()`, which saw
+        // SAFETY (all four): `isa` is at most `isa::detected()`, which saw
         // the level's features in cpuid (and the OS saving YMM state);
         // SSE2 is part of the x86_64 baseline.
-        Isa::AvxVnni => return unsafe { x86::gemm_vnni(w, n_out, lenn, n_cols, cols, fill, emit) },
+        Isa::AvxVnni => {
+            return match fill.raw_zp().filter(|_| x86::raw_fits(len, n_out)) {
+                Some(zp) => unsafe {
+                    x86::gemm_vnni_raw(w, n_out, lenn, n_cols, zp, cols, fill, emit)
+                },
+                None => unsafe { x86::gemm_vnni(w, n_out, lenn, n_cols, cols, fill, emit) },
+            };
+        }
         Isa::Avx2 => return unsafe { x86::gemm_avx2(w, n_out, lenn, n_cols, cols, fill, emit) },
         Isa::Sse2 => return unsafe { x86::gemm_sse2(w, n_out, lenn, n_cols, cols, fill, emit) },
         Isa::Portable => {}
     }
     let _ = isa;
-    blocks::<2>(w, n_out, lenn, n_cols, cols, fill, emit, dot_portable);
+    let src = Wide {
+        fill,
+        len: lenn,
+        cols,
+    };
+    blocks::<2, _>(w, n_out, lenn, n_cols, src, emit, |_, w, c| {
+        dot_portable(w, c)
+    });
     Ok(())
 }
 
@@ -264,61 +339,129 @@ mod tests {
     const MAXW: usize = 9 * 70;
     const MAXX: usize = 9 * 70;
 
-    /// Every level's product equals a textbook i64 dot for every
-    /// (channel, column), emitted exactly once, over all tail lengths of
-    /// the 8- and 16-lane kernels (len 1..=70), channel counts that leave
-    /// every remainder of the channel blocking, partial column blocks and
-    /// extreme values (−128 · −255 everywhere, i.e. the largest sums).
+    /// A test product's input: column `j` is `x[j · len ..][..len]`, its
+    /// taps with `pad` set padding; the raw form (the byte engine) only if
+    /// `raw`.
+    struct Given<'a> {
+        x: &'a [i8],
+        pad: &'a [bool],
+        zp: i8,
+        raw: bool,
+    }
+
+    impl Given<'_> {
+        fn column<T: Tap>(&self, j: usize, col: &mut [T]) {
+            let at = j * col.len();
+            for (i, c) in col.iter_mut().enumerate() {
+                *c = if self.pad[at + i] {
+                    T::pad(self.zp)
+                } else {
+                    T::tap(self.x[at + i], self.zp)
+                };
+            }
+        }
+    }
+
+    impl Fill for Given<'_> {
+        fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]) {
+            fill_columns(j0, valid, len, cols, |j, c| self.column(j, c));
+        }
+        fn raw_zp(&self) -> Option<i8> {
+            self.raw.then_some(self.zp)
+        }
+        fn raw<'a>(
+            &'a mut self,
+            j0: usize,
+            valid: usize,
+            len: usize,
+            buf: &'a mut [i8],
+        ) -> [&'a [i8]; COLS] {
+            let buf = &mut buf[..COLS * len];
+            fill_columns(j0, valid, len, buf, |j, c| self.column(j, c));
+            split(buf, NonZeroUsize::new(len).unwrap())
+        }
+    }
+
+    /// Every level's product (both column forms) equals a textbook i64
+    /// `Σ w · (x − zp)` over the non-padding taps for every (channel,
+    /// column), emitted exactly once, over all tail lengths of the 8-, 16-
+    /// and 32-lane kernels (len 1..=70), channel counts that leave every
+    /// remainder of the channel blocking, partial column blocks, zero points
+    /// across −128..=127, random padding, and extreme values (weights −128
+    /// with inputs −128 at zero point 127 or 127 at −128: the largest
+    /// sums).
     #[test]
     fn every_level_equals_the_textbook_product() {
         let mut rng = Rng::new(61);
         let mut w = [0i8; MAXW];
-        let mut x = [0i16; MAXX];
+        let mut x = [0i8; MAXX];
+        let mut pad = [false; MAXX];
         let mut scratch = [0i16; COLS * 70];
         for len in 1..=70usize {
-            for case in 0..3 {
+            for case in 0..4 {
                 let n_out = 1 + (len + case) % 9;
                 let n_cols = 1 + (len * 3 + case) % 9;
-                let extreme = case == 2 && len % 3 == 0;
+                let extreme = case >= 2 && len % 3 == 0;
+                let zp = match case {
+                    _ if extreme => [127, -128][case - 2],
+                    0 => [-128, 127, 0][len % 3],
+                    _ => rng.i8(),
+                };
                 for v in w[..n_out * len].iter_mut() {
                     *v = if extreme { -128 } else { rng.i8() };
                 }
-                for v in x[..n_cols * len].iter_mut() {
+                for (v, p) in x[..n_cols * len].iter_mut().zip(&mut pad) {
                     *v = if extreme {
-                        -255
+                        [-128, 127][case - 2]
                     } else {
-                        rng.range_i32(-255, 255) as i16
+                        rng.i8()
                     };
+                    *p = !extreme && case == 1 && rng.range_i32(0, 4) == 0;
                 }
                 for isa in Isa::available() {
-                    let mut seen = [[None; 9]; 9];
-                    let w = &w[..n_out * len];
-                    gemm_s8_isa(
-                        isa,
-                        w,
-                        n_out,
-                        len,
-                        n_cols,
-                        &mut scratch,
-                        |j, c| c.copy_from_slice(&x[j * len..(j + 1) * len]),
-                        |o, j0, acc| {
-                            assert!(acc.len() <= COLS && j0 % COLS == 0);
-                            for (p, &a) in acc.iter().enumerate() {
-                                assert!(seen[o][j0 + p].is_none(), "{isa:?} twice");
-                                seen[o][j0 + p] = Some(a);
+                    for raw in [false, true] {
+                        let mut seen = [[None; 9]; 9];
+                        let w = &w[..n_out * len];
+                        let fill = Given {
+                            x: &x,
+                            pad: &pad,
+                            zp,
+                            raw,
+                        };
+                        gemm_s8(
+                            isa,
+                            w,
+                            n_out,
+                            len,
+                            n_cols,
+                            &mut scratch,
+                            fill,
+                            |o, j0, acc| {
+                                assert!(acc.len() <= COLS && j0 % COLS == 0);
+                                for (p, &a) in acc.iter().enumerate() {
+                                    assert!(seen[o][j0 + p].is_none(), "{isa:?} twice");
+                                    seen[o][j0 + p] = Some(a);
+                                }
+                            },
+                        )
+                        .unwrap();
+                        for o in 0..9 {
+                            for j in 0..9 {
+                                let want = (o < n_out && j < n_cols).then(|| {
+                                    (0..len)
+                                        .filter(|&i| !pad[j * len + i])
+                                        .map(|i| {
+                                            let x = i64::from(x[j * len + i]) - i64::from(zp);
+                                            i64::from(w[o * len + i]) * x
+                                        })
+                                        .sum::<i64>()
+                                });
+                                let got = seen[o][j].map(i64::from);
+                                assert_eq!(
+                                    got, want,
+                                    "{isa:?} raw {raw} len {len} n_out {n_out} o {o} j {j}"
+                                );
                             }
-                        },
-                    )
-                    .unwrap();
-                    for o in 0..9 {
-                        for j in 0..9 {
-                            let want = (o < n_out && j < n_cols).then(|| {
-                                (0..len)
-                                    .map(|i| i64::from(w[o * len + i]) * i64::from(x[j * len + i]))
-                                    .sum::<i64>()
-                            });
-                            let got = seen[o][j].map(i64::from);
-                            assert_eq!(got, want, "{isa:?} len {len} n_out {n_out} o {o} j {j}");
                         }
                     }
                 }
@@ -327,44 +470,52 @@ mod tests {
     }
 
     /// The longest dot a kernel accepts, all products at their extreme
-    /// (−128 · −255, or −128 · 255 for the second column): the exact sums
-    /// ±1 069 514 880 on every level (no pair-sum or accumulator overflow).
+    /// (−128 · −255, or −128 · 255): the exact sums ±1 069 514 880 on every
+    /// level, both column forms (no pair-sum, accumulator or correction
+    /// overflow: the raw form's two cases are its largest sum with no
+    /// correction and its largest correction with a zero sum).
     #[test]
     fn the_longest_extreme_dot_is_exact_on_every_level() {
         const LEN: usize = crate::kernels::MAX_DOT_LEN;
         let w = [-128i8; LEN];
+        let pad = [false; LEN];
         let mut scratch = [0i16; COLS * LEN];
         let want = 128 * 255 * LEN as i64;
         for isa in Isa::available() {
-            let mut got = [0i64; 2];
-            let fill = |j: usize, c: &mut [i16]| c.fill([-255, 255][j]);
-            gemm_s8_isa(isa, &w, 1, LEN, 2, &mut scratch, fill, |_, j0, acc| {
-                for (p, &a) in acc.iter().enumerate() {
-                    got[j0 + p] = i64::from(a);
+            for raw in [false, true] {
+                for (x, zp, want) in [(-128, 127, want), (127, -128, -want)] {
+                    let x = [x; LEN];
+                    let mut got = None;
+                    let fill = Given {
+                        x: &x,
+                        pad: &pad,
+                        zp,
+                        raw,
+                    };
+                    gemm_s8(isa, &w, 1, LEN, 1, &mut scratch, fill, |_, _, acc| {
+                        got = Some(i64::from(acc[0]));
+                    })
+                    .unwrap();
+                    assert_eq!(got, Some(want), "{isa:?} raw {raw} zp {zp}");
                 }
-            })
-            .unwrap();
-            assert_eq!(got, [want, -want], "{isa:?}");
+            }
         }
     }
 
     /// Bad sizes are errors on every level, before any call of `fill`.
     #[test]
     fn bad_sizes_are_errors() {
+        struct Never;
+        impl Fill for Never {
+            fn fill(&mut self, _: usize, _: usize, _: usize, _: &mut [i16]) {
+                panic!()
+            }
+        }
         let w = [1i8; 55];
         let mut scratch = [0i16; COLS * 11];
         for isa in Isa::available() {
             let run = |w: &[i8], n_out, len, s: &mut [i16]| {
-                gemm_s8_isa(
-                    isa,
-                    w,
-                    n_out,
-                    len,
-                    3,
-                    s,
-                    |_, _| panic!(),
-                    |_, _, _| panic!(),
-                )
+                gemm_s8(isa, w, n_out, len, 3, s, Never, |_, _, _| panic!())
             };
             assert_eq!(
                 run(&w, 5, 11, &mut scratch[1..]),

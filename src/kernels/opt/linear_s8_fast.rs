@@ -6,7 +6,7 @@
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
-use super::gemm_s8::{gemm_s8_blocks, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8, Fill, Tap, COLS};
 use super::isa;
 use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
@@ -32,7 +32,17 @@ pub fn linear_s8_acc_blocks(
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     let fill = row_columns(x, x_zp, in_dim)?;
-    gemm_s8_blocks(w, out_dim, in_dim, x.len() / in_dim, scratch, fill, emit)
+    let isa = isa::detected();
+    gemm_s8(
+        isa,
+        w,
+        out_dim,
+        in_dim,
+        x.len() / in_dim,
+        scratch,
+        fill,
+        emit,
+    )
 }
 
 /// The outputs of channel `o` for rows `r0, r0 + 1, ..` of a `[rows][n]`
@@ -80,23 +90,64 @@ pub(crate) fn store_block<T: Copy>(
     }
 }
 
-/// Checks `x` against `in_dim`; the gemm's `fill`: row `r` as the column
-/// `x[r] − x_zp`.
-fn row_columns(
-    x: &[i8],
-    x_zp: i8,
-    in_dim: usize,
-) -> Result<impl Fn(usize, &mut [i16]) + '_, KernelError> {
-    if in_dim == 0 || in_dim > MAX_DOT_LEN || !x.len().is_multiple_of(in_dim) {
-        return Err(KernelError::InputLen);
-    }
-    let zp = i16::from(x_zp);
-    Ok(move |r: usize, col: &mut [i16]| {
-        let xr = x.get(r * in_dim..(r + 1) * in_dim).unwrap_or(&[]);
-        for (c, &v) in col.iter_mut().zip(xr) {
-            *c = i16::from(v) - zp;
+/// Checks `x` against `in_dim`; the gemm's fill: row `r` of `x` is column
+/// `r`.
+fn row_columns(x: &[i8], x_zp: i8, in_dim: usize) -> Result<Rows<'_>, KernelError> {
+    match NonZeroUsize::new(in_dim) {
+        Some(n) if in_dim <= MAX_DOT_LEN && x.len().is_multiple_of(in_dim) => {
+            Ok(Rows { x, zp: x_zp, n })
         }
-    })
+        _ => Err(KernelError::InputLen),
+    }
+}
+
+/// The linear's columns: the input rows (`n` values each).
+struct Rows<'a> {
+    x: &'a [i8],
+    zp: i8,
+    n: NonZeroUsize,
+}
+
+impl Rows<'_> {
+    /// Row `r`.
+    #[inline(always)]
+    fn row(&self, r: usize) -> &[i8] {
+        let n = self.n.get();
+        self.x.get(r * n..(r + 1) * n).unwrap_or(&[])
+    }
+}
+
+impl Fill for Rows<'_> {
+    /// Row `r` as the column `x[r] − x_zp`.
+    #[inline(always)]
+    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]) {
+        fill_columns(j0, valid, len, cols, |r, col| {
+            for (c, &v) in col.iter_mut().zip(self.row(r)) {
+                *c = i16::tap(v, self.zp);
+            }
+        });
+    }
+
+    fn raw_zp(&self) -> Option<i8> {
+        Some(self.zp)
+    }
+
+    /// The rows in place (no copy: the kernel flips them as it loads
+    /// them); a short block repeats its first row.
+    #[inline(always)]
+    fn raw<'b>(
+        &'b mut self,
+        j0: usize,
+        valid: usize,
+        _: usize,
+        _: &'b mut [i8],
+    ) -> [&'b [i8]; COLS] {
+        let mut c: [&[i8]; COLS] = [&[]; COLS];
+        for (p, c) in c.iter_mut().enumerate() {
+            *c = self.row(if p < valid { j0 + p } else { j0 });
+        }
+        c
+    }
 }
 
 /// int8 linear layer, bit-identical to [`crate::kernels::linear_s8`] (same

@@ -4,7 +4,7 @@
 //! channel vector `x[c][row][col] − x_zp`, and the blob's `[out][c]` weight
 //! rows multiply it in place ([`super::gemm_s8::gemm_s8_blocks`]).
 
-use super::gemm_s8::{gemm_s8_block_fill, COLS};
+use super::gemm_s8::{gemm_s8, split, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 use crate::kernels::{mul, KernelError, MapShape, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -57,40 +57,81 @@ pub(crate) fn pointwise_row_s8_acc_isa(
     let (Some(hwn), Some(cn)) = (NonZeroUsize::new(hw), NonZeroUsize::new(map.c)) else {
         return Err(KernelError::InputLen);
     };
-    let zp = i16::from(x_zp);
-    // A block's COLS pixels are one contiguous run of each channel plane:
-    // one read per channel for all of them (column by column, the strided
-    // gather cost ~10 instructions a value).
-    gemm_s8_block_fill(
-        isa,
-        w,
-        out,
-        map.c,
-        map.w,
-        scratch,
-        #[inline(always)]
-        move |j0: usize, valid: usize, cols: &mut [i16]| {
-            let at = row * map.w + j0;
-            let mut cs = cols.chunks_exact_mut(cn.get());
-            let [c0, c1, c2, c3]: [&mut [i16]; COLS] =
-                core::array::from_fn(|_| cs.next().unwrap_or_default());
-            let planes = x.chunks_exact(hwn.get());
-            let it = planes.zip(c0.iter_mut().zip(c1).zip(c2.iter_mut().zip(c3.iter_mut())));
-            for (plane, ((d0, d1), (d2, d3))) in it {
-                let run: [i16; COLS] = match plane.get(at..at + COLS) {
-                    Some(r) if valid == COLS => {
-                        core::array::from_fn(|p| r.get(p).map_or(0, |&q| i16::from(q) - zp))
-                    }
-                    _ => core::array::from_fn(|p| {
-                        let q = plane.get(at + p).filter(|_| p < valid);
-                        q.map_or(0, |&q| i16::from(q) - zp)
-                    }),
-                };
-                [*d0, *d1, *d2, *d3] = run;
-            }
-        },
-        emit,
-    )
+    let fill = Pixels {
+        x,
+        zp: x_zp,
+        at: row * map.w,
+        hwn,
+        cn,
+    };
+    gemm_s8(isa, w, out, map.c, map.w, scratch, fill, emit)
+}
+
+/// The pointwise product's columns: pixel `j` of the row (`x` from `at`)
+/// as its channel vector.
+struct Pixels<'a> {
+    x: &'a [i8],
+    zp: i8,
+    /// The row's first pixel in each channel plane.
+    at: usize,
+    /// The plane size and the channel count, non-zero (`chunks_exact`
+    /// links no panic).
+    hwn: NonZeroUsize,
+    cn: NonZeroUsize,
+}
+
+impl Pixels<'_> {
+    /// Columns `j0 .. j0 + valid` into `cols` ([`COLS`] × channels), the
+    /// rest padding. A block's COLS pixels are one contiguous run of each
+    /// channel plane: one read per channel for all of them (column by
+    /// column, the strided gather cost ~10 instructions a value).
+    #[inline(always)]
+    fn block<T: Tap>(&self, j0: usize, valid: usize, cols: &mut [T]) {
+        let (zp, at) = (self.zp, self.at + j0);
+        let mut cs = cols.chunks_exact_mut(self.cn.get());
+        let [c0, c1, c2, c3]: [&mut [T]; COLS] =
+            core::array::from_fn(|_| cs.next().unwrap_or_default());
+        let planes = self.x.chunks_exact(self.hwn.get());
+        let it = planes.zip(c0.iter_mut().zip(c1).zip(c2.iter_mut().zip(c3.iter_mut())));
+        for (plane, ((d0, d1), (d2, d3))) in it {
+            let run: [T; COLS] = match plane.get(at..at + COLS) {
+                Some(r) if valid == COLS => {
+                    core::array::from_fn(|p| r.get(p).map_or(T::pad(zp), |&q| T::tap(q, zp)))
+                }
+                _ => core::array::from_fn(|p| {
+                    let q = plane.get(at + p).filter(|_| p < valid);
+                    q.map_or(T::pad(zp), |&q| T::tap(q, zp))
+                }),
+            };
+            [*d0, *d1, *d2, *d3] = run;
+        }
+    }
+}
+
+impl Fill for Pixels<'_> {
+    #[inline(always)]
+    fn fill(&mut self, j0: usize, valid: usize, _: usize, cols: &mut [i16]) {
+        self.block(j0, valid, cols);
+    }
+
+    fn raw_zp(&self) -> Option<i8> {
+        Some(self.zp)
+    }
+
+    #[inline(always)]
+    fn raw<'b>(
+        &'b mut self,
+        j0: usize,
+        valid: usize,
+        _: usize,
+        buf: &'b mut [i8],
+    ) -> [&'b [i8]; COLS] {
+        let Some(buf) = buf.get_mut(..COLS * self.cn.get()) else {
+            return [&[]; COLS];
+        };
+        self.block(j0, valid, buf);
+        split(buf, self.cn)
+    }
 }
 
 #[cfg(test)]

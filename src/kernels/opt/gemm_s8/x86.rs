@@ -14,12 +14,13 @@
 
 #![allow(unsafe_code)]
 
-use super::{blocks, dot_portable, Fill, COLS};
+use super::{blocks, dot_portable, Fill, Raw, Wide, COLS};
 use crate::kernels::KernelError;
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128,
-    _mm256_cvtepi8_epi16, _mm256_dpwssd_avx_epi32, _mm256_extracti128_si256, _mm256_hadd_epi32,
-    _mm256_loadu_si256, _mm256_madd_epi16, _mm256_setzero_si256, _mm_add_epi32, _mm_and_si128,
+    _mm256_cvtepi8_epi16, _mm256_dpbusd_avx_epi32, _mm256_dpwssd_avx_epi32,
+    _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16,
+    _mm256_set1_epi8, _mm256_setzero_si256, _mm256_xor_si256, _mm_add_epi32, _mm_and_si128,
     _mm_loadl_epi64, _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16,
     _mm_storeu_si128, _mm_unpackhi_epi32, _mm_unpackhi_epi64, _mm_unpacklo_epi32,
     _mm_unpacklo_epi64, _mm_unpacklo_epi8,
@@ -32,13 +33,13 @@ use core::num::NonZeroUsize;
 /// product 15–25 % slower.
 const R: usize = 2;
 
-/// 16 zero lanes then 16 all-ones lanes: the `L` values from `MASK[16 − L
-/// + k]` keep the last `k` lanes of an `L`-lane chunk.
-static MASK: [i16; 32] = {
-    let mut m = [0i16; 32];
-    let mut i = 16;
-    while i < 32 {
-        m[i] = -1;
+/// 32 zero bytes then 32 all-ones bytes: the `V` bytes from `MASK[32 − V
+/// + b]` keep the last `b` bytes of a `V`-byte vector.
+static MASK: [u8; 64] = {
+    let mut m = [0u8; 64];
+    let mut i = 32;
+    while i < 64 {
+        m[i] = 0xff;
         i += 1;
     }
     m
@@ -46,29 +47,30 @@ static MASK: [i16; 32] = {
 
 /// The slices' common length if they all have it, else `None`.
 #[inline(always)]
-fn common_len(w: [&[i8]; R], c: [&[i16]; COLS]) -> Option<usize> {
+fn common_len<T>(w: [&[i8]; R], c: [&[T]; COLS]) -> Option<usize> {
     let len = c[0].len();
     let same = w.iter().all(|w| w.len() == len) && c.iter().all(|c| c.len() == len);
     same.then_some(len)
 }
 
-/// A micro-kernel's body ([`dot_portable`] over `$lanes` lanes at a time):
-/// `$ldw` / `$ldc` load a chunk of weights (widened to i16) / columns at a
-/// pointer, `$mac(acc, w, c)` adds the pair products of `w` and `c` to
-/// `acc`, `$and` masks, `$reduce` turns a channel's 4 accumulators into its
-/// 4 column sums (an `__m128i`). Expanded inside an `unsafe fn` whose
-/// contract is the CPU features these use.
+/// A micro-kernel's body ([`dot_portable`] over `$lanes` column elements
+/// at a time, `$bytes` bytes of them): `$ldw` / `$ldc` load a chunk of
+/// weights (as the kernel multiplies them) / columns at a pointer, `$ldm`
+/// the [`MASK`] vector at a pointer, `$mac(acc, w, c)` adds the products
+/// of `w` and `c` to `acc`, `$and` masks, `$reduce` turns a channel's 4
+/// accumulators into its 4 column sums (an `__m128i`). Expanded inside an
+/// `unsafe fn` whose contract is the CPU features these use.
 macro_rules! simd_dot {
-    ($w:expr, $c:expr, $lanes:literal, $zero:expr, $ldw:expr, $ldc:expr, $and:ident,
-     $mac:expr, $reduce:expr) => {{
+    ($w:expr, $c:expr, $lanes:literal, $bytes:literal, $zero:expr, $ldw:expr, $ldc:expr,
+     $ldm:expr, $and:ident, $mac:expr, $reduce:expr) => {{
         let (w, c) = ($w, $c);
         let Some(len) = common_len(w, c).filter(|&l| l >= $lanes) else {
             return dot_portable(w, c);
         };
         // SAFETY: the features by the caller's contract; every load reads
         // `$lanes` elements at `i ≤ len − $lanes` of slices `len` long
-        // (checked above), or of `MASK` at `16 − $lanes + k ≤ 15`; the
-        // store writes a `[i32; 4]`.
+        // (checked above), or `$bytes` bytes of `MASK` at `32 − $bytes + b`
+        // for `b < $bytes`; the store writes a `[i32; 4]`.
         unsafe {
             let (ldw, ldc, mac, z) = ($ldw, $ldc, $mac, $zero);
             let mut pw = [core::ptr::null::<i8>(); R];
@@ -96,7 +98,8 @@ macro_rules! simd_dot {
             }
             if i < len {
                 // The last chunk again, its lanes already summed masked off.
-                let keep = ldc(MASK.as_ptr().add(16 - $lanes + len - i));
+                let b = (len - i) * ($bytes / $lanes);
+                let keep = $ldm(MASK.as_ptr().add(32 - $bytes + b));
                 let t = len - $lanes;
                 let mut x = [z; R];
                 for o in 0..R {
@@ -128,7 +131,8 @@ macro_rules! entry {
             fill: impl Fill,
             emit: impl FnMut(usize, usize, &[i32]),
         ) -> Result<(), KernelError> {
-            blocks::<R>(w, n_out, len, n_cols, cols, fill, emit, $dot);
+            let src = Wide { fill, len, cols };
+            blocks::<R, _>(w, n_out, len, n_cols, src, emit, $dot);
             Ok(())
         }
     };
@@ -146,6 +150,7 @@ unsafe fn dot_sse2(w: [&[i8]; R], c: [&[i16]; COLS]) -> [[i32; COLS]; R] {
         w,
         c,
         8,
+        16,
         _mm_setzero_si128(),
         // 8 weights sign-extended to i16 lanes (byte duplicated, shifted).
         |p: *const i8| {
@@ -153,6 +158,7 @@ unsafe fn dot_sse2(w: [&[i8]; R], c: [&[i16]; COLS]) -> [[i32; COLS]; R] {
             _mm_srai_epi16(_mm_unpacklo_epi8(v, v), 8)
         },
         |p: *const i16| _mm_loadu_si128(p.cast()),
+        |p: *const u8| _mm_loadu_si128(p.cast()),
         _mm_and_si128,
         |a, x, v| _mm_add_epi32(a, _mm_madd_epi16(x, v)),
         // A 4 × 4 transpose by unpacks, then adds: the 4 column sums.
@@ -169,10 +175,20 @@ entry!(
     gemm_sse2,
     "sse2",
     // SAFETY: this function is compiled with SSE2 and only runs with it.
-    |w: [&[i8]; R], c: [&[i16]; COLS]| unsafe { dot_sse2(w, c) }
+    |_, w: [&[i8]; R], c: [&[i16]; COLS]| unsafe { dot_sse2(w, c) }
 );
 
 // ---- AVX2 and AVX-VNNI: 16 lanes ----
+
+/// hadd tree: each lane half's 4 column sums, then the halves.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[inline(always)]
+unsafe fn reduce8([a0, a1, a2, a3]: [__m256i; COLS]) -> __m128i {
+    let h = _mm256_hadd_epi32(_mm256_hadd_epi32(a0, a1), _mm256_hadd_epi32(a2, a3));
+    _mm_add_epi32(_mm256_castsi256_si128(h), _mm256_extracti128_si256(h, 1))
+}
 
 /// [`dot_portable`] over 16 lanes at a time, `mac(acc, w, c)` adding the
 /// pair products of `w` and `c` to `acc`.
@@ -189,16 +205,14 @@ unsafe fn dot_avx(
         w,
         c,
         16,
+        32,
         _mm256_setzero_si256(),
         |p: *const i8| _mm256_cvtepi8_epi16(_mm_loadu_si128(p.cast())),
         |p: *const i16| _mm256_loadu_si256(p.cast()),
+        |p: *const u8| _mm256_loadu_si256(p.cast()),
         _mm256_and_si256,
         mac,
-        // hadd tree: each lane half's 4 column sums, then the halves.
-        |[a0, a1, a2, a3]: [__m256i; COLS]| {
-            let h = _mm256_hadd_epi32(_mm256_hadd_epi32(a0, a1), _mm256_hadd_epi32(a2, a3));
-            _mm_add_epi32(_mm256_castsi256_si128(h), _mm256_extracti128_si256(h, 1))
-        }
+        reduce8
     )
 }
 
@@ -207,20 +221,101 @@ entry!(
     gemm_avx2,
     "avx2",
     // SAFETY: this function is compiled with AVX2 and only runs with it.
-    |w: [&[i8]; R], c: [&[i16]; COLS]| unsafe {
+    |_, w: [&[i8]; R], c: [&[i16]; COLS]| unsafe {
         dot_avx(w, c, |a, x, v| _mm256_add_epi32(a, _mm256_madd_epi16(x, v)))
     }
 );
 
 entry!(
-    /// The blocked product with the AVX-VNNI micro-kernel (`vpdpwssd`: the
-    /// same pair products and adds, fused; it wraps like `vpaddd`, which the
-    /// exact sums never reach).
+    /// The blocked product with the AVX-VNNI int16 micro-kernel (`vpdpwssd`:
+    /// the same pair products and adds, fused; it wraps like `vpaddd`, which
+    /// the exact sums never reach), for products the byte engine
+    /// ([`gemm_vnni_raw`]) does not take.
     gemm_vnni,
     "avx2,avxvnni",
     // SAFETY: this function is compiled with AVX2 + AVX-VNNI and only runs
     // with them.
-    |w: [&[i8]; R], c: [&[i16]; COLS]| unsafe {
+    |_, w: [&[i8]; R], c: [&[i16]; COLS]| unsafe {
         dot_avx(w, c, |a, x, v| _mm256_dpwssd_avx_epi32(a, x, v))
     }
 );
+
+// ---- AVX-VNNI bytes: 32 lanes ----
+
+/// Shortest dot of the byte engine (one whole 32-byte chunk).
+const RAW_MIN_LEN: usize = 32;
+/// Most output channels of the byte engine (its per-channel corrections
+/// live on the stack: 2 KiB).
+const RAW_MAX_OUT: usize = 512;
+
+/// Whether [`gemm_vnni_raw`] takes a product of `n_out` dots of `len`.
+pub(super) fn raw_fits(len: usize, n_out: usize) -> bool {
+    len >= RAW_MIN_LEN && n_out <= RAW_MAX_OUT
+}
+
+/// `Σ_i w[o][i] · (c[p][i] + 128)` ([`dot_portable`] of raw columns) by
+/// `vpdpbusd` over 32 bytes at a time: the columns flipped to `u8` `x +
+/// 128` (`x ^ 0x80`) as they are loaded, times the raw int8 weights, four
+/// products summed per lane (each `|w · u| ≤ 128 · 255`; it wraps like
+/// `vpaddd`, which the exact sums never reach).
+///
+/// # Safety
+/// The CPU has AVX2 and AVX-VNNI.
+#[inline(always)]
+unsafe fn dot_vnni_raw(w: [&[i8]; R], c: [&[i8]; COLS]) -> [[i32; COLS]; R] {
+    let flip = _mm256_set1_epi8(i8::MIN);
+    simd_dot!(
+        w,
+        c,
+        32,
+        32,
+        _mm256_setzero_si256(),
+        |p: *const i8| _mm256_loadu_si256(p.cast()),
+        |p: *const i8| _mm256_xor_si256(_mm256_loadu_si256(p.cast()), flip),
+        |p: *const u8| _mm256_loadu_si256(p.cast()),
+        _mm256_and_si256,
+        |a, x, v| _mm256_dpbusd_avx_epi32(a, v, x),
+        reduce8
+    )
+}
+
+/// The blocked product with the byte micro-kernel ([`dot_vnni_raw`]) on
+/// `fill`'s raw columns (zero point `zp`), each channel's sums corrected by
+/// `(128 + zp) · Σ_i w_i` (computed once per product): the exact `Σ w · (x
+/// − zp)` of the other levels. The caller checks [`raw_fits`].
+#[target_feature(enable = "avx2,avxvnni")]
+#[allow(clippy::too_many_arguments)] // the int16 entry points' arguments + the zero point
+pub(super) fn gemm_vnni_raw(
+    w: &[i8],
+    n_out: usize,
+    len: NonZeroUsize,
+    n_cols: usize,
+    zp: i8,
+    cols: &mut [i16],
+    fill: impl Fill,
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
+    let (ptr, bytes) = (cols.as_mut_ptr().cast::<i8>(), 2 * cols.len());
+    // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
+    // len` bytes), exclusively borrowed for the view's whole life, and
+    // every bit pattern is valid for both types (alignment 1 ≤ 2).
+    let buf = unsafe { core::slice::from_raw_parts_mut(ptr, bytes) };
+    let k = 128 + i32::from(zp);
+    let mut corr = [0i32; RAW_MAX_OUT];
+    for (c, row) in corr.iter_mut().zip(w.chunks_exact(len.get())) {
+        *c = k.wrapping_mul(row.iter().map(|&v| i32::from(v)).sum::<i32>());
+    }
+    let src = Raw { fill, len, buf };
+    let dot = |o: usize, w: [&[i8]; R], c: [&[i8]; COLS]| {
+        // SAFETY: this function is compiled with AVX2 + AVX-VNNI and only
+        // runs with them.
+        let mut a = unsafe { dot_vnni_raw(w, c) };
+        for (r, a) in a.iter_mut().enumerate() {
+            let k = corr.get(o + r).copied().unwrap_or(0);
+            a.iter_mut().for_each(|v| *v = v.wrapping_sub(k));
+        }
+        a
+    };
+    blocks::<R, _>(w, n_out, len, n_cols, src, emit, dot);
+    Ok(())
+}
