@@ -12,7 +12,7 @@
 //! saturating bias add and requantisation as the reference, each channel's
 //! read once per block ([`requant_into`], exact).
 
-use super::gemm_s8::{fill_columns, gemm_s8, split, Fill, Tap, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8, raw_into, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 use super::requant_block::{requant_into, Stage};
 #[cfg(target_arch = "x86_64")]
@@ -282,11 +282,9 @@ impl Fill for Im2col<'_> {
         len: usize,
         buf: &'b mut [i8],
     ) -> [&'b [i8]; COLS] {
-        let (Some(lenn), Some(buf)) = (NonZeroUsize::new(len), buf.get_mut(..COLS * len)) else {
-            return [&[]; COLS];
-        };
-        fill_columns(j0, valid, len, buf, |p, col| self.column(p, col));
-        split(buf, lenn)
+        raw_into(buf, len, |b| {
+            fill_columns(j0, valid, len, b, |p, col| self.column(p, col));
+        })
     }
 }
 

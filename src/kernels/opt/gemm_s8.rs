@@ -131,13 +131,24 @@ pub(crate) trait Fill {
 
 /// `cols` (`COLS` × `len`) as its [`COLS`] columns.
 #[inline(always)]
-pub(crate) fn split<T>(cols: &[T], len: NonZeroUsize) -> [&[T]; COLS] {
+fn split<T>(cols: &[T], len: NonZeroUsize) -> [&[T]; COLS] {
     // Plain loops, not `array::map`: it is not always inlined here.
     let mut c: [&[T]; COLS] = [&[]; COLS];
     for (c, col) in c.iter_mut().zip(cols.chunks_exact(len.get())) {
         *c = col;
     }
     c
+}
+
+/// A [`Fill::raw`] that copies: `f` writes the block's columns to the
+/// first [`COLS`] × `len` values of `buf`, which are then the columns.
+#[inline(always)]
+pub(crate) fn raw_into(buf: &mut [i8], len: usize, f: impl FnOnce(&mut [i8])) -> [&[i8]; COLS] {
+    let (Some(lenn), Some(buf)) = (NonZeroUsize::new(len), buf.get_mut(..COLS * len)) else {
+        return [&[]; COLS];
+    };
+    f(buf);
+    split(buf, lenn)
 }
 
 /// A [`Fill`] by columns: `col(j, column)` for `j0 .. j0 + valid`, the
@@ -376,9 +387,9 @@ mod tests {
             len: usize,
             buf: &'a mut [i8],
         ) -> [&'a [i8]; COLS] {
-            let buf = &mut buf[..COLS * len];
-            fill_columns(j0, valid, len, buf, |j, c| self.column(j, c));
-            split(buf, NonZeroUsize::new(len).unwrap())
+            raw_into(buf, len, |b| {
+                fill_columns(j0, valid, len, b, |j, c| self.column(j, c));
+            })
         }
     }
 

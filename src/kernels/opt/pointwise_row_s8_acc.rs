@@ -4,7 +4,7 @@
 //! channel vector `x[c][row][col] − x_zp`, and the blob's `[out][c]` weight
 //! rows multiply it in place ([`super::gemm_s8::gemm_s8_blocks`]).
 
-use super::gemm_s8::{gemm_s8, split, Fill, Tap, COLS};
+use super::gemm_s8::{gemm_s8, raw_into, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 use crate::kernels::{mul, KernelError, MapShape, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -126,11 +126,7 @@ impl Fill for Pixels<'_> {
         _: usize,
         buf: &'b mut [i8],
     ) -> [&'b [i8]; COLS] {
-        let Some(buf) = buf.get_mut(..COLS * self.cn.get()) else {
-            return [&[]; COLS];
-        };
-        self.block(j0, valid, buf);
-        split(buf, self.cn)
+        raw_into(buf, self.cn.get(), |b| self.block(j0, valid, b))
     }
 }
 
