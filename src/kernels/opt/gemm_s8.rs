@@ -101,7 +101,9 @@ pub(crate) fn dot_portable<T: Tap>(w: [&[i8]; 2], c: [&[T]; COLS]) -> [[i32; COL
     a
 }
 
-/// How a product's columns are made from its input.
+/// How a product's columns are made from its input (the raw form is read
+/// by the x86_64 AVX-VNNI level only).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) trait Fill {
     /// Columns `j0 .. j0 + valid` into `cols` ([`COLS`] × `len`, column `p`
     /// at `p · len`) as `x − x_zp` (padding 0), the other columns 0.
@@ -143,6 +145,7 @@ fn split<T>(cols: &[T], len: NonZeroUsize) -> [&[T]; COLS] {
 /// A [`Fill::raw`] that copies: `f` writes the block's columns to the
 /// first [`COLS`] × `len` values of `buf`, which are then the columns.
 #[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) fn raw_into(buf: &mut [i8], len: usize, f: impl FnOnce(&mut [i8])) -> [&[i8]; COLS] {
     let (Some(lenn), Some(buf)) = (NonZeroUsize::new(len), buf.get_mut(..COLS * len)) else {
         return [&[]; COLS];
