@@ -407,3 +407,72 @@ fn strided<const S: usize>(dst: &mut [i16], src: &[i8], stride: usize, zp: i16) 
         }
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+    use crate::kernels::conv2d_s8;
+    use crate::kernels::requant::quantize_multiplier;
+    use crate::kernels::testutil::Rng;
+
+    /// The column engine (more taps than the row path takes) equals the
+    /// reference conv at every level, so on AVX-VNNI its byte form too:
+    /// dot lengths 36..=72 (3×3, 4..=8 channels: one or two 32-byte chunks
+    /// and a tail) and 2×2 (k with no constant fill), strides 1–2, padding 0
+    /// and 1 (every border pixel), pixel counts that leave a short last
+    /// block, zero points −128, 127 and random, extreme inputs and weights.
+    #[test]
+    fn column_engine_matches_the_reference_at_every_level() {
+        const X: usize = 8 * 9 * 11;
+        const Y: usize = 5 * 10 * 12;
+        const W: usize = 5 * 8 * 9;
+        let mut rng = Rng::new(0xc01);
+        for case in 0..48usize {
+            let in_c = 4 + case % 5;
+            let k = if case % 7 == 6 { 2 } else { 3 };
+            let (stride, pad) = (1 + case % 2, (case / 2) % 2);
+            let (h, w) = (5 + case % 5, 6 + case % 6);
+            let s = Conv2dShape::dense(in_c, h, w, 1 + case % 5, k, stride, pad);
+            let (oh, ow) = s.out_hw().unwrap();
+            let (mut x, mut wt) = ([0i8; X], [0i8; W]);
+            let x = &mut x[..in_c * h * w];
+            let wt = &mut wt[..s.out_c * in_c * k * k];
+            let extreme = case % 6 == 1;
+            let x_zp = match case % 3 {
+                0 => -128,
+                1 => 127,
+                _ => rng.i8(),
+            };
+            if extreme {
+                x.fill(if x_zp < 0 { 127 } else { -128 });
+                wt.fill(-128);
+            } else {
+                rng.fill_i8(x);
+                rng.fill_i8(wt);
+            }
+            let (mut mult, mut shift) = ([0i32; 5], [0i32; 5]);
+            for (m, sh) in mult.iter_mut().zip(shift.iter_mut()) {
+                (*m, *sh) = quantize_multiplier(rng.range_f64(1e-5, 0.02)).unwrap();
+            }
+            let rq = Requant {
+                mult: &mult[..s.out_c],
+                shift: &shift[..s.out_c],
+                out_zp: rng.i8(),
+                act_min: -128,
+                act_max: 127,
+            };
+            let b = [-900, 0, 17, 4000, -3];
+            let b = Some(&b[..s.out_c]);
+            let mut y = [0i8; Y];
+            let y = &mut y[..s.out_c * oh * ow];
+            conv2d_s8(s, x, x_zp, wt, b, &rq, y).unwrap();
+            for isa in Isa::available() {
+                let (mut yf, mut scratch) = ([0i8; Y], [0i16; 4 * 8 * 9]);
+                let yf = &mut yf[..y.len()];
+                conv2d_s8_fast_isa(isa, s, x, x_zp, wt, b, &rq, &mut scratch, yf).unwrap();
+                assert_eq!(yf, &y[..], "case {case} {s:?} {isa:?}");
+            }
+        }
+    }
+}

@@ -203,6 +203,65 @@ pub fn linear_s8_fast(
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
+    use crate::kernels::linear_s8;
+    use crate::kernels::requant::quantize_multiplier;
+    use crate::kernels::testutil::Rng;
+
+    /// The fast linear equals the reference on the dot lengths of the
+    /// AVX-VNNI byte engine (its input rows read in place, a short last
+    /// block of rows repeating its first) and around them: in_dim 31..=33,
+    /// 63..=65, 95, row counts 1..=9, zero points −128, 127 and random,
+    /// extreme inputs and weights.
+    #[test]
+    fn matches_the_reference_on_the_byte_engine_lengths() {
+        const ROWS: usize = 9;
+        const IN: usize = 95;
+        const OUT: usize = 6;
+        let mut rng = Rng::new(0x11ea);
+        let mut scratch = [0i16; COLS * IN];
+        for (case, in_dim) in [31, 32, 33, 63, 64, 65, 95]
+            .into_iter()
+            .cycle()
+            .take(42)
+            .enumerate()
+        {
+            let rows = 1 + case % ROWS;
+            let out_dim = 1 + case % OUT;
+            let s = LinearShape {
+                rows,
+                in_dim,
+                out_dim,
+            };
+            let (mut x, mut w) = ([0i8; ROWS * IN], [0i8; OUT * IN]);
+            let (x, w) = (&mut x[..rows * in_dim], &mut w[..out_dim * in_dim]);
+            let x_zp = [-128, 127, rng.i8()][case % 3];
+            if case % 5 == 2 {
+                x.fill(if x_zp < 0 { 127 } else { -128 });
+                w.fill(-128);
+            } else {
+                rng.fill_i8(x);
+                rng.fill_i8(w);
+            }
+            let (mut mult, mut shift) = ([0i32; OUT], [0i32; OUT]);
+            for (m, sh) in mult.iter_mut().zip(shift.iter_mut()) {
+                (*m, *sh) = quantize_multiplier(rng.range_f64(1e-5, 0.02)).unwrap();
+            }
+            let rq = Requant {
+                mult: &mult[..out_dim],
+                shift: &shift[..out_dim],
+                out_zp: rng.i8(),
+                act_min: -128,
+                act_max: 127,
+            };
+            let b = [-900, 0, 17, 4000, -3, 55];
+            let b = Some(&b[..out_dim]);
+            let (mut want, mut got) = ([0i8; ROWS * OUT], [0i8; ROWS * OUT]);
+            let (want, got) = (&mut want[..rows * out_dim], &mut got[..rows * out_dim]);
+            linear_s8(s, x, x_zp, w, b, &rq, want).unwrap();
+            linear_s8_fast(s, x, x_zp, w, b, &rq, &mut scratch, got).unwrap();
+            assert_eq!(got, want, "case {case} {s:?}");
+        }
+    }
 
     /// `store_block` writes exactly `y[(r0 + p) · n + o]` for `p < valid`
     /// and the indices in range (a full block whose span passes the end of
