@@ -6,7 +6,7 @@
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
-use super::gemm_s8::{gemm_s8_blocks, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8, Fill, Tap, COLS};
 use super::isa;
 use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
@@ -32,7 +32,17 @@ pub fn linear_s8_acc_blocks(
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     let fill = row_columns(x, x_zp, in_dim)?;
-    gemm_s8_blocks(w, out_dim, in_dim, x.len() / in_dim, scratch, fill, emit)
+    let isa = isa::detected();
+    gemm_s8(
+        isa,
+        w,
+        out_dim,
+        in_dim,
+        x.len() / in_dim,
+        scratch,
+        fill,
+        emit,
+    )
 }
 
 /// The outputs of channel `o` for rows `r0, r0 + 1, ..` of a `[rows][n]`
@@ -80,23 +90,64 @@ pub(crate) fn store_block<T: Copy>(
     }
 }
 
-/// Checks `x` against `in_dim`; the gemm's `fill`: row `r` as the column
-/// `x[r] − x_zp`.
-fn row_columns(
-    x: &[i8],
-    x_zp: i8,
-    in_dim: usize,
-) -> Result<impl Fn(usize, &mut [i16]) + '_, KernelError> {
-    if in_dim == 0 || in_dim > MAX_DOT_LEN || !x.len().is_multiple_of(in_dim) {
-        return Err(KernelError::InputLen);
-    }
-    let zp = i16::from(x_zp);
-    Ok(move |r: usize, col: &mut [i16]| {
-        let xr = x.get(r * in_dim..(r + 1) * in_dim).unwrap_or(&[]);
-        for (c, &v) in col.iter_mut().zip(xr) {
-            *c = i16::from(v) - zp;
+/// Checks `x` against `in_dim`; the gemm's fill: row `r` of `x` is column
+/// `r`.
+fn row_columns(x: &[i8], x_zp: i8, in_dim: usize) -> Result<Rows<'_>, KernelError> {
+    match NonZeroUsize::new(in_dim) {
+        Some(n) if in_dim <= MAX_DOT_LEN && x.len().is_multiple_of(in_dim) => {
+            Ok(Rows { x, zp: x_zp, n })
         }
-    })
+        _ => Err(KernelError::InputLen),
+    }
+}
+
+/// The linear's columns: the input rows (`n` values each).
+struct Rows<'a> {
+    x: &'a [i8],
+    zp: i8,
+    n: NonZeroUsize,
+}
+
+impl Rows<'_> {
+    /// Row `r`.
+    #[inline(always)]
+    fn row(&self, r: usize) -> &[i8] {
+        let n = self.n.get();
+        self.x.get(r * n..(r + 1) * n).unwrap_or(&[])
+    }
+}
+
+impl Fill for Rows<'_> {
+    /// Row `r` as the column `x[r] − x_zp`.
+    #[inline(always)]
+    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]) {
+        fill_columns(j0, valid, len, cols, |r, col| {
+            for (c, &v) in col.iter_mut().zip(self.row(r)) {
+                *c = i16::tap(v, self.zp);
+            }
+        });
+    }
+
+    fn raw_zp(&self) -> Option<i8> {
+        Some(self.zp)
+    }
+
+    /// The rows in place (no copy: the kernel flips them as it loads
+    /// them); a short block repeats its first row.
+    #[inline(always)]
+    fn raw<'b>(
+        &'b mut self,
+        j0: usize,
+        valid: usize,
+        _: usize,
+        _: &'b mut [i8],
+    ) -> [&'b [i8]; COLS] {
+        let mut c: [&[i8]; COLS] = [&[]; COLS];
+        for (p, c) in c.iter_mut().enumerate() {
+            *c = self.row(if p < valid { j0 + p } else { j0 });
+        }
+        c
+    }
 }
 
 /// int8 linear layer, bit-identical to [`crate::kernels::linear_s8`] (same
@@ -152,6 +203,65 @@ pub fn linear_s8_fast(
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
     use super::*;
+    use crate::kernels::linear_s8;
+    use crate::kernels::requant::quantize_multiplier;
+    use crate::kernels::testutil::Rng;
+
+    /// The fast linear equals the reference on the dot lengths of the
+    /// AVX-VNNI byte engine (its input rows read in place, a short last
+    /// block of rows repeating its first) and around them: in_dim 31..=33,
+    /// 63..=65, 95, row counts 1..=9, zero points −128, 127 and random,
+    /// extreme inputs and weights.
+    #[test]
+    fn matches_the_reference_on_the_byte_engine_lengths() {
+        const ROWS: usize = 9;
+        const IN: usize = 95;
+        const OUT: usize = 6;
+        let mut rng = Rng::new(0x11ea);
+        let mut scratch = [0i16; COLS * IN];
+        for (case, in_dim) in [31, 32, 33, 63, 64, 65, 95]
+            .into_iter()
+            .cycle()
+            .take(42)
+            .enumerate()
+        {
+            let rows = 1 + case % ROWS;
+            let out_dim = 1 + case % OUT;
+            let s = LinearShape {
+                rows,
+                in_dim,
+                out_dim,
+            };
+            let (mut x, mut w) = ([0i8; ROWS * IN], [0i8; OUT * IN]);
+            let (x, w) = (&mut x[..rows * in_dim], &mut w[..out_dim * in_dim]);
+            let x_zp = [-128, 127, rng.i8()][case % 3];
+            if case % 5 == 2 {
+                x.fill(if x_zp < 0 { 127 } else { -128 });
+                w.fill(-128);
+            } else {
+                rng.fill_i8(x);
+                rng.fill_i8(w);
+            }
+            let (mut mult, mut shift) = ([0i32; OUT], [0i32; OUT]);
+            for (m, sh) in mult.iter_mut().zip(shift.iter_mut()) {
+                (*m, *sh) = quantize_multiplier(rng.range_f64(1e-5, 0.02)).unwrap();
+            }
+            let rq = Requant {
+                mult: &mult[..out_dim],
+                shift: &shift[..out_dim],
+                out_zp: rng.i8(),
+                act_min: -128,
+                act_max: 127,
+            };
+            let b = [-900, 0, 17, 4000, -3, 55];
+            let b = Some(&b[..out_dim]);
+            let (mut want, mut got) = ([0i8; ROWS * OUT], [0i8; ROWS * OUT]);
+            let (want, got) = (&mut want[..rows * out_dim], &mut got[..rows * out_dim]);
+            linear_s8(s, x, x_zp, w, b, &rq, want).unwrap();
+            linear_s8_fast(s, x, x_zp, w, b, &rq, &mut scratch, got).unwrap();
+            assert_eq!(got, want, "case {case} {s:?}");
+        }
+    }
 
     /// `store_block` writes exactly `y[(r0 + p) · n + o]` for `p < valid`
     /// and the indices in range (a full block whose span passes the end of
