@@ -31,7 +31,7 @@ const _: () = assert!(COLS == 4, "the SIMD output stages take 4 lanes");
 
 /// One channel's output stage as given (`requantize(acc.saturating_add(
 /// bias), mult, shift, out_zp, act_min, act_max)`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub(crate) struct Stage {
     pub bias: i32,
     pub mult: i32,
@@ -42,7 +42,8 @@ pub(crate) struct Stage {
 }
 
 impl Stage {
-    fn decoded(&self) -> ChannelRequant {
+    /// The decoded form (a few scalar operations: once per channel).
+    pub(crate) fn decoded(&self) -> ChannelRequant {
         let s = self;
         ChannelRequant::new(s.bias, s.mult, s.shift, s.out_zp, s.act_min, s.act_max)
     }
@@ -96,6 +97,34 @@ pub(crate) fn requant_into(isa: Isa, st: &Stage, acc: &[i32], out: &mut [i8]) {
     }
 }
 
+/// The stage on 8 accumulators: AVX2 ([`Lanes8`]) where `isa` has it
+/// (and `mult != i32::MIN`), else two [`requant_block`]s. Equals
+/// `ChannelRequant::apply_n`.
+// Offered to the gemm's output stage (issue 6); the row conv uses
+// `Lanes8` directly.
+#[cfg_attr(not(test), allow(dead_code))]
+#[inline(always)]
+pub(crate) fn requant8(isa: Isa, st: &Stage, acc: [i32; 8]) -> [i8; 8] {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa >= Isa::Avx2 {
+        // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
+        // cpuid (and the OS saving YMM state).
+        if let Some(q) = unsafe { x86::avx2_8(&st.decoded(), acc) } {
+            return q;
+        }
+    }
+    let (a, b) = (
+        [acc[0], acc[1], acc[2], acc[3]],
+        [acc[4], acc[5], acc[6], acc[7]],
+    );
+    let (a, b) = (requant_block(isa, st, a), requant_block(isa, st, b));
+    [a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3]]
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use x86::Lanes8;
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{ChannelRequant, Stage, COLS};
@@ -108,6 +137,13 @@ mod x86 {
         _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32, _mm_set1_epi64x,
         _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32, _mm_srai_epi32,
         _mm_srli_epi64, _mm_sub_epi32,
+    };
+    use core::arch::x86_64::{
+        __m256i, _mm256_add_epi32, _mm256_adds_epi16, _mm256_and_si256, _mm256_blend_epi32,
+        _mm256_cmpgt_epi32, _mm256_loadu_si256, _mm256_max_epi16, _mm256_max_epi32,
+        _mm256_min_epi16, _mm256_min_epi32, _mm256_or_si256, _mm256_packs_epi16,
+        _mm256_packs_epi32, _mm256_set1_epi16, _mm256_set1_epi32, _mm256_sll_epi32,
+        _mm256_slli_epi64, _mm256_sra_epi32, _mm256_srai_epi32, _mm256_sub_epi32, _mm_storel_epi64,
     };
 
     #[inline]
@@ -197,6 +233,135 @@ mod x86 {
         let mask = ((1u32 << right) - 1) as i32;
         finish(h, right, mask, st.out_zp, st.act_min, st.act_max)
     }
+
+    /// One channel's stage broadcast to 8 i32 lanes, for AVX2 loops that
+    /// build it once per channel and keep it in registers: the decoded
+    /// steps of [`ChannelRequant`] (clamp, bias, shift, one 32-bit
+    /// product per lane) instead of [`avx2`]'s widening to i64. SRDHM on
+    /// 8 lanes: `vpmuldq` of the even lanes and of the odd ones moved
+    /// down; `(p + 2³⁰) >> 31` (logical: the result fits i32) leaves an
+    /// even lane's result in its low dword, `(p + 2³⁰) << 1` an odd lane's
+    /// in its high dword (the same bits 31..62), so one blend joins them.
+    #[derive(Clone, Copy)]
+    pub(crate) struct Lanes8 {
+        acc_lo: __m256i,
+        acc_hi: __m256i,
+        bias: __m256i,
+        fill: __m256i,
+        mult: __m256i,
+        mask: __m256i,
+        half: __m256i,
+        /// Shift counts (low quadword).
+        left: __m128i,
+        right: __m128i,
+        /// i16 lanes: the zero point and the i8 bounds.
+        zp: __m256i,
+        lo: __m256i,
+        hi: __m256i,
+    }
+
+    impl Lanes8 {
+        /// `None` for a `mult == i32::MIN` channel (the SRDHM overflow the
+        /// lanes do not take: the caller uses `ChannelRequant::apply_n`).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn new(c: &ChannelRequant) -> Option<Self> {
+            if c.reference {
+                return None;
+            }
+            let set = _mm256_set1_epi32;
+            let set16 = |v: i32| _mm256_set1_epi16(v as i16);
+            Some(Self {
+                acc_lo: set(c.acc_lo),
+                acc_hi: set(c.acc_hi),
+                bias: set(c.bias),
+                fill: set(c.fill),
+                mult: set(c.mult),
+                mask: set(c.mask),
+                half: set(c.half),
+                left: _mm_cvtsi32_si128(c.left as i32),
+                right: _mm_cvtsi32_si128(c.right as i32),
+                // `c.lo + c.zp` is `act_min`, in i8.
+                zp: set16(c.zp),
+                lo: set16(c.lo + c.zp),
+                hi: set16(c.hi + c.zp),
+            })
+        }
+
+        /// The divided value `r` of 8 accumulators (i32 lanes; the zero
+        /// point and clamps are [`Self::pack16`]'s).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn scale(&self, x: __m256i) -> __m256i {
+            let over = _mm256_cmpgt_epi32(x, self.acc_hi);
+            let x = _mm256_min_epi32(_mm256_max_epi32(x, self.acc_lo), self.acc_hi);
+            let x = _mm256_add_epi32(x, self.bias);
+            let a = _mm256_sll_epi32(x, self.left);
+            let a = _mm256_or_si256(a, _mm256_and_si256(over, self.fill));
+            let nudge = _mm256_set1_epi64x(1 << 30);
+            let even = _mm256_mul_epi32(a, self.mult);
+            let odd = _mm256_mul_epi32(_mm256_srli_epi64(a, 32), self.mult);
+            let even = _mm256_srli_epi64(_mm256_add_epi64(even, nudge), 31);
+            let odd = _mm256_slli_epi64(_mm256_add_epi64(odd, nudge), 1);
+            let h = _mm256_blend_epi32(even, odd, 0b1010_1010);
+            // Rounding divide: `cmpgt` is −1 where the remainder rounds up.
+            let q = _mm256_sra_epi32(h, self.right);
+            let rem = _mm256_and_si256(h, self.mask);
+            let thr = _mm256_sub_epi32(self.half, _mm256_srai_epi32(h, 31));
+            _mm256_sub_epi32(q, _mm256_cmpgt_epi32(rem, thr))
+        }
+
+        /// Zero point, clamps and i8 pack of two [`Self::scale`] results:
+        /// `r0`'s 8 lanes then `r1`'s (on saturated i16 lanes, as in
+        /// [`finish`]).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn pack16(&self, r0: __m256i, r1: __m256i) -> __m128i {
+            // In-lane packs: i16 [r0 0..4, r1 0..4 | r0 4..8, r1 4..8].
+            let v = _mm256_adds_epi16(_mm256_packs_epi32(r0, r1), self.zp);
+            let v = _mm256_min_epi16(_mm256_max_epi16(v, self.lo), self.hi);
+            // Bytes: dwords [r0 0..4, r1 0..4, .., .. | r0 4..8, r1 4..8, ..].
+            let b = _mm256_packs_epi16(v, v);
+            let idx = _mm256_setr_epi32(0, 4, 1, 5, 0, 4, 1, 5);
+            _mm256_castsi256_si128(_mm256_permutevar8x32_epi32(b, idx))
+        }
+    }
+
+    /// 16 accumulators by two [`Lanes8::scale`]s and one
+    /// [`Lanes8::pack16`] (the tests' check of the pack's lane order).
+    #[cfg(test)]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn avx2_16(c: &ChannelRequant, acc: [i32; 16]) -> Option<[i8; 16]> {
+        let l = Lanes8::new(c)?;
+        // SAFETY: `acc` is 64 readable bytes, `out` 16 writable ones.
+        #[allow(unsafe_code)]
+        unsafe {
+            let x0 = _mm256_loadu_si256(acc.as_ptr().cast());
+            let x1 = _mm256_loadu_si256(acc.as_ptr().add(8).cast());
+            let mut out = [0i8; 16];
+            let q = l.pack16(l.scale(x0), l.scale(x1));
+            core::arch::x86_64::_mm_storeu_si128(out.as_mut_ptr().cast(), q);
+            Some(out)
+        }
+    }
+
+    /// [`super::requant8`] with [`Lanes8`] (`None`: a `reference` channel).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn avx2_8(c: &ChannelRequant, acc: [i32; 8]) -> Option<[i8; 8]> {
+        let l = Lanes8::new(c)?;
+        // SAFETY: `acc` is 32 readable bytes (unaligned load).
+        #[allow(unsafe_code)]
+        let x = unsafe { _mm256_loadu_si256(acc.as_ptr().cast()) };
+        let r = l.scale(x);
+        let mut out = [0i8; 8];
+        // SAFETY: `out` is 8 writable bytes.
+        #[allow(unsafe_code)]
+        unsafe {
+            _mm_storel_epi64(out.as_mut_ptr().cast(), l.pack16(r, r))
+        };
+        Some(out)
+    }
 }
 
 #[cfg(test)]
@@ -250,6 +415,90 @@ mod tests {
             let want = st.decoded().apply_n(acc);
             for isa in Isa::available() {
                 assert_eq!(requant_block(isa, &st, acc), want, "{isa:?} {st:?} {acc:?}");
+            }
+        }
+    }
+
+    /// The 8-lane stage equals the reference [`requantize`] (after the
+    /// saturating bias add) lane by lane at every level: every shift
+    /// −31..=31 (and the clamped ±32..34), multipliers at the edges
+    /// (`i32::MIN` included, which the SIMD hands to the portable stage),
+    /// saturating accumulators and biases, every zero point kind and
+    /// activation range; on AVX2 also 16 lanes through one `pack16`
+    /// (its lane order).
+    #[test]
+    fn requant8_equals_requantize_lane_by_lane() {
+        use crate::kernels::requant::requantize;
+        const E: [i32; 15] = [
+            i32::MIN,
+            i32::MIN + 1,
+            -(1 << 30) - 1,
+            -(1 << 30),
+            -65_537,
+            -129,
+            -1,
+            0,
+            1,
+            2,
+            127,
+            65_536,
+            1 << 30,
+            i32::MAX - 1,
+            i32::MAX,
+        ];
+        let mut rng = Rng::new(0x8a4e);
+        let n: i32 = if cfg!(miri) { 300 } else { 400_000 };
+        for i in 0..n {
+            let pick = |rng: &mut Rng| match rng.next_u32() % 3 {
+                0 => E[rng.range_usize(0, E.len() - 1)],
+                1 => rng.range_i32(-600_000, 600_000),
+                _ => rng.next_u32() as i32,
+            };
+            let mult = match i % 4 {
+                0 => rng.range_i32(1 << 30, i32::MAX),
+                1 => E[rng.range_usize(0, E.len() - 1)],
+                _ => pick(&mut rng),
+            };
+            let (x, y) = (rng.i8(), rng.i8());
+            let st = Stage {
+                bias: pick(&mut rng),
+                mult,
+                // Every shift, each ~6000 times; a few out of range.
+                shift: if i % 50 == 0 {
+                    rng.range_i32(-34, 34)
+                } else {
+                    i % 63 - 31
+                },
+                out_zp: rng.i8(),
+                act_min: x.min(y),
+                act_max: x.max(y),
+            };
+            let acc: [i32; 16] = core::array::from_fn(|_| pick(&mut rng));
+            let want: [i8; 16] = acc.map(|a| {
+                let (s, m) = (st, st.mult);
+                requantize(
+                    a.saturating_add(s.bias),
+                    m,
+                    s.shift,
+                    s.out_zp,
+                    s.act_min,
+                    s.act_max,
+                )
+            });
+            let lo8: [i32; 8] = core::array::from_fn(|j| acc[j]);
+            for isa in Isa::available() {
+                let got = requant8(isa, &st, lo8);
+                assert_eq!(got[..], want[..8], "{isa:?} {st:?} {lo8:?}");
+            }
+            #[cfg(target_arch = "x86_64")]
+            if crate::kernels::opt::isa::detected() >= Isa::Avx2 {
+                // SAFETY: the CPU has AVX2 (cpuid, above).
+                #[allow(unsafe_code)]
+                let got = unsafe { x86::avx2_16(&st.decoded(), acc) };
+                match got {
+                    Some(q) => assert_eq!(q, want, "{st:?} {acc:?}"),
+                    None => assert_eq!(st.mult, i32::MIN),
+                }
             }
         }
     }
