@@ -26,7 +26,8 @@ use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
 #[cfg(target_arch = "x86_64")]
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_dpwssd_avx_epi32, _mm256_loadu_si256,
-    _mm256_madd_epi16, _mm256_permute2x128_si256, _mm256_set1_epi32, _mm256_setzero_si256,
+    _mm256_madd_epi16, _mm256_packs_epi32, _mm256_permute2x128_si256, _mm256_permute4x64_epi64,
+    _mm256_set1_epi32, _mm256_setzero_si256, _mm256_slli_epi32, _mm256_srai_epi32,
     _mm256_storeu_si256, _mm256_unpackhi_epi16, _mm256_unpacklo_epi16, _mm_loadu_si128,
     _mm_storeu_si128,
 };
@@ -414,6 +415,11 @@ impl RowConv<'_> {
         let nb = ow.div_ceil(16);
         // [16-column block][pair][8-column half].
         let mut pairs = [[[_mm256_setzero_si256(); 2]; ROW_PAIRS_MAX]; ROW_OW_MAX / 16];
+        // Strides 1 and 2 read their taps from the input rows widened once
+        // (a shape-only choice).
+        let widened =
+            s.stride <= 2 && s.in_c * s.k <= ROW_INPUTS && s.pad + s.in_w <= ROW_INPUT_LEN;
+        let mut inputs = [[0i16; ROW_INPUT_LEN]; ROW_INPUTS];
         // Channels in chunks: their weight pairs and stages decoded once.
         for oc0 in (0..s.out_c).step_by(ROW_OC_CHUNK) {
             let nc = (s.out_c - oc0).min(ROW_OC_CHUNK);
@@ -433,12 +439,20 @@ impl RowConv<'_> {
                 *cr = stage(self.bias, self.rq, oc).decoded();
             }
             for oy in 0..self.oh {
+                if widened {
+                    self.widen_rows(oy, &mut inputs);
+                }
                 let mut rows = [[0i16; ROW_OW_MAX]; 2];
                 for (p, pair) in (0..np).zip(0..ROW_PAIRS_MAX) {
                     for (h, row) in rows.iter_mut().enumerate() {
-                        row.iter_mut().for_each(|v| *v = 0);
                         let t = 2 * p + h;
-                        if t < len {
+                        if t >= len {
+                            row.iter_mut().for_each(|v| *v = 0);
+                        } else if widened {
+                            // SAFETY: the caller's (AVX2).
+                            unsafe { gather(&inputs, s.k, s.stride, t, row) };
+                        } else {
+                            row.iter_mut().for_each(|v| *v = 0);
                             self.tap_row(oy, t, row.get_mut(..ow).unwrap_or(&mut []));
                         }
                     }
@@ -499,6 +513,92 @@ impl RowConv<'_> {
     }
 }
 
+/// Rows `(ic, ky)` of the AVX2 row path's widened inputs (3 × 3: 9).
+#[cfg(target_arch = "x86_64")]
+const ROW_INPUTS: usize = 9;
+/// A widened input row: `pad` zeros, `x − x_zp`, zeros; long enough for
+/// stride 2's loads of 32 values at `2·ox + kx` (`ox` < 64 by 16, `kx` < 5).
+#[cfg(target_arch = "x86_64")]
+const ROW_INPUT_LEN: usize = 2 * (ROW_OW_MAX - 16) + 4 + 32;
+
+#[cfg(target_arch = "x86_64")]
+impl RowConv<'_> {
+    /// Input rows `oy·stride + ky − pad` of every channel as `inputs[ic·k
+    /// + ky]`, `x − x_zp` after `pad` zeros (all zeros for a row in the
+    /// padding). The caller checked `in_c · k ≤ ROW_INPUTS` and `pad +
+    /// in_w ≤ ROW_INPUT_LEN`.
+    #[inline(always)]
+    fn widen_rows(&self, oy: usize, inputs: &mut [[i16; ROW_INPUT_LEN]; ROW_INPUTS]) {
+        let s = &self.s;
+        let (k, plane) = (s.k, s.in_h * s.in_w);
+        let (ky0, ky1) = tap_range(oy, s.stride, s.pad, k, s.in_h);
+        for (r, buf) in inputs.iter_mut().enumerate().take(s.in_c * k) {
+            let (ic, ky) = (r / k, r % k);
+            buf.iter_mut().for_each(|v| *v = 0);
+            if ky < ky0 || ky >= ky1 {
+                continue;
+            }
+            let at = ic * plane + (oy * s.stride + ky - s.pad) * s.in_w;
+            let src = self.x.get(at..at + s.in_w).unwrap_or(&[]);
+            let dst = buf.get_mut(s.pad..s.pad + s.in_w).unwrap_or(&mut []);
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = i16::from(v) - self.zp;
+            }
+        }
+    }
+}
+
+/// Tap `t`'s row for every one of the 64 output columns from the widened
+/// inputs: `row[ox] = inputs[ic·k + ky][stride·ox + kx]` (stride 1 or 2;
+/// the padding zeros are in the inputs; columns past `ow` are not used).
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(unsafe_code)]
+unsafe fn gather(
+    inputs: &[[i16; ROW_INPUT_LEN]; ROW_INPUTS],
+    k: usize,
+    stride: usize,
+    t: usize,
+    row: &mut [i16; ROW_OW_MAX],
+) {
+    let Some(buf) = inputs.get(t / k / k * k + t / k % k) else {
+        return;
+    };
+    let kx = t % k;
+    for (b, out) in row.chunks_exact_mut(16).enumerate() {
+        let j = stride * 16 * b + kx;
+        let v = if stride == 2 {
+            let Some(src) = buf.get(j..j + 32) else {
+                out.iter_mut().for_each(|v| *v = 0);
+                continue;
+            };
+            // SAFETY: `src` is 32 i16 (64 readable bytes).
+            let (v0, v1) = unsafe {
+                (
+                    _mm256_loadu_si256(src.as_ptr().cast()),
+                    _mm256_loadu_si256(src.as_ptr().add(16).cast()),
+                )
+            };
+            // The even i16 lanes sign-extended to i32, packed (exact:
+            // |x − zp| ≤ 255), the in-lane pack's quarters put in order.
+            let even = |v| _mm256_srai_epi32(_mm256_slli_epi32(v, 16), 16);
+            _mm256_permute4x64_epi64(_mm256_packs_epi32(even(v0), even(v1)), 0b11_01_10_00)
+        } else {
+            let Some(src) = buf.get(j..j + 16) else {
+                out.iter_mut().for_each(|v| *v = 0);
+                continue;
+            };
+            // SAFETY: `src` is 16 i16 (32 readable bytes).
+            unsafe { _mm256_loadu_si256(src.as_ptr().cast()) }
+        };
+        // SAFETY: `out` is 16 i16 (32 writable bytes).
+        unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), v) };
+    }
+}
+
 /// 16 sums of a `mult == i32::MIN` channel by the portable stage.
 #[cfg(target_arch = "x86_64")]
 #[inline(never)]
@@ -541,19 +641,22 @@ mod tests {
     use crate::kernels::conv2d_s8;
     use crate::kernels::testutil::Rng;
 
-    // Bounds of `row_shape`: in_c ≤ 3, in_h ≤ 7, in_w ≤ 3·63 + 5 + 2,
+    // Bounds of `row_shape`: in_c ≤ 12, in_h ≤ 7, in_w ≤ 3·63 + 5 + 2,
     // out_c ≤ 20, oh ≤ in_h + k − 1 (pad ≤ k − 1, stride 1).
-    const X: usize = 3 * 7 * 196;
+    const X: usize = 12 * 7 * 196;
     const Y: usize = 20 * 11 * 64;
     const W: usize = 20 * ROW_TAPS_MAX;
 
     /// A dense shape the row path takes (≤ 27 taps, ≤ 64 output columns):
     /// 1 × 1 to 5 × 5 kernels, strides 1–3, every padding up to `k − 1`,
+    /// more input channels than the widened rows hold,
     /// output widths at and around the 16-column blocks, channel counts
     /// either side of `ROW_OC_CHUNK`.
     fn row_shape(rng: &mut Rng, case: usize) -> Conv2dShape {
         let k = rng.range_usize(1, 5);
-        let in_c = rng.range_usize(1, (ROW_TAPS_MAX / (k * k)).min(3));
+        // Up to 12 channels of 1 × 1 or 2 × 2: more input rows than the
+        // AVX2 path widens (ROW_INPUTS), so also its per-tap fill.
+        let in_c = rng.range_usize(1, (ROW_TAPS_MAX / (k * k)).min(12));
         let stride = 1 + case % 3;
         let pad = rng.range_usize(0, k - 1);
         let ow = match case % 4 {
