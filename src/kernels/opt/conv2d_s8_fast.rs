@@ -523,10 +523,10 @@ const ROW_INPUT_LEN: usize = 2 * (ROW_OW_MAX - 16) + 4 + 32;
 
 #[cfg(target_arch = "x86_64")]
 impl RowConv<'_> {
-    /// Input rows `oy·stride + ky − pad` of every channel as `inputs[ic·k
-    /// + ky]`, `x − x_zp` after `pad` zeros (all zeros for a row in the
-    /// padding). The caller checked `in_c · k ≤ ROW_INPUTS` and `pad +
-    /// in_w ≤ ROW_INPUT_LEN`.
+    /// Input rows `oy·stride + ky − pad` of every channel as
+    /// `inputs[ic·k + ky]`, `x − x_zp` after `pad` zeros (all zeros for a
+    /// row in the padding). The caller checked `in_c · k ≤ ROW_INPUTS`
+    /// and `pad + in_w ≤ ROW_INPUT_LEN`.
     #[inline(always)]
     fn widen_rows(&self, oy: usize, inputs: &mut [[i16; ROW_INPUT_LEN]; ROW_INPUTS]) {
         let s = &self.s;
