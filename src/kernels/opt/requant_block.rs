@@ -372,31 +372,40 @@ mod tests {
 
     /// Every available level equals the portable `apply_n` on edge and
     /// random parameters (the latter equals the reference: requant.rs).
+    /// Values at the steps' boundaries: the i32 extremes, ±2³⁰, small.
+    const E: [i32; 15] = [
+        i32::MIN,
+        i32::MIN + 1,
+        -(1 << 30) - 1,
+        -(1 << 30),
+        -65_537,
+        -129,
+        -1,
+        0,
+        1,
+        2,
+        127,
+        65_536,
+        1 << 30,
+        i32::MAX - 1,
+        i32::MAX,
+    ];
+
+    /// An edge value, a value in `±small` or any i32, a third each.
+    fn pick(rng: &mut Rng, small: i32) -> i32 {
+        match rng.next_u32() % 3 {
+            0 => E[rng.range_usize(0, E.len() - 1)],
+            1 => rng.range_i32(-small, small),
+            _ => rng.next_u32() as i32,
+        }
+    }
+
     #[test]
     fn every_isa_equals_the_portable_stage() {
-        const E: [i32; 13] = [
-            i32::MIN,
-            i32::MIN + 1,
-            -(1 << 30),
-            -65_537,
-            -129,
-            -1,
-            0,
-            1,
-            127,
-            65_536,
-            1 << 30,
-            i32::MAX - 1,
-            i32::MAX,
-        ];
         let mut rng = Rng::new(0x51d);
         let n = if cfg!(miri) { 200 } else { 2_000_000 };
         for i in 0..n {
-            let pick = |rng: &mut Rng| match rng.next_u32() % 3 {
-                0 => E[rng.range_usize(0, E.len() - 1)],
-                1 => rng.range_i32(-100_000, 100_000),
-                _ => rng.next_u32() as i32,
-            };
+            let pick = |rng: &mut Rng| pick(rng, 100_000);
             let m = if i % 3 == 0 {
                 rng.range_i32(1 << 30, i32::MAX)
             } else {
@@ -429,31 +438,11 @@ mod tests {
     #[test]
     fn requant8_equals_requantize_lane_by_lane() {
         use crate::kernels::requant::requantize;
-        const E: [i32; 15] = [
-            i32::MIN,
-            i32::MIN + 1,
-            -(1 << 30) - 1,
-            -(1 << 30),
-            -65_537,
-            -129,
-            -1,
-            0,
-            1,
-            2,
-            127,
-            65_536,
-            1 << 30,
-            i32::MAX - 1,
-            i32::MAX,
-        ];
         let mut rng = Rng::new(0x8a4e);
         let n: i32 = if cfg!(miri) { 300 } else { 400_000 };
         for i in 0..n {
-            let pick = |rng: &mut Rng| match rng.next_u32() % 3 {
-                0 => E[rng.range_usize(0, E.len() - 1)],
-                1 => rng.range_i32(-600_000, 600_000),
-                _ => rng.next_u32() as i32,
-            };
+            // ±600 000: the row conv's sums (18 taps · 255 · 128 < 2²⁰).
+            let pick = |rng: &mut Rng| pick(rng, 600_000);
             let mult = match i % 4 {
                 0 => rng.range_i32(1 << 30, i32::MAX),
                 1 => E[rng.range_usize(0, E.len() - 1)],
