@@ -287,7 +287,7 @@ const ROW_OC_CHUNK: usize = 16;
 /// `Σ_tap w · row_tap`, vectorised along the output row, and requantised
 /// ([`requant_into`]; on AVX2 by tap pairs and 8-lane stages:
 /// [`RowConv::rows_avx`]). The same exact integer sums, so the same bytes.
-/// Its rows live on the stack (3.4 KiB; AVX2 3.8 KiB), so the path is
+/// Its rows live on the stack (3.4 KiB; AVX2 ≈ 8 KiB), so the path is
 /// x86_64-only (Cortex-M7 keeps the column engine's small scratch).
 #[cfg(target_arch = "x86_64")]
 struct RowConv<'a> {
