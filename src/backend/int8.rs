@@ -21,10 +21,10 @@ use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::{isa, requant_padded, store_block, Stage, COLS};
 use crate::kernels::{
-    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len, deformable_s8,
-    linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
-    quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError, MapShape, QParams,
-    Requant, RowsShape, MAX_DOT_LEN,
+    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
+    deformable_s8_fast, linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32,
+    pointwise_row_s8_acc, quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError,
+    MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
 };
 use core::num::NonZeroUsize;
 
@@ -719,7 +719,7 @@ impl<'w> Backend<'w> for Int8Backend {
     ) -> Result<(), Error> {
         // One f32 accumulator row per query (map.c ≤ D_MODEL).
         let mut acc = [0.0f32; crate::config::D_MODEL];
-        deformable_s8(
+        deformable_s8_fast(
             fmap,
             fp.q(),
             map,

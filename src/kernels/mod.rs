@@ -76,8 +76,8 @@ pub use linear::{linear_f32, linear_s8, linear_src, LinearShape};
 pub use norm::{layer_norm_f32, layer_norm_s8};
 pub use opt::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
-    linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len, pointwise_row_s8_acc,
-    pointwise_row_s8_scratch_len,
+    deformable_s8_fast, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
+    pointwise_row_s8_acc, pointwise_row_s8_scratch_len,
 };
 pub use requant::{
     multiply_by_quantized_multiplier, quantize_f32, quantize_f32_fast, quantize_multiplier,

@@ -40,17 +40,17 @@ impl MapShape {
 /// One tap of a sampling point: in-plane index (0 when invalid), validity,
 /// weight, and the weight's derivatives w.r.t. row and column.
 #[derive(Debug, Clone, Copy, Default)]
-struct Tap {
-    idx: usize,
-    valid: bool,
-    wt: f32,
+pub(crate) struct Tap {
+    pub(crate) idx: usize,
+    pub(crate) valid: bool,
+    pub(crate) wt: f32,
     d_r: f32,
     d_c: f32,
 }
 
 /// The four taps of a point, in the documented order.
 #[derive(Debug, Clone, Copy)]
-struct Taps([Tap; 4]);
+pub(crate) struct Taps(pub(crate) [Tap; 4]);
 
 /// `f32::clamp`'s arithmetic without its `min > max` panic path (which
 /// the compiler cannot rule out for a runtime bound).
@@ -65,7 +65,7 @@ fn clamp(x: f32, lo: f32, hi: f32) -> f32 {
 }
 
 impl Taps {
-    fn new(p: [f32; 2], h: usize, w: usize) -> Taps {
+    pub(crate) fn new(p: [f32; 2], h: usize, w: usize) -> Taps {
         let [r, c] = p;
         if !(r.is_finite() && c.is_finite()) {
             return Taps([Tap::default(); 4]);
@@ -250,7 +250,7 @@ pub struct DeformShape {
 
 impl DeformShape {
     /// Validates all lengths; returns (hw, channels per head, points per query).
-    fn check(
+    pub(crate) fn check(
         &self,
         map: &MapShape,
         fmap: usize,

@@ -15,6 +15,9 @@
 //! accumulation vectorise 8 lanes wide. No FMA is enabled, so every f32 op
 //! is the same one as in the portable build.
 
+#[cfg(target_arch = "x86_64")]
+mod x86;
+
 use super::isa::{self, Isa};
 use crate::kernels::activation::softmax_row;
 use crate::kernels::attention::attention_s8;
@@ -99,6 +102,11 @@ pub(crate) fn attention_s8_fast_isa(
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     if isa.min(isa::detected()) >= Isa::Avx2 {
+        if dh == DH_MODEL && s.nk <= x86::NK_MAX {
+            // SAFETY: as below.
+            unsafe { x86::heads16_avx2(a, out) };
+            return Ok(());
+        }
         // SAFETY: the level is at most `isa::detected()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
         return unsafe { heads_avx2(a, dh, scores, out) };
@@ -180,4 +188,83 @@ fn heads<const DH: usize>(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+    use crate::kernels::testutil::Rng;
+
+    const MAX_NQ: usize = 11;
+    /// Past the AVX2 path's key bound (which then takes the loop).
+    const MAX_NK: usize = 300;
+    const MAX_D: usize = 4 * DH_MODEL;
+
+    /// The model's head width at key counts around the AVX2 path's 8-key
+    /// chunks and its bound, query counts around its groups of 4, random
+    /// and extreme values and zero points: every level equals the
+    /// reference bit for bit.
+    #[test]
+    fn model_width_matches_the_reference_at_every_level() {
+        let mut rng = Rng::new(61);
+        let nks = [1, 7, 8, 9, 17, 20, 32, 255, 256, 257, MAX_NK];
+        for case in 0..40 {
+            let heads = rng.range_usize(1, 4);
+            let s = AttnShape {
+                nq: rng.range_usize(0, MAX_NQ),
+                nk: nks[case % nks.len()],
+                d: heads * DH_MODEL,
+                heads,
+            };
+            let (mut q, mut k, mut v) = (
+                [0i8; MAX_NQ * MAX_D],
+                [0i8; MAX_NK * MAX_D],
+                [0i8; MAX_NK * MAX_D],
+            );
+            let (q, k, v) = (
+                &mut q[..s.nq * s.d],
+                &mut k[..s.nk * s.d],
+                &mut v[..s.nk * s.d],
+            );
+            rng.fill_i8(q);
+            rng.fill_i8(k);
+            rng.fill_i8(v);
+            let extreme = case % 4 == 3;
+            if extreme {
+                // |q − zq| = 255 against |k| = 128: the widest int32 dots.
+                q.fill(-128);
+                k.iter_mut()
+                    .for_each(|x| *x = if rng.i8() < 0 { -128 } else { 127 });
+            }
+            let p = |rng: &mut Rng, zp: Option<i8>| QParams {
+                scale: rng.f32(0.002, 0.05),
+                zero_point: zp.unwrap_or_else(|| rng.i8()),
+            };
+            let qq = p(&mut rng, extreme.then_some(127));
+            let kq = p(&mut rng, extreme.then_some(-128));
+            let (vq, oq) = (p(&mut rng, None), p(&mut rng, None));
+            let mut sc = [0.0f32; MAX_NK];
+            let sc = &mut sc[..s.nk];
+            let mut want = [0i8; MAX_NQ * MAX_D];
+            let want = &mut want[..s.nq * s.d];
+            attention_s8(s, q, qq, k, kq, v, vq, sc, oq, want).unwrap();
+            for isa in Isa::available() {
+                let mut got = [0i8; MAX_NQ * MAX_D];
+                let got = &mut got[..want.len()];
+                let args = Args {
+                    s,
+                    q,
+                    q_q: qq,
+                    k,
+                    k_q: kq,
+                    v,
+                    v_q: vq,
+                    out_q: oq,
+                };
+                attention_s8_fast_isa(isa, args, sc, got).unwrap();
+                assert_eq!(got, &want[..], "{s:?} case {case} {isa:?}");
+            }
+        }
+    }
 }

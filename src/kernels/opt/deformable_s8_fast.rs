@@ -1,0 +1,379 @@
+//! Optimised [`deformable_s8`]: same arguments, same output bits. The
+//! reference gathers each channel's four tap values by a stride of `h·w`
+//! through the CHW map, one channel at a time. On x86_64 with AVX2 the map
+//! is copied once per call into HWC order (a tap's channels contiguous),
+//! and 8 channels go at once: per tap an 8-byte load widened to f32, the
+//! same `w·(q − zp)` terms summed over the taps in tap order from +0.0,
+//! scaled, weighted and added to the channel's accumulator in point order
+//! from +0.0 — each channel's f32 ops exactly the reference's (no FMA), so
+//! the same bits. Other levels and shapes take the reference.
+
+use super::isa::{self, Isa};
+use crate::kernels::sample::deformable_s8;
+use crate::kernels::{DeformShape, KernelError, MapShape, QParams};
+
+/// [`deformable_s8_fast`]'s inputs (those of [`deformable_s8`] but the
+/// scratch and the output).
+#[derive(Clone, Copy)]
+pub(crate) struct Args<'a> {
+    pub fmap: &'a [i8],
+    pub fq: QParams,
+    pub map: MapShape,
+    pub ds: DeformShape,
+    pub refs: &'a [[f32; 2]],
+    pub offsets: &'a [[f32; 2]],
+    pub weights: &'a [f32],
+    pub out_q: QParams,
+}
+
+/// Deformable sampling of an int8 map, bit-identical to [`deformable_s8`]
+/// (same errors too: the reference reports them).
+#[allow(clippy::too_many_arguments)] // deformable_s8's arguments
+pub fn deformable_s8_fast(
+    fmap: &[i8],
+    fq: QParams,
+    map: MapShape,
+    ds: DeformShape,
+    refs: &[[f32; 2]],
+    offsets: &[[f32; 2]],
+    weights: &[f32],
+    scratch: &mut [f32],
+    out_q: QParams,
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    let a = Args {
+        fmap,
+        fq,
+        map,
+        ds,
+        refs,
+        offsets,
+        weights,
+        out_q,
+    };
+    deformable_s8_fast_isa(isa::detected(), a, scratch, out)
+}
+
+/// [`deformable_s8_fast`] with the instruction set `isa` (clamped to
+/// [`isa::detected`]; the tests run every level).
+pub(crate) fn deformable_s8_fast_isa(
+    isa: Isa,
+    a: Args<'_>,
+    scratch: &mut [f32],
+    out: &mut [i8],
+) -> Result<(), KernelError> {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::detected()) >= Isa::Avx2 {
+        let checked = a.ds.check(
+            &a.map,
+            a.fmap.len(),
+            a.refs.len(),
+            a.offsets.len(),
+            a.weights.len(),
+            out.len(),
+        );
+        let valid = a.fq.check().is_ok()
+            && a.out_q.check().is_ok()
+            && scratch.len() >= crate::kernels::deformable_s8_scratch_len(a.map.c);
+        if let (Ok((hw, ch, per_q)), true) = (checked, valid) {
+            if x86::fits(&a.map, hw, ch, per_q) {
+                // SAFETY: the level is at most `isa::detected()`, which saw
+                // AVX2 in cpuid (and the OS saving YMM state).
+                unsafe { x86::deform_avx2(&a, hw, ch, per_q, out) };
+                return Ok(());
+            }
+        }
+    }
+    let _ = isa;
+    let Args {
+        fmap,
+        fq,
+        map,
+        ds,
+        refs,
+        offsets,
+        weights,
+        out_q,
+    } = a;
+    deformable_s8(
+        fmap, fq, map, ds, refs, offsets, weights, scratch, out_q, out,
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    #![allow(unsafe_code)]
+
+    use super::Args;
+    use crate::kernels::requant::quantize_f32_fast;
+    use crate::kernels::sample::Taps;
+    use crate::kernels::MapShape;
+    use core::arch::x86_64::{
+        _mm256_add_ps, _mm256_cvtepi32_ps, _mm256_cvtepi8_epi32, _mm256_mul_ps, _mm256_set1_epi32,
+        _mm256_set1_ps, _mm256_setzero_ps, _mm256_storeu_ps, _mm256_sub_epi32, _mm_loadl_epi64,
+    };
+
+    /// Most channels (the accumulators of a query live in registers).
+    const C_MAX: usize = crate::config::D_MODEL;
+    /// Largest map of the HWC copy: F_bev (16 KiB of stack, x86_64 only).
+    const MAP_MAX: usize = crate::config::D_MODEL * crate::config::FBEV_TOKENS;
+    /// Channels per vector.
+    const LANES: usize = 8;
+
+    /// Shapes this path takes (validated ones; heads of whole vectors).
+    pub(super) fn fits(map: &MapShape, hw: usize, ch: usize, per_q: usize) -> bool {
+        map.c <= C_MAX
+            && ch % LANES == 0
+            && ch > 0
+            && per_q > 0
+            && map.c.checked_mul(hw).is_some_and(|n| n <= MAP_MAX)
+    }
+
+    /// Every query (validated arguments that [`fits`]).
+    #[target_feature(enable = "avx2")]
+    pub(super) fn deform_avx2(a: &Args<'_>, hw: usize, ch: usize, per_q: usize, out: &mut [i8]) {
+        let c = a.map.c;
+        let mut hwc = [0i8; MAP_MAX];
+        for (ci, plane) in a.fmap.chunks_exact(hw).enumerate() {
+            for (i, &v) in plane.iter().enumerate() {
+                if let Some(d) = hwc.get_mut(i * c + ci) {
+                    *d = v;
+                }
+            }
+        }
+        let zp = _mm256_set1_epi32(i32::from(a.fq.zero_point));
+        let scale = _mm256_set1_ps(a.fq.scale);
+        let points = a.ds.points;
+        let per_q = a
+            .offsets
+            .chunks_exact(per_q)
+            .zip(a.weights.chunks_exact(per_q));
+        for ((&r, (offs, wts)), row) in a.refs.iter().zip(per_q).zip(out.chunks_exact_mut(c)) {
+            let mut acc = [_mm256_setzero_ps(); C_MAX / LANES];
+            let heads = acc
+                .chunks_exact_mut(ch / LANES)
+                .zip(offs.chunks_exact(points).zip(wts.chunks_exact(points)));
+            for (h, (acc_h, (offs_h, wts_h))) in heads.enumerate() {
+                for (o, &wp) in offs_h.iter().zip(wts_h) {
+                    let t = Taps::new([r[0] + o[0], r[1] + o[1]], a.map.h, a.map.w);
+                    // An invalid tap reads index 0 with weight 0, as the
+                    // reference's branch-free sum does.
+                    let w =
+                        t.0.map(|t| _mm256_set1_ps(if t.valid { t.wt } else { 0.0 }));
+                    let rows = t.0.map(|t| {
+                        let at = t.idx * c + h * ch;
+                        let s = hwc.get(at..at + ch).unwrap_or(&[]);
+                        s.as_chunks::<LANES>().0
+                    });
+                    let wp = _mm256_set1_ps(wp);
+                    for (b, acc) in acc_h.iter_mut().enumerate() {
+                        let mut v = _mm256_setzero_ps();
+                        for (&w, rw) in w.iter().zip(&rows) {
+                            if let Some(q) = rw.get(b) {
+                                // SAFETY: `q` is 8 readable bytes, what
+                                // `loadl_epi64` reads.
+                                let q = unsafe { _mm_loadl_epi64(q.as_ptr().cast()) };
+                                let q = _mm256_cvtepi32_ps(_mm256_sub_epi32(
+                                    _mm256_cvtepi8_epi32(q),
+                                    zp,
+                                ));
+                                v = _mm256_add_ps(v, _mm256_mul_ps(w, q));
+                            }
+                        }
+                        *acc = _mm256_add_ps(*acc, _mm256_mul_ps(wp, _mm256_mul_ps(scale, v)));
+                    }
+                }
+            }
+            let mut f = [0.0f32; C_MAX];
+            for (a, f) in acc.iter().zip(f.as_chunks_mut::<LANES>().0) {
+                // SAFETY: `f` is 32 writable bytes; `storeu` needs no alignment.
+                unsafe { _mm256_storeu_ps(f.as_mut_ptr(), *a) };
+            }
+            for (o, &v) in row.iter_mut().zip(&f) {
+                *o = quantize_f32_fast(v, a.out_q.scale, a.out_q.zero_point);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+    use crate::kernels::testutil::Rng;
+
+    const MAX_C: usize = 64;
+    const MAX_HW: usize = 17 * 17;
+    const MAX_NQ: usize = 20;
+    /// Points of one query over all its heads.
+    const MAX_PQ: usize = 32;
+
+    /// Points around and outside the map, its borders and cell centres, and
+    /// non-finite ones (which sample 0).
+    fn point(rng: &mut Rng, map: MapShape) -> [f32; 2] {
+        let (h, w) = (map.h as f32, map.w as f32);
+        match rng.range_usize(0, 9) {
+            0 => [f32::NAN, 1.0],
+            1 => [0.5, f32::INFINITY],
+            2 => [f32::NEG_INFINITY, f32::NAN],
+            3 => [1e30, -1e30],
+            4 => [-1.0, w - 1.0],
+            5 => [h - 1.0, -0.5],
+            6 => [
+                rng.range_usize(0, map.h) as f32,
+                rng.range_usize(0, map.w) as f32,
+            ],
+            _ => [rng.f32(-2.5, h + 1.5), rng.f32(-2.5, w + 1.5)],
+        }
+    }
+
+    /// Random shapes (the model's, heads of whole and partial vectors, maps
+    /// past the HWC copy's bound), points and weights: every level equals
+    /// the reference bit for bit.
+    #[test]
+    fn matches_the_reference_at_every_level() {
+        let mut rng = Rng::new(62);
+        for case in 0..60 {
+            let (map, ds) = if case == 0 {
+                // The model's: F_bev, one head, the refiner's 32 points.
+                let map = MapShape {
+                    c: 64,
+                    h: 16,
+                    w: 16,
+                };
+                (
+                    map,
+                    DeformShape {
+                        nq: 20,
+                        heads: 1,
+                        points: 32,
+                    },
+                )
+            } else {
+                let (c, heads) = [
+                    (8, 1),
+                    (16, 2),
+                    (24, 1),
+                    (64, 1),
+                    (64, 8),
+                    (64, 4),
+                    (12, 1),
+                    (48, 2),
+                ][rng.range_usize(0, 7)];
+                let map = MapShape {
+                    c,
+                    h: rng.range_usize(1, 17),
+                    w: rng.range_usize(1, 17),
+                };
+                let points = rng.range_usize(1, MAX_PQ / heads);
+                (
+                    map,
+                    DeformShape {
+                        nq: rng.range_usize(0, MAX_NQ),
+                        heads,
+                        points,
+                    },
+                )
+            };
+            let n = ds.nq * ds.heads * ds.points;
+            let mut f = [0i8; MAX_C * MAX_HW];
+            let f = rng.fill_i8(&mut f[..map.c * map.h * map.w]);
+            let (mut refs, mut offs, mut wts) = (
+                [[0.0f32; 2]; MAX_NQ],
+                [[0.0f32; 2]; MAX_NQ * MAX_PQ],
+                [0.0f32; MAX_NQ * MAX_PQ],
+            );
+            let refs = &mut refs[..ds.nq];
+            let (offs, wts) = (&mut offs[..n], &mut wts[..n]);
+            for r in refs.iter_mut() {
+                *r = [rng.f32(-1.0, 1.0), rng.f32(-1.0, 1.0)];
+            }
+            offs.iter_mut().for_each(|o| *o = point(&mut rng, map));
+            rng.fill_f32(wts, -1.0, 1.0);
+            wts.iter_mut().step_by(5).for_each(|w| *w = 0.0);
+            let p = |rng: &mut Rng| QParams {
+                scale: rng.f32(0.005, 0.1),
+                zero_point: rng.i8(),
+            };
+            let (fq, oq) = (p(&mut rng), p(&mut rng));
+            let mut sc = [0.0f32; MAX_C];
+            let mut want = [0i8; MAX_NQ * MAX_C];
+            let want = &mut want[..ds.nq * map.c];
+            deformable_s8(f, fq, map, ds, refs, offs, wts, &mut sc, oq, want).unwrap();
+            for isa in Isa::available() {
+                let mut got = [0i8; MAX_NQ * MAX_C];
+                let got = &mut got[..want.len()];
+                let a = Args {
+                    fmap: f,
+                    fq,
+                    map,
+                    ds,
+                    refs,
+                    offsets: offs,
+                    weights: wts,
+                    out_q: oq,
+                };
+                deformable_s8_fast_isa(isa, a, &mut sc, got).unwrap();
+                assert_eq!(got, &want[..], "{map:?} {ds:?} case {case} {isa:?}");
+            }
+        }
+    }
+
+    /// Bad arguments: the reference's errors at every level.
+    #[test]
+    fn errors_are_the_reference_ones() {
+        let map = MapShape { c: 8, h: 2, w: 2 };
+        let ds = DeformShape {
+            nq: 1,
+            heads: 1,
+            points: 1,
+        };
+        let f = [0i8; 32];
+        let ok = QParams {
+            scale: 0.1,
+            zero_point: 0,
+        };
+        let bad = QParams {
+            scale: 0.0,
+            zero_point: 0,
+        };
+        let cases: [(usize, usize, QParams, usize); 4] = [
+            (32, 8, ok, 8),
+            (31, 8, ok, 8),
+            (32, 8, bad, 8),
+            (32, 7, ok, 8),
+        ];
+        for (flen, slen, fq, olen) in cases {
+            let mut sc = [0.0f32; 8];
+            let (mut o1, mut o2) = ([0i8; 8], [0i8; 8]);
+            let want = deformable_s8(
+                &f[..flen],
+                fq,
+                map,
+                ds,
+                &[[0.0; 2]],
+                &[[0.5; 2]],
+                &[1.0],
+                &mut sc[..slen],
+                ok,
+                &mut o1[..olen],
+            );
+            for isa in Isa::available() {
+                let a = Args {
+                    fmap: &f[..flen],
+                    fq,
+                    map,
+                    ds,
+                    refs: &[[0.0; 2]],
+                    offsets: &[[0.5; 2]],
+                    weights: &[1.0],
+                    out_q: ok,
+                };
+                let got = deformable_s8_fast_isa(isa, a, &mut sc[..slen], &mut o2[..olen]);
+                assert_eq!(got, want, "{flen} {slen} {isa:?}");
+                assert_eq!(o1, o2);
+            }
+        }
+    }
+}
