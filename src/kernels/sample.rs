@@ -352,7 +352,7 @@ pub fn deformable_f32(
 /// Deformable sampling of an int8 map: each sample as [`bilinear_s8`] (f32),
 /// weighted sums in f32 in `scratch` ([`deformable_s8_scratch_len`]), then
 /// each output quantised with `out_q` by [`quantize_f32`].
-#[allow(clippy::too_many_arguments, clippy::indexing_slicing)] // indices as in `bilinear_f32`
+#[allow(clippy::too_many_arguments)]
 pub fn deformable_s8(
     fmap: &[i8],
     fq: QParams,
@@ -365,6 +365,55 @@ pub fn deformable_s8(
     out_q: QParams,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
+    let a = DeformArgs {
+        fmap,
+        fq,
+        map,
+        ds,
+        refs,
+        offsets,
+        weights,
+        out_q,
+    };
+    deformable_s8_each(a, scratch, out, |acc, row| {
+        for (o, &a) in row.iter_mut().zip(acc) {
+            *o = quantize_f32(a, out_q.scale, out_q.zero_point);
+        }
+    })
+}
+
+/// The inputs of [`deformable_s8`] but the scratch and the output.
+#[derive(Clone, Copy)]
+pub(crate) struct DeformArgs<'a> {
+    pub fmap: &'a [i8],
+    pub fq: QParams,
+    pub map: MapShape,
+    pub ds: DeformShape,
+    pub refs: &'a [[f32; 2]],
+    pub offsets: &'a [[f32; 2]],
+    pub weights: &'a [f32],
+    pub out_q: QParams,
+}
+
+/// [`deformable_s8`] with its output stage `finish(sums, out_row)` given
+/// (per query, in query order; the tests see the f32 sums).
+#[allow(clippy::indexing_slicing)] // indices as in `bilinear_f32`
+pub(crate) fn deformable_s8_each(
+    a: DeformArgs<'_>,
+    scratch: &mut [f32],
+    out: &mut [i8],
+    mut finish: impl FnMut(&[f32], &mut [i8]),
+) -> Result<(), KernelError> {
+    let DeformArgs {
+        fmap,
+        fq,
+        map,
+        ds,
+        refs,
+        offsets,
+        weights,
+        out_q,
+    } = a;
     let (hw, ch, per_q) = ds.check(
         &map,
         fmap.len(),
@@ -402,9 +451,7 @@ pub fn deformable_s8(
             fq.scale * v
         };
         deform_query(&ds, &map, ch, r, offs, wts, sample, acc);
-        for (o, &a) in row.iter_mut().zip(acc.iter()) {
-            *o = quantize_f32(a, out_q.scale, out_q.zero_point);
-        }
+        finish(acc, row);
     }
     Ok(())
 }

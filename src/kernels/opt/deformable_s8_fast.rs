@@ -9,22 +9,11 @@
 //! the same bits. Other levels and shapes take the reference.
 
 use super::isa::{self, Isa};
+use crate::kernels::requant::quantize_f32_fast;
+#[cfg(test)]
 use crate::kernels::sample::deformable_s8;
+use crate::kernels::sample::{deformable_s8_each, DeformArgs as Args};
 use crate::kernels::{DeformShape, KernelError, MapShape, QParams};
-
-/// [`deformable_s8_fast`]'s inputs (those of [`deformable_s8`] but the
-/// scratch and the output).
-#[derive(Clone, Copy)]
-pub(crate) struct Args<'a> {
-    pub fmap: &'a [i8],
-    pub fq: QParams,
-    pub map: MapShape,
-    pub ds: DeformShape,
-    pub refs: &'a [[f32; 2]],
-    pub offsets: &'a [[f32; 2]],
-    pub weights: &'a [f32],
-    pub out_q: QParams,
-}
 
 /// Deformable sampling of an int8 map, bit-identical to [`deformable_s8`]
 /// (same errors too: the reference reports them).
@@ -51,16 +40,22 @@ pub fn deformable_s8_fast(
         weights,
         out_q,
     };
-    deformable_s8_fast_isa(isa::detected(), a, scratch, out)
+    deformable_s8_fast_isa(isa::detected(), a, scratch, out, |acc, row| {
+        for (o, &v) in row.iter_mut().zip(acc) {
+            *o = quantize_f32_fast(v, out_q.scale, out_q.zero_point);
+        }
+    })
 }
 
 /// [`deformable_s8_fast`] with the instruction set `isa` (clamped to
-/// [`isa::detected`]; the tests run every level).
+/// [`isa::detected`]; the tests run every level) and the output stage
+/// `finish(sums, out_row)` (as [`deformable_s8_each`]'s).
 pub(crate) fn deformable_s8_fast_isa(
     isa: Isa,
     a: Args<'_>,
     scratch: &mut [f32],
     out: &mut [i8],
+    finish: impl FnMut(&[f32], &mut [i8]),
 ) -> Result<(), KernelError> {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
@@ -80,25 +75,13 @@ pub(crate) fn deformable_s8_fast_isa(
             if x86::fits(&a.map, hw, ch, per_q) {
                 // SAFETY: the level is at most `isa::detected()`, which saw
                 // AVX2 in cpuid (and the OS saving YMM state).
-                unsafe { x86::deform_avx2(&a, hw, ch, per_q, out) };
+                unsafe { x86::deform_avx2(&a, hw, ch, per_q, out, finish) };
                 return Ok(());
             }
         }
     }
     let _ = isa;
-    let Args {
-        fmap,
-        fq,
-        map,
-        ds,
-        refs,
-        offsets,
-        weights,
-        out_q,
-    } = a;
-    deformable_s8(
-        fmap, fq, map, ds, refs, offsets, weights, scratch, out_q, out,
-    )
+    deformable_s8_each(a, scratch, out, finish)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -106,7 +89,6 @@ mod x86 {
     #![allow(unsafe_code)]
 
     use super::Args;
-    use crate::kernels::requant::quantize_f32_fast;
     use crate::kernels::sample::Taps;
     use crate::kernels::MapShape;
     use core::arch::x86_64::{
@@ -132,7 +114,14 @@ mod x86 {
 
     /// Every query (validated arguments that [`fits`]).
     #[target_feature(enable = "avx2")]
-    pub(super) fn deform_avx2(a: &Args<'_>, hw: usize, ch: usize, per_q: usize, out: &mut [i8]) {
+    pub(super) fn deform_avx2(
+        a: &Args<'_>,
+        hw: usize,
+        ch: usize,
+        per_q: usize,
+        out: &mut [i8],
+        mut finish: impl FnMut(&[f32], &mut [i8]),
+    ) {
         let c = a.map.c;
         let mut hwc = [0i8; MAP_MAX];
         for (ci, plane) in a.fmap.chunks_exact(hw).enumerate() {
@@ -190,9 +179,7 @@ mod x86 {
                 // SAFETY: `f` is 32 writable bytes; `storeu` needs no alignment.
                 unsafe { _mm256_storeu_ps(f.as_mut_ptr(), *a) };
             }
-            for (o, &v) in row.iter_mut().zip(&f) {
-                *o = quantize_f32_fast(v, a.out_q.scale, a.out_q.zero_point);
-            }
+            finish(f.get(..c).unwrap_or(&[]), row);
         }
     }
 }
@@ -301,23 +288,53 @@ mod tests {
             let mut want = [0i8; MAX_NQ * MAX_C];
             let want = &mut want[..ds.nq * map.c];
             deformable_s8(f, fq, map, ds, refs, offs, wts, &mut sc, oq, want).unwrap();
+            let mut got = [0i8; MAX_NQ * MAX_C];
+            let got = &mut got[..want.len()];
+            deformable_s8_fast(f, fq, map, ds, refs, offs, wts, &mut sc, oq, got).unwrap();
+            assert_eq!(got, &want[..], "{map:?} {ds:?} case {case}");
+            let a = Args {
+                fmap: f,
+                fq,
+                map,
+                ds,
+                refs,
+                offsets: offs,
+                weights: wts,
+                out_q: oq,
+            };
+            // The f32 sums before quantisation, bit for bit (an i8 output
+            // hides most one-ulp differences).
+            let want = sums(None, a, &mut sc);
             for isa in Isa::available() {
-                let mut got = [0i8; MAX_NQ * MAX_C];
-                let got = &mut got[..want.len()];
-                let a = Args {
-                    fmap: f,
-                    fq,
-                    map,
-                    ds,
-                    refs,
-                    offsets: offs,
-                    weights: wts,
-                    out_q: oq,
-                };
-                deformable_s8_fast_isa(isa, a, &mut sc, got).unwrap();
-                assert_eq!(got, &want[..], "{map:?} {ds:?} case {case} {isa:?}");
+                let got = sums(Some(isa), a, &mut sc);
+                let bad = got.iter().zip(&want).position(|(g, w)| g != w);
+                assert_eq!(
+                    bad, None,
+                    "{map:?} {ds:?} case {case} {isa:?}: first bad sum"
+                );
             }
         }
+    }
+
+    /// The bits of every f32 sum, in output order, of the reference (`None`)
+    /// or the fast kernel at `isa`.
+    fn sums(isa: Option<Isa>, a: Args<'_>, sc: &mut [f32]) -> [u32; MAX_NQ * MAX_C] {
+        let mut bits = [0u32; MAX_NQ * MAX_C];
+        let mut out = [0i8; MAX_NQ * MAX_C];
+        let out = &mut out[..a.ds.nq * a.map.c];
+        let mut at = 0;
+        let record = |acc: &[f32], _: &mut [i8]| {
+            for &v in acc {
+                bits[at] = v.to_bits();
+                at += 1;
+            }
+        };
+        match isa {
+            None => deformable_s8_each(a, sc, out, record),
+            Some(isa) => deformable_s8_fast_isa(isa, a, sc, out, record),
+        }
+        .unwrap();
+        bits
     }
 
     /// Bad arguments: the reference's errors at every level.
@@ -346,7 +363,7 @@ mod tests {
         ];
         for (flen, slen, fq, olen) in cases {
             let mut sc = [0.0f32; 8];
-            let (mut o1, mut o2) = ([0i8; 8], [0i8; 8]);
+            let (mut o1, mut o2) = ([0i8; 8], [0i8; 8]); // outputs: the main test
             let want = deformable_s8(
                 &f[..flen],
                 fq,
@@ -370,9 +387,9 @@ mod tests {
                     weights: &[1.0],
                     out_q: ok,
                 };
-                let got = deformable_s8_fast_isa(isa, a, &mut sc[..slen], &mut o2[..olen]);
+                let got =
+                    deformable_s8_fast_isa(isa, a, &mut sc[..slen], &mut o2[..olen], |_, _| {});
                 assert_eq!(got, want, "{flen} {slen} {isa:?}");
-                assert_eq!(o1, o2);
             }
         }
     }
