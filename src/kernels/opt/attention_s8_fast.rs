@@ -76,6 +76,24 @@ pub(crate) fn attention_s8_fast_isa(
     scratch: &mut [f32],
     out: &mut [i8],
 ) -> Result<(), KernelError> {
+    let (vs, oq) = (a.v_q.scale, a.out_q);
+    attention_s8_fast_each(isa, a, scratch, out, |_, _, acc, o| {
+        for (o, &a) in o.iter_mut().zip(acc) {
+            *o = quantize_f32_fast(a * vs, oq.scale, oq.zero_point);
+        }
+    })
+}
+
+/// [`attention_s8_fast_isa`] with the output stage `finish(query, head,
+/// sums, out_head)` given (the tests see the f32 sums; the reference's
+/// cases — errors, heads over [`HEAD_MAX`] — do not call it).
+fn attention_s8_fast_each(
+    isa: Isa,
+    a: Args<'_>,
+    scratch: &mut [f32],
+    out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
+) -> Result<(), KernelError> {
     let s = a.s;
     let dh = s.d.checked_div(s.heads).unwrap_or(0);
     let valid = s
@@ -104,15 +122,15 @@ pub(crate) fn attention_s8_fast_isa(
     if isa.min(isa::detected()) >= Isa::Avx2 {
         if dh == DH_MODEL && s.nk <= x86::NK_MAX {
             // SAFETY: as below.
-            unsafe { x86::heads16_avx2(a, out) };
+            unsafe { x86::heads16_avx2(a, out, finish) };
             return Ok(());
         }
         // SAFETY: the level is at most `isa::detected()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
-        return unsafe { heads_avx2(a, dh, scores, out) };
+        return unsafe { heads_avx2(a, dh, scores, out, finish) };
     }
     let _ = isa;
-    by_width(a, dh, scores, out)
+    by_width(a, dh, scores, out, finish)
 }
 
 /// [`heads`] compiled for AVX2.
@@ -123,8 +141,9 @@ fn heads_avx2(
     dh: usize,
     scores: &mut [f32],
     out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) -> Result<(), KernelError> {
-    by_width(a, dh, scores, out)
+    by_width(a, dh, scores, out, finish)
 }
 
 /// Head width of the model (`D_MODEL / NUM_HEADS`), compiled as a constant.
@@ -133,11 +152,17 @@ const DH_MODEL: usize = crate::config::D_MODEL / crate::config::NUM_HEADS;
 /// [`heads`] with the model's head width as a constant (its dots and rows
 /// then unroll into whole vectors), any other width as a variable.
 #[inline(always)]
-fn by_width(a: Args<'_>, dh: usize, scores: &mut [f32], out: &mut [i8]) -> Result<(), KernelError> {
+fn by_width(
+    a: Args<'_>,
+    dh: usize,
+    scores: &mut [f32],
+    out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
+) -> Result<(), KernelError> {
     if dh == DH_MODEL {
-        heads::<DH_MODEL>(a, dh, scores, out)
+        heads::<DH_MODEL>(a, dh, scores, out, finish)
     } else {
-        heads::<0>(a, dh, scores, out)
+        heads::<0>(a, dh, scores, out, finish)
     }
 }
 
@@ -149,6 +174,7 @@ fn heads<const DH: usize>(
     dh: usize,
     scores: &mut [f32],
     out: &mut [i8],
+    mut finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) -> Result<(), KernelError> {
     let dh = if DH != 0 { DH } else { dh };
     let alpha = (x.q_q.scale * x.k_q.scale) * (1.0 / libm::sqrtf(dh as f32));
@@ -159,7 +185,7 @@ fn heads<const DH: usize>(
     let acc = acc.get_mut(..dh).ok_or(KernelError::BadShape)?;
     let mut qz = [0i16; HEAD_MAX];
     let qz = qz.get_mut(..dh).ok_or(KernelError::BadShape)?;
-    for (qr, orow) in x.q.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+    for (i, (qr, orow)) in x.q.chunks_exact(d).zip(out.chunks_exact_mut(d)).enumerate() {
         for ((qh, oh), h) in qr.chunks_exact(dh).zip(orow.chunks_exact_mut(dh)).zip(0..) {
             // Σ (q − zq)(k − zk) = Σ (q − zq)·k − zk·Σ (q − zq), exact in
             // i32 (|terms| ≤ 255 · 128, dh ≤ MAX_DOT_LEN).
@@ -182,9 +208,7 @@ fn heads<const DH: usize>(
                     *a += pj * (i32::from(v) - zv) as f32;
                 }
             }
-            for (o, &a) in oh.iter_mut().zip(acc.iter()) {
-                *o = quantize_f32_fast(a * x.v_q.scale, x.out_q.scale, x.out_q.zero_point);
-            }
+            finish(i, h, acc, oh);
         }
     }
     Ok(())
@@ -264,6 +288,23 @@ mod tests {
                 };
                 attention_s8_fast_isa(isa, args, sc, got).unwrap();
                 assert_eq!(got, &want[..], "{s:?} case {case} {isa:?}");
+                // The f32 sums before quantisation equal the portable
+                // loop's (the reference's order) bit for bit: an i8 output
+                // hides most one-ulp differences.
+                let mut sums = |isa| {
+                    let mut bits = [0u32; MAX_NQ * MAX_D];
+                    let record = |i: usize, h: usize, acc: &[f32], _: &mut [i8]| {
+                        for (f, a) in acc.iter().enumerate() {
+                            bits[i * s.d + h * DH_MODEL + f] = a.to_bits();
+                        }
+                    };
+                    let mut o = [0i8; MAX_NQ * MAX_D];
+                    attention_s8_fast_each(isa, args, sc, &mut o[..s.nq * s.d], record).unwrap();
+                    bits
+                };
+                let (got, want) = (sums(isa), sums(Isa::Portable));
+                let bad = got.iter().zip(&want).position(|(g, w)| g != w);
+                assert_eq!(bad, None, "{s:?} case {case} {isa:?}: first bad sum");
             }
         }
     }

@@ -12,7 +12,6 @@
 
 use super::{Args, DH_MODEL};
 use crate::kernels::activation::softmax_row;
-use crate::kernels::requant::quantize_f32_fast;
 use core::arch::x86_64::{
     __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_cvtepi32_ps, _mm256_cvtepi8_epi32,
     _mm256_loadu_si256, _mm256_madd_epi16, _mm256_mul_ps, _mm256_set1_epi32, _mm256_set1_ps,
@@ -33,7 +32,11 @@ const G: usize = 4;
 /// Every query row and head (validated arguments, `dh = 16`, `1 ≤ nk ≤
 /// NK_MAX`).
 #[target_feature(enable = "avx2")]
-pub(super) fn heads16_avx2(x: Args<'_>, out: &mut [i8]) {
+pub(super) fn heads16_avx2(
+    x: Args<'_>,
+    out: &mut [i8],
+    mut finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
+) {
     let (nk, d) = (x.s.nk, x.s.d);
     let alpha = (x.q_q.scale * x.k_q.scale) * (1.0 / libm::sqrtf(DH_MODEL as f32));
     // Padding keys (≥ nk) stay 0 in every head: their scores are never read.
@@ -51,8 +54,13 @@ pub(super) fn heads16_avx2(x: Args<'_>, out: &mut [i8]) {
                 }
             }
         }
-        let rows = x.q.chunks_exact(d).zip(out.chunks_exact_mut(d));
-        let mut rows = rows.map(|(q, o)| (head::<DH_MODEL>(q, h), o.get_mut(h * DH_MODEL..)));
+        let rows = x.q.chunks_exact(d).zip(out.chunks_exact_mut(d)).enumerate();
+        let mut rows = rows.map(|(i, (q, o))| {
+            let o = o
+                .get_mut(h * DH_MODEL..)
+                .and_then(|o| o.get_mut(..DH_MODEL));
+            (head::<DH_MODEL>(q, h).zip(o), i)
+        });
         // Whole groups, then the rest one query at a time.
         let groups = x.s.nq / G;
         for _ in 0..groups {
@@ -64,11 +72,13 @@ pub(super) fn heads16_avx2(x: Args<'_>, out: &mut [i8]) {
                 &mut sc,
                 nk,
                 alpha,
-                g.map(|r| r.and_then(|(q, o)| Some((q?, o?)))),
+                g.map(|r| r.and_then(|(qo, i)| Some((qo?, i)))),
+                &mut finish,
             );
         }
         for r in rows {
-            group(&x, h, &kt, &mut sc, nk, alpha, [r.0.zip(r.1)]);
+            let r = r.0.map(|qo| (qo, r.1));
+            group(&x, h, &kt, &mut sc, nk, alpha, [r], &mut finish);
         }
     }
 }
@@ -86,8 +96,8 @@ fn load8(a: &[i32; 8]) -> __m256i {
     unsafe { _mm256_loadu_si256(a.as_ptr().cast()) }
 }
 
-/// `L` queries of head `h`: scores, softmax, weighted values, quantised
-/// into each query's output head (`o` starts at the head).
+/// `L` queries of head `h` (each with its output head and index): scores,
+/// softmax, weighted values, handed to `finish`.
 #[target_feature(enable = "avx2")]
 fn group<const L: usize>(
     x: &Args<'_>,
@@ -96,12 +106,13 @@ fn group<const L: usize>(
     sc: &mut [[f32; NK_MAX]; G],
     nk: usize,
     alpha: f32,
-    qo: [Option<(&[i8; DH_MODEL], &mut [i8])>; L],
+    qo: [Option<((&[i8; DH_MODEL], &mut [i8]), usize)>; L],
+    finish: &mut impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) {
     let (zq, zk) = (i16::from(x.q_q.zero_point), i32::from(x.k_q.zero_point));
     let chunks = nk.div_ceil(8);
     for (s, qo) in sc.iter_mut().zip(&qo) {
-        let Some((q, _)) = qo else { continue };
+        let Some(((q, _), _)) = qo else { continue };
         // Σ (q − zq)(k − zk) = Σ (q − zq)·k − zk·Σ (q − zq), exact in i32.
         let qz = q.map(|v| i16::from(v) - zq);
         let qsum = qz.iter().fold(0i32, |s, &z| s + i32::from(z));
@@ -150,15 +161,13 @@ fn group<const L: usize>(
         }
     }
     for (a, qo) in acc.iter().zip(qo) {
-        let Some((_, o)) = qo else { continue };
+        let Some(((_, o), i)) = qo else { continue };
         let mut f = [0.0f32; DH_MODEL];
         for (a, f) in a.iter().zip(f.as_chunks_mut::<8>().0) {
             // SAFETY: `f` is 32 writable bytes; `storeu` needs no alignment.
             unsafe { _mm256_storeu_ps(f.as_mut_ptr(), *a) };
         }
-        for (o, &a) in o.iter_mut().zip(&f) {
-            *o = quantize_f32_fast(a * x.v_q.scale, x.out_q.scale, x.out_q.zero_point);
-        }
+        finish(i, h, &f, o);
     }
 }
 
