@@ -106,7 +106,7 @@ mod x86 {
     /// Shapes this path takes (validated ones; heads of whole vectors).
     pub(super) fn fits(map: &MapShape, hw: usize, ch: usize, per_q: usize) -> bool {
         map.c <= C_MAX
-            && ch % LANES == 0
+            && ch.is_multiple_of(LANES)
             && ch > 0
             && per_q > 0
             && map.c.checked_mul(hw).is_some_and(|n| n <= MAP_MAX)

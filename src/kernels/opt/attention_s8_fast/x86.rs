@@ -37,7 +37,7 @@ pub(super) fn heads16_avx2(
     out: &mut [i8],
     mut finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) {
-    let (nk, d) = (x.s.nk, x.s.d);
+    let d = x.s.d;
     let alpha = (x.q_q.scale * x.k_q.scale) * (1.0 / libm::sqrtf(DH_MODEL as f32));
     // Padding keys (≥ nk) stay 0 in every head: their scores are never read.
     let mut kt = [[0i32; NK_MAX]; PAIRS];
@@ -54,31 +54,26 @@ pub(super) fn heads16_avx2(
                 }
             }
         }
+        let hd = Head {
+            x: &x,
+            h,
+            kt: &kt,
+            alpha,
+        };
         let rows = x.q.chunks_exact(d).zip(out.chunks_exact_mut(d)).enumerate();
         let mut rows = rows.map(|(i, (q, o))| {
             let o = o
                 .get_mut(h * DH_MODEL..)
                 .and_then(|o| o.get_mut(..DH_MODEL));
-            (head::<DH_MODEL>(q, h).zip(o), i)
+            Some((head::<DH_MODEL>(q, h)?, o?, i))
         });
         // Whole groups, then the rest one query at a time.
-        let groups = x.s.nq / G;
-        for _ in 0..groups {
-            let g: [_; G] = core::array::from_fn(|_| rows.next());
-            group(
-                &x,
-                h,
-                &kt,
-                &mut sc,
-                nk,
-                alpha,
-                g.map(|r| r.and_then(|(qo, i)| Some((qo?, i)))),
-                &mut finish,
-            );
+        for _ in 0..x.s.nq / G {
+            let g: [Query<'_>; G] = core::array::from_fn(|_| rows.next().flatten());
+            group(&hd, &mut sc, g, &mut finish);
         }
         for r in rows {
-            let r = r.0.map(|qo| (qo, r.1));
-            group(&x, h, &kt, &mut sc, nk, alpha, [r], &mut finish);
+            group(&hd, &mut sc, [r], &mut finish);
         }
     }
 }
@@ -96,23 +91,33 @@ fn load8(a: &[i32; 8]) -> __m256i {
     unsafe { _mm256_loadu_si256(a.as_ptr().cast()) }
 }
 
-/// `L` queries of head `h` (each with its output head and index): scores,
-/// softmax, weighted values, handed to `finish`.
+/// One head of a call: the arguments, the head, its transposed K block
+/// and the score scale.
+struct Head<'a, 'b> {
+    x: &'a Args<'b>,
+    h: usize,
+    kt: &'a [[i32; NK_MAX]; PAIRS],
+    alpha: f32,
+}
+
+/// A query of a group: its head features, its output head and its index.
+type Query<'a> = Option<(&'a [i8; DH_MODEL], &'a mut [i8], usize)>;
+
+/// `L` queries of a head: scores, softmax, weighted values, handed to
+/// `finish`.
 #[target_feature(enable = "avx2")]
 fn group<const L: usize>(
-    x: &Args<'_>,
-    h: usize,
-    kt: &[[i32; NK_MAX]; PAIRS],
+    hd: &Head<'_, '_>,
     sc: &mut [[f32; NK_MAX]; G],
-    nk: usize,
-    alpha: f32,
-    qo: [Option<((&[i8; DH_MODEL], &mut [i8]), usize)>; L],
+    qo: [Query<'_>; L],
     finish: &mut impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) {
+    let Head { x, h, kt, alpha } = *hd;
+    let nk = x.s.nk;
     let (zq, zk) = (i16::from(x.q_q.zero_point), i32::from(x.k_q.zero_point));
     let chunks = nk.div_ceil(8);
     for (s, qo) in sc.iter_mut().zip(&qo) {
-        let Some(((q, _), _)) = qo else { continue };
+        let Some((q, _, _)) = qo else { continue };
         // Σ (q − zq)(k − zk) = Σ (q − zq)·k − zk·Σ (q − zq), exact in i32.
         let qz = q.map(|v| i16::from(v) - zq);
         let qsum = qz.iter().fold(0i32, |s, &z| s + i32::from(z));
@@ -161,7 +166,7 @@ fn group<const L: usize>(
         }
     }
     for (a, qo) in acc.iter().zip(qo) {
-        let Some(((_, o), i)) = qo else { continue };
+        let Some((_, o, i)) = qo else { continue };
         let mut f = [0.0f32; DH_MODEL];
         for (a, f) in a.iter().zip(f.as_chunks_mut::<8>().0) {
             // SAFETY: `f` is 32 writable bytes; `storeu` needs no alignment.
