@@ -250,7 +250,7 @@ pub struct DeformShape {
 
 impl DeformShape {
     /// Validates all lengths; returns (hw, channels per head, points per query).
-    pub(crate) fn check(
+    fn check(
         &self,
         map: &MapShape,
         fmap: usize,
@@ -395,6 +395,28 @@ pub(crate) struct DeformArgs<'a> {
     pub out_q: QParams,
 }
 
+impl DeformArgs<'_> {
+    /// Validates everything but the scratch for an output of `out`
+    /// values; returns (hw, channels per head ≥ 1, points per query ≥ 1).
+    pub(crate) fn check(&self, out: usize) -> Result<(usize, usize, usize), KernelError> {
+        let (hw, ch, per_q) = self.ds.check(
+            &self.map,
+            self.fmap.len(),
+            self.refs.len(),
+            self.offsets.len(),
+            self.weights.len(),
+            out,
+        )?;
+        self.fq.check()?;
+        self.out_q.check()?;
+        // Zero channels: nothing to sample (and no zero chunk size below).
+        if ch == 0 || per_q == 0 {
+            return Err(KernelError::BadShape);
+        }
+        Ok((hw, ch, per_q))
+    }
+}
+
 /// [`deformable_s8`] with its output stage `finish(sums, out_row)` given
 /// (per query, in query order; the tests see the f32 sums).
 #[allow(clippy::indexing_slicing)] // indices as in `bilinear_f32`
@@ -404,38 +426,17 @@ pub(crate) fn deformable_s8_each(
     out: &mut [i8],
     mut finish: impl FnMut(&[f32], &mut [i8]),
 ) -> Result<(), KernelError> {
-    let DeformArgs {
-        fmap,
-        fq,
-        map,
-        ds,
-        refs,
-        offsets,
-        weights,
-        out_q,
-    } = a;
-    let (hw, ch, per_q) = ds.check(
-        &map,
-        fmap.len(),
-        refs.len(),
-        offsets.len(),
-        weights.len(),
-        out.len(),
-    )?;
-    fq.check()?;
-    out_q.check()?;
-    // Zero channels: nothing to sample (and no zero chunk size below).
-    if ch == 0 || per_q == 0 {
-        return Err(KernelError::BadShape);
-    }
+    let (hw, ch, per_q) = a.check(out.len())?;
+    let (fmap, fq, map) = (a.fmap, a.fq, a.map);
     let acc = scratch
         .get_mut(..deformable_s8_scratch_len(map.c))
         .ok_or(KernelError::ScratchLen)?;
     let zp = i32::from(fq.zero_point);
-    for (((&r, offs), wts), row) in refs
+    for (((&r, offs), wts), row) in a
+        .refs
         .iter()
-        .zip(offsets.chunks_exact(per_q))
-        .zip(weights.chunks_exact(per_q))
+        .zip(a.offsets.chunks_exact(per_q))
+        .zip(a.weights.chunks_exact(per_q))
         .zip(out.chunks_exact_mut(map.c))
     {
         // `Taps::sum` without its branch per tap: an invalid tap adds
@@ -450,7 +451,7 @@ pub(crate) fn deformable_s8_each(
             });
             fq.scale * v
         };
-        deform_query(&ds, &map, ch, r, offs, wts, sample, acc);
+        deform_query(&a.ds, &map, ch, r, offs, wts, sample, acc);
         finish(acc, row);
     }
     Ok(())

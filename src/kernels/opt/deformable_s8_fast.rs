@@ -60,19 +60,9 @@ pub(crate) fn deformable_s8_fast_isa(
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     if isa.min(isa::detected()) >= Isa::Avx2 {
-        let checked = a.ds.check(
-            &a.map,
-            a.fmap.len(),
-            a.refs.len(),
-            a.offsets.len(),
-            a.weights.len(),
-            out.len(),
-        );
-        let valid = a.fq.check().is_ok()
-            && a.out_q.check().is_ok()
-            && scratch.len() >= crate::kernels::deformable_s8_scratch_len(a.map.c);
-        if let (Ok((hw, ch, per_q)), true) = (checked, valid) {
-            if x86::fits(&a.map, hw, ch, per_q) {
+        let scratch_ok = scratch.len() >= crate::kernels::deformable_s8_scratch_len(a.map.c);
+        if let (Ok((hw, ch, per_q)), true) = (a.check(out.len()), scratch_ok) {
+            if x86::fits(&a.map, hw, ch) {
                 // SAFETY: the level is at most `isa::detected()`, which saw
                 // AVX2 in cpuid (and the OS saving YMM state).
                 unsafe { x86::deform_avx2(&a, hw, ch, per_q, out, finish) };
@@ -104,11 +94,9 @@ mod x86 {
     const LANES: usize = 8;
 
     /// Shapes this path takes (validated ones; heads of whole vectors).
-    pub(super) fn fits(map: &MapShape, hw: usize, ch: usize, per_q: usize) -> bool {
+    pub(super) fn fits(map: &MapShape, hw: usize, ch: usize) -> bool {
         map.c <= C_MAX
             && ch.is_multiple_of(LANES)
-            && ch > 0
-            && per_q > 0
             && map.c.checked_mul(hw).is_some_and(|n| n <= MAP_MAX)
     }
 
