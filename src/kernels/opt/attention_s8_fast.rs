@@ -10,10 +10,11 @@
 //! scaling; the softmax is the reference's own function; the output
 //! quantisation is [`quantize_f32_fast`] (the reference's bits).
 //!
-//! On x86_64 with AVX2 the whole loop is compiled for AVX2 (one
-//! `#[target_feature]` entry, like the gemm's): the dots and the value
-//! accumulation vectorise 8 lanes wide. No FMA is enabled, so every f32 op
-//! is the same one as in the portable build.
+//! On x86_64 with AVX2 the model's head width (16) with ≤ 256 keys takes
+//! [`x86`] (K transposed per head, 8 keys' scores per instruction, groups
+//! of 4 queries per pass over V); other shapes run this loop compiled for
+//! AVX2 (one `#[target_feature]` entry, like the gemm's). No FMA is
+//! enabled, so every f32 op is the same one as in the portable build.
 
 #[cfg(target_arch = "x86_64")]
 mod x86;
