@@ -11,7 +11,7 @@
 //! quantisation is [`quantize_f32_fast`] (the reference's bits).
 //!
 //! On x86_64 with AVX2 the model's head width (16) with ≤ 256 keys takes
-//! [`x86`] (K transposed per head, 8 keys' scores per instruction, groups
+//! `x86.rs` (K transposed per head, 8 keys' scores per instruction, groups
 //! of 4 queries per pass over V); other shapes run this loop compiled for
 //! AVX2 (one `#[target_feature]` entry, like the gemm's). No FMA is
 //! enabled, so every f32 op is the same one as in the portable build.
