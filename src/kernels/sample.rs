@@ -40,17 +40,17 @@ impl MapShape {
 /// One tap of a sampling point: in-plane index (0 when invalid), validity,
 /// weight, and the weight's derivatives w.r.t. row and column.
 #[derive(Debug, Clone, Copy, Default)]
-struct Tap {
-    idx: usize,
-    valid: bool,
-    wt: f32,
+pub(crate) struct Tap {
+    pub(crate) idx: usize,
+    pub(crate) valid: bool,
+    pub(crate) wt: f32,
     d_r: f32,
     d_c: f32,
 }
 
 /// The four taps of a point, in the documented order.
 #[derive(Debug, Clone, Copy)]
-struct Taps([Tap; 4]);
+pub(crate) struct Taps(pub(crate) [Tap; 4]);
 
 /// `f32::clamp`'s arithmetic without its `min > max` panic path (which
 /// the compiler cannot rule out for a runtime bound).
@@ -65,7 +65,7 @@ fn clamp(x: f32, lo: f32, hi: f32) -> f32 {
 }
 
 impl Taps {
-    fn new(p: [f32; 2], h: usize, w: usize) -> Taps {
+    pub(crate) fn new(p: [f32; 2], h: usize, w: usize) -> Taps {
         let [r, c] = p;
         if !(r.is_finite() && c.is_finite()) {
             return Taps([Tap::default(); 4]);
@@ -352,7 +352,7 @@ pub fn deformable_f32(
 /// Deformable sampling of an int8 map: each sample as [`bilinear_s8`] (f32),
 /// weighted sums in f32 in `scratch` ([`deformable_s8_scratch_len`]), then
 /// each output quantised with `out_q` by [`quantize_f32`].
-#[allow(clippy::too_many_arguments, clippy::indexing_slicing)] // indices as in `bilinear_f32`
+#[allow(clippy::too_many_arguments)]
 pub fn deformable_s8(
     fmap: &[i8],
     fq: QParams,
@@ -365,28 +365,78 @@ pub fn deformable_s8(
     out_q: QParams,
     out: &mut [i8],
 ) -> Result<(), KernelError> {
-    let (hw, ch, per_q) = ds.check(
-        &map,
-        fmap.len(),
-        refs.len(),
-        offsets.len(),
-        weights.len(),
-        out.len(),
-    )?;
-    fq.check()?;
-    out_q.check()?;
-    // Zero channels: nothing to sample (and no zero chunk size below).
-    if ch == 0 || per_q == 0 {
-        return Err(KernelError::BadShape);
+    let a = DeformArgs {
+        fmap,
+        fq,
+        map,
+        ds,
+        refs,
+        offsets,
+        weights,
+        out_q,
+    };
+    deformable_s8_each(a, scratch, out, |acc, row| {
+        for (o, &a) in row.iter_mut().zip(acc) {
+            *o = quantize_f32(a, out_q.scale, out_q.zero_point);
+        }
+    })
+}
+
+/// The inputs of [`deformable_s8`] but the scratch and the output.
+#[derive(Clone, Copy)]
+pub(crate) struct DeformArgs<'a> {
+    pub fmap: &'a [i8],
+    pub fq: QParams,
+    pub map: MapShape,
+    pub ds: DeformShape,
+    pub refs: &'a [[f32; 2]],
+    pub offsets: &'a [[f32; 2]],
+    pub weights: &'a [f32],
+    pub out_q: QParams,
+}
+
+impl DeformArgs<'_> {
+    /// Validates everything but the scratch for an output of `out`
+    /// values; returns (hw, channels per head ≥ 1, points per query ≥ 1).
+    pub(crate) fn check(&self, out: usize) -> Result<(usize, usize, usize), KernelError> {
+        let (hw, ch, per_q) = self.ds.check(
+            &self.map,
+            self.fmap.len(),
+            self.refs.len(),
+            self.offsets.len(),
+            self.weights.len(),
+            out,
+        )?;
+        self.fq.check()?;
+        self.out_q.check()?;
+        // Zero channels: nothing to sample (and no zero chunk size below).
+        if ch == 0 || per_q == 0 {
+            return Err(KernelError::BadShape);
+        }
+        Ok((hw, ch, per_q))
     }
+}
+
+/// [`deformable_s8`] with its output stage `finish(sums, out_row)` given
+/// (per query, in query order; the tests see the f32 sums).
+#[allow(clippy::indexing_slicing)] // indices as in `bilinear_f32`
+pub(crate) fn deformable_s8_each(
+    a: DeformArgs<'_>,
+    scratch: &mut [f32],
+    out: &mut [i8],
+    mut finish: impl FnMut(&[f32], &mut [i8]),
+) -> Result<(), KernelError> {
+    let (hw, ch, per_q) = a.check(out.len())?;
+    let (fmap, fq, map) = (a.fmap, a.fq, a.map);
     let acc = scratch
         .get_mut(..deformable_s8_scratch_len(map.c))
         .ok_or(KernelError::ScratchLen)?;
     let zp = i32::from(fq.zero_point);
-    for (((&r, offs), wts), row) in refs
+    for (((&r, offs), wts), row) in a
+        .refs
         .iter()
-        .zip(offsets.chunks_exact(per_q))
-        .zip(weights.chunks_exact(per_q))
+        .zip(a.offsets.chunks_exact(per_q))
+        .zip(a.weights.chunks_exact(per_q))
         .zip(out.chunks_exact_mut(map.c))
     {
         // `Taps::sum` without its branch per tap: an invalid tap adds
@@ -401,10 +451,8 @@ pub fn deformable_s8(
             });
             fq.scale * v
         };
-        deform_query(&ds, &map, ch, r, offs, wts, sample, acc);
-        for (o, &a) in row.iter_mut().zip(acc.iter()) {
-            *o = quantize_f32(a, out_q.scale, out_q.zero_point);
-        }
+        deform_query(&a.ds, &map, ch, r, offs, wts, sample, acc);
+        finish(acc, row);
     }
     Ok(())
 }

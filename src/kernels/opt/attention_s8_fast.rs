@@ -10,10 +10,14 @@
 //! scaling; the softmax is the reference's own function; the output
 //! quantisation is [`quantize_f32_fast`] (the reference's bits).
 //!
-//! On x86_64 with AVX2 the whole loop is compiled for AVX2 (one
-//! `#[target_feature]` entry, like the gemm's): the dots and the value
-//! accumulation vectorise 8 lanes wide. No FMA is enabled, so every f32 op
-//! is the same one as in the portable build.
+//! On x86_64 with AVX2 the model's head width (16) with ≤ 256 keys takes
+//! `x86.rs` (K transposed per head, 8 keys' scores per instruction, groups
+//! of 4 queries per pass over V); other shapes run this loop compiled for
+//! AVX2 (one `#[target_feature]` entry, like the gemm's). No FMA is
+//! enabled, so every f32 op is the same one as in the portable build.
+
+#[cfg(target_arch = "x86_64")]
+mod x86;
 
 use super::isa::{self, Isa};
 use crate::kernels::activation::softmax_row;
@@ -73,6 +77,24 @@ pub(crate) fn attention_s8_fast_isa(
     scratch: &mut [f32],
     out: &mut [i8],
 ) -> Result<(), KernelError> {
+    let (vs, oq) = (a.v_q.scale, a.out_q);
+    attention_s8_fast_each(isa, a, scratch, out, |_, _, acc, o| {
+        for (o, &a) in o.iter_mut().zip(acc) {
+            *o = quantize_f32_fast(a * vs, oq.scale, oq.zero_point);
+        }
+    })
+}
+
+/// [`attention_s8_fast_isa`] with the output stage `finish(query, head,
+/// sums, out_head)` given (the tests see the f32 sums; the reference's
+/// cases — errors, heads over [`HEAD_MAX`] — do not call it).
+fn attention_s8_fast_each(
+    isa: Isa,
+    a: Args<'_>,
+    scratch: &mut [f32],
+    out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
+) -> Result<(), KernelError> {
     let s = a.s;
     let dh = s.d.checked_div(s.heads).unwrap_or(0);
     let valid = s
@@ -99,12 +121,17 @@ pub(crate) fn attention_s8_fast_isa(
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     if isa.min(isa::detected()) >= Isa::Avx2 {
+        if dh == DH_MODEL && s.nk <= x86::NK_MAX {
+            // SAFETY: as below.
+            unsafe { x86::heads16_avx2(a, out, finish) };
+            return Ok(());
+        }
         // SAFETY: the level is at most `isa::detected()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
-        return unsafe { heads_avx2(a, dh, scores, out) };
+        return unsafe { heads_avx2(a, dh, scores, out, finish) };
     }
     let _ = isa;
-    by_width(a, dh, scores, out)
+    by_width(a, dh, scores, out, finish)
 }
 
 /// [`heads`] compiled for AVX2.
@@ -115,8 +142,9 @@ fn heads_avx2(
     dh: usize,
     scores: &mut [f32],
     out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) -> Result<(), KernelError> {
-    by_width(a, dh, scores, out)
+    by_width(a, dh, scores, out, finish)
 }
 
 /// Head width of the model (`D_MODEL / NUM_HEADS`), compiled as a constant.
@@ -125,11 +153,17 @@ const DH_MODEL: usize = crate::config::D_MODEL / crate::config::NUM_HEADS;
 /// [`heads`] with the model's head width as a constant (its dots and rows
 /// then unroll into whole vectors), any other width as a variable.
 #[inline(always)]
-fn by_width(a: Args<'_>, dh: usize, scores: &mut [f32], out: &mut [i8]) -> Result<(), KernelError> {
+fn by_width(
+    a: Args<'_>,
+    dh: usize,
+    scores: &mut [f32],
+    out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
+) -> Result<(), KernelError> {
     if dh == DH_MODEL {
-        heads::<DH_MODEL>(a, dh, scores, out)
+        heads::<DH_MODEL>(a, dh, scores, out, finish)
     } else {
-        heads::<0>(a, dh, scores, out)
+        heads::<0>(a, dh, scores, out, finish)
     }
 }
 
@@ -141,6 +175,7 @@ fn heads<const DH: usize>(
     dh: usize,
     scores: &mut [f32],
     out: &mut [i8],
+    mut finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) -> Result<(), KernelError> {
     let dh = if DH != 0 { DH } else { dh };
     let alpha = (x.q_q.scale * x.k_q.scale) * (1.0 / libm::sqrtf(dh as f32));
@@ -151,7 +186,7 @@ fn heads<const DH: usize>(
     let acc = acc.get_mut(..dh).ok_or(KernelError::BadShape)?;
     let mut qz = [0i16; HEAD_MAX];
     let qz = qz.get_mut(..dh).ok_or(KernelError::BadShape)?;
-    for (qr, orow) in x.q.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+    for (i, (qr, orow)) in x.q.chunks_exact(d).zip(out.chunks_exact_mut(d)).enumerate() {
         for ((qh, oh), h) in qr.chunks_exact(dh).zip(orow.chunks_exact_mut(dh)).zip(0..) {
             // Σ (q − zq)(k − zk) = Σ (q − zq)·k − zk·Σ (q − zq), exact in
             // i32 (|terms| ≤ 255 · 128, dh ≤ MAX_DOT_LEN).
@@ -174,10 +209,104 @@ fn heads<const DH: usize>(
                     *a += pj * (i32::from(v) - zv) as f32;
                 }
             }
-            for (o, &a) in oh.iter_mut().zip(acc.iter()) {
-                *o = quantize_f32_fast(a * x.v_q.scale, x.out_q.scale, x.out_q.zero_point);
-            }
+            finish(i, h, acc, oh);
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+    use crate::kernels::testutil::Rng;
+
+    const MAX_NQ: usize = 11;
+    /// Past the AVX2 path's key bound (which then takes the loop).
+    const MAX_NK: usize = 300;
+    const MAX_D: usize = 4 * DH_MODEL;
+
+    /// The model's head width at key counts around the AVX2 path's 8-key
+    /// chunks and its bound, query counts around its groups of 4, random
+    /// and extreme values and zero points: every level equals the
+    /// reference bit for bit.
+    #[test]
+    fn model_width_matches_the_reference_at_every_level() {
+        let mut rng = Rng::new(61);
+        let nks = [1, 7, 8, 9, 17, 20, 32, 255, 256, 257, MAX_NK];
+        for case in 0..40 {
+            let heads = rng.range_usize(1, 4);
+            let s = AttnShape {
+                nq: rng.range_usize(0, MAX_NQ),
+                nk: nks[case % nks.len()],
+                d: heads * DH_MODEL,
+                heads,
+            };
+            let (mut q, mut k, mut v) = (
+                [0i8; MAX_NQ * MAX_D],
+                [0i8; MAX_NK * MAX_D],
+                [0i8; MAX_NK * MAX_D],
+            );
+            let (q, k, v) = (
+                &mut q[..s.nq * s.d],
+                &mut k[..s.nk * s.d],
+                &mut v[..s.nk * s.d],
+            );
+            rng.fill_i8(q);
+            rng.fill_i8(k);
+            rng.fill_i8(v);
+            let extreme = case % 4 == 3;
+            if extreme {
+                // |q − zq| = 255 against |k| = 128: the widest int32 dots.
+                q.fill(-128);
+                k.iter_mut()
+                    .for_each(|x| *x = if rng.i8() < 0 { -128 } else { 127 });
+            }
+            let p = |rng: &mut Rng, zp: Option<i8>| QParams {
+                scale: rng.f32(0.002, 0.05),
+                zero_point: zp.unwrap_or_else(|| rng.i8()),
+            };
+            let qq = p(&mut rng, extreme.then_some(127));
+            let kq = p(&mut rng, extreme.then_some(-128));
+            let (vq, oq) = (p(&mut rng, None), p(&mut rng, None));
+            let mut sc = [0.0f32; MAX_NK];
+            let sc = &mut sc[..s.nk];
+            let mut want = [0i8; MAX_NQ * MAX_D];
+            let want = &mut want[..s.nq * s.d];
+            attention_s8(s, q, qq, k, kq, v, vq, sc, oq, want).unwrap();
+            for isa in Isa::available() {
+                let mut got = [0i8; MAX_NQ * MAX_D];
+                let got = &mut got[..want.len()];
+                let args = Args {
+                    s,
+                    q,
+                    q_q: qq,
+                    k,
+                    k_q: kq,
+                    v,
+                    v_q: vq,
+                    out_q: oq,
+                };
+                attention_s8_fast_isa(isa, args, sc, got).unwrap();
+                assert_eq!(got, &want[..], "{s:?} case {case} {isa:?}");
+                // The f32 sums before quantisation equal the portable
+                // loop's (the reference's order) bit for bit: an i8 output
+                // hides most one-ulp differences.
+                let mut sums = |isa| {
+                    let mut bits = [0u32; MAX_NQ * MAX_D];
+                    let record = |i: usize, h: usize, acc: &[f32], _: &mut [i8]| {
+                        for (f, a) in acc.iter().enumerate() {
+                            bits[i * s.d + h * DH_MODEL + f] = a.to_bits();
+                        }
+                    };
+                    let mut o = [0i8; MAX_NQ * MAX_D];
+                    attention_s8_fast_each(isa, args, sc, &mut o[..s.nq * s.d], record).unwrap();
+                    bits
+                };
+                let (got, want) = (sums(isa), sums(Isa::Portable));
+                let bad = got.iter().zip(&want).position(|(g, w)| g != w);
+                assert_eq!(bad, None, "{s:?} case {case} {isa:?}: first bad sum");
+            }
+        }
+    }
 }
