@@ -2,6 +2,8 @@
 //! activation never changes a length, and in-place saves a RAM buffer); for
 //! an out-of-place call copy first.
 
+use super::opt::expf_in_place;
+use super::opt::isa::{self, Isa};
 use super::{KernelError, RowsShape};
 
 /// √(2/π), the GELU tanh-approximation constant.
@@ -88,15 +90,18 @@ pub fn softmax_rows_f32(shape: RowsShape, x: &mut [f32]) -> Result<(), KernelErr
 /// Softmax of one row in place (the kernel of [`softmax_rows_f32`]; shared
 /// by attention).
 pub(crate) fn softmax_row(row: &mut [f32]) {
+    softmax_row_isa(isa::detected(), row);
+}
+
+/// [`softmax_row`] with the instruction set `isa` for its `expf`s: the
+/// same f32 values (`x_i − m`, then [`expf_in_place`]'s bit-exact
+/// `libm::expf`), the same index-order sum and divisions at every level.
+pub(crate) fn softmax_row_isa(isa: Isa, row: &mut [f32]) {
     let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-    let mut sum = 0.0f32;
-    for v in row.iter_mut() {
-        *v = libm::expf(*v - m);
-        sum += *v;
-    }
-    for v in row.iter_mut() {
-        *v /= sum;
-    }
+    row.iter_mut().for_each(|v| *v -= m);
+    expf_in_place(isa, row);
+    let sum = row.iter().fold(0.0f32, |s, &v| s + v);
+    row.iter_mut().for_each(|v| *v /= sum);
 }
 
 #[cfg(test)]
@@ -188,6 +193,67 @@ mod tests {
         let mut x = [f32::MAX, f32::MAX, -f32::MAX];
         softmax_rows_f32(RowsShape { rows: 1, cols: 3 }, &mut x).unwrap();
         assert_eq!(x, [0.5, 0.5, 0.0]);
+    }
+
+    /// The scalar definition: `expf(x_i − m)` by `libm`, summed in order.
+    fn softmax_row_libm(row: &mut [f32]) {
+        let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0.0f32;
+        for v in row.iter_mut() {
+            *v = libm::expf(*v - m);
+            sum += *v;
+        }
+        for v in row.iter_mut() {
+            *v /= sum;
+        }
+    }
+
+    /// Every level's softmax equals the scalar libm one bit for bit (NaN:
+    /// both NaN) on rows of every length 1..=300, with ±inf, ±f32::MAX,
+    /// NaN, large spreads and ties mixed in.
+    #[test]
+    fn softmax_every_isa_equals_scalar_libm() {
+        const SPECIAL: [f32; 8] = [
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::MAX,
+            -f32::MAX,
+            f32::NAN,
+            0.0,
+            -0.0,
+            1e-30,
+        ];
+        let mut rng = Rng::new(0x50f7);
+        for isa in crate::kernels::opt::isa::Isa::available() {
+            for len in 1..=300 {
+                for case in 0..4 {
+                    let mut x = [0.0f32; 300];
+                    let x = &mut x[..len];
+                    let spread = [1.0, 30.0, 200.0, 1e30][case];
+                    rng.fill_f32(x, -spread, spread);
+                    if case >= 2 {
+                        // A few specials (NaN only sometimes: it poisons the row).
+                        for _ in 0..rng.range_usize(0, 3) {
+                            let s = SPECIAL[rng.range_usize(0, SPECIAL.len() - 1)];
+                            if !s.is_nan() || len % 7 == 0 {
+                                x[rng.range_usize(0, len - 1)] = s;
+                            }
+                        }
+                    }
+                    let mut want = [0.0f32; 300];
+                    let want = &mut want[..len];
+                    want.copy_from_slice(x);
+                    softmax_row_libm(want);
+                    softmax_row_isa(isa, x);
+                    for (i, (&v, &w)) in x.iter().zip(want.iter()).enumerate() {
+                        assert!(
+                            v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                            "{isa:?} len {len} case {case} [{i}]: {v:e} vs {w:e}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]

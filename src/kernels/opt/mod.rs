@@ -6,6 +6,7 @@
 
 mod attention_s8_fast;
 mod conv2d_s8_fast;
+mod expf_x8;
 mod gemm_s8;
 pub mod isa;
 mod linear_s8_fast;
@@ -18,6 +19,7 @@ pub(crate) use attention_s8_fast::{attention_s8_fast_isa, Args as AttnArgs};
 #[cfg(test)]
 pub(crate) use conv2d_s8_fast::conv2d_s8_fast_isa;
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
+pub(crate) use expf_x8::expf_in_place;
 pub use gemm_s8::COLS;
 pub(crate) use linear_s8_fast::store_block;
 pub use linear_s8_fast::{

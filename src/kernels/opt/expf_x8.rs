@@ -1,0 +1,255 @@
+//! `e^x` over a slice, bit-identical to `libm::expf` (libm 0.2.16: FreeBSD
+//! `e_expf` in f32 arithmetic, then `scalbnf`). The portable level is
+//! `libm::expf` itself; on x86_64 with AVX2, [`x86::expf_x8`] evaluates the
+//! same f32 operations 8 lanes at a time: libm's branches on `|x|` become
+//! per-lane selects, and `scalbnf`'s two-step scale becomes two multiplies
+//! (the first by 1.0, exact, where libm skips it). Only `avx2` is enabled,
+//! so no multiply-add is ever fused and every operation rounds as libm's.
+
+use super::isa::{self, Isa};
+
+/// `x[i] = libm::expf(x[i])` for every element, with the instruction set
+/// `isa` (clamped to [`isa::detected`]; the tests run every level).
+pub(crate) fn expf_in_place(isa: Isa, x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::detected()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        unsafe { x86::expf_avx2(x) };
+        return;
+    }
+    let _ = isa;
+    x.iter_mut().for_each(|v| *v = libm::expf(*v));
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod x86 {
+    #![allow(unsafe_code)]
+
+    use core::arch::x86_64::{
+        __m256, _mm256_add_epi32, _mm256_add_ps, _mm256_and_ps, _mm256_and_si256,
+        _mm256_andnot_si256, _mm256_blendv_ps, _mm256_castps_si256, _mm256_castsi256_ps,
+        _mm256_cmpgt_epi32, _mm256_cvtepi32_ps, _mm256_cvttps_epi32, _mm256_div_ps,
+        _mm256_loadu_ps, _mm256_mul_ps, _mm256_or_ps, _mm256_or_si256, _mm256_set1_epi32,
+        _mm256_set1_ps, _mm256_setzero_ps, _mm256_slli_epi32, _mm256_srai_epi32, _mm256_storeu_ps,
+        _mm256_sub_epi32, _mm256_sub_ps,
+    };
+
+    // libm's constants (expf.rs), as bits.
+    const LN2_HI: f32 = f32::from_bits(0x3f31_7200);
+    const LN2_LO: f32 = f32::from_bits(0x35bf_be8e);
+    const INV_LN2: f32 = f32::from_bits(0x3fb8_aa3b);
+    const P1: f32 = f32::from_bits(0x3e2a_aa8f);
+    const P2: f32 = f32::from_bits(0xbb35_5215);
+
+    /// [`super::expf_in_place`] compiled for AVX2: whole 8-lane chunks,
+    /// then the tail through a zero-padded chunk (`expf(0)` is harmless).
+    #[target_feature(enable = "avx2")]
+    pub(super) fn expf_avx2(x: &mut [f32]) {
+        let (chunks, tail) = x.as_chunks_mut::<8>();
+        for c in chunks {
+            *c = expf_arr(*c);
+        }
+        if !tail.is_empty() {
+            let mut pad = [0.0f32; 8];
+            pad.iter_mut().zip(tail.iter()).for_each(|(p, &v)| *p = v);
+            let r = expf_arr(pad);
+            tail.iter_mut().zip(r).for_each(|(t, v)| *t = v);
+        }
+    }
+
+    /// [`expf_x8`] on an array.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    fn expf_arr(a: [f32; 8]) -> [f32; 8] {
+        let mut r = [0.0f32; 8];
+        // SAFETY: both arrays hold the 8 f32 an unaligned ymm access
+        // touches.
+        unsafe { _mm256_storeu_ps(r.as_mut_ptr(), expf_x8(_mm256_loadu_ps(a.as_ptr()))) };
+        r
+    }
+
+    /// `libm::expf` of each lane, bit for bit (NaN lanes return the input
+    /// NaN, as libm does). Every lane computes libm's main path; the
+    /// special-case lanes take their own value at the end.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(crate) fn expf_x8(x: __m256) -> __m256 {
+        let (i, f) = (_mm256_set1_epi32, _mm256_set1_ps);
+        let mask = _mm256_castsi256_ps;
+        let bits = _mm256_castps_si256(x);
+        // |x|'s bits (0 ..= 0x7fffffff: signed compares are unsigned ones).
+        let hx = _mm256_and_si256(bits, i(0x7fff_ffff));
+        let neg = _mm256_srai_epi32::<31>(bits); // all ones where x < 0
+        let above = |c: i32| _mm256_cmpgt_epi32(hx, i(c));
+        let nan = above(0x7f80_0000);
+        // x ≥ 88.722839 (x's bits as i32: negative x are below 0): x · 2^127.
+        let over = _mm256_cmpgt_epi32(bits, i(0x42b1_7217));
+        // x ≤ −103.972084: 0.
+        let under = _mm256_and_si256(above(0x42cf_f1b4), neg);
+        // |x| ≤ 2^−14: 1 + x.
+        let tiny = _mm256_cmpgt_epi32(i(0x3900_0001), hx);
+
+        // k: `(INV_LN2·x ± 0.5) as i32` (truncating) beyond 1.5 ln2, ±1
+        // beyond 0.5 ln2, else 0 (then hi = x and lo = 0 exactly: libm's
+        // k = 0 branch).
+        let half = _mm256_or_ps(f(0.5), _mm256_and_ps(x, f(-0.0)));
+        let kr = _mm256_cvttps_epi32(_mm256_add_ps(_mm256_mul_ps(f(INV_LN2), x), half));
+        let k1 = _mm256_and_si256(above(0x3eb1_7218), _mm256_or_si256(neg, i(1)));
+        let big = above(0x3f85_1592);
+        let k = _mm256_or_si256(_mm256_and_si256(big, kr), _mm256_andnot_si256(big, k1));
+        let kf = _mm256_cvtepi32_ps(k);
+        let hi = _mm256_sub_ps(x, _mm256_mul_ps(kf, f(LN2_HI)));
+        let lo = _mm256_mul_ps(kf, f(LN2_LO));
+        let xr = _mm256_sub_ps(hi, lo);
+
+        // The primary range, in libm's operation order.
+        let xx = _mm256_mul_ps(xr, xr);
+        let c = _mm256_sub_ps(
+            xr,
+            _mm256_mul_ps(xx, _mm256_add_ps(f(P1), _mm256_mul_ps(xx, f(P2)))),
+        );
+        let q = _mm256_div_ps(_mm256_mul_ps(xr, c), _mm256_sub_ps(f(2.0), c));
+        let y = _mm256_add_ps(f(1.0), _mm256_add_ps(_mm256_sub_ps(q, lo), hi));
+
+        // scalbnf(y, k), k in −150 ..= 128 here: k > 127 pre-scales by
+        // 2^127, k < −126 by 2^−102, so the second factor 2^n is normal.
+        let k_hi = _mm256_cmpgt_epi32(k, i(127));
+        let k_lo = _mm256_cmpgt_epi32(i(-126), k);
+        let p127 = f(f32::from_bits(0x7f00_0000));
+        let pre = _mm256_blendv_ps(f(1.0), p127, mask(k_hi));
+        let pre = _mm256_blendv_ps(pre, f(f32::from_bits(0x0c80_0000)), mask(k_lo));
+        let n = _mm256_sub_epi32(k, _mm256_and_si256(k_hi, i(127)));
+        let n = _mm256_add_epi32(n, _mm256_and_si256(k_lo, i(102)));
+        let scale = mask(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, i(127))));
+        let r = _mm256_mul_ps(_mm256_mul_ps(y, pre), scale);
+
+        let r = _mm256_blendv_ps(r, _mm256_add_ps(f(1.0), x), mask(tiny));
+        let r = _mm256_blendv_ps(r, _mm256_setzero_ps(), mask(under));
+        let r = _mm256_blendv_ps(r, _mm256_mul_ps(x, p127), mask(over));
+        _mm256_blendv_ps(r, x, mask(nan))
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::*;
+
+    /// Bit-identical, or both NaN.
+    fn same(a: f32, b: f32) -> bool {
+        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())
+    }
+
+    /// `expf_in_place` at `isa` over `bits` equals `libm::expf` per element.
+    fn check(isa: Isa, bits: impl Iterator<Item = u32>) {
+        let mut buf = [0.0f32; 1024];
+        let mut n = 0;
+        let run = |buf: &mut [f32]| {
+            let mut y = [0.0f32; 1024];
+            let y = &mut y[..buf.len()];
+            y.copy_from_slice(buf);
+            expf_in_place(isa, y);
+            for (&x, &v) in buf.iter().zip(y.iter()) {
+                let want = libm::expf(x);
+                assert!(
+                    same(v, want),
+                    "{isa:?} expf({x:e} = {:#010x}) = {v:e} ({:#010x}), libm {want:e} ({:#010x})",
+                    x.to_bits(),
+                    v.to_bits(),
+                    want.to_bits()
+                );
+            }
+        };
+        for b in bits {
+            buf[n] = f32::from_bits(b);
+            n += 1;
+            if n == buf.len() {
+                run(&mut buf);
+                n = 0;
+            }
+        }
+        run(&mut buf[..n]);
+    }
+
+    /// Every 4096th bit pattern of the whole f32 range (both signs, NaN and
+    /// inf included), each block's low bits varied, at every level.
+    #[test]
+    fn sweep_equals_libm() {
+        let step = if cfg!(miri) { 1 << 24 } else { 1 << 12 };
+        for isa in Isa::available() {
+            let pats = (0..(1u64 << 32) / step).map(|i| {
+                let i = i as u32;
+                i.wrapping_mul(step as u32) | (i.wrapping_mul(0x9e37) & (step as u32 - 1))
+            });
+            check(isa, pats);
+        }
+    }
+
+    /// libm's branch thresholds and the values around them, both signs:
+    /// ±0, the smallest subnormal, 2^−14, 0.5 ln2, 1.5 ln2, the underflow
+    /// start −87.33655, the zero result −103.972084, overflow 88.722839,
+    /// subnormal results, ±inf, NaN.
+    #[test]
+    fn boundaries_equal_libm() {
+        const EDGES: [u32; 14] = [
+            0,
+            1,
+            0x0080_0000,
+            0x3900_0000,
+            0x3eb1_7218,
+            0x3f31_7218,
+            0x3f85_1592,
+            0x42ae_ac50,
+            0x42b1_7218,
+            0x42b8_0000, // −92: subnormal result
+            0x42c8_0000, // −100: subnormal result
+            0x42cf_f1b5,
+            0x7f80_0000,
+            0x7fc0_0000,
+        ];
+        for isa in Isa::available() {
+            let near = EDGES.iter().flat_map(|&b| {
+                (-8i32..=8).flat_map(move |d| {
+                    let m = b.wrapping_add_signed(d) & 0x7fff_ffff;
+                    [m, m | 0x8000_0000]
+                })
+            });
+            check(isa, near);
+            // The subnormal-result range, densely: x in [−103.98, −87.3].
+            check(
+                isa,
+                (0x42ae_0000u32..0x42d0_0000)
+                    .step_by(7)
+                    .map(|b| b | 0x8000_0000),
+            );
+        }
+    }
+
+    /// Every length 0..=40 (whole chunks and each tail), every level.
+    #[test]
+    fn every_length_equals_libm() {
+        let mut rng = crate::kernels::testutil::Rng::new(0xe8f);
+        for isa in Isa::available() {
+            for len in 0..=40 {
+                let mut x = [0.0f32; 40];
+                rng.fill_f32(&mut x[..len], -110.0, 90.0);
+                let orig = x;
+                expf_in_place(isa, &mut x[..len]);
+                for (&v, &o) in x[..len].iter().zip(&orig[..len]) {
+                    assert!(same(v, libm::expf(o)), "{isa:?} len {len} x {o}");
+                }
+                assert_eq!(x[len..], orig[len..], "written past the slice");
+            }
+        }
+    }
+
+    /// All 2^32 bit patterns at the detected level (release: ~1 min;
+    /// `cargo test --release -p diffrefiner --lib expf_x8 -- --ignored`).
+    #[test]
+    #[ignore]
+    fn exhaustive_equals_libm() {
+        check(isa::detected(), 0..=u32::MAX);
+    }
+}
