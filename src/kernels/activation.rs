@@ -4,6 +4,8 @@
 
 use super::opt::expf_in_place;
 use super::opt::isa::{self, Isa};
+#[cfg(target_arch = "x86_64")]
+use super::opt::softmax_row_avx2;
 use super::{KernelError, RowsShape};
 
 /// √(2/π), the GELU tanh-approximation constant.
@@ -38,10 +40,12 @@ pub fn gelu_f32(x: &mut [f32]) {
 
 /// Logistic sigmoid `1 / (1 + exp(−x))` via `libm::expf` (→ 0 for very
 /// negative x, 1 for very positive x, never NaN for non-NaN input).
+/// The `expf`s run 8 wide where the CPU allows ([`expf_in_place`]: the
+/// same bits as `libm::expf`, so the same values as [`sigmoid`]).
 pub fn sigmoid_f32(x: &mut [f32]) {
-    for v in x {
-        *v = sigmoid(*v);
-    }
+    x.iter_mut().for_each(|v| *v = -*v);
+    expf_in_place(isa::detected(), x);
+    x.iter_mut().for_each(|v| *v = 1.0 / (1.0 + *v));
 }
 
 /// Scalar sigmoid (see [`sigmoid_f32`]).
@@ -93,14 +97,45 @@ pub(crate) fn softmax_row(row: &mut [f32]) {
     softmax_row_isa(isa::detected(), row);
 }
 
-/// [`softmax_row`] with the instruction set `isa` for its `expf`s: the
-/// same f32 values (`x_i − m`, then [`expf_in_place`]'s bit-exact
-/// `libm::expf`), the same index-order sum and divisions at every level.
+/// [`softmax_row`] with the instruction set `isa` for its `expf`s (the
+/// bit-exact [`expf_x8`](super::opt) on AVX2): the same f32 values at every
+/// level.
 pub(crate) fn softmax_row_isa(isa: Isa, row: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::detected()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        unsafe { softmax_row_avx2(row) };
+        return;
+    }
+    let _ = isa;
+    softmax_row_by(row, |a| a.map(libm::expf));
+}
+
+/// The softmax with `exp8` (`libm::expf` of 8 lanes, bit for bit) 8 at a
+/// time: `e_i = expf(x_i − m)`, the sum in index order, then `e_i / s`.
+/// Inlined into each level's entry so the lane loops use its registers.
+#[inline(always)]
+pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8]) {
     let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-    row.iter_mut().for_each(|v| *v -= m);
-    expf_in_place(isa, row);
-    let sum = row.iter().fold(0.0f32, |s, &v| s + v);
+    let (chunks, tail) = row.as_chunks_mut::<8>();
+    let mut sum = 0.0f32;
+    for c in chunks {
+        *c = exp8(c.map(|v| v - m));
+        sum = c.iter().fold(sum, |s, &v| s + v);
+    }
+    if !tail.is_empty() {
+        // Lanes past the row are 0 (their expf is not summed).
+        let mut pad = [0.0f32; 8];
+        pad.iter_mut()
+            .zip(tail.iter())
+            .for_each(|(p, &v)| *p = v - m);
+        for (t, v) in tail.iter_mut().zip(exp8(pad)) {
+            *t = v;
+            sum += v;
+        }
+    }
     row.iter_mut().for_each(|v| *v /= sum);
 }
 
@@ -193,6 +228,36 @@ mod tests {
         let mut x = [f32::MAX, f32::MAX, -f32::MAX];
         softmax_rows_f32(RowsShape { rows: 1, cols: 3 }, &mut x).unwrap();
         assert_eq!(x, [0.5, 0.5, 0.0]);
+    }
+
+    /// The slice sigmoid (8-wide `expf` where available) equals the scalar
+    /// one bit for bit, every tail length, extremes and NaN included.
+    #[test]
+    fn sigmoid_slice_equals_scalar() {
+        let mut rng = Rng::new(0x5196);
+        let mut x = [0.0f32; 203];
+        rng.fill_f32(&mut x, -120.0, 120.0);
+        x[..8].copy_from_slice(&[
+            0.0,
+            -0.0,
+            f32::INFINITY,
+            -f32::INFINITY,
+            f32::NAN,
+            1e-8,
+            88.8,
+            -104.0,
+        ]);
+        for len in [0, 1, 7, 8, 9, 64, 203] {
+            let mut y = x;
+            sigmoid_f32(&mut y[..len]);
+            for (&v, &o) in y[..len].iter().zip(&x) {
+                let w = sigmoid(o);
+                assert!(
+                    v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                    "{o}: {v} vs {w}"
+                );
+            }
+        }
     }
 
     /// The scalar definition: `expf(x_i − m)` by `libm`, summed in order.

@@ -27,6 +27,7 @@ pub(crate) fn expf_in_place(isa: Isa, x: &mut [f32]) {
 pub(crate) mod x86 {
     #![allow(unsafe_code)]
 
+    use crate::kernels::activation::softmax_row_by;
     use core::arch::x86_64::{
         __m256, _mm256_add_epi32, _mm256_add_ps, _mm256_and_ps, _mm256_and_si256,
         _mm256_andnot_si256, _mm256_blendv_ps, _mm256_castps_si256, _mm256_castsi256_ps,
@@ -57,6 +58,12 @@ pub(crate) mod x86 {
             let r = expf_arr(pad);
             tail.iter_mut().zip(r).for_each(|(t, v)| *t = v);
         }
+    }
+
+    /// [`softmax_row_by`] compiled for AVX2, 8 `expf`s per [`expf_x8`].
+    #[target_feature(enable = "avx2")]
+    pub(crate) fn softmax_row_avx2(row: &mut [f32]) {
+        softmax_row_by(row, |a| expf_arr(a));
     }
 
     /// [`expf_x8`] on an array.

@@ -20,6 +20,8 @@ pub(crate) use attention_s8_fast::{attention_s8_fast_isa, Args as AttnArgs};
 pub(crate) use conv2d_s8_fast::conv2d_s8_fast_isa;
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub(crate) use expf_x8::expf_in_place;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use expf_x8::x86::softmax_row_avx2;
 pub use gemm_s8::COLS;
 pub(crate) use linear_s8_fast::store_block;
 pub use linear_s8_fast::{
