@@ -126,11 +126,10 @@ pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8
         sum = c.iter().fold(sum, |s, &v| s + v);
     }
     if !tail.is_empty() {
-        // Lanes past the row are 0 (their expf is not summed).
-        let mut pad = [0.0f32; 8];
-        pad.iter_mut()
-            .zip(tail.iter())
-            .for_each(|(p, &v)| *p = v - m);
+        // Lanes past the row are 0 (their expf is not summed). Built lane
+        // by lane: a masked store and a vector reload stalled (the reload
+        // cannot be forwarded from the store buffer).
+        let pad = core::array::from_fn(|i| tail.get(i).map_or(0.0, |&v| v - m));
         for (t, v) in tail.iter_mut().zip(exp8(pad)) {
             *t = v;
             sum += v;

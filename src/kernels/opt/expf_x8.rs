@@ -53,8 +53,7 @@ pub(crate) mod x86 {
             *c = expf_arr(*c);
         }
         if !tail.is_empty() {
-            let mut pad = [0.0f32; 8];
-            pad.iter_mut().zip(tail.iter()).for_each(|(p, &v)| *p = v);
+            let pad = core::array::from_fn(|i| tail.get(i).copied().unwrap_or(0.0));
             let r = expf_arr(pad);
             tail.iter_mut().zip(r).for_each(|(t, v)| *t = v);
         }
