@@ -6,14 +6,14 @@
 //! (the first by 1.0, exact, where libm skips it). Only `avx2` is enabled,
 //! so no multiply-add is ever fused and every operation rounds as libm's.
 
-use super::isa::{self, Isa};
+use super::isa::Isa;
 
 /// `x[i] = libm::expf(x[i])` for every element, with the instruction set
-/// `isa` (clamped to [`isa::detected`]; the tests run every level).
+/// `isa` (clamped to [`detected`](super::isa::detected); the tests run every level).
 pub(crate) fn expf_in_place(isa: Isa, x: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    if isa.min(isa::detected()) >= Isa::Avx2 {
+    if isa.min(super::isa::detected()) >= Isa::Avx2 {
         // SAFETY: the level is at most `isa::detected()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
         unsafe { x86::expf_avx2(x) };
@@ -256,6 +256,6 @@ mod tests {
     #[test]
     #[ignore]
     fn exhaustive_equals_libm() {
-        check(isa::detected(), 0..=u32::MAX);
+        check(crate::kernels::opt::isa::detected(), 0..=u32::MAX);
     }
 }
