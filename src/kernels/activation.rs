@@ -2,6 +2,10 @@
 //! activation never changes a length, and in-place saves a RAM buffer); for
 //! an out-of-place call copy first.
 
+use super::opt::expf_in_place;
+use super::opt::isa::{self, Isa};
+#[cfg(target_arch = "x86_64")]
+use super::opt::softmax_row_avx2;
 use super::{KernelError, RowsShape};
 
 /// √(2/π), the GELU tanh-approximation constant.
@@ -36,10 +40,12 @@ pub fn gelu_f32(x: &mut [f32]) {
 
 /// Logistic sigmoid `1 / (1 + exp(−x))` via `libm::expf` (→ 0 for very
 /// negative x, 1 for very positive x, never NaN for non-NaN input).
+/// The `expf`s run 8 wide where the CPU allows ([`expf_in_place`]: the
+/// same bits as `libm::expf`, so the same values as [`sigmoid`]).
 pub fn sigmoid_f32(x: &mut [f32]) {
-    for v in x {
-        *v = sigmoid(*v);
-    }
+    x.iter_mut().for_each(|v| *v = -*v);
+    expf_in_place(isa::detected(), x);
+    x.iter_mut().for_each(|v| *v = 1.0 / (1.0 + *v));
 }
 
 /// Scalar sigmoid (see [`sigmoid_f32`]).
@@ -88,15 +94,48 @@ pub fn softmax_rows_f32(shape: RowsShape, x: &mut [f32]) -> Result<(), KernelErr
 /// Softmax of one row in place (the kernel of [`softmax_rows_f32`]; shared
 /// by attention).
 pub(crate) fn softmax_row(row: &mut [f32]) {
+    softmax_row_isa(isa::detected(), row);
+}
+
+/// [`softmax_row`] with the instruction set `isa` for its `expf`s (the
+/// bit-exact [`expf_x8`](super::opt) on AVX2): the same f32 values at every
+/// level.
+pub(crate) fn softmax_row_isa(isa: Isa, row: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::detected()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        unsafe { softmax_row_avx2(row) };
+        return;
+    }
+    let _ = isa;
+    softmax_row_by(row, |a| a.map(libm::expf));
+}
+
+/// The softmax with `exp8` (`libm::expf` of 8 lanes, bit for bit) 8 at a
+/// time: `e_i = expf(x_i − m)`, the sum in index order, then `e_i / s`.
+/// Inlined into each level's entry so the lane loops use its registers.
+#[inline(always)]
+pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8]) {
     let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let (chunks, tail) = row.as_chunks_mut::<8>();
     let mut sum = 0.0f32;
-    for v in row.iter_mut() {
-        *v = libm::expf(*v - m);
-        sum += *v;
+    for c in chunks {
+        *c = exp8(c.map(|v| v - m));
+        sum = c.iter().fold(sum, |s, &v| s + v);
     }
-    for v in row.iter_mut() {
-        *v /= sum;
+    if !tail.is_empty() {
+        // Lanes past the row are 0 (their expf is not summed). Built lane
+        // by lane: a masked store and a vector reload stalled (the reload
+        // cannot be forwarded from the store buffer).
+        let pad = core::array::from_fn(|i| tail.get(i).map_or(0.0, |&v| v - m));
+        for (t, v) in tail.iter_mut().zip(exp8(pad)) {
+            *t = v;
+            sum += v;
+        }
     }
+    row.iter_mut().for_each(|v| *v /= sum);
 }
 
 #[cfg(test)]
@@ -188,6 +227,97 @@ mod tests {
         let mut x = [f32::MAX, f32::MAX, -f32::MAX];
         softmax_rows_f32(RowsShape { rows: 1, cols: 3 }, &mut x).unwrap();
         assert_eq!(x, [0.5, 0.5, 0.0]);
+    }
+
+    /// The slice sigmoid (8-wide `expf` where available) equals the scalar
+    /// one bit for bit, every tail length, extremes and NaN included.
+    #[test]
+    fn sigmoid_slice_equals_scalar() {
+        let mut rng = Rng::new(0x5196);
+        let mut x = [0.0f32; 203];
+        rng.fill_f32(&mut x, -120.0, 120.0);
+        x[..8].copy_from_slice(&[
+            0.0,
+            -0.0,
+            f32::INFINITY,
+            -f32::INFINITY,
+            f32::NAN,
+            1e-8,
+            88.8,
+            -104.0,
+        ]);
+        for len in [0, 1, 7, 8, 9, 64, 203] {
+            let mut y = x;
+            sigmoid_f32(&mut y[..len]);
+            for (&v, &o) in y[..len].iter().zip(&x) {
+                let w = sigmoid(o);
+                assert!(
+                    v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                    "{o}: {v} vs {w}"
+                );
+            }
+        }
+    }
+
+    /// The scalar definition: `expf(x_i − m)` by `libm`, summed in order.
+    fn softmax_row_libm(row: &mut [f32]) {
+        let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0.0f32;
+        for v in row.iter_mut() {
+            *v = libm::expf(*v - m);
+            sum += *v;
+        }
+        for v in row.iter_mut() {
+            *v /= sum;
+        }
+    }
+
+    /// Every level's softmax equals the scalar libm one bit for bit (NaN:
+    /// both NaN) on rows of every length 1..=300, with ±inf, ±f32::MAX,
+    /// NaN, large spreads and ties mixed in.
+    #[test]
+    fn softmax_every_isa_equals_scalar_libm() {
+        const SPECIAL: [f32; 8] = [
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::MAX,
+            -f32::MAX,
+            f32::NAN,
+            0.0,
+            -0.0,
+            1e-30,
+        ];
+        let mut rng = Rng::new(0x50f7);
+        for isa in crate::kernels::opt::isa::Isa::available() {
+            for len in 1..=300 {
+                for case in 0..4 {
+                    let mut x = [0.0f32; 300];
+                    let x = &mut x[..len];
+                    let spread = [1.0, 30.0, 200.0, 1e30][case];
+                    rng.fill_f32(x, -spread, spread);
+                    if case >= 2 {
+                        // A few specials (NaN only sometimes: it poisons the row).
+                        for _ in 0..rng.range_usize(0, 3) {
+                            let s = SPECIAL[rng.range_usize(0, SPECIAL.len() - 1)];
+                            if !s.is_nan() || len % 7 == 0 {
+                                x[rng.range_usize(0, len - 1)] = s;
+                            }
+                        }
+                    }
+                    let mut want = [0.0f32; 300];
+                    let want = &mut want[..len];
+                    want.copy_from_slice(x);
+                    softmax_row_libm(want);
+                    softmax_row_isa(isa, x);
+                    for (i, (&v, &w)) in x.iter().zip(want.iter()).enumerate() {
+                        assert!(
+                            v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                            "{isa:?} len {len} case {case} [{i}]: {v:e} vs {w:e}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
