@@ -15,7 +15,7 @@ use crate::config::{
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
-use crate::kernels::{softmax_rows_f32, Conv2dShape, KernelError, MapShape, RowsShape};
+use crate::kernels::{softmax_cols, Conv2dShape, KernelError, MapShape};
 use crate::workspace::{carve, Perceived};
 
 /// Queries of the decoder: the agent queries, then the planning query.
@@ -242,38 +242,38 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         pooled.iter_mut().for_each(|v| *v = 0.0);
         let (pool_d, pool_a) = pooled.split_at_mut(FBEV_TOKENS);
         let ncls = NUM_SEM_CLASSES;
+        let isa = crate::kernels::opt::isa::detected();
         for (r, arg_row) in out.seg_argmax.chunks_exact_mut(SEG_W).enumerate() {
             let (xp, sp) = (cx.p(CONV_POINTS[0]), cx.p(Point::SegLogits));
             cx.b.pointwise_row_to_f32(&self.seg_s64, S64, s64, xp, r, g64, sp, cx.scratch)?;
-            let row16 = a16.get((r / 4) * ncls * FBEV_W..).unwrap_or(&[]);
-            let row32 = a32.get((r / 2) * ncls * S32.w..).unwrap_or(&[]);
-            let mut rowmask = [[0.0f32; FBEV_W]; 2];
-            for (q, arg) in arg_row.iter_mut().enumerate() {
-                let mut logits = [0.0f32; NUM_SEM_CLASSES];
-                for (c, l) in logits.iter_mut().enumerate() {
-                    let at = |m: &[f32], w: usize, col: usize| m.get(c * w + col).copied();
-                    let (a, b, g) = (
-                        at(row16, FBEV_W, q / 4),
-                        at(row32, S32.w, q / 2),
-                        at(g64, SEG_W, q),
-                    );
-                    *l = match (a, b, g) {
-                        (Some(a), Some(b), Some(g)) => (a + b) + g,
-                        _ => return Err(KernelError::InputLen.into()),
-                    };
+            // The row's logits `[class][col]`, in place in g64.
+            let (logits, _) = g64.as_chunks_mut::<SEG_W>();
+            if logits.len() != ncls {
+                return Err(KernelError::InputLen.into());
+            }
+            for (c, l) in logits.iter_mut().enumerate() {
+                let a = a16.get((r / 4 * ncls + c) * FBEV_W..).unwrap_or(&[]);
+                let b = a32.get((r / 2 * ncls + c) * S32.w..).unwrap_or(&[]);
+                if a.len() < FBEV_W || b.len() < S32.w {
+                    return Err(KernelError::InputLen.into());
                 }
-                *arg = argmax(&logits) as u8;
-                softmax_rows_f32(
-                    RowsShape {
-                        rows: 1,
-                        cols: ncls,
-                    },
-                    &mut logits,
-                )?;
-                let mask = |cls: [usize; 2]| {
-                    let p = |c: usize| logits.get(c).copied().unwrap_or(0.0);
-                    p(cls[0]) + p(cls[1])
-                };
+                for (q, g) in l.iter_mut().enumerate() {
+                    let at = |m: &[f32], i: usize| m.get(i).copied().unwrap_or(0.0);
+                    *g = (at(a, q / 4) + at(b, q / 2)) + *g;
+                }
+            }
+            for (q, arg) in arg_row.iter_mut().enumerate() {
+                let col: [f32; NUM_SEM_CLASSES] =
+                    core::array::from_fn(|c| logits.get(c).map_or(0.0, |l| l[q % SEG_W]));
+                *arg = argmax(&col) as u8;
+            }
+            // Every pixel's class softmax at once (the same bits as one
+            // `softmax_row` per pixel).
+            softmax_cols(isa, logits);
+            let p = |c: usize, q: usize| logits.get(c).map_or(0.0, |l| l[q % SEG_W]);
+            let mut rowmask = [[0.0f32; FBEV_W]; 2];
+            for q in 0..SEG_W {
+                let mask = |cls: [usize; 2]| p(cls[0], q) + p(cls[1], q);
                 // Sum of 4 columns, ×0.25 (the trainer's mean over a cell's columns).
                 if let Some(m) = rowmask[0].get_mut(q / 4) {
                     *m += mask(FGSIM_DRIVABLE_CLASSES);

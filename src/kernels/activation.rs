@@ -138,6 +138,37 @@ pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8
     row.iter_mut().for_each(|v| *v /= sum);
 }
 
+/// Softmax down every column of `x` (`[n][W]`: column `j` is one softmax
+/// over `x[0][j] … x[n − 1][j]`), with the instruction set `isa`. Each
+/// column gets exactly [`softmax_row`]'s operations in its order (the max
+/// folded from −∞, `expf(v − m)`, the sum in row order from 0.0, `e / s`),
+/// so the bits of transposing and calling it per column; the columns run
+/// side by side, which many short rows (the seg head's 7 classes per
+/// pixel) cannot do.
+pub(crate) fn softmax_cols<const W: usize>(isa: Isa, x: &mut [[f32; W]]) {
+    let mut m = [f32::NEG_INFINITY; W];
+    for r in x.iter() {
+        for (m, &v) in m.iter_mut().zip(r) {
+            *m = m.max(v);
+        }
+    }
+    let mut sum = [0.0f32; W];
+    for r in x.iter_mut() {
+        for (v, &m) in r.iter_mut().zip(&m) {
+            *v -= m;
+        }
+        expf_in_place(isa, r);
+        for (s, &v) in sum.iter_mut().zip(r.iter()) {
+            *s += v;
+        }
+    }
+    for r in x.iter_mut() {
+        for (v, &s) in r.iter_mut().zip(&sum) {
+            *v /= s;
+        }
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::indexing_slicing)]
 mod tests {
@@ -335,5 +366,57 @@ mod tests {
             softmax_rows_f32(RowsShape { rows: 0, cols: 0 }, &mut []),
             Ok(())
         );
+    }
+
+    /// Column softmaxes equal the scalar libm softmax of each column, bit
+    /// for bit, at every level: 1..=9 rows, widths 64 (the seg head's) and
+    /// 5, spreads up to 1e30, ±inf / ±MAX / ±0 mixed in.
+    #[test]
+    fn softmax_cols_equal_the_row_softmax_of_each_column() {
+        const SPECIAL: [f32; 6] = [f32::NEG_INFINITY, f32::MAX, -f32::MAX, 0.0, -0.0, 1e-30];
+        fn check<const W: usize>(rng: &mut Rng) {
+            for isa in crate::kernels::opt::isa::Isa::available() {
+                for n in 1..=9 {
+                    for case in 0..4 {
+                        let mut x = [[0.0f32; W]; 9];
+                        let x = &mut x[..n];
+                        let spread = [1.0, 30.0, 200.0, 1e30][case];
+                        for r in x.iter_mut() {
+                            rng.fill_f32(r, -spread, spread);
+                        }
+                        if case >= 2 {
+                            for _ in 0..rng.range_usize(1, 6) {
+                                let v = SPECIAL[rng.range_usize(0, SPECIAL.len() - 1)];
+                                x[rng.range_usize(0, n - 1)][rng.range_usize(0, W - 1)] = v;
+                            }
+                        }
+                        let mut want = [[0.0f32; W]; 9];
+                        for j in 0..W {
+                            let mut col = [0.0f32; 9];
+                            for i in 0..n {
+                                col[i] = x[i][j];
+                            }
+                            softmax_row_libm(&mut col[..n]);
+                            for i in 0..n {
+                                want[i][j] = col[i];
+                            }
+                        }
+                        softmax_cols(isa, x);
+                        for i in 0..n {
+                            for j in 0..W {
+                                let (v, w) = (x[i][j], want[i][j]);
+                                assert!(
+                                    v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                                    "{isa:?} n {n} case {case} [{i}][{j}]: {v:e} vs {w:e}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let mut rng = Rng::new(0xc015);
+        check::<64>(&mut rng);
+        check::<5>(&mut rng);
     }
 }

@@ -67,6 +67,7 @@ pub mod source;
 #[allow(clippy::indexing_slicing)]
 pub(crate) mod testutil;
 
+pub(crate) use activation::softmax_cols;
 pub use activation::{
     gelu_f32, mish_f32, relu_f32, relu_s8, sigmoid_f32, softmax_rows_f32, softplus, tanh_f32,
 };
