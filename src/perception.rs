@@ -241,47 +241,11 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         // (the trainer's order), then argmax and the pooled FGSIM masks.
         pooled.iter_mut().for_each(|v| *v = 0.0);
         let (pool_d, pool_a) = pooled.split_at_mut(FBEV_TOKENS);
-        let ncls = NUM_SEM_CLASSES;
         let isa = crate::kernels::opt::isa::detected();
         for (r, arg_row) in out.seg_argmax.chunks_exact_mut(SEG_W).enumerate() {
             let (xp, sp) = (cx.p(CONV_POINTS[0]), cx.p(Point::SegLogits));
             cx.b.pointwise_row_to_f32(&self.seg_s64, S64, s64, xp, r, g64, sp, cx.scratch)?;
-            // The row's logits `[class][col]`, in place in g64.
-            let (logits, _) = g64.as_chunks_mut::<SEG_W>();
-            if logits.len() != ncls {
-                return Err(KernelError::InputLen.into());
-            }
-            for (c, l) in logits.iter_mut().enumerate() {
-                let a = a16.get((r / 4 * ncls + c) * FBEV_W..).unwrap_or(&[]);
-                let b = a32.get((r / 2 * ncls + c) * S32.w..).unwrap_or(&[]);
-                if a.len() < FBEV_W || b.len() < S32.w {
-                    return Err(KernelError::InputLen.into());
-                }
-                for (q, g) in l.iter_mut().enumerate() {
-                    let at = |m: &[f32], i: usize| m.get(i).copied().unwrap_or(0.0);
-                    *g = (at(a, q / 4) + at(b, q / 2)) + *g;
-                }
-            }
-            for (q, arg) in arg_row.iter_mut().enumerate() {
-                let col: [f32; NUM_SEM_CLASSES] =
-                    core::array::from_fn(|c| logits.get(c).map_or(0.0, |l| l[q % SEG_W]));
-                *arg = argmax(&col) as u8;
-            }
-            // Every pixel's class softmax at once (the same bits as one
-            // `softmax_row` per pixel).
-            softmax_cols(isa, logits);
-            let p = |c: usize, q: usize| logits.get(c).map_or(0.0, |l| l[q % SEG_W]);
-            let mut rowmask = [[0.0f32; FBEV_W]; 2];
-            for q in 0..SEG_W {
-                let mask = |cls: [usize; 2]| p(cls[0], q) + p(cls[1], q);
-                // Sum of 4 columns, ×0.25 (the trainer's mean over a cell's columns).
-                if let Some(m) = rowmask[0].get_mut(q / 4) {
-                    *m += mask(FGSIM_DRIVABLE_CLASSES);
-                }
-                if let Some(m) = rowmask[1].get_mut(q / 4) {
-                    *m += mask(FGSIM_AGENT_CLASSES);
-                }
-            }
+            let rowmask = seg_pixels(isa, r, g64, a16, a32, arg_row)?;
             let cells = (r / 4) * FBEV_W;
             for (pool, rm) in [&mut *pool_d, &mut *pool_a].into_iter().zip(rowmask) {
                 for (p, m) in pool.iter_mut().skip(cells).zip(rm) {
@@ -473,6 +437,62 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         }
         Ok(())
     }
+}
+
+/// The 64-cell seg head's row `r` from its own logits `g64` (`[class][col]`,
+/// summed in place with the 16- and 32-cell ones: the trainer's order):
+/// each pixel's argmax into `arg_row`, then every pixel's class softmax at
+/// once (the same bits as one `softmax_row` per pixel), pooled into the
+/// row's FGSIM mask sums per 16-cell column. Its own frame (`inline(never)`):
+/// its arrays are not on the stack while the encoder's convs run (the
+/// Cortex-M7 stack budget).
+#[inline(never)]
+fn seg_pixels(
+    isa: crate::kernels::opt::isa::Isa,
+    r: usize,
+    g64: &mut [f32],
+    a16: &[f32],
+    a32: &[f32],
+    arg_row: &mut [u8],
+) -> Result<[[f32; FBEV_W]; 2], Error> {
+    let ncls = NUM_SEM_CLASSES;
+    // The row's logits `[class][col]`, in place in g64.
+    let (logits, _) = g64.as_chunks_mut::<SEG_W>();
+    if logits.len() != ncls {
+        return Err(KernelError::InputLen.into());
+    }
+    for (c, l) in logits.iter_mut().enumerate() {
+        let a = a16.get((r / 4 * ncls + c) * FBEV_W..).unwrap_or(&[]);
+        let b = a32.get((r / 2 * ncls + c) * S32.w..).unwrap_or(&[]);
+        if a.len() < FBEV_W || b.len() < S32.w {
+            return Err(KernelError::InputLen.into());
+        }
+        for (q, g) in l.iter_mut().enumerate() {
+            let at = |m: &[f32], i: usize| m.get(i).copied().unwrap_or(0.0);
+            *g = (at(a, q / 4) + at(b, q / 2)) + *g;
+        }
+    }
+    for (q, arg) in arg_row.iter_mut().enumerate() {
+        let col: [f32; NUM_SEM_CLASSES] =
+            core::array::from_fn(|c| logits.get(c).map_or(0.0, |l| l[q % SEG_W]));
+        *arg = argmax(&col) as u8;
+    }
+    // Every pixel's class softmax at once (the same bits as one
+    // `softmax_row` per pixel).
+    softmax_cols(isa, logits);
+    let p = |c: usize, q: usize| logits.get(c).map_or(0.0, |l| l[q % SEG_W]);
+    let mut rowmask = [[0.0f32; FBEV_W]; 2];
+    for q in 0..SEG_W {
+        let mask = |cls: [usize; 2]| p(cls[0], q) + p(cls[1], q);
+        // Sum of 4 columns, ×0.25 (the trainer's mean over a cell's columns).
+        if let Some(m) = rowmask[0].get_mut(q / 4) {
+            *m += mask(FGSIM_DRIVABLE_CLASSES);
+        }
+        if let Some(m) = rowmask[1].get_mut(q / 4) {
+            *m += mask(FGSIM_AGENT_CLASSES);
+        }
+    }
+    Ok(rowmask)
 }
 
 /// Index of the largest value, first on ties (the trainer's argmax).
