@@ -469,7 +469,8 @@ fn seg_pixels(
         }
         for (q, g) in l.iter_mut().enumerate() {
             let at = |m: &[f32], i: usize| m.get(i).copied().unwrap_or(0.0);
-            *g = (at(a, q / 4) + at(b, q / 2)) + *g;
+            // (a16 + a32) + g64: IEEE addition commutes, so `+=` keeps it.
+            *g += at(a, q / 4) + at(b, q / 2);
         }
     }
     for (q, arg) in arg_row.iter_mut().enumerate() {
