@@ -21,9 +21,10 @@ pub(crate) use conv2d_s8_fast::conv2d_s8_fast_isa;
 pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use deformable_s8_fast::deformable_s8_fast;
 pub use gemm_s8::COLS;
-pub(crate) use linear_s8_fast::store_block;
+pub(crate) use gemm_s8::{Out, Pairs};
 pub use linear_s8_fast::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
+pub(crate) use linear_s8_fast::{linear_s8_acc_out, store_block, store_pair};
 pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
-pub(crate) use requant_block::{requant_padded, Stage};
+pub(crate) use requant_block::{requant_pair, Stage};
