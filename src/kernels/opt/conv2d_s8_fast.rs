@@ -16,7 +16,7 @@ use super::gemm_s8::{fill_columns, gemm_s8, raw_into, Fill, Pairs, Tap, COLS};
 use super::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
 use super::requant_block::Lanes8;
-use super::requant_block::{requant_into, requant_pair_chans, store_into, Stage};
+use super::requant_block::{requant_into, store_into, PairTable, Stage};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::conv2d::tap_outputs;
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
@@ -145,6 +145,7 @@ pub(crate) fn conv2d_s8_fast_isa(
             own,
             at: (usize::MAX, 0, 0),
         };
+        let table = PairTable::new(isa, d.cout_g, |o| stage(bias, rq, oc0 + o));
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
         gemm_s8(
             isa,
@@ -154,13 +155,14 @@ pub(crate) fn conv2d_s8_fast_isa(
             npix,
             scratch,
             fill,
-            // Channel pairs: both stages in one pass, read once per block.
+            // Channel pairs: both stages in one pass, decoded once per
+            // product where the table takes them, else once per block.
             Pairs(
                 #[inline(always)]
                 |o, p0, acc: &[[i32; COLS]; 2], valid, twin| {
                     let oc = oc0 + o;
-                    let st = [stage(bias, rq, oc), stage(bias, rq, oc + 1)];
-                    let q = requant_pair_chans(isa, &st, acc);
+                    let st = || [stage(bias, rq, oc), stage(bias, rq, oc + 1)];
+                    let q = table.apply(isa, o, st, acc);
                     for (c, q) in q.iter().enumerate().take(1 + usize::from(twin)) {
                         let at = (oc + c) * npix + p0;
                         store_into(q, y.get_mut(at..at + valid).unwrap_or(&mut []));

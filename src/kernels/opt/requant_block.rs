@@ -160,6 +160,64 @@ pub(crate) fn requant_pair_chans(
     [q.map(|v| v[0]), q.map(|v| v[1])]
 }
 
+/// Most channel pairs a [`PairTable`] holds (the encoder convs' widths).
+#[cfg(target_arch = "x86_64")]
+const TABLE_PAIRS: usize = 32;
+
+/// A product's pair stages decoded once into AVX2 lanes (x86_64, `isa ≥
+/// AVX2`, at most 2 · [`TABLE_PAIRS`] channels; otherwise empty), for
+/// products whose many blocks repeat them (a conv: one block per 4
+/// pixels). [`PairTable::apply`] equals [`requant_pair_chans`].
+pub(crate) struct PairTable {
+    #[cfg(target_arch = "x86_64")]
+    lanes: [Option<x86::PairLanes>; TABLE_PAIRS],
+}
+
+impl PairTable {
+    /// The stages `stage(o)` of channels `o < n_out`.
+    #[inline(always)]
+    pub(crate) fn new(isa: Isa, n_out: usize, stage: impl Fn(usize) -> Stage) -> Self {
+        let _ = (isa, n_out, &stage);
+        #[cfg(target_arch = "x86_64")]
+        {
+            let mut lanes = [None; TABLE_PAIRS];
+            if isa >= Isa::Avx2 && n_out <= 2 * TABLE_PAIRS {
+                for (k, l) in lanes.iter_mut().enumerate().take(n_out.div_ceil(2)) {
+                    let (a, b) = (stage(2 * k).decoded(), stage(2 * k + 1).decoded());
+                    // SAFETY: `isa` is at most `isa::detected()`, which saw
+                    // AVX2 in cpuid (and the OS saving YMM state).
+                    #[allow(unsafe_code)]
+                    {
+                        *l = unsafe { x86::PairLanes::new(&a, &b) };
+                    }
+                }
+            }
+            Self { lanes }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Self {}
+    }
+
+    /// Channels `o` (even), `o + 1` on their block sums: from the table,
+    /// else [`requant_pair_chans`] of `stage()`.
+    #[inline(always)]
+    pub(crate) fn apply(
+        &self,
+        isa: Isa,
+        o: usize,
+        stage: impl FnOnce() -> [Stage; 2],
+        acc: &[[i32; COLS]; 2],
+    ) -> [[i8; COLS]; 2] {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(Some(l)) = self.lanes.get(o / 2) {
+            // SAFETY: entries exist only when `new` saw `isa ≥ AVX2`.
+            #[allow(unsafe_code)]
+            return unsafe { l.apply(acc) };
+        }
+        requant_pair_chans(isa, &stage(), acc)
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) use x86::Lanes8;
 
@@ -169,13 +227,13 @@ mod x86 {
     use core::arch::x86_64::{
         __m128i, _mm256_add_epi64, _mm256_blendv_epi8, _mm256_castsi256_si128, _mm256_cmpgt_epi64,
         _mm256_cvtepi32_epi64, _mm256_extracti128_si256, _mm256_mul_epi32,
-        _mm256_permutevar8x32_epi32, _mm256_set1_epi64x, _mm256_setr_epi32, _mm256_sll_epi64,
-        _mm256_srav_epi32, _mm256_srli_epi64, _mm_add_epi32, _mm_add_epi64, _mm_adds_epi16,
-        _mm_and_si128, _mm_andnot_si128, _mm_cmpgt_epi32, _mm_cvtsi128_si32, _mm_cvtsi32_si128,
-        _mm_max_epi16, _mm_min_epi16, _mm_mul_epu32, _mm_or_si128, _mm_packs_epi16,
-        _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32, _mm_set1_epi64x, _mm_setr_epi32,
-        _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32, _mm_srai_epi32, _mm_srli_epi64,
-        _mm_sub_epi32,
+        _mm256_permutevar8x32_epi32, _mm256_set1_epi64x, _mm256_set_m128i, _mm256_setr_epi32,
+        _mm256_sll_epi64, _mm256_sllv_epi32, _mm256_srav_epi32, _mm256_srli_epi64, _mm_add_epi32,
+        _mm_add_epi64, _mm_adds_epi16, _mm_and_si128, _mm_andnot_si128, _mm_cmpgt_epi32,
+        _mm_cvtsi128_si32, _mm_cvtsi32_si128, _mm_max_epi16, _mm_min_epi16, _mm_mul_epu32,
+        _mm_or_si128, _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32,
+        _mm_set1_epi64x, _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32,
+        _mm_srai_epi32, _mm_srli_epi64, _mm_sub_epi32,
     };
     use core::arch::x86_64::{
         __m256i, _mm256_add_epi32, _mm256_adds_epi16, _mm256_and_si256, _mm256_blend_epi32,
@@ -337,6 +395,93 @@ mod x86 {
     #[inline(always)]
     fn two16(a: i8, b: i8) -> i32 {
         (u32::from(i16::from(b) as u16) << 16 | u32::from(i16::from(a) as u16)) as i32
+    }
+
+    /// Two channels' decoded stages ([`ChannelRequant`]) in 8 i32 lanes,
+    /// channel 0's in the low 128 bits: [`Lanes8::scale`]'s steps with
+    /// per-lane shifts (`vpsllvd`, `vpsravd`), for [`super::PairTable`].
+    #[derive(Clone, Copy)]
+    pub(crate) struct PairLanes {
+        acc_lo: __m256i,
+        acc_hi: __m256i,
+        bias: __m256i,
+        fill: __m256i,
+        mult: __m256i,
+        mask: __m256i,
+        half: __m256i,
+        left: __m256i,
+        right: __m256i,
+        /// i16 lanes: the zero point and the i8 bounds.
+        zp: __m256i,
+        lo: __m256i,
+        hi: __m256i,
+    }
+
+    impl PairLanes {
+        /// `None` if either channel is a `reference` one (`mult ==
+        /// i32::MIN`).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn new(a: &ChannelRequant, b: &ChannelRequant) -> Option<Self> {
+            if a.reference || b.reference {
+                return None;
+            }
+            let two = |f: &dyn Fn(&ChannelRequant) -> i32| {
+                _mm256_set_m128i(_mm_set1_epi32(f(b)), _mm_set1_epi32(f(a)))
+            };
+            let two16 = |f: &dyn Fn(&ChannelRequant) -> i32| {
+                _mm256_set_m128i(_mm_set1_epi16(f(b) as i16), _mm_set1_epi16(f(a) as i16))
+            };
+            Some(Self {
+                acc_lo: two(&|c| c.acc_lo),
+                acc_hi: two(&|c| c.acc_hi),
+                bias: two(&|c| c.bias),
+                fill: two(&|c| c.fill),
+                mult: two(&|c| c.mult),
+                mask: two(&|c| c.mask),
+                half: two(&|c| c.half),
+                left: two(&|c| c.left as i32),
+                right: two(&|c| c.right as i32),
+                // `c.lo + c.zp` is `act_min`, in i8.
+                zp: two16(&|c| c.zp),
+                lo: two16(&|c| c.lo + c.zp),
+                hi: two16(&|c| c.hi + c.zp),
+            })
+        }
+
+        /// Both channels' outputs ([`super::requant_pair_chans`]).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn apply(&self, acc: &[[i32; COLS]; 2]) -> [[i8; COLS]; 2] {
+            // SAFETY: `acc` is 32 readable bytes (unaligned load).
+            #[allow(unsafe_code)]
+            let x = unsafe { _mm256_loadu_si256(acc.as_ptr().cast()) };
+            let over = _mm256_cmpgt_epi32(x, self.acc_hi);
+            let x = _mm256_min_epi32(_mm256_max_epi32(x, self.acc_lo), self.acc_hi);
+            let x = _mm256_add_epi32(x, self.bias);
+            let a = _mm256_sllv_epi32(x, self.left);
+            let a = _mm256_or_si256(a, _mm256_and_si256(over, self.fill));
+            let nudge = _mm256_set1_epi64x(1 << 30);
+            let even = _mm256_mul_epi32(a, self.mult);
+            let odd = _mm256_mul_epi32(_mm256_srli_epi64(a, 32), self.mult);
+            let even = _mm256_srli_epi64(_mm256_add_epi64(even, nudge), 31);
+            let odd = _mm256_slli_epi64(_mm256_add_epi64(odd, nudge), 1);
+            let h = _mm256_blend_epi32(even, odd, 0b1010_1010);
+            let q = _mm256_srav_epi32(h, self.right);
+            let rem = _mm256_and_si256(h, self.mask);
+            let thr = _mm256_sub_epi32(self.half, _mm256_srai_epi32(h, 31));
+            let r = _mm256_sub_epi32(q, _mm256_cmpgt_epi32(rem, thr));
+            // i16 [r0..4, twice | r4..8, twice], then bytes.
+            let v = _mm256_adds_epi16(_mm256_packs_epi32(r, r), self.zp);
+            let v = _mm256_min_epi16(_mm256_max_epi16(v, self.lo), self.hi);
+            let b = _mm256_packs_epi16(v, v);
+            let lo = _mm_cvtsi128_si32(_mm256_castsi256_si128(b));
+            let hi = _mm_cvtsi128_si32(_mm256_extracti128_si256(b, 1));
+            [
+                lo.to_le_bytes().map(|v| v as i8),
+                hi.to_le_bytes().map(|v| v as i8),
+            ]
+        }
     }
 
     /// One channel's stage broadcast to 8 i32 lanes, for AVX2 loops that
@@ -645,6 +790,13 @@ mod tests {
                 let rows: [[i8; 2]; COLS] = core::array::from_fn(|p| [want[0][p], want[1][p]]);
                 assert_eq!(got, rows, "{isa:?} {st:?} {acc:?}");
                 assert_eq!(requant_pair_chans(isa, &st, &acc), want, "{isa:?}");
+                // The table (pair 1 of 2: an odd product's dropped twin
+                // beside it), and its fallback for an out-of-range pair.
+                let table = PairTable::new(isa, 3, |o| st[(o + 1) % 2]);
+                let swap = [st[1], st[0]];
+                let got = table.apply(isa, 0, || swap, &[acc[1], acc[0]]);
+                assert_eq!(got, [want[1], want[0]], "{isa:?} table");
+                assert_eq!(table.apply(isa, 64, || st, &acc), want, "{isa:?}");
             }
         }
     }
