@@ -20,7 +20,8 @@ use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::{
-    isa, linear_s8_acc_out, requant_pair, store_block, store_pair, Out, Pairs, Stage, COLS,
+    isa, linear_s8_acc_out, requant_pair, store_block, store_pair, with_table, Out, PairTable,
+    Pairs, Stage, COLS, TABLE_ROWS,
 };
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
@@ -257,18 +258,30 @@ impl<'w> Int8Linear<'w> {
                     act_min: lo,
                     act_max: i8::MAX,
                 };
-                self.rows_blocks(x, xp, y.len(), |n| {
-                    // Both channels of a pair in one stage, stored as
-                    // adjacent bytes; `move`: the small captures live in
-                    // registers.
-                    Pairs(
-                        #[inline(always)]
-                        move |o, r0, acc: &[[i32; COLS]; 2], valid, twin| {
-                            let q = requant_pair(isa, &[stage(o), stage(o + 1)], acc);
-                            store_pair(y, n, o, r0, &q, valid, twin);
-                        },
-                    )
-                })
+                // Both channels of a pair in one stage, stored as adjacent
+                // bytes; the stages decoded once per product (a table) for
+                // products of many rows. `move`: the small captures live in
+                // registers.
+                let run = move |table: Option<&PairTable>| {
+                    self.rows_blocks(x, xp, y.len(), |n| {
+                        Pairs(
+                            #[inline(always)]
+                            move |o, r0, acc: &[[i32; COLS]; 2], valid, twin| {
+                                let st = || [stage(o), stage(o + 1)];
+                                let q = match table {
+                                    Some(t) => t.apply_rows(isa, o, st, acc),
+                                    None => requant_pair(isa, &st(), acc),
+                                };
+                                store_pair(y, n, o, r0, &q, valid, twin);
+                            },
+                        )
+                    })
+                };
+                if x.len() >= TABLE_ROWS * self.per_out {
+                    with_table(isa, self.out, stage, |t| run(Some(t)))
+                } else {
+                    run(None)
+                }
             }
             Emit::Mish(yp) => self.rows_blocks(x, xp, y.len(), |n| {
                 move |o: usize, r0: usize, acc: &[i32]| {

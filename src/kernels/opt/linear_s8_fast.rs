@@ -8,7 +8,7 @@
 
 use super::gemm_s8::{fill_columns, gemm_s8, Fill, Out, Pairs, Tap, COLS};
 use super::isa::{self, Isa};
-use super::requant_block::{requant_pair, Stage};
+use super::requant_block::{requant_pair, PairTable, Stage};
 use crate::kernels::linear::LinearShape;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -138,6 +138,24 @@ pub(crate) fn store_pair<T: Copy>(
             store_block(y, n, o + 1, r0, &q.map(|v| v[1]), valid);
         }
     }
+}
+
+/// Rows from which a linear's output stage takes a [`PairTable`]: 16
+/// blocks (building it, and its 24 KiB frame, cost more than they save
+/// on the proposal's and refiner's 20- and 32-row products: measured).
+pub(crate) const TABLE_ROWS: usize = 16 * COLS;
+
+/// `f` with the [`PairTable`] of `n_out` stages `stage(o)` at level `isa`,
+/// in its own frame (not inlined: the small products' callers keep a small
+/// one).
+#[inline(never)]
+pub(crate) fn with_table<R>(
+    isa: Isa,
+    n_out: usize,
+    stage: impl Fn(usize) -> Stage,
+    f: impl FnOnce(&PairTable) -> R,
+) -> R {
+    f(&PairTable::new(isa, n_out, stage))
 }
 
 /// Checks `x` against `in_dim`; the gemm's fill: row `r` of `x` is column

@@ -25,6 +25,8 @@ pub(crate) use gemm_s8::{Out, Pairs};
 pub use linear_s8_fast::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
-pub(crate) use linear_s8_fast::{linear_s8_acc_out, store_block, store_pair};
+pub(crate) use linear_s8_fast::{
+    linear_s8_acc_out, store_block, store_pair, with_table, TABLE_ROWS,
+};
 pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
-pub(crate) use requant_block::{requant_pair, Stage};
+pub(crate) use requant_block::{requant_pair, PairTable, Stage};

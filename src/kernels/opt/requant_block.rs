@@ -160,14 +160,16 @@ pub(crate) fn requant_pair_chans(
     [q.map(|v| v[0]), q.map(|v| v[1])]
 }
 
-/// Most channel pairs a [`PairTable`] holds (the encoder convs' widths).
+/// Most channel pairs a [`PairTable`] holds (128 channels: the encoder
+/// convs, the FFN; 24 KiB of stack).
 #[cfg(target_arch = "x86_64")]
-const TABLE_PAIRS: usize = 32;
+const TABLE_PAIRS: usize = 64;
 
 /// A product's pair stages decoded once into AVX2 lanes (x86_64, `isa ≥
 /// AVX2`, at most 2 · [`TABLE_PAIRS`] channels; otherwise empty), for
 /// products whose many blocks repeat them (a conv: one block per 4
-/// pixels). [`PairTable::apply`] equals [`requant_pair_chans`].
+/// pixels; a linear over many rows). [`PairTable::apply`] equals
+/// [`requant_pair_chans`], [`PairTable::apply_rows`] [`requant_pair`].
 pub(crate) struct PairTable {
     #[cfg(target_arch = "x86_64")]
     lanes: [Option<x86::PairLanes>; TABLE_PAIRS],
@@ -177,6 +179,7 @@ impl PairTable {
     /// The stages `stage(o)` of channels `o < n_out`.
     #[inline(always)]
     pub(crate) fn new(isa: Isa, n_out: usize, stage: impl Fn(usize) -> Stage) -> Self {
+        // (`Isa::Portable` gives an empty table.)
         let _ = (isa, n_out, &stage);
         #[cfg(target_arch = "x86_64")]
         {
@@ -216,6 +219,24 @@ impl PairTable {
         }
         requant_pair_chans(isa, &stage(), acc)
     }
+
+    /// [`Self::apply`] in [`requant_pair`]'s order (per column, the pair).
+    #[inline(always)]
+    pub(crate) fn apply_rows(
+        &self,
+        isa: Isa,
+        o: usize,
+        stage: impl FnOnce() -> [Stage; 2],
+        acc: &[[i32; COLS]; 2],
+    ) -> [[i8; 2]; COLS] {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(Some(l)) = self.lanes.get(o / 2) {
+            // SAFETY: entries exist only when `new` saw `isa ≥ AVX2`.
+            #[allow(unsafe_code)]
+            return unsafe { l.apply_rows(acc) };
+        }
+        requant_pair(isa, &stage(), acc)
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -230,10 +251,10 @@ mod x86 {
         _mm256_permutevar8x32_epi32, _mm256_set1_epi64x, _mm256_set_m128i, _mm256_setr_epi32,
         _mm256_sll_epi64, _mm256_sllv_epi32, _mm256_srav_epi32, _mm256_srli_epi64, _mm_add_epi32,
         _mm_add_epi64, _mm_adds_epi16, _mm_and_si128, _mm_andnot_si128, _mm_cmpgt_epi32,
-        _mm_cvtsi128_si32, _mm_cvtsi32_si128, _mm_max_epi16, _mm_min_epi16, _mm_mul_epu32,
-        _mm_or_si128, _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32,
-        _mm_set1_epi64x, _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32,
-        _mm_srai_epi32, _mm_srli_epi64, _mm_sub_epi32,
+        _mm_cvtsi128_si32, _mm_cvtsi128_si64, _mm_cvtsi32_si128, _mm_max_epi16, _mm_min_epi16,
+        _mm_mul_epu32, _mm_or_si128, _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16,
+        _mm_set1_epi32, _mm_set1_epi64x, _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64,
+        _mm_sra_epi32, _mm_srai_epi32, _mm_srli_epi64, _mm_sub_epi32, _mm_unpacklo_epi8,
     };
     use core::arch::x86_64::{
         __m256i, _mm256_add_epi32, _mm256_adds_epi16, _mm256_and_si256, _mm256_blend_epi32,
@@ -449,10 +470,11 @@ mod x86 {
             })
         }
 
-        /// Both channels' outputs ([`super::requant_pair_chans`]).
+        /// Both channels' outputs, packed: channel 0's 4 bytes in the low
+        /// dword of the first vector, channel 1's in that of the second.
         #[inline]
         #[target_feature(enable = "avx2")]
-        pub(crate) fn apply(&self, acc: &[[i32; COLS]; 2]) -> [[i8; COLS]; 2] {
+        fn bytes(&self, acc: &[[i32; COLS]; 2]) -> (__m128i, __m128i) {
             // SAFETY: `acc` is 32 readable bytes (unaligned load).
             #[allow(unsafe_code)]
             let x = unsafe { _mm256_loadu_si256(acc.as_ptr().cast()) };
@@ -475,12 +497,25 @@ mod x86 {
             let v = _mm256_adds_epi16(_mm256_packs_epi32(r, r), self.zp);
             let v = _mm256_min_epi16(_mm256_max_epi16(v, self.lo), self.hi);
             let b = _mm256_packs_epi16(v, v);
-            let lo = _mm_cvtsi128_si32(_mm256_castsi256_si128(b));
-            let hi = _mm_cvtsi128_si32(_mm256_extracti128_si256(b, 1));
-            [
-                lo.to_le_bytes().map(|v| v as i8),
-                hi.to_le_bytes().map(|v| v as i8),
-            ]
+            (_mm256_castsi256_si128(b), _mm256_extracti128_si256(b, 1))
+        }
+
+        /// Both channels' outputs ([`super::requant_pair_chans`]).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn apply(&self, acc: &[[i32; COLS]; 2]) -> [[i8; COLS]; 2] {
+            let (lo, hi) = self.bytes(acc);
+            let (lo, hi) = (_mm_cvtsi128_si32(lo), _mm_cvtsi128_si32(hi));
+            [lo, hi].map(|v| v.to_le_bytes().map(|b| b as i8))
+        }
+
+        /// Both channels' outputs interleaved ([`super::requant_pair`]).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn apply_rows(&self, acc: &[[i32; COLS]; 2]) -> [[i8; 2]; COLS] {
+            let (lo, hi) = self.bytes(acc);
+            let b = _mm_cvtsi128_si64(_mm_unpacklo_epi8(lo, hi)).to_le_bytes();
+            core::array::from_fn(|p| [b[2 * p] as i8, b[2 * p + 1] as i8])
         }
     }
 
@@ -796,7 +831,12 @@ mod tests {
                 let swap = [st[1], st[0]];
                 let got = table.apply(isa, 0, || swap, &[acc[1], acc[0]]);
                 assert_eq!(got, [want[1], want[0]], "{isa:?} table");
-                assert_eq!(table.apply(isa, 64, || st, &acc), want, "{isa:?}");
+                let rows_swapped: [[i8; 2]; COLS] =
+                    core::array::from_fn(|p| [want[1][p], want[0][p]]);
+                let got = table.apply_rows(isa, 0, || swap, &[acc[1], acc[0]]);
+                assert_eq!(got, rows_swapped, "{isa:?} table rows");
+                assert_eq!(table.apply(isa, 200, || st, &acc), want, "{isa:?}");
+                assert_eq!(table.apply_rows(isa, 200, || st, &acc), rows, "{isa:?}");
             }
         }
     }
