@@ -20,9 +20,11 @@ use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::{
-    isa, linear_s8_acc_out, requant_pair, store_block, store_pair, with_table, Out, PairTable,
-    Pairs, Stage, COLS, TABLE_ROWS,
+    isa, linear_s8_acc_out, requant_pair, store_block, store_pair, Out, PairTable, Pairs, Stage,
+    COLS,
 };
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::opt::{with_table, TABLE_ROWS};
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
     deformable_s8_fast, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
@@ -277,11 +279,13 @@ impl<'w> Int8Linear<'w> {
                         )
                     })
                 };
+                // x86_64 only: elsewhere the table is empty, and the second
+                // instantiation's frame would nest (Cortex-M7 stack budget).
+                #[cfg(target_arch = "x86_64")]
                 if x.len() >= TABLE_ROWS * self.per_out {
-                    with_table(isa, self.out, stage, |t| run(Some(t)))
-                } else {
-                    run(None)
+                    return with_table(isa, self.out, stage, |t| run(Some(t)));
                 }
+                run(None)
             }
             Emit::Mish(yp) => self.rows_blocks(x, xp, y.len(), |n| {
                 move |o: usize, r0: usize, acc: &[i32]| {

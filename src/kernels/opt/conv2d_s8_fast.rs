@@ -15,8 +15,10 @@
 use super::gemm_s8::{fill_columns, gemm_s8, raw_into, Fill, Pairs, Tap, COLS};
 use super::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
+use super::requant_block::requant_into;
+#[cfg(target_arch = "x86_64")]
 use super::requant_block::Lanes8;
-use super::requant_block::{requant_into, store_into, PairTable, Stage};
+use super::requant_block::{store_into, PairTable, Stage};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::conv2d::tap_outputs;
 use crate::kernels::conv2d::{tap_range, Conv2dShape};

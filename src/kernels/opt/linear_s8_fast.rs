@@ -8,7 +8,9 @@
 
 use super::gemm_s8::{fill_columns, gemm_s8, Fill, Out, Pairs, Tap, COLS};
 use super::isa::{self, Isa};
-use super::requant_block::{requant_pair, PairTable, Stage};
+#[cfg(target_arch = "x86_64")]
+use super::requant_block::PairTable;
+use super::requant_block::{requant_pair, Stage};
 use crate::kernels::linear::LinearShape;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -143,11 +145,13 @@ pub(crate) fn store_pair<T: Copy>(
 /// Rows from which a linear's output stage takes a [`PairTable`]: 16
 /// blocks (building it, and its 24 KiB frame, cost more than they save
 /// on the proposal's and refiner's 20- and 32-row products: measured).
+#[cfg(target_arch = "x86_64")]
 pub(crate) const TABLE_ROWS: usize = 16 * COLS;
 
 /// `f` with the [`PairTable`] of `n_out` stages `stage(o)` at level `isa`,
 /// in its own frame (not inlined: the small products' callers keep a small
 /// one).
+#[cfg(target_arch = "x86_64")]
 #[inline(never)]
 pub(crate) fn with_table<R>(
     isa: Isa,

@@ -25,8 +25,8 @@ pub(crate) use gemm_s8::{Out, Pairs};
 pub use linear_s8_fast::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
-pub(crate) use linear_s8_fast::{
-    linear_s8_acc_out, store_block, store_pair, with_table, TABLE_ROWS,
-};
+pub(crate) use linear_s8_fast::{linear_s8_acc_out, store_block, store_pair};
+#[cfg(target_arch = "x86_64")]
+pub(crate) use linear_s8_fast::{with_table, TABLE_ROWS};
 pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
 pub(crate) use requant_block::{requant_pair, PairTable, Stage};

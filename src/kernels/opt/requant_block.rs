@@ -76,6 +76,7 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
 /// (the rest of the result is padding). `isa` is at most
 /// [`isa::detected`]: the callers read it once per product, not per block.
 #[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // the x86 row conv's
 pub(crate) fn requant_padded(isa: Isa, st: &Stage, acc: &[i32]) -> [i8; COLS] {
     // A fixed trip count: a copy of `acc.len()` values is a `memcpy` call.
     let a: [i32; COLS] = core::array::from_fn(|p| acc.get(p).copied().unwrap_or(0));
@@ -84,6 +85,7 @@ pub(crate) fn requant_padded(isa: Isa, st: &Stage, acc: &[i32]) -> [i8; COLS] {
 
 /// [`requant_padded`] written to `out` (`out.len() == acc.len()`).
 #[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // the x86 row conv's
 pub(crate) fn requant_into(isa: Isa, st: &Stage, acc: &[i32], out: &mut [i8]) {
     store_into(&requant_padded(isa, st, acc), out);
 }
@@ -211,6 +213,8 @@ impl PairTable {
         stage: impl FnOnce() -> [Stage; 2],
         acc: &[[i32; COLS]; 2],
     ) -> [[i8; COLS]; 2] {
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = o;
         #[cfg(target_arch = "x86_64")]
         if let Some(Some(l)) = self.lanes.get(o / 2) {
             // SAFETY: entries exist only when `new` saw `isa ≥ AVX2`.
@@ -229,6 +233,8 @@ impl PairTable {
         stage: impl FnOnce() -> [Stage; 2],
         acc: &[[i32; COLS]; 2],
     ) -> [[i8; 2]; COLS] {
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = o;
         #[cfg(target_arch = "x86_64")]
         if let Some(Some(l)) = self.lanes.get(o / 2) {
             // SAFETY: entries exist only when `new` saw `isa ≥ AVX2`.
