@@ -174,7 +174,7 @@ const TABLE_PAIRS: usize = 64;
 /// [`requant_pair_chans`], [`PairTable::apply_rows`] [`requant_pair`].
 pub(crate) struct PairTable {
     #[cfg(target_arch = "x86_64")]
-    lanes: [Option<x86::PairLanes>; TABLE_PAIRS],
+    lanes: [Option<x86::Lanes8>; TABLE_PAIRS],
 }
 
 impl PairTable {
@@ -193,7 +193,7 @@ impl PairTable {
                     // AVX2 in cpuid (and the OS saving YMM state).
                     #[allow(unsafe_code)]
                     {
-                        *l = unsafe { x86::PairLanes::new(&a, &b) };
+                        *l = unsafe { x86::Lanes8::pair(&a, &b) };
                     }
                 }
             }
@@ -266,8 +266,8 @@ mod x86 {
         __m256i, _mm256_add_epi32, _mm256_adds_epi16, _mm256_and_si256, _mm256_blend_epi32,
         _mm256_cmpgt_epi32, _mm256_loadu_si256, _mm256_max_epi16, _mm256_max_epi32,
         _mm256_min_epi16, _mm256_min_epi32, _mm256_or_si256, _mm256_packs_epi16,
-        _mm256_packs_epi32, _mm256_set1_epi16, _mm256_set1_epi32, _mm256_sll_epi32,
-        _mm256_slli_epi64, _mm256_sra_epi32, _mm256_srai_epi32, _mm256_sub_epi32, _mm_storel_epi64,
+        _mm256_packs_epi32, _mm256_set1_epi32, _mm256_slli_epi64, _mm256_srai_epi32,
+        _mm256_sub_epi32, _mm_storel_epi64,
     };
 
     #[inline]
@@ -424,58 +424,7 @@ mod x86 {
         (u32::from(i16::from(b) as u16) << 16 | u32::from(i16::from(a) as u16)) as i32
     }
 
-    /// Two channels' decoded stages ([`ChannelRequant`]) in 8 i32 lanes,
-    /// channel 0's in the low 128 bits: [`Lanes8::scale`]'s steps with
-    /// per-lane shifts (`vpsllvd`, `vpsravd`), for [`super::PairTable`].
-    #[derive(Clone, Copy)]
-    pub(crate) struct PairLanes {
-        acc_lo: __m256i,
-        acc_hi: __m256i,
-        bias: __m256i,
-        fill: __m256i,
-        mult: __m256i,
-        mask: __m256i,
-        half: __m256i,
-        left: __m256i,
-        right: __m256i,
-        /// i16 lanes: the zero point and the i8 bounds.
-        zp: __m256i,
-        lo: __m256i,
-        hi: __m256i,
-    }
-
-    impl PairLanes {
-        /// `None` if either channel is a `reference` one (`mult ==
-        /// i32::MIN`).
-        #[inline]
-        #[target_feature(enable = "avx2")]
-        pub(crate) fn new(a: &ChannelRequant, b: &ChannelRequant) -> Option<Self> {
-            if a.reference || b.reference {
-                return None;
-            }
-            let two = |f: &dyn Fn(&ChannelRequant) -> i32| {
-                _mm256_set_m128i(_mm_set1_epi32(f(b)), _mm_set1_epi32(f(a)))
-            };
-            let two16 = |f: &dyn Fn(&ChannelRequant) -> i32| {
-                _mm256_set_m128i(_mm_set1_epi16(f(b) as i16), _mm_set1_epi16(f(a) as i16))
-            };
-            Some(Self {
-                acc_lo: two(&|c| c.acc_lo),
-                acc_hi: two(&|c| c.acc_hi),
-                bias: two(&|c| c.bias),
-                fill: two(&|c| c.fill),
-                mult: two(&|c| c.mult),
-                mask: two(&|c| c.mask),
-                half: two(&|c| c.half),
-                left: two(&|c| c.left as i32),
-                right: two(&|c| c.right as i32),
-                // `c.lo + c.zp` is `act_min`, in i8.
-                zp: two16(&|c| c.zp),
-                lo: two16(&|c| c.lo + c.zp),
-                hi: two16(&|c| c.hi + c.zp),
-            })
-        }
-
+    impl Lanes8 {
         /// Both channels' outputs, packed: channel 0's 4 bytes in the low
         /// dword of the first vector, channel 1's in that of the second.
         #[inline]
@@ -484,21 +433,7 @@ mod x86 {
             // SAFETY: `acc` is 32 readable bytes (unaligned load).
             #[allow(unsafe_code)]
             let x = unsafe { _mm256_loadu_si256(acc.as_ptr().cast()) };
-            let over = _mm256_cmpgt_epi32(x, self.acc_hi);
-            let x = _mm256_min_epi32(_mm256_max_epi32(x, self.acc_lo), self.acc_hi);
-            let x = _mm256_add_epi32(x, self.bias);
-            let a = _mm256_sllv_epi32(x, self.left);
-            let a = _mm256_or_si256(a, _mm256_and_si256(over, self.fill));
-            let nudge = _mm256_set1_epi64x(1 << 30);
-            let even = _mm256_mul_epi32(a, self.mult);
-            let odd = _mm256_mul_epi32(_mm256_srli_epi64(a, 32), self.mult);
-            let even = _mm256_srli_epi64(_mm256_add_epi64(even, nudge), 31);
-            let odd = _mm256_slli_epi64(_mm256_add_epi64(odd, nudge), 1);
-            let h = _mm256_blend_epi32(even, odd, 0b1010_1010);
-            let q = _mm256_srav_epi32(h, self.right);
-            let rem = _mm256_and_si256(h, self.mask);
-            let thr = _mm256_sub_epi32(self.half, _mm256_srai_epi32(h, 31));
-            let r = _mm256_sub_epi32(q, _mm256_cmpgt_epi32(rem, thr));
+            let r = self.scale(x);
             // i16 [r0..4, twice | r4..8, twice], then bytes.
             let v = _mm256_adds_epi16(_mm256_packs_epi32(r, r), self.zp);
             let v = _mm256_min_epi16(_mm256_max_epi16(v, self.lo), self.hi);
@@ -542,9 +477,9 @@ mod x86 {
         mult: __m256i,
         mask: __m256i,
         half: __m256i,
-        /// Shift counts (low quadword).
-        left: __m128i,
-        right: __m128i,
+        /// Shift counts, per lane.
+        left: __m256i,
+        right: __m256i,
         /// i16 lanes: the zero point and the i8 bounds.
         zp: __m256i,
         lo: __m256i,
@@ -557,25 +492,38 @@ mod x86 {
         #[inline]
         #[target_feature(enable = "avx2")]
         pub(crate) fn new(c: &ChannelRequant) -> Option<Self> {
-            if c.reference {
+            Self::pair(c, c)
+        }
+
+        /// Channel `a`'s stage in the low 4 lanes, `b`'s in the high ones
+        /// (also of the i16 constants: [`Self::pack16`]'s packs keep each
+        /// 128-bit half); `None` if either is a `reference` channel.
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(crate) fn pair(a: &ChannelRequant, b: &ChannelRequant) -> Option<Self> {
+            if a.reference || b.reference {
                 return None;
             }
-            let set = _mm256_set1_epi32;
-            let set16 = |v: i32| _mm256_set1_epi16(v as i16);
+            let two = |f: &dyn Fn(&ChannelRequant) -> i32| {
+                _mm256_set_m128i(_mm_set1_epi32(f(b)), _mm_set1_epi32(f(a)))
+            };
+            let two16 = |f: &dyn Fn(&ChannelRequant) -> i32| {
+                _mm256_set_m128i(_mm_set1_epi16(f(b) as i16), _mm_set1_epi16(f(a) as i16))
+            };
             Some(Self {
-                acc_lo: set(c.acc_lo),
-                acc_hi: set(c.acc_hi),
-                bias: set(c.bias),
-                fill: set(c.fill),
-                mult: set(c.mult),
-                mask: set(c.mask),
-                half: set(c.half),
-                left: _mm_cvtsi32_si128(c.left as i32),
-                right: _mm_cvtsi32_si128(c.right as i32),
+                acc_lo: two(&|c| c.acc_lo),
+                acc_hi: two(&|c| c.acc_hi),
+                bias: two(&|c| c.bias),
+                fill: two(&|c| c.fill),
+                mult: two(&|c| c.mult),
+                mask: two(&|c| c.mask),
+                half: two(&|c| c.half),
+                left: two(&|c| c.left as i32),
+                right: two(&|c| c.right as i32),
                 // `c.lo + c.zp` is `act_min`, in i8.
-                zp: set16(c.zp),
-                lo: set16(c.lo + c.zp),
-                hi: set16(c.hi + c.zp),
+                zp: two16(&|c| c.zp),
+                lo: two16(&|c| c.lo + c.zp),
+                hi: two16(&|c| c.hi + c.zp),
             })
         }
 
@@ -587,7 +535,7 @@ mod x86 {
             let over = _mm256_cmpgt_epi32(x, self.acc_hi);
             let x = _mm256_min_epi32(_mm256_max_epi32(x, self.acc_lo), self.acc_hi);
             let x = _mm256_add_epi32(x, self.bias);
-            let a = _mm256_sll_epi32(x, self.left);
+            let a = _mm256_sllv_epi32(x, self.left);
             let a = _mm256_or_si256(a, _mm256_and_si256(over, self.fill));
             let nudge = _mm256_set1_epi64x(1 << 30);
             let even = _mm256_mul_epi32(a, self.mult);
@@ -596,7 +544,7 @@ mod x86 {
             let odd = _mm256_slli_epi64(_mm256_add_epi64(odd, nudge), 1);
             let h = _mm256_blend_epi32(even, odd, 0b1010_1010);
             // Rounding divide: `cmpgt` is −1 where the remainder rounds up.
-            let q = _mm256_sra_epi32(h, self.right);
+            let q = _mm256_srav_epi32(h, self.right);
             let rem = _mm256_and_si256(h, self.mask);
             let thr = _mm256_sub_epi32(self.half, _mm256_srai_epi32(h, 31));
             _mm256_sub_epi32(q, _mm256_cmpgt_epi32(rem, thr))
