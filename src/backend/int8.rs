@@ -19,17 +19,12 @@ use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
-use crate::kernels::opt::{
-    isa, linear_s8_acc_out, requant_pair, store_block, store_pair, Out, PairTable, Pairs, Stage,
-    COLS,
-};
-#[cfg(target_arch = "x86_64")]
-use crate::kernels::opt::{with_table, TABLE_ROWS};
+use crate::kernels::opt::{isa, requant_padded, store_block, Stage, COLS};
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
-    deformable_s8_fast, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
-    quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError, MapShape, QParams,
-    Requant, RowsShape, MAX_DOT_LEN,
+    deformable_s8_fast, linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32,
+    pointwise_row_s8_acc, quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError,
+    MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
 };
 use core::num::NonZeroUsize;
 
@@ -208,30 +203,30 @@ impl<'w> Int8Linear<'w> {
     }
 
     /// Every row of `x` times every weight row, by blocks
-    /// ([`linear_s8_acc_blocks`](crate::kernels::linear_s8_acc_blocks)) into the output stage `out(n)` (`n` the
-    /// output width): channel `o`'s sums (no bias) of rows `r0 ..` go to
-    /// `block_outputs(.., n, o, r0)`.
-    fn rows_blocks<O: Out>(
+    /// ([`linear_s8_acc_blocks`]): `f(o, r0, sums, n)` with channel `o`'s
+    /// sums (no bias) of rows `r0 ..`, whose outputs are `block_outputs(..,
+    /// n, o, r0)`.
+    fn rows_blocks(
         &self,
         x: &[i8],
         xp: Int8Point,
         out_len: usize,
-        out: impl FnOnce(NonZeroUsize) -> O,
+        mut f: impl FnMut(usize, usize, &[i32], NonZeroUsize),
     ) -> Result<(), Error> {
         let rows = self.check_rows(x.len())?;
         same_len(out_len, rows * self.out)?;
         self.check_params()?;
         let n = NonZeroUsize::new(self.out).ok_or(KernelError::BadShape)?;
         let mut scratch = [0i16; FAST_SCRATCH];
-        linear_s8_acc_out(
-            isa::detected(),
+        linear_s8_acc_blocks(
             x,
             xp.zero_point,
             self.w,
             self.per_out,
             n.get(),
             &mut scratch,
-            out(n),
+            #[inline(always)]
+            |o, r0, acc| f(o, r0, acc, n),
         )?;
         Ok(())
     }
@@ -250,52 +245,33 @@ impl<'w> Int8Linear<'w> {
                 // Whole little-endian words: one bounds check per parameter.
                 let (bias, mult, shift) = (words(bias), words(mult), words(shift));
                 let y = &mut *y;
-                let get =
-                    move |w: &[[u8; 4]], o: usize| w.get(o).map_or(0, |b| i32::from_le_bytes(*b));
-                let stage = move |o: usize| Stage {
-                    bias: get(bias, o),
-                    mult: get(mult, o),
-                    shift: get(shift, o),
-                    out_zp: zp,
-                    act_min: lo,
-                    act_max: i8::MAX,
-                };
-                // Both channels of a pair in one stage, stored as adjacent
-                // bytes; the stages decoded once per product (a table) for
-                // products of many rows. `move`: the small captures live in
-                // registers.
-                let run = move |table: Option<&PairTable>| {
-                    self.rows_blocks(x, xp, y.len(), |n| {
-                        Pairs(
-                            #[inline(always)]
-                            move |o, r0, acc: &[[i32; COLS]; 2], valid, twin| {
-                                let st = || [stage(o), stage(o + 1)];
-                                let q = match table {
-                                    Some(t) => t.apply_rows(isa, o, st, acc),
-                                    None => requant_pair(isa, &st(), acc),
-                                };
-                                store_pair(y, n, o, r0, &q, valid, twin);
-                            },
-                        )
-                    })
-                };
-                // x86_64 only: elsewhere the table is empty, and the second
-                // instantiation's frame would nest (Cortex-M7 stack budget).
-                #[cfg(target_arch = "x86_64")]
-                if x.len() >= TABLE_ROWS * self.per_out {
-                    return with_table(isa, self.out, stage, |t| run(Some(t)));
-                }
-                run(None)
+                self.rows_blocks(
+                    x,
+                    xp,
+                    y.len(),
+                    // `move`: the small captures live in registers.
+                    #[inline(always)]
+                    move |o, r0, acc, n| {
+                        let get = |w: &[[u8; 4]]| w.get(o).map_or(0, |b| i32::from_le_bytes(*b));
+                        let st = Stage {
+                            bias: get(bias),
+                            mult: get(mult),
+                            shift: get(shift),
+                            out_zp: zp,
+                            act_min: lo,
+                            act_max: i8::MAX,
+                        };
+                        store_block(y, n, o, r0, &requant_padded(isa, &st, acc), acc.len());
+                    },
+                )
             }
-            Emit::Mish(yp) => self.rows_blocks(x, xp, y.len(), |n| {
-                move |o: usize, r0: usize, acc: &[i32]| {
-                    let b = bias.get(o).unwrap_or(0);
-                    let s = xp.scale * scale.get(o).unwrap_or(0.0);
-                    for (yo, &a) in block_outputs(y, n, o, r0).take(acc.len()).zip(acc) {
-                        let mut v = [a.saturating_add(b) as f32 * s];
-                        mish_f32(&mut v);
-                        *yo = yp.quant(v[0]);
-                    }
+            Emit::Mish(yp) => self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
+                let b = bias.get(o).unwrap_or(0);
+                let s = xp.scale * scale.get(o).unwrap_or(0.0);
+                for (yo, &a) in block_outputs(y, n, o, r0).take(acc.len()).zip(acc) {
+                    let mut v = [a.saturating_add(b) as f32 * s];
+                    mish_f32(&mut v);
+                    *yo = yp.quant(v[0]);
                 }
             }),
         }
@@ -304,9 +280,12 @@ impl<'w> Int8Linear<'w> {
     /// int8 rows `x` to the real values of the accumulators (no activation).
     fn rows_to_f32(&self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
         let (scale, bias) = (&self.scale, &self.bias);
-        self.rows_blocks(x, xp, y.len(), |n| {
+        self.rows_blocks(
+            x,
+            xp,
+            y.len(),
             #[inline(always)]
-            move |o: usize, r0: usize, acc: &[i32]| {
+            |o, r0, acc, n| {
                 let (b, s) = (
                     bias.get(o).unwrap_or(0),
                     xp.scale * scale.get(o).unwrap_or(0.0),
@@ -315,8 +294,8 @@ impl<'w> Int8Linear<'w> {
                     acc.get(p).map_or(0.0, |&a| a.saturating_add(b) as f32 * s)
                 });
                 store_block(y, n, o, r0, &v, acc.len());
-            }
-        })
+            },
+        )
     }
 
     /// Float rows, quantised at `xp` on the stack [`COLS`] rows at a time

@@ -12,13 +12,11 @@
 //! saturating bias add and requantisation as the reference, each channel's
 //! read once per block ([`requant_into`], exact).
 
-use super::gemm_s8::{fill_columns, gemm_s8, raw_into, Fill, Pairs, Tap, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8, raw_into, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
-use super::requant_block::requant_into;
-#[cfg(target_arch = "x86_64")]
 use super::requant_block::Lanes8;
-use super::requant_block::{store_into, PairTable, Stage};
+use super::requant_block::{requant_into, Stage};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::conv2d::tap_outputs;
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
@@ -147,7 +145,6 @@ pub(crate) fn conv2d_s8_fast_isa(
             own,
             at: (usize::MAX, 0, 0),
         };
-        let table = PairTable::new(isa, d.cout_g, |o| stage(bias, rq, oc0 + o));
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
         gemm_s8(
             isa,
@@ -157,20 +154,19 @@ pub(crate) fn conv2d_s8_fast_isa(
             npix,
             scratch,
             fill,
-            // Channel pairs: both stages in one pass, decoded once per
-            // product where the table takes them, else once per block.
-            Pairs(
-                #[inline(always)]
-                |o, p0, acc: &[[i32; COLS]; 2], valid, twin| {
-                    let oc = oc0 + o;
-                    let st = || [stage(bias, rq, oc), stage(bias, rq, oc + 1)];
-                    let q = table.apply(isa, o, st, acc);
-                    for (c, q) in q.iter().enumerate().take(1 + usize::from(twin)) {
-                        let at = (oc + c) * npix + p0;
-                        store_into(q, y.get_mut(at..at + valid).unwrap_or(&mut []));
-                    }
-                },
-            ),
+            #[inline(always)]
+            |o, p0, acc| {
+                let oc = oc0 + o;
+                // The channel's output stage, read once per block.
+                let st = stage(bias, rq, oc);
+                let at = oc * npix + p0;
+                requant_into(
+                    isa,
+                    &st,
+                    acc,
+                    y.get_mut(at..at + acc.len()).unwrap_or(&mut []),
+                );
+            },
         )?;
     }
     Ok(())

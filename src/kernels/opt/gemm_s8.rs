@@ -216,58 +216,19 @@ impl<F: Fill> Source for Raw<'_, F> {
     }
 }
 
-/// A product's output stage: `one(o, j0, sums)` for a single channel's
-/// sums of the block's valid columns, `pair(o, j0, sums, valid)` for
-/// channels `o` and `o + 1` at once (their [`COLS`] sums each, the first
-/// `valid` real), so a stage can requantise both in one 8-lane pass. Any
-/// `FnMut(o, j0, sums)` closure is an `Out` (its `pair` is two calls).
-pub(crate) trait Out {
-    fn one(&mut self, o: usize, j0: usize, acc: &[i32]);
-    #[inline(always)]
-    fn pair(&mut self, o: usize, j0: usize, acc: &[[i32; COLS]; 2], valid: usize) {
-        self.one(o, j0, acc[0].get(..valid).unwrap_or(&[]));
-        self.one(o + 1, j0, acc[1].get(..valid).unwrap_or(&[]));
-    }
-}
-
-impl<F: FnMut(usize, usize, &[i32])> Out for F {
-    #[inline(always)]
-    fn one(&mut self, o: usize, j0: usize, acc: &[i32]) {
-        self(o, j0, acc)
-    }
-}
-
-/// An [`Out`] written once over channel pairs: `f(o, j0, sums, valid,
-/// twin)`, channel `o`'s sums in `sums[0]`; `twin` says whether `sums[1]`
-/// is channel `o + 1`'s (false for an odd channel count's last channel:
-/// then `sums[1]` is zeros, never to be stored).
-pub(crate) struct Pairs<F>(pub F);
-
-impl<F: FnMut(usize, usize, &[[i32; COLS]; 2], usize, bool)> Out for Pairs<F> {
-    #[inline(always)]
-    fn one(&mut self, o: usize, j0: usize, acc: &[i32]) {
-        let a = core::array::from_fn(|p| acc.get(p).copied().unwrap_or(0));
-        (self.0)(o, j0, &[a, [0; COLS]], acc.len(), false)
-    }
-    #[inline(always)]
-    fn pair(&mut self, o: usize, j0: usize, acc: &[[i32; COLS]; 2], valid: usize) {
-        (self.0)(o, j0, acc, valid, true)
-    }
-}
-
 /// The blocked loop, generic over the column source and the micro-kernel
-/// `dot(o, rows, cols)` (2 channels from `o` × [`COLS`] columns); `w`
+/// `dot(o, rows, cols)` (`R` channels from `o` × [`COLS`] columns); `w`
 /// holds whole rows (checked by the callers). Inlined into each ISA's entry
 /// point so everything in it is compiled for that ISA.
 #[inline(always)]
-fn blocks<S: Source>(
+fn blocks<const R: usize, S: Source>(
     w: &[i8],
     n_out: usize,
     len: NonZeroUsize,
     n_cols: usize,
     mut src: S,
-    mut emit: impl Out,
-    dot: impl Fn(usize, [&[i8]; 2], [&[S::C]; COLS]) -> [[i32; COLS]; 2],
+    mut emit: impl FnMut(usize, usize, &[i32]),
+    dot: impl Fn(usize, [&[i8]; R], [&[S::C]; COLS]) -> [[i32; COLS]; R],
 ) {
     let full = n_cols - n_cols % COLS;
     // Every full block with a constant `COLS`, so the callers' closures
@@ -293,22 +254,22 @@ fn blocks<S: Source>(
 /// One block of [`blocks`]: columns `j0 ..`, `valid ≤ COLS` of them real.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)] // blocks' state + the block
-fn block<S: Source>(
+fn block<const R: usize, S: Source>(
     w: &[i8],
     n_out: usize,
     len: NonZeroUsize,
     src: &mut S,
-    emit: &mut impl Out,
-    dot: &impl Fn(usize, [&[i8]; 2], [&[S::C]; COLS]) -> [[i32; COLS]; 2],
+    emit: &mut impl FnMut(usize, usize, &[i32]),
+    dot: &impl Fn(usize, [&[i8]; R], [&[S::C]; COLS]) -> [[i32; COLS]; R],
     j0: usize,
     valid: usize,
 ) {
     let c = src.cols(j0, valid);
     let mut wr = w.chunks_exact(len.get());
     let mut last: &[i8] = &[];
-    for o in (0..n_out).step_by(2) {
-        // A short last pair repeats its last row; the twin is dropped.
-        let mut rows: [&[i8]; 2] = [&[]; 2];
+    for o in (0..n_out).step_by(R) {
+        // A short last group repeats its last row; the twins are dropped.
+        let mut rows: [&[i8]; R] = [&[]; R];
         for r in rows.iter_mut() {
             if let Some(row) = wr.next() {
                 last = row;
@@ -316,10 +277,8 @@ fn block<S: Source>(
             *r = last;
         }
         let acc = dot(o, rows, c);
-        if n_out - o >= 2 {
-            emit.pair(o, j0, &acc, valid);
-        } else {
-            emit.one(o, j0, acc[0].get(..valid).unwrap_or(&[]));
+        for (dy, a) in acc.iter().enumerate().take((n_out - o).min(R)) {
+            emit(o + dy, j0, a.get(..valid).unwrap_or(&[]));
         }
     }
 }
@@ -331,8 +290,7 @@ fn block<S: Source>(
 /// output channel `o < n_out` gets `emit(o, j0, sums)` with `sums[p] = Σ_i
 /// w_row(o)[i] · (x − x_zp)` over column `j0 + p`'s taps (padding: 0), for
 /// the block's valid columns (so an output stage reads each channel's
-/// parameters once per block), by channel pairs where `emit` takes them
-/// ([`Out::pair`]). `w` holds `n_out` rows of `len` weights,
+/// parameters once per block). `w` holds `n_out` rows of `len` weights,
 /// `scratch` at least [`COLS`] × `len` values. Work depends only on the
 /// sizes.
 #[allow(clippy::too_many_arguments)] // the product's shape, scratch, fill and output stage
@@ -344,7 +302,7 @@ pub(crate) fn gemm_s8(
     n_cols: usize,
     scratch: &mut [i16],
     fill: impl Fill,
-    emit: impl Out,
+    emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     let Some(lenn) = NonZeroUsize::new(len) else {
         return Err(KernelError::WeightLen);
@@ -380,7 +338,7 @@ pub(crate) fn gemm_s8(
         len: lenn,
         cols,
     };
-    blocks(w, n_out, lenn, n_cols, src, emit, |_, w, c| {
+    blocks::<2, _>(w, n_out, lenn, n_cols, src, emit, |_, w, c| {
         dot_portable(w, c)
     });
     Ok(())
@@ -475,9 +433,7 @@ mod tests {
                     *p = !extreme && case == 1 && rng.range_i32(0, 4) == 0;
                 }
                 for isa in Isa::available() {
-                    for (raw, paired) in
-                        [(false, false), (true, false), (false, true), (true, true)]
-                    {
+                    for raw in [false, true] {
                         let mut seen = [[None; 9]; 9];
                         let w = &w[..n_out * len];
                         let fill = Given {
@@ -486,32 +442,22 @@ mod tests {
                             zp,
                             raw,
                         };
-                        let mut put = |o: usize, j0: usize, acc: &[i32]| {
-                            assert!(acc.len() <= COLS && j0 % COLS == 0);
-                            for (p, &a) in acc.iter().enumerate() {
-                                assert!(seen[o][j0 + p].is_none(), "{isa:?} twice");
-                                seen[o][j0 + p] = Some(a);
-                            }
-                        };
-                        if paired {
-                            // Pairs: `twin` exactly for channels o + 1 <
-                            // n_out, and an odd count's dropped twin zero.
-                            let pairs = Pairs(
-                                |o: usize, j0, acc: &[[i32; COLS]; 2], valid: usize, twin| {
-                                    assert!(o % 2 == 0 && valid <= COLS);
-                                    assert_eq!(twin, o + 1 < n_out);
-                                    put(o, j0, &acc[0][..valid]);
-                                    if twin {
-                                        put(o + 1, j0, &acc[1][..valid]);
-                                    } else {
-                                        assert_eq!(acc[1], [0; COLS]);
-                                    }
-                                },
-                            );
-                            gemm_s8(isa, w, n_out, len, n_cols, &mut scratch, fill, pairs)
-                        } else {
-                            gemm_s8(isa, w, n_out, len, n_cols, &mut scratch, fill, &mut put)
-                        }
+                        gemm_s8(
+                            isa,
+                            w,
+                            n_out,
+                            len,
+                            n_cols,
+                            &mut scratch,
+                            fill,
+                            |o, j0, acc| {
+                                assert!(acc.len() <= COLS && j0 % COLS == 0);
+                                for (p, &a) in acc.iter().enumerate() {
+                                    assert!(seen[o][j0 + p].is_none(), "{isa:?} twice");
+                                    seen[o][j0 + p] = Some(a);
+                                }
+                            },
+                        )
                         .unwrap();
                         for o in 0..9 {
                             for j in 0..9 {
@@ -527,7 +473,7 @@ mod tests {
                                 let got = seen[o][j].map(i64::from);
                                 assert_eq!(
                                     got, want,
-                                    "{isa:?} raw {raw} paired {paired} len {len} n_out {n_out} o {o} j {j}"
+                                    "{isa:?} raw {raw} len {len} n_out {n_out} o {o} j {j}"
                                 );
                             }
                         }
@@ -560,18 +506,9 @@ mod tests {
                         zp,
                         raw,
                     };
-                    gemm_s8(
-                        isa,
-                        &w,
-                        1,
-                        LEN,
-                        1,
-                        &mut scratch,
-                        fill,
-                        |_, _, acc: &[i32]| {
-                            got = Some(i64::from(acc[0]));
-                        },
-                    )
+                    gemm_s8(isa, &w, 1, LEN, 1, &mut scratch, fill, |_, _, acc| {
+                        got = Some(i64::from(acc[0]));
+                    })
                     .unwrap();
                     assert_eq!(got, Some(want), "{isa:?} raw {raw} zp {zp}");
                 }
@@ -592,7 +529,7 @@ mod tests {
         let mut scratch = [0i16; COLS * 11];
         for isa in Isa::available() {
             let run = |w: &[i8], n_out, len, s: &mut [i16]| {
-                gemm_s8(isa, w, n_out, len, 3, s, Never, |_, _, _: &[i32]| panic!())
+                gemm_s8(isa, w, n_out, len, 3, s, Never, |_, _, _| panic!())
             };
             assert_eq!(
                 run(&w, 5, 11, &mut scratch[1..]),

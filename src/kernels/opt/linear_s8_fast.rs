@@ -6,11 +6,9 @@
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
-use super::gemm_s8::{fill_columns, gemm_s8, Fill, Out, Pairs, Tap, COLS};
-use super::isa::{self, Isa};
-#[cfg(target_arch = "x86_64")]
-use super::requant_block::PairTable;
-use super::requant_block::{requant_pair, Stage};
+use super::gemm_s8::{fill_columns, gemm_s8, Fill, Tap, COLS};
+use super::isa;
+use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -33,24 +31,8 @@ pub fn linear_s8_acc_blocks(
     scratch: &mut [i16],
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
-    let isa = isa::detected();
-    linear_s8_acc_out(isa, x, x_zp, w, in_dim, out_dim, scratch, emit)
-}
-
-/// [`linear_s8_acc_blocks`] at level `isa` (at most [`isa::detected`])
-/// with any [`Out`] (e.g. one taking channel pairs).
-#[allow(clippy::too_many_arguments)] // linear_s8_acc_blocks' arguments + the level
-pub(crate) fn linear_s8_acc_out(
-    isa: Isa,
-    x: &[i8],
-    x_zp: i8,
-    w: &[i8],
-    in_dim: usize,
-    out_dim: usize,
-    scratch: &mut [i16],
-    emit: impl Out,
-) -> Result<(), KernelError> {
     let fill = row_columns(x, x_zp, in_dim)?;
+    let isa = isa::detected();
     gemm_s8(
         isa,
         w,
@@ -106,60 +88,6 @@ pub(crate) fn store_block<T: Copy>(
             *yo = q;
         }
     }
-}
-
-/// Channels `o` and `o + 1` of a block ([`Pairs`]): `q[p]` to `y[(r0 +
-/// p) · n + o ..][..2]` for `p < valid` (only `q[p][0]` unless `twin`): a
-/// full block of a real pair with one bounds check and four 2-element
-/// stores, else [`store_block`] per channel.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)] // store_block's arguments + the twin
-pub(crate) fn store_pair<T: Copy>(
-    y: &mut [T],
-    n: NonZeroUsize,
-    o: usize,
-    r0: usize,
-    q: &[[T; 2]; COLS],
-    valid: usize,
-    twin: bool,
-) {
-    let k = n.get();
-    // As in `store_block`; `o + 1 < k` keeps each pair inside its row.
-    let at = r0.wrapping_mul(k).wrapping_add(o);
-    let end = at.wrapping_add((COLS - 1).wrapping_mul(k)).wrapping_add(1);
-    if twin && valid == COLS && o + 1 < k && at <= end && end < y.len() {
-        for (p, q) in q.iter().enumerate() {
-            let i = at.wrapping_add(p.wrapping_mul(k));
-            if let Some(v) = y.get_mut(i..i.wrapping_add(2)) {
-                v.copy_from_slice(q);
-            }
-        }
-    } else {
-        store_block(y, n, o, r0, &q.map(|v| v[0]), valid);
-        if twin {
-            store_block(y, n, o + 1, r0, &q.map(|v| v[1]), valid);
-        }
-    }
-}
-
-/// Rows from which a linear's output stage takes a [`PairTable`]: 16
-/// blocks (building it, and its 24 KiB frame, cost more than they save
-/// on the proposal's and refiner's 20- and 32-row products: measured).
-#[cfg(target_arch = "x86_64")]
-pub(crate) const TABLE_ROWS: usize = 16 * COLS;
-
-/// `f` with the [`PairTable`] of `n_out` stages `stage(o)` at level `isa`,
-/// in its own frame (not inlined: the small products' callers keep a small
-/// one).
-#[cfg(target_arch = "x86_64")]
-#[inline(never)]
-pub(crate) fn with_table<R>(
-    isa: Isa,
-    n_out: usize,
-    stage: impl Fn(usize) -> Stage,
-    f: impl FnOnce(&PairTable) -> R,
-) -> R {
-    f(&PairTable::new(isa, n_out, stage))
 }
 
 /// Checks `x` against `in_dim`; the gemm's fill: row `r` of `x` is column
@@ -235,24 +163,6 @@ pub fn linear_s8_fast(
     scratch: &mut [i16],
     y: &mut [i8],
 ) -> Result<(), KernelError> {
-    linear_s8_fast_isa(isa::detected(), shape, x, x_zp, w, bias, rq, scratch, y)
-}
-
-/// [`linear_s8_fast`] at level `isa` (at most [`isa::detected`]; the
-/// tests run every level).
-#[allow(clippy::too_many_arguments)] // linear_s8_fast's arguments + the level
-pub(crate) fn linear_s8_fast_isa(
-    isa: Isa,
-    shape: LinearShape,
-    x: &[i8],
-    x_zp: i8,
-    w: &[i8],
-    bias: Option<&[i32]>,
-    rq: &Requant<'_>,
-    scratch: &mut [i16],
-    y: &mut [i8],
-) -> Result<(), KernelError> {
-    let isa = isa.min(isa::detected());
     shape.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
     if shape.in_dim > MAX_DOT_LEN {
         return Err(KernelError::BadShape);
@@ -265,30 +175,27 @@ pub(crate) fn linear_s8_fast_isa(
     let Some(m) = NonZeroUsize::new(shape.out_dim) else {
         return Err(KernelError::BadShape);
     };
+    let isa = isa::detected();
     // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
-    let stage = |o: usize| Stage {
-        bias: bias.and_then(|b| b.get(o)).copied().unwrap_or(0),
-        mult: rq.mult.get(o).copied().unwrap_or(0),
-        shift: rq.shift.get(o).copied().unwrap_or(0),
-        out_zp: rq.out_zp,
-        act_min: rq.act_min,
-        act_max: rq.act_max,
-    };
-    linear_s8_acc_out(
-        isa,
+    linear_s8_acc_blocks(
         x,
         x_zp,
         w,
         shape.in_dim,
         m.get(),
         scratch,
-        Pairs(
-            #[inline(always)]
-            |o, r0, acc: &[[i32; COLS]; 2], valid, twin| {
-                let q = requant_pair(isa, &[stage(o), stage(o + 1)], acc);
-                store_pair(y, m, o, r0, &q, valid, twin);
-            },
-        ),
+        #[inline(always)]
+        |o, r0, acc| {
+            let st = Stage {
+                bias: bias.and_then(|b| b.get(o)).copied().unwrap_or(0),
+                mult: rq.mult.get(o).copied().unwrap_or(0),
+                shift: rq.shift.get(o).copied().unwrap_or(0),
+                out_zp: rq.out_zp,
+                act_min: rq.act_min,
+                act_max: rq.act_max,
+            };
+            store_block(y, m, o, r0, &requant_padded(isa, &st, acc), acc.len());
+        },
     )
 }
 
@@ -351,11 +258,8 @@ mod tests {
             let (mut want, mut got) = ([0i8; ROWS * OUT], [0i8; ROWS * OUT]);
             let (want, got) = (&mut want[..rows * out_dim], &mut got[..rows * out_dim]);
             linear_s8(s, x, x_zp, w, b, &rq, want).unwrap();
-            for isa in Isa::available() {
-                got.fill(0);
-                linear_s8_fast_isa(isa, s, x, x_zp, w, b, &rq, &mut scratch, got).unwrap();
-                assert_eq!(got, want, "{isa:?} case {case} {s:?}");
-            }
+            linear_s8_fast(s, x, x_zp, w, b, &rq, &mut scratch, got).unwrap();
+            assert_eq!(got, want, "case {case} {s:?}");
         }
     }
 
@@ -386,47 +290,6 @@ mod tests {
                                     got, want,
                                     "n {n} len {len} o {o} r0 {r0} valid {valid}"
                                 );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-
-    /// `store_pair` writes exactly `y[(r0 + p) · n + o + c]` for `p <
-    /// valid`, `c < 1 + twin` and the indices in range (the fast path and
-    /// the per-channel one), over strides 1..=5, row counts 1..=9, every
-    /// pair position (`o + 1 = n` only as a dropped twin).
-    #[test]
-    fn store_pair_writes_the_pair_outputs_and_nothing_else() {
-        const Y: usize = 5 * 9;
-        let q = [[11i16, -11], [22, -22], [33, -33], [44, -44]];
-        for n in 1..=5usize {
-            for rows in 1..=9usize {
-                for len in [rows * n, rows * n - 1] {
-                    for o in 0..n {
-                        for twin in [false, o + 1 < n] {
-                            for r0 in (0..rows).step_by(COLS) {
-                                for valid in [COLS, (rows - r0).min(COLS)] {
-                                    let (mut got, mut want) = ([0i16; Y], [0i16; Y]);
-                                    let nz = NonZeroUsize::new(n).unwrap();
-                                    store_pair(&mut got[..len], nz, o, r0, &q, valid, twin);
-                                    for (p, v) in q.iter().enumerate().take(valid) {
-                                        for (c, &v) in
-                                            v.iter().enumerate().take(1 + usize::from(twin))
-                                        {
-                                            let i = (r0 + p) * n + o + c;
-                                            if i < len {
-                                                want[i] = v;
-                                            }
-                                        }
-                                    }
-                                    assert_eq!(
-                                        got, want,
-                                        "n {n} len {len} o {o} twin {twin} r0 {r0} valid {valid}"
-                                    );
-                                }
                             }
                         }
                     }

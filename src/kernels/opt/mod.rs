@@ -25,12 +25,9 @@ pub(crate) use expf_x8::expf_in_place;
 #[cfg(target_arch = "x86_64")]
 pub(crate) use expf_x8::x86::softmax_row_avx2;
 pub use gemm_s8::COLS;
-pub(crate) use gemm_s8::{Out, Pairs};
+pub(crate) use linear_s8_fast::store_block;
 pub use linear_s8_fast::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
-pub(crate) use linear_s8_fast::{linear_s8_acc_out, store_block, store_pair};
-#[cfg(target_arch = "x86_64")]
-pub(crate) use linear_s8_fast::{with_table, TABLE_ROWS};
 pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
-pub(crate) use requant_block::{requant_pair, PairTable, Stage};
+pub(crate) use requant_block::{requant_padded, Stage};

@@ -76,7 +76,6 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
 /// (the rest of the result is padding). `isa` is at most
 /// [`isa::detected`]: the callers read it once per product, not per block.
 #[inline(always)]
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // the x86 row conv's
 pub(crate) fn requant_padded(isa: Isa, st: &Stage, acc: &[i32]) -> [i8; COLS] {
     // A fixed trip count: a copy of `acc.len()` values is a `memcpy` call.
     let a: [i32; COLS] = core::array::from_fn(|p| acc.get(p).copied().unwrap_or(0));
@@ -85,19 +84,13 @@ pub(crate) fn requant_padded(isa: Isa, st: &Stage, acc: &[i32]) -> [i8; COLS] {
 
 /// [`requant_padded`] written to `out` (`out.len() == acc.len()`).
 #[inline(always)]
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // the x86 row conv's
 pub(crate) fn requant_into(isa: Isa, st: &Stage, acc: &[i32], out: &mut [i8]) {
-    store_into(&requant_padded(isa, st, acc), out);
-}
-
-/// The first `out.len() ≤ COLS` values of `q` to `out`.
-#[inline(always)]
-pub(crate) fn store_into(q: &[i8; COLS], out: &mut [i8]) {
+    let q = requant_padded(isa, st, acc);
     match <&mut [i8; COLS]>::try_from(&mut *out) {
-        Ok(o) => *o = *q,
+        Ok(o) => *o = q,
         // A short last block, element by element.
         Err(_) => {
-            for (o, &q) in out.iter_mut().zip(q) {
+            for (o, &q) in out.iter_mut().zip(&q) {
                 *o = q;
             }
         }
@@ -129,122 +122,6 @@ pub(crate) fn requant8(isa: Isa, st: &Stage, acc: [i32; 8]) -> [i8; 8] {
     [a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3]]
 }
 
-/// The stages of channels `o` and `o + 1` on their sums of one block, as
-/// the 8 bytes `[q0[0], q1[0], q0[1], q1[1], ..]` (per column, the pair:
-/// a `[rows][n]` linear output's two adjacent bytes): AVX2 in one 8-lane
-/// pass where `isa` has it (and neither `mult` is `i32::MIN`), else two
-/// [`requant_block`]s. Equals `ChannelRequant::apply_n` per channel.
-#[inline(always)]
-pub(crate) fn requant_pair(isa: Isa, st: &[Stage; 2], acc: &[[i32; COLS]; 2]) -> [[i8; 2]; COLS] {
-    #[cfg(target_arch = "x86_64")]
-    #[allow(unsafe_code)]
-    if isa >= Isa::Avx2 && st[0].mult != i32::MIN && st[1].mult != i32::MIN {
-        // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
-        // cpuid (and the OS saving YMM state).
-        let b = unsafe { x86::avx2_pair(st, acc) }.to_le_bytes();
-        return core::array::from_fn(|p| [b[2 * p] as i8, b[2 * p + 1] as i8]);
-    }
-    let (a, b) = (
-        requant_block(isa, &st[0], acc[0]),
-        requant_block(isa, &st[1], acc[1]),
-    );
-    core::array::from_fn(|p| [a[p], b[p]])
-}
-
-/// [`requant_pair`] by channel: `[q0, q1]` (for channel-major outputs).
-#[inline(always)]
-pub(crate) fn requant_pair_chans(
-    isa: Isa,
-    st: &[Stage; 2],
-    acc: &[[i32; COLS]; 2],
-) -> [[i8; COLS]; 2] {
-    let q = requant_pair(isa, st, acc);
-    [q.map(|v| v[0]), q.map(|v| v[1])]
-}
-
-/// Most channel pairs a [`PairTable`] holds (128 channels: the encoder
-/// convs, the FFN; 24 KiB of stack).
-#[cfg(target_arch = "x86_64")]
-const TABLE_PAIRS: usize = 64;
-
-/// A product's pair stages decoded once into AVX2 lanes (x86_64, `isa ≥
-/// AVX2`, at most 2 · [`TABLE_PAIRS`] channels; otherwise empty), for
-/// products whose many blocks repeat them (a conv: one block per 4
-/// pixels; a linear over many rows). [`PairTable::apply`] equals
-/// [`requant_pair_chans`], [`PairTable::apply_rows`] [`requant_pair`].
-pub(crate) struct PairTable {
-    #[cfg(target_arch = "x86_64")]
-    lanes: [Option<x86::Lanes8>; TABLE_PAIRS],
-}
-
-impl PairTable {
-    /// The stages `stage(o)` of channels `o < n_out`.
-    #[inline(always)]
-    pub(crate) fn new(isa: Isa, n_out: usize, stage: impl Fn(usize) -> Stage) -> Self {
-        // (`Isa::Portable` gives an empty table.)
-        let _ = (isa, n_out, &stage);
-        #[cfg(target_arch = "x86_64")]
-        {
-            let mut lanes = [None; TABLE_PAIRS];
-            if isa >= Isa::Avx2 && n_out <= 2 * TABLE_PAIRS {
-                for (k, l) in lanes.iter_mut().enumerate().take(n_out.div_ceil(2)) {
-                    let (a, b) = (stage(2 * k).decoded(), stage(2 * k + 1).decoded());
-                    // SAFETY: `isa` is at most `isa::detected()`, which saw
-                    // AVX2 in cpuid (and the OS saving YMM state).
-                    #[allow(unsafe_code)]
-                    {
-                        *l = unsafe { x86::Lanes8::pair(&a, &b) };
-                    }
-                }
-            }
-            Self { lanes }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        Self {}
-    }
-
-    /// Channels `o` (even), `o + 1` on their block sums: from the table,
-    /// else [`requant_pair_chans`] of `stage()`.
-    #[inline(always)]
-    pub(crate) fn apply(
-        &self,
-        isa: Isa,
-        o: usize,
-        stage: impl FnOnce() -> [Stage; 2],
-        acc: &[[i32; COLS]; 2],
-    ) -> [[i8; COLS]; 2] {
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = o;
-        #[cfg(target_arch = "x86_64")]
-        if let Some(Some(l)) = self.lanes.get(o / 2) {
-            // SAFETY: entries exist only when `new` saw `isa ≥ AVX2`.
-            #[allow(unsafe_code)]
-            return unsafe { l.apply(acc) };
-        }
-        requant_pair_chans(isa, &stage(), acc)
-    }
-
-    /// [`Self::apply`] in [`requant_pair`]'s order (per column, the pair).
-    #[inline(always)]
-    pub(crate) fn apply_rows(
-        &self,
-        isa: Isa,
-        o: usize,
-        stage: impl FnOnce() -> [Stage; 2],
-        acc: &[[i32; COLS]; 2],
-    ) -> [[i8; 2]; COLS] {
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = o;
-        #[cfg(target_arch = "x86_64")]
-        if let Some(Some(l)) = self.lanes.get(o / 2) {
-            // SAFETY: entries exist only when `new` saw `isa ≥ AVX2`.
-            #[allow(unsafe_code)]
-            return unsafe { l.apply_rows(acc) };
-        }
-        requant_pair(isa, &stage(), acc)
-    }
-}
-
 #[cfg(target_arch = "x86_64")]
 pub(crate) use x86::Lanes8;
 
@@ -253,21 +130,20 @@ mod x86 {
     use super::{ChannelRequant, Stage, COLS};
     use core::arch::x86_64::{
         __m128i, _mm256_add_epi64, _mm256_blendv_epi8, _mm256_castsi256_si128, _mm256_cmpgt_epi64,
-        _mm256_cvtepi32_epi64, _mm256_extracti128_si256, _mm256_mul_epi32,
-        _mm256_permutevar8x32_epi32, _mm256_set1_epi64x, _mm256_set_m128i, _mm256_setr_epi32,
-        _mm256_sll_epi64, _mm256_sllv_epi32, _mm256_srav_epi32, _mm256_srli_epi64, _mm_add_epi32,
-        _mm_add_epi64, _mm_adds_epi16, _mm_and_si128, _mm_andnot_si128, _mm_cmpgt_epi32,
-        _mm_cvtsi128_si32, _mm_cvtsi128_si64, _mm_cvtsi32_si128, _mm_max_epi16, _mm_min_epi16,
-        _mm_mul_epu32, _mm_or_si128, _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16,
-        _mm_set1_epi32, _mm_set1_epi64x, _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64,
-        _mm_sra_epi32, _mm_srai_epi32, _mm_srli_epi64, _mm_sub_epi32, _mm_unpacklo_epi8,
+        _mm256_cvtepi32_epi64, _mm256_mul_epi32, _mm256_permutevar8x32_epi32, _mm256_set1_epi64x,
+        _mm256_setr_epi32, _mm256_sll_epi64, _mm256_srli_epi64, _mm_add_epi32, _mm_add_epi64,
+        _mm_adds_epi16, _mm_and_si128, _mm_andnot_si128, _mm_cmpgt_epi32, _mm_cvtsi128_si32,
+        _mm_cvtsi32_si128, _mm_max_epi16, _mm_min_epi16, _mm_mul_epu32, _mm_or_si128,
+        _mm_packs_epi16, _mm_packs_epi32, _mm_set1_epi16, _mm_set1_epi32, _mm_set1_epi64x,
+        _mm_setr_epi32, _mm_sll_epi32, _mm_slli_epi64, _mm_sra_epi32, _mm_srai_epi32,
+        _mm_srli_epi64, _mm_sub_epi32,
     };
     use core::arch::x86_64::{
         __m256i, _mm256_add_epi32, _mm256_adds_epi16, _mm256_and_si256, _mm256_blend_epi32,
         _mm256_cmpgt_epi32, _mm256_loadu_si256, _mm256_max_epi16, _mm256_max_epi32,
         _mm256_min_epi16, _mm256_min_epi32, _mm256_or_si256, _mm256_packs_epi16,
-        _mm256_packs_epi32, _mm256_set1_epi32, _mm256_slli_epi64, _mm256_srai_epi32,
-        _mm256_sub_epi32, _mm_storel_epi64,
+        _mm256_packs_epi32, _mm256_set1_epi16, _mm256_set1_epi32, _mm256_sll_epi32,
+        _mm256_slli_epi64, _mm256_sra_epi32, _mm256_srai_epi32, _mm256_sub_epi32, _mm_storel_epi64,
     };
 
     #[inline]
@@ -358,108 +234,6 @@ mod x86 {
         finish(h, right, mask, st.out_zp, st.act_min, st.act_max)
     }
 
-    /// [`super::requant_pair`] on AVX2, from the raw parameters: each
-    /// channel's 4 sums widened to i64 as in [`avx2`] (one vector per
-    /// channel), the products' results joined interleaved (channel 0's in
-    /// the low dwords, channel 1's in the high ones, as `Lanes8::scale`
-    /// joins even and odd lanes), then one rounding divide, zero point,
-    /// clamp and pack on all 8 with per-lane (alternating) constants: the
-    /// bytes come out in column order, the pair adjacent.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    pub(super) fn avx2_pair(st: &[Stage; 2], acc: &[[i32; COLS]; 2]) -> u64 {
-        let (max, min) = (
-            _mm256_set1_epi64x(i32::MAX.into()),
-            _mm256_set1_epi64x(i32::MIN.into()),
-        );
-        let nudge = _mm256_set1_epi64x(1 << 30);
-        // `p + 2³⁰` of one channel (shifts clamped as the reference does).
-        let product = |st: &Stage, acc: [i32; COLS]| {
-            let left = st.shift.clamp(-31, 31).max(0);
-            let x = _mm256_cvtepi32_epi64(load(acc));
-            let x = _mm256_add_epi64(x, _mm256_set1_epi64x(st.bias.into()));
-            let x = _mm256_sll_epi64(x, _mm_cvtsi32_si128(left));
-            let x = _mm256_blendv_epi8(x, max, _mm256_cmpgt_epi64(x, max));
-            let x = _mm256_blendv_epi8(x, min, _mm256_cmpgt_epi64(min, x));
-            let p = _mm256_mul_epi32(x, _mm256_set1_epi64x(st.mult.into()));
-            _mm256_add_epi64(p, nudge)
-        };
-        let p0 = _mm256_srli_epi64(product(&st[0], acc[0]), 31);
-        let p1 = _mm256_slli_epi64(product(&st[1], acc[1]), 1);
-        // Dwords [h0[0], h1[0], h0[1], h1[1] | h0[2], h1[2], h0[3], h1[3]].
-        let h = _mm256_blend_epi32(p0, p1, 0b1010_1010);
-        // Per-lane constants, channel 0's in the even dwords (i16 words).
-        let pair32 = |a: i32, b: i32| _mm256_set1_epi64x(two32(a, b));
-        let pair16 = |a: i8, b: i8| _mm256_set1_epi32(two16(a, b));
-        let (s0, s1) = (&st[0], &st[1]);
-        let right = |s: &Stage| (-s.shift.clamp(-31, 31)).max(0);
-        let mask = |s: &Stage| ((1u32 << right(s)) - 1) as i32;
-        let q = _mm256_srav_epi32(h, pair32(right(s0), right(s1)));
-        let rem = _mm256_and_si256(h, pair32(mask(s0), mask(s1)));
-        let half = pair32(mask(s0) >> 1, mask(s1) >> 1);
-        let thr = _mm256_sub_epi32(half, _mm256_srai_epi32(h, 31));
-        // `cmpgt` is −1 where the remainder rounds up.
-        let r = _mm256_sub_epi32(q, _mm256_cmpgt_epi32(rem, thr));
-        // i16 [r0 r1 r2 r3, twice | r4 .. r7, twice] (in-lane pack).
-        let v = _mm256_packs_epi32(r, r);
-        let v = _mm256_adds_epi16(v, pair16(s0.out_zp, s1.out_zp));
-        let v = _mm256_max_epi16(v, pair16(s0.act_min, s1.act_min));
-        let v = _mm256_min_epi16(v, pair16(s0.act_max, s1.act_max));
-        let b = _mm256_packs_epi16(v, v);
-        let lo = _mm256_castsi256_si128(b);
-        let hi = _mm256_extracti128_si256(b, 1);
-        let (lo, hi) = (_mm_cvtsi128_si32(lo) as u32, _mm_cvtsi128_si32(hi) as u32);
-        u64::from(hi) << 32 | u64::from(lo)
-    }
-
-    /// `a` in the low dword, `b` in the high one.
-    #[inline(always)]
-    fn two32(a: i32, b: i32) -> i64 {
-        (u64::from(b as u32) << 32 | u64::from(a as u32)) as i64
-    }
-
-    /// `a` (as i16) in the low word, `b` in the high one.
-    #[inline(always)]
-    fn two16(a: i8, b: i8) -> i32 {
-        (u32::from(i16::from(b) as u16) << 16 | u32::from(i16::from(a) as u16)) as i32
-    }
-
-    impl Lanes8 {
-        /// Both channels' outputs, packed: channel 0's 4 bytes in the low
-        /// dword of the first vector, channel 1's in that of the second.
-        #[inline]
-        #[target_feature(enable = "avx2")]
-        fn bytes(&self, acc: &[[i32; COLS]; 2]) -> (__m128i, __m128i) {
-            // SAFETY: `acc` is 32 readable bytes (unaligned load).
-            #[allow(unsafe_code)]
-            let x = unsafe { _mm256_loadu_si256(acc.as_ptr().cast()) };
-            let r = self.scale(x);
-            // i16 [r0..4, twice | r4..8, twice], then bytes.
-            let v = _mm256_adds_epi16(_mm256_packs_epi32(r, r), self.zp);
-            let v = _mm256_min_epi16(_mm256_max_epi16(v, self.lo), self.hi);
-            let b = _mm256_packs_epi16(v, v);
-            (_mm256_castsi256_si128(b), _mm256_extracti128_si256(b, 1))
-        }
-
-        /// Both channels' outputs ([`super::requant_pair_chans`]).
-        #[inline]
-        #[target_feature(enable = "avx2")]
-        pub(crate) fn apply(&self, acc: &[[i32; COLS]; 2]) -> [[i8; COLS]; 2] {
-            let (lo, hi) = self.bytes(acc);
-            let (lo, hi) = (_mm_cvtsi128_si32(lo), _mm_cvtsi128_si32(hi));
-            [lo, hi].map(|v| v.to_le_bytes().map(|b| b as i8))
-        }
-
-        /// Both channels' outputs interleaved ([`super::requant_pair`]).
-        #[inline]
-        #[target_feature(enable = "avx2")]
-        pub(crate) fn apply_rows(&self, acc: &[[i32; COLS]; 2]) -> [[i8; 2]; COLS] {
-            let (lo, hi) = self.bytes(acc);
-            let b = _mm_cvtsi128_si64(_mm_unpacklo_epi8(lo, hi)).to_le_bytes();
-            core::array::from_fn(|p| [b[2 * p] as i8, b[2 * p + 1] as i8])
-        }
-    }
-
     /// One channel's stage broadcast to 8 i32 lanes, for AVX2 loops that
     /// build it once per channel and keep it in registers: the decoded
     /// steps of [`ChannelRequant`] (clamp, bias, shift, one 32-bit
@@ -477,9 +251,9 @@ mod x86 {
         mult: __m256i,
         mask: __m256i,
         half: __m256i,
-        /// Shift counts, per lane.
-        left: __m256i,
-        right: __m256i,
+        /// Shift counts (low quadword).
+        left: __m128i,
+        right: __m128i,
         /// i16 lanes: the zero point and the i8 bounds.
         zp: __m256i,
         lo: __m256i,
@@ -492,38 +266,25 @@ mod x86 {
         #[inline]
         #[target_feature(enable = "avx2")]
         pub(crate) fn new(c: &ChannelRequant) -> Option<Self> {
-            Self::pair(c, c)
-        }
-
-        /// Channel `a`'s stage in the low 4 lanes, `b`'s in the high ones
-        /// (also of the i16 constants: [`Self::pack16`]'s packs keep each
-        /// 128-bit half); `None` if either is a `reference` channel.
-        #[inline]
-        #[target_feature(enable = "avx2")]
-        pub(crate) fn pair(a: &ChannelRequant, b: &ChannelRequant) -> Option<Self> {
-            if a.reference || b.reference {
+            if c.reference {
                 return None;
             }
-            let two = |f: &dyn Fn(&ChannelRequant) -> i32| {
-                _mm256_set_m128i(_mm_set1_epi32(f(b)), _mm_set1_epi32(f(a)))
-            };
-            let two16 = |f: &dyn Fn(&ChannelRequant) -> i32| {
-                _mm256_set_m128i(_mm_set1_epi16(f(b) as i16), _mm_set1_epi16(f(a) as i16))
-            };
+            let set = _mm256_set1_epi32;
+            let set16 = |v: i32| _mm256_set1_epi16(v as i16);
             Some(Self {
-                acc_lo: two(&|c| c.acc_lo),
-                acc_hi: two(&|c| c.acc_hi),
-                bias: two(&|c| c.bias),
-                fill: two(&|c| c.fill),
-                mult: two(&|c| c.mult),
-                mask: two(&|c| c.mask),
-                half: two(&|c| c.half),
-                left: two(&|c| c.left as i32),
-                right: two(&|c| c.right as i32),
+                acc_lo: set(c.acc_lo),
+                acc_hi: set(c.acc_hi),
+                bias: set(c.bias),
+                fill: set(c.fill),
+                mult: set(c.mult),
+                mask: set(c.mask),
+                half: set(c.half),
+                left: _mm_cvtsi32_si128(c.left as i32),
+                right: _mm_cvtsi32_si128(c.right as i32),
                 // `c.lo + c.zp` is `act_min`, in i8.
-                zp: two16(&|c| c.zp),
-                lo: two16(&|c| c.lo + c.zp),
-                hi: two16(&|c| c.hi + c.zp),
+                zp: set16(c.zp),
+                lo: set16(c.lo + c.zp),
+                hi: set16(c.hi + c.zp),
             })
         }
 
@@ -535,7 +296,7 @@ mod x86 {
             let over = _mm256_cmpgt_epi32(x, self.acc_hi);
             let x = _mm256_min_epi32(_mm256_max_epi32(x, self.acc_lo), self.acc_hi);
             let x = _mm256_add_epi32(x, self.bias);
-            let a = _mm256_sllv_epi32(x, self.left);
+            let a = _mm256_sll_epi32(x, self.left);
             let a = _mm256_or_si256(a, _mm256_and_si256(over, self.fill));
             let nudge = _mm256_set1_epi64x(1 << 30);
             let even = _mm256_mul_epi32(a, self.mult);
@@ -544,7 +305,7 @@ mod x86 {
             let odd = _mm256_slli_epi64(_mm256_add_epi64(odd, nudge), 1);
             let h = _mm256_blend_epi32(even, odd, 0b1010_1010);
             // Rounding divide: `cmpgt` is −1 where the remainder rounds up.
-            let q = _mm256_srav_epi32(h, self.right);
+            let q = _mm256_sra_epi32(h, self.right);
             let rem = _mm256_and_si256(h, self.mask);
             let thr = _mm256_sub_epi32(self.half, _mm256_srai_epi32(h, 31));
             _mm256_sub_epi32(q, _mm256_cmpgt_epi32(rem, thr))
@@ -727,70 +488,6 @@ mod tests {
                     Some(q) => assert_eq!(q, want, "{st:?} {acc:?}"),
                     None => assert_eq!(st.mult, i32::MIN),
                 }
-            }
-        }
-    }
-
-    /// The pair stage equals the reference [`requantize`] lane by lane at
-    /// every level, both output orders: two channels that differ in every
-    /// parameter (bias, multiplier, shift, zero point, activation range),
-    /// every shift −31..=31 on each side (and the clamped ±32..34),
-    /// `mult = i32::MIN` on either or both (the two-block fallback),
-    /// saturating accumulators and biases.
-    #[test]
-    fn requant_pair_equals_requantize_lane_by_lane() {
-        use crate::kernels::requant::requantize;
-        let mut rng = Rng::new(0x9a17);
-        let n: i32 = if cfg!(miri) { 300 } else { 400_000 };
-        for i in 0..n {
-            let pick = |rng: &mut Rng| pick(rng, 1 << 30);
-            let stage = |rng: &mut Rng, k: i32| {
-                let (x, y) = (rng.i8(), rng.i8());
-                Stage {
-                    bias: pick(rng),
-                    mult: match (i + k) % 5 {
-                        0 => rng.range_i32(1 << 30, i32::MAX),
-                        1 => E[rng.range_usize(0, E.len() - 1)],
-                        _ if i % 97 == k => i32::MIN,
-                        _ => pick(rng),
-                    },
-                    shift: if i % 50 == 0 {
-                        rng.range_i32(-34, 34)
-                    } else {
-                        // Both sides through every shift, not in step.
-                        (i / (1 + 62 * k)) % 63 - 31
-                    },
-                    out_zp: rng.i8(),
-                    act_min: x.min(y),
-                    act_max: x.max(y),
-                }
-            };
-            let st = [stage(&mut rng, 0), stage(&mut rng, 1)];
-            let acc: [[i32; COLS]; 2] = [0; 2].map(|_| [0; COLS].map(|_| pick(&mut rng)));
-            let want: [[i8; COLS]; 2] = core::array::from_fn(|c| {
-                let s = st[c];
-                acc[c].map(|a| {
-                    let a = a.saturating_add(s.bias);
-                    requantize(a, s.mult, s.shift, s.out_zp, s.act_min, s.act_max)
-                })
-            });
-            for isa in Isa::available() {
-                let got = requant_pair(isa, &st, &acc);
-                let rows: [[i8; 2]; COLS] = core::array::from_fn(|p| [want[0][p], want[1][p]]);
-                assert_eq!(got, rows, "{isa:?} {st:?} {acc:?}");
-                assert_eq!(requant_pair_chans(isa, &st, &acc), want, "{isa:?}");
-                // The table (pair 1 of 2: an odd product's dropped twin
-                // beside it), and its fallback for an out-of-range pair.
-                let table = PairTable::new(isa, 3, |o| st[(o + 1) % 2]);
-                let swap = [st[1], st[0]];
-                let got = table.apply(isa, 0, || swap, &[acc[1], acc[0]]);
-                assert_eq!(got, [want[1], want[0]], "{isa:?} table");
-                let rows_swapped: [[i8; 2]; COLS] =
-                    core::array::from_fn(|p| [want[1][p], want[0][p]]);
-                let got = table.apply_rows(isa, 0, || swap, &[acc[1], acc[0]]);
-                assert_eq!(got, rows_swapped, "{isa:?} table rows");
-                assert_eq!(table.apply(isa, 200, || st, &acc), want, "{isa:?}");
-                assert_eq!(table.apply_rows(isa, 200, || st, &acc), rows, "{isa:?}");
             }
         }
     }

@@ -14,7 +14,7 @@
 
 #![allow(unsafe_code)]
 
-use super::{blocks, dot_portable, Fill, Out, Raw, Wide, COLS};
+use super::{blocks, dot_portable, Fill, Raw, Wide, COLS};
 use crate::kernels::KernelError;
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128,
@@ -129,10 +129,10 @@ macro_rules! entry {
             n_cols: usize,
             cols: &mut [i16],
             fill: impl Fill,
-            emit: impl Out,
+            emit: impl FnMut(usize, usize, &[i32]),
         ) -> Result<(), KernelError> {
             let src = Wide { fill, len, cols };
-            blocks(w, n_out, len, n_cols, src, emit, $dot);
+            blocks::<R, _>(w, n_out, len, n_cols, src, emit, $dot);
             Ok(())
         }
     };
@@ -293,7 +293,7 @@ pub(super) fn gemm_vnni_raw(
     zp: i8,
     cols: &mut [i16],
     fill: impl Fill,
-    emit: impl Out,
+    emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
     let (ptr, bytes) = (cols.as_mut_ptr().cast::<i8>(), 2 * cols.len());
     // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
@@ -316,6 +316,6 @@ pub(super) fn gemm_vnni_raw(
         }
         a
     };
-    blocks(w, n_out, len, n_cols, src, emit, dot);
+    blocks::<R, _>(w, n_out, len, n_cols, src, emit, dot);
     Ok(())
 }
