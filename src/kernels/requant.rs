@@ -114,7 +114,11 @@ pub fn quantize_f32_fast(v: f32, scale: f32, zp: i8) -> i8 {
     } else {
         x.clamp(-512.0, 512.0)
     };
-    let t = x as i32;
+    // SAFETY: `x` is finite and within ±512, so its truncation fits an
+    // i32 (`as` would add saturation code that keeps loops over this from
+    // vectorising: cvttss2si per lane).
+    #[allow(unsafe_code)]
+    let t = unsafe { x.to_int_unchecked::<i32>() };
     let f = x - t as f32;
     let r = t + i32::from(f >= 0.5) - i32::from(f <= -0.5);
     saturate_i8(r + i32::from(zp))
