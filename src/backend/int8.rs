@@ -666,11 +666,16 @@ impl<'w> Backend<'w> for Int8Backend {
         if r.is_empty() || !x.len().is_multiple_of(r.len()) {
             return Err(KernelError::InputLen.into());
         }
-        for xr in x.chunks_exact_mut(r.len()) {
-            for (a, &b) in xr.iter_mut().zip(r) {
-                *a = yp.quant(xp.deq(*a) + rp.deq(b));
-            }
-        }
+        isa::vectorised(
+            #[inline(always)]
+            || {
+                for xr in x.chunks_exact_mut(r.len()) {
+                    for (a, &b) in xr.iter_mut().zip(r) {
+                        *a = yp.quant(xp.deq(*a) + rp.deq(b));
+                    }
+                }
+            },
+        );
         Ok(())
     }
 
@@ -681,7 +686,10 @@ impl<'w> Backend<'w> for Int8Backend {
         y: &mut [i8],
         yp: Int8Point,
     ) -> Result<(), Error> {
-        table_rows(t, rows, y, |_, v| yp.quant(v))
+        isa::vectorised(
+            #[inline(always)]
+            || table_rows(t, rows, y, |_, v| yp.quant(v)),
+        )
     }
 
     fn add_rows(
@@ -692,7 +700,10 @@ impl<'w> Backend<'w> for Int8Backend {
         xp: Int8Point,
         yp: Int8Point,
     ) -> Result<(), Error> {
-        table_rows(t, rows, x, |q, v| yp.quant(xp.deq(q) + v))
+        isa::vectorised(
+            #[inline(always)]
+            || table_rows(t, rows, x, |q, v| yp.quant(xp.deq(q) + v)),
+        )
     }
 
     fn copy(&mut self, x: &[i8], xp: Int8Point, y: &mut [i8], yp: Int8Point) -> Result<(), Error> {
@@ -715,9 +726,14 @@ impl<'w> Backend<'w> for Int8Backend {
 
     fn read_f32(&mut self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
         same_len(x.len(), y.len())?;
-        for (o, &q) in y.iter_mut().zip(x) {
-            *o = xp.deq(q);
-        }
+        isa::vectorised(
+            #[inline(always)]
+            || {
+                for (o, &q) in y.iter_mut().zip(x) {
+                    *o = xp.deq(q);
+                }
+            },
+        );
         Ok(())
     }
 
@@ -765,9 +781,14 @@ impl<'w> Backend<'w> for Int8Backend {
         same_len(a.len(), y.len())?;
         same_len(b.len(), y.len())?;
         same_len(g.len(), y.len())?;
-        for (((o, &a), &b), &g) in y.iter_mut().zip(a).zip(b).zip(g) {
-            *o = yp.quant(ap.deq(a) * g + bp.deq(b) * (1.0 - g));
-        }
+        isa::vectorised(
+            #[inline(always)]
+            || {
+                for (((o, &a), &b), &g) in y.iter_mut().zip(a).zip(b).zip(g) {
+                    *o = yp.quant(ap.deq(a) * g + bp.deq(b) * (1.0 - g));
+                }
+            },
+        );
         Ok(())
     }
 
@@ -783,16 +804,23 @@ impl<'w> Backend<'w> for Int8Backend {
         if scale.is_empty() || !x.len().is_multiple_of(scale.len()) {
             return Err(KernelError::InputLen.into());
         }
-        for xr in x.chunks_exact_mut(scale.len()) {
-            for ((v, &s), &t) in xr.iter_mut().zip(scale).zip(shift) {
-                *v = yp.quant(xp.deq(*v) * (s + 1.0) + t);
-            }
-        }
+        isa::vectorised(
+            #[inline(always)]
+            || {
+                for xr in x.chunks_exact_mut(scale.len()) {
+                    for ((v, &s), &t) in xr.iter_mut().zip(scale).zip(shift) {
+                        *v = yp.quant(xp.deq(*v) * (s + 1.0) + t);
+                    }
+                }
+            },
+        );
         Ok(())
     }
 }
 
 /// `y` row `k` ← `f(y, table row rows[k])` element-wise (row `k` for `None`).
+/// Always inlined: into [`isa::vectorised`]'s instance.
+#[inline(always)]
 fn table_rows(
     t: &Int8Table<'_>,
     rows: Option<&[u16]>,

@@ -37,6 +37,30 @@ pub fn detected() -> Isa {
     imp::detected()
 }
 
+/// `f()` compiled with AVX2 where the machine has it, else for the build's
+/// baseline: for plain element loops, which LLVM then vectorises 8 f32
+/// lanes wide instead of SSE2's 4. The same IEEE operations in the same
+/// order either way (Rust never contracts or reassociates floats), so the
+/// same bits.
+#[inline(always)]
+pub(crate) fn vectorised<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if detected() >= Isa::Avx2 {
+        // SAFETY: `detected()` saw AVX2 in cpuid (and the OS saving YMM
+        // state).
+        #[allow(unsafe_code)]
+        return unsafe { with_avx2(f) };
+    }
+    f()
+}
+
+/// [`vectorised`]'s AVX2 instance: `f` inlines into it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
 #[cfg(target_arch = "x86_64")]
 mod imp {
     use super::Isa;
