@@ -222,6 +222,37 @@ fn int8_output_hashes_are_pinned() {
     }
 }
 
+/// Pinned: FNV-1a of the int8 seg head's argmax maps (`seg_argmax`, 64 × 64
+/// class bytes) over the 64 reference scenes, scene order. The map is a
+/// public output the plan hash does not cover (it feeds the plan only
+/// through the FGSIM masks' probabilities).
+const SEG_ARGMAX_HASH: u64 = 0x026490f25e8c2ded;
+
+#[test]
+fn int8_seg_argmax_maps_are_pinned() {
+    let (Some(i8b), Some(refb)) = (read("diffrefiner-int8.bin"), read("reference.bin")) else {
+        return;
+    };
+    let m = Model::from_bytes(&i8b).unwrap();
+    let mut ws = Box::new(Int8Workspace::new());
+    let mut h = diffrefiner::hash::Fnv1a64::new();
+    let mut classes = [0usize; diffrefiner::config::NUM_SEM_CLASSES];
+    for (r, e) in reference_inputs(&refb) {
+        plan(&m, &mut ws, &r, &e, &PlanOptions { ddim_steps: 1 }).unwrap();
+        let map = ws.seg_argmax().unwrap();
+        map.iter().for_each(|&c| classes[usize::from(c)] += 1);
+        h.write(map);
+    }
+    // A real map: more than one class appears.
+    assert!(
+        classes.iter().filter(|&&n| n > 0).count() > 1,
+        "{classes:?}"
+    );
+    let h = h.finish();
+    println!("int8 seg argmax hash {h:#018x}");
+    assert_eq!(h, SEG_ARGMAX_HASH);
+}
+
 #[test]
 fn output_hash_follows_its_definition() {
     // An independent FNV-1a over the documented byte order.
