@@ -455,42 +455,73 @@ fn seg_pixels(
     a32: &[f32],
     arg_row: &mut [u8],
 ) -> Result<[[f32; FBEV_W]; 2], Error> {
+    // Compiled for AVX2 where present: the column loops below vectorise.
+    crate::kernels::opt::isa::vectorised(
+        #[inline(always)]
+        || seg_pixels_body(isa, r, g64, a16, a32, arg_row),
+    )
+}
+
+/// [`seg_pixels`]' work, element loops over whole rows (fixed-size arrays:
+/// no bounds checks, so they vectorise).
+#[inline(always)]
+fn seg_pixels_body(
+    isa: crate::kernels::opt::isa::Isa,
+    r: usize,
+    g64: &mut [f32],
+    a16: &[f32],
+    a32: &[f32],
+    arg_row: &mut [u8],
+) -> Result<[[f32; FBEV_W]; 2], Error> {
     let ncls = NUM_SEM_CLASSES;
     // The row's logits `[class][col]`, in place in g64.
     let (logits, _) = g64.as_chunks_mut::<SEG_W>();
+    let arg_row: &mut [u8; SEG_W] = arg_row.first_chunk_mut().ok_or(KernelError::OutputLen)?;
     if logits.len() != ncls {
         return Err(KernelError::InputLen.into());
     }
     for (c, l) in logits.iter_mut().enumerate() {
-        let a = a16.get((r / 4 * ncls + c) * FBEV_W..).unwrap_or(&[]);
-        let b = a32.get((r / 2 * ncls + c) * S32.w..).unwrap_or(&[]);
-        if a.len() < FBEV_W || b.len() < S32.w {
-            return Err(KernelError::InputLen.into());
-        }
+        let a: &[f32; FBEV_W] = a16
+            .get((r / 4 * ncls + c) * FBEV_W..)
+            .and_then(<[f32]>::first_chunk)
+            .ok_or(KernelError::InputLen)?;
+        let b: &[f32; S32.w] = a32
+            .get((r / 2 * ncls + c) * S32.w..)
+            .and_then(<[f32]>::first_chunk)
+            .ok_or(KernelError::InputLen)?;
         for (q, g) in l.iter_mut().enumerate() {
-            let at = |m: &[f32], i: usize| m.get(i).copied().unwrap_or(0.0);
             // (a16 + a32) + g64: IEEE addition commutes, so `+=` keeps it.
-            *g += at(a, q / 4) + at(b, q / 2);
+            *g += a[q / 4] + b[q / 2];
         }
     }
-    for (q, arg) in arg_row.iter_mut().enumerate() {
-        let col: [f32; NUM_SEM_CLASSES] =
-            core::array::from_fn(|c| logits.get(c).map_or(0.0, |l| l[q % SEG_W]));
-        *arg = argmax(&col) as u8;
+    // Each pixel's argmax, first on ties (`argmax` down the column: a
+    // later class wins only if strictly greater).
+    let mut best = [0.0f32; SEG_W];
+    let mut arg = [0u8; SEG_W];
+    for (c, l) in logits.iter().enumerate() {
+        for ((b, a), &v) in best.iter_mut().zip(arg.iter_mut()).zip(l) {
+            if c == 0 || v > *b {
+                *b = v;
+                *a = c as u8;
+            }
+        }
     }
+    *arg_row = arg;
     // Every pixel's class softmax at once (the same bits as one
     // `softmax_row` per pixel).
     softmax_cols(isa, logits);
-    let p = |c: usize, q: usize| logits.get(c).map_or(0.0, |l| l[q % SEG_W]);
     let mut rowmask = [[0.0f32; FBEV_W]; 2];
-    for q in 0..SEG_W {
-        let mask = |cls: [usize; 2]| p(cls[0], q) + p(cls[1], q);
-        // Sum of 4 columns, ×0.25 (the trainer's mean over a cell's columns).
-        if let Some(m) = rowmask[0].get_mut(q / 4) {
-            *m += mask(FGSIM_DRIVABLE_CLASSES);
-        }
-        if let Some(m) = rowmask[1].get_mut(q / 4) {
-            *m += mask(FGSIM_AGENT_CLASSES);
+    for (m, cls) in rowmask
+        .iter_mut()
+        .zip([FGSIM_DRIVABLE_CLASSES, FGSIM_AGENT_CLASSES])
+    {
+        let (Some(p0), Some(p1)) = (logits.get(cls[0]), logits.get(cls[1])) else {
+            return Err(KernelError::InputLen.into());
+        };
+        for (q, (&u, &v)) in p0.iter().zip(p1).enumerate() {
+            // Sum of 4 columns, ×0.25 (the trainer's mean over a cell's
+            // columns): each cell's 4 in column order.
+            m[q / 4] += u + v;
         }
     }
     Ok(rowmask)
