@@ -13,6 +13,7 @@ use crate::config::{
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError, TensorName};
+use crate::kernels::opt::{isa, sincos_in_place};
 use crate::kernels::{AttnShape, KernelError};
 use crate::workspace::carve;
 
@@ -409,15 +410,16 @@ pub(crate) fn traj_posenc(xy: &[[f32; 2]], out: &mut [f32]) -> Result<(), Error>
     if out.len() != xy.len() * POSE_ENC || !xy.len().is_multiple_of(TRAJ_POSES) {
         return Err(KernelError::OutputLen.into());
     }
+    let isa = isa::detected();
     for (p, enc) in xy.iter().zip(out.chunks_exact_mut(POSE_ENC)) {
         let (ex, ey) = enc.split_at_mut(2 * POSENC_FREQS);
         for (&v, e) in p.iter().zip([ex, ey]) {
+            // The angles go in the sine slots, which the sines then replace.
             let (s, c) = e.split_at_mut(POSENC_FREQS);
-            for (i, (sv, cv)) in s.iter_mut().zip(c.iter_mut()).enumerate() {
-                let a = v * (core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32);
-                *sv = libm::sinf(a);
-                *cv = libm::cosf(a);
+            for (i, a) in s.iter_mut().enumerate() {
+                *a = v * (core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32);
             }
+            sincos_in_place(isa, s, c);
         }
     }
     Ok(())

@@ -13,6 +13,7 @@ pub mod isa;
 mod linear_s8_fast;
 mod pointwise_row_s8_acc;
 mod requant_block;
+mod sincos_x8;
 
 pub use attention_s8_fast::attention_s8_fast;
 #[cfg(test)]
@@ -31,3 +32,4 @@ pub use linear_s8_fast::{
 };
 pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
 pub(crate) use requant_block::{requant_padded, Stage};
+pub(crate) use sincos_x8::sincos_in_place;
