@@ -403,6 +403,19 @@ pub(crate) const fn ffn_tmp(n: usize) -> usize {
 /// Width of one pose's positional encoding.
 const POSE_ENC: usize = 4 * POSENC_FREQS;
 
+/// The encoding's frequencies ω_i = (π/2)·2^i in f32, a constant array so
+/// that the angles `v·ω` are vector multiplies (whole stores, which
+/// [`sincos_in_place`]'s loads forward from).
+const OMEGA: [f32; POSENC_FREQS] = {
+    let mut w = [0.0; POSENC_FREQS];
+    let mut i = 0;
+    while i < POSENC_FREQS {
+        w[i] = core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32;
+        i += 1;
+    }
+    w
+};
+
 /// Sinusoidal encoding of normalised trajectories `xy` (`[n][TRAJ_POSES]`
 /// points) into `out` (`[n][TRAJ_POSES·4·F]`): per pose sin(ω x) (F values),
 /// cos(ω x), sin(ω y), cos(ω y), ω_i = (π/2)·2^i (trainer `traj_posenc`).
@@ -416,9 +429,7 @@ pub(crate) fn traj_posenc(xy: &[[f32; 2]], out: &mut [f32]) -> Result<(), Error>
         for (&v, e) in p.iter().zip([ex, ey]) {
             // The angles go in the sine slots, which the sines then replace.
             let (s, c) = e.split_at_mut(POSENC_FREQS);
-            for (i, a) in s.iter_mut().enumerate() {
-                *a = v * (core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32);
-            }
+            s.iter_mut().zip(OMEGA).for_each(|(a, w)| *a = v * w);
             sincos_in_place(isa, s, c);
         }
     }

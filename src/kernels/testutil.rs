@@ -129,3 +129,43 @@ pub(crate) fn ref_requant(acc: i64, m: i32, s: i32, zp: i8, lo: i8, hi: i8) -> i
     let v = i64::from(ref_mbqm(acc, m, s)) + i64::from(zp);
     v.clamp(i64::from(lo), i64::from(hi)) as i8
 }
+
+/// Bit-identical, or both NaN (libm ports are compared bit for bit, but
+/// NaN payloads are not part of the contract).
+pub(crate) fn same_f32(a: f32, b: f32) -> bool {
+    a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())
+}
+
+/// Calls `f` on the f32s of `bits` in batches of at most 1024 (sweeps of
+/// bit patterns through a kernel, without a heap).
+pub(crate) fn in_batches(bits: impl Iterator<Item = u32>, mut f: impl FnMut(&[f32])) {
+    let mut buf = [0.0f32; 1024];
+    let mut n = 0;
+    for b in bits {
+        if let Some(v) = buf.get_mut(n) {
+            *v = f32::from_bits(b);
+            n += 1;
+        }
+        if n == buf.len() {
+            f(&buf);
+            n = 0;
+        }
+    }
+    f(buf.get(..n).unwrap_or(&[]));
+}
+
+/// Every `step`-th f32 bit pattern (`step` a power of two) of the whole
+/// range, both signs, NaN and inf included, each block's low bits varied.
+pub(crate) fn strided_bits(step: u32) -> impl Iterator<Item = u32> {
+    (0..=u32::MAX / step).map(move |i| i.wrapping_mul(step) | (i.wrapping_mul(0x9e37) & (step - 1)))
+}
+
+/// The bit patterns within `±d` ulps of each of `edges`, both signs.
+pub(crate) fn around(edges: &[u32], d: i32) -> impl Iterator<Item = u32> + '_ {
+    edges.iter().flat_map(move |&b| {
+        (-d..=d).flat_map(move |o| {
+            let m = b.wrapping_add_signed(o) & 0x7fff_ffff;
+            [m, m | 0x8000_0000]
+        })
+    })
+}

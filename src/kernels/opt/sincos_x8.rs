@@ -37,9 +37,9 @@ pub(crate) mod x86 {
         _mm256_and_si256, _mm256_blendv_pd, _mm256_blendv_ps, _mm256_castps256_ps128,
         _mm256_castps_si256, _mm256_castsi256_ps, _mm256_cmp_pd, _mm256_cmpgt_epi32,
         _mm256_cvtpd_epi32, _mm256_cvtpd_ps, _mm256_cvtps_pd, _mm256_extractf128_ps,
-        _mm256_loadu_ps, _mm256_movemask_ps, _mm256_mul_pd, _mm256_or_pd, _mm256_set1_epi32,
-        _mm256_set1_pd, _mm256_set1_ps, _mm256_set_m128, _mm256_set_m128i, _mm256_slli_epi32,
-        _mm256_storeu_ps, _mm256_sub_pd, _mm256_sub_ps, _mm256_xor_ps, _CMP_GT_OQ,
+        _mm256_movemask_ps, _mm256_mul_pd, _mm256_or_pd, _mm256_set1_epi32, _mm256_set1_pd,
+        _mm256_set1_ps, _mm256_set_m128, _mm256_set_m128i, _mm256_slli_epi32, _mm256_storeu_ps,
+        _mm256_sub_pd, _mm256_sub_ps, _mm256_xor_ps, _mm_loadu_ps, _CMP_GT_OQ,
     };
 
     // libm's constants (k_sinf.rs, k_cosf.rs, rem_pio2f.rs).
@@ -79,26 +79,30 @@ pub(crate) mod x86 {
         let (xs, xt) = x.as_chunks_mut::<8>();
         let (cs, ct) = cos.as_chunks_mut::<8>();
         for (s, c) in xs.iter_mut().zip(cs.iter_mut()) {
-            (*s, *c) = sincos_arr(*s);
+            sincos_chunk(s, c);
         }
         if !xt.is_empty() {
-            let pad = core::array::from_fn(|i| xt.get(i).copied().unwrap_or(0.0));
-            let (s, c) = sincos_arr(pad);
+            let mut s = core::array::from_fn(|i| xt.get(i).copied().unwrap_or(0.0));
+            let mut c = [0.0; 8];
+            sincos_chunk(&mut s, &mut c);
             xt.iter_mut().zip(s).for_each(|(t, v)| *t = v);
             ct.iter_mut().zip(c).for_each(|(t, v)| *t = v);
         }
     }
 
-    /// [`sincos_x8`] on an array; lanes libm reduces with `rem_pio2_large`
-    /// are recomputed by scalar libm (never in the plan: its angles are
-    /// below 2^7·π/2·|v|).
+    /// `s` = [`sincos_x8`]'s sines of `s`, `c` its cosines; lanes libm
+    /// reduces with `rem_pio2_large` are recomputed by scalar libm (never
+    /// in the plan: its angles are below 2^7·π/2·|v|).
     #[target_feature(enable = "avx2")]
     #[inline]
-    pub(crate) fn sincos_arr(a: [f32; 8]) -> ([f32; 8], [f32; 8]) {
-        let (mut s, mut c) = ([0.0f32; 8], [0.0f32; 8]);
-        // SAFETY: the arrays hold the 8 f32 an unaligned ymm access touches.
+    fn sincos_chunk(s: &mut [f32; 8], c: &mut [f32; 8]) {
+        let a = *s;
+        // SAFETY: the arrays hold the 8 f32 the unaligned accesses touch.
+        // Two 16-byte loads: a caller built for SSE2 stores 16 bytes at a
+        // time, and one 32-byte load across two stores stalls (measured:
+        // ~30 % of this function).
         let large = unsafe {
-            let x = _mm256_loadu_ps(a.as_ptr());
+            let x = _mm256_set_m128(_mm_loadu_ps(a.as_ptr().add(4)), _mm_loadu_ps(a.as_ptr()));
             let (vs, vc) = sincos_x8(x);
             _mm256_storeu_ps(s.as_mut_ptr(), vs);
             _mm256_storeu_ps(c.as_mut_ptr(), vc);
@@ -108,18 +112,17 @@ pub(crate) mod x86 {
             _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_and_si256(big, fin)))
         };
         if large != 0 {
-            for (i, ((&v, s), c)) in a.iter().zip(&mut s).zip(&mut c).enumerate() {
+            for (i, ((&v, s), c)) in a.iter().zip(s).zip(c).enumerate() {
                 if large & (1 << i) != 0 {
                     (*s, *c) = (libm::sinf(v), libm::cosf(v));
                 }
             }
         }
-        (s, c)
     }
 
     /// `(libm::sinf, libm::cosf)` of each lane, bit for bit, except lanes
     /// with finite `|x| ≥ 2^28·π/2` (libm's `rem_pio2_large`; garbage
-    /// here, see [`sincos_arr`]). NaN and ±inf give NaN (`x − x`, as libm).
+    /// here, see [`sincos_chunk`]). NaN and ±inf give NaN (`x − x`, as libm).
     ///
     /// Every libm branch is the same pair (quadrant n, reduced y) in f64:
     /// for `|x|` ≤ 9π/4, `n = ±k` and `y = x ∓ k·π/2` (libm's s1pio2..
@@ -224,16 +227,11 @@ pub(crate) mod x86 {
 mod tests {
     use super::*;
 
-    /// Bit-identical, or both NaN.
-    fn same(a: f32, b: f32) -> bool {
-        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())
-    }
+    use crate::kernels::testutil::{around, in_batches, same_f32 as same, strided_bits};
 
     /// `sincos_in_place` at `isa` over `bits` equals libm per element.
     fn check(isa: Isa, bits: impl Iterator<Item = u32>) {
-        let mut buf = [0.0f32; 1024];
-        let mut n = 0;
-        let run = |buf: &mut [f32]| {
+        in_batches(bits, |buf| {
             let (mut s, mut c) = ([0.0f32; 1024], [0.0f32; 1024]);
             let (s, c) = (&mut s[..buf.len()], &mut c[..buf.len()]);
             s.copy_from_slice(buf);
@@ -246,16 +244,7 @@ mod tests {
                     x.to_bits()
                 );
             }
-        };
-        for b in bits {
-            buf[n] = f32::from_bits(b);
-            n += 1;
-            if n == buf.len() {
-                run(&mut buf);
-                n = 0;
-            }
-        }
-        run(&mut buf[..n]);
+        });
     }
 
     /// Every 1024th bit pattern of the whole f32 range (both signs, NaN,
@@ -265,11 +254,7 @@ mod tests {
     fn sweep_equals_libm() {
         let step = if cfg!(miri) { 1 << 24 } else { 1 << 10 };
         for isa in Isa::available() {
-            let pats = (0..(1u64 << 32) / step).map(|i| {
-                let i = i as u32;
-                i.wrapping_mul(step as u32) | (i.wrapping_mul(0x9e37) & (step as u32 - 1))
-            });
-            check(isa, pats);
+            check(isa, strided_bits(step));
         }
     }
 
@@ -296,13 +281,7 @@ mod tests {
             0x7fc0_0000,
         ];
         for isa in Isa::available() {
-            let near = EDGES.iter().flat_map(|&b| {
-                (-16i32..=16).flat_map(move |d| {
-                    let m = b.wrapping_add_signed(d) & 0x7fff_ffff;
-                    [m, m | 0x8000_0000]
-                })
-            });
-            check(isa, near);
+            check(isa, around(&EDGES, 16));
             check(
                 isa,
                 (0x3980_0000u32..0x4400_0000)
