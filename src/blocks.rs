@@ -13,6 +13,7 @@ use crate::config::{
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError, TensorName};
+use crate::kernels::opt::{isa, sincos_in_place};
 use crate::kernels::{AttnShape, KernelError};
 use crate::workspace::carve;
 
@@ -402,6 +403,19 @@ pub(crate) const fn ffn_tmp(n: usize) -> usize {
 /// Width of one pose's positional encoding.
 const POSE_ENC: usize = 4 * POSENC_FREQS;
 
+/// The encoding's frequencies ω_i = (π/2)·2^i in f32, a constant array so
+/// that the angles `v·ω` are vector multiplies (whole stores, which
+/// [`sincos_in_place`]'s loads forward from).
+const OMEGA: [f32; POSENC_FREQS] = {
+    let mut w = [0.0; POSENC_FREQS];
+    let mut i = 0;
+    while i < POSENC_FREQS {
+        w[i] = core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32;
+        i += 1;
+    }
+    w
+};
+
 /// Sinusoidal encoding of normalised trajectories `xy` (`[n][TRAJ_POSES]`
 /// points) into `out` (`[n][TRAJ_POSES·4·F]`): per pose sin(ω x) (F values),
 /// cos(ω x), sin(ω y), cos(ω y), ω_i = (π/2)·2^i (trainer `traj_posenc`).
@@ -409,15 +423,14 @@ pub(crate) fn traj_posenc(xy: &[[f32; 2]], out: &mut [f32]) -> Result<(), Error>
     if out.len() != xy.len() * POSE_ENC || !xy.len().is_multiple_of(TRAJ_POSES) {
         return Err(KernelError::OutputLen.into());
     }
+    let isa = isa::detected();
     for (p, enc) in xy.iter().zip(out.chunks_exact_mut(POSE_ENC)) {
         let (ex, ey) = enc.split_at_mut(2 * POSENC_FREQS);
         for (&v, e) in p.iter().zip([ex, ey]) {
+            // The angles go in the sine slots, which the sines then replace.
             let (s, c) = e.split_at_mut(POSENC_FREQS);
-            for (i, (sv, cv)) in s.iter_mut().zip(c.iter_mut()).enumerate() {
-                let a = v * (core::f32::consts::FRAC_PI_2 * (1u32 << i) as f32);
-                *sv = libm::sinf(a);
-                *cv = libm::cosf(a);
-            }
+            s.iter_mut().zip(OMEGA).for_each(|(a, w)| *a = v * w);
+            sincos_in_place(isa, s, c);
         }
     }
     Ok(())
