@@ -5,7 +5,7 @@
 use super::opt::expf_in_place;
 use super::opt::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
-use super::opt::softmax_row_avx2;
+use super::opt::{softmax_row_avx2, softmax_rows4_avx2};
 use super::{KernelError, RowsShape};
 
 /// √(2/π), the GELU tanh-approximation constant.
@@ -136,6 +136,24 @@ pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8
         }
     }
     row.iter_mut().for_each(|v| *v /= sum);
+}
+
+/// [`softmax_row`] of each of four rows `x[r][..n]` (`n` clamped to `N`)
+/// with the instruction set `isa`: each row's bits, the rows side by side
+/// on AVX2 (their sums as the lanes of one vector: the one-row sum is a
+/// dependent add chain in key order).
+pub(crate) fn softmax_rows4<const N: usize>(isa: Isa, x: &mut [[f32; N]; 4], n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::detected()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        unsafe { softmax_rows4_avx2(x, n) };
+        return;
+    }
+    for r in x.iter_mut() {
+        softmax_row_isa(isa, r.get_mut(..n.min(N)).unwrap_or(&mut []));
+    }
 }
 
 /// Softmax down every column of `x` (`[n][W]`: column `j` is one softmax
@@ -303,11 +321,15 @@ mod tests {
         }
     }
 
-    /// Every level's softmax equals the scalar libm one bit for bit (NaN:
-    /// both NaN) on rows of every length 1..=300, with ±inf, ±f32::MAX,
-    /// NaN, large spreads and ties mixed in.
-    #[test]
-    fn softmax_every_isa_equals_scalar_libm() {
+    /// Bit-identical, or both NaN.
+    fn same(v: f32, w: f32) -> bool {
+        v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan())
+    }
+
+    /// A softmax test row: uniform in ±`[1, 30, 200, 1e30][case]`; cases
+    /// 2 and 3 get a few of ±inf, ±f32::MAX, ±0, 1e30 and (when `nan`,
+    /// as it poisons the row) NaN; case 4 is all equal, case 5 all −inf.
+    fn test_row(rng: &mut Rng, x: &mut [f32], case: usize, nan: bool) {
         const SPECIAL: [f32; 8] = [
             f32::NEG_INFINITY,
             f32::INFINITY,
@@ -318,23 +340,37 @@ mod tests {
             -0.0,
             1e-30,
         ];
+        let spread = [1.0, 30.0, 200.0, 1e30, 1.0, 1.0][case];
+        rng.fill_f32(x, -spread, spread);
+        if case == 2 || case == 3 {
+            for _ in 0..rng.range_usize(0, 3) {
+                let s = SPECIAL[rng.range_usize(0, SPECIAL.len() - 1)];
+                if !s.is_nan() || nan {
+                    x[rng.range_usize(0, x.len() - 1)] = s;
+                }
+            }
+        }
+        if case == 4 {
+            let v = x[0];
+            x.fill(v);
+        }
+        if case == 5 {
+            x.fill(f32::NEG_INFINITY);
+        }
+    }
+
+    /// Every level's softmax equals the scalar libm one bit for bit (NaN:
+    /// both NaN) on rows of every length 1..=300, with ±inf, ±f32::MAX,
+    /// NaN, large spreads, ties and all −inf rows.
+    #[test]
+    fn softmax_every_isa_equals_scalar_libm() {
         let mut rng = Rng::new(0x50f7);
         for isa in crate::kernels::opt::isa::Isa::available() {
             for len in 1..=300 {
-                for case in 0..4 {
+                for case in 0..6 {
                     let mut x = [0.0f32; 300];
                     let x = &mut x[..len];
-                    let spread = [1.0, 30.0, 200.0, 1e30][case];
-                    rng.fill_f32(x, -spread, spread);
-                    if case >= 2 {
-                        // A few specials (NaN only sometimes: it poisons the row).
-                        for _ in 0..rng.range_usize(0, 3) {
-                            let s = SPECIAL[rng.range_usize(0, SPECIAL.len() - 1)];
-                            if !s.is_nan() || len % 7 == 0 {
-                                x[rng.range_usize(0, len - 1)] = s;
-                            }
-                        }
-                    }
+                    test_row(&mut rng, x, case, len % 7 == 0);
                     let mut want = [0.0f32; 300];
                     let want = &mut want[..len];
                     want.copy_from_slice(x);
@@ -342,9 +378,39 @@ mod tests {
                     softmax_row_isa(isa, x);
                     for (i, (&v, &w)) in x.iter().zip(want.iter()).enumerate() {
                         assert!(
-                            v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                            same(v, w),
                             "{isa:?} len {len} case {case} [{i}]: {v:e} vs {w:e}"
                         );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Four rows side by side equal the scalar libm softmax of each row,
+    /// bit for bit, at every level: lengths 1..=300 (whole 8-key chunks
+    /// and every tail), the rows of one call of different kinds (spreads,
+    /// specials, ties, all −inf), entries past `n` untouched.
+    #[test]
+    fn softmax_rows4_equal_the_row_softmax_of_each_row() {
+        const N: usize = 300;
+        let mut rng = Rng::new(0x4a0e);
+        for isa in crate::kernels::opt::isa::Isa::available() {
+            for n in 1..=N {
+                let mut x = [[0.0f32; N]; 4];
+                for (r, row) in x.iter_mut().enumerate() {
+                    let case = (n + r) % 6;
+                    test_row(&mut rng, &mut row[..n], case, (n + r) % 11 == 0);
+                    rng.fill_f32(&mut row[n..], -5.0, 5.0);
+                }
+                let mut want = x;
+                for row in want.iter_mut() {
+                    softmax_row_libm(&mut row[..n]);
+                }
+                softmax_rows4(isa, &mut x, n);
+                for (r, (got, want)) in x.iter().zip(&want).enumerate() {
+                    for (i, (&v, &w)) in got.iter().zip(want).enumerate() {
+                        assert!(same(v, w), "{isa:?} n {n} row {r} [{i}]: {v:e} vs {w:e}");
                     }
                 }
             }

@@ -29,12 +29,13 @@ pub(crate) mod x86 {
 
     use crate::kernels::activation::softmax_row_by;
     use core::arch::x86_64::{
-        __m256, _mm256_add_epi32, _mm256_add_ps, _mm256_and_ps, _mm256_and_si256,
-        _mm256_andnot_si256, _mm256_blendv_ps, _mm256_castps_si256, _mm256_castsi256_ps,
-        _mm256_cmpgt_epi32, _mm256_cvtepi32_ps, _mm256_cvttps_epi32, _mm256_div_ps,
-        _mm256_loadu_ps, _mm256_mul_ps, _mm256_or_ps, _mm256_or_si256, _mm256_set1_epi32,
-        _mm256_set1_ps, _mm256_setzero_ps, _mm256_slli_epi32, _mm256_srai_epi32, _mm256_storeu_ps,
-        _mm256_sub_epi32, _mm256_sub_ps,
+        __m128, __m256, _mm256_add_epi32, _mm256_add_ps, _mm256_and_ps, _mm256_and_si256,
+        _mm256_andnot_si256, _mm256_blendv_ps, _mm256_castps256_ps128, _mm256_castps_si256,
+        _mm256_castsi256_ps, _mm256_cmpgt_epi32, _mm256_cvtepi32_ps, _mm256_cvttps_epi32,
+        _mm256_div_ps, _mm256_extractf128_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_or_ps,
+        _mm256_or_si256, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_shuffle_ps,
+        _mm256_slli_epi32, _mm256_srai_epi32, _mm256_storeu_ps, _mm256_sub_epi32, _mm256_sub_ps,
+        _mm256_unpackhi_ps, _mm256_unpacklo_ps, _mm_add_ps, _mm_setzero_ps, _mm_storeu_ps,
     };
 
     // libm's constants (expf.rs), as bits.
@@ -63,6 +64,104 @@ pub(crate) mod x86 {
     #[target_feature(enable = "avx2")]
     pub(crate) fn softmax_row_avx2(row: &mut [f32]) {
         softmax_row_by(row, |a| expf_arr(a));
+    }
+
+    /// [`crate::kernels::activation::softmax_rows4`] compiled for AVX2: the
+    /// four rows' sums run as the lanes of one xmm (each lane still adds its
+    /// row's `e_j` in key order from 0.0, so each row gets
+    /// [`softmax_row_by`]'s bits), which cuts the one-row add chain's
+    /// latency (4 cycles per key) to a quarter per row.
+    #[target_feature(enable = "avx2")]
+    pub(crate) fn softmax_rows4_avx2<const N: usize>(x: &mut [[f32; N]; 4], n: usize) {
+        let n = n.min(N);
+        let m = x.each_ref().map(|r| {
+            let r = r.get(..n).unwrap_or(&[]);
+            r.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v))
+        });
+        let (full, tail) = (n / 8, n % 8);
+        let mut s = _mm_setzero_ps();
+        let mv = m.map(|m| _mm256_set1_ps(m));
+        for c in 0..full {
+            let mut e = [_mm256_setzero_ps(); 4];
+            for ((r, &m), e) in x.iter_mut().zip(&mv).zip(&mut e) {
+                if let Some(r) = r.as_chunks_mut::<8>().0.get_mut(c) {
+                    // SAFETY: `r` is 32 readable and writable bytes;
+                    // unaligned accesses need no alignment.
+                    *e = expf_x8(_mm256_sub_ps(unsafe { _mm256_loadu_ps(r.as_ptr()) }, m));
+                    // SAFETY: as above.
+                    unsafe { _mm256_storeu_ps(r.as_mut_ptr(), *e) };
+                }
+            }
+            s = add_keys(s, e, 8);
+        }
+        if tail != 0 {
+            s = add_keys(s, exp_tail(x, &m, full, tail), tail);
+        }
+        let mut sum = [0.0f32; 4];
+        // SAFETY: `sum` is 16 writable bytes; `storeu` needs no alignment.
+        unsafe { _mm_storeu_ps(sum.as_mut_ptr(), s) };
+        for (r, s) in x.iter_mut().zip(sum) {
+            r.iter_mut().take(n).for_each(|v| *v /= s);
+        }
+    }
+
+    /// `e = expf(x − m)` of the first `keys` < 8 entries of chunk `c` of
+    /// every row, written back; the lanes past them are `expf(0)` (not
+    /// written, not summed). Built lane by lane (see `softmax_row_by`'s
+    /// tail).
+    #[target_feature(enable = "avx2")]
+    fn exp_tail<const N: usize>(
+        x: &mut [[f32; N]; 4],
+        m: &[f32; 4],
+        c: usize,
+        keys: usize,
+    ) -> [__m256; 4] {
+        let mut e = [_mm256_setzero_ps(); 4];
+        for ((r, &m), e) in x.iter_mut().zip(m).zip(&mut e) {
+            let r = r.get_mut(c * 8..).unwrap_or(&mut []);
+            let pad =
+                core::array::from_fn(|i| r.get(i).filter(|_| i < keys).map_or(0.0, |&v| v - m));
+            let v = expf_arr(pad);
+            r.iter_mut().zip(v).take(keys).for_each(|(t, v)| *t = v);
+            // SAFETY: `v` is 32 readable bytes.
+            *e = unsafe { _mm256_loadu_ps(v.as_ptr()) };
+        }
+        e
+    }
+
+    /// `s += e[·][k]` for keys `k = 0 .. keys` in order, lane `r` of `s`
+    /// taking row `r`: one `vaddps` per key.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    fn add_keys(mut s: __m128, e: [__m256; 4], keys: usize) -> __m128 {
+        for k in transpose4x8(e).into_iter().take(keys) {
+            s = _mm_add_ps(s, k);
+        }
+        s
+    }
+
+    /// A 4×8 transpose: lane `r` of `out[k]` is lane `k` of `rows[r]`.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(crate) fn transpose4x8(rows: [__m256; 4]) -> [__m128; 8] {
+        let [a, b, c, d] = rows;
+        let (ab0, ab1) = (_mm256_unpacklo_ps(a, b), _mm256_unpackhi_ps(a, b));
+        let (cd0, cd1) = (_mm256_unpacklo_ps(c, d), _mm256_unpackhi_ps(c, d));
+        // t_k: lane k of each row in the low half, lane k + 4 in the high.
+        let t0 = _mm256_shuffle_ps::<0x44>(ab0, cd0);
+        let t1 = _mm256_shuffle_ps::<0xee>(ab0, cd0);
+        let t2 = _mm256_shuffle_ps::<0x44>(ab1, cd1);
+        let t3 = _mm256_shuffle_ps::<0xee>(ab1, cd1);
+        [
+            _mm256_castps256_ps128(t0),
+            _mm256_castps256_ps128(t1),
+            _mm256_castps256_ps128(t2),
+            _mm256_castps256_ps128(t3),
+            _mm256_extractf128_ps::<1>(t0),
+            _mm256_extractf128_ps::<1>(t1),
+            _mm256_extractf128_ps::<1>(t2),
+            _mm256_extractf128_ps::<1>(t3),
+        ]
     }
 
     /// [`expf_x8`] on an array.

@@ -11,7 +11,8 @@
 #![allow(unsafe_code)]
 
 use super::{Args, DH_MODEL};
-use crate::kernels::activation::softmax_row;
+use crate::kernels::activation::{softmax_row, softmax_rows4};
+use crate::kernels::opt::isa::Isa;
 use core::arch::x86_64::{
     __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_cvtepi32_ps, _mm256_cvtepi8_epi32,
     _mm256_loadu_si256, _mm256_madd_epi16, _mm256_mul_ps, _mm256_set1_epi32, _mm256_set1_ps,
@@ -26,7 +27,8 @@ pub(super) const NK_MAX: usize = crate::config::FBEV_TOKENS;
 /// int16 pairs per head row.
 const PAIRS: usize = DH_MODEL / 2;
 /// Queries sharing one pass over V: 2·G accumulators + 2 value vectors
-/// stay within the 16 ymm registers.
+/// stay within the 16 ymm registers; their softmaxes run side by side
+/// (`softmax_rows4`'s four lanes).
 const G: usize = 4;
 
 /// Every query row and head (validated arguments, `dh = 16`, `1 ≤ nk ≤
@@ -140,7 +142,15 @@ fn group<const L: usize>(
                 unsafe { _mm256_storeu_ps(s.as_mut_ptr(), f) };
             }
         }
-        softmax_row(s.get_mut(..nk).unwrap_or(&mut []));
+    }
+    if L == G {
+        // A whole group: its rows' softmaxes side by side (a garbage row of
+        // a missing query is harmless: its output is never formed).
+        softmax_rows4(Isa::Avx2, sc, nk);
+    } else {
+        for s in sc.iter_mut().take(L) {
+            softmax_row(s.get_mut(..nk).unwrap_or(&mut []));
+        }
     }
     let zv = _mm256_set1_epi32(i32::from(x.v_q.zero_point));
     let mut acc: [[__m256; 2]; L] = [[_mm256_setzero_ps(); 2]; L];
