@@ -23,7 +23,7 @@ pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use deformable_s8_fast::deformable_s8_fast;
 pub(crate) use expf_x8::expf_in_place;
 #[cfg(target_arch = "x86_64")]
-pub(crate) use expf_x8::x86::{softmax_row_avx2, softmax_rows4_avx2};
+pub(crate) use expf_x8::x86::{softmax_row_avx2, softmax_rows4_avx2, transpose4x8};
 pub use gemm_s8::COLS;
 pub(crate) use linear_s8_fast::store_block;
 pub use linear_s8_fast::{
