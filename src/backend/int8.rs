@@ -851,17 +851,48 @@ fn norm_rows(
     // Rows by index (not `chunks_exact(d).zip(..)`, whose out-of-line
     // `Zip::new` keeps a divide-by-zero panic path in the image).
     let rows = x.len().checked_div(d).ok_or(KernelError::BadShape)?;
-    for i in 0..rows {
+    // Row `i` (`xr`) plus its residual, into `sum`.
+    let add = |i: usize, xr: &[i8], sum: &mut [f32]| -> Result<(), Error> {
+        for (j, (s, &a)) in sum.iter_mut().zip(xr).enumerate() {
+            *s = xp.deq(a) + r(i * d + j).ok_or(KernelError::BadShape)?;
+        }
+        Ok(())
+    };
+    let store = |xr: &mut [i8], out: &[f32]| {
+        for (q, &v) in xr.iter_mut().zip(out) {
+            *q = yp.quant(v);
+        }
+    };
+    let mut i0 = 0;
+    // x86_64: the model's rows 4 at a time, normalised side by side (their
+    // sums are dependent add chains) in a 1 KiB block on the stack; the
+    // Cortex-M7 stack stays as it is.
+    #[cfg(target_arch = "x86_64")]
+    if d == crate::config::D_MODEL {
+        use crate::kernels::norm::{layer_norm_rows4, ROWS4};
+        let mut blk = [[0.0f32; crate::config::D_MODEL]; ROWS4];
+        while i0 + ROWS4 <= rows {
+            let Some(xb) = x.get_mut(i0 * d..(i0 + ROWS4) * d) else {
+                return Err(KernelError::BadShape.into());
+            };
+            let xb = xb.as_chunks_mut::<{ crate::config::D_MODEL }>().0;
+            for ((k, xr), s) in xb.iter().enumerate().zip(&mut blk) {
+                add(i0 + k, xr, s)?;
+            }
+            layer_norm_rows4(&mut blk, g, b, LN_EPS)?;
+            for (xr, o) in xb.iter_mut().zip(&blk) {
+                store(xr, o);
+            }
+            i0 += ROWS4;
+        }
+    }
+    for i in i0..rows {
         let Some(xr) = x.get_mut(i * d..(i + 1) * d) else {
             return Err(KernelError::BadShape.into());
         };
-        for (j, (s, &a)) in sum.iter_mut().zip(xr.iter()).enumerate() {
-            *s = xp.deq(a) + r(i * d + j).ok_or(KernelError::BadShape)?;
-        }
+        add(i, xr, sum)?;
         layer_norm_f32(row, sum, g, b, LN_EPS, out)?;
-        for (q, &v) in xr.iter_mut().zip(out.iter()) {
-            *q = yp.quant(v);
-        }
+        store(xr, out);
     }
     Ok(())
 }
