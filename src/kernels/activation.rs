@@ -141,9 +141,10 @@ pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8
 /// [`softmax_row`] of each of four rows `x[r][..n]` (`n` clamped to `N`)
 /// with the instruction set `isa`: each row's bits, the rows side by side
 /// on AVX2 (their sums as the lanes of one vector: the one-row sum is a
-/// dependent add chain in key order).
+/// dependent add chain in key order). x86_64 only: its one caller is the
+/// AVX2 attention.
+#[cfg(target_arch = "x86_64")]
 pub(crate) fn softmax_rows4<const N: usize>(isa: Isa, x: &mut [[f32; N]; 4], n: usize) {
-    #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     if isa.min(isa::detected()) >= Isa::Avx2 {
         // SAFETY: the level is at most `isa::detected()`, which saw AVX2
@@ -392,6 +393,7 @@ mod tests {
     /// and every tail), the rows of one call of different kinds (spreads,
     /// specials, ties, all −inf), entries past `n` untouched.
     #[test]
+    #[cfg(target_arch = "x86_64")]
     fn softmax_rows4_equal_the_row_softmax_of_each_row() {
         const N: usize = 300;
         let mut rng = Rng::new(0x4a0e);
