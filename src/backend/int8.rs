@@ -863,6 +863,8 @@ fn norm_rows(
             *q = yp.quant(v);
         }
     };
+    // Rows normalised 4 at a time (x86_64), then the rest one by one.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
     let mut i0 = 0;
     // x86_64: the model's rows 4 at a time, normalised side by side (their
     // sums are dependent add chains) in a 1 KiB block on the stack; the
