@@ -1,6 +1,6 @@
 //! `e^x` over a slice, bit-identical to `libm::expf` (libm 0.2.16: FreeBSD
 //! `e_expf` in f32 arithmetic, then `scalbnf`). The portable level is
-//! `libm::expf` itself; on x86_64 with AVX2, [`x86::expf_x8`] evaluates the
+//! `libm::expf` itself; on x86_64 with AVX2, `x86::expf_x8_by` evaluates the
 //! same f32 operations 8 lanes at a time: libm's branches on `|x|` become
 //! per-lane selects, and `scalbnf`'s two-step scale becomes two multiplies
 //! (the first by 1.0, exact, where libm skips it). Only `avx2` is enabled,
@@ -33,9 +33,10 @@ pub(crate) mod x86 {
         _mm256_andnot_si256, _mm256_blendv_ps, _mm256_castps256_ps128, _mm256_castps_si256,
         _mm256_castsi256_ps, _mm256_cmpgt_epi32, _mm256_cvtepi32_ps, _mm256_cvttps_epi32,
         _mm256_div_ps, _mm256_extractf128_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_or_ps,
-        _mm256_or_si256, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_shuffle_ps,
-        _mm256_slli_epi32, _mm256_srai_epi32, _mm256_storeu_ps, _mm256_sub_epi32, _mm256_sub_ps,
-        _mm256_unpackhi_ps, _mm256_unpacklo_ps, _mm_add_ps, _mm_setzero_ps, _mm_storeu_ps,
+        _mm256_or_si256, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps,
+        _mm256_setzero_si256, _mm256_shuffle_ps, _mm256_slli_epi32, _mm256_srai_epi32,
+        _mm256_storeu_ps, _mm256_sub_epi32, _mm256_sub_ps, _mm256_unpackhi_ps, _mm256_unpacklo_ps,
+        _mm_add_ps, _mm_setzero_ps, _mm_storeu_ps,
     };
 
     // libm's constants (expf.rs), as bits.
@@ -51,19 +52,20 @@ pub(crate) mod x86 {
     pub(super) fn expf_avx2(x: &mut [f32]) {
         let (chunks, tail) = x.as_chunks_mut::<8>();
         for c in chunks {
-            *c = expf_arr(*c);
+            *c = expf_arr::<false>(*c);
         }
         if !tail.is_empty() {
             let pad = core::array::from_fn(|i| tail.get(i).copied().unwrap_or(0.0));
-            let r = expf_arr(pad);
+            let r = expf_arr::<false>(pad);
             tail.iter_mut().zip(r).for_each(|(t, v)| *t = v);
         }
     }
 
-    /// [`softmax_row_by`] compiled for AVX2, 8 `expf`s per [`expf_x8`].
+    /// [`softmax_row_by`] compiled for AVX2, 8 `expf`s per [`expf_x8_by`].
     #[target_feature(enable = "avx2")]
     pub(crate) fn softmax_row_avx2(row: &mut [f32]) {
-        softmax_row_by(row, |a| expf_arr(a));
+        // `x − max` is ≤ 0 or NaN (and the tail's pad +0).
+        softmax_row_by(row, |a| expf_arr::<true>(a));
     }
 
     /// [`crate::kernels::activation::softmax_rows4`] compiled for AVX2: the
@@ -87,7 +89,9 @@ pub(crate) mod x86 {
                 if let Some(r) = r.as_chunks_mut::<8>().0.get_mut(c) {
                     // SAFETY: `r` is 32 readable and writable bytes;
                     // unaligned accesses need no alignment.
-                    *e = expf_x8(_mm256_sub_ps(unsafe { _mm256_loadu_ps(r.as_ptr()) }, m));
+                    let v = unsafe { _mm256_loadu_ps(r.as_ptr()) };
+                    // `x − max` is ≤ 0 or NaN.
+                    *e = expf_x8_by::<true>(_mm256_sub_ps(v, m));
                     // SAFETY: as above.
                     unsafe { _mm256_storeu_ps(r.as_mut_ptr(), *e) };
                 }
@@ -121,7 +125,7 @@ pub(crate) mod x86 {
             let r = r.get_mut(c * 8..).unwrap_or(&mut []);
             let pad =
                 core::array::from_fn(|i| r.get(i).filter(|_| i < keys).map_or(0.0, |&v| v - m));
-            let v = expf_arr(pad);
+            let v = expf_arr::<true>(pad);
             r.iter_mut().zip(v).take(keys).for_each(|(t, v)| *t = v);
             // SAFETY: `v` is 32 readable bytes.
             *e = unsafe { _mm256_loadu_ps(v.as_ptr()) };
@@ -164,29 +168,52 @@ pub(crate) mod x86 {
         ]
     }
 
-    /// [`expf_x8`] on an array.
+    /// `expf_x8_by::<true>` on 8 lanes (for the tests).
+    #[cfg(test)]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn expf_nonpos_avx2(x: [f32; 8]) -> [f32; 8] {
+        expf_arr::<true>(x)
+    }
+
+    /// [`expf_x8_by`] on an array.
     #[target_feature(enable = "avx2")]
     #[inline]
-    fn expf_arr(a: [f32; 8]) -> [f32; 8] {
+    fn expf_arr<const NONPOS: bool>(a: [f32; 8]) -> [f32; 8] {
         let mut r = [0.0f32; 8];
         // SAFETY: both arrays hold the 8 f32 an unaligned ymm access
         // touches.
-        unsafe { _mm256_storeu_ps(r.as_mut_ptr(), expf_x8(_mm256_loadu_ps(a.as_ptr()))) };
+        unsafe {
+            _mm256_storeu_ps(
+                r.as_mut_ptr(),
+                expf_x8_by::<NONPOS>(_mm256_loadu_ps(a.as_ptr())),
+            )
+        };
         r
     }
 
     /// `libm::expf` of each lane, bit for bit (NaN lanes return the input
     /// NaN, as libm does). Every lane computes libm's main path; the
     /// special-case lanes take their own value at the end.
+    ///
+    /// With `NONPOS` for lanes that are ≤ 0, +0 or NaN
+    /// only (softmax's `x − max`; any other lane is wrong): the branches
+    /// such lanes cannot take are left out (the overflow, `k > 127`, and
+    /// the sign selects: x < 0 wherever its sign matters).
     #[target_feature(enable = "avx2")]
     #[inline]
-    pub(crate) fn expf_x8(x: __m256) -> __m256 {
+    fn expf_x8_by<const NONPOS: bool>(x: __m256) -> __m256 {
         let (i, f) = (_mm256_set1_epi32, _mm256_set1_ps);
         let mask = _mm256_castsi256_ps;
         let bits = _mm256_castps_si256(x);
         // |x|'s bits (0 ..= 0x7fffffff: signed compares are unsigned ones).
         let hx = _mm256_and_si256(bits, i(0x7fff_ffff));
-        let neg = _mm256_srai_epi32::<31>(bits); // all ones where x < 0
+        // All ones where x < 0 (NONPOS: wherever it matters; +0 lanes
+        // take the `tiny` result, NaN lanes their own).
+        let neg = if NONPOS {
+            i(-1)
+        } else {
+            _mm256_srai_epi32::<31>(bits)
+        };
         let above = |c: i32| _mm256_cmpgt_epi32(hx, i(c));
         let nan = above(0x7f80_0000);
         // x ≥ 88.722839 (x's bits as i32: negative x are below 0): x · 2^127.
@@ -199,7 +226,11 @@ pub(crate) mod x86 {
         // k: `(INV_LN2·x ± 0.5) as i32` (truncating) beyond 1.5 ln2, ±1
         // beyond 0.5 ln2, else 0 (then hi = x and lo = 0 exactly: libm's
         // k = 0 branch).
-        let half = _mm256_or_ps(f(0.5), _mm256_and_ps(x, f(-0.0)));
+        let half = if NONPOS {
+            f(-0.5)
+        } else {
+            _mm256_or_ps(f(0.5), _mm256_and_ps(x, f(-0.0)))
+        };
         let kr = _mm256_cvttps_epi32(_mm256_add_ps(_mm256_mul_ps(f(INV_LN2), x), half));
         let k1 = _mm256_and_si256(above(0x3eb1_7218), _mm256_or_si256(neg, i(1)));
         let big = above(0x3f85_1592);
@@ -220,7 +251,11 @@ pub(crate) mod x86 {
 
         // scalbnf(y, k), k in −150 ..= 128 here: k > 127 pre-scales by
         // 2^127, k < −126 by 2^−102, so the second factor 2^n is normal.
-        let k_hi = _mm256_cmpgt_epi32(k, i(127));
+        let k_hi = if NONPOS {
+            _mm256_setzero_si256()
+        } else {
+            _mm256_cmpgt_epi32(k, i(127))
+        };
         let k_lo = _mm256_cmpgt_epi32(i(-126), k);
         let p127 = f(f32::from_bits(0x7f00_0000));
         let pre = _mm256_blendv_ps(f(1.0), p127, mask(k_hi));
@@ -232,7 +267,11 @@ pub(crate) mod x86 {
 
         let r = _mm256_blendv_ps(r, _mm256_add_ps(f(1.0), x), mask(tiny));
         let r = _mm256_blendv_ps(r, _mm256_setzero_ps(), mask(under));
-        let r = _mm256_blendv_ps(r, _mm256_mul_ps(x, p127), mask(over));
+        let r = if NONPOS {
+            r
+        } else {
+            _mm256_blendv_ps(r, _mm256_mul_ps(x, p127), mask(over))
+        };
         _mm256_blendv_ps(r, x, mask(nan))
     }
 }
@@ -348,6 +387,71 @@ mod tests {
                 assert_eq!(x[len..], orig[len..], "written past the slice");
             }
         }
+    }
+
+    /// The softmax form (lanes ≤ 0, +0 or NaN) equals `libm::expf` on
+    /// every 2^11-th non-positive bit pattern (low bits varied), densely
+    /// over the subnormal results, at ±0, −inf and NaNs of both signs.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn nonpos_form_equals_libm() {
+        check_nonpos(11);
+    }
+
+    /// Every non-positive bit pattern (release: ~40 s; `cargo test
+    /// --release -p diffrefiner --lib nonpos -- --ignored`).
+    #[test]
+    #[ignore]
+    #[cfg(target_arch = "x86_64")]
+    fn nonpos_form_exhaustive() {
+        check_nonpos(0);
+    }
+
+    /// The softmax form against libm on every `2^shift`-th non-positive
+    /// bit pattern (low bits varied) and the special ones.
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    fn check_nonpos(shift: u32) {
+        if crate::kernels::opt::isa::detected() < Isa::Avx2 {
+            return;
+        }
+        let low = (1u32 << shift) - 1;
+        let sweep = (0..1u32 << (31 - shift))
+            .map(|i| 0x8000_0000 | (i << shift) | (i.wrapping_mul(0x9e37) & low));
+        let dense = (0x42ae_0000u32..0x42d0_0000)
+            .step_by(3)
+            .map(|b| b | 0x8000_0000);
+        let special = [
+            0,
+            0x8000_0000,
+            0xff80_0000,
+            0x7fc0_0000,
+            0x7f80_0001,
+            0xffc0_0000,
+            0xff80_0001,
+        ];
+        let mut lanes = [0.0f32; 8];
+        let mut n = 0;
+        let check = |lanes: &[f32; 8]| {
+            // SAFETY: AVX2 was detected above.
+            let got = unsafe { x86::expf_nonpos_avx2(*lanes) };
+            for (&x, &v) in lanes.iter().zip(&got) {
+                let w = libm::expf(x);
+                assert!(
+                    same(v, w),
+                    "expf({x:e} = {:#010x}) = {v:e}, libm {w:e}",
+                    x.to_bits()
+                );
+            }
+        };
+        for b in sweep.chain(dense).chain(special) {
+            lanes[n] = f32::from_bits(b);
+            n = (n + 1) % 8;
+            if n == 0 {
+                check(&lanes);
+            }
+        }
+        check(&lanes);
     }
 
     /// All 2^32 bit patterns at the detected level (release: ~1 min;
