@@ -12,11 +12,11 @@
 //! saturating bias add and requantisation as the reference, each channel's
 //! read once per block ([`requant_into`], exact).
 
-use super::gemm_s8::{fill_columns, gemm_s8, raw_into, Fill, Tap, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8_wide, put_column, raw_into, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
 use super::requant_block::Lanes8;
-use super::requant_block::{requant_into, Stage};
+use super::requant_block::{requant8, requant_into, Stage};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::conv2d::tap_outputs;
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
@@ -146,7 +146,7 @@ pub(crate) fn conv2d_s8_fast_isa(
             at: (usize::MAX, 0, 0),
         };
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
-        gemm_s8(
+        gemm_s8_wide(
             isa,
             wg,
             d.cout_g,
@@ -160,12 +160,17 @@ pub(crate) fn conv2d_s8_fast_isa(
                 // The channel's output stage, read once per block.
                 let st = stage(bias, rq, oc);
                 let at = oc * npix + p0;
-                requant_into(
-                    isa,
-                    &st,
-                    acc,
-                    y.get_mut(at..at + acc.len()).unwrap_or(&mut []),
-                );
+                let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
+                // A whole broadcast block: one 8-lane stage (a channel's
+                // outputs are contiguous across pixels); else by COLS.
+                match (<[i32; 8]>::try_from(acc), <&mut [i8; 8]>::try_from(&mut *out)) {
+                    (Ok(a), Ok(out)) => *out = requant8(isa, &st, a),
+                    _ => {
+                        for (a, out) in acc.chunks(COLS).zip(out.chunks_mut(COLS)) {
+                            requant_into(isa, &st, a, out);
+                        }
+                    }
+                }
             },
         )?;
     }
@@ -297,6 +302,20 @@ impl Fill for Im2col<'_> {
         raw_into(buf, len, |b| {
             fill_columns(j0, valid, len, b, |p, col| self.column(p, col));
         })
+    }
+
+    const INTERLEAVE: bool = true;
+
+    /// Each pixel's field into `tmp`, then into the block.
+    #[inline(always)]
+    fn interleave(&mut self, j0: usize, valid: usize, len: usize, blk: &mut [u8], tmp: &mut [i8]) {
+        let Some(col) = tmp.get_mut(..len) else {
+            return;
+        };
+        for p in 0..valid {
+            self.column(j0 + p, col);
+            put_column(blk, p, col);
+        }
     }
 }
 

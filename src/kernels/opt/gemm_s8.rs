@@ -129,6 +129,47 @@ pub(crate) trait Fill {
         let _ = (j0, valid, len, buf);
         [&[]; COLS]
     }
+
+    /// Whether [`Self::interleave`] gives the columns (then the AVX-VNNI
+    /// level's broadcast engine may take the product).
+    const INTERLEAVE: bool = false;
+
+    /// The [`BCAST_COLS`] columns of block `j0` in the broadcast engine's
+    /// layout, into `blk` (`len.div_ceil(4) · 4 · BCAST_COLS` bytes): byte
+    /// `i` of column `p` at `(i / 4) · 4 · BCAST_COLS + 4 · p + i % 4`, as
+    /// `u8` `x + 128` (`x ^ 0x80`; a padding tap `x_zp ^ 0x80`), the bytes
+    /// past `len` of a column 0; columns `≥ valid`: any bytes, never
+    /// emitted. `tmp` is at least `len` bytes (one column's room). Only
+    /// called when [`Self::INTERLEAVE`] and [`Self::raw_zp`] is `Some`.
+    fn interleave(&mut self, j0: usize, valid: usize, len: usize, blk: &mut [u8], tmp: &mut [i8]) {
+        let _ = (j0, valid, len, blk, tmp);
+    }
+}
+
+/// Columns per block of the broadcast engine (one ymm of i32 sums).
+pub(crate) const BCAST_COLS: usize = 8;
+
+/// Writes raw column `col` (`len` values) as column `p` of an
+/// [`Fill::interleave`] block `blk`: four bytes per group, flipped to
+/// `u8`, the last group's bytes past `len` 0 (a 0 byte adds nothing
+/// whatever weight it meets).
+#[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) fn put_column(blk: &mut [u8], p: usize, col: &[i8]) {
+    let at = 4 * p;
+    for (grp, src) in blk.chunks_exact_mut(4 * BCAST_COLS).zip(col.chunks(4)) {
+        let Some(dst) = grp.get_mut(at..at + 4) else {
+            return;
+        };
+        match <[i8; 4]>::try_from(src) {
+            Ok(v) => dst.copy_from_slice(&v.map(|b| b as u8 ^ 0x80)),
+            Err(_) => {
+                for (i, d) in dst.iter_mut().enumerate() {
+                    *d = src.get(i).map_or(0, |&b| b as u8 ^ 0x80);
+                }
+            }
+        }
+    }
 }
 
 /// `cols` (`COLS` × `len`) as its [`COLS`] columns.
@@ -294,6 +335,7 @@ fn block<const R: usize, S: Source>(
 /// `scratch` at least [`COLS`] × `len` values. Work depends only on the
 /// sizes.
 #[allow(clippy::too_many_arguments)] // the product's shape, scratch, fill and output stage
+#[inline(always)]
 pub(crate) fn gemm_s8(
     isa: Isa,
     w: &[i8],
@@ -304,29 +346,80 @@ pub(crate) fn gemm_s8(
     fill: impl Fill,
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
+    product::<false, _>(isa, w, n_out, len, n_cols, scratch, fill, emit)
+}
+
+/// [`gemm_s8`] whose `emit` may get up to [`BCAST_COLS`] sums at a time
+/// (the broadcast engine's whole blocks; `j0` still a multiple of
+/// [`COLS`]).
+#[allow(clippy::too_many_arguments)] // gemm_s8's arguments
+#[inline(always)]
+pub(crate) fn gemm_s8_wide(
+    isa: Isa,
+    w: &[i8],
+    n_out: usize,
+    len: usize,
+    n_cols: usize,
+    scratch: &mut [i16],
+    fill: impl Fill,
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
+    product::<true, _>(isa, w, n_out, len, n_cols, scratch, fill, emit)
+}
+
+/// [`gemm_s8`] (`WIDE`: [`gemm_s8_wide`]).
+#[allow(clippy::too_many_arguments)] // gemm_s8's arguments
+#[inline(always)]
+fn product<const WIDE: bool, F: Fill>(
+    isa: Isa,
+    w: &[i8],
+    n_out: usize,
+    len: usize,
+    n_cols: usize,
+    scratch: &mut [i16],
+    fill: F,
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
     let Some(lenn) = NonZeroUsize::new(len) else {
         return Err(KernelError::WeightLen);
     };
     if n_out == 0 || Some(w.len()) != n_out.checked_mul(len) {
         return Err(KernelError::WeightLen);
     }
+    if scratch.len() < COLS * len {
+        return Err(KernelError::ScratchLen);
+    }
+    let isa = isa.min(isa::detected());
+    // The byte engines take the whole scratch (the broadcast engine's
+    // padded block may need more than `COLS · len`), the others `COLS ·
+    // len` (their fills write all of it).
+    #[cfg(target_arch = "x86_64")]
+    let bytes = 2 * scratch.len();
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::AvxVnni {
+        if let Some(zp) = fill
+            .raw_zp()
+            .filter(|_| x86::raw_fits(len, n_out, n_cols, bytes, F::INTERLEAVE))
+        {
+            // SAFETY: `isa` is at most `isa::detected()`, which saw
+            // AVX2 + AVX-VNNI in cpuid (and the OS saving YMM state).
+            #[allow(unsafe_code)]
+            return unsafe {
+                x86::gemm_vnni_raw::<WIDE, _>(w, n_out, lenn, n_cols, zp, scratch, fill, emit)
+            };
+        }
+    }
     let cols = scratch
         .get_mut(..COLS * len)
         .ok_or(KernelError::ScratchLen)?;
-    let isa = isa.min(isa::detected());
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     match isa {
-        // SAFETY (all four): `isa` is at most `isa::detected()`, which saw
+        // SAFETY (all three): `isa` is at most `isa::detected()`, which saw
         // the level's features in cpuid (and the OS saving YMM state);
         // SSE2 is part of the x86_64 baseline.
         Isa::AvxVnni => {
-            return match fill.raw_zp().filter(|_| x86::raw_fits(len, n_out)) {
-                Some(zp) => unsafe {
-                    x86::gemm_vnni_raw(w, n_out, lenn, n_cols, zp, cols, fill, emit)
-                },
-                None => unsafe { x86::gemm_vnni(w, n_out, lenn, n_cols, cols, fill, emit) },
-            };
+            return unsafe { x86::gemm_vnni(w, n_out, lenn, n_cols, cols, fill, emit) };
         }
         Isa::Avx2 => return unsafe { x86::gemm_avx2(w, n_out, lenn, n_cols, cols, fill, emit) },
         Isa::Sse2 => return unsafe { x86::gemm_sse2(w, n_out, lenn, n_cols, cols, fill, emit) },
@@ -349,9 +442,6 @@ pub(crate) fn gemm_s8(
 mod tests {
     use super::*;
     use crate::kernels::testutil::Rng;
-
-    const MAXW: usize = 9 * 70;
-    const MAXX: usize = 9 * 70;
 
     /// A test product's input: column `j` is `x[j · len ..][..len]`, its
     /// taps with `pad` set padding; the raw form (the byte engine) only if
@@ -394,27 +484,40 @@ mod tests {
                 fill_columns(j0, valid, len, b, |j, c| self.column(j, c));
             })
         }
+        const INTERLEAVE: bool = true;
+        fn interleave(&mut self, j0: usize, valid: usize, len: usize, blk: &mut [u8], tmp: &mut [i8]) {
+            for p in 0..valid {
+                self.column(j0 + p, &mut tmp[..len]);
+                put_column(blk, p, &tmp[..len]);
+            }
+        }
     }
 
-    /// Every level's product (both column forms) equals a textbook i64
+    /// Every level's product (both column forms; on AVX-VNNI the raw form
+    /// of many columns is the broadcast engine, whose whole blocks
+    /// [`gemm_s8_wide`] emits: checked to happen) equals a textbook i64
     /// `Σ w · (x − zp)` over the non-padding taps for every (channel,
     /// column), emitted exactly once, over all tail lengths of the 8-, 16-
-    /// and 32-lane kernels (len 1..=70), channel counts that leave every
-    /// remainder of the channel blocking, partial column blocks, zero points
-    /// across −128..=127, random padding, and extreme values (weights −128
-    /// with inputs −128 at zero point 127 or 127 at −128: the largest
-    /// sums).
+    /// and 32-lane kernels and of the broadcast engine's 4-tap groups (len
+    /// 1..=70), channel counts that leave every remainder of the channel
+    /// blockings (1 ..= 13), column counts across 0..=2 whole blocks of 8
+    /// plus every tail, zero points across −128..=127, random padding, and
+    /// extreme values (weights −128 with inputs −128 at zero point 127,
+    /// weights 127 with inputs 127 at −128: the largest sums).
     #[test]
     fn every_level_equals_the_textbook_product() {
+        const O: usize = 13;
+        const J: usize = 19;
         let mut rng = Rng::new(61);
-        let mut w = [0i8; MAXW];
-        let mut x = [0i8; MAXX];
-        let mut pad = [false; MAXX];
-        let mut scratch = [0i16; COLS * 70];
+        let mut w = [0i8; O * 70];
+        let mut x = [0i8; J * 70];
+        let mut pad = [false; J * 70];
+        // Room for the broadcast engine's block at every len ≤ 72.
+        let mut scratch = [0i16; COLS * 72];
         for len in 1..=70usize {
             for case in 0..4 {
-                let n_out = 1 + (len + case) % 9;
-                let n_cols = 1 + (len * 3 + case) % 9;
+                let n_out = 1 + (len * 5 + case) % O;
+                let n_cols = 1 + (len * 3 + case) % J;
                 let extreme = case >= 2 && len % 3 == 0;
                 let zp = match case {
                     _ if extreme => [127, -128][case - 2],
@@ -422,7 +525,7 @@ mod tests {
                     _ => rng.i8(),
                 };
                 for v in w[..n_out * len].iter_mut() {
-                    *v = if extreme { -128 } else { rng.i8() };
+                    *v = if extreme { [-128, 127][case - 2] } else { rng.i8() };
                 }
                 for (v, p) in x[..n_cols * len].iter_mut().zip(&mut pad) {
                     *v = if extreme {
@@ -433,8 +536,9 @@ mod tests {
                     *p = !extreme && case == 1 && rng.range_i32(0, 4) == 0;
                 }
                 for isa in Isa::available() {
-                    for raw in [false, true] {
-                        let mut seen = [[None; 9]; 9];
+                    for (raw, wide) in [(false, false), (true, false), (true, true)] {
+                        let mut seen = [[None; J]; O];
+                        let mut widest = 0;
                         let w = &w[..n_out * len];
                         let fill = Given {
                             x: &x,
@@ -442,25 +546,23 @@ mod tests {
                             zp,
                             raw,
                         };
-                        gemm_s8(
-                            isa,
-                            w,
-                            n_out,
-                            len,
-                            n_cols,
-                            &mut scratch,
-                            fill,
-                            |o, j0, acc| {
-                                assert!(acc.len() <= COLS && j0 % COLS == 0);
-                                for (p, &a) in acc.iter().enumerate() {
-                                    assert!(seen[o][j0 + p].is_none(), "{isa:?} twice");
-                                    seen[o][j0 + p] = Some(a);
-                                }
-                            },
-                        )
-                        .unwrap();
-                        for o in 0..9 {
-                            for j in 0..9 {
+                        let emit = |o: usize, j0: usize, acc: &[i32]| {
+                            let most = if wide { BCAST_COLS } else { COLS };
+                            assert!(acc.len() <= most && j0 % COLS == 0);
+                            widest = widest.max(acc.len());
+                            for (p, &a) in acc.iter().enumerate() {
+                                assert!(seen[o][j0 + p].is_none(), "{isa:?} twice");
+                                seen[o][j0 + p] = Some(a);
+                            }
+                        };
+                        let run = if wide { gemm_s8_wide } else { gemm_s8 };
+                        run(isa, w, n_out, len, n_cols, &mut scratch, fill, emit).unwrap();
+                        #[cfg(target_arch = "x86_64")]
+                        if isa == Isa::AvxVnni && wide && n_cols >= BCAST_COLS && len >= 4 {
+                            assert_eq!(widest, BCAST_COLS, "len {len}: not the broadcast engine");
+                        }
+                        for o in 0..O {
+                            for j in 0..J {
                                 let want = (o < n_out && j < n_cols).then(|| {
                                     (0..len)
                                         .filter(|&i| !pad[j * len + i])
@@ -473,7 +575,7 @@ mod tests {
                                 let got = seen[o][j].map(i64::from);
                                 assert_eq!(
                                     got, want,
-                                    "{isa:?} raw {raw} len {len} n_out {n_out} o {o} j {j}"
+                                    "{isa:?} raw {raw} wide {wide} len {len} n_out {n_out} o {o} j {j}"
                                 );
                             }
                         }

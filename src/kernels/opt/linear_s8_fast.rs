@@ -6,7 +6,7 @@
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
-use super::gemm_s8::{fill_columns, gemm_s8, Fill, Tap, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8, put_column, Fill, Tap, COLS};
 use super::isa;
 use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
@@ -147,6 +147,16 @@ impl Fill for Rows<'_> {
             *c = self.row(if p < valid { j0 + p } else { j0 });
         }
         c
+    }
+
+    const INTERLEAVE: bool = true;
+
+    /// The rows straight into the block.
+    #[inline(always)]
+    fn interleave(&mut self, j0: usize, valid: usize, _: usize, blk: &mut [u8], _: &mut [i8]) {
+        for p in 0..valid {
+            put_column(blk, p, self.row(j0 + p));
+        }
     }
 }
 

@@ -100,9 +100,6 @@ pub(crate) fn requant_into(isa: Isa, st: &Stage, acc: &[i32], out: &mut [i8]) {
 /// The stage on 8 accumulators: AVX2 ([`Lanes8`]) where `isa` has it
 /// (and `mult != i32::MIN`), else two [`requant_block`]s. Equals
 /// `ChannelRequant::apply_n`.
-// Offered to the gemm's output stage (issue 6); the row conv uses
-// `Lanes8` directly.
-#[cfg_attr(not(test), allow(dead_code))]
 #[inline(always)]
 pub(crate) fn requant8(isa: Isa, st: &Stage, acc: [i32; 8]) -> [i8; 8] {
     #[cfg(target_arch = "x86_64")]

@@ -14,13 +14,14 @@
 
 #![allow(unsafe_code)]
 
-use super::{blocks, dot_portable, Fill, Raw, Wide, COLS};
+use super::{blocks, dot_portable, Fill, Raw, Wide, BCAST_COLS, COLS};
 use crate::kernels::KernelError;
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128,
     _mm256_cvtepi8_epi16, _mm256_dpbusd_avx_epi32, _mm256_dpwssd_avx_epi32,
     _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16,
-    _mm256_set1_epi8, _mm256_setzero_si256, _mm256_xor_si256, _mm_add_epi32, _mm_and_si128,
+    _mm256_set1_epi32, _mm256_set1_epi8, _mm256_setzero_si256, _mm256_storeu_si256,
+    _mm256_sub_epi32, _mm256_xor_si256, _mm_add_epi32, _mm_and_si128,
     _mm_loadl_epi64, _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16,
     _mm_storeu_si128, _mm_unpackhi_epi32, _mm_unpackhi_epi64, _mm_unpacklo_epi32,
     _mm_unpacklo_epi64, _mm_unpacklo_epi8,
@@ -248,9 +249,19 @@ const RAW_MIN_LEN: usize = 32;
 /// live on the stack: 2 KiB).
 const RAW_MAX_OUT: usize = 512;
 
-/// Whether [`gemm_vnni_raw`] takes a product of `n_out` dots of `len`.
-pub(super) fn raw_fits(len: usize, n_out: usize) -> bool {
-    len >= RAW_MIN_LEN && n_out <= RAW_MAX_OUT
+/// Whether [`gemm_vnni_raw`] takes a product of `n_out` dots of `len` over
+/// `n_cols` columns with `bytes` bytes of scratch, `interleave` whether
+/// its fill has [`Fill::interleave`]: the 2 × [`COLS`] blocks need one
+/// whole 32-byte chunk, the broadcast engine ([`bcast_fits`]) one 4-tap
+/// group.
+pub(super) fn raw_fits(
+    len: usize,
+    n_out: usize,
+    n_cols: usize,
+    bytes: usize,
+    interleave: bool,
+) -> bool {
+    n_out <= RAW_MAX_OUT && (len >= RAW_MIN_LEN || interleave && bcast_fits(len, n_cols, bytes))
 }
 
 /// `Σ_i w[o][i] · (c[p][i] + 128)` ([`dot_portable`] of raw columns) by
@@ -279,32 +290,186 @@ unsafe fn dot_vnni_raw(w: [&[i8]; R], c: [&[i8]; COLS]) -> [[i32; COLS]; R] {
     )
 }
 
-/// The blocked product with the byte micro-kernel ([`dot_vnni_raw`]) on
-/// `fill`'s raw columns (zero point `zp`), each channel's sums corrected by
-/// `(128 + zp) · Σ_i w_i` (computed once per product): the exact `Σ w · (x
-/// − zp)` of the other levels. The caller checks [`raw_fits`].
+/// Output channels per broadcast micro-kernel call ([`dot_bcast`]): one
+/// accumulator each, plus the column vector and a broadcast weight word.
+const BCAST_OUT: usize = 8;
+/// Longest dot of the broadcast engine (its one-column room for the fills
+/// that need one is on the stack: 1 KiB).
+const BCAST_MAX_LEN: usize = 1024;
+
+/// Bytes of a broadcast engine block of dots `len` long.
+fn bcast_bytes(len: usize) -> usize {
+    4 * BCAST_COLS * len.div_ceil(4)
+}
+
+/// Whether the broadcast engine takes a product of `n_cols` columns of
+/// `len` taps with `bytes` bytes of scratch.
+fn bcast_fits(len: usize, n_cols: usize, bytes: usize) -> bool {
+    n_cols >= BCAST_COLS && (4..=BCAST_MAX_LEN).contains(&len) && bcast_bytes(len) <= bytes
+}
+
+/// `Σ_i w[c][i] · u[p][i]` for [`BCAST_OUT`] weight rows `c` and the
+/// [`BCAST_COLS`] columns `p` of an interleaved block `blk`
+/// ([`Fill::interleave`]): per group of 4 taps, one load of the columns'
+/// bytes (`u8`), one `vpbroadcastd` of each row's 4 weights, one
+/// `vpdpbusd` per row; lane `p` of result `c` is its sum (no horizontal
+/// reduction). A row's last partial group is built from its valid bytes
+/// (the rows end where the weights do); the columns' bytes past `len` are
+/// 0. Rows not `len` long or a short block: all sums 0 (never: the caller
+/// sizes them).
+///
+/// # Safety
+/// The CPU has AVX2 and AVX-VNNI.
+#[inline(always)]
+unsafe fn dot_bcast(rows: [&[i8]; BCAST_OUT], blk: &[u8], len: usize) -> [__m256i; BCAST_OUT] {
+    let mut acc = [_mm256_setzero_si256(); BCAST_OUT];
+    if !rows.iter().all(|r| r.len() == len) || blk.len() < bcast_bytes(len) {
+        return acc;
+    }
+    let groups = len / 4;
+    let pw = rows.map(<[i8]>::as_ptr);
+    let pb = blk.as_ptr();
+    // SAFETY: the features by the caller's contract; group `g < len / 4`
+    // reads bytes `4g .. 4g + 4` of each row (`len` long, checked) and
+    // bytes `32g .. 32g + 32` of `blk` (≥ `32 · ⌈len / 4⌉`, checked).
+    unsafe {
+        for g in 0..groups {
+            let v = _mm256_loadu_si256(pb.add(4 * BCAST_COLS * g).cast());
+            for c in 0..BCAST_OUT {
+                let x = pw[c].add(4 * g).cast::<i32>().read_unaligned();
+                acc[c] = _mm256_dpbusd_avx_epi32(acc[c], v, _mm256_set1_epi32(x));
+            }
+        }
+        if len % 4 != 0 {
+            let v = _mm256_loadu_si256(pb.add(4 * BCAST_COLS * groups).cast());
+            for c in 0..BCAST_OUT {
+                let mut b = [0u8; 4];
+                let tail = rows[c].get(4 * groups..).unwrap_or(&[]);
+                for (d, &s) in b.iter_mut().zip(tail) {
+                    *d = s as u8;
+                }
+                let x = _mm256_set1_epi32(i32::from_le_bytes(b));
+                acc[c] = _mm256_dpbusd_avx_epi32(acc[c], v, x);
+            }
+        }
+    }
+    acc
+}
+
+/// The broadcast engine's state for one product.
+struct Bcast<'s, const WIDE: bool, F, E> {
+    w: &'s [i8],
+    n_out: usize,
+    len: NonZeroUsize,
+    /// Per channel `(128 + zp) · Σ w`.
+    corr: &'s [i32],
+    /// The block ([`bcast_bytes`]) and the fill's column room.
+    blk: &'s mut [u8],
+    tmp: &'s mut [i8],
+    fill: F,
+    emit: E,
+}
+
+impl<const WIDE: bool, F: Fill, E: FnMut(usize, usize, &[i32])> Bcast<'_, WIDE, F, E> {
+    /// Every block of [`BCAST_COLS`] columns, the full ones with a constant
+    /// count (so the callers' closures see constant lengths there).
+    #[inline(always)]
+    fn run(&mut self, n_cols: usize) {
+        let full = n_cols - n_cols % BCAST_COLS;
+        for j0 in (0..full).step_by(BCAST_COLS) {
+            self.block(j0, BCAST_COLS);
+        }
+        if full < n_cols {
+            self.block(full, n_cols - full);
+        }
+    }
+
+    /// Columns `j0 ..`, `valid ≤ BCAST_COLS` of them real: corrected sums
+    /// emitted per channel, whole (`WIDE`) or in [`COLS`]-long pieces
+    /// (for output stages that take at most [`COLS`]).
+    #[inline(always)]
+    fn block(&mut self, j0: usize, valid: usize) {
+        let len = self.len.get();
+        self.fill.interleave(j0, valid, len, self.blk, self.tmp);
+        let mut wr = self.w.chunks_exact(len);
+        let mut last: &[i8] = &[];
+        for o in (0..self.n_out).step_by(BCAST_OUT) {
+            // A short last group repeats its last row; the twins are dropped.
+            let mut rows: [&[i8]; BCAST_OUT] = [&[]; BCAST_OUT];
+            for r in rows.iter_mut() {
+                if let Some(row) = wr.next() {
+                    last = row;
+                }
+                *r = last;
+            }
+            // SAFETY: only reached from `gemm_vnni_raw`, compiled with AVX2
+            // + AVX-VNNI and only run with them.
+            let acc = unsafe { dot_bcast(rows, self.blk, len) };
+            for (c, &a) in acc.iter().enumerate().take((self.n_out - o).min(BCAST_OUT)) {
+                let k = self.corr.get(o + c).copied().unwrap_or(0);
+                let mut s = [0i32; BCAST_COLS];
+                // SAFETY: AVX2 as above; `s` is 32 writable bytes.
+                unsafe {
+                    _mm256_storeu_si256(s.as_mut_ptr().cast(), _mm256_sub_epi32(a, _mm256_set1_epi32(k)))
+                };
+                if WIDE {
+                    (self.emit)(o + c, j0, s.get(..valid).unwrap_or(&[]));
+                    continue;
+                }
+                (self.emit)(o + c, j0, s.get(..valid.min(COLS)).unwrap_or(&[]));
+                if valid > COLS {
+                    (self.emit)(o + c, j0 + COLS, s.get(COLS..valid).unwrap_or(&[]));
+                }
+            }
+        }
+    }
+}
+
+/// The blocked product with the byte micro-kernels on `fill`'s raw columns
+/// (zero point `zp`), each channel's sums corrected by `(128 + zp) · Σ_i
+/// w_i` (computed once per product): the exact `Σ w · (x − zp)` of the
+/// other levels. Products with many columns whose fill interleaves them
+/// take the broadcast engine ([`dot_bcast`]), the rest the 2 × [`COLS`]
+/// blocks ([`dot_vnni_raw`]). The caller checks [`raw_fits`].
 #[target_feature(enable = "avx2,avxvnni")]
 #[allow(clippy::too_many_arguments)] // the int16 entry points' arguments + the zero point
-pub(super) fn gemm_vnni_raw(
+pub(super) fn gemm_vnni_raw<const WIDE: bool, F: Fill>(
     w: &[i8],
     n_out: usize,
     len: NonZeroUsize,
     n_cols: usize,
     zp: i8,
     cols: &mut [i16],
-    fill: impl Fill,
+    fill: F,
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
-    let (ptr, bytes) = (cols.as_mut_ptr().cast::<i8>(), 2 * cols.len());
-    // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
-    // len` bytes), exclusively borrowed for the view's whole life, and
-    // every bit pattern is valid for both types (alignment 1 ≤ 2).
-    let buf = unsafe { core::slice::from_raw_parts_mut(ptr, bytes) };
     let k = 128 + i32::from(zp);
     let mut corr = [0i32; RAW_MAX_OUT];
     for (c, row) in corr.iter_mut().zip(w.chunks_exact(len.get())) {
         *c = k.wrapping_mul(row.iter().map(|&v| i32::from(v)).sum::<i32>());
     }
+    let (ptr, bytes) = (cols.as_mut_ptr(), 2 * cols.len());
+    if F::INTERLEAVE && bcast_fits(len.get(), n_cols, bytes) {
+        // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
+        // len` bytes), exclusively borrowed for the view's whole life, and
+        // every bit pattern is valid for both types (alignment 1 ≤ 2).
+        let buf = unsafe { core::slice::from_raw_parts_mut(ptr.cast::<u8>(), bytes) };
+        let mut tmp = [0i8; BCAST_MAX_LEN];
+        let mut e = Bcast::<WIDE, _, _> {
+            w,
+            n_out,
+            len,
+            corr: &corr,
+            blk: buf.get_mut(..bcast_bytes(len.get())).unwrap_or(&mut []),
+            tmp: &mut tmp,
+            fill,
+            emit,
+        };
+        e.run(n_cols);
+        return Ok(());
+    }
+    // SAFETY: as above, as `i8`.
+    let buf = unsafe { core::slice::from_raw_parts_mut(ptr.cast::<i8>(), bytes) };
     let src = Raw { fill, len, buf };
     let dot = |o: usize, w: [&[i8]; R], c: [&[i8]; COLS]| {
         // SAFETY: this function is compiled with AVX2 + AVX-VNNI and only
@@ -318,4 +483,64 @@ pub(super) fn gemm_vnni_raw(
     };
     blocks::<R, _>(w, n_out, len, n_cols, src, emit, dot);
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::super::put_column;
+    use super::*;
+    use crate::kernels::opt::isa::{self, Isa};
+    use crate::kernels::testutil::Rng;
+
+    /// The broadcast micro-kernel equals [`dot_portable`] on raw columns
+    /// for every lane and row: every len 1..=40 (whole and partial 4-tap
+    /// groups), the longest dot the engine takes, the rows the tail of one
+    /// weight slice (the last row's partial group at its very end), random
+    /// and extreme bytes (−128 / 127 weights and inputs).
+    #[test]
+    fn the_broadcast_kernel_equals_the_portable_dot() {
+        const L: usize = BCAST_MAX_LEN;
+        if isa::detected() < Isa::AvxVnni {
+            return;
+        }
+        let mut rng = Rng::new(0xbca5);
+        let mut w = [0i8; BCAST_OUT * L];
+        let mut x = [0i8; BCAST_COLS * L];
+        let mut blk = [0u8; 4 * BCAST_COLS * (L / 4)];
+        let lens = (1..=40).chain([L - 1, L]);
+        for (case, len) in lens.enumerate() {
+            let pick = |rng: &mut Rng, i: usize| match case % 3 {
+                0 => rng.i8(),
+                1 => [-128, 127][i % 2],
+                _ => [-128, 127][(i / len) % 2],
+            };
+            for (i, v) in w[..BCAST_OUT * len].iter_mut().enumerate() {
+                *v = pick(&mut rng, i);
+            }
+            for (i, v) in x[..BCAST_COLS * len].iter_mut().enumerate() {
+                *v = pick(&mut rng, i + 1);
+            }
+            // Stale bytes where the block is not written must not matter.
+            blk.iter_mut().for_each(|b| *b = 0x5a);
+            let cols: [&[i8]; BCAST_COLS] = core::array::from_fn(|p| &x[p * len..(p + 1) * len]);
+            for (p, c) in cols.iter().enumerate() {
+                put_column(&mut blk[..bcast_bytes(len)], p, c);
+            }
+            let ws = &w[..BCAST_OUT * len];
+            let rows: [&[i8]; BCAST_OUT] = core::array::from_fn(|c| &ws[c * len..(c + 1) * len]);
+            // SAFETY: the CPU has AVX2 and AVX-VNNI (checked above).
+            let acc = unsafe { dot_bcast(rows, &blk[..bcast_bytes(len)], len) };
+            for (c, a) in acc.iter().enumerate() {
+                let mut got = [0i32; BCAST_COLS];
+                // SAFETY: `got` is 32 writable bytes.
+                unsafe { _mm256_storeu_si256(got.as_mut_ptr().cast(), *a) };
+                for p in (0..BCAST_COLS).step_by(COLS) {
+                    let c4: [&[i8]; COLS] = core::array::from_fn(|q| cols[p + q]);
+                    let want = dot_portable([rows[c], rows[c]], c4)[0];
+                    assert_eq!(got[p..p + COLS], want, "len {len} row {c} cols {p}..");
+                }
+            }
+        }
+    }
 }
