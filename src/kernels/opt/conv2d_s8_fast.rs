@@ -16,7 +16,7 @@ use super::gemm_s8::{fill_columns, gemm_s8_wide, put_column, raw_into, Fill, Tap
 use super::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
 use super::requant_block::Lanes8;
-use super::requant_block::{requant8, requant_into, Stage};
+use super::requant_block::{requant16, requant8, requant_into, Stage};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::conv2d::tap_outputs;
 use crate::kernels::conv2d::{tap_range, Conv2dShape};
@@ -161,14 +161,21 @@ pub(crate) fn conv2d_s8_fast_isa(
                 let st = stage(bias, rq, oc);
                 let at = oc * npix + p0;
                 let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
-                // A whole broadcast block: one 8-lane stage (a channel's
+                // A whole broadcast block: 8-lane stages (a channel's
                 // outputs are contiguous across pixels); else by COLS.
-                match (<[i32; 8]>::try_from(acc), <&mut [i8; 8]>::try_from(&mut *out)) {
-                    (Ok(a), Ok(out)) => *out = requant8(isa, &st, a),
-                    _ => {
-                        for (a, out) in acc.chunks(COLS).zip(out.chunks_mut(COLS)) {
-                            requant_into(isa, &st, a, out);
-                        }
+                if let (Ok(a), Ok(out)) = (
+                    <[i32; 16]>::try_from(acc),
+                    <&mut [i8; 16]>::try_from(&mut *out),
+                ) {
+                    *out = requant16(isa, &st, a);
+                } else if let (Ok(a), Ok(out)) = (
+                    <[i32; 8]>::try_from(acc),
+                    <&mut [i8; 8]>::try_from(&mut *out),
+                ) {
+                    *out = requant8(isa, &st, a);
+                } else {
+                    for (a, out) in acc.chunks(COLS).zip(out.chunks_mut(COLS)) {
+                        requant_into(isa, &st, a, out);
                     }
                 }
             },
@@ -308,13 +315,21 @@ impl Fill for Im2col<'_> {
 
     /// Each pixel's field into `tmp`, then into the block.
     #[inline(always)]
-    fn interleave(&mut self, j0: usize, valid: usize, len: usize, blk: &mut [u8], tmp: &mut [i8]) {
+    fn interleave(
+        &mut self,
+        j0: usize,
+        valid: usize,
+        len: usize,
+        cols: usize,
+        blk: &mut [u8],
+        tmp: &mut [i8],
+    ) {
         let Some(col) = tmp.get_mut(..len) else {
             return;
         };
         for p in 0..valid {
             self.column(j0 + p, col);
-            put_column(blk, p, col);
+            put_column(blk, cols, p, col);
         }
     }
 }

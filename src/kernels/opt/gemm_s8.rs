@@ -134,30 +134,43 @@ pub(crate) trait Fill {
     /// level's broadcast engine may take the product).
     const INTERLEAVE: bool = false;
 
-    /// The [`BCAST_COLS`] columns of block `j0` in the broadcast engine's
-    /// layout, into `blk` (`len.div_ceil(4) · 4 · BCAST_COLS` bytes): byte
-    /// `i` of column `p` at `(i / 4) · 4 · BCAST_COLS + 4 · p + i % 4`, as
-    /// `u8` `x + 128` (`x ^ 0x80`; a padding tap `x_zp ^ 0x80`), the bytes
-    /// past `len` of a column 0; columns `≥ valid`: any bytes, never
+    /// The `cols` (8 or [`BCAST_COLS`]) columns of block `j0` in the
+    /// broadcast engine's layout, into `blk` (`len.div_ceil(4) · 4 · cols`
+    /// bytes): byte `i` of column `p` at `(i / 4) · 4 · cols + 4 · p + i %
+    /// 4`, as `u8` `x + 128` (`x ^ 0x80`; a padding tap `x_zp ^ 0x80`), the
+    /// bytes past `len` of a column 0; columns `≥ valid`: any bytes, never
     /// emitted. `tmp` is at least `len` bytes (one column's room). Only
     /// called when [`Self::INTERLEAVE`] and [`Self::raw_zp`] is `Some`.
-    fn interleave(&mut self, j0: usize, valid: usize, len: usize, blk: &mut [u8], tmp: &mut [i8]) {
-        let _ = (j0, valid, len, blk, tmp);
+    #[allow(clippy::too_many_arguments)] // the block, its layout and the room
+    fn interleave(
+        &mut self,
+        j0: usize,
+        valid: usize,
+        len: usize,
+        cols: usize,
+        blk: &mut [u8],
+        tmp: &mut [i8],
+    ) {
+        let _ = (j0, valid, len, cols, blk, tmp);
     }
 }
 
-/// Columns per block of the broadcast engine (one ymm of i32 sums).
-pub(crate) const BCAST_COLS: usize = 8;
+/// Most columns per block of the broadcast engine (two ymm of i32 sums;
+/// one where the scratch has room for 8 only).
+pub(crate) const BCAST_COLS: usize = 16;
 
 /// Writes raw column `col` (`len` values) as column `p` of an
-/// [`Fill::interleave`] block `blk`: four bytes per group, flipped to
-/// `u8`, the last group's bytes past `len` 0 (a 0 byte adds nothing
-/// whatever weight it meets).
+/// [`Fill::interleave`] block `blk` of `cols` columns: four bytes per
+/// group, flipped to `u8`, the last group's bytes past `len` 0 (a 0 byte
+/// adds nothing whatever weight it meets).
 #[inline(always)]
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-pub(crate) fn put_column(blk: &mut [u8], p: usize, col: &[i8]) {
+pub(crate) fn put_column(blk: &mut [u8], cols: usize, p: usize, col: &[i8]) {
+    let Some(step) = NonZeroUsize::new(4 * cols) else {
+        return;
+    };
     let at = 4 * p;
-    for (grp, src) in blk.chunks_exact_mut(4 * BCAST_COLS).zip(col.chunks(4)) {
+    for (grp, src) in blk.chunks_exact_mut(step.get()).zip(col.chunks(4)) {
         let Some(dst) = grp.get_mut(at..at + 4) else {
             return;
         };
@@ -485,10 +498,18 @@ mod tests {
             })
         }
         const INTERLEAVE: bool = true;
-        fn interleave(&mut self, j0: usize, valid: usize, len: usize, blk: &mut [u8], tmp: &mut [i8]) {
+        fn interleave(
+            &mut self,
+            j0: usize,
+            valid: usize,
+            len: usize,
+            cols: usize,
+            blk: &mut [u8],
+            tmp: &mut [i8],
+        ) {
             for p in 0..valid {
                 self.column(j0 + p, &mut tmp[..len]);
-                put_column(blk, p, &tmp[..len]);
+                put_column(blk, cols, p, &tmp[..len]);
             }
         }
     }
@@ -525,7 +546,11 @@ mod tests {
                     _ => rng.i8(),
                 };
                 for v in w[..n_out * len].iter_mut() {
-                    *v = if extreme { [-128, 127][case - 2] } else { rng.i8() };
+                    *v = if extreme {
+                        [-128, 127][case - 2]
+                    } else {
+                        rng.i8()
+                    };
                 }
                 for (v, p) in x[..n_cols * len].iter_mut().zip(&mut pad) {
                     *v = if extreme {
@@ -558,8 +583,17 @@ mod tests {
                         let run = if wide { gemm_s8_wide } else { gemm_s8 };
                         run(isa, w, n_out, len, n_cols, &mut scratch, fill, emit).unwrap();
                         #[cfg(target_arch = "x86_64")]
-                        if isa == Isa::AvxVnni && wide && n_cols >= BCAST_COLS && len >= 4 {
-                            assert_eq!(widest, BCAST_COLS, "len {len}: not the broadcast engine");
+                        if isa == Isa::AvxVnni && wide && len >= 4 {
+                            // 16-column blocks where 16 columns and their
+                            // block fit, else 8.
+                            let fit = (4 * len.div_ceil(4) * 16 <= 2 * scratch.len()) as usize;
+                            let want =
+                                [0, 8, 8 << fit][(n_cols >= 8) as usize + (n_cols >= 16) as usize];
+                            assert!(
+                                widest >= want.min(n_cols),
+                                "len {len}: not the broadcast engine"
+                            );
+                            assert!(want == 0 || widest == want, "len {len} widest {widest}");
                         }
                         for o in 0..O {
                             for j in 0..J {

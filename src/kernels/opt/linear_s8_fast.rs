@@ -153,9 +153,17 @@ impl Fill for Rows<'_> {
 
     /// The rows straight into the block.
     #[inline(always)]
-    fn interleave(&mut self, j0: usize, valid: usize, _: usize, blk: &mut [u8], _: &mut [i8]) {
+    fn interleave(
+        &mut self,
+        j0: usize,
+        valid: usize,
+        _: usize,
+        cols: usize,
+        blk: &mut [u8],
+        _: &mut [i8],
+    ) {
         for p in 0..valid {
-            put_column(blk, p, self.row(j0 + p));
+            put_column(blk, cols, p, self.row(j0 + p));
         }
     }
 }

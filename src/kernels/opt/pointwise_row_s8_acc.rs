@@ -4,7 +4,7 @@
 //! channel vector `x[c][row][col] − x_zp`, and the blob's `[out][c]` weight
 //! rows multiply it in place ([`super::gemm_s8::gemm_s8_blocks`]).
 
-use super::gemm_s8::{gemm_s8, raw_into, Fill, Tap, BCAST_COLS, COLS};
+use super::gemm_s8::{gemm_s8, raw_into, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 use crate::kernels::{mul, KernelError, MapShape, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -133,28 +133,32 @@ impl Fill for Pixels<'_> {
 
     /// Four channel planes at a time: the block's run of each (one read
     /// per channel for all its pixels), byte-interleaved; a short last
-    /// group's missing channels are 0 bytes, a short block's missing
-    /// pixels too.
+    /// group's missing channels are 0 bytes.
     #[inline(always)]
-    fn interleave(&mut self, j0: usize, valid: usize, _: usize, blk: &mut [u8], _: &mut [i8]) {
-        let at = self.at + j0;
+    fn interleave(
+        &mut self,
+        j0: usize,
+        valid: usize,
+        _: usize,
+        cols: usize,
+        blk: &mut [u8],
+        _: &mut [i8],
+    ) {
+        let (at, step) = (self.at + j0, 4 * cols);
+        let Some(step) = NonZeroUsize::new(step) else {
+            return;
+        };
         let mut planes = self.x.chunks_exact(self.hwn.get());
-        for grp in blk.chunks_exact_mut(4 * BCAST_COLS) {
-            let run: [[u8; BCAST_COLS]; 4] = core::array::from_fn(|_| {
-                let plane = planes.next().unwrap_or(&[]);
-                match plane.get(at..at + BCAST_COLS) {
-                    Some(r) if valid == BCAST_COLS => {
-                        core::array::from_fn(|p| r.get(p).map_or(0, |&q| q as u8 ^ 0x80))
+        for grp in blk.chunks_exact_mut(step.get()) {
+            for b in 0..4 {
+                let run = planes
+                    .next()
+                    .and_then(|pl| pl.get(at..at + valid))
+                    .unwrap_or(&[]);
+                for p in 0..valid {
+                    if let Some(d) = grp.get_mut(4 * p + b) {
+                        *d = run.get(p).map_or(0, |&q| q as u8 ^ 0x80);
                     }
-                    _ => core::array::from_fn(|p| {
-                        let q = plane.get(at + p).filter(|_| p < valid);
-                        q.map_or(0, |&q| q as u8 ^ 0x80)
-                    }),
-                }
-            });
-            for (p, d) in grp.chunks_exact_mut(4).enumerate() {
-                for (b, d) in d.iter_mut().enumerate() {
-                    *d = run[b][p];
                 }
             }
         }

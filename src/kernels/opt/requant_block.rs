@@ -119,6 +119,27 @@ pub(crate) fn requant8(isa: Isa, st: &Stage, acc: [i32; 8]) -> [i8; 8] {
     [a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3]]
 }
 
+/// The stage on 16 accumulators: two [`requant8`] halves (on AVX2 one
+/// [`Lanes8`] and one pack for both). Equals `ChannelRequant::apply_n`.
+#[inline(always)]
+pub(crate) fn requant16(isa: Isa, st: &Stage, acc: [i32; 16]) -> [i8; 16] {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa >= Isa::Avx2 {
+        // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
+        // cpuid (and the OS saving YMM state).
+        if let Some(q) = unsafe { x86::avx2_16(&st.decoded(), acc) } {
+            return q;
+        }
+    }
+    let half = |h: usize| {
+        let a = core::array::from_fn(|j| acc.get(8 * h + j).copied().unwrap_or(0));
+        requant8(isa, st, a)
+    };
+    let (a, b) = (half(0), half(1));
+    core::array::from_fn(|j| a.get(j).or(b.get(j.wrapping_sub(8))).copied().unwrap_or(0))
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) use x86::Lanes8;
 
@@ -325,8 +346,8 @@ mod x86 {
     }
 
     /// 16 accumulators by two [`Lanes8::scale`]s and one
-    /// [`Lanes8::pack16`] (the tests' check of the pack's lane order).
-    #[cfg(test)]
+    /// [`Lanes8::pack16`] (`None`: a `reference` channel).
+    #[inline]
     #[target_feature(enable = "avx2")]
     pub(super) fn avx2_16(c: &ChannelRequant, acc: [i32; 16]) -> Option<[i8; 16]> {
         let l = Lanes8::new(c)?;
@@ -428,6 +449,7 @@ mod tests {
     /// The 8-lane stage equals the reference [`requantize`] (after the
     /// saturating bias add) lane by lane at every level: every shift
     /// −31..=31 (and the clamped ±32..34), multipliers at the edges
+    /// (`requant16` too, whole)
     /// (`i32::MIN` included, which the SIMD hands to the portable stage),
     /// saturating accumulators and biases, every zero point kind and
     /// activation range; on AVX2 also 16 lanes through one `pack16`
@@ -475,6 +497,7 @@ mod tests {
             for isa in Isa::available() {
                 let got = requant8(isa, &st, lo8);
                 assert_eq!(got[..], want[..8], "{isa:?} {st:?} {lo8:?}");
+                assert_eq!(requant16(isa, &st, acc), want, "{isa:?} {st:?} {acc:?}");
             }
             #[cfg(target_arch = "x86_64")]
             if crate::kernels::opt::isa::detected() >= Isa::Avx2 {

@@ -21,10 +21,10 @@ use core::arch::x86_64::{
     _mm256_cvtepi8_epi16, _mm256_dpbusd_avx_epi32, _mm256_dpwssd_avx_epi32,
     _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16,
     _mm256_set1_epi32, _mm256_set1_epi8, _mm256_setzero_si256, _mm256_storeu_si256,
-    _mm256_sub_epi32, _mm256_xor_si256, _mm_add_epi32, _mm_and_si128,
-    _mm_loadl_epi64, _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16,
-    _mm_storeu_si128, _mm_unpackhi_epi32, _mm_unpackhi_epi64, _mm_unpacklo_epi32,
-    _mm_unpacklo_epi64, _mm_unpacklo_epi8,
+    _mm256_sub_epi32, _mm256_xor_si256, _mm_add_epi32, _mm_and_si128, _mm_loadl_epi64,
+    _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16, _mm_storeu_si128,
+    _mm_unpackhi_epi32, _mm_unpackhi_epi64, _mm_unpacklo_epi32, _mm_unpacklo_epi64,
+    _mm_unpacklo_epi8,
 };
 use core::num::NonZeroUsize;
 
@@ -252,8 +252,8 @@ const RAW_MAX_OUT: usize = 512;
 /// Whether [`gemm_vnni_raw`] takes a product of `n_out` dots of `len` over
 /// `n_cols` columns with `bytes` bytes of scratch, `interleave` whether
 /// its fill has [`Fill::interleave`]: the 2 × [`COLS`] blocks need one
-/// whole 32-byte chunk, the broadcast engine ([`bcast_fits`]) one 4-tap
-/// group.
+/// whole 32-byte chunk, the broadcast engine one 4-tap
+/// group ([`bcast_vectors`]).
 pub(super) fn raw_fits(
     len: usize,
     n_out: usize,
@@ -261,7 +261,8 @@ pub(super) fn raw_fits(
     bytes: usize,
     interleave: bool,
 ) -> bool {
-    n_out <= RAW_MAX_OUT && (len >= RAW_MIN_LEN || interleave && bcast_fits(len, n_cols, bytes))
+    n_out <= RAW_MAX_OUT
+        && (len >= RAW_MIN_LEN || interleave && bcast_vectors(len, n_cols, bytes).is_some())
 }
 
 /// `Σ_i w[o][i] · (c[p][i] + 128)` ([`dot_portable`] of raw columns) by
@@ -290,40 +291,52 @@ unsafe fn dot_vnni_raw(w: [&[i8]; R], c: [&[i8]; COLS]) -> [[i32; COLS]; R] {
     )
 }
 
-/// Output channels per broadcast micro-kernel call ([`dot_bcast`]): one
-/// accumulator each, plus the column vector and a broadcast weight word.
-const BCAST_OUT: usize = 8;
+/// Accumulators of the broadcast micro-kernel ([`dot_bcast`]): `8 / V`
+/// output channels × `V` column vectors, plus the `V` column vectors and
+/// a broadcast weight word: ≤ 11 of the 16 ymm registers.
+const BCAST_ACC: usize = 8;
 /// Longest dot of the broadcast engine (its one-column room for the fills
 /// that need one is on the stack: 1 KiB).
 const BCAST_MAX_LEN: usize = 1024;
 
-/// Bytes of a broadcast engine block of dots `len` long.
-fn bcast_bytes(len: usize) -> usize {
-    4 * BCAST_COLS * len.div_ceil(4)
+/// Bytes of a broadcast engine block of `cols` columns of dots `len` long.
+const fn bcast_bytes(len: usize, cols: usize) -> usize {
+    4 * cols * len.div_ceil(4)
 }
 
-/// Whether the broadcast engine takes a product of `n_cols` columns of
-/// `len` taps with `bytes` bytes of scratch.
-fn bcast_fits(len: usize, n_cols: usize, bytes: usize) -> bool {
-    n_cols >= BCAST_COLS && (4..=BCAST_MAX_LEN).contains(&len) && bcast_bytes(len) <= bytes
+/// Column vectors per block (16-column blocks where there are 16 columns
+/// and room for them, else 8) if the broadcast engine takes a product of
+/// `n_cols` columns of `len` taps with `bytes` bytes of scratch.
+fn bcast_vectors(len: usize, n_cols: usize, bytes: usize) -> Option<usize> {
+    if !(4..=BCAST_MAX_LEN).contains(&len) {
+        return None;
+    }
+    [2, 1]
+        .into_iter()
+        .find(|&v| n_cols >= 8 * v && bcast_bytes(len, 8 * v) <= bytes)
 }
 
-/// `Σ_i w[c][i] · u[p][i]` for [`BCAST_OUT`] weight rows `c` and the
-/// [`BCAST_COLS`] columns `p` of an interleaved block `blk`
-/// ([`Fill::interleave`]): per group of 4 taps, one load of the columns'
+/// `Σ_i w[c][i] · u[p][i]` for `8 / V` weight rows `c` (the first of
+/// `rows`) and the `8 · V` columns `p` of an interleaved block `blk`
+/// ([`Fill::interleave`]): per group of 4 taps, `V` loads of the columns'
 /// bytes (`u8`), one `vpbroadcastd` of each row's 4 weights, one
-/// `vpdpbusd` per row; lane `p` of result `c` is its sum (no horizontal
-/// reduction). A row's last partial group is built from its valid bytes
-/// (the rows end where the weights do); the columns' bytes past `len` are
-/// 0. Rows not `len` long or a short block: all sums 0 (never: the caller
-/// sizes them).
+/// `vpdpbusd` per (row, vector); lane `p % 8` of result `c · V + p / 8` is
+/// its sum (no horizontal reduction). A row's last partial group is built
+/// from its valid bytes (the rows end where the weights do); the columns'
+/// bytes past `len` are 0. Rows not `len` long or a short block: all sums
+/// 0 (never: the caller sizes them).
 ///
 /// # Safety
 /// The CPU has AVX2 and AVX-VNNI.
 #[inline(always)]
-unsafe fn dot_bcast(rows: [&[i8]; BCAST_OUT], blk: &[u8], len: usize) -> [__m256i; BCAST_OUT] {
-    let mut acc = [_mm256_setzero_si256(); BCAST_OUT];
-    if !rows.iter().all(|r| r.len() == len) || blk.len() < bcast_bytes(len) {
+unsafe fn dot_bcast<const V: usize>(
+    rows: [&[i8]; BCAST_ACC],
+    blk: &[u8],
+    len: usize,
+) -> [__m256i; BCAST_ACC] {
+    let mut acc = [_mm256_setzero_si256(); BCAST_ACC];
+    let ch = BCAST_ACC / V;
+    if !rows.iter().all(|r| r.len() == len) || blk.len() < bcast_bytes(len, 8 * V) {
         return acc;
     }
     let groups = len / 4;
@@ -331,29 +344,54 @@ unsafe fn dot_bcast(rows: [&[i8]; BCAST_OUT], blk: &[u8], len: usize) -> [__m256
     let pb = blk.as_ptr();
     // SAFETY: the features by the caller's contract; group `g < len / 4`
     // reads bytes `4g .. 4g + 4` of each row (`len` long, checked) and
-    // bytes `32g .. 32g + 32` of `blk` (≥ `32 · ⌈len / 4⌉`, checked).
+    // bytes `32Vg .. 32V(g + 1)` of `blk` (≥ `32V · ⌈len / 4⌉`, checked).
     unsafe {
         for g in 0..groups {
-            let v = _mm256_loadu_si256(pb.add(4 * BCAST_COLS * g).cast());
-            for c in 0..BCAST_OUT {
-                let x = pw[c].add(4 * g).cast::<i32>().read_unaligned();
-                acc[c] = _mm256_dpbusd_avx_epi32(acc[c], v, _mm256_set1_epi32(x));
+            let mut x = [_mm256_setzero_si256(); BCAST_ACC];
+            for c in 0..ch {
+                x[c] = _mm256_set1_epi32(pw[c].add(4 * g).cast::<i32>().read_unaligned());
             }
+            mac_bcast::<V>(&mut acc, pb.add(32 * V * g), x);
         }
         if len % 4 != 0 {
-            let v = _mm256_loadu_si256(pb.add(4 * BCAST_COLS * groups).cast());
-            for c in 0..BCAST_OUT {
+            let mut x = [_mm256_setzero_si256(); BCAST_ACC];
+            for c in 0..ch {
                 let mut b = [0u8; 4];
                 let tail = rows[c].get(4 * groups..).unwrap_or(&[]);
                 for (d, &s) in b.iter_mut().zip(tail) {
                     *d = s as u8;
                 }
-                let x = _mm256_set1_epi32(i32::from_le_bytes(b));
-                acc[c] = _mm256_dpbusd_avx_epi32(acc[c], v, x);
+                x[c] = _mm256_set1_epi32(i32::from_le_bytes(b));
             }
+            mac_bcast::<V>(&mut acc, pb.add(32 * V * groups), x);
         }
     }
     acc
+}
+
+/// One 4-tap group of [`dot_bcast`]: the `V` column vectors at `at` times
+/// the broadcast weight words `x` (one per channel).
+///
+/// # Safety
+/// The CPU has AVX2 and AVX-VNNI; `at` has `32 · V` readable bytes.
+#[inline(always)]
+unsafe fn mac_bcast<const V: usize>(
+    acc: &mut [__m256i; BCAST_ACC],
+    at: *const u8,
+    x: [__m256i; BCAST_ACC],
+) {
+    // SAFETY: by the contract.
+    unsafe {
+        let mut v = [_mm256_setzero_si256(); V];
+        for (k, v) in v.iter_mut().enumerate() {
+            *v = _mm256_loadu_si256(at.add(32 * k).cast());
+        }
+        for c in 0..BCAST_ACC / V {
+            for k in 0..V {
+                acc[c * V + k] = _mm256_dpbusd_avx_epi32(acc[c * V + k], v[k], x[c]);
+            }
+        }
+    }
 }
 
 /// The broadcast engine's state for one product.
@@ -363,7 +401,7 @@ struct Bcast<'s, const WIDE: bool, F, E> {
     len: NonZeroUsize,
     /// Per channel `(128 + zp) · Σ w`.
     corr: &'s [i32],
-    /// The block ([`bcast_bytes`]) and the fill's column room.
+    /// The block's scratch and the fill's column room.
     blk: &'s mut [u8],
     tmp: &'s mut [i8],
     fill: F,
@@ -371,54 +409,64 @@ struct Bcast<'s, const WIDE: bool, F, E> {
 }
 
 impl<const WIDE: bool, F: Fill, E: FnMut(usize, usize, &[i32])> Bcast<'_, WIDE, F, E> {
-    /// Every block of [`BCAST_COLS`] columns, the full ones with a constant
-    /// count (so the callers' closures see constant lengths there).
+    /// Every block of `8 · V` columns, the full ones with a constant count
+    /// (so the callers' closures see constant lengths there).
     #[inline(always)]
-    fn run(&mut self, n_cols: usize) {
-        let full = n_cols - n_cols % BCAST_COLS;
-        for j0 in (0..full).step_by(BCAST_COLS) {
-            self.block(j0, BCAST_COLS);
+    fn run<const V: usize>(&mut self, n_cols: usize) {
+        let p = 8 * V;
+        let full = n_cols - n_cols % p;
+        for j0 in (0..full).step_by(p) {
+            self.block::<V>(j0, p);
         }
         if full < n_cols {
-            self.block(full, n_cols - full);
+            self.block::<V>(full, n_cols - full);
         }
     }
 
-    /// Columns `j0 ..`, `valid ≤ BCAST_COLS` of them real: corrected sums
+    /// Columns `j0 ..`, `valid ≤ 8 · V` of them real: corrected sums
     /// emitted per channel, whole (`WIDE`) or in [`COLS`]-long pieces
     /// (for output stages that take at most [`COLS`]).
     #[inline(always)]
-    fn block(&mut self, j0: usize, valid: usize) {
-        let len = self.len.get();
-        self.fill.interleave(j0, valid, len, self.blk, self.tmp);
+    fn block<const V: usize>(&mut self, j0: usize, valid: usize) {
+        let (len, p, ch) = (self.len.get(), 8 * V, BCAST_ACC / V);
+        let blk = self.blk.get_mut(..bcast_bytes(len, p)).unwrap_or(&mut []);
+        self.fill.interleave(j0, valid, len, p, blk, self.tmp);
         let mut wr = self.w.chunks_exact(len);
         let mut last: &[i8] = &[];
-        for o in (0..self.n_out).step_by(BCAST_OUT) {
+        for o in (0..self.n_out).step_by(ch) {
             // A short last group repeats its last row; the twins are dropped.
-            let mut rows: [&[i8]; BCAST_OUT] = [&[]; BCAST_OUT];
-            for r in rows.iter_mut() {
+            let mut rows: [&[i8]; BCAST_ACC] = [&[]; BCAST_ACC];
+            for r in rows.iter_mut().take(ch) {
                 if let Some(row) = wr.next() {
                     last = row;
                 }
                 *r = last;
             }
+            for r in rows.iter_mut().skip(ch) {
+                *r = last;
+            }
             // SAFETY: only reached from `gemm_vnni_raw`, compiled with AVX2
             // + AVX-VNNI and only run with them.
-            let acc = unsafe { dot_bcast(rows, self.blk, len) };
-            for (c, &a) in acc.iter().enumerate().take((self.n_out - o).min(BCAST_OUT)) {
+            let acc = unsafe { dot_bcast::<V>(rows, blk, len) };
+            for c in 0..(self.n_out - o).min(ch) {
                 let k = self.corr.get(o + c).copied().unwrap_or(0);
                 let mut s = [0i32; BCAST_COLS];
-                // SAFETY: AVX2 as above; `s` is 32 writable bytes.
-                unsafe {
-                    _mm256_storeu_si256(s.as_mut_ptr().cast(), _mm256_sub_epi32(a, _mm256_set1_epi32(k)))
-                };
+                for (v, s) in s.chunks_exact_mut(8).take(V).enumerate() {
+                    if let Some(&a) = acc.get(c * V + v) {
+                        // SAFETY: AVX2 as above; `s` is 8 writable i32s.
+                        unsafe {
+                            let a = _mm256_sub_epi32(a, _mm256_set1_epi32(k));
+                            _mm256_storeu_si256(s.as_mut_ptr().cast(), a);
+                        }
+                    }
+                }
                 if WIDE {
                     (self.emit)(o + c, j0, s.get(..valid).unwrap_or(&[]));
                     continue;
                 }
-                (self.emit)(o + c, j0, s.get(..valid.min(COLS)).unwrap_or(&[]));
-                if valid > COLS {
-                    (self.emit)(o + c, j0 + COLS, s.get(COLS..valid).unwrap_or(&[]));
+                for q in (0..valid).step_by(COLS) {
+                    let piece = s.get(q..valid.min(q + COLS)).unwrap_or(&[]);
+                    (self.emit)(o + c, j0 + q, piece);
                 }
             }
         }
@@ -449,7 +497,8 @@ pub(super) fn gemm_vnni_raw<const WIDE: bool, F: Fill>(
         *c = k.wrapping_mul(row.iter().map(|&v| i32::from(v)).sum::<i32>());
     }
     let (ptr, bytes) = (cols.as_mut_ptr(), 2 * cols.len());
-    if F::INTERLEAVE && bcast_fits(len.get(), n_cols, bytes) {
+    let vectors = bcast_vectors(len.get(), n_cols, bytes).filter(|_| F::INTERLEAVE);
+    if let Some(v) = vectors {
         // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
         // len` bytes), exclusively borrowed for the view's whole life, and
         // every bit pattern is valid for both types (alignment 1 ≤ 2).
@@ -460,12 +509,16 @@ pub(super) fn gemm_vnni_raw<const WIDE: bool, F: Fill>(
             n_out,
             len,
             corr: &corr,
-            blk: buf.get_mut(..bcast_bytes(len.get())).unwrap_or(&mut []),
+            blk: buf,
             tmp: &mut tmp,
             fill,
             emit,
         };
-        e.run(n_cols);
+        if v == 2 {
+            e.run::<2>(n_cols);
+        } else {
+            e.run::<1>(n_cols);
+        }
         return Ok(());
     }
     // SAFETY: as above, as `i8`.
@@ -493,11 +546,12 @@ mod tests {
     use crate::kernels::opt::isa::{self, Isa};
     use crate::kernels::testutil::Rng;
 
-    /// The broadcast micro-kernel equals [`dot_portable`] on raw columns
-    /// for every lane and row: every len 1..=40 (whole and partial 4-tap
-    /// groups), the longest dot the engine takes, the rows the tail of one
-    /// weight slice (the last row's partial group at its very end), random
-    /// and extreme bytes (−128 / 127 weights and inputs).
+    /// The broadcast micro-kernel (8 and 16 columns) equals
+    /// [`dot_portable`] on raw columns for every lane and row: every len
+    /// 1..=40 (whole and partial 4-tap groups), the longest dot the engine
+    /// takes, the rows the tail of one weight slice (the last row's partial
+    /// group at its very end), random and extreme bytes (−128 / 127
+    /// weights and inputs), stale bytes in the block past the columns.
     #[test]
     fn the_broadcast_kernel_equals_the_portable_dot() {
         const L: usize = BCAST_MAX_LEN;
@@ -505,7 +559,7 @@ mod tests {
             return;
         }
         let mut rng = Rng::new(0xbca5);
-        let mut w = [0i8; BCAST_OUT * L];
+        let mut w = [0i8; BCAST_ACC * L];
         let mut x = [0i8; BCAST_COLS * L];
         let mut blk = [0u8; 4 * BCAST_COLS * (L / 4)];
         let lens = (1..=40).chain([L - 1, L]);
@@ -515,30 +569,53 @@ mod tests {
                 1 => [-128, 127][i % 2],
                 _ => [-128, 127][(i / len) % 2],
             };
-            for (i, v) in w[..BCAST_OUT * len].iter_mut().enumerate() {
+            for (i, v) in w[..BCAST_ACC * len].iter_mut().enumerate() {
                 *v = pick(&mut rng, i);
             }
             for (i, v) in x[..BCAST_COLS * len].iter_mut().enumerate() {
                 *v = pick(&mut rng, i + 1);
             }
-            // Stale bytes where the block is not written must not matter.
-            blk.iter_mut().for_each(|b| *b = 0x5a);
-            let cols: [&[i8]; BCAST_COLS] = core::array::from_fn(|p| &x[p * len..(p + 1) * len]);
-            for (p, c) in cols.iter().enumerate() {
-                put_column(&mut blk[..bcast_bytes(len)], p, c);
-            }
-            let ws = &w[..BCAST_OUT * len];
-            let rows: [&[i8]; BCAST_OUT] = core::array::from_fn(|c| &ws[c * len..(c + 1) * len]);
-            // SAFETY: the CPU has AVX2 and AVX-VNNI (checked above).
-            let acc = unsafe { dot_bcast(rows, &blk[..bcast_bytes(len)], len) };
-            for (c, a) in acc.iter().enumerate() {
-                let mut got = [0i32; BCAST_COLS];
-                // SAFETY: `got` is 32 writable bytes.
-                unsafe { _mm256_storeu_si256(got.as_mut_ptr().cast(), *a) };
-                for p in (0..BCAST_COLS).step_by(COLS) {
-                    let c4: [&[i8]; COLS] = core::array::from_fn(|q| cols[p + q]);
-                    let want = dot_portable([rows[c], rows[c]], c4)[0];
-                    assert_eq!(got[p..p + COLS], want, "len {len} row {c} cols {p}..");
+            for vectors in [1, 2] {
+                let (p_cols, ch) = (8 * vectors, BCAST_ACC / vectors);
+                blk.iter_mut().for_each(|b| *b = 0x5a);
+                let bytes = bcast_bytes(len, p_cols);
+                let cols: [&[i8]; BCAST_COLS] =
+                    core::array::from_fn(|p| &x[p * len..(p + 1) * len]);
+                for (p, c) in cols.iter().take(p_cols).enumerate() {
+                    put_column(&mut blk[..bytes], p_cols, p, c);
+                }
+                // The group's rows end the weight slice.
+                let ws = &w[..ch * len];
+                let rows: [&[i8]; BCAST_ACC] =
+                    core::array::from_fn(|c| &ws[(c % ch) * len..(c % ch + 1) * len]);
+                // SAFETY: the CPU has AVX2 and AVX-VNNI (checked above).
+                let acc = unsafe {
+                    if vectors == 2 {
+                        dot_bcast::<2>(rows, &blk[..bytes], len)
+                    } else {
+                        dot_bcast::<1>(rows, &blk[..bytes], len)
+                    }
+                };
+                for c in 0..ch {
+                    let mut got = [0i32; BCAST_COLS];
+                    for v in 0..vectors {
+                        // SAFETY: `got` has 8 writable i32s at `8v`.
+                        unsafe {
+                            _mm256_storeu_si256(
+                                got[8 * v..].as_mut_ptr().cast(),
+                                acc[c * vectors + v],
+                            )
+                        };
+                    }
+                    for p in (0..p_cols).step_by(COLS) {
+                        let c4: [&[i8]; COLS] = core::array::from_fn(|q| cols[p + q]);
+                        let want = dot_portable([rows[c], rows[c]], c4)[0];
+                        assert_eq!(
+                            got[p..p + COLS],
+                            want,
+                            "len {len} V {vectors} row {c} cols {p}.."
+                        );
+                    }
                 }
             }
         }
