@@ -11,6 +11,16 @@
 //! x_zp) · Σ_i w_i` per channel: `Σ w · (u − 128 − x_zp) = Σ w · (x −
 //! x_zp)`, the padding taps giving 0.
 //!
+//! The AVX-VNNI level has a second byte engine for products with many
+//! columns (≥ 8; pixels, tokens), the oneDNN layout: columns along the
+//! vector lanes, weights broadcast. A block of 16 (or 8, where the scratch
+//! has room for 8 only) columns is interleaved `[len / 4][16][4]`
+//! ([`Fill::interleave`], flipped to `u8` once at fill time), and each
+//! 4-tap group is one column load, one `vpbroadcastd` of each channel's 4
+//! weights and one `vpdpbusd` per (channel, vector): each accumulator
+//! holds one channel's sums of 8 consecutive columns, no horizontal
+//! reduction (`x86::dot_bcast`).
+//!
 //! Exactness: every product `|w · c| ≤ 128 · 255` (also `|w · u|`, and the
 //! correction is ≤ 255 · 128 per element) and a sum of at most
 //! [`MAX_DOT_LEN`](super::super::MAX_DOT_LEN) of them fits in i32, so the
@@ -345,8 +355,9 @@ fn block<const R: usize, S: Source>(
 /// w_row(o)[i] · (x − x_zp)` over column `j0 + p`'s taps (padding: 0), for
 /// the block's valid columns (so an output stage reads each channel's
 /// parameters once per block). `w` holds `n_out` rows of `len` weights,
-/// `scratch` at least [`COLS`] × `len` values. Work depends only on the
-/// sizes.
+/// `scratch` at least [`COLS`] × `len` values (the broadcast engine takes
+/// products whose block fits in it: `16 · ⌈len / 4⌉ · 4` bytes for 16
+/// columns, half for 8). Work depends only on the sizes.
 #[allow(clippy::too_many_arguments)] // the product's shape, scratch, fill and output stage
 #[inline(always)]
 pub(crate) fn gemm_s8(
@@ -573,7 +584,7 @@ mod tests {
                         };
                         let emit = |o: usize, j0: usize, acc: &[i32]| {
                             let most = if wide { BCAST_COLS } else { COLS };
-                            assert!(acc.len() <= most && j0 % COLS == 0);
+                            assert!(acc.len() <= most && j0.is_multiple_of(COLS));
                             widest = widest.max(acc.len());
                             for (p, &a) in acc.iter().enumerate() {
                                 assert!(seen[o][j0 + p].is_none(), "{isa:?} twice");

@@ -353,7 +353,7 @@ unsafe fn dot_bcast<const V: usize>(
             }
             mac_bcast::<V>(&mut acc, pb.add(32 * V * g), x);
         }
-        if len % 4 != 0 {
+        if !len.is_multiple_of(4) {
             let mut x = [_mm256_setzero_si256(); BCAST_ACC];
             for c in 0..ch {
                 let mut b = [0u8; 4];
