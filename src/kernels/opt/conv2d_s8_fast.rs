@@ -12,7 +12,7 @@
 //! saturating bias add and requantisation as the reference, each channel's
 //! read once per block ([`requant_into`], exact).
 
-use super::gemm_s8::{fill_columns, gemm_s8_wide, put_column, raw_into, Fill, Tap, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8_blocks, put_column, raw_into, Fill, Tap, COLS};
 use super::isa::{self, Isa};
 #[cfg(target_arch = "x86_64")]
 use super::requant_block::Lanes8;
@@ -146,7 +146,7 @@ pub(crate) fn conv2d_s8_fast_isa(
             at: (usize::MAX, 0, 0),
         };
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
-        gemm_s8_wide(
+        gemm_s8_blocks::<true, _>(
             isa,
             wg,
             d.cout_g,

@@ -167,6 +167,7 @@ pub(crate) trait Fill {
 
 /// Most columns per block of the broadcast engine (two ymm of i32 sums;
 /// one where the scratch has room for 8 only).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) const BCAST_COLS: usize = 16;
 
 /// Writes raw column `col` (`len` values) as column `p` of an
@@ -370,31 +371,15 @@ pub(crate) fn gemm_s8(
     fill: impl Fill,
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
-    product::<false, _>(isa, w, n_out, len, n_cols, scratch, fill, emit)
+    gemm_s8_blocks::<false, _>(isa, w, n_out, len, n_cols, scratch, fill, emit)
 }
 
-/// [`gemm_s8`] whose `emit` may get up to [`BCAST_COLS`] sums at a time
-/// (the broadcast engine's whole blocks; `j0` still a multiple of
-/// [`COLS`]).
+/// [`gemm_s8`], whose `emit` may get up to [`BCAST_COLS`] sums at a time
+/// if `WIDE` (the broadcast engine's whole blocks; `j0` still a multiple
+/// of [`COLS`]).
 #[allow(clippy::too_many_arguments)] // gemm_s8's arguments
 #[inline(always)]
-pub(crate) fn gemm_s8_wide(
-    isa: Isa,
-    w: &[i8],
-    n_out: usize,
-    len: usize,
-    n_cols: usize,
-    scratch: &mut [i16],
-    fill: impl Fill,
-    emit: impl FnMut(usize, usize, &[i32]),
-) -> Result<(), KernelError> {
-    product::<true, _>(isa, w, n_out, len, n_cols, scratch, fill, emit)
-}
-
-/// [`gemm_s8`] (`WIDE`: [`gemm_s8_wide`]).
-#[allow(clippy::too_many_arguments)] // gemm_s8's arguments
-#[inline(always)]
-fn product<const WIDE: bool, F: Fill>(
+pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
     isa: Isa,
     w: &[i8],
     n_out: usize,
@@ -527,7 +512,7 @@ mod tests {
 
     /// Every level's product (both column forms; on AVX-VNNI the raw form
     /// of many columns is the broadcast engine, whose whole blocks
-    /// [`gemm_s8_wide`] emits: checked to happen) equals a textbook i64
+    /// `gemm_s8_blocks::<true, _>` emits: checked to happen) equals a textbook i64
     /// `Σ w · (x − zp)` over the non-padding taps for every (channel,
     /// column), emitted exactly once, over all tail lengths of the 8-, 16-
     /// and 32-lane kernels and of the broadcast engine's 4-tap groups (len
@@ -591,7 +576,10 @@ mod tests {
                                 seen[o][j0 + p] = Some(a);
                             }
                         };
-                        let run = if wide { gemm_s8_wide } else { gemm_s8 };
+                        let run = match wide {
+                            true => gemm_s8_blocks::<true, _>,
+                            false => gemm_s8_blocks::<false, _>,
+                        };
                         run(isa, w, n_out, len, n_cols, &mut scratch, fill, emit).unwrap();
                         #[cfg(target_arch = "x86_64")]
                         if isa == Isa::AvxVnni && wide && len >= 4 {
