@@ -161,9 +161,12 @@ pub(crate) fn conv2d_s8_fast_isa(
                 let st = stage(bias, rq, oc);
                 let at = oc * npix + p0;
                 let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
-                // A whole broadcast block: 8-lane stages (a channel's
-                // outputs are contiguous across pixels); else by COLS.
-                if let (Ok(a), Ok(out)) = (
+                // A block of the 2 × COLS engines as before; a whole
+                // broadcast block: 8-lane stages (a channel's outputs are
+                // contiguous across pixels); else by COLS.
+                if acc.len() <= COLS {
+                    requant_into(isa, &st, acc, out);
+                } else if let (Ok(a), Ok(out)) = (
                     <[i32; 16]>::try_from(acc),
                     <&mut [i8; 16]>::try_from(&mut *out),
                 ) {

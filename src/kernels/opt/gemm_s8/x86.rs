@@ -296,8 +296,11 @@ unsafe fn dot_vnni_raw(w: [&[i8]; R], c: [&[i8]; COLS]) -> [[i32; COLS]; R] {
 /// a broadcast weight word: ≤ 11 of the 16 ymm registers.
 const BCAST_ACC: usize = 8;
 /// Longest dot of the broadcast engine (its one-column room for the fills
-/// that need one is on the stack: 1 KiB).
-const BCAST_MAX_LEN: usize = 1024;
+/// that need one is on the stack: 512 B). Measured: the 64→64 3×3 conv
+/// (576 taps) ran 148 → 200 µs on it (174 µs with 16-column blocks), the
+/// per-block interleave costing more than the reductions it saves; at 144
+/// and 288 taps it gains 3–4 %, on the token linears (64, 128) 20–25 %.
+const BCAST_MAX_LEN: usize = 512;
 
 /// Bytes of a broadcast engine block of `cols` columns of dots `len` long.
 const fn bcast_bytes(len: usize, cols: usize) -> usize {
@@ -496,32 +499,70 @@ pub(super) fn gemm_vnni_raw<const WIDE: bool, F: Fill>(
     for (c, row) in corr.iter_mut().zip(w.chunks_exact(len.get())) {
         *c = k.wrapping_mul(row.iter().map(|&v| i32::from(v)).sum::<i32>());
     }
-    let (ptr, bytes) = (cols.as_mut_ptr(), 2 * cols.len());
-    let vectors = bcast_vectors(len.get(), n_cols, bytes).filter(|_| F::INTERLEAVE);
-    if let Some(v) = vectors {
-        // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
-        // len` bytes), exclusively borrowed for the view's whole life, and
-        // every bit pattern is valid for both types (alignment 1 ≤ 2).
-        let buf = unsafe { core::slice::from_raw_parts_mut(ptr.cast::<u8>(), bytes) };
-        let mut tmp = [0i8; BCAST_MAX_LEN];
-        let mut e = Bcast::<WIDE, _, _> {
-            w,
-            n_out,
-            len,
-            corr: &corr,
-            blk: buf,
-            tmp: &mut tmp,
-            fill,
-            emit,
-        };
-        if v == 2 {
-            e.run::<2>(n_cols);
-        } else {
-            e.run::<1>(n_cols);
-        }
-        return Ok(());
+    let bytes = 2 * cols.len();
+    match bcast_vectors(len.get(), n_cols, bytes).filter(|_| F::INTERLEAVE) {
+        Some(v) => bcast_engine::<WIDE, F>(w, n_out, len, n_cols, &corr, v, cols, fill, emit),
+        None => pair_engine(w, n_out, len, n_cols, &corr, cols, fill, emit),
     }
-    // SAFETY: as above, as `i8`.
+    Ok(())
+}
+
+/// [`gemm_vnni_raw`]'s broadcast engine, `v` column vectors per block.
+/// Not inlined: each engine is compiled on its own (inlined together, the
+/// 2 × [`COLS`] blocks of the 576-tap conv ran 1.3× slower).
+#[target_feature(enable = "avx2,avxvnni")]
+#[inline(never)]
+#[allow(clippy::too_many_arguments)] // gemm_vnni_raw's arguments + the corrections and block width
+fn bcast_engine<const WIDE: bool, F: Fill>(
+    w: &[i8],
+    n_out: usize,
+    len: NonZeroUsize,
+    n_cols: usize,
+    corr: &[i32],
+    v: usize,
+    cols: &mut [i16],
+    fill: F,
+    emit: impl FnMut(usize, usize, &[i32]),
+) {
+    let (ptr, bytes) = (cols.as_mut_ptr(), 2 * cols.len());
+    // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
+    // len` bytes), exclusively borrowed for the view's whole life, and
+    // every bit pattern is valid for both types (alignment 1 ≤ 2).
+    let buf = unsafe { core::slice::from_raw_parts_mut(ptr.cast::<u8>(), bytes) };
+    let mut tmp = [0i8; BCAST_MAX_LEN];
+    let mut e = Bcast::<WIDE, _, _> {
+        w,
+        n_out,
+        len,
+        corr,
+        blk: buf,
+        tmp: &mut tmp,
+        fill,
+        emit,
+    };
+    if v == 2 {
+        e.run::<2>(n_cols);
+    } else {
+        e.run::<1>(n_cols);
+    }
+}
+
+/// [`gemm_vnni_raw`]'s 2 × [`COLS`] blocks ([`dot_vnni_raw`]).
+#[target_feature(enable = "avx2,avxvnni")]
+#[inline(never)]
+#[allow(clippy::too_many_arguments)] // gemm_vnni_raw's arguments + the corrections
+fn pair_engine(
+    w: &[i8],
+    n_out: usize,
+    len: NonZeroUsize,
+    n_cols: usize,
+    corr: &[i32],
+    cols: &mut [i16],
+    fill: impl Fill,
+    emit: impl FnMut(usize, usize, &[i32]),
+) {
+    let (ptr, bytes) = (cols.as_mut_ptr(), 2 * cols.len());
+    // SAFETY: as in `bcast_engine`, as `i8`.
     let buf = unsafe { core::slice::from_raw_parts_mut(ptr.cast::<i8>(), bytes) };
     let src = Raw { fill, len, buf };
     let dot = |o: usize, w: [&[i8]; R], c: [&[i8]; COLS]| {
@@ -535,7 +576,6 @@ pub(super) fn gemm_vnni_raw<const WIDE: bool, F: Fill>(
         a
     };
     blocks::<R, _>(w, n_out, len, n_cols, src, emit, dot);
-    Ok(())
 }
 
 #[cfg(test)]
