@@ -297,9 +297,8 @@ unsafe fn dot_vnni_raw(w: [&[i8]; R], c: [&[i8]; COLS]) -> [[i32; COLS]; R] {
 const BCAST_ACC: usize = 8;
 /// Longest dot of the broadcast engine (its one-column room for the fills
 /// that need one is on the stack: 512 B). Measured: the 64→64 3×3 conv
-/// (576 taps) ran 148 → 200 µs on it (174 µs with 16-column blocks), the
-/// per-block interleave costing more than the reductions it saves; at 144
-/// and 288 taps it gains 3–4 %, on the token linears (64, 128) 20–25 %.
+/// (576 taps) ran 148 → 200 µs on it (174 µs with 16-column blocks); the
+/// convs of 144 and 288 taps and the token linears (64, 128) gain.
 const BCAST_MAX_LEN: usize = 512;
 
 /// Bytes of a broadcast engine block of `cols` columns of dots `len` long.
@@ -508,8 +507,8 @@ pub(super) fn gemm_vnni_raw<const WIDE: bool, F: Fill>(
 }
 
 /// [`gemm_vnni_raw`]'s broadcast engine, `v` column vectors per block.
-/// Not inlined: each engine is compiled on its own (inlined together, the
-/// 2 × [`COLS`] blocks of the 576-tap conv ran 1.3× slower).
+/// Not inlined: each engine is compiled on its own, so neither's inlining
+/// and register use depend on the other's.
 #[target_feature(enable = "avx2,avxvnni")]
 #[inline(never)]
 #[allow(clippy::too_many_arguments)] // gemm_vnni_raw's arguments + the corrections and block width
