@@ -128,6 +128,41 @@ impl Fill for Pixels<'_> {
     ) -> [&'b [i8]; COLS] {
         raw_into(buf, self.cn.get(), |b| self.block(j0, valid, b))
     }
+
+    const INTERLEAVE: bool = true;
+
+    /// Four channel planes at a time: the block's run of each (one read
+    /// per channel for all its pixels), byte-interleaved; a short last
+    /// group's missing channels are 0 bytes.
+    #[inline(always)]
+    fn interleave(
+        &mut self,
+        j0: usize,
+        valid: usize,
+        _: usize,
+        cols: usize,
+        blk: &mut [u8],
+        _: &mut [i8],
+    ) {
+        let (at, step) = (self.at + j0, 4 * cols);
+        let Some(step) = NonZeroUsize::new(step) else {
+            return;
+        };
+        let mut planes = self.x.chunks_exact(self.hwn.get());
+        for grp in blk.chunks_exact_mut(step.get()) {
+            for b in 0..4 {
+                let run = planes
+                    .next()
+                    .and_then(|pl| pl.get(at..at + valid))
+                    .unwrap_or(&[]);
+                for p in 0..valid {
+                    if let Some(d) = grp.get_mut(4 * p + b) {
+                        *d = run.get(p).map_or(0, |&q| q as u8 ^ 0x80);
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]

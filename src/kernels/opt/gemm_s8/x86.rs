@@ -14,16 +14,17 @@
 
 #![allow(unsafe_code)]
 
-use super::{blocks, dot_portable, Fill, Raw, Wide, COLS};
+use super::{blocks, dot_portable, Fill, Raw, Wide, BCAST_COLS, COLS};
 use crate::kernels::KernelError;
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128,
     _mm256_cvtepi8_epi16, _mm256_dpbusd_avx_epi32, _mm256_dpwssd_avx_epi32,
     _mm256_extracti128_si256, _mm256_hadd_epi32, _mm256_loadu_si256, _mm256_madd_epi16,
-    _mm256_set1_epi8, _mm256_setzero_si256, _mm256_xor_si256, _mm_add_epi32, _mm_and_si128,
-    _mm_loadl_epi64, _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16,
-    _mm_storeu_si128, _mm_unpackhi_epi32, _mm_unpackhi_epi64, _mm_unpacklo_epi32,
-    _mm_unpacklo_epi64, _mm_unpacklo_epi8,
+    _mm256_set1_epi32, _mm256_set1_epi8, _mm256_setzero_si256, _mm256_storeu_si256,
+    _mm256_sub_epi32, _mm256_xor_si256, _mm_add_epi32, _mm_and_si128, _mm_loadl_epi64,
+    _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16, _mm_storeu_si128,
+    _mm_unpackhi_epi32, _mm_unpackhi_epi64, _mm_unpacklo_epi32, _mm_unpacklo_epi64,
+    _mm_unpacklo_epi8,
 };
 use core::num::NonZeroUsize;
 
@@ -248,9 +249,20 @@ const RAW_MIN_LEN: usize = 32;
 /// live on the stack: 2 KiB).
 const RAW_MAX_OUT: usize = 512;
 
-/// Whether [`gemm_vnni_raw`] takes a product of `n_out` dots of `len`.
-pub(super) fn raw_fits(len: usize, n_out: usize) -> bool {
-    len >= RAW_MIN_LEN && n_out <= RAW_MAX_OUT
+/// Whether [`gemm_vnni_raw`] takes a product of `n_out` dots of `len` over
+/// `n_cols` columns with `bytes` bytes of scratch, `interleave` whether
+/// its fill has [`Fill::interleave`]: the 2 × [`COLS`] blocks need one
+/// whole 32-byte chunk, the broadcast engine one 4-tap
+/// group ([`bcast_vectors`]).
+pub(super) fn raw_fits(
+    len: usize,
+    n_out: usize,
+    n_cols: usize,
+    bytes: usize,
+    interleave: bool,
+) -> bool {
+    n_out <= RAW_MAX_OUT
+        && (len >= RAW_MIN_LEN || interleave && bcast_vectors(len, n_cols, bytes).is_some())
 }
 
 /// `Σ_i w[o][i] · (c[p][i] + 128)` ([`dot_portable`] of raw columns) by
@@ -279,32 +291,278 @@ unsafe fn dot_vnni_raw(w: [&[i8]; R], c: [&[i8]; COLS]) -> [[i32; COLS]; R] {
     )
 }
 
-/// The blocked product with the byte micro-kernel ([`dot_vnni_raw`]) on
-/// `fill`'s raw columns (zero point `zp`), each channel's sums corrected by
-/// `(128 + zp) · Σ_i w_i` (computed once per product): the exact `Σ w · (x
-/// − zp)` of the other levels. The caller checks [`raw_fits`].
+/// Accumulators of the broadcast micro-kernel ([`dot_bcast`]): `8 / V`
+/// output channels × `V` column vectors, plus the `V` column vectors and
+/// a broadcast weight word: ≤ 11 of the 16 ymm registers.
+const BCAST_ACC: usize = 8;
+/// Longest dot of the broadcast engine (its one-column room for the fills
+/// that need one is on the stack: 512 B). Measured: the 64→64 3×3 conv
+/// (576 taps) ran 148 → 200 µs on it (174 µs with 16-column blocks); the
+/// convs of 144 and 288 taps and the token linears (64, 128) gain.
+const BCAST_MAX_LEN: usize = 512;
+
+/// Bytes of a broadcast engine block of `cols` columns of dots `len` long.
+const fn bcast_bytes(len: usize, cols: usize) -> usize {
+    4 * cols * len.div_ceil(4)
+}
+
+/// Column vectors per block (16-column blocks where there are 16 columns
+/// and room for them, else 8) if the broadcast engine takes a product of
+/// `n_cols` columns of `len` taps with `bytes` bytes of scratch.
+fn bcast_vectors(len: usize, n_cols: usize, bytes: usize) -> Option<usize> {
+    if !(4..=BCAST_MAX_LEN).contains(&len) {
+        return None;
+    }
+    [2, 1]
+        .into_iter()
+        .find(|&v| n_cols >= 8 * v && bcast_bytes(len, 8 * v) <= bytes)
+}
+
+/// `Σ_i w[c][i] · u[p][i]` for `8 / V` weight rows `c` (the first of
+/// `rows`) and the `8 · V` columns `p` of an interleaved block `blk`
+/// ([`Fill::interleave`]): per group of 4 taps, `V` loads of the columns'
+/// bytes (`u8`), one `vpbroadcastd` of each row's 4 weights, one
+/// `vpdpbusd` per (row, vector); lane `p % 8` of result `c · V + p / 8` is
+/// its sum (no horizontal reduction). A row's last partial group is built
+/// from its valid bytes (the rows end where the weights do); the columns'
+/// bytes past `len` are 0. Rows not `len` long or a short block: all sums
+/// 0 (never: the caller sizes them).
+///
+/// # Safety
+/// The CPU has AVX2 and AVX-VNNI.
+#[inline(always)]
+unsafe fn dot_bcast<const V: usize>(
+    rows: [&[i8]; BCAST_ACC],
+    blk: &[u8],
+    len: usize,
+) -> [__m256i; BCAST_ACC] {
+    let mut acc = [_mm256_setzero_si256(); BCAST_ACC];
+    let ch = BCAST_ACC / V;
+    if !rows.iter().all(|r| r.len() == len) || blk.len() < bcast_bytes(len, 8 * V) {
+        return acc;
+    }
+    let groups = len / 4;
+    let pw = rows.map(<[i8]>::as_ptr);
+    let pb = blk.as_ptr();
+    // SAFETY: the features by the caller's contract; group `g < len / 4`
+    // reads bytes `4g .. 4g + 4` of each row (`len` long, checked) and
+    // bytes `32Vg .. 32V(g + 1)` of `blk` (≥ `32V · ⌈len / 4⌉`, checked).
+    unsafe {
+        for g in 0..groups {
+            let mut x = [_mm256_setzero_si256(); BCAST_ACC];
+            for c in 0..ch {
+                x[c] = _mm256_set1_epi32(pw[c].add(4 * g).cast::<i32>().read_unaligned());
+            }
+            mac_bcast::<V>(&mut acc, pb.add(32 * V * g), x);
+        }
+        if !len.is_multiple_of(4) {
+            let mut x = [_mm256_setzero_si256(); BCAST_ACC];
+            for c in 0..ch {
+                let mut b = [0u8; 4];
+                let tail = rows[c].get(4 * groups..).unwrap_or(&[]);
+                for (d, &s) in b.iter_mut().zip(tail) {
+                    *d = s as u8;
+                }
+                x[c] = _mm256_set1_epi32(i32::from_le_bytes(b));
+            }
+            mac_bcast::<V>(&mut acc, pb.add(32 * V * groups), x);
+        }
+    }
+    acc
+}
+
+/// One 4-tap group of [`dot_bcast`]: the `V` column vectors at `at` times
+/// the broadcast weight words `x` (one per channel).
+///
+/// # Safety
+/// The CPU has AVX2 and AVX-VNNI; `at` has `32 · V` readable bytes.
+#[inline(always)]
+unsafe fn mac_bcast<const V: usize>(
+    acc: &mut [__m256i; BCAST_ACC],
+    at: *const u8,
+    x: [__m256i; BCAST_ACC],
+) {
+    // SAFETY: by the contract.
+    unsafe {
+        let mut v = [_mm256_setzero_si256(); V];
+        for (k, v) in v.iter_mut().enumerate() {
+            *v = _mm256_loadu_si256(at.add(32 * k).cast());
+        }
+        for c in 0..BCAST_ACC / V {
+            for k in 0..V {
+                acc[c * V + k] = _mm256_dpbusd_avx_epi32(acc[c * V + k], v[k], x[c]);
+            }
+        }
+    }
+}
+
+/// The broadcast engine's state for one product.
+struct Bcast<'s, const WIDE: bool, F, E> {
+    w: &'s [i8],
+    n_out: usize,
+    len: NonZeroUsize,
+    /// Per channel `(128 + zp) · Σ w`.
+    corr: &'s [i32],
+    /// The block's scratch and the fill's column room.
+    blk: &'s mut [u8],
+    tmp: &'s mut [i8],
+    fill: F,
+    emit: E,
+}
+
+impl<const WIDE: bool, F: Fill, E: FnMut(usize, usize, &[i32])> Bcast<'_, WIDE, F, E> {
+    /// Every block of `8 · V` columns, the full ones with a constant count
+    /// (so the callers' closures see constant lengths there).
+    #[inline(always)]
+    fn run<const V: usize>(&mut self, n_cols: usize) {
+        let p = 8 * V;
+        let full = n_cols - n_cols % p;
+        for j0 in (0..full).step_by(p) {
+            self.block::<V>(j0, p);
+        }
+        if full < n_cols {
+            self.block::<V>(full, n_cols - full);
+        }
+    }
+
+    /// Columns `j0 ..`, `valid ≤ 8 · V` of them real: corrected sums
+    /// emitted per channel, whole (`WIDE`) or in [`COLS`]-long pieces
+    /// (for output stages that take at most [`COLS`]).
+    #[inline(always)]
+    fn block<const V: usize>(&mut self, j0: usize, valid: usize) {
+        let (len, p, ch) = (self.len.get(), 8 * V, BCAST_ACC / V);
+        let blk = self.blk.get_mut(..bcast_bytes(len, p)).unwrap_or(&mut []);
+        self.fill.interleave(j0, valid, len, p, blk, self.tmp);
+        let mut wr = self.w.chunks_exact(len);
+        let mut last: &[i8] = &[];
+        for o in (0..self.n_out).step_by(ch) {
+            // A short last group repeats its last row; the twins are dropped.
+            let mut rows: [&[i8]; BCAST_ACC] = [&[]; BCAST_ACC];
+            for r in rows.iter_mut().take(ch) {
+                if let Some(row) = wr.next() {
+                    last = row;
+                }
+                *r = last;
+            }
+            for r in rows.iter_mut().skip(ch) {
+                *r = last;
+            }
+            // SAFETY: only reached from `gemm_vnni_raw`, compiled with AVX2
+            // + AVX-VNNI and only run with them.
+            let acc = unsafe { dot_bcast::<V>(rows, blk, len) };
+            for c in 0..(self.n_out - o).min(ch) {
+                let k = self.corr.get(o + c).copied().unwrap_or(0);
+                let mut s = [0i32; BCAST_COLS];
+                for (v, s) in s.chunks_exact_mut(8).take(V).enumerate() {
+                    if let Some(&a) = acc.get(c * V + v) {
+                        // SAFETY: AVX2 as above; `s` is 8 writable i32s.
+                        unsafe {
+                            let a = _mm256_sub_epi32(a, _mm256_set1_epi32(k));
+                            _mm256_storeu_si256(s.as_mut_ptr().cast(), a);
+                        }
+                    }
+                }
+                if WIDE {
+                    (self.emit)(o + c, j0, s.get(..valid).unwrap_or(&[]));
+                    continue;
+                }
+                for q in (0..valid).step_by(COLS) {
+                    let piece = s.get(q..valid.min(q + COLS)).unwrap_or(&[]);
+                    (self.emit)(o + c, j0 + q, piece);
+                }
+            }
+        }
+    }
+}
+
+/// The blocked product with the byte micro-kernels on `fill`'s raw columns
+/// (zero point `zp`), each channel's sums corrected by `(128 + zp) · Σ_i
+/// w_i` (computed once per product): the exact `Σ w · (x − zp)` of the
+/// other levels. Products with many columns whose fill interleaves them
+/// take the broadcast engine ([`dot_bcast`]), the rest the 2 × [`COLS`]
+/// blocks ([`dot_vnni_raw`]). The caller checks [`raw_fits`].
 #[target_feature(enable = "avx2,avxvnni")]
 #[allow(clippy::too_many_arguments)] // the int16 entry points' arguments + the zero point
-pub(super) fn gemm_vnni_raw(
+pub(super) fn gemm_vnni_raw<const WIDE: bool, F: Fill>(
     w: &[i8],
     n_out: usize,
     len: NonZeroUsize,
     n_cols: usize,
     zp: i8,
     cols: &mut [i16],
-    fill: impl Fill,
+    fill: F,
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
-    let (ptr, bytes) = (cols.as_mut_ptr().cast::<i8>(), 2 * cols.len());
-    // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
-    // len` bytes), exclusively borrowed for the view's whole life, and
-    // every bit pattern is valid for both types (alignment 1 ≤ 2).
-    let buf = unsafe { core::slice::from_raw_parts_mut(ptr, bytes) };
     let k = 128 + i32::from(zp);
     let mut corr = [0i32; RAW_MAX_OUT];
     for (c, row) in corr.iter_mut().zip(w.chunks_exact(len.get())) {
         *c = k.wrapping_mul(row.iter().map(|&v| i32::from(v)).sum::<i32>());
     }
+    let bytes = 2 * cols.len();
+    match bcast_vectors(len.get(), n_cols, bytes).filter(|_| F::INTERLEAVE) {
+        Some(v) => bcast_engine::<WIDE, F>(w, n_out, len, n_cols, &corr, v, cols, fill, emit),
+        None => pair_engine(w, n_out, len, n_cols, &corr, cols, fill, emit),
+    }
+    Ok(())
+}
+
+/// [`gemm_vnni_raw`]'s broadcast engine, `v` column vectors per block.
+/// Not inlined: each engine is compiled on its own, so neither's inlining
+/// and register use depend on the other's.
+#[target_feature(enable = "avx2,avxvnni")]
+#[inline(never)]
+#[allow(clippy::too_many_arguments)] // gemm_vnni_raw's arguments + the corrections and block width
+fn bcast_engine<const WIDE: bool, F: Fill>(
+    w: &[i8],
+    n_out: usize,
+    len: NonZeroUsize,
+    n_cols: usize,
+    corr: &[i32],
+    v: usize,
+    cols: &mut [i16],
+    fill: F,
+    emit: impl FnMut(usize, usize, &[i32]),
+) {
+    let (ptr, bytes) = (cols.as_mut_ptr(), 2 * cols.len());
+    // SAFETY: a byte view of the int16 scratch: the same memory (`2 ·
+    // len` bytes), exclusively borrowed for the view's whole life, and
+    // every bit pattern is valid for both types (alignment 1 ≤ 2).
+    let buf = unsafe { core::slice::from_raw_parts_mut(ptr.cast::<u8>(), bytes) };
+    let mut tmp = [0i8; BCAST_MAX_LEN];
+    let mut e = Bcast::<WIDE, _, _> {
+        w,
+        n_out,
+        len,
+        corr,
+        blk: buf,
+        tmp: &mut tmp,
+        fill,
+        emit,
+    };
+    if v == 2 {
+        e.run::<2>(n_cols);
+    } else {
+        e.run::<1>(n_cols);
+    }
+}
+
+/// [`gemm_vnni_raw`]'s 2 × [`COLS`] blocks ([`dot_vnni_raw`]).
+#[target_feature(enable = "avx2,avxvnni")]
+#[inline(never)]
+#[allow(clippy::too_many_arguments)] // gemm_vnni_raw's arguments + the corrections
+fn pair_engine(
+    w: &[i8],
+    n_out: usize,
+    len: NonZeroUsize,
+    n_cols: usize,
+    corr: &[i32],
+    cols: &mut [i16],
+    fill: impl Fill,
+    emit: impl FnMut(usize, usize, &[i32]),
+) {
+    let (ptr, bytes) = (cols.as_mut_ptr(), 2 * cols.len());
+    // SAFETY: as in `bcast_engine`, as `i8`.
+    let buf = unsafe { core::slice::from_raw_parts_mut(ptr.cast::<i8>(), bytes) };
     let src = Raw { fill, len, buf };
     let dot = |o: usize, w: [&[i8]; R], c: [&[i8]; COLS]| {
         // SAFETY: this function is compiled with AVX2 + AVX-VNNI and only
@@ -317,5 +575,88 @@ pub(super) fn gemm_vnni_raw(
         a
     };
     blocks::<R, _>(w, n_out, len, n_cols, src, emit, dot);
-    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+mod tests {
+    use super::super::put_column;
+    use super::*;
+    use crate::kernels::opt::isa::{self, Isa};
+    use crate::kernels::testutil::Rng;
+
+    /// The broadcast micro-kernel (8 and 16 columns) equals
+    /// [`dot_portable`] on raw columns for every lane and row: every len
+    /// 1..=40 (whole and partial 4-tap groups), the longest dot the engine
+    /// takes, the rows the tail of one weight slice (the last row's partial
+    /// group at its very end), random and extreme bytes (−128 / 127
+    /// weights and inputs), stale bytes in the block past the columns.
+    #[test]
+    fn the_broadcast_kernel_equals_the_portable_dot() {
+        const L: usize = BCAST_MAX_LEN;
+        if isa::detected() < Isa::AvxVnni {
+            return;
+        }
+        let mut rng = Rng::new(0xbca5);
+        let mut w = [0i8; BCAST_ACC * L];
+        let mut x = [0i8; BCAST_COLS * L];
+        let mut blk = [0u8; 4 * BCAST_COLS * (L / 4)];
+        let lens = (1..=40).chain([L - 1, L]);
+        for (case, len) in lens.enumerate() {
+            let pick = |rng: &mut Rng, i: usize| match case % 3 {
+                0 => rng.i8(),
+                1 => [-128, 127][i % 2],
+                _ => [-128, 127][(i / len) % 2],
+            };
+            for (i, v) in w[..BCAST_ACC * len].iter_mut().enumerate() {
+                *v = pick(&mut rng, i);
+            }
+            for (i, v) in x[..BCAST_COLS * len].iter_mut().enumerate() {
+                *v = pick(&mut rng, i + 1);
+            }
+            for vectors in [1, 2] {
+                let (p_cols, ch) = (8 * vectors, BCAST_ACC / vectors);
+                blk.iter_mut().for_each(|b| *b = 0x5a);
+                let bytes = bcast_bytes(len, p_cols);
+                let cols: [&[i8]; BCAST_COLS] =
+                    core::array::from_fn(|p| &x[p * len..(p + 1) * len]);
+                for (p, c) in cols.iter().take(p_cols).enumerate() {
+                    put_column(&mut blk[..bytes], p_cols, p, c);
+                }
+                // The group's rows end the weight slice.
+                let ws = &w[..ch * len];
+                let rows: [&[i8]; BCAST_ACC] =
+                    core::array::from_fn(|c| &ws[(c % ch) * len..(c % ch + 1) * len]);
+                // SAFETY: the CPU has AVX2 and AVX-VNNI (checked above).
+                let acc = unsafe {
+                    if vectors == 2 {
+                        dot_bcast::<2>(rows, &blk[..bytes], len)
+                    } else {
+                        dot_bcast::<1>(rows, &blk[..bytes], len)
+                    }
+                };
+                for c in 0..ch {
+                    let mut got = [0i32; BCAST_COLS];
+                    for v in 0..vectors {
+                        // SAFETY: `got` has 8 writable i32s at `8v`.
+                        unsafe {
+                            _mm256_storeu_si256(
+                                got[8 * v..].as_mut_ptr().cast(),
+                                acc[c * vectors + v],
+                            )
+                        };
+                    }
+                    for p in (0..p_cols).step_by(COLS) {
+                        let c4: [&[i8]; COLS] = core::array::from_fn(|q| cols[p + q]);
+                        let want = dot_portable([rows[c], rows[c]], c4)[0];
+                        assert_eq!(
+                            got[p..p + COLS],
+                            want,
+                            "len {len} V {vectors} row {c} cols {p}.."
+                        );
+                    }
+                }
+            }
+        }
+    }
 }
