@@ -19,12 +19,14 @@ use crate::blocks::join;
 use crate::error::Error;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
-use crate::kernels::opt::{isa, requant_padded, store_block, Stage, COLS};
+use crate::kernels::opt::{
+    isa, linear_s8_acc_by, requant16, requant_padded, store_block, Stage, BCAST_COLS, COLS,
+};
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
-    deformable_s8_fast, linear_s8_acc_blocks, linear_s8_fast_scratch_len, mish_f32,
-    pointwise_row_s8_acc, quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError,
-    MapShape, QParams, Requant, RowsShape, MAX_DOT_LEN,
+    deformable_s8_fast, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
+    quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError, MapShape, QParams,
+    Requant, RowsShape, MAX_DOT_LEN,
 };
 use core::num::NonZeroUsize;
 
@@ -206,7 +208,7 @@ impl<'w> Int8Linear<'w> {
     /// ([`linear_s8_acc_blocks`]): `f(o, r0, sums, n)` with channel `o`'s
     /// sums (no bias) of rows `r0 ..`, whose outputs are `block_outputs(..,
     /// n, o, r0)`.
-    fn rows_blocks(
+    fn rows_blocks<const WIDE: bool>(
         &self,
         x: &[i8],
         xp: Int8Point,
@@ -218,7 +220,7 @@ impl<'w> Int8Linear<'w> {
         self.check_params()?;
         let n = NonZeroUsize::new(self.out).ok_or(KernelError::BadShape)?;
         let mut scratch = [0i16; FAST_SCRATCH];
-        linear_s8_acc_blocks(
+        linear_s8_acc_by::<WIDE>(
             x,
             xp.zero_point,
             self.w,
@@ -245,7 +247,8 @@ impl<'w> Int8Linear<'w> {
                 // Whole little-endian words: one bounds check per parameter.
                 let (bias, mult, shift) = (words(bias), words(mult), words(shift));
                 let y = &mut *y;
-                self.rows_blocks(
+                // Wide blocks: a 16-row block takes one 16-lane stage.
+                self.rows_blocks::<true>(
                     x,
                     xp,
                     y.len(),
@@ -261,11 +264,20 @@ impl<'w> Int8Linear<'w> {
                             act_min: lo,
                             act_max: i8::MAX,
                         };
-                        store_block(y, n, o, r0, &requant_padded(isa, &st, acc), acc.len());
+                        match <[i32; BCAST_COLS]>::try_from(acc) {
+                            Ok(a) => store_block(y, n, o, r0, &requant16(isa, &st, a), BCAST_COLS),
+                            // 8-row or short blocks: by COLS.
+                            Err(_) => {
+                                for (k, a) in acc.chunks(COLS).enumerate() {
+                                    let q = requant_padded(isa, &st, a);
+                                    store_block(y, n, o, r0 + k * COLS, &q, a.len());
+                                }
+                            }
+                        }
                     },
                 )
             }
-            Emit::Mish(yp) => self.rows_blocks(x, xp, y.len(), |o, r0, acc, n| {
+            Emit::Mish(yp) => self.rows_blocks::<false>(x, xp, y.len(), |o, r0, acc, n| {
                 let b = bias.get(o).unwrap_or(0);
                 let s = xp.scale * scale.get(o).unwrap_or(0.0);
                 for (yo, &a) in block_outputs(y, n, o, r0).take(acc.len()).zip(acc) {
@@ -280,7 +292,7 @@ impl<'w> Int8Linear<'w> {
     /// int8 rows `x` to the real values of the accumulators (no activation).
     fn rows_to_f32(&self, x: &[i8], xp: Int8Point, y: &mut [f32]) -> Result<(), Error> {
         let (scale, bias) = (&self.scale, &self.bias);
-        self.rows_blocks(
+        self.rows_blocks::<false>(
             x,
             xp,
             y.len(),
@@ -290,7 +302,7 @@ impl<'w> Int8Linear<'w> {
                     bias.get(o).unwrap_or(0),
                     xp.scale * scale.get(o).unwrap_or(0.0),
                 );
-                let v = core::array::from_fn(|p| {
+                let v: [f32; COLS] = core::array::from_fn(|p| {
                     acc.get(p).map_or(0.0, |&a| a.saturating_add(b) as f32 * s)
                 });
                 store_block(y, n, o, r0, &v, acc.len());

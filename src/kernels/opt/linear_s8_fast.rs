@@ -6,7 +6,7 @@
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
-use super::gemm_s8::{fill_columns, gemm_s8, put_column, Fill, Tap, COLS};
+use super::gemm_s8::{fill_columns, gemm_s8_blocks, put_column, Fill, Tap, COLS};
 use super::isa;
 use super::requant_block::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
@@ -31,9 +31,26 @@ pub fn linear_s8_acc_blocks(
     scratch: &mut [i16],
     emit: impl FnMut(usize, usize, &[i32]),
 ) -> Result<(), KernelError> {
+    linear_s8_acc_by::<false>(x, x_zp, w, in_dim, out_dim, scratch, emit)
+}
+
+/// [`linear_s8_acc_blocks`], whose blocks are up to
+/// [`BCAST_COLS`](super::gemm_s8::BCAST_COLS) rows if
+/// `WIDE` (the broadcast engine's whole blocks; `r0` a multiple of
+/// [`COLS`]).
+#[inline(always)]
+pub(crate) fn linear_s8_acc_by<const WIDE: bool>(
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    in_dim: usize,
+    out_dim: usize,
+    scratch: &mut [i16],
+    emit: impl FnMut(usize, usize, &[i32]),
+) -> Result<(), KernelError> {
     let fill = row_columns(x, x_zp, in_dim)?;
     let isa = isa::detected();
-    gemm_s8(
+    gemm_s8_blocks::<WIDE, _>(
         isa,
         w,
         out_dim,
@@ -61,23 +78,23 @@ pub fn block_outputs<T>(
 }
 
 /// Writes `q` (the first `valid` of it) to [`block_outputs`]`(y, n, o,
-/// r0)`: a full block with one bounds check and four plain stores (the
+/// r0)`: a full block with one bounds check and `B` plain stores (the
 /// strided iterator cost more than the requantisation it follows).
 #[inline(always)]
-pub(crate) fn store_block<T: Copy>(
+pub(crate) fn store_block<T: Copy, const B: usize>(
     y: &mut [T],
     n: NonZeroUsize,
     o: usize,
     r0: usize,
-    q: &[T; COLS],
+    q: &[T; B],
     valid: usize,
 ) {
     let k = n.get();
     // Wrapping, not saturating (a select per index): real blocks have
     // `r0 · k + o < y.len()`, and `at <= end` rejects a wrapped span.
     let at = r0.wrapping_mul(k).wrapping_add(o);
-    let end = at.wrapping_add((COLS - 1).wrapping_mul(k));
-    if valid == COLS && at <= end && end < y.len() {
+    let end = at.wrapping_add(B.wrapping_sub(1).wrapping_mul(k));
+    if valid == B && at <= end && end < y.len() {
         for (p, &q) in q.iter().enumerate() {
             if let Some(v) = y.get_mut(at.wrapping_add(p.wrapping_mul(k))) {
                 *v = q;

@@ -25,11 +25,12 @@ pub use deformable_s8_fast::deformable_s8_fast;
 pub(crate) use expf_x8::expf_in_place;
 #[cfg(target_arch = "x86_64")]
 pub(crate) use expf_x8::x86::{softmax_row_avx2, softmax_rows4_avx2, transpose4x8};
+pub(crate) use gemm_s8::BCAST_COLS;
 pub use gemm_s8::COLS;
-pub(crate) use linear_s8_fast::store_block;
 pub use linear_s8_fast::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
+pub(crate) use linear_s8_fast::{linear_s8_acc_by, store_block};
 pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
-pub(crate) use requant_block::{requant_padded, Stage};
+pub(crate) use requant_block::{requant16, requant_padded, Stage};
 pub(crate) use sincos_x8::sincos_in_place;
