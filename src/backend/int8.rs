@@ -264,14 +264,17 @@ impl<'w> Int8Linear<'w> {
                             act_min: lo,
                             act_max: i8::MAX,
                         };
-                        match <[i32; BCAST_COLS]>::try_from(acc) {
-                            Ok(a) => store_block(y, n, o, r0, &requant16(isa, &st, a), BCAST_COLS),
-                            // 8-row or short blocks: by COLS.
-                            Err(_) => {
-                                for (k, a) in acc.chunks(COLS).enumerate() {
-                                    let q = requant_padded(isa, &st, a);
-                                    store_block(y, n, o, r0 + k * COLS, &q, a.len());
-                                }
+                        if acc.len() <= COLS {
+                            // The 2 × 4 engines' blocks (every level but AVX-VNNI).
+                            let q = requant_padded(isa, &st, acc);
+                            store_block(y, n, o, r0, &q, acc.len());
+                        } else if let Ok(a) = <[i32; BCAST_COLS]>::try_from(acc) {
+                            store_block(y, n, o, r0, &requant16(isa, &st, a), BCAST_COLS);
+                        } else {
+                            // 8-row blocks: by COLS.
+                            for (k, a) in acc.chunks(COLS).enumerate() {
+                                let q = requant_padded(isa, &st, a);
+                                store_block(y, n, o, r0 + k * COLS, &q, a.len());
                             }
                         }
                     },
