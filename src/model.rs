@@ -120,6 +120,9 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         raster: &[u8],
         ego: &EgoStatus,
     ) -> Result<(), Error> {
+        // Before any check: a perception that fails leaves no earlier
+        // scene's outputs for a later stage to plan from.
+        ws.state = State::default();
         if raster.len() != RASTER_LEN {
             return Err(Error::RasterLength {
                 len: raster.len(),
@@ -127,7 +130,6 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
             });
         }
         ego.validate()?;
-        ws.state = State::default();
         let WorkspaceOf {
             perceived,
             act,
@@ -146,8 +148,14 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         Ok(())
     }
 
-    /// The proposal decoder on the perception outputs in `ws`.
+    /// The proposal decoder on the perception outputs in `ws`. On an error
+    /// the workspace holds no stage output any more (as after every failed
+    /// stage): only a new perception makes it plan again.
     pub fn proposal(&self, b: &mut B, ws: &mut WorkspaceOf<B::Act>) -> Result<(), Error> {
+        invalidate_on_error(ws, |ws| self.proposal_in(b, ws))
+    }
+
+    fn proposal_in(&self, b: &mut B, ws: &mut WorkspaceOf<B::Act>) -> Result<(), Error> {
         if ws.state.perceived != Some(self.id) {
             return Err(Error::StageOrder {
                 missing: Stage::Perception,
@@ -173,8 +181,18 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         Ok(())
     }
 
-    /// The diffusion refiner on the proposals in `ws`.
+    /// The diffusion refiner on the proposals in `ws`. On an error the
+    /// workspace holds no stage output any more.
     pub fn refine(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        opts: &PlanOptions,
+    ) -> Result<Plan, Error> {
+        invalidate_on_error(ws, |ws| self.refine_in(b, ws, opts))
+    }
+
+    fn refine_in(
         &self,
         b: &mut B,
         ws: &mut WorkspaceOf<B::Act>,
@@ -224,11 +242,25 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         ego: &EgoStatus,
         opts: &PlanOptions,
     ) -> Result<Plan, Error> {
-        DdimStep::new(opts.ddim_steps, 0)?;
+        invalidate_on_error(ws, |_| DdimStep::new(opts.ddim_steps, 0))?;
         self.perception(b, ws, raster, ego)?;
         self.proposal(b, ws)?;
         self.refine(b, ws, opts)
     }
+}
+
+/// Runs one stage; if it fails, the workspace forgets every stage output
+/// (the safety rule: after any failed stage no later stage returns a plan
+/// until a perception succeeds).
+fn invalidate_on_error<A, T>(
+    ws: &mut WorkspaceOf<A>,
+    stage: impl FnOnce(&mut WorkspaceOf<A>) -> Result<T, Error>,
+) -> Result<T, Error> {
+    let r = stage(ws);
+    if r.is_err() {
+        ws.state = State::default();
+    }
+    r
 }
 
 // Variants differ in handle sizes; a no_std crate cannot box them.
@@ -339,12 +371,12 @@ pub fn perception<A: ActElem>(
     raster: &[u8],
     ego: &EgoStatus,
 ) -> Result<(), Error> {
-    dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego))
+    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego)))
 }
 
 /// See [`Net::proposal`].
 pub fn proposal<A: ActElem>(model: &Model<'_>, ws: &mut WorkspaceOf<A>) -> Result<(), Error> {
-    dispatch!(model, ws, |n, b, w| n.proposal(b, w))
+    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.proposal(b, w)))
 }
 
 /// See [`Net::refine`].
@@ -353,7 +385,7 @@ pub fn refine<A: ActElem>(
     ws: &mut WorkspaceOf<A>,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    dispatch!(model, ws, |n, b, w| n.refine(b, w, opts))
+    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.refine(b, w, opts)))
 }
 
 /// Plans: perception → proposals → `opts.ddim_steps` refinement steps.
@@ -367,5 +399,5 @@ pub fn plan<A: ActElem>(
     ego: &EgoStatus,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts))
+    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts)))
 }

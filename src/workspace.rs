@@ -120,6 +120,14 @@ impl<A: ActElem> WorkspaceOf<A> {
     /// Size in bytes (a compile-time constant).
     pub const BYTES: usize = core::mem::size_of::<Self>();
 
+    /// Forgets every stage output: a later proposal or refinement fails
+    /// with [`crate::Error::StageOrder`] until a perception succeeds. Every
+    /// failed stage does this itself; a caller whose own checks fail between
+    /// stages (e.g. the C ABI's argument checks) calls it too.
+    pub fn invalidate(&mut self) {
+        self.state = State::default();
+    }
+
     /// A zeroed workspace (`const`: can initialise a `static`).
     pub const fn new() -> Self {
         let z = A::ZERO;

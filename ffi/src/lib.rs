@@ -254,6 +254,13 @@ macro_rules! with_ws {
 }
 
 impl Engine {
+    /// The safety rule: after any failed stage (the core's or this
+    /// crate's argument checks) no stage returns a plan until a perception
+    /// succeeds.
+    fn invalidate(&mut self) {
+        with_ws!(self, |_m, w| w.invalidate())
+    }
+
     fn perception(&mut self, raster: &[u8], ego: &EgoStatus) -> Result<(), Error> {
         with_ws!(self, |m, w| diffrefiner::perception(m, w, raster, ego))
     }
@@ -757,16 +764,21 @@ pub unsafe extern "C" fn dr_plan(
     // SAFETY: each helper's contract is this function's.
     let ego_c = unsafe { read_ego(ego) };
     let speed = fallback_speed(ego_c.as_ref().ok());
-    let result = (|| {
-        let c = unsafe { context(ctx) }?;
-        let raster = unsafe { raster_slice(raster, raster_len) }?;
-        let ego = ego_of(&ego_c?)?;
-        let opts = unsafe { read_opts(opts) }?;
-        c.last_speed = ego.velocity[0];
-        c.engine
-            .plan(raster, &ego, &opts)
-            .map_err(|e| status_of(&e))
-    })();
+    let result = unsafe { context(ctx) }.and_then(|c| {
+        let r = (|| {
+            let raster = unsafe { raster_slice(raster, raster_len) }?;
+            let ego = ego_of(&ego_c?)?;
+            let opts = unsafe { read_opts(opts) }?;
+            c.last_speed = ego.velocity[0];
+            c.engine
+                .plan(raster, &ego, &opts)
+                .map_err(|e| status_of(&e))
+        })();
+        if r.is_err() {
+            c.engine.invalidate();
+        }
+        r
+    });
     // SAFETY: `out` per the contract.
     unsafe { finish(out, result, speed) }
 }
@@ -783,13 +795,18 @@ pub unsafe extern "C" fn dr_perception(
     ego: *const dr_ego_status,
 ) -> dr_status {
     // SAFETY: each helper's contract is this function's.
-    let result = (|| {
-        let c = unsafe { context(ctx) }?;
-        let raster = unsafe { raster_slice(raster, raster_len) }?;
-        let ego = ego_of(&unsafe { read_ego(ego) }?)?;
-        c.last_speed = ego.velocity[0];
-        c.engine.perception(raster, &ego).map_err(|e| status_of(&e))
-    })();
+    let result = unsafe { context(ctx) }.and_then(|c| {
+        let r = (|| {
+            let raster = unsafe { raster_slice(raster, raster_len) }?;
+            let ego = ego_of(&unsafe { read_ego(ego) }?)?;
+            c.last_speed = ego.velocity[0];
+            c.engine.perception(raster, &ego).map_err(|e| status_of(&e))
+        })();
+        if r.is_err() {
+            c.engine.invalidate();
+        }
+        r
+    });
     match result {
         Ok(()) => DR_OK,
         Err(s) => s,
@@ -829,8 +846,12 @@ pub unsafe extern "C" fn dr_refine(
         _ => (0.0, DR_FLAG_SPEED_ASSUMED),
     };
     let result = c.and_then(|c| {
-        let opts = unsafe { read_opts(opts) }?;
-        c.engine.refine(&opts).map_err(|e| status_of(&e))
+        let r = unsafe { read_opts(opts) }
+            .and_then(|opts| c.engine.refine(&opts).map_err(|e| status_of(&e)));
+        if r.is_err() {
+            c.engine.invalidate();
+        }
+        r
     });
     // SAFETY: `out` per the contract.
     unsafe { finish(out, result, speed) }

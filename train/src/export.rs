@@ -318,21 +318,39 @@ pub fn reference(
     })
 }
 
+/// How far candle's forward pass on another machine may be from a committed
+/// reference, per element, as `|a − b| / max(1, |b|)`. candle's f32 matrix
+/// kernels are chosen per CPU (AVX-512, AVX2+FMA, ...): each changes the
+/// summation order and where products are fused, and an n-term dot product
+/// may then move by up to about n·ε·Σ|terms| (ε = 2⁻²³ ≈ 1.2e-7); over the
+/// widest contraction (576 taps) and the network's depth that reaches
+/// 1e-5..1e-4 of a value's magnitude (measured: 1.8e-5 on an AVX2-only
+/// host against a reference written with AVX-512). 1e-4 is the design's bar
+/// for the core's f32 path against candle; on one machine the forward pass
+/// reproduces its own reference to within [`SAME_MACHINE_TOLERANCE`].
+pub const REFERENCE_TOLERANCE: f32 = 1e-4;
+
+/// [`check_reference`] on the machine that wrote the reference.
+pub const SAME_MACHINE_TOLERANCE: f32 = 1e-5;
+
 /// Re-runs the model on a reference's inputs (same batching) and returns the
-/// largest absolute difference over every float output, or an error naming
-/// the first integer output that differs (seg class; selected index unless
-/// the two candidates' recomputed scores tie within 1e-5).
+/// largest deviation `|a − b| / max(1, |b|)` over every float output, or an
+/// error naming the first integer output that differs (seg class; selected
+/// index unless the two candidates' recomputed scores tie within
+/// [`REFERENCE_TOLERANCE`]).
 pub fn check_reference(model: &LoadedModel, r: &Reference) -> anyhow::Result<f32> {
     ensure!(
         model.anchors == r.anchors,
         "anchors differ between weights and reference"
     );
     let mut worst = 0f32;
+    // Deviation relative to the value's magnitude (absolute below 1): the
+    // outputs range from O(0.01) logits to O(50 m) poses.
     let diff = |a: &[f32], b: &[f32]| -> anyhow::Result<f32> {
         ensure!(a.len() == b.len(), "length {} vs {}", a.len(), b.len());
         Ok(a.iter()
             .zip(b)
-            .map(|(x, y)| (x - y).abs())
+            .map(|(x, y)| (x - y).abs() / y.abs().max(1.0))
             .fold(
                 0f32,
                 |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) },
@@ -367,8 +385,8 @@ pub fn check_reference(model: &LoadedModel, r: &Reference) -> anyhow::Result<f32
                 worst = worst.max(diff(&a.refined, &b.refined)?);
                 worst = worst.max(diff(&a.refined_scores, &b.refined_scores)?);
                 // Another machine may break a near tie the other way.
-                let tie =
-                    (a.refined_scores[a.selected] - a.refined_scores[b.selected]).abs() <= 1e-5;
+                let tie = (a.refined_scores[a.selected] - a.refined_scores[b.selected]).abs()
+                    <= REFERENCE_TOLERANCE;
                 ensure!(
                     a.selected == b.selected || tie,
                     "scene {at}, {} steps: selected {} vs {}",
@@ -659,7 +677,7 @@ mod tests {
         assert!(moved > 10, "seeds 7 and 0 should differ ({moved})");
         assert_eq!(loaded.anchors, synthetic_anchors());
         // The reference: the documented scenes and inputs, outputs reproduced
-        // by the loaded network within 1e-5.
+        // by the loaded network within SAME_MACHINE_TOLERANCE.
         let r = Reference::from_blob(&std::fs::read(dir.join(REFERENCE_FILE)).unwrap()).unwrap();
         assert_eq!(r.scenes.len(), 18);
         assert_eq!((r.split, r.seed), (Split::Test, 3));
@@ -678,7 +696,7 @@ mod tests {
             }
         }
         let worst = check_reference(&loaded, &r).unwrap();
-        assert!(worst <= 1e-5, "max deviation {worst}");
+        assert!(worst <= SAME_MACHINE_TOLERANCE, "max deviation {worst}");
         // A different network does not reproduce it.
         let other = LoadedModel::random(8).unwrap();
         assert!(check_reference(&other, &r).map_or(true, |w| w > 1e-3));
@@ -717,8 +735,10 @@ mod tests {
             Blob::parse(&bytes).unwrap().header().payload_crc,
             "reference.bin was made from other weights"
         );
+        // Written on another machine: candle's kernels may round otherwise.
         let worst = check_reference(&model, &reference).unwrap();
-        assert!(worst <= 1e-5, "max deviation {worst}");
+        println!("deviation from the committed reference: {worst:e}");
+        assert!(worst <= REFERENCE_TOLERANCE, "max deviation {worst}");
     }
 
     #[test]
