@@ -2,70 +2,117 @@
 # Runs every check of the project: the no_std builds of the core (also for
 # the other embedded targets), clippy's panic-freedom lints on the core, the
 # whole workspace's tests, the Cortex-M7 firmware under QEMU compared bit for
-# bit with the host, and the core's tests on aarch64 under qemu-aarch64.
-# Needs the rustup components that .ci/run installs (`bash .ci/install.sh`).
+# bit with the host, the core's tests on aarch64 under qemu-aarch64, the C
+# ABI's misuse run under valgrind, a Miri subset and short fuzz runs.
+# Needs what `bash .ci/install.sh` installs. Ends with a table of the time
+# each step took (docs/TESTING.md has the fresh-clone figures).
+#
+# Each crate is compiled as few times as the checks allow: the cross builds
+# use the `ci-cross` profile (no fat LTO), the CMake example links the test
+# profile's staticlib, the aarch64 suite runs once.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-echo "== core builds for thumbv7em-none-eabihf (stable, prebuilt core)"
-cargo build -p diffrefiner --release --target thumbv7em-none-eabihf
+NAMES=()
+SECS=()
+CURRENT=""
+START=$SECONDS
 
-echo "== core builds with -Z build-std=core (no alloc, no std)"
-cargo +nightly build -p diffrefiner --release -Z build-std=core --target thumbv7em-none-eabihf
+# step NAME COMMAND...: runs one check, timed.
+step() {
+  CURRENT="$1"
+  shift
+  echo "== $CURRENT"
+  local t=$SECONDS
+  "$@"
+  NAMES+=("$CURRENT")
+  SECS+=($((SECONDS - t)))
+  CURRENT=""
+}
 
-echo "== core + ffi staticlib cross builds: thumbv7em, thumbv8m.main, riscv32imac, aarch64-unknown-none"
-bash scripts/cross-build.sh
+report() {
+  local rc=$?
+  echo
+  echo "== step timings (s)"
+  local i
+  for i in "${!NAMES[@]}"; do
+    printf '%6d  %s\n' "${SECS[$i]}" "${NAMES[$i]}"
+  done
+  [ -z "$CURRENT" ] || printf '%6s  %s (FAILED)\n' "-" "$CURRENT"
+  printf '%6d  total\n' $((SECONDS - START))
+  if [ "$rc" -eq 0 ]; then
+    echo "steps: ${#NAMES[@]} passed, 0 failed"
+  else
+    echo "steps: ${#NAMES[@]} passed, 1 failed"
+  fi
+}
+trap report EXIT
 
-echo "== core, tests included, uses neither std nor alloc (comment lines excepted)"
-if grep -rnE 'extern crate (std|alloc)|std::|alloc::|\bvec!|\bVec<' src/ \
-  | grep -vE '^[^:]+:[0-9]+:[[:space:]]*//'; then
-  echo "std/alloc in src/ (above): use fixed arrays and testutil's fill_* helpers" >&2
-  exit 1
-fi
+no_std_builds() {
+  # thumbv7em-none-eabihf first (stable, prebuilt core), then the others.
+  PROFILE=ci-cross bash scripts/cross-build.sh
+  cargo +nightly build -q -p diffrefiner --profile ci-cross -Z build-std=core \
+    --target thumbv7em-none-eabihf
+}
 
-echo "== clippy: no unwrap/expect/panic in the core"
-cargo clippy -p diffrefiner --lib -- -D warnings -D clippy::unwrap_used -D clippy::expect_used -D clippy::panic
-echo "== clippy: the core's unit tests are warning-free too"
-cargo clippy -p diffrefiner --lib --tests -- -D warnings
+no_std_source() {
+  if grep -rnE 'extern crate (std|alloc)|std::|alloc::|\bvec!|\bVec<' src/ \
+    | grep -vE '^[^:]+:[0-9]+:[[:space:]]*//'; then
+    echo "std/alloc in src/ (above): use fixed arrays and testutil's fill_* helpers" >&2
+    return 1
+  fi
+}
 
-echo "== formatting"
-cargo fmt --all --check
+lints() {
+  cargo clippy -q -p diffrefiner --lib -- -D warnings \
+    -D clippy::unwrap_used -D clippy::expect_used -D clippy::panic
+  # The core's unit tests are warning-free too.
+  cargo clippy -q -p diffrefiner --lib --tests -- -D warnings
+  cargo fmt --all --check
+  # The trainer uses deterministic float math only (clippy.toml).
+  cargo clippy -q -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
+}
 
-echo "== clippy: the trainer uses deterministic float math only (clippy.toml)"
-cargo clippy -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
+firmware() {
+  (cd firmware/cortex-m7 && cargo fmt --check)
+  bash scripts/qemu-cortex-m7.sh > target/firmware-cortex-m7.txt
+  cat target/firmware-cortex-m7.txt
+  # The firmware's hashes equal the host's, bit for bit.
+  DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
+    cargo test -q -p diffrefiner --test firmware_hash -- --include-ignored
+  # Panic sites kept in the image: none allowed on the plan path
+  # (docs/ROBUSTNESS.md).
+  bash scripts/panic-sites.sh --no-build --max-plan 0
+}
 
-# --- ffi ---
-echo "== ffi: CMake example (cargo-built staticlib + C99 control loop)"
-scripts/test-cmake.sh
-# --- end ffi ---
+aarch64() {
+  # Every core test, and the int8 plan hashes against the firmware's.
+  DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" bash scripts/test-aarch64.sh
+  DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
+    bash scripts/test-aarch64.sh --test firmware_hash -- --include-ignored
+}
 
-echo "== workspace tests"
-cargo test --workspace
+miri() {
+  # The kernel tests over whole layers and the runtime's network tests take
+  # hours under Miri; these cover the unsafe slice reinterpretation (format),
+  # CRC, hashing, config, types, the backend and requantisation.
+  cargo +nightly miri test -q -p diffrefiner --lib -- \
+    config:: format:: hash:: types:: kernels::requant backend::
+}
 
-echo "== firmware: Cortex-M7 under QEMU mps2-an500 (hashes, instructions, stack)"
-(cd firmware/cortex-m7 && cargo fmt --check)
-bash scripts/qemu-cortex-m7.sh > target/firmware-cortex-m7.txt
-cat target/firmware-cortex-m7.txt
+fuzz() {
+  local t
+  for t in load plan ffi; do
+    (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=30 -rss_limit_mb=4096)
+  done
+}
 
-echo "== firmware hashes equal the host's, bit for bit"
-DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
-  cargo test -p diffrefiner --test firmware_hash -- --include-ignored
-
-echo "== firmware: panic sites kept in the image (none allowed beyond the count in docs/ROBUSTNESS.md on the plan path)"
-bash scripts/panic-sites.sh --no-build --max-plan 0
-
-echo "== aarch64: core tests under qemu-aarch64, int8 plan hashes vs the firmware"
-bash scripts/test-aarch64.sh
-DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
-  bash scripts/test-aarch64.sh --test firmware_hash -- --include-ignored
-
-echo "== Miri: the core's unit tests that are fast enough when interpreted"
-# The kernel tests over whole layers and the runtime's network tests take
-# hours under Miri; these cover the unsafe slice reinterpretation (format),
-# CRC, hashing, config, types, the backend and requantisation.
-cargo +nightly miri test -p diffrefiner --lib -- config:: format:: hash:: types:: kernels::requant backend::
-
-echo "== fuzz targets build and run briefly (docs/ROBUSTNESS.md has the long runs)"
-for t in load plan ffi; do
-  (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=30 -rss_limit_mb=4096)
-done
+step "no_std builds: thumbv7em (stable and -Z build-std=core), thumbv8m.main, riscv32imac, aarch64-none; core + ffi staticlib" no_std_builds
+step "core source uses neither std nor alloc" no_std_source
+step "clippy (panic-freedom, warnings, deterministic float math) and rustfmt" lints
+step "workspace tests" cargo test --workspace
+step "ffi: CMake example (test-profile staticlib + C99 control loop)" env PROFILE=test scripts/test-cmake.sh
+step "firmware: Cortex-M7 under QEMU mps2-an500, hashes = host, panic sites" firmware
+step "aarch64: core tests under qemu-aarch64, int8 plan hashes vs the firmware" aarch64
+step "Miri: the core's fast unit tests" miri
+step "fuzz targets build and run briefly (docs/ROBUSTNESS.md has the long runs)" fuzz

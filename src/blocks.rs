@@ -5,6 +5,7 @@
 //! the forward functions run through a [`Cx`] (backend + resolved points +
 //! scratch) over buffers carved from the workspace.
 
+use crate::arena::carve;
 use crate::backend::points::{AttnPoints, FfnPoints};
 use crate::backend::{Activation, Backend, Point};
 use crate::config::{
@@ -12,10 +13,9 @@ use crate::config::{
     POSENC_FREQS, TRAJ_POSES,
 };
 use crate::error::Error;
-use crate::format::{Blob, FormatError, TensorName};
+use crate::format::{join, Blob, FormatError};
 use crate::kernels::opt::{isa, sincos_in_place};
 use crate::kernels::{AttnShape, KernelError};
-use crate::workspace::carve;
 
 /// Everything an op call needs besides its buffers.
 pub(crate) struct Cx<'a, 'w, B: Backend<'w>> {
@@ -144,14 +144,6 @@ impl<'w, B: Backend<'w>> Cx<'_, 'w, B> {
         let p = self.p(p);
         self.b.observe_f32(p, v);
     }
-}
-
-/// `a` followed by every part, as a tensor name (a too-long name comes out
-/// truncated, is then not found, and the error says so).
-pub(crate) fn join(parts: &[&str]) -> TensorName {
-    parts.iter().fold(TensorName::new(""), |n, p| {
-        TensorName::concat(n.as_str(), p)
-    })
 }
 
 /// Loads `prefix + suffix` as a `[out, in]` linear layer.

@@ -30,6 +30,7 @@
 #![deny(unsafe_code)]
 #![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+mod arena;
 pub mod backend;
 pub(crate) mod blocks;
 pub mod config;

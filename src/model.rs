@@ -4,61 +4,28 @@
 //! can never meet a missing or malformed tensor. Weights stay in the blob
 //! and are read in place.
 
+use core::any::Any;
+
 use crate::backend::{ActElem, Backend, FloatBackend, Int8Backend, Point};
 use crate::blocks::Cx;
 use crate::config::{NUM_ANCHORS, RASTER_LEN, TRAJ_POSES};
 use crate::error::{Error, Stage};
-use crate::format::{f16, Blob, DType, FormatError, LeSlice};
-use crate::kernels::{F32Source, KernelError};
+use crate::format::{f16, Blob, DType};
+pub use crate::kernels::Floats;
 use crate::perception::{argmax, Perception};
 use crate::plan::{Plan, PlanOptions};
 use crate::proposal::Proposal;
 use crate::refiner::ddim::DdimStep;
 use crate::refiner::Refiner;
 use crate::types::EgoStatus;
-use crate::workspace::{ModelId, State, WorkspaceOf};
+use crate::workspace::ModelId;
+use crate::workspace::State;
+use crate::workspace::WorkspaceOf;
 
 /// Name of the anchor tensor (`[20, 8, 2]` metres, F32 or F16).
 pub const ANCHORS_NAME: &str = "anchors";
 /// The tensor whose dtype selects the numeric path.
 pub const PROBE_NAME: &str = "perception.encoder.conv1.weight";
-
-/// A float tensor of either storage type, read in place.
-#[derive(Debug, Clone, Copy)]
-pub enum Floats<'w> {
-    /// F32 storage.
-    F32(LeSlice<'w, f32>),
-    /// F16 storage.
-    F16(LeSlice<'w, f16>),
-}
-
-impl<'w> Floats<'w> {
-    /// The F32 or F16 tensor `name` of shape `shape`.
-    pub fn load(blob: &Blob<'w>, name: &str, shape: &[usize]) -> Result<Self, FormatError> {
-        let t = blob.tensor(name)?;
-        t.shape_check(shape)?;
-        match t.dtype() {
-            DType::F16 => Ok(Floats::F16(t.f16()?)),
-            _ => Ok(Floats::F32(t.f32()?)),
-        }
-    }
-}
-
-impl F32Source for Floats<'_> {
-    fn len(&self) -> usize {
-        match self {
-            Floats::F32(s) => s.len(),
-            Floats::F16(s) => s.len(),
-        }
-    }
-
-    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
-        match self {
-            Floats::F32(s) => s.decode(start, out),
-            Floats::F16(s) => s.decode(start, out),
-        }
-    }
-}
 
 /// The whole network for backend `B`: every parameter resolved. Use
 /// [`Model`] for the float paths; `Net` directly to run with another
@@ -271,23 +238,34 @@ enum Inner<'w> {
     I8(Net<'w, Int8Backend>),
 }
 
+/// The workspace as the float paths' (`None` for an int8 one): lets the
+/// planning functions take any workspace and report a mismatch.
+fn float_ws<A: ActElem>(ws: &mut WorkspaceOf<A>) -> Option<&mut WorkspaceOf<f32>> {
+    (ws as &mut dyn Any).downcast_mut()
+}
+
+/// The workspace as the int8 path's (`None` for a float one).
+fn int8_ws<A: ActElem>(ws: &mut WorkspaceOf<A>) -> Option<&mut WorkspaceOf<i8>> {
+    (ws as &mut dyn Any).downcast_mut()
+}
+
 /// Runs `$body` with `$n` bound to the network and `$ws` to the matching
 /// workspace, or returns [`Error::WrongWorkspace`].
 macro_rules! dispatch {
     ($model:expr, $ws:expr, |$n:ident, $b:ident, $w:ident| $body:expr) => {
         match &$model.0 {
             Inner::F32($n) => {
-                let $w = A::float_ws($ws).ok_or(Error::WrongWorkspace { int8: false })?;
+                let $w = float_ws($ws).ok_or(Error::WrongWorkspace { int8: false })?;
                 let $b = &mut FloatBackend::default();
                 $body
             }
             Inner::F16($n) => {
-                let $w = A::float_ws($ws).ok_or(Error::WrongWorkspace { int8: false })?;
+                let $w = float_ws($ws).ok_or(Error::WrongWorkspace { int8: false })?;
                 let $b = &mut FloatBackend::default();
                 $body
             }
             Inner::I8($n) => {
-                let $w = A::int8_ws($ws).ok_or(Error::WrongWorkspace { int8: true })?;
+                let $w = int8_ws($ws).ok_or(Error::WrongWorkspace { int8: true })?;
                 let $b = &mut Int8Backend;
                 $body
             }
@@ -371,7 +349,9 @@ pub fn perception<A: ActElem>(
     raster: &[u8],
     ego: &EgoStatus,
 ) -> Result<(), Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego))
+    })
 }
 
 /// See [`Net::proposal`].
@@ -385,7 +365,9 @@ pub fn refine<A: ActElem>(
     ws: &mut WorkspaceOf<A>,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.refine(b, w, opts)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.refine(b, w, opts))
+    })
 }
 
 /// Plans: perception → proposals → `opts.ddim_steps` refinement steps.
@@ -399,5 +381,7 @@ pub fn plan<A: ActElem>(
     ego: &EgoStatus,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts))
+    })
 }

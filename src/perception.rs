@@ -4,9 +4,11 @@
 //! transformer decoder over the agent queries + planning token; detection
 //! head. Outputs stay in the workspace for the proposal and refiner stages.
 
+use crate::arena::carve;
+use crate::arena::max;
 use crate::backend::points::{attn_points, AttnPoints, FfnPoints};
 use crate::backend::{Activation, Backend, Point};
-use crate::blocks::{attn_tmp, ffn_tmp, join, load_linear, AttnBlock, Cx, Ffn, Mlp};
+use crate::blocks::{attn_tmp, ffn_tmp, load_linear, AttnBlock, Cx, Ffn, Mlp};
 use crate::config::{
     AGENT_BOX_LEN, AGENT_XY_RANGE, D_MODEL, EGO_FEATURE_SCALE, EGO_STATUS_LEN, ENC_CHANNELS,
     FBEV_H, FBEV_TOKENS, FBEV_W, FGSIM_AGENT_CLASSES, FGSIM_DRIVABLE_CLASSES, FGSIM_REGIONS,
@@ -14,9 +16,9 @@ use crate::config::{
     RASTER_H, RASTER_LEN, RASTER_W, SEG_H, SEG_W,
 };
 use crate::error::Error;
+use crate::format::join;
 use crate::format::{Blob, FormatError};
 use crate::kernels::{softmax_cols, Conv2dShape, KernelError, MapShape};
-use crate::workspace::{carve, Perceived};
 
 /// Queries of the decoder: the agent queries, then the planning query.
 const NQ: usize = NUM_AGENT_QUERIES + 1;
@@ -76,15 +78,30 @@ pub(crate) const F_NEED: usize = max(
     NUM_AGENT_QUERIES * DET_OUT + EGO_STATUS_LEN,
 );
 
-pub(crate) const fn max(a: usize, b: usize) -> usize {
-    if a > b {
-        a
-    } else {
-        b
-    }
-}
 const fn max3(a: usize, b: usize, c: usize) -> usize {
     max(a, max(b, c))
+}
+
+/// Perception outputs that later stages (and callers) read.
+pub(crate) struct Perceived<A> {
+    /// F_bev `[D][16][16]`.
+    pub(crate) f_bev: [A; D_MODEL * FBEV_TOKENS],
+    /// Agent tokens `[16][D]`.
+    pub(crate) agent_tokens: [A; NUM_AGENT_QUERIES * D_MODEL],
+    /// The planning token `[D]`.
+    pub(crate) planning_token: [A; D_MODEL],
+    /// FGSIM regions (drivable, agents): selected F_bev tokens `[32][D]`.
+    pub(crate) regions: [[A; FGSIM_REGIONS * D_MODEL]; 2],
+    /// The same plus their positional embedding (attention keys).
+    pub(crate) region_keys: [[A; FGSIM_REGIONS * D_MODEL]; 2],
+    /// Selected F_bev cells (row-major index), descending mask probability.
+    pub(crate) region_idx: [[u16; FGSIM_REGIONS]; 2],
+    /// Semantic class per 64×64 cell (argmax, first on ties).
+    pub(crate) seg_argmax: [u8; SEG_H * SEG_W],
+    /// Detection boxes: x, y, heading, length, width.
+    pub(crate) agent_boxes: [[f32; AGENT_BOX_LEN]; NUM_AGENT_QUERIES],
+    /// Detection class logits.
+    pub(crate) agent_logits: [[f32; NUM_AGENT_CLASSES]; NUM_AGENT_QUERIES],
 }
 
 /// One transformer decoder layer: self-attention, cross-attention to the

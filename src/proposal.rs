@@ -3,6 +3,7 @@
 //! cross-attention to [planning token; agent tokens]; FFN; offsets δ
 //! (proposal = anchor + δ, heading = tanh·π) and score logits.
 
+use crate::arena::{carve, carve_points, max};
 use crate::backend::points::{attn_points, AttnPoints, FfnPoints};
 use crate::backend::{Activation, Backend, Point};
 use crate::blocks::{
@@ -11,10 +12,8 @@ use crate::blocks::{
 use crate::config::{D_MODEL, NUM_AGENT_QUERIES, NUM_ANCHORS, TRAJ_POSENC_DIM, TRAJ_POSES};
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
-use crate::kernels::F32Source;
-use crate::model::Floats;
-use crate::perception::{max, TOKENS_POINT};
-use crate::workspace::{carve, carve_points, Perceived, Proposed};
+use crate::kernels::{F32Source, Floats};
+use crate::perception::{Perceived, TOKENS_POINT};
 
 /// Keys of the cross-attention: the planning token and the agent tokens.
 const NK: usize = NUM_AGENT_QUERIES + 1;
@@ -36,6 +35,14 @@ pub(crate) const F_NEED: usize = max(
     NUM_ANCHORS * TRAJ_POSES * 2 + NUM_ANCHORS * TRAJ_POSENC_DIM,
     NUM_ANCHORS * (REG_OUT + 1),
 );
+
+/// Proposal-decoder outputs.
+pub(crate) struct Proposed {
+    /// `[20][8]` poses (x, y, heading).
+    pub traj: [[[f32; 3]; TRAJ_POSES]; NUM_ANCHORS],
+    /// Score logits.
+    pub scores: [f32; NUM_ANCHORS],
+}
 
 /// Proposal-decoder parameters (names under `proposal.`).
 pub(crate) struct Proposal<'w, B: Backend<'w>> {

@@ -11,62 +11,15 @@
 //! refiner buffers. `A` is the activation element (`f32` for the float
 //! paths; an int8 path would use `WorkspaceOf<i8>`).
 
+use crate::arena::max;
 use crate::backend::{ActElem, SCRATCH_LEN};
 use crate::config::{
     AGENT_BOX_LEN, D_MODEL, FBEV_TOKENS, FGSIM_REGIONS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES,
     NUM_ANCHORS, SEG_H, SEG_W, TRAJ_POSES,
 };
-use crate::error::Error;
-use crate::kernels::KernelError;
-use crate::perception::max;
+use crate::perception::Perceived;
+use crate::proposal::Proposed;
 use crate::types::{Agent, AgentClass, Pose, Trajectory};
-
-/// Splits `n` elements off the front of `buf` (an error instead of a panic
-/// if the arena were too small; the arena constants make that unreachable,
-/// and the tests run every stage).
-pub(crate) fn carve<T>(buf: &mut [T], n: usize) -> Result<(&mut [T], &mut [T]), Error> {
-    buf.split_at_mut_checked(n)
-        .ok_or(Error::Kernel(KernelError::ScratchLen))
-}
-
-/// Splits `n` points (`[f32; 2]`) off the front of a float buffer.
-pub(crate) fn carve_points(
-    buf: &mut [f32],
-    n: usize,
-) -> Result<(&mut [[f32; 2]], &mut [f32]), Error> {
-    let (a, rest) = carve(buf, 2 * n)?;
-    Ok((a.as_chunks_mut::<2>().0, rest))
-}
-
-/// Perception outputs that later stages (and callers) read.
-pub(crate) struct Perceived<A> {
-    /// F_bev `[D][16][16]`.
-    pub(crate) f_bev: [A; D_MODEL * FBEV_TOKENS],
-    /// Agent tokens `[16][D]`.
-    pub(crate) agent_tokens: [A; NUM_AGENT_QUERIES * D_MODEL],
-    /// The planning token `[D]`.
-    pub(crate) planning_token: [A; D_MODEL],
-    /// FGSIM regions (drivable, agents): selected F_bev tokens `[32][D]`.
-    pub(crate) regions: [[A; FGSIM_REGIONS * D_MODEL]; 2],
-    /// The same plus their positional embedding (attention keys).
-    pub(crate) region_keys: [[A; FGSIM_REGIONS * D_MODEL]; 2],
-    /// Selected F_bev cells (row-major index), descending mask probability.
-    pub(crate) region_idx: [[u16; FGSIM_REGIONS]; 2],
-    /// Semantic class per 64×64 cell (argmax, first on ties).
-    pub(crate) seg_argmax: [u8; SEG_H * SEG_W],
-    /// Detection boxes: x, y, heading, length, width.
-    pub(crate) agent_boxes: [[f32; AGENT_BOX_LEN]; NUM_AGENT_QUERIES],
-    /// Detection class logits.
-    pub(crate) agent_logits: [[f32; NUM_AGENT_CLASSES]; NUM_AGENT_QUERIES],
-}
-
-/// Proposal-decoder outputs.
-pub(crate) struct Proposed {
-    /// `[20][8]` poses (x, y, heading).
-    pub traj: [[[f32; 3]; TRAJ_POSES]; NUM_ANCHORS],
-    /// Score logits.
-    pub scores: [f32; NUM_ANCHORS],
-}
 
 /// Which stage outputs the workspace holds, and for which model (the
 /// weights' payload CRC and path).
@@ -120,14 +73,6 @@ impl<A: ActElem> WorkspaceOf<A> {
     /// Size in bytes (a compile-time constant).
     pub const BYTES: usize = core::mem::size_of::<Self>();
 
-    /// Forgets every stage output: a later proposal or refinement fails
-    /// with [`crate::Error::StageOrder`] until a perception succeeds. Every
-    /// failed stage does this itself; a caller whose own checks fail between
-    /// stages (e.g. the C ABI's argument checks) calls it too.
-    pub fn invalidate(&mut self) {
-        self.state = State::default();
-    }
-
     /// A zeroed workspace (`const`: can initialise a `static`).
     pub const fn new() -> Self {
         let z = A::ZERO;
@@ -157,7 +102,10 @@ impl<A: ActElem> WorkspaceOf<A> {
         }
     }
 
-    /// Forgets every stage output (the next plan runs perception again).
+    /// Forgets every stage output: a later proposal or refinement fails
+    /// with [`crate::Error::StageOrder`] until a perception succeeds. Every
+    /// failed stage does this itself; a caller whose own checks fail between
+    /// stages (e.g. the C ABI's argument checks) calls it too.
     pub fn clear(&mut self) {
         self.state = State::default();
     }

@@ -258,7 +258,7 @@ impl Engine {
     /// crate's argument checks) no stage returns a plan until a perception
     /// succeeds.
     fn invalidate(&mut self) {
-        with_ws!(self, |_m, w| w.invalidate())
+        with_ws!(self, |_m, w| w.clear())
     }
 
     fn perception(&mut self, raster: &[u8], ego: &EgoStatus) -> Result<(), Error> {

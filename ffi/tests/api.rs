@@ -288,6 +288,12 @@ fn stages_check_their_order() {
         );
         assert_eq!(dr_refine(ctx, null(), &mut out), DR_ERR_STAGE_ORDER);
         assert_fallback(&out, DR_ERR_STAGE_ORDER, ego.velocity[0], false);
+        // A failed stage forgets the perception too: it must run again.
+        assert_eq!(dr_proposal(ctx), DR_ERR_STAGE_ORDER);
+        assert_eq!(
+            dr_perception(ctx, raster.as_ptr(), raster.len(), &ego),
+            DR_OK
+        );
         assert_eq!(dr_proposal(ctx), DR_OK);
         for steps in [1, 2] {
             let opts = dr_plan_options { ddim_steps: steps };

@@ -15,8 +15,8 @@
 //! `act.<point name>.zero_point` (I32 `[1]`, in −128..=127).
 
 use super::{Activation, Backend, Point};
-use crate::blocks::join;
 use crate::error::Error;
+use crate::format::join;
 use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::{

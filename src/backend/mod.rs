@@ -40,37 +40,19 @@ pub use points::Point;
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
 use crate::kernels::{AttnShape, Conv2dShape, DeformShape, MapShape};
-use crate::workspace::WorkspaceOf;
 
 /// Elements of activation buffers (`f32` for the float paths, `i8`).
 pub trait ActElem: Copy + Default + PartialEq + core::fmt::Debug + 'static {
     /// The zero value (for `const` workspace construction).
     const ZERO: Self;
-    /// The workspace as the float paths' (`None` for `i8`): lets the
-    /// planning functions take any workspace and report a mismatch.
-    fn float_ws(ws: &mut WorkspaceOf<Self>) -> Option<&mut WorkspaceOf<f32>>;
-    /// The workspace as the int8 path's (`None` for `f32`).
-    fn int8_ws(ws: &mut WorkspaceOf<Self>) -> Option<&mut WorkspaceOf<i8>>;
 }
 
 impl ActElem for f32 {
     const ZERO: Self = 0.0;
-    fn float_ws(ws: &mut WorkspaceOf<f32>) -> Option<&mut WorkspaceOf<f32>> {
-        Some(ws)
-    }
-    fn int8_ws(_: &mut WorkspaceOf<f32>) -> Option<&mut WorkspaceOf<i8>> {
-        None
-    }
 }
 
 impl ActElem for i8 {
     const ZERO: Self = 0;
-    fn float_ws(_: &mut WorkspaceOf<i8>) -> Option<&mut WorkspaceOf<f32>> {
-        None
-    }
-    fn int8_ws(ws: &mut WorkspaceOf<i8>) -> Option<&mut WorkspaceOf<i8>> {
-        Some(ws)
-    }
 }
 
 /// Activation function fused after a linear / conv op.

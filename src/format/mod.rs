@@ -804,3 +804,11 @@ pub struct QuantizedView<'a> {
     /// Per-channel requantisation shift.
     pub shift: LeSlice<'a, i32>,
 }
+
+/// `a` followed by every part, as a tensor name (a too-long name comes out
+/// truncated, is then not found, and the error says so).
+pub(crate) fn join(parts: &[&str]) -> TensorName {
+    parts.iter().fold(TensorName::new(""), |n, p| {
+        TensorName::concat(n.as_str(), p)
+    })
+}

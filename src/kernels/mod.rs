@@ -89,7 +89,7 @@ pub use sample::{
     bilinear_f32, bilinear_grad_features, bilinear_grad_locations, bilinear_s8, deformable_f32,
     deformable_s8, deformable_s8_scratch_len, DeformShape, MapShape,
 };
-pub use source::{pointwise_row_src, F32Source, FloatElem};
+pub use source::{pointwise_row_src, F32Source, FloatElem, Floats};
 
 /// Longest int8 dot product a kernel accepts: with |x − zp| ≤ 255 and
 /// |w| ≤ 128 (or |k − zp| ≤ 255), `32767 · 65025 < 2³¹`, so the int32

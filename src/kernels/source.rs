@@ -9,7 +9,7 @@
 //! blob the results of f32 compute on the f16-rounded weights.
 
 use super::{expect_len, mul, KernelError, MapShape};
-use crate::format::{f16, LeScalar, LeSlice};
+use crate::format::{f16, Blob, DType, FormatError, LeScalar, LeSlice};
 
 /// Read access to f32 values (see the module docs).
 pub trait F32Source: Copy {
@@ -206,5 +206,42 @@ mod tests {
             pointwise_row_src(map, &x, 0, &w[..5], None, &mut buf, &mut y),
             Err(KernelError::WeightLen)
         );
+    }
+}
+
+/// A float tensor of either storage type, read in place.
+#[derive(Debug, Clone, Copy)]
+pub enum Floats<'w> {
+    /// F32 storage.
+    F32(LeSlice<'w, f32>),
+    /// F16 storage.
+    F16(LeSlice<'w, f16>),
+}
+
+impl<'w> Floats<'w> {
+    /// The F32 or F16 tensor `name` of shape `shape`.
+    pub fn load(blob: &Blob<'w>, name: &str, shape: &[usize]) -> Result<Self, FormatError> {
+        let t = blob.tensor(name)?;
+        t.shape_check(shape)?;
+        match t.dtype() {
+            DType::F16 => Ok(Floats::F16(t.f16()?)),
+            _ => Ok(Floats::F32(t.f32()?)),
+        }
+    }
+}
+
+impl F32Source for Floats<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Floats::F32(s) => s.len(),
+            Floats::F16(s) => s.len(),
+        }
+    }
+
+    fn decode(&self, start: usize, out: &mut [f32]) -> Result<(), KernelError> {
+        match self {
+            Floats::F32(s) => s.decode(start, out),
+            Floats::F16(s) => s.decode(start, out),
+        }
     }
 }

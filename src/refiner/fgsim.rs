@@ -3,17 +3,18 @@
 //! deformable attention around each waypoint, and the gate
 //! g = σ(W [Q_c; Q_d]), Q = LN(q + Q_c·g + Q_d·(1 − g)).
 
+use crate::arena::{carve, carve_points};
 use crate::backend::points::{attn_points, AttnPoints};
 use crate::backend::{Activation, Backend, Point};
-use crate::blocks::{join, load_linear, load_norm, Cx, Mha};
+use crate::blocks::{load_linear, load_norm, Cx, Mha};
 use crate::config::{
     bev_point_to_grid, DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_W, NUM_ANCHORS, TRAJ_POSES,
 };
 use crate::error::Error;
+use crate::format::join;
 use crate::format::{Blob, FormatError};
 use crate::kernels::{sigmoid_f32, softmax_rows_f32, DeformShape, RowsShape};
 use crate::perception::FBEV;
-use crate::workspace::{carve, carve_points};
 
 /// Deformable sampling points per candidate.
 const NP: usize = TRAJ_POSES * DEFORM_POINTS;

@@ -10,6 +10,8 @@ pub(crate) mod fgsim;
 pub(crate) mod heads;
 pub(crate) mod modulation;
 
+use crate::arena::max;
+use crate::arena::{carve, carve_points};
 use crate::backend::points::{attn_points, AttnPoints, FfnPoints};
 use crate::backend::{Activation, Backend, Point};
 use crate::blocks::{
@@ -21,10 +23,10 @@ use crate::config::{
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
-use crate::perception::{max, FBEV_POINT, TOKENS_POINT};
+use crate::perception::{Perceived, FBEV_POINT, TOKENS_POINT};
 use crate::plan::Plan;
+use crate::proposal::Proposed;
 use crate::types::Pose;
-use crate::workspace::{carve, carve_points, Perceived, Proposed};
 use ddim::DdimStep;
 use fgsim::{Fgsim, AGENTS, DRIVABLE};
 use heads::{apply_refine_head, REFINE_HEAD_OUT};

@@ -3,6 +3,7 @@
 //! over the points, projected, q = LN(q + m) — and time modulation —
 //! Mish(temb) → linear → (scale, shift), q = q·(1 + scale) + shift.
 
+use crate::arena::{carve, carve_points};
 use crate::backend::{Backend, Point};
 use crate::blocks::{load_linear, load_norm, Cx};
 use crate::config::{bev_point_to_grid, D_MODEL, FBEV_H, FBEV_W, NUM_ANCHORS, TRAJ_POSES};
@@ -10,7 +11,6 @@ use crate::error::Error;
 use crate::format::{Blob, FormatError};
 use crate::kernels::{mish_f32, softmax_rows_f32, DeformShape, KernelError, RowsShape};
 use crate::perception::{FBEV, FBEV_POINT};
-use crate::workspace::{carve, carve_points};
 
 /// Activation-arena elements of the BEV modulation (samples, projection).
 pub(crate) const ACT_NEED: usize = NUM_ANCHORS * D_MODEL;

@@ -556,15 +556,16 @@ fn bad_inputs_are_errors() {
             missing: Stage::Perception
         })
     );
-    // Refining with steps out of range leaves the stage outputs usable.
+    // Any failed stage, a refinement with steps out of range included,
+    // forgets the stage outputs: no stale plan after an error.
     assert!(refine(&model, &mut ws, &PlanOptions { ddim_steps: 0 }).is_err());
-    assert!(refine(&model, &mut ws, &opts).is_ok());
-    // An input error is reported before any work: the workspace is unchanged.
+    assert!(!ws.has_perception());
+    assert!(refine(&model, &mut ws, &opts).is_err());
+    assert!(plan(&model, &mut ws, &raster, &ego, &opts).is_ok());
     assert!(perception(&model, &mut ws, &raster[..10], &ego).is_err());
-    assert!(
-        ws.has_perception(),
-        "input errors are reported before any work"
-    );
+    assert!(!ws.has_perception(), "a failed perception keeps nothing");
+    assert!(refine(&model, &mut ws, &opts).is_err());
+    assert!(plan(&model, &mut ws, &raster, &ego, &opts).is_ok());
     ws.clear();
     assert!(refine(&model, &mut ws, &opts).is_err());
 }
