@@ -20,10 +20,8 @@
 mod demo;
 
 use clap::Parser;
-use diffrefiner::backend::ActElem;
 use diffrefiner::{
-    perception, plan, proposal, refine, EgoStatus, Int8Workspace, Model, PlanOptions, Workspace,
-    WorkspaceOf,
+    EgoStatus, Int8Workspace, Model, PlanOptions, Planner, PlannerWorkspace, Workspace,
 };
 use std::path::PathBuf;
 use std::time::Instant;
@@ -71,11 +69,7 @@ fn scene(bytes: &[u8]) -> Result<(&[u8], EgoStatus), String> {
 }
 
 /// `--hash`: one `scene=<name> hash=<hex>` line per scene.
-fn print_hashes<A: ActElem>(
-    args: &Args,
-    model: &Model<'_>,
-    ws: &mut WorkspaceOf<A>,
-) -> Result<(), String> {
+fn print_hashes(args: &Args, planner: &mut Planner<'_, '_, '_>) -> Result<(), String> {
     let inputs: Vec<(String, Vec<u8>)> = match &args.scene {
         Some(path) => {
             let name = path.file_stem().unwrap_or_default().to_string_lossy();
@@ -91,7 +85,9 @@ fn print_hashes<A: ActElem>(
     };
     for (name, bytes) in &inputs {
         let (raster, ego) = scene(bytes)?;
-        let p = plan(model, ws, raster, &ego, &opts).map_err(|e| format!("{name}: {e}"))?;
+        let p = planner
+            .plan(raster, &ego, &opts)
+            .map_err(|e| format!("{name}: {e}"))?;
         println!("scene={name} hash={:016x}", p.output_hash());
     }
     Ok(())
@@ -119,35 +115,28 @@ fn run(args: &Args) -> Result<(), String> {
     let model = Model::from_bytes(&weights).map_err(|e| format!("{}: {e}", wpath.display()))?;
     let load_us = load.elapsed().as_secs_f64() * 1e6;
     // The int8 path plans in an int8 workspace.
-    if model.is_int8() {
-        go(
-            args,
-            &wpath,
-            &model,
-            load_us,
-            &mut Box::new(Int8Workspace::new()),
-        )
+    let (mut float_ws, mut int8_ws);
+    let ws = if model.is_int8() {
+        int8_ws = Box::new(Int8Workspace::new());
+        PlannerWorkspace::Int8(&mut int8_ws)
     } else {
-        go(
-            args,
-            &wpath,
-            &model,
-            load_us,
-            &mut Box::new(Workspace::new()),
-        )
-    }
+        float_ws = Box::new(Workspace::new());
+        PlannerWorkspace::Float(&mut float_ws)
+    };
+    let mut planner = Planner::new(&model, ws).map_err(|e| e.to_string())?;
+    go(args, &wpath, &mut planner, load_us)
 }
 
-fn go<A: ActElem>(
+fn go(
     args: &Args,
     wpath: &std::path::Path,
-    model: &Model<'_>,
+    planner: &mut Planner<'_, '_, '_>,
     load_us: f64,
-    ws: &mut WorkspaceOf<A>,
 ) -> Result<(), String> {
     if args.hash {
-        return print_hashes(args, model, ws);
+        return print_hashes(args, planner);
     }
+    let model = planner.model();
     let scene_path = args
         .scene
         .clone()
@@ -157,13 +146,15 @@ fn go<A: ActElem>(
     let opts = PlanOptions {
         ddim_steps: args.steps,
     };
-    let p = plan(model, ws, raster, &ego, &opts).map_err(|e| e.to_string())?;
+    let p = planner
+        .plan(raster, &ego, &opts)
+        .map_err(|e| e.to_string())?;
 
     let runs = args.runs;
-    let plan_us = median_us(runs, || plan(model, ws, raster, &ego, &opts).map(|_| ()))?;
-    let perc_us = median_us(runs, || perception(model, ws, raster, &ego))?;
-    let prop_us = median_us(runs, || proposal(model, ws))?;
-    let refine_us = median_us(runs, || refine(model, ws, &opts).map(|_| ()))?;
+    let plan_us = median_us(runs, || planner.plan(raster, &ego, &opts).map(|_| ()))?;
+    let perc_us = median_us(runs, || planner.perception(raster, &ego))?;
+    let prop_us = median_us(runs, || planner.proposal())?;
+    let refine_us = median_us(runs, || planner.refine(&opts).map(|_| ()))?;
 
     let best = p.trajectory();
     if args.json {
@@ -172,7 +163,7 @@ fn go<A: ActElem>(
             .iter()
             .map(|t| t.poses.iter().map(|q| [q.x, q.y, q.heading]).collect())
             .collect();
-        let agents: Vec<serde_json::Value> = ws
+        let agents: Vec<serde_json::Value> = planner
             .agents()
             .unwrap_or_default()
             .iter()

@@ -42,6 +42,7 @@ pub mod kernels;
 pub mod model;
 pub mod perception;
 pub mod plan;
+pub mod planner;
 pub mod proposal;
 pub mod refiner;
 pub mod types;
@@ -50,6 +51,7 @@ pub mod workspace;
 pub use error::{Error, Stage};
 pub use model::{perception, plan, proposal, refine, Model, Net};
 pub use plan::{Plan, PlanOptions};
+pub use planner::{Planner, PlannerWorkspace};
 pub use types::{
     Agent, AgentClass, Command, EgoStatus, Pose, SemanticClass, Trajectory, TypeError,
 };

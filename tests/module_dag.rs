@@ -23,6 +23,7 @@ const LAYERS: &[&[&str]] = &[
     &["refiner"],
     &["workspace"],
     &["model"],
+    &["planner"],
 ];
 
 /// Names after `crate::` that are macros or the crate root, not modules.

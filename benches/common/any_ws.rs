@@ -1,29 +1,18 @@
-//! A workspace of the type a model plans in (float paths: `Workspace`,
-//! int8: `Int8Workspace`), so benches and measurements treat every weight
-//! path alike. Shared by `benches/common` and the trainer's `bench-peer`
-//! (included with `#[path]`).
+//! An owned workspace of the type a model plans in (float paths:
+//! `Workspace`, int8: `Int8Workspace`), lent to a core [`Planner`] per call,
+//! so benches and measurements treat every weight path alike. Shared by
+//! `benches/common` and the trainer's `bench-peer` (included with `#[path]`).
 
 use diffrefiner::{
-    perception, plan, proposal, refine, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions,
-    Workspace,
+    EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Planner, PlannerWorkspace, Workspace,
 };
 
-/// The workspace of one weight path.
+/// The workspace of one weight path, on the heap.
 pub enum AnyWorkspace {
     /// f32 / f16 weights.
     Float(Box<Workspace>),
     /// int8 weights.
     Int8(Box<Int8Workspace>),
-}
-
-/// Runs `$f(ws)` on whichever workspace `$ws` holds.
-macro_rules! with_ws {
-    ($ws:expr, |$w:ident| $body:expr) => {
-        match $ws {
-            AnyWorkspace::Float($w) => $body,
-            AnyWorkspace::Int8($w) => $body,
-        }
-    };
 }
 
 #[allow(dead_code)] // each user takes a different subset
@@ -37,7 +26,19 @@ impl AnyWorkspace {
         }
     }
 
-    /// [`diffrefiner::plan`].
+    /// A planner of `m` over this workspace.
+    #[inline]
+    pub fn planner<'m, 'w>(&mut self, m: &'m Model<'w>) -> Result<Planner<'m, 'w, '_>, Error> {
+        Planner::new(
+            m,
+            match self {
+                AnyWorkspace::Float(w) => PlannerWorkspace::Float(w),
+                AnyWorkspace::Int8(w) => PlannerWorkspace::Int8(w),
+            },
+        )
+    }
+
+    /// [`Planner::plan`].
     #[inline]
     pub fn plan(
         &mut self,
@@ -46,10 +47,10 @@ impl AnyWorkspace {
         ego: &EgoStatus,
         o: &PlanOptions,
     ) -> Result<Plan, Error> {
-        with_ws!(self, |w| plan(m, w, raster, ego, o))
+        self.planner(m)?.plan(raster, ego, o)
     }
 
-    /// [`diffrefiner::perception`].
+    /// [`Planner::perception`].
     #[inline]
     pub fn perception(
         &mut self,
@@ -57,18 +58,18 @@ impl AnyWorkspace {
         raster: &[u8],
         ego: &EgoStatus,
     ) -> Result<(), Error> {
-        with_ws!(self, |w| perception(m, w, raster, ego))
+        self.planner(m)?.perception(raster, ego)
     }
 
-    /// [`diffrefiner::proposal`].
+    /// [`Planner::proposal`].
     #[inline]
     pub fn proposal(&mut self, m: &Model<'_>) -> Result<(), Error> {
-        with_ws!(self, |w| proposal(m, w))
+        self.planner(m)?.proposal()
     }
 
-    /// [`diffrefiner::refine`].
+    /// [`Planner::refine`].
     #[inline]
     pub fn refine(&mut self, m: &Model<'_>, o: &PlanOptions) -> Result<Plan, Error> {
-        with_ws!(self, |w| refine(m, w, o))
+        self.planner(m)?.refine(o)
     }
 }
