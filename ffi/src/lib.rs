@@ -37,11 +37,12 @@ fn panic(_: &core::panic::PanicInfo) -> ! {
 use core::ffi::c_char;
 use core::mem::{align_of, size_of};
 use core::ptr;
+use core::sync::atomic::{AtomicU32, Ordering};
 use diffrefiner::config::{
     NUM_ANCHORS, RASTER_CHANNELS, RASTER_H, RASTER_LEN, RASTER_W, TRAJ_POSES,
 };
 use diffrefiner::fallback::braking_trajectory;
-use diffrefiner::format::{Blob, FormatError};
+use diffrefiner::format::{Blob, DType, FormatError};
 use diffrefiner::{
     Command, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Trajectory, TypeError,
     Workspace,
@@ -93,6 +94,14 @@ pub const DR_ERR_NON_FINITE_OUTPUT: dr_status = 14;
 pub const DR_ERR_SCENE_INVALID: dr_status = 15;
 /// An internal shape error (unreachable; reported instead of panicking).
 pub const DR_ERR_INTERNAL: dr_status = 16;
+/// Memory ranges overlap that must not: the weights and the context memory
+/// (`dr_init`), or the raster or `out` and the context memory (`dr_plan`,
+/// `dr_perception`, `dr_refine`).
+pub const DR_ERR_OVERLAP: dr_status = 17;
+/// Another call is running on this context (another thread, or an
+/// interrupt handler): one context serves one call at a time. Nothing was
+/// done; the output (if usable) holds the fallback.
+pub const DR_ERR_BUSY: dr_status = 18;
 
 // ------------------------------------------------------------------ constants
 
@@ -186,31 +195,31 @@ pub struct dr_plan_output {
 
 /// Opaque planning context, placed by `dr_init` in caller memory of
 /// `dr_context_size()` bytes (or `dr_context_size_for(weights)`) aligned to
-/// `dr_context_align()`.
+/// `dr_context_align()`. Relocatable: it holds no pointer into its own
+/// memory (every call derives the workspace from the `ctx` it is given), so
+/// an initialised context copied byte for byte (`memcpy`) to other memory of
+/// the same size and alignment, while no call runs on it, is a context
+/// there; the old memory is then never touched and may be freed.
 pub struct dr_context {
     magic: u64,
-    init_status: dr_status,
+    /// 1 while a call runs on this context: a second call at the same time
+    /// (another thread, an interrupt) gets `DR_ERR_BUSY` instead of
+    /// sharing the workspace.
+    busy: AtomicU32,
     /// Forward speed of the last valid ego status (the fallback's speed for
     /// `dr_refine`), NaN before one was seen.
     last_speed: f32,
-    engine: Engine,
-}
-
-/// The runtime behind a context: the model's views, and the workspace of
-/// its path (`Workspace` for F32 / F16 weights, `Int8Workspace` for I8),
-/// which lies in the caller's memory right after the context, at
-/// [`WS_OFFSET`]. Plain fields, so that `dr_init` writes each in place (a
-/// workspace value would be built on the stack first: 600 KB).
-struct Engine {
-    model: Model<'static>,
-    /// The workspace, derived from the caller's whole memory block (not
-    /// from a reference to the context, which covers only its own bytes).
-    ws: *mut u8,
+    /// The model's views into the caller's weights (not into this memory);
+    /// `Ok` in a ready context. A `Result`, as `Model::from_bytes` returns
+    /// it: `dr_init` has it written in place, not through the stack.
+    model: Result<Model<'static>, Error>,
 }
 
 /// Alignment of either workspace.
 const WS_ALIGN: usize = max(align_of::<Workspace>(), align_of::<Int8Workspace>());
-/// Offset of the workspace from the start of the context memory.
+/// Offset of the workspace from the start of the context memory: the
+/// workspace of the model's path (`Workspace` for F32 / F16 weights,
+/// `Int8Workspace` for I8) lies there, in the caller's memory.
 const WS_OFFSET: usize = size_of::<dr_context>().next_multiple_of(WS_ALIGN);
 /// Alignment of the context memory: the context's and the workspaces'.
 const CONTEXT_ALIGN: usize = max(align_of::<dr_context>(), WS_ALIGN);
@@ -233,32 +242,97 @@ const fn context_bytes(int8: bool) -> usize {
         }
 }
 
+/// The busy flag of the context at `ctx`.
+///
+/// # Safety
+/// `ctx` is aligned and valid for a `dr_context` whose `busy` field was
+/// written (its magic is `MAGIC_READY`), for `'a`.
+unsafe fn busy<'a>(ctx: *mut dr_context) -> &'a AtomicU32 {
+    // SAFETY: per the contract; only ever accessed atomically, through
+    // shared references (no `&mut dr_context` is ever made).
+    unsafe { &*ptr::addr_of!((*ctx).busy) }
+}
+
+/// Sets the busy flag of a ready context (`DR_ERR_BUSY` if it is set).
+///
+/// # Safety
+/// As [`busy`].
+unsafe fn acquire(ctx: *mut dr_context) -> Result<(), dr_status> {
+    // SAFETY: per the contract.
+    let flag = unsafe { busy(ctx) };
+    // Acquire: this call sees every write of the call that released it.
+    match flag.compare_exchange(0, 1, Ordering::Acquire, Ordering::Relaxed) {
+        Ok(_) => Ok(()),
+        Err(_) => Err(DR_ERR_BUSY),
+    }
+}
+
+/// A ready context held by one call: the busy flag is set until it drops.
+/// Everything is derived from the caller's `ctx` pointer on each call
+/// (provenance of the caller's whole block, which covers the workspace;
+/// a `&mut dr_context` would cover the header only), never stored.
+struct Held {
+    ctx: *mut dr_context,
+}
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        // SAFETY: `Held` is only made by `hold` for a ready context.
+        // Release: the next call sees this call's writes.
+        unsafe { busy(self.ctx) }.store(0, Ordering::Release);
+    }
+}
+
 /// Runs `$body` with `$m` = the model and `$w` = its workspace, typed by
 /// the model's path.
 macro_rules! with_ws {
-    ($engine:expr, |$m:ident, $w:ident| $body:expr) => {{
-        let e: &mut Engine = $engine;
-        let $m = &e.model;
+    ($held:expr, |$m:ident, $w:ident| $body:expr) => {{
+        let h: &mut Held = $held;
+        // SAFETY: a ready context's model was written by `dr_init`; no
+        // reference to it is mutable (calls only read the model).
+        let $m = match unsafe { &*ptr::addr_of!((*h.ctx).model) } {
+            Ok(m) => m,
+            // Unreachable: a context is ready only with a loaded model.
+            Err(e) => return Err(*e),
+        };
+        // The workspace from the caller's pointer: stays valid for a
+        // context moved by `memcpy`.
+        let ws = h.ctx.cast::<u8>().wrapping_add(WS_OFFSET);
         if $m.is_int8() {
             // SAFETY: `dr_init` checked the memory holds an `Int8Workspace`
-            // at `ws` (aligned, initialised) for an int8 model; the context
-            // is borrowed mutably, so nothing else uses the workspace.
-            let $w = unsafe { &mut *e.ws.cast::<Int8Workspace>() };
+            // at WS_OFFSET (aligned, initialised) for an int8 model, and
+            // the busy flag is held, so no other call uses the workspace;
+            // it lies after the header, disjoint from every other reference.
+            let $w = unsafe { &mut *ws.cast::<Int8Workspace>() };
             $body
         } else {
             // SAFETY: as above, a `Workspace` for a float model.
-            let $w = unsafe { &mut *e.ws.cast::<Workspace>() };
+            let $w = unsafe { &mut *ws.cast::<Workspace>() };
             $body
         }
     }};
 }
 
-impl Engine {
+impl Held {
+    fn last_speed(&self) -> f32 {
+        // SAFETY: a ready context's field, written by `dr_init`; the busy
+        // flag makes this call its only user.
+        unsafe { ptr::addr_of!((*self.ctx).last_speed).read() }
+    }
+
+    fn set_last_speed(&mut self, v: f32) {
+        // SAFETY: as `last_speed`.
+        unsafe { ptr::addr_of_mut!((*self.ctx).last_speed).write(v) }
+    }
+
     /// The safety rule: after any failed stage (the core's or this
     /// crate's argument checks) no stage returns a plan until a perception
     /// succeeds.
-    fn invalidate(&mut self) {
-        with_ws!(self, |_m, w| w.invalidate())
+    fn invalidate(&mut self) -> Result<(), Error> {
+        with_ws!(self, |_m, w| {
+            w.invalidate();
+            Ok(())
+        })
     }
 
     fn perception(&mut self, raster: &[u8], ego: &EgoStatus) -> Result<(), Error> {
@@ -341,6 +415,8 @@ pub extern "C" fn dr_status_str(status: dr_status) -> *const c_char {
         DR_ERR_NON_FINITE_OUTPUT => b"network output not finite or out of range\0",
         DR_ERR_SCENE_INVALID => b"scene blob invalid\0",
         DR_ERR_INTERNAL => b"internal error\0",
+        DR_ERR_OVERLAP => b"weights, raster or output overlap the context memory\0",
+        DR_ERR_BUSY => b"context in use by another call\0",
         _ => b"unknown status\0",
     };
     s.as_ptr().cast()
@@ -396,10 +472,59 @@ pub extern "C" fn dr_context_size() -> usize {
     max(context_bytes(false), context_bytes(true))
 }
 
+/// The `len` bytes at `p` as a slice, or `None` when no object can be that
+/// long: above `isize::MAX` (`PTRDIFF_MAX`) bytes or wrapping the address
+/// space (the precondition of `slice::from_raw_parts`, checked before any
+/// slice is made).
+///
+/// # Safety
+/// `p` is non-NULL and, if the length passes, valid for `len` reads for `'a`.
+unsafe fn bytes_at<'a>(p: *const u8, len: usize) -> Option<&'a [u8]> {
+    if len > isize::MAX as usize || p.addr().checked_add(len).is_none() {
+        return None;
+    }
+    // SAFETY: non-NULL, a possible object size, readable per the contract.
+    Some(unsafe { core::slice::from_raw_parts(p, len) })
+}
+
+/// Whether the byte ranges `[a, a + a_len)` and `[b, b + b_len)` share a byte.
+fn overlaps(a: usize, a_len: usize, b: usize, b_len: usize) -> bool {
+    a_len != 0 && b_len != 0 && a < b.saturating_add(b_len) && b < a.saturating_add(a_len)
+}
+
+/// Loads `weights` into `*dst` (as `Result`, so the callee can build it in
+/// place) and returns whether the model is on the int8 path.
+///
+/// # Safety
+/// `dst` is valid for writing a `Result<Model, Error>` (the old value is
+/// not dropped).
+#[inline(never)]
+unsafe fn load_into(
+    dst: *mut Result<Model<'static>, Error>,
+    weights: &'static [u8],
+) -> Result<bool, dr_status> {
+    // Called through an opaque pointer: inlined here, `from_bytes` brings
+    // its model-sized stack slots (one per dtype) into this frame.
+    let from_bytes: fn(&'static [u8]) -> Result<Model<'static>, Error> = Model::from_bytes;
+    // Written straight into the context: the return slot is `dst` (no
+    // model-sized temporary in this frame).
+    // SAFETY: per the contract.
+    unsafe { dst.write(core::hint::black_box(from_bytes)(weights)) };
+    // SAFETY: just written.
+    match unsafe { &*dst } {
+        Ok(model) => Ok(model.is_int8()),
+        Err(e) => Err(status_of(e)),
+    }
+}
+
 /// Bytes of memory `dr_init` needs for a context over this weight blob
 /// (smaller than `dr_context_size()` for int8 weights). Validates the blob
 /// as `dr_init` does and returns its status; `*size` (required) receives
-/// the size on `DR_OK`.
+/// the size on `DR_OK`. Errors in this order: `weights` (NULL; a length
+/// above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), the blob, then `size`
+/// (NULL, misaligned).
+///
+/// Stack: see `dr_init` (the same blob validation).
 ///
 /// # Safety
 /// `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
@@ -410,22 +535,26 @@ pub unsafe extern "C" fn dr_context_size_for(
     weights_len: usize,
     size: *mut usize,
 ) -> dr_status {
-    if weights.is_null() || size.is_null() {
+    if weights.is_null() {
+        return DR_ERR_NULL_POINTER;
+    }
+    // SAFETY: non-NULL and valid for `weights_len` reads per the contract.
+    let Some(bytes) = (unsafe { bytes_at(weights, weights_len) }) else {
+        return DR_ERR_WEIGHTS_INVALID;
+    };
+    let int8 = match Model::from_bytes(bytes) {
+        Ok(model) => model.is_int8(),
+        Err(e) => return status_of(&e),
+    };
+    if size.is_null() {
         return DR_ERR_NULL_POINTER;
     }
     if !size.is_aligned() {
         return DR_ERR_MISALIGNED;
     }
-    // SAFETY: non-NULL and valid for `weights_len` reads per the contract.
-    let bytes = unsafe { core::slice::from_raw_parts(weights, weights_len) };
-    match Model::from_bytes(bytes) {
-        Ok(model) => {
-            // SAFETY: non-NULL, aligned, writable per the contract.
-            unsafe { size.write(context_bytes(model.is_int8())) };
-            DR_OK
-        }
-        Err(e) => status_of(&e),
-    }
+    // SAFETY: non-NULL, aligned, writable per the contract.
+    unsafe { size.write(context_bytes(int8)) };
+    DR_OK
 }
 
 /// Alignment (bytes) that memory for a context needs.
@@ -437,10 +566,21 @@ pub extern "C" fn dr_context_align() -> usize {
 /// Initialises a context in `mem` (`mem_len` ≥ `dr_context_size()` bytes
 /// or `dr_context_size_for(weights)`, aligned to `dr_context_align()`) for
 /// the weight blob `weights` (F32, F16 or I8), which is read in place: it
-/// must stay valid and unchanged while the context is used. On success `*out` = the context (at `mem`); on failure `*out` =
-/// NULL, and if `mem` itself was usable the memory is marked so that later
-/// calls on it return `DR_ERR_INIT_FAILED`. Initialising a context again is
-/// allowed (it forgets the previous model).
+/// must stay valid and unchanged while the context is used, and must not
+/// overlap the `mem_len` bytes at `mem` (`DR_ERR_OVERLAP`). On success
+/// `*out` = the context (at `mem`); on failure `*out` = NULL, and if `mem`
+/// itself was usable the memory is marked so that later calls on it return
+/// `DR_ERR_INIT_FAILED`. Initialising a context again is allowed (it
+/// forgets the previous model; `DR_ERR_BUSY` while a call runs on it).
+///
+/// Errors in this order: `mem` (NULL, misaligned, `mem_len` below the
+/// context header: `DR_ERR_MEMORY_TOO_SMALL`), `weights` (NULL; a length
+/// above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), `DR_ERR_OVERLAP`,
+/// `DR_ERR_BUSY`, the blob (`DR_ERR_WEIGHTS_*`), `mem_len` below the blob's
+/// need, then `out` (NULL, misaligned; `*out` is set to NULL first whenever
+/// `out` is usable).
+///
+/// Stack: STACK_INIT
 ///
 /// # Safety
 /// `mem` is NULL or valid for `mem_len` bytes of writes; `weights` is NULL
@@ -454,105 +594,118 @@ pub unsafe extern "C" fn dr_init(
     weights_len: usize,
     out: *mut *mut dr_context,
 ) -> dr_status {
-    if out.is_null() {
-        return DR_ERR_NULL_POINTER;
-    }
-    if !out.is_aligned() {
-        return DR_ERR_MISALIGNED;
-    }
-    // SAFETY: `out` is non-NULL, aligned, and valid per the contract.
-    unsafe { out.write(ptr::null_mut()) };
-    if mem.is_null() {
-        return DR_ERR_NULL_POINTER;
-    }
-    let ctx = mem.cast::<dr_context>();
-    if mem_len < size_of::<dr_context>() {
-        return DR_ERR_MEMORY_TOO_SMALL;
-    }
-    if !mem.addr().is_multiple_of(CONTEXT_ALIGN) {
-        return DR_ERR_MISALIGNED;
-    }
-    // From here on `mem` holds a context: mark it poisoned until the end.
-    // SAFETY: `ctx` is aligned and valid for size_of::<dr_context>() bytes.
-    unsafe {
-        ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_POISONED);
-    }
-    let loaded = if weights.is_null() {
-        Err(DR_ERR_NULL_POINTER)
+    let out_status = if out.is_null() {
+        DR_ERR_NULL_POINTER
+    } else if !out.is_aligned() {
+        DR_ERR_MISALIGNED
     } else {
-        // SAFETY: `weights` is non-NULL and valid for `weights_len` reads for
-        // the context's lifetime (the caller's contract, documented above);
-        // the model field lies inside the checked memory.
-        unsafe {
-            load_into(
-                ptr::addr_of_mut!((*ctx).engine.model),
-                core::slice::from_raw_parts(weights, weights_len),
-            )
-        }
+        // SAFETY: `out` is non-NULL, aligned, and valid per the contract.
+        unsafe { out.write(ptr::null_mut()) };
+        DR_OK
     };
-    let status = match loaded {
-        Ok(int8) if mem_len >= context_bytes(int8) => {
-            // SAFETY: `mem` is valid for `context_bytes(int8)` ≥ WS_OFFSET +
-            // the workspace's size (checked above), aligned to CONTEXT_ALIGN,
-            // so `ws` is aligned for either workspace.
-            let ws = unsafe { mem.cast::<u8>().add(WS_OFFSET) };
-            // SAFETY: every field lies inside the checked memory; each is
-            // written in place (the workspaces' all-zero constants compile
-            // to a memset: no stack temporary of their size).
-            unsafe {
-                if int8 {
-                    ws.cast::<Int8Workspace>().write(EMPTY_WS_INT8);
-                } else {
-                    ws.cast::<Workspace>().write(EMPTY_WS);
-                }
-                ptr::addr_of_mut!((*ctx).engine.ws).write(ws);
-                ptr::addr_of_mut!((*ctx).last_speed).write(f32::NAN);
-            }
-            DR_OK
-        }
-        Ok(_) => DR_ERR_MEMORY_TOO_SMALL,
-        Err(status) => status,
-    };
-    // SAFETY: as above. On failure the engine is never read (the magic
-    // stays MAGIC_POISONED).
-    unsafe {
-        ptr::addr_of_mut!((*ctx).init_status).write(status);
-        if status == DR_OK {
-            ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_READY);
-            out.write(ctx);
-        }
+    // SAFETY: the contract is this function's.
+    let status = unsafe { init_in(mem, mem_len, weights, weights_len, out_status) };
+    if status == DR_OK {
+        // SAFETY: usable (`out_status` is DR_OK).
+        unsafe { out.write(mem.cast()) };
     }
     status
 }
 
-/// Loads `weights` straight into `*dst` and returns whether the model is
-/// on the int8 path.
+/// `dr_init` but the output pointer; `out_status` is its check's result.
 ///
 /// # Safety
-/// `dst` is valid for writing a `Model` (the old value is not dropped).
-unsafe fn load_into(dst: *mut Model<'static>, weights: &'static [u8]) -> Result<bool, dr_status> {
-    // Called through an opaque pointer: inlined here, `from_bytes` brings
-    // its model-sized stack slots (one per dtype) into this frame, and
-    // `dr_init` must run on a 64 KiB thread (ffi/tests/api.rs).
-    let from_bytes: fn(&'static [u8]) -> Result<Model<'static>, Error> = Model::from_bytes;
-    // Matched, not mapped: `map_err` would make a second model-sized slot.
-    match core::hint::black_box(from_bytes)(weights) {
-        Ok(model) => {
-            let int8 = model.is_int8();
-            // SAFETY: per the contract.
-            unsafe { dst.write(model) };
-            Ok(int8)
-        }
-        Err(e) => Err(status_of(&e)),
+/// As `dr_init`.
+unsafe fn init_in(
+    mem: *mut core::ffi::c_void,
+    mem_len: usize,
+    weights: *const u8,
+    weights_len: usize,
+    out_status: dr_status,
+) -> dr_status {
+    if mem.is_null() {
+        return DR_ERR_NULL_POINTER;
     }
+    if !mem.addr().is_multiple_of(CONTEXT_ALIGN) {
+        return DR_ERR_MISALIGNED;
+    }
+    if mem_len < size_of::<dr_context>() {
+        return DR_ERR_MEMORY_TOO_SMALL;
+    }
+    let ctx = mem.cast::<dr_context>();
+    let weights_status = if weights.is_null() {
+        DR_ERR_NULL_POINTER
+    } else if weights_len > isize::MAX as usize || weights.addr().checked_add(weights_len).is_none()
+    {
+        DR_ERR_WEIGHTS_INVALID
+    } else {
+        DR_OK
+    };
+    // Weights inside the context memory would be overwritten by the
+    // workspace (and the model's views with them): refuse before writing.
+    if weights_status == DR_OK && overlaps(weights.addr(), weights_len, mem.addr(), mem_len) {
+        return DR_ERR_OVERLAP;
+    }
+    // SAFETY: aligned and valid for size_of::<dr_context>() bytes; a
+    // volatile read because the memory may never have been written by Rust.
+    let magic = unsafe { ptr::addr_of!((*ctx).magic).read_volatile() };
+    if magic == MAGIC_READY {
+        // Re-initialising: not while a call runs on the context. The flag
+        // stays set until the end (rewritten below).
+        // SAFETY: a ready context.
+        if let Err(s) = unsafe { acquire(ctx) } {
+            return s;
+        }
+    }
+    // From here on `mem` holds a context: mark it poisoned until the end.
+    // SAFETY: `ctx` is aligned and valid for size_of::<dr_context>() bytes.
+    unsafe { ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_POISONED) };
+    if weights_status != DR_OK {
+        return weights_status;
+    }
+    // SAFETY: `weights` is non-NULL, of a possible length (checked) and
+    // valid for `weights_len` reads for the context's lifetime (the caller's
+    // contract, documented above).
+    let Some(bytes) = (unsafe { bytes_at(weights, weights_len) }) else {
+        return DR_ERR_WEIGHTS_INVALID;
+    };
+    // SAFETY: the model field lies inside the checked memory.
+    let int8 = match unsafe { load_into(ptr::addr_of_mut!((*ctx).model), bytes) } {
+        Ok(int8) => int8,
+        Err(s) => return s,
+    };
+    if mem_len < context_bytes(int8) {
+        return DR_ERR_MEMORY_TOO_SMALL;
+    }
+    if out_status != DR_OK {
+        return out_status;
+    }
+    // SAFETY: `mem` is valid for `context_bytes(int8)` ≥ WS_OFFSET + the
+    // workspace's size (checked above), aligned to CONTEXT_ALIGN, so `ws`
+    // is aligned for either workspace. Each field is written in place (the
+    // workspaces' all-zero constants compile to a memset: no stack
+    // temporary of their size).
+    unsafe {
+        let ws = mem.cast::<u8>().add(WS_OFFSET);
+        if int8 {
+            ws.cast::<Int8Workspace>().write(EMPTY_WS_INT8);
+        } else {
+            ws.cast::<Workspace>().write(EMPTY_WS);
+        }
+        ptr::addr_of_mut!((*ctx).last_speed).write(f32::NAN);
+        ptr::addr_of_mut!((*ctx).busy).write(AtomicU32::new(0));
+        ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_READY);
+    }
+    DR_OK
 }
 
 /// Marks a context released: later calls on it return
 /// `DR_ERR_NOT_INITIALISED` until `dr_init` runs again. The memory (and the
-/// weights) may be freed afterwards. NULL is ignored.
+/// weights) may be freed afterwards. NULL is ignored; `DR_ERR_BUSY` (and
+/// nothing done) while a call runs on the context.
 ///
 /// # Safety
-/// `ctx` is NULL or a pointer `dr_init` produced, not used concurrently.
+/// `ctx` is NULL or a pointer `dr_init` produced.
 #[no_mangle]
 pub unsafe extern "C" fn dr_release(ctx: *mut dr_context) -> dr_status {
     if ctx.is_null() {
@@ -562,15 +715,26 @@ pub unsafe extern "C" fn dr_release(ctx: *mut dr_context) -> dr_status {
         return DR_ERR_MISALIGNED;
     }
     // SAFETY: a context pointer per the contract.
+    let magic = unsafe { ptr::addr_of!((*ctx).magic).read_volatile() };
+    if magic == MAGIC_READY {
+        // SAFETY: a ready context.
+        if let Err(s) = unsafe { acquire(ctx) } {
+            return s;
+        }
+    }
+    // SAFETY: a context pointer per the contract. The flag stays set: no
+    // call reads it on a released context, `dr_init` rewrites it.
     unsafe { ptr::addr_of_mut!((*ctx).magic).write_volatile(0) };
     DR_OK
 }
 
-/// The initialised context behind `ctx`, or why it is not one.
+/// The initialised context behind `ctx`, held for this call, or why it is
+/// not one (NULL, misaligned, not initialised, init failed, busy).
 ///
 /// # Safety
-/// `ctx` is NULL or valid for `dr_context_size()` bytes, not used concurrently.
-unsafe fn context<'a>(ctx: *mut dr_context) -> Result<&'a mut dr_context, dr_status> {
+/// `ctx` is NULL or valid for `dr_context_size_for` its blob bytes (a ready
+/// context) or for a `dr_context` (otherwise).
+unsafe fn hold(ctx: *mut dr_context) -> Result<Held, dr_status> {
     if ctx.is_null() {
         return Err(DR_ERR_NULL_POINTER);
     }
@@ -581,10 +745,50 @@ unsafe fn context<'a>(ctx: *mut dr_context) -> Result<&'a mut dr_context, dr_sta
     // never have been written by Rust (a never-initialised context).
     let magic = unsafe { ptr::addr_of!((*ctx).magic).read_volatile() };
     match magic {
-        // SAFETY: MAGIC_READY is only written after the whole context was.
-        MAGIC_READY => Ok(unsafe { &mut *ctx }),
+        MAGIC_READY => {
+            // SAFETY: MAGIC_READY is only written after the whole context was.
+            unsafe { acquire(ctx) }?;
+            Ok(Held { ctx })
+        }
         MAGIC_POISONED => Err(DR_ERR_INIT_FAILED),
         _ => Err(DR_ERR_NOT_INITIALISED),
+    }
+}
+
+/// Test hook (Rust only, not in the C header): runs `f` while `ctx` is held
+/// as by a running call, so that a test can call the API from inside and see
+/// `DR_ERR_BUSY` deterministically.
+///
+/// # Safety
+/// As any call on `ctx`.
+#[doc(hidden)]
+pub unsafe fn hold_for_test<R>(
+    ctx: *mut dr_context,
+    f: impl FnOnce() -> R,
+) -> Result<R, dr_status> {
+    // SAFETY: per the contract.
+    let _held = unsafe { hold(ctx) }?;
+    Ok(f())
+}
+
+impl Held {
+    /// Bytes of this context's memory (header + its path's workspace).
+    fn bytes(&self) -> usize {
+        // SAFETY: as `with_ws!`.
+        match unsafe { &*ptr::addr_of!((*self.ctx).model) } {
+            Ok(m) => context_bytes(m.is_int8()),
+            Err(_) => dr_context_size(),
+        }
+    }
+
+    /// `DR_ERR_OVERLAP` if `len` bytes at `p` share a byte with this
+    /// context's memory.
+    fn disjoint(&self, p: usize, len: usize) -> Result<(), dr_status> {
+        if overlaps(p, len, self.ctx.addr(), self.bytes()) {
+            Err(DR_ERR_OVERLAP)
+        } else {
+            Ok(())
+        }
     }
 }
 
@@ -601,8 +805,9 @@ unsafe fn raster_slice<'a>(raster: *const u8, raster_len: usize) -> Result<&'a [
     if raster_len != RASTER_LEN {
         return Err(DR_ERR_RASTER_LENGTH);
     }
-    // SAFETY: non-NULL, `raster_len` readable bytes per the contract.
-    Ok(unsafe { core::slice::from_raw_parts(raster, raster_len) })
+    // SAFETY: non-NULL, `raster_len` (a possible length) readable bytes per
+    // the contract.
+    unsafe { bytes_at(raster, raster_len) }.ok_or(DR_ERR_RASTER_LENGTH)
 }
 
 /// Reads the C ego status (NULL and alignment checked).
@@ -632,7 +837,7 @@ fn ego_of(e: &dr_ego_status) -> Result<EgoStatus, dr_status> {
     Ok(ego)
 }
 
-/// Plan options (NULL = defaults: one DDIM step).
+/// Plan options (NULL = defaults: one DDIM step), `ddim_steps` checked.
 ///
 /// # Safety
 /// `opts` is NULL or valid for reading a `dr_plan_options`.
@@ -645,9 +850,23 @@ unsafe fn read_opts(opts: *const dr_plan_options) -> Result<PlanOptions, dr_stat
     }
     // SAFETY: non-NULL, aligned, readable per the contract.
     let o = unsafe { opts.read() };
+    if !(1..=DR_MAX_STEPS).contains(&o.ddim_steps) {
+        return Err(DR_ERR_STEPS);
+    }
     Ok(PlanOptions {
         ddim_steps: o.ddim_steps as usize,
     })
+}
+
+/// `out`'s own check: NULL, misaligned.
+fn out_status(out: *mut dr_plan_output) -> Result<(), dr_status> {
+    if out.is_null() {
+        Err(DR_ERR_NULL_POINTER)
+    } else if !out.is_aligned() {
+        Err(DR_ERR_MISALIGNED)
+    } else {
+        Ok(())
+    }
 }
 
 /// The fallback's speed and flags for an ego status that may be invalid:
@@ -676,67 +895,80 @@ fn poses_of(t: &Trajectory) -> [dr_pose; DR_TRAJ_POSES] {
     out
 }
 
-/// The output of a successful plan, or `DR_ERR_NON_FINITE_OUTPUT` when the
-/// selected trajectory or any score is not finite.
-fn output_of(p: &Plan) -> Result<dr_plan_output, dr_status> {
+/// Writes a successful plan into `out` field by field (no output-sized
+/// temporary on the stack), or returns `DR_ERR_NON_FINITE_OUTPUT` without
+/// writing when the selected trajectory or any score is not finite.
+///
+/// # Safety
+/// `out` is non-NULL, aligned and valid for writing a `dr_plan_output`.
+unsafe fn write_plan(out: *mut dr_plan_output, p: &Plan) -> Result<(), dr_status> {
     if !p.trajectory().is_finite() || !p.scores.iter().all(|s| s.is_finite()) {
         return Err(DR_ERR_NON_FINITE_OUTPUT);
     }
-    let mut out = dr_plan_output {
-        candidates: [[dr_pose::default(); DR_TRAJ_POSES]; DR_NUM_CANDIDATES],
-        scores: p.scores,
-        selected: p.selected as u32,
-        steps: p.steps as u32,
-        flags: 0,
-        status: DR_OK,
-    };
-    for (o, t) in out.candidates.iter_mut().zip(p.candidates.iter()) {
-        *o = poses_of(t);
+    // SAFETY: per the contract; each field in place.
+    unsafe {
+        let c = ptr::addr_of_mut!((*out).candidates).cast::<[dr_pose; DR_TRAJ_POSES]>();
+        for (i, t) in p.candidates.iter().enumerate().take(DR_NUM_CANDIDATES) {
+            c.add(i).write(poses_of(t));
+        }
+        ptr::addr_of_mut!((*out).scores).write(p.scores);
+        ptr::addr_of_mut!((*out).selected).write(p.selected as u32);
+        ptr::addr_of_mut!((*out).steps).write(p.steps as u32);
+        ptr::addr_of_mut!((*out).flags).write(0);
+        ptr::addr_of_mut!((*out).status).write(DR_OK);
     }
-    Ok(out)
+    Ok(())
 }
 
-/// The fallback output: every candidate brakes to a stop along +x from
-/// `speed` (`diffrefiner::fallback::braking_trajectory`).
-fn fallback_output(status: dr_status, speed: f32, extra_flags: u32) -> dr_plan_output {
-    let poses = poses_of(&braking_trajectory(speed));
-    dr_plan_output {
-        candidates: [poses; DR_NUM_CANDIDATES],
-        scores: [0.0; DR_NUM_CANDIDATES],
-        selected: 0,
-        steps: 0,
-        flags: DR_FLAG_FALLBACK | extra_flags,
-        status,
-    }
-}
-
-/// Writes the plan or, on an error, the fallback into `out` (when usable)
-/// and returns the status.
+/// Writes the fallback into `out`: every candidate brakes to a stop along
+/// +x from `speed` (`diffrefiner::fallback::braking_trajectory`).
 ///
 /// # Safety
-/// `out` is NULL or valid for writing a `dr_plan_output`.
+/// As [`write_plan`].
+unsafe fn write_fallback(out: *mut dr_plan_output, status: dr_status, speed: (f32, u32)) {
+    let poses = poses_of(&braking_trajectory(speed.0));
+    // SAFETY: per the contract; each field in place.
+    unsafe {
+        let c = ptr::addr_of_mut!((*out).candidates).cast::<[dr_pose; DR_TRAJ_POSES]>();
+        for i in 0..DR_NUM_CANDIDATES {
+            c.add(i).write(poses);
+        }
+        ptr::addr_of_mut!((*out).scores).write([0.0; DR_NUM_CANDIDATES]);
+        ptr::addr_of_mut!((*out).selected).write(0);
+        ptr::addr_of_mut!((*out).steps).write(0);
+        ptr::addr_of_mut!((*out).flags).write(DR_FLAG_FALLBACK | speed.1);
+        ptr::addr_of_mut!((*out).status).write(status);
+    }
+}
+
+/// Writes the plan or, on an error, the fallback into `out` when it is
+/// usable (`out_ok`), and returns the status: the first error (the
+/// context's, an input's, `out`'s own), else the plan's output guard's.
+///
+/// # Safety
+/// `out` is NULL or valid for writing a `dr_plan_output`; `out_ok` is
+/// `Ok` only if it is non-NULL, aligned and disjoint from the context.
 unsafe fn finish(
     out: *mut dr_plan_output,
+    out_ok: Result<(), dr_status>,
     result: Result<Plan, dr_status>,
     speed: (f32, u32),
 ) -> dr_status {
-    let o = match result.and_then(|p| output_of(&p)) {
-        Ok(o) => o,
-        Err(status) => fallback_output(status, speed.0, speed.1),
+    let status = match (&result, out_ok) {
+        (&Err(s), _) | (Ok(_), Err(s)) => s,
+        (Ok(p), Ok(())) => {
+            // SAFETY: usable per the contract.
+            match unsafe { write_plan(out, p) } {
+                Ok(()) => return DR_OK,
+                Err(s) => s,
+            }
+        }
     };
-    if out.is_null() {
-        return if o.status == DR_OK {
-            DR_ERR_NULL_POINTER
-        } else {
-            o.status
-        };
+    if out_ok.is_ok() {
+        // SAFETY: usable per the contract.
+        unsafe { write_fallback(out, status, speed) };
     }
-    if !out.is_aligned() {
-        return DR_ERR_MISALIGNED;
-    }
-    // SAFETY: non-NULL, aligned, writable per the contract.
-    unsafe { out.write(o) };
-    o.status
+    status
 }
 
 // ------------------------------------------------------------------ planning
@@ -745,13 +977,23 @@ unsafe fn finish(
 /// steps (`opts` NULL = 1 step). `raster`: `DR_RASTER_LEN` bytes
 /// (channel-major [2][128][128]); `ego`: the ego status. Returns the status;
 /// `*out` (required) receives the plan, or on any error the braking
-/// fallback with `DR_FLAG_FALLBACK` (then the returned status is the error;
-/// a NULL `out` is `DR_ERR_NULL_POINTER` unless another error came first).
+/// fallback with `DR_FLAG_FALLBACK` (then the returned status is the error).
+///
+/// Errors in this order (the first one found is returned, and written to
+/// `*out` with the fallback whenever `out` is usable): the context (NULL,
+/// misaligned, not initialised, init failed, `DR_ERR_BUSY`), `raster`
+/// (NULL, length, `DR_ERR_OVERLAP` with the context memory), `ego` (NULL,
+/// misaligned, non-finite, out of range), `opts` (misaligned, steps), `out`
+/// (NULL, misaligned, overlapping the context memory), then the network's
+/// (`DR_ERR_NON_FINITE_OUTPUT`). Any error invalidates the context's stage
+/// outputs (`dr_refine` then fails until a `dr_perception` succeeds).
+///
+/// Stack: STACK_PLAN
 ///
 /// # Safety
-/// `ctx` is NULL or a context (not used concurrently by another thread);
-/// each other pointer is NULL or valid for its type (`raster` for
-/// `raster_len` bytes).
+/// `ctx` is NULL or a context; each other pointer is NULL or valid for its
+/// type (`raster` for `raster_len` bytes). One call at a time per context
+/// (a concurrent one gets `DR_ERR_BUSY`).
 #[no_mangle]
 pub unsafe extern "C" fn dr_plan(
     ctx: *mut dr_context,
@@ -764,26 +1006,32 @@ pub unsafe extern "C" fn dr_plan(
     // SAFETY: each helper's contract is this function's.
     let ego_c = unsafe { read_ego(ego) };
     let speed = fallback_speed(ego_c.as_ref().ok());
-    let result = unsafe { context(ctx) }.and_then(|c| {
+    let mut out_ok = out_status(out);
+    let result = unsafe { hold(ctx) }.and_then(|mut h| {
+        out_ok = out_ok.and_then(|()| h.disjoint(out.addr(), size_of::<dr_plan_output>()));
         let r = (|| {
             let raster = unsafe { raster_slice(raster, raster_len) }?;
+            h.disjoint(raster.as_ptr().addr(), raster.len())?;
             let ego = ego_of(&ego_c?)?;
+            h.set_last_speed(ego.velocity[0]);
             let opts = unsafe { read_opts(opts) }?;
-            c.last_speed = ego.velocity[0];
-            c.engine
-                .plan(raster, &ego, &opts)
-                .map_err(|e| status_of(&e))
+            out_ok?;
+            h.plan(raster, &ego, &opts).map_err(|e| status_of(&e))
         })();
         if r.is_err() {
-            c.engine.invalidate();
+            let _ = h.invalidate();
         }
         r
     });
-    // SAFETY: `out` per the contract.
-    unsafe { finish(out, result, speed) }
+    // SAFETY: `out` per the contract, `out_ok` checked.
+    unsafe { finish(out, out_ok, result, speed) }
 }
 
 /// Stage 1: perception of `raster` and `ego` (outputs kept in the context).
+/// Errors in this order: the context, `raster`, `ego` (as `dr_plan`); any
+/// error invalidates the context's stage outputs.
+///
+/// Stack: STACK_PERCEPTION
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -795,15 +1043,16 @@ pub unsafe extern "C" fn dr_perception(
     ego: *const dr_ego_status,
 ) -> dr_status {
     // SAFETY: each helper's contract is this function's.
-    let result = unsafe { context(ctx) }.and_then(|c| {
+    let result = unsafe { hold(ctx) }.and_then(|mut h| {
         let r = (|| {
             let raster = unsafe { raster_slice(raster, raster_len) }?;
+            h.disjoint(raster.as_ptr().addr(), raster.len())?;
             let ego = ego_of(&unsafe { read_ego(ego) }?)?;
-            c.last_speed = ego.velocity[0];
-            c.engine.perception(raster, &ego).map_err(|e| status_of(&e))
+            h.set_last_speed(ego.velocity[0]);
+            h.perception(raster, &ego).map_err(|e| status_of(&e))
         })();
         if r.is_err() {
-            c.engine.invalidate();
+            let _ = h.invalidate();
         }
         r
     });
@@ -814,14 +1063,17 @@ pub unsafe extern "C" fn dr_perception(
 }
 
 /// Stage 2: the proposal decoder on the context's perception outputs
-/// (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`).
+/// (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`, or after any
+/// failed call since). Errors: the context, then the stage's.
+///
+/// Stack: STACK_PROPOSAL
 ///
 /// # Safety
-/// `ctx` is NULL or a context, not used concurrently.
+/// `ctx` is NULL or a context; one call at a time (else `DR_ERR_BUSY`).
 #[no_mangle]
 pub unsafe extern "C" fn dr_proposal(ctx: *mut dr_context) -> dr_status {
     // SAFETY: the contract is this function's.
-    match unsafe { context(ctx) }.and_then(|c| c.engine.proposal().map_err(|e| status_of(&e))) {
+    match unsafe { hold(ctx) }.and_then(|mut h| h.proposal().map_err(|e| status_of(&e))) {
         Ok(()) => DR_OK,
         Err(s) => s,
     }
@@ -830,6 +1082,11 @@ pub unsafe extern "C" fn dr_proposal(ctx: *mut dr_context) -> dr_status {
 /// Stage 3: the refiner from the context's proposals (may run repeatedly);
 /// output and fallback as `dr_plan`, the fallback's speed being the last
 /// ego status given to this context (0 and `DR_FLAG_SPEED_ASSUMED` if none).
+/// Errors in this order: the context, `opts`, `out`, then the stage's
+/// (`DR_ERR_STAGE_ORDER`) and the network's; the fallback is written
+/// whenever `out` is usable.
+///
+/// Stack: STACK_REFINE
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -839,22 +1096,25 @@ pub unsafe extern "C" fn dr_refine(
     opts: *const dr_plan_options,
     out: *mut dr_plan_output,
 ) -> dr_status {
+    let mut speed = (0.0, DR_FLAG_SPEED_ASSUMED);
+    let mut out_ok = out_status(out);
     // SAFETY: each helper's contract is this function's.
-    let c = unsafe { context(ctx) };
-    let speed = match &c {
-        Ok(c) if c.last_speed.is_finite() => (c.last_speed, 0),
-        _ => (0.0, DR_FLAG_SPEED_ASSUMED),
-    };
-    let result = c.and_then(|c| {
-        let r = unsafe { read_opts(opts) }
-            .and_then(|opts| c.engine.refine(&opts).map_err(|e| status_of(&e)));
+    let result = unsafe { hold(ctx) }.and_then(|mut h| {
+        if h.last_speed().is_finite() {
+            speed = (h.last_speed(), 0);
+        }
+        out_ok = out_ok.and_then(|()| h.disjoint(out.addr(), size_of::<dr_plan_output>()));
+        let r = unsafe { read_opts(opts) }.and_then(|opts| {
+            out_ok?;
+            h.refine(&opts).map_err(|e| status_of(&e))
+        });
         if r.is_err() {
-            c.engine.invalidate();
+            let _ = h.invalidate();
         }
         r
     });
-    // SAFETY: `out` per the contract.
-    unsafe { finish(out, result, speed) }
+    // SAFETY: `out` per the contract, `out_ok` checked.
+    unsafe { finish(out, out_ok, result, speed) }
 }
 
 // ------------------------------------------------------------------ scene files
@@ -863,7 +1123,13 @@ pub unsafe extern "C" fn dr_refine(
 /// [2,128,128] and `ego` F32 [8] = vx, vy, ax, ay, command one-hot, as in
 /// `weights/demo/*.bin`): `*raster` points into `blob` (`*raster_len` =
 /// `DR_RASTER_LEN`), `*ego` receives the ego status. Every output is
-/// required; `DR_ERR_SCENE_INVALID` for any problem with the blob.
+/// required; `DR_ERR_SCENE_INVALID` for any problem with the blob (another
+/// dtype or shape of either tensor included). Errors in this order: `blob`
+/// (NULL; a length above `PTRDIFF_MAX` is `DR_ERR_SCENE_INVALID`), the
+/// blob's content, then `raster`, `raster_len`, `ego` (NULL, misaligned).
+/// Nothing is written on an error.
+///
+/// Stack: STACK_SCENE
 ///
 /// # Safety
 /// `blob` is NULL or valid for `blob_len` reads (and stays valid while
@@ -876,35 +1142,45 @@ pub unsafe extern "C" fn dr_scene_from_blob(
     raster_len: *mut usize,
     ego: *mut dr_ego_status,
 ) -> dr_status {
-    if blob.is_null() || raster.is_null() || raster_len.is_null() || ego.is_null() {
+    if blob.is_null() {
+        return DR_ERR_NULL_POINTER;
+    }
+    // SAFETY: non-NULL, `blob_len` readable bytes per the contract.
+    let Some(bytes) = (unsafe { bytes_at(blob, blob_len) }) else {
+        return DR_ERR_SCENE_INVALID;
+    };
+    let Ok((r, e)) = scene(bytes) else {
+        return DR_ERR_SCENE_INVALID;
+    };
+    if raster.is_null() || raster_len.is_null() || ego.is_null() {
         return DR_ERR_NULL_POINTER;
     }
     if !raster.is_aligned() || !raster_len.is_aligned() || !ego.is_aligned() {
         return DR_ERR_MISALIGNED;
     }
-    // SAFETY: non-NULL, `blob_len` readable bytes per the contract.
-    let bytes = unsafe { core::slice::from_raw_parts(blob, blob_len) };
-    match scene(bytes) {
-        Ok((r, e)) => {
-            // SAFETY: non-NULL, aligned, writable per the contract.
-            unsafe {
-                raster.write(r.as_ptr());
-                raster_len.write(r.len());
-                ego.write(e);
-            }
-            DR_OK
-        }
-        Err(()) => DR_ERR_SCENE_INVALID,
+    // SAFETY: non-NULL, aligned, writable per the contract.
+    unsafe {
+        raster.write(r.as_ptr());
+        raster_len.write(r.len());
+        ego.write(e);
     }
+    DR_OK
 }
 
 fn scene(bytes: &[u8]) -> Result<(&[u8], dr_ego_status), ()> {
     let blob = Blob::parse(bytes).map_err(|_| ())?;
     let raster = blob.tensor("raster").map_err(|_| ())?;
+    // The raster is I8 (the planner's bytes): another dtype of the same
+    // shape would give another byte length.
+    raster.expect_dtype(DType::I8).map_err(|_| ())?;
     raster
         .shape_check(&[RASTER_CHANNELS, RASTER_H, RASTER_W])
         .map_err(|_| ())?;
+    if raster.bytes().len() != RASTER_LEN {
+        return Err(());
+    }
     let ego = blob.tensor("ego").map_err(|_| ())?;
+    ego.expect_dtype(DType::F32).map_err(|_| ())?;
     ego.shape_check(&[diffrefiner::config::EGO_STATUS_LEN])
         .map_err(|_| ())?;
     let mut f = [0.0f32; diffrefiner::config::EGO_STATUS_LEN];

@@ -288,6 +288,13 @@ fn stages_check_their_order() {
         );
         assert_eq!(dr_refine(ctx, null(), &mut out), DR_ERR_STAGE_ORDER);
         assert_fallback(&out, DR_ERR_STAGE_ORDER, ego.velocity[0], false);
+        // The failed refine invalidated the perception (issue 17.1): the
+        // proposal needs a new one.
+        assert_eq!(dr_proposal(ctx), DR_ERR_STAGE_ORDER);
+        assert_eq!(
+            dr_perception(ctx, raster.as_ptr(), raster.len(), &ego),
+            DR_OK
+        );
         assert_eq!(dr_proposal(ctx), DR_OK);
         for steps in [1, 2] {
             let opts = dr_plan_options { ddim_steps: steps };
