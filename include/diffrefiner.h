@@ -43,7 +43,11 @@
 
 // Opaque planning context, placed by `dr_init` in caller memory of
 // `dr_context_size()` bytes (or `dr_context_size_for(weights)`) aligned to
-// `dr_context_align()`.
+// `dr_context_align()`. Relocatable: it holds no pointer into its own
+// memory (every call derives the workspace from the `ctx` it is given), so
+// an initialised context copied byte for byte (`memcpy`) to other memory of
+// the same size and alignment, while no call runs on it, is a context
+// there; the old memory is then never touched and may be freed.
 typedef struct dr_context dr_context;
 
 // Result of every `dr_*` call: `DR_OK` (0) or one of the `DR_ERR_*` codes.
@@ -151,6 +155,16 @@ typedef struct {
 // An internal shape error (unreachable; reported instead of panicking).
 #define DR_ERR_INTERNAL 16
 
+// Memory ranges overlap that must not: the weights and the context memory
+// (`dr_init`), or the raster or `out` and the context memory (`dr_plan`,
+// `dr_perception`, `dr_refine`).
+#define DR_ERR_OVERLAP 17
+
+// Another call is running on this context (another thread, or an
+// interrupt handler): one context serves one call at a time. Nothing was
+// done; the output (if usable) holds the fallback.
+#define DR_ERR_BUSY 18
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
@@ -173,12 +187,19 @@ size_t dr_context_size(void);
 // Bytes of memory `dr_init` needs for a context over this weight blob
 // (smaller than `dr_context_size()` for int8 weights). Validates the blob
 // as `dr_init` does and returns its status; `*size` (required) receives
-// the size on `DR_OK`.
+// the size on `DR_OK`. Errors in this order: `weights` (NULL; a length
+// above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), the blob, then `size`
+// (NULL, misaligned).
+//
+// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 60 KiB for any blob in the release build (as `dr_init`);
+// 56 KiB (F32, F16) / 64 KiB (I8) in the test profile.
 //
 // # Safety
 // `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
 // NULL or valid for writing a `size_t`.
-dr_status dr_context_size_for(const uint8_t *weights, size_t weights_len, size_t *size);
+dr_status dr_context_size_for(const uint8_t *weights,
+                              size_t weights_len,
+                              size_t *size);
 
 // Alignment (bytes) that memory for a context needs.
 size_t dr_context_align(void);
@@ -186,10 +207,25 @@ size_t dr_context_align(void);
 // Initialises a context in `mem` (`mem_len` ≥ `dr_context_size()` bytes
 // or `dr_context_size_for(weights)`, aligned to `dr_context_align()`) for
 // the weight blob `weights` (F32, F16 or I8), which is read in place: it
-// must stay valid and unchanged while the context is used. On success `*out` = the context (at `mem`); on failure `*out` =
-// NULL, and if `mem` itself was usable the memory is marked so that later
-// calls on it return `DR_ERR_INIT_FAILED`. Initialising a context again is
-// allowed (it forgets the previous model).
+// must stay valid and unchanged while the context is used, and must not
+// overlap the `mem_len` bytes at `mem` (`DR_ERR_OVERLAP`). On success
+// `*out` = the context (at `mem`); on failure `*out` = NULL, and if `mem`
+// itself was usable the memory is marked so that later calls on it return
+// `DR_ERR_INIT_FAILED`. Initialising a context again is allowed (it
+// forgets the previous model; `DR_ERR_BUSY` while a call runs on it).
+//
+// Errors in this order: `mem` (NULL, misaligned, `mem_len` below the
+// context header: `DR_ERR_MEMORY_TOO_SMALL`), `weights` (NULL; a length
+// above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), `DR_ERR_OVERLAP`,
+// `DR_ERR_BUSY`, the blob (`DR_ERR_WEIGHTS_*`), `mem_len` below the blob's
+// need, then `out` (NULL, misaligned; `*out` is set to NULL first whenever
+// `out` is usable).
+//
+// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on, checked by ffi/tests/hostile.rs and
+// scripts/test-ffi-misuse.sh): 60 KiB for any blob in the release build;
+// 48 KiB (F32, F16) / 56 KiB (I8) in the test profile. Cortex-M7: not
+// measured through the C ABI (the firmware loads the model through the
+// core, outside its metered 16 KiB plan budget).
 //
 // # Safety
 // `mem` is NULL or valid for `mem_len` bytes of writes; `weights` is NULL
@@ -203,23 +239,38 @@ dr_status dr_init(void *mem,
 
 // Marks a context released: later calls on it return
 // `DR_ERR_NOT_INITIALISED` until `dr_init` runs again. The memory (and the
-// weights) may be freed afterwards. NULL is ignored.
+// weights) may be freed afterwards. NULL is ignored; `DR_ERR_BUSY` (and
+// nothing done) while a call runs on the context.
 //
 // # Safety
-// `ctx` is NULL or a pointer `dr_init` produced, not used concurrently.
+// `ctx` is NULL or a pointer `dr_init` produced.
 dr_status dr_release(dr_context *ctx);
 
 // Plans one scene: perception → proposals → `opts->ddim_steps` refiner
 // steps (`opts` NULL = 1 step). `raster`: `DR_RASTER_LEN` bytes
 // (channel-major [2][128][128]); `ego`: the ego status. Returns the status;
 // `*out` (required) receives the plan, or on any error the braking
-// fallback with `DR_FLAG_FALLBACK` (then the returned status is the error;
-// a NULL `out` is `DR_ERR_NULL_POINTER` unless another error came first).
+// fallback with `DR_FLAG_FALLBACK` (then the returned status is the error).
+//
+// Errors in this order (the first one found is returned, and written to
+// `*out` with the fallback whenever `out` is usable): the context (NULL,
+// misaligned, not initialised, init failed, `DR_ERR_BUSY`), `raster`
+// (NULL, length, `DR_ERR_OVERLAP` with the context memory), `ego` (NULL,
+// misaligned, non-finite, out of range), `opts` (misaligned, steps), `out`
+// (NULL, misaligned, overlapping the context memory), then the network's
+// (`DR_ERR_NON_FINITE_OUTPUT`). Any error invalidates the context's stage
+// outputs (`dr_refine` then fails until a `dr_perception` succeeds).
+//
+// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
+// in the release build, 44 KiB in the test profile (the int8 path's x86_64
+// SIMD kernels keep work arrays on the stack). Cortex-M7 (thumbv7em,
+// release, int8, 1 step, through the core): 15 328 B peak from reset in the
+// firmware, 4 632 B of it its own frames (docs/EMBEDDED.md).
 //
 // # Safety
-// `ctx` is NULL or a context (not used concurrently by another thread);
-// each other pointer is NULL or valid for its type (`raster` for
-// `raster_len` bytes).
+// `ctx` is NULL or a context; each other pointer is NULL or valid for its
+// type (`raster` for `raster_len` bytes). One call at a time per context
+// (a concurrent one gets `DR_ERR_BUSY`).
 dr_status dr_plan(dr_context *ctx,
                   const uint8_t *raster,
                   size_t raster_len,
@@ -228,6 +279,10 @@ dr_status dr_plan(dr_context *ctx,
                   dr_plan_output *out);
 
 // Stage 1: perception of `raster` and `ego` (outputs kept in the context).
+// Errors in this order: the context, `raster`, `ego` (as `dr_plan`); any
+// error invalidates the context's stage outputs.
+//
+// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 32 KiB (release and test profile).
 //
 // # Safety
 // As `dr_plan`.
@@ -237,25 +292,44 @@ dr_status dr_perception(dr_context *ctx,
                         const dr_ego_status *ego);
 
 // Stage 2: the proposal decoder on the context's perception outputs
-// (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`).
+// (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`, or after any
+// failed call since). Errors: the context, then the stage's.
+//
+// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
+// profile).
 //
 // # Safety
-// `ctx` is NULL or a context, not used concurrently.
+// `ctx` is NULL or a context; one call at a time (else `DR_ERR_BUSY`).
 dr_status dr_proposal(dr_context *ctx);
 
 // Stage 3: the refiner from the context's proposals (may run repeatedly);
 // output and fallback as `dr_plan`, the fallback's speed being the last
 // ego status given to this context (0 and `DR_FLAG_SPEED_ASSUMED` if none).
+// Errors in this order: the context, `opts`, `out`, then the stage's
+// (`DR_ERR_STAGE_ORDER`) and the network's; the fallback is written
+// whenever `out` is usable.
+//
+// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
+// profile).
 //
 // # Safety
 // As `dr_plan`.
-dr_status dr_refine(dr_context *ctx, const dr_plan_options *opts, dr_plan_output *out);
+dr_status dr_refine(dr_context *ctx,
+                    const dr_plan_options *opts,
+                    dr_plan_output *out);
 
 // Reads a scene input blob (the weight format with tensors `raster` I8
 // [2,128,128] and `ego` F32 [8] = vx, vy, ax, ay, command one-hot, as in
 // `weights/demo/*.bin`): `*raster` points into `blob` (`*raster_len` =
 // `DR_RASTER_LEN`), `*ego` receives the ego status. Every output is
-// required; `DR_ERR_SCENE_INVALID` for any problem with the blob.
+// required; `DR_ERR_SCENE_INVALID` for any problem with the blob (another
+// dtype or shape of either tensor included). Errors in this order: `blob`
+// (NULL; a length above `PTRDIFF_MAX` is `DR_ERR_SCENE_INVALID`), the
+// blob's content, then `raster`, `raster_len`, `ego` (NULL, misaligned).
+// Nothing is written on an error.
+//
+// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 16 KiB, the smallest thread stack (as `dr_version`,
+// `dr_status_str`, `dr_context_size`, `dr_context_align`, `dr_release`).
 //
 // # Safety
 // `blob` is NULL or valid for `blob_len` reads (and stays valid while

@@ -492,30 +492,32 @@ fn overlaps(a: usize, a_len: usize, b: usize, b_len: usize) -> bool {
     a_len != 0 && b_len != 0 && a < b.saturating_add(b_len) && b < a.saturating_add(a_len)
 }
 
-/// Loads `weights` into `*dst` (as `Result`, so the callee can build it in
-/// place) and returns whether the model is on the int8 path.
+/// Loads `weights` into `*dst` and returns whether the model is on the
+/// int8 path.
 ///
 /// # Safety
-/// `dst` is valid for writing a `Result<Model, Error>` (the old value is
-/// not dropped).
+/// `dst` is valid and aligned for writing a `Result<Model, Error>` (any
+/// old bytes: neither type has drop glue, the assignment drops nothing).
 #[inline(never)]
 unsafe fn load_into(
     dst: *mut Result<Model<'static>, Error>,
     weights: &'static [u8],
 ) -> Result<bool, dr_status> {
-    // Called through an opaque pointer: inlined here, `from_bytes` brings
-    // its model-sized stack slots (one per dtype) into this frame.
-    let from_bytes: fn(&'static [u8]) -> Result<Model<'static>, Error> = Model::from_bytes;
-    // Written straight into the context: the return slot is `dst` (no
-    // model-sized temporary in this frame).
+    // `from_bytes` is not inlined (its model-sized slots, one per dtype,
+    // stay in its own frame), and its result is assigned to the place
+    // `*dst`: the call's return slot is the context memory itself, no
+    // model-sized temporary in this frame (`ptr::write` would pass the
+    // value through one).
     // SAFETY: per the contract.
-    unsafe { dst.write(core::hint::black_box(from_bytes)(weights)) };
+    unsafe { *dst = Model::from_bytes(weights) };
     // SAFETY: just written.
     match unsafe { &*dst } {
         Ok(model) => Ok(model.is_int8()),
         Err(e) => Err(status_of(e)),
     }
 }
+
+const _: () = assert!(!core::mem::needs_drop::<Result<Model<'static>, Error>>());
 
 /// Bytes of memory `dr_init` needs for a context over this weight blob
 /// (smaller than `dr_context_size()` for int8 weights). Validates the blob
@@ -524,7 +526,8 @@ unsafe fn load_into(
 /// above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), the blob, then `size`
 /// (NULL, misaligned).
 ///
-/// Stack: see `dr_init` (the same blob validation).
+/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 60 KiB for any blob in the release build (as `dr_init`);
+/// 56 KiB (F32, F16) / 64 KiB (I8) in the test profile.
 ///
 /// # Safety
 /// `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
@@ -580,7 +583,11 @@ pub extern "C" fn dr_context_align() -> usize {
 /// need, then `out` (NULL, misaligned; `*out` is set to NULL first whenever
 /// `out` is usable).
 ///
-/// Stack: STACK_INIT
+/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on, checked by ffi/tests/hostile.rs and
+/// scripts/test-ffi-misuse.sh): 60 KiB for any blob in the release build;
+/// 48 KiB (F32, F16) / 56 KiB (I8) in the test profile. Cortex-M7: not
+/// measured through the C ABI (the firmware loads the model through the
+/// core, outside its metered 16 KiB plan budget).
 ///
 /// # Safety
 /// `mem` is NULL or valid for `mem_len` bytes of writes; `weights` is NULL
@@ -669,7 +676,7 @@ unsafe fn init_in(
     let Some(bytes) = (unsafe { bytes_at(weights, weights_len) }) else {
         return DR_ERR_WEIGHTS_INVALID;
     };
-    // SAFETY: the model field lies inside the checked memory.
+    // SAFETY: the model field lies inside the checked memory, aligned.
     let int8 = match unsafe { load_into(ptr::addr_of_mut!((*ctx).model), bytes) } {
         Ok(int8) => int8,
         Err(s) => return s,
@@ -988,7 +995,11 @@ unsafe fn finish(
 /// (`DR_ERR_NON_FINITE_OUTPUT`). Any error invalidates the context's stage
 /// outputs (`dr_refine` then fails until a `dr_perception` succeeds).
 ///
-/// Stack: STACK_PLAN
+/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
+/// in the release build, 44 KiB in the test profile (the int8 path's x86_64
+/// SIMD kernels keep work arrays on the stack). Cortex-M7 (thumbv7em,
+/// release, int8, 1 step, through the core): 15 328 B peak from reset in the
+/// firmware, 4 632 B of it its own frames (docs/EMBEDDED.md).
 ///
 /// # Safety
 /// `ctx` is NULL or a context; each other pointer is NULL or valid for its
@@ -1031,7 +1042,7 @@ pub unsafe extern "C" fn dr_plan(
 /// Errors in this order: the context, `raster`, `ego` (as `dr_plan`); any
 /// error invalidates the context's stage outputs.
 ///
-/// Stack: STACK_PERCEPTION
+/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 32 KiB (release and test profile).
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -1066,7 +1077,8 @@ pub unsafe extern "C" fn dr_perception(
 /// (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`, or after any
 /// failed call since). Errors: the context, then the stage's.
 ///
-/// Stack: STACK_PROPOSAL
+/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
+/// profile).
 ///
 /// # Safety
 /// `ctx` is NULL or a context; one call at a time (else `DR_ERR_BUSY`).
@@ -1086,7 +1098,8 @@ pub unsafe extern "C" fn dr_proposal(ctx: *mut dr_context) -> dr_status {
 /// (`DR_ERR_STAGE_ORDER`) and the network's; the fallback is written
 /// whenever `out` is usable.
 ///
-/// Stack: STACK_REFINE
+/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
+/// profile).
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -1129,7 +1142,8 @@ pub unsafe extern "C" fn dr_refine(
 /// blob's content, then `raster`, `raster_len`, `ego` (NULL, misaligned).
 /// Nothing is written on an error.
 ///
-/// Stack: STACK_SCENE
+/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 16 KiB, the smallest thread stack (as `dr_version`,
+/// `dr_status_str`, `dr_context_size`, `dr_context_align`, `dr_release`).
 ///
 /// # Safety
 /// `blob` is NULL or valid for `blob_len` reads (and stays valid while

@@ -723,3 +723,193 @@ fn every_status_code_has_its_own_string() {
         unknown.as_c_str()
     );
 }
+
+// ------------------------------------------------------------------ 10: stack
+
+/// The stack each entry point needs on x86_64 Linux in this (test) build:
+/// the thread stack size (`std::thread::Builder::stack_size`, i.e.
+/// `pthread_attr_setstacksize`) it runs on, as documented in
+/// include/diffrefiner.h and docs/FFI.md. Entry points not listed need
+/// less than the smallest thread stack (16 KiB, `PTHREAD_STACK_MIN`).
+const STACK_NEEDS: &[(&str, usize)] = &[
+    ("init_f32", 48 * KIB),
+    ("init_int8", 56 * KIB),
+    ("size_for_f32", 56 * KIB),
+    ("size_for_int8", 64 * KIB),
+    ("plan_f32", 16 * KIB),
+    ("plan_int8", 44 * KIB),
+    ("perception_f32", 16 * KIB),
+    ("perception_int8", 32 * KIB),
+    ("proposal_f32", 16 * KIB),
+    ("proposal_int8", 16 * KIB),
+    ("refine_f32", 16 * KIB),
+    ("refine_int8", 44 * KIB),
+    ("scene", 16 * KIB),
+    ("others", 16 * KIB),
+];
+
+const KIB: usize = 1024;
+const MIN_STACK: usize = 16 * KIB;
+
+/// The call of `case`, prepared here (weights, context, earlier stages on
+/// this thread's large stack), to run on a small one.
+fn stack_case(case: &str) -> Box<dyn FnOnce() + Send> {
+    let (name, dtype) = case.rsplit_once('_').unwrap_or((case, "f32"));
+    let w = if dtype == "int8" {
+        shipped_int8()
+    } else {
+        shipped()
+    };
+    let (raster, ego) = scene("left_turn");
+    let mem: &'static Mem = Box::leak(Box::new(Mem::new(0)));
+    let ctx = match name {
+        "plan" | "perception" | "proposal" | "refine" => init(mem, w) as usize,
+        _ => 0,
+    };
+    let c = move || ctx as *mut dr_context;
+    let (mem_at, mem_len) = (mem.ptr() as usize, mem.len());
+    unsafe {
+        if matches!(name, "proposal" | "refine") {
+            assert_eq!(
+                dr_perception(c(), raster.as_ptr(), raster.len(), &ego),
+                DR_OK
+            );
+        }
+        if name == "refine" {
+            assert_eq!(dr_proposal(c()), DR_OK);
+        }
+    }
+    let opts = dr_plan_options { ddim_steps: 5 };
+    match name {
+        "init" => Box::new(move || {
+            let mut ctx = null_mut();
+            let s = unsafe { dr_init(mem_at as *mut _, mem_len, w.as_ptr(), w.len(), &mut ctx) };
+            assert_eq!(s, DR_OK);
+        }),
+        "size_for" => Box::new(move || {
+            let mut n = 0;
+            assert_eq!(
+                unsafe { dr_context_size_for(w.as_ptr(), w.len(), &mut n) },
+                DR_OK
+            );
+        }),
+        "plan" => Box::new(move || {
+            let mut out = zero_output();
+            let s = unsafe { dr_plan(c(), raster.as_ptr(), raster.len(), &ego, &opts, &mut out) };
+            assert_eq!(s, DR_OK);
+        }),
+        "perception" => Box::new(move || {
+            let s = unsafe { dr_perception(c(), raster.as_ptr(), raster.len(), &ego) };
+            assert_eq!(s, DR_OK);
+        }),
+        "proposal" => Box::new(move || assert_eq!(unsafe { dr_proposal(c()) }, DR_OK)),
+        "refine" => Box::new(move || {
+            let mut out = zero_output();
+            assert_eq!(unsafe { dr_refine(c(), &opts, &mut out) }, DR_OK);
+        }),
+        "scene" => {
+            let bytes = std::fs::read(repo().join("weights/demo/curve.bin")).unwrap();
+            Box::new(move || {
+                let (mut r, mut len, mut e) = (null(), 0usize, dr_ego_status::default());
+                let s = unsafe {
+                    dr_scene_from_blob(bytes.as_ptr(), bytes.len(), &mut r, &mut len, &mut e)
+                };
+                assert_eq!(s, DR_OK);
+            })
+        }
+        "others" => {
+            let ctx = init(mem, w) as usize;
+            Box::new(move || unsafe {
+                let (mut a, mut b, mut d) = (0, 0, 0);
+                assert!(!dr_version(&mut a, &mut b, &mut d).is_null());
+                assert!(dr_context_size() > 0 && dr_context_align() > 0);
+                assert!(!dr_status_str(DR_ERR_BUSY).is_null());
+                assert_eq!(dr_release(ctx as *mut dr_context), DR_OK);
+            })
+        }
+        _ => panic!("unknown stack case {case}"),
+    }
+}
+
+/// Runs `case` in a child process (this test binary, re-executed) on a
+/// thread of `bytes` of stack: an overflow kills the child, not this
+/// harness. True when the call succeeded.
+fn runs_on(case: &str, bytes: usize) -> bool {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "stack_child", "--nocapture", "--test-threads=1"])
+        .env("DR_STACK_CASE", case)
+        .env("DR_STACK_BYTES", bytes.to_string())
+        .output()
+        .unwrap();
+    let ok =
+        out.status.success() && String::from_utf8_lossy(&out.stdout).contains("stack case done");
+    if !ok && std::env::var_os("DR_STACK_VERBOSE").is_some() {
+        eprintln!(
+            "{case} on {bytes}: {:?}\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    ok
+}
+
+/// The child side of `runs_on` (does nothing in a normal test run).
+#[test]
+fn stack_child() {
+    let Ok(case) = std::env::var("DR_STACK_CASE") else {
+        return;
+    };
+    let bytes: usize = std::env::var("DR_STACK_BYTES").unwrap().parse().unwrap();
+    let call = stack_case(&case);
+    std::thread::Builder::new()
+        .stack_size(bytes)
+        .spawn(call)
+        .unwrap()
+        .join()
+        .unwrap();
+    println!("stack case done");
+}
+
+#[test]
+fn entry_points_run_on_their_documented_stacks() {
+    for &(case, need) in STACK_NEEDS {
+        let need = need.max(MIN_STACK);
+        assert!(
+            runs_on(case, need),
+            "{case} overflows its documented {need} B"
+        );
+        // The check has teeth: a clearly smaller stack (three quarters, at
+        // least 8 KiB less) overflows.
+        if need >= 32 * KIB {
+            let less = (need * 3 / 4).min(need - 8 * KIB);
+            assert!(!runs_on(case, less), "{case} also runs on {less} B");
+        }
+    }
+}
+
+/// Prints each entry point's smallest stack (1 KiB steps):
+/// `cargo test -p diffrefiner-ffi --test hostile measure_stack_needs -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn measure_stack_needs() {
+    let only = std::env::var("DR_STACK_ONLY").unwrap_or_default();
+    for &(case, _) in STACK_NEEDS {
+        if !case.contains(only.as_str()) {
+            continue;
+        }
+        let (mut lo, mut hi) = (MIN_STACK / KIB, 512);
+        if runs_on(case, lo * KIB) {
+            println!("stack {case}: <= {} B", lo * KIB);
+            continue;
+        }
+        while hi - lo > 1 {
+            let mid = (lo + hi) / 2;
+            if runs_on(case, mid * KIB) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        println!("stack {case}: {} B", hi * KIB);
+    }
+}

@@ -1,0 +1,481 @@
+/*
+ * The C ABI misused as a hostile integrator would (issue 17), every status
+ * checked; run under valgrind by scripts/test-ffi-misuse.sh (any invalid
+ * access or leak fails it). NULLs, bad lengths, misaligned pointers, a
+ * context moved by memcpy (the old block freed), weights inside the
+ * context memory, bad scene blobs (wrong raster dtype included), stage-order
+ * misuse (a failed stage blocks the later ones), never-initialised,
+ * released and poisoned contexts, the precedence of errors.
+ *
+ *   misuse WEIGHTS_DIR                  the misuse checks (int8 plans)
+ *   misuse WEIGHTS_DIR --stack          each entry point on a thread with
+ *                                       its documented stack (release
+ *                                       build), and on 3/4 of it (must
+ *                                       overflow), each in a child process
+ *   misuse WEIGHTS_DIR --stack-measure  the smallest stack of each (1 KiB)
+ *
+ * C99 + POSIX (fork, pthread for the stack modes).
+ */
+#define _POSIX_C_SOURCE 200809L
+#include "diffrefiner.h"
+
+#include <limits.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+static int failures = 0, checks = 0;
+
+#define CHECK_EQ(got, want)                                                                    \
+    do {                                                                                       \
+        long long g_ = (long long)(got), w_ = (long long)(want);                               \
+        checks++;                                                                              \
+        if (g_ != w_) {                                                                        \
+            failures++;                                                                        \
+            fprintf(stderr, "%s:%d: %s = %lld (%s), want %lld (%s)\n", __FILE__, __LINE__, #got, \
+                    g_, dr_status_str((dr_status)g_), w_, dr_status_str((dr_status)w_));       \
+        }                                                                                      \
+    } while (0)
+#define CHECK(cond) CHECK_EQ(!!(cond), 1)
+
+static uint8_t *read_file(const char *dir, const char *name, size_t *len) {
+    char path[4096];
+    FILE *f;
+    long n;
+    uint8_t *buf = NULL;
+    snprintf(path, sizeof path, "%s/%s", dir, name);
+    f = fopen(path, "rb");
+    if (!f) {
+        fprintf(stderr, "cannot read %s\n", path);
+        exit(2);
+    }
+    if (fseek(f, 0, SEEK_END) == 0 && (n = ftell(f)) > 0 && fseek(f, 0, SEEK_SET) == 0) {
+        buf = malloc((size_t)n);
+        if (buf && fread(buf, 1, (size_t)n, f) != (size_t)n) {
+            free(buf);
+            buf = NULL;
+        }
+        *len = (size_t)n;
+    }
+    fclose(f);
+    if (!buf) exit(2);
+    return buf;
+}
+
+/* Zeroed, aligned context memory (zeroed: a never-initialised context is
+ * read, and valgrind would rightly flag garbage). */
+static void *ctx_mem(size_t len) {
+    void *p = NULL;
+    if (posix_memalign(&p, dr_context_align() < sizeof(void *) ? sizeof(void *) : dr_context_align(),
+                       len) != 0)
+        exit(2);
+    memset(p, 0, len);
+    return p;
+}
+
+static int is_fallback(const dr_plan_output *o, dr_status s) {
+    return o->status == s && (o->flags & DR_FLAG_FALLBACK) && o->steps == 0 && o->selected == 0;
+}
+
+/* ------------------------------------------------------------ scene blobs */
+
+static uint32_t crc32(const uint8_t *p, size_t n) {
+    uint32_t c = 0xffffffffu;
+    size_t i;
+    int k;
+    for (i = 0; i < n; i++) {
+        c ^= p[i];
+        for (k = 0; k < 8; k++) c = (c >> 1) ^ (0xedb88320u & (0u - (c & 1u)));
+    }
+    return ~c;
+}
+
+static size_t varint(uint8_t *o, uint32_t v) {
+    size_t n = 0;
+    while (v >= 0x80) {
+        o[n++] = (uint8_t)(v | 0x80);
+        v >>= 7;
+    }
+    o[n++] = (uint8_t)v;
+    return n;
+}
+
+static void put32(uint8_t *o, uint32_t v) {
+    int i;
+    for (i = 0; i < 4; i++) o[i] = (uint8_t)(v >> (8 * i));
+}
+
+/* A scene blob (weight format: data, then the table) with a raster of
+ * `rdtype` (0 F32, 1 F16, 2 I8, 3 I32) shape [2,128,128] and an F32 ego
+ * [8]; the fingerprint is copied from `like` (a real blob). */
+static uint8_t *scene_blob(const uint8_t *like, int rdtype, size_t *len) {
+    static const size_t dsize[4] = {4, 2, 1, 4};
+    const size_t rlen = 2 * 128 * 128 * dsize[rdtype], elen = 32;
+    /* Data in table order (sorted by name): ego, then raster. */
+    const size_t eoff = 64, roff = eoff + elen, toff = roff + rlen;
+    uint8_t *b = calloc(toff + 128, 1);
+    size_t t = toff;
+    float ego[8] = {3, 0, 0, 0, 0, 1, 0, 0};
+    if (!b) exit(2);
+    memcpy(b + eoff, ego, sizeof ego); /* little-endian hosts */
+    /* Entries sorted by name: "ego", "raster". */
+    t += varint(b + t, 3), memcpy(b + t, "ego", 3), t += 3;
+    b[t++] = 0, b[t++] = 1;
+    t += varint(b + t, 8), t += varint(b + t, 0), t += varint(b + t, 0), t += varint(b + t, 0);
+    t += varint(b + t, (uint32_t)eoff), t += varint(b + t, (uint32_t)elen);
+    t += varint(b + t, 6), memcpy(b + t, "raster", 6), t += 6;
+    b[t++] = (uint8_t)rdtype, b[t++] = 3;
+    t += varint(b + t, 2), t += varint(b + t, 128), t += varint(b + t, 128), t += varint(b + t, 0);
+    t += varint(b + t, (uint32_t)roff), t += varint(b + t, (uint32_t)rlen);
+    memcpy(b, "DFRW", 4);
+    b[4] = 1;                 /* version */
+    memcpy(b + 8, like + 8, 8); /* fingerprint */
+    put32(b + 16, (uint32_t)(t - 64));
+    put32(b + 20, crc32(b + 64, t - 64));
+    put32(b + 24, 2);
+    put32(b + 28, (uint32_t)toff);
+    put32(b + 32, (uint32_t)(t - toff));
+    put32(b + 60, crc32(b, 60));
+    *len = t;
+    return b;
+}
+
+/* ------------------------------------------------------------ the misuse run */
+
+static void misuse(const char *dir) {
+    size_t wlen, flen, slen, need, i;
+    uint8_t *w = read_file(dir, "diffrefiner-int8.bin", &wlen);
+    uint8_t *wf = read_file(dir, "diffrefiner-f32.bin", &flen);
+    uint8_t *sb = read_file(dir, "demo/straight.bin", &slen);
+    const uint8_t *raster = NULL;
+    size_t rlen = 0;
+    dr_ego_status ego, bad_ego;
+    dr_plan_options opts = {2}, bad_opts = {0};
+    dr_plan_output out, ref, got;
+    dr_context *ctx = NULL, *c2 = NULL;
+    uint64_t store[sizeof(dr_plan_output) / 8 + 2];
+    dr_plan_output *odd = (dr_plan_output *)((uint8_t *)store + 1);
+    void *mem, *mem2;
+    uint32_t ma, mi, pa;
+    dr_status s;
+
+    /* Version, status strings, sizes. */
+    CHECK(dr_version(NULL, NULL, NULL) != NULL);
+    CHECK(dr_version(&ma, &mi, &pa) != NULL);
+    for (s = -2; s < 40; s++) CHECK(dr_status_str(s) != NULL);
+    CHECK(strcmp(dr_status_str(DR_ERR_BUSY), dr_status_str(999)) != 0);
+    CHECK(strcmp(dr_status_str(DR_ERR_OVERLAP), dr_status_str(999)) != 0);
+    CHECK_EQ(dr_context_size_for(NULL, wlen, &need), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_context_size_for(w, wlen, NULL), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_context_size_for(w, wlen, (size_t *)((uint8_t *)store + 1)), DR_ERR_MISALIGNED);
+    CHECK_EQ(dr_context_size_for(w, SIZE_MAX, &need), DR_ERR_WEIGHTS_INVALID);
+    CHECK_EQ(dr_context_size_for(w, (size_t)PTRDIFF_MAX + 1, &need), DR_ERR_WEIGHTS_INVALID);
+    CHECK_EQ(dr_context_size_for(w, wlen - 1, NULL), DR_ERR_WEIGHTS_INVALID); /* blob before size */
+    CHECK_EQ(dr_context_size_for(w, wlen, &need), DR_OK);
+    CHECK(need <= dr_context_size());
+
+    /* Scenes. */
+    CHECK_EQ(dr_scene_from_blob(sb, slen, &raster, &rlen, &ego), DR_OK);
+    CHECK_EQ(rlen, DR_RASTER_LEN);
+    CHECK_EQ(dr_scene_from_blob(NULL, slen, &raster, &rlen, &ego), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_scene_from_blob(sb, slen, NULL, &rlen, &ego), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_scene_from_blob(sb, slen, &raster, NULL, &ego), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_scene_from_blob(sb, slen, &raster, &rlen, NULL), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_scene_from_blob(sb, slen, &raster, &rlen, (dr_ego_status *)((uint8_t *)store + 1)),
+             DR_ERR_MISALIGNED);
+    CHECK_EQ(dr_scene_from_blob(sb, slen - 1, NULL, NULL, NULL), DR_ERR_SCENE_INVALID);
+    CHECK_EQ(dr_scene_from_blob(sb, SIZE_MAX, &raster, &rlen, &ego), DR_ERR_SCENE_INVALID);
+    CHECK_EQ(dr_scene_from_blob(w, wlen, &raster, &rlen, &ego), DR_ERR_SCENE_INVALID);
+    {
+        int dt;
+        for (dt = 0; dt < 4; dt++) {
+            size_t blen;
+            const uint8_t *r = NULL;
+            size_t rl = 0;
+            dr_ego_status e;
+            uint8_t *b = scene_blob(sb, dt, &blen);
+            CHECK_EQ(dr_scene_from_blob(b, blen, &r, &rl, &e), dt == 2 ? DR_OK : DR_ERR_SCENE_INVALID);
+            if (dt == 2) CHECK_EQ(rl, DR_RASTER_LEN);
+            free(b);
+        }
+    }
+    CHECK_EQ(dr_scene_from_blob(sb, slen, &raster, &rlen, &ego), DR_OK);
+    bad_ego = ego;
+    bad_ego.velocity[1] = 0.0f / 0.0f;
+
+    /* dr_init: NULLs, sizes, alignment, weights. */
+    mem = ctx_mem(dr_context_size());
+    CHECK_EQ(dr_init(mem, dr_context_size(), w, wlen, NULL), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_init(NULL, dr_context_size(), w, wlen, &ctx), DR_ERR_NULL_POINTER);
+    CHECK(ctx == NULL);
+    CHECK_EQ(dr_init(mem, dr_context_size(), NULL, wlen, &ctx), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_init(mem, 8, w, wlen, &ctx), DR_ERR_MEMORY_TOO_SMALL);
+    CHECK_EQ(dr_init(mem, need - 1, w, wlen, &ctx), DR_ERR_MEMORY_TOO_SMALL);
+    CHECK_EQ(dr_init((uint8_t *)mem + 1, need, w, wlen, &ctx), DR_ERR_MISALIGNED);
+    CHECK_EQ(dr_init(mem, need, w, wlen - 1, &ctx), DR_ERR_WEIGHTS_INVALID);
+    CHECK_EQ(dr_init(mem, need, w, SIZE_MAX, &ctx), DR_ERR_WEIGHTS_INVALID);
+    CHECK_EQ(dr_init(mem, need, w, wlen - 1, NULL), DR_ERR_WEIGHTS_INVALID); /* weights before out */
+    CHECK_EQ(dr_init(mem, need, w, wlen, (dr_context **)((uint8_t *)store + 1)), DR_ERR_MISALIGNED);
+    /* The poisoned memory is refused by every call. */
+    CHECK_EQ(dr_plan((dr_context *)mem, raster, rlen, &ego, NULL, &out), DR_ERR_INIT_FAILED);
+    CHECK(is_fallback(&out, DR_ERR_INIT_FAILED));
+    CHECK_EQ(dr_proposal((dr_context *)mem), DR_ERR_INIT_FAILED);
+    CHECK_EQ(dr_release(NULL), DR_OK);
+
+    /* Never initialised. */
+    mem2 = ctx_mem(dr_context_size());
+    CHECK_EQ(dr_plan((dr_context *)mem2, raster, rlen, &ego, NULL, &out), DR_ERR_NOT_INITIALISED);
+    CHECK(is_fallback(&out, DR_ERR_NOT_INITIALISED));
+    CHECK_EQ(dr_refine((dr_context *)mem2, NULL, &out), DR_ERR_NOT_INITIALISED);
+    free(mem2);
+
+    /* A good context, and its plans' misuse. */
+    CHECK_EQ(dr_init(mem, need, w, wlen, &ctx), DR_OK);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &opts, &ref), DR_OK);
+    CHECK_EQ(dr_plan(NULL, raster, rlen, &ego, NULL, &out), DR_ERR_NULL_POINTER);
+    CHECK(is_fallback(&out, DR_ERR_NULL_POINTER));
+    CHECK_EQ(dr_plan((dr_context *)((uint8_t *)ctx + 4), raster, rlen, &ego, NULL, &out),
+             DR_ERR_MISALIGNED);
+    CHECK_EQ(dr_plan(ctx, NULL, rlen, &ego, NULL, &out), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_plan(ctx, raster, 0, &ego, NULL, &out), DR_ERR_RASTER_LENGTH);
+    CHECK_EQ(dr_plan(ctx, raster, 100, &ego, NULL, &out), DR_ERR_RASTER_LENGTH);
+    CHECK_EQ(dr_plan(ctx, raster, rlen + 1, &ego, NULL, &out), DR_ERR_RASTER_LENGTH);
+    CHECK_EQ(dr_plan(ctx, raster, SIZE_MAX, &ego, NULL, &out), DR_ERR_RASTER_LENGTH);
+    CHECK(is_fallback(&out, DR_ERR_RASTER_LENGTH));
+    CHECK_EQ(dr_plan(ctx, raster, rlen, NULL, NULL, &out), DR_ERR_NULL_POINTER);
+    CHECK(out.flags & DR_FLAG_SPEED_ASSUMED);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, (const dr_ego_status *)((uint8_t *)store + 1), NULL, &out),
+             DR_ERR_MISALIGNED);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &bad_ego, NULL, &out), DR_ERR_EGO_NON_FINITE);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &bad_opts, &out), DR_ERR_STEPS);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, (const dr_plan_options *)((uint8_t *)store + 1), &out),
+             DR_ERR_MISALIGNED);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, NULL, NULL), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, NULL, odd), DR_ERR_MISALIGNED);
+    /* Precedence: the input's error, not the out's (issue 17.11). */
+    CHECK_EQ(dr_plan(ctx, raster, 100, &ego, NULL, odd), DR_ERR_RASTER_LENGTH);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &bad_ego, NULL, NULL), DR_ERR_EGO_NON_FINITE);
+    CHECK_EQ(dr_refine(ctx, &bad_opts, odd), DR_ERR_STEPS);
+    /* A raster or output inside the context memory. */
+    CHECK_EQ(dr_plan(ctx, (const uint8_t *)mem + need - DR_RASTER_LEN, DR_RASTER_LEN, &ego, NULL, &out),
+             DR_ERR_OVERLAP);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, NULL, (dr_plan_output *)((uint8_t *)mem + 4096)),
+             DR_ERR_OVERLAP);
+
+    /* Stage order, and a failed stage blocks the later ones (issue 17.1). */
+    CHECK_EQ(dr_proposal(NULL), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_refine(NULL, NULL, &out), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_perception(ctx, raster, rlen, &ego), DR_OK);
+    CHECK_EQ(dr_proposal(ctx), DR_OK);
+    CHECK_EQ(dr_refine(ctx, &opts, &got), DR_OK);
+    CHECK(memcmp(&got, &ref, sizeof got) == 0);
+    CHECK_EQ(dr_perception(ctx, raster, rlen, &bad_ego), DR_ERR_EGO_NON_FINITE);
+    CHECK_EQ(dr_proposal(ctx), DR_ERR_STAGE_ORDER);
+    CHECK_EQ(dr_refine(ctx, &opts, &out), DR_ERR_STAGE_ORDER);
+    CHECK(is_fallback(&out, DR_ERR_STAGE_ORDER));
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &opts, &out), DR_OK);
+    CHECK_EQ(dr_plan(ctx, raster, 100, &ego, &opts, &out), DR_ERR_RASTER_LENGTH);
+    CHECK_EQ(dr_refine(ctx, &opts, &out), DR_ERR_STAGE_ORDER);
+    CHECK(is_fallback(&out, DR_ERR_STAGE_ORDER));
+
+    /* A context moved by memcpy; the old block freed (issue 17.3). */
+    CHECK_EQ(dr_perception(ctx, raster, rlen, &ego), DR_OK);
+    mem2 = ctx_mem(need);
+    memcpy(mem2, mem, need);
+    free(mem);
+    mem = NULL;
+    c2 = (dr_context *)mem2;
+    CHECK_EQ(dr_proposal(c2), DR_OK);
+    CHECK_EQ(dr_refine(c2, &opts, &got), DR_OK);
+    CHECK(memcmp(&got, &ref, sizeof got) == 0);
+    CHECK_EQ(dr_plan(c2, raster, rlen, &ego, &opts, &got), DR_OK);
+    CHECK(memcmp(&got, &ref, sizeof got) == 0);
+
+    /* Weights inside the context memory (issue 17.4): refused, intact. */
+    {
+        size_t blen = dr_context_size() + 2 * wlen;
+        uint8_t *block = ctx_mem(blen);
+        size_t at[3];
+        at[0] = 64;                             /* inside */
+        at[1] = dr_context_size() - wlen / 2;   /* straddling the end */
+        at[2] = dr_context_size() - 1;          /* one byte shared */
+        for (i = 0; i < 3; i++) {
+            dr_context *c = (dr_context *)1;
+            memcpy(block + at[i], w, wlen);
+            CHECK_EQ(dr_init(block, dr_context_size(), block + at[i], wlen, &c), DR_ERR_OVERLAP);
+            CHECK(c == NULL);
+            CHECK(memcmp(block + at[i], w, wlen) == 0);
+        }
+        memcpy(block + dr_context_size(), w, wlen);
+        CHECK_EQ(dr_init(block, dr_context_size(), block + dr_context_size(), wlen, &ctx), DR_OK);
+        CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &opts, &got), DR_OK);
+        CHECK(memcmp(&got, &ref, sizeof got) == 0);
+        CHECK_EQ(dr_release(ctx), DR_OK);
+        free(block);
+    }
+
+    /* Re-initialising a moved context with the float blob (larger need). */
+    CHECK_EQ(dr_init(mem2, need, wf, flen, &ctx), DR_ERR_MEMORY_TOO_SMALL);
+    CHECK_EQ(dr_plan(c2, raster, rlen, &ego, NULL, &out), DR_ERR_INIT_FAILED);
+    CHECK_EQ(dr_init(mem2, need, w, wlen, &ctx), DR_OK);
+    CHECK_EQ(dr_release(ctx), DR_OK);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, NULL, &out), DR_ERR_NOT_INITIALISED);
+    CHECK_EQ(dr_release(ctx), DR_OK);
+    free(mem2);
+    free(w);
+    free(wf);
+    free(sb);
+}
+
+/* ------------------------------------------------------------ stack */
+
+struct stack_case {
+    const char *name;
+    const char *weights; /* file under WEIGHTS_DIR */
+    size_t documented;   /* bytes (pthread_attr_setstacksize), release x86_64 */
+};
+
+/* The release figures of include/diffrefiner.h (x86_64); 0 = below the
+ * smallest thread stack (PTHREAD_STACK_MIN, 16 KiB). */
+static const struct stack_case CASES[] = {
+    {"init", "diffrefiner-f32.bin", 60 * 1024},
+    {"init", "diffrefiner-int8.bin", 60 * 1024},
+    {"size_for", "diffrefiner-f32.bin", 60 * 1024},
+    {"size_for", "diffrefiner-int8.bin", 60 * 1024},
+    {"plan", "diffrefiner-f32.bin", 16 * 1024},
+    {"plan", "diffrefiner-int8.bin", 40 * 1024},
+    {"perception", "diffrefiner-int8.bin", 32 * 1024},
+    {"proposal", "diffrefiner-int8.bin", 28 * 1024},
+    {"refine", "diffrefiner-int8.bin", 40 * 1024},
+    {"scene", "demo/curve.bin", 16 * 1024},
+};
+#define NUM_CASES (sizeof CASES / sizeof CASES[0])
+
+struct job {
+    const char *name;
+    const uint8_t *w, *raster;
+    size_t wlen;
+    void *mem;
+    dr_context *ctx;
+    dr_ego_status ego;
+    dr_status status;
+};
+
+static void *run_job(void *p) {
+    struct job *j = p;
+    dr_plan_options opts = {5};
+    dr_plan_output out;
+    size_t n;
+    const uint8_t *r;
+    dr_ego_status e;
+    if (!strcmp(j->name, "init")) {
+        dr_context *c;
+        j->status = dr_init(j->mem, dr_context_size(), j->w, j->wlen, &c);
+    } else if (!strcmp(j->name, "size_for")) {
+        j->status = dr_context_size_for(j->w, j->wlen, &n);
+    } else if (!strcmp(j->name, "plan")) {
+        j->status = dr_plan(j->ctx, j->raster, DR_RASTER_LEN, &j->ego, &opts, &out);
+    } else if (!strcmp(j->name, "perception")) {
+        j->status = dr_perception(j->ctx, j->raster, DR_RASTER_LEN, &j->ego);
+    } else if (!strcmp(j->name, "proposal")) {
+        j->status = dr_proposal(j->ctx);
+    } else if (!strcmp(j->name, "refine")) {
+        j->status = dr_refine(j->ctx, &opts, &out);
+    } else {
+        j->status = dr_scene_from_blob(j->w, j->wlen, &r, &n, &e);
+    }
+    return NULL;
+}
+
+/* Runs case `c` on a thread of `bytes` of stack in a child process: 1 if the
+ * call returned DR_OK, 0 if it failed or the child died (overflow). */
+static int runs_on(const char *dir, const struct stack_case *c, size_t bytes) {
+    pid_t pid;
+    int st;
+    fflush(NULL);
+    pid = fork();
+    if (pid < 0) exit(2);
+    if (pid == 0) {
+        struct job j;
+        size_t slen;
+        uint8_t *sb = read_file(dir, "demo/left_turn.bin", &slen);
+        const uint8_t *raster;
+        size_t rlen;
+        pthread_attr_t attr;
+        pthread_t t;
+        memset(&j, 0, sizeof j);
+        j.name = c->name;
+        j.w = read_file(dir, c->weights, &j.wlen);
+        if (dr_scene_from_blob(sb, slen, &raster, &rlen, &j.ego) != DR_OK) _exit(3);
+        j.raster = raster;
+        j.mem = ctx_mem(dr_context_size());
+        if (strcmp(c->name, "init") && strcmp(c->name, "size_for") && strcmp(c->name, "scene")) {
+            if (dr_init(j.mem, dr_context_size(), j.w, j.wlen, &j.ctx) != DR_OK) _exit(3);
+            if (!strcmp(c->name, "proposal") || !strcmp(c->name, "refine"))
+                if (dr_perception(j.ctx, raster, rlen, &j.ego) != DR_OK) _exit(3);
+            if (!strcmp(c->name, "refine") && dr_proposal(j.ctx) != DR_OK) _exit(3);
+        }
+        if (pthread_attr_init(&attr) || pthread_attr_setstacksize(&attr, bytes)) _exit(4);
+        if (pthread_create(&t, &attr, run_job, &j) || pthread_join(t, NULL)) _exit(4);
+        _exit(j.status == DR_OK ? 0 : 5);
+    }
+    if (waitpid(pid, &st, 0) != pid) exit(2);
+    return WIFEXITED(st) && WEXITSTATUS(st) == 0;
+}
+
+static size_t need_of(const struct stack_case *c) {
+    return c->documented > (size_t)PTHREAD_STACK_MIN ? c->documented : (size_t)PTHREAD_STACK_MIN;
+}
+
+static int stack_check(const char *dir) {
+    size_t i;
+    int bad = 0;
+    for (i = 0; i < NUM_CASES; i++) {
+        const struct stack_case *c = &CASES[i];
+        size_t need = need_of(c), less = need * 3 / 4;
+        int ok = runs_on(dir, c, need);
+        int teeth = need < 32 * 1024 || !runs_on(dir, c, less);
+        printf("stack %-10s %-22s %7zu B: %s%s\n", c->name, c->weights, need, ok ? "ok" : "OVERFLOW",
+               teeth ? "" : " (and on 3/4 of it: the figure is too generous)");
+        bad |= !ok || !teeth;
+    }
+    return bad;
+}
+
+static void stack_measure(const char *dir) {
+    size_t i;
+    for (i = 0; i < NUM_CASES; i++) {
+        size_t lo = PTHREAD_STACK_MIN / 1024, hi = 512;
+        if (runs_on(dir, &CASES[i], lo * 1024)) {
+            printf("stack %-10s %-22s <= %zu B\n", CASES[i].name, CASES[i].weights, lo * 1024);
+            continue;
+        }
+        while (hi - lo > 1) {
+            size_t mid = (lo + hi) / 2;
+            if (runs_on(dir, &CASES[i], mid * 1024))
+                hi = mid;
+            else
+                lo = mid;
+        }
+        printf("stack %-10s %-22s %zu B\n", CASES[i].name, CASES[i].weights, hi * 1024);
+    }
+}
+
+int main(int argc, char **argv) {
+    if (argc < 2) {
+        fprintf(stderr, "usage: misuse WEIGHTS_DIR [--stack | --stack-measure]\n");
+        return 2;
+    }
+    if (argc > 2 && !strcmp(argv[2], "--stack")) return stack_check(argv[1]);
+    if (argc > 2 && !strcmp(argv[2], "--stack-measure")) {
+        stack_measure(argv[1]);
+        return 0;
+    }
+    misuse(argv[1]);
+    printf("misuse: %d checks, %d failed\n", checks, failures);
+    return failures != 0;
+}
