@@ -191,15 +191,14 @@ size_t dr_context_size(void);
 // above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), the blob, then `size`
 // (NULL, misaligned).
 //
-// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 60 KiB for any blob in the release build (as `dr_init`);
+// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+// 60 KiB for any blob in the release build (as `dr_init`);
 // 56 KiB (F32, F16) / 64 KiB (I8) in the test profile.
 //
 // # Safety
 // `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
 // NULL or valid for writing a `size_t`.
-dr_status dr_context_size_for(const uint8_t *weights,
-                              size_t weights_len,
-                              size_t *size);
+dr_status dr_context_size_for(const uint8_t *weights, size_t weights_len, size_t *size);
 
 // Alignment (bytes) that memory for a context needs.
 size_t dr_context_align(void);
@@ -221,8 +220,9 @@ size_t dr_context_align(void);
 // need, then `out` (NULL, misaligned; `*out` is set to NULL first whenever
 // `out` is usable).
 //
-// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on, checked by ffi/tests/hostile.rs and
-// scripts/test-ffi-misuse.sh): 60 KiB for any blob in the release build;
+// Stack (the thread stack size, `pthread_attr_setstacksize`, on x86_64
+// Linux; checked by ffi/tests/hostile.rs and scripts/test-ffi-misuse.sh;
+// docs/FFI.md): 60 KiB for any blob in the release build;
 // 48 KiB (F32, F16) / 56 KiB (I8) in the test profile. Cortex-M7: not
 // measured through the C ABI (the firmware loads the model through the
 // core, outside its metered 16 KiB plan budget).
@@ -261,7 +261,8 @@ dr_status dr_release(dr_context *ctx);
 // (`DR_ERR_NON_FINITE_OUTPUT`). Any error invalidates the context's stage
 // outputs (`dr_refine` then fails until a `dr_perception` succeeds).
 //
-// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
+// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+// F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
 // in the release build, 44 KiB in the test profile (the int8 path's x86_64
 // SIMD kernels keep work arrays on the stack). Cortex-M7 (thumbv7em,
 // release, int8, 1 step, through the core): 15 328 B peak from reset in the
@@ -282,7 +283,8 @@ dr_status dr_plan(dr_context *ctx,
 // Errors in this order: the context, `raster`, `ego` (as `dr_plan`); any
 // error invalidates the context's stage outputs.
 //
-// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 32 KiB (release and test profile).
+// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+// F32 / F16 16 KiB, I8 32 KiB (release and test profile).
 //
 // # Safety
 // As `dr_plan`.
@@ -295,7 +297,8 @@ dr_status dr_perception(dr_context *ctx,
 // (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`, or after any
 // failed call since). Errors: the context, then the stage's.
 //
-// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
+// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+// F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
 // profile).
 //
 // # Safety
@@ -309,14 +312,13 @@ dr_status dr_proposal(dr_context *ctx);
 // (`DR_ERR_STAGE_ORDER`) and the network's; the fallback is written
 // whenever `out` is usable.
 //
-// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
+// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+// F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
 // profile).
 //
 // # Safety
 // As `dr_plan`.
-dr_status dr_refine(dr_context *ctx,
-                    const dr_plan_options *opts,
-                    dr_plan_output *out);
+dr_status dr_refine(dr_context *ctx, const dr_plan_options *opts, dr_plan_output *out);
 
 // Reads a scene input blob (the weight format with tensors `raster` I8
 // [2,128,128] and `ego` F32 [8] = vx, vy, ax, ay, command one-hot, as in
@@ -328,7 +330,8 @@ dr_status dr_refine(dr_context *ctx,
 // blob's content, then `raster`, `raster_len`, `ego` (NULL, misaligned).
 // Nothing is written on an error.
 //
-// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 16 KiB, the smallest thread stack (as `dr_version`,
+// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+// 16 KiB, the smallest thread stack (as `dr_version`,
 // `dr_status_str`, `dr_context_size`, `dr_context_align`, `dr_release`).
 //
 // # Safety

@@ -8,7 +8,9 @@
 //    the braking fallback (out.flags & DR_FLAG_FALLBACK, out.status = the error).
 //  - perception() / proposal() return the status.
 // The weight bytes are read in place: they must outlive the Planner.
-// A Planner is movable, not copyable; one Planner per thread at a time.
+// A Planner is movable, not copyable; one Planner per thread at a time (a
+// call while another runs on the same Planner returns DR_ERR_BUSY, and
+// plan() / refine() the fallback with that status).
 #ifndef DIFFREFINER_HPP
 #define DIFFREFINER_HPP
 
@@ -45,8 +47,9 @@ class Planner {
         if (s != DR_OK) throw Error(s);
     }
 
-    // The context does not move (its memory does not): moving hands over
-    // the storage and leaves the source empty.
+    // Moving hands over the storage (the context stays where it is; a C
+    // context may also be memcpy'd, see docs/FFI.md) and leaves the source
+    // empty.
     Planner(Planner &&o) noexcept : size_(o.size_), mem_(std::move(o.mem_)), ctx_(o.ctx_) {
         o.ctx_ = nullptr;
     }

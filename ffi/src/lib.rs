@@ -526,7 +526,8 @@ const _: () = assert!(!core::mem::needs_drop::<Result<Model<'static>, Error>>())
 /// above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), the blob, then `size`
 /// (NULL, misaligned).
 ///
-/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 60 KiB for any blob in the release build (as `dr_init`);
+/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+/// 60 KiB for any blob in the release build (as `dr_init`);
 /// 56 KiB (F32, F16) / 64 KiB (I8) in the test profile.
 ///
 /// # Safety
@@ -583,8 +584,9 @@ pub extern "C" fn dr_context_align() -> usize {
 /// need, then `out` (NULL, misaligned; `*out` is set to NULL first whenever
 /// `out` is usable).
 ///
-/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on, checked by ffi/tests/hostile.rs and
-/// scripts/test-ffi-misuse.sh): 60 KiB for any blob in the release build;
+/// Stack (the thread stack size, `pthread_attr_setstacksize`, on x86_64
+/// Linux; checked by ffi/tests/hostile.rs and scripts/test-ffi-misuse.sh;
+/// docs/FFI.md): 60 KiB for any blob in the release build;
 /// 48 KiB (F32, F16) / 56 KiB (I8) in the test profile. Cortex-M7: not
 /// measured through the C ABI (the firmware loads the model through the
 /// core, outside its metered 16 KiB plan budget).
@@ -995,7 +997,8 @@ unsafe fn finish(
 /// (`DR_ERR_NON_FINITE_OUTPUT`). Any error invalidates the context's stage
 /// outputs (`dr_refine` then fails until a `dr_perception` succeeds).
 ///
-/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
+/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+/// F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
 /// in the release build, 44 KiB in the test profile (the int8 path's x86_64
 /// SIMD kernels keep work arrays on the stack). Cortex-M7 (thumbv7em,
 /// release, int8, 1 step, through the core): 15 328 B peak from reset in the
@@ -1042,7 +1045,8 @@ pub unsafe extern "C" fn dr_plan(
 /// Errors in this order: the context, `raster`, `ego` (as `dr_plan`); any
 /// error invalidates the context's stage outputs.
 ///
-/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 32 KiB (release and test profile).
+/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+/// F32 / F16 16 KiB, I8 32 KiB (release and test profile).
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -1077,7 +1081,8 @@ pub unsafe extern "C" fn dr_perception(
 /// (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`, or after any
 /// failed call since). Errors: the context, then the stage's.
 ///
-/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
+/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+/// F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
 /// profile).
 ///
 /// # Safety
@@ -1098,7 +1103,8 @@ pub unsafe extern "C" fn dr_proposal(ctx: *mut dr_context) -> dr_status {
 /// (`DR_ERR_STAGE_ORDER`) and the network's; the fallback is written
 /// whenever `out` is usable.
 ///
-/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
+/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+/// F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
 /// profile).
 ///
 /// # Safety
@@ -1142,7 +1148,8 @@ pub unsafe extern "C" fn dr_refine(
 /// blob's content, then `raster`, `raster_len`, `ego` (NULL, misaligned).
 /// Nothing is written on an error.
 ///
-/// Stack (x86_64 Linux, as the thread stack size (`pthread_attr_setstacksize`) it runs on): 16 KiB, the smallest thread stack (as `dr_version`,
+/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
+/// 16 KiB, the smallest thread stack (as `dr_version`,
 /// `dr_status_str`, `dr_context_size`, `dr_context_align`, `dr_release`).
 ///
 /// # Safety
