@@ -5,7 +5,7 @@
 # precedence of errors; every status checked) built against the release
 # staticlib and run under valgrind (any invalid access, uninitialised read
 # or leak fails it); then each entry point on a thread with the stack
-# include/diffrefiner.h documents (release, x86_64), and on 3/4 of it,
+# include/diffrefiner.h documents (release, x86_64), and on half of it,
 # which must overflow. Needs gcc and valgrind (.ci/install.sh).
 # PROFILE=test links the test-profile archive instead (stack check skipped:
 # the documented figures are the release build's).

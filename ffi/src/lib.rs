@@ -8,7 +8,11 @@
 //! blob; [`dr_context_size_for`] gives one blob's smaller need: the int8
 //! path's workspace is a third of the float one's), aligned to
 //! [`dr_context_align`]. Nothing is global and nothing is
-//! allocated, so contexts on different threads plan concurrently. Every
+//! allocated, so contexts on different threads plan concurrently; one
+//! context serves one call at a time (an atomic busy flag turns a second,
+//! concurrent call into [`DR_ERR_BUSY`]). A context holds no pointer into
+//! its own memory (each call derives its workspace from `ctx`), so it may be
+//! moved with `memcpy` between calls. Every
 //! misuse is a status code ([`DR_OK`] = 0, errors > 0); a failed plan with a
 //! valid output pointer still fills the output with the braking fallback of
 //! [`diffrefiner::fallback`] and sets [`DR_FLAG_FALLBACK`].

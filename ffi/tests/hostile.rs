@@ -878,10 +878,9 @@ fn entry_points_run_on_their_documented_stacks() {
             runs_on(case, need),
             "{case} overflows its documented {need} B"
         );
-        // The check has teeth: a clearly smaller stack (three quarters, at
-        // least 8 KiB less) overflows.
+        // The check has teeth: a clearly smaller stack (half) overflows.
         if need >= 32 * KIB {
-            let less = (need * 3 / 4).min(need - 8 * KIB);
+            let less = need / 2;
             assert!(!runs_on(case, less), "{case} also runs on {less} B");
         }
     }

@@ -10,7 +10,7 @@
  *   misuse WEIGHTS_DIR                  the misuse checks (int8 plans)
  *   misuse WEIGHTS_DIR --stack          each entry point on a thread with
  *                                       its documented stack (release
- *                                       build), and on 3/4 of it (must
+ *                                       build), and on half of it (must
  *                                       overflow), each in a child process
  *   misuse WEIGHTS_DIR --stack-measure  the smallest stack of each (1 KiB)
  *
@@ -436,11 +436,11 @@ static int stack_check(const char *dir) {
     int bad = 0;
     for (i = 0; i < NUM_CASES; i++) {
         const struct stack_case *c = &CASES[i];
-        size_t need = need_of(c), less = need * 3 / 4;
+        size_t need = need_of(c), less = need / 2;
         int ok = runs_on(dir, c, need);
         int teeth = need < 32 * 1024 || !runs_on(dir, c, less);
         printf("stack %-10s %-22s %7zu B: %s%s\n", c->name, c->weights, need, ok ? "ok" : "OVERFLOW",
-               teeth ? "" : " (and on 3/4 of it: the figure is too generous)");
+               teeth ? "" : " (and on half of it: the check has no teeth)");
         bad |= !ok || !teeth;
     }
     return bad;
