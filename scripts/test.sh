@@ -112,6 +112,7 @@ step "core source uses neither std nor alloc" no_std_source
 step "clippy (panic-freedom, warnings, deterministic float math) and rustfmt" lints
 step "workspace tests" cargo test --workspace
 step "ffi: CMake example (test-profile staticlib + C99 control loop)" env PROFILE=test scripts/test-cmake.sh
+step "ffi: C misuse program under valgrind, documented stack needs (release staticlib)" scripts/test-ffi-misuse.sh
 step "firmware: Cortex-M7 under QEMU mps2-an500, hashes = host, panic sites" firmware
 step "aarch64: core tests under qemu-aarch64, int8 plan hashes vs the firmware" aarch64
 step "Miri: the core's fast unit tests" miri

@@ -24,7 +24,7 @@ static F16: &[u8] = diffrefiner::aligned_bytes!("../../weights/diffrefiner-f16.b
 static INT8: &[u8] = diffrefiner::aligned_bytes!("../../weights/diffrefiner-int8.bin");
 
 /// Highest status code the library defines.
-const MAX_STATUS: dr_status = DR_ERR_INTERNAL;
+const MAX_STATUS: dr_status = DR_ERR_BUSY;
 
 /// The input as a stream of choices (zeros once it is used up).
 struct Input<'a>(&'a [u8]);
