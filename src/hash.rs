@@ -12,7 +12,7 @@ pub const OFFSET_BASIS: u64 = 0xcbf2_9ce4_8422_2325;
 pub const PRIME: u64 = 0x0000_0100_0000_01b3;
 
 /// Continues a hash `h` over `bytes` (`const` so compile-time tables can use it).
-#[allow(clippy::indexing_slicing)] // i < bytes.len()
+// Indexing cannot panic: i < bytes.len().
 const fn step(mut h: u64, bytes: &[u8]) -> u64 {
     let mut i = 0;
     while i < bytes.len() {

@@ -563,7 +563,7 @@ pub(crate) fn select_regions(mask: &[f32], idx: &mut [u16; FGSIM_REGIONS]) {
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -943,7 +943,7 @@ fn norm_rows(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::{linear_s8, quantize_multiplier, LinearShape};

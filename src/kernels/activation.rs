@@ -189,7 +189,7 @@ pub(crate) fn softmax_cols<const W: usize>(isa: Isa, x: &mut [[f32; W]]) {
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::testutil::Rng;

@@ -104,7 +104,7 @@ fn attention_loop(
 }
 
 /// f32 attention; `scale = 1 / sqrtf(dh)`.
-#[allow(clippy::indexing_slicing)] // i < nq, j < nk, c < d: in range after `check`
+// Indexing cannot panic: i < nq, j < nk, c < d after `check`.
 pub fn attention_f32(
     s: AttnShape,
     q: &[f32],
@@ -195,7 +195,7 @@ pub fn attention_s8(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::opt::isa::Isa;

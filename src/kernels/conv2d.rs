@@ -224,7 +224,7 @@ fn conv_loop<A: Copy>(
 }
 
 /// f32 conv2d; `bias`, when given, is added after the taps.
-#[allow(clippy::indexing_slicing)] // indices proven in range, see `conv_loop`
+// Indexing cannot panic: indices proven in range, see `conv_loop`.
 pub fn conv2d_f32(
     s: Conv2dShape,
     x: &[f32],
@@ -251,7 +251,7 @@ pub fn conv2d_f32(
 /// int8 conv2d (TFLM scheme): `acc = Σ (x − x_zp) · w` over in-range taps
 /// (exact int32), `⊕ bias[oc]` (saturating), then per-channel requantisation
 /// with `rq` exactly as [`super::linear_s8`].
-#[allow(clippy::indexing_slicing)] // indices proven in range, see `conv_loop`
+// Indexing cannot panic: indices proven in range, see `conv_loop`.
 pub fn conv2d_s8(
     s: Conv2dShape,
     x: &[i8],
@@ -391,7 +391,7 @@ pub(crate) fn tap_outputs(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::opt::isa::Isa;

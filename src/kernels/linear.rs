@@ -174,7 +174,7 @@ pub fn linear_src<W: F32Source>(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::opt::linear_s8_fast;

@@ -64,7 +64,6 @@ pub mod sample;
 pub mod source;
 
 #[cfg(test)]
-#[allow(clippy::indexing_slicing)]
 pub(crate) mod testutil;
 
 pub(crate) use activation::softmax_cols;

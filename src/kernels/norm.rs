@@ -215,7 +215,7 @@ pub fn layer_norm_s8(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::testutil::{dequant, widen, Rng};

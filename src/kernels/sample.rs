@@ -128,7 +128,7 @@ fn check_points(
 }
 
 /// f32 bilinear sampling: `out[p][ch] = bilinear(fmap[ch], points[p])`.
-#[allow(clippy::indexing_slicing)] // ch·hw + idx < c·hw: idx < hw by construction
+// Indexing cannot panic: ch·hw + idx < c·hw (idx < hw by construction).
 pub fn bilinear_f32(
     fmap: &[f32],
     map: MapShape,
@@ -149,7 +149,7 @@ pub fn bilinear_f32(
 /// `out = fq.scale · Σ_taps wt · (q − zp) as f32` — outside taps read real 0
 /// (i.e. the zero point). The result stays f32 because its consumers (weighted
 /// sums, gating) are float; quantise with [`quantize_f32`] if needed.
-#[allow(clippy::indexing_slicing)] // as in `bilinear_f32`
+// Indexing cannot panic, as in `bilinear_f32`.
 pub fn bilinear_s8(
     fmap: &[i8],
     fq: QParams,
@@ -172,7 +172,7 @@ pub fn bilinear_s8(
 /// Gradient of [`bilinear_f32`] w.r.t. the feature map: for every point and
 /// channel, `grad_fmap[ch][tap] += wt · grad_out[p][ch]` (accumulates; zero
 /// `grad_fmap` first). Outside taps receive nothing.
-#[allow(clippy::indexing_slicing)] // as in `bilinear_f32`
+// Indexing cannot panic, as in `bilinear_f32`.
 pub fn bilinear_grad_features(
     map: MapShape,
     points: &[[f32; 2]],
@@ -204,7 +204,7 @@ pub fn bilinear_grad_features(
 /// `∂s/∂r = Σ_taps (±1)·w_col·f` and `∂s/∂c = Σ_taps w_row·(±1)·f`. At integer
 /// coordinates (the kinks) this is the derivative from the right (the cell
 /// of `⌊r⌋`), like PyTorch; a non-finite point gets 0.
-#[allow(clippy::indexing_slicing)] // as in `bilinear_f32`
+// Indexing cannot panic, as in `bilinear_f32`.
 pub fn bilinear_grad_locations(
     fmap: &[f32],
     map: MapShape,
@@ -311,7 +311,8 @@ fn deform_query(
 /// reference), `weights [nq][heads][points]` attention weights used as given
 /// (apply [`super::softmax_rows_f32`] over `points` first for
 /// Deformable-DETR semantics), `out [nq][c]`.
-#[allow(clippy::too_many_arguments, clippy::indexing_slicing)] // indices as in `bilinear_f32`
+// Indexing cannot panic, as in `bilinear_f32`.
+#[allow(clippy::too_many_arguments)]
 pub fn deformable_f32(
     fmap: &[f32],
     map: MapShape,
@@ -419,7 +420,7 @@ impl DeformArgs<'_> {
 
 /// [`deformable_s8`] with its output stage `finish(sums, out_row)` given
 /// (per query, in query order; the tests see the f32 sums).
-#[allow(clippy::indexing_slicing)] // indices as in `bilinear_f32`
+// Indexing cannot panic, as in `bilinear_f32`.
 pub(crate) fn deformable_s8_each(
     a: DeformArgs<'_>,
     scratch: &mut [f32],
@@ -458,7 +459,7 @@ pub(crate) fn deformable_s8_each(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::testutil::{dequant, widen, Rng};

@@ -134,7 +134,7 @@ pub fn pointwise_row_src<W: F32Source>(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::testutil::{le_f16, le_f32, Rng};

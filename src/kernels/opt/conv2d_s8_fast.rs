@@ -720,7 +720,7 @@ fn strided<const S: usize>(dst: &mut [i16], src: &[i8], stride: usize, zp: i16) 
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::kernels::conv2d_s8;
@@ -789,7 +789,7 @@ mod tests {
 }
 
 #[cfg(all(test, target_arch = "x86_64"))]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod row_tests {
     use super::*;
     use crate::kernels::conv2d_s8;

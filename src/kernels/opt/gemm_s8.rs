@@ -447,7 +447,7 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing, clippy::panic)]
+#[allow(clippy::unwrap_used, clippy::panic)]
 mod tests {
     use super::*;
     use crate::kernels::testutil::Rng;

@@ -578,7 +578,7 @@ fn pair_engine(
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::indexing_slicing)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::super::put_column;
     use super::*;
