@@ -371,7 +371,9 @@ pub fn perception<A: ActElem>(
     raster: &[u8],
     ego: &EgoStatus,
 ) -> Result<(), Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego))
+    })
 }
 
 /// See [`Net::proposal`].
@@ -385,7 +387,9 @@ pub fn refine<A: ActElem>(
     ws: &mut WorkspaceOf<A>,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.refine(b, w, opts)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.refine(b, w, opts))
+    })
 }
 
 /// Plans: perception → proposals → `opts.ddim_steps` refinement steps.
@@ -399,5 +403,7 @@ pub fn plan<A: ActElem>(
     ego: &EgoStatus,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts))
+    })
 }

@@ -6,8 +6,8 @@
 use diffrefiner::backend::ActElem;
 use diffrefiner::format::Blob;
 use diffrefiner::{
-    perception, plan, proposal, refine, EgoStatus, Error, Int8Workspace, Model, Plan,
-    PlanOptions, Stage, Workspace, WorkspaceOf,
+    perception, plan, proposal, refine, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions,
+    Stage, Workspace, WorkspaceOf,
 };
 use std::path::Path;
 
@@ -26,7 +26,10 @@ fn scene(name: &str) -> (Vec<u8>, EgoStatus) {
     let blob = Blob::parse(&b).unwrap();
     let raster = blob.tensor("raster").unwrap().bytes().to_vec();
     let ego: Vec<f32> = blob.tensor("ego").unwrap().f32().unwrap().iter().collect();
-    (raster, EgoStatus::from_features(&ego.try_into().unwrap()).unwrap())
+    (
+        raster,
+        EgoStatus::from_features(&ego.try_into().unwrap()).unwrap(),
+    )
 }
 
 const ONE: PlanOptions = PlanOptions { ddim_steps: 1 };
@@ -49,7 +52,10 @@ fn after_failure<A: ActElem>(
     refine(m, ws, &ONE).unwrap();
     assert!(fail(m, ws).is_err(), "{what}: the failing call succeeded");
     let r = refine(m, ws, &ONE);
-    assert!(is_stage_order(&r), "{what}: refine after the failure gave {r:?}");
+    assert!(
+        is_stage_order(&r),
+        "{what}: refine after the failure gave {r:?}"
+    );
     let p = proposal(m, ws);
     assert!(
         matches!(
@@ -61,7 +67,10 @@ fn after_failure<A: ActElem>(
         "{what}: proposal after the failure gave {p:?}"
     );
     let r = refine(m, ws, &ONE);
-    assert!(is_stage_order(&r), "{what}: refine after proposal gave {r:?}");
+    assert!(
+        is_stage_order(&r),
+        "{what}: refine after proposal gave {r:?}"
+    );
 }
 
 fn every_failure<A: ActElem>(m: &Model<'_>, ws: &mut WorkspaceOf<A>) {
@@ -119,9 +128,12 @@ fn a_wrong_workspace_call_invalidates_the_workspace_too() {
     );
     let mut ws = Box::new(Int8Workspace::new());
     let (ra, ea) = scene("straight");
-    after_failure(&mi, &mut ws, "perception with another model's path", |_, ws| {
-        perception(&mf, ws, &ra, &ea)
-    });
+    after_failure(
+        &mi,
+        &mut ws,
+        "perception with another model's path",
+        |_, ws| perception(&mf, ws, &ra, &ea),
+    );
     // Explicit invalidation (for callers with checks of their own).
     perception(&mi, &mut ws, &ra, &ea).unwrap();
     proposal(&mi, &mut ws).unwrap();
