@@ -9,7 +9,7 @@ use crate::backend::points::{AttnPoints, FfnPoints};
 use crate::backend::{Activation, Backend, Point};
 use crate::config::{
     D_MODEL, FFN_DIM, NORM_X_OFFSET, NORM_X_RANGE, NORM_Y_OFFSET, NORM_Y_RANGE, NUM_HEADS,
-    POSENC_FREQS, TRAJ_POSES,
+    POSENC_FREQS, POSE_POSENC_DIM, TRAJ_POSES,
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError, TensorName};
@@ -400,9 +400,6 @@ pub(crate) const fn ffn_tmp(n: usize) -> usize {
 
 // ---------------------------------------------------------------- encodings
 
-/// Width of one pose's positional encoding.
-const POSE_ENC: usize = 4 * POSENC_FREQS;
-
 /// The encoding's frequencies ω_i = (π/2)·2^i in f32, a constant array so
 /// that the angles `v·ω` are vector multiplies (whole stores, which
 /// [`sincos_in_place`]'s loads forward from).
@@ -420,11 +417,11 @@ const OMEGA: [f32; POSENC_FREQS] = {
 /// points) into `out` (`[n][TRAJ_POSES·4·F]`): per pose sin(ω x) (F values),
 /// cos(ω x), sin(ω y), cos(ω y), ω_i = (π/2)·2^i (trainer `traj_posenc`).
 pub(crate) fn traj_posenc(xy: &[[f32; 2]], out: &mut [f32]) -> Result<(), Error> {
-    if out.len() != xy.len() * POSE_ENC || !xy.len().is_multiple_of(TRAJ_POSES) {
+    if out.len() != xy.len() * POSE_POSENC_DIM || !xy.len().is_multiple_of(TRAJ_POSES) {
         return Err(KernelError::OutputLen.into());
     }
     let isa = isa::detected();
-    for (p, enc) in xy.iter().zip(out.chunks_exact_mut(POSE_ENC)) {
+    for (p, enc) in xy.iter().zip(out.chunks_exact_mut(POSE_POSENC_DIM)) {
         let (ex, ey) = enc.split_at_mut(2 * POSENC_FREQS);
         for (&v, e) in p.iter().zip([ex, ey]) {
             // The angles go in the sine slots, which the sines then replace.
@@ -512,7 +509,7 @@ mod tests {
     fn posenc_layout_and_values() {
         let mut xy = [[0.0f32; 2]; TRAJ_POSES];
         xy[1] = [0.5, -1.0];
-        let mut out = [0.0f32; TRAJ_POSES * POSE_ENC];
+        let mut out = [0.0f32; TRAJ_POSES * POSE_POSENC_DIM];
         traj_posenc(&xy, &mut out).unwrap();
         // Pose 0 at the origin: sines 0, cosines 1.
         assert!(out[..POSENC_FREQS].iter().all(|&v| v == 0.0));
@@ -520,10 +517,10 @@ mod tests {
             .iter()
             .all(|&v| v == 1.0));
         // Pose 1: sin(π/2 · 0.5) = sin(π/4); cos(π/2 · 2 · −1) = cos(−π) = −1.
-        let p1 = &out[POSE_ENC..2 * POSE_ENC];
+        let p1 = &out[POSE_POSENC_DIM..2 * POSE_POSENC_DIM];
         assert!((p1[0] - core::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6);
         assert!((p1[3 * POSENC_FREQS + 1] + 1.0).abs() < 1e-6);
-        assert!(traj_posenc(&xy[..3], &mut out[..3 * POSE_ENC]).is_err());
+        assert!(traj_posenc(&xy[..3], &mut out[..3 * POSE_POSENC_DIM]).is_err());
     }
 
     #[test]

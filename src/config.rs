@@ -135,8 +135,10 @@ pub const FFN_DIM: usize = 128;
 /// Sinusoidal frequencies per coordinate of the trajectory positional encoding
 /// (sin and cos each): a pose's (x, y) gives 4·POSENC_FREQS values.
 pub const POSENC_FREQS: usize = 8;
+/// Width of one pose's positional encoding: sin and cos of x and of y.
+pub const POSE_POSENC_DIM: usize = 4 * POSENC_FREQS;
 /// Width of a whole trajectory's positional encoding (8 poses).
-pub const TRAJ_POSENC_DIM: usize = TRAJ_POSES * 4 * POSENC_FREQS;
+pub const TRAJ_POSENC_DIM: usize = TRAJ_POSES * POSE_POSENC_DIM;
 /// Regions (F_bev cells with the highest predicted mask probability) each
 /// FGSIM attends to globally.
 pub const FGSIM_REGIONS: usize = 32;
@@ -188,6 +190,18 @@ pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] = [
 ];
 /// Detection-head box values: x, y, heading, length, width.
 pub const AGENT_BOX_LEN: usize = 5;
+/// Output width of the detection head: the box, then one logit per class.
+pub const DET_HEAD_OUT: usize = AGENT_BOX_LEN + NUM_AGENT_CLASSES;
+/// Tokens of the perception decoder: the agent queries, then the planning
+/// query. The proposal decoder's cross-attention keys are the same tokens.
+pub const DECODER_TOKENS: usize = NUM_AGENT_QUERIES + 1;
+/// Output width of the proposal decoder's offset head: (dx, dy, heading) per pose.
+pub const PROPOSAL_HEAD_OUT: usize = TRAJ_POSES * 3;
+/// Output width of the refiner's trajectory head: `REFINE_OFFSET_BASIS`
+/// coefficients for x, then for y, then one heading per pose.
+pub const REFINE_HEAD_OUT: usize = 2 * REFINE_OFFSET_BASIS + TRAJ_POSES;
+/// LayerNorm epsilon of every layer norm, runtime and trainer (PyTorch's default).
+pub const LN_EPS: f32 = 1e-5;
 
 /// Diffusion training steps of the full schedule.
 pub const DDIM_TRAIN_STEPS: usize = 1000;

@@ -8,20 +8,15 @@ use crate::backend::points::{attn_points, AttnPoints, FfnPoints};
 use crate::backend::{Activation, Backend, Point};
 use crate::blocks::{attn_tmp, ffn_tmp, join, load_linear, AttnBlock, Cx, Ffn, Mlp};
 use crate::config::{
-    AGENT_BOX_LEN, AGENT_XY_RANGE, D_MODEL, EGO_FEATURE_SCALE, EGO_STATUS_LEN, ENC_CHANNELS,
-    FBEV_H, FBEV_TOKENS, FBEV_W, FGSIM_AGENT_CLASSES, FGSIM_DRIVABLE_CLASSES, FGSIM_REGIONS,
-    NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_SEM_CLASSES, PERCEPTION_LAYERS, RASTER_CHANNELS,
-    RASTER_H, RASTER_LEN, RASTER_W, SEG_H, SEG_W,
+    AGENT_BOX_LEN, AGENT_XY_RANGE, DECODER_TOKENS, DET_HEAD_OUT, D_MODEL, EGO_FEATURE_SCALE,
+    EGO_STATUS_LEN, ENC_CHANNELS, FBEV_H, FBEV_TOKENS, FBEV_W, FGSIM_AGENT_CLASSES,
+    FGSIM_DRIVABLE_CLASSES, FGSIM_REGIONS, NUM_AGENT_QUERIES, NUM_SEM_CLASSES, PERCEPTION_LAYERS,
+    RASTER_CHANNELS, RASTER_H, RASTER_LEN, RASTER_W, SEG_H, SEG_W,
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
 use crate::kernels::{softmax_cols, Conv2dShape, KernelError, MapShape};
 use crate::workspace::{carve, Perceived};
-
-/// Queries of the decoder: the agent queries, then the planning query.
-const NQ: usize = NUM_AGENT_QUERIES + 1;
-/// Output width of the detection head.
-const DET_OUT: usize = AGENT_BOX_LEN + NUM_AGENT_CLASSES;
 
 /// The encoder's feature maps (CHW): channels and side of each conv output.
 const S64: MapShape = MapShape {
@@ -61,11 +56,11 @@ const _: () = assert!(RASTER_LEN == len(S32));
 /// Activation-arena elements of the decoder.
 const DEC_ACT: usize = 2 * FBEV_TOKENS * D_MODEL
     + D_MODEL
-    + NQ * D_MODEL
+    + DECODER_TOKENS * D_MODEL
     + max3(
-        attn_tmp(NQ, NQ),
-        attn_tmp(NQ, FBEV_TOKENS),
-        ffn_tmp(NQ) + NUM_AGENT_QUERIES * D_MODEL,
+        attn_tmp(DECODER_TOKENS, DECODER_TOKENS),
+        attn_tmp(DECODER_TOKENS, FBEV_TOKENS),
+        ffn_tmp(DECODER_TOKENS) + NUM_AGENT_QUERIES * D_MODEL,
     );
 /// Activation-arena elements perception needs.
 pub(crate) const ACT_NEED: usize = max(ENC_ACT, DEC_ACT);
@@ -73,7 +68,7 @@ pub(crate) const ACT_NEED: usize = max(ENC_ACT, DEC_ACT);
 /// logits, two pooled masks; or the detection head output.
 pub(crate) const F_NEED: usize = max(
     NUM_SEM_CLASSES * (FBEV_TOKENS + S32.h * S32.w + SEG_W) + 2 * FBEV_TOKENS,
-    NUM_AGENT_QUERIES * DET_OUT + EGO_STATUS_LEN,
+    NUM_AGENT_QUERIES * DET_HEAD_OUT + EGO_STATUS_LEN,
 );
 
 pub(crate) const fn max(a: usize, b: usize) -> usize {
@@ -181,9 +176,9 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
             seg_s64: seg("skip64", ENC_CHANNELS[0])?,
             ego_enc: load_linear::<B>(blob, "perception.ego_encoder", "", EGO_STATUS_LEN, D_MODEL)?,
             bev_pos: B::load_table(blob, "perception.bev_pos", FBEV_TOKENS, D_MODEL)?,
-            queries: B::load_table(blob, "perception.queries", NQ, D_MODEL)?,
+            queries: B::load_table(blob, "perception.queries", DECODER_TOKENS, D_MODEL)?,
             layers: [layer(0)?, layer(1)?],
-            det_head: Mlp::load(blob, "perception.det_head", D_MODEL, D_MODEL, DET_OUT)?,
+            det_head: Mlp::load(blob, "perception.det_head", D_MODEL, D_MODEL, DET_HEAD_OUT)?,
         })
     }
 
@@ -309,7 +304,7 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         let (tokens, rest) = carve(act, n)?;
         let (keys, rest) = carve(rest, n)?;
         let (ego_tok, rest) = carve(rest, D_MODEL)?;
-        let (x, tmp) = carve(rest, NQ * D_MODEL)?;
+        let (x, tmp) = carve(rest, DECODER_TOKENS * D_MODEL)?;
         // Tokens = F_bev cells row-major, channels last.
         for (i, t) in tokens.chunks_exact_mut(D_MODEL).enumerate() {
             for (c, v) in t.iter_mut().enumerate() {
@@ -373,7 +368,7 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
 
         // Detection head: x, y = tanh·32, heading = tanh·π, length, width, logits.
         let (hidden, _) = carve(tmp, NUM_AGENT_QUERIES * D_MODEL)?;
-        let (det, _) = carve(rest, NUM_AGENT_QUERIES * DET_OUT)?;
+        let (det, _) = carve(rest, NUM_AGENT_QUERIES * DET_HEAD_OUT)?;
         cx.linear(
             &self.det_head.fc1,
             agents,
@@ -390,7 +385,7 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
             Point::DetOut,
         )?;
         for ((d, b), l) in det
-            .chunks_exact(DET_OUT)
+            .chunks_exact(DET_HEAD_OUT)
             .zip(out.agent_boxes.iter_mut())
             .zip(out.agent_logits.iter_mut())
         {

@@ -8,18 +8,15 @@ use crate::backend::{Activation, Backend, Point};
 use crate::blocks::{
     attn_tmp, ffn_tmp, load_linear, normalise, times_pi, traj_posenc, AttnBlock, Cx, Ffn, Mlp,
 };
-use crate::config::{D_MODEL, NUM_AGENT_QUERIES, NUM_ANCHORS, TRAJ_POSENC_DIM, TRAJ_POSES};
+use crate::config::{
+    DECODER_TOKENS, D_MODEL, NUM_ANCHORS, PROPOSAL_HEAD_OUT, TRAJ_POSENC_DIM, TRAJ_POSES,
+};
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
 use crate::kernels::F32Source;
 use crate::model::Floats;
 use crate::perception::{max, TOKENS_POINT};
 use crate::workspace::{carve, carve_points, Perceived, Proposed};
-
-/// Keys of the cross-attention: the planning token and the agent tokens.
-const NK: usize = NUM_AGENT_QUERIES + 1;
-/// Offset-head outputs: (dx, dy, heading) per pose.
-const REG_OUT: usize = TRAJ_POSES * 3;
 
 const CA: AttnPoints = attn_points!(PropCaQ, PropCaK, PropCaV, PropCaAttn, PropCaOut, PropCaNorm);
 const FFN: FfnPoints = FfnPoints {
@@ -29,12 +26,13 @@ const FFN: FfnPoints = FfnPoints {
 };
 
 /// Activation-arena elements: hidden, queries, keys, block temporaries.
-pub(crate) const ACT_NEED: usize =
-    2 * NUM_ANCHORS * D_MODEL + NK * D_MODEL + max(attn_tmp(NUM_ANCHORS, NK), ffn_tmp(NUM_ANCHORS));
+pub(crate) const ACT_NEED: usize = 2 * NUM_ANCHORS * D_MODEL
+    + DECODER_TOKENS * D_MODEL
+    + max(attn_tmp(NUM_ANCHORS, DECODER_TOKENS), ffn_tmp(NUM_ANCHORS));
 /// Float-arena elements: anchor points and their encoding, or the heads.
 pub(crate) const F_NEED: usize = max(
     NUM_ANCHORS * TRAJ_POSES * 2 + NUM_ANCHORS * TRAJ_POSENC_DIM,
-    NUM_ANCHORS * (REG_OUT + 1),
+    NUM_ANCHORS * (PROPOSAL_HEAD_OUT + 1),
 );
 
 /// Proposal-decoder parameters (names under `proposal.`).
@@ -61,7 +59,13 @@ impl<'w, B: Backend<'w>> Proposal<'w, B> {
             )?,
             cross_attn: AttnBlock::load(blob, "proposal.cross_attn")?,
             ffn: Ffn::load(blob, "proposal.ffn")?,
-            reg_head: Mlp::load(blob, "proposal.reg_head", D_MODEL, D_MODEL, REG_OUT)?,
+            reg_head: Mlp::load(
+                blob,
+                "proposal.reg_head",
+                D_MODEL,
+                D_MODEL,
+                PROPOSAL_HEAD_OUT,
+            )?,
             score_head: load_linear::<B>(blob, "proposal.score_head", "", D_MODEL, 1)?,
         })
     }
@@ -79,7 +83,7 @@ impl<'w, B: Backend<'w>> Proposal<'w, B> {
     ) -> Result<(), Error> {
         let (hidden, rest) = carve(act, NUM_ANCHORS * D_MODEL)?;
         let (q, rest) = carve(rest, NUM_ANCHORS * D_MODEL)?;
-        let (keys, tmp) = carve(rest, NK * D_MODEL)?;
+        let (keys, tmp) = carve(rest, DECODER_TOKENS * D_MODEL)?;
 
         // Anchor points → normalised → sinusoidal encoding → MLP.
         let (xy, rest) = carve_points(f, NUM_ANCHORS * TRAJ_POSES)?;
@@ -132,7 +136,7 @@ impl<'w, B: Backend<'w>> Proposal<'w, B> {
         self.ffn.forward(cx, &FFN, q, CA.norm, tmp)?;
 
         // Heads (anchors are re-read: the float arena is reused).
-        let (reg, rest) = carve(f, NUM_ANCHORS * REG_OUT)?;
+        let (reg, rest) = carve(f, NUM_ANCHORS * PROPOSAL_HEAD_OUT)?;
         let (scores, _) = carve(rest, NUM_ANCHORS)?;
         let h = &self.reg_head;
         cx.linear(
@@ -149,7 +153,7 @@ impl<'w, B: Backend<'w>> Proposal<'w, B> {
         for (k, (traj, r)) in out
             .traj
             .iter_mut()
-            .zip(reg.chunks_exact(REG_OUT))
+            .zip(reg.chunks_exact(PROPOSAL_HEAD_OUT))
             .enumerate()
         {
             for (i, (pose, d)) in traj.iter_mut().zip(r.chunks_exact(3)).enumerate() {

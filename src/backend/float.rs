@@ -19,8 +19,7 @@ pub trait WeightElem: FloatElem {}
 impl WeightElem for f32 {}
 impl WeightElem for crate::format::f16 {}
 
-/// LayerNorm epsilon (PyTorch's and the trainer's default).
-pub const LN_EPS: f32 = 1e-5;
+use crate::config::LN_EPS;
 
 /// The float backend; `O` receives every activation (see [`Observer`]).
 #[derive(Debug, Default, Clone, Copy)]

@@ -1,4 +1,4 @@
-//! The int8 backend (DESIGN §4): int8 activations with per-tensor affine
+//! The int8 backend (docs/ARCHITECTURE.md, Budgets): int8 activations with per-tensor affine
 //! [`QParams`] per activation point, int8 weights symmetric per output
 //! channel, int32 biases at `s_in · s_w[c]`, exact int32 accumulation and
 //! TFLM requantisation by the blob's precomputed `W.mult` / `W.shift`
@@ -30,7 +30,8 @@ use crate::kernels::{
 };
 use core::num::NonZeroUsize;
 
-use super::float::{typed, LN_EPS};
+use super::float::typed;
+use crate::config::LN_EPS;
 
 /// Widest input row of a `*_from_f32` / `linear_f32` op (quantised on the
 /// stack one row at a time; the widest is the trajectory encoding, 256).

@@ -4,11 +4,7 @@
 //! the proposal's logit plus the head's correction.
 
 use crate::blocks::times_pi;
-use crate::config::{REFINE_BASIS, REFINE_OFFSET_BASIS, TRAJ_POSES};
-
-/// Width of the trajectory head: basis coefficients for x, then for y, then
-/// one heading per pose.
-pub(crate) const REFINE_HEAD_OUT: usize = 2 * REFINE_OFFSET_BASIS + TRAJ_POSES;
+use crate::config::{REFINE_BASIS, REFINE_HEAD_OUT, REFINE_OFFSET_BASIS, TRAJ_POSES};
 
 /// One candidate from its head output `reg` and its input points `base`
 /// (metres): `out[i] = (base_i + Σ_j c_x,j B[i][j], base_i + Σ_j c_y,j B[i][j],

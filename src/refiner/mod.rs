@@ -17,7 +17,8 @@ use crate::blocks::{
     Ffn, Mlp,
 };
 use crate::config::{
-    D_MODEL, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_QUERIES, NUM_ANCHORS, TRAJ_POSENC_DIM, TRAJ_POSES,
+    D_MODEL, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_QUERIES, NUM_ANCHORS, REFINE_HEAD_OUT,
+    TRAJ_POSENC_DIM, TRAJ_POSES,
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
@@ -27,7 +28,7 @@ use crate::types::Pose;
 use crate::workspace::{carve, carve_points, Perceived, Proposed};
 use ddim::DdimStep;
 use fgsim::{Fgsim, AGENTS, DRIVABLE};
-use heads::{apply_refine_head, REFINE_HEAD_OUT};
+use heads::apply_refine_head;
 use modulation::{time_modulation, BevMod};
 
 const QD: usize = NUM_ANCHORS * D_MODEL;

@@ -10,10 +10,10 @@
 //! measurements instead).
 
 use diffrefiner::config::{
-    AGENT_BOX_LEN, DEFORM_POINTS, D_MODEL, EGO_STATUS_LEN, ENC_CHANNELS, FBEV_H, FBEV_TOKENS,
-    FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_ANCHORS,
-    NUM_SEM_CLASSES, PERCEPTION_LAYERS, RASTER_CHANNELS, RASTER_H, RASTER_W, REFINE_OFFSET_BASIS,
-    TRAJ_POSENC_DIM, TRAJ_POSES,
+    DECODER_TOKENS, DEFORM_POINTS, DET_HEAD_OUT, D_MODEL, EGO_STATUS_LEN, ENC_CHANNELS, FBEV_H,
+    FBEV_TOKENS, FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_QUERIES, NUM_ANCHORS, NUM_SEM_CLASSES,
+    PERCEPTION_LAYERS, PROPOSAL_HEAD_OUT, RASTER_CHANNELS, RASTER_H, RASTER_W, REFINE_HEAD_OUT,
+    REFINE_OFFSET_BASIS, TRAJ_POSENC_DIM, TRAJ_POSES,
 };
 
 /// Parameters and MACs of one component.
@@ -120,18 +120,18 @@ pub fn network_cost() -> NetworkCost {
         + lin(ENC_CHANNELS[1], k, FBEV_TOKENS * 4)
         + lin(ENC_CHANNELS[0], k, FBEV_TOKENS * 16);
     let ego_encoder = lin(EGO_STATUS_LEN, d, 1);
-    let n = NUM_AGENT_QUERIES + 1;
+    let n = DECODER_TOKENS;
     let mut decoder = params(FBEV_TOKENS * d + n * d);
     for _ in 0..PERCEPTION_LAYERS {
         decoder = decoder + attn_block(n, n) + attn_block(n, FBEV_TOKENS) + ffn_block(n);
     }
-    let det_head = mlp(d, d, AGENT_BOX_LEN + NUM_AGENT_CLASSES, NUM_AGENT_QUERIES);
+    let det_head = mlp(d, d, DET_HEAD_OUT, NUM_AGENT_QUERIES);
 
     let kq = NUM_ANCHORS;
     let proposal = mlp(TRAJ_POSENC_DIM, d, d, kq)
-        + attn_block(kq, 1 + NUM_AGENT_QUERIES)
+        + attn_block(kq, DECODER_TOKENS)
         + ffn_block(kq)
-        + mlp(d, d, TRAJ_POSES * 3, kq)
+        + mlp(d, d, PROPOSAL_HEAD_OUT, kq)
         + lin(d, 1, kq);
 
     let np = TRAJ_POSES * DEFORM_POINTS;
@@ -156,7 +156,7 @@ pub fn network_cost() -> NetworkCost {
         + ffn_block(kq)
         + lin(d, 2 * d, 1)
         + macs(kq * d)
-        + mlp(d, d, crate::model::refiner::REFINE_HEAD_OUT, kq)
+        + mlp(d, d, REFINE_HEAD_OUT, kq)
         + macs(kq * 2 * TRAJ_POSES * REFINE_OFFSET_BASIS)
         + mlp(d, d, 1, kq);
     NetworkCost {

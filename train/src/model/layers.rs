@@ -6,7 +6,9 @@
 use super::init::{InitKind, Scope};
 use crate::fmath::DetMath;
 use candle_core::{Result, Tensor, D};
-use diffrefiner::config::{NORM_X_OFFSET, NORM_X_RANGE, NORM_Y_OFFSET, NORM_Y_RANGE, POSENC_FREQS};
+use diffrefiner::config::{
+    LN_EPS, NORM_X_OFFSET, NORM_X_RANGE, NORM_Y_OFFSET, NORM_Y_RANGE, POSENC_FREQS, POSE_POSENC_DIM,
+};
 
 /// y = x Wᵀ + b over the last dimension; `weight` is [out, in] (PyTorch layout).
 #[derive(Clone)]
@@ -70,9 +72,6 @@ pub struct LayerNorm {
     pub bias: Tensor,
 }
 
-/// LayerNorm epsilon (PyTorch's default).
-pub const LN_EPS: f64 = 1e-5;
-
 impl LayerNorm {
     pub fn new(s: &Scope, name: &str, d: usize) -> Result<Self> {
         let s = s.pp(name);
@@ -86,7 +85,7 @@ impl LayerNorm {
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        xc.broadcast_div(&(var + LN_EPS)?.sqrt()?)?
+        xc.broadcast_div(&(var + f64::from(LN_EPS))?.sqrt()?)?
             .broadcast_mul(&self.gain)?
             .broadcast_add(&self.bias)
     }
@@ -262,7 +261,7 @@ pub fn traj_posenc(xy: &Tensor) -> Result<Tensor> {
     let enc = Tensor::stack(&[ang.sin()?, ang.cos()?], D::Minus2)?; // [..., P, 2, 2, F]
     let dims = xy.dims();
     let mut out: Vec<usize> = dims[..dims.len() - 2].to_vec();
-    out.push(dims[dims.len() - 2] * 4 * POSENC_FREQS);
+    out.push(dims[dims.len() - 2] * POSE_POSENC_DIM);
     enc.reshape(out)
 }
 

@@ -5,9 +5,9 @@ use super::init::{InitKind, Scope};
 use super::layers::{AttnBlock, FfnBlock, Linear, Mlp};
 use candle_core::{Result, Tensor, D};
 use diffrefiner::config::{
-    AGENT_BOX_LEN, AGENT_XY_RANGE, D_MODEL, EGO_FEATURE_SCALE, EGO_STATUS_LEN, ENC_CHANNELS,
-    FBEV_TOKENS, FFN_DIM, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_HEADS, NUM_SEM_CLASSES,
-    PERCEPTION_LAYERS, RASTER_CHANNELS,
+    AGENT_BOX_LEN, AGENT_XY_RANGE, DECODER_TOKENS, DET_HEAD_OUT, D_MODEL, EGO_FEATURE_SCALE,
+    EGO_STATUS_LEN, ENC_CHANNELS, FBEV_TOKENS, FFN_DIM, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES,
+    NUM_HEADS, NUM_SEM_CLASSES, PERCEPTION_LAYERS, RASTER_CHANNELS,
 };
 
 /// 3×3 convolution, padding 1.
@@ -191,14 +191,14 @@ impl Perception {
             seg_s64: Linear::new(&sg, "skip64", ENC_CHANNELS[0], NUM_SEM_CLASSES)?,
             ego_enc: Linear::new(&s, "ego_encoder", EGO_STATUS_LEN, D_MODEL)?,
             bev_pos: s.param("bev_pos", &[FBEV_TOKENS, D_MODEL], emb)?,
-            queries: s.param("queries", &[NUM_AGENT_QUERIES + 1, D_MODEL], emb)?,
+            queries: s.param("queries", &[DECODER_TOKENS, D_MODEL], emb)?,
             layers,
             det_head: Mlp::new(
                 &s,
                 "det_head",
                 D_MODEL,
                 D_MODEL,
-                AGENT_BOX_LEN + NUM_AGENT_CLASSES,
+                DET_HEAD_OUT,
                 super::layers::Act::Relu,
             )?,
         })
@@ -231,7 +231,7 @@ impl Perception {
         let q0 = self
             .queries
             .unsqueeze(0)?
-            .broadcast_as((b, NUM_AGENT_QUERIES + 1, D_MODEL))?;
+            .broadcast_as((b, DECODER_TOKENS, D_MODEL))?;
         // The ego encoding is added to the planning query only.
         let ego_pad = Tensor::cat(
             &[

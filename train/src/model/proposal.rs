@@ -4,7 +4,9 @@
 use super::init::Scope;
 use super::layers::{normalise_xy, traj_posenc, Act, AttnBlock, FfnBlock, Linear, Mlp};
 use candle_core::{Result, Tensor, D};
-use diffrefiner::config::{D_MODEL, FFN_DIM, NUM_ANCHORS, NUM_HEADS, TRAJ_POSENC_DIM, TRAJ_POSES};
+use diffrefiner::config::{
+    D_MODEL, FFN_DIM, NUM_ANCHORS, NUM_HEADS, PROPOSAL_HEAD_OUT, TRAJ_POSENC_DIM, TRAJ_POSES,
+};
 
 /// Bound of the initial offset-head weights: proposals start ≈ the anchors.
 pub const OFFSET_HEAD_INIT: f32 = 0.01;
@@ -54,7 +56,7 @@ impl ProposalDecoder {
                 "reg_head",
                 D_MODEL,
                 D_MODEL,
-                TRAJ_POSES * 3,
+                PROPOSAL_HEAD_OUT,
                 OFFSET_HEAD_INIT,
             )?,
             score_head: Linear::new(&s, "score_head", D_MODEL, 1)?,

@@ -13,12 +13,8 @@ use super::sample::BevSampler;
 use candle_core::{Result, Tensor, D};
 use diffrefiner::config::{
     DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_TOKENS, FBEV_W, FFN_DIM, FGSIM_REGIONS, NUM_HEADS,
-    REFINE_BASIS, REFINE_OFFSET_BASIS, SEG_H, SEG_W, TRAJ_POSENC_DIM, TRAJ_POSES,
+    REFINE_BASIS, REFINE_HEAD_OUT, REFINE_OFFSET_BASIS, SEG_H, SEG_W, TRAJ_POSENC_DIM, TRAJ_POSES,
 };
-
-/// Width of the refiner's trajectory head: `REFINE_OFFSET_BASIS` coefficients
-/// for x, then for y, then one heading per pose.
-pub const REFINE_HEAD_OUT: usize = 2 * REFINE_OFFSET_BASIS + TRAJ_POSES;
 
 /// The refiner's trajectory head output `reg` [B, K, REFINE_HEAD_OUT] on the
 /// input points `base_xy` [B, K, 8, 2] (metres): xy + REFINE_BASIS·c per
