@@ -11,7 +11,7 @@ use crate::types::{Pose, Trajectory, EGO_MAX_ABS_VELOCITY};
 
 /// Constant deceleration of the fallback (m/s²): firm but inside NAVSIM's
 /// history-comfort bound on longitudinal acceleration, (−4.05, 2.40) m/s²,
-/// with a margin (see `../shared/ANCHORS.md`, HC).
+/// with a margin (docs/SCORER.md, HC).
 pub const BRAKING_DECEL: f32 = 3.0;
 
 /// NAVSIM's comfort bound on braking (the magnitude of the lower limit of

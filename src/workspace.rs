@@ -246,7 +246,7 @@ mod tests {
         // (16×64×64, raster 2×128×128 reused by 32×32×32, 64×16×16).
         assert_eq!(ACT_ARENA, 16 * 64 * 64 + 2 * 128 * 128 + 64 * 16 * 16);
         assert_eq!(Workspace::BYTES, core::mem::size_of::<Workspace>());
-        // DESIGN §3: the int8 path's workspace ≤ 256 KiB; the same layout
+        // The int8 path's workspace ≤ 256 KiB (docs/ARCHITECTURE.md, Budgets); the same layout
         // with i8 activations fits.
         let int8 = WorkspaceOf::<i8>::BYTES;
         assert!(int8 <= 256 * 1024, "{int8}");

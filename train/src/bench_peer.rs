@@ -227,8 +227,9 @@ impl CorePath {
     }
 }
 
-/// ANCHORS.md: exact AVX2 widening int8 (pmovsxbw + pmaddwd) on x86-64,
-/// MAC/cycle; the reference the int8 path's MAC/cycle is compared with.
+/// Exact AVX2 widening int8 (pmovsxbw + pmaddwd) on x86-64, MAC/cycle (a Zen 4,
+/// docs/ARCHITECTURE.md, Reference figures); the reference the int8 path's
+/// MAC/cycle is compared with.
 pub const EXACT_INT8_MAC_PER_CYCLE: f64 = 15.0;
 
 /// MACs per stage and the MAC/cycle each path achieves.
@@ -278,7 +279,7 @@ fn print_macs(paths: &[CorePath]) {
         let t = int8.and_then(|p| median(&p.stages[i]));
         if let Some(v) = t.zip(mhz).map(|(t, mhz)| *m as f64 / (t * mhz)) {
             println!(
-                "int8 {name}: {v:.2} MAC/cycle = {:.0} % of the ~{EXACT_INT8_MAC_PER_CYCLE} MAC/cycle exact AVX2 int8 limit (ANCHORS.md)",
+                "int8 {name}: {v:.2} MAC/cycle = {:.0} % of the ~{EXACT_INT8_MAC_PER_CYCLE} MAC/cycle exact AVX2 int8 limit (docs/ARCHITECTURE.md)",
                 100.0 * v / EXACT_INT8_MAC_PER_CYCLE
             );
         }

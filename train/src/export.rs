@@ -325,9 +325,10 @@ pub fn reference(
 /// may then move by up to about n·ε·Σ|terms| (ε = 2⁻²³ ≈ 1.2e-7); over the
 /// widest contraction (576 taps) and the network's depth that reaches
 /// 1e-5..1e-4 of a value's magnitude (measured: 1.8e-5 on an AVX2-only
-/// host against a reference written with AVX-512). 1e-4 is the design's bar
-/// for the core's f32 path against candle; on one machine the forward pass
-/// reproduces its own reference to within [`SAME_MACHINE_TOLERANCE`].
+/// host against a reference written with AVX-512). 1e-4 is the bar for the
+/// core's f32 path against candle (docs/ARCHITECTURE.md, Budgets); on one
+/// machine the forward pass reproduces its own reference to within
+/// [`SAME_MACHINE_TOLERANCE`].
 pub const REFERENCE_TOLERANCE: f32 = 1e-4;
 
 /// [`check_reference`] on the machine that wrote the reference.

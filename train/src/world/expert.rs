@@ -2,7 +2,7 @@
 //! block the lane) with a curvature controller on a kinematic bicycle, and
 //! turns the longitudinal command of the simulation (IDM toward leaders, stop
 //! lines, crossing pedestrians, curve speed) into an acceleration that stays
-//! within the comfort limits of NAVSIM's history comfort (ANCHORS.md).
+//! within the comfort limits of NAVSIM's history comfort (docs/SCORER.md, HC).
 
 use super::roads::{self, World};
 use super::sim::{Ego, Path, DT};
