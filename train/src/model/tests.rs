@@ -4,7 +4,9 @@ use super::*;
 use crate::fmath::DetMath;
 use crate::labels::AgentBox;
 use candle_core::{DType, Device, Tensor};
-use diffrefiner::config::{NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_SEM_CLASSES, SEG_H, SEG_W};
+use diffrefiner::config::{
+    DDIM_MAX_STEPS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_SEM_CLASSES, SEG_H, SEG_W,
+};
 use diffrefiner::AgentClass;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -281,6 +283,82 @@ fn cost_within_budgets() {
     );
     assert!(c.params() <= 1 << 20, "int8 weights exceed 1 MiB");
     assert!(c.macs(1) <= 40_000_000, "MACs per plan {}", c.macs(1));
+}
+
+/// The cost table of docs/ARCHITECTURE.md ("The network"), stage by stage:
+/// (params, MACs). A change of the network's shapes must update the doc too.
+const COST_TABLE: [(&str, usize, usize); 7] = [
+    ("encoder", 60_368, 20_054_016),
+    ("seg head", 805, 802_816),
+    ("ego encoder", 576, 512),
+    ("decoder", 117_952, 6_775_040),
+    ("det head", 4_615, 72_704),
+    ("proposal", 59_865, 1_197_824),
+    ("refiner/step", 180_825, 3_771_648),
+];
+
+#[test]
+fn cost_figures_are_pinned() {
+    let c = network_cost();
+    let got = [
+        c.encoder,
+        c.seg_head,
+        c.ego_encoder,
+        c.decoder,
+        c.det_head,
+        c.proposal,
+        c.refiner_step,
+    ];
+    for ((name, params, macs), g) in COST_TABLE.into_iter().zip(got) {
+        assert_eq!((g.params, g.macs), (params, macs), "{name}");
+    }
+    assert_eq!(c.params(), 425_006);
+    assert_eq!(c.perception().macs, 27_705_088);
+    assert_eq!(c.macs(1), 32_674_560);
+    assert_eq!(c.macs(5), 47_761_152);
+}
+
+/// The first number of a table cell, its digit groups separated by spaces
+/// ("**425 006** (≈ 415 KiB int8)" → 425006).
+fn first_number(cell: &str) -> Option<usize> {
+    let start = cell.find(|c: char| c.is_ascii_digit())?;
+    let digits: String = cell[start..]
+        .chars()
+        .take_while(|c| c.is_ascii_digit() || *c == ' ')
+        .filter(char::is_ascii_digit)
+        .collect();
+    digits.parse().ok()
+}
+
+#[test]
+fn cost_table_matches_architecture_doc() {
+    let doc = include_str!("../../../docs/ARCHITECTURE.md");
+    // Rows of the table "| stage | component | shape | params | MACs |".
+    let rows: Vec<(usize, usize)> = doc
+        .lines()
+        .skip_while(|l| !l.starts_with("| stage | component | shape | params | MACs |"))
+        .skip(2)
+        .take_while(|l| l.starts_with('|'))
+        .map(|l| {
+            let cells: Vec<&str> = l.split('|').collect();
+            assert_eq!(cells.len(), 7, "row {l}");
+            let n = |i: usize| first_number(cells[i]).unwrap_or_else(|| panic!("row {l}"));
+            (n(4), n(5))
+        })
+        .collect();
+    let c = network_cost();
+    let mut want: Vec<(usize, usize)> = COST_TABLE.iter().map(|&(_, p, m)| (p, m)).collect();
+    want.push((c.params(), c.macs(1)));
+    assert_eq!(rows, want, "docs/ARCHITECTURE.md's cost table");
+    let total = doc
+        .lines()
+        .find(|l| l.starts_with("| **total**"))
+        .expect("total row");
+    assert!(
+        total.contains(&format!("({} with {})", "47 761 152", DDIM_MAX_STEPS)),
+        "5-step MACs in {total}"
+    );
+    assert_eq!(c.macs(DDIM_MAX_STEPS), 47_761_152);
 }
 
 fn targets_for(b: usize, seed: u64) -> (Tensor, Vec<Vec<u8>>, Vec<Vec<AgentBox>>) {
