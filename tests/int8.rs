@@ -14,13 +14,11 @@ fn weights_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("weights")
 }
 
-fn read(name: &str) -> Option<Vec<u8>> {
+/// `weights/NAME`. The blobs are committed: a missing one fails the test
+/// (it must not pass by checking nothing).
+fn read(name: &str) -> Vec<u8> {
     let p = weights_dir().join(name);
-    let b = std::fs::read(&p).ok();
-    if b.is_none() {
-        println!("note: {} not committed yet, skipping", p.display());
-    }
-    b
+    std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
 /// The reference scenes' inputs.
@@ -104,28 +102,24 @@ fn int8_workspace_fits_256_kib() {
 
 #[test]
 fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
-    let (Some(f32b), Some(refb)) = (read("diffrefiner-f32.bin"), read("reference.bin")) else {
-        return;
-    };
+    let (f32b, refb) = (read("diffrefiner-f32.bin"), read("reference.bin"));
     let inputs = reference_inputs(&refb);
     let f32m = Model::from_bytes(&f32b).unwrap();
     let mut ws = Box::new(Workspace::new());
     let base = plan_all(&f32m, &mut ws, &inputs);
 
-    if let Some(b) = read("diffrefiner-f16.bin") {
-        let m = Model::from_bytes(&b).unwrap();
-        assert_eq!(m.dtype(), DType::F16);
-        let (disp, same, ds, _) = agreement(&plan_all(&m, &mut ws, &inputs), &base);
-        println!(
-            "f16 vs f32 over {} scenes: mean selected displacement {disp:.5} m, same index {:.1} %, max |Δscore| {ds:.5}",
-            inputs.len(),
-            100.0 * same
-        );
-        assert!(disp <= 0.10 && same >= 0.95);
-    }
-    let Some(b) = read("diffrefiner-int8.bin") else {
-        return;
-    };
+    let f16b = read("diffrefiner-f16.bin");
+    let f16m = Model::from_bytes(&f16b).unwrap();
+    assert_eq!(f16m.dtype(), DType::F16);
+    let (disp, same, ds, _) = agreement(&plan_all(&f16m, &mut ws, &inputs), &base);
+    println!(
+        "f16 vs f32 over {} scenes: mean selected displacement {disp:.5} m, same index {:.1} %, max |Δscore| {ds:.5}",
+        inputs.len(),
+        100.0 * same
+    );
+    assert!(disp <= 0.10 && same >= 0.95);
+
+    let b = read("diffrefiner-int8.bin");
     let m = Model::from_bytes(&b).unwrap();
     assert_eq!(m.dtype(), DType::I8);
     assert!(m.is_int8());
@@ -151,10 +145,7 @@ fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
 
 #[test]
 fn a_mismatched_workspace_is_an_error() {
-    let (Some(f32b), Some(i8b)) = (read("diffrefiner-f32.bin"), read("diffrefiner-int8.bin"))
-    else {
-        return;
-    };
+    let (f32b, i8b) = (read("diffrefiner-f32.bin"), read("diffrefiner-int8.bin"));
     let raster = vec![0u8; RASTER_LEN];
     let ego = EgoStatus::from_features(&[5.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]).unwrap();
     let o = PlanOptions::default();
@@ -193,9 +184,7 @@ const DEMO_HASHES: [(&str, u64); 5] = [
 
 #[test]
 fn int8_output_hashes_are_pinned() {
-    let (Some(i8b), Some(refb)) = (read("diffrefiner-int8.bin"), read("reference.bin")) else {
-        return;
-    };
+    let (i8b, refb) = (read("diffrefiner-int8.bin"), read("reference.bin"));
     let m = Model::from_bytes(&i8b).unwrap();
     let mut ws = Box::new(Int8Workspace::new());
     let inputs = reference_inputs(&refb);
@@ -230,9 +219,7 @@ const SEG_ARGMAX_HASH: u64 = 0x026490f25e8c2ded;
 
 #[test]
 fn int8_seg_argmax_maps_are_pinned() {
-    let (Some(i8b), Some(refb)) = (read("diffrefiner-int8.bin"), read("reference.bin")) else {
-        return;
-    };
+    let (i8b, refb) = (read("diffrefiner-int8.bin"), read("reference.bin"));
     let m = Model::from_bytes(&i8b).unwrap();
     let mut ws = Box::new(Int8Workspace::new());
     let mut h = diffrefiner::hash::Fnv1a64::new();

@@ -25,16 +25,16 @@ impl Rng {
     }
 }
 
-/// The weights the corruption test attacks: the int8 blob (the embedded
-/// product) when shipped, else the float one.
+/// The weights the corruption test attacks: the shipped int8 blob (the
+/// embedded product). It is committed: a missing file fails the test rather
+/// than attacking another blob.
 fn shipped_weights() -> (String, Vec<u8>) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights");
-    for name in ["diffrefiner-int8.bin", "diffrefiner-f32.bin"] {
-        if let Ok(b) = std::fs::read(dir.join(name)) {
-            return (name.to_string(), b);
-        }
-    }
-    panic!("no shipped weights in {}", dir.display());
+    let name = "diffrefiner-int8.bin";
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("weights")
+        .join(name);
+    let b = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    (name.to_string(), b)
 }
 
 /// 16-byte aligned copy (the blob's tensors are read in place).
