@@ -29,7 +29,7 @@
 use crate::anchors;
 use crate::fmath::DetMath;
 use crate::labels::AgentBox;
-use crate::model::loss::{losses, LossWeights, Targets};
+use crate::model::loss::{losses, LossWeights, Losses, Targets};
 use crate::model::{raster_tensor, DiffRefiner, RefineMode};
 use crate::world::gen::{sensor_seed, Sample};
 use crate::world::{self, splitmix64, Split};
@@ -493,7 +493,8 @@ fn checkpoint(
     })
 }
 
-/// The `train` subcommand.
+/// The `train` subcommand: prepare (resume state, data, model), then one
+/// `train_step` per global step with its log line and checkpoints.
 pub fn run(args: &TrainArgs) -> Result<()> {
     let recipe = Recipe::from_args(args);
     ensure!(
@@ -505,79 +506,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let dev = Device::Cpu;
 
-    let resume_state: Option<State> = if args.resume {
-        let path = out.join("state.json");
-        let s: State = serde_json::from_slice(
-            &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
-        )?;
-        ensure!(
-            s.version == STATE_VERSION,
-            "state.json version {}",
-            s.version
-        );
-        ensure!(
-            s.recipe.continues_as(&recipe, s.step),
-            "--resume with a different recipe: checkpoint {:?}, now {:?}",
-            s.recipe,
-            recipe
-        );
-        // An extension by stage 3 (same stages 1-2, so the same weights so
-        // far) continues where the shorter run ended.
-        Some(State {
-            finished: s.step == recipe.total_steps(),
-            recipe: recipe.clone(),
-            ..s
-        })
-    } else {
-        None
-    };
+    let resume_state = read_resume_state(args, &recipe)?;
     if resume_state.as_ref().is_some_and(|s| s.finished) {
         eprintln!("{}: training already finished", out.display());
         return Ok(());
     }
 
     let t0 = Instant::now();
-    let pb = ProgressBar::new(recipe.scenes).with_style(
-        ProgressStyle::with_template("generate {bar:30} {pos}/{len} scenes {per_sec} eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let samples = training_samples(recipe.seed, recipe.scenes, &pb);
-    pb.finish_and_clear();
-    let trajs: Vec<_> = samples.iter().map(|s| s.expert).collect();
-    let anchors = anchors::to_tensor(
-        &anchors::from_trajectories(&trajs, rng_seed(recipe.seed)),
-        &dev,
-    )?;
-    eprintln!(
-        "{} training scenes and anchors in {:.1} s",
-        samples.len(),
-        t0.elapsed().as_secs_f64()
-    );
-
-    let mut net = DiffRefiner::new(recipe.seed)?;
-    let mut state = State {
-        version: STATE_VERSION,
-        recipe: recipe.clone(),
-        step: 0,
-        opt_stage: 1,
-        opt_t: 0,
-        rng_seed: rng_seed(recipe.seed),
-        order_seed: order_seed(recipe.seed),
-        finished: false,
-    };
-    let prefix = |stage: u8| match stage {
-        1 => "perception.",
-        2 => "",
-        _ => "refiner.",
-    };
-    let mut opt = AdamW::new(&net, prefix(1), recipe.weight_decay)?;
-    if let Some(s) = resume_state {
-        net.load(&out.join("model.safetensors"))?;
-        opt = AdamW::new(&net, prefix(s.opt_stage), recipe.weight_decay)?;
-        opt.load(&out.join("optim.safetensors"), s.opt_t)?;
-        eprintln!("resuming {} at step {}", out.display(), s.step);
-        state = s;
-    }
+    let (samples, anchors) = training_data(&recipe, &dev, t0)?;
+    let (net, mut opt, mut state) = init_training(&recipe, out, resume_state)?;
 
     let mut log = std::fs::OpenOptions::new()
         .create(true)
@@ -587,18 +524,6 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         seed: state.order_seed,
         n: samples.len(),
         cache: None,
-    };
-    let perception_only = LossWeights {
-        proposal: 0.0,
-        refine: 0.0,
-        ..LossWeights::default()
-    };
-    let refine_only = LossWeights {
-        proposal: 0.0,
-        seg: 0.0,
-        agent_cls: 0.0,
-        agent_box: 0.0,
-        ..LossWeights::default()
     };
     let end = args
         .stop_after
@@ -612,116 +537,28 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let stage = recipe.stage_of(step);
         if stage != state.opt_stage {
             // Stage 2: fresh moments over every parameter.
-            opt = AdamW::new(&net, prefix(stage), recipe.weight_decay)?;
+            opt = AdamW::new(&net, optimised_prefix(stage), recipe.weight_decay)?;
             state.opt_stage = stage;
         }
-        if bar.as_ref().map(|b| b.0) != Some(stage) {
-            if let Some((_, b)) = bar.take() {
-                b.finish();
-            }
-            let (first, len) = recipe.stages()[usize::from(stage - 1)];
-            let b = ProgressBar::new(len)
-                .with_style(style.clone())
-                .with_prefix(match stage {
-                    1 => "stage 1 perception",
-                    2 => "stage 2 end-to-end",
-                    _ => "stage 3 multi-step",
-                });
-            b.set_position(step - first);
-            bar = Some((stage, b));
-        }
+        update_stage_bar(&mut bar, &style, &recipe, stage, step);
 
-        let mut rng = ChaCha8Rng::seed_from_u64(state.rng_seed);
-        rng.set_stream(step);
-        let idx = order.batch(step, recipe.batch);
-        let b = make_batch(&samples, &idx, &dev)?;
-        let noise = normals(&mut rng, recipe.batch * NUM_ANCHORS * TRAJ_POSES * 2);
-        let noise = Tensor::from_vec(noise, (recipe.batch, NUM_ANCHORS, TRAJ_POSES, 2), &dev)?;
-        let mode = if stage == 3 {
-            RefineMode::Unrolled {
-                steps: rng.gen_range(1..=DDIM_MAX_STEPS),
-                noise,
-                noised: (0..recipe.batch).map(|_| rng.gen_bool(0.5)).collect(),
-            }
-        } else {
-            RefineMode::Train {
-                timesteps: (0..recipe.batch)
-                    .map(|_| rng.gen_range(0..DDIM_TRUNC_STEPS))
-                    .collect(),
-                noise,
-            }
+        let data = StepData {
+            samples: &samples,
+            anchors: &anchors,
+            dev: &dev,
         };
-        let o = net.forward(&b.raster, &b.ego, &anchors, &mode)?;
-        let w = match stage {
-            1 => perception_only,
-            2 => LossWeights::default(),
-            _ => refine_only,
-        };
-        let l = losses(
-            &o,
-            &anchors,
-            &Targets {
-                traj: &b.traj,
-                seg: &b.seg,
-                boxes: &b.boxes,
-            },
-            &w,
-        )?;
-        let grads = l.total.backward()?;
-        let lr = recipe.lr_at(step);
-        let gnorm = opt.step(&grads, lr, recipe.clip)?;
+        let (l, lr, gnorm) = train_step(&net, &mut opt, &recipe, &state, &mut order, &data)?;
         state.step += 1;
         state.opt_t = opt.t;
 
-        let sc = |t: &Tensor| t.to_scalar::<f32>().unwrap_or(f32::NAN);
-        let total = sc(&l.total);
-        ensure!(total.is_finite(), "loss is {total} at step {step}");
         window.1 += recipe.batch;
-        let sps = window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9);
-        let rec = serde_json::json!({
-            "step": state.step, "stage": stage, "lr": lr, "total": total,
-            "seg": sc(&l.seg), "agent_cls": sc(&l.agent_cls), "agent_box": sc(&l.agent_box),
-            "proposal_reg": sc(&l.proposal_reg), "proposal_cls": sc(&l.proposal_cls),
-            "refine_reg": sc(&l.refine_reg), "refine_cls": sc(&l.refine_cls),
-            "grad_norm": gnorm, "samples_per_s": sps,
-        });
-        writeln!(log, "{rec}")?;
-        if let Some((_, pb)) = &bar {
-            pb.inc(1);
-            pb.set_message(format!(
-                "loss {total:.3} seg {:.3} ag {:.3}/{:.3} prop {:.3}/{:.3} ref {:.3}/{:.3} | {sps:.1} samples/s",
-                sc(&l.seg),
-                sc(&l.agent_cls),
-                sc(&l.agent_box),
-                sc(&l.proposal_reg),
-                sc(&l.proposal_cls),
-                sc(&l.refine_reg),
-                sc(&l.refine_cls),
-            ));
-            if pb.is_hidden() && (state.step.is_multiple_of(25) || state.step == end) {
-                eprintln!("step {} stage {stage} {}", state.step, pb.message());
-            }
-        }
+        log_step(
+            &mut log, &bar, &l, &state, stage, step, end, lr, gnorm, window,
+        )?;
         if window.0.elapsed().as_secs_f64() > 30.0 {
             window = (Instant::now(), 0);
         }
-
-        let stage_end = state.step == recipe.stage1_steps
-            || state.step == recipe.stage1_steps + recipe.stage2_steps
-            || state.step == recipe.total_steps();
-        state.finished = state.step == recipe.total_steps();
-        if state.step.is_multiple_of(recipe.ckpt_every.max(1)) || stage_end || state.step == end {
-            checkpoint(out, &net, &anchors, &opt, &state)?;
-            // The end of each stage is kept (stage2 = the paper's recipe).
-            for (k, (first, len)) in recipe.stages().into_iter().enumerate().take(2) {
-                if state.step == first + len {
-                    std::fs::copy(
-                        out.join("model.safetensors"),
-                        out.join(format!("stage{}.safetensors", k + 1)),
-                    )?;
-                }
-            }
-        }
+        checkpoint_if_due(out, &net, &anchors, &opt, &mut state, &recipe, end)?;
     }
     if let Some((_, b)) = bar {
         b.finish();
@@ -738,6 +575,274 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         t0.elapsed().as_secs_f64(),
         out.join("model.safetensors").display()
     );
+    Ok(())
+}
+
+/// With `--resume`: the checkpoint's `state.json`, checked against `recipe`
+/// (and carried over to it when the run is only extended by stage 3).
+fn read_resume_state(args: &TrainArgs, recipe: &Recipe) -> Result<Option<State>> {
+    if !args.resume {
+        return Ok(None);
+    }
+    let path = args.out.join("state.json");
+    let s: State = serde_json::from_slice(
+        &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
+    )?;
+    ensure!(
+        s.version == STATE_VERSION,
+        "state.json version {}",
+        s.version
+    );
+    ensure!(
+        s.recipe.continues_as(recipe, s.step),
+        "--resume with a different recipe: checkpoint {:?}, now {:?}",
+        s.recipe,
+        recipe
+    );
+    // An extension by stage 3 (same stages 1-2, so the same weights so
+    // far) continues where the shorter run ended.
+    Ok(Some(State {
+        finished: s.step == recipe.total_steps(),
+        recipe: recipe.clone(),
+        ..s
+    }))
+}
+
+/// The training samples (generated into memory) and their k-means anchors.
+fn training_data(recipe: &Recipe, dev: &Device, t0: Instant) -> Result<(Vec<Sample>, Tensor)> {
+    let pb = ProgressBar::new(recipe.scenes).with_style(
+        ProgressStyle::with_template("generate {bar:30} {pos}/{len} scenes {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let samples = training_samples(recipe.seed, recipe.scenes, &pb);
+    pb.finish_and_clear();
+    let trajs: Vec<_> = samples.iter().map(|s| s.expert).collect();
+    let anchors = anchors::to_tensor(
+        &anchors::from_trajectories(&trajs, rng_seed(recipe.seed)),
+        dev,
+    )?;
+    eprintln!(
+        "{} training scenes and anchors in {:.1} s",
+        samples.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok((samples, anchors))
+}
+
+/// The parameters stage `stage` optimises (by name prefix; "" = all).
+fn optimised_prefix(stage: u8) -> &'static str {
+    match stage {
+        1 => "perception.",
+        2 => "",
+        _ => "refiner.",
+    }
+}
+
+/// The loss weights of stage `stage`.
+fn stage_loss_weights(stage: u8) -> LossWeights {
+    match stage {
+        1 => LossWeights {
+            proposal: 0.0,
+            refine: 0.0,
+            ..LossWeights::default()
+        },
+        2 => LossWeights::default(),
+        _ => LossWeights {
+            proposal: 0.0,
+            seg: 0.0,
+            agent_cls: 0.0,
+            agent_box: 0.0,
+            ..LossWeights::default()
+        },
+    }
+}
+
+/// The model, its optimiser and the training state: fresh from the seed, or
+/// the checkpoint in `out` when resuming.
+fn init_training(
+    recipe: &Recipe,
+    out: &Path,
+    resume_state: Option<State>,
+) -> Result<(DiffRefiner, AdamW, State)> {
+    let mut net = DiffRefiner::new(recipe.seed)?;
+    let mut state = State {
+        version: STATE_VERSION,
+        recipe: recipe.clone(),
+        step: 0,
+        opt_stage: 1,
+        opt_t: 0,
+        rng_seed: rng_seed(recipe.seed),
+        order_seed: order_seed(recipe.seed),
+        finished: false,
+    };
+    let mut opt = AdamW::new(&net, optimised_prefix(1), recipe.weight_decay)?;
+    if let Some(s) = resume_state {
+        net.load(&out.join("model.safetensors"))?;
+        opt = AdamW::new(&net, optimised_prefix(s.opt_stage), recipe.weight_decay)?;
+        opt.load(&out.join("optim.safetensors"), s.opt_t)?;
+        eprintln!("resuming {} at step {}", out.display(), s.step);
+        state = s;
+    }
+    Ok((net, opt, state))
+}
+
+/// Starts a new progress bar when `stage` begins (or on resume).
+fn update_stage_bar(
+    bar: &mut Option<(u8, ProgressBar)>,
+    style: &ProgressStyle,
+    recipe: &Recipe,
+    stage: u8,
+    step: u64,
+) {
+    if bar.as_ref().map(|b| b.0) == Some(stage) {
+        return;
+    }
+    if let Some((_, b)) = bar.take() {
+        b.finish();
+    }
+    let (first, len) = recipe.stages()[usize::from(stage - 1)];
+    let b = ProgressBar::new(len)
+        .with_style(style.clone())
+        .with_prefix(match stage {
+            1 => "stage 1 perception",
+            2 => "stage 2 end-to-end",
+            _ => "stage 3 multi-step",
+        });
+    b.set_position(step - first);
+    *bar = Some((stage, b));
+}
+
+/// What every step reads: the samples, the anchors and the device.
+struct StepData<'a> {
+    samples: &'a [Sample],
+    anchors: &'a Tensor,
+    dev: &'a Device,
+}
+
+/// One optimiser step at global step `state.step`: its batch, its noise and
+/// timesteps (ChaCha8 stream `step` of `state.rng_seed`), forward, losses,
+/// backward, AdamW. Returns the losses, the learning rate and the gradient
+/// norm before clipping.
+fn train_step(
+    net: &DiffRefiner,
+    opt: &mut AdamW,
+    recipe: &Recipe,
+    state: &State,
+    order: &mut Order,
+    data: &StepData<'_>,
+) -> Result<(Losses, f64, f64)> {
+    let step = state.step;
+    let stage = recipe.stage_of(step);
+    let mut rng = ChaCha8Rng::seed_from_u64(state.rng_seed);
+    rng.set_stream(step);
+    let idx = order.batch(step, recipe.batch);
+    let b = make_batch(data.samples, &idx, data.dev)?;
+    let noise = normals(&mut rng, recipe.batch * NUM_ANCHORS * TRAJ_POSES * 2);
+    let noise = Tensor::from_vec(noise, (recipe.batch, NUM_ANCHORS, TRAJ_POSES, 2), data.dev)?;
+    let mode = if stage == 3 {
+        RefineMode::Unrolled {
+            steps: rng.gen_range(1..=DDIM_MAX_STEPS),
+            noise,
+            noised: (0..recipe.batch).map(|_| rng.gen_bool(0.5)).collect(),
+        }
+    } else {
+        RefineMode::Train {
+            timesteps: (0..recipe.batch)
+                .map(|_| rng.gen_range(0..DDIM_TRUNC_STEPS))
+                .collect(),
+            noise,
+        }
+    };
+    let o = net.forward(&b.raster, &b.ego, data.anchors, &mode)?;
+    let l = losses(
+        &o,
+        data.anchors,
+        &Targets {
+            traj: &b.traj,
+            seg: &b.seg,
+            boxes: &b.boxes,
+        },
+        &stage_loss_weights(stage),
+    )?;
+    let grads = l.total.backward()?;
+    let lr = recipe.lr_at(step);
+    let gnorm = opt.step(&grads, lr, recipe.clip)?;
+    Ok((l, lr, gnorm))
+}
+
+/// The step's `log.jsonl` record and progress message; fails on a
+/// non-finite loss. `window` = (start, samples since) for the throughput.
+#[allow(clippy::too_many_arguments)]
+fn log_step(
+    log: &mut std::fs::File,
+    bar: &Option<(u8, ProgressBar)>,
+    l: &Losses,
+    state: &State,
+    stage: u8,
+    step: u64,
+    end: u64,
+    lr: f64,
+    gnorm: f64,
+    window: (Instant, usize),
+) -> Result<()> {
+    let sc = |t: &Tensor| t.to_scalar::<f32>().unwrap_or(f32::NAN);
+    let total = sc(&l.total);
+    ensure!(total.is_finite(), "loss is {total} at step {step}");
+    let sps = window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9);
+    let rec = serde_json::json!({
+        "step": state.step, "stage": stage, "lr": lr, "total": total,
+        "seg": sc(&l.seg), "agent_cls": sc(&l.agent_cls), "agent_box": sc(&l.agent_box),
+        "proposal_reg": sc(&l.proposal_reg), "proposal_cls": sc(&l.proposal_cls),
+        "refine_reg": sc(&l.refine_reg), "refine_cls": sc(&l.refine_cls),
+        "grad_norm": gnorm, "samples_per_s": sps,
+    });
+    writeln!(log, "{rec}")?;
+    if let Some((_, pb)) = bar {
+        pb.inc(1);
+        pb.set_message(format!(
+            "loss {total:.3} seg {:.3} ag {:.3}/{:.3} prop {:.3}/{:.3} ref {:.3}/{:.3} | {sps:.1} samples/s",
+            sc(&l.seg),
+            sc(&l.agent_cls),
+            sc(&l.agent_box),
+            sc(&l.proposal_reg),
+            sc(&l.proposal_cls),
+            sc(&l.refine_reg),
+            sc(&l.refine_cls),
+        ));
+        if pb.is_hidden() && (state.step.is_multiple_of(25) || state.step == end) {
+            eprintln!("step {} stage {stage} {}", state.step, pb.message());
+        }
+    }
+    Ok(())
+}
+
+/// After a step: marks the run finished at the last step, and checkpoints
+/// every `ckpt_every` steps, at each stage's end and at `end`, keeping the
+/// model of each of the first two stages' ends (stage2 = the paper's recipe).
+fn checkpoint_if_due(
+    out: &Path,
+    net: &DiffRefiner,
+    anchors: &Tensor,
+    opt: &AdamW,
+    state: &mut State,
+    recipe: &Recipe,
+    end: u64,
+) -> Result<()> {
+    let stage_end = state.step == recipe.stage1_steps
+        || state.step == recipe.stage1_steps + recipe.stage2_steps
+        || state.step == recipe.total_steps();
+    state.finished = state.step == recipe.total_steps();
+    if state.step.is_multiple_of(recipe.ckpt_every.max(1)) || stage_end || state.step == end {
+        checkpoint(out, net, anchors, opt, state)?;
+        for (k, (first, len)) in recipe.stages().into_iter().enumerate().take(2) {
+            if state.step == first + len {
+                std::fs::copy(
+                    out.join("model.safetensors"),
+                    out.join(format!("stage{}.safetensors", k + 1)),
+                )?;
+            }
+        }
+    }
     Ok(())
 }
 
