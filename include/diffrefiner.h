@@ -211,7 +211,7 @@ dr_status dr_release(dr_context *ctx);
 
 // Plans one scene: perception → proposals → `opts->ddim_steps` refiner
 // steps (`opts` NULL = 1 step). `raster`: `DR_RASTER_LEN` bytes
-// (channel-major [2][128][128]); `ego`: the ego status. Returns the status;
+// (channel-major `[2][128][128]`); `ego`: the ego status. Returns the status;
 // `*out` (required) receives the plan, or on any error the braking
 // fallback with `DR_FLAG_FALLBACK` (then the returned status is the error;
 // a NULL `out` is `DR_ERR_NULL_POINTER` unless another error came first).
@@ -252,7 +252,7 @@ dr_status dr_proposal(dr_context *ctx);
 dr_status dr_refine(dr_context *ctx, const dr_plan_options *opts, dr_plan_output *out);
 
 // Reads a scene input blob (the weight format with tensors `raster` I8
-// [2,128,128] and `ego` F32 [8] = vx, vy, ax, ay, command one-hot, as in
+// `[2,128,128]` and `ego` F32 `[8]` = vx, vy, ax, ay, command one-hot, as in
 // `weights/demo/*.bin`): `*raster` points into `blob` (`*raster_len` =
 // `DR_RASTER_LEN`), `*ego` receives the ego status. Every output is
 // required; `DR_ERR_SCENE_INVALID` for any problem with the blob.

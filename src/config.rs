@@ -242,8 +242,8 @@ pub fn ddim_alpha_cumprod(t: usize) -> Option<f64> {
 
 /// Timestep of DDIM refinement step `k` (0-based, in execution order) of a
 /// `steps`-step run: t_k = round((steps−1−k)·S/steps) with S =
-/// DDIM_SAMPLE_SPAN (no ties occur for steps ≤ 5), so 1 step = [0], 2 = [10,
-/// 0], 3 = [13, 7, 0], 5 = [16, 12, 8, 4, 0]. The run starts from the
+/// DDIM_SAMPLE_SPAN (no ties occur for steps ≤ 5), so 1 step = \[0\], 2 = \[10,
+/// 0\], 3 = \[13, 7, 0\], 5 = \[16, 12, 8, 4, 0\]. The run starts from the
 /// proposals, unnoised, at t_0, and the last step always predicts x0 at t = 0.
 /// `None` for steps ∉ 1..=DDIM_MAX_STEPS or k ≥ steps.
 pub fn ddim_timestep(steps: usize, k: usize) -> Option<usize> {

@@ -4,11 +4,47 @@
 //! driving planner: BEV perception → anchor-based proposal decoder → one-step
 //! diffusion refiner with fine-grained semantic interaction (FGSIM).
 //!
+//! Plan the shipped `left_turn` demo scene with the shipped int8 weights
+//! (`weights/`; the demo input file holds the sensor raster and the ego
+//! status, written by `diffrefiner-train export`):
+//!
+//! ```
+//! use diffrefiner::format::Blob;
+//! use diffrefiner::{plan, EgoStatus, Int8Workspace, Model, PlanOptions};
+//!
+//! # fn main() -> Result<(), diffrefiner::Error> {
+//! let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/weights");
+//! // A control loop reads the weights in place (flash, a static byte slice).
+//! let weights = std::fs::read(format!("{dir}/diffrefiner-int8.bin")).expect("committed");
+//! let model = Model::from_bytes(&weights)?; // validates and resolves every tensor
+//! assert!(model.is_int8());
+//!
+//! let scene = std::fs::read(format!("{dir}/demo/left_turn.bin")).expect("committed");
+//! let scene = Blob::parse(&scene)?;
+//! let raster = scene.tensor("raster")?.bytes(); // 2 × 128 × 128 u8
+//! let ego: Vec<f32> = scene.tensor("ego")?.f32()?.iter().collect();
+//! let ego = EgoStatus::from_features(&ego.try_into().expect("8 ego values"))?;
+//!
+//! // Every activation lives in the workspace: a compile-time size, no heap
+//! // (boxed here only to keep it off the doctest's stack).
+//! let mut ws = Box::new(Int8Workspace::new());
+//! let p = plan(&model, &mut ws, raster, &ego, &PlanOptions::default())?;
+//! p.check()?; // every pose in range, every score finite
+//! let best = p.trajectory(); // the highest-scoring of the 20 refined candidates
+//! assert!(p.scores.iter().all(|&s| s <= p.scores[p.selected]));
+//! assert!(best.poses[7].x > 0.0); // 8 poses at 0.5 s, x forward
+//! // Bit-exact on every target: the int8 plan of this scene is pinned.
+//! assert_eq!(p.output_hash(), 0x1d5401635483cc33);
+//! # Ok(()) }
+//! ```
+//!
+//! Without a heap the workspace is a `static` (or lives in an arena):
+//!
 //! ```no_run
 //! use diffrefiner::{plan, Command, EgoStatus, Model, PlanOptions, Workspace};
 //! # fn demo(weights: &'static [u8], raster: &[u8]) -> Result<(), diffrefiner::Error> {
-//! let model = Model::from_bytes(weights)?; // validates and resolves every tensor
-//! static mut WS: Workspace = Workspace::new(); // or a Box, or an arena
+//! let model = Model::from_bytes(weights)?;
+//! static mut WS: Workspace = Workspace::new();
 //! # let ws = unsafe { &mut *core::ptr::addr_of_mut!(WS) };
 //! let ego = EgoStatus { velocity: [8.0, 0.0], acceleration: [0.0; 2], command: Command::Straight };
 //! let p = plan(&model, ws, raster, &ego, &PlanOptions::default())?;

@@ -3,7 +3,7 @@
 //! ([`WorkspaceOf::BYTES`]). The caller owns it (a `static`, a `Box`, an
 //! arena) and lends it to each call; nothing else is allocated.
 //!
-//! Layout: the stage outputs later stages read ([`Perceived`], the
+//! Layout: the stage outputs later stages read (`Perceived`, the
 //! proposals) persist between calls, so perception and planning can run on
 //! different ticks; every stage's temporaries are carved from two shared
 //! arenas (activations `act`, floats `f`) at fixed offsets, the encoder maps

@@ -40,7 +40,7 @@ pub fn gelu_f32(x: &mut [f32]) {
 
 /// Logistic sigmoid `1 / (1 + exp(−x))` via `libm::expf` (→ 0 for very
 /// negative x, 1 for very positive x, never NaN for non-NaN input).
-/// The `expf`s run 8 wide where the CPU allows ([`expf_in_place`]: the
+/// The `expf`s run 8 wide where the CPU allows (`expf_in_place`: the
 /// same bits as `libm::expf`, so the same values as [`sigmoid`]).
 pub fn sigmoid_f32(x: &mut [f32]) {
     x.iter_mut().for_each(|v| *v = -*v);

@@ -1,9 +1,9 @@
 //! The diffusion refiner (trainer `model/refiner.rs` and the DDIM loop of
 //! `DiffRefiner::forward`): from the unnoised proposals, 1..=5 deterministic
 //! DDIM steps, each one pass of the refiner decoder layer — trajectory +
-//! time encoding, BEV modulation ([`modulation`]), FGSIM ×2 ([`fgsim`]),
+//! time encoding, BEV modulation (`modulation`), FGSIM ×2 (`fgsim`),
 //! cross-attention to the agent tokens and the planning token, FFN, time
-//! modulation, trajectory and confidence heads ([`heads`]).
+//! modulation, trajectory and confidence heads (`heads`).
 
 pub(crate) mod ddim;
 pub(crate) mod fgsim;

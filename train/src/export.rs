@@ -481,7 +481,7 @@ pub const INPUT_RASTER: &str = "raster";
 pub const INPUT_EGO: &str = "ego";
 
 /// A scene input file: a blob (the weight format, this config's fingerprint)
-/// with `raster` (I8 [2, 128, 128]: the raster's u8 bytes) and `ego` (F32 [8],
+/// with `raster` (I8 [2, 128, 128]: the raster's u8 bytes) and `ego` (F32 `[8]`,
 /// `EgoStatus::features`).
 pub fn input_blob(raster: &[u8], ego: &[f32; EGO_STATUS_LEN]) -> anyhow::Result<Vec<u8>> {
     ensure!(

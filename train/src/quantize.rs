@@ -22,7 +22,7 @@
 //!   (`--bias-correction`: minus the quantised weights' error on the mean
 //!   calibration input);
 //! - every other tensor (LayerNorm gains, tables, anchors) copied as F32;
-//! - every point: `act.<name>.scale` (F32 [1]) and `.zero_point` (I32 [1]).
+//! - every point: `act.<name>.scale` (F32 `[1]`) and `.zero_point` (I32 `[1]`).
 
 use crate::blob::BlobWriter;
 use crate::export::test_input;
@@ -417,7 +417,7 @@ pub fn quantize_weights(w: &[f32], channels: usize) -> (Vec<i8>, Vec<f32>) {
 }
 
 /// Per-output-channel symmetric int8 weights at the scale of least
-/// [`weight_error`] with per-weight importance `imp` (one per weight of a
+/// `weight_error` with per-weight importance `imp` (one per weight of a
 /// row: all 1 for the weights' own MSE) among the [`CLIP_GRID`] clipping
 /// scales; ties keep the larger scale, so a channel without outliers keeps
 /// max-abs.
@@ -763,7 +763,7 @@ pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
     assemble(&blob, &layers, &ranges)
 }
 
-/// Clipping factors [`search_ranges`] tries per point: both ends of the
+/// Clipping factors `search_ranges` tries per point: both ends of the
 /// calibrated range times `α` (1 = the calibrated range itself, first, so
 /// ties keep it).
 pub const RANGE_SEARCH_ALPHAS: [f32; 5] = [1.0, 0.85, 0.7, 0.55, 0.4];

@@ -13,18 +13,18 @@
 //! | `meta.split` | I32 | scalar, 0 train / 1 val / 2 test |
 //! | `meta.seed_lo`, `meta.seed_hi` | I32 | scalars, dataset seed (u64 halves, bit patterns) |
 //! | `meta.weights_crc` | I32 | scalar, payload CRC of the weight blob (u32 bit pattern) |
-//! | `meta.steps` | I32 | [3] = [`REFERENCE_STEPS`] |
+//! | `meta.steps` | I32 | `[3]` = [`REFERENCE_STEPS`] |
 //! | `anchors` | F32 | [20, 8, 2] |
 //! | `sceneNNN.index` | I32 | scalar, scene index in the split |
 //! | `sceneNNN.raster` | I8 | [2, 128, 128], the raster's u8 bytes (read `bytes()`) |
-//! | `sceneNNN.ego` | F32 | [8] |
+//! | `sceneNNN.ego` | F32 | `[8]` |
 //! | `sceneNNN.proposals` | F32 | [20, 8, 3] |
-//! | `sceneNNN.proposal_scores` | F32 | [20] |
+//! | `sceneNNN.proposal_scores` | F32 | `[20]` |
 //! | `sceneNNN.refined_S` | F32 | [20, 8, 3], S in 1, 2, 5 DDIM steps |
-//! | `sceneNNN.refined_scores_S` | F32 | [20] |
+//! | `sceneNNN.refined_scores_S` | F32 | `[20]` |
 //! | `sceneNNN.selected_S` | I32 | scalar, argmax of refined_scores_S (first on ties) |
 //! | `sceneNNN.f_bev` | F32 | [64, 16, 16] |
-//! | `sceneNNN.planning_token` | F32 | [64] |
+//! | `sceneNNN.planning_token` | F32 | `[64]` |
 //! | `sceneNNN.seg_argmax` | I8 | [64, 64], class index (first on ties) |
 //! | `sceneNNN.agent_boxes` | F32 | [16, 5] |
 //! | `sceneNNN.agent_logits` | F32 | [16, 2] |
@@ -54,7 +54,7 @@ pub struct StepOutputs {
     pub steps: usize,
     /// [20, 8, 3].
     pub refined: Vec<f32>,
-    /// [20].
+    /// `[20]`.
     pub refined_scores: Vec<f32>,
     /// Argmax of `refined_scores`.
     pub selected: usize,
@@ -65,13 +65,13 @@ pub struct StepOutputs {
 pub struct SceneOutputs {
     /// [20, 8, 3].
     pub proposals: Vec<f32>,
-    /// [20].
+    /// `[20]`.
     pub proposal_scores: Vec<f32>,
     /// One entry per step count, in the order run.
     pub steps: Vec<StepOutputs>,
     /// [64, 16, 16].
     pub f_bev: Vec<f32>,
-    /// [64].
+    /// `[64]`.
     pub planning_token: Vec<f32>,
     /// [64, 64] class indices.
     pub seg_argmax: Vec<u8>,

@@ -650,7 +650,7 @@ pub fn model_overlays(
 }
 
 /// Refined candidates and the selected plan from the runtime's JSON plan
-/// (`candidates`: [20][8][3] x, y, heading; `selected`: index).
+/// (`candidates`: `[20][8][3]` x, y, heading; `selected`: index).
 pub fn plan_overlays(json: &str) -> anyhow::Result<Vec<TrajOverlay>> {
     #[derive(serde::Deserialize)]
     struct PlanJson {

@@ -15,7 +15,7 @@ use crate::kernels::sample::deformable_s8;
 use crate::kernels::sample::{deformable_s8_each, DeformArgs as Args};
 use crate::kernels::{DeformShape, KernelError, MapShape, QParams};
 
-/// Deformable sampling of an int8 map, bit-identical to [`deformable_s8`]
+/// Deformable sampling of an int8 map, bit-identical to [`deformable_s8`](crate::kernels::sample::deformable_s8)
 /// (same errors too: the reference reports them).
 #[allow(clippy::too_many_arguments)] // deformable_s8's arguments
 pub fn deformable_s8_fast(

@@ -87,7 +87,7 @@ impl Conv3 {
             .broadcast_add(&self.bias.reshape((1, (), 1, 1))?)
     }
 
-    /// NCHW wrapper of [`Conv3::forward_nhwc`].
+    /// NCHW wrapper of `Conv3::forward_nhwc`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_nhwc(&x.permute((0, 2, 3, 1))?.contiguous()?)?
             .permute((0, 3, 1, 2))?
