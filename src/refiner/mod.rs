@@ -1,9 +1,9 @@
 //! The diffusion refiner (trainer `model/refiner.rs` and the DDIM loop of
 //! `DiffRefiner::forward`): from the unnoised proposals, 1..=5 deterministic
 //! DDIM steps, each one pass of the refiner decoder layer — trajectory +
-//! time encoding, BEV modulation ([`modulation`]), FGSIM ×2 ([`fgsim`]),
+//! time encoding, BEV modulation (`modulation`), FGSIM ×2 (`fgsim`),
 //! cross-attention to the agent tokens and the planning token, FFN, time
-//! modulation, trajectory and confidence heads ([`heads`]).
+//! modulation, trajectory and confidence heads (`heads`).
 
 pub(crate) mod ddim;
 pub(crate) mod fgsim;
@@ -19,7 +19,8 @@ use crate::blocks::{
     Ffn, Mlp,
 };
 use crate::config::{
-    D_MODEL, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_QUERIES, NUM_ANCHORS, TRAJ_POSENC_DIM, TRAJ_POSES,
+    D_MODEL, FFN_DIM, FGSIM_REGIONS, NUM_AGENT_QUERIES, NUM_ANCHORS, REFINE_HEAD_OUT,
+    TRAJ_POSENC_DIM, TRAJ_POSES,
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
@@ -29,7 +30,7 @@ use crate::proposal::Proposed;
 use crate::types::Pose;
 use ddim::DdimStep;
 use fgsim::{Fgsim, AGENTS, DRIVABLE};
-use heads::{apply_refine_head, REFINE_HEAD_OUT};
+use heads::apply_refine_head;
 use modulation::{time_modulation, BevMod};
 
 const QD: usize = NUM_ANCHORS * D_MODEL;
