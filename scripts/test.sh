@@ -71,6 +71,9 @@ lints() {
   cargo fmt --all --check
   # The trainer uses deterministic float math only (clippy.toml).
   cargo clippy -q -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
+  # rustdoc warning-free (the crate-level example runs as a doctest in the
+  # workspace tests).
+  RUSTDOCFLAGS="-D warnings" cargo doc -q --no-deps -p diffrefiner -p diffrefiner-ffi -p diffrefiner-train
 }
 
 firmware() {
@@ -109,7 +112,7 @@ fuzz() {
 
 step "no_std builds: thumbv7em (stable and -Z build-std=core), thumbv8m.main, riscv32imac, aarch64-none; core + ffi staticlib" no_std_builds
 step "core source uses neither std nor alloc" no_std_source
-step "clippy (panic-freedom, warnings, deterministic float math) and rustfmt" lints
+step "clippy (panic-freedom, warnings, deterministic float math), rustfmt, rustdoc" lints
 step "workspace tests" cargo test --workspace
 step "ffi: CMake example (test-profile staticlib + C99 control loop)" env PROFILE=test scripts/test-cmake.sh
 step "ffi: C misuse program under valgrind, documented stack needs (release staticlib)" scripts/test-ffi-misuse.sh
