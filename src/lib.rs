@@ -52,11 +52,12 @@
 //! # Ok(()) }
 //! ```
 //!
-//! The network ([`perception`](mod@perception) → [`proposal`](mod@proposal)
-//! → [`refiner`]) is written once over the [`backend::Backend`] trait; F32
-//! and F16 weights are two instantiations of [`backend::FloatBackend`].
-//! Stages can run separately ([`perception()`], [`proposal()`], [`refine`]),
-//! their outputs kept in the [`Workspace`].
+//! The network (the crate-private stage modules `perception` → `proposal`
+//! → `refiner`, docs/ARCHITECTURE.md) is written once over the
+//! [`backend::Backend`] trait; F32 and F16 weights are two instantiations of
+//! [`backend::FloatBackend`]. Stages can run separately ([`perception()`],
+//! [`proposal()`], [`refine()`]), their outputs kept in the [`Workspace`];
+//! a [`Planner`] pairs a model with the workspace of its path.
 //!
 //! This crate is also the single source of truth for every shape and constant
 //! ([`config`]) and for the plain data types shared with the companion training
@@ -76,17 +77,17 @@ pub mod format;
 pub mod hash;
 pub mod kernels;
 pub mod model;
-pub mod perception;
-pub mod plan;
+pub(crate) mod perception;
+mod plan;
 pub mod planner;
-pub mod proposal;
-pub mod refiner;
+pub(crate) mod proposal;
+pub(crate) mod refiner;
 pub mod types;
 pub mod workspace;
 
 pub use error::{Error, Stage};
 pub use model::{perception, plan, proposal, refine, Model, Net};
-pub use plan::{Plan, PlanOptions};
+pub use plan::{Plan, PlanOptions, PLAN_HEADING_RANGE, PLAN_MARGIN_M, PLAN_X_RANGE, PLAN_Y_RANGE};
 pub use planner::{Planner, PlannerWorkspace};
 pub use types::{
     Agent, AgentClass, Command, EgoStatus, Pose, SemanticClass, Trajectory, TypeError,

@@ -284,7 +284,7 @@ impl<'w> Model<'w> {
     /// Validates the blob and resolves every tensor the network needs
     /// (for int8 weights also every activation point's scale and zero
     /// point). Errors name the tensor and what is wrong with it
-    /// ([`FormatError::NotFound`], `WrongDType`, `ShapeMismatch`,
+    /// ([`FormatError::NotFound`](crate::format::FormatError::NotFound), `WrongDType`, `ShapeMismatch`,
     /// `BadQuantParam`), or the blob-level problem (CRC, another
     /// configuration's fingerprint, ...).
     // Not inlined: scripts/panic-sites.sh walks the call graph from it.

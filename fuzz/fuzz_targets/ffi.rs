@@ -10,7 +10,7 @@
 #![no_main]
 
 use diffrefiner::config::RASTER_LEN;
-use diffrefiner::plan::{PLAN_HEADING_RANGE, PLAN_X_RANGE, PLAN_Y_RANGE};
+use diffrefiner::{PLAN_HEADING_RANGE, PLAN_X_RANGE, PLAN_Y_RANGE};
 use diffrefiner::{Command, EgoStatus, Int8Workspace, Model, PlanOptions, Workspace};
 use diffrefiner_ffi::*;
 use libfuzzer_sys::fuzz_target;

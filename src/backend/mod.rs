@@ -1,5 +1,5 @@
 //! The numeric path of the network as a trait, so the network
-//! ([`crate::perception`](mod@crate::perception) → [`crate::proposal`](mod@crate::proposal) → [`crate::refiner`]) is
+//! (the stages `perception` → `proposal` → `refiner`) is
 //! written once and instantiated per weight storage / arithmetic:
 //!
 //! - [`FloatBackend<f32>`](FloatBackend): F32 weights, f32 activations (the
