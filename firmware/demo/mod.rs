@@ -3,7 +3,7 @@
 //! in flash on the device), one default plan (1 DDIM step) per scene.
 //!
 //! Included with `#[path]` by the firmware (`firmware/cortex-m7`), the host
-//! test (`tests/firmware_hash.rs`) and `examples/plan.rs`, so every target
+//! test (`tests/firmware_hash.rs`) and `tools/examples/plan.rs`, so every target
 //! compiles the very same source against the very same core. `no_std`, no
 //! allocation.
 

@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 // The workspace of the type each model plans in, shared with the benches.
-#[path = "../../benches/common/any_ws.rs"]
+#[path = "../../tools/benches/common/any_ws.rs"]
 mod any_ws;
 use any_ws::AnyWorkspace;
 

@@ -571,7 +571,7 @@ fn bad_inputs_are_errors() {
 }
 
 /// Writes a random-model f32 and f16 blob and a scene input blob for
-/// `examples/plan.rs` into `$DIFFREFINER_EXAMPLE_DIR` (default: a temp dir),
+/// `tools/examples/plan.rs` into `$DIFFREFINER_EXAMPLE_DIR` (default: a temp dir),
 /// until main commits trained weights and demo inputs:
 /// `cargo test -p diffrefiner-train --test runtime write_example_inputs -- --ignored --nocapture`.
 #[test]

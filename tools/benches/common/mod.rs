@@ -1,4 +1,4 @@
-//! Inputs shared by the benches and `examples/instructions.rs`: the weight
+//! Inputs shared by the benches and `tools/examples/instructions.rs`: the weight
 //! paths that exist and load, and the reference scenes of
 //! `weights/reference.bin` (read with `format::Blob`, as the runtime test
 //! does).
@@ -14,9 +14,9 @@ use std::path::{Path, PathBuf};
 mod any_ws;
 pub use any_ws::AnyWorkspace;
 
-/// The repository root (benches and examples of the root package).
+/// The repository root (this package is `tools/` in it).
 pub fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// One weight path: label, file, bytes.

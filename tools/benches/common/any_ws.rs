@@ -1,7 +1,7 @@
 //! An owned workspace of the type a model plans in (float paths:
 //! `Workspace`, int8: `Int8Workspace`), lent to a core [`Planner`] per call,
 //! so benches and measurements treat every weight path alike. Shared by
-//! `benches/common` and the trainer's `bench-peer` (included with `#[path]`).
+//! `tools/benches/common` and the trainer's `bench-peer` (included with `#[path]`).
 
 use diffrefiner::{
     EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Planner, PlannerWorkspace, Workspace,

@@ -16,7 +16,7 @@
 //! the Cortex-M7 firmware prints (`scripts/qemu-cortex-m7.sh`) minus the
 //! instruction and stack counts.
 
-#[path = "../firmware/demo/mod.rs"]
+#[path = "../../firmware/demo/mod.rs"]
 mod demo;
 
 use clap::Parser;
