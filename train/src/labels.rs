@@ -99,42 +99,88 @@ impl Grid {
     /// cell wide, whatever the resolution). With `dash = Some((on, off))`
     /// only the painted parts (by arc length from the first vertex) are drawn.
     /// A cell may be reported more than once.
+    ///
+    /// Only the part of each segment inside the BEV is stepped, so the work
+    /// is bounded by the grid size whatever the coordinates (a segment from
+    /// −1e38 to 1e38 costs what one across the BEV does).
     pub fn draw_polyline(&self, line: &[P2], dash: Option<(f32, f32)>, mut f: impl FnMut(usize)) {
         // Quarter-cell steps never skip a cell the line crosses (except corner grazes).
         let step = 0.25 * self.dx().min(self.dy());
         let mut s0 = 0.0;
+        let mut visit = |p: P2, s: f32, last: &mut usize| {
+            if let Some((on, off)) = dash {
+                if s.rem_euclid(on + off) >= on {
+                    return;
+                }
+            }
+            if let Some(i) = self.cell_of(p) {
+                if i != *last {
+                    f(i);
+                    *last = i;
+                }
+            }
+        };
         for seg in line.windows(2) {
-            let len = geom::dist(seg[0], seg[1]);
-            if !self.segment_may_touch(seg[0], seg[1]) {
+            let (a, b) = (seg[0], seg[1]);
+            let len = geom::dist(a, b);
+            let nf = (len / step).ceil().max(1.0);
+            let exact = nf <= MAX_EXACT_STEPS;
+            // Widened by what f32 rounding of `lerp` and `cell_of` can move a
+            // sample, so no sample outside the range can land in a cell.
+            let margin = if exact {
+                1e-4 + 1e-6 * (a[0].abs() + a[1].abs() + b[0].abs() + b[1].abs()) as f64
+            } else {
+                0.0
+            };
+            let Some((t0, t1)) = clip_to_bev(a, b, margin) else {
                 s0 += len;
                 continue;
-            }
-            let n = (len / step).ceil().max(1.0) as usize;
+            };
             let mut last = usize::MAX;
-            for k in 0..=n {
-                let t = k as f32 / n as f32;
-                if let Some((on, off)) = dash {
-                    if (s0 + t * len).rem_euclid(on + off) >= on {
-                        continue;
-                    }
+            if exact {
+                // The samples k / n of the whole segment (as before clipping,
+                // so rasters stay bit-identical), only those in [t0, t1] (one
+                // spare each side for the rounding of t0, t1): the others
+                // lie outside the BEV.
+                let n = nf as usize;
+                let k0 = ((t0 * nf as f64).floor() as usize).saturating_sub(1);
+                let k1 = ((t1 * nf as f64).ceil() as usize + 1).min(n);
+                for k in k0..=k1 {
+                    let t = k as f32 / n as f32;
+                    visit(geom::lerp(a, b, t), s0 + t * len, &mut last);
                 }
-                if let Some(i) = self.cell_of(geom::lerp(seg[0], seg[1], t)) {
-                    if i != last {
-                        f(i);
-                        last = i;
-                    }
+            } else {
+                // A segment too long for exact f32 sampling (far outside any
+                // valid scene): step its major axis across the BEV's extent
+                // on that axis, in f64. (Not `a + t (b − a)`: near the BEV
+                // that cancels catastrophically for endpoints at ±1e38.)
+                let (a64, b64) = ([a[0] as f64, a[1] as f64], [b[0] as f64, b[1] as f64]);
+                let d = [b64[0] - a64[0], b64[1] - a64[1]];
+                let (u, v) = if d[0].abs() >= d[1].abs() {
+                    (0, 1)
+                } else {
+                    (1, 0)
+                };
+                let (lo, hi) = [
+                    (BEV_X_MIN as f64, BEV_X_MAX as f64),
+                    (BEV_Y_MIN as f64, BEV_Y_MAX as f64),
+                ][u];
+                let u0 = a64[u].min(b64[u]).max(lo);
+                let u1 = a64[u].max(b64[u]).min(hi);
+                let slope = d[v] / d[u];
+                let stretch = (1.0 + slope * slope).sqrt();
+                let n = ((u1 - u0) / step as f64).ceil().max(1.0) as usize;
+                for k in 0..=n {
+                    let pu = u0 + (u1 - u0) * k as f64 / n as f64;
+                    let mut p = [0f32; 2];
+                    p[u] = pu as f32;
+                    p[v] = (a64[v] + (pu - a64[u]) * slope) as f32;
+                    let s = s0 as f64 + (pu - a64[u]).abs() * stretch;
+                    visit(p, s as f32, &mut last);
                 }
             }
             s0 += len;
         }
-    }
-
-    /// Cheap reject of segments entirely outside the BEV.
-    fn segment_may_touch(&self, a: P2, b: P2) -> bool {
-        !(a[0].max(b[0]) < BEV_X_MIN
-            || a[0].min(b[0]) > BEV_X_MAX
-            || a[1].max(b[1]) < BEV_Y_MIN
-            || a[1].min(b[1]) > BEV_Y_MAX)
     }
 
     /// Calls `f(index)` for the cells covered by an oriented box; a box smaller
@@ -145,6 +191,33 @@ impl Grid {
             f(i);
         }
     }
+}
+
+/// Most samples per segment stepped as `k / n` in f32 (k stays exact in f32).
+const MAX_EXACT_STEPS: f32 = (1u32 << 24) as f32;
+
+/// Parameter range `[t0, t1]` ⊆ [0, 1] of the part of segment `a`–`b` inside
+/// the BEV rectangle grown by `margin` metres (Liang–Barsky, in f64 so huge
+/// coordinates do not overflow), or `None` when it misses it.
+fn clip_to_bev(a: P2, b: P2, margin: f64) -> Option<(f64, f64)> {
+    let (mut t0, mut t1) = (0f64, 1f64);
+    for (p, d, lo, hi) in [
+        (a[0] as f64, b[0] as f64 - a[0] as f64, BEV_X_MIN, BEV_X_MAX),
+        (a[1] as f64, b[1] as f64 - a[1] as f64, BEV_Y_MIN, BEV_Y_MAX),
+    ] {
+        let (lo, hi) = (lo as f64 - margin, hi as f64 + margin);
+        if d == 0.0 {
+            if p < lo || p > hi {
+                return None;
+            }
+            continue;
+        }
+        let (ta, tb) = ((lo - p) / d, (hi - p) / d);
+        t0 = t0.max(ta.min(tb));
+        t1 = t1.min(ta.max(tb));
+    }
+    // NaN (non-finite input) fails this comparison too.
+    (t0 <= t1).then_some((t0, t1))
 }
 
 /// The oriented box of an agent at t = 0 (agents are validated to have states).
@@ -371,6 +444,129 @@ mod tests {
         // The pedestrian (10, -3) is the nearest; the static cone never appears.
         assert_eq!(boxes[0].class, AgentClass::Pedestrian);
         assert!(boxes.iter().all(|b| !(b.x == 30.0 && b.y == 3.5)));
+    }
+
+    /// Runs `f` on a thread and fails if it takes longer than `secs`: the
+    /// unbounded code this guards against would otherwise hang the test.
+    fn within<T: Send + 'static>(secs: u64, f: impl FnOnce() -> T + Send + 'static) -> T {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || tx.send(f()));
+        rx.recv_timeout(std::time::Duration::from_secs(secs))
+            .unwrap_or_else(|_| panic!("did not finish within {secs} s"))
+    }
+
+    #[test]
+    fn long_polyline_work_is_bounded_by_the_grid() {
+        // Issue 17.6: `(len / step) as usize` saturated for a segment from
+        // -1e38 to 1e38 and stepping it never ended.
+        let far = [[-1e38f32, 0.3], [1e38, 0.3]];
+        let near = [[-1e3f32, 0.3], [1e3, 0.3]];
+        let (got_far, got_near, dashed, maps, rasters) = within(30, move || {
+            let grid = Grid { h: SEG_H, w: SEG_W };
+            let cells = |line: &[P2], dash| {
+                let mut v = Vec::new();
+                grid.draw_polyline(line, dash, |i| v.push(i));
+                v.sort_unstable();
+                v.dedup();
+                v
+            };
+            let with_line = |line: &[P2]| {
+                let mut s = fixtures::straight_road(1, 3.5, 8.0);
+                s.map.lanes[0].centerline = line.to_vec();
+                s.map.markings[0].points = line.to_vec();
+                s.map.markings[0].dashed = false;
+                s
+            };
+            let (sf, sn) = (with_line(&far), with_line(&near));
+            (
+                cells(&far, None),
+                cells(&near, None),
+                cells(&far, Some((3.0, 6.0))).len(),
+                (semantic_map(&sf), semantic_map(&sn)),
+                (
+                    crate::sensor::render_raster(&sf, 1),
+                    crate::sensor::render_raster(&sn, 1),
+                ),
+            )
+        });
+        // The whole column of y = 0.3 (column 31), as for a 2 km line.
+        let col: Vec<usize> = (0..SEG_H).map(|r| r * SEG_W + 31).collect();
+        assert_eq!(got_far, col);
+        assert_eq!(got_near, col);
+        assert!(dashed <= SEG_H);
+        assert!(maps.0 == maps.1, "semantic maps differ");
+        assert!(rasters.0 == rasters.1, "rasters differ");
+    }
+
+    #[test]
+    fn clipped_polyline_marks_the_cells_of_unclipped_stepping() {
+        // The clipped stepping must mark exactly what stepping every k / n of
+        // the whole segment marked (rasters stay bit-identical), including
+        // long segments, ones grazing the BEV's edges and dashed ones.
+        let unclipped = |grid: &Grid, line: &[P2], dash: Option<(f32, f32)>| {
+            let step = 0.25 * grid.dx().min(grid.dy());
+            let (mut v, mut s0) = (Vec::new(), 0.0);
+            for seg in line.windows(2) {
+                let len = geom::dist(seg[0], seg[1]);
+                let n = (len / step).ceil().max(1.0) as usize;
+                for k in 0..=n {
+                    let t = k as f32 / n as f32;
+                    let painted =
+                        dash.is_none_or(|(on, off)| (s0 + t * len).rem_euclid(on + off) < on);
+                    if let Some(i) = grid
+                        .cell_of(geom::lerp(seg[0], seg[1], t))
+                        .filter(|_| painted)
+                    {
+                        v.push(i);
+                    }
+                }
+                s0 += len;
+            }
+            v.sort_unstable();
+            v.dedup();
+            v
+        };
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut rnd = |lo: f32, hi: f32| {
+            state = crate::world::splitmix64(state);
+            lo + (hi - lo) * (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for grid in [Grid { h: SEG_H, w: SEG_W }, Grid { h: 128, w: 128 }] {
+            for case in 0..400 {
+                let span = [80.0, 600.0, 5e3][case % 3];
+                let mut line: Vec<P2> = (0..4)
+                    .map(|_| [rnd(-span, span), rnd(-span, span)])
+                    .collect();
+                if case % 4 == 1 {
+                    // Nearly along an edge of the BEV (y = 32, x = 56).
+                    let (y, x) = (BEV_Y_MAX + rnd(-1e-3, 1e-3), BEV_X_MAX + rnd(-1e-3, 1e-3));
+                    line = vec![
+                        [-100.0, y],
+                        [200.0, y + rnd(-1e-4, 1e-4)],
+                        [x, 300.0],
+                        [x + rnd(-1e-4, 1e-4), -300.0],
+                    ];
+                }
+                let dash = (case % 2 == 0).then_some((3.0, 6.0));
+                let mut got = Vec::new();
+                grid.draw_polyline(&line, dash, |i| got.push(i));
+                got.sort_unstable();
+                got.dedup();
+                assert_eq!(got, unclipped(&grid, &line, dash), "{grid:?} {line:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn committed_reference_rasters_are_reproduced() {
+        // The rasteriser feeds the sensor: regenerated rasters of the
+        // committed reference's scenes must be bit-identical.
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../weights/reference.bin");
+        let r = crate::reference::Reference::from_blob(&std::fs::read(path).unwrap()).unwrap();
+        for s in r.scenes.iter().take(16) {
+            let (_, raster, _) = crate::export::test_input(r.split, r.seed, s.index);
+            assert!(raster == s.raster, "scene {}", s.index);
+        }
     }
 
     #[test]

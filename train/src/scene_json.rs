@@ -80,6 +80,27 @@ pub fn read_scene(path: &std::path::Path) -> anyhow::Result<crate::world::Scene>
     parse_scene(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
+/// The `*.json` files named by `paths`: files as given, directories
+/// expanded to their `*.json` files in name order. Errors when none is found.
+pub fn json_files(paths: &[std::path::PathBuf]) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| anyhow::anyhow!("reading directory {}: {e}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.is_file() && f.extension().is_some_and(|x| x == "json"))
+                .collect();
+            files.sort();
+            out.extend(files);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    anyhow::ensure!(!out.is_empty(), "no JSON files found in {paths:?}");
+    Ok(out)
+}
+
 /// The scene as pretty JSON (field order = the data model's declaration
 /// order, so the same scene always gives the same bytes), with a final newline.
 pub fn scene_to_json(scene: &Scene) -> String {
@@ -105,12 +126,35 @@ fn finite(path: &str, v: f32) -> Result<(), SceneError> {
     }
 }
 
+/// Largest magnitude of a coordinate (x or y of any point, pose or agent
+/// state), metres. Scenes are local to the ego; the bound keeps every
+/// geometric computation in range (f32 keeps 1 cm steps up to it) and
+/// rejects nonsense such as a polyline from −1e38 to 1e38.
+pub const MAX_COORD: f32 = 1.0e5;
+/// Largest box size (ego and agent length/width) and lane width, metres.
+pub const MAX_SIZE: f32 = 1.0e3;
+
 fn positive(path: &str, v: f32) -> Result<(), SceneError> {
     finite(path, v)?;
-    if v > 0.0 {
+    if v <= 0.0 {
+        return Err(err(path, format!("must be > 0, got {v}")));
+    }
+    if v > MAX_SIZE {
+        return Err(err(path, format!("must be at most {MAX_SIZE} m, got {v}")));
+    }
+    Ok(())
+}
+
+/// A finite coordinate within ±[`MAX_COORD`].
+fn coord(path: &str, v: f32) -> Result<(), SceneError> {
+    finite(path, v)?;
+    if v.abs() <= MAX_COORD {
         Ok(())
     } else {
-        Err(err(path, format!("must be > 0, got {v}")))
+        Err(err(
+            path,
+            format!("must be within ±{MAX_COORD} m of the ego, got {v}"),
+        ))
     }
 }
 
@@ -122,8 +166,8 @@ fn points(path: &str, pts: &[P2], min: usize) -> Result<(), SceneError> {
         ));
     }
     for (i, p) in pts.iter().enumerate() {
-        finite(&format!("{path}[{i}][0]"), p[0])?;
-        finite(&format!("{path}[{i}][1]"), p[1])?;
+        coord(&format!("{path}[{i}][0]"), p[0])?;
+        coord(&format!("{path}[{i}][1]"), p[1])?;
     }
     Ok(())
 }
@@ -218,14 +262,10 @@ fn validate_frame(s: &Scene, pre: &str) -> Result<(), SceneError> {
             ));
         }
         for (k, st) in a.states.iter().enumerate() {
-            for (name, v) in [
-                ("x", st.x),
-                ("y", st.y),
-                ("heading", st.heading),
-                ("speed", st.speed),
-            ] {
-                finite(&format!("{p}.states[{k}].{name}"), v)?;
-            }
+            coord(&format!("{p}.states[{k}].x"), st.x)?;
+            coord(&format!("{p}.states[{k}].y"), st.y)?;
+            finite(&format!("{p}.states[{k}].heading"), st.heading)?;
+            finite(&format!("{p}.states[{k}].speed"), st.speed)?;
         }
     }
 
@@ -248,9 +288,10 @@ fn validate_frame(s: &Scene, pre: &str) -> Result<(), SceneError> {
 
     points(&format!("{pre}route"), &s.route, 2)?;
     for (k, pose) in s.expert.poses.iter().enumerate() {
-        for (name, v) in [("x", pose.x), ("y", pose.y), ("heading", pose.heading)] {
-            finite(&format!("{pre}expert.poses[{k}].{name}"), v)?;
-        }
+        let p = format!("{pre}expert.poses[{k}]");
+        coord(&format!("{p}.x"), pose.x)?;
+        coord(&format!("{p}.y"), pose.y)?;
+        finite(&format!("{p}.heading"), pose.heading)?;
     }
     Ok(())
 }
@@ -488,6 +529,54 @@ mod tests {
             v["next_frame"]["next_frame"] = inner;
         });
         expect_err(&nested, "next_frame.next_frame");
+    }
+
+    #[test]
+    fn coordinates_beyond_the_documented_range_name_the_field() {
+        // Issue 17.6: a marking from -1e38 to 1e38 passed (finite in f32) and
+        // hung the rasteriser.
+        for (edit, field) in [
+            ("/map/markings/0/points", "map.markings[0].points[0][0]"),
+            ("/map/lanes/1/centerline", "map.lanes[1].centerline[0][0]"),
+            ("/map/areas/0/polygon", "map.areas[0].polygon[0][0]"),
+            ("/route", "route[0][0]"),
+            (
+                "/traffic_lights/0/stop_polygon",
+                "traffic_lights[0].stop_polygon[0][0]",
+            ),
+            (
+                "/next_frame/map/markings/1/points",
+                "next_frame.map.markings[1].points[0][0]",
+            ),
+        ] {
+            let text = edited(|v| {
+                let pts = v.pointer_mut(edit).unwrap().as_array_mut().unwrap();
+                pts[0] = serde_json::json!([-1e38, 0.5]);
+                pts[1] = serde_json::json!([1e38, 0.5]);
+            });
+            let e = expect_err(&text, field);
+            assert!(e.message.contains("100000"), "{e}");
+        }
+        expect_err(
+            &edited(|v| v["agents"][2]["states"][7]["y"] = serde_json::json!(-2e5)),
+            "agents[2].states[7].y",
+        );
+        expect_err(
+            &edited(|v| v["expert"]["poses"][3]["x"] = serde_json::json!(1e38)),
+            "expert.poses[3].x",
+        );
+        expect_err(
+            &edited(|v| v["map"]["lanes"][0]["width"] = serde_json::json!(1e38)),
+            "map.lanes[0].width",
+        );
+        expect_err(
+            &edited(|v| v["ego"]["length"] = serde_json::json!(2e3)),
+            "ego.length",
+        );
+        // The bound itself is allowed.
+        let text =
+            edited(|v| v["map"]["markings"][0]["points"][0] = serde_json::json!([1e5, -1e5]));
+        parse_scene(&text).unwrap();
     }
 
     #[test]
