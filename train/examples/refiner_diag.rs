@@ -42,8 +42,8 @@ fn jitter(cands: &Tensor, sel: &[usize]) -> anyhow::Result<f32> {
         let mut pts = vec![[0f32, 0.0]];
         pts.extend(v.iter().map(|p| [p[0], p[1]]));
         for w in pts.windows(3) {
-            for c in 0..2 {
-                s += (w[2][c] - 2.0 * w[1][c] + w[0][c]).abs();
+            for ((a, b), c) in w[0].iter().zip(&w[1]).zip(&w[2]) {
+                s += (c - 2.0 * b + a).abs();
                 n += 1.0;
             }
         }

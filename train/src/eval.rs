@@ -14,15 +14,15 @@
 //! - `int8_refined_1` (with an int8 blob): `refined_1` planned by the core
 //!   crate's int8 path on the same rasters.
 
-use crate::export::{ego_features, LoadedModel, BATCH};
+use crate::export::{FrameInput, LoadedModel, BATCH};
 use crate::fmath::DetMath;
 use crate::reference::{SceneOutputs, REFERENCE_STEPS};
-use crate::scorer::{planners, score_plan, score_scene, Metrics, Summary, METRIC_NAMES};
+use crate::scorer::report::{progress_bar, Report, Scored};
+use crate::scorer::{planners, score_plan, score_scene, Metrics};
 use crate::world::{self, Scene, Split};
 use anyhow::ensure;
 use diffrefiner::config::{EGO_STATUS_LEN, RASTER_LEN, TRAJ_POSES};
 use diffrefiner::{Pose, Trajectory};
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use std::path::PathBuf;
 
@@ -39,11 +39,11 @@ pub const VARIANTS: [&str; 6] = [
 /// The int8 variant, reported after `VARIANTS` when an int8 blob is given.
 pub const INT8_VARIANT: &str = "int8_refined_1";
 
-/// Sensor seed of a scene's `next_frame` (the dataset renders only the
-/// current frame; the next frame gets its own noise, derived from the
-/// scene's `world::gen::sensor_seed`).
+/// Sensor seed of a generated scene's `next_frame` (the dataset renders
+/// only the current frame; the next frame gets its own noise,
+/// `world::gen::next_frame_seed` of the scene's `world::gen::sensor_seed`).
 pub fn next_frame_sensor_seed(split: Split, seed: u64, index: u64) -> u64 {
-    world::splitmix64(world::gen::sensor_seed(split, seed, index) ^ 0x4E58_7446_7261_6D65)
+    world::gen::next_frame_seed(world::gen::sensor_seed(split, seed, index))
 }
 
 /// Anchor `k` of `anchors` [20, 8, 2] as a plan. Each pose's heading is the
@@ -71,39 +71,79 @@ fn argmax(v: &[f32]) -> usize {
         .fold(0, |best, (i, x)| if *x > v[best] { i } else { best })
 }
 
-/// The plans of the model variants (`VARIANTS[1..]`) from one frame's outputs.
-pub fn model_plans(anchors: &[f32], o: &SceneOutputs) -> anyhow::Result<Vec<Trajectory>> {
+/// The plans of the model variants (`VARIANTS[1..]`) from one frame's
+/// outputs, each with the index of the candidate it selected.
+pub fn model_plans(anchors: &[f32], o: &SceneOutputs) -> anyhow::Result<Vec<(Trajectory, usize)>> {
     let q = argmax(&o.proposal_scores);
     let mut plans = vec![
-        anchor_plan(anchors, q),
-        crate::export::candidate(&o.proposals, q),
+        (anchor_plan(anchors, q), q),
+        (crate::export::candidate(&o.proposals, q), q),
     ];
     for s in REFERENCE_STEPS {
         let st = o
             .step(s)
             .ok_or_else(|| anyhow::anyhow!("no outputs for {s} DDIM steps"))?;
-        plans.push(crate::export::candidate(&st.refined, st.selected));
+        plans.push((
+            crate::export::candidate(&st.refined, st.selected),
+            st.selected,
+        ));
     }
     Ok(plans)
 }
 
-/// A scene with the variant plans on it and on its next frame.
-type Planned<'a> = (&'a Scene, Vec<Trajectory>, Option<Vec<Trajectory>>);
+/// Where eval's scenes come from.
+#[derive(Debug, Clone)]
+pub enum SceneSource {
+    /// Scenes `0..count` of a generated split, with the dataset's sensor seeds.
+    Generated { split: Split, seed: u64, count: u64 },
+    /// JSON scene files, rendered with `sensor_seed` or else each scene's
+    /// own (`world::gen::scene_sensor_seed`).
+    Files {
+        files: Vec<PathBuf>,
+        sensor_seed: Option<u64>,
+    },
+}
+
+impl SceneSource {
+    fn len(&self) -> u64 {
+        match self {
+            SceneSource::Generated { count, .. } => *count,
+            SceneSource::Files { files, .. } => files.len() as u64,
+        }
+    }
+
+    /// Scene `i` with its model inputs (current frame, and next frame if any).
+    fn prepare(&self, i: u64) -> anyhow::Result<Prepared> {
+        let (scene, seed) = match self {
+            SceneSource::Generated { split, seed, .. } => (
+                world::generate(*split, *seed, i),
+                world::gen::sensor_seed(*split, *seed, i),
+            ),
+            SceneSource::Files { files, sensor_seed } => {
+                let f = files
+                    .get(i as usize)
+                    .ok_or_else(|| anyhow::anyhow!("no scene file {i}"))?;
+                let scene = crate::scene_json::read_scene(f)?;
+                let seed = sensor_seed.unwrap_or_else(|| world::gen::scene_sensor_seed(&scene));
+                (scene, seed)
+            }
+        };
+        let frames = crate::export::frame_inputs(&scene, seed);
+        Ok(Prepared { scene, frames })
+    }
+}
+
+/// A scene with the variant plans (and selected indices) on it and on its next frame.
+type Planned<'a> = (
+    &'a Scene,
+    Vec<(Trajectory, usize)>,
+    Option<Vec<(Trajectory, usize)>>,
+);
 
 /// One scene with its model inputs (current frame, and next frame if any).
 struct Prepared {
     scene: Scene,
-    frames: Vec<(Vec<u8>, [f32; EGO_STATUS_LEN])>,
-}
-
-fn prepare(split: Split, seed: u64, index: u64) -> Prepared {
-    let (scene, raster, ego) = crate::export::test_input(split, seed, index);
-    let mut frames = vec![(raster, ego)];
-    if let Some(next) = &scene.next_frame {
-        let r = crate::sensor::render_raster(next, next_frame_sensor_seed(split, seed, index));
-        frames.push((r, ego_features(next)));
-    }
-    Prepared { scene, frames }
+    frames: Vec<FrameInput>,
 }
 
 /// Per-scene metrics of every variant (outer index = `VARIANTS`), for scenes
@@ -116,15 +156,22 @@ pub fn evaluate(
     count: u64,
     progress: bool,
 ) -> anyhow::Result<Vec<Vec<Metrics>>> {
-    evaluate_with(model, None, split, seed, count, progress)
+    let r = evaluate_scenes(
+        model,
+        None,
+        &SceneSource::Generated { split, seed, count },
+        progress,
+    )?;
+    Ok((0..r.variants.len()).map(|v| r.metrics(v, None)).collect())
 }
 
-/// The selected trajectory of the core crate's int8 path (1 DDIM step).
+/// The selected trajectory of the core crate's int8 path (1 DDIM step) and
+/// its index.
 fn int8_plan(
     m: &diffrefiner::Model<'_>,
     raster: &[u8],
     ego: &[f32; EGO_STATUS_LEN],
-) -> anyhow::Result<Trajectory> {
+) -> anyhow::Result<(Trajectory, usize)> {
     let ego = diffrefiner::EgoStatus::from_features(ego).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let mut ws = Box::new(diffrefiner::Int8Workspace::new());
     let p = diffrefiner::plan(
@@ -135,18 +182,18 @@ fn int8_plan(
         &diffrefiner::PlanOptions { ddim_steps: 1 },
     )
     .map_err(|e| anyhow::anyhow!("int8 plan: {e}"))?;
-    Ok(p.trajectory())
+    Ok((p.trajectory(), p.selected))
 }
 
-/// [`evaluate`], plus [`INT8_VARIANT`] (last) when `int8` holds an int8 blob.
-pub fn evaluate_with(
+/// Every variant on every scene of `source` ([`INT8_VARIANT`] last when
+/// `int8` holds an int8 blob): the scenes in order, with name, stratum,
+/// metrics and selected index.
+pub fn evaluate_scenes(
     model: &LoadedModel,
     int8: Option<&[u8]>,
-    split: Split,
-    seed: u64,
-    count: u64,
+    source: &SceneSource,
     progress: bool,
-) -> anyhow::Result<Vec<Vec<Metrics>>> {
+) -> anyhow::Result<Report> {
     let int8 = int8
         .map(diffrefiner::Model::from_bytes)
         .transpose()
@@ -155,31 +202,28 @@ pub fn evaluate_with(
         int8.as_ref().is_none_or(|m| m.is_int8()),
         "--int8 is not an int8 blob"
     );
-    let variants = VARIANTS.len() + usize::from(int8.is_some());
-    ensure!(split != Split::Train, "eval never scores train scenes");
+    if let SceneSource::Generated { split, .. } = source {
+        ensure!(*split != Split::Train, "eval never scores train scenes");
+    }
+    let mut names: Vec<String> = VARIANTS.iter().map(|v| v.to_string()).collect();
+    if int8.is_some() {
+        names.push(INT8_VARIANT.to_string());
+    }
+    let mut report = Report::new(names);
+    let count = source.len();
     let pb = if progress {
-        let pb =
-            ProgressBar::with_draw_target(Some(count), indicatif::ProgressDrawTarget::stderr());
-        if let Ok(style) =
-            ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
-        {
-            pb.set_style(style.progress_chars("=> "));
-        }
-        pb.set_message("evaluating");
-        pb
+        progress_bar(count, "evaluating")
     } else {
-        ProgressBar::hidden()
+        indicatif::ProgressBar::hidden()
     };
-    let mut per_variant: Vec<Vec<Metrics>> = vec![Vec::with_capacity(count as usize); variants];
     let mut start = 0u64;
     while start < count {
         let end = (start + BATCH as u64).min(count);
         let prepared: Vec<Prepared> = (start..end)
             .into_par_iter()
-            .map(|i| prepare(split, seed, i))
-            .collect();
-        let frames: Vec<&(Vec<u8>, [f32; EGO_STATUS_LEN])> =
-            prepared.iter().flat_map(|p| p.frames.iter()).collect();
+            .map(|i| source.prepare(i))
+            .collect::<anyhow::Result<_>>()?;
+        let frames: Vec<&FrameInput> = prepared.iter().flat_map(|p| p.frames.iter()).collect();
         let mut rasters = Vec::with_capacity(frames.len() * RASTER_LEN);
         for f in &frames {
             rasters.extend_from_slice(&f.0);
@@ -192,7 +236,7 @@ pub fn evaluate_with(
             .map(|o| model_plans(&model.anchors, o))
             .collect::<anyhow::Result<Vec<_>>>()?;
         if let Some(m) = &int8 {
-            let q: Vec<Trajectory> = frames
+            let q: Vec<(Trajectory, usize)> = frames
                 .par_iter()
                 .map(|f| int8_plan(m, &f.0, &f.1))
                 .collect::<anyhow::Result<_>>()?;
@@ -213,46 +257,38 @@ pub fn evaluate_with(
                 (&p.scene, cur, next)
             })
             .collect();
-        let scored: Vec<Vec<Metrics>> = grouped
+        let scored: Vec<Vec<Scored>> = grouped
             .par_iter()
             .map(|(scene, cur, next)| {
-                let mut m = vec![score_scene(scene, &mut planners::cv)];
-                for (v, plan) in cur.iter().enumerate() {
-                    m.push(score_plan(scene, plan, next.as_ref().map(|n| &n[v])));
+                let mut m = vec![Scored {
+                    metrics: score_scene(scene, &mut planners::cv),
+                    selected: None,
+                }];
+                for (v, (plan, selected)) in cur.iter().enumerate() {
+                    m.push(Scored {
+                        metrics: score_plan(scene, plan, next.as_ref().map(|n| &n[v].0)),
+                        selected: Some(*selected),
+                    });
                 }
                 m
             })
             .collect();
-        for m in scored {
-            ensure!(m.len() == variants, "variant count");
-            for (v, x) in m.into_iter().enumerate() {
-                per_variant[v].push(x);
-            }
+        for (p, m) in prepared.iter().zip(scored) {
+            report.push(&p.scene, m)?;
         }
         pb.inc(end - start);
         start = end;
     }
     pb.finish_and_clear();
-    Ok(per_variant)
+    Ok(report)
 }
 
-/// Mean metrics per variant, in `VARIANTS` order.
-pub fn summaries(per_variant: &[Vec<Metrics>]) -> Vec<(&'static str, Summary)> {
-    VARIANTS
-        .iter()
-        .chain(std::iter::once(&INT8_VARIANT))
-        .zip(per_variant)
-        .map(|(n, m)| (*n, Summary::of(m)))
-        .collect()
-}
-
-/// `{"variants": {NAME: Summary}}`.
-pub fn to_json(s: &[(&'static str, Summary)]) -> anyhow::Result<serde_json::Value> {
-    let mut variants = serde_json::Map::new();
-    for (n, v) in s {
-        variants.insert((*n).to_string(), serde_json::to_value(v)?);
-    }
-    Ok(serde_json::json!({ "variants": variants }))
+/// `{"variants": {NAME: Summary}, "strata": {STRATUM: {"variants": ...}}}`.
+pub fn to_json(r: &Report) -> anyhow::Result<serde_json::Value> {
+    Ok(serde_json::json!({
+        "variants": r.variants_json(None)?,
+        "strata": r.strata_json(|s| Ok(serde_json::json!({ "variants": r.variants_json(Some(s))? })))?,
+    }))
 }
 
 #[derive(clap::Args, Debug)]
@@ -276,9 +312,21 @@ pub struct EvalArgs {
     /// Dataset seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Evaluate these JSON scene files (or every `*.json` in a directory,
+    /// in name order) instead of a generated split. Repeatable.
+    #[arg(long = "scene", value_name = "FILE_OR_DIR", conflicts_with_all = ["split", "count", "seed"])]
+    pub scenes: Vec<PathBuf>,
+    /// Sensor seed of the --scene rasters (default: each scene's own,
+    /// `world::gen::scene_sensor_seed`, as `input` writes them).
+    #[arg(long, requires = "scenes")]
+    pub sensor_seed: Option<u64>,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// Write one JSON line per scene here (name, stratum, every variant's
+    /// metrics and selected index).
+    #[arg(long, value_name = "OUT.jsonl")]
+    pub per_scene: Option<PathBuf>,
     /// Int8 blob for the `int8_refined_1` variant (default:
     /// `diffrefiner-int8.bin` next to --weights, when it exists).
     #[arg(long)]
@@ -308,51 +356,59 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         .as_ref()
         .map(|p| std::fs::read(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display())))
         .transpose()?;
-    let per = evaluate_with(
-        &model,
-        int8.as_deref(),
-        args.split,
-        args.seed,
-        args.count,
-        true,
-    )?;
-    let s = summaries(&per);
+    let source = if args.scenes.is_empty() {
+        SceneSource::Generated {
+            split: args.split,
+            seed: args.seed,
+            count: args.count,
+        }
+    } else {
+        SceneSource::Files {
+            files: crate::scene_json::json_files(&args.scenes)?,
+            sensor_seed: args.sensor_seed,
+        }
+    };
+    let report = evaluate_scenes(&model, int8.as_deref(), &source, true)?;
+    if let Some(p) = &args.per_scene {
+        report.write_per_scene(p)?;
+    }
     if args.json {
-        println!("{}", serde_json::to_string(&to_json(&s)?)?);
+        println!("{}", serde_json::to_string(&to_json(&report)?)?);
         return Ok(());
     }
-    println!(
-        "{} split, seed {}, {} scenes",
-        args.split.as_str(),
-        args.seed,
-        args.count
-    );
-    print!("{:<14}", "variant");
-    for name in METRIC_NAMES {
-        print!(" {name:>6}");
-    }
-    println!();
-    for (n, v) in &s {
-        print!("{n:<14}");
-        for x in v.mean.values() {
-            print!(" {x:>6.4}");
+    match &source {
+        SceneSource::Generated { split, seed, count } => {
+            println!("{} split, seed {seed}, {count} scenes", split.as_str())
         }
-        println!();
+        SceneSource::Files { files, .. } => println!("{} scene files", files.len()),
     }
+    report.print_tables();
     Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::export::ego_features;
     use crate::scorer::score_planner;
 
     #[test]
     fn eval_scores_every_variant_on_the_same_scenes() {
         let model = LoadedModel::random(5).unwrap();
         // 18 scenes: more than one batch.
-        let per = evaluate(&model, Split::Test, 2, 18, false).unwrap();
-        let s = summaries(&per);
+        let report = evaluate_scenes(
+            &model,
+            None,
+            &SceneSource::Generated {
+                split: Split::Test,
+                seed: 2,
+                count: 18,
+            },
+            false,
+        )
+        .unwrap();
+        let per: Vec<Vec<Metrics>> = (0..6).map(|v| report.metrics(v, None)).collect();
+        let s = report.summaries(None);
         let names: Vec<&str> = s.iter().map(|x| x.0).collect();
         assert_eq!(names, VARIANTS);
         for (n, v) in &s {
@@ -377,7 +433,12 @@ mod tests {
         let pick = |o: &SceneOutputs| anchor_plan(&model.anchors, argmax(&o.proposal_scores));
         let m = score_plan(&scene, &pick(&o[0]), Some(&pick(&o[1])));
         assert_eq!(per[1][4], m);
-        let json = to_json(&s).unwrap();
+        assert_eq!(
+            report.rows[4].results[1].selected,
+            Some(argmax(&o[0].proposal_scores))
+        );
+        assert_eq!(report.rows[4].name, scene.name);
+        let json = to_json(&report).unwrap();
         let obj = json["variants"].as_object().unwrap();
         assert_eq!(obj.len(), 6);
         assert_eq!(obj["refined_5"]["scenes"], 18);

@@ -503,30 +503,74 @@ pub fn scene_input(scene: &Scene, sensor_seed: u64) -> anyhow::Result<Vec<u8>> {
     )
 }
 
-/// `diffrefiner-train input`: a JSON scene → the runtime's input file.
+/// Model inputs (raster, ego features) of one frame.
+pub type FrameInput = (Vec<u8>, [f32; EGO_STATUS_LEN]);
+
+/// Model inputs of `scene` (raster from `sensor_seed`) and, when it has one,
+/// of its `next_frame` (raster from `world::gen::next_frame_seed`). What
+/// `eval` plans on and `input` writes.
+pub fn frame_inputs(scene: &Scene, sensor_seed: u64) -> Vec<FrameInput> {
+    let mut frames = vec![(
+        crate::sensor::render_raster(scene, sensor_seed),
+        ego_features(scene),
+    )];
+    if let Some(next) = &scene.next_frame {
+        let seed = world::gen::next_frame_seed(sensor_seed);
+        frames.push((crate::sensor::render_raster(next, seed), ego_features(next)));
+    }
+    frames
+}
+
+/// `diffrefiner-train input`: a JSON scene → the runtime's input file (and
+/// its next frame's).
 #[derive(clap::Args, Debug)]
 pub struct InputArgs {
     /// JSON scene (docs/SCENE_FORMAT.md).
     #[arg(long)]
     pub scene: PathBuf,
-    /// Output file (e.g. weights/demo/NAME.bin).
+    /// Output file (e.g. weights/demo/NAME.bin). A scene with a next_frame
+    /// also gets OUT_STEM-next.EXT, the next frame's input.
     #[arg(long)]
     pub out: PathBuf,
-    /// Seed of the sensor noise (0 = what `render --scene` shows by default).
-    #[arg(long, default_value_t = 0)]
-    pub sensor_seed: u64,
+    /// Seed of the sensor noise (default: the scene's own,
+    /// `world::gen::scene_sensor_seed`: the dataset's for a generated
+    /// scene's name, else 0; the demo inputs use 0).
+    #[arg(long)]
+    pub sensor_seed: Option<u64>,
+}
+
+/// Where `input` writes the next frame of `out`: `DIR/STEM-next.EXT`.
+pub fn next_frame_path(out: &Path) -> PathBuf {
+    let stem = out.file_stem().unwrap_or_default().to_string_lossy();
+    let mut name = format!("{stem}{}", crate::scorer::plan_file::NEXT_SUFFIX);
+    if let Some(ext) = out.extension() {
+        name.push('.');
+        name.push_str(&ext.to_string_lossy());
+    }
+    out.with_file_name(name)
 }
 
 pub fn input_cmd(args: &InputArgs) -> anyhow::Result<()> {
     let scene = crate::scene_json::read_scene(&args.scene)?;
-    let bytes = scene_input(&scene, args.sensor_seed)?;
-    std::fs::write(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
-    println!(
-        "{}: {} ({} bytes)",
-        args.out.display(),
-        scene.name,
-        bytes.len()
-    );
+    let seed = args
+        .sensor_seed
+        .unwrap_or_else(|| world::gen::scene_sensor_seed(&scene));
+    let frames = frame_inputs(&scene, seed);
+    let paths = [args.out.clone(), next_frame_path(&args.out)];
+    let names = [
+        Some(scene.name.as_str()),
+        scene.next_frame.as_deref().map(|n| n.name.as_str()),
+    ];
+    for ((f, path), name) in frames.iter().zip(&paths).zip(names) {
+        let bytes = input_blob(&f.0, &f.1)?;
+        std::fs::write(path, &bytes).with_context(|| format!("writing {}", path.display()))?;
+        println!(
+            "{}: {} ({} bytes, sensor seed {seed})",
+            path.display(),
+            name.unwrap_or_default(),
+            bytes.len()
+        );
+    }
     Ok(())
 }
 

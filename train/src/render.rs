@@ -37,9 +37,10 @@ pub struct RenderArgs {
     #[arg(long)]
     pub out: std::path::PathBuf,
     /// Seed of the sensor noise in the raster panel (and of the raster the
-    /// model sees with --weights).
-    #[arg(long, default_value_t = 0)]
-    pub sensor_seed: u64,
+    /// model sees with --weights); default: the scene's own
+    /// (`world::gen::scene_sensor_seed`, as `input` and `eval`).
+    #[arg(long)]
+    pub sensor_seed: Option<u64>,
     /// Float weight blob (`weights/diffrefiner-f32.bin`): run the candle model
     /// on the scene's raster and overlay its 20 anchors, 20 proposals, 20
     /// refined candidates and the selected plan, with the predicted semantic
@@ -576,10 +577,13 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         Some(path) => crate::scene_json::read_scene(path)?,
         None => world::generate(args.split, args.seed, args.index),
     };
+    let sensor_seed = args
+        .sensor_seed
+        .unwrap_or_else(|| world::gen::scene_sensor_seed(&scene));
     let mut overlays = Overlays::default();
     if let Some(w) = &args.weights {
         let model = crate::export::LoadedModel::from_blob_file(w)?;
-        overlays = model_overlays(&model, &scene, args.sensor_seed, args.steps)?;
+        overlays = model_overlays(&model, &scene, sensor_seed, args.steps)?;
     }
     if let Some(p) = &args.plan {
         let text =
@@ -588,7 +592,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
             .trajectories
             .extend(plan_overlays(&text).with_context(|| format!("plan {}", p.display()))?);
     }
-    let pm = render_scene(&scene, args.sensor_seed, &overlays)?;
+    let pm = render_scene(&scene, sensor_seed, &overlays)?;
     pm.save_png(&args.out)
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.out.display()))?;
     println!(
@@ -650,36 +654,20 @@ pub fn model_overlays(
 }
 
 /// Refined candidates and the selected plan from the runtime's JSON plan
-/// (`candidates`: [20][8][3] x, y, heading; `selected`: index).
+/// (`candidates`: [20][8][3] x, y, heading; `selected`: index; read by
+/// [`crate::scorer::plan_file::PlanFile`]).
 pub fn plan_overlays(json: &str) -> anyhow::Result<Vec<TrajOverlay>> {
-    #[derive(serde::Deserialize)]
-    struct PlanJson {
-        candidates: Vec<Vec<[f32; 3]>>,
-        selected: usize,
-    }
-    let p: PlanJson = serde_json::from_str(json)?;
-    let to_poses = |c: &Vec<[f32; 3]>| -> Vec<Pose> {
-        c.iter()
-            .map(|&[x, y, heading]| Pose { x, y, heading })
-            .collect()
-    };
-    let sel = p.candidates.get(p.selected).ok_or_else(|| {
-        anyhow::anyhow!(
-            "selected {} of {} candidates",
-            p.selected,
-            p.candidates.len()
-        )
-    })?;
+    let p = crate::scorer::plan_file::PlanFile::parse(json)?;
     let mut v: Vec<TrajOverlay> = p
         .candidates
         .iter()
         .map(|c| TrajOverlay {
-            poses: to_poses(c),
+            poses: c.clone(),
             style: TrajStyle::Refined,
         })
         .collect();
     v.push(TrajOverlay {
-        poses: to_poses(sel),
+        poses: p.candidates[p.selected].clone(),
         style: TrajStyle::Selected,
     });
     Ok(v)

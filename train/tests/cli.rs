@@ -107,8 +107,17 @@ fn score_json_has_the_documented_keys_and_the_expert_wins() {
         let mut got: Vec<_> = obj.keys().map(String::as_str).collect();
         got.sort();
         let mut want = keys.to_vec();
+        want.push("strata");
         want.sort();
         assert_eq!(got, want);
+        // The same summary per non-empty stratum; the strata partition the scenes.
+        let strata = obj["strata"].as_object().unwrap();
+        let mut total = 0;
+        for (name, s) in strata {
+            assert_eq!(s.as_object().unwrap().len(), keys.len(), "{name}");
+            total += s["scenes"].as_u64().unwrap();
+        }
+        assert_eq!(total, 60);
         assert_eq!(obj["scenes"].as_u64(), Some(60));
         for k in &keys[1..] {
             let x = obj[*k].as_f64().unwrap();
@@ -184,4 +193,234 @@ fn json_round_trip_render_and_errors() {
         "error should name the field: {err}"
     );
     assert!(!err.contains("panicked"), "{err}");
+}
+
+/// Runs the binary with `args`, killing it (and failing) after `secs`: a
+/// hang must fail the test, not stall it.
+fn run_bounded(args: &[&str], secs: u64) -> Output {
+    let mut child = bin()
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("binary runs");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(secs);
+    while child.try_wait().unwrap().is_none() {
+        if std::time::Instant::now() > deadline {
+            child.kill().ok();
+            child.wait().ok();
+            panic!("{args:?} did not finish within {secs} s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child.wait_with_output().unwrap()
+}
+
+#[test]
+fn long_polyline_scene_is_rejected_not_hung() {
+    // Issue 17.6: a marking from -1e38 to 1e38 passed validation and `input`
+    // and `render` never finished.
+    let tmp = tempfile::tempdir().unwrap();
+    let good = tmp.path().join("good.json");
+    run_ok(&[
+        "export-json",
+        "--index",
+        "2",
+        "--out",
+        good.to_str().unwrap(),
+    ]);
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&good).unwrap()).unwrap();
+    v["map"]["markings"][0]["points"] = serde_json::json!([[-1e38, 1.0], [1e38, 1.0]]);
+    let bad = tmp.path().join("bad.json");
+    std::fs::write(&bad, v.to_string()).unwrap();
+    let (bin_out, png) = (tmp.path().join("x.bin"), tmp.path().join("x.png"));
+    for args in [
+        vec![
+            "input",
+            "--scene",
+            bad.to_str().unwrap(),
+            "--out",
+            bin_out.to_str().unwrap(),
+        ],
+        vec![
+            "render",
+            "--scene",
+            bad.to_str().unwrap(),
+            "--out",
+            png.to_str().unwrap(),
+        ],
+        vec!["import-json", bad.to_str().unwrap()],
+    ] {
+        let out = run_bounded(&args, 60);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} accepted the scene");
+        assert!(
+            err.contains("map.markings[0].points[0][0]") && err.contains("100000"),
+            "{args:?}: the error should name the field and the range: {err}"
+        );
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}
+
+/// A scene input file's raster and ego status (`export::input_blob`).
+fn read_input(path: &Path) -> (Vec<u8>, diffrefiner::EgoStatus) {
+    let bytes = std::fs::read(path).unwrap();
+    let blob = diffrefiner::format::Blob::parse(&bytes).unwrap();
+    let raster = blob.tensor("raster").unwrap().bytes().to_vec();
+    let f: Vec<f32> = blob.tensor("ego").unwrap().f32().unwrap().iter().collect();
+    let ego = diffrefiner::EgoStatus::from_features(&f.try_into().unwrap()).unwrap();
+    (raster, ego)
+}
+
+/// What `cargo run --example plan -- --json --weights W --scene S` prints
+/// (the fields `score --plan` reads, and the selected trajectory).
+fn plan_json(model: &diffrefiner::Model<'_>, input: &Path) -> String {
+    let (raster, ego) = read_input(input);
+    let mut ws = Box::new(diffrefiner::Int8Workspace::new());
+    let p = diffrefiner::plan(model, &mut ws, &raster, &ego, &Default::default()).unwrap();
+    let cand: Vec<Vec<[f32; 3]>> = p
+        .candidates
+        .iter()
+        .map(|t| t.poses.iter().map(|q| [q.x, q.y, q.heading]).collect())
+        .collect();
+    serde_json::json!({
+        "scene": input.display().to_string(),
+        "steps": p.steps,
+        "selected": p.selected,
+        "trajectory": cand[p.selected],
+        "candidates": cand,
+        "scores": p.scores,
+    })
+    .to_string()
+}
+
+fn json_lines(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn scene_files_and_plan_files_score_as_the_split() {
+    // Issue 16.4: `eval --scene` and `score --plan` on scenes exported with
+    // `export-json` give the numbers `eval --split` gives on those scenes.
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights");
+    let (f32w, int8w) = (
+        weights.join("diffrefiner-f32.bin"),
+        weights.join("diffrefiner-int8.bin"),
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = |n: &str| {
+        let d = tmp.path().join(n);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    };
+    let (scenes, inputs, plans) = (dir("scenes"), dir("inputs"), dir("plans"));
+    let p = |p: &Path| p.to_str().unwrap().to_string();
+    let count = 5;
+    let model_bytes = std::fs::read(&int8w).unwrap();
+    let model = diffrefiner::Model::from_bytes(&model_bytes).unwrap();
+    for i in 0..count {
+        let name = format!("test-s0-{i:06}");
+        let scene = scenes.join(format!("{name}.json"));
+        let input = inputs.join(format!("{name}.bin"));
+        run_ok(&[
+            "export-json",
+            "--index",
+            &i.to_string(),
+            "--out",
+            &p(&scene),
+        ]);
+        // `input` writes the next frame's input beside the frame's.
+        run_ok(&["input", "--scene", &p(&scene), "--out", &p(&input)]);
+        for (inp, stem) in [
+            (input.clone(), name.clone()),
+            (
+                inputs.join(format!("{name}-next.bin")),
+                format!("{name}-next"),
+            ),
+        ] {
+            assert!(inp.exists(), "{} missing", inp.display());
+            std::fs::write(plans.join(format!("{stem}.json")), plan_json(&model, &inp)).unwrap();
+        }
+    }
+    let json_of =
+        |out: Output| -> serde_json::Value { serde_json::from_slice(&out.stdout).unwrap() };
+    let (per_split, per_files, per_plans) = (
+        tmp.path().join("split.jsonl"),
+        tmp.path().join("files.jsonl"),
+        tmp.path().join("plans.jsonl"),
+    );
+    let split = json_of(run_ok(&[
+        "eval",
+        "--weights",
+        &p(&f32w),
+        "--split",
+        "test",
+        "--seed",
+        "0",
+        "--count",
+        &count.to_string(),
+        "--json",
+        "--per-scene",
+        &p(&per_split),
+    ]));
+    let files = json_of(run_ok(&[
+        "eval",
+        "--weights",
+        &p(&f32w),
+        "--scene",
+        &p(&scenes),
+        "--json",
+        "--per-scene",
+        &p(&per_files),
+    ]));
+    let scored = json_of(run_ok(&[
+        "score",
+        "--plan",
+        &p(&plans),
+        "--scene",
+        &p(&scenes),
+        "--json",
+        "--per-scene",
+        &p(&per_plans),
+    ]));
+    // Every variant (int8 included), overall and per stratum.
+    assert_eq!(split, files);
+    let variants = split["variants"].as_object().unwrap();
+    assert_eq!(variants.len(), 7, "{variants:?}");
+    assert_eq!(variants["refined_1"]["scenes"], count);
+    assert!(!split["strata"].as_object().unwrap().is_empty());
+    let (ls, lf, lp) = (
+        json_lines(&per_split),
+        json_lines(&per_files),
+        json_lines(&per_plans),
+    );
+    assert_eq!(ls, lf);
+    assert_eq!(ls.len(), count as usize);
+    // The runtime's int8 plans scored from files = eval's int8 variant.
+    let int8 = &split["variants"]["int8_refined_1"];
+    let mut flat = scored.clone();
+    let strata = flat.as_object_mut().unwrap().remove("strata").unwrap();
+    assert_eq!(&flat, int8);
+    for (name, s) in split["strata"].as_object().unwrap() {
+        assert_eq!(strata[name], s["variants"]["int8_refined_1"], "{name}");
+    }
+    for (a, b) in ls.iter().zip(&lp) {
+        assert_eq!((&a["name"], &a["stratum"]), (&b["name"], &b["stratum"]));
+        assert_eq!(a["variants"]["int8_refined_1"], b["variants"]["plan"]);
+        assert!(a["variants"]["refined_1"]["selected"].is_u64());
+        assert!(a["variants"]["cv"]["selected"].is_null());
+    }
+    // A scene with a next frame but no plan for it is an error, naming it.
+    std::fs::remove_file(plans.join("test-s0-000003-next.json")).unwrap();
+    let out = bin()
+        .args(["score", "--plan", &p(&plans), "--scene", &p(&scenes)])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("test-s0-000003-next.json"));
 }

@@ -1,12 +1,14 @@
-//! `diffrefiner-train score`.
+//! `diffrefiner-train score`: a built-in planner on generated or JSON
+//! scenes, or plan files (`examples/plan.rs --json`) against JSON scenes.
 
-use super::{planners, score_scene, score_scenes_par, Metrics, Summary, METRIC_NAMES};
+use super::plan_file::PlanSet;
+use super::report::{progress_bar, Report, Scored};
+use super::{planners, score_plan, score_scene};
 use crate::world::{self, Scene};
 use anyhow::Context;
 use diffrefiner::Trajectory;
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Built-in planners.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -27,12 +29,17 @@ impl PlannerKind {
             PlannerKind::CvStop => planners::cv_stop(scene),
         }
     }
+
+    pub fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self)
+            .map_or_else(String::new, |v| v.get_name().to_string())
+    }
 }
 
 #[derive(clap::Args, Debug)]
 pub struct ScoreArgs {
     /// Planner to score.
-    #[arg(long, value_enum, default_value = "expert")]
+    #[arg(long, value_enum, default_value = "expert", conflicts_with = "plans")]
     pub planner: PlannerKind,
     /// Split to score on.
     #[arg(long, value_enum, default_value = "test")]
@@ -48,89 +55,119 @@ pub struct ScoreArgs {
     pub json: bool,
     /// Score these JSON scene files (or every `*.json` in a directory)
     /// instead of generated scenes. Repeatable.
-    #[arg(long = "scene", value_name = "FILE.json")]
+    #[arg(long = "scene", value_name = "FILE_OR_DIR")]
     pub scenes: Vec<PathBuf>,
+    /// Score plan files written by `examples/plan.rs --json` (or every
+    /// `*.json` in a directory) instead of a planner: scene NAME is scored
+    /// with NAME.json and its next frame with NAME-next.json. Needs --scene.
+    /// Repeatable.
+    #[arg(long = "plan", value_name = "FILE_OR_DIR", requires = "scenes")]
+    pub plans: Vec<PathBuf>,
+    /// Write one JSON line per scene here (name, stratum, metrics, selected).
+    #[arg(long, value_name = "OUT.jsonl")]
+    pub per_scene: Option<PathBuf>,
 }
 
-/// Scene files named by `--scene`: files as given, directories expanded to
-/// their `*.json` files in name order.
-fn scene_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    for p in paths {
-        if p.is_dir() {
-            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
-                .with_context(|| format!("reading directory {}", p.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.is_file() && f.extension().is_some_and(|x| x == "json"))
-                .collect();
-            files.sort();
-            out.extend(files);
-        } else {
-            out.push(p.clone());
-        }
-    }
-    Ok(out)
+/// The JSON scenes named by `paths` (files, or directories of `*.json`).
+pub fn read_scenes(paths: &[PathBuf]) -> anyhow::Result<Vec<Scene>> {
+    crate::scene_json::json_files(paths)?
+        .par_iter()
+        .map(|f| {
+            crate::scene_json::read_scene(f)
+                .with_context(|| format!("reading scene {}", f.display()))
+        })
+        .collect()
 }
 
-fn progress(len: u64) -> ProgressBar {
-    let pb = ProgressBar::with_draw_target(Some(len), indicatif::ProgressDrawTarget::stderr());
-    if let Ok(style) =
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
-    {
-        pb.set_style(style.progress_chars("=> "));
-    }
-    pb.set_message("scoring");
-    pb
+/// Scores plan files against `scenes` with [`score_plan`] (what `eval`
+/// scores its variants with).
+pub fn score_plan_files(scenes: &[Scene], plans: &PlanSet) -> anyhow::Result<Vec<Scored>> {
+    scenes
+        .par_iter()
+        .map(|scene| {
+            let (cur, next) = plans.plans_of(scene)?;
+            let next = next.map(|n| n.trajectory()).transpose()?;
+            Ok(Scored {
+                metrics: score_plan(scene, &cur.trajectory()?, next.as_ref()),
+                selected: Some(cur.selected),
+            })
+        })
+        .collect()
 }
 
-/// Scores the scenes named by the arguments (generated or imported).
-pub fn score(args: &ScoreArgs) -> anyhow::Result<Summary> {
+/// Scores the scenes named by the arguments (generated or imported) with
+/// the planner or the plan files: a one-variant report.
+pub fn score(args: &ScoreArgs) -> anyhow::Result<Report> {
     let kind = args.planner;
-    let metrics: Vec<Metrics> = if args.scenes.is_empty() {
-        let pb = progress(args.count);
-        let m = (0..args.count)
+    let planner = |s: &Scene| Scored {
+        metrics: score_scene(s, &mut |sc: &Scene| kind.plan(sc)),
+        selected: None,
+    };
+    let (scenes, results): (Vec<Scene>, Vec<Scored>) = if args.scenes.is_empty() {
+        let pb = progress_bar(args.count, "scoring");
+        let pairs: Vec<(Scene, Scored)> = (0..args.count)
             .into_par_iter()
             .map(|i| {
                 let scene = world::generate(args.split, args.seed, i);
-                let m = score_scene(&scene, &mut |s: &Scene| kind.plan(s));
+                let m = planner(&scene);
                 pb.inc(1);
-                m
+                (scene, m)
             })
             .collect();
         pb.finish_and_clear();
-        m
+        pairs.into_iter().unzip()
     } else {
-        let files = scene_files(&args.scenes)?;
-        anyhow::ensure!(
-            !files.is_empty(),
-            "no scene files found in {:?}",
-            args.scenes
-        );
-        let scenes = files
-            .iter()
-            .map(|f: &PathBuf| {
-                crate::scene_json::read_scene(Path::new(f))
-                    .with_context(|| format!("reading scene {}", f.display()))
-            })
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        score_scenes_par(&scenes, &|s: &Scene| kind.plan(s))
+        let scenes = read_scenes(&args.scenes)?;
+        let results = if args.plans.is_empty() {
+            scenes.par_iter().map(planner).collect()
+        } else {
+            let plans = PlanSet::new(&args.plans)?;
+            let names: Vec<String> = scenes.iter().map(|s| s.name.clone()).collect();
+            let unused = plans.unused(&names);
+            if !unused.is_empty() {
+                eprintln!("note: plan files matching no scene: {}", unused.join(", "));
+            }
+            score_plan_files(&scenes, &plans)?
+        };
+        (scenes, results)
     };
-    Ok(Summary::of(&metrics))
+    let name = if args.plans.is_empty() {
+        kind.name()
+    } else {
+        "plan".to_string()
+    };
+    let mut report = Report::new(vec![name]);
+    for (s, r) in scenes.iter().zip(results) {
+        report.push(s, vec![r])?;
+    }
+    Ok(report)
+}
+
+/// `score --json`: the overall summary, flat, plus `"strata": {NAME: summary}`.
+pub fn to_json(report: &Report) -> anyhow::Result<serde_json::Value> {
+    let flat = |stratum| -> anyhow::Result<serde_json::Value> {
+        let s = report.summaries(stratum);
+        let first = s.first().context("no planner in the report")?;
+        Ok(serde_json::to_value(first.1)?)
+    };
+    let mut v = flat(None)?;
+    let strata = report.strata_json(|s| flat(Some(s)))?;
+    if let Some(o) = v.as_object_mut() {
+        o.insert("strata".into(), strata);
+    }
+    Ok(v)
 }
 
 pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
-    let s = score(args)?;
+    let report = score(args)?;
+    if let Some(p) = &args.per_scene {
+        report.write_per_scene(p)?;
+    }
     if args.json {
-        println!("{}", serde_json::to_string(&s)?);
+        println!("{}", serde_json::to_string(&to_json(&report)?)?);
         return Ok(());
     }
-    let name = clap::ValueEnum::to_possible_value(&args.planner)
-        .map_or_else(String::new, |v| v.get_name().to_string());
-    println!("planner {name}, {} scenes", s.scenes);
-    println!("{:<8} {:>7}", "metric", "mean");
-    for (name, v) in METRIC_NAMES.iter().zip(s.mean.values()) {
-        println!("{name:<8} {v:>7.4}");
-    }
+    report.print_tables();
     Ok(())
 }
 
@@ -147,7 +184,13 @@ mod tests {
             seed: 0,
             json: true,
             scenes,
+            plans: vec![],
+            per_scene: None,
         }
+    }
+
+    fn summary(args: &ScoreArgs) -> anyhow::Result<crate::scorer::Summary> {
+        Ok(score(args)?.summaries(None)[0].1)
     }
 
     #[test]
@@ -168,10 +211,10 @@ mod tests {
         std::fs::write(dir.join("b.json"), serde_json::to_string(&bad).unwrap()).unwrap();
         std::fs::write(dir.join("notes.txt"), "ignored").unwrap();
         // cv drives into the stopped car of b.json only.
-        let s = score(&args(PlannerKind::Cv, vec![dir.clone()])).unwrap();
+        let s = summary(&args(PlannerKind::Cv, vec![dir.clone()])).unwrap();
         assert_eq!(s.scenes, 2);
         assert!((s.mean.nc - 0.5).abs() < 1e-12, "{s:?}");
-        let one = score(&args(PlannerKind::Cv, vec![dir.join("a.json")])).unwrap();
+        let one = summary(&args(PlannerKind::Cv, vec![dir.join("a.json")])).unwrap();
         assert_eq!((one.scenes, one.mean.nc), (1, 1.0));
         assert!(score(&args(PlannerKind::Cv, vec![dir.join("missing.json")])).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
@@ -179,8 +222,8 @@ mod tests {
 
     #[test]
     fn generated_scenes_are_scored_deterministically() {
-        let a = score(&args(PlannerKind::Expert, vec![])).unwrap();
-        let b = score(&args(PlannerKind::Expert, vec![])).unwrap();
+        let a = summary(&args(PlannerKind::Expert, vec![])).unwrap();
+        let b = summary(&args(PlannerKind::Expert, vec![])).unwrap();
         assert_eq!(a, b);
         assert_eq!(a.scenes, 3);
         let json = serde_json::to_value(a).unwrap();

@@ -4,7 +4,10 @@
 
 pub mod cli;
 pub mod metrics;
+pub mod plan_file;
 pub mod planners;
+pub mod report;
+pub mod strata;
 #[cfg(test)]
 mod tests;
 pub mod tracker;

@@ -111,6 +111,21 @@ pub fn sensor_seed(split: Split, seed: u64, index: u64) -> u64 {
     splitmix64(scene_seed(split, seed, index) ^ 0x5E45_0A5E_45E4_5E45)
 }
 
+/// Sensor seed of a scene's `next_frame`, from the seed of the scene's own
+/// raster (the dataset renders only the current frame).
+pub fn next_frame_seed(frame_seed: u64) -> u64 {
+    splitmix64(frame_seed ^ 0x4E58_7446_7261_6D65)
+}
+
+/// The sensor seed a scene's raster is rendered with unless one is given:
+/// for a scene named as the generator names them (`test-s0-000042`) the
+/// dataset's [`sensor_seed`], so an exported scene gets the raster the
+/// dataset and `eval --split` give it; 0 for any other scene.
+pub fn scene_sensor_seed(scene: &Scene) -> u64 {
+    super::parse_scene_name(&scene.name)
+        .map_or(0, |(split, seed, index)| sensor_seed(split, seed, index))
+}
+
 impl Sample {
     /// Renders the sample of a scene.
     pub fn from_scene(scene: &Scene, sensor_seed: u64) -> Sample {

@@ -38,6 +38,26 @@ impl Split {
     }
 }
 
+/// Name of generated scene `index` of `split` from `seed`: `test-s0-000042`.
+pub fn scene_name(split: Split, seed: u64, index: u64) -> String {
+    format!("{}-s{seed}-{index:06}", split.as_str())
+}
+
+/// The (split, seed, index) of a generated scene's name ([`scene_name`]
+/// exactly: `test-s0-42` or `test-s0-000042-next` are not).
+pub fn parse_scene_name(name: &str) -> Option<(Split, u64, u64)> {
+    let mut parts = name.splitn(3, '-');
+    let split = match parts.next()? {
+        "train" => Split::Train,
+        "val" => Split::Val,
+        "test" => Split::Test,
+        _ => return None,
+    };
+    let seed = parts.next()?.strip_prefix('s')?.parse().ok()?;
+    let index = parts.next()?.parse().ok()?;
+    (scene_name(split, seed, index) == name).then_some((split, seed, index))
+}
+
 /// Generates scene `index` of `split` from `seed`, with its `next_frame`.
 /// Deterministic: the same arguments give the same scene on any machine.
 pub fn generate(split: Split, seed: u64, index: u64) -> Scene {
@@ -64,7 +84,7 @@ pub struct Generated {
 /// [`generate`] with the draft, the 10 Hz trace and the rejection count.
 pub fn generate_full(split: Split, seed: u64, index: u64) -> Generated {
     let base = scene_seed(split, seed, index);
-    let name = format!("{}-s{seed}-{index:06}", split.as_str());
+    let name = scene_name(split, seed, index);
     let mut attempt = 0;
     loop {
         let mut rng = ChaCha8Rng::seed_from_u64(splitmix64(

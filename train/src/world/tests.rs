@@ -407,3 +407,32 @@ fn scenes_are_varied_and_well_formed() {
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     crate::geom::norm(sub(a, b))
 }
+
+#[test]
+fn generated_names_parse_back_and_give_the_dataset_sensor_seed() {
+    let s = generate(Split::Val, 7, 12);
+    assert_eq!(s.name, "val-s7-000012");
+    assert_eq!(parse_scene_name(&s.name), Some((Split::Val, 7, 12)));
+    assert_eq!(
+        gen::scene_sensor_seed(&s),
+        gen::sensor_seed(Split::Val, 7, 12)
+    );
+    for other in [
+        "val-s7-12",
+        "val-s7-000012-next",
+        "dev-s7-000012",
+        "val-7-000012",
+        "example-two-way-road",
+        "",
+    ] {
+        assert_eq!(parse_scene_name(other), None, "{other}");
+    }
+    let mut foreign = s.clone();
+    foreign.name = "my-scene".into();
+    assert_eq!(gen::scene_sensor_seed(&foreign), 0);
+    // The next frame's seed is the one eval has always used.
+    assert_eq!(
+        crate::eval::next_frame_sensor_seed(Split::Test, 2, 4),
+        splitmix64(gen::sensor_seed(Split::Test, 2, 4) ^ 0x4E58_7446_7261_6D65)
+    );
+}
