@@ -561,11 +561,12 @@ pub fn input_cmd(args: &InputArgs) -> anyhow::Result<()> {
         Some(scene.name.as_str()),
         scene.next_frame.as_deref().map(|n| n.name.as_str()),
     ];
-    for ((f, path), name) in frames.iter().zip(&paths).zip(names) {
+    let seeds = [seed, world::gen::next_frame_seed(seed)];
+    for (((f, path), name), s) in frames.iter().zip(&paths).zip(names).zip(seeds) {
         let bytes = input_blob(&f.0, &f.1)?;
         std::fs::write(path, &bytes).with_context(|| format!("writing {}", path.display()))?;
         println!(
-            "{}: {} ({} bytes, sensor seed {seed})",
+            "{}: {} ({} bytes, sensor seed {s})",
             path.display(),
             name.unwrap_or_default(),
             bytes.len()

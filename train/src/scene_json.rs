@@ -140,7 +140,10 @@ fn positive(path: &str, v: f32) -> Result<(), SceneError> {
         return Err(err(path, format!("must be > 0, got {v}")));
     }
     if v > MAX_SIZE {
-        return Err(err(path, format!("must be at most {MAX_SIZE} m, got {v}")));
+        return Err(err(
+            path,
+            format!("must be at most {MAX_SIZE} m, got {v:e}"),
+        ));
     }
     Ok(())
 }
@@ -153,7 +156,7 @@ fn coord(path: &str, v: f32) -> Result<(), SceneError> {
     } else {
         Err(err(
             path,
-            format!("must be within ±{MAX_COORD} m of the ego, got {v}"),
+            format!("must be within ±{MAX_COORD} m of the ego, got {v:e}"),
         ))
     }
 }
