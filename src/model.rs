@@ -80,8 +80,11 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         Self::from_blob(&Blob::parse(bytes)?)
     }
 
-    /// Resolves every tensor of a parsed blob for backend `B`.
+    /// Resolves every tensor of a parsed blob for backend `B`. Every float
+    /// tensor of the blob must be finite ([`Blob::check_finite`]): a NaN
+    /// weight would otherwise give a finite, wrong plan.
     pub fn from_blob(blob: &Blob<'w>) -> Result<Self, Error> {
+        blob.check_finite()?;
         let mut points = [B::Point::default(); Point::COUNT];
         for (slot, &p) in points.iter_mut().zip(Point::ALL.iter()) {
             *slot = B::load_point(blob, p)?;
@@ -307,7 +310,7 @@ impl<'w> Model<'w> {
     /// (for int8 weights also every activation point's scale and zero
     /// point). Errors name the tensor and what is wrong with it
     /// ([`FormatError::NotFound`], `WrongDType`, `ShapeMismatch`,
-    /// `BadQuantParam`), or the blob-level problem (CRC, another
+    /// `BadQuantParam`, `NonFinite`), or the blob-level problem (CRC, another
     /// configuration's fingerprint, ...).
     // Not inlined: scripts/panic-sites.sh walks the call graph from it.
     #[inline(never)]
@@ -371,7 +374,9 @@ pub fn perception<A: ActElem>(
     raster: &[u8],
     ego: &EgoStatus,
 ) -> Result<(), Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego))
+    })
 }
 
 /// See [`Net::proposal`].
@@ -385,7 +390,9 @@ pub fn refine<A: ActElem>(
     ws: &mut WorkspaceOf<A>,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.refine(b, w, opts)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.refine(b, w, opts))
+    })
 }
 
 /// Plans: perception → proposals → `opts.ddim_steps` refinement steps.
@@ -399,5 +406,7 @@ pub fn plan<A: ActElem>(
     ego: &EgoStatus,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts)))
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts))
+    })
 }

@@ -10,20 +10,8 @@ use diffrefiner::{
 };
 use std::path::Path;
 
-/// splitmix64: a fixed-seed stream for the test cases (no dependency).
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
+mod common;
+use common::{aligned, bytemuck_bytes, view, Rng};
 
 /// The weights the corruption test attacks: the int8 blob (the embedded
 /// product) when shipped, else the float one.
@@ -35,32 +23,6 @@ fn shipped_weights() -> (String, Vec<u8>) {
         }
     }
     panic!("no shipped weights in {}", dir.display());
-}
-
-/// 16-byte aligned copy (the blob's tensors are read in place).
-fn aligned(bytes: &[u8]) -> Vec<u128> {
-    let mut v = vec![0u128; bytes.len().div_ceil(16)];
-    for (d, s) in bytemuck_bytes(&mut v).iter_mut().zip(bytes) {
-        *d = *s;
-    }
-    v
-}
-
-fn bytemuck_bytes(v: &mut [u128]) -> &mut [u8] {
-    // SAFETY: u128 has no padding and every byte pattern is a valid u8; the
-    // slice covers exactly the vector's memory.
-    #[allow(unsafe_code)]
-    unsafe {
-        std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<u8>(), v.len() * 16)
-    }
-}
-
-fn view(v: &[u128], len: usize) -> &[u8] {
-    // SAFETY: as in `bytemuck_bytes`, read-only, len ≤ the vector's bytes.
-    #[allow(unsafe_code)]
-    unsafe {
-        std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), len.min(v.len() * 16))
-    }
 }
 
 #[test]
@@ -272,25 +234,7 @@ fn hostile<A: ActElem>(
 /// The float blob with the F32 tensor `name` (which must have `len`
 /// values) overwritten by `edit`, CRCs recomputed: valid, absurd weights.
 fn crafted(bytes: &[u8], name: &str, len: usize, edit: impl Fn(&mut [f32])) -> Vec<u128> {
-    use diffrefiner::format::{crc32, Blob, DType, Header};
-    let blob = Blob::parse(bytes).unwrap();
-    let t = blob.tensor(name).unwrap();
-    assert_eq!(
-        (t.dtype(), t.bytes().len()),
-        (DType::F32, 4 * len),
-        "{name}"
-    );
-    let at = t.bytes().as_ptr() as usize - bytes.as_ptr() as usize;
-    let mut v: Vec<f32> = t.f32().unwrap().iter().collect();
-    edit(&mut v);
-    let mut out = bytes.to_vec();
-    for (d, x) in out[at..at + 4 * len].chunks_exact_mut(4).zip(&v) {
-        d.copy_from_slice(&x.to_le_bytes());
-    }
-    let mut h = Header::from_bytes(&out).unwrap();
-    h.payload_crc = crc32(&out[HEADER_LEN..]);
-    out[..HEADER_LEN].copy_from_slice(&h.to_bytes());
-    aligned(&out)
+    aligned(&common::edit_f32(bytes, name, len, edit))
 }
 
 #[test]

@@ -17,7 +17,10 @@
 use super::{Activation, Backend, Point};
 use crate::blocks::join;
 use crate::error::Error;
-use crate::format::{Blob, DType, FormatError, LeSlice, TensorView};
+use crate::format::{
+    Blob, DType, FormatError, LeSlice, QuantizedView, TensorView, SUFFIX_MULT, SUFFIX_SCALE,
+    SUFFIX_SHIFT,
+};
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::{
     isa, linear_s8_acc_by, requant16, requant_padded, store_block, Stage, BCAST_COLS, COLS,
@@ -358,6 +361,46 @@ fn emit_for(act: Activation, yp: Int8Point) -> Emit {
     }
 }
 
+/// The activation scales the int8 path supports: `2⁻⁴⁰ ..= 2⁴⁰`. Within
+/// it every dequantised value (at most 255 steps), every product of two
+/// scales times an int32 accumulator (attention logits `s_q·s_k·acc`,
+/// accumulator dequantisation `s_in·s_w[c]·acc`) and every sum of squares
+/// of a row (LayerNorm over ≤ 576 values) is a finite f32, and a product
+/// of two scales stays normal. Outside it (e.g. 1e-45 or 3e38) plans would
+/// be silently wrong; the quantiser writes scales far inside.
+pub const ACT_SCALE_RANGE: core::ops::RangeInclusive<f32> =
+    1.0 / (1u64 << 40) as f32..=(1u64 << 40) as f32;
+/// The per-channel weight scales the int8 path supports: normal, at most
+/// 2⁴⁰ (the quantiser writes `max|w[c]| / 127`, 1 for an all-zero channel).
+pub const WEIGHT_SCALE_RANGE: core::ops::RangeInclusive<f32> =
+    f32::MIN_POSITIVE..=(1u64 << 40) as f32;
+/// The requantisation shifts the kernels support ([`Requant`]'s check;
+/// the optimised output stages clamp to the same range).
+pub const SHIFT_RANGE: core::ops::RangeInclusive<i32> = -31..=31;
+/// The requantisation multipliers the kernels support (Q31, non-negative:
+/// [`Requant`]'s check; `quantize_multiplier` gives 0 or `[2³⁰, 2³¹)`).
+pub const MULT_RANGE: core::ops::RangeInclusive<i32> = 0..=i32::MAX;
+
+/// Checks every channel's weight scale, multiplier and shift of the
+/// quantised weight `name` against the supported ranges, at load: the
+/// reference conv kernel refuses a bad one only at plan time, and the
+/// optimised linear output stages clamp it silently.
+fn check_requant(name: &str, q: &QuantizedView<'_>) -> Result<(), FormatError> {
+    let bad = |suffix: &str| FormatError::BadQuantParam {
+        name: crate::format::TensorName::concat(name, suffix),
+    };
+    if !q.scale.iter().all(|s| WEIGHT_SCALE_RANGE.contains(&s)) {
+        return Err(bad(SUFFIX_SCALE));
+    }
+    if !q.mult.iter().all(|m| MULT_RANGE.contains(&m)) {
+        return Err(bad(SUFFIX_MULT));
+    }
+    if !q.shift.iter().all(|s| SHIFT_RANGE.contains(&s)) {
+        return Err(bad(SUFFIX_SHIFT));
+    }
+    Ok(())
+}
+
 /// Name `act.<point>.<suffix>`.
 fn point_tensor<'w>(
     blob: &Blob<'w>,
@@ -385,6 +428,7 @@ impl<'w> Backend<'w> for Int8Backend {
         let wname = join(&[name, ".weight"]);
         let q = blob.quantized(wname.as_str())?;
         blob.tensor(wname.as_str())?.shape_check(weight)?;
+        check_requant(wname.as_str(), &q)?;
         Ok(Int8Linear {
             w: q.weight,
             scale: q.scale,
@@ -426,7 +470,7 @@ impl<'w> Backend<'w> for Int8Backend {
             name: crate::format::TensorName::new(t.name()),
         };
         let zero_point = i8::try_from(zp).map_err(|_| bad(zt))?;
-        if !(scale.is_finite() && scale > 0.0) {
+        if !ACT_SCALE_RANGE.contains(&scale) {
             return Err(bad(st));
         }
         Ok(Int8Point { scale, zero_point })

@@ -34,7 +34,10 @@ mod int8;
 pub(crate) mod points;
 
 pub use float::{FloatBackend, WeightElem};
-pub use int8::{Int8Backend, Int8Point, ACT_PREFIX, ACT_SCALE_SUFFIX, ACT_ZP_SUFFIX};
+pub use int8::{
+    Int8Backend, Int8Point, ACT_PREFIX, ACT_SCALE_RANGE, ACT_SCALE_SUFFIX, ACT_ZP_SUFFIX,
+    MULT_RANGE, SHIFT_RANGE, WEIGHT_SCALE_RANGE,
+};
 pub use points::Point;
 
 use crate::error::Error;

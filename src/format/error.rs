@@ -224,6 +224,14 @@ pub enum FormatError {
         /// CRC computed over the payload.
         computed: u32,
     },
+    /// More table entries than [`super::MAX_TENSORS`] (checked from the
+    /// header alone, before anything else is read).
+    TooManyTensors {
+        /// Entries declared in the header.
+        count: u32,
+        /// The bound.
+        max: u32,
+    },
     /// The tensor table does not lie inside the payload.
     TableOutOfRange {
         /// Table offset from the blob start.
@@ -345,11 +353,22 @@ pub enum FormatError {
         /// Stored shape.
         actual: Shape,
     },
-    /// A quantisation parameter tensor holds an invalid value (a scale not
-    /// finite and positive, a zero point outside −128..=127).
+    /// A quantisation parameter tensor holds a value outside the range the
+    /// int8 kernels support (docs/WEIGHT_FORMAT.md: a scale outside its
+    /// range, a zero point outside −128..=127, a negative multiplier, a
+    /// shift outside −31..=31).
     BadQuantParam {
         /// Tensor name.
         name: TensorName,
+    },
+    /// A float (`F32` / `F16`) tensor holds a NaN or an infinity; the model
+    /// loader rejects it (such a weight would reach a plan, or be quantised
+    /// to a zero point, without any error).
+    NonFinite {
+        /// Tensor name.
+        name: TensorName,
+        /// Index of the first non-finite element.
+        element: u32,
     },
 }
 
@@ -377,6 +396,9 @@ impl fmt::Display for FormatError {
             }
             PayloadCrc { stored, computed } => {
                 write!(f, "payload CRC mismatch: stored {stored:#010x}, computed {computed:#010x}")
+            }
+            TooManyTensors { count, max } => {
+                write!(f, "{count} table entries, at most {max} allowed")
             }
             TableOutOfRange { offset, len, blob_len } => write!(
                 f,
@@ -420,7 +442,13 @@ impl fmt::Display for FormatError {
             ShapeMismatch { name, expected, actual } => {
                 write!(f, "tensor {name}: shape {actual}, expected {expected}")
             }
-            BadQuantParam { name } => write!(f, "tensor {name}: invalid quantisation parameter"),
+            BadQuantParam { name } => write!(
+                f,
+                "tensor {name}: quantisation parameter outside the supported range"
+            ),
+            NonFinite { name, element } => {
+                write!(f, "tensor {name}: element {element} is not finite (NaN or infinity)")
+            }
         }
     }
 }

@@ -13,8 +13,12 @@
 //!
 //! Reading: [`Blob::parse`] validates everything once (header, fingerprint,
 //! lengths, CRCs, every table entry); afterwards [`Blob::tensor`] looks a
-//! tensor up by name (linear scan decoding the table on the fly: meant for
-//! binding views once at model load) and hands out a [`TensorView`].
+//! tensor up by name and hands out a [`TensorView`]. The table has
+//! variable-length entries, so parse remembers the table offset of every
+//! `stride`-th entry ([`LOOKUP_MARKS`] marks): a lookup binary-searches the
+//! marks, then scans at most one stride, never more than
+//! [`MAX_LOOKUP_DECODES`] entries decoded (the table holds at most
+//! [`MAX_TENSORS`] entries).
 //!
 //! Element access: `i8` data are handed out as `&[i8]` in place (one
 //! reinterpretation of `&[u8]`, sound for any address). `f32`, `f16` and
@@ -57,6 +61,18 @@ pub const ALIGN: usize = 16;
 pub const MAX_NAME_LEN: usize = 64;
 /// Most dimensions a tensor may have.
 pub const MAX_RANK: usize = 4;
+/// Most entries a tensor table may have ([`FormatError::TooManyTensors`]
+/// beyond). The int8 network blob has about a thousand, the reference file
+/// 17 per scene; the bound keeps parse and every lookup bounded (see
+/// [`MAX_LOOKUP_DECODES`]).
+pub const MAX_TENSORS: u32 = 16_384;
+/// Table entries whose offsets parse keeps for lookup (every `stride`-th
+/// entry, `stride = ⌈tensor_count / LOOKUP_MARKS⌉`).
+pub const LOOKUP_MARKS: usize = 64;
+/// Most table entries one lookup decodes: a binary search over the
+/// [`LOOKUP_MARKS`] marks (⌈log₂(64 + 1)⌉ = 7 probes) plus one stride of at
+/// most ⌈[`MAX_TENSORS`] / [`LOOKUP_MARKS`]⌉ = 256 entries.
+pub const MAX_LOOKUP_DECODES: usize = 7 + (MAX_TENSORS as usize).div_ceil(LOOKUP_MARKS);
 /// Suffix of the per-output-channel `f32` scales of an `I8` tensor.
 pub const SUFFIX_SCALE: &str = ".scale";
 /// Suffix of the per-output-channel requantisation multipliers (`i32`).
@@ -282,7 +298,14 @@ macro_rules! aligned_bytes {
 pub struct Blob<'a> {
     bytes: &'a [u8],
     header: Header,
+    /// Table offsets (from the table start) of entries `0, stride, 2·stride, …`.
+    marks: [u32; LOOKUP_MARKS],
+    /// Entries per mark (≥ 1).
+    stride: u32,
 }
+
+/// Which way a stored name lies from the requested one.
+type NameOrder<'k> = &'k dyn Fn(&str) -> core::cmp::Ordering;
 
 /// The table's byte range, for checking that no tensor overlaps it.
 #[derive(Clone, Copy)]
@@ -294,7 +317,8 @@ struct TableRange {
 impl<'a> Blob<'a> {
     /// Parses and validates `bytes` against this build's
     /// [`config::FINGERPRINT`]. Checks, in order: header length, magic,
-    /// version, header CRC, fingerprint, payload length (truncated /
+    /// version, header CRC, fingerprint, tensor count (at most
+    /// [`MAX_TENSORS`]), payload length (truncated /
     /// trailing bytes), payload CRC, table range, then every table entry
     /// (decodes, name, dtype, shape, byte length, alignment, range, no
     /// overlap, names unique and sorted), then no bytes left in the table.
@@ -310,6 +334,12 @@ impl<'a> Blob<'a> {
             return Err(FormatError::FingerprintMismatch {
                 blob: header.fingerprint,
                 expected: fingerprint,
+            });
+        }
+        if header.tensor_count > MAX_TENSORS {
+            return Err(FormatError::TooManyTensors {
+                count: header.tensor_count,
+                max: MAX_TENSORS,
             });
         }
         let payload = bytes.get(HEADER_LEN..).unwrap_or(&[]);
@@ -333,7 +363,12 @@ impl<'a> Blob<'a> {
                 computed,
             });
         }
-        let blob = Self { bytes, header };
+        let mut blob = Self {
+            bytes,
+            header,
+            marks: [0; LOOKUP_MARKS],
+            stride: header.tensor_count.div_ceil(LOOKUP_MARKS as u32).max(1),
+        };
         let table = blob.table_bytes()?;
         let range = blob.table_range();
 
@@ -341,6 +376,13 @@ impl<'a> Blob<'a> {
         let mut prev_name: Option<&str> = None;
         let mut prev_end = HEADER_LEN;
         for index in 0..header.tensor_count {
+            if index.is_multiple_of(blob.stride) {
+                // `table_len` is a u32, so the offset fits.
+                let at = (table.len() - rest.len()) as u32;
+                if let Some(m) = blob.marks.get_mut((index / blob.stride) as usize) {
+                    *m = at;
+                }
+            }
             let (entry, tail) = decode_entry(rest, index)?;
             rest = tail;
             let view = blob.view(&entry, index, range)?;
@@ -502,16 +544,67 @@ impl<'a> Blob<'a> {
         }
     }
 
-    fn find(&self, matches: impl Fn(&str) -> bool) -> Option<TensorView<'a>> {
-        self.tensors().find(|t| matches(t.name))
+    /// Number of marks in use.
+    fn mark_count(&self) -> usize {
+        (self.header.tensor_count.div_ceil(self.stride) as usize).min(LOOKUP_MARKS)
     }
 
-    /// The tensor named `name`, or [`FormatError::NotFound`]. A linear scan
-    /// of the table (no allocation): bind views once at load, not per call.
+    /// The tensor whose name `order` finds `Equal`, and the number of table
+    /// entries decoded (≤ [`MAX_LOOKUP_DECODES`]). The table is sorted
+    /// (checked at parse): binary search over the marks for the last one
+    /// not after the name, then a scan of at most one stride from it.
+    fn lookup(&self, order: NameOrder<'_>) -> (Option<TensorView<'a>>, usize) {
+        use core::cmp::Ordering::{Equal, Greater};
+        let table = self.table_bytes().unwrap_or(&[]);
+        let at = |mark: usize| {
+            let off = self.marks.get(mark).map_or(usize::MAX, |&m| m as usize);
+            table.get(off..).unwrap_or(&[])
+        };
+        let mut decodes = 0;
+        // Invariant: marks before `lo` are not after the name, marks from
+        // `hi` on are after it.
+        let (mut lo, mut hi) = (0, self.mark_count());
+        while lo < hi {
+            let mid = lo + (hi - lo) / 2;
+            decodes += 1;
+            match decode_entry(at(mid), 0) {
+                Ok((e, _)) if order(e.name) != Greater => lo = mid + 1,
+                _ => hi = mid,
+            }
+        }
+        let Some(mark) = lo.checked_sub(1) else {
+            return (None, decodes);
+        };
+        let first = mark as u32 * self.stride;
+        let mut rest = at(mark);
+        let end = first
+            .saturating_add(self.stride)
+            .min(self.header.tensor_count);
+        for index in first..end {
+            decodes += 1;
+            let Ok((entry, tail)) = decode_entry(rest, index) else {
+                break;
+            };
+            match order(entry.name) {
+                Equal => {
+                    let view = self.view(&entry, index, self.table_range()).ok();
+                    return (view, decodes);
+                }
+                Greater => break,
+                _ => rest = tail,
+            }
+        }
+        (None, decodes)
+    }
+
+    /// The tensor named `name`, or [`FormatError::NotFound`]. Decodes at
+    /// most [`MAX_LOOKUP_DECODES`] table entries (no allocation).
     pub fn tensor(&self, name: &str) -> Result<TensorView<'a>, FormatError> {
-        self.find(|n| n == name).ok_or(FormatError::NotFound {
-            name: TensorName::new(name),
-        })
+        self.lookup(&|n: &str| n.as_bytes().cmp(name.as_bytes()))
+            .0
+            .ok_or(FormatError::NotFound {
+                name: TensorName::new(name),
+            })
     }
 
     /// The tensor named `base` followed by `suffix`, without building the string.
@@ -520,12 +613,27 @@ impl<'a> Blob<'a> {
         base: &str,
         suffix: &str,
     ) -> Result<TensorView<'a>, FormatError> {
-        self.find(|n| {
-            n.len() == base.len() + suffix.len() && n.starts_with(base) && n.ends_with(suffix)
-        })
-        .ok_or(FormatError::NotFound {
-            name: TensorName::concat(base, suffix),
-        })
+        self.lookup(&|n: &str| n.bytes().cmp(base.bytes().chain(suffix.bytes())))
+            .0
+            .ok_or(FormatError::NotFound {
+                name: TensorName::concat(base, suffix),
+            })
+    }
+
+    /// Table entries decoded to look `name` up, found or not: the work of
+    /// one [`Blob::tensor`] call, at most [`MAX_LOOKUP_DECODES`] (for tests
+    /// of that bound).
+    pub fn lookup_decodes(&self, name: &str) -> usize {
+        self.lookup(&|n: &str| n.as_bytes().cmp(name.as_bytes())).1
+    }
+
+    /// The first `F32` or `F16` tensor holding a NaN or an infinity, as
+    /// [`FormatError::NonFinite`] naming it and the element (the model
+    /// loader rejects such weights: a NaN would otherwise flow into a
+    /// plan, or be quantised to a zero point). One pass over the float
+    /// data.
+    pub fn check_finite(&self) -> Result<(), FormatError> {
+        self.tensors().try_for_each(|t| t.check_finite())
     }
 
     /// The `I8` tensor `name` with its per-output-channel companions
@@ -657,6 +765,28 @@ impl<'a> TensorView<'a> {
         }
     }
 
+    /// `Ok` unless the tensor is `F32` or `F16` and holds a NaN or an
+    /// infinity ([`FormatError::NonFinite`] with the first such element).
+    pub fn check_finite(&self) -> Result<(), FormatError> {
+        // Non-finite = all exponent bits set, on the raw little-endian bits.
+        let bad = match self.dtype {
+            DType::F32 => first_all_ones(self.bytes, |c: &[u8; 4]| {
+                u32::from_le_bytes(*c) & 0x7F80_0000 == 0x7F80_0000
+            }),
+            DType::F16 => first_all_ones(self.bytes, |c: &[u8; 2]| {
+                u16::from_le_bytes(*c) & 0x7C00 == 0x7C00
+            }),
+            DType::I8 | DType::I32 => None,
+        };
+        match bad {
+            None => Ok(()),
+            Some(element) => Err(FormatError::NonFinite {
+                name: TensorName::new(self.name),
+                element: element as u32,
+            }),
+        }
+    }
+
     /// The `I8` data in place.
     pub fn as_i8(&self) -> Result<&'a [i8], FormatError> {
         self.expect_dtype(DType::I8)?;
@@ -686,6 +816,20 @@ impl<'a> TensorView<'a> {
     pub fn i32(&self) -> Result<LeSlice<'a, i32>, FormatError> {
         self.typed()
     }
+}
+
+/// Index of the first `N`-byte element for which `bad` holds. Elements
+/// are tested in blocks without an early exit (so the common all-finite
+/// case compiles to a branch per block, not per element).
+fn first_all_ones<const N: usize>(bytes: &[u8], bad: impl Fn(&[u8; N]) -> bool) -> Option<usize> {
+    const BLOCK: usize = 64;
+    let elems = bytes.as_chunks::<N>().0;
+    for (b, block) in elems.chunks(BLOCK).enumerate() {
+        if block.iter().fold(false, |acc, c| acc | bad(c)) {
+            return block.iter().position(&bad).map(|i| b * BLOCK + i);
+        }
+    }
+    None
 }
 
 #[allow(unsafe_code)]

@@ -18,8 +18,8 @@
 
 use diffrefiner::config;
 use diffrefiner::format::{
-    crc32, f16, DType, Header, TableEntry, ALIGN, HEADER_LEN, MAX_NAME_LEN, MAX_RANK, SUFFIX_MULT,
-    SUFFIX_SCALE, SUFFIX_SHIFT, VERSION,
+    crc32, f16, DType, Header, TableEntry, ALIGN, HEADER_LEN, MAX_NAME_LEN, MAX_RANK, MAX_TENSORS,
+    SUFFIX_MULT, SUFFIX_SCALE, SUFFIX_SHIFT, VERSION,
 };
 use std::collections::BTreeMap;
 use std::fmt;
@@ -49,6 +49,9 @@ pub enum WriteError {
     },
     /// The blob would exceed the format's 32-bit offsets.
     TooLarge(String),
+    /// The table would hold more than `MAX_TENSORS` entries (the reader's
+    /// bound); the tensor named was refused.
+    TooManyTensors(String),
 }
 
 impl fmt::Display for WriteError {
@@ -63,6 +66,12 @@ impl fmt::Display for WriteError {
                 write!(f, "tensor {name:?}: shape {shape:?} but {got} elements")
             }
             Self::TooLarge(n) => write!(f, "tensor {n:?}: blob would exceed 4 GiB"),
+            Self::TooManyTensors(n) => {
+                write!(
+                    f,
+                    "tensor {n:?}: a blob holds at most {MAX_TENSORS} tensors"
+                )
+            }
         }
     }
 }
@@ -168,6 +177,9 @@ impl BlobWriter {
         if self.tensors.contains_key(name) {
             return Err(WriteError::Duplicate(name.to_owned()));
         }
+        if self.tensors.len() >= MAX_TENSORS as usize {
+            return Err(WriteError::TooManyTensors(name.to_owned()));
+        }
         self.bound = bound;
         self.tensors.insert(
             name.to_owned(),
@@ -268,6 +280,9 @@ impl BlobWriter {
             if self.tensors.contains_key(n) {
                 return Err(WriteError::Duplicate(n.clone()));
             }
+        }
+        if self.tensors.len() + scratch.tensors.len() > MAX_TENSORS as usize {
+            return Err(WriteError::TooManyTensors(name.to_owned()));
         }
         self.bound = scratch.bound;
         self.tensors.append(&mut scratch.tensors);
@@ -506,6 +521,34 @@ mod tests {
         assert_eq!(
             u64::from_le_bytes(s.bytes[8..16].try_into().unwrap()),
             config::FINGERPRINT
+        );
+    }
+
+    /// The reader rejects a table above `MAX_TENSORS` entries (issue 17.8),
+    /// so the writer refuses the entry that would exceed it, and a full
+    /// writer's blob parses.
+    #[test]
+    fn the_writer_refuses_more_tensors_than_the_reader_accepts() {
+        let mut w = BlobWriter::new();
+        for i in 0..MAX_TENSORS - 2 {
+            w.add_i8(&format!("t{i:05}"), &[0], &[]).unwrap();
+        }
+        // A quantised weight adds four entries: all or none.
+        let q = w.add_quantized("w", &[1], &[1], &[1.0], &[1 << 30], &[0]);
+        assert_eq!(q.unwrap_err(), WriteError::TooManyTensors("w".into()));
+        assert_eq!(w.len(), MAX_TENSORS as usize - 2);
+        w.add_i8("y", &[0], &[])
+            .unwrap()
+            .add_i8("z", &[0], &[])
+            .unwrap();
+        assert_eq!(
+            w.add_i8("zz", &[0], &[]).unwrap_err(),
+            WriteError::TooManyTensors("zz".into())
+        );
+        let bytes = w.finish();
+        assert_eq!(
+            Blob::parse(&bytes).unwrap().tensor_count(),
+            MAX_TENSORS as usize
         );
     }
 

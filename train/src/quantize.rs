@@ -30,7 +30,8 @@ use crate::fmath::DetMath;
 use crate::world::Split;
 use anyhow::{bail, ensure, Context};
 use diffrefiner::backend::{
-    FloatBackend, Observer, Point, ACT_PREFIX, ACT_SCALE_SUFFIX, ACT_ZP_SUFFIX,
+    FloatBackend, Observer, Point, ACT_PREFIX, ACT_SCALE_RANGE, ACT_SCALE_SUFFIX, ACT_ZP_SUFFIX,
+    WEIGHT_SCALE_RANGE,
 };
 use diffrefiner::format::{Blob, DType};
 use diffrefiner::kernels::quantize_multiplier;
@@ -502,11 +503,40 @@ fn f32_tensor(blob: &Blob<'_>, name: &str) -> anyhow::Result<(Vec<f32>, Vec<usiz
         .tensor(name)
         .map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
     ensure!(t.dtype() == DType::F32, "{name}: not F32");
-    let v = t.f32().map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
-    Ok((
-        v.iter().collect(),
-        t.shape().dims().iter().map(|&d| d as usize).collect(),
-    ))
+    let v: Vec<f32> = t
+        .f32()
+        .map_err(|e| anyhow::anyhow!("{name}: {e}"))?
+        .iter()
+        .collect();
+    finite(name, &v)?;
+    Ok((v, t.shape().dims().iter().map(|&d| d as usize).collect()))
+}
+
+/// Refuses a non-finite float parameter: quantised, a NaN would become
+/// the zero point (or an arbitrary code) and the int8 blob would hide it.
+pub fn finite(name: &str, v: &[f32]) -> anyhow::Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => bail!(
+            "weight {name}: element {i} is {}: quantisation needs finite float weights",
+            v[i]
+        ),
+    }
+}
+
+/// Every F32 tensor of the float blob is finite ([`finite`]).
+fn finite_weights(blob: &Blob<'_>) -> anyhow::Result<()> {
+    for t in blob.tensors() {
+        if t.dtype() == DType::F32 {
+            let v: Vec<f32> = t
+                .f32()
+                .map_err(|e| anyhow::anyhow!("{e}"))?
+                .iter()
+                .collect();
+            finite(t.name(), &v)?;
+        }
+    }
+    Ok(())
 }
 
 /// One calibration pass over `inputs`, observers made by `calib`; the
@@ -706,6 +736,11 @@ fn assemble(
             (_, Some(r)) => act_qparams(r.lo, r.hi),
             (_, None) => act_qparams(-1.0, 1.0),
         };
+        // The runtime refuses a scale outside this range at load.
+        ensure!(
+            ACT_SCALE_RANGE.contains(&s),
+            "point {p}: activation scale {s:e} outside the supported {ACT_SCALE_RANGE:?}"
+        );
         qp.insert(p, (s, z));
         let name = format!("{ACT_PREFIX}{p}");
         w.add_f32(&format!("{name}{ACT_SCALE_SUFFIX}"), &[1], &[s])?;
@@ -715,6 +750,12 @@ fn assemble(
     for l in layers {
         let (s_in, s_out) = (qp[&l.x].0, qp[&l.y].0);
         let ch = l.scales.len();
+        if let Some(s) = l.scales.iter().find(|s| !WEIGHT_SCALE_RANGE.contains(s)) {
+            bail!(
+                "{}: weight scale {s:e} outside the supported {WEIGHT_SCALE_RANGE:?}",
+                l.name
+            );
+        }
         let mut mult = Vec::with_capacity(ch);
         let mut shift = Vec::with_capacity(ch);
         let mut bias = Vec::with_capacity(ch);
@@ -753,8 +794,9 @@ fn assemble(
 /// The int8 blob of the float blob `bytes`.
 pub fn quantize(bytes: &[u8], args: &QuantizeArgs) -> anyhow::Result<Vec<u8>> {
     ensure!(args.calib_scenes > 0, "--calib-scenes must be positive");
-    let cal = calibrate(bytes, args)?;
     let blob = Blob::parse(bytes).map_err(|e| anyhow::anyhow!("weight blob: {e}"))?;
+    finite_weights(&blob)?;
+    let cal = calibrate(bytes, args)?;
     let layers = quantize_layers(&blob, &cal, args)?;
     let mut ranges = cal.ranges.clone();
     if args.range_search_scenes > 0 {
@@ -997,6 +1039,54 @@ pub fn run(args: &QuantizeArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 17.5: a NaN or infinite float weight is refused by name
+    /// before any calibration (before, `quantize` turned it into codes
+    /// and the int8 blob hid it).
+    #[test]
+    fn quantize_refuses_non_finite_weights_by_name() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/diffrefiner-f32.bin");
+        let bytes = std::fs::read(path).unwrap();
+        let blob = Blob::parse(&bytes).unwrap();
+        let victim = "perception.seg.out.weight";
+        let names: Vec<String> = blob.tensors().map(|t| t.name().to_string()).collect();
+        let victim = names
+            .iter()
+            .find(|n| n.starts_with("perception.seg") && n.ends_with(".weight"))
+            .map_or(victim, |n| n.as_str());
+        let args = QuantizeArgs {
+            weights: PathBuf::new(),
+            out: PathBuf::new(),
+            calib_scenes: 1,
+            seed: 0,
+            range: RangeMethod::Minmax,
+            percentile: 99.99,
+            weight_scale: WeightScale::Maxabs,
+            bias_correction: false,
+            range_search_scenes: 0,
+            val_scenes: 0,
+            f16_out: None,
+        };
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut w = BlobWriter::new();
+            for t in blob.tensors() {
+                let dims: Vec<usize> = t.shape().dims().iter().map(|&d| d as usize).collect();
+                let mut v: Vec<f32> = t.f32().unwrap().iter().collect();
+                if t.name() == victim {
+                    v[3] = bad;
+                }
+                w.add_f32(t.name(), &dims, &v).unwrap();
+            }
+            let e = quantize(&w.finish(), &args).unwrap_err().to_string();
+            assert!(
+                e.contains(victim) && e.contains("element 3") && e.contains("finite"),
+                "{bad}: {e}"
+            );
+        }
+        assert!(finite("x", &[0.0, f32::MAX, f32::MIN_POSITIVE]).is_ok());
+        assert!(finite("x", &[0.0, f32::NAN]).is_err());
+    }
 
     /// Error of `row` at scale `s`, written out independently.
     fn err(row: &[f32], s: f32) -> f64 {
