@@ -374,9 +374,7 @@ pub fn perception<A: ActElem>(
     raster: &[u8],
     ego: &EgoStatus,
 ) -> Result<(), Error> {
-    invalidate_on_error(ws, |ws| {
-        dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego))
-    })
+    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.perception(b, w, raster, ego)))
 }
 
 /// See [`Net::proposal`].
@@ -390,9 +388,7 @@ pub fn refine<A: ActElem>(
     ws: &mut WorkspaceOf<A>,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| {
-        dispatch!(model, ws, |n, b, w| n.refine(b, w, opts))
-    })
+    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.refine(b, w, opts)))
 }
 
 /// Plans: perception → proposals → `opts.ddim_steps` refinement steps.
@@ -406,7 +402,5 @@ pub fn plan<A: ActElem>(
     ego: &EgoStatus,
     opts: &PlanOptions,
 ) -> Result<Plan, Error> {
-    invalidate_on_error(ws, |ws| {
-        dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts))
-    })
+    invalidate_on_error(ws, |ws| dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts)))
 }
