@@ -26,7 +26,9 @@
 //! ([`config`]) and for the plain data types shared with the companion training
 //! crate ([`types`]).
 #![no_std]
-// `deny`, not `forbid`: `format` has the one audited `unsafe` (`&[u8]` -> `&[i8]`).
+// `deny`, not `forbid`: the `&[u8]` -> `&[i8]` view in `format`, one float
+// conversion and the x86 SIMD kernels allow it locally, each block with a
+// SAFETY comment; docs/UNSAFE.md is the inventory (scripts/unsafe-inventory.sh).
 #![deny(unsafe_code)]
 #![deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 

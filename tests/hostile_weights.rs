@@ -200,51 +200,38 @@ fn non_finite_float_weights_are_rejected_at_load_naming_the_tensor() {
     assert!(checked > 250);
 }
 
-/// `bytes` with `extra` zero-length F32 tensors added (names after every
-/// real one, so the real tensors keep their places), rebuilt by an
-/// independent writer: data first, table last (as docs/WEIGHT_FORMAT.md's
-/// Python sketch does).
-fn with_dummy_entries(bytes: &[u8], extra: usize) -> Vec<u8> {
-    let blob = Blob::parse(bytes).unwrap();
+/// One table entry to write: name, dtype code, shape, data.
+type Entry = (String, u8, Vec<u32>, Vec<u8>);
+
+/// A blob of `entries` (sorted by the caller) written by an independent
+/// writer: data first, each on a 16-byte boundary, table last (as
+/// docs/WEIGHT_FORMAT.md's Python sketch does).
+fn build(entries: &[Entry]) -> Vec<u8> {
     let mut out = vec![0u8; HEADER_LEN];
-    let mut entries: Vec<(String, u8, u8, [u32; 4], u32, u32)> = Vec::new();
-    for t in blob.tensors() {
+    let mut offsets = Vec::with_capacity(entries.len());
+    for (_, _, _, data) in entries {
         out.resize(out.len().next_multiple_of(ALIGN), 0);
-        let mut dims = [0u32; 4];
-        dims[..t.shape().rank()].copy_from_slice(t.shape().dims());
-        let len = t.bytes().len() as u32;
-        entries.push((
-            t.name().to_string(),
-            t.dtype().code(),
-            t.shape().rank() as u8,
-            dims,
-            out.len() as u32,
-            len,
-        ));
-        out.extend_from_slice(t.bytes());
-    }
-    out.resize(out.len().next_multiple_of(ALIGN), 0);
-    let at = out.len() as u32;
-    for i in 0..extra {
-        // `~` sorts after every letter; zero-length data may share an offset.
-        entries.push((format!("~dummy.{i:06}"), 0, 1, [0; 4], at, 0));
+        offsets.push(out.len() as u32);
+        out.extend_from_slice(data);
     }
     let table_offset = out.len();
     let mut buf = [0u8; 128];
-    for (name, dtype, rank, dims, offset, len) in &entries {
+    for ((name, dtype, shape, data), &offset) in entries.iter().zip(&offsets) {
+        let mut dims = [0u32; 4];
+        dims[..shape.len()].copy_from_slice(shape);
         let e = TableEntry {
             name,
             dtype: *dtype,
-            rank: *rank,
-            dims: *dims,
-            offset: *offset,
-            len: *len,
+            rank: shape.len() as u8,
+            dims,
+            offset,
+            len: data.len() as u32,
         };
         out.extend_from_slice(postcard::to_slice(&e, &mut buf).unwrap());
     }
     let header = Header {
         version: VERSION,
-        fingerprint: blob.header().fingerprint,
+        fingerprint: diffrefiner::config::FINGERPRINT,
         payload_len: (out.len() - HEADER_LEN) as u32,
         payload_crc: crc32(&out[HEADER_LEN..]),
         tensor_count: entries.len() as u32,
@@ -253,6 +240,71 @@ fn with_dummy_entries(bytes: &[u8], extra: usize) -> Vec<u8> {
     };
     out[..HEADER_LEN].copy_from_slice(&header.to_bytes());
     out
+}
+
+/// A zero-length F32 tensor named `name`.
+fn empty(name: String) -> Entry {
+    (name, DType::F32.code(), vec![0], Vec::new())
+}
+
+/// `bytes` with `extra` zero-length F32 tensors added, named after every
+/// real one (`~` sorts after every letter) so the real tensors keep their
+/// places, rebuilt by [`build`].
+fn with_dummy_entries(bytes: &[u8], extra: usize) -> Vec<u8> {
+    let blob = Blob::parse(bytes).unwrap();
+    let mut entries: Vec<Entry> = blob
+        .tensors()
+        .map(|t| {
+            (
+                t.name().to_string(),
+                t.dtype().code(),
+                t.shape().dims().to_vec(),
+                t.bytes().to_vec(),
+            )
+        })
+        .collect();
+    entries.extend((0..extra).map(|i| empty(format!("~dummy.{i:06}"))));
+    build(&entries)
+}
+
+/// The indexed lookup on tables of every size around the stride
+/// boundaries: each stored name is found (the right entry), each name
+/// between, before or after them is not, and no lookup decodes more than
+/// the 7 probes plus one stride.
+#[test]
+fn indexed_lookup_finds_exactly_the_stored_names_at_every_table_size() {
+    for n in [
+        0usize, 1, 2, 3, 63, 64, 65, 100, 127, 128, 129, 191, 640, 641, 1000, 4097,
+    ] {
+        // Even codes stored, odd ones are the gaps between them.
+        let entries: Vec<Entry> = (0..n).map(|i| empty(format!("t{:06}", 2 * i))).collect();
+        let bytes = build(&entries);
+        let blob = Blob::parse(&bytes).unwrap_or_else(|e| panic!("{n}: {e}"));
+        let bound = 7 + n.div_ceil(diffrefiner::format::LOOKUP_MARKS).max(1);
+        for i in 0..=2 * n {
+            let name = format!("t{i:06}");
+            let t = blob.tensor(&name);
+            if i % 2 == 0 && i < 2 * n {
+                let t = t.unwrap_or_else(|e| panic!("{n}: {name}: {e}"));
+                assert_eq!((t.name(), t.index()), (name.as_str(), i / 2));
+            } else {
+                assert!(t.is_err(), "{n}: {name} found");
+            }
+            let d = blob.lookup_decodes(&name);
+            assert!(d <= bound, "{n}: {name}: {d} decodes > {bound}");
+            // The suffix form agrees.
+            let (base, suffix) = name.split_at(3);
+            assert_eq!(
+                blob.tensor_with_suffix(base, suffix)
+                    .map(|t| t.index())
+                    .ok(),
+                blob.tensor(&name).map(|t| t.index()).ok()
+            );
+        }
+        for name in ["", "a", "t", "t0000000", "u", "~"] {
+            assert!(blob.tensor(name).is_err(), "{n}: {name:?} found");
+        }
+    }
 }
 
 /// Defect 8: 50 000 dummy table entries took a load from ~20 ms to ~2 s

@@ -4,7 +4,7 @@
 
 use diffrefiner::backend::ActElem;
 use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_LEN};
-use diffrefiner::format::{FormatError, HEADER_LEN};
+use diffrefiner::format::{Blob, FormatError, HEADER_LEN};
 use diffrefiner::{
     plan, Command, EgoStatus, Error, Int8Workspace, Model, PlanOptions, Workspace, WorkspaceOf,
 };
@@ -248,12 +248,18 @@ fn absurd_weights_give_the_output_guard_error_not_a_plan() {
     let head = 2 * REFINE_OFFSET_BASIS + TRAJ_POSES;
     // The x coefficients of the trajectory head's output bias: finite but
     // kilometres away; then large enough that the sums overflow to inf;
-    // and a NaN confidence bias (finite poses, NaN scores).
+    // and a confidence head whose score overflows (finite poses, infinite
+    // scores; a NaN weight is refused at load, tests/hostile_weights.rs).
     type Edit = fn(&mut [f32]);
+    let score_w = Blob::parse(bytes)
+        .unwrap()
+        .tensor("refiner.score_head.fc2.weight")
+        .unwrap()
+        .len();
     let cases: [(&str, usize, Edit); 3] = [
         ("refiner.reg_head.fc2.bias", head, |b| b[0] = 1e4),
         ("refiner.reg_head.fc2.bias", head, |b| b[..4].fill(3e38)),
-        ("refiner.score_head.fc2.bias", 1, |b| b[0] = f32::NAN),
+        ("refiner.score_head.fc2.weight", score_w, |w| w.fill(3e38)),
     ];
     let mut rng = Rng(0x5EED_0003);
     let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
