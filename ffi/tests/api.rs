@@ -357,9 +357,8 @@ fn assert_non_finite_fallback(weights: &'static [u8]) {
     assert_fallback(&out, s, ego.velocity[0], false);
 }
 
-#[test]
-fn nan_weights_give_the_non_finite_fallback() {
-    // Every refiner float parameter NaN (valid CRCs): the plan is NaN.
+/// The shipped blob with every refiner F32 parameter set to `v` (valid CRCs).
+fn refiner_params_set_to(v: f32) -> &'static [u8] {
     let w = shipped().to_vec();
     let blob = diffrefiner::format::Blob::parse(&w).unwrap();
     let base = w.as_ptr() as usize;
@@ -376,14 +375,31 @@ fn nan_weights_give_the_non_finite_fallback() {
         })
         .collect();
     assert!(!ranges.is_empty());
-    let bad = leak(reencode(w.clone(), |_, payload| {
+    leak(reencode(w.clone(), |_, payload| {
         for (at, len) in ranges {
             for c in payload[at..at + len].chunks_exact_mut(4) {
-                c.copy_from_slice(&f32::NAN.to_le_bytes());
+                c.copy_from_slice(&v.to_le_bytes());
             }
         }
-    }));
-    assert_non_finite_fallback(bad);
+    }))
+}
+
+#[test]
+fn nan_weights_are_refused_at_init() {
+    // Non-finite float weights are refused at load (issue 17.5): before,
+    // a NaN in some tensors gave finite, wrong OK plans.
+    let mem = Mem::new(0);
+    for v in [f32::NAN, f32::INFINITY] {
+        let (s, ctx) = init_status(&mem, refiner_params_set_to(v));
+        assert_eq!((s, ctx.is_null()), (DR_ERR_WEIGHTS_INVALID, true), "{v}");
+    }
+}
+
+#[test]
+fn overflowing_weights_give_the_non_finite_fallback() {
+    // Every refiner float parameter 3e38 (finite, valid CRCs): the sums
+    // overflow, the plan is not finite.
+    assert_non_finite_fallback(refiner_params_set_to(3e38));
 }
 
 #[test]
