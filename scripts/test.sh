@@ -55,6 +55,11 @@ no_std_builds() {
     --target thumbv7em-none-eabihf
 }
 
+unsafe_inventory() {
+  # Every unsafe block is in docs/UNSAFE.md's table, per file.
+  bash scripts/unsafe-inventory.sh
+}
+
 no_std_source() {
   if grep -rnE 'extern crate (std|alloc)|std::|alloc::|\bvec!|\bVec<' src/ \
     | grep -vE '^[^:]+:[0-9]+:[[:space:]]*//'; then
@@ -112,6 +117,7 @@ fuzz() {
 
 step "no_std builds: thumbv7em (stable and -Z build-std=core), thumbv8m.main, riscv32imac, aarch64-none; core + ffi staticlib" no_std_builds
 step "core source uses neither std nor alloc" no_std_source
+step "unsafe inventory (docs/UNSAFE.md) matches the source" unsafe_inventory
 step "clippy (panic-freedom, warnings, deterministic float math), rustfmt, rustdoc" lints
 step "workspace tests" cargo test --workspace
 step "ffi: CMake example (test-profile staticlib + C99 control loop)" env PROFILE=test scripts/test-cmake.sh

@@ -47,8 +47,11 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         Self::from_blob(&Blob::parse(bytes)?)
     }
 
-    /// Resolves every tensor of a parsed blob for backend `B`.
+    /// Resolves every tensor of a parsed blob for backend `B`. Every float
+    /// tensor of the blob must be finite ([`Blob::check_finite`]): a NaN
+    /// weight would otherwise give a finite, wrong plan.
     pub fn from_blob(blob: &Blob<'w>) -> Result<Self, Error> {
+        blob.check_finite()?;
         let mut points = [B::Point::default(); Point::COUNT];
         for (slot, &p) in points.iter_mut().zip(Point::ALL.iter()) {
             *slot = B::load_point(blob, p)?;
@@ -285,7 +288,7 @@ impl<'w> Model<'w> {
     /// (for int8 weights also every activation point's scale and zero
     /// point). Errors name the tensor and what is wrong with it
     /// ([`FormatError::NotFound`](crate::format::FormatError::NotFound), `WrongDType`, `ShapeMismatch`,
-    /// `BadQuantParam`), or the blob-level problem (CRC, another
+    /// `BadQuantParam`, `NonFinite`), or the blob-level problem (CRC, another
     /// configuration's fingerprint, ...).
     // Not inlined: scripts/panic-sites.sh walks the call graph from it.
     #[inline(never)]

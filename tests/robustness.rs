@@ -4,26 +4,14 @@
 
 use diffrefiner::backend::ActElem;
 use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_LEN};
-use diffrefiner::format::{FormatError, HEADER_LEN};
+use diffrefiner::format::{Blob, FormatError, HEADER_LEN};
 use diffrefiner::{
     plan, Command, EgoStatus, Error, Int8Workspace, Model, PlanOptions, Workspace, WorkspaceOf,
 };
 use std::path::Path;
 
-/// splitmix64: a fixed-seed stream for the test cases (no dependency).
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
+mod common;
+use common::{aligned, bytemuck_bytes, view, Rng};
 
 /// The weights the corruption test attacks: the shipped int8 blob (the
 /// embedded product). It is committed: a missing file fails the test rather
@@ -35,32 +23,6 @@ fn shipped_weights() -> (String, Vec<u8>) {
         .join(name);
     let b = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     (name.to_string(), b)
-}
-
-/// 16-byte aligned copy (the blob's tensors are read in place).
-fn aligned(bytes: &[u8]) -> Vec<u128> {
-    let mut v = vec![0u128; bytes.len().div_ceil(16)];
-    for (d, s) in bytemuck_bytes(&mut v).iter_mut().zip(bytes) {
-        *d = *s;
-    }
-    v
-}
-
-fn bytemuck_bytes(v: &mut [u128]) -> &mut [u8] {
-    // SAFETY: u128 has no padding and every byte pattern is a valid u8; the
-    // slice covers exactly the vector's memory.
-    #[allow(unsafe_code)]
-    unsafe {
-        std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<u8>(), v.len() * 16)
-    }
-}
-
-fn view(v: &[u128], len: usize) -> &[u8] {
-    // SAFETY: as in `bytemuck_bytes`, read-only, len ≤ the vector's bytes.
-    #[allow(unsafe_code)]
-    unsafe {
-        std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), len.min(v.len() * 16))
-    }
 }
 
 #[test]
@@ -272,25 +234,7 @@ fn hostile<A: ActElem>(
 /// The float blob with the F32 tensor `name` (which must have `len`
 /// values) overwritten by `edit`, CRCs recomputed: valid, absurd weights.
 fn crafted(bytes: &[u8], name: &str, len: usize, edit: impl Fn(&mut [f32])) -> Vec<u128> {
-    use diffrefiner::format::{crc32, Blob, DType, Header};
-    let blob = Blob::parse(bytes).unwrap();
-    let t = blob.tensor(name).unwrap();
-    assert_eq!(
-        (t.dtype(), t.bytes().len()),
-        (DType::F32, 4 * len),
-        "{name}"
-    );
-    let at = t.bytes().as_ptr() as usize - bytes.as_ptr() as usize;
-    let mut v: Vec<f32> = t.f32().unwrap().iter().collect();
-    edit(&mut v);
-    let mut out = bytes.to_vec();
-    for (d, x) in out[at..at + 4 * len].chunks_exact_mut(4).zip(&v) {
-        d.copy_from_slice(&x.to_le_bytes());
-    }
-    let mut h = Header::from_bytes(&out).unwrap();
-    h.payload_crc = crc32(&out[HEADER_LEN..]);
-    out[..HEADER_LEN].copy_from_slice(&h.to_bytes());
-    aligned(&out)
+    aligned(&common::edit_f32(bytes, name, len, edit))
 }
 
 #[test]
@@ -304,12 +248,18 @@ fn absurd_weights_give_the_output_guard_error_not_a_plan() {
     let head = 2 * REFINE_OFFSET_BASIS + TRAJ_POSES;
     // The x coefficients of the trajectory head's output bias: finite but
     // kilometres away; then large enough that the sums overflow to inf;
-    // and a NaN confidence bias (finite poses, NaN scores).
+    // and a confidence head whose score overflows (finite poses, infinite
+    // scores; a NaN weight is refused at load, tests/hostile_weights.rs).
     type Edit = fn(&mut [f32]);
+    let score_w = Blob::parse(bytes)
+        .unwrap()
+        .tensor("refiner.score_head.fc2.weight")
+        .unwrap()
+        .len();
     let cases: [(&str, usize, Edit); 3] = [
         ("refiner.reg_head.fc2.bias", head, |b| b[0] = 1e4),
         ("refiner.reg_head.fc2.bias", head, |b| b[..4].fill(3e38)),
-        ("refiner.score_head.fc2.bias", 1, |b| b[0] = f32::NAN),
+        ("refiner.score_head.fc2.weight", score_w, |w| w.fill(3e38)),
     ];
     let mut rng = Rng(0x5EED_0003);
     let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
