@@ -1,6 +1,6 @@
 //! Plan files: the JSON object `cargo run --example plan -- --json` prints
-//! (`examples/plan.rs`). Read here for `score --plan` and `render --plan`;
-//! only `candidates` ([20][8][3]: x, y, heading in the ego frame) and
+//! (`tools/examples/plan.rs`). Read here for `score --plan` and `render --plan`;
+//! only `candidates` (`[20][8][3]`: x, y, heading in the ego frame) and
 //! `selected` are used, other fields are ignored.
 
 use crate::world::Scene;
