@@ -1,5 +1,5 @@
 //! `diffrefiner-train score`: a built-in planner on generated or JSON
-//! scenes, or plan files (`examples/plan.rs --json`) against JSON scenes.
+//! scenes, or plan files (`tools/examples/plan.rs --json`) against JSON scenes.
 
 use super::plan_file::PlanSet;
 use super::report::{progress_bar, Report, Scored};
@@ -57,7 +57,7 @@ pub struct ScoreArgs {
     /// instead of generated scenes. Repeatable.
     #[arg(long = "scene", value_name = "FILE_OR_DIR")]
     pub scenes: Vec<PathBuf>,
-    /// Score plan files written by `examples/plan.rs --json` (or every
+    /// Score plan files written by `tools/examples/plan.rs --json` (or every
     /// `*.json` in a directory) instead of a planner: scene NAME is scored
     /// with NAME.json and its next frame with NAME-next.json. Needs --scene.
     /// Repeatable.
