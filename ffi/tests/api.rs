@@ -9,18 +9,6 @@ use diffrefiner::format::{crc32, Header, HEADER_LEN};
 use diffrefiner_ffi::*;
 use std::ffi::CStr;
 use std::ptr::{null, null_mut};
-use std::sync::OnceLock;
-
-fn shipped() -> &'static [u8] {
-    static W: OnceLock<Vec<u8>> = OnceLock::new();
-    W.get_or_init(weights)
-}
-
-/// The shipped int8 blob (`weights/diffrefiner-int8.bin`).
-fn shipped_int8() -> &'static [u8] {
-    static W: OnceLock<Vec<u8>> = OnceLock::new();
-    W.get_or_init(|| weights_named("diffrefiner-int8.bin"))
-}
 
 /// `dr_context_size_for(weights)`.
 fn size_for(weights: &[u8]) -> Result<usize, dr_status> {
@@ -29,18 +17,6 @@ fn size_for(weights: &[u8]) -> Result<usize, dr_status> {
         DR_OK => Ok(n),
         s => Err(s),
     }
-}
-
-fn plan(
-    ctx: *mut dr_context,
-    raster: &[u8],
-    ego: &dr_ego_status,
-    steps: u32,
-) -> (dr_status, dr_plan_output) {
-    let mut out = zero_output();
-    let opts = dr_plan_options { ddim_steps: steps };
-    let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), ego, &opts, &mut out) };
-    (s, out)
 }
 
 /// `out` is the fallback for `status`, braking from `speed`.

@@ -5,6 +5,7 @@
 use diffrefiner_ffi::*;
 use std::alloc::{alloc_zeroed, dealloc, Layout};
 use std::path::PathBuf;
+use std::sync::OnceLock;
 
 pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -177,4 +178,29 @@ pub fn rust_plan(
         let mut ws = Box::new(diffrefiner::Workspace::new());
         diffrefiner::plan(&model, &mut ws, raster, &ego, &opts).unwrap()
     }
+}
+
+/// The shipped f32 blob, read once per test binary.
+pub fn shipped() -> &'static [u8] {
+    static W: OnceLock<Vec<u8>> = OnceLock::new();
+    W.get_or_init(weights)
+}
+
+/// The shipped int8 blob (`weights/diffrefiner-int8.bin`), read once.
+pub fn shipped_int8() -> &'static [u8] {
+    static W: OnceLock<Vec<u8>> = OnceLock::new();
+    W.get_or_init(|| weights_named("diffrefiner-int8.bin"))
+}
+
+/// `dr_plan` with `steps` DDIM steps: (status, output).
+pub fn plan(
+    ctx: *mut dr_context,
+    raster: &[u8],
+    ego: &dr_ego_status,
+    steps: u32,
+) -> (dr_status, dr_plan_output) {
+    let mut out = zero_output();
+    let opts = dr_plan_options { ddim_steps: steps };
+    let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), ego, &opts, &mut out) };
+    (s, out)
 }
