@@ -151,6 +151,7 @@ pub fn from_trajectories(trajs: &[Trajectory], seed: u64) -> Anchors {
             *p = [xy[0], xy[1]];
         }
     }
+    ensure_stationary(&mut out);
     out.sort_by(|a, b| {
         let (la, lb) = (a[TRAJ_POSES - 1], b[TRAJ_POSES - 1]);
         la[0]
@@ -167,6 +168,34 @@ pub fn from_trajectories(trajs: &[Trajectory], seed: u64) -> Anchors {
 }
 
 /// The anchors as a [20, 8, 2] tensor (the model's `anchors` input).
+/// Farthest an anchor may travel in the horizon and still count as "stay
+/// stopped" (issue 16: in queues the expert waits the full 4 s).
+pub const STATIONARY_M: f32 = 1.0;
+
+/// Largest distance from the origin over an anchor's poses.
+pub fn reach(a: &[[f32; 2]; TRAJ_POSES]) -> f32 {
+    a.iter().map(|p| p[0].hypot(p[1])).fold(0.0, f32::max)
+}
+
+/// Guarantees a (near-)stationary anchor: k-means of a set where waiting
+/// is a minority can spread the stopped experts over slow clusters, and a
+/// proposal decoder without a "stay" mode cannot plan one. If no anchor
+/// stays within [`STATIONARY_M`], the one closest to it becomes the
+/// standstill (all poses at the origin).
+pub fn ensure_stationary(anchors: &mut Anchors) {
+    if anchors.iter().any(|a| reach(a) <= STATIONARY_M) {
+        return;
+    }
+    // The first of the slowest on ties.
+    let mut slowest = 0;
+    for (i, a) in anchors.iter().enumerate() {
+        if reach(a) < reach(&anchors[slowest]) {
+            slowest = i;
+        }
+    }
+    anchors[slowest] = [[0.0; 2]; TRAJ_POSES];
+}
+
 pub fn to_tensor(
     a: &Anchors,
     dev: &candle_core::Device,
@@ -213,6 +242,26 @@ mod tests {
     }
 
     #[test]
+    fn a_standstill_anchor_replaces_the_slowest_when_none_stays() {
+        let mut a = [[[0f32; 2]; TRAJ_POSES]; NUM_ANCHORS];
+        for (i, t) in a.iter_mut().enumerate() {
+            for (k, p) in t.iter_mut().enumerate() {
+                *p = [(k + 1) as f32 * (1.0 + i as f32), 0.0];
+            }
+        }
+        let before = a;
+        ensure_stationary(&mut a);
+        assert_eq!(a[0], [[0.0; 2]; TRAJ_POSES]);
+        assert_eq!(a[1..], before[1..]);
+        // Already one that stays: untouched.
+        let mut b = before;
+        b[5] = [[0.3, 0.0]; TRAJ_POSES];
+        let kept = b;
+        ensure_stationary(&mut b);
+        assert_eq!(b, kept);
+    }
+
+    #[test]
     fn empty_clusters_and_duplicates_still_give_k_centres() {
         // Only two distinct points for k = 3: every centre is one of them.
         let pts = [0f32, 0., 0., 0., 0., 0., 5., 5., 5., 5.];
@@ -239,6 +288,10 @@ mod tests {
         assert!(last.iter().any(|p| p[1] > 5.0), "no left turn anchor");
         assert!(last.iter().any(|p| p[1] < -5.0), "no right turn anchor");
         assert!(last.iter().any(|p| p[0] < 10.0), "no stop-like anchor");
+        assert!(
+            a.iter().any(|t| reach(t) <= STATIONARY_M),
+            "no stationary anchor"
+        );
         assert!(
             last.iter().any(|p| p[0] > 30.0 && p[1].abs() < 3.0),
             "no straight anchor"

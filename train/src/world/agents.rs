@@ -195,6 +195,41 @@ pub fn vehicles(
         .filter(|l| !l.in_intersection)
         .map(|l| l.id)
         .collect();
+    vehicles_on(world, &lanes, count, stopped_prob, rng, placed, out);
+}
+
+/// Oncoming traffic for a left turn: up to `count` vehicles on the incoming
+/// lanes of the arm opposite the ego's (arm 0), so the expert has gaps to wait for.
+pub fn oncoming(
+    world: &World,
+    count: usize,
+    rng: &mut ChaCha8Rng,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) {
+    let Some(j) = &world.junction else { return };
+    let Some(ego_arm) = j.arms.first() else {
+        return;
+    };
+    let lanes: Vec<u32> = j
+        .arms
+        .iter()
+        .filter(|a| geom::wrap_angle(a.heading - ego_arm.heading).abs() > 2.4)
+        .flat_map(|a| a.incoming.iter().copied())
+        .collect();
+    vehicles_on(world, &lanes, count, 0.0, rng, placed, out);
+}
+
+/// [`vehicles`] on the given lanes.
+fn vehicles_on(
+    world: &World,
+    lanes: &[u32],
+    count: usize,
+    stopped_prob: f64,
+    rng: &mut ChaCha8Rng,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) {
     if lanes.is_empty() {
         return;
     }
@@ -271,6 +306,7 @@ pub fn vehicles(
                     length: l,
                     width: w,
                     committed: false,
+                    hold: 0.0,
                 }),
             });
         }
@@ -402,4 +438,84 @@ pub fn pedestrians(
             });
         }
     }
+}
+
+/// A queue on `path` ahead of the ego's front bumper at arc length `front_s`
+/// (queues at lights, congestion, stop-and-go): up to `n` vehicles, the
+/// nearest `gap` metres ahead, then bumper to bumper with 1.5–4 m gaps, all
+/// at `v`. The head waits `hold` seconds and the rest follow it by IDM (a
+/// signal ahead gates them as usual). They skip the usual clearance check
+/// against the ego, since standing close to it is the point, but not the
+/// overlap check; a vehicle whose centre would fall in `keep_out` (arc
+/// lengths, e.g. the junction box) ends the queue there. Returns how many
+/// were placed.
+#[allow(clippy::too_many_arguments)]
+pub fn queue_ahead(
+    path: &Path,
+    front_s: f32,
+    gap: f32,
+    n: usize,
+    v: f32,
+    hold: f32,
+    keep_out: Option<(f32, f32)>,
+    rng: &mut ChaCha8Rng,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) -> usize {
+    let mut rear = front_s + gap;
+    let mut made = 0;
+    let v0 = rng.gen_range(8.0..13.0);
+    for _ in 0..n {
+        let (l, w) = vehicle_size(rng);
+        let s = rear + l / 2.0;
+        if s + l / 2.0 > path.len() - 2.0 || keep_out.is_some_and(|(a, b)| s > a && s < b) {
+            break;
+        }
+        let (p, h) = path.at(s);
+        let obb = Obb {
+            center: p,
+            heading: h,
+            length: l,
+            width: w,
+        };
+        let grown = Obb {
+            length: l + 0.6,
+            width: w + 0.3,
+            ..obb
+        };
+        if placed.iter().any(|q| grown.intersects(&q.obb)) {
+            break;
+        }
+        placed.push(Placed {
+            obb,
+            v,
+            path: Some((path.clone(), s)),
+        });
+        out.push(SimAgent {
+            kind: AgentKind::Vehicle,
+            length: l,
+            width: w,
+            actor: Actor::Vehicle(Vehicle {
+                path: path.clone(),
+                s,
+                v,
+                v0,
+                length: l,
+                width: w,
+                committed: false,
+                hold: 0.0,
+            }),
+        });
+        made += 1;
+        rear = s + l / 2.0 + rng.gen_range(1.5..4.0);
+    }
+    // Placed from the ego outwards: the last one is the head.
+    if let Some(SimAgent {
+        actor: Actor::Vehicle(head),
+        ..
+    }) = out.last_mut().filter(|_| made > 0)
+    {
+        head.hold = hold;
+    }
+    made
 }

@@ -136,6 +136,9 @@ pub struct Draft {
     pub command: diffrefiner::Command,
     pub ego: sim::Ego,
     pub agents: Vec<sim::SimAgent>,
+    /// Whether the vehicle's signal pipeline reports the route's signal
+    /// (else the scene's signal input is "unknown", as after a failure).
+    pub signal_known: bool,
 }
 
 fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> roads::Section {
@@ -259,14 +262,15 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let route_lanes = options[rng.gen_range(0..options.len())].0.clone();
     let route = roads::chain(&world, &route_lanes);
     let plain = sim::Path::new(&route, world.speed_limit, &world, &route_lanes);
-    let s0 = roads::BACK_M;
+    let start = start_situation(&world, &plain, rng);
+    let s0 = start.s0;
     let lat = rng.gen_range(-0.3..0.3);
     let dh = rng.gen_range(-0.03..0.03);
-    let v = match rng.gen_range(0..100) {
+    let v = start.v.unwrap_or_else(|| match rng.gen_range(0..100) {
         0..=11 => 0.0,
         12..=24 => rng.gen_range(0.0..3.0),
         _ => rng.gen_range(3.0..EGO_MAX_SPEED),
-    };
+    });
     let v = v.min(plain.vcap(s0)).min(world.speed_limit + 1.5);
     let v = sim::signal_speed_cap(&world, &plain, s0, diffrefiner::config::EGO_LENGTH_M, v);
     let probe = expert::start(&world, &route_lanes, s0, lat, dh, v, &[]);
@@ -276,6 +280,21 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
         path: Some((plain.clone(), s0)),
     }];
     let mut actors = vec![];
+    if let Some(q) = start.queue {
+        let front = s0 + diffrefiner::config::EGO_LENGTH_M / 2.0;
+        agents::queue_ahead(
+            &plain,
+            front,
+            q.gap,
+            q.n,
+            q.v,
+            q.hold,
+            q.keep_out,
+            rng,
+            &mut placed,
+            &mut actors,
+        );
+    }
     // Static things first: the ego's path bends around them.
     let block = rng.gen_bool(0.7).then_some(s0 + v * v / 5.0 + 12.0);
     agents::parked_cars(&world, rng, block, &mut placed, &mut actors);
@@ -304,7 +323,10 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
         .collect();
     let mut ego = expert::start(&world, &route_lanes, s0, lat, dh, v, &obstacles);
     placed[0].path = Some((ego.path.clone(), ego.s));
-    let n_veh = rng.gen_range(0..=10);
+    if command == diffrefiner::Command::Left && rng.gen_bool(0.7) {
+        agents::oncoming(&world, rng.gen_range(1..=4), rng, &mut placed, &mut actors);
+    }
+    let n_veh = rng.gen_range(0..=14);
     agents::vehicles(&world, n_veh, 0.08, rng, &mut placed, &mut actors);
     agents::pedestrians(&world, rng.gen_range(0..=6), 0.55, rng, &mut actors);
     ego.state.a = if v > 0.5 {
@@ -318,6 +340,124 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
         command,
         ego,
         agents: actors,
+        signal_known: rng.gen_bool(0.92),
+    }
+}
+
+/// Where and how the ego starts: the arc length of its box centre on the
+/// route, a speed (None: the usual mix) and a queue ahead of it.
+struct Start {
+    s0: f32,
+    v: Option<f32>,
+    queue: Option<Queue>,
+}
+
+/// A queue of vehicles ahead of the ego (`agents::queue_ahead`).
+struct Queue {
+    gap: f32,
+    n: usize,
+    v: f32,
+    hold: f32,
+    keep_out: Option<(f32, f32)>,
+}
+
+/// Road kept behind the ego at least (the BEV sees 8 m back).
+const MIN_BEHIND_M: f32 = 15.0;
+
+/// Samples the ego's start: anywhere along the route (a third of the
+/// junction scenes near or inside the box, mid-turn included, so the ego
+/// frame is often not aligned with the roads ahead), and in 30 % of the
+/// scenes stopped or crawling 2–10 m behind a queue: at a red light
+/// (the queue reaches back from the stop line), in congestion (the head
+/// stands for the whole scene) or in stop-and-go traffic (it departs
+/// after a few seconds).
+fn start_situation(world: &roads::World, plain: &sim::Path, rng: &mut ChaCha8Rng) -> Start {
+    use diffrefiner::config::EGO_LENGTH_M;
+    let half = EGO_LENGTH_M / 2.0;
+    // Scenes keep ≥ 80 m of route ahead of the ego, the next frame's too.
+    let max_s0 = (plain.len() - 90.0).max(MIN_BEHIND_M);
+    let mut s0 = roads::BACK_M;
+    let pass = plain.pass;
+    let signals = world.junction.as_ref().is_some_and(|j| j.signals.is_some());
+    if let Some(p) = pass.filter(|_| rng.gen_bool(0.35)) {
+        // The front from 10 m before the box to 1 m before its exit (with
+        // signals half of those over the stop geometry move into the box).
+        let mut front = rng.gen_range(p.s_in - 10.0..(p.s_out - 1.0).max(p.s_in - 9.0));
+        if signals && front > p.s_in - roads::STOP_LINE_DIST - 0.5 && rng.gen_bool(0.5) {
+            front = front.max((p.s_in + EGO_LENGTH_M + 0.5).min(p.s_out - 1.0));
+        }
+        s0 = front - half;
+    } else if rng.gen_bool(0.25) {
+        s0 += rng.gen_range(0.0..30.0);
+    }
+    s0 = s0.clamp(MIN_BEHIND_M, max_s0);
+    // With signals, never start over the stop geometry (between the line
+    // and the box), where the light may already be red.
+    if let Some(p) = pass.filter(|_| signals) {
+        let stop_s = p.s_in - roads::STOP_LINE_DIST;
+        let front = s0 + half;
+        if front > stop_s - 0.5 && front < p.s_in + EGO_LENGTH_M + 0.5 {
+            s0 = stop_s - rng.gen_range(0.5..1.5) - half;
+        }
+    }
+    if !rng.gen_bool(0.3) {
+        return Start {
+            s0,
+            v: None,
+            queue: None,
+        };
+    }
+    let v = if rng.gen_bool(0.65) {
+        0.0
+    } else {
+        rng.gen_range(0.3..3.0)
+    };
+    // Standstill gaps in real queues are mostly 2–4 m: skewed toward short.
+    let u: f32 = rng.gen();
+    let gap = (2.0 + 8.0 * u * u).max(2.0 + 1.2 * v);
+    let box_arcs = pass.map(|p| (p.s_in - roads::STOP_LINE_DIST - 3.0, p.s_out + 3.0));
+    let red = pass.is_some_and(|p| {
+        world
+            .junction
+            .as_ref()
+            .and_then(|j| j.aspect(p.arm, 0.0))
+            .is_some_and(|a| a != roads::Aspect::Green)
+    });
+    if let (true, Some(p)) = (red && rng.gen_bool(0.75), pass) {
+        // Red-light queue: n cars from the stop line back, the ego behind them.
+        let stop_s = p.s_in - roads::STOP_LINE_DIST;
+        let n = rng.gen_range(0..=4usize);
+        let per_car = 4.7 + 2.5;
+        let n = n.min(((stop_s - 1.0 - gap - half - MIN_BEHIND_M) / per_car).max(0.0) as usize);
+        let front = stop_s - rng.gen_range(0.5..1.5) - n as f32 * per_car - gap;
+        return Start {
+            s0: (front - half).max(MIN_BEHIND_M),
+            v: Some(if n == 0 { 0.0 } else { v }),
+            queue: (n > 0).then_some(Queue {
+                gap,
+                n,
+                v: 0.0,
+                hold: 0.0,
+                keep_out: Some((stop_s - 0.5, f32::INFINITY)),
+            }),
+        };
+    }
+    // Congestion (the head stands) or stop-and-go (it departs).
+    let hold = if rng.gen_bool(0.4) {
+        f32::INFINITY
+    } else {
+        rng.gen_range(0.5..6.0)
+    };
+    Start {
+        s0,
+        v: Some(v),
+        queue: Some(Queue {
+            gap,
+            n: rng.gen_range(1..=3),
+            v: if v < 0.5 { 0.0 } else { rng.gen_range(0.0..v) },
+            hold,
+            keep_out: box_arcs,
+        }),
     }
 }
 
@@ -498,6 +638,22 @@ fn frame(d: &Draft, t: &sim::Trace, keep: &[bool], k0: usize, name: String) -> S
     }
 }
 
+/// The signal governing the ego's route when the ego is at `e` at time
+/// `t`: its aspect and the distance along the route from the ego (box
+/// centre) to its stop line, while that line is still ahead of the front
+/// bumper; None without a signal, once past its line, or when the draft's
+/// signal pipeline has failed.
+fn route_signal(d: &Draft, e: &expert::EgoState, t: f32) -> Option<(roads::Aspect, f32)> {
+    use diffrefiner::config::EGO_LENGTH_M;
+    let j = d.world.junction.as_ref().filter(|j| j.signals.is_some())?;
+    let path = &d.ego.path;
+    let pass = path.pass.filter(|_| d.signal_known)?;
+    let (s, _) = path.project([e.x, e.y], 0.0, path.len())?;
+    let dist = pass.s_in - roads::STOP_LINE_DIST - s;
+    (dist > EGO_LENGTH_M / 2.0).then_some(())?;
+    Some((j.aspect(pass.arm, t)?, dist))
+}
+
 /// Traffic lights of the incoming lanes of a signalised junction, red from step `k0` on.
 fn lights(w: &roads::World, tf: &Frame, k0: usize) -> Vec<TrafficLight> {
     use diffrefiner::config::{SIM_HZ, SIM_STATES};
@@ -572,3 +728,6 @@ impl Frame {
 
 #[cfg(test)]
 mod tests;
+
+#[cfg(test)]
+mod coverage;

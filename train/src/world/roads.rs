@@ -755,7 +755,8 @@ pub fn junction(j: &JunctionSpec) -> World {
     let cross_major = !j.main_major || j.signals.is_some();
     // Side arms reach ~62 m out, further when the junction is close so that
     // a turning route still runs ≥ 80 m ahead of the ego (next frame included).
-    let side_len = (62.0 - hy).max(92.0 - j.box_dist - hx);
+    // (The ego may also start inside the box: 92 m keeps ≥ 80 m beyond it.)
+    let side_len = (92.0 - hy).max(92.0 - j.box_dist - hx);
     if n {
         arms_spec.push((FRAC_PI_2, hy, j.cross, side_len, cross_major));
     }
@@ -764,7 +765,7 @@ pub fn junction(j: &JunctionSpec) -> World {
             0.0,
             hx,
             j.main,
-            (FRONT_X - center[0] - hx).max(45.0),
+            (FRONT_X - center[0] - hx).max(92.0),
             main_major,
         ));
     }

@@ -220,6 +220,9 @@ pub struct Vehicle {
     pub length: f32,
     pub width: f32,
     pub committed: bool,
+    /// Seconds it stays where it is (a queue's head waiting for the road
+    /// ahead to clear, stop-and-go traffic); 0 = drives from the start.
+    pub hold: f32,
 }
 
 /// A pedestrian walking along `line` from its start; a crossing pedestrian
@@ -610,6 +613,9 @@ pub fn simulate_steps(
             }
             let v0 = v.path.vcap(v.s + v.v * 0.5).min(v.v0);
             accels[gi] = Idm::CAR.accel(v.v, v0, lead).clamp(-6.0, Idm::CAR.a_max);
+            if t < v.hold {
+                accels[gi] = accels[gi].min(-Idm::CAR.b);
+            }
         }
         // Pedestrians decide on this step's traffic.
         let clear: Vec<bool> = (0..world.crosswalks.len())

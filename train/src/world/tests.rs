@@ -289,9 +289,11 @@ fn scenes_are_varied_and_well_formed() {
         v_min = v_min.min(v);
         v_max = v_max.max(v);
         slow += usize::from(v > 0.0 && v < 3.0);
-        // Commands follow the route: left/right only where it turns at a junction.
+        // Commands follow the route: left/right only where it turns at a
+        // junction (measured from the route's start: the ego may start mid-turn).
         let (_, h_end) = crate::geom::point_at(&s.route, polyline_length(&s.route)).unwrap();
-        let turn = wrap_angle(h_end);
+        let (_, h_start) = crate::geom::point_at(&s.route, 0.0).unwrap();
+        let turn = wrap_angle(h_end - h_start);
         match s.command {
             Command::Left => assert!(turn > 1.0, "scene {i}: left but route ends at {turn}"),
             Command::Right => assert!(turn < -1.0, "scene {i}: right but route ends at {turn}"),
