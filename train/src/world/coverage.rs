@@ -15,6 +15,7 @@ struct Facts {
     expert_waits: bool,
     in_junction: bool,
     mid_turn: bool,
+    stratum: crate::scorer::strata::Stratum,
 }
 
 fn facts(i: u64) -> Facts {
@@ -48,6 +49,7 @@ fn facts(i: u64) -> Facts {
         expert_waits: last.x.hypot(last.y) <= 1.0,
         in_junction,
         mid_turn,
+        stratum: crate::scorer::strata::Stratum::of(s),
     }
 }
 
@@ -77,4 +79,11 @@ fn queues_junction_starts_and_rejections() {
         all_rejected <= 0.02,
         "all drafts rejected in {all_rejected}"
     );
+    // Every stratum the reports split by (junction within 30 m × speed
+    // band) is well represented in training.
+    for st in crate::scorer::strata::Stratum::ALL {
+        let n = share(&|x| x.stratum == st);
+        println!("{}: {n:.3}", st.name());
+        assert!(n >= 0.05, "stratum {} has {n}", st.name());
+    }
 }

@@ -267,8 +267,8 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let lat = rng.gen_range(-0.3..0.3);
     let dh = rng.gen_range(-0.03..0.03);
     let v = start.v.unwrap_or_else(|| match rng.gen_range(0..100) {
-        0..=11 => 0.0,
-        12..=24 => rng.gen_range(0.0..3.0),
+        0..=6 => 0.0,
+        7..=16 => rng.gen_range(0.0..3.0),
         _ => rng.gen_range(3.0..EGO_MAX_SPEED),
     });
     let v = v.min(plain.vcap(s0)).min(world.speed_limit + 1.5);
@@ -366,7 +366,7 @@ const MIN_BEHIND_M: f32 = 15.0;
 
 /// Samples the ego's start: anywhere along the route (a third of the
 /// junction scenes near or inside the box, mid-turn included, so the ego
-/// frame is often not aligned with the roads ahead), and in 30 % of the
+/// frame is often not aligned with the roads ahead), and in 26 % of the
 /// scenes stopped or crawling 2–10 m behind a queue: at a red light
 /// (the queue reaches back from the stop line), in congestion (the head
 /// stands for the whole scene) or in stop-and-go traffic (it departs
@@ -400,7 +400,7 @@ fn start_situation(world: &roads::World, plain: &sim::Path, rng: &mut ChaCha8Rng
             s0 = stop_s - rng.gen_range(0.5..1.5) - half;
         }
     }
-    if !rng.gen_bool(0.3) {
+    if !rng.gen_bool(0.26) {
         return Start {
             s0,
             v: None,
