@@ -138,7 +138,9 @@ pub struct Draft {
     pub agents: Vec<sim::SimAgent>,
 }
 
-fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> roads::Section {
+/// A random cross-section and the width of its raised median (0 = none;
+/// about a fifth of the multi-lane roads have one, 1–4 m).
+fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> (roads::Section, f32) {
     let pick = |rng: &mut ChaCha8Rng| match rng.gen_range(0..20) {
         0..=8 => 1,
         9..=16 => 2,
@@ -146,14 +148,20 @@ fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> roads::Sectio
     };
     let n_fwd = pick(rng).max(min_fwd);
     let n_bwd = if rng.gen_bool(0.75) { n_fwd } else { pick(rng) };
-    roads::Section {
+    let sec = roads::Section {
         n_fwd,
         n_bwd,
-        width: (rng.gen_range(3.0f32..3.8) * 20.0).round() / 20.0,
+        width: (rng.gen_range(2.8f32..3.8) * 20.0).round() / 20.0,
         walk_w: rng.gen_range(1.8..3.0),
         park_fwd: parking && rng.gen_bool(0.4),
         park_bwd: parking && rng.gen_bool(0.3),
-    }
+    };
+    let median = if n_fwd.max(n_bwd) >= 2 && rng.gen_bool(0.2) {
+        (rng.gen_range(1.0f32..4.0) * 10.0).round() / 10.0
+    } else {
+        0.0
+    };
+    (sec, median)
 }
 
 /// Samples a road layout.
@@ -162,7 +170,14 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
     let topo = match rng.gen_range(0..100) {
         0..=16 => Topology::Straight,
         17..=36 => Topology::Curve,
-        37..=58 => Topology::FourWay,
+        37..=58 => {
+            // About a tenth of the junction scenes have five arms.
+            if rng.gen_bool(0.22) {
+                Topology::FiveWay
+            } else {
+                Topology::FourWay
+            }
+        }
         59..=71 => Topology::TeeStem,
         72..=84 => Topology::TeeSide,
         _ => Topology::Merge,
@@ -170,20 +185,28 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
     let limit = rng.gen_range(8.5..15.0);
     match topo {
         Topology::Straight => {
-            let sec = section(rng, 1, true);
+            let (sec, median) = section(rng, 1, true);
             let cw = rng.gen_bool(0.45).then(|| rng.gen_range(12.0..75.0));
-            roads::straight(sec, limit, cw)
+            roads::straight_median(sec, median, limit, cw)
         }
         Topology::Curve => {
-            let sec = section(rng, 1, false);
+            let (sec, median) = section(rng, 1, false);
             let radius = (rng.gen_range(30.0f32.dln()..300.0f32.dln())).dexp();
             let max_angle = (150.0 / radius).min(1.7);
             let angle = rng.gen_range(0.35f32.min(max_angle * 0.9)..max_angle)
                 * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
-            roads::curve(sec, limit, rng.gen_range(-25.0..50.0), radius, angle)
+            roads::curve_median(
+                sec,
+                median,
+                limit,
+                rng.gen_range(-25.0..50.0),
+                radius,
+                angle,
+            )
         }
         Topology::Merge => {
-            let sec = section(rng, 2, false);
+            // Merges have no median.
+            let (sec, _) = section(rng, 2, false);
             roads::merge(
                 sec,
                 limit,
@@ -195,30 +218,34 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
         _ => {
             let kind = match topo {
                 Topology::FourWay => JunctionKind::FourWay,
+                Topology::FiveWay => JunctionKind::FiveWay,
                 Topology::TeeStem => JunctionKind::TeeStem,
                 _ => JunctionKind::TeeSide {
                     side_left: rng.gen_bool(0.5),
                 },
             };
             let main_major = match kind {
-                JunctionKind::FourWay => rng.gen_bool(0.8),
+                JunctionKind::FourWay | JunctionKind::FiveWay => rng.gen_bool(0.8),
                 JunctionKind::TeeStem => rng.gen_bool(0.1),
                 JunctionKind::TeeSide { .. } => rng.gen_bool(0.9),
             };
+            let (main, median_main) = section(rng, 1, true);
+            let (cross, median_cross) = section(rng, 1, true);
             let spec = JunctionSpec {
                 kind,
-                main: section(rng, 1, true),
-                cross: section(rng, 1, true),
+                main,
+                cross,
                 // The ego's front starts before the stop line.
                 box_dist: rng.gen_range(roads::STOP_LINE_DIST + 3.5..70.0),
                 margin: rng.gen_range(3.0..6.5),
                 speed_limit: limit.min(13.9),
                 main_major,
+                // Five-way junctions have no signals (the plan has two phases).
                 signals: rng
-                    .gen_bool(if kind == JunctionKind::FourWay {
-                        0.4
-                    } else {
-                        0.2
+                    .gen_bool(match kind {
+                        JunctionKind::FourWay => 0.4,
+                        JunctionKind::FiveWay => 0.0,
+                        _ => 0.2,
                     })
                     .then(|| {
                         let (green_main, green_cross) =
@@ -240,7 +267,46 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                         }
                     }),
             };
-            roads::junction(&spec)
+            // Arms at irregular angles in most junction scenes (always with
+            // five arms): N/S skewed by up to ±30°, E (straight on) by up to
+            // ±20°, ≥ 50° between neighbouring arms.
+            let mut shape = roads::JunctionShape {
+                median: [median_main, median_cross],
+                ..Default::default()
+            };
+            let five = kind == JunctionKind::FiveWay;
+            if five || rng.gen_bool(0.7) {
+                let min_gap = 50f32.to_radians();
+                let mut found = false;
+                for _ in 0..60 {
+                    let quadrant = rng.gen_range(0..4) as f32;
+                    let cand = roads::JunctionShape {
+                        skew: [
+                            rng.gen_range(-0.5236f32..0.5236),
+                            rng.gen_range(-0.349f32..0.349),
+                            rng.gen_range(-0.5236f32..0.5236),
+                        ],
+                        diagonal: std::f32::consts::FRAC_PI_4
+                            + quadrant * std::f32::consts::FRAC_PI_2
+                            + rng.gen_range(-0.1745f32..0.1745),
+                        ..shape
+                    };
+                    let h: Vec<f32> = roads::arm_headings(kind, &cand)
+                        .iter()
+                        .map(|x| x.1)
+                        .collect();
+                    if roads::min_arm_gap(&h) >= min_gap {
+                        shape = cand;
+                        found = true;
+                        break;
+                    }
+                }
+                if !found && five {
+                    shape.skew = [0.17, -0.14, 0.0];
+                    shape.diagonal = std::f32::consts::FRAC_PI_4;
+                }
+            }
+            roads::junction_shaped(&spec, &shape)
         }
     }
 }

@@ -1,12 +1,12 @@
 //! Road geometry in the world frame: straight roads, curves, merges and
-//! junctions (4-way, T), with lanes, drivable areas, walkways, crosswalks and
-//! paint. The ego's approach always runs along +x from near the world origin;
+//! junctions (4-way, T, 5-way; arms at irregular angles), with lanes, drivable
+//! areas, raised medians, walkways, crosswalks and paint. The ego's approach always runs along +x from near the world origin;
 //! `mod.rs` re-expresses everything in the ego frame at the end.
 
 use super::scene::*;
 use crate::fmath::DetMath;
 use crate::geom::{
-    self, add, dist, offset_polyline, point_at, polyline_length, rotate, scale, sub, wrap_angle, P2,
+    self, add, dist, offset_polyline, point_at, polyline_length, scale, sub, wrap_angle, P2,
 };
 use diffrefiner::Command;
 use std::f32::consts::{FRAC_PI_2, PI};
@@ -28,6 +28,8 @@ pub enum Topology {
     Straight,
     Curve,
     FourWay,
+    /// Four arms plus a diagonal one.
+    FiveWay,
     /// The ego's road ends at a T: turn left or right.
     TeeStem,
     /// The ego drives on the through road of a T; a side road leaves it.
@@ -37,10 +39,11 @@ pub enum Topology {
 }
 
 impl Topology {
-    pub const ALL: [Topology; 6] = [
+    pub const ALL: [Topology; 7] = [
         Topology::Straight,
         Topology::Curve,
         Topology::FourWay,
+        Topology::FiveWay,
         Topology::TeeStem,
         Topology::TeeSide,
         Topology::Merge,
@@ -77,6 +80,10 @@ pub struct LaneInfo {
 pub struct Arm {
     /// Heading pointing away from the junction.
     pub heading: f32,
+    /// Heading of the arm before its skew (W = π, N = π/2, E = 0, S = −π/2;
+    /// a diagonal arm's own heading): decides the signal phase and which
+    /// arm is opposite.
+    pub nominal: f32,
     /// Major-road arms have priority over minor ones.
     pub major: bool,
     /// Lanes driving toward the junction, index 0 = rightmost.
@@ -131,12 +138,18 @@ impl SignalPlan {
     }
 }
 
-/// An axis-aligned junction box with its arms.
+/// A junction: the convex box spanned by its arms' mouths, and the arms.
 #[derive(Debug, Clone)]
 pub struct Junction {
+    /// Where the arms' axes meet.
     pub center: P2,
+    /// Half-extents of the smallest axis-aligned box about `center` that
+    /// holds `polygon`; the box reaches exactly `center[0] - half[0]` on the
+    /// ego's (W) side, where the ego's arm's mouth is.
     pub half: [f32; 2],
     pub arms: Vec<Arm>,
+    /// Convex, counter-clockwise: each arm's mouth (its road end across the
+    /// full width plus the margin) is an edge.
     pub polygon: Vec<P2>,
     /// Traffic signals, when the junction has them.
     pub signals: Option<SignalPlan>,
@@ -146,7 +159,7 @@ impl Junction {
     /// Aspect of arm `arm` at time `t` (None without signals).
     pub fn aspect(&self, arm: usize, t: f32) -> Option<Aspect> {
         let plan = self.signals?;
-        let main = self.arms[arm].heading.dcos().abs() > 0.5;
+        let main = self.arms[arm].nominal.dcos().abs() > 0.9;
         Some(plan.aspect(main, t))
     }
 
@@ -192,6 +205,8 @@ pub struct World {
     pub speed_limit: f32,
     /// Cross-sections of the roads: (lanes forward, lanes backward, lane width).
     pub sections: Vec<(usize, usize, f32)>,
+    /// Raised medians: (reference line along the median's middle, width).
+    pub medians: Vec<(Vec<P2>, f32)>,
 }
 
 /// Parameters of one road.
@@ -202,6 +217,8 @@ pub struct RoadSpec {
     pub n_fwd: usize,
     pub n_bwd: usize,
     pub width: f32,
+    /// Width of a raised (non-drivable) median between the directions, 0 = none.
+    pub median: f32,
     pub walk_w: f32,
     /// Parking strip on the kerb of the forward (right) / backward (left) side.
     pub park_fwd: bool,
@@ -289,6 +306,7 @@ impl World {
             ego_routes: vec![],
             speed_limit,
             sections: vec![],
+            medians: vec![],
         }
     }
 
@@ -329,10 +347,11 @@ impl World {
     pub fn add_road(&mut self, r: &RoadSpec) -> RoadLanes {
         let w = r.width;
         let line = &r.reference;
+        let m = r.median / 2.0;
         self.sections.push((r.n_fwd, r.n_bwd, w));
         let mut out = RoadLanes::default();
         for k in 0..r.n_fwd {
-            let c = offset_polyline(line, -(r.n_fwd as f32 - 0.5 - k as f32) * w);
+            let c = offset_polyline(line, -(r.n_fwd as f32 - 0.5 - k as f32) * w - m);
             out.fwd.push(self.add_lane(
                 c,
                 w,
@@ -343,7 +362,10 @@ impl World {
             ));
         }
         for k in 0..r.n_bwd {
-            let c = reversed(offset_polyline(line, (r.n_bwd as f32 - 0.5 - k as f32) * w));
+            let c = reversed(offset_polyline(
+                line,
+                (r.n_bwd as f32 - 0.5 - k as f32) * w + m,
+            ));
             out.bwd.push(self.add_lane(
                 c,
                 w,
@@ -353,22 +375,31 @@ impl World {
                 },
             ));
         }
-        let right = -(r.n_fwd as f32) * w;
-        let left = r.n_bwd as f32 * w;
-        self.area(AreaClass::Road, strip(line, right, left));
-        self.mark(MarkingClass::CenterDivider, false, line.clone());
+        let right = -(r.n_fwd as f32) * w - m;
+        let left = r.n_bwd as f32 * w + m;
+        if m > 0.0 {
+            // Two carriageways; the median between them is no area (not drivable).
+            self.area(AreaClass::Road, strip(line, right, -m));
+            self.area(AreaClass::Road, strip(line, m, left));
+            self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, -m));
+            self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, m));
+            self.medians.push((line.clone(), r.median));
+        } else {
+            self.area(AreaClass::Road, strip(line, right, left));
+            self.mark(MarkingClass::CenterDivider, false, line.clone());
+        }
         for j in 1..r.n_fwd {
             self.mark(
                 MarkingClass::LaneDivider,
                 true,
-                offset_polyline(line, -(j as f32) * w),
+                offset_polyline(line, -(j as f32) * w - m),
             );
         }
         for j in 1..r.n_bwd {
             self.mark(
                 MarkingClass::LaneDivider,
                 true,
-                offset_polyline(line, j as f32 * w),
+                offset_polyline(line, j as f32 * w + m),
             );
         }
         self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, right));
@@ -417,8 +448,9 @@ impl World {
         };
         let dir = [h.dcos(), h.dsin()];
         let nrm = [-h.dsin(), h.dcos()];
-        let right = -(r.n_fwd as f32) * r.width - if r.park_fwd { PARKING_W } else { 0.0 };
-        let left = r.n_bwd as f32 * r.width + if r.park_bwd { PARKING_W } else { 0.0 };
+        let m = r.median / 2.0;
+        let right = -(r.n_fwd as f32) * r.width - m - if r.park_fwd { PARKING_W } else { 0.0 };
+        let left = r.n_bwd as f32 * r.width + m + if r.park_bwd { PARKING_W } else { 0.0 };
         let at = |lat: f32, lon: f32| add(add(c, scale(nrm, lat)), scale(dir, lon));
         let d = CROSSWALK_DEPTH / 2.0;
         self.area(
@@ -443,8 +475,9 @@ impl World {
     /// Stop line across the backward (incoming) lanes of `r` at arc length `s`.
     fn stop_line_bwd(&mut self, r: &RoadSpec, s: f32) {
         let l = sub_line(&r.reference, s, s + 0.01, 1.0);
-        let a = offset_polyline(&l, 0.0)[0];
-        let b = offset_polyline(&l, r.n_bwd as f32 * r.width)[0];
+        let m = r.median / 2.0;
+        let a = offset_polyline(&l, m)[0];
+        let b = offset_polyline(&l, r.n_bwd as f32 * r.width + m)[0];
         self.mark(MarkingClass::StopLine, false, vec![a, b]);
     }
 
@@ -499,12 +532,13 @@ pub struct Section {
 }
 
 impl Section {
-    fn spec(&self, reference: Vec<P2>, ego_fwd: bool, ego_bwd: bool) -> RoadSpec {
+    fn spec(&self, reference: Vec<P2>, ego_fwd: bool, ego_bwd: bool, median: f32) -> RoadSpec {
         RoadSpec {
             reference,
             n_fwd: self.n_fwd,
             n_bwd: self.n_bwd,
             width: self.width,
+            median,
             walk_w: self.walk_w,
             park_fwd: self.park_fwd,
             park_bwd: self.park_bwd,
@@ -516,8 +550,18 @@ impl Section {
 
 /// A straight road along +x, optionally with a mid-block crosswalk at x = `crosswalk_x`.
 pub fn straight(sec: Section, speed_limit: f32, crosswalk_x: Option<f32>) -> World {
+    straight_median(sec, 0.0, speed_limit, crosswalk_x)
+}
+
+/// [`straight`] with a raised median of width `median` (0 = none).
+pub fn straight_median(
+    sec: Section,
+    median: f32,
+    speed_limit: f32,
+    crosswalk_x: Option<f32>,
+) -> World {
     let mut w = World::new(Topology::Straight, speed_limit);
-    let spec = sec.spec(vec![[-BACK_M, 0.0], [FRONT_X, 0.0]], true, false);
+    let spec = sec.spec(vec![[-BACK_M, 0.0], [FRONT_X, 0.0]], true, false, median);
     let lanes = w.add_road(&spec);
     if let Some(x) = crosswalk_x {
         w.add_crosswalk(&spec, x + BACK_M);
@@ -534,6 +578,18 @@ pub fn straight(sec: Section, speed_limit: f32, crosswalk_x: Option<f32>) -> Wor
 /// A road that runs straight for `lead` metres past the ego, then bends by
 /// `angle` (positive = left) with radius `radius`, then runs straight.
 pub fn curve(sec: Section, speed_limit: f32, lead: f32, radius: f32, angle: f32) -> World {
+    curve_median(sec, 0.0, speed_limit, lead, radius, angle)
+}
+
+/// [`curve`] with a raised median of width `median` (0 = none).
+pub fn curve_median(
+    sec: Section,
+    median: f32,
+    speed_limit: f32,
+    lead: f32,
+    radius: f32,
+    angle: f32,
+) -> World {
     let mut w = World::new(Topology::Curve, speed_limit);
     let mut line = vec![[-BACK_M, 0.0], [lead, 0.0]];
     let arc = radius * angle.abs();
@@ -556,7 +612,7 @@ pub fn curve(sec: Section, speed_limit: f32, lead: f32, radius: f32, angle: f32)
             break;
         }
     }
-    let spec = sec.spec(kept, true, false);
+    let spec = sec.spec(kept, true, false, median);
     let lanes = w.add_road(&spec);
     w.kerb_lane = lanes.fwd[0];
     w.ego_routes = lanes
@@ -704,6 +760,9 @@ pub fn merge(sec: Section, speed_limit: f32, x0: f32, taper: f32, gain: bool) ->
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum JunctionKind {
     FourWay,
+    /// Arms W (ego), N, E, S and a diagonal one (`JunctionShape::diagonal`);
+    /// the diagonal road is minor.
+    FiveWay,
     /// Arms W (ego), N, S.
     TeeStem,
     /// Arms W (ego), E and one side arm (N when `side_left`).
@@ -718,7 +777,7 @@ pub struct JunctionSpec {
     pub kind: JunctionKind,
     /// Cross-section of the ego's road (W and E arms).
     pub main: Section,
-    /// Cross-section of the crossing road (N and S arms).
+    /// Cross-section of the crossing road (N and S arms; the diagonal arm too).
     pub cross: Section,
     /// Distance from the ego to the junction box, metres.
     pub box_dist: f32,
@@ -731,142 +790,272 @@ pub struct JunctionSpec {
     pub signals: Option<SignalPlan>,
 }
 
-/// A junction with the ego approaching along +x on the W arm.
+/// Geometry of a junction beyond its [`JunctionSpec`]; the default is the
+/// axis-aligned junction without medians.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct JunctionShape {
+    /// Heading skews of the N, E and S arms from their nominal headings, radians.
+    pub skew: [f32; 3],
+    /// Heading of the diagonal arm of a [`JunctionKind::FiveWay`].
+    pub diagonal: f32,
+    /// Median widths of the main (W/E) and the crossing (N/S) road, 0 = none.
+    pub median: [f32; 2],
+}
+
+/// Smallest angle between neighbouring arms of the headings `h`.
+pub fn min_arm_gap(h: &[f32]) -> f32 {
+    let mut a: Vec<f32> = h.iter().map(|x| x.rem_euclid(2.0 * PI)).collect();
+    a.sort_by(f32::total_cmp);
+    (0..a.len())
+        .map(|i| {
+            if i + 1 < a.len() {
+                a[i + 1] - a[i]
+            } else {
+                a[0] + 2.0 * PI - a[i]
+            }
+        })
+        .fold(f32::MAX, f32::min)
+}
+
+/// Relative angles below this (radians) count as driving straight on.
+pub const STRAIGHT_TOL: f32 = 0.42;
+
+/// Headings (nominal, actual) of the arms of a junction, ego's W arm first,
+/// then N, E, S (those present) and the diagonal.
+pub fn arm_headings(kind: JunctionKind, shape: &JunctionShape) -> Vec<(f32, f32)> {
+    let (e, n, s) = match kind {
+        JunctionKind::FourWay | JunctionKind::FiveWay => (true, true, true),
+        JunctionKind::TeeStem => (false, true, true),
+        JunctionKind::TeeSide { side_left } => (true, side_left, !side_left),
+    };
+    let mut out = vec![(PI, PI)];
+    if n {
+        out.push((FRAC_PI_2, FRAC_PI_2 + shape.skew[0]));
+    }
+    if e {
+        out.push((0.0, shape.skew[1]));
+    }
+    if s {
+        out.push((-FRAC_PI_2, -FRAC_PI_2 + shape.skew[2]));
+    }
+    if kind == JunctionKind::FiveWay {
+        out.push((shape.diagonal, shape.diagonal));
+    }
+    out
+}
+
+/// A junction with the ego approaching along +x on the W arm (axis-aligned arms).
 pub fn junction(j: &JunctionSpec) -> World {
+    junction_shaped(j, &JunctionShape::default())
+}
+
+/// A junction with the ego approaching along +x on the W arm; the other arms
+/// are skewed by `shape`. The box is the convex region spanned by the arms'
+/// mouths; each mouth is far enough out that neighbouring arms' roads (and
+/// their walkways) do not overlap outside the box.
+pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
     let topo = match j.kind {
         JunctionKind::FourWay => Topology::FourWay,
+        JunctionKind::FiveWay => Topology::FiveWay,
         JunctionKind::TeeStem => Topology::TeeStem,
         JunctionKind::TeeSide { .. } => Topology::TeeSide,
     };
     let mut w = World::new(topo, j.speed_limit);
-    let half_of = |s: &Section| s.n_fwd.max(s.n_bwd) as f32 * s.width;
-    let hx = half_of(&j.cross) + j.margin;
-    let hy = half_of(&j.main) + j.margin;
-    let center = [j.box_dist + hx, 0.0];
-    let (e, n, s) = match j.kind {
-        JunctionKind::FourWay => (true, true, true),
-        JunctionKind::TeeStem => (false, true, true),
-        JunctionKind::TeeSide { side_left } => (true, side_left, !side_left),
-    };
-    // (heading, half-size toward the arm, section, length, major)
     let main_major = j.main_major || j.signals.is_some();
-    let mut arms_spec: Vec<(f32, f32, Section, f32, bool)> =
-        vec![(PI, hx, j.main, center[0] - hx + BACK_M, main_major)];
     let cross_major = !j.main_major || j.signals.is_some();
+    struct ArmGeo {
+        nominal: f32,
+        h: f32,
+        sec: Section,
+        median: f32,
+        major: bool,
+        /// Half-width of the mouth (road plus margin), of the road, of road + parking + walkway.
+        w: f32,
+        r: f32,
+        o: f32,
+        d: f32,
+    }
+    let headings = arm_headings(j.kind, shape);
+    let mut arms_g: Vec<ArmGeo> = headings
+        .iter()
+        .enumerate()
+        .map(|(ai, &(nominal, h))| {
+            let diag = j.kind == JunctionKind::FiveWay && ai + 1 == headings.len();
+            let main = nominal.dcos().abs() > 0.9 && !diag;
+            let (sec, median) = if main {
+                (j.main, shape.median[0])
+            } else if diag {
+                (j.cross, 0.0)
+            } else {
+                (j.cross, shape.median[1])
+            };
+            let r = sec.n_fwd.max(sec.n_bwd) as f32 * sec.width + median / 2.0;
+            let park = if sec.park_fwd || sec.park_bwd {
+                PARKING_W
+            } else {
+                0.0
+            };
+            ArmGeo {
+                nominal,
+                h,
+                sec,
+                median,
+                major: if diag {
+                    j.signals.is_some()
+                } else if main {
+                    main_major
+                } else {
+                    cross_major
+                },
+                w: r + j.margin,
+                r,
+                o: r + park + sec.walk_w,
+                d: 0.0,
+            }
+        })
+        .collect();
+    // Counter-clockwise order of the arms.
+    let mut ccw: Vec<usize> = (0..arms_g.len()).collect();
+    ccw.sort_by(|&a, &b| {
+        arms_g[a]
+            .h
+            .rem_euclid(2.0 * PI)
+            .total_cmp(&arms_g[b].h.rem_euclid(2.0 * PI))
+    });
+    let n_arms = ccw.len();
+    // Mouth distances: neighbouring arms' road edges (and a walkway against
+    // the neighbour's road) meet no further out than the mouths.
+    for k in 0..n_arms {
+        let (a, b) = (ccw[k], ccw[(k + 1) % n_arms]);
+        let gap = (arms_g[b].h - arms_g[a].h).rem_euclid(2.0 * PI);
+        if gap > 150f32.to_radians() {
+            continue;
+        }
+        let (sn, cs) = (gap.dsin(), gap.dcos());
+        let (wa, wb) = (arms_g[a].w, arms_g[b].w);
+        let (ra, rb, oa, ob) = (arms_g[a].r, arms_g[b].r, arms_g[a].o, arms_g[b].o);
+        let da = ((wb + wa * cs) / sn).max((rb + oa * cs) / sn);
+        let db = ((wa + wb * cs) / sn).max((ra + ob * cs) / sn);
+        arms_g[a].d = arms_g[a].d.max(da).max(2.0);
+        arms_g[b].d = arms_g[b].d.max(db).max(2.0);
+    }
+    let mouth = |g: &ArmGeo| -> [P2; 2] {
+        let u = [g.h.dcos(), g.h.dsin()];
+        let n = [-u[1], u[0]];
+        let m = scale(u, g.d);
+        [sub(m, scale(n, g.w)), add(m, scale(n, g.w))]
+    };
+    // Convex position: every mouth is a supporting line of the others' mouths.
+    for _ in 0..50 {
+        let mut moved = false;
+        for a in 0..n_arms {
+            let u = [arms_g[a].h.dcos(), arms_g[a].h.dsin()];
+            let mut need = arms_g[a].d;
+            for (b, g) in arms_g.iter().enumerate() {
+                if b != a {
+                    for q in mouth(g) {
+                        need = need.max(geom::dot(q, u));
+                    }
+                }
+            }
+            if need > arms_g[a].d + 1e-4 {
+                arms_g[a].d = need;
+                moved = true;
+            }
+        }
+        if !moved {
+            break;
+        }
+    }
+    let d_w = arms_g[0].d;
+    let center = [j.box_dist + d_w, 0.0];
+    let polygon: Vec<P2> = ccw
+        .iter()
+        .flat_map(|&a| mouth(&arms_g[a]))
+        .map(|p| add(center, p))
+        .collect();
     // Side arms reach ~62 m out, further when the junction is close so that
     // a turning route still runs ≥ 80 m ahead of the ego (next frame included).
-    let side_len = (62.0 - hy).max(92.0 - j.box_dist - hx);
-    if n {
-        arms_spec.push((FRAC_PI_2, hy, j.cross, side_len, cross_major));
-    }
-    if e {
-        arms_spec.push((
-            0.0,
-            hx,
-            j.main,
-            (FRONT_X - center[0] - hx).max(45.0),
-            main_major,
-        ));
-    }
-    if s {
-        arms_spec.push((-FRAC_PI_2, hy, j.cross, side_len, cross_major));
-    }
-    for (ai, &(h, half, sec, len, major)) in arms_spec.iter().enumerate() {
-        let dir = [h.dcos(), h.dsin()];
-        let start = add(center, scale(dir, half));
+    let mut arms = vec![];
+    for (ai, g) in arms_g.iter().enumerate() {
+        let len = if ai == 0 {
+            center[0] - d_w + BACK_M
+        } else if g.nominal == 0.0 {
+            (FRONT_X - center[0] - g.d).max(45.0)
+        } else {
+            (62.0 - g.d).max(92.0 - j.box_dist - d_w)
+        };
+        let dir = [g.h.dcos(), g.h.dsin()];
+        let start = add(center, scale(dir, g.d));
         let reference = vec![start, add(start, scale(dir, len))];
         // The ego drives toward the junction on the W arm: its backward lanes.
-        let spec = sec.spec(reference, false, ai == 0);
+        let spec = g.sec.spec(reference, false, ai == 0, g.median);
         let lanes = w.add_road(&spec);
         for &l in &lanes.bwd {
             w.info[l as usize].arm = Some(ai);
         }
         w.add_crosswalk(&spec, 0.6 + CROSSWALK_DEPTH / 2.0);
         w.stop_line_bwd(&spec, STOP_LINE_DIST);
-        w.junction
-            .get_or_insert_with(|| Junction {
-                center,
-                half: [hx, hy],
-                arms: vec![],
-                polygon: vec![],
-                signals: j.signals,
-            })
-            .arms
-            .push(Arm {
-                heading: h,
-                major,
-                incoming: lanes.bwd.clone(),
-                outgoing: lanes.fwd.clone(),
-            });
+        arms.push(Arm {
+            heading: g.h,
+            nominal: g.nominal,
+            major: g.major,
+            incoming: lanes.bwd.clone(),
+            outgoing: lanes.fwd.clone(),
+        });
     }
-    let polygon = vec![
-        add(center, [-hx, -hy]),
-        add(center, [hx, -hy]),
-        add(center, [hx, hy]),
-        add(center, [-hx, hy]),
-    ];
     w.area(AreaClass::Intersection, polygon.clone());
-    // A missing arm leaves a walkway along that side of the box.
+    // A missing arm leaves a walkway (and a road edge) along that side of the box.
     let ww = j.main.walk_w.max(j.cross.walk_w);
-    let side_walk = |h: f32| -> Vec<P2> {
-        let (half_n, half_t) = if h.dcos().abs() > 0.5 {
-            (hx, hy)
-        } else {
-            (hy, hx)
-        };
-        let r = |p: P2| add(center, rotate(p, h));
-        vec![
-            r([half_n, -half_t - ww]),
-            r([half_n + ww, -half_t - ww]),
-            r([half_n + ww, half_t + ww]),
-            r([half_n, half_t + ww]),
-        ]
-    };
-    for (present, h, side) in [
-        (e, 0.0, [1, 2]),
-        (n, FRAC_PI_2, [2, 3]),
-        (s, -FRAC_PI_2, [0, 1]),
-    ] {
-        if !present {
-            let ring = side_walk(h);
-            let walk_line = vec![
-                geom::lerp(ring[0], ring[1], 0.5),
-                geom::lerp(ring[3], ring[2], 0.5),
-            ];
-            w.area(AreaClass::Walkway, ring);
-            w.walkways.push(walk_line);
-            w.mark(
-                MarkingClass::RoadEdge,
-                false,
-                vec![polygon[side[0]], polygon[side[1]]],
-            );
+    for missing in [0.0, FRAC_PI_2, -FRAC_PI_2] {
+        if headings.iter().any(|x| x.0 == missing) {
+            continue;
         }
+        let Some(k) = (0..n_arms).find(|&k| {
+            let (a, b) = (ccw[k], ccw[(k + 1) % n_arms]);
+            let gap = (arms_g[b].h - arms_g[a].h).rem_euclid(2.0 * PI);
+            (missing - arms_g[a].h).rem_euclid(2.0 * PI) < gap
+        }) else {
+            continue;
+        };
+        // Edge from arm k's left mouth end to the next arm's right mouth end.
+        let pa = polygon[2 * k + 1];
+        let pb = polygon[(2 * k + 2) % polygon.len()];
+        let t = scale(sub(pb, pa), 1.0 / dist(pa, pb).max(1e-6));
+        let out = [t[1], -t[0]];
+        let a0 = sub(pa, scale(t, ww));
+        let b0 = add(pb, scale(t, ww));
+        let ring = vec![a0, b0, add(b0, scale(out, ww)), add(a0, scale(out, ww))];
+        let walk_line = vec![
+            add(a0, scale(out, ww / 2.0)),
+            add(b0, scale(out, ww / 2.0)),
+        ];
+        w.area(AreaClass::Walkway, ring);
+        w.walkways.push(walk_line);
+        w.mark(MarkingClass::RoadEdge, false, vec![pa, pb]);
     }
-    let mut junc = w.junction.take().unwrap_or(Junction {
-        center,
-        half: [hx, hy],
-        arms: vec![],
-        polygon: vec![],
-        signals: j.signals,
+    let half = polygon.iter().fold([0.0f32; 2], |h, p| {
+        [
+            h[0].max((p[0] - center[0]).abs()),
+            h[1].max((p[1] - center[1]).abs()),
+        ]
     });
-    junc.polygon = polygon;
+    let junc = Junction {
+        center,
+        half,
+        arms: arms.clone(),
+        polygon,
+        signals: j.signals,
+    };
     // Connectors: right turns from/to the rightmost lanes, left turns between
     // the leftmost lanes, straight lane k to lane k.
-    let arms = junc.arms.clone();
     let mut ego_routes = vec![];
     for (ai, a) in arms.iter().enumerate() {
         for (bi, b) in arms.iter().enumerate() {
             if ai == bi || a.incoming.is_empty() || b.outgoing.is_empty() {
                 continue;
             }
-            let rel = wrap_angle(b.heading - (a.heading + PI));
-            let turn = if rel.abs() < 0.3 {
-                Command::Straight
-            } else if rel > 0.0 {
-                Command::Left
-            } else {
-                Command::Right
-            };
+            let turn = turn_between(a.heading, b.heading);
             let pairs: Vec<(usize, usize)> = match turn {
                 Command::Right => vec![(0, 0)],
                 Command::Left => vec![(a.incoming.len() - 1, b.outgoing.len() - 1)],
@@ -886,6 +1075,19 @@ pub fn junction(j: &JunctionSpec) -> World {
     w.ego_routes = ego_routes;
     w.junction = Some(junc);
     w
+}
+
+/// The turn from the arm with heading `from` (pointing away from the
+/// junction) into the arm with heading `to`.
+pub fn turn_between(from: f32, to: f32) -> Command {
+    let rel = wrap_angle(to - (from + PI));
+    if rel.abs() < STRAIGHT_TOL {
+        Command::Straight
+    } else if rel > 0.0 {
+        Command::Left
+    } else {
+        Command::Right
+    }
 }
 
 /// Concatenates lane centrelines into one polyline; a successor that is

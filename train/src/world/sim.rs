@@ -393,8 +393,10 @@ fn may_enter(i: usize, gates: &[Gate], world: &World) -> bool {
                 return false;
             }
         } else if me.turn == Command::Left {
+            // Opposite by the arms' nominal headings (W–E, N–S): skews
+            // of up to ±30° leave the actual headings far from π apart.
             let opposite =
-                wrap_angle(j.arms[other.arm].heading - j.arms[me.arm].heading).abs() > 3.0;
+                wrap_angle(j.arms[other.arm].nominal - j.arms[me.arm].nominal).abs() > 3.0;
             if (other.major && opposite && (in_box || (approaching && tte < 6.0)))
                 || (!other.major && in_box)
             {
