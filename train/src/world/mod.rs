@@ -275,6 +275,7 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                 ..Default::default()
             };
             let five = kind == JunctionKind::FiveWay;
+            use std::f32::consts::FRAC_PI_6;
             if five || rng.gen_bool(0.7) {
                 let min_gap = 50f32.to_radians();
                 let mut found = false;
@@ -282,9 +283,9 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                     let quadrant = rng.gen_range(0..4) as f32;
                     let cand = roads::JunctionShape {
                         skew: [
-                            rng.gen_range(-0.5236f32..0.5236),
+                            rng.gen_range(-FRAC_PI_6..FRAC_PI_6),
                             rng.gen_range(-0.349f32..0.349),
-                            rng.gen_range(-0.5236f32..0.5236),
+                            rng.gen_range(-FRAC_PI_6..FRAC_PI_6),
                         ],
                         diagonal: std::f32::consts::FRAC_PI_4
                             + quadrant * std::f32::consts::FRAC_PI_2

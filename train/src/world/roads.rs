@@ -975,7 +975,8 @@ pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
         .map(|p| add(center, p))
         .collect();
     // Side arms reach ~62 m out, further when the junction is close so that
-    // a turning route still runs ≥ 80 m ahead of the ego (next frame included).
+    // a turning route still runs ≥ 80 m ahead of the ego (next frame
+    // included) even when a skewed arm's mouth is close to the ego's.
     let mut arms = vec![];
     for (ai, g) in arms_g.iter().enumerate() {
         let len = if ai == 0 {
@@ -983,7 +984,7 @@ pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
         } else if g.nominal == 0.0 {
             (FRONT_X - center[0] - g.d).max(45.0)
         } else {
-            (62.0 - g.d).max(92.0 - j.box_dist - d_w)
+            (62.0 - g.d).max(95.0 - j.box_dist)
         };
         let dir = [g.h.dcos(), g.h.dsin()];
         let start = add(center, scale(dir, g.d));
@@ -1026,10 +1027,7 @@ pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
         let a0 = sub(pa, scale(t, ww));
         let b0 = add(pb, scale(t, ww));
         let ring = vec![a0, b0, add(b0, scale(out, ww)), add(a0, scale(out, ww))];
-        let walk_line = vec![
-            add(a0, scale(out, ww / 2.0)),
-            add(b0, scale(out, ww / 2.0)),
-        ];
+        let walk_line = vec![add(a0, scale(out, ww / 2.0)), add(b0, scale(out, ww / 2.0))];
         w.area(AreaClass::Walkway, ring);
         w.walkways.push(walk_line);
         w.mark(MarkingClass::RoadEdge, false, vec![pa, pb]);

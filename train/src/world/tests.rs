@@ -282,7 +282,7 @@ fn scenes_are_varied_and_well_formed() {
             lane_counts.insert(b);
             w_min = w_min.min(w);
             w_max = w_max.max(w);
-            assert!((3.0..=3.8).contains(&w));
+            assert!((2.8..=3.8).contains(&w));
         }
         commands.insert(s.command.index());
         let v = s.ego.velocity[0];
@@ -293,10 +293,11 @@ fn scenes_are_varied_and_well_formed() {
         let (_, h_end) = crate::geom::point_at(&s.route, polyline_length(&s.route)).unwrap();
         let turn = wrap_angle(h_end);
         match s.command {
-            Command::Left => assert!(turn > 1.0, "scene {i}: left but route ends at {turn}"),
-            Command::Right => assert!(turn < -1.0, "scene {i}: right but route ends at {turn}"),
+            // Skewed arms: straight on within ±20°, a diagonal arm ≥ 35° off straight.
+            Command::Left => assert!(turn > 0.55, "scene {i}: left but route ends at {turn}"),
+            Command::Right => assert!(turn < -0.55, "scene {i}: right but route ends at {turn}"),
             Command::Straight => assert!(
-                turn.abs() < 0.3 || g.draft.world.topology == Topology::Curve,
+                turn.abs() < 0.45 || g.draft.world.topology == Topology::Curve,
                 "scene {i}: straight but the route turns by {turn}"
             ),
             Command::Unknown => panic!("unknown command"),
@@ -386,7 +387,7 @@ fn scenes_are_varied_and_well_formed() {
         );
     }
     assert_eq!(lane_counts, BTreeSet::from([1, 2, 3]));
-    assert!(w_min < 3.15 && w_max > 3.65, "widths {w_min}..{w_max}");
+    assert!(w_min < 2.95 && w_max > 3.65, "widths {w_min}..{w_max}");
     assert_eq!(commands, BTreeSet::from([0, 1, 2]));
     assert!(
         v_min == 0.0 && v_max > 13.5 && slow > 10,
@@ -435,4 +436,221 @@ fn generated_names_parse_back_and_give_the_dataset_sensor_seed() {
         crate::eval::next_frame_sensor_seed(Split::Test, 2, 4),
         splitmix64(gen::sensor_seed(Split::Test, 2, 4) ^ 0x4E58_7446_7261_6D65)
     );
+}
+
+/// Diagnostic (not run by default): mean rejected drafts per scene and the
+/// share of scenes whose drafts were all rejected, over 2 000 train scenes.
+#[test]
+#[ignore]
+fn rejection_figures() {
+    use rayon::prelude::*;
+    let n = 2000u64;
+    let r: Vec<(u32, bool)> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let g = generate_full(Split::Train, 0, i);
+            (g.rejected, g.draft.world.junction.is_some())
+        })
+        .collect();
+    let total: u32 = r.iter().map(|x| x.0).sum();
+    let all = r.iter().filter(|x| x.0 >= MAX_DRAFTS).count();
+    let junc: Vec<u32> = r.iter().filter(|x| x.1).map(|x| x.0).collect();
+    eprintln!(
+        "REJECTIONS: {n} scenes, mean {:.4} rejected per scene, {} all-rejected ({:.2} %); junction scenes {} mean {:.4}",
+        total as f32 / n as f32,
+        all,
+        100.0 * all as f32 / n as f32,
+        junc.len(),
+        junc.iter().sum::<u32>() as f32 / junc.len().max(1) as f32
+    );
+}
+
+/// Signed area of a ring (positive counter-clockwise).
+fn ring_area(p: &[[f32; 2]]) -> f32 {
+    (0..p.len())
+        .map(|i| {
+            let (a, b) = (p[i], p[(i + 1) % p.len()]);
+            a[0] * b[1] - a[1] * b[0]
+        })
+        .sum::<f32>()
+        / 2.0
+}
+
+#[test]
+fn skewed_junctions_have_bounded_arms_and_a_convex_box_holding_the_connectors() {
+    let (mut skewed, mut five, mut medians, mut multi) = (0, 0, 0, 0);
+    let mut rng_scenes = 0;
+    for i in 0..3000u64 {
+        let mut rng = ChaCha8Rng::seed_from_u64(i);
+        let w = sample_world(&mut rng);
+        for &(f, b, _) in &w.sections {
+            multi += usize::from(f.max(b) >= 2 && w.topology != Topology::Merge);
+        }
+        medians += w.medians.len();
+        let Some(j) = w.junction.as_ref() else {
+            continue;
+        };
+        rng_scenes += 1;
+        five += usize::from(w.topology == Topology::FiveWay);
+        let mut hs = vec![];
+        for (ai, a) in j.arms.iter().enumerate() {
+            let skew = wrap_angle(a.heading - a.nominal);
+            if ai == 0 {
+                assert_eq!(a.heading, std::f32::consts::PI, "world {i}: ego arm");
+            } else if a.nominal == 0.0 {
+                assert!(skew.abs() <= 0.35, "world {i}: straight-on arm skew {skew}");
+            } else {
+                assert!(skew.abs() <= 0.524, "world {i}: arm skew {skew}");
+            }
+            hs.push(a.heading);
+        }
+        skewed += usize::from(j.arms.iter().any(|a| a.heading != a.nominal));
+        assert!(
+            roads::min_arm_gap(&hs) >= 50f32.to_radians() - 1e-4,
+            "world {i}: arms {hs:?}"
+        );
+        // Convex and counter-clockwise.
+        let p = &j.polygon;
+        assert!(ring_area(p) > 0.0, "world {i}");
+        for k in 0..p.len() {
+            let (a, b, c) = (p[k], p[(k + 1) % p.len()], p[(k + 2) % p.len()]);
+            let turn = crate::geom::cross(sub(b, a), sub(c, b));
+            assert!(turn > -1e-3, "world {i}: box not convex at vertex {k}");
+        }
+        // Every connector inside the box (2 cm tolerance at the mouths).
+        for l in w.lanes.iter().filter(|l| l.in_intersection) {
+            for q in crate::geom::resample(&l.centerline, 0.5) {
+                let inside = point_in_polygon(p, q)
+                    || p.iter().enumerate().any(|(k, a)| {
+                        let b = p[(k + 1) % p.len()];
+                        project(&[*a, b], q).is_some_and(|r| r.distance < 0.02)
+                    });
+                assert!(
+                    inside,
+                    "world {i}: connector {} leaves the box at {q:?}",
+                    l.id
+                );
+            }
+        }
+        // The ego's commands match the route's final heading.
+        for (lanes, cmd) in &w.ego_routes {
+            let exit = &w.lane(*lanes.last().unwrap()).centerline;
+            let d = sub(exit[1], exit[0]);
+            let h = d[1].datan2(d[0]);
+            match cmd {
+                Command::Straight => assert!(h.abs() < roads::STRAIGHT_TOL),
+                Command::Left => assert!(h > roads::STRAIGHT_TOL),
+                Command::Right => assert!(h < -roads::STRAIGHT_TOL),
+                Command::Unknown => panic!(),
+            }
+        }
+    }
+    eprintln!("{rng_scenes} junction worlds: {skewed} skewed, {five} five-arm; {medians} medians on {multi} multi-lane roads");
+    assert!(skewed * 100 > rng_scenes * 60 && skewed * 100 < rng_scenes * 85);
+    assert!(five * 100 > rng_scenes * 6 && five * 100 < rng_scenes * 15);
+    assert!(medians * 100 > multi * 12 && medians * 100 < multi * 30);
+}
+
+#[test]
+fn five_arm_junction_has_all_three_ego_commands() {
+    use roads::{JunctionKind, JunctionShape, JunctionSpec, Section};
+    let sec = Section {
+        n_fwd: 2,
+        n_bwd: 1,
+        width: 3.2,
+        walk_w: 2.0,
+        park_fwd: false,
+        park_bwd: true,
+    };
+    for diagonal in [0.8f32, 2.2, -0.8, -2.2] {
+        let spec = JunctionSpec {
+            kind: JunctionKind::FiveWay,
+            main: sec,
+            cross: sec,
+            box_dist: 20.0,
+            margin: 4.0,
+            speed_limit: 11.0,
+            main_major: true,
+            signals: None,
+        };
+        let shape = JunctionShape {
+            skew: [
+                if diagonal > 2.0 { -0.25 } else { 0.25 },
+                if diagonal.abs() < 1.0 {
+                    -diagonal.signum() * 0.15
+                } else {
+                    0.0
+                },
+                if diagonal < -2.0 { 0.25 } else { -0.25 },
+            ],
+            diagonal,
+            median: [2.0, 0.0],
+        };
+        let w = roads::junction_shaped(&spec, &shape);
+        assert_eq!(w.junction.as_ref().unwrap().arms.len(), 5);
+        let cmds: BTreeSet<usize> = w.ego_routes.iter().map(|r| r.1.index()).collect();
+        assert_eq!(cmds, BTreeSet::from([0, 1, 2]), "diagonal {diagonal}");
+        // The expert drives every route through the box on drivable ground.
+        let drivable: Vec<&Vec<[f32; 2]>> = w
+            .areas
+            .iter()
+            .filter(|a| a.class.drivable())
+            .map(|a| &a.polygon)
+            .collect();
+        for (lanes, cmd) in &w.ego_routes {
+            let ego = expert::start(&w, lanes, roads::BACK_M, 0.0, 0.0, 6.0, &[]);
+            let trace = sim::simulate_steps(&w, ego, vec![], 120);
+            for e in &trace.ego {
+                for c in ego_corners(e.x, e.y, e.h, 0.2) {
+                    assert!(
+                        drivable.iter().any(|p| point_in_polygon(p, c)),
+                        "diagonal {diagonal} {cmd:?}: off road at {c:?}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn medians_are_not_drivable_and_lanes_leave_them_out() {
+    let mut checked = 0;
+    for i in 0..600u64 {
+        let mut rng = ChaCha8Rng::seed_from_u64(1000 + i);
+        let w = sample_world(&mut rng);
+        let drivable: Vec<&Vec<[f32; 2]>> = w
+            .areas
+            .iter()
+            .filter(|a| a.class.drivable() && a.class != AreaClass::Crosswalk)
+            .map(|a| &a.polygon)
+            .collect();
+        for (line, width) in &w.medians {
+            checked += 1;
+            let len = polyline_length(line);
+            let mut s = 6.0;
+            while s < len - 1.0 {
+                let (c, h) = crate::geom::point_at(line, s).unwrap();
+                let n = [-h.dsin(), h.dcos()];
+                for lat in [-0.45, 0.0, 0.45] {
+                    let q = [c[0] + n[0] * lat * width, c[1] + n[1] * lat * width];
+                    assert!(
+                        !drivable.iter().any(|p| point_in_polygon(p, q)),
+                        "world {i}: median drivable at {q:?}"
+                    );
+                    // No lane covers the median.
+                    for l in &w.lanes {
+                        if let Some(pr) = project(&l.centerline, q) {
+                            assert!(
+                                pr.distance > l.width / 2.0 - 0.01,
+                                "world {i}: lane {} overlaps the median",
+                                l.id
+                            );
+                        }
+                    }
+                }
+                s += 5.0;
+            }
+        }
+    }
+    assert!(checked > 20, "{checked} medians");
 }
