@@ -329,7 +329,7 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let route_lanes = options[rng.gen_range(0..options.len())].0.clone();
     let route = roads::chain(&world, &route_lanes);
     let plain = sim::Path::new(&route, world.speed_limit, &world, &route_lanes);
-    let start = start_situation(&world, &plain, rng);
+    let start = start_situation(&world, &plain, &route_lanes, rng);
     let s0 = start.s0;
     let lat = rng.gen_range(-0.3..0.3);
     let dh = rng.gen_range(-0.03..0.03);
@@ -428,6 +428,22 @@ struct Queue {
     keep_out: Option<(f32, f32)>,
 }
 
+/// The junction pass of `path` with `s_in` at the end of the approach lane
+/// (the box mouth, where stop lines and stop polygons are measured from)
+/// when that comes first: where the path first touches the box polygon can
+/// lie a little beyond it.
+fn entry_pass(
+    world: &roads::World,
+    path: &sim::Path,
+    route_lanes: &[u32],
+) -> Option<sim::JunctionPass> {
+    let mut p = path.pass?;
+    if let Some(&first) = route_lanes.first() {
+        p.s_in = p.s_in.min(roads::lane_length(world, first));
+    }
+    Some(p)
+}
+
 /// Road kept behind the ego at least (the BEV sees 8 m back).
 const MIN_BEHIND_M: f32 = 15.0;
 
@@ -438,13 +454,18 @@ const MIN_BEHIND_M: f32 = 15.0;
 /// (the queue reaches back from the stop line), in congestion (the head
 /// stands for the whole scene) or in stop-and-go traffic (it departs
 /// after a few seconds).
-fn start_situation(world: &roads::World, plain: &sim::Path, rng: &mut ChaCha8Rng) -> Start {
+fn start_situation(
+    world: &roads::World,
+    plain: &sim::Path,
+    route_lanes: &[u32],
+    rng: &mut ChaCha8Rng,
+) -> Start {
     use diffrefiner::config::EGO_LENGTH_M;
     let half = EGO_LENGTH_M / 2.0;
     // Scenes keep ≥ 80 m of route ahead of the ego, the next frame's too.
     let max_s0 = (plain.len() - 90.0).max(MIN_BEHIND_M);
     let mut s0 = roads::BACK_M;
-    let pass = plain.pass;
+    let pass = entry_pass(world, plain, route_lanes);
     let signals = world.junction.as_ref().is_some_and(|j| j.signals.is_some());
     if let Some(p) = pass.filter(|_| rng.gen_bool(0.35)) {
         // The front from 10 m before the box to 1 m before its exit (with
@@ -554,9 +575,11 @@ fn draft_ok(d: &Draft, t: &sim::Trace) -> bool {
             return false;
         }
         let b = ego_box(e);
+        // 0.17, not the 0.2 the tests allow: the scene's ego-frame map is
+        // rounded to 1 cm, which can move a boundary by up to 0.7 cm.
         let shrunk = Obb {
-            length: b.length - 0.2,
-            width: b.width - 0.2,
+            length: b.length - 0.17,
+            width: b.width - 0.17,
             ..b
         };
         if shrunk
@@ -714,7 +737,7 @@ fn route_signal(d: &Draft, e: &expert::EgoState, t: f32) -> Option<(roads::Aspec
     use diffrefiner::config::EGO_LENGTH_M;
     let j = d.world.junction.as_ref().filter(|j| j.signals.is_some())?;
     let path = &d.ego.path;
-    let pass = path.pass.filter(|_| d.signal_known)?;
+    let pass = entry_pass(&d.world, path, &d.route_lanes).filter(|_| d.signal_known)?;
     let (s, _) = path.project([e.x, e.y], 0.0, path.len())?;
     let dist = pass.s_in - roads::STOP_LINE_DIST - s;
     (dist > EGO_LENGTH_M / 2.0).then_some(())?;

@@ -1006,7 +1006,19 @@ pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
             outgoing: lanes.fwd.clone(),
         });
     }
-    w.area(AreaClass::Intersection, polygon.clone());
+    // The area reaches 10 cm past the box into the roads: where a mouth
+    // edge and a road end are collinear but do not share corners, rounding
+    // the map to 1 cm in the ego frame could otherwise open a crack between
+    // them that a box corner on the seam falls into.
+    let grown: Vec<P2> = polygon
+        .iter()
+        .map(|&p| {
+            let r = sub(p, center);
+            let n = (r[0] * r[0] + r[1] * r[1]).sqrt().max(1e-3);
+            add(p, scale(r, 0.1 / n))
+        })
+        .collect();
+    w.area(AreaClass::Intersection, grown);
     // A missing arm leaves a walkway (and a road edge) along that side of the box.
     let ww = j.main.walk_w.max(j.cross.walk_w);
     for missing in [0.0, FRAC_PI_2, -FRAC_PI_2] {
