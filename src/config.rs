@@ -65,8 +65,14 @@ pub const SEG_RES_M: f32 = (BEV_X_MAX - BEV_X_MIN) / SEG_H as f32;
 
 // ---------------------------------------------------------------- ego and plan
 
-/// Ego-status features: velocity (2), acceleration (2), command one-hot (4).
-pub const EGO_STATUS_LEN: usize = 8;
+/// Ego-status features: velocity (2), acceleration (2), command one-hot (4),
+/// traffic signal one-hot (red, amber, green) and stop-line distance (4).
+pub const EGO_STATUS_LEN: usize = 12;
+/// Index of the first signal feature (red; then amber, green, distance).
+pub const EGO_SIGNAL_FEATURE: usize = 8;
+/// Stop-line distances are clamped to [0, this] in the features: beyond
+/// 80 m a signal cannot matter within the 4 s horizon at 20 m/s.
+pub const SIGNAL_FEATURE_MAX_M: f32 = 80.0;
 /// Driving commands (left, straight, right, unknown), as in NAVSIM.
 pub const NUM_COMMANDS: usize = 4;
 /// Poses per trajectory.
@@ -177,7 +183,8 @@ pub const FGSIM_DRIVABLE_CLASSES: [usize; 2] = [1, 3];
 /// Semantic classes forming the FGSIM traffic-participant mask (vehicle, pedestrian).
 pub const FGSIM_AGENT_CLASSES: [usize; 2] = [5, 6];
 /// Scale applied to `EgoStatus::features` before the ego encoder (velocity by
-/// the top speed, acceleration by 4 m/s², command one-hot unchanged).
+/// the top speed, acceleration by 4 m/s², command and signal one-hots
+/// unchanged, the clamped stop distance by 40 m so it stays within [0, 2]).
 pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] = [
     1.0 / EGO_MAX_SPEED,
     1.0 / EGO_MAX_SPEED,
@@ -187,6 +194,10 @@ pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] = [
     1.0,
     1.0,
     1.0,
+    1.0,
+    1.0,
+    1.0,
+    1.0 / 40.0,
 ];
 /// Detection-head box values: x, y, heading, length, width.
 pub const AGENT_BOX_LEN: usize = 5;
@@ -313,6 +324,12 @@ pub const FINGERPRINT: u64 = fingerprint(&[
     EGO_FEATURE_SCALE[5].to_bits() as u64,
     EGO_FEATURE_SCALE[6].to_bits() as u64,
     EGO_FEATURE_SCALE[7].to_bits() as u64,
+    EGO_FEATURE_SCALE[8].to_bits() as u64,
+    EGO_FEATURE_SCALE[9].to_bits() as u64,
+    EGO_FEATURE_SCALE[10].to_bits() as u64,
+    EGO_FEATURE_SCALE[11].to_bits() as u64,
+    EGO_SIGNAL_FEATURE as u64,
+    SIGNAL_FEATURE_MAX_M.to_bits() as u64,
     AGENT_BOX_LEN as u64,
     DDIM_TRAIN_STEPS as u64,
     DDIM_BETA_START.to_bits(),

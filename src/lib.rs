@@ -23,7 +23,7 @@
 //! let scene = Blob::parse(&scene)?;
 //! let raster = scene.tensor("raster")?.bytes(); // 2 × 128 × 128 u8
 //! let ego: Vec<f32> = scene.tensor("ego")?.f32()?.iter().collect();
-//! let ego = EgoStatus::from_features(&ego.try_into().expect("8 ego values"))?;
+//! let ego = EgoStatus::from_features(&ego.try_into().expect("12 ego values"))?;
 //!
 //! // Every activation lives in the workspace: a compile-time size, no heap
 //! // (boxed here only to keep it off the doctest's stack).
@@ -41,12 +41,18 @@
 //! Without a heap the workspace is a `static` (or lives in an arena):
 //!
 //! ```no_run
-//! use diffrefiner::{plan, Command, EgoStatus, Model, PlanOptions, Workspace};
+//! use diffrefiner::{plan, Command, EgoStatus, Model, PlanOptions, Signal, SignalState, Workspace};
 //! # fn demo(weights: &'static [u8], raster: &[u8]) -> Result<(), diffrefiner::Error> {
 //! let model = Model::from_bytes(weights)?;
 //! static mut WS: Workspace = Workspace::new();
 //! # let ws = unsafe { &mut *core::ptr::addr_of_mut!(WS) };
-//! let ego = EgoStatus { velocity: [8.0, 0.0], acceleration: [0.0; 2], command: Command::Straight };
+//! let ego = EgoStatus {
+//!     velocity: [8.0, 0.0],
+//!     acceleration: [0.0; 2],
+//!     command: Command::Straight,
+//!     // A red light whose stop line is 25 m ahead along the route.
+//!     signal: Signal { state: SignalState::Red, stop_distance_m: 25.0 },
+//! };
 //! let p = plan(&model, ws, raster, &ego, &PlanOptions::default())?;
 //! let _best = p.trajectory();
 //! # Ok(()) }
@@ -92,6 +98,7 @@ pub use model::{perception, plan, proposal, refine, Model, Net};
 pub use plan::{Plan, PlanOptions, PLAN_HEADING_RANGE, PLAN_MARGIN_M, PLAN_X_RANGE, PLAN_Y_RANGE};
 pub use planner::{Planner, PlannerWorkspace};
 pub use types::{
-    Agent, AgentClass, Command, EgoStatus, Pose, SemanticClass, Trajectory, TypeError,
+    Agent, AgentClass, Command, EgoStatus, Pose, SemanticClass, Signal, SignalState, Trajectory,
+    TypeError,
 };
 pub use workspace::{Int8Workspace, Workspace, WorkspaceOf};

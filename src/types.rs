@@ -1,7 +1,9 @@
 //! Plain data shared by the runtime and the trainer: poses, trajectories, ego
 //! status, driving command, class enums.
 
-use crate::config::{EGO_STATUS_LEN, NUM_COMMANDS, TRAJ_POSES};
+use crate::config::{
+    EGO_SIGNAL_FEATURE, EGO_STATUS_LEN, NUM_COMMANDS, SIGNAL_FEATURE_MAX_M, TRAJ_POSES,
+};
 use serde::{Deserialize, Serialize};
 
 /// Errors constructing the shared types from raw values.
@@ -15,6 +17,8 @@ pub enum TypeError {
     NonFinite,
     /// A finite value outside the documented physical range.
     OutOfRange,
+    /// A signal one-hot that is neither all zero (unknown) nor a single 1.0.
+    SignalOutOfRange,
 }
 
 /// One pose in the ego frame: x forward, y left (metres), heading CCW (radians).
@@ -86,7 +90,55 @@ pub const EGO_MAX_ABS_VELOCITY: f32 = 40.0;
 /// Maximum |acceleration| component accepted by the planner (m/s²).
 pub const EGO_MAX_ABS_ACCEL: f32 = 20.0;
 
-/// The 8-value ego status fed to the planner.
+/// Nearest stop-line distance accepted with a known signal (m): slightly
+/// negative is allowed, the ego may be crossing the line.
+pub const SIGNAL_MIN_DISTANCE_M: f32 = -10.0;
+/// Farthest stop-line distance accepted with a known signal (m).
+pub const SIGNAL_MAX_DISTANCE_M: f32 = 1000.0;
+
+/// State of the traffic signal governing the ego's route.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SignalState {
+    /// No signal on the route ahead, or its state is not known (e.g. the
+    /// signal pipeline failed): the planner gets no signal features.
+    #[default]
+    Unknown = 0,
+    /// Red: stop before the stop line.
+    Red = 1,
+    /// Amber: about to turn red.
+    Amber = 2,
+    /// Green: proceed.
+    Green = 3,
+}
+
+impl SignalState {
+    /// Every state, in `repr` order.
+    pub const ALL: [SignalState; 4] = [
+        SignalState::Unknown,
+        SignalState::Red,
+        SignalState::Amber,
+        SignalState::Green,
+    ];
+
+    /// The state with `repr` value `i`.
+    pub fn from_index(i: usize) -> Result<Self, TypeError> {
+        Self::ALL.get(i).copied().ok_or(TypeError::SignalOutOfRange)
+    }
+}
+
+/// The traffic signal governing the ego's route and its stop line.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Signal {
+    /// The signal's state (`Unknown` = none or unknown).
+    pub state: SignalState,
+    /// Distance along the route from the ego origin to the stop line (m);
+    /// ignored when `state` is `Unknown`.
+    pub stop_distance_m: f32,
+}
+
+/// The 12-value ego status fed to the planner.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EgoStatus {
     /// Velocity (vx, vy) in the ego frame, m/s.
@@ -95,6 +147,8 @@ pub struct EgoStatus {
     pub acceleration: [f32; 2],
     /// Driving command.
     pub command: Command,
+    /// Traffic signal on the route ahead.
+    pub signal: Signal,
 }
 
 impl EgoStatus {
@@ -112,14 +166,27 @@ impl EgoStatus {
         {
             return Err(TypeError::OutOfRange);
         }
+        // An unknown signal's distance never reaches the network (features()
+        // writes 0), so any value, NaN included, is accepted there.
+        if self.signal.state != SignalState::Unknown {
+            let d = self.signal.stop_distance_m;
+            if !d.is_finite() {
+                return Err(TypeError::NonFinite);
+            }
+            if !(SIGNAL_MIN_DISTANCE_M..=SIGNAL_MAX_DISTANCE_M).contains(&d) {
+                return Err(TypeError::OutOfRange);
+            }
+        }
         Ok(())
     }
 
     /// The status whose [`EgoStatus::features`] are `f` (a command one-hot
-    /// with exactly one 1.0; values are not range-checked here: see
+    /// with exactly one 1.0; a signal one-hot with at most one 1.0, all zero
+    /// = `Unknown` with distance 0; values are not range-checked here: see
     /// [`EgoStatus::validate`]).
     pub fn from_features(f: &[f32; EGO_STATUS_LEN]) -> Result<Self, TypeError> {
-        let (motion, onehot) = f.split_at(4);
+        let (motion, rest) = f.split_at(4);
+        let (onehot, signal) = rest.split_at(NUM_COMMANDS);
         let mut command = None;
         for (i, &v) in onehot.iter().enumerate() {
             match (v, command) {
@@ -128,17 +195,47 @@ impl EgoStatus {
                 _ => return Err(TypeError::CommandOutOfRange),
             }
         }
+        let signal = match signal {
+            &[red, amber, green, distance] => {
+                let mut state = SignalState::Unknown;
+                for (v, s) in [
+                    (red, SignalState::Red),
+                    (amber, SignalState::Amber),
+                    (green, SignalState::Green),
+                ] {
+                    match (v, state) {
+                        (1.0, SignalState::Unknown) => state = s,
+                        (0.0, _) => {}
+                        _ => return Err(TypeError::SignalOutOfRange),
+                    }
+                }
+                // features() writes 0 for an unknown signal; anything else
+                // is not a feature vector it produced.
+                if state == SignalState::Unknown && distance != 0.0 {
+                    return Err(TypeError::SignalOutOfRange);
+                }
+                Signal {
+                    state,
+                    stop_distance_m: distance,
+                }
+            }
+            _ => return Err(TypeError::SignalOutOfRange),
+        };
         match (motion, command) {
             (&[vx, vy, ax, ay], Some(command)) => Ok(Self {
                 velocity: [vx, vy],
                 acceleration: [ax, ay],
                 command,
+                signal,
             }),
             _ => Err(TypeError::CommandOutOfRange),
         }
     }
 
-    /// Feature vector: vx, vy, ax, ay, command one-hot (left, straight, right, unknown).
+    /// Feature vector: vx, vy, ax, ay, command one-hot (left, straight,
+    /// right, unknown), signal one-hot (red, amber, green), stop distance
+    /// clamped to [0, `SIGNAL_FEATURE_MAX_M`]. An unknown signal gives four
+    /// zeros, whatever its distance.
     pub fn features(&self) -> [f32; EGO_STATUS_LEN] {
         let mut f = [0.0; EGO_STATUS_LEN];
         f[0] = self.velocity[0];
@@ -147,6 +244,16 @@ impl EgoStatus {
         f[3] = self.acceleration[1];
         if let Some(slot) = f.get_mut(4 + self.command.index()) {
             *slot = 1.0;
+        }
+        let s = self.signal;
+        if s.state != SignalState::Unknown {
+            // Red = 1 → the first signal feature.
+            if let Some(slot) = f.get_mut(EGO_SIGNAL_FEATURE + s.state as usize - 1) {
+                *slot = 1.0;
+            }
+            // fmaxf/fminf drop a NaN (validate rejects one before planning).
+            f[EGO_SIGNAL_FEATURE + 3] =
+                libm::fminf(libm::fmaxf(s.stop_distance_m, 0.0), SIGNAL_FEATURE_MAX_M);
         }
         f
     }
@@ -256,25 +363,66 @@ impl Agent {
 mod tests {
     use super::*;
 
+    const NO_SIGNAL: Signal = Signal {
+        state: SignalState::Unknown,
+        stop_distance_m: 0.0,
+    };
+
     #[test]
     fn ego_features_layout() {
-        let e = EgoStatus {
+        let mut e = EgoStatus {
             velocity: [5.0, -0.5],
             acceleration: [0.25, 0.0],
             command: Command::Right,
+            signal: NO_SIGNAL,
         };
-        assert_eq!(e.features(), [5.0, -0.5, 0.25, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        let motion = [5.0, -0.5, 0.25, 0.0, 0.0, 0.0, 1.0, 0.0];
+        let with = |s: [f32; 4]| {
+            let mut f = [0.0; EGO_STATUS_LEN];
+            f[..8].copy_from_slice(&motion);
+            f[8..].copy_from_slice(&s);
+            f
+        };
+        assert_eq!(e.features(), with([0.0; 4]));
         assert!(e.validate().is_ok());
+        // An unknown signal's distance is ignored, whatever it is.
+        e.signal.stop_distance_m = 12.0;
+        assert_eq!(e.features(), with([0.0; 4]));
+        e.signal = Signal {
+            state: SignalState::Red,
+            stop_distance_m: 12.5,
+        };
+        assert_eq!(e.features(), with([1.0, 0.0, 0.0, 12.5]));
+        e.signal.state = SignalState::Amber;
+        assert_eq!(e.features(), with([0.0, 1.0, 0.0, 12.5]));
+        e.signal.state = SignalState::Green;
+        assert_eq!(e.features(), with([0.0, 0.0, 1.0, 12.5]));
+        // The distance feature is clamped to [0, SIGNAL_FEATURE_MAX_M].
+        e.signal.stop_distance_m = -3.0;
+        assert_eq!(e.features(), with([0.0, 0.0, 1.0, 0.0]));
+        e.signal.stop_distance_m = 500.0;
+        assert_eq!(e.features(), with([0.0, 0.0, 1.0, SIGNAL_FEATURE_MAX_M]));
+        assert!(e.validate().is_ok());
+        assert_eq!(crate::config::EGO_FEATURE_SCALE[11], 1.0 / 40.0);
     }
 
     #[test]
     fn ego_from_features_inverts_features() {
-        let e = EgoStatus {
+        let mut e = EgoStatus {
             velocity: [3.0, 0.5],
             acceleration: [-1.0, 0.25],
             command: Command::Unknown,
+            signal: NO_SIGNAL,
         };
         assert_eq!(EgoStatus::from_features(&e.features()), Ok(e));
+        for state in [SignalState::Red, SignalState::Amber, SignalState::Green] {
+            e.signal = Signal {
+                state,
+                stop_distance_m: 31.25,
+            };
+            assert_eq!(EgoStatus::from_features(&e.features()), Ok(e));
+        }
+        e.signal = NO_SIGNAL;
         let mut f = e.features();
         f[4] = 1.0; // two commands
         assert_eq!(
@@ -292,6 +440,21 @@ mod tests {
             EgoStatus::from_features(&f),
             Err(TypeError::CommandOutOfRange)
         );
+        let bad_signal = |s: [f32; 4]| {
+            let mut f = e.features();
+            f[8..].copy_from_slice(&s);
+            EgoStatus::from_features(&f)
+        };
+        let sig = Err(TypeError::SignalOutOfRange);
+        assert_eq!(bad_signal([1.0, 1.0, 0.0, 5.0]), sig); // two states
+        assert_eq!(bad_signal([0.0, 1.0, 1.0, 5.0]), sig);
+        assert_eq!(bad_signal([0.5, 0.0, 0.0, 5.0]), sig); // not 0 / 1
+        assert_eq!(bad_signal([0.0, f32::NAN, 0.0, 5.0]), sig);
+        assert_eq!(bad_signal([0.0, 0.0, 0.0, 5.0]), sig); // unknown, distance ≠ 0
+        assert_eq!(
+            bad_signal([0.0, 0.0, 0.0, 0.0]).map(|e| e.signal),
+            Ok(NO_SIGNAL)
+        );
     }
 
     #[test]
@@ -300,6 +463,7 @@ mod tests {
             velocity: [f32::NAN, 0.0],
             acceleration: [0.0; 2],
             command: Command::Left,
+            signal: NO_SIGNAL,
         };
         assert_eq!(e.validate(), Err(TypeError::NonFinite));
         e.velocity = [0.0, f32::INFINITY];
@@ -309,6 +473,57 @@ mod tests {
         e.velocity = [0.0, 0.0];
         e.acceleration = [0.0, 25.0];
         assert_eq!(e.validate(), Err(TypeError::OutOfRange));
+        e.acceleration = [0.0, 0.0];
+        assert_eq!(e.validate(), Ok(()));
+    }
+
+    #[test]
+    fn ego_validation_of_the_signal() {
+        let mut e = EgoStatus {
+            velocity: [8.0, 0.0],
+            acceleration: [0.0; 2],
+            command: Command::Straight,
+            signal: NO_SIGNAL,
+        };
+        // Unknown: the distance is ignored, even NaN or out of range, and
+        // never reaches the network.
+        for d in [f32::NAN, f32::INFINITY, -1e9, 1e9] {
+            e.signal.stop_distance_m = d;
+            assert_eq!(e.validate(), Ok(()));
+            assert_eq!(e.features()[8..], [0.0; 4]);
+        }
+        for state in [SignalState::Red, SignalState::Amber, SignalState::Green] {
+            e.signal.state = state;
+            for d in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                e.signal.stop_distance_m = d;
+                assert_eq!(e.validate(), Err(TypeError::NonFinite));
+            }
+            for d in [-10.5, 1000.5, -1e9] {
+                e.signal.stop_distance_m = d;
+                assert_eq!(e.validate(), Err(TypeError::OutOfRange));
+            }
+            // Slightly negative: the ego is crossing the line.
+            for d in [
+                SIGNAL_MIN_DISTANCE_M,
+                -0.5,
+                0.0,
+                40.0,
+                SIGNAL_MAX_DISTANCE_M,
+            ] {
+                e.signal.stop_distance_m = d;
+                assert_eq!(e.validate(), Ok(()));
+            }
+        }
+    }
+
+    #[test]
+    fn signal_state_indices() {
+        for (i, s) in SignalState::ALL.iter().enumerate() {
+            assert_eq!(SignalState::from_index(i), Ok(*s));
+            assert_eq!(*s as usize, i);
+        }
+        assert_eq!(SignalState::from_index(4), Err(TypeError::SignalOutOfRange));
+        assert_eq!(Signal::default(), NO_SIGNAL);
     }
 
     #[test]
