@@ -130,6 +130,8 @@ impl SignalState {
 
 /// The traffic signal governing the ego's route and its stop line.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+// Scene files are strict: a misspelt field must not go unnoticed.
+#[serde(deny_unknown_fields)]
 pub struct Signal {
     /// The signal's state (`Unknown` = none or unknown).
     pub state: SignalState,
