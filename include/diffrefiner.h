@@ -41,6 +41,19 @@
 // Driving command: unknown.
 #define DR_COMMAND_UNKNOWN 3
 
+// Traffic signal: none on the route ahead, or its state is unknown (the
+// planner then gets no signal features; `stop_distance_m` is ignored).
+#define DR_SIGNAL_UNKNOWN 0
+
+// Traffic signal: red.
+#define DR_SIGNAL_RED 1
+
+// Traffic signal: amber.
+#define DR_SIGNAL_AMBER 2
+
+// Traffic signal: green.
+#define DR_SIGNAL_GREEN 3
+
 // Opaque planning context, placed by `dr_init` in caller memory of
 // `dr_context_size()` bytes (or `dr_context_size_for(weights)`) aligned to
 // `dr_context_align()`. Relocatable: it holds no pointer into its own
@@ -61,6 +74,12 @@ typedef struct {
   float acceleration[2];
   // One of `DR_COMMAND_*`.
   uint32_t command;
+  // One of `DR_SIGNAL_*`: the signal governing the route ahead.
+  uint32_t signal_state;
+  // Distance along the route from the ego origin to the signal's stop
+  // line (m), in [-10, 1000] and finite unless `signal_state` is
+  // `DR_SIGNAL_UNKNOWN` (then ignored, any value).
+  float stop_distance_m;
 } dr_ego_status;
 
 // Plan options.
@@ -128,7 +147,8 @@ typedef struct {
 #define DR_ERR_EGO_NON_FINITE 8
 
 // The ego status is out of range (|velocity| > 40 m/s, |acceleration| >
-// 20 m/s², or a command outside `DR_COMMAND_*`).
+// 20 m/s², a command outside `DR_COMMAND_*`, a signal state outside
+// `DR_SIGNAL_*`, or a known signal's stop distance outside [-10, 1000] m).
 #define DR_ERR_EGO_OUT_OF_RANGE 9
 
 // `ddim_steps` outside `1..=DR_MAX_STEPS`.
@@ -321,7 +341,8 @@ dr_status dr_proposal(dr_context *ctx);
 dr_status dr_refine(dr_context *ctx, const dr_plan_options *opts, dr_plan_output *out);
 
 // Reads a scene input blob (the weight format with tensors `raster` I8
-// `[2,128,128]` and `ego` F32 `[8]` = vx, vy, ax, ay, command one-hot, as in
+// `[2,128,128]` and `ego` F32 `[12]` = vx, vy, ax, ay, command one-hot,
+// signal one-hot (red, amber, green), stop distance, as in
 // `weights/demo/*.bin`): `*raster` points into `blob` (`*raster_len` =
 // `DR_RASTER_LEN`), `*ego` receives the ego status. Every output is
 // required; `DR_ERR_SCENE_INVALID` for any problem with the blob (another

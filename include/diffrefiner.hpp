@@ -35,6 +35,46 @@ class Error : public std::runtime_error {
     dr_status status_;
 };
 
+// State of the traffic signal governing the route (dr_ego_status::signal_state).
+// Unknown: no signal ahead, or the signal pipeline failed (the planner then
+// gets no signal features; the distance is ignored).
+enum class SignalState : std::uint32_t {
+    Unknown = DR_SIGNAL_UNKNOWN,
+    Red = DR_SIGNAL_RED,
+    Amber = DR_SIGNAL_AMBER,
+    Green = DR_SIGNAL_GREEN,
+};
+
+// An ego status (ego frame: x forward, y left; m/s, m/s²; command one of
+// DR_COMMAND_*); stop_distance_m is along the route to the stop line.
+inline dr_ego_status make_ego(float vx, float vy, float ax, float ay, std::uint32_t command,
+                              SignalState signal = SignalState::Unknown,
+                              float stop_distance_m = 0.0f) noexcept {
+    dr_ego_status e{};
+    e.velocity[0] = vx;
+    e.velocity[1] = vy;
+    e.acceleration[0] = ax;
+    e.acceleration[1] = ay;
+    e.command = command;
+    e.signal_state = static_cast<std::uint32_t>(signal);
+    e.stop_distance_m = stop_distance_m;
+    return e;
+}
+
+// `ego` with its signal replaced (e.g. from this tick's signal pipeline).
+inline dr_ego_status with_signal(dr_ego_status ego, SignalState signal,
+                                 float stop_distance_m = 0.0f) noexcept {
+    ego.signal_state = static_cast<std::uint32_t>(signal);
+    ego.stop_distance_m = stop_distance_m;
+    return ego;
+}
+
+// The signal state of `ego` (may be a value outside the enumerators: the C
+// API refuses those with DR_ERR_EGO_OUT_OF_RANGE).
+inline SignalState signal_state(const dr_ego_status &ego) noexcept {
+    return static_cast<SignalState>(ego.signal_state);
+}
+
 class Planner {
   public:
     // Any blob (F32, F16, I8); the storage is what this blob needs.

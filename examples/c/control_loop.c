@@ -141,6 +141,9 @@ int main(int argc, char **argv) {
             fprintf(stderr, "bad scene %s\n", SCENES[n]);
             return 1;
         }
+        /* The scene file carries the signal (signal_state, stop_distance_m);
+         * a vehicle sets them from its map / signal pipeline each tick, and
+         * DR_SIGNAL_UNKNOWN when there is no signal or the pipeline failed. */
         /* Every other second: two refinement steps. */
         opts.ddim_steps = (tick / TICK_HZ) % 2 ? 2 : 1;
         s = dr_plan(ctx, raster, raster_len, &ego, &opts, &out);
@@ -157,6 +160,20 @@ int main(int argc, char **argv) {
         s = dr_plan(ctx, raster, raster_len - 1, &ego, &opts, &out);
         print_plan(TICKS, "straight/truncated", &out);
         if (s != DR_ERR_RASTER_LENGTH || !(out.flags & DR_FLAG_FALLBACK)) rc = 1;
+    }
+
+    /* A signal state outside DR_SIGNAL_* is refused like a bad command. */
+    {
+        const uint8_t *raster;
+        size_t raster_len;
+        dr_ego_status ego;
+        dr_scene_from_blob(scene_bytes[0], scene_len[0], &raster, &raster_len, &ego);
+        ego.signal_state = DR_SIGNAL_GREEN + 1;
+        ego.stop_distance_m = 20.0f;
+        s = dr_plan(ctx, raster, raster_len, &ego, &opts, &out);
+        printf("bad signal state: status %d (%s) flags %" PRIu32 "\n", (int)s, dr_status_str(s),
+               out.flags);
+        if (s != DR_ERR_EGO_OUT_OF_RANGE || !(out.flags & DR_FLAG_FALLBACK)) rc = 1;
     }
 
     dr_release(ctx);

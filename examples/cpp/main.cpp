@@ -104,6 +104,13 @@ int main(int argc, char **argv) {
         const dr_plan_output out = planner.plan(s.raster, s.raster_len - 1, s.ego, 2);
         print_plan(kTicks, "straight/truncated", out);
         if (out.status != DR_ERR_RASTER_LENGTH || !(out.flags & DR_FLAG_FALLBACK)) rc = 1;
+        // A signal state outside DR_SIGNAL_* is refused like a bad command.
+        const dr_ego_status bad = diffrefiner::with_signal(
+            s.ego, static_cast<diffrefiner::SignalState>(DR_SIGNAL_GREEN + 1), 20.0f);
+        const dr_plan_output b = planner.plan(s.raster, s.raster_len, bad, 2);
+        std::printf("bad signal state: status %d (%s) flags %" PRIu32 "\n", static_cast<int>(b.status),
+                    dr_status_str(b.status), b.flags);
+        if (b.status != DR_ERR_EGO_OUT_OF_RANGE || !(b.flags & DR_FLAG_FALLBACK)) rc = 1;
         return rc;
     } catch (const std::exception &e) {
         std::fprintf(stderr, "error: %s\n", e.what());

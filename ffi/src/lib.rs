@@ -49,7 +49,7 @@ use diffrefiner::fallback::braking_trajectory;
 use diffrefiner::format::{Blob, DType, FormatError};
 use diffrefiner::{
     Command, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Planner, PlannerWorkspace,
-    Trajectory, TypeError, Workspace,
+    Signal, SignalState, Trajectory, TypeError, Workspace,
 };
 
 // ------------------------------------------------------------------ status codes
@@ -79,7 +79,8 @@ pub const DR_ERR_RASTER_LENGTH: dr_status = 7;
 /// The ego status holds NaN or infinity.
 pub const DR_ERR_EGO_NON_FINITE: dr_status = 8;
 /// The ego status is out of range (|velocity| > 40 m/s, |acceleration| >
-/// 20 m/s², or a command outside `DR_COMMAND_*`).
+/// 20 m/s², a command outside `DR_COMMAND_*`, a signal state outside
+/// `DR_SIGNAL_*`, or a known signal's stop distance outside [-10, 1000] m).
 pub const DR_ERR_EGO_OUT_OF_RANGE: dr_status = 9;
 /// `ddim_steps` outside `1..=DR_MAX_STEPS`.
 pub const DR_ERR_STEPS: dr_status = 10;
@@ -133,6 +134,16 @@ pub const DR_COMMAND_RIGHT: u32 = 2;
 /// Driving command: unknown.
 pub const DR_COMMAND_UNKNOWN: u32 = 3;
 
+/// Traffic signal: none on the route ahead, or its state is unknown (the
+/// planner then gets no signal features; `stop_distance_m` is ignored).
+pub const DR_SIGNAL_UNKNOWN: u32 = 0;
+/// Traffic signal: red.
+pub const DR_SIGNAL_RED: u32 = 1;
+/// Traffic signal: amber.
+pub const DR_SIGNAL_AMBER: u32 = 2;
+/// Traffic signal: green.
+pub const DR_SIGNAL_GREEN: u32 = 3;
+
 // The header's literals (cbindgen cannot evaluate paths) must equal the core's.
 const _: () = assert!(DR_NUM_CANDIDATES == NUM_ANCHORS);
 const _: () = assert!(DR_TRAJ_POSES == TRAJ_POSES);
@@ -142,6 +153,10 @@ const _: () = assert!(DR_COMMAND_LEFT as usize == Command::Left as usize);
 const _: () = assert!(DR_COMMAND_STRAIGHT as usize == Command::Straight as usize);
 const _: () = assert!(DR_COMMAND_RIGHT as usize == Command::Right as usize);
 const _: () = assert!(DR_COMMAND_UNKNOWN as usize == Command::Unknown as usize);
+const _: () = assert!(DR_SIGNAL_UNKNOWN as usize == SignalState::Unknown as usize);
+const _: () = assert!(DR_SIGNAL_RED as usize == SignalState::Red as usize);
+const _: () = assert!(DR_SIGNAL_AMBER as usize == SignalState::Amber as usize);
+const _: () = assert!(DR_SIGNAL_GREEN as usize == SignalState::Green as usize);
 
 // ------------------------------------------------------------------ data types
 
@@ -155,6 +170,12 @@ pub struct dr_ego_status {
     pub acceleration: [f32; 2],
     /// One of `DR_COMMAND_*`.
     pub command: u32,
+    /// One of `DR_SIGNAL_*`: the signal governing the route ahead.
+    pub signal_state: u32,
+    /// Distance along the route from the ego origin to the signal's stop
+    /// line (m), in [-10, 1000] and finite unless `signal_state` is
+    /// `DR_SIGNAL_UNKNOWN` (then ignored, any value).
+    pub stop_distance_m: f32,
 }
 
 /// Plan options.
@@ -382,9 +403,10 @@ fn status_of(e: &Error) -> dr_status {
 fn ego_status_of(e: TypeError) -> dr_status {
     match e {
         TypeError::NonFinite => DR_ERR_EGO_NON_FINITE,
-        TypeError::OutOfRange | TypeError::CommandOutOfRange | TypeError::ClassOutOfRange => {
-            DR_ERR_EGO_OUT_OF_RANGE
-        }
+        TypeError::OutOfRange
+        | TypeError::CommandOutOfRange
+        | TypeError::ClassOutOfRange
+        | TypeError::SignalOutOfRange => DR_ERR_EGO_OUT_OF_RANGE,
     }
 }
 
@@ -836,10 +858,15 @@ unsafe fn read_ego(ego: *const dr_ego_status) -> Result<dr_ego_status, dr_status
 
 fn ego_of(e: &dr_ego_status) -> Result<EgoStatus, dr_status> {
     let command = Command::from_index(e.command as usize).map_err(ego_status_of)?;
+    let state = SignalState::from_index(e.signal_state as usize).map_err(ego_status_of)?;
     let ego = EgoStatus {
         velocity: e.velocity,
         acceleration: e.acceleration,
         command,
+        signal: Signal {
+            state,
+            stop_distance_m: e.stop_distance_m,
+        },
     };
     ego.validate().map_err(ego_status_of)?;
     Ok(ego)
@@ -1138,7 +1165,8 @@ pub unsafe extern "C" fn dr_refine(
 // ------------------------------------------------------------------ scene files
 
 /// Reads a scene input blob (the weight format with tensors `raster` I8
-/// `[2,128,128]` and `ego` F32 `[8]` = vx, vy, ax, ay, command one-hot, as in
+/// `[2,128,128]` and `ego` F32 `[12]` = vx, vy, ax, ay, command one-hot,
+/// signal one-hot (red, amber, green), stop distance, as in
 /// `weights/demo/*.bin`): `*raster` points into `blob` (`*raster_len` =
 /// `DR_RASTER_LEN`), `*ego` receives the ego status. Every output is
 /// required; `DR_ERR_SCENE_INVALID` for any problem with the blob (another
@@ -1214,6 +1242,8 @@ fn scene(bytes: &[u8]) -> Result<(&[u8], dr_ego_status), ()> {
             velocity: e.velocity,
             acceleration: e.acceleration,
             command: e.command.index() as u32,
+            signal_state: e.signal.state as u32,
+            stop_distance_m: e.signal.stop_distance_m,
         },
     ))
 }

@@ -238,6 +238,14 @@ fn plan_rejects_bad_inputs_with_the_fallback() {
     e = ego;
     e.command = 4;
     assert_eq!(plan(ctx, &raster, &e, 1).0, DR_ERR_EGO_OUT_OF_RANGE);
+    e = ego;
+    e.signal_state = 4;
+    assert_eq!(plan(ctx, &raster, &e, 1).0, DR_ERR_EGO_OUT_OF_RANGE);
+    e.signal_state = DR_SIGNAL_RED;
+    e.stop_distance_m = f32::NAN;
+    assert_eq!(plan(ctx, &raster, &e, 1).0, DR_ERR_EGO_NON_FINITE);
+    e.stop_distance_m = 2000.0;
+    assert_eq!(plan(ctx, &raster, &e, 1).0, DR_ERR_EGO_OUT_OF_RANGE);
 
     // No output: the status says so, nothing is written.
     let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), &ego, null(), null_mut()) };
@@ -400,7 +408,7 @@ fn out_of_range_plans_give_the_fallback() {
 
 #[test]
 fn scene_reader_matches_the_core() {
-    let bytes = std::fs::read(repo().join("weights/demo/stop.bin")).unwrap();
+    let bytes = std::fs::read(weights_dir().join("demo/stop.bin")).unwrap();
     let (want_raster, want_ego) = scene("stop");
     let mut r = null();
     let mut len = 0usize;

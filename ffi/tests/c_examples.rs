@@ -75,8 +75,8 @@ fn compile(compiler: &str, std_flags: &[&str], source: &str, exe: &Path, lib: &P
 
 fn run(exe: &Path, weights: &str) -> String {
     let out = Command::new(exe)
-        .arg(format!("weights/{weights}"))
-        .arg("weights/demo")
+        .arg(weights_dir().join(weights))
+        .arg(weights_dir().join("demo"))
         .current_dir(repo())
         .output()
         .expect("running the example");

@@ -298,7 +298,10 @@ fn raster_spec(dtype: DType, dims: Vec<u32>) -> Spec {
 }
 
 fn ego_spec(dtype: DType, n: u32) -> Spec {
-    let f = [3.0f32, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
+    // Straight, a red light 20 m ahead.
+    let f = [
+        3.0f32, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 20.0,
+    ];
     let data = match dtype {
         DType::F32 => f.iter().flat_map(|v| v.to_le_bytes()).collect(),
         DType::F16 => f
@@ -330,7 +333,7 @@ fn read_scene(bytes: &[u8]) -> (dr_status, usize) {
 fn scene_blobs_of_another_dtype_or_shape_are_refused() {
     let good = blob(vec![
         raster_spec(DType::I8, vec![2, 128, 128]),
-        ego_spec(DType::F32, 8),
+        ego_spec(DType::F32, 12),
     ]);
     assert_eq!(
         read_scene(&good),
@@ -347,14 +350,16 @@ fn scene_blobs_of_another_dtype_or_shape_are_refused() {
     ];
     for r in raster_cases {
         let what = format!("raster {:?} {:?}", r.dtype, r.dims);
-        let b = blob(vec![r, ego_spec(DType::F32, 8)]);
+        let b = blob(vec![r, ego_spec(DType::F32, 12)]);
         assert_eq!(read_scene(&b), (DR_ERR_SCENE_INVALID, 0), "{what}");
     }
+    // [8]: a file of the layout before the signal features.
     for (dtype, n) in [
-        (DType::F16, 8),
-        (DType::I32, 8),
-        (DType::I8, 8),
-        (DType::F32, 9),
+        (DType::F16, 12),
+        (DType::I32, 12),
+        (DType::I8, 12),
+        (DType::F32, 8),
+        (DType::F32, 13),
     ] {
         let b = blob(vec![
             raster_spec(DType::I8, vec![2, 128, 128]),
@@ -366,6 +371,64 @@ fn scene_blobs_of_another_dtype_or_shape_are_refused() {
             "ego {dtype:?} [{n}]"
         );
     }
+}
+
+/// The signal fields of `dr_ego_status`: the state is checked like the
+/// command; the distance only for a known state (an unknown signal's never
+/// reaches the network).
+#[test]
+fn signal_states_and_distances_are_checked() {
+    let (raster, ego) = scene("straight");
+    let mem = Mem::new(0);
+    let ctx = init(&mem, shipped());
+    let perceive =
+        |e: &dr_ego_status| unsafe { dr_perception(ctx, raster.as_ptr(), raster.len(), e) };
+    let with = |state: u32, d: f32| dr_ego_status {
+        signal_state: state,
+        stop_distance_m: d,
+        ..ego
+    };
+    for state in [4, 5, u32::MAX] {
+        assert_eq!(
+            perceive(&with(state, 10.0)),
+            DR_ERR_EGO_OUT_OF_RANGE,
+            "state {state}"
+        );
+    }
+    for state in [DR_SIGNAL_RED, DR_SIGNAL_AMBER, DR_SIGNAL_GREEN] {
+        for d in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            assert_eq!(
+                perceive(&with(state, d)),
+                DR_ERR_EGO_NON_FINITE,
+                "{state} {d}"
+            );
+        }
+        for d in [-10.5, 1000.5, 1e30] {
+            assert_eq!(
+                perceive(&with(state, d)),
+                DR_ERR_EGO_OUT_OF_RANGE,
+                "{state} {d}"
+            );
+        }
+        for d in [-10.0, -1.0, 0.0, 35.0, 1000.0] {
+            assert_eq!(perceive(&with(state, d)), DR_OK, "{state} {d}");
+        }
+    }
+    // Unknown: any distance, NaN included, is ignored.
+    for d in [f32::NAN, f32::INFINITY, -1e30, 5.0] {
+        assert_eq!(perceive(&with(DR_SIGNAL_UNKNOWN, d)), DR_OK, "unknown {d}");
+    }
+    // A bad signal gives the fallback from the finite forward speed, flagged
+    // assumed (as a bad command does), and blocks the later stages.
+    let (s, out) = plan(ctx, &raster, &with(DR_SIGNAL_RED, f32::NAN), 1);
+    assert_eq!(s, DR_ERR_EGO_NON_FINITE);
+    assert_is_fallback(&out, s);
+    assert_ne!(out.flags & DR_FLAG_SPEED_ASSUMED, 0);
+    assert_eq!(unsafe { dr_proposal(ctx) }, DR_ERR_STAGE_ORDER);
+    // Unknown with NaN plans exactly as unknown with 0.
+    let a = plan(ctx, &raster, &with(DR_SIGNAL_UNKNOWN, f32::NAN), 1);
+    let b = plan(ctx, &raster, &with(DR_SIGNAL_UNKNOWN, 0.0), 1);
+    assert_eq!((a.0, bits(&a.1)), (DR_OK, bits(&b.1)));
 }
 
 // ------------------------------------------------------------------ 9: huge lengths
@@ -785,7 +848,7 @@ fn stack_case(case: &str) -> Box<dyn FnOnce() + Send> {
             assert_eq!(unsafe { dr_refine(c(), &opts, &mut out) }, DR_OK);
         }),
         "scene" => {
-            let bytes = std::fs::read(repo().join("weights/demo/curve.bin")).unwrap();
+            let bytes = std::fs::read(weights_dir().join("demo/curve.bin")).unwrap();
             Box::new(move || {
                 let (mut r, mut len, mut e) = (null(), 0usize, dr_ego_status::default());
                 let s = unsafe {

@@ -111,21 +111,21 @@ static void put32(uint8_t *o, uint32_t v) {
 
 /* A scene blob (weight format: data, then the table) with a raster of
  * `rdtype` (0 F32, 1 F16, 2 I8, 3 I32) shape [2,128,128] and an F32 ego
- * [8]; the fingerprint is copied from `like` (a real blob). */
+ * [12]; the fingerprint is copied from `like` (a real blob). */
 static uint8_t *scene_blob(const uint8_t *like, int rdtype, size_t *len) {
     static const size_t dsize[4] = {4, 2, 1, 4};
-    const size_t rlen = 2 * 128 * 128 * dsize[rdtype], elen = 32;
+    const size_t rlen = 2 * 128 * 128 * dsize[rdtype], elen = 48;
     /* Data in table order (sorted by name): ego, then raster. */
     const size_t eoff = 64, roff = eoff + elen, toff = roff + rlen;
     uint8_t *b = calloc(toff + 128, 1);
     size_t t = toff;
-    float ego[8] = {3, 0, 0, 0, 0, 1, 0, 0};
+    float ego[12] = {3, 0, 0, 0, 0, 1, 0, 0, 1, 0, 0, 20}; /* straight, red light 20 m ahead */
     if (!b) exit(2);
     memcpy(b + eoff, ego, sizeof ego); /* little-endian hosts */
     /* Entries sorted by name: "ego", "raster". */
     t += varint(b + t, 3), memcpy(b + t, "ego", 3), t += 3;
     b[t++] = 0, b[t++] = 1;
-    t += varint(b + t, 8), t += varint(b + t, 0), t += varint(b + t, 0), t += varint(b + t, 0);
+    t += varint(b + t, 12), t += varint(b + t, 0), t += varint(b + t, 0), t += varint(b + t, 0);
     t += varint(b + t, (uint32_t)eoff), t += varint(b + t, (uint32_t)elen);
     t += varint(b + t, 6), memcpy(b + t, "raster", 6), t += 6;
     b[t++] = (uint8_t)rdtype, b[t++] = 3;
@@ -251,6 +251,23 @@ static void misuse(const char *dir) {
     CHECK_EQ(dr_plan(ctx, raster, rlen, (const dr_ego_status *)((uint8_t *)store + 1), NULL, &out),
              DR_ERR_MISALIGNED);
     CHECK_EQ(dr_plan(ctx, raster, rlen, &bad_ego, NULL, &out), DR_ERR_EGO_NON_FINITE);
+    {
+        /* The signal: a state outside DR_SIGNAL_* or a known state with a
+         * NaN / far stop distance is refused; an unknown one's distance is
+         * ignored. */
+        dr_ego_status e = ego;
+        e.signal_state = 4;
+        CHECK_EQ(dr_plan(ctx, raster, rlen, &e, NULL, &out), DR_ERR_EGO_OUT_OF_RANGE);
+        CHECK(is_fallback(&out, DR_ERR_EGO_OUT_OF_RANGE));
+        e.signal_state = DR_SIGNAL_RED;
+        e.stop_distance_m = 0.0f / 0.0f;
+        CHECK_EQ(dr_plan(ctx, raster, rlen, &e, NULL, &out), DR_ERR_EGO_NON_FINITE);
+        e.stop_distance_m = 1001.0f;
+        CHECK_EQ(dr_plan(ctx, raster, rlen, &e, NULL, &out), DR_ERR_EGO_OUT_OF_RANGE);
+        e.signal_state = DR_SIGNAL_UNKNOWN;
+        e.stop_distance_m = 0.0f / 0.0f;
+        CHECK_EQ(dr_plan(ctx, raster, rlen, &e, NULL, &out), DR_OK);
+    }
     CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &bad_opts, &out), DR_ERR_STEPS);
     CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, (const dr_plan_options *)((uint8_t *)store + 1), &out),
              DR_ERR_MISALIGNED);

@@ -11,14 +11,21 @@ pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// `weights/`, or `$DIFFREFINER_WEIGHTS_DIR` (blobs + `demo/` of another
+/// export, e.g. a scratch model of a changed configuration).
+pub fn weights_dir() -> PathBuf {
+    std::env::var_os("DIFFREFINER_WEIGHTS_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join("weights"))
+}
+
 pub fn weights() -> Vec<u8> {
     weights_named("diffrefiner-f32.bin")
 }
 
 /// `weights/NAME` (e.g. `diffrefiner-int8.bin`).
 pub fn weights_named(name: &str) -> Vec<u8> {
-    std::fs::read(repo().join("weights").join(name))
-        .unwrap_or_else(|e| panic!("weights/{name}: {e}"))
+    std::fs::read(weights_dir().join(name)).unwrap_or_else(|e| panic!("weights/{name}: {e}"))
 }
 
 pub const SCENES: [&str; 5] = ["straight", "left_turn", "right_turn", "curve", "stop"];
@@ -27,7 +34,7 @@ pub const SCENES: [&str; 5] = ["straight", "left_turn", "right_turn", "curve", "
 /// core's blob reader (not through the ffi under test).
 pub fn scene(name: &str) -> (Vec<u8>, dr_ego_status) {
     use diffrefiner::format::Blob;
-    let bytes = std::fs::read(repo().join(format!("weights/demo/{name}.bin"))).expect("demo scene");
+    let bytes = std::fs::read(weights_dir().join(format!("demo/{name}.bin"))).expect("demo scene");
     let blob = Blob::parse(&bytes).expect("scene blob");
     let raster = blob.tensor("raster").expect("raster").bytes().to_vec();
     let f: Vec<f32> = blob
@@ -37,13 +44,16 @@ pub fn scene(name: &str) -> (Vec<u8>, dr_ego_status) {
         .expect("f32")
         .iter()
         .collect();
-    let command = f[4..].iter().position(|&v| v == 1.0).expect("one-hot") as u32;
+    let e = diffrefiner::EgoStatus::from_features(&f.try_into().expect("12 ego values"))
+        .expect("ego features");
     (
         raster,
         dr_ego_status {
-            velocity: [f[0], f[1]],
-            acceleration: [f[2], f[3]],
-            command,
+            velocity: e.velocity,
+            acceleration: e.acceleration,
+            command: e.command.index() as u32,
+            signal_state: e.signal.state as u32,
+            stop_distance_m: e.signal.stop_distance_m,
         },
     )
 }
@@ -168,6 +178,10 @@ pub fn rust_plan(
         velocity: ego.velocity,
         acceleration: ego.acceleration,
         command: diffrefiner::Command::from_index(ego.command as usize).unwrap(),
+        signal: diffrefiner::Signal {
+            state: diffrefiner::SignalState::from_index(ego.signal_state as usize).unwrap(),
+            stop_distance_m: ego.stop_distance_m,
+        },
     };
     let opts = diffrefiner::PlanOptions { ddim_steps: steps };
     // Each path plans in its own workspace type.
