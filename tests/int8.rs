@@ -147,7 +147,9 @@ fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
 fn a_mismatched_workspace_is_an_error() {
     let (f32b, i8b) = (read("diffrefiner-f32.bin"), read("diffrefiner-int8.bin"));
     let raster = vec![0u8; RASTER_LEN];
-    let ego = EgoStatus::from_features(&[5.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]).unwrap();
+    let ego =
+        EgoStatus::from_features(&[5.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            .unwrap();
     let o = PlanOptions::default();
     let f = Model::from_bytes(&f32b).unwrap();
     let q = Model::from_bytes(&i8b).unwrap();

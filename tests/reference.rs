@@ -5,8 +5,8 @@
 //! F_bev, planning token, detections and seg argmax.
 
 use diffrefiner::config::{
-    AGENT_BOX_LEN, D_MODEL, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_ANCHORS, RASTER_LEN, SEG_H,
-    SEG_W, TRAJ_POSES,
+    AGENT_BOX_LEN, D_MODEL, EGO_STATUS_LEN, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES, NUM_ANCHORS,
+    RASTER_LEN, SEG_H, SEG_W, TRAJ_POSES,
 };
 use diffrefiner::format::{Blob, DType};
 use diffrefiner::{perception, proposal, refine, EgoStatus, Model, PlanOptions, Workspace};
@@ -76,7 +76,7 @@ fn runtime_reproduces_the_committed_reference() {
         let raster = r.tensor(&n("raster")).unwrap();
         raster.shape_check(&[2, 128, 128]).unwrap();
         assert_eq!(raster.bytes().len(), RASTER_LEN);
-        let ego: [f32; 8] = f32s(&r, &n("ego"), &[8]).try_into().unwrap();
+        let ego: [f32; EGO_STATUS_LEN] = f32s(&r, &n("ego"), &[EGO_STATUS_LEN]).try_into().unwrap();
         let ego = EgoStatus::from_features(&ego).unwrap();
         perception(&model, &mut ws, raster.bytes(), &ego).unwrap();
         proposal(&model, &mut ws).unwrap();

@@ -6,7 +6,8 @@ use diffrefiner::backend::ActElem;
 use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_LEN};
 use diffrefiner::format::{Blob, FormatError, HEADER_LEN};
 use diffrefiner::{
-    plan, Command, EgoStatus, Error, Int8Workspace, Model, PlanOptions, Workspace, WorkspaceOf,
+    plan, Command, EgoStatus, Error, Int8Workspace, Model, PlanOptions, Signal, SignalState,
+    Workspace, WorkspaceOf,
 };
 use std::path::Path;
 
@@ -178,6 +179,11 @@ fn hostile<A: ActElem>(
             velocity: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
             acceleration: [weird[rng.below(weird.len())], weird[rng.below(weird.len())]],
             command: commands[case % 4],
+            // Any state; the distance as weird as the rest (ignored when unknown).
+            signal: Signal {
+                state: SignalState::ALL[case % 4],
+                stop_distance_m: weird[rng.below(weird.len())],
+            },
         };
         let steps = [0usize, 1, 2, 5, 6, usize::MAX][case % 6];
         match plan(model, ws, &raster, &ego, &PlanOptions { ddim_steps: steps }) {
@@ -216,6 +222,10 @@ fn hostile<A: ActElem>(
             velocity: [v, [0.0, -2.0, 2.0][case % 3]],
             acceleration: [[-8.0, 0.0, 4.0][case % 3], 0.0],
             command: commands[case % 4],
+            signal: Signal {
+                state: SignalState::ALL[(case / 4) % 4],
+                stop_distance_m: [-10.0, 0.0, 80.0, 1000.0][case % 4],
+            },
         };
         if ego.validate().is_err() {
             continue;
@@ -267,6 +277,7 @@ fn absurd_weights_give_the_output_guard_error_not_a_plan() {
         velocity: [8.0, 0.0],
         acceleration: [0.0, 0.0],
         command: Command::Straight,
+        signal: Signal::default(),
     };
     let mut ws = Box::new(Workspace::new());
     for (name, len, edit) in cases {

@@ -46,8 +46,9 @@ pub fn scenes() -> [Scene; 5] {
 }
 
 /// A scene input blob's raster bytes (borrowed) and ego status: tensors
-/// `raster` (I8 [2, 128, 128], the raster's u8 bytes) and `ego` (F32 [8],
-/// `EgoStatus::features`), as `diffrefiner-train` writes them.
+/// `raster` (I8 [2, 128, 128], the raster's u8 bytes) and `ego` (F32
+/// [`EGO_STATUS_LEN`] = 12, `EgoStatus::features`), as `diffrefiner-train`
+/// writes them.
 pub fn scene_input(bytes: &[u8]) -> Result<(&[u8], EgoStatus), Error> {
     let blob = Blob::parse(bytes)?;
     let raster = blob.tensor("raster")?;

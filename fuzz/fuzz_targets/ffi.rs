@@ -228,6 +228,9 @@ fuzz_target!(|data: &[u8]| {
                 (f32::from(inp.u8()) - 128.0) / 16.0,
             ],
             command: u32::from(inp.u8() % 5),
+            signal_state: u32::from(inp.u8() % 5),
+            // -20 .. 1000 m: both ends just outside the accepted range.
+            stop_distance_m: f32::from(inp.u8()) * 4.0 - 20.0,
         };
         let ego: *const dr_ego_status = match inp.u8() % 8 {
             0 => buf.at(inp.below(RASTER_LEN)).0.cast(),
@@ -268,6 +271,13 @@ fuzz_target!(|data: &[u8]| {
                             acceleration: ego_local.acceleration,
                             command: Command::from_index(ego_local.command as usize)
                                 .expect("valid"),
+                            signal: diffrefiner::Signal {
+                                state: diffrefiner::SignalState::from_index(
+                                    ego_local.signal_state as usize,
+                                )
+                                .expect("valid"),
+                                stop_distance_m: ego_local.stop_distance_m,
+                            },
                         };
                         if let Some(w) = wstatic {
                             let p = reference(w, raster, &e, o.steps as usize).expect("Rust plan");

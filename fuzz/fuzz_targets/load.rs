@@ -29,6 +29,7 @@ fn try_plan(blob: &[u8]) {
             velocity: [5.0, 0.0],
             acceleration: [0.0; 2],
             command: Command::Straight,
+            signal: diffrefiner::Signal::default(),
         };
         if let Ok(p) = plan(
             &model,

@@ -1,10 +1,10 @@
 //! The plan entry point on the shipped weights with arbitrary inputs: raster
-//! bytes, ego values (any f32 bit patterns), command, DDIM steps and raster
-//! length. Never a panic; a plan is finite and in range.
+//! bytes, ego values (any f32 bit patterns), command, signal state and stop
+//! distance, DDIM steps and raster length. Never a panic; a plan is finite and in range.
 #![no_main]
 
 use diffrefiner::config::RASTER_LEN;
-use diffrefiner::{plan, Command, EgoStatus, Model, PlanOptions, Workspace};
+use diffrefiner::{plan, Command, EgoStatus, Model, PlanOptions, Signal, SignalState, Workspace};
 use libfuzzer_sys::fuzz_target;
 use std::sync::OnceLock;
 
@@ -16,7 +16,7 @@ fn model() -> &'static Model<'static> {
 }
 
 fuzz_target!(|data: &[u8]| {
-    if data.len() < 19 {
+    if data.len() < 23 {
         return;
     }
     let f = |i: usize| f32::from_le_bytes([data[i], data[i + 1], data[i + 2], data[i + 3]]);
@@ -29,11 +29,15 @@ fuzz_target!(|data: &[u8]| {
             Command::Right,
             Command::Unknown,
         ][usize::from(data[16] & 3)],
+        signal: Signal {
+            state: SignalState::ALL[usize::from((data[16] >> 2) & 3)],
+            stop_distance_m: f(19),
+        },
     };
     let steps = usize::from(data[17] % 8);
     // Raster: the rest of the input tiled to RASTER_LEN, or cut short when
     // the flag byte says so (a wrong length must be an error).
-    let rest = &data[19..];
+    let rest = &data[23..];
     let len = if data[18] & 0x80 != 0 {
         rest.len().min(RASTER_LEN)
     } else {

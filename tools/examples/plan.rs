@@ -9,7 +9,10 @@
 //! `--weights`: a weight blob (default `weights/diffrefiner-int8.bin` when
 //! it exists, else `weights/diffrefiner-f32.bin`). `--scene`: a scene input
 //! blob with tensors `raster` (I8 [2, 128, 128], the raster's u8 bytes) and
-//! `ego` (F32 [8], `EgoStatus::features`), default `weights/demo/straight.bin`.
+//! `ego` (F32 [12], `EgoStatus::features`: motion, command, traffic signal),
+//! default `weights/demo/straight.bin`. A file of another configuration (the
+//! 8-value ego of before the signal features) is refused with a hint to
+//! rewrite it with `diffrefiner-train input`.
 //! `--hash`: only `scene=<name> hash=<hex>` (`Plan::output_hash`) per scene,
 //! for `--scene` or else every demo scene in the firmware's order
 //! (`firmware/demo`): with the default int8 weights and 1 step, the lines
@@ -32,7 +35,7 @@ struct Args {
     /// Weight blob (default: weights/diffrefiner-int8.bin if present, else weights/diffrefiner-f32.bin).
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// Scene input blob (`raster` I8 [2,128,128], `ego` F32 [8]; default:
+    /// Scene input blob (`raster` I8 [2,128,128], `ego` F32 [12]; default:
     /// weights/demo/straight.bin, with --hash every demo scene).
     #[arg(long)]
     scene: Option<PathBuf>,
@@ -65,7 +68,23 @@ fn read(path: &PathBuf) -> Result<Vec<u8>, String> {
 
 /// The scene's raster bytes and ego status.
 fn scene(bytes: &[u8]) -> Result<(&[u8], EgoStatus), String> {
-    demo::scene_input(bytes).map_err(|e| format!("scene blob: {e}"))
+    use diffrefiner::format::FormatError;
+    use diffrefiner::Error;
+    demo::scene_input(bytes).map_err(|e| match e {
+        // Input files carry the config fingerprint and the ego length: an
+        // old file fails on either, which alone would read as a weights problem.
+        Error::Format(
+            FormatError::FingerprintMismatch { .. } | FormatError::ShapeMismatch { .. },
+        ) => {
+            format!(
+                "scene blob: {e}: an input file of another configuration (before the \
+                 traffic-signal features its ego had 8 values, now {}); rewrite it with \
+                 `diffrefiner-train input`",
+                diffrefiner::config::EGO_STATUS_LEN
+            )
+        }
+        e => format!("scene blob: {e}"),
+    })
 }
 
 /// `--hash`: one `scene=<name> hash=<hex>` line per scene.
@@ -207,8 +226,14 @@ fn go(
         p.steps
     );
     println!(
-        "ego: v = ({:.2}, {:.2}) m/s, a = ({:.2}, {:.2}) m/s², command {:?}",
-        ego.velocity[0], ego.velocity[1], ego.acceleration[0], ego.acceleration[1], ego.command
+        "ego: v = ({:.2}, {:.2}) m/s, a = ({:.2}, {:.2}) m/s², command {:?}, signal {:?} (stop line {:.1} m)",
+        ego.velocity[0],
+        ego.velocity[1],
+        ego.acceleration[0],
+        ego.acceleration[1],
+        ego.command,
+        ego.signal.state,
+        ego.signal.stop_distance_m
     );
     println!(
         "selected candidate {} (score {:.4}):",
