@@ -266,6 +266,7 @@ pub fn ego_features(scene: &Scene) -> [f32; EGO_STATUS_LEN] {
         velocity: scene.ego.velocity,
         acceleration: scene.ego.acceleration,
         command: scene.command,
+        signal: scene.ego.signal,
     }
     .features()
 }
@@ -481,8 +482,8 @@ pub const INPUT_RASTER: &str = "raster";
 pub const INPUT_EGO: &str = "ego";
 
 /// A scene input file: a blob (the weight format, this config's fingerprint)
-/// with `raster` (I8 [2, 128, 128]: the raster's u8 bytes) and `ego` (F32 `[8]`,
-/// `EgoStatus::features`).
+/// with `raster` (I8 [2, 128, 128]: the raster's u8 bytes) and `ego` (F32 `[12]`,
+/// `EgoStatus::features`: motion, command one-hot, signal one-hot, stop distance).
 pub fn input_blob(raster: &[u8], ego: &[f32; EGO_STATUS_LEN]) -> anyhow::Result<Vec<u8>> {
     ensure!(
         raster.len() == RASTER_LEN,

@@ -314,7 +314,9 @@ mod tests {
             raster: (0..RASTER_LEN)
                 .map(|j| (j * 7 + i as usize) as u8)
                 .collect(),
-            ego: [1.0, -2.0, 0.5, 0.0, 0.0, 1.0, 0.0, i as f32],
+            ego: [
+                1.0, -2.0, 0.5, 0.0, 0.0, 1.0, 0.0, i as f32, 1.0, 0.0, 0.0, 12.5,
+            ],
             out: SceneOutputs {
                 proposals: filled(CANDIDATES_LEN, 0.1),
                 proposal_scores: filled(NUM_ANCHORS, 0.5),

@@ -8,6 +8,7 @@
 use crate::geom::P2;
 use crate::world::{self, Scene, SCENE_FORMAT_VERSION};
 use diffrefiner::config::SIM_STATES;
+use diffrefiner::types::{SIGNAL_MAX_DISTANCE_M, SIGNAL_MIN_DISTANCE_M};
 use std::collections::BTreeSet;
 use std::fmt;
 
@@ -63,12 +64,39 @@ fn err(path: impl Into<String>, message: impl Into<String>) -> SceneError {
     }
 }
 
-/// Parses and validates a scene from JSON text.
+/// Which frames of a scene file give `ego.signal` (serde's default cannot
+/// tell an absent field from an unknown signal). Every other field is
+/// ignored: the full parse has checked them already.
+#[derive(serde::Deserialize)]
+struct SignalPresence {
+    ego: EgoPresence,
+    #[serde(default)]
+    next_frame: Option<Box<SignalPresence>>,
+}
+
+#[derive(serde::Deserialize)]
+struct EgoPresence {
+    #[serde(default)]
+    signal: Option<serde::de::IgnoredAny>,
+}
+
+/// Parses and validates a scene from JSON text. An `ego.signal` the file
+/// does not give is derived from its traffic lights and route
+/// ([`world::derive_signal`]), in each frame.
 pub fn parse_scene(text: &str) -> Result<Scene, SceneError> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let scene: Scene = serde_path_to_error::deserialize(&mut de)
+    let mut scene: Scene = serde_path_to_error::deserialize(&mut de)
         .map_err(|e| err(e.path().to_string(), e.inner().to_string()))?;
     de.end().map_err(|e| err("", e.to_string()))?;
+    let given: SignalPresence = serde_json::from_str(text).map_err(|e| err("", e.to_string()))?;
+    if given.ego.signal.is_none() {
+        scene.ego.signal = world::derive_signal(&scene);
+    }
+    if let (Some(next), Some(g)) = (scene.next_frame.as_deref_mut(), given.next_frame) {
+        if g.ego.signal.is_none() {
+            next.ego.signal = world::derive_signal(next);
+        }
+    }
     validate(&scene)?;
     Ok(scene)
 }
@@ -214,6 +242,20 @@ fn validate_frame(s: &Scene, pre: &str) -> Result<(), SceneError> {
     }
     positive(&format!("{pre}ego.length"), s.ego.length)?;
     positive(&format!("{pre}ego.width"), s.ego.width)?;
+    // An unknown signal's distance is ignored (the planner never sees it).
+    if s.ego.signal.state != diffrefiner::SignalState::Unknown {
+        let p = format!("{pre}ego.signal.stop_distance_m");
+        let d = s.ego.signal.stop_distance_m;
+        finite(&p, d)?;
+        if !(SIGNAL_MIN_DISTANCE_M..=SIGNAL_MAX_DISTANCE_M).contains(&d) {
+            return Err(err(
+                p,
+                format!(
+                    "must be within [{SIGNAL_MIN_DISTANCE_M}, {SIGNAL_MAX_DISTANCE_M}] m for a known signal, got {d:e}"
+                ),
+            ));
+        }
+    }
 
     let mut ids = BTreeSet::new();
     for (i, lane) in s.map.lanes.iter().enumerate() {
@@ -314,7 +356,7 @@ pub fn export_cmd(args: &ExportArgs) -> anyhow::Result<()> {
 pub fn summary(scene: &Scene) -> String {
     let count = |k: world::AgentKind| scene.agents.iter().filter(|a| a.kind == k).count();
     format!(
-        "{}: {} lanes, {} areas, {} markings, {} agents ({} vehicles, {} pedestrians, {} static), {} traffic lights, command {:?}, ego speed {:.1} m/s, next_frame {}",
+        "{}: {} lanes, {} areas, {} markings, {} agents ({} vehicles, {} pedestrians, {} static), {} traffic lights, command {:?}, signal {:?} at {:.1} m, ego speed {:.1} m/s, next_frame {}",
         scene.name,
         scene.map.lanes.len(),
         scene.map.areas.len(),
@@ -325,6 +367,8 @@ pub fn summary(scene: &Scene) -> String {
         count(world::AgentKind::StaticObject),
         scene.traffic_lights.len(),
         scene.command,
+        scene.ego.signal.state,
+        scene.ego.signal.stop_distance_m,
         scene.ego.velocity[0],
         if scene.next_frame.is_some() { "yes" } else { "no" },
     )
@@ -594,6 +638,98 @@ mod tests {
         assert_eq!(scene.map.lanes.len(), 2);
         assert_eq!(scene.traffic_lights[0].red.len(), SIM_STATES);
         assert!(scene.agents.is_empty());
+        // The example gives its signal, and it is what its light implies.
+        let green = diffrefiner::Signal {
+            state: diffrefiner::SignalState::Green,
+            stop_distance_m: 29.0,
+        };
+        assert_eq!(scene.ego.signal, green);
+        assert_eq!(world::derive_signal(&scene), green);
+    }
+
+    #[test]
+    fn an_absent_signal_is_derived_a_given_one_kept() {
+        use diffrefiner::{Signal, SignalState};
+        let scene = rich_scene();
+        let derived = world::derive_signal(&scene);
+        // The rich scene's light (stop polygon 30..31 m, red at t = 0) on its
+        // straight route.
+        assert_eq!(derived.state, SignalState::Red);
+        assert!((derived.stop_distance_m - 30.0).abs() < 0.5, "{derived:?}");
+        let no_signal = |v: &mut serde_json::Value| {
+            drop(v["ego"].as_object_mut().unwrap().remove("signal"));
+        };
+        // Absent in both frames: derived in both.
+        let s = parse_scene(&edited(|v| {
+            no_signal(v);
+            no_signal(&mut v["next_frame"]);
+        }))
+        .unwrap();
+        assert_eq!(s.ego.signal, derived);
+        assert_eq!(s.next_frame.unwrap().ego.signal, derived);
+        // Absent in one frame only: only that one is derived.
+        let s = parse_scene(&edited(|v| no_signal(&mut v["next_frame"]))).unwrap();
+        assert_eq!(s.ego.signal, Signal::default(), "given (unknown) is kept");
+        assert_eq!(s.next_frame.unwrap().ego.signal, derived);
+        // Given, even when it contradicts the lights (the pipeline's view).
+        let s = parse_scene(&edited(|v| {
+            v["ego"]["signal"] = serde_json::json!({"state": "amber", "stop_distance_m": 12.5})
+        }))
+        .unwrap();
+        assert_eq!(
+            s.ego.signal,
+            Signal {
+                state: SignalState::Amber,
+                stop_distance_m: 12.5
+            }
+        );
+        // The exporter always writes it: the derived value survives a round trip.
+        let s = parse_scene(&edited(no_signal)).unwrap();
+        assert!(scene_to_json(&s).contains("\"signal\""));
+        assert_eq!(parse_scene(&scene_to_json(&s)).unwrap(), s);
+    }
+
+    #[test]
+    fn signal_errors_name_the_field() {
+        let with = |sig: serde_json::Value| edited(|v| v["ego"]["signal"] = sig);
+        for d in [-10.5, 1000.5, 1e30] {
+            let e = expect_err(
+                &with(serde_json::json!({"state": "red", "stop_distance_m": d})),
+                "ego.signal.stop_distance_m",
+            );
+            assert!(e.message.contains("1000"), "{e}");
+        }
+        // 1e39 overflows f32: infinite, refused for a known state.
+        expect_err(
+            &with(serde_json::json!({"state": "green", "stop_distance_m": 1e39})),
+            "ego.signal.stop_distance_m",
+        );
+        expect_err(
+            &edited(|v| {
+                v["next_frame"]["ego"]["signal"] =
+                    serde_json::json!({"state": "amber", "stop_distance_m": -20.0})
+            }),
+            "next_frame.ego.signal.stop_distance_m",
+        );
+        // An unknown signal's distance is ignored.
+        parse_scene(&with(
+            serde_json::json!({"state": "unknown", "stop_distance_m": 5e3}),
+        ))
+        .unwrap();
+        parse_scene(&with(
+            serde_json::json!({"state": "red", "stop_distance_m": -10.0}),
+        ))
+        .unwrap();
+        // Malformed: unknown state, missing or extra fields.
+        expect_err(
+            &with(serde_json::json!({"state": "blue", "stop_distance_m": 1.0})),
+            "ego.signal.state",
+        );
+        expect_err(&with(serde_json::json!({"state": "red"})), "ego.signal");
+        expect_err(
+            &with(serde_json::json!({"state": "red", "stop_distance_m": 1.0, "phase": 2})),
+            "ego.signal",
+        );
     }
 
     #[test]

@@ -90,7 +90,12 @@ struct RuntimeOut {
 
 /// Perception and proposals once, then the refiner for each step count
 /// (the staged API).
-fn run_runtime(model: &Model, ws: &mut Workspace, raster: &[u8], ego: &[f32; 8]) -> RuntimeOut {
+fn run_runtime(
+    model: &Model,
+    ws: &mut Workspace,
+    raster: &[u8],
+    ego: &[f32; EGO_STATUS_LEN],
+) -> RuntimeOut {
     let ego = EgoStatus::from_features(ego).unwrap();
     perception(model, ws, raster, &ego).unwrap();
     proposal(model, ws).unwrap();
@@ -126,8 +131,15 @@ struct Inputs {
 fn inputs() -> Inputs {
     let mut rasters = Vec::new();
     let mut egos = Vec::new();
-    for &i in &SCENES {
-        let (_, r, e) = test_input(Split::Test, 0, i);
+    for (k, &i) in SCENES.iter().enumerate() {
+        let (_, r, mut e) = test_input(Split::Test, 0, i);
+        // Signal features on some scenes (the generator leaves them unknown):
+        // red 25 m ahead, amber on the line, green at the 80 m clamp.
+        let signal = [None, Some((8, 25.0)), Some((9, 0.0)), Some((10, 80.0))];
+        if let Some(Some((slot, d))) = signal.get(k % 4) {
+            e[*slot] = 1.0;
+            e[11] = *d;
+        }
         rasters.push(r);
         egos.push(e);
     }

@@ -95,6 +95,7 @@ pub fn straight_road(lanes_per_dir: usize, lane_width: f32, speed: f32) -> Scene
             acceleration: [0.0, 0.0],
             length: EGO_LENGTH_M,
             width: EGO_WIDTH_M,
+            signal: diffrefiner::Signal::default(),
         },
         command: Command::Straight,
         map: Map {

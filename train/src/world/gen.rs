@@ -29,8 +29,9 @@ pub struct GenArgs {
     pub out: std::path::PathBuf,
 }
 
-/// Version of the on-disk dataset layout.
-pub const DATASET_FORMAT_VERSION: u32 = 1;
+/// Version of the on-disk dataset layout (2: the ego status has the four
+/// traffic-signal features, `EGO_STATUS_LEN` = 12).
+pub const DATASET_FORMAT_VERSION: u32 = 2;
 /// f32 values per agent slot: x, y, heading, length, width, class, valid.
 pub const AGENT_FIELDS: usize = 7;
 /// Bytes of one sample record in `samples.bin`.
@@ -133,6 +134,7 @@ impl Sample {
             velocity: scene.ego.velocity,
             acceleration: scene.ego.acceleration,
             command: scene.command,
+            signal: scene.ego.signal,
         };
         let mut agents = labels::agent_boxes(scene);
         agents.truncate(NUM_AGENT_QUERIES);

@@ -483,6 +483,7 @@ fn frame(d: &Draft, t: &sim::Trace, keep: &[bool], k0: usize, name: String) -> S
             acceleration: [e.a, e.v * e.v * e.kappa],
             length: EGO_LENGTH_M,
             width: EGO_WIDTH_M,
+            signal: diffrefiner::Signal::default(),
         },
         command: d.command,
         map: Map {
