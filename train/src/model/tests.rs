@@ -39,14 +39,22 @@ fn random_inputs(b: usize, seed: u64) -> (Tensor, Tensor) {
     let raster = raster_tensor(&bytes, &Device::Cpu).unwrap();
     let ego: Vec<f32> = (0..b)
         .flat_map(|i| {
-            let mut f = [0f32; 8];
+            let mut f = [0f32; EGO_STATUS_LEN];
             f[0] = 2.0 + 5.0 * i as f32;
             f[2] = 0.3;
             f[4 + i % 4] = 1.0;
+            // Every other sample with a signal (one of red, amber, green).
+            if i % 2 == 1 {
+                f[8 + i % 3] = 1.0;
+                f[11] = 20.0;
+            }
             f
         })
         .collect();
-    (raster, Tensor::from_vec(ego, (b, 8), &Device::Cpu).unwrap())
+    (
+        raster,
+        Tensor::from_vec(ego, (b, EGO_STATUS_LEN), &Device::Cpu).unwrap(),
+    )
 }
 
 fn train_mode(b: usize, seed: u64) -> RefineMode {
@@ -290,7 +298,7 @@ fn cost_within_budgets() {
 const COST_TABLE: [(&str, usize, usize); 7] = [
     ("encoder", 60_368, 20_054_016),
     ("seg head", 805, 802_816),
-    ("ego encoder", 576, 512),
+    ("ego encoder", 832, 768),
     ("decoder", 117_952, 6_775_040),
     ("det head", 4_615, 72_704),
     ("proposal", 59_865, 1_197_824),
@@ -312,14 +320,14 @@ fn cost_figures_are_pinned() {
     for ((name, params, macs), g) in COST_TABLE.into_iter().zip(got) {
         assert_eq!((g.params, g.macs), (params, macs), "{name}");
     }
-    assert_eq!(c.params(), 425_006);
-    assert_eq!(c.perception().macs, 27_705_088);
-    assert_eq!(c.macs(1), 32_674_560);
-    assert_eq!(c.macs(5), 47_761_152);
+    assert_eq!(c.params(), 425_262);
+    assert_eq!(c.perception().macs, 27_705_344);
+    assert_eq!(c.macs(1), 32_674_816);
+    assert_eq!(c.macs(5), 47_761_408);
 }
 
 /// The first number of a table cell, its digit groups separated by spaces
-/// ("**425 006** (≈ 415 KiB int8)" → 425006).
+/// ("**425 262** (≈ 415 KiB int8)" → 425262).
 fn first_number(cell: &str) -> Option<usize> {
     let start = cell.find(|c: char| c.is_ascii_digit())?;
     let digits: String = cell[start..]
@@ -355,10 +363,10 @@ fn cost_table_matches_architecture_doc() {
         .find(|l| l.starts_with("| **total**"))
         .expect("total row");
     assert!(
-        total.contains(&format!("({} with {})", "47 761 152", DDIM_MAX_STEPS)),
+        total.contains(&format!("({} with {})", "47 761 408", DDIM_MAX_STEPS)),
         "5-step MACs in {total}"
     );
-    assert_eq!(c.macs(DDIM_MAX_STEPS), 47_761_152);
+    assert_eq!(c.macs(DDIM_MAX_STEPS), 47_761_408);
 }
 
 fn targets_for(b: usize, seed: u64) -> (Tensor, Vec<Vec<u8>>, Vec<Vec<AgentBox>>) {
