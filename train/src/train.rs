@@ -141,7 +141,7 @@ impl Recipe {
         } else {
             Recipe {
                 seed: a.seed,
-                scenes: 8000,
+                scenes: 16000,
                 stage1_steps: 3000,
                 stage2_steps: 7000,
                 stage3_steps: STAGE3_STEPS,

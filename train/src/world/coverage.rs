@@ -16,6 +16,9 @@ struct Facts {
     in_junction: bool,
     mid_turn: bool,
     stratum: crate::scorer::strata::Stratum,
+    signal: diffrefiner::Signal,
+    /// What the scene's own lights and route give ([`derive_signal`]).
+    derived: diffrefiner::Signal,
 }
 
 fn facts(i: u64) -> Facts {
@@ -50,6 +53,8 @@ fn facts(i: u64) -> Facts {
         in_junction,
         mid_turn,
         stratum: crate::scorer::strata::Stratum::of(s),
+        signal: s.ego.signal,
+        derived: derive_signal(s),
     }
 }
 
@@ -79,6 +84,35 @@ fn queues_junction_starts_and_rejections() {
         all_rejected <= 0.02,
         "all drafts rejected in {all_rejected}"
     );
+    // The signal input: present in scenes with lights ahead, red often
+    // enough to learn stopping from it, and consistent with the lights the
+    // scorer judges by (amber is not red to the scorer, so it derives green).
+    use diffrefiner::SignalState as S;
+    let red = share(&|x| x.signal.state == S::Red);
+    let known = share(&|x| x.signal.state != S::Unknown);
+    println!("signal known {known:.3} red {red:.3}");
+    assert!(red >= 0.03 && known >= 0.08, "red {red} known {known}");
+    for (i, x) in f.iter().enumerate() {
+        if x.signal.state == S::Unknown {
+            continue;
+        }
+        let want = if x.signal.state == S::Amber {
+            S::Green
+        } else {
+            x.signal.state
+        };
+        assert_eq!(
+            x.derived.state, want,
+            "scene {i}: {:?} vs {:?}",
+            x.signal, x.derived
+        );
+        assert!(
+            (x.derived.stop_distance_m - x.signal.stop_distance_m).abs() < 1.0,
+            "scene {i}: {:?} vs {:?}",
+            x.signal,
+            x.derived
+        );
+    }
     // Every stratum the reports split by (junction within 30 m × speed
     // band) is well represented in training.
     for st in crate::scorer::strata::Stratum::ALL {

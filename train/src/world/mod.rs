@@ -713,7 +713,7 @@ fn frame(d: &Draft, t: &sim::Trace, keep: &[bool], k0: usize, name: String) -> S
             acceleration: [e.a, e.v * e.v * e.kappa],
             length: EGO_LENGTH_M,
             width: EGO_WIDTH_M,
-            signal: diffrefiner::Signal::default(),
+            signal: signal_input(route_signal(d, &e, k0 as f32 / SIM_HZ as f32)),
         },
         command: d.command,
         map: Map {
@@ -743,6 +743,23 @@ fn route_signal(d: &Draft, e: &expert::EgoState, t: f32) -> Option<(roads::Aspec
     let dist = pass.s_in - roads::STOP_LINE_DIST - s;
     (dist > EGO_LENGTH_M / 2.0).then_some(())?;
     Some((j.aspect(pass.arm, t)?, dist))
+}
+
+/// The planner's signal input for [`route_signal`]'s answer: the aspect and
+/// the distance (rounded to 1 cm like the rest of the scene), else unknown.
+fn signal_input(s: Option<(roads::Aspect, f32)>) -> diffrefiner::Signal {
+    use diffrefiner::{Signal, SignalState};
+    match s {
+        None => Signal::default(),
+        Some((aspect, d)) => Signal {
+            state: match aspect {
+                roads::Aspect::Red => SignalState::Red,
+                roads::Aspect::Amber => SignalState::Amber,
+                roads::Aspect::Green => SignalState::Green,
+            },
+            stop_distance_m: q1(d, 100.0),
+        },
+    }
 }
 
 /// Traffic lights of the incoming lanes of a signalised junction, red from step `k0` on.
