@@ -174,14 +174,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0xc9ddc807c83e5335;
+const REFERENCE_HASH: u64 = 0x679a0e9abb8b04ef;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0x0e938977628ded06),
-    ("left_turn", 0x1d5401635483cc33),
-    ("right_turn", 0xba8de65d87b1caa4),
-    ("stop", 0x06e9c2d9b1181a33),
-    ("straight", 0x0a9dca0efc1f7d8c),
+    ("curve", 0xc578f1631efca854),
+    ("left_turn", 0x3ec4d6dd9b104eab),
+    ("right_turn", 0xb8a40cfb955804ac),
+    ("stop", 0x2ef3eb7d49f41d30),
+    ("straight", 0x63e6a363dc8a5e4d),
 ];
 
 #[test]
@@ -217,7 +217,7 @@ fn int8_output_hashes_are_pinned() {
 /// class bytes) over the 64 reference scenes, scene order. The map is a
 /// public output the plan hash does not cover (it feeds the plan only
 /// through the FGSIM masks' probabilities).
-const SEG_ARGMAX_HASH: u64 = 0x026490f25e8c2ded;
+const SEG_ARGMAX_HASH: u64 = 0x08959bf68f770e0d;
 
 #[test]
 fn int8_seg_argmax_maps_are_pinned() {

@@ -596,7 +596,7 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = 64)]
     pub reference_scenes: u64,
     /// Test scenes searched for the demo scenes.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 4000)]
     pub demo_search: u64,
 }
 
