@@ -8,6 +8,7 @@
 //! clusters sorted by their last point (x, then y), so the same input gives
 //! the same bytes on any machine and thread count.
 
+use crate::fmath::DetMath;
 use diffrefiner::config::{NUM_ANCHORS, TRAJ_POSES};
 use diffrefiner::types::Trajectory;
 use rand::{Rng, SeedableRng};
@@ -174,7 +175,7 @@ pub const STATIONARY_M: f32 = 1.0;
 
 /// Largest distance from the origin over an anchor's poses.
 pub fn reach(a: &[[f32; 2]; TRAJ_POSES]) -> f32 {
-    a.iter().map(|p| p[0].hypot(p[1])).fold(0.0, f32::max)
+    a.iter().map(|p| p[0].dhypot(p[1])).fold(0.0, f32::max)
 }
 
 /// Guarantees a (near-)stationary anchor: k-means of a set where waiting

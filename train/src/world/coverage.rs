@@ -49,7 +49,7 @@ fn facts(i: u64) -> Facts {
         rejected: g.rejected,
         stopped: v < 1.0,
         leader_within_5m,
-        expert_waits: last.x.hypot(last.y) <= 1.0,
+        expert_waits: last.x.dhypot(last.y) <= 1.0,
         in_junction,
         mid_turn,
         stratum: crate::scorer::strata::Stratum::of(s),
