@@ -294,22 +294,27 @@ fn vehicles_on(
             });
         } else {
             placed.push(cand);
-            out.push(SimAgent {
-                kind: AgentKind::Vehicle,
-                length: l,
-                width: w,
-                actor: Actor::Vehicle(Vehicle {
-                    path,
-                    s,
-                    v,
-                    v0,
-                    length: l,
-                    width: w,
-                    committed: false,
-                    hold: 0.0,
-                }),
-            });
+            out.push(moving_vehicle(path, s, v, v0, l, w));
         }
+    }
+}
+
+/// An IDM vehicle `l` × `w` at arc length `s` of `path`, at `v` toward `v0`.
+fn moving_vehicle(path: Path, s: f32, v: f32, v0: f32, l: f32, w: f32) -> SimAgent {
+    SimAgent {
+        kind: AgentKind::Vehicle,
+        length: l,
+        width: w,
+        actor: Actor::Vehicle(Vehicle {
+            path,
+            s,
+            v,
+            v0,
+            length: l,
+            width: w,
+            committed: false,
+            hold: 0.0,
+        }),
     }
 }
 
@@ -491,21 +496,7 @@ pub fn queue_ahead(
             v,
             path: Some((path.clone(), s)),
         });
-        out.push(SimAgent {
-            kind: AgentKind::Vehicle,
-            length: l,
-            width: w,
-            actor: Actor::Vehicle(Vehicle {
-                path: path.clone(),
-                s,
-                v,
-                v0,
-                length: l,
-                width: w,
-                committed: false,
-                hold: 0.0,
-            }),
-        });
+        out.push(moving_vehicle(path.clone(), s, v, v0, l, w));
         made += 1;
         rear = s + l / 2.0 + rng.gen_range(1.5..4.0);
     }
