@@ -507,7 +507,9 @@ mod tests {
             i32::MAX - 1,
             1 << 30,
         ];
-        for i in 0..200_000u32 {
+        // Under Miri (a UB check, ~10⁴× slower) still every special pair.
+        let n: u32 = if cfg!(miri) { 2_000 } else { 200_000 };
+        for i in 0..n {
             let acc = if i % 7 == 0 {
                 specials[(i as usize / 7) % specials.len()]
             } else if i % 3 == 0 {
@@ -532,7 +534,8 @@ mod tests {
     #[test]
     fn quantize_multiplier_round_trip_within_one_lsb() {
         let mut rng = Rng::new(42);
-        for _ in 0..20_000 {
+        let n = if cfg!(miri) { 500 } else { 20_000 };
+        for _ in 0..n {
             // Real multipliers spanning 1e-6 .. 4 (typical s_in·s_w/s_out).
             let e = rng.range_f64(-6.0, 0.6);
             let real = libm::pow(10.0, e);
