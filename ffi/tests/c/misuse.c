@@ -10,11 +10,14 @@
  *   misuse WEIGHTS_DIR                  the misuse checks (int8 plans)
  *   misuse WEIGHTS_DIR --stack          each entry point on a thread with
  *                                       its documented stack (release
- *                                       build), and on half of it (must
+ *                                       build, this target: x86_64 or
+ *                                       aarch64), and on half of it (must
  *                                       overflow), each in a child process
  *   misuse WEIGHTS_DIR --stack-measure  the smallest stack of each (1 KiB)
  *
- * C99 + POSIX (fork, pthread for the stack modes).
+ * scripts/test-ffi-misuse.sh runs it on x86_64 and, cross-linked, on
+ * aarch64 under qemu-aarch64. C99 + POSIX (fork, pthread, mprotect for the
+ * stack modes).
  */
 #define _POSIX_C_SOURCE 200809L
 #include "diffrefiner.h"
@@ -25,6 +28,8 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
+#include <sys/resource.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -353,22 +358,40 @@ static void misuse(const char *dir) {
 struct stack_case {
     const char *name;
     const char *weights; /* file under WEIGHTS_DIR */
-    size_t documented;   /* bytes (pthread_attr_setstacksize), release x86_64 */
+    size_t documented;   /* bytes (the thread stack size), release, this target */
 };
 
-/* The release figures of include/diffrefiner.h (x86_64); 0 = below the
- * smallest thread stack (PTHREAD_STACK_MIN, 16 KiB). */
+/* The release figures of include/diffrefiner.h for the target this is
+ * built for, in KiB: STACK(x86_64, aarch64). Figures below STACK_FLOOR
+ * (16 KiB, x86_64's PTHREAD_STACK_MIN) are given as 16 KiB. */
+#if defined(__x86_64__)
+#define STACK(x86_64, aarch64) ((size_t)(x86_64) * 1024)
+#elif defined(__aarch64__)
+#define STACK(x86_64, aarch64) ((size_t)(aarch64) * 1024)
+#else
+#define STACK(x86_64, aarch64) ((size_t)0) /* no figures: --stack fails */
+#define NO_STACK_FIGURES
+#endif
+#define STACK_FLOOR ((size_t)16 * 1024)
+/* --stack-measure searches down to here (emulated below PTHREAD_STACK_MIN). */
+#define MEASURE_FLOOR ((size_t)4 * 1024)
+
 static const struct stack_case CASES[] = {
-    {"init", "diffrefiner-f32.bin", 60 * 1024},
-    {"init", "diffrefiner-int8.bin", 60 * 1024},
-    {"size_for", "diffrefiner-f32.bin", 60 * 1024},
-    {"size_for", "diffrefiner-int8.bin", 60 * 1024},
-    {"plan", "diffrefiner-f32.bin", 16 * 1024},
-    {"plan", "diffrefiner-int8.bin", 40 * 1024},
-    {"perception", "diffrefiner-int8.bin", 32 * 1024},
-    {"proposal", "diffrefiner-int8.bin", 28 * 1024},
-    {"refine", "diffrefiner-int8.bin", 40 * 1024},
-    {"scene", "demo/curve.bin", 16 * 1024},
+    {"init", "diffrefiner-f32.bin", STACK(60, 64)},
+    {"init", "diffrefiner-int8.bin", STACK(60, 64)},
+    {"size_for", "diffrefiner-f32.bin", STACK(60, 64)},
+    {"size_for", "diffrefiner-int8.bin", STACK(60, 64)},
+    {"plan", "diffrefiner-f32.bin", STACK(16, 24)},
+    {"plan", "diffrefiner-int8.bin", STACK(40, 28)},
+    {"perception", "diffrefiner-f32.bin", STACK(16, 16)},
+    {"perception", "diffrefiner-int8.bin", STACK(32, 24)},
+    {"proposal", "diffrefiner-f32.bin", STACK(16, 16)},
+    {"proposal", "diffrefiner-int8.bin", STACK(28, 20)},
+    {"refine", "diffrefiner-f32.bin", STACK(16, 24)},
+    {"refine", "diffrefiner-int8.bin", STACK(40, 28)},
+    {"scene", "demo/curve.bin", STACK(16, 16)},
+    /* dr_version, dr_status_str, dr_context_size, dr_context_align, dr_release */
+    {"others", "diffrefiner-int8.bin", STACK(16, 16)},
 };
 #define NUM_CASES (sizeof CASES / sizeof CASES[0])
 
@@ -380,6 +403,7 @@ struct job {
     dr_context *ctx;
     dr_ego_status ego;
     dr_status status;
+    size_t pad; /* bytes to reserve first (emulated small stacks) */
 };
 
 static void *run_job(void *p) {
@@ -389,6 +413,7 @@ static void *run_job(void *p) {
     size_t n;
     const uint8_t *r;
     dr_ego_status e;
+    uint32_t v[3];
     if (!strcmp(j->name, "init")) {
         dr_context *c;
         j->status = dr_init(j->mem, dr_context_size(), j->w, j->wlen, &c);
@@ -402,10 +427,64 @@ static void *run_job(void *p) {
         j->status = dr_proposal(j->ctx);
     } else if (!strcmp(j->name, "refine")) {
         j->status = dr_refine(j->ctx, &opts, &out);
+    } else if (!strcmp(j->name, "others")) {
+        int ok = dr_version(&v[0], &v[1], &v[2]) != NULL && dr_context_size() > 0 &&
+                 dr_context_align() > 0 && dr_status_str(DR_ERR_BUSY) != NULL;
+        j->status = ok ? dr_release(j->ctx) : DR_ERR_INTERNAL;
     } else {
         j->status = dr_scene_from_blob(j->w, j->wlen, &r, &n, &e);
     }
     return NULL;
+}
+
+/* Keeps the reservation of `reserve_then_run` alive (the compiler may not
+ * drop a VLA whose address escapes). */
+static char *volatile pad_sink;
+
+/* The start routine of an emulated small stack: reserves `pad` bytes (a
+ * VLA, so the stack pointer moves down by them), then runs the job below. */
+static void *reserve_then_run(void *p) {
+    struct job *j = p;
+    char pad[j->pad > 0 ? j->pad : 1];
+    pad_sink = pad;
+    run_job(j);
+    pad_sink = NULL;
+    return NULL;
+}
+
+/* Guard below an emulated stack: larger than any frame, so an overflow
+ * cannot jump over it. */
+#define GUARD ((size_t)64 * 1024)
+
+/* Starts `j` on a thread of `bytes` of stack and joins it. Sizes of at
+ * least PTHREAD_STACK_MIN (16 KiB on x86_64) are a thread of exactly that
+ * stack size. Smaller ones (glibc on aarch64 refuses any below its
+ * PTHREAD_STACK_MIN, 128 KiB) are emulated: the thread runs on our own
+ * memory (pthread_attr_setstack) of PTHREAD_STACK_MIN bytes above a GUARD
+ * of PROT_NONE pages; glibc puts the thread descriptor and static TLS
+ * at its top as on a stack it allocates, and the start routine first
+ * reserves all but `bytes` of it (counted from the top), so the call finds
+ * as much stack as on a thread of `bytes`, and an overflow hits the guard.
+ * 0 on success. */
+static int run_on_thread(struct job *j, size_t bytes) {
+    pthread_attr_t attr;
+    pthread_t t;
+    void *(*start)(void *) = run_job;
+    if (pthread_attr_init(&attr)) return 1;
+    if (bytes >= (size_t)PTHREAD_STACK_MIN) {
+        if (pthread_attr_setstacksize(&attr, bytes)) return 1;
+    } else {
+        size_t page = (size_t)sysconf(_SC_PAGESIZE);
+        size_t size = (size_t)PTHREAD_STACK_MIN;
+        void *mem = NULL;
+        if (GUARD % page || size % page || posix_memalign(&mem, page, GUARD + size)) return 1;
+        if (mprotect(mem, GUARD, PROT_NONE)) return 1;
+        /* usable from the top: size; wanted: bytes */
+        j->pad = size - bytes;
+        if (pthread_attr_setstack(&attr, (char *)mem + GUARD, size)) return 1;
+        start = reserve_then_run;
+    }
+    return pthread_create(&t, &attr, start, j) || pthread_join(t, NULL);
 }
 
 /* Runs case `c` on a thread of `bytes` of stack in a child process: 1 if the
@@ -417,13 +496,13 @@ static int runs_on(const char *dir, const struct stack_case *c, size_t bytes) {
     pid = fork();
     if (pid < 0) exit(2);
     if (pid == 0) {
+        struct rlimit no_core = {0, 0};
         struct job j;
         size_t slen;
         uint8_t *sb = read_file(dir, "demo/left_turn.bin", &slen);
         const uint8_t *raster;
         size_t rlen;
-        pthread_attr_t attr;
-        pthread_t t;
+        setrlimit(RLIMIT_CORE, &no_core); /* an overflow is expected: no core file */
         memset(&j, 0, sizeof j);
         j.name = c->name;
         j.w = read_file(dir, c->weights, &j.wlen);
@@ -436,8 +515,7 @@ static int runs_on(const char *dir, const struct stack_case *c, size_t bytes) {
                 if (dr_perception(j.ctx, raster, rlen, &j.ego) != DR_OK) _exit(3);
             if (!strcmp(c->name, "refine") && dr_proposal(j.ctx) != DR_OK) _exit(3);
         }
-        if (pthread_attr_init(&attr) || pthread_attr_setstacksize(&attr, bytes)) _exit(4);
-        if (pthread_create(&t, &attr, run_job, &j) || pthread_join(t, NULL)) _exit(4);
+        if (run_on_thread(&j, bytes)) _exit(4);
         _exit(j.status == DR_OK ? 0 : 5);
     }
     if (waitpid(pid, &st, 0) != pid) exit(2);
@@ -445,12 +523,16 @@ static int runs_on(const char *dir, const struct stack_case *c, size_t bytes) {
 }
 
 static size_t need_of(const struct stack_case *c) {
-    return c->documented > (size_t)PTHREAD_STACK_MIN ? c->documented : (size_t)PTHREAD_STACK_MIN;
+    return c->documented > STACK_FLOOR ? c->documented : STACK_FLOOR;
 }
 
 static int stack_check(const char *dir) {
     size_t i;
     int bad = 0;
+#ifdef NO_STACK_FIGURES
+    fprintf(stderr, "stack: no documented figures for this target\n");
+    return 1;
+#endif
     for (i = 0; i < NUM_CASES; i++) {
         const struct stack_case *c = &CASES[i];
         size_t need = need_of(c), less = need / 2;
@@ -466,7 +548,7 @@ static int stack_check(const char *dir) {
 static void stack_measure(const char *dir) {
     size_t i;
     for (i = 0; i < NUM_CASES; i++) {
-        size_t lo = PTHREAD_STACK_MIN / 1024, hi = 512;
+        size_t lo = MEASURE_FLOOR / 1024, hi = 512;
         if (runs_on(dir, &CASES[i], lo * 1024)) {
             printf("stack %-10s %-22s <= %zu B\n", CASES[i].name, CASES[i].weights, lo * 1024);
             continue;
