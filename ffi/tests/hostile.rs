@@ -771,18 +771,23 @@ fn every_status_code_has_its_own_string() {
 /// `pthread_attr_setstacksize`) it runs on, as documented in
 /// include/diffrefiner.h and docs/FFI.md. Entry points not listed need
 /// less than the smallest thread stack (16 KiB, `PTHREAD_STACK_MIN`).
+/// std never makes a thread smaller than glibc's minimum + a page + the
+/// static TLS (≈ 24 KiB for this binary), so the figures below that are
+/// the C program's on the test-profile archive (`misuse WEIGHTS
+/// --stack-measure`, ffi/tests/c/misuse.c) + 3 KiB, and here check only
+/// that they fit that smallest thread.
 const STACK_NEEDS: &[(&str, usize)] = &[
     ("init_f32", 48 * KIB),
     ("init_int8", 56 * KIB),
     ("size_for_f32", 56 * KIB),
     ("size_for_int8", 64 * KIB),
-    ("plan_f32", 16 * KIB),
+    ("plan_f32", 28 * KIB),
     ("plan_int8", 44 * KIB),
     ("perception_f32", 16 * KIB),
     ("perception_int8", 32 * KIB),
     ("proposal_f32", 16 * KIB),
-    ("proposal_int8", 16 * KIB),
-    ("refine_f32", 16 * KIB),
+    ("proposal_int8", 28 * KIB),
+    ("refine_f32", 24 * KIB),
     ("refine_int8", 44 * KIB),
     ("scene", 16 * KIB),
     ("others", 16 * KIB),
