@@ -5,14 +5,25 @@
 # (build output and the firmware's diagnostics go to stderr) and fails if
 # the build or QEMU fails, QEMU times out, or no scene line was printed.
 # The firmware itself checks every scene ran (it exits non-zero otherwise).
+# Then runs the firmware's second image, ffi_stack (src/bin/ffi_stack.rs):
+# each C entry point's stack, measured by painting, printed on stderr as
+#   ffi_stack entry=<dr_name> weights=<int8|f32|-> bytes=<n> documented=<n>
+# and failing if one exceeds its figure in include/diffrefiner.h.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 FW="$ROOT/firmware/cortex-m7"
 ELF="$ROOT/target/firmware/thumbv7em-none-eabihf/release/diffrefiner-cortex-m7"
+FFI_ELF="$ROOT/target/firmware/thumbv7em-none-eabihf/release/ffi_stack"
 TIMEOUT="${QEMU_TIMEOUT:-300}"
+QEMU=(qemu-system-arm -machine mps2-an500 -cpu cortex-m7 -nographic
+  -semihosting-config enable=on,target=native -icount shift=0 -kernel)
 
 command -v qemu-system-arm >/dev/null || { echo "qemu-system-arm missing: bash .ci/install.sh" >&2; exit 1; }
-(cd "$FW" && nice -n 19 cargo build --release --locked >&2)
+# Both images; cargo's note that the ffi crate's cdylib is skipped on bare
+# metal is dropped.
+(cd "$FW" && nice -n 19 cargo build --release --locked 2>&1) \
+  | { grep -v -e "dropping unsupported crate type .cdylib." -e "diffrefiner-ffi. (lib) generated 1 warning" \
+    -e "^$" || true; } >&2
 # Flash (text = vectors + code + weights) and RAM (bss) of the image, if
 # rustup's llvm-tools are installed.
 SIZE="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/bin/llvm-size"
@@ -21,9 +32,7 @@ SIZE="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/
 out="$(mktemp)"
 trap 'rm -f "$out"' EXIT
 status=0
-nice -n 19 timeout "$TIMEOUT" qemu-system-arm -machine mps2-an500 -cpu cortex-m7 -nographic \
-  -semihosting-config enable=on,target=native -icount shift=0 -kernel "$ELF" \
-  </dev/null >"$out" || status=$?
+nice -n 19 timeout "$TIMEOUT" "${QEMU[@]}" "$ELF" </dev/null >"$out" || status=$?
 grep -v '^scene=' "$out" >&2 || true
 grep '^scene=' "$out" || true
 if [ "$status" -ne 0 ]; then
@@ -32,5 +41,19 @@ if [ "$status" -ne 0 ]; then
 fi
 if ! grep -Eq '^scene=[a-z0-9_]+ hash=[0-9a-f]{16} instructions=[0-9]+ stack_bytes=[0-9]+$' "$out"; then
   echo "qemu-cortex-m7: no scene line in the firmware's output" >&2
+  exit 1
+fi
+
+# The C ABI's stack (a panic there spins in the ffi crate's handler: the
+# timeout reports it).
+status=0
+nice -n 19 timeout "$TIMEOUT" "${QEMU[@]}" "$FFI_ELF" </dev/null >"$out" || status=$?
+cat "$out" >&2
+if [ "$status" -ne 0 ]; then
+  echo "qemu-cortex-m7: ffi_stack failed (QEMU status $status, 124 = timeout)" >&2
+  exit 1
+fi
+if ! grep -Eq '^ffi_stack entry=dr_plan weights=int8 bytes=[0-9]+ documented=[0-9]+$' "$out"; then
+  echo "qemu-cortex-m7: no ffi_stack line in its output" >&2
   exit 1
 fi
