@@ -211,9 +211,11 @@ size_t dr_context_size(void);
 // above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), the blob, then `size`
 // (NULL, misaligned).
 //
-// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-// 60 KiB for any blob in the release build (as `dr_init`);
-// 56 KiB (F32, F16) / 64 KiB (I8) in the test profile.
+// Stack (docs/FFI.md "Stack"; as `dr_init`): the thread stack size on
+// Linux, for any blob: x86_64 60 KiB in the release build, 56 KiB (F32,
+// F16) / 64 KiB (I8) in the test profile; aarch64 (release) 64 KiB.
+// Cortex-M7 (thumbv7em, release; bytes below the caller's stack pointer):
+// 29 KiB F32 / 32 KiB I8.
 //
 // # Safety
 // `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
@@ -240,12 +242,14 @@ size_t dr_context_align(void);
 // need, then `out` (NULL, misaligned; `*out` is set to NULL first whenever
 // `out` is usable).
 //
-// Stack (the thread stack size, `pthread_attr_setstacksize`, on x86_64
-// Linux; checked by ffi/tests/hostile.rs and scripts/test-ffi-misuse.sh;
-// docs/FFI.md): 60 KiB for any blob in the release build;
-// 48 KiB (F32, F16) / 56 KiB (I8) in the test profile. Cortex-M7: not
-// measured through the C ABI (the firmware loads the model through the
-// core, outside its metered 16 KiB plan budget).
+// Stack (docs/FFI.md "Stack"): on Linux the thread stack size
+// (`pthread_attr_setstacksize`) it runs on, for any blob: x86_64 60 KiB in
+// the release build, 48 KiB (F32, F16) / 56 KiB (I8) in the test profile
+// (checked by ffi/tests/hostile.rs and scripts/test-ffi-misuse.sh);
+// aarch64 (release) 64 KiB (scripts/test-ffi-misuse.sh, under
+// qemu-aarch64). Cortex-M7 (thumbv7em, release): 34 KiB F32 / 37 KiB I8
+// below the caller's stack pointer (painted in the firmware's ffi_stack
+// image, scripts/qemu-cortex-m7.sh).
 //
 // # Safety
 // `mem` is NULL or valid for `mem_len` bytes of writes; `weights` is NULL
@@ -281,12 +285,12 @@ dr_status dr_release(dr_context *ctx);
 // (`DR_ERR_NON_FINITE_OUTPUT`). Any error invalidates the context's stage
 // outputs (`dr_refine` then fails until a `dr_perception` succeeds).
 //
-// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-// F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
-// in the release build, 44 KiB in the test profile (the int8 path's x86_64
-// SIMD kernels keep work arrays on the stack). Cortex-M7 (thumbv7em,
-// release, int8, 1 step, through the core): 15 328 B peak from reset in the
-// firmware, 4 632 B of it its own frames (docs/EMBEDDED.md).
+// Stack (docs/FFI.md "Stack"; 5 steps): the thread stack size on Linux:
+// x86_64 F32 / F16 20 KiB, I8 40 KiB in the release build, 28 / 44 KiB in
+// the test profile (the int8 path's x86_64 SIMD kernels keep work arrays on
+// the stack); aarch64 (release) F32 / F16 24 KiB, I8 28 KiB. Cortex-M7
+// (thumbv7em, release; bytes below the caller's stack pointer): F32 16 KiB,
+// I8 22 KiB.
 //
 // # Safety
 // `ctx` is NULL or a context; each other pointer is NULL or valid for its
@@ -303,8 +307,10 @@ dr_status dr_plan(dr_context *ctx,
 // Errors in this order: the context, `raster`, `ego` (as `dr_plan`); any
 // error invalidates the context's stage outputs.
 //
-// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-// F32 / F16 16 KiB, I8 32 KiB (release and test profile).
+// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+// F32 / F16 16 KiB, I8 32 KiB (release and test profile); aarch64
+// (release) F32 / F16 16 KiB, I8 24 KiB. Cortex-M7 (thumbv7em, release;
+// bytes below the caller's stack pointer): F32 4 KiB, I8 10 KiB.
 //
 // # Safety
 // As `dr_plan`.
@@ -317,9 +323,10 @@ dr_status dr_perception(dr_context *ctx,
 // (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`, or after any
 // failed call since). Errors: the context, then the stage's.
 //
-// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-// F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
-// profile).
+// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+// F32 / F16 16 KiB, I8 28 KiB (release and test profile); aarch64
+// (release) F32 / F16 16 KiB, I8 20 KiB. Cortex-M7 (thumbv7em, release;
+// bytes below the caller's stack pointer): F32 3 KiB, I8 10 KiB.
 //
 // # Safety
 // `ctx` is NULL or a context; one call at a time (else `DR_ERR_BUSY`).
@@ -332,9 +339,11 @@ dr_status dr_proposal(dr_context *ctx);
 // (`DR_ERR_STAGE_ORDER`) and the network's; the fallback is written
 // whenever `out` is usable.
 //
-// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-// F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
-// profile).
+// Stack (docs/FFI.md "Stack"; 5 steps): the thread stack size on Linux:
+// x86_64 F32 / F16 20 KiB, I8 40 KiB in the release build, 24 / 44 KiB in
+// the test profile; aarch64 (release) F32 / F16 24 KiB, I8 28 KiB.
+// Cortex-M7 (thumbv7em, release; bytes below the caller's stack pointer):
+// F32 11 KiB, I8 16 KiB.
 //
 // # Safety
 // As `dr_plan`.
@@ -351,9 +360,10 @@ dr_status dr_refine(dr_context *ctx, const dr_plan_options *opts, dr_plan_output
 // blob's content, then `raster`, `raster_len`, `ego` (NULL, misaligned).
 // Nothing is written on an error.
 //
-// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-// 16 KiB, the smallest thread stack (as `dr_version`,
-// `dr_status_str`, `dr_context_size`, `dr_context_align`, `dr_release`).
+// Stack (docs/FFI.md "Stack"): 16 KiB of thread stack on x86_64 and
+// aarch64 Linux (as `dr_version`, `dr_status_str`, `dr_context_size`,
+// `dr_context_align`, `dr_release`); Cortex-M7 8 KiB below the caller's
+// stack pointer (those others: 2 KiB).
 //
 // # Safety
 // `blob` is NULL or valid for `blob_len` reads (and stays valid while

@@ -547,9 +547,11 @@ const _: () = assert!(!core::mem::needs_drop::<Result<Model<'static>, Error>>())
 /// above `PTRDIFF_MAX` is `DR_ERR_WEIGHTS_INVALID`), the blob, then `size`
 /// (NULL, misaligned).
 ///
-/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-/// 60 KiB for any blob in the release build (as `dr_init`);
-/// 56 KiB (F32, F16) / 64 KiB (I8) in the test profile.
+/// Stack (docs/FFI.md "Stack"; as `dr_init`): the thread stack size on
+/// Linux, for any blob: x86_64 60 KiB in the release build, 56 KiB (F32,
+/// F16) / 64 KiB (I8) in the test profile; aarch64 (release) 64 KiB.
+/// Cortex-M7 (thumbv7em, release; bytes below the caller's stack pointer):
+/// 29 KiB F32 / 32 KiB I8.
 ///
 /// # Safety
 /// `weights` is NULL or valid for `weights_len` bytes of reads; `size` is
@@ -605,12 +607,14 @@ pub extern "C" fn dr_context_align() -> usize {
 /// need, then `out` (NULL, misaligned; `*out` is set to NULL first whenever
 /// `out` is usable).
 ///
-/// Stack (the thread stack size, `pthread_attr_setstacksize`, on x86_64
-/// Linux; checked by ffi/tests/hostile.rs and scripts/test-ffi-misuse.sh;
-/// docs/FFI.md): 60 KiB for any blob in the release build;
-/// 48 KiB (F32, F16) / 56 KiB (I8) in the test profile. Cortex-M7: not
-/// measured through the C ABI (the firmware loads the model through the
-/// core, outside its metered 16 KiB plan budget).
+/// Stack (docs/FFI.md "Stack"): on Linux the thread stack size
+/// (`pthread_attr_setstacksize`) it runs on, for any blob: x86_64 60 KiB in
+/// the release build, 48 KiB (F32, F16) / 56 KiB (I8) in the test profile
+/// (checked by ffi/tests/hostile.rs and scripts/test-ffi-misuse.sh);
+/// aarch64 (release) 64 KiB (scripts/test-ffi-misuse.sh, under
+/// qemu-aarch64). Cortex-M7 (thumbv7em, release): 34 KiB F32 / 37 KiB I8
+/// below the caller's stack pointer (painted in the firmware's ffi_stack
+/// image, scripts/qemu-cortex-m7.sh).
 ///
 /// # Safety
 /// `mem` is NULL or valid for `mem_len` bytes of writes; `weights` is NULL
@@ -1023,12 +1027,12 @@ unsafe fn finish(
 /// (`DR_ERR_NON_FINITE_OUTPUT`). Any error invalidates the context's stage
 /// outputs (`dr_refine` then fails until a `dr_perception` succeeds).
 ///
-/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-/// F32 / F16 16 KiB (the smallest thread stack), I8 40 KiB
-/// in the release build, 44 KiB in the test profile (the int8 path's x86_64
-/// SIMD kernels keep work arrays on the stack). Cortex-M7 (thumbv7em,
-/// release, int8, 1 step, through the core): 15 328 B peak from reset in the
-/// firmware, 4 632 B of it its own frames (docs/EMBEDDED.md).
+/// Stack (docs/FFI.md "Stack"; 5 steps): the thread stack size on Linux:
+/// x86_64 F32 / F16 20 KiB, I8 40 KiB in the release build, 28 / 44 KiB in
+/// the test profile (the int8 path's x86_64 SIMD kernels keep work arrays on
+/// the stack); aarch64 (release) F32 / F16 24 KiB, I8 28 KiB. Cortex-M7
+/// (thumbv7em, release; bytes below the caller's stack pointer): F32 16 KiB,
+/// I8 22 KiB.
 ///
 /// # Safety
 /// `ctx` is NULL or a context; each other pointer is NULL or valid for its
@@ -1071,8 +1075,10 @@ pub unsafe extern "C" fn dr_plan(
 /// Errors in this order: the context, `raster`, `ego` (as `dr_plan`); any
 /// error invalidates the context's stage outputs.
 ///
-/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-/// F32 / F16 16 KiB, I8 32 KiB (release and test profile).
+/// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+/// F32 / F16 16 KiB, I8 32 KiB (release and test profile); aarch64
+/// (release) F32 / F16 16 KiB, I8 24 KiB. Cortex-M7 (thumbv7em, release;
+/// bytes below the caller's stack pointer): F32 4 KiB, I8 10 KiB.
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -1107,9 +1113,10 @@ pub unsafe extern "C" fn dr_perception(
 /// (`DR_ERR_STAGE_ORDER` before a successful `dr_perception`, or after any
 /// failed call since). Errors: the context, then the stage's.
 ///
-/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-/// F32 / F16 16 KiB, I8 28 KiB (release) / 16 KiB (test
-/// profile).
+/// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+/// F32 / F16 16 KiB, I8 28 KiB (release and test profile); aarch64
+/// (release) F32 / F16 16 KiB, I8 20 KiB. Cortex-M7 (thumbv7em, release;
+/// bytes below the caller's stack pointer): F32 3 KiB, I8 10 KiB.
 ///
 /// # Safety
 /// `ctx` is NULL or a context; one call at a time (else `DR_ERR_BUSY`).
@@ -1129,9 +1136,11 @@ pub unsafe extern "C" fn dr_proposal(ctx: *mut dr_context) -> dr_status {
 /// (`DR_ERR_STAGE_ORDER`) and the network's; the fallback is written
 /// whenever `out` is usable.
 ///
-/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-/// F32 / F16 16 KiB, I8 40 KiB (release) / 44 KiB (test
-/// profile).
+/// Stack (docs/FFI.md "Stack"; 5 steps): the thread stack size on Linux:
+/// x86_64 F32 / F16 20 KiB, I8 40 KiB in the release build, 24 / 44 KiB in
+/// the test profile; aarch64 (release) F32 / F16 24 KiB, I8 28 KiB.
+/// Cortex-M7 (thumbv7em, release; bytes below the caller's stack pointer):
+/// F32 11 KiB, I8 16 KiB.
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -1175,9 +1184,10 @@ pub unsafe extern "C" fn dr_refine(
 /// blob's content, then `raster`, `raster_len`, `ego` (NULL, misaligned).
 /// Nothing is written on an error.
 ///
-/// Stack (the thread stack size on x86_64 Linux, docs/FFI.md):
-/// 16 KiB, the smallest thread stack (as `dr_version`,
-/// `dr_status_str`, `dr_context_size`, `dr_context_align`, `dr_release`).
+/// Stack (docs/FFI.md "Stack"): 16 KiB of thread stack on x86_64 and
+/// aarch64 Linux (as `dr_version`, `dr_status_str`, `dr_context_size`,
+/// `dr_context_align`, `dr_release`); Cortex-M7 8 KiB below the caller's
+/// stack pointer (those others: 2 KiB).
 ///
 /// # Safety
 /// `blob` is NULL or valid for `blob_len` reads (and stays valid while

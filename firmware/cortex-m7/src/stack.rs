@@ -11,7 +11,7 @@ extern "C" {
 }
 
 const PATTERN: u32 = 0x5aa5_c33c;
-/// Words kept unpainted just below the current stack pointer, for the
+/// Bytes kept unpainted just below the current stack pointer, for the
 /// painting loop's own use (it is a leaf, so this is only a safety margin).
 const MARGIN: usize = 64;
 
