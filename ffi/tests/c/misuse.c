@@ -438,8 +438,11 @@ static void *run_job(void *p) {
 }
 
 /* Keeps the reservation of `reserve_then_run` alive (the compiler may not
- * drop a VLA whose address escapes). */
+ * drop a VLA whose address escapes), and calls the job through a pointer
+ * it cannot see through, so the job's frame is never merged into (and
+ * allocated above) the reservation. */
 static char *volatile pad_sink;
+static void *(*volatile job_fn)(void *) = run_job;
 
 /* The start routine of an emulated small stack: reserves `pad` bytes (a
  * VLA, so the stack pointer moves down by them), then runs the job below. */
@@ -447,7 +450,7 @@ static void *reserve_then_run(void *p) {
     struct job *j = p;
     char pad[j->pad > 0 ? j->pad : 1];
     pad_sink = pad;
-    run_job(j);
+    job_fn(j);
     pad_sink = NULL;
     return NULL;
 }
