@@ -158,6 +158,12 @@ pub const DEFORM_POINTS: usize = 4;
 /// jittery plans (docs/RESULTS.md, first training run).
 pub const REFINE_OFFSET_BASIS: usize = 4;
 
+/// Reach (m, origin to the last input point) from which the refiner's
+/// lateral (y) correction applies in full; below it scales linearly. Why: a
+/// car that moves d metres can move sideways only about κ·d²/2, and a free
+/// lateral correction turns stationary proposals into sideways drifts.
+pub const REFINE_LATERAL_FULL_M: f32 = 5.0;
+
 /// `REFINE_BASIS[i][j]` = τ_i^(j+1) (exact in f32: τ_i is a multiple of 1/8).
 pub const REFINE_BASIS: [[f32; REFINE_OFFSET_BASIS]; TRAJ_POSES] = refine_basis();
 
@@ -312,6 +318,7 @@ pub const FINGERPRINT: u64 = fingerprint(&[
     FGSIM_REGIONS as u64,
     DEFORM_POINTS as u64,
     REFINE_OFFSET_BASIS as u64,
+    REFINE_LATERAL_FULL_M.to_bits() as u64,
     FGSIM_DRIVABLE_CLASSES[0] as u64,
     FGSIM_DRIVABLE_CLASSES[1] as u64,
     FGSIM_AGENT_CLASSES[0] as u64,

@@ -345,7 +345,7 @@ impl<'w, B: Backend<'w>> Refiner<'w, B> {
             .iter_mut()
             .zip(plan.scores.iter_mut())
             .zip(reg.as_chunks::<REFINE_HEAD_OUT>().0)
-            .zip(pts.chunks_exact(TRAJ_POSES))
+            .zip(pts.as_chunks::<TRAJ_POSES>().0)
             .zip(score.iter().zip(&prop.scores));
         for ((((cand, sc), r), base), (&s, &ps)) in per_cand {
             apply_refine_head(r, base, &mut poses);
