@@ -10,40 +10,80 @@
 # Each crate is compiled as few times as the checks allow: the cross builds
 # use the `ci-cross` profile (no fat LTO), the CMake example links the test
 # profile's staticlib, the aarch64 suite runs once.
+#
+# Two lanes share the 2 cores: lane A (the host builds and tests, in order)
+# runs in the foreground; lane B (aarch64 under qemu-aarch64, Miri, fuzz:
+# mostly single-threaded emulation and interpretation, each in its own
+# target directory so no cargo lock is shared) runs beside it at a lower
+# priority, its log printed when it ends. The table gives each step's wall
+# and CPU seconds (CPU > wall: it used both cores).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# A fresh CI build gains nothing from incremental artefacts; line tables are
+# enough for test backtraces (full debug info costs compile and link time).
+export CARGO_INCREMENTAL=0
+export CARGO_PROFILE_DEV_DEBUG=line-tables-only
+export CARGO_PROFILE_TEST_DEBUG=line-tables-only
+LANE_B_DIR="$PWD/target/lane-b"
+
 NAMES=()
 SECS=()
+CPUS=()
 CURRENT=""
 START=$SECONDS
+TICK=$(getconf CLK_TCK)
 
-# step NAME COMMAND...: runs one check, timed.
+# CPU seconds (user + system) of this shell's finished children so far.
+cpu_now() {
+  awk -v t="$TICK" '{ printf "%d", ($16 + $17) / t }' "/proc/$BASHPID/stat"
+}
+
+# step NAME COMMAND...: runs one check, timed (wall and CPU).
 step() {
   CURRENT="$1"
   shift
   echo "== $CURRENT"
-  local t=$SECONDS
+  local t=$SECONDS c
+  c=$(cpu_now)
   "$@"
   NAMES+=("$CURRENT")
   SECS+=($((SECONDS - t)))
+  CPUS+=($(($(cpu_now) - c)))
   CURRENT=""
+}
+
+# kill_tree PID: stops a lane and everything it started.
+kill_tree() {
+  local c
+  for c in $(awk -v p="$1" '$4 == p { print $1 }' /proc/[0-9]*/stat 2> /dev/null); do
+    kill_tree "$c"
+  done
+  kill "$1" 2>/dev/null || true
 }
 
 report() {
   local rc=$?
+  [ -z "${LANE_B_PID:-}" ] || kill_tree "$LANE_B_PID"
   echo
-  echo "== step timings (s)"
-  local i
+  echo "== step timings (s): wall, CPU, lane"
+  local i n
   for i in "${!NAMES[@]}"; do
-    printf '%6d  %s\n' "${SECS[$i]}" "${NAMES[$i]}"
+    printf '%6d %6d  A  %s\n' "${SECS[$i]}" "${CPUS[$i]}" "${NAMES[$i]}"
   done
-  [ -z "$CURRENT" ] || printf '%6s  %s (FAILED)\n' "-" "$CURRENT"
-  printf '%6d  total\n' $((SECONDS - START))
+  n=${#NAMES[@]}
+  if [ -f "$LANE_B_DIR/steps.tsv" ]; then
+    while IFS=$'\t' read -r w c name; do
+      printf '%6d %6d  B  %s\n' "$w" "$c" "$name"
+      n=$((n + 1))
+    done < "$LANE_B_DIR/steps.tsv"
+  fi
+  [ -z "$CURRENT" ] || printf '%6s %6s     %s (FAILED)\n' "-" "-" "$CURRENT"
+  printf '%6d %6s     total (wall)\n' $((SECONDS - START)) ""
   if [ "$rc" -eq 0 ]; then
-    echo "steps: ${#NAMES[@]} passed, 0 failed"
+    echo "steps: $n passed, 0 failed"
   else
-    echo "steps: ${#NAMES[@]} passed, 1 failed"
+    echo "steps: $n passed, 1 failed"
   fi
 }
 trap report EXIT
@@ -94,9 +134,14 @@ firmware() {
 }
 
 aarch64() {
-  # Every core test, and the int8 plan hashes against the firmware's.
-  DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" bash scripts/test-aarch64.sh
-  DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
+  # Every core test, in lane B's own target directory.
+  CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh
+}
+
+aarch64_firmware_hashes() {
+  # The int8 plan hashes on aarch64 against the firmware's (the test binary
+  # lane B built).
+  DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" CARGO_TARGET_DIR="$LANE_B_DIR/cargo" \
     bash scripts/test-aarch64.sh --test firmware_hash -- --include-ignored
 }
 
@@ -109,11 +154,50 @@ miri() {
 }
 
 fuzz() {
-  local t
+  # One build of the three targets, then the three short runs side by side.
+  (cd fuzz && cargo +nightly fuzz build -O)
+  local t pids=() failed=0
   for t in load plan ffi; do
-    (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=30 -rss_limit_mb=4096)
+    (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=30 -rss_limit_mb=4096 \
+      > "$LANE_B_DIR/fuzz-$t.log" 2>&1) &
+    pids+=($!)
   done
+  for t in 0 1 2; do
+    wait "${pids[$t]}" || failed=1
+  done
+  for t in load plan ffi; do
+    echo "-- fuzz $t"
+    tail -n 3 "$LANE_B_DIR/fuzz-$t.log"
+  done
+  if [ "$failed" -ne 0 ]; then
+    cat "$LANE_B_DIR"/fuzz-*.log >&2
+    return 1
+  fi
 }
+
+# Lane B: a background shell with its own step records (steps.tsv).
+lane_b() {
+  set -euo pipefail
+  # Below lane A: it fills the cores lane A leaves idle.
+  renice -n 10 -p "$BASHPID" > /dev/null
+  local name fn t c
+  while IFS='|' read -r name fn; do
+    echo "== [lane B] $name"
+    t=$SECONDS
+    c=$(cpu_now)
+    "$fn"
+    printf '%d\t%d\t%s\n' $((SECONDS - t)) $(($(cpu_now) - c)) "$name" >> "$LANE_B_DIR/steps.tsv"
+  done <<'EOF'
+aarch64: core tests under qemu-aarch64|aarch64
+Miri: the core's fast unit tests|miri
+fuzz targets build and run briefly, side by side (docs/ROBUSTNESS.md has the long runs)|fuzz
+EOF
+}
+
+rm -rf "$LANE_B_DIR/steps.tsv" "$LANE_B_DIR"/fuzz-*.log "$LANE_B_DIR/lane.log"
+mkdir -p "$LANE_B_DIR"
+lane_b > "$LANE_B_DIR/lane.log" 2>&1 &
+LANE_B_PID=$!
 
 step "no_std builds: thumbv7em (stable and -Z build-std=core), thumbv8m.main, riscv32imac, aarch64-none; core + ffi staticlib" no_std_builds
 step "core source uses neither std nor alloc" no_std_source
@@ -123,6 +207,16 @@ step "workspace tests" cargo test --workspace
 step "ffi: CMake example (test-profile staticlib + C99 control loop)" env PROFILE=test scripts/test-cmake.sh
 step "ffi: C misuse program under valgrind, documented stack needs (release staticlib)" scripts/test-ffi-misuse.sh
 step "firmware: Cortex-M7 under QEMU mps2-an500, hashes = host, panic sites" firmware
-step "aarch64: core tests under qemu-aarch64, int8 plan hashes vs the firmware" aarch64
-step "Miri: the core's fast unit tests" miri
-step "fuzz targets build and run briefly (docs/ROBUSTNESS.md has the long runs)" fuzz
+
+echo "== waiting for lane B (aarch64, Miri, fuzz)"
+t=$SECONDS
+lane_rc=0
+wait "$LANE_B_PID" || lane_rc=$?
+LANE_B_PID=""
+cat "$LANE_B_DIR/lane.log"
+echo "(lane A waited $((SECONDS - t)) s for lane B)"
+if [ "$lane_rc" -ne 0 ]; then
+  CURRENT="lane B (log above)"
+  exit "$lane_rc"
+fi
+step "aarch64: int8 plan hashes vs the firmware" aarch64_firmware_hashes
