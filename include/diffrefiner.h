@@ -244,7 +244,7 @@ size_t dr_context_align(void);
 //
 // Stack (docs/FFI.md "Stack"): on Linux the thread stack size
 // (`pthread_attr_setstacksize`) it runs on, for any blob: x86_64 60 KiB in
-// the release build, 48 KiB (F32, F16) / 56 KiB (I8) in the test profile
+// the release build, 56 KiB (F32, F16) / 60 KiB (I8) in the test profile
 // (checked by ffi/tests/hostile.rs and scripts/test-ffi-misuse.sh);
 // aarch64 (release) 64 KiB (scripts/test-ffi-misuse.sh, under
 // qemu-aarch64). Cortex-M7 (thumbv7em, release): 34 KiB F32 / 37 KiB I8

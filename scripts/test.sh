@@ -34,9 +34,13 @@ CURRENT=""
 START=$SECONDS
 TICK=$(getconf CLK_TCK)
 
-# CPU seconds (user + system) of this shell's finished children so far.
+# The lane's shell (set again by lane B): `cpu_now` runs in a command
+# substitution, a subshell with its own counters.
+LANE_PID=$BASHPID
+
+# CPU seconds (user + system) of the lane shell's finished children so far.
 cpu_now() {
-  awk -v t="$TICK" '{ printf "%d", ($16 + $17) / t }' "/proc/$BASHPID/stat"
+  awk -v t="$TICK" '{ printf "%d", ($16 + $17) / t }' "/proc/$LANE_PID/stat"
 }
 
 # step NAME COMMAND...: runs one check, timed (wall and CPU).
@@ -179,7 +183,8 @@ fuzz() {
 lane_b() {
   set -euo pipefail
   # Below lane A: it fills the cores lane A leaves idle.
-  renice -n 10 -p "$BASHPID" > /dev/null
+  LANE_PID=$BASHPID
+  renice -n 10 -p "$LANE_PID" > /dev/null
   local name fn t c
   while IFS='|' read -r name fn; do
     echo "== [lane B] $name"

@@ -777,8 +777,10 @@ fn every_status_code_has_its_own_string() {
 /// --stack-measure`, ffi/tests/c/misuse.c) + 3 KiB, and here check only
 /// that they fit that smallest thread.
 const STACK_NEEDS: &[(&str, usize)] = &[
-    ("init_f32", 48 * KIB),
-    ("init_int8", 56 * KIB),
+    // Test profile: the needs move with the build (incremental or not: CI
+    // builds without, 50 / 54 KiB; 42 / 50 KiB incremental).
+    ("init_f32", 56 * KIB),
+    ("init_int8", 60 * KIB),
     ("size_for_f32", 56 * KIB),
     ("size_for_int8", 64 * KIB),
     ("plan_f32", 28 * KIB),
