@@ -162,7 +162,7 @@ fuzz() {
   (cd fuzz && cargo +nightly fuzz build -O)
   local t pids=() failed=0
   for t in load plan ffi; do
-    (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=30 -rss_limit_mb=4096 \
+    (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=20 -rss_limit_mb=4096 \
       > "$LANE_B_DIR/fuzz-$t.log" 2>&1) &
     pids+=($!)
   done

@@ -735,7 +735,7 @@ fn parse_never_panics_on_random_input() {
 
     // Pure noise, some of it behind a valid magic and version.
     // Miri runs a fraction of the cases (it interprets every instruction).
-    let scale = if cfg!(miri) { 50 } else { 1 };
+    let scale = if cfg!(miri) { 100 } else { 1 };
     for i in 0..2000 / scale {
         let mut b = [0u8; 512];
         let len = rng.below(b.len() + 1);

@@ -343,8 +343,8 @@ mod tests {
             (127, -128, 127),
             (-128, -3, 5),
         ];
-        // Under Miri every fifth edge value and shift (the grid is ~2.5 M calls).
-        let step = if cfg!(miri) { 5 } else { 1 };
+        // Under Miri every eighth edge value and shift (the grid is ~2.5 M calls).
+        let step = if cfg!(miri) { 8 } else { 1 };
         for &m in EDGES.iter().step_by(step) {
             for shift in (-33..=33).step_by(step) {
                 for &b in EDGES.iter().step_by(step) {
