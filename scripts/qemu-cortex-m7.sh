@@ -31,8 +31,13 @@ SIZE="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/
 
 out="$(mktemp)"
 trap 'rm -f "$out"' EXIT
-status=0
-nice -n 19 timeout "$TIMEOUT" "${QEMU[@]}" "$ELF" </dev/null >"$out" || status=$?
+# run_image ELF: the image under QEMU (output in $out), its status in $status.
+run_image() {
+  status=0
+  nice -n 19 timeout "$TIMEOUT" "${QEMU[@]}" "$1" </dev/null >"$out" || status=$?
+}
+
+run_image "$ELF"
 grep -v '^scene=' "$out" >&2 || true
 grep '^scene=' "$out" || true
 if [ "$status" -ne 0 ]; then
@@ -46,8 +51,7 @@ fi
 
 # The C ABI's stack (a panic there spins in the ffi crate's handler: the
 # timeout reports it).
-status=0
-nice -n 19 timeout "$TIMEOUT" "${QEMU[@]}" "$FFI_ELF" </dev/null >"$out" || status=$?
+run_image "$FFI_ELF"
 cat "$out" >&2
 if [ "$status" -ne 0 ]; then
   echo "qemu-cortex-m7: ffi_stack failed (QEMU status $status, 124 = timeout)" >&2

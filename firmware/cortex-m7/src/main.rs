@@ -14,11 +14,12 @@
 
 #[path = "../../demo/mod.rs"]
 mod demo;
+mod exit;
 mod meter;
 mod stack;
 
 use cortex_m_rt::{entry, exception, ExceptionFrame};
-use cortex_m_semihosting::{debug, heprintln, hprintln};
+use cortex_m_semihosting::{heprintln, hprintln};
 use diffrefiner::{Int8Workspace, Model};
 use panic_semihosting as _;
 use static_cell::{ConstStaticCell, StaticCell};
@@ -33,16 +34,7 @@ static WORKSPACE: ConstStaticCell<Int8Workspace> = ConstStaticCell::new(Int8Work
 
 #[entry]
 fn main() -> ! {
-    let status = match run() {
-        Ok(()) => debug::EXIT_SUCCESS,
-        Err(msg) => {
-            heprintln!("error: {}", msg);
-            debug::EXIT_FAILURE
-        }
-    };
-    debug::exit(status);
-    #[allow(clippy::empty_loop)]
-    loop {}
+    exit::exit_with(run())
 }
 
 fn run() -> Result<(), &'static str> {
@@ -125,8 +117,5 @@ fn load_model() -> Result<&'static Model<'static>, &'static str> {
 
 #[exception]
 unsafe fn HardFault(ef: &ExceptionFrame) -> ! {
-    heprintln!("hard fault at pc={:#010x}", ef.pc());
-    debug::exit(debug::EXIT_FAILURE);
-    #[allow(clippy::empty_loop)]
-    loop {}
+    exit::hard_fault(ef)
 }

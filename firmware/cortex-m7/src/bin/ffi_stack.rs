@@ -20,13 +20,15 @@
 
 #[path = "../../../demo/mod.rs"]
 mod demo;
+#[path = "../exit.rs"]
+mod exit;
 #[path = "../stack.rs"]
 mod stack;
 
 use core::ffi::c_void;
 use core::ptr::{null, null_mut};
 use cortex_m_rt::{entry, exception, ExceptionFrame};
-use cortex_m_semihosting::{debug, heprintln, hprintln};
+use cortex_m_semihosting::{heprintln, hprintln};
 use diffrefiner_ffi::{
     dr_context, dr_context_align, dr_context_size, dr_context_size_for, dr_ego_status, dr_init,
     dr_perception, dr_plan, dr_plan_options, dr_plan_output, dr_pose, dr_proposal, dr_refine,
@@ -112,16 +114,7 @@ static MEM: ConstStaticCell<Mem> = ConstStaticCell::new(Mem([0; MEM_BYTES]));
 
 #[entry]
 fn main() -> ! {
-    let status = match run() {
-        Ok(()) => debug::EXIT_SUCCESS,
-        Err(msg) => {
-            heprintln!("error: {}", msg);
-            debug::EXIT_FAILURE
-        }
-    };
-    debug::exit(status);
-    #[allow(clippy::empty_loop)]
-    loop {}
+    exit::exit_with(run())
 }
 
 fn run() -> Result<(), &'static str> {
@@ -296,8 +289,5 @@ fn run_case(c: &Case, mem: &mut [u8]) -> Result<(dr_status, usize), &'static str
 
 #[exception]
 unsafe fn HardFault(ef: &ExceptionFrame) -> ! {
-    heprintln!("hard fault at pc={:#010x}", ef.pc());
-    debug::exit(debug::EXIT_FAILURE);
-    #[allow(clippy::empty_loop)]
-    loop {}
+    exit::hard_fault(ef)
 }
