@@ -159,10 +159,13 @@ pub const DEFORM_POINTS: usize = 4;
 pub const REFINE_OFFSET_BASIS: usize = 4;
 
 /// Reach (m, origin to the last input point) from which the refiner's
-/// lateral (y) correction applies in full; below it scales linearly. Why: a
-/// car that moves d metres can move sideways only about κ·d²/2, and a free
-/// lateral correction turns stationary proposals into sideways drifts.
-pub const REFINE_LATERAL_FULL_M: f32 = 5.0;
+/// lateral (y) correction applies in full; below it scales with the square
+/// of the reach, s = min(reach / REFINE_LATERAL_FULL_M, 1)². Why: a car that
+/// moves d metres can move sideways only about κ·d²/2, and a free lateral
+/// correction turns stopped and slow proposals into sideways hooks that the
+/// next frame's plan does not repeat (EC, DAC). 40 m and the square were
+/// chosen on validation scenes (docs/RESULTS.md, session 11).
+pub const REFINE_LATERAL_FULL_M: f32 = 40.0;
 
 /// `REFINE_BASIS[i][j]` = τ_i^(j+1) (exact in f32: τ_i is a multiple of 1/8).
 pub const REFINE_BASIS: [[f32; REFINE_OFFSET_BASIS]; TRAJ_POSES] = refine_basis();

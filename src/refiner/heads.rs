@@ -1,7 +1,7 @@
 //! The refiner's heads (trainer `apply_refine_head` and the score head):
 //! each input point moves by a smooth correction Σ_j c_j·τ_i^(j+1)
-//! (`config::REFINE_BASIS`), the lateral (y) part scaled by the input's
-//! reach up to `config::REFINE_LATERAL_FULL_M`, heading = tanh·π per pose;
+//! (`config::REFINE_BASIS`), the lateral (y) part scaled by the square of
+//! the input's reach up to `config::REFINE_LATERAL_FULL_M`, heading = tanh·π per pose;
 //! the confidence is the proposal's logit plus the head's correction.
 
 use crate::blocks::times_pi;
@@ -11,7 +11,7 @@ use crate::config::{
 
 /// One candidate from its head output `reg` and its input points `base`
 /// (metres): `out[i] = (base_i + Σ_j c_x,j B[i][j], base_i + s·Σ_j c_y,j B[i][j],
-/// tanh(h_i)·π)` with `s = min(|base_last| / REFINE_LATERAL_FULL_M, 1)`.
+/// tanh(h_i)·π)` with `s = min(|base_last| / REFINE_LATERAL_FULL_M, 1)²`.
 pub(crate) fn apply_refine_head(
     reg: &[f32; REFINE_HEAD_OUT],
     base: &[[f32; 2]; TRAJ_POSES],
@@ -20,7 +20,8 @@ pub(crate) fn apply_refine_head(
     let (coef, heading) = reg.split_at(2 * REFINE_OFFSET_BASIS);
     let (cx, cy) = coef.split_at(REFINE_OFFSET_BASIS);
     let [lx, ly] = base[TRAJ_POSES - 1];
-    let s = (libm::sqrtf(lx * lx + ly * ly) / REFINE_LATERAL_FULL_M).min(1.0);
+    let r = (libm::sqrtf(lx * lx + ly * ly) / REFINE_LATERAL_FULL_M).min(1.0);
+    let s = r * r;
     for (((o, b), basis), &h) in out.iter_mut().zip(base).zip(&REFINE_BASIS).zip(heading) {
         let off = |c: &[f32]| {
             c.iter()
@@ -42,9 +43,9 @@ mod tests {
         reg[0] = 8.0;
         reg[2 * REFINE_OFFSET_BASIS - 1] = 1.0;
         reg[2 * REFINE_OFFSET_BASIS + 3] = 100.0; // tanh → 1: heading π
-                                                  // Last input point 13 m out (≥ REFINE_LATERAL_FULL_M): full lateral.
+                                                  // Last input point 65 m out (≥ REFINE_LATERAL_FULL_M): full lateral.
         let mut base = [[1.0f32, -1.0]; TRAJ_POSES];
-        base[TRAJ_POSES - 1] = [5.0, 12.0];
+        base[TRAJ_POSES - 1] = [25.0, 60.0];
         let mut out = [[0.0f32; 3]; TRAJ_POSES];
         apply_refine_head(&reg, &base, &mut out);
         for (i, o) in out.iter().enumerate() {
@@ -64,10 +65,11 @@ mod tests {
         let mut out = [[0.0f32; 3]; TRAJ_POSES];
         for (reach, want) in [
             (0.0f32, 0.0f32),
-            (1.0, 0.2),
-            (2.5, 0.5),
-            (5.0, 1.0),
+            (4.0, 0.01),
+            (20.0, 0.25),
+            (30.0, 0.5625),
             (40.0, 1.0),
+            (60.0, 1.0),
         ] {
             // The last input point at `reach` metres (3-4-5 triangle), the rest at 0.
             let mut base = [[0.0f32; 2]; TRAJ_POSES];

@@ -32,10 +32,12 @@ pub fn apply_refine_head(reg: &Tensor, base_xy: &Tensor) -> Result<Tensor> {
         .matmul(&basis.t()?)?
         .reshape((b, k, 2, TRAJ_POSES))?
         .transpose(2, 3)?; // [B, K, 8, 2]
-                           // Lateral correction scaled by the input's reach (detached).
+                           // Lateral correction scaled by the input's reach, squared (detached).
     let last = base_xy.narrow(2, TRAJ_POSES - 1, 1)?.detach(); // [B, K, 1, 2]
     let reach = last.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?; // [B, K, 1, 1]
-    let s = (reach / diffrefiner::config::REFINE_LATERAL_FULL_M as f64)?.clamp(0.0f32, 1.0f32)?;
+    let s = (reach / diffrefiner::config::REFINE_LATERAL_FULL_M as f64)?
+        .clamp(0.0f32, 1.0f32)?
+        .sqr()?;
     let ones = Tensor::ones_like(&s)?;
     let scale = Tensor::cat(&[ones, s], D::Minus1)?; // [B, K, 1, 2]
     let off = off.broadcast_mul(&scale)?;
