@@ -31,7 +31,7 @@ use init::{ParamInit, Scope};
 use layers::normalise_xy;
 use perception::Perception;
 use proposal::ProposalDecoder;
-use refiner::{gather_tokens, select_regions, RefineContext, Refiner};
+use refiner::{gather_tokens, masked_features, region_mask, select_regions, RefineContext, Refiner};
 use sample::BevSampler;
 
 /// How the refiner runs.
@@ -188,8 +188,10 @@ impl DiffRefiner {
         let (agent_tokens, planning_token) = (cut(&p.agent_tokens), cut(&p.planning_token));
 
         let bev = BevSampler::new(&f_bev)?;
-        let drive_idx = select_regions(&p.seg_logits, &FGSIM_DRIVABLE_CLASSES)?;
-        let agent_idx = select_regions(&p.seg_logits, &FGSIM_AGENT_CLASSES)?;
+        let drive_mask = region_mask(&p.seg_logits, &FGSIM_DRIVABLE_CLASSES)?;
+        let agent_mask = region_mask(&p.seg_logits, &FGSIM_AGENT_CLASSES)?;
+        let drive_idx = select_regions(&drive_mask)?;
+        let agent_idx = select_regions(&agent_mask)?;
         let pos = self.perception.bev_pos.unsqueeze(0)?.broadcast_as((
             b,
             self.perception.bev_pos.dim(0)?,
@@ -200,6 +202,8 @@ impl DiffRefiner {
             agent_tokens: &agent_tokens,
             planning_token: &planning_token,
             proposal_scores: props.scores.detach(),
+            drivable_features: masked_features(&f_bev, &drive_mask)?,
+            agent_features: masked_features(&f_bev, &agent_mask)?,
             drivable_regions: gather_tokens(&bev_tokens, &drive_idx)?,
             drivable_pos: gather_tokens(&pos, &drive_idx)?,
             agent_regions: gather_tokens(&bev_tokens, &agent_idx)?,

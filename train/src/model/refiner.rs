@@ -50,13 +50,11 @@ pub fn apply_refine_head(reg: &Tensor, base_xy: &Tensor) -> Result<Tensor> {
     Tensor::cat(&[xy, heading], D::Minus1)
 }
 
-/// Indices (row-major F_bev cells) of the `FGSIM_REGIONS` cells with the
-/// highest mask probability, per batch element: the mask is the summed
-/// softmax probability of `classes` at the seg resolution, averaged over each
-/// F_bev cell's 4×4 block. Order: descending probability, ties by lower index
-/// (deterministic; the runtime must use the same rule). Not differentiable
-/// (a selection), so computed on detached values.
-pub fn select_regions(seg_logits: &Tensor, classes: &[usize]) -> Result<Vec<Vec<usize>>> {
+/// The FGSIM mask M at F_bev resolution [B, 16, 16]: the summed softmax
+/// probability of `classes` at the seg resolution, averaged over each F_bev
+/// cell's 4×4 block. Detached: it selects regions and masks features, it is
+/// not trained through (the semantic head has its own loss).
+pub fn region_mask(seg_logits: &Tensor, classes: &[usize]) -> Result<Tensor> {
     let (b, _, h, w) = seg_logits.dims4()?;
     if (h, w) != (SEG_H, SEG_W) {
         candle_core::bail!("seg logits {h}x{w}");
@@ -72,8 +70,17 @@ pub fn select_regions(seg_logits: &Tensor, classes: &[usize]) -> Result<Vec<Vec<
     }
     let m = m.ok_or_else(|| candle_core::Error::Msg("empty class list".into()))?;
     let (kh, kw) = (SEG_H / FBEV_H, SEG_W / FBEV_W);
-    let pooled = m.reshape((b, FBEV_H, kh, FBEV_W, kw))?.mean(4)?.mean(2)?; // [B, 16, 16]
-    let v = pooled.reshape((b, FBEV_TOKENS))?.to_vec2::<f32>()?;
+    m.reshape((b, FBEV_H, kh, FBEV_W, kw))?.mean(4)?.mean(2) // [B, 16, 16]
+}
+
+/// Indices (row-major F_bev cells) of the `FGSIM_REGIONS` cells with the
+/// highest mask probability (`mask` from [`region_mask`]), per batch
+/// element. Order: descending probability, ties by lower index
+/// (deterministic; the runtime must use the same rule). Not differentiable
+/// (a selection).
+pub fn select_regions(mask: &Tensor) -> Result<Vec<Vec<usize>>> {
+    let b = mask.dim(0)?;
+    let v = mask.reshape((b, FBEV_TOKENS))?.to_vec2::<f32>()?;
     Ok(v.into_iter()
         .map(|row| {
             let mut idx: Vec<usize> = (0..FBEV_TOKENS).collect();
@@ -82,6 +89,12 @@ pub fn select_regions(seg_logits: &Tensor, classes: &[usize]) -> Result<Vec<Vec<
             idx
         })
         .collect())
+}
+
+/// The masked region features F_R = M ⊙ F_bev that FGSIM's local
+/// deformable attention samples: `f_bev` [B, D, 16, 16], `mask` [B, 16, 16].
+pub fn masked_features(f_bev: &Tensor, mask: &Tensor) -> Result<BevSampler> {
+    BevSampler::new(&f_bev.broadcast_mul(&mask.unsqueeze(1)?)?)
 }
 
 /// Gathers rows `idx` (per batch) of `tokens` [B, N, D] → [B, R, D].
@@ -132,12 +145,17 @@ impl Fgsim {
         })
     }
 
-    /// `q` [B, K, D]; `pts` [B, K, 8, 2] metres; `regions`/`region_pos` [B, R, D].
+    /// `q` [B, K, D]; `pts` [B, K, 8, 2] metres; `f_r` the masked region
+    /// features ([`masked_features`]); `regions`/`region_pos` [B, R, D].
+    ///
+    /// As the paper orders it: the global cross-attention over the selected
+    /// regions gives Q_c; the local deformable attention then runs with Q_c
+    /// as its query (offsets and weights) over F_R around each waypoint.
     fn forward(
         &self,
         q: &Tensor,
         pts: &Tensor,
-        bev: &BevSampler,
+        f_r: &BevSampler,
         regions: &Tensor,
         region_pos: &Tensor,
     ) -> Result<Tensor> {
@@ -146,16 +164,16 @@ impl Fgsim {
         let q_c = self
             .global_attn
             .forward(q, &(regions + region_pos)?, regions)?;
-        // Local: deformable attention around each waypoint.
+        // Local: deformable attention of Q_c over F_R around each waypoint.
         let off = self
             .offsets
-            .forward(q)?
+            .forward(&q_c)?
             .reshape((b, k, TRAJ_POSES, DEFORM_POINTS, 2))?;
         let loc = pts.unsqueeze(3)?.broadcast_add(&off)?;
-        let samp = bev
+        let samp = f_r
             .sample_points(&loc)?
             .reshape((b, k, TRAJ_POSES * DEFORM_POINTS, d))?;
-        let aw = candle_nn::ops::softmax(&self.weights.forward(q)?, D::Minus1)?;
+        let aw = candle_nn::ops::softmax(&self.weights.forward(&q_c)?, D::Minus1)?;
         let q_d = self
             .deform_out
             .forward(&samp.broadcast_mul(&aw.unsqueeze(3)?)?.sum(2)?)?;
@@ -175,6 +193,9 @@ pub struct RefineContext<'a> {
     /// [B, K] proposal score logits (detached): the refined confidence is a
     /// correction on them.
     pub proposal_scores: Tensor,
+    /// F_R of the two masks (drivable area, traffic participants).
+    pub drivable_features: BevSampler,
+    pub agent_features: BevSampler,
     pub drivable_regions: Tensor,
     pub drivable_pos: Tensor,
     pub agent_regions: Tensor,
@@ -262,13 +283,17 @@ impl Refiner {
         let q = self.fgsim_drivable.forward(
             &q,
             &pts,
-            ctx.bev,
+            &ctx.drivable_features,
             &ctx.drivable_regions,
             &ctx.drivable_pos,
         )?;
-        let q = self
-            .fgsim_agents
-            .forward(&q, &pts, ctx.bev, &ctx.agent_regions, &ctx.agent_pos)?;
+        let q = self.fgsim_agents.forward(
+            &q,
+            &pts,
+            &ctx.agent_features,
+            &ctx.agent_regions,
+            &ctx.agent_pos,
+        )?;
         let q = self
             .agent_attn
             .forward(&q, ctx.agent_tokens, ctx.agent_tokens)?;
@@ -323,7 +348,7 @@ mod tests {
             }
         }
         let logits = Tensor::from_vec(v, (1, NUM_SEM_CLASSES, SEG_H, SEG_W), &Device::Cpu).unwrap();
-        let d = select_regions(&logits, &[1, 3]).unwrap();
+        let d = select_regions(&region_mask(&logits, &[1, 3]).unwrap()).unwrap();
         assert_eq!(d[0].len(), FGSIM_REGIONS);
         assert_eq!(&d[0][..2], &[3 * 16 + 5, 10 * 16 + 2]);
         // The rest are equal-probability cells: ascending index, skipping the two.
@@ -332,7 +357,8 @@ mod tests {
             .take(FGSIM_REGIONS - 2)
             .collect();
         assert_eq!(&d[0][2..], rest.as_slice());
-        let a = select_regions(&logits, &[5, 6]).unwrap();
+        let am = region_mask(&logits, &[5, 6]).unwrap();
+        let a = select_regions(&am).unwrap();
         assert_eq!(a[0][0], 15);
         // Gathering picks those token rows.
         let tokens = Tensor::arange(0f32, (FBEV_TOKENS * 2) as f32, &Device::Cpu)
@@ -344,5 +370,25 @@ mod tests {
             .to_vec3::<f32>()
             .unwrap();
         assert_eq!(g[0][0], vec![30.0, 31.0]);
+        // F_R = M ⊙ F_bev: a constant map sampled at a cell centre gives that
+        // cell's mask probability times the constant (vehicle cell ≈ 1,
+        // background ≈ 0).
+        let f = Tensor::full(3f32, (1, 2, FBEV_H, FBEV_W), &Device::Cpu).unwrap();
+        let fr = masked_features(&f, &am).unwrap();
+        let m = am.to_vec3::<f32>().unwrap();
+        for (r, c) in [(0usize, 15usize), (8, 8)] {
+            let v = fr
+                .sample_grid(
+                    &Tensor::new(&[[r as f32]], &Device::Cpu).unwrap(),
+                    &Tensor::new(&[[c as f32]], &Device::Cpu).unwrap(),
+                )
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            assert!((v[0] - 3.0 * m[0][r][c]).abs() < 1e-6, "{r},{c}: {v:?}");
+        }
+        assert!(m[0][0][15] > 0.99 && m[0][8][8] < 0.01);
     }
 }
