@@ -91,6 +91,8 @@ pub(crate) struct Perceived<A> {
     pub(crate) region_keys: [[A; FGSIM_REGIONS * D_MODEL]; 2],
     /// Selected F_bev cells (row-major index), descending mask probability.
     pub(crate) region_idx: [[u16; FGSIM_REGIONS]; 2],
+    /// The pooled FGSIM masks M per F_bev cell (row-major): F_R = M ⊙ F_bev.
+    pub(crate) region_mask: [[f32; FBEV_TOKENS]; 2],
     /// Semantic class per 64×64 cell (argmax, first on ties).
     pub(crate) seg_argmax: [u8; SEG_H * SEG_W],
     /// Detection boxes: x, y, heading, length, width.
@@ -265,10 +267,12 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
                 }
             }
         }
-        for (idx, pool) in out.region_idx.iter_mut().zip([&mut *pool_d, &mut *pool_a]) {
+        let masks = out.region_idx.iter_mut().zip(out.region_mask.iter_mut());
+        for ((idx, keep), pool) in masks.zip([&mut *pool_d, &mut *pool_a]) {
             // … then the mean over the cell's 4 rows.
             pool.iter_mut().for_each(|p| *p *= 0.25);
             select_regions(pool, idx);
+            keep.iter_mut().zip(pool.iter()).for_each(|(k, &p)| *k = p);
         }
         Ok(())
     }

@@ -84,6 +84,7 @@ impl<A: ActElem> WorkspaceOf<A> {
                 regions: [[z; FGSIM_REGIONS * D_MODEL]; 2],
                 region_keys: [[z; FGSIM_REGIONS * D_MODEL]; 2],
                 region_idx: [[0; FGSIM_REGIONS]; 2],
+                region_mask: [[0.0; FBEV_TOKENS]; 2],
                 seg_argmax: [0; SEG_H * SEG_W],
                 agent_boxes: [[0.0; AGENT_BOX_LEN]; NUM_AGENT_QUERIES],
                 agent_logits: [[0.0; NUM_AGENT_CLASSES]; NUM_AGENT_QUERIES],

@@ -454,6 +454,27 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         Ok(())
     }
 
+    fn mask_cells(
+        &mut self,
+        x: &[f32],
+        _: Point,
+        m: &[f32],
+        y: &mut [f32],
+        yp: Point,
+    ) -> Result<(), Error> {
+        same_len(x.len(), y.len())?;
+        if m.is_empty() || !x.len().is_multiple_of(m.len()) {
+            return Err(KernelError::InputLen.into());
+        }
+        for (yr, xr) in y.chunks_exact_mut(m.len()).zip(x.chunks_exact(m.len())) {
+            for ((o, &v), &w) in yr.iter_mut().zip(xr).zip(m) {
+                *o = v * w;
+            }
+        }
+        self.emit(yp, y);
+        Ok(())
+    }
+
     fn gate_mix(
         &mut self,
         a: &[f32],

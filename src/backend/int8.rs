@@ -827,6 +827,31 @@ impl<'w> Backend<'w> for Int8Backend {
         Ok(())
     }
 
+    fn mask_cells(
+        &mut self,
+        x: &[i8],
+        xp: Int8Point,
+        m: &[f32],
+        y: &mut [i8],
+        yp: Int8Point,
+    ) -> Result<(), Error> {
+        same_len(x.len(), y.len())?;
+        if m.is_empty() || !x.len().is_multiple_of(m.len()) {
+            return Err(KernelError::InputLen.into());
+        }
+        isa::vectorised(
+            #[inline(always)]
+            || {
+                for (yr, xr) in y.chunks_exact_mut(m.len()).zip(x.chunks_exact(m.len())) {
+                    for ((o, &v), &w) in yr.iter_mut().zip(xr).zip(m) {
+                        *o = yp.quant(xp.deq(v) * w);
+                    }
+                }
+            },
+        );
+        Ok(())
+    }
+
     fn gate_mix(
         &mut self,
         a: &[i8],

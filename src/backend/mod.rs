@@ -329,6 +329,17 @@ pub trait Backend<'w> {
         op: Self::Point,
     ) -> Result<(), Error>;
 
+    /// FGSIM masked features: `y[r][i] = x[r][i]·m[i]` for every row `r`
+    /// of `x` (`x.len()` a multiple of `m.len()`).
+    fn mask_cells(
+        &mut self,
+        x: &[Self::Act],
+        xp: Self::Point,
+        m: &[f32],
+        y: &mut [Self::Act],
+        yp: Self::Point,
+    ) -> Result<(), Error>;
+
     /// FGSIM gate: `y = a·g + b·(1 − g)` element-wise.
     fn gate_mix(
         &mut self,

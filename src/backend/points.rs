@@ -328,6 +328,10 @@ points! {
     ScoreHidden = "refiner.score_head" ".hidden",
     /// Refiner confidence correction (f32).
     ScoreOut = "refiner.score_head" ".out",
+    /// FGSIM (drivable area): masked region features F_R = M ⊙ F_bev.
+    FdMasked = "refiner.fgsim_drivable" ".masked",
+    /// FGSIM (traffic participants): masked region features F_R = M ⊙ F_bev.
+    FaMasked = "refiner.fgsim_agents" ".masked",
 }
 
 #[cfg(test)]

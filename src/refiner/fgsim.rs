@@ -1,14 +1,15 @@
-//! Fine-grained semantic interaction (trainer `Fgsim`): global
-//! cross-attention over the regions the semantic mask selected, local
-//! deformable attention around each waypoint, and the gate
-//! g = σ(W [Q_c; Q_d]), Q = LN(q + Q_c·g + Q_d·(1 − g)).
+//! Fine-grained semantic interaction (trainer `Fgsim`), in the paper's
+//! order: global cross-attention over the regions the semantic mask
+//! selected gives Q_c; local deformable attention with Q_c as its query
+//! over the masked region features F_R = M ⊙ F_bev around each waypoint
+//! gives Q_d; the gate g = σ(W [Q_c; Q_d]), Q = LN(q + Q_c·g + Q_d·(1 − g)).
 
 use crate::arena::{carve, carve_points};
 use crate::backend::points::{attn_points, AttnPoints};
 use crate::backend::{Activation, Backend, Point};
 use crate::blocks::{load_linear, load_norm, Cx, Mha};
 use crate::config::{
-    bev_point_to_grid, DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_W, NUM_ANCHORS, TRAJ_POSES,
+    bev_point_to_grid, DEFORM_POINTS, D_MODEL, FBEV_H, FBEV_TOKENS, FBEV_W, NUM_ANCHORS, TRAJ_POSES,
 };
 use crate::error::Error;
 use crate::format::join;
@@ -32,6 +33,7 @@ pub(crate) struct FgsimPoints {
     pub gate: Point,
     pub fused: Point,
     pub region_keys: Point,
+    pub masked: Point,
 }
 
 /// Drivable-area FGSIM points.
@@ -46,6 +48,7 @@ pub(crate) const DRIVABLE: FgsimPoints = FgsimPoints {
     gate: Point::FdGate,
     fused: Point::FdFused,
     region_keys: Point::FdRegionKeys,
+    masked: Point::FdMasked,
 };
 
 /// Traffic-participant FGSIM points.
@@ -59,11 +62,13 @@ pub(crate) const AGENTS: FgsimPoints = FgsimPoints {
     gate: Point::FaGate,
     fused: Point::FaFused,
     region_keys: Point::FaRegionKeys,
+    masked: Point::FaMasked,
 };
 
 /// Activation-arena elements of one forward: Q_c, samples, Q_d, the
-/// concatenation, the fused value, and the global attention's temporaries.
-pub(crate) const ACT_NEED: usize = 6 * QD + 2 * QD;
+/// concatenation, the fused value, and the larger of the global
+/// attention's temporaries and F_R.
+pub(crate) const ACT_NEED: usize = 6 * QD + crate::arena::max(2 * QD, D_MODEL * FBEV_TOKENS);
 /// Float-arena elements: offsets, weights, sampling locations, gate.
 pub(crate) const F_NEED: usize = NUM_ANCHORS * (2 * NP + NP + 2 * NP + D_MODEL);
 
@@ -91,7 +96,7 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
 
     /// `q ← FGSIM(q)` for queries `q` (`[20][D]` at `xp`) with waypoints
     /// `pts` (`[20·8]`, metres); `k`, `v` are the regions' projected keys and
-    /// values.
+    /// values, `mask` the module's pooled mask M per F_bev cell.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -103,6 +108,7 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
         k: &[B::Act],
         v: &[B::Act],
         f_bev: &[B::Act],
+        mask: &[f32],
         act: &mut [B::Act],
         f: &mut [f32],
     ) -> Result<(), Error> {
@@ -115,12 +121,18 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
         self.global_attn
             .attend(cx, &p.global, q, xp, k, v, qc, tmp)?;
 
-        // Local: deformable attention around each waypoint (offsets in metres).
+        // Local: deformable attention of Q_c over F_R = M ⊙ F_bev around
+        // each waypoint (offsets in metres). F_R takes the attention's
+        // temporaries, dead now.
+        let (f_r, _) = carve(tmp, D_MODEL * FBEV_TOKENS)?;
+        let fp = cx.p(crate::perception::FBEV_POINT);
+        cx.b.mask_cells(f_bev, fp, mask, f_r, cx.p(p.masked))?;
+        let qcp = p.global.out;
         let (off, rest) = carve(f, NUM_ANCHORS * 2 * NP)?;
         let (aw, rest) = carve(rest, NUM_ANCHORS * NP)?;
         let (locs, rest) = carve_points(rest, NUM_ANCHORS * NP)?;
         let (g, _) = carve(rest, QD)?;
-        cx.linear_to_f32(&self.offsets, q, xp, off, p.offsets)?;
+        cx.linear_to_f32(&self.offsets, qc, qcp, off, p.offsets)?;
         for ((loc, o), &wp) in locs
             .iter_mut()
             .zip(off.as_chunks::<2>().0)
@@ -129,7 +141,7 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
             let (r, c) = bev_point_to_grid(wp[0] + o[0], wp[1] + o[1], FBEV_H, FBEV_W);
             *loc = [r, c];
         }
-        cx.linear_to_f32(&self.weights, q, xp, aw, p.weights)?;
+        cx.linear_to_f32(&self.weights, qc, qcp, aw, p.weights)?;
         softmax_rows_f32(
             RowsShape {
                 rows: NUM_ANCHORS,
@@ -144,8 +156,8 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
             heads: 1,
             points: NP,
         };
-        let (fp, sp) = (cx.p(crate::perception::FBEV_POINT), cx.p(p.sample));
-        cx.b.sample(f_bev, fp, FBEV, ds, &refs, locs, aw, samp, sp)?;
+        let (mp, sp) = (cx.p(p.masked), cx.p(p.sample));
+        cx.b.sample(f_r, mp, FBEV, ds, &refs, locs, aw, samp, sp)?;
         cx.linear(
             &self.deform_out,
             samp,

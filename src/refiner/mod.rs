@@ -297,8 +297,9 @@ impl<'w, B: Backend<'w>> Refiner<'w, B> {
             .forward(cx, q, Point::RefQuery, pts, &perc.f_bev, tmp, f)?;
         let mut xp = Point::BevModNorm;
         let kv = cache.region_k.iter().zip(&cache.region_v);
-        for ((m, p), (&k, &v)) in self.fgsim.iter().zip([&DRIVABLE, &AGENTS]).zip(kv) {
-            m.forward(cx, p, q, xp, pts, k, v, &perc.f_bev, tmp, f)?;
+        let modules = self.fgsim.iter().zip([&DRIVABLE, &AGENTS]);
+        for (((m, p), (&k, &v)), mask) in modules.zip(kv).zip(&perc.region_mask) {
+            m.forward(cx, p, q, xp, pts, k, v, &perc.f_bev, mask, tmp, f)?;
             xp = p.global.norm;
         }
         self.agent_attn

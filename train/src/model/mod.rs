@@ -31,7 +31,9 @@ use init::{ParamInit, Scope};
 use layers::normalise_xy;
 use perception::Perception;
 use proposal::ProposalDecoder;
-use refiner::{gather_tokens, masked_features, region_mask, select_regions, RefineContext, Refiner};
+use refiner::{
+    gather_tokens, masked_features, region_mask, select_regions, RefineContext, Refiner,
+};
 use sample::BevSampler;
 
 /// How the refiner runs.
