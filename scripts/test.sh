@@ -125,6 +125,22 @@ lints() {
   RUSTDOCFLAGS="-D warnings" cargo doc -q --no-deps -p diffrefiner -p diffrefiner-ffi -p diffrefiner-train
 }
 
+isa_levels() {
+  # Every level this host runs gives the pinned int8 hashes; the levels it
+  # cannot run are named (stderr, shown here). Then the environment cap
+  # end to end: the pinned-hash test at the portable level.
+  cargo test -q -p diffrefiner --test int8 pinned_hashes_hold_at_every_isa_level -- --nocapture 2>&1 \
+    | grep -E 'instruction set|WARNING|test result|panicked|FAILED'
+  DIFFREFINER_ISA=portable cargo test -q -p diffrefiner --test int8 int8_output_hashes_are_pinned
+  # A bad level is refused, naming it.
+  if DIFFREFINER_ISA=fast target/debug/diffrefiner-train eval --count 1 >/dev/null 2>target/isa-refused.txt \
+    || ! grep -q 'DIFFREFINER_ISA=fast: unknown' target/isa-refused.txt; then
+    echo "DIFFREFINER_ISA=fast was not refused:" >&2
+    cat target/isa-refused.txt >&2
+    return 1
+  fi
+}
+
 firmware() {
   (cd firmware/cortex-m7 && cargo fmt --check)
   bash scripts/qemu-cortex-m7.sh > target/firmware-cortex-m7.txt
@@ -209,6 +225,7 @@ step "core source uses neither std nor alloc" no_std_source
 step "unsafe inventory (docs/UNSAFE.md) matches the source" unsafe_inventory
 step "clippy (panic-freedom, warnings, deterministic float math), rustfmt, rustdoc" lints
 step "workspace tests" cargo test --workspace
+step "int8 hashes at every instruction-set level this host runs; DIFFREFINER_ISA honoured" isa_levels
 step "ffi: CMake example (test-profile staticlib + C99 control loop)" env PROFILE=test scripts/test-cmake.sh
 step "ffi: C misuse program under valgrind, documented stack needs (release staticlib)" scripts/test-ffi-misuse.sh
 step "firmware: Cortex-M7 under QEMU mps2-an500, hashes = host, panic sites" firmware

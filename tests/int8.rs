@@ -5,6 +5,7 @@
 
 use diffrefiner::config::{EGO_STATUS_LEN, NUM_ANCHORS, RASTER_LEN};
 use diffrefiner::format::{Blob, DType};
+use diffrefiner::kernels::opt::isa::{self, Isa};
 use diffrefiner::{
     plan, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Workspace, WorkspaceOf,
 };
@@ -187,8 +188,28 @@ const DEMO_HASHES: [(&str, u64); 5] = [
     ("straight", 0x0a032038004471f4),
 ];
 
+/// Applies `DIFFREFINER_ISA` once per test binary (the planning tests call
+/// it first): set to a level, the kernels run at most that level.
+fn isa_from_env() -> Isa {
+    static ONCE: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ONCE.get_or_init(|| {
+        let v = std::env::var(isa::ENV_VAR).ok();
+        let level = isa::cap_from_env_value(v.as_deref())
+            .unwrap_or_else(|e| panic!("{}={}: {e}", isa::ENV_VAR, v.as_deref().unwrap_or("")));
+        if let Some(want) = v.as_deref().and_then(Isa::from_name) {
+            assert_eq!(level, want, "{} honoured", isa::ENV_VAR);
+        }
+        eprintln!(
+            "int8 tests run the kernels at instruction set {level} (machine: {})",
+            isa::machine()
+        );
+        level
+    })
+}
+
 #[test]
 fn int8_output_hashes_are_pinned() {
+    isa_from_env();
     let (i8b, refb) = (read("diffrefiner-int8.bin"), read("reference.bin"));
     let m = Model::from_bytes(&i8b).unwrap();
     let mut ws = Box::new(Int8Workspace::new());
@@ -222,8 +243,44 @@ fn int8_output_hashes_are_pinned() {
 /// through the FGSIM masks' probabilities).
 const SEG_ARGMAX_HASH: u64 = 0x817a77e6f06c2c4b;
 
+/// Every instruction-set level this host can run gives the pinned hash of
+/// the 64 reference scenes; the levels of this build it cannot run are
+/// named on stderr (`scripts/test.sh` runs this with `--nocapture`).
+#[test]
+fn pinned_hashes_hold_at_every_isa_level() {
+    isa_from_env();
+    let (i8b, refb) = (read("diffrefiner-int8.bin"), read("reference.bin"));
+    let m = Model::from_bytes(&i8b).unwrap();
+    let mut ws = Box::new(Int8Workspace::new());
+    let inputs = reference_inputs(&refb);
+    let before = isa::cap();
+    let mut ran = Vec::new();
+    for level in Isa::available() {
+        assert_eq!(isa::set_cap(Some(level)), level);
+        let h = combined(&plan_all(&m, &mut ws, &inputs));
+        assert_eq!(h, REFERENCE_HASH, "instruction set {level}");
+        ran.push(level.name());
+    }
+    isa::set_cap(before);
+    eprintln!(
+        "int8 reference hash pinned at instruction sets: {}",
+        ran.join(", ")
+    );
+    let missing: Vec<&str> = Isa::unavailable().map(Isa::name).collect();
+    if missing.is_empty() {
+        eprintln!("every instruction set of this build ran");
+    } else {
+        eprintln!(
+            "WARNING: this host cannot run instruction set(s) {} of this build: NOT tested here",
+            missing.join(", ")
+        );
+    }
+    assert!(!ran.is_empty());
+}
+
 #[test]
 fn int8_seg_argmax_maps_are_pinned() {
+    isa_from_env();
     let (i8b, refb) = (read("diffrefiner-int8.bin"), read("reference.bin"));
     let m = Model::from_bytes(&i8b).unwrap();
     let mut ws = Box::new(Int8Workspace::new());

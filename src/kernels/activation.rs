@@ -103,8 +103,8 @@ pub(crate) fn softmax_row(row: &mut [f32]) {
 pub(crate) fn softmax_row_isa(isa: Isa, row: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    if isa.min(isa::detected()) >= Isa::Avx2 {
-        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+    if isa.min(isa::machine()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
         unsafe { softmax_row_avx2(row) };
         return;
@@ -146,8 +146,8 @@ pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn softmax_rows4<const N: usize>(isa: Isa, x: &mut [[f32; N]; 4], n: usize) {
     #[allow(unsafe_code)]
-    if isa.min(isa::detected()) >= Isa::Avx2 {
-        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+    if isa.min(isa::machine()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
         unsafe { softmax_rows4_avx2(x, n) };
         return;

@@ -85,7 +85,7 @@ pub(crate) fn layer_norm_rows4<const D: usize>(
 }
 
 /// [`layer_norm_rows4`] with the instruction set `isa` (clamped to
-/// [`detected`](super::opt::isa::detected); the tests run every level).
+/// [`machine`](super::opt::isa::machine); the tests run every level).
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn layer_norm_rows4_isa<const D: usize>(
     isa: super::opt::isa::Isa,
@@ -98,8 +98,8 @@ pub(crate) fn layer_norm_rows4_isa<const D: usize>(
     check(shape, D, gamma.len(), beta.len(), D, eps)?;
     let stats = 'stats: {
         #[allow(unsafe_code)]
-        if isa.min(super::opt::isa::detected()) >= super::opt::isa::Isa::Avx2 {
-            // SAFETY: the level is at most `isa::detected()`, which saw
+        if isa.min(super::opt::isa::machine()) >= super::opt::isa::Isa::Avx2 {
+            // SAFETY: the level is at most `isa::machine()`, which saw
             // AVX2 in cpuid (and the OS saving YMM state).
             break 'stats unsafe { x86::stats4(x, eps) };
         }

@@ -16,6 +16,16 @@ use std::hint::black_box;
 use std::time::Duration;
 
 fn benches(c: &mut Criterion) {
+    match diffrefiner_tools::isa_from_env() {
+        Ok(i) => eprintln!(
+            "instruction set: {i} (machine: {})",
+            diffrefiner::kernels::opt::isa::machine()
+        ),
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    }
     let scenes = match common::reference_scenes(1) {
         Ok(s) if !s.is_empty() => s,
         Ok(_) | Err(_) => {

@@ -245,6 +245,10 @@ fn parent(n: usize, only: Option<&str>, explain_spread: bool) -> Result<(), Stri
 }
 
 fn main() {
+    if let Err(e) = diffrefiner_tools::isa_from_env() {
+        eprintln!("error: {e}");
+        std::process::exit(2);
+    }
     let args: Vec<String> = std::env::args().skip(1).collect();
     let value = |flag: &str| {
         args.iter()

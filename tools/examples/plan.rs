@@ -128,6 +128,7 @@ fn median_us(
 }
 
 fn run(args: &Args) -> Result<(), String> {
+    diffrefiner_tools::isa_from_env()?;
     let wpath = args.weights.clone().unwrap_or_else(default_weights);
     let weights = read(&wpath)?;
     let load = Instant::now();

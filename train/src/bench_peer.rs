@@ -21,6 +21,7 @@ use crate::model::cost::network_cost;
 use crate::reference::Reference;
 use anyhow::{ensure, Context};
 use clap::Args;
+use diffrefiner::kernels::opt::isa;
 use diffrefiner::{EgoStatus, Model, PlanOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -191,6 +192,9 @@ pub fn run(args: &BenchPeerArgs) -> anyhow::Result<()> {
             "core_f16_us": core("f16"),
             "core_int8_us": core("int8"),
             "int8_speedup_vs_candle_1t": int8_speedup,
+            // The level the core's kernels ran (DIFFREFINER_ISA caps it).
+            "isa": isa::detected().name(),
+            "isa_machine": isa::machine().name(),
         });
         println!("{out}");
         return Ok(());
@@ -201,6 +205,11 @@ pub fn run(args: &BenchPeerArgs) -> anyhow::Result<()> {
         args.scene,
         args.reference.display(),
         args.runs.max(1)
+    );
+    println!(
+        "core instruction set {} (machine: {}; DIFFREFINER_ISA caps it)",
+        isa::detected(),
+        isa::machine()
     );
     println!("candle f32, 1 thread      {:>9}", fmt(c1m));
     println!("candle f32, {threads} threads     {:>9}", fmt(cnm));

@@ -44,6 +44,15 @@ enum Cmd {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    // Every command that runs the core's kernels honours the cap.
+    let v = std::env::var(diffrefiner::kernels::opt::isa::ENV_VAR).ok();
+    diffrefiner::kernels::opt::isa::cap_from_env_value(v.as_deref()).map_err(|e| {
+        anyhow::anyhow!(
+            "{}={}: {e}",
+            diffrefiner::kernels::opt::isa::ENV_VAR,
+            v.unwrap_or_default()
+        )
+    })?;
     match cli.cmd {
         Cmd::Gen(a) => world::gen::run(&a),
         Cmd::Score(a) => scorer::cli::run(&a),

@@ -70,7 +70,7 @@ pub(crate) struct Args<'a> {
 }
 
 /// [`attention_s8_fast`] with the instruction set `isa` (clamped to
-/// [`isa::detected`]; the tests run every level).
+/// [`isa::machine`]; the tests run every level).
 pub(crate) fn attention_s8_fast_isa(
     isa: Isa,
     a: Args<'_>,
@@ -120,13 +120,13 @@ fn attention_s8_fast_each(
     let scores = scratch.get_mut(..s.nk).ok_or(KernelError::ScratchLen)?;
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    if isa.min(isa::detected()) >= Isa::Avx2 {
+    if isa.min(isa::machine()) >= Isa::Avx2 {
         if dh == DH_MODEL && s.nk <= x86::NK_MAX {
             // SAFETY: as below.
             unsafe { x86::heads16_avx2(a, out, finish) };
             return Ok(());
         }
-        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
         return unsafe { heads_avx2(a, dh, scores, out, finish) };
     }

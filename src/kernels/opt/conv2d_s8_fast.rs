@@ -62,7 +62,7 @@ pub fn conv2d_s8_fast(
 }
 
 /// [`conv2d_s8_fast`] with the instruction set `isa` (clamped to
-/// [`isa::detected`]; the tests run every level).
+/// [`isa::machine`]; the tests run every level).
 #[allow(clippy::too_many_arguments)] // conv2d_s8_fast's arguments + the level
 #[inline(always)]
 pub(crate) fn conv2d_s8_fast_isa(
@@ -77,7 +77,7 @@ pub(crate) fn conv2d_s8_fast_isa(
     y: &mut [i8],
 ) -> Result<(), KernelError> {
     let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
-    let isa = isa.min(isa::detected());
+    let isa = isa.min(isa::machine());
     let (k, stride, pad) = (s.k, s.stride, s.pad);
     let len = mul(d.cin_g, mul(k, k)?)?;
     if len > MAX_DOT_LEN {
@@ -106,7 +106,7 @@ pub(crate) fn conv2d_s8_fast_isa(
         };
         #[allow(unsafe_code)]
         if isa >= Isa::Avx2 {
-            // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2
+            // SAFETY: `isa` is at most `isa::machine()`, which saw AVX2
             // in cpuid (and the OS saving YMM state).
             unsafe { r.run_avx2(isa, y) };
         } else {
@@ -396,7 +396,7 @@ impl RowConv<'_> {
     fn run_avx2(&self, isa: Isa, y: &mut [i8]) {
         #[allow(unsafe_code)]
         if isa >= Isa::AvxVnni {
-            // SAFETY: `isa` is at most `isa::detected()`, which saw
+            // SAFETY: `isa` is at most `isa::machine()`, which saw
             // AVX-VNNI (with AVX2) in cpuid.
             unsafe { self.run_vnni(y) };
         } else {

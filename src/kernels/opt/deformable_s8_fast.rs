@@ -48,7 +48,7 @@ pub fn deformable_s8_fast(
 }
 
 /// [`deformable_s8_fast`] with the instruction set `isa` (clamped to
-/// [`isa::detected`]; the tests run every level) and the output stage
+/// [`isa::machine`]; the tests run every level) and the output stage
 /// `finish(sums, out_row)` (as [`deformable_s8_each`]'s).
 pub(crate) fn deformable_s8_fast_isa(
     isa: Isa,
@@ -59,11 +59,11 @@ pub(crate) fn deformable_s8_fast_isa(
 ) -> Result<(), KernelError> {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    if isa.min(isa::detected()) >= Isa::Avx2 {
+    if isa.min(isa::machine()) >= Isa::Avx2 {
         let scratch_ok = scratch.len() >= crate::kernels::deformable_s8_scratch_len(a.map.c);
         if let (Ok((hw, ch, per_q)), true) = (a.check(out.len()), scratch_ok) {
             if x86::fits(&a.map, hw, ch) {
-                // SAFETY: the level is at most `isa::detected()`, which saw
+                // SAFETY: the level is at most `isa::machine()`, which saw
                 // AVX2 in cpuid (and the OS saving YMM state).
                 unsafe { x86::deform_avx2(&a, hw, ch, per_q, out, finish) };
                 return Ok(());

@@ -9,12 +9,12 @@
 use super::isa::Isa;
 
 /// `x[i] = libm::expf(x[i])` for every element, with the instruction set
-/// `isa` (clamped to [`detected`](super::isa::detected); the tests run every level).
+/// `isa` (clamped to [`machine`](super::isa::machine); the tests run every level).
 pub(crate) fn expf_in_place(isa: Isa, x: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    if isa.min(super::isa::detected()) >= Isa::Avx2 {
-        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+    if isa.min(super::isa::machine()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
         unsafe { x86::expf_avx2(x) };
         return;
@@ -412,7 +412,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     fn check_nonpos(shift: u32) {
-        if crate::kernels::opt::isa::detected() < Isa::Avx2 {
+        if crate::kernels::opt::isa::machine() < Isa::Avx2 {
             return;
         }
         let low = (1u32 << shift) - 1;
@@ -459,6 +459,6 @@ mod tests {
     #[test]
     #[ignore]
     fn exhaustive_equals_libm() {
-        check(crate::kernels::opt::isa::detected(), 0..=u32::MAX);
+        check(crate::kernels::opt::isa::machine(), 0..=u32::MAX);
     }
 }

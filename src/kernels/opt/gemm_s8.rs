@@ -349,7 +349,7 @@ fn block<const R: usize, S: Source>(
 }
 
 /// The blocked product with the instruction set `isa` (clamped to
-/// [`isa::detected`]; the tests run every level): for every block of
+/// [`isa::machine`]; the tests run every level): for every block of
 /// [`COLS`] columns, `fill` makes the block's columns (`len` values each;
 /// columns `j ≥ n_cols` of the last block are never emitted), then every
 /// output channel `o < n_out` gets `emit(o, j0, sums)` with `sums[p] = Σ_i
@@ -398,7 +398,7 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
     if scratch.len() < COLS * len {
         return Err(KernelError::ScratchLen);
     }
-    let isa = isa.min(isa::detected());
+    let isa = isa.min(isa::machine());
     // The byte engines take the whole scratch (the broadcast engine's
     // padded block may need more than `COLS · len`), the others `COLS ·
     // len` (their fills write all of it).
@@ -410,7 +410,7 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
             .raw_zp()
             .filter(|_| x86::raw_fits(len, n_out, n_cols, bytes, F::INTERLEAVE))
         {
-            // SAFETY: `isa` is at most `isa::detected()`, which saw
+            // SAFETY: `isa` is at most `isa::machine()`, which saw
             // AVX2 + AVX-VNNI in cpuid (and the OS saving YMM state).
             #[allow(unsafe_code)]
             return unsafe {
@@ -424,7 +424,7 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     match isa {
-        // SAFETY (all three): `isa` is at most `isa::detected()`, which saw
+        // SAFETY (all three): `isa` is at most `isa::machine()`, which saw
         // the level's features in cpuid (and the OS saving YMM state);
         // SSE2 is part of the x86_64 baseline.
         Isa::AvxVnni => {

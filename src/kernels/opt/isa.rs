@@ -7,6 +7,13 @@
 //! choice changes speed only: every kernel's integer sums are exact, so all
 //! instruction sets give the same bytes (the tests run each available one
 //! against the portable code).
+//!
+//! **The cap.** [`set_cap`] lowers the level every kernel uses (never
+//! above what the machine has), so each level can be tested and
+//! benchmarked on any host: no_std callers call it directly; the std tools
+//! (tests, benches, `diffrefiner-train bench-peer`, the example) read the
+//! environment variable `DIFFREFINER_ISA` = `vnni` | `avx2` | `sse2` |
+//! `portable` through [`cap_from_env_value`].
 
 /// An instruction set level of the micro-kernels, in increasing order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -21,20 +28,131 @@ pub enum Isa {
     AvxVnni,
 }
 
+/// The environment variable the std tools read the cap from.
+pub const ENV_VAR: &str = "DIFFREFINER_ISA";
+
 impl Isa {
-    /// Every level this machine can run, lowest first (tests run each).
+    /// Every level this build has kernels for, lowest first.
+    #[cfg(target_arch = "x86_64")]
+    pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Sse2, Isa::Avx2, Isa::AvxVnni];
+    /// Every level this build has kernels for, lowest first.
+    #[cfg(not(target_arch = "x86_64"))]
+    pub const ALL: &'static [Isa] = &[Isa::Portable];
+
+    /// Every level this machine can run, lowest first (tests run each),
+    /// whatever the cap.
     pub fn available() -> impl Iterator<Item = Isa> {
-        let best = detected();
-        [Isa::Portable, Isa::Sse2, Isa::Avx2, Isa::AvxVnni]
-            .into_iter()
-            .filter(move |&i| i <= best)
+        let best = machine();
+        Isa::ALL.iter().copied().filter(move |&i| i <= best)
+    }
+
+    /// The levels of this build this machine cannot run (tests name them).
+    pub fn unavailable() -> impl Iterator<Item = Isa> {
+        let best = machine();
+        Isa::ALL.iter().copied().filter(move |&i| i > best)
+    }
+
+    /// The level's `DIFFREFINER_ISA` name.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Sse2 => "sse2",
+            Isa::Avx2 => "avx2",
+            Isa::AvxVnni => "vnni",
+        }
+    }
+
+    /// The level of this build named `name` (see [`Isa::name`]).
+    pub fn from_name(name: &str) -> Option<Isa> {
+        Isa::ALL.iter().copied().find(|i| i.name() == name)
     }
 }
 
-/// The best level this machine supports (cached after the first call).
+impl core::fmt::Display for Isa {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Why a `DIFFREFINER_ISA` value was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CapError {
+    /// Not the name of a level of this build (`Isa::ALL`).
+    Unknown,
+    /// A level of this build the machine cannot run (its best is given):
+    /// running below it would test or time a level other than the one asked.
+    NotOnThisMachine(Isa),
+}
+
+impl core::fmt::Display for CapError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            CapError::Unknown => {
+                f.write_str("unknown instruction-set level; this build has:")?;
+                for i in Isa::ALL {
+                    write!(f, " {i}")?;
+                }
+                Ok(())
+            }
+            CapError::NotOnThisMachine(best) => {
+                write!(f, "this machine cannot run it (its best level is {best})")
+            }
+        }
+    }
+}
+
+/// The level every kernel uses: the machine's best ([`machine`]), lowered
+/// by the cap ([`set_cap`]) when one is set.
 #[inline]
 pub fn detected() -> Isa {
+    let m = imp::detected();
+    match cap() {
+        Some(c) if c < m => c,
+        _ => m,
+    }
+}
+
+/// The best level this machine supports (cached after the first call),
+/// whatever the cap.
+#[inline]
+pub fn machine() -> Isa {
     imp::detected()
+}
+
+/// 0: no cap; else `1 + position in Isa::ALL`.
+static CAP: core::sync::atomic::AtomicU8 = core::sync::atomic::AtomicU8::new(0);
+
+/// Caps the level the kernels use at `cap` (`None`: the machine's best) and
+/// returns the level now in use. Outputs are the same bytes at every level:
+/// only speed changes, so changing it while other threads plan is harmless.
+pub fn set_cap(cap: Option<Isa>) -> Isa {
+    let code = cap
+        .and_then(|c| Isa::ALL.iter().position(|&i| i == c))
+        .map_or(0, |p| p as u8 + 1);
+    CAP.store(code, core::sync::atomic::Ordering::Relaxed);
+    detected()
+}
+
+/// The cap set by [`set_cap`], if any.
+pub fn cap() -> Option<Isa> {
+    let c = CAP.load(core::sync::atomic::Ordering::Relaxed);
+    (c as usize)
+        .checked_sub(1)
+        .and_then(|p| Isa::ALL.get(p).copied())
+}
+
+/// Applies a `DIFFREFINER_ISA` value (`None` or empty: unset, no cap) and
+/// returns the level now in use; an unknown level, or one this machine
+/// cannot run, is refused and leaves the cap as it was.
+pub fn cap_from_env_value(value: Option<&str>) -> Result<Isa, CapError> {
+    let Some(v) = value.map(str::trim).filter(|v| !v.is_empty()) else {
+        return Ok(set_cap(None));
+    };
+    let want = Isa::from_name(v).ok_or(CapError::Unknown)?;
+    if want > machine() {
+        return Err(CapError::NotOnThisMachine(machine()));
+    }
+    Ok(set_cap(Some(want)))
 }
 
 /// `f()` compiled with AVX2 where the machine has it, else for the build's
@@ -46,8 +164,8 @@ pub fn detected() -> Isa {
 pub(crate) fn vectorised<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     if detected() >= Isa::Avx2 {
-        // SAFETY: `detected()` saw AVX2 in cpuid (and the OS saving YMM
-        // state).
+        // SAFETY: `detected()` is at most `machine()`, which saw AVX2 in
+        // cpuid (and the OS saving YMM state).
         #[allow(unsafe_code)]
         return unsafe { with_avx2(f) };
     }
@@ -155,12 +273,48 @@ mod tests {
     /// On x86_64 SSE2 is always there; detection is stable across calls.
     #[test]
     fn detection_is_stable_and_sane() {
-        let a = detected();
-        assert_eq!(a, detected());
+        let a = machine();
+        assert_eq!(a, machine());
         assert!(Isa::available().any(|i| i == Isa::Portable));
         assert_eq!(Isa::available().last(), Some(a));
+        assert_eq!(
+            Isa::available().count() + Isa::unavailable().count(),
+            Isa::ALL.len()
+        );
         #[cfg(target_arch = "x86_64")]
         assert!(a >= Isa::Sse2);
+    }
+
+    /// The cap lowers the level in use, never raises it, and names parse
+    /// back. (The only test of this binary that sets the cap: other tests
+    /// read `detected()` for speed only.)
+    #[test]
+    fn the_cap_lowers_the_level_and_names_round_trip() {
+        for &i in Isa::ALL {
+            assert_eq!(Isa::from_name(i.name()), Some(i));
+        }
+        assert_eq!(Isa::from_name("AVX2"), None);
+        let before = cap();
+        for i in Isa::available() {
+            assert_eq!(set_cap(Some(i)), i);
+            assert_eq!(detected(), i);
+            assert_eq!(cap(), Some(i));
+        }
+        for i in Isa::unavailable() {
+            // Capped above the machine: the machine's best.
+            assert_eq!(set_cap(Some(i)), machine());
+            assert_eq!(
+                cap_from_env_value(Some(i.name())),
+                Err(CapError::NotOnThisMachine(machine()))
+            );
+        }
+        assert_eq!(cap_from_env_value(Some("portable")), Ok(Isa::Portable));
+        assert_eq!(cap_from_env_value(Some("fast")), Err(CapError::Unknown));
+        assert_eq!(detected(), Isa::Portable, "a refused value keeps the cap");
+        assert_eq!(cap_from_env_value(Some("")), Ok(machine()));
+        assert_eq!(cap_from_env_value(None), Ok(machine()));
+        assert_eq!(cap(), None);
+        set_cap(before);
     }
 
     // The agreement with std's `is_x86_feature_detected!` is checked in

@@ -36,7 +36,7 @@ pub fn pointwise_row_s8_acc(
 }
 
 /// [`pointwise_row_s8_acc`] with the instruction set `isa` (clamped to
-/// [`isa::detected`]; the tests run every level).
+/// [`isa::machine`]; the tests run every level).
 #[allow(clippy::too_many_arguments)] // pointwise_row_s8_acc's arguments + the level
 pub(crate) fn pointwise_row_s8_acc_isa(
     isa: Isa,

@@ -50,7 +50,7 @@ impl Stage {
 }
 
 /// The stage on one block with the SIMD of `isa` (at most
-/// [`isa::detected`]); equals `ChannelRequant::apply_n`.
+/// [`isa::machine`]); equals `ChannelRequant::apply_n`.
 #[inline(always)]
 pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS] {
     #[cfg(target_arch = "x86_64")]
@@ -59,7 +59,7 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
     if st.mult != i32::MIN {
         // Levels above AVX2 have it too.
         if isa >= Isa::Avx2 {
-            // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
+            // SAFETY: `isa` is at most `isa::machine()`, which saw AVX2 in
             // cpuid (and the OS saving YMM state).
             return unsafe { x86::avx2(st, acc) };
         }
@@ -74,7 +74,7 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
 
 /// [`requant_block`] on the first `acc.len() ≤ COLS` sums of a block
 /// (the rest of the result is padding). `isa` is at most
-/// [`isa::detected`]: the callers read it once per product, not per block.
+/// [`isa::machine`]: the callers read it once per product, not per block.
 #[inline(always)]
 pub(crate) fn requant_padded(isa: Isa, st: &Stage, acc: &[i32]) -> [i8; COLS] {
     // A fixed trip count: a copy of `acc.len()` values is a `memcpy` call.
@@ -105,7 +105,7 @@ pub(crate) fn requant8(isa: Isa, st: &Stage, acc: [i32; 8]) -> [i8; 8] {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     if isa >= Isa::Avx2 {
-        // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
+        // SAFETY: `isa` is at most `isa::machine()`, which saw AVX2 in
         // cpuid (and the OS saving YMM state).
         if let Some(q) = unsafe { x86::avx2_8(&st.decoded(), acc) } {
             return q;
@@ -126,7 +126,7 @@ pub(crate) fn requant16(isa: Isa, st: &Stage, acc: [i32; 16]) -> [i8; 16] {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     if isa >= Isa::Avx2 {
-        // SAFETY: `isa` is at most `isa::detected()`, which saw AVX2 in
+        // SAFETY: `isa` is at most `isa::machine()`, which saw AVX2 in
         // cpuid (and the OS saving YMM state).
         if let Some(q) = unsafe { x86::avx2_16(&st.decoded(), acc) } {
             return q;
@@ -500,7 +500,7 @@ mod tests {
                 assert_eq!(requant16(isa, &st, acc), want, "{isa:?} {st:?} {acc:?}");
             }
             #[cfg(target_arch = "x86_64")]
-            if crate::kernels::opt::isa::detected() >= Isa::Avx2 {
+            if crate::kernels::opt::isa::machine() >= Isa::Avx2 {
                 // SAFETY: the CPU has AVX2 (cpuid, above).
                 #[allow(unsafe_code)]
                 let got = unsafe { x86::avx2_16(&st.decoded(), acc) };

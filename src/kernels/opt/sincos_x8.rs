@@ -9,12 +9,12 @@ use super::isa::Isa;
 
 /// `x[i] = libm::sinf(x[i])` and `cos[i] = libm::cosf(x[i])` for every
 /// `i < min(x.len(), cos.len())` (the rest is left alone), with the
-/// instruction set `isa` (clamped to [`detected`](super::isa::detected)).
+/// instruction set `isa` (clamped to [`machine`](super::isa::machine)).
 pub(crate) fn sincos_in_place(isa: Isa, x: &mut [f32], cos: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
-    if isa.min(super::isa::detected()) >= Isa::Avx2 {
-        // SAFETY: the level is at most `isa::detected()`, which saw AVX2
+    if isa.min(super::isa::machine()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
         unsafe { x86::sincos_avx2(x, cos) };
         return;
@@ -321,6 +321,6 @@ mod tests {
     #[test]
     #[ignore]
     fn exhaustive_equals_libm() {
-        check(crate::kernels::opt::isa::detected(), 0..=u32::MAX);
+        check(crate::kernels::opt::isa::machine(), 0..=u32::MAX);
     }
 }

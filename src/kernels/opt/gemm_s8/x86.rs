@@ -594,7 +594,7 @@ mod tests {
     #[test]
     fn the_broadcast_kernel_equals_the_portable_dot() {
         const L: usize = BCAST_MAX_LEN;
-        if isa::detected() < Isa::AvxVnni {
+        if isa::machine() < Isa::AvxVnni {
             return;
         }
         let mut rng = Rng::new(0xbca5);
