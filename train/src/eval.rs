@@ -283,11 +283,13 @@ pub fn evaluate_scenes(
     Ok(report)
 }
 
-/// `{"variants": {NAME: Summary}, "strata": {STRATUM: {"variants": ...}}}`.
+/// `{"variants": {NAME: Summary}, "strata": {STRATUM: {"variants": ...}},
+/// "signal_scenes": {"variants": ...}}`.
 pub fn to_json(r: &Report) -> anyhow::Result<serde_json::Value> {
     Ok(serde_json::json!({
         "variants": r.variants_json(None)?,
         "strata": r.strata_json(|s| Ok(serde_json::json!({ "variants": r.variants_json(Some(s))? })))?,
+        "signal_scenes": { "variants": r.signal_variants_json()? },
     }))
 }
 

@@ -152,8 +152,15 @@ pub fn to_json(report: &Report) -> anyhow::Result<serde_json::Value> {
     };
     let mut v = flat(None)?;
     let strata = report.strata_json(|s| flat(Some(s)))?;
+    let signal = report
+        .signal_summaries()
+        .first()
+        .filter(|_| report.signal_scenes() > 0)
+        .map(|s| serde_json::to_value(s.1))
+        .transpose()?;
     if let Some(o) = v.as_object_mut() {
         o.insert("strata".into(), strata);
+        o.insert("signal_scenes".into(), signal.into());
     }
     Ok(v)
 }

@@ -19,11 +19,14 @@ pub struct Scored {
     pub selected: Option<usize>,
 }
 
-/// One scene: its name, stratum and a result per variant.
+/// One scene: its name, stratum, whether it has traffic signals, and a
+/// result per variant.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Row {
     pub name: String,
     pub stratum: Stratum,
+    /// The scene has traffic lights (issue 16's TLC bar is over these).
+    pub signal: bool,
     pub results: Vec<Scored>,
 }
 
@@ -54,6 +57,7 @@ impl Report {
         self.rows.push(Row {
             name: scene.name.clone(),
             stratum: Stratum::of(scene),
+            signal: !scene.traffic_lights.is_empty(),
             results,
         });
         Ok(())
@@ -71,11 +75,33 @@ impl Report {
 
     /// Mean metrics of every variant, in variant order.
     pub fn summaries(&self, stratum: Option<Stratum>) -> Vec<(&str, Summary)> {
+        self.summaries_where(|r| stratum.is_none_or(|s| r.stratum == s))
+    }
+
+    /// Mean metrics of every variant over the scenes with traffic signals.
+    pub fn signal_summaries(&self) -> Vec<(&str, Summary)> {
+        self.summaries_where(|r| r.signal)
+    }
+
+    fn summaries_where(&self, keep: impl Fn(&Row) -> bool) -> Vec<(&str, Summary)> {
         self.variants
             .iter()
             .enumerate()
-            .map(|(v, n)| (n.as_str(), Summary::of(&self.metrics(v, stratum))))
+            .map(|(v, n)| {
+                let m: Vec<Metrics> = self
+                    .rows
+                    .iter()
+                    .filter(|r| keep(r))
+                    .filter_map(|r| r.results.get(v).map(|x| x.metrics))
+                    .collect();
+                (n.as_str(), Summary::of(&m))
+            })
             .collect()
+    }
+
+    /// Number of scenes with traffic signals.
+    pub fn signal_scenes(&self) -> usize {
+        self.rows.iter().filter(|r| r.signal).count()
     }
 
     /// The strata that hold at least one scene, in [`Stratum::ALL`] order.
@@ -88,11 +114,12 @@ impl Report {
 
     /// `{NAME: Summary}` of every variant.
     pub fn variants_json(&self, stratum: Option<Stratum>) -> anyhow::Result<serde_json::Value> {
-        let mut m = serde_json::Map::new();
-        for (n, s) in self.summaries(stratum) {
-            m.insert(n.to_string(), serde_json::to_value(s)?);
-        }
-        Ok(serde_json::Value::Object(m))
+        summaries_json(self.summaries(stratum))
+    }
+
+    /// `{NAME: Summary}` of every variant over the scenes with signals.
+    pub fn signal_variants_json(&self) -> anyhow::Result<serde_json::Value> {
+        summaries_json(self.signal_summaries())
     }
 
     /// `{STRATUM: f(stratum)}` over the non-empty strata.
@@ -122,6 +149,7 @@ impl Report {
         Ok(serde_json::json!({
             "name": row.name,
             "stratum": row.stratum.name(),
+            "signal": row.signal,
             "variants": vars,
         }))
     }
@@ -140,17 +168,23 @@ impl Report {
     }
 
     /// One table (a row per variant, a column per metric) overall, then one
-    /// per non-empty stratum.
+    /// per non-empty stratum, then one over the scenes with signals.
     pub fn print_tables(&self) {
         let strata = self.strata();
-        let sections = std::iter::once(None).chain(strata.into_iter().map(Some));
-        for stratum in sections {
-            let s = self.summaries(stratum);
-            let n = s.first().map_or(0, |x| x.1.scenes);
-            match stratum {
-                None => println!("all scenes ({n})"),
-                Some(st) => println!("\nstratum {} ({n} scenes)", st.name()),
-            }
+        let mut sections: Vec<(String, Vec<(&str, Summary)>)> = Vec::new();
+        let all = self.summaries(None);
+        let count = |s: &[(&str, Summary)]| s.first().map_or(0, |x| x.1.scenes);
+        sections.push((format!("all scenes ({})", count(&all)), all));
+        for st in strata {
+            let s = self.summaries(Some(st));
+            sections.push((format!("\nstratum {} ({} scenes)", st.name(), count(&s)), s));
+        }
+        if self.signal_scenes() > 0 {
+            let s = self.signal_summaries();
+            sections.push((format!("\nscenes with traffic signals ({})", count(&s)), s));
+        }
+        for (title, s) in sections {
+            println!("{title}");
             print!("{:<14}", "variant");
             for name in METRIC_NAMES {
                 print!(" {name:>6}");
@@ -165,6 +199,15 @@ impl Report {
             }
         }
     }
+}
+
+/// `{NAME: Summary}` of `s`.
+fn summaries_json(s: Vec<(&str, Summary)>) -> anyhow::Result<serde_json::Value> {
+    let mut m = serde_json::Map::new();
+    for (n, v) in s {
+        m.insert(n.to_string(), serde_json::to_value(v)?);
+    }
+    Ok(serde_json::Value::Object(m))
 }
 
 /// A progress bar on stderr (`{msg} [bar] pos/len elapsed eta`).
@@ -223,5 +266,25 @@ mod tests {
         assert_eq!(line["variants"]["expert"]["selected"], 3);
         assert!(line["variants"]["cv"]["selected"].is_null());
         assert_eq!(line["variants"]["cv"].as_object().unwrap().len(), 11);
+        assert_eq!(line["signal"], false);
+        assert_eq!(r.signal_scenes(), 0);
+        assert_eq!(r.signal_summaries()[0].1.scenes, 0);
+        // A scene with a traffic light counts in the signal subset only.
+        let mut lit = moving.clone();
+        lit.traffic_lights = vec![fixtures::red_light(1, (30.0, 31.0), (-2.0, 2.0))];
+        assert!(!lit.traffic_lights.is_empty());
+        let res = vec![
+            Scored {
+                metrics: score_scene(&lit, &mut planners::cv),
+                selected: None,
+            };
+            2
+        ];
+        r.push(&lit, res).unwrap();
+        assert_eq!(r.signal_scenes(), 1);
+        let sig = r.signal_summaries();
+        assert_eq!(sig[0].1, Summary::of(&[r.rows[3].results[0].metrics]));
+        assert_eq!(r.signal_variants_json().unwrap()["cv"]["scenes"], 1);
+        assert_eq!(r.row_json(&r.rows[3]).unwrap()["signal"], true);
     }
 }
