@@ -4,7 +4,7 @@
 #[cfg(all(target_arch = "x86_64", not(miri)))]
 #[test]
 fn detection_agrees_with_std() {
-    use diffrefiner::kernels::opt::isa::{detected, Isa};
+    use diffrefiner::kernels::opt::isa::{machine, Isa};
     let want = if !std::is_x86_feature_detected!("avx2") {
         Isa::Sse2
     } else if std::is_x86_feature_detected!("avxvnni") {
@@ -12,5 +12,5 @@ fn detection_agrees_with_std() {
     } else {
         Isa::Avx2
     };
-    assert_eq!(detected(), want);
+    assert_eq!(machine(), want);
 }
