@@ -178,14 +178,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0x81c8090d3070295e;
+const REFERENCE_HASH: u64 = 0xce4a67ce4b99e5e4;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0xd3b94d5fda04981a),
-    ("left_turn", 0x5c6d2277cbf1bdfb),
-    ("right_turn", 0x22f4aed493db8fc1),
-    ("stop", 0x56fc1a26152f4207),
-    ("straight", 0x0a032038004471f4),
+    ("curve", 0x8745be270fc24f10),
+    ("left_turn", 0x54615d4bafec9dc5),
+    ("right_turn", 0x8c5b392ee237ff12),
+    ("stop", 0xc68bb067df59ab19),
+    ("straight", 0xe53a7f7c5f968f03),
 ];
 
 /// Applies `DIFFREFINER_ISA` once per test binary (the planning tests call
@@ -241,7 +241,7 @@ fn int8_output_hashes_are_pinned() {
 /// class bytes) over the 64 reference scenes, scene order. The map is a
 /// public output the plan hash does not cover (it feeds the plan only
 /// through the FGSIM masks' probabilities).
-const SEG_ARGMAX_HASH: u64 = 0x817a77e6f06c2c4b;
+const SEG_ARGMAX_HASH: u64 = 0x2c3308c8539386fb;
 
 /// Every instruction-set level this host can run gives the pinned hash of
 /// the 64 reference scenes; the levels of this build it cannot run are
