@@ -107,7 +107,7 @@ fn score_json_has_the_documented_keys_and_the_expert_wins() {
         let mut got: Vec<_> = obj.keys().map(String::as_str).collect();
         got.sort();
         let mut want = keys.to_vec();
-        want.push("strata");
+        want.extend(["strata", "signal_scenes"]);
         want.sort();
         assert_eq!(got, want);
         // The same summary per non-empty stratum; the strata partition the scenes.
@@ -119,6 +119,13 @@ fn score_json_has_the_documented_keys_and_the_expert_wins() {
         }
         assert_eq!(total, 60);
         assert_eq!(obj["scenes"].as_u64(), Some(60));
+        // The signal scenes' summary: null when none, else the same keys.
+        let sig = &obj["signal_scenes"];
+        if !sig.is_null() {
+            assert_eq!(sig.as_object().unwrap().len(), keys.len());
+            let n = sig["scenes"].as_u64().unwrap();
+            assert!(n > 0 && n <= 60, "{n}");
+        }
         for k in &keys[1..] {
             let x = obj[*k].as_f64().unwrap();
             assert!((0.0..=1.0).contains(&x), "{planner} {k} = {x}");
@@ -405,6 +412,18 @@ fn scene_files_and_plan_files_score_as_the_split() {
     let int8 = &split["variants"]["int8_refined_1"];
     let mut flat = scored.clone();
     let strata = flat.as_object_mut().unwrap().remove("strata").unwrap();
+    // Signal scenes: score's summary (null without any) = eval's.
+    let signal = flat
+        .as_object_mut()
+        .unwrap()
+        .remove("signal_scenes")
+        .unwrap();
+    let eval_signal = &split["signal_scenes"]["variants"]["int8_refined_1"];
+    if eval_signal["scenes"] == 0 {
+        assert!(signal.is_null(), "{signal}");
+    } else {
+        assert_eq!(&signal, eval_signal);
+    }
     assert_eq!(&flat, int8);
     for (name, s) in split["strata"].as_object().unwrap() {
         assert_eq!(strata[name], s["variants"]["int8_refined_1"], "{name}");
