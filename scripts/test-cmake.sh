@@ -11,8 +11,10 @@ cmake --build "$build"
 for weights in weights/diffrefiner-f32.bin weights/diffrefiner-int8.bin; do
   out="$("$build/control_loop" "$weights" weights/demo)"
   echo "$weights:"
-  echo "$out" | head -4
-  test "$(echo "$out" | grep -c '^tick .* status 0 (ok) flags 0 ')" -eq 20
-  echo "$out" | grep -q '^tick 20 .* status 7 .* flags 1 '
+  # Here-strings, not `echo | …`: under pipefail, `head` or `grep -q`
+  # closing the pipe early killed echo with SIGPIPE (status 141), at random.
+  head -4 <<<"$out"
+  test "$(grep -c '^tick .* status 0 (ok) flags 0 ' <<<"$out")" -eq 20
+  grep -q '^tick 20 .* status 7 .* flags 1 ' <<<"$out"
 done
 echo "cmake example: ok"
