@@ -29,6 +29,12 @@ use diffrefiner::config::{
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LossWeights {
     pub reg: f64,
+    /// Weight, inside the regression term, of the L1 of the winner's second
+    /// differences (its acceleration profile, the ego origin prepended)
+    /// against the expert's: the position L1 alone lets a plan reach the
+    /// expert's points with a different speed profile, which the tracker
+    /// turns into jerk that the next frame's plan does not repeat (EC).
+    pub kinematic: f64,
     pub cls: f64,
     pub proposal: f64,
     pub refine: f64,
@@ -41,6 +47,7 @@ impl Default for LossWeights {
     fn default() -> Self {
         Self {
             reg: 8.0,
+            kinematic: KINEMATIC_WEIGHT,
             cls: 10.0,
             proposal: 12.0,
             refine: 12.0,
@@ -50,6 +57,9 @@ impl Default for LossWeights {
         }
     }
 }
+
+/// [`LossWeights::kinematic`]'s default.
+pub const KINEMATIC_WEIGHT: f64 = 2.0;
 
 /// Ground truth of a batch.
 pub struct Targets<'a> {
@@ -117,12 +127,38 @@ fn focal(x: &Tensor, t: &Tensor) -> Result<Tensor> {
     bce_logits(x, t)? * p_t.affine(-1.0, 1.0)?.sqr()? * alpha
 }
 
-/// One planning stage: (L1 of the winner, focal of the scores).
-fn stage(traj: &Tensor, scores: &Tensor, win: &[usize], gt: &Tensor) -> Result<(Tensor, Tensor)> {
+/// Second differences of the xy of `traj` [B, 8, ≥2] with the ego origin
+/// prepended: [B, 7, 2] (pose i+1 − 2·pose i + pose i−1, pose 0 the origin;
+/// the first difference at the origin is the first pose, already in the L1).
+pub fn second_differences(traj: &Tensor) -> Result<Tensor> {
+    let (b, n, _) = traj.dims3()?;
+    let xy = traj.narrow(D::Minus1, 0, 2)?;
+    let xy = Tensor::cat(
+        &[&Tensor::zeros((b, 1, 2), xy.dtype(), xy.device())?, &xy],
+        1,
+    )?;
+    let a = xy.narrow(1, 2, n - 1)?;
+    let m = xy.narrow(1, 1, n - 1)?;
+    let c = xy.narrow(1, 0, n - 1)?;
+    (a - (m * 2.0)?)? + c
+}
+
+/// One planning stage: (L1 of the winner + `kinematic` × L1 of its second
+/// differences, focal of the scores).
+fn stage(
+    traj: &Tensor,
+    scores: &Tensor,
+    win: &[usize],
+    gt: &Tensor,
+    kinematic: f64,
+) -> Result<(Tensor, Tensor)> {
     let (b, k) = scores.dims2()?;
     let oh = one_hot(win, k, scores.device())?;
     let sel = traj.broadcast_mul(&oh.reshape((b, k, 1, 1))?)?.sum(1)?; // [B, 8, 3]
-    let reg = (sel - gt)?.abs()?.mean_all()?;
+    let kin = (second_differences(&sel)? - second_differences(gt)?)?
+        .abs()?
+        .mean_all()?;
+    let reg = ((sel - gt)?.abs()?.mean_all()? + (kin * kinematic)?)?;
     let cls = (focal(scores, &oh)?.sum_all()? / b as f64)?;
     Ok((reg, cls))
 }
@@ -173,6 +209,7 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
         &out.proposal_scores,
         &winners(&anchors_b, t.traj)?,
         t.traj,
+        w.kinematic,
     )?;
     // Refinement: the mean over the refiner passes the forward ran (one in
     // stage 2, the unrolled DDIM chain in stage 3), all with the winner
@@ -186,7 +223,7 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
         Tensor::zeros((), candle_core::DType::F32, dev)?,
     );
     for (traj, scores) in &out.passes {
-        let (reg, cls) = stage(traj, scores, &r_win, t.traj)?;
+        let (reg, cls) = stage(traj, scores, &r_win, t.traj, w.kinematic)?;
         r_reg = (r_reg + reg)?;
         r_cls = (r_cls + cls)?;
     }
@@ -258,4 +295,24 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
         agent_cls,
         agent_box,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn second_differences_are_the_acceleration_profile() {
+        // x = t² (constant acceleration from rest at the origin, t in poses):
+        // every second difference is 2; y = 3·t: all 0.
+        let v: Vec<f32> = (1..=8)
+            .flat_map(|i| [(i * i) as f32, 3.0 * i as f32, 0.0])
+            .collect();
+        let t = Tensor::from_vec(v, (1, 8, 3), &candle_core::Device::Cpu).unwrap();
+        let d = second_differences(&t).unwrap().to_vec3::<f32>().unwrap();
+        assert_eq!(d[0].len(), 7);
+        for p in &d[0] {
+            assert_eq!(p, &vec![2.0, 0.0]);
+        }
+    }
 }
