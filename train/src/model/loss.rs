@@ -29,11 +29,14 @@ use diffrefiner::config::{
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LossWeights {
     pub reg: f64,
-    /// Weight, inside the regression term, of the L1 of the winner's second
-    /// differences (its acceleration profile, the ego origin prepended)
-    /// against the expert's: the position L1 alone lets a plan reach the
-    /// expert's points with a different speed profile, which the tracker
-    /// turns into jerk that the next frame's plan does not repeat (EC).
+    /// Weight, inside the proposal regression term, of the L1 of the
+    /// winner's second differences (its acceleration profile, the ego origin
+    /// prepended) against the expert's: the position L1 alone lets a plan
+    /// reach the expert's points with a different speed profile, which the
+    /// tracker turns into jerk that the next frame's plan does not repeat
+    /// (EC). Not on the refiner's passes: in stage 2 they start from noised
+    /// proposals whose second differences its smooth correction cannot
+    /// cancel (the term was 10× the position L1 there).
     pub kinematic: f64,
     pub cls: f64,
     pub proposal: f64,
@@ -223,7 +226,7 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
         Tensor::zeros((), candle_core::DType::F32, dev)?,
     );
     for (traj, scores) in &out.passes {
-        let (reg, cls) = stage(traj, scores, &r_win, t.traj, w.kinematic)?;
+        let (reg, cls) = stage(traj, scores, &r_win, t.traj, 0.0)?;
         r_reg = (r_reg + reg)?;
         r_cls = (r_cls + cls)?;
     }
