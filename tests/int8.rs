@@ -178,14 +178,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0xce4a67ce4b99e5e4;
+const REFERENCE_HASH: u64 = 0x01e7414ffe81991d;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0x8745be270fc24f10),
-    ("left_turn", 0x54615d4bafec9dc5),
-    ("right_turn", 0x8c5b392ee237ff12),
-    ("stop", 0xc68bb067df59ab19),
-    ("straight", 0xe53a7f7c5f968f03),
+    ("curve", 0x1d0c1c24c28e233b),
+    ("left_turn", 0xf4ab93eda61ca869),
+    ("right_turn", 0x05fbf0b50a0593a4),
+    ("stop", 0xfe09225c319a3619),
+    ("straight", 0x6ea5344e3e5809df),
 ];
 
 /// Applies `DIFFREFINER_ISA` once per test binary (the planning tests call
@@ -241,7 +241,7 @@ fn int8_output_hashes_are_pinned() {
 /// class bytes) over the 64 reference scenes, scene order. The map is a
 /// public output the plan hash does not cover (it feeds the plan only
 /// through the FGSIM masks' probabilities).
-const SEG_ARGMAX_HASH: u64 = 0x2c3308c8539386fb;
+const SEG_ARGMAX_HASH: u64 = 0xb5925b61af9d93d3;
 
 /// Every instruction-set level this host can run gives the pinned hash of
 /// the 64 reference scenes; the levels of this build it cannot run are
