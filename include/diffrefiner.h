@@ -165,7 +165,8 @@ typedef struct {
 #define DR_ERR_STAGE_ORDER 13
 
 // The network produced a non-finite or out-of-range plan (the core's
-// output guard, `Plan::check`; only possible with pathological weights);
+// output guard, `Plan::check`: pathological weights, or rarely a raster
+// unlike any the model was trained on);
 // the output holds the fallback.
 #define DR_ERR_NON_FINITE_OUTPUT 14
 

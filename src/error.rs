@@ -56,8 +56,10 @@ pub enum Error {
     },
     /// The network's plan is not finite or leaves the documented output
     /// ranges ([`crate::Plan::check`]: poses within 8 m of the BEV grid,
-    /// headings in [−π, π], finite scores) — only pathological weights get
-    /// here; the plan is withheld (the C API returns its braking fallback).
+    /// headings in [−π, π], finite scores) — pathological weights, or an
+    /// input far from any the model was trained on (a raster of random
+    /// bytes) sending an unbounded head's candidate out; the plan is
+    /// withheld (the C API returns its braking fallback).
     OutputOutOfRange {
         /// The first offending candidate (its pose or score), or the
         /// out-of-range `selected` index.

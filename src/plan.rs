@@ -78,8 +78,10 @@ impl Plan {
     /// every pose inside [`PLAN_X_RANGE`], [`PLAN_Y_RANGE`],
     /// [`PLAN_HEADING_RANGE`] (which also excludes NaN), every score finite,
     /// `selected` < 20 and `steps` in 1..=5; else
-    /// [`Error::OutputOutOfRange`] naming the first bad candidate. Only
-    /// pathological weights (valid CRCs, absurd values) get here.
+    /// [`Error::OutputOutOfRange`] naming the first bad candidate. Pathological
+    /// weights (valid CRCs, absurd values) get here, and so, rarely, does
+    /// an input unlike any the model was trained on (a random-byte raster
+    /// can push one candidate's lateral offset past 40 m).
     pub fn check(&self) -> Result<(), Error> {
         let within = |v: f32, r: [f32; 2]| r[0] <= v && v <= r[1];
         for (i, (t, s)) in self.candidates.iter().zip(&self.scores).enumerate() {

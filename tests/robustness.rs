@@ -3,7 +3,7 @@
 //! inside the documented ranges (docs/RUNTIME.md, "Output ranges").
 
 use diffrefiner::backend::ActElem;
-use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, RASTER_LEN};
+use diffrefiner::config::{BEV_X_MAX, BEV_X_MIN, BEV_Y_MAX, BEV_Y_MIN, NUM_ANCHORS, RASTER_LEN};
 use diffrefiner::format::{Blob, FormatError, HEADER_LEN};
 use diffrefiner::{
     plan, Command, EgoStatus, Error, Int8Workspace, Model, PlanOptions, Signal, SignalState,
@@ -12,7 +12,7 @@ use diffrefiner::{
 use std::path::Path;
 
 mod common;
-use common::{aligned, bytemuck_bytes, view, Rng};
+use common::{aligned, bytemuck_bytes, demo_raster, view, Rng};
 
 /// The weights the corruption test attacks: the shipped int8 blob (the
 /// embedded product). It is committed: a missing file fails the test rather
@@ -205,6 +205,13 @@ fn hostile<A: ActElem>(
                 errors += 1;
                 assert!(ego.validate().is_err());
             }
+            // A valid request whose noise raster sent a candidate out of
+            // range: the guard's refusal (see the valid cases below).
+            Err(Error::OutputOutOfRange { candidate }) => {
+                errors += 1;
+                assert!(ego.validate().is_ok() && (1..=5).contains(&steps));
+                assert!(candidate < NUM_ANCHORS);
+            }
             Err(e) => panic!("{name} case {case}: unexpected {e}"),
         }
         // Wrong raster lengths.
@@ -214,9 +221,20 @@ fn hostile<A: ActElem>(
             Err(Error::RasterLength { .. } | Error::Ego(_))
         ));
     }
-    // Valid ego at the edges of its range, random rasters: always a plan.
-    for case in 0..24 {
-        let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
+    // Valid ego at the edges of its range. On the shipped demo scenes'
+    // rasters (what a sensor pipeline gives) always a plan in range; on
+    // random-byte rasters, far from anything the model was trained on, a
+    // plan in range or the output guard's refusal (a candidate the
+    // unbounded heads sent out of range), nothing else.
+    let demo = ["straight", "curve", "left_turn", "right_turn", "stop"].map(demo_raster);
+    let mut refused = 0;
+    for case in 0..48 {
+        let real = case < 24;
+        let raster: Vec<u8> = if real {
+            demo[case % demo.len()].clone()
+        } else {
+            (0..RASTER_LEN).map(|_| rng.next() as u8).collect()
+        };
         let v = [0.0, 0.1, 15.0, 20.0][case % 4];
         let ego = EgoStatus {
             velocity: [v, [0.0, -2.0, 2.0][case % 3]],
@@ -227,17 +245,25 @@ fn hostile<A: ActElem>(
                 stop_distance_m: [-10.0, 0.0, 80.0, 1000.0][case % 4],
             },
         };
-        if ego.validate().is_err() {
-            continue;
-        }
+        assert!(ego.validate().is_ok(), "{ego:?} is meant to be valid");
         let opts = PlanOptions {
             ddim_steps: 1 + case % 5,
         };
-        let p = plan(model, ws, &raster, &ego, &opts)
-            .unwrap_or_else(|e| panic!("{name}: valid input refused: {e}"));
-        plans += 1;
-        assert_in_range(&p, &format!("{name} valid case {case}"));
+        match plan(model, ws, &raster, &ego, &opts) {
+            Ok(p) => {
+                plans += 1;
+                assert_in_range(&p, &format!("{name} valid case {case}"));
+            }
+            Err(Error::OutputOutOfRange { candidate }) if !real => {
+                refused += 1;
+                assert!(candidate < NUM_ANCHORS, "{name}: candidate {candidate}");
+            }
+            Err(e) => panic!("{name} valid case {case} (demo raster: {real}): refused: {e}"),
+        }
     }
+    println!(
+        "{name}: {refused} of 24 valid egos on random-byte rasters refused by the output guard"
+    );
     (plans, errors)
 }
 

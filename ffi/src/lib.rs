@@ -92,7 +92,8 @@ pub const DR_ERR_INIT_FAILED: dr_status = 12;
 /// (`dr_proposal` before `dr_perception`, `dr_refine` before `dr_proposal`).
 pub const DR_ERR_STAGE_ORDER: dr_status = 13;
 /// The network produced a non-finite or out-of-range plan (the core's
-/// output guard, `Plan::check`; only possible with pathological weights);
+/// output guard, `Plan::check`: pathological weights, or rarely a raster
+/// unlike any the model was trained on);
 /// the output holds the fallback.
 pub const DR_ERR_NON_FINITE_OUTPUT: dr_status = 14;
 /// A scene input blob (`dr_scene_from_blob`) is invalid.

@@ -32,6 +32,16 @@ pub fn weights(name: &str) -> Vec<u8> {
     std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// The sensor raster of the shipped demo scene `weights/demo/NAME.bin`.
+pub fn demo_raster(name: &str) -> Vec<u8> {
+    let b = weights(&format!("demo/{name}.bin"));
+    let blob = Blob::parse(&b).unwrap_or_else(|e| panic!("demo/{name}.bin: {e}"));
+    let raster = blob
+        .tensor("raster")
+        .unwrap_or_else(|e| panic!("demo/{name}.bin: {e}"));
+    raster.bytes().to_vec()
+}
+
 /// 16-byte aligned copy (the blob's tensors are read in place).
 pub fn aligned(bytes: &[u8]) -> Vec<u128> {
     let mut v = vec![0u128; bytes.len().div_ceil(16)];
