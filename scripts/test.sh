@@ -154,8 +154,18 @@ firmware() {
 }
 
 aarch64() {
-  # Every core test, in lane B's own target directory.
-  CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh
+  # Every core test, in lane B's own target directory, but two of
+  # tests/int8.rs that repeat, under emulation, what is already shown here:
+  # aarch64 has one instruction-set level (portable), whose hash
+  # int8_output_hashes_are_pinned checks; and the f32/f16/int8 agreement is a
+  # property of the weights, computed on x86-64 (lane A) from outputs whose
+  # bits aarch64 is shown to share (int8 pinned hashes, f32 reference test).
+  # With them the int8 test binary took 520 s under qemu-aarch64 (the
+  # fresh-clone run of b3f6cc9), most of lane B.
+  echo "aarch64: skipped (covered, see scripts/test.sh): pinned_hashes_hold_at_every_isa_level, int8_and_f16_agree_with_f32_on_the_reference_scenes"
+  CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh -- \
+    --skip pinned_hashes_hold_at_every_isa_level \
+    --skip int8_and_f16_agree_with_f32_on_the_reference_scenes
 }
 
 aarch64_firmware_hashes() {
