@@ -103,8 +103,9 @@ pub const NORM_Y_RANGE: f32 = 46.0;
 
 /// Agent (detection) queries of the perception decoder.
 pub const NUM_AGENT_QUERIES: usize = 16;
-/// Detection classes predicted per agent query.
-pub const NUM_AGENT_CLASSES: usize = 2;
+/// Detection classes predicted per agent query (`types::AgentClass`:
+/// vehicle, pedestrian, bicycle).
+pub const NUM_AGENT_CLASSES: usize = 3;
 /// Box extent of agent detections: |x|, |y| ≤ this (DiffusionDrive: tanh·32).
 pub const AGENT_XY_RANGE: f32 = 32.0;
 

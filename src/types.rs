@@ -307,16 +307,21 @@ pub enum AgentClass {
     Vehicle = 0,
     /// A pedestrian.
     Pedestrian = 1,
+    /// A bicycle and its rider (a vulnerable road user on the carriageway).
+    Bicycle = 2,
 }
 
 impl AgentClass {
+    /// Every class in logit order.
+    pub const ALL: [AgentClass; crate::config::NUM_AGENT_CLASSES] = [
+        AgentClass::Vehicle,
+        AgentClass::Pedestrian,
+        AgentClass::Bicycle,
+    ];
+
     /// The class with index `i`.
     pub fn from_index(i: usize) -> Result<Self, TypeError> {
-        match i {
-            0 => Ok(AgentClass::Vehicle),
-            1 => Ok(AgentClass::Pedestrian),
-            _ => Err(TypeError::ClassOutOfRange),
-        }
+        Self::ALL.get(i).copied().ok_or(TypeError::ClassOutOfRange)
     }
 }
 
@@ -540,7 +545,11 @@ mod tests {
             assert_eq!(*c as usize, i);
         }
         assert!(SemanticClass::from_index(7).is_err());
+        for (i, c) in AgentClass::ALL.iter().enumerate() {
+            assert_eq!(AgentClass::from_index(i), Ok(*c));
+            assert_eq!(*c as usize, i);
+        }
         assert_eq!(AgentClass::from_index(1), Ok(AgentClass::Pedestrian));
-        assert!(AgentClass::from_index(2).is_err());
+        assert!(AgentClass::from_index(3).is_err());
     }
 }

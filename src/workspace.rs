@@ -17,7 +17,7 @@ use crate::config::{
     AGENT_BOX_LEN, D_MODEL, FBEV_TOKENS, FGSIM_REGIONS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES,
     NUM_ANCHORS, SEG_H, SEG_W, TRAJ_POSES,
 };
-use crate::perception::Perceived;
+use crate::perception::{argmax, Perceived};
 use crate::proposal::Proposed;
 use crate::types::{Agent, AgentClass, Pose, Trajectory};
 
@@ -132,11 +132,8 @@ impl<A: ActElem> WorkspaceOf<A> {
         let mut out = [Agent::default(); NUM_AGENT_QUERIES];
         for ((a, b), l) in out.iter_mut().zip(&p.agent_boxes).zip(&p.agent_logits) {
             let [x, y, heading, length, width] = *b;
-            let class = if l[1] > l[0] {
-                AgentClass::Pedestrian
-            } else {
-                AgentClass::Vehicle
-            };
+            // The most likely class, first on ties (the trainer's argmax).
+            let class = AgentClass::from_index(argmax(l)).unwrap_or(AgentClass::Vehicle);
             *a = Agent {
                 x,
                 y,

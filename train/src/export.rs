@@ -414,14 +414,16 @@ fn demo_kind(scene: &Scene) -> Option<&'static str> {
     let end_speed =
         crate::geom::dist([last.x, last.y], [e[TRAJ_POSES - 2].x, e[TRAJ_POSES - 2].y]) / TRAJ_DT;
     // Stopping behind a road user: ego was moving, the expert ends (almost)
-    // stopped, a vehicle or pedestrian is just ahead of the stop at 4 s and
+    // stopped, a road user is just ahead of the stop at 4 s and
     // no light turns red.
     let blocker = scene.agents.iter().any(|a| {
         let Some(s) = a.states.last() else {
             return false;
         };
-        matches!(a.kind, AgentKind::Vehicle | AgentKind::Pedestrian)
-            && s.x > last.x
+        matches!(
+            a.kind,
+            AgentKind::Vehicle | AgentKind::Pedestrian | AgentKind::Bicycle
+        ) && s.x > last.x
             && s.x < last.x + 12.0
             && (s.y - last.y).abs() < 1.8
     });

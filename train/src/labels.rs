@@ -264,6 +264,9 @@ pub fn semantic_map(scene: &Scene) -> Vec<u8> {
         (AgentKind::StaticObject, SemanticClass::StaticObject),
         (AgentKind::Vehicle, SemanticClass::Vehicle),
         (AgentKind::Pedestrian, SemanticClass::Pedestrian),
+        // Transfuser's seven classes have none for cyclists: they are painted
+        // with the other vulnerable road users.
+        (AgentKind::Bicycle, SemanticClass::Pedestrian),
     ] {
         for obb in scene
             .agents
@@ -277,7 +280,7 @@ pub fn semantic_map(scene: &Scene) -> Vec<u8> {
     map
 }
 
-/// Agent boxes (vehicles and pedestrians) whose centre lies within the BEV at
+/// Agent boxes (vehicles, pedestrians, bicycles) whose centre lies within the BEV at
 /// t = 0, nearest to the ego first, at most `NUM_AGENT_QUERIES`.
 pub fn agent_boxes(scene: &Scene) -> Vec<AgentBox> {
     let mut boxes: Vec<(f32, u32, AgentBox)> = scene
@@ -287,6 +290,7 @@ pub fn agent_boxes(scene: &Scene) -> Vec<AgentBox> {
             let class = match a.kind {
                 AgentKind::Vehicle => AgentClass::Vehicle,
                 AgentKind::Pedestrian => AgentClass::Pedestrian,
+                AgentKind::Bicycle => AgentClass::Bicycle,
                 AgentKind::StaticObject => return None,
             };
             let s = a.states.first()?;

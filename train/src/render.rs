@@ -126,9 +126,10 @@ pub const CLASS_RGB: [[u8; 3]; 7] = [
     [250, 70, 70],   // pedestrian
 ];
 
-const AGENT_RGB: [(AgentKind, [u8; 3]); 3] = [
+const AGENT_RGB: [(AgentKind, [u8; 3]); 4] = [
     (AgentKind::Vehicle, [60, 110, 240]),
     (AgentKind::Pedestrian, [250, 70, 70]),
+    (AgentKind::Bicycle, [40, 200, 90]),
     (AgentKind::StaticObject, [200, 120, 40]),
 ];
 const EXPERT_RGBA: [u8; 4] = [255, 60, 220, 255];

@@ -356,7 +356,7 @@ pub fn export_cmd(args: &ExportArgs) -> anyhow::Result<()> {
 pub fn summary(scene: &Scene) -> String {
     let count = |k: world::AgentKind| scene.agents.iter().filter(|a| a.kind == k).count();
     format!(
-        "{}: {} lanes, {} areas, {} markings, {} agents ({} vehicles, {} pedestrians, {} static), {} traffic lights, command {:?}, signal {:?} at {:.1} m, ego speed {:.1} m/s, next_frame {}",
+        "{}: {} lanes, {} areas, {} markings, {} agents ({} vehicles, {} pedestrians, {} bicycles, {} static), {} traffic lights, command {:?}, signal {:?} at {:.1} m, ego speed {:.1} m/s, next_frame {}",
         scene.name,
         scene.map.lanes.len(),
         scene.map.areas.len(),
@@ -364,6 +364,7 @@ pub fn summary(scene: &Scene) -> String {
         scene.agents.len(),
         count(world::AgentKind::Vehicle),
         count(world::AgentKind::Pedestrian),
+        count(world::AgentKind::Bicycle),
         count(world::AgentKind::StaticObject),
         scene.traffic_lights.len(),
         scene.command,

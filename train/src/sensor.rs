@@ -58,6 +58,8 @@ fn object_height(kind: AgentKind, length: f32) -> f32 {
     match kind {
         AgentKind::Vehicle => (1.5 + 0.25 * (length - 4.5).max(0.0)).min(3.5),
         AgentKind::Pedestrian => 1.7,
+        // Rider's head; the frame below returns little, like a pedestrian.
+        AgentKind::Bicycle => 1.7,
         AgentKind::StaticObject => 0.9,
     }
 }

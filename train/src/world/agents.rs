@@ -299,6 +299,97 @@ fn vehicles_on(
     }
 }
 
+/// Bicycle frame with rider, length × width (m).
+pub const BICYCLE_SIZE: (f32, f32) = (1.8, 0.7);
+/// Distance of a cyclist's centre from the lane's right edge (m).
+const BICYCLE_EDGE_M: f32 = 0.6;
+
+/// Whether `lane` is the rightmost of its direction: no other lane runs
+/// the same way one lane width to its right (at its middle).
+fn kerb_side(world: &World, lane: u32) -> bool {
+    let l = world.lane(lane);
+    let len = geom::polyline_length(&l.centerline);
+    let Some((mid, h)) = point_at(&l.centerline, 0.5 * len) else {
+        return false;
+    };
+    let right = add(mid, scale([h.dsin(), -h.dcos()], l.width));
+    !world.lanes.iter().any(|o| {
+        o.id != lane
+            && !o.in_intersection
+            && geom::project(&o.centerline, right).is_some_and(|p| {
+                p.lateral.abs() < 0.5 * o.width && geom::wrap_angle(p.heading - h).abs() < 0.5
+            })
+    })
+}
+
+/// Up to `count` cyclists riding near the right edge of rightmost lanes
+/// (through junctions too) at 3–7 m/s, as IDM road users: vehicles in the
+/// lane queue behind them, as on a road without room to overtake.
+pub fn bicycles(
+    world: &World,
+    count: usize,
+    rng: &mut ChaCha8Rng,
+    placed: &mut Vec<Placed>,
+    out: &mut Vec<SimAgent>,
+) {
+    let lanes: Vec<u32> = world
+        .lanes
+        .iter()
+        .filter(|l| !l.in_intersection && kerb_side(world, l.id))
+        .map(|l| l.id)
+        .collect();
+    if lanes.is_empty() {
+        return;
+    }
+    let (l, w) = BICYCLE_SIZE;
+    let mut made = 0;
+    for _ in 0..count * 4 {
+        if made >= count {
+            break;
+        }
+        let lane = lanes[rng.gen_range(0..lanes.len())];
+        let len = roads::lane_length(world, lane);
+        if len < 12.0 {
+            continue;
+        }
+        let s = rng.gen_range(3.0..len - 3.0);
+        let ids = random_lanes(world, lane, s + 60.0, rng);
+        let edge = 0.5 * world.lane(lane).width - BICYCLE_EDGE_M;
+        let line = geom::offset_polyline(&roads::chain(world, &ids), -edge);
+        let v0 = rng.gen_range(3.0..7.0);
+        let path = Path::new(&line, v0, world, &ids);
+        let (p, h) = path.at(s);
+        if !in_area(p)
+            || world
+                .junction
+                .as_ref()
+                .is_some_and(|j| geom::point_in_polygon(&j.polygon, p))
+        {
+            continue;
+        }
+        let v = (v0 * rng.gen_range(0.6..1.0)).min(path.vcap(s));
+        let v = super::sim::signal_speed_cap(world, &path, s, l, v);
+        let cand = Placed {
+            obb: Obb {
+                center: p,
+                heading: h,
+                length: l,
+                width: w,
+            },
+            v,
+            path: Some((path.clone(), s)),
+        };
+        if !fits(&cand, placed) {
+            continue;
+        }
+        made += 1;
+        placed.push(cand);
+        let mut a = moving_vehicle(path, s, v, v0, l, w);
+        a.kind = AgentKind::Bicycle;
+        out.push(a);
+    }
+}
+
 /// An IDM vehicle `l` × `w` at arc length `s` of `path`, at `v` toward `v0`.
 fn moving_vehicle(path: Path, s: f32, v: f32, v0: f32, l: f32, w: f32) -> SimAgent {
     SimAgent {

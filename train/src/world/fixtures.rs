@@ -122,6 +122,7 @@ pub fn straight_agent(
     let (length, width) = match kind {
         AgentKind::Vehicle => (4.5, 1.9),
         AgentKind::Pedestrian => (0.6, 0.6),
+        AgentKind::Bicycle => (1.8, 0.7),
         AgentKind::StaticObject => (1.0, 1.0),
     };
     let (s, c) = heading.dsin_cos();

@@ -396,6 +396,9 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let n_veh = rng.gen_range(0..=14);
     agents::vehicles(&world, n_veh, 0.08, rng, &mut placed, &mut actors);
     agents::pedestrians(&world, rng.gen_range(0..=6), 0.55, rng, &mut actors);
+    if rng.gen_bool(0.35) {
+        agents::bicycles(&world, rng.gen_range(1..=3), rng, &mut placed, &mut actors);
+    }
     ego.state.a = if v > 0.5 {
         rng.gen_range(-0.8..0.8)
     } else {

@@ -168,6 +168,8 @@ pub enum AgentKind {
     Pedestrian,
     /// Static obstacle: barrier, cone, debris.
     StaticObject,
+    /// Bicycle with its rider, on the carriageway or a bike lane.
+    Bicycle,
 }
 
 /// One agent's state at one instant.

@@ -273,6 +273,7 @@ fn scenes_are_varied_and_well_formed() {
         mut oncoming,
         mut in_junction,
     ) = (0, 0, 0, 0, 0, 0, 0);
+    let mut bicycles = 0;
     for i in 0..500 {
         let g = generate_full(Split::Train, 11, i);
         let s = &g.scene;
@@ -378,6 +379,25 @@ fn scenes_are_varied_and_well_formed() {
                     );
                 }
                 AgentKind::StaticObject => statics += 1,
+                AgentKind::Bicycle => {
+                    bicycles += 1;
+                    // On the carriageway at cycling speed, near a lane's right edge.
+                    assert!(
+                        max_v < 7.5
+                            && (area(AreaClass::Road, p0) || area(AreaClass::Intersection, p0)),
+                        "scene {i}: bicycle at {p0:?}, up to {max_v} m/s"
+                    );
+                    let edge = s.map.lanes.iter().filter(|l| !l.in_intersection).any(|l| {
+                        project(&l.centerline, p0).is_some_and(|q| {
+                            (q.lateral + 0.5 * l.width - 0.6).abs() < 0.2
+                                && wrap_angle(q.heading - a.states[0].heading).abs() < 0.3
+                        })
+                    });
+                    assert!(
+                        edge || area(AreaClass::Intersection, p0),
+                        "scene {i}: bicycle off the lane edge at {p0:?}"
+                    );
+                }
                 _ => {}
             }
         }
@@ -395,7 +415,7 @@ fn scenes_are_varied_and_well_formed() {
         v_min == 0.0 && v_max > 13.5 && slow > 10,
         "ego speeds {v_min}..{v_max}, {slow} slow"
     );
-    eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}");
+    eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}, bicycles {bicycles}");
     assert!(
         parked > 100
             && blocking > 10
@@ -404,6 +424,7 @@ fn scenes_are_varied_and_well_formed() {
             && oncoming > 50
             && in_junction > 30
             && statics > 20
+            && bicycles > 40
     );
 }
 
