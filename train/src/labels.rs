@@ -241,11 +241,12 @@ pub fn semantic_map(scene: &Scene) -> Vec<u8> {
     let mut map = vec![SemanticClass::Background as u8; SEG_H * SEG_W];
     let is_walk = |c: AreaClass| matches!(c, AreaClass::Walkway | AreaClass::Crosswalk);
     for pass_walk in [false, true] {
+        // Restricted strips stay background: not drivable for the ego.
         for area in scene
             .map
             .areas
             .iter()
-            .filter(|a| is_walk(a.class) == pass_walk)
+            .filter(|a| a.class != AreaClass::Restricted && is_walk(a.class) == pass_walk)
         {
             let v = if pass_walk {
                 SemanticClass::Walkway

@@ -216,6 +216,7 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
         AreaClass::Parking => [72, 72, 92, 255],
         AreaClass::Walkway => [150, 135, 105, 255],
         AreaClass::Crosswalk => [105, 105, 112, 255],
+        AreaClass::Restricted => [120, 70, 70, 255],
     };
     // Walkways on top of road surfaces, crosswalks on top of both.
     for pass in [0, 1, 2] {
@@ -238,6 +239,7 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
             MarkingClass::LaneDivider | MarkingClass::RoadEdge => ([235, 235, 235, 255], 0.15),
             MarkingClass::StopLine => ([250, 250, 250, 255], 0.4),
             MarkingClass::CrosswalkStripe => ([240, 240, 240, 255], 0.5),
+            MarkingClass::Rail => ([170, 180, 190, 255], 0.1),
         };
         let mut st = stroke(w);
         st.line_cap = tiny_skia::LineCap::Butt;

@@ -45,6 +45,8 @@ pub const HIST_MAX: u8 = 5;
 pub const REFL_OFF_ROAD: f32 = 0.12;
 /// Asphalt of drivable areas.
 pub const REFL_ASPHALT: f32 = 0.30;
+/// Restricted strips (bus / bike lanes, tram beds): coloured surfacing.
+pub const REFL_RESTRICTED: f32 = 0.40;
 /// Walkways (concrete / paving).
 pub const REFL_WALKWAY: f32 = 0.48;
 /// Road paint.
@@ -173,7 +175,12 @@ pub fn ground_reflectance(scene: &Scene) -> Vec<f32> {
         .iter()
         .filter(|a| a.class != AreaClass::Walkway)
     {
-        grid.fill_polygon(&area.polygon, |i| g[i] = REFL_ASPHALT);
+        let r = if area.class == AreaClass::Restricted {
+            REFL_RESTRICTED
+        } else {
+            REFL_ASPHALT
+        };
+        grid.fill_polygon(&area.polygon, |i| g[i] = r);
     }
     for area in scene
         .map
@@ -184,8 +191,9 @@ pub fn ground_reflectance(scene: &Scene) -> Vec<f32> {
         grid.fill_polygon(&area.polygon, |i| g[i] = REFL_WALKWAY);
     }
     for m in &scene.map.markings {
-        // Every class is the same white/yellow paint to a LiDAR; lines are one
-        // pixel (0.5 m) wide, about a stripe's or stop line's real width.
+        // Every class is the same white/yellow paint to a LiDAR (rails: bright
+        // steel alike); lines are one pixel (0.5 m) wide, about a stripe's or
+        // stop line's real width.
         let dash = m.dashed.then_some(DASH_M);
         grid.draw_polyline(&m.points, dash, |i| g[i] = REFL_PAINT);
     }

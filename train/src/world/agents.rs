@@ -322,8 +322,8 @@ fn kerb_side(world: &World, lane: u32) -> bool {
     })
 }
 
-/// Up to `count` cyclists riding near the right edge of rightmost lanes
-/// (through junctions too) at 3–7 m/s, as IDM road users: vehicles in the
+/// Up to `count` cyclists riding in bike lanes, else near the right edge of
+/// rightmost lanes (through junctions too) at 3–7 m/s, as IDM road users: vehicles in the
 /// lane queue behind them, as on a road without room to overtake.
 pub fn bicycles(
     world: &World,
@@ -354,7 +354,15 @@ pub fn bicycles(
         }
         let s = rng.gen_range(3.0..len - 3.0);
         let ids = random_lanes(world, lane, s + 60.0, rng);
-        let edge = 0.5 * world.lane(lane).width - BICYCLE_EDGE_M;
+        // In the bike lane when there is one, at the right of a bus lane,
+        // else near the lane's right edge.
+        let strip = world.info[lane as usize].kerb_strip;
+        let half = 0.5 * world.lane(lane).width;
+        let edge = match strip {
+            s if s > 0.0 && s < 2.5 => half + 0.5 * s,
+            s if s > 0.0 => half + s - BICYCLE_EDGE_M,
+            _ => half - BICYCLE_EDGE_M,
+        };
         let line = geom::offset_polyline(&roads::chain(world, &ids), -edge);
         let v0 = rng.gen_range(3.0..7.0);
         let path = Path::new(&line, v0, world, &ids);

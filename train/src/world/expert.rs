@@ -240,6 +240,9 @@ mod tests {
             walk_w: 2.5,
             park_fwd: false,
             park_bwd: false,
+            restricted_fwd: 0.0,
+            restricted_bwd: 0.0,
+            tram: false,
         }
     }
 

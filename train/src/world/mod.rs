@@ -151,19 +151,34 @@ fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> (roads::Secti
     };
     let n_fwd = pick(rng).max(min_fwd);
     let n_bwd = if rng.gen_bool(0.75) { n_fwd } else { pick(rng) };
-    let sec = roads::Section {
+    // A bike lane (1.5–2 m) on about a tenth of the sides, a bus lane
+    // (3–3.5 m) on a tenth of the multi-lane ones.
+    let restricted = |n: usize, rng: &mut ChaCha8Rng| match rng.gen_range(0..100) {
+        0..=9 => (rng.gen_range(1.5f32..2.0) * 10.0).round() / 10.0,
+        10..=19 if n >= 2 => (rng.gen_range(3.0f32..3.5) * 10.0).round() / 10.0,
+        _ => 0.0,
+    };
+    let mut sec = roads::Section {
         n_fwd,
         n_bwd,
         width: (rng.gen_range(2.8f32..3.8) * 20.0).round() / 20.0,
         walk_w: rng.gen_range(1.8..3.0),
         park_fwd: parking && rng.gen_bool(0.4),
         park_bwd: parking && rng.gen_bool(0.3),
+        restricted_fwd: restricted(n_fwd, rng),
+        restricted_bwd: restricted(n_bwd, rng),
+        tram: false,
     };
-    let median = if n_fwd.max(n_bwd) >= 2 && rng.gen_bool(0.2) {
+    let mut median = if n_fwd.max(n_bwd) >= 2 && rng.gen_bool(0.2) {
         (rng.gen_range(1.0f32..4.0) * 10.0).round() / 10.0
     } else {
         0.0
     };
+    // A third of the medians are tram beds, one or two tracks wide.
+    if median > 0.0 && rng.gen_bool(0.35) {
+        sec.tram = true;
+        median = roads::TRAM_TRACK_W * if rng.gen_bool(0.5) { 1.0 } else { 2.0 };
+    }
     (sec, median)
 }
 
@@ -208,8 +223,9 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
             )
         }
         Topology::Merge => {
-            // Merges have no median.
-            let (sec, _) = section(rng, 2, false);
+            // Merges have no median and no restricted strips.
+            let (mut sec, _) = section(rng, 2, false);
+            (sec.restricted_fwd, sec.restricted_bwd) = (0.0, 0.0);
             roads::merge(
                 sec,
                 limit,

@@ -21,6 +21,8 @@ pub const CROSSWALK_DEPTH: f32 = 3.0;
 pub const STOP_LINE_DIST: f32 = CROSSWALK_DEPTH + 1.2;
 /// Width of a parking strip at the kerb, metres.
 pub const PARKING_W: f32 = 2.4;
+/// Width of a tram bed per track (gauge 1.435 m plus the tram's swept width).
+pub const TRAM_TRACK_W: f32 = 3.2;
 
 /// Road layouts the generator produces.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -73,6 +75,9 @@ pub struct LaneInfo {
     pub turn: Option<Command>,
     /// Lane of a road the ego may be placed on (its own direction).
     pub ego_side: bool,
+    /// Width of the restricted (bus- or bike-only) strip to the right of
+    /// this lane (rightmost lanes only), 0 = none.
+    pub kerb_strip: f32,
 }
 
 /// A junction arm.
@@ -219,6 +224,12 @@ pub struct RoadSpec {
     pub width: f32,
     /// Width of a raised (non-drivable) median between the directions, 0 = none.
     pub median: f32,
+    /// The median is a tram bed (restricted asphalt with rails, not raised).
+    pub tram: bool,
+    /// Width of a restricted (bus- or bike-only) strip beyond the rightmost
+    /// forward / backward lane, 0 = none.
+    pub restricted_fwd: f32,
+    pub restricted_bwd: f32,
     pub walk_w: f32,
     /// Parking strip on the kerb of the forward (right) / backward (left) side.
     pub park_fwd: bool,
@@ -375,17 +386,57 @@ impl World {
                 },
             ));
         }
-        let right = -(r.n_fwd as f32) * w - m;
-        let left = r.n_bwd as f32 * w + m;
-        if m > 0.0 {
+        // Lane edges, then the restricted strips' outer edges.
+        let (lanes_right, lanes_left) = (-(r.n_fwd as f32) * w - m, r.n_bwd as f32 * w + m);
+        let right = lanes_right - r.restricted_fwd;
+        let left = lanes_left + r.restricted_bwd;
+        for (k, rw) in [(0usize, r.restricted_fwd), (1, r.restricted_bwd)] {
+            if rw <= 0.0 {
+                continue;
+            }
+            let (inner, outer) = if k == 0 {
+                (lanes_right, right)
+            } else {
+                (lanes_left, left)
+            };
+            // Coloured asphalt behind a solid line: a bus or bike lane.
+            self.area(
+                AreaClass::Restricted,
+                strip(line, outer.min(inner), outer.max(inner)),
+            );
+            self.mark(
+                MarkingClass::LaneDivider,
+                false,
+                offset_polyline(line, inner),
+            );
+            let ids = if k == 0 { &out.fwd } else { &out.bwd };
+            if let Some(&id) = ids.first() {
+                self.info[id as usize].kerb_strip = rw;
+            }
+        }
+        if m > 0.0 && r.tram {
+            // A tram bed between the directions: restricted, at road level,
+            // with the rails of one track per 3.2 m.
+            self.area(AreaClass::Restricted, strip(line, -m, m));
+            self.mark(MarkingClass::LaneDivider, false, offset_polyline(line, -m));
+            self.mark(MarkingClass::LaneDivider, false, offset_polyline(line, m));
+            let tracks = (r.median / TRAM_TRACK_W).floor().max(1.0) as usize;
+            for t in 0..tracks {
+                let c = -m + (t as f32 + 0.5) * r.median / tracks as f32;
+                for rail in [-0.72, 0.72] {
+                    self.mark(MarkingClass::Rail, false, offset_polyline(line, c + rail));
+                }
+            }
+            self.medians.push((line.clone(), r.median));
+        } else if m > 0.0 {
             // Two carriageways; the median between them is no area (not drivable).
-            self.area(AreaClass::Road, strip(line, right, -m));
-            self.area(AreaClass::Road, strip(line, m, left));
+            self.area(AreaClass::Road, strip(line, lanes_right, -m));
+            self.area(AreaClass::Road, strip(line, m, lanes_left));
             self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, -m));
             self.mark(MarkingClass::RoadEdge, false, offset_polyline(line, m));
             self.medians.push((line.clone(), r.median));
         } else {
-            self.area(AreaClass::Road, strip(line, right, left));
+            self.area(AreaClass::Road, strip(line, lanes_right, lanes_left));
             self.mark(MarkingClass::CenterDivider, false, line.clone());
         }
         for j in 1..r.n_fwd {
@@ -449,8 +500,14 @@ impl World {
         let dir = [h.dcos(), h.dsin()];
         let nrm = [-h.dsin(), h.dcos()];
         let m = r.median / 2.0;
-        let right = -(r.n_fwd as f32) * r.width - m - if r.park_fwd { PARKING_W } else { 0.0 };
-        let left = r.n_bwd as f32 * r.width + m + if r.park_bwd { PARKING_W } else { 0.0 };
+        let right = -(r.n_fwd as f32) * r.width
+            - m
+            - r.restricted_fwd
+            - if r.park_fwd { PARKING_W } else { 0.0 };
+        let left = r.n_bwd as f32 * r.width
+            + m
+            + r.restricted_bwd
+            + if r.park_bwd { PARKING_W } else { 0.0 };
         let at = |lat: f32, lon: f32| add(add(c, scale(nrm, lat)), scale(dir, lon));
         let d = CROSSWALK_DEPTH / 2.0;
         self.area(
@@ -510,7 +567,7 @@ impl World {
             LaneInfo {
                 arm: Some(arm),
                 turn: Some(turn),
-                ego_side: false,
+                ..Default::default()
             },
         );
         self.lanes[id as usize].in_intersection = true;
@@ -529,9 +586,21 @@ pub struct Section {
     pub walk_w: f32,
     pub park_fwd: bool,
     pub park_bwd: bool,
+    /// Restricted (bus- or bike-only) strips beyond the rightmost lanes, 0 = none.
+    pub restricted_fwd: f32,
+    pub restricted_bwd: f32,
+    /// A median, if any, is a tram bed.
+    pub tram: bool,
 }
 
 impl Section {
+    /// Half-width from the reference line to the outer edge of the wider
+    /// carriageway side (lanes and restricted strip), median excluded.
+    pub fn side_width(&self) -> f32 {
+        (self.n_fwd as f32 * self.width + self.restricted_fwd)
+            .max(self.n_bwd as f32 * self.width + self.restricted_bwd)
+    }
+
     fn spec(&self, reference: Vec<P2>, ego_fwd: bool, ego_bwd: bool, median: f32) -> RoadSpec {
         RoadSpec {
             reference,
@@ -539,6 +608,9 @@ impl Section {
             n_bwd: self.n_bwd,
             width: self.width,
             median,
+            tram: self.tram,
+            restricted_fwd: self.restricted_fwd,
+            restricted_bwd: self.restricted_bwd,
             walk_w: self.walk_w,
             park_fwd: self.park_fwd,
             park_bwd: self.park_bwd,
@@ -889,7 +961,7 @@ pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
             } else {
                 (j.cross, shape.median[1])
             };
-            let r = sec.n_fwd.max(sec.n_bwd) as f32 * sec.width + median / 2.0;
+            let r = sec.side_width() + median / 2.0;
             let park = if sec.park_fwd || sec.park_bwd {
                 PARKING_W
             } else {

@@ -107,6 +107,9 @@ pub enum AreaClass {
     Walkway,
     /// Crosswalk (lies on drivable road; pedestrians have priority).
     Crosswalk,
+    /// Asphalt the ego may not drive on: a bus- or bike-only lane, a tram
+    /// bed (not drivable).
+    Restricted,
 }
 
 impl AreaClass {
@@ -143,6 +146,8 @@ pub enum MarkingClass {
     StopLine,
     /// Crosswalk stripe.
     CrosswalkStripe,
+    /// A tram rail (steel, flush with the road).
+    Rail,
 }
 
 /// A painted polyline.

@@ -273,7 +273,7 @@ fn scenes_are_varied_and_well_formed() {
         mut oncoming,
         mut in_junction,
     ) = (0, 0, 0, 0, 0, 0, 0);
-    let mut bicycles = 0;
+    let (mut bicycles, mut bike_lane, mut restricted_scenes, mut rails) = (0, 0, 0, 0);
     for i in 0..500 {
         let g = generate_full(Split::Train, 11, i);
         let s = &g.scene;
@@ -338,6 +338,14 @@ fn scenes_are_varied_and_well_formed() {
                 .iter()
                 .any(|a| a.class == class && point_in_polygon(&a.polygon, p))
         };
+        restricted_scenes +=
+            usize::from(s.map.areas.iter().any(|a| a.class == AreaClass::Restricted));
+        rails += usize::from(
+            s.map
+                .markings
+                .iter()
+                .any(|m| m.class == crate::world::MarkingClass::Rail),
+        );
         for a in &s.agents {
             assert_eq!(a.states.len(), SIM_STATES);
             assert!(a.states.iter().all(|q| q.x.is_finite()
@@ -381,10 +389,15 @@ fn scenes_are_varied_and_well_formed() {
                 AgentKind::StaticObject => statics += 1,
                 AgentKind::Bicycle => {
                     bicycles += 1;
-                    // On the carriageway at cycling speed, near a lane's right edge.
+                    // At cycling speed in a restricted strip, else on the
+                    // carriageway near a lane's right edge.
+                    let restricted = area(AreaClass::Restricted, p0);
+                    bike_lane += usize::from(restricted);
                     assert!(
                         max_v < 7.5
-                            && (area(AreaClass::Road, p0) || area(AreaClass::Intersection, p0)),
+                            && (area(AreaClass::Road, p0)
+                                || area(AreaClass::Intersection, p0)
+                                || restricted),
                         "scene {i}: bicycle at {p0:?}, up to {max_v} m/s"
                     );
                     let edge = s.map.lanes.iter().filter(|l| !l.in_intersection).any(|l| {
@@ -394,7 +407,7 @@ fn scenes_are_varied_and_well_formed() {
                         })
                     });
                     assert!(
-                        edge || area(AreaClass::Intersection, p0),
+                        edge || restricted || area(AreaClass::Intersection, p0),
                         "scene {i}: bicycle off the lane edge at {p0:?}"
                     );
                 }
@@ -415,7 +428,7 @@ fn scenes_are_varied_and_well_formed() {
         v_min == 0.0 && v_max > 13.5 && slow > 10,
         "ego speeds {v_min}..{v_max}, {slow} slow"
     );
-    eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}, bicycles {bicycles}");
+    eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}, bicycles {bicycles} (in a restricted strip {bike_lane}), scenes with restricted strips {restricted_scenes}, with rails {rails}");
     assert!(
         parked > 100
             && blocking > 10
@@ -425,6 +438,9 @@ fn scenes_are_varied_and_well_formed() {
             && in_junction > 30
             && statics > 20
             && bicycles > 40
+            && bike_lane > 5
+            && restricted_scenes > 40
+            && rails > 5
     );
 }
 
@@ -584,6 +600,9 @@ fn five_arm_junction_has_all_three_ego_commands() {
         walk_w: 2.0,
         park_fwd: false,
         park_bwd: true,
+        restricted_fwd: 1.8,
+        restricted_bwd: 3.2,
+        tram: false,
     };
     for diagonal in [0.8f32, 2.2, -0.8, -2.2] {
         let spec = JunctionSpec {
