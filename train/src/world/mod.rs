@@ -174,8 +174,8 @@ fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> (roads::Secti
     } else {
         0.0
     };
-    // A third of the medians are tram beds, one or two tracks wide.
-    if median > 0.0 && rng.gen_bool(0.35) {
+    // Half of the medians are tram beds, one or two tracks wide.
+    if median > 0.0 && rng.gen_bool(0.5) {
         sec.tram = true;
         median = roads::TRAM_TRACK_W * if rng.gen_bool(0.5) { 1.0 } else { 2.0 };
     }
@@ -249,7 +249,10 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                 JunctionKind::TeeSide { .. } => rng.gen_bool(0.9),
             };
             let (main, median_main) = section(rng, 1, true);
-            let (cross, median_cross) = section(rng, 1, true);
+            let (mut cross, median_cross) = section(rng, 1, true);
+            // Restricted strips only on the main road: wider cross arms at
+            // skewed angles leave no convex junction box.
+            (cross.restricted_fwd, cross.restricted_bwd) = (0.0, 0.0);
             let spec = JunctionSpec {
                 kind,
                 main,
