@@ -553,8 +553,13 @@ fn skewed_junctions_have_bounded_arms_and_a_convex_box_holding_the_connectors() 
         assert!(ring_area(p) > 0.0, "world {i}");
         for k in 0..p.len() {
             let (a, b, c) = (p[k], p[(k + 1) % p.len()], p[(k + 2) % p.len()]);
-            let turn = crate::geom::cross(sub(b, a), sub(c, b));
-            assert!(turn > -1e-3, "world {i}: box not convex at vertex {k}");
+            // The dent in metres (the shorter edge's far end off the longer
+            // edge's line): a mouth end that the convex-position pass left on
+            // a neighbour's mouth line is collinear up to f32 rounding, which
+            // an absolute cross product of 30 m edges magnifies.
+            let dent = crate::geom::cross(sub(b, a), sub(c, b))
+                / dist(a, b).max(dist(b, c)).max(1e-6);
+            assert!(dent > -1e-3, "world {i}: box not convex at vertex {k} ({dent} m)");
         }
         // Every connector inside the box (2 cm tolerance at the mouths).
         for l in w.lanes.iter().filter(|l| l.in_intersection) {
@@ -696,3 +701,4 @@ fn medians_are_not_drivable_and_lanes_leave_them_out() {
     }
     assert!(checked > 20, "{checked} medians");
 }
+
