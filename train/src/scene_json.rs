@@ -486,7 +486,7 @@ mod tests {
         assert!(e.message.contains("colour"), "{e}");
         // Unknown enum value.
         expect_err(
-            &edited(|v| v["agents"][1]["kind"] = "bicycle".into()),
+            &edited(|v| v["agents"][1]["kind"] = "tram".into()),
             "agents[1].kind",
         );
         expect_err(&edited(|v| v["command"] = "backwards".into()), "command");

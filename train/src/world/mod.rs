@@ -265,9 +265,11 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                 // Five-way junctions have no signals (the plan has two phases).
                 signals: rng
                     .gen_bool(match kind {
-                        JunctionKind::FourWay => 0.4,
+                        // Signalised junctions are common on real roads and
+                        // red lights are learnt only from these scenes.
+                        JunctionKind::FourWay => 0.7,
                         JunctionKind::FiveWay => 0.0,
-                        _ => 0.2,
+                        _ => 0.4,
                     })
                     .then(|| {
                         let (green_main, green_cross) =

@@ -416,7 +416,9 @@ impl World {
         }
         if m > 0.0 && r.tram {
             // A tram bed between the directions: restricted, at road level,
-            // with the rails of one track per 3.2 m.
+            // with the rails of one track per 3.2 m, between two carriageways.
+            self.area(AreaClass::Road, strip(line, lanes_right, -m));
+            self.area(AreaClass::Road, strip(line, m, lanes_left));
             self.area(AreaClass::Restricted, strip(line, -m, m));
             self.mark(MarkingClass::LaneDivider, false, offset_polyline(line, -m));
             self.mark(MarkingClass::LaneDivider, false, offset_polyline(line, m));

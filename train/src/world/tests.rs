@@ -702,3 +702,4 @@ fn medians_are_not_drivable_and_lanes_leave_them_out() {
     assert!(checked > 20, "{checked} medians");
 }
 
+
