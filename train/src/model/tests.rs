@@ -300,7 +300,7 @@ const COST_TABLE: [(&str, usize, usize); 7] = [
     ("seg head", 805, 802_816),
     ("ego encoder", 832, 768),
     ("decoder", 117_952, 6_775_040),
-    ("det head", 4_615, 72_704),
+    ("det head", 4_680, 73_728),
     ("proposal", 59_865, 1_197_824),
     ("refiner/step", 180_825, 3_771_648),
 ];
@@ -320,10 +320,10 @@ fn cost_figures_are_pinned() {
     for ((name, params, macs), g) in COST_TABLE.into_iter().zip(got) {
         assert_eq!((g.params, g.macs), (params, macs), "{name}");
     }
-    assert_eq!(c.params(), 425_262);
-    assert_eq!(c.perception().macs, 27_705_344);
-    assert_eq!(c.macs(1), 32_674_816);
-    assert_eq!(c.macs(5), 47_761_408);
+    assert_eq!(c.params(), 425_327);
+    assert_eq!(c.perception().macs, 27_706_368);
+    assert_eq!(c.macs(1), 32_675_840);
+    assert_eq!(c.macs(5), 47_762_432);
 }
 
 /// The first number of a table cell, its digit groups separated by spaces
@@ -363,10 +363,10 @@ fn cost_table_matches_architecture_doc() {
         .find(|l| l.starts_with("| **total**"))
         .expect("total row");
     assert!(
-        total.contains(&format!("({} with {})", "47 761 408", DDIM_MAX_STEPS)),
+        total.contains(&format!("({} with {})", "47 762 432", DDIM_MAX_STEPS)),
         "5-step MACs in {total}"
     );
-    assert_eq!(c.macs(DDIM_MAX_STEPS), 47_761_408);
+    assert_eq!(c.macs(DDIM_MAX_STEPS), 47_762_432);
 }
 
 fn targets_for(b: usize, seed: u64) -> (Tensor, Vec<Vec<u8>>, Vec<Vec<AgentBox>>) {
