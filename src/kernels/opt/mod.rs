@@ -4,33 +4,33 @@
 //! x86_64. No allocation; int16 scratch sized by each `*_scratch_len`; the
 //! work depends only on the shapes (no skipping of zeros).
 
-mod attention_s8_fast;
-mod conv2d_s8_fast;
-mod deformable_s8_fast;
-mod expf_x8;
+mod activation;
+mod attention_s8;
+mod conv2d_s8;
+mod deformable_s8;
 mod gemm_s8;
 pub mod isa;
-mod linear_s8_fast;
-mod pointwise_row_s8_acc;
-mod requant_block;
-mod sincos_x8;
+mod linear_s8;
+mod pointwise_s8;
+mod requant;
+mod sincos;
 
-pub use attention_s8_fast::attention_s8_fast;
-#[cfg(test)]
-pub(crate) use attention_s8_fast::{attention_s8_fast_isa, Args as AttnArgs};
-#[cfg(test)]
-pub(crate) use conv2d_s8_fast::conv2d_s8_fast_isa;
-pub use conv2d_s8_fast::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
-pub use deformable_s8_fast::deformable_s8_fast;
-pub(crate) use expf_x8::expf_in_place;
+pub(crate) use activation::expf_in_place;
 #[cfg(target_arch = "x86_64")]
-pub(crate) use expf_x8::x86::{softmax_row_avx2, softmax_rows4_avx2, transpose4x8};
+pub(crate) use activation::x86::{softmax_row_avx2, softmax_rows4_avx2, transpose4x8};
+pub use attention_s8::attention_s8_fast;
+#[cfg(test)]
+pub(crate) use attention_s8::{attention_s8_fast_isa, Args as AttnArgs};
+#[cfg(test)]
+pub(crate) use conv2d_s8::conv2d_s8_fast_isa;
+pub use conv2d_s8::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
+pub use deformable_s8::deformable_s8_fast;
 pub(crate) use gemm_s8::BCAST_COLS;
 pub use gemm_s8::COLS;
-pub use linear_s8_fast::{
+pub use linear_s8::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
-pub(crate) use linear_s8_fast::{linear_s8_acc_by, store_block};
-pub use pointwise_row_s8_acc::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
-pub(crate) use requant_block::{requant16, requant_padded, Stage};
-pub(crate) use sincos_x8::sincos_in_place;
+pub(crate) use linear_s8::{linear_s8_acc_by, store_block};
+pub use pointwise_s8::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
+pub(crate) use requant::{requant16, requant_padded, Stage};
+pub(crate) use sincos::sincos_in_place;

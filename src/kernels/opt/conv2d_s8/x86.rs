@@ -1,29 +1,15 @@
-//! Optimised [`conv2d_s8`](crate::kernels::conv2d_s8): same arguments and
-//! the same output bits, plus an int16 scratch of
-//! [`conv2d_s8_fast_scratch_len`] values.
-//!
-//! im2col into int16 (CMSIS-NN `arm_convolve_s8` style): for a block of
-//! [`COLS`] output pixels, each pixel's receptive field is written as one
-//! column in the weights' own `[in_c / groups][k][k]` order, holding
-//! `x − x_zp` for an in-range tap and 0 for a padded one (whose reference
-//! term is skipped, i.e. 0). The weight rows of the blob are then exactly
-//! the rows of a matrix product with those columns ([`gemm_s8_blocks`](super::gemm_s8)): no weight
-//! re-layout. The sums are exact integers (see `gemm_s8_blocks`), then the same
-//! saturating bias add and requantisation as the reference, each channel's
-//! read once per block ([`requant_into`], exact).
+//! The x86_64 row path of [`super::conv2d_s8_fast`]: a dense conv with few
+//! taps (the encoder's first layer) on the portable / SSE2 levels
+//! ([`RowConv::run`]) and on AVX2 / AVX-VNNI ([`RowConv::rows_avx`]).
+//! Compiled only on x86_64 (its rows live on the stack, which the
+//! Cortex-M7 build keeps for the column engine's small scratch); entered
+//! only through [`rows`], from `super`'s dispatch.
 
-use super::gemm_s8::{fill_columns, gemm_s8_blocks, put_column, raw_into, Fill, Tap, COLS};
-use super::isa::{self, Isa};
-#[cfg(target_arch = "x86_64")]
-use super::requant_block::Lanes8;
-use super::requant_block::{requant16, requant8, requant_into, Stage};
-#[cfg(target_arch = "x86_64")]
-use crate::kernels::conv2d::tap_outputs;
-use crate::kernels::conv2d::{tap_range, Conv2dShape};
-#[cfg(target_arch = "x86_64")]
+use super::{stage, Conv2dShape, Isa, COLS};
+use crate::kernels::conv2d::{tap_outputs, tap_range};
+use crate::kernels::opt::requant::{requant_into, Lanes8, Stage};
 use crate::kernels::requant::ChannelRequant;
-use crate::kernels::{mul, KernelError, Requant, MAX_DOT_LEN};
-#[cfg(target_arch = "x86_64")]
+use crate::kernels::Requant;
 use core::arch::x86_64::{
     __m128i, __m256i, _mm256_add_epi32, _mm256_dpwssd_avx_epi32, _mm256_loadu_si256,
     _mm256_madd_epi16, _mm256_packs_epi32, _mm256_permute2x128_si256, _mm256_permute4x64_epi64,
@@ -33,336 +19,57 @@ use core::arch::x86_64::{
 };
 use core::num::NonZeroUsize;
 
-/// Scratch int16 values [`conv2d_s8_fast`] needs: [`COLS`] receptive
-/// fields of `in_c / groups · k · k` (0 for an invalid shape).
-pub const fn conv2d_s8_fast_scratch_len(s: &Conv2dShape) -> usize {
-    match s.in_c.checked_div(s.groups) {
-        Some(c) => COLS
-            .saturating_mul(c)
-            .saturating_mul(s.k)
-            .saturating_mul(s.k),
-        None => 0,
-    }
-}
-
-/// int8 conv2d, bit-identical to [`crate::kernels::conv2d_s8`] (same
-/// errors for the same arguments, plus `ScratchLen`).
-#[allow(clippy::too_many_arguments)] // conv2d_s8's arguments + scratch
-pub fn conv2d_s8_fast(
-    s: Conv2dShape,
-    x: &[i8],
-    x_zp: i8,
-    w: &[i8],
-    bias: Option<&[i32]>,
-    rq: &Requant<'_>,
-    scratch: &mut [i16],
-    y: &mut [i8],
-) -> Result<(), KernelError> {
-    conv2d_s8_fast_isa(isa::detected(), s, x, x_zp, w, bias, rq, scratch, y)
-}
-
-/// [`conv2d_s8_fast`] with the instruction set `isa` (clamped to
-/// [`isa::machine`]; the tests run every level).
-#[allow(clippy::too_many_arguments)] // conv2d_s8_fast's arguments + the level
+/// Runs the row path into `y` when the shape is one it takes (dense, at
+/// most [`ROW_TAPS_MAX`] taps and [`ROW_OW_MAX`] output columns; `y`, `len
+/// = in_c · k · k` and the parameters checked by the caller) and returns
+/// whether it did. `isa` is at most `isa::machine()`.
+#[allow(clippy::too_many_arguments)] // the conv's arguments + the level
 #[inline(always)]
-pub(crate) fn conv2d_s8_fast_isa(
+pub(super) fn rows(
     isa: Isa,
     s: Conv2dShape,
+    (oh, ow, len): (usize, usize, usize),
     x: &[i8],
     x_zp: i8,
     w: &[i8],
     bias: Option<&[i32]>,
     rq: &Requant<'_>,
-    scratch: &mut [i16],
     y: &mut [i8],
-) -> Result<(), KernelError> {
-    let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
-    let isa = isa.min(isa::machine());
-    let (k, stride, pad) = (s.k, s.stride, s.pad);
-    let len = mul(d.cin_g, mul(k, k)?)?;
-    if len > MAX_DOT_LEN {
-        return Err(KernelError::BadShape);
+) -> bool {
+    if s.groups != 1 || len > ROW_TAPS_MAX || ow > ROW_OW_MAX {
+        return false;
     }
-    rq.check(s.out_c)?;
-    if scratch.len() < conv2d_s8_fast_scratch_len(&s) {
-        return Err(KernelError::ScratchLen);
+    let r = RowConv {
+        s,
+        oh,
+        ow,
+        len,
+        x,
+        zp: i16::from(x_zp),
+        w,
+        bias,
+        rq,
+    };
+    #[allow(unsafe_code)]
+    if isa >= Isa::Avx2 {
+        // SAFETY: `isa` is at most `isa::machine()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        unsafe { r.run_avx2(isa, y) };
+    } else {
+        r.run(isa, y);
     }
-    #[cfg(target_arch = "x86_64")]
-    let zp = i16::from(x_zp);
-    let npix = d.oh * d.ow;
-    let plane = s.in_h * s.in_w;
-    #[cfg(target_arch = "x86_64")]
-    if s.groups == 1 && len <= ROW_TAPS_MAX && d.ow <= ROW_OW_MAX {
-        let r = RowConv {
-            s,
-            oh: d.oh,
-            ow: d.ow,
-            len,
-            x,
-            zp,
-            w,
-            bias,
-            rq,
-        };
-        #[allow(unsafe_code)]
-        if isa >= Isa::Avx2 {
-            // SAFETY: `isa` is at most `isa::machine()`, which saw AVX2
-            // in cpuid (and the OS saving YMM state).
-            unsafe { r.run_avx2(isa, y) };
-        } else {
-            r.run(isa, y);
-        }
-        return Ok(());
-    }
-    for g in 0..s.groups {
-        let xg = x
-            .get(g * d.cin_g * plane..(g + 1) * d.cin_g * plane)
-            .ok_or(KernelError::InputLen)?;
-        let wg = w
-            .get(g * d.cout_g * len..(g + 1) * d.cout_g * len)
-            .ok_or(KernelError::WeightLen)?;
-        let oc0 = g * d.cout_g;
-        // Non-zero chunk lengths the compiler can see, so `chunks_exact_mut`
-        // links no zero-size panic (docs/EMBEDDED.md#panic-sites).
-        let (Some(kn), Some(kkn)) = (NonZeroUsize::new(k), NonZeroUsize::new(mul(k, k)?)) else {
-            return Err(KernelError::BadShape);
-        };
-        let geo = Geometry {
-            k,
-            kn,
-            kkn,
-            stride,
-            pad,
-            in_h: s.in_h,
-            in_w: s.in_w,
-            plane,
-        };
-        let own = NonZeroUsize::new(d.ow).ok_or(KernelError::BadShape)?;
-        let fill = Im2col {
-            geo,
-            xg,
-            zp: x_zp,
-            own,
-            at: (usize::MAX, 0, 0),
-        };
-        // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
-        gemm_s8_blocks::<true, _>(
-            isa,
-            wg,
-            d.cout_g,
-            len,
-            npix,
-            scratch,
-            fill,
-            #[inline(always)]
-            |o, p0, acc| {
-                let oc = oc0 + o;
-                // The channel's output stage, read once per block.
-                let st = stage(bias, rq, oc);
-                let at = oc * npix + p0;
-                let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
-                // A block of the 2 × COLS engines as before; a whole
-                // broadcast block: 8-lane stages (a channel's outputs are
-                // contiguous across pixels); else by COLS.
-                if acc.len() <= COLS {
-                    requant_into(isa, &st, acc, out);
-                } else if let (Ok(a), Ok(out)) = (
-                    <[i32; 16]>::try_from(acc),
-                    <&mut [i8; 16]>::try_from(&mut *out),
-                ) {
-                    *out = requant16(isa, &st, a);
-                } else if let (Ok(a), Ok(out)) = (
-                    <[i32; 8]>::try_from(acc),
-                    <&mut [i8; 8]>::try_from(&mut *out),
-                ) {
-                    *out = requant8(isa, &st, a);
-                } else {
-                    for (a, out) in acc.chunks(COLS).zip(out.chunks_mut(COLS)) {
-                        requant_into(isa, &st, a, out);
-                    }
-                }
-            },
-        )?;
-    }
-    Ok(())
-}
-
-/// The input side of an im2col: kernel, stride, padding, input size.
-#[derive(Clone, Copy)]
-struct Geometry {
-    k: usize,
-    /// `k` and `k · k`, non-zero.
-    kn: NonZeroUsize,
-    kkn: NonZeroUsize,
-    stride: usize,
-    pad: usize,
-    in_h: usize,
-    in_w: usize,
-    /// `in_h · in_w`.
-    plane: usize,
-}
-
-impl Geometry {
-    /// Writes output pixel `(oy, ox)`'s receptive field into `col` (`[in_c
-    /// / groups][k][k]`, in-range taps [`Tap::tap`], padding [`Tap::pad`])
-    /// from the group's input `xg`. `K` is `k` made a constant (`0`: not
-    /// one): a pixel whose taps are all in range (most of them) then copies
-    /// whole `K`-wide rows with no padding or bounds per tap.
-    #[inline(always)]
-    fn fill<const K: usize, T: Tap>(&self, xg: &[i8], zp: i8, oy: usize, ox: usize, col: &mut [T]) {
-        let (k, stride, pad) = (self.k, self.stride, self.pad);
-        // In-range taps (a function of the position only): row oy·stride +
-        // ky − pad for ky in ky0..ky1, column ox·stride + kx − pad for kx in
-        // kx0..kx1; the rest is padding, 0.
-        let (ky0, ky1) = tap_range(oy, stride, pad, k, self.in_h);
-        let (kx0, kx1) = tap_range(ox, stride, pad, k, self.in_w);
-        let (iy0, ix0) = (oy * stride + ky0 - pad, ox * stride + kx0 - pad);
-        let base = iy0 * self.in_w + ix0;
-        if K != 0 && ky0 == 0 && kx0 == 0 && ky1 == K && kx1 == K {
-            for (icl, cplane) in col.chunks_exact_mut(K * K).enumerate() {
-                let at = icl * self.plane + base;
-                for (ky, crow) in cplane.chunks_exact_mut(K).enumerate() {
-                    let a = at + ky * self.in_w;
-                    let src = xg.get(a..a + K).unwrap_or(&[]);
-                    for (c, &v) in crow.iter_mut().zip(src) {
-                        *c = T::tap(v, zp);
-                    }
-                }
-            }
-            return;
-        }
-        col.iter_mut().for_each(|v| *v = T::pad(zp));
-        let nx = kx1 - kx0;
-        for (icl, cplane) in col.chunks_exact_mut(self.kkn.get()).enumerate() {
-            let xp = xg
-                .get(icl * self.plane..(icl + 1) * self.plane)
-                .unwrap_or(&[]);
-            let rows = cplane
-                .chunks_exact_mut(self.kn.get())
-                .skip(ky0)
-                .take(ky1 - ky0);
-            for (r, crow) in rows.enumerate() {
-                let at = base + r * self.in_w;
-                let src = xp.get(at..at + nx).unwrap_or(&[]);
-                let dst = crow.get_mut(kx0..kx1).unwrap_or(&mut []);
-                for (c, &v) in dst.iter_mut().zip(src) {
-                    *c = T::tap(v, zp);
-                }
-            }
-        }
-    }
-}
-
-/// The column engine's im2col over one group's input `xg`: column `p` is
-/// output pixel `p`'s receptive field ([`Geometry::fill`]).
-struct Im2col<'a> {
-    geo: Geometry,
-    xg: &'a [i8],
-    zp: i8,
-    /// The output width, non-zero.
-    own: NonZeroUsize,
-    /// The next pixel and its (oy, ox).
-    at: (usize, usize, usize),
-}
-
-impl Im2col<'_> {
-    /// Pixel `p`'s column: the engine asks for pixels in order, so (oy, ox)
-    /// follows `p` by increments (no per-pixel divide); any other `p` is
-    /// recomputed (by a width the compiler knows is non-zero: no panic
-    /// path).
-    #[inline(always)]
-    fn column<T: Tap>(&mut self, p: usize, col: &mut [T]) {
-        let ow = self.own.get();
-        let (oy, ox) = if p == self.at.0 {
-            (self.at.1, self.at.2)
-        } else {
-            (p / self.own, p % self.own)
-        };
-        self.at = if ox + 1 < ow {
-            (p + 1, oy, ox + 1)
-        } else {
-            (p + 1, oy + 1, 0)
-        };
-        if self.geo.k == 3 {
-            self.geo.fill::<3, T>(self.xg, self.zp, oy, ox, col);
-        } else {
-            self.geo.fill::<0, T>(self.xg, self.zp, oy, ox, col);
-        }
-    }
-}
-
-impl Fill for Im2col<'_> {
-    #[inline(always)]
-    fn fill(&mut self, j0: usize, valid: usize, len: usize, cols: &mut [i16]) {
-        fill_columns(j0, valid, len, cols, |p, col| self.column(p, col));
-    }
-
-    fn raw_zp(&self) -> Option<i8> {
-        Some(self.zp)
-    }
-
-    #[inline(always)]
-    fn raw<'b>(
-        &'b mut self,
-        j0: usize,
-        valid: usize,
-        len: usize,
-        buf: &'b mut [i8],
-    ) -> [&'b [i8]; COLS] {
-        raw_into(buf, len, |b| {
-            fill_columns(j0, valid, len, b, |p, col| self.column(p, col));
-        })
-    }
-
-    const INTERLEAVE: bool = true;
-
-    /// Each pixel's field into `tmp`, then into the block.
-    #[inline(always)]
-    fn interleave(
-        &mut self,
-        j0: usize,
-        valid: usize,
-        len: usize,
-        cols: usize,
-        blk: &mut [u8],
-        tmp: &mut [i8],
-    ) {
-        let Some(col) = tmp.get_mut(..len) else {
-            return;
-        };
-        for p in 0..valid {
-            self.column(j0 + p, col);
-            put_column(blk, cols, p, col);
-        }
-    }
-}
-
-/// Channel `oc`'s output stage.
-#[inline(always)]
-fn stage(bias: Option<&[i32]>, rq: &Requant<'_>, oc: usize) -> Stage {
-    Stage {
-        bias: bias.and_then(|b| b.get(oc)).copied().unwrap_or(0),
-        mult: rq.mult.get(oc).copied().unwrap_or(0),
-        shift: rq.shift.get(oc).copied().unwrap_or(0),
-        out_zp: rq.out_zp,
-        act_min: rq.act_min,
-        act_max: rq.act_max,
-    }
+    true
 }
 
 /// Most taps (`in_c · k · k`) of the row path: 3 input channels, 3 × 3.
-#[cfg(target_arch = "x86_64")]
 const ROW_TAPS_MAX: usize = 27;
 /// Most output columns of the row path (the encoder's first conv: 64; a
 /// multiple of its AVX2 level's 16-column blocks).
-#[cfg(target_arch = "x86_64")]
 const ROW_OW_MAX: usize = 64;
 /// Tap pairs of the AVX2 row path.
-#[cfg(target_arch = "x86_64")]
 const ROW_PAIRS_MAX: usize = ROW_TAPS_MAX.div_ceil(2);
 /// Output channels whose weight pairs and stages the AVX2 row path
 /// decodes at a time (the encoder's first conv: 16).
-#[cfg(target_arch = "x86_64")]
 const ROW_OC_CHUNK: usize = 16;
 
 /// The row path (x86_64) for a dense conv with few taps, i.e. the encoder's
@@ -374,7 +81,6 @@ const ROW_OC_CHUNK: usize = 16;
 /// [`RowConv::rows_avx`]). The same exact integer sums, so the same bytes.
 /// Its rows live on the stack (3.4 KiB; AVX2 ≈ 8 KiB), so the path is
 /// x86_64-only (Cortex-M7 keeps the column engine's small scratch).
-#[cfg(target_arch = "x86_64")]
 struct RowConv<'a> {
     s: Conv2dShape,
     oh: usize,
@@ -388,7 +94,6 @@ struct RowConv<'a> {
     rq: &'a Requant<'a>,
 }
 
-#[cfg(target_arch = "x86_64")]
 impl RowConv<'_> {
     /// The AVX2 row path ([`Self::rows_avx`]; `vpdpwssd` where `isa` has
     /// AVX-VNNI).
@@ -599,14 +304,11 @@ impl RowConv<'_> {
 }
 
 /// Rows `(ic, ky)` of the AVX2 row path's widened inputs (3 × 3: 9).
-#[cfg(target_arch = "x86_64")]
 const ROW_INPUTS: usize = 9;
 /// A widened input row: `pad` zeros, `x − x_zp`, zeros; long enough for
 /// stride 2's loads of 32 values at `2·ox + kx` (`ox` < 64 by 16, `kx` < 5).
-#[cfg(target_arch = "x86_64")]
 const ROW_INPUT_LEN: usize = 2 * (ROW_OW_MAX - 16) + 4 + 32;
 
-#[cfg(target_arch = "x86_64")]
 impl RowConv<'_> {
     /// Input rows `oy·stride + ky − pad` of every channel as
     /// `inputs[ic·k + ky]`, `x − x_zp` after `pad` zeros (all zeros for a
@@ -639,7 +341,6 @@ impl RowConv<'_> {
 ///
 /// # Safety
 /// The CPU has AVX2.
-#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(unsafe_code)]
 unsafe fn gather(
@@ -685,7 +386,6 @@ unsafe fn gather(
 }
 
 /// 16 sums of a `mult == i32::MIN` channel by the portable stage.
-#[cfg(target_arch = "x86_64")]
 #[inline(never)]
 #[target_feature(enable = "avx2")]
 fn reference16(c: &ChannelRequant, acc: [__m256i; 2]) -> __m128i {
@@ -706,7 +406,6 @@ fn reference16(c: &ChannelRequant, acc: [__m256i; 2]) -> __m128i {
 
 /// `dst[j] = src[j · stride] − zp` for every `j` whose source exists;
 /// `S` is the stride if not 0.
-#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn strided<const S: usize>(dst: &mut [i16], src: &[i8], stride: usize, zp: i16) {
     let Some(stride) = NonZeroUsize::new(if S != 0 { S } else { stride }) else {
@@ -722,75 +421,7 @@ fn strided<const S: usize>(dst: &mut [i16], src: &[i8], stride: usize, zp: i16) 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
-    use super::*;
-    use crate::kernels::conv2d_s8;
-    use crate::kernels::requant::quantize_multiplier;
-    use crate::kernels::testutil::Rng;
-
-    /// The column engine (more taps than the row path takes) equals the
-    /// reference conv at every level, so on AVX-VNNI its byte form too:
-    /// dot lengths 36..=72 (3×3, 4..=8 channels: one or two 32-byte chunks
-    /// and a tail) and 2×2 (k with no constant fill), strides 1–2, padding 0
-    /// and 1 (every border pixel), pixel counts that leave a short last
-    /// block, zero points −128, 127 and random, extreme inputs and weights.
-    #[test]
-    fn column_engine_matches_the_reference_at_every_level() {
-        const X: usize = 8 * 9 * 11;
-        const Y: usize = 5 * 10 * 12;
-        const W: usize = 5 * 8 * 9;
-        let mut rng = Rng::new(0xc01);
-        for case in 0..48usize {
-            let in_c = 4 + case % 5;
-            let k = if case % 7 == 6 { 2 } else { 3 };
-            let (stride, pad) = (1 + case % 2, (case / 2) % 2);
-            let (h, w) = (5 + case % 5, 6 + case % 6);
-            let s = Conv2dShape::dense(in_c, h, w, 1 + case % 5, k, stride, pad);
-            let (oh, ow) = s.out_hw().unwrap();
-            let (mut x, mut wt) = ([0i8; X], [0i8; W]);
-            let x = &mut x[..in_c * h * w];
-            let wt = &mut wt[..s.out_c * in_c * k * k];
-            let extreme = case % 6 == 1;
-            let x_zp = match case % 3 {
-                0 => -128,
-                1 => 127,
-                _ => rng.i8(),
-            };
-            if extreme {
-                x.fill(if x_zp < 0 { 127 } else { -128 });
-                wt.fill(-128);
-            } else {
-                rng.fill_i8(x);
-                rng.fill_i8(wt);
-            }
-            let (mut mult, mut shift) = ([0i32; 5], [0i32; 5]);
-            for (m, sh) in mult.iter_mut().zip(shift.iter_mut()) {
-                (*m, *sh) = quantize_multiplier(rng.range_f64(1e-5, 0.02)).unwrap();
-            }
-            let rq = Requant {
-                mult: &mult[..s.out_c],
-                shift: &shift[..s.out_c],
-                out_zp: rng.i8(),
-                act_min: -128,
-                act_max: 127,
-            };
-            let b = [-900, 0, 17, 4000, -3];
-            let b = Some(&b[..s.out_c]);
-            let mut y = [0i8; Y];
-            let y = &mut y[..s.out_c * oh * ow];
-            conv2d_s8(s, x, x_zp, wt, b, &rq, y).unwrap();
-            for isa in Isa::available() {
-                let (mut yf, mut scratch) = ([0i8; Y], [0i16; 4 * 8 * 9]);
-                let yf = &mut yf[..y.len()];
-                conv2d_s8_fast_isa(isa, s, x, x_zp, wt, b, &rq, &mut scratch, yf).unwrap();
-                assert_eq!(yf, &y[..], "case {case} {s:?} {isa:?}");
-            }
-        }
-    }
-}
-
-#[cfg(all(test, target_arch = "x86_64"))]
-#[allow(clippy::unwrap_used)]
-mod row_tests {
+    use super::super::conv2d_s8_fast_isa;
     use super::*;
     use crate::kernels::conv2d_s8;
     use crate::kernels::testutil::Rng;

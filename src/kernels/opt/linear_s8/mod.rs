@@ -8,7 +8,7 @@
 
 use super::gemm_s8::{fill_columns, gemm_s8_blocks, put_column, Fill, Tap, COLS};
 use super::isa;
-use super::requant_block::{requant_padded, Stage};
+use super::requant::{requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
