@@ -102,6 +102,10 @@ no_std_builds() {
 unsafe_inventory() {
   # Every unsafe block is in docs/UNSAFE.md's table, per file.
   bash scripts/unsafe-inventory.sh
+  # The kernel layer's rule (docs/ARCHITECTURE.md, "The kernel layer"):
+  # reference kernels without SIMD, opt/<kernel>/{mod,<arch>}.rs, stages
+  # without ISA choices.
+  bash scripts/check-kernel-rule.sh
 }
 
 no_std_source() {
@@ -222,7 +226,7 @@ LANE_B_PID=$!
 
 step "no_std builds: thumbv7em (stable and -Z build-std=core), thumbv8m.main, riscv32imac, aarch64-none; core + ffi staticlib" no_std_builds
 step "core source uses neither std nor alloc" no_std_source
-step "unsafe inventory (docs/UNSAFE.md) matches the source" unsafe_inventory
+step "unsafe inventory (docs/UNSAFE.md) matches the source; the kernel layer's rule" unsafe_inventory
 step "clippy (panic-freedom, warnings, deterministic float math), rustfmt, rustdoc" lints
 step "workspace tests" cargo test --workspace
 step "int8 hashes at every instruction-set level this host runs; DIFFREFINER_ISA honoured" isa_levels

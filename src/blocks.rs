@@ -14,7 +14,7 @@ use crate::config::{
 };
 use crate::error::Error;
 use crate::format::{join, Blob, FormatError};
-use crate::kernels::opt::{isa, sincos_in_place};
+use crate::kernels::opt::Sincos;
 use crate::kernels::{AttnShape, KernelError};
 
 /// Everything an op call needs besides its buffers.
@@ -394,7 +394,7 @@ pub(crate) const fn ffn_tmp(n: usize) -> usize {
 
 /// The encoding's frequencies ω_i = (π/2)·2^i in f32, a constant array so
 /// that the angles `v·ω` are vector multiplies (whole stores, which
-/// [`sincos_in_place`]'s loads forward from).
+/// [`Sincos::apply`]'s loads forward from).
 const OMEGA: [f32; POSENC_FREQS] = {
     let mut w = [0.0; POSENC_FREQS];
     let mut i = 0;
@@ -412,14 +412,14 @@ pub(crate) fn traj_posenc(xy: &[[f32; 2]], out: &mut [f32]) -> Result<(), Error>
     if out.len() != xy.len() * POSE_POSENC_DIM || !xy.len().is_multiple_of(TRAJ_POSES) {
         return Err(KernelError::OutputLen.into());
     }
-    let isa = isa::detected();
+    let sincos = Sincos::new();
     for (p, enc) in xy.iter().zip(out.chunks_exact_mut(POSE_POSENC_DIM)) {
         let (ex, ey) = enc.split_at_mut(2 * POSENC_FREQS);
         for (&v, e) in p.iter().zip([ex, ey]) {
             // The angles go in the sine slots, which the sines then replace.
             let (s, c) = e.split_at_mut(POSENC_FREQS);
             s.iter_mut().zip(OMEGA).for_each(|(a, w)| *a = v * w);
-            sincos_in_place(isa, s, c);
+            sincos.apply(s, c);
         }
     }
     Ok(())

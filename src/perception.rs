@@ -255,11 +255,10 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         // (the trainer's order), then argmax and the pooled FGSIM masks.
         pooled.iter_mut().for_each(|v| *v = 0.0);
         let (pool_d, pool_a) = pooled.split_at_mut(FBEV_TOKENS);
-        let isa = crate::kernels::opt::isa::detected();
         for (r, arg_row) in out.seg_argmax.chunks_exact_mut(SEG_W).enumerate() {
             let (xp, sp) = (cx.p(CONV_POINTS[0]), cx.p(Point::SegLogits));
             cx.b.pointwise_row_to_f32(&self.seg_s64, S64, s64, xp, r, g64, sp, cx.scratch)?;
-            let rowmask = seg_pixels(isa, r, g64, a16, a32, arg_row)?;
+            let rowmask = seg_pixels(r, g64, a16, a32, arg_row)?;
             let cells = (r / 4) * FBEV_W;
             for (pool, rm) in [&mut *pool_d, &mut *pool_a].into_iter().zip(rowmask) {
                 for (p, m) in pool.iter_mut().skip(cells).zip(rm) {
@@ -464,25 +463,6 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
 /// Cortex-M7 stack budget).
 #[inline(never)]
 fn seg_pixels(
-    isa: crate::kernels::opt::isa::Isa,
-    r: usize,
-    g64: &mut [f32],
-    a16: &[f32],
-    a32: &[f32],
-    arg_row: &mut [u8],
-) -> Result<[[f32; FBEV_W]; 2], Error> {
-    // Compiled for AVX2 where present: the column loops below vectorise.
-    crate::kernels::opt::isa::vectorised(
-        #[inline(always)]
-        || seg_pixels_body(isa, r, g64, a16, a32, arg_row),
-    )
-}
-
-/// [`seg_pixels`]' work, element loops over whole rows (fixed-size arrays:
-/// no bounds checks, so they vectorise).
-#[inline(always)]
-fn seg_pixels_body(
-    isa: crate::kernels::opt::isa::Isa,
     r: usize,
     g64: &mut [f32],
     a16: &[f32],
@@ -525,7 +505,7 @@ fn seg_pixels_body(
     *arg_row = arg;
     // Every pixel's class softmax at once (the same bits as one
     // `softmax_row` per pixel).
-    softmax_cols(isa, logits);
+    softmax_cols(logits);
     let mut rowmask = [[0.0f32; FBEV_W]; 2];
     for (m, cls) in rowmask
         .iter_mut()

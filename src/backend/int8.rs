@@ -983,7 +983,7 @@ fn norm_rows(
     // Cortex-M7 stack stays as it is.
     #[cfg(target_arch = "x86_64")]
     if d == crate::config::D_MODEL {
-        use crate::kernels::norm::{layer_norm_rows4, ROWS4};
+        use crate::kernels::opt::norm::{layer_norm_rows4, ROWS4};
         let mut blk = [[0.0f32; crate::config::D_MODEL]; ROWS4];
         while i0 + ROWS4 <= rows {
             let Some(xb) = x.get_mut(i0 * d..(i0 + ROWS4) * d) else {

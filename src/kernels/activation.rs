@@ -2,10 +2,6 @@
 //! activation never changes a length, and in-place saves a RAM buffer); for
 //! an out-of-place call copy first.
 
-use super::opt::expf_in_place;
-use super::opt::isa::{self, Isa};
-#[cfg(target_arch = "x86_64")]
-use super::opt::{softmax_row_avx2, softmax_rows4_avx2};
 use super::{KernelError, RowsShape};
 
 /// √(2/π), the GELU tanh-approximation constant.
@@ -39,13 +35,13 @@ pub fn gelu_f32(x: &mut [f32]) {
 }
 
 /// Logistic sigmoid `1 / (1 + exp(−x))` via `libm::expf` (→ 0 for very
-/// negative x, 1 for very positive x, never NaN for non-NaN input).
-/// The `expf`s run 8 wide where the CPU allows (`expf_in_place`: the
-/// same bits as `libm::expf`, so the same values as [`sigmoid`]).
+/// negative x, 1 for very positive x, never NaN for non-NaN input): the
+/// values of [`sigmoid`] (`sigmoid_f32_fast` in `opt` gives the same bits
+/// with 8-wide `expf`s).
 pub fn sigmoid_f32(x: &mut [f32]) {
-    x.iter_mut().for_each(|v| *v = -*v);
-    expf_in_place(isa::detected(), x);
-    x.iter_mut().for_each(|v| *v = 1.0 / (1.0 + *v));
+    for v in x {
+        *v = sigmoid(*v);
+    }
 }
 
 /// Scalar sigmoid (see [`sigmoid_f32`]).
@@ -92,30 +88,16 @@ pub fn softmax_rows_f32(shape: RowsShape, x: &mut [f32]) -> Result<(), KernelErr
 }
 
 /// Softmax of one row in place (the kernel of [`softmax_rows_f32`]; shared
-/// by attention).
+/// by attention): [`softmax_row_by`] with `libm::expf` (`opt`'s
+/// `softmax_row` gives the same bits with 8-wide `expf`s).
 pub(crate) fn softmax_row(row: &mut [f32]) {
-    softmax_row_isa(isa::detected(), row);
-}
-
-/// [`softmax_row`] with the instruction set `isa` for its `expf`s (the
-/// bit-exact [`expf_x8`](super::opt) on AVX2): the same f32 values at every
-/// level.
-pub(crate) fn softmax_row_isa(isa: Isa, row: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    #[allow(unsafe_code)]
-    if isa.min(isa::machine()) >= Isa::Avx2 {
-        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
-        // in cpuid (and the OS saving YMM state).
-        unsafe { softmax_row_avx2(row) };
-        return;
-    }
-    let _ = isa;
     softmax_row_by(row, |a| a.map(libm::expf));
 }
 
 /// The softmax with `exp8` (`libm::expf` of 8 lanes, bit for bit) 8 at a
-/// time: `e_i = expf(x_i − m)`, the sum in index order, then `e_i / s`.
-/// Inlined into each level's entry so the lane loops use its registers.
+/// time: `e_i = expf(x_i − m)`, the sum in index order, then `e_i / s`
+/// (the reference passes `libm::expf` per lane, `opt` its 8-lane `expf`).
+/// Inlined into each caller so the lane loops use its registers.
 #[inline(always)]
 pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8]) {
     let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
@@ -138,59 +120,9 @@ pub(crate) fn softmax_row_by(row: &mut [f32], exp8: impl Fn([f32; 8]) -> [f32; 8
     row.iter_mut().for_each(|v| *v /= sum);
 }
 
-/// [`softmax_row`] of each of four rows `x[r][..n]` (`n` clamped to `N`)
-/// with the instruction set `isa`: each row's bits, the rows side by side
-/// on AVX2 (their sums as the lanes of one vector: the one-row sum is a
-/// dependent add chain in key order). x86_64 only: its one caller is the
-/// AVX2 attention.
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn softmax_rows4<const N: usize>(isa: Isa, x: &mut [[f32; N]; 4], n: usize) {
-    #[allow(unsafe_code)]
-    if isa.min(isa::machine()) >= Isa::Avx2 {
-        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
-        // in cpuid (and the OS saving YMM state).
-        unsafe { softmax_rows4_avx2(x, n) };
-        return;
-    }
-    for r in x.iter_mut() {
-        softmax_row_isa(isa, r.get_mut(..n.min(N)).unwrap_or(&mut []));
-    }
-}
-
-/// Softmax down every column of `x` (`[n][W]`: column `j` is one softmax
-/// over `x[0][j] … x[n − 1][j]`), with the instruction set `isa`. Each
-/// column gets exactly [`softmax_row`]'s operations in its order (the max
-/// folded from −∞, `expf(v − m)`, the sum in row order from 0.0, `e / s`),
-/// so the bits of transposing and calling it per column; the columns run
-/// side by side, which many short rows (the seg head's 7 classes per
-/// pixel) cannot do.
-pub(crate) fn softmax_cols<const W: usize>(isa: Isa, x: &mut [[f32; W]]) {
-    let mut m = [f32::NEG_INFINITY; W];
-    for r in x.iter() {
-        for (m, &v) in m.iter_mut().zip(r) {
-            *m = m.max(v);
-        }
-    }
-    let mut sum = [0.0f32; W];
-    for r in x.iter_mut() {
-        for (v, &m) in r.iter_mut().zip(&m) {
-            *v -= m;
-        }
-        expf_in_place(isa, r);
-        for (s, &v) in sum.iter_mut().zip(r.iter()) {
-            *s += v;
-        }
-    }
-    for r in x.iter_mut() {
-        for (v, &s) in r.iter_mut().zip(&sum) {
-            *v /= s;
-        }
-    }
-}
-
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::kernels::testutil::Rng;
 
@@ -310,7 +242,7 @@ mod tests {
     }
 
     /// The scalar definition: `expf(x_i − m)` by `libm`, summed in order.
-    fn softmax_row_libm(row: &mut [f32]) {
+    pub(crate) fn softmax_row_libm(row: &mut [f32]) {
         let m = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
         let mut sum = 0.0f32;
         for v in row.iter_mut() {
@@ -322,15 +254,10 @@ mod tests {
         }
     }
 
-    /// Bit-identical, or both NaN.
-    fn same(v: f32, w: f32) -> bool {
-        v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan())
-    }
-
     /// A softmax test row: uniform in ±`[1, 30, 200, 1e30][case]`; cases
     /// 2 and 3 get a few of ±inf, ±f32::MAX, ±0, 1e30 and (when `nan`,
     /// as it poisons the row) NaN; case 4 is all equal, case 5 all −inf.
-    fn test_row(rng: &mut Rng, x: &mut [f32], case: usize, nan: bool) {
+    pub(crate) fn test_row(rng: &mut Rng, x: &mut [f32], case: usize, nan: bool) {
         const SPECIAL: [f32; 8] = [
             f32::NEG_INFINITY,
             f32::INFINITY,
@@ -360,65 +287,6 @@ mod tests {
         }
     }
 
-    /// Every level's softmax equals the scalar libm one bit for bit (NaN:
-    /// both NaN) on rows of every length 1..=300, with ±inf, ±f32::MAX,
-    /// NaN, large spreads, ties and all −inf rows.
-    #[test]
-    fn softmax_every_isa_equals_scalar_libm() {
-        let mut rng = Rng::new(0x50f7);
-        for isa in crate::kernels::opt::isa::Isa::available() {
-            for len in 1..=300 {
-                for case in 0..6 {
-                    let mut x = [0.0f32; 300];
-                    let x = &mut x[..len];
-                    test_row(&mut rng, x, case, len % 7 == 0);
-                    let mut want = [0.0f32; 300];
-                    let want = &mut want[..len];
-                    want.copy_from_slice(x);
-                    softmax_row_libm(want);
-                    softmax_row_isa(isa, x);
-                    for (i, (&v, &w)) in x.iter().zip(want.iter()).enumerate() {
-                        assert!(
-                            same(v, w),
-                            "{isa:?} len {len} case {case} [{i}]: {v:e} vs {w:e}"
-                        );
-                    }
-                }
-            }
-        }
-    }
-
-    /// Four rows side by side equal the scalar libm softmax of each row,
-    /// bit for bit, at every level: lengths 1..=300 (whole 8-key chunks
-    /// and every tail), the rows of one call of different kinds (spreads,
-    /// specials, ties, all −inf), entries past `n` untouched.
-    #[test]
-    #[cfg(target_arch = "x86_64")]
-    fn softmax_rows4_equal_the_row_softmax_of_each_row() {
-        const N: usize = 300;
-        let mut rng = Rng::new(0x4a0e);
-        for isa in crate::kernels::opt::isa::Isa::available() {
-            for n in 1..=N {
-                let mut x = [[0.0f32; N]; 4];
-                for (r, row) in x.iter_mut().enumerate() {
-                    let case = (n + r) % 6;
-                    test_row(&mut rng, &mut row[..n], case, (n + r) % 11 == 0);
-                    rng.fill_f32(&mut row[n..], -5.0, 5.0);
-                }
-                let mut want = x;
-                for row in want.iter_mut() {
-                    softmax_row_libm(&mut row[..n]);
-                }
-                softmax_rows4(isa, &mut x, n);
-                for (r, (got, want)) in x.iter().zip(&want).enumerate() {
-                    for (i, (&v, &w)) in got.iter().zip(want).enumerate() {
-                        assert!(same(v, w), "{isa:?} n {n} row {r} [{i}]: {v:e} vs {w:e}");
-                    }
-                }
-            }
-        }
-    }
-
     #[test]
     fn softmax_errors() {
         let mut x = [0.0f32; 6];
@@ -434,57 +302,5 @@ mod tests {
             softmax_rows_f32(RowsShape { rows: 0, cols: 0 }, &mut []),
             Ok(())
         );
-    }
-
-    /// Column softmaxes equal the scalar libm softmax of each column, bit
-    /// for bit, at every level: 1..=9 rows, widths 64 (the seg head's) and
-    /// 5, spreads up to 1e30, ±inf / ±MAX / ±0 mixed in.
-    #[test]
-    fn softmax_cols_equal_the_row_softmax_of_each_column() {
-        const SPECIAL: [f32; 6] = [f32::NEG_INFINITY, f32::MAX, -f32::MAX, 0.0, -0.0, 1e-30];
-        fn check<const W: usize>(rng: &mut Rng) {
-            for isa in crate::kernels::opt::isa::Isa::available() {
-                for n in 1..=9 {
-                    for case in 0..4 {
-                        let mut x = [[0.0f32; W]; 9];
-                        let x = &mut x[..n];
-                        let spread = [1.0, 30.0, 200.0, 1e30][case];
-                        for r in x.iter_mut() {
-                            rng.fill_f32(r, -spread, spread);
-                        }
-                        if case >= 2 {
-                            for _ in 0..rng.range_usize(1, 6) {
-                                let v = SPECIAL[rng.range_usize(0, SPECIAL.len() - 1)];
-                                x[rng.range_usize(0, n - 1)][rng.range_usize(0, W - 1)] = v;
-                            }
-                        }
-                        let mut want = [[0.0f32; W]; 9];
-                        for j in 0..W {
-                            let mut col = [0.0f32; 9];
-                            for i in 0..n {
-                                col[i] = x[i][j];
-                            }
-                            softmax_row_libm(&mut col[..n]);
-                            for i in 0..n {
-                                want[i][j] = col[i];
-                            }
-                        }
-                        softmax_cols(isa, x);
-                        for i in 0..n {
-                            for j in 0..W {
-                                let (v, w) = (x[i][j], want[i][j]);
-                                assert!(
-                                    v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
-                                    "{isa:?} n {n} case {case} [{i}][{j}]: {v:e} vs {w:e}"
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        let mut rng = Rng::new(0xc015);
-        check::<64>(&mut rng);
-        check::<5>(&mut rng);
     }
 }

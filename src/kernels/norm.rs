@@ -7,7 +7,7 @@ use super::requant::quantize_f32;
 use super::{expect_len, KernelError, QParams, RowsShape};
 
 /// Checks shape, gamma/beta lengths and eps; returns the element count.
-fn check(
+pub(crate) fn check(
     shape: RowsShape,
     x: usize,
     gamma: usize,
@@ -27,7 +27,7 @@ fn check(
 
 /// Mean and `1 / sqrt(var + eps)` of one row given as a re-iterable source.
 #[inline]
-fn row_stats<I: Iterator<Item = f32> + Clone>(row: I, n: usize, eps: f32) -> (f32, f32) {
+pub(crate) fn row_stats<I: Iterator<Item = f32> + Clone>(row: I, n: usize, eps: f32) -> (f32, f32) {
     let nf = n as f32;
     let mean = row.clone().fold(0.0f32, |s, v| s + v) / nf;
     let var = row.fold(0.0f32, |s, v| {
@@ -39,7 +39,7 @@ fn row_stats<I: Iterator<Item = f32> + Clone>(row: I, n: usize, eps: f32) -> (f3
 
 /// `(v − mean) · inv · g + b`, in this order.
 #[inline(always)]
-fn scale(v: f32, (mean, inv): (f32, f32), g: f32, b: f32) -> f32 {
+pub(crate) fn scale(v: f32, (mean, inv): (f32, f32), g: f32, b: f32) -> f32 {
     (v - mean) * inv * g + b
 }
 
@@ -63,123 +63,6 @@ pub fn layer_norm_f32(
         }
     }
     Ok(())
-}
-
-/// Rows [`layer_norm_rows4`] normalises side by side (x86_64 only: its
-/// caller's 4-row block is on the stack, which the Cortex-M7 build keeps).
-#[cfg(target_arch = "x86_64")]
-pub(crate) const ROWS4: usize = 4;
-
-/// [`layer_norm_f32`] of each of 4 rows of `D` in place: each row's bits.
-/// On AVX2 the rows' mean and variance sums run as the 4 lanes of one
-/// vector (read through 4×8 transposes), each lane still adding its row in
-/// index order from 0.0: the one-row sums are dependent add chains.
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn layer_norm_rows4<const D: usize>(
-    x: &mut [[f32; D]; ROWS4],
-    gamma: &[f32],
-    beta: &[f32],
-    eps: f32,
-) -> Result<(), KernelError> {
-    layer_norm_rows4_isa(super::opt::isa::detected(), x, gamma, beta, eps)
-}
-
-/// [`layer_norm_rows4`] with the instruction set `isa` (clamped to
-/// [`machine`](super::opt::isa::machine); the tests run every level).
-#[cfg(target_arch = "x86_64")]
-pub(crate) fn layer_norm_rows4_isa<const D: usize>(
-    isa: super::opt::isa::Isa,
-    x: &mut [[f32; D]; ROWS4],
-    gamma: &[f32],
-    beta: &[f32],
-    eps: f32,
-) -> Result<(), KernelError> {
-    let shape = RowsShape { rows: 1, cols: D };
-    check(shape, D, gamma.len(), beta.len(), D, eps)?;
-    let stats = 'stats: {
-        #[allow(unsafe_code)]
-        if isa.min(super::opt::isa::machine()) >= super::opt::isa::Isa::Avx2 {
-            // SAFETY: the level is at most `isa::machine()`, which saw
-            // AVX2 in cpuid (and the OS saving YMM state).
-            break 'stats unsafe { x86::stats4(x, eps) };
-        }
-        x.each_ref().map(|r| row_stats(r.iter().copied(), D, eps))
-    };
-    for (r, (mean, inv)) in x.iter_mut().zip(stats) {
-        for ((v, &g), &b) in r.iter_mut().zip(gamma).zip(beta) {
-            *v = scale(*v, (mean, inv), g, b);
-        }
-    }
-    Ok(())
-}
-
-#[cfg(target_arch = "x86_64")]
-mod x86 {
-    #![allow(unsafe_code)]
-
-    use super::ROWS4;
-    use crate::kernels::opt::transpose4x8;
-    use core::arch::x86_64::{
-        __m128, __m256, _mm256_loadu_ps, _mm256_setzero_ps, _mm_add_ps, _mm_div_ps, _mm_mul_ps,
-        _mm_set1_ps, _mm_setr_ps, _mm_setzero_ps, _mm_sqrt_ps, _mm_storeu_ps, _mm_sub_ps,
-    };
-
-    /// `row_stats` of 4 rows, lane `r` of every vector taking row `r`: the
-    /// same f32 ops per row (`sqrtps` and `divps` round as `sqrtf` and
-    /// `/`; no FMA is enabled).
-    #[target_feature(enable = "avx2")]
-    pub(super) fn stats4<const D: usize>(x: &[[f32; D]; ROWS4], eps: f32) -> [(f32, f32); ROWS4] {
-        let nf = _mm_set1_ps(D as f32);
-        let mean = _mm_div_ps(sum_cols(x, |v| v), nf);
-        let var = _mm_div_ps(
-            sum_cols(x, |v| {
-                let d = _mm_sub_ps(v, mean);
-                _mm_mul_ps(d, d)
-            }),
-            nf,
-        );
-        let inv = _mm_div_ps(
-            _mm_set1_ps(1.0),
-            _mm_sqrt_ps(_mm_add_ps(var, _mm_set1_ps(eps))),
-        );
-        let (mut m, mut i) = ([0.0f32; ROWS4], [0.0f32; ROWS4]);
-        // SAFETY: both arrays hold the 4 f32 an unaligned store writes.
-        unsafe {
-            _mm_storeu_ps(m.as_mut_ptr(), mean);
-            _mm_storeu_ps(i.as_mut_ptr(), inv);
-        }
-        let mut out = [(0.0, 0.0); ROWS4];
-        for ((o, m), i) in out.iter_mut().zip(m).zip(i) {
-            *o = (m, i);
-        }
-        out
-    }
-
-    /// `Σ_j term(column j)` from 0.0 in column order, a column being the
-    /// 4 rows' values at `j` (lane `r`: row `r`).
-    #[target_feature(enable = "avx2")]
-    #[inline]
-    fn sum_cols<const D: usize>(x: &[[f32; D]; ROWS4], term: impl Fn(__m128) -> __m128) -> __m128 {
-        let mut s = _mm_setzero_ps();
-        for c in 0..D / 8 {
-            let rows: [__m256; ROWS4] = core::array::from_fn(|r| {
-                let chunk = x.get(r).and_then(|r| r.as_chunks::<8>().0.get(c));
-                // SAFETY: `chunk` is 32 readable bytes; `loadu` needs no
-                // alignment.
-                chunk.map_or(_mm256_setzero_ps(), |c| unsafe {
-                    _mm256_loadu_ps(c.as_ptr())
-                })
-            });
-            for col in transpose4x8(rows) {
-                s = _mm_add_ps(s, term(col));
-            }
-        }
-        for j in D / 8 * 8..D {
-            let v = |r: usize| x.get(r).and_then(|r| r.get(j)).copied().unwrap_or(0.0);
-            s = _mm_add_ps(s, term(_mm_setr_ps(v(0), v(1), v(2), v(3))));
-        }
-        s
-    }
 }
 
 /// int8-in / int8-out layer norm: each element is dequantised
@@ -309,64 +192,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    /// Four rows side by side equal [`layer_norm_f32`] of each row bit
-    /// for bit at every level: widths 64 (the model's), 1, 13 (a tail past
-    /// whole 8-column blocks) and 100, rows of different spreads, a
-    /// constant row, huge values (an overflowing variance) and NaN.
-    #[test]
-    #[cfg(target_arch = "x86_64")]
-    fn rows4_equal_the_per_row_norm() {
-        fn check<const D: usize>(rng: &mut Rng) {
-            for isa in crate::kernels::opt::isa::Isa::available() {
-                for case in 0..6 {
-                    let mut x = [[0.0f32; D]; ROWS4];
-                    for (r, row) in x.iter_mut().enumerate() {
-                        let spread = [1.0, 10.0, 1e3, 1e-3, 3e19, 1.0][(case + 2 * r) % 6];
-                        rng.fill_f32(row, -spread, spread * 2.0);
-                    }
-                    if case == 1 {
-                        x[3].fill(-7.5);
-                    }
-                    if case == 2 {
-                        x[1][D / 2] = f32::NAN;
-                        x[2][0] = f32::INFINITY;
-                    }
-                    let (mut g, mut b) = ([0.0f32; D], [0.0f32; D]);
-                    rng.fill_f32(&mut g, 0.5, 1.5);
-                    rng.fill_f32(&mut b, -0.5, 0.5);
-                    let eps = [1e-5, 0.0, 1e-3][case % 3];
-                    let mut want = [[0.0f32; D]; ROWS4];
-                    for (w, r) in want.iter_mut().zip(&x) {
-                        layer_norm_f32(RowsShape { rows: 1, cols: D }, r, &g, &b, eps, w).unwrap();
-                    }
-                    layer_norm_rows4_isa(isa, &mut x, &g, &b, eps).unwrap();
-                    for (r, (got, want)) in x.iter().zip(&want).enumerate() {
-                        for (j, (&v, &w)) in got.iter().zip(want).enumerate() {
-                            assert!(
-                                v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
-                                "{isa:?} D {D} case {case} [{r}][{j}]: {v:e} vs {w:e}"
-                            );
-                        }
-                    }
-                }
-                let mut x = [[0.0f32; D]; ROWS4];
-                assert_eq!(
-                    layer_norm_rows4_isa(isa, &mut x, &[1.0; D][1..], &[0.0; D], 1e-5),
-                    Err(KernelError::ParamLen)
-                );
-                assert_eq!(
-                    layer_norm_rows4_isa(isa, &mut x, &[1.0; D], &[0.0; D], -1.0),
-                    Err(KernelError::BadShape)
-                );
-            }
-        }
-        let mut rng = Rng::new(0x1a78);
-        check::<64>(&mut rng);
-        check::<1>(&mut rng);
-        check::<13>(&mut rng);
-        check::<100>(&mut rng);
     }
 
     #[test]

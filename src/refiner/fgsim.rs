@@ -14,7 +14,7 @@ use crate::config::{
 use crate::error::Error;
 use crate::format::join;
 use crate::format::{Blob, FormatError};
-use crate::kernels::{sigmoid_f32, softmax_rows_f32, DeformShape, RowsShape};
+use crate::kernels::{sigmoid_f32_fast, softmax_rows_f32_fast, DeformShape, RowsShape};
 use crate::perception::FBEV;
 
 /// Deformable sampling points per candidate.
@@ -142,7 +142,7 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
             *loc = [r, c];
         }
         cx.linear_to_f32(&self.weights, qc, qcp, aw, p.weights)?;
-        softmax_rows_f32(
+        softmax_rows_f32_fast(
             RowsShape {
                 rows: NUM_ANCHORS,
                 cols: NP,
@@ -184,7 +184,7 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
             cx.copy(b, p.deform, cb, p.concat)?;
         }
         cx.linear_to_f32(&self.gate, cat, p.concat, g, p.gate)?;
-        sigmoid_f32(g);
+        sigmoid_f32_fast(g);
         cx.observe(p.gate, g);
         let (ap, bp, fp) = (cx.p(p.global.out), cx.p(p.deform), cx.p(p.fused));
         cx.b.gate_mix(qc, ap, qd, bp, g, fused, fp)?;

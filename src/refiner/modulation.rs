@@ -9,7 +9,7 @@ use crate::blocks::{load_linear, load_norm, Cx};
 use crate::config::{bev_point_to_grid, D_MODEL, FBEV_H, FBEV_W, NUM_ANCHORS, TRAJ_POSES};
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
-use crate::kernels::{mish_f32, softmax_rows_f32, DeformShape, KernelError, RowsShape};
+use crate::kernels::{mish_f32, softmax_rows_f32_fast, DeformShape, KernelError, RowsShape};
 use crate::perception::{FBEV, FBEV_POINT};
 
 /// Activation-arena elements of the BEV modulation (samples, projection).
@@ -51,7 +51,7 @@ impl<'w, B: Backend<'w>> BevMod<'w, B> {
         let (w, rest) = carve(f, NUM_ANCHORS * TRAJ_POSES)?;
         let (locs, _) = carve_points(rest, NUM_ANCHORS * TRAJ_POSES)?;
         cx.linear_to_f32(&self.weights, q, xp, w, Point::BevModWeights)?;
-        softmax_rows_f32(
+        softmax_rows_f32_fast(
             RowsShape {
                 rows: NUM_ANCHORS,
                 cols: TRAJ_POSES,

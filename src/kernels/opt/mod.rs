@@ -11,13 +11,13 @@ mod deformable_s8;
 mod gemm_s8;
 pub mod isa;
 mod linear_s8;
+pub(crate) mod norm;
 mod pointwise_s8;
 mod requant;
 mod sincos;
 
-pub(crate) use activation::expf_in_place;
-#[cfg(target_arch = "x86_64")]
-pub(crate) use activation::x86::{softmax_row_avx2, softmax_rows4_avx2, transpose4x8};
+pub(crate) use activation::softmax_cols;
+pub use activation::{sigmoid_f32_fast, softmax_rows_f32_fast};
 pub use attention_s8::attention_s8_fast;
 #[cfg(test)]
 pub(crate) use attention_s8::{attention_s8_fast_isa, Args as AttnArgs};
@@ -33,4 +33,4 @@ pub use linear_s8::{
 pub(crate) use linear_s8::{linear_s8_acc_by, store_block};
 pub use pointwise_s8::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
 pub(crate) use requant::{requant16, requant_padded, Stage};
-pub(crate) use sincos::sincos_in_place;
+pub(crate) use sincos::Sincos;

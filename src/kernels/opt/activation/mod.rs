@@ -6,7 +6,9 @@
 //! (the first by 1.0, exact, where libm skips it). Only `avx2` is enabled,
 //! so no multiply-add is ever fused and every operation rounds as libm's.
 
-use super::isa::Isa;
+use super::isa::{self, Isa};
+use crate::kernels::activation::softmax_row_by;
+use crate::kernels::{KernelError, RowsShape};
 
 /// `x[i] = libm::expf(x[i])` for every element, with the instruction set
 /// `isa` (clamped to [`machine`](super::isa::machine); the tests run every level).
@@ -23,6 +25,112 @@ pub(crate) fn expf_in_place(isa: Isa, x: &mut [f32]) {
     x.iter_mut().for_each(|v| *v = libm::expf(*v));
 }
 
+/// [`sigmoid_f32`](crate::kernels::sigmoid_f32)'s bits with its `expf`s
+/// 8 wide where the CPU allows (`expf_in_place`: `libm::expf`'s bits).
+pub fn sigmoid_f32_fast(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v = -*v);
+    expf_in_place(isa::detected(), x);
+    x.iter_mut().for_each(|v| *v = 1.0 / (1.0 + *v));
+}
+
+/// [`softmax_rows_f32`](crate::kernels::softmax_rows_f32)'s bits (the
+/// same errors) at the level in use.
+pub fn softmax_rows_f32_fast(shape: RowsShape, x: &mut [f32]) -> Result<(), KernelError> {
+    if x.len() != shape.len()? {
+        return Err(KernelError::InputLen);
+    }
+    if shape.cols == 0 {
+        return Ok(());
+    }
+    let isa = isa::detected();
+    for row in x.chunks_exact_mut(shape.cols) {
+        softmax_row_isa(isa, row);
+    }
+    Ok(())
+}
+
+/// The reference `softmax_row`'s bits at the level in use (the AVX2 one
+/// takes 8 `expf`s at a time).
+pub(crate) fn softmax_row(row: &mut [f32]) {
+    softmax_row_isa(isa::detected(), row);
+}
+
+/// [`softmax_row`] with the instruction set `isa` for its `expf`s (the
+/// bit-exact 8-lane `expf` on AVX2): the same f32 values at every level.
+pub(crate) fn softmax_row_isa(isa: Isa, row: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::machine()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        unsafe { x86::softmax_row_avx2(row) };
+        return;
+    }
+    let _ = isa;
+    softmax_row_by(row, |a| a.map(libm::expf));
+}
+
+/// [`softmax_row`] of each of four rows `x[r][..n]` (`n` clamped to `N`)
+/// with the instruction set `isa`: each row's bits, the rows side by side
+/// on AVX2 (their sums as the lanes of one vector: the one-row sum is a
+/// dependent add chain in key order). x86_64 only: its one caller is the
+/// AVX2 attention.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn softmax_rows4<const N: usize>(isa: Isa, x: &mut [[f32; N]; 4], n: usize) {
+    #[allow(unsafe_code)]
+    if isa.min(isa::machine()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        unsafe { x86::softmax_rows4_avx2(x, n) };
+        return;
+    }
+    for r in x.iter_mut() {
+        softmax_row_isa(isa, r.get_mut(..n.min(N)).unwrap_or(&mut []));
+    }
+}
+
+/// Softmax down every column of `x` (`[n][W]`: column `j` is one softmax
+/// over `x[0][j] … x[n − 1][j]`), with the instruction set `isa`. Each
+/// column gets exactly [`softmax_row`]'s operations in its order (the max
+/// folded from −∞, `expf(v − m)`, the sum in row order from 0.0, `e / s`),
+/// so the bits of transposing and calling it per column; the columns run
+/// side by side, which many short rows (the seg head's 7 classes per
+/// pixel) cannot do. At the level in use, the element loops compiled for
+/// it ([`isa::vectorised`]).
+pub(crate) fn softmax_cols<const W: usize>(x: &mut [[f32; W]]) {
+    let isa = isa::detected();
+    isa::vectorised(
+        #[inline(always)]
+        || softmax_cols_isa(isa, x),
+    )
+}
+
+/// [`softmax_cols`] with the instruction set `isa` for its `expf`s.
+#[inline(always)]
+pub(crate) fn softmax_cols_isa<const W: usize>(isa: Isa, x: &mut [[f32; W]]) {
+    let mut m = [f32::NEG_INFINITY; W];
+    for r in x.iter() {
+        for (m, &v) in m.iter_mut().zip(r) {
+            *m = m.max(v);
+        }
+    }
+    let mut sum = [0.0f32; W];
+    for r in x.iter_mut() {
+        for (v, &m) in r.iter_mut().zip(&m) {
+            *v -= m;
+        }
+        expf_in_place(isa, r);
+        for (s, &v) in sum.iter_mut().zip(r.iter()) {
+            *s += v;
+        }
+    }
+    for r in x.iter_mut() {
+        for (v, &s) in r.iter_mut().zip(&sum) {
+            *v /= s;
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86;
 
@@ -30,6 +138,8 @@ pub(crate) mod x86;
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use crate::kernels::activation::tests::{softmax_row_libm, test_row};
+    use crate::kernels::testutil::Rng;
 
     /// Bit-identical, or both NaN.
     fn same(a: f32, b: f32) -> bool {
@@ -210,5 +320,116 @@ mod tests {
     #[ignore]
     fn exhaustive_equals_libm() {
         check(crate::kernels::opt::isa::machine(), 0..=u32::MAX);
+    }
+
+    /// Every level's softmax equals the scalar libm one bit for bit (NaN:
+    /// both NaN) on rows of every length 1..=300, with ±inf, ±f32::MAX,
+    /// NaN, large spreads, ties and all −inf rows.
+    #[test]
+    fn softmax_every_isa_equals_scalar_libm() {
+        let mut rng = Rng::new(0x50f7);
+        for isa in Isa::available() {
+            for len in 1..=300 {
+                for case in 0..6 {
+                    let mut x = [0.0f32; 300];
+                    let x = &mut x[..len];
+                    test_row(&mut rng, x, case, len % 7 == 0);
+                    let mut want = [0.0f32; 300];
+                    let want = &mut want[..len];
+                    want.copy_from_slice(x);
+                    softmax_row_libm(want);
+                    softmax_row_isa(isa, x);
+                    for (i, (&v, &w)) in x.iter().zip(want.iter()).enumerate() {
+                        assert!(
+                            same(v, w),
+                            "{isa:?} len {len} case {case} [{i}]: {v:e} vs {w:e}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// Four rows side by side equal the scalar libm softmax of each row,
+    /// bit for bit, at every level: lengths 1..=300 (whole 8-key chunks
+    /// and every tail), the rows of one call of different kinds (spreads,
+    /// specials, ties, all −inf), entries past `n` untouched.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn softmax_rows4_equal_the_row_softmax_of_each_row() {
+        const N: usize = 300;
+        let mut rng = Rng::new(0x4a0e);
+        for isa in Isa::available() {
+            for n in 1..=N {
+                let mut x = [[0.0f32; N]; 4];
+                for (r, row) in x.iter_mut().enumerate() {
+                    let case = (n + r) % 6;
+                    test_row(&mut rng, &mut row[..n], case, (n + r) % 11 == 0);
+                    rng.fill_f32(&mut row[n..], -5.0, 5.0);
+                }
+                let mut want = x;
+                for row in want.iter_mut() {
+                    softmax_row_libm(&mut row[..n]);
+                }
+                softmax_rows4(isa, &mut x, n);
+                for (r, (got, want)) in x.iter().zip(&want).enumerate() {
+                    for (i, (&v, &w)) in got.iter().zip(want).enumerate() {
+                        assert!(same(v, w), "{isa:?} n {n} row {r} [{i}]: {v:e} vs {w:e}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Column softmaxes equal the scalar libm softmax of each column, bit
+    /// for bit, at every level: 1..=9 rows, widths 64 (the seg head's) and
+    /// 5, spreads up to 1e30, ±inf / ±MAX / ±0 mixed in.
+    #[test]
+    fn softmax_cols_equal_the_row_softmax_of_each_column() {
+        const SPECIAL: [f32; 6] = [f32::NEG_INFINITY, f32::MAX, -f32::MAX, 0.0, -0.0, 1e-30];
+        fn check<const W: usize>(rng: &mut Rng) {
+            for isa in Isa::available() {
+                for n in 1..=9 {
+                    for case in 0..4 {
+                        let mut x = [[0.0f32; W]; 9];
+                        let x = &mut x[..n];
+                        let spread = [1.0, 30.0, 200.0, 1e30][case];
+                        for r in x.iter_mut() {
+                            rng.fill_f32(r, -spread, spread);
+                        }
+                        if case >= 2 {
+                            for _ in 0..rng.range_usize(1, 6) {
+                                let v = SPECIAL[rng.range_usize(0, SPECIAL.len() - 1)];
+                                x[rng.range_usize(0, n - 1)][rng.range_usize(0, W - 1)] = v;
+                            }
+                        }
+                        let mut want = [[0.0f32; W]; 9];
+                        for j in 0..W {
+                            let mut col = [0.0f32; 9];
+                            for i in 0..n {
+                                col[i] = x[i][j];
+                            }
+                            softmax_row_libm(&mut col[..n]);
+                            for i in 0..n {
+                                want[i][j] = col[i];
+                            }
+                        }
+                        softmax_cols_isa(isa, x);
+                        for i in 0..n {
+                            for j in 0..W {
+                                let (v, w) = (x[i][j], want[i][j]);
+                                assert!(
+                                    v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan()),
+                                    "{isa:?} n {n} case {case} [{i}][{j}]: {v:e} vs {w:e}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let mut rng = Rng::new(0xc015);
+        check::<64>(&mut rng);
+        check::<5>(&mut rng);
     }
 }

@@ -19,8 +19,8 @@
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
+use super::activation::softmax_row;
 use super::isa::{self, Isa};
-use crate::kernels::activation::softmax_row;
 use crate::kernels::attention::attention_s8;
 use crate::kernels::requant::quantize_f32_fast;
 use crate::kernels::{AttnShape, KernelError, QParams, MAX_DOT_LEN};

@@ -11,7 +11,7 @@
 #![allow(unsafe_code)]
 
 use super::{Args, DH_MODEL};
-use crate::kernels::activation::{softmax_row, softmax_rows4};
+use crate::kernels::opt::activation::{softmax_row, softmax_rows4};
 use crate::kernels::opt::isa::Isa;
 use core::arch::x86_64::{
     __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_cvtepi32_ps, _mm256_cvtepi8_epi32,

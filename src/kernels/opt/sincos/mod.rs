@@ -5,7 +5,26 @@
 //! (two halves for 8 f32), one reduction shared by sin and cos. Only `avx2`
 //! is enabled, so no multiply-add is ever fused.
 
-use super::isa::Isa;
+use super::isa::{self, Isa};
+
+/// [`sincos_in_place`] at the level in use, chosen once (for callers with
+/// many short slices: the positional encodings' 8 angles per coordinate).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Sincos(Isa);
+
+impl Sincos {
+    /// The level in use now ([`isa::detected`]).
+    #[inline]
+    pub(crate) fn new() -> Self {
+        Sincos(isa::detected())
+    }
+
+    /// `x[i] = sinf(x[i])`, `cos[i] = cosf(x[i])` (see [`sincos_in_place`]).
+    #[inline]
+    pub(crate) fn apply(self, x: &mut [f32], cos: &mut [f32]) {
+        sincos_in_place(self.0, x, cos);
+    }
+}
 
 /// `x[i] = libm::sinf(x[i])` and `cos[i] = libm::cosf(x[i])` for every
 /// `i < min(x.len(), cos.len())` (the rest is left alone), with the
