@@ -9,7 +9,8 @@
 #     src/kernels/opt/<kernel>/, holding `mod.rs` (the portable code and the
 #     dispatch) and one file per architecture (x86.rs, arm_dsp.rs,
 #     neon.rs); beside them only opt/mod.rs and opt/isa.rs (the run-time
-#     level); `core::arch` only in a per-architecture file or isa.rs;
+#     level); `core::arch` and `#[target_feature]` only in a
+#     per-architecture file or isa.rs;
 #  3. the stage code (src/perception.rs, src/proposal.rs, src/refiner/,
 #     src/blocks.rs) never chooses an instruction set: no `isa::`, `Isa`,
 #     `vectorised`, `is_x86_feature_detected`, `target_arch`,
@@ -63,9 +64,9 @@ while read -r f; do
   esac
 done < <(find src/kernels/opt -name '*.rs' | LC_ALL=C sort)
 for f in src/kernels/opt/mod.rs src/kernels/opt/*/mod.rs; do
-  if hits="$(sed 's://.*$::' "$f" | grep -nE 'core::arch')"; then
+  if hits="$(sed 's://.*$::' "$f" | grep -nE 'core::arch|target_feature')"; then
     echo "$f: $hits"
-    echo "check-kernel-rule: $f: core::arch belongs in the family's per-architecture file" >&2
+    echo "check-kernel-rule: $f: core::arch and #[target_feature] belong in the family's per-architecture file" >&2
     fail=1
   fi
 done

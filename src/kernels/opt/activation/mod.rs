@@ -1,3 +1,9 @@
+//! The optimised activations, each bit-identical to its reference in
+//! [`crate::kernels::activation`]: [`sigmoid_f32_fast`],
+//! [`softmax_rows_f32_fast`], the softmax of one row, of 4 rows side by
+//! side and down columns, all over [`expf_in_place`], at the level in use
+//! ([`isa::detected`]) or a given one (the tests run every level).
+//!
 //! `e^x` over a slice, bit-identical to `libm::expf` (libm 0.2.16: FreeBSD
 //! `e_expf` in f32 arithmetic, then `scalbnf`). The portable level is
 //! `libm::expf` itself; on x86_64 with AVX2, `x86::expf_x8_by` evaluates the
@@ -431,5 +437,57 @@ mod tests {
         let mut rng = Rng::new(0xc015);
         check::<64>(&mut rng);
         check::<5>(&mut rng);
+    }
+
+    /// The fast sigmoid and row softmax equal the reference ones bit for
+    /// bit (NaN: both NaN) at the level in use, with the same errors.
+    #[test]
+    fn fast_sigmoid_and_softmax_rows_equal_the_reference() {
+        use crate::kernels::{sigmoid_f32, softmax_rows_f32};
+        let mut rng = Rng::new(0x5f57);
+        for len in [0usize, 1, 7, 8, 9, 20, 64, 203] {
+            let mut x = [0.0f32; 203];
+            rng.fill_f32(&mut x, -120.0, 120.0);
+            x[..8.min(len)].copy_from_slice(
+                &[
+                    0.0,
+                    -0.0,
+                    f32::INFINITY,
+                    -f32::INFINITY,
+                    f32::NAN,
+                    1e-8,
+                    88.8,
+                    -104.0,
+                ][..8.min(len)],
+            );
+            let (mut a, mut b) = (x, x);
+            sigmoid_f32(&mut a[..len]);
+            sigmoid_f32_fast(&mut b[..len]);
+            assert!(
+                a.iter().zip(&b).all(|(&v, &w)| same(v, w)),
+                "sigmoid len {len}"
+            );
+            for cols in [1usize, 5, 8, 20] {
+                let rows = len / cols;
+                let shape = RowsShape { rows, cols };
+                let (mut a, mut b) = (x, x);
+                softmax_rows_f32(shape, &mut a[..rows * cols]).unwrap();
+                softmax_rows_f32_fast(shape, &mut b[..rows * cols]).unwrap();
+                assert!(
+                    a.iter().zip(&b).all(|(&v, &w)| same(v, w)),
+                    "softmax {shape:?}"
+                );
+            }
+        }
+        let mut x = [0.0f32; 6];
+        for shape in [
+            RowsShape { rows: 2, cols: 4 },
+            RowsShape { rows: 2, cols: 0 },
+        ] {
+            assert_eq!(
+                softmax_rows_f32_fast(shape, &mut x),
+                softmax_rows_f32(shape, &mut [0.0f32; 6])
+            );
+        }
     }
 }

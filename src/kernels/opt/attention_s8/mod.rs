@@ -128,22 +128,9 @@ fn attention_s8_fast_each(
         }
         // SAFETY: the level is at most `isa::machine()`, which saw AVX2
         // in cpuid (and the OS saving YMM state).
-        return unsafe { heads_avx2(a, dh, scores, out, finish) };
+        return unsafe { x86::heads_avx2(a, dh, scores, out, finish) };
     }
     let _ = isa;
-    by_width(a, dh, scores, out, finish)
-}
-
-/// [`heads`] compiled for AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn heads_avx2(
-    a: Args<'_>,
-    dh: usize,
-    scores: &mut [f32],
-    out: &mut [i8],
-    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
-) -> Result<(), KernelError> {
     by_width(a, dh, scores, out, finish)
 }
 

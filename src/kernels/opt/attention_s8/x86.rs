@@ -10,9 +10,10 @@
 
 #![allow(unsafe_code)]
 
-use super::{Args, DH_MODEL};
+use super::{by_width, Args, DH_MODEL};
 use crate::kernels::opt::activation::{softmax_row, softmax_rows4};
 use crate::kernels::opt::isa::Isa;
+use crate::kernels::KernelError;
 use core::arch::x86_64::{
     __m256, __m256i, _mm256_add_epi32, _mm256_add_ps, _mm256_cvtepi32_ps, _mm256_cvtepi8_epi32,
     _mm256_loadu_si256, _mm256_madd_epi16, _mm256_mul_ps, _mm256_set1_epi32, _mm256_set1_ps,
@@ -191,4 +192,17 @@ fn group<const L: usize>(
 #[inline(always)]
 fn pair(a: i16, b: i16) -> i32 {
     i32::from(a as u16) | (i32::from(b as u16) << 16)
+}
+
+/// [`super::heads`] at any head width, compiled for AVX2 (the loops of
+/// [`by_width`] inline into it).
+#[target_feature(enable = "avx2")]
+pub(super) fn heads_avx2(
+    a: Args<'_>,
+    dh: usize,
+    scores: &mut [f32],
+    out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
+) -> Result<(), KernelError> {
+    by_width(a, dh, scores, out, finish)
 }

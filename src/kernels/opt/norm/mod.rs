@@ -40,23 +40,28 @@ pub(crate) fn layer_norm_rows4_isa<const D: usize>(
 ) -> Result<(), KernelError> {
     let shape = RowsShape { rows: 1, cols: D };
     check(shape, D, gamma.len(), beta.len(), D, eps)?;
-    let stats = 'stats: {
-        #[cfg(target_arch = "x86_64")]
-        #[allow(unsafe_code)]
-        if isa.min(isa::machine()) >= Isa::Avx2 {
-            // SAFETY: the level is at most `isa::machine()`, which saw
-            // AVX2 in cpuid (and the OS saving YMM state).
-            break 'stats unsafe { x86::stats4(x, eps) };
-        }
-        let _ = isa;
-        x.each_ref().map(|r| row_stats(r.iter().copied(), D, eps))
-    };
+    let stats = stats4(isa, x, eps);
     for (r, (mean, inv)) in x.iter_mut().zip(stats) {
         for ((v, &g), &b) in r.iter_mut().zip(gamma).zip(beta) {
             *v = scale(*v, (mean, inv), g, b);
         }
     }
     Ok(())
+}
+
+/// Each row's `row_stats` (mean, `1 / sqrt(var + eps)`), on AVX2 the 4
+/// rows side by side.
+#[inline(always)]
+fn stats4<const D: usize>(isa: Isa, x: &[[f32; D]; ROWS4], eps: f32) -> [(f32, f32); ROWS4] {
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    if isa.min(isa::machine()) >= Isa::Avx2 {
+        // SAFETY: the level is at most `isa::machine()`, which saw AVX2
+        // in cpuid (and the OS saving YMM state).
+        return unsafe { x86::stats4(x, eps) };
+    }
+    let _ = isa;
+    x.each_ref().map(|r| row_stats(r.iter().copied(), D, eps))
 }
 
 #[cfg(test)]
