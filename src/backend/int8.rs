@@ -21,9 +21,7 @@ use crate::format::{
     SUFFIX_SHIFT,
 };
 use crate::kernels::layer_norm_f32;
-use crate::kernels::opt::{
-    isa, linear_s8_acc_by, requant16, requant_padded, store_block, Stage, BCAST_COLS, COLS,
-};
+use crate::kernels::opt::{isa, linear_s8_acc_by, requant_rows, store_block, StageWords, COLS};
 use crate::kernels::{
     attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
     deformable_s8_fast, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
@@ -245,43 +243,15 @@ impl<'w> Int8Linear<'w> {
         // in one closure it was too big and stayed a baseline-ISA call.
         match e {
             Emit::Requant { zp, lo } => {
-                // Read once per product, not per block.
-                let isa = isa::detected();
                 // Whole little-endian words: one bounds check per parameter.
-                let (bias, mult, shift) = (words(bias), words(mult), words(shift));
-                let y = &mut *y;
+                let p = StageWords {
+                    bias: words(bias),
+                    mult: words(mult),
+                    shift: words(shift),
+                };
+                let len = y.len();
                 // Wide blocks: a 16-row block takes one 16-lane stage.
-                self.rows_blocks::<true>(
-                    x,
-                    xp,
-                    y.len(),
-                    // `move`: the small captures live in registers.
-                    #[inline(always)]
-                    move |o, r0, acc, n| {
-                        let get = |w: &[[u8; 4]]| w.get(o).map_or(0, |b| i32::from_le_bytes(*b));
-                        let st = Stage {
-                            bias: get(bias),
-                            mult: get(mult),
-                            shift: get(shift),
-                            out_zp: zp,
-                            act_min: lo,
-                            act_max: i8::MAX,
-                        };
-                        if acc.len() <= COLS {
-                            // The 2 × 4 engines' blocks (every level but AVX-VNNI).
-                            let q = requant_padded(isa, &st, acc);
-                            store_block(y, n, o, r0, &q, acc.len());
-                        } else if let Ok(a) = <[i32; BCAST_COLS]>::try_from(acc) {
-                            store_block(y, n, o, r0, &requant16(isa, &st, a), BCAST_COLS);
-                        } else {
-                            // 8-row blocks: by COLS.
-                            for (k, a) in acc.chunks(COLS).enumerate() {
-                                let q = requant_padded(isa, &st, a);
-                                store_block(y, n, o, r0 + k * COLS, &q, a.len());
-                            }
-                        }
-                    },
-                )
+                self.rows_blocks::<true>(x, xp, len, requant_rows(y, p, zp, lo))
             }
             Emit::Mish(yp) => self.rows_blocks::<false>(x, xp, y.len(), |o, r0, acc, n| {
                 let b = bias.get(o).unwrap_or(0);

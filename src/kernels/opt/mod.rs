@@ -25,12 +25,10 @@ pub(crate) use attention_s8::{attention_s8_fast_isa, Args as AttnArgs};
 pub(crate) use conv2d_s8::conv2d_s8_fast_isa;
 pub use conv2d_s8::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
 pub use deformable_s8::deformable_s8_fast;
-pub(crate) use gemm_s8::BCAST_COLS;
 pub use gemm_s8::COLS;
 pub use linear_s8::{
     block_outputs, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
 };
-pub(crate) use linear_s8::{linear_s8_acc_by, store_block};
+pub(crate) use linear_s8::{linear_s8_acc_by, requant_rows, store_block, StageWords};
 pub use pointwise_s8::{pointwise_row_s8_acc, pointwise_row_s8_scratch_len};
-pub(crate) use requant::{requant16, requant_padded, Stage};
 pub(crate) use sincos::Sincos;

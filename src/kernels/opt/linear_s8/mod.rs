@@ -6,9 +6,10 @@
 //! a caller's output stage (the int8 backend's requantise / Mish / float
 //! outputs).
 
+use super::gemm_s8::BCAST_COLS;
 use super::gemm_s8::{fill_columns, gemm_s8_blocks, put_column, Fill, Tap, COLS};
 use super::isa;
-use super::requant::{requant_padded, Stage};
+use super::requant::{requant16, requant_padded, Stage};
 use crate::kernels::linear::LinearShape;
 use crate::kernels::{KernelError, Requant, MAX_DOT_LEN};
 use core::num::NonZeroUsize;
@@ -103,6 +104,64 @@ pub(crate) fn store_block<T: Copy, const B: usize>(
     } else {
         for (yo, &q) in block_outputs(y, n, o, r0).zip(q).take(valid) {
             *yo = q;
+        }
+    }
+}
+
+/// Per-channel output-stage parameters as the weight blob stores them:
+/// little-endian i32 words, one per output channel (read with 0 past the
+/// end: the caller checked their lengths).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StageWords<'a> {
+    /// int32 biases.
+    pub bias: &'a [[u8; 4]],
+    /// Q31 multipliers.
+    pub mult: &'a [[u8; 4]],
+    /// Power-of-two exponents.
+    pub shift: &'a [[u8; 4]],
+}
+
+/// The requantising output stage of an int8 linear layer (bias,
+/// requantisation, `+ out_zp`, clamp to `[act_min, 127]`), as the emitter
+/// `(o, r0, sums, n)` of a wide [`linear_s8_acc_by`] over `y`
+/// (`[rows][n]`): channel `o`'s parameters decoded once per block, the
+/// block requantised at the level in use (read once here, per product) by
+/// [`requant_padded`] / [`requant16`] and stored by [`store_block`].
+/// Always inlined, as the closure it returns: it belongs in the gemm's
+/// per-level loop.
+#[inline(always)]
+pub(crate) fn requant_rows<'a>(
+    y: &'a mut [i8],
+    p: StageWords<'a>,
+    out_zp: i8,
+    act_min: i8,
+) -> impl FnMut(usize, usize, &[i32], NonZeroUsize) + 'a {
+    let isa = isa::detected();
+    let StageWords { bias, mult, shift } = p;
+    // `move`: the small captures live in registers.
+    #[inline(always)]
+    move |o, r0, acc, n| {
+        let get = |w: &[[u8; 4]]| w.get(o).map_or(0, |b| i32::from_le_bytes(*b));
+        let st = Stage {
+            bias: get(bias),
+            mult: get(mult),
+            shift: get(shift),
+            out_zp,
+            act_min,
+            act_max: i8::MAX,
+        };
+        if acc.len() <= COLS {
+            // The 2 × 4 engines' blocks (every level but AVX-VNNI).
+            let q = requant_padded(isa, &st, acc);
+            store_block(y, n, o, r0, &q, acc.len());
+        } else if let Ok(a) = <[i32; BCAST_COLS]>::try_from(acc) {
+            store_block(y, n, o, r0, &requant16(isa, &st, a), BCAST_COLS);
+        } else {
+            // 8-row blocks: by COLS.
+            for (k, a) in acc.chunks(COLS).enumerate() {
+                let q = requant_padded(isa, &st, a);
+                store_block(y, n, o, r0 + k * COLS, &q, a.len());
+            }
         }
     }
 }
