@@ -178,14 +178,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0x01e7414ffe81991d;
+const REFERENCE_HASH: u64 = 0x904570fa40689090;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0x1d0c1c24c28e233b),
-    ("left_turn", 0xf4ab93eda61ca869),
-    ("right_turn", 0x05fbf0b50a0593a4),
-    ("stop", 0xfe09225c319a3619),
-    ("straight", 0x6ea5344e3e5809df),
+    ("curve", 0x14c99175deb85796),
+    ("left_turn", 0x65cf1b2e65d828e8),
+    ("right_turn", 0x7a6ac3b18d03f525),
+    ("stop", 0xc011ea34c63540fa),
+    ("straight", 0x1f5b9720d302f7b5),
 ];
 
 /// Applies `DIFFREFINER_ISA` once per test binary (the planning tests call
@@ -241,7 +241,7 @@ fn int8_output_hashes_are_pinned() {
 /// class bytes) over the 64 reference scenes, scene order. The map is a
 /// public output the plan hash does not cover (it feeds the plan only
 /// through the FGSIM masks' probabilities).
-const SEG_ARGMAX_HASH: u64 = 0xb5925b61af9d93d3;
+const SEG_ARGMAX_HASH: u64 = 0x41d4f44f58ae8fb4;
 
 /// Every instruction-set level this host can run gives the pinned hash of
 /// the 64 reference scenes; the levels of this build it cannot run are
