@@ -54,7 +54,7 @@ pub const ANCHORS_TENSOR: &str = "anchors";
 /// Stage 3's peak learning rate relative to `Recipe::lr` (a fine-tune).
 pub const STAGE3_LR_SCALE: f64 = 0.3;
 /// Stage 3's length in the full recipe.
-pub const STAGE3_STEPS: u64 = 1500;
+pub const STAGE3_STEPS: u64 = 2000;
 
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct TrainArgs {
@@ -143,7 +143,7 @@ impl Recipe {
                 seed: a.seed,
                 scenes: 16000,
                 stage1_steps: 3000,
-                stage2_steps: 7000,
+                stage2_steps: 10000,
                 stage3_steps: STAGE3_STEPS,
                 batch: 8,
                 lr: 1e-3,
