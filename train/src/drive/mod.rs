@@ -72,6 +72,10 @@ pub struct DriveArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Cap the route lengths (metres; smoke tests): the routes are the
+    /// same towns and starts, cut shorter.
+    #[arg(long)]
+    pub max_route_m: Option<f32>,
 }
 
 /// Corridor around the route inside which progress counts, metres.
@@ -87,6 +91,8 @@ pub const TIMEOUT_BASE_S: f32 = 60.0;
 pub const TIMEOUT_SPEED: f32 = 3.0;
 /// Where the ego starts on its route (its box inside the road), metres.
 pub const START_S: f32 = 6.0;
+/// Its initial speed, m/s: rolling, so that constant velocity is a baseline that moves.
+pub const START_SPEED: f32 = 5.0;
 /// Radius of the map and agents put into the planner's scene, metres.
 const SCENE_RADIUS: f32 = 90.0;
 
@@ -286,10 +292,15 @@ pub fn run_route(
     index: u64,
     kind: PlannerKind,
     hz: u32,
+    max_route_m: Option<f32>,
     model: Option<&mut FfiPlanner>,
 ) -> RouteResult {
     let rseed = town::route_seed(seed, index);
-    let (town, route) = town::town_and_route(rseed);
+    let (town, mut route) = town::town_and_route(rseed);
+    if let Some(m) = max_route_m.filter(|&m| m < route.length) {
+        route.length = m.max(20.0);
+        route.line = roads::sub_line(&route.line, 0.0, route.length, 1.0);
+    }
     let mut model = model;
     let wd = &town.world;
     let path = Path::new(&route.line, wd.speed_limit, wd, &route.lanes);
@@ -299,14 +310,14 @@ pub fn run_route(
         x: p0[0],
         y: p0[1],
         h: h0,
-        v: 0.0,
+        v: START_SPEED,
         ..Default::default()
     };
     let mut mover = Mover {
         path,
         passes,
         s: START_S,
-        v: 0.0,
+        v: START_SPEED,
         length: EGO_LENGTH_M,
         committed: false,
         next: 0,
@@ -357,38 +368,6 @@ pub fn run_route(
         if s_max >= route.length - 1.0 {
             break End::Completed;
         }
-        if std::env::var_os("DRIVE_DEBUG").is_some() && tick % 50 == 0 {
-            eprintln!(
-                "t {t:.1} s {s:.1}/{:.0} lat {lat_err:.2} v {:.2} a {:.2} gate {:?} next {} {:?}",
-                route.length,
-                ego.v,
-                ego.a,
-                gate.stop,
-                mover.next,
-                mover.passes.get(mover.next).map(|p| (
-                    p.junction,
-                    p.pass.s_in,
-                    p.pass.major,
-                    p.pass.turn
-                ))
-            );
-            let objs = trf.objects(&traffic::ego_obb(ego.x, ego.y, ego.h), ego.v);
-            eprintln!(
-                "   leader {:?}",
-                crate::world::sim::leader(&mover.path, s, EGO_LENGTH_M, EGO_WIDTH_M, 0, &objs).map(
-                    |l| (
-                        l.0,
-                        l.1,
-                        objs.iter()
-                            .enumerate()
-                            .skip(1)
-                            .min_by(|a, b| geom::dist(a.1.obb.center, ego.pos())
-                                .total_cmp(&geom::dist(b.1.obb.center, ego.pos())))
-                            .map(|(i, o)| (i, o.speed, o.obb.length))
-                    )
-                )
-            );
-        }
         if t - last_progress_t > BLOCKED_S {
             break End::Blocked;
         }
@@ -399,7 +378,7 @@ pub fn run_route(
         mover.s = s;
         mover.v = ego.v;
         // Replan.
-        if tick % period == 0 {
+        if tick.is_multiple_of(period) {
             let command = route.command(s);
             let status = EgoStatus {
                 velocity: [ego.v, 0.0],
@@ -579,7 +558,14 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
                 Some(wt) => Some(FfiPlanner::new(wt, args.steps)?),
                 None => None,
             };
-            let r = run_route(args.seed, i, args.planner, args.hz, ctx.as_mut());
+            let r = run_route(
+                args.seed,
+                i,
+                args.planner,
+                args.hz,
+                args.max_route_m,
+                ctx.as_mut(),
+            );
             pb.inc(1);
             Ok(r)
         })

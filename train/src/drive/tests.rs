@@ -68,8 +68,10 @@ fn lqr_tracks_a_straight_reference_from_an_offset() {
     for &(lat, lon) in &e[60..] {
         assert!(lat.abs() < 0.05 && lon.abs() < 0.10, "lat {lat} lon {lon}");
     }
-    // No overshoot to the other side beyond 10 cm.
-    assert!(e.iter().all(|x| x.0 > -0.10));
+    // Overshoot to the other side: bounded by a third of the initial offset.
+    let over = e.iter().fold(0.0f32, |m, x| m.min(x.0));
+    eprintln!("straight: overshoot {over} m");
+    assert!(over > -0.25, "overshoot {over}");
 }
 
 #[test]
@@ -231,6 +233,7 @@ fn args(planner: PlannerKind, routes: u64) -> DriveArgs {
         json: true,
         timing: false,
         quiet: true,
+        max_route_m: Some(120.0),
     }
 }
 

@@ -77,8 +77,8 @@ pub fn town(rng: &mut ChaCha8Rng) -> Town {
     let mut world = World::empty(roads::Topology::FourWay, limit);
     let mut junctions = vec![];
     let mut lane_junction = vec![];
-    for r in 0..rows {
-        for c in 0..cols {
+    for (r, rs) in row_sec.iter().enumerate() {
+        for (c, cs) in col_sec.iter().enumerate() {
             let signals = rng.gen_bool(0.5).then(|| {
                 let (gm, gc) = (rng.gen_range(8.0..20.0), rng.gen_range(8.0..20.0));
                 let cycle = gm + gc + 2.0 * (roads::SignalPlan::AMBER + roads::SignalPlan::ALL_RED);
@@ -90,8 +90,8 @@ pub fn town(rng: &mut ChaCha8Rng) -> Town {
             });
             let spec = JunctionSpec {
                 kind: JunctionKind::FourWay,
-                main: row_sec[r].0,
-                cross: col_sec[c].0,
+                main: rs.0,
+                cross: cs.0,
                 box_dist: 0.0,
                 margin: rng.gen_range(3.0..6.0),
                 speed_limit: limit,
@@ -99,7 +99,7 @@ pub fn town(rng: &mut ChaCha8Rng) -> Town {
                 signals,
             };
             let shape = JunctionShape {
-                median: [row_sec[r].1, col_sec[c].1],
+                median: [rs.1, cs.1],
                 ..Default::default()
             };
             // Arms W, N, E, S (`roads::arm_headings`).

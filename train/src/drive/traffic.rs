@@ -56,6 +56,16 @@ pub fn passes(town: &Town, path: &Path, lanes: &[u32]) -> Vec<Pass> {
     out
 }
 
+/// Whether the movements `a` and `b` through `j` can meet: not from the
+/// same arm (a queue), not two right turns, not straight/right from opposite arms.
+fn conflict(j: &roads::Junction, a: &JunctionPass, b: &JunctionPass) -> bool {
+    if a.arm == b.arm || (a.turn == Command::Right && b.turn == Command::Right) {
+        return false;
+    }
+    let opposite = geom::wrap_angle(j.arms[a.arm].nominal - j.arms[b.arm].nominal).abs() > 3.0;
+    !(opposite && a.turn != Command::Left && b.turn != Command::Left)
+}
+
 /// Something that follows a path through the junctions (a car or the ego).
 #[derive(Debug, Clone)]
 pub struct Mover {
@@ -346,7 +356,34 @@ impl Traffic {
             let junction = &town.junctions[j];
             for k in 0..gates.len() {
                 let who = grp[k].0;
-                let stop = sim::gate(k, &mut gates, Some(junction), t);
+                let was = gates[k].committed;
+                let mut stop = sim::gate(k, &mut gates, Some(junction), t);
+                // Over minutes the gate's gaps are not enough: a new
+                // commitment also waits for every conflicting participant
+                // already committed and not yet out of the box (clearing
+                // after amber, two minor arms starting together).
+                if !was
+                    && gates[k].committed
+                    && gates[k].front <= gates[k].pass.map_or(0.0, |p| p.s_in)
+                {
+                    let me = gates[k].pass.expect("grouped by pass");
+                    let busy = gates.iter().enumerate().any(|(o, g)| {
+                        o != k
+                            && g.committed
+                            && g.pass.is_some_and(|p| {
+                                // Only those at their stop line or past it: a
+                                // committed car queued further back moves only
+                                // when its queue does.
+                                g.front > p.s_in - roads::STOP_LINE_DIST - 2.0
+                                    && g.rear < p.s_out
+                                    && conflict(junction, &me, &p)
+                            })
+                    });
+                    if busy {
+                        gates[k].committed = false;
+                        stop = Some(me.s_in - roads::STOP_LINE_DIST - gates[k].front + 1.0);
+                    }
+                }
                 stops[who] = stop;
                 if who == 0 && stop.is_some() {
                     let pass = gates[k].pass.expect("grouped by pass");
@@ -377,8 +414,24 @@ impl Traffic {
         // at its stop takes its turn, like a driver would; the others then
         // see it in the box and yield. Signals still hold it (the gate's
         // signal check comes first).
+        let box_busy: Vec<bool> = (0..nj)
+            .map(|j| {
+                groups[j].iter().any(|(who, g)| {
+                    let committed = if *who == 0 {
+                        ego.committed
+                    } else {
+                        self.cars[who - 1].m.committed
+                    };
+                    committed && g.pass.is_some_and(|p| g.front > p.s_in && g.rear < p.s_out)
+                })
+            })
+            .collect();
         for (i, c) in self.cars.iter_mut().enumerate() {
-            if stops[i + 1].is_some() && c.m.v < 0.3 {
+            let busy =
+                c.m.passes
+                    .get(c.m.next)
+                    .is_some_and(|p| box_busy[p.junction]);
+            if stops[i + 1].is_some() && c.m.v < 0.3 && !busy {
                 c.waited += sim::DT;
                 if c.waited > FORCE_AFTER_S {
                     c.m.committed = true;
@@ -478,7 +531,7 @@ impl Traffic {
                 p.s = (p.s + p.speed * sim::DT).min(geom::polyline_length(&p.line));
             }
         }
-        self.peds.retain(|p| !(p.started && !ped_moving(p)));
+        self.peds.retain(|p| !p.started || ped_moving(p));
         for (ci, cw) in town.world.crosswalks.iter().enumerate() {
             if t >= self.ped_next[ci] {
                 self.ped_next[ci] = t + self.rng.gen_range(15.0..60.0);
