@@ -10,7 +10,6 @@
 pub mod anchors;
 pub mod bench_peer;
 pub mod blob;
-pub mod drive;
 pub mod eval;
 pub mod export;
 pub mod fmath;
