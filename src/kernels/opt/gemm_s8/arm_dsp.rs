@@ -26,7 +26,7 @@ use core::num::NonZeroUsize;
 /// puts columns 1 and 3 off a word boundary), if the scratch has room.
 #[inline(always)]
 pub(super) fn word_aligned(scratch: &mut [i16], len: usize) -> Option<&mut [i16]> {
-    if len % 2 != 0 {
+    if !len.is_multiple_of(2) {
         return None;
     }
     // `i16` is 2-aligned: 0 or 1 value to the next word.
@@ -54,7 +54,16 @@ pub(super) fn gemm<F: Fill>(
         block(w, n_out, len, cols, &mut fill, &mut emit, j0, COLS);
     }
     if full < n_cols {
-        block(w, n_out, len, cols, &mut fill, &mut emit, full, n_cols - full);
+        block(
+            w,
+            n_out,
+            len,
+            cols,
+            &mut fill,
+            &mut emit,
+            full,
+            n_cols - full,
+        );
     }
 }
 
@@ -137,52 +146,52 @@ unsafe extern "C" fn dot_quads(
     // r4..r7 = the columns, r8..r11 = the sums, r12 / lr = a column's two
     // words; `acc` waits on the stack.
     naked_asm!(
-    "push {{r4, r5, r6, r7, r8, r9, r10, r11, lr}}",
-    "push {{r3}}",
-    "ldm r2, {{r4, r5, r6, r7}}",
-    "movs r8, #0",
-    "movs r9, #0",
-    "movs r10, #0",
-    "movs r11, #0",
-    "lsls r12, r1, #31",
-    "add.w r1, r0, r1, lsl #2",
-    "bne 3f",
-    "2:",
-    "ldr r2, [r0], #4",
-    "sxtb16 r3, r2, ror #8",
-    "sxtb16 r2, r2",
-    "ldrd r12, lr, [r4], #8",
-    "smlad r8, r2, r12, r8",
-    "smlad r8, r3, lr, r8",
-    "ldrd r12, lr, [r5], #8",
-    "smlad r9, r2, r12, r9",
-    "smlad r9, r3, lr, r9",
-    "ldrd r12, lr, [r6], #8",
-    "smlad r10, r2, r12, r10",
-    "smlad r10, r3, lr, r10",
-    "ldrd r12, lr, [r7], #8",
-    "smlad r11, r2, r12, r11",
-    "smlad r11, r3, lr, r11",
-    "3:",
-    "ldr r2, [r0], #4",
-    "sxtb16 r3, r2, ror #8",
-    "sxtb16 r2, r2",
-    "ldrd r12, lr, [r4], #8",
-    "smlad r8, r2, r12, r8",
-    "smlad r8, r3, lr, r8",
-    "ldrd r12, lr, [r5], #8",
-    "smlad r9, r2, r12, r9",
-    "smlad r9, r3, lr, r9",
-    "ldrd r12, lr, [r6], #8",
-    "smlad r10, r2, r12, r10",
-    "smlad r10, r3, lr, r10",
-    "ldrd r12, lr, [r7], #8",
-    "smlad r11, r2, r12, r11",
-    "smlad r11, r3, lr, r11",
-    "cmp r0, r1",
-    "bne 2b",
-    "pop {{r3}}",
-    "stm r3, {{r8, r9, r10, r11}}",
-    "pop {{r4, r5, r6, r7, r8, r9, r10, r11, pc}}",
+        "push {{r4, r5, r6, r7, r8, r9, r10, r11, lr}}",
+        "push {{r3}}",
+        "ldm r2, {{r4, r5, r6, r7}}",
+        "movs r8, #0",
+        "movs r9, #0",
+        "movs r10, #0",
+        "movs r11, #0",
+        "lsls r12, r1, #31",
+        "add.w r1, r0, r1, lsl #2",
+        "bne 3f",
+        "2:",
+        "ldr r2, [r0], #4",
+        "sxtb16 r3, r2, ror #8",
+        "sxtb16 r2, r2",
+        "ldrd r12, lr, [r4], #8",
+        "smlad r8, r2, r12, r8",
+        "smlad r8, r3, lr, r8",
+        "ldrd r12, lr, [r5], #8",
+        "smlad r9, r2, r12, r9",
+        "smlad r9, r3, lr, r9",
+        "ldrd r12, lr, [r6], #8",
+        "smlad r10, r2, r12, r10",
+        "smlad r10, r3, lr, r10",
+        "ldrd r12, lr, [r7], #8",
+        "smlad r11, r2, r12, r11",
+        "smlad r11, r3, lr, r11",
+        "3:",
+        "ldr r2, [r0], #4",
+        "sxtb16 r3, r2, ror #8",
+        "sxtb16 r2, r2",
+        "ldrd r12, lr, [r4], #8",
+        "smlad r8, r2, r12, r8",
+        "smlad r8, r3, lr, r8",
+        "ldrd r12, lr, [r5], #8",
+        "smlad r9, r2, r12, r9",
+        "smlad r9, r3, lr, r9",
+        "ldrd r12, lr, [r6], #8",
+        "smlad r10, r2, r12, r10",
+        "smlad r10, r3, lr, r10",
+        "ldrd r12, lr, [r7], #8",
+        "smlad r11, r2, r12, r11",
+        "smlad r11, r3, lr, r11",
+        "cmp r0, r1",
+        "bne 2b",
+        "pop {{r3}}",
+        "stm r3, {{r8, r9, r10, r11}}",
+        "pop {{r4, r5, r6, r7, r8, r9, r10, r11, pc}}",
     );
 }
