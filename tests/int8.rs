@@ -134,11 +134,11 @@ fn int8_and_f16_agree_with_f32_on_the_reference_scenes() {
         m.workspace_bytes()
     );
     // Issue 4's bars: ≤ 0.10 m and ≥ 95 %. Measured with the committed
-    // blob (session 10's weights, `--range mse --bias-correction true`):
-    // 0.074 m and 98.4 % on these 64 scenes (1 flip on a near tie),
-    // docs/RESULTS.md "Quantisation". Flips dominate the first figure (one
-    // costs ≈ 0.045 m of the mean), so the flip-free one is the tight
-    // regression guard (measured 0.0416 m; 0.031 m with the weights before).
+    // blob (session 13's weights, `--range mse --bias-correction true
+    // --calib-scenes 1024`): 0.0444 m and 100 % on these 64 scenes,
+    // docs/RESULTS.md. Flips dominate the first figure (one costs ≈ 0.045 m
+    // of the mean), so the flip-free one is the tight regression guard
+    // (0.0444 m; session 12's weights 0.033 m, session 10's 0.0416 m).
     assert!(disp <= 0.10, "mean selected displacement {disp} m");
     assert!(
         kept <= 0.045,
@@ -178,14 +178,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0x904570fa40689090;
+const REFERENCE_HASH: u64 = 0xb756f203071c54c7;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0x14c99175deb85796),
-    ("left_turn", 0x65cf1b2e65d828e8),
-    ("right_turn", 0x7a6ac3b18d03f525),
-    ("stop", 0xc011ea34c63540fa),
-    ("straight", 0x1f5b9720d302f7b5),
+    ("curve", 0x523305f1c510e072),
+    ("left_turn", 0x1f3d6d420b43f72d),
+    ("right_turn", 0x273d1dc609f2c0fa),
+    ("stop", 0x249be8a437d6117c),
+    ("straight", 0x8850bcb8ed2bb96c),
 ];
 
 /// Applies `DIFFREFINER_ISA` once per test binary (the planning tests call
@@ -241,7 +241,7 @@ fn int8_output_hashes_are_pinned() {
 /// class bytes) over the 64 reference scenes, scene order. The map is a
 /// public output the plan hash does not cover (it feeds the plan only
 /// through the FGSIM masks' probabilities).
-const SEG_ARGMAX_HASH: u64 = 0x41d4f44f58ae8fb4;
+const SEG_ARGMAX_HASH: u64 = 0x1bf3cfed28690ad0;
 
 /// Every instruction-set level this host can run gives the pinned hash of
 /// the 64 reference scenes; the levels of this build it cannot run are

@@ -133,10 +133,11 @@ fn inputs() -> Inputs {
     let mut egos = Vec::new();
     for (k, &i) in SCENES.iter().enumerate() {
         let (_, r, mut e) = test_input(Split::Test, 0, i);
-        // Signal features on some scenes (the generator leaves them unknown):
+        // Set signal features on some scenes (replacing the scene's own):
         // red 25 m ahead, amber on the line, green at the 80 m clamp.
         let signal = [None, Some((8, 25.0)), Some((9, 0.0)), Some((10, 80.0))];
         if let Some(Some((slot, d))) = signal.get(k % 4) {
+            e[8..11].fill(0.0);
             e[*slot] = 1.0;
             e[11] = *d;
         }
