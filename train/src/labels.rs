@@ -241,11 +241,12 @@ pub fn semantic_map(scene: &Scene) -> Vec<u8> {
     let mut map = vec![SemanticClass::Background as u8; SEG_H * SEG_W];
     let is_walk = |c: AreaClass| matches!(c, AreaClass::Walkway | AreaClass::Crosswalk);
     for pass_walk in [false, true] {
+        // Restricted strips stay background: not drivable for the ego.
         for area in scene
             .map
             .areas
             .iter()
-            .filter(|a| is_walk(a.class) == pass_walk)
+            .filter(|a| a.class != AreaClass::Restricted && is_walk(a.class) == pass_walk)
         {
             let v = if pass_walk {
                 SemanticClass::Walkway
@@ -264,6 +265,9 @@ pub fn semantic_map(scene: &Scene) -> Vec<u8> {
         (AgentKind::StaticObject, SemanticClass::StaticObject),
         (AgentKind::Vehicle, SemanticClass::Vehicle),
         (AgentKind::Pedestrian, SemanticClass::Pedestrian),
+        // Transfuser's seven classes have none for cyclists: they are painted
+        // with the other vulnerable road users.
+        (AgentKind::Bicycle, SemanticClass::Pedestrian),
     ] {
         for obb in scene
             .agents
@@ -277,7 +281,7 @@ pub fn semantic_map(scene: &Scene) -> Vec<u8> {
     map
 }
 
-/// Agent boxes (vehicles and pedestrians) whose centre lies within the BEV at
+/// Agent boxes (vehicles, pedestrians, bicycles) whose centre lies within the BEV at
 /// t = 0, nearest to the ego first, at most `NUM_AGENT_QUERIES`.
 pub fn agent_boxes(scene: &Scene) -> Vec<AgentBox> {
     let mut boxes: Vec<(f32, u32, AgentBox)> = scene
@@ -287,6 +291,7 @@ pub fn agent_boxes(scene: &Scene) -> Vec<AgentBox> {
             let class = match a.kind {
                 AgentKind::Vehicle => AgentClass::Vehicle,
                 AgentKind::Pedestrian => AgentClass::Pedestrian,
+                AgentKind::Bicycle => AgentClass::Bicycle,
                 AgentKind::StaticObject => return None,
             };
             let s = a.states.first()?;

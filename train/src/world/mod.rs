@@ -151,19 +151,34 @@ fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> (roads::Secti
     };
     let n_fwd = pick(rng).max(min_fwd);
     let n_bwd = if rng.gen_bool(0.75) { n_fwd } else { pick(rng) };
-    let sec = roads::Section {
+    // A bike lane (1.5–2 m) on about a tenth of the sides, a bus lane
+    // (3–3.5 m) on a tenth of the multi-lane ones.
+    let restricted = |n: usize, rng: &mut ChaCha8Rng| match rng.gen_range(0..100) {
+        0..=9 => (rng.gen_range(1.5f32..2.0) * 10.0).round() / 10.0,
+        10..=19 if n >= 2 => (rng.gen_range(3.0f32..3.5) * 10.0).round() / 10.0,
+        _ => 0.0,
+    };
+    let mut sec = roads::Section {
         n_fwd,
         n_bwd,
         width: (rng.gen_range(2.8f32..3.8) * 20.0).round() / 20.0,
         walk_w: rng.gen_range(1.8..3.0),
         park_fwd: parking && rng.gen_bool(0.4),
         park_bwd: parking && rng.gen_bool(0.3),
+        restricted_fwd: restricted(n_fwd, rng),
+        restricted_bwd: restricted(n_bwd, rng),
+        tram: false,
     };
-    let median = if n_fwd.max(n_bwd) >= 2 && rng.gen_bool(0.2) {
+    let mut median = if n_fwd.max(n_bwd) >= 2 && rng.gen_bool(0.2) {
         (rng.gen_range(1.0f32..4.0) * 10.0).round() / 10.0
     } else {
         0.0
     };
+    // Half of the medians are tram beds, one or two tracks wide.
+    if median > 0.0 && rng.gen_bool(0.5) {
+        sec.tram = true;
+        median = roads::TRAM_TRACK_W * if rng.gen_bool(0.5) { 1.0 } else { 2.0 };
+    }
     (sec, median)
 }
 
@@ -208,8 +223,9 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
             )
         }
         Topology::Merge => {
-            // Merges have no median.
-            let (sec, _) = section(rng, 2, false);
+            // Merges have no median and no restricted strips.
+            let (mut sec, _) = section(rng, 2, false);
+            (sec.restricted_fwd, sec.restricted_bwd) = (0.0, 0.0);
             roads::merge(
                 sec,
                 limit,
@@ -233,7 +249,10 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                 JunctionKind::TeeSide { .. } => rng.gen_bool(0.9),
             };
             let (main, median_main) = section(rng, 1, true);
-            let (cross, median_cross) = section(rng, 1, true);
+            let (mut cross, median_cross) = section(rng, 1, true);
+            // Restricted strips only on the main road: wider cross arms at
+            // skewed angles leave no convex junction box.
+            (cross.restricted_fwd, cross.restricted_bwd) = (0.0, 0.0);
             let spec = JunctionSpec {
                 kind,
                 main,
@@ -246,9 +265,11 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
                 // Five-way junctions have no signals (the plan has two phases).
                 signals: rng
                     .gen_bool(match kind {
-                        JunctionKind::FourWay => 0.4,
+                        // Signalised junctions are common on real roads and
+                        // red lights are learnt only from these scenes.
+                        JunctionKind::FourWay => 0.7,
                         JunctionKind::FiveWay => 0.0,
-                        _ => 0.2,
+                        _ => 0.4,
                     })
                     .then(|| {
                         let (green_main, green_cross) =
@@ -396,6 +417,9 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let n_veh = rng.gen_range(0..=14);
     agents::vehicles(&world, n_veh, 0.08, rng, &mut placed, &mut actors);
     agents::pedestrians(&world, rng.gen_range(0..=6), 0.55, rng, &mut actors);
+    if rng.gen_bool(0.35) {
+        agents::bicycles(&world, rng.gen_range(1..=3), rng, &mut placed, &mut actors);
+    }
     ego.state.a = if v > 0.5 {
         rng.gen_range(-0.8..0.8)
     } else {

@@ -107,6 +107,9 @@ pub enum AreaClass {
     Walkway,
     /// Crosswalk (lies on drivable road; pedestrians have priority).
     Crosswalk,
+    /// Asphalt the ego may not drive on: a bus- or bike-only lane, a tram
+    /// bed (not drivable).
+    Restricted,
 }
 
 impl AreaClass {
@@ -143,6 +146,8 @@ pub enum MarkingClass {
     StopLine,
     /// Crosswalk stripe.
     CrosswalkStripe,
+    /// A tram rail (steel, flush with the road).
+    Rail,
 }
 
 /// A painted polyline.
@@ -168,6 +173,8 @@ pub enum AgentKind {
     Pedestrian,
     /// Static obstacle: barrier, cone, debris.
     StaticObject,
+    /// Bicycle with its rider, on the carriageway or a bike lane.
+    Bicycle,
 }
 
 /// One agent's state at one instant.

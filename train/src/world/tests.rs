@@ -273,6 +273,7 @@ fn scenes_are_varied_and_well_formed() {
         mut oncoming,
         mut in_junction,
     ) = (0, 0, 0, 0, 0, 0, 0);
+    let (mut bicycles, mut bike_lane, mut restricted_scenes, mut rails) = (0, 0, 0, 0);
     for i in 0..500 {
         let g = generate_full(Split::Train, 11, i);
         let s = &g.scene;
@@ -337,6 +338,14 @@ fn scenes_are_varied_and_well_formed() {
                 .iter()
                 .any(|a| a.class == class && point_in_polygon(&a.polygon, p))
         };
+        restricted_scenes +=
+            usize::from(s.map.areas.iter().any(|a| a.class == AreaClass::Restricted));
+        rails += usize::from(
+            s.map
+                .markings
+                .iter()
+                .any(|m| m.class == crate::world::MarkingClass::Rail),
+        );
         for a in &s.agents {
             assert_eq!(a.states.len(), SIM_STATES);
             assert!(a.states.iter().all(|q| q.x.is_finite()
@@ -378,6 +387,30 @@ fn scenes_are_varied_and_well_formed() {
                     );
                 }
                 AgentKind::StaticObject => statics += 1,
+                AgentKind::Bicycle => {
+                    bicycles += 1;
+                    // At cycling speed in a restricted strip, else on the
+                    // carriageway near a lane's right edge.
+                    let restricted = area(AreaClass::Restricted, p0);
+                    bike_lane += usize::from(restricted);
+                    assert!(
+                        max_v < 7.5
+                            && (area(AreaClass::Road, p0)
+                                || area(AreaClass::Intersection, p0)
+                                || restricted),
+                        "scene {i}: bicycle at {p0:?}, up to {max_v} m/s"
+                    );
+                    let edge = s.map.lanes.iter().filter(|l| !l.in_intersection).any(|l| {
+                        project(&l.centerline, p0).is_some_and(|q| {
+                            (q.lateral + 0.5 * l.width - 0.6).abs() < 0.2
+                                && wrap_angle(q.heading - a.states[0].heading).abs() < 0.3
+                        })
+                    });
+                    assert!(
+                        edge || restricted || area(AreaClass::Intersection, p0),
+                        "scene {i}: bicycle off the lane edge at {p0:?}"
+                    );
+                }
                 _ => {}
             }
         }
@@ -395,7 +428,7 @@ fn scenes_are_varied_and_well_formed() {
         v_min == 0.0 && v_max > 13.5 && slow > 10,
         "ego speeds {v_min}..{v_max}, {slow} slow"
     );
-    eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}");
+    eprintln!("parked {parked} (blocking {blocking}), crossing peds {crossing}, moving {moving} (oncoming {oncoming}, in junction {in_junction}), static {statics}, bicycles {bicycles} (in a restricted strip {bike_lane}), scenes with restricted strips {restricted_scenes}, with rails {rails}");
     assert!(
         parked > 100
             && blocking > 10
@@ -404,6 +437,10 @@ fn scenes_are_varied_and_well_formed() {
             && oncoming > 50
             && in_junction > 30
             && statics > 20
+            && bicycles > 40
+            && bike_lane > 5
+            && restricted_scenes > 40
+            && rails > 5
     );
 }
 
@@ -516,8 +553,13 @@ fn skewed_junctions_have_bounded_arms_and_a_convex_box_holding_the_connectors() 
         assert!(ring_area(p) > 0.0, "world {i}");
         for k in 0..p.len() {
             let (a, b, c) = (p[k], p[(k + 1) % p.len()], p[(k + 2) % p.len()]);
-            let turn = crate::geom::cross(sub(b, a), sub(c, b));
-            assert!(turn > -1e-3, "world {i}: box not convex at vertex {k}");
+            // The dent in metres (the shorter edge's far end off the longer
+            // edge's line): a mouth end that the convex-position pass left on
+            // a neighbour's mouth line is collinear up to f32 rounding, which
+            // an absolute cross product of 30 m edges magnifies.
+            let dent = crate::geom::cross(sub(b, a), sub(c, b))
+                / dist(a, b).max(dist(b, c)).max(1e-6);
+            assert!(dent > -1e-3, "world {i}: box not convex at vertex {k} ({dent} m)");
         }
         // Every connector inside the box (2 cm tolerance at the mouths).
         for l in w.lanes.iter().filter(|l| l.in_intersection) {
@@ -563,6 +605,9 @@ fn five_arm_junction_has_all_three_ego_commands() {
         walk_w: 2.0,
         park_fwd: false,
         park_bwd: true,
+        restricted_fwd: 1.8,
+        restricted_bwd: 3.2,
+        tram: false,
     };
     for diagonal in [0.8f32, 2.2, -0.8, -2.2] {
         let spec = JunctionSpec {
@@ -656,3 +701,5 @@ fn medians_are_not_drivable_and_lanes_leave_them_out() {
     }
     assert!(checked > 20, "{checked} medians");
 }
+
+
