@@ -10,6 +10,7 @@
 pub mod anchors;
 pub mod bench_peer;
 pub mod blob;
+pub mod drive;
 pub mod eval;
 pub mod export;
 pub mod fmath;

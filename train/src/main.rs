@@ -2,7 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use diffrefiner_train::{
-    bench_peer, eval, export, quantize, render, scene_json, scorer, train, world,
+    bench_peer, drive, eval, export, quantize, render, scene_json, scorer, train, world,
 };
 
 #[derive(Parser)]
@@ -40,6 +40,8 @@ enum Cmd {
     Train(train::TrainArgs),
     /// Time the runtime's plans against candle's forward pass (interleaved medians).
     BenchPeer(bench_peer::BenchPeerArgs),
+    /// Drive routes through generated towns in closed loop (Bench2Drive-style DS, SR, RC).
+    Drive(drive::DriveArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -65,5 +67,6 @@ fn main() -> anyhow::Result<()> {
         Cmd::Quantize(a) => quantize::run(&a),
         Cmd::Train(a) => train::run(&a),
         Cmd::BenchPeer(a) => bench_peer::run(&a),
+        Cmd::Drive(a) => drive::run(&a),
     }
 }

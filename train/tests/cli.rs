@@ -443,3 +443,42 @@ fn scene_files_and_plan_files_score_as_the_split() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("test-s0-000003-next.json"));
 }
+
+#[test]
+fn drive_runs_a_short_route_through_the_c_abi() {
+    let weights = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../weights/diffrefiner-int8.bin"
+    );
+    let args = [
+        "drive",
+        "--planner",
+        "model",
+        "--weights",
+        weights,
+        "--routes",
+        "1",
+        "--seed",
+        "5",
+        "--max-route-m",
+        "60",
+        "--json",
+        "--quiet",
+    ];
+    let a = run_ok(&args);
+    let v: serde_json::Value = serde_json::from_slice(&a.stdout).expect("one JSON object");
+    assert_eq!(v["routes"], 1);
+    assert_eq!(v["planner"], "model");
+    for k in ["ds", "sr", "rc", "penalty"] {
+        let x = v[k].as_f64().expect(k);
+        assert!((0.0..=1.0).contains(&x), "{k} = {x}");
+    }
+    // The model planned at 2 Hz through dr_plan (at least the first tick).
+    assert!(v["plans"].as_u64().unwrap() >= 1);
+    assert!(v["infractions"]
+        .as_object()
+        .unwrap()
+        .contains_key("red_light"));
+    // Deterministic: the same command prints the same bytes.
+    assert_eq!(run_ok(&args).stdout, a.stdout);
+}

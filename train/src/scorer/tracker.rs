@@ -139,14 +139,14 @@ pub fn reference(plan: &Trajectory, v0: f32) -> Reference {
 /// read as circular arcs through the chords, with a curvature per knot from
 /// positions only (so plans with poor headings are still followed), and a
 /// straight extension past the end so an overshooting ego projects smoothly.
-struct Path {
+pub struct Path {
     points: Vec<P2>,
     arc: Vec<f32>,
     kappa: Vec<f32>,
 }
 
 impl Path {
-    fn new(plan: &Trajectory) -> Self {
+    pub fn new(plan: &Trajectory) -> Self {
         let kappa_max = MAX_STEER.dtan() / EGO_WHEELBASE_M;
         let mut points: Vec<P2> = vec![[0.0, 0.0]];
         for p in &plan.poses {
@@ -209,7 +209,7 @@ impl Path {
     }
 
     /// Reference curvature at arc length `s` (linear between knots).
-    fn curvature(&self, s: f32) -> f32 {
+    pub fn curvature(&self, s: f32) -> f32 {
         let (i, u) = self.segment_at(s);
         let c = (self.arc[i + 1] - self.arc[i]).max(1e-6);
         let f = (u / c).clamp(0.0, 1.0);
@@ -218,7 +218,7 @@ impl Path {
 
     /// Arc length, signed lateral error and heading error of an ego pose
     /// relative to the arcs through the chords.
-    fn errors(&self, p: P2, heading: f32) -> (f32, f32, f32) {
+    pub fn errors(&self, p: P2, heading: f32) -> (f32, f32, f32) {
         let Some(pr) = geom::project(&self.points, p) else {
             return (0.0, 0.0, 0.0);
         };

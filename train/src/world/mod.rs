@@ -143,7 +143,7 @@ pub struct Draft {
 
 /// A random cross-section and the width of its raised median (0 = none;
 /// about a fifth of the multi-lane roads have one, 1–4 m).
-fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> (roads::Section, f32) {
+pub fn section(rng: &mut ChaCha8Rng, min_fwd: usize, parking: bool) -> (roads::Section, f32) {
     let pick = |rng: &mut ChaCha8Rng| match rng.gen_range(0..20) {
         0..=8 => 1,
         9..=16 => 2,

@@ -338,6 +338,55 @@ impl World {
         &self.lanes[id as usize]
     }
 
+    /// An empty world (towns are assembled from junction worlds with [`World::append`]).
+    pub fn empty(topology: Topology, speed_limit: f32) -> Self {
+        World::new(topology, speed_limit)
+    }
+
+    /// Moves `other` by `d` and adds its map content to this world; its lane
+    /// ids are renumbered after ours. Returns the first new lane id and its
+    /// junction (moved). Ego placements and the parking strip marker are not
+    /// carried over.
+    pub fn append(&mut self, other: World, d: P2) -> (u32, Option<Junction>) {
+        let base = self.lanes.len() as u32;
+        let mv = |l: &[P2]| l.iter().map(|p| add(*p, d)).collect::<Vec<P2>>();
+        for l in other.lanes {
+            self.lanes.push(Lane {
+                id: l.id + base,
+                centerline: mv(&l.centerline),
+                successors: l.successors.iter().map(|s| s + base).collect(),
+                ..l
+            });
+        }
+        self.info.extend(other.info);
+        for a in other.areas {
+            self.area(a.class, mv(&a.polygon));
+        }
+        for m in other.markings {
+            self.mark(m.class, m.dashed, mv(&m.points));
+        }
+        for c in other.crosswalks {
+            self.crosswalks.push(Crosswalk {
+                a: add(c.a, d),
+                b: add(c.b, d),
+            });
+        }
+        self.walkways.extend(other.walkways.iter().map(|w| mv(w)));
+        for p in other.parking {
+            self.parking.push(ParkingStrip { line: mv(&p.line) });
+        }
+        self.sections.extend(other.sections);
+        for (m, w) in other.medians {
+            self.medians.push((mv(&m), w));
+        }
+        let junction = other.junction.map(|j| Junction {
+            center: add(j.center, d),
+            polygon: mv(&j.polygon),
+            ..j
+        });
+        (base, junction)
+    }
+
     fn mark(&mut self, class: MarkingClass, dashed: bool, points: Vec<P2>) {
         if points.len() >= 2 {
             self.markings.push(Marking {
@@ -928,6 +977,17 @@ pub fn junction(j: &JunctionSpec) -> World {
 /// mouths; each mouth is far enough out that neighbouring arms' roads (and
 /// their walkways) do not overlap outside the box.
 pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
+    junction_arms(j, shape, None)
+}
+
+/// [`junction_shaped`] with every arm's road `arm_len(arm, mouth distance)`
+/// metres long beyond its mouth instead of the scene lengths (the towns of
+/// `drive` end each arm halfway to the next junction).
+pub fn junction_arms(
+    j: &JunctionSpec,
+    shape: &JunctionShape,
+    arm_len: Option<&dyn Fn(usize, f32) -> f32>,
+) -> World {
     let topo = match j.kind {
         JunctionKind::FourWay => Topology::FourWay,
         JunctionKind::FiveWay => Topology::FiveWay,
@@ -1054,7 +1114,9 @@ pub fn junction_shaped(j: &JunctionSpec, shape: &JunctionShape) -> World {
     // keeps ≥ 80 m beyond the box for an ego that starts inside it.
     let mut arms = vec![];
     for (ai, g) in arms_g.iter().enumerate() {
-        let len = if ai == 0 {
+        let len = if let Some(f) = arm_len {
+            f(ai, g.d)
+        } else if ai == 0 {
             center[0] - d_w + BACK_M
         } else if g.nominal == 0.0 {
             (FRONT_X - center[0] - g.d).max(92.0)

@@ -4,7 +4,7 @@
 
 use super::expert::{self, EgoState};
 use super::idm::Idm;
-use super::roads::{Aspect, World, CROSSWALK_DEPTH, STOP_LINE_DIST};
+use super::roads::{Aspect, Junction, World, CROSSWALK_DEPTH, STOP_LINE_DIST};
 use super::scene::{AgentKind, AgentState};
 use crate::fmath::DetMath;
 use crate::geom::{self, add, cross, dist, lerp, scale, sub, wrap_angle, Obb, P2};
@@ -273,22 +273,22 @@ pub struct Trace {
 
 /// What a vehicle sees of another object at one instant.
 #[derive(Debug, Clone, Copy)]
-struct Obj {
-    obb: Obb,
-    speed: f32,
+pub struct Obj {
+    pub obb: Obb,
+    pub speed: f32,
     /// Pedestrian that is walking across a crosswalk.
-    crossing_ped: bool,
-    vel: P2,
+    pub crossing_ped: bool,
+    pub vel: P2,
 }
 
 /// A participant of the junction right-of-way logic.
 #[derive(Debug, Clone, Copy)]
-struct Gate {
-    pass: Option<JunctionPass>,
-    front: f32,
-    rear: f32,
-    v: f32,
-    committed: bool,
+pub struct Gate {
+    pub pass: Option<JunctionPass>,
+    pub front: f32,
+    pub rear: f32,
+    pub v: f32,
+    pub committed: bool,
 }
 
 fn agent_state(a: &SimAgent) -> AgentState {
@@ -322,7 +322,7 @@ fn agent_state(a: &SimAgent) -> AgentState {
 }
 
 /// Nearest object ahead in the corridor of `path` (bumper gap, speed along the path).
-fn leader(
+pub fn leader(
     path: &Path,
     s: f32,
     length: f32,
@@ -373,9 +373,9 @@ fn leader(
 }
 
 /// Whether vehicle `i` may enter the junction now (right of way).
-fn may_enter(i: usize, gates: &[Gate], world: &World) -> bool {
+fn may_enter(i: usize, gates: &[Gate], junction: Option<&Junction>) -> bool {
     let Some(me) = gates[i].pass else { return true };
-    let Some(j) = world.junction.as_ref() else {
+    let Some(j) = junction else {
         return true;
     };
     for (k, g) in gates.iter().enumerate() {
@@ -415,7 +415,7 @@ fn may_enter(i: usize, gates: &[Gate], world: &World) -> bool {
 /// Distance needed to stop from `v` braking at up to `decel`: the expert's
 /// braking ramps up with limited jerk and fades near standstill
 /// (`expert::STOP_TAU`), so it needs more than v²/2a.
-fn stop_distance(v: f32, decel: f32) -> f32 {
+pub fn stop_distance(v: f32, decel: f32) -> f32 {
     v * decel / expert::JERK_MAX + (v * v / (2.0 * decel)).max(v * expert::STOP_TAU) + 0.3
 }
 
@@ -444,14 +444,15 @@ pub fn signal_speed_cap(world: &World, path: &Path, s: f32, length: f32, v: f32)
 
 /// Junction gating for one vehicle: returns a virtual stopped leader at the
 /// stop line (bumper gap) while it must wait, and updates `committed`.
-fn gate(i: usize, gates: &mut [Gate], world: &World, t: f32) -> Option<f32> {
+/// `junction` is the junction the passes of `gates` cross (a town has several).
+pub fn gate(i: usize, gates: &mut [Gate], junction: Option<&Junction>, t: f32) -> Option<f32> {
     let g = gates[i];
     let pass = g.pass?;
     let to_stop = pass.s_in - STOP_BEFORE_BOX - g.front;
     // Signals: before the stop line, stop for amber and red when it can be
     // done comfortably (else drive on: amber lasts long enough to clear).
     // A vehicle that has not committed to go keeps stopping.
-    if let Some(aspect) = world.junction.as_ref().and_then(|j| j.aspect(pass.arm, t)) {
+    if let Some(aspect) = junction.and_then(|j| j.aspect(pass.arm, t)) {
         if to_stop > -0.5 && aspect != Aspect::Green {
             if !g.committed || stop_distance(g.v, AMBER_DECEL) <= to_stop {
                 gates[i].committed = false;
@@ -469,7 +470,7 @@ fn gate(i: usize, gates: &mut [Gate], world: &World, t: f32) -> Option<f32> {
         return None;
     }
     // Too close to stop comfortably: go (the other side yields to us).
-    if stop_distance(g.v, 3.5) > to_stop + 0.5 || may_enter(i, gates, world) {
+    if stop_distance(g.v, 3.5) > to_stop + 0.5 || may_enter(i, gates, junction) {
         gates[i].committed = true;
         return None;
     }
@@ -477,7 +478,7 @@ fn gate(i: usize, gates: &mut [Gate], world: &World, t: f32) -> Option<f32> {
 }
 
 /// Whether traffic lets pedestrian `p` step onto crosswalk `cw`.
-fn crossing_clear(cw: usize, gates: &[Gate], paths: &[&Path]) -> bool {
+pub fn crossing_clear(cw: usize, gates: &[Gate], paths: &[&Path]) -> bool {
     for (g, path) in gates.iter().zip(paths.iter()) {
         for &(c, s_c) in &path.crossings {
             if c != cw {
@@ -594,7 +595,7 @@ pub fn simulate_steps(
             0,
             &objs,
         );
-        if let Some(stop) = gate(0, &mut gates, world, t) {
+        if let Some(stop) = gate(0, &mut gates, world.junction.as_ref(), t) {
             if lead.is_none_or(|l| stop < l.0) {
                 lead = Some((stop, 0.0));
             }
@@ -608,7 +609,7 @@ pub fn simulate_steps(
                 continue;
             };
             let mut lead = leader(&v.path, v.s, v.length, v.width, i + 1, &objs);
-            if let Some(stop) = gate(gi + 1, &mut gates, world, t) {
+            if let Some(stop) = gate(gi + 1, &mut gates, world.junction.as_ref(), t) {
                 if lead.is_none_or(|l| stop < l.0) {
                     lead = Some((stop, 0.0));
                 }

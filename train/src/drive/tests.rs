@@ -1,0 +1,265 @@
+use super::ego::{self, Bicycle, Tracker};
+use super::metrics::{self, End, Infraction, RouteResult};
+use super::*;
+use crate::fmath::DetMath;
+use crate::world::idm::Idm;
+use diffrefiner::config::{TRAJ_DT, TRAJ_POSES};
+use diffrefiner::Pose;
+use nalgebra::SMatrix;
+
+/// Drives `ref_pose(t)` (world pose at time t, moving at `speed`) closed
+/// loop: a plan from the reference every 0.5 s, the tracker every 0.1 s.
+/// Returns the lateral errors at each step.
+fn follow(ref_pose: impl Fn(f32) -> (P2, f32), mut ego: Bicycle, steps: usize) -> Vec<(f32, f32)> {
+    let mut tr = Tracker::new();
+    let mut out = vec![];
+    for k in 0..steps {
+        let t = k as f32 * ego::DT;
+        if k % 5 == 0 {
+            let f = Frame {
+                origin: ego.pos(),
+                heading: ego.h,
+            };
+            let mut poses = [Pose::default(); TRAJ_POSES];
+            for (i, p) in poses.iter_mut().enumerate() {
+                let (q, h) = ref_pose(t + TRAJ_DT * (i + 1) as f32);
+                let l = f.point(q);
+                *p = Pose {
+                    x: l[0],
+                    y: l[1],
+                    heading: geom::wrap_angle(h - ego.h),
+                };
+            }
+            tr.set_plan(&Trajectory { poses }, &ego);
+        }
+        let (a, r) = tr.control(&ego);
+        ego.step(a, r);
+        let (q, h) = ref_pose(t + ego::DT);
+        let d = geom::sub(ego.pos(), q);
+        // Lateral (left of the reference heading) and longitudinal errors.
+        let lat = -d[0] * h.dsin() + d[1] * h.dcos();
+        let lon = d[0] * h.dcos() + d[1] * h.dsin();
+        out.push((lat, lon));
+    }
+    out
+}
+
+#[test]
+fn lqr_gain_matches_the_scalar_riccati_solution() {
+    // x' = x + u, q = r = 1: P = (1 + √5)/2 solves P = 1 + P − P²/(1 + P), K = P/(1 + P).
+    let a = SMatrix::<f64, 1, 1>::new(1.0);
+    let b = SMatrix::<f64, 1, 1>::new(1.0);
+    let q = SMatrix::<f64, 1, 1>::new(1.0);
+    let k = ego::lqr_gain(&a, &b, &q, 1.0)[(0, 0)];
+    let p = (1.0 + 5f64.sqrt()) / 2.0;
+    assert!((k - p / (1.0 + p)).abs() < 1e-6, "{k}");
+}
+
+#[test]
+fn lqr_tracks_a_straight_reference_from_an_offset() {
+    let v = 8.0;
+    let ego0 = Bicycle {
+        y: 0.8,
+        v,
+        ..Default::default()
+    };
+    let e = follow(|t| ([v * t, 0.0], 0.0), ego0, 100);
+    // Settles from 0.8 m to within 5 cm in 6 s and stays there; on time within 10 cm.
+    for &(lat, lon) in &e[60..] {
+        assert!(lat.abs() < 0.05 && lon.abs() < 0.10, "lat {lat} lon {lon}");
+    }
+    // Overshoot to the other side: bounded by a third of the initial offset.
+    let over = e.iter().fold(0.0f32, |m, x| m.min(x.0));
+    eprintln!("straight: overshoot {over} m");
+    assert!(over > -0.25, "overshoot {over}");
+}
+
+#[test]
+fn lqr_tracks_a_curve_within_fifteen_centimetres() {
+    // A left circle of radius 40 m at 8 m/s (1.6 m/s² lateral), started on it.
+    let (r, v) = (40.0f32, 8.0f32);
+    let pose = |t: f32| {
+        let th = v * t / r;
+        ([r * th.dsin(), r - r * th.dcos()], th)
+    };
+    let kappa = 1.0 / r;
+    let ego0 = Bicycle {
+        v,
+        delta: (diffrefiner::config::EGO_WHEELBASE_M * kappa).datan(),
+        ..Default::default()
+    };
+    let e = follow(pose, ego0, 150);
+    let worst = e.iter().fold(0.0f32, |m, x| m.max(x.0.abs()));
+    let worst_lon = e.iter().fold(0.0f32, |m, x| m.max(x.1.abs()));
+    assert!(
+        worst < 0.15 && worst_lon < 0.2,
+        "lat {worst} lon {worst_lon}"
+    );
+}
+
+#[test]
+fn bicycle_respects_jerk_accel_and_steering_limits() {
+    let mut b = Bicycle {
+        v: 10.0,
+        ..Default::default()
+    };
+    b.step(-100.0, 10.0);
+    assert!((b.a + ego::JERK_MAX * ego::DT).abs() < 1e-5, "{}", b.a);
+    assert!((b.delta - ego::STEER_RATE_MAX * ego::DT).abs() < 1e-6);
+    for _ in 0..30 {
+        b.step(-100.0, 10.0);
+        assert!(b.a >= ego::ACCEL_MIN - 1e-6 && b.delta <= ego::STEER_MAX + 1e-6);
+        assert!(b.v >= 0.0);
+    }
+    assert!((b.delta - ego::STEER_MAX).abs() < 1e-6);
+    // Stopped: braking does not reverse it.
+    assert_eq!(b.v, 0.0);
+    let mut c = Bicycle::default();
+    c.step(100.0, 0.0);
+    assert!((c.a - ego::JERK_MAX * ego::DT).abs() < 1e-5);
+    for _ in 0..20 {
+        c.step(100.0, 0.0);
+    }
+    assert!((c.a - ego::ACCEL_MAX).abs() < 1e-6);
+}
+
+#[test]
+fn idm_follower_stops_behind_a_standing_car() {
+    // 10 Hz integration as the traffic does it: 12 m/s, 60 m bumper gap to a stopped car.
+    let (mut x, mut v) = (0.0f32, 12.0f32);
+    let lead = 60.0;
+    let mut min_gap = f32::MAX;
+    for _ in 0..300 {
+        let a = Idm::CAR
+            .accel(v, 13.0, Some((lead - x, 0.0)))
+            .clamp(-6.0, Idm::CAR.a_max)
+            .max(-v / 0.1);
+        x += v * 0.1 + 0.5 * a * 0.01;
+        v = (v + a * 0.1).max(0.0);
+        min_gap = min_gap.min(lead - x);
+    }
+    assert!(v < 0.05, "{v}");
+    assert!(min_gap > 1.0 && min_gap < Idm::CAR.s0 + 1.0, "{min_gap}");
+}
+
+fn result(rc: f64, counts: &[(Infraction, u32)], end: End) -> RouteResult {
+    let mut infractions: BTreeMap<&'static str, u32> =
+        Infraction::ALL.iter().map(|i| (i.name(), 0)).collect();
+    for &(i, c) in counts {
+        infractions.insert(i.name(), c);
+    }
+    let penalty = metrics::penalty_of(&infractions);
+    RouteResult {
+        route: 0,
+        seed: 0,
+        junctions: 4,
+        length_m: 500.0,
+        end,
+        rc,
+        penalty,
+        ds: rc * penalty,
+        infractions,
+        sim_time_s: 100.0,
+        mean_speed: 5.0,
+        jerk_rms: 0.0,
+        jerk_max: 0.0,
+        lat_acc_rms: 0.0,
+        lat_acc_max: 0.0,
+        fallbacks: 0,
+        plans: 200,
+        plan_seconds: 0.0,
+    }
+}
+
+#[test]
+fn driving_score_arithmetic_on_hand_cases() {
+    let a = result(1.0, &[], End::Completed);
+    // One pedestrian and two vehicle collisions: 0.5 · 0.6² = 0.18.
+    let b = result(
+        0.5,
+        &[
+            (Infraction::CollisionPedestrian, 1),
+            (Infraction::CollisionVehicle, 2),
+        ],
+        End::Blocked,
+    );
+    assert!((b.penalty - 0.18).abs() < 1e-12);
+    // Completed but ran a red light: not a success.
+    let c = result(1.0, &[(Infraction::RedLight, 1)], End::Completed);
+    let s = metrics::summarize(&[a, b, c]);
+    assert!(
+        (s.ds - (1.0 + 0.5 * 0.18 + 0.7) / 3.0).abs() < 1e-12,
+        "{}",
+        s.ds
+    );
+    assert!((s.rc - 2.5 / 3.0).abs() < 1e-12);
+    assert!((s.sr - 1.0 / 3.0).abs() < 1e-12);
+    assert_eq!(s.infractions["collision_vehicle"], 2);
+    assert_eq!(s.infractions["red_light"], 1);
+    assert_eq!(s.ends["blocked"], 1);
+    assert!((metrics::route_completion(250.0, 500.0) - 0.5).abs() < 1e-12);
+    assert_eq!(metrics::route_completion(600.0, 500.0), 1.0);
+}
+
+#[test]
+fn towns_have_four_junctions_and_routes_of_the_stated_length() {
+    for i in 0..4 {
+        let (t, r) = town::town_and_route(town::route_seed(3, i));
+        assert!(t.junctions.len() >= 4);
+        assert!(t.junctions.iter().all(|j| j.arms.len() == 4));
+        assert!(!t.world.crosswalks.is_empty());
+        assert!((town::ROUTE_MIN_M..town::ROUTE_MAX_M).contains(&r.length));
+        let len = geom::polyline_length(&r.line);
+        assert!((len - r.length).abs() < 2.0, "{len} vs {}", r.length);
+        // Connected: consecutive lanes are successors.
+        for w2 in r.lanes.windows(2) {
+            assert!(t.world.lane(w2[0]).successors.contains(&w2[1]));
+        }
+    }
+}
+
+fn args(planner: PlannerKind, routes: u64) -> DriveArgs {
+    DriveArgs {
+        planner,
+        routes,
+        seed: 11,
+        hz: 2,
+        weights: PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../weights/diffrefiner-int8.bin"
+        )),
+        steps: 1,
+        per_route: None,
+        json: true,
+        timing: false,
+        quiet: true,
+        max_route_m: Some(120.0),
+    }
+}
+
+#[test]
+fn same_seed_gives_identical_json_on_one_and_two_threads() {
+    let a = args(PlannerKind::CvStop, 2);
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(|| drive(&a).unwrap());
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap()
+        .install(|| drive(&a).unwrap());
+    let j1 = serde_json::to_string(&to_json(&a, &one).unwrap()).unwrap();
+    let j2 = serde_json::to_string(&to_json(&a, &two).unwrap()).unwrap();
+    assert_eq!(j1, j2);
+    let l1: Vec<String> = one
+        .iter()
+        .map(|r| serde_json::to_string(r).unwrap())
+        .collect();
+    let l2: Vec<String> = two
+        .iter()
+        .map(|r| serde_json::to_string(r).unwrap())
+        .collect();
+    assert_eq!(l1, l2);
+}
