@@ -19,11 +19,11 @@ QEMU=(qemu-system-arm -machine mps2-an500 -cpu cortex-m7 -nographic
   -semihosting-config enable=on,target=native -icount shift=0 -kernel)
 
 command -v qemu-system-arm >/dev/null || { echo "qemu-system-arm missing: bash .ci/install.sh" >&2; exit 1; }
-# Both images; cargo's note that the ffi crate's cdylib is skipped on bare
-# metal is dropped.
+# Both images (blank lines dropped). The firmware links the C ABI's rlib
+# (diffrefiner-capi), not the diffrefiner-ffi staticlib / cdylib crate, so
+# cargo no longer warns about a cdylib dropped on bare metal.
 (cd "$FW" && nice -n 19 cargo build --release --locked 2>&1) \
-  | { grep -v -e "dropping unsupported crate type .cdylib." -e "diffrefiner-ffi. (lib) generated 1 warning" \
-    -e "^$" || true; } >&2
+  | { grep -v -e "^$" || true; } >&2
 # Flash (text = vectors + code + weights) and RAM (bss) of the image, if
 # rustup's llvm-tools are installed.
 SIZE="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/bin/llvm-size"

@@ -122,7 +122,8 @@ lints() {
   cargo clippy -q -p diffrefiner-train --all-targets -- -D clippy::disallowed_methods
   # rustdoc warning-free (the crate-level example runs as a doctest in the
   # workspace tests).
-  RUSTDOCFLAGS="-D warnings" cargo doc -q --no-deps -p diffrefiner -p diffrefiner-ffi -p diffrefiner-train
+  RUSTDOCFLAGS="-D warnings" cargo doc -q --no-deps -p diffrefiner -p diffrefiner-capi -p diffrefiner-ffi \
+    -p diffrefiner-train
 }
 
 isa_levels() {

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Checks the unsafe inventory of docs/UNSAFE.md against the source: for
-# every .rs file under src/ and ffi/src/ (test code included), the number of
-# `unsafe { ... }` blocks and of `unsafe fn` declarations, counted on the
-# code with `//` comments stripped. Fails, listing the differences, when a
+# every .rs file under src/, ffi/src/ and ffi/capi/src/ (test code
+# included), the number of `unsafe { ... }` blocks and of `unsafe fn`
+# declarations, counted on the code with `//` comments stripped. Fails, listing the differences, when a
 # count differs from the table's row or a file with unsafe has no row.
 # `--print` prints the table rows as they should be (to paste after a change).
 set -euo pipefail
@@ -18,7 +18,7 @@ count() { # file -> "blocks fns"
     "$(grep -oE '\bunsafe[[:space:]]+(extern[[:space:]]+"[^"]*"[[:space:]]+)?fn\b' <<<"$code" | wc -l)"
 }
 
-actual="$(find src ffi/src -name '*.rs' | LC_ALL=C sort | while read -r f; do
+actual="$(find src ffi/src ffi/capi/src -name '*.rs' | LC_ALL=C sort | while read -r f; do
   read -r b n < <(count "$f")
   [ "$b" -eq 0 ] && [ "$n" -eq 0 ] || echo "$f $b $n"
 done)"

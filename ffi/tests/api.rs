@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use diffrefiner::fallback::braking_trajectory;
 use diffrefiner::format::{crc32, Header, HEADER_LEN};
-use diffrefiner_ffi::*;
+use diffrefiner_capi::*;
 use std::ffi::CStr;
 use std::ptr::{null, null_mut};
 

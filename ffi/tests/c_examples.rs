@@ -13,7 +13,7 @@
 mod common;
 use common::*;
 use diffrefiner::fallback::braking_trajectory;
-use diffrefiner_ffi::{DR_ERR_RASTER_LENGTH, DR_FLAG_FALLBACK, DR_OK};
+use diffrefiner_capi::{DR_ERR_RASTER_LENGTH, DR_FLAG_FALLBACK, DR_OK};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

@@ -1,6 +1,7 @@
 //! The committed `include/diffrefiner.h` is what cbindgen generates from
-//! `ffi/src/lib.rs` with `ffi/cbindgen.toml`. Regenerate it with
-//! `DIFFREFINER_BLESS=1 cargo test -p diffrefiner-ffi --test header`.
+//! `ffi/capi/src/lib.rs` (the crate diffrefiner-capi, which this package's
+//! staticlib and cdylib re-export) with `ffi/cbindgen.toml`. Regenerate it
+//! with `DIFFREFINER_BLESS=1 cargo test -p diffrefiner-ffi --test header`.
 
 use std::path::Path;
 
@@ -12,10 +13,10 @@ fn committed_header_matches_cbindgen() {
         .expect("reading ffi/cbindgen.toml");
     let mut generated = Vec::new();
     cbindgen::Builder::new()
-        .with_crate(crate_dir)
+        .with_crate(crate_dir.join("capi"))
         .with_config(config)
         .generate()
-        .expect("cbindgen failed on ffi/src/lib.rs")
+        .expect("cbindgen failed on ffi/capi/src/lib.rs")
         .write(&mut generated);
     let generated = String::from_utf8(generated).expect("header is UTF-8");
     if std::env::var_os("DIFFREFINER_BLESS").is_some() {

@@ -7,7 +7,7 @@ mod common;
 use common::*;
 use diffrefiner::fallback::braking_trajectory;
 use diffrefiner::format::{crc32, DType, Header, HEADER_LEN, VERSION};
-use diffrefiner_ffi::*;
+use diffrefiner_capi::*;
 use std::ffi::CStr;
 use std::ptr::{null, null_mut};
 

@@ -1,18 +1,19 @@
-//! The C entry points of `diffrefiner-ffi` driven by a byte program. Every
-//! pointer points into memory this target owns (so it is valid to read or
-//! write) but may be misaligned, too short, NULL, a never-initialised or a
-//! released context, or point at garbage; lengths are arbitrary but never
-//! exceed the memory behind the pointer. Checks: only defined status codes,
-//! the status string of any code is a valid C string, an OK plan is in the
-//! documented ranges and equals the Rust API's plan bit for bit, an error
-//! output is the flagged fallback. Most programs use a shipped blob and
-//! valid inputs, so they reach the network.
+//! The C entry points (`diffrefiner-capi`, the code `diffrefiner-ffi`
+//! exports) driven by a byte program. Every pointer points into memory this
+//! target owns (so it is valid to read or write) but may be misaligned, too
+//! short, NULL, a never-initialised or a released context, or point at
+//! garbage; lengths are arbitrary but never exceed the memory behind the
+//! pointer. Checks: only defined status codes, the status string of any code
+//! is a valid C string, an OK plan is in the documented ranges and equals
+//! the Rust API's plan bit for bit, an error output is the flagged fallback.
+//! Most programs use a shipped blob and valid inputs, so they reach the
+//! network.
 #![no_main]
 
 use diffrefiner::config::RASTER_LEN;
 use diffrefiner::{PLAN_HEADING_RANGE, PLAN_X_RANGE, PLAN_Y_RANGE};
 use diffrefiner::{Command, EgoStatus, Int8Workspace, Model, PlanOptions, Workspace};
-use diffrefiner_ffi::*;
+use diffrefiner_capi::*;
 use libfuzzer_sys::fuzz_target;
 use std::cell::RefCell;
 use std::ffi::{c_void, CStr};

@@ -2,7 +2,7 @@
 //! demo scenes, the output hash.
 #![allow(dead_code)]
 
-use diffrefiner_ffi::*;
+use diffrefiner_capi::*;
 use std::alloc::{alloc_zeroed, dealloc, Layout};
 use std::path::PathBuf;
 use std::sync::OnceLock;

@@ -10,7 +10,7 @@ use crate::world::sim::{self, Obj};
 use crate::world::Frame;
 use diffrefiner::config::{EGO_LENGTH_M, EGO_WIDTH_M, TRAJ_POSES};
 use diffrefiner::{EgoStatus, Pose, Trajectory};
-use diffrefiner_ffi as ffi;
+use diffrefiner_capi as ffi;
 
 /// The world simulation's ego IDM (`world::sim::simulate_steps`).
 const EGO_IDM: Idm = Idm {

@@ -1,6 +1,7 @@
 //! The C ABI's stack on Cortex-M7 (docs/FFI.md "Stack"): calls every
-//! `extern "C"` entry point of `diffrefiner-ffi` as a C caller on the device
-//! would (the int8 and the f32 weight blob in flash, the context in `.bss`),
+//! `extern "C"` entry point (`diffrefiner-capi`, the code `diffrefiner-ffi`'s
+//! staticlib exports) as a C caller on the device would (the int8 and the
+//! f32 weight blob in flash, the context in `.bss`),
 //! each on a freshly painted stack (the firmware's `stack` module), and
 //! prints one line per call on stdout:
 //!
@@ -12,9 +13,9 @@
 //! needs more than its figure in [`CASES`] (= include/diffrefiner.h) or, for
 //! figures of 8 KiB and more, at most half of it (a stale figure), else 0.
 //! Run by `scripts/qemu-cortex-m7.sh` after the scenes. The panic handler is
-//! the ffi crate's bare-metal one (a spin: the script's timeout reports it),
-//! not panic-semihosting's: a crate has one, and the ffi staticlib needs its
-//! own.
+//! the C ABI crate's bare-metal one (a spin: the script's timeout reports
+//! it), not panic-semihosting's: a binary has one, and the ffi staticlib
+//! needs the C ABI crate's own.
 #![no_std]
 #![no_main]
 
@@ -29,7 +30,7 @@ use core::ffi::c_void;
 use core::ptr::{null, null_mut};
 use cortex_m_rt::{entry, exception, ExceptionFrame};
 use cortex_m_semihosting::{heprintln, hprintln};
-use diffrefiner_ffi::{
+use diffrefiner_capi::{
     dr_context, dr_context_align, dr_context_size, dr_context_size_for, dr_ego_status, dr_init,
     dr_perception, dr_plan, dr_plan_options, dr_plan_output, dr_pose, dr_proposal, dr_refine,
     dr_release, dr_scene_from_blob, dr_status, dr_status_str, dr_version, DR_ERR_INTERNAL,
