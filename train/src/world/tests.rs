@@ -557,9 +557,12 @@ fn skewed_junctions_have_bounded_arms_and_a_convex_box_holding_the_connectors() 
             // edge's line): a mouth end that the convex-position pass left on
             // a neighbour's mouth line is collinear up to f32 rounding, which
             // an absolute cross product of 30 m edges magnifies.
-            let dent = crate::geom::cross(sub(b, a), sub(c, b))
-                / dist(a, b).max(dist(b, c)).max(1e-6);
-            assert!(dent > -1e-3, "world {i}: box not convex at vertex {k} ({dent} m)");
+            let dent =
+                crate::geom::cross(sub(b, a), sub(c, b)) / dist(a, b).max(dist(b, c)).max(1e-6);
+            assert!(
+                dent > -1e-3,
+                "world {i}: box not convex at vertex {k} ({dent} m)"
+            );
         }
         // Every connector inside the box (2 cm tolerance at the mouths).
         for l in w.lanes.iter().filter(|l| l.in_intersection) {
@@ -701,5 +704,3 @@ fn medians_are_not_drivable_and_lanes_leave_them_out() {
     }
     assert!(checked > 20, "{checked} medians");
 }
-
-
