@@ -14,7 +14,9 @@ for weights in weights/diffrefiner-f32.bin weights/diffrefiner-int8.bin; do
   # Here-strings, not `echo | …`: under pipefail, `head` or `grep -q`
   # closing the pipe early killed echo with SIGPIPE (status 141), at random.
   head -4 <<<"$out"
-  test "$(grep -c '^tick .* status 0 (ok) flags 0 ' <<<"$out")" -eq 20
+  # With the safety filter on: a plan as the network selected it (flags 0),
+  # reselected (4) or braking (9, DR_FLAG_FALLBACK | DR_FLAG_SAFETY_BRAKE).
+  test "$(grep -cE '^tick .* status 0 \(ok\) flags (0|4|9) ' <<<"$out")" -eq 20
   grep -q '^tick 20 .* status 7 .* flags 1 ' <<<"$out"
 done
 echo "cmake example: ok"

@@ -209,8 +209,9 @@ pub const EGO_FEATURE_SCALE: [f32; EGO_STATUS_LEN] = [
     1.0,
     1.0 / 40.0,
 ];
-/// Detection-head box values: x, y, heading, length, width.
-pub const AGENT_BOX_LEN: usize = 5;
+/// Detection-head box values: x, y, heading, length, width, and speed along
+/// the heading (m/s; what a constant-velocity extrapolation of the box needs).
+pub const AGENT_BOX_LEN: usize = 6;
 /// Output width of the detection head: the box, then one logit per class.
 pub const DET_HEAD_OUT: usize = AGENT_BOX_LEN + NUM_AGENT_CLASSES;
 /// Tokens of the perception decoder: the agent queries, then the planning

@@ -90,6 +90,7 @@ mod plan;
 pub mod planner;
 pub(crate) mod proposal;
 pub(crate) mod refiner;
+pub mod safety;
 pub mod types;
 pub mod workspace;
 

@@ -386,7 +386,7 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         out.agent_tokens.copy_from_slice(agents);
         out.planning_token.copy_from_slice(plan);
 
-        // Detection head: x, y = tanh·32, heading = tanh·π, length, width, logits.
+        // Detection head: x, y = tanh·32, heading = tanh·π, length, width, speed, logits.
         let (hidden, _) = carve(tmp, NUM_AGENT_QUERIES * D_MODEL)?;
         let (det, _) = carve(rest, NUM_AGENT_QUERIES * DET_HEAD_OUT)?;
         cx.linear(

@@ -338,6 +338,8 @@ pub struct Agent {
     pub length: f32,
     /// Width (m, as regressed).
     pub width: f32,
+    /// Speed along the heading (m/s, as regressed; negative = reversing).
+    pub speed: f32,
     /// The more likely class (first on ties).
     pub class: AgentClass,
     /// Class logits (independent sigmoids; both low = no agent).
@@ -352,6 +354,7 @@ impl Default for Agent {
             heading: 0.0,
             length: 0.0,
             width: 0.0,
+            speed: 0.0,
             class: AgentClass::Vehicle,
             logits: [0.0; crate::config::NUM_AGENT_CLASSES],
         }

@@ -131,7 +131,7 @@ impl<A: ActElem> WorkspaceOf<A> {
         let p = &self.perceived;
         let mut out = [Agent::default(); NUM_AGENT_QUERIES];
         for ((a, b), l) in out.iter_mut().zip(&p.agent_boxes).zip(&p.agent_logits) {
-            let [x, y, heading, length, width] = *b;
+            let [x, y, heading, length, width, speed] = *b;
             // The most likely class, first on ties (the trainer's argmax).
             let class = AgentClass::from_index(argmax(l)).unwrap_or(AgentClass::Vehicle);
             *a = Agent {
@@ -140,6 +140,7 @@ impl<A: ActElem> WorkspaceOf<A> {
                 heading,
                 length,
                 width,
+                speed,
                 class,
                 logits: *l,
             };

@@ -15,6 +15,8 @@ const LAYERS: &[&[&str]] = &[
     &["kernels"],
     &["error"],
     &["plan", "fallback"],
+    // The safety filter reads plans and perception outputs only.
+    &["safety"],
     &["backend"],
     &["arena"],
     &["blocks"],

@@ -74,9 +74,9 @@ static void print_plan(int tick, const char *scene, const dr_plan_output *o) {
     const dr_pose *t = o->candidates[o->selected < DR_NUM_CANDIDATES ? o->selected : 0];
     int k;
     printf("tick %d t=%.1f scene %s status %d (%s) flags %" PRIu32 " selected %" PRIu32
-           " steps %" PRIu32 " hash %016" PRIx64 "\n",
+           " steps %" PRIu32 " rejected %05" PRIx32 " hash %016" PRIx64 "\n",
            tick, (double)tick / TICK_HZ, scene, (int)o->status, dr_status_str(o->status), o->flags,
-           o->selected, o->steps, output_hash(o));
+           o->selected, o->steps, o->safety_rejected, output_hash(o));
     printf("  traj");
     for (k = 0; k < DR_TRAJ_POSES; k++)
         printf(" %08" PRIx32 ",%08" PRIx32 ",%08" PRIx32, bits(t[k].x), bits(t[k].y), bits(t[k].heading));
@@ -133,6 +133,11 @@ int main(int argc, char **argv) {
     }
 
     opts.ddim_steps = 1;
+    /* The runtime safety filter: a candidate leaving the network's own
+     * predicted road or running into its own detections is not followed
+     * (flags DR_FLAG_SAFETY_RESELECTED; every candidate rejected: the braking
+     * fallback with DR_FLAG_SAFETY_BRAKE, status DR_OK). */
+    opts.safety_filter = DR_SAFETY_FILTER_ON;
     for (tick = 0; tick < TICKS; tick++) {
         size_t n = (size_t)tick % NUM_SCENES, raster_len;
         const uint8_t *raster;

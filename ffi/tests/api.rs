@@ -84,7 +84,7 @@ fn version_and_sizes() {
 
 #[test]
 fn status_strings_are_distinct() {
-    let codes = DR_OK..=DR_ERR_INTERNAL;
+    let codes = DR_OK..=DR_ERR_SAFETY_FILTER;
     let unknown = unsafe { CStr::from_ptr(dr_status_str(9999)) }.to_owned();
     let mut seen = std::collections::BTreeSet::new();
     for s in codes {
@@ -280,7 +280,10 @@ fn stages_check_their_order() {
         );
         assert_eq!(dr_proposal(ctx), DR_OK);
         for steps in [1, 2] {
-            let opts = dr_plan_options { ddim_steps: steps };
+            let opts = dr_plan_options {
+                ddim_steps: steps,
+                safety_filter: DR_SAFETY_FILTER_OFF,
+            };
             assert_eq!(dr_refine(ctx, &opts, &mut out), DR_OK);
             let (s, whole) = plan(ctx, &raster, &ego, steps);
             assert_eq!(s, DR_OK);
@@ -552,4 +555,163 @@ fn context_size_follows_the_blob() {
         assert_eq!(s, DR_OK);
         assert_eq!(out_hash(&out), plan_hash(&rust_plan(w, &raster, &ego, 1)));
     }
+}
+
+/// The Rust API's plan of `raster` and the safety filter's verdict on it
+/// with the same perception; `None` when the planner refuses the input.
+fn rust_filtered(
+    weights: &[u8],
+    raster: &[u8],
+    ego: &dr_ego_status,
+) -> Option<(diffrefiner::Plan, diffrefiner::safety::Verdict)> {
+    use diffrefiner::{Planner, PlannerWorkspace};
+    let model = diffrefiner::Model::from_bytes(weights).unwrap();
+    let ego = diffrefiner::EgoStatus {
+        velocity: ego.velocity,
+        acceleration: ego.acceleration,
+        command: diffrefiner::Command::from_index(ego.command as usize).unwrap(),
+        signal: diffrefiner::Signal {
+            state: diffrefiner::SignalState::from_index(ego.signal_state as usize).unwrap(),
+            stop_distance_m: ego.stop_distance_m,
+        },
+    };
+    let (mut f, mut q) = (
+        Box::new(diffrefiner::Workspace::new()),
+        Box::new(diffrefiner::Int8Workspace::new()),
+    );
+    let ws = if model.is_int8() {
+        PlannerWorkspace::Int8(&mut q)
+    } else {
+        PlannerWorkspace::Float(&mut f)
+    };
+    let mut planner = Planner::new(&model, ws).unwrap();
+    let p = planner
+        .plan(raster, &ego, &diffrefiner::PlanOptions { ddim_steps: 1 })
+        .ok()?;
+    let v = diffrefiner::safety::filter(&p, planner.seg_argmax()?, &planner.agents()?);
+    Some((p, v))
+}
+
+/// The demo scenes and rasters of pseudo-random bytes (on which the
+/// network's own perception is garbage, so its selection is often
+/// rejected): the C output with the filter on is the core filter's
+/// verdict, bit for bit; reselection and braking both occur.
+fn filter_matches(weights: &'static [u8]) {
+    use diffrefiner::safety::Choice;
+    let mem = Mem::sized(size_for(weights).unwrap());
+    let ctx = init(&mem, weights);
+    let mut inputs: Vec<(String, Vec<u8>, dr_ego_status)> = SCENES
+        .iter()
+        .map(|n| {
+            let (r, e) = scene(n);
+            (n.to_string(), r, e)
+        })
+        .collect();
+    let (_, ego) = scene("straight");
+    let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+    for k in 0..24 {
+        let raster = (0..DR_RASTER_LEN)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                // Sparse returns, like a real raster's.
+                if x % 8 == 0 { (x >> 32) as u8 } else { 0 }
+            })
+            .collect();
+        inputs.push((format!("random {k}"), raster, ego));
+    }
+    let opts = dr_plan_options {
+        ddim_steps: 1,
+        safety_filter: DR_SAFETY_FILTER_ON,
+    };
+    let (mut kept, mut reselected, mut braked) = (0, 0, 0);
+    for (name, raster, ego) in &inputs {
+        let mut out = zero_output();
+        let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), ego, &opts, &mut out) };
+        let Some((p, v)) = rust_filtered(weights, raster, ego) else {
+            assert_ne!(s, DR_OK, "{name}: the core refused, the C ABI planned");
+            continue;
+        };
+        assert_eq!((s, out.status), (DR_OK, DR_OK), "{name}");
+        assert_eq!(out.safety_rejected, v.rejected.any(), "{name}");
+        match v.choice {
+            Choice::Candidate(i) => {
+                let want = if i == p.selected {
+                    kept += 1;
+                    0
+                } else {
+                    reselected += 1;
+                    DR_FLAG_SAFETY_RESELECTED
+                };
+                assert_eq!((out.selected as usize, out.flags), (i, want), "{name}");
+                let mut q = p;
+                q.selected = i;
+                assert_eq!(out_hash(&out), plan_hash(&q), "{name}");
+            }
+            Choice::Brake => {
+                braked += 1;
+                assert_eq!(out.flags, DR_FLAG_FALLBACK | DR_FLAG_SAFETY_BRAKE, "{name}");
+                let t = braking_trajectory(ego.velocity[0]);
+                assert!(out.candidates.iter().all(|c| c
+                    .iter()
+                    .zip(t.poses.iter())
+                    .all(|(a, b)| (a.x, a.y, a.heading) == (b.x, b.y, b.heading))));
+            }
+        }
+    }
+    eprintln!("safety filter through the C ABI: {kept} kept, {reselected} reselected, {braked} braked");
+    assert!(kept > 0 && reselected + braked > 0, "{kept} kept, {reselected} reselected, {braked} braked");
+}
+
+#[test]
+fn safety_filter_output_matches_the_core_filter() {
+    filter_matches(shipped());
+}
+
+#[test]
+fn int8_safety_filter_output_matches_the_core_filter() {
+    filter_matches(shipped_int8());
+}
+
+#[test]
+fn safety_filter_option_is_checked() {
+    let mem = Mem::new(0);
+    let ctx = init(&mem, shipped());
+    let (raster, ego) = scene("straight");
+    let bad = dr_plan_options {
+        ddim_steps: 1,
+        safety_filter: 2,
+    };
+    let mut out = zero_output();
+    let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), &ego, &bad, &mut out) };
+    assert_eq!(s, DR_ERR_SAFETY_FILTER);
+    assert_fallback(&out, DR_ERR_SAFETY_FILTER, ego.velocity[0], false);
+    assert_eq!(out.safety_rejected, 0);
+    assert_eq!(
+        unsafe { dr_perception(ctx, raster.as_ptr(), raster.len(), &ego) },
+        DR_OK
+    );
+    assert_eq!(unsafe { dr_proposal(ctx) }, DR_OK);
+    assert_eq!(unsafe { dr_refine(ctx, &bad, &mut out) }, DR_ERR_SAFETY_FILTER);
+    // The stage path with the filter on equals the whole plan with it.
+    let on = dr_plan_options {
+        ddim_steps: 1,
+        safety_filter: DR_SAFETY_FILTER_ON,
+    };
+    let mut whole = zero_output();
+    assert_eq!(
+        unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), &ego, &on, &mut whole) },
+        DR_OK
+    );
+    assert_eq!(
+        unsafe { dr_perception(ctx, raster.as_ptr(), raster.len(), &ego) },
+        DR_OK
+    );
+    assert_eq!(unsafe { dr_proposal(ctx) }, DR_OK);
+    assert_eq!(unsafe { dr_refine(ctx, &on, &mut out) }, DR_OK);
+    assert_eq!(
+        (out_hash(&out), out.flags, out.safety_rejected),
+        (out_hash(&whole), whole.flags, whole.safety_rejected)
+    );
 }

@@ -13,7 +13,10 @@ use std::ptr::{null, null_mut};
 
 fn refine(ctx: *mut dr_context, steps: u32) -> (dr_status, dr_plan_output) {
     let mut out = zero_output();
-    let opts = dr_plan_options { ddim_steps: steps };
+    let opts = dr_plan_options {
+        ddim_steps: steps,
+        safety_filter: DR_SAFETY_FILTER_OFF,
+    };
     let s = unsafe { dr_refine(ctx, &opts, &mut out) };
     (s, out)
 }
@@ -490,7 +493,10 @@ fn errors_come_in_the_documented_order() {
     let v = ego.velocity[0];
     let mut bad_ego = ego;
     bad_ego.velocity[0] = f32::NAN;
-    let bad_opts = dr_plan_options { ddim_steps: 0 };
+    let bad_opts = dr_plan_options {
+        ddim_steps: 0,
+        safety_filter: DR_SAFETY_FILTER_OFF,
+    };
     // Output storage with room for a misaligned `dr_plan_output`.
     let mut store = vec![0u64; std::mem::size_of::<dr_plan_output>() / 8 + 2];
     let odd = unsafe { store.as_mut_ptr().cast::<u8>().add(1) }.cast::<dr_plan_output>();
@@ -826,7 +832,10 @@ fn stack_case(case: &str) -> Box<dyn FnOnce() + Send> {
             assert_eq!(dr_proposal(c()), DR_OK);
         }
     }
-    let opts = dr_plan_options { ddim_steps: 5 };
+    let opts = dr_plan_options {
+        ddim_steps: 5,
+        safety_filter: DR_SAFETY_FILTER_OFF,
+    };
     match name {
         "init" => Box::new(move || {
             let mut ctx = null_mut();

@@ -240,6 +240,8 @@ fuzz_target!(|data: &[u8]| {
         };
         let mut opts_local = dr_plan_options {
             ddim_steps: u32::from(inp.u8() % 7),
+            // Off, on, and one value out of range.
+            safety_filter: u32::from(inp.u8() % 3),
         };
         let opts: *const dr_plan_options = match inp.u8() % 8 {
             0 => null(),

@@ -177,7 +177,22 @@ fn go(
     let refine_us = median_us(runs, || planner.refine(&opts).map(|_| ()))?;
 
     let best = p.trajectory();
+    // The runtime safety filter's verdict on this plan (docs/RUNTIME.md).
+    let verdict = match (planner.seg_argmax(), planner.agents()) {
+        (Some(seg), Some(agents)) => Some(diffrefiner::safety::filter(&p, seg, &agents)),
+        _ => None,
+    };
     if args.json {
+        let safety = verdict.map(|v| {
+            serde_json::json!({
+                "choice": match v.choice {
+                    diffrefiner::safety::Choice::Candidate(i) => serde_json::json!(i),
+                    diffrefiner::safety::Choice::Brake => serde_json::json!("brake"),
+                },
+                "off_road": v.rejected.off_road,
+                "collision": v.rejected.collision,
+            })
+        });
         let cand: Vec<Vec<[f32; 3]>> = p
             .candidates
             .iter()
@@ -190,7 +205,8 @@ fn go(
             .map(|a| {
                 serde_json::json!({
                     "x": a.x, "y": a.y, "heading": a.heading, "length": a.length,
-                    "width": a.width, "class": format!("{:?}", a.class), "confidence": a.confidence(),
+                    "width": a.width, "speed": a.speed, "class": format!("{:?}", a.class),
+                    "confidence": a.confidence(),
                 })
             })
             .collect();
@@ -204,6 +220,7 @@ fn go(
             "candidates": cand,
             "scores": p.scores,
             "agents": agents,
+            "safety_filter": safety,
             "workspace_bytes": model.workspace_bytes(),
             "weights_bytes": model.weights_bytes(),
             "timing_us": {
@@ -248,6 +265,22 @@ fn go(
             q.y,
             q.heading
         );
+    }
+    if let Some(v) = verdict {
+        let rejected = v.rejected.any().count_ones();
+        match v.choice {
+            diffrefiner::safety::Choice::Candidate(i) if i == p.selected => println!(
+                "safety filter: keeps candidate {i} ({rejected} of 20 rejected: off the predicted road {:#07x}, into a detection {:#07x})",
+                v.rejected.off_road, v.rejected.collision
+            ),
+            diffrefiner::safety::Choice::Candidate(i) => println!(
+                "safety filter: would follow candidate {i} instead ({rejected} of 20 rejected: off the predicted road {:#07x}, into a detection {:#07x})",
+                v.rejected.off_road, v.rejected.collision
+            ),
+            diffrefiner::safety::Choice::Brake => {
+                println!("safety filter: every candidate rejected, would brake")
+            }
+        }
     }
     let scores: Vec<String> = p.scores.iter().map(|s| format!("{s:.3}")).collect();
     println!("scores: [{}]", scores.join(", "));

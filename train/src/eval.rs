@@ -11,8 +11,13 @@
 //!   predicted headings), the proposal decoder alone.
 //! - `refined_S`: the refiner's selected candidate (argmax of the refined
 //!   scores) after S = 1, 2, 5 DDIM steps.
+//! - `refined_1_safe`: `refined_1` through the runtime safety filter
+//!   ([`diffrefiner::safety`]) with the same forward's semantic map and
+//!   detections: the best candidate it does not reject, else braking
+//!   (`selected` null).
 //! - `int8_refined_1` (with an int8 blob): `refined_1` planned by the core
-//!   crate's int8 path on the same rasters.
+//!   crate's int8 path on the same rasters; `int8_refined_1_safe` that plan
+//!   through the safety filter with the int8 path's own perception.
 
 use crate::export::{FrameInput, LoadedModel, BATCH};
 use crate::fmath::DetMath;
@@ -27,17 +32,18 @@ use rayon::prelude::*;
 use std::path::PathBuf;
 
 /// Variant names, in report order.
-pub const VARIANTS: [&str; 6] = [
+pub const VARIANTS: [&str; 7] = [
     "cv",
     "anchor",
     "proposal",
     "refined_1",
     "refined_2",
     "refined_5",
+    "refined_1_safe",
 ];
 
-/// The int8 variant, reported after `VARIANTS` when an int8 blob is given.
-pub const INT8_VARIANT: &str = "int8_refined_1";
+/// The int8 variants, reported after `VARIANTS` when an int8 blob is given.
+pub const INT8_VARIANTS: [&str; 2] = ["int8_refined_1", "int8_refined_1_safe"];
 
 /// Sensor seed of a generated scene's `next_frame` (the dataset renders
 /// only the current frame; the next frame gets its own noise,
@@ -71,13 +77,17 @@ fn argmax(v: &[f32]) -> usize {
         .fold(0, |best, (i, x)| if *x > v[best] { i } else { best })
 }
 
+/// A variant's plan and the candidate it selected (`None`: braking).
+pub type Selected = (Trajectory, Option<usize>);
+
 /// The plans of the model variants (`VARIANTS[1..]`) from one frame's
-/// outputs, each with the index of the candidate it selected.
-pub fn model_plans(anchors: &[f32], o: &SceneOutputs) -> anyhow::Result<Vec<(Trajectory, usize)>> {
+/// outputs, each with the index of the candidate it selected; `speed` is
+/// the frame's forward ego speed (the safety filter's braking).
+pub fn model_plans(anchors: &[f32], o: &SceneOutputs, speed: f32) -> anyhow::Result<Vec<Selected>> {
     let q = argmax(&o.proposal_scores);
     let mut plans = vec![
-        (anchor_plan(anchors, q), q),
-        (crate::export::candidate(&o.proposals, q), q),
+        (anchor_plan(anchors, q), Some(q)),
+        (crate::export::candidate(&o.proposals, q), Some(q)),
     ];
     for s in REFERENCE_STEPS {
         let st = o
@@ -85,10 +95,72 @@ pub fn model_plans(anchors: &[f32], o: &SceneOutputs) -> anyhow::Result<Vec<(Tra
             .ok_or_else(|| anyhow::anyhow!("no outputs for {s} DDIM steps"))?;
         plans.push((
             crate::export::candidate(&st.refined, st.selected),
-            st.selected,
+            Some(st.selected),
         ));
     }
+    plans.push(safe_plan(o, speed)?);
     Ok(plans)
+}
+
+/// `refined_1` of `o` through the safety filter, with `o`'s semantic map
+/// and detections.
+fn safe_plan(o: &SceneOutputs, speed: f32) -> anyhow::Result<Selected> {
+    use diffrefiner::config::{AGENT_BOX_LEN, NUM_AGENT_CLASSES, NUM_ANCHORS, SEG_H, SEG_W};
+    let st = o
+        .step(1)
+        .ok_or_else(|| anyhow::anyhow!("no outputs for 1 DDIM step"))?;
+    let mut plan = diffrefiner::Plan {
+        candidates: [Trajectory::default(); NUM_ANCHORS],
+        scores: [0.0; NUM_ANCHORS],
+        selected: st.selected,
+        steps: 1,
+    };
+    for (i, (c, s)) in plan.candidates.iter_mut().zip(plan.scores.iter_mut()).enumerate() {
+        *c = crate::export::candidate(&st.refined, i);
+        *s = *st
+            .refined_scores
+            .get(i)
+            .ok_or_else(|| anyhow::anyhow!("{} refined scores", st.refined_scores.len()))?;
+    }
+    let seg: &[u8; SEG_H * SEG_W] = o.seg_argmax.as_slice().try_into()?;
+    let mut agents = [diffrefiner::Agent::default(); diffrefiner::config::NUM_AGENT_QUERIES];
+    let boxes = o.agent_boxes.chunks_exact(AGENT_BOX_LEN);
+    let logits = o.agent_logits.chunks_exact(NUM_AGENT_CLASSES);
+    ensure!(
+        boxes.len() == agents.len() && logits.len() == agents.len(),
+        "agent outputs do not match the agent queries"
+    );
+    for ((a, b), l) in agents.iter_mut().zip(boxes).zip(logits) {
+        let logits: [f32; NUM_AGENT_CLASSES] = l.try_into()?;
+        *a = diffrefiner::Agent {
+            x: b[0],
+            y: b[1],
+            heading: b[2],
+            length: b[3],
+            width: b[4],
+            speed: b[5],
+            class: diffrefiner::AgentClass::from_index(argmax(&logits))
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+            logits,
+        };
+    }
+    Ok(filtered(&plan, seg, &agents, speed))
+}
+
+/// The safety filter's trajectory for `plan` and its candidate index.
+fn filtered(
+    plan: &diffrefiner::Plan,
+    seg: &[u8; diffrefiner::config::SEG_H * diffrefiner::config::SEG_W],
+    agents: &[diffrefiner::Agent; diffrefiner::config::NUM_AGENT_QUERIES],
+    speed: f32,
+) -> Selected {
+    use diffrefiner::safety::{filter, Choice};
+    let v = filter(plan, seg, agents);
+    let index = match v.choice {
+        Choice::Candidate(i) => Some(i),
+        Choice::Brake => None,
+    };
+    (v.trajectory(plan, speed), index)
 }
 
 /// Where eval's scenes come from.
@@ -134,11 +206,7 @@ impl SceneSource {
 }
 
 /// A scene with the variant plans (and selected indices) on it and on its next frame.
-type Planned<'a> = (
-    &'a Scene,
-    Vec<(Trajectory, usize)>,
-    Option<Vec<(Trajectory, usize)>>,
-);
+type Planned<'a> = (&'a Scene, Vec<Selected>, Option<Vec<Selected>>);
 
 /// One scene with its model inputs (current frame, and next frame if any).
 struct Prepared {
@@ -166,12 +234,12 @@ pub fn evaluate(
 }
 
 /// The selected trajectory of the core crate's int8 path (1 DDIM step) and
-/// its index.
+/// its index, then the same plan through the safety filter.
 fn int8_plan(
     m: &diffrefiner::Model<'_>,
     raster: &[u8],
     ego: &[f32; EGO_STATUS_LEN],
-) -> anyhow::Result<(Trajectory, usize)> {
+) -> anyhow::Result<[Selected; 2]> {
     let ego = diffrefiner::EgoStatus::from_features(ego).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let mut ws = Box::new(diffrefiner::Int8Workspace::new());
     let p = diffrefiner::plan(
@@ -182,10 +250,19 @@ fn int8_plan(
         &diffrefiner::PlanOptions { ddim_steps: 1 },
     )
     .map_err(|e| anyhow::anyhow!("int8 plan: {e}"))?;
-    Ok((p.trajectory(), p.selected))
+    let seg = ws
+        .seg_argmax()
+        .ok_or_else(|| anyhow::anyhow!("int8 plan kept no perception"))?;
+    let agents = ws
+        .agents()
+        .ok_or_else(|| anyhow::anyhow!("int8 plan kept no perception"))?;
+    Ok([
+        (p.trajectory(), Some(p.selected)),
+        filtered(&p, seg, &agents, ego.velocity[0]),
+    ])
 }
 
-/// Every variant on every scene of `source` ([`INT8_VARIANT`] last when
+/// Every variant on every scene of `source` ([`INT8_VARIANTS`] last when
 /// `int8` holds an int8 blob): the scenes in order, with name, stratum,
 /// metrics and selected index.
 pub fn evaluate_scenes(
@@ -207,7 +284,7 @@ pub fn evaluate_scenes(
     }
     let mut names: Vec<String> = VARIANTS.iter().map(|v| v.to_string()).collect();
     if int8.is_some() {
-        names.push(INT8_VARIANT.to_string());
+        names.extend(INT8_VARIANTS.iter().map(|v| v.to_string()));
     }
     let mut report = Report::new(names);
     let count = source.len();
@@ -233,15 +310,16 @@ pub fn evaluate_scenes(
         // Plans per frame, then frames regrouped per scene.
         let mut plans = outs
             .iter()
-            .map(|o| model_plans(&model.anchors, o))
+            .zip(&egos)
+            .map(|(o, e)| model_plans(&model.anchors, o, e[0]))
             .collect::<anyhow::Result<Vec<_>>>()?;
         if let Some(m) = &int8 {
-            let q: Vec<(Trajectory, usize)> = frames
+            let q: Vec<[Selected; 2]> = frames
                 .par_iter()
                 .map(|f| int8_plan(m, &f.0, &f.1))
                 .collect::<anyhow::Result<_>>()?;
             for (p, t) in plans.iter_mut().zip(q) {
-                p.push(t);
+                p.extend(t);
             }
         }
         let mut plans = plans.into_iter();
@@ -267,7 +345,7 @@ pub fn evaluate_scenes(
                 for (v, (plan, selected)) in cur.iter().enumerate() {
                     m.push(Scored {
                         metrics: score_plan(scene, plan, next.as_ref().map(|n| &n[v].0)),
-                        selected: Some(*selected),
+                        selected: *selected,
                     });
                 }
                 m

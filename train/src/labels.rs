@@ -17,6 +17,8 @@ pub struct AgentBox {
     pub heading: f32,
     pub length: f32,
     pub width: f32,
+    /// Speed along the heading at t = 0, m/s.
+    pub speed: f32,
     pub class: AgentClass,
 }
 
@@ -304,6 +306,7 @@ pub fn agent_boxes(scene: &Scene) -> Vec<AgentBox> {
                     heading: s.heading,
                     length: a.length,
                     width: a.width,
+                    speed: s.speed,
                     class,
                 };
                 (geom::norm([s.x, s.y]), a.id, b)

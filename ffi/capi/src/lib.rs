@@ -51,6 +51,7 @@ use diffrefiner::config::{
 };
 use diffrefiner::fallback::braking_trajectory;
 use diffrefiner::format::{Blob, DType, FormatError};
+use diffrefiner::safety::{Choice, Verdict};
 use diffrefiner::{
     Command, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Planner, PlannerWorkspace,
     Signal, SignalState, Trajectory, TypeError, Workspace,
@@ -112,6 +113,8 @@ pub const DR_ERR_OVERLAP: dr_status = 17;
 /// interrupt handler): one context serves one call at a time. Nothing was
 /// done; the output (if usable) holds the fallback.
 pub const DR_ERR_BUSY: dr_status = 18;
+/// `safety_filter` is neither `DR_SAFETY_FILTER_OFF` nor `DR_SAFETY_FILTER_ON`.
+pub const DR_ERR_SAFETY_FILTER: dr_status = 19;
 
 // ------------------------------------------------------------------ constants
 
@@ -120,6 +123,18 @@ pub const DR_FLAG_FALLBACK: u32 = 1;
 /// Output flag (with `DR_FLAG_FALLBACK`): the fallback's speed is assumed,
 /// not a valid ego status's (see `docs/FFI.md`).
 pub const DR_FLAG_SPEED_ASSUMED: u32 = 2;
+/// Output flag: the safety filter rejected the network's selection;
+/// `selected` is the best-scoring candidate it did not reject.
+pub const DR_FLAG_SAFETY_RESELECTED: u32 = 4;
+/// Output flag (status `DR_OK`, with `DR_FLAG_FALLBACK`): the safety filter
+/// rejected every candidate, so the output is the braking fallback.
+pub const DR_FLAG_SAFETY_BRAKE: u32 = 8;
+
+/// `dr_plan_options.safety_filter`: select as the network does (highest score).
+pub const DR_SAFETY_FILTER_OFF: u32 = 0;
+/// `dr_plan_options.safety_filter`: select through the runtime safety filter
+/// (docs/RUNTIME.md "Safety filter").
+pub const DR_SAFETY_FILTER_ON: u32 = 1;
 
 /// Candidate trajectories per plan.
 pub const DR_NUM_CANDIDATES: usize = 20;
@@ -189,6 +204,11 @@ pub struct dr_ego_status {
 pub struct dr_plan_options {
     /// DDIM refinement steps, 1..=DR_MAX_STEPS (a NULL options pointer means 1).
     pub ddim_steps: u32,
+    /// `DR_SAFETY_FILTER_OFF` (0, and for a NULL options pointer) or
+    /// `DR_SAFETY_FILTER_ON`: reject candidates that leave the network's own
+    /// predicted drivable area or run into its own detected agents, follow
+    /// the best one left, brake when none is.
+    pub safety_filter: u32,
 }
 
 /// One pose in the ego frame: metres, radians counter-clockwise from +x.
@@ -219,6 +239,9 @@ pub struct dr_plan_output {
     pub steps: u32,
     /// `DR_FLAG_*` bits.
     pub flags: u32,
+    /// With the safety filter on: bit i set = candidate i rejected (0 with
+    /// the filter off, and on an error).
+    pub safety_rejected: u32,
     /// The call's status (also its return value).
     pub status: dr_status,
 }
@@ -368,13 +391,43 @@ impl Held {
         self.planner()?.proposal()
     }
 
-    fn refine(&mut self, opts: &PlanOptions) -> Result<Plan, Error> {
-        self.planner()?.refine(opts)
+    fn refine(&mut self, opts: &PlanOptions, filter: bool) -> Result<Planned, Error> {
+        let plan = self.planner()?.refine(opts)?;
+        self.filtered(plan, filter)
     }
 
-    fn plan(&mut self, raster: &[u8], ego: &EgoStatus, opts: &PlanOptions) -> Result<Plan, Error> {
-        self.planner()?.plan(raster, ego, opts)
+    fn plan(
+        &mut self,
+        raster: &[u8],
+        ego: &EgoStatus,
+        opts: &PlanOptions,
+        filter: bool,
+    ) -> Result<Planned, Error> {
+        let plan = self.planner()?.plan(raster, ego, opts)?;
+        self.filtered(plan, filter)
     }
+
+    /// `plan` with the safety filter's verdict from the perception that
+    /// made it (the context's), when `filter` is on.
+    fn filtered(&mut self, plan: Plan, filter: bool) -> Result<Planned, Error> {
+        if !filter {
+            return Ok(Planned { plan, verdict: None });
+        }
+        let planner = self.planner()?;
+        let missing = Error::StageOrder {
+            missing: diffrefiner::Stage::Perception,
+        };
+        let seg = planner.seg_argmax().ok_or(missing)?;
+        let agents = planner.agents().ok_or(missing)?;
+        let verdict = Some(diffrefiner::safety::filter(&plan, seg, &agents));
+        Ok(Planned { plan, verdict })
+    }
+}
+
+/// A plan and, with the safety filter on, its verdict.
+struct Planned {
+    plan: Plan,
+    verdict: Option<Verdict>,
 }
 
 /// The empty workspaces, written in place by `dr_init` (all zero bytes, so
@@ -443,6 +496,7 @@ pub extern "C" fn dr_status_str(status: dr_status) -> *const c_char {
         DR_ERR_INTERNAL => b"internal error\0",
         DR_ERR_OVERLAP => b"weights, raster or output overlap the context memory\0",
         DR_ERR_BUSY => b"context in use by another call\0",
+        DR_ERR_SAFETY_FILTER => b"safety_filter is neither DR_SAFETY_FILTER_OFF nor _ON\0",
         _ => b"unknown status\0",
     };
     s.as_ptr().cast()
@@ -881,13 +935,14 @@ fn ego_of(e: &dr_ego_status) -> Result<EgoStatus, dr_status> {
     Ok(ego)
 }
 
-/// Plan options (NULL = defaults: one DDIM step), `ddim_steps` checked.
+/// Plan options and whether the safety filter is on (NULL = defaults: one
+/// DDIM step, no filter), `ddim_steps` and `safety_filter` checked.
 ///
 /// # Safety
 /// `opts` is NULL or valid for reading a `dr_plan_options`.
-unsafe fn read_opts(opts: *const dr_plan_options) -> Result<PlanOptions, dr_status> {
+unsafe fn read_opts(opts: *const dr_plan_options) -> Result<(PlanOptions, bool), dr_status> {
     if opts.is_null() {
-        return Ok(PlanOptions::default());
+        return Ok((PlanOptions::default(), false));
     }
     if !opts.is_aligned() {
         return Err(DR_ERR_MISALIGNED);
@@ -897,9 +952,15 @@ unsafe fn read_opts(opts: *const dr_plan_options) -> Result<PlanOptions, dr_stat
     if !(1..=DR_MAX_STEPS).contains(&o.ddim_steps) {
         return Err(DR_ERR_STEPS);
     }
-    Ok(PlanOptions {
+    let filter = match o.safety_filter {
+        DR_SAFETY_FILTER_OFF => false,
+        DR_SAFETY_FILTER_ON => true,
+        _ => return Err(DR_ERR_SAFETY_FILTER),
+    };
+    let opts = PlanOptions {
         ddim_steps: o.ddim_steps as usize,
-    })
+    };
+    Ok((opts, filter))
 }
 
 /// `out`'s own check: NULL, misaligned.
@@ -945,8 +1006,37 @@ fn poses_of(t: &Trajectory) -> [dr_pose; DR_TRAJ_POSES] {
 ///
 /// # Safety
 /// `out` is non-NULL, aligned and valid for writing a `dr_plan_output`.
-unsafe fn write_plan(out: *mut dr_plan_output, p: &Plan) -> Result<(), dr_status> {
+unsafe fn write_plan(
+    out: *mut dr_plan_output,
+    planned: &Planned,
+    speed: (f32, u32),
+) -> Result<(), dr_status> {
+    let mut p = planned.plan;
     if !p.trajectory().is_finite() || !p.scores.iter().all(|s| s.is_finite()) {
+        return Err(DR_ERR_NON_FINITE_OUTPUT);
+    }
+    let (mut flags, mut rejected) = (0, 0);
+    if let Some(v) = &planned.verdict {
+        rejected = v.rejected.any();
+        match v.choice {
+            Choice::Candidate(i) => {
+                if v.changed(&p) {
+                    flags |= DR_FLAG_SAFETY_RESELECTED;
+                }
+                p.selected = i;
+            }
+            Choice::Brake => {
+                // SAFETY: per the contract.
+                unsafe {
+                    write_fallback(out, DR_OK, speed);
+                    ptr::addr_of_mut!((*out).flags).write(DR_FLAG_FALLBACK | DR_FLAG_SAFETY_BRAKE);
+                    ptr::addr_of_mut!((*out).safety_rejected).write(rejected);
+                }
+                return Ok(());
+            }
+        }
+    }
+    if !p.trajectory().is_finite() {
         return Err(DR_ERR_NON_FINITE_OUTPUT);
     }
     // SAFETY: per the contract; each field in place.
@@ -958,7 +1048,8 @@ unsafe fn write_plan(out: *mut dr_plan_output, p: &Plan) -> Result<(), dr_status
         ptr::addr_of_mut!((*out).scores).write(p.scores);
         ptr::addr_of_mut!((*out).selected).write(p.selected as u32);
         ptr::addr_of_mut!((*out).steps).write(p.steps as u32);
-        ptr::addr_of_mut!((*out).flags).write(0);
+        ptr::addr_of_mut!((*out).flags).write(flags);
+        ptr::addr_of_mut!((*out).safety_rejected).write(rejected);
         ptr::addr_of_mut!((*out).status).write(DR_OK);
     }
     Ok(())
@@ -981,6 +1072,7 @@ unsafe fn write_fallback(out: *mut dr_plan_output, status: dr_status, speed: (f3
         ptr::addr_of_mut!((*out).selected).write(0);
         ptr::addr_of_mut!((*out).steps).write(0);
         ptr::addr_of_mut!((*out).flags).write(DR_FLAG_FALLBACK | speed.1);
+        ptr::addr_of_mut!((*out).safety_rejected).write(0);
         ptr::addr_of_mut!((*out).status).write(status);
     }
 }
@@ -995,14 +1087,14 @@ unsafe fn write_fallback(out: *mut dr_plan_output, status: dr_status, speed: (f3
 unsafe fn finish(
     out: *mut dr_plan_output,
     out_ok: Result<(), dr_status>,
-    result: Result<Plan, dr_status>,
+    result: Result<Planned, dr_status>,
     speed: (f32, u32),
 ) -> dr_status {
     let status = match (&result, out_ok) {
         (&Err(s), _) | (Ok(_), Err(s)) => s,
         (Ok(p), Ok(())) => {
             // SAFETY: usable per the contract.
-            match unsafe { write_plan(out, p) } {
+            match unsafe { write_plan(out, p, speed) } {
                 Ok(()) => return DR_OK,
                 Err(s) => s,
             }
@@ -1063,9 +1155,9 @@ pub unsafe extern "C" fn dr_plan(
             h.disjoint(raster.as_ptr().addr(), raster.len())?;
             let ego = ego_of(&ego_c?)?;
             h.set_last_speed(ego.velocity[0]);
-            let opts = unsafe { read_opts(opts) }?;
+            let (opts, filter) = unsafe { read_opts(opts) }?;
             out_ok?;
-            h.plan(raster, &ego, &opts).map_err(|e| status_of(&e))
+            h.plan(raster, &ego, &opts, filter).map_err(|e| status_of(&e))
         })();
         if r.is_err() {
             let _ = h.invalidate();
@@ -1163,9 +1255,9 @@ pub unsafe extern "C" fn dr_refine(
             speed = (h.last_speed(), 0);
         }
         out_ok = out_ok.and_then(|()| h.disjoint(out.addr(), size_of::<dr_plan_output>()));
-        let r = unsafe { read_opts(opts) }.and_then(|opts| {
+        let r = unsafe { read_opts(opts) }.and_then(|(opts, filter)| {
             out_ok?;
-            h.refine(&opts).map_err(|e| status_of(&e))
+            h.refine(&opts, filter).map_err(|e| status_of(&e))
         });
         if r.is_err() {
             let _ = h.invalidate();

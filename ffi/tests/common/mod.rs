@@ -116,6 +116,7 @@ pub fn zero_output() -> dr_plan_output {
         selected: 0,
         steps: 0,
         flags: 0,
+        safety_rejected: 0,
         status: -1,
     }
 }
@@ -214,7 +215,10 @@ pub fn plan(
     steps: u32,
 ) -> (dr_status, dr_plan_output) {
     let mut out = zero_output();
-    let opts = dr_plan_options { ddim_steps: steps };
+    let opts = dr_plan_options {
+        ddim_steps: steps,
+        safety_filter: DR_SAFETY_FILTER_OFF,
+    };
     let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), ego, &opts, &mut out) };
     (s, out)
 }

@@ -41,6 +41,13 @@ pub enum PlannerKind {
     Model,
 }
 
+/// A switch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OnOff {
+    On,
+    Off,
+}
+
 #[derive(Debug, Clone, Parser)]
 pub struct DriveArgs {
     #[arg(long, value_enum, default_value = "expert")]
@@ -60,6 +67,10 @@ pub struct DriveArgs {
     /// DDIM steps of the model planner.
     #[arg(long, default_value_t = 1)]
     pub steps: u32,
+    /// The model planner's runtime safety filter (`dr_plan_options.safety_filter`,
+    /// docs/RUNTIME.md "Safety filter").
+    #[arg(long, value_enum, default_value = "off")]
+    pub safety_filter: OnOff,
     /// One JSON line per route.
     #[arg(long)]
     pub per_route: Option<PathBuf>,
@@ -555,7 +566,11 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
         .into_par_iter()
         .map(|i| {
             let mut ctx = match &weights {
-                Some(wt) => Some(FfiPlanner::new(wt, args.steps)?),
+                Some(wt) => Some(FfiPlanner::new(
+                    wt,
+                    args.steps,
+                    args.safety_filter == OnOff::On,
+                )?),
                 None => None,
             };
             let r = run_route(
@@ -588,6 +603,10 @@ pub fn to_json(args: &DriveArgs, rs: &[RouteResult]) -> anyhow::Result<serde_jso
     );
     o.insert("hz".into(), args.hz.into());
     o.insert("seed".into(), args.seed.into());
+    o.insert(
+        "safety_filter".into(),
+        (args.safety_filter == OnOff::On).into(),
+    );
     Ok(v)
 }
 

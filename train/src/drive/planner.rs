@@ -102,6 +102,7 @@ pub struct FfiPlanner<'w> {
     ctx: *mut ffi::dr_context,
     _weights: &'w Weights,
     steps: u32,
+    safety_filter: bool,
 }
 
 /// One plan of the C ABI.
@@ -112,7 +113,7 @@ pub struct FfiPlan {
 }
 
 impl<'w> FfiPlanner<'w> {
-    pub fn new(weights: &'w Weights, steps: u32) -> anyhow::Result<Self> {
+    pub fn new(weights: &'w Weights, steps: u32, safety_filter: bool) -> anyhow::Result<Self> {
         // SAFETY: plain C calls; the pointer and length describe `weights`.
         let mut size = 0usize;
         let s = unsafe { ffi::dr_context_size_for(weights.ptr(), weights.len, &mut size) };
@@ -136,6 +137,7 @@ impl<'w> FfiPlanner<'w> {
             ctx,
             _weights: weights,
             steps,
+            safety_filter,
         })
     }
 
@@ -149,6 +151,11 @@ impl<'w> FfiPlanner<'w> {
         };
         let opts = ffi::dr_plan_options {
             ddim_steps: self.steps,
+            safety_filter: if self.safety_filter {
+                ffi::DR_SAFETY_FILTER_ON
+            } else {
+                ffi::DR_SAFETY_FILTER_OFF
+            },
         };
         let mut out = std::mem::MaybeUninit::<ffi::dr_plan_output>::uninit();
         // SAFETY: every pointer is valid for its type; one call at a time

@@ -268,7 +268,7 @@ pub fn losses(out: &Outputs, anchors: &Tensor, t: &Targets, w: &LossWeights) -> 
                 let q = bi * nq + qi;
                 cls_t[q * NUM_AGENT_CLASSES + gb.class as usize] = 1.0;
                 box_t[q * AGENT_BOX_LEN..(q + 1) * AGENT_BOX_LEN]
-                    .copy_from_slice(&[gb.x, gb.y, gb.heading, gb.length, gb.width]);
+                    .copy_from_slice(&[gb.x, gb.y, gb.heading, gb.length, gb.width, gb.speed]);
                 box_m[q] = 1.0;
                 matched += 1;
             }

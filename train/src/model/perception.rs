@@ -251,8 +251,9 @@ impl Perception {
         let det = self.det_head.forward(&agent_tokens)?;
         let xy = (det.narrow(D::Minus1, 0, 2)?.tanh()? * AGENT_XY_RANGE as f64)?;
         let heading = (det.narrow(D::Minus1, 2, 1)?.tanh()? * core::f64::consts::PI)?;
-        let lw = det.narrow(D::Minus1, 3, 2)?;
-        let agent_boxes = Tensor::cat(&[xy, heading, lw], D::Minus1)?;
+        // Length, width and speed as regressed.
+        let lws = det.narrow(D::Minus1, 3, AGENT_BOX_LEN - 3)?;
+        let agent_boxes = Tensor::cat(&[xy, heading, lws], D::Minus1)?;
         let agent_logits = det.narrow(D::Minus1, AGENT_BOX_LEN, NUM_AGENT_CLASSES)?;
         Ok(PerceptionOut {
             f_bev,

@@ -402,6 +402,7 @@ fn targets_for(b: usize, seed: u64) -> (Tensor, Vec<Vec<u8>>, Vec<Vec<AgentBox>>
                     heading: 0.1 * j as f32,
                     length: 4.5,
                     width: 1.9,
+                    speed: 2.0 * j as f32,
                     class: if j == 2 {
                         AgentClass::Pedestrian
                     } else {
@@ -462,7 +463,7 @@ fn losses_are_finite_and_matching_is_greedy() {
     }
     // A hand case: the cheapest pair is taken first, then the next free one.
     let pred = Tensor::new(
-        &[[[0f32, 0., 0., 0., 0.], [9., 0., 0., 0., 0.]]],
+        &[[[0f32, 0., 0., 0., 0., 0.], [9., 0., 0., 0., 0., 0.]]],
         &Device::Cpu,
     )
     .unwrap();
@@ -473,6 +474,7 @@ fn losses_are_finite_and_matching_is_greedy() {
             heading: 0.0,
             length: 1.0,
             width: 1.0,
+            speed: 0.0,
             class: AgentClass::Vehicle,
         },
         AgentBox {
@@ -481,6 +483,7 @@ fn losses_are_finite_and_matching_is_greedy() {
             heading: 0.0,
             length: 1.0,
             width: 1.0,
+            speed: 0.0,
             class: AgentClass::Vehicle,
         },
     ]];

@@ -30,10 +30,11 @@ pub struct GenArgs {
 }
 
 /// Version of the on-disk dataset layout (2: the ego status has the four
-/// traffic-signal features, `EGO_STATUS_LEN` = 12).
-pub const DATASET_FORMAT_VERSION: u32 = 2;
-/// f32 values per agent slot: x, y, heading, length, width, class, valid.
-pub const AGENT_FIELDS: usize = 7;
+/// traffic-signal features, `EGO_STATUS_LEN` = 12; 3: agent slots carry the
+/// speed).
+pub const DATASET_FORMAT_VERSION: u32 = 3;
+/// f32 values per agent slot: x, y, heading, length, width, speed, class, valid.
+pub const AGENT_FIELDS: usize = 8;
 /// Bytes of one sample record in `samples.bin`.
 pub const RECORD_BYTES: usize = RASTER_LEN
     + 4 * EGO_STATUS_LEN
@@ -175,6 +176,7 @@ impl Sample {
                     b.heading,
                     b.length,
                     b.width,
+                    b.speed,
                     b.class as usize as f32,
                     1.0,
                 ],
@@ -216,10 +218,10 @@ impl Sample {
         let mut agents = vec![];
         for k in 0..NUM_AGENT_QUERIES {
             let f = |j: usize| f32_at(ab, k * AGENT_FIELDS + j);
-            if f(6) == 0.0 {
+            if f(7) == 0.0 {
                 continue;
             }
-            let class = AgentClass::from_index(f(5) as usize)
+            let class = AgentClass::from_index(f(6) as usize)
                 .map_err(|e| anyhow::anyhow!("agent slot {k}: {e:?}"))?;
             agents.push(AgentBox {
                 x: f(0),
@@ -227,6 +229,7 @@ impl Sample {
                 heading: f(2),
                 length: f(3),
                 width: f(4),
+                speed: f(5),
                 class,
             });
         }
@@ -435,6 +438,7 @@ mod tests {
                 heading: 0.3,
                 length: 4.5,
                 width: 1.9,
+                speed: 7.5,
                 class: AgentClass::Vehicle,
             },
             AgentBox {
@@ -443,6 +447,7 @@ mod tests {
                 heading: -1.0,
                 length: 0.6,
                 width: 0.6,
+                speed: -0.25,
                 class: AgentClass::Pedestrian,
             },
         ];

@@ -231,7 +231,10 @@ fn run_case(c: &Case, mem: &mut [u8]) -> Result<(dr_status, usize), &'static str
             return Err("preparing a case failed");
         }
     }
-    let opts = dr_plan_options { ddim_steps: 5 };
+    let opts = dr_plan_options {
+        ddim_steps: 5,
+        safety_filter: 0,
+    };
     let mut out = dr_plan_output {
         candidates: [[dr_pose::default(); DR_TRAJ_POSES]; DR_NUM_CANDIDATES],
         scores: [0.0; DR_NUM_CANDIDATES],
