@@ -1,5 +1,7 @@
 //! Which SIMD instruction set the optimised int8 kernels may use, chosen at
-//! run time (x86_64 only).
+//! run time on x86_64; on an Arm core with the DSP extension (Cortex-M4 /
+//! M7 / M33 with DSP: `cfg(diffrefiner_arm_dsp)`, set by `build.rs`) the
+//! build's level is [`Isa::Dsp`].
 //!
 //! Why at run time: the default x86_64 build may only assume SSE2, while
 //! every machine we plan on has AVX2, and a library cannot ask its users to
@@ -13,13 +15,19 @@
 //! benchmarked on any host: no_std callers call it directly; the std tools
 //! (tests, benches, `diffrefiner-train bench-peer`, the example) read the
 //! environment variable `DIFFREFINER_ISA` = `vnni` | `avx2` | `sse2` |
-//! `portable` through [`cap_from_env_value`].
+//! `portable` (`dsp` | `portable` on Arm with DSP) through
+//! [`cap_from_env_value`]. On the firmware, `set_cap(Some(Isa::Portable))`
+//! runs the portable kernels for comparison.
 
 /// An instruction set level of the micro-kernels, in increasing order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Isa {
     /// Plain Rust (every target that is not x86_64).
     Portable,
+    /// Arm DSP extension (ARMv7E-M, ARMv8-M with DSP): `smlad` on pairs of
+    /// int16, `sxtb16`. A build-time level: on every `thumbv7em` target
+    /// and Arm targets built with the `dsp` feature (`build.rs`).
+    Dsp,
     /// x86_64 baseline: `pmaddwd` on 8 int16 lanes.
     Sse2,
     /// AVX2: `vpmaddwd` on 16 int16 lanes.
@@ -36,7 +44,10 @@ impl Isa {
     #[cfg(target_arch = "x86_64")]
     pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Sse2, Isa::Avx2, Isa::AvxVnni];
     /// Every level this build has kernels for, lowest first.
-    #[cfg(not(target_arch = "x86_64"))]
+    #[cfg(diffrefiner_arm_dsp)]
+    pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Dsp];
+    /// Every level this build has kernels for, lowest first.
+    #[cfg(not(any(target_arch = "x86_64", diffrefiner_arm_dsp)))]
     pub const ALL: &'static [Isa] = &[Isa::Portable];
 
     /// Every level this machine can run, lowest first (tests run each),
@@ -56,6 +67,7 @@ impl Isa {
     pub const fn name(self) -> &'static str {
         match self {
             Isa::Portable => "portable",
+            Isa::Dsp => "dsp",
             Isa::Sse2 => "sse2",
             Isa::Avx2 => "avx2",
             Isa::AvxVnni => "vnni",
@@ -201,7 +213,8 @@ mod imp {
 
     fn code(i: Isa) -> u8 {
         match i {
-            Isa::Portable => 1,
+            // Not a level of x86_64 builds (never probed).
+            Isa::Portable | Isa::Dsp => 1,
             Isa::Sse2 => 2,
             Isa::Avx2 => 3,
             Isa::AvxVnni => 4,
@@ -256,7 +269,19 @@ mod imp {
     }
 }
 
-#[cfg(not(target_arch = "x86_64"))]
+/// Arm with the DSP extension: a build-time level (M-profile cores have
+/// no feature registers a library could read portably).
+#[cfg(diffrefiner_arm_dsp)]
+mod imp {
+    use super::Isa;
+
+    #[inline]
+    pub(super) fn detected() -> Isa {
+        Isa::Dsp
+    }
+}
+
+#[cfg(not(any(target_arch = "x86_64", diffrefiner_arm_dsp)))]
 mod imp {
     use super::Isa;
 

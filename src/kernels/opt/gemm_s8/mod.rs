@@ -42,6 +42,9 @@ use core::num::NonZeroUsize;
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
+#[cfg(diffrefiner_arm_dsp)]
+mod arm_dsp;
+
 /// Columns per block.
 pub const COLS: usize = 4;
 
@@ -418,6 +421,15 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
             };
         }
     }
+    // Arm DSP: `smlad` on word-aligned columns of an even length (else the
+    // portable loop).
+    #[cfg(diffrefiner_arm_dsp)]
+    if isa == Isa::Dsp {
+        if let Some(cols) = arm_dsp::word_aligned(scratch, len) {
+            arm_dsp::gemm(w, n_out, lenn, n_cols, cols, fill, emit);
+            return Ok(());
+        }
+    }
     let cols = scratch
         .get_mut(..COLS * len)
         .ok_or(KernelError::ScratchLen)?;
@@ -432,7 +444,7 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
         }
         Isa::Avx2 => return unsafe { x86::gemm_avx2(w, n_out, lenn, n_cols, cols, fill, emit) },
         Isa::Sse2 => return unsafe { x86::gemm_sse2(w, n_out, lenn, n_cols, cols, fill, emit) },
-        Isa::Portable => {}
+        Isa::Portable | Isa::Dsp => {}
     }
     let _ = isa;
     let src = Wide {

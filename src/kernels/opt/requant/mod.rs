@@ -68,6 +68,10 @@ pub(crate) fn requant_block(isa: Isa, st: &Stage, acc: [i32; COLS]) -> [i8; COLS
             return unsafe { x86::sse2(&st.decoded(), acc) };
         }
     }
+    #[cfg(diffrefiner_arm_dsp)]
+    if isa == Isa::Dsp {
+        return arm_dsp::block(st, acc);
+    }
     let _ = isa;
     st.decoded().apply_n(acc)
 }
@@ -146,6 +150,11 @@ pub(crate) use x86::Lanes8;
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
+// Plain Rust: also compiled for the host's tests, which check it against
+// the portable stage.
+#[cfg(any(diffrefiner_arm_dsp, test))]
+mod arm_dsp;
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -207,6 +216,36 @@ mod tests {
             for isa in Isa::available() {
                 assert_eq!(requant_block(isa, &st, acc), want, "{isa:?} {st:?} {acc:?}");
             }
+        }
+    }
+
+    /// The Arm DSP level's stage (plain Rust, so checked here on the host)
+    /// equals the portable one on edge and random parameters: every shift
+    /// −34..=34 (its fast form takes shift ≤ 0), multipliers at the edges
+    /// (`i32::MIN` included), saturating accumulators and biases.
+    #[test]
+    fn the_dsp_stage_equals_the_portable_one() {
+        let mut rng = Rng::new(0xd5b);
+        let n = if cfg!(miri) { 300 } else { 1_000_000 };
+        for i in 0..n {
+            let pick = |rng: &mut Rng| pick(rng, 600_000);
+            let mult = match i % 4 {
+                0 => rng.range_i32(1 << 30, i32::MAX),
+                1 => E[rng.range_usize(0, E.len() - 1)],
+                _ => pick(&mut rng),
+            };
+            let (x, y) = (rng.i8(), rng.i8());
+            let st = Stage {
+                bias: pick(&mut rng),
+                mult,
+                shift: i % 69 - 34,
+                out_zp: rng.i8(),
+                act_min: x.min(y),
+                act_max: x.max(y),
+            };
+            let acc = [0; COLS].map(|_| pick(&mut rng));
+            let want = st.decoded().apply_n(acc);
+            assert_eq!(arm_dsp::block(&st, acc), want, "{st:?} {acc:?}");
         }
     }
 

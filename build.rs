@@ -1,0 +1,28 @@
+//! Sets `cfg(diffrefiner_arm_dsp)` when the target is an Arm core with the
+//! DSP extension (SMLAD, SXTB16, ...): every `thumbv7em` target (ARMv7E-M,
+//! Cortex-M4 / M7: the extension is part of the architecture), or an Arm
+//! target built with the `dsp` target feature (e.g. a Cortex-M33,
+//! `thumbv8m.main-none-eabihf` with `-C target-feature=+dsp`).
+//!
+//! Why not `cfg(target_feature = "dsp")`: Arm's target features are
+//! unstable, and a stable rustc sets no `target_feature` cfg for them (not
+//! even for `thumbv7em`, whose LLVM target has DSP), so that cfg would be
+//! on with nightly only.
+use std::env;
+
+fn main() {
+    println!("cargo:rustc-check-cfg=cfg(diffrefiner_arm_dsp)");
+    println!("cargo:rerun-if-changed=build.rs");
+    let var = |k: &str| env::var(k).unwrap_or_default();
+    if var("CARGO_CFG_TARGET_ARCH") != "arm" {
+        return;
+    }
+    let flags = var("CARGO_ENCODED_RUSTFLAGS");
+    let feature = var("CARGO_CFG_TARGET_FEATURE")
+        .split(',')
+        .any(|f| f == "dsp")
+        || flags.contains("+dsp");
+    if (var("TARGET").starts_with("thumbv7em") || feature) && !flags.contains("-dsp") {
+        println!("cargo:rustc-cfg=diffrefiner_arm_dsp");
+    }
+}
