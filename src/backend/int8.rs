@@ -33,9 +33,16 @@ use core::num::NonZeroUsize;
 use super::float::typed;
 use crate::config::LN_EPS;
 
-/// Widest input row of a `*_from_f32` / `linear_f32` op (quantised on the
-/// stack one row at a time; the widest is the trajectory encoding, 256).
+/// Widest input row of the optimised kernels' int16 scratch: a linear
+/// layer's input row or a convolution's receptive field (64 · 3 · 3).
 const ROW_MAX: usize = 576;
+/// Widest input row of a `*_from_f32` / `linear_f32` op (quantised on the
+/// stack [`COLS`] rows at a time): the trajectory / anchor encodings, 256
+/// (the others: the time embedding and modulation 64, the ego features
+/// 12). Not `ROW_MAX`: the 1 280 B more would sit on the deepest stack of
+/// `dr_refine` (Cortex-M7: under its 1 KiB margin, docs/FFI.md); a wider
+/// layer fails with `BadShape`, which every plan test would show.
+const F32_ROW_MAX: usize = crate::config::TRAJ_POSENC_DIM;
 /// Most output channels of a convolution (its requantisation parameters
 /// are copied to the stack for [`conv2d_s8_fast`]).
 const CONV_OUT_MAX: usize = 128;
@@ -295,9 +302,9 @@ impl<'w> Int8Linear<'w> {
         mut f: impl FnMut(&[i8], usize) -> Result<(), Error>,
     ) -> Result<(), Error> {
         self.check_rows(x.len())?;
-        let mut buf = [0i8; COLS * ROW_MAX];
+        let mut buf = [0i8; COLS * F32_ROW_MAX];
         let n = self.per_out;
-        if n > ROW_MAX {
+        if n > F32_ROW_MAX {
             return Err(KernelError::BadShape.into());
         }
         for (k, xr) in x.chunks(COLS * n).enumerate() {

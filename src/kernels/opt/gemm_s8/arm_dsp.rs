@@ -84,7 +84,17 @@ fn block<F: Fill>(
 ) {
     let len = len.get();
     fill.fill(j0, valid, len, cols);
-    for col in cols.chunks_exact_mut(len) {
+    // Columns and rows are split off with `split_at_*checked` in loops of
+    // constant or given length, not `chunks_exact*(len)`: inlined into the
+    // callers' large functions LLVM keeps that iterator's non-zero
+    // assertion and its `%` (panic sites on the plan path, see
+    // scripts/panic-sites.sh) even with `len` known non-zero here.
+    let mut rest = &mut *cols;
+    for _ in 0..COLS {
+        let Some((col, tail)) = rest.split_at_mut_checked(len) else {
+            return;
+        };
+        rest = tail;
         let (quads, _) = col.as_chunks_mut::<4>();
         for q in quads {
             q.swap(1, 2);
@@ -96,7 +106,12 @@ fn block<F: Fill>(
         return;
     }
     let ptrs: [*const i16; COLS] = core::array::from_fn(|p| cols.as_ptr().wrapping_add(p * len));
-    for (o, row) in w.chunks_exact(len).take(n_out).enumerate() {
+    let mut rows = w;
+    for o in 0..n_out {
+        let Some((row, next)) = rows.split_at_checked(len) else {
+            return;
+        };
+        rows = next;
         let mut a = [0i32; COLS];
         if quads > 0 {
             // SAFETY: `row` has `len ≥ 4 · quads` weights; column `p` is
@@ -111,8 +126,8 @@ fn block<F: Fill>(
         if n < len {
             // The last `len % 4` taps, in order.
             let tail = row.get(n..).unwrap_or(&[]);
-            for (a, c) in a.iter_mut().zip(cols.chunks_exact(len)) {
-                let c = c.get(n..).unwrap_or(&[]);
+            for (p, a) in a.iter_mut().enumerate() {
+                let c = cols.get(p * len + n..(p + 1) * len).unwrap_or(&[]);
                 for (&w, &c) in tail.iter().zip(c) {
                     *a = a.wrapping_add(i32::from(w) * i32::from(c));
                 }

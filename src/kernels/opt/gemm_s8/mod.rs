@@ -202,10 +202,18 @@ pub(crate) fn put_column(blk: &mut [u8], cols: usize, p: usize, col: &[i8]) {
 /// `cols` (`COLS` × `len`) as its [`COLS`] columns.
 #[inline(always)]
 fn split<T>(cols: &[T], len: NonZeroUsize) -> [&[T]; COLS] {
-    // Plain loops, not `array::map`: it is not always inlined here.
+    // Plain loops, not `array::map`: it is not always inlined here. Split
+    // off one by one: zipped, `chunks_exact` divides by its chunk size,
+    // and inlined into large callers LLVM keeps that division's zero check
+    // (a panic site, scripts/panic-sites.sh) though `len` is non-zero.
     let mut c: [&[T]; COLS] = [&[]; COLS];
-    for (c, col) in c.iter_mut().zip(cols.chunks_exact(len.get())) {
+    let mut rest = cols;
+    for c in c.iter_mut() {
+        let Some((col, tail)) = rest.split_at_checked(len.get()) else {
+            break;
+        };
         *c = col;
+        rest = tail;
     }
     c
 }
@@ -223,7 +231,14 @@ pub(crate) fn raw_into(buf: &mut [i8], len: usize, f: impl FnOnce(&mut [i8])) ->
 }
 
 /// A [`Fill`] by columns: `col(j, column)` for `j0 .. j0 + valid`, the
-/// block's other columns zeroed.
+/// block's other columns zeroed (the first [`COLS`] × `len` values of
+/// `cols`, all the fills are given).
+///
+/// The columns are split off one by one with `split_at_mut_checked`, a
+/// loop of constant length: `chunks_exact_mut` asserts a non-zero chunk
+/// size, and inlined into the Cortex-M7's DSP block loop LLVM kept that
+/// assertion (a `panic_fmt` on the plan path, scripts/panic-sites.sh)
+/// despite the `len == 0` return before it.
 #[inline(always)]
 pub(crate) fn fill_columns<T: Tap>(
     j0: usize,
@@ -232,10 +247,15 @@ pub(crate) fn fill_columns<T: Tap>(
     cols: &mut [T],
     mut col: impl FnMut(usize, &mut [T]),
 ) {
-    let Some(len) = NonZeroUsize::new(len) else {
+    if len == 0 {
         return;
-    };
-    for (p, c) in cols.chunks_exact_mut(len.get()).enumerate() {
+    }
+    let mut rest = cols;
+    for p in 0..COLS {
+        let Some((c, tail)) = rest.split_at_mut_checked(len) else {
+            return;
+        };
+        rest = tail;
         if p < valid {
             col(j0 + p, c);
         } else {
@@ -333,14 +353,17 @@ fn block<const R: usize, S: Source>(
     valid: usize,
 ) {
     let c = src.cols(j0, valid);
-    let mut wr = w.chunks_exact(len.get());
+    // The rows split off one by one (as in `split`: no `chunks_exact`
+    // assertion left on the plan path).
+    let mut wr = w;
     let mut last: &[i8] = &[];
     for o in (0..n_out).step_by(R) {
         // A short last group repeats its last row; the twins are dropped.
         let mut rows: [&[i8]; R] = [&[]; R];
         for r in rows.iter_mut() {
-            if let Some(row) = wr.next() {
+            if let Some((row, tail)) = wr.split_at_checked(len.get()) {
                 last = row;
+                wr = tail;
             }
             *r = last;
         }
