@@ -187,6 +187,10 @@ impl Geometry {
         let (kx0, kx1) = tap_range(ox, stride, pad, k, self.in_w);
         let (iy0, ix0) = (oy * stride + ky0 - pad, ox * stride + kx0 - pad);
         let base = iy0 * self.in_w + ix0;
+        if K == 3 && ky0 == 0 && kx0 == 0 && ky1 == K && kx1 == K {
+            self.interior3(xg, zp, base, col);
+            return;
+        }
         if K != 0 && ky0 == 0 && kx0 == 0 && ky1 == K && kx1 == K {
             for (icl, cplane) in col.chunks_exact_mut(K * K).enumerate() {
                 let at = icl * self.plane + base;
@@ -218,6 +222,33 @@ impl Geometry {
                     *c = T::tap(v, zp);
                 }
             }
+        }
+    }
+}
+
+impl Geometry {
+    /// [`Self::fill`] for a 3 × 3 kernel and a pixel whose taps are all in
+    /// range, its first tap at `base` of each channel plane: per channel the
+    /// three 3-tap rows as fixed-size arrays (one length check each, the 9
+    /// taps stored at constant offsets). The general form's zipped row
+    /// copies cost ≈ 8 instructions per tap on the Cortex-M7 (their bounds
+    /// checks spilled the row pointers), about half of this one's.
+    #[inline(always)]
+    fn interior3<T: Tap>(&self, xg: &[i8], zp: i8, base: usize, col: &mut [T]) {
+        let w = self.in_w;
+        let (chans, _) = col.as_chunks_mut::<9>();
+        let mut at = base;
+        for c in chans {
+            let win = xg.get(at..).unwrap_or(&[]);
+            let row = |o: usize| win.get(o..).and_then(<[i8]>::first_chunk::<3>);
+            let (Some(r0), Some(r1), Some(r2)) = (row(0), row(w), row(2 * w)) else {
+                return;
+            };
+            *c = [
+                r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], r2[0], r2[1], r2[2],
+            ]
+            .map(|v| T::tap(v, zp));
+            at += self.plane;
         }
     }
 }
