@@ -6,8 +6,8 @@
 //! Per 4 taps of the row: one `ldr` of the 4 int8 weights, two `sxtb16`
 //! (`(w0, w2)` and `(w1, w3)` as int16 pairs), then per column one `ldrd`
 //! of its 4 int16 taps and two `smlad` (`acc += lo·lo + hi·hi`): 15
-//! instructions per 16 MACs, two groups per loop turn (32 per 32 MACs). For the pairs to meet, each column's taps are
-//! stored `[c0, c2, c1, c3]` per group of 4 (the fill's natural order,
+//! instructions per 16 MACs, four groups per loop turn (62 per 64 MACs). For
+//! the pairs to meet, each column's taps are stored `[c0, c2, c1, c3]` per group of 4 (the fill's natural order,
 //! then taps 1 and 2 of every group swapped: [`block`], once per block,
 //! shared by all output channels); the last `len % 4` taps stay in order
 //! and are summed in Rust.
@@ -137,12 +137,37 @@ fn block<F: Fill>(
     }
 }
 
+/// One group of 4 taps in [`dot_quads`]: the row's 4 weights as two pairs
+/// (`sxtb16`), then per column its 4 taps (`ldrd`) and two `smlad`.
+macro_rules! group {
+    () => {
+        concat!(
+            "ldr r2, [r0], #4\n",
+            "sxtb16 r3, r2, ror #8\n",
+            "sxtb16 r2, r2\n",
+            "ldrd r12, lr, [r4], #8\n",
+            "smlad r8, r2, r12, r8\n",
+            "smlad r8, r3, lr, r8\n",
+            "ldrd r12, lr, [r5], #8\n",
+            "smlad r9, r2, r12, r9\n",
+            "smlad r9, r3, lr, r9\n",
+            "ldrd r12, lr, [r6], #8\n",
+            "smlad r10, r2, r12, r10\n",
+            "smlad r10, r3, lr, r10\n",
+            "ldrd r12, lr, [r7], #8\n",
+            "smlad r11, r2, r12, r11\n",
+            "smlad r11, r3, lr, r11\n",
+        )
+    };
+}
+
 /// `acc[p] = Σ_{i < 4·quads} w[i] · cols[p][i]` ([`block`]'s order), as one
 /// function of its own, all in registers: a block's row costs a call and
-/// ~15 instructions besides the loop (inlined, the loop's 14 registers
+/// ~20 instructions besides the loop (inlined, the loop's 14 registers
 /// made LLVM spill and reload most of the caller's state around it).
-/// Two groups of 4 taps per turn (the test after them), an odd count
-/// entering at the second.
+/// Four groups of 4 taps per turn (the test after them; two per turn cost
+/// 0.66 M more instructions per plan), a count that is not a multiple of 4
+/// entering at the group that leaves whole turns after it.
 ///
 /// # Safety
 ///
@@ -159,7 +184,7 @@ unsafe extern "C" fn dot_quads(
 ) {
     // r0 = w, r1 = quads → end of w, r2 / r3 = the weights as pairs,
     // r4..r7 = the columns, r8..r11 = the sums, r12 / lr = a column's two
-    // words; `acc` waits on the stack.
+    // words (r12 first the count mod 4); `acc` waits on the stack.
     naked_asm!(
         "push {{r4, r5, r6, r7, r8, r9, r10, r11, lr}}",
         "push {{r3}}",
@@ -168,43 +193,24 @@ unsafe extern "C" fn dot_quads(
         "movs r9, #0",
         "movs r10, #0",
         "movs r11, #0",
-        "lsls r12, r1, #31",
+        "and r12, r1, #3",
         "add.w r1, r0, r1, lsl #2",
-        "bne 3f",
-        "2:",
-        "ldr r2, [r0], #4",
-        "sxtb16 r3, r2, ror #8",
-        "sxtb16 r2, r2",
-        "ldrd r12, lr, [r4], #8",
-        "smlad r8, r2, r12, r8",
-        "smlad r8, r3, lr, r8",
-        "ldrd r12, lr, [r5], #8",
-        "smlad r9, r2, r12, r9",
-        "smlad r9, r3, lr, r9",
-        "ldrd r12, lr, [r6], #8",
-        "smlad r10, r2, r12, r10",
-        "smlad r10, r3, lr, r10",
-        "ldrd r12, lr, [r7], #8",
-        "smlad r11, r2, r12, r11",
-        "smlad r11, r3, lr, r11",
-        "3:",
-        "ldr r2, [r0], #4",
-        "sxtb16 r3, r2, ror #8",
-        "sxtb16 r2, r2",
-        "ldrd r12, lr, [r4], #8",
-        "smlad r8, r2, r12, r8",
-        "smlad r8, r3, lr, r8",
-        "ldrd r12, lr, [r5], #8",
-        "smlad r9, r2, r12, r9",
-        "smlad r9, r3, lr, r9",
-        "ldrd r12, lr, [r6], #8",
-        "smlad r10, r2, r12, r10",
-        "smlad r10, r3, lr, r10",
-        "ldrd r12, lr, [r7], #8",
-        "smlad r11, r2, r12, r11",
-        "smlad r11, r3, lr, r11",
+        // quads mod 4 = 2, 3, 1: enter at the third, second, fourth group.
+        "cmp r12, #2",
+        "beq 6f",
+        "bhi 5f",
+        "cmp r12, #1",
+        "beq 7f",
+        "4:",
+        group!(),
+        "5:",
+        group!(),
+        "6:",
+        group!(),
+        "7:",
+        group!(),
         "cmp r0, r1",
-        "bne 2b",
+        "bne 4b",
         "pop {{r3}}",
         "stm r3, {{r8, r9, r10, r11}}",
         "pop {{r4, r5, r6, r7, r8, r9, r10, r11, pc}}",
