@@ -19,6 +19,10 @@
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
+// Plain Rust around one `asm!` pair, its layout tested on the host too.
+#[cfg(any(diffrefiner_arm_dsp, test))]
+mod arm_dsp;
+
 use super::activation::softmax_row;
 use super::isa::{self, Isa};
 use crate::kernels::attention::attention_s8;
@@ -130,8 +134,36 @@ fn attention_s8_fast_each(
         // in cpuid (and the OS saving YMM state).
         return unsafe { x86::heads_avx2(a, dh, scores, out, finish) };
     }
+    // Arm DSP: the scores' dots on `smlad`.
+    #[cfg(diffrefiner_arm_dsp)]
+    if isa == Isa::Dsp {
+        return by_width_with::<arm_dsp::Smlad>(a, dh, scores, out, finish);
+    }
     let _ = isa;
     by_width(a, dh, scores, out, finish)
+}
+
+/// A query head's dots with the keys: `prepare` once per query head on
+/// its `q − zq` (any layout the dot wants), then `dot(qz, k_head)` =
+/// `Σ_i (q_i − zq) · k_i` per key (an exact integer sum, any order).
+pub(super) trait QkDot {
+    fn prepare(qz: &mut [i16]);
+    fn dot(qz: &[i16], kh: &[i8]) -> i32;
+}
+
+/// The plain product sum (which vectorises).
+pub(super) struct Portable;
+
+impl QkDot for Portable {
+    #[inline(always)]
+    fn prepare(_: &mut [i16]) {}
+
+    #[inline(always)]
+    fn dot(qz: &[i16], kh: &[i8]) -> i32 {
+        qz.iter().zip(kh).fold(0i32, |s, (&z, &k)| {
+            s.wrapping_add(i32::from(z) * i32::from(k))
+        })
+    }
 }
 
 /// Head width of the model (`D_MODEL / NUM_HEADS`), compiled as a constant.
@@ -147,17 +179,29 @@ fn by_width(
     out: &mut [i8],
     finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
 ) -> Result<(), KernelError> {
+    by_width_with::<Portable>(a, dh, scores, out, finish)
+}
+
+/// [`by_width`] with the dots of `D`.
+#[inline(always)]
+fn by_width_with<D: QkDot>(
+    a: Args<'_>,
+    dh: usize,
+    scores: &mut [f32],
+    out: &mut [i8],
+    finish: impl FnMut(usize, usize, &[f32], &mut [i8]),
+) -> Result<(), KernelError> {
     if dh == DH_MODEL {
-        heads::<DH_MODEL>(a, dh, scores, out, finish)
+        heads::<DH_MODEL, D>(a, dh, scores, out, finish)
     } else {
-        heads::<0>(a, dh, scores, out, finish)
+        heads::<0, D>(a, dh, scores, out, finish)
     }
 }
 
 /// Every query row and head, for validated arguments (`dh ≤ HEAD_MAX`,
 /// `scores` `nk` long); `DH` is `dh` if not 0.
 #[inline(always)]
-fn heads<const DH: usize>(
+fn heads<const DH: usize, D: QkDot>(
     x: Args<'_>,
     dh: usize,
     scores: &mut [f32],
@@ -181,12 +225,10 @@ fn heads<const DH: usize>(
                 *z = i16::from(v) - zq;
             }
             let qsum = qz.iter().fold(0i32, |s, &z| s + i32::from(z));
+            D::prepare(qz);
             for (sc, kr) in scores.iter_mut().zip(x.k.chunks_exact(d)) {
                 let kh = kr.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
-                let dot = qz.iter().zip(kh).fold(0i32, |s, (&z, &k)| {
-                    s.wrapping_add(i32::from(z) * i32::from(k))
-                });
-                *sc = (dot - zk * qsum) as f32 * alpha;
+                *sc = (D::dot(qz, kh) - zk * qsum) as f32 * alpha;
             }
             softmax_row(scores);
             acc.iter_mut().for_each(|a| *a = 0.0);
