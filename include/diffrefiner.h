@@ -17,6 +17,21 @@
 // not a valid ego status's (see `docs/FFI.md`).
 #define DR_FLAG_SPEED_ASSUMED 2
 
+// Output flag: the safety filter rejected the network's selection;
+// `selected` is the best-scoring candidate it did not reject.
+#define DR_FLAG_SAFETY_RESELECTED 4
+
+// Output flag (status `DR_OK`, with `DR_FLAG_FALLBACK`): the safety filter
+// rejected every candidate, so the output is the braking fallback.
+#define DR_FLAG_SAFETY_BRAKE 8
+
+// `dr_plan_options.safety_filter`: select as the network does (highest score).
+#define DR_SAFETY_FILTER_OFF 0
+
+// `dr_plan_options.safety_filter`: select through the runtime safety filter
+// (docs/RUNTIME.md "Safety filter").
+#define DR_SAFETY_FILTER_ON 1
+
 // Candidate trajectories per plan.
 #define DR_NUM_CANDIDATES 20
 
@@ -86,6 +101,11 @@ typedef struct {
 typedef struct {
   // DDIM refinement steps, 1..=DR_MAX_STEPS (a NULL options pointer means 1).
   uint32_t ddim_steps;
+  // `DR_SAFETY_FILTER_OFF` (0, and for a NULL options pointer) or
+  // `DR_SAFETY_FILTER_ON`: reject candidates that leave the network's own
+  // predicted drivable area or run into its own detected agents, follow
+  // the best one left, brake when none is.
+  uint32_t safety_filter;
 } dr_plan_options;
 
 // One pose in the ego frame: metres, radians counter-clockwise from +x.
@@ -112,6 +132,9 @@ typedef struct {
   uint32_t steps;
   // `DR_FLAG_*` bits.
   uint32_t flags;
+  // With the safety filter on: bit i set = candidate i rejected (0 with
+  // the filter off, and on an error).
+  uint32_t safety_rejected;
   // The call's status (also its return value).
   dr_status status;
 } dr_plan_output;
@@ -185,6 +208,9 @@ typedef struct {
 // interrupt handler): one context serves one call at a time. Nothing was
 // done; the output (if usable) holds the fallback.
 #define DR_ERR_BUSY 18
+
+// `safety_filter` is neither `DR_SAFETY_FILTER_OFF` nor `DR_SAFETY_FILTER_ON`.
+#define DR_ERR_SAFETY_FILTER 19
 
 #ifdef __cplusplus
 extern "C" {

@@ -112,7 +112,7 @@ class Planner {
     dr_plan_output plan(const std::uint8_t *raster, std::size_t raster_len, const dr_ego_status &ego,
                         std::uint32_t ddim_steps = 1, bool safety_filter = false) noexcept {
         dr_plan_output out;
-        dr_plan_options opts{ddim_steps, safety_filter ? DR_SAFETY_FILTER_ON : DR_SAFETY_FILTER_OFF};
+        dr_plan_options opts{ddim_steps, static_cast<std::uint32_t>(safety_filter ? DR_SAFETY_FILTER_ON : DR_SAFETY_FILTER_OFF)};
         dr_plan(ctx_, raster, raster_len, &ego, &opts, &out);
         return out;
     }
@@ -124,7 +124,7 @@ class Planner {
     dr_status proposal() noexcept { return dr_proposal(ctx_); }
     dr_plan_output refine(std::uint32_t ddim_steps = 1, bool safety_filter = false) noexcept {
         dr_plan_output out;
-        dr_plan_options opts{ddim_steps, safety_filter ? DR_SAFETY_FILTER_ON : DR_SAFETY_FILTER_OFF};
+        dr_plan_options opts{ddim_steps, static_cast<std::uint32_t>(safety_filter ? DR_SAFETY_FILTER_ON : DR_SAFETY_FILTER_OFF)};
         dr_refine(ctx_, &opts, &out);
         return out;
     }

@@ -22,10 +22,15 @@ use crate::types::{Agent, Pose, SemanticClass, Trajectory};
 /// Detections are agents above this confidence ([`Agent::confidence`]):
 /// more likely than not (an all-zero slot, σ(0) = 0.5, is none).
 pub const SAFETY_MIN_CONFIDENCE: f32 = 0.5;
-/// Checked times per candidate: each plan pose and the midpoint before it
+/// Sample times per candidate: each plan pose and the midpoint before it
 /// (every 0.25 s, so a 15 m/s candidate moves < 4 m between checks: less
 /// than a car's length).
 pub const SAFETY_SAMPLES: usize = 2 * TRAJ_POSES;
+/// The samples checked: the first 2 s. Nearer, the network's perception is
+/// reliable and the plan is what the vehicle follows before its next
+/// replans; over the whole 4 s the filter rejected far more often than the
+/// scorer found fault (docs/RUNTIME.md, "Safety filter").
+pub const SAFETY_CHECKED_SAMPLES: usize = SAFETY_SAMPLES / 2;
 /// Below this speed (m/s) a candidate is standing: a box reaching it then
 /// is the other's fault (the scorer's rule), so it does not reject it.
 pub const SAFETY_STANDING_SPEED: f32 = 0.05;
@@ -225,7 +230,7 @@ fn check(
     let (mut off_road, mut collision) = (false, false);
     let mut prev = Pose::default();
     let mut touched = [false; NUM_AGENT_QUERIES];
-    for (k, p) in samples(t).iter().enumerate() {
+    for (k, p) in samples(t).iter().enumerate().take(SAFETY_CHECKED_SAMPLES) {
         let (cos, sin) = (libm::cosf(p.heading), libm::sinf(p.heading));
         for (dl, dw) in [(il, iw), (il, -iw), (-il, iw), (-il, -iw)] {
             let (x, y) = (p.x + dl * cos - dw * sin, p.y + dl * sin + dw * cos);
@@ -390,10 +395,10 @@ mod tests {
 
     #[test]
     fn leaving_the_road_is_rejected_for_the_next_best() {
-        // Drifting 1 m/s left leaves a ±3 m road after about 2 s; the
-        // worse-scored straight candidate stays on it.
+        // Drifting 2 m/s sideways leaves a ±3 m road after about 1.3 s;
+        // the worse-scored straight candidate stays on it.
         let p = plan_of(&[
-            (line(6.0, 1.0), 3.0),
+            (line(6.0, 2.0), 3.0),
             (line(6.0, 0.0), 1.0),
             (line(6.0, -2.0), 2.0),
         ]);
@@ -456,21 +461,45 @@ mod tests {
 
     #[test]
     fn points_beyond_the_grid_are_not_judged() {
-        // 15 m/s reaches x = 60 m, past the grid's forward edge (56 m),
-        // where this map has nothing to say.
-        let p = plan_of(&[(line(15.0, 0.0), 1.0)]);
-        let m = seg(|x, _| if x < 50.0 { ROAD } else { BACKGROUND });
-        // x ≥ 50 m inside the grid is background: rejected.
-        assert_eq!(filter(&p, &m, &no_agents()).rejected.off_road & 1, 1);
-        let m = road(30.0);
+        // A (finite, in-range) candidate 60 m ahead from its first pose:
+        // past the grid's forward edge (56 m), where the map has nothing to
+        // say; 50 m ahead it lies on this map's background.
+        let mut far = line(0.0, 0.0);
+        far.poses.iter_mut().for_each(|q| q.x = 60.0);
+        let m = seg(|x, _| if x < 45.0 { ROAD } else { BACKGROUND });
+        let p = plan_of(&[(far, 1.0)]);
         assert_eq!(filter(&p, &m, &no_agents()).rejected.off_road & 1, 0);
+        far.poses.iter_mut().for_each(|q| q.x = 50.0);
+        let p = plan_of(&[(far, 1.0)]);
+        assert_eq!(filter(&p, &m, &no_agents()).rejected.off_road & 1, 1);
+    }
+
+    #[test]
+    fn only_the_first_two_seconds_are_checked() {
+        // Leaving a ±3 m road after 2.5 s (0.9 m/s sideways; the box's
+        // front corner, turned with the heading, first) is not judged.
+        let p = plan_of(&[(line(6.0, 0.9), 1.0)]);
+        assert_eq!(
+            filter(&p, &road(3.0), &no_agents()).rejected.off_road & 1,
+            0
+        );
+        // At 1.5 m/s it is (1.7 s).
+        let p = plan_of(&[(line(6.0, 1.5), 1.0)]);
+        assert_eq!(
+            filter(&p, &road(3.0), &no_agents()).rejected.off_road & 1,
+            1
+        );
+        // Nor is a standing car reached at 3 s.
+        let agents = with(&[car(6.0 * 3.0 + 2.3 + 2.25, 0.0, 0.0, 0.0)]);
+        let p = plan_of(&[(line(6.0, 0.0), 1.0)]);
+        assert_eq!(filter(&p, &road(4.0), &agents).rejected.collision & 1, 0);
     }
 
     #[test]
     fn a_stopped_car_ahead_rejects_driving_into_it_not_stopping() {
-        // Car standing with its rear at x = 17.75 m: 6 m/s reaches it
-        // (front bumper at 2.3 + 24 m), 3 m/s stops short (2.3 + 12 m).
-        let agents = with(&[car(20.0, 0.0, 0.0, 0.0)]);
+        // Car standing with its rear at x = 9.75 m: in 2 s, 6 m/s reaches
+        // it (front bumper at 2.3 + 12 m), 3 m/s stays short (2.3 + 6 m).
+        let agents = with(&[car(12.0, 0.0, 0.0, 0.0)]);
         let p = plan_of(&[(line(6.0, 0.0), 2.0), (line(3.0, 0.0), 1.0)]);
         let v = filter(&p, &road(4.0), &agents);
         assert_eq!(v.rejected.collision & 0b11, 0b01);

@@ -362,6 +362,19 @@ impl Default for Agent {
 }
 
 impl Agent {
+    /// The detection head's box values, in its output order: x, y, heading,
+    /// length, width, speed.
+    pub fn box_values(&self) -> [f32; crate::config::AGENT_BOX_LEN] {
+        [
+            self.x,
+            self.y,
+            self.heading,
+            self.length,
+            self.width,
+            self.speed,
+        ]
+    }
+
     /// Probability that this query is an agent of its class: σ(logit).
     pub fn confidence(&self) -> f32 {
         let l = self.logits.get(self.class as usize).copied().unwrap_or(0.0);

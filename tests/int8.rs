@@ -178,14 +178,14 @@ fn combined(plans: &[Plan]) -> u64 {
 
 /// Pinned: the int8 plan (1 step) over the 64 reference scenes. Changes
 /// only when the int8 blob, the int8 arithmetic or the reference inputs do.
-const REFERENCE_HASH: u64 = 0xb756f203071c54c7;
+const REFERENCE_HASH: u64 = 0x94e61131d0745372;
 /// Pinned: the int8 plan (1 step) of each demo input, by name.
 const DEMO_HASHES: [(&str, u64); 5] = [
-    ("curve", 0x523305f1c510e072),
-    ("left_turn", 0x1f3d6d420b43f72d),
-    ("right_turn", 0x273d1dc609f2c0fa),
-    ("stop", 0x249be8a437d6117c),
-    ("straight", 0x8850bcb8ed2bb96c),
+    ("curve", 0x758d080a40e5f06c),
+    ("left_turn", 0x15a4b62d7ac77e78),
+    ("right_turn", 0x62e8b7672484697c),
+    ("stop", 0x242d102130ef9f7e),
+    ("straight", 0xd1346bbe66c0ba10),
 ];
 
 /// Applies `DIFFREFINER_ISA` once per test binary (the planning tests call
@@ -241,7 +241,7 @@ fn int8_output_hashes_are_pinned() {
 /// class bytes) over the 64 reference scenes, scene order. The map is a
 /// public output the plan hash does not cover (it feeds the plan only
 /// through the FGSIM masks' probabilities).
-const SEG_ARGMAX_HASH: u64 = 0x1bf3cfed28690ad0;
+const SEG_ARGMAX_HASH: u64 = 0xfc25f399c23cf6e3;
 
 /// Every instruction-set level this host can run gives the pinned hash of
 /// the 64 reference scenes; the levels of this build it cannot run are

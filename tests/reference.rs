@@ -96,10 +96,7 @@ fn runtime_reproduces_the_committed_reference() {
             &mut worst,
         );
         let agents = ws.agents().unwrap();
-        let boxes: Vec<f32> = agents
-            .iter()
-            .flat_map(|a| [a.x, a.y, a.heading, a.length, a.width])
-            .collect();
+        let boxes: Vec<f32> = agents.iter().flat_map(|a| a.box_values()).collect();
         let logits: Vec<f32> = agents.iter().flat_map(|a| a.logits).collect();
         let shape = [NUM_AGENT_QUERIES, AGENT_BOX_LEN];
         close(

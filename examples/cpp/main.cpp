@@ -55,9 +55,9 @@ std::uint64_t output_hash(const dr_plan_output &o) {
 void print_plan(int tick, const char *scene, const dr_plan_output &o) {
     const dr_pose *t = o.candidates[o.selected < DR_NUM_CANDIDATES ? o.selected : 0];
     std::printf("tick %d t=%.1f scene %s status %d (%s) flags %" PRIu32 " selected %" PRIu32
-                " steps %" PRIu32 " hash %016" PRIx64 "\n",
+                " steps %" PRIu32 " rejected %05" PRIx32 " hash %016" PRIx64 "\n",
                 tick, static_cast<double>(tick) / kTickHz, scene, static_cast<int>(o.status),
-                dr_status_str(o.status), o.flags, o.selected, o.steps, output_hash(o));
+                dr_status_str(o.status), o.flags, o.selected, o.steps, o.safety_rejected, output_hash(o));
     std::printf("  traj");
     for (int k = 0; k < DR_TRAJ_POSES; k++)
         std::printf(" %08" PRIx32 ",%08" PRIx32 ",%08" PRIx32, bits(t[k].x), bits(t[k].y),
@@ -96,18 +96,20 @@ int main(int argc, char **argv) {
         for (int tick = 0; tick < kTicks; tick++) {
             const std::size_t n = static_cast<std::size_t>(tick) % kNumScenes;
             const std::uint32_t steps = (tick / kTickHz) % 2 ? 2 : 1;
-            const dr_plan_output out = planner.plan(scenes[n].raster, scenes[n].raster_len, scenes[n].ego, steps);
+            // With the runtime safety filter, as the C example.
+            const dr_plan_output out =
+                planner.plan(scenes[n].raster, scenes[n].raster_len, scenes[n].ego, steps, true);
             if (out.status != DR_OK) rc = 1;
             print_plan(tick, kScenes[n], out);
         }
         const Scene &s = scenes[0];
-        const dr_plan_output out = planner.plan(s.raster, s.raster_len - 1, s.ego, 2);
+        const dr_plan_output out = planner.plan(s.raster, s.raster_len - 1, s.ego, 2, true);
         print_plan(kTicks, "straight/truncated", out);
         if (out.status != DR_ERR_RASTER_LENGTH || !(out.flags & DR_FLAG_FALLBACK)) rc = 1;
         // A signal state outside DR_SIGNAL_* is refused like a bad command.
         const dr_ego_status bad = diffrefiner::with_signal(
             s.ego, static_cast<diffrefiner::SignalState>(DR_SIGNAL_GREEN + 1), 20.0f);
-        const dr_plan_output b = planner.plan(s.raster, s.raster_len, bad, 2);
+        const dr_plan_output b = planner.plan(s.raster, s.raster_len, bad, 2, true);
         std::printf("bad signal state: status %d (%s) flags %" PRIu32 "\n", static_cast<int>(b.status),
                     dr_status_str(b.status), b.flags);
         if (b.status != DR_ERR_EGO_OUT_OF_RANGE || !(b.flags & DR_FLAG_FALLBACK)) rc = 1;

@@ -557,41 +557,6 @@ fn context_size_follows_the_blob() {
     }
 }
 
-/// The Rust API's plan of `raster` and the safety filter's verdict on it
-/// with the same perception; `None` when the planner refuses the input.
-fn rust_filtered(
-    weights: &[u8],
-    raster: &[u8],
-    ego: &dr_ego_status,
-) -> Option<(diffrefiner::Plan, diffrefiner::safety::Verdict)> {
-    use diffrefiner::{Planner, PlannerWorkspace};
-    let model = diffrefiner::Model::from_bytes(weights).unwrap();
-    let ego = diffrefiner::EgoStatus {
-        velocity: ego.velocity,
-        acceleration: ego.acceleration,
-        command: diffrefiner::Command::from_index(ego.command as usize).unwrap(),
-        signal: diffrefiner::Signal {
-            state: diffrefiner::SignalState::from_index(ego.signal_state as usize).unwrap(),
-            stop_distance_m: ego.stop_distance_m,
-        },
-    };
-    let (mut f, mut q) = (
-        Box::new(diffrefiner::Workspace::new()),
-        Box::new(diffrefiner::Int8Workspace::new()),
-    );
-    let ws = if model.is_int8() {
-        PlannerWorkspace::Int8(&mut q)
-    } else {
-        PlannerWorkspace::Float(&mut f)
-    };
-    let mut planner = Planner::new(&model, ws).unwrap();
-    let p = planner
-        .plan(raster, &ego, &diffrefiner::PlanOptions { ddim_steps: 1 })
-        .ok()?;
-    let v = diffrefiner::safety::filter(&p, planner.seg_argmax()?, &planner.agents()?);
-    Some((p, v))
-}
-
 /// The demo scenes and rasters of pseudo-random bytes (on which the
 /// network's own perception is garbage, so its selection is often
 /// rejected): the C output with the filter on is the core filter's
@@ -616,7 +581,11 @@ fn filter_matches(weights: &'static [u8]) {
                 x ^= x >> 7;
                 x ^= x << 17;
                 // Sparse returns, like a real raster's.
-                if x % 8 == 0 { (x >> 32) as u8 } else { 0 }
+                if x % 8 == 0 {
+                    (x >> 32) as u8
+                } else {
+                    0
+                }
             })
             .collect();
         inputs.push((format!("random {k}"), raster, ego));
@@ -629,7 +598,7 @@ fn filter_matches(weights: &'static [u8]) {
     for (name, raster, ego) in &inputs {
         let mut out = zero_output();
         let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), ego, &opts, &mut out) };
-        let Some((p, v)) = rust_filtered(weights, raster, ego) else {
+        let Some((p, v)) = rust_filtered(weights, raster, ego, 1) else {
             assert_ne!(s, DR_OK, "{name}: the core refused, the C ABI planned");
             continue;
         };
@@ -660,8 +629,13 @@ fn filter_matches(weights: &'static [u8]) {
             }
         }
     }
-    eprintln!("safety filter through the C ABI: {kept} kept, {reselected} reselected, {braked} braked");
-    assert!(kept > 0 && reselected + braked > 0, "{kept} kept, {reselected} reselected, {braked} braked");
+    eprintln!(
+        "safety filter through the C ABI: {kept} kept, {reselected} reselected, {braked} braked"
+    );
+    assert!(
+        kept > 0 && reselected + braked > 0,
+        "{kept} kept, {reselected} reselected, {braked} braked"
+    );
 }
 
 #[test]
@@ -693,7 +667,10 @@ fn safety_filter_option_is_checked() {
         DR_OK
     );
     assert_eq!(unsafe { dr_proposal(ctx) }, DR_OK);
-    assert_eq!(unsafe { dr_refine(ctx, &bad, &mut out) }, DR_ERR_SAFETY_FILTER);
+    assert_eq!(
+        unsafe { dr_refine(ctx, &bad, &mut out) },
+        DR_ERR_SAFETY_FILTER
+    );
     // The stage path with the filter on equals the whole plan with it.
     let on = dr_plan_options {
         ddim_steps: 1,

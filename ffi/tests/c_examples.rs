@@ -13,7 +13,9 @@
 mod common;
 use common::*;
 use diffrefiner::fallback::braking_trajectory;
-use diffrefiner_capi::{DR_ERR_RASTER_LENGTH, DR_FLAG_FALLBACK, DR_OK};
+use diffrefiner_capi::{
+    DR_ERR_RASTER_LENGTH, DR_FLAG_FALLBACK, DR_FLAG_SAFETY_BRAKE, DR_FLAG_SAFETY_RESELECTED, DR_OK,
+};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -151,13 +153,31 @@ fn check_output(text: &str, weights: &str) -> usize {
                 .map(|q| [q.x, q.y, q.heading]);
             assert_eq!(hash, output_hash(cands, &[0.0; 20], 0));
         } else {
+            // The examples plan with the safety filter on: the core
+            // filter's verdict on the Rust API's plan.
             let (raster, ego) = scene(scene_name);
             let want_steps = if (tick / 10) % 2 == 1 { 2 } else { 1 };
-            let p = rust_plan(&w, &raster, &ego, want_steps);
-            assert_eq!((status, flags), (DR_OK, 0), "{line}");
-            assert_eq!((selected, steps), (p.selected, p.steps), "{line}");
-            assert_eq!(traj, bits(&p.trajectory()), "{line}");
-            assert_eq!(hash, plan_hash(&p), "{line}");
+            let (mut p, v) = rust_filtered(&w, &raster, &ego, want_steps).expect("a plan");
+            let rejected = u32::from_str_radix(field(&words, "rejected"), 16).unwrap();
+            assert_eq!((status, rejected), (DR_OK, v.rejected.any()), "{line}");
+            match v.choice {
+                diffrefiner::safety::Choice::Candidate(i) => {
+                    let want = if v.changed(&p) {
+                        DR_FLAG_SAFETY_RESELECTED
+                    } else {
+                        0
+                    };
+                    p.selected = i;
+                    assert_eq!(flags, want, "{line}");
+                    assert_eq!((selected, steps), (p.selected, p.steps), "{line}");
+                    assert_eq!(traj, bits(&p.trajectory()), "{line}");
+                    assert_eq!(hash, plan_hash(&p), "{line}");
+                }
+                diffrefiner::safety::Choice::Brake => {
+                    assert_eq!(flags, DR_FLAG_FALLBACK | DR_FLAG_SAFETY_BRAKE, "{line}");
+                    assert_eq!(traj, bits(&braking_trajectory(ego.velocity[0])), "{line}");
+                }
+            }
         }
         plans += 1;
     }

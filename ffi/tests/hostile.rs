@@ -759,13 +759,13 @@ fn one_context_shared_by_two_threads_never_gives_a_wrong_plan() {
 fn every_status_code_has_its_own_string() {
     let unknown = unsafe { CStr::from_ptr(dr_status_str(9999)) }.to_owned();
     let mut seen = std::collections::BTreeSet::new();
-    for s in DR_OK..=DR_ERR_BUSY {
+    for s in DR_OK..=DR_ERR_SAFETY_FILTER {
         let text = unsafe { CStr::from_ptr(dr_status_str(s)) }.to_owned();
         assert_ne!(text, unknown, "status {s} has no string");
         assert!(seen.insert(text), "status {s} repeats a string");
     }
     assert_eq!(
-        unsafe { CStr::from_ptr(dr_status_str(DR_ERR_BUSY + 1)) },
+        unsafe { CStr::from_ptr(dr_status_str(DR_ERR_SAFETY_FILTER + 1)) },
         unknown.as_c_str()
     );
 }

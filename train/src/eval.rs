@@ -115,7 +115,12 @@ fn safe_plan(o: &SceneOutputs, speed: f32) -> anyhow::Result<Selected> {
         selected: st.selected,
         steps: 1,
     };
-    for (i, (c, s)) in plan.candidates.iter_mut().zip(plan.scores.iter_mut()).enumerate() {
+    for (i, (c, s)) in plan
+        .candidates
+        .iter_mut()
+        .zip(plan.scores.iter_mut())
+        .enumerate()
+    {
         *c = crate::export::candidate(&st.refined, i);
         *s = *st
             .refined_scores
@@ -520,7 +525,7 @@ mod tests {
         assert_eq!(report.rows[4].name, scene.name);
         let json = to_json(&report).unwrap();
         let obj = json["variants"].as_object().unwrap();
-        assert_eq!(obj.len(), 6);
+        assert_eq!(obj.len(), VARIANTS.len());
         assert_eq!(obj["refined_5"]["scenes"], 18);
         assert!(evaluate(&model, Split::Train, 0, 1, false).is_err());
     }

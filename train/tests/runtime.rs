@@ -115,10 +115,7 @@ fn run_runtime(
         f_bev: ws.f_bev().unwrap().to_vec(),
         planning_token: ws.planning_token().unwrap().to_vec(),
         seg: ws.seg_argmax().unwrap().to_vec(),
-        boxes: agents
-            .iter()
-            .flat_map(|a| [a.x, a.y, a.heading, a.length, a.width])
-            .collect(),
+        boxes: agents.iter().flat_map(|a| a.box_values()).collect(),
         logits: agents.iter().flat_map(|a| a.logits).collect(),
     }
 }

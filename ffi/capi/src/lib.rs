@@ -391,43 +391,29 @@ impl Held {
         self.planner()?.proposal()
     }
 
-    fn refine(&mut self, opts: &PlanOptions, filter: bool) -> Result<Planned, Error> {
-        let plan = self.planner()?.refine(opts)?;
-        self.filtered(plan, filter)
+    fn refine(&mut self, opts: &PlanOptions) -> Result<Plan, Error> {
+        self.planner()?.refine(opts)
     }
 
-    fn plan(
-        &mut self,
-        raster: &[u8],
-        ego: &EgoStatus,
-        opts: &PlanOptions,
-        filter: bool,
-    ) -> Result<Planned, Error> {
-        let plan = self.planner()?.plan(raster, ego, opts)?;
-        self.filtered(plan, filter)
+    fn plan(&mut self, raster: &[u8], ego: &EgoStatus, opts: &PlanOptions) -> Result<Plan, Error> {
+        self.planner()?.plan(raster, ego, opts)
     }
 
-    /// `plan` with the safety filter's verdict from the perception that
-    /// made it (the context's), when `filter` is on.
-    fn filtered(&mut self, plan: Plan, filter: bool) -> Result<Planned, Error> {
-        if !filter {
-            return Ok(Planned { plan, verdict: None });
-        }
-        let planner = self.planner()?;
-        let missing = Error::StageOrder {
+    /// The safety filter's verdict on `plan` from the perception that made
+    /// it (the context's). Called after the plan returned, never inlined,
+    /// and the plan by reference: its frame (the detections, the filter's
+    /// boxes) never sits on top of the plan's deep stack (the Cortex-M7
+    /// stack figures of docs/FFI.md).
+    #[inline(never)]
+    fn verdict(&mut self, plan: &Plan) -> Result<Verdict, dr_status> {
+        let missing = status_of(&Error::StageOrder {
             missing: diffrefiner::Stage::Perception,
-        };
+        });
+        let planner = self.planner().map_err(|e| status_of(&e))?;
         let seg = planner.seg_argmax().ok_or(missing)?;
         let agents = planner.agents().ok_or(missing)?;
-        let verdict = Some(diffrefiner::safety::filter(&plan, seg, &agents));
-        Ok(Planned { plan, verdict })
+        Ok(diffrefiner::safety::filter(plan, seg, &agents))
     }
-}
-
-/// A plan and, with the safety filter on, its verdict.
-struct Planned {
-    plan: Plan,
-    verdict: Option<Verdict>,
 }
 
 /// The empty workspaces, written in place by `dr_init` (all zero bytes, so
@@ -963,6 +949,22 @@ unsafe fn read_opts(opts: *const dr_plan_options) -> Result<(PlanOptions, bool),
     Ok((opts, filter))
 }
 
+/// With `filter` on and a plan in `r`: the safety filter's verdict into
+/// `verdict` (its error, unreachable after a plan, into `r`).
+fn filtered(
+    h: &mut Held,
+    r: &mut Result<Plan, dr_status>,
+    filter: bool,
+    verdict: &mut Option<Verdict>,
+) {
+    if let (true, Ok(p)) = (filter, &*r) {
+        match h.verdict(p) {
+            Ok(v) => *verdict = Some(v),
+            Err(s) => *r = Err(s),
+        }
+    }
+}
+
 /// `out`'s own check: NULL, misaligned.
 fn out_status(out: *mut dr_plan_output) -> Result<(), dr_status> {
     if out.is_null() {
@@ -1008,22 +1010,24 @@ fn poses_of(t: &Trajectory) -> [dr_pose; DR_TRAJ_POSES] {
 /// `out` is non-NULL, aligned and valid for writing a `dr_plan_output`.
 unsafe fn write_plan(
     out: *mut dr_plan_output,
-    planned: &Planned,
+    p: &Plan,
+    verdict: Option<&Verdict>,
     speed: (f32, u32),
 ) -> Result<(), dr_status> {
-    let mut p = planned.plan;
     if !p.trajectory().is_finite() || !p.scores.iter().all(|s| s.is_finite()) {
         return Err(DR_ERR_NON_FINITE_OUTPUT);
     }
-    let (mut flags, mut rejected) = (0, 0);
-    if let Some(v) = &planned.verdict {
+    // The candidate to follow: no copy of the plan (its 2 KiB count on a
+    // microcontroller's stack).
+    let (mut flags, mut rejected, mut selected) = (0, 0, p.selected);
+    if let Some(v) = verdict {
         rejected = v.rejected.any();
         match v.choice {
             Choice::Candidate(i) => {
-                if v.changed(&p) {
+                if v.changed(p) {
                     flags |= DR_FLAG_SAFETY_RESELECTED;
                 }
-                p.selected = i;
+                selected = i;
             }
             Choice::Brake => {
                 // SAFETY: per the contract.
@@ -1036,7 +1040,7 @@ unsafe fn write_plan(
             }
         }
     }
-    if !p.trajectory().is_finite() {
+    if !p.candidates.get(selected).is_some_and(|t| t.is_finite()) {
         return Err(DR_ERR_NON_FINITE_OUTPUT);
     }
     // SAFETY: per the contract; each field in place.
@@ -1046,7 +1050,7 @@ unsafe fn write_plan(
             c.add(i).write(poses_of(t));
         }
         ptr::addr_of_mut!((*out).scores).write(p.scores);
-        ptr::addr_of_mut!((*out).selected).write(p.selected as u32);
+        ptr::addr_of_mut!((*out).selected).write(selected as u32);
         ptr::addr_of_mut!((*out).steps).write(p.steps as u32);
         ptr::addr_of_mut!((*out).flags).write(flags);
         ptr::addr_of_mut!((*out).safety_rejected).write(rejected);
@@ -1087,14 +1091,15 @@ unsafe fn write_fallback(out: *mut dr_plan_output, status: dr_status, speed: (f3
 unsafe fn finish(
     out: *mut dr_plan_output,
     out_ok: Result<(), dr_status>,
-    result: Result<Planned, dr_status>,
+    result: Result<Plan, dr_status>,
+    verdict: Option<Verdict>,
     speed: (f32, u32),
 ) -> dr_status {
     let status = match (&result, out_ok) {
         (&Err(s), _) | (Ok(_), Err(s)) => s,
         (Ok(p), Ok(())) => {
             // SAFETY: usable per the contract.
-            match unsafe { write_plan(out, p, speed) } {
+            match unsafe { write_plan(out, p, verdict.as_ref(), speed) } {
                 Ok(()) => return DR_OK,
                 Err(s) => s,
             }
@@ -1148,24 +1153,30 @@ pub unsafe extern "C" fn dr_plan(
     let ego_c = unsafe { read_ego(ego) };
     let speed = fallback_speed(ego_c.as_ref().ok());
     let mut out_ok = out_status(out);
+    let mut verdict = None;
     let result = unsafe { hold(ctx) }.and_then(|mut h| {
         out_ok = out_ok.and_then(|()| h.disjoint(out.addr(), size_of::<dr_plan_output>()));
-        let r = (|| {
+        let mut filter = false;
+        let mut r = (|| {
             let raster = unsafe { raster_slice(raster, raster_len) }?;
             h.disjoint(raster.as_ptr().addr(), raster.len())?;
             let ego = ego_of(&ego_c?)?;
             h.set_last_speed(ego.velocity[0]);
-            let (opts, filter) = unsafe { read_opts(opts) }?;
+            let (opts, on) = unsafe { read_opts(opts) }?;
+            filter = on;
             out_ok?;
-            h.plan(raster, &ego, &opts, filter).map_err(|e| status_of(&e))
+            h.plan(raster, &ego, &opts).map_err(|e| status_of(&e))
         })();
+        // The plan borrowed where it lies: each move of a plan is 2 KiB
+        // more on a microcontroller's stack.
+        filtered(&mut h, &mut r, filter, &mut verdict);
         if r.is_err() {
             let _ = h.invalidate();
         }
         r
     });
     // SAFETY: `out` per the contract, `out_ok` checked.
-    unsafe { finish(out, out_ok, result, speed) }
+    unsafe { finish(out, out_ok, result, verdict, speed) }
 }
 
 /// Stage 1: perception of `raster` and `ego` (outputs kept in the context).
@@ -1249,23 +1260,27 @@ pub unsafe extern "C" fn dr_refine(
 ) -> dr_status {
     let mut speed = (0.0, DR_FLAG_SPEED_ASSUMED);
     let mut out_ok = out_status(out);
+    let mut verdict = None;
     // SAFETY: each helper's contract is this function's.
     let result = unsafe { hold(ctx) }.and_then(|mut h| {
         if h.last_speed().is_finite() {
             speed = (h.last_speed(), 0);
         }
         out_ok = out_ok.and_then(|()| h.disjoint(out.addr(), size_of::<dr_plan_output>()));
-        let r = unsafe { read_opts(opts) }.and_then(|(opts, filter)| {
+        let mut filter = false;
+        let mut r = unsafe { read_opts(opts) }.and_then(|(opts, on)| {
+            filter = on;
             out_ok?;
-            h.refine(&opts, filter).map_err(|e| status_of(&e))
+            h.refine(&opts).map_err(|e| status_of(&e))
         });
+        filtered(&mut h, &mut r, filter, &mut verdict);
         if r.is_err() {
             let _ = h.invalidate();
         }
         r
     });
     // SAFETY: `out` per the contract, `out_ok` checked.
-    unsafe { finish(out, out_ok, result, speed) }
+    unsafe { finish(out, out_ok, result, verdict, speed) }
 }
 
 // ------------------------------------------------------------------ scene files

@@ -222,3 +222,43 @@ pub fn plan(
     let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), ego, &opts, &mut out) };
     (s, out)
 }
+
+/// The Rust API's plan of `raster` and the safety filter's verdict on it
+/// with the same perception; `None` when the planner refuses the input.
+pub fn rust_filtered(
+    weights: &[u8],
+    raster: &[u8],
+    ego: &dr_ego_status,
+    steps: usize,
+) -> Option<(diffrefiner::Plan, diffrefiner::safety::Verdict)> {
+    use diffrefiner::{Planner, PlannerWorkspace};
+    let model = diffrefiner::Model::from_bytes(weights).unwrap();
+    let ego = diffrefiner::EgoStatus {
+        velocity: ego.velocity,
+        acceleration: ego.acceleration,
+        command: diffrefiner::Command::from_index(ego.command as usize).unwrap(),
+        signal: diffrefiner::Signal {
+            state: diffrefiner::SignalState::from_index(ego.signal_state as usize).unwrap(),
+            stop_distance_m: ego.stop_distance_m,
+        },
+    };
+    let (mut f, mut q) = (
+        Box::new(diffrefiner::Workspace::new()),
+        Box::new(diffrefiner::Int8Workspace::new()),
+    );
+    let ws = if model.is_int8() {
+        PlannerWorkspace::Int8(&mut q)
+    } else {
+        PlannerWorkspace::Float(&mut f)
+    };
+    let mut planner = Planner::new(&model, ws).unwrap();
+    let p = planner
+        .plan(
+            raster,
+            &ego,
+            &diffrefiner::PlanOptions { ddim_steps: steps },
+        )
+        .ok()?;
+    let v = diffrefiner::safety::filter(&p, planner.seg_argmax()?, &planner.agents()?);
+    Some((p, v))
+}

@@ -229,6 +229,7 @@ fn args(planner: PlannerKind, routes: u64) -> DriveArgs {
             "/../weights/diffrefiner-int8.bin"
         )),
         steps: 1,
+        safety_filter: super::OnOff::Off,
         per_route: None,
         json: true,
         timing: false,

@@ -87,7 +87,10 @@ fn output_shapes() {
     ] {
         let o = net.forward(&raster, &ego, &anchors, &mode).unwrap();
         assert_eq!(o.seg_logits.dims(), [2, NUM_SEM_CLASSES, SEG_H, SEG_W]);
-        assert_eq!(o.agent_boxes.dims(), [2, NUM_AGENT_QUERIES, 5]);
+        assert_eq!(
+            o.agent_boxes.dims(),
+            [2, NUM_AGENT_QUERIES, diffrefiner::config::AGENT_BOX_LEN]
+        );
         assert_eq!(
             o.agent_logits.dims(),
             [2, NUM_AGENT_QUERIES, NUM_AGENT_CLASSES]
@@ -300,7 +303,7 @@ const COST_TABLE: [(&str, usize, usize); 7] = [
     ("seg head", 805, 802_816),
     ("ego encoder", 832, 768),
     ("decoder", 117_952, 6_775_040),
-    ("det head", 4_680, 73_728),
+    ("det head", 4_745, 74_752),
     ("proposal", 59_865, 1_197_824),
     ("refiner/step", 180_825, 3_771_648),
 ];
@@ -320,10 +323,10 @@ fn cost_figures_are_pinned() {
     for ((name, params, macs), g) in COST_TABLE.into_iter().zip(got) {
         assert_eq!((g.params, g.macs), (params, macs), "{name}");
     }
-    assert_eq!(c.params(), 425_327);
+    assert_eq!(c.params(), 425_392);
     assert_eq!(c.perception().macs, 27_706_368);
-    assert_eq!(c.macs(1), 32_675_840);
-    assert_eq!(c.macs(5), 47_762_432);
+    assert_eq!(c.macs(1), 32_676_864);
+    assert_eq!(c.macs(5), 47_763_456);
 }
 
 /// The first number of a table cell, its digit groups separated by spaces
@@ -366,7 +369,7 @@ fn cost_table_matches_architecture_doc() {
         total.contains(&format!("({} with {})", "47 762 432", DDIM_MAX_STEPS)),
         "5-step MACs in {total}"
     );
-    assert_eq!(c.macs(DDIM_MAX_STEPS), 47_762_432);
+    assert_eq!(c.macs(DDIM_MAX_STEPS), 47_763_456);
 }
 
 fn targets_for(b: usize, seed: u64) -> (Tensor, Vec<Vec<u8>>, Vec<Vec<AgentBox>>) {

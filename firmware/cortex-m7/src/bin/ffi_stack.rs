@@ -233,7 +233,8 @@ fn run_case(c: &Case, mem: &mut [u8]) -> Result<(dr_status, usize), &'static str
     }
     let opts = dr_plan_options {
         ddim_steps: 5,
-        safety_filter: 0,
+        // The filter's path too: the stack figures cover it.
+        safety_filter: 1,
     };
     let mut out = dr_plan_output {
         candidates: [[dr_pose::default(); DR_TRAJ_POSES]; DR_NUM_CANDIDATES],
@@ -241,6 +242,7 @@ fn run_case(c: &Case, mem: &mut [u8]) -> Result<(dr_status, usize), &'static str
         selected: 0,
         steps: 0,
         flags: 0,
+        safety_rejected: 0,
         status: DR_OK,
     };
     let mut size = 0usize;
