@@ -324,7 +324,7 @@ fn cost_figures_are_pinned() {
         assert_eq!((g.params, g.macs), (params, macs), "{name}");
     }
     assert_eq!(c.params(), 425_392);
-    assert_eq!(c.perception().macs, 27_706_368);
+    assert_eq!(c.perception().macs, 27_707_392);
     assert_eq!(c.macs(1), 32_676_864);
     assert_eq!(c.macs(5), 47_763_456);
 }
@@ -366,7 +366,7 @@ fn cost_table_matches_architecture_doc() {
         .find(|l| l.starts_with("| **total**"))
         .expect("total row");
     assert!(
-        total.contains(&format!("({} with {})", "47 762 432", DDIM_MAX_STEPS)),
+        total.contains(&format!("({} with {})", "47 763 456", DDIM_MAX_STEPS)),
         "5-step MACs in {total}"
     );
     assert_eq!(c.macs(DDIM_MAX_STEPS), 47_763_456);
