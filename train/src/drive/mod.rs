@@ -76,6 +76,9 @@ pub struct DriveArgs {
     /// same towns and starts, cut shorter.
     #[arg(long)]
     pub max_route_m: Option<f32>,
+    /// Drive only these route indices (debugging; comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<u64>,
 }
 
 /// Corridor around the route inside which progress counts, metres.
@@ -321,6 +324,8 @@ pub fn run_route(
         length: EGO_LENGTH_M,
         committed: false,
         next: 0,
+        forced: false,
+        waited: 0.0,
     };
     let mut trf = Traffic::new(
         &town,
@@ -347,6 +352,9 @@ pub fn run_route(
     let (mut jerk, mut lat): (Vec<f32>, Vec<f32>) = (vec![], vec![]);
     let mut prev_a = 0.0f32;
     let mut tick = 0usize;
+    // Diagnostics: DRIVE_TRACE=1 prints who waits for whom when a route
+    // ends blocked (stderr; the results are unchanged).
+    let trace_on = std::env::var_os("DRIVE_TRACE").is_some();
     let end = loop {
         let t = tick as f32 * ego::DT;
         // Progress along the route (only inside the corridor).
@@ -369,6 +377,13 @@ pub fn run_route(
             break End::Completed;
         }
         if t - last_progress_t > BLOCKED_S {
+            if trace_on {
+                eprintln!(
+                    "route {index} blocked at t {t:.1} s {s:.0}/{:.0}\n{}",
+                    route.length,
+                    traffic::trace(&town, t, &trf, &mover, &traffic::ego_obb(ego.x, ego.y, ego.h), &gate)
+                );
+            }
             break End::Blocked;
         }
         if t > timeout {
@@ -483,6 +498,7 @@ pub fn run_route(
                     && front >= p.pass.s_in
                     && gate.stop.is_some()
                     && !gate.signal
+                    && !gate.exit_full
                 {
                     add(Infraction::FailedToYield);
                 }
@@ -551,7 +567,12 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
     if args.quiet {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let results: anyhow::Result<Vec<RouteResult>> = (0..args.routes)
+    let indices: Vec<u64> = if args.only.is_empty() {
+        (0..args.routes).collect()
+    } else {
+        args.only.clone()
+    };
+    let results: anyhow::Result<Vec<RouteResult>> = indices
         .into_par_iter()
         .map(|i| {
             let mut ctx = match &weights {

@@ -234,6 +234,7 @@ fn args(planner: PlannerKind, routes: u64) -> DriveArgs {
         timing: false,
         quiet: true,
         max_route_m: Some(120.0),
+        only: vec![],
     }
 }
 

@@ -10,6 +10,7 @@ use crate::world::{section, splitmix64};
 use diffrefiner::Command;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeSet;
 
 /// Length of the arms at the town's edge beyond their mouths, metres.
 pub const OUTER_ARM_M: f32 = 80.0;
@@ -29,6 +30,46 @@ pub struct Town {
     pub grid: (usize, usize),
     /// Parked cars on the parking strips.
     pub parked: Vec<SimAgent>,
+    /// Pairs of connector lanes of one junction whose paths meet (both
+    /// orders).
+    pub conflicts: BTreeSet<(u32, u32)>,
+}
+
+/// Connector centrelines closer than this meet, metres: two cars side by
+/// side on them would touch (2.5 m is the widest car).
+pub const CONFLICT_M: f32 = 2.6;
+
+impl Town {
+    /// Whether connector lanes `a` and `b` (of one junction) cross or merge.
+    pub fn conflict(&self, a: u32, b: u32) -> bool {
+        self.conflicts.contains(&(a, b))
+    }
+}
+
+/// The conflict pairs of every junction's connectors, from their geometry:
+/// crossing and merging paths meet, parallel ones do not.
+fn lane_conflicts(w: &World, lane_junction: &[Option<usize>]) -> BTreeSet<(u32, u32)> {
+    let pts: Vec<Vec<P2>> = w
+        .lanes
+        .iter()
+        .map(|l| geom::resample(&l.centerline, 0.5))
+        .collect();
+    let mut out = BTreeSet::new();
+    for a in 0..w.lanes.len() {
+        for b in a + 1..w.lanes.len() {
+            if lane_junction[a].is_none() || lane_junction[a] != lane_junction[b] {
+                continue;
+            }
+            let meet = pts[a]
+                .iter()
+                .any(|p| pts[b].iter().any(|q| dist(*p, *q) < CONFLICT_M));
+            if meet {
+                out.insert((a as u32, b as u32));
+                out.insert((b as u32, a as u32));
+            }
+        }
+    }
+    out
 }
 
 /// A route: the lane sequence, its centreline cut to `length`, and the
@@ -143,6 +184,7 @@ pub fn town(rng: &mut ChaCha8Rng) -> Town {
     let mut placed: Vec<Placed> = vec![];
     let mut parked = vec![];
     agents::parked_cars(&world, rng, None, &mut placed, &mut parked);
+    let conflicts = lane_conflicts(&world, &lane_junction);
     Town {
         world,
         junctions,
@@ -150,6 +192,7 @@ pub fn town(rng: &mut ChaCha8Rng) -> Town {
         entries,
         grid: (rows, cols),
         parked,
+        conflicts,
     }
 }
 

@@ -19,6 +19,8 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Debug, Clone, Copy)]
 pub struct Pass {
     pub junction: usize,
+    /// The connector lane.
+    pub lane: u32,
     pub pass: JunctionPass,
 }
 
@@ -41,6 +43,7 @@ pub fn passes(town: &Town, path: &Path, lanes: &[u32]) -> Vec<Pass> {
             if let (Some(&a), Some(&b)) = (inside.first(), inside.last()) {
                 out.push(Pass {
                     junction: j,
+                    lane: l,
                     pass: JunctionPass {
                         s_in: a as f32 * ds,
                         s_out: b as f32 * ds,
@@ -56,16 +59,6 @@ pub fn passes(town: &Town, path: &Path, lanes: &[u32]) -> Vec<Pass> {
     out
 }
 
-/// Whether the movements `a` and `b` through `j` can meet: not from the
-/// same arm (a queue), not two right turns, not straight/right from opposite arms.
-fn conflict(j: &roads::Junction, a: &JunctionPass, b: &JunctionPass) -> bool {
-    if a.arm == b.arm || (a.turn == Command::Right && b.turn == Command::Right) {
-        return false;
-    }
-    let opposite = geom::wrap_angle(j.arms[a.arm].nominal - j.arms[b.arm].nominal).abs() > 3.0;
-    !(opposite && a.turn != Command::Left && b.turn != Command::Left)
-}
-
 /// Something that follows a path through the junctions (a car or the ego).
 #[derive(Debug, Clone)]
 pub struct Mover {
@@ -79,6 +72,11 @@ pub struct Mover {
     pub committed: bool,
     /// Index of the first pass not yet left.
     pub next: usize,
+    /// Took its turn by `Traffic::step`'s rules on the current pass (the
+    /// gate no longer holds it, not even for an amber).
+    pub forced: bool,
+    /// Seconds it has stood at its stop line waiting for right of way.
+    pub waited: f32,
 }
 
 impl Mover {
@@ -91,6 +89,8 @@ impl Mover {
         {
             self.next += 1;
             self.committed = false;
+            self.forced = false;
+            self.waited = 0.0;
         }
         self.passes.get(self.next).copied()
     }
@@ -104,8 +104,9 @@ pub struct Car {
     pub width: f32,
     /// Off the map, waiting to re-enter.
     pub parked_out: bool,
-    /// Seconds it has stood waiting for right of way.
-    pub waited: f32,
+    /// What held it at the last step: the rules' stop (bumper gap) and
+    /// its leader (gap, index in `Traffic::objects`), for the trace.
+    pub why: (Option<f32>, Option<(f32, usize)>),
 }
 
 /// The moving world around the ego.
@@ -116,6 +117,8 @@ pub struct Traffic {
     pub still: Vec<Obb>,
     /// Next spawn time per crosswalk.
     ped_next: Vec<f32>,
+    /// Next car arrival per entry lane (`Town::entries`).
+    entry_next: Vec<f32>,
     rng: ChaCha8Rng,
 }
 
@@ -126,10 +129,28 @@ pub struct EgoGate {
     pub stop: Option<f32>,
     /// The stop is for a signal (amber/red) rather than right of way.
     pub signal: bool,
+    /// The stop is for want of room beyond the box (don't block the box).
+    pub exit_full: bool,
 }
 
-/// Waiting time after which a car takes its turn, seconds.
+/// Why the rules hold a participant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Why {
+    Go,
+    Signal,
+    Priority,
+    ExitFull,
+}
+
+/// Waiting time at the stop line after which a participant takes its turn
+/// when its conflicts are clear, seconds.
 pub const FORCE_AFTER_S: f32 = 6.0;
+/// The gap a participant taking its turn needs: no conflicting one due at
+/// its box within this, seconds.
+pub const GAP_S: f32 = 4.0;
+
+/// Time between car arrivals at an entry lane, seconds (180–600 cars/h).
+const ARRIVAL_S: std::ops::Range<f32> = 6.0..20.0;
 
 const PED_SIZE: (f32, f32) = (0.6, 0.6);
 
@@ -170,11 +191,13 @@ fn new_car(town: &Town, first: u32, s: f32, rng: &mut ChaCha8Rng) -> Car {
             length: l,
             committed: false,
             next: 0,
+            forced: false,
+            waited: 0.0,
         },
         v0,
         width: w,
         parked_out: false,
-        waited: 0.0,
+        why: (None, None),
     }
 }
 
@@ -267,6 +290,9 @@ impl Traffic {
             ped_next: (0..w.crosswalks.len())
                 .map(|_| rng.gen_range(0.0..20.0))
                 .collect(),
+            entry_next: (0..town.entries.len())
+                .map(|_| rng.gen_range(ARRIVAL_S))
+                .collect(),
             rng,
         }
     }
@@ -319,22 +345,48 @@ impl Traffic {
     /// junction rules said for the ego.
     pub fn step(&mut self, town: &Town, t: f32, ego: &mut Mover, ego_obb: &Obb) -> EgoGate {
         let objs = self.objects(ego_obb, ego.v);
-        // Gates per junction: participant 0 is the ego, then the cars.
+        let n_cars = self.cars.len();
+        // Participant 0 is the ego, k > 0 is car k − 1 (as in `objs`).
+        for k in 0..=n_cars {
+            if k == 0 {
+                ego.current();
+            } else if !self.cars[k - 1].parked_out {
+                self.cars[k - 1].m.current();
+            }
+        }
+        let leads: Vec<Option<(f32, f32, usize)>> = (0..=n_cars)
+            .map(|k| {
+                if k == 0 {
+                    return sim::leader_of(&ego.path, ego.s, ego.length, EGO_WIDTH_M, 0, &objs);
+                }
+                let c = &self.cars[k - 1];
+                if c.parked_out {
+                    return None;
+                }
+                let view = in_box_view(town, &objs, k, n_cars);
+                let seen = view.as_deref().unwrap_or(&objs);
+                sim::leader_of(&c.m.path, c.m.s, c.m.length, c.width, k, seen)
+            })
+            .collect();
+        let ego_ro: &Mover = ego;
+        let mover = |k: usize| -> &Mover {
+            if k == 0 {
+                ego_ro
+            } else {
+                &self.cars[k - 1].m
+            }
+        };
+        // Participants per junction, with their connector lanes.
         let nj = town.junctions.len();
-        let mut groups: Vec<Vec<(usize, Gate)>> = vec![vec![]; nj];
+        let mut groups: Vec<Vec<(usize, u32, Gate)>> = vec![vec![]; nj];
         let mut all_gates = vec![];
         let mut paths: Vec<&Path> = vec![];
-        let movers: Vec<(usize, Option<Pass>)> = {
-            let mut v = vec![(0usize, ego.current())];
-            for (i, c) in self.cars.iter_mut().enumerate() {
-                if !c.parked_out {
-                    v.push((i + 1, c.m.current()));
-                }
+        for k in 0..=n_cars {
+            if k > 0 && self.cars[k - 1].parked_out {
+                continue;
             }
-            v
-        };
-        for &(i, pass) in &movers {
-            let m: &Mover = if i == 0 { ego } else { &self.cars[i - 1].m };
+            let m = mover(k);
+            let pass = m.passes.get(m.next).copied();
             let g = Gate {
                 pass: pass.map(|p| p.pass),
                 front: m.s + m.length / 2.0,
@@ -343,103 +395,145 @@ impl Traffic {
                 committed: m.committed,
             };
             if let Some(p) = pass {
-                groups[p.junction].push((i, g));
+                groups[p.junction].push((k, p.lane, g));
             }
             all_gates.push(g);
             paths.push(&m.path);
         }
-        let mut stops = vec![None; self.cars.len() + 1];
-        let mut commits: Vec<(usize, bool)> = vec![];
+        let mut stops = vec![None; n_cars + 1];
+        // (participant, committed, forced, waited) after the rules.
+        let mut updates: Vec<(usize, bool, bool, f32)> = vec![];
         let mut ego_gate = EgoGate::default();
         for (j, grp) in groups.iter().enumerate() {
-            let mut gates: Vec<Gate> = grp.iter().map(|g| g.1).collect();
             let junction = &town.junctions[j];
+            let mut gates: Vec<Gate> = grp.iter().map(|g| g.2).collect();
             for k in 0..gates.len() {
-                let who = grp[k].0;
-                let was = gates[k].committed;
-                let mut stop = sim::gate(k, &mut gates, Some(junction), t);
-                // Over minutes the gate's gaps are not enough: a new
-                // commitment also waits for every conflicting participant
-                // already committed and not yet out of the box (clearing
-                // after amber, two minor arms starting together).
-                if !was
-                    && gates[k].committed
-                    && gates[k].front <= gates[k].pass.map_or(0.0, |p| p.s_in)
-                {
-                    let me = gates[k].pass.expect("grouped by pass");
-                    let busy = gates.iter().enumerate().any(|(o, g)| {
-                        o != k
-                            && g.committed
+                let (who, lane, _) = grp[k];
+                let m = mover(who);
+                let me = gates[k].pass.expect("grouped by pass");
+                let line = me.s_in - roads::STOP_LINE_DIST;
+                let to_line = line - gates[k].front;
+                let conf: Vec<usize> = (0..gates.len())
+                    .filter(|&o| {
+                        // The same arm is a queue, not a conflict.
+                        grp[o].2.pass.is_some_and(|p| p.arm != me.arm)
+                            && town.conflict(lane, grp[o].1)
+                    })
+                    .collect();
+                let aspect = junction.aspect(me.arm, t);
+                let mut why = Why::Go;
+                let mut forced = m.forced;
+                let mut stop = None;
+                if !forced {
+                    // The world's gate, shown only the participants whose
+                    // paths cross ours: waiting for a car that cannot meet
+                    // us (the far side of the road, a parallel right turn)
+                    // starved minor arms for minutes.
+                    let mut sub: Vec<Gate> = std::iter::once(gates[k])
+                        .chain(conf.iter().map(|&o| gates[o]))
+                        .collect();
+                    stop = sim::gate(0, &mut sub, Some(junction), t);
+                    gates[k].committed = sub[0].committed;
+                    if stop.is_some() {
+                        why = if aspect.is_some_and(|a| a != roads::Aspect::Green) && to_line > -0.5 {
+                            Why::Signal
+                        } else {
+                            Why::Priority
+                        };
+                    }
+                    // On green, one waiting for right of way (a left turn
+                    // for the oncoming stream) pulls forward to the box, past
+                    // the stop line, as drivers do: it then clears when the
+                    // oncoming traffic stops for amber instead of waiting at
+                    // the line for the next green, and for ever in a steady
+                    // stream.
+                    if why == Why::Priority && aspect == Some(roads::Aspect::Green) {
+                        stop = Some(me.s_in + 1.5 - gates[k].front);
+                    }
+                }
+                let before_box = !forced && gates[k].committed && gates[k].front <= me.s_in;
+                let hold = |gates: &mut Vec<Gate>| {
+                    gates[k].committed = false;
+                    Some(to_line + 1.0)
+                };
+                let full = exit_full(m, &me, leads[who], n_cars);
+                if before_box {
+                    // Over minutes the gate's gaps are not enough: a new
+                    // commitment also waits for every conflicting participant
+                    // already committed and at its stop line or in the box
+                    // (clearing after amber, two minor arms starting together;
+                    // a committed car queued further back moves only when its
+                    // queue does).
+                    let busy = conf.iter().any(|&o| {
+                        let g = &gates[o];
+                        g.committed
                             && g.pass.is_some_and(|p| {
-                                // Only those at their stop line or past it: a
-                                // committed car queued further back moves only
-                                // when its queue does.
-                                g.front > p.s_in - roads::STOP_LINE_DIST - 2.0
-                                    && g.rear < p.s_out
-                                    && conflict(junction, &me, &p)
+                                g.front > p.s_in - roads::STOP_LINE_DIST - 2.0 && g.rear < p.s_out
                             })
                     });
-                    if busy {
-                        gates[k].committed = false;
-                        stop = Some(me.s_in - roads::STOP_LINE_DIST - gates[k].front + 1.0);
+                    if busy && !m.committed {
+                        stop = hold(&mut gates);
+                        why = Why::Priority;
+                    } else if full && sim::stop_distance(m.v, 4.0) <= to_line + 1.0
+                    {
+                        // Don't block the box: enter only when there is room
+                        // beyond it (queues backing into a box locked the
+                        // cross roads, then the whole town).
+                        stop = hold(&mut gates);
+                        why = Why::ExitFull;
+                    }
+                }
+                // Standing at the line (or pulled forward) waiting for right of way.
+                let at_line = to_line < 4.0 && gates[k].front <= me.s_in + 0.5 && m.v < 0.5;
+                let waited = if why == Why::Priority && at_line {
+                    m.waited + sim::DT
+                } else {
+                    0.0
+                };
+                // Taking one's turn: after FORCE_AFTER_S waiting for right of
+                // way a participant goes once its conflicts are clear —
+                // nobody in their box, nobody committed at the line, nobody
+                // due within GAP_S (drivers accept shorter gaps the longer
+                // they wait; the gate's 7 s never come in a steady stream).
+                // Processed in order, so two waiting at once never both go:
+                // the second sees the first committed.
+                if why == Why::Priority && waited >= FORCE_AFTER_S && !full {
+                    let clear = conf.iter().all(|&o| {
+                        let g = &gates[o];
+                        let p = g.pass.expect("grouped by pass");
+                        let in_box = g.front > p.s_in && g.rear < p.s_out;
+                        let at = g.committed && g.front > p.s_in - roads::STOP_LINE_DIST - 2.0;
+                        let due = g.front <= p.s_in
+                            && g.v > 0.5
+                            && (p.s_in - g.front) / g.v < GAP_S;
+                        g.rear >= p.s_out || !(in_box || at || due)
+                    });
+                    if clear {
+                        gates[k].committed = true;
+                        forced = true;
+                        stop = None;
+                        why = Why::Go;
                     }
                 }
                 stops[who] = stop;
                 if who == 0 && stop.is_some() {
-                    let pass = gates[k].pass.expect("grouped by pass");
-                    let aspect = junction.aspect(pass.arm, t);
                     ego_gate = EgoGate {
                         stop,
-                        signal: aspect.is_some_and(|a| a != roads::Aspect::Green),
+                        signal: why == Why::Signal,
+                        exit_full: why == Why::ExitFull,
                     };
                 }
-            }
-            for (k, g) in gates.iter().enumerate() {
-                commits.push((grp[k].0, g.committed));
+                updates.push((who, gates[k].committed, forced, if stop.is_some() { waited } else { 0.0 }));
             }
         }
         let clear: Vec<bool> = (0..town.world.crosswalks.len())
             .map(|c| sim::crossing_clear(c, &all_gates, &paths))
             .collect();
-        for (who, c) in commits {
-            if who == 0 {
-                ego.committed = c;
-            } else {
-                self.cars[who - 1].m.committed = c;
-            }
-        }
-        // The world's rules are made for 4 s scenes: over minutes, two
-        // cars can wait for each other for ever (opposite left turns, a
-        // queue read as approaching). A car that has waited FORCE_AFTER_S
-        // at its stop takes its turn, like a driver would; the others then
-        // see it in the box and yield. Signals still hold it (the gate's
-        // signal check comes first).
-        let box_busy: Vec<bool> = (0..nj)
-            .map(|j| {
-                groups[j].iter().any(|(who, g)| {
-                    let committed = if *who == 0 {
-                        ego.committed
-                    } else {
-                        self.cars[who - 1].m.committed
-                    };
-                    committed && g.pass.is_some_and(|p| g.front > p.s_in && g.rear < p.s_out)
-                })
-            })
-            .collect();
-        for (i, c) in self.cars.iter_mut().enumerate() {
-            let busy =
-                c.m.passes
-                    .get(c.m.next)
-                    .is_some_and(|p| box_busy[p.junction]);
-            if stops[i + 1].is_some() && c.m.v < 0.3 && !busy {
-                c.waited += sim::DT;
-                if c.waited > FORCE_AFTER_S {
-                    c.m.committed = true;
-                    c.waited = 0.0;
-                }
-            } else {
-                c.waited = 0.0;
-            }
+        for (who, committed, forced, waited) in updates {
+            let m = if who == 0 { &mut *ego } else { &mut self.cars[who - 1].m };
+            m.committed = committed;
+            m.forced = forced;
+            m.waited = waited;
         }
         // The ego itself commits once its front is in the box.
         if let Some(p) = ego.current() {
@@ -448,45 +542,14 @@ impl Traffic {
             }
         }
         // Cars: IDM toward the nearest of leader and stop.
-        for i in 0..self.cars.len() {
+        for i in 0..n_cars {
             let c = &self.cars[i];
             if c.parked_out {
                 continue;
             }
             let m = &c.m;
-            // Inside a box, a car does not wait for a crossing car of a
-            // higher index in the same box: two crossing cars that each
-            // see the other ahead would otherwise stand there for ever
-            // (the world's 4 s scenes never get there). The ego is never
-            // ignored.
-            let me = objs[i + 1].obb;
-            let boxed = town
-                .junctions
-                .iter()
-                .position(|j| geom::point_in_polygon(&j.polygon, me.center));
-            let view;
-            let seen: &[Obj] = match boxed {
-                Some(jb) => {
-                    let poly = &town.junctions[jb].polygon;
-                    let mut v = objs.clone();
-                    for (k, o) in v
-                        .iter_mut()
-                        .enumerate()
-                        .take(self.cars.len() + 1)
-                        .skip(i + 2)
-                    {
-                        let crossing = geom::wrap_angle(o.obb.heading - me.heading).abs() > 0.7;
-                        if crossing && geom::point_in_polygon(poly, o.obb.center) {
-                            let _ = k;
-                            o.obb.center = [1e6, 1e6];
-                        }
-                    }
-                    view = v;
-                    &view
-                }
-                None => &objs,
-            };
-            let mut lead = sim::leader(&m.path, m.s, m.length, c.width, i + 1, seen);
+            let why = (stops[i + 1], leads[i + 1].map(|l| (l.0, l.2)));
+            let mut lead = leads[i + 1].map(|l| (l.0, l.1));
             if let Some(stop) = stops[i + 1] {
                 if lead.is_none_or(|l| stop < l.0) {
                     lead = Some((stop, 0.0));
@@ -498,28 +561,37 @@ impl Traffic {
                 .clamp(-6.0, Idm::CAR.a_max)
                 .max(-m.v / sim::DT);
             let c = &mut self.cars[i];
+            c.why = why;
             c.m.s += c.m.v * sim::DT + 0.5 * a * sim::DT * sim::DT;
             c.m.v = (c.m.v + a * sim::DT).max(0.0);
         }
-        // Cars at their path's end leave; they come back at a free entry.
-        for i in 0..self.cars.len() {
-            let end = self.cars[i].m.path.len() - self.cars[i].m.length / 2.0;
-            if self.cars[i].m.s >= end {
-                self.cars[i].parked_out = true;
+        // Cars at their path's end leave the town; traffic arrives at each
+        // entry lane as a demand of one car per ARRIVAL_S (drawn per
+        // arrival), not whenever the entry has room: refilling at once made
+        // the outer roads saturated streams that minor arms could never cross.
+        for c in self.cars.iter_mut() {
+            if !c.parked_out && c.m.s >= c.m.path.len() - c.m.length / 2.0 {
+                c.parked_out = true;
             }
-            if self.cars[i].parked_out && self.rng.gen_bool(0.1) {
-                let first = town.entries[self.rng.gen_range(0..town.entries.len())];
-                let mut c = new_car(town, first, 3.0, &mut self.rng);
-                c.m.v = c.v0 * 0.6;
-                let obb = car_obb(&c);
-                let free = objs.iter().all(|o| {
-                    geom::dist(o.obb.center, obb.center) > 25.0 || !o.obb.intersects(&obb)
-                }) && objs
-                    .iter()
-                    .all(|o| geom::dist(o.obb.center, obb.center) > 20.0);
-                if free {
-                    self.cars[i] = c;
-                }
+        }
+        for e in 0..town.entries.len() {
+            if t < self.entry_next[e] {
+                continue;
+            }
+            let Some(i) = self.cars.iter().position(|c| c.parked_out) else {
+                self.entry_next[e] = t + self.rng.gen_range(ARRIVAL_S);
+                continue;
+            };
+            let mut c = new_car(town, town.entries[e], 3.0, &mut self.rng);
+            c.m.v = c.v0 * 0.6;
+            let obb = car_obb(&c);
+            // Room at the entry: else the arrival waits (it stays due).
+            if objs
+                .iter()
+                .all(|o| geom::dist(o.obb.center, obb.center) > 20.0)
+            {
+                self.cars[i] = c;
+                self.entry_next[e] = t + self.rng.gen_range(ARRIVAL_S);
             }
         }
         // Pedestrians.
@@ -552,6 +624,96 @@ impl Traffic {
         }
         ego_gate
     }
+}
+
+/// Whether the road beyond the box on `m`'s pass is too full to take it:
+/// its leader (a vehicle, slow) is less than its own length past the box.
+fn exit_full(m: &Mover, pass: &JunctionPass, lead: Option<(f32, f32, usize)>, n_cars: usize) -> bool {
+    let Some((gap, v, i)) = lead else { return false };
+    let need = pass.s_out - (m.s + m.length / 2.0) + m.length + 2.0;
+    i <= n_cars && gap < need && v < 1.5
+}
+
+/// What car `k` (object index) sees while inside a junction box: crossing
+/// cars of a higher index in the same box are left out, or two crossing
+/// cars that each see the other ahead would stand there for ever. The ego
+/// is never left out. None outside a box (the plain objects).
+fn in_box_view(town: &Town, objs: &[Obj], k: usize, n_cars: usize) -> Option<Vec<Obj>> {
+    let me = objs[k].obb;
+    let jb = town
+        .junctions
+        .iter()
+        .position(|j| geom::point_in_polygon(&j.polygon, me.center))?;
+    let poly = &town.junctions[jb].polygon;
+    let mut v = objs.to_vec();
+    for o in v.iter_mut().take(n_cars + 1).skip(k + 1) {
+        let crossing = geom::wrap_angle(o.obb.heading - me.heading).abs() > 0.7;
+        if crossing && geom::point_in_polygon(poly, o.obb.center) {
+            o.obb.center = [1e6, 1e6];
+        }
+    }
+    Some(v)
+}
+
+/// A text dump of who waits for whom around the ego (`DRIVE_TRACE`):
+/// the ego, then the cars within `radius` m with their pass, commitment,
+/// stop and leader (object index: 0 = ego, k = car k − 1).
+pub fn trace(
+    town: &Town,
+    t: f32,
+    trf: &Traffic,
+    ego: &Mover,
+    ego_obb: &Obb,
+    gate: &EgoGate,
+) -> String {
+    use std::fmt::Write;
+    let objs = trf.objects(ego_obb, ego.v);
+    let pass = |m: &Mover| {
+        m.passes.get(m.next).map_or("-".to_string(), |p| {
+            format!(
+                "j{} {:?} arm{} {:?}{} in{:.0} out{:.0}",
+                p.junction,
+                town.junctions[p.junction].aspect(p.pass.arm, t),
+                p.pass.arm,
+                p.pass.turn,
+                if p.pass.major { " major" } else { "" },
+                p.pass.s_in - (m.s + m.length / 2.0),
+                p.pass.s_out - (m.s - m.length / 2.0),
+            )
+        })
+    };
+    let lead = sim::leader_of(&ego.path, ego.s, ego.length, EGO_WIDTH_M, 0, &objs);
+    let mut out = format!(
+        "ego at ({:.0},{:.0}) v {:.1} committed {} [{}] stop {:?} signal {} leader {:?}\n",
+        ego_obb.center[0],
+        ego_obb.center[1],
+        ego.v,
+        ego.committed,
+        pass(ego),
+        gate.stop,
+        gate.signal,
+        lead.map(|l| (l.0, l.2)),
+    );
+    for (i, c) in trf.cars.iter().enumerate() {
+        let o = &objs[i + 1].obb;
+        if c.parked_out || geom::dist(o.center, ego_obb.center) > 80.0 {
+            continue;
+        }
+        let _ = writeln!(
+            out,
+            "  car {} at ({:.0},{:.0}) v {:.1} committed {} waited {:.0} [{}] stop {:?} leader {:?}",
+            i + 1,
+            o.center[0],
+            o.center[1],
+            c.m.v,
+            c.m.committed,
+            c.m.waited,
+            pass(&c.m),
+            c.why.0,
+            c.why.1,
+        );
+    }
+    out
 }
 
 /// The ego's box.

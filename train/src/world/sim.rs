@@ -330,8 +330,20 @@ pub fn leader(
     me: usize,
     objs: &[Obj],
 ) -> Option<(f32, f32)> {
+    leader_of(path, s, length, width, me, objs).map(|(g, v, _)| (g, v))
+}
+
+/// [`leader`] with the leader's index in `objs`.
+pub fn leader_of(
+    path: &Path,
+    s: f32,
+    length: f32,
+    width: f32,
+    me: usize,
+    objs: &[Obj],
+) -> Option<(f32, f32, usize)> {
     let (pos, _) = path.at(s);
-    let mut best: Option<(f32, f32)> = None;
+    let mut best: Option<(f32, f32, usize)> = None;
     for (j, o) in objs.iter().enumerate() {
         if j == me || dist(o.obb.center, pos) > LOOKAHEAD + 10.0 {
             continue;
@@ -364,7 +376,7 @@ pub fn leader(
                 (o.speed * dh.dcos()).max(0.0)
             };
             if best.is_none_or(|b| gap < b.0) {
-                best = Some((gap, v_lead));
+                best = Some((gap, v_lead, j));
             }
             break;
         }
