@@ -600,7 +600,28 @@ impl Traffic {
                 p.started = true;
             }
             if p.started {
-                p.s = (p.s + p.speed * sim::DT).min(geom::polyline_length(&p.line));
+                // A pedestrian does not walk into the side of a vehicle: it
+                // pauses while a vehicle's box (with 0.4 m to spare) is
+                // where it would be in 0.8 s. A standing pedestrian is still
+                // hit by a vehicle that drives into it.
+                let len = geom::polyline_length(&p.line);
+                let ahead = Pedestrian {
+                    s: (p.s + p.speed * 0.8).min(len),
+                    ..p.clone()
+                };
+                let me = ped_obb(&ahead);
+                let blocked = objs.iter().take(self.cars.len() + 1).any(|o| {
+                    geom::dist(o.obb.center, me.center) < 8.0
+                        && Obb {
+                            length: o.obb.length + 0.8,
+                            width: o.obb.width + 0.8,
+                            ..o.obb
+                        }
+                        .intersects(&me)
+                });
+                if !blocked {
+                    p.s = (p.s + p.speed * sim::DT).min(len);
+                }
             }
         }
         self.peds.retain(|p| !p.started || ped_moving(p));
