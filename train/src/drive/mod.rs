@@ -343,7 +343,7 @@ pub fn run_route(
     let mut s_ref = START_S;
     let mut last_progress_t = 0.0f32;
     let mut s_progress = START_S;
-    let mut contacts: BTreeSet<(u8, usize)> = BTreeSet::new();
+    let mut contacts: BTreeSet<(u8, u64)> = BTreeSet::new();
     let mut off_road = false;
     let mut still_in_box = 0.0f32;
     let mut box_flagged = false;
@@ -461,12 +461,22 @@ pub fn run_route(
                 now.insert((1, i));
             }
         }
+        // Pedestrians leave the list when across: key their contacts by
+        // who they are (crosswalk, start time), not by the shifting index.
+        let key = |k: &(u8, usize)| match k.0 {
+            1 => {
+                let p = &trf.peds[k.1];
+                (1u8, (p.crosswalk.unwrap_or(usize::MAX) as u64) << 32 | p.t_start.to_bits() as u64)
+            }
+            n => (n, k.1 as u64),
+        };
+        let now_keys: BTreeSet<(u8, u64)> = now.iter().map(key).collect();
         for (i, o) in trf.still.iter().enumerate() {
             if hit(o) {
                 now.insert((2, i));
             }
         }
-        for k in now.difference(&contacts) {
+        for k in now.iter().filter(|k| !contacts.contains(&key(k))) {
             if trace_on {
                 let (o, what) = match k.0 {
                     0 => (traffic::car_box(&trf.cars[k.1]), "car"),
@@ -489,7 +499,7 @@ pub fn run_route(
                 _ => Infraction::CollisionVehicle,
             });
         }
-        contacts = now;
+        contacts = now_keys;
         let outside = obb.corners().iter().any(|&p| !drivable.contains(p));
         if outside && !off_road {
             add(Infraction::CollisionLayout);

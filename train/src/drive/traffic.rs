@@ -113,6 +113,8 @@ pub struct Car {
 pub struct Traffic {
     pub cars: Vec<Car>,
     pub peds: Vec<Pedestrian>,
+    /// Per pedestrian: paused for a vehicle in its way.
+    pub paused: Vec<bool>,
     /// Parked cars and obstacles.
     pub still: Vec<Obb>,
     /// Next spawn time per crosswalk.
@@ -286,6 +288,7 @@ impl Traffic {
         Traffic {
             cars,
             peds: vec![],
+            paused: vec![],
             still,
             ped_next: (0..w.crosswalks.len())
                 .map(|_| rng.gen_range(0.0..20.0))
@@ -318,9 +321,11 @@ impl Traffic {
                 vel: [v * obb.heading.dcos(), v * obb.heading.dsin()],
             });
         }
-        for p in &self.peds {
+        for (p, &paused) in self.peds.iter().zip(&self.paused) {
             let obb = ped_obb(p);
-            let moving = ped_moving(p);
+            // A paused pedestrian is a standing obstacle, not a crossing
+            // one: vehicles beside it may go on (it waits for them).
+            let moving = ped_moving(p) && !paused;
             let v = if moving { p.speed } else { 0.0 };
             objs.push(Obj {
                 obb,
@@ -456,7 +461,7 @@ impl Traffic {
                     gates[k].committed = false;
                     Some(to_line + 1.0)
                 };
-                let full = exit_full(m, &me, leads[who], n_cars);
+                let full = exit_full(m, &me, &leads, leads[who], &objs);
                 if before_box {
                     // Over minutes the gate's gaps are not enough: a new
                     // commitment also waits for every conflicting participant
@@ -595,15 +600,17 @@ impl Traffic {
             }
         }
         // Pedestrians.
-        for p in self.peds.iter_mut() {
+        for (p, paused) in self.peds.iter_mut().zip(self.paused.iter_mut()) {
             if !p.started && t >= p.t_start && p.crosswalk.is_none_or(|c| clear[c]) {
                 p.started = true;
             }
             if p.started {
                 // A pedestrian does not walk into the side of a vehicle: it
-                // pauses while a vehicle's box (with 0.4 m to spare) is
-                // where it would be in 0.8 s. A standing pedestrian is still
-                // hit by a vehicle that drives into it.
+                // pauses while one's box (with 0.4 m to spare) is where it
+                // would be in 0.8 s. Paused, it is a standing obstacle for
+                // the vehicles (they do not wait for it as for a crossing
+                // one, which would lock both); one driving into it still
+                // hits it.
                 let len = geom::polyline_length(&p.line);
                 let ahead = Pedestrian {
                     s: (p.s + p.speed * 0.8).min(len),
@@ -619,12 +626,17 @@ impl Traffic {
                         }
                         .intersects(&me)
                 });
+                *paused = blocked;
                 if !blocked {
                     p.s = (p.s + p.speed * sim::DT).min(len);
                 }
             }
         }
-        self.peds.retain(|p| !p.started || ped_moving(p));
+        let keep: Vec<bool> = self.peds.iter().map(|p| !p.started || ped_moving(p)).collect();
+        let mut it = keep.iter();
+        self.peds.retain(|_| *it.next().expect("one per pedestrian"));
+        let mut it = keep.iter();
+        self.paused.retain(|_| *it.next().expect("one per pedestrian"));
         for (ci, cw) in town.world.crosswalks.iter().enumerate() {
             if t >= self.ped_next[ci] {
                 self.ped_next[ci] = t + self.rng.gen_range(15.0..60.0);
@@ -641,18 +653,44 @@ impl Traffic {
                     crosswalk: Some(ci),
                     started: false,
                 });
+                self.paused.push(false);
             }
         }
         ego_gate
     }
 }
 
-/// Whether the road beyond the box on `m`'s pass is too full to take it:
-/// its leader (a vehicle, slow) is less than its own length past the box.
-fn exit_full(m: &Mover, pass: &JunctionPass, lead: Option<(f32, f32, usize)>, n_cars: usize) -> bool {
-    let Some((gap, v, i)) = lead else { return false };
-    let need = pass.s_out - (m.s + m.length / 2.0) + m.length + 2.0;
-    i <= n_cars && gap < need && v < 1.5
+/// Whether the road beyond the box on `m`'s pass is too full to take it
+/// (don't block the box): along its chain of leaders (`leads`, by object
+/// index), the first slow one (< 1.5 m/s) leaves less room past the box
+/// than `m` and the movers between need (their lengths plus 2.5 m each).
+fn exit_full(
+    m: &Mover,
+    pass: &JunctionPass,
+    leads: &[Option<(f32, f32, usize)>],
+    lead: Option<(f32, f32, usize)>,
+    objs: &[Obj],
+) -> bool {
+    let mut need = m.length + 2.5;
+    let mut at = m.s + m.length / 2.0;
+    let mut next = lead;
+    for _ in 0..6 {
+        let Some((gap, v, i)) = next else { return false };
+        if i >= leads.len() {
+            return false;
+        }
+        let rear = at + gap;
+        if rear > pass.s_out + need + 10.0 {
+            return false;
+        }
+        if v < 1.5 {
+            return rear < pass.s_out + need;
+        }
+        need += objs[i].obb.length + 2.5;
+        at = rear + objs[i].obb.length;
+        next = leads[i];
+    }
+    false
 }
 
 /// What car `k` (object index) sees while inside a junction box: crossing
@@ -704,16 +742,35 @@ pub fn trace(
         })
     };
     let lead = sim::leader_of(&ego.path, ego.s, ego.length, EGO_WIDTH_M, 0, &objs);
+    let n = trf.cars.len();
+    let kind = |l: Option<(f32, usize)>| {
+        l.map(|(g, i)| {
+            let k = if i <= n {
+                "car"
+            } else if i <= n + trf.peds.len() {
+                if trf.paused[i - n - 1] {
+                    "paused pedestrian"
+                } else {
+                    "pedestrian"
+                }
+            } else {
+                "still"
+            };
+            format!("{k} {i} at {g:.1}")
+        })
+    };
     let mut out = format!(
-        "ego at ({:.0},{:.0}) v {:.1} committed {} [{}] stop {:?} signal {} leader {:?}\n",
+        "ego at ({:.0},{:.0}) v {:.1} committed {} forced {} waited {:.0} [{}] stop {:?} signal {} leader {:?}\n",
         ego_obb.center[0],
         ego_obb.center[1],
         ego.v,
         ego.committed,
+        ego.forced,
+        ego.waited,
         pass(ego),
         gate.stop,
         gate.signal,
-        lead.map(|l| (l.0, l.2)),
+        kind(lead.map(|l| (l.0, l.2))),
     );
     for (i, c) in trf.cars.iter().enumerate() {
         let o = &objs[i + 1].obb;
@@ -731,7 +788,7 @@ pub fn trace(
             c.m.waited,
             pass(&c.m),
             c.why.0,
-            c.why.1,
+            kind(c.why.1),
         );
     }
     out
