@@ -381,7 +381,14 @@ pub fn run_route(
                 eprintln!(
                     "route {index} blocked at t {t:.1} s {s:.0}/{:.0}\n{}",
                     route.length,
-                    traffic::trace(&town, t, &trf, &mover, &traffic::ego_obb(ego.x, ego.y, ego.h), &gate)
+                    traffic::trace(
+                        &town,
+                        t,
+                        &trf,
+                        &mover,
+                        &traffic::ego_obb(ego.x, ego.y, ego.h),
+                        &gate
+                    )
                 );
             }
             break End::Blocked;
@@ -466,7 +473,10 @@ pub fn run_route(
         let key = |k: &(u8, usize)| match k.0 {
             1 => {
                 let p = &trf.peds[k.1];
-                (1u8, (p.crosswalk.unwrap_or(usize::MAX) as u64) << 32 | p.t_start.to_bits() as u64)
+                (
+                    1u8,
+                    (p.crosswalk.unwrap_or(usize::MAX) as u64) << 32 | p.t_start.to_bits() as u64,
+                )
             }
             n => (n, k.1 as u64),
         };

@@ -264,3 +264,104 @@ fn same_seed_gives_identical_json_on_one_and_two_threads() {
         .collect();
     assert_eq!(l1, l2);
 }
+
+/// A junction without signals of some town, with a minor arm and a major one.
+fn priority_junction() -> (Town, usize, usize, usize) {
+    for i in 0.. {
+        let (t, _) = town::town_and_route(town::route_seed(5, i));
+        for (j, jn) in t.junctions.iter().enumerate() {
+            let minor = jn.arms.iter().position(|a| !a.major);
+            let major = jn.arms.iter().position(|a| a.major);
+            if let (None, Some(m), Some(a)) = (jn.signals, minor, major) {
+                return (t, j, m, a);
+            }
+        }
+    }
+    unreachable!()
+}
+
+/// Lanes from arm `arm` of junction `j` straight across: incoming lane,
+/// connector, and the road beyond.
+fn straight_across(t: &Town, j: usize, arm: usize) -> Vec<u32> {
+    let w = &t.world;
+    for &l in &t.junctions[j].arms[arm].incoming {
+        for &c in &w.lane(l).successors {
+            if w.info[c as usize].turn == Some(diffrefiner::Command::Straight) {
+                let mut lanes = vec![l, c];
+                while lanes.len() < 4 {
+                    match w.lane(lanes[lanes.len() - 1]).successors.first() {
+                        Some(&n) => lanes.push(n),
+                        None => break,
+                    }
+                }
+                return lanes;
+            }
+        }
+    }
+    panic!("no straight connector")
+}
+
+/// A car crossing a major road from a minor arm, the major road carrying a
+/// steady stream, one car every 8 s. The world's gate wants 7 s free of
+/// approaching major cars, which such a stream never leaves, and the old
+/// forced turn needed 6 s of empty box in a row, which it never leaves
+/// either: the car stood there for ever (the 'blocked' routes). Now, having
+/// waited, it takes a 4 s gap and gets across, and nobody hits anybody.
+#[test]
+fn a_minor_arm_gets_across_a_steady_major_stream() {
+    let (t, j, minor, major) = priority_junction();
+    let w = &t.world;
+    let car = |lanes: &[u32], s: f32, v: f32| {
+        let path = Path::new(&roads::chain(w, lanes), w.speed_limit, w, lanes);
+        let mut c = traffic::Car::on(&t, lanes, path, s, (4.5, 1.8), w.speed_limit);
+        c.m.v = v;
+        c
+    };
+    let minor_lanes = straight_across(&t, j, minor);
+    let probe = car(&minor_lanes, 0.0, 0.0);
+    let s_in = probe.m.passes[0].pass.s_in;
+    let s_out = probe.m.passes[0].pass.s_out;
+    let waiting = car(&minor_lanes, s_in - roads::STOP_LINE_DIST - 4.0, 0.0);
+    let stream = straight_across(&t, j, major);
+    // Each stream car appears 6 s before the box: the gate always sees one
+    // approaching within its 7 s or in the box.
+    let v = 0.9 * w.speed_limit;
+    let s_spawn = (car(&stream, 0.0, 0.0).m.passes[0].pass.s_in - 6.0 * v).max(3.0);
+    let far = traffic::ego_obb(1e4, 1e4, 0.0);
+    let mut trf = Traffic::new(&t, far, ChaCha8Rng::seed_from_u64(1));
+    trf.without_pedestrians();
+    trf.cars = vec![waiting];
+    let mut ego = Mover {
+        passes: vec![],
+        ..probe.m.clone()
+    };
+    let mut across = None;
+    for step in 0..900 {
+        if step % 80 == 0 {
+            trf.cars.push(car(&stream, s_spawn, v));
+        }
+        trf.step(&t, step as f32 * 0.1, &mut ego, &far);
+        let boxes: Vec<Obb> = trf
+            .cars
+            .iter()
+            .filter(|c| !c.parked_out)
+            .map(traffic::car_box)
+            .collect();
+        for a in 0..boxes.len() {
+            for b in a + 1..boxes.len() {
+                assert!(!boxes[a].intersects(&boxes[b]), "collision at step {step}");
+            }
+        }
+        let m = &trf.cars[0].m;
+        if across.is_none() && m.s - m.length / 2.0 > s_out {
+            across = Some(step);
+        }
+        // Keep to these cars: none re-enters elsewhere.
+        if across.is_some() {
+            break;
+        }
+    }
+    let across = across.expect("the minor car never got across");
+    eprintln!("across after {:.1} s", across as f32 * 0.1);
+    assert!(across < 600, "{across}");
+}

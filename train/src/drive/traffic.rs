@@ -176,7 +176,6 @@ fn car_path(town: &Town, first: u32, rng: &mut ChaCha8Rng) -> (Vec<u32>, Path) {
 
 fn new_car(town: &Town, first: u32, s: f32, rng: &mut ChaCha8Rng) -> Car {
     let (lanes, path) = car_path(town, first, rng);
-    let passes = passes(town, &path, &lanes);
     let big = rng.gen_bool(0.1);
     let (l, w) = if big {
         (rng.gen_range(7.0..10.0), rng.gen_range(2.3..2.5))
@@ -184,22 +183,41 @@ fn new_car(town: &Town, first: u32, s: f32, rng: &mut ChaCha8Rng) -> Car {
         (rng.gen_range(4.0..5.2), rng.gen_range(1.7..2.0))
     };
     let v0 = town.world.speed_limit * rng.gen_range(0.8..1.05);
-    Car {
-        m: Mover {
-            path,
-            passes,
-            s,
-            v: 0.0,
-            length: l,
-            committed: false,
-            next: 0,
-            forced: false,
-            waited: 0.0,
-        },
-        v0,
-        width: w,
-        parked_out: false,
-        why: (None, None),
+    Car::on(town, &lanes, path, s, (l, w), v0)
+}
+
+impl Car {
+    /// A standing car of size (length, width) at arc length `s` of `path`
+    /// (made of `lanes`) with desired speed `v0`.
+    pub fn on(town: &Town, lanes: &[u32], path: Path, s: f32, (l, w): (f32, f32), v0: f32) -> Car {
+        let passes = passes(town, &path, lanes);
+        Car {
+            m: Mover {
+                path,
+                passes,
+                s,
+                v: 0.0,
+                length: l,
+                committed: false,
+                next: 0,
+                forced: false,
+                waited: 0.0,
+            },
+            v0,
+            width: w,
+            parked_out: false,
+            why: (None, None),
+        }
+    }
+}
+
+impl Traffic {
+    /// No pedestrians from now on (tests of the vehicle rules).
+    #[cfg(test)]
+    pub fn without_pedestrians(&mut self) {
+        self.ped_next.iter_mut().for_each(|t| *t = f32::INFINITY);
+        self.peds.clear();
+        self.paused.clear();
     }
 }
 
@@ -220,7 +238,12 @@ fn car_obb(c: &Car) -> Obb {
 
 /// Pedestrian box.
 pub fn ped_obb(p: &Pedestrian) -> Obb {
-    let (q, h) = geom::point_at(&p.line, p.s).unwrap_or((p.line[0], 0.0));
+    let (mut q, h) = geom::point_at(&p.line, p.s).unwrap_or((p.line[0], 0.0));
+    if !p.started {
+        // Waiting on the pavement, a step back from the kerb, not on the
+        // road edge where the rightmost lane's cars took it for an obstacle.
+        q = geom::sub(q, [h.dcos(), h.dsin()]);
+    }
     Obb {
         center: q,
         heading: h,
@@ -255,6 +278,18 @@ impl Traffic {
             .filter_map(|a| match &a.actor {
                 Actor::Still(o) => Some(*o),
                 _ => None,
+            })
+            // Parked cars that reach into a lane's corridor (a strip's end
+            // at a mouth) would block that lane for good: they are not
+            // parked there.
+            .filter(|o| {
+                w.lanes.iter().all(|l| {
+                    geom::project(&l.centerline, o.center).is_none_or(|p| {
+                        p.s <= 0.0
+                            || p.s >= geom::polyline_length(&l.centerline)
+                            || p.lateral.abs() - o.width / 2.0 > 1.6
+                    })
+                })
             })
             .collect();
         placed.extend(still.iter().map(|o| Placed {
@@ -440,7 +475,8 @@ impl Traffic {
                     stop = sim::gate(0, &mut sub, Some(junction), t);
                     gates[k].committed = sub[0].committed;
                     if stop.is_some() {
-                        why = if aspect.is_some_and(|a| a != roads::Aspect::Green) && to_line > -0.5 {
+                        why = if aspect.is_some_and(|a| a != roads::Aspect::Green) && to_line > -0.5
+                        {
                             Why::Signal
                         } else {
                             Why::Priority
@@ -479,8 +515,7 @@ impl Traffic {
                     if busy && !m.committed {
                         stop = hold(&mut gates);
                         why = Why::Priority;
-                    } else if full && sim::stop_distance(m.v, 4.0) <= to_line + 1.0
-                    {
+                    } else if full && sim::stop_distance(m.v, 4.0) <= to_line + 1.0 {
                         // Don't block the box: enter only when there is room
                         // beyond it (queues backing into a box locked the
                         // cross roads, then the whole town).
@@ -508,9 +543,8 @@ impl Traffic {
                         let p = g.pass.expect("grouped by pass");
                         let in_box = g.front > p.s_in && g.rear < p.s_out;
                         let at = g.committed && g.front > p.s_in - roads::STOP_LINE_DIST - 2.0;
-                        let due = g.front <= p.s_in
-                            && g.v > 0.5
-                            && (p.s_in - g.front) / g.v < GAP_S;
+                        let due =
+                            g.front <= p.s_in && g.v > 0.5 && (p.s_in - g.front) / g.v < GAP_S;
                         g.rear >= p.s_out || !(in_box || at || due)
                     });
                     if clear {
@@ -528,14 +562,23 @@ impl Traffic {
                         exit_full: why == Why::ExitFull,
                     };
                 }
-                updates.push((who, gates[k].committed, forced, if stop.is_some() { waited } else { 0.0 }));
+                updates.push((
+                    who,
+                    gates[k].committed,
+                    forced,
+                    if stop.is_some() { waited } else { 0.0 },
+                ));
             }
         }
         let clear: Vec<bool> = (0..town.world.crosswalks.len())
             .map(|c| sim::crossing_clear(c, &all_gates, &paths))
             .collect();
         for (who, committed, forced, waited) in updates {
-            let m = if who == 0 { &mut *ego } else { &mut self.cars[who - 1].m };
+            let m = if who == 0 {
+                &mut *ego
+            } else {
+                &mut self.cars[who - 1].m
+            };
             m.committed = committed;
             m.forced = forced;
             m.waited = waited;
@@ -617,11 +660,14 @@ impl Traffic {
                     ..p.clone()
                 };
                 let me = ped_obb(&ahead);
+                // (A standing one only when really in the way: it cannot
+                // be waiting for a pedestrian that passes in front of it.)
                 let blocked = objs.iter().take(self.cars.len() + 1).any(|o| {
+                    let spare = if o.speed > 0.1 { 0.8 } else { 0.0 };
                     geom::dist(o.obb.center, me.center) < 8.0
                         && Obb {
-                            length: o.obb.length + 0.8,
-                            width: o.obb.width + 0.8,
+                            length: o.obb.length + spare,
+                            width: o.obb.width + spare,
                             ..o.obb
                         }
                         .intersects(&me)
@@ -632,11 +678,17 @@ impl Traffic {
                 }
             }
         }
-        let keep: Vec<bool> = self.peds.iter().map(|p| !p.started || ped_moving(p)).collect();
+        let keep: Vec<bool> = self
+            .peds
+            .iter()
+            .map(|p| !p.started || ped_moving(p))
+            .collect();
         let mut it = keep.iter();
-        self.peds.retain(|_| *it.next().expect("one per pedestrian"));
+        self.peds
+            .retain(|_| *it.next().expect("one per pedestrian"));
         let mut it = keep.iter();
-        self.paused.retain(|_| *it.next().expect("one per pedestrian"));
+        self.paused
+            .retain(|_| *it.next().expect("one per pedestrian"));
         for (ci, cw) in town.world.crosswalks.iter().enumerate() {
             if t >= self.ped_next[ci] {
                 self.ped_next[ci] = t + self.rng.gen_range(15.0..60.0);
@@ -675,7 +727,9 @@ fn exit_full(
     let mut at = m.s + m.length / 2.0;
     let mut next = lead;
     for _ in 0..6 {
-        let Some((gap, v, i)) = next else { return false };
+        let Some((gap, v, i)) = next else {
+            return false;
+        };
         if i >= leads.len() {
             return false;
         }
