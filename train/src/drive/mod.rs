@@ -642,6 +642,19 @@ pub fn to_json(args: &DriveArgs, rs: &[RouteResult]) -> anyhow::Result<serde_jso
                 .map(|p| p.get_name().to_string()),
         )?,
     );
+    // Per town type (the grid's junction count), as the issue asks.
+    let mut by_town = serde_json::Map::new();
+    let kinds: BTreeSet<usize> = rs.iter().map(|r| r.junctions).collect();
+    for k in kinds {
+        let sub: Vec<RouteResult> = rs.iter().filter(|r| r.junctions == k).cloned().collect();
+        let s = metrics::summarize(&sub);
+        by_town.insert(
+            format!("{k}_junctions"),
+            serde_json::json!({"routes": s.routes, "ds": s.ds, "sr": s.sr, "rc": s.rc,
+                "infractions": s.infractions, "ends": s.ends}),
+        );
+    }
+    o.insert("by_town".into(), by_town.into());
     o.insert("hz".into(), args.hz.into());
     o.insert("seed".into(), args.seed.into());
     Ok(v)
