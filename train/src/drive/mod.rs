@@ -87,6 +87,9 @@ pub struct DriveArgs {
     /// same towns and starts, cut shorter.
     #[arg(long)]
     pub max_route_m: Option<f32>,
+    /// Drive only these route indices (debugging; comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<u64>,
 }
 
 /// Corridor around the route inside which progress counts, metres.
@@ -332,6 +335,8 @@ pub fn run_route(
         length: EGO_LENGTH_M,
         committed: false,
         next: 0,
+        forced: false,
+        waited: 0.0,
     };
     let mut trf = Traffic::new(
         &town,
@@ -349,7 +354,7 @@ pub fn run_route(
     let mut s_ref = START_S;
     let mut last_progress_t = 0.0f32;
     let mut s_progress = START_S;
-    let mut contacts: BTreeSet<(u8, usize)> = BTreeSet::new();
+    let mut contacts: BTreeSet<(u8, u64)> = BTreeSet::new();
     let mut off_road = false;
     let mut still_in_box = 0.0f32;
     let mut box_flagged = false;
@@ -358,6 +363,9 @@ pub fn run_route(
     let (mut jerk, mut lat): (Vec<f32>, Vec<f32>) = (vec![], vec![]);
     let mut prev_a = 0.0f32;
     let mut tick = 0usize;
+    // Diagnostics: DRIVE_TRACE=1 prints who waits for whom when a route
+    // ends blocked (stderr; the results are unchanged).
+    let trace_on = std::env::var_os("DRIVE_TRACE").is_some();
     let end = loop {
         let t = tick as f32 * ego::DT;
         // Progress along the route (only inside the corridor).
@@ -380,6 +388,20 @@ pub fn run_route(
             break End::Completed;
         }
         if t - last_progress_t > BLOCKED_S {
+            if trace_on {
+                eprintln!(
+                    "route {index} blocked at t {t:.1} s {s:.0}/{:.0}\n{}",
+                    route.length,
+                    traffic::trace(
+                        &town,
+                        t,
+                        &trf,
+                        &mover,
+                        &traffic::ego_obb(ego.x, ego.y, ego.h),
+                        &gate
+                    )
+                );
+            }
             break End::Blocked;
         }
         if t > timeout {
@@ -457,12 +479,40 @@ pub fn run_route(
                 now.insert((1, i));
             }
         }
+        // Pedestrians leave the list when across: key their contacts by
+        // who they are (crosswalk, start time), not by the shifting index.
+        let key = |k: &(u8, usize)| match k.0 {
+            1 => {
+                let p = &trf.peds[k.1];
+                (
+                    1u8,
+                    (p.crosswalk.unwrap_or(usize::MAX) as u64) << 32 | p.t_start.to_bits() as u64,
+                )
+            }
+            n => (n, k.1 as u64),
+        };
+        let now_keys: BTreeSet<(u8, u64)> = now.iter().map(key).collect();
         for (i, o) in trf.still.iter().enumerate() {
             if hit(o) {
                 now.insert((2, i));
             }
         }
-        for k in now.difference(&contacts) {
+        for k in now.iter().filter(|k| !contacts.contains(&key(k))) {
+            if trace_on {
+                let (o, what) = match k.0 {
+                    0 => (traffic::car_box(&trf.cars[k.1]), "car"),
+                    1 => (traffic::ped_obb(&trf.peds[k.1]), "pedestrian"),
+                    _ => (trf.still[k.1], "still"),
+                };
+                let ped = (k.0 == 1).then(|| {
+                    let p = &trf.peds[k.1];
+                    (p.s, geom::polyline_length(&p.line), p.t_start)
+                });
+                eprintln!(
+                    "route {index} t {t:.1}: hit {what} {} at ({:.1},{:.1}) h {:.2} ped {ped:?}; ego ({:.1},{:.1}) h {:.2} v {:.1} a {:.1} gate {gate:?}",
+                    k.1, o.center[0], o.center[1], o.heading, ego.x, ego.y, ego.h, ego.v, ego.a
+                );
+            }
             add(match k.0 {
                 0 => Infraction::CollisionVehicle,
                 1 => Infraction::CollisionPedestrian,
@@ -470,7 +520,7 @@ pub fn run_route(
                 _ => Infraction::CollisionVehicle,
             });
         }
-        contacts = now;
+        contacts = now_keys;
         let outside = obb.corners().iter().any(|&p| !drivable.contains(p));
         if outside && !off_road {
             add(Infraction::CollisionLayout);
@@ -494,6 +544,7 @@ pub fn run_route(
                     && front >= p.pass.s_in
                     && gate.stop.is_some()
                     && !gate.signal
+                    && !gate.exit_full
                 {
                     add(Infraction::FailedToYield);
                 }
@@ -562,7 +613,12 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
     if args.quiet {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let results: anyhow::Result<Vec<RouteResult>> = (0..args.routes)
+    let indices: Vec<u64> = if args.only.is_empty() {
+        (0..args.routes).collect()
+    } else {
+        args.only.clone()
+    };
+    let results: anyhow::Result<Vec<RouteResult>> = indices
         .into_par_iter()
         .map(|i| {
             let mut ctx = match &weights {
@@ -601,6 +657,19 @@ pub fn to_json(args: &DriveArgs, rs: &[RouteResult]) -> anyhow::Result<serde_jso
                 .map(|p| p.get_name().to_string()),
         )?,
     );
+    // Per town type (the grid's junction count), as the issue asks.
+    let mut by_town = serde_json::Map::new();
+    let kinds: BTreeSet<usize> = rs.iter().map(|r| r.junctions).collect();
+    for k in kinds {
+        let sub: Vec<RouteResult> = rs.iter().filter(|r| r.junctions == k).cloned().collect();
+        let s = metrics::summarize(&sub);
+        by_town.insert(
+            format!("{k}_junctions"),
+            serde_json::json!({"routes": s.routes, "ds": s.ds, "sr": s.sr, "rc": s.rc,
+                "infractions": s.infractions, "ends": s.ends}),
+        );
+    }
+    o.insert("by_town".into(), by_town.into());
     o.insert("hz".into(), args.hz.into());
     o.insert("seed".into(), args.seed.into());
     o.insert(
