@@ -2,7 +2,9 @@
 //! DSP extension (SMLAD, SXTB16, ...): every `thumbv7em` target (ARMv7E-M,
 //! Cortex-M4 / M7: the extension is part of the architecture), or an Arm
 //! target built with the `dsp` target feature (e.g. a Cortex-M33,
-//! `thumbv8m.main-none-eabihf` with `-C target-feature=+dsp`).
+//! `thumbv8m.main-none-eabihf` with `-C target-feature=+dsp`) or for a CPU
+//! whose LLVM model has it (`-C target-cpu=cortex-m33`, `cortex-m35p`,
+//! `cortex-m55`, `cortex-m85`: LLVM then emits DSP instructions anyway).
 //!
 //! Why not `cfg(target_feature = "dsp")`: Arm's target features are
 //! unstable, and a stable rustc sets no `target_feature` cfg for them (not
@@ -21,7 +23,10 @@ fn main() {
     let feature = var("CARGO_CFG_TARGET_FEATURE")
         .split(',')
         .any(|f| f == "dsp")
-        || flags.contains("+dsp");
+        || flags.contains("+dsp")
+        || ["cortex-m33", "cortex-m35p", "cortex-m55", "cortex-m85"]
+            .iter()
+            .any(|cpu| flags.contains(&format!("target-cpu={cpu}")));
     if (var("TARGET").starts_with("thumbv7em") || feature) && !flags.contains("-dsp") {
         println!("cargo:rustc-cfg=diffrefiner_arm_dsp");
     }

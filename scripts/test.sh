@@ -153,6 +153,12 @@ firmware() {
   # The firmware's hashes equal the host's, bit for bit.
   DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m7.txt" \
     cargo test -q -p diffrefiner --test firmware_hash -- --include-ignored
+  # The same firmware on a Cortex-M33 (thumbv8m.main, DSP kernels) under
+  # mps2-an505: the same hashes.
+  bash scripts/qemu-cortex-m.sh --cpu cortex-m33 > target/firmware-cortex-m33.txt
+  cat target/firmware-cortex-m33.txt
+  DIFFREFINER_FIRMWARE_OUT="$PWD/target/firmware-cortex-m33.txt" \
+    cargo test -q -p diffrefiner --test firmware_hash -- --include-ignored
   # Panic sites kept in the image: none allowed on the plan path
   # (docs/ROBUSTNESS.md).
   bash scripts/panic-sites.sh --no-build --max-plan 0
@@ -243,7 +249,7 @@ step "workspace tests" cargo test --workspace
 step "int8 hashes at every instruction-set level this host runs; DIFFREFINER_ISA honoured" isa_levels
 step "ffi: CMake example (test-profile staticlib + C99 control loop)" env PROFILE=test scripts/test-cmake.sh
 step "ffi: C misuse program under valgrind, documented stack needs (release staticlib)" scripts/test-ffi-misuse.sh
-step "firmware: Cortex-M7 under QEMU mps2-an500, hashes = host, panic sites" firmware
+step "firmware: Cortex-M7 under QEMU mps2-an500 and Cortex-M33 under mps2-an505, hashes = host, panic sites" firmware
 
 echo "== waiting for lane B (aarch64, Miri, fuzz)"
 t=$SECONDS

@@ -101,7 +101,7 @@ fn firmware_line_format_is_parsed_strictly() {
 #[ignore = "needs the firmware's output: DIFFREFINER_FIRMWARE_OUT=FILE (scripts/test.sh)"]
 fn firmware_hashes_match_host() {
     let path = std::env::var("DIFFREFINER_FIRMWARE_OUT")
-        .expect("DIFFREFINER_FIRMWARE_OUT names the output of scripts/qemu-cortex-m7.sh");
+        .expect("DIFFREFINER_FIRMWARE_OUT names the output of scripts/qemu-cortex-m.sh");
     let text = std::fs::read_to_string(&path).unwrap();
     let lines: Vec<_> = text
         .lines()

@@ -1,6 +1,6 @@
 //! Instruction counting with SysTick. Under `qemu -icount shift=0` every
 //! guest instruction advances virtual time by exactly 1 ns, and SysTick
-//! clocked from the core (`mps2` SYSCLK = 25 MHz) ticks every 40 ns, i.e.
+//! clocked from the core (`mps2-an500` SYSCLK = 25 MHz) ticks every 40 ns, i.e.
 //! once per [`INSTRUCTIONS_PER_TICK`] instructions. [`calibrate`] checks that
 //! factor on every boot with a loop of known length.
 //!
@@ -14,7 +14,12 @@ use cortex_m::peripheral::{SCB, SYST};
 use cortex_m_rt::exception;
 
 /// Instructions per SysTick tick under `-icount shift=0` on `mps2-an500`.
+#[cfg(not(an505))]
 pub const INSTRUCTIONS_PER_TICK: u64 = 40;
+/// On `mps2-an505` (Cortex-M33) the core clock is QEMU's 20 MHz for that
+/// board: a tick every 50 ns.
+#[cfg(an505)]
+pub const INSTRUCTIONS_PER_TICK: u64 = 50;
 
 /// Full 24-bit reload: the fewest interrupts.
 pub const RELOAD_MAX: u32 = 0x00ff_ffff;

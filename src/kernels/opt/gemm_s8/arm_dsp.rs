@@ -186,6 +186,7 @@ unsafe extern "C" fn dot_quads(
     // r4..r7 = the columns, r8..r11 = the sums, r12 / lr = a column's two
     // words (r12 first the count mod 4); `acc` waits on the stack.
     naked_asm!(
+        ".arch armv7e-m",
         "push {{r4, r5, r6, r7, r8, r9, r10, r11, lr}}",
         "push {{r3}}",
         "ldm r2, {{r4, r5, r6, r7}}",
