@@ -398,7 +398,12 @@ fn scene_files_and_plan_files_score_as_the_split() {
     // Every variant (int8 included), overall and per stratum.
     assert_eq!(split, files);
     let variants = split["variants"].as_object().unwrap();
-    assert_eq!(variants.len(), 7, "{variants:?}");
+    // proposal, refined_{1,2,5}, int8_refined_1, and the two through the
+    // runtime safety filter (refined_1_safe, int8_refined_1_safe).
+    assert_eq!(variants.len(), 7 + 2, "{variants:?}");
+    for v in ["refined_1_safe", "int8_refined_1_safe"] {
+        assert_eq!(variants[v]["scenes"], count, "{v}");
+    }
     assert_eq!(variants["refined_1"]["scenes"], count);
     assert!(!split["strata"].as_object().unwrap().is_empty());
     let (ls, lf, lp) = (
