@@ -300,6 +300,30 @@ fn signal_input(town: &Town, mover: &Mover, t: f32) -> Signal {
     Signal::default()
 }
 
+/// The objects in contact with the ego, keyed by who they are: a contact is
+/// one collision however many ticks it lasts (CARLA counts a collision
+/// event, not its duration); touching the same object again after a tick
+/// apart is a new one.
+#[derive(Default)]
+struct Contacts(BTreeSet<(u8, u64)>);
+
+impl Contacts {
+    /// This tick's contacts (`(key, item)`); returns the items whose key was
+    /// not in contact on the previous tick.
+    fn update<T>(&mut self, now: impl Iterator<Item = ((u8, u64), T)>) -> Vec<T> {
+        let mut keys = BTreeSet::new();
+        let mut fresh = vec![];
+        for (k, item) in now {
+            if !self.0.contains(&k) && keys.insert(k) {
+                fresh.push(item);
+            }
+            keys.insert(k);
+        }
+        self.0 = keys;
+        fresh
+    }
+}
+
 /// Drives route `index` of run seed `seed` with `kind`.
 pub fn run_route(
     seed: u64,
@@ -354,7 +378,7 @@ pub fn run_route(
     let mut s_ref = START_S;
     let mut last_progress_t = 0.0f32;
     let mut s_progress = START_S;
-    let mut contacts: BTreeSet<(u8, u64)> = BTreeSet::new();
+    let mut contacts = Contacts::default();
     let mut off_road = false;
     let mut still_in_box = 0.0f32;
     let mut box_flagged = false;
@@ -451,6 +475,13 @@ pub fn run_route(
                     }
                 }
             };
+            if std::env::var_os("DRIVE_TRACE_PLAN").is_some() {
+                let q = &plan.poses;
+                eprintln!(
+                    "PLAN route {index} t {t:.1} s {s:.1} lat {lat_err:.2} v {:.1} cmd {:?} sig {:?} p2 ({:.1},{:.1}) p4 ({:.1},{:.1}) p8 ({:.1},{:.1})",
+                    ego.v, command, status.signal.state, q[1].x, q[1].y, q[3].x, q[3].y, q[7].x, q[7].y
+                );
+            }
             plan_secs += started.elapsed().as_secs_f64();
             plans += 1;
             tracker.set_plan(&plan, &ego);
@@ -491,13 +522,13 @@ pub fn run_route(
             }
             n => (n, k.1 as u64),
         };
-        let now_keys: BTreeSet<(u8, u64)> = now.iter().map(key).collect();
         for (i, o) in trf.still.iter().enumerate() {
             if hit(o) {
                 now.insert((2, i));
             }
         }
-        for k in now.iter().filter(|k| !contacts.contains(&key(k))) {
+        let fresh = contacts.update(now.iter().map(|k| (key(k), *k)));
+        for k in &fresh {
             if trace_on {
                 let (o, what) = match k.0 {
                     0 => (traffic::car_box(&trf.cars[k.1]), "car"),
@@ -520,7 +551,6 @@ pub fn run_route(
                 _ => Infraction::CollisionVehicle,
             });
         }
-        contacts = now_keys;
         let outside = obb.corners().iter().any(|&p| !drivable.contains(p));
         if outside && !off_road {
             add(Infraction::CollisionLayout);

@@ -366,3 +366,25 @@ fn a_minor_arm_gets_across_a_steady_major_stream() {
     eprintln!("across after {:.1} s", across as f32 * 0.1);
     assert!(across < 600, "{across}");
 }
+
+/// A contact is one collision however long it lasts, for every kind of
+/// object (a parked car the ego scrapes along for a second was once counted
+/// on each of its ten ticks); a new contact, or the same object touched
+/// again after a tick apart, counts again.
+#[test]
+fn a_lasting_contact_counts_once() {
+    let mut c = Contacts::default();
+    let parked = (2u8, 5u64);
+    let car = (0u8, 5u64);
+    let ped = (1u8, 7u64 << 32 | 3);
+    let tick = |c: &mut Contacts, now: &[(u8, u64)]| c.update(now.iter().map(|&k| (k, k)));
+    assert_eq!(tick(&mut c, &[parked]), vec![parked]);
+    for _ in 0..10 {
+        assert_eq!(tick(&mut c, &[parked]), vec![]);
+    }
+    // Same index, another kind: another object.
+    assert_eq!(tick(&mut c, &[parked, car]), vec![car]);
+    assert_eq!(tick(&mut c, &[car, ped, ped]), vec![ped]);
+    assert_eq!(tick(&mut c, &[]), vec![]);
+    assert_eq!(tick(&mut c, &[parked, car]), vec![parked, car]);
+}
