@@ -1,4 +1,5 @@
-//! Sets `cfg(diffrefiner_arm_dsp)` when the target is an Arm core with the
+//! Sets `cfg(diffrefiner_neon)` on aarch64 with NEON, and
+//! `cfg(diffrefiner_arm_dsp)` when the target is an Arm core with the
 //! DSP extension (SMLAD, SXTB16, ...): every `thumbv7em` target (ARMv7E-M,
 //! Cortex-M4 / M7: the extension is part of the architecture), or an Arm
 //! target built with the `dsp` target feature (e.g. a Cortex-M33,
@@ -14,8 +15,20 @@ use std::env;
 
 fn main() {
     println!("cargo:rustc-check-cfg=cfg(diffrefiner_arm_dsp)");
+    println!("cargo:rustc-check-cfg=cfg(diffrefiner_neon)");
     println!("cargo:rerun-if-changed=build.rs");
     let var = |k: &str| env::var(k).unwrap_or_default();
+    // aarch64 with Advanced SIMD (every aarch64 target but the -softfloat
+    // ones): the NEON level. Its feature is stable, so the cfg is exact; a
+    // cfg of our own keeps `target_feature` out of the kernels' dispatch
+    // files (scripts/check-kernel-rule.sh).
+    if var("CARGO_CFG_TARGET_ARCH") == "aarch64"
+        && var("CARGO_CFG_TARGET_FEATURE")
+            .split(',')
+            .any(|f| f == "neon")
+    {
+        println!("cargo:rustc-cfg=diffrefiner_neon");
+    }
     if var("CARGO_CFG_TARGET_ARCH") != "arm" {
         return;
     }

@@ -167,8 +167,10 @@ firmware() {
 aarch64() {
   # Every core test, in lane B's own target directory, but two of
   # tests/int8.rs that repeat, under emulation, what is already shown here:
-  # aarch64 has one instruction-set level (portable), whose hash
-  # int8_output_hashes_are_pinned checks; and the f32/f16/int8 agreement is a
+  # aarch64's levels (neon, portable) are each checked against the textbook
+  # product by the kernels' unit tests, and the build's best (neon) end to
+  # end by int8_output_hashes_are_pinned and the firmware hashes below
+  # (scripts/aarch64-instructions.sh prints both levels' hashes); and the f32/f16/int8 agreement is a
   # property of the weights, computed on x86-64 (lane A) from outputs whose
   # bits aarch64 is shown to share (int8 pinned hashes, f32 reference test).
   # With them the int8 test binary took 520 s under qemu-aarch64 (the

@@ -1,7 +1,7 @@
 //! Which SIMD instruction set the optimised int8 kernels may use, chosen at
 //! run time on x86_64; on an Arm core with the DSP extension (Cortex-M4 /
 //! M7 / M33 with DSP: `cfg(diffrefiner_arm_dsp)`, set by `build.rs`) the
-//! build's level is [`Isa::Dsp`].
+//! build's level is [`Isa::Dsp`], on aarch64 with NEON [`Isa::Neon`].
 //!
 //! Why at run time: the default x86_64 build may only assume SSE2, while
 //! every machine we plan on has AVX2, and a library cannot ask its users to
@@ -15,7 +15,8 @@
 //! benchmarked on any host: no_std callers call it directly; the std tools
 //! (tests, benches, `diffrefiner-train bench-peer`, the example) read the
 //! environment variable `DIFFREFINER_ISA` = `vnni` | `avx2` | `sse2` |
-//! `portable` (`dsp` | `portable` on Arm with DSP) through
+//! `portable` (`dsp` | `portable` on Arm with DSP, `neon` | `portable` on
+//! aarch64) through
 //! [`cap_from_env_value`]. On the firmware, `set_cap(Some(Isa::Portable))`
 //! runs the portable kernels for comparison.
 
@@ -28,6 +29,10 @@ pub enum Isa {
     /// int16, `sxtb16`. A build-time level: on every `thumbv7em` target
     /// and Arm targets built with the `dsp` feature (`build.rs`).
     Dsp,
+    /// aarch64 Advanced SIMD (NEON): `smlal` / `smlal2` on 8 int16 lanes.
+    /// A build-time level: every aarch64 target with `neon` (all but the
+    /// `-softfloat` ones).
+    Neon,
     /// x86_64 baseline: `pmaddwd` on 8 int16 lanes.
     Sse2,
     /// AVX2: `vpmaddwd` on 16 int16 lanes.
@@ -47,7 +52,10 @@ impl Isa {
     #[cfg(diffrefiner_arm_dsp)]
     pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Dsp];
     /// Every level this build has kernels for, lowest first.
-    #[cfg(not(any(target_arch = "x86_64", diffrefiner_arm_dsp)))]
+    #[cfg(diffrefiner_neon)]
+    pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Neon];
+    /// Every level this build has kernels for, lowest first.
+    #[cfg(not(any(target_arch = "x86_64", diffrefiner_arm_dsp, diffrefiner_neon)))]
     pub const ALL: &'static [Isa] = &[Isa::Portable];
 
     /// Every level this machine can run, lowest first (tests run each),
@@ -68,6 +76,7 @@ impl Isa {
         match self {
             Isa::Portable => "portable",
             Isa::Dsp => "dsp",
+            Isa::Neon => "neon",
             Isa::Sse2 => "sse2",
             Isa::Avx2 => "avx2",
             Isa::AvxVnni => "vnni",
@@ -214,7 +223,7 @@ mod imp {
     fn code(i: Isa) -> u8 {
         match i {
             // Not a level of x86_64 builds (never probed).
-            Isa::Portable | Isa::Dsp => 1,
+            Isa::Portable | Isa::Dsp | Isa::Neon => 1,
             Isa::Sse2 => 2,
             Isa::Avx2 => 3,
             Isa::AvxVnni => 4,
@@ -281,7 +290,18 @@ mod imp {
     }
 }
 
-#[cfg(not(any(target_arch = "x86_64", diffrefiner_arm_dsp)))]
+/// aarch64 with NEON: a build-time level (the baseline of these targets).
+#[cfg(diffrefiner_neon)]
+mod imp {
+    use super::Isa;
+
+    #[inline]
+    pub(super) fn detected() -> Isa {
+        Isa::Neon
+    }
+}
+
+#[cfg(not(any(target_arch = "x86_64", diffrefiner_arm_dsp, diffrefiner_neon)))]
 mod imp {
     use super::Isa;
 

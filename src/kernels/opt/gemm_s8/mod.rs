@@ -45,6 +45,9 @@ mod x86;
 #[cfg(diffrefiner_arm_dsp)]
 mod arm_dsp;
 
+#[cfg(diffrefiner_neon)]
+mod neon;
+
 /// Columns per block.
 pub const COLS: usize = 4;
 
@@ -456,6 +459,15 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
     let cols = scratch
         .get_mut(..COLS * len)
         .ok_or(KernelError::ScratchLen)?;
+    #[cfg(diffrefiner_neon)]
+    if isa == Isa::Neon {
+        // SAFETY: the build has `neon` (the cfg above).
+        #[allow(unsafe_code)]
+        unsafe {
+            neon::gemm(w, n_out, lenn, n_cols, cols, fill, emit)
+        };
+        return Ok(());
+    }
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     match isa {
@@ -467,7 +479,7 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
         }
         Isa::Avx2 => return unsafe { x86::gemm_avx2(w, n_out, lenn, n_cols, cols, fill, emit) },
         Isa::Sse2 => return unsafe { x86::gemm_sse2(w, n_out, lenn, n_cols, cols, fill, emit) },
-        Isa::Portable | Isa::Dsp => {}
+        Isa::Portable | Isa::Dsp | Isa::Neon => {}
     }
     let _ = isa;
     let src = Wide {
