@@ -388,3 +388,32 @@ fn a_lasting_contact_counts_once() {
     assert_eq!(tick(&mut c, &[]), vec![]);
     assert_eq!(tick(&mut c, &[parked, car]), vec![parked, car]);
 }
+
+/// The command follows the trainer's scenes: Straight while the next
+/// junction's box is beyond the horizon, its turn from there until the ego
+/// is past the box's exit (not only 2 m into it), then the next one's.
+#[test]
+fn the_command_is_the_junction_ahead_within_the_horizon_and_through_its_box() {
+    use diffrefiner::Command;
+    let h = super::town::COMMAND_HORIZON_M;
+    let route = super::town::Route {
+        lanes: vec![],
+        line: vec![],
+        length: 400.0,
+        turns: vec![
+            (100.0, 120.0, Command::Left),
+            (200.0, 215.0, Command::Right),
+        ],
+    };
+    assert_eq!(route.command(0.0), Command::Straight);
+    assert_eq!(route.command(100.0 - h - 0.5), Command::Straight);
+    assert_eq!(route.command(100.0 - h + 0.5), Command::Left);
+    // Inside the first box, past its first metres: still the left turn.
+    assert_eq!(route.command(110.0), Command::Left);
+    assert_eq!(route.command(119.5), Command::Left);
+    // Past it: the right turn is 80 m ahead, beyond the horizon.
+    assert_eq!(route.command(120.5), Command::Straight);
+    assert_eq!(route.command(200.0 - h + 0.5), Command::Right);
+    assert_eq!(route.command(214.0), Command::Right);
+    assert_eq!(route.command(300.0), Command::Straight);
+}

@@ -80,19 +80,31 @@ pub struct Route {
     pub lanes: Vec<u32>,
     pub line: Vec<P2>,
     pub length: f32,
-    pub turns: Vec<(f32, Command)>,
+    /// The connectors the route takes through junction boxes: (arc length
+    /// of the box entry, of the exit, the turn).
+    pub turns: Vec<(f32, f32, Command)>,
 }
 
 impl Route {
-    /// The command at arc length `s`: the turn of the next connector the
-    /// route takes (Straight past the last one).
+    /// The command at arc length `s` (the ego's box centre), as the
+    /// trainer's scenes give it: the turn of the junction ahead once its
+    /// box is within [`COMMAND_HORIZON_M`] (the scenes' junctions lie
+    /// 7.7–70 m ahead of the ego, `world::sample_world`'s `box_dist`), kept
+    /// through the box until the ego is past its exit; Straight otherwise
+    /// (the scenes without a junction).
     pub fn command(&self, s: f32) -> Command {
         self.turns
             .iter()
-            .find(|(s_c, _)| *s_c + 2.0 > s)
-            .map_or(Command::Straight, |t| t.1)
+            .find(|t| t.1 > s)
+            .filter(|t| t.0 - s <= COMMAND_HORIZON_M)
+            .map_or(Command::Straight, |t| t.2)
     }
 }
+
+/// How far ahead a junction's turn becomes the command (metres from the
+/// ego's centre to the box entry): the farthest box of the trainer's
+/// scenes.
+pub const COMMAND_HORIZON_M: f32 = 70.0;
 
 /// Seed of route `index` of run seed `seed`: every route is independent.
 pub fn route_seed(seed: u64, index: u64) -> u64 {
@@ -242,7 +254,8 @@ pub fn route(town: &Town, rng: &mut ChaCha8Rng) -> Option<Route> {
     for &l in &lanes {
         let info = w.info[l as usize];
         if w.lane(l).in_intersection && s < target {
-            turns.push((s, info.turn.unwrap_or(Command::Straight)));
+            let len = roads::lane_length(w, l);
+            turns.push((s, s + len, info.turn.unwrap_or(Command::Straight)));
         }
         s += roads::lane_length(w, l);
     }
