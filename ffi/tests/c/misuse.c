@@ -159,7 +159,8 @@ static void misuse(const char *dir) {
     const uint8_t *raster = NULL;
     size_t rlen = 0;
     dr_ego_status ego, bad_ego;
-    dr_plan_options opts = {2}, bad_opts = {0};
+    dr_plan_options opts = {2, DR_SAFETY_FILTER_OFF}, bad_opts = {0, DR_SAFETY_FILTER_OFF};
+    dr_plan_options bad_filter = {1, 2}, filtered = {1, DR_SAFETY_FILTER_ON};
     dr_plan_output out, ref, got;
     dr_context *ctx = NULL, *c2 = NULL;
     uint64_t store[sizeof(dr_plan_output) / 8 + 2];
@@ -274,6 +275,10 @@ static void misuse(const char *dir) {
         CHECK_EQ(dr_plan(ctx, raster, rlen, &e, NULL, &out), DR_OK);
     }
     CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &bad_opts, &out), DR_ERR_STEPS);
+    /* The safety filter option: neither off nor on is refused; on, a plan. */
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &bad_filter, &out), DR_ERR_SAFETY_FILTER);
+    CHECK_EQ(dr_refine(ctx, &bad_filter, &out), DR_ERR_SAFETY_FILTER);
+    CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, &filtered, &out), DR_OK);
     CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, (const dr_plan_options *)((uint8_t *)store + 1), &out),
              DR_ERR_MISALIGNED);
     CHECK_EQ(dr_plan(ctx, raster, rlen, &ego, NULL, NULL), DR_ERR_NULL_POINTER);
@@ -408,7 +413,7 @@ struct job {
 
 static void *run_job(void *p) {
     struct job *j = p;
-    dr_plan_options opts = {5};
+    dr_plan_options opts = {5, DR_SAFETY_FILTER_OFF};
     dr_plan_output out;
     size_t n;
     const uint8_t *r;
