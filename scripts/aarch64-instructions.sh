@@ -6,8 +6,9 @@
 # difference over N is the mean per plan (loading, start-up and exit
 # cancel out). Deterministic: the same binary gives the same counts.
 # Prints `isa=<level> plans=<N> instructions_per_plan=<n>` per level
-# (`DIFFREFINER_ISA`: `neon`, the build's best, then `portable`) and the
-# hashes the plans gave (which must equal the firmware's).
+# (`DIFFREFINER_ISA`: `sdot`, the best of QEMU's default CPU, `neon`, then
+# `portable`) and the hashes the plans gave (which must equal the
+# firmware's).
 # Usage: bash scripts/aarch64-instructions.sh [N]   (default 10: each of
 # the 5 scenes twice)
 set -euo pipefail
@@ -27,7 +28,7 @@ count() {
     -D "$out.log" "$BIN" --plans "$2" > "$out"
   sed -n 's/^instructions=//p' "$out.log"
 }
-for isa in neon portable; do
+for isa in sdot neon portable; do
   base="$(count "$isa" 0)"
   total="$(count "$isa" "$N")"
   echo "isa=$isa plans=$N instructions_per_plan=$(( (total - base) / N ))"

@@ -167,10 +167,11 @@ firmware() {
 aarch64() {
   # Every core test, in lane B's own target directory, but two of
   # tests/int8.rs that repeat, under emulation, what is already shown here:
-  # aarch64's levels (neon, portable) are each checked against the textbook
-  # product by the kernels' unit tests, and the build's best (neon) end to
+  # aarch64's levels (sdot, neon, portable) are each checked against the
+  # textbook product by the kernels' unit tests, and the CPU's best end to
   # end by int8_output_hashes_are_pinned and the firmware hashes below
-  # (scripts/aarch64-instructions.sh prints both levels' hashes); and the f32/f16/int8 agreement is a
+  # (scripts/aarch64-instructions.sh prints every level's hashes); and the
+  # f32/f16/int8 agreement is a
   # property of the weights, computed on x86-64 (lane A) from outputs whose
   # bits aarch64 is shown to share (int8 pinned hashes, f32 reference test).
   # With them the int8 test binary took 520 s under qemu-aarch64 (the
@@ -179,6 +180,12 @@ aarch64() {
   CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh -- \
     --skip pinned_hashes_hold_at_every_isa_level \
     --skip int8_and_f16_agree_with_f32_on_the_reference_scenes
+  # QEMU's default CPU has the dot product extension (the `sdot` level);
+  # as a Cortex-A53 (none) the core must choose `neon` and give the same
+  # products: the kernels' tests and the detection test again there.
+  CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L /usr/aarch64-linux-gnu -cpu cortex-a53" \
+    CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh --lib --test isa -- kernels::opt \
+    detection_agrees_with_std
 }
 
 aarch64_firmware_hashes() {

@@ -1,4 +1,5 @@
-//! The core's hand-written cpuid rule (`kernels::opt::isa`, no_std) agrees
+//! The core's hand-written detection (`kernels::opt::isa`, no_std: cpuid,
+//! ID_AA64ISAR0_EL1) agrees
 //! with std's feature detection on this machine.
 
 #[cfg(all(target_arch = "x86_64", not(miri)))]
@@ -13,4 +14,20 @@ fn detection_agrees_with_std() {
         Isa::Avx2
     };
     assert_eq!(machine(), want);
+}
+
+/// On aarch64 the core reads `ID_AA64ISAR0_EL1` itself; std asks the OS
+/// (HWCAP). scripts/test.sh runs this under QEMU's default CPU (dot
+/// product: `sdot`) and as a Cortex-A53 (none: `neon`).
+#[cfg(all(target_arch = "aarch64", not(miri)))]
+#[test]
+fn detection_agrees_with_std() {
+    use diffrefiner::kernels::opt::isa::{machine, Isa};
+    let want = if std::arch::is_aarch64_feature_detected!("dotprod") {
+        Isa::Sdot
+    } else {
+        Isa::Neon
+    };
+    assert_eq!(machine(), want);
+    eprintln!("instruction set of this CPU: {want}");
 }

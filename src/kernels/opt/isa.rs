@@ -15,7 +15,7 @@
 //! benchmarked on any host: no_std callers call it directly; the std tools
 //! (tests, benches, `diffrefiner-train bench-peer`, the example) read the
 //! environment variable `DIFFREFINER_ISA` = `vnni` | `avx2` | `sse2` |
-//! `portable` (`dsp` | `portable` on Arm with DSP, `neon` | `portable` on
+//! `portable` (`dsp` | `portable` on Arm with DSP, `sdot` | `neon` | `portable` on
 //! aarch64) through
 //! [`cap_from_env_value`]. On the firmware, `set_cap(Some(Isa::Portable))`
 //! runs the portable kernels for comparison.
@@ -33,6 +33,10 @@ pub enum Isa {
     /// A build-time level: every aarch64 target with `neon` (all but the
     /// `-softfloat` ones).
     Neon,
+    /// aarch64 NEON with the dot product extension (Armv8.2-A DotProd,
+    /// optional there, mandatory from Armv8.4-A): `sdot` on 16 int8 pairs.
+    /// Chosen at run time from `ID_AA64ISAR0_EL1`.
+    Sdot,
     /// x86_64 baseline: `pmaddwd` on 8 int16 lanes.
     Sse2,
     /// AVX2: `vpmaddwd` on 16 int16 lanes.
@@ -53,7 +57,7 @@ impl Isa {
     pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Dsp];
     /// Every level this build has kernels for, lowest first.
     #[cfg(diffrefiner_neon)]
-    pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Neon];
+    pub const ALL: &'static [Isa] = &[Isa::Portable, Isa::Neon, Isa::Sdot];
     /// Every level this build has kernels for, lowest first.
     #[cfg(not(any(target_arch = "x86_64", diffrefiner_arm_dsp, diffrefiner_neon)))]
     pub const ALL: &'static [Isa] = &[Isa::Portable];
@@ -77,6 +81,7 @@ impl Isa {
             Isa::Portable => "portable",
             Isa::Dsp => "dsp",
             Isa::Neon => "neon",
+            Isa::Sdot => "sdot",
             Isa::Sse2 => "sse2",
             Isa::Avx2 => "avx2",
             Isa::AvxVnni => "vnni",
@@ -223,7 +228,7 @@ mod imp {
     fn code(i: Isa) -> u8 {
         match i {
             // Not a level of x86_64 builds (never probed).
-            Isa::Portable | Isa::Dsp | Isa::Neon => 1,
+            Isa::Portable | Isa::Dsp | Isa::Neon | Isa::Sdot => 1,
             Isa::Sse2 => 2,
             Isa::Avx2 => 3,
             Isa::AvxVnni => 4,
@@ -290,14 +295,51 @@ mod imp {
     }
 }
 
-/// aarch64 with NEON: a build-time level (the baseline of these targets).
+/// aarch64 with NEON (the baseline of these targets), and `sdot` where
+/// `ID_AA64ISAR0_EL1.DP` says the CPU has it: read once and cached. Linux
+/// (since 4.11) emulates the register read for user space, QEMU's user
+/// mode does too; bare-metal code at EL1 or above reads it directly. A
+/// bare-metal planner at EL0 without such emulation would trap on the
+/// read: it must run at EL1.
 #[cfg(diffrefiner_neon)]
 mod imp {
     use super::Isa;
+    use core::sync::atomic::{AtomicU8, Ordering};
+
+    /// 0: not yet detected; 1: NEON; 2: NEON + dot product.
+    static CACHE: AtomicU8 = AtomicU8::new(0);
 
     #[inline]
     pub(super) fn detected() -> Isa {
-        Isa::Neon
+        let mut c = CACHE.load(Ordering::Relaxed);
+        if c == 0 {
+            c = if probe() { 2 } else { 1 };
+            CACHE.store(c, Ordering::Relaxed);
+        }
+        if c == 2 {
+            Isa::Sdot
+        } else {
+            Isa::Neon
+        }
+    }
+
+    /// `ID_AA64ISAR0_EL1` bits 47:44 (DP) ≥ 1: `sdot` / `udot`.
+    #[cfg(not(miri))]
+    fn probe() -> bool {
+        let isar0: u64;
+        // SAFETY: reads a system register, no memory; readable at EL1 and,
+        // emulated by Linux and QEMU user mode, at EL0 (see above).
+        #[allow(unsafe_code)]
+        unsafe {
+            core::arch::asm!("mrs {0}, ID_AA64ISAR0_EL1", out(reg) isar0,
+                options(nomem, nostack, preserves_flags));
+        }
+        (isar0 >> 44) & 0xf >= 1
+    }
+
+    #[cfg(miri)]
+    fn probe() -> bool {
+        false
     }
 }
 

@@ -291,14 +291,14 @@ impl<F: Fill> Source for Wide<'_, F> {
 }
 
 /// The raw columns of a [`Fill`] ([`Fill::raw`]), `buf` its scratch.
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", diffrefiner_neon))]
 struct Raw<'s, F> {
     fill: F,
     len: NonZeroUsize,
     buf: &'s mut [i8],
 }
 
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", diffrefiner_neon))]
 impl<F: Fill> Source for Raw<'_, F> {
     type C = i8;
     #[inline(always)]
@@ -459,8 +459,22 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
     let cols = scratch
         .get_mut(..COLS * len)
         .ok_or(KernelError::ScratchLen)?;
+    // aarch64 with the dot product extension: `sdot` on the raw int8
+    // columns, where the fill has them (else the NEON level).
     #[cfg(diffrefiner_neon)]
-    if isa == Isa::Neon {
+    if isa == Isa::Sdot {
+        if let Some(zp) = fill.raw_zp().filter(|_| neon::sdot_fits(len, n_out)) {
+            // SAFETY: `isa` is at most `isa::machine()`, which read the
+            // dot product extension in ID_AA64ISAR0_EL1; NEON is the build's.
+            #[allow(unsafe_code)]
+            unsafe {
+                neon::gemm_sdot(w, n_out, lenn, n_cols, zp, fill, emit)
+            };
+            return Ok(());
+        }
+    }
+    #[cfg(diffrefiner_neon)]
+    if isa >= Isa::Neon {
         // SAFETY: the build has `neon` (the cfg above).
         #[allow(unsafe_code)]
         unsafe {
@@ -479,7 +493,7 @@ pub(crate) fn gemm_s8_blocks<const WIDE: bool, F: Fill>(
         }
         Isa::Avx2 => return unsafe { x86::gemm_avx2(w, n_out, lenn, n_cols, cols, fill, emit) },
         Isa::Sse2 => return unsafe { x86::gemm_sse2(w, n_out, lenn, n_cols, cols, fill, emit) },
-        Isa::Portable | Isa::Dsp | Isa::Neon => {}
+        Isa::Portable | Isa::Dsp | Isa::Neon | Isa::Sdot => {}
     }
     let _ = isa;
     let src = Wide {
