@@ -176,10 +176,16 @@ aarch64() {
   # bits aarch64 is shown to share (int8 pinned hashes, f32 reference test).
   # With them the int8 test binary took 520 s under qemu-aarch64 (the
   # fresh-clone run of b3f6cc9), most of lane B.
-  echo "aarch64: skipped (covered, see scripts/test.sh): pinned_hashes_hold_at_every_isa_level, int8_and_f16_agree_with_f32_on_the_reference_scenes"
+  # Third: tests/robustness.rs's hostile plan inputs (63 s alone under
+  # qemu-aarch64, ~100 s beside lane A): random rasters and extreme ego
+  # values through the validation and range guards, target-independent
+  # logic over the integer and IEEE arithmetic whose bits aarch64 is shown
+  # to share; the host runs it (lane A).
+  echo "aarch64: skipped (covered, see scripts/test.sh): pinned_hashes_hold_at_every_isa_level, int8_and_f16_agree_with_f32_on_the_reference_scenes, hostile_plan_inputs_give_a_plan_in_range_or_an_error"
   CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh -- \
     --skip pinned_hashes_hold_at_every_isa_level \
-    --skip int8_and_f16_agree_with_f32_on_the_reference_scenes
+    --skip int8_and_f16_agree_with_f32_on_the_reference_scenes \
+    --skip hostile_plan_inputs_give_a_plan_in_range_or_an_error
   # QEMU's default CPU has the dot product extension (the `sdot` level);
   # as a Cortex-A53 (none) the core must choose `neon` and give the same
   # products: the kernels' tests and the detection test again there.
