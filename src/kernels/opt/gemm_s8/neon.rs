@@ -91,14 +91,31 @@ unsafe fn dot(w: [&[i8]; R], c: [&[i16]; COLS]) -> [[i32; COLS]; R] {
         }
         i += LANES;
     }
+    // SAFETY: NEON, the caller's contract.
+    unsafe { finish(acc, w, c, main) }
+}
+
+/// The sums of a micro-kernel: each accumulator's lanes added (`addv`),
+/// plus the taps from `main` on (the rows' and columns' common length
+/// past the last whole vector step), in Rust.
+///
+/// # Safety
+/// The CPU has NEON.
+#[inline(always)]
+unsafe fn finish<T: Copy + Into<i32>>(
+    acc: [[int32x4_t; COLS]; R],
+    w: [&[i8]; R],
+    c: [&[T]; COLS],
+    main: usize,
+) -> [[i32; COLS]; R] {
     let mut out = [[0i32; COLS]; R];
     for ((o, a), w) in out.iter_mut().zip(acc).zip(w) {
         let tail_w = w.get(main..).unwrap_or(&[]);
         for ((o, a), c) in o.iter_mut().zip(a).zip(c) {
-            // SAFETY: NEON.
+            // SAFETY: NEON, the contract.
             let mut s = unsafe { vaddvq_s32(a) };
             for (&w, &c) in tail_w.iter().zip(c.get(main..).unwrap_or(&[])) {
-                s = s.wrapping_add(i32::from(w) * i32::from(c));
+                s = s.wrapping_add(i32::from(w) * c.into());
             }
             *o = s;
         }
@@ -219,19 +236,8 @@ unsafe fn dot_sdot(w: [&[i8]; R], c: [&[i8]; COLS]) -> [[i32; COLS]; R] {
         }
         i += SDOT_LANES;
     }
-    let mut out = [[0i32; COLS]; R];
-    for ((o, a), w) in out.iter_mut().zip(acc).zip(w) {
-        let tail_w = w.get(main..).unwrap_or(&[]);
-        for ((o, a), c) in o.iter_mut().zip(a).zip(c) {
-            // SAFETY: the contract.
-            let mut s = unsafe { vaddvq_s32(a) };
-            for (&w, &c) in tail_w.iter().zip(c.get(main..).unwrap_or(&[])) {
-                s = s.wrapping_add(i32::from(w) * i32::from(c));
-            }
-            *o = s;
-        }
-    }
-    out
+    // SAFETY: NEON, the caller's contract.
+    unsafe { finish(acc, w, c, main) }
 }
 
 /// `a + Σ` of each lane's 4 int8 products (`sdot v.4s, v.16b, v.16b`).
