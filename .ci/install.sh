@@ -2,6 +2,15 @@
 # Installs what a fresh machine lacks for the test suite. Idempotent.
 set -euo pipefail
 command -v rustup >/dev/null || { echo "rustup is required" >&2; exit 1; }
+# cargo-fuzz (issue 7: the fuzz targets' build and short runs) compiles from
+# source: started first, beside the downloads below (network-bound), and
+# as a debug build (a thin command-line driver; a third of the release
+# build's CPU time).
+fuzz_pid=""
+if ! command -v cargo-fuzz >/dev/null; then
+  cargo install -q cargo-fuzz --version 0.13.2 --locked --debug &
+  fuzz_pid=$!
+fi
 rustup toolchain list | grep -q '^nightly' || rustup toolchain install nightly --profile minimal
 rustup target add thumbv7em-none-eabihf
 rustup +nightly component add rust-src
@@ -24,10 +33,8 @@ if [ "${#need[@]}" -gt 0 ]; then
   "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${need[@]}"
 fi
 
-# Robustness (issue 7): Miri runs a subset of the core's unit tests; cargo-fuzz
-# builds and briefly runs the fuzz targets (both on nightly).
+# Robustness (issue 7): Miri runs a subset of the core's unit tests (nightly).
 rustup +nightly component add miri
-command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --version 0.13.2 --locked
 
 # --- ffi (C/C++ examples, CMake example): compilers and cmake ---
 if ! command -v cmake >/dev/null || ! command -v gcc >/dev/null || ! command -v g++ >/dev/null; then
@@ -37,3 +44,6 @@ if ! command -v cmake >/dev/null || ! command -v gcc >/dev/null || ! command -v 
   "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends cmake gcc g++
 fi
 # --- end ffi ---
+
+# cargo-fuzz (started at the top).
+[ -z "$fuzz_pid" ] || wait "$fuzz_pid"

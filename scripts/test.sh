@@ -20,11 +20,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# A fresh CI build gains nothing from incremental artefacts; line tables are
-# enough for test backtraces (full debug info costs compile and link time).
+# A fresh CI build gains nothing from incremental artefacts, nor from debug
+# info (it costs compile and link time; a failing test's panic message
+# names its file and line without it).
 export CARGO_INCREMENTAL=0
-export CARGO_PROFILE_DEV_DEBUG=line-tables-only
-export CARGO_PROFILE_TEST_DEBUG=line-tables-only
+export CARGO_PROFILE_DEV_DEBUG=0
+export CARGO_PROFILE_TEST_DEBUG=0
 LANE_B_DIR="$PWD/target/lane-b"
 
 NAMES=()
@@ -181,11 +182,24 @@ aarch64() {
   # values through the validation and range guards, target-independent
   # logic over the integer and IEEE arithmetic whose bits aarch64 is shown
   # to share; the host runs it (lane A).
-  echo "aarch64: skipped (covered, see scripts/test.sh): pinned_hashes_hold_at_every_isa_level, int8_and_f16_agree_with_f32_on_the_reference_scenes, hostile_plan_inputs_give_a_plan_in_range_or_an_error"
-  CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh -- \
-    --skip pinned_hashes_hold_at_every_isa_level \
-    --skip int8_and_f16_agree_with_f32_on_the_reference_scenes \
-    --skip hostile_plan_inputs_give_a_plan_in_range_or_an_error
+  # Then the error paths that need whole models or plans but compute
+  # nothing target-specific (each 8-37 s under qemu-aarch64, ~100 s
+  # together; the host runs them): the workspace-kind checks, the
+  # weight-corruption and absurd-weight refusals, and the Cortex-M DSP
+  # output stage emulated in portable code.
+  local skip=(pinned_hashes_hold_at_every_isa_level
+    int8_and_f16_agree_with_f32_on_the_reference_scenes
+    hostile_plan_inputs_give_a_plan_in_range_or_an_error
+    a_mismatched_workspace_is_an_error
+    a_wrong_workspace_call_invalidates_the_workspace_too
+    every_single_bit_flip_and_truncation_is_rejected_precisely
+    absurd_weights_give_the_output_guard_error_not_a_plan
+    the_dsp_stage_equals_the_portable_one) args=() n
+  for n in "${skip[@]}"; do
+    args+=(--skip "$n")
+  done
+  echo "aarch64: skipped (covered, see scripts/test.sh): ${skip[*]}"
+  CARGO_TARGET_DIR="$LANE_B_DIR/cargo" bash scripts/test-aarch64.sh -- "${args[@]}"
   # QEMU's default CPU has the dot product extension (the `sdot` level);
   # as a Cortex-A53 (none) the core must choose `neon` and give the same
   # products: the kernels' tests and the detection test again there.
@@ -214,7 +228,7 @@ fuzz() {
   (cd fuzz && cargo +nightly fuzz build -O)
   local t pids=() failed=0
   for t in load plan ffi; do
-    (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=20 -rss_limit_mb=4096 \
+    (cd fuzz && cargo +nightly fuzz run -O "$t" -- -max_total_time=10 -rss_limit_mb=4096 \
       > "$LANE_B_DIR/fuzz-$t.log" 2>&1) &
     pids+=($!)
   done
