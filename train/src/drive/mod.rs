@@ -1,7 +1,8 @@
 //! `drive`: closed-loop driving of routes through generated towns with
 //! reactive traffic, Bench2Drive-style metrics (docs/CLOSED_LOOP.md).
 
-pub mod ego;
+/// The ego vehicle and its LQR tracker: the scorer's (open loop tracks plans alike).
+pub use crate::scorer::ego;
 pub mod metrics;
 pub mod planner;
 pub mod town;

@@ -3,6 +3,7 @@
 //! NC, DAC, DDC, TLC, EP, TTC, LK, HC, EC and EPDMS ([`metrics`]).
 
 pub mod cli;
+pub mod ego;
 pub mod metrics;
 pub mod plan_file;
 pub mod planners;

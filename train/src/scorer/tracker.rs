@@ -1,14 +1,15 @@
 //! Plan tracking: turns the 8 planned poses into the 41 simulated ego states
-//! the metrics look at, like NAVSIM's LQR tracker on a kinematic bicycle.
+//! the metrics look at, with the ego of the closed loop ([`super::ego`]):
+//! a kinematic bicycle with acceleration, jerk, steering-angle and
+//! steering-rate limits, driven by the LQR tracker NAVSIM uses, so open and
+//! closed loop track plans alike.
 //!
-//! The plan (with the current ego state prepended) is linearly interpolated to
-//! 10 Hz; a lateral controller (curvature feed-forward plus error feedback
-//! on the reference path) and a longitudinal controller (time-indexed arc
-//! length and speed feedback) drive a kinematic bicycle whose acceleration and
-//! steering follow their commands through NAVSIM's first-order lags.
-//! Velocities implied by the plan are only used as the reference; what the
-//! metrics see is what the bicycle actually did.
+//! The reference (this module): the plan's knots with the current ego state
+//! prepended, their Menger curvatures, and a time-indexed arc length and
+//! speed through every knot. Velocities implied by the plan are only used as
+//! the reference; what the metrics see is what the bicycle actually did.
 
+use super::ego::{self, Bicycle, Tracker};
 use crate::fmath::DetMath;
 use crate::geom::{self, P2};
 use crate::world::Scene;
@@ -17,20 +18,10 @@ use diffrefiner::Trajectory;
 
 /// Simulation step, seconds.
 pub const DT: f32 = 1.0 / SIM_HZ as f32;
-/// Steering limit of the bicycle (NAVSIM: π/3).
-pub const MAX_STEER: f32 = std::f32::consts::FRAC_PI_3;
-/// Acceleration limits of the bicycle, m/s² (hard emergency braking to firm acceleration).
-pub const ACCEL_LIMITS: (f32, f32) = (-8.0, 4.0);
-/// First-order lag time constants of the actuators (NAVSIM / nuPlan bicycle).
-const ACCEL_TIME_CONSTANT: f32 = 0.2;
-const STEER_TIME_CONSTANT: f32 = 0.05;
-/// Integration sub-steps per 0.1 s step.
-const SUBSTEPS: usize = 5;
-/// Closed-loop bandwidth of the lateral (rad/s) and longitudinal controllers.
-const LAT_OMEGA: f32 = 1.2;
-const LAT_ZETA: f32 = 0.9;
-const LON_KP: f32 = 0.5;
-const LON_KV: f32 = 1.5;
+const _: () = assert!(DT == ego::DT);
+/// Steering limit of the bicycle: the reference path's curvature is clamped
+/// to what it can drive.
+pub const MAX_STEER: f32 = ego::STEER_MAX;
 
 /// One simulated ego state (box centre, ego frame of t = 0).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -241,63 +232,34 @@ pub fn track(scene: &Scene, plan: &Trajectory) -> Vec<EgoSim> {
 
 /// Tracks `plan` from the origin with speed `v0` and acceleration `a0`.
 pub fn track_from(plan: &Trajectory, v0: f32, a0: f32) -> Vec<EgoSim> {
-    let r = reference(plan, v0);
     let path = Path::new(plan);
-    let l = EGO_WHEELBASE_M;
-    // Start on the reference curvature: the scene gives no yaw rate, and a
-    // straight-wheeled start on a curve would be an artefact of the tracker.
-    let mut st = EgoSim {
-        speed: v0.max(0.0),
-        accel: a0.clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1),
-        steer: (l * path.curvature(0.0))
+    let mut bike = Bicycle {
+        v: v0.max(0.0),
+        a: a0.clamp(ego::ACCEL_MIN, ego::ACCEL_MAX),
+        delta: (EGO_WHEELBASE_M * path.curvature(0.0))
             .datan()
-            .clamp(-MAX_STEER, MAX_STEER),
-        ..EgoSim::default()
+            .clamp(-ego::STEER_MAX, ego::STEER_MAX),
+        ..Bicycle::default()
     };
-    let alpha_a = DT / (DT + ACCEL_TIME_CONSTANT);
-    let alpha_s = DT / (DT + STEER_TIME_CONSTANT);
+    let mut tracker = Tracker::new();
+    tracker.set_plan(plan, &bike);
     let mut out = Vec::with_capacity(SIM_STATES);
     for k in 0..SIM_STATES {
-        let (s_ego, lat, e_h) = path.errors(st.pos(), st.heading);
-
-        // Longitudinal: time-indexed reference; the acceleration feed-forward
-        // looks ahead by the actuator lag so the lagged response lands on time.
-        let lead = (ACCEL_TIME_CONSTANT / DT).round() as usize;
-        let a_ff = r.a[(k + lead).min(SIM_STATES - 1)];
-        let a_cmd = (a_ff + LON_KP * (r.s[k] - s_ego) + LON_KV * (r.v[k] - st.speed))
-            .clamp(ACCEL_LIMITS.0, ACCEL_LIMITS.1);
-
-        // Lateral: curvature feed-forward (previewed by half a step) plus
-        // second-order error dynamics in time, e'' = −ω² e − 2ζω e'.
-        let v_eff = st.speed.max(2.0);
-        let kappa_ref = path.curvature(s_ego + st.speed * DT * 0.5);
-        let kappa = kappa_ref
-            - (LAT_OMEGA / v_eff).dpowi(2) * lat
-            - 2.0 * LAT_ZETA * LAT_OMEGA / v_eff * e_h.dsin();
-        let steer_cmd = (l * kappa).datan().clamp(-MAX_STEER, MAX_STEER);
-
-        st.accel += alpha_a * (a_cmd - st.accel);
-        st.steer += alpha_s * (steer_cmd - st.steer);
-        if st.speed <= 0.0 && st.accel < 0.0 {
-            st.accel = 0.0;
-        }
-        st.yaw_rate = st.speed * st.steer.dtan() / l;
-        out.push(st);
+        let (a, rate) = tracker.control(&bike);
+        bike.actuate(a, rate);
+        out.push(EgoSim {
+            x: bike.x,
+            y: bike.y,
+            heading: bike.h,
+            speed: bike.v,
+            accel: bike.a,
+            steer: bike.delta,
+            yaw_rate: bike.v * bike.kappa(),
+        });
         if k + 1 == SIM_STATES {
             break;
         }
-        let h = DT / SUBSTEPS as f32;
-        for _ in 0..SUBSTEPS {
-            let v_next = (st.speed + st.accel * h).max(0.0);
-            let v_mid = 0.5 * (st.speed + v_next);
-            let w = v_mid * st.steer.dtan() / l;
-            let h_mid = st.heading + 0.5 * w * h;
-            st.x += v_mid * h_mid.dcos() * h;
-            st.y += v_mid * h_mid.dsin() * h;
-            st.heading += w * h;
-            st.speed = v_next;
-        }
-        st.heading = geom::wrap_angle(st.heading);
+        bike.integrate();
     }
     out
 }

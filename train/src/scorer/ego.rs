@@ -1,13 +1,15 @@
-//! The closed-loop ego: a kinematic bicycle with acceleration, jerk,
-//! steering-angle and steering-rate limits, driven by an LQR tracker (as
-//! NAVSIM's: lateral state [lateral error, heading error, steering angle]
-//! with the steering rate as input; longitudinal [arc-length error, speed
-//! error] with the acceleration as input), gains from the discrete Riccati
-//! equation solved by iteration with nalgebra.
+//! The ego vehicle of both loops: a kinematic bicycle with acceleration,
+//! jerk, steering-angle and steering-rate limits, driven by an LQR tracker
+//! (as NAVSIM's: lateral state [lateral error, heading error, steering
+//! angle] with the steering rate as input; longitudinal [arc-length error,
+//! speed error] with the acceleration as input), gains from the discrete
+//! Riccati equation solved by iteration with nalgebra. The scorer's open
+//! loop ([`super::tracker::track`]) and `drive`'s closed loop run the same
+//! bicycle and the same tracker.
 
+use super::tracker::{self, Reference};
 use crate::fmath::DetMath;
 use crate::geom::{self, P2};
-use crate::scorer::tracker::{self, Reference};
 use crate::world::Frame;
 use diffrefiner::config::EGO_WHEELBASE_M;
 use diffrefiner::Trajectory;
@@ -54,10 +56,21 @@ impl Bicycle {
     /// One control period: the acceleration command goes through the jerk
     /// limit, the steering-rate command through the rate and angle limits.
     pub fn step(&mut self, a_cmd: f32, steer_rate_cmd: f32) {
+        self.actuate(a_cmd, steer_rate_cmd);
+        self.integrate();
+    }
+
+    /// The actuators' part of a period: the acceleration and steering angle
+    /// applied during it.
+    pub fn actuate(&mut self, a_cmd: f32, steer_rate_cmd: f32) {
         let a = a_cmd.clamp(ACCEL_MIN, ACCEL_MAX);
         self.a += (a - self.a).clamp(-JERK_MAX * DT, JERK_MAX * DT);
         let rate = steer_rate_cmd.clamp(-STEER_RATE_MAX, STEER_RATE_MAX);
         self.delta = (self.delta + rate * DT).clamp(-STEER_MAX, STEER_MAX);
+    }
+
+    /// The motion of a period under the applied acceleration and steering.
+    pub fn integrate(&mut self) {
         let h = DT / SUBSTEPS as f32;
         for _ in 0..SUBSTEPS {
             let v_next = (self.v + self.a * h).max(0.0);
@@ -127,6 +140,19 @@ pub fn longitudinal_gain() -> [f32; 2] {
     [k[0] as f32, k[1] as f32]
 }
 
+/// The longitudinal gain and the lateral gains per 0.5 m/s of speed
+/// (0–40 m/s), solved once per process: the scorer builds a tracker per
+/// candidate.
+fn gains() -> &'static ([f32; 2], Vec<[f32; 3]>) {
+    static GAINS: std::sync::OnceLock<([f32; 2], Vec<[f32; 3]>)> = std::sync::OnceLock::new();
+    GAINS.get_or_init(|| {
+        (
+            longitudinal_gain(),
+            (0..=80).map(|i| lateral_gain(i as f32 * 0.5)).collect(),
+        )
+    })
+}
+
 /// Follows the latest plan: the scorer's reference (knot path with
 /// curvatures, time-indexed arc length and speed) in the frame the plan
 /// was made in.
@@ -137,8 +163,8 @@ pub struct Tracker {
     /// Control periods since the plan.
     k: usize,
     lon: [f32; 2],
-    /// Lateral gains per 0.5 m/s of speed (the Riccati solve is cached).
-    lat: Vec<[f32; 3]>,
+    /// Lateral gains per 0.5 m/s of speed.
+    lat: &'static [[f32; 3]],
 }
 
 impl Tracker {
@@ -151,8 +177,8 @@ impl Tracker {
             path: tracker::Path::new(&Trajectory::default()),
             reference: tracker::reference(&Trajectory::default(), 0.0),
             k: 0,
-            lon: longitudinal_gain(),
-            lat: (0..=80).map(|i| lateral_gain(i as f32 * 0.5)).collect(),
+            lon: gains().0,
+            lat: &gains().1,
         }
     }
 
