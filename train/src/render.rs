@@ -150,17 +150,120 @@ fn stroke(width_m: f32) -> Stroke {
     }
 }
 
-/// Ego frame (metres) → panel pixels, with the panel's top-left at (ox, oy).
-/// Rows run along −x, columns along −y (the BEV grid convention).
-fn bev_transform(ox: f32, oy: f32) -> Transform {
-    Transform::from_row(
-        0.0,
-        -PX_PER_M,
-        -PX_PER_M,
-        0.0,
-        ox + BEV_Y_MAX * PX_PER_M,
-        oy + BEV_X_MAX * PX_PER_M,
-    )
+/// A BEV panel on an image: its top-left corner and size in pixels and how
+/// ego-frame metres map onto it. Rows run along −x (forward is up), columns
+/// along −y (left is left), the BEV grid convention; the panel's top-left
+/// corner is the point (`x_max`, `y_max`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BevPanel {
+    pub ox: f32,
+    pub oy: f32,
+    pub w_px: u32,
+    pub h_px: u32,
+    pub px_per_m: f32,
+    pub x_max: f32,
+    pub y_max: f32,
+}
+
+impl BevPanel {
+    /// A panel of `render`: the 64 m × 64 m BEV grid at [`PX_PER_M`].
+    pub fn scene(ox: f32, oy: f32) -> Self {
+        BevPanel {
+            ox,
+            oy,
+            w_px: PANEL_PX,
+            h_px: PANEL_PX,
+            px_per_m: PX_PER_M,
+            x_max: BEV_X_MAX,
+            y_max: BEV_Y_MAX,
+        }
+    }
+
+    /// Ego frame (metres) → image pixels.
+    pub fn transform(&self) -> Transform {
+        let s = self.px_per_m;
+        Transform::from_row(
+            0.0,
+            -s,
+            -s,
+            0.0,
+            self.ox + self.y_max * s,
+            self.oy + self.x_max * s,
+        )
+    }
+
+    /// Image pixel (x, y, fractional) of ego-frame point `p`.
+    pub fn pixel(&self, p: [f32; 2]) -> [f32; 2] {
+        [
+            self.ox + (self.y_max - p[1]) * self.px_per_m,
+            self.oy + (self.x_max - p[0]) * self.px_per_m,
+        ]
+    }
+
+    fn rect(&self) -> Option<Rect> {
+        Rect::from_xywh(self.ox, self.oy, self.w_px as f32, self.h_px as f32)
+    }
+
+    /// Fills the panel with `rgba` and returns a mask clipping to it.
+    pub fn background(&self, pm: &mut Pixmap, rgba: [u8; 4]) -> Option<tiny_skia::Mask> {
+        let r = self.rect()?;
+        pm.fill_rect(r, &paint(rgba), Transform::identity(), None);
+        let mut mask = tiny_skia::Mask::new(pm.width(), pm.height())?;
+        mask.fill_path(
+            &PathBuilder::from_rect(r),
+            FillRule::Winding,
+            false,
+            Transform::identity(),
+        );
+        Some(mask)
+    }
+}
+
+/// Fills the polygon `pts` (metres, mapped by `tf`).
+pub fn fill_polygon(
+    pm: &mut Pixmap,
+    pts: &[[f32; 2]],
+    rgba: [u8; 4],
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    if let Some(p) = polyline_path(pts.iter().copied(), true) {
+        pm.fill_path(&p, &paint(rgba), FillRule::Winding, tf, mask);
+    }
+}
+
+/// Strokes the polyline `pts` (metres, mapped by `tf`) `width_m` wide,
+/// dashed in `dash` (metres on, off) when given.
+pub fn stroke_polyline(
+    pm: &mut Pixmap,
+    pts: impl IntoIterator<Item = [f32; 2]>,
+    rgba: [u8; 4],
+    width_m: f32,
+    dash: Option<(f32, f32)>,
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    let mut st = stroke(width_m);
+    if let Some((on, off)) = dash {
+        st.dash = StrokeDash::new(vec![on, off], 0.0);
+    }
+    if let Some(p) = polyline_path(pts, false) {
+        pm.stroke_path(&p, &paint(rgba), &st, tf, mask);
+    }
+}
+
+/// Fills a circle of radius `r` metres about `c`.
+pub fn fill_circle(
+    pm: &mut Pixmap,
+    c: [f32; 2],
+    r: f32,
+    rgba: [u8; 4],
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    if let Some(p) = PathBuilder::from_circle(c[0], c[1], r) {
+        pm.fill_path(&p, &paint(rgba), FillRule::Winding, tf, mask);
+    }
 }
 
 fn polyline_path(pts: impl IntoIterator<Item = [f32; 2]>, close: bool) -> Option<tiny_skia::Path> {
@@ -178,38 +281,34 @@ fn polyline_path(pts: impl IntoIterator<Item = [f32; 2]>, close: bool) -> Option
     pb.finish()
 }
 
-fn draw_trajectory(pm: &mut Pixmap, tf: Transform, poses: &[Pose], rgba: [u8; 4], width_m: f32) {
+/// Draws a trajectory from the ego origin through `poses` (ego frame),
+/// `width_m` wide, dots at the poses; dashed when `dashed`.
+pub fn draw_trajectory(
+    pm: &mut Pixmap,
+    tf: Transform,
+    poses: &[Pose],
+    rgba: [u8; 4],
+    width_m: f32,
+    dashed: bool,
+    mask: Option<&tiny_skia::Mask>,
+) {
     let pts = std::iter::once([0.0, 0.0]).chain(poses.iter().map(|p| [p.x, p.y]));
-    if let Some(path) = polyline_path(pts, false) {
-        pm.stroke_path(&path, &paint(rgba), &stroke(width_m), tf, None);
-    }
-    for p in poses {
-        if let Some(c) = PathBuilder::from_circle(p.x, p.y, width_m * 1.2 + 0.1) {
-            pm.fill_path(&c, &paint(rgba), FillRule::Winding, tf, None);
+    let dash = dashed.then_some((4.0 * width_m + 0.4, 4.0 * width_m + 0.4));
+    stroke_polyline(pm, pts, rgba, width_m, dash, tf, mask);
+    if !dashed {
+        for p in poses {
+            fill_circle(pm, [p.x, p.y], width_m * 1.2 + 0.1, rgba, tf, mask);
         }
     }
 }
 
-fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, oy: f32) {
-    let tf = bev_transform(ox, oy);
-    if let Some(r) = Rect::from_xywh(ox, oy, PANEL_PX as f32, PANEL_PX as f32) {
-        pm.fill_rect(r, &paint([45, 60, 40, 255]), Transform::identity(), None);
-    }
-    // Clip everything to the panel.
-    let mut mask = tiny_skia::Mask::new(pm.width(), pm.height());
-    if let (Some(m), Some(r)) = (
-        mask.as_mut(),
-        Rect::from_xywh(ox, oy, PANEL_PX as f32, PANEL_PX as f32),
-    ) {
-        m.fill_path(
-            &PathBuilder::from_rect(r),
-            FillRule::Winding,
-            false,
-            Transform::identity(),
-        );
-    }
-    let mask = mask.as_ref();
-
+/// Road surfaces, walkways on top, crosswalks on top of both.
+pub fn draw_areas(
+    pm: &mut Pixmap,
+    areas: &[world::Area],
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
     let area_rgb = |c: AreaClass| match c {
         AreaClass::Road => [80, 80, 86, 255],
         AreaClass::Intersection => [88, 88, 94, 255],
@@ -218,9 +317,8 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
         AreaClass::Crosswalk => [105, 105, 112, 255],
         AreaClass::Restricted => [120, 70, 70, 255],
     };
-    // Walkways on top of road surfaces, crosswalks on top of both.
     for pass in [0, 1, 2] {
-        for a in &scene.map.areas {
+        for a in areas {
             let layer = match a.class {
                 AreaClass::Walkway => 1,
                 AreaClass::Crosswalk => 2,
@@ -233,7 +331,16 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
             }
         }
     }
-    for m in &scene.map.markings {
+}
+
+/// Painted lines (dashed ones dashed as the sensor sees them).
+pub fn draw_markings(
+    pm: &mut Pixmap,
+    markings: &[world::Marking],
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    for m in markings {
         let (rgba, w) = match m.class {
             MarkingClass::CenterDivider => ([240, 200, 40, 255], 0.2),
             MarkingClass::LaneDivider | MarkingClass::RoadEdge => ([235, 235, 235, 255], 0.15),
@@ -250,58 +357,80 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
             pm.stroke_path(&p, &paint(rgba), &st, tf, mask);
         }
     }
-    for lane in &scene.map.lanes {
-        if let Some(p) = polyline_path(lane.centerline.iter().copied(), false) {
-            pm.stroke_path(&p, &paint([90, 170, 255, 150]), &stroke(0.08), tf, mask);
-        }
+}
+
+/// Lane centrelines, thin.
+pub fn draw_centrelines(
+    pm: &mut Pixmap,
+    lanes: &[world::Lane],
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    for lane in lanes {
+        stroke_polyline(
+            pm,
+            lane.centerline.iter().copied(),
+            [90, 170, 255, 150],
+            0.08,
+            None,
+            tf,
+            mask,
+        );
     }
-    if let Some(p) = polyline_path(scene.route.iter().copied(), false) {
-        pm.stroke_path(&p, &paint([0, 255, 120, 45]), &stroke(2.0), tf, mask);
-    }
-    for tl in &scene.traffic_lights {
-        let red = tl.red.first().copied().unwrap_or(false);
-        let rgba = if red {
-            [255, 40, 40, 200]
-        } else {
-            [40, 255, 80, 200]
-        };
-        if let Some(p) = polyline_path(tl.stop_polygon.iter().copied(), true) {
-            pm.fill_path(&p, &paint(rgba), FillRule::Winding, tf, mask);
-        }
-    }
-    // The sensor's roadside clutter (unlabelled), so the raster panel's
-    // off-road returns have a visible cause.
-    let refl = sensor::ground_reflectance(scene);
-    for (obb, _) in sensor::roadside_clutter(
-        scene,
-        &refl,
-        sensor::SensorParams::default().clutter_candidates,
-    ) {
-        if let Some(p) = polyline_path(obb.corners(), true) {
-            pm.fill_path(&p, &paint([95, 125, 60, 255]), FillRule::Winding, tf, mask);
-        }
-    }
-    for agent in &scene.agents {
+}
+
+/// The route: a wide translucent green band.
+pub fn draw_route(
+    pm: &mut Pixmap,
+    route: &[[f32; 2]],
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    stroke_polyline(
+        pm,
+        route.iter().copied(),
+        [0, 255, 120, 45],
+        2.0,
+        None,
+        tf,
+        mask,
+    );
+}
+
+/// Colour of an agent's box.
+pub fn agent_rgb(kind: AgentKind) -> [u8; 3] {
+    AGENT_RGB
+        .iter()
+        .find(|(k, _)| *k == kind)
+        .map(|(_, c)| *c)
+        .unwrap_or([255; 3])
+}
+
+/// Agents at t = 0: boxes in their kind's colour with a heading arrow and,
+/// for moving ones, their future trail.
+pub fn draw_agents(
+    pm: &mut Pixmap,
+    agents: &[world::Agent],
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    for agent in agents {
         let Some(obb) = agent_obb_t0(agent) else {
             continue;
         };
-        let rgb = AGENT_RGB
-            .iter()
-            .find(|(k, _)| *k == agent.kind)
-            .map(|(_, c)| *c)
-            .unwrap_or([255; 3]);
+        let rgb = agent_rgb(agent.kind);
         // Future trail: the box centre every 0.5 s.
         if agent.states.iter().any(|s| s.speed.abs() > 0.05) {
             let trail = agent.states.iter().step_by(5).map(|s| [s.x, s.y]);
-            if let Some(p) = polyline_path(trail, false) {
-                pm.stroke_path(
-                    &p,
-                    &paint([rgb[0], rgb[1], rgb[2], 130]),
-                    &stroke(0.15),
-                    tf,
-                    mask,
-                );
-            }
+            stroke_polyline(
+                pm,
+                trail,
+                [rgb[0], rgb[1], rgb[2], 130],
+                0.15,
+                None,
+                tf,
+                mask,
+            );
         }
         if let Some(p) = polyline_path(obb.corners(), true) {
             pm.fill_path(
@@ -322,26 +451,61 @@ fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, 
             mask,
         );
     }
+}
+
+/// The ego's box at the origin, facing +x.
+pub fn draw_ego(
+    pm: &mut Pixmap,
+    length: f32,
+    width: f32,
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
     let ego = crate::geom::Obb {
         center: [0.0, 0.0],
         heading: 0.0,
-        length: scene.ego.length,
-        width: scene.ego.width,
+        length,
+        width,
     };
-    if let Some(p) = polyline_path(ego.corners(), true) {
-        pm.fill_path(
-            &p,
-            &paint([245, 245, 245, 255]),
-            FillRule::Winding,
-            tf,
-            mask,
-        );
+    fill_polygon(pm, &ego.corners(), [245, 245, 245, 255], tf, mask);
+    draw_heading_arrow(pm, tf, [0.0, 0.0], 0.0, length * 0.5 + 0.8, mask);
+}
+
+fn draw_map_panel(pm: &mut Pixmap, scene: &Scene, overlays: &Overlays, ox: f32, oy: f32) {
+    let panel = BevPanel::scene(ox, oy);
+    let tf = panel.transform();
+    // Everything is clipped to the panel.
+    let mask = panel.background(pm, [45, 60, 40, 255]);
+    let mask = mask.as_ref();
+    draw_areas(pm, &scene.map.areas, tf, mask);
+    draw_markings(pm, &scene.map.markings, tf, mask);
+    draw_centrelines(pm, &scene.map.lanes, tf, mask);
+    draw_route(pm, &scene.route, tf, mask);
+    for tl in &scene.traffic_lights {
+        let red = tl.red.first().copied().unwrap_or(false);
+        let rgba = if red {
+            [255, 40, 40, 200]
+        } else {
+            [40, 255, 80, 200]
+        };
+        fill_polygon(pm, &tl.stop_polygon, rgba, tf, mask);
     }
-    draw_heading_arrow(pm, tf, [0.0, 0.0], 0.0, ego.length * 0.5 + 0.8, mask);
-    draw_trajectory(pm, tf, &scene.expert.poses, EXPERT_RGBA, 0.2);
+    // The sensor's roadside clutter (unlabelled), so the raster panel's
+    // off-road returns have a visible cause.
+    let refl = sensor::ground_reflectance(scene);
+    for (obb, _) in sensor::roadside_clutter(
+        scene,
+        &refl,
+        sensor::SensorParams::default().clutter_candidates,
+    ) {
+        fill_polygon(pm, &obb.corners(), [95, 125, 60, 255], tf, mask);
+    }
+    draw_agents(pm, &scene.agents, tf, mask);
+    draw_ego(pm, scene.ego.length, scene.ego.width, tf, mask);
+    draw_trajectory(pm, tf, &scene.expert.poses, EXPERT_RGBA, 0.2, false, None);
     for o in &overlays.trajectories {
         let (rgba, w) = o.style.look();
-        draw_trajectory(pm, tf, &o.poses, rgba, w);
+        draw_trajectory(pm, tf, &o.poses, rgba, w, false, None);
     }
 }
 
@@ -355,9 +519,7 @@ fn draw_heading_arrow(
 ) {
     let (s, co) = heading.dsin_cos();
     let tip = [c[0] + co * len, c[1] + s * len];
-    if let Some(p) = polyline_path([c, tip], false) {
-        pm.stroke_path(&p, &paint([255, 255, 255, 230]), &stroke(0.12), tf, mask);
-    }
+    stroke_polyline(pm, [c, tip], [255, 255, 255, 230], 0.12, None, tf, mask);
 }
 
 /// Writes an `h` × `w` grid of colours into the pixmap as square blocks.
@@ -498,17 +660,21 @@ pub fn render_scene(
 /// Title of the map panel: the scene's command (the name may hold characters
 /// the tiny font lacks).
 fn scene_title(scene: &Scene) -> String {
-    let cmd = match scene.command {
+    format!("MAP  COMMAND {}", command_name(scene.command))
+}
+
+/// A command in capitals (the tiny font's letters).
+pub fn command_name(c: diffrefiner::Command) -> &'static str {
+    match c {
         diffrefiner::Command::Left => "LEFT",
         diffrefiner::Command::Straight => "STRAIGHT",
         diffrefiner::Command::Right => "RIGHT",
         diffrefiner::Command::Unknown => "UNKNOWN",
-    };
-    format!("MAP  COMMAND {cmd}")
+    }
 }
 
-/// 3 × 5 glyphs (rows top to bottom, 3 bits each, MSB left) of the letters
-/// the titles and legends use; anything else draws as a space.
+/// 3 × 5 glyphs (rows top to bottom, 3 bits each, MSB left) of the capital
+/// letters, digits and `. - / :`; anything else draws as a space.
 fn glyph(ch: char) -> [u8; 5] {
     match ch {
         'A' => [2, 5, 7, 5, 5],
@@ -534,12 +700,43 @@ fn glyph(ch: char) -> [u8; 5] {
         'W' => [5, 5, 7, 7, 5],
         'X' => [5, 5, 2, 5, 5],
         'Y' => [5, 5, 2, 2, 2],
+        'J' => [1, 1, 1, 5, 2],
+        'Q' => [2, 5, 5, 6, 3],
+        'Z' => [7, 1, 2, 4, 7],
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 3, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 2, 2],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        '-' => [0, 0, 7, 0, 0],
+        '/' => [1, 1, 2, 4, 4],
+        ':' => [0, 2, 0, 2, 0],
         _ => [0; 5],
     }
 }
 
 /// Draws `text` with the tiny font at (x, y); returns the x after it.
 fn draw_text(pm: &mut Pixmap, x: u32, y: u32, text: &str, rgb: [u8; 3]) -> u32 {
+    draw_text_scaled(pm, x, y, text, rgb, FONT_SCALE)
+}
+
+/// Draws `text` with the tiny font, each glyph cell `scale` pixels square
+/// (a glyph is 3 × 5 cells, 4 cells apart), at (x, y) — the top-left
+/// corner; returns the x after it. Pixels outside the image are skipped.
+pub fn draw_text_scaled(
+    pm: &mut Pixmap,
+    x: u32,
+    y: u32,
+    text: &str,
+    rgb: [u8; 3],
+    scale: u32,
+) -> u32 {
     let Some(col) = PremultipliedColorU8::from_rgba(rgb[0], rgb[1], rgb[2], 255) else {
         return x;
     };
@@ -551,10 +748,9 @@ fn draw_text(pm: &mut Pixmap, x: u32, y: u32, text: &str, rgb: [u8; 3]) -> u32 {
                 if bits & (4 >> bit) == 0 {
                     continue;
                 }
-                for dy in 0..FONT_SCALE {
-                    for dx in 0..FONT_SCALE {
-                        let (px, py) =
-                            (cx + bit * FONT_SCALE + dx, y + row as u32 * FONT_SCALE + dy);
+                for dy in 0..scale {
+                    for dx in 0..scale {
+                        let (px, py) = (cx + bit * scale + dx, y + row as u32 * scale + dy);
                         if px < w && py < h {
                             pm.pixels_mut()[(py * w + px) as usize] = col;
                         }
@@ -562,7 +758,7 @@ fn draw_text(pm: &mut Pixmap, x: u32, y: u32, text: &str, rgb: [u8; 3]) -> u32 {
                 }
             }
         }
-        cx += 4 * FONT_SCALE;
+        cx += 4 * scale;
     }
     cx
 }
@@ -570,8 +766,7 @@ fn draw_text(pm: &mut Pixmap, x: u32, y: u32, text: &str, rgb: [u8; 3]) -> u32 {
 /// Pixel (x, y) of ego-frame point `p` in panel `k` of an image from [`render_scene`].
 pub fn panel_pixel(k: u32, p: [f32; 2]) -> (u32, u32) {
     let ox = (MARGIN_PX + k * (PANEL_PX + MARGIN_PX)) as f32;
-    let x = ox + (BEV_Y_MAX - p[1]) * PX_PER_M;
-    let y = TOP_PX as f32 + (BEV_X_MAX - p[0]) * PX_PER_M;
+    let [x, y] = BevPanel::scene(ox, TOP_PX as f32).pixel(p);
     (x.floor() as u32, y.floor() as u32)
 }
 
