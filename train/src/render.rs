@@ -206,17 +206,22 @@ impl BevPanel {
 
     /// Fills the panel with `rgba` and returns a mask clipping to it.
     pub fn background(&self, pm: &mut Pixmap, rgba: [u8; 4]) -> Option<tiny_skia::Mask> {
-        let r = self.rect()?;
-        pm.fill_rect(r, &paint(rgba), Transform::identity(), None);
-        let mut mask = tiny_skia::Mask::new(pm.width(), pm.height())?;
-        mask.fill_path(
-            &PathBuilder::from_rect(r),
-            FillRule::Winding,
-            false,
-            Transform::identity(),
-        );
-        Some(mask)
+        panel_background(pm, self.rect()?, rgba)
     }
+}
+
+/// Fills the rectangle `r` (pixels) with `rgba` and returns a mask clipping
+/// to it.
+pub fn panel_background(pm: &mut Pixmap, r: Rect, rgba: [u8; 4]) -> Option<tiny_skia::Mask> {
+    pm.fill_rect(r, &paint(rgba), Transform::identity(), None);
+    let mut mask = tiny_skia::Mask::new(pm.width(), pm.height())?;
+    mask.fill_path(
+        &PathBuilder::from_rect(r),
+        FillRule::Winding,
+        false,
+        Transform::identity(),
+    );
+    Some(mask)
 }
 
 /// Fills the polygon `pts` (metres, mapped by `tf`).
@@ -263,6 +268,21 @@ pub fn fill_circle(
 ) {
     if let Some(p) = PathBuilder::from_circle(c[0], c[1], r) {
         pm.fill_path(&p, &paint(rgba), FillRule::Winding, tf, mask);
+    }
+}
+
+/// Strokes a circle of radius `r` metres about `c`, `width_m` wide.
+pub fn stroke_circle(
+    pm: &mut Pixmap,
+    c: [f32; 2],
+    r: f32,
+    rgba: [u8; 4],
+    width_m: f32,
+    tf: Transform,
+    mask: Option<&tiny_skia::Mask>,
+) {
+    if let Some(p) = PathBuilder::from_circle(c[0], c[1], r) {
+        pm.stroke_path(&p, &paint(rgba), &stroke(width_m), tf, mask);
     }
 }
 

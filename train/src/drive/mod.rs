@@ -3,6 +3,7 @@
 
 pub mod ego;
 pub mod metrics;
+pub mod pictures;
 pub mod planner;
 pub mod town;
 pub mod traffic;
@@ -90,6 +91,15 @@ pub struct DriveArgs {
     /// Drive only these route indices (debugging; comma-separated).
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<u64>,
+    /// Write pictures of each route into this directory (created if
+    /// missing): `route-<index>.gif`, the BEV around the ego every 0.5 s of
+    /// sim time, and `route-<index>.png`, the route's map and timeline
+    /// (docs/CLOSED_LOOP.md "Pictures"). The driving is unchanged.
+    #[arg(long)]
+    pub gif: Option<PathBuf>,
+    /// Width of the GIF's view in pixels (100 m across; a status bar below).
+    #[arg(long, default_value_t = 400)]
+    pub gif_px: u32,
 }
 
 /// Corridor around the route inside which progress counts, metres.
@@ -332,6 +342,7 @@ pub fn run_route(
     hz: u32,
     max_route_m: Option<f32>,
     model: Option<&mut FfiPlanner>,
+    film: Option<&mut pictures::Film>,
 ) -> RouteResult {
     let rseed = town::route_seed(seed, index);
     let (town, mut route) = town::town_and_route(rseed);
@@ -340,6 +351,7 @@ pub fn run_route(
         route.line = roads::sub_line(&route.line, 0.0, route.length, 1.0);
     }
     let mut model = model;
+    let mut film = film;
     let wd = &town.world;
     let path = Path::new(&route.line, wd.speed_limit, wd, &route.lanes);
     let passes = traffic::passes(&town, &path, &route.lanes);
@@ -373,7 +385,8 @@ pub fn run_route(
     let timeout = TIMEOUT_BASE_S + route.length / TIMEOUT_SPEED;
     let mut counts: BTreeMap<&'static str, u32> =
         Infraction::ALL.iter().map(|i| (i.name(), 0)).collect();
-    let mut add = |i: Infraction| *counts.entry(i.name()).or_default() += 1;
+    // This step's infractions (counted, and drawn with --gif).
+    let mut fresh_inf: Vec<Infraction> = vec![];
     let mut s_max = START_S;
     let mut s_ref = START_S;
     let mut last_progress_t = 0.0f32;
@@ -444,6 +457,7 @@ pub fn run_route(
                 signal: signal_input(&town, &mover, t),
             };
             let started = std::time::Instant::now();
+            let mut model_out = None;
             let plan = match kind {
                 PlannerKind::Expert => {
                     let objs = trf.objects(&traffic::ego_obb(ego.x, ego.y, ego.h), ego.v);
@@ -470,7 +484,9 @@ pub fn run_route(
                             let m = model.as_deref_mut().expect("model planner has a context");
                             let out = m.plan(&raster, &status);
                             fallbacks += out.fallback as u32;
-                            out.plan
+                            let plan = out.plan;
+                            model_out = Some(out);
+                            plan
                         }
                     }
                 }
@@ -485,6 +501,23 @@ pub fn run_route(
             plan_secs += started.elapsed().as_secs_f64();
             plans += 1;
             tracker.set_plan(&plan, &ego);
+            if let Some(f) = film.as_deref_mut() {
+                if tick.is_multiple_of(pictures::FRAME_TICKS) {
+                    let shot = model_out
+                        .as_ref()
+                        .map_or_else(|| pictures::Shot::single(plan), pictures::Shot::from);
+                    let now = pictures::Now {
+                        town: &town,
+                        traffic: &trf,
+                        ego: &ego,
+                        route: &route,
+                        s,
+                        t,
+                        status: &status,
+                    };
+                    f.frame(&now, &shot);
+                }
+            }
         }
         // Control and the world step.
         let (a_cmd, rate) = tracker.control(&ego);
@@ -544,7 +577,7 @@ pub fn run_route(
                     k.1, o.center[0], o.center[1], o.heading, ego.x, ego.y, ego.h, ego.v, ego.a
                 );
             }
-            add(match k.0 {
+            fresh_inf.push(match k.0 {
                 0 => Infraction::CollisionVehicle,
                 1 => Infraction::CollisionPedestrian,
                 // Parked cars are vehicles, as in CARLA.
@@ -553,7 +586,7 @@ pub fn run_route(
         }
         let outside = obb.corners().iter().any(|&p| !drivable.contains(p));
         if outside && !off_road {
-            add(Infraction::CollisionLayout);
+            fresh_inf.push(Infraction::CollisionLayout);
         }
         off_road = outside;
         // Red lights and right of way, on the ego's current pass.
@@ -568,7 +601,7 @@ pub fn run_route(
                     && front >= line
                     && j.aspect(p.pass.arm, t) == Some(Aspect::Red)
                 {
-                    add(Infraction::RedLight);
+                    fresh_inf.push(Infraction::RedLight);
                 }
                 if front_prev < p.pass.s_in
                     && front >= p.pass.s_in
@@ -576,7 +609,7 @@ pub fn run_route(
                     && !gate.signal
                     && !gate.exit_full
                 {
-                    add(Infraction::FailedToYield);
+                    fresh_inf.push(Infraction::FailedToYield);
                 }
             }
         }
@@ -587,12 +620,22 @@ pub fn run_route(
         if in_box && ego.v < 0.1 {
             still_in_box += ego::DT;
             if still_in_box >= JUNCTION_BLOCK_S && !box_flagged {
-                add(Infraction::JunctionBlocked);
+                fresh_inf.push(Infraction::JunctionBlocked);
                 box_flagged = true;
             }
         } else {
             still_in_box = 0.0;
             box_flagged = false;
+        }
+        let t_new = tick as f32 * ego::DT;
+        for i in fresh_inf.drain(..) {
+            *counts.entry(i.name()).or_default() += 1;
+            if let Some(f) = film.as_deref_mut() {
+                f.infraction(t_new, ego.pos(), i);
+            }
+        }
+        if let Some(f) = film.as_deref_mut() {
+            f.step(t_new, &ego);
         }
     };
     let t_end = tick as f32 * ego::DT;
@@ -606,7 +649,7 @@ pub fn run_route(
         }
     };
     let amax = |v: &[f32]| v.iter().fold(0.0f32, |m, x| m.max(x.abs()));
-    RouteResult {
+    let result = RouteResult {
         route: index,
         seed: rseed,
         junctions: town.junctions.len(),
@@ -625,7 +668,11 @@ pub fn run_route(
         fallbacks,
         plans,
         plan_seconds: plan_secs,
+    };
+    if let Some(f) = film {
+        f.end(&town, &route, &result);
     }
+    result
 }
 
 /// Drives every route (in parallel; results in route order).
@@ -639,6 +686,10 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
         PlannerKind::Model => Some(Weights::read(&args.weights)?),
         _ => None,
     };
+    if let Some(dir) = &args.gif {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow::anyhow!("--gif: creating {}: {e}", dir.display()))?;
+    }
     let pb = crate::scorer::report::progress_bar(args.routes, "drive");
     if args.quiet {
         pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
@@ -659,6 +710,15 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
                 )?),
                 None => None,
             };
+            let mut film = match &args.gif {
+                Some(dir) => Some(pictures::Film::new(
+                    dir,
+                    i,
+                    args.gif_px,
+                    &planner_name(args),
+                )?),
+                None => None,
+            };
             let r = run_route(
                 args.seed,
                 i,
@@ -666,7 +726,11 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
                 args.hz,
                 args.max_route_m,
                 ctx.as_mut(),
+                film.as_mut(),
             );
+            if let Some(f) = film {
+                f.finish()?;
+            }
             pb.inc(1);
             Ok(r)
         })
@@ -675,18 +739,19 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
     results
 }
 
+/// The planner's name as `--planner` spells it.
+fn planner_name(args: &DriveArgs) -> String {
+    args.planner
+        .to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
+}
+
 /// The deterministic JSON summary.
 pub fn to_json(args: &DriveArgs, rs: &[RouteResult]) -> anyhow::Result<serde_json::Value> {
     let mut v = serde_json::to_value(metrics::summarize(rs))?;
     let o = v.as_object_mut().expect("a struct serialises to an object");
-    o.insert(
-        "planner".into(),
-        serde_json::to_value(
-            args.planner
-                .to_possible_value()
-                .map(|p| p.get_name().to_string()),
-        )?,
-    );
+    o.insert("planner".into(), serde_json::to_value(planner_name(args))?);
     // Per town type (the grid's junction count), as the issue asks.
     let mut by_town = serde_json::Map::new();
     let kinds: BTreeSet<usize> = rs.iter().map(|r| r.junctions).collect();

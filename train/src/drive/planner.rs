@@ -107,9 +107,17 @@ pub struct FfiPlanner<'w> {
 
 /// One plan of the C ABI.
 pub struct FfiPlan {
+    /// The selected candidate.
     pub plan: Trajectory,
     /// The output carried `DR_FLAG_FALLBACK` (the braking fallback).
     pub fallback: bool,
+    /// All candidates (on the fallback: the braking trajectory, 20 times).
+    pub candidates: [Trajectory; ffi::DR_NUM_CANDIDATES],
+    pub selected: usize,
+    /// `DR_FLAG_*` bits.
+    pub flags: u32,
+    /// The safety filter's rejections (bit i = candidate i).
+    pub safety_rejected: u32,
 }
 
 impl<'w> FfiPlanner<'w> {
@@ -173,19 +181,25 @@ impl<'w> FfiPlanner<'w> {
             out.assume_init()
         };
         let sel = (out.selected as usize).min(ffi::DR_NUM_CANDIDATES - 1);
-        let mut poses = [Pose::default(); TRAJ_POSES];
-        for (p, q) in poses.iter_mut().zip(out.candidates[sel].iter()) {
-            *p = Pose {
-                x: q.x,
-                y: q.y,
-                heading: q.heading,
-            };
+        let mut candidates = [Trajectory::default(); ffi::DR_NUM_CANDIDATES];
+        for (c, o) in candidates.iter_mut().zip(out.candidates.iter()) {
+            for (p, q) in c.poses.iter_mut().zip(o.iter()) {
+                *p = Pose {
+                    x: q.x,
+                    y: q.y,
+                    heading: q.heading,
+                };
+            }
         }
         // On the fallback the candidates are the braking trajectory: the
         // vehicle brakes along it and asks again at the next replan.
         FfiPlan {
-            plan: Trajectory { poses },
+            plan: candidates[sel],
             fallback: out.flags & ffi::DR_FLAG_FALLBACK != 0,
+            candidates,
+            selected: sel,
+            flags: out.flags,
+            safety_rejected: out.safety_rejected,
         }
     }
 }

@@ -236,6 +236,8 @@ fn args(planner: PlannerKind, routes: u64) -> DriveArgs {
         quiet: true,
         max_route_m: Some(120.0),
         only: vec![],
+        gif: None,
+        gif_px: 400,
     }
 }
 
@@ -416,4 +418,124 @@ fn the_command_is_the_junction_ahead_within_the_horizon_and_through_its_box() {
     assert_eq!(route.command(200.0 - h + 0.5), Command::Right);
     assert_eq!(route.command(214.0), Command::Right);
     assert_eq!(route.command(300.0), Command::Straight);
+}
+
+/// Route 3 of the tests' seed (11), cut to 120 m: cv runs into a car there
+/// (and fails to yield), so the pictures have infraction markers to show.
+const PICTURE_ROUTE: u64 = 3;
+
+fn decode_gif(path: &std::path::Path) -> (u32, u32, Vec<image::RgbaImage>) {
+    use image::{AnimationDecoder, ImageDecoder};
+    let f = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    let d = image::codecs::gif::GifDecoder::new(f).unwrap();
+    let (w, h) = d.dimensions();
+    let frames = d
+        .into_frames()
+        .collect_frames()
+        .unwrap()
+        .into_iter()
+        .map(|f| f.into_buffer())
+        .collect();
+    (w, h, frames)
+}
+
+#[test]
+fn gif_and_summary_show_the_route_and_leave_the_driving_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = args(PlannerKind::Cv, 1);
+    a.only = vec![PICTURE_ROUTE];
+    a.gif_px = 100;
+    let plain = drive(&a).unwrap();
+    a.gif = Some(dir.path().join("pics"));
+    let with = drive(&a).unwrap();
+    // The driving is the same: JSON and per-route lines byte-identical.
+    let j = |rs: &[RouteResult]| serde_json::to_string(&to_json(&a, rs).unwrap()).unwrap();
+    assert_eq!(j(&plain), j(&with));
+    assert_eq!(
+        serde_json::to_string(&plain[0]).unwrap(),
+        serde_json::to_string(&with[0]).unwrap()
+    );
+    let r = &with[0];
+    assert!(
+        r.infractions["collision_vehicle"] >= 1,
+        "{:?}",
+        r.infractions
+    );
+
+    // The GIF: one frame per plan (2 Hz), the view plus the status bar.
+    let gif = dir.path().join(format!("pics/route-{PICTURE_ROUTE}.gif"));
+    let (w, h, frames) = decode_gif(&gif);
+    assert_eq!((w, h), (100, 100 + pictures::BAR_PX));
+    assert_eq!(frames.len(), r.plans as usize);
+    assert!(frames.iter().all(|f| f.dimensions() == (w, h)));
+    let png = dir.path().join(format!("pics/route-{PICTURE_ROUTE}.png"));
+    let summary = image::open(&png).unwrap().to_rgba8();
+    assert_eq!(summary.width(), pictures::SUMMARY_W);
+
+    // The same route driven with a film of its own: the same bytes, and the
+    // infractions where the report says they happened.
+    let dir2 = tempfile::tempdir().unwrap();
+    let mut film = pictures::Film::new(dir2.path(), PICTURE_ROUTE, 100, "cv").unwrap();
+    let r2 = run_route(
+        a.seed,
+        PICTURE_ROUTE,
+        PlannerKind::Cv,
+        2,
+        a.max_route_m,
+        None,
+        Some(&mut film),
+    );
+    let rep = film.finish().unwrap();
+    assert_eq!(
+        std::fs::read(&rep.gif).unwrap(),
+        std::fs::read(&gif).unwrap()
+    );
+    assert_eq!(
+        std::fs::read(&rep.png).unwrap(),
+        std::fs::read(&png).unwrap()
+    );
+    assert_eq!(rep.frames, r2.plans);
+    let total: u32 = r2.infractions.values().sum();
+    assert_eq!(rep.events.len(), total as usize);
+    let hit = rep
+        .events
+        .iter()
+        .find(|e| e.what == Infraction::CollisionVehicle)
+        .expect("a vehicle collision");
+    let (rgb, _) = pictures::marker(Infraction::CollisionVehicle);
+    let at = |img: &image::RgbaImage, p: [f32; 2]| {
+        let q = img.get_pixel(p[0] as u32, p[1] as u32).0;
+        [q[0], q[1], q[2]]
+    };
+    assert_eq!(at(&summary, rep.map.pixel(hit.at)), rgb);
+    // In the GIF: in every frame after it while in view (the marker stays),
+    // and nowhere before it.
+    assert_eq!(rep.views.len(), frames.len());
+    let mut shown = 0;
+    for ((t, view), f) in rep.views.iter().zip(&frames) {
+        if *t < hit.t {
+            assert!(f.pixels().all(|p| [p.0[0], p.0[1], p.0[2]] != rgb), "t {t}");
+        } else if view.contains(hit.at) {
+            assert_eq!(at(f, view.pixel(hit.at)), rgb, "t {t}");
+            shown += 1;
+        }
+    }
+    assert!(shown >= 5, "{shown} frames show the collision");
+}
+
+#[test]
+fn an_unwritable_gif_directory_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let mut a = args(PlannerKind::Cv, 1);
+    a.gif = Some(file.join("pics"));
+    let e = drive(&a).unwrap_err().to_string();
+    assert!(e.contains("--gif") && e.contains("a-file"), "{e}");
+    // A directory in place of the GIF file: the route's file cannot be made.
+    let d = dir.path().join("d");
+    std::fs::create_dir_all(d.join("route-0.gif")).unwrap();
+    a.gif = Some(d);
+    let e = format!("{:#}", drive(&a).unwrap_err());
+    assert!(e.contains("route-0.gif"), "{e}");
 }
