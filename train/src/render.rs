@@ -322,6 +322,18 @@ pub fn draw_trajectory(
     }
 }
 
+/// Colour of an area class.
+pub fn area_rgba(c: AreaClass) -> [u8; 4] {
+    match c {
+        AreaClass::Road => [80, 80, 86, 255],
+        AreaClass::Intersection => [88, 88, 94, 255],
+        AreaClass::Parking => [72, 72, 92, 255],
+        AreaClass::Walkway => [150, 135, 105, 255],
+        AreaClass::Crosswalk => [105, 105, 112, 255],
+        AreaClass::Restricted => [120, 70, 70, 255],
+    }
+}
+
 /// Road surfaces, walkways on top, crosswalks on top of both.
 pub fn draw_areas(
     pm: &mut Pixmap,
@@ -329,14 +341,6 @@ pub fn draw_areas(
     tf: Transform,
     mask: Option<&tiny_skia::Mask>,
 ) {
-    let area_rgb = |c: AreaClass| match c {
-        AreaClass::Road => [80, 80, 86, 255],
-        AreaClass::Intersection => [88, 88, 94, 255],
-        AreaClass::Parking => [72, 72, 92, 255],
-        AreaClass::Walkway => [150, 135, 105, 255],
-        AreaClass::Crosswalk => [105, 105, 112, 255],
-        AreaClass::Restricted => [120, 70, 70, 255],
-    };
     for pass in [0, 1, 2] {
         for a in areas {
             let layer = match a.class {
@@ -346,7 +350,7 @@ pub fn draw_areas(
             };
             if layer == pass {
                 if let Some(p) = polyline_path(a.polygon.iter().copied(), true) {
-                    pm.fill_path(&p, &paint(area_rgb(a.class)), FillRule::EvenOdd, tf, mask);
+                    pm.fill_path(&p, &paint(area_rgba(a.class)), FillRule::EvenOdd, tf, mask);
                 }
             }
         }

@@ -487,3 +487,50 @@ fn drive_runs_a_short_route_through_the_c_abi() {
     // Deterministic: the same command prints the same bytes.
     assert_eq!(run_ok(&args).stdout, a.stdout);
 }
+
+#[test]
+fn drive_gif_writes_pictures_and_reports_an_unwritable_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let pics = dir.path().join("pics");
+    let args = |out: &Path| {
+        vec![
+            "drive".to_string(),
+            "--planner".into(),
+            "cv".into(),
+            "--routes".into(),
+            "2".into(),
+            "--max-route-m".into(),
+            "40".into(),
+            "--gif-px".into(),
+            "64".into(),
+            "--quiet".into(),
+            "--json".into(),
+            "--gif".into(),
+            out.display().to_string(),
+        ]
+    };
+    let a: Vec<String> = args(&pics);
+    let a: Vec<&str> = a.iter().map(|s| s.as_str()).collect();
+    let plain = run_ok(&a[..a.len() - 2]);
+    let with = run_ok(&a);
+    assert_eq!(plain.stdout, with.stdout, "--gif changed the JSON");
+    let names: Vec<String> = read_dir_bytes(&pics).into_iter().map(|(n, _)| n).collect();
+    assert_eq!(
+        names,
+        ["route-0.gif", "route-0.png", "route-1.gif", "route-1.png"]
+    );
+    // Deterministic: another run writes the same bytes.
+    let pics2 = dir.path().join("pics2");
+    let a: Vec<String> = args(&pics2);
+    run_ok(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    assert_eq!(read_dir_bytes(&pics), read_dir_bytes(&pics2));
+    // A file where the directory should be: an error naming it, no panic.
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let a: Vec<String> = args(&file.join("pics"));
+    let out = bin().args(&a).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--gif") && err.contains("a-file"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}

@@ -687,6 +687,12 @@ pub fn drive(args: &DriveArgs) -> anyhow::Result<Vec<RouteResult>> {
         _ => None,
     };
     if let Some(dir) = &args.gif {
+        anyhow::ensure!(
+            pictures::GIF_PX.contains(&args.gif_px),
+            "--gif-px must be in {:?}, got {}",
+            pictures::GIF_PX,
+            args.gif_px
+        );
         std::fs::create_dir_all(dir)
             .map_err(|e| anyhow::anyhow!("--gif: creating {}: {e}", dir.display()))?;
     }

@@ -44,6 +44,8 @@ pub const VIEW_M: f32 = 100.0;
 pub const RECENTRE_M: f32 = 30.0;
 /// It moves to centre on the point this far ahead of the ego, metres.
 pub const LEAD_M: f32 = 25.0;
+/// The widths of the view a GIF may have, pixels.
+pub const GIF_PX: std::ops::RangeInclusive<u32> = 32..=2000;
 /// Simulation steps (0.1 s) between frames: 0.5 s.
 pub const FRAME_TICKS: usize = 5;
 /// Frame delay, GIF hundredths of a second: 0.5 s of driving plays in 0.1 s
@@ -110,7 +112,8 @@ pub fn speed_rgb(v: f32) -> [u8; 3] {
 pub const TRANSPARENT: u8 = 255;
 
 /// The GIF's global palette: the 6 × 6 × 6 colour cube (levels 0, 51, …,
-/// 255), 39 greys, and [`TRANSPARENT`]; 256 RGB triples.
+/// 255), [`GREYS`] greys, the exact colours of the map's surfaces
+/// ([`exact_colours`]), and [`TRANSPARENT`]; 256 RGB triples.
 pub fn palette() -> Vec<u8> {
     let mut p = Vec::with_capacity(768);
     for r in 0..6u8 {
@@ -124,16 +127,42 @@ pub fn palette() -> Vec<u8> {
         let v = ((k * 255 + (GREYS - 1) / 2) / (GREYS - 1)) as u8;
         p.extend([v, v, v]);
     }
+    for c in exact_colours() {
+        p.extend(c);
+    }
     p.extend([0, 0, 0]);
+    debug_assert_eq!(p.len(), 768);
     p
 }
 
-const GREYS: u32 = 39;
+/// Greys of the palette.
+pub const GREYS: u32 = 256 - 216 - EXACT as u32 - 1;
+const EXACT: usize = 8;
 
-/// Palette index nearest to (r, g, b): the nearest cube colour or the
-/// nearest grey, whichever is closer (the cube on a tie); never
+/// Colours the palette holds exactly: grass, the bars' background and the
+/// six area classes (the large flat regions of every frame).
+pub fn exact_colours() -> [[u8; 3]; EXACT] {
+    use crate::world::AreaClass as A;
+    let rgb = |c: [u8; 4]| [c[0], c[1], c[2]];
+    [
+        rgb(GRASS),
+        rgb(DARK),
+        rgb(render::area_rgba(A::Road)),
+        rgb(render::area_rgba(A::Intersection)),
+        rgb(render::area_rgba(A::Parking)),
+        rgb(render::area_rgba(A::Walkway)),
+        rgb(render::area_rgba(A::Crosswalk)),
+        rgb(render::area_rgba(A::Restricted)),
+    ]
+}
+
+/// Palette index of (r, g, b): an exact colour's own, else the nearest
+/// cube colour or grey, whichever is closer (the cube on a tie); never
 /// [`TRANSPARENT`].
-pub fn palette_index(r: u8, g: u8, b: u8) -> u8 {
+pub fn palette_index(exact: &[[u8; 3]; EXACT], r: u8, g: u8, b: u8) -> u8 {
+    if let Some(k) = exact.iter().position(|c| *c == [r, g, b]) {
+        return (216 + GREYS) as u8 + k as u8;
+    }
     let n = GREYS as i32 - 1;
     let c = [r as i32, g as i32, b as i32];
     let q = c.map(|x| (x + 25) / 51);
@@ -331,6 +360,10 @@ pub const SUMMARY_W: u32 = 900;
 /// Height of its timeline, pixels.
 const TIMELINE_H: u32 = 120;
 const MARGIN: u32 = 8;
+/// Most height of its map, pixels.
+const MAP_MAX_H: u32 = 640;
+/// Town shown around the route in its map, metres.
+const MAP_MARGIN_M: f32 = 40.0;
 const TITLE_H: u32 = 5 * 2 + 10;
 
 impl Film {
@@ -338,8 +371,8 @@ impl Film {
     /// plus the status bar below); `label` heads the summary (the planner).
     pub fn new(dir: &Path, index: u64, px: u32, label: &str) -> anyhow::Result<Film> {
         anyhow::ensure!(
-            (32..=2000).contains(&px),
-            "--gif-px must be in 32..=2000, got {px}"
+            GIF_PX.contains(&px),
+            "--gif-px must be in {GIF_PX:?}, got {px}"
         );
         let gif_path = dir.join(format!("route-{index}.gif"));
         let png_path = dir.join(format!("route-{index}.png"));
@@ -394,9 +427,10 @@ impl Film {
         }
         self.follow(now);
         self.draw_frame(now, shot);
+        let exact = exact_colours();
         for (i, p) in self.cur.iter_mut().zip(self.pm.pixels()) {
             // Opaque: premultiplied is the colour itself.
-            *i = palette_index(p.red(), p.green(), p.blue());
+            *i = palette_index(&exact, p.red(), p.green(), p.blue());
         }
         if let Err(e) = self.encode() {
             self.error = Some(e.context(format!("writing {}", self.gif_path.display())));
@@ -575,13 +609,7 @@ impl Film {
             render::stroke_circle(pm, [0.0, 0.0], 4.0, [r, g, b, 255], 0.6, ego_tf, mask);
         }
         let r = (6.0 / view.px_per_m).max(1.6);
-        let slots = label_slots(&self.events, 3.0 * r);
-        for (e, &k) in self.events.iter().zip(&slots) {
-            if view.contains(e.at) {
-                let px = view.pixel(e.at);
-                draw_marker(pm, e.at, r, e.what, tf, view.px_per_m, px, k, mask);
-            }
-        }
+        draw_markers(pm, &self.events, r, &view, tf, mask);
         self.status_bar(now, shot);
     }
 
@@ -686,21 +714,27 @@ impl Film {
     /// coloured by speed and the infractions, and the timeline.
     fn summary(&mut self, town: &Town, route: &Route, r: &RouteResult) -> anyhow::Result<Pixmap> {
         let wd = &town.world;
+        // The route and the driven path with a margin, at most 2 px/m and
+        // MAP_MAX_H tall, widened to the picture's width.
         let mut lo = [f32::INFINITY; 2];
         let mut hi = [f32::NEG_INFINITY; 2];
-        for a in &wd.areas {
-            let (l, h) = geom::bounds(&a.polygon);
-            lo = [lo[0].min(l[0]), lo[1].min(l[1])];
-            hi = [hi[0].max(h[0]), hi[1].max(h[1])];
+        for p in route.line.iter().chain(self.trail.iter().map(|t| &t.1)) {
+            lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+            hi = [hi[0].max(p[0]), hi[1].max(p[1])];
         }
-        anyhow::ensure!(lo[0] < hi[0] && lo[1] < hi[1], "the town has no areas");
+        anyhow::ensure!(lo[0] <= hi[0] && lo[1] <= hi[1], "an empty route");
+        let (lo, hi) = (lo.map(|x| x - MAP_MARGIN_M), hi.map(|x| x + MAP_MARGIN_M));
         let inner = (SUMMARY_W - 2 * MARGIN) as f32;
+        let s = (inner / (hi[0] - lo[0]))
+            .min(MAP_MAX_H as f32 / (hi[1] - lo[1]))
+            .min(2.0);
+        let (cx, half) = ((lo[0] + hi[0]) / 2.0, inner / s / 2.0);
         let map = MapView {
             ox: MARGIN as f32,
             oy: (TITLE_H + MARGIN) as f32,
-            px_per_m: (inner / (hi[0] - lo[0])).min(2.0),
-            lo,
-            hi,
+            px_per_m: s,
+            lo: [cx - half, lo[1]],
+            hi: [cx + half, hi[1]],
         };
         let (mw, mh) = map.size_px();
         let tl_y = TITLE_H + MARGIN + mh + MARGIN;
@@ -708,7 +742,6 @@ impl Film {
         let mut pm = Pixmap::new(SUMMARY_W, height)
             .ok_or_else(|| anyhow::anyhow!("cannot allocate {SUMMARY_W}x{height}"))?;
         pm.fill(Color::from_rgba8(DARK[0], DARK[1], DARK[2], 255));
-        let s = map.px_per_m;
         // Map.
         let rect = tiny_skia::Rect::from_xywh(map.ox, map.oy, mw as f32, mh as f32);
         let mask = rect.and_then(|r| render::panel_background(&mut pm, r, GRASS));
@@ -746,20 +779,7 @@ impl Film {
             render::fill_circle(&mut pm, p, 5.0 / s, [20, 20, 20, 255], tf, mask);
             render::fill_circle(&mut pm, p, 3.0 / s, [245, 245, 245, 255], tf, mask);
         }
-        let slots = label_slots(&self.events, 18.0 / s);
-        for (e, &k) in self.events.iter().zip(&slots) {
-            draw_marker(
-                &mut pm,
-                e.at,
-                6.0 / s,
-                e.what,
-                tf,
-                s,
-                map.pixel(e.at),
-                k,
-                mask,
-            );
-        }
+        draw_markers(&mut pm, &self.events, 6.0 / s, &map, tf, mask);
         // Title.
         let end = match r.end {
             End::Completed => "COMPLETED",
@@ -862,45 +882,43 @@ impl Film {
     }
 }
 
-/// For each event, how many earlier ones lie within `near` metres: its
-/// label goes that many lines down, so that the labels of a cluster stack.
-fn label_slots(events: &[Event], near: f32) -> Vec<u32> {
-    events
-        .iter()
-        .enumerate()
-        .map(|(i, e)| {
-            events[..i]
-                .iter()
-                .filter(|o| geom::dist(o.at, e.at) < near)
-                .count() as u32
-        })
-        .collect()
-}
-
-/// An infraction marker: a disc of radius `r` metres with a dark rim at
-/// point `p` (metres, mapped by `tf`, `px_per_m` pixels a metre), its label
-/// right of it, `slot` lines down; `px` is `p`'s pixel.
-#[allow(clippy::too_many_arguments)]
-fn draw_marker(
+/// The infraction markers in `view` (mapped by `tf`): a disc of radius `r`
+/// metres with a dark rim at each, then the labels right of them (an
+/// event's label goes one line down for each earlier event closer than
+/// [`LABEL_NEAR_PX`], under the label of the first of those).
+fn draw_markers(
     pm: &mut Pixmap,
-    p: P2,
+    events: &[Event],
     r: f32,
-    what: Infraction,
+    view: &MapView,
     tf: Transform,
-    px_per_m: f32,
-    px: [f32; 2],
-    slot: u32,
     mask: Option<&tiny_skia::Mask>,
 ) {
-    let ([red, g, b], label) = marker(what);
-    render::fill_circle(pm, p, r * 1.35, [0, 0, 0, 255], tf, mask);
-    render::fill_circle(pm, p, r, [red, g, b, 255], tf, mask);
-    let x = px[0] + r * 1.35 * px_per_m + 2.0;
-    let y = px[1] - 5.0 + 12.0 * slot as f32;
-    if x >= 0.0 && y >= 0.0 && x < pm.width() as f32 && y < pm.height() as f32 {
-        render::draw_text_scaled(pm, x as u32, y as u32, label, [red, g, b], 2);
+    for e in events.iter().filter(|e| view.contains(e.at)) {
+        let ([red, g, b], _) = marker(e.what);
+        render::fill_circle(pm, e.at, r * 1.35, [0, 0, 0, 255], tf, mask);
+        render::fill_circle(pm, e.at, r, [red, g, b, 255], tf, mask);
+    }
+    for (i, e) in events.iter().enumerate() {
+        if !view.contains(e.at) {
+            continue;
+        }
+        let near = |o: &&Event| geom::dist(o.at, e.at) < LABEL_NEAR_PX / view.px_per_m;
+        let slot = events[..i].iter().filter(near).count();
+        // Labels of a cluster line up under its first one's.
+        let anchor = events[..i].iter().find(near).unwrap_or(e);
+        let (rgb, label) = marker(e.what);
+        let px = view.pixel(anchor.at);
+        let x = px[0] + r * 1.35 * view.px_per_m + 2.0;
+        let y = px[1] - 5.0 + 12.0 * slot as f32;
+        if x >= 0.0 && y >= 0.0 && x < pm.width() as f32 && y < pm.height() as f32 {
+            render::draw_text_scaled(pm, x as u32, y as u32, label, rgb, 2);
+        }
     }
 }
+
+/// Infractions closer than this (pixels) stack their labels.
+const LABEL_NEAR_PX: f32 = 48.0;
 
 /// Fills a pixel rectangle (clipped to the image).
 fn fill_px_rect(pm: &mut Pixmap, x: u32, y: u32, w: u32, h: u32, rgba: [u8; 4]) {
