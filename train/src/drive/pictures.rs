@@ -4,8 +4,8 @@
 //! Per route, `DIR/route-<index>.gif`: one frame every [`FRAME_TICKS`]
 //! simulation steps (0.5 s: every plan at 2 Hz, every fifth at 10 Hz),
 //! encoded as the route is driven, showing a [`VIEW_M`]-metre square of
-//! the town, north up, that follows the ego (it jumps ahead when the ego
-//! comes within 20 m of its edge): the roads, the signal aspects at the stop
+//! the town, north up, that follows the ego (it jumps when the point
+//! [`LEAD_M`] ahead of the ego comes within 30 m of its edge): the roads, the signal aspects at the stop
 //! lines, the traffic, pedestrians and parked cars, the route, the
 //! planner's candidates and selection, the safety filter's rejections, the
 //! infractions so far, and a status bar. Between jumps the map is drawn
@@ -39,11 +39,12 @@ use tiny_skia::{Color, Pixmap, Transform};
 
 /// Side of the square view, metres.
 pub const VIEW_M: f32 = 100.0;
-/// The view moves when the ego is farther than this from its centre (along
-/// x or y), metres.
-pub const RECENTRE_M: f32 = 30.0;
-/// It moves to centre on the point this far ahead of the ego, metres.
+/// The view follows the point this far ahead of the ego, metres ...
 pub const LEAD_M: f32 = 25.0;
+/// ... centring on it when it is farther than this from the view's centre
+/// (along x or y), metres: on a straight road at least 55 m ahead of the
+/// ego are in view.
+pub const RECENTRE_M: f32 = 20.0;
 /// The widths of the view a GIF may have, pixels.
 pub const GIF_PX: std::ops::RangeInclusive<u32> = 32..=2000;
 /// Simulation steps (0.1 s) between frames: 0.5 s.
@@ -492,20 +493,21 @@ impl Film {
         Ok(())
     }
 
-    /// Moves the view when the ego nears its edge (and at the first frame),
-    /// and redraws the map of the new view: grass, roads, paint, lane
-    /// centrelines, the route.
+    /// Moves the view when the point [`LEAD_M`] ahead of the ego leaves
+    /// the middle of the view (and at the first frame), and redraws the map
+    /// of the new view: grass, roads, paint, lane centrelines, the route.
     fn follow(&mut self, now: &Now) {
         let p = now.ego.pos();
+        let (s, c) = now.ego.h.dsin_cos();
+        let lead = [p[0] + LEAD_M * c, p[1] + LEAD_M * s];
         let off = self.view.map(|v| {
             let c = [(v.lo[0] + v.hi[0]) / 2.0, (v.lo[1] + v.hi[1]) / 2.0];
-            (p[0] - c[0]).abs().max((p[1] - c[1]).abs())
+            (lead[0] - c[0]).abs().max((lead[1] - c[1]).abs())
         });
         if off.is_some_and(|d| d <= RECENTRE_M) {
             return;
         }
-        let (s, c) = now.ego.h.dsin_cos();
-        let view = frame_view([p[0] + LEAD_M * c, p[1] + LEAD_M * s], self.px);
+        let view = frame_view(lead, self.px);
         let bg = &mut self.background;
         bg.fill(Color::from_rgba8(DARK[0], DARK[1], DARK[2], 255));
         let rect = tiny_skia::Rect::from_xywh(0.0, 0.0, self.px as f32, self.px as f32);
