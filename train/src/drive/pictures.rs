@@ -5,15 +5,15 @@
 //! simulation steps (0.5 s: every plan at 2 Hz, every fifth at 10 Hz),
 //! encoded as the route is driven, showing a [`VIEW_M`]-metre square of
 //! the town, north up, that follows the ego (it jumps when the point
-//! [`LEAD_M`] ahead of the ego comes within 30 m of its edge): the roads, the signal aspects at the stop
-//! lines, the traffic, pedestrians and parked cars, the route, the
-//! planner's candidates and selection, the safety filter's rejections, the
-//! infractions so far, and a status bar. Between jumps the map is drawn
-//! once and each frame stores only the pixels that changed (transparent
-//! elsewhere), which keeps a GIF to about 1–2 KB a frame. And
-//! `DIR/route-<index>.png`: the whole town with the driven path coloured
-//! by speed and the infractions marked, above a timeline of speed and
-//! infractions, from small per-step records (time, position, speed).
+//! [`LEAD_M`] ahead of the ego comes within 30 m of its edge): the roads,
+//! the signal aspects at the stop lines, the traffic, pedestrians and
+//! parked cars, the route, the planner's candidates and selection, the
+//! safety filter's rejections, the infractions so far, and a status bar.
+//! Between jumps the map is drawn once and each frame stores only the
+//! pixels that changed (transparent elsewhere), about 2–4 KB a frame. And
+//! `DIR/route-<index>.png`: the town around the route with the driven path
+//! coloured by speed and the infractions marked, above a timeline of speed
+//! and infractions, from small per-step records (time, position, speed).
 //!
 //! Drawing only reads the state of the loop: the driving, and so every JSON
 //! output, is the same with and without pictures. The drawing uses the BEV
