@@ -212,6 +212,15 @@ typedef struct {
 // `safety_filter` is neither `DR_SAFETY_FILTER_OFF` nor `DR_SAFETY_FILTER_ON`.
 #define DR_ERR_SAFETY_FILTER 19
 
+// `dr_plan_step` without a time-sliced plan in progress: no
+// `dr_plan_begin` on this context, its plan already done, or ended by an
+// error or another call on the context since.
+#define DR_ERR_PLAN_STATE 20
+
+// Not an error: `dr_plan_step` did one step of the time-sliced plan and
+// more remain (call it again; `*out` is not written).
+#define DR_PLAN_PENDING 21
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
@@ -337,7 +346,7 @@ dr_status dr_plan(dr_context *ctx,
 // Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
 // F32 / F16 16 KiB, I8 32 KiB (release and test profile); aarch64
 // (release) F32 / F16 16 KiB, I8 24 KiB. Cortex-M7 (thumbv7em, release;
-// bytes below the caller's stack pointer): F32 4 KiB, I8 10 KiB.
+// bytes below the caller's stack pointer): F32 5 KiB, I8 11 KiB.
 //
 // # Safety
 // As `dr_plan`.
@@ -375,6 +384,52 @@ dr_status dr_proposal(dr_context *ctx);
 // # Safety
 // As `dr_plan`.
 dr_status dr_refine(dr_context *ctx, const dr_plan_options *opts, dr_plan_output *out);
+
+// Begins a time-sliced plan of one scene (docs/FFI.md "Time-sliced
+// plan"): the arguments and their errors as `dr_plan`'s (without `out`),
+// checked now; the raster is copied into the context (the caller's may
+// change afterwards). Then call `dr_plan_step` until it stops returning
+// `DR_PLAN_PENDING`; its last step gives `dr_plan`'s output bit for bit
+// (the safety filter of `opts` applied). Any error, and any other
+// planning call on the context before the plan is done, ends it (and, as
+// every error, invalidates the context's stage outputs).
+//
+// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+// F32 / F16 16 KiB, I8 16 KiB (release and test profile); aarch64
+// (release) F32 / F16 16 KiB, I8 16 KiB. Cortex-M7 (thumbv7em, release;
+// bytes below the caller's stack pointer): F32 7 KiB, I8 7 KiB.
+//
+// # Safety
+// As `dr_plan`.
+dr_status dr_plan_begin(dr_context *ctx,
+                        const uint8_t *raster,
+                        size_t raster_len,
+                        const dr_ego_status *ego,
+                        const dr_plan_options *opts);
+
+// One step of the context's time-sliced plan (`dr_plan_begin`): a bounded
+// unit of work (docs/RUNTIME.md "The time-sliced plan": 88 steps with 1
+// DDIM step, + 13 per further DDIM step; on a Cortex-M7 each ≤ 2 M
+// instructions). Returns `DR_PLAN_PENDING` (and leaves `*out` alone)
+// while steps remain; the last returns `DR_OK` with the plan in `*out`
+// (as `dr_plan`, the safety filter of the begin's options applied), or an
+// error with the braking fallback (speed: the begin's ego status).
+// `DR_ERR_PLAN_STATE` without a plan in progress (no begin, the plan
+// done, or ended by an error or another planning call). Errors in this
+// order: the context, `out` (NULL, misaligned, overlapping), the plan
+// state, the network's. Any error ends the plan and invalidates the
+// context's stage outputs.
+//
+// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+// F32 / F16 20 KiB, I8 40 KiB in the release build, 28 / 44 KiB in the
+// test profile; aarch64 (release) F32 / F16 24 KiB, I8 28 KiB. Cortex-M7
+// (thumbv7em, release; bytes below the caller's stack pointer): F32 16 KiB,
+// I8 22 KiB.
+//
+// # Safety
+// `ctx` is NULL or a context; `out` is NULL or valid for writing a
+// `dr_plan_output`. One call at a time per context (else `DR_ERR_BUSY`).
+dr_status dr_plan_step(dr_context *ctx, dr_plan_output *out);
 
 // Reads a scene input blob (the weight format with tensors `raster` I8
 // `[2,128,128]` and `ego` F32 `[12]` = vx, vy, ax, ay, command one-hot,

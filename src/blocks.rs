@@ -236,11 +236,41 @@ impl<'w, B: Backend<'w>> Mha<'w, B> {
         a: &mut [B::Act],
         tmp: &mut [B::Act],
     ) -> Result<(), Error> {
+        let rows = [0, x.len() / D_MODEL];
+        self.heads_band(cx, pts, x, xp, k, v, a, tmp, rows)
+    }
+
+    /// [`Self::heads`] for the query rows `rows[0] .. rows[1]` of `x` only
+    /// (into the same rows of `a`; their projected queries at the same rows
+    /// of `tmp`): each query's attention is its own, so bands give the
+    /// whole call's values (the time-sliced plan runs the decoder's
+    /// cross-attention by query bands).
+    #[allow(clippy::too_many_arguments)]
+    pub fn heads_band(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        x: &[B::Act],
+        xp: Point,
+        k: &[B::Act],
+        v: &[B::Act],
+        a: &mut [B::Act],
+        tmp: &mut [B::Act],
+        rows: [usize; 2],
+    ) -> Result<(), Error> {
         let n = x.len();
         let (q, _) = carve(tmp, n)?;
+        let band = rows[0] * D_MODEL..rows[1] * D_MODEL;
+        let (Some(x), Some(q), Some(a)) = (
+            x.get(band.clone()),
+            q.get_mut(band.clone()),
+            a.get_mut(band.clone()),
+        ) else {
+            return Err(KernelError::InputLen.into());
+        };
         cx.linear(&self.q, x, xp, q, pts.q, Activation::None)?;
         let s = AttnShape {
-            nq: n / D_MODEL,
+            nq: rows[1] - rows[0],
             nk: k.len() / D_MODEL,
             d: D_MODEL,
             heads: NUM_HEADS,
@@ -280,6 +310,18 @@ impl<'w, B: Backend<'w>> AttnBlock<'w, B> {
     ) -> Result<(), Error> {
         let (a, rest) = carve(tmp, x.len())?;
         self.attn.heads(cx, pts, x, xp, k, v, a, rest)?;
+        self.out(cx, pts, x, xp, a)
+    }
+
+    /// `x ← LN(x + W_o a)` for the heads' output `a` ([`Mha::heads`]).
+    pub fn out(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        pts: &AttnPoints,
+        x: &mut [B::Act],
+        xp: Point,
+        a: &[B::Act],
+    ) -> Result<(), Error> {
         let out = &self.attn.out;
         cx.linear_add_norm(out, a, pts.attn, &self.norm, x, xp, pts.out, pts.norm)
     }

@@ -15,6 +15,21 @@ pub enum Stage {
     Proposal,
 }
 
+/// Why [`crate::plan_step`] refused a step (the workspace is left as it
+/// was).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SliceError {
+    /// The plan is done: its last step returned it.
+    Done,
+    /// The model is not the one the plan began with.
+    OtherModel,
+    /// The workspace is not at this plan's next unit: the plan was not
+    /// begun in it (another workspace), a later `plan_begin` or another
+    /// stage call used it since, or a step failed (every error ends the
+    /// plan).
+    NotInWorkspace,
+}
+
 /// Errors of [`crate::Model::from_bytes`] and the planning functions.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Error {
@@ -65,6 +80,8 @@ pub enum Error {
         /// out-of-range `selected` index.
         candidate: usize,
     },
+    /// A time-sliced plan's step was refused ([`SliceError`]).
+    Slice(SliceError),
     /// A kernel rejected a shape or length. Unreachable through the public
     /// API (every buffer has a compile-time size); reported rather than
     /// panicking.
@@ -121,6 +138,17 @@ impl fmt::Display for Error {
             Error::OutputOutOfRange { candidate } => write!(
                 f,
                 "plan candidate {candidate} is not finite or outside the documented output range"
+            ),
+            Error::Slice(SliceError::Done) => {
+                write!(f, "the time-sliced plan is done: begin another")
+            }
+            Error::Slice(SliceError::OtherModel) => {
+                write!(f, "the time-sliced plan began with another model")
+            }
+            Error::Slice(SliceError::NotInWorkspace) => write!(
+                f,
+                "the workspace is not at this time-sliced plan's next step (not begun \
+                 there, used since, or a step failed)"
             ),
             Error::Kernel(e) => write!(f, "internal kernel shape error: {e:?}"),
         }

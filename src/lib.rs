@@ -94,8 +94,11 @@ pub mod safety;
 pub mod types;
 pub mod workspace;
 
-pub use error::{Error, Stage};
-pub use model::{perception, plan, proposal, refine, Model, Net};
+pub use error::{Error, SliceError, Stage};
+pub use model::{
+    perception, plan, plan_begin, plan_step, plan_step_into, plan_units, proposal, refine, Model,
+    Net, PlanState, PERCEPTION_UNITS, PROPOSAL_UNITS,
+};
 pub use plan::{Plan, PlanOptions, PLAN_HEADING_RANGE, PLAN_MARGIN_M, PLAN_X_RANGE, PLAN_Y_RANGE};
 pub use planner::{Planner, PlannerWorkspace};
 pub use types::{

@@ -9,9 +9,11 @@ use core::any::Any;
 use crate::backend::{ActElem, Backend, FloatBackend, Int8Backend, Point};
 use crate::blocks::Cx;
 use crate::config::{NUM_ANCHORS, RASTER_LEN, TRAJ_POSES};
-use crate::error::{Error, Stage};
+use crate::error::{Error, SliceError, Stage};
 use crate::format::{f16, Blob, DType};
+use crate::hash::Fnv1a64;
 pub use crate::kernels::Floats;
+use crate::kernels::KernelError;
 use crate::perception::{argmax, Perception};
 use crate::plan::{Plan, PlanOptions};
 use crate::proposal::Proposal;
@@ -19,8 +21,8 @@ use crate::refiner::ddim::DdimStep;
 use crate::refiner::Refiner;
 use crate::types::EgoStatus;
 use crate::workspace::ModelId;
-use crate::workspace::State;
 use crate::workspace::WorkspaceOf;
+use crate::workspace::{SliceMark, State};
 
 /// Name of the anchor tensor (`[20, 8, 2]` metres, F32 or F16).
 pub const ANCHORS_NAME: &str = "anchors";
@@ -82,8 +84,30 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
     }
 
     /// Perception on `raster` (`RASTER_LEN` bytes, channel-major) and the
-    /// ego status; its outputs stay in `ws` for [`Net::proposal`].
+    /// ego status; its outputs stay in `ws` for [`Net::proposal`]. Runs
+    /// the perception units of the time-sliced plan ([`Net::plan_step`])
+    /// one after the other.
     pub fn perception(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        raster: &[u8],
+        ego: &EgoStatus,
+    ) -> Result<(), Error> {
+        invalidate_on_error(ws, |ws| {
+            self.begin_in(b, ws, raster, ego)?;
+            // Perception units leave the plan alone.
+            let mut unused = Plan::empty(1);
+            for u in 0..PERCEPTION_UNITS {
+                self.unit(b, ws, u, 1, &mut unused)?;
+            }
+            Ok(())
+        })
+    }
+
+    /// Checks the inputs and starts a perception (the raster into the
+    /// workspace); the workspace holds no stage output afterwards.
+    fn begin_in(
         &self,
         b: &mut B,
         ws: &mut WorkspaceOf<B::Act>,
@@ -103,7 +127,6 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         let WorkspaceOf {
             perceived,
             act,
-            f,
             scratch,
             ..
         } = ws;
@@ -113,9 +136,63 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
             scratch,
         };
         self.perception
-            .forward(&mut cx, raster, &ego.features(), perceived, act, f)?;
-        ws.state.perceived = Some(self.id);
-        Ok(())
+            .begin(&mut cx, raster, &ego.features(), perceived, act)
+    }
+
+    /// Unit `u` of the plan ([`plan_units`]; `steps` DDIM steps): the
+    /// perception units, then the proposal's, then the refiner's (which
+    /// write `plan`). The last perception and proposal units mark their
+    /// stage's outputs as present; the last unit selects and checks the
+    /// plan and returns `true`. The plan is passed by reference, never
+    /// returned by value: each copy of its 2 KiB would sit on the
+    /// Cortex-M7's stack.
+    fn unit(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        u: usize,
+        steps: usize,
+        plan: &mut Plan,
+    ) -> Result<bool, Error> {
+        let WorkspaceOf {
+            perceived,
+            proposed,
+            act,
+            f,
+            scratch,
+            state,
+            ..
+        } = ws;
+        let mut cx = Cx {
+            b,
+            points: &self.points,
+            scratch,
+        };
+        if u < PERCEPTION_UNITS {
+            self.perception.unit(&mut cx, u, perceived, act, f)?;
+            if u + 1 == PERCEPTION_UNITS {
+                state.perceived = Some(self.id);
+            }
+            return Ok(false);
+        }
+        let u = u - PERCEPTION_UNITS;
+        if u < PROPOSAL_UNITS {
+            self.proposal
+                .unit(&mut cx, u, &self.anchors, perceived, proposed, act, f)?;
+            if u + 1 == PROPOSAL_UNITS {
+                state.proposed = Some(self.id);
+            }
+            return Ok(false);
+        }
+        let u = u - PROPOSAL_UNITS;
+        let done = self
+            .refiner
+            .unit(&mut cx, u, steps, perceived, proposed, plan, act, f)?;
+        if done {
+            plan.selected = argmax(&plan.scores);
+            plan.check()?;
+        }
+        Ok(done)
     }
 
     /// The proposal decoder on the perception outputs in `ws`. On an error
@@ -132,22 +209,11 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
             });
         }
         ws.state.proposed = None;
-        let WorkspaceOf {
-            perceived,
-            proposed,
-            act,
-            f,
-            scratch,
-            ..
-        } = ws;
-        let mut cx = Cx {
-            b,
-            points: &self.points,
-            scratch,
-        };
-        self.proposal
-            .forward(&mut cx, &self.anchors, perceived, proposed, act, f)?;
-        ws.state.proposed = Some(self.id);
+        ws.state.slice = None;
+        let mut unused = Plan::empty(1);
+        for u in PERCEPTION_UNITS..PERCEPTION_UNITS + PROPOSAL_UNITS {
+            self.unit(b, ws, u, 1, &mut unused)?;
+        }
         Ok(())
     }
 
@@ -174,36 +240,23 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
                 missing: Stage::Proposal,
             });
         }
-        let WorkspaceOf {
-            perceived,
-            proposed,
-            act,
-            f,
-            scratch,
-            ..
-        } = ws;
-        let mut cx = Cx {
-            b,
-            points: &self.points,
-            scratch,
-        };
-        let mut plan = Plan::empty(opts.ddim_steps);
-        self.refiner.forward(
-            &mut cx,
-            perceived,
-            proposed,
-            opts.ddim_steps,
-            &mut plan,
-            act,
-            f,
-        )?;
-        plan.selected = argmax(&plan.scores);
-        plan.check()?;
+        ws.state.slice = None;
+        let steps = opts.ddim_steps;
+        let mut plan = Plan::empty(steps);
+        let mut done = false;
+        for u in PERCEPTION_UNITS + PROPOSAL_UNITS..plan_units(steps) {
+            done = self.unit(b, ws, u, steps, &mut plan)?;
+        }
+        if !done {
+            return Err(Error::Kernel(KernelError::BadShape));
+        }
         Ok(plan)
     }
 
     /// Perception, proposals and refinement in one call (inputs are all
-    /// checked before any work).
+    /// checked before any work): [`Net::plan_begin`], then
+    /// [`Net::plan_step`] until it returns the plan — the time-sliced
+    /// plan run to its end, so both give the same bits.
     pub fn plan(
         &self,
         b: &mut B,
@@ -212,10 +265,156 @@ impl<'w, B: Backend<'w>> Net<'w, B> {
         ego: &EgoStatus,
         opts: &PlanOptions,
     ) -> Result<Plan, Error> {
-        invalidate_on_error(ws, |_| DdimStep::new(opts.ddim_steps, 0))?;
-        self.perception(b, ws, raster, ego)?;
-        self.proposal(b, ws)?;
-        self.refine(b, ws, opts)
+        let mut state = self.plan_begin(b, ws, raster, ego, opts)?;
+        let mut plan = Plan::empty(opts.ddim_steps);
+        loop {
+            if self.plan_step_into(b, ws, &mut state, &mut plan)? {
+                return Ok(plan);
+            }
+        }
+    }
+
+    /// Begins a time-sliced plan: checks every input (raster length, ego
+    /// status, step count), writes the raster into the workspace and
+    /// returns the [`PlanState`] for [`Net::plan_step`]. The workspace
+    /// holds no stage output afterwards (a perception has begun).
+    pub fn plan_begin(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        raster: &[u8],
+        ego: &EgoStatus,
+        opts: &PlanOptions,
+    ) -> Result<PlanState, Error> {
+        invalidate_on_error(ws, |ws| {
+            ws.state = State::default();
+            DdimStep::new(opts.ddim_steps, 0)?;
+            self.begin_in(b, ws, raster, ego)?;
+            ws.begins = ws.begins.wrapping_add(1);
+            let mut h = Fnv1a64::new();
+            h.write(raster);
+            for v in ego.features() {
+                h.write(&v.to_le_bytes());
+            }
+            h.write(&(opts.ddim_steps as u32).to_le_bytes());
+            h.write(&self.id.crc.to_le_bytes());
+            h.write(&[self.id.dtype]);
+            h.write(&ws.begins.to_le_bytes());
+            let token = h.finish();
+            ws.state.slice = Some(SliceMark { token, next: 0 });
+            Ok(PlanState {
+                token,
+                next: 0,
+                total: plan_units(opts.ddim_steps) as u16,
+                steps: opts.ddim_steps as u8,
+                model: self.id,
+            })
+        })
+    }
+
+    /// One step of the time-sliced plan `state` began ([`Net::plan_begin`]):
+    /// the next unit of work, a bounded amount (docs/RUNTIME.md, "The
+    /// time-sliced plan"). `Ok(None)`: call again; `Ok(Some(plan))`: the
+    /// last step, the plan — bit for bit [`Net::plan`]'s. A refused step
+    /// ([`Error::Slice`]: after the last, another model, a workspace not
+    /// at this plan's next unit) leaves the workspace as it is; any other
+    /// error ends the plan and, as every failed stage, leaves no stage
+    /// output in the workspace.
+    pub fn plan_step(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        state: &mut PlanState,
+    ) -> Result<Option<Plan>, Error> {
+        let mut plan = Plan::empty(usize::from(state.steps));
+        let done = self.plan_step_into(b, ws, state, &mut plan)?;
+        Ok(done.then_some(plan))
+    }
+
+    /// [`Net::plan_step`] with the plan written into `plan` (the same
+    /// `plan` for every step of one plan: the refiner's steps keep their
+    /// candidates there) and `Ok(true)` at the last step; `plan` holds the
+    /// output only then. Nothing of the plan's size is returned by value
+    /// (the Cortex-M7 firmware and the C ABI step this way).
+    pub fn plan_step_into(
+        &self,
+        b: &mut B,
+        ws: &mut WorkspaceOf<B::Act>,
+        state: &mut PlanState,
+        plan: &mut Plan,
+    ) -> Result<bool, Error> {
+        if state.next >= state.total {
+            return Err(Error::Slice(SliceError::Done));
+        }
+        if state.model != self.id {
+            return Err(Error::Slice(SliceError::OtherModel));
+        }
+        let mark = SliceMark {
+            token: state.token,
+            next: state.next,
+        };
+        if ws.state.slice != Some(mark) {
+            return Err(Error::Slice(SliceError::NotInWorkspace));
+        }
+        let (u, steps) = (usize::from(state.next), usize::from(state.steps));
+        let out = invalidate_on_error(ws, |ws| self.unit(b, ws, u, steps, plan))?;
+        state.next += 1;
+        ws.state.slice = if state.next < state.total {
+            Some(SliceMark {
+                token: state.token,
+                next: state.next,
+            })
+        } else {
+            None
+        };
+        Ok(out)
+    }
+}
+
+/// Units of work of the perception stage in a time-sliced plan: its steps
+/// `0 .. PERCEPTION_UNITS` (a constant; docs/RUNTIME.md).
+pub const PERCEPTION_UNITS: usize = crate::perception::UNITS;
+/// Units of the proposal stage: the steps after the perception's.
+pub const PROPOSAL_UNITS: usize = crate::proposal::UNITS;
+
+/// Units of work of a plan with `ddim_steps` DDIM steps (0 outside
+/// `1..=5`): the number of [`plan_step`] calls after [`plan_begin`], a
+/// constant of the configuration — no input changes it (docs/RUNTIME.md,
+/// "The time-sliced plan").
+pub const fn plan_units(ddim_steps: usize) -> usize {
+    if ddim_steps == 0 || ddim_steps > crate::config::DDIM_MAX_STEPS {
+        return 0;
+    }
+    PERCEPTION_UNITS + PROPOSAL_UNITS + crate::refiner::units(ddim_steps)
+}
+
+/// Where a time-sliced plan is ([`plan_begin`] → [`plan_step`] until it
+/// returns the plan): which unit of work comes next, for which model and
+/// which begin. Plain data (`Copy`, no reference into the workspace), so
+/// a caller keeps it anywhere (the C ABI keeps it in its context).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlanState {
+    token: u64,
+    next: u16,
+    total: u16,
+    steps: u8,
+    model: ModelId,
+}
+
+impl PlanState {
+    /// Steps taken so far.
+    pub fn steps_done(&self) -> usize {
+        usize::from(self.next)
+    }
+
+    /// Steps of the whole plan ([`plan_units`] of its DDIM steps).
+    pub fn steps_total(&self) -> usize {
+        usize::from(self.total)
+    }
+
+    /// True once the last step returned the plan.
+    pub fn is_done(&self) -> bool {
+        self.next >= self.total
     }
 }
 
@@ -387,4 +586,41 @@ pub fn plan<A: ActElem>(
     invalidate_on_error(ws, |ws| {
         dispatch!(model, ws, |n, b, w| n.plan(b, w, raster, ego, opts))
     })
+}
+
+/// Begins a time-sliced plan ([`Net::plan_begin`]): every input checked,
+/// the raster written into `ws`; then call [`plan_step`] with the returned
+/// state until it gives the plan, [`plan`]'s bit for bit.
+pub fn plan_begin<A: ActElem>(
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<A>,
+    raster: &[u8],
+    ego: &EgoStatus,
+    opts: &PlanOptions,
+) -> Result<PlanState, Error> {
+    invalidate_on_error(ws, |ws| {
+        dispatch!(model, ws, |n, b, w| n.plan_begin(b, w, raster, ego, opts))
+    })
+}
+
+/// One bounded unit of work of the time-sliced plan `state`
+/// ([`Net::plan_step`]): `Ok(None)` until the last, which returns the plan.
+pub fn plan_step<A: ActElem>(
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<A>,
+    state: &mut PlanState,
+) -> Result<Option<Plan>, Error> {
+    dispatch!(model, ws, |n, b, w| n.plan_step(b, w, state))
+}
+
+/// [`plan_step`] writing the plan into `plan` (pass the same one to every
+/// step of a plan), `Ok(true)` at the last step ([`Net::plan_step_into`]):
+/// for small stacks, nothing of the plan's size is returned by value.
+pub fn plan_step_into<A: ActElem>(
+    model: &Model<'_>,
+    ws: &mut WorkspaceOf<A>,
+    state: &mut PlanState,
+    plan: &mut Plan,
+) -> Result<bool, Error> {
+    dispatch!(model, ws, |n, b, w| n.plan_step_into(b, w, state, plan))
 }

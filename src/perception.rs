@@ -99,6 +99,149 @@ pub(crate) struct Perceived<A> {
     pub(crate) agent_boxes: [[f32; AGENT_BOX_LEN]; NUM_AGENT_QUERIES],
     /// Detection class logits.
     pub(crate) agent_logits: [[f32; NUM_AGENT_CLASSES]; NUM_AGENT_QUERIES],
+    /// The ego features of the perception in progress
+    /// (`EgoStatus::features`), kept from [`Perception::begin`] for the
+    /// decoder's unit.
+    pub(crate) ego_features: [f32; EGO_STATUS_LEN],
+}
+
+/// Output rows per band of each encoder convolution (one unit of work of
+/// the time-sliced plan each; docs/EMBEDDED.md has the instructions per
+/// unit on the Cortex-M7).
+pub(crate) const CONV_BAND_ROWS: [usize; 4] = [8, 4, 2, 1];
+/// Output heights of the encoder convolutions.
+const CONV_OH: [usize; 4] = [S64.h, S32.h, S16.h, FBEV.h];
+/// Rows of the 64-cell seg head per unit.
+pub(crate) const SEG64_BAND_ROWS: usize = 16;
+/// F_bev tokens per unit of a decoder layer's cross-attention key and
+/// value projections.
+pub(crate) const KV_BAND_ROWS: usize = 64;
+/// Decoder queries per unit of a cross-attention's heads.
+pub(crate) const Q_BAND_ROWS: usize = 6;
+
+const fn bands(n: usize, per: usize) -> usize {
+    n.div_ceil(per)
+}
+const CONV_UNITS: usize = bands(CONV_OH[0], CONV_BAND_ROWS[0])
+    + bands(CONV_OH[1], CONV_BAND_ROWS[1])
+    + bands(CONV_OH[2], CONV_BAND_ROWS[2])
+    + bands(CONV_OH[3], CONV_BAND_ROWS[3]);
+const KV_UNITS: usize = bands(FBEV_TOKENS, KV_BAND_ROWS);
+const Q_UNITS: usize = bands(DECODER_TOKENS, Q_BAND_ROWS);
+/// Units of one decoder layer: self-attention, the K/V bands, the heads'
+/// query bands, the output projection + norm, the FFN.
+const LAYER_UNITS: usize = 1 + KV_UNITS + Q_UNITS + 1 + 1;
+/// Units of work of the perception stage (a constant: no input changes
+/// it): the encoder's bands, the two coarse seg heads, the 64-cell seg
+/// head's bands, the region selection, the decoder's input, its layers,
+/// the detection head and region gathering.
+pub(crate) const UNITS: usize =
+    CONV_UNITS + 2 + bands(SEG_H, SEG64_BAND_ROWS) + 1 + 1 + PERCEPTION_LAYERS * LAYER_UNITS + 1;
+
+/// One unit of work of the perception stage (`[u8]` fields: layer and
+/// band indices).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Unit {
+    /// Output rows `band · CONV_BAND_ROWS[layer] ..` of encoder conv `layer`.
+    Conv { layer: u8, band: u8 },
+    /// The 1×1 seg head on the 32-cell map.
+    SegS32,
+    /// The 1×1 seg head on F_bev.
+    SegFbev,
+    /// Rows of the 64-cell seg head (argmax, pooled masks).
+    Seg64 { band: u8 },
+    /// The masks' means and the top-32 regions.
+    Regions,
+    /// Tokens, keys, ego encoding, queries.
+    DecoderIn,
+    /// Decoder layer `layer`'s self-attention block.
+    SelfAttn { layer: u8 },
+    /// A band of its cross-attention's key and value projections.
+    CrossKv { layer: u8, band: u8 },
+    /// A band of queries of its cross-attention heads.
+    CrossHeads { layer: u8, band: u8 },
+    /// Its cross-attention output projection + norm.
+    CrossOut { layer: u8 },
+    /// Its FFN block.
+    Ffn { layer: u8 },
+    /// Detection head, token outputs, FGSIM region gathering.
+    Heads,
+}
+
+/// The perception stage's units in order.
+pub(crate) const SCHEDULE: [Unit; UNITS] = {
+    let mut s = [Unit::Heads; UNITS];
+    let mut n = 0;
+    let mut layer = 0;
+    while layer < 4 {
+        if layer == 2 {
+            s[n] = Unit::SegS32;
+            n += 1;
+        }
+        let mut b = 0;
+        while b < bands(CONV_OH[layer], CONV_BAND_ROWS[layer]) {
+            s[n] = Unit::Conv {
+                layer: layer as u8,
+                band: b as u8,
+            };
+            n += 1;
+            b += 1;
+        }
+        layer += 1;
+    }
+    s[n] = Unit::SegFbev;
+    n += 1;
+    let mut b = 0;
+    while b < bands(SEG_H, SEG64_BAND_ROWS) {
+        s[n] = Unit::Seg64 { band: b as u8 };
+        n += 1;
+        b += 1;
+    }
+    s[n] = Unit::Regions;
+    n += 1;
+    s[n] = Unit::DecoderIn;
+    n += 1;
+    let mut l = 0;
+    while l < PERCEPTION_LAYERS {
+        let layer = l as u8;
+        s[n] = Unit::SelfAttn { layer };
+        n += 1;
+        let mut b = 0;
+        while b < KV_UNITS {
+            s[n] = Unit::CrossKv {
+                layer,
+                band: b as u8,
+            };
+            n += 1;
+            b += 1;
+        }
+        let mut b = 0;
+        while b < Q_UNITS {
+            s[n] = Unit::CrossHeads {
+                layer,
+                band: b as u8,
+            };
+            n += 1;
+            b += 1;
+        }
+        s[n] = Unit::CrossOut { layer };
+        n += 1;
+        s[n] = Unit::Ffn { layer };
+        n += 1;
+        l += 1;
+    }
+    s[n] = Unit::Heads;
+    n += 1;
+    assert!(n == UNITS);
+    s
+};
+
+/// Rows `band · per ..` (at most `n`) as `[start, end]`.
+pub(crate) const fn band_rows(band: usize, per: usize, n: usize) -> [usize; 2] {
+    let a = band * per;
+    let b = a + per;
+    let a = if a < n { a } else { n };
+    [a, if b < n { b } else { n }]
 }
 
 /// One transformer decoder layer: self-attention, cross-attention to the
@@ -201,61 +344,198 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         })
     }
 
-    /// Runs perception on `raster` and the ego `features`
-    /// (`EgoStatus::features`), writing every output into `out`; `act` and
-    /// `f` are the workspace arenas.
-    pub fn forward(
+    /// Starts a perception on `raster` and the ego `features`
+    /// (`EgoStatus::features`): the raster as the network input into the
+    /// activation arena, the features into `out`. Then [`Self::unit`]
+    /// `0 .. UNITS` in order write every output into `out`; `act` and `f`
+    /// are the workspace arenas, whose buffers every unit carves at the
+    /// same offsets (what one unit leaves there, the next one reads).
+    pub fn begin(
         &self,
         cx: &mut Cx<'_, 'w, B>,
         raster: &[u8],
         features: &[f32; EGO_STATUS_LEN],
         out: &mut Perceived<B::Act>,
         act: &mut [B::Act],
-        f: &mut [f32],
     ) -> Result<(), Error> {
-        self.encoder_and_seg(cx, raster, out, act, f)?;
-        self.decoder(cx, features, out, act, f)
+        let (_, rest) = carve(act, len(S64))?;
+        let (x32, _) = carve(rest, RASTER_LEN)?;
+        cx.b.raster(raster, x32, cx.p(Point::Raster))?;
+        out.ego_features = *features;
+        Ok(())
     }
 
-    /// Encoder, semantic head (argmax map, FGSIM masks), region selection.
-    fn encoder_and_seg(
+    /// Unit `u` of [`SCHEDULE`] (`KernelError::BadShape` past its end).
+    // Not inlined, nor are the larger units: one unit's temporaries on the
+    // stack at a time (the Cortex-M7 stack budget).
+    #[inline(never)]
+    pub fn unit(
         &self,
         cx: &mut Cx<'_, 'w, B>,
-        raster: &[u8],
+        u: usize,
         out: &mut Perceived<B::Act>,
         act: &mut [B::Act],
         f: &mut [f32],
     ) -> Result<(), Error> {
+        match SCHEDULE.get(u).copied().ok_or(KernelError::BadShape)? {
+            Unit::Conv { layer, band } => self.conv_band(cx, layer.into(), band.into(), out, act),
+            Unit::SegS32 => {
+                let (_, rest) = carve(act, len(S64))?;
+                let (s32, _) = carve(rest, RASTER_LEN)?;
+                let (_, rest) = carve(f, NUM_SEM_CLASSES * FBEV_TOKENS)?;
+                let (a32, _) = carve(rest, NUM_SEM_CLASSES * S32.h * S32.w)?;
+                self.seg_rows(cx, &self.seg_s32, S32, s32, CONV_POINTS[1], a32)
+            }
+            Unit::SegFbev => {
+                let (a16, _) = carve(f, NUM_SEM_CLASSES * FBEV_TOKENS)?;
+                self.seg_rows(cx, &self.seg_fbev, FBEV, &out.f_bev, FBEV_POINT, a16)
+            }
+            Unit::Seg64 { band } => self.seg64_band(cx, band.into(), out, act, f),
+            Unit::Regions => {
+                let (_, rest) = carve(f, NUM_SEM_CLASSES * (FBEV_TOKENS + S32.h * S32.w + SEG_W))?;
+                let (pooled, _) = carve(rest, 2 * FBEV_TOKENS)?;
+                let (pool_d, pool_a) = pooled.split_at_mut(FBEV_TOKENS);
+                let masks = out.region_idx.iter_mut().zip(out.region_mask.iter_mut());
+                for ((idx, keep), pool) in masks.zip([&mut *pool_d, &mut *pool_a]) {
+                    // … then the mean over the cell's 4 rows.
+                    pool.iter_mut().for_each(|p| *p *= 0.25);
+                    select_regions(pool, idx);
+                    keep.iter_mut().zip(pool.iter()).for_each(|(k, &p)| *k = p);
+                }
+                Ok(())
+            }
+            Unit::DecoderIn => self.decoder_in(cx, out, act, f),
+            Unit::SelfAttn { layer } => {
+                let (l, pts) = self.layer(layer)?;
+                let (_, x, tmp) = decoder_buffers(act)?;
+                let xp = match usize::from(layer).checked_sub(1) {
+                    Some(prev) => LAYER_POINTS
+                        .get(prev)
+                        .map_or(Point::Queries, |p| p.ffn.norm),
+                    None => Point::Queries,
+                };
+                l.self_attn.forward_self(cx, &pts.sa, x, xp, tmp)
+            }
+            Unit::CrossKv { layer, band } => {
+                let (l, pts) = self.layer(layer)?;
+                let ([tokens, keys, _], _, tmp) = decoder_buffers(act)?;
+                let (k, rest) = carve(tmp, FBEV_TOKENS * D_MODEL)?;
+                let (v, _) = carve(rest, FBEV_TOKENS * D_MODEL)?;
+                let [r0, r1] = band_rows(band.into(), KV_BAND_ROWS, FBEV_TOKENS);
+                let rows = r0 * D_MODEL..r1 * D_MODEL;
+                let (Some(keys), Some(tokens), Some(k), Some(v)) = (
+                    keys.get(rows.clone()),
+                    tokens.get(rows.clone()),
+                    k.get_mut(rows.clone()),
+                    v.get_mut(rows),
+                ) else {
+                    return Err(KernelError::InputLen.into());
+                };
+                l.cross_attn.attn.project_kv(
+                    cx,
+                    &pts.ca,
+                    keys,
+                    Point::BevKeys,
+                    tokens,
+                    FBEV_POINT,
+                    k,
+                    v,
+                )
+            }
+            Unit::CrossHeads { layer, band } => {
+                let (l, pts) = self.layer(layer)?;
+                let (_, x, tmp) = decoder_buffers(act)?;
+                let (k, rest) = carve(tmp, FBEV_TOKENS * D_MODEL)?;
+                let (v, rest) = carve(rest, FBEV_TOKENS * D_MODEL)?;
+                let (a, rest) = carve(rest, x.len())?;
+                let rows = band_rows(band.into(), Q_BAND_ROWS, DECODER_TOKENS);
+                l.cross_attn
+                    .attn
+                    .heads_band(cx, &pts.ca, x, pts.sa.norm, k, v, a, rest, rows)
+            }
+            Unit::CrossOut { layer } => {
+                let (l, pts) = self.layer(layer)?;
+                let (_, x, tmp) = decoder_buffers(act)?;
+                let (_, rest) = carve(tmp, 2 * FBEV_TOKENS * D_MODEL)?;
+                let (a, _) = carve(rest, x.len())?;
+                let xp = pts.sa.norm;
+                l.cross_attn.out(cx, &pts.ca, x, xp, a)
+            }
+            Unit::Ffn { layer } => {
+                let (l, pts) = self.layer(layer)?;
+                let (_, x, tmp) = decoder_buffers(act)?;
+                l.ffn.forward(cx, &pts.ffn, x, pts.ca.norm, tmp)
+            }
+            Unit::Heads => self.heads(cx, out, act, f),
+        }
+    }
+
+    /// Decoder layer `i` and its points.
+    fn layer(&self, i: u8) -> Result<(&DecoderLayer<'w, B>, &'static LayerPoints), Error> {
+        let i = usize::from(i);
+        match (self.layers.get(i), LAYER_POINTS.get(i)) {
+            (Some(l), Some(p)) => Ok((l, p)),
+            _ => Err(KernelError::BadShape.into()),
+        }
+    }
+
+    /// Band `band` of encoder convolution `i` + ReLU.
+    #[inline(never)]
+    fn conv_band(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        i: usize,
+        band: usize,
+        out: &mut Perceived<B::Act>,
+        act: &mut [B::Act],
+    ) -> Result<(), Error> {
         let (s64, rest) = carve(act, len(S64))?;
         let (x32, rest) = carve(rest, RASTER_LEN)?;
         let (s16, _) = carve(rest, len(S16))?;
-        cx.b.raster(raster, x32, cx.p(Point::Raster))?;
         let shapes = [
             Conv2dShape::dense(RASTER_CHANNELS, RASTER_H, RASTER_W, S64.c, 3, 2, 1),
             Conv2dShape::dense(S64.c, S64.h, S64.w, S32.c, 3, 2, 1),
             Conv2dShape::dense(S32.c, S32.h, S32.w, S16.c, 3, 2, 1),
             Conv2dShape::dense(S16.c, S16.h, S16.w, FBEV.c, 3, 1, 1),
         ];
-        // Logits at the 16- and 32-cell grids, `[row][class][col]`.
+        let (per, oh) = match (CONV_BAND_ROWS.get(i), CONV_OH.get(i)) {
+            (Some(&p), Some(&h)) => (p, h),
+            _ => return Err(KernelError::BadShape.into()),
+        };
+        let rows = band_rows(band, per, oh);
+        // conv1's input is dead once it ran: s32 reuses its buffer.
+        match i {
+            0 => self.conv(cx, 0, shapes[0], rows, x32, s64, Point::Raster),
+            1 => self.conv(cx, 1, shapes[1], rows, s64, x32, CONV_POINTS[0]),
+            2 => self.conv(cx, 2, shapes[2], rows, x32, s16, CONV_POINTS[1]),
+            _ => self.conv(cx, 3, shapes[3], rows, s16, &mut out.f_bev, CONV_POINTS[2]),
+        }
+    }
+
+    /// Rows of the 64-cell seg head: logits = (up4(a16) + up2(a32)) + g64
+    /// (the trainer's order), then argmax and the pooled FGSIM masks (the
+    /// first band zeroes the pooled sums).
+    #[inline(never)]
+    fn seg64_band(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        band: usize,
+        out: &mut Perceived<B::Act>,
+        act: &mut [B::Act],
+        f: &mut [f32],
+    ) -> Result<(), Error> {
+        let (s64, _) = carve(act, len(S64))?;
         let (a16, rest) = carve(f, NUM_SEM_CLASSES * FBEV_TOKENS)?;
         let (a32, rest) = carve(rest, NUM_SEM_CLASSES * S32.h * S32.w)?;
         let (g64, rest) = carve(rest, NUM_SEM_CLASSES * SEG_W)?;
         let (pooled, _) = carve(rest, 2 * FBEV_TOKENS)?;
-
-        self.conv(cx, 0, shapes[0], x32, s64, Point::Raster)?;
-        // conv1's input is dead: s32 reuses its buffer.
-        let s32 = x32;
-        self.conv(cx, 1, shapes[1], s64, s32, CONV_POINTS[0])?;
-        self.seg_rows(cx, &self.seg_s32, S32, s32, CONV_POINTS[1], a32)?;
-        self.conv(cx, 2, shapes[2], s32, s16, CONV_POINTS[1])?;
-        self.conv(cx, 3, shapes[3], s16, &mut out.f_bev, CONV_POINTS[2])?;
-        self.seg_rows(cx, &self.seg_fbev, FBEV, &out.f_bev, FBEV_POINT, a16)?;
-
-        // The 64-cell head row by row: logits = (up4(a16) + up2(a32)) + g64
-        // (the trainer's order), then argmax and the pooled FGSIM masks.
-        pooled.iter_mut().for_each(|v| *v = 0.0);
+        if band == 0 {
+            pooled.iter_mut().for_each(|v| *v = 0.0);
+        }
         let (pool_d, pool_a) = pooled.split_at_mut(FBEV_TOKENS);
-        for (r, arg_row) in out.seg_argmax.chunks_exact_mut(SEG_W).enumerate() {
+        let [r0, r1] = band_rows(band, SEG64_BAND_ROWS, SEG_H);
+        let rows = out.seg_argmax.chunks_exact_mut(SEG_W).enumerate();
+        for (r, arg_row) in rows.skip(r0).take(r1 - r0) {
             let (xp, sp) = (cx.p(CONV_POINTS[0]), cx.p(Point::SegLogits));
             cx.b.pointwise_row_to_f32(&self.seg_s64, S64, s64, xp, r, g64, sp, cx.scratch)?;
             let rowmask = seg_pixels(r, g64, a16, a32, arg_row)?;
@@ -266,22 +546,17 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
                 }
             }
         }
-        let masks = out.region_idx.iter_mut().zip(out.region_mask.iter_mut());
-        for ((idx, keep), pool) in masks.zip([&mut *pool_d, &mut *pool_a]) {
-            // … then the mean over the cell's 4 rows.
-            pool.iter_mut().for_each(|p| *p *= 0.25);
-            select_regions(pool, idx);
-            keep.iter_mut().zip(pool.iter()).for_each(|(k, &p)| *k = p);
-        }
         Ok(())
     }
 
-    /// Encoder convolution `i` + ReLU.
+    /// Encoder convolution `i` + ReLU, output rows `rows`.
+    #[allow(clippy::too_many_arguments)]
     fn conv(
         &self,
         cx: &mut Cx<'_, 'w, B>,
         i: usize,
         s: Conv2dShape,
+        rows: [usize; 2],
         x: &[B::Act],
         y: &mut [B::Act],
         xp: Point,
@@ -291,7 +566,7 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
             cx.p(xp),
             cx.p(CONV_POINTS.get(i).copied().unwrap_or_default()),
         );
-        cx.b.conv(l, s, x, xp, y, yp, Activation::Relu, cx.scratch)
+        cx.b.conv(l, s, rows, x, xp, y, yp, Activation::Relu, cx.scratch)
     }
 
     /// A 1×1 seg head over every row of `map` into `y` (`[row][class][col]`).
@@ -311,20 +586,17 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         Ok(())
     }
 
-    /// Ego encoder, decoder layers, detection head, region gathering.
-    fn decoder(
+    /// The decoder's input: F_bev tokens and keys, the ego encoding, the
+    /// queries.
+    #[inline(never)]
+    fn decoder_in(
         &self,
         cx: &mut Cx<'_, 'w, B>,
-        features: &[f32; EGO_STATUS_LEN],
         out: &mut Perceived<B::Act>,
         act: &mut [B::Act],
         f: &mut [f32],
     ) -> Result<(), Error> {
-        let n = FBEV_TOKENS * D_MODEL;
-        let (tokens, rest) = carve(act, n)?;
-        let (keys, rest) = carve(rest, n)?;
-        let (ego_tok, rest) = carve(rest, D_MODEL)?;
-        let (x, tmp) = carve(rest, DECODER_TOKENS * D_MODEL)?;
+        let ([tokens, keys, ego_tok], x, _) = decoder_buffers(act)?;
         // Tokens = F_bev cells row-major, channels last.
         for (i, t) in tokens.chunks_exact_mut(D_MODEL).enumerate() {
             for (c, v) in t.iter_mut().enumerate() {
@@ -339,7 +611,8 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         let (kp, bp) = (cx.p(Point::BevKeys), cx.p(Point::BevKeys));
         cx.b.add_rows(&self.bev_pos, None, keys, kp, bp)?;
 
-        let (feat, rest) = carve(f, EGO_STATUS_LEN)?;
+        let (feat, _) = carve(f, EGO_STATUS_LEN)?;
+        let features = &out.ego_features;
         for ((o, &v), &s) in feat.iter_mut().zip(features).zip(&EGO_FEATURE_SCALE) {
             *o = v * s;
         }
@@ -363,31 +636,27 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
             ego_tok,
             Point::EgoToken,
             Point::Queries,
-        )?;
+        )
+    }
 
-        let mut xp = Point::Queries;
-        for (l, pts) in self.layers.iter().zip(&LAYER_POINTS) {
-            l.self_attn.forward_self(cx, &pts.sa, x, xp, tmp)?;
-            l.cross_attn.forward(
-                cx,
-                &pts.ca,
-                x,
-                pts.sa.norm,
-                keys,
-                Point::BevKeys,
-                tokens,
-                FBEV_POINT,
-                tmp,
-            )?;
-            l.ffn.forward(cx, &pts.ffn, x, pts.ca.norm, tmp)?;
-            xp = pts.ffn.norm;
-        }
+    /// Token outputs, detection head, FGSIM region gathering.
+    #[inline(never)]
+    fn heads(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        out: &mut Perceived<B::Act>,
+        act: &mut [B::Act],
+        f: &mut [f32],
+    ) -> Result<(), Error> {
+        let ([tokens, _, _], x, tmp) = decoder_buffers(act)?;
+        let xp = TOKENS_POINT;
         let (agents, plan) = x.split_at(NUM_AGENT_QUERIES * D_MODEL);
         out.agent_tokens.copy_from_slice(agents);
         out.planning_token.copy_from_slice(plan);
 
         // Detection head: x, y = tanh·32, heading = tanh·π, length, width, speed, logits.
         let (hidden, _) = carve(tmp, NUM_AGENT_QUERIES * D_MODEL)?;
+        let (_, rest) = carve(f, EGO_STATUS_LEN)?;
         let (det, _) = carve(rest, NUM_AGENT_QUERIES * DET_HEAD_OUT)?;
         cx.linear(
             &self.det_head.fc1,
@@ -452,6 +721,18 @@ impl<'w, B: Backend<'w>> Perception<'w, B> {
         }
         Ok(())
     }
+}
+
+/// The decoder's buffers in the activation arena, at the same offsets in
+/// every unit: [tokens, keys, ego token], the queries `x`, the rest.
+#[allow(clippy::type_complexity)]
+fn decoder_buffers<A>(act: &mut [A]) -> Result<([&mut [A]; 3], &mut [A], &mut [A]), Error> {
+    let n = FBEV_TOKENS * D_MODEL;
+    let (tokens, rest) = carve(act, n)?;
+    let (keys, rest) = carve(rest, n)?;
+    let (ego_tok, rest) = carve(rest, D_MODEL)?;
+    let (x, tmp) = carve(rest, DECODER_TOKENS * D_MODEL)?;
+    Ok(([tokens, keys, ego_tok], x, tmp))
 }
 
 /// The 64-cell seg head's row `r` from its own logits `g64` (`[class][col]`,

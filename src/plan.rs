@@ -48,7 +48,9 @@ pub struct Plan {
 }
 
 impl Plan {
-    pub(crate) fn empty(steps: usize) -> Self {
+    /// An all-zero plan of `steps` DDIM steps (e.g. the buffer
+    /// [`crate::plan_step_into`] writes; not a valid plan itself).
+    pub fn empty(steps: usize) -> Self {
         Self {
             candidates: [Trajectory::default(); NUM_ANCHORS],
             scores: [0.0; NUM_ANCHORS],

@@ -6,7 +6,9 @@
 
 use crate::config::{NUM_AGENT_QUERIES, SEG_H, SEG_W};
 use crate::error::Error;
-use crate::model::{perception, plan, proposal, refine, Model};
+use crate::model::{
+    perception, plan, plan_begin, plan_step, plan_step_into, proposal, refine, Model, PlanState,
+};
 use crate::plan::{Plan, PlanOptions};
 use crate::types::{Agent, EgoStatus};
 use crate::workspace::{Int8Workspace, Workspace};
@@ -73,6 +75,34 @@ impl<'m, 'w, 'a> Planner<'m, 'w, 'a> {
     ) -> Result<Plan, Error> {
         let m = self.model;
         with_ws!(&mut self.ws, |w| plan(m, w, raster, ego, opts))
+    }
+
+    /// Begins a time-sliced plan ([`crate::plan_begin()`]).
+    pub fn plan_begin(
+        &mut self,
+        raster: &[u8],
+        ego: &EgoStatus,
+        opts: &PlanOptions,
+    ) -> Result<PlanState, Error> {
+        let m = self.model;
+        with_ws!(&mut self.ws, |w| plan_begin(m, w, raster, ego, opts))
+    }
+
+    /// One step of it ([`crate::plan_step()`]): `Some(plan)` at the last.
+    pub fn plan_step(&mut self, state: &mut PlanState) -> Result<Option<Plan>, Error> {
+        let m = self.model;
+        with_ws!(&mut self.ws, |w| plan_step(m, w, state))
+    }
+
+    /// One step writing into `plan` ([`crate::plan_step_into()`]): `true`
+    /// at the last.
+    pub fn plan_step_into(
+        &mut self,
+        state: &mut PlanState,
+        plan: &mut Plan,
+    ) -> Result<bool, Error> {
+        let m = self.model;
+        with_ws!(&mut self.ws, |w| plan_step_into(m, w, state, plan))
     }
 
     /// The perception stage ([`crate::perception()`]).

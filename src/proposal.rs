@@ -14,7 +14,7 @@ use crate::config::{
 };
 use crate::error::Error;
 use crate::format::{Blob, FormatError};
-use crate::kernels::{F32Source, Floats};
+use crate::kernels::{F32Source, Floats, KernelError};
 use crate::perception::{Perceived, TOKENS_POINT};
 
 const CA: AttnPoints = attn_points!(PropCaQ, PropCaK, PropCaV, PropCaAttn, PropCaOut, PropCaNorm);
@@ -77,11 +77,17 @@ impl<'w, B: Backend<'w>> Proposal<'w, B> {
         })
     }
 
-    /// Proposals from the `anchors` ([20, 8, 2] metres) and the perception
-    /// tokens into `out`.
-    pub fn forward(
+    /// Unit `u` (`0 .. UNITS`) of the proposals from the `anchors` ([20,
+    /// 8, 2] metres) and the perception tokens into `out`: the anchor
+    /// encoding and keys; the cross-attention block; the FFN block; the
+    /// heads. The units' buffers are carved at the same offsets of `act`
+    /// and `f` every time (what one leaves there, the next reads).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(never)]
+    pub fn unit(
         &self,
         cx: &mut Cx<'_, 'w, B>,
+        u: usize,
         anchors: &Floats<'w>,
         p: &Perceived<B::Act>,
         out: &mut Proposed,
@@ -91,58 +97,74 @@ impl<'w, B: Backend<'w>> Proposal<'w, B> {
         let (hidden, rest) = carve(act, NUM_ANCHORS * D_MODEL)?;
         let (q, rest) = carve(rest, NUM_ANCHORS * D_MODEL)?;
         let (keys, tmp) = carve(rest, DECODER_TOKENS * D_MODEL)?;
-
-        // Anchor points → normalised → sinusoidal encoding → MLP.
-        let (xy, rest) = carve_points(f, NUM_ANCHORS * TRAJ_POSES)?;
-        let (enc, _) = carve(rest, NUM_ANCHORS * TRAJ_POSENC_DIM)?;
-        for (i, p) in xy.iter_mut().enumerate() {
-            anchors.decode(i * 2, p)?;
-            *p = normalise(*p);
+        match u {
+            0 => {
+                // Anchor points → normalised → sinusoidal encoding → MLP.
+                let (xy, rest) = carve_points(f, NUM_ANCHORS * TRAJ_POSES)?;
+                let (enc, _) = carve(rest, NUM_ANCHORS * TRAJ_POSENC_DIM)?;
+                for (i, p) in xy.iter_mut().enumerate() {
+                    anchors.decode(i * 2, p)?;
+                    *p = normalise(*p);
+                }
+                traj_posenc(xy, enc)?;
+                let m = &self.anchor_enc;
+                cx.linear_from_f32(
+                    &m.fc1,
+                    enc,
+                    Point::AnchorPosenc,
+                    hidden,
+                    Point::AnchorHidden,
+                    Activation::Relu,
+                )?;
+                cx.linear(
+                    &m.fc2,
+                    hidden,
+                    Point::AnchorHidden,
+                    q,
+                    Point::AnchorEnc,
+                    Activation::None,
+                )?;
+                // The planning token is added to every query (conditioning on the
+                // command / ego state before attention) and is the first key.
+                cx.add(
+                    q,
+                    Point::AnchorEnc,
+                    &p.planning_token,
+                    TOKENS_POINT,
+                    Point::PropQuery,
+                )?;
+                let (k_plan, k_agents) = keys.split_at_mut(D_MODEL);
+                cx.copy(&p.planning_token, TOKENS_POINT, k_plan, Point::PropKeys)?;
+                cx.copy(&p.agent_tokens, TOKENS_POINT, k_agents, Point::PropKeys)
+            }
+            1 => self.cross_attn.forward(
+                cx,
+                &CA,
+                q,
+                Point::PropQuery,
+                keys,
+                Point::PropKeys,
+                keys,
+                Point::PropKeys,
+                tmp,
+            ),
+            2 => self.ffn.forward(cx, &FFN, q, CA.norm, tmp),
+            3 => self.heads(cx, anchors, out, hidden, q, f),
+            _ => Err(KernelError::BadShape.into()),
         }
-        traj_posenc(xy, enc)?;
-        let m = &self.anchor_enc;
-        cx.linear_from_f32(
-            &m.fc1,
-            enc,
-            Point::AnchorPosenc,
-            hidden,
-            Point::AnchorHidden,
-            Activation::Relu,
-        )?;
-        cx.linear(
-            &m.fc2,
-            hidden,
-            Point::AnchorHidden,
-            q,
-            Point::AnchorEnc,
-            Activation::None,
-        )?;
-        // The planning token is added to every query (conditioning on the
-        // command / ego state before attention) and is the first key.
-        cx.add(
-            q,
-            Point::AnchorEnc,
-            &p.planning_token,
-            TOKENS_POINT,
-            Point::PropQuery,
-        )?;
-        let (k_plan, k_agents) = keys.split_at_mut(D_MODEL);
-        cx.copy(&p.planning_token, TOKENS_POINT, k_plan, Point::PropKeys)?;
-        cx.copy(&p.agent_tokens, TOKENS_POINT, k_agents, Point::PropKeys)?;
-        self.cross_attn.forward(
-            cx,
-            &CA,
-            q,
-            Point::PropQuery,
-            keys,
-            Point::PropKeys,
-            keys,
-            Point::PropKeys,
-            tmp,
-        )?;
-        self.ffn.forward(cx, &FFN, q, CA.norm, tmp)?;
+    }
 
-        // Heads (anchors are re-read: the float arena is reused).
+    /// The heads (anchors are re-read: the float arena is reused).
+    #[inline(never)]
+    fn heads(
+        &self,
+        cx: &mut Cx<'_, 'w, B>,
+        anchors: &Floats<'w>,
+        out: &mut Proposed,
+        hidden: &mut [B::Act],
+        q: &[B::Act],
+        f: &mut [f32],
+    ) -> Result<(), Error> {
         let (reg, rest) = carve(f, NUM_ANCHORS * PROPOSAL_HEAD_OUT)?;
         let (scores, _) = carve(rest, NUM_ANCHORS)?;
         let h = &self.reg_head;
@@ -176,3 +198,6 @@ impl<'w, B: Backend<'w>> Proposal<'w, B> {
         Ok(())
     }
 }
+
+/// Units of work of the proposal stage (a constant).
+pub(crate) const UNITS: usize = 4;

@@ -14,8 +14,8 @@
 use crate::arena::max;
 use crate::backend::{ActElem, SCRATCH_LEN};
 use crate::config::{
-    AGENT_BOX_LEN, D_MODEL, FBEV_TOKENS, FGSIM_REGIONS, NUM_AGENT_CLASSES, NUM_AGENT_QUERIES,
-    NUM_ANCHORS, SEG_H, SEG_W, TRAJ_POSES,
+    AGENT_BOX_LEN, D_MODEL, EGO_STATUS_LEN, FBEV_TOKENS, FGSIM_REGIONS, NUM_AGENT_CLASSES,
+    NUM_AGENT_QUERIES, NUM_ANCHORS, SEG_H, SEG_W, TRAJ_POSES,
 };
 use crate::perception::{argmax, Perceived};
 use crate::proposal::Proposed;
@@ -27,6 +27,16 @@ use crate::types::{Agent, AgentClass, Pose, Trajectory};
 pub(crate) struct State {
     pub perceived: Option<ModelId>,
     pub proposed: Option<ModelId>,
+    /// The time-sliced plan in progress (`crate::plan_begin`): its token
+    /// and next unit. Any other stage call, and every error, clears it.
+    pub slice: Option<SliceMark>,
+}
+
+/// A time-sliced plan's place in the workspace.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct SliceMark {
+    pub token: u64,
+    pub next: u16,
 }
 
 /// Identifies a loaded model: payload CRC and weight dtype code.
@@ -55,6 +65,8 @@ pub struct WorkspaceOf<A> {
     pub(crate) f: [f32; F_ARENA],
     pub(crate) scratch: [f32; SCRATCH_LEN],
     pub(crate) state: State,
+    /// Time-sliced plans begun in this workspace (part of each one's token).
+    pub(crate) begins: u32,
 }
 
 /// The workspace of the float paths (F32 and F16 weights).
@@ -88,6 +100,7 @@ impl<A: ActElem> WorkspaceOf<A> {
                 seg_argmax: [0; SEG_H * SEG_W],
                 agent_boxes: [[0.0; AGENT_BOX_LEN]; NUM_AGENT_QUERIES],
                 agent_logits: [[0.0; NUM_AGENT_CLASSES]; NUM_AGENT_QUERIES],
+                ego_features: [0.0; EGO_STATUS_LEN],
             },
             proposed: Proposed {
                 traj: [[[0.0; 3]; TRAJ_POSES]; NUM_ANCHORS],
@@ -99,7 +112,9 @@ impl<A: ActElem> WorkspaceOf<A> {
             state: State {
                 perceived: None,
                 proposed: None,
+                slice: None,
             },
+            begins: 0,
         }
     }
 

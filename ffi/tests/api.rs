@@ -84,7 +84,7 @@ fn version_and_sizes() {
 
 #[test]
 fn status_strings_are_distinct() {
-    let codes = DR_OK..=DR_ERR_SAFETY_FILTER;
+    let codes = DR_OK..=DR_PLAN_PENDING;
     let unknown = unsafe { CStr::from_ptr(dr_status_str(9999)) }.to_owned();
     let mut seen = std::collections::BTreeSet::new();
     for s in codes {
@@ -581,7 +581,7 @@ fn filter_matches(weights: &'static [u8]) {
                 x ^= x >> 7;
                 x ^= x << 17;
                 // Sparse returns, like a real raster's.
-                if x % 8 == 0 {
+                if x.is_multiple_of(8) {
                     (x >> 32) as u8
                 } else {
                     0

@@ -759,13 +759,13 @@ fn one_context_shared_by_two_threads_never_gives_a_wrong_plan() {
 fn every_status_code_has_its_own_string() {
     let unknown = unsafe { CStr::from_ptr(dr_status_str(9999)) }.to_owned();
     let mut seen = std::collections::BTreeSet::new();
-    for s in DR_OK..=DR_ERR_SAFETY_FILTER {
+    for s in DR_OK..=DR_PLAN_PENDING {
         let text = unsafe { CStr::from_ptr(dr_status_str(s)) }.to_owned();
         assert_ne!(text, unknown, "status {s} has no string");
         assert!(seen.insert(text), "status {s} repeats a string");
     }
     assert_eq!(
-        unsafe { CStr::from_ptr(dr_status_str(DR_ERR_SAFETY_FILTER + 1)) },
+        unsafe { CStr::from_ptr(dr_status_str(DR_PLAN_PENDING + 1)) },
         unknown.as_c_str()
     );
 }
@@ -797,6 +797,11 @@ const STACK_NEEDS: &[(&str, usize)] = &[
     ("proposal_int8", 28 * KIB),
     ("refine_f32", 24 * KIB),
     ("refine_int8", 44 * KIB),
+    ("plan_begin_f32", 16 * KIB),
+    ("plan_begin_int8", 16 * KIB),
+    // Every step of a 5-step plan (the peak of them).
+    ("plan_step_f32", 28 * KIB),
+    ("plan_step_int8", 44 * KIB),
     ("scene", 16 * KIB),
     ("others", 16 * KIB),
 ];
@@ -816,7 +821,9 @@ fn stack_case(case: &str) -> Box<dyn FnOnce() + Send> {
     let (raster, ego) = scene("left_turn");
     let mem: &'static Mem = Box::leak(Box::new(Mem::new(0)));
     let ctx = match name {
-        "plan" | "perception" | "proposal" | "refine" => init(mem, w) as usize,
+        "plan" | "perception" | "proposal" | "refine" | "plan_begin" | "plan_step" => {
+            init(mem, w) as usize
+        }
         _ => 0,
     };
     let c = move || ctx as *mut dr_context;
@@ -836,6 +843,10 @@ fn stack_case(case: &str) -> Box<dyn FnOnce() + Send> {
         ddim_steps: 5,
         safety_filter: DR_SAFETY_FILTER_OFF,
     };
+    if name == "plan_step" {
+        let s = unsafe { dr_plan_begin(c(), raster.as_ptr(), raster.len(), &ego, &opts) };
+        assert_eq!(s, DR_OK);
+    }
     match name {
         "init" => Box::new(move || {
             let mut ctx = null_mut();
@@ -859,6 +870,20 @@ fn stack_case(case: &str) -> Box<dyn FnOnce() + Send> {
             assert_eq!(s, DR_OK);
         }),
         "proposal" => Box::new(move || assert_eq!(unsafe { dr_proposal(c()) }, DR_OK)),
+        "plan_begin" => Box::new(move || {
+            let s = unsafe { dr_plan_begin(c(), raster.as_ptr(), raster.len(), &ego, &opts) };
+            assert_eq!(s, DR_OK);
+        }),
+        "plan_step" => Box::new(move || {
+            let mut out = zero_output();
+            let s = loop {
+                match unsafe { dr_plan_step(c(), &mut out) } {
+                    DR_PLAN_PENDING => {}
+                    s => break s,
+                }
+            };
+            assert_eq!(s, DR_OK);
+        }),
         "refine" => Box::new(move || {
             let mut out = zero_output();
             assert_eq!(unsafe { dr_refine(c(), &opts, &mut out) }, DR_OK);

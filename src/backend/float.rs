@@ -8,7 +8,7 @@ use super::{Activation, Backend, NoObserver, Observer, Point};
 use crate::error::Error;
 use crate::format::{Blob, FormatError, LeSlice, TensorView};
 use crate::kernels::{
-    attention_f32, conv2d_src, deformable_f32, layer_norm_f32, linear_src, mish_f32,
+    attention_f32, conv2d_src_rows, deformable_f32, layer_norm_f32, linear_src, mish_f32,
     pointwise_row_src, relu_f32, AttnShape, Conv2dShape, DeformShape, F32Source, FloatElem,
     KernelError, LinearShape, MapShape, RowsShape,
 };
@@ -194,6 +194,7 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         &mut self,
         l: &Self::Linear,
         s: Conv2dShape,
+        rows: [usize; 2],
         x: &[f32],
         xp: Point,
         y: &mut [f32],
@@ -201,10 +202,22 @@ impl<'w, E: WeightElem, O: Observer> Backend<'w> for FloatBackend<E, O> {
         act: Activation,
         scratch: &mut [f32],
     ) -> Result<(), Error> {
-        self.observer.layer(l.name, xp, yp);
-        conv2d_src(s, x, l.w, Some(l.b), scratch, y)?;
-        activate(act, y);
-        self.emit(yp, y);
+        let (oh, ow) = s.out_hw().ok_or(KernelError::BadShape)?;
+        if rows[0] == 0 {
+            self.observer.layer(l.name, xp, yp);
+        }
+        conv2d_src_rows(s, rows, x, l.w, Some(l.b), scratch, y)?;
+        // The activation on the band's rows of every channel.
+        let band = rows[0] * ow..rows[1] * ow;
+        let plane = core::num::NonZeroUsize::new(oh * ow).ok_or(KernelError::BadShape)?;
+        for yc in y.chunks_exact_mut(plane.get()) {
+            activate(act, yc.get_mut(band.clone()).unwrap_or(&mut []));
+        }
+        // The whole map once its last band is done (observers see the
+        // map, and may rewrite it, as before the convolution was banded).
+        if rows[1] == oh {
+            self.emit(yp, y);
+        }
         Ok(())
     }
 

@@ -23,7 +23,7 @@ use crate::format::{
 use crate::kernels::layer_norm_f32;
 use crate::kernels::opt::{isa, linear_s8_acc_by, requant_rows, store_block, StageWords, COLS};
 use crate::kernels::{
-    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
+    attention_s8_fast, block_outputs, conv2d_s8_fast_rows, conv2d_s8_fast_scratch_len,
     deformable_s8_fast, linear_s8_fast_scratch_len, mish_f32, pointwise_row_s8_acc,
     quantize_f32_fast, AttnShape, Conv2dShape, DeformShape, KernelError, MapShape, QParams,
     Requant, RowsShape, MAX_DOT_LEN,
@@ -466,6 +466,7 @@ impl<'w> Backend<'w> for Int8Backend {
         &mut self,
         l: &Self::Linear,
         s: Conv2dShape,
+        rows: [usize; 2],
         x: &[i8],
         xp: Int8Point,
         y: &mut [i8],
@@ -500,7 +501,17 @@ impl<'w> Backend<'w> for Int8Backend {
         };
         let bias = b.get(..n).ok_or(KernelError::ParamLen)?;
         let mut scratch = [0i16; FAST_SCRATCH];
-        conv2d_s8_fast(s, x, xp.zero_point, l.w, Some(bias), &rq, &mut scratch, y)?;
+        conv2d_s8_fast_rows(
+            s,
+            rows,
+            x,
+            xp.zero_point,
+            l.w,
+            Some(bias),
+            &rq,
+            &mut scratch,
+            y,
+        )?;
         Ok(())
     }
 

@@ -147,11 +147,16 @@ pub trait Backend<'w> {
     /// The raster bytes as the network input (`byte / 255`).
     fn raster(&mut self, raster: &[u8], y: &mut [Self::Act], yp: Self::Point) -> Result<(), Error>;
 
-    /// Convolution `y = act(conv(x))`.
+    /// Convolution `y = act(conv(x))` for the output rows `rows[0] ..
+    /// rows[1]` of every channel (a band; the rest of `y` is left as it
+    /// is): the same values as the whole convolution's rows. The float
+    /// backend reports `y` to its observer after the band that ends at the
+    /// last row.
     fn conv(
         &mut self,
         l: &Self::Linear,
         s: Conv2dShape,
+        rows: [usize; 2],
         x: &[Self::Act],
         xp: Self::Point,
         y: &mut [Self::Act],

@@ -315,7 +315,29 @@ pub fn conv2d_src<W: F32Source>(
     scratch: &mut [f32],
     y: &mut [f32],
 ) -> Result<(), KernelError> {
+    let oh = s.out_hw().map_or(0, |(h, _)| h);
+    conv2d_src_rows(s, [0, oh], x, w, bias, scratch, y)
+}
+
+/// [`conv2d_src`] for the output rows `rows[0] .. rows[1]` of every
+/// channel only (the rest of `y` is left as it is); each of those outputs
+/// gets the same taps in the same order, so the bits equal the whole
+/// convolution's (the time-sliced plan runs the encoder band by band).
+/// `BadShape` unless `rows[0] ≤ rows[1] ≤` the output height.
+pub fn conv2d_src_rows<W: F32Source>(
+    s: Conv2dShape,
+    rows: [usize; 2],
+    x: &[f32],
+    w: W,
+    bias: Option<W>,
+    scratch: &mut [f32],
+    y: &mut [f32],
+) -> Result<(), KernelError> {
     let d = s.check(x.len(), w.len(), bias.map(|b| b.len()), y.len())?;
+    let [r0, r1] = rows;
+    if r0 > r1 || r1 > d.oh {
+        return Err(KernelError::BadShape);
+    }
     let (k, stride) = (s.k, s.stride);
     let phase_len = s.in_w.div_ceil(stride);
     let (wbuf, rest) = scratch
@@ -325,7 +347,15 @@ pub fn conv2d_src<W: F32Source>(
         .get_mut(..mul(phase_len, stride)?)
         .ok_or(KernelError::ScratchLen)?;
     let in_plane = mul(s.in_h, s.in_w)?;
-    y.iter_mut().for_each(|v| *v = 0.0);
+    let band = (r0 * d.ow)..(r1 * d.ow);
+    // A non-zero length the compiler sees: no zero-size panic path.
+    let out_plane = core::num::NonZeroUsize::new(d.oh * d.ow).ok_or(KernelError::BadShape)?;
+    for yp in y.chunks_exact_mut(out_plane.get()) {
+        yp.get_mut(band.clone())
+            .unwrap_or(&mut [])
+            .iter_mut()
+            .for_each(|v| *v = 0.0);
+    }
     for ic in 0..s.in_c {
         let (g, icl) = (ic / d.cin_g, ic % d.cin_g);
         let xp = x.get(ic * in_plane..(ic + 1) * in_plane).unwrap_or(&[]);
@@ -336,7 +366,7 @@ pub fn conv2d_src<W: F32Source>(
                 w.decode(((oc * d.cin_g + icl) * k + ky) * k, wk)?;
             }
             let (oy0, oy1) = tap_outputs(ky, stride, s.pad, s.in_h, d.oh);
-            for oy in oy0..oy1 {
+            for oy in oy0.max(r0)..oy1.min(r1) {
                 let iy = oy * stride + ky - s.pad; // in range by `tap_outputs`
                 let src = xp.get(iy * s.in_w..(iy + 1) * s.in_w).unwrap_or(&[]);
                 for (i, &v) in src.iter().enumerate() {
@@ -367,9 +397,12 @@ pub fn conv2d_src<W: F32Source>(
         }
     }
     if let Some(b) = bias {
-        for (oc, yp) in y.chunks_exact_mut(d.oh * d.ow).enumerate() {
+        for (oc, yp) in y.chunks_exact_mut(out_plane.get()).enumerate() {
             let b = b.at(oc);
-            yp.iter_mut().for_each(|v| *v += b);
+            yp.get_mut(band.clone())
+                .unwrap_or(&mut [])
+                .iter_mut()
+                .for_each(|v| *v += b);
         }
     }
     Ok(())
@@ -632,7 +665,8 @@ mod tests {
             for isa in Isa::available() {
                 let (mut yf, mut scratch) = ([0i8; MAX_Y], [0i16; 4 * 4 * 25]);
                 let yf = &mut yf[..y.len()];
-                conv2d_s8_fast_isa(isa, s, x, x_zp, w, Some(b), &rq, &mut scratch, yf).unwrap();
+                conv2d_s8_fast_isa(isa, s, x, x_zp, w, Some(b), &rq, &mut scratch, yf, None)
+                    .unwrap();
                 assert_eq!(yf, &y[..], "case {case} {s:?}: fast kernel, {isa:?}");
             }
             // Padding with x_zp, as TFLM does; products exact in f64.
@@ -723,7 +757,7 @@ mod tests {
             for isa in Isa::available() {
                 let (mut yf, mut scratch) = ([0i8; Y], [0i16; 4 * 4 * 9]);
                 let yf = &mut yf[..y.len()];
-                conv2d_s8_fast_isa(isa, s, x, x_zp, w, b, &rq, &mut scratch, yf).unwrap();
+                conv2d_s8_fast_isa(isa, s, x, x_zp, w, b, &rq, &mut scratch, yf, None).unwrap();
                 assert_eq!(yf, &y[..], "case {case} {s:?} {isa:?}");
             }
         }

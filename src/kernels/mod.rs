@@ -70,14 +70,17 @@ pub use activation::{
     gelu_f32, mish_f32, relu_f32, relu_s8, sigmoid_f32, softmax_rows_f32, softplus, tanh_f32,
 };
 pub use attention::{attention_f32, attention_s8, attention_scratch_len, AttnShape};
-pub use conv2d::{conv2d_f32, conv2d_s8, conv2d_src, conv2d_src_scratch_len, Conv2dShape};
+pub use conv2d::{
+    conv2d_f32, conv2d_s8, conv2d_src, conv2d_src_rows, conv2d_src_scratch_len, Conv2dShape,
+};
 pub use linear::{linear_f32, linear_s8, linear_src, LinearShape};
 pub use norm::{layer_norm_f32, layer_norm_s8};
 pub(crate) use opt::softmax_cols;
 pub use opt::{
-    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_scratch_len,
-    deformable_s8_fast, linear_s8_acc_blocks, linear_s8_fast, linear_s8_fast_scratch_len,
-    pointwise_row_s8_acc, pointwise_row_s8_scratch_len, sigmoid_f32_fast, softmax_rows_f32_fast,
+    attention_s8_fast, block_outputs, conv2d_s8_fast, conv2d_s8_fast_rows,
+    conv2d_s8_fast_scratch_len, deformable_s8_fast, linear_s8_acc_blocks, linear_s8_fast,
+    linear_s8_fast_scratch_len, pointwise_row_s8_acc, pointwise_row_s8_scratch_len,
+    sigmoid_f32_fast, softmax_rows_f32_fast,
 };
 pub use requant::{
     multiply_by_quantized_multiplier, quantize_f32, quantize_f32_fast, quantize_multiplier,

@@ -14,13 +14,21 @@ use crate::config::{
 use crate::error::Error;
 use crate::format::join;
 use crate::format::{Blob, FormatError};
-use crate::kernels::{sigmoid_f32_fast, softmax_rows_f32_fast, DeformShape, RowsShape};
+use crate::kernels::{
+    sigmoid_f32_fast, softmax_rows_f32_fast, DeformShape, KernelError, RowsShape,
+};
 use crate::perception::FBEV;
 
 /// Deformable sampling points per candidate.
 const NP: usize = TRAJ_POSES * DEFORM_POINTS;
 /// Queries (candidates) × model width.
 const QD: usize = NUM_ANCHORS * D_MODEL;
+/// Candidates per unit of the deformable sampling (the time-sliced plan).
+pub(crate) const SAMPLE_BAND: usize = 10;
+/// Sampling bands.
+const SAMPLE_BANDS: usize = NUM_ANCHORS.div_ceil(SAMPLE_BAND);
+/// Parts of one module's forward ([`Fgsim::part`]).
+pub(crate) const PARTS: usize = 1 + SAMPLE_BANDS + 1;
 
 /// Points of one FGSIM module.
 pub(crate) struct FgsimPoints {
@@ -94,14 +102,21 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
         })
     }
 
-    /// `q ← FGSIM(q)` for queries `q` (`[20][D]` at `xp`) with waypoints
-    /// `pts` (`[20·8]`, metres); `k`, `v` are the regions' projected keys and
-    /// values, `mask` the module's pooled mask M per F_bev cell.
+    /// Part `part` (`0 .. PARTS`) of `q ← FGSIM(q)` for queries `q`
+    /// (`[20][D]` at `xp`) with waypoints `pts` (`[20·8]`, metres); `k`,
+    /// `v` are the regions' projected keys and values, `mask` the module's
+    /// pooled mask M per F_bev cell. Part 0: the global attention, F_R, the
+    /// sampling offsets and weights; then the deformable sampling by bands
+    /// of [`SAMPLE_BAND`] candidates; last the output projection, the gate
+    /// and the norm. The parts carve their buffers at the same offsets of
+    /// `act` and `f` (what one leaves there, the next reads).
     #[allow(clippy::too_many_arguments)]
-    pub fn forward(
+    #[inline(never)]
+    pub fn part(
         &self,
         cx: &mut Cx<'_, 'w, B>,
         p: &FgsimPoints,
+        part: usize,
         q: &mut [B::Act],
         xp: Point,
         pts: &[[f32; 2]],
@@ -117,47 +132,67 @@ impl<'w, B: Backend<'w>> Fgsim<'w, B> {
         let (qd, rest) = carve(rest, QD)?;
         let (cat, rest) = carve(rest, 2 * QD)?;
         let (fused, tmp) = carve(rest, QD)?;
-        // Global: cross-attention over the selected regions.
-        self.global_attn
-            .attend(cx, &p.global, q, xp, k, v, qc, tmp)?;
-
-        // Local: deformable attention of Q_c over F_R = M ⊙ F_bev around
-        // each waypoint (offsets in metres). F_R takes the attention's
-        // temporaries, dead now.
-        let (f_r, _) = carve(tmp, D_MODEL * FBEV_TOKENS)?;
-        let fp = cx.p(crate::perception::FBEV_POINT);
-        cx.b.mask_cells(f_bev, fp, mask, f_r, cx.p(p.masked))?;
         let qcp = p.global.out;
         let (off, rest) = carve(f, NUM_ANCHORS * 2 * NP)?;
         let (aw, rest) = carve(rest, NUM_ANCHORS * NP)?;
         let (locs, rest) = carve_points(rest, NUM_ANCHORS * NP)?;
         let (g, _) = carve(rest, QD)?;
-        cx.linear_to_f32(&self.offsets, qc, qcp, off, p.offsets)?;
-        for ((loc, o), &wp) in locs
-            .iter_mut()
-            .zip(off.as_chunks::<2>().0)
-            .zip(pts.iter().flat_map(|w| [w; DEFORM_POINTS]))
-        {
-            let (r, c) = bev_point_to_grid(wp[0] + o[0], wp[1] + o[1], FBEV_H, FBEV_W);
-            *loc = [r, c];
+        if part == 0 {
+            // Global: cross-attention over the selected regions.
+            self.global_attn
+                .attend(cx, &p.global, q, xp, k, v, qc, tmp)?;
+
+            // Local: deformable attention of Q_c over F_R = M ⊙ F_bev around
+            // each waypoint (offsets in metres). F_R takes the attention's
+            // temporaries, dead now.
+            let (f_r, _) = carve(tmp, D_MODEL * FBEV_TOKENS)?;
+            let fp = cx.p(crate::perception::FBEV_POINT);
+            cx.b.mask_cells(f_bev, fp, mask, f_r, cx.p(p.masked))?;
+            cx.linear_to_f32(&self.offsets, qc, qcp, off, p.offsets)?;
+            for ((loc, o), &wp) in locs
+                .iter_mut()
+                .zip(off.as_chunks::<2>().0)
+                .zip(pts.iter().flat_map(|w| [w; DEFORM_POINTS]))
+            {
+                let (r, c) = bev_point_to_grid(wp[0] + o[0], wp[1] + o[1], FBEV_H, FBEV_W);
+                *loc = [r, c];
+            }
+            cx.linear_to_f32(&self.weights, qc, qcp, aw, p.weights)?;
+            softmax_rows_f32_fast(
+                RowsShape {
+                    rows: NUM_ANCHORS,
+                    cols: NP,
+                },
+                aw,
+            )?;
+            cx.observe(p.weights, aw);
+            return Ok(());
         }
-        cx.linear_to_f32(&self.weights, qc, qcp, aw, p.weights)?;
-        softmax_rows_f32_fast(
-            RowsShape {
-                rows: NUM_ANCHORS,
-                cols: NP,
-            },
-            aw,
-        )?;
-        cx.observe(p.weights, aw);
-        let refs = [[0.0f32; 2]; NUM_ANCHORS];
-        let ds = DeformShape {
-            nq: NUM_ANCHORS,
-            heads: 1,
-            points: NP,
-        };
-        let (mp, sp) = (cx.p(p.masked), cx.p(p.sample));
-        cx.b.sample(f_r, mp, FBEV, ds, &refs, locs, aw, samp, sp)?;
+        if let Some(band) = part.checked_sub(1).filter(|&b| b < SAMPLE_BANDS) {
+            // Candidates `c0 .. c1`: each one's samples are its own.
+            let (f_r, _) = carve(tmp, D_MODEL * FBEV_TOKENS)?;
+            let c0 = band * SAMPLE_BAND;
+            let c1 = (c0 + SAMPLE_BAND).min(NUM_ANCHORS);
+            let refs = [[0.0f32; 2]; NUM_ANCHORS];
+            let ds = DeformShape {
+                nq: c1 - c0,
+                heads: 1,
+                points: NP,
+            };
+            let (Some(refs), Some(locs), Some(aw), Some(samp)) = (
+                refs.get(c0..c1),
+                locs.get(c0 * NP..c1 * NP),
+                aw.get(c0 * NP..c1 * NP),
+                samp.get_mut(c0 * D_MODEL..c1 * D_MODEL),
+            ) else {
+                return Err(KernelError::InputLen.into());
+            };
+            let (mp, sp) = (cx.p(p.masked), cx.p(p.sample));
+            return cx.b.sample(f_r, mp, FBEV, ds, refs, locs, aw, samp, sp);
+        }
+        if part != PARTS - 1 {
+            return Err(KernelError::BadShape.into());
+        }
         cx.linear(
             &self.deform_out,
             samp,

@@ -53,8 +53,8 @@ use diffrefiner::fallback::braking_trajectory;
 use diffrefiner::format::{Blob, DType, FormatError};
 use diffrefiner::safety::{Choice, Verdict};
 use diffrefiner::{
-    Command, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, Planner, PlannerWorkspace,
-    Signal, SignalState, Trajectory, TypeError, Workspace,
+    Command, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions, PlanState, Planner,
+    PlannerWorkspace, Signal, SignalState, Trajectory, TypeError, Workspace,
 };
 
 // ------------------------------------------------------------------ status codes
@@ -115,6 +115,13 @@ pub const DR_ERR_OVERLAP: dr_status = 17;
 pub const DR_ERR_BUSY: dr_status = 18;
 /// `safety_filter` is neither `DR_SAFETY_FILTER_OFF` nor `DR_SAFETY_FILTER_ON`.
 pub const DR_ERR_SAFETY_FILTER: dr_status = 19;
+/// `dr_plan_step` without a time-sliced plan in progress: no
+/// `dr_plan_begin` on this context, its plan already done, or ended by an
+/// error or another call on the context since.
+pub const DR_ERR_PLAN_STATE: dr_status = 20;
+/// Not an error: `dr_plan_step` did one step of the time-sliced plan and
+/// more remain (call it again; `*out` is not written).
+pub const DR_PLAN_PENDING: dr_status = 21;
 
 // ------------------------------------------------------------------ constants
 
@@ -266,6 +273,9 @@ pub struct dr_context {
     /// `Ok` in a ready context. A `Result`, as `Model::from_bytes` returns
     /// it: `dr_init` has it written in place, not through the stack.
     model: Result<Model<'static>, Error>,
+    /// The time-sliced plan in progress (`dr_plan_begin`): the core's
+    /// state and whether the safety filter applies to its plan.
+    slice: Option<(PlanState, bool)>,
 }
 
 /// Alignment of either workspace.
@@ -377,25 +387,54 @@ impl Held {
 
     /// The safety rule: after any failed stage (the core's or this
     /// crate's argument checks) no stage returns a plan until a perception
-    /// succeeds.
+    /// succeeds. It also ends a time-sliced plan in progress.
     fn invalidate(&mut self) -> Result<(), Error> {
+        self.set_slice(None);
         self.planner()?.clear();
         Ok(())
     }
 
+    fn slice(&self) -> Option<(PlanState, bool)> {
+        // SAFETY: a ready context's field, written by `dr_init`; the busy
+        // flag makes this call its only user.
+        unsafe { ptr::addr_of!((*self.ctx).slice).read() }
+    }
+
+    fn set_slice(&mut self, v: Option<(PlanState, bool)>) {
+        // SAFETY: as `slice`.
+        unsafe { ptr::addr_of_mut!((*self.ctx).slice).write(v) }
+    }
+
+    fn plan_begin(
+        &mut self,
+        raster: &[u8],
+        ego: &EgoStatus,
+        opts: &PlanOptions,
+    ) -> Result<PlanState, Error> {
+        self.planner()?.plan_begin(raster, ego, opts)
+    }
+
+    fn plan_step(&mut self, state: &mut PlanState, plan: &mut Plan) -> Result<bool, Error> {
+        self.planner()?.plan_step_into(state, plan)
+    }
+
     fn perception(&mut self, raster: &[u8], ego: &EgoStatus) -> Result<(), Error> {
+        self.set_slice(None);
         self.planner()?.perception(raster, ego)
     }
 
     fn proposal(&mut self) -> Result<(), Error> {
+        self.set_slice(None);
         self.planner()?.proposal()
     }
 
     fn refine(&mut self, opts: &PlanOptions) -> Result<Plan, Error> {
+        self.set_slice(None);
         self.planner()?.refine(opts)
     }
 
     fn plan(&mut self, raster: &[u8], ego: &EgoStatus, opts: &PlanOptions) -> Result<Plan, Error> {
+        self.set_slice(None);
         self.planner()?.plan(raster, ego, opts)
     }
 
@@ -440,6 +479,7 @@ fn status_of(e: &Error) -> dr_status {
         Error::StageOrder { .. } => DR_ERR_STAGE_ORDER,
         Error::WrongWorkspace { .. } => DR_ERR_WEIGHTS_UNSUPPORTED,
         Error::OutputOutOfRange { .. } => DR_ERR_NON_FINITE_OUTPUT,
+        Error::Slice(_) => DR_ERR_PLAN_STATE,
         Error::Kernel(_) => DR_ERR_INTERNAL,
     }
 }
@@ -483,6 +523,8 @@ pub extern "C" fn dr_status_str(status: dr_status) -> *const c_char {
         DR_ERR_OVERLAP => b"weights, raster or output overlap the context memory\0",
         DR_ERR_BUSY => b"context in use by another call\0",
         DR_ERR_SAFETY_FILTER => b"safety_filter is neither DR_SAFETY_FILTER_OFF nor _ON\0",
+        DR_ERR_PLAN_STATE => b"no time-sliced plan in progress: call dr_plan_begin\0",
+        DR_PLAN_PENDING => b"time-sliced plan in progress: call dr_plan_step again\0",
         _ => b"unknown status\0",
     };
     s.as_ptr().cast()
@@ -772,6 +814,7 @@ unsafe fn init_in(
             ws.cast::<Workspace>().write(EMPTY_WS);
         }
         ptr::addr_of_mut!((*ctx).last_speed).write(f32::NAN);
+        ptr::addr_of_mut!((*ctx).slice).write(None);
         ptr::addr_of_mut!((*ctx).busy).write(AtomicU32::new(0));
         ptr::addr_of_mut!((*ctx).magic).write_volatile(MAGIC_READY);
     }
@@ -1186,7 +1229,7 @@ pub unsafe extern "C" fn dr_plan(
 /// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
 /// F32 / F16 16 KiB, I8 32 KiB (release and test profile); aarch64
 /// (release) F32 / F16 16 KiB, I8 24 KiB. Cortex-M7 (thumbv7em, release;
-/// bytes below the caller's stack pointer): F32 4 KiB, I8 10 KiB.
+/// bytes below the caller's stack pointer): F32 5 KiB, I8 11 KiB.
 ///
 /// # Safety
 /// As `dr_plan`.
@@ -1279,6 +1322,125 @@ pub unsafe extern "C" fn dr_refine(
         }
         r
     });
+    // SAFETY: `out` per the contract, `out_ok` checked.
+    unsafe { finish(out, out_ok, result, verdict, speed) }
+}
+
+/// Begins a time-sliced plan of one scene (docs/FFI.md "Time-sliced
+/// plan"): the arguments and their errors as `dr_plan`'s (without `out`),
+/// checked now; the raster is copied into the context (the caller's may
+/// change afterwards). Then call `dr_plan_step` until it stops returning
+/// `DR_PLAN_PENDING`; its last step gives `dr_plan`'s output bit for bit
+/// (the safety filter of `opts` applied). Any error, and any other
+/// planning call on the context before the plan is done, ends it (and, as
+/// every error, invalidates the context's stage outputs).
+///
+/// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+/// F32 / F16 16 KiB, I8 16 KiB (release and test profile); aarch64
+/// (release) F32 / F16 16 KiB, I8 16 KiB. Cortex-M7 (thumbv7em, release;
+/// bytes below the caller's stack pointer): F32 7 KiB, I8 7 KiB.
+///
+/// # Safety
+/// As `dr_plan`.
+#[no_mangle]
+pub unsafe extern "C" fn dr_plan_begin(
+    ctx: *mut dr_context,
+    raster: *const u8,
+    raster_len: usize,
+    ego: *const dr_ego_status,
+    opts: *const dr_plan_options,
+) -> dr_status {
+    // SAFETY: each helper's contract is this function's.
+    let result = unsafe { hold(ctx) }.and_then(|mut h| {
+        let r = (|| {
+            let raster = unsafe { raster_slice(raster, raster_len) }?;
+            h.disjoint(raster.as_ptr().addr(), raster.len())?;
+            let ego = ego_of(&unsafe { read_ego(ego) }?)?;
+            h.set_last_speed(ego.velocity[0]);
+            let (opts, on) = unsafe { read_opts(opts) }?;
+            let state = h
+                .plan_begin(raster, &ego, &opts)
+                .map_err(|e| status_of(&e))?;
+            h.set_slice(Some((state, on)));
+            Ok(())
+        })();
+        if r.is_err() {
+            let _ = h.invalidate();
+        }
+        r
+    });
+    match result {
+        Ok(()) => DR_OK,
+        Err(s) => s,
+    }
+}
+
+/// One step of the context's time-sliced plan (`dr_plan_begin`): a bounded
+/// unit of work (docs/RUNTIME.md "The time-sliced plan": 88 steps with 1
+/// DDIM step, + 13 per further DDIM step; on a Cortex-M7 each ≤ 2 M
+/// instructions). Returns `DR_PLAN_PENDING` (and leaves `*out` alone)
+/// while steps remain; the last returns `DR_OK` with the plan in `*out`
+/// (as `dr_plan`, the safety filter of the begin's options applied), or an
+/// error with the braking fallback (speed: the begin's ego status).
+/// `DR_ERR_PLAN_STATE` without a plan in progress (no begin, the plan
+/// done, or ended by an error or another planning call). Errors in this
+/// order: the context, `out` (NULL, misaligned, overlapping), the plan
+/// state, the network's. Any error ends the plan and invalidates the
+/// context's stage outputs.
+///
+/// Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
+/// F32 / F16 20 KiB, I8 40 KiB in the release build, 28 / 44 KiB in the
+/// test profile; aarch64 (release) F32 / F16 24 KiB, I8 28 KiB. Cortex-M7
+/// (thumbv7em, release; bytes below the caller's stack pointer): F32 16 KiB,
+/// I8 22 KiB.
+///
+/// # Safety
+/// `ctx` is NULL or a context; `out` is NULL or valid for writing a
+/// `dr_plan_output`. One call at a time per context (else `DR_ERR_BUSY`).
+#[no_mangle]
+pub unsafe extern "C" fn dr_plan_step(ctx: *mut dr_context, out: *mut dr_plan_output) -> dr_status {
+    let mut speed = (0.0, DR_FLAG_SPEED_ASSUMED);
+    let mut out_ok = out_status(out);
+    let mut verdict = None;
+    let mut pending = false;
+    // SAFETY: each helper's contract is this function's.
+    let result = unsafe { hold(ctx) }.and_then(|mut h| {
+        if h.last_speed().is_finite() {
+            speed = (h.last_speed(), 0);
+        }
+        out_ok = out_ok.and_then(|()| h.disjoint(out.addr(), size_of::<dr_plan_output>()));
+        let mut filter = false;
+        let mut r = (|| {
+            out_ok?;
+            let (mut state, on) = h.slice().ok_or(DR_ERR_PLAN_STATE)?;
+            filter = on;
+            // The refiner's DDIM steps keep their candidates in the
+            // workspace between steps; the plan is complete at the last.
+            let mut plan = Plan::empty(0);
+            let done = h
+                .plan_step(&mut state, &mut plan)
+                .map_err(|e| status_of(&e))?;
+            if done {
+                h.set_slice(None);
+                Ok(plan)
+            } else {
+                h.set_slice(Some((state, on)));
+                pending = true;
+                Err(DR_PLAN_PENDING)
+            }
+        })();
+        if pending {
+            return r;
+        }
+        filtered(&mut h, &mut r, filter, &mut verdict);
+        if r.is_err() {
+            let _ = h.invalidate();
+        }
+        r
+    });
+    if pending {
+        return DR_PLAN_PENDING;
+    }
     // SAFETY: `out` per the contract, `out_ok` checked.
     unsafe { finish(out, out_ok, result, verdict, speed) }
 }

@@ -309,6 +309,37 @@ static void misuse(const char *dir) {
     CHECK_EQ(dr_refine(ctx, &opts, &out), DR_ERR_STAGE_ORDER);
     CHECK(is_fallback(&out, DR_ERR_STAGE_ORDER));
 
+    /* The time-sliced plan (issue 19.5): dr_plan's output bit for bit;
+     * misuse is DR_ERR_PLAN_STATE with the fallback. */
+    CHECK_EQ(dr_plan_step(NULL, &out), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_plan_step(ctx, &out), DR_ERR_PLAN_STATE);
+    CHECK(is_fallback(&out, DR_ERR_PLAN_STATE));
+    CHECK_EQ(dr_plan_begin(NULL, raster, rlen, &ego, &opts), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_plan_begin(ctx, raster, 100, &ego, &opts), DR_ERR_RASTER_LENGTH);
+    CHECK_EQ(dr_plan_begin(ctx, raster, rlen, &bad_ego, &opts), DR_ERR_EGO_NON_FINITE);
+    CHECK_EQ(dr_plan_begin(ctx, raster, rlen, &ego, &bad_filter), DR_ERR_SAFETY_FILTER);
+    CHECK_EQ(dr_plan_step(ctx, &out), DR_ERR_PLAN_STATE);
+    CHECK_EQ(dr_plan_begin(ctx, raster, rlen, &ego, &opts), DR_OK);
+    CHECK_EQ(dr_plan_step(ctx, NULL), DR_ERR_NULL_POINTER);
+    CHECK_EQ(dr_plan_step(ctx, &out), DR_ERR_PLAN_STATE);
+    CHECK_EQ(dr_plan_begin(ctx, raster, rlen, &ego, &opts), DR_OK);
+    CHECK_EQ(dr_plan_step(ctx, &out), DR_PLAN_PENDING);
+    CHECK_EQ(dr_perception(ctx, raster, rlen, &ego), DR_OK);
+    CHECK_EQ(dr_plan_step(ctx, &out), DR_ERR_PLAN_STATE);
+    {
+        dr_status s;
+        int steps = 0;
+        CHECK_EQ(dr_plan_begin(ctx, raster, rlen, &ego, &opts), DR_OK);
+        do {
+            s = dr_plan_step(ctx, &got);
+            steps++;
+        } while (s == DR_PLAN_PENDING && steps < 1000);
+        CHECK_EQ(s, DR_OK);
+        CHECK(memcmp(&got, &ref, sizeof got) == 0);
+        CHECK_EQ(dr_plan_step(ctx, &out), DR_ERR_PLAN_STATE);
+        CHECK(is_fallback(&out, DR_ERR_PLAN_STATE));
+    }
+
     /* A context moved by memcpy; the old block freed (issue 17.3). */
     CHECK_EQ(dr_perception(ctx, raster, rlen, &ego), DR_OK);
     mem2 = ctx_mem(need);
@@ -394,6 +425,11 @@ static const struct stack_case CASES[] = {
     {"proposal", "diffrefiner-int8.bin", STACK(28, 20)},
     {"refine", "diffrefiner-f32.bin", STACK(20, 24)},
     {"refine", "diffrefiner-int8.bin", STACK(40, 28)},
+    {"plan_begin", "diffrefiner-f32.bin", STACK(16, 16)},
+    {"plan_begin", "diffrefiner-int8.bin", STACK(16, 16)},
+    /* every dr_plan_step of a 5-step plan, the peak of them */
+    {"plan_step", "diffrefiner-f32.bin", STACK(20, 24)},
+    {"plan_step", "diffrefiner-int8.bin", STACK(40, 28)},
     {"scene", "demo/curve.bin", STACK(16, 16)},
     /* dr_version, dr_status_str, dr_context_size, dr_context_align, dr_release */
     {"others", "diffrefiner-int8.bin", STACK(16, 16)},
@@ -432,6 +468,12 @@ static void *run_job(void *p) {
         j->status = dr_proposal(j->ctx);
     } else if (!strcmp(j->name, "refine")) {
         j->status = dr_refine(j->ctx, &opts, &out);
+    } else if (!strcmp(j->name, "plan_begin")) {
+        j->status = dr_plan_begin(j->ctx, j->raster, DR_RASTER_LEN, &j->ego, &opts);
+    } else if (!strcmp(j->name, "plan_step")) {
+        do {
+            j->status = dr_plan_step(j->ctx, &out);
+        } while (j->status == DR_PLAN_PENDING);
     } else if (!strcmp(j->name, "others")) {
         int ok = dr_version(&v[0], &v[1], &v[2]) != NULL && dr_context_size() > 0 &&
                  dr_context_align() > 0 && dr_status_str(DR_ERR_BUSY) != NULL;
@@ -522,6 +564,10 @@ static int runs_on(const char *dir, const struct stack_case *c, size_t bytes) {
             if (!strcmp(c->name, "proposal") || !strcmp(c->name, "refine"))
                 if (dr_perception(j.ctx, raster, rlen, &j.ego) != DR_OK) _exit(3);
             if (!strcmp(c->name, "refine") && dr_proposal(j.ctx) != DR_OK) _exit(3);
+            if (!strcmp(c->name, "plan_step")) {
+                dr_plan_options o = {5, DR_SAFETY_FILTER_OFF};
+                if (dr_plan_begin(j.ctx, raster, rlen, &j.ego, &o) != DR_OK) _exit(3);
+            }
         }
         if (run_on_thread(&j, bytes)) _exit(4);
         _exit(j.status == DR_OK ? 0 : 5);

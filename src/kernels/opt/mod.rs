@@ -23,7 +23,7 @@ pub use attention_s8::attention_s8_fast;
 pub(crate) use attention_s8::{attention_s8_fast_isa, Args as AttnArgs};
 #[cfg(test)]
 pub(crate) use conv2d_s8::conv2d_s8_fast_isa;
-pub use conv2d_s8::{conv2d_s8_fast, conv2d_s8_fast_scratch_len};
+pub use conv2d_s8::{conv2d_s8_fast, conv2d_s8_fast_rows, conv2d_s8_fast_scratch_len};
 pub use deformable_s8::deformable_s8_fast;
 pub use gemm_s8::COLS;
 pub use linear_s8::{

@@ -47,7 +47,39 @@ pub fn conv2d_s8_fast(
     scratch: &mut [i16],
     y: &mut [i8],
 ) -> Result<(), KernelError> {
-    conv2d_s8_fast_isa(isa::detected(), s, x, x_zp, w, bias, rq, scratch, y)
+    conv2d_s8_fast_isa(isa::detected(), s, x, x_zp, w, bias, rq, scratch, y, None)
+}
+
+/// [`conv2d_s8_fast`] for the output rows `rows[0] .. rows[1]` only (every
+/// channel's): the other outputs of `y` are left as they are. The same
+/// bytes as the whole convolution's for those rows (each output is the
+/// same exact integer sum), so a convolution run band by band (the
+/// time-sliced plan, [`crate::plan_step`]) equals one run whole.
+/// `BadShape` unless `rows[0] ≤ rows[1] ≤` the output height.
+#[allow(clippy::too_many_arguments)] // conv2d_s8_fast's arguments + the band
+pub fn conv2d_s8_fast_rows(
+    s: Conv2dShape,
+    rows: [usize; 2],
+    x: &[i8],
+    x_zp: i8,
+    w: &[i8],
+    bias: Option<&[i32]>,
+    rq: &Requant<'_>,
+    scratch: &mut [i16],
+    y: &mut [i8],
+) -> Result<(), KernelError> {
+    conv2d_s8_fast_isa(
+        isa::detected(),
+        s,
+        x,
+        x_zp,
+        w,
+        bias,
+        rq,
+        scratch,
+        y,
+        Some(rows),
+    )
 }
 
 /// [`conv2d_s8_fast`] with the instruction set `isa` (clamped to
@@ -64,8 +96,13 @@ pub(crate) fn conv2d_s8_fast_isa(
     rq: &Requant<'_>,
     scratch: &mut [i16],
     y: &mut [i8],
+    rows: Option<[usize; 2]>,
 ) -> Result<(), KernelError> {
     let d = s.check(x.len(), w.len(), bias.map(<[i32]>::len), y.len())?;
+    let [oy0, oy1] = rows.unwrap_or([0, d.oh]);
+    if oy0 > oy1 || oy1 > d.oh {
+        return Err(KernelError::BadShape);
+    }
     let isa = isa.min(isa::machine());
     let (k, stride, pad) = (s.k, s.stride, s.pad);
     let len = mul(d.cin_g, mul(k, k)?)?;
@@ -77,10 +114,26 @@ pub(crate) fn conv2d_s8_fast_isa(
         return Err(KernelError::ScratchLen);
     }
     let npix = d.oh * d.ow;
+    // The band's pixels: `p_off ..` of each channel's plane.
+    let (p_off, band) = (oy0 * d.ow, (oy1 - oy0) * d.ow);
+    if band == 0 {
+        return Ok(());
+    }
     let plane = s.in_h * s.in_w;
     // x86_64: the row path for a dense conv with few taps.
     #[cfg(target_arch = "x86_64")]
-    if x86::rows(isa, s, (d.oh, d.ow, len), x, x_zp, w, bias, rq, y) {
+    if x86::rows(
+        isa,
+        s,
+        (d.oh, d.ow, len),
+        [oy0, oy1],
+        x,
+        x_zp,
+        w,
+        bias,
+        rq,
+        y,
+    ) {
         return Ok(());
     }
     for g in 0..s.groups {
@@ -112,6 +165,7 @@ pub(crate) fn conv2d_s8_fast_isa(
             xg,
             zp: x_zp,
             own,
+            p_off,
             at: (usize::MAX, 0, 0),
         };
         // `inline(always)`: the output stage belongs in the gemm's (per-ISA) loop.
@@ -120,7 +174,7 @@ pub(crate) fn conv2d_s8_fast_isa(
             wg,
             d.cout_g,
             len,
-            npix,
+            band,
             scratch,
             fill,
             #[inline(always)]
@@ -128,7 +182,7 @@ pub(crate) fn conv2d_s8_fast_isa(
                 let oc = oc0 + o;
                 // The channel's output stage, read once per block.
                 let st = stage(bias, rq, oc);
-                let at = oc * npix + p0;
+                let at = oc * npix + p_off + p0;
                 let out = y.get_mut(at..at + acc.len()).unwrap_or(&mut []);
                 // A block of the 2 × COLS engines as before; a whole
                 // broadcast block: 8-lane stages (a channel's outputs are
@@ -261,6 +315,8 @@ struct Im2col<'a> {
     zp: i8,
     /// The output width, non-zero.
     own: NonZeroUsize,
+    /// The first pixel of the band: column `p` is pixel `p_off + p`.
+    p_off: usize,
     /// The next pixel and its (oy, ox).
     at: (usize, usize, usize),
 }
@@ -272,6 +328,7 @@ impl Im2col<'_> {
     /// path).
     #[inline(always)]
     fn column<T: Tap>(&mut self, p: usize, col: &mut [T]) {
+        let p = p + self.p_off;
         let ow = self.own.get();
         let (oy, ox) = if p == self.at.0 {
             (self.at.1, self.at.2)
@@ -412,7 +469,7 @@ mod tests {
             for isa in Isa::available() {
                 let (mut yf, mut scratch) = ([0i8; Y], [0i16; 4 * 8 * 9]);
                 let yf = &mut yf[..y.len()];
-                conv2d_s8_fast_isa(isa, s, x, x_zp, wt, b, &rq, &mut scratch, yf).unwrap();
+                conv2d_s8_fast_isa(isa, s, x, x_zp, wt, b, &rq, &mut scratch, yf, None).unwrap();
                 assert_eq!(yf, &y[..], "case {case} {s:?} {isa:?}");
             }
         }

@@ -29,6 +29,7 @@ pub(super) fn rows(
     isa: Isa,
     s: Conv2dShape,
     (oh, ow, len): (usize, usize, usize),
+    [oy0, oy1]: [usize; 2],
     x: &[i8],
     x_zp: i8,
     w: &[i8],
@@ -42,6 +43,8 @@ pub(super) fn rows(
     let r = RowConv {
         s,
         oh,
+        oy0,
+        oy1,
         ow,
         len,
         x,
@@ -84,6 +87,10 @@ const ROW_OC_CHUNK: usize = 16;
 struct RowConv<'a> {
     s: Conv2dShape,
     oh: usize,
+    /// The output rows computed, `oy0 .. oy1` (a band of the time-sliced
+    /// plan, or all).
+    oy0: usize,
+    oy1: usize,
     ow: usize,
     /// Taps per output, `in_c · k · k`.
     len: usize,
@@ -160,7 +167,7 @@ impl RowConv<'_> {
         let (s, ow, len) = (&self.s, self.ow, self.len);
         let npix = self.oh * ow;
         let mut taps = [0i16; ROW_TAPS_MAX * ROW_OW_MAX];
-        for oy in 0..self.oh {
+        for oy in self.oy0..self.oy1 {
             for (t, row) in taps.chunks_exact_mut(ow).take(len).enumerate() {
                 row.iter_mut().for_each(|v| *v = 0);
                 self.tap_row(oy, t, row);
@@ -228,7 +235,7 @@ impl RowConv<'_> {
                 }
                 *cr = stage(self.bias, self.rq, oc).decoded();
             }
-            for oy in 0..self.oh {
+            for oy in self.oy0..self.oy1 {
                 if widened {
                     self.widen_rows(oy, &mut inputs);
                 }
@@ -518,7 +525,7 @@ mod tests {
             for isa in Isa::available() {
                 let (mut y, mut scratch) = ([0i8; Y], [0i16; COLS * ROW_TAPS_MAX]);
                 let y = &mut y[..want.len()];
-                conv2d_s8_fast_isa(isa, s, x, x_zp, w, b, &rq, &mut scratch, y).unwrap();
+                conv2d_s8_fast_isa(isa, s, x, x_zp, w, b, &rq, &mut scratch, y, None).unwrap();
                 assert_eq!(y, &want[..], "case {case} {s:?} {isa:?}");
             }
         }
@@ -547,6 +554,8 @@ mod tests {
         let r = RowConv {
             s,
             oh,
+            oy0: 0,
+            oy1: oh,
             ow,
             len: 18,
             x: &x,
