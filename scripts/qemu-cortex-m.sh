@@ -4,7 +4,12 @@
 # on the mps2-an500 machine; `--cpu cortex-m33`: thumbv8m.main with the DSP
 # extension on mps2-an505 (secure state). Prints only the per-scene lines on
 # stdout
-#   scene=<name> hash=<hex> instructions=<n> stack_bytes=<n>
+#   scene=<name> hash=<hex> instructions=<n> stack_bytes=<n> max_slice_instructions=<n>
+# (max_slice_instructions: the largest slice of the time-sliced plan of
+# the scene, plan_begin included; the firmware fails if that plan's hash
+# differs from the one-shot plan's). On the Cortex-M7 it fails if a
+# scene's max_slice_instructions exceeds SLICE_BUDGET (default 2 000 000,
+# issue 19: ≈ 3.5 ms at 600 MHz; the M33 is not held to it).
 # (build output and the firmware's diagnostics go to stderr) and fails if
 # the build or QEMU fails, QEMU times out, or no scene line was printed.
 # The firmware itself checks every scene ran (it exits non-zero otherwise).
@@ -63,12 +68,19 @@ if [ "$status" -ne 0 ]; then
   echo "qemu-cortex-m ($CPU): QEMU exited with status $status (124 = timeout)" >&2
   exit 1
 fi
-if ! grep -Eq '^scene=[a-z0-9_]+ hash=[0-9a-f]{16} instructions=[0-9]+ stack_bytes=[0-9]+$' "$out"; then
+if ! grep -Eq '^scene=[a-z0-9_]+ hash=[0-9a-f]{16} instructions=[0-9]+ stack_bytes=[0-9]+ max_slice_instructions=[0-9]+$' "$out"; then
   echo "qemu-cortex-m ($CPU): no scene line in the firmware's output" >&2
   exit 1
 fi
 
 [ "$CPU" = cortex-m7 ] || exit 0
+SLICE_BUDGET="${SLICE_BUDGET:-2000000}"
+over="$(sed -n 's/^scene=\([a-z0-9_]*\) .* max_slice_instructions=\([0-9]*\)$/\1 \2/p' "$out" \
+  | awk -v max="$SLICE_BUDGET" '$2 > max')"
+if [ -n "$over" ]; then
+  echo "qemu-cortex-m ($CPU): a slice above SLICE_BUDGET=$SLICE_BUDGET instructions: $over" >&2
+  exit 1
+fi
 # The C ABI's stack (a panic there spins in the ffi crate's handler: the
 # timeout reports it).
 run_image "$FFI_ELF"

@@ -59,38 +59,51 @@ fn hashes_are_independent_of_run_order_and_scenes_differ() {
     }
 }
 
-/// One parsed `scene=<name> hash=<hex> instructions=<n> stack_bytes=<n>`
-/// line: `(name, hash, instructions, stack_bytes)`.
+/// One parsed `scene=<name> hash=<hex> instructions=<n> stack_bytes=<n>
+/// max_slice_instructions=<n>` line: `(name, hash, instructions,
+/// stack_bytes)` (the largest slice must be > 0 and below the plan's
+/// instructions).
 fn parse_line(line: &str) -> Option<(String, u64, u64, u64)> {
     let fields: Vec<&str> = line.split(' ').collect();
-    let [scene, hash, instr, stack] = fields[..] else {
+    let [scene, hash, instr, stack, slice] = fields[..] else {
         return None;
     };
+    let slice: u64 = slice
+        .strip_prefix("max_slice_instructions=")?
+        .parse()
+        .ok()?;
     let name = scene.strip_prefix("scene=")?;
     let hex = hash.strip_prefix("hash=")?;
     let lower_hex = |b: u8| b.is_ascii_digit() || (b'a'..=b'f').contains(&b);
     if name.is_empty() || hex.len() != 16 || !hex.bytes().all(lower_hex) {
         return None;
     }
+    let instructions: u64 = instr.strip_prefix("instructions=")?.parse().ok()?;
+    if slice == 0 || slice >= instructions {
+        return None;
+    }
     Some((
         name.to_owned(),
         u64::from_str_radix(hex, 16).ok()?,
-        instr.strip_prefix("instructions=")?.parse().ok()?,
+        instructions,
         stack.strip_prefix("stack_bytes=")?.parse().ok()?,
     ))
 }
 
 #[test]
 fn firmware_line_format_is_parsed_strictly() {
-    let good = "scene=curve hash=00ff00ff00ff00ff instructions=12 stack_bytes=34";
+    let good = "scene=curve hash=00ff00ff00ff00ff instructions=12 stack_bytes=34 \
+                max_slice_instructions=5";
     assert_eq!(
         parse_line(good),
         Some(("curve".into(), 0x00ff_00ff_00ff_00ff, 12, 34))
     );
     for bad in [
-        "scene=curve hash=00FF00FF00FF00FF instructions=12 stack_bytes=34",
-        "scene=curve hash=00ff00ff00ff00f instructions=12 stack_bytes=34",
-        "scene=curve hash=00ff00ff00ff00ff instructions=x stack_bytes=34",
+        "scene=curve hash=00FF00FF00FF00FF instructions=12 stack_bytes=34 max_slice_instructions=5",
+        "scene=curve hash=00ff00ff00ff00f instructions=12 stack_bytes=34 max_slice_instructions=5",
+        "scene=curve hash=00ff00ff00ff00ff instructions=x stack_bytes=34 max_slice_instructions=5",
+        "scene=curve hash=00ff00ff00ff00ff instructions=12 stack_bytes=34",
+        "scene=curve hash=00ff00ff00ff00ff instructions=12 stack_bytes=34 max_slice_instructions=12",
         "scene=curve hash=00ff00ff00ff00ff instructions=12",
     ] {
         assert_eq!(parse_line(bad), None, "{bad}");

@@ -12,7 +12,10 @@
 
 use diffrefiner::config::{EGO_STATUS_LEN, RASTER_CHANNELS, RASTER_H, RASTER_W};
 use diffrefiner::format::Blob;
-use diffrefiner::{plan, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions};
+use diffrefiner::{
+    plan, plan_begin, plan_step_into, EgoStatus, Error, Int8Workspace, Model, Plan, PlanOptions,
+    PlanState,
+};
 
 /// `weights/diffrefiner-int8.bin`, read in place.
 pub fn weights() -> &'static [u8] {
@@ -66,4 +69,25 @@ pub fn scene_input(bytes: &[u8]) -> Result<(&[u8], EgoStatus), Error> {
 pub fn plan_scene(model: &Model<'_>, ws: &mut Int8Workspace, scene: &Scene) -> Result<Plan, Error> {
     let (raster, ego) = scene_input(scene.input)?;
     plan(model, ws, raster, &ego, &PlanOptions::default())
+}
+
+/// Begins the time-sliced form of [`plan_scene`] (`diffrefiner::plan_begin`).
+pub fn begin_scene(
+    model: &Model<'_>,
+    ws: &mut Int8Workspace,
+    scene: &Scene,
+) -> Result<PlanState, Error> {
+    let (raster, ego) = scene_input(scene.input)?;
+    plan_begin(model, ws, raster, &ego, &PlanOptions::default())
+}
+
+/// One step of it (`diffrefiner::plan_step_into`, the plan written into
+/// `plan`): `true` at the last.
+pub fn step_scene(
+    model: &Model<'_>,
+    ws: &mut Int8Workspace,
+    state: &mut PlanState,
+    plan: &mut Plan,
+) -> Result<bool, Error> {
+    plan_step_into(model, ws, state, plan)
 }

@@ -3,7 +3,16 @@
 //! (`firmware/demo`: weights and inputs embedded in flash) and prints, over
 //! semihosting, one line per scene on stdout:
 //!
-//! `scene=<name> hash=<16 hex> instructions=<n> stack_bytes=<n>`
+//! `scene=<name> hash=<16 hex> instructions=<n> stack_bytes=<n> max_slice_instructions=<n>`
+//!
+//! After the one-shot plan each scene is planned again time-sliced
+//! (`diffrefiner::plan_begin`, then `plan_step` until done), each slice
+//! metered on its own: `max_slice_instructions` is the largest (the begin
+//! included); the sliced plan's hash must equal the one-shot plan's, and
+//! its stack (painted likewise) is in `stack_bytes` too (the larger of the
+//! two). The first scene's slices are listed on stderr
+//! (`slice unit=<i> instructions=<n>`; `unit=begin` for the begin), and
+//! every scene's worst slice per stage (`slice_max scene=… stage=…`).
 //!
 //! Diagnostics go to stderr. Exits QEMU with status 0 on success, 1 on any
 //! error (bad calibration, weight blob, scene input, plan error, fault or
@@ -20,7 +29,7 @@ mod stack;
 
 use cortex_m_rt::{entry, exception, ExceptionFrame};
 use cortex_m_semihosting::{heprintln, hprintln};
-use diffrefiner::{Int8Workspace, Model};
+use diffrefiner::{Int8Workspace, Model, Plan};
 use panic_semihosting as _;
 use static_cell::{ConstStaticCell, StaticCell};
 
@@ -61,19 +70,123 @@ fn run() -> Result<(), &'static str> {
                 return Err("a scene failed");
             }
         };
+        stack::paint();
+        let sliced = sliced_plan(&mut meter, model, ws, scene, scene.name == "straight")?;
+        let sliced_stack = stack::used_bytes();
+        heprintln!(
+            "stack scene={} one_shot={} sliced={}",
+            scene.name,
+            stack_bytes,
+            sliced_stack
+        );
+        let stack_bytes = stack_bytes.max(sliced_stack);
+        if sliced.hash != plan.output_hash() {
+            heprintln!(
+                "scene {}: sliced plan hash {:016x}, one-shot {:016x}",
+                scene.name,
+                sliced.hash,
+                plan.output_hash()
+            );
+            return Err("the sliced plan differs from the one-shot plan");
+        }
         if stack_bytes > STACK_BUDGET {
             heprintln!("scene {}: stack {} bytes", scene.name, stack_bytes);
             return Err("the stack exceeds STACK_BUDGET");
         }
+        for (stage, max) in STAGES.iter().zip(sliced.stage_max) {
+            heprintln!(
+                "slice_max scene={} stage={} instructions={}",
+                scene.name,
+                stage,
+                max
+            );
+        }
         hprintln!(
-            "scene={} hash={:016x} instructions={} stack_bytes={}",
+            "scene={} hash={:016x} instructions={} stack_bytes={} max_slice_instructions={}",
             scene.name,
             plan.output_hash(),
             ticks * meter::INSTRUCTIONS_PER_TICK,
-            stack_bytes
+            stack_bytes,
+            sliced.max
         );
     }
     Ok(())
+}
+
+/// The stages of the sliced plan's per-stage maxima: the begin, then the
+/// units of each stage (`diffrefiner::PERCEPTION_UNITS`, `PROPOSAL_UNITS`,
+/// then the refiner's).
+const STAGES: [&str; 4] = ["begin", "perception", "proposal", "refiner"];
+/// The first unit of the proposal and of the refiner.
+const PROPOSAL_UNIT: usize = diffrefiner::PERCEPTION_UNITS;
+const REFINER_UNIT: usize = PROPOSAL_UNIT + diffrefiner::PROPOSAL_UNITS;
+
+/// What the sliced plan of a scene measured.
+struct Sliced {
+    hash: u64,
+    /// Instructions of the largest slice.
+    max: u64,
+    /// … per stage ([`STAGES`]).
+    stage_max: [u64; 4],
+}
+
+/// The time-sliced plan of `scene`, every slice metered (`list`: each
+/// slice's count on stderr).
+#[inline(never)]
+fn sliced_plan(
+    meter: &mut meter::Meter,
+    model: &Model<'static>,
+    ws: &mut Int8Workspace,
+    scene: &demo::Scene,
+    list: bool,
+) -> Result<Sliced, &'static str> {
+    let mut out = Sliced {
+        hash: 0,
+        max: 0,
+        stage_max: [0; 4],
+    };
+    let (ticks, begun) = meter.measure(|| demo::begin_scene(model, ws, scene));
+    let mut state = begun.map_err(|e| {
+        heprintln!("scene {}: plan_begin: {}", scene.name, e);
+        "plan_begin failed"
+    })?;
+    let n = ticks * meter::INSTRUCTIONS_PER_TICK;
+    if list {
+        heprintln!("slice unit=begin instructions={}", n);
+    }
+    out.max = n;
+    out.stage_max[0] = n;
+    let mut plan = Plan::empty(0);
+    loop {
+        let unit = state.steps_done();
+        let (ticks, r) = meter.measure(|| demo::step_scene(model, ws, &mut state, &mut plan));
+        let n = ticks * meter::INSTRUCTIONS_PER_TICK;
+        if list {
+            heprintln!("slice unit={} instructions={}", unit, n);
+        }
+        let stage = if unit >= REFINER_UNIT {
+            3
+        } else if unit >= PROPOSAL_UNIT {
+            2
+        } else {
+            1
+        };
+        out.max = out.max.max(n);
+        if let Some(m) = out.stage_max.get_mut(stage) {
+            *m = (*m).max(n);
+        }
+        match r {
+            Ok(true) => {
+                out.hash = plan.output_hash();
+                return Ok(out);
+            }
+            Ok(false) => {}
+            Err(e) => {
+                heprintln!("scene {}: plan_step {}: {}", scene.name, unit, e);
+                return Err("plan_step failed");
+            }
+        }
+    }
 }
 
 /// Checks [`meter::INSTRUCTIONS_PER_TICK`] on this run.

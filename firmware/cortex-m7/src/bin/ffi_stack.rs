@@ -32,9 +32,9 @@ use cortex_m_rt::{entry, exception, ExceptionFrame};
 use cortex_m_semihosting::{heprintln, hprintln};
 use diffrefiner_capi::{
     dr_context, dr_context_align, dr_context_size, dr_context_size_for, dr_ego_status, dr_init,
-    dr_perception, dr_plan, dr_plan_options, dr_plan_output, dr_pose, dr_proposal, dr_refine,
-    dr_release, dr_scene_from_blob, dr_status, dr_status_str, dr_version, DR_ERR_INTERNAL,
-    DR_NUM_CANDIDATES, DR_OK, DR_TRAJ_POSES,
+    dr_perception, dr_plan, dr_plan_begin, dr_plan_options, dr_plan_output, dr_plan_step, dr_pose,
+    dr_proposal, dr_refine, dr_release, dr_scene_from_blob, dr_status, dr_status_str, dr_version,
+    DR_ERR_INTERNAL, DR_NUM_CANDIDATES, DR_OK, DR_PLAN_PENDING, DR_TRAJ_POSES,
 };
 use static_cell::ConstStaticCell;
 
@@ -47,6 +47,9 @@ enum Entry {
     Perception,
     Proposal,
     Refine,
+    PlanBegin,
+    /// Every `dr_plan_step` of a plan (5 DDIM steps), the peak of them.
+    PlanStep,
     Scene,
     /// `dr_version`, `dr_status_str`, `dr_context_size`,
     /// `dr_context_align`, `dr_release`, one after the other.
@@ -78,19 +81,23 @@ const fn case(entry: Entry, weights: Weights, documented: usize) -> Case {
 
 /// Measured (2026-12-17, `bash scripts/qemu-cortex-m7.sh`) + at least
 /// 1 KiB, rounded up to 1 KiB; `dr_plan` and `dr_refine` run 5 DDIM steps.
-const CASES: [Case; 14] = [
+const CASES: [Case; 18] = [
     case(Entry::Init, Weights::F32, 34 * KIB),
     case(Entry::Init, Weights::Int8, 37 * KIB),
     case(Entry::SizeFor, Weights::F32, 29 * KIB),
     case(Entry::SizeFor, Weights::Int8, 32 * KIB),
     case(Entry::Plan, Weights::F32, 16 * KIB),
     case(Entry::Plan, Weights::Int8, 22 * KIB),
-    case(Entry::Perception, Weights::F32, 4 * KIB),
-    case(Entry::Perception, Weights::Int8, 10 * KIB),
+    case(Entry::Perception, Weights::F32, 5 * KIB),
+    case(Entry::Perception, Weights::Int8, 11 * KIB),
     case(Entry::Proposal, Weights::F32, 3 * KIB),
     case(Entry::Proposal, Weights::Int8, 10 * KIB),
     case(Entry::Refine, Weights::F32, 11 * KIB),
     case(Entry::Refine, Weights::Int8, 16 * KIB),
+    case(Entry::PlanBegin, Weights::F32, 7 * KIB),
+    case(Entry::PlanBegin, Weights::Int8, 7 * KIB),
+    case(Entry::PlanStep, Weights::F32, 16 * KIB),
+    case(Entry::PlanStep, Weights::Int8, 22 * KIB),
     case(Entry::Scene, Weights::None, 8 * KIB),
     case(Entry::Others, Weights::Int8, 2 * KIB),
 ];
@@ -169,6 +176,8 @@ fn name(e: Entry) -> &'static str {
         Entry::Perception => "dr_perception",
         Entry::Proposal => "dr_proposal",
         Entry::Refine => "dr_refine",
+        Entry::PlanBegin => "dr_plan_begin",
+        Entry::PlanStep => "dr_plan_step",
         Entry::Scene => "dr_scene_from_blob",
         Entry::Others => "dr_version+dr_status_str+dr_context_size+dr_context_align+dr_release",
     }
@@ -236,6 +245,12 @@ fn run_case(c: &Case, mem: &mut [u8]) -> Result<(dr_status, usize), &'static str
         // The filter's path too: the stack figures cover it.
         safety_filter: 1,
     };
+    if c.entry == Entry::PlanStep {
+        // SAFETY: as above.
+        if unsafe { dr_plan_begin(ctx, raster, raster_len, &ego, &opts) } != DR_OK {
+            return Err("preparing a case failed");
+        }
+    }
     let mut out = dr_plan_output {
         candidates: [[dr_pose::default(); DR_TRAJ_POSES]; DR_NUM_CANDIDATES],
         scores: [0.0; DR_NUM_CANDIDATES],
@@ -270,6 +285,15 @@ fn run_case(c: &Case, mem: &mut [u8]) -> Result<(dr_status, usize), &'static str
             Entry::Proposal => unsafe { dr_proposal(ctx) },
             // SAFETY: see above.
             Entry::Refine => unsafe { dr_refine(ctx, &opts, &mut out) },
+            // SAFETY: see above.
+            Entry::PlanBegin => unsafe { dr_plan_begin(ctx, raster, raster_len, &ego, &opts) },
+            Entry::PlanStep => loop {
+                // SAFETY: see above.
+                let s = unsafe { dr_plan_step(ctx, &mut out) };
+                if s != DR_PLAN_PENDING {
+                    break s;
+                }
+            },
             // SAFETY: see above.
             Entry::Scene => unsafe {
                 dr_scene_from_blob(scene.as_ptr(), scene.len(), &mut r, &mut rl, &mut e)
