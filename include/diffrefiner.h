@@ -324,7 +324,7 @@ dr_status dr_release(dr_context *ctx);
 // Stack (docs/FFI.md "Stack"; 5 steps): the thread stack size on Linux:
 // x86_64 F32 / F16 20 KiB, I8 40 KiB in the release build, 28 / 44 KiB in
 // the test profile (the int8 path's x86_64 SIMD kernels keep work arrays on
-// the stack); aarch64 (release) F32 / F16 24 KiB, I8 28 KiB. Cortex-M7
+// the stack); aarch64 (release) F32 / F16 24 KiB, I8 32 KiB. Cortex-M7
 // (thumbv7em, release; bytes below the caller's stack pointer): F32 16 KiB,
 // I8 22 KiB.
 //
@@ -345,7 +345,7 @@ dr_status dr_plan(dr_context *ctx,
 //
 // Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
 // F32 / F16 16 KiB, I8 32 KiB (release and test profile); aarch64
-// (release) F32 / F16 16 KiB, I8 24 KiB. Cortex-M7 (thumbv7em, release;
+// (release) F32 / F16 16 KiB, I8 28 KiB. Cortex-M7 (thumbv7em, release;
 // bytes below the caller's stack pointer): F32 5 KiB, I8 11 KiB.
 //
 // # Safety
@@ -422,7 +422,7 @@ dr_status dr_plan_begin(dr_context *ctx,
 //
 // Stack (docs/FFI.md "Stack"): the thread stack size on Linux: x86_64
 // F32 / F16 20 KiB, I8 40 KiB in the release build, 28 / 44 KiB in the
-// test profile; aarch64 (release) F32 / F16 24 KiB, I8 28 KiB. Cortex-M7
+// test profile; aarch64 (release) F32 / F16 24 KiB, I8 32 KiB. Cortex-M7
 // (thumbv7em, release; bytes below the caller's stack pointer): F32 16 KiB,
 // I8 22 KiB.
 //

@@ -117,6 +117,17 @@ class Planner {
         return out;
     }
 
+    // The time-sliced plan (docs/FFI.md "Time-sliced plan"): plan_begin,
+    // then plan_step(out) once per tick while it returns DR_PLAN_PENDING;
+    // the last step fills `out` exactly as plan() would (the fallback on an
+    // error, DR_ERR_PLAN_STATE without a plan in progress).
+    dr_status plan_begin(const std::uint8_t *raster, std::size_t raster_len, const dr_ego_status &ego,
+                         std::uint32_t ddim_steps = 1, bool safety_filter = false) noexcept {
+        dr_plan_options opts{ddim_steps, static_cast<std::uint32_t>(safety_filter ? DR_SAFETY_FILTER_ON : DR_SAFETY_FILTER_OFF)};
+        return dr_plan_begin(ctx_, raster, raster_len, &ego, &opts);
+    }
+    dr_status plan_step(dr_plan_output &out) noexcept { return dr_plan_step(ctx_, &out); }
+
     dr_status perception(const std::uint8_t *raster, std::size_t raster_len,
                          const dr_ego_status &ego) noexcept {
         return dr_perception(ctx_, raster, raster_len, &ego);

@@ -8,7 +8,8 @@
 #   total=<n> load=<n> plan=<n>
 # on stdout: every site in the image; the sites in functions reachable
 # (call graph, direct calls only) from `Model::from_bytes`; and those
-# reachable from `Net::plan` (the int8 plan the firmware runs). The sites
+# reachable from `Net::plan` / `Net::plan_begin` / `Net::plan_step` (the
+# int8 plan the firmware runs, one-shot and time-sliced). The sites
 # per function go to stderr. Fails if the image or a root is missing.
 # Options: --no-build (use the existing ELF), --max-plan N (fail if plan > N).
 set -euo pipefail
@@ -58,10 +59,13 @@ BIN="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/b
     nload = 0; nplan = 0
     for (f in names) {
       if (f ~ /^diffrefiner::model::Model::from_bytes/) { load[f] = 1; nload++ }
-      if (f ~ /^diffrefiner::model::Net(<|\$LT\$).*::plan::/) { plan[f] = 1; nplan++ }
+      # The plan is plan_begin + plan_step until done (Net::plan, a loop
+      # over them, is inlined): the time-sliced entry points and
+      # Net::plan where it is a function of its own.
+      if (f ~ /^diffrefiner::model::Net(<|\$LT\$).*::plan(_begin|_step|_step_into)?::/) { plan[f] = 1; nplan++ }
     }
     if (nload == 0 || nplan == 0) {
-      print "panic-sites: Model::from_bytes or Net::plan not found in the image (inlined?)" > "/dev/stderr"
+      print "panic-sites: Model::from_bytes or Net::plan / plan_begin / plan_step not found in the image (inlined?)" > "/dev/stderr"
       exit 1
     }
     # Reachability over direct calls, to a fixed point.

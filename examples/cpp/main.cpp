@@ -96,9 +96,20 @@ int main(int argc, char **argv) {
         for (int tick = 0; tick < kTicks; tick++) {
             const std::size_t n = static_cast<std::size_t>(tick) % kNumScenes;
             const std::uint32_t steps = (tick / kTickHz) % 2 ? 2 : 1;
-            // With the runtime safety filter, as the C example.
-            const dr_plan_output out =
-                planner.plan(scenes[n].raster, scenes[n].raster_len, scenes[n].ego, steps, true);
+            // With the runtime safety filter, as the C example. Odd ticks
+            // plan time-sliced (plan_begin + plan_step until done): the
+            // output must be the C example's bit for bit all the same.
+            dr_plan_output out;
+            if (tick % 2 == 0) {
+                out = planner.plan(scenes[n].raster, scenes[n].raster_len, scenes[n].ego, steps, true);
+            } else if (planner.plan_begin(scenes[n].raster, scenes[n].raster_len, scenes[n].ego, steps,
+                                          true) != DR_OK) {
+                rc = 1;
+                continue;
+            } else {
+                while (planner.plan_step(out) == DR_PLAN_PENDING) {
+                }
+            }
             if (out.status != DR_OK) rc = 1;
             print_plan(tick, kScenes[n], out);
         }

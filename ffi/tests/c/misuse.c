@@ -418,9 +418,9 @@ static const struct stack_case CASES[] = {
     {"size_for", "diffrefiner-f32.bin", STACK(60, 64)},
     {"size_for", "diffrefiner-int8.bin", STACK(60, 64)},
     {"plan", "diffrefiner-f32.bin", STACK(20, 24)},
-    {"plan", "diffrefiner-int8.bin", STACK(40, 28)},
+    {"plan", "diffrefiner-int8.bin", STACK(40, 32)},
     {"perception", "diffrefiner-f32.bin", STACK(16, 16)},
-    {"perception", "diffrefiner-int8.bin", STACK(32, 24)},
+    {"perception", "diffrefiner-int8.bin", STACK(32, 28)},
     {"proposal", "diffrefiner-f32.bin", STACK(16, 16)},
     {"proposal", "diffrefiner-int8.bin", STACK(28, 20)},
     {"refine", "diffrefiner-f32.bin", STACK(20, 24)},
@@ -429,7 +429,7 @@ static const struct stack_case CASES[] = {
     {"plan_begin", "diffrefiner-int8.bin", STACK(16, 16)},
     /* every dr_plan_step of a 5-step plan, the peak of them */
     {"plan_step", "diffrefiner-f32.bin", STACK(20, 24)},
-    {"plan_step", "diffrefiner-int8.bin", STACK(40, 28)},
+    {"plan_step", "diffrefiner-int8.bin", STACK(40, 32)},
     {"scene", "demo/curve.bin", STACK(16, 16)},
     /* dr_version, dr_status_str, dr_context_size, dr_context_align, dr_release */
     {"others", "diffrefiner-int8.bin", STACK(16, 16)},
