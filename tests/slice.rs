@@ -91,11 +91,44 @@ fn unit_counts_are_the_documented_constants() {
     }
     assert_eq!(plan_units(0), 0);
     assert_eq!(plan_units(6), 0);
+    assert_eq!(
+        diffrefiner::PERCEPTION_UNITS + diffrefiner::PROPOSAL_UNITS,
+        73
+    );
+    // Plain data, small enough to keep anywhere (docs/RUNTIME.md).
+    assert_eq!(std::mem::size_of::<diffrefiner::PlanState>(), 24);
     eprintln!(
         "workspaces: {} B (float), {} B (int8)",
         Workspace::BYTES,
         Int8Workspace::BYTES
     );
+}
+
+#[test]
+fn step_count_does_not_depend_on_the_input() {
+    // Random-byte rasters (unlike any training input; the output guard may
+    // refuse the plan, at the last step only) and extreme ego states take
+    // the same number of steps as the demo scenes.
+    let bytes = aligned(&weights("diffrefiner-int8.bin"));
+    let model = Model::from_bytes(view(&bytes, weights("diffrefiner-int8.bin").len())).unwrap();
+    let mut ws = Box::new(Int8Workspace::new());
+    let mut rng = common::Rng(0x5eed);
+    for k in 0..3u8 {
+        let raster: Vec<u8> = (0..RASTER_LEN).map(|_| rng.next() as u8).collect();
+        let mut ego = reference_inputs(1)[0].1;
+        ego.velocity = [f32::from(k) * 7.0, 0.0];
+        let mut st = plan_begin(&model, &mut *ws, &raster, &ego, &PlanOptions::default()).unwrap();
+        let mut n = 0;
+        loop {
+            n += 1;
+            match plan_step(&model, &mut *ws, &mut st) {
+                Ok(None) => continue,
+                Ok(Some(_)) | Err(Error::OutputOutOfRange { .. }) => break,
+                Err(e) => panic!("{e}"),
+            }
+        }
+        assert_eq!(n, UNITS[0]);
+    }
 }
 
 #[test]
