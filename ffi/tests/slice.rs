@@ -176,3 +176,41 @@ fn misuse_is_an_error_with_the_fallback() {
     assert_eq!((s, n), (DR_OK, diffrefiner::plan_units(1)));
     assert_eq!(got, other);
 }
+
+#[test]
+fn a_context_moved_between_steps_continues_the_plan() {
+    let weights = shipped_int8();
+    let a = Mem::new(0);
+    let ctx = init(&a, weights);
+    let (raster, ego) = scene("left_turn");
+    let opts = dr_plan_options {
+        ddim_steps: 2,
+        safety_filter: 0,
+    };
+    let mut want = zero_output();
+    let s = unsafe { dr_plan(ctx, raster.as_ptr(), raster.len(), &ego, &opts, &mut want) };
+    assert_eq!(s, DR_OK);
+    let s = unsafe { dr_plan_begin(ctx, raster.as_ptr(), raster.len(), &ego, &opts) };
+    assert_eq!(s, DR_OK);
+    let mut out = zero_output();
+    for _ in 0..40 {
+        assert_eq!(unsafe { dr_plan_step(ctx, &mut out) }, DR_PLAN_PENDING);
+    }
+    // memcpy the context mid-plan; the old memory is poisoned.
+    let b = Mem::new(0);
+    unsafe {
+        std::ptr::copy_nonoverlapping(a.ptr().cast::<u8>(), b.ptr().cast::<u8>(), a.len());
+        std::ptr::write_bytes(a.ptr().cast::<u8>(), 0xA5, a.len());
+    }
+    let moved = b.ptr().cast::<dr_context>();
+    let mut n = 40;
+    let s = loop {
+        n += 1;
+        match unsafe { dr_plan_step(moved, &mut out) } {
+            DR_PLAN_PENDING => {}
+            s => break s,
+        }
+    };
+    assert_eq!((s, n), (DR_OK, diffrefiner::plan_units(2)));
+    assert_eq!(out, want);
+}
