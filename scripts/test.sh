@@ -186,7 +186,10 @@ aarch64() {
   # nothing target-specific (each 8-37 s under qemu-aarch64, ~100 s
   # together; the host runs them): the workspace-kind checks, the
   # weight-corruption and absurd-weight refusals, and the Cortex-M DSP
-  # output stage emulated in portable code.
+  # output stage emulated in portable code. And tests/slice.rs's plans
+  # (about 50 under emulation): `plan` is `plan_begin` and a loop of
+  # `plan_step`, so the pinned int8 hashes above already run the sliced
+  # path on aarch64.
   local skip=(pinned_hashes_hold_at_every_isa_level
     int8_and_f16_agree_with_f32_on_the_reference_scenes
     hostile_plan_inputs_give_a_plan_in_range_or_an_error
@@ -194,7 +197,10 @@ aarch64() {
     a_wrong_workspace_call_invalidates_the_workspace_too
     every_single_bit_flip_and_truncation_is_rejected_precisely
     absurd_weights_give_the_output_guard_error_not_a_plan
-    the_dsp_stage_equals_the_portable_one) args=() n
+    the_dsp_stage_equals_the_portable_one
+    sliced_int8_plans_equal_plan_on_reference_and_demo_scenes
+    sliced_float_plans_equal_plan_on_reference_scenes
+    step_count_does_not_depend_on_the_input) args=() n
   for n in "${skip[@]}"; do
     args+=(--skip "$n")
   done
