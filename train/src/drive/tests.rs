@@ -121,6 +121,23 @@ fn bicycle_respects_jerk_accel_and_steering_limits() {
         c.step(100.0, 0.0);
     }
     assert!((c.a - ego::ACCEL_MAX).abs() < 1e-6);
+    // The scorer's bicycle lags: the gap to the command shrinks by
+    // τ/(τ + DT) a period, and below the jerk limit only the lag acts.
+    let mut e = Bicycle {
+        accel_lag: ego::ACCEL_TIME_CONSTANT,
+        ..Default::default()
+    };
+    for _ in 0..60 {
+        e.step(100.0, 0.0);
+    }
+    assert!((e.a - ego::ACCEL_MAX).abs() < 1e-6);
+    let mut d = Bicycle {
+        accel_lag: ego::ACCEL_TIME_CONSTANT,
+        ..Default::default()
+    };
+    d.step(1.2, 0.0);
+    let want = 1.2 * ego::DT / (ego::DT + ego::ACCEL_TIME_CONSTANT);
+    assert!((d.a - want).abs() < 1e-6, "{} {want}", d.a);
 }
 
 #[test]

@@ -22,6 +22,11 @@ pub const ACCEL_MIN: f32 = -6.0;
 pub const ACCEL_MAX: f32 = 3.0;
 /// Jerk limit, m/s³ (full braking reached in under a second).
 pub const JERK_MAX: f32 = 8.0;
+/// Time constant of the acceleration actuator's first-order lag in the
+/// scorer's open loop, seconds (NAVSIM / nuPlan's kinematic bicycle). The
+/// closed loop's ego has none (its plans react to the lag-free vehicle it
+/// drives; with 0.2 s there the expert's DS fell 0.913 → 0.893).
+pub const ACCEL_TIME_CONSTANT: f32 = 0.2;
 /// Steering-angle limit, radians (about 34°: κ ≤ 0.23 /m).
 pub const STEER_MAX: f32 = 0.6;
 /// Steering-rate limit, rad/s.
@@ -41,6 +46,8 @@ pub struct Bicycle {
     pub a: f32,
     /// Steering angle, radians.
     pub delta: f32,
+    /// Time constant of the acceleration's first-order lag, seconds (0: none).
+    pub accel_lag: f32,
 }
 
 impl Bicycle {
@@ -64,7 +71,14 @@ impl Bicycle {
     /// applied during it.
     pub fn actuate(&mut self, a_cmd: f32, steer_rate_cmd: f32) {
         let a = a_cmd.clamp(ACCEL_MIN, ACCEL_MAX);
-        self.a += (a - self.a).clamp(-JERK_MAX * DT, JERK_MAX * DT);
+        // The drivetrain's first-order lag (the scorer's, NAVSIM's bicycle),
+        // then the jerk limit.
+        let lagged = if self.accel_lag > 0.0 {
+            self.a + DT / (DT + self.accel_lag) * (a - self.a)
+        } else {
+            a
+        };
+        self.a += (lagged - self.a).clamp(-JERK_MAX * DT, JERK_MAX * DT);
         let rate = steer_rate_cmd.clamp(-STEER_RATE_MAX, STEER_RATE_MAX);
         self.delta = (self.delta + rate * DT).clamp(-STEER_MAX, STEER_MAX);
     }
@@ -203,7 +217,10 @@ impl Tracker {
         let k1 = (self.k + 1).min(r.s.len() - 1);
         self.k += 1;
         // Longitudinal: feed-forward of the reference acceleration plus LQR on the errors.
-        let a = r.a[k] - self.lon[0] * (s - r.s[k]) - self.lon[1] * (ego.v - r.v[k]);
+        // The feed-forward leads by the actuator's time constant.
+        let lead = (ego.accel_lag / DT).round() as usize;
+        let a_ff = r.a[(k + lead).min(r.a.len() - 1)];
+        let a = a_ff - self.lon[0] * (s - r.s[k]) - self.lon[1] * (ego.v - r.v[k]);
         // Lateral: steering feed-forward from the curvature half a period ahead.
         let kappa = self.path.curvature(s + ego.v * DT * 0.5);
         let delta_ff = (EGO_WHEELBASE_M * kappa).datan();

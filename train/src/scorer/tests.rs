@@ -164,8 +164,9 @@ fn ep_stopping_plan_gets_little_progress() {
         poses: [Pose::default(); 8],
     };
     let m = score(&s, &stop);
-    // Braking from 8 m/s takes at most ~6 m of the expert's 32 m.
-    assert!(m.ep < 0.25, "ep {}", m.ep);
+    // Braking from 8 m/s at ≤ 6 m/s² (jerk-limited, through the 0.2 s lag)
+    // takes about 8 m of the expert's 32 m (5.3 m at full braking at once).
+    assert!(m.ep > 5.3 / 32.0 && m.ep < 0.3, "ep {}", m.ep);
     assert_eq!(score(&s, &s.expert).ep, 1.0);
     // A reference under 5 m makes EP 1 whatever the plan.
     let slow = straight_road(1, 3.5, 1.0);

@@ -236,6 +236,7 @@ pub fn track_from(plan: &Trajectory, v0: f32, a0: f32) -> Vec<EgoSim> {
     let mut bike = Bicycle {
         v: v0.max(0.0),
         a: a0.clamp(ego::ACCEL_MIN, ego::ACCEL_MAX),
+        accel_lag: ego::ACCEL_TIME_CONSTANT,
         delta: (EGO_WHEELBASE_M * path.curvature(0.0))
             .datan()
             .clamp(-ego::STEER_MAX, ego::STEER_MAX),
