@@ -3,7 +3,10 @@
 //! the pinned output hashes of the int8 plan (the Cortex-M7 firmware is
 //! compared with them).
 
-use diffrefiner::config::{EGO_STATUS_LEN, NUM_ANCHORS, RASTER_LEN};
+mod common;
+
+use common::reference_inputs;
+use diffrefiner::config::{NUM_ANCHORS, RASTER_LEN};
 use diffrefiner::format::{Blob, DType};
 use diffrefiner::kernels::opt::isa::{self, Isa};
 use diffrefiner::{
@@ -20,36 +23,6 @@ fn weights_dir() -> PathBuf {
 fn read(name: &str) -> Vec<u8> {
     let p = weights_dir().join(name);
     std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
-}
-
-/// The reference scenes' inputs.
-fn reference_inputs(bytes: &[u8]) -> Vec<(Vec<u8>, EgoStatus)> {
-    let r = Blob::parse(bytes).unwrap();
-    let scenes = r
-        .tensor("meta.scenes")
-        .unwrap()
-        .i32()
-        .unwrap()
-        .get(0)
-        .unwrap() as usize;
-    (0..scenes)
-        .map(|s| {
-            let raster = r.tensor(&format!("scene{s:03}.raster")).unwrap();
-            assert_eq!(raster.bytes().len(), RASTER_LEN);
-            let ego: Vec<f32> = r
-                .tensor(&format!("scene{s:03}.ego"))
-                .unwrap()
-                .f32()
-                .unwrap()
-                .iter()
-                .collect();
-            let ego: [f32; EGO_STATUS_LEN] = ego.try_into().unwrap();
-            (
-                raster.bytes().to_vec(),
-                EgoStatus::from_features(&ego).unwrap(),
-            )
-        })
-        .collect()
 }
 
 fn plan_all<A: diffrefiner::backend::ActElem>(

@@ -6,7 +6,7 @@
 mod common;
 
 use common::{aligned, view, weights};
-use diffrefiner::config::{EGO_STATUS_LEN, RASTER_LEN};
+use diffrefiner::config::RASTER_LEN;
 use diffrefiner::format::Blob;
 use diffrefiner::{
     perception, plan, plan_begin, plan_step, plan_units, proposal, refine, EgoStatus, Error,
@@ -16,27 +16,11 @@ use diffrefiner::{
 /// The documented unit counts (docs/RUNTIME.md, "The time-sliced plan").
 const UNITS: [usize; 5] = [88, 101, 114, 127, 140];
 
+/// The first `n` reference scenes' inputs.
 fn reference_inputs(n: usize) -> Vec<(Vec<u8>, EgoStatus)> {
-    let bytes = weights("reference.bin");
-    let r = Blob::parse(&bytes).unwrap();
-    (0..n)
-        .map(|s| {
-            let raster = r.tensor(&format!("scene{s:03}.raster")).unwrap();
-            assert_eq!(raster.bytes().len(), RASTER_LEN);
-            let ego: Vec<f32> = r
-                .tensor(&format!("scene{s:03}.ego"))
-                .unwrap()
-                .f32()
-                .unwrap()
-                .iter()
-                .collect();
-            let ego: [f32; EGO_STATUS_LEN] = ego.try_into().unwrap();
-            (
-                raster.bytes().to_vec(),
-                EgoStatus::from_features(&ego).unwrap(),
-            )
-        })
-        .collect()
+    let mut v = common::reference_inputs(&weights("reference.bin"));
+    v.truncate(n);
+    v
 }
 
 /// The sliced plan, counting its steps.

@@ -1,12 +1,15 @@
 //! Helpers shared by the integration tests that craft weight blobs
 //! (tests/robustness.rs, tests/hostile_weights.rs): 16-byte-aligned
 //! copies, a fixed-seed random stream, and in-place tensor edits with the
-//! CRCs recomputed (valid blobs with hostile values).
+//! CRCs recomputed (valid blobs with hostile values); and the reference
+//! scenes' inputs (tests/int8.rs, tests/slice.rs).
 
 // Each test crate uses a subset.
 #![allow(dead_code)]
 
+use diffrefiner::config::{EGO_STATUS_LEN, RASTER_LEN};
 use diffrefiner::format::{crc32, Blob, Header, HEADER_LEN};
+use diffrefiner::EgoStatus;
 use std::path::Path;
 
 /// splitmix64: a fixed-seed stream for the test cases (no dependency).
@@ -126,4 +129,34 @@ pub fn edit_f32(bytes: &[u8], name: &str, len: usize, edit: impl FnOnce(&mut [f3
 /// The I32 tensor `name` edited.
 pub fn edit_i32(bytes: &[u8], name: &str, edit: impl FnOnce(&mut [i32])) -> Vec<u8> {
     edit4(bytes, name, i32::from_le_bytes, i32::to_le_bytes, edit)
+}
+
+/// The inputs (raster, ego status) of every scene of `weights/reference.bin`.
+pub fn reference_inputs(bytes: &[u8]) -> Vec<(Vec<u8>, EgoStatus)> {
+    let r = Blob::parse(bytes).unwrap();
+    let scenes = r
+        .tensor("meta.scenes")
+        .unwrap()
+        .i32()
+        .unwrap()
+        .get(0)
+        .unwrap() as usize;
+    (0..scenes)
+        .map(|s| {
+            let raster = r.tensor(&format!("scene{s:03}.raster")).unwrap();
+            assert_eq!(raster.bytes().len(), RASTER_LEN);
+            let ego: Vec<f32> = r
+                .tensor(&format!("scene{s:03}.ego"))
+                .unwrap()
+                .f32()
+                .unwrap()
+                .iter()
+                .collect();
+            let ego: [f32; EGO_STATUS_LEN] = ego.try_into().unwrap();
+            (
+                raster.bytes().to_vec(),
+                EgoStatus::from_features(&ego).unwrap(),
+            )
+        })
+        .collect()
 }
