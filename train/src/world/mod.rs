@@ -90,7 +90,14 @@ pub fn generate_full(split: Split, seed: u64, index: u64) -> Generated {
         let mut rng = ChaCha8Rng::seed_from_u64(splitmix64(
             base ^ (attempt as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93),
         ));
-        let draft = draft(&mut rng);
+        // Recovery starts come from their own stream, so the other splits'
+        // scenes are the same draws as without them.
+        let mut recovery = (split == Split::Train).then(|| {
+            ChaCha8Rng::seed_from_u64(splitmix64(
+                base ^ RECOVERY_TAG ^ (attempt as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93),
+            ))
+        });
+        let draft = draft(&mut rng, recovery.as_mut());
         let trace = sim::simulate(&draft.world, draft.ego.clone(), draft.agents.clone());
         let ok = draft_ok(&draft, &trace);
         if ok || attempt + 1 >= MAX_DRAFTS {
@@ -108,6 +115,23 @@ pub fn generate_full(split: Split, seed: u64, index: u64) -> Generated {
 
 /// Drafts tried per scene before the last one is kept regardless.
 const MAX_DRAFTS: u32 = 12;
+
+/// Mixed into a train scene's seed for its recovery start's own stream.
+const RECOVERY_TAG: u64 = 0x7265_636f_7665_7279;
+
+/// Share of train scenes whose ego starts off its lane centre and heading
+/// (a recovery start: the expert's path back is the label). The closed
+/// loop puts the planner in such states (docs/RESULTS.md "Closed loop":
+/// a swerve it never steers back from); open-loop scenes rarely hold them.
+pub const RECOVERY_SHARE: f64 = 0.3;
+
+/// A recovery start's largest lateral offset as a share of the lane
+/// width: below half a lane, so the lane to return to is the one the ego
+/// is in (its only route input is the command).
+pub const RECOVERY_LATERAL: f32 = 0.4;
+
+/// A recovery start's largest heading error, radians (about 9°).
+pub const RECOVERY_HEADING: f32 = 0.15;
 
 /// SplitMix64 finaliser: decorrelates nearby seeds.
 pub fn splitmix64(x: u64) -> u64 {
@@ -337,7 +361,10 @@ pub fn sample_world(rng: &mut ChaCha8Rng) -> roads::World {
 }
 
 /// Samples a complete initial situation.
-pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
+///
+/// `recovery` (train split only) may replace the small start offset by a
+/// recovery start ([`RECOVERY_SHARE`]); its draws never touch `rng`.
+pub fn draft(rng: &mut ChaCha8Rng, recovery: Option<&mut ChaCha8Rng>) -> Draft {
     use diffrefiner::config::EGO_MAX_SPEED;
     let world = sample_world(rng);
     // Command first (so turns are as common as straight driving at junctions), then a lane for it.
@@ -352,8 +379,15 @@ pub fn draft(rng: &mut ChaCha8Rng) -> Draft {
     let plain = sim::Path::new(&route, world.speed_limit, &world, &route_lanes);
     let start = start_situation(&world, &plain, &route_lanes, rng);
     let s0 = start.s0;
-    let lat = rng.gen_range(-0.3..0.3);
-    let dh = rng.gen_range(-0.03..0.03);
+    let mut lat = rng.gen_range(-0.3..0.3);
+    let mut dh = rng.gen_range(-0.03..0.03);
+    if let Some(r) = recovery {
+        if r.gen_bool(RECOVERY_SHARE) {
+            let m = RECOVERY_LATERAL * world.lane(route_lanes[0]).width;
+            lat = r.gen_range(-m..m);
+            dh = r.gen_range(-RECOVERY_HEADING..RECOVERY_HEADING);
+        }
+    }
     let v = start.v.unwrap_or_else(|| match rng.gen_range(0..100) {
         0..=6 => 0.0,
         7..=16 => rng.gen_range(0.0..3.0),

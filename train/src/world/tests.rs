@@ -320,7 +320,12 @@ fn scenes_are_varied_and_well_formed() {
             s.command,
             polyline_length(&s.route) - pr.s
         );
-        assert!(pr.distance < 0.5);
+        // The route passes under the ego (a recovery start: up to 0.4 lanes off).
+        assert!(
+            pr.distance < 0.5 + RECOVERY_LATERAL * 3.8,
+            "scene {i}: {}",
+            pr.distance
+        );
         for l in &s.map.lanes {
             assert!(
                 l.centerline.len() >= 2
@@ -703,4 +708,58 @@ fn medians_are_not_drivable_and_lanes_leave_them_out() {
         }
     }
     assert!(checked > 20, "{checked} medians");
+}
+
+/// The ego's start offset from its plain route and its offset from its own
+/// (nudged) path at the end of the trace.
+fn start_and_end_offsets(g: &Generated) -> (f32, f32) {
+    let d = &g.draft;
+    let route = roads::chain(&d.world, &d.route_lanes);
+    let plain = sim::Path::new(&route, d.world.speed_limit, &d.world, &d.route_lanes);
+    let e0 = &g.trace.ego[0];
+    let s = d.ego.s;
+    let lat0 = plain
+        .project([e0.x, e0.y], s - 8.0, s + 8.0)
+        .map_or(0.0, |p| p.1);
+    let e1 = g.trace.ego.last().unwrap();
+    let lat1 = d
+        .ego
+        .path
+        .project([e1.x, e1.y], s - 5.0, s + 80.0)
+        .map_or(f32::INFINITY, |p| p.1);
+    (lat0, lat1)
+}
+
+#[test]
+fn recovery_starts_are_train_only_and_the_expert_steers_back() {
+    // Val and test: the small start offset of before (|lateral| ≤ 0.3 m).
+    for split in [Split::Val, Split::Test] {
+        for i in 0..60 {
+            let (lat0, _) = start_and_end_offsets(&generate_full(split, 5, i));
+            assert!(lat0.abs() <= 0.31, "{split:?} {i}: start {lat0} m off");
+        }
+    }
+    // Train: about RECOVERY_SHARE of the scenes start up to 0.4 lanes off,
+    // and the expert's 4.5 s bring the ego back towards its path.
+    let (mut off, mut back) = (0, 0);
+    let n = 300;
+    for i in 0..n {
+        let g = generate_full(Split::Train, 5, i);
+        let (lat0, lat1) = start_and_end_offsets(&g);
+        let w = g.draft.world.lane(g.draft.route_lanes[0]).width;
+        assert!(lat0.abs() <= RECOVERY_LATERAL * w + 0.01, "{i}: {lat0}");
+        // Only a moving ego can steer back (a queued one waits where it is).
+        let e = (&g.trace.ego[0], g.trace.ego.last().unwrap());
+        let driven = ((e.1.x - e.0.x).powi(2) + (e.1.y - e.0.y).powi(2)).sqrt();
+        if lat0.abs() > 0.4 && driven > 15.0 {
+            off += 1;
+            back += usize::from(lat1.abs() < 0.5 * lat0.abs());
+        }
+    }
+    // 0.3 × P(|U(−m, m)| > 0.4 m) for m = 0.4 × (2.8 … 3.8 m) is 0.19 …
+    // 0.22, of which the moving egos.
+    let share = off as f64 / n as f64;
+    eprintln!("recovery starts of moving egos: {off} of {n}, {back} steered back");
+    assert!((0.08..0.30).contains(&share), "share {share}");
+    assert!(back * 10 >= off * 9, "{back} of {off} steered back");
 }
