@@ -564,17 +564,17 @@ pub fn run_route(
         let fresh = contacts.update(now.iter().map(|k| (key(k), *k)));
         for k in &fresh {
             if trace_on {
-                let (o, what) = match k.0 {
-                    0 => (traffic::car_box(&trf.cars[k.1]), "car"),
-                    1 => (traffic::ped_obb(&trf.peds[k.1]), "pedestrian"),
-                    _ => (trf.still[k.1], "still"),
+                let (o, what, speed) = match k.0 {
+                    0 => (traffic::car_box(&trf.cars[k.1]), "car", trf.cars[k.1].m.v),
+                    1 => (traffic::ped_obb(&trf.peds[k.1]), "pedestrian", f32::NAN),
+                    _ => (trf.still[k.1], "still", 0.0),
                 };
                 let ped = (k.0 == 1).then(|| {
                     let p = &trf.peds[k.1];
                     (p.s, geom::polyline_length(&p.line), p.t_start)
                 });
                 eprintln!(
-                    "route {index} t {t:.1}: hit {what} {} at ({:.1},{:.1}) h {:.2} ped {ped:?}; ego ({:.1},{:.1}) h {:.2} v {:.1} a {:.1} gate {gate:?}",
+                    "route {index} t {t:.1}: hit {what} {} at ({:.1},{:.1}) h {:.2} v {speed:.1} ped {ped:?}; ego ({:.1},{:.1}) h {:.2} v {:.1} a {:.1} gate {gate:?}",
                     k.1, o.center[0], o.center[1], o.heading, ego.x, ego.y, ego.h, ego.v, ego.a
                 );
             }
