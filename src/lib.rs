@@ -34,7 +34,7 @@
 //! assert!(p.scores.iter().all(|&s| s <= p.scores[p.selected]));
 //! assert!(best.poses[7].x > 0.0); // 8 poses at 0.5 s, x forward
 //! // Bit-exact on every target: the int8 plan of this scene is pinned.
-//! assert_eq!(p.output_hash(), 0x15a4b62d7ac77e78);
+//! assert_eq!(p.output_hash(), 0xae360153f805ba3c);
 //! # Ok(()) }
 //! ```
 //!
