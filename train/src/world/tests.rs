@@ -750,7 +750,7 @@ fn recovery_starts_are_train_only_and_the_expert_steers_back() {
         assert!(lat0.abs() <= RECOVERY_LATERAL * w + 0.01, "{i}: {lat0}");
         // Only a moving ego can steer back (a queued one waits where it is).
         let e = (&g.trace.ego[0], g.trace.ego.last().unwrap());
-        let driven = ((e.1.x - e.0.x).powi(2) + (e.1.y - e.0.y).powi(2)).sqrt();
+        let driven = dist([e.0.x, e.0.y], [e.1.x, e.1.y]);
         if lat0.abs() > 0.4 && driven > 15.0 {
             off += 1;
             back += usize::from(lat1.abs() < 0.5 * lat0.abs());
