@@ -25,11 +25,9 @@ while [ $# -gt 0 ]; do
     *) echo "usage: $0 [--cpu cortex-m7|cortex-m33] [--top K] [--lines NAME]" >&2; exit 2 ;;
   esac
 done
-case "$CPU" in
-  cortex-m7) TARGET=thumbv7em-none-eabihf MACHINE=mps2-an500 ;;
-  cortex-m33) TARGET=thumbv8m.main-none-eabihf MACHINE=mps2-an505 ;;
-  *) echo "profile-cortex-m: unknown --cpu $CPU" >&2; exit 2 ;;
-esac
+# shellcheck source=scripts/cortex-m-machine.sh
+. "$ROOT/scripts/cortex-m-machine.sh"
+cortex_m_machine "$CPU" || { echo "profile-cortex-m: unknown --cpu $CPU" >&2; exit 2; }
 TOOLS="$(rustc --print sysroot)/lib/rustlib/$(rustc -vV | sed -n 's/^host: //p')/bin"
 [ -x "$TOOLS/llvm-nm" ] || { echo "llvm-tools missing: rustup component add llvm-tools" >&2; exit 1; }
 ELF="$ROOT/target/firmware/$TARGET/release/diffrefiner-cortex-m7"

@@ -29,11 +29,9 @@ while [ $# -gt 0 ]; do
     *) echo "usage: $0 [--cpu cortex-m7|cortex-m33]" >&2; exit 2 ;;
   esac
 done
-case "$CPU" in
-  cortex-m7) TARGET=thumbv7em-none-eabihf MACHINE=mps2-an500 ;;
-  cortex-m33) TARGET=thumbv8m.main-none-eabihf MACHINE=mps2-an505 ;;
-  *) echo "qemu-cortex-m: unknown --cpu $CPU (cortex-m7 or cortex-m33)" >&2; exit 2 ;;
-esac
+# shellcheck source=scripts/cortex-m-machine.sh
+. "$ROOT/scripts/cortex-m-machine.sh"
+cortex_m_machine "$CPU" || { echo "qemu-cortex-m: unknown --cpu $CPU (cortex-m7 or cortex-m33)" >&2; exit 2; }
 ELF="$ROOT/target/firmware/$TARGET/release/diffrefiner-cortex-m7"
 FFI_ELF="$ROOT/target/firmware/$TARGET/release/ffi_stack"
 TIMEOUT="${QEMU_TIMEOUT:-300}"

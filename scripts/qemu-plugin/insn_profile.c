@@ -1,33 +1,14 @@
 /* Counts how often each guest instruction runs (an inline add per
  * instruction into its own counter, keyed by its address) and writes
- * `<hex address> <decimal address> <count>` lines to the file named by the plugin argument
- * `out=FILE` when the guest exits. scripts/profile-cortex-m7.sh folds them
- * into functions and source lines. The plugin API declarations are written
- * out as in insn_count.c (API version 1, QEMU 7.x). */
-#include <stddef.h>
-#include <stdint.h>
+ * `<hex address> <decimal address> <count>` lines to the file named by the
+ * plugin argument `out=FILE` when the guest exits. scripts/profile-cortex-m.sh
+ * folds them into functions and source lines. The plugin API's declarations
+ * are in qemu_plugin_api.h. */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
-typedef uint64_t qemu_plugin_id_t;
-struct qemu_info_t;
-struct qemu_plugin_tb;
-struct qemu_plugin_insn;
-enum qemu_plugin_op { QEMU_PLUGIN_INLINE_ADD_U64 };
-
-__attribute__((visibility("default"))) int qemu_plugin_version = 1;
-
-size_t qemu_plugin_tb_n_insns(const struct qemu_plugin_tb *tb);
-struct qemu_plugin_insn *qemu_plugin_tb_get_insn(const struct qemu_plugin_tb *tb, size_t idx);
-uint64_t qemu_plugin_insn_vaddr(const struct qemu_plugin_insn *insn);
-void qemu_plugin_register_vcpu_insn_exec_inline(struct qemu_plugin_insn *insn,
-                                                enum qemu_plugin_op op, void *ptr,
-                                                uint64_t imm);
-void qemu_plugin_register_vcpu_tb_trans_cb(qemu_plugin_id_t id,
-                                           void (*cb)(qemu_plugin_id_t, struct qemu_plugin_tb *));
-void qemu_plugin_register_atexit_cb(qemu_plugin_id_t id, void (*cb)(qemu_plugin_id_t, void *),
-                                    void *userdata);
+#include "qemu_plugin_api.h"
 
 /* Open addressing on the address; the firmware's code is < 2 MiB, so a
  * 2^20-slot table never fills. Slot 0 of `keys` marks an empty slot
